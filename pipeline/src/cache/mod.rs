@@ -1,0 +1,60 @@
+//! The artefact cache: keys ([`key`]), the content-addressed store ([`store`]), content hashes
+//! of source files ([`hash`]) and explanations of why a stage re-runs ([`dirty`]).
+//!
+//! # How a key is made
+//! A stage run's [`key::ArtefactKey`] is the BLAKE3 hash of its [`key::KeyInputs`] serialised as
+//! JSON with sorted keys: the cache-format version, the stage kind and its `VERSION`, the typed
+//! params re-serialised canonically (defaults filled in), the scene id for per-scene runs, and
+//! for every input slot either the upstream artefact's key, the per-scene keys it gathers, or —
+//! for source data (scene files, label files, and the scene/label sets a generator stage
+//! publishes) — a content hash. Nothing else goes in: not the instance name, absolute paths,
+//! mtimes, thread counts or log settings. Keys therefore chain: a change anywhere re-keys
+//! exactly what lies downstream of it, and content-hashed sources stop propagation when a
+//! regenerated file comes out byte-identical.
+
+pub mod dirty;
+pub mod hash;
+pub mod key;
+pub mod store;
+
+/// Why the store could not be used.
+#[derive(Debug, thiserror::Error)]
+pub enum CacheError {
+    /// A filesystem operation on the store failed.
+    #[error("artefact store: {op} failed: {source}: {}", path.display())]
+    Io {
+        /// What was being done.
+        op: &'static str,
+        /// Where.
+        path: std::path::PathBuf,
+        /// Why.
+        #[source]
+        source: std::io::Error,
+    },
+    /// Another process holds the store's run lock and `--no-wait` was given.
+    #[error(
+        "the artefact store is locked by another affmap run (pid {holder}); wait for it to \
+         finish or rerun without --no-wait: {}", path.display()
+    )]
+    Locked {
+        /// The lock file.
+        path: std::path::PathBuf,
+        /// Who holds it, as written in the lock file.
+        holder: String,
+    },
+    /// Writing JSON failed (a bug).
+    #[error("artefact store: cannot serialise {what}: {source} (this is a bug in affmap-pipeline)")]
+    Serialise {
+        /// What was being serialised.
+        what: &'static str,
+        /// Why.
+        #[source]
+        source: serde_json::Error,
+    },
+}
+
+impl CacheError {
+    pub(crate) fn io(op: &'static str, path: impl Into<std::path::PathBuf>, e: std::io::Error) -> Self {
+        Self::Io { op, path: path.into(), source: e }
+    }
+}

@@ -1,0 +1,547 @@
+//! Pipeline files: loading, `-P` overrides, validation into a [`PipelineSpec`], and error
+//! messages that name the file, line and column, TOML path and offending value.
+//!
+//! Loading happens in two layers, as cargo does with `cargo-util-schemas`: the text is parsed
+//! into the raw serde types of [`raw`] (every table denies unknown keys), then each stage's
+//! `params` table is parsed into its kind's own typed params, checked by the kind's
+//! `from_params`, and the stages are wired into a graph ([`crate::graph`]) that is checked for
+//! missing inputs, mismatched slot kinds and cycles. All of it happens before any work.
+
+pub mod raw;
+
+use std::collections::BTreeMap;
+use std::fmt;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use crate::hint::DidYouMean;
+use crate::stage::{BuildError, DynStage, Mode, Registry};
+
+/// The pipeline-file schema version this engine reads.
+pub const PIPELINE_VERSION: u32 = 1;
+
+/// One problem in a pipeline file.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ConfigError {
+    /// The pipeline file.
+    pub file: PathBuf,
+    /// 1-based line and column of the offending key or value, where known.
+    pub line_col: Option<(usize, usize)>,
+    /// Dotted TOML path, e.g. `stages.voxels.params.voxel_size_m` (empty for the whole file).
+    pub path: String,
+    /// What is wrong, with the offending value and any hint.
+    pub message: String,
+    /// Whether the value came from a `-P` override rather than the file.
+    pub from_override: bool,
+}
+
+impl fmt::Display for ConfigError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}", self.file.display())?;
+        if let Some((l, c)) = self.line_col {
+            write!(f, ":{l}:{c}")?;
+        }
+        if !self.path.is_empty() {
+            write!(f, ": {}", self.path)?;
+        }
+        write!(f, ": {}", self.message)?;
+        if self.from_override {
+            write!(f, " (set by -P)")?;
+        }
+        Ok(())
+    }
+}
+
+/// Every problem found in a pipeline file (at least one).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub struct ConfigErrors(pub Vec<ConfigError>);
+
+impl fmt::Display for ConfigErrors {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        for (i, e) in self.0.iter().enumerate() {
+            if i > 0 {
+                writeln!(f)?;
+            }
+            write!(f, "{e}")?;
+        }
+        Ok(())
+    }
+}
+
+/// Where scenes or labels come from, validated.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Source {
+    /// Files matched by globs / listed, relative to the pipeline file's directory.
+    Files {
+        /// The patterns (a plain path is a pattern matching itself).
+        patterns: Vec<String>,
+        /// Whether it was a `glob` (an empty match is an error either way).
+        is_glob: bool,
+    },
+    /// A dataset-wide stage's output slot.
+    Stage {
+        /// The stage instance.
+        stage: String,
+        /// Its output slot.
+        slot: String,
+    },
+}
+
+/// What an input slot is wired to.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum InputRef {
+    /// Another stage's output slot.
+    Stage {
+        /// The producing stage instance.
+        stage: String,
+        /// Its output slot.
+        slot: String,
+    },
+    /// `dataset.scenes`.
+    Scenes,
+    /// `dataset.labels`.
+    Labels,
+}
+
+impl fmt::Display for InputRef {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::Stage { stage, slot } => write!(f, "{stage}.{slot}"),
+            Self::Scenes => f.write_str("dataset.scenes"),
+            Self::Labels => f.write_str("dataset.labels"),
+        }
+    }
+}
+
+/// A validated stage instance.
+#[derive(Clone)]
+pub struct StageSpec {
+    /// Instance name (`[stages.<name>]`).
+    pub name: String,
+    /// Its kind.
+    pub kind: &'static str,
+    /// Kind version.
+    pub version: u32,
+    /// Per-scene or dataset-wide.
+    pub mode: Mode,
+    /// The configured stage.
+    pub stage: Arc<dyn DynStage>,
+    /// Params re-serialised canonically, defaults filled in: what goes into the key.
+    pub params: serde_json::Value,
+    /// Wired inputs by slot.
+    pub inputs: BTreeMap<&'static str, InputRef>,
+    /// Stage instances this one depends on (directly), sorted.
+    pub deps: Vec<String>,
+    /// Depth in the graph: 0 for stages with no upstream stage.
+    pub level: usize,
+}
+
+impl fmt::Debug for StageSpec {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("StageSpec")
+            .field("name", &self.name)
+            .field("kind", &self.kind)
+            .field("params", &self.params)
+            .field("inputs", &self.inputs)
+            .finish_non_exhaustive()
+    }
+}
+
+/// A validated pipeline, ready to plan or run.
+#[derive(Debug, Clone)]
+pub struct PipelineSpec {
+    /// The pipeline file as given.
+    pub file: PathBuf,
+    /// Its directory: relative paths in the file resolve against it.
+    pub base_dir: PathBuf,
+    /// The pipeline name.
+    pub name: String,
+    /// The store directory.
+    pub store_path: PathBuf,
+    /// The scene source.
+    pub scenes: Source,
+    /// The label source.
+    pub labels: Option<Source>,
+    /// Stages in a deterministic topological order.
+    pub stages: Vec<StageSpec>,
+    /// The file with overrides applied and every stage's params completed with defaults.
+    pub resolved: toml::Table,
+}
+
+impl PipelineSpec {
+    /// A stage by instance name.
+    pub fn stage(&self, name: &str) -> Option<&StageSpec> {
+        self.stages.iter().find(|s| s.name == name)
+    }
+    /// Stage names, in order.
+    pub fn stage_names(&self) -> impl Iterator<Item = &str> {
+        self.stages.iter().map(|s| s.name.as_str())
+    }
+}
+
+/// A `-P path=value` override.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Override {
+    /// Dotted path, e.g. `stages.voxels.params.voxel_size_m`.
+    pub path: Vec<String>,
+    /// The value, parsed as a TOML value (a bare word that is not valid TOML is a string).
+    pub value: toml::Value,
+}
+
+impl std::str::FromStr for Override {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        let (path, value) = s
+            .split_once('=')
+            .ok_or_else(|| format!("override {s:?} is not of the form path.to.key=value"))?;
+        let path: Vec<String> = path.trim().split('.').map(|p| p.trim().to_owned()).collect();
+        if path.iter().any(String::is_empty) {
+            return Err(format!("override {s:?} has an empty key in its path"));
+        }
+        let raw = value.trim();
+        let value = toml::from_str::<toml::Table>(&format!("v = {raw}"))
+            .ok()
+            .and_then(|mut t| t.remove("v"))
+            .unwrap_or_else(|| toml::Value::String(raw.to_owned()));
+        Ok(Self { path, value })
+    }
+}
+
+/// Maps TOML paths to line/column in the original text.
+struct Locator {
+    text: String,
+    doc: Option<toml_edit::Document<String>>,
+}
+
+impl Locator {
+    fn new(text: &str) -> Self {
+        Self { text: text.to_owned(), doc: toml_edit::Document::parse(text.to_owned()).ok() }
+    }
+    /// The span of the key (if `key`) or the value at `path`.
+    fn locate(&self, path: &[&str], key: bool) -> Option<(usize, usize)> {
+        let doc = self.doc.as_ref()?;
+        let mut item = doc.as_item();
+        let mut span = None;
+        for (i, seg) in path.iter().enumerate() {
+            let table = item.as_table_like()?;
+            let (k, v) = table.get_key_value(seg)?;
+            span = if key && i + 1 == path.len() { k.span() } else { v.span().or(k.span()) };
+            if span.is_none() {
+                span = k.span();
+            }
+            item = v;
+        }
+        span.map(|r| self.line_col(r.start))
+    }
+    fn line_col(&self, offset: usize) -> (usize, usize) {
+        let before = &self.text[..offset.min(self.text.len())];
+        let line = before.matches('\n').count() + 1;
+        let col = before.rsplit('\n').next().map_or(0, |l| l.chars().count()) + 1;
+        (line, col)
+    }
+}
+
+struct Ctx<'a> {
+    file: &'a Path,
+    loc: Locator,
+    overridden: Vec<Vec<String>>,
+    errors: Vec<ConfigError>,
+}
+
+impl Ctx<'_> {
+    fn err(&mut self, path: &[&str], key: bool, message: impl Into<String>) {
+        let from_override = self.is_overridden(path);
+        self.errors.push(ConfigError {
+            file: self.file.to_path_buf(),
+            line_col: if from_override { None } else { self.loc.locate(path, key) },
+            path: path.join("."),
+            message: message.into(),
+            from_override,
+        });
+    }
+    fn is_overridden(&self, path: &[&str]) -> bool {
+        self.overridden
+            .iter()
+            .any(|o| o.len() <= path.len() && o.iter().zip(path).all(|(a, b)| a == b))
+    }
+    fn into_result<T>(self, v: T) -> Result<T, ConfigErrors> {
+        if self.errors.is_empty() { Ok(v) } else { Err(ConfigErrors(self.errors)) }
+    }
+}
+
+/// Turn a serde error at `path` into a config error, locating it and adding a did-you-mean
+/// hint for unknown keys.
+fn serde_error(ctx: &mut Ctx<'_>, base: &[&str], inner_path: &str, message: &str) {
+    let mut path: Vec<&str> = base.to_vec();
+    let inner: Vec<&str> =
+        inner_path.split('.').filter(|s| !s.is_empty() && *s != "?" && *s != ".").collect();
+    path.extend(inner.iter().copied());
+    if let Some(rest) = message.strip_prefix("unknown field `") {
+        let name = rest.split('`').next().unwrap_or_default();
+        let expected: Vec<&str> = rest
+            .split_once("expected")
+            .map(|(_, e)| e.split('`').skip(1).step_by(2).collect())
+            .unwrap_or_default();
+        let hint = DidYouMean::new(name, expected.iter().copied());
+        let allowed = if expected.is_empty() {
+            "no keys are allowed here".to_owned()
+        } else {
+            format!("allowed keys: {}", expected.join(", "))
+        };
+        let mut full = path.clone();
+        full.push(name);
+        ctx.err(&full, true, format!("unknown key {name:?}{hint} ({allowed})"));
+        return;
+    }
+    if let Some(rest) = message.strip_prefix("missing field `") {
+        let name = rest.split('`').next().unwrap_or_default();
+        let shown = if path.is_empty() { "the file".to_owned() } else { path.join(".") };
+        let p = path.clone();
+        ctx.err(&p, true, format!("missing required key {name:?} in {shown}"));
+        return;
+    }
+    ctx.err(&path, false, message.to_owned());
+}
+
+fn read_text(file: &Path) -> Result<String, ConfigErrors> {
+    std::fs::read_to_string(file).map_err(|e| {
+        let hint = match e.kind() {
+            std::io::ErrorKind::NotFound => " (check the path; pipeline files live in configs/)",
+            _ => "",
+        };
+        ConfigErrors(vec![ConfigError {
+            file: file.to_path_buf(),
+            line_col: None,
+            path: String::new(),
+            message: format!("cannot read the pipeline file: {e}{hint}"),
+            from_override: false,
+        }])
+    })
+}
+
+fn apply_override(table: &mut toml::Table, o: &Override) -> Result<(), String> {
+    let (last, parents) = o.path.split_last().ok_or("empty override path")?;
+    let mut t = table;
+    for (i, seg) in parents.iter().enumerate() {
+        let entry = t.entry(seg.clone()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        t = entry.as_table_mut().ok_or_else(|| {
+            format!("{} is not a table, so it has no key {:?}", o.path[..=i].join("."), o.path[i + 1])
+        })?;
+    }
+    t.insert(last.clone(), o.value.clone());
+    Ok(())
+}
+
+/// Load, override and validate a pipeline file.
+///
+/// # Errors
+/// Every problem found, each naming the file, TOML path and value.
+pub fn load(
+    file: &Path,
+    overrides: &[Override],
+    registry: &Registry,
+) -> Result<PipelineSpec, ConfigErrors> {
+    let text = read_text(file)?;
+    load_str(file, &text, overrides, registry)
+}
+
+/// As [`load`], from text already read.
+///
+/// # Errors
+/// As [`load`].
+pub fn load_str(
+    file: &Path,
+    text: &str,
+    overrides: &[Override],
+    registry: &Registry,
+) -> Result<PipelineSpec, ConfigErrors> {
+    let mut ctx = Ctx {
+        file,
+        loc: Locator::new(text),
+        overridden: overrides.iter().map(|o| o.path.clone()).collect(),
+        errors: vec![],
+    };
+    let mut table: toml::Table = match toml::from_str(text) {
+        Ok(t) => t,
+        Err(e) => {
+            let line_col = e.span().map(|s| ctx.loc.line_col(s.start));
+            let msg = e.message().trim().to_owned();
+            return Err(ConfigErrors(vec![ConfigError {
+                file: file.to_path_buf(),
+                line_col,
+                path: String::new(),
+                message: format!("invalid TOML: {msg}"),
+                from_override: false,
+            }]));
+        }
+    };
+    for o in overrides {
+        if let Err(msg) = apply_override(&mut table, o) {
+            let p: Vec<&str> = o.path.iter().map(String::as_str).collect();
+            ctx.err(&p, false, msg);
+        }
+    }
+    if !ctx.errors.is_empty() {
+        return Err(ConfigErrors(ctx.errors));
+    }
+    let raw: raw::PipelineToml =
+        match serde_path_to_error::deserialize(toml::Value::Table(table.clone())) {
+            Ok(r) => r,
+            Err(e) => {
+                let path = e.path().to_string();
+                let message = e.into_inner().to_string();
+                serde_error(&mut ctx, &[], &path, message.trim());
+                return Err(ConfigErrors(ctx.errors));
+            }
+        };
+    if raw.version != PIPELINE_VERSION {
+        ctx.err(
+            &["version"],
+            false,
+            format!(
+                "unsupported pipeline file version {}; this affmap reads version {PIPELINE_VERSION}",
+                raw.version
+            ),
+        );
+    }
+    let base_dir = file.parent().map(Path::to_path_buf).unwrap_or_default();
+    let name = raw.name.clone().unwrap_or_else(|| {
+        file.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default()
+    });
+    if name.is_empty()
+        || !name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
+    {
+        ctx.err(
+            &["name"],
+            false,
+            format!("pipeline name {name:?} must be non-empty and use only letters, digits, - and _"),
+        );
+    }
+    let store_path = base_dir.join(raw.store.path.as_deref().unwrap_or(".affmap/store"));
+
+    let scenes = source(&mut ctx, "scenes", Some(&raw.dataset.scenes));
+    let labels = raw.dataset.labels.as_ref().and_then(|l| source(&mut ctx, "labels", Some(l)));
+
+    // Build every stage's typed params.
+    let mut built: Vec<(String, &raw::StageToml, &'static str, Arc<dyn DynStage>, serde_json::Value)> =
+        Vec::new();
+    let mut resolved = table;
+    for (sname, st) in &raw.stages {
+        if sname == "dataset" {
+            ctx.err(&["stages", sname], true, "the stage name \"dataset\" is reserved".to_owned());
+            continue;
+        }
+        if !sname.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-') {
+            ctx.err(
+                &["stages", sname],
+                true,
+                format!("stage name {sname:?} must use only letters, digits, - and _"),
+            );
+            continue;
+        }
+        let Some(entry) = registry.get(&st.kind) else {
+            let hint = DidYouMean::new(&st.kind, registry.kind_names());
+            let known: Vec<&str> = registry.kind_names().collect();
+            ctx.err(
+                &["stages", sname, "kind"],
+                false,
+                format!("unknown stage kind {:?}{hint} (known kinds: {})", st.kind, known.join(", ")),
+            );
+            continue;
+        };
+        let params = st.params.clone().unwrap_or_else(|| toml::Value::Table(toml::Table::new()));
+        match entry.build(params) {
+            Ok((stage, json)) => {
+                if let Some(t) = resolved
+                    .get_mut("stages")
+                    .and_then(|s| s.get_mut(sname.as_str()))
+                    .and_then(toml::Value::as_table_mut)
+                    && let Ok(v) = toml::Value::try_from(&json)
+                {
+                    t.insert("params".into(), v);
+                }
+                built.push((sname.clone(), st, entry.kind, stage, json));
+            }
+            Err(BuildError::Parse { path, message }) => {
+                serde_error(&mut ctx, &["stages", sname, "params"], &path, message.trim());
+            }
+            Err(BuildError::Param(p)) => {
+                let mut path = vec!["stages", sname.as_str(), "params"];
+                path.extend(p.field.split('.'));
+                ctx.err(&path, false, format!("{}, got {}", p.constraint, p.value));
+            }
+        }
+    }
+    if !ctx.errors.is_empty() {
+        return Err(ConfigErrors(ctx.errors));
+    }
+    let stages = crate::graph::wire(&mut GraphCtx { inner: &mut ctx }, built, &scenes, &labels);
+    let spec = PipelineSpec {
+        file: file.to_path_buf(),
+        base_dir,
+        name,
+        store_path,
+        scenes: scenes.unwrap_or(Source::Files { patterns: vec![], is_glob: true }),
+        labels,
+        stages,
+        resolved,
+    };
+    ctx.into_result(spec)
+}
+
+fn source(ctx: &mut Ctx<'_>, which: &str, s: Option<&raw::SourceToml>) -> Option<Source> {
+    let s = s?;
+    let set = [s.glob.is_some(), s.files.is_some(), s.stage.is_some()];
+    if set.iter().filter(|b| **b).count() != 1 {
+        ctx.err(
+            &["dataset", which],
+            true,
+            "give exactly one of glob = \"…\", files = [\"…\"] or stage = \"<stage>.<slot>\"",
+        );
+        return None;
+    }
+    if let Some(g) = &s.glob {
+        if let Err(e) = glob::Pattern::new(g) {
+            ctx.err(&["dataset", which, "glob"], false, format!("invalid glob {g:?}: {e}"));
+            return None;
+        }
+        return Some(Source::Files { patterns: vec![g.clone()], is_glob: true });
+    }
+    if let Some(f) = &s.files {
+        if f.is_empty() {
+            ctx.err(&["dataset", which, "files"], false, "the file list is empty");
+            return None;
+        }
+        return Some(Source::Files { patterns: f.clone(), is_glob: false });
+    }
+    let st = s.stage.as_deref().unwrap_or_default();
+    match st.split_once('.') {
+        Some((stage, slot)) if !stage.is_empty() && !slot.is_empty() => {
+            Some(Source::Stage { stage: stage.to_owned(), slot: slot.to_owned() })
+        }
+        _ => {
+            ctx.err(
+                &["dataset", which, "stage"],
+                false,
+                format!("expected \"<stage>.<slot>\", got {st:?}"),
+            );
+            None
+        }
+    }
+}
+
+/// The error sink the graph builder reports into.
+pub struct GraphCtx<'a, 'b> {
+    inner: &'a mut Ctx<'b>,
+}
+
+impl GraphCtx<'_, '_> {
+    /// Report a problem at `path` (the key itself when `key`).
+    pub fn err(&mut self, path: &[&str], key: bool, message: impl Into<String>) {
+        self.inner.err(path, key, message);
+    }
+    /// Whether any problem was reported.
+    pub fn has_errors(&self) -> bool {
+        !self.inner.errors.is_empty()
+    }
+}

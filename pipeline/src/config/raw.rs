@@ -1,0 +1,79 @@
+//! The raw pipeline-file schema: serde types that map the TOML one to one. Every table denies
+//! unknown keys. The rest of the engine only sees the validated [`super::PipelineSpec`].
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+/// The whole file.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PipelineToml {
+    /// Schema version of the file; this engine reads version 1.
+    pub version: u32,
+    /// Pipeline name (reports go to `reports/<name>/`); defaults to the file stem.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub name: Option<String>,
+    /// Free text; not part of any key.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub description: Option<String>,
+    /// Where scenes and labels come from.
+    pub dataset: DatasetToml,
+    /// Where artefacts go.
+    #[serde(default)]
+    pub store: StoreToml,
+    /// The stages, by instance name.
+    pub stages: BTreeMap<String, StageToml>,
+}
+
+/// `[dataset]`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DatasetToml {
+    /// The scene source. Per-scene stages fan out over its scenes.
+    pub scenes: SourceToml,
+    /// The label source, if any. Only stages that wire `dataset.labels` depend on it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub labels: Option<SourceToml>,
+}
+
+/// A source of files: exactly one of `glob`, `files` or `stage`.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SourceToml {
+    /// A glob relative to the pipeline file's directory, e.g. `"../data/scans/*.mcap"`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub glob: Option<String>,
+    /// Explicit files relative to the pipeline file's directory.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub files: Option<Vec<String>>,
+    /// A generating stage's output, `"<stage>.<slot>"`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stage: Option<String>,
+}
+
+/// `[store]`.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StoreToml {
+    /// Store directory relative to the pipeline file (default `.affmap/store`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub path: Option<String>,
+}
+
+/// `[stages.<name>]`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StageToml {
+    /// The stage kind.
+    pub kind: String,
+    /// Input slot → `"<stage>.<slot>"`, `"dataset.scenes"` or `"dataset.labels"`.
+    #[serde(default)]
+    pub inputs: BTreeMap<String, String>,
+    /// The kind's params.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub params: Option<toml::Value>,
+    /// Free text; not part of any key.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub description: Option<String>,
+}

@@ -1,0 +1,306 @@
+//! Wiring stages into a DAG: every input names an existing `<stage>.<slot>` (or the dataset's
+//! scenes or labels) of a compatible slot kind, per-scene stages have a per-scene input to fan
+//! out over, and there is no cycle. Produces a deterministic topological order with levels.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::sync::Arc;
+
+use crate::config::{GraphCtx, InputRef, Source, StageSpec, raw::StageToml};
+use crate::hint::DidYouMean;
+use crate::stage::{DynStage, Mode, SlotKind};
+
+type Built<'a> = (String, &'a StageToml, &'static str, Arc<dyn DynStage>, serde_json::Value);
+
+fn slot_kind_name(k: SlotKind) -> &'static str {
+    match k {
+        SlotKind::PerScene => "per-scene",
+        SlotKind::Single => "single",
+        SlotKind::SceneSet => "scene-set",
+    }
+}
+
+/// Validate and order the stages. Problems go to `ctx`; the result is meaningful only when
+/// none were reported.
+pub fn wire(
+    ctx: &mut GraphCtx<'_, '_>,
+    built: Vec<Built<'_>>,
+    scenes: &Option<Source>,
+    labels: &Option<Source>,
+) -> Vec<StageSpec> {
+    let by_name: BTreeMap<String, Arc<dyn DynStage>> =
+        built.iter().map(|(n, _, _, s, _)| (n.clone(), Arc::clone(s))).collect();
+    let names: Vec<&str> = by_name.keys().map(String::as_str).collect();
+
+    // Sources that are stage outputs.
+    let mut source_dep: BTreeMap<&str, String> = BTreeMap::new();
+    for (which, src) in [("scenes", scenes), ("labels", labels)] {
+        let Some(Source::Stage { stage, slot }) = src else { continue };
+        let path = ["dataset", which, "stage"];
+        let Some(st) = by_name.get(stage.as_str()) else {
+            let hint = DidYouMean::new(stage, names.iter().copied());
+            ctx.err(&path, false, format!("no stage named {stage:?}{hint}"));
+            continue;
+        };
+        let want = if which == "scenes" { SlotKind::SceneSet } else { SlotKind::Single };
+        match st.outputs().iter().find(|s| s.name == slot) {
+            None => {
+                let outs: Vec<&str> = st.outputs().iter().map(|s| s.name).collect();
+                let hint = DidYouMean::new(slot, outs.iter().copied());
+                ctx.err(
+                    &path,
+                    false,
+                    format!(
+                        "stage {stage:?} ({}) has no output {slot:?}{hint} (outputs: {})",
+                        st.kind(),
+                        outs.join(", ")
+                    ),
+                );
+            }
+            Some(s) if s.kind != want || st.mode() != Mode::DatasetWide => ctx.err(
+                &path,
+                false,
+                format!(
+                    "{stage}.{slot} is a {} output; dataset.{which} needs a {} output of a \
+                     dataset-wide stage",
+                    slot_kind_name(s.kind),
+                    slot_kind_name(want)
+                ),
+            ),
+            Some(_) => {
+                source_dep.insert(which, stage.clone());
+            }
+        }
+    }
+
+    let mut specs: BTreeMap<String, StageSpec> = BTreeMap::new();
+    for (name, st_toml, kind, stage, params) in built {
+        let mut inputs: BTreeMap<&'static str, InputRef> = BTreeMap::new();
+        let mut deps: BTreeSet<String> = BTreeSet::new();
+        let declared = stage.inputs();
+        for (slot_name, target) in &st_toml.inputs {
+            let path = ["stages", name.as_str(), "inputs", slot_name.as_str()];
+            let Some(slot) = declared.iter().find(|s| s.name == slot_name) else {
+                let hint = DidYouMean::new(slot_name, declared.iter().map(|s| s.name));
+                let list: Vec<&str> = declared.iter().map(|s| s.name).collect();
+                ctx.err(
+                    &path,
+                    true,
+                    format!(
+                        "stage kind {kind:?} has no input {slot_name:?}{hint} (inputs: {})",
+                        if list.is_empty() { "none".to_owned() } else { list.join(", ") }
+                    ),
+                );
+                continue;
+            };
+            let Some((tstage, tslot)) = target.split_once('.') else {
+                ctx.err(
+                    &path,
+                    false,
+                    format!("expected \"<stage>.<slot>\" or \"dataset.scenes\", got {target:?}"),
+                );
+                continue;
+            };
+            // What the target provides.
+            let provided: SlotKind = if tstage == "dataset" {
+                match tslot {
+                    "scenes" => {
+                        if let Some(d) = source_dep.get("scenes") {
+                            deps.insert(d.clone());
+                        }
+                        inputs.insert(slot.name, InputRef::Scenes);
+                        SlotKind::PerScene
+                    }
+                    "labels" => {
+                        if labels.is_none() {
+                            ctx.err(
+                                &path,
+                                false,
+                                "reads \"dataset.labels\", but [dataset] declares no labels; add \
+                                 labels = { glob = \"…\" } or labels = { stage = \"…\" }",
+                            );
+                            continue;
+                        }
+                        if let Some(d) = source_dep.get("labels") {
+                            deps.insert(d.clone());
+                        }
+                        inputs.insert(slot.name, InputRef::Labels);
+                        SlotKind::Single
+                    }
+                    other => {
+                        let hint = DidYouMean::new(other, ["scenes", "labels"]);
+                        ctx.err(
+                            &path,
+                            false,
+                            format!("the dataset has no {other:?}{hint} (use dataset.scenes or dataset.labels)"),
+                        );
+                        continue;
+                    }
+                }
+            } else {
+                let Some(up) = by_name.get(tstage) else {
+                    let hint = DidYouMean::new(tstage, names.iter().copied());
+                    ctx.err(&path, false, format!("reads {target:?}, but no stage is named {tstage:?}{hint}"));
+                    continue;
+                };
+                let Some(out) = up.outputs().iter().find(|s| s.name == tslot) else {
+                    let outs: Vec<&str> = up.outputs().iter().map(|s| s.name).collect();
+                    let hint = DidYouMean::new(tslot, outs.iter().copied());
+                    ctx.err(
+                        &path,
+                        false,
+                        format!(
+                            "reads {target:?}, but stage {tstage:?} ({}) has no output {tslot:?}{hint} (outputs: {})",
+                            up.kind(),
+                            outs.join(", ")
+                        ),
+                    );
+                    continue;
+                };
+                deps.insert(tstage.to_owned());
+                inputs.insert(slot.name, InputRef::Stage { stage: tstage.into(), slot: tslot.into() });
+                if out.kind == SlotKind::SceneSet {
+                    ctx.err(
+                        &path,
+                        false,
+                        format!(
+                            "{target:?} is a scene set: name it as [dataset] scenes = {{ stage = \
+                             \"{target}\" }} and read \"dataset.scenes\" instead"
+                        ),
+                    );
+                    continue;
+                }
+                if up.mode() == Mode::PerScene { SlotKind::PerScene } else { out.kind }
+            };
+            if provided != slot.kind {
+                ctx.err(
+                    &path,
+                    false,
+                    format!(
+                        "input {slot_name:?} of kind {kind:?} takes a {} input, but {target:?} is {}",
+                        slot_kind_name(slot.kind),
+                        slot_kind_name(provided)
+                    ),
+                );
+            }
+        }
+        for slot in declared {
+            if slot.required && !st_toml.inputs.contains_key(slot.name) {
+                ctx.err(
+                    &["stages", name.as_str(), "inputs"],
+                    true,
+                    format!("missing input {:?} ({}): {}", slot.name, slot_kind_name(slot.kind), slot.doc),
+                );
+            }
+        }
+        if stage.mode() == Mode::PerScene && !declared.iter().any(|s| s.kind == SlotKind::PerScene) {
+            ctx.err(
+                &["stages", name.as_str(), "kind"],
+                false,
+                format!("per-scene kind {kind:?} declares no per-scene input (a bug in the stage kind)"),
+            );
+        }
+        specs.insert(
+            name.clone(),
+            StageSpec {
+                name,
+                kind,
+                version: stage.version(),
+                mode: stage.mode(),
+                stage,
+                params,
+                inputs,
+                deps: deps.into_iter().collect(),
+                level: 0,
+            },
+        );
+    }
+    if ctx.has_errors() {
+        return Vec::new();
+    }
+    if let Some(cycle) = find_cycle(&specs) {
+        ctx.err(
+            &["stages", cycle[0].as_str()],
+            true,
+            format!("stages form a cycle: {}", cycle.join(" -> ")),
+        );
+        return Vec::new();
+    }
+    topo_order(specs)
+}
+
+/// A cycle as a list of names whose first and last entries are equal, if any.
+fn find_cycle(specs: &BTreeMap<String, StageSpec>) -> Option<Vec<String>> {
+    #[derive(Clone, Copy, PartialEq)]
+    enum Mark {
+        New,
+        Active,
+        Done,
+    }
+    fn visit(
+        n: &str,
+        specs: &BTreeMap<String, StageSpec>,
+        marks: &mut BTreeMap<String, Mark>,
+        stack: &mut Vec<String>,
+    ) -> Option<Vec<String>> {
+        marks.insert(n.to_owned(), Mark::Active);
+        stack.push(n.to_owned());
+        for d in specs.get(n).map(|s| s.deps.as_slice()).unwrap_or_default() {
+            match marks.get(d.as_str()).copied().unwrap_or(Mark::New) {
+                Mark::Active => {
+                    let start = stack.iter().position(|s| s == d).unwrap_or(0);
+                    // Report in data-flow order: producer first.
+                    let mut cyc: Vec<String> = stack[start..].to_vec();
+                    cyc.reverse();
+                    cyc.insert(0, d.clone());
+                    cyc.pop();
+                    cyc.push(d.clone());
+                    return Some(cyc);
+                }
+                Mark::New => {
+                    if let Some(c) = visit(d, specs, marks, stack) {
+                        return Some(c);
+                    }
+                }
+                Mark::Done => {}
+            }
+        }
+        stack.pop();
+        marks.insert(n.to_owned(), Mark::Done);
+        None
+    }
+    let mut marks: BTreeMap<String, Mark> = BTreeMap::new();
+    for n in specs.keys() {
+        if marks.get(n.as_str()).copied().unwrap_or(Mark::New) == Mark::New {
+            let mut stack = Vec::new();
+            if let Some(c) = visit(n, specs, &mut marks, &mut stack) {
+                return Some(c);
+            }
+        }
+    }
+    None
+}
+
+/// Kahn's algorithm, ties broken by name; level = longest path from a root.
+fn topo_order(mut specs: BTreeMap<String, StageSpec>) -> Vec<StageSpec> {
+    let mut order: Vec<StageSpec> = Vec::with_capacity(specs.len());
+    let mut placed: BTreeMap<String, usize> = BTreeMap::new();
+    while !specs.is_empty() {
+        let ready: Vec<String> = specs
+            .iter()
+            .filter(|(_, s)| s.deps.iter().all(|d| placed.contains_key(d)))
+            .map(|(n, _)| n.clone())
+            .collect();
+        if ready.is_empty() {
+            break; // unreachable: cycles were rejected
+        }
+        for n in ready {
+            if let Some(mut s) = specs.remove(&n) {
+                s.level = s.deps.iter().filter_map(|d| placed.get(d)).map(|l| l + 1).max().unwrap_or(0);
+                placed.insert(n, s.level);
+                order.push(s);
+            }
+        }
+    }
+    order.sort_by(|a, b| a.level.cmp(&b.level).then_with(|| a.name.cmp(&b.name)));
+    order
+}

@@ -1,0 +1,25 @@
+//! The affmap engine: declarative TOML pipelines, a content-addressed artefact cache keyed by
+//! a hash of each stage's config and inputs, a parallel runner and the command line.
+//!
+//! The pieces, in the order data flows through them:
+//! - [`config`] loads a pipeline file (with `-P` overrides) into a validated
+//!   [`config::PipelineSpec`]; [`graph`] wires its stages into a DAG.
+//! - [`stage`] defines the [`stage::Stage`] trait the `stages` crate implements, and the
+//!   [`stage::Registry`] of kinds.
+//! - [`cache`] computes keys, stores artefacts atomically and explains re-runs.
+//! - [`runner`] walks the DAG: keys, cache lookups, parallel execution, reports.
+//! - [`cli`] is the `affmap` command line as a library function.
+//!
+//! This crate knows nothing about point clouds or SVMs; `stages` depends on it, never the
+//! reverse.
+
+pub mod cache;
+pub mod cli;
+pub mod config;
+pub mod graph;
+pub mod hint;
+pub mod progress;
+pub mod runner;
+pub mod stage;
+
+pub use stage::{Input, Mode, ParamError, Registry, RunSummary, Slot, Stage, StageCtx, StageError};

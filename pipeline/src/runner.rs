@@ -1,0 +1,806 @@
+//! Schedules a pipeline's jobs, reuses cached artefacts, runs what is missing, and explains
+//! what it did.
+//!
+//! A *job* is one stage run: one per scene for a per-scene stage, one for a dataset-wide stage.
+//! The [`Engine`] walks the stages level by level (a level's stages depend only on earlier
+//! levels); within a level every job runs in parallel on a rayon pool of `-j` threads, which
+//! the stages' own rayon work shares. For each job it computes the key inputs, looks the key up
+//! in the store, and on a miss stages, runs and publishes the artefact.
+//!
+//! The same walk, with execution switched off, serves `plan`, `status --why`, `config show`
+//! and `gc`: keys are computed as far as the store allows (a stage whose scene list or labels
+//! come from a generator that has not run yet cannot be keyed until it does).
+//!
+//! Failure is contained: a failing job is reported with its stage, scene and error; jobs that
+//! need its output are skipped; everything else still runs and is cached.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::panic::AssertUnwindSafe;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use rayon::prelude::*;
+use serde::Serialize;
+
+use crate::cache::CacheError;
+use crate::cache::dirty::{self, DirtyReason};
+use crate::cache::hash::Hasher;
+use crate::cache::key::{ArtefactKey, CACHE_FORMAT, KeyInput, KeyInputs};
+use crate::cache::store::{
+    ArtefactId, Entry, Lookup, MANIFEST_FORMAT, Manifest, RefRecord, Store, Verify,
+};
+use crate::config::{InputRef, PipelineSpec, Source, StageSpec};
+use crate::progress::{Bars, Progress};
+use crate::stage::{Input, Mode, StageCtx};
+
+/// How to run.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    /// Worker threads (`-j`); 0 means one per core.
+    pub jobs: usize,
+    /// Stage instances to re-run even when cached.
+    pub force: BTreeSet<String>,
+    /// Wait for another run's store lock instead of failing.
+    pub wait_for_lock: bool,
+    /// Hide progress bars.
+    pub quiet: bool,
+    /// How thoroughly cached entries are checked before reuse.
+    pub verify: Verify,
+}
+
+impl Default for RunOptions {
+    fn default() -> Self {
+        Self {
+            jobs: 0,
+            force: BTreeSet::new(),
+            wait_for_lock: true,
+            quiet: false,
+            verify: Verify::Sizes,
+        }
+    }
+}
+
+/// What happened to (or would happen to) one job.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum JobStatus {
+    /// The artefact was in the store.
+    Hit,
+    /// The stage ran and its artefact was published.
+    Ran,
+    /// Inspect mode: the artefact is missing and the stage would run.
+    Stale,
+    /// The stage failed.
+    Failed,
+    /// Not run: an input it needs failed or was skipped.
+    Skipped,
+    /// Inspect mode: the key cannot be computed until an upstream generator has run.
+    Pending,
+}
+
+/// One job's record.
+#[derive(Debug, Clone, Serialize)]
+pub struct JobReport {
+    /// The scene, for per-scene stages.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub scene: Option<String>,
+    /// The artefact key, when computable.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub key: Option<ArtefactKey>,
+    /// What happened.
+    pub cache: JobStatus,
+    /// Seconds spent running it now (0 for hits).
+    pub duration_secs: f64,
+    /// Output slot → directory, for available artefacts.
+    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    pub outputs: BTreeMap<String, PathBuf>,
+    /// Why it ran / would run (or why it was skipped / is pending).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub reasons: Vec<String>,
+    /// The error, for failed jobs.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
+    /// Warnings the stage recorded.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub warnings: Vec<String>,
+    #[serde(skip)]
+    key_inputs: Option<KeyInputs>,
+    #[serde(skip)]
+    entry: Option<Entry>,
+}
+
+impl JobReport {
+    fn new(scene: Option<String>, cache: JobStatus) -> Self {
+        Self {
+            scene,
+            key: None,
+            cache,
+            duration_secs: 0.0,
+            outputs: BTreeMap::new(),
+            reasons: vec![],
+            error: None,
+            warnings: vec![],
+            key_inputs: None,
+            entry: None,
+        }
+    }
+    /// The published entry, when available.
+    pub fn entry(&self) -> Option<&Entry> {
+        self.entry.as_ref()
+    }
+}
+
+/// One stage's record.
+#[derive(Debug, Clone, Serialize)]
+pub struct StageReport {
+    /// Instance name.
+    pub name: String,
+    /// Kind.
+    pub kind: String,
+    /// Mode.
+    pub mode: Mode,
+    /// Direct upstream stages.
+    pub deps: Vec<String>,
+    /// Its jobs, by scene (or the one dataset-wide job).
+    pub jobs: Vec<JobReport>,
+}
+
+/// The record of a walk: a run, or an inspection.
+#[derive(Debug, Clone, Serialize)]
+pub struct RunReport {
+    /// Pipeline name.
+    pub pipeline: String,
+    /// Pipeline file.
+    pub file: PathBuf,
+    /// Store location.
+    pub store: String,
+    /// Whether every job succeeded (hit or ran; in inspect mode: nothing failed).
+    pub ok: bool,
+    /// Job counts by status.
+    pub counts: BTreeMap<String, usize>,
+    /// Wall time, seconds.
+    pub duration_secs: f64,
+    /// Per stage, in order.
+    pub stages: Vec<StageReport>,
+}
+
+impl RunReport {
+    /// A stage's record.
+    pub fn stage(&self, name: &str) -> Option<&StageReport> {
+        self.stages.iter().find(|s| s.name == name)
+    }
+}
+
+/// A resolved scene: where its source is and its content hash.
+#[derive(Debug, Clone)]
+struct Scene {
+    path: PathBuf,
+    hash: String,
+}
+
+/// Errors that stop a walk before or between jobs (not a job's own failure).
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    /// The store failed.
+    #[error(transparent)]
+    Cache(#[from] CacheError),
+    /// The dataset's source files are missing or unusable.
+    #[error("{0}")]
+    Dataset(String),
+    /// `--force` named an unknown stage.
+    #[error("--force {name:?}: no such stage{hint} (stages: {stages})")]
+    UnknownStage {
+        /// The name given.
+        name: String,
+        /// A hint.
+        hint: crate::hint::DidYouMean,
+        /// The stages there are.
+        stages: String,
+    },
+    /// The thread pool could not be built.
+    #[error("cannot start {0} worker threads")]
+    Threads(usize),
+}
+
+/// Runs or inspects one pipeline against one store.
+pub struct Engine<'a> {
+    spec: &'a PipelineSpec,
+    store: &'a dyn Store,
+    hasher: Hasher,
+}
+
+enum Mode2 {
+    Inspect,
+    Execute { force: BTreeSet<String>, verify: Verify },
+}
+
+/// Per-stage state during the walk.
+#[derive(Default)]
+struct Walk {
+    stages: BTreeMap<String, BTreeMap<Option<String>, JobReport>>,
+    /// Why a per-scene stage has no jobs yet (scene list unknown).
+    unresolved: BTreeMap<String, String>,
+    scenes: Option<BTreeMap<String, Scene>>,
+    scenes_why: Option<String>,
+    labels: Option<(KeyInput, Input)>,
+    labels_why: Option<String>,
+}
+
+impl<'a> Engine<'a> {
+    /// An engine for `spec` on `store`.
+    pub fn new(spec: &'a PipelineSpec, store: &'a dyn Store) -> Self {
+        Self { spec, store, hasher: Hasher::with_memo(store.hash_memo_path()) }
+    }
+
+    /// Compute every key the store allows and check each against the store; runs nothing.
+    ///
+    /// # Errors
+    /// If the dataset's source files cannot be found or the store fails.
+    pub fn inspect(&self) -> Result<RunReport, RunError> {
+        let t0 = Instant::now();
+        let bars = Bars::new(true);
+        let walk = self.walk(&Mode2::Inspect, &bars, None)?;
+        let _ = self.hasher.save();
+        Ok(self.report(walk, t0))
+    }
+
+    /// Run the pipeline: lock the store, reuse what is cached, run the rest.
+    ///
+    /// # Errors
+    /// If the store is locked (and not waiting), the dataset's files are missing, or the store
+    /// fails. A failing stage is not an error here: it is recorded in the report.
+    pub fn run(&self, opts: &RunOptions) -> Result<RunReport, RunError> {
+        let t0 = Instant::now();
+        for f in &opts.force {
+            if self.spec.stage(f).is_none() {
+                return Err(RunError::UnknownStage {
+                    name: f.clone(),
+                    hint: crate::hint::DidYouMean::new(f, self.spec.stage_names()),
+                    stages: self.spec.stage_names().collect::<Vec<_>>().join(", "),
+                });
+            }
+        }
+        let _lock = self.store.lock(opts.wait_for_lock, &|holder| {
+            tracing::warn!(
+                "waiting for the artefact store lock held by pid {holder}: {}",
+                self.store.location()
+            );
+        })?;
+        let cleaned = self.store.clean_staging()?;
+        if cleaned > 0 {
+            tracing::info!("removed {cleaned} unfinished entries left by an interrupted run");
+        }
+        let threads = if opts.jobs == 0 {
+            std::thread::available_parallelism().map_or(1, std::num::NonZero::get)
+        } else {
+            opts.jobs
+        };
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .thread_name(|i| format!("affmap-worker-{i}"))
+            .build()
+            .map_err(|_| RunError::Threads(threads))?;
+        let bars = Bars::new(opts.quiet);
+        bars.activate();
+        let mode = Mode2::Execute { force: opts.force.clone(), verify: opts.verify };
+        let walk = self.walk(&mode, &bars, Some(&pool))?;
+        drop(bars);
+        self.hasher.save()?;
+        Ok(self.report(walk, t0))
+    }
+
+    fn report(&self, walk: Walk, t0: Instant) -> RunReport {
+        let mut counts: BTreeMap<String, usize> = BTreeMap::new();
+        let mut stages = Vec::new();
+        let mut walk = walk;
+        for s in &self.spec.stages {
+            let mut jobs: Vec<JobReport> =
+                walk.stages.remove(&s.name).unwrap_or_default().into_values().collect();
+            if jobs.is_empty()
+                && let Some(why) = walk.unresolved.get(&s.name)
+            {
+                let mut j = JobReport::new(None, JobStatus::Pending);
+                j.reasons.push(why.clone());
+                jobs.push(j);
+            }
+            for j in &jobs {
+                let name = serde_json::to_value(&j.cache)
+                    .ok()
+                    .and_then(|v| v.as_str().map(str::to_owned))
+                    .unwrap_or_default();
+                *counts.entry(name).or_default() += 1;
+            }
+            stages.push(StageReport {
+                name: s.name.clone(),
+                kind: s.kind.to_owned(),
+                mode: s.mode,
+                deps: s.deps.clone(),
+                jobs,
+            });
+        }
+        let ok = !counts.contains_key("failed") && !counts.contains_key("skipped");
+        RunReport {
+            pipeline: self.spec.name.clone(),
+            file: self.spec.file.clone(),
+            store: self.store.location(),
+            ok,
+            counts,
+            duration_secs: t0.elapsed().as_secs_f64(),
+            stages,
+        }
+    }
+
+    fn resolve_files(&self, which: &str, patterns: &[String], is_glob: bool) -> Result<Vec<(String, PathBuf)>, RunError> {
+        let mut out = Vec::new();
+        for pat in patterns {
+            let full = self.spec.base_dir.join(pat);
+            let full_s = full.to_string_lossy().into_owned();
+            let mut matched: Vec<PathBuf> = if is_glob {
+                glob::glob(&full_s)
+                    .map_err(|e| RunError::Dataset(format!("dataset.{which}: invalid glob {pat:?}: {e}")))?
+                    .filter_map(Result::ok)
+                    .filter(|p| p.is_file())
+                    .collect()
+            } else if full.is_file() {
+                vec![full.clone()]
+            } else {
+                return Err(RunError::Dataset(format!(
+                    "{}: dataset.{which}: file {pat:?} does not exist (paths are relative to the \
+                     pipeline file's directory): {}",
+                    self.spec.file.display(),
+                    full.display()
+                )));
+            };
+            if matched.is_empty() {
+                return Err(RunError::Dataset(format!(
+                    "{}: dataset.{which}.glob: {pat:?} matches no files (patterns are relative to \
+                     the pipeline file's directory: {})",
+                    self.spec.file.display(),
+                    self.spec.base_dir.display()
+                )));
+            }
+            matched.sort();
+            for m in matched {
+                let rel = m.strip_prefix(&self.spec.base_dir).unwrap_or(&m);
+                let rel: Vec<String> = rel.components().map(|c| c.as_os_str().to_string_lossy().into_owned()).collect();
+                out.push((rel.join("/"), m));
+            }
+        }
+        Ok(out)
+    }
+
+    /// Scenes from a list of files or the entries of a scene-set directory.
+    fn scenes_from(&self, items: Vec<(String, PathBuf)>, origin: &str) -> Result<BTreeMap<String, Scene>, RunError> {
+        let mut scenes: BTreeMap<String, Scene> = BTreeMap::new();
+        for (_, path) in items {
+            let id = scene_id(&path);
+            let hash = self.hasher.hash_path(&path)?;
+            if let Some(prev) = scenes.get(&id) {
+                return Err(RunError::Dataset(format!(
+                    "{origin}: two scenes have the id {id:?}: {} and {} (scene ids are file names \
+                     without their extension)",
+                    prev.path.display(),
+                    path.display()
+                )));
+            }
+            scenes.insert(id, Scene { path, hash });
+        }
+        if scenes.is_empty() {
+            return Err(RunError::Dataset(format!("{origin}: the dataset has no scenes")));
+        }
+        Ok(scenes)
+    }
+
+    fn resolve_sources(&self, walk: &mut Walk) -> Result<(), RunError> {
+        if walk.scenes.is_none() && walk.scenes_why.is_none() {
+            match &self.spec.scenes {
+                Source::Files { patterns, is_glob } => {
+                    let files = self.resolve_files("scenes", patterns, *is_glob)?;
+                    walk.scenes = Some(self.scenes_from(files, &self.spec.file.display().to_string())?);
+                }
+                Source::Stage { stage, slot } => {
+                    if let Some(dir) = stage_output(walk, stage, slot) {
+                        let rd = std::fs::read_dir(&dir).map_err(|e| CacheError::io("list directory", &dir, e))?;
+                        let mut items = Vec::new();
+                        for e in rd {
+                            let e = e.map_err(|e| CacheError::io("list directory", &dir, e))?;
+                            items.push((String::new(), e.path()));
+                        }
+                        items.sort();
+                        walk.scenes = Some(self.scenes_from(items, &format!("{stage}.{slot}"))?);
+                    } else if walk.stages.contains_key(stage) {
+                        walk.scenes_why = Some(format!("the scene list comes from stage {stage:?}, which has not been built"));
+                    }
+                }
+            }
+        }
+        if walk.labels.is_none() && walk.labels_why.is_none() {
+            match &self.spec.labels {
+                None => {}
+                Some(Source::Files { patterns, is_glob }) => {
+                    let files = self.resolve_files("labels", patterns, *is_glob)?;
+                    let mut hashes = BTreeMap::new();
+                    let mut paths = Vec::new();
+                    for (rel, p) in files {
+                        hashes.insert(rel, self.hasher.hash_path(&p)?);
+                        paths.push(p);
+                    }
+                    walk.labels = Some((KeyInput::Sources(hashes), Input::Files(paths)));
+                }
+                Some(Source::Stage { stage, slot }) => {
+                    if let Some(dir) = stage_output(walk, stage, slot) {
+                        let h = self.hasher.hash_tree(&dir)?;
+                        walk.labels = Some((KeyInput::Source(h), Input::Path(dir)));
+                    } else if walk.stages.contains_key(stage) {
+                        walk.labels_why = Some(format!("the labels come from stage {stage:?}, which has not been built"));
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Key inputs and resolved inputs for one job, or why they cannot be had yet.
+    fn job_inputs(
+        &self,
+        walk: &Walk,
+        s: &StageSpec,
+        scene: Option<&str>,
+        need_paths: bool,
+    ) -> Result<(KeyInputs, BTreeMap<&'static str, Input>), (JobStatus, String)> {
+        let mut key_in: BTreeMap<String, KeyInput> = BTreeMap::new();
+        let mut inputs: BTreeMap<&'static str, Input> = BTreeMap::new();
+        for (slot, r) in &s.inputs {
+            match r {
+                InputRef::Scenes => {
+                    let Some(scenes) = &walk.scenes else {
+                        return Err((JobStatus::Pending, walk.scenes_why.clone().unwrap_or_default()));
+                    };
+                    match scene {
+                        Some(id) => {
+                            let sc = scenes.get(id).ok_or((JobStatus::Skipped, format!("scene {id:?} vanished")))?;
+                            key_in.insert((*slot).into(), KeyInput::Source(sc.hash.clone()));
+                            inputs.insert(slot, Input::Path(sc.path.clone()));
+                        }
+                        None => {
+                            key_in.insert(
+                                (*slot).into(),
+                                KeyInput::Scenes(scenes.iter().map(|(k, v)| (k.clone(), v.hash.clone())).collect()),
+                            );
+                            inputs.insert(slot, Input::PerScene(scenes.iter().map(|(k, v)| (k.clone(), v.path.clone())).collect()));
+                        }
+                    }
+                }
+                InputRef::Labels => {
+                    let Some((k, i)) = &walk.labels else {
+                        return Err((JobStatus::Pending, walk.labels_why.clone().unwrap_or_default()));
+                    };
+                    key_in.insert((*slot).into(), k.clone());
+                    inputs.insert(slot, i.clone());
+                }
+                InputRef::Stage { stage: up, slot: up_slot } => {
+                    let up_jobs = walk.stages.get(up);
+                    let up_spec = self.spec.stage(up);
+                    let up_per_scene = up_spec.is_some_and(|u| u.mode == Mode::PerScene);
+                    let get = |sc: Option<&str>| -> Result<(ArtefactKey, Option<PathBuf>), (JobStatus, String)> {
+                        let j = up_jobs.and_then(|m| m.get(&sc.map(str::to_owned)));
+                        let Some(j) = j else {
+                            let why = walk.unresolved.get(up).cloned().unwrap_or_else(|| format!("stage {up:?} has no job for this scene"));
+                            return Err((JobStatus::Pending, why));
+                        };
+                        match (&j.key, j.cache.clone()) {
+                            (_, JobStatus::Failed | JobStatus::Skipped) => Err((
+                                JobStatus::Skipped,
+                                match sc {
+                                    Some(id) => format!("upstream stage {up:?} failed for scene {id:?}"),
+                                    None => format!("upstream stage {up:?} failed"),
+                                },
+                            )),
+                            (Some(k), _) => Ok((k.clone(), j.entry.as_ref().map(|e| e.slot_dir(up_slot)))),
+                            (None, _) => Err((JobStatus::Pending, format!("the key of stage {up:?} is not known yet"))),
+                        }
+                    };
+                    if up_per_scene {
+                        match scene {
+                            Some(id) => {
+                                let (k, p) = get(Some(id))?;
+                                key_in.insert((*slot).into(), KeyInput::Artefact(k));
+                                if let Some(p) = p {
+                                    inputs.insert(slot, Input::Path(p));
+                                }
+                            }
+                            None => {
+                                let Some(scenes) = &walk.scenes else {
+                                    return Err((JobStatus::Pending, walk.scenes_why.clone().unwrap_or_default()));
+                                };
+                                let mut keys = BTreeMap::new();
+                                let mut paths = BTreeMap::new();
+                                let mut failed = Vec::new();
+                                for id in scenes.keys() {
+                                    match get(Some(id)) {
+                                        Ok((k, p)) => {
+                                            keys.insert(id.clone(), k.0);
+                                            if let Some(p) = p {
+                                                paths.insert(id.clone(), p);
+                                            }
+                                        }
+                                        Err((JobStatus::Skipped, _)) => failed.push(id.clone()),
+                                        Err(e) => return Err(e),
+                                    }
+                                }
+                                if !failed.is_empty() {
+                                    return Err((
+                                        JobStatus::Skipped,
+                                        format!("upstream stage {up:?} failed for scenes {}", failed.join(", ")),
+                                    ));
+                                }
+                                key_in.insert((*slot).into(), KeyInput::Scenes(keys));
+                                if paths.len() == scenes.len() {
+                                    inputs.insert(slot, Input::PerScene(paths));
+                                }
+                            }
+                        }
+                    } else {
+                        let (k, p) = get(None)?;
+                        key_in.insert((*slot).into(), KeyInput::Artefact(k));
+                        if let Some(p) = p {
+                            inputs.insert(slot, Input::Path(p));
+                        }
+                    }
+                }
+            }
+        }
+        if need_paths && inputs.len() != s.inputs.len() {
+            return Err((JobStatus::Skipped, "an input artefact is not available".into()));
+        }
+        let ki = KeyInputs {
+            cache_format: CACHE_FORMAT,
+            kind: s.kind.to_owned(),
+            stage_version: s.version,
+            params: s.params.clone(),
+            scene: scene.map(str::to_owned),
+            inputs: key_in,
+        };
+        Ok((ki, inputs))
+    }
+
+    fn reasons(&self, s: &StageSpec, scene: Option<&str>, ki: &KeyInputs, key: &ArtefactKey) -> Vec<String> {
+        match self.store.read_ref(&self.spec.name, &s.name, scene) {
+            None => vec![DirtyReason::NeverRun.to_string()],
+            Some(r) if &r.key == key => vec![DirtyReason::Missing.to_string()],
+            Some(r) => {
+                let d = dirty::diff(&r.key_inputs, ki);
+                if d.is_empty() {
+                    vec!["key changed".into()]
+                } else {
+                    d.iter().map(ToString::to_string).collect()
+                }
+            }
+        }
+    }
+
+    fn walk(&self, mode: &Mode2, bars: &Bars, pool: Option<&rayon::ThreadPool>) -> Result<Walk, RunError> {
+        let mut walk = Walk::default();
+        let max_level = self.spec.stages.iter().map(|s| s.level).max().unwrap_or(0);
+        for level in 0..=max_level {
+            self.resolve_sources(&mut walk)?;
+            // Collect this level's jobs.
+            let mut ready: Vec<(&StageSpec, Option<String>, KeyInputs, BTreeMap<&'static str, Input>)> = Vec::new();
+            for s in self.spec.stages.iter().filter(|s| s.level == level) {
+                walk.stages.entry(s.name.clone()).or_default();
+                let scenes: Vec<Option<String>> = match s.mode {
+                    Mode::DatasetWide => vec![None],
+                    Mode::PerScene => match &walk.scenes {
+                        Some(sc) => sc.keys().cloned().map(Some).collect(),
+                        None => {
+                            walk.unresolved.insert(s.name.clone(), walk.scenes_why.clone().unwrap_or_default());
+                            continue;
+                        }
+                    },
+                };
+                for scene in scenes {
+                    let need_paths = matches!(mode, Mode2::Execute { .. });
+                    match self.job_inputs(&walk, s, scene.as_deref(), need_paths) {
+                        Ok((ki, inputs)) => ready.push((s, scene, ki, inputs)),
+                        Err((status, why)) => {
+                            // Pending in execute mode means an upstream job did not produce.
+                            let status = if need_paths && status == JobStatus::Pending { JobStatus::Skipped } else { status };
+                            let mut j = JobReport::new(scene.clone(), status);
+                            j.reasons.push(why);
+                            walk.stages.entry(s.name.clone()).or_default().insert(scene, j);
+                        }
+                    }
+                }
+            }
+            let results: Vec<(String, Option<String>, JobReport)> = match mode {
+                Mode2::Inspect => ready
+                    .into_iter()
+                    .map(|(s, scene, ki, _)| {
+                        let j = self.inspect_job(s, scene.as_deref(), ki)?;
+                        Ok((s.name.clone(), scene, j))
+                    })
+                    .collect::<Result<_, RunError>>()?,
+                Mode2::Execute { force, verify } => {
+                    let mut per_stage: BTreeMap<&str, (u64, indicatif::ProgressBar)> = BTreeMap::new();
+                    for (s, _, _, _) in &ready {
+                        per_stage.entry(s.name.as_str()).or_insert_with(|| (0, indicatif::ProgressBar::hidden())).0 += 1;
+                    }
+                    for (name, (n, bar)) in &mut per_stage {
+                        *bar = bars.stage(name, *n);
+                    }
+                    let run_one = |(s, scene, ki, inputs): (&StageSpec, Option<String>, KeyInputs, BTreeMap<&'static str, Input>)| {
+                        let bar = per_stage.get(s.name.as_str()).map(|(_, b)| b.clone());
+                        let j = self.execute_job(s, scene.as_deref(), ki, inputs, force.contains(&s.name), *verify, bars);
+                        if let Some(b) = bar {
+                            b.inc(1);
+                        }
+                        j.map(|j| (s.name.clone(), scene, j))
+                    };
+                    let out: Result<Vec<_>, RunError> = match pool {
+                        Some(p) => p.install(|| ready.into_par_iter().map(run_one).collect()),
+                        None => ready.into_iter().map(run_one).collect(),
+                    };
+                    for (_, (_, bar)) in per_stage {
+                        bar.finish();
+                    }
+                    out?
+                }
+            };
+            for (name, scene, j) in results {
+                walk.stages.entry(name).or_default().insert(scene, j);
+            }
+        }
+        Ok(walk)
+    }
+
+    fn inspect_job(&self, s: &StageSpec, scene: Option<&str>, ki: KeyInputs) -> Result<JobReport, RunError> {
+        let key = ki.key();
+        let id = ArtefactId { kind: s.kind.to_owned(), key: key.clone() };
+        let mut j = JobReport::new(scene.map(str::to_owned), JobStatus::Stale);
+        match self.store.lookup(&id, Verify::Sizes)? {
+            Lookup::Hit(e) => {
+                j.cache = JobStatus::Hit;
+                j.outputs = outputs_of(s, &e);
+                j.entry = Some(e);
+            }
+            Lookup::Miss => j.reasons = self.reasons(s, scene, &ki, &key),
+            Lookup::Corrupt(why) => j.reasons = vec![format!("the cached entry is damaged ({why}) and will be rebuilt")],
+        }
+        j.key = Some(key);
+        j.key_inputs = Some(ki);
+        Ok(j)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn execute_job(
+        &self,
+        s: &StageSpec,
+        scene: Option<&str>,
+        ki: KeyInputs,
+        inputs: BTreeMap<&'static str, Input>,
+        force: bool,
+        verify: Verify,
+        bars: &Bars,
+    ) -> Result<JobReport, RunError> {
+        let key = ki.key();
+        let id = ArtefactId { kind: s.kind.to_owned(), key: key.clone() };
+        let label = match scene {
+            Some(sc) => format!("{}[{sc}]", s.name),
+            None => s.name.clone(),
+        };
+        let mut j = JobReport::new(scene.map(str::to_owned), JobStatus::Ran);
+        j.key = Some(key.clone());
+        let rec = RefRecord { kind: s.kind.to_owned(), key: key.clone(), key_inputs: ki.clone() };
+        if !force {
+            match self.store.lookup(&id, verify)? {
+                Lookup::Hit(e) => {
+                    j.cache = JobStatus::Hit;
+                    j.outputs = outputs_of(s, &e);
+                    j.entry = Some(e);
+                    self.store.write_ref(&self.spec.name, &s.name, scene, &rec)?;
+                    tracing::debug!("{label}: cached ({})", key.short());
+                    return Ok(j);
+                }
+                Lookup::Miss => j.reasons = self.reasons(s, scene, &ki, &key),
+                Lookup::Corrupt(why) => {
+                    tracing::warn!("{label}: cached entry {} is damaged ({why}); rebuilding it", key.short());
+                    j.reasons = vec![format!("the cached entry was damaged ({why})")];
+                    self.store.remove(&id)?;
+                }
+            }
+        } else {
+            j.reasons = vec!["forced with --force".into()];
+        }
+        let staging = self.store.begin(&id)?;
+        for out in s.stage.outputs() {
+            let d = staging.out_dir().join(out.name);
+            std::fs::create_dir_all(&d).map_err(|e| CacheError::io("create directory", &d, e))?;
+        }
+        let progress: Progress = bars.job(&label);
+        let mut ctx = StageCtx {
+            stage_name: &s.name,
+            scene,
+            inputs,
+            outputs: s.stage.outputs(),
+            out_root: staging.out_dir(),
+            progress: progress.clone(),
+            warnings: Vec::new(),
+        };
+        let t0 = Instant::now();
+        let result = std::panic::catch_unwind(AssertUnwindSafe(|| s.stage.run(&mut ctx)));
+        let secs = t0.elapsed().as_secs_f64();
+        bars.finish_job(&progress);
+        j.duration_secs = secs;
+        j.warnings = ctx.warnings.iter().map(|w| w.message.clone()).collect();
+        for w in &j.warnings {
+            tracing::warn!("{label}: {w}");
+        }
+        let summary = match result {
+            Ok(Ok(summary)) => summary,
+            Ok(Err(e)) => {
+                self.store.abandon(staging);
+                let msg = e.to_string();
+                tracing::error!("{label}: failed: {msg}");
+                j.cache = JobStatus::Failed;
+                j.error = Some(msg);
+                return Ok(j);
+            }
+            Err(panic) => {
+                self.store.abandon(staging);
+                let what = panic
+                    .downcast_ref::<&str>()
+                    .map(|s| (*s).to_owned())
+                    .or_else(|| panic.downcast_ref::<String>().cloned())
+                    .unwrap_or_else(|| "unknown panic".into());
+                let msg = format!("stage kind {:?} panicked: {what} (this is a bug in affmap)", s.kind);
+                tracing::error!("{label}: {msg}");
+                j.cache = JobStatus::Failed;
+                j.error = Some(msg);
+                return Ok(j);
+            }
+        };
+        let manifest = Manifest {
+            format: MANIFEST_FORMAT,
+            kind: s.kind.to_owned(),
+            key: key.clone(),
+            scene: scene.map(str::to_owned),
+            files: vec![],
+            rows: summary.rows,
+            metrics: summary.metrics,
+            warnings: ctx.warnings,
+            duration_secs: secs,
+            key_inputs: ki,
+        };
+        let entry = self.store.publish(staging, manifest)?;
+        self.store.write_ref(&self.spec.name, &s.name, scene, &rec)?;
+        tracing::info!("{label}: built {} in {secs:.2} s", key.short());
+        j.outputs = outputs_of(s, &entry);
+        j.entry = Some(entry);
+        Ok(j)
+    }
+}
+
+fn outputs_of(s: &StageSpec, e: &Entry) -> BTreeMap<String, PathBuf> {
+    s.stage.outputs().iter().map(|o| (o.name.to_owned(), e.slot_dir(o.name))).collect()
+}
+
+fn stage_output(walk: &Walk, stage: &str, slot: &str) -> Option<PathBuf> {
+    walk.stages.get(stage)?.get(&None)?.entry.as_ref().map(|e| e.slot_dir(slot))
+}
+
+/// A scene's id: its file name without the last extension (a directory: its name).
+pub fn scene_id(path: &Path) -> String {
+    if path.is_dir() {
+        return path.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    }
+    path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default()
+}
+
+/// Keys currently referenced by a pipeline (for `gc`): every computable key.
+pub fn referenced_keys(report: &RunReport) -> BTreeSet<ArtefactId> {
+    report
+        .stages
+        .iter()
+        .flat_map(|s| s.jobs.iter().filter_map(move |j| j.key.clone().map(|k| ArtefactId { kind: s.kind.clone(), key: k })))
+        .collect()
+}

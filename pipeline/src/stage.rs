@@ -1,0 +1,519 @@
+//! The [`Stage`] trait that every stage kind implements, its slots, the context it runs in,
+//! and the [`Registry`] that maps `kind = "..."` to an implementation.
+//!
+//! A stage is a typed, validated parameter set plus named input and output slots. The engine
+//! handles configuration, hashing, caching, parallelism and progress; the stage handles only the
+//! work. Stages never read global state, environment variables or the clock, and never print:
+//! everything comes through [`StageCtx`].
+//!
+//! Two modes exist ([`Mode`]):
+//! - **per-scene** stages run once for each scene of the dataset, in parallel. Their per-scene
+//!   inputs resolve to that scene's artefact; their single inputs are broadcast.
+//! - **dataset-wide** stages run once. Their per-scene inputs resolve to every scene's artefact
+//!   (a gather). They may publish a *scene set* ([`SlotKind::SceneSet`]): a directory with one
+//!   entry per scene, which the dataset can name as its scene source, so generated scenes fan out
+//!   exactly like scene files matched by a glob.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use serde::Serialize;
+use serde::de::DeserializeOwned;
+
+use crate::progress::Progress;
+
+/// Whether a stage runs once per scene or once for the whole dataset.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Mode {
+    /// Once for each scene, in parallel.
+    PerScene,
+    /// Once over all scenes' outputs.
+    DatasetWide,
+}
+
+/// What a slot carries.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SlotKind {
+    /// Input: this scene's artefact (per-scene stage) or every scene's (dataset-wide stage).
+    /// Output of a per-scene stage: one artefact per scene.
+    PerScene,
+    /// One artefact for the whole dataset (a model, a label set, a report).
+    Single,
+    /// Output of a dataset-wide stage only: a directory with one entry (file or directory) per
+    /// scene, named `<scene_id>` or `<scene_id>.<ext>`; usable as the dataset's scene source.
+    SceneSet,
+}
+
+/// A named input or output of a stage.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Slot {
+    /// The slot name, as written in `inputs = { <name> = "stage.slot" }`.
+    pub name: &'static str,
+    /// What the slot carries.
+    pub kind: SlotKind,
+    /// One line for `affmap plan` and the docs.
+    pub doc: &'static str,
+    /// Whether an input slot must be wired (outputs ignore this).
+    pub required: bool,
+}
+
+impl Slot {
+    /// A per-scene slot.
+    pub const fn per_scene(name: &'static str, doc: &'static str) -> Self {
+        Self { name, kind: SlotKind::PerScene, doc, required: true }
+    }
+    /// A single (dataset-wide) slot.
+    pub const fn single(name: &'static str, doc: &'static str) -> Self {
+        Self { name, kind: SlotKind::Single, doc, required: true }
+    }
+    /// This input may be left unwired.
+    pub const fn optional(mut self) -> Self {
+        self.required = false;
+        self
+    }
+    /// A scene-set output slot.
+    pub const fn scene_set(name: &'static str, doc: &'static str) -> Self {
+        Self { name, kind: SlotKind::SceneSet, doc, required: true }
+    }
+}
+
+/// A parameter that parsed but is not acceptable. Raised only by [`Stage::from_params`].
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{field}: {constraint}, got {value}")]
+pub struct ParamError {
+    /// The param key (dotted for nested tables), relative to the stage's `params` table.
+    pub field: String,
+    /// The offending value, rendered for the message.
+    pub value: String,
+    /// What was expected, e.g. `must be > 0`.
+    pub constraint: String,
+}
+
+impl ParamError {
+    /// A value outside its allowed range.
+    pub fn out_of_range(field: &str, value: impl std::fmt::Debug, constraint: &str) -> Self {
+        let constraint = if constraint.starts_with("must") {
+            constraint.to_owned()
+        } else {
+            format!("must be {constraint}")
+        };
+        Self { field: field.to_owned(), value: format!("{value:?}"), constraint }
+    }
+    /// Any other invalid value, with a free-form explanation.
+    pub fn invalid(field: &str, value: impl std::fmt::Debug, why: &str) -> Self {
+        Self { field: field.to_owned(), value: format!("{value:?}"), constraint: why.to_owned() }
+    }
+}
+
+/// Why a stage run failed. The runner adds the stage name and scene.
+#[derive(Debug, thiserror::Error)]
+pub enum StageError {
+    /// The input data is bad (corrupt, empty, inconsistent): a permanent error that a retry
+    /// will not fix.
+    #[error("{message}: {}", path.display())]
+    InvalidInput {
+        /// The offending file.
+        path: PathBuf,
+        /// What is wrong with it and, where possible, what to do.
+        message: String,
+    },
+    /// Reading or writing a file failed.
+    #[error("{op} failed: {source}: {}", path.display())]
+    Io {
+        /// What was being done (`read`, `write`, `create directory`, …).
+        op: &'static str,
+        /// The file concerned.
+        path: PathBuf,
+        /// The underlying error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// The stage asked for a slot it does not declare: a bug in the stage.
+    #[error("stage asked for undeclared slot {0:?} (this is a bug in the stage kind)")]
+    UndeclaredSlot(String),
+    /// Any other failure, with its explanation.
+    #[error("{0}")]
+    Failed(String),
+}
+
+impl StageError {
+    /// Wrap an I/O error with the operation and path.
+    pub fn io(op: &'static str, path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        Self::Io { op, path: path.into(), source }
+    }
+    /// Bad input data in `path`.
+    pub fn invalid_input(path: impl Into<PathBuf>, message: impl Into<String>) -> Self {
+        Self::InvalidInput { path: path.into(), message: message.into() }
+    }
+    /// Whether retrying cannot help (bad data rather than a transient failure).
+    pub fn is_permanent(&self) -> bool {
+        matches!(self, Self::InvalidInput { .. })
+    }
+}
+
+/// What a finished stage reports beyond its files. Goes into the artefact's manifest.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct RunSummary {
+    /// Row counts of tabular outputs, by path relative to the artefact's `out/`.
+    pub rows: BTreeMap<String, u64>,
+    /// Free-form metrics (counts, sizes, timings of sub-steps).
+    pub metrics: BTreeMap<String, serde_json::Value>,
+}
+
+impl RunSummary {
+    /// Record a metric.
+    pub fn with_metric(mut self, name: &str, value: impl Into<serde_json::Value>) -> Self {
+        self.metrics.insert(name.to_owned(), value.into());
+        self
+    }
+    /// Record a row count for an output file.
+    pub fn with_rows(mut self, path: &str, rows: u64) -> Self {
+        self.rows.insert(path.to_owned(), rows);
+        self
+    }
+}
+
+/// One unit of work. Implemented once per `kind` in the `stages` crate.
+pub trait Stage: Send + Sync + 'static {
+    /// `kind = "..."` in the config; also the cache sub-directory. snake_case, never renamed.
+    const KIND: &'static str;
+    /// Bump when the same params and inputs would now produce different bytes.
+    const VERSION: u32;
+    /// Per-scene or dataset-wide.
+    const MODE: Mode;
+    /// The `[stages.<name>.params]` table, with serde defaults filled in. Must use
+    /// `#[serde(deny_unknown_fields)]`.
+    type Params: DeserializeOwned + Serialize;
+    /// The only place params are checked. After this, the stage cannot be invalid.
+    ///
+    /// # Errors
+    /// A [`ParamError`] naming the field, value and constraint.
+    fn from_params(params: Self::Params) -> Result<Self, ParamError>
+    where
+        Self: Sized;
+    /// Input slots.
+    fn inputs(&self) -> &'static [Slot];
+    /// Output slots.
+    fn outputs(&self) -> &'static [Slot];
+    /// One line describing this configured stage, for `affmap plan`.
+    fn describe(&self) -> String {
+        Self::KIND.to_owned()
+    }
+    /// Read inputs from `ctx`, write every declared output into `ctx.output_dir(..)`.
+    ///
+    /// # Errors
+    /// A [`StageError`]; the engine then publishes nothing for this run.
+    fn run(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError>;
+}
+
+/// The object-safe face of a configured [`Stage`], as the engine sees it.
+pub trait DynStage: Send + Sync {
+    /// See [`Stage::KIND`].
+    fn kind(&self) -> &'static str;
+    /// See [`Stage::VERSION`].
+    fn version(&self) -> u32;
+    /// See [`Stage::MODE`].
+    fn mode(&self) -> Mode;
+    /// See [`Stage::inputs`].
+    fn inputs(&self) -> &'static [Slot];
+    /// See [`Stage::outputs`].
+    fn outputs(&self) -> &'static [Slot];
+    /// See [`Stage::describe`].
+    fn describe(&self) -> String;
+    /// See [`Stage::run`].
+    ///
+    /// # Errors
+    /// As [`Stage::run`].
+    fn run(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError>;
+}
+
+impl<S: Stage> DynStage for S {
+    fn kind(&self) -> &'static str {
+        S::KIND
+    }
+    fn version(&self) -> u32 {
+        S::VERSION
+    }
+    fn mode(&self) -> Mode {
+        S::MODE
+    }
+    fn inputs(&self) -> &'static [Slot] {
+        Stage::inputs(self)
+    }
+    fn outputs(&self) -> &'static [Slot] {
+        Stage::outputs(self)
+    }
+    fn describe(&self) -> String {
+        Stage::describe(self)
+    }
+    fn run(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
+        Stage::run(self, ctx)
+    }
+}
+
+/// Why a `params` table could not become a stage.
+#[derive(Debug)]
+pub enum BuildError {
+    /// Deserialisation failed at `path` (relative to `params`).
+    Parse {
+        /// Dotted path inside the params table ("" for the table itself).
+        path: String,
+        /// serde's message.
+        message: String,
+    },
+    /// `from_params` rejected a value.
+    Param(ParamError),
+}
+
+type BuildFn = fn(toml::Value) -> Result<(Arc<dyn DynStage>, serde_json::Value), BuildError>;
+
+/// One registered stage kind.
+#[derive(Clone, Copy)]
+pub struct KindEntry {
+    /// `kind = "..."`.
+    pub kind: &'static str,
+    /// Its mode.
+    pub mode: Mode,
+    /// Its version.
+    pub version: u32,
+    build: BuildFn,
+}
+
+impl KindEntry {
+    /// Parse and validate a params table into a configured stage, returning it with its params
+    /// re-serialised (defaults filled in) for the cache key.
+    ///
+    /// # Errors
+    /// A [`BuildError`] with the path of the bad key.
+    pub fn build(
+        &self,
+        params: toml::Value,
+    ) -> Result<(Arc<dyn DynStage>, serde_json::Value), BuildError> {
+        (self.build)(params)
+    }
+}
+
+fn build_stage<S: Stage>(
+    params: toml::Value,
+) -> Result<(Arc<dyn DynStage>, serde_json::Value), BuildError> {
+    let typed: S::Params = serde_path_to_error::deserialize(params).map_err(|e| {
+        let path = e.path().to_string();
+        BuildError::Parse {
+            path: if path == "." { String::new() } else { path },
+            message: e.into_inner().to_string(),
+        }
+    })?;
+    let json = serde_json::to_value(&typed).map_err(|e| BuildError::Parse {
+        path: String::new(),
+        message: format!("params cannot be serialised for the cache key: {e}"),
+    })?;
+    let stage = S::from_params(typed).map_err(BuildError::Param)?;
+    Ok((Arc::new(stage), crate::cache::key::canonical_json(json)))
+}
+
+/// The stage kinds a binary knows, by `kind`. Built once with a consuming builder:
+/// `Registry::new().with::<IngestMcap>().with::<Voxelise>()`.
+#[derive(Clone, Default)]
+pub struct Registry {
+    kinds: BTreeMap<&'static str, KindEntry>,
+}
+
+impl Registry {
+    /// An empty registry.
+    pub fn new() -> Self {
+        Self::default()
+    }
+    /// Register stage kind `S`.
+    ///
+    /// # Panics
+    /// If a kind of the same name is already registered: two kinds with one name is a
+    /// programming error caught by every test run.
+    #[must_use]
+    #[allow(clippy::panic)]
+    pub fn with<S: Stage>(mut self) -> Self {
+        let entry =
+            KindEntry { kind: S::KIND, mode: S::MODE, version: S::VERSION, build: build_stage::<S> };
+        if self.kinds.insert(S::KIND, entry).is_some() {
+            panic!("stage kind {:?} registered twice", S::KIND);
+        }
+        self
+    }
+    /// Look up a kind.
+    pub fn get(&self, kind: &str) -> Option<&KindEntry> {
+        self.kinds.get(kind)
+    }
+    /// All kind names, sorted.
+    pub fn kind_names(&self) -> impl Iterator<Item = &'static str> + '_ {
+        self.kinds.keys().copied()
+    }
+}
+
+/// What an input slot resolves to when a stage runs.
+#[derive(Debug, Clone)]
+pub enum Input {
+    /// One path: this scene's artefact slot directory, a scene source file or entry, or a
+    /// single artefact's slot directory.
+    Path(PathBuf),
+    /// Source files matched by the dataset's label glob, sorted.
+    Files(Vec<PathBuf>),
+    /// A gathered per-scene input of a dataset-wide stage: scene id → path, sorted by id.
+    PerScene(BTreeMap<String, PathBuf>),
+}
+
+impl Input {
+    /// Every regular file this input covers, recursively, sorted by path.
+    ///
+    /// # Errors
+    /// If a directory cannot be listed.
+    pub fn files(&self) -> Result<Vec<PathBuf>, StageError> {
+        let mut out = Vec::new();
+        match self {
+            Input::Path(p) => collect_files(p, &mut out)?,
+            Input::Files(v) => {
+                for p in v {
+                    collect_files(p, &mut out)?;
+                }
+            }
+            Input::PerScene(m) => {
+                for p in m.values() {
+                    collect_files(p, &mut out)?;
+                }
+            }
+        }
+        out.sort();
+        Ok(out)
+    }
+    /// The single path, for inputs that must be one.
+    ///
+    /// # Errors
+    /// If this input is a list or a gather.
+    pub fn path(&self) -> Result<&Path, StageError> {
+        match self {
+            Input::Path(p) => Ok(p),
+            other => Err(StageError::Failed(format!(
+                "expected a single input path, got {other:?} (this is a bug in the stage wiring)"
+            ))),
+        }
+    }
+    /// The gathered scenes, for dataset-wide stages' per-scene inputs.
+    ///
+    /// # Errors
+    /// If this input is not a gather.
+    pub fn per_scene(&self) -> Result<&BTreeMap<String, PathBuf>, StageError> {
+        match self {
+            Input::PerScene(m) => Ok(m),
+            other => Err(StageError::Failed(format!(
+                "expected a per-scene gather, got {other:?} (this is a bug in the stage wiring)"
+            ))),
+        }
+    }
+}
+
+fn collect_files(p: &Path, out: &mut Vec<PathBuf>) -> Result<(), StageError> {
+    if p.is_dir() {
+        let rd = std::fs::read_dir(p).map_err(|e| StageError::io("list directory", p, e))?;
+        for entry in rd {
+            let entry = entry.map_err(|e| StageError::io("list directory", p, e))?;
+            collect_files(&entry.path(), out)?;
+        }
+    } else {
+        out.push(p.to_path_buf());
+    }
+    Ok(())
+}
+
+/// A structured warning raised by a stage (partial failure kept going).
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
+pub struct Warning {
+    /// What happened.
+    pub message: String,
+}
+
+/// Everything a running stage may touch.
+pub struct StageCtx<'a> {
+    pub(crate) stage_name: &'a str,
+    pub(crate) scene: Option<&'a str>,
+    pub(crate) inputs: BTreeMap<&'static str, Input>,
+    pub(crate) outputs: &'static [Slot],
+    pub(crate) out_root: PathBuf,
+    pub(crate) progress: Progress,
+    pub(crate) warnings: Vec<Warning>,
+}
+
+impl<'a> StageCtx<'a> {
+    /// A context for running a stage outside the engine (tests, benchmarks, other tools):
+    /// outputs go under `out_root/<slot>/`.
+    pub fn standalone(
+        stage_name: &'a str,
+        scene: Option<&'a str>,
+        inputs: BTreeMap<&'static str, Input>,
+        outputs: &'static [Slot],
+        out_root: PathBuf,
+    ) -> Self {
+        Self {
+            stage_name,
+            scene,
+            inputs,
+            outputs,
+            out_root,
+            progress: Progress::hidden(),
+            warnings: Vec::new(),
+        }
+    }
+    /// The stage's instance name in the pipeline (for messages only; never write it into
+    /// outputs, since it is not part of the cache key).
+    pub fn stage_name(&self) -> &str {
+        self.stage_name
+    }
+    /// The scene this run is for (per-scene stages), or `None` (dataset-wide).
+    pub fn scene(&self) -> Option<&str> {
+        self.scene
+    }
+    /// The scene id, for per-scene stages.
+    ///
+    /// # Errors
+    /// When called from a dataset-wide stage.
+    pub fn scene_id(&self) -> Result<&str, StageError> {
+        self.scene.ok_or_else(|| {
+            StageError::Failed("scene_id() called in a dataset-wide stage (this is a bug)".into())
+        })
+    }
+    /// The resolved input for `slot`.
+    ///
+    /// # Errors
+    /// If the stage does not declare `slot` or it is not wired.
+    pub fn input(&self, slot: &str) -> Result<&Input, StageError> {
+        self.inputs.get(slot).ok_or_else(|| StageError::UndeclaredSlot(slot.to_owned()))
+    }
+    /// The input for `slot` if it is wired (for optional slots).
+    pub fn input_opt(&self, slot: &str) -> Option<&Input> {
+        self.inputs.get(slot)
+    }
+    /// The directory to write output `slot` into, created on first call.
+    ///
+    /// # Errors
+    /// If the slot is not declared or the directory cannot be created.
+    pub fn output_dir(&self, slot: &str) -> Result<PathBuf, StageError> {
+        if !self.outputs.iter().any(|s| s.name == slot) {
+            return Err(StageError::UndeclaredSlot(slot.to_owned()));
+        }
+        let dir = self.out_root.join(slot);
+        std::fs::create_dir_all(&dir).map_err(|e| StageError::io("create directory", &dir, e))?;
+        Ok(dir)
+    }
+    /// The progress handle for this run.
+    pub fn progress(&self) -> &Progress {
+        &self.progress
+    }
+    /// Record a warning: the stage kept going past a partial failure.
+    pub fn warn(&mut self, message: impl Into<String>) {
+        self.warnings.push(Warning { message: message.into() });
+    }
+    /// The warnings recorded so far.
+    pub fn warnings(&self) -> &[Warning] {
+        &self.warnings
+    }
+}

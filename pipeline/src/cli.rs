@@ -156,6 +156,7 @@ fn init_logging(quiet: bool) {
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_target(false)
+        .with_ansi(std::io::stderr().is_terminal())
         .with_writer(crate::progress::make_log_writer)
         .try_init();
 }
@@ -427,7 +428,12 @@ fn cmd_status(registry: &Registry, a: &StatusArgs) -> Result<ExitCode, Fail> {
         let fresh = s.jobs.iter().filter(|j| j.cache == JobStatus::Hit).count();
         let n = s.jobs.len();
         let word = if fresh == n { "fresh" } else { "stale" };
-        let scenes = if s.mode == crate::stage::Mode::PerScene { format!(" ({fresh}/{n} scenes fresh)") } else { String::new() };
+        let unknown = s.jobs.iter().all(|j| j.scene.is_none());
+        let scenes = match s.mode {
+            crate::stage::Mode::PerScene if unknown => " (scenes not known yet)".to_owned(),
+            crate::stage::Mode::PerScene => format!(" ({fresh}/{n} scenes fresh)"),
+            crate::stage::Mode::DatasetWide => String::new(),
+        };
         writeln!(o, "{}: {word}{scenes}", s.name)?;
         if !a.why {
             continue;
@@ -443,7 +449,7 @@ fn cmd_status(registry: &Registry, a: &StatusArgs) -> Result<ExitCode, Fail> {
             }
         }
         for (why, scenes) in groups {
-            let who = if s.mode == crate::stage::Mode::DatasetWide {
+            let who = if s.mode == crate::stage::Mode::DatasetWide || unknown {
                 String::new()
             } else if scenes.len() == n && n > 1 {
                 format!("all {n} scenes: ")

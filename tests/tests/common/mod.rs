@@ -1,0 +1,134 @@
+//! Helpers shared by the end-to-end tests: temp workspaces and running the binaries.
+#![allow(dead_code, missing_docs)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+pub struct Workspace {
+    pub dir: tempfile::TempDir,
+}
+
+impl Workspace {
+    pub fn new() -> Self {
+        Self { dir: tempfile::tempdir().expect("temp dir") }
+    }
+    pub fn path(&self) -> &Path {
+        self.dir.path()
+    }
+    pub fn write(&self, rel: &str, text: &str) -> PathBuf {
+        let p = self.path().join(rel);
+        std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+        std::fs::write(&p, text).unwrap();
+        p
+    }
+    /// Run the test-kit binary in this workspace.
+    pub fn testkit(&self, args: &[&str]) -> Output {
+        self.cmd(env!("CARGO_BIN_EXE_affmap-testkit"), args)
+    }
+    pub fn cmd(&self, bin: &str, args: &[&str]) -> Output {
+        Command::new(bin)
+            .args(args)
+            .current_dir(self.path())
+            .env_remove("RUST_LOG")
+            .output()
+            .expect("run binary")
+    }
+    /// `run FILE --json` and the parsed summary.
+    pub fn run_json(&self, file: &str, extra: &[&str]) -> (i32, serde_json::Value) {
+        let mut args = vec!["run", file, "--json", "-q"];
+        args.extend_from_slice(extra);
+        let out = self.testkit(&args);
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+            panic!("bad json ({e}): {}\n{}", text(&out.stdout), text(&out.stderr))
+        });
+        (out.status.code().unwrap_or(-1), v)
+    }
+}
+
+pub fn text(b: &[u8]) -> String {
+    String::from_utf8_lossy(b).into_owned()
+}
+
+/// (stage, scene or "", cache status) for every job of a JSON run summary.
+pub fn jobs(v: &serde_json::Value) -> Vec<(String, String, String)> {
+    let mut out = Vec::new();
+    for s in v["stages"].as_array().unwrap() {
+        for j in s["jobs"].as_array().unwrap() {
+            out.push((
+                s["name"].as_str().unwrap().to_owned(),
+                j["scene"].as_str().unwrap_or("").to_owned(),
+                j["cache"].as_str().unwrap().to_owned(),
+            ));
+        }
+    }
+    out
+}
+
+/// The jobs that ran, as "stage" or "stage[scene]", sorted.
+pub fn ran(v: &serde_json::Value) -> Vec<String> {
+    let mut r: Vec<String> = jobs(v)
+        .into_iter()
+        .filter(|(_, _, c)| c == "ran")
+        .map(|(s, sc, _)| if sc.is_empty() { s } else { format!("{s}[{sc}]") })
+        .collect();
+    r.sort();
+    r
+}
+
+/// Relative path → bytes of every file under every artefact's `out/` in a store, keyed by
+/// kind/key/path: what "byte-identical artefacts" compares.
+pub fn store_outputs(store: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
+    let mut out = std::collections::BTreeMap::new();
+    fn walk(root: &Path, dir: &Path, out: &mut std::collections::BTreeMap<String, Vec<u8>>) {
+        for e in std::fs::read_dir(dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                walk(root, &p, out);
+            } else {
+                let rel = p.strip_prefix(root).unwrap().to_string_lossy().into_owned();
+                if rel.contains("/out/") {
+                    out.insert(rel, std::fs::read(&p).unwrap());
+                }
+            }
+        }
+    }
+    let objects = store.join("objects");
+    if objects.exists() {
+        walk(&objects, &objects, &mut out);
+    }
+    out
+}
+
+pub const PIPELINE: &str = r#"version = 1
+[dataset]
+scenes = { stage = "gen.scenes" }
+labels = { glob = "labels/*.csv" }
+
+[stages.gen]
+kind = "gen_scenes"
+params = { count = 4, seed = 7 }
+
+[stages.stats]
+kind = "scene_stats"
+inputs = { scene = "dataset.scenes" }
+
+[stages.total]
+kind = "aggregate"
+inputs = { stats = "stats.stats" }
+
+[stages.join]
+kind = "label_join"
+inputs = { stats = "stats.stats", labels = "dataset.labels" }
+
+[stages.summary]
+kind = "summarise"
+inputs = { table = "join.table" }
+"#;
+
+/// A workspace with [`PIPELINE`] as `p.toml` and one label file.
+pub fn standard() -> Workspace {
+    let ws = Workspace::new();
+    ws.write("p.toml", PIPELINE);
+    ws.write("labels/a.csv", "scene_000,chair\nscene_001,sofa\n");
+    ws
+}

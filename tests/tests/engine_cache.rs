@@ -1,0 +1,321 @@
+//! Cache behaviour of the engine end to end through the binary, with the test-kit stages.
+
+mod common;
+
+use common::{jobs, ran, standard, store_outputs, text, Workspace, PIPELINE};
+
+#[test]
+fn second_run_is_all_hits_and_param_change_reruns_downstream_only() {
+    let ws = standard();
+    let (code, v) = ws.run_json("p.toml", &[]);
+    assert_eq!(code, 0);
+    assert_eq!(v["counts"]["ran"], 8);
+    let (code, v) = ws.run_json("p.toml", &[]);
+    assert_eq!(code, 0);
+    assert!(jobs(&v).iter().all(|(_, _, c)| c == "hit"), "{v}");
+
+    // A param of the per-scene stage: it and everything downstream, not the generator.
+    let (_, v) = ws.run_json("p.toml", &["-P", "stages.stats.params.scale=2"]);
+    assert_eq!(
+        ran(&v),
+        [
+            "join",
+            "stats[scene_000]",
+            "stats[scene_001]",
+            "stats[scene_002]",
+            "stats[scene_003]",
+            "summary",
+            "total"
+        ]
+    );
+    // The same value spelled differently hashes the same.
+    let (_, v) = ws.run_json("p.toml", &["-P", "stages.stats.params.scale=2.000"]);
+    assert!(ran(&v).is_empty(), "{v}");
+}
+
+#[test]
+fn label_change_reruns_only_label_dependent_stages() {
+    let ws = standard();
+    ws.run_json("p.toml", &[]);
+    ws.write("labels/a.csv", "scene_000,chair\nscene_001,sofa\nscene_002,desk\n");
+    let out = ws.testkit(&["status", "p.toml", "--why"]);
+    assert_eq!(
+        text(&out.stdout),
+        "gen: fresh\nstats: fresh (4/4 scenes fresh)\njoin: stale\n  stale: input \"labels\" \
+         changed (files labels/a.csv)\ntotal: fresh\nsummary: stale\n  stale: input \"table\" changed\n"
+    );
+    let (_, v) = ws.run_json("p.toml", &[]);
+    assert_eq!(ran(&v), ["join", "summary"]);
+    // A new label file is a change too.
+    ws.write("labels/b.csv", "scene_003,bench\n");
+    let (_, v) = ws.run_json("p.toml", &[]);
+    assert_eq!(ran(&v), ["join", "summary"]);
+}
+
+#[test]
+fn status_why_explains_param_changes() {
+    let ws = standard();
+    ws.run_json("p.toml", &[]);
+    let out = ws.testkit(&["status", "p.toml", "--why", "-P", "stages.gen.params.seed=8"]);
+    let t = text(&out.stdout);
+    assert!(t.starts_with("gen: stale\n  stale: params.seed changed (7 → 8)\n"), "{t}");
+    // The scene list of a stale generator is unknown until it runs.
+    assert!(t.contains("stats: stale (scenes not known yet)\n  pending: the scene list comes from stage \"gen\""), "{t}");
+    let out = ws.testkit(&["status", "p.toml"]);
+    assert_eq!(
+        text(&out.stdout),
+        "gen: fresh\nstats: fresh (4/4 scenes fresh)\njoin: fresh\ntotal: fresh\nsummary: fresh\n"
+    );
+}
+
+#[test]
+fn regenerated_identical_scenes_do_not_rerun_downstream() {
+    // Changing the generator's param changes its key, but scenes that come out byte-identical
+    // are content-hashed, so their per-scene jobs hit.
+    let ws = standard();
+    ws.run_json("p.toml", &[]);
+    let (_, v) = ws.run_json("p.toml", &["-P", "stages.gen.params.count=5"]);
+    assert_eq!(ran(&v), ["gen", "join", "stats[scene_004]", "summary", "total"]);
+}
+
+#[test]
+fn force_reruns_one_stage() {
+    let ws = standard();
+    ws.run_json("p.toml", &[]);
+    let (code, v) = ws.run_json("p.toml", &["--force", "total"]);
+    assert_eq!(code, 0);
+    assert_eq!(ran(&v), ["total"]);
+    let out = ws.testkit(&["run", "p.toml", "--force", "totl"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(text(&out.stderr).contains("--force \"totl\": no such stage; did you mean \"total\"?"));
+}
+
+#[test]
+fn scene_files_from_a_glob_rerun_per_scene() {
+    let ws = Workspace::new();
+    for i in 0..3 {
+        ws.write(&format!("scenes/s{i}.txt"), &format!("{i}\n{}\n", i * 2));
+    }
+    ws.write(
+        "g.toml",
+        r#"version = 1
+[dataset]
+scenes = { glob = "scenes/*.txt" }
+[stages.stats]
+kind = "scene_stats"
+inputs = { scene = "dataset.scenes" }
+[stages.total]
+kind = "aggregate"
+inputs = { stats = "stats.stats" }
+"#,
+    );
+    let (_, v) = ws.run_json("g.toml", &[]);
+    assert_eq!(ran(&v), ["stats[s0]", "stats[s1]", "stats[s2]", "total"]);
+    ws.write("scenes/s1.txt", "5\n");
+    let (_, v) = ws.run_json("g.toml", &[]);
+    assert_eq!(ran(&v), ["stats[s1]", "total"]);
+    let out = ws.testkit(&["run", "g.toml", "-P", "dataset.scenes.glob=nothing/*.txt"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(text(&out.stderr).contains("dataset.scenes.glob: \"nothing/*.txt\" matches no files"), "{}", text(&out.stderr));
+}
+
+#[test]
+fn failing_scene_is_reported_and_the_rest_is_cached() {
+    let ws = standard();
+    let (code, v) = ws.run_json("p.toml", &["-P", "stages.gen.params.corrupt=[2]"]);
+    assert_eq!(code, 1);
+    let j = jobs(&v);
+    let stat = |s: &str, sc: &str| j.iter().find(|(a, b, _)| a == s && b == sc).unwrap().2.clone();
+    assert_eq!(stat("stats", "scene_002"), "failed");
+    assert_eq!(stat("stats", "scene_001"), "ran");
+    assert_eq!(stat("total", ""), "skipped");
+    let failed = &v["stages"][1]["jobs"][2];
+    assert!(failed["error"].as_str().unwrap().starts_with("line 1001: \"not-a-number\" is not a number: "), "{failed}");
+    let out = ws.testkit(&["run", "p.toml", "-P", "stages.gen.params.corrupt=[2]"]);
+    assert_eq!(out.status.code(), Some(1));
+    let err = text(&out.stderr);
+    assert!(err.contains("error: stage \"stats\", scene \"scene_002\": line 1001"), "{err}");
+    // The good scenes were cached: a rerun only retries the failed one.
+    let (_, v) = ws.run_json("p.toml", &["-P", "stages.gen.params.corrupt=[2]"]);
+    assert!(ran(&v).is_empty(), "{v}");
+    assert_eq!(v["counts"]["failed"], 1);
+}
+
+#[test]
+fn same_artefacts_with_one_or_two_threads() {
+    let a = standard();
+    let b = standard();
+    a.run_json("p.toml", &["-j", "1"]);
+    b.run_json("p.toml", &["-j", "2"]);
+    let oa = store_outputs(&a.path().join(".affmap/store"));
+    assert!(oa.len() >= 8);
+    assert_eq!(oa, store_outputs(&b.path().join(".affmap/store")));
+}
+
+#[test]
+fn damaged_entry_is_detected_and_rebuilt() {
+    let ws = standard();
+    let (_, v) = ws.run_json("p.toml", &[]);
+    let total_dir = v["stages"][3]["jobs"][0]["outputs"]["total"].as_str().unwrap().to_owned();
+    let f = ws.path().join(total_dir).join("total.json");
+    std::fs::write(&f, "{").unwrap();
+    let out = ws.testkit(&["run", "p.toml", "--json"]);
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(ran(&v), ["total"]);
+    assert!(text(&out.stderr).contains("is damaged (output \"total/total.json\" has 1 bytes, the manifest says"), "{}", text(&out.stderr));
+    // Same-size corruption needs --verify.
+    let good = std::fs::read(&f).unwrap();
+    let mut bad = good.clone();
+    bad[0] = b' ';
+    std::fs::write(&f, &bad).unwrap();
+    let (_, v) = ws.run_json("p.toml", &[]);
+    assert!(ran(&v).is_empty());
+    let (_, v) = ws.run_json("p.toml", &["--verify"]);
+    assert_eq!(ran(&v), ["total"]);
+    assert_eq!(std::fs::read(&f).unwrap(), good);
+}
+
+#[test]
+fn cache_key_snapshot() {
+    // A fixed config's keys through the CLI: an accidental key-format change shows here.
+    let ws = standard();
+    let out = ws.testkit(&["config", "show", "p.toml"]);
+    let t = text(&out.stdout);
+    assert!(t.contains("[stages.stats.params]\nscale = 1.0\ndelay_ms = 0\n") || t.contains("delay_ms = 0\nscale = 1.0"), "{t}");
+    assert!(t.contains("# gen = 1fecf74433700d9375aa7482b2156d6b010a0dc31ac0f26b260afa4434c08070\n"), "{t}");
+    ws.run_json("p.toml", &[]);
+    let t = text(&ws.testkit(&["config", "show", "p.toml"]).stdout);
+    assert!(t.contains("# stats[scene_000] = 0d9ae4e5fee1"), "{t}");
+}
+
+#[test]
+fn plan_formats_and_closed_pipe() {
+    let ws = standard();
+    ws.run_json("p.toml", &[]);
+    let t = text(&ws.testkit(&["plan", "p.toml", "--format", "dot"]).stdout);
+    assert!(t.starts_with("digraph \"p\" {") && t.contains("\"stats\" -> \"total\" [label=\"stats\"];"), "{t}");
+    let v: serde_json::Value =
+        serde_json::from_slice(&ws.testkit(&["plan", "p.toml", "--format", "json"]).stdout).unwrap();
+    assert_eq!(v["stages"].as_array().unwrap().len(), 5);
+    // Piped into `head -1`: the pipe closes early and the command must not panic. Three
+    // per-scene stages over 1000 scenes print well over a pipe buffer (64 KiB).
+    let mut big = PIPELINE.replace("count = 4", "count = 1000, values_per_scene = 1");
+    for extra in ["b", "c"] {
+        big.push_str(&format!(
+            "[stages.stats_{extra}]\nkind = \"scene_stats\"\ninputs = {{ scene = \"dataset.scenes\" }}\n"
+        ));
+    }
+    ws.write("p.toml", &big);
+    ws.run_json("p.toml", &[]);
+    use std::io::Read as _;
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_affmap-testkit"))
+        .args(["plan", "p.toml"])
+        .current_dir(ws.path())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut first = [0u8; 4];
+    child.stdout.take().unwrap().read_exact(&mut first).unwrap();
+    let out = child.wait_with_output().unwrap();
+    assert!(!text(&out.stderr).contains("panicked"), "{}", text(&out.stderr));
+    assert!(out.status.code().is_some_and(|c| c == 0), "{:?}", out.status);
+}
+
+#[test]
+fn gc_removes_unreferenced_artefacts() {
+    let ws = standard();
+    ws.run_json("p.toml", &[]);
+    ws.run_json("p.toml", &["-P", "stages.stats.params.scale=3"]);
+    let before = store_outputs(&ws.path().join(".affmap/store")).len();
+    let out = ws.testkit(&["gc", "p.toml", "--dry-run"]);
+    let listed = text(&out.stdout).lines().filter(|l| l.starts_with("would remove")).count();
+    assert_eq!(listed, 7, "{}", text(&out.stdout));
+    assert_eq!(store_outputs(&ws.path().join(".affmap/store")).len(), before);
+    let out = ws.testkit(&["gc", "p.toml"]);
+    assert_eq!(out.status.code(), Some(0));
+    let (_, v) = ws.run_json("p.toml", &[]);
+    assert!(ran(&v).is_empty(), "{v}");
+    let (_, v) = ws.run_json("p.toml", &["-P", "stages.stats.params.scale=3"]);
+    assert_eq!(ran(&v).len(), 7);
+}
+
+#[test]
+fn dry_run_runs_nothing() {
+    let ws = standard();
+    let out = ws.testkit(&["run", "p.toml", "--dry-run"]);
+    assert_eq!(out.status.code(), Some(0));
+    assert!(text(&out.stdout).contains("gen [gen_scenes, dataset-wide]"));
+    assert!(!ws.path().join(".affmap/store/objects").exists());
+}
+
+#[test]
+fn kill_mid_stage_then_resume_matches_a_clean_run() {
+    let slow = PIPELINE.replace(
+        "inputs = { scene = \"dataset.scenes\" }",
+        "inputs = { scene = \"dataset.scenes\" }\nparams = { delay_ms = 400 }",
+    );
+    let ws = standard();
+    ws.write("p.toml", &slow);
+    let clean = standard();
+    clean.write("p.toml", &slow);
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_affmap-testkit"))
+        .args(["run", "p.toml", "-q", "-j", "2"])
+        .current_dir(ws.path())
+        .spawn()
+        .unwrap();
+    // Wait until a stats job is being staged, then kill -9.
+    let tmp = ws.path().join(".affmap/store/tmp");
+    let t0 = std::time::Instant::now();
+    loop {
+        let staged = std::fs::read_dir(&tmp)
+            .map(|rd| rd.filter_map(Result::ok).any(|e| e.file_name().to_string_lossy().starts_with("scene_stats")))
+            .unwrap_or(false);
+        if staged || t0.elapsed().as_secs() > 20 {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+    // No entry that looks complete and is not.
+    let out = ws.testkit(&["status", "p.toml"]);
+    assert!(text(&out.stdout).contains("stats: stale"), "{}", text(&out.stdout));
+    let (code, v) = ws.run_json("p.toml", &[]);
+    assert_eq!(code, 0);
+    assert!(!ran(&v).contains(&"gen".to_owned()), "generator was finished before the kill: {v}");
+    assert!(std::fs::read_dir(&tmp).map(|rd| rd.count()).unwrap_or(0) == 0, "staging leftovers");
+    clean.run_json("p.toml", &[]);
+    assert_eq!(
+        store_outputs(&ws.path().join(".affmap/store")),
+        store_outputs(&clean.path().join(".affmap/store"))
+    );
+}
+
+#[test]
+fn second_concurrent_run_waits_or_fails_with_no_wait() {
+    let slow = PIPELINE.replace(
+        "inputs = { scene = \"dataset.scenes\" }",
+        "inputs = { scene = \"dataset.scenes\" }\nparams = { delay_ms = 700 }",
+    );
+    let ws = standard();
+    ws.write("p.toml", &slow);
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_affmap-testkit"))
+        .args(["run", "p.toml", "-q", "-j", "1"])
+        .current_dir(ws.path())
+        .spawn()
+        .unwrap();
+    let tmp = ws.path().join(".affmap/store/tmp");
+    let t0 = std::time::Instant::now();
+    while !tmp.exists() && t0.elapsed().as_secs() < 20 {
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    let out = ws.testkit(&["run", "p.toml", "--no-wait"]);
+    assert_eq!(out.status.code(), Some(3), "{}", text(&out.stderr));
+    assert!(text(&out.stderr).contains("the artefact store is locked by another affmap run"));
+    // Without --no-wait it waits, then finds everything cached.
+    let (code, v) = ws.run_json("p.toml", &[]);
+    assert_eq!(code, 0);
+    assert!(ran(&v).is_empty(), "{v}");
+    assert!(child.wait().unwrap().success());
+}

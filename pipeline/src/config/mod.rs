@@ -217,18 +217,18 @@ impl Locator {
     fn new(text: &str) -> Self {
         Self { text: text.to_owned(), doc: toml_edit::Document::parse(text.to_owned()).ok() }
     }
-    /// The span of the key (if `key`) or the value at `path`.
+    /// The span of the key (if `key`) or the value at `path`; where the path does not exist
+    /// (a missing key), the span of its deepest existing parent's key.
     fn locate(&self, path: &[&str], key: bool) -> Option<(usize, usize)> {
         let doc = self.doc.as_ref()?;
         let mut item = doc.as_item();
         let mut span = None;
         for (i, seg) in path.iter().enumerate() {
-            let table = item.as_table_like()?;
-            let (k, v) = table.get_key_value(seg)?;
-            span = if key && i + 1 == path.len() { k.span() } else { v.span().or(k.span()) };
-            if span.is_none() {
-                span = k.span();
-            }
+            let Some((k, v)) = item.as_table_like().and_then(|t| t.get_key_value(seg)) else {
+                break;
+            };
+            let last = i + 1 == path.len();
+            span = if key || !last { k.span().or(v.span()) } else { v.span().or(k.span()) };
             item = v;
         }
         span.map(|r| self.line_col(r.start))
@@ -272,6 +272,8 @@ impl Ctx<'_> {
 /// Turn a serde error at `path` into a config error, locating it and adding a did-you-mean
 /// hint for unknown keys.
 fn serde_error(ctx: &mut Ctx<'_>, base: &[&str], inner_path: &str, message: &str) {
+    // toml appends "\nin `table`" to its messages; the path already says where.
+    let message = message.lines().next().unwrap_or_default().trim();
     let mut path: Vec<&str> = base.to_vec();
     let inner: Vec<&str> =
         inner_path.split('.').filter(|s| !s.is_empty() && *s != "?" && *s != ".").collect();
@@ -289,7 +291,9 @@ fn serde_error(ctx: &mut Ctx<'_>, base: &[&str], inner_path: &str, message: &str
             format!("allowed keys: {}", expected.join(", "))
         };
         let mut full = path.clone();
-        full.push(name);
+        if full.last() != Some(&name) {
+            full.push(name);
+        }
         ctx.err(&full, true, format!("unknown key {name:?}{hint} ({allowed})"));
         return;
     }

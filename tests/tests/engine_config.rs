@@ -1,0 +1,150 @@
+//! Config errors: a table of bad pipeline files, each with the exact message (file, line and
+//! column, TOML path, value, hint) and exit code 2.
+
+mod common;
+
+use common::{text, Workspace};
+
+const HEAD: &str = "version = 1\n[dataset]\nscenes = { stage = \"gen.scenes\" }\n";
+const GEN: &str = "[stages.gen]\nkind = \"gen_scenes\"\nparams = { count = 2 }\n";
+const STATS: &str = "[stages.stats]\nkind = \"scene_stats\"\ninputs = { scene = \"dataset.scenes\" }\n";
+
+fn check(body: &str, args: &[&str], expected: &str) {
+    let ws = Workspace::new();
+    ws.write("bad.toml", &format!("{HEAD}{body}"));
+    let mut a = vec!["plan", "bad.toml"];
+    a.extend_from_slice(args);
+    let out = ws.testkit(&a);
+    assert_eq!(out.status.code(), Some(2), "{body}\n{}", text(&out.stderr));
+    let err = text(&out.stderr);
+    assert_eq!(err.trim_end(), format!("error: {expected}"), "for:\n{body}");
+    assert!(!err.contains("panicked") && !err.contains("backtrace"));
+}
+
+#[test]
+fn unknown_keys_name_the_key_and_suggest() {
+    check(
+        &format!("colour = 1\n{GEN}"),
+        &[],
+        "bad.toml:4:1: dataset.colour: unknown key \"colour\" (allowed keys: scenes, labels)",
+    );
+    check(
+        "[stages.gen]\nkidn = \"gen_scenes\"\nkind = \"gen_scenes\"\n",
+        &[],
+        "bad.toml:5:1: stages.gen.kidn: unknown key \"kidn\"; did you mean \"kind\"? (allowed keys: \
+         kind, inputs, params, description)",
+    );
+    check(
+        "[stages.gen]\nkind = \"gen_scenes\"\nparams = { count = 2, sede = 3 }\n",
+        &[],
+        "bad.toml:6:23: stages.gen.params.sede: unknown key \"sede\"; did you mean \"seed\"? \
+         (allowed keys: count, seed, values_per_scene, corrupt)",
+    );
+    check(
+        &format!("[store]\npth = \"x\"\n{GEN}"),
+        &[],
+        "bad.toml:5:1: store.pth: unknown key \"pth\"; did you mean \"path\"? (allowed keys: path)",
+    );
+}
+
+#[test]
+fn wrong_types_and_ranges_name_the_value() {
+    check(
+        "[stages.gen]\nkind = \"gen_scenes\"\nparams = { count = \"two\" }\n",
+        &[],
+        "bad.toml:6:20: stages.gen.params.count: invalid type: string \"two\", expected u32",
+    );
+    check(
+        "[stages.gen]\nkind = \"gen_scenes\"\nparams = { count = 0 }\n",
+        &[],
+        "bad.toml:6:20: stages.gen.params.count: must be in 1..=1000, got 0",
+    );
+    check(
+        &format!("{GEN}[stages.stats]\nkind = \"scene_stats\"\ninputs = {{ scene = \"dataset.scenes\" }}\nparams = {{ scale = -0.5 }}\n"),
+        &[],
+        "bad.toml:10:20: stages.stats.params.scale: must be > 0, got -0.5",
+    );
+    check(&format!("{GEN}"), &["-P", "version=2"], "bad.toml: version: unsupported pipeline file version 2; this affmap reads version 1 (set by -P)");
+}
+
+#[test]
+fn unknown_kinds_and_missing_inputs() {
+    check(
+        "[stages.gen]\nkind = \"gen_scenez\"\n",
+        &[],
+        "bad.toml:5:8: stages.gen.kind: unknown stage kind \"gen_scenez\"; did you mean \
+         \"gen_scenes\"? (known kinds: aggregate, gen_scenes, label_join, scene_stats, summarise)",
+    );
+    check(
+        &format!("{GEN}{STATS}[stages.total]\nkind = \"aggregate\"\ninputs = {{ stats = \"stat.stats\" }}\n"),
+        &[],
+        "bad.toml:12:20: stages.total.inputs.stats: reads \"stat.stats\", but no stage is named \
+         \"stat\"; did you mean \"stats\"?",
+    );
+    check(
+        &format!("{GEN}{STATS}[stages.total]\nkind = \"aggregate\"\ninputs = {{ stats = \"stats.stat\" }}\n"),
+        &[],
+        "bad.toml:12:20: stages.total.inputs.stats: reads \"stats.stat\", but stage \"stats\" \
+         (scene_stats) has no output \"stat\"; did you mean \"stats\"? (outputs: stats)",
+    );
+    check(
+        &format!("{GEN}[stages.total]\nkind = \"aggregate\"\n"),
+        &[],
+        "bad.toml:7:9: stages.total.inputs: missing input \"stats\" (per-scene): every scene's stats",
+    );
+    check(
+        &format!("{GEN}{STATS}[stages.sum]\nkind = \"summarise\"\ninputs = {{ table = \"stats.stats\" }}\n"),
+        &[],
+        "bad.toml:12:20: stages.sum.inputs.table: input \"table\" of kind \"summarise\" takes a \
+         single input, but \"stats.stats\" is per-scene",
+    );
+    check(
+        &format!("{GEN}{STATS}[stages.j]\nkind = \"label_join\"\ninputs = {{ stats = \"stats.stats\", labels = \"dataset.labels\" }}\n"),
+        &[],
+        "bad.toml:12:42: stages.j.inputs.labels: reads \"dataset.labels\", but [dataset] declares \
+         no labels; add labels = { glob = \"…\" } or labels = { stage = \"…\" }",
+    );
+}
+
+#[test]
+fn cycles_duplicates_and_syntax() {
+    check(
+        &format!(
+            "{GEN}{STATS}[stages.a]\nkind = \"label_join\"\ninputs = {{ stats = \"stats.stats\", labels = \"b.table\" }}\n\
+             [stages.b]\nkind = \"label_join\"\ninputs = {{ stats = \"stats.stats\", labels = \"a.table\" }}\n"
+        ),
+        &[],
+        "bad.toml:10:9: stages.a: stages form a cycle: a -> b -> a",
+    );
+    check(&format!("{GEN}{GEN}"), &[], "bad.toml:7:9: invalid TOML: duplicate key");
+    check("[stages.gen\nkind = 1\n", &[], "bad.toml:4:12: invalid TOML: unclosed table, expected `]`");
+}
+
+#[test]
+fn overrides_are_typed_and_checked() {
+    check(GEN, &["-P", "stages.gen.params.count=-1"], "bad.toml: stages.gen.params.count: invalid value: integer `-1`, expected u32 (set by -P)");
+    check(
+        GEN,
+        &["-P", "stages.gen.params.cont=1"],
+        "bad.toml: stages.gen.params.cont: unknown key \"cont\"; did you mean \"count\"? (allowed \
+         keys: count, seed, values_per_scene, corrupt) (set by -P)",
+    );
+    check(GEN, &["-P", "stages.gen.kind.x=1"], "bad.toml: stages.gen.kind.x: stages.gen.kind is not a table, so it has no key \"x\" (set by -P)");
+    // A valid override is applied, typed like the file.
+    let ws = Workspace::new();
+    ws.write("ok.toml", &format!("{HEAD}{GEN}"));
+    let out = ws.testkit(&["config", "show", "ok.toml", "-P", "stages.gen.params.count=3"]);
+    assert!(text(&out.stdout).contains("count = 3"), "{}", text(&out.stdout));
+}
+
+#[test]
+fn missing_file() {
+    let ws = Workspace::new();
+    let out = ws.testkit(&["run", "nope.toml"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert_eq!(
+        text(&out.stderr).trim_end(),
+        "error: nope.toml: cannot read the pipeline file: No such file or directory (os error 2) \
+         (check the path; pipeline files live in configs/)"
+    );
+}

@@ -101,7 +101,7 @@ fn unknown_kinds_and_missing_inputs() {
     check(
         &format!("{GEN}{STATS}[stages.j]\nkind = \"label_join\"\ninputs = {{ stats = \"stats.stats\", labels = \"dataset.labels\" }}\n"),
         &[],
-        "bad.toml:12:42: stages.j.inputs.labels: reads \"dataset.labels\", but [dataset] declares \
+        "bad.toml:12:44: stages.j.inputs.labels: reads \"dataset.labels\", but [dataset] declares \
          no labels; add labels = { glob = \"…\" } or labels = { stage = \"…\" }",
     );
 }

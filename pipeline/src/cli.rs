@@ -243,7 +243,8 @@ impl From<std::io::Error> for Fail {
 }
 
 fn load(registry: &Registry, c: &Common) -> Result<PipelineSpec, Fail> {
-    let mut spec = config::load(&c.file, &c.set, registry).map_err(|e| Fail::Usage(e.to_string()))?;
+    let mut spec =
+        config::load(&c.file, &c.set, registry).map_err(|e| Fail::Usage(e.to_string()))?;
     if let Some(s) = &c.store {
         spec.store_path.clone_from(s);
     }
@@ -283,7 +284,11 @@ fn cmd_run(registry: &Registry, a: &RunArgs, quiet: bool) -> Result<ExitCode, Fa
         force: a.force.iter().cloned().collect::<BTreeSet<_>>(),
         wait_for_lock: !a.no_wait,
         quiet,
-        verify: if a.verify { Verify::Hashes } else { Verify::Sizes },
+        verify: if a.verify {
+            Verify::Hashes
+        } else {
+            Verify::Sizes
+        },
     };
     let report = engine.run(&opts)?;
     if a.json {
@@ -309,7 +314,11 @@ fn cmd_run(registry: &Registry, a: &RunArgs, quiet: bool) -> Result<ExitCode, Fa
             }
         }
     }
-    Ok(if report.ok { ExitCode::SUCCESS } else { ExitCode::from(EXIT_FAILED) })
+    Ok(if report.ok {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::from(EXIT_FAILED)
+    })
 }
 
 fn summary_line(r: &RunReport) -> String {
@@ -344,8 +353,18 @@ fn state_word(st: &JobStatus) -> &'static str {
     }
 }
 
-fn write_plan_text(o: &mut impl std::io::Write, spec: &PipelineSpec, r: &RunReport) -> std::io::Result<()> {
-    writeln!(o, "pipeline {} ({}), store {}", spec.name, spec.file.display(), r.store)?;
+fn write_plan_text(
+    o: &mut impl std::io::Write,
+    spec: &PipelineSpec,
+    r: &RunReport,
+) -> std::io::Result<()> {
+    writeln!(
+        o,
+        "pipeline {} ({}), store {}",
+        spec.name,
+        spec.file.display(),
+        r.store
+    )?;
     for (s, sr) in spec.stages.iter().zip(&r.stages) {
         let mode = match s.mode {
             crate::stage::Mode::PerScene => "per-scene",
@@ -357,8 +376,16 @@ fn write_plan_text(o: &mut impl std::io::Write, spec: &PipelineSpec, r: &RunRepo
         }
         for j in &sr.jobs {
             let key = j.key.as_ref().map_or("-", |k| k.short());
-            let scene = j.scene.as_deref().map(|s| format!("{s}: ")).unwrap_or_default();
-            let why = if j.reasons.is_empty() { String::new() } else { format!(" ({})", j.reasons.join("; ")) };
+            let scene = j
+                .scene
+                .as_deref()
+                .map(|s| format!("{s}: "))
+                .unwrap_or_default();
+            let why = if j.reasons.is_empty() {
+                String::new()
+            } else {
+                format!(" ({})", j.reasons.join("; "))
+            };
             writeln!(o, "    {scene}{key} {}{why}", state_word(&j.cache))?;
         }
     }
@@ -386,7 +413,11 @@ fn cmd_plan(registry: &Registry, a: &PlanArgs) -> Result<ExitCode, Fail> {
             }
             for (s, sr) in spec.stages.iter().zip(&report.stages) {
                 let fresh = sr.jobs.iter().filter(|j| j.cache == JobStatus::Hit).count();
-                let colour = if fresh == sr.jobs.len() { "palegreen" } else { "lightsalmon" };
+                let colour = if fresh == sr.jobs.len() {
+                    "palegreen"
+                } else {
+                    "lightsalmon"
+                };
                 writeln!(
                     o,
                     "  {:?} [label=\"{}\\n{}\\n{fresh}/{} fresh\", style=filled, fillcolor={colour}];",
@@ -468,13 +499,21 @@ fn cmd_config_show(registry: &Registry, c: &Common) -> Result<ExitCode, Fail> {
     let report = Engine::new(&spec, &store).inspect()?;
     let text = toml::to_string_pretty(&spec.resolved).map_err(|e| Fail::Other(e.to_string()))?;
     let mut o = out();
-    writeln!(o, "# resolved pipeline {} ({})", spec.name, spec.file.display())?;
+    writeln!(
+        o,
+        "# resolved pipeline {} ({})",
+        spec.name,
+        spec.file.display()
+    )?;
     writeln!(o, "{}", text.trim_end())?;
     writeln!(o)?;
     writeln!(o, "# stage keys")?;
     for s in &report.stages {
         for j in &s.jobs {
-            let key = j.key.as_ref().map_or_else(|| format!("(pending: {})", j.reasons.join("; ")), |k| k.0.clone());
+            let key = j.key.as_ref().map_or_else(
+                || format!("(pending: {})", j.reasons.join("; ")),
+                |k| k.0.clone(),
+            );
             match &j.scene {
                 Some(sc) => writeln!(o, "# {}[{sc}] = {key}", s.name)?,
                 None => writeln!(o, "# {} = {key}", s.name)?,
@@ -488,7 +527,11 @@ fn cmd_gc(registry: &Registry, a: &GcArgs, quiet: bool) -> Result<ExitCode, Fail
     let mut keep = BTreeSet::new();
     let mut store_path: Option<PathBuf> = a.store.clone();
     for f in &a.files {
-        let c = Common { file: f.clone(), set: vec![], store: a.store.clone() };
+        let c = Common {
+            file: f.clone(),
+            set: vec![],
+            store: a.store.clone(),
+        };
         let spec = load(registry, &c)?;
         let sp = store_path.get_or_insert_with(|| spec.store_path.clone());
         if !same_dir(sp, &spec.store_path) {
@@ -503,9 +546,15 @@ fn cmd_gc(registry: &Registry, a: &GcArgs, quiet: bool) -> Result<ExitCode, Fail
         let report = Engine::new(&spec, &store).inspect()?;
         keep.extend(crate::runner::referenced_keys(&report));
     }
-    let Some(store_path) = store_path else { return Ok(ExitCode::SUCCESS) };
+    let Some(store_path) = store_path else {
+        return Ok(ExitCode::SUCCESS);
+    };
     let store = LocalStore::new(store_path);
-    let _lock = if a.dry_run { None } else { Some(store.lock(true, &|_| {}).map_err(RunError::from)?) };
+    let _lock = if a.dry_run {
+        None
+    } else {
+        Some(store.lock(true, &|_| {}).map_err(RunError::from)?)
+    };
     let mut removed = 0usize;
     let mut bytes = 0u64;
     let mut o = out();
@@ -526,7 +575,10 @@ fn cmd_gc(registry: &Registry, a: &GcArgs, quiet: bool) -> Result<ExitCode, Fail
     }
     if !quiet {
         let verb = if a.dry_run { "would remove" } else { "removed" };
-        eprintln!("gc: {verb} {removed} artefacts ({bytes} bytes), kept {}", keep.len());
+        eprintln!(
+            "gc: {verb} {removed} artefacts ({bytes} bytes), kept {}",
+            keep.len()
+        );
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -9,7 +9,14 @@ use crate::config::{GraphCtx, InputRef, Source, StageSpec, raw::StageToml};
 use crate::hint::DidYouMean;
 use crate::stage::{DynStage, Mode, SlotKind};
 
-type Built<'a> = (String, &'a StageToml, &'static str, Arc<dyn DynStage>, serde_json::Value);
+/// A stage whose params parsed: (name, raw table, kind, stage, canonical params).
+pub type Built<'a> = (
+    String,
+    &'a StageToml,
+    &'static str,
+    Arc<dyn DynStage>,
+    serde_json::Value,
+);
 
 fn slot_kind_name(k: SlotKind) -> &'static str {
     match k {
@@ -27,21 +34,29 @@ pub fn wire(
     scenes: &Option<Source>,
     labels: &Option<Source>,
 ) -> Vec<StageSpec> {
-    let by_name: BTreeMap<String, Arc<dyn DynStage>> =
-        built.iter().map(|(n, _, _, s, _)| (n.clone(), Arc::clone(s))).collect();
+    let by_name: BTreeMap<String, Arc<dyn DynStage>> = built
+        .iter()
+        .map(|(n, _, _, s, _)| (n.clone(), Arc::clone(s)))
+        .collect();
     let names: Vec<&str> = by_name.keys().map(String::as_str).collect();
 
     // Sources that are stage outputs.
     let mut source_dep: BTreeMap<&str, String> = BTreeMap::new();
     for (which, src) in [("scenes", scenes), ("labels", labels)] {
-        let Some(Source::Stage { stage, slot }) = src else { continue };
+        let Some(Source::Stage { stage, slot }) = src else {
+            continue;
+        };
         let path = ["dataset", which, "stage"];
         let Some(st) = by_name.get(stage.as_str()) else {
             let hint = DidYouMean::new(stage, names.iter().copied());
             ctx.err(&path, false, format!("no stage named {stage:?}{hint}"));
             continue;
         };
-        let want = if which == "scenes" { SlotKind::SceneSet } else { SlotKind::Single };
+        let want = if which == "scenes" {
+            SlotKind::SceneSet
+        } else {
+            SlotKind::Single
+        };
         match st.outputs().iter().find(|s| s.name == slot) {
             None => {
                 let outs: Vec<&str> = st.outputs().iter().map(|s| s.name).collect();
@@ -87,7 +102,11 @@ pub fn wire(
                     true,
                     format!(
                         "stage kind {kind:?} has no input {slot_name:?}{hint} (inputs: {})",
-                        if list.is_empty() { "none".to_owned() } else { list.join(", ") }
+                        if list.is_empty() {
+                            "none".to_owned()
+                        } else {
+                            list.join(", ")
+                        }
                     ),
                 );
                 continue;
@@ -139,7 +158,11 @@ pub fn wire(
             } else {
                 let Some(up) = by_name.get(tstage) else {
                     let hint = DidYouMean::new(tstage, names.iter().copied());
-                    ctx.err(&path, false, format!("reads {target:?}, but no stage is named {tstage:?}{hint}"));
+                    ctx.err(
+                        &path,
+                        false,
+                        format!("reads {target:?}, but no stage is named {tstage:?}{hint}"),
+                    );
                     continue;
                 };
                 let Some(out) = up.outputs().iter().find(|s| s.name == tslot) else {
@@ -157,7 +180,13 @@ pub fn wire(
                     continue;
                 };
                 deps.insert(tstage.to_owned());
-                inputs.insert(slot.name, InputRef::Stage { stage: tstage.into(), slot: tslot.into() });
+                inputs.insert(
+                    slot.name,
+                    InputRef::Stage {
+                        stage: tstage.into(),
+                        slot: tslot.into(),
+                    },
+                );
                 if out.kind == SlotKind::SceneSet {
                     ctx.err(
                         &path,
@@ -169,7 +198,11 @@ pub fn wire(
                     );
                     continue;
                 }
-                if up.mode() == Mode::PerScene { SlotKind::PerScene } else { out.kind }
+                if up.mode() == Mode::PerScene {
+                    SlotKind::PerScene
+                } else {
+                    out.kind
+                }
             };
             if provided != slot.kind {
                 ctx.err(
@@ -188,15 +221,23 @@ pub fn wire(
                 ctx.err(
                     &["stages", name.as_str(), "inputs"],
                     true,
-                    format!("missing input {:?} ({}): {}", slot.name, slot_kind_name(slot.kind), slot.doc),
+                    format!(
+                        "missing input {:?} ({}): {}",
+                        slot.name,
+                        slot_kind_name(slot.kind),
+                        slot.doc
+                    ),
                 );
             }
         }
-        if stage.mode() == Mode::PerScene && !declared.iter().any(|s| s.kind == SlotKind::PerScene) {
+        if stage.mode() == Mode::PerScene && !declared.iter().any(|s| s.kind == SlotKind::PerScene)
+        {
             ctx.err(
                 &["stages", name.as_str(), "kind"],
                 false,
-                format!("per-scene kind {kind:?} declares no per-scene input (a bug in the stage kind)"),
+                format!(
+                    "per-scene kind {kind:?} declares no per-scene input (a bug in the stage kind)"
+                ),
             );
         }
         specs.insert(
@@ -295,7 +336,13 @@ fn topo_order(mut specs: BTreeMap<String, StageSpec>) -> Vec<StageSpec> {
         }
         for n in ready {
             if let Some(mut s) = specs.remove(&n) {
-                s.level = s.deps.iter().filter_map(|d| placed.get(d)).map(|l| l + 1).max().unwrap_or(0);
+                s.level = s
+                    .deps
+                    .iter()
+                    .filter_map(|d| placed.get(d))
+                    .map(|l| l + 1)
+                    .max()
+                    .unwrap_or(0);
                 placed.insert(n, s.level);
                 order.push(s);
             }

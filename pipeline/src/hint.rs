@@ -84,7 +84,10 @@ mod tests {
         assert_eq!(closest("voxelize", kinds), Some("voxelise"));
         assert_eq!(closest("featurize", kinds), Some("featurise"));
         assert_eq!(closest("train", kinds), None);
-        assert_eq!(DidYouMean::new("voxelse", kinds).to_string(), "; did you mean \"voxelise\"?");
+        assert_eq!(
+            DidYouMean::new("voxelse", kinds).to_string(),
+            "; did you mean \"voxelise\"?"
+        );
         assert_eq!(DidYouMean::new("zzz", kinds).to_string(), "");
     }
 }

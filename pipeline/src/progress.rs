@@ -20,7 +20,9 @@ pub struct Progress {
 impl Progress {
     /// A handle that draws nothing.
     pub fn hidden() -> Self {
-        Self { bar: ProgressBar::hidden() }
+        Self {
+            bar: ProgressBar::hidden(),
+        }
     }
     /// Set the total amount of work, in `unit`s (e.g. "poses", "messages").
     pub fn set_length(&self, len: u64, unit: &str) {
@@ -67,9 +69,15 @@ impl Bars {
     /// Bars on stderr when it is a terminal and `quiet` is off; hidden otherwise.
     pub fn new(quiet: bool) -> Self {
         let visible = !quiet && std::io::stderr().is_terminal();
-        let target =
-            if visible { ProgressDrawTarget::stderr_with_hz(10) } else { ProgressDrawTarget::hidden() };
-        Self { multi: MultiProgress::with_draw_target(target), visible }
+        let target = if visible {
+            ProgressDrawTarget::stderr_with_hz(10)
+        } else {
+            ProgressDrawTarget::hidden()
+        };
+        Self {
+            multi: MultiProgress::with_draw_target(target),
+            visible,
+        }
     }
     /// Whether bars are drawn (otherwise the runner logs plain lines).
     pub fn visible(&self) -> bool {

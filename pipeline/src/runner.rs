@@ -171,6 +171,11 @@ impl RunReport {
     }
 }
 
+/// Resolved inputs of one job, by slot.
+type JobInputs = BTreeMap<&'static str, Input>;
+/// A job ready to look up or run.
+type ReadyJob<'s> = (&'s StageSpec, Option<String>, KeyInputs, JobInputs);
+
 /// A resolved scene: where its source is and its content hash.
 #[derive(Debug, Clone)]
 struct Scene {
@@ -211,7 +216,10 @@ pub struct Engine<'a> {
 
 enum Mode2 {
     Inspect,
-    Execute { force: BTreeSet<String>, verify: Verify },
+    Execute {
+        force: BTreeSet<String>,
+        verify: Verify,
+    },
 }
 
 /// Per-stage state during the walk.
@@ -229,7 +237,11 @@ struct Walk {
 impl<'a> Engine<'a> {
     /// An engine for `spec` on `store`.
     pub fn new(spec: &'a PipelineSpec, store: &'a dyn Store) -> Self {
-        Self { spec, store, hasher: Hasher::with_memo(store.hash_memo_path()) }
+        Self {
+            spec,
+            store,
+            hasher: Hasher::with_memo(store.hash_memo_path()),
+        }
     }
 
     /// Compute every key the store allows and check each against the store; runs nothing.
@@ -282,7 +294,10 @@ impl<'a> Engine<'a> {
             .map_err(|_| RunError::Threads(threads))?;
         let bars = Bars::new(opts.quiet);
         bars.activate();
-        let mode = Mode2::Execute { force: opts.force.clone(), verify: opts.verify };
+        let mode = Mode2::Execute {
+            force: opts.force.clone(),
+            verify: opts.verify,
+        };
         let walk = self.walk(&mode, &bars, Some(&pool))?;
         drop(bars);
         self.hasher.save()?;
@@ -294,8 +309,12 @@ impl<'a> Engine<'a> {
         let mut stages = Vec::new();
         let mut walk = walk;
         for s in &self.spec.stages {
-            let mut jobs: Vec<JobReport> =
-                walk.stages.remove(&s.name).unwrap_or_default().into_values().collect();
+            let mut jobs: Vec<JobReport> = walk
+                .stages
+                .remove(&s.name)
+                .unwrap_or_default()
+                .into_values()
+                .collect();
             if jobs.is_empty()
                 && let Some(why) = walk.unresolved.get(&s.name)
             {
@@ -330,14 +349,21 @@ impl<'a> Engine<'a> {
         }
     }
 
-    fn resolve_files(&self, which: &str, patterns: &[String], is_glob: bool) -> Result<Vec<(String, PathBuf)>, RunError> {
+    fn resolve_files(
+        &self,
+        which: &str,
+        patterns: &[String],
+        is_glob: bool,
+    ) -> Result<Vec<(String, PathBuf)>, RunError> {
         let mut out = Vec::new();
         for pat in patterns {
             let full = self.spec.base_dir.join(pat);
             let full_s = full.to_string_lossy().into_owned();
             let mut matched: Vec<PathBuf> = if is_glob {
                 glob::glob(&full_s)
-                    .map_err(|e| RunError::Dataset(format!("dataset.{which}: invalid glob {pat:?}: {e}")))?
+                    .map_err(|e| {
+                        RunError::Dataset(format!("dataset.{which}: invalid glob {pat:?}: {e}"))
+                    })?
                     .filter_map(Result::ok)
                     .filter(|p| p.is_file())
                     .collect()
@@ -362,7 +388,10 @@ impl<'a> Engine<'a> {
             matched.sort();
             for m in matched {
                 let rel = m.strip_prefix(&self.spec.base_dir).unwrap_or(&m);
-                let rel: Vec<String> = rel.components().map(|c| c.as_os_str().to_string_lossy().into_owned()).collect();
+                let rel: Vec<String> = rel
+                    .components()
+                    .map(|c| c.as_os_str().to_string_lossy().into_owned())
+                    .collect();
                 out.push((rel.join("/"), m));
             }
         }
@@ -370,7 +399,11 @@ impl<'a> Engine<'a> {
     }
 
     /// Scenes from a list of files or the entries of a scene-set directory.
-    fn scenes_from(&self, items: Vec<(String, PathBuf)>, origin: &str) -> Result<BTreeMap<String, Scene>, RunError> {
+    fn scenes_from(
+        &self,
+        items: Vec<(String, PathBuf)>,
+        origin: &str,
+    ) -> Result<BTreeMap<String, Scene>, RunError> {
         let mut scenes: BTreeMap<String, Scene> = BTreeMap::new();
         for (_, path) in items {
             let id = scene_id(&path);
@@ -386,7 +419,9 @@ impl<'a> Engine<'a> {
             scenes.insert(id, Scene { path, hash });
         }
         if scenes.is_empty() {
-            return Err(RunError::Dataset(format!("{origin}: the dataset has no scenes")));
+            return Err(RunError::Dataset(format!(
+                "{origin}: the dataset has no scenes"
+            )));
         }
         Ok(scenes)
     }
@@ -396,11 +431,13 @@ impl<'a> Engine<'a> {
             match &self.spec.scenes {
                 Source::Files { patterns, is_glob } => {
                     let files = self.resolve_files("scenes", patterns, *is_glob)?;
-                    walk.scenes = Some(self.scenes_from(files, &self.spec.file.display().to_string())?);
+                    walk.scenes =
+                        Some(self.scenes_from(files, &self.spec.file.display().to_string())?);
                 }
                 Source::Stage { stage, slot } => {
                     if let Some(dir) = stage_output(walk, stage, slot) {
-                        let rd = std::fs::read_dir(&dir).map_err(|e| CacheError::io("list directory", &dir, e))?;
+                        let rd = std::fs::read_dir(&dir)
+                            .map_err(|e| CacheError::io("list directory", &dir, e))?;
                         let mut items = Vec::new();
                         for e in rd {
                             let e = e.map_err(|e| CacheError::io("list directory", &dir, e))?;
@@ -409,7 +446,9 @@ impl<'a> Engine<'a> {
                         items.sort();
                         walk.scenes = Some(self.scenes_from(items, &format!("{stage}.{slot}"))?);
                     } else if walk.stages.contains_key(stage) {
-                        walk.scenes_why = Some(format!("the scene list comes from stage {stage:?}, which has not been built"));
+                        walk.scenes_why = Some(format!(
+                            "the scene list comes from stage {stage:?}, which has not been built"
+                        ));
                     }
                 }
             }
@@ -432,7 +471,9 @@ impl<'a> Engine<'a> {
                         let h = self.hasher.hash_tree(&dir)?;
                         walk.labels = Some((KeyInput::Source(h), Input::Path(dir)));
                     } else if walk.stages.contains_key(stage) {
-                        walk.labels_why = Some(format!("the labels come from stage {stage:?}, which has not been built"));
+                        walk.labels_why = Some(format!(
+                            "the labels come from stage {stage:?}, which has not been built"
+                        ));
                     }
                 }
             }
@@ -447,38 +488,62 @@ impl<'a> Engine<'a> {
         s: &StageSpec,
         scene: Option<&str>,
         need_paths: bool,
-    ) -> Result<(KeyInputs, BTreeMap<&'static str, Input>), (JobStatus, String)> {
+    ) -> Result<(KeyInputs, JobInputs), (JobStatus, String)> {
         let mut key_in: BTreeMap<String, KeyInput> = BTreeMap::new();
         let mut inputs: BTreeMap<&'static str, Input> = BTreeMap::new();
         for (slot, r) in &s.inputs {
             match r {
                 InputRef::Scenes => {
                     let Some(scenes) = &walk.scenes else {
-                        return Err((JobStatus::Pending, walk.scenes_why.clone().unwrap_or_default()));
+                        return Err((
+                            JobStatus::Pending,
+                            walk.scenes_why.clone().unwrap_or_default(),
+                        ));
                     };
                     match scene {
                         Some(id) => {
-                            let sc = scenes.get(id).ok_or((JobStatus::Skipped, format!("scene {id:?} vanished")))?;
+                            let sc = scenes
+                                .get(id)
+                                .ok_or((JobStatus::Skipped, format!("scene {id:?} vanished")))?;
                             key_in.insert((*slot).into(), KeyInput::Source(sc.hash.clone()));
                             inputs.insert(slot, Input::Path(sc.path.clone()));
                         }
                         None => {
                             key_in.insert(
                                 (*slot).into(),
-                                KeyInput::Scenes(scenes.iter().map(|(k, v)| (k.clone(), v.hash.clone())).collect()),
+                                KeyInput::Scenes(
+                                    scenes
+                                        .iter()
+                                        .map(|(k, v)| (k.clone(), v.hash.clone()))
+                                        .collect(),
+                                ),
                             );
-                            inputs.insert(slot, Input::PerScene(scenes.iter().map(|(k, v)| (k.clone(), v.path.clone())).collect()));
+                            inputs.insert(
+                                slot,
+                                Input::PerScene(
+                                    scenes
+                                        .iter()
+                                        .map(|(k, v)| (k.clone(), v.path.clone()))
+                                        .collect(),
+                                ),
+                            );
                         }
                     }
                 }
                 InputRef::Labels => {
                     let Some((k, i)) = &walk.labels else {
-                        return Err((JobStatus::Pending, walk.labels_why.clone().unwrap_or_default()));
+                        return Err((
+                            JobStatus::Pending,
+                            walk.labels_why.clone().unwrap_or_default(),
+                        ));
                     };
                     key_in.insert((*slot).into(), k.clone());
                     inputs.insert(slot, i.clone());
                 }
-                InputRef::Stage { stage: up, slot: up_slot } => {
+                InputRef::Stage {
+                    stage: up,
+                    slot: up_slot,
+                } => {
                     let up_jobs = walk.stages.get(up);
                     let up_spec = self.spec.stage(up);
                     let up_per_scene = up_spec.is_some_and(|u| u.mode == Mode::PerScene);
@@ -511,7 +576,10 @@ impl<'a> Engine<'a> {
                             }
                             None => {
                                 let Some(scenes) = &walk.scenes else {
-                                    return Err((JobStatus::Pending, walk.scenes_why.clone().unwrap_or_default()));
+                                    return Err((
+                                        JobStatus::Pending,
+                                        walk.scenes_why.clone().unwrap_or_default(),
+                                    ));
                                 };
                                 let mut keys = BTreeMap::new();
                                 let mut paths = BTreeMap::new();
@@ -531,7 +599,10 @@ impl<'a> Engine<'a> {
                                 if !failed.is_empty() {
                                     return Err((
                                         JobStatus::Skipped,
-                                        format!("upstream stage {up:?} failed for scenes {}", failed.join(", ")),
+                                        format!(
+                                            "upstream stage {up:?} failed for scenes {}",
+                                            failed.join(", ")
+                                        ),
                                     ));
                                 }
                                 key_in.insert((*slot).into(), KeyInput::Scenes(keys));
@@ -551,7 +622,10 @@ impl<'a> Engine<'a> {
             }
         }
         if need_paths && inputs.len() != s.inputs.len() {
-            return Err((JobStatus::Skipped, "an input artefact is not available".into()));
+            return Err((
+                JobStatus::Skipped,
+                "an input artefact is not available".into(),
+            ));
         }
         let ki = KeyInputs {
             cache_format: CACHE_FORMAT,
@@ -564,7 +638,13 @@ impl<'a> Engine<'a> {
         Ok((ki, inputs))
     }
 
-    fn reasons(&self, s: &StageSpec, scene: Option<&str>, ki: &KeyInputs, key: &ArtefactKey) -> Vec<String> {
+    fn reasons(
+        &self,
+        s: &StageSpec,
+        scene: Option<&str>,
+        ki: &KeyInputs,
+        key: &ArtefactKey,
+    ) -> Vec<String> {
         match self.store.read_ref(&self.spec.name, &s.name, scene) {
             None => vec![DirtyReason::NeverRun.to_string()],
             Some(r) if &r.key == key => vec![DirtyReason::Missing.to_string()],
@@ -579,13 +659,18 @@ impl<'a> Engine<'a> {
         }
     }
 
-    fn walk(&self, mode: &Mode2, bars: &Bars, pool: Option<&rayon::ThreadPool>) -> Result<Walk, RunError> {
+    fn walk(
+        &self,
+        mode: &Mode2,
+        bars: &Bars,
+        pool: Option<&rayon::ThreadPool>,
+    ) -> Result<Walk, RunError> {
         let mut walk = Walk::default();
         let max_level = self.spec.stages.iter().map(|s| s.level).max().unwrap_or(0);
         for level in 0..=max_level {
             self.resolve_sources(&mut walk)?;
             // Collect this level's jobs.
-            let mut ready: Vec<(&StageSpec, Option<String>, KeyInputs, BTreeMap<&'static str, Input>)> = Vec::new();
+            let mut ready: Vec<ReadyJob<'_>> = Vec::new();
             for s in self.spec.stages.iter().filter(|s| s.level == level) {
                 walk.stages.entry(s.name.clone()).or_default();
                 let scenes: Vec<Option<String>> = match s.mode {
@@ -593,7 +678,10 @@ impl<'a> Engine<'a> {
                     Mode::PerScene => match &walk.scenes {
                         Some(sc) => sc.keys().cloned().map(Some).collect(),
                         None => {
-                            walk.unresolved.insert(s.name.clone(), walk.scenes_why.clone().unwrap_or_default());
+                            walk.unresolved.insert(
+                                s.name.clone(),
+                                walk.scenes_why.clone().unwrap_or_default(),
+                            );
                             continue;
                         }
                     },
@@ -604,10 +692,17 @@ impl<'a> Engine<'a> {
                         Ok((ki, inputs)) => ready.push((s, scene, ki, inputs)),
                         Err((status, why)) => {
                             // Pending in execute mode means an upstream job did not produce.
-                            let status = if need_paths && status == JobStatus::Pending { JobStatus::Skipped } else { status };
+                            let status = if need_paths && status == JobStatus::Pending {
+                                JobStatus::Skipped
+                            } else {
+                                status
+                            };
                             let mut j = JobReport::new(scene.clone(), status);
                             j.reasons.push(why);
-                            walk.stages.entry(s.name.clone()).or_default().insert(scene, j);
+                            walk.stages
+                                .entry(s.name.clone())
+                                .or_default()
+                                .insert(scene, j);
                         }
                     }
                 }
@@ -621,16 +716,28 @@ impl<'a> Engine<'a> {
                     })
                     .collect::<Result<_, RunError>>()?,
                 Mode2::Execute { force, verify } => {
-                    let mut per_stage: BTreeMap<&str, (u64, indicatif::ProgressBar)> = BTreeMap::new();
+                    let mut per_stage: BTreeMap<&str, (u64, indicatif::ProgressBar)> =
+                        BTreeMap::new();
                     for (s, _, _, _) in &ready {
-                        per_stage.entry(s.name.as_str()).or_insert_with(|| (0, indicatif::ProgressBar::hidden())).0 += 1;
+                        per_stage
+                            .entry(s.name.as_str())
+                            .or_insert_with(|| (0, indicatif::ProgressBar::hidden()))
+                            .0 += 1;
                     }
                     for (name, (n, bar)) in &mut per_stage {
                         *bar = bars.stage(name, *n);
                     }
-                    let run_one = |(s, scene, ki, inputs): (&StageSpec, Option<String>, KeyInputs, BTreeMap<&'static str, Input>)| {
+                    let run_one = |(s, scene, ki, inputs): ReadyJob<'_>| {
                         let bar = per_stage.get(s.name.as_str()).map(|(_, b)| b.clone());
-                        let j = self.execute_job(s, scene.as_deref(), ki, inputs, force.contains(&s.name), *verify, bars);
+                        let j = self.execute_job(
+                            s,
+                            scene.as_deref(),
+                            ki,
+                            inputs,
+                            force.contains(&s.name),
+                            *verify,
+                            bars,
+                        );
                         if let Some(b) = bar {
                             b.inc(1);
                         }
@@ -653,18 +760,30 @@ impl<'a> Engine<'a> {
         Ok(walk)
     }
 
-    fn inspect_job(&self, s: &StageSpec, scene: Option<&str>, ki: KeyInputs) -> Result<JobReport, RunError> {
+    fn inspect_job(
+        &self,
+        s: &StageSpec,
+        scene: Option<&str>,
+        ki: KeyInputs,
+    ) -> Result<JobReport, RunError> {
         let key = ki.key();
-        let id = ArtefactId { kind: s.kind.to_owned(), key: key.clone() };
+        let id = ArtefactId {
+            kind: s.kind.to_owned(),
+            key: key.clone(),
+        };
         let mut j = JobReport::new(scene.map(str::to_owned), JobStatus::Stale);
         match self.store.lookup(&id, Verify::Sizes)? {
             Lookup::Hit(e) => {
                 j.cache = JobStatus::Hit;
                 j.outputs = outputs_of(s, &e);
-                j.entry = Some(e);
+                j.entry = Some(*e);
             }
             Lookup::Miss => j.reasons = self.reasons(s, scene, &ki, &key),
-            Lookup::Corrupt(why) => j.reasons = vec![format!("the cached entry is damaged ({why}) and will be rebuilt")],
+            Lookup::Corrupt(why) => {
+                j.reasons = vec![format!(
+                    "the cached entry is damaged ({why}) and will be rebuilt"
+                )]
+            }
         }
         j.key = Some(key);
         j.key_inputs = Some(ki);
@@ -683,27 +802,38 @@ impl<'a> Engine<'a> {
         bars: &Bars,
     ) -> Result<JobReport, RunError> {
         let key = ki.key();
-        let id = ArtefactId { kind: s.kind.to_owned(), key: key.clone() };
+        let id = ArtefactId {
+            kind: s.kind.to_owned(),
+            key: key.clone(),
+        };
         let label = match scene {
             Some(sc) => format!("{}[{sc}]", s.name),
             None => s.name.clone(),
         };
         let mut j = JobReport::new(scene.map(str::to_owned), JobStatus::Ran);
         j.key = Some(key.clone());
-        let rec = RefRecord { kind: s.kind.to_owned(), key: key.clone(), key_inputs: ki.clone() };
+        let rec = RefRecord {
+            kind: s.kind.to_owned(),
+            key: key.clone(),
+            key_inputs: ki.clone(),
+        };
         if !force {
             match self.store.lookup(&id, verify)? {
                 Lookup::Hit(e) => {
                     j.cache = JobStatus::Hit;
                     j.outputs = outputs_of(s, &e);
-                    j.entry = Some(e);
-                    self.store.write_ref(&self.spec.name, &s.name, scene, &rec)?;
+                    j.entry = Some(*e);
+                    self.store
+                        .write_ref(&self.spec.name, &s.name, scene, &rec)?;
                     tracing::debug!("{label}: cached ({})", key.short());
                     return Ok(j);
                 }
                 Lookup::Miss => j.reasons = self.reasons(s, scene, &ki, &key),
                 Lookup::Corrupt(why) => {
-                    tracing::warn!("{label}: cached entry {} is damaged ({why}); rebuilding it", key.short());
+                    tracing::warn!(
+                        "{label}: cached entry {} is damaged ({why}); rebuilding it",
+                        key.short()
+                    );
                     j.reasons = vec![format!("the cached entry was damaged ({why})")];
                     self.store.remove(&id)?;
                 }
@@ -752,7 +882,10 @@ impl<'a> Engine<'a> {
                     .map(|s| (*s).to_owned())
                     .or_else(|| panic.downcast_ref::<String>().cloned())
                     .unwrap_or_else(|| "unknown panic".into());
-                let msg = format!("stage kind {:?} panicked: {what} (this is a bug in affmap)", s.kind);
+                let msg = format!(
+                    "stage kind {:?} panicked: {what} (this is a bug in affmap)",
+                    s.kind
+                );
                 tracing::error!("{label}: {msg}");
                 j.cache = JobStatus::Failed;
                 j.error = Some(msg);
@@ -772,7 +905,8 @@ impl<'a> Engine<'a> {
             key_inputs: ki,
         };
         let entry = self.store.publish(staging, manifest)?;
-        self.store.write_ref(&self.spec.name, &s.name, scene, &rec)?;
+        self.store
+            .write_ref(&self.spec.name, &s.name, scene, &rec)?;
         tracing::info!("{label}: built {} in {secs:.2} s", key.short());
         j.outputs = outputs_of(s, &entry);
         j.entry = Some(entry);
@@ -781,19 +915,33 @@ impl<'a> Engine<'a> {
 }
 
 fn outputs_of(s: &StageSpec, e: &Entry) -> BTreeMap<String, PathBuf> {
-    s.stage.outputs().iter().map(|o| (o.name.to_owned(), e.slot_dir(o.name))).collect()
+    s.stage
+        .outputs()
+        .iter()
+        .map(|o| (o.name.to_owned(), e.slot_dir(o.name)))
+        .collect()
 }
 
 fn stage_output(walk: &Walk, stage: &str, slot: &str) -> Option<PathBuf> {
-    walk.stages.get(stage)?.get(&None)?.entry.as_ref().map(|e| e.slot_dir(slot))
+    walk.stages
+        .get(stage)?
+        .get(&None)?
+        .entry
+        .as_ref()
+        .map(|e| e.slot_dir(slot))
 }
 
 /// A scene's id: its file name without the last extension (a directory: its name).
 pub fn scene_id(path: &Path) -> String {
     if path.is_dir() {
-        return path.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+        return path
+            .file_name()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
     }
-    path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default()
+    path.file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default()
 }
 
 /// Keys currently referenced by a pipeline (for `gc`): every computable key.
@@ -801,6 +949,13 @@ pub fn referenced_keys(report: &RunReport) -> BTreeSet<ArtefactId> {
     report
         .stages
         .iter()
-        .flat_map(|s| s.jobs.iter().filter_map(move |j| j.key.clone().map(|k| ArtefactId { kind: s.kind.clone(), key: k })))
+        .flat_map(|s| {
+            s.jobs.iter().filter_map(move |j| {
+                j.key.clone().map(|k| ArtefactId {
+                    kind: s.kind.clone(),
+                    key: k,
+                })
+            })
+        })
         .collect()
 }

@@ -63,11 +63,21 @@ pub struct Slot {
 impl Slot {
     /// A per-scene slot.
     pub const fn per_scene(name: &'static str, doc: &'static str) -> Self {
-        Self { name, kind: SlotKind::PerScene, doc, required: true }
+        Self {
+            name,
+            kind: SlotKind::PerScene,
+            doc,
+            required: true,
+        }
     }
     /// A single (dataset-wide) slot.
     pub const fn single(name: &'static str, doc: &'static str) -> Self {
-        Self { name, kind: SlotKind::Single, doc, required: true }
+        Self {
+            name,
+            kind: SlotKind::Single,
+            doc,
+            required: true,
+        }
     }
     /// This input may be left unwired.
     pub const fn optional(mut self) -> Self {
@@ -76,7 +86,12 @@ impl Slot {
     }
     /// A scene-set output slot.
     pub const fn scene_set(name: &'static str, doc: &'static str) -> Self {
-        Self { name, kind: SlotKind::SceneSet, doc, required: true }
+        Self {
+            name,
+            kind: SlotKind::SceneSet,
+            doc,
+            required: true,
+        }
     }
 }
 
@@ -100,11 +115,19 @@ impl ParamError {
         } else {
             format!("must be {constraint}")
         };
-        Self { field: field.to_owned(), value: format!("{value:?}"), constraint }
+        Self {
+            field: field.to_owned(),
+            value: format!("{value:?}"),
+            constraint,
+        }
     }
     /// Any other invalid value, with a free-form explanation.
     pub fn invalid(field: &str, value: impl std::fmt::Debug, why: &str) -> Self {
-        Self { field: field.to_owned(), value: format!("{value:?}"), constraint: why.to_owned() }
+        Self {
+            field: field.to_owned(),
+            value: format!("{value:?}"),
+            constraint: why.to_owned(),
+        }
     }
 }
 
@@ -142,11 +165,18 @@ pub enum StageError {
 impl StageError {
     /// Wrap an I/O error with the operation and path.
     pub fn io(op: &'static str, path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        Self::Io { op, path: path.into(), source }
+        Self::Io {
+            op,
+            path: path.into(),
+            source,
+        }
     }
     /// Bad input data in `path`.
     pub fn invalid_input(path: impl Into<PathBuf>, message: impl Into<String>) -> Self {
-        Self::InvalidInput { path: path.into(), message: message.into() }
+        Self::InvalidInput {
+            path: path.into(),
+            message: message.into(),
+        }
     }
     /// Whether retrying cannot help (bad data rather than a transient failure).
     pub fn is_permanent(&self) -> bool {
@@ -334,8 +364,12 @@ impl Registry {
     #[must_use]
     #[allow(clippy::panic)]
     pub fn with<S: Stage>(mut self) -> Self {
-        let entry =
-            KindEntry { kind: S::KIND, mode: S::MODE, version: S::VERSION, build: build_stage::<S> };
+        let entry = KindEntry {
+            kind: S::KIND,
+            mode: S::MODE,
+            version: S::VERSION,
+            build: build_stage::<S>,
+        };
         if self.kinds.insert(S::KIND, entry).is_some() {
             panic!("stage kind {:?} registered twice", S::KIND);
         }
@@ -486,7 +520,9 @@ impl<'a> StageCtx<'a> {
     /// # Errors
     /// If the stage does not declare `slot` or it is not wired.
     pub fn input(&self, slot: &str) -> Result<&Input, StageError> {
-        self.inputs.get(slot).ok_or_else(|| StageError::UndeclaredSlot(slot.to_owned()))
+        self.inputs
+            .get(slot)
+            .ok_or_else(|| StageError::UndeclaredSlot(slot.to_owned()))
     }
     /// The input for `slot` if it is wired (for optional slots).
     pub fn input_opt(&self, slot: &str) -> Option<&Input> {
@@ -510,7 +546,9 @@ impl<'a> StageCtx<'a> {
     }
     /// Record a warning: the stage kept going past a partial failure.
     pub fn warn(&mut self, message: impl Into<String>) {
-        self.warnings.push(Warning { message: message.into() });
+        self.warnings.push(Warning {
+            message: message.into(),
+        });
     }
     /// The warnings recorded so far.
     pub fn warnings(&self) -> &[Warning] {

@@ -164,7 +164,10 @@ impl Stage for SceneStats {
             .enumerate()
             .map(|(i, l)| {
                 l.trim().parse::<f64>().map_err(|_| {
-                    StageError::invalid_input(&path, format!("line {}: {l:?} is not a number", i + 1))
+                    StageError::invalid_input(
+                        &path,
+                        format!("line {}: {l:?} is not a number", i + 1),
+                    )
                 })
             })
             .collect::<Result<_, _>>()?;
@@ -180,10 +183,15 @@ impl Stage for SceneStats {
             scene: ctx.scene_id()?.to_owned(),
             count,
             sum,
-            scaled_mean: if count > 0 { self.0.scale * sum / count as f64 } else { 0.0 },
+            scaled_mean: if count > 0 {
+                self.0.scale * sum / count as f64
+            } else {
+                0.0
+            },
         };
         let out = ctx.output_dir("stats")?.join("stats.json");
-        let json = serde_json::to_vec_pretty(&stats).map_err(|e| StageError::Failed(e.to_string()))?;
+        let json =
+            serde_json::to_vec_pretty(&stats).map_err(|e| StageError::Failed(e.to_string()))?;
         write(&out, &json)?;
         Ok(RunSummary::default().with_rows("stats/stats.json", 1))
     }
@@ -231,7 +239,10 @@ impl Stage for Aggregate {
             "count": stats.values().map(|s| s.count).sum::<u64>(),
             "sum": stats.values().map(|s| s.sum).sum::<f64>(),
         });
-        write(&ctx.output_dir("total")?.join("total.json"), total.to_string().as_bytes())?;
+        write(
+            &ctx.output_dir("total")?.join("total.json"),
+            total.to_string().as_bytes(),
+        )?;
         Ok(RunSummary::default())
     }
 }
@@ -264,7 +275,10 @@ impl Stage for LabelJoin {
         for f in ctx.input("labels")?.files()? {
             for (i, line) in read(&f)?.lines().enumerate() {
                 let Some((scene, label)) = line.split_once(',') else {
-                    return Err(StageError::invalid_input(&f, format!("line {}: expected scene,label", i + 1)));
+                    return Err(StageError::invalid_input(
+                        &f,
+                        format!("line {}: expected scene,label", i + 1),
+                    ));
                 };
                 labels.insert(scene.trim().to_owned(), label.trim().to_owned());
             }

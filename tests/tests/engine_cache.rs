@@ -1,8 +1,10 @@
 //! Cache behaviour of the engine end to end through the binary, with the test-kit stages.
 
+#![allow(clippy::unwrap_used)]
+
 mod common;
 
-use common::{jobs, ran, standard, store_outputs, text, Workspace, PIPELINE};
+use common::{PIPELINE, Workspace, jobs, ran, standard, store_outputs, text};
 
 #[test]
 fn second_run_is_all_hits_and_param_change_reruns_downstream_only() {
@@ -37,7 +39,10 @@ fn second_run_is_all_hits_and_param_change_reruns_downstream_only() {
 fn label_change_reruns_only_label_dependent_stages() {
     let ws = standard();
     ws.run_json("p.toml", &[]);
-    ws.write("labels/a.csv", "scene_000,chair\nscene_001,sofa\nscene_002,desk\n");
+    ws.write(
+        "labels/a.csv",
+        "scene_000,chair\nscene_001,sofa\nscene_002,desk\n",
+    );
     let out = ws.testkit(&["status", "p.toml", "--why"]);
     assert_eq!(
         text(&out.stdout),
@@ -56,9 +61,18 @@ fn label_change_reruns_only_label_dependent_stages() {
 fn status_why_explains_param_changes() {
     let ws = standard();
     ws.run_json("p.toml", &[]);
-    let out = ws.testkit(&["status", "p.toml", "--why", "-P", "stages.gen.params.seed=8"]);
+    let out = ws.testkit(&[
+        "status",
+        "p.toml",
+        "--why",
+        "-P",
+        "stages.gen.params.seed=8",
+    ]);
     let t = text(&out.stdout);
-    assert!(t.starts_with("gen: stale\n  stale: params.seed changed (7 → 8)\n"), "{t}");
+    assert!(
+        t.starts_with("gen: stale\n  stale: params.seed changed (7 → 8)\n"),
+        "{t}"
+    );
     // The scene list of a stale generator is unknown until it runs.
     assert!(t.contains("stats: stale (scenes not known yet)\n  pending: the scene list comes from stage \"gen\""), "{t}");
     let out = ws.testkit(&["status", "p.toml"]);
@@ -75,7 +89,10 @@ fn regenerated_identical_scenes_do_not_rerun_downstream() {
     let ws = standard();
     ws.run_json("p.toml", &[]);
     let (_, v) = ws.run_json("p.toml", &["-P", "stages.gen.params.count=5"]);
-    assert_eq!(ran(&v), ["gen", "join", "stats[scene_004]", "summary", "total"]);
+    assert_eq!(
+        ran(&v),
+        ["gen", "join", "stats[scene_004]", "summary", "total"]
+    );
 }
 
 #[test]
@@ -116,7 +133,11 @@ inputs = { stats = "stats.stats" }
     assert_eq!(ran(&v), ["stats[s1]", "total"]);
     let out = ws.testkit(&["run", "g.toml", "-P", "dataset.scenes.glob=nothing/*.txt"]);
     assert_eq!(out.status.code(), Some(2));
-    assert!(text(&out.stderr).contains("dataset.scenes.glob: \"nothing/*.txt\" matches no files"), "{}", text(&out.stderr));
+    assert!(
+        text(&out.stderr).contains("dataset.scenes.glob: \"nothing/*.txt\" matches no files"),
+        "{}",
+        text(&out.stderr)
+    );
 }
 
 #[test]
@@ -125,16 +146,31 @@ fn failing_scene_is_reported_and_the_rest_is_cached() {
     let (code, v) = ws.run_json("p.toml", &["-P", "stages.gen.params.corrupt=[2]"]);
     assert_eq!(code, 1);
     let j = jobs(&v);
-    let stat = |s: &str, sc: &str| j.iter().find(|(a, b, _)| a == s && b == sc).unwrap().2.clone();
+    let stat = |s: &str, sc: &str| {
+        j.iter()
+            .find(|(a, b, _)| a == s && b == sc)
+            .unwrap()
+            .2
+            .clone()
+    };
     assert_eq!(stat("stats", "scene_002"), "failed");
     assert_eq!(stat("stats", "scene_001"), "ran");
     assert_eq!(stat("total", ""), "skipped");
     let failed = &v["stages"][1]["jobs"][2];
-    assert!(failed["error"].as_str().unwrap().starts_with("line 1001: \"not-a-number\" is not a number: "), "{failed}");
+    assert!(
+        failed["error"]
+            .as_str()
+            .unwrap()
+            .starts_with("line 1001: \"not-a-number\" is not a number: "),
+        "{failed}"
+    );
     let out = ws.testkit(&["run", "p.toml", "-P", "stages.gen.params.corrupt=[2]"]);
     assert_eq!(out.status.code(), Some(1));
     let err = text(&out.stderr);
-    assert!(err.contains("error: stage \"stats\", scene \"scene_002\": line 1001"), "{err}");
+    assert!(
+        err.contains("error: stage \"stats\", scene \"scene_002\": line 1001"),
+        "{err}"
+    );
     // The good scenes were cached: a rerun only retries the failed one.
     let (_, v) = ws.run_json("p.toml", &["-P", "stages.gen.params.corrupt=[2]"]);
     assert!(ran(&v).is_empty(), "{v}");
@@ -156,13 +192,21 @@ fn same_artefacts_with_one_or_two_threads() {
 fn damaged_entry_is_detected_and_rebuilt() {
     let ws = standard();
     let (_, v) = ws.run_json("p.toml", &[]);
-    let total_dir = v["stages"][3]["jobs"][0]["outputs"]["total"].as_str().unwrap().to_owned();
+    let total_dir = v["stages"][3]["jobs"][0]["outputs"]["total"]
+        .as_str()
+        .unwrap()
+        .to_owned();
     let f = ws.path().join(total_dir).join("total.json");
     std::fs::write(&f, "{").unwrap();
     let out = ws.testkit(&["run", "p.toml", "--json"]);
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(ran(&v), ["total"]);
-    assert!(text(&out.stderr).contains("is damaged (output \"total/total.json\" has 1 bytes, the manifest says"), "{}", text(&out.stderr));
+    assert!(
+        text(&out.stderr)
+            .contains("is damaged (output \"total/total.json\" has 1 bytes, the manifest says"),
+        "{}",
+        text(&out.stderr)
+    );
     // Same-size corruption needs --verify.
     let good = std::fs::read(&f).unwrap();
     let mut bad = good.clone();
@@ -181,8 +225,15 @@ fn cache_key_snapshot() {
     let ws = standard();
     let out = ws.testkit(&["config", "show", "p.toml"]);
     let t = text(&out.stdout);
-    assert!(t.contains("[stages.stats.params]\nscale = 1.0\ndelay_ms = 0\n") || t.contains("delay_ms = 0\nscale = 1.0"), "{t}");
-    assert!(t.contains("# gen = 1fecf74433700d9375aa7482b2156d6b010a0dc31ac0f26b260afa4434c08070\n"), "{t}");
+    assert!(
+        t.contains("[stages.stats.params]\nscale = 1.0\ndelay_ms = 0\n")
+            || t.contains("delay_ms = 0\nscale = 1.0"),
+        "{t}"
+    );
+    assert!(
+        t.contains("# gen = 1fecf74433700d9375aa7482b2156d6b010a0dc31ac0f26b260afa4434c08070\n"),
+        "{t}"
+    );
     ws.run_json("p.toml", &[]);
     let t = text(&ws.testkit(&["config", "show", "p.toml"]).stdout);
     assert!(t.contains("# stats[scene_000] = 0d9ae4e5fee1"), "{t}");
@@ -193,9 +244,13 @@ fn plan_formats_and_closed_pipe() {
     let ws = standard();
     ws.run_json("p.toml", &[]);
     let t = text(&ws.testkit(&["plan", "p.toml", "--format", "dot"]).stdout);
-    assert!(t.starts_with("digraph \"p\" {") && t.contains("\"stats\" -> \"total\" [label=\"stats\"];"), "{t}");
+    assert!(
+        t.starts_with("digraph \"p\" {") && t.contains("\"stats\" -> \"total\" [label=\"stats\"];"),
+        "{t}"
+    );
     let v: serde_json::Value =
-        serde_json::from_slice(&ws.testkit(&["plan", "p.toml", "--format", "json"]).stdout).unwrap();
+        serde_json::from_slice(&ws.testkit(&["plan", "p.toml", "--format", "json"]).stdout)
+            .unwrap();
     assert_eq!(v["stages"].as_array().unwrap().len(), 5);
     // Piped into `head -1`: the pipe closes early and the command must not panic. Three
     // per-scene stages over 1000 scenes print well over a pipe buffer (64 KiB).
@@ -218,8 +273,16 @@ fn plan_formats_and_closed_pipe() {
     let mut first = [0u8; 4];
     child.stdout.take().unwrap().read_exact(&mut first).unwrap();
     let out = child.wait_with_output().unwrap();
-    assert!(!text(&out.stderr).contains("panicked"), "{}", text(&out.stderr));
-    assert!(out.status.code().is_some_and(|c| c == 0), "{:?}", out.status);
+    assert!(
+        !text(&out.stderr).contains("panicked"),
+        "{}",
+        text(&out.stderr)
+    );
+    assert!(
+        out.status.code().is_some_and(|c| c == 0),
+        "{:?}",
+        out.status
+    );
 }
 
 #[test]
@@ -229,9 +292,15 @@ fn gc_removes_unreferenced_artefacts() {
     ws.run_json("p.toml", &["-P", "stages.stats.params.scale=3"]);
     let before = store_outputs(&ws.path().join(".affmap/store")).len();
     let out = ws.testkit(&["gc", "p.toml", "--dry-run"]);
-    let listed = text(&out.stdout).lines().filter(|l| l.starts_with("would remove")).count();
+    let listed = text(&out.stdout)
+        .lines()
+        .filter(|l| l.starts_with("would remove"))
+        .count();
     assert_eq!(listed, 7, "{}", text(&out.stdout));
-    assert_eq!(store_outputs(&ws.path().join(".affmap/store")).len(), before);
+    assert_eq!(
+        store_outputs(&ws.path().join(".affmap/store")).len(),
+        before
+    );
     let out = ws.testkit(&["gc", "p.toml"]);
     assert_eq!(out.status.code(), Some(0));
     let (_, v) = ws.run_json("p.toml", &[]);
@@ -269,7 +338,10 @@ fn kill_mid_stage_then_resume_matches_a_clean_run() {
     let t0 = std::time::Instant::now();
     loop {
         let staged = std::fs::read_dir(&tmp)
-            .map(|rd| rd.filter_map(Result::ok).any(|e| e.file_name().to_string_lossy().starts_with("scene_stats")))
+            .map(|rd| {
+                rd.filter_map(Result::ok)
+                    .any(|e| e.file_name().to_string_lossy().starts_with("scene_stats"))
+            })
             .unwrap_or(false);
         if staged || t0.elapsed().as_secs() > 20 {
             break;
@@ -280,11 +352,21 @@ fn kill_mid_stage_then_resume_matches_a_clean_run() {
     child.wait().unwrap();
     // No entry that looks complete and is not.
     let out = ws.testkit(&["status", "p.toml"]);
-    assert!(text(&out.stdout).contains("stats: stale"), "{}", text(&out.stdout));
+    assert!(
+        text(&out.stdout).contains("stats: stale"),
+        "{}",
+        text(&out.stdout)
+    );
     let (code, v) = ws.run_json("p.toml", &[]);
     assert_eq!(code, 0);
-    assert!(!ran(&v).contains(&"gen".to_owned()), "generator was finished before the kill: {v}");
-    assert!(std::fs::read_dir(&tmp).map(|rd| rd.count()).unwrap_or(0) == 0, "staging leftovers");
+    assert!(
+        !ran(&v).contains(&"gen".to_owned()),
+        "generator was finished before the kill: {v}"
+    );
+    assert!(
+        std::fs::read_dir(&tmp).map(|rd| rd.count()).unwrap_or(0) == 0,
+        "staging leftovers"
+    );
     clean.run_json("p.toml", &[]);
     assert_eq!(
         store_outputs(&ws.path().join(".affmap/store")),

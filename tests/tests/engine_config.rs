@@ -1,13 +1,16 @@
 //! Config errors: a table of bad pipeline files, each with the exact message (file, line and
 //! column, TOML path, value, hint) and exit code 2.
 
+#![allow(clippy::unwrap_used)]
+
 mod common;
 
-use common::{text, Workspace};
+use common::{Workspace, text};
 
 const HEAD: &str = "version = 1\n[dataset]\nscenes = { stage = \"gen.scenes\" }\n";
 const GEN: &str = "[stages.gen]\nkind = \"gen_scenes\"\nparams = { count = 2 }\n";
-const STATS: &str = "[stages.stats]\nkind = \"scene_stats\"\ninputs = { scene = \"dataset.scenes\" }\n";
+const STATS: &str =
+    "[stages.stats]\nkind = \"scene_stats\"\ninputs = { scene = \"dataset.scenes\" }\n";
 
 fn check(body: &str, args: &[&str], expected: &str) {
     let ws = Workspace::new();
@@ -60,11 +63,17 @@ fn wrong_types_and_ranges_name_the_value() {
         "bad.toml:6:20: stages.gen.params.count: must be in 1..=1000, got 0",
     );
     check(
-        &format!("{GEN}[stages.stats]\nkind = \"scene_stats\"\ninputs = {{ scene = \"dataset.scenes\" }}\nparams = {{ scale = -0.5 }}\n"),
+        &format!(
+            "{GEN}[stages.stats]\nkind = \"scene_stats\"\ninputs = {{ scene = \"dataset.scenes\" }}\nparams = {{ scale = -0.5 }}\n"
+        ),
         &[],
         "bad.toml:10:20: stages.stats.params.scale: must be > 0, got -0.5",
     );
-    check(&format!("{GEN}"), &["-P", "version=2"], "bad.toml: version: unsupported pipeline file version 2; this affmap reads version 1 (set by -P)");
+    check(
+        GEN,
+        &["-P", "version=2"],
+        "bad.toml: version: unsupported pipeline file version 2; this affmap reads version 1 (set by -P)",
+    );
 }
 
 #[test]
@@ -76,13 +85,17 @@ fn unknown_kinds_and_missing_inputs() {
          \"gen_scenes\"? (known kinds: aggregate, gen_scenes, label_join, scene_stats, summarise)",
     );
     check(
-        &format!("{GEN}{STATS}[stages.total]\nkind = \"aggregate\"\ninputs = {{ stats = \"stat.stats\" }}\n"),
+        &format!(
+            "{GEN}{STATS}[stages.total]\nkind = \"aggregate\"\ninputs = {{ stats = \"stat.stats\" }}\n"
+        ),
         &[],
         "bad.toml:12:20: stages.total.inputs.stats: reads \"stat.stats\", but no stage is named \
          \"stat\"; did you mean \"stats\"?",
     );
     check(
-        &format!("{GEN}{STATS}[stages.total]\nkind = \"aggregate\"\ninputs = {{ stats = \"stats.stat\" }}\n"),
+        &format!(
+            "{GEN}{STATS}[stages.total]\nkind = \"aggregate\"\ninputs = {{ stats = \"stats.stat\" }}\n"
+        ),
         &[],
         "bad.toml:12:20: stages.total.inputs.stats: reads \"stats.stat\", but stage \"stats\" \
          (scene_stats) has no output \"stat\"; did you mean \"stats\"? (outputs: stats)",
@@ -93,13 +106,17 @@ fn unknown_kinds_and_missing_inputs() {
         "bad.toml:7:9: stages.total.inputs: missing input \"stats\" (per-scene): every scene's stats",
     );
     check(
-        &format!("{GEN}{STATS}[stages.sum]\nkind = \"summarise\"\ninputs = {{ table = \"stats.stats\" }}\n"),
+        &format!(
+            "{GEN}{STATS}[stages.sum]\nkind = \"summarise\"\ninputs = {{ table = \"stats.stats\" }}\n"
+        ),
         &[],
         "bad.toml:12:20: stages.sum.inputs.table: input \"table\" of kind \"summarise\" takes a \
          single input, but \"stats.stats\" is per-scene",
     );
     check(
-        &format!("{GEN}{STATS}[stages.j]\nkind = \"label_join\"\ninputs = {{ stats = \"stats.stats\", labels = \"dataset.labels\" }}\n"),
+        &format!(
+            "{GEN}{STATS}[stages.j]\nkind = \"label_join\"\ninputs = {{ stats = \"stats.stats\", labels = \"dataset.labels\" }}\n"
+        ),
         &[],
         "bad.toml:12:44: stages.j.inputs.labels: reads \"dataset.labels\", but [dataset] declares \
          no labels; add labels = { glob = \"…\" } or labels = { stage = \"…\" }",
@@ -116,25 +133,51 @@ fn cycles_duplicates_and_syntax() {
         &[],
         "bad.toml:10:9: stages.a: stages form a cycle: a -> b -> a",
     );
-    check(&format!("{GEN}{GEN}"), &[], "bad.toml:7:9: invalid TOML: duplicate key");
-    check("[stages.gen\nkind = 1\n", &[], "bad.toml:4:12: invalid TOML: unclosed table, expected `]`");
+    check(
+        &format!("{GEN}{GEN}"),
+        &[],
+        "bad.toml:7:9: invalid TOML: duplicate key",
+    );
+    check(
+        "[stages.gen\nkind = 1\n",
+        &[],
+        "bad.toml:4:12: invalid TOML: unclosed table, expected `]`",
+    );
 }
 
 #[test]
 fn overrides_are_typed_and_checked() {
-    check(GEN, &["-P", "stages.gen.params.count=-1"], "bad.toml: stages.gen.params.count: invalid value: integer `-1`, expected u32 (set by -P)");
+    check(
+        GEN,
+        &["-P", "stages.gen.params.count=-1"],
+        "bad.toml: stages.gen.params.count: invalid value: integer `-1`, expected u32 (set by -P)",
+    );
     check(
         GEN,
         &["-P", "stages.gen.params.cont=1"],
         "bad.toml: stages.gen.params.cont: unknown key \"cont\"; did you mean \"count\"? (allowed \
          keys: count, seed, values_per_scene, corrupt) (set by -P)",
     );
-    check(GEN, &["-P", "stages.gen.kind.x=1"], "bad.toml: stages.gen.kind.x: stages.gen.kind is not a table, so it has no key \"x\" (set by -P)");
+    check(
+        GEN,
+        &["-P", "stages.gen.kind.x=1"],
+        "bad.toml: stages.gen.kind.x: stages.gen.kind is not a table, so it has no key \"x\" (set by -P)",
+    );
     // A valid override is applied, typed like the file.
     let ws = Workspace::new();
     ws.write("ok.toml", &format!("{HEAD}{GEN}"));
-    let out = ws.testkit(&["config", "show", "ok.toml", "-P", "stages.gen.params.count=3"]);
-    assert!(text(&out.stdout).contains("count = 3"), "{}", text(&out.stdout));
+    let out = ws.testkit(&[
+        "config",
+        "show",
+        "ok.toml",
+        "-P",
+        "stages.gen.params.count=3",
+    ]);
+    assert!(
+        text(&out.stdout).contains("count = 3"),
+        "{}",
+        text(&out.stdout)
+    );
 }
 
 #[test]

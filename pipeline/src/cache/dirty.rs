@@ -82,7 +82,13 @@ impl fmt::Display for DirtyReason {
             ),
             Self::InputWiring { slot, added: true } => write!(f, "input {slot:?} was added"),
             Self::InputWiring { slot, added: false } => write!(f, "input {slot:?} was removed"),
-            Self::InputChanged { slot, scenes, added, removed, files } => {
+            Self::InputChanged {
+                slot,
+                scenes,
+                added,
+                removed,
+                files,
+            } => {
                 write!(f, "input {slot:?} changed")?;
                 let mut parts = Vec::new();
                 if !scenes.is_empty() {
@@ -121,21 +127,36 @@ fn list(v: &[String]) -> String {
 pub fn diff(old: &KeyInputs, new: &KeyInputs) -> Vec<DirtyReason> {
     let mut out = Vec::new();
     if old.cache_format != new.cache_format {
-        out.push(DirtyReason::CacheFormat { old: old.cache_format, new: new.cache_format });
+        out.push(DirtyReason::CacheFormat {
+            old: old.cache_format,
+            new: new.cache_format,
+        });
     }
     if old.kind != new.kind {
-        out.push(DirtyReason::Kind { old: old.kind.clone(), new: new.kind.clone() });
+        out.push(DirtyReason::Kind {
+            old: old.kind.clone(),
+            new: new.kind.clone(),
+        });
     }
     if old.stage_version != new.stage_version {
-        out.push(DirtyReason::StageVersion { old: old.stage_version, new: new.stage_version });
+        out.push(DirtyReason::StageVersion {
+            old: old.stage_version,
+            new: new.stage_version,
+        });
     }
     diff_json("params", Some(&old.params), Some(&new.params), &mut out);
     let slots: BTreeSet<&String> = old.inputs.keys().chain(new.inputs.keys()).collect();
     for slot in slots {
         match (old.inputs.get(slot), new.inputs.get(slot)) {
-            (None, Some(_)) => out.push(DirtyReason::InputWiring { slot: slot.clone(), added: true }),
+            (None, Some(_)) => out.push(DirtyReason::InputWiring {
+                slot: slot.clone(),
+                added: true,
+            }),
             (Some(_), None) => {
-                out.push(DirtyReason::InputWiring { slot: slot.clone(), added: false });
+                out.push(DirtyReason::InputWiring {
+                    slot: slot.clone(),
+                    added: false,
+                });
             }
             (Some(a), Some(b)) if a != b => out.push(input_changed(slot, a, b)),
             _ => {}
@@ -162,11 +183,21 @@ fn input_changed(slot: &str, a: &KeyInput, b: &KeyInput) -> DirtyReason {
         }
         (KeyInput::Sources(x), KeyInput::Sources(y)) => {
             let names: BTreeSet<&String> = x.keys().chain(y.keys()).collect();
-            files = names.into_iter().filter(|n| x.get(*n) != y.get(*n)).cloned().collect();
+            files = names
+                .into_iter()
+                .filter(|n| x.get(*n) != y.get(*n))
+                .cloned()
+                .collect();
         }
         _ => {}
     }
-    DirtyReason::InputChanged { slot: slot.to_owned(), scenes, added, removed, files }
+    DirtyReason::InputChanged {
+        slot: slot.to_owned(),
+        scenes,
+        added,
+        removed,
+        files,
+    }
 }
 
 fn diff_json(
@@ -219,9 +250,13 @@ mod tests {
         new.params = serde_json::json!({"voxel_size_m": 0.05, "nested": {"a": 1, "b": true}});
         new.inputs.insert(
             "voxels".into(),
-            KeyInput::Scenes(BTreeMap::from([("a".into(), "9".into()), ("c".into(), "3".into())])),
+            KeyInput::Scenes(BTreeMap::from([
+                ("a".into(), "9".into()),
+                ("c".into(), "3".into()),
+            ])),
         );
-        new.inputs.insert("model".into(), KeyInput::Artefact(ArtefactKey("x".into())));
+        new.inputs
+            .insert("model".into(), KeyInput::Artefact(ArtefactKey("x".into())));
         let text: Vec<String> = diff(&old, &new).iter().map(ToString::to_string).collect();
         assert_eq!(
             text,

@@ -37,7 +37,10 @@ impl Hasher {
             .ok()
             .and_then(|b| serde_json::from_slice::<BTreeMap<String, MemoEntry>>(&b).ok())
             .unwrap_or_default();
-        Self { memo: Mutex::new(memo), file: Some(file) }
+        Self {
+            memo: Mutex::new(memo),
+            file: Some(file),
+        }
     }
 
     /// BLAKE3 of a regular file's bytes, or of a directory tree (see [`Hasher::hash_path`]).
@@ -68,7 +71,14 @@ impl Hasher {
         }
         let hash = hash_file(path)?;
         if let Ok(mut memo) = self.memo.lock() {
-            memo.insert(memo_key, MemoEntry { size: meta.len(), mtime_nanos, hash: hash.clone() });
+            memo.insert(
+                memo_key,
+                MemoEntry {
+                    size: meta.len(),
+                    mtime_nanos,
+                    hash: hash.clone(),
+                },
+            );
         }
         Ok(hash)
     }
@@ -98,10 +108,14 @@ impl Hasher {
     /// # Errors
     /// If the memo cannot be written.
     pub fn save(&self) -> Result<(), CacheError> {
-        let Some(file) = &self.file else { return Ok(()) };
+        let Some(file) = &self.file else {
+            return Ok(());
+        };
         let memo = self.memo.lock().map(|m| m.clone()).unwrap_or_default();
-        let bytes = serde_json::to_vec(&memo)
-            .map_err(|source| CacheError::Serialise { what: "hash memo", source })?;
+        let bytes = serde_json::to_vec(&memo).map_err(|source| CacheError::Serialise {
+            what: "hash memo",
+            source,
+        })?;
         super::store::write_atomic(file, &bytes)
     }
 }
@@ -115,7 +129,9 @@ pub fn hash_file(path: &Path) -> Result<ContentHash, CacheError> {
     let mut h = blake3::Hasher::new();
     let mut buf = vec![0u8; 1 << 20];
     loop {
-        let n = f.read(&mut buf).map_err(|e| CacheError::io("read", path, e))?;
+        let n = f
+            .read(&mut buf)
+            .map_err(|e| CacheError::io("read", path, e))?;
         if n == 0 {
             break;
         }
@@ -130,13 +146,17 @@ pub(crate) fn list_files(root: &Path, dir: &Path, out: &mut Vec<String>) -> Resu
     for entry in rd {
         let entry = entry.map_err(|e| CacheError::io("list directory", dir, e))?;
         let path = entry.path();
-        let ft = entry.file_type().map_err(|e| CacheError::io("stat", &path, e))?;
+        let ft = entry
+            .file_type()
+            .map_err(|e| CacheError::io("stat", &path, e))?;
         if ft.is_dir() {
             list_files(root, &path, out)?;
         } else {
             let rel = path.strip_prefix(root).unwrap_or(&path);
-            let rel: Vec<String> =
-                rel.components().map(|c| c.as_os_str().to_string_lossy().into_owned()).collect();
+            let rel: Vec<String> = rel
+                .components()
+                .map(|c| c.as_os_str().to_string_lossy().into_owned())
+                .collect();
             out.push(rel.join("/"));
         }
     }
@@ -157,10 +177,16 @@ mod tests {
             std::fs::write(d.join("sub/y.txt"), b"2").unwrap();
         }
         let h = Hasher::default();
-        assert_eq!(h.hash_tree(a.path()).unwrap(), h.hash_tree(b.path()).unwrap());
+        assert_eq!(
+            h.hash_tree(a.path()).unwrap(),
+            h.hash_tree(b.path()).unwrap()
+        );
         std::fs::write(b.path().join("sub/y.txt"), b"3").unwrap();
         let h = Hasher::default();
-        assert_ne!(h.hash_tree(a.path()).unwrap(), h.hash_tree(b.path()).unwrap());
+        assert_ne!(
+            h.hash_tree(a.path()).unwrap(),
+            h.hash_tree(b.path()).unwrap()
+        );
     }
 
     #[test]

@@ -71,7 +71,9 @@ impl KeyInputs {
 
 /// Canonical bytes of a serialisable value: JSON with every object's keys sorted.
 pub fn canonical_bytes<T: Serialize>(value: &T) -> Vec<u8> {
-    let v = serde_json::to_value(value).map(canonical_json).unwrap_or(serde_json::Value::Null);
+    let v = serde_json::to_value(value)
+        .map(canonical_json)
+        .unwrap_or(serde_json::Value::Null);
     // A Value with sorted maps always serialises.
     serde_json::to_vec(&v).unwrap_or_default()
 }
@@ -84,7 +86,12 @@ pub fn canonical_json(v: serde_json::Value) -> serde_json::Value {
         Value::Object(map) => {
             let mut entries: Vec<(String, Value)> = map.into_iter().collect();
             entries.sort_by(|a, b| a.0.cmp(&b.0));
-            Value::Object(entries.into_iter().map(|(k, v)| (k, canonical_json(v))).collect())
+            Value::Object(
+                entries
+                    .into_iter()
+                    .map(|(k, v)| (k, canonical_json(v)))
+                    .collect(),
+            )
         }
         Value::Array(a) => Value::Array(a.into_iter().map(canonical_json).collect()),
         other => other,
@@ -138,6 +145,9 @@ mod tests {
             String::from_utf8(canonical_bytes(&k)).unwrap(),
             r#"{"cache_format":1,"inputs":{"cloud":{"artefact":"abababababababababababababababababababababababababababababababab"}},"kind":"voxelise","params":{"min_points_per_voxel":2,"voxel_size_m":0.1},"scene":"room_000","stage_version":1}"#
         );
-        assert_eq!(k.key().0, "80dd2dce3e717684be164cbebce9b98a5c2ef09702cd0aa797ea46c72b67f6af");
+        assert_eq!(
+            k.key().0,
+            "80dd2dce3e717684be164cbebce9b98a5c2ef09702cd0aa797ea46c72b67f6af"
+        );
     }
 }

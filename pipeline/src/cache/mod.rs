@@ -54,7 +54,15 @@ pub enum CacheError {
 }
 
 impl CacheError {
-    pub(crate) fn io(op: &'static str, path: impl Into<std::path::PathBuf>, e: std::io::Error) -> Self {
-        Self::Io { op, path: path.into(), source: e }
+    pub(crate) fn io(
+        op: &'static str,
+        path: impl Into<std::path::PathBuf>,
+        e: std::io::Error,
+    ) -> Self {
+        Self::Io {
+            op,
+            path: path.into(),
+            source: e,
+        }
     }
 }

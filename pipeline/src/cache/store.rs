@@ -116,7 +116,7 @@ impl Entry {
 #[derive(Debug)]
 pub enum Lookup {
     /// A complete, verified entry.
-    Hit(Entry),
+    Hit(Box<Entry>),
     /// No entry.
     Miss,
     /// Something is there but it is not a complete entry; the reason says what is wrong.
@@ -244,13 +244,19 @@ impl LocalStore {
     }
     fn entry_dir(&self, id: &ArtefactId) -> PathBuf {
         let k = &id.key.0;
-        self.root.join("objects").join(&id.kind).join(k.get(..2).unwrap_or("xx")).join(k)
+        self.root
+            .join("objects")
+            .join(&id.kind)
+            .join(k.get(..2).unwrap_or("xx"))
+            .join(k)
     }
     fn ref_path(&self, pipeline: &str, stage: &str, scene: Option<&str>) -> PathBuf {
         let base = self.root.join("refs").join(sanitise(pipeline));
         match scene {
             None => base.join(format!("{}.json", sanitise(stage))),
-            Some(s) => base.join(sanitise(stage)).join(format!("{}.json", sanitise(s))),
+            Some(s) => base
+                .join(sanitise(stage))
+                .join(format!("{}.json", sanitise(s))),
         }
     }
     fn check(&self, dir: &Path, id: &ArtefactId, verify: Verify) -> Result<Entry, String> {
@@ -273,8 +279,9 @@ impl LocalStore {
         let out = dir.join("out");
         for f in &manifest.files {
             let p = out.join(&f.path);
-            let meta = std::fs::metadata(&p)
-                .map_err(|e| format!("output {:?} listed in the manifest is missing: {e}", f.path))?;
+            let meta = std::fs::metadata(&p).map_err(|e| {
+                format!("output {:?} listed in the manifest is missing: {e}", f.path)
+            })?;
             if meta.len() != f.size {
                 return Err(format!(
                     "output {:?} has {} bytes, the manifest says {}",
@@ -286,18 +293,30 @@ impl LocalStore {
             if verify == Verify::Hashes {
                 let h = super::hash::hash_file(&p).map_err(|e| e.to_string())?;
                 if h != f.blake3 {
-                    return Err(format!("output {:?} does not match its content hash", f.path));
+                    return Err(format!(
+                        "output {:?} does not match its content hash",
+                        f.path
+                    ));
                 }
             }
         }
-        Ok(Entry { dir: dir.to_path_buf(), manifest })
+        Ok(Entry {
+            dir: dir.to_path_buf(),
+            manifest,
+        })
     }
 }
 
 /// Make a name safe as one path component.
 fn sanitise(s: &str) -> String {
     s.chars()
-        .map(|c| if c.is_ascii_alphanumeric() || "-_.".contains(c) { c } else { '_' })
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || "-_.".contains(c) {
+                c
+            } else {
+                '_'
+            }
+        })
         .collect()
 }
 
@@ -309,10 +328,14 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CacheError> {
     let parent = path.parent().unwrap_or(Path::new("."));
     std::fs::create_dir_all(parent).map_err(|e| CacheError::io("create directory", parent, e))?;
     let n = STAGING_COUNTER.fetch_add(1, Ordering::Relaxed);
-    let name = path.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    let name = path
+        .file_name()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let tmp = parent.join(format!(".{name}.{}.{n}.tmp", std::process::id()));
     let mut f = std::fs::File::create(&tmp).map_err(|e| CacheError::io("create", &tmp, e))?;
-    f.write_all(bytes).map_err(|e| CacheError::io("write", &tmp, e))?;
+    f.write_all(bytes)
+        .map_err(|e| CacheError::io("write", &tmp, e))?;
     f.sync_all().map_err(|e| CacheError::io("sync", &tmp, e))?;
     drop(f);
     std::fs::rename(&tmp, path).map_err(|e| CacheError::io("rename", path, e))
@@ -323,7 +346,11 @@ fn dir_size(p: &Path) -> u64 {
     if super::hash::list_files(p, p, &mut files).is_err() {
         return 0;
     }
-    files.iter().filter_map(|f| std::fs::metadata(p.join(f)).ok()).map(|m| m.len()).sum()
+    files
+        .iter()
+        .filter_map(|f| std::fs::metadata(p.join(f)).ok())
+        .map(|m| m.len())
+        .sum()
 }
 
 fn sync_tree(dir: &Path) -> Result<(), CacheError> {
@@ -356,7 +383,10 @@ impl Store for LocalStore {
         match file.try_lock() {
             Ok(()) => {}
             Err(std::fs::TryLockError::WouldBlock) => {
-                let holder = std::fs::read_to_string(&path).unwrap_or_default().trim().to_owned();
+                let holder = std::fs::read_to_string(&path)
+                    .unwrap_or_default()
+                    .trim()
+                    .to_owned();
                 if !wait {
                     return Err(CacheError::Locked { path, holder });
                 }
@@ -365,7 +395,8 @@ impl Store for LocalStore {
             }
             Err(std::fs::TryLockError::Error(e)) => return Err(CacheError::io("lock", &path, e)),
         }
-        file.set_len(0).map_err(|e| CacheError::io("write", &path, e))?;
+        file.set_len(0)
+            .map_err(|e| CacheError::io("write", &path, e))?;
         let _ = write!(file, "{}", std::process::id());
         Ok(StoreLock { _file: file })
     }
@@ -376,7 +407,7 @@ impl Store for LocalStore {
             return Ok(Lookup::Miss);
         }
         Ok(match self.check(&dir, id, verify) {
-            Ok(e) => Lookup::Hit(e),
+            Ok(e) => Lookup::Hit(Box::new(e)),
             Err(why) => Lookup::Corrupt(why),
         })
     }
@@ -394,7 +425,10 @@ impl Store for LocalStore {
         }
         let out = dir.join("out");
         std::fs::create_dir_all(&out).map_err(|e| CacheError::io("create directory", &out, e))?;
-        Ok(Staging { id: id.clone(), dir })
+        Ok(Staging {
+            id: id.clone(),
+            dir,
+        })
     }
 
     fn publish(&self, staging: Staging, mut manifest: Manifest) -> Result<Entry, CacheError> {
@@ -406,21 +440,35 @@ impl Store for LocalStore {
             .into_iter()
             .map(|rel| {
                 let p = out.join(&rel);
-                let size = std::fs::metadata(&p).map_err(|e| CacheError::io("stat", &p, e))?.len();
-                Ok(FileEntry { blake3: super::hash::hash_file(&p)?, path: rel, size })
+                let size = std::fs::metadata(&p)
+                    .map_err(|e| CacheError::io("stat", &p, e))?
+                    .len();
+                Ok(FileEntry {
+                    blake3: super::hash::hash_file(&p)?,
+                    path: rel,
+                    size,
+                })
             })
             .collect::<Result<_, CacheError>>()?;
         sync_tree(&out)?;
-        let key_json = serde_json::to_vec_pretty(&manifest.key_inputs)
-            .map_err(|source| CacheError::Serialise { what: "key.json", source })?;
+        let key_json = serde_json::to_vec_pretty(&manifest.key_inputs).map_err(|source| {
+            CacheError::Serialise {
+                what: "key.json",
+                source,
+            }
+        })?;
         write_atomic(&staging.dir.join("key.json"), &key_json)?;
-        let man_json = serde_json::to_vec_pretty(&manifest)
-            .map_err(|source| CacheError::Serialise { what: "manifest.json", source })?;
+        let man_json =
+            serde_json::to_vec_pretty(&manifest).map_err(|source| CacheError::Serialise {
+                what: "manifest.json",
+                source,
+            })?;
         write_atomic(&staging.dir.join("manifest.json"), &man_json)?;
 
         let target = self.entry_dir(&staging.id);
         let parent = target.parent().unwrap_or(&self.root);
-        std::fs::create_dir_all(parent).map_err(|e| CacheError::io("create directory", parent, e))?;
+        std::fs::create_dir_all(parent)
+            .map_err(|e| CacheError::io("create directory", parent, e))?;
         if let Err(e) = std::fs::rename(&staging.dir, &target) {
             // Someone published the same key first (or a damaged entry is in the way).
             if let Ok(existing) = self.check(&target, &staging.id, Verify::Sizes) {
@@ -428,7 +476,8 @@ impl Store for LocalStore {
                 return Ok(existing);
             }
             if target.exists() {
-                std::fs::remove_dir_all(&target).map_err(|e| CacheError::io("remove", &target, e))?;
+                std::fs::remove_dir_all(&target)
+                    .map_err(|e| CacheError::io("remove", &target, e))?;
                 std::fs::rename(&staging.dir, &target)
                     .map_err(|e| CacheError::io("rename", &target, e))?;
             } else {
@@ -439,7 +488,10 @@ impl Store for LocalStore {
         if let Ok(d) = std::fs::File::open(parent) {
             let _ = d.sync_all();
         }
-        Ok(Entry { dir: target, manifest })
+        Ok(Entry {
+            dir: target,
+            manifest,
+        })
     }
 
     fn abandon(&self, staging: Staging) {
@@ -454,7 +506,10 @@ impl Store for LocalStore {
         let size = dir_size(&dir);
         // Rename away first, so a half-deleted entry is never visible under objects/.
         let n = STAGING_COUNTER.fetch_add(1, Ordering::Relaxed);
-        let trash = self.root.join("tmp").join(format!("trash-{}-{n}", std::process::id()));
+        let trash = self
+            .root
+            .join("tmp")
+            .join(format!("trash-{}-{n}", std::process::id()));
         std::fs::create_dir_all(self.root.join("tmp"))
             .map_err(|e| CacheError::io("create directory", self.root.join("tmp"), e))?;
         std::fs::rename(&dir, &trash).map_err(|e| CacheError::io("rename", &dir, e))?;
@@ -465,14 +520,17 @@ impl Store for LocalStore {
     fn list(&self) -> Result<Vec<ArtefactId>, CacheError> {
         let objects = self.root.join("objects");
         let mut out = Vec::new();
-        let Ok(kinds) = std::fs::read_dir(&objects) else { return Ok(out) };
+        let Ok(kinds) = std::fs::read_dir(&objects) else {
+            return Ok(out);
+        };
         for kind in kinds {
             let kind = kind.map_err(|e| CacheError::io("list directory", &objects, e))?;
             let kind_name = kind.file_name().to_string_lossy().into_owned();
             for prefix in std::fs::read_dir(kind.path())
                 .map_err(|e| CacheError::io("list directory", kind.path(), e))?
             {
-                let prefix = prefix.map_err(|e| CacheError::io("list directory", kind.path(), e))?;
+                let prefix =
+                    prefix.map_err(|e| CacheError::io("list directory", kind.path(), e))?;
                 for entry in std::fs::read_dir(prefix.path())
                     .map_err(|e| CacheError::io("list directory", prefix.path(), e))?
                 {
@@ -491,11 +549,14 @@ impl Store for LocalStore {
 
     fn clean_staging(&self) -> Result<usize, CacheError> {
         let tmp = self.root.join("tmp");
-        let Ok(rd) = std::fs::read_dir(&tmp) else { return Ok(0) };
+        let Ok(rd) = std::fs::read_dir(&tmp) else {
+            return Ok(0);
+        };
         let mut n = 0;
         for e in rd {
             let e = e.map_err(|e| CacheError::io("list directory", &tmp, e))?;
-            std::fs::remove_dir_all(e.path()).map_err(|err| CacheError::io("remove", e.path(), err))?;
+            std::fs::remove_dir_all(e.path())
+                .map_err(|err| CacheError::io("remove", e.path(), err))?;
             n += 1;
         }
         Ok(n)
@@ -513,8 +574,10 @@ impl Store for LocalStore {
         scene: Option<&str>,
         rec: &RefRecord,
     ) -> Result<(), CacheError> {
-        let bytes = serde_json::to_vec_pretty(rec)
-            .map_err(|source| CacheError::Serialise { what: "ref", source })?;
+        let bytes = serde_json::to_vec_pretty(rec).map_err(|source| CacheError::Serialise {
+            what: "ref",
+            source,
+        })?;
         write_atomic(&self.ref_path(pipeline, stage, scene), &bytes)
     }
 
@@ -554,30 +617,53 @@ mod tests {
     fn publish_lookup_corrupt_remove() {
         let d = tempfile::tempdir().unwrap();
         let store = LocalStore::new(d.path());
-        let id = ArtefactId { kind: "k".into(), key: ArtefactKey("ab".repeat(32)) };
-        assert!(matches!(store.lookup(&id, Verify::Sizes).unwrap(), Lookup::Miss));
+        let id = ArtefactId {
+            kind: "k".into(),
+            key: ArtefactKey("ab".repeat(32)),
+        };
+        assert!(matches!(
+            store.lookup(&id, Verify::Sizes).unwrap(),
+            Lookup::Miss
+        ));
         let st = store.begin(&id).unwrap();
         std::fs::create_dir_all(st.out_dir().join("slot")).unwrap();
         std::fs::write(st.out_dir().join("slot/a.txt"), b"hello").unwrap();
         let e = store.publish(st, manifest(&id)).unwrap();
         assert_eq!(e.manifest.files.len(), 1);
         assert_eq!(e.manifest.files[0].path, "slot/a.txt");
-        assert!(matches!(store.lookup(&id, Verify::Hashes).unwrap(), Lookup::Hit(_)));
+        assert!(matches!(
+            store.lookup(&id, Verify::Hashes).unwrap(),
+            Lookup::Hit(_)
+        ));
         assert_eq!(store.list().unwrap(), vec![id.clone()]);
 
         // Same size, different bytes: only a hash check notices.
         std::fs::write(e.slot_dir("slot").join("a.txt"), b"HELLO").unwrap();
-        assert!(matches!(store.lookup(&id, Verify::Sizes).unwrap(), Lookup::Hit(_)));
-        assert!(matches!(store.lookup(&id, Verify::Hashes).unwrap(), Lookup::Corrupt(_)));
+        assert!(matches!(
+            store.lookup(&id, Verify::Sizes).unwrap(),
+            Lookup::Hit(_)
+        ));
+        assert!(matches!(
+            store.lookup(&id, Verify::Hashes).unwrap(),
+            Lookup::Corrupt(_)
+        ));
         // Truncated: a size check notices.
         std::fs::write(e.slot_dir("slot").join("a.txt"), b"he").unwrap();
-        let Lookup::Corrupt(why) = store.lookup(&id, Verify::Sizes).unwrap() else { panic!() };
+        let Lookup::Corrupt(why) = store.lookup(&id, Verify::Sizes).unwrap() else {
+            panic!()
+        };
         assert!(why.contains("has 2 bytes, the manifest says 5"), "{why}");
         // No manifest: not an entry.
         std::fs::remove_file(e.dir.join("manifest.json")).unwrap();
-        assert!(matches!(store.lookup(&id, Verify::Sizes).unwrap(), Lookup::Corrupt(_)));
+        assert!(matches!(
+            store.lookup(&id, Verify::Sizes).unwrap(),
+            Lookup::Corrupt(_)
+        ));
         assert!(store.remove(&id).unwrap() > 0);
-        assert!(matches!(store.lookup(&id, Verify::Sizes).unwrap(), Lookup::Miss));
+        assert!(matches!(
+            store.lookup(&id, Verify::Sizes).unwrap(),
+            Lookup::Miss
+        ));
     }
 
     #[test]
@@ -586,7 +672,10 @@ mod tests {
         let store = LocalStore::new(d.path());
         let held = store.lock(false, &|_| {}).unwrap();
         let err = store.lock(false, &|_| {}).unwrap_err();
-        assert!(err.to_string().contains("locked by another affmap run"), "{err}");
+        assert!(
+            err.to_string().contains("locked by another affmap run"),
+            "{err}"
+        );
         drop(held);
         store.lock(false, &|_| {}).unwrap();
     }

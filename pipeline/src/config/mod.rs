@@ -194,7 +194,11 @@ impl std::str::FromStr for Override {
         let (path, value) = s
             .split_once('=')
             .ok_or_else(|| format!("override {s:?} is not of the form path.to.key=value"))?;
-        let path: Vec<String> = path.trim().split('.').map(|p| p.trim().to_owned()).collect();
+        let path: Vec<String> = path
+            .trim()
+            .split('.')
+            .map(|p| p.trim().to_owned())
+            .collect();
         if path.iter().any(String::is_empty) {
             return Err(format!("override {s:?} has an empty key in its path"));
         }
@@ -215,7 +219,10 @@ struct Locator {
 
 impl Locator {
     fn new(text: &str) -> Self {
-        Self { text: text.to_owned(), doc: toml_edit::Document::parse(text.to_owned()).ok() }
+        Self {
+            text: text.to_owned(),
+            doc: toml_edit::Document::parse(text.to_owned()).ok(),
+        }
     }
     /// The span of the key (if `key`) or the value at `path`; where the path does not exist
     /// (a missing key), the span of its deepest existing parent's key.
@@ -228,7 +235,11 @@ impl Locator {
                 break;
             };
             let last = i + 1 == path.len();
-            span = if key || !last { k.span().or(v.span()) } else { v.span().or(k.span()) };
+            span = if key || !last {
+                k.span().or(v.span())
+            } else {
+                v.span().or(k.span())
+            };
             item = v;
         }
         span.map(|r| self.line_col(r.start))
@@ -253,7 +264,11 @@ impl Ctx<'_> {
         let from_override = self.is_overridden(path);
         self.errors.push(ConfigError {
             file: self.file.to_path_buf(),
-            line_col: if from_override { None } else { self.loc.locate(path, key) },
+            line_col: if from_override {
+                None
+            } else {
+                self.loc.locate(path, key)
+            },
             path: path.join("."),
             message: message.into(),
             from_override,
@@ -265,7 +280,11 @@ impl Ctx<'_> {
             .any(|o| o.len() <= path.len() && o.iter().zip(path).all(|(a, b)| a == b))
     }
     fn into_result<T>(self, v: T) -> Result<T, ConfigErrors> {
-        if self.errors.is_empty() { Ok(v) } else { Err(ConfigErrors(self.errors)) }
+        if self.errors.is_empty() {
+            Ok(v)
+        } else {
+            Err(ConfigErrors(self.errors))
+        }
     }
 }
 
@@ -275,8 +294,10 @@ fn serde_error(ctx: &mut Ctx<'_>, base: &[&str], inner_path: &str, message: &str
     // toml appends "\nin `table`" to its messages; the path already says where.
     let message = message.lines().next().unwrap_or_default().trim();
     let mut path: Vec<&str> = base.to_vec();
-    let inner: Vec<&str> =
-        inner_path.split('.').filter(|s| !s.is_empty() && *s != "?" && *s != ".").collect();
+    let inner: Vec<&str> = inner_path
+        .split('.')
+        .filter(|s| !s.is_empty() && *s != "?" && *s != ".")
+        .collect();
     path.extend(inner.iter().copied());
     if let Some(rest) = message.strip_prefix("unknown field `") {
         let name = rest.split('`').next().unwrap_or_default();
@@ -294,14 +315,26 @@ fn serde_error(ctx: &mut Ctx<'_>, base: &[&str], inner_path: &str, message: &str
         if full.last() != Some(&name) {
             full.push(name);
         }
-        ctx.err(&full, true, format!("unknown key {name:?}{hint} ({allowed})"));
+        ctx.err(
+            &full,
+            true,
+            format!("unknown key {name:?}{hint} ({allowed})"),
+        );
         return;
     }
     if let Some(rest) = message.strip_prefix("missing field `") {
         let name = rest.split('`').next().unwrap_or_default();
-        let shown = if path.is_empty() { "the file".to_owned() } else { path.join(".") };
+        let shown = if path.is_empty() {
+            "the file".to_owned()
+        } else {
+            path.join(".")
+        };
         let p = path.clone();
-        ctx.err(&p, true, format!("missing required key {name:?} in {shown}"));
+        ctx.err(
+            &p,
+            true,
+            format!("missing required key {name:?} in {shown}"),
+        );
         return;
     }
     ctx.err(&path, false, message.to_owned());
@@ -327,9 +360,15 @@ fn apply_override(table: &mut toml::Table, o: &Override) -> Result<(), String> {
     let (last, parents) = o.path.split_last().ok_or("empty override path")?;
     let mut t = table;
     for (i, seg) in parents.iter().enumerate() {
-        let entry = t.entry(seg.clone()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        let entry = t
+            .entry(seg.clone())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
         t = entry.as_table_mut().ok_or_else(|| {
-            format!("{} is not a table, so it has no key {:?}", o.path[..=i].join("."), o.path[i + 1])
+            format!(
+                "{} is not a table, so it has no key {:?}",
+                o.path[..=i].join("."),
+                o.path[i + 1]
+            )
         })?;
     }
     t.insert(last.clone(), o.value.clone());
@@ -410,32 +449,48 @@ pub fn load_str(
     }
     let base_dir = file.parent().map(Path::to_path_buf).unwrap_or_default();
     let name = raw.name.clone().unwrap_or_else(|| {
-        file.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default()
+        file.file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default()
     });
     if name.is_empty()
-        || !name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
+        || !name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
     {
         ctx.err(
             &["name"],
             false,
-            format!("pipeline name {name:?} must be non-empty and use only letters, digits, - and _"),
+            format!(
+                "pipeline name {name:?} must be non-empty and use only letters, digits, - and _"
+            ),
         );
     }
     let store_path = base_dir.join(raw.store.path.as_deref().unwrap_or(".affmap/store"));
 
     let scenes = source(&mut ctx, "scenes", Some(&raw.dataset.scenes));
-    let labels = raw.dataset.labels.as_ref().and_then(|l| source(&mut ctx, "labels", Some(l)));
+    let labels = raw
+        .dataset
+        .labels
+        .as_ref()
+        .and_then(|l| source(&mut ctx, "labels", Some(l)));
 
     // Build every stage's typed params.
-    let mut built: Vec<(String, &raw::StageToml, &'static str, Arc<dyn DynStage>, serde_json::Value)> =
-        Vec::new();
+    let mut built: Vec<crate::graph::Built<'_>> = Vec::new();
     let mut resolved = table;
     for (sname, st) in &raw.stages {
         if sname == "dataset" {
-            ctx.err(&["stages", sname], true, "the stage name \"dataset\" is reserved".to_owned());
+            ctx.err(
+                &["stages", sname],
+                true,
+                "the stage name \"dataset\" is reserved".to_owned(),
+            );
             continue;
         }
-        if !sname.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-') {
+        if !sname
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
+        {
             ctx.err(
                 &["stages", sname],
                 true,
@@ -449,11 +504,18 @@ pub fn load_str(
             ctx.err(
                 &["stages", sname, "kind"],
                 false,
-                format!("unknown stage kind {:?}{hint} (known kinds: {})", st.kind, known.join(", ")),
+                format!(
+                    "unknown stage kind {:?}{hint} (known kinds: {})",
+                    st.kind,
+                    known.join(", ")
+                ),
             );
             continue;
         };
-        let params = st.params.clone().unwrap_or_else(|| toml::Value::Table(toml::Table::new()));
+        let params = st
+            .params
+            .clone()
+            .unwrap_or_else(|| toml::Value::Table(toml::Table::new()));
         match entry.build(params) {
             Ok((stage, json)) => {
                 if let Some(t) = resolved
@@ -467,7 +529,12 @@ pub fn load_str(
                 built.push((sname.clone(), st, entry.kind, stage, json));
             }
             Err(BuildError::Parse { path, message }) => {
-                serde_error(&mut ctx, &["stages", sname, "params"], &path, message.trim());
+                serde_error(
+                    &mut ctx,
+                    &["stages", sname, "params"],
+                    &path,
+                    message.trim(),
+                );
             }
             Err(BuildError::Param(p)) => {
                 let mut path = vec!["stages", sname.as_str(), "params"];
@@ -485,7 +552,10 @@ pub fn load_str(
         base_dir,
         name,
         store_path,
-        scenes: scenes.unwrap_or(Source::Files { patterns: vec![], is_glob: true }),
+        scenes: scenes.unwrap_or(Source::Files {
+            patterns: vec![],
+            is_glob: true,
+        }),
         labels,
         stages,
         resolved,
@@ -506,23 +576,38 @@ fn source(ctx: &mut Ctx<'_>, which: &str, s: Option<&raw::SourceToml>) -> Option
     }
     if let Some(g) = &s.glob {
         if let Err(e) = glob::Pattern::new(g) {
-            ctx.err(&["dataset", which, "glob"], false, format!("invalid glob {g:?}: {e}"));
+            ctx.err(
+                &["dataset", which, "glob"],
+                false,
+                format!("invalid glob {g:?}: {e}"),
+            );
             return None;
         }
-        return Some(Source::Files { patterns: vec![g.clone()], is_glob: true });
+        return Some(Source::Files {
+            patterns: vec![g.clone()],
+            is_glob: true,
+        });
     }
     if let Some(f) = &s.files {
         if f.is_empty() {
-            ctx.err(&["dataset", which, "files"], false, "the file list is empty");
+            ctx.err(
+                &["dataset", which, "files"],
+                false,
+                "the file list is empty",
+            );
             return None;
         }
-        return Some(Source::Files { patterns: f.clone(), is_glob: false });
+        return Some(Source::Files {
+            patterns: f.clone(),
+            is_glob: false,
+        });
     }
     let st = s.stage.as_deref().unwrap_or_default();
     match st.split_once('.') {
-        Some((stage, slot)) if !stage.is_empty() && !slot.is_empty() => {
-            Some(Source::Stage { stage: stage.to_owned(), slot: slot.to_owned() })
-        }
+        Some((stage, slot)) if !stage.is_empty() && !slot.is_empty() => Some(Source::Stage {
+            stage: stage.to_owned(),
+            slot: slot.to_owned(),
+        }),
         _ => {
             ctx.err(
                 &["dataset", which, "stage"],

@@ -1,5 +1,5 @@
 //! Helpers shared by the end-to-end tests: temp workspaces and running the binaries.
-#![allow(dead_code, missing_docs)]
+#![allow(dead_code, missing_docs, clippy::unwrap_used)]
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -10,7 +10,9 @@ pub struct Workspace {
 
 impl Workspace {
     pub fn new() -> Self {
-        Self { dir: tempfile::tempdir().expect("temp dir") }
+        Self {
+            dir: tempfile::tempdir().expect("temp dir"),
+        }
     }
     pub fn path(&self) -> &Path {
         self.dir.path()
@@ -39,7 +41,11 @@ impl Workspace {
         args.extend_from_slice(extra);
         let out = self.testkit(&args);
         let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
-            panic!("bad json ({e}): {}\n{}", text(&out.stdout), text(&out.stderr))
+            panic!(
+                "bad json ({e}): {}\n{}",
+                text(&out.stdout),
+                text(&out.stderr)
+            )
         });
         (out.status.code().unwrap_or(-1), v)
     }
@@ -69,7 +75,13 @@ pub fn ran(v: &serde_json::Value) -> Vec<String> {
     let mut r: Vec<String> = jobs(v)
         .into_iter()
         .filter(|(_, _, c)| c == "ran")
-        .map(|(s, sc, _)| if sc.is_empty() { s } else { format!("{s}[{sc}]") })
+        .map(|(s, sc, _)| {
+            if sc.is_empty() {
+                s
+            } else {
+                format!("{s}[{sc}]")
+            }
+        })
         .collect();
     r.sort();
     r

@@ -1,9 +1,22 @@
 //! affmap's stage kinds. Each module implements one `kind`; [`registry`] lists them all.
 //! Depends on the `pipeline` engine, never the reverse.
+//!
+//! Shared pieces: [`ros`] (CDR, PointCloud2/TF messages, the TF buffer), [`mcapio`] (reading
+//! and writing MCAP), [`cloud`] (the scene-cloud Parquet format), [`geom`] (frame and heading
+//! conventions).
+
+pub mod cloud;
+pub mod geom;
+pub mod ingest_mcap;
+pub mod mcapio;
+pub mod ros;
+pub mod synth;
 
 use pipeline::Registry;
 
 /// Every stage kind the `affmap` binary knows.
 pub fn registry() -> Registry {
     Registry::new()
+        .with::<synth::SynthScenes>()
+        .with::<ingest_mcap::IngestMcap>()
 }

@@ -1,0 +1,53 @@
+//! Frame and heading conventions shared by every stage.
+//!
+//! - The map frame is z-up, metres. After voxelisation the floor is at z = 0.
+//! - A skeleton's own frame is torso-centred with x right, y forward, z up. A pose
+//!   g = (x, y, z, θ) places it by H_w = t + R_z(θ)·H_l, so the skeleton faces the direction
+//!   R_z(θ)·(0, 1, 0) = (−sin θ, cos θ). [`theta_facing`] inverts this.
+//! - Angles of label boxes are in radians; a range [θ_min, θ_max] with θ_max − θ_min < 2π is
+//!   read modulo 2π ([`angle_in_range`]), so ranges may straddle 0.
+
+use std::f64::consts::TAU;
+
+/// The θ at which a skeleton faces the horizontal direction (dx, dy).
+pub fn theta_facing(dx: f64, dy: f64) -> f64 {
+    (-dx).atan2(dy).rem_euclid(TAU)
+}
+
+/// The horizontal unit direction a skeleton at θ faces.
+pub fn facing(theta: f64) -> (f64, f64) {
+    (-theta.sin(), theta.cos())
+}
+
+/// Whether angle `a` lies in [lo, hi] read modulo 2π (hi ≥ lo; a full turn if hi − lo ≥ 2π).
+pub fn angle_in_range(a: f64, lo: f64, hi: f64, tol: f64) -> bool {
+    if hi - lo + 2.0 * tol >= TAU {
+        return true;
+    }
+    ((a - (lo - tol)).rem_euclid(TAU)) <= (hi - lo) + 2.0 * tol
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn facing_round_trip() {
+        for k in 0..63 {
+            let t = f64::from(k) * 0.1;
+            let (dx, dy) = facing(t);
+            assert!((theta_facing(dx, dy) - t).abs() < 1e-9);
+        }
+        assert!((theta_facing(0.0, 1.0)).abs() < 1e-12);
+        assert!((theta_facing(-1.0, 0.0) - std::f64::consts::FRAC_PI_2).abs() < 1e-12);
+    }
+
+    #[test]
+    fn wrapped_ranges() {
+        assert!(angle_in_range(0.1, 6.0, 6.6, 0.0));
+        assert!(angle_in_range(6.1, 6.0, 6.6, 0.0));
+        assert!(!angle_in_range(1.0, 6.0, 6.6, 0.0));
+        assert!(angle_in_range(3.0, 0.0, 7.0, 0.0));
+        assert!(angle_in_range(0.95, 1.0, 2.0, 0.06));
+    }
+}

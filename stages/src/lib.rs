@@ -14,6 +14,12 @@ pub mod synth;
 
 use pipeline::Registry;
 
+/// The `affmap` command line: the engine's CLI with every stage kind and the stages' own
+/// subcommands (`affmap synth`).
+pub fn cli_main() -> std::process::ExitCode {
+    pipeline::cli::main(registry(), vec![synth::cli_extension()])
+}
+
 /// Every stage kind the `affmap` binary knows.
 pub fn registry() -> Registry {
     Registry::new()

@@ -1,0 +1,58 @@
+//! The real affmap pipeline through the CLI on `configs/ci_tiny.toml`: it runs end to end,
+//! a second run is all cache hits, and its Parquet outputs load in pandas, polars and DuckDB.
+#![allow(clippy::unwrap_used)]
+
+mod common;
+
+use std::path::Path;
+
+use common::{jobs, text};
+
+fn affmap(dir: &Path, args: &[&str]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_affmap-e2e"))
+        .args(args)
+        .current_dir(dir)
+        .env_remove("RUST_LOG")
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn ci_tiny_runs_caches_and_its_parquet_is_readable() {
+    let ws = tempfile::tempdir().unwrap();
+    let cfg = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/ci_tiny.toml");
+    std::fs::copy(&cfg, ws.path().join("ci_tiny.toml")).unwrap();
+    let out = affmap(ws.path(), &["run", "ci_tiny.toml", "--json", "-q"]);
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["counts"]["ran"], 4, "{v}");
+    let out = affmap(ws.path(), &["run", "ci_tiny.toml", "--json", "-q"]);
+    let v2: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(jobs(&v2).iter().all(|(_, _, c)| c == "hit"), "{v2}");
+
+    // Interop: pandas, polars and DuckDB read the labels, objects and a scene cloud.
+    let rooms = &v["stages"][0]["jobs"][0]["outputs"];
+    let cloud_dir = v["stages"][1]["jobs"][0]["outputs"]["cloud"].as_str().unwrap();
+    let labels = ws.path().join(rooms["labels"].as_str().unwrap()).join("labels.parquet");
+    let objects = ws.path().join(rooms["objects"].as_str().unwrap()).join("objects.parquet");
+    let cloud = ws.path().join(cloud_dir).join("cloud.parquet");
+    let rows = |p: &Path| {
+        use parquet::file::reader::FileReader as _;
+        let r = parquet::file::reader::SerializedFileReader::new(std::fs::File::open(p).unwrap()).unwrap();
+        let cols: Vec<String> = r.metadata().file_metadata().schema_descr().columns().iter().map(|c| c.name().to_owned()).collect();
+        serde_json::json!({"rows": r.metadata().file_metadata().num_rows(), "columns": cols})
+    };
+    let expect = serde_json::json!({
+        labels.to_str().unwrap(): rows(&labels),
+        objects.to_str().unwrap(): rows(&objects),
+        cloud.to_str().unwrap(): rows(&cloud),
+    });
+    assert_eq!(expect[cloud.to_str().unwrap()]["columns"], serde_json::json!(["x", "y", "z", "frame", "r", "g", "b"]));
+    let ef = ws.path().join("expect.json");
+    std::fs::write(&ef, expect.to_string()).unwrap();
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("python/check_parquet.py");
+    let py = std::process::Command::new("python3").arg(&script).arg(&ef).output().expect(
+        "python3 is needed for the interop check; run `bash .ci/run`, which installs tests/python/requirements.txt",
+    );
+    assert!(py.status.success(), "interop check failed (install tests/python/requirements.txt):\n{}{}", text(&py.stdout), text(&py.stderr));
+}

@@ -130,11 +130,24 @@ pub fn write_parquet(path: &Path, cloud: &SceneCloud) -> Result<u64, StageError>
         .iter()
         .map(|(k, v)| KeyValue::new(format!("affmap.{k}"), v.clone()))
         .collect();
-    let props = WriterProperties::builder()
-        .set_compression(Compression::ZSTD(ZstdLevel::try_new(3).unwrap_or_default()))
-        .set_max_row_group_row_count(Some(ROW_GROUP))
-        .set_key_value_metadata(Some(kv))
-        .build();
+    // Coordinates are nearly all distinct: dictionary encoding only costs time before the
+    // writer falls back, so it is off; byte-stream-split makes the floats compress well.
+    let mut props = WriterProperties::builder()
+        .set_compression(Compression::ZSTD(ZstdLevel::try_new(1).unwrap_or_default()))
+        .set_dictionary_enabled(false)
+        .set_max_row_group_row_count(Some(ROW_GROUP));
+    for c in [
+        "x",
+        "y",
+        "z",
+        "intensity",
+        "normal_x",
+        "normal_y",
+        "normal_z",
+    ] {
+        props = props.set_column_encoding(c.into(), parquet::basic::Encoding::BYTE_STREAM_SPLIT);
+    }
+    let props = props.set_key_value_metadata(Some(kv)).build();
     let file = File::create(path).map_err(|e| StageError::io("create", path, e))?;
     let mut w =
         ArrowWriter::try_new(file, schema.clone(), Some(props)).map_err(|e| pq_err(path, e))?;

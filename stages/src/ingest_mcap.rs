@@ -31,7 +31,7 @@ use serde::{Deserialize, Serialize};
 use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
 use crate::cloud::{SceneCloud, write_parquet};
-use crate::mcapio::{ReadError, for_each_message};
+use crate::mcapio::{ReadError, for_each_message_in};
 use crate::ros::msgs::{POINTCLOUD2, PointCloud2, TFMESSAGE, TfMessage, datatype};
 use crate::ros::tf::TfBuffer;
 
@@ -251,6 +251,15 @@ impl FieldReader {
     }
 }
 
+/// Decode a CDR PointCloud2 payload and count its valid points (for fuzzing and tools).
+///
+/// # Errors
+/// A message saying what is malformed.
+pub fn count_valid_points(payload: &[u8]) -> Result<usize, String> {
+    let pc = PointCloud2::decode(payload).map_err(|e| e.to_string())?;
+    Ok(decode_points(&pc)?.xyz.len())
+}
+
 /// Decode a PointCloud2's points. Errors are messages (the caller adds file/topic/index).
 fn decode_points(pc: &PointCloud2<'_>) -> Result<Decoded, String> {
     let step = pc.point_step as usize;
@@ -366,12 +375,31 @@ fn decode_points(pc: &PointCloud2<'_>) -> Result<Decoded, String> {
 pub fn ingest_file(
     path: &Path,
     p: &IngestMcapParams,
+    warn: impl FnMut(String),
+) -> Result<(SceneCloud, BTreeMap<String, serde_json::Value>), StageError> {
+    let file = std::fs::File::open(path).map_err(|e| StageError::io("open", path, e))?;
+    ingest_reader(
+        path,
+        std::io::BufReader::with_capacity(1 << 20, file),
+        p,
+        warn,
+    )
+}
+
+/// As [`ingest_file`], from any reader; `path` only names the source in messages.
+///
+/// # Errors
+/// As [`ingest_file`].
+pub fn ingest_reader(
+    path: &Path,
+    reader: impl std::io::Read,
+    p: &IngestMcapParams,
     mut warn: impl FnMut(String),
 ) -> Result<(SceneCloud, BTreeMap<String, serde_json::Value>), StageError> {
     let mut tf = TfBuffer::new();
     let mut pending: Vec<PendingCloud> = Vec::new();
     let mut topics_seen: BTreeMap<String, (String, String, u64)> = BTreeMap::new();
-    let stats = for_each_message(path, |m| {
+    let stats = for_each_message_in(reader, |m| {
         let ch = m.channel;
         let e = topics_seen
             .entry(ch.topic.clone())

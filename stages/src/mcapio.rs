@@ -10,7 +10,7 @@
 
 use std::collections::BTreeMap;
 use std::fs::File;
-use std::io::{BufWriter, Read as _};
+use std::io::BufWriter;
 use std::path::Path;
 
 use mcap::records::Record;
@@ -80,12 +80,24 @@ pub enum ReadError<E: std::error::Error + 'static> {
 ///
 /// # Errors
 /// I/O failure, invalid MCAP, or the callback's own error.
-pub fn for_each_message<E, F>(path: &Path, mut f: F) -> Result<ReadStats, ReadError<E>>
+pub fn for_each_message<E, F>(path: &Path, f: F) -> Result<ReadStats, ReadError<E>>
 where
     E: std::error::Error + 'static,
     F: FnMut(RawMsg<'_>) -> Result<(), E>,
 {
-    let mut file = File::open(path)?;
+    for_each_message_in(File::open(path)?, f)
+}
+
+/// As [`for_each_message`], from any reader.
+///
+/// # Errors
+/// As [`for_each_message`].
+pub fn for_each_message_in<R, E, F>(mut file: R, mut f: F) -> Result<ReadStats, ReadError<E>>
+where
+    R: std::io::Read,
+    E: std::error::Error + 'static,
+    F: FnMut(RawMsg<'_>) -> Result<(), E>,
+{
     let opts = LinearReaderOptions::default()
         .with_validate_chunk_crcs(true)
         .with_validate_data_section_crc(true)

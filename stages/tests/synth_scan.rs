@@ -18,7 +18,12 @@ fn params(noise: bool) -> SynthParams {
         seed: 11,
         room_kinds: stages::synth::room::RoomKind::ALL.to_vec(),
         room_size_m: [4.0, 5.5],
-        camera: CameraParams { downsample: 16, noise, dropout: 0.0, ..CameraParams::default() },
+        camera: CameraParams {
+            downsample: 16,
+            noise,
+            dropout: 0.0,
+            ..CameraParams::default()
+        },
         compression: stages::synth::CompressionParam::Zstd,
         write_map_cloud: true,
     }
@@ -63,7 +68,11 @@ fn scanned_points_lie_on_the_solids_after_registration() {
         let mut far = 0;
         for i in (0..cloud.len()).step_by(7) {
             let q = [cloud.x[i], cloud.y[i], cloud.z[i]];
-            let d = room.parts.iter().map(|b| box_distance(q, b)).fold(f64::INFINITY, f64::min);
+            let d = room
+                .parts
+                .iter()
+                .map(|b| box_distance(q, b))
+                .fold(f64::INFINITY, f64::min);
             if d > 0.005 {
                 far += 1;
             }
@@ -91,12 +100,21 @@ fn noisy_scans_stay_near_the_surfaces() {
     p.write_map_cloud = false;
     generate_dataset(&p, &dirs(tmp.path()), &|| {}).unwrap();
     let room = &rooms(&p)[0];
-    let (cloud, _) = ingest_file(&tmp.path().join("scans/room_000.mcap"), &IngestMcapParams::default(), |_| {}).unwrap();
+    let (cloud, _) = ingest_file(
+        &tmp.path().join("scans/room_000.mcap"),
+        &IngestMcapParams::default(),
+        |_| {},
+    )
+    .unwrap();
     let mut within = 0usize;
     let n = cloud.len();
     for i in 0..n {
         let q = [cloud.x[i], cloud.y[i], cloud.z[i]];
-        let d = room.parts.iter().map(|b| box_distance(q, b)).fold(f64::INFINITY, f64::min);
+        let d = room
+            .parts
+            .iter()
+            .map(|b| box_distance(q, b))
+            .fold(f64::INFINITY, f64::min);
         // 3 σ at the 4 m range limit plus quantisation.
         if d < 0.1 {
             within += 1;
@@ -113,10 +131,23 @@ fn labels_and_objects_are_parquet_and_generation_is_deterministic() {
     p.rooms = 2;
     generate_dataset(&p, &dirs(a.path()), &|| {}).unwrap();
     generate_dataset(&p, &dirs(b.path()), &|| {}).unwrap();
-    for f in ["labels.parquet", "objects.parquet", "rooms.json", "scans/room_000.mcap", "scans/room_001.mcap", "maps/room_001.mcap"] {
-        assert_eq!(std::fs::read(a.path().join(f)).unwrap(), std::fs::read(b.path().join(f)).unwrap(), "{f}");
+    for f in [
+        "labels.parquet",
+        "objects.parquet",
+        "rooms.json",
+        "scans/room_000.mcap",
+        "scans/room_001.mcap",
+        "maps/room_001.mcap",
+    ] {
+        assert_eq!(
+            std::fs::read(a.path().join(f)).unwrap(),
+            std::fs::read(b.path().join(f)).unwrap(),
+            "{f}"
+        );
     }
-    let r = SerializedFileReader::new(std::fs::File::open(a.path().join("labels.parquet")).unwrap()).unwrap();
+    let r =
+        SerializedFileReader::new(std::fs::File::open(a.path().join("labels.parquet")).unwrap())
+            .unwrap();
     let schema = r.metadata().file_metadata().schema_descr();
     let names: Vec<&str> = schema.columns().iter().map(|c| c.name()).collect();
     assert_eq!(names, LABEL_COLUMNS);

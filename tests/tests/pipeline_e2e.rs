@@ -32,14 +32,30 @@ fn ci_tiny_runs_caches_and_its_parquet_is_readable() {
 
     // Interop: pandas, polars and DuckDB read the labels, objects and a scene cloud.
     let rooms = &v["stages"][0]["jobs"][0]["outputs"];
-    let cloud_dir = v["stages"][1]["jobs"][0]["outputs"]["cloud"].as_str().unwrap();
-    let labels = ws.path().join(rooms["labels"].as_str().unwrap()).join("labels.parquet");
-    let objects = ws.path().join(rooms["objects"].as_str().unwrap()).join("objects.parquet");
+    let cloud_dir = v["stages"][1]["jobs"][0]["outputs"]["cloud"]
+        .as_str()
+        .unwrap();
+    let labels = ws
+        .path()
+        .join(rooms["labels"].as_str().unwrap())
+        .join("labels.parquet");
+    let objects = ws
+        .path()
+        .join(rooms["objects"].as_str().unwrap())
+        .join("objects.parquet");
     let cloud = ws.path().join(cloud_dir).join("cloud.parquet");
     let rows = |p: &Path| {
         use parquet::file::reader::FileReader as _;
-        let r = parquet::file::reader::SerializedFileReader::new(std::fs::File::open(p).unwrap()).unwrap();
-        let cols: Vec<String> = r.metadata().file_metadata().schema_descr().columns().iter().map(|c| c.name().to_owned()).collect();
+        let r = parquet::file::reader::SerializedFileReader::new(std::fs::File::open(p).unwrap())
+            .unwrap();
+        let cols: Vec<String> = r
+            .metadata()
+            .file_metadata()
+            .schema_descr()
+            .columns()
+            .iter()
+            .map(|c| c.name().to_owned())
+            .collect();
         serde_json::json!({"rows": r.metadata().file_metadata().num_rows(), "columns": cols})
     };
     let expect = serde_json::json!({
@@ -47,12 +63,20 @@ fn ci_tiny_runs_caches_and_its_parquet_is_readable() {
         objects.to_str().unwrap(): rows(&objects),
         cloud.to_str().unwrap(): rows(&cloud),
     });
-    assert_eq!(expect[cloud.to_str().unwrap()]["columns"], serde_json::json!(["x", "y", "z", "frame", "r", "g", "b"]));
+    assert_eq!(
+        expect[cloud.to_str().unwrap()]["columns"],
+        serde_json::json!(["x", "y", "z", "frame", "r", "g", "b"])
+    );
     let ef = ws.path().join("expect.json");
     std::fs::write(&ef, expect.to_string()).unwrap();
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("python/check_parquet.py");
     let py = std::process::Command::new("python3").arg(&script).arg(&ef).output().expect(
         "python3 is needed for the interop check; run `bash .ci/run`, which installs tests/python/requirements.txt",
     );
-    assert!(py.status.success(), "interop check failed (install tests/python/requirements.txt):\n{}{}", text(&py.stdout), text(&py.stderr));
+    assert!(
+        py.status.success(),
+        "interop check failed (install tests/python/requirements.txt):\n{}{}",
+        text(&py.stdout),
+        text(&py.stderr)
+    );
 }

@@ -1,0 +1,139 @@
+//! Ingest throughput: a large MCAP recording (organised 640×480 depth clouds with TF, zstd
+//! chunks) read three ways — merely decompressing every chunk (the bar), the full ingest
+//! (decode, register, merge), and the ingest plus writing the scene cloud Parquet.
+//!
+//! `cargo bench -p affmap-stages --bench ingest`; prints MB/s of file and points/s.
+
+use std::hint::black_box;
+use std::time::Instant;
+
+use criterion::{Criterion, Throughput, criterion_group, criterion_main};
+use stages::ingest_mcap::{IngestMcapParams, ingest_file};
+use stages::mcapio::{ChunkCompression, Ros2Writer, for_each_message};
+use stages::ros::msgs::*;
+use stages::synth::camera::{self, CameraParams};
+use stages::synth::rng::Rng;
+
+const FRAMES: usize = 60;
+
+fn make_file(dir: &std::path::Path) -> (std::path::PathBuf, u64) {
+    let room = stages::synth::room::generate(
+        "bench",
+        stages::synth::room::RoomKind::Office,
+        [8.0, 8.0],
+        &mut Rng::new(1),
+    );
+    let cam = CameraParams {
+        downsample: 1,
+        ..CameraParams::default()
+    };
+    let caster = camera::Caster::new(&room);
+    let frames = camera::trajectory(&room, &cam, 0, &mut Rng::new(2));
+    let path = dir.join("bench.mcap");
+    let mut w = Ros2Writer::create(&path, ChunkCompression::Zstd).unwrap();
+    let tf = w.add_topic("/tf", TFMESSAGE, &tfmessage_schema()).unwrap();
+    let pc = w
+        .add_topic("/camera/depth/points", POINTCLOUD2, &pointcloud2_schema())
+        .unwrap();
+    let opt = camera::camera_from_optical();
+    let mut points = 0u64;
+    for (k, f) in frames.iter().cycle().take(FRAMES).enumerate() {
+        let t = k as i64 * 100_000_000;
+        let pose =
+            camera::map_from_base(f.robot) * camera::base_from_camera(cam.height_m, f.pitch) * opt;
+        let r = camera::render(&caster, &cam, &pose, k as u64);
+        let tr = pose.translation.vector;
+        let q = pose.rotation;
+        let msg = TfMessage {
+            transforms: vec![TransformStamped {
+                header: Header {
+                    stamp: Time::from_nanos(t),
+                    frame_id: "map".into(),
+                },
+                child_frame_id: "cam".into(),
+                translation: [tr.x, tr.y, tr.z],
+                rotation: [q.i, q.j, q.k, q.w],
+            }],
+        };
+        w.write(tf, t as u64, &msg.encode()).unwrap();
+        let mut data = Vec::with_capacity(r.xyz.len() * 16);
+        for (p, c) in r.xyz.iter().zip(&r.rgb) {
+            points += u64::from(p[0].is_finite());
+            for v in p {
+                data.extend_from_slice(&v.to_le_bytes());
+            }
+            let packed = (u32::from(c[0]) << 16) | (u32::from(c[1]) << 8) | u32::from(c[2]);
+            data.extend_from_slice(&packed.to_le_bytes());
+        }
+        let fields = ["x", "y", "z", "rgb"]
+            .iter()
+            .enumerate()
+            .map(|(i, n)| PointField {
+                name: (*n).into(),
+                offset: 4 * i as u32,
+                datatype: 7,
+                count: 1,
+            })
+            .collect();
+        let m = PointCloud2 {
+            header: Header {
+                stamp: Time::from_nanos(t),
+                frame_id: "cam".into(),
+            },
+            height: r.rows,
+            width: r.cols,
+            fields,
+            is_bigendian: false,
+            point_step: 16,
+            row_step: 16 * r.cols,
+            data: std::borrow::Cow::Owned(data),
+            is_dense: false,
+        };
+        w.write(pc, t as u64, &m.encode()).unwrap();
+    }
+    w.finish().unwrap();
+    (path, points)
+}
+
+fn bench(c: &mut Criterion) {
+    let dir = tempfile::tempdir().unwrap();
+    let (path, points) = make_file(dir.path());
+    let bytes = std::fs::metadata(&path).unwrap().len();
+    let mut g = c.benchmark_group("ingest");
+    g.sample_size(10).throughput(Throughput::Bytes(bytes));
+    g.bench_function("decompress_only", |b| {
+        b.iter(|| {
+            for_each_message::<std::io::Error, _>(&path, |m| {
+                black_box(m.data.len());
+                Ok(())
+            })
+            .unwrap()
+        })
+    });
+    let p = IngestMcapParams::default();
+    g.bench_function("ingest", |b| {
+        b.iter(|| black_box(ingest_file(&path, &p, |_| {}).unwrap()))
+    });
+    let out = dir.path().join("cloud.parquet");
+    g.bench_function("ingest_and_write_parquet", |b| {
+        b.iter(|| {
+            let (cloud, _) = ingest_file(&path, &p, |_| {}).unwrap();
+            stages::cloud::write_parquet(&out, &cloud).unwrap()
+        })
+    });
+    g.finish();
+    // One explicit timing for the points/s figure.
+    let t0 = Instant::now();
+    let (cloud, _) = ingest_file(&path, &p, |_| {}).unwrap();
+    let secs = t0.elapsed().as_secs_f64();
+    assert_eq!(cloud.len() as u64, points);
+    println!(
+        "ingest: {FRAMES} frames, {points} valid points, {:.1} MB file: {:.1} M points/s, {:.0} MB/s",
+        bytes as f64 / 1e6,
+        points as f64 / secs / 1e6,
+        bytes as f64 / secs / 1e6
+    );
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);

@@ -11,6 +11,7 @@ pub mod ingest_mcap;
 pub mod mcapio;
 pub mod ros;
 pub mod synth;
+pub mod voxelise;
 
 use pipeline::Registry;
 
@@ -25,4 +26,5 @@ pub fn registry() -> Registry {
     Registry::new()
         .with::<synth::SynthScenes>()
         .with::<ingest_mcap::IngestMcap>()
+        .with::<voxelise::Voxelise>()
 }

@@ -25,7 +25,7 @@ fn ci_tiny_runs_caches_and_its_parquet_is_readable() {
     let out = affmap(ws.path(), &["run", "ci_tiny.toml", "--json", "-q"]);
     assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    assert_eq!(v["counts"]["ran"], 4, "{v}");
+    assert_eq!(v["counts"]["ran"], 7, "{v}");
     let out = affmap(ws.path(), &["run", "ci_tiny.toml", "--json", "-q"]);
     let v2: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert!(jobs(&v2).iter().all(|(_, _, c)| c == "hit"), "{v2}");

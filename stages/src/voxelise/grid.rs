@@ -1,0 +1,263 @@
+//! The voxel-grid artefact: a dense C-order grid (index = (ix·ny + iy)·nz + iz) stored as an
+//! Arrow IPC file, `grid.arrow`, one row per voxel, so Python loads it with
+//! `pyarrow.ipc.open_file(...).read_all()` (or `polars.read_ipc`) and reshapes each column to
+//! `(nx, ny, nz)`.
+//!
+//! Columns: `count` (uint32, points in the voxel), `occupied` (bool, OC), `horizontal` and
+//! `vertical` (bool, OC_h and OC_v), `dt_m` (float32, DT of the configured occupancy, metres),
+//! `dt_h_m` (float32, DT of OC_h alone), `normal_x/y/z` (float32, mean oriented point normal,
+//! 0 where empty). Schema metadata `affmap.grid` is JSON: format version, voxel size, origin
+//! (the min corner of voxel (0,0,0), aligned frame), dims, the index order, the frame, and
+//! `aligned_from_map` (4×4, row-major) that maps the scene's map frame into the grid's
+//! floor-aligned frame.
+
+use std::fs::File;
+use std::path::Path;
+use std::sync::Arc;
+
+use arrow::array::{Array, ArrayRef, BooleanArray, Float32Array, RecordBatch, UInt32Array};
+use arrow::datatypes::{DataType, Field, Schema};
+use arrow::ipc::reader::FileReader;
+use arrow::ipc::writer::FileWriter;
+use nalgebra::Matrix4;
+use serde::{Deserialize, Serialize};
+
+use pipeline::StageError;
+
+/// Format version of `grid.arrow`.
+pub const GRID_FORMAT: u32 = 1;
+
+/// Self-description stored with the grid.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GridMeta {
+    /// [`GRID_FORMAT`].
+    pub format_version: u32,
+    /// Voxel edge, metres.
+    pub voxel_size_m: f64,
+    /// Min corner of voxel (0, 0, 0), metres, aligned frame.
+    pub origin_m: [f64; 3],
+    /// (nx, ny, nz).
+    pub dims: [usize; 3],
+    /// Always `"C: index = (ix*ny + iy)*nz + iz"`.
+    pub order: String,
+    /// Map frame name of the source cloud.
+    pub frame: String,
+    /// Map → aligned frame, 4×4 row-major.
+    pub aligned_from_map: [[f64; 4]; 4],
+    /// Minimum points for a voxel to be occupied.
+    pub min_points_per_voxel: u32,
+    /// Which occupancy `dt_m` is computed from: `occupied` or `horizontal`.
+    pub dt_source: String,
+    /// Free-form facts: floor fit, counts, room extent.
+    pub info: serde_json::Value,
+}
+
+/// A voxel grid with its layers.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Grid {
+    /// Description.
+    pub meta: GridMeta,
+    /// Points per voxel.
+    pub count: Vec<u32>,
+    /// OC.
+    pub occupied: Vec<bool>,
+    /// OC_h.
+    pub horizontal: Vec<bool>,
+    /// OC_v.
+    pub vertical: Vec<bool>,
+    /// DT of the configured occupancy, metres.
+    pub dt: Vec<f32>,
+    /// DT of OC_h, metres.
+    pub dt_h: Vec<f32>,
+    /// Mean oriented normal per voxel.
+    pub normal: Vec<[f32; 3]>,
+}
+
+impl Grid {
+    /// Number of voxels.
+    pub fn len(&self) -> usize {
+        self.count.len()
+    }
+    /// Whether the grid has no voxels.
+    pub fn is_empty(&self) -> bool {
+        self.count.is_empty()
+    }
+    /// Flat index of voxel (ix, iy, iz).
+    pub fn index(&self, ix: usize, iy: usize, iz: usize) -> usize {
+        let [_, ny, nz] = self.meta.dims;
+        (ix * ny + iy) * nz + iz
+    }
+    /// The voxel containing aligned-frame point `p`, if inside the grid.
+    pub fn voxel_of(&self, p: [f64; 3]) -> Option<[usize; 3]> {
+        let mut v = [0usize; 3];
+        for a in 0..3 {
+            let f = ((p[a] - self.meta.origin_m[a]) / self.meta.voxel_size_m).floor();
+            if f < 0.0 || f >= self.meta.dims[a] as f64 {
+                return None;
+            }
+            v[a] = f as usize;
+        }
+        Some(v)
+    }
+    /// DT at `p` (nearest voxel). Outside the grid: the DT of the nearest border voxel plus
+    /// the distance from `p` to that voxel's centre — an upper bound on the true distance
+    /// that grows as `p` leaves the grid, so skeletons outside the room look free, not
+    /// obstructed. +∞ if the grid has no occupied voxel.
+    pub fn dt_at(&self, p: [f64; 3]) -> f64 {
+        let v = self.meta.voxel_size_m;
+        let mut idx = [0usize; 3];
+        let mut extra = 0.0;
+        for a in 0..3 {
+            let f = ((p[a] - self.meta.origin_m[a]) / v).floor();
+            let i = f.clamp(0.0, self.meta.dims[a] as f64 - 1.0);
+            idx[a] = i as usize;
+            if f != i {
+                let c = self.meta.origin_m[a] + (i + 0.5) * v;
+                extra += (p[a] - c).powi(2);
+            }
+        }
+        f64::from(self.dt[self.index(idx[0], idx[1], idx[2])]) + extra.sqrt()
+    }
+    /// Write `grid.arrow`.
+    ///
+    /// # Errors
+    /// On I/O failure.
+    pub fn write(&self, path: &Path) -> Result<(), StageError> {
+        let meta =
+            serde_json::to_string(&self.meta).map_err(|e| StageError::Failed(e.to_string()))?;
+        let fields = vec![
+            Field::new("count", DataType::UInt32, false),
+            Field::new("occupied", DataType::Boolean, false),
+            Field::new("horizontal", DataType::Boolean, false),
+            Field::new("vertical", DataType::Boolean, false),
+            Field::new("dt_m", DataType::Float32, false),
+            Field::new("dt_h_m", DataType::Float32, false),
+            Field::new("normal_x", DataType::Float32, false),
+            Field::new("normal_y", DataType::Float32, false),
+            Field::new("normal_z", DataType::Float32, false),
+        ];
+        let schema = Arc::new(
+            Schema::new(fields).with_metadata(std::collections::HashMap::from([(
+                "affmap.grid".to_owned(),
+                meta,
+            )])),
+        );
+        let cols: Vec<ArrayRef> = vec![
+            Arc::new(UInt32Array::from(self.count.clone())),
+            Arc::new(BooleanArray::from(self.occupied.clone())),
+            Arc::new(BooleanArray::from(self.horizontal.clone())),
+            Arc::new(BooleanArray::from(self.vertical.clone())),
+            Arc::new(Float32Array::from(self.dt.clone())),
+            Arc::new(Float32Array::from(self.dt_h.clone())),
+            Arc::new(Float32Array::from(
+                self.normal.iter().map(|n| n[0]).collect::<Vec<_>>(),
+            )),
+            Arc::new(Float32Array::from(
+                self.normal.iter().map(|n| n[1]).collect::<Vec<_>>(),
+            )),
+            Arc::new(Float32Array::from(
+                self.normal.iter().map(|n| n[2]).collect::<Vec<_>>(),
+            )),
+        ];
+        let batch = RecordBatch::try_new(schema.clone(), cols)
+            .map_err(|e| StageError::Failed(e.to_string()))?;
+        let f = File::create(path).map_err(|e| StageError::io("create", path, e))?;
+        let mut w =
+            FileWriter::try_new(f, &schema).map_err(|e| StageError::Failed(e.to_string()))?;
+        w.write(&batch)
+            .map_err(|e| StageError::Failed(e.to_string()))?;
+        w.finish().map_err(|e| StageError::Failed(e.to_string()))?;
+        Ok(())
+    }
+    /// Read `grid.arrow`.
+    ///
+    /// # Errors
+    /// If the file is missing or not a grid of this format.
+    pub fn read(path: &Path) -> Result<Self, StageError> {
+        let bad = |m: String| StageError::invalid_input(path, m);
+        let f = File::open(path).map_err(|e| StageError::io("open", path, e))?;
+        let r =
+            FileReader::try_new(f, None).map_err(|e| bad(format!("not an Arrow IPC file: {e}")))?;
+        let schema = r.schema();
+        let meta_s = schema
+            .metadata()
+            .get("affmap.grid")
+            .ok_or_else(|| bad("no affmap.grid metadata".into()))?;
+        let meta: GridMeta = serde_json::from_str(meta_s)
+            .map_err(|e| bad(format!("bad affmap.grid metadata: {e}")))?;
+        if meta.format_version != GRID_FORMAT {
+            return Err(bad(format!(
+                "grid format {} (this affmap reads {GRID_FORMAT}); rerun voxelise",
+                meta.format_version
+            )));
+        }
+        let mut g = Grid {
+            meta,
+            count: vec![],
+            occupied: vec![],
+            horizontal: vec![],
+            vertical: vec![],
+            dt: vec![],
+            dt_h: vec![],
+            normal: vec![],
+        };
+        let mut nx = vec![];
+        let mut ny = vec![];
+        let mut nz = vec![];
+        for b in r {
+            let b = b.map_err(|e| bad(e.to_string()))?;
+            let col = |n: &str| {
+                b.column_by_name(n)
+                    .ok_or_else(|| bad(format!("no column {n:?}")))
+            };
+            let u = |n: &str| -> Result<Vec<u32>, StageError> {
+                Ok(col(n)?
+                    .as_any()
+                    .downcast_ref::<UInt32Array>()
+                    .ok_or_else(|| bad(format!("{n}: wrong type")))?
+                    .values()
+                    .to_vec())
+            };
+            let bo = |n: &str| -> Result<Vec<bool>, StageError> {
+                let a = col(n)?
+                    .as_any()
+                    .downcast_ref::<BooleanArray>()
+                    .ok_or_else(|| bad(format!("{n}: wrong type")))?
+                    .clone();
+                Ok((0..a.len()).map(|i| a.value(i)).collect())
+            };
+            let fl = |n: &str| -> Result<Vec<f32>, StageError> {
+                Ok(col(n)?
+                    .as_any()
+                    .downcast_ref::<Float32Array>()
+                    .ok_or_else(|| bad(format!("{n}: wrong type")))?
+                    .values()
+                    .to_vec())
+            };
+            g.count.extend(u("count")?);
+            g.occupied.extend(bo("occupied")?);
+            g.horizontal.extend(bo("horizontal")?);
+            g.vertical.extend(bo("vertical")?);
+            g.dt.extend(fl("dt_m")?);
+            g.dt_h.extend(fl("dt_h_m")?);
+            nx.extend(fl("normal_x")?);
+            ny.extend(fl("normal_y")?);
+            nz.extend(fl("normal_z")?);
+        }
+        g.normal = (0..nx.len()).map(|i| [nx[i], ny[i], nz[i]]).collect();
+        let n: usize = g.meta.dims.iter().product();
+        if g.count.len() != n {
+            return Err(bad(format!(
+                "{} voxels stored, dims {:?} need {n}",
+                g.count.len(),
+                g.meta.dims
+            )));
+        }
+        Ok(g)
+    }
+    /// `aligned_from_map` as a matrix.
+    pub fn aligned_from_map(&self) -> Matrix4<f64> {
+        let m = &self.meta.aligned_from_map;
+        Matrix4::from_fn(|r, c| m[r][c])
+    }
+}

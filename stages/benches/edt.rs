@@ -7,6 +7,8 @@
 //! `scripts/bench_edt_scipy.py` can time `scipy.ndimage.distance_transform_edt` on the very
 //! same grids.
 
+#![allow(clippy::unwrap_used, missing_docs)]
+
 use std::hint::black_box;
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
@@ -14,13 +16,26 @@ use stages::synth::rng::Rng;
 use stages::voxelise::edt::{edt, edt_brute_force};
 
 fn room_grid(voxel: f64) -> (Vec<bool>, [usize; 3]) {
-    let room = stages::synth::room::generate("bench", stages::synth::room::RoomKind::Office, [10.0, 10.0], &mut Rng::new(7));
-    let dims = [(10.0 / voxel) as usize, (10.0 / voxel) as usize, (3.0 / voxel) as usize];
+    let room = stages::synth::room::generate(
+        "bench",
+        stages::synth::room::RoomKind::Office,
+        [10.0, 10.0],
+        &mut Rng::new(7),
+    );
+    let dims = [
+        (10.0 / voxel) as usize,
+        (10.0 / voxel) as usize,
+        (3.0 / voxel) as usize,
+    ];
     let mut occ = vec![false; dims.iter().product()];
     for ix in 0..dims[0] {
         for iy in 0..dims[1] {
             for iz in 0..dims[2] {
-                let p = [(ix as f64 + 0.5) * voxel, (iy as f64 + 0.5) * voxel, (iz as f64 + 0.5) * voxel];
+                let p = [
+                    (ix as f64 + 0.5) * voxel,
+                    (iy as f64 + 0.5) * voxel,
+                    (iz as f64 + 0.5) * voxel,
+                ];
                 let inside = room.parts.iter().any(|b| {
                     let (s, c) = b.yaw.sin_cos();
                     let d = [p[0] - b.center[0], p[1] - b.center[1], p[2] - b.center[2]];
@@ -41,12 +56,19 @@ fn bench(c: &mut Criterion) {
     for voxel in [0.1, 0.05] {
         let (occ, dims) = room_grid(voxel);
         let n = occ.len();
-        let _ = std::fs::write(target.join(format!("edt_bench_{voxel}.u8")), occ.iter().map(|o| u8::from(*o)).collect::<Vec<_>>());
-        let _ = std::fs::write(target.join(format!("edt_bench_{voxel}.json")), format!("{{\"dims\": {dims:?}, \"voxel\": {voxel}}}"));
+        let _ = std::fs::write(
+            target.join(format!("edt_bench_{voxel}.u8")),
+            occ.iter().map(|o| u8::from(*o)).collect::<Vec<_>>(),
+        );
+        let _ = std::fs::write(
+            target.join(format!("edt_bench_{voxel}.json")),
+            format!("{{\"dims\": {dims:?}, \"voxel\": {voxel}}}"),
+        );
         g.throughput(Throughput::Elements(n as u64));
-        g.bench_function(format!("exact_room_{voxel}m_{}x{}x{}", dims[0], dims[1], dims[2]), |b| {
-            b.iter(|| black_box(edt(&occ, dims, [voxel; 3])))
-        });
+        g.bench_function(
+            format!("exact_room_{voxel}m_{}x{}x{}", dims[0], dims[1], dims[2]),
+            |b| b.iter(|| black_box(edt(&occ, dims, [voxel; 3]))),
+        );
     }
     // Small grid: the separable algorithm against the brute-force reference, same input.
     let (occ, dims) = room_grid(0.1);
@@ -60,8 +82,12 @@ fn bench(c: &mut Criterion) {
         }
     }
     g.throughput(Throughput::Elements(small.len() as u64));
-    g.bench_function("exact_small_25x25x30", |b| b.iter(|| black_box(edt(&small, small_dims, [0.1; 3]))));
-    g.bench_function("brute_force_small_25x25x30", |b| b.iter(|| black_box(edt_brute_force(&small, small_dims, [0.1; 3]))));
+    g.bench_function("exact_small_25x25x30", |b| {
+        b.iter(|| black_box(edt(&small, small_dims, [0.1; 3])))
+    });
+    g.bench_function("brute_force_small_25x25x30", |b| {
+        b.iter(|| black_box(edt_brute_force(&small, small_dims, [0.1; 3])))
+    });
     g.finish();
 }
 

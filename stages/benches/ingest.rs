@@ -4,6 +4,8 @@
 //!
 //! `cargo bench -p affmap-stages --bench ingest`; prints MB/s of file and points/s.
 
+#![allow(clippy::unwrap_used, clippy::print_stdout, missing_docs)]
+
 use std::hint::black_box;
 use std::time::Instant;
 

@@ -28,6 +28,7 @@ use nalgebra::{Isometry3, Point3, Vector3};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use pipeline::progress::Progress;
 use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
 use crate::cloud::{SceneCloud, write_parquet};
@@ -130,25 +131,25 @@ impl Stage for IngestMcap {
                 ">= 0",
             ));
         }
-        if let Some(c) = &p.crop {
-            if !(0..3).all(|i| {
+        if let Some(c) = &p.crop
+            && !(0..3).all(|i| {
                 c.min_m[i].is_finite() && c.max_m[i].is_finite() && c.min_m[i] < c.max_m[i]
-            }) {
-                return Err(ParamError::invalid(
-                    "crop",
-                    c,
-                    "needs finite min_m < max_m on every axis",
-                ));
-            }
+            })
+        {
+            return Err(ParamError::invalid(
+                "crop",
+                c,
+                "needs finite min_m < max_m on every axis",
+            ));
         }
-        if let Some(o) = &p.outliers {
-            if !(o.radius_m.is_finite() && o.radius_m > 0.0) {
-                return Err(ParamError::out_of_range(
-                    "outliers.radius_m",
-                    o.radius_m,
-                    "> 0",
-                ));
-            }
+        if let Some(o) = &p.outliers
+            && !(o.radius_m.is_finite() && o.radius_m > 0.0)
+        {
+            return Err(ParamError::out_of_range(
+                "outliers.radius_m",
+                o.radius_m,
+                "> 0",
+            ));
         }
         Ok(Self { params: p })
     }
@@ -168,7 +169,19 @@ impl Stage for IngestMcap {
     }
     fn run(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
         let path = ctx.input("scan")?.path()?.to_path_buf();
-        let (cloud, report) = ingest_file(&path, &self.params, |w| ctx.warn(w))?;
+        let file = std::fs::File::open(&path).map_err(|e| StageError::io("open", &path, e))?;
+        let progress = ctx.progress().clone();
+        let mut warnings = Vec::new();
+        let (cloud, report) = ingest_reader(
+            &path,
+            std::io::BufReader::with_capacity(1 << 20, file),
+            &self.params,
+            |w| warnings.push(w),
+            &progress,
+        )?;
+        for w in warnings {
+            ctx.warn(w);
+        }
         let out = ctx.output_dir("cloud")?.join("cloud.parquet");
         let n = write_parquet(&out, &cloud)?;
         let mut s = RunSummary::default().with_rows("cloud/cloud.parquet", n);
@@ -178,6 +191,9 @@ impl Stage for IngestMcap {
         Ok(s)
     }
 }
+
+/// A decoded cloud, or why it could not be decoded.
+type DecodeResult<'a> = Result<(PointCloud2<'a>, Decoded), String>;
 
 /// One PointCloud2 message kept for registration.
 struct PendingCloud {
@@ -383,6 +399,7 @@ pub fn ingest_file(
         std::io::BufReader::with_capacity(1 << 20, file),
         p,
         warn,
+        &Progress::hidden(),
     )
 }
 
@@ -395,7 +412,9 @@ pub fn ingest_reader(
     reader: impl std::io::Read,
     p: &IngestMcapParams,
     mut warn: impl FnMut(String),
+    progress: &Progress,
 ) -> Result<(SceneCloud, BTreeMap<String, serde_json::Value>), StageError> {
+    progress.set_message("reading");
     let mut tf = TfBuffer::new();
     let mut pending: Vec<PendingCloud> = Vec::new();
     let mut topics_seen: BTreeMap<String, (String, String, u64)> = BTreeMap::new();
@@ -483,14 +502,17 @@ pub fn ingest_reader(
     }
 
     // Decode every cloud in parallel, then register it.
+    progress.set_length(pending.len() as u64, "clouds");
+    progress.set_message("decoding");
     let tol = (p.tf_tolerance_secs * 1e9) as i64;
-    let decoded: Vec<(usize, Result<(PointCloud2<'_>, Decoded), String>)> = pending
+    let decoded: Vec<(usize, DecodeResult<'_>)> = pending
         .par_iter()
         .enumerate()
         .map(|(i, pc)| {
             let r = PointCloud2::decode(&pc.payload)
                 .map_err(|e| e.to_string())
                 .and_then(|m| decode_points(&m).map(|d| (m, d)));
+            progress.inc(1);
             (i, r)
         })
         .collect();

@@ -2,7 +2,7 @@
 //! that the registered points lie on the room's solids (so the camera model, the TF chain and
 //! its interpolation, and the ingest agree), that labels and objects are readable Parquet, and
 //! that generation is deterministic.
-#![allow(clippy::unwrap_used)]
+#![allow(clippy::unwrap_used, clippy::needless_range_loop)]
 
 use std::path::Path;
 

@@ -88,7 +88,7 @@ pub fn isometry_of(t: &TransformStamped) -> Result<Isometry3<f64>, TfError> {
     let [x, y, z, w] = t.rotation;
     let q = Quaternion::new(w, x, y, z);
     let n = q.norm();
-    if !(n.is_finite() && n > 1e-9) || !t.translation.iter().all(|v| v.is_finite()) {
+    if !(n.is_finite() && n > 1e-9 && t.translation.iter().all(|v| v.is_finite())) {
         return Err(TfError::BadRotation {
             parent: t.header.frame_id.clone(),
             child: t.child_frame_id.clone(),
@@ -157,10 +157,11 @@ impl TfBuffer {
         }
     }
     fn edge_at(&self, child: &str, e: &Edge, t: i64, tol: i64) -> Result<Isometry3<f64>, TfError> {
-        if e.is_static && e.samples.is_empty() {
-            if let Some(s) = e.static_tf {
-                return Ok(s);
-            }
+        if e.is_static
+            && e.samples.is_empty()
+            && let Some(s) = e.static_tf
+        {
+            return Ok(s);
         }
         let s = &e.samples;
         let (Some(first), Some(last)) = (s.first(), s.last()) else {

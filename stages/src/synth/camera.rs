@@ -224,9 +224,12 @@ pub fn trajectory(room: &Room, cam: &CameraParams, t0_ns: i64, rng: &mut Rng) ->
     frames
 }
 
+/// One solid: its parry3d shape and pose, world AABB (min, max) and colour.
+type CastShape = (Cuboid, nalgebra::Isometry3<f32>, [f64; 6], [u8; 3]);
+
 /// The room's solids, ready for ray casting.
 pub struct Caster {
-    shapes: Vec<(Cuboid, nalgebra::Isometry3<f32>, [f64; 6], [u8; 3])>,
+    shapes: Vec<CastShape>,
 }
 
 impl Caster {

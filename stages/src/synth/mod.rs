@@ -694,8 +694,10 @@ pub fn cli_extension() -> pipeline::cli::Extension {
 
 fn run_cli(m: &clap::ArgMatches) -> std::process::ExitCode {
     let get_f = |k: &str| m.get_one::<f64>(k).copied().unwrap_or_default();
-    let mut camera = CameraParams::default();
-    camera.downsample = m.get_one::<u32>("downsample").copied().unwrap_or(4);
+    let camera = CameraParams {
+        downsample: m.get_one::<u32>("downsample").copied().unwrap_or(4),
+        ..CameraParams::default()
+    };
     let p = SynthParams {
         rooms: m.get_one::<u32>("rooms").copied().unwrap_or(12),
         seed: m.get_one::<u64>("seed").copied().unwrap_or(0),

@@ -211,7 +211,7 @@ fn invalid(path: &Path, msg: impl Into<String>) -> StageError {
 }
 
 /// Points of one cloud in its own frame.
-#[derive(Default)]
+#[derive(Debug, Default)]
 struct Decoded {
     xyz: Vec<[f64; 3]>,
     rgb: Option<Vec<[u8; 3]>>,
@@ -733,4 +733,131 @@ fn radius_filter(c: &SceneCloud, r: f64, min_n: u32) -> Vec<bool> {
 /// The path of the scene cloud inside an `ingest_mcap` artefact's `cloud` slot.
 pub fn cloud_file(slot_dir: &Path) -> PathBuf {
     slot_dir.join("cloud.parquet")
+}
+
+#[cfg(test)]
+mod tests {
+    use std::borrow::Cow;
+
+    use super::*;
+    use crate::ros::msgs::{Header, PointField, Time};
+
+    /// An organised 2×3 big-endian cloud with float64 xyz, a uint16 `intensity`, padding, a
+    /// NaN and a (0,0,0) no-return, and a row_step with slack at the end of each row.
+    fn be_cloud() -> Vec<u8> {
+        let step = 32usize;
+        let row_step = 3 * step + 8;
+        let mut data = vec![0xABu8; 2 * row_step];
+        let pts: [[f64; 3]; 6] = [
+            [1.0, 2.0, 3.0],
+            [f64::NAN, 0.0, 1.0],
+            [0.0, 0.0, 0.0],
+            [-1.5, 0.25, 4.0],
+            [7.0, 8.0, 9.0],
+            [0.5, -0.5, 0.125],
+        ];
+        for (k, p) in pts.iter().enumerate() {
+            let base = (k / 3) * row_step + (k % 3) * step;
+            for (a, v) in p.iter().enumerate() {
+                data[base + 8 * a..base + 8 * a + 8].copy_from_slice(&v.to_be_bytes());
+            }
+            data[base + 24..base + 26].copy_from_slice(&(100 + k as u16).to_be_bytes());
+        }
+        let f = |n: &str, o: u32, dt: u8| PointField {
+            name: n.into(),
+            offset: o,
+            datatype: dt,
+            count: 1,
+        };
+        PointCloud2 {
+            header: Header {
+                stamp: Time::from_nanos(5),
+                frame_id: "lidar".into(),
+            },
+            height: 2,
+            width: 3,
+            fields: vec![
+                f("x", 0, datatype::FLOAT64),
+                f("y", 8, datatype::FLOAT64),
+                f("z", 16, datatype::FLOAT64),
+                f("intensity", 24, datatype::UINT16),
+            ],
+            is_bigendian: true,
+            point_step: step as u32,
+            row_step: row_step as u32,
+            data: Cow::Owned(data),
+            is_dense: true,
+        }
+        .encode()
+    }
+
+    #[test]
+    fn float64_big_endian_organised_with_padding() {
+        let payload = be_cloud();
+        let pc = PointCloud2::decode(&payload).unwrap();
+        let d = decode_points(&pc).unwrap();
+        assert_eq!(d.total, 6);
+        assert_eq!(
+            d.xyz,
+            vec![
+                [1.0, 2.0, 3.0],
+                [-1.5, 0.25, 4.0],
+                [7.0, 8.0, 9.0],
+                [0.5, -0.5, 0.125]
+            ]
+        );
+        assert_eq!(d.intensity.unwrap(), vec![100.0, 103.0, 104.0, 105.0]);
+        assert_eq!(count_valid_points(&payload).unwrap(), 4);
+    }
+
+    #[test]
+    fn malformed_layouts_are_errors_not_panics() {
+        let payload = be_cloud();
+        let mut pc = PointCloud2::decode(&payload).unwrap();
+        pc.fields[0].offset = 30; // overruns point_step
+        assert!(
+            decode_points(&pc)
+                .unwrap_err()
+                .contains("overruns point_step")
+        );
+        let mut pc = PointCloud2::decode(&payload).unwrap();
+        pc.fields[0].datatype = 9;
+        assert!(
+            decode_points(&pc)
+                .unwrap_err()
+                .contains("unknown datatype 9")
+        );
+        let mut pc = PointCloud2::decode(&payload).unwrap();
+        pc.height = 3;
+        assert!(decode_points(&pc).unwrap_err().contains("need"));
+        let mut pc = PointCloud2::decode(&payload).unwrap();
+        pc.fields.remove(2);
+        assert!(decode_points(&pc).unwrap_err().contains("no \"z\" field"));
+        let mut pc = PointCloud2::decode(&payload).unwrap();
+        pc.fields[3].name = "x".into();
+        pc.fields.remove(0);
+        assert!(
+            decode_points(&pc)
+                .unwrap_err()
+                .contains("must be float32 (7) or float64 (8)")
+        );
+    }
+
+    #[test]
+    fn radius_outliers_and_crop() {
+        let mut c = SceneCloud::default();
+        for i in 0..100 {
+            c.x.push(f64::from(i % 10) * 0.01);
+            c.y.push(f64::from(i / 10) * 0.01);
+            c.z.push(0.0);
+            c.frame.push(0);
+        }
+        c.x.push(5.0);
+        c.y.push(5.0);
+        c.z.push(5.0);
+        c.frame.push(0);
+        let keep = radius_filter(&c, 0.05, 3);
+        assert_eq!(keep.iter().filter(|k| **k).count(), 100);
+        assert!(!keep[100]);
+    }
 }

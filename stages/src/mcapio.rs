@@ -16,6 +16,10 @@ use std::path::Path;
 use mcap::records::Record;
 use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
 
+/// The largest record or chunk (compressed or not) accepted, bytes (256 MiB). ROS 2 writers
+/// chunk at a few MiB; a single message this large would be a 16-million-point cloud.
+pub const MAX_RECORD_BYTES: usize = 256 << 20;
+
 /// A channel as declared in the file.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ChannelInfo {
@@ -98,10 +102,14 @@ where
     E: std::error::Error + 'static,
     F: FnMut(RawMsg<'_>) -> Result<(), E>,
 {
+    // A corrupt length field must not make us allocate gigabytes: records and chunks (either
+    // side of decompression) over MAX_RECORD_BYTES are rejected, chunks are CRC-checked
+    // before any message in them is used, and reads are capped at 16 MiB at a time.
     let opts = LinearReaderOptions::default()
         .with_validate_chunk_crcs(true)
+        .with_prevalidate_chunk_crcs(true)
         .with_validate_data_section_crc(true)
-        .with_record_length_limit(1 << 32);
+        .with_record_length_limit(MAX_RECORD_BYTES);
     let mut reader = LinearReader::new_with_options(opts);
     let mut schemas: BTreeMap<u16, (String, String)> = BTreeMap::new();
     let mut channels: BTreeMap<u16, ChannelInfo> = BTreeMap::new();
@@ -116,7 +124,7 @@ where
         let event = event.map_err(|e| mcap_err(e.to_string(), &stats, &last_topic))?;
         match event {
             LinearReadEvent::ReadRequest(n) => {
-                let buf = reader.insert(n.max(1 << 16));
+                let buf = reader.insert(n.clamp(1 << 16, 1 << 24));
                 let got = file.read(buf)?;
                 stats.file_bytes += got as u64;
                 reader.notify_read(got);

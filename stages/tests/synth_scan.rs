@@ -98,6 +98,8 @@ fn noisy_scans_stay_near_the_surfaces() {
     let mut p = params(true);
     p.rooms = 1;
     p.write_map_cloud = false;
+    // Chunked but uncompressed MCAP this time.
+    p.compression = stages::synth::CompressionParam::None;
     generate_dataset(&p, &dirs(tmp.path()), &|| {}).unwrap();
     let room = &rooms(&p)[0];
     let (cloud, _) = ingest_file(

@@ -265,3 +265,51 @@ fn a_tilted_synthetic_room_comes_out_exactly_level() {
     assert!((tilt - 4.0).abs() < 0.01, "tilt {tilt}");
     assert!((g.meta.info["floor"]["offset_m"].as_f64().unwrap().abs() - 0.4).abs() < 0.05);
 }
+
+#[test]
+fn template_and_normal_surface_maps_agree_on_a_floor_and_a_wall() {
+    // A 2 m × 2 m floor at z = 0 and a wall at x = 0, densely sampled.
+    let mut c = SceneCloud::default();
+    let mut push = |x: f64, y: f64, z: f64| {
+        c.x.push(x);
+        c.y.push(y);
+        c.z.push(z);
+        c.frame.push(0);
+    };
+    for i in 0..200 {
+        for j in 0..200 {
+            let (u, v) = (0.005 + f64::from(i) * 0.01, 0.005 + f64::from(j) * 0.01);
+            push(u + 0.1, v, 0.0);
+            push(0.0, u, v);
+        }
+    }
+    for method in ["normals", "template"] {
+        let p: VoxeliseParams = serde_json::from_value(serde_json::json!({
+            "floor_alignment": false, "surface_method": method, "margin_m": 0.3
+        }))
+        .unwrap();
+        let g = voxelise(&c, &p).unwrap();
+        let at = |x: f64, y: f64, z: f64| {
+            let v = g.voxel_of([x, y, z]).unwrap();
+            g.index(v[0], v[1], v[2])
+        };
+        // Middle of the floor: horizontal; middle of the wall: vertical.
+        assert!(
+            g.horizontal[at(1.0, 1.0, 0.0)] && !g.vertical[at(1.0, 1.0, 0.0)],
+            "{method}: floor"
+        );
+        assert!(
+            g.vertical[at(0.0, 1.0, 1.0)] && !g.horizontal[at(0.0, 1.0, 1.0)],
+            "{method}: wall"
+        );
+        // DT of OC_h: 1 m above the floor's middle, the nearest horizontal voxel is 1 m down.
+        let k = at(1.0, 1.0, 1.0);
+        assert!(
+            (f64::from(g.dt_h[k]) - 1.0).abs() < 0.051,
+            "{method}: dt_h {}",
+            g.dt_h[k]
+        );
+        // And beyond the grid the DT grows with the distance to it.
+        assert!(g.dt_at([1.0, 1.0, 9.0]) > g.dt_at([1.0, 1.0, 2.0]));
+    }
+}

@@ -10,10 +10,9 @@
 
 use std::collections::BTreeMap;
 use std::fs::File;
-use std::io::BufWriter;
+use std::io::{BufWriter, Read as _};
 use std::path::Path;
 
-use mcap::records::Record;
 use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
 
 /// The largest record or chunk (compressed or not) accepted, bytes (256 MiB). ROS 2 writers
@@ -92,6 +91,205 @@ where
     for_each_message_in(File::open(path)?, f)
 }
 
+/// A bounds-checked little-endian reader over one record body. The `mcap` crate's own
+/// record parser trusts string and array lengths (a corrupt length makes it allocate
+/// gigabytes, found by fuzzing), so the records affmap uses are parsed here.
+struct Body<'a> {
+    b: &'a [u8],
+    pos: usize,
+}
+
+impl<'a> Body<'a> {
+    fn take(&mut self, n: usize) -> Result<&'a [u8], String> {
+        let end = self
+            .pos
+            .checked_add(n)
+            .filter(|e| *e <= self.b.len())
+            .ok_or_else(|| {
+                format!(
+                    "record truncated: needs {n} bytes at offset {} of {}",
+                    self.pos,
+                    self.b.len()
+                )
+            })?;
+        let s = &self.b[self.pos..end];
+        self.pos = end;
+        Ok(s)
+    }
+    fn u16(&mut self) -> Result<u16, String> {
+        let s = self.take(2)?;
+        Ok(u16::from_le_bytes([s[0], s[1]]))
+    }
+    fn u32(&mut self) -> Result<u32, String> {
+        let s = self.take(4)?;
+        Ok(u32::from_le_bytes([s[0], s[1], s[2], s[3]]))
+    }
+    fn u64(&mut self) -> Result<u64, String> {
+        let s = self.take(8)?;
+        let mut a = [0u8; 8];
+        a.copy_from_slice(s);
+        Ok(u64::from_le_bytes(a))
+    }
+    fn string(&mut self) -> Result<String, String> {
+        let n = self.u32()? as usize;
+        let s = self.take(n)?;
+        String::from_utf8(s.to_vec()).map_err(|_| "string is not UTF-8".to_owned())
+    }
+    fn rest(&mut self) -> &'a [u8] {
+        let s = &self.b[self.pos.min(self.b.len())..];
+        self.pos = self.b.len();
+        s
+    }
+}
+
+const OP_SCHEMA: u8 = 0x03;
+const OP_CHANNEL: u8 = 0x04;
+const OP_MESSAGE: u8 = 0x05;
+const OP_CHUNK: u8 = 0x06;
+
+struct State<'f, F> {
+    schemas: BTreeMap<u16, (String, String)>,
+    channels: BTreeMap<u16, ChannelInfo>,
+    stats: ReadStats,
+    last_topic: Option<String>,
+    f: &'f mut F,
+}
+
+enum Fail<E> {
+    Bad(String),
+    Callback(E),
+}
+
+impl<F> State<'_, F> {
+    fn record<E>(&mut self, opcode: u8, data: &[u8], in_chunk: bool) -> Result<(), Fail<E>>
+    where
+        F: FnMut(RawMsg<'_>) -> Result<(), E>,
+    {
+        let mut b = Body { b: data, pos: 0 };
+        match opcode {
+            OP_SCHEMA => {
+                let id = b.u16().map_err(Fail::Bad)?;
+                let name = b.string().map_err(Fail::Bad)?;
+                let encoding = b.string().map_err(Fail::Bad)?;
+                self.schemas.insert(id, (name, encoding));
+            }
+            OP_CHANNEL => {
+                let id = b.u16().map_err(Fail::Bad)?;
+                let schema_id = b.u16().map_err(Fail::Bad)?;
+                let topic = b.string().map_err(Fail::Bad)?;
+                let message_encoding = b.string().map_err(Fail::Bad)?;
+                let (schema_name, schema_encoding) = match self.schemas.get(&schema_id) {
+                    Some(s) => s.clone(),
+                    None if schema_id == 0 => Default::default(),
+                    None => {
+                        return Err(Fail::Bad(format!(
+                            "channel {id} ({topic:?}) names schema {schema_id} before it is defined"
+                        )));
+                    }
+                };
+                self.channels.insert(
+                    id,
+                    ChannelInfo {
+                        id,
+                        topic,
+                        message_encoding,
+                        schema_name,
+                        schema_encoding,
+                    },
+                );
+            }
+            OP_MESSAGE => {
+                let channel_id = b.u16().map_err(Fail::Bad)?;
+                let _sequence = b.u32().map_err(Fail::Bad)?;
+                let log_time = b.u64().map_err(Fail::Bad)?;
+                let _publish_time = b.u64().map_err(Fail::Bad)?;
+                let payload = b.rest();
+                let Some(ch) = self.channels.get(&channel_id) else {
+                    return Err(Fail::Bad(format!(
+                        "message {} is on channel {channel_id}, which is never declared",
+                        self.stats.messages
+                    )));
+                };
+                let msg = RawMsg {
+                    channel: ch,
+                    index: self.stats.messages,
+                    log_time,
+                    data: payload,
+                };
+                (self.f)(msg).map_err(Fail::Callback)?;
+                self.stats.messages += 1;
+                if self.last_topic.as_deref() != Some(ch.topic.as_str()) {
+                    self.last_topic = Some(ch.topic.clone());
+                }
+            }
+            OP_CHUNK if in_chunk => return Err(Fail::Bad("a chunk inside a chunk".into())),
+            OP_CHUNK => {
+                self.stats.chunks += 1;
+                let _start = b.u64().map_err(Fail::Bad)?;
+                let _end = b.u64().map_err(Fail::Bad)?;
+                let size = b.u64().map_err(Fail::Bad)?;
+                let crc = b.u32().map_err(Fail::Bad)?;
+                let compression = b.string().map_err(Fail::Bad)?;
+                let len = b.u64().map_err(Fail::Bad)?;
+                let compressed = b
+                    .take(usize::try_from(len).unwrap_or(usize::MAX))
+                    .map_err(Fail::Bad)?;
+                if size > MAX_RECORD_BYTES as u64 {
+                    return Err(Fail::Bad(format!(
+                        "chunk claims {size} uncompressed bytes (limit {MAX_RECORD_BYTES})"
+                    )));
+                }
+                let size = size as usize;
+                let owned;
+                let records: &[u8] = match compression.as_str() {
+                    "" => compressed,
+                    "zstd" => {
+                        owned = zstd::bulk::decompress(compressed, size)
+                            .map_err(|e| Fail::Bad(format!("zstd chunk: {e}")))?;
+                        &owned
+                    }
+                    "lz4" => {
+                        let mut out = Vec::with_capacity(size);
+                        let mut dec = lz4::Decoder::new(compressed)
+                            .map_err(|e| Fail::Bad(format!("lz4 chunk: {e}")))?;
+                        // Never read past the size the chunk declares.
+                        std::io::Read::take(&mut dec, size as u64 + 1)
+                            .read_to_end(&mut out)
+                            .map_err(|e| Fail::Bad(format!("lz4 chunk: {e}")))?;
+                        owned = out;
+                        &owned
+                    }
+                    other => {
+                        return Err(Fail::Bad(format!(
+                            "unsupported chunk compression {other:?}"
+                        )));
+                    }
+                };
+                if records.len() != size {
+                    return Err(Fail::Bad(format!(
+                        "chunk decompresses to {} bytes, its header says {size}",
+                        records.len()
+                    )));
+                }
+                if crc != 0 && crc32fast::hash(records) != crc {
+                    return Err(Fail::Bad("chunk CRC mismatch: the chunk is corrupt".into()));
+                }
+                let mut inner = Body { b: records, pos: 0 };
+                while inner.pos < records.len() {
+                    let op = inner.take(1).map_err(Fail::Bad)?[0];
+                    let n = inner.u64().map_err(Fail::Bad)?;
+                    let body = inner
+                        .take(usize::try_from(n).unwrap_or(usize::MAX))
+                        .map_err(Fail::Bad)?;
+                    self.record(op, body, true)?;
+                }
+            }
+            _ => {}
+        }
+        Ok(())
+    }
+}
+
 /// As [`for_each_message`], from any reader.
 ///
 /// # Errors
@@ -102,94 +300,43 @@ where
     E: std::error::Error + 'static,
     F: FnMut(RawMsg<'_>) -> Result<(), E>,
 {
-    // A corrupt length field must not make us allocate gigabytes: records and chunks (either
-    // side of decompression) over MAX_RECORD_BYTES are rejected, chunks are CRC-checked
-    // before any message in them is used, and reads are capped at 16 MiB at a time.
+    // The linear reader frames the records (magic, opcodes, lengths, data-section CRC) and
+    // hands chunks over whole; a corrupt length field must not make us allocate gigabytes, so
+    // records over MAX_RECORD_BYTES are rejected and reads are capped at 16 MiB at a time.
     let opts = LinearReaderOptions::default()
-        .with_validate_chunk_crcs(true)
-        .with_prevalidate_chunk_crcs(true)
+        .with_emit_chunks(true)
         .with_validate_data_section_crc(true)
         .with_record_length_limit(MAX_RECORD_BYTES);
     let mut reader = LinearReader::new_with_options(opts);
-    let mut schemas: BTreeMap<u16, (String, String)> = BTreeMap::new();
-    let mut channels: BTreeMap<u16, ChannelInfo> = BTreeMap::new();
-    let mut stats = ReadStats::default();
-    let mut last_topic: Option<String> = None;
-    let mcap_err = |m: String, stats: &ReadStats, topic: &Option<String>| ReadError::Mcap {
+    let mut st = State {
+        schemas: BTreeMap::new(),
+        channels: BTreeMap::new(),
+        stats: ReadStats::default(),
+        last_topic: None,
+        f: &mut f,
+    };
+    let bad = |m: String, st: &ReadStats, topic: &Option<String>| ReadError::Mcap {
         message: m,
-        after_message: stats.messages,
+        after_message: st.messages,
         topic: topic.clone(),
     };
     while let Some(event) = reader.next_event() {
-        let event = event.map_err(|e| mcap_err(e.to_string(), &stats, &last_topic))?;
+        let event = event.map_err(|e| bad(e.to_string(), &st.stats, &st.last_topic))?;
         match event {
             LinearReadEvent::ReadRequest(n) => {
                 let buf = reader.insert(n.clamp(1 << 16, 1 << 24));
                 let got = file.read(buf)?;
-                stats.file_bytes += got as u64;
+                st.stats.file_bytes += got as u64;
                 reader.notify_read(got);
             }
-            LinearReadEvent::Record { opcode, data } => {
-                let rec = mcap::parse_record(opcode, data)
-                    .map_err(|e| mcap_err(e.to_string(), &stats, &last_topic))?;
-                match rec {
-                    Record::Schema { header, .. } => {
-                        schemas.insert(header.id, (header.name, header.encoding));
-                    }
-                    Record::Channel(c) => {
-                        let (schema_name, schema_encoding) =
-                            schemas.get(&c.schema_id).cloned().unwrap_or_default();
-                        if c.schema_id != 0 && !schemas.contains_key(&c.schema_id) {
-                            return Err(mcap_err(
-                                format!(
-                                    "channel {} ({:?}) names schema {} before it is defined",
-                                    c.id, c.topic, c.schema_id
-                                ),
-                                &stats,
-                                &last_topic,
-                            ));
-                        }
-                        channels.insert(
-                            c.id,
-                            ChannelInfo {
-                                id: c.id,
-                                topic: c.topic,
-                                message_encoding: c.message_encoding,
-                                schema_name,
-                                schema_encoding,
-                            },
-                        );
-                    }
-                    Record::Message { header, data } => {
-                        let Some(ch) = channels.get(&header.channel_id) else {
-                            return Err(mcap_err(
-                                format!(
-                                    "message {} is on channel {}, which is never declared",
-                                    stats.messages, header.channel_id
-                                ),
-                                &stats,
-                                &last_topic,
-                            ));
-                        };
-                        let msg = RawMsg {
-                            channel: ch,
-                            index: stats.messages,
-                            log_time: header.log_time,
-                            data: &data,
-                        };
-                        f(msg).map_err(ReadError::Callback)?;
-                        stats.messages += 1;
-                        if last_topic.as_deref() != Some(ch.topic.as_str()) {
-                            last_topic = Some(ch.topic.clone());
-                        }
-                    }
-                    Record::Chunk { .. } => stats.chunks += 1,
-                    _ => {}
-                }
-            }
+            LinearReadEvent::Record { opcode, data } => match st.record(opcode, data, false) {
+                Ok(()) => {}
+                Err(Fail::Bad(m)) => return Err(bad(m, &st.stats, &st.last_topic)),
+                Err(Fail::Callback(e)) => return Err(ReadError::Callback(e)),
+            },
         }
     }
-    Ok(stats)
+    Ok(st.stats)
 }
 
 /// Chunk compression for [`Ros2Writer`].

@@ -308,3 +308,16 @@ fn truncated_and_corrupt_files_fail_cleanly() {
         .to_string();
     assert!(err.contains("invalid MCAP"), "{err}");
 }
+
+#[test]
+fn fuzz_regressions_fail_fast_without_huge_allocations() {
+    // Found by `cargo fuzz run mcap_ingest`: a schema string whose length field claims
+    // 3.6 GB made the mcap crate's record parser allocate it; and a slow unit.
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/fuzz");
+    for f in ["oom_string_length.mcap", "slow_unit.mcap"] {
+        let t0 = std::time::Instant::now();
+        let r = ingest_file(&dir.join(f), &IngestMcapParams::default(), |_| {});
+        assert!(r.is_err(), "{f}");
+        assert!(t0.elapsed().as_secs() < 5, "{f}: {:?}", t0.elapsed());
+    }
+}

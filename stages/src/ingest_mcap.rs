@@ -583,6 +583,27 @@ pub fn ingest_reader(
         has_normals &= d.normals.is_some();
         parts.push((frames_meta.len() - 1, t, d));
     }
+    for (name, count) in [
+        (
+            "rgb/rgba",
+            parts.iter().filter(|p| p.2.rgb.is_some()).count(),
+        ),
+        (
+            "intensity",
+            parts.iter().filter(|p| p.2.intensity.is_some()).count(),
+        ),
+        (
+            "normals",
+            parts.iter().filter(|p| p.2.normals.is_some()).count(),
+        ),
+    ] {
+        if count > 0 && count < parts.len() {
+            warn(format!(
+                "only {count} of {} clouds carry {name}; the scene cloud omits it (columns must cover every point)",
+                parts.len()
+            ));
+        }
+    }
     for (k, n) in &unconnected {
         warn(format!(
             "{n} clouds in frame {k:?} have no TF path to {:?}; taken as already in it",

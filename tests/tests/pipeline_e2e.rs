@@ -80,3 +80,24 @@ fn ci_tiny_runs_caches_and_its_parquet_is_readable() {
         text(&py.stderr)
     );
 }
+
+#[test]
+fn real_stages_are_byte_identical_with_one_or_two_threads() {
+    let cfg = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/ci_tiny.toml");
+    let mut outs = Vec::new();
+    for j in ["1", "2"] {
+        let ws = tempfile::tempdir().unwrap();
+        std::fs::copy(&cfg, ws.path().join("ci_tiny.toml")).unwrap();
+        let out = affmap(ws.path(), &["run", "ci_tiny.toml", "-q", "-j", j]);
+        assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+        outs.push(common::store_outputs(&ws.path().join(".affmap/store")));
+    }
+    assert!(outs[0].len() >= 10);
+    for (k, v) in &outs[0] {
+        assert!(
+            outs[1].get(k) == Some(v),
+            "{k} differs between -j 1 and -j 2"
+        );
+    }
+    assert_eq!(outs[0].len(), outs[1].len());
+}

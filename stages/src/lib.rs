@@ -6,6 +6,7 @@
 //! conventions).
 
 pub mod cloud;
+pub mod featurise;
 pub mod geom;
 pub mod ingest_mcap;
 pub mod mcapio;

@@ -28,4 +28,5 @@ pub fn registry() -> Registry {
         .with::<synth::SynthScenes>()
         .with::<ingest_mcap::IngestMcap>()
         .with::<voxelise::Voxelise>()
+        .with::<featurise::stage::Featurise>()
 }

@@ -25,7 +25,7 @@ fn ci_tiny_runs_caches_and_its_parquet_is_readable() {
     let out = affmap(ws.path(), &["run", "ci_tiny.toml", "--json", "-q"]);
     assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    assert_eq!(v["counts"]["ran"], 7, "{v}");
+    assert_eq!(v["counts"]["ran"], 10, "{v}");
     let out = affmap(ws.path(), &["run", "ci_tiny.toml", "--json", "-q"]);
     let v2: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert!(jobs(&v2).iter().all(|(_, _, c)| c == "hit"), "{v2}");
@@ -45,23 +45,31 @@ fn ci_tiny_runs_caches_and_its_parquet_is_readable() {
         .join("objects.parquet");
     let cloud = ws.path().join(cloud_dir).join("cloud.parquet");
     let rows = |p: &Path| {
-        use parquet::file::reader::FileReader as _;
-        let r = parquet::file::reader::SerializedFileReader::new(std::fs::File::open(p).unwrap())
-            .unwrap();
-        let cols: Vec<String> = r
-            .metadata()
-            .file_metadata()
-            .schema_descr()
-            .columns()
+        let b = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(
+            std::fs::File::open(p).unwrap(),
+        )
+        .unwrap();
+        let cols: Vec<String> = b
+            .schema()
+            .fields()
             .iter()
-            .map(|c| c.name().to_owned())
+            .map(|f| f.name().clone())
             .collect();
-        serde_json::json!({"rows": r.metadata().file_metadata().num_rows(), "columns": cols})
+        serde_json::json!({"rows": b.metadata().file_metadata().num_rows(), "columns": cols})
     };
+    let shard = ws
+        .path()
+        .join(
+            v["stages"][3]["jobs"][0]["outputs"]["features"]
+                .as_str()
+                .unwrap(),
+        )
+        .join("sitting_working/part-00000.parquet");
     let expect = serde_json::json!({
         labels.to_str().unwrap(): rows(&labels),
         objects.to_str().unwrap(): rows(&objects),
         cloud.to_str().unwrap(): rows(&cloud),
+        shard.to_str().unwrap(): rows(&shard),
     });
     assert_eq!(
         expect[cloud.to_str().unwrap()]["columns"],

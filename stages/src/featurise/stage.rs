@@ -1,0 +1,457 @@
+//! Stage kind `featurise` (per-scene): every pose (x, y, z, θ) of the room's grid → the
+//! distance, collision and normal features of each skeleton, in Parquet shards.
+//!
+//! The pose grid: x, y at the centres of the grid's voxels inside the room's extent (every
+//! `xy_stride`-th), z at the skeleton's torso height plus `z_levels` voxel steps, θ in
+//! `theta_steps` steps of `theta_step_rad`. Poses are produced and written in chunks of
+//! `chunk_poses` (one Parquet row group each), so memory stays bounded whatever the room size.
+//!
+//! | param | type | default | meaning |
+//! |---|---|---|---|
+//! | `affordances` | [name] | all three | which skeletons |
+//! | `theta_steps` | int ≥ 1 | `63` | headings |
+//! | `theta_step_rad` | float > 0 | `0.1` | heading step |
+//! | `z_levels` | [int] | `[-1, 0, 1]` | voxel steps around the torso height |
+//! | `xy_stride` | int ≥ 1 | `1` | every n-th voxel in x and y |
+//! | `lookup` | `nearest`/`trilinear` | `nearest` | DT sampling |
+//! | `normal_cube` | table or absent | 1 m cube, 0.1 m cells, x/y/z | normal features (`{}` for the paper's) |
+//! | `normals` | bool | `true` | include the normal features |
+//! | `chunk_poses` | int | `65536` | poses per chunk / row group |
+//! | `prune_torso_in_obstacle` | bool | `false` | skip poses whose torso is in an occupied voxel |
+//!
+//! Shard columns: `scene` (string), `ix`, `iy` (uint32), `iz` (int8, the z level), `itheta`
+//! (uint16), `x_m`, `y_m`, `z_m`, `theta_rad` (float32, the grid's floor-aligned frame),
+//! `dist_<joint>` (float32, metres), `coll_<joint>` (uint8, 0/1), and `normals`
+//! (fixed-size list of int8: each normal component × 127, rounded, so ±0.004 precision; the
+//! cell order and names are in the `affmap.features` metadata). No labels: they are joined
+//! later, so relabelling never re-featurises.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use arrow::array::{
+    ArrayRef, FixedSizeListArray, FixedSizeListBuilder, Float32Array, Int8Array, Int8Builder,
+    RecordBatch, StringArray, UInt8Array, UInt16Array, UInt32Array,
+};
+use arrow::datatypes::{DataType, Field, Schema};
+use parquet::arrow::ArrowWriter;
+use parquet::basic::{Compression, ZstdLevel};
+use parquet::file::metadata::KeyValue;
+use parquet::file::properties::WriterProperties;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
+
+use super::features::{Lookup, NormalCube, pose_features};
+use super::skeleton::{JOINTS, Skeleton, builtin};
+use crate::synth::room::Affordance;
+use crate::voxelise::grid::Grid;
+
+/// `featurise` params.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FeaturiseParams {
+    /// Skeletons to place.
+    #[serde(default = "all_affordances")]
+    pub affordances: Vec<Affordance>,
+    /// Headings.
+    #[serde(default = "d_steps")]
+    pub theta_steps: u32,
+    /// Heading step, radians.
+    #[serde(default = "d_step")]
+    pub theta_step_rad: f64,
+    /// Voxel steps around the torso height.
+    #[serde(default = "d_levels")]
+    pub z_levels: Vec<i8>,
+    /// Every n-th voxel in x and y.
+    #[serde(default = "d_one")]
+    pub xy_stride: u32,
+    /// DT sampling.
+    #[serde(default = "d_lookup")]
+    pub lookup: Lookup,
+    /// Include the normal features.
+    #[serde(default = "d_true")]
+    pub normals: bool,
+    /// The normal cube.
+    #[serde(default)]
+    pub normal_cube: NormalCube,
+    /// Poses per chunk.
+    #[serde(default = "d_chunk")]
+    pub chunk_poses: u32,
+    /// Skip poses whose torso is inside an occupied voxel.
+    #[serde(default)]
+    pub prune_torso_in_obstacle: bool,
+}
+
+fn all_affordances() -> Vec<Affordance> {
+    Affordance::ALL.to_vec()
+}
+fn d_steps() -> u32 {
+    63
+}
+fn d_step() -> f64 {
+    0.1
+}
+fn d_levels() -> Vec<i8> {
+    vec![-1, 0, 1]
+}
+fn d_one() -> u32 {
+    1
+}
+fn d_lookup() -> Lookup {
+    Lookup::Nearest
+}
+fn d_true() -> bool {
+    true
+}
+fn d_chunk() -> u32 {
+    65536
+}
+
+/// The stage.
+#[derive(Debug, Clone)]
+pub struct Featurise {
+    params: FeaturiseParams,
+}
+
+impl Stage for Featurise {
+    const KIND: &'static str = "featurise";
+    const VERSION: u32 = 1;
+    const MODE: Mode = Mode::PerScene;
+    type Params = FeaturiseParams;
+
+    fn from_params(p: FeaturiseParams) -> Result<Self, ParamError> {
+        if p.affordances.is_empty() {
+            return Err(ParamError::invalid(
+                "affordances",
+                &p.affordances,
+                "must name at least one affordance",
+            ));
+        }
+        if p.theta_steps == 0 || p.theta_steps > 3600 {
+            return Err(ParamError::out_of_range(
+                "theta_steps",
+                p.theta_steps,
+                "in 1..=3600",
+            ));
+        }
+        if !(p.theta_step_rad.is_finite() && p.theta_step_rad > 0.0) {
+            return Err(ParamError::out_of_range(
+                "theta_step_rad",
+                p.theta_step_rad,
+                "> 0",
+            ));
+        }
+        if p.z_levels.is_empty() {
+            return Err(ParamError::invalid(
+                "z_levels",
+                &p.z_levels,
+                "must list at least one level",
+            ));
+        }
+        if p.xy_stride == 0 || p.chunk_poses == 0 {
+            return Err(ParamError::out_of_range(
+                "xy_stride",
+                (p.xy_stride, p.chunk_poses),
+                "xy_stride and chunk_poses >= 1",
+            ));
+        }
+        let c = &p.normal_cube;
+        if !(c.size_m > 0.0 && c.cell_m > 0.0 && c.cell_m <= c.size_m && c.size_m <= 3.0)
+            || c.components.iter().any(|k| *k > 2)
+        {
+            return Err(ParamError::invalid(
+                "normal_cube",
+                c,
+                "needs 0 < cell_m <= size_m <= 3 and components from 0, 1, 2",
+            ));
+        }
+        Ok(Self { params: p })
+    }
+    fn inputs(&self) -> &'static [Slot] {
+        const I: &[Slot] = &[Slot::per_scene("grid", "the voxel grid (voxelise)")];
+        I
+    }
+    fn outputs(&self) -> &'static [Slot] {
+        const O: &[Slot] = &[Slot::per_scene(
+            "features",
+            "<affordance>/part-NNNNN.parquet shards",
+        )];
+        O
+    }
+    fn describe(&self) -> String {
+        format!(
+            "{} skeletons × {} headings × {} levels",
+            self.params.affordances.len(),
+            self.params.theta_steps,
+            self.params.z_levels.len()
+        )
+    }
+    fn run(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
+        let gpath = ctx.input("grid")?.path()?.join("grid.arrow");
+        let grid = Grid::read(&gpath)?;
+        let scene = ctx.scene_id()?.to_owned();
+        let out = ctx.output_dir("features")?;
+        let progress = ctx.progress().clone();
+        let mut summary = RunSummary::default();
+        let poses_per_skeleton = pose_cells(&grid, self.params.xy_stride).len() as u64
+            * self.params.z_levels.len() as u64
+            * u64::from(self.params.theta_steps);
+        progress.set_length(
+            poses_per_skeleton * self.params.affordances.len() as u64,
+            "poses",
+        );
+        for a in &self.params.affordances {
+            let dir = out.join(a.name());
+            std::fs::create_dir_all(&dir)
+                .map_err(|e| StageError::io("create directory", &dir, e))?;
+            let s = builtin(*a);
+            let r =
+                featurise_skeleton(&grid, &s, &scene, &self.params, &dir, &|n| progress.inc(n))?;
+            summary = summary
+                .with_metric(&format!("{}_poses", a.name()), r.poses)
+                .with_metric(&format!("{}_pruned", a.name()), r.pruned)
+                .with_metric(&format!("{}_bytes", a.name()), r.bytes)
+                .with_metric(
+                    &format!("{}_bytes_per_pose", a.name()),
+                    r.bytes as f64 / r.poses.max(1) as f64,
+                );
+            for (f, n) in r.shards {
+                summary = summary.with_rows(&format!("features/{}/{f}", a.name()), n);
+            }
+        }
+        Ok(summary)
+    }
+}
+
+/// (ix, iy) of the voxel columns poses stand on: inside the room's recorded extent.
+pub fn pose_cells(grid: &Grid, stride: u32) -> Vec<(u32, u32)> {
+    let v = grid.meta.voxel_size_m;
+    let o = grid.meta.origin_m;
+    let lo = grid.meta.info["extent_min_m"]
+        .as_array()
+        .map(|a| {
+            [
+                a[0].as_f64().unwrap_or(f64::MIN),
+                a[1].as_f64().unwrap_or(f64::MIN),
+            ]
+        })
+        .unwrap_or([f64::MIN; 2]);
+    let hi = grid.meta.info["extent_max_m"]
+        .as_array()
+        .map(|a| {
+            [
+                a[0].as_f64().unwrap_or(f64::MAX),
+                a[1].as_f64().unwrap_or(f64::MAX),
+            ]
+        })
+        .unwrap_or([f64::MAX; 2]);
+    let mut out = Vec::new();
+    let s = stride.max(1) as usize;
+    for ix in (0..grid.meta.dims[0]).step_by(s) {
+        let x = o[0] + (ix as f64 + 0.5) * v;
+        if x < lo[0] || x > hi[0] {
+            continue;
+        }
+        for iy in (0..grid.meta.dims[1]).step_by(s) {
+            let y = o[1] + (iy as f64 + 0.5) * v;
+            if y >= lo[1] && y <= hi[1] {
+                out.push((ix as u32, iy as u32));
+            }
+        }
+    }
+    out
+}
+
+/// What one skeleton's sweep wrote.
+#[derive(Debug, Default)]
+pub struct SweepReport {
+    /// Poses written.
+    pub poses: u64,
+    /// Poses skipped by pruning.
+    pub pruned: u64,
+    /// Bytes of Parquet written.
+    pub bytes: u64,
+    /// Shard file → rows.
+    pub shards: Vec<(String, u64)>,
+}
+
+fn pq(path: &Path, e: impl std::fmt::Display) -> StageError {
+    StageError::Failed(format!("cannot write {}: {e}", path.display()))
+}
+
+/// Sweep every pose of `grid` with skeleton `s`, writing shards into `dir`.
+///
+/// # Errors
+/// On write failure.
+pub fn featurise_skeleton(
+    grid: &Grid,
+    s: &Skeleton,
+    scene: &str,
+    p: &FeaturiseParams,
+    dir: &Path,
+    tick: &(dyn Fn(u64) + Sync),
+) -> Result<SweepReport, StageError> {
+    let cells = pose_cells(grid, p.xy_stride);
+    let v = grid.meta.voxel_size_m;
+    let o = grid.meta.origin_m;
+    let cube = &p.normal_cube;
+    let cube_cells = if p.normals {
+        cube.cell_centres()
+    } else {
+        vec![]
+    };
+    let nvals = if p.normals { cube.len() } else { 0 };
+    // Every pose as (cell index, level index, heading index), in a fixed order.
+    let per_cell = p.z_levels.len() * p.theta_steps as usize;
+    let total = cells.len() * per_cell;
+    let chunk = p.chunk_poses as usize;
+    let path = dir.join("part-00000.parquet");
+    let names = super::features::feature_names(cube);
+    let meta = serde_json::json!({
+        "scene": scene, "affordance": s.affordance.name(), "torso_height_m": s.torso_height_m,
+        "joints": JOINTS, "lookup": p.lookup, "normal_cube": if p.normals { serde_json::to_value(cube).unwrap_or_default() } else { serde_json::Value::Null },
+        "normal_encoding": "int8: round(component * 127)", "normal_names": &names[30..],
+        "frame": "grid floor-aligned frame (see the voxel grid's aligned_from_map)",
+        "theta_step_rad": p.theta_step_rad, "z_levels": p.z_levels,
+    });
+    let mut fields = vec![
+        Field::new("scene", DataType::Utf8, false),
+        Field::new("ix", DataType::UInt32, false),
+        Field::new("iy", DataType::UInt32, false),
+        Field::new("iz", DataType::Int8, false),
+        Field::new("itheta", DataType::UInt16, false),
+        Field::new("x_m", DataType::Float32, false),
+        Field::new("y_m", DataType::Float32, false),
+        Field::new("z_m", DataType::Float32, false),
+        Field::new("theta_rad", DataType::Float32, false),
+    ];
+    for j in JOINTS {
+        fields.push(Field::new(format!("dist_{j}"), DataType::Float32, false));
+    }
+    for j in JOINTS {
+        fields.push(Field::new(format!("coll_{j}"), DataType::UInt8, false));
+    }
+    let item = Arc::new(Field::new("item", DataType::Int8, false));
+    if p.normals {
+        fields.push(Field::new(
+            "normals",
+            DataType::FixedSizeList(item.clone(), nvals as i32),
+            false,
+        ));
+    }
+    let schema = Arc::new(Schema::new(fields));
+    let props = WriterProperties::builder()
+        .set_compression(Compression::ZSTD(ZstdLevel::try_new(1).unwrap_or_default()))
+        .set_max_row_group_row_count(Some(chunk))
+        .set_key_value_metadata(Some(vec![KeyValue::new(
+            "affmap.features".into(),
+            meta.to_string(),
+        )]))
+        .build();
+    let file = std::fs::File::create(&path).map_err(|e| StageError::io("create", &path, e))?;
+    let mut w =
+        ArrowWriter::try_new(file, schema.clone(), Some(props)).map_err(|e| pq(&path, e))?;
+    let mut report = SweepReport::default();
+    let mut start = 0;
+    while start < total {
+        let end = (start + chunk).min(total);
+        // Compute the chunk's poses in parallel; order is kept.
+        let rows: Vec<Option<([u32; 2], i8, u16, [f32; 4], Vec<f32>)>> = (start..end)
+            .into_par_iter()
+            .map(|k| {
+                let (ci, rest) = (k / per_cell, k % per_cell);
+                let (li, ti) = (rest / p.theta_steps as usize, rest % p.theta_steps as usize);
+                let (ix, iy) = cells[ci];
+                let lvl = p.z_levels[li];
+                let x = o[0] + (f64::from(ix) + 0.5) * v;
+                let y = o[1] + (f64::from(iy) + 0.5) * v;
+                let z = s.torso_height_m + f64::from(lvl) * v;
+                let th = ti as f64 * p.theta_step_rad;
+                if p.prune_torso_in_obstacle
+                    && grid
+                        .voxel_of([x, y, z])
+                        .is_some_and(|vx| grid.occupied[grid.index(vx[0], vx[1], vx[2])])
+                {
+                    return None;
+                }
+                let mut f = Vec::with_capacity(30 + nvals);
+                pose_features(grid, s, [x, y, z, th], p.lookup, cube, &cube_cells, &mut f);
+                Some((
+                    [ix, iy],
+                    lvl,
+                    ti as u16,
+                    [x as f32, y as f32, z as f32, th as f32],
+                    f,
+                ))
+            })
+            .collect();
+        tick((end - start) as u64);
+        let kept: Vec<_> = rows.into_iter().flatten().collect();
+        report.pruned += ((end - start) - kept.len()) as u64;
+        start = end;
+        if kept.is_empty() {
+            continue;
+        }
+        let n = kept.len();
+        let mut cols: Vec<ArrayRef> = vec![
+            Arc::new(StringArray::from(vec![scene; n])),
+            Arc::new(UInt32Array::from(
+                kept.iter().map(|r| r.0[0]).collect::<Vec<_>>(),
+            )),
+            Arc::new(UInt32Array::from(
+                kept.iter().map(|r| r.0[1]).collect::<Vec<_>>(),
+            )),
+            Arc::new(Int8Array::from(
+                kept.iter().map(|r| r.1).collect::<Vec<_>>(),
+            )),
+            Arc::new(UInt16Array::from(
+                kept.iter().map(|r| r.2).collect::<Vec<_>>(),
+            )),
+        ];
+        for c in 0..4 {
+            cols.push(Arc::new(Float32Array::from(
+                kept.iter().map(|r| r.3[c]).collect::<Vec<_>>(),
+            )));
+        }
+        for j in 0..15 {
+            cols.push(Arc::new(Float32Array::from(
+                kept.iter().map(|r| r.4[j]).collect::<Vec<_>>(),
+            )));
+        }
+        for j in 0..15 {
+            cols.push(Arc::new(UInt8Array::from(
+                kept.iter().map(|r| r.4[15 + j] as u8).collect::<Vec<_>>(),
+            )));
+        }
+        if p.normals {
+            let mut b = FixedSizeListBuilder::with_capacity(
+                Int8Builder::with_capacity(n * nvals),
+                nvals as i32,
+                n,
+            )
+            .with_field(item.clone());
+            for r in &kept {
+                for val in &r.4[30..] {
+                    b.values()
+                        .append_value((val * 127.0).round().clamp(-127.0, 127.0) as i8);
+                }
+                b.append(true);
+            }
+            let arr: FixedSizeListArray = b.finish();
+            cols.push(Arc::new(arr));
+        }
+        let batch = RecordBatch::try_new(schema.clone(), cols).map_err(|e| pq(&path, e))?;
+        w.write(&batch).map_err(|e| pq(&path, e))?;
+        // Flush each chunk as its own row group so memory stays at one chunk.
+        w.flush().map_err(|e| pq(&path, e))?;
+        report.poses += n as u64;
+    }
+    w.close().map_err(|e| pq(&path, e))?;
+    report.bytes = std::fs::metadata(&path).map(|m| m.len()).unwrap_or(0);
+    report
+        .shards
+        .push(("part-00000.parquet".into(), report.poses));
+    Ok(report)
+}

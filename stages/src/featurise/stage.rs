@@ -18,6 +18,7 @@
 //! | `normals` | bool | `true` | include the normal features |
 //! | `chunk_poses` | int | `65536` | poses per chunk / row group |
 //! | `prune_torso_in_obstacle` | bool | `false` | skip poses whose torso is in an occupied voxel |
+//! | `memory_budget_mb` | int | `512` | chunks shrink so one chunk's buffers stay within this |
 //!
 //! Shard columns: `scene` (string), `ix`, `iy` (uint32), `iz` (int8, the z level), `itheta`
 //! (uint16), `x_m`, `y_m`, `z_m`, `theta_rad` (float32, the grid's floor-aligned frame),
@@ -82,6 +83,13 @@ pub struct FeaturiseParams {
     /// Skip poses whose torso is inside an occupied voxel.
     #[serde(default)]
     pub prune_torso_in_obstacle: bool,
+    /// Memory for one chunk, MiB: chunks shrink below `chunk_poses` to stay within it.
+    #[serde(default = "d_budget")]
+    pub memory_budget_mb: u32,
+}
+
+fn d_budget() -> u32 {
+    512
 }
 
 fn all_affordances() -> Vec<Affordance> {
@@ -148,6 +156,13 @@ impl Stage for Featurise {
                 "z_levels",
                 &p.z_levels,
                 "must list at least one level",
+            ));
+        }
+        if p.memory_budget_mb < 16 {
+            return Err(ParamError::out_of_range(
+                "memory_budget_mb",
+                p.memory_budget_mb,
+                ">= 16",
             ));
         }
         if p.xy_stride == 0 || p.chunk_poses == 0 {
@@ -277,6 +292,9 @@ pub struct SweepReport {
     pub shards: Vec<(String, u64)>,
 }
 
+/// One computed pose: (ix, iy), z level, heading index, metric pose, features.
+type PoseRow = ([u32; 2], i8, u16, [f32; 4], Vec<f32>);
+
 fn pq(path: &Path, e: impl std::fmt::Display) -> StageError {
     StageError::Failed(format!("cannot write {}: {e}", path.display()))
 }
@@ -306,7 +324,11 @@ pub fn featurise_skeleton(
     // Every pose as (cell index, level index, heading index), in a fixed order.
     let per_cell = p.z_levels.len() * p.theta_steps as usize;
     let total = cells.len() * per_cell;
-    let chunk = p.chunk_poses as usize;
+    // About 16 bytes per value in flight: the f32 features, the Arrow builder and the Parquet
+    // writer's buffers (levels included) for the chunk.
+    let per_pose = 16 * (30 + nvals) + 64;
+    let budget = (p.memory_budget_mb as usize) << 20;
+    let chunk = (p.chunk_poses as usize).min((budget / per_pose).max(256));
     let path = dir.join("part-00000.parquet");
     let names = super::features::feature_names(cube);
     let meta = serde_json::json!({
@@ -358,7 +380,7 @@ pub fn featurise_skeleton(
     while start < total {
         let end = (start + chunk).min(total);
         // Compute the chunk's poses in parallel; order is kept.
-        let rows: Vec<Option<([u32; 2], i8, u16, [f32; 4], Vec<f32>)>> = (start..end)
+        let rows: Vec<Option<PoseRow>> = (start..end)
             .into_par_iter()
             .map(|k| {
                 let (ci, rest) = (k / per_cell, k % per_cell);

@@ -1,0 +1,123 @@
+//! Featurise at paper scale: a 10 m × 10 m room (100 × 100 cells × 3 heights × 63 headings =
+//! 1.89 M poses) with all three feature groups and the paper's 1 m cube of 10 cm cells
+//! (3000 normal values per pose), written to Parquet; then the distance + collision part alone.
+//! Prints poses/s, joint lookups/s, bytes written and peak memory. One timed run each (a
+//! criterion loop would write tens of gigabytes).
+//!
+//! `cargo bench -p affmap-stages --bench featurise` (needs ~6 GB of free disk in the temp dir).
+#![allow(clippy::unwrap_used, clippy::print_stdout, missing_docs)]
+
+use std::time::Instant;
+
+use stages::featurise::skeleton::builtin;
+use stages::featurise::stage::{FeaturiseParams, featurise_skeleton, pose_cells};
+use stages::synth::rng::Rng;
+use stages::synth::room::{Affordance, RoomKind, generate};
+use stages::voxelise::grid::{Grid, GridMeta};
+
+fn peak_rss_mb() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines().find(|l| l.starts_with("VmHWM:")).map(|l| {
+                l.split_whitespace()
+                    .nth(1)
+                    .unwrap_or("0")
+                    .parse::<f64>()
+                    .unwrap_or(0.0)
+            })
+        })
+        .unwrap_or(0.0)
+        / 1024.0
+}
+
+/// A 10 × 10 × 3 m office grid from the room's solids (surfaces only), with normals.
+fn room_grid() -> Grid {
+    let room = generate("bench", RoomKind::Office, [10.0, 10.0], &mut Rng::new(7));
+    let v = 0.1;
+    let dims = [100usize, 100, 30];
+    let n: usize = dims.iter().product();
+    let mut occupied = vec![false; n];
+    let mut normal = vec![[0.0f32; 3]; n];
+    for ix in 0..100 {
+        for iy in 0..100 {
+            for iz in 0..30 {
+                let p = [
+                    (ix as f64 + 0.5) * v,
+                    (iy as f64 + 0.5) * v,
+                    (iz as f64 + 0.5) * v - 0.05,
+                ];
+                for b in &room.parts {
+                    let (s, c) = b.yaw.sin_cos();
+                    let d = [p[0] - b.center[0], p[1] - b.center[1], p[2] - b.center[2]];
+                    let l = [c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2]];
+                    let inside = (0..3).all(|a| l[a].abs() <= b.half[a] + v / 2.0);
+                    let deep = (0..3).all(|a| l[a].abs() < b.half[a] - v / 2.0);
+                    if inside && !deep {
+                        let k = (ix * 100 + iy) * 30 + iz;
+                        occupied[k] = true;
+                        normal[k] = [0.0, 0.0, 1.0];
+                    }
+                }
+            }
+        }
+    }
+    let dt = stages::voxelise::edt::edt(&occupied, dims, [v; 3])
+        .into_iter()
+        .map(|d| d as f32)
+        .collect();
+    Grid {
+        meta: GridMeta {
+            format_version: 1,
+            voxel_size_m: v,
+            origin_m: [0.0, 0.0, -0.05],
+            dims,
+            order: String::new(),
+            frame: "map".into(),
+            aligned_from_map: [
+                [1.0, 0.0, 0.0, 0.0],
+                [0.0, 1.0, 0.0, 0.0],
+                [0.0, 0.0, 1.0, 0.0],
+                [0.0, 0.0, 0.0, 1.0],
+            ],
+            min_points_per_voxel: 1,
+            dt_source: "occupied".into(),
+            info: serde_json::json!({"extent_min_m": [0.0, 0.0, 0.0], "extent_max_m": [10.0, 10.0, 3.0]}),
+        },
+        count: occupied.iter().map(|o| u32::from(*o)).collect(),
+        horizontal: vec![false; n],
+        vertical: vec![false; n],
+        dt_h: vec![0.0; n],
+        occupied,
+        dt,
+        normal,
+    }
+}
+
+fn main() {
+    let grid = room_grid();
+    let s = builtin(Affordance::SittingWorking);
+    let dir = tempfile::tempdir().unwrap();
+    let cells = pose_cells(&grid, 1).len();
+    for (label, normals) in [
+        ("all three feature groups (3000 normal values)", true),
+        ("distance + collision only", false),
+    ] {
+        let p: FeaturiseParams =
+            serde_json::from_value(serde_json::json!({ "normals": normals })).unwrap();
+        let t0 = Instant::now();
+        let r = featurise_skeleton(&grid, &s, "bench", &p, dir.path(), &|_| {}).unwrap();
+        let secs = t0.elapsed().as_secs_f64();
+        let threads = rayon::current_num_threads();
+        println!(
+            "featurise, {label}: {} poses ({cells} cells × 3 × 63) in {secs:.1} s = {:.0} k poses/s; \
+             {:.1} M joint lookups/s/core; {:.2} GB written ({:.0} B/pose); peak RSS {:.0} MB; {threads} threads",
+            r.poses,
+            r.poses as f64 / secs / 1e3,
+            r.poses as f64 * 30.0 / secs / 1e6 / threads as f64,
+            r.bytes as f64 / 1e9,
+            r.bytes as f64 / r.poses as f64,
+            peak_rss_mb()
+        );
+    }
+}

@@ -19,7 +19,10 @@ use pipeline::Registry;
 /// The `affmap` command line: the engine's CLI with every stage kind and the stages' own
 /// subcommands (`affmap synth`).
 pub fn cli_main() -> std::process::ExitCode {
-    pipeline::cli::main(registry(), vec![synth::cli_extension()])
+    pipeline::cli::main(
+        registry(),
+        vec![synth::cli_extension(), synth::skeletons_extension()],
+    )
 }
 
 /// Every stage kind the `affmap` binary knows.

@@ -38,6 +38,18 @@ fn shards_hold_every_pose_once_and_match_the_reference() {
     let f = std::fs::File::open(dir.path().join("part-00000.parquet")).unwrap();
     let b = ParquetRecordBatchReaderBuilder::try_new(f).unwrap();
     assert_eq!(b.metadata().num_row_groups() as u64, expect.div_ceil(1000));
+    let kv = b.metadata().file_metadata().key_value_metadata().unwrap();
+    let bpp: serde_json::Value = serde_json::from_str(
+        kv.iter()
+            .find(|k| k.key == "affmap.bytes_per_pose")
+            .unwrap()
+            .value
+            .as_ref()
+            .unwrap(),
+    )
+    .unwrap();
+    assert_eq!(bpp["raw"], 2 * 4 + 1 + 2 + 16 + 60 + 15 + 81);
+    assert!(bpp["encoded"].as_f64().unwrap() > 1.0);
     let cube = NormalCube {
         size_m: 0.6,
         cell_m: 0.2,

@@ -246,14 +246,18 @@ mod tests {
         }
     }
 
-    /// The naive reference: distance from the joint's voxel centre to every occupied voxel.
+    /// The naive reference: distance from the joint's voxel centre to every occupied voxel;
+    /// outside the grid, the nearest border voxel's plus the distance to that voxel's centre.
     fn naive_dt(g: &Grid, p: [f64; 3]) -> f64 {
-        let v = g.voxel_of(p).unwrap();
-        let c = [
-            (v[0] as f64 + 0.5) * 0.1,
-            (v[1] as f64 + 0.5) * 0.1,
-            (v[2] as f64 + 0.5) * 0.1,
-        ];
+        let v: Vec<f64> = (0..3)
+            .map(|a| (p[a] / 0.1).floor().clamp(0.0, 19.0))
+            .collect();
+        let c = [(v[0] + 0.5) * 0.1, (v[1] + 0.5) * 0.1, (v[2] + 0.5) * 0.1];
+        let outside: f64 = (0..3)
+            .filter(|a| (p[*a] / 0.1).floor() != v[*a])
+            .map(|a| (p[a] - c[a]).powi(2))
+            .sum::<f64>()
+            .sqrt();
         let mut best = f64::INFINITY;
         for k in 0..g.len() {
             if g.occupied[k] {
@@ -268,7 +272,7 @@ mod tests {
                 );
             }
         }
-        best
+        best + outside
     }
 
     #[test]
@@ -277,8 +281,16 @@ mod tests {
         let s = crate::featurise::skeleton::builtin(Affordance::StandingWorking);
         let cube = NormalCube::default();
         let cells = cube.cell_centres();
-        for theta in [0.0, std::f64::consts::FRAC_PI_2, 1.0, std::f64::consts::PI] {
-            let pose = [1.05, 1.05, 1.25, theta];
+        // Mid-room, and at the grid border where the skeleton's limbs leave the grid.
+        for (theta, x, y) in [
+            (0.0, 1.05, 1.05),
+            (std::f64::consts::FRAC_PI_2, 1.05, 1.05),
+            (1.0, 1.05, 1.05),
+            (std::f64::consts::PI, 1.05, 1.05),
+            (std::f64::consts::FRAC_PI_2, 0.05, 1.95),
+            (0.0, 0.05, 0.05),
+        ] {
+            let pose = [x, y, 1.25, theta];
             let mut f = Vec::new();
             pose_features(&g, &s, pose, Lookup::Nearest, &cube, &cells, &mut f);
             assert_eq!(f.len(), 30 + cube.len());
@@ -289,8 +301,10 @@ mod tests {
                     (f64::from(f[i]) - naive_dt(&g, *j)).abs() < 1e-5,
                     "θ {theta}: joint {i}"
                 );
-                let v = g.voxel_of(*j).unwrap();
-                assert_eq!(f[15 + i] == 1.0, g.occupied[g.index(v[0], v[1], v[2])]);
+                let occupied = g
+                    .voxel_of(*j)
+                    .is_some_and(|v| g.occupied[g.index(v[0], v[1], v[2])]);
+                assert_eq!(f[15 + i] == 1.0, occupied, "θ {theta}: joint {i}");
             }
         }
         // θ = π/2: the skeleton faces −x, away from the wall at x = 1.5; at θ = 3π/2 it faces

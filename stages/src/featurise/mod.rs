@@ -3,5 +3,6 @@
 //! sweeps a room's pose grid into Parquet shards ([`stage`]).
 
 pub mod features;
+pub mod prototypes;
 pub mod skeleton;
 pub mod stage;

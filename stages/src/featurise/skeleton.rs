@@ -134,3 +134,86 @@ mod tests {
         assert!(parse("{}").is_err());
     }
 }
+
+/// Bones drawn in pictures: pairs of joint indices.
+pub const BONES: [(usize, usize); 14] = [
+    (0, 1),
+    (1, 2),
+    (1, 3),
+    (3, 4),
+    (4, 11),
+    (1, 5),
+    (5, 6),
+    (6, 12),
+    (2, 7),
+    (7, 8),
+    (8, 13),
+    (2, 9),
+    (9, 10),
+    (10, 14),
+];
+
+/// An SVG picture of the shipped skeletons: a front view (x, z) and a side view (y, z) of
+/// each, on a floor line, with heights in metres. `data/skeletons/skeletons.svg` is this.
+pub fn skeletons_svg() -> String {
+    let scale = 160.0; // px per metre
+    let (w, h) = (3.0 * 2.0 * 0.9 * scale + 40.0, 2.1 * scale + 60.0);
+    let mut s = format!(
+        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w:.0}\" height=\"{h:.0}\" viewBox=\"0 0 {w:.0} {h:.0}\" font-family=\"sans-serif\" font-size=\"11\">\n<rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n"
+    );
+    let floor = 1.95 * scale + 20.0;
+    for (i, a) in Affordance::ALL.iter().enumerate() {
+        let sk = builtin(*a);
+        for (v, (axis, label)) in [(0usize, "front"), (1usize, "side")].iter().enumerate() {
+            let cx = 20.0 + (i as f64 * 2.0 + v as f64) * 0.9 * scale + 0.45 * scale;
+            let px = |p: &[f64; 3]| {
+                (
+                    cx + p[*axis] * scale,
+                    floor - (sk.torso_height_m + p[2]) * scale,
+                )
+            };
+            s.push_str(&format!(
+                "<line x1=\"{:.1}\" y1=\"{floor:.1}\" x2=\"{:.1}\" y2=\"{floor:.1}\" stroke=\"#999\"/>\n",
+                cx - 0.4 * scale,
+                cx + 0.4 * scale
+            ));
+            for (a0, b0) in BONES {
+                let (x1, y1) = px(&sk.joints[a0]);
+                let (x2, y2) = px(&sk.joints[b0]);
+                s.push_str(&format!("<line x1=\"{x1:.1}\" y1=\"{y1:.1}\" x2=\"{x2:.1}\" y2=\"{y2:.1}\" stroke=\"#1f4e8c\" stroke-width=\"3\"/>\n"));
+            }
+            for (k, p) in sk.joints.iter().enumerate() {
+                let (x, y) = px(p);
+                let fill = if k == 2 { "#c0392b" } else { "#1f4e8c" };
+                s.push_str(&format!(
+                    "<circle cx=\"{x:.1}\" cy=\"{y:.1}\" r=\"4\" fill=\"{fill}\"/>\n"
+                ));
+            }
+            s.push_str(&format!(
+                "<text x=\"{cx:.1}\" y=\"{:.1}\" text-anchor=\"middle\">{} · {label}</text>\n",
+                floor + 22.0,
+                a.name().split('_').collect::<Vec<_>>().join(" ")
+            ));
+        }
+    }
+    s.push_str(&format!("<text x=\"20\" y=\"16\">torso (red) heights: relaxing 0.72 m, working 0.82 m, standing 1.20 m; 1 m = {scale:.0} px</text>\n</svg>\n"));
+    s
+}
+
+#[cfg(test)]
+mod picture_tests {
+    #[test]
+    fn the_shipped_picture_is_current() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../data/skeletons/skeletons.svg");
+        let want = super::skeletons_svg();
+        if std::env::var_os("AFFMAP_UPDATE_PICTURES").is_some() {
+            std::fs::write(&path, &want).unwrap();
+        }
+        let have = std::fs::read_to_string(&path).unwrap_or_default();
+        assert!(
+            have == want,
+            "data/skeletons/skeletons.svg is stale: rerun with AFFMAP_UPDATE_PICTURES=1"
+        );
+    }
+}

@@ -24,8 +24,9 @@
 //! (uint16), `x_m`, `y_m`, `z_m`, `theta_rad` (float32, the grid's floor-aligned frame),
 //! `dist_<joint>` (float32, metres), `coll_<joint>` (uint8, 0/1), and `normals`
 //! (fixed-size list of int8: each normal component × 127, rounded, so ±0.004 precision; the
-//! cell order and names are in the `affmap.features` metadata). No labels: they are joined
-//! later, so relabelling never re-featurises.
+//! cell order and names are in the `affmap.features` metadata; `affmap.bytes_per_pose` gives
+//! the raw and the encoded bytes per pose). No labels: they are joined later, so relabelling
+//! never re-featurises.
 
 use std::path::Path;
 use std::sync::Arc;
@@ -470,6 +471,13 @@ pub fn featurise_skeleton(
         w.flush().map_err(|e| pq(&path, e))?;
         report.poses += n as u64;
     }
+    // Bytes per pose: the raw layout, and as encoded and compressed in this shard's row groups.
+    let raw = 2 * 4 + 1 + 2 + 4 * 4 + 15 * 4 + 15 + nvals;
+    let encoded = w.bytes_written() as f64 / report.poses.max(1) as f64;
+    w.append_key_value_metadata(KeyValue::new(
+        "affmap.bytes_per_pose".into(),
+        serde_json::json!({"raw": raw, "encoded": encoded, "poses": report.poses, "pruned": report.pruned}).to_string(),
+    ));
     w.close().map_err(|e| pq(&path, e))?;
     report.bytes = std::fs::metadata(&path).map(|m| m.len()).unwrap_or(0);
     report

@@ -99,6 +99,47 @@ fn main() {
     let s = builtin(Affordance::SittingWorking);
     let dir = tempfile::tempdir().unwrap();
     let cells = pose_cells(&grid, 1).len();
+    // The lookups alone, no Parquet: every pose's 15 DT + 15 OC lookups, in parallel.
+    {
+        use rayon::prelude::*;
+        use stages::featurise::features::{Lookup, NormalCube, pose_features};
+        let cube = NormalCube {
+            size_m: 1.0,
+            cell_m: 1.0,
+            components: vec![],
+        };
+        let poses: Vec<[f64; 4]> = (0..cells * 3 * 63)
+            .map(|k| {
+                let (c, r) = (k / 189, k % 189);
+                [
+                    (c / 100) as f64 * 0.1 + 0.05,
+                    (c % 100) as f64 * 0.1 + 0.05,
+                    s.torso_height_m + ((r / 63) as f64 - 1.0) * 0.1,
+                    (r % 63) as f64 * 0.1,
+                ]
+            })
+            .collect();
+        let t0 = Instant::now();
+        let sum: f64 = poses
+            .par_chunks(4096)
+            .map(|ch| {
+                let mut f = Vec::with_capacity(30);
+                let mut acc = 0.0;
+                for p in ch {
+                    f.clear();
+                    pose_features(&grid, &s, *p, Lookup::Nearest, &cube, &[], &mut f);
+                    acc += f64::from(f[0]);
+                }
+                acc
+            })
+            .sum();
+        let secs = t0.elapsed().as_secs_f64();
+        println!(
+            "featurise, distance + collision lookups only (no Parquet): {} poses in {secs:.2} s = {:.1} M joint lookups/s/core (checksum {sum:.0})",
+            poses.len(),
+            poses.len() as f64 * 30.0 / secs / 1e6 / rayon::current_num_threads() as f64
+        );
+    }
     for (label, normals) in [
         ("all three feature groups (3000 normal values)", true),
         ("distance + collision only", false),

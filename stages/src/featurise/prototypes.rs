@@ -18,6 +18,9 @@ use std::path::Path;
 use super::skeleton::JOINTS;
 use crate::synth::rng::Rng;
 
+/// A posture: 15 joint positions.
+pub type Posture = [[f64; 3]; 15];
+
 /// Values per CAD-60 line.
 pub const CAD60_VALUES: usize = 1 + 11 * 14 + 4 * 4;
 
@@ -165,13 +168,13 @@ pub fn prototypes(
     k: usize,
     seed: u64,
     mode_radius_m: f64,
-) -> Result<Vec<([[f64; 3]; 15], usize)>, String> {
+) -> Result<Vec<(Posture, usize)>, String> {
     if frames.len() < k || k == 0 {
         return Err(format!("{} frames cannot make {k} clusters", frames.len()));
     }
     let pts: Vec<[[f64; 3]; 15]> = frames.iter().map(normalise).collect();
     // Ten k-means++ restarts; keep the lowest within-cluster sum of squares.
-    let mut best: Option<(f64, Vec<[[f64; 3]; 15]>, Vec<usize>)> = None;
+    let mut best: Option<(f64, Vec<Posture>, Vec<usize>)> = None;
     for restart in 0..10u64 {
         let (centres, assign) = lloyd(&pts, k, seed.wrapping_add(restart));
         let inertia: f64 = pts

@@ -216,7 +216,7 @@ pub fn prototypes(
             out.push((b, members.len()));
         }
     }
-    out.sort_by(|a, b| b.1.cmp(&a.1));
+    out.sort_by_key(|x| std::cmp::Reverse(x.1));
     Ok(out)
 }
 

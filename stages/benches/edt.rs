@@ -36,12 +36,7 @@ fn room_grid(voxel: f64) -> (Vec<bool>, [usize; 3]) {
                     (iy as f64 + 0.5) * voxel,
                     (iz as f64 + 0.5) * voxel,
                 ];
-                let inside = room.parts.iter().any(|b| {
-                    let (s, c) = b.yaw.sin_cos();
-                    let d = [p[0] - b.center[0], p[1] - b.center[1], p[2] - b.center[2]];
-                    let l = [c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2]];
-                    (0..3).all(|a| l[a].abs() <= b.half[a] + voxel / 2.0)
-                });
+                let inside = room.parts.iter().any(|b| b.contains(p, voxel / 2.0));
                 occ[(ix * dims[1] + iy) * dims[2] + iz] = inside;
             }
         }

@@ -13,7 +13,7 @@ use stages::featurise::skeleton::builtin;
 use stages::featurise::stage::{FeaturiseParams, featurise_skeleton, pose_cells};
 use stages::synth::rng::Rng;
 use stages::synth::room::{Affordance, RoomKind, generate};
-use stages::voxelise::grid::{Grid, GridMeta};
+use stages::voxelise::grid::Grid;
 
 fn peak_rss_mb() -> f64 {
     std::fs::read_to_string("/proc/self/status")
@@ -48,12 +48,8 @@ fn room_grid() -> Grid {
                     (iz as f64 + 0.5) * v - 0.05,
                 ];
                 for b in &room.parts {
-                    let (s, c) = b.yaw.sin_cos();
-                    let d = [p[0] - b.center[0], p[1] - b.center[1], p[2] - b.center[2]];
-                    let l = [c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2]];
-                    let inside = (0..3).all(|a| l[a].abs() <= b.half[a] + v / 2.0);
-                    let deep = (0..3).all(|a| l[a].abs() < b.half[a] - v / 2.0);
-                    if inside && !deep {
+                    // Surface voxels: within half a voxel of the box, not deep inside it.
+                    if b.contains(p, v / 2.0) && !b.contains(p, -v / 2.0) {
                         let k = (ix * 100 + iy) * 30 + iz;
                         occupied[k] = true;
                         normal[k] = [0.0, 0.0, 1.0];
@@ -62,36 +58,14 @@ fn room_grid() -> Grid {
             }
         }
     }
-    let dt = stages::voxelise::edt::edt(&occupied, dims, [v; 3])
-        .into_iter()
-        .map(|d| d as f32)
-        .collect();
-    Grid {
-        meta: GridMeta {
-            format_version: 1,
-            voxel_size_m: v,
-            origin_m: [0.0, 0.0, -0.05],
-            dims,
-            order: String::new(),
-            frame: "map".into(),
-            aligned_from_map: [
-                [1.0, 0.0, 0.0, 0.0],
-                [0.0, 1.0, 0.0, 0.0],
-                [0.0, 0.0, 1.0, 0.0],
-                [0.0, 0.0, 0.0, 1.0],
-            ],
-            min_points_per_voxel: 1,
-            dt_source: "occupied".into(),
-            info: serde_json::json!({"extent_min_m": [0.0, 0.0, 0.0], "extent_max_m": [10.0, 10.0, 3.0]}),
-        },
-        count: occupied.iter().map(|o| u32::from(*o)).collect(),
-        horizontal: vec![false; n],
-        vertical: vec![false; n],
-        dt_h: vec![0.0; n],
+    Grid::from_occupancy(
+        v,
+        [0.0, 0.0, -0.05],
+        dims,
         occupied,
-        dt,
         normal,
-    }
+        serde_json::json!({"extent_min_m": [0.0, 0.0, 0.0], "extent_max_m": [10.0, 10.0, 3.0]}),
+    )
 }
 
 fn main() {

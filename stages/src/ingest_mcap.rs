@@ -169,16 +169,10 @@ impl Stage for IngestMcap {
     }
     fn run(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
         let path = ctx.input("scan")?.path()?.to_path_buf();
-        let file = std::fs::File::open(&path).map_err(|e| StageError::io("open", &path, e))?;
         let progress = ctx.progress().clone();
         let mut warnings = Vec::new();
-        let (cloud, report) = ingest_reader(
-            &path,
-            std::io::BufReader::with_capacity(1 << 20, file),
-            &self.params,
-            |w| warnings.push(w),
-            &progress,
-        )?;
+        let (cloud, report) =
+            ingest_file_with_progress(&path, &self.params, |w| warnings.push(w), &progress)?;
         for w in warnings {
             ctx.warn(w);
         }
@@ -393,13 +387,26 @@ pub fn ingest_file(
     p: &IngestMcapParams,
     warn: impl FnMut(String),
 ) -> Result<(SceneCloud, BTreeMap<String, serde_json::Value>), StageError> {
+    ingest_file_with_progress(path, p, warn, &Progress::hidden())
+}
+
+/// As [`ingest_file`], reporting progress per decoded cloud.
+///
+/// # Errors
+/// As [`ingest_file`].
+pub fn ingest_file_with_progress(
+    path: &Path,
+    p: &IngestMcapParams,
+    warn: impl FnMut(String),
+    progress: &Progress,
+) -> Result<(SceneCloud, BTreeMap<String, serde_json::Value>), StageError> {
     let file = std::fs::File::open(path).map_err(|e| StageError::io("open", path, e))?;
     ingest_reader(
         path,
         std::io::BufReader::with_capacity(1 << 20, file),
         p,
         warn,
-        &Progress::hidden(),
+        progress,
     )
 }
 

@@ -9,7 +9,6 @@ use std::path::Path;
 use parquet::file::reader::{FileReader as _, SerializedFileReader};
 use stages::ingest_mcap::{IngestMcapParams, ingest_file};
 use stages::synth::camera::CameraParams;
-use stages::synth::room::Part;
 use stages::synth::{LABEL_COLUMNS, OutDirs, SynthParams, generate_dataset, rooms};
 
 fn params(noise: bool) -> SynthParams {
@@ -42,18 +41,6 @@ fn dirs(root: &Path) -> OutDirs {
     d
 }
 
-fn box_distance(p: [f64; 3], b: &Part) -> f64 {
-    let (s, c) = b.yaw.sin_cos();
-    let d = [p[0] - b.center[0], p[1] - b.center[1], p[2] - b.center[2]];
-    let local = [c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2]];
-    let mut sq = 0.0;
-    for a in 0..3 {
-        let e = (local[a].abs() - b.half[a]).max(0.0);
-        sq += e * e;
-    }
-    sq.sqrt()
-}
-
 #[test]
 fn scanned_points_lie_on_the_solids_after_registration() {
     let tmp = tempfile::tempdir().unwrap();
@@ -68,11 +55,7 @@ fn scanned_points_lie_on_the_solids_after_registration() {
         let mut far = 0;
         for i in (0..cloud.len()).step_by(7) {
             let q = [cloud.x[i], cloud.y[i], cloud.z[i]];
-            let d = room
-                .parts
-                .iter()
-                .map(|b| box_distance(q, b))
-                .fold(f64::INFINITY, f64::min);
+            let d = room.distance_to_solids(q);
             if d > 0.005 {
                 far += 1;
             }
@@ -112,11 +95,7 @@ fn noisy_scans_stay_near_the_surfaces() {
     let n = cloud.len();
     for i in 0..n {
         let q = [cloud.x[i], cloud.y[i], cloud.z[i]];
-        let d = room
-            .parts
-            .iter()
-            .map(|b| box_distance(q, b))
-            .fold(f64::INFINITY, f64::min);
+        let d = room.distance_to_solids(q);
         // 3 σ at the 4 m range limit plus quantisation.
         if d < 0.1 {
             within += 1;

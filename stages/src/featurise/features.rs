@@ -197,7 +197,6 @@ pub fn feature_names(cube: &NormalCube) -> Vec<String> {
 mod tests {
     use super::*;
     use crate::synth::room::Affordance;
-    use crate::voxelise::grid::GridMeta;
 
     /// A 2 m × 2 m × 2 m grid at 0.1 m with a wall at ix = 15 and the floor at iz = 0.
     fn grid() -> Grid {
@@ -214,36 +213,14 @@ mod tests {
                 normal[idx(a, b, 0)] = [0.0, 0.0, 1.0];
             }
         }
-        let dt = crate::voxelise::edt::edt(&occupied, dims, [0.1; 3])
-            .into_iter()
-            .map(|d| d as f32)
-            .collect();
-        Grid {
-            meta: GridMeta {
-                format_version: 1,
-                voxel_size_m: 0.1,
-                origin_m: [0.0; 3],
-                dims,
-                order: String::new(),
-                frame: "map".into(),
-                aligned_from_map: [
-                    [1.0, 0.0, 0.0, 0.0],
-                    [0.0, 1.0, 0.0, 0.0],
-                    [0.0, 0.0, 1.0, 0.0],
-                    [0.0, 0.0, 0.0, 1.0],
-                ],
-                min_points_per_voxel: 1,
-                dt_source: "occupied".into(),
-                info: serde_json::Value::Null,
-            },
-            count: occupied.iter().map(|o| u32::from(*o)).collect(),
-            horizontal: vec![false; n],
-            vertical: vec![false; n],
-            dt_h: vec![0.0; n],
+        Grid::from_occupancy(
+            0.1,
+            [0.0; 3],
+            dims,
             occupied,
-            dt,
             normal,
-        }
+            serde_json::Value::Null,
+        )
     }
 
     /// The naive reference: distance from the joint's voxel centre to every occupied voxel;

@@ -87,6 +87,15 @@ pub fn normalise(f: &[[f64; 3]; 15]) -> [[f64; 3]; 15] {
     out
 }
 
+/// The postures assigned to cluster `c`.
+fn cluster_members<'a>(pts: &'a [Posture], assign: &[usize], c: usize) -> Vec<&'a Posture> {
+    pts.iter()
+        .zip(assign)
+        .filter(|(_, a)| **a == c)
+        .map(|(p, _)| p)
+        .collect()
+}
+
 fn dist2(a: &[[f64; 3]; 15], b: &[[f64; 3]; 15]) -> f64 {
     a.iter()
         .zip(b)
@@ -132,12 +141,7 @@ fn lloyd(pts: &[[[f64; 3]; 15]], k: usize, seed: u64) -> (Vec<[[f64; 3]; 15]>, V
             }
         }
         for (c, centre) in centres.iter_mut().enumerate() {
-            let members: Vec<&[[f64; 3]; 15]> = pts
-                .iter()
-                .zip(&assign)
-                .filter(|(_, a)| **a == c)
-                .map(|(p, _)| p)
-                .collect();
+            let members = cluster_members(pts, &assign, c);
             if members.is_empty() {
                 continue;
             }
@@ -192,12 +196,7 @@ pub fn prototypes(
     let r2 = mode_radius_m * mode_radius_m * 15.0;
     let mut out = Vec::new();
     for (c, centre) in centres.iter().enumerate() {
-        let members: Vec<&[[f64; 3]; 15]> = pts
-            .iter()
-            .zip(&assign)
-            .filter(|(_, a)| **a == c)
-            .map(|(p, _)| p)
-            .collect();
+        let members = cluster_members(&pts, &assign, c);
         if members.is_empty() {
             continue;
         }

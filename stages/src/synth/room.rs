@@ -42,6 +42,32 @@ pub struct Part {
     pub colour: [u8; 3],
 }
 
+impl Part {
+    /// `p` in the box's own axes, relative to its centre.
+    pub fn to_local(&self, p: [f64; 3]) -> [f64; 3] {
+        let (s, c) = self.yaw.sin_cos();
+        let d = [
+            p[0] - self.center[0],
+            p[1] - self.center[1],
+            p[2] - self.center[2],
+        ];
+        [c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2]]
+    }
+    /// Whether `p` lies inside the box grown by `margin` on every side.
+    pub fn contains(&self, p: [f64; 3], margin: f64) -> bool {
+        let l = self.to_local(p);
+        (0..3).all(|a| l[a].abs() <= self.half[a] + margin)
+    }
+    /// Distance from `p` to the solid box (0 inside).
+    pub fn distance(&self, p: [f64; 3]) -> f64 {
+        let l = self.to_local(p);
+        (0..3)
+            .map(|a| (l[a].abs() - self.half[a]).max(0.0).powi(2))
+            .sum::<f64>()
+            .sqrt()
+    }
+}
+
 /// Kinds of rooms the generator makes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -841,6 +867,16 @@ pub fn generate(id: &str, kind: RoomKind, size_range: [f64; 2], rng: &mut Rng) -
         }
     }
     room
+}
+
+impl Room {
+    /// Distance from `p` to the nearest solid (floor, walls, ceiling, furniture).
+    pub fn distance_to_solids(&self, p: [f64; 3]) -> f64 {
+        self.parts
+            .iter()
+            .map(|b| b.distance(p))
+            .fold(f64::INFINITY, f64::min)
+    }
 }
 
 /// Whether the floor point (x, y) is at least `r` from every furniture footprint and wall.

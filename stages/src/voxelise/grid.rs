@@ -73,7 +73,56 @@ pub struct Grid {
     pub normal: Vec<[f32; 3]>,
 }
 
+/// The index order, as written in [`GridMeta::order`].
+pub const ORDER: &str = "C: index = (ix*ny + iy)*nz + iz";
+
+/// The identity transform, row-major.
+pub const IDENTITY: [[f64; 4]; 4] = [
+    [1.0, 0.0, 0.0, 0.0],
+    [0.0, 1.0, 0.0, 0.0],
+    [0.0, 0.0, 1.0, 0.0],
+    [0.0, 0.0, 0.0, 1.0],
+];
+
 impl Grid {
+    /// A grid from an occupancy and per-voxel normals alone (tests, benchmarks, tools): one
+    /// point per occupied voxel, DT of that occupancy, no surface maps (so `dt_h_m` is +∞),
+    /// the map frame already floor-aligned.
+    pub fn from_occupancy(
+        voxel_size_m: f64,
+        origin_m: [f64; 3],
+        dims: [usize; 3],
+        occupied: Vec<bool>,
+        normal: Vec<[f32; 3]>,
+        info: serde_json::Value,
+    ) -> Self {
+        let n = occupied.len();
+        let dt = super::edt::edt(&occupied, dims, [voxel_size_m; 3])
+            .into_iter()
+            .map(|d| d as f32)
+            .collect();
+        Self {
+            meta: GridMeta {
+                format_version: GRID_FORMAT,
+                voxel_size_m,
+                origin_m,
+                dims,
+                order: ORDER.into(),
+                frame: "map".into(),
+                aligned_from_map: IDENTITY,
+                min_points_per_voxel: 1,
+                dt_source: "occupied".into(),
+                info,
+            },
+            count: occupied.iter().map(|o| u32::from(*o)).collect(),
+            horizontal: vec![false; n],
+            vertical: vec![false; n],
+            dt_h: vec![f32::INFINITY; n],
+            occupied,
+            dt,
+            normal,
+        }
+    }
     /// Number of voxels.
     pub fn len(&self) -> usize {
         self.count.len()

@@ -710,7 +710,7 @@ pub fn voxelise(cloud: &SceneCloud, p: &VoxeliseParams) -> Result<Grid, String> 
             voxel_size_m: v,
             origin_m: origin,
             dims,
-            order: "C: index = (ix*ny + iy)*nz + iz".into(),
+            order: grid::ORDER.into(),
             frame: cloud
                 .metadata
                 .get("frame")

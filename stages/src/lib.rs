@@ -9,6 +9,7 @@ pub mod cloud;
 pub mod featurise;
 pub mod geom;
 pub mod ingest_mcap;
+pub mod learn;
 pub mod mcapio;
 pub mod ros;
 pub mod synth;
@@ -32,4 +33,6 @@ pub fn registry() -> Registry {
         .with::<ingest_mcap::IngestMcap>()
         .with::<voxelise::Voxelise>()
         .with::<featurise::stage::Featurise>()
+        .with::<learn::split::Split>()
+        .with::<learn::train::Train>()
 }

@@ -205,7 +205,7 @@ impl Stage for Featurise {
         )
     }
     fn run(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
-        let gpath = ctx.input("grid")?.path()?.join("grid.arrow");
+        let gpath = crate::voxelise::grid_file(ctx.input("grid")?.path()?);
         let grid = Grid::read(&gpath)?;
         let scene = ctx.scene_id()?.to_owned();
         let out = ctx.output_dir("features")?;

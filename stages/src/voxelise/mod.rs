@@ -331,7 +331,7 @@ impl Stage for Voxelise {
         let cloud = read_parquet(&path)?;
         let grid =
             voxelise(&cloud, &self.params).map_err(|m| StageError::invalid_input(&path, m))?;
-        let out = ctx.output_dir("grid")?.join("grid.arrow");
+        let out = grid_file(&ctx.output_dir("grid")?);
         grid.write(&out)?;
         let occ = grid.occupied.iter().filter(|o| **o).count();
         Ok(RunSummary::default()
@@ -378,6 +378,11 @@ fn cell_key(p: [f64; 3], c: f64) -> Key {
         (p[1] / c).floor() as i64,
         (p[2] / c).floor() as i64,
     )
+}
+
+/// The grid file inside a `voxelise` output slot directory.
+pub fn grid_file(slot_dir: &std::path::Path) -> std::path::PathBuf {
+    slot_dir.join("grid.arrow")
 }
 
 /// Per-point unit normals (zero where the neighbourhood is degenerate), each flipped to face

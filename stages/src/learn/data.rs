@@ -1,0 +1,534 @@
+//! The training data in memory: one dense f32 matrix per affordance (every scene's poses of that
+//! skeleton, scenes in id order), label vectors, fold row sets, standardisation, and the
+//! deterministic parallel kernels the learners share (scoring, weighted row sums).
+//!
+//! Kernels split rows into fixed chunks of [`CHUNK`] rows and reduce the per-chunk partial sums
+//! in chunk order, so every result is bit-identical whatever the thread count.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::path::{Path, PathBuf};
+
+use arrow::array::{Array, AsArray, FixedSizeListArray};
+use arrow::datatypes::{DataType, Float32Type, Int8Type, UInt8Type};
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use pipeline::StageError;
+
+/// Rows per chunk of the parallel kernels.
+pub const CHUNK: usize = 4096;
+
+/// A dense row-major feature matrix.
+#[derive(Debug, Clone, Default)]
+pub struct Matrix {
+    /// Rows.
+    pub n: usize,
+    /// Columns.
+    pub d: usize,
+    /// n × d values, row-major.
+    pub x: Vec<f32>,
+}
+
+impl Matrix {
+    /// Row `i`.
+    #[inline]
+    pub fn row(&self, i: usize) -> &[f32] {
+        &self.x[i * self.d..(i + 1) * self.d]
+    }
+    /// A matrix from rows (tests, small problems).
+    pub fn from_rows(rows: &[Vec<f32>]) -> Self {
+        let d = rows.first().map_or(0, Vec::len);
+        let mut x = Vec::with_capacity(rows.len() * d);
+        for r in rows {
+            assert_eq!(r.len(), d, "ragged rows");
+            x.extend_from_slice(r);
+        }
+        Self {
+            n: rows.len(),
+            d,
+            x,
+        }
+    }
+}
+
+/// One affordance's examples: features, labels and the scene each row came from.
+#[derive(Debug, Clone, Default)]
+pub struct Examples {
+    /// Feature names, one per column.
+    pub names: Vec<String>,
+    /// The features.
+    pub m: Matrix,
+    /// Labels, one per row.
+    pub y: Vec<bool>,
+    /// Scene id → row range, in scene-id order.
+    pub scenes: BTreeMap<String, std::ops::Range<usize>>,
+}
+
+impl Examples {
+    /// Rows of the given scenes, ascending.
+    pub fn rows_of(&self, scenes: &[String]) -> Vec<u32> {
+        let mut out = Vec::new();
+        for s in scenes {
+            if let Some(r) = self.scenes.get(s) {
+                out.extend(r.clone().map(|i| i as u32));
+            }
+        }
+        out.sort_unstable();
+        out
+    }
+    /// (positives, negatives) among `rows`.
+    pub fn counts(&self, rows: &[u32]) -> (usize, usize) {
+        let p = rows.iter().filter(|&&i| self.y[i as usize]).count();
+        (p, rows.len() - p)
+    }
+}
+
+/// Feature standardisation fitted on training rows: z_j = (x_j − mean_j) · inv_std_j; constant
+/// features (std < 1e-9) get inv_std = 0 and so drop out.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Standardiser {
+    /// Column means.
+    pub mean: Vec<f64>,
+    /// 1 / column standard deviations (0 for constant columns).
+    pub inv_std: Vec<f64>,
+}
+
+impl Standardiser {
+    /// Fit on `rows` of `m` (two deterministic passes in f64).
+    pub fn fit(m: &Matrix, rows: &[u32]) -> Self {
+        let d = m.d;
+        let n = rows.len().max(1) as f64;
+        let sums = chunked_sum(rows, d, |i, acc| {
+            for (a, v) in acc.iter_mut().zip(m.row(i)) {
+                *a += f64::from(*v);
+            }
+        });
+        let mean: Vec<f64> = sums.iter().map(|s| s / n).collect();
+        let sq = chunked_sum(rows, d, |i, acc| {
+            for ((a, v), mu) in acc.iter_mut().zip(m.row(i)).zip(&mean) {
+                let e = f64::from(*v) - mu;
+                *a += e * e;
+            }
+        });
+        let inv_std = sq
+            .iter()
+            .map(|s| {
+                let sd = (s / n).sqrt();
+                if sd < 1e-9 { 0.0 } else { 1.0 / sd }
+            })
+            .collect();
+        Self { mean, inv_std }
+    }
+    /// The identity (no scaling).
+    pub fn identity(d: usize) -> Self {
+        Self {
+            mean: vec![0.0; d],
+            inv_std: vec![1.0; d],
+        }
+    }
+    /// Standardise one row into `out` (d values) and append the bias feature 1.
+    #[inline]
+    pub fn z_into(&self, row: &[f32], out: &mut [f64]) {
+        let d = row.len();
+        for j in 0..d {
+            out[j] = (f64::from(row[j]) - self.mean[j]) * self.inv_std[j];
+        }
+        out[d] = 1.0;
+    }
+}
+
+/// A linear scorer on raw features: s(x) = c + Σ v_j x_j, equivalent to w·z(x) in the
+/// standardised space with the bias feature last.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RawLinear {
+    /// Raw-space weights.
+    pub v: Vec<f64>,
+    /// Raw-space offset.
+    pub c: f64,
+}
+
+impl RawLinear {
+    /// From standardised-space weights `w` (d + 1 values, bias last).
+    pub fn from_standardised(w: &[f64], st: &Standardiser) -> Self {
+        let d = st.mean.len();
+        let v: Vec<f64> = (0..d).map(|j| w[j] * st.inv_std[j]).collect();
+        let c = w[d] - v.iter().zip(&st.mean).map(|(a, b)| a * b).sum::<f64>();
+        Self { v, c }
+    }
+    /// The score of one row.
+    #[inline]
+    pub fn score(&self, row: &[f32]) -> f64 {
+        let mut s = [0.0f64; 4];
+        let mut chunks = row.chunks_exact(4);
+        let mut vs = self.v.chunks_exact(4);
+        for (r, v) in (&mut chunks).zip(&mut vs) {
+            s[0] += f64::from(r[0]) * v[0];
+            s[1] += f64::from(r[1]) * v[1];
+            s[2] += f64::from(r[2]) * v[2];
+            s[3] += f64::from(r[3]) * v[3];
+        }
+        let mut t = (s[0] + s[1]) + (s[2] + s[3]);
+        for (r, v) in chunks.remainder().iter().zip(vs.remainder()) {
+            t += f64::from(*r) * v;
+        }
+        self.c + t
+    }
+    /// Scores of `rows`, in parallel (each score is computed by one thread, so the result does
+    /// not depend on the thread count).
+    pub fn scores(&self, m: &Matrix, rows: &[u32]) -> Vec<f64> {
+        let mut out = vec![0.0; rows.len()];
+        out.par_chunks_mut(CHUNK)
+            .zip(rows.par_chunks(CHUNK))
+            .for_each(|(o, r)| {
+                for (s, &i) in o.iter_mut().zip(r) {
+                    *s = self.score(m.row(i as usize));
+                }
+            });
+        out
+    }
+}
+
+/// Σ over `rows` of `add(row, acc)`, d accumulators, deterministic (fixed chunks, ordered
+/// reduction).
+pub fn chunked_sum(
+    rows: &[u32],
+    d: usize,
+    add: impl Fn(usize, &mut [f64]) + Sync + Send,
+) -> Vec<f64> {
+    let parts: Vec<Vec<f64>> = rows
+        .par_chunks(CHUNK)
+        .map(|r| {
+            let mut acc = vec![0.0; d];
+            for &i in r {
+                add(i as usize, &mut acc);
+            }
+            acc
+        })
+        .collect();
+    let mut total = vec![0.0; d];
+    for p in parts {
+        for (t, v) in total.iter_mut().zip(p) {
+            *t += v;
+        }
+    }
+    total
+}
+
+/// Σ of the raw rows listed (f64).
+pub fn row_sum(m: &Matrix, rows: &[u32]) -> Vec<f64> {
+    chunked_sum(rows, m.d, |i, acc| {
+        for (a, v) in acc.iter_mut().zip(m.row(i)) {
+            *a += f64::from(*v);
+        }
+    })
+}
+
+/// The feature-shard files of one scene and affordance, sorted.
+///
+/// # Errors
+/// When the directory cannot be listed or holds no shard.
+pub fn shard_files(scene_dir: &Path, affordance: &str) -> Result<Vec<PathBuf>, StageError> {
+    let dir = scene_dir.join(affordance);
+    let rd = std::fs::read_dir(&dir).map_err(|e| {
+        StageError::invalid_input(
+            &dir,
+            format!(
+                "no feature shards for affordance {affordance:?} ({e}); featurise must list it \
+                 in its `affordances` param"
+            ),
+        )
+    })?;
+    let mut out = Vec::new();
+    for e in rd {
+        let e = e.map_err(|e| StageError::io("list directory", &dir, e))?;
+        let p = e.path();
+        if p.extension().is_some_and(|x| x == "parquet") {
+            out.push(p);
+        }
+    }
+    out.sort();
+    if out.is_empty() {
+        return Err(StageError::invalid_input(&dir, "holds no .parquet shard"));
+    }
+    Ok(out)
+}
+
+fn bad(path: &Path, msg: impl Into<String>) -> StageError {
+    StageError::invalid_input(path, msg)
+}
+
+/// Which columns of a shard become features.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FeatureGroups {
+    /// `dist_*` columns.
+    #[serde(default = "yes")]
+    pub distance: bool,
+    /// `coll_*` columns.
+    #[serde(default = "yes")]
+    pub collision: bool,
+    /// The `normals` list (int8 ÷ 127).
+    #[serde(default = "yes")]
+    pub normals: bool,
+}
+
+fn yes() -> bool {
+    true
+}
+
+impl Default for FeatureGroups {
+    fn default() -> Self {
+        Self::ALL
+    }
+}
+
+impl FeatureGroups {
+    /// Everything.
+    pub const ALL: FeatureGroups = FeatureGroups {
+        distance: true,
+        collision: true,
+        normals: true,
+    };
+}
+
+/// Pose columns read with the features (for maps and label joins).
+#[derive(Debug, Clone, Default)]
+pub struct Poses {
+    /// Grid cell and level/heading indices.
+    pub ix: Vec<u32>,
+    /// Grid cell y index.
+    pub iy: Vec<u32>,
+    /// z level.
+    pub iz: Vec<i8>,
+    /// Heading index.
+    pub itheta: Vec<u16>,
+    /// Pose in the grid's aligned frame: x, y, z (m), θ (rad).
+    pub pose: Vec<[f32; 4]>,
+}
+
+/// Read one shard: appends its features to `x` (row-major); returns its rows.
+///
+/// # Errors
+/// A clear error naming the file when it is unreadable or lacks a column.
+pub fn read_shard(
+    path: &Path,
+    groups: FeatureGroups,
+    x: &mut Vec<f32>,
+    names: &mut Option<Vec<String>>,
+) -> Result<usize, StageError> {
+    let f = File::open(path).map_err(|e| StageError::io("open", path, e))?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(f)
+        .map_err(|e| bad(path, format!("not a readable Parquet feature shard: {e}")))?;
+    let schema = builder.schema().clone();
+    let mut dist = Vec::new();
+    let mut coll = Vec::new();
+    let mut normals = None;
+    let mut my_names = Vec::new();
+    for (k, field) in schema.fields().iter().enumerate() {
+        let n = field.name();
+        if groups.distance && n.starts_with("dist_") {
+            dist.push(k);
+            my_names.push(n.clone());
+        }
+    }
+    for (k, field) in schema.fields().iter().enumerate() {
+        if groups.collision && field.name().starts_with("coll_") {
+            coll.push(k);
+            my_names.push(field.name().clone());
+        }
+    }
+    let mut width_normals = 0usize;
+    if groups.normals
+        && let Ok(k) = schema.index_of("normals")
+        && let DataType::FixedSizeList(_, len) = schema.field(k).data_type()
+    {
+        width_normals = *len as usize;
+        normals = Some(k);
+        for j in 0..width_normals {
+            my_names.push(format!("normal_{j}"));
+        }
+    }
+    if my_names.is_empty() {
+        return Err(bad(
+            path,
+            "has none of the selected feature columns (dist_*, coll_*, normals)",
+        ));
+    }
+    match names {
+        Some(prev) if *prev != my_names => {
+            return Err(bad(
+                path,
+                format!(
+                    "its feature columns differ from the other shards' ({} vs {} columns): \
+                     every scene must be featurised with the same params",
+                    my_names.len(),
+                    prev.len()
+                ),
+            ));
+        }
+        Some(_) => {}
+        None => *names = Some(my_names.clone()),
+    }
+    let d = my_names.len();
+    let reader = builder
+        .with_batch_size(8192)
+        .build()
+        .map_err(|e| bad(path, e.to_string()))?;
+    let mut rows = 0usize;
+    for batch in reader {
+        let batch = batch.map_err(|e| bad(path, format!("unreadable row group: {e}")))?;
+        let n = batch.num_rows();
+        let start = x.len();
+        x.resize(start + n * d, 0.0);
+        let out = &mut x[start..];
+        let mut col = 0usize;
+        for &k in &dist {
+            let a = batch
+                .column(k)
+                .as_primitive_opt::<Float32Type>()
+                .ok_or_else(|| bad(path, format!("column {} is not float32", schema.field(k).name())))?;
+            for (i, v) in a.values().iter().enumerate() {
+                if !v.is_finite() {
+                    return Err(bad(
+                        path,
+                        format!("non-finite {} at row {}", schema.field(k).name(), rows + i),
+                    ));
+                }
+                out[i * d + col] = *v;
+            }
+            col += 1;
+        }
+        for &k in &coll {
+            let a = batch
+                .column(k)
+                .as_primitive_opt::<UInt8Type>()
+                .ok_or_else(|| bad(path, format!("column {} is not uint8", schema.field(k).name())))?;
+            for (i, v) in a.values().iter().enumerate() {
+                out[i * d + col] = f32::from(*v);
+            }
+            col += 1;
+        }
+        if let Some(k) = normals {
+            let l: &FixedSizeListArray = batch
+                .column(k)
+                .as_fixed_size_list_opt()
+                .ok_or_else(|| bad(path, "column normals is not a fixed-size list"))?;
+            let vals = l
+                .values()
+                .as_primitive_opt::<Int8Type>()
+                .ok_or_else(|| bad(path, "normals values are not int8"))?;
+            let vals = &vals.values()[l.offset() * width_normals..];
+            for i in 0..n {
+                for j in 0..width_normals {
+                    out[i * d + col + j] = f32::from(vals[i * width_normals + j]) / 127.0;
+                }
+            }
+        }
+        if batch.columns().iter().any(|c| c.null_count() > 0) {
+            return Err(bad(path, "holds null values; feature shards are written without nulls"));
+        }
+        rows += n;
+    }
+    Ok(rows)
+}
+
+/// Load one affordance's examples from every scene's feature directory (scene id → the
+/// featurise output directory), with labels from `positives` (scene → sorted positive rows).
+///
+/// # Errors
+/// When a shard is unreadable, scenes disagree on the feature columns, or a positive row lies
+/// beyond its scene's rows (labels computed from other features).
+pub fn load_examples(
+    features: &BTreeMap<String, PathBuf>,
+    affordance: &str,
+    groups: FeatureGroups,
+    positives: &BTreeMap<String, Vec<u32>>,
+) -> Result<Examples, StageError> {
+    let mut x = Vec::new();
+    let mut names = None;
+    let mut scenes = BTreeMap::new();
+    let mut n = 0usize;
+    for (scene, dir) in features {
+        let start = n;
+        for f in shard_files(dir, affordance)? {
+            n += read_shard(&f, groups, &mut x, &mut names)?;
+        }
+        scenes.insert(scene.clone(), start..n);
+    }
+    let names = names.unwrap_or_default();
+    let d = names.len();
+    let mut y = vec![false; n];
+    for (scene, rows) in positives {
+        let Some(r) = scenes.get(scene) else { continue };
+        for &i in rows {
+            let i = i as usize;
+            if r.start + i >= r.end {
+                return Err(StageError::Failed(format!(
+                    "label row {i} of scene {scene:?} is beyond its {} feature rows: the split \
+                     was computed from other features (rerun the split stage)",
+                    r.len()
+                )));
+            }
+            y[r.start + i] = true;
+        }
+    }
+    Ok(Examples {
+        names,
+        m: Matrix { n, d, x },
+        y,
+        scenes,
+    })
+}
+
+/// Read only the pose columns of one shard (for label joins and maps).
+///
+/// # Errors
+/// When the file is unreadable or lacks a pose column.
+pub fn read_poses(path: &Path, out: &mut Poses) -> Result<usize, StageError> {
+    use arrow::datatypes::{UInt16Type, UInt32Type};
+    use parquet::arrow::ProjectionMask;
+    const COLS: [&str; 8] = ["ix", "iy", "iz", "itheta", "x_m", "y_m", "z_m", "theta_rad"];
+    let f = File::open(path).map_err(|e| StageError::io("open", path, e))?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(f)
+        .map_err(|e| bad(path, format!("not a readable Parquet feature shard: {e}")))?;
+    for c in COLS {
+        if builder.schema().index_of(c).is_err() {
+            return Err(bad(path, format!("lacks the pose column {c:?}")));
+        }
+    }
+    let mask = ProjectionMask::columns(builder.parquet_schema(), COLS);
+    let reader = builder
+        .with_projection(mask)
+        .with_batch_size(65536)
+        .build()
+        .map_err(|e| bad(path, e.to_string()))?;
+    let mut rows = 0;
+    for batch in reader {
+        let batch = batch.map_err(|e| bad(path, format!("unreadable row group: {e}")))?;
+        let col = |c: &str| batch.column_by_name(c).ok_or_else(|| bad(path, format!("lacks {c}")));
+        let err = |c: &str| bad(path, format!("pose column {c} has the wrong type"));
+        let ix = col("ix")?.as_primitive_opt::<UInt32Type>().ok_or_else(|| err("ix"))?.clone();
+        let iy = col("iy")?.as_primitive_opt::<UInt32Type>().ok_or_else(|| err("iy"))?.clone();
+        let iz = col("iz")?.as_primitive_opt::<Int8Type>().ok_or_else(|| err("iz"))?.clone();
+        let it = col("itheta")?.as_primitive_opt::<UInt16Type>().ok_or_else(|| err("itheta"))?.clone();
+        let mut f32s = Vec::new();
+        for c in ["x_m", "y_m", "z_m", "theta_rad"] {
+            f32s.push(col(c)?.as_primitive_opt::<Float32Type>().ok_or_else(|| err(c))?.clone());
+        }
+        out.ix.extend_from_slice(ix.values());
+        out.iy.extend_from_slice(iy.values());
+        out.iz.extend_from_slice(iz.values());
+        out.itheta.extend_from_slice(it.values());
+        for i in 0..batch.num_rows() {
+            let p = [f32s[0].value(i), f32s[1].value(i), f32s[2].value(i), f32s[3].value(i)];
+            if p.iter().any(|v| !v.is_finite()) {
+                return Err(bad(path, format!("non-finite pose at row {}", rows + i)));
+            }
+            out.pose.push(p);
+        }
+        rows += batch.num_rows();
+    }
+    Ok(rows)
+}

@@ -1,0 +1,256 @@
+//! A linear L1-loss SVM by dual coordinate descent with shrinking — the liblinear algorithm
+//! (Hsieh, Chang, Lin, Keerthi & Sundararajan 2008, Algorithm 3) — with a cost per class:
+//!
+//! min ½‖w‖² + Σ_i C_{y_i} max(0, 1 − y_i w·z_i),
+//!
+//! z_i the standardised features with a bias feature 1 (regularised, as liblinear's `-B 1`).
+//! The dual variables α_i ∈ [0, C_{y_i}] are updated one at a time in a seeded random order;
+//! variables at a bound whose projected gradient points outwards past the previous sweep's
+//! extremes are shrunk away, and the run stops when the projected-gradient spread is below ε on
+//! the full set. Sequential, so deterministic for a seed whatever the thread count.
+
+use serde::{Deserialize, Serialize};
+
+use super::data::{Matrix, Standardiser};
+use super::ssvm::dot;
+use crate::synth::rng::Rng;
+
+/// Solver settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DcdSettings {
+    /// Cost of a positive example's slack.
+    pub c_pos: f64,
+    /// Cost of a negative example's slack.
+    pub c_neg: f64,
+    /// Stop when max PG − min PG ≤ ε (liblinear's default 0.1; ours is tighter).
+    pub epsilon: f64,
+    /// Sweep cap.
+    pub max_epochs: u32,
+    /// Shuffling seed.
+    pub seed: u64,
+    /// Shrinking on/off.
+    pub shrinking: bool,
+}
+
+impl Default for DcdSettings {
+    fn default() -> Self {
+        Self {
+            c_pos: 1.0,
+            c_neg: 1.0,
+            epsilon: 0.01,
+            max_epochs: 1000,
+            seed: 1,
+            shrinking: true,
+        }
+    }
+}
+
+/// A trained linear SVM.
+#[derive(Debug, Clone)]
+pub struct DcdFit {
+    /// Weights in the standardised space, bias last.
+    pub w: Vec<f64>,
+    /// Dual variables, in the order of the training rows.
+    pub alpha: Vec<f64>,
+    /// Sweeps done.
+    pub epochs: u32,
+    /// Whether ε was reached before the sweep cap.
+    pub converged: bool,
+}
+
+impl DcdFit {
+    /// The part of w contributed by positive examples (Σ_{y_i = +1} α_i z_i), used by Z-SVM.
+    pub fn positive_part(&self, m: &Matrix, y: &[bool], rows: &[u32], st: &Standardiser) -> Vec<f64> {
+        let mut wp = vec![0.0; m.d + 1];
+        let mut z = vec![0.0; m.d + 1];
+        for (k, &i) in rows.iter().enumerate() {
+            if y[i as usize] && self.alpha[k] > 0.0 {
+                st.z_into(m.row(i as usize), &mut z);
+                for (a, b) in wp.iter_mut().zip(&z) {
+                    *a += self.alpha[k] * b;
+                }
+            }
+        }
+        wp
+    }
+}
+
+/// The primal objective of `w` on `rows`.
+pub fn primal_objective(
+    m: &Matrix,
+    y: &[bool],
+    rows: &[u32],
+    st: &Standardiser,
+    s: &DcdSettings,
+    w: &[f64],
+) -> f64 {
+    let mut z = vec![0.0; m.d + 1];
+    let mut loss = 0.0;
+    for &i in rows {
+        st.z_into(m.row(i as usize), &mut z);
+        let yi = y[i as usize];
+        let sgn = if yi { 1.0 } else { -1.0 };
+        let c = if yi { s.c_pos } else { s.c_neg };
+        loss += c * (1.0 - sgn * dot(w, &z)).max(0.0);
+    }
+    0.5 * dot(w, w) + loss
+}
+
+/// Train on `rows`.
+pub fn train(m: &Matrix, y: &[bool], rows: &[u32], st: &Standardiser, s: &DcdSettings) -> DcdFit {
+    let dim = m.d + 1;
+    let n = rows.len();
+    let mut w = vec![0.0; dim];
+    let mut alpha = vec![0.0; n];
+    let mut z = vec![0.0; dim];
+    let qd: Vec<f64> = rows
+        .iter()
+        .map(|&i| {
+            st.z_into(m.row(i as usize), &mut z);
+            dot(&z, &z)
+        })
+        .collect();
+    let mut rng = Rng::new(s.seed);
+    let mut active: Vec<usize> = (0..n).collect();
+    let mut active_len = n;
+    let (mut pg_max_old, mut pg_min_old) = (f64::INFINITY, f64::NEG_INFINITY);
+    let mut epochs = 0;
+    let mut converged = false;
+    while epochs < s.max_epochs {
+        epochs += 1;
+        rng.shuffle(&mut active[..active_len]);
+        let (mut pg_max, mut pg_min) = (f64::NEG_INFINITY, f64::INFINITY);
+        let mut k = 0;
+        while k < active_len {
+            let idx = active[k];
+            let row = rows[idx] as usize;
+            let yi = y[row];
+            let sgn = if yi { 1.0 } else { -1.0 };
+            let u = if yi { s.c_pos } else { s.c_neg };
+            st.z_into(m.row(row), &mut z);
+            let g = sgn * dot(&w, &z) - 1.0;
+            let a = alpha[idx];
+            let mut pg = 0.0;
+            if a == 0.0 {
+                if s.shrinking && g > pg_max_old {
+                    active_len -= 1;
+                    active.swap(k, active_len);
+                    continue;
+                } else if g < 0.0 {
+                    pg = g;
+                }
+            } else if a == u {
+                if s.shrinking && g < pg_min_old {
+                    active_len -= 1;
+                    active.swap(k, active_len);
+                    continue;
+                } else if g > 0.0 {
+                    pg = g;
+                }
+            } else {
+                pg = g;
+            }
+            pg_max = pg_max.max(pg);
+            pg_min = pg_min.min(pg);
+            if pg.abs() > 1e-12 {
+                let new = (a - g / qd[idx]).clamp(0.0, u);
+                let step = (new - a) * sgn;
+                alpha[idx] = new;
+                for (wj, zj) in w.iter_mut().zip(&z) {
+                    *wj += step * zj;
+                }
+            }
+            k += 1;
+        }
+        if pg_max - pg_min <= s.epsilon {
+            if active_len == n {
+                converged = true;
+                break;
+            }
+            // Re-check every variable without shrinking.
+            active_len = n;
+            pg_max_old = f64::INFINITY;
+            pg_min_old = f64::NEG_INFINITY;
+            continue;
+        }
+        pg_max_old = if pg_max <= 0.0 { f64::INFINITY } else { pg_max };
+        pg_min_old = if pg_min >= 0.0 { f64::NEG_INFINITY } else { pg_min };
+    }
+    DcdFit {
+        w,
+        alpha,
+        epochs,
+        converged,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::learn::qp::svm_primal;
+
+    #[test]
+    fn matches_the_direct_qp() {
+        let mut rng = Rng::new(21);
+        for case in 0..16 {
+            let n = 20 + 3 * case;
+            let d = 3;
+            let rows: Vec<Vec<f32>> = (0..n)
+                .map(|_| (0..d).map(|_| rng.normal() as f32).collect())
+                .collect();
+            let y: Vec<bool> = rows
+                .iter()
+                .map(|r| f64::from(r[0]) - 0.7 * f64::from(r[2]) + 0.6 * rng.normal() > 0.8)
+                .collect();
+            let m = Matrix::from_rows(&rows);
+            let all: Vec<u32> = (0..n as u32).collect();
+            let st = if case % 2 == 0 {
+                Standardiser::fit(&m, &all)
+            } else {
+                Standardiser::identity(d)
+            };
+            let s = DcdSettings {
+                c_pos: [1.0, 5.0, 0.3, 20.0][case % 4],
+                c_neg: [1.0, 0.5, 0.3, 1.0][case % 4],
+                epsilon: 1e-6,
+                max_epochs: 100_000,
+                seed: case as u64,
+                shrinking: case % 3 != 0,
+            };
+            let fit = train(&m, &y, &all, &st, &s);
+            assert!(fit.converged, "case {case}");
+            let z: Vec<Vec<f64>> = rows
+                .iter()
+                .map(|r| {
+                    let mut v = vec![0.0; d + 1];
+                    st.z_into(r, &mut v);
+                    v
+                })
+                .collect();
+            let cost: Vec<f64> = y.iter().map(|&l| if l { s.c_pos } else { s.c_neg }).collect();
+            let qp = svm_primal(&z, &y, &cost).unwrap();
+            let ours = primal_objective(&m, &y, &all, &st, &s, &fit.w);
+            assert!(
+                (ours - qp.objective).abs() <= 1e-5 * qp.objective.max(1.0),
+                "case {case}: DCD {ours} vs QP {}",
+                qp.objective
+            );
+            for j in 0..=d {
+                assert!((fit.w[j] - qp.x[j]).abs() < 1e-3, "case {case}: w {:?} vs {:?}", fit.w, &qp.x[..=d]);
+            }
+            // w = Σ α_i y_i z_i.
+            let wp = fit.positive_part(&m, &y, &all, &st);
+            let mut wn = vec![0.0; d + 1];
+            for (k, zi) in z.iter().enumerate() {
+                if !y[k] {
+                    for j in 0..=d {
+                        wn[j] -= fit.alpha[k] * zi[j];
+                    }
+                }
+            }
+            for j in 0..=d {
+                assert!((wp[j] + wn[j] - fit.w[j]).abs() < 1e-9);
+            }
+        }
+    }
+}

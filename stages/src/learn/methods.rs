@@ -1,0 +1,731 @@
+//! The training methods — the F1-optimised S-SVM and the baselines of the S-SVM paper's Table 3,
+//! a tuned plain SVM and the second paper's Gaussian likelihood model — with their
+//! hyper-parameter grids, validation-based selection and threshold rules.
+//!
+//! | method | trains | hyper-parameters (default grid) | threshold (default) |
+//! |---|---|---|---|
+//! | `ssvm_f1` | structural SVM, contingency loss (F1) | C ∈ {1, 10, 100}, and the iterate | validation F1 |
+//! | `linear_svm_tuned` | SVM, one cost | C ∈ {0.01, 0.1, 1} | validation F1 |
+//! | `random_undersampling` | SVM on all positives + r·n₊ random negatives | r ∈ {1, 3, 10, 30} × C | zero |
+//! | `focused_resampling` | SVM on all positives + the r·n₊ negatives an initial SVM scores highest (nearest the boundary) | r × C | zero |
+//! | `z_svm` | SVM, then positive support vectors' weight × z | z ∈ 1…1000 (25 log steps) × C | zero |
+//! | `different_cost` | SVM with C₊ / C₋ = n₋ / n₊ | C₋ = C | zero |
+//! | `gaussian` | per-joint N(μ_i, σ_i) of distances on positives × collision probability | — | validation F1 |
+//!
+//! Every choice (hyper-parameters, the S-SVM iterate, tuned thresholds) is made on the
+//! validation scenes by F1. "zero" is the method's own decision rule (score > 0) as published;
+//! `threshold = "validation_f1"` tunes any method's offset instead. For the S-SVM the offset is
+//! tuned by default: measured on our imbalanced data (see the train stage's trace), sign(w·z)
+//! of the F1-optimal w predicts several times too many positives, as does SVM-perf's.
+
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::contingency::TableLoss;
+use super::data::{Examples, Matrix, RawLinear, Standardiser};
+use super::dcd::{self, DcdSettings};
+use super::metrics::{Prf, best_f1_threshold, prf_at};
+use super::ssvm::{self, Iterate, SsvmSettings, Stop};
+use crate::synth::rng::Rng;
+
+/// A training method.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Method {
+    /// The F1-optimised structural SVM.
+    SsvmF1,
+    /// A plain linear SVM with its threshold tuned on validation.
+    LinearSvmTuned,
+    /// Random undersampling of negatives.
+    RandomUndersampling,
+    /// Focused resampling near an initial SVM's boundary.
+    FocusedResampling,
+    /// Z-SVM.
+    ZSvm,
+    /// Different costs per class.
+    DifferentCost,
+    /// The Gaussian likelihood model.
+    Gaussian,
+}
+
+impl Method {
+    /// Every method, in report order.
+    pub const ALL: [Method; 7] = [
+        Method::SsvmF1,
+        Method::LinearSvmTuned,
+        Method::RandomUndersampling,
+        Method::FocusedResampling,
+        Method::ZSvm,
+        Method::DifferentCost,
+        Method::Gaussian,
+    ];
+    /// The snake_case name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::SsvmF1 => "ssvm_f1",
+            Method::LinearSvmTuned => "linear_svm_tuned",
+            Method::RandomUndersampling => "random_undersampling",
+            Method::FocusedResampling => "focused_resampling",
+            Method::ZSvm => "z_svm",
+            Method::DifferentCost => "different_cost",
+            Method::Gaussian => "gaussian",
+        }
+    }
+    /// The default threshold rule.
+    pub fn default_threshold(self) -> ThresholdRule {
+        match self {
+            Method::SsvmF1 | Method::LinearSvmTuned | Method::Gaussian => {
+                ThresholdRule::ValidationF1
+            }
+            _ => ThresholdRule::Zero,
+        }
+    }
+}
+
+/// How the decision offset is set.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ThresholdRule {
+    /// Positive where score > 0: the method's own rule.
+    Zero,
+    /// The F1-best threshold on the validation scenes.
+    ValidationF1,
+}
+
+/// The `train` stage's params: the method and its settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MethodParams {
+    /// The method.
+    pub method: Method,
+    /// Affordances to train (default: every affordance of the split).
+    #[serde(default)]
+    pub affordances: Option<Vec<crate::synth::room::Affordance>>,
+    /// Folds to train (default: all).
+    #[serde(default)]
+    pub folds: Option<Vec<u32>>,
+    /// Feature groups used.
+    #[serde(default)]
+    pub features: super::data::FeatureGroups,
+    /// Seed (solver order, undersampling).
+    #[serde(default = "d_seed")]
+    pub seed: u64,
+    /// C values tried (S-SVM: the structural C; SVMs: the per-example cost).
+    #[serde(default)]
+    pub c_grid: Option<Vec<f64>>,
+    /// Negatives per positive tried (undersampling, focused resampling).
+    #[serde(default)]
+    pub ratio_grid: Option<Vec<f64>>,
+    /// z values tried (Z-SVM).
+    #[serde(default)]
+    pub z_grid: Option<Vec<f64>>,
+    /// The threshold rule (default per method).
+    #[serde(default)]
+    pub threshold: Option<ThresholdRule>,
+    /// The S-SVM's loss.
+    #[serde(default = "d_loss")]
+    pub loss: TableLoss,
+    /// The S-SVM's ε.
+    #[serde(default = "d_eps")]
+    pub epsilon: f64,
+    /// The S-SVM's iteration cap.
+    #[serde(default = "d_iters")]
+    pub max_iterations: u32,
+    /// The S-SVM drops a plane after this many iterations with α = 0.
+    #[serde(default = "d_drop")]
+    pub drop_after: u32,
+    /// The SVM solver's ε (projected-gradient spread).
+    #[serde(default = "d_dcd_eps")]
+    pub svm_epsilon: f64,
+    /// The SVM solver's sweep cap.
+    #[serde(default = "d_epochs")]
+    pub svm_max_epochs: u32,
+    /// The Gaussian model's smallest σ, metres.
+    #[serde(default = "d_sigma")]
+    pub min_sigma_m: f64,
+}
+
+fn d_seed() -> u64 {
+    1
+}
+fn d_loss() -> TableLoss {
+    TableLoss::F1
+}
+fn d_eps() -> f64 {
+    1e-3
+}
+fn d_iters() -> u32 {
+    200
+}
+fn d_drop() -> u32 {
+    50
+}
+fn d_dcd_eps() -> f64 {
+    0.01
+}
+fn d_epochs() -> u32 {
+    1000
+}
+fn d_sigma() -> f64 {
+    0.01
+}
+
+impl MethodParams {
+    /// Defaults for `method`.
+    pub fn new(method: Method) -> Self {
+        Self {
+            method,
+            affordances: None,
+            folds: None,
+            features: super::data::FeatureGroups::ALL,
+            seed: d_seed(),
+            c_grid: None,
+            ratio_grid: None,
+            z_grid: None,
+            threshold: None,
+            loss: d_loss(),
+            epsilon: d_eps(),
+            max_iterations: d_iters(),
+            drop_after: d_drop(),
+            svm_epsilon: d_dcd_eps(),
+            svm_max_epochs: d_epochs(),
+            min_sigma_m: d_sigma(),
+        }
+    }
+}
+
+impl MethodParams {
+    /// Check every value.
+    ///
+    /// # Errors
+    /// A [`pipeline::ParamError`] naming the key.
+    pub fn validate(&self) -> Result<(), pipeline::ParamError> {
+        use pipeline::ParamError;
+        let m = self.method;
+        let grid = |key: &str, g: &Option<Vec<f64>>, lo: f64, applies: &[Method]| {
+            if let Some(v) = g {
+                if !applies.contains(&m) {
+                    return Err(ParamError::invalid(
+                        key,
+                        v,
+                        &format!(
+                            "applies to {} only, not {}",
+                            applies.iter().map(|a| a.name()).collect::<Vec<_>>().join(", "),
+                            m.name()
+                        ),
+                    ));
+                }
+                if v.is_empty() || v.iter().any(|x| !(x.is_finite() && *x > lo)) {
+                    return Err(ParamError::invalid(key, v, &format!("must be a non-empty list of numbers > {lo}")));
+                }
+            }
+            Ok(())
+        };
+        use Method::*;
+        grid("c_grid", &self.c_grid, 0.0, &[SsvmF1, LinearSvmTuned, RandomUndersampling, FocusedResampling, ZSvm, DifferentCost])?;
+        grid("ratio_grid", &self.ratio_grid, 0.0, &[RandomUndersampling, FocusedResampling])?;
+        grid("z_grid", &self.z_grid, 0.0, &[ZSvm])?;
+        if let TableLoss::FBeta { beta } = self.loss
+            && !(beta.is_finite() && beta > 0.0)
+        {
+            return Err(ParamError::out_of_range("loss.beta", beta, "> 0"));
+        }
+        for (k, v) in [("epsilon", self.epsilon), ("svm_epsilon", self.svm_epsilon), ("min_sigma_m", self.min_sigma_m)] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(ParamError::out_of_range(k, v, "> 0"));
+            }
+        }
+        if self.max_iterations == 0 || self.svm_max_epochs == 0 {
+            return Err(ParamError::out_of_range(
+                "max_iterations",
+                (self.max_iterations, self.svm_max_epochs),
+                "max_iterations and svm_max_epochs >= 1",
+            ));
+        }
+        let f = self.features;
+        if !(f.distance || f.collision || f.normals) {
+            return Err(ParamError::invalid("features", f, "must select at least one group"));
+        }
+        if m == Gaussian && !f.distance {
+            return Err(ParamError::invalid("features.distance", false, "the Gaussian model needs the distance features"));
+        }
+        Ok(())
+    }
+    /// The C grid in effect.
+    pub fn c_grid(&self, m: Method) -> Vec<f64> {
+        self.c_grid.clone().unwrap_or_else(|| match m {
+            Method::SsvmF1 => vec![1.0, 10.0, 100.0],
+            Method::Gaussian => vec![],
+            _ => vec![0.01, 0.1, 1.0],
+        })
+    }
+    /// The ratio grid in effect.
+    pub fn ratio_grid(&self) -> Vec<f64> {
+        self.ratio_grid
+            .clone()
+            .unwrap_or_else(|| vec![1.0, 3.0, 10.0, 30.0])
+    }
+    /// The z grid in effect.
+    pub fn z_grid(&self) -> Vec<f64> {
+        self.z_grid.clone().unwrap_or_else(|| {
+            (0..25).map(|k| 10f64.powf(3.0 * f64::from(k) / 24.0)).collect()
+        })
+    }
+}
+
+/// The Gaussian likelihood model of the object-search paper (eqs. 6–7), on raw features.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GaussianModel {
+    /// Columns of the distance features.
+    pub dist_cols: Vec<usize>,
+    /// Columns of the collision features.
+    pub coll_cols: Vec<usize>,
+    /// Per-joint means (m).
+    pub mu: Vec<f64>,
+    /// Per-joint standard deviations (m).
+    pub sigma: Vec<f64>,
+}
+
+/// The log of eq. 7 where P(C|X) = 0 (every joint collides).
+pub const LOG_ZERO: f64 = -1e30;
+
+impl GaussianModel {
+    /// ln P(A | X, λ) = ln P(C | X) + Σ ln N(d_i; μ_i, σ_i).
+    pub fn score(&self, row: &[f32]) -> f64 {
+        let n = self.coll_cols.len().max(1) as f64;
+        let c: f64 = self.coll_cols.iter().map(|&j| f64::from(row[j])).sum();
+        let pc = 1.0 - c / n;
+        if pc <= 0.0 {
+            return LOG_ZERO;
+        }
+        let mut ll = pc.ln();
+        for ((&j, mu), sd) in self.dist_cols.iter().zip(&self.mu).zip(&self.sigma) {
+            let e = (f64::from(row[j]) - mu) / sd;
+            ll += -0.5 * e * e - sd.ln() - 0.5 * (2.0 * std::f64::consts::PI).ln();
+        }
+        ll
+    }
+}
+
+/// A trained scoring function.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum Scorer {
+    /// A linear model on raw features (standardisation folded in).
+    Linear {
+        /// s(x) = c + v·x.
+        raw: RawLinear,
+        /// The same model in the standardised space, bias last.
+        w_standardised: Vec<f64>,
+    },
+    /// The Gaussian likelihood model.
+    Gaussian(GaussianModel),
+}
+
+impl Scorer {
+    fn linear(w: &[f64], st: &Standardiser) -> Self {
+        Scorer::Linear {
+            raw: RawLinear::from_standardised(w, st),
+            w_standardised: w.to_vec(),
+        }
+    }
+    /// Scores of `rows` (parallel, deterministic).
+    pub fn scores(&self, m: &Matrix, rows: &[u32]) -> Vec<f64> {
+        match self {
+            Scorer::Linear { raw, .. } => raw.scores(m, rows),
+            Scorer::Gaussian(g) => rows.par_iter().map(|&i| g.score(m.row(i as usize))).collect(),
+        }
+    }
+}
+
+/// One hyper-parameter candidate and how it did on validation.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Candidate {
+    /// The hyper-parameters.
+    pub hyper: BTreeMap<String, f64>,
+    /// Validation P/R/F1 at the threshold rule.
+    pub validation: Prf,
+    /// The threshold.
+    pub threshold: f64,
+    /// Seconds to train it.
+    pub train_time_s: f64,
+}
+
+/// The S-SVM's per-iteration trace.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct IterateTrace {
+    /// The iterate's statistics.
+    #[serde(flatten)]
+    pub it: Iterate,
+    /// Validation F1 at threshold 0.
+    pub validation_f1_zero: f64,
+    /// Validation F1 at its best threshold.
+    pub validation_f1_tuned: f64,
+    /// Predicted positives on validation at threshold 0, over the true count.
+    pub validation_predicted_over_true_zero: f64,
+}
+
+/// What training a method produced.
+#[derive(Debug, Clone)]
+pub struct Trained {
+    /// The model.
+    pub scorer: Scorer,
+    /// Predict positive where score > threshold.
+    pub threshold: f64,
+    /// The rule that set it.
+    pub threshold_rule: ThresholdRule,
+    /// The selected hyper-parameters.
+    pub hyper: BTreeMap<String, f64>,
+    /// Every candidate tried.
+    pub candidates: Vec<Candidate>,
+    /// Validation P/R/F1 of the model.
+    pub validation: Prf,
+    /// S-SVM: the selected C's iterations (every iterate's w in `iterates`).
+    pub trace: Vec<IterateTrace>,
+    /// S-SVM: every iterate's w of the selected C.
+    pub iterates: Vec<Vec<f64>>,
+    /// S-SVM: why it stopped; SVMs: whether every fit converged.
+    pub converged: bool,
+}
+
+/// Apply a threshold rule to validation scores.
+fn decide(rule: ThresholdRule, scores: &[f64], y: &[bool]) -> (f64, Prf) {
+    match rule {
+        ThresholdRule::Zero => (0.0, prf_at(scores, y, 0.0)),
+        ThresholdRule::ValidationF1 => best_f1_threshold(scores, y),
+    }
+}
+
+/// The training context shared by the candidates.
+pub struct Fold<'a> {
+    /// All examples of the affordance.
+    pub ex: &'a Examples,
+    /// Training rows.
+    pub train: &'a [u32],
+    /// Validation rows.
+    pub validation: &'a [u32],
+    /// Standardisation fitted on `train`.
+    pub st: &'a Standardiser,
+    /// Seed.
+    pub seed: u64,
+}
+
+impl Fold<'_> {
+    fn val_labels(&self) -> Vec<bool> {
+        self.validation
+            .iter()
+            .map(|&i| self.ex.y[i as usize])
+            .collect()
+    }
+    fn svm(&self, rows: &[u32], c_pos: f64, c_neg: f64, p: &MethodParams) -> dcd::DcdFit {
+        dcd::train(
+            &self.ex.m,
+            &self.ex.y,
+            rows,
+            self.st,
+            &DcdSettings {
+                c_pos,
+                c_neg,
+                epsilon: p.svm_epsilon,
+                max_epochs: p.svm_max_epochs,
+                seed: self.seed,
+                shrinking: true,
+            },
+        )
+    }
+}
+
+/// Train `method` on a fold, selecting everything on its validation rows.
+///
+/// # Errors
+/// When the fold has no positives in training or validation, the QP solver fails, or the
+/// Gaussian model lacks distance features.
+pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
+    let method = p.method;
+    let (tp, tn) = f.ex.counts(f.train);
+    let (vp, _) = f.ex.counts(f.validation);
+    if tp == 0 || tn == 0 || vp == 0 {
+        return Err(format!(
+            "the fold has {tp} positive and {tn} negative training examples and {vp} positive \
+             validation examples; every part needs positives (and training negatives)"
+        ));
+    }
+    let rule = p.threshold.unwrap_or(method.default_threshold());
+    let yv = f.val_labels();
+    let m = &f.ex.m;
+    // Linear candidates: (hyper, w, seconds, converged).
+    let linear: Vec<(BTreeMap<String, f64>, Vec<f64>, f64, bool)>;
+    let hy = |pairs: &[(&str, f64)]| -> BTreeMap<String, f64> {
+        pairs.iter().map(|(k, v)| ((*k).to_owned(), *v)).collect()
+    };
+    match method {
+        Method::SsvmF1 => return fit_ssvm(p, f, rule, &yv),
+        Method::Gaussian => return fit_gaussian(p, f, rule, &yv),
+        Method::LinearSvmTuned | Method::DifferentCost => {
+            let ratio = tn as f64 / tp as f64;
+            linear = p
+                .c_grid(method)
+                .par_iter()
+                .map(|&c| {
+                    let t = Instant::now();
+                    let cp = if method == Method::DifferentCost { c * ratio } else { c };
+                    let fit = f.svm(f.train, cp, c, p);
+                    let mut h = hy(&[("c", c)]);
+                    if method == Method::DifferentCost {
+                        h.insert("c_pos".into(), cp);
+                    }
+                    (h, fit.w, t.elapsed().as_secs_f64(), fit.converged)
+                })
+                .collect();
+        }
+        Method::RandomUndersampling => {
+            let pos: Vec<u32> = f.train.iter().copied().filter(|&i| f.ex.y[i as usize]).collect();
+            let mut neg: Vec<u32> = f.train.iter().copied().filter(|&i| !f.ex.y[i as usize]).collect();
+            Rng::new(f.seed ^ 0x5eed).shuffle(&mut neg);
+            let jobs: Vec<(f64, f64)> = p
+                .ratio_grid()
+                .iter()
+                .flat_map(|&r| p.c_grid(method).into_iter().map(move |c| (r, c)))
+                .collect();
+            linear = jobs
+                .par_iter()
+                .map(|&(r, c)| {
+                    let t = Instant::now();
+                    let k = ((r * pos.len() as f64).round() as usize).clamp(1, neg.len());
+                    let mut rows: Vec<u32> = pos.iter().chain(&neg[..k]).copied().collect();
+                    rows.sort_unstable();
+                    let fit = f.svm(&rows, c, c, p);
+                    (hy(&[("ratio", r), ("c", c)]), fit.w, t.elapsed().as_secs_f64(), fit.converged)
+                })
+                .collect();
+        }
+        Method::FocusedResampling => {
+            let pos: Vec<u32> = f.train.iter().copied().filter(|&i| f.ex.y[i as usize]).collect();
+            let neg: Vec<u32> = f.train.iter().copied().filter(|&i| !f.ex.y[i as usize]).collect();
+            linear = p
+                .c_grid(method)
+                .par_iter()
+                .flat_map(|&c| {
+                    let t = Instant::now();
+                    let first = f.svm(f.train, c, c, p);
+                    let raw = RawLinear::from_standardised(&first.w, f.st);
+                    let s = raw.scores(m, &neg);
+                    let mut order: Vec<usize> = (0..neg.len()).collect();
+                    order.sort_unstable_by(|&a, &b| s[b].total_cmp(&s[a]).then(a.cmp(&b)));
+                    let t_first = t.elapsed().as_secs_f64();
+                    p.ratio_grid()
+                        .into_iter()
+                        .map(|r| {
+                            let t = Instant::now();
+                            let k = ((r * pos.len() as f64).round() as usize).clamp(1, neg.len());
+                            let mut rows: Vec<u32> = pos.clone();
+                            rows.extend(order[..k].iter().map(|&o| neg[o]));
+                            rows.sort_unstable();
+                            let fit = f.svm(&rows, c, c, p);
+                            (
+                                hy(&[("ratio", r), ("c", c)]),
+                                fit.w,
+                                t_first + t.elapsed().as_secs_f64(),
+                                fit.converged && first.converged,
+                            )
+                        })
+                        .collect::<Vec<_>>()
+                })
+                .collect();
+        }
+        Method::ZSvm => {
+            linear = p
+                .c_grid(method)
+                .par_iter()
+                .flat_map(|&c| {
+                    let t = Instant::now();
+                    let fit = f.svm(f.train, c, c, p);
+                    let wp = fit.positive_part(m, &f.ex.y, f.train, f.st);
+                    let secs = t.elapsed().as_secs_f64();
+                    p.z_grid()
+                        .into_iter()
+                        .map(|z| {
+                            let w: Vec<f64> = fit
+                                .w
+                                .iter()
+                                .zip(&wp)
+                                .map(|(w, wp)| (w - wp) + z * wp)
+                                .collect();
+                            (hy(&[("c", c), ("z", z)]), w, secs, fit.converged)
+                        })
+                        .collect::<Vec<_>>()
+                })
+                .collect();
+        }
+    }
+    // Select among linear candidates by validation F1 (ties: first in grid order).
+    let mut candidates = Vec::with_capacity(linear.len());
+    let mut best: Option<(usize, f64, Prf)> = None;
+    for (k, (h, w, secs, _)) in linear.iter().enumerate() {
+        let s = RawLinear::from_standardised(w, f.st).scores(m, f.validation);
+        let (thr, prf) = decide(rule, &s, &yv);
+        if best.is_none_or(|b| prf.f1 > b.2.f1) {
+            best = Some((k, thr, prf));
+        }
+        candidates.push(Candidate {
+            hyper: h.clone(),
+            validation: prf,
+            threshold: thr,
+            train_time_s: *secs,
+        });
+    }
+    let (k, threshold, validation) = best.ok_or("empty hyper-parameter grid")?;
+    Ok(Trained {
+        scorer: Scorer::linear(&linear[k].1, f.st),
+        threshold,
+        threshold_rule: rule,
+        hyper: linear[k].0.clone(),
+        candidates,
+        validation,
+        trace: vec![],
+        iterates: vec![],
+        converged: linear.iter().all(|c| c.3),
+    })
+}
+
+fn fit_ssvm(
+    p: &MethodParams,
+    f: &Fold<'_>,
+    rule: ThresholdRule,
+    yv: &[bool],
+) -> Result<Trained, String> {
+    let m = &f.ex.m;
+    let mut best: Option<(f64, Trained)> = None;
+    let mut candidates = Vec::new();
+    for c in p.c_grid(Method::SsvmF1) {
+        let t = Instant::now();
+        let settings = SsvmSettings {
+            c,
+            loss: p.loss,
+            epsilon: p.epsilon,
+            max_iterations: p.max_iterations,
+            drop_after: p.drop_after,
+        };
+        let fit = ssvm::train(m, &f.ex.y, f.train, f.st, &settings).map_err(|e| e.to_string())?;
+        let secs = t.elapsed().as_secs_f64();
+        let true_pos = yv.iter().filter(|v| **v).count().max(1) as f64;
+        let mut trace = Vec::with_capacity(fit.iterates.len());
+        let mut pick: Option<(usize, f64, Prf)> = None;
+        for (k, it) in fit.iterates.iter().enumerate() {
+            let s = RawLinear::from_standardised(&it.w, f.st).scores(m, f.validation);
+            let zero = prf_at(&s, yv, 0.0);
+            let tuned = best_f1_threshold(&s, yv);
+            let (thr, prf) = match rule {
+                ThresholdRule::Zero => (0.0, zero),
+                ThresholdRule::ValidationF1 => tuned,
+            };
+            // The first iterate is w = 0; it can only be chosen if nothing better exists.
+            if pick.is_none_or(|b| prf.f1 > b.2.f1) {
+                pick = Some((k, thr, prf));
+            }
+            trace.push(IterateTrace {
+                it: it.clone(),
+                validation_f1_zero: zero.f1,
+                validation_f1_tuned: tuned.1.f1,
+                validation_predicted_over_true_zero: (zero.tp + zero.fp) as f64 / true_pos,
+            });
+        }
+        let (k, thr, prf) = pick.ok_or("no iterate")?;
+        let mut hyper = BTreeMap::new();
+        hyper.insert("c".to_owned(), c);
+        hyper.insert("iteration".to_owned(), k as f64);
+        candidates.push(Candidate {
+            hyper: hyper.clone(),
+            validation: prf,
+            threshold: thr,
+            train_time_s: secs,
+        });
+        if best.as_ref().is_none_or(|b| prf.f1 > b.0) {
+            best = Some((
+                prf.f1,
+                Trained {
+                    scorer: Scorer::linear(&fit.iterates[k].w, f.st),
+                    threshold: thr,
+                    threshold_rule: rule,
+                    hyper,
+                    candidates: vec![],
+                    validation: prf,
+                    iterates: fit.iterates.iter().map(|i| i.w.clone()).collect(),
+                    trace,
+                    converged: fit.stop == Stop::Converged,
+                },
+            ));
+        }
+    }
+    let (_, mut t) = best.ok_or("empty C grid")?;
+    t.candidates = candidates;
+    Ok(t)
+}
+
+fn fit_gaussian(
+    p: &MethodParams,
+    f: &Fold<'_>,
+    rule: ThresholdRule,
+    yv: &[bool],
+) -> Result<Trained, String> {
+    let names = &f.ex.names;
+    let dist_cols: Vec<usize> = (0..names.len()).filter(|&j| names[j].starts_with("dist_")).collect();
+    let coll_cols: Vec<usize> = (0..names.len()).filter(|&j| names[j].starts_with("coll_")).collect();
+    if dist_cols.is_empty() {
+        return Err("the Gaussian model needs the distance features (dist_*)".into());
+    }
+    let t = Instant::now();
+    let pos: Vec<u32> = f.train.iter().copied().filter(|&i| f.ex.y[i as usize]).collect();
+    let n = pos.len() as f64;
+    let mut mu = vec![0.0; dist_cols.len()];
+    for &i in &pos {
+        let r = f.ex.m.row(i as usize);
+        for (k, &j) in dist_cols.iter().enumerate() {
+            mu[k] += f64::from(r[j]);
+        }
+    }
+    for v in &mut mu {
+        *v /= n;
+    }
+    let mut var = vec![0.0; dist_cols.len()];
+    for &i in &pos {
+        let r = f.ex.m.row(i as usize);
+        for (k, &j) in dist_cols.iter().enumerate() {
+            var[k] += (f64::from(r[j]) - mu[k]).powi(2);
+        }
+    }
+    let sigma = var
+        .iter()
+        .map(|v| (v / n).sqrt().max(p.min_sigma_m))
+        .collect();
+    let g = GaussianModel {
+        dist_cols,
+        coll_cols,
+        mu,
+        sigma,
+    };
+    let secs = t.elapsed().as_secs_f64();
+    let scorer = Scorer::Gaussian(g);
+    let s = scorer.scores(&f.ex.m, f.validation);
+    let (threshold, validation) = decide(rule, &s, yv);
+    let hyper = BTreeMap::from([("min_sigma_m".to_owned(), p.min_sigma_m)]);
+    Ok(Trained {
+        scorer,
+        threshold,
+        threshold_rule: rule,
+        hyper: hyper.clone(),
+        candidates: vec![Candidate {
+            hyper,
+            validation,
+            threshold,
+            train_time_s: secs,
+        }],
+        validation,
+        trace: vec![],
+        iterates: vec![],
+        converged: true,
+    })
+}

@@ -1,0 +1,766 @@
+//! Stage kind `split` (dataset-wide): the first stage that reads labels. Joins the label boxes
+//! to the feature shards' poses, tabulates the class imbalance (the S-SVM paper's Table 1) and
+//! assigns scenes to grouped, stratified k folds with a validation part carved from each fold's
+//! training scenes.
+//!
+//! A pose of affordance A's skeleton is positive when its torso position (the shard's grid
+//! frame mapped back to the map frame with the grid's `aligned_from_map`) lies in one of A's
+//! boxes of that scene, each side widened by `position_tol_m`, and its heading lies in the box's
+//! θ range (modulo 2π) widened by `theta_tol_rad`; all other poses are negative.
+//!
+//! Folds: scenes (never split across folds) are shuffled with `seed`; then, affordance by
+//! affordance from the one with the fewest positive scenes, its positive scenes go round-robin
+//! to the folds that still lack it (fewest scenes first), and the remaining scenes fill the
+//! smallest folds. Each fold's validation scenes are taken from its training scenes so they
+//! cover every affordance, then topped up to `validation_fraction`; the training scenes must
+//! keep positives of every affordance. Too few positive scenes for `k` is an error that says so.
+//!
+//! | param | default | meaning |
+//! |---|---|---|
+//! | `k` | `3` | folds (≥ 2) |
+//! | `validation_fraction` | `0.25` | share of each fold's training scenes used for validation |
+//! | `seed` | `1` | shuffling seed |
+//! | `affordances` | all three | which affordances |
+//! | `position_tol_m` | `0.05` | box widening (half a 10 cm voxel) |
+//! | `theta_tol_rad` | `0.0` | θ range widening (the boxes' ranges already hold ±0.3 rad) |
+//!
+//! Output `split/`: `split.json` (folds, per-scene counts, the imbalance table), `imbalance.parquet`
+//! (affordance, scenes, scenes_with_positives, positives, negatives, ratio), `assignment.parquet`
+//! (fold, scene, role = train/validation/test) and `positives.parquet` (affordance, scene, row —
+//! the row index within the scene's shards — and the pose indices ix, iy, iz, itheta).
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use arrow::array::{
+    ArrayRef, AsArray, Float64Array, Int8Array, RecordBatch, StringArray, UInt16Array,
+    UInt32Array, UInt64Array,
+};
+use arrow::datatypes::{DataType, Field, Float64Type, Schema};
+use nalgebra::{Matrix4, Vector4};
+use parquet::arrow::ArrowWriter;
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
+
+use super::data::{Poses, read_poses, shard_files};
+use crate::geom::{angle_in_range, theta_facing};
+use crate::synth::rng::Rng;
+use crate::synth::room::Affordance;
+use crate::voxelise::grid::Grid;
+
+/// `split` params.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SplitParams {
+    /// Folds.
+    #[serde(default = "d_k")]
+    pub k: u32,
+    /// Share of each fold's training scenes for validation.
+    #[serde(default = "d_val")]
+    pub validation_fraction: f64,
+    /// Seed.
+    #[serde(default = "d_seed")]
+    pub seed: u64,
+    /// Affordances.
+    #[serde(default = "all")]
+    pub affordances: Vec<Affordance>,
+    /// Box widening, metres.
+    #[serde(default = "d_pos_tol")]
+    pub position_tol_m: f64,
+    /// θ widening, radians.
+    #[serde(default)]
+    pub theta_tol_rad: f64,
+}
+
+fn d_k() -> u32 {
+    3
+}
+fn d_val() -> f64 {
+    0.25
+}
+fn d_seed() -> u64 {
+    1
+}
+fn all() -> Vec<Affordance> {
+    Affordance::ALL.to_vec()
+}
+fn d_pos_tol() -> f64 {
+    0.05
+}
+
+/// The stage.
+#[derive(Debug, Clone)]
+pub struct Split {
+    p: SplitParams,
+}
+
+/// One label box, map frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LabelRow {
+    /// Affordance.
+    pub affordance: Affordance,
+    /// [x, y, z] minima.
+    pub min: [f64; 3],
+    /// [x, y, z] maxima.
+    pub max: [f64; 3],
+    /// θ range.
+    pub theta: [f64; 2],
+}
+
+/// One fold's scenes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FoldScenes {
+    /// Fold index.
+    pub fold: u32,
+    /// Training scenes (validation excluded).
+    pub train: Vec<String>,
+    /// Validation scenes (from the training side).
+    pub validation: Vec<String>,
+    /// Test scenes.
+    pub test: Vec<String>,
+}
+
+/// Table 1: one affordance's class balance.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Imbalance {
+    /// Affordance.
+    pub affordance: Affordance,
+    /// Scenes.
+    pub scenes: u32,
+    /// Scenes holding at least one positive.
+    pub scenes_with_positives: u32,
+    /// Positive poses.
+    pub positives: u64,
+    /// Negative poses.
+    pub negatives: u64,
+    /// negatives / positives (the "1 : ratio" of Table 1).
+    pub ratio: f64,
+}
+
+/// `split.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SplitFile {
+    /// Format version.
+    pub format: u32,
+    /// The params used.
+    pub params: SplitParams,
+    /// The folds.
+    pub folds: Vec<FoldScenes>,
+    /// Table 1.
+    pub imbalance: Vec<Imbalance>,
+    /// scene → affordance → (poses, positives).
+    pub scenes: BTreeMap<String, BTreeMap<String, [u64; 2]>>,
+}
+
+impl SplitFile {
+    /// Read `split.json` from a split output directory.
+    ///
+    /// # Errors
+    /// When missing or malformed.
+    pub fn read(dir: &Path) -> Result<Self, StageError> {
+        let p = dir.join("split.json");
+        let text = std::fs::read_to_string(&p).map_err(|e| StageError::io("read", &p, e))?;
+        serde_json::from_str(&text).map_err(|e| StageError::invalid_input(&p, e.to_string()))
+    }
+}
+
+/// Read `positives.parquet`: affordance → scene → sorted rows.
+///
+/// # Errors
+/// When unreadable.
+pub fn read_positives(dir: &Path) -> Result<BTreeMap<String, BTreeMap<String, Vec<u32>>>, StageError> {
+    let p = dir.join("positives.parquet");
+    let f = std::fs::File::open(&p).map_err(|e| StageError::io("open", &p, e))?;
+    let reader = ParquetRecordBatchReaderBuilder::try_new(f)
+        .and_then(|b| b.build())
+        .map_err(|e| StageError::invalid_input(&p, e.to_string()))?;
+    let mut out: BTreeMap<String, BTreeMap<String, Vec<u32>>> = BTreeMap::new();
+    for b in reader {
+        let b = b.map_err(|e| StageError::invalid_input(&p, e.to_string()))?;
+        let bad = || StageError::invalid_input(&p, "unexpected column types");
+        let a = b.column(0).as_string_opt::<i32>().ok_or_else(bad)?;
+        let s = b.column(1).as_string_opt::<i32>().ok_or_else(bad)?;
+        let r = b
+            .column(2)
+            .as_primitive_opt::<arrow::datatypes::UInt32Type>()
+            .ok_or_else(bad)?;
+        for i in 0..b.num_rows() {
+            out.entry(a.value(i).to_owned())
+                .or_default()
+                .entry(s.value(i).to_owned())
+                .or_default()
+                .push(r.value(i));
+        }
+    }
+    for m in out.values_mut() {
+        for v in m.values_mut() {
+            v.sort_unstable();
+        }
+    }
+    Ok(out)
+}
+
+/// Read label boxes from Parquet files with the synth stage's label columns.
+///
+/// # Errors
+/// A missing column, a non-finite or inverted bound, or an unknown affordance, naming the file
+/// and row.
+pub fn read_labels(files: &[PathBuf]) -> Result<BTreeMap<String, Vec<LabelRow>>, StageError> {
+    let mut out: BTreeMap<String, Vec<LabelRow>> = BTreeMap::new();
+    let mut any = false;
+    for path in files {
+        if path.extension().is_none_or(|e| e != "parquet") {
+            continue;
+        }
+        any = true;
+        let f = std::fs::File::open(path).map_err(|e| StageError::io("open", path, e))?;
+        let builder = ParquetRecordBatchReaderBuilder::try_new(f)
+            .map_err(|e| StageError::invalid_input(path, format!("not a Parquet label file: {e}")))?;
+        let schema = builder.schema().clone();
+        let need = [
+            "scene", "affordance", "x_min_m", "x_max_m", "y_min_m", "y_max_m", "z_min_m",
+            "z_max_m", "theta_min_rad", "theta_max_rad",
+        ];
+        for c in need {
+            if schema.index_of(c).is_err() {
+                return Err(StageError::invalid_input(
+                    path,
+                    format!("label file lacks column {c:?} (needs {})", need.join(", ")),
+                ));
+            }
+        }
+        let reader = builder
+            .build()
+            .map_err(|e| StageError::invalid_input(path, e.to_string()))?;
+        let mut row0 = 0usize;
+        for b in reader {
+            let b = b.map_err(|e| StageError::invalid_input(path, e.to_string()))?;
+            let col = |c: &str| b.column_by_name(c).cloned();
+            let strs = |c: &str| -> Result<StringArray, StageError> {
+                col(c)
+                    .and_then(|a| a.as_string_opt::<i32>().cloned())
+                    .ok_or_else(|| StageError::invalid_input(path, format!("column {c} is not a string")))
+            };
+            let f64s = |c: &str| -> Result<Float64Array, StageError> {
+                col(c)
+                    .and_then(|a| a.as_primitive_opt::<Float64Type>().cloned())
+                    .ok_or_else(|| StageError::invalid_input(path, format!("column {c} is not float64")))
+            };
+            let scene = strs("scene")?;
+            let aff = strs("affordance")?;
+            let v: Vec<Float64Array> = need[2..].iter().map(|c| f64s(c)).collect::<Result<_, _>>()?;
+            for i in 0..b.num_rows() {
+                let row = row0 + i + 1;
+                let name = aff.value(i);
+                let a = Affordance::from_name(name).ok_or_else(|| {
+                    StageError::invalid_input(
+                        path,
+                        format!(
+                            "row {row}: unknown affordance {name:?} (known: {})",
+                            Affordance::ALL.map(Affordance::name).join(", ")
+                        ),
+                    )
+                })?;
+                let x: Vec<f64> = v.iter().map(|c| c.value(i)).collect();
+                if let Some(k) = x.iter().position(|t| !t.is_finite()) {
+                    return Err(StageError::invalid_input(
+                        path,
+                        format!("row {row}: {} is {}", need[2 + k], x[k]),
+                    ));
+                }
+                for (k, axis) in ["x", "y", "z", "theta"].iter().enumerate() {
+                    if x[2 * k] > x[2 * k + 1] {
+                        return Err(StageError::invalid_input(
+                            path,
+                            format!("row {row}: {axis} range [{}, {}] is inverted", x[2 * k], x[2 * k + 1]),
+                        ));
+                    }
+                }
+                out.entry(scene.value(i).to_owned()).or_default().push(LabelRow {
+                    affordance: a,
+                    min: [x[0], x[2], x[4]],
+                    max: [x[1], x[3], x[5]],
+                    theta: [x[6], x[7]],
+                });
+            }
+            row0 += b.num_rows();
+        }
+    }
+    if !any {
+        return Err(StageError::invalid_input(
+            files.first().cloned().unwrap_or_default(),
+            "the label input holds no .parquet label file",
+        ));
+    }
+    Ok(out)
+}
+
+/// Positive rows of one shard set: poses (grid frame) against boxes (map frame).
+pub fn positives_of(
+    poses: &Poses,
+    map_from_aligned: &Matrix4<f64>,
+    boxes: &[&LabelRow],
+    pos_tol: f64,
+    theta_tol: f64,
+) -> Vec<u32> {
+    let mut out = Vec::new();
+    if boxes.is_empty() {
+        return out;
+    }
+    for (i, p) in poses.pose.iter().enumerate() {
+        let q = map_from_aligned * Vector4::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]), 1.0);
+        let th = f64::from(p[3]);
+        let h = map_from_aligned * Vector4::new(-th.sin(), th.cos(), 0.0, 0.0);
+        let theta = theta_facing(h[0], h[1]);
+        let hit = boxes.iter().any(|b| {
+            (0..3).all(|k| q[k] >= b.min[k] - pos_tol && q[k] <= b.max[k] + pos_tol)
+                && angle_in_range(theta, b.theta[0], b.theta[1], theta_tol)
+        });
+        if hit {
+            out.push(i as u32);
+        }
+    }
+    out
+}
+
+/// Assign scenes to folds. `pos[s][a]` = positives of affordance a in scene s.
+///
+/// # Errors
+/// When an affordance has positives in fewer scenes than needed.
+pub fn assign_folds(
+    scenes: &[String],
+    pos: &BTreeMap<String, Vec<u64>>,
+    names: &[&str],
+    k: usize,
+    validation_fraction: f64,
+    seed: u64,
+) -> Result<Vec<FoldScenes>, String> {
+    let mut order = scenes.to_vec();
+    Rng::new(seed).shuffle(&mut order);
+    let has = |s: &str, a: usize| pos.get(s).is_some_and(|v| v[a] > 0);
+    // Each affordance needs a positive scene in every test fold, and in the training and
+    // validation parts of every fold: k + 1 at the least (k test folds; the k − 1 others of any
+    // fold hold training and validation), more when k = 2.
+    let need = (k + 1).max(3);
+    for (a, name) in names.iter().enumerate() {
+        let c = order.iter().filter(|s| has(s, a)).count();
+        if c < need {
+            return Err(format!(
+                "affordance {name} has positives in {c} scene(s); {k}-fold cross-validation with a \
+                 validation part needs at least {need}: lower `k`, add labelled scenes, or drop \
+                 the affordance from `affordances`"
+            ));
+        }
+    }
+    let mut folds: Vec<Vec<String>> = vec![Vec::new(); k];
+    let mut assigned: BTreeSet<String> = BTreeSet::new();
+    let mut by_rarity: Vec<usize> = (0..names.len()).collect();
+    by_rarity.sort_by_key(|&a| (order.iter().filter(|s| has(s, a)).count(), a));
+    for &a in &by_rarity {
+        let todo: Vec<&String> = order.iter().filter(|s| has(s, a) && !assigned.contains(*s)).collect();
+        for s in todo {
+            let target = (0..k)
+                .min_by_key(|&f| (folds[f].iter().any(|t| has(t, a)), folds[f].len(), f))
+                .unwrap_or(0);
+            folds[target].push(s.clone());
+            assigned.insert(s.clone());
+        }
+    }
+    for s in &order {
+        if !assigned.contains(s) {
+            let target = (0..k).min_by_key(|&f| (folds[f].len(), f)).unwrap_or(0);
+            folds[target].push(s.clone());
+        }
+    }
+    let mut out = Vec::with_capacity(k);
+    for f in 0..k {
+        let test = folds[f].clone();
+        let rest: Vec<String> = order.iter().filter(|s| !test.contains(s)).cloned().collect();
+        for (a, name) in names.iter().enumerate() {
+            if !test.iter().any(|s| has(s, a)) {
+                return Err(format!("fold {f} has no test scene with {name} positives"));
+            }
+        }
+        // Validation: cover every affordance (rarest first), keeping one for training.
+        let mut val: Vec<String> = Vec::new();
+        for &a in &by_rarity {
+            if val.iter().any(|s| has(s, a)) {
+                continue;
+            }
+            let cand: Vec<&String> = rest.iter().filter(|s| has(s, a) && !val.contains(s)).collect();
+            // The candidate whose removal leaves the most affordances still in training.
+            let pick = cand.into_iter().find(|s| {
+                (0..names.len()).all(|b| {
+                    rest.iter()
+                        .any(|t| t != *s && !val.contains(t) && has(t, b))
+                })
+            });
+            match pick {
+                Some(s) => val.push(s.clone()),
+                None => {
+                    return Err(format!(
+                        "fold {f}: cannot carve a validation part with {} positives and keep \
+                         some in training; add labelled scenes or lower `k`",
+                        names[a]
+                    ));
+                }
+            }
+        }
+        let want = (validation_fraction * rest.len() as f64).round() as usize;
+        for s in &rest {
+            if val.len() >= want.min(rest.len().saturating_sub(1)) {
+                break;
+            }
+            if !val.contains(s) {
+                val.push(s.clone());
+            }
+        }
+        let mut train: Vec<String> = rest.iter().filter(|s| !val.contains(s)).cloned().collect();
+        for (a, name) in names.iter().enumerate() {
+            if !train.iter().any(|s| has(s, a)) {
+                return Err(format!("fold {f} has no training scene with {name} positives"));
+            }
+        }
+        let mut test = test;
+        train.sort();
+        val.sort();
+        test.sort();
+        out.push(FoldScenes {
+            fold: f as u32,
+            train,
+            validation: val,
+            test,
+        });
+    }
+    Ok(out)
+}
+
+impl Stage for Split {
+    const KIND: &'static str = "split";
+    const VERSION: u32 = 1;
+    const MODE: Mode = Mode::DatasetWide;
+    type Params = SplitParams;
+
+    fn from_params(p: SplitParams) -> Result<Self, ParamError> {
+        if p.k < 2 || p.k > 100 {
+            return Err(ParamError::out_of_range("k", p.k, "in 2..=100"));
+        }
+        if !(p.validation_fraction > 0.0 && p.validation_fraction < 1.0) {
+            return Err(ParamError::out_of_range(
+                "validation_fraction",
+                p.validation_fraction,
+                "in (0, 1)",
+            ));
+        }
+        if p.affordances.is_empty() {
+            return Err(ParamError::invalid("affordances", &p.affordances, "must name at least one"));
+        }
+        if !(p.position_tol_m.is_finite() && p.position_tol_m >= 0.0) {
+            return Err(ParamError::out_of_range("position_tol_m", p.position_tol_m, ">= 0"));
+        }
+        if !(p.theta_tol_rad.is_finite() && p.theta_tol_rad >= 0.0) {
+            return Err(ParamError::out_of_range("theta_tol_rad", p.theta_tol_rad, ">= 0"));
+        }
+        Ok(Self { p })
+    }
+    fn inputs(&self) -> &'static [Slot] {
+        const I: &[Slot] = &[
+            Slot::per_scene("features", "feature shards (featurise)"),
+            Slot::per_scene("grid", "voxel grids (voxelise), for their map frame"),
+            Slot::single("labels", "label-box Parquet files (dataset.labels)"),
+        ];
+        I
+    }
+    fn outputs(&self) -> &'static [Slot] {
+        const O: &[Slot] = &[Slot::single(
+            "split",
+            "split.json, imbalance.parquet, assignment.parquet, positives.parquet",
+        )];
+        O
+    }
+    fn describe(&self) -> String {
+        format!("split: {}-fold by scene, labels joined to poses", self.p.k)
+    }
+
+    fn run(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
+        let p = &self.p;
+        let features = ctx.input("features")?.per_scene()?.clone();
+        let grids = ctx.input("grid")?.per_scene()?.clone();
+        let labels = read_labels(&ctx.input("labels")?.files()?)?;
+        for s in labels.keys() {
+            if !features.contains_key(s) {
+                ctx.warn(format!("labels name scene {s:?}, which the dataset does not hold"));
+            }
+        }
+        let names: Vec<&str> = p.affordances.iter().map(|a| a.name()).collect();
+        ctx.progress().set_length(features.len() as u64, "scenes");
+        // Per scene: for each affordance, (rows, positive rows, pose indices of positives).
+        type Joined = Vec<(u64, Vec<u32>, Poses)>;
+        let joined: Vec<(String, Joined)> = features
+            .par_iter()
+            .map(|(scene, dir)| -> Result<(String, Joined), StageError> {
+                let gpath = grids.get(scene).ok_or_else(|| {
+                    StageError::Failed(format!("scene {scene:?} has features but no grid"))
+                })?;
+                let grid = Grid::read(&crate::voxelise::grid_file(gpath))?;
+                let map_from_aligned = grid.aligned_from_map().try_inverse().ok_or_else(|| {
+                    StageError::invalid_input(gpath, "the grid's aligned_from_map is singular")
+                })?;
+                let mut per = Vec::new();
+                for a in &p.affordances {
+                    let mut poses = Poses::default();
+                    let mut n = 0u64;
+                    for f in shard_files(dir, a.name())? {
+                        n += read_poses(&f, &mut poses)? as u64;
+                    }
+                    let boxes: Vec<&LabelRow> = labels
+                        .get(scene)
+                        .map(|v| v.iter().filter(|b| b.affordance == *a).collect())
+                        .unwrap_or_default();
+                    let rows = positives_of(&poses, &map_from_aligned, &boxes, p.position_tol_m, p.theta_tol_rad);
+                    let mut pp = Poses::default();
+                    for &r in &rows {
+                        let r = r as usize;
+                        pp.ix.push(poses.ix[r]);
+                        pp.iy.push(poses.iy[r]);
+                        pp.iz.push(poses.iz[r]);
+                        pp.itheta.push(poses.itheta[r]);
+                    }
+                    per.push((n, rows, pp));
+                }
+                ctx.progress().inc(1);
+                Ok((scene.clone(), per))
+            })
+            .collect::<Result<_, _>>()?;
+        let scenes: Vec<String> = joined.iter().map(|(s, _)| s.clone()).collect();
+        let pos_counts: BTreeMap<String, Vec<u64>> = joined
+            .iter()
+            .map(|(s, per)| (s.clone(), per.iter().map(|x| x.1.len() as u64).collect()))
+            .collect();
+        let folds = assign_folds(&scenes, &pos_counts, &names, p.k as usize, p.validation_fraction, p.seed)
+            .map_err(StageError::Failed)?;
+        let mut imbalance = Vec::new();
+        for (a, aff) in p.affordances.iter().enumerate() {
+            let positives: u64 = joined.iter().map(|(_, per)| per[a].1.len() as u64).sum();
+            let total: u64 = joined.iter().map(|(_, per)| per[a].0).sum();
+            let with = joined.iter().filter(|(_, per)| !per[a].1.is_empty()).count() as u32;
+            imbalance.push(Imbalance {
+                affordance: *aff,
+                scenes: scenes.len() as u32,
+                scenes_with_positives: with,
+                positives,
+                negatives: total - positives,
+                ratio: if positives == 0 { f64::INFINITY } else { (total - positives) as f64 / positives as f64 },
+            });
+        }
+        let out = ctx.output_dir("split")?;
+        let scene_table = joined
+            .iter()
+            .map(|(s, per)| {
+                (
+                    s.clone(),
+                    p.affordances
+                        .iter()
+                        .zip(per)
+                        .map(|(a, x)| (a.name().to_owned(), [x.0, x.1.len() as u64]))
+                        .collect(),
+                )
+            })
+            .collect();
+        let file = SplitFile {
+            format: 1,
+            params: p.clone(),
+            folds: folds.clone(),
+            imbalance: imbalance.clone(),
+            scenes: scene_table,
+        };
+        let json = serde_json::to_string_pretty(&file).map_err(|e| StageError::Failed(e.to_string()))?;
+        let jp = out.join("split.json");
+        std::fs::write(&jp, json).map_err(|e| StageError::io("write", &jp, e))?;
+        // imbalance.parquet
+        let schema = Arc::new(Schema::new(vec![
+            Field::new("affordance", DataType::Utf8, false),
+            Field::new("scenes", DataType::UInt32, false),
+            Field::new("scenes_with_positives", DataType::UInt32, false),
+            Field::new("positives", DataType::UInt64, false),
+            Field::new("negatives", DataType::UInt64, false),
+            Field::new("ratio", DataType::Float64, false),
+        ]));
+        let cols: Vec<ArrayRef> = vec![
+            Arc::new(StringArray::from_iter_values(imbalance.iter().map(|i| i.affordance.name()))),
+            Arc::new(UInt32Array::from_iter_values(imbalance.iter().map(|i| i.scenes))),
+            Arc::new(UInt32Array::from_iter_values(imbalance.iter().map(|i| i.scenes_with_positives))),
+            Arc::new(UInt64Array::from_iter_values(imbalance.iter().map(|i| i.positives))),
+            Arc::new(UInt64Array::from_iter_values(imbalance.iter().map(|i| i.negatives))),
+            Arc::new(Float64Array::from_iter_values(imbalance.iter().map(|i| i.ratio))),
+        ];
+        write_parquet(&out.join("imbalance.parquet"), schema, cols)?;
+        // assignment.parquet
+        let mut rows: Vec<(u32, &str, &str)> = Vec::new();
+        for f in &folds {
+            for (role, list) in [("train", &f.train), ("validation", &f.validation), ("test", &f.test)] {
+                for s in list {
+                    rows.push((f.fold, s, role));
+                }
+            }
+        }
+        rows.sort();
+        let schema = Arc::new(Schema::new(vec![
+            Field::new("fold", DataType::UInt32, false),
+            Field::new("scene", DataType::Utf8, false),
+            Field::new("role", DataType::Utf8, false),
+        ]));
+        let cols: Vec<ArrayRef> = vec![
+            Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| r.0))),
+            Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.1))),
+            Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.2))),
+        ];
+        write_parquet(&out.join("assignment.parquet"), schema, cols)?;
+        // positives.parquet
+        let (mut a_col, mut s_col, mut r_col) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut ix, mut iy, mut iz, mut it) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for (a, aff) in p.affordances.iter().enumerate() {
+            for (scene, per) in &joined {
+                let (_, r, pp) = &per[a];
+                for (k, &row) in r.iter().enumerate() {
+                    a_col.push(aff.name());
+                    s_col.push(scene.as_str());
+                    r_col.push(row);
+                    ix.push(pp.ix[k]);
+                    iy.push(pp.iy[k]);
+                    iz.push(pp.iz[k]);
+                    it.push(pp.itheta[k]);
+                }
+            }
+        }
+        let npos = r_col.len() as u64;
+        let schema = Arc::new(Schema::new(vec![
+            Field::new("affordance", DataType::Utf8, false),
+            Field::new("scene", DataType::Utf8, false),
+            Field::new("row", DataType::UInt32, false),
+            Field::new("ix", DataType::UInt32, false),
+            Field::new("iy", DataType::UInt32, false),
+            Field::new("iz", DataType::Int8, false),
+            Field::new("itheta", DataType::UInt16, false),
+        ]));
+        let cols: Vec<ArrayRef> = vec![
+            Arc::new(StringArray::from(a_col)),
+            Arc::new(StringArray::from(s_col)),
+            Arc::new(UInt32Array::from(r_col)),
+            Arc::new(UInt32Array::from(ix)),
+            Arc::new(UInt32Array::from(iy)),
+            Arc::new(Int8Array::from(iz)),
+            Arc::new(UInt16Array::from(it)),
+        ];
+        write_parquet(&out.join("positives.parquet"), schema, cols)?;
+        let mut summary = RunSummary::default()
+            .with_rows("split/positives.parquet", npos)
+            .with_metric("folds", p.k);
+        for i in &imbalance {
+            summary = summary.with_metric(
+                &format!("ratio_{}", i.affordance.name()),
+                serde_json::json!(format!("1:{:.0}", i.ratio)),
+            );
+        }
+        Ok(summary)
+    }
+}
+
+/// Write one record batch as a zstd Parquet file.
+///
+/// # Errors
+/// On write failure.
+pub fn write_parquet(path: &Path, schema: Arc<Schema>, cols: Vec<ArrayRef>) -> Result<(), StageError> {
+    let fail = |e: &dyn std::fmt::Display| StageError::Failed(format!("cannot write {}: {e}", path.display()));
+    let batch = RecordBatch::try_new(schema.clone(), cols).map_err(|e| fail(&e))?;
+    let f = std::fs::File::create(path).map_err(|e| StageError::io("create", path, e))?;
+    let props = parquet::file::properties::WriterProperties::builder()
+        .set_compression(parquet::basic::Compression::ZSTD(Default::default()))
+        .build();
+    let mut w = ArrowWriter::try_new(f, schema, Some(props)).map_err(|e| fail(&e))?;
+    w.write(&batch).map_err(|e| fail(&e))?;
+    w.close().map_err(|e| fail(&e))?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scenes(n: usize) -> Vec<String> {
+        (0..n).map(|i| format!("s{i:02}")).collect()
+    }
+
+    #[test]
+    fn folds_are_grouped_stratified_and_deterministic() {
+        let s = scenes(12);
+        // Affordance 0 in 6 scenes, 1 in 4, 2 in 9.
+        let pos: BTreeMap<String, Vec<u64>> = s
+            .iter()
+            .enumerate()
+            .map(|(i, n)| (n.clone(), vec![u64::from(i % 2 == 0), u64::from(i % 3 == 0), u64::from(i % 4 != 3)]))
+            .collect();
+        let names = ["a", "b", "c"];
+        let f = assign_folds(&s, &pos, &names, 3, 0.25, 7).unwrap();
+        assert_eq!(f, assign_folds(&s, &pos, &names, 3, 0.25, 7).unwrap());
+        let mut tested = BTreeSet::new();
+        for fold in &f {
+            for t in &fold.test {
+                assert!(tested.insert(t.clone()), "{t} tested twice");
+                assert!(!fold.train.contains(t) && !fold.validation.contains(t));
+            }
+            for v in &fold.validation {
+                assert!(!fold.train.contains(v));
+            }
+            assert_eq!(fold.train.len() + fold.validation.len() + fold.test.len(), 12);
+            for a in 0..3 {
+                for part in [&fold.train, &fold.validation, &fold.test] {
+                    assert!(part.iter().any(|x| pos[x][a] > 0), "fold {} lacks {a}", fold.fold);
+                }
+            }
+        }
+        assert_eq!(tested.len(), 12);
+        // Too few positive scenes is a clear error.
+        let e = assign_folds(&s, &pos, &names, 4, 0.25, 7).unwrap_err();
+        assert!(e.contains("affordance b has positives in 4 scene(s)"), "{e}");
+    }
+
+    #[test]
+    fn label_join_respects_frames_tolerance_and_headings() {
+        // Grid frame = map frame shifted by +1 m in x and rotated by 90° about z.
+        let mut aligned_from_map = Matrix4::<f64>::identity();
+        aligned_from_map[(0, 0)] = 0.0;
+        aligned_from_map[(0, 1)] = -1.0;
+        aligned_from_map[(1, 0)] = 1.0;
+        aligned_from_map[(1, 1)] = 0.0;
+        aligned_from_map[(0, 3)] = 1.0;
+        let map_from_aligned = aligned_from_map.try_inverse().unwrap();
+        let b = LabelRow {
+            affordance: Affordance::SittingWorking,
+            min: [2.0, 3.0, 0.5],
+            max: [2.4, 3.2, 0.7],
+            theta: [-0.3, 0.3],
+        };
+        let to_aligned = |x: f64, y: f64, z: f64, th_map: f64| {
+            let q = aligned_from_map * Vector4::new(x, y, z, 1.0);
+            [q[0] as f32, q[1] as f32, q[2] as f32, (th_map + std::f64::consts::FRAC_PI_2) as f32]
+        };
+        let poses = Poses {
+            pose: vec![
+                to_aligned(2.2, 3.1, 0.6, 0.1),  // inside
+                to_aligned(2.2, 3.1, 0.6, 2.0),  // wrong heading
+                to_aligned(2.43, 3.1, 0.6, 0.0), // inside the 5 cm tolerance
+                to_aligned(2.5, 3.1, 0.6, 0.0),  // outside
+                to_aligned(2.2, 3.1, 0.6, -0.2 + std::f64::consts::TAU), // θ modulo 2π
+            ],
+            ..Poses::default()
+        };
+        let rows = positives_of(&poses, &map_from_aligned, &[&b], 0.05, 0.0);
+        assert_eq!(rows, vec![0, 2, 4]);
+        assert_eq!(positives_of(&poses, &map_from_aligned, &[&b], 0.0, 0.0), vec![0, 4]);
+    }
+}

@@ -1,0 +1,271 @@
+//! Stage kind `train` (dataset-wide): one method (see [`super::methods`]) trained for every
+//! affordance × fold of a split. One pipeline stage per method, so changing one method's
+//! settings retrains only it, and relabelling (a new split) retrains all without featurising.
+//!
+//! Each fold: the affordance's examples of the fold's training scenes (validation scenes held
+//! out for selection, test scenes never read), features standardised with mean and standard
+//! deviation fitted on the training scenes only, the method's candidates trained and the best
+//! on validation F1 kept.
+//!
+//! Output `models/`: `<affordance>/fold-<k>.json` (a [`Model`]: weights, standardisation,
+//! params, selected hyper-parameters, every candidate's validation result, the S-SVM's
+//! per-iteration trace), `<affordance>/fold-<k>.iterates.parquet` (S-SVM: every iterate's w)
+//! and `summary.json`.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::sync::Arc;
+use std::time::Instant;
+
+use arrow::array::{ArrayRef, FixedSizeListArray, Float64Array, UInt32Array};
+use arrow::datatypes::{DataType, Field, Schema};
+use serde::{Deserialize, Serialize};
+
+use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
+
+use super::data::{Standardiser, load_examples};
+use super::methods::{Candidate, IterateTrace, Method, MethodParams, Scorer, ThresholdRule, fit, Fold};
+use super::metrics::Prf;
+use super::split::{SplitFile, read_positives, write_parquet};
+use crate::synth::room::Affordance;
+
+/// Model file format.
+pub const MODEL_FORMAT: u32 = 1;
+
+/// A trained model, as written to `<affordance>/fold-<k>.json`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Model {
+    /// [`MODEL_FORMAT`].
+    pub format: u32,
+    /// The method.
+    pub method: Method,
+    /// The affordance.
+    pub affordance: Affordance,
+    /// The fold.
+    pub fold: u32,
+    /// The train stage's params.
+    pub params: MethodParams,
+    /// Feature names (columns of the scorer's raw input).
+    pub feature_names: Vec<String>,
+    /// The standardisation fitted on the training scenes.
+    pub standardiser: Standardiser,
+    /// The scoring function.
+    pub scorer: Scorer,
+    /// Predict positive where score > threshold.
+    pub threshold: f64,
+    /// How the threshold was set.
+    pub threshold_rule: ThresholdRule,
+    /// Selected hyper-parameters.
+    pub hyper: BTreeMap<String, f64>,
+    /// Every candidate tried.
+    pub candidates: Vec<Candidate>,
+    /// Validation P/R/F1.
+    pub validation: Prf,
+    /// Whether every solver run converged.
+    pub converged: bool,
+    /// (positives, negatives) in training.
+    pub train_examples: [u64; 2],
+    /// (positives, negatives) in validation.
+    pub validation_examples: [u64; 2],
+    /// Scenes used.
+    pub train_scenes: Vec<String>,
+    /// Validation scenes.
+    pub validation_scenes: Vec<String>,
+    /// Test scenes (not read here).
+    pub test_scenes: Vec<String>,
+    /// S-SVM: per-iteration trace of the selected C.
+    pub trace: Vec<IterateTrace>,
+    /// Seconds to train (all candidates).
+    pub train_time_s: f64,
+}
+
+impl Model {
+    /// Read a model file.
+    ///
+    /// # Errors
+    /// When unreadable or of another format.
+    pub fn read(path: &Path) -> Result<Self, StageError> {
+        let text = std::fs::read_to_string(path).map_err(|e| StageError::io("read", path, e))?;
+        let m: Model = serde_json::from_str(&text)
+            .map_err(|e| StageError::invalid_input(path, format!("not a model file: {e}")))?;
+        if m.format != MODEL_FORMAT {
+            return Err(StageError::invalid_input(
+                path,
+                format!("model format {} (this affmap reads {MODEL_FORMAT}); retrain", m.format),
+            ));
+        }
+        Ok(m)
+    }
+}
+
+/// The stage.
+#[derive(Debug, Clone)]
+pub struct Train {
+    p: MethodParams,
+}
+
+impl Stage for Train {
+    const KIND: &'static str = "train";
+    const VERSION: u32 = 1;
+    const MODE: Mode = Mode::DatasetWide;
+    type Params = MethodParams;
+
+    fn from_params(p: MethodParams) -> Result<Self, ParamError> {
+        p.validate()?;
+        Ok(Self { p })
+    }
+    fn inputs(&self) -> &'static [Slot] {
+        const I: &[Slot] = &[
+            Slot::per_scene("features", "feature shards (featurise)"),
+            Slot::single("split", "the split (split)"),
+        ];
+        I
+    }
+    fn outputs(&self) -> &'static [Slot] {
+        const O: &[Slot] = &[Slot::single(
+            "models",
+            "<affordance>/fold-<k>.json models, S-SVM iterates, summary.json",
+        )];
+        O
+    }
+    fn describe(&self) -> String {
+        format!("train {}", self.p.method.name())
+    }
+
+    fn run(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
+        let p = &self.p;
+        let features = ctx.input("features")?.per_scene()?.clone();
+        let split_dir = ctx.input("split")?.path()?.to_path_buf();
+        let split = SplitFile::read(&split_dir)?;
+        let positives = read_positives(&split_dir)?;
+        let affordances = p.affordances.clone().unwrap_or_else(|| split.params.affordances.clone());
+        for a in &affordances {
+            if !split.params.affordances.contains(a) {
+                return Err(StageError::Failed(format!(
+                    "affordance {} is not in the split (it has {}); add it to the split's \
+                     `affordances`",
+                    a.name(),
+                    split.params.affordances.iter().map(|a| a.name()).collect::<Vec<_>>().join(", ")
+                )));
+            }
+        }
+        let folds: Vec<u32> = p.folds.clone().unwrap_or_else(|| split.folds.iter().map(|f| f.fold).collect());
+        for f in &folds {
+            if !split.folds.iter().any(|s| s.fold == *f) {
+                return Err(StageError::Failed(format!(
+                    "fold {f} is not in the split (it has {} folds)",
+                    split.folds.len()
+                )));
+            }
+        }
+        ctx.progress().set_length((affordances.len() * folds.len()) as u64, "models");
+        let out = ctx.output_dir("models")?;
+        let mut summary_rows = Vec::new();
+        let mut summary = RunSummary::default();
+        for a in &affordances {
+            let t = Instant::now();
+            let empty = BTreeMap::new();
+            let ex = load_examples(&features, a.name(), p.features, positives.get(a.name()).unwrap_or(&empty))?;
+            let load_s = t.elapsed().as_secs_f64();
+            let dir = out.join(a.name());
+            std::fs::create_dir_all(&dir).map_err(|e| StageError::io("create directory", &dir, e))?;
+            for &k in &folds {
+                let fs = split.folds.iter().find(|f| f.fold == k).ok_or_else(|| StageError::Failed(format!("fold {k} vanished")))?;
+                ctx.progress().set_message(format!("{} fold {k}", a.name()));
+                let train_rows = ex.rows_of(&fs.train);
+                let val_rows = ex.rows_of(&fs.validation);
+                let t = Instant::now();
+                let st = Standardiser::fit(&ex.m, &train_rows);
+                let fold = Fold {
+                    ex: &ex,
+                    train: &train_rows,
+                    validation: &val_rows,
+                    st: &st,
+                    seed: p.seed.wrapping_add(u64::from(k)),
+                };
+                let tr = fit(p, &fold).map_err(|e| {
+                    StageError::Failed(format!("{} {} fold {k}: {e}", p.method.name(), a.name()))
+                })?;
+                let secs = t.elapsed().as_secs_f64();
+                let (tp, tn) = ex.counts(&train_rows);
+                let (vp, vn) = ex.counts(&val_rows);
+                let model = Model {
+                    format: MODEL_FORMAT,
+                    method: p.method,
+                    affordance: *a,
+                    fold: k,
+                    params: p.clone(),
+                    feature_names: ex.names.clone(),
+                    standardiser: st,
+                    scorer: tr.scorer,
+                    threshold: tr.threshold,
+                    threshold_rule: tr.threshold_rule,
+                    hyper: tr.hyper.clone(),
+                    candidates: tr.candidates,
+                    validation: tr.validation,
+                    converged: tr.converged,
+                    train_examples: [tp as u64, tn as u64],
+                    validation_examples: [vp as u64, vn as u64],
+                    train_scenes: fs.train.clone(),
+                    validation_scenes: fs.validation.clone(),
+                    test_scenes: fs.test.clone(),
+                    trace: tr.trace,
+                    train_time_s: secs,
+                };
+                let mp = dir.join(format!("fold-{k}.json"));
+                let json = serde_json::to_string_pretty(&model).map_err(|e| StageError::Failed(e.to_string()))?;
+                std::fs::write(&mp, json).map_err(|e| StageError::io("write", &mp, e))?;
+                if !tr.iterates.is_empty() {
+                    write_iterates(&dir.join(format!("fold-{k}.iterates.parquet")), &tr.iterates)?;
+                }
+                if !model.converged {
+                    ctx.warn(format!(
+                        "{} {} fold {k}: a solver stopped at its iteration cap",
+                        p.method.name(),
+                        a.name()
+                    ));
+                }
+                summary_rows.push(serde_json::json!({
+                    "affordance": a.name(), "fold": k, "hyper": model.hyper,
+                    "threshold": model.threshold, "validation": model.validation,
+                    "train_examples": model.train_examples, "converged": model.converged,
+                    "train_time_s": secs, "load_time_s": load_s,
+                }));
+                summary = summary.with_metric(
+                    &format!("validation_f1_{}_fold{k}", a.name()),
+                    (model.validation.f1 * 1e4).round() / 1e4,
+                );
+                ctx.progress().inc(1);
+            }
+        }
+        let sp = out.join("summary.json");
+        let text = serde_json::to_string_pretty(&serde_json::json!({
+            "method": p.method.name(), "models": summary_rows,
+        }))
+        .map_err(|e| StageError::Failed(e.to_string()))?;
+        std::fs::write(&sp, text).map_err(|e| StageError::io("write", &sp, e))?;
+        Ok(summary)
+    }
+}
+
+fn write_iterates(path: &Path, its: &[Vec<f64>]) -> Result<(), StageError> {
+    let dim = its.first().map_or(0, Vec::len);
+    let values: Vec<f64> = its.iter().flatten().copied().collect();
+    let item = Arc::new(Field::new("item", DataType::Float64, false));
+    let list = FixedSizeListArray::try_new(
+        item.clone(),
+        dim as i32,
+        Arc::new(Float64Array::from(values)),
+        None,
+    )
+    .map_err(|e| StageError::Failed(e.to_string()))?;
+    let schema = Arc::new(Schema::new(vec![
+        Field::new("iteration", DataType::UInt32, false),
+        Field::new("w_standardised", DataType::FixedSizeList(item, dim as i32), false),
+    ]));
+    let cols: Vec<ArrayRef> = vec![
+        Arc::new(UInt32Array::from_iter_values(0..its.len() as u32)),
+        Arc::new(list),
+    ];
+    write_parquet(path, schema, cols)
+}

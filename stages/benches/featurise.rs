@@ -13,23 +13,8 @@ use stages::featurise::skeleton::builtin;
 use stages::featurise::stage::{FeaturiseParams, featurise_skeleton, pose_cells};
 use stages::synth::rng::Rng;
 use stages::synth::room::{Affordance, RoomKind, generate};
+use stages::peak_rss_mb;
 use stages::voxelise::grid::Grid;
-
-fn peak_rss_mb() -> f64 {
-    std::fs::read_to_string("/proc/self/status")
-        .ok()
-        .and_then(|s| {
-            s.lines().find(|l| l.starts_with("VmHWM:")).map(|l| {
-                l.split_whitespace()
-                    .nth(1)
-                    .unwrap_or("0")
-                    .parse::<f64>()
-                    .unwrap_or(0.0)
-            })
-        })
-        .unwrap_or(0.0)
-        / 1024.0
-}
 
 /// A 10 × 10 × 3 m office grid from the room's solids (surfaces only), with normals.
 fn room_grid() -> Grid {

@@ -98,6 +98,10 @@ pub struct Tables {
     pub pos_prefix: Vec<f64>,
     /// neg_prefix[b] = sum of the b highest negative scores.
     pub neg_prefix: Vec<f64>,
+    /// Negatives in all (≥ `neg.len()` when only the top negatives are kept).
+    pub n_neg: usize,
+    /// Σ of every negative score.
+    pub neg_total: f64,
     /// The factor on Σ y′ s (1/n in the trainer's normalised Ψ).
     pub scale: f64,
 }
@@ -118,13 +122,37 @@ impl Tables {
     pub fn from_sorted(pos: Vec<f64>, neg: Vec<f64>, scale: f64) -> Self {
         let pos_prefix = prefix(&pos);
         let neg_prefix = prefix(&neg);
+        let n_neg = neg.len();
+        let neg_total = neg_prefix[n_neg];
         Self {
             pos,
             neg,
             pos_prefix,
             neg_prefix,
+            n_neg,
+            neg_total,
             scale,
         }
+    }
+
+    /// With only the negatives that can be labelled positive: `top` (sorted descending) are
+    /// every negative scoring above [`Tables::negative_cut`], `n_neg` the negatives in all and
+    /// `neg_total` the sum of all their scores. The argmax is the same as with all negatives
+    /// sorted (no negative at or below the cut can be in the best labelling).
+    pub fn from_top_negatives(pos: Vec<f64>, top: Vec<f64>, n_neg: usize, neg_total: f64, scale: f64) -> Self {
+        let mut t = Self::from_sorted(pos, top, scale);
+        t.n_neg = n_neg;
+        t.neg_total = neg_total;
+        t
+    }
+
+    /// The score at or below which a negative is never labelled positive by the argmax:
+    /// −max_a Δ-increment(a, 0) / (2·scale), since the increments only fall with b.
+    pub fn negative_cut(loss: &TableLoss, p: usize, n: usize, scale: f64) -> f64 {
+        let max_inc = (0..=p)
+            .map(|a| loss.increment_b(a, 0, p, n))
+            .fold(0.0, f64::max);
+        -max_inc / (2.0 * scale)
     }
 
     /// From unsorted scores (sorts them; NaN-free input is the caller's business, NaNs sort
@@ -137,9 +165,9 @@ impl Tables {
 
     /// The loss-augmented objective of table (a, b).
     pub fn objective(&self, loss: &TableLoss, a: usize, b: usize) -> f64 {
-        let (p, n) = (self.pos.len(), self.neg.len());
+        let (p, n) = (self.pos.len(), self.n_neg);
         let sp = 2.0 * self.pos_prefix[a] - self.pos_prefix[p];
-        let sn = 2.0 * self.neg_prefix[b] - self.neg_prefix[n];
+        let sn = 2.0 * self.neg_prefix[b] - self.neg_total;
         loss.loss(a, b, p, n) + self.scale * (sp + sn)
     }
 }
@@ -159,13 +187,14 @@ pub struct Violator {
 
 /// The exact argmax in O(n log n): a binary search over b for every a.
 pub fn argmax(t: &Tables, loss: &TableLoss) -> Violator {
-    let (p, n) = (t.pos.len(), t.neg.len());
+    let (p, n) = (t.pos.len(), t.n_neg);
+    let kept = t.neg.len();
     let mut best: Option<Violator> = None;
     for a in 0..=p {
         // The first b whose increment obj(a, b+1) − obj(a, b) is <= 0; increments are
         // non-increasing in b, so that b maximises obj(a, ·) (the smallest such b on ties).
         let inc = |b: usize| loss.increment_b(a, b, p, n) + 2.0 * t.scale * t.neg[b];
-        let (mut lo, mut hi) = (0usize, n);
+        let (mut lo, mut hi) = (0usize, kept);
         while lo < hi {
             let mid = lo + (hi - lo) / 2;
             if inc(mid) > 0.0 {
@@ -196,7 +225,7 @@ pub fn argmax(t: &Tables, loss: &TableLoss) -> Violator {
 /// The obvious O(p · n) enumeration of every table (the reference implementation's method):
 /// the test oracle and the benchmark's baseline.
 pub fn argmax_oracle(t: &Tables, loss: &TableLoss) -> Violator {
-    let (p, n) = (t.pos.len(), t.neg.len());
+    let (p, n) = (t.pos.len(), t.n_neg);
     let mut best = Violator {
         a: 0,
         b: 0,
@@ -204,7 +233,7 @@ pub fn argmax_oracle(t: &Tables, loss: &TableLoss) -> Violator {
         objective: t.objective(loss, 0, 0),
     };
     for a in 0..=p {
-        for b in 0..=n {
+        for b in 0..=t.neg.len() {
             let obj = t.objective(loss, a, b);
             if obj > best.objective {
                 best = Violator {
@@ -288,6 +317,24 @@ mod tests {
         }
         // Ties in exact arithmetic are a minority even with five score levels.
         assert!(tied < 100, "{tied} of 400 instances tied");
+    }
+
+    #[test]
+    fn keeping_only_the_negatives_above_the_cut_changes_nothing() {
+        let mut rng = Rng::new(8);
+        for case in 0..100 {
+            let pos: Vec<f64> = (0..1 + case % 9).map(|_| rng.normal()).collect();
+            let neg: Vec<f64> = (0..200).map(|_| rng.normal() - 1.0).collect();
+            let scale = 1.0 / pos.len() as f64;
+            for loss in losses() {
+                let full = Tables::new(pos.clone(), neg.clone(), scale);
+                let cut = Tables::negative_cut(&loss, pos.len(), neg.len(), scale);
+                let top: Vec<f64> = full.neg.iter().copied().filter(|s| *s > cut).collect();
+                let part = Tables::from_top_negatives(full.pos.clone(), top, neg.len(), full.neg_total, scale);
+                let (a, b) = (argmax(&full, &loss), argmax(&part, &loss));
+                assert_eq!((a.a, a.b, a.objective), (b.a, b.b, b.objective), "case {case} {loss:?}");
+            }
+        }
     }
 
     #[test]

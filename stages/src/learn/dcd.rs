@@ -22,7 +22,7 @@ pub struct DcdSettings {
     pub c_pos: f64,
     /// Cost of a negative example's slack.
     pub c_neg: f64,
-    /// Stop when max PG − min PG ≤ ε (liblinear's default 0.1; ours is tighter).
+    /// Stop when max PG − min PG ≤ ε (liblinear's default is 0.1).
     pub epsilon: f64,
     /// Sweep cap.
     pub max_epochs: u32,
@@ -37,7 +37,7 @@ impl Default for DcdSettings {
         Self {
             c_pos: 1.0,
             c_neg: 1.0,
-            epsilon: 0.01,
+            epsilon: 0.1,
             max_epochs: 1000,
             seed: 1,
             shrinking: true,

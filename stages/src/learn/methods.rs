@@ -4,7 +4,7 @@
 //!
 //! | method | trains | hyper-parameters (default grid) | threshold (default) |
 //! |---|---|---|---|
-//! | `ssvm_f1` | structural SVM, contingency loss (F1) | C ∈ {1, 10, 100}, and the iterate | validation F1 |
+//! | `ssvm_f1` | structural SVM, contingency loss (F1) | C ∈ {0.001, 0.01, 0.1, 1}, and the iterate | validation F1 |
 //! | `linear_svm_tuned` | SVM, one cost | C ∈ {0.01, 0.1, 1} | validation F1 |
 //! | `random_undersampling` | SVM on all positives + r·n₊ random negatives | r ∈ {1, 3, 10, 30} × C | zero |
 //! | `focused_resampling` | SVM on all positives + the r·n₊ negatives an initial SVM scores highest (nearest the boundary) | r × C | zero |
@@ -164,7 +164,7 @@ fn d_drop() -> u32 {
     50
 }
 fn d_dcd_eps() -> f64 {
-    0.01
+    0.1
 }
 fn d_epochs() -> u32 {
     1000
@@ -257,7 +257,7 @@ impl MethodParams {
     /// The C grid in effect.
     pub fn c_grid(&self, m: Method) -> Vec<f64> {
         self.c_grid.clone().unwrap_or_else(|| match m {
-            Method::SsvmF1 => vec![1.0, 10.0, 100.0],
+            Method::SsvmF1 => vec![0.001, 0.01, 0.1, 1.0],
             Method::Gaussian => vec![],
             _ => vec![0.01, 0.1, 1.0],
         })
@@ -352,6 +352,8 @@ pub struct Candidate {
     pub threshold: f64,
     /// Seconds to train it.
     pub train_time_s: f64,
+    /// Solver iterations (S-SVM cutting-plane iterations; SVM sweeps, summed over its fits).
+    pub solver_iterations: u32,
 }
 
 /// The S-SVM's per-iteration trace.
@@ -457,7 +459,7 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
     let yv = f.val_labels();
     let m = &f.ex.m;
     // Linear candidates: (hyper, w, seconds, converged).
-    let linear: Vec<(BTreeMap<String, f64>, Vec<f64>, f64, bool)>;
+    let linear: Vec<(BTreeMap<String, f64>, Vec<f64>, f64, bool, u32)>;
     let hy = |pairs: &[(&str, f64)]| -> BTreeMap<String, f64> {
         pairs.iter().map(|(k, v)| ((*k).to_owned(), *v)).collect()
     };
@@ -477,7 +479,7 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
                     if method == Method::DifferentCost {
                         h.insert("c_pos".into(), cp);
                     }
-                    (h, fit.w, t.elapsed().as_secs_f64(), fit.converged)
+                    (h, fit.w, t.elapsed().as_secs_f64(), fit.converged, fit.epochs)
                 })
                 .collect();
         }
@@ -498,7 +500,7 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
                     let mut rows: Vec<u32> = pos.iter().chain(&neg[..k]).copied().collect();
                     rows.sort_unstable();
                     let fit = f.svm(&rows, c, c, p);
-                    (hy(&[("ratio", r), ("c", c)]), fit.w, t.elapsed().as_secs_f64(), fit.converged)
+                    (hy(&[("ratio", r), ("c", c)]), fit.w, t.elapsed().as_secs_f64(), fit.converged, fit.epochs)
                 })
                 .collect();
         }
@@ -530,6 +532,7 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
                                 fit.w,
                                 t_first + t.elapsed().as_secs_f64(),
                                 fit.converged && first.converged,
+                                first.epochs + fit.epochs,
                             )
                         })
                         .collect::<Vec<_>>()
@@ -554,7 +557,7 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
                                 .zip(&wp)
                                 .map(|(w, wp)| (w - wp) + z * wp)
                                 .collect();
-                            (hy(&[("c", c), ("z", z)]), w, secs, fit.converged)
+                            (hy(&[("c", c), ("z", z)]), w, secs, fit.converged, fit.epochs)
                         })
                         .collect::<Vec<_>>()
                 })
@@ -564,7 +567,7 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
     // Select among linear candidates by validation F1 (ties: first in grid order).
     let mut candidates = Vec::with_capacity(linear.len());
     let mut best: Option<(usize, f64, Prf)> = None;
-    for (k, (h, w, secs, _)) in linear.iter().enumerate() {
+    for (k, (h, w, secs, _, epochs)) in linear.iter().enumerate() {
         let s = RawLinear::from_standardised(w, f.st).scores(m, f.validation);
         let (thr, prf) = decide(rule, &s, &yv);
         if best.is_none_or(|b| prf.f1 > b.2.f1) {
@@ -575,6 +578,7 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
             validation: prf,
             threshold: thr,
             train_time_s: *secs,
+            solver_iterations: *epochs,
         });
     }
     let (k, threshold, validation) = best.ok_or("empty hyper-parameter grid")?;
@@ -642,6 +646,7 @@ fn fit_ssvm(
             validation: prf,
             threshold: thr,
             train_time_s: secs,
+            solver_iterations: fit.iterates.len().saturating_sub(1) as u32,
         });
         if best.as_ref().is_none_or(|b| prf.f1 > b.0) {
             best = Some((
@@ -722,6 +727,7 @@ fn fit_gaussian(
             validation,
             threshold,
             train_time_s: secs,
+            solver_iterations: 1,
         }],
         validation,
         trace: vec![],

@@ -174,21 +174,32 @@ pub fn train(
         let scores = scorer.scores(m, rows);
         let time_score_s = t0.elapsed().as_secs_f64();
         let t1 = Instant::now();
+        // Only negatives above the cut can be labelled positive: partition, then sort those.
+        let cut = Tables::negative_cut(&s.loss, pos_rows.len(), neg_rows.len(), scale);
         let mut pos: Vec<(f64, u32)> = Vec::with_capacity(pos_rows.len());
-        let mut neg: Vec<(f64, u32)> = Vec::with_capacity(neg_rows.len());
+        let mut neg: Vec<(f64, u32)> = Vec::new();
         for (k, &i) in rows.iter().enumerate() {
             if labels[k] {
                 pos.push((scores[k], i));
-            } else {
+            } else if scores[k] > cut {
                 neg.push((scores[k], i));
             }
         }
+        let neg_score_total: f64 = scores
+            .par_chunks(super::data::CHUNK)
+            .zip(labels.par_chunks(super::data::CHUNK))
+            .map(|(s, l)| s.iter().zip(l).filter(|x| !*x.1).map(|x| x.0).sum::<f64>())
+            .collect::<Vec<f64>>()
+            .iter()
+            .sum();
         let order = |a: &(f64, u32), b: &(f64, u32)| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1));
         pos.par_sort_unstable_by(order);
         neg.par_sort_unstable_by(order);
-        let t = Tables::from_sorted(
+        let t = Tables::from_top_negatives(
             pos.iter().map(|p| p.0).collect(),
             neg.iter().map(|p| p.0).collect(),
+            neg_rows.len(),
+            neg_score_total,
             scale,
         );
         let v = argmax(&t, &s.loss);
@@ -202,12 +213,15 @@ pub fn train(
             let r: Vec<u32> = pos[..v.a].iter().map(|p| p.1).collect();
             sub(&pos_total, &row_sum(m, &sorted(r)))
         };
-        let fp_sum = if v.b <= neg.len() / 2 {
+        let fp_sum = if v.b <= neg_rows.len() / 2 {
             let r: Vec<u32> = neg[..v.b].iter().map(|p| p.1).collect();
             row_sum(m, &sorted(r))
         } else {
-            let r: Vec<u32> = neg[v.b..].iter().map(|p| p.1).collect();
-            sub(&neg_total, &row_sum(m, &sorted(r)))
+            // Most negatives are false positives: sum the others (kept ones past b and every
+            // negative at or below the cut).
+            let chosen: std::collections::HashSet<u32> = neg[..v.b].iter().map(|p| p.1).collect();
+            let r: Vec<u32> = neg_rows.iter().copied().filter(|i| !chosen.contains(i)).collect();
+            sub(&neg_total, &row_sum(m, &r))
         };
         let zf = zsum(&fn_sum, pos.len() - v.a);
         let zp = zsum(&fp_sum, v.b);

@@ -1,0 +1,244 @@
+//! Learning end to end through the CLI on `configs/ci_learn.toml`: eight synthetic rooms
+//! written by `affmap synth`, the split (label join, folds, Table 1), four training methods,
+//! their models checked against the data they claim to describe; a second run is all hits;
+//! editing the label file reruns only the split and the models; a thread-count change gives the
+//! same models; too many folds for the labelled scenes is a clear error.
+#![allow(clippy::unwrap_used)]
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use common::{jobs, ran, text};
+use stages::learn::data::{FeatureGroups, load_examples};
+use stages::learn::metrics::prf_at;
+use stages::learn::split::{SplitFile, read_positives};
+use stages::learn::train::Model;
+
+fn affmap(dir: &Path, args: &[&str]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_affmap-e2e"))
+        .args(args)
+        .current_dir(dir)
+        .env_remove("RUST_LOG")
+        .output()
+        .unwrap()
+}
+
+fn run_json(dir: &Path, extra: &[&str]) -> serde_json::Value {
+    let mut args = vec!["run", "ci_learn.toml", "--json", "-q"];
+    args.extend_from_slice(extra);
+    let out = affmap(dir, &args);
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+/// stage → slot → output directory.
+fn single_outputs(dir: &Path, v: &serde_json::Value) -> BTreeMap<String, PathBuf> {
+    let mut out = BTreeMap::new();
+    for s in v["stages"].as_array().unwrap() {
+        let jobs = s["jobs"].as_array().unwrap();
+        if jobs.len() == 1 {
+            for (slot, p) in jobs[0]["outputs"].as_object().unwrap() {
+                out.insert(
+                    format!("{}.{slot}", s["name"].as_str().unwrap()),
+                    dir.join(p.as_str().unwrap()),
+                );
+            }
+        }
+    }
+    out
+}
+
+fn scene_outputs(dir: &Path, v: &serde_json::Value, stage: &str, slot: &str) -> BTreeMap<String, PathBuf> {
+    let s = v["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["name"] == stage)
+        .unwrap();
+    s["jobs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|j| {
+            (
+                j["scene"].as_str().unwrap().to_owned(),
+                dir.join(j["outputs"][slot].as_str().unwrap()),
+            )
+        })
+        .collect()
+}
+
+fn models(dir: &Path) -> BTreeMap<String, Model> {
+    let mut out = BTreeMap::new();
+    for a in std::fs::read_dir(dir).unwrap() {
+        let a = a.unwrap().path();
+        if !a.is_dir() {
+            continue;
+        }
+        for f in std::fs::read_dir(&a).unwrap() {
+            let f = f.unwrap().path();
+            if f.extension().is_some_and(|e| e == "json") {
+                let m = Model::read(&f).unwrap();
+                out.insert(format!("{}/{}", m.affordance.name(), m.fold), m);
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn learning_pipeline_end_to_end() {
+    let ws = tempfile::tempdir().unwrap();
+    let dir = ws.path();
+    let synth = affmap(
+        dir,
+        &[
+            "synth", "-q", "--rooms", "8", "--seed", "3", "--min-size", "4", "--max-size", "5",
+            "--downsample", "16", "--out", ".",
+        ],
+    );
+    assert!(synth.status.success(), "{}", text(&synth.stderr));
+    let cfg = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/ci_learn.toml");
+    std::fs::copy(&cfg, dir.join("ci_learn.toml")).unwrap();
+
+    let v = run_json(dir, &[]);
+    // 8 scenes × (ingest, voxelise, featurise) + split + 4 methods.
+    assert_eq!(v["counts"]["ran"], 29, "{v}");
+    let outs = single_outputs(dir, &v);
+    let split_dir = &outs["split.split"];
+    let split = SplitFile::read(split_dir).unwrap();
+    let positives = read_positives(split_dir).unwrap();
+
+    // Folds: a partition of the scenes by test fold; every part holds positives of every
+    // affordance; Table 1 agrees with the per-scene counts and the positives file.
+    assert_eq!(split.folds.len(), 2);
+    let mut tested: Vec<String> = split.folds.iter().flat_map(|f| f.test.clone()).collect();
+    tested.sort();
+    assert_eq!(tested, split.scenes.keys().cloned().collect::<Vec<_>>());
+    for f in &split.folds {
+        for part in [&f.train, &f.validation, &f.test] {
+            for a in ["sitting_relaxing", "sitting_working", "standing_working"] {
+                assert!(
+                    part.iter().any(|s| split.scenes[s][a][1] > 0),
+                    "fold {} part {part:?} lacks {a}",
+                    f.fold
+                );
+            }
+        }
+    }
+    for row in &split.imbalance {
+        let a = row.affordance.name();
+        let from_scenes: u64 = split.scenes.values().map(|m| m[a][1]).sum();
+        let from_file: u64 = positives[a].values().map(|v| v.len() as u64).sum();
+        assert_eq!((row.positives, from_file), (from_scenes, from_scenes), "{a}");
+        assert!(row.ratio > 100.0, "{a}: 1:{} is not imbalanced", row.ratio);
+    }
+
+    // Models: one per method × affordance × fold, and each one's stored validation result is
+    // what its weights and threshold give on the validation scenes' data.
+    let features = scene_outputs(dir, &v, "features", "features");
+    let mut examples = BTreeMap::new();
+    for a in ["sitting_relaxing", "sitting_working", "standing_working"] {
+        examples.insert(
+            a,
+            load_examples(&features, a, FeatureGroups::ALL, &positives[a]).unwrap(),
+        );
+    }
+    let mut all = BTreeMap::new();
+    for stage in ["ssvm", "svm", "zsvm", "gaussian"] {
+        let ms = models(&outs[&format!("{stage}.models")]);
+        assert_eq!(ms.len(), 6, "{stage}");
+        for (k, m) in &ms {
+            let ex = &examples[m.affordance.name()];
+            assert_eq!(m.feature_names, ex.names);
+            assert_eq!(m.standardiser.mean.len(), ex.names.len());
+            let fold = &split.folds[m.fold as usize];
+            assert_eq!(m.validation_scenes, fold.validation);
+            let rows = ex.rows_of(&fold.validation);
+            let y: Vec<bool> = rows.iter().map(|&i| ex.y[i as usize]).collect();
+            let s = m.scorer.scores(&ex.m, &rows);
+            let prf = prf_at(&s, &y, m.threshold);
+            assert_eq!(prf, m.validation, "{stage} {k}");
+            assert_eq!(m.train_examples[0] as usize, ex.counts(&ex.rows_of(&fold.train)).0);
+        }
+        all.insert(stage, ms);
+    }
+    // The S-SVM keeps its trace and every iterate; the chosen iterate is in range.
+    for m in all["ssvm"].values() {
+        assert_eq!(m.candidates.len(), 2);
+        let it = m.hyper["iteration"] as usize;
+        assert!(it < m.trace.len() && m.trace.len() >= 2);
+        assert!(m.trace.windows(2).all(|w| w[1].it.iteration == w[0].it.iteration + 1));
+        let p = outs["ssvm.models"].join(format!("{}/fold-{}.iterates.parquet", m.affordance.name(), m.fold));
+        let b = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(
+            std::fs::File::open(&p).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(b.metadata().file_metadata().num_rows() as usize, m.trace.len());
+    }
+    // Z-SVM picked z from its grid; the tuned SVM tuned its threshold.
+    for m in all["zsvm"].values() {
+        assert!([1.0, 10.0, 100.0].contains(&m.hyper["z"]));
+        assert_eq!(m.candidates.len(), 3);
+    }
+
+    // Interop: the split's tables load in pandas, polars and DuckDB.
+    let expect = serde_json::json!({
+        split_dir.join("imbalance.parquet").to_str().unwrap(): {"rows": 3, "columns":
+            ["affordance", "scenes", "scenes_with_positives", "positives", "negatives", "ratio"]},
+        split_dir.join("positives.parquet").to_str().unwrap(): {
+            "rows": split.imbalance.iter().map(|r| r.positives).sum::<u64>(),
+            "columns": ["affordance", "scene", "row", "ix", "iy", "iz", "itheta"]},
+        split_dir.join("assignment.parquet").to_str().unwrap(): {"rows": 16,
+            "columns": ["fold", "scene", "role"]},
+    });
+    let ef = dir.join("expect.json");
+    std::fs::write(&ef, expect.to_string()).unwrap();
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("python/check_parquet.py");
+    let py = std::process::Command::new("python3").arg(&script).arg(&ef).output().unwrap();
+    assert!(py.status.success(), "{}{}", text(&py.stdout), text(&py.stderr));
+
+    // Nothing changed: all hits.
+    let v2 = run_json(dir, &[]);
+    assert!(jobs(&v2).iter().all(|(_, _, c)| c == "hit"), "{v2}");
+
+    // The same models with one thread.
+    let v3 = run_json(dir, &["-j", "1", "--force", "ssvm", "--force", "zsvm"]);
+    assert_eq!(ran(&v3), vec!["ssvm", "zsvm"]);
+    for stage in ["ssvm", "zsvm"] {
+        let again = models(&single_outputs(dir, &v3)[&format!("{stage}.models")]);
+        for (k, m) in &all[stage] {
+            let b = &again[k];
+            assert_eq!((&m.scorer, m.threshold, &m.hyper), (&b.scorer, b.threshold, &b.hyper), "{stage} {k}");
+        }
+    }
+
+    // Relabel: drop room_003's standing_working boxes. Only the split and the models rerun.
+    let py = std::process::Command::new("python3")
+        .arg("-c")
+        .arg(
+            "import pandas as pd; d = pd.read_parquet('labels.parquet'); \
+             d = d[~((d.scene == 'room_003') & (d.affordance == 'standing_working'))]; \
+             d.to_parquet('labels.parquet', index=False)",
+        )
+        .current_dir(dir)
+        .output()
+        .unwrap();
+    assert!(py.status.success(), "{}", text(&py.stderr));
+    let v4 = run_json(dir, &[]);
+    assert_eq!(ran(&v4), vec!["gaussian", "split", "ssvm", "svm", "zsvm"], "{v4}");
+    let split2 = SplitFile::read(&single_outputs(dir, &v4)["split.split"]).unwrap();
+    assert_eq!(split2.scenes["room_003"]["standing_working"][1], 0);
+    assert_eq!(split2.scenes["room_002"], split.scenes["room_002"]);
+
+    // Too many folds for the labelled scenes: a clear error, exit 1, nothing half-written.
+    let out = affmap(dir, &["run", "ci_learn.toml", "-q", "-P", "stages.split.params.k=4"]);
+    assert_eq!(out.status.code(), Some(1));
+    let err = text(&out.stderr);
+    assert!(
+        err.contains("scene(s); 4-fold cross-validation with a validation part needs at least 5"),
+        "{err}"
+    );
+}

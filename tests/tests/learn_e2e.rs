@@ -215,12 +215,12 @@ fn learning_pipeline_end_to_end() {
         }
     }
 
-    // Relabel: drop room_003's standing_working boxes. Only the split and the models rerun.
+    // Relabel: drop room_003's sitting_working boxes. Only the split and the models rerun.
     let py = std::process::Command::new("python3")
         .arg("-c")
         .arg(
             "import pandas as pd; d = pd.read_parquet('labels.parquet'); \
-             d = d[~((d.scene == 'room_003') & (d.affordance == 'standing_working'))]; \
+             d = d[~((d.scene == 'room_003') & (d.affordance == 'sitting_working'))]; \
              d.to_parquet('labels.parquet', index=False)",
         )
         .current_dir(dir)
@@ -230,15 +230,15 @@ fn learning_pipeline_end_to_end() {
     let v4 = run_json(dir, &[]);
     assert_eq!(ran(&v4), vec!["gaussian", "split", "ssvm", "svm", "zsvm"], "{v4}");
     let split2 = SplitFile::read(&single_outputs(dir, &v4)["split.split"]).unwrap();
-    assert_eq!(split2.scenes["room_003"]["standing_working"][1], 0);
+    assert_eq!(split2.scenes["room_003"]["sitting_working"][1], 0);
     assert_eq!(split2.scenes["room_002"], split.scenes["room_002"]);
 
-    // Too many folds for the labelled scenes: a clear error, exit 1, nothing half-written.
-    let out = affmap(dir, &["run", "ci_learn.toml", "-q", "-P", "stages.split.params.k=4"]);
+    // Too many folds for the labelled scenes (four per affordance now): a clear error, exit 1, nothing half-written.
+    let out = affmap(dir, &["run", "ci_learn.toml", "-q", "-P", "stages.split.params.k=5"]);
     assert_eq!(out.status.code(), Some(1));
     let err = text(&out.stderr);
     assert!(
-        err.contains("scene(s); 4-fold cross-validation with a validation part needs at least 5"),
+        err.contains("has positives in 4 scene(s); 5-fold cross-validation with a validation part needs at least 5"),
         "{err}"
     );
 }

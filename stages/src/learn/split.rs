@@ -9,9 +9,10 @@
 //! θ range (modulo 2π) widened by `theta_tol_rad`; all other poses are negative.
 //!
 //! Folds: scenes (never split across folds) are shuffled with `seed`; then, affordance by
-//! affordance from the one with the fewest positive scenes, its positive scenes go round-robin
-//! to the folds that still lack it (fewest scenes first), and the remaining scenes fill the
-//! smallest folds. Each fold's validation scenes are taken from its training scenes so they
+//! affordance from the one with the fewest positive scenes, its positive scenes go to the folds
+//! holding fewest of its scenes (then fewest scenes), and the remaining scenes fill the
+//! smallest folds (an affordance with m positive scenes needs m ≥ k and m − ⌈m/k⌉ ≥ 2).
+//! Each fold's validation scenes are taken from its training scenes so they
 //! cover every affordance, then topped up to `validation_fraction`; the training scenes must
 //! keep positives of every affordance. Too few positive scenes for `k` is an error that says so.
 //!
@@ -34,7 +35,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use arrow::array::{
-    ArrayRef, AsArray, Float64Array, Int8Array, RecordBatch, StringArray, UInt16Array,
+    Array, ArrayRef, AsArray, Float64Array, Int8Array, RecordBatch, StringArray, UInt16Array,
     UInt32Array, UInt64Array,
 };
 use arrow::datatypes::{DataType, Field, Float64Type, Schema};
@@ -239,22 +240,33 @@ pub fn read_labels(files: &[PathBuf]) -> Result<BTreeMap<String, Vec<LabelRow>>,
         let mut row0 = 0usize;
         for b in reader {
             let b = b.map_err(|e| StageError::invalid_input(path, e.to_string()))?;
-            let col = |c: &str| b.column_by_name(c).cloned();
+            // Any string or number type a writer may choose (pandas writes large strings,
+            // dictionaries; float32 bounds) is cast to Utf8 / Float64.
+            let cast = |c: &str, to: &DataType| -> Result<ArrayRef, StageError> {
+                let a = b.column_by_name(c).ok_or_else(|| {
+                    StageError::invalid_input(path, format!("label file lacks column {c:?}"))
+                })?;
+                arrow::compute::cast(a, to).map_err(|e| {
+                    StageError::invalid_input(
+                        path,
+                        format!("column {c} ({}) cannot be read as {to}: {e}", a.data_type()),
+                    )
+                })
+            };
             let strs = |c: &str| -> Result<StringArray, StageError> {
-                col(c)
-                    .and_then(|a| a.as_string_opt::<i32>().cloned())
-                    .ok_or_else(|| StageError::invalid_input(path, format!("column {c} is not a string")))
+                Ok(cast(c, &DataType::Utf8)?.as_string::<i32>().clone())
             };
             let f64s = |c: &str| -> Result<Float64Array, StageError> {
-                col(c)
-                    .and_then(|a| a.as_primitive_opt::<Float64Type>().cloned())
-                    .ok_or_else(|| StageError::invalid_input(path, format!("column {c} is not float64")))
+                Ok(cast(c, &DataType::Float64)?.as_primitive::<Float64Type>().clone())
             };
             let scene = strs("scene")?;
             let aff = strs("affordance")?;
             let v: Vec<Float64Array> = need[2..].iter().map(|c| f64s(c)).collect::<Result<_, _>>()?;
             for i in 0..b.num_rows() {
                 let row = row0 + i + 1;
+                if scene.is_null(i) || aff.is_null(i) || v.iter().any(|c| c.is_null(i)) {
+                    return Err(StageError::invalid_input(path, format!("row {row} holds a null value")));
+                }
                 let name = aff.value(i);
                 let a = Affordance::from_name(name).ok_or_else(|| {
                     StageError::invalid_input(
@@ -342,10 +354,10 @@ pub fn assign_folds(
     let mut order = scenes.to_vec();
     Rng::new(seed).shuffle(&mut order);
     let has = |s: &str, a: usize| pos.get(s).is_some_and(|v| v[a] > 0);
-    // Each affordance needs a positive scene in every test fold, and in the training and
-    // validation parts of every fold: k + 1 at the least (k test folds; the k − 1 others of any
-    // fold hold training and validation), more when k = 2.
-    let need = (k + 1).max(3);
+    // Each affordance needs a positive scene in every test fold (m ≥ k) and, in every fold, two
+    // outside its test part (one for training, one for validation). With the balanced
+    // assignment below the largest test part holds ⌈m/k⌉, so m − ⌈m/k⌉ ≥ 2.
+    let need = (k..).find(|&m| m - m.div_ceil(k) >= 2).unwrap_or(k);
     for (a, name) in names.iter().enumerate() {
         let c = order.iter().filter(|s| has(s, a)).count();
         if c < need {
@@ -364,7 +376,7 @@ pub fn assign_folds(
         let todo: Vec<&String> = order.iter().filter(|s| has(s, a) && !assigned.contains(*s)).collect();
         for s in todo {
             let target = (0..k)
-                .min_by_key(|&f| (folds[f].iter().any(|t| has(t, a)), folds[f].len(), f))
+                .min_by_key(|&f| (folds[f].iter().filter(|t| has(t, a)).count(), folds[f].len(), f))
                 .unwrap_or(0);
             folds[target].push(s.clone());
             assigned.insert(s.clone());
@@ -725,8 +737,14 @@ mod tests {
         }
         assert_eq!(tested.len(), 12);
         // Too few positive scenes is a clear error.
-        let e = assign_folds(&s, &pos, &names, 4, 0.25, 7).unwrap_err();
-        assert!(e.contains("affordance b has positives in 4 scene(s)"), "{e}");
+        let e = assign_folds(&s, &pos, &names, 5, 0.25, 7).unwrap_err();
+        assert!(e.contains("affordance b has positives in 4 scene(s); 5-fold"), "{e}");
+        // k = 2 needs four positive scenes: three leave a fold with one outside its test part.
+        let three: BTreeMap<String, Vec<u64>> =
+            s.iter().enumerate().map(|(i, n)| (n.clone(), vec![u64::from(i < 3)])).collect();
+        let e = assign_folds(&s, &three, &["a"], 2, 0.25, 7).unwrap_err();
+        assert!(e.contains("needs at least 4"), "{e}");
+        assert!(assign_folds(&s, &three, &["a"], 3, 0.25, 7).is_ok());
     }
 
     #[test]

@@ -12,7 +12,8 @@
 //! peak memory; the argmax speed-up over the O(n₊·n₋) oracle on the very same inputs; and our
 //! liblinear-algorithm SVM (dual coordinate descent) on the same data for comparison.
 //!
-//! `cargo bench -p affmap-stages --bench ssvm` (set AFFMAP_BENCH_N for another size).
+//! `cargo bench -p affmap-stages --bench ssvm` (AFFMAP_BENCH_N: examples, AFFMAP_BENCH_C: the
+//! S-SVM's C, default 10).
 #![allow(clippy::unwrap_used, clippy::print_stdout, missing_docs)]
 
 use std::time::Instant;
@@ -71,8 +72,12 @@ fn main() {
     let st = Standardiser::fit(&m, &rows);
 
     // 1. The S-SVM, 100 iterations (ε = 0 so it never stops early).
+    let c: f64 = std::env::var("AFFMAP_BENCH_C")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(10.0);
     let settings = SsvmSettings {
-        c: 0.1,
+        c,
         loss: TableLoss::F1,
         epsilon: 0.0,
         max_iterations: 100,

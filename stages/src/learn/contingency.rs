@@ -136,9 +136,9 @@ impl Tables {
     }
 
     /// With only the negatives that can be labelled positive: `top` (sorted descending) are
-    /// every negative scoring above [`Tables::negative_cut`], `n_neg` the negatives in all and
-    /// `neg_total` the sum of all their scores. The argmax is the same as with all negatives
-    /// sorted (no negative at or below the cut can be in the best labelling).
+    /// the highest negatives, enough that no lower one can be in the best labelling (see
+    /// [`Tables::negative_cut`]), `n_neg` the negatives in all and `neg_total` the sum of all
+    /// their scores. The argmax is then the same as with all negatives sorted.
     pub fn from_top_negatives(pos: Vec<f64>, top: Vec<f64>, n_neg: usize, neg_total: f64, scale: f64) -> Self {
         let mut t = Self::from_sorted(pos, top, scale);
         t.n_neg = n_neg;
@@ -146,11 +146,13 @@ impl Tables {
         t
     }
 
-    /// The score at or below which a negative is never labelled positive by the argmax:
-    /// −max_a Δ-increment(a, 0) / (2·scale), since the increments only fall with b.
-    pub fn negative_cut(loss: &TableLoss, p: usize, n: usize, scale: f64) -> f64 {
+    /// A score cut for the negatives from rank `from_b` on: if the negative at rank `from_b`
+    /// (0-based, in descending order) scores at or below −max_a Δ-increment(a, from_b) / (2·scale),
+    /// no negative from that rank on is labelled positive by the argmax, since the increments
+    /// only fall with b. With `from_b = 0` it bounds every negative.
+    pub fn negative_cut(loss: &TableLoss, p: usize, n: usize, scale: f64, from_b: usize) -> f64 {
         let max_inc = (0..=p)
-            .map(|a| loss.increment_b(a, 0, p, n))
+            .map(|a| loss.increment_b(a, from_b, p, n))
             .fold(0.0, f64::max);
         -max_inc / (2.0 * scale)
     }
@@ -328,7 +330,7 @@ mod tests {
             let scale = 1.0 / pos.len() as f64;
             for loss in losses() {
                 let full = Tables::new(pos.clone(), neg.clone(), scale);
-                let cut = Tables::negative_cut(&loss, pos.len(), neg.len(), scale);
+                let cut = Tables::negative_cut(&loss, pos.len(), neg.len(), scale, 0);
                 let top: Vec<f64> = full.neg.iter().copied().filter(|s| *s > cut).collect();
                 let part = Tables::from_top_negatives(full.pos.clone(), top, neg.len(), full.neg_total, scale);
                 let (a, b) = (argmax(&full, &loss), argmax(&part, &loss));

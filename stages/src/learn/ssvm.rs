@@ -174,8 +174,11 @@ pub fn train(
         let scores = scorer.scores(m, rows);
         let time_score_s = t0.elapsed().as_secs_f64();
         let t1 = Instant::now();
-        // Only negatives above the cut can be labelled positive: partition, then sort those.
-        let cut = Tables::negative_cut(&s.loss, pos_rows.len(), neg_rows.len(), scale);
+        // Only the highest negatives can be labelled positive: keep those above the rank-0 cut,
+        // then select the top B (B growing ×4) until the one ranked B is below the rank-B cut,
+        // and sort only those B. O(n) selection instead of an O(n log n) sort of everything.
+        let (np, nn) = (pos_rows.len(), neg_rows.len());
+        let cut = Tables::negative_cut(&s.loss, np, nn, scale, 0);
         let mut pos: Vec<(f64, u32)> = Vec::with_capacity(pos_rows.len());
         let mut neg: Vec<(f64, u32)> = Vec::new();
         for (k, &i) in rows.iter().enumerate() {
@@ -194,6 +197,15 @@ pub fn train(
             .sum();
         let order = |a: &(f64, u32), b: &(f64, u32)| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1));
         pos.par_sort_unstable_by(order);
+        let mut bsel = (4 * np).max(1024);
+        while bsel < neg.len() {
+            neg.select_nth_unstable_by(bsel, order);
+            if neg[bsel].0 <= Tables::negative_cut(&s.loss, np, nn, scale, bsel) {
+                neg.truncate(bsel);
+                break;
+            }
+            bsel *= 4;
+        }
         neg.par_sort_unstable_by(order);
         let t = Tables::from_top_negatives(
             pos.iter().map(|p| p.0).collect(),

@@ -427,11 +427,17 @@ fn cmd_plan(registry: &Registry, a: &PlanArgs) -> Result<ExitCode, Fail> {
                     sr.jobs.len()
                 )?;
                 for (slot, r) in &s.inputs {
-                    let from = match r {
-                        config::InputRef::Stage { stage, .. } => stage.clone(),
-                        other => other.to_string(),
+                    let list = match r {
+                        config::InputRef::Many(v) => v.clone(),
+                        other => vec![other.clone()],
                     };
-                    writeln!(o, "  {from:?} -> {:?} [label={slot:?}];", s.name)?;
+                    for r in list {
+                        let from = match r {
+                            config::InputRef::Stage { stage, .. } => stage,
+                            other => other.to_string(),
+                        };
+                        writeln!(o, "  {from:?} -> {:?} [label={slot:?}];", s.name)?;
+                    }
                 }
             }
             if let config::Source::Stage { stage, .. } = &spec.scenes {

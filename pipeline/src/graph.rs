@@ -92,7 +92,7 @@ pub fn wire(
         let mut inputs: BTreeMap<&'static str, InputRef> = BTreeMap::new();
         let mut deps: BTreeSet<String> = BTreeSet::new();
         let declared = stage.inputs();
-        for (slot_name, target) in &st_toml.inputs {
+        for (slot_name, wiring) in &st_toml.inputs {
             let path = ["stages", name.as_str(), "inputs", slot_name.as_str()];
             let Some(slot) = declared.iter().find(|s| s.name == slot_name) else {
                 let hint = DidYouMean::new(slot_name, declared.iter().map(|s| s.name));
@@ -111,109 +111,137 @@ pub fn wire(
                 );
                 continue;
             };
-            let Some((tstage, tslot)) = target.split_once('.') else {
+            let is_list = matches!(wiring, crate::config::raw::InputToml::Many(_));
+            if is_list && !slot.many {
                 ctx.err(
                     &path,
                     false,
-                    format!("expected \"<stage>.<slot>\" or \"dataset.scenes\", got {target:?}"),
+                    format!("input {slot_name:?} of kind {kind:?} takes one artefact, not a list"),
                 );
                 continue;
-            };
-            // What the target provides.
-            let provided: SlotKind = if tstage == "dataset" {
-                match tslot {
-                    "scenes" => {
-                        if let Some(d) = source_dep.get("scenes") {
-                            deps.insert(d.clone());
+            }
+            if is_list && wiring.targets().is_empty() {
+                ctx.err(&path, false, "the list names no artefact".to_owned());
+                continue;
+            }
+            let mut refs: Vec<InputRef> = Vec::new();
+            for target in wiring.targets() {
+                let Some((tstage, tslot)) = target.split_once('.') else {
+                    ctx.err(
+                        &path,
+                        false,
+                        format!(
+                            "expected \"<stage>.<slot>\" or \"dataset.scenes\", got {target:?}"
+                        ),
+                    );
+                    continue;
+                };
+                // What the target provides.
+                let provided: SlotKind = if tstage == "dataset" {
+                    match tslot {
+                        "scenes" => {
+                            if let Some(d) = source_dep.get("scenes") {
+                                deps.insert(d.clone());
+                            }
+                            refs.push(InputRef::Scenes);
+                            SlotKind::PerScene
                         }
-                        inputs.insert(slot.name, InputRef::Scenes);
-                        SlotKind::PerScene
-                    }
-                    "labels" => {
-                        if labels.is_none() {
+                        "labels" => {
+                            if labels.is_none() {
+                                ctx.err(
+                                    &path,
+                                    false,
+                                    "reads \"dataset.labels\", but [dataset] declares no labels; add \
+                                     labels = { glob = \"…\" } or labels = { stage = \"…\" }",
+                                );
+                                continue;
+                            }
+                            if let Some(d) = source_dep.get("labels") {
+                                deps.insert(d.clone());
+                            }
+                            refs.push(InputRef::Labels);
+                            SlotKind::Single
+                        }
+                        other => {
+                            let hint = DidYouMean::new(other, ["scenes", "labels"]);
                             ctx.err(
                                 &path,
                                 false,
-                                "reads \"dataset.labels\", but [dataset] declares no labels; add \
-                                 labels = { glob = \"…\" } or labels = { stage = \"…\" }",
+                                format!("the dataset has no {other:?}{hint} (use dataset.scenes or dataset.labels)"),
                             );
                             continue;
                         }
-                        if let Some(d) = source_dep.get("labels") {
-                            deps.insert(d.clone());
-                        }
-                        inputs.insert(slot.name, InputRef::Labels);
-                        SlotKind::Single
                     }
-                    other => {
-                        let hint = DidYouMean::new(other, ["scenes", "labels"]);
+                } else {
+                    let Some(up) = by_name.get(tstage) else {
+                        let hint = DidYouMean::new(tstage, names.iter().copied());
                         ctx.err(
                             &path,
                             false,
-                            format!("the dataset has no {other:?}{hint} (use dataset.scenes or dataset.labels)"),
+                            format!("reads {target:?}, but no stage is named {tstage:?}{hint}"),
+                        );
+                        continue;
+                    };
+                    let Some(out) = up.outputs().iter().find(|s| s.name == tslot) else {
+                        let outs: Vec<&str> = up.outputs().iter().map(|s| s.name).collect();
+                        let hint = DidYouMean::new(tslot, outs.iter().copied());
+                        ctx.err(
+                            &path,
+                            false,
+                            format!(
+                                "reads {target:?}, but stage {tstage:?} ({}) has no output {tslot:?}{hint} (outputs: {})",
+                                up.kind(),
+                                outs.join(", ")
+                            ),
+                        );
+                        continue;
+                    };
+                    deps.insert(tstage.to_owned());
+                    refs.push(InputRef::Stage {
+                        stage: tstage.into(),
+                        slot: tslot.into(),
+                    });
+                    if out.kind == SlotKind::SceneSet {
+                        ctx.err(
+                            &path,
+                            false,
+                            format!(
+                                "{target:?} is a scene set: name it as [dataset] scenes = {{ stage = \
+                                 \"{target}\" }} and read \"dataset.scenes\" instead"
+                            ),
                         );
                         continue;
                     }
-                }
-            } else {
-                let Some(up) = by_name.get(tstage) else {
-                    let hint = DidYouMean::new(tstage, names.iter().copied());
-                    ctx.err(
-                        &path,
-                        false,
-                        format!("reads {target:?}, but no stage is named {tstage:?}{hint}"),
-                    );
-                    continue;
+                    if up.mode() == Mode::PerScene {
+                        SlotKind::PerScene
+                    } else {
+                        out.kind
+                    }
                 };
-                let Some(out) = up.outputs().iter().find(|s| s.name == tslot) else {
-                    let outs: Vec<&str> = up.outputs().iter().map(|s| s.name).collect();
-                    let hint = DidYouMean::new(tslot, outs.iter().copied());
+                if provided != slot.kind {
                     ctx.err(
                         &path,
                         false,
                         format!(
-                            "reads {target:?}, but stage {tstage:?} ({}) has no output {tslot:?}{hint} (outputs: {})",
-                            up.kind(),
-                            outs.join(", ")
+                            "input {slot_name:?} of kind {kind:?} takes a {} input, but {target:?} is {}",
+                            slot_kind_name(slot.kind),
+                            slot_kind_name(provided)
                         ),
                     );
-                    continue;
-                };
-                deps.insert(tstage.to_owned());
-                inputs.insert(
-                    slot.name,
-                    InputRef::Stage {
-                        stage: tstage.into(),
-                        slot: tslot.into(),
-                    },
-                );
-                if out.kind == SlotKind::SceneSet {
+                }
+            }
+            if is_list {
+                if refs.iter().any(|r| !matches!(r, InputRef::Stage { .. })) {
                     ctx.err(
                         &path,
                         false,
-                        format!(
-                            "{target:?} is a scene set: name it as [dataset] scenes = {{ stage = \
-                             \"{target}\" }} and read \"dataset.scenes\" instead"
-                        ),
+                        "a list input names stage outputs only (\"<stage>.<slot>\")".to_owned(),
                     );
                     continue;
                 }
-                if up.mode() == Mode::PerScene {
-                    SlotKind::PerScene
-                } else {
-                    out.kind
-                }
-            };
-            if provided != slot.kind {
-                ctx.err(
-                    &path,
-                    false,
-                    format!(
-                        "input {slot_name:?} of kind {kind:?} takes a {} input, but {target:?} is {}",
-                        slot_kind_name(slot.kind),
-                        slot_kind_name(provided)
-                    ),
-                );
+                inputs.insert(slot.name, InputRef::Many(refs));
+            } else if let Some(r) = refs.pop() {
+                inputs.insert(slot.name, r);
             }
         }
         for slot in declared {

@@ -481,6 +481,42 @@ impl<'a> Engine<'a> {
         Ok(())
     }
 
+    /// The key (and, once published, the slot directory) of an upstream job.
+    fn upstream_job(
+        &self,
+        walk: &Walk,
+        up: &str,
+        up_slot: &str,
+        sc: Option<&str>,
+    ) -> Result<(ArtefactKey, Option<PathBuf>), (JobStatus, String)> {
+        let j = walk
+            .stages
+            .get(up)
+            .and_then(|m| m.get(&sc.map(str::to_owned)));
+        let Some(j) = j else {
+            let why = walk
+                .unresolved
+                .get(up)
+                .cloned()
+                .unwrap_or_else(|| format!("stage {up:?} has no job for this scene"));
+            return Err((JobStatus::Pending, why));
+        };
+        match (&j.key, j.cache.clone()) {
+            (_, JobStatus::Failed | JobStatus::Skipped) => Err((
+                JobStatus::Skipped,
+                match sc {
+                    Some(id) => format!("upstream stage {up:?} failed for scene {id:?}"),
+                    None => format!("upstream stage {up:?} failed"),
+                },
+            )),
+            (Some(k), _) => Ok((k.clone(), j.entry.as_ref().map(|e| e.slot_dir(up_slot)))),
+            (None, _) => Err((
+                JobStatus::Pending,
+                format!("the key of stage {up:?} is not known yet"),
+            )),
+        }
+    }
+
     /// Key inputs and resolved inputs for one job, or why they cannot be had yet.
     fn job_inputs(
         &self,
@@ -540,31 +576,39 @@ impl<'a> Engine<'a> {
                     key_in.insert((*slot).into(), k.clone());
                     inputs.insert(slot, i.clone());
                 }
+                InputRef::Many(list) => {
+                    let mut keys = Vec::new();
+                    let mut paths = Vec::new();
+                    for r in list {
+                        let InputRef::Stage {
+                            stage: up,
+                            slot: up_slot,
+                        } = r
+                        else {
+                            continue;
+                        };
+                        let name = format!("{up}.{up_slot}");
+                        let (k, p) = self.upstream_job(walk, up, up_slot, None)?;
+                        keys.push((name.clone(), k.0));
+                        if let Some(p) = p {
+                            paths.push((name, p));
+                        }
+                    }
+                    let complete = paths.len() == keys.len();
+                    key_in.insert((*slot).into(), KeyInput::List(keys));
+                    if complete {
+                        inputs.insert(slot, Input::Many(paths));
+                    }
+                }
                 InputRef::Stage {
                     stage: up,
                     slot: up_slot,
                 } => {
-                    let up_jobs = walk.stages.get(up);
-                    let up_spec = self.spec.stage(up);
-                    let up_per_scene = up_spec.is_some_and(|u| u.mode == Mode::PerScene);
-                    let get = |sc: Option<&str>| -> Result<(ArtefactKey, Option<PathBuf>), (JobStatus, String)> {
-                        let j = up_jobs.and_then(|m| m.get(&sc.map(str::to_owned)));
-                        let Some(j) = j else {
-                            let why = walk.unresolved.get(up).cloned().unwrap_or_else(|| format!("stage {up:?} has no job for this scene"));
-                            return Err((JobStatus::Pending, why));
-                        };
-                        match (&j.key, j.cache.clone()) {
-                            (_, JobStatus::Failed | JobStatus::Skipped) => Err((
-                                JobStatus::Skipped,
-                                match sc {
-                                    Some(id) => format!("upstream stage {up:?} failed for scene {id:?}"),
-                                    None => format!("upstream stage {up:?} failed"),
-                                },
-                            )),
-                            (Some(k), _) => Ok((k.clone(), j.entry.as_ref().map(|e| e.slot_dir(up_slot)))),
-                            (None, _) => Err((JobStatus::Pending, format!("the key of stage {up:?} is not known yet"))),
-                        }
-                    };
+                    let up_per_scene = self
+                        .spec
+                        .stage(up)
+                        .is_some_and(|u| u.mode == Mode::PerScene);
+                    let get = |sc: Option<&str>| self.upstream_job(walk, up, up_slot, sc);
                     if up_per_scene {
                         match scene {
                             Some(id) => {

@@ -58,6 +58,9 @@ pub struct Slot {
     pub doc: &'static str,
     /// Whether an input slot must be wired (outputs ignore this).
     pub required: bool,
+    /// A single input slot that may be wired to a list of stages' outputs
+    /// (`inputs = { models = ["a.models", "b.models"] }`); it resolves to [`Input::Many`].
+    pub many: bool,
 }
 
 impl Slot {
@@ -68,6 +71,7 @@ impl Slot {
             kind: SlotKind::PerScene,
             doc,
             required: true,
+            many: false,
         }
     }
     /// A single (dataset-wide) slot.
@@ -77,11 +81,17 @@ impl Slot {
             kind: SlotKind::Single,
             doc,
             required: true,
+            many: false,
         }
     }
     /// This input may be left unwired.
     pub const fn optional(mut self) -> Self {
         self.required = false;
+        self
+    }
+    /// This single input takes a list of artefacts (see [`Slot::many`]).
+    pub const fn many(mut self) -> Self {
+        self.many = true;
         self
     }
     /// A scene-set output slot.
@@ -91,6 +101,7 @@ impl Slot {
             kind: SlotKind::SceneSet,
             doc,
             required: true,
+            many: false,
         }
     }
 }
@@ -393,6 +404,8 @@ pub enum Input {
     Path(PathBuf),
     /// Source files matched by the dataset's label glob, sorted.
     Files(Vec<PathBuf>),
+    /// A list input ([`Slot::many`]): `("<stage>.<slot>", slot directory)` in the order written.
+    Many(Vec<(String, PathBuf)>),
     /// A gathered per-scene input of a dataset-wide stage: scene id → path, sorted by id.
     PerScene(BTreeMap<String, PathBuf>),
 }
@@ -416,6 +429,11 @@ impl Input {
                     collect_files(p, &mut out)?;
                 }
             }
+            Input::Many(v) => {
+                for (_, p) in v {
+                    collect_files(p, &mut out)?;
+                }
+            }
         }
         out.sort();
         Ok(out)
@@ -429,6 +447,19 @@ impl Input {
             Input::Path(p) => Ok(p),
             other => Err(StageError::Failed(format!(
                 "expected a single input path, got {other:?} (this is a bug in the stage wiring)"
+            ))),
+        }
+    }
+    /// The artefacts of a list input; a single artefact wired to a list slot is a list of one.
+    ///
+    /// # Errors
+    /// For per-scene gathers and label files.
+    pub fn many(&self) -> Result<Vec<(String, PathBuf)>, StageError> {
+        match self {
+            Input::Many(v) => Ok(v.clone()),
+            Input::Path(p) => Ok(vec![(String::new(), p.clone())]),
+            other => Err(StageError::Failed(format!(
+                "expected a list of artefacts, got {other:?} (this is a bug in the stage wiring)"
             ))),
         }
     }

@@ -11,9 +11,9 @@ use std::time::Instant;
 
 use stages::featurise::skeleton::builtin;
 use stages::featurise::stage::{FeaturiseParams, featurise_skeleton, pose_cells};
+use stages::peak_rss_mb;
 use stages::synth::rng::Rng;
 use stages::synth::room::{Affordance, RoomKind, generate};
-use stages::peak_rss_mb;
 use stages::voxelise::grid::Grid;
 
 /// A 10 × 10 × 3 m office grid from the room's solids (surfaces only), with normals.

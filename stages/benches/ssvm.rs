@@ -34,7 +34,7 @@ fn data(n: usize) -> (Matrix, Vec<bool>) {
     let mut s = Vec::with_capacity(n);
     for _ in 0..n {
         let mut t = 0.0;
-        for j in 0..D {
+        for (j, wj) in w_star.iter().enumerate() {
             let v = if j < 15 {
                 (rng.normal() * 0.3 + 0.4).abs()
             } else if j < 30 {
@@ -43,7 +43,7 @@ fn data(n: usize) -> (Matrix, Vec<bool>) {
                 rng.range(-1.0, 1.0)
             };
             x.push(v as f32);
-            t += v * w_star[j];
+            t += v * wj;
         }
         s.push(t + 1.5 * rng.normal());
     }
@@ -122,8 +122,18 @@ fn main() {
     // 2. The argmax alone, fast vs oracle, on the scores of the iterate half-way through.
     let w = &its[its.len() / 2].w;
     let scores = RawLinear::from_standardised(w, &st).scores(&m, &rows);
-    let pos: Vec<f64> = scores.iter().zip(&y).filter(|x| *x.1).map(|x| *x.0).collect();
-    let neg: Vec<f64> = scores.iter().zip(&y).filter(|x| !*x.1).map(|x| *x.0).collect();
+    let pos: Vec<f64> = scores
+        .iter()
+        .zip(&y)
+        .filter(|x| *x.1)
+        .map(|x| *x.0)
+        .collect();
+    let neg: Vec<f64> = scores
+        .iter()
+        .zip(&y)
+        .filter(|x| !*x.1)
+        .map(|x| *x.0)
+        .collect();
     let tables = Tables::new(pos, neg, 1.0 / p as f64);
     let t = Instant::now();
     let reps = 20;

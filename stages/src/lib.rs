@@ -49,4 +49,5 @@ pub fn registry() -> Registry {
         .with::<featurise::stage::Featurise>()
         .with::<learn::split::Split>()
         .with::<learn::train::Train>()
+        .with::<learn::evaluate::Evaluate>()
 }

@@ -50,7 +50,12 @@ fn single_outputs(dir: &Path, v: &serde_json::Value) -> BTreeMap<String, PathBuf
     out
 }
 
-fn scene_outputs(dir: &Path, v: &serde_json::Value, stage: &str, slot: &str) -> BTreeMap<String, PathBuf> {
+fn scene_outputs(
+    dir: &Path,
+    v: &serde_json::Value,
+    stage: &str,
+    slot: &str,
+) -> BTreeMap<String, PathBuf> {
     let s = v["stages"]
         .as_array()
         .unwrap()
@@ -95,8 +100,20 @@ fn learning_pipeline_end_to_end() {
     let synth = affmap(
         dir,
         &[
-            "synth", "-q", "--rooms", "8", "--seed", "3", "--min-size", "4", "--max-size", "5",
-            "--downsample", "16", "--out", ".",
+            "synth",
+            "-q",
+            "--rooms",
+            "8",
+            "--seed",
+            "3",
+            "--min-size",
+            "4",
+            "--max-size",
+            "5",
+            "--downsample",
+            "16",
+            "--out",
+            ".",
         ],
     );
     assert!(synth.status.success(), "{}", text(&synth.stderr));
@@ -132,7 +149,11 @@ fn learning_pipeline_end_to_end() {
         let a = row.affordance.name();
         let from_scenes: u64 = split.scenes.values().map(|m| m[a][1]).sum();
         let from_file: u64 = positives[a].values().map(|v| v.len() as u64).sum();
-        assert_eq!((row.positives, from_file), (from_scenes, from_scenes), "{a}");
+        assert_eq!(
+            (row.positives, from_file),
+            (from_scenes, from_scenes),
+            "{a}"
+        );
         assert!(row.ratio > 100.0, "{a}: 1:{} is not imbalanced", row.ratio);
     }
 
@@ -161,7 +182,10 @@ fn learning_pipeline_end_to_end() {
             let s = m.scorer.scores(&ex.m, &rows);
             let prf = prf_at(&s, &y, m.threshold);
             assert_eq!(prf, m.validation, "{stage} {k}");
-            assert_eq!(m.train_examples[0] as usize, ex.counts(&ex.rows_of(&fold.train)).0);
+            assert_eq!(
+                m.train_examples[0] as usize,
+                ex.counts(&ex.rows_of(&fold.train)).0
+            );
         }
         all.insert(stage, ms);
     }
@@ -170,13 +194,24 @@ fn learning_pipeline_end_to_end() {
         assert_eq!(m.candidates.len(), 2);
         let it = m.hyper["iteration"] as usize;
         assert!(it < m.trace.len() && m.trace.len() >= 2);
-        assert!(m.trace.windows(2).all(|w| w[1].it.iteration == w[0].it.iteration + 1));
-        let p = outs["ssvm.models"].join(format!("{}/fold-{}.iterates.parquet", m.affordance.name(), m.fold));
+        assert!(
+            m.trace
+                .windows(2)
+                .all(|w| w[1].it.iteration == w[0].it.iteration + 1)
+        );
+        let p = outs["ssvm.models"].join(format!(
+            "{}/fold-{}.iterates.parquet",
+            m.affordance.name(),
+            m.fold
+        ));
         let b = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(
             std::fs::File::open(&p).unwrap(),
         )
         .unwrap();
-        assert_eq!(b.metadata().file_metadata().num_rows() as usize, m.trace.len());
+        assert_eq!(
+            b.metadata().file_metadata().num_rows() as usize,
+            m.trace.len()
+        );
     }
     // Z-SVM picked z from its grid; the tuned SVM tuned its threshold.
     for m in all["zsvm"].values() {
@@ -197,8 +232,17 @@ fn learning_pipeline_end_to_end() {
     let ef = dir.join("expect.json");
     std::fs::write(&ef, expect.to_string()).unwrap();
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("python/check_parquet.py");
-    let py = std::process::Command::new("python3").arg(&script).arg(&ef).output().unwrap();
-    assert!(py.status.success(), "{}{}", text(&py.stdout), text(&py.stderr));
+    let py = std::process::Command::new("python3")
+        .arg(&script)
+        .arg(&ef)
+        .output()
+        .unwrap();
+    assert!(
+        py.status.success(),
+        "{}{}",
+        text(&py.stdout),
+        text(&py.stderr)
+    );
 
     // Nothing changed: all hits.
     let v2 = run_json(dir, &[]);
@@ -211,7 +255,11 @@ fn learning_pipeline_end_to_end() {
         let again = models(&single_outputs(dir, &v3)[&format!("{stage}.models")]);
         for (k, m) in &all[stage] {
             let b = &again[k];
-            assert_eq!((&m.scorer, m.threshold, &m.hyper), (&b.scorer, b.threshold, &b.hyper), "{stage} {k}");
+            assert_eq!(
+                (&m.scorer, m.threshold, &m.hyper),
+                (&b.scorer, b.threshold, &b.hyper),
+                "{stage} {k}"
+            );
         }
     }
 
@@ -228,13 +276,26 @@ fn learning_pipeline_end_to_end() {
         .unwrap();
     assert!(py.status.success(), "{}", text(&py.stderr));
     let v4 = run_json(dir, &[]);
-    assert_eq!(ran(&v4), vec!["gaussian", "split", "ssvm", "svm", "zsvm"], "{v4}");
+    assert_eq!(
+        ran(&v4),
+        vec!["gaussian", "split", "ssvm", "svm", "zsvm"],
+        "{v4}"
+    );
     let split2 = SplitFile::read(&single_outputs(dir, &v4)["split.split"]).unwrap();
     assert_eq!(split2.scenes["room_003"]["sitting_working"][1], 0);
     assert_eq!(split2.scenes["room_002"], split.scenes["room_002"]);
 
     // Too many folds for the labelled scenes (four per affordance now): a clear error, exit 1, nothing half-written.
-    let out = affmap(dir, &["run", "ci_learn.toml", "-q", "-P", "stages.split.params.k=5"]);
+    let out = affmap(
+        dir,
+        &[
+            "run",
+            "ci_learn.toml",
+            "-q",
+            "-P",
+            "stages.split.params.k=5",
+        ],
+    );
     assert_eq!(out.status.code(), Some(1));
     let err = text(&out.stderr);
     assert!(

@@ -41,6 +41,8 @@ pub enum KeyInput {
     Sources(BTreeMap<String, ContentHash>),
     /// A gathered per-scene input: scene id → that scene's artefact key or content hash.
     Scenes(BTreeMap<String, String>),
+    /// A list input: (`"<stage>.<slot>"`, artefact key) in the order written.
+    List(Vec<(String, String)>),
 }
 
 /// Everything that decides a stage run's output bytes. Field order is part of the format.

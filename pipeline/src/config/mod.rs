@@ -101,12 +101,18 @@ pub enum InputRef {
     Scenes,
     /// `dataset.labels`.
     Labels,
+    /// A list of stage outputs (list slots only).
+    Many(Vec<InputRef>),
 }
 
 impl fmt::Display for InputRef {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
             Self::Stage { stage, slot } => write!(f, "{stage}.{slot}"),
+            Self::Many(v) => {
+                let parts: Vec<String> = v.iter().map(ToString::to_string).collect();
+                write!(f, "[{}]", parts.join(", "))
+            }
             Self::Scenes => f.write_str("dataset.scenes"),
             Self::Labels => f.write_str("dataset.labels"),
         }

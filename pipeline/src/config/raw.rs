@@ -52,6 +52,26 @@ pub struct SourceToml {
     pub stage: Option<String>,
 }
 
+/// One wiring: a target, or a list of them.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(untagged)]
+pub enum InputToml {
+    /// `"<stage>.<slot>"`, `"dataset.scenes"`, `"dataset.labels"`.
+    One(String),
+    /// `["<stage>.<slot>", …]`.
+    Many(Vec<String>),
+}
+
+impl InputToml {
+    /// The targets, in order.
+    pub fn targets(&self) -> Vec<&str> {
+        match self {
+            InputToml::One(s) => vec![s.as_str()],
+            InputToml::Many(v) => v.iter().map(String::as_str).collect(),
+        }
+    }
+}
+
 /// `[store]`.
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -67,9 +87,10 @@ pub struct StoreToml {
 pub struct StageToml {
     /// The stage kind.
     pub kind: String,
-    /// Input slot → `"<stage>.<slot>"`, `"dataset.scenes"` or `"dataset.labels"`.
+    /// Input slot → `"<stage>.<slot>"`, `"dataset.scenes"` or `"dataset.labels"`, or a list of
+    /// `"<stage>.<slot>"` for list slots.
     #[serde(default)]
-    pub inputs: BTreeMap<String, String>,
+    pub inputs: BTreeMap<String, InputToml>,
     /// The kind's params.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub params: Option<toml::Value>,

@@ -80,7 +80,7 @@ impl TableLoss {
     /// The loss's own value of the classifier's score-sign table, for traces.
     pub fn describe(&self) -> String {
         match *self {
-            TableLoss::FBeta { beta } if beta == 1.0 => "1 - F1".to_owned(),
+            TableLoss::FBeta { beta: 1.0 } => "1 - F1".to_owned(),
             TableLoss::FBeta { beta } => format!("1 - F_{beta}"),
             TableLoss::ErrorRate => "error rate".to_owned(),
         }
@@ -139,7 +139,13 @@ impl Tables {
     /// the highest negatives, enough that no lower one can be in the best labelling (see
     /// [`Tables::negative_cut`]), `n_neg` the negatives in all and `neg_total` the sum of all
     /// their scores. The argmax is then the same as with all negatives sorted.
-    pub fn from_top_negatives(pos: Vec<f64>, top: Vec<f64>, n_neg: usize, neg_total: f64, scale: f64) -> Self {
+    pub fn from_top_negatives(
+        pos: Vec<f64>,
+        top: Vec<f64>,
+        n_neg: usize,
+        neg_total: f64,
+        scale: f64,
+    ) -> Self {
         let mut t = Self::from_sorted(pos, top, scale);
         t.n_neg = n_neg;
         t.neg_total = neg_total;
@@ -279,7 +285,10 @@ mod tests {
                 "{what} {loss:?}: fast {fast:?} oracle {slow:?}"
             );
             assert_eq!(fast.objective, t.objective(&loss, fast.a, fast.b));
-            assert_eq!(fast.loss, loss.loss(fast.a, fast.b, t.pos.len(), t.neg.len()));
+            assert_eq!(
+                fast.loss,
+                loss.loss(fast.a, fast.b, t.pos.len(), t.neg.len())
+            );
             let (p, n) = (t.pos.len(), t.neg.len());
             let runner_up = (0..=p)
                 .flat_map(|a| (0..=n).map(move |b| (a, b)))
@@ -287,7 +296,11 @@ mod tests {
                 .map(|(a, b)| t.objective(&loss, a, b))
                 .fold(f64::NEG_INFINITY, f64::max);
             if runner_up < slow.objective - 1e-9 {
-                assert_eq!((fast.a, fast.b), (slow.a, slow.b), "{what} {loss:?}: unique maximum");
+                assert_eq!(
+                    (fast.a, fast.b),
+                    (slow.a, slow.b),
+                    "{what} {loss:?}: unique maximum"
+                );
             } else {
                 same &= (fast.a, fast.b) == (slow.a, slow.b);
             }
@@ -332,9 +345,19 @@ mod tests {
                 let full = Tables::new(pos.clone(), neg.clone(), scale);
                 let cut = Tables::negative_cut(&loss, pos.len(), neg.len(), scale, 0);
                 let top: Vec<f64> = full.neg.iter().copied().filter(|s| *s > cut).collect();
-                let part = Tables::from_top_negatives(full.pos.clone(), top, neg.len(), full.neg_total, scale);
+                let part = Tables::from_top_negatives(
+                    full.pos.clone(),
+                    top,
+                    neg.len(),
+                    full.neg_total,
+                    scale,
+                );
                 let (a, b) = (argmax(&full, &loss), argmax(&part, &loss));
-                assert_eq!((a.a, a.b, a.objective), (b.a, b.b, b.objective), "case {case} {loss:?}");
+                assert_eq!(
+                    (a.a, a.b, a.objective),
+                    (b.a, b.b, b.objective),
+                    "case {case} {loss:?}"
+                );
             }
         }
     }
@@ -342,13 +365,22 @@ mod tests {
     #[test]
     fn degenerate_instances() {
         // All negative, all positive, empty, all scores equal, zero scores (w = 0).
-        check(&Tables::new(vec![], vec![0.5, -1.0, 2.0], 1.0), "all negative");
-        check(&Tables::new(vec![0.5, -1.0, 2.0], vec![], 1.0), "all positive");
+        check(
+            &Tables::new(vec![], vec![0.5, -1.0, 2.0], 1.0),
+            "all negative",
+        );
+        check(
+            &Tables::new(vec![0.5, -1.0, 2.0], vec![], 1.0),
+            "all positive",
+        );
         check(&Tables::new(vec![], vec![], 1.0), "empty");
         check(&Tables::new(vec![1.0; 7], vec![1.0; 30], 0.1), "all equal");
         check(&Tables::new(vec![0.0; 4], vec![0.0; 40], 1.0), "w = 0");
         // With w = 0 the most violated labelling marks nothing positive: Δ = 1.
-        let v = argmax(&Tables::new(vec![0.0; 4], vec![0.0; 40], 1.0), &TableLoss::F1);
+        let v = argmax(
+            &Tables::new(vec![0.0; 4], vec![0.0; 40], 1.0),
+            &TableLoss::F1,
+        );
         assert_eq!((v.a, v.b, v.loss), (0, 0, 1.0));
     }
 

@@ -388,7 +388,12 @@ pub fn read_shard(
             let a = batch
                 .column(k)
                 .as_primitive_opt::<Float32Type>()
-                .ok_or_else(|| bad(path, format!("column {} is not float32", schema.field(k).name())))?;
+                .ok_or_else(|| {
+                    bad(
+                        path,
+                        format!("column {} is not float32", schema.field(k).name()),
+                    )
+                })?;
             for (i, v) in a.values().iter().enumerate() {
                 if !v.is_finite() {
                     return Err(bad(
@@ -404,7 +409,12 @@ pub fn read_shard(
             let a = batch
                 .column(k)
                 .as_primitive_opt::<UInt8Type>()
-                .ok_or_else(|| bad(path, format!("column {} is not uint8", schema.field(k).name())))?;
+                .ok_or_else(|| {
+                    bad(
+                        path,
+                        format!("column {} is not uint8", schema.field(k).name()),
+                    )
+                })?;
             for (i, v) in a.values().iter().enumerate() {
                 out[i * d + col] = f32::from(*v);
             }
@@ -427,7 +437,10 @@ pub fn read_shard(
             }
         }
         if batch.columns().iter().any(|c| c.null_count() > 0) {
-            return Err(bad(path, "holds null values; feature shards are written without nulls"));
+            return Err(bad(
+                path,
+                "holds null values; feature shards are written without nulls",
+            ));
         }
         rows += n;
     }
@@ -507,22 +520,48 @@ pub fn read_poses(path: &Path, out: &mut Poses) -> Result<usize, StageError> {
     let mut rows = 0;
     for batch in reader {
         let batch = batch.map_err(|e| bad(path, format!("unreadable row group: {e}")))?;
-        let col = |c: &str| batch.column_by_name(c).ok_or_else(|| bad(path, format!("lacks {c}")));
+        let col = |c: &str| {
+            batch
+                .column_by_name(c)
+                .ok_or_else(|| bad(path, format!("lacks {c}")))
+        };
         let err = |c: &str| bad(path, format!("pose column {c} has the wrong type"));
-        let ix = col("ix")?.as_primitive_opt::<UInt32Type>().ok_or_else(|| err("ix"))?.clone();
-        let iy = col("iy")?.as_primitive_opt::<UInt32Type>().ok_or_else(|| err("iy"))?.clone();
-        let iz = col("iz")?.as_primitive_opt::<Int8Type>().ok_or_else(|| err("iz"))?.clone();
-        let it = col("itheta")?.as_primitive_opt::<UInt16Type>().ok_or_else(|| err("itheta"))?.clone();
+        let ix = col("ix")?
+            .as_primitive_opt::<UInt32Type>()
+            .ok_or_else(|| err("ix"))?
+            .clone();
+        let iy = col("iy")?
+            .as_primitive_opt::<UInt32Type>()
+            .ok_or_else(|| err("iy"))?
+            .clone();
+        let iz = col("iz")?
+            .as_primitive_opt::<Int8Type>()
+            .ok_or_else(|| err("iz"))?
+            .clone();
+        let it = col("itheta")?
+            .as_primitive_opt::<UInt16Type>()
+            .ok_or_else(|| err("itheta"))?
+            .clone();
         let mut f32s = Vec::new();
         for c in ["x_m", "y_m", "z_m", "theta_rad"] {
-            f32s.push(col(c)?.as_primitive_opt::<Float32Type>().ok_or_else(|| err(c))?.clone());
+            f32s.push(
+                col(c)?
+                    .as_primitive_opt::<Float32Type>()
+                    .ok_or_else(|| err(c))?
+                    .clone(),
+            );
         }
         out.ix.extend_from_slice(ix.values());
         out.iy.extend_from_slice(iy.values());
         out.iz.extend_from_slice(iz.values());
         out.itheta.extend_from_slice(it.values());
         for i in 0..batch.num_rows() {
-            let p = [f32s[0].value(i), f32s[1].value(i), f32s[2].value(i), f32s[3].value(i)];
+            let p = [
+                f32s[0].value(i),
+                f32s[1].value(i),
+                f32s[2].value(i),
+                f32s[3].value(i),
+            ];
             if p.iter().any(|v| !v.is_finite()) {
                 return Err(bad(path, format!("non-finite pose at row {}", rows + i)));
             }

@@ -60,7 +60,13 @@ pub struct DcdFit {
 
 impl DcdFit {
     /// The part of w contributed by positive examples (Σ_{y_i = +1} α_i z_i), used by Z-SVM.
-    pub fn positive_part(&self, m: &Matrix, y: &[bool], rows: &[u32], st: &Standardiser) -> Vec<f64> {
+    pub fn positive_part(
+        &self,
+        m: &Matrix,
+        y: &[bool],
+        rows: &[u32],
+        st: &Standardiser,
+    ) -> Vec<f64> {
         let mut wp = vec![0.0; m.d + 1];
         let mut z = vec![0.0; m.d + 1];
         for (k, &i) in rows.iter().enumerate() {
@@ -174,7 +180,11 @@ pub fn train(m: &Matrix, y: &[bool], rows: &[u32], st: &Standardiser, s: &DcdSet
             continue;
         }
         pg_max_old = if pg_max <= 0.0 { f64::INFINITY } else { pg_max };
-        pg_min_old = if pg_min >= 0.0 { f64::NEG_INFINITY } else { pg_min };
+        pg_min_old = if pg_min >= 0.0 {
+            f64::NEG_INFINITY
+        } else {
+            pg_min
+        };
     }
     DcdFit {
         w,
@@ -227,7 +237,10 @@ mod tests {
                     v
                 })
                 .collect();
-            let cost: Vec<f64> = y.iter().map(|&l| if l { s.c_pos } else { s.c_neg }).collect();
+            let cost: Vec<f64> = y
+                .iter()
+                .map(|&l| if l { s.c_pos } else { s.c_neg })
+                .collect();
             let qp = svm_primal(&z, &y, &cost).unwrap();
             let ours = primal_objective(&m, &y, &all, &st, &s, &fit.w);
             assert!(
@@ -236,7 +249,12 @@ mod tests {
                 qp.objective
             );
             for j in 0..=d {
-                assert!((fit.w[j] - qp.x[j]).abs() < 1e-3, "case {case}: w {:?} vs {:?}", fit.w, &qp.x[..=d]);
+                assert!(
+                    (fit.w[j] - qp.x[j]).abs() < 1e-3,
+                    "case {case}: w {:?} vs {:?}",
+                    fit.w,
+                    &qp.x[..=d]
+                );
             }
             // w = Σ α_i y_i z_i.
             let wp = fit.positive_part(&m, &y, &all, &st);

@@ -213,27 +213,56 @@ impl MethodParams {
                         v,
                         &format!(
                             "applies to {} only, not {}",
-                            applies.iter().map(|a| a.name()).collect::<Vec<_>>().join(", "),
+                            applies
+                                .iter()
+                                .map(|a| a.name())
+                                .collect::<Vec<_>>()
+                                .join(", "),
                             m.name()
                         ),
                     ));
                 }
                 if v.is_empty() || v.iter().any(|x| !(x.is_finite() && *x > lo)) {
-                    return Err(ParamError::invalid(key, v, &format!("must be a non-empty list of numbers > {lo}")));
+                    return Err(ParamError::invalid(
+                        key,
+                        v,
+                        &format!("must be a non-empty list of numbers > {lo}"),
+                    ));
                 }
             }
             Ok(())
         };
         use Method::*;
-        grid("c_grid", &self.c_grid, 0.0, &[SsvmF1, LinearSvmTuned, RandomUndersampling, FocusedResampling, ZSvm, DifferentCost])?;
-        grid("ratio_grid", &self.ratio_grid, 0.0, &[RandomUndersampling, FocusedResampling])?;
+        grid(
+            "c_grid",
+            &self.c_grid,
+            0.0,
+            &[
+                SsvmF1,
+                LinearSvmTuned,
+                RandomUndersampling,
+                FocusedResampling,
+                ZSvm,
+                DifferentCost,
+            ],
+        )?;
+        grid(
+            "ratio_grid",
+            &self.ratio_grid,
+            0.0,
+            &[RandomUndersampling, FocusedResampling],
+        )?;
         grid("z_grid", &self.z_grid, 0.0, &[ZSvm])?;
         if let TableLoss::FBeta { beta } = self.loss
             && !(beta.is_finite() && beta > 0.0)
         {
             return Err(ParamError::out_of_range("loss.beta", beta, "> 0"));
         }
-        for (k, v) in [("epsilon", self.epsilon), ("svm_epsilon", self.svm_epsilon), ("min_sigma_m", self.min_sigma_m)] {
+        for (k, v) in [
+            ("epsilon", self.epsilon),
+            ("svm_epsilon", self.svm_epsilon),
+            ("min_sigma_m", self.min_sigma_m),
+        ] {
             if !(v.is_finite() && v > 0.0) {
                 return Err(ParamError::out_of_range(k, v, "> 0"));
             }
@@ -247,10 +276,18 @@ impl MethodParams {
         }
         let f = self.features;
         if !(f.distance || f.collision || f.normals) {
-            return Err(ParamError::invalid("features", f, "must select at least one group"));
+            return Err(ParamError::invalid(
+                "features",
+                f,
+                "must select at least one group",
+            ));
         }
         if m == Gaussian && !f.distance {
-            return Err(ParamError::invalid("features.distance", false, "the Gaussian model needs the distance features"));
+            return Err(ParamError::invalid(
+                "features.distance",
+                false,
+                "the Gaussian model needs the distance features",
+            ));
         }
         Ok(())
     }
@@ -271,7 +308,9 @@ impl MethodParams {
     /// The z grid in effect.
     pub fn z_grid(&self) -> Vec<f64> {
         self.z_grid.clone().unwrap_or_else(|| {
-            (0..25).map(|k| 10f64.powf(3.0 * f64::from(k) / 24.0)).collect()
+            (0..25)
+                .map(|k| 10f64.powf(3.0 * f64::from(k) / 24.0))
+                .collect()
         })
     }
 }
@@ -336,7 +375,10 @@ impl Scorer {
     pub fn scores(&self, m: &Matrix, rows: &[u32]) -> Vec<f64> {
         match self {
             Scorer::Linear { raw, .. } => raw.scores(m, rows),
-            Scorer::Gaussian(g) => rows.par_iter().map(|&i| g.score(m.row(i as usize))).collect(),
+            Scorer::Gaussian(g) => rows
+                .par_iter()
+                .map(|&i| g.score(m.row(i as usize)))
+                .collect(),
         }
     }
 }
@@ -392,6 +434,9 @@ pub struct Trained {
     /// S-SVM: why it stopped; SVMs: whether every fit converged.
     pub converged: bool,
 }
+
+/// A trained linear candidate: (hyper-parameters, w, seconds, converged, solver sweeps).
+type LinearCandidate = (BTreeMap<String, f64>, Vec<f64>, f64, bool, u32);
 
 /// Apply a threshold rule to validation scores.
 fn decide(rule: ThresholdRule, scores: &[f64], y: &[bool]) -> (f64, Prf) {
@@ -458,8 +503,10 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
     let rule = p.threshold.unwrap_or(method.default_threshold());
     let yv = f.val_labels();
     let m = &f.ex.m;
-    // Linear candidates: (hyper, w, seconds, converged).
-    let linear: Vec<(BTreeMap<String, f64>, Vec<f64>, f64, bool, u32)>;
+    // Linear candidates: (hyper-parameters, w, seconds, converged, solver sweeps).
+    // (Assigned in the match arms below, which also return early for the non-linear methods.)
+    #[allow(clippy::needless_late_init)]
+    let linear: Vec<LinearCandidate>;
     let hy = |pairs: &[(&str, f64)]| -> BTreeMap<String, f64> {
         pairs.iter().map(|(k, v)| ((*k).to_owned(), *v)).collect()
     };
@@ -473,19 +520,39 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
                 .par_iter()
                 .map(|&c| {
                     let t = Instant::now();
-                    let cp = if method == Method::DifferentCost { c * ratio } else { c };
+                    let cp = if method == Method::DifferentCost {
+                        c * ratio
+                    } else {
+                        c
+                    };
                     let fit = f.svm(f.train, cp, c, p);
                     let mut h = hy(&[("c", c)]);
                     if method == Method::DifferentCost {
                         h.insert("c_pos".into(), cp);
                     }
-                    (h, fit.w, t.elapsed().as_secs_f64(), fit.converged, fit.epochs)
+                    (
+                        h,
+                        fit.w,
+                        t.elapsed().as_secs_f64(),
+                        fit.converged,
+                        fit.epochs,
+                    )
                 })
                 .collect();
         }
         Method::RandomUndersampling => {
-            let pos: Vec<u32> = f.train.iter().copied().filter(|&i| f.ex.y[i as usize]).collect();
-            let mut neg: Vec<u32> = f.train.iter().copied().filter(|&i| !f.ex.y[i as usize]).collect();
+            let pos: Vec<u32> = f
+                .train
+                .iter()
+                .copied()
+                .filter(|&i| f.ex.y[i as usize])
+                .collect();
+            let mut neg: Vec<u32> = f
+                .train
+                .iter()
+                .copied()
+                .filter(|&i| !f.ex.y[i as usize])
+                .collect();
             Rng::new(f.seed ^ 0x5eed).shuffle(&mut neg);
             let jobs: Vec<(f64, f64)> = p
                 .ratio_grid()
@@ -500,13 +567,29 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
                     let mut rows: Vec<u32> = pos.iter().chain(&neg[..k]).copied().collect();
                     rows.sort_unstable();
                     let fit = f.svm(&rows, c, c, p);
-                    (hy(&[("ratio", r), ("c", c)]), fit.w, t.elapsed().as_secs_f64(), fit.converged, fit.epochs)
+                    (
+                        hy(&[("ratio", r), ("c", c)]),
+                        fit.w,
+                        t.elapsed().as_secs_f64(),
+                        fit.converged,
+                        fit.epochs,
+                    )
                 })
                 .collect();
         }
         Method::FocusedResampling => {
-            let pos: Vec<u32> = f.train.iter().copied().filter(|&i| f.ex.y[i as usize]).collect();
-            let neg: Vec<u32> = f.train.iter().copied().filter(|&i| !f.ex.y[i as usize]).collect();
+            let pos: Vec<u32> = f
+                .train
+                .iter()
+                .copied()
+                .filter(|&i| f.ex.y[i as usize])
+                .collect();
+            let neg: Vec<u32> = f
+                .train
+                .iter()
+                .copied()
+                .filter(|&i| !f.ex.y[i as usize])
+                .collect();
             linear = p
                 .c_grid(method)
                 .par_iter()
@@ -557,7 +640,13 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
                                 .zip(&wp)
                                 .map(|(w, wp)| (w - wp) + z * wp)
                                 .collect();
-                            (hy(&[("c", c), ("z", z)]), w, secs, fit.converged, fit.epochs)
+                            (
+                                hy(&[("c", c), ("z", z)]),
+                                w,
+                                secs,
+                                fit.converged,
+                                fit.epochs,
+                            )
                         })
                         .collect::<Vec<_>>()
                 })
@@ -677,13 +766,22 @@ fn fit_gaussian(
     yv: &[bool],
 ) -> Result<Trained, String> {
     let names = &f.ex.names;
-    let dist_cols: Vec<usize> = (0..names.len()).filter(|&j| names[j].starts_with("dist_")).collect();
-    let coll_cols: Vec<usize> = (0..names.len()).filter(|&j| names[j].starts_with("coll_")).collect();
+    let dist_cols: Vec<usize> = (0..names.len())
+        .filter(|&j| names[j].starts_with("dist_"))
+        .collect();
+    let coll_cols: Vec<usize> = (0..names.len())
+        .filter(|&j| names[j].starts_with("coll_"))
+        .collect();
     if dist_cols.is_empty() {
         return Err("the Gaussian model needs the distance features (dist_*)".into());
     }
     let t = Instant::now();
-    let pos: Vec<u32> = f.train.iter().copied().filter(|&i| f.ex.y[i as usize]).collect();
+    let pos: Vec<u32> = f
+        .train
+        .iter()
+        .copied()
+        .filter(|&i| f.ex.y[i as usize])
+        .collect();
     let n = pos.len() as f64;
     let mut mu = vec![0.0; dist_cols.len()];
     for &i in &pos {

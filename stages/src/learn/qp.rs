@@ -60,12 +60,11 @@ fn solve_dense(
             iterations: 0,
             what,
         })?;
-    let mut solver =
-        DefaultSolver::new(&pm, q, &am, b, &cones, settings).map_err(|e| QpError {
-            status: format!("setup failed: {e}"),
-            iterations: 0,
-            what,
-        })?;
+    let mut solver = DefaultSolver::new(&pm, q, &am, b, &cones, settings).map_err(|e| QpError {
+        status: format!("setup failed: {e}"),
+        iterations: 0,
+        what,
+    })?;
     solver.solve();
     let s = &solver.solution;
     match s.status {
@@ -185,7 +184,11 @@ mod tests {
         let s = cutting_plane_dual(&[vec![4.0]], &[1.0], 0.1).unwrap();
         assert!((s.x[0] - 0.1).abs() < 1e-7);
         let p = structural_primal(&[(vec![2.0, 0.0], 1.0)], 10.0).unwrap();
-        assert!((p.x[0] - 0.5).abs() < 1e-7 && p.x[2].abs() < 1e-7, "{:?}", p.x);
+        assert!(
+            (p.x[0] - 0.5).abs() < 1e-7 && p.x[2].abs() < 1e-7,
+            "{:?}",
+            p.x
+        );
         assert!((p.objective - 0.125).abs() < 1e-7);
     }
 

@@ -173,7 +173,9 @@ impl SplitFile {
 ///
 /// # Errors
 /// When unreadable.
-pub fn read_positives(dir: &Path) -> Result<BTreeMap<String, BTreeMap<String, Vec<u32>>>, StageError> {
+pub fn read_positives(
+    dir: &Path,
+) -> Result<BTreeMap<String, BTreeMap<String, Vec<u32>>>, StageError> {
     let p = dir.join("positives.parquet");
     let f = std::fs::File::open(&p).map_err(|e| StageError::io("open", &p, e))?;
     let reader = ParquetRecordBatchReaderBuilder::try_new(f)
@@ -219,12 +221,21 @@ pub fn read_labels(files: &[PathBuf]) -> Result<BTreeMap<String, Vec<LabelRow>>,
         }
         any = true;
         let f = std::fs::File::open(path).map_err(|e| StageError::io("open", path, e))?;
-        let builder = ParquetRecordBatchReaderBuilder::try_new(f)
-            .map_err(|e| StageError::invalid_input(path, format!("not a Parquet label file: {e}")))?;
+        let builder = ParquetRecordBatchReaderBuilder::try_new(f).map_err(|e| {
+            StageError::invalid_input(path, format!("not a Parquet label file: {e}"))
+        })?;
         let schema = builder.schema().clone();
         let need = [
-            "scene", "affordance", "x_min_m", "x_max_m", "y_min_m", "y_max_m", "z_min_m",
-            "z_max_m", "theta_min_rad", "theta_max_rad",
+            "scene",
+            "affordance",
+            "x_min_m",
+            "x_max_m",
+            "y_min_m",
+            "y_max_m",
+            "z_min_m",
+            "z_max_m",
+            "theta_min_rad",
+            "theta_max_rad",
         ];
         for c in need {
             if schema.index_of(c).is_err() {
@@ -257,15 +268,23 @@ pub fn read_labels(files: &[PathBuf]) -> Result<BTreeMap<String, Vec<LabelRow>>,
                 Ok(cast(c, &DataType::Utf8)?.as_string::<i32>().clone())
             };
             let f64s = |c: &str| -> Result<Float64Array, StageError> {
-                Ok(cast(c, &DataType::Float64)?.as_primitive::<Float64Type>().clone())
+                Ok(cast(c, &DataType::Float64)?
+                    .as_primitive::<Float64Type>()
+                    .clone())
             };
             let scene = strs("scene")?;
             let aff = strs("affordance")?;
-            let v: Vec<Float64Array> = need[2..].iter().map(|c| f64s(c)).collect::<Result<_, _>>()?;
+            let v: Vec<Float64Array> = need[2..]
+                .iter()
+                .map(|c| f64s(c))
+                .collect::<Result<_, _>>()?;
             for i in 0..b.num_rows() {
                 let row = row0 + i + 1;
                 if scene.is_null(i) || aff.is_null(i) || v.iter().any(|c| c.is_null(i)) {
-                    return Err(StageError::invalid_input(path, format!("row {row} holds a null value")));
+                    return Err(StageError::invalid_input(
+                        path,
+                        format!("row {row} holds a null value"),
+                    ));
                 }
                 let name = aff.value(i);
                 let a = Affordance::from_name(name).ok_or_else(|| {
@@ -288,16 +307,22 @@ pub fn read_labels(files: &[PathBuf]) -> Result<BTreeMap<String, Vec<LabelRow>>,
                     if x[2 * k] > x[2 * k + 1] {
                         return Err(StageError::invalid_input(
                             path,
-                            format!("row {row}: {axis} range [{}, {}] is inverted", x[2 * k], x[2 * k + 1]),
+                            format!(
+                                "row {row}: {axis} range [{}, {}] is inverted",
+                                x[2 * k],
+                                x[2 * k + 1]
+                            ),
                         ));
                     }
                 }
-                out.entry(scene.value(i).to_owned()).or_default().push(LabelRow {
-                    affordance: a,
-                    min: [x[0], x[2], x[4]],
-                    max: [x[1], x[3], x[5]],
-                    theta: [x[6], x[7]],
-                });
+                out.entry(scene.value(i).to_owned())
+                    .or_default()
+                    .push(LabelRow {
+                        affordance: a,
+                        min: [x[0], x[2], x[4]],
+                        max: [x[1], x[3], x[5]],
+                        theta: [x[6], x[7]],
+                    });
             }
             row0 += b.num_rows();
         }
@@ -324,7 +349,8 @@ pub fn positives_of(
         return out;
     }
     for (i, p) in poses.pose.iter().enumerate() {
-        let q = map_from_aligned * Vector4::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]), 1.0);
+        let q =
+            map_from_aligned * Vector4::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]), 1.0);
         let th = f64::from(p[3]);
         let h = map_from_aligned * Vector4::new(-th.sin(), th.cos(), 0.0, 0.0);
         let theta = theta_facing(h[0], h[1]);
@@ -373,10 +399,19 @@ pub fn assign_folds(
     let mut by_rarity: Vec<usize> = (0..names.len()).collect();
     by_rarity.sort_by_key(|&a| (order.iter().filter(|s| has(s, a)).count(), a));
     for &a in &by_rarity {
-        let todo: Vec<&String> = order.iter().filter(|s| has(s, a) && !assigned.contains(*s)).collect();
+        let todo: Vec<&String> = order
+            .iter()
+            .filter(|s| has(s, a) && !assigned.contains(*s))
+            .collect();
         for s in todo {
             let target = (0..k)
-                .min_by_key(|&f| (folds[f].iter().filter(|t| has(t, a)).count(), folds[f].len(), f))
+                .min_by_key(|&f| {
+                    (
+                        folds[f].iter().filter(|t| has(t, a)).count(),
+                        folds[f].len(),
+                        f,
+                    )
+                })
                 .unwrap_or(0);
             folds[target].push(s.clone());
             assigned.insert(s.clone());
@@ -389,9 +424,13 @@ pub fn assign_folds(
         }
     }
     let mut out = Vec::with_capacity(k);
-    for f in 0..k {
-        let test = folds[f].clone();
-        let rest: Vec<String> = order.iter().filter(|s| !test.contains(s)).cloned().collect();
+    for (f, test) in folds.iter().enumerate() {
+        let test = test.clone();
+        let rest: Vec<String> = order
+            .iter()
+            .filter(|s| !test.contains(s))
+            .cloned()
+            .collect();
         for (a, name) in names.iter().enumerate() {
             if !test.iter().any(|s| has(s, a)) {
                 return Err(format!("fold {f} has no test scene with {name} positives"));
@@ -403,7 +442,10 @@ pub fn assign_folds(
             if val.iter().any(|s| has(s, a)) {
                 continue;
             }
-            let cand: Vec<&String> = rest.iter().filter(|s| has(s, a) && !val.contains(s)).collect();
+            let cand: Vec<&String> = rest
+                .iter()
+                .filter(|s| has(s, a) && !val.contains(s))
+                .collect();
             // The candidate whose removal leaves the most affordances still in training.
             let pick = cand.into_iter().find(|s| {
                 (0..names.len()).all(|b| {
@@ -434,7 +476,9 @@ pub fn assign_folds(
         let mut train: Vec<String> = rest.iter().filter(|s| !val.contains(s)).cloned().collect();
         for (a, name) in names.iter().enumerate() {
             if !train.iter().any(|s| has(s, a)) {
-                return Err(format!("fold {f} has no training scene with {name} positives"));
+                return Err(format!(
+                    "fold {f} has no training scene with {name} positives"
+                ));
             }
         }
         let mut test = test;
@@ -469,13 +513,25 @@ impl Stage for Split {
             ));
         }
         if p.affordances.is_empty() {
-            return Err(ParamError::invalid("affordances", &p.affordances, "must name at least one"));
+            return Err(ParamError::invalid(
+                "affordances",
+                &p.affordances,
+                "must name at least one",
+            ));
         }
         if !(p.position_tol_m.is_finite() && p.position_tol_m >= 0.0) {
-            return Err(ParamError::out_of_range("position_tol_m", p.position_tol_m, ">= 0"));
+            return Err(ParamError::out_of_range(
+                "position_tol_m",
+                p.position_tol_m,
+                ">= 0",
+            ));
         }
         if !(p.theta_tol_rad.is_finite() && p.theta_tol_rad >= 0.0) {
-            return Err(ParamError::out_of_range("theta_tol_rad", p.theta_tol_rad, ">= 0"));
+            return Err(ParamError::out_of_range(
+                "theta_tol_rad",
+                p.theta_tol_rad,
+                ">= 0",
+            ));
         }
         Ok(Self { p })
     }
@@ -505,7 +561,9 @@ impl Stage for Split {
         let labels = read_labels(&ctx.input("labels")?.files()?)?;
         for s in labels.keys() {
             if !features.contains_key(s) {
-                ctx.warn(format!("labels name scene {s:?}, which the dataset does not hold"));
+                ctx.warn(format!(
+                    "labels name scene {s:?}, which the dataset does not hold"
+                ));
             }
         }
         let names: Vec<&str> = p.affordances.iter().map(|a| a.name()).collect();
@@ -533,7 +591,13 @@ impl Stage for Split {
                         .get(scene)
                         .map(|v| v.iter().filter(|b| b.affordance == *a).collect())
                         .unwrap_or_default();
-                    let rows = positives_of(&poses, &map_from_aligned, &boxes, p.position_tol_m, p.theta_tol_rad);
+                    let rows = positives_of(
+                        &poses,
+                        &map_from_aligned,
+                        &boxes,
+                        p.position_tol_m,
+                        p.theta_tol_rad,
+                    );
                     let mut pp = Poses::default();
                     for &r in &rows {
                         let r = r as usize;
@@ -553,20 +617,34 @@ impl Stage for Split {
             .iter()
             .map(|(s, per)| (s.clone(), per.iter().map(|x| x.1.len() as u64).collect()))
             .collect();
-        let folds = assign_folds(&scenes, &pos_counts, &names, p.k as usize, p.validation_fraction, p.seed)
-            .map_err(StageError::Failed)?;
+        let folds = assign_folds(
+            &scenes,
+            &pos_counts,
+            &names,
+            p.k as usize,
+            p.validation_fraction,
+            p.seed,
+        )
+        .map_err(StageError::Failed)?;
         let mut imbalance = Vec::new();
         for (a, aff) in p.affordances.iter().enumerate() {
             let positives: u64 = joined.iter().map(|(_, per)| per[a].1.len() as u64).sum();
             let total: u64 = joined.iter().map(|(_, per)| per[a].0).sum();
-            let with = joined.iter().filter(|(_, per)| !per[a].1.is_empty()).count() as u32;
+            let with = joined
+                .iter()
+                .filter(|(_, per)| !per[a].1.is_empty())
+                .count() as u32;
             imbalance.push(Imbalance {
                 affordance: *aff,
                 scenes: scenes.len() as u32,
                 scenes_with_positives: with,
                 positives,
                 negatives: total - positives,
-                ratio: if positives == 0 { f64::INFINITY } else { (total - positives) as f64 / positives as f64 },
+                ratio: if positives == 0 {
+                    f64::INFINITY
+                } else {
+                    (total - positives) as f64 / positives as f64
+                },
             });
         }
         let out = ctx.output_dir("split")?;
@@ -590,7 +668,8 @@ impl Stage for Split {
             imbalance: imbalance.clone(),
             scenes: scene_table,
         };
-        let json = serde_json::to_string_pretty(&file).map_err(|e| StageError::Failed(e.to_string()))?;
+        let json =
+            serde_json::to_string_pretty(&file).map_err(|e| StageError::Failed(e.to_string()))?;
         let jp = out.join("split.json");
         std::fs::write(&jp, json).map_err(|e| StageError::io("write", &jp, e))?;
         // imbalance.parquet
@@ -603,18 +682,34 @@ impl Stage for Split {
             Field::new("ratio", DataType::Float64, false),
         ]));
         let cols: Vec<ArrayRef> = vec![
-            Arc::new(StringArray::from_iter_values(imbalance.iter().map(|i| i.affordance.name()))),
-            Arc::new(UInt32Array::from_iter_values(imbalance.iter().map(|i| i.scenes))),
-            Arc::new(UInt32Array::from_iter_values(imbalance.iter().map(|i| i.scenes_with_positives))),
-            Arc::new(UInt64Array::from_iter_values(imbalance.iter().map(|i| i.positives))),
-            Arc::new(UInt64Array::from_iter_values(imbalance.iter().map(|i| i.negatives))),
-            Arc::new(Float64Array::from_iter_values(imbalance.iter().map(|i| i.ratio))),
+            Arc::new(StringArray::from_iter_values(
+                imbalance.iter().map(|i| i.affordance.name()),
+            )),
+            Arc::new(UInt32Array::from_iter_values(
+                imbalance.iter().map(|i| i.scenes),
+            )),
+            Arc::new(UInt32Array::from_iter_values(
+                imbalance.iter().map(|i| i.scenes_with_positives),
+            )),
+            Arc::new(UInt64Array::from_iter_values(
+                imbalance.iter().map(|i| i.positives),
+            )),
+            Arc::new(UInt64Array::from_iter_values(
+                imbalance.iter().map(|i| i.negatives),
+            )),
+            Arc::new(Float64Array::from_iter_values(
+                imbalance.iter().map(|i| i.ratio),
+            )),
         ];
         write_parquet(&out.join("imbalance.parquet"), schema, cols)?;
         // assignment.parquet
         let mut rows: Vec<(u32, &str, &str)> = Vec::new();
         for f in &folds {
-            for (role, list) in [("train", &f.train), ("validation", &f.validation), ("test", &f.test)] {
+            for (role, list) in [
+                ("train", &f.train),
+                ("validation", &f.validation),
+                ("test", &f.test),
+            ] {
                 for s in list {
                     rows.push((f.fold, s, role));
                 }
@@ -686,8 +781,14 @@ impl Stage for Split {
 ///
 /// # Errors
 /// On write failure.
-pub fn write_parquet(path: &Path, schema: Arc<Schema>, cols: Vec<ArrayRef>) -> Result<(), StageError> {
-    let fail = |e: &dyn std::fmt::Display| StageError::Failed(format!("cannot write {}: {e}", path.display()));
+pub fn write_parquet(
+    path: &Path,
+    schema: Arc<Schema>,
+    cols: Vec<ArrayRef>,
+) -> Result<(), StageError> {
+    let fail = |e: &dyn std::fmt::Display| {
+        StageError::Failed(format!("cannot write {}: {e}", path.display()))
+    };
     let batch = RecordBatch::try_new(schema.clone(), cols).map_err(|e| fail(&e))?;
     let f = std::fs::File::create(path).map_err(|e| StageError::io("create", path, e))?;
     let props = parquet::file::properties::WriterProperties::builder()
@@ -714,7 +815,16 @@ mod tests {
         let pos: BTreeMap<String, Vec<u64>> = s
             .iter()
             .enumerate()
-            .map(|(i, n)| (n.clone(), vec![u64::from(i % 2 == 0), u64::from(i % 3 == 0), u64::from(i % 4 != 3)]))
+            .map(|(i, n)| {
+                (
+                    n.clone(),
+                    vec![
+                        u64::from(i % 2 == 0),
+                        u64::from(i % 3 == 0),
+                        u64::from(i % 4 != 3),
+                    ],
+                )
+            })
             .collect();
         let names = ["a", "b", "c"];
         let f = assign_folds(&s, &pos, &names, 3, 0.25, 7).unwrap();
@@ -728,20 +838,34 @@ mod tests {
             for v in &fold.validation {
                 assert!(!fold.train.contains(v));
             }
-            assert_eq!(fold.train.len() + fold.validation.len() + fold.test.len(), 12);
-            for a in 0..3 {
+            assert_eq!(
+                fold.train.len() + fold.validation.len() + fold.test.len(),
+                12
+            );
+            #[allow(clippy::needless_range_loop)]
+            for a in 0..names.len() {
                 for part in [&fold.train, &fold.validation, &fold.test] {
-                    assert!(part.iter().any(|x| pos[x][a] > 0), "fold {} lacks {a}", fold.fold);
+                    assert!(
+                        part.iter().any(|x| pos[x][a] > 0),
+                        "fold {} lacks {a}",
+                        fold.fold
+                    );
                 }
             }
         }
         assert_eq!(tested.len(), 12);
         // Too few positive scenes is a clear error.
         let e = assign_folds(&s, &pos, &names, 5, 0.25, 7).unwrap_err();
-        assert!(e.contains("affordance b has positives in 4 scene(s); 5-fold"), "{e}");
+        assert!(
+            e.contains("affordance b has positives in 4 scene(s); 5-fold"),
+            "{e}"
+        );
         // k = 2 needs four positive scenes: three leave a fold with one outside its test part.
-        let three: BTreeMap<String, Vec<u64>> =
-            s.iter().enumerate().map(|(i, n)| (n.clone(), vec![u64::from(i < 3)])).collect();
+        let three: BTreeMap<String, Vec<u64>> = s
+            .iter()
+            .enumerate()
+            .map(|(i, n)| (n.clone(), vec![u64::from(i < 3)]))
+            .collect();
         let e = assign_folds(&s, &three, &["a"], 2, 0.25, 7).unwrap_err();
         assert!(e.contains("needs at least 4"), "{e}");
         assert!(assign_folds(&s, &three, &["a"], 3, 0.25, 7).is_ok());
@@ -765,12 +889,17 @@ mod tests {
         };
         let to_aligned = |x: f64, y: f64, z: f64, th_map: f64| {
             let q = aligned_from_map * Vector4::new(x, y, z, 1.0);
-            [q[0] as f32, q[1] as f32, q[2] as f32, (th_map + std::f64::consts::FRAC_PI_2) as f32]
+            [
+                q[0] as f32,
+                q[1] as f32,
+                q[2] as f32,
+                (th_map + std::f64::consts::FRAC_PI_2) as f32,
+            ]
         };
         let poses = Poses {
             pose: vec![
-                to_aligned(2.2, 3.1, 0.6, 0.1),  // inside
-                to_aligned(2.2, 3.1, 0.6, 2.0),  // wrong heading
+                to_aligned(2.2, 3.1, 0.6, 0.1),                          // inside
+                to_aligned(2.2, 3.1, 0.6, 2.0),                          // wrong heading
                 to_aligned(2.43, 3.1, 0.6, 0.0), // inside the 5 cm tolerance
                 to_aligned(2.5, 3.1, 0.6, 0.0),  // outside
                 to_aligned(2.2, 3.1, 0.6, -0.2 + std::f64::consts::TAU), // θ modulo 2π
@@ -779,6 +908,9 @@ mod tests {
         };
         let rows = positives_of(&poses, &map_from_aligned, &[&b], 0.05, 0.0);
         assert_eq!(rows, vec![0, 2, 4]);
-        assert_eq!(positives_of(&poses, &map_from_aligned, &[&b], 0.0, 0.0), vec![0, 4]);
+        assert_eq!(
+            positives_of(&poses, &map_from_aligned, &[&b], 0.0, 0.0),
+            vec![0, 4]
+        );
     }
 }

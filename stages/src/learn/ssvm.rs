@@ -232,7 +232,11 @@ pub fn train(
             // Most negatives are false positives: sum the others (kept ones past b and every
             // negative at or below the cut).
             let chosen: std::collections::HashSet<u32> = neg[..v.b].iter().map(|p| p.1).collect();
-            let r: Vec<u32> = neg_rows.iter().copied().filter(|i| !chosen.contains(i)).collect();
+            let r: Vec<u32> = neg_rows
+                .iter()
+                .copied()
+                .filter(|i| !chosen.contains(i))
+                .collect();
             sub(&neg_total, &row_sum(m, &r))
         };
         let zf = zsum(&fn_sum, pos.len() - v.a);
@@ -390,12 +394,18 @@ mod tests {
             let rows: Vec<Vec<f32>> = (0..n)
                 .map(|_| vec![rng.normal() as f32, rng.normal() as f32])
                 .collect();
-            let mut y: Vec<bool> = (0..n).map(|i| rows[i][0] + 0.5 * rows[i][1] > 0.6).collect();
+            let mut y: Vec<bool> = (0..n)
+                .map(|i| rows[i][0] + 0.5 * rows[i][1] > 0.6)
+                .collect();
             y[0] = true; // at least one positive
             y[1] = false;
             let m = Matrix::from_rows(&rows);
             let st = Standardiser::identity(2);
-            let loss = [TableLoss::F1, TableLoss::ErrorRate, TableLoss::FBeta { beta: 2.0 }][case % 3];
+            let loss = [
+                TableLoss::F1,
+                TableLoss::ErrorRate,
+                TableLoss::FBeta { beta: 2.0 },
+            ][case % 3];
             let c = [1.0, 10.0, 100.0][case % 3];
             let settings = SsvmSettings {
                 c,
@@ -414,15 +424,27 @@ mod tests {
                 .collect();
             let (w_star, opt) = exact(&z, &y, c, &loss);
             // The working-set objective is a lower bound; (w, ξ + ε) is feasible.
-            assert!(last.objective <= opt + 1e-6, "case {case}: {} > {opt}", last.objective);
+            assert!(
+                last.objective <= opt + 1e-6,
+                "case {case}: {} > {opt}",
+                last.objective
+            );
             assert!(
                 last.objective + c * settings.epsilon >= opt - 1e-6,
                 "case {case}: {} + Cε < {opt}",
                 last.objective
             );
             // Strong convexity: ‖w − w*‖² ≤ 2Cε.
-            let dist2: f64 = last.w.iter().zip(&w_star).map(|(a, b)| (a - b).powi(2)).sum();
-            assert!(dist2 <= 2.0 * c * settings.epsilon + 1e-6, "case {case}: {dist2}");
+            let dist2: f64 = last
+                .w
+                .iter()
+                .zip(&w_star)
+                .map(|(a, b)| (a - b).powi(2))
+                .sum();
+            assert!(
+                dist2 <= 2.0 * c * settings.epsilon + 1e-6,
+                "case {case}: {dist2}"
+            );
         }
     }
 
@@ -450,7 +472,10 @@ mod tests {
         let best = a.iterates.iter().map(|i| i.train_f1).fold(0.0, f64::max);
         assert!(best > 0.8, "training F1 {best}");
         // Same result on one thread.
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap();
         let b = pool.install(|| train(&m, &y, &all, &st, &s).unwrap());
         assert_eq!(a.iterates.len(), b.iterates.len());
         for (x, z) in a.iterates.iter().zip(&b.iterates) {

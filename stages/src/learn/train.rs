@@ -24,7 +24,9 @@ use serde::{Deserialize, Serialize};
 use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
 use super::data::{Standardiser, load_examples};
-use super::methods::{Candidate, IterateTrace, Method, MethodParams, Scorer, ThresholdRule, fit, Fold};
+use super::methods::{
+    Candidate, Fold, IterateTrace, Method, MethodParams, Scorer, ThresholdRule, fit,
+};
 use super::metrics::Prf;
 use super::split::{SplitFile, read_positives, write_parquet};
 use crate::synth::room::Affordance;
@@ -91,7 +93,10 @@ impl Model {
         if m.format != MODEL_FORMAT {
             return Err(StageError::invalid_input(
                 path,
-                format!("model format {} (this affmap reads {MODEL_FORMAT}); retrain", m.format),
+                format!(
+                    "model format {} (this affmap reads {MODEL_FORMAT}); retrain",
+                    m.format
+                ),
             ));
         }
         Ok(m)
@@ -138,18 +143,30 @@ impl Stage for Train {
         let split_dir = ctx.input("split")?.path()?.to_path_buf();
         let split = SplitFile::read(&split_dir)?;
         let positives = read_positives(&split_dir)?;
-        let affordances = p.affordances.clone().unwrap_or_else(|| split.params.affordances.clone());
+        let affordances = p
+            .affordances
+            .clone()
+            .unwrap_or_else(|| split.params.affordances.clone());
         for a in &affordances {
             if !split.params.affordances.contains(a) {
                 return Err(StageError::Failed(format!(
                     "affordance {} is not in the split (it has {}); add it to the split's \
                      `affordances`",
                     a.name(),
-                    split.params.affordances.iter().map(|a| a.name()).collect::<Vec<_>>().join(", ")
+                    split
+                        .params
+                        .affordances
+                        .iter()
+                        .map(|a| a.name())
+                        .collect::<Vec<_>>()
+                        .join(", ")
                 )));
             }
         }
-        let folds: Vec<u32> = p.folds.clone().unwrap_or_else(|| split.folds.iter().map(|f| f.fold).collect());
+        let folds: Vec<u32> = p
+            .folds
+            .clone()
+            .unwrap_or_else(|| split.folds.iter().map(|f| f.fold).collect());
         for f in &folds {
             if !split.folds.iter().any(|s| s.fold == *f) {
                 return Err(StageError::Failed(format!(
@@ -158,19 +175,30 @@ impl Stage for Train {
                 )));
             }
         }
-        ctx.progress().set_length((affordances.len() * folds.len()) as u64, "models");
+        ctx.progress()
+            .set_length((affordances.len() * folds.len()) as u64, "models");
         let out = ctx.output_dir("models")?;
         let mut summary_rows = Vec::new();
         let mut summary = RunSummary::default();
         for a in &affordances {
             let t = Instant::now();
             let empty = BTreeMap::new();
-            let ex = load_examples(&features, a.name(), p.features, positives.get(a.name()).unwrap_or(&empty))?;
+            let ex = load_examples(
+                &features,
+                a.name(),
+                p.features,
+                positives.get(a.name()).unwrap_or(&empty),
+            )?;
             let load_s = t.elapsed().as_secs_f64();
             let dir = out.join(a.name());
-            std::fs::create_dir_all(&dir).map_err(|e| StageError::io("create directory", &dir, e))?;
+            std::fs::create_dir_all(&dir)
+                .map_err(|e| StageError::io("create directory", &dir, e))?;
             for &k in &folds {
-                let fs = split.folds.iter().find(|f| f.fold == k).ok_or_else(|| StageError::Failed(format!("fold {k} vanished")))?;
+                let fs = split
+                    .folds
+                    .iter()
+                    .find(|f| f.fold == k)
+                    .ok_or_else(|| StageError::Failed(format!("fold {k} vanished")))?;
                 ctx.progress().set_message(format!("{} fold {k}", a.name()));
                 let train_rows = ex.rows_of(&fs.train);
                 let val_rows = ex.rows_of(&fs.validation);
@@ -213,10 +241,14 @@ impl Stage for Train {
                     train_time_s: secs,
                 };
                 let mp = dir.join(format!("fold-{k}.json"));
-                let json = serde_json::to_string_pretty(&model).map_err(|e| StageError::Failed(e.to_string()))?;
+                let json = serde_json::to_string_pretty(&model)
+                    .map_err(|e| StageError::Failed(e.to_string()))?;
                 std::fs::write(&mp, json).map_err(|e| StageError::io("write", &mp, e))?;
                 if !tr.iterates.is_empty() {
-                    write_iterates(&dir.join(format!("fold-{k}.iterates.parquet")), &tr.iterates)?;
+                    write_iterates(
+                        &dir.join(format!("fold-{k}.iterates.parquet")),
+                        &tr.iterates,
+                    )?;
                 }
                 if !model.converged {
                     ctx.warn(format!(
@@ -261,7 +293,11 @@ fn write_iterates(path: &Path, its: &[Vec<f64>]) -> Result<(), StageError> {
     .map_err(|e| StageError::Failed(e.to_string()))?;
     let schema = Arc::new(Schema::new(vec![
         Field::new("iteration", DataType::UInt32, false),
-        Field::new("w_standardised", DataType::FixedSizeList(item, dim as i32), false),
+        Field::new(
+            "w_standardised",
+            DataType::FixedSizeList(item, dim as i32),
+            false,
+        ),
     ]));
     let cols: Vec<ArrayRef> = vec![
         Arc::new(UInt32Array::from_iter_values(0..its.len() as u32)),

@@ -1,0 +1,546 @@
+//! Stage kind `evaluate` (dataset-wide): every model of every wired `train` stage applied to its
+//! fold's test scenes (never seen in training or selection).
+//!
+//! Per method × affordance × fold: precision, recall and F1 at the model's own operating point
+//! (its threshold), the precision–recall curve and average precision from the scores, the test
+//! counts, training time (from the model) and inference time (measured here); per method ×
+//! affordance the mean ± standard deviation (population, over folds) of P, R, F1 and AP.
+//!
+//! Input `models` is a list: `models = ["ssvm.models", "svm.models", …]`.
+//!
+//! Output `evaluation/`: `metrics.parquet` (one row per model), `summary.parquet` (one row per
+//! method × affordance), `pr_curves.parquet` (method, affordance, fold, threshold, precision,
+//! recall; thinned to `pr_points` per curve), `detections.parquet` (the highest-scoring predicted
+//! positives on the test scenes, at most `max_detections` per model: scene, pose indices, the
+//! pose in the grid frame, score, label) and `evaluation.json` (all of it, plus the feature
+//! count). Timings live only in `timings.json`, so every other file is byte-identical on rerun.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+use std::time::Instant;
+
+use arrow::array::{
+    ArrayRef, BooleanArray, Float32Array, Float64Array, Int8Array, StringArray, UInt16Array,
+    UInt32Array, UInt64Array,
+};
+use arrow::datatypes::{DataType, Field, Schema};
+use serde::{Deserialize, Serialize};
+
+use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
+
+use super::data::{Poses, load_examples, read_poses, shard_files};
+use super::methods::Method;
+use super::metrics::{PrPoint, Prf, pr_curve, prf_at, thin};
+use super::split::{SplitFile, read_positives, write_parquet};
+use super::train::Model;
+use crate::synth::room::Affordance;
+
+/// `evaluate` params.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvaluateParams {
+    /// Points kept per precision–recall curve.
+    #[serde(default = "d_points")]
+    pub pr_points: u32,
+    /// Predicted positives kept per model for maps and figures.
+    #[serde(default = "d_det")]
+    pub max_detections: u32,
+}
+
+fn d_points() -> u32 {
+    200
+}
+fn d_det() -> u32 {
+    5000
+}
+
+/// One model's test result.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FoldResult {
+    /// Method.
+    pub method: Method,
+    /// Affordance.
+    pub affordance: Affordance,
+    /// Fold.
+    pub fold: u32,
+    /// At the model's threshold.
+    pub test: Prf,
+    /// Average precision.
+    pub average_precision: f64,
+    /// Test poses.
+    pub test_poses: u64,
+    /// Test positives.
+    pub test_positives: u64,
+    /// Test scenes.
+    pub test_scenes: Vec<String>,
+    /// Predicted positives in all (the detections file keeps the top ones).
+    pub predicted_positives: u64,
+    /// Selected hyper-parameters.
+    pub hyper: BTreeMap<String, f64>,
+    /// The PR curve (thinned).
+    pub pr_curve: Vec<PrPoint>,
+}
+
+/// Mean ± std over folds.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+pub struct MeanStd {
+    /// Mean.
+    pub mean: f64,
+    /// Population standard deviation.
+    pub std: f64,
+}
+
+impl MeanStd {
+    /// Of the values.
+    pub fn of(v: &[f64]) -> Self {
+        if v.is_empty() {
+            return Self::default();
+        }
+        let n = v.len() as f64;
+        let mean = v.iter().sum::<f64>() / n;
+        let var = v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n;
+        Self {
+            mean,
+            std: var.sqrt(),
+        }
+    }
+}
+
+/// One method × affordance over its folds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Summary {
+    /// Method.
+    pub method: Method,
+    /// Affordance.
+    pub affordance: Affordance,
+    /// Folds.
+    pub folds: u32,
+    /// Precision.
+    pub precision: MeanStd,
+    /// Recall.
+    pub recall: MeanStd,
+    /// F1.
+    pub f1: MeanStd,
+    /// Average precision.
+    pub average_precision: MeanStd,
+}
+
+/// `evaluation.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Evaluation {
+    /// Format version.
+    pub format: u32,
+    /// Methods in the order wired.
+    pub methods: Vec<Method>,
+    /// Affordances.
+    pub affordances: Vec<Affordance>,
+    /// Features per pose.
+    pub features: usize,
+    /// Per model.
+    pub folds: Vec<FoldResult>,
+    /// Per method × affordance.
+    pub summary: Vec<Summary>,
+}
+
+impl Evaluation {
+    /// Read `evaluation.json` from an evaluate output directory.
+    ///
+    /// # Errors
+    /// When missing or malformed.
+    pub fn read(dir: &std::path::Path) -> Result<Self, StageError> {
+        let p = dir.join("evaluation.json");
+        let text = std::fs::read_to_string(&p).map_err(|e| StageError::io("read", &p, e))?;
+        serde_json::from_str(&text).map_err(|e| StageError::invalid_input(&p, e.to_string()))
+    }
+}
+
+/// The stage.
+#[derive(Debug, Clone)]
+pub struct Evaluate {
+    p: EvaluateParams,
+}
+
+struct Detection {
+    method: Method,
+    affordance: Affordance,
+    fold: u32,
+    scene: String,
+    ix: u32,
+    iy: u32,
+    iz: i8,
+    itheta: u16,
+    pose: [f32; 4],
+    score: f64,
+    label: bool,
+}
+
+impl Stage for Evaluate {
+    const KIND: &'static str = "evaluate";
+    const VERSION: u32 = 1;
+    const MODE: Mode = Mode::DatasetWide;
+    type Params = EvaluateParams;
+
+    fn from_params(p: EvaluateParams) -> Result<Self, ParamError> {
+        if p.pr_points < 2 {
+            return Err(ParamError::out_of_range("pr_points", p.pr_points, ">= 2"));
+        }
+        Ok(Self { p })
+    }
+    fn inputs(&self) -> &'static [Slot] {
+        const I: &[Slot] = &[
+            Slot::per_scene("features", "feature shards (featurise)"),
+            Slot::single("split", "the split (split)"),
+            Slot::single("models", "a list of train stages' models").many(),
+        ];
+        I
+    }
+    fn outputs(&self) -> &'static [Slot] {
+        const O: &[Slot] = &[Slot::single(
+            "evaluation",
+            "metrics, summary, PR curves, detections (Parquet) and evaluation.json",
+        )];
+        O
+    }
+    fn describe(&self) -> String {
+        "evaluate on each fold's test scenes".to_owned()
+    }
+
+    fn run(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
+        let features = ctx.input("features")?.per_scene()?.clone();
+        let split_dir = ctx.input("split")?.path()?.to_path_buf();
+        let split = SplitFile::read(&split_dir)?;
+        let positives = read_positives(&split_dir)?;
+        let model_dirs = ctx.input("models")?.many()?;
+        // Every model, grouped by affordance so each affordance's data is loaded once.
+        let mut by_aff: BTreeMap<Affordance, Vec<Model>> = BTreeMap::new();
+        let mut methods = Vec::new();
+        for (_, dir) in &model_dirs {
+            for a in Affordance::ALL {
+                let adir = dir.join(a.name());
+                if !adir.is_dir() {
+                    continue;
+                }
+                let mut files: Vec<_> = std::fs::read_dir(&adir)
+                    .map_err(|e| StageError::io("list directory", &adir, e))?
+                    .filter_map(|e| e.ok().map(|e| e.path()))
+                    .filter(|p| p.extension().is_some_and(|x| x == "json"))
+                    .collect();
+                files.sort();
+                for f in files {
+                    let m = Model::read(&f)?;
+                    if !methods.contains(&m.method) {
+                        methods.push(m.method);
+                    }
+                    by_aff.entry(a).or_default().push(m);
+                }
+            }
+        }
+        if by_aff.is_empty() {
+            return Err(StageError::Failed(
+                "the wired train stages hold no model".into(),
+            ));
+        }
+        let total: usize = by_aff.values().map(Vec::len).sum();
+        ctx.progress().set_length(total as u64, "models");
+        let mut folds = Vec::new();
+        let mut detections = Vec::new();
+        let mut timings = Vec::new();
+        let mut n_features = 0;
+        let empty = BTreeMap::new();
+        for (a, models) in &by_aff {
+            let ex = load_examples(
+                &features,
+                a.name(),
+                models[0].params.features,
+                positives.get(a.name()).unwrap_or(&empty),
+            )?;
+            n_features = n_features.max(ex.names.len());
+            let mut poses_cache: BTreeMap<String, Poses> = BTreeMap::new();
+            for m in models {
+                if m.feature_names != ex.names {
+                    return Err(StageError::Failed(format!(
+                        "model {} {} fold {} was trained on other features ({} columns, the shards \
+                         have {}): retrain",
+                        m.method.name(),
+                        a.name(),
+                        m.fold,
+                        m.feature_names.len(),
+                        ex.names.len()
+                    )));
+                }
+                let fs = split
+                    .folds
+                    .iter()
+                    .find(|f| f.fold == m.fold)
+                    .ok_or_else(|| {
+                        StageError::Failed(format!("model fold {} is not in the split", m.fold))
+                    })?;
+                if fs.test != m.test_scenes {
+                    return Err(StageError::Failed(format!(
+                        "model {} {} fold {} was trained on another split (test scenes differ)",
+                        m.method.name(),
+                        a.name(),
+                        m.fold
+                    )));
+                }
+                let rows = ex.rows_of(&fs.test);
+                let y: Vec<bool> = rows.iter().map(|&i| ex.y[i as usize]).collect();
+                let t = Instant::now();
+                let s = m.scorer.scores(&ex.m, &rows);
+                let infer = t.elapsed().as_secs_f64();
+                let test = prf_at(&s, &y, m.threshold);
+                let (curve, ap) = pr_curve(&s, &y);
+                // Detections: the highest predicted positives.
+                let mut pred: Vec<usize> =
+                    (0..rows.len()).filter(|&k| s[k] > m.threshold).collect();
+                let predicted = pred.len() as u64;
+                pred.sort_unstable_by(|&x, &z| s[z].total_cmp(&s[x]).then(x.cmp(&z)));
+                pred.truncate(self.p.max_detections as usize);
+                for k in pred {
+                    let row = rows[k] as usize;
+                    let (scene, range) = ex
+                        .scenes
+                        .iter()
+                        .find(|(_, r)| r.contains(&row))
+                        .ok_or_else(|| StageError::Failed("row outside every scene".into()))?;
+                    if !poses_cache.contains_key(scene) {
+                        let mut p = Poses::default();
+                        for f in shard_files(&features[scene], a.name())? {
+                            read_poses(&f, &mut p)?;
+                        }
+                        poses_cache.insert(scene.clone(), p);
+                    }
+                    let p = &poses_cache[scene];
+                    let i = row - range.start;
+                    detections.push(Detection {
+                        method: m.method,
+                        affordance: *a,
+                        fold: m.fold,
+                        scene: scene.clone(),
+                        ix: p.ix[i],
+                        iy: p.iy[i],
+                        iz: p.iz[i],
+                        itheta: p.itheta[i],
+                        pose: p.pose[i],
+                        score: s[k],
+                        label: ex.y[row],
+                    });
+                }
+                timings.push(serde_json::json!({
+                    "method": m.method, "affordance": a, "fold": m.fold,
+                    "train_time_s": m.train_time_s, "inference_time_s": infer,
+                    "test_poses": rows.len(),
+                }));
+                folds.push(FoldResult {
+                    method: m.method,
+                    affordance: *a,
+                    fold: m.fold,
+                    test,
+                    average_precision: ap,
+                    test_poses: rows.len() as u64,
+                    test_positives: y.iter().filter(|v| **v).count() as u64,
+                    test_scenes: fs.test.clone(),
+                    predicted_positives: predicted,
+                    hyper: m.hyper.clone(),
+                    pr_curve: thin(&curve, self.p.pr_points as usize),
+                });
+                ctx.progress().inc(1);
+            }
+        }
+        // Methods in the order wired, then affordance, then fold.
+        folds.sort_by_key(|f| {
+            (
+                methods.iter().position(|m| *m == f.method),
+                f.affordance,
+                f.fold,
+            )
+        });
+        let affordances: Vec<Affordance> = by_aff.keys().copied().collect();
+        let mut summary = Vec::new();
+        for m in &methods {
+            for a in &affordances {
+                let fr: Vec<&FoldResult> = folds
+                    .iter()
+                    .filter(|f| f.method == *m && f.affordance == *a)
+                    .collect();
+                if fr.is_empty() {
+                    continue;
+                }
+                let g = |f: &dyn Fn(&FoldResult) -> f64| {
+                    MeanStd::of(&fr.iter().map(|x| f(x)).collect::<Vec<_>>())
+                };
+                summary.push(Summary {
+                    method: *m,
+                    affordance: *a,
+                    folds: fr.len() as u32,
+                    precision: g(&|x| x.test.precision),
+                    recall: g(&|x| x.test.recall),
+                    f1: g(&|x| x.test.f1),
+                    average_precision: g(&|x| x.average_precision),
+                });
+            }
+        }
+        let ev = Evaluation {
+            format: 1,
+            methods: methods.clone(),
+            affordances,
+            features: n_features,
+            folds,
+            summary,
+        };
+        let out = ctx.output_dir("evaluation")?;
+        write_tables(&out, &ev, &detections)?;
+        let json =
+            serde_json::to_string_pretty(&ev).map_err(|e| StageError::Failed(e.to_string()))?;
+        let p = out.join("evaluation.json");
+        std::fs::write(&p, json).map_err(|e| StageError::io("write", &p, e))?;
+        let p = out.join("timings.json");
+        let json = serde_json::to_string_pretty(&timings)
+            .map_err(|e| StageError::Failed(e.to_string()))?;
+        std::fs::write(&p, json).map_err(|e| StageError::io("write", &p, e))?;
+        let mut rs = RunSummary::default()
+            .with_rows("evaluation/detections.parquet", detections.len() as u64);
+        for s in &ev.summary {
+            rs = rs.with_metric(
+                &format!("f1_{}_{}", s.method.name(), s.affordance.name()),
+                (s.f1.mean * 1e4).round() / 1e4,
+            );
+        }
+        Ok(rs)
+    }
+}
+
+fn write_tables(
+    out: &std::path::Path,
+    ev: &Evaluation,
+    det: &[Detection],
+) -> Result<(), StageError> {
+    let f = &ev.folds;
+    let s = |v: Vec<&str>| -> ArrayRef { Arc::new(StringArray::from(v)) };
+    let f64c = |v: Vec<f64>| -> ArrayRef { Arc::new(Float64Array::from(v)) };
+    let u64c = |v: Vec<u64>| -> ArrayRef { Arc::new(UInt64Array::from(v)) };
+    let field = |n: &str, t: DataType| Field::new(n, t, false);
+    // metrics.parquet
+    let schema = Arc::new(Schema::new(vec![
+        field("method", DataType::Utf8),
+        field("affordance", DataType::Utf8),
+        field("fold", DataType::UInt32),
+        field("precision", DataType::Float64),
+        field("recall", DataType::Float64),
+        field("f1", DataType::Float64),
+        field("average_precision", DataType::Float64),
+        field("tp", DataType::UInt64),
+        field("fp", DataType::UInt64),
+        field("fn", DataType::UInt64),
+        field("test_poses", DataType::UInt64),
+        field("test_positives", DataType::UInt64),
+    ]));
+    let cols = vec![
+        s(f.iter().map(|x| x.method.name()).collect()),
+        s(f.iter().map(|x| x.affordance.name()).collect()),
+        Arc::new(UInt32Array::from_iter_values(f.iter().map(|x| x.fold))) as ArrayRef,
+        f64c(f.iter().map(|x| x.test.precision).collect()),
+        f64c(f.iter().map(|x| x.test.recall).collect()),
+        f64c(f.iter().map(|x| x.test.f1).collect()),
+        f64c(f.iter().map(|x| x.average_precision).collect()),
+        u64c(f.iter().map(|x| x.test.tp).collect()),
+        u64c(f.iter().map(|x| x.test.fp).collect()),
+        u64c(f.iter().map(|x| x.test.fn_).collect()),
+        u64c(f.iter().map(|x| x.test_poses).collect()),
+        u64c(f.iter().map(|x| x.test_positives).collect()),
+    ];
+    write_parquet(&out.join("metrics.parquet"), schema, cols)?;
+    // summary.parquet
+    let m = &ev.summary;
+    let mut fields = vec![
+        field("method", DataType::Utf8),
+        field("affordance", DataType::Utf8),
+        field("folds", DataType::UInt32),
+    ];
+    let mut cols: Vec<ArrayRef> = vec![
+        s(m.iter().map(|x| x.method.name()).collect()),
+        s(m.iter().map(|x| x.affordance.name()).collect()),
+        Arc::new(UInt32Array::from_iter_values(m.iter().map(|x| x.folds))),
+    ];
+    type Get = fn(&Summary) -> MeanStd;
+    let stats: [(&str, Get); 4] = [
+        ("precision", |x| x.precision),
+        ("recall", |x| x.recall),
+        ("f1", |x| x.f1),
+        ("average_precision", |x| x.average_precision),
+    ];
+    for (name, g) in stats {
+        fields.push(field(&format!("{name}_mean"), DataType::Float64));
+        fields.push(field(&format!("{name}_std"), DataType::Float64));
+        cols.push(f64c(m.iter().map(|x| g(x).mean).collect()));
+        cols.push(f64c(m.iter().map(|x| g(x).std).collect()));
+    }
+    write_parquet(
+        &out.join("summary.parquet"),
+        Arc::new(Schema::new(fields)),
+        cols,
+    )?;
+    // pr_curves.parquet
+    let pts: Vec<(&FoldResult, &PrPoint)> = f
+        .iter()
+        .flat_map(|x| x.pr_curve.iter().map(move |p| (x, p)))
+        .collect();
+    let schema = Arc::new(Schema::new(vec![
+        field("method", DataType::Utf8),
+        field("affordance", DataType::Utf8),
+        field("fold", DataType::UInt32),
+        field("threshold", DataType::Float64),
+        field("precision", DataType::Float64),
+        field("recall", DataType::Float64),
+    ]));
+    let cols = vec![
+        s(pts.iter().map(|x| x.0.method.name()).collect()),
+        s(pts.iter().map(|x| x.0.affordance.name()).collect()),
+        Arc::new(UInt32Array::from_iter_values(pts.iter().map(|x| x.0.fold))) as ArrayRef,
+        f64c(pts.iter().map(|x| x.1.threshold).collect()),
+        f64c(pts.iter().map(|x| x.1.precision).collect()),
+        f64c(pts.iter().map(|x| x.1.recall).collect()),
+    ];
+    write_parquet(&out.join("pr_curves.parquet"), schema, cols)?;
+    // detections.parquet
+    let schema = Arc::new(Schema::new(vec![
+        field("method", DataType::Utf8),
+        field("affordance", DataType::Utf8),
+        field("fold", DataType::UInt32),
+        field("scene", DataType::Utf8),
+        field("ix", DataType::UInt32),
+        field("iy", DataType::UInt32),
+        field("iz", DataType::Int8),
+        field("itheta", DataType::UInt16),
+        field("x_m", DataType::Float32),
+        field("y_m", DataType::Float32),
+        field("z_m", DataType::Float32),
+        field("theta_rad", DataType::Float32),
+        field("score", DataType::Float64),
+        field("label", DataType::Boolean),
+    ]));
+    let f32c = |k: usize| -> ArrayRef {
+        Arc::new(Float32Array::from_iter_values(
+            det.iter().map(|d| d.pose[k]),
+        ))
+    };
+    let cols: Vec<ArrayRef> = vec![
+        s(det.iter().map(|d| d.method.name()).collect()),
+        s(det.iter().map(|d| d.affordance.name()).collect()),
+        Arc::new(UInt32Array::from_iter_values(det.iter().map(|d| d.fold))),
+        s(det.iter().map(|d| d.scene.as_str()).collect()),
+        Arc::new(UInt32Array::from_iter_values(det.iter().map(|d| d.ix))),
+        Arc::new(UInt32Array::from_iter_values(det.iter().map(|d| d.iy))),
+        Arc::new(Int8Array::from_iter_values(det.iter().map(|d| d.iz))),
+        Arc::new(UInt16Array::from_iter_values(det.iter().map(|d| d.itheta))),
+        f32c(0),
+        f32c(1),
+        f32c(2),
+        f32c(3),
+        f64c(det.iter().map(|d| d.score).collect()),
+        Arc::new(BooleanArray::from(
+            det.iter().map(|d| d.label).collect::<Vec<_>>(),
+        )),
+    ];
+    write_parquet(&out.join("detections.parquet"), schema, cols)
+}

@@ -291,8 +291,12 @@ fn cmd_run(registry: &Registry, a: &RunArgs, quiet: bool) -> Result<ExitCode, Fa
         },
     };
     let report = engine.run(&opts)?;
+    let exported = export_artefacts(&spec, &report);
     if a.json {
         write_json(&report)?;
+    }
+    if let Err(e) = &exported {
+        eprintln!("error: {e}");
     }
     if !quiet {
         eprintln!("{}", summary_line(&report));
@@ -314,11 +318,94 @@ fn cmd_run(registry: &Registry, a: &RunArgs, quiet: bool) -> Result<ExitCode, Fa
             }
         }
     }
-    Ok(if report.ok {
+    Ok(if report.ok && exported.is_ok() {
         ExitCode::SUCCESS
     } else {
         ExitCode::from(EXIT_FAILED)
     })
+}
+
+/// Copy every `export`ed artefact of a finished run to its directory, replacing what was
+/// there (built beside it, then renamed), with a `provenance.json`: the pipeline file and its
+/// hash, every stage's kind, version, keys and this run's cache status and timings.
+fn export_artefacts(spec: &PipelineSpec, report: &RunReport) -> Result<(), String> {
+    let base = spec
+        .file
+        .parent()
+        .map(Path::to_path_buf)
+        .unwrap_or_default();
+    for s in &spec.stages {
+        for (slot, target) in &s.export {
+            let Some(sr) = report.stage(&s.name) else {
+                continue;
+            };
+            let Some(job) = sr.jobs.first() else { continue };
+            if !matches!(job.cache, JobStatus::Hit | JobStatus::Ran) {
+                continue;
+            }
+            let Some(src) = job.outputs.get(slot) else {
+                continue;
+            };
+            let dest = base.join(target.replace("{name}", &spec.name));
+            let tmp = dest.with_extension(format!("tmp-{}", std::process::id()));
+            let fail = |what: &str, p: &Path, e: std::io::Error| {
+                format!(
+                    "export of {}.{slot} to {}: {what} {}: {e}",
+                    s.name,
+                    dest.display(),
+                    p.display()
+                )
+            };
+            if tmp.exists() {
+                std::fs::remove_dir_all(&tmp).map_err(|e| fail("remove", &tmp, e))?;
+            }
+            copy_tree(src, &tmp).map_err(|e| fail("copy", src, e))?;
+            let pipeline_text = std::fs::read(&spec.file).unwrap_or_default();
+            let provenance = serde_json::json!({
+                "pipeline": spec.name,
+                "file": spec.file,
+                "file_blake3": blake3::hash(&pipeline_text).to_hex().to_string(),
+                "pipeline_toml": String::from_utf8_lossy(&pipeline_text),
+                "affmap_version": env!("CARGO_PKG_VERSION"),
+                "exported": format!("{}.{slot}", s.name),
+                "run": { "duration_secs": report.duration_secs, "counts": report.counts },
+                "stages": spec.stages.iter().zip(&report.stages).map(|(st, r)| serde_json::json!({
+                    "name": st.name, "kind": st.kind, "version": st.version,
+                    "jobs": r.jobs.iter().map(|j| serde_json::json!({
+                        "scene": j.scene, "key": j.key, "cache": j.cache,
+                        "duration_secs": j.duration_secs,
+                    })).collect::<Vec<_>>(),
+                })).collect::<Vec<_>>(),
+            });
+            let pp = tmp.join("provenance.json");
+            let text = serde_json::to_string_pretty(&provenance).map_err(|e| e.to_string())?;
+            std::fs::write(&pp, text).map_err(|e| fail("write", &pp, e))?;
+            if dest.exists() {
+                std::fs::remove_dir_all(&dest).map_err(|e| fail("remove", &dest, e))?;
+            }
+            if let Some(parent) = dest.parent() {
+                std::fs::create_dir_all(parent).map_err(|e| fail("create", parent, e))?;
+            }
+            std::fs::rename(&tmp, &dest).map_err(|e| fail("rename", &tmp, e))?;
+        }
+    }
+    Ok(())
+}
+
+fn copy_tree(src: &Path, dst: &Path) -> std::io::Result<()> {
+    std::fs::create_dir_all(dst)?;
+    let mut entries: Vec<_> = std::fs::read_dir(src)?.collect::<Result<_, _>>()?;
+    entries.sort_by_key(std::fs::DirEntry::file_name);
+    for e in entries {
+        let p = e.path();
+        let to = dst.join(e.file_name());
+        if p.is_dir() {
+            copy_tree(&p, &to)?;
+        } else {
+            std::fs::copy(&p, &to)?;
+        }
+    }
+    Ok(())
 }
 
 fn summary_line(r: &RunReport) -> String {

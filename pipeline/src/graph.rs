@@ -244,6 +244,19 @@ pub fn wire(
                 inputs.insert(slot.name, r);
             }
         }
+        for slot in st_toml.export.iter().flat_map(|e| e.keys()) {
+            let outs = stage.outputs();
+            if !outs.iter().any(|o| o.name == slot) || stage.mode() == Mode::PerScene {
+                let hint = DidYouMean::new(slot, outs.iter().map(|o| o.name));
+                ctx.err(
+                    &["stages", name.as_str(), "export", slot.as_str()],
+                    true,
+                    format!(
+                        "only a dataset-wide stage's output can be exported; {kind:?} has no such                          output {slot:?}{hint}"
+                    ),
+                );
+            }
+        }
         for slot in declared {
             if slot.required && !st_toml.inputs.contains_key(slot.name) {
                 ctx.err(
@@ -279,6 +292,7 @@ pub fn wire(
                 params,
                 inputs,
                 deps: deps.into_iter().collect(),
+                export: st_toml.export.clone().unwrap_or_default(),
                 level: 0,
             },
         );

@@ -11,6 +11,7 @@ pub mod geom;
 pub mod ingest_mcap;
 pub mod learn;
 pub mod mcapio;
+pub mod report;
 pub mod ros;
 pub mod synth;
 pub mod voxelise;
@@ -50,4 +51,5 @@ pub fn registry() -> Registry {
         .with::<learn::split::Split>()
         .with::<learn::train::Train>()
         .with::<learn::evaluate::Evaluate>()
+        .with::<report::Report>()
 }

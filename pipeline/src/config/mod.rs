@@ -138,6 +138,8 @@ pub struct StageSpec {
     pub inputs: BTreeMap<&'static str, InputRef>,
     /// Stage instances this one depends on (directly), sorted.
     pub deps: Vec<String>,
+    /// Output slot → export directory as written (`{name}` not yet replaced).
+    pub export: BTreeMap<String, String>,
     /// Depth in the graph: 0 for stages with no upstream stage.
     pub level: usize,
 }

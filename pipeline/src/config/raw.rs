@@ -97,4 +97,9 @@ pub struct StageToml {
     /// Free text; not part of any key.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub description: Option<String>,
+    /// Output slot → directory (relative to the pipeline file; `{name}` is the pipeline's
+    /// name) to copy the artefact to after each successful run, with a `provenance.json`.
+    /// Not part of any key.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub export: Option<BTreeMap<String, String>>,
 }

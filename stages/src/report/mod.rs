@@ -1,0 +1,642 @@
+//! Stage kind `report` (dataset-wide): the benchmark report a person reads.
+//!
+//! Output `report/`: `index.html` (self-contained: styles and SVG figures inline, no network),
+//! `report.md` (diff-friendly; figures as `figures/*.svg` beside it), `results.json`, the
+//! figures, and `timings.md` (training and inference times — the one part that changes between
+//! identical runs; every other byte depends only on the inputs).
+//!
+//! Contents: the dataset (scenes, poses, features), the class-imbalance table (the S-SVM
+//! paper's Table 1, with the paper's own figures), the comparison table (its Table 3:
+//! precision, recall and F1 per method and affordance, mean ± std over folds, the best of each
+//! column in bold, the paper's figures beside ours), average precision, precision–recall curves
+//! (per affordance, precision interpolated at 50 recall levels and averaged over folds), and for
+//! each affordance a top-down plan of a test room like the paper's Fig. 4: obstacles, labelled
+//! torso positions, and the chosen method's detections as circles (torso) with lines (facing
+//! direction), coloured by correctness.
+//!
+//! Use the pipeline's `export` to copy the report to `reports/<pipeline name>/`.
+
+pub mod svg;
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::Path;
+
+use arrow::array::{Array, AsArray};
+use arrow::datatypes::{Float32Type, Float64Type, UInt32Type};
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use serde::{Deserialize, Serialize};
+
+use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
+
+use crate::learn::evaluate::{Evaluation, MeanStd};
+use crate::learn::methods::Method;
+use crate::learn::split::SplitFile;
+use crate::synth::room::Affordance;
+use crate::voxelise::grid::Grid;
+use svg::{Plan, Series, esc, plan, unit_line_chart};
+
+/// `report` params.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ReportParams {
+    /// Title (default: "affmap benchmark report").
+    #[serde(default)]
+    pub title: Option<String>,
+    /// The method drawn in the room plans (default `ssvm_f1`, else the first).
+    #[serde(default)]
+    pub qualitative_method: Option<Method>,
+    /// Detections drawn per plan (the highest-scoring).
+    #[serde(default = "d_det")]
+    pub figure_detections: u32,
+}
+
+fn d_det() -> u32 {
+    60
+}
+
+/// The S-SVM paper's Table 3: (affordance, method, P, R, F1).
+pub const PAPER_TABLE3: [(Affordance, Method, f64, f64, f64); 15] = {
+    use Affordance::*;
+    use Method::*;
+    [
+        (SittingRelaxing, RandomUndersampling, 0.36, 0.33, 0.35),
+        (SittingRelaxing, FocusedResampling, 0.32, 0.37, 0.35),
+        (SittingRelaxing, ZSvm, 0.51, 0.35, 0.35),
+        (SittingRelaxing, DifferentCost, 0.28, 0.44, 0.34),
+        (SittingRelaxing, SsvmF1, 0.65, 0.80, 0.72),
+        (StandingWorking, RandomUndersampling, 0.09, 0.49, 0.13),
+        (StandingWorking, FocusedResampling, 0.17, 0.30, 0.22),
+        (StandingWorking, ZSvm, 0.12, 0.31, 0.15),
+        (StandingWorking, DifferentCost, 0.10, 0.42, 0.14),
+        (StandingWorking, SsvmF1, 0.28, 0.81, 0.42),
+        (SittingWorking, RandomUndersampling, 0.55, 0.52, 0.50),
+        (SittingWorking, FocusedResampling, 0.34, 0.51, 0.38),
+        (SittingWorking, ZSvm, 0.27, 0.84, 0.37),
+        (SittingWorking, DifferentCost, 0.50, 0.55, 0.52),
+        (SittingWorking, SsvmF1, 0.40, 0.77, 0.48),
+    ]
+};
+
+/// The S-SVM paper's Table 1: (affordance, positives, negatives, "1:ratio").
+pub const PAPER_TABLE1: [(Affordance, u64, u64, u64); 3] = [
+    (Affordance::SittingRelaxing, 2457, 1_285_326, 523),
+    (Affordance::SittingWorking, 213, 2_570_439, 12_067),
+    (Affordance::StandingWorking, 391, 1_284_935, 3286),
+];
+
+/// The stage.
+#[derive(Debug, Clone)]
+pub struct Report {
+    p: ReportParams,
+}
+
+/// One detection row read back.
+#[derive(Debug, Clone)]
+struct Det {
+    method: String,
+    affordance: String,
+    fold: u32,
+    scene: String,
+    pose: [f64; 4],
+    score: f64,
+    label: bool,
+}
+
+fn read_detections(path: &Path) -> Result<Vec<Det>, StageError> {
+    let f = std::fs::File::open(path).map_err(|e| StageError::io("open", path, e))?;
+    let reader = ParquetRecordBatchReaderBuilder::try_new(f)
+        .and_then(|b| b.build())
+        .map_err(|e| StageError::invalid_input(path, e.to_string()))?;
+    let mut out = Vec::new();
+    for b in reader {
+        let b = b.map_err(|e| StageError::invalid_input(path, e.to_string()))?;
+        let bad =
+            |c: &str| StageError::invalid_input(path, format!("column {c} missing or mistyped"));
+        let st = |c: &str| {
+            b.column_by_name(c)
+                .and_then(|a| a.as_string_opt::<i32>().cloned())
+                .ok_or_else(|| bad(c))
+        };
+        let f32c = |c: &str| {
+            b.column_by_name(c)
+                .and_then(|a| a.as_primitive_opt::<Float32Type>().cloned())
+                .ok_or_else(|| bad(c))
+        };
+        let (m, a, s) = (st("method")?, st("affordance")?, st("scene")?);
+        let fold = b
+            .column_by_name("fold")
+            .and_then(|a| a.as_primitive_opt::<UInt32Type>().cloned())
+            .ok_or_else(|| bad("fold"))?;
+        let score = b
+            .column_by_name("score")
+            .and_then(|a| a.as_primitive_opt::<Float64Type>().cloned())
+            .ok_or_else(|| bad("score"))?;
+        let label = b
+            .column_by_name("label")
+            .and_then(|a| a.as_boolean_opt().cloned())
+            .ok_or_else(|| bad("label"))?;
+        let (x, y, z, t) = (f32c("x_m")?, f32c("y_m")?, f32c("z_m")?, f32c("theta_rad")?);
+        for i in 0..b.num_rows() {
+            out.push(Det {
+                method: m.value(i).to_owned(),
+                affordance: a.value(i).to_owned(),
+                fold: fold.value(i),
+                scene: s.value(i).to_owned(),
+                pose: [x.value(i), y.value(i), z.value(i), t.value(i)].map(f64::from),
+                score: score.value(i),
+                label: label.value(i),
+            });
+        }
+    }
+    Ok(out)
+}
+
+fn ms(v: &MeanStd) -> String {
+    format!("{:.2} ± {:.2}", v.mean, v.std)
+}
+
+/// Interpolated precision at `levels` recall points (max precision at recall ≥ r).
+fn interpolated(curve: &[crate::learn::metrics::PrPoint], levels: usize) -> Vec<f64> {
+    (0..levels)
+        .map(|k| {
+            let r = k as f64 / (levels - 1) as f64;
+            curve
+                .iter()
+                .filter(|p| p.recall >= r - 1e-12)
+                .map(|p| p.precision)
+                .fold(0.0, f64::max)
+        })
+        .collect()
+}
+
+impl Stage for Report {
+    const KIND: &'static str = "report";
+    const VERSION: u32 = 1;
+    const MODE: Mode = Mode::DatasetWide;
+    type Params = ReportParams;
+
+    fn from_params(p: ReportParams) -> Result<Self, ParamError> {
+        if p.figure_detections == 0 {
+            return Err(ParamError::out_of_range(
+                "figure_detections",
+                p.figure_detections,
+                ">= 1",
+            ));
+        }
+        Ok(Self { p })
+    }
+    fn inputs(&self) -> &'static [Slot] {
+        const I: &[Slot] = &[
+            Slot::single("evaluation", "the evaluation (evaluate)"),
+            Slot::single("split", "the split (split)"),
+            Slot::per_scene("grid", "voxel grids (voxelise), for the room plans"),
+        ];
+        I
+    }
+    fn outputs(&self) -> &'static [Slot] {
+        const O: &[Slot] = &[Slot::single(
+            "report",
+            "index.html, report.md, results.json, figures/, timings.md",
+        )];
+        O
+    }
+    fn describe(&self) -> String {
+        "report: tables, PR curves, room plans".into()
+    }
+
+    fn run(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
+        let ev_dir = ctx.input("evaluation")?.path()?.to_path_buf();
+        let ev = Evaluation::read(&ev_dir)?;
+        let split_dir = ctx.input("split")?.path()?.to_path_buf();
+        let split = SplitFile::read(&split_dir)?;
+        let grids = ctx.input("grid")?.per_scene()?.clone();
+        let dets = read_detections(&ev_dir.join("detections.parquet"))?;
+        let out = ctx.output_dir("report")?;
+        let figdir = out.join("figures");
+        std::fs::create_dir_all(&figdir)
+            .map_err(|e| StageError::io("create directory", &figdir, e))?;
+        let title = self
+            .p
+            .title
+            .clone()
+            .unwrap_or_else(|| "affmap benchmark report".into());
+        let qm = self
+            .p
+            .qualitative_method
+            .filter(|m| ev.methods.contains(m))
+            .or_else(|| ev.methods.iter().copied().find(|m| *m == Method::SsvmF1))
+            .or_else(|| ev.methods.first().copied())
+            .ok_or_else(|| StageError::Failed("the evaluation holds no method".into()))?;
+
+        let mut md = String::new();
+        let mut html = String::new();
+        let _ = writeln!(md, "# {title}\n");
+        // Dataset.
+        let scenes = split.scenes.len();
+        let poses: BTreeMap<&str, u64> = ev
+            .affordances
+            .iter()
+            .map(|a| {
+                (
+                    a.name(),
+                    split
+                        .scenes
+                        .values()
+                        .map(|m| m.get(a.name()).map_or(0, |v| v[0]))
+                        .sum(),
+                )
+            })
+            .collect();
+        let _ = writeln!(
+            md,
+            "## Dataset\n\n{scenes} scenes, {} folds (grouped by scene, stratified), {} features per pose.\n",
+            split.folds.len(),
+            ev.features
+        );
+        let _ = writeln!(
+            md,
+            "| fold | train scenes | validation scenes | test scenes |\n|---|---|---|---|"
+        );
+        for f in &split.folds {
+            let _ = writeln!(
+                md,
+                "| {} | {} | {} | {} |",
+                f.fold,
+                f.train.join(", "),
+                f.validation.join(", "),
+                f.test.join(", ")
+            );
+        }
+        // Table 1.
+        let _ = writeln!(md, "\n## Class imbalance (Table 1)\n");
+        let _ = writeln!(
+            md,
+            "| affordance | poses | positives | negatives | ratio | scenes with positives | paper: positives | paper: negatives | paper: ratio |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|"
+        );
+        let mut t1 = String::from(
+            "<table><tr><th>affordance</th><th>poses</th><th>positives</th><th>negatives</th><th>ratio</th><th>scenes with positives</th><th>paper: positives</th><th>paper: negatives</th><th>paper: ratio</th></tr>",
+        );
+        for r in &split.imbalance {
+            let paper = PAPER_TABLE1.iter().find(|p| p.0 == r.affordance);
+            let (pp, pn, pr) = paper.map_or(("—".into(), "—".into(), "—".into()), |p| {
+                (p.1.to_string(), p.2.to_string(), format!("1:{}", p.3))
+            });
+            let cells = [
+                r.affordance.name().to_owned(),
+                poses
+                    .get(r.affordance.name())
+                    .copied()
+                    .unwrap_or(0)
+                    .to_string(),
+                r.positives.to_string(),
+                r.negatives.to_string(),
+                format!("1:{:.0}", r.ratio),
+                format!("{} of {}", r.scenes_with_positives, r.scenes),
+                pp,
+                pn,
+                pr,
+            ];
+            let _ = writeln!(md, "| {} |", cells.join(" | "));
+            let _ = write!(
+                t1,
+                "<tr>{}</tr>",
+                cells
+                    .iter()
+                    .map(|c| format!("<td>{}</td>", esc(c)))
+                    .collect::<String>()
+            );
+        }
+        t1.push_str("</table>");
+        // Table 3.
+        let _ = writeln!(md, "\n## Comparison on the test folds (Table 3)\n");
+        let _ = writeln!(
+            md,
+            "Mean ± standard deviation over folds at each method's operating point; the best of each \
+             column per affordance in bold. The paper's figures (its own dataset) for reference.\n"
+        );
+        let _ = writeln!(
+            md,
+            "| affordance | method | precision | recall | F1 | average precision | paper P | paper R | paper F1 |\n|---|---|---|---|---|---|---:|---:|---:|"
+        );
+        let mut t3 = String::from(
+            "<table><tr><th>affordance</th><th>method</th><th>precision</th><th>recall</th><th>F1</th><th>average precision</th><th>paper P</th><th>paper R</th><th>paper F1</th></tr>",
+        );
+        for a in &ev.affordances {
+            let rows: Vec<_> = ev.summary.iter().filter(|s| s.affordance == *a).collect();
+            let best = |g: fn(&crate::learn::evaluate::Summary) -> f64| {
+                rows.iter().map(|s| g(s)).fold(f64::NEG_INFINITY, f64::max)
+            };
+            let (bp, br, bf, ba) = (
+                best(|s| s.precision.mean),
+                best(|s| s.recall.mean),
+                best(|s| s.f1.mean),
+                best(|s| s.average_precision.mean),
+            );
+            for s in &rows {
+                let cell = |v: &MeanStd, b: f64| (ms(v), v.mean == b);
+                let c = [
+                    cell(&s.precision, bp),
+                    cell(&s.recall, br),
+                    cell(&s.f1, bf),
+                    cell(&s.average_precision, ba),
+                ];
+                let paper = PAPER_TABLE3.iter().find(|p| p.0 == *a && p.1 == s.method);
+                let pc = paper.map_or(["—".to_owned(), "—".into(), "—".into()], |p| {
+                    [
+                        format!("{:.2}", p.2),
+                        format!("{:.2}", p.3),
+                        format!("{:.2}", p.4),
+                    ]
+                });
+                let mdc: Vec<String> = c
+                    .iter()
+                    .map(|(t, b)| if *b { format!("**{t}**") } else { t.clone() })
+                    .collect();
+                let _ = writeln!(
+                    md,
+                    "| {} | {} | {} | {} |",
+                    a.name(),
+                    s.method.name(),
+                    mdc.join(" | "),
+                    pc.join(" | ")
+                );
+                let hc: String = c
+                    .iter()
+                    .map(|(t, b)| {
+                        if *b {
+                            format!("<td><b>{t}</b></td>")
+                        } else {
+                            format!("<td>{t}</td>")
+                        }
+                    })
+                    .collect();
+                let _ = write!(
+                    t3,
+                    "<tr><td>{}</td><td>{}</td>{hc}{}</tr>",
+                    a.name(),
+                    s.method.name(),
+                    pc.iter()
+                        .map(|v| format!("<td>{v}</td>"))
+                        .collect::<String>()
+                );
+            }
+        }
+        t3.push_str("</table>");
+        // PR curves.
+        let _ = writeln!(md, "\n## Precision–recall curves\n");
+        let mut figs_html = String::new();
+        let mut figures = Vec::new();
+        for a in &ev.affordances {
+            let mut series = Vec::new();
+            for m in &ev.methods {
+                let curves: Vec<Vec<f64>> = ev
+                    .folds
+                    .iter()
+                    .filter(|f| f.affordance == *a && f.method == *m)
+                    .map(|f| interpolated(&f.pr_curve, 50))
+                    .collect();
+                if curves.is_empty() {
+                    continue;
+                }
+                let pts = (0..50)
+                    .map(|k| {
+                        (
+                            k as f64 / 49.0,
+                            curves.iter().map(|c| c[k]).sum::<f64>() / curves.len() as f64,
+                        )
+                    })
+                    .collect();
+                series.push(Series {
+                    label: m.name().to_owned(),
+                    points: pts,
+                });
+            }
+            let svg = unit_line_chart(
+                &format!("{}: precision–recall (test folds, mean)", a.name()),
+                "recall",
+                "precision",
+                &series,
+            );
+            let name = format!("pr_{}.svg", a.name());
+            let _ = writeln!(md, "![PR curves, {}](figures/{name})\n", a.name());
+            let _ = write!(figs_html, "<figure>{svg}</figure>");
+            figures.push((name, svg));
+        }
+        // Room plans.
+        let _ = writeln!(md, "## Detections in test rooms ({})\n", qm.name());
+        let mut plans_html = String::new();
+        for a in &ev.affordances {
+            let f0 = &split.folds[0];
+            let Some(room) = f0.test.iter().max_by_key(|s| {
+                (
+                    split.scenes[*s].get(a.name()).map_or(0, |v| v[1]),
+                    std::cmp::Reverse((*s).clone()),
+                )
+            }) else {
+                continue;
+            };
+            let gp = grids
+                .get(room)
+                .ok_or_else(|| StageError::Failed(format!("no grid for scene {room:?}")))?;
+            let g = Grid::read(&crate::voxelise::grid_file(gp))?;
+            let [nx, ny, nz] = g.meta.dims;
+            let v = g.meta.voxel_size_m;
+            let oz = g.meta.origin_m[2];
+            let mut cells = vec![0u8; nx * ny];
+            for ix in 0..nx {
+                for iy in 0..ny {
+                    let mut c = 0u8;
+                    for iz in 0..nz {
+                        let z = oz + (iz as f64 + 0.5) * v;
+                        let k = g.index(ix, iy, iz);
+                        if z > 0.15 && z < 2.0 && g.occupied[k] {
+                            c = c.max(1);
+                            if g.horizontal[k] && z > 0.3 && z < 1.2 {
+                                c = 2;
+                            }
+                        }
+                    }
+                    cells[ix * ny + iy] = c;
+                }
+            }
+            let mut d: Vec<&Det> = dets
+                .iter()
+                .filter(|d| {
+                    d.method == qm.name()
+                        && d.affordance == a.name()
+                        && d.fold == f0.fold
+                        && d.scene == *room
+                })
+                .collect();
+            d.sort_by(|x, y| y.score.total_cmp(&x.score));
+            d.truncate(self.p.figure_detections as usize);
+            let truth: Vec<[f64; 2]> = positive_cells(&split_dir, a.name(), room)?
+                .into_iter()
+                .map(|(ix, iy)| {
+                    [
+                        g.meta.origin_m[0] + (f64::from(ix) + 0.5) * v,
+                        g.meta.origin_m[1] + (f64::from(iy) + 0.5) * v,
+                    ]
+                })
+                .collect();
+            let pl = Plan {
+                title: format!(
+                    "{} — {room} (fold {}), {}: {} of its detections",
+                    a.name(),
+                    f0.fold,
+                    qm.name(),
+                    d.len()
+                ),
+                cell_m: v,
+                origin: [g.meta.origin_m[0], g.meta.origin_m[1]],
+                dims: [nx, ny],
+                cells,
+                truth,
+                detections: d
+                    .iter()
+                    .map(|d| ([d.pose[0], d.pose[1], d.pose[3]], d.label))
+                    .collect(),
+            };
+            let svg = plan(&pl);
+            let name = format!("plan_{}.svg", a.name());
+            let _ = writeln!(md, "![{} detections in {room}](figures/{name})\n", a.name());
+            let _ = write!(plans_html, "<figure>{svg}</figure>");
+            figures.push((name, svg));
+        }
+        for (name, svg) in &figures {
+            let p = figdir.join(name);
+            std::fs::write(&p, svg).map_err(|e| StageError::io("write", &p, e))?;
+        }
+        // Provenance known to the stage: methods and their selected hyper-parameters.
+        let _ = writeln!(
+            md,
+            "## Selected hyper-parameters\n\n| method | affordance | fold | hyper-parameters |\n|---|---|---|---|"
+        );
+        let mut hp = String::from(
+            "<table><tr><th>method</th><th>affordance</th><th>fold</th><th>hyper-parameters</th></tr>",
+        );
+        for f in &ev.folds {
+            let h: Vec<String> = f.hyper.iter().map(|(k, v)| format!("{k} = {v}")).collect();
+            let _ = writeln!(
+                md,
+                "| {} | {} | {} | {} |",
+                f.method.name(),
+                f.affordance.name(),
+                f.fold,
+                h.join(", ")
+            );
+            let _ = write!(
+                hp,
+                "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
+                f.method.name(),
+                f.affordance.name(),
+                f.fold,
+                esc(&h.join(", "))
+            );
+        }
+        hp.push_str("</table>");
+        let _ = writeln!(
+            md,
+            "\nSplit: k = {}, seed {}, validation fraction {}, position tolerance {} m. Timings: \
+             `timings.md`; stage keys and versions: `provenance.json` where the report is exported.",
+            split.params.k,
+            split.params.seed,
+            split.params.validation_fraction,
+            split.params.position_tol_m
+        );
+        let css = "body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:4px 8px;font-size:13px}th{background:#f3f3f3}figure{display:inline-block;margin:8px}";
+        let _ = write!(
+            html,
+            "<!DOCTYPE html><html><head><meta charset=\"utf-8\"><title>{t}</title><style>{css}</style></head><body><h1>{t}</h1>\
+             <h2>Dataset</h2><p>{scenes} scenes, {} folds (grouped by scene, stratified), {} features per pose.</p>\
+             <h2>Class imbalance (Table 1)</h2>{t1}\
+             <h2>Comparison on the test folds (Table 3)</h2><p>Mean ± standard deviation over folds at each method's operating point; the best of each column per affordance in bold; the paper's figures (its own dataset) for reference.</p>{t3}\
+             <h2>Precision–recall curves</h2>{figs_html}\
+             <h2>Detections in test rooms ({qm})</h2><p>Circles: detected torso positions; lines: the direction the skeleton faces; green squares: labelled torso positions.</p>{plans_html}\
+             <h2>Selected hyper-parameters</h2>{hp}\
+             <h2>Provenance</h2><p>Split k = {}, seed {}. Timings: <a href=\"timings.md\">timings.md</a>; stage keys, versions and the pipeline file: <a href=\"provenance.json\">provenance.json</a> (written where the report is exported).</p></body></html>",
+            split.folds.len(),
+            ev.features,
+            split.params.k,
+            split.params.seed,
+            t = esc(&title),
+            qm = qm.name(),
+        );
+        let write = |name: &str, text: &str| -> Result<(), StageError> {
+            let p = out.join(name);
+            std::fs::write(&p, text).map_err(|e| StageError::io("write", &p, e))
+        };
+        write("index.html", &html)?;
+        write("report.md", &md)?;
+        let results = serde_json::json!({
+            "title": title, "imbalance": split.imbalance, "folds": split.folds,
+            "summary": ev.summary, "per_fold": ev.folds.iter().map(|f| serde_json::json!({
+                "method": f.method, "affordance": f.affordance, "fold": f.fold, "test": f.test,
+                "average_precision": f.average_precision, "hyper": f.hyper,
+            })).collect::<Vec<_>>(),
+        });
+        write(
+            "results.json",
+            &serde_json::to_string_pretty(&results)
+                .map_err(|e| StageError::Failed(e.to_string()))?,
+        )?;
+        // Timings: the non-deterministic part.
+        let tj =
+            std::fs::read_to_string(ev_dir.join("timings.json")).unwrap_or_else(|_| "[]".into());
+        let tv: Vec<serde_json::Value> = serde_json::from_str(&tj).unwrap_or_default();
+        let mut tm = String::from(
+            "# Timings\n\n| method | affordance | fold | training (s) | inference (s) | test poses |\n|---|---|---|---:|---:|---:|\n",
+        );
+        for t in &tv {
+            let _ = writeln!(
+                tm,
+                "| {} | {} | {} | {:.2} | {:.3} | {} |",
+                t["method"].as_str().unwrap_or(""),
+                t["affordance"].as_str().unwrap_or(""),
+                t["fold"],
+                t["train_time_s"].as_f64().unwrap_or(0.0),
+                t["inference_time_s"].as_f64().unwrap_or(0.0),
+                t["test_poses"]
+            );
+        }
+        write("timings.md", &tm)?;
+        Ok(RunSummary::default().with_metric("figures", figures.len() as u64))
+    }
+}
+
+/// (ix, iy) of a scene's positive poses from the split's `positives.parquet`.
+fn positive_cells(
+    split_dir: &Path,
+    affordance: &str,
+    scene: &str,
+) -> Result<Vec<(u32, u32)>, StageError> {
+    let p = split_dir.join("positives.parquet");
+    let f = std::fs::File::open(&p).map_err(|e| StageError::io("open", &p, e))?;
+    let reader = ParquetRecordBatchReaderBuilder::try_new(f)
+        .and_then(|b| b.build())
+        .map_err(|e| StageError::invalid_input(&p, e.to_string()))?;
+    let mut out = Vec::new();
+    for b in reader {
+        let b = b.map_err(|e| StageError::invalid_input(&p, e.to_string()))?;
+        let bad = || StageError::invalid_input(&p, "unexpected column types");
+        let a = b.column(0).as_string_opt::<i32>().ok_or_else(bad)?;
+        let s = b.column(1).as_string_opt::<i32>().ok_or_else(bad)?;
+        let ix = b
+            .column(3)
+            .as_primitive_opt::<UInt32Type>()
+            .ok_or_else(bad)?;
+        let iy = b
+            .column(4)
+            .as_primitive_opt::<UInt32Type>()
+            .ok_or_else(bad)?;
+        for i in 0..b.num_rows() {
+            if a.value(i) == affordance && s.value(i) == scene && !a.is_null(i) {
+                out.push((ix.value(i), iy.value(i)));
+            }
+        }
+    }
+    out.sort_unstable();
+    out.dedup();
+    Ok(out)
+}

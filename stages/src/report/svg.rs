@@ -1,0 +1,251 @@
+//! Small, deterministic SVG figures: line charts (precision–recall curves) and top-down room
+//! plans with skeleton detections. Hand-written SVG so the bytes depend only on the data.
+
+use std::fmt::Write as _;
+
+/// Colours for series, colour-blind-safe (Okabe–Ito), then greys.
+pub const PALETTE: [&str; 8] = [
+    "#0072B2", "#D55E00", "#009E73", "#CC79A7", "#E69F00", "#56B4E9", "#000000", "#999999",
+];
+
+/// Escape text for XML.
+pub fn esc(s: &str) -> String {
+    s.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
+        .replace('"', "&quot;")
+}
+
+/// One line series.
+pub struct Series {
+    /// Legend label.
+    pub label: String,
+    /// (x, y) points in data units.
+    pub points: Vec<(f64, f64)>,
+}
+
+/// A line chart on [0, 1] × [0, 1] with axes, grid, labels and a legend.
+pub fn unit_line_chart(title: &str, xlabel: &str, ylabel: &str, series: &[Series]) -> String {
+    let (w, h) = (600.0, 380.0);
+    let (l, r, t, b) = (56.0, 230.0, 34.0, 46.0);
+    let (pw, ph) = (w - l - r, h - t - b);
+    let px = |x: f64| l + x.clamp(0.0, 1.0) * pw;
+    let py = |y: f64| t + (1.0 - y.clamp(0.0, 1.0)) * ph;
+    let mut s = String::new();
+    let _ = write!(
+        s,
+        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" viewBox="0 0 {w} {h}" font-family="sans-serif" font-size="12">"#
+    );
+    let _ = write!(s, r#"<rect width="{w}" height="{h}" fill="white"/>"#);
+    let _ = write!(
+        s,
+        r#"<text x="{}" y="20" font-size="14" font-weight="bold">{}</text>"#,
+        l,
+        esc(title)
+    );
+    for k in 0..=10 {
+        let v = f64::from(k) / 10.0;
+        let _ = write!(
+            s,
+            r##"<line x1="{:.1}" y1="{:.1}" x2="{:.1}" y2="{:.1}" stroke="#e5e5e5"/><line x1="{:.1}" y1="{:.1}" x2="{:.1}" y2="{:.1}" stroke="#e5e5e5"/>"##,
+            px(v),
+            py(0.0),
+            px(v),
+            py(1.0),
+            px(0.0),
+            py(v),
+            px(1.0),
+            py(v)
+        );
+        if k % 2 == 0 {
+            let _ = write!(
+                s,
+                r#"<text x="{:.1}" y="{:.1}" text-anchor="middle">{v:.1}</text>"#,
+                px(v),
+                py(0.0) + 16.0
+            );
+            let _ = write!(
+                s,
+                r#"<text x="{:.1}" y="{:.1}" text-anchor="end">{v:.1}</text>"#,
+                px(0.0) - 6.0,
+                py(v) + 4.0
+            );
+        }
+    }
+    let _ = write!(
+        s,
+        r##"<rect x="{l}" y="{t}" width="{pw}" height="{ph}" fill="none" stroke="#333"/><text x="{:.1}" y="{:.1}" text-anchor="middle">{}</text><text transform="translate(16 {:.1}) rotate(-90)" text-anchor="middle">{}</text>"##,
+        l + pw / 2.0,
+        h - 10.0,
+        esc(xlabel),
+        t + ph / 2.0,
+        esc(ylabel)
+    );
+    for (k, se) in series.iter().enumerate() {
+        let c = PALETTE[k % PALETTE.len()];
+        if !se.points.is_empty() {
+            let pts: Vec<String> = se
+                .points
+                .iter()
+                .map(|(x, y)| format!("{:.1},{:.1}", px(*x), py(*y)))
+                .collect();
+            let _ = write!(
+                s,
+                r#"<polyline fill="none" stroke="{c}" stroke-width="2" points="{}"/>"#,
+                pts.join(" ")
+            );
+        }
+        let ly = t + 14.0 + 20.0 * k as f64;
+        let lx = w - r + 14.0;
+        let _ = write!(
+            s,
+            r#"<line x1="{lx}" y1="{ly}" x2="{}" y2="{ly}" stroke="{c}" stroke-width="3"/><text x="{}" y="{}">{}</text>"#,
+            lx + 22.0,
+            lx + 28.0,
+            ly + 4.0,
+            esc(&se.label)
+        );
+    }
+    s.push_str("</svg>");
+    s
+}
+
+/// A top-down room plan: occupied cells, ground-truth torso positions, detections.
+pub struct Plan {
+    /// Title.
+    pub title: String,
+    /// Cell size, metres.
+    pub cell_m: f64,
+    /// Grid origin (x, y), metres.
+    pub origin: [f64; 2],
+    /// (nx, ny).
+    pub dims: [usize; 2],
+    /// Per cell (ix·ny + iy): 0 free, 1 obstacle, 2 furniture surface (seat/table height).
+    pub cells: Vec<u8>,
+    /// Ground-truth positive torso positions (x, y).
+    pub truth: Vec<[f64; 2]>,
+    /// Detections: (x, y, θ, correct?).
+    pub detections: Vec<([f64; 3], bool)>,
+}
+
+/// Render a [`Plan`] as SVG (the S-SVM paper's Fig. 4 layout: circles for torsos, lines for the
+/// direction the skeleton faces).
+pub fn plan(p: &Plan) -> String {
+    let ext = [p.dims[0] as f64 * p.cell_m, p.dims[1] as f64 * p.cell_m];
+    let scale = 420.0 / ext[0].max(ext[1]).max(1e-6);
+    let (l, t) = (20.0, 36.0);
+    let (w, h) = (l * 2.0 + ext[0] * scale + 150.0, t + ext[1] * scale + 40.0);
+    // y up in the room, down on screen.
+    let sx = |x: f64| l + (x - p.origin[0]) * scale;
+    let sy = |y: f64| t + (ext[1] - (y - p.origin[1])) * scale;
+    let mut s = String::new();
+    let _ = write!(
+        s,
+        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w:.0}" height="{h:.0}" viewBox="0 0 {w:.0} {h:.0}" font-family="sans-serif" font-size="12">"#
+    );
+    let _ = write!(s, r#"<rect width="{w:.0}" height="{h:.0}" fill="white"/>"#);
+    let _ = write!(
+        s,
+        r#"<text x="{l}" y="22" font-size="14" font-weight="bold">{}</text>"#,
+        esc(&p.title)
+    );
+    let cs = p.cell_m * scale;
+    for ix in 0..p.dims[0] {
+        for iy in 0..p.dims[1] {
+            let v = p.cells[ix * p.dims[1] + iy];
+            if v == 0 {
+                continue;
+            }
+            let fill = if v == 2 { "#8c8c8c" } else { "#cfcfcf" };
+            let x = p.origin[0] + ix as f64 * p.cell_m;
+            let y = p.origin[1] + (iy + 1) as f64 * p.cell_m;
+            let _ = write!(
+                s,
+                r#"<rect x="{:.1}" y="{:.1}" width="{:.2}" height="{:.2}" fill="{fill}"/>"#,
+                sx(x),
+                sy(y),
+                cs + 0.3,
+                cs + 0.3
+            );
+        }
+    }
+    let _ = write!(
+        s,
+        r##"<rect x="{l}" y="{t}" width="{:.1}" height="{:.1}" fill="none" stroke="#333"/>"##,
+        ext[0] * scale,
+        ext[1] * scale
+    );
+    for q in &p.truth {
+        let _ = write!(
+            s,
+            r##"<rect x="{:.1}" y="{:.1}" width="5" height="5" fill="#009E73" opacity="0.8"/>"##,
+            sx(q[0]) - 2.5,
+            sy(q[1]) - 2.5
+        );
+    }
+    for (d, ok) in &p.detections {
+        let c = if *ok { "#0072B2" } else { "#D55E00" };
+        let (cx, cy) = (sx(d[0]), sy(d[1]));
+        let (fx, fy) = crate::geom::facing(d[2]);
+        let r = 0.12 * scale;
+        let _ = write!(
+            s,
+            r#"<circle cx="{cx:.1}" cy="{cy:.1}" r="{r:.1}" fill="none" stroke="{c}" stroke-width="1.5"/><line x1="{cx:.1}" y1="{cy:.1}" x2="{:.1}" y2="{:.1}" stroke="{c}" stroke-width="1.5"/>"#,
+            cx + fx * 0.3 * scale,
+            cy - fy * 0.3 * scale
+        );
+    }
+    let lx = l + ext[0] * scale + 16.0;
+    let items = [
+        ("#cfcfcf", "obstacle"),
+        ("#8c8c8c", "seat / table surface"),
+        ("#009E73", "labelled torso"),
+        ("#0072B2", "detection, correct"),
+        ("#D55E00", "detection, wrong"),
+    ];
+    for (k, (c, label)) in items.iter().enumerate() {
+        let y = t + 10.0 + 20.0 * k as f64;
+        let _ = write!(
+            s,
+            r#"<rect x="{lx:.1}" y="{:.1}" width="12" height="12" fill="{c}"/><text x="{:.1}" y="{:.1}">{label}</text>"#,
+            y - 10.0,
+            lx + 18.0,
+            y
+        );
+    }
+    let _ = write!(
+        s,
+        r##"<text x="{lx:.1}" y="{:.1}" fill="#333">1 m = {:.0} px</text>"##,
+        t + 120.0,
+        scale
+    );
+    s.push_str("</svg>");
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn figures_are_well_formed_and_deterministic() {
+        let series = vec![Series {
+            label: "a & b".into(),
+            points: vec![(0.0, 1.0), (0.5, 0.5), (1.0, 0.1)],
+        }];
+        let a = unit_line_chart("PR", "recall", "precision", &series);
+        assert_eq!(a, unit_line_chart("PR", "recall", "precision", &series));
+        assert!(a.starts_with("<svg") && a.ends_with("</svg>") && a.contains("a &amp; b"));
+        let p = plan(&Plan {
+            title: "room".into(),
+            cell_m: 0.1,
+            origin: [0.0, 0.0],
+            dims: [3, 2],
+            cells: vec![0, 1, 2, 0, 0, 1],
+            truth: vec![[0.1, 0.1]],
+            detections: vec![([0.15, 0.1, 0.0], true)],
+        });
+        assert_eq!(p.matches("<rect").count(), 2 + 4 + 1 + 5);
+        assert!(p.contains("<circle") && p.contains("<line"));
+    }
+}

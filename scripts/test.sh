@@ -1,8 +1,18 @@
 #!/usr/bin/env bash
 # The test suite, exactly as CI runs it (.ci/run calls this script).
-# Installs what the tests need beyond Rust (Python readers for the Parquet interop check),
+# Installs what the tests need beyond Rust (Python readers for the Parquet interop check,
+# Pillow for the report screenshot check, Debian's Chromium to render the report),
 # then runs every crate's tests. Large-data tests and benchmarks are opt-in (see README).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 python3 -m pip install --quiet --disable-pip-version-check -r tests/python/requirements.txt
+# Headless Chromium renders the benchmark report in the end-to-end test (Debian's package).
+if ! command -v chromium >/dev/null 2>&1; then
+    if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+        apt-get install -y -qq chromium >/dev/null 2>&1 || { apt-get update -qq && apt-get install -y -qq chromium >/dev/null; }
+    else
+        echo "chromium is missing and cannot be installed here (needs root and apt-get)" >&2
+        exit 1
+    fi
+fi
 cargo test --workspace --locked

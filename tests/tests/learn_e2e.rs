@@ -121,8 +121,8 @@ fn learning_pipeline_end_to_end() {
     std::fs::copy(&cfg, dir.join("ci_learn.toml")).unwrap();
 
     let v = run_json(dir, &[]);
-    // 8 scenes × (ingest, voxelise, featurise) + split + 4 methods.
-    assert_eq!(v["counts"]["ran"], 29, "{v}");
+    // 8 scenes × (ingest, voxelise, featurise) + split + 4 methods + evaluate + report.
+    assert_eq!(v["counts"]["ran"], 31, "{v}");
     let outs = single_outputs(dir, &v);
     let split_dir = &outs["split.split"];
     let split = SplitFile::read(split_dir).unwrap();
@@ -244,12 +244,129 @@ fn learning_pipeline_end_to_end() {
         text(&py.stderr)
     );
 
+    // Evaluation: one result per model, each the model's own threshold on its test scenes.
+    let ev = stages::learn::evaluate::Evaluation::read(&outs["evaluate.evaluation"]).unwrap();
+    assert_eq!(ev.folds.len(), 4 * 3 * 2);
+    for fr in &ev.folds {
+        let stage = match fr.method {
+            stages::learn::methods::Method::SsvmF1 => "ssvm",
+            stages::learn::methods::Method::LinearSvmTuned => "svm",
+            stages::learn::methods::Method::ZSvm => "zsvm",
+            _ => "gaussian",
+        };
+        let m = &all[stage][&format!("{}/{}", fr.affordance.name(), fr.fold)];
+        let ex = &examples[fr.affordance.name()];
+        let rows = ex.rows_of(&m.test_scenes);
+        let y: Vec<bool> = rows.iter().map(|&i| ex.y[i as usize]).collect();
+        assert_eq!(
+            prf_at(&m.scorer.scores(&ex.m, &rows), &y, m.threshold),
+            fr.test
+        );
+        assert_eq!(fr.test_poses as usize, rows.len());
+        assert!((0.0..=1.0).contains(&fr.average_precision));
+    }
+    for s in &ev.summary {
+        let f1: Vec<f64> = ev
+            .folds
+            .iter()
+            .filter(|f| f.method == s.method && f.affordance == s.affordance)
+            .map(|f| f.test.f1)
+            .collect();
+        assert!((s.f1.mean - f1.iter().sum::<f64>() / f1.len() as f64).abs() < 1e-12);
+    }
+
+    // The report: exported with its provenance, self-contained, byte-identical when rebuilt.
+    let rep = dir.join("reports/ci_learn");
+    for f in [
+        "index.html",
+        "report.md",
+        "results.json",
+        "timings.md",
+        "provenance.json",
+        "figures/pr_sitting_working.svg",
+        "figures/plan_sitting_working.svg",
+    ] {
+        assert!(
+            rep.join(f).is_file(),
+            "{f} missing from the exported report"
+        );
+    }
+    let html = std::fs::read_to_string(rep.join("index.html")).unwrap();
+    assert!(
+        html.contains("Table 3")
+            && html.contains("<svg")
+            && !html.contains("<script")
+            && !html.contains("<link")
+    );
+    assert!(
+        !html
+            .replace("http://www.w3.org/2000/svg", "")
+            .contains("http"),
+        "the report fetches something"
+    );
+    let md = std::fs::read_to_string(rep.join("report.md")).unwrap();
+    assert!(md.contains("| sitting_working | ssvm_f1 |") && md.contains("**"));
+    let prov: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(rep.join("provenance.json")).unwrap())
+            .unwrap();
+    assert_eq!(prov["pipeline"], "ci_learn");
+    assert!(
+        prov["stages"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|s| s["jobs"][0]["key"].is_string())
+    );
+    let before: Vec<Vec<u8>> = ["index.html", "report.md", "results.json"]
+        .iter()
+        .map(|f| std::fs::read(rep.join(f)).unwrap())
+        .collect();
+    let vr = run_json(dir, &["--force", "report"]);
+    assert_eq!(ran(&vr), vec!["report"]);
+    for (k, f) in ["index.html", "report.md", "results.json"]
+        .iter()
+        .enumerate()
+    {
+        assert_eq!(
+            std::fs::read(rep.join(f)).unwrap(),
+            before[k],
+            "{f} changed on rebuild"
+        );
+    }
+    // Looked at the way a person looks at it: rendered by headless Chromium.
+    let shot = dir.join("report.png");
+    let url = format!("file://{}", rep.join("index.html").display());
+    let chrome = std::process::Command::new("chromium")
+        .args(["--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars", "--window-size=1200,4000"])
+        .arg(format!("--screenshot={}", shot.display()))
+        .arg(&url)
+        .output()
+        .expect("chromium is needed to render the report; run `bash scripts/test.sh`, which installs it");
+    assert!(
+        chrome.status.success() && shot.is_file(),
+        "{}",
+        text(&chrome.stderr)
+    );
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("python/check_screenshot.py");
+    let py = std::process::Command::new("python3")
+        .arg(&script)
+        .arg(&shot)
+        .output()
+        .unwrap();
+    assert!(
+        py.status.success(),
+        "{}{}",
+        text(&py.stdout),
+        text(&py.stderr)
+    );
+
     // Nothing changed: all hits.
     let v2 = run_json(dir, &[]);
     assert!(jobs(&v2).iter().all(|(_, _, c)| c == "hit"), "{v2}");
 
     // The same models with one thread.
     let v3 = run_json(dir, &["-j", "1", "--force", "ssvm", "--force", "zsvm"]);
+    // The same models, so the same evaluation: it is a cache hit.
     assert_eq!(ran(&v3), vec!["ssvm", "zsvm"]);
     for stage in ["ssvm", "zsvm"] {
         let again = models(&single_outputs(dir, &v3)[&format!("{stage}.models")]);
@@ -278,7 +395,7 @@ fn learning_pipeline_end_to_end() {
     let v4 = run_json(dir, &[]);
     assert_eq!(
         ran(&v4),
-        vec!["gaussian", "split", "ssvm", "svm", "zsvm"],
+        vec!["evaluate", "gaussian", "report", "split", "ssvm", "svm", "zsvm"],
         "{v4}"
     );
     let split2 = SplitFile::read(&single_outputs(dir, &v4)["split.split"]).unwrap();

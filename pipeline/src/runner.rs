@@ -948,6 +948,10 @@ impl<'a> Engine<'a> {
             duration_secs: secs,
             key_inputs: ki,
         };
+        if force {
+            // --force replaces what is there (publishing alone keeps an existing entry).
+            self.store.remove(&id)?;
+        }
         let entry = self.store.publish(staging, manifest)?;
         self.store
             .write_ref(&self.spec.name, &s.name, scene, &rec)?;

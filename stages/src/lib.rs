@@ -52,4 +52,5 @@ pub fn registry() -> Registry {
         .with::<learn::train::Train>()
         .with::<learn::evaluate::Evaluate>()
         .with::<report::Report>()
+        .with::<learn::affordance_map::AffordanceMap>()
 }

@@ -401,6 +401,29 @@ impl Ros2Writer {
         };
         self.inner.add_channel(sid, topic, "cdr", &BTreeMap::new())
     }
+    /// Declare a topic whose messages are JSON with a `jsonschema` schema (Foxglove's
+    /// `foxglove.*` types); returns its channel id.
+    ///
+    /// # Errors
+    /// On write failure.
+    pub fn add_json_topic(
+        &mut self,
+        topic: &str,
+        schema_name: &str,
+        json_schema: &str,
+    ) -> Result<u16, mcap::McapError> {
+        let sid = match self.schemas.get(schema_name) {
+            Some(id) => *id,
+            None => {
+                let id =
+                    self.inner
+                        .add_schema(schema_name, "jsonschema", json_schema.as_bytes())?;
+                self.schemas.insert(schema_name.to_owned(), id);
+                id
+            }
+        };
+        self.inner.add_channel(sid, topic, "json", &BTreeMap::new())
+    }
     /// Write one message.
     ///
     /// # Errors

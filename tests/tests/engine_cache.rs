@@ -98,10 +98,32 @@ fn regenerated_identical_scenes_do_not_rerun_downstream() {
 #[test]
 fn force_reruns_one_stage() {
     let ws = standard();
-    ws.run_json("p.toml", &[]);
+    let (_, v0) = ws.run_json("p.toml", &[]);
+    let manifest = |v: &serde_json::Value| {
+        let st = v["stages"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|s| s["name"] == "total")
+            .unwrap();
+        let out = ws
+            .path()
+            .join(st["jobs"][0]["outputs"]["total"].as_str().unwrap());
+        std::fs::read_to_string(
+            out.parent()
+                .unwrap()
+                .parent()
+                .unwrap()
+                .join("manifest.json"),
+        )
+        .unwrap()
+    };
+    let before = manifest(&v0);
     let (code, v) = ws.run_json("p.toml", &["--force", "total"]);
     assert_eq!(code, 0);
     assert_eq!(ran(&v), ["total"]);
+    // The rebuilt entry replaced the old one (its manifest records the new run's duration).
+    assert_ne!(manifest(&v), before, "--force kept the old entry");
     let out = ws.testkit(&["run", "p.toml", "--force", "totl"]);
     assert_eq!(out.status.code(), Some(2));
     assert!(text(&out.stderr).contains("--force \"totl\": no such stage; did you mean \"total\"?"));

@@ -10,6 +10,7 @@ mod common;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use arrow::array::AsArray;
 use common::{jobs, ran, text};
 use stages::learn::data::{FeatureGroups, load_examples};
 use stages::learn::metrics::prf_at;
@@ -121,8 +122,9 @@ fn learning_pipeline_end_to_end() {
     std::fs::copy(&cfg, dir.join("ci_learn.toml")).unwrap();
 
     let v = run_json(dir, &[]);
-    // 8 scenes × (ingest, voxelise, featurise) + split + 4 methods + evaluate + report.
-    assert_eq!(v["counts"]["ran"], 31, "{v}");
+    // 8 scenes × (ingest, voxelise, featurise, affordance map) + split + 4 methods + evaluate
+    // + report.
+    assert_eq!(v["counts"]["ran"], 39, "{v}");
     let outs = single_outputs(dir, &v);
     let split_dir = &outs["split.split"];
     let split = SplitFile::read(split_dir).unwrap();
@@ -360,6 +362,102 @@ fn learning_pipeline_end_to_end() {
         text(&py.stderr)
     );
 
+    // Affordance maps: every pose scored by the fold that did not train on the room, the best
+    // pose per cell, detections after NMS, and an MCAP file Foxglove opens.
+    let maps = scene_outputs(dir, &v, "maps", "map");
+    for (scene, mdir) in &maps {
+        let fold = split
+            .folds
+            .iter()
+            .find(|f| f.test.contains(scene))
+            .unwrap()
+            .fold;
+        for a in ["sitting_relaxing", "sitting_working", "standing_working"] {
+            let ex = &examples[a];
+            let m = &all["ssvm"][&format!("{a}/{fold}")];
+            let rows = ex.rows_of(std::slice::from_ref(scene));
+            let want = m.scorer.scores(&ex.m, &rows);
+            let read = |f: &str, col: &str| -> Vec<f64> {
+                let b = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(
+                    std::fs::File::open(mdir.join(a).join(f)).unwrap(),
+                )
+                .unwrap()
+                .build()
+                .unwrap();
+                let mut out = Vec::new();
+                for batch in b {
+                    let batch = batch.unwrap();
+                    let c = arrow::compute::cast(
+                        batch.column_by_name(col).unwrap(),
+                        &arrow::datatypes::DataType::Float64,
+                    )
+                    .unwrap();
+                    out.extend(
+                        c.as_primitive::<arrow::datatypes::Float64Type>()
+                            .values()
+                            .iter()
+                            .copied(),
+                    );
+                }
+                out
+            };
+            assert_eq!(read("scores.parquet", "score"), want, "{scene} {a}");
+            let det = read("detections.parquet", "score");
+            let (dx, dy) = (
+                read("detections.parquet", "x_m"),
+                read("detections.parquet", "y_m"),
+            );
+            assert!(det.iter().all(|s| *s > m.threshold));
+            assert!(
+                det.windows(2).all(|w| w[0] >= w[1]),
+                "detections not by score"
+            );
+            for i in 0..det.len() {
+                for j in 0..i {
+                    assert!(
+                        (dx[i] - dx[j]).hypot(dy[i] - dy[j]) > 0.3 - 1e-6,
+                        "NMS let two through"
+                    );
+                }
+            }
+            let cells = read("cells.parquet", "score");
+            let best = want.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            assert_eq!(
+                cells.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+                best
+            );
+            assert!(mdir.join(a).join("heatmap.svg").is_file());
+        }
+        let mut topics = BTreeMap::new();
+        stages::mcapio::for_each_message::<std::io::Error, _>(&mdir.join("map.mcap"), |m| {
+            let c = m.channel;
+            if c.message_encoding == "json" {
+                let v: serde_json::Value =
+                    serde_json::from_slice(m.data).map_err(std::io::Error::other)?;
+                let lines = v["entities"][0]["lines"][0]["points"]
+                    .as_array()
+                    .unwrap()
+                    .len();
+                let spheres = v["entities"][0]["spheres"].as_array().unwrap().len();
+                assert_eq!(lines, 28 * spheres, "14 bones per skeleton");
+            }
+            topics.insert(
+                c.topic.clone(),
+                (c.schema_name.clone(), c.message_encoding.clone()),
+            );
+            Ok(())
+        })
+        .unwrap();
+        assert_eq!(
+            topics["/affmap/cloud"],
+            ("sensor_msgs/msg/PointCloud2".to_owned(), "cdr".to_owned())
+        );
+        assert_eq!(
+            topics["/affmap/sitting_working"],
+            ("foxglove.SceneUpdate".to_owned(), "json".to_owned())
+        );
+    }
+
     // Nothing changed: all hits.
     let v2 = run_json(dir, &[]);
     assert!(jobs(&v2).iter().all(|(_, _, c)| c == "hit"), "{v2}");
@@ -395,7 +493,18 @@ fn learning_pipeline_end_to_end() {
     let v4 = run_json(dir, &[]);
     assert_eq!(
         ran(&v4),
-        vec!["evaluate", "gaussian", "report", "split", "ssvm", "svm", "zsvm"],
+        [
+            vec!["evaluate".to_owned(), "gaussian".into()],
+            (0..8).map(|k| format!("maps[room_{k:03}]")).collect(),
+            vec![
+                "report".to_owned(),
+                "split".into(),
+                "ssvm".into(),
+                "svm".into(),
+                "zsvm".into()
+            ],
+        ]
+        .concat(),
         "{v4}"
     );
     let split2 = SplitFile::read(&single_outputs(dir, &v4)["split.split"]).unwrap();

@@ -4,6 +4,7 @@
 //! methods with their selection rules ([`methods`]), metrics ([`metrics`]) and the `train`
 //! stage ([`train`]). Data in memory and the shared parallel kernels: [`data`].
 
+pub mod affordance_map;
 pub mod contingency;
 pub mod data;
 pub mod dcd;

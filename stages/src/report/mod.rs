@@ -492,6 +492,8 @@ impl Stage for Report {
                 origin: [g.meta.origin_m[0], g.meta.origin_m[1]],
                 dims: [nx, ny],
                 cells,
+                heat: vec![],
+                heat_stride: 1,
                 truth,
                 detections: d
                     .iter()

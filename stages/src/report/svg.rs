@@ -122,10 +122,32 @@ pub struct Plan {
     pub dims: [usize; 2],
     /// Per cell (ix·ny + iy): 0 free, 1 obstacle, 2 furniture surface (seat/table height).
     pub cells: Vec<u8>,
+    /// Per cell, a value in [0, 1] drawn as a heat map under everything else (empty: none).
+    pub heat: Vec<Option<f64>>,
+    /// Heat-map cells span this many grid cells (the pose grid's stride).
+    pub heat_stride: usize,
     /// Ground-truth positive torso positions (x, y).
     pub truth: Vec<[f64; 2]>,
     /// Detections: (x, y, θ, correct?).
     pub detections: Vec<([f64; 3], bool)>,
+}
+
+/// A colour on the viridis scale for t in [0, 1] (5 stops, linear between them).
+pub fn viridis(t: f64) -> String {
+    const STOPS: [[f64; 3]; 5] = [
+        [68.0, 1.0, 84.0],
+        [59.0, 82.0, 139.0],
+        [33.0, 145.0, 140.0],
+        [94.0, 201.0, 98.0],
+        [253.0, 231.0, 37.0],
+    ];
+    let t = t.clamp(0.0, 1.0) * 4.0;
+    let k = (t.floor() as usize).min(3);
+    let f = t - k as f64;
+    let c: Vec<u8> = (0..3)
+        .map(|j| (STOPS[k][j] + f * (STOPS[k + 1][j] - STOPS[k][j])).round() as u8)
+        .collect();
+    format!("#{:02x}{:02x}{:02x}", c[0], c[1], c[2])
 }
 
 /// Render a [`Plan`] as SVG (the S-SVM paper's Fig. 4 layout: circles for torsos, lines for the
@@ -134,7 +156,7 @@ pub fn plan(p: &Plan) -> String {
     let ext = [p.dims[0] as f64 * p.cell_m, p.dims[1] as f64 * p.cell_m];
     let scale = 420.0 / ext[0].max(ext[1]).max(1e-6);
     let (l, t) = (20.0, 36.0);
-    let (w, h) = (l * 2.0 + ext[0] * scale + 150.0, t + ext[1] * scale + 40.0);
+    let (w, h) = (l * 2.0 + ext[0] * scale + 190.0, t + ext[1] * scale + 40.0);
     // y up in the room, down on screen.
     let sx = |x: f64| l + (x - p.origin[0]) * scale;
     let sy = |y: f64| t + (ext[1] - (y - p.origin[1])) * scale;
@@ -150,6 +172,23 @@ pub fn plan(p: &Plan) -> String {
         esc(&p.title)
     );
     let cs = p.cell_m * scale;
+    for (k, h) in p.heat.iter().enumerate() {
+        if let Some(h) = h {
+            let (ix, iy) = (k / p.dims[1], k % p.dims[1]);
+            let x = p.origin[0] + ix as f64 * p.cell_m;
+            let st = p.heat_stride.max(1) as f64;
+            let y = p.origin[1] + (iy as f64 + st) * p.cell_m;
+            let _ = write!(
+                s,
+                r#"<rect x="{:.1}" y="{:.1}" width="{:.2}" height="{:.2}" fill="{}"/>"#,
+                sx(x),
+                sy(y),
+                st * cs + 0.3,
+                st * cs + 0.3,
+                viridis(*h)
+            );
+        }
+    }
     for ix in 0..p.dims[0] {
         for iy in 0..p.dims[1] {
             let v = p.cells[ix * p.dims[1] + iy];
@@ -196,13 +235,23 @@ pub fn plan(p: &Plan) -> String {
         );
     }
     let lx = l + ext[0] * scale + 16.0;
-    let items = [
-        ("#cfcfcf", "obstacle"),
-        ("#8c8c8c", "seat / table surface"),
-        ("#009E73", "labelled torso"),
-        ("#0072B2", "detection, correct"),
-        ("#D55E00", "detection, wrong"),
-    ];
+    let (low, high) = (viridis(0.0), viridis(1.0));
+    let items: Vec<(&str, &str)> = if p.heat.is_empty() {
+        vec![
+            ("#cfcfcf", "obstacle"),
+            ("#8c8c8c", "seat / table surface"),
+            ("#009E73", "labelled torso"),
+            ("#0072B2", "detection, correct"),
+            ("#D55E00", "detection, wrong"),
+        ]
+    } else {
+        vec![
+            ("#cfcfcf", "obstacle"),
+            (low.as_str(), "lowest score in the room"),
+            (high.as_str(), "highest score"),
+            ("#0072B2", "detection (after NMS)"),
+        ]
+    };
     for (k, (c, label)) in items.iter().enumerate() {
         let y = t + 10.0 + 20.0 * k as f64;
         let _ = write!(
@@ -242,10 +291,16 @@ mod tests {
             origin: [0.0, 0.0],
             dims: [3, 2],
             cells: vec![0, 1, 2, 0, 0, 1],
+            heat: vec![],
+            heat_stride: 1,
             truth: vec![[0.1, 0.1]],
             detections: vec![([0.15, 0.1, 0.0], true)],
         });
         assert_eq!(p.matches("<rect").count(), 2 + 4 + 1 + 5);
         assert!(p.contains("<circle") && p.contains("<line"));
+        assert_eq!(
+            (viridis(0.0).as_str(), viridis(1.0).as_str()),
+            ("#440154", "#fde725")
+        );
     }
 }

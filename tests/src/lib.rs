@@ -293,7 +293,7 @@ impl Stage for LabelJoin {
     }
 }
 
-/// Summarises the joined table.
+/// Summarises the joined table, or several (a list input).
 pub struct Summarise;
 
 impl Stage for Summarise {
@@ -305,7 +305,7 @@ impl Stage for Summarise {
         Ok(Self)
     }
     fn inputs(&self) -> &'static [Slot] {
-        const I: &[Slot] = &[Slot::single("table", "the joined table")];
+        const I: &[Slot] = &[Slot::single("table", "the joined table(s)").many()];
         I
     }
     fn outputs(&self) -> &'static [Slot] {
@@ -313,12 +313,19 @@ impl Stage for Summarise {
         O
     }
     fn run(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
-        let p = ctx.input("table")?.path()?.join("table.csv");
-        let text = read(&p)?;
-        let labelled = text.lines().skip(1).filter(|l| !l.ends_with(',')).count();
+        let mut out = String::new();
+        for (name, dir) in ctx.input("table")?.many()? {
+            let text = read(&dir.join("table.csv"))?;
+            let labelled = text.lines().skip(1).filter(|l| !l.ends_with(',')).count();
+            if name.is_empty() {
+                out.push_str(&format!("labelled scenes: {labelled}\n"));
+            } else {
+                out.push_str(&format!("{name}: labelled scenes: {labelled}\n"));
+            }
+        }
         write(
             &ctx.output_dir("summary")?.join("summary.txt"),
-            format!("labelled scenes: {labelled}\n").as_bytes(),
+            out.as_bytes(),
         )?;
         Ok(RunSummary::default())
     }

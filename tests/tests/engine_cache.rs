@@ -423,3 +423,41 @@ fn second_concurrent_run_waits_or_fails_with_no_wait() {
     assert!(ran(&v).is_empty(), "{v}");
     assert!(child.wait().unwrap().success());
 }
+
+#[test]
+fn list_inputs_gather_several_stages_in_order() {
+    let ws = standard();
+    let text_with_list = common::PIPELINE.replace(
+        "[stages.summary]\nkind = \"summarise\"\ninputs = { table = \"join.table\" }\n",
+        "[stages.join2]\nkind = \"label_join\"\ninputs = { stats = \"stats.stats\", labels = \"dataset.labels\" }\n\n\
+         [stages.summary]\nkind = \"summarise\"\ninputs = { table = [\"join2.table\", \"join.table\"] }\n",
+    );
+    ws.write("p.toml", &text_with_list);
+    let (code, v) = ws.run_json("p.toml", &[]);
+    assert_eq!(code, 0, "{v}");
+    let st = v["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["name"] == "summary")
+        .unwrap();
+    let out = ws
+        .path()
+        .join(st["jobs"][0]["outputs"]["summary"].as_str().unwrap());
+    assert_eq!(
+        std::fs::read_to_string(out.join("summary.txt")).unwrap(),
+        "join2.table: labelled scenes: 2\njoin.table: labelled scenes: 2\n"
+    );
+    // Unchanged: a hit. Reordered: the list's order is part of the key.
+    let (_, v) = ws.run_json("p.toml", &[]);
+    assert!(ran(&v).is_empty());
+    ws.write(
+        "p.toml",
+        &text_with_list.replace(
+            "[\"join2.table\", \"join.table\"]",
+            "[\"join.table\", \"join2.table\"]",
+        ),
+    );
+    let (_, v) = ws.run_json("p.toml", &[]);
+    assert_eq!(ran(&v), ["summary"]);
+}

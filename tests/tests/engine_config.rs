@@ -124,6 +124,39 @@ fn unknown_kinds_and_missing_inputs() {
 }
 
 #[test]
+fn list_inputs() {
+    check(
+        &format!(
+            "{GEN}{STATS}[stages.total]\nkind = \"aggregate\"\ninputs = {{ stats = [\"stats.stats\"] }}\n"
+        ),
+        &[],
+        "bad.toml:12:20: stages.total.inputs.stats: input \"stats\" of kind \"aggregate\" takes \
+         one artefact, not a list",
+    );
+    check(
+        &format!(
+            "{GEN}{STATS}[stages.sum]\nkind = \"summarise\"\ninputs = {{ table = [\"stats.stats\"] }}\n"
+        ),
+        &[],
+        "bad.toml:12:20: stages.sum.inputs.table: input \"table\" of kind \"summarise\" takes a \
+         single input, but \"stats.stats\" is per-scene",
+    );
+    check(
+        &format!(
+            "{GEN}{STATS}[stages.sum]\nkind = \"summarise\"\ninputs = {{ table = [\"stast.x\"] }}\n"
+        ),
+        &[],
+        "bad.toml:12:20: stages.sum.inputs.table: reads \"stast.x\", but no stage is named \
+         \"stast\"; did you mean \"stats\"?",
+    );
+    check(
+        &format!("{GEN}[stages.sum]\nkind = \"summarise\"\ninputs = {{ table = [] }}\n"),
+        &[],
+        "bad.toml:9:20: stages.sum.inputs.table: the list names no artefact",
+    );
+}
+
+#[test]
 fn cycles_duplicates_and_syntax() {
     check(
         &format!(

@@ -12,7 +12,8 @@
 //! (per affordance, precision interpolated at 50 recall levels and averaged over folds), and for
 //! each affordance a top-down plan of a test room like the paper's Fig. 4: obstacles, labelled
 //! torso positions, and the chosen method's detections as circles (torso) with lines (facing
-//! direction), coloured by correctness.
+//! direction), coloured by correctness; and, with the `cloud` input wired, a 3-D view of the
+//! top detections' skeletons on the room's point cloud.
 //!
 //! Use the pipeline's `export` to copy the report to `reports/<pipeline name>/`.
 
@@ -191,6 +192,7 @@ impl Stage for Report {
             Slot::single("evaluation", "the evaluation (evaluate)"),
             Slot::single("split", "the split (split)"),
             Slot::per_scene("grid", "voxel grids (voxelise), for the room plans"),
+            Slot::per_scene("cloud", "scene clouds (ingest_mcap), for the 3-D views").optional(),
         ];
         I
     }
@@ -211,6 +213,10 @@ impl Stage for Report {
         let split_dir = ctx.input("split")?.path()?.to_path_buf();
         let split = SplitFile::read(&split_dir)?;
         let grids = ctx.input("grid")?.per_scene()?.clone();
+        let clouds = match ctx.input_opt("cloud") {
+            Some(c) => Some(c.per_scene()?.clone()),
+            None => None,
+        };
         let dets = read_detections(&ev_dir.join("detections.parquet"))?;
         let out = ctx.output_dir("report")?;
         let figdir = out.join("figures");
@@ -505,6 +511,54 @@ impl Stage for Report {
             let _ = writeln!(md, "![{} detections in {room}](figures/{name})\n", a.name());
             let _ = write!(plans_html, "<figure>{svg}</figure>");
             figures.push((name, svg));
+            // The 3-D view: the room's cloud (map frame) with the top detections' skeletons.
+            if let Some(cdir) = clouds.as_ref().and_then(|c| c.get(room)) {
+                let cloud = crate::cloud::read_parquet(&crate::ingest_mcap::cloud_file(cdir))?;
+                let map_from_grid = g.aligned_from_map().try_inverse().ok_or_else(|| {
+                    StageError::invalid_input(gp, "the grid's aligned_from_map is singular")
+                })?;
+                let to_map = |p: [f64; 3]| {
+                    let q = map_from_grid * nalgebra::Vector4::new(p[0], p[1], p[2], 1.0);
+                    [q[0], q[1], q[2]]
+                };
+                // Points below 2.2 m (no ceiling), evenly subsampled to ~12 k.
+                let keep: Vec<usize> = (0..cloud.len()).filter(|&i| cloud.z[i] < 2.2).collect();
+                let step = (keep.len() / 12_000).max(1);
+                let points = keep
+                    .iter()
+                    .step_by(step)
+                    .map(|&i| [cloud.x[i], cloud.y[i], cloud.z[i]])
+                    .collect();
+                let skel = crate::featurise::skeleton::builtin(*a);
+                let skeletons = d
+                    .iter()
+                    .take(12)
+                    .map(|d| {
+                        (
+                            crate::featurise::features::place(&skel, d.pose).map(to_map),
+                            d.label,
+                        )
+                    })
+                    .collect();
+                let svg3 = svg::view3d(&svg::View3d {
+                    title: format!(
+                        "{} — {room}: {}'s top detections on the point cloud",
+                        a.name(),
+                        qm.name()
+                    ),
+                    points,
+                    skeletons,
+                    bones: crate::featurise::skeleton::BONES.to_vec(),
+                });
+                let name = format!("view3d_{}.svg", a.name());
+                let _ = writeln!(
+                    md,
+                    "![{} skeletons in 3-D, {room}](figures/{name})\n",
+                    a.name()
+                );
+                let _ = write!(plans_html, "<figure>{svg3}</figure>");
+                figures.push((name, svg3));
+            }
         }
         for (name, svg) in &figures {
             let p = figdir.join(name);

@@ -272,6 +272,103 @@ pub fn plan(p: &Plan) -> String {
     s
 }
 
+/// A 3-D view: points and skeleton polylines projected by an oblique camera.
+pub struct View3d {
+    /// Title.
+    pub title: String,
+    /// Points (x, y, z), metres.
+    pub points: Vec<[f64; 3]>,
+    /// Skeletons: 15 joints each and whether the detection is correct.
+    pub skeletons: Vec<([[f64; 3]; 15], bool)>,
+    /// Bones as joint index pairs.
+    pub bones: Vec<(usize, usize)>,
+}
+
+/// Render a [`View3d`]: camera azimuth 35° and elevation 35°, orthographic, points far to near
+/// shaded by height (floor faint, furniture dark, walls light), skeletons on top (blue correct,
+/// vermillion wrong).
+pub fn view3d(v: &View3d) -> String {
+    let (az, el) = (35f64.to_radians(), 35f64.to_radians());
+    let proj = |p: &[f64; 3]| -> (f64, f64, f64) {
+        let (x, y, z) = (p[0], p[1], p[2]);
+        let u = x * az.cos() - y * az.sin();
+        let d = x * az.sin() + y * az.cos();
+        let w = z * el.cos() - d * el.sin();
+        let depth = d * el.cos() + z * el.sin();
+        (u, -w, depth)
+    };
+    let all: Vec<(f64, f64, f64)> = v
+        .points
+        .iter()
+        .map(proj)
+        .chain(v.skeletons.iter().flat_map(|s| s.0.iter().map(proj)))
+        .collect();
+    let (w, h) = (640.0, 460.0);
+    let mut s = String::new();
+    let _ = write!(
+        s,
+        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" viewBox="0 0 {w} {h}" font-family="sans-serif" font-size="12"><rect width="{w}" height="{h}" fill="white"/>"#
+    );
+    let _ = write!(
+        s,
+        r#"<text x="16" y="22" font-size="14" font-weight="bold">{}</text>"#,
+        esc(&v.title)
+    );
+    if all.is_empty() {
+        s.push_str("</svg>");
+        return s;
+    }
+    let (mut u0, mut u1, mut v0, mut v1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+    for (u, vv, _) in &all {
+        u0 = u0.min(*u);
+        u1 = u1.max(*u);
+        v0 = v0.min(*vv);
+        v1 = v1.max(*vv);
+    }
+    let sc = ((w - 40.0) / (u1 - u0).max(1e-6)).min((h - 60.0) / (v1 - v0).max(1e-6));
+    let px = |u: f64, vv: f64| (20.0 + (u - u0) * sc, 40.0 + (vv - v0) * sc);
+    let mut pts: Vec<(f64, usize)> = v
+        .points
+        .iter()
+        .enumerate()
+        .map(|(i, p)| (proj(p).2, i))
+        .collect();
+    pts.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    for (_, i) in pts {
+        let p = &v.points[i];
+        let (u, vv, _) = proj(p);
+        let (x, y) = px(u, vv);
+        // Floor faint, furniture dark (darker when higher), walls above 1.3 m light.
+        let z = p[2];
+        let g = if z < 0.08 {
+            228.0
+        } else if z < 1.3 {
+            150.0 - 90.0 * (z / 1.3)
+        } else {
+            200.0
+        } as u8;
+        let _ = write!(
+            s,
+            r#"<rect x="{x:.1}" y="{y:.1}" width="2" height="2" fill="rgb({g},{g},{g})"/>"#
+        );
+    }
+    for (joints, ok) in &v.skeletons {
+        let c = if *ok { "#0072B2" } else { "#D55E00" };
+        for (a, b) in &v.bones {
+            let (ua, va, _) = proj(&joints[*a]);
+            let (ub, vb, _) = proj(&joints[*b]);
+            let (xa, ya) = px(ua, va);
+            let (xb, yb) = px(ub, vb);
+            let _ = write!(
+                s,
+                r#"<line x1="{xa:.1}" y1="{ya:.1}" x2="{xb:.1}" y2="{yb:.1}" stroke="{c}" stroke-width="2.2" stroke-linecap="round"/>"#
+            );
+        }
+    }
+    s.push_str("</svg>");
+    s
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

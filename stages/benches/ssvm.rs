@@ -12,8 +12,8 @@
 //! peak memory; the argmax speed-up over the O(n₊·n₋) oracle on the very same inputs; and our
 //! liblinear-algorithm SVM (dual coordinate descent) on the same data for comparison.
 //!
-//! `cargo bench -p affmap-stages --bench ssvm` (AFFMAP_BENCH_N: examples, AFFMAP_BENCH_C: the
-//! S-SVM's C, default 10).
+//! `cargo bench -p affmap-stages --bench ssvm` (AFFMAP_BENCH_N: examples, AFFMAP_BENCH_D:
+//! features, default 64; AFFMAP_BENCH_C: the S-SVM's C, default 10).
 #![allow(clippy::unwrap_used, clippy::print_stdout, missing_docs)]
 
 use std::time::Instant;
@@ -25,12 +25,10 @@ use stages::learn::ssvm::{self, SsvmSettings};
 use stages::peak_rss_mb;
 use stages::synth::rng::Rng;
 
-const D: usize = 64;
-
-fn data(n: usize) -> (Matrix, Vec<bool>) {
+fn data(n: usize, dim: usize) -> (Matrix, Vec<bool>) {
     let mut rng = Rng::new(2024);
-    let w_star: Vec<f64> = (0..D).map(|_| rng.normal()).collect();
-    let mut x = Vec::with_capacity(n * D);
+    let w_star: Vec<f64> = (0..dim).map(|_| rng.normal()).collect();
+    let mut x = Vec::with_capacity(n * dim);
     let mut s = Vec::with_capacity(n);
     for _ in 0..n {
         let mut t = 0.0;
@@ -51,7 +49,7 @@ fn data(n: usize) -> (Matrix, Vec<bool>) {
     sorted.sort_unstable_by(|a, b| b.total_cmp(a));
     let cut = sorted[n / 524];
     let y = s.iter().map(|v| *v > cut).collect();
-    (Matrix { n, d: D, x }, y)
+    (Matrix { n, d: dim, x }, y)
 }
 
 fn main() {
@@ -59,12 +57,16 @@ fn main() {
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(1_290_000);
+    let dim: usize = std::env::var("AFFMAP_BENCH_D")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(64);
     let threads = rayon::current_num_threads();
     let t = Instant::now();
-    let (m, y) = data(n);
+    let (m, y) = data(n, dim);
     let p = y.iter().filter(|v| **v).count();
     println!(
-        "data: {n} examples × {D} features, {p} positives (1:{:.0}), generated in {:.1} s, {threads} threads",
+        "data: {n} examples × {dim} features, {p} positives (1:{:.0}), generated in {:.1} s, {threads} threads",
         (n - p) as f64 / p as f64,
         t.elapsed().as_secs_f64()
     );

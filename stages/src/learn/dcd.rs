@@ -4,7 +4,7 @@
 //! min ½‖w‖² + Σ_i C_{y_i} max(0, 1 − y_i w·z_i),
 //!
 //! z_i the standardised features with a bias feature 1 (regularised, as liblinear's `-B 1`).
-//! The dual variables α_i ∈ [0, C_{y_i}] are updated one at a time in a seeded random order;
+//! (or a cost per example). The dual variables α_i ∈ [0, C_i] are updated one at a time in a seeded random order;
 //! variables at a bound whose projected gradient points outwards past the previous sweep's
 //! extremes are shrunk away, and the run stops when the projected-gradient spread is below ε on
 //! the full set. Sequential, so deterministic for a seed whatever the thread count.
@@ -30,6 +30,21 @@ pub struct DcdSettings {
     pub seed: u64,
     /// Shrinking on/off.
     pub shrinking: bool,
+    /// Per-example costs, in the order of the training rows; they replace the class costs.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub example_costs: Option<Vec<f64>>,
+}
+
+impl DcdSettings {
+    /// The cost of training example `k` (position in the rows) with label `y`.
+    #[inline]
+    pub fn cost(&self, k: usize, y: bool) -> f64 {
+        match &self.example_costs {
+            Some(c) => c[k],
+            None if y => self.c_pos,
+            None => self.c_neg,
+        }
+    }
 }
 
 impl Default for DcdSettings {
@@ -41,6 +56,7 @@ impl Default for DcdSettings {
             max_epochs: 1000,
             seed: 1,
             shrinking: true,
+            example_costs: None,
         }
     }
 }
@@ -92,11 +108,11 @@ pub fn primal_objective(
 ) -> f64 {
     let mut z = vec![0.0; m.d + 1];
     let mut loss = 0.0;
-    for &i in rows {
+    for (k, &i) in rows.iter().enumerate() {
         st.z_into(m.row(i as usize), &mut z);
         let yi = y[i as usize];
         let sgn = if yi { 1.0 } else { -1.0 };
-        let c = if yi { s.c_pos } else { s.c_neg };
+        let c = s.cost(k, yi);
         loss += c * (1.0 - sgn * dot(w, &z)).max(0.0);
     }
     0.5 * dot(w, w) + loss
@@ -132,7 +148,7 @@ pub fn train(m: &Matrix, y: &[bool], rows: &[u32], st: &Standardiser, s: &DcdSet
             let row = rows[idx] as usize;
             let yi = y[row];
             let sgn = if yi { 1.0 } else { -1.0 };
-            let u = if yi { s.c_pos } else { s.c_neg };
+            let u = s.cost(idx, yi);
             st.z_into(m.row(row), &mut z);
             let g = sgn * dot(&w, &z) - 1.0;
             let a = alpha[idx];
@@ -226,6 +242,9 @@ mod tests {
                 max_epochs: 100_000,
                 seed: case as u64,
                 shrinking: case % 3 != 0,
+                // Every fourth case: a cost per example.
+                example_costs: (case % 4 == 3)
+                    .then(|| (0..n).map(|_| rng.range(0.1, 5.0)).collect()),
             };
             let fit = train(&m, &y, &all, &st, &s);
             assert!(fit.converged, "case {case}");
@@ -237,10 +256,7 @@ mod tests {
                     v
                 })
                 .collect();
-            let cost: Vec<f64> = y
-                .iter()
-                .map(|&l| if l { s.c_pos } else { s.c_neg })
-                .collect();
+            let cost: Vec<f64> = y.iter().enumerate().map(|(k, &l)| s.cost(k, l)).collect();
             let qp = svm_primal(&z, &y, &cost).unwrap();
             let ours = primal_objective(&m, &y, &all, &st, &s, &fit.w);
             assert!(

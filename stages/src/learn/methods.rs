@@ -480,6 +480,7 @@ impl Fold<'_> {
                 max_epochs: p.svm_max_epochs,
                 seed: self.seed,
                 shrinking: true,
+                example_costs: None,
             },
         )
     }

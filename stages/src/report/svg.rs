@@ -393,7 +393,8 @@ mod tests {
             truth: vec![[0.1, 0.1]],
             detections: vec![([0.15, 0.1, 0.0], true)],
         });
-        assert_eq!(p.matches("<rect").count(), 2 + 4 + 1 + 5);
+        // Background and frame, 3 occupied cells, 1 labelled torso, 5 legend swatches.
+        assert_eq!(p.matches("<rect").count(), 2 + 3 + 1 + 5);
         assert!(p.contains("<circle") && p.contains("<line"));
         assert_eq!(
             (viridis(0.0).as_str(), viridis(1.0).as_str()),

@@ -35,7 +35,7 @@ fn unknown_keys_name_the_key_and_suggest() {
         "[stages.gen]\nkidn = \"gen_scenes\"\nkind = \"gen_scenes\"\n",
         &[],
         "bad.toml:5:1: stages.gen.kidn: unknown key \"kidn\"; did you mean \"kind\"? (allowed keys: \
-         kind, inputs, params, description)",
+         kind, inputs, params, description, export)",
     );
     check(
         "[stages.gen]\nkind = \"gen_scenes\"\nparams = { count = 2, sede = 3 }\n",

@@ -13,6 +13,7 @@ pub mod learn;
 pub mod mcapio;
 pub mod report;
 pub mod ros;
+pub mod search;
 pub mod synth;
 pub mod voxelise;
 
@@ -53,4 +54,5 @@ pub fn registry() -> Registry {
         .with::<learn::evaluate::Evaluate>()
         .with::<report::Report>()
         .with::<learn::affordance_map::AffordanceMap>()
+        .with::<search::ObjectSearch>()
 }

@@ -122,9 +122,9 @@ fn learning_pipeline_end_to_end() {
     std::fs::copy(&cfg, dir.join("ci_learn.toml")).unwrap();
 
     let v = run_json(dir, &[]);
-    // 8 scenes × (ingest, voxelise, featurise, affordance map) + split + 4 methods + evaluate
-    // + report.
-    assert_eq!(v["counts"]["ran"], 39, "{v}");
+    // 8 scenes × (ingest, voxelise, featurise, affordance map, object search) + split
+    // + 4 methods + evaluate + report.
+    assert_eq!(v["counts"]["ran"], 47, "{v}");
     let outs = single_outputs(dir, &v);
     let split_dir = &outs["split.split"];
     let split = SplitFile::read(split_dir).unwrap();
@@ -458,6 +458,70 @@ fn learning_pipeline_end_to_end() {
         );
     }
 
+    // Object search: Table I against the rooms' monitors, NMS-spread viewpoints, tour lengths.
+    let rooms: Vec<serde_json::Value> =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("rooms.json")).unwrap()).unwrap();
+    let mut found = [0u64; 2];
+    for (scene, sdir) in scene_outputs(dir, &v, "search", "search") {
+        let s: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(sdir.join("search.json")).unwrap())
+                .unwrap();
+        let room = rooms.iter().find(|r| r["id"] == scene.as_str()).unwrap();
+        let monitors = room["objects"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|o| o["class"] == "monitor")
+            .count() as u64;
+        for (k, plan) in ["affordance_search", "baseline_sweep"].iter().enumerate() {
+            let p = &s[plan];
+            let t = &p["table"];
+            assert_eq!(
+                t["monitors_in_room"].as_u64(),
+                Some(monitors),
+                "{scene} {plan}"
+            );
+            let snaps = t["snaps"].as_u64().unwrap();
+            assert!(snaps <= 6 && snaps == p["viewpoints"].as_array().unwrap().len() as u64);
+            assert!(t["snaps_with_monitor"].as_u64().unwrap() <= snaps);
+            assert!(t["monitors_found"].as_u64().unwrap() <= t["monitors_seen"].as_u64().unwrap());
+            let legs: f64 = p["legs_m"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|l| l.as_f64().unwrap())
+                .sum();
+            assert!((legs - t["path_m"].as_f64().unwrap()).abs() < 1e-9);
+            found[k] += t["monitors_found"].as_u64().unwrap();
+        }
+        let vps = s["affordance_search"]["viewpoints"].as_array().unwrap();
+        for i in 0..vps.len() {
+            for j in 0..i {
+                let (a, b) = (&vps[i]["xy"], &vps[j]["xy"]);
+                let d = (a[0].as_f64().unwrap() - b[0].as_f64().unwrap())
+                    .hypot(a[1].as_f64().unwrap() - b[1].as_f64().unwrap());
+                assert!(d > 0.8, "{scene}: viewpoints {d} m apart");
+            }
+        }
+        for f in [
+            "likelihood.svg",
+            "plan.svg",
+            "baseline.svg",
+            "viewpoints.parquet",
+        ] {
+            assert!(sdir.join(f).is_file());
+        }
+    }
+    assert!(
+        found[0] > 0,
+        "the affordance-driven search found no monitor in any room"
+    );
+    assert!(
+        std::fs::read_to_string(rep.join("report.md"))
+            .unwrap()
+            .contains("Table I")
+    );
+
     // Nothing changed: all hits.
     let v2 = run_json(dir, &[]);
     assert!(jobs(&v2).iter().all(|(_, _, c)| c == "hit"), "{v2}");
@@ -496,9 +560,10 @@ fn learning_pipeline_end_to_end() {
         [
             vec!["evaluate".to_owned(), "gaussian".into()],
             (0..8).map(|k| format!("maps[room_{k:03}]")).collect(),
+            vec!["report".to_owned()],
+            (0..8).map(|k| format!("search[room_{k:03}]")).collect(),
             vec![
-                "report".to_owned(),
-                "split".into(),
+                "split".to_owned(),
                 "ssvm".into(),
                 "svm".into(),
                 "zsvm".into()

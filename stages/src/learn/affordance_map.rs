@@ -14,7 +14,8 @@
 //! labelled room is mapped by a model that never saw it), and fold 0 for rooms in no fold.
 //!
 //! Output `map/`: `<affordance>/scores.parquet`, `<affordance>/cells.parquet`,
-//! `<affordance>/detections.parquet`, `<affordance>/heatmap.svg`, `map.mcap`.
+//! `<affordance>/detections.parquet`, `<affordance>/heatmap.svg`, `<affordance>/model.json`
+//! (method, fold, threshold), `map.mcap`.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -125,7 +126,7 @@ fn vec3(v: [f64; 3]) -> serde_json::Value {
 
 impl Stage for AffordanceMap {
     const KIND: &'static str = "affordance_map";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const MODE: Mode = Mode::PerScene;
     type Params = MapParams;
 
@@ -399,7 +400,20 @@ impl Stage for AffordanceMap {
                     .iter()
                     .map(|d| ([d.pose[0], d.pose[1], d.pose[3]], true))
                     .collect(),
+                path: vec![],
+                marker_label: String::new(),
             });
+            let meta = serde_json::json!({
+                "method": model.method, "affordance": a, "fold": fold, "threshold": model.threshold,
+                "threshold_rule": model.threshold_rule, "poses": scores.len(), "detections": det.len(),
+            });
+            let mp2 = adir.join("model.json");
+            std::fs::write(
+                &mp2,
+                serde_json::to_string_pretty(&meta)
+                    .map_err(|e| StageError::Failed(e.to_string()))?,
+            )
+            .map_err(|e| StageError::io("write", &mp2, e))?;
             let hp = adir.join("heatmap.svg");
             std::fs::write(&hp, svg).map_err(|e| StageError::io("write", &hp, e))?;
             // Foxglove: skeleton line lists and torso spheres, map frame.

@@ -173,7 +173,7 @@ fn interpolated(curve: &[crate::learn::metrics::PrPoint], levels: usize) -> Vec<
 
 impl Stage for Report {
     const KIND: &'static str = "report";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const MODE: Mode = Mode::DatasetWide;
     type Params = ReportParams;
 
@@ -193,6 +193,11 @@ impl Stage for Report {
             Slot::single("split", "the split (split)"),
             Slot::per_scene("grid", "voxel grids (voxelise), for the room plans"),
             Slot::per_scene("cloud", "scene clouds (ingest_mcap), for the 3-D views").optional(),
+            Slot::per_scene(
+                "search",
+                "object searches (object_search), for their Table I and figures",
+            )
+            .optional(),
         ];
         I
     }
@@ -505,6 +510,8 @@ impl Stage for Report {
                     .iter()
                     .map(|d| ([d.pose[0], d.pose[1], d.pose[3]], d.label))
                     .collect(),
+                path: vec![],
+                marker_label: String::new(),
             };
             let svg = plan(&pl);
             let name = format!("plan_{}.svg", a.name());
@@ -560,6 +567,120 @@ impl Stage for Report {
                 figures.push((name, svg3));
             }
         }
+        // The object search (second paper): Table I over the rooms, figures of one room.
+        let mut search_html = String::new();
+        if let Some(search) = ctx.input_opt("search") {
+            let dirs = search.per_scene()?.clone();
+            let _ = writeln!(
+                md,
+                "## Affordance-driven object search (second paper, Table I)\n"
+            );
+            let _ = writeln!(
+                md,
+                "Per room: monitors in the room, snaps, snaps holding a monitor, monitors found by the \
+                 simulated detector, its precision and recall, and the tour length — for the \
+                 affordance-driven plan and a lawn-mower sweep with the same number of snaps.\n"
+            );
+            let head = "| room | monitors | plan | snaps | snaps with a monitor | monitors found | precision | recall | path (m) |";
+            let _ = writeln!(md, "{head}\n|---|---:|---|---:|---:|---:|---:|---:|---:|");
+            let mut th = String::from(
+                "<table><tr><th>room</th><th>monitors</th><th>plan</th><th>snaps</th><th>snaps with a monitor</th><th>monitors found</th><th>precision</th><th>recall</th><th>path (m)</th></tr>",
+            );
+            let mut totals: BTreeMap<&str, [f64; 5]> = BTreeMap::new();
+            let mut best_room: Option<(u64, String)> = None;
+            for (room, dir) in &dirs {
+                let jp = dir.join("search.json");
+                let text =
+                    std::fs::read_to_string(&jp).map_err(|e| StageError::io("read", &jp, e))?;
+                let v: serde_json::Value = serde_json::from_str(&text)
+                    .map_err(|e| StageError::invalid_input(&jp, e.to_string()))?;
+                for (key, label) in [
+                    ("affordance_search", "affordance"),
+                    ("baseline_sweep", "sweep"),
+                ] {
+                    let t = &v[key]["table"];
+                    if t.is_null() {
+                        continue;
+                    }
+                    let g = |k: &str| t[k].as_f64().unwrap_or(0.0);
+                    let precision = t["precision"]
+                        .as_f64()
+                        .map_or("—".to_owned(), |p| format!("{p:.2}"));
+                    let row = format!(
+                        "| {room} | {} | {label} | {} | {} | {} | {precision} | {:.2} | {:.1} |",
+                        g("monitors_in_room"),
+                        g("snaps"),
+                        g("snaps_with_monitor"),
+                        g("monitors_found"),
+                        g("recall"),
+                        g("path_m")
+                    );
+                    let _ = writeln!(md, "{row}");
+                    let cells: String = row
+                        .trim_matches('|')
+                        .split('|')
+                        .map(|c| format!("<td>{}</td>", esc(c.trim())))
+                        .collect();
+                    let _ = write!(th, "<tr>{cells}</tr>");
+                    let e = totals.entry(label).or_default();
+                    for (i, k) in [
+                        "monitors_in_room",
+                        "snaps",
+                        "snaps_with_monitor",
+                        "monitors_found",
+                        "path_m",
+                    ]
+                    .iter()
+                    .enumerate()
+                    {
+                        e[i] += g(k);
+                    }
+                    let m = g("monitors_in_room") as u64;
+                    if label == "affordance" && best_room.as_ref().is_none_or(|b| m > b.0) {
+                        best_room = Some((m, room.clone()));
+                    }
+                }
+            }
+            for (label, t) in &totals {
+                let recall = if t[0] > 0.0 { t[3] / t[0] } else { 0.0 };
+                let row = format!(
+                    "| **all rooms** | {} | {label} | {} | {} | {} | — | {recall:.2} | {:.1} |",
+                    t[0], t[1], t[2], t[3], t[4]
+                );
+                let _ = writeln!(md, "{row}");
+                let cells: String = row
+                    .trim_matches('|')
+                    .split('|')
+                    .map(|c| format!("<td>{}</td>", esc(c.trim().trim_matches('*'))))
+                    .collect();
+                let _ = write!(th, "<tr style=\"font-weight:bold\">{cells}</tr>");
+            }
+            th.push_str("</table>");
+            let mut figs = String::new();
+            if let Some((_, room)) = best_room {
+                for (f, what) in [
+                    ("likelihood.svg", "affordance probability (Fig. 4)"),
+                    (
+                        "plan.svg",
+                        "viewpoints, view directions and tour (Figs. 5–7)",
+                    ),
+                    ("baseline.svg", "the lawn-mower baseline"),
+                ] {
+                    let fp = dirs[&room].join(f);
+                    let svg =
+                        std::fs::read_to_string(&fp).map_err(|e| StageError::io("read", &fp, e))?;
+                    let name = format!("search_{}", f);
+                    let _ = writeln!(md, "\n![{room}: {what}](figures/{name})");
+                    let _ = write!(figs, "<figure>{svg}</figure>");
+                    figures.push((name, svg));
+                }
+                let _ = writeln!(md);
+            }
+            let _ = write!(
+                search_html,
+                "<h2>Affordance-driven object search (Table I of the second paper)</h2><p>Per room, for the affordance-driven plan and a lawn-mower sweep with the same number of snaps; figures for the room with the most monitors.</p>{th}{figs}"
+            );
+        }
         for (name, svg) in &figures {
             let p = figdir.join(name);
             std::fs::write(&p, svg).map_err(|e| StageError::io("write", &p, e))?;
@@ -610,7 +731,7 @@ impl Stage for Report {
              <h2>Comparison on the test folds (Table 3)</h2><p>Mean ± standard deviation over folds at each method's operating point; the best of each column per affordance in bold; the paper's figures (its own dataset) for reference.</p>{t3}\
              <h2>Precision–recall curves</h2>{figs_html}\
              <h2>Detections in test rooms ({qm})</h2><p>Circles: detected torso positions; lines: the direction the skeleton faces; green squares: labelled torso positions.</p>{plans_html}\
-             <h2>Selected hyper-parameters</h2>{hp}\
+             {search_html}<h2>Selected hyper-parameters</h2>{hp}\
              <h2>Provenance</h2><p>Split k = {}, seed {}. Timings: <a href=\"timings.md\">timings.md</a>; stage keys, versions and the pipeline file: <a href=\"provenance.json\">provenance.json</a> (written where the report is exported).</p></body></html>",
             split.folds.len(),
             ev.features,

@@ -130,6 +130,10 @@ pub struct Plan {
     pub truth: Vec<[f64; 2]>,
     /// Detections: (x, y, θ, correct?).
     pub detections: Vec<([f64; 3], bool)>,
+    /// A path drawn as a polyline (a robot's tour); empty: none.
+    pub path: Vec<[f64; 2]>,
+    /// What the circles with lines are, in the legend of a heat map ("" for detections).
+    pub marker_label: String,
 }
 
 /// A colour on the viridis scale for t in [0, 1] (5 stops, linear between them).
@@ -214,6 +218,25 @@ pub fn plan(p: &Plan) -> String {
         ext[0] * scale,
         ext[1] * scale
     );
+    if p.path.len() > 1 {
+        let pts: Vec<String> = p
+            .path
+            .iter()
+            .map(|q| format!("{:.1},{:.1}", sx(q[0]), sy(q[1])))
+            .collect();
+        let _ = write!(
+            s,
+            r##"<polyline fill="none" stroke="#CC79A7" stroke-width="2" stroke-dasharray="6 3" points="{}"/>"##,
+            pts.join(" ")
+        );
+        let (x0, y0) = (sx(p.path[0][0]), sy(p.path[0][1]));
+        let _ = write!(
+            s,
+            r##"<rect x="{:.1}" y="{:.1}" width="8" height="8" fill="#CC79A7"/>"##,
+            x0 - 4.0,
+            y0 - 4.0
+        );
+    }
     for q in &p.truth {
         let _ = write!(
             s,
@@ -249,9 +272,20 @@ pub fn plan(p: &Plan) -> String {
             ("#cfcfcf", "obstacle"),
             (low.as_str(), "lowest score in the room"),
             (high.as_str(), "highest score"),
-            ("#0072B2", "detection (after NMS)"),
+            (
+                "#0072B2",
+                if p.marker_label.is_empty() {
+                    "detection (after NMS)"
+                } else {
+                    p.marker_label.as_str()
+                },
+            ),
         ]
     };
+    let mut items = items;
+    if p.path.len() > 1 {
+        items.push(("#CC79A7", "tour (from the square)"));
+    }
     for (k, (c, label)) in items.iter().enumerate() {
         let y = t + 10.0 + 20.0 * k as f64;
         let _ = write!(
@@ -392,6 +426,8 @@ mod tests {
             heat_stride: 1,
             truth: vec![[0.1, 0.1]],
             detections: vec![([0.15, 0.1, 0.0], true)],
+            path: vec![],
+            marker_label: String::new(),
         });
         // Background and frame, 3 occupied cells, 1 labelled torso, 5 legend swatches.
         assert_eq!(p.matches("<rect").count(), 2 + 3 + 1 + 5);

@@ -184,6 +184,12 @@ fn learning_pipeline_end_to_end() {
             let s = m.scorer.scores(&ex.m, &rows);
             let prf = prf_at(&s, &y, m.threshold);
             assert_eq!(prf, m.validation, "{stage} {k}");
+            // Platt calibration: finite, increasing in the score (a > 0) for a useful model.
+            let [a, b] = m.calibration.unwrap();
+            assert!(
+                a.is_finite() && b.is_finite(),
+                "{stage} {k}: calibration {a} {b}"
+            );
             assert_eq!(
                 m.train_examples[0] as usize,
                 ex.counts(&ex.rows_of(&fold.train)).0

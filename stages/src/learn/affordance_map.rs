@@ -15,7 +15,7 @@
 //!
 //! Output `map/`: `<affordance>/scores.parquet`, `<affordance>/cells.parquet`,
 //! `<affordance>/detections.parquet`, `<affordance>/heatmap.svg`, `<affordance>/model.json`
-//! (method, fold, threshold), `map.mcap`.
+//! (method, fold, threshold, calibration), `map.mcap`.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -126,7 +126,7 @@ fn vec3(v: [f64; 3]) -> serde_json::Value {
 
 impl Stage for AffordanceMap {
     const KIND: &'static str = "affordance_map";
-    const VERSION: u32 = 2;
+    const VERSION: u32 = 3;
     const MODE: Mode = Mode::PerScene;
     type Params = MapParams;
 
@@ -405,6 +405,7 @@ impl Stage for AffordanceMap {
             });
             let meta = serde_json::json!({
                 "method": model.method, "affordance": a, "fold": fold, "threshold": model.threshold,
+                "calibration": model.calibration,
                 "threshold_rule": model.threshold_rule, "poses": scores.len(), "detections": det.len(),
             });
             let mp2 = adir.join("model.json");

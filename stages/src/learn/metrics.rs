@@ -146,6 +146,80 @@ pub fn pr_curve(scores: &[f64], y: &[bool]) -> (Vec<PrPoint>, f64) {
     (out, ap)
 }
 
+/// Platt scaling: (a, b) such that P(y = 1 | s) = 1 / (1 + exp(−(a·s + b))), fitted by Newton's
+/// method on the regularised targets of Platt (1999) — (n₊ + 1) / (n₊ + 2) for positives,
+/// 1 / (n₋ + 2) for negatives — which keeps the fit finite on separable data. Non-finite scores
+/// are ignored.
+pub fn platt(scores: &[f64], y: &[bool]) -> [f64; 2] {
+    let pairs: Vec<(f64, bool)> = scores
+        .iter()
+        .copied()
+        .zip(y.iter().copied())
+        .filter(|p| p.0.is_finite() && p.0 > -1e29)
+        .collect();
+    let np = pairs.iter().filter(|p| p.1).count() as f64;
+    let nn = pairs.len() as f64 - np;
+    if pairs.is_empty() {
+        return [1.0, 0.0];
+    }
+    let (tp, tn) = ((np + 1.0) / (np + 2.0), 1.0 / (nn + 2.0));
+    let mut ab = [0.0, ((np + 1.0) / (nn + 1.0)).ln()];
+    let nll = |ab: [f64; 2]| -> f64 {
+        pairs
+            .iter()
+            .map(|&(s, l)| {
+                let t = if l { tp } else { tn };
+                let z = ab[0] * s + ab[1];
+                // log(1 + e^z) − t·z, computed stably.
+                let softplus = if z > 0.0 {
+                    z + (-z).exp().ln_1p()
+                } else {
+                    z.exp().ln_1p()
+                };
+                softplus - t * z
+            })
+            .sum()
+    };
+    let mut f = nll(ab);
+    for _ in 0..100 {
+        let (mut g0, mut g1, mut h00, mut h01, mut h11) = (0.0, 0.0, 1e-12, 0.0, 1e-12);
+        for &(s, l) in &pairs {
+            let t = if l { tp } else { tn };
+            let p = 1.0 / (1.0 + (-(ab[0] * s + ab[1])).exp());
+            let d = p - t;
+            let w = (p * (1.0 - p)).max(1e-12);
+            g0 += d * s;
+            g1 += d;
+            h00 += w * s * s;
+            h01 += w * s;
+            h11 += w;
+        }
+        let det = h00 * h11 - h01 * h01;
+        if det.abs() < 1e-300 {
+            break;
+        }
+        let step = [(h11 * g0 - h01 * g1) / det, (h00 * g1 - h01 * g0) / det];
+        // Backtracking line search.
+        let mut k = 1.0;
+        let mut improved = false;
+        while k > 1e-8 {
+            let cand = [ab[0] - k * step[0], ab[1] - k * step[1]];
+            let fc = nll(cand);
+            if fc < f - 1e-12 * f.abs() {
+                ab = cand;
+                f = fc;
+                improved = true;
+                break;
+            }
+            k /= 2.0;
+        }
+        if !improved || (step[0].abs() + step[1].abs()) < 1e-10 {
+            break;
+        }
+    }
+    ab
+}
+
 /// Thin a PR curve to at most `max` points (keeping the first and last), for reports.
 pub fn thin(curve: &[PrPoint], max: usize) -> Vec<PrPoint> {
     if curve.len() <= max || max < 2 {
@@ -160,6 +234,25 @@ pub fn thin(curve: &[PrPoint], max: usize) -> Vec<PrPoint> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn platt_recovers_a_logistic() {
+        let mut rng = crate::synth::rng::Rng::new(4);
+        let (a, b) = (2.0, -3.0);
+        let s: Vec<f64> = (0..20000).map(|_| rng.range(-2.0, 5.0)).collect();
+        let y: Vec<bool> = s
+            .iter()
+            .map(|v| rng.chance(1.0 / (1.0 + (-(a * v + b)).exp())))
+            .collect();
+        let ab = platt(&s, &y);
+        assert!(
+            (ab[0] - a).abs() < 0.15 && (ab[1] - b).abs() < 0.3,
+            "{ab:?}"
+        );
+        // Separable data stays finite.
+        let ab = platt(&[0.0, 1.0, 2.0, 3.0], &[false, false, true, true]);
+        assert!(ab.iter().all(|v| v.is_finite()) && ab[0] > 0.0);
+    }
 
     #[test]
     fn best_threshold_and_ap() {

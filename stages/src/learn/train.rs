@@ -8,7 +8,7 @@
 //! on validation F1 kept.
 //!
 //! Output `models/`: `<affordance>/fold-<k>.json` (a [`Model`]: weights, standardisation,
-//! params, selected hyper-parameters, every candidate's validation result, the S-SVM's
+//! params, selected hyper-parameters, Platt calibration on the validation scores, every candidate's validation result, the S-SVM's
 //! per-iteration trace), `<affordance>/fold-<k>.iterates.parquet` (S-SVM: every iterate's w)
 //! and `summary.json`.
 
@@ -57,6 +57,9 @@ pub struct Model {
     pub threshold: f64,
     /// How the threshold was set.
     pub threshold_rule: ThresholdRule,
+    /// Platt scaling fitted on the validation scores: P(positive | s) = σ(a·s + b).
+    #[serde(default)]
+    pub calibration: Option<[f64; 2]>,
     /// Selected hyper-parameters.
     pub hyper: BTreeMap<String, f64>,
     /// Every candidate tried.
@@ -111,7 +114,7 @@ pub struct Train {
 
 impl Stage for Train {
     const KIND: &'static str = "train";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const MODE: Mode = Mode::DatasetWide;
     type Params = MethodParams;
 
@@ -215,6 +218,11 @@ impl Stage for Train {
                     StageError::Failed(format!("{} {} fold {k}: {e}", p.method.name(), a.name()))
                 })?;
                 let secs = t.elapsed().as_secs_f64();
+                let yv: Vec<bool> = val_rows.iter().map(|&i| ex.y[i as usize]).collect();
+                let calibration = Some(super::metrics::platt(
+                    &tr.scorer.scores(&ex.m, &val_rows),
+                    &yv,
+                ));
                 let (tp, tn) = ex.counts(&train_rows);
                 let (vp, vn) = ex.counts(&val_rows);
                 let model = Model {
@@ -228,6 +236,7 @@ impl Stage for Train {
                     scorer: tr.scorer,
                     threshold: tr.threshold,
                     threshold_rule: tr.threshold_rule,
+                    calibration,
                     hyper: tr.hyper.clone(),
                     candidates: tr.candidates,
                     validation: tr.validation,

@@ -2,10 +2,11 @@
 //! search — where a mobile robot should stand and look to find computer monitors — planned from
 //! a room's affordance map, and evaluated in simulation on rooms whose monitors are known.
 //!
-//! 1. Affordance likelihood P(A_k | X_k, λ) per pose: `exp` (for the Gaussian model, whose
-//!    score is the log of eq. 7: P ∝ exp(score − max)) or `sigmoid` (any trained model:
-//!    1 / (1 + exp(−(score − threshold) / temperature)), centred on the model's own threshold).
-//!    Only the `top_fraction` most likely poses contribute.
+//! 1. Affordance likelihood P(A_k | X_k, λ) per pose: `calibrated` (default: the model's Platt
+//!    calibration, fitted on its validation scores), `exp` (for the Gaussian model, whose score
+//!    is the log of eq. 7: P ∝ exp(score − max)) or `sigmoid` (1 / (1 + exp(−(score −
+//!    threshold) / temperature)), centred on the model's threshold). Only the `top_fraction`
+//!    most likely poses contribute, and of those only poses with P ≥ `min_likelihood`.
 //! 2. The robot–human relationship R_s ~ N(μ_s, Σ_s) in the skeleton's frame (eq. 8), from
 //!    `robot` (or fitted to `robot_examples`), mapped to the world per skeleton with the
 //!    rotation B (eqs. 9–10).
@@ -57,6 +58,8 @@ use plan::{
 pub enum Likelihood {
     /// exp(score − max): the score is a log-likelihood (the Gaussian model).
     Exp,
+    /// The model's Platt calibration (fitted on its validation scores): σ(a·score + b).
+    Calibrated,
     /// A logistic of (score − threshold) / temperature.
     Sigmoid,
 }
@@ -131,6 +134,9 @@ pub struct SearchParams {
     /// Share of the most likely poses that contribute.
     #[serde(default = "d_top")]
     pub top_fraction: f64,
+    /// Of those, only poses at least this likely contribute.
+    #[serde(default)]
+    pub min_likelihood: f64,
     /// The robot–human relationship (skeleton frame).
     #[serde(default)]
     pub robot: RobotRelation,
@@ -167,7 +173,7 @@ fn d_aff() -> Affordance {
     Affordance::SittingWorking
 }
 fn d_lik() -> Likelihood {
-    Likelihood::Sigmoid
+    Likelihood::Calibrated
 }
 fn d_temp() -> f64 {
     0.5
@@ -420,7 +426,7 @@ impl ObjectSearch {
 
 impl Stage for ObjectSearch {
     const KIND: &'static str = "object_search";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const MODE: Mode = Mode::PerScene;
     type Params = SearchParams;
 
@@ -439,6 +445,13 @@ impl Stage for ObjectSearch {
         pos("camera.range_m", p.camera.range_m)?;
         pos("camera.hfov_deg", p.camera.hfov_deg)?;
         pos("camera.vfov_deg", p.camera.vfov_deg)?;
+        if !(0.0..=1.0).contains(&p.min_likelihood) {
+            return Err(ParamError::out_of_range(
+                "min_likelihood",
+                p.min_likelihood,
+                "in [0, 1]",
+            ));
+        }
         if !(p.top_fraction > 0.0 && p.top_fraction <= 1.0) {
             return Err(ParamError::out_of_range(
                 "top_fraction",
@@ -515,6 +528,19 @@ impl Stage for ObjectSearch {
             serde_json::from_str(&t).map_err(|e| StageError::invalid_input(&mp, e.to_string()))?
         };
         let threshold = meta["threshold"].as_f64().unwrap_or(0.0);
+        let calib = match (&meta["calibration"], p.likelihood) {
+            (serde_json::Value::Array(v), _) if v.len() == 2 => {
+                [v[0].as_f64().unwrap_or(1.0), v[1].as_f64().unwrap_or(0.0)]
+            }
+            (_, Likelihood::Calibrated) => {
+                return Err(StageError::invalid_input(
+                    mdir.join("model.json"),
+                    "the model has no calibration (trained before calibration existed): retrain, \
+                     or set likelihood = \"sigmoid\" or \"exp\"",
+                ));
+            }
+            _ => [1.0, 0.0],
+        };
         let room: Option<Room> = match ctx.input_opt("rooms") {
             Some(i) => {
                 let f = i
@@ -554,6 +580,7 @@ impl Stage for ObjectSearch {
                 let l = match p.likelihood {
                     Likelihood::Exp => (s - smax).exp(),
                     Likelihood::Sigmoid => 1.0 / (1.0 + (-(s - threshold) / p.temperature).exp()),
+                    Likelihood::Calibrated => 1.0 / (1.0 + (-(calib[0] * s + calib[1])).exp()),
                 };
                 (*pose, l)
             })
@@ -561,6 +588,14 @@ impl Stage for ObjectSearch {
         lik.sort_by(|a, b| b.1.total_cmp(&a.1));
         let keep = ((lik.len() as f64 * p.top_fraction).ceil() as usize).max(1);
         lik.truncate(keep);
+        lik.retain(|l| l.1 >= p.min_likelihood);
+        let keep = lik.len();
+        if keep == 0 {
+            ctx.warn(format!(
+                "no pose reaches min_likelihood = {}: no viewpoint",
+                p.min_likelihood
+            ));
+        }
         // 2–3. Free space and the viewpoint likelihood. Only free space the robot can reach
         // counts: the largest connected free region; the start is its cell nearest to
         // `start_m` (or the room centre).

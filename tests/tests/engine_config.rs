@@ -150,6 +150,12 @@ fn list_inputs() {
          \"stast\"; did you mean \"stats\"?",
     );
     check(
+        &format!("{GEN}[stages.sum]\nkind = \"summarise\"\ninputs = {{ table = 5 }}\n"),
+        &[],
+        "bad.toml:9:20: stages.sum.inputs.table: invalid type: integer `5`, expected \
+         \"<stage>.<slot>\" (or \"dataset.scenes\", \"dataset.labels\"), or a list of \"<stage>.<slot>\"",
+    );
+    check(
         &format!("{GEN}[stages.sum]\nkind = \"summarise\"\ninputs = {{ table = [] }}\n"),
         &[],
         "bad.toml:9:20: stages.sum.inputs.table: the list names no artefact",

@@ -53,13 +53,39 @@ pub struct SourceToml {
 }
 
 /// One wiring: a target, or a list of them.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, PartialEq)]
 #[serde(untagged)]
 pub enum InputToml {
     /// `"<stage>.<slot>"`, `"dataset.scenes"`, `"dataset.labels"`.
     One(String),
     /// `["<stage>.<slot>", …]`.
     Many(Vec<String>),
+}
+
+impl<'de> Deserialize<'de> for InputToml {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct V;
+        impl<'de> serde::de::Visitor<'de> for V {
+            type Value = InputToml;
+            fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str("\"<stage>.<slot>\" (or \"dataset.scenes\", \"dataset.labels\"), or a list of \"<stage>.<slot>\"")
+            }
+            fn visit_str<E: serde::de::Error>(self, v: &str) -> Result<InputToml, E> {
+                Ok(InputToml::One(v.to_owned()))
+            }
+            fn visit_seq<A: serde::de::SeqAccess<'de>>(
+                self,
+                mut seq: A,
+            ) -> Result<InputToml, A::Error> {
+                let mut out = Vec::new();
+                while let Some(s) = seq.next_element::<String>()? {
+                    out.push(s);
+                }
+                Ok(InputToml::Many(out))
+            }
+        }
+        d.deserialize_any(V)
+    }
 }
 
 impl InputToml {

@@ -495,6 +495,20 @@ pub fn load_examples(
     })
 }
 
+/// Every record batch of a (small) Parquet file, with errors that name the file.
+///
+/// # Errors
+/// When the file is missing or not readable Parquet.
+pub fn read_batches(path: &Path) -> Result<Vec<arrow::array::RecordBatch>, StageError> {
+    let f = File::open(path).map_err(|e| StageError::io("open", path, e))?;
+    let reader = ParquetRecordBatchReaderBuilder::try_new(f)
+        .and_then(|b| b.build())
+        .map_err(|e| bad(path, format!("not readable Parquet: {e}")))?;
+    reader
+        .map(|b| b.map_err(|e| bad(path, format!("unreadable row group: {e}"))))
+        .collect()
+}
+
 /// Read only the pose columns of one shard (for label joins and maps).
 ///
 /// # Errors

@@ -177,13 +177,8 @@ pub fn read_positives(
     dir: &Path,
 ) -> Result<BTreeMap<String, BTreeMap<String, Vec<u32>>>, StageError> {
     let p = dir.join("positives.parquet");
-    let f = std::fs::File::open(&p).map_err(|e| StageError::io("open", &p, e))?;
-    let reader = ParquetRecordBatchReaderBuilder::try_new(f)
-        .and_then(|b| b.build())
-        .map_err(|e| StageError::invalid_input(&p, e.to_string()))?;
     let mut out: BTreeMap<String, BTreeMap<String, Vec<u32>>> = BTreeMap::new();
-    for b in reader {
-        let b = b.map_err(|e| StageError::invalid_input(&p, e.to_string()))?;
+    for b in crate::learn::data::read_batches(&p)? {
         let bad = || StageError::invalid_input(&p, "unexpected column types");
         let a = b.column(0).as_string_opt::<i32>().ok_or_else(bad)?;
         let s = b.column(1).as_string_opt::<i32>().ok_or_else(bad)?;

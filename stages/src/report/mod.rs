@@ -25,7 +25,6 @@ use std::path::Path;
 
 use arrow::array::{Array, AsArray};
 use arrow::datatypes::{Float32Type, Float64Type, UInt32Type};
-use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use serde::{Deserialize, Serialize};
 
 use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
@@ -105,13 +104,8 @@ struct Det {
 }
 
 fn read_detections(path: &Path) -> Result<Vec<Det>, StageError> {
-    let f = std::fs::File::open(path).map_err(|e| StageError::io("open", path, e))?;
-    let reader = ParquetRecordBatchReaderBuilder::try_new(f)
-        .and_then(|b| b.build())
-        .map_err(|e| StageError::invalid_input(path, e.to_string()))?;
     let mut out = Vec::new();
-    for b in reader {
-        let b = b.map_err(|e| StageError::invalid_input(path, e.to_string()))?;
+    for b in crate::learn::data::read_batches(path)? {
         let bad =
             |c: &str| StageError::invalid_input(path, format!("column {c} missing or mistyped"));
         let st = |c: &str| {
@@ -789,13 +783,8 @@ fn positive_cells(
     scene: &str,
 ) -> Result<Vec<(u32, u32)>, StageError> {
     let p = split_dir.join("positives.parquet");
-    let f = std::fs::File::open(&p).map_err(|e| StageError::io("open", &p, e))?;
-    let reader = ParquetRecordBatchReaderBuilder::try_new(f)
-        .and_then(|b| b.build())
-        .map_err(|e| StageError::invalid_input(&p, e.to_string()))?;
     let mut out = Vec::new();
-    for b in reader {
-        let b = b.map_err(|e| StageError::invalid_input(&p, e.to_string()))?;
+    for b in crate::learn::data::read_batches(&p)? {
         let bad = || StageError::invalid_input(&p, "unexpected column types");
         let a = b.column(0).as_string_opt::<i32>().ok_or_else(bad)?;
         let s = b.column(1).as_string_opt::<i32>().ok_or_else(bad)?;

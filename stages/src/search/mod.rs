@@ -37,7 +37,6 @@ use std::sync::Arc;
 use arrow::array::{ArrayRef, AsArray, Float64Array, StringArray, UInt32Array};
 use arrow::datatypes::{DataType, Field, Float32Type, Float64Type, Schema};
 use nalgebra::{Matrix4, Vector4};
-use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use serde::{Deserialize, Serialize};
 
 use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
@@ -263,13 +262,8 @@ pub struct ObjectSearch {
 }
 
 fn read_scores(path: &std::path::Path) -> Result<Vec<([f64; 3], f64)>, StageError> {
-    let f = std::fs::File::open(path).map_err(|e| StageError::io("open", path, e))?;
-    let reader = ParquetRecordBatchReaderBuilder::try_new(f)
-        .and_then(|b| b.build())
-        .map_err(|e| StageError::invalid_input(path, e.to_string()))?;
     let mut out = Vec::new();
-    for b in reader {
-        let b = b.map_err(|e| StageError::invalid_input(path, e.to_string()))?;
+    for b in crate::learn::data::read_batches(path)? {
         let bad =
             |c: &str| StageError::invalid_input(path, format!("column {c} missing or mistyped"));
         let f32c = |c: &str| {

@@ -85,6 +85,11 @@ impl Examples {
     }
 }
 
+/// `rows` split into (positives, negatives) by the labels `y`, each in the order given.
+pub fn split_by_label(y: &[bool], rows: &[u32]) -> (Vec<u32>, Vec<u32>) {
+    rows.iter().copied().partition(|&i| y[i as usize])
+}
+
 /// Feature standardisation fitted on training rows: z_j = (x_j − mean_j) · inv_std_j; constant
 /// features (std < 1e-9) get inv_std = 0 and so drop out.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

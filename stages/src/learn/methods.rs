@@ -542,18 +542,7 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
                 .collect();
         }
         Method::RandomUndersampling => {
-            let pos: Vec<u32> = f
-                .train
-                .iter()
-                .copied()
-                .filter(|&i| f.ex.y[i as usize])
-                .collect();
-            let mut neg: Vec<u32> = f
-                .train
-                .iter()
-                .copied()
-                .filter(|&i| !f.ex.y[i as usize])
-                .collect();
+            let (pos, mut neg) = super::data::split_by_label(&f.ex.y, f.train);
             Rng::new(f.seed ^ 0x5eed).shuffle(&mut neg);
             let jobs: Vec<(f64, f64)> = p
                 .ratio_grid()
@@ -579,18 +568,7 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
                 .collect();
         }
         Method::FocusedResampling => {
-            let pos: Vec<u32> = f
-                .train
-                .iter()
-                .copied()
-                .filter(|&i| f.ex.y[i as usize])
-                .collect();
-            let neg: Vec<u32> = f
-                .train
-                .iter()
-                .copied()
-                .filter(|&i| !f.ex.y[i as usize])
-                .collect();
+            let (pos, neg) = super::data::split_by_label(&f.ex.y, f.train);
             linear = p
                 .c_grid(method)
                 .par_iter()

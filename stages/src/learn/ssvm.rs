@@ -148,8 +148,7 @@ pub fn train(
 ) -> Result<SsvmFit, QpError> {
     let d = m.d;
     let dim = d + 1;
-    let pos_rows: Vec<u32> = rows.iter().copied().filter(|&i| y[i as usize]).collect();
-    let neg_rows: Vec<u32> = rows.iter().copied().filter(|&i| !y[i as usize]).collect();
+    let (pos_rows, neg_rows) = super::data::split_by_label(y, rows);
     let labels: Vec<bool> = rows.iter().map(|&i| y[i as usize]).collect();
     let scale = 1.0 / pos_rows.len().max(1) as f64;
     let pos_total = row_sum(m, &pos_rows);

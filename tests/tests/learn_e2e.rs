@@ -11,20 +11,11 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use arrow::array::AsArray;
-use common::{jobs, ran, text};
+use common::{affmap, jobs, ran, text};
 use stages::learn::data::{FeatureGroups, load_examples};
 use stages::learn::metrics::prf_at;
 use stages::learn::split::{SplitFile, read_positives};
 use stages::learn::train::Model;
-
-fn affmap(dir: &Path, args: &[&str]) -> std::process::Output {
-    std::process::Command::new(env!("CARGO_BIN_EXE_affmap-e2e"))
-        .args(args)
-        .current_dir(dir)
-        .env_remove("RUST_LOG")
-        .output()
-        .unwrap()
-}
 
 fn run_json(dir: &Path, extra: &[&str]) -> serde_json::Value {
     let mut args = vec!["run", "ci_learn.toml", "--json", "-q"];
@@ -239,18 +230,7 @@ fn learning_pipeline_end_to_end() {
     });
     let ef = dir.join("expect.json");
     std::fs::write(&ef, expect.to_string()).unwrap();
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("python/check_parquet.py");
-    let py = std::process::Command::new("python3")
-        .arg(&script)
-        .arg(&ef)
-        .output()
-        .unwrap();
-    assert!(
-        py.status.success(),
-        "{}{}",
-        text(&py.stdout),
-        text(&py.stderr)
-    );
+    common::python_check("check_parquet.py", &ef);
 
     // Evaluation: one result per model, each the model's own threshold on its test scenes.
     let ev = stages::learn::evaluate::Evaluation::read(&outs["evaluate.evaluation"]).unwrap();
@@ -355,18 +335,7 @@ fn learning_pipeline_end_to_end() {
         "{}",
         text(&chrome.stderr)
     );
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("python/check_screenshot.py");
-    let py = std::process::Command::new("python3")
-        .arg(&script)
-        .arg(&shot)
-        .output()
-        .unwrap();
-    assert!(
-        py.status.success(),
-        "{}{}",
-        text(&py.stdout),
-        text(&py.stderr)
-    );
+    common::python_check("check_screenshot.py", &shot);
 
     // Affordance maps: every pose scored by the fold that did not train on the room, the best
     // pose per cell, detections after NMS, and an MCAP file Foxglove opens.

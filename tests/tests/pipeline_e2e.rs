@@ -6,16 +6,7 @@ mod common;
 
 use std::path::Path;
 
-use common::{jobs, text};
-
-fn affmap(dir: &Path, args: &[&str]) -> std::process::Output {
-    std::process::Command::new(env!("CARGO_BIN_EXE_affmap-e2e"))
-        .args(args)
-        .current_dir(dir)
-        .env_remove("RUST_LOG")
-        .output()
-        .unwrap()
-}
+use common::{affmap, jobs, text};
 
 #[test]
 fn ci_tiny_runs_caches_and_its_parquet_is_readable() {
@@ -77,16 +68,7 @@ fn ci_tiny_runs_caches_and_its_parquet_is_readable() {
     );
     let ef = ws.path().join("expect.json");
     std::fs::write(&ef, expect.to_string()).unwrap();
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("python/check_parquet.py");
-    let py = std::process::Command::new("python3").arg(&script).arg(&ef).output().expect(
-        "python3 is needed for the interop check; run `bash .ci/run`, which installs tests/python/requirements.txt",
-    );
-    assert!(
-        py.status.success(),
-        "interop check failed (install tests/python/requirements.txt):\n{}{}",
-        text(&py.stdout),
-        text(&py.stderr)
-    );
+    common::python_check("check_parquet.py", &ef);
 }
 
 #[test]

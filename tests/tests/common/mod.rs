@@ -144,3 +144,30 @@ pub fn standard() -> Workspace {
     ws.write("labels/a.csv", "scene_000,chair\nscene_001,sofa\n");
     ws
 }
+
+/// Run the real `affmap` CLI (the `affmap-e2e` binary) in `dir`.
+pub fn affmap(dir: &Path, args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_affmap-e2e"))
+        .args(args)
+        .current_dir(dir)
+        .env_remove("RUST_LOG")
+        .output()
+        .unwrap()
+}
+
+/// Run `tests/python/<script> <arg>` and fail the test with its output unless it succeeds.
+pub fn python_check(script: &str, arg: &Path) {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("python")
+        .join(script);
+    let py = Command::new("python3").arg(&path).arg(arg).output().expect(
+        "python3 is needed for the interop checks; run `bash scripts/test.sh`, which installs \
+         tests/python/requirements.txt",
+    );
+    assert!(
+        py.status.success(),
+        "{script} failed (install tests/python/requirements.txt):\n{}{}",
+        text(&py.stdout),
+        text(&py.stderr)
+    );
+}

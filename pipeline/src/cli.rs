@@ -2,7 +2,10 @@
 //! registry (and any extra subcommands its stage kinds bring, such as `affmap synth`).
 //!
 //! Exit codes: 0 success (also when everything was cached), 1 a stage failed, 2 a usage or
-//! configuration error, 3 the store is locked by another run and `--no-wait` was given.
+//! configuration error, 3 the store is locked by another run and `--no-wait` was given;
+//! for `run-task` also 4 an input artefact of the task is not in the store (run the task that
+//! makes it first; retrying later can succeed) and 65 a permanent failure (bad input data or
+//! a bug: a scheduler should not retry it).
 
 use std::collections::BTreeSet;
 use std::io::Write as _;
@@ -11,7 +14,8 @@ use std::process::ExitCode;
 
 use clap::{Args, CommandFactory as _, FromArgMatches as _, Parser, Subcommand, ValueEnum};
 
-use crate::cache::store::{LocalStore, Store as _, Verify};
+use crate::cache::remote::{RemoteStore, is_url};
+use crate::cache::store::{LocalStore, Store, Verify};
 use crate::config::{self, Override, PipelineSpec};
 use crate::runner::{Engine, JobStatus, RunError, RunOptions, RunReport};
 use crate::stage::Registry;
@@ -22,6 +26,10 @@ pub const EXIT_FAILED: u8 = 1;
 pub const EXIT_USAGE: u8 = 2;
 /// Exit code: the store is locked and `--no-wait` was given.
 pub const EXIT_LOCKED: u8 = 3;
+/// Exit code (`run-task`): an input artefact of the task is not in the store.
+pub const EXIT_MISSING_INPUT: u8 = 4;
+/// Exit code (`run-task`): the task failed permanently (bad data, a bug); do not retry.
+pub const EXIT_PERMANENT: u8 = 65;
 
 /// affmap: learn spatial affordance maps from 3-D scans of rooms.
 #[derive(Debug, Parser)]
@@ -47,6 +55,10 @@ enum Command {
     Config(ConfigCmd),
     /// Remove artefacts that no given pipeline file references.
     Gc(GcArgs),
+    /// Run one task of the task plan (`plan --tasks`): for cluster job arrays.
+    RunTask(RunTaskArgs),
+    /// Write a cluster job definition that runs the pipeline task by task.
+    Export(ExportArgs),
 }
 
 #[derive(Debug, Args)]
@@ -56,9 +68,77 @@ struct Common {
     /// Override a value, typed like the file: -P stages.voxels.params.voxel_size_m=0.05
     #[arg(short = 'P', value_name = "PATH=VALUE")]
     set: Vec<Override>,
-    /// Use this artefact store directory instead of the file's [store] path.
+    /// Use this artefact store instead of the file's [store]: a directory, or an object-store
+    /// URL (s3://bucket/prefix, gs://…, az://…, file:///dir).
+    #[arg(long, value_name = "DIR|URL")]
+    store: Option<String>,
+    /// With an object store: the local cache directory (default: the file's [store] path).
     #[arg(long, value_name = "DIR")]
-    store: Option<PathBuf>,
+    cache_dir: Option<PathBuf>,
+}
+
+#[derive(Debug, Args)]
+struct RunTaskArgs {
+    #[command(flatten)]
+    common: Common,
+    /// The task: its index in `plan --tasks`, or with --stage its batch within that stage.
+    /// Default: $SLURM_ARRAY_TASK_ID, $JOB_COMPLETION_INDEX or $AWS_BATCH_JOB_ARRAY_INDEX.
+    #[arg(long)]
+    index: Option<usize>,
+    /// Count the index within this stage's tasks (a job array per stage).
+    #[arg(long, value_name = "STAGE")]
+    stage: Option<String>,
+    /// Worker threads (default: one per core).
+    #[arg(short, long, default_value_t = 0)]
+    jobs: usize,
+    /// Print a machine-readable summary on stdout.
+    #[arg(long)]
+    json: bool,
+    /// If inputs are missing, poll for them this long (seconds) before giving up with exit 4
+    /// (for schedulers without dependencies, such as Kubernetes Indexed Jobs).
+    #[arg(long, value_name = "SECS", default_value_t = 0)]
+    wait_for_inputs: u64,
+    /// Check cached artefacts' content hashes, not just their sizes, before reusing them.
+    #[arg(long)]
+    verify: bool,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum ExportTarget {
+    /// A Slurm submit script: a job array per per-scene stage, afterok dependencies.
+    Slurm,
+    /// Kubernetes Indexed Jobs (one per stage), with a ConfigMap holding the pipeline file.
+    K8s,
+}
+
+#[derive(Debug, Args)]
+struct ExportArgs {
+    /// What to write.
+    target: ExportTarget,
+    #[command(flatten)]
+    common: Common,
+    /// Where to write it (default: stdout).
+    #[arg(short, long, value_name = "FILE")]
+    output: Option<PathBuf>,
+    /// The affmap binary the jobs run (default: this one; Kubernetes: `affmap` on the image's
+    /// PATH).
+    #[arg(long, value_name = "PATH")]
+    affmap: Option<String>,
+    /// Slurm: an extra sbatch option for every job (repeatable), e.g. --sbatch-arg=--partition=gpu.
+    #[arg(long, value_name = "OPT", allow_hyphen_values = true)]
+    sbatch_arg: Vec<String>,
+    /// Slurm: directory for job logs (default: <pipeline dir>/.affmap/slurm).
+    #[arg(long, value_name = "DIR")]
+    log_dir: Option<PathBuf>,
+    /// Kubernetes: the container image with affmap and the pipeline's data files.
+    #[arg(long, default_value = "affmap:latest")]
+    image: String,
+    /// Kubernetes: the directory in the image the pipeline's relative paths resolve against.
+    #[arg(long, default_value = "/opt/affmap")]
+    workdir: String,
+    /// Kubernetes: a Secret whose keys become environment variables (store credentials).
+    #[arg(long, value_name = "NAME")]
+    env_secret: Option<String>,
 }
 
 #[derive(Debug, Args)]
@@ -99,6 +179,10 @@ struct PlanArgs {
     /// Output format.
     #[arg(long, value_enum, default_value_t = PlanFormat::Text)]
     format: PlanFormat,
+    /// List the independent tasks (stage × scene batch) with keys and dependencies, as
+    /// `run-task` and `export` number them.
+    #[arg(long)]
+    tasks: bool,
 }
 
 #[derive(Debug, Args)]
@@ -124,9 +208,12 @@ struct GcArgs {
     /// The pipeline files whose artefacts are kept.
     #[arg(required = true)]
     files: Vec<PathBuf>,
-    /// Use this artefact store directory instead of the first file's [store] path.
+    /// Use this artefact store (directory or URL) instead of the first file's [store].
+    #[arg(long, value_name = "DIR|URL")]
+    store: Option<String>,
+    /// With an object store: the local cache directory.
     #[arg(long, value_name = "DIR")]
-    store: Option<PathBuf>,
+    cache_dir: Option<PathBuf>,
     /// List what would be removed, remove nothing.
     #[arg(long)]
     dry_run: bool,
@@ -246,9 +333,28 @@ fn load(registry: &Registry, c: &Common) -> Result<PipelineSpec, Fail> {
     let mut spec =
         config::load(&c.file, &c.set, registry).map_err(|e| Fail::Usage(e.to_string()))?;
     if let Some(s) = &c.store {
-        spec.store_path.clone_from(s);
+        if is_url(s) {
+            spec.store_url = Some(s.clone());
+        } else {
+            spec.store_path = PathBuf::from(s);
+            spec.store_url = None;
+        }
+    }
+    if let Some(d) = &c.cache_dir {
+        spec.store_path.clone_from(d);
     }
     Ok(spec)
+}
+
+/// The store a pipeline names: its object-store URL (with the store path as local cache) or
+/// its directory.
+fn open_store(spec: &PipelineSpec) -> Result<Box<dyn Store>, Fail> {
+    match &spec.store_url {
+        Some(url) => Ok(Box::new(
+            RemoteStore::open(url, &spec.store_path).map_err(|e| Fail::Usage(e.to_string()))?,
+        )),
+        None => Ok(Box::new(LocalStore::new(&spec.store_path))),
+    }
 }
 
 fn out() -> std::io::StdoutLock<'static> {
@@ -262,13 +368,15 @@ fn dispatch(registry: &Registry, cli: Cli) -> Result<ExitCode, Fail> {
         Command::Status(a) => cmd_status(registry, &a),
         Command::Config(ConfigCmd::Show(c)) => cmd_config_show(registry, &c),
         Command::Gc(a) => cmd_gc(registry, &a, cli.quiet),
+        Command::RunTask(a) => cmd_run_task(registry, &a, cli.quiet),
+        Command::Export(a) => cmd_export(registry, &a),
     }
 }
 
 fn cmd_run(registry: &Registry, a: &RunArgs, quiet: bool) -> Result<ExitCode, Fail> {
     let spec = load(registry, &a.common)?;
-    let store = LocalStore::new(&spec.store_path);
-    let engine = Engine::new(&spec, &store);
+    let store = open_store(&spec)?;
+    let engine = Engine::new(&spec, store.as_ref());
     if a.dry_run {
         let report = engine.inspect()?;
         if a.json {
@@ -289,6 +397,7 @@ fn cmd_run(registry: &Registry, a: &RunArgs, quiet: bool) -> Result<ExitCode, Fa
         } else {
             Verify::Sizes
         },
+        task: None,
     };
     let report = engine.run(&opts)?;
     let exported = export_artefacts(&spec, &report);
@@ -437,6 +546,8 @@ fn state_word(st: &JobStatus) -> &'static str {
         JobStatus::Failed => "failed",
         JobStatus::Skipped => "skipped",
         JobStatus::Pending => "pending",
+        JobStatus::Keyed => "keyed",
+        JobStatus::Missing => "missing",
     }
 }
 
@@ -481,8 +592,25 @@ fn write_plan_text(
 
 fn cmd_plan(registry: &Registry, a: &PlanArgs) -> Result<ExitCode, Fail> {
     let spec = load(registry, &a.common)?;
-    let store = LocalStore::new(&spec.store_path);
-    let report = Engine::new(&spec, &store).inspect()?;
+    let store = open_store(&spec)?;
+    let report = Engine::new(&spec, store.as_ref()).inspect()?;
+    if a.tasks {
+        let plan = crate::tasks::plan(&spec, &report);
+        return match a.format {
+            PlanFormat::Json => {
+                write_json(&plan)?;
+                Ok(ExitCode::SUCCESS)
+            }
+            PlanFormat::Text => {
+                let mut o = out();
+                write_tasks_text(&mut o, &plan)?;
+                Ok(ExitCode::SUCCESS)
+            }
+            PlanFormat::Dot => Err(Fail::Usage(
+                "plan --tasks writes text or json, not dot".into(),
+            )),
+        };
+    }
     let mut o = out();
     match a.format {
         PlanFormat::Text => write_plan_text(&mut o, &spec, &report)?,
@@ -541,8 +669,8 @@ fn cmd_plan(registry: &Registry, a: &PlanArgs) -> Result<ExitCode, Fail> {
 
 fn cmd_status(registry: &Registry, a: &StatusArgs) -> Result<ExitCode, Fail> {
     let spec = load(registry, &a.common)?;
-    let store = LocalStore::new(&spec.store_path);
-    let report = Engine::new(&spec, &store).inspect()?;
+    let store = open_store(&spec)?;
+    let report = Engine::new(&spec, store.as_ref()).inspect()?;
     if a.json {
         write_json(&report)?;
         return Ok(ExitCode::SUCCESS);
@@ -588,8 +716,8 @@ fn cmd_status(registry: &Registry, a: &StatusArgs) -> Result<ExitCode, Fail> {
 
 fn cmd_config_show(registry: &Registry, c: &Common) -> Result<ExitCode, Fail> {
     let spec = load(registry, c)?;
-    let store = LocalStore::new(&spec.store_path);
-    let report = Engine::new(&spec, &store).inspect()?;
+    let store = open_store(&spec)?;
+    let report = Engine::new(&spec, store.as_ref()).inspect()?;
     let text = toml::to_string_pretty(&spec.resolved).map_err(|e| Fail::Other(e.to_string()))?;
     let mut o = out();
     writeln!(
@@ -618,31 +746,34 @@ fn cmd_config_show(registry: &Registry, c: &Common) -> Result<ExitCode, Fail> {
 
 fn cmd_gc(registry: &Registry, a: &GcArgs, quiet: bool) -> Result<ExitCode, Fail> {
     let mut keep = BTreeSet::new();
-    let mut store_path: Option<PathBuf> = a.store.clone();
+    let mut first: Option<PipelineSpec> = None;
     for f in &a.files {
         let c = Common {
             file: f.clone(),
             set: vec![],
             store: a.store.clone(),
+            cache_dir: a.cache_dir.clone(),
         };
         let spec = load(registry, &c)?;
-        let sp = store_path.get_or_insert_with(|| spec.store_path.clone());
-        if !same_dir(sp, &spec.store_path) {
+        if let Some(fs) = &first
+            && !same_store(fs, &spec)
+        {
             return Err(Fail::Usage(format!(
                 "{} uses store {}, not {}; run gc once per store (or pass --store)",
                 f.display(),
-                spec.store_path.display(),
-                sp.display()
+                store_name(&spec),
+                store_name(fs)
             )));
         }
-        let store = LocalStore::new(sp.clone());
-        let report = Engine::new(&spec, &store).inspect()?;
+        let store = open_store(&spec)?;
+        let report = Engine::new(&spec, store.as_ref()).inspect()?;
         keep.extend(crate::runner::referenced_keys(&report));
+        first.get_or_insert(spec);
     }
-    let Some(store_path) = store_path else {
+    let Some(spec) = first else {
         return Ok(ExitCode::SUCCESS);
     };
-    let store = LocalStore::new(store_path);
+    let store = open_store(&spec)?;
     let _lock = if a.dry_run {
         None
     } else {
@@ -674,6 +805,353 @@ fn cmd_gc(registry: &Registry, a: &GcArgs, quiet: bool) -> Result<ExitCode, Fail
         );
     }
     Ok(ExitCode::SUCCESS)
+}
+
+fn store_name(spec: &PipelineSpec) -> String {
+    spec.store_url
+        .clone()
+        .unwrap_or_else(|| spec.store_path.display().to_string())
+}
+
+fn same_store(a: &PipelineSpec, b: &PipelineSpec) -> bool {
+    match (&a.store_url, &b.store_url) {
+        (Some(x), Some(y)) => x.trim_end_matches('/') == y.trim_end_matches('/'),
+        (None, None) => same_dir(&a.store_path, &b.store_path),
+        _ => false,
+    }
+}
+
+/// The task index from the flag or the scheduler's environment.
+fn task_index(flag: Option<usize>) -> Result<Option<(usize, &'static str)>, Fail> {
+    if let Some(i) = flag {
+        return Ok(Some((i, "--index")));
+    }
+    for var in [
+        "SLURM_ARRAY_TASK_ID",
+        "JOB_COMPLETION_INDEX",
+        "AWS_BATCH_JOB_ARRAY_INDEX",
+    ] {
+        if let Ok(v) = std::env::var(var) {
+            let i = v.trim().parse::<usize>().map_err(|_| {
+                Fail::Usage(format!("${var} is {v:?}, not a task index (a whole number)"))
+            })?;
+            return Ok(Some((i, var)));
+        }
+    }
+    Ok(None)
+}
+
+fn cmd_run_task(registry: &Registry, a: &RunTaskArgs, quiet: bool) -> Result<ExitCode, Fail> {
+    let spec = load(registry, &a.common)?;
+    let index = task_index(a.index)?;
+    let task = match (&a.stage, index) {
+        (Some(stage), i) => crate::tasks::by_stage(&spec, stage, i.map(|(i, _)| i)),
+        (None, Some((i, from))) => crate::tasks::by_index(&spec, i).map_err(|e| format!("{from}: {e}")),
+        (None, None) => Err(
+            "which task? give --index N (see `affmap plan FILE --tasks`), or run under a job \
+             array that sets SLURM_ARRAY_TASK_ID, JOB_COMPLETION_INDEX or \
+             AWS_BATCH_JOB_ARRAY_INDEX"
+                .to_owned(),
+        ),
+    }
+    .map_err(Fail::Usage)?;
+    let label = match task.batch {
+        Some(b) => format!(
+            "task {} ({} batch {b}/{})",
+            crate::tasks::index_of(&spec, &task.stage, task.batch).unwrap_or_default(),
+            task.stage,
+            task.batches
+        ),
+        None => format!(
+            "task {} ({})",
+            crate::tasks::index_of(&spec, &task.stage, None).unwrap_or_default(),
+            task.stage
+        ),
+    };
+    let store = open_store(&spec)?;
+    let engine = Engine::new(&spec, store.as_ref());
+    let mut opts = RunOptions {
+        jobs: a.jobs,
+        force: BTreeSet::new(),
+        wait_for_lock: true,
+        quiet,
+        verify: if a.verify {
+            Verify::Hashes
+        } else {
+            Verify::Sizes
+        },
+        task: Some(crate::runner::TaskSelection {
+            probe: true,
+            ..task.clone()
+        }),
+    };
+    // First only look the task's own outputs up: a finished task exits at once, without
+    // fetching what it would read.
+    let probe = engine.run(&opts)?;
+    let own = |r: &RunReport| -> Vec<JobStatus> {
+        r.stage(&task.stage)
+            .map(|s| s.jobs.iter().map(|j| j.cache.clone()).collect())
+            .unwrap_or_default()
+    };
+    let probe_jobs = own(&probe);
+    let sources_ok = probe
+        .stages
+        .iter()
+        .filter(|s| s.name != task.stage)
+        .all(|s| s.jobs.iter().all(|j| j.cache != JobStatus::Missing));
+    if sources_ok
+        && probe_jobs.iter().all(|c| *c == JobStatus::Hit)
+        && (task.batch.is_some() || !probe_jobs.is_empty())
+    {
+        if let Err(e) = export_artefacts(&spec, &probe) {
+            eprintln!("error: {e}");
+            return Ok(ExitCode::from(EXIT_FAILED));
+        }
+        if a.json {
+            write_json(&probe)?;
+        }
+        if !quiet {
+            eprintln!("{}: {label}: every output is in the store already", spec.name);
+        }
+        return Ok(ExitCode::SUCCESS);
+    }
+    opts.task = Some(task.clone());
+    let t0 = std::time::Instant::now();
+    let report = loop {
+        let report = engine.run(&opts)?;
+        let missing = missing_inputs(&spec, &report);
+        if missing.is_empty() || t0.elapsed().as_secs() >= a.wait_for_inputs {
+            break report;
+        }
+        tracing::info!(
+            "{label}: {} input artefacts not in the store yet; waiting for them",
+            missing.len()
+        );
+        std::thread::sleep(std::time::Duration::from_secs(
+            10.min(a.wait_for_inputs.saturating_sub(t0.elapsed().as_secs()).max(1)),
+        ));
+    };
+    if a.json {
+        write_json(&report)?;
+    }
+    let missing = missing_inputs(&spec, &report);
+    if !missing.is_empty() {
+        eprintln!(
+            "error: {label}: {} input artefact(s) are not in the store {}:",
+            missing.len(),
+            report.store
+        );
+        for m in &missing {
+            eprintln!("  {m}");
+        }
+        eprintln!("  run the tasks that produce them first (affmap plan FILE --tasks lists them)");
+        return Ok(ExitCode::from(EXIT_MISSING_INPUT));
+    }
+    let mut permanent = true;
+    let mut failed = false;
+    for s in &report.stages {
+        for j in &s.jobs {
+            let at = match &j.scene {
+                Some(sc) => format!("stage {:?}, scene {sc:?}", s.name),
+                None => format!("stage {:?}", s.name),
+            };
+            if j.cache == JobStatus::Failed {
+                failed = true;
+                permanent &= j.permanent;
+                let kind = if j.permanent { "permanent" } else { "transient" };
+                eprintln!(
+                    "error: {label}: {at} ({kind}): {}",
+                    j.error.as_deref().unwrap_or("failed")
+                );
+            }
+        }
+    }
+    let exported = if failed {
+        Ok(())
+    } else {
+        export_artefacts(&spec, &report)
+    };
+    if let Err(e) = &exported {
+        eprintln!("error: {e}");
+        failed = true;
+        permanent = false;
+    }
+    if !quiet {
+        eprintln!("{}: {label}: {}", spec.name, summary_line(&report));
+    }
+    Ok(if !failed && report.ok {
+        ExitCode::SUCCESS
+    } else if failed && permanent {
+        ExitCode::from(EXIT_PERMANENT)
+    } else {
+        ExitCode::from(EXIT_FAILED)
+    })
+}
+
+fn cmd_export(registry: &Registry, a: &ExportArgs) -> Result<ExitCode, Fail> {
+    let spec = load(registry, &a.common)?;
+    let file = std::fs::canonicalize(&a.common.file).map_err(|e| {
+        Fail::Usage(format!("{}: {e}", a.common.file.display()))
+    })?;
+    // What every task must be given to see the same pipeline as this command.
+    let mut args: Vec<String> = Vec::new();
+    for o in &a.common.set {
+        args.push("-P".into());
+        args.push(o.to_string());
+    }
+    if let Some(url) = &spec.store_url {
+        args.push("--store".into());
+        args.push(url.clone());
+    }
+    let text = match a.target {
+        ExportTarget::Slurm => {
+            let affmap = match &a.affmap {
+                Some(p) => p.clone(),
+                None => std::env::current_exe()
+                    .and_then(std::fs::canonicalize)
+                    .map_err(|e| Fail::Other(format!("cannot find the affmap binary: {e}")))?
+                    .display()
+                    .to_string(),
+            };
+            if spec.store_url.is_none() {
+                // A directory store works when every node mounts it at the same path.
+                args.push("--store".into());
+                args.push(
+                    std::path::absolute(&spec.store_path)
+                        .unwrap_or_else(|_| spec.store_path.clone())
+                        .display()
+                        .to_string(),
+                );
+            } else if a.common.cache_dir.is_some() {
+                args.push("--cache-dir".into());
+                args.push(
+                    std::path::absolute(&spec.store_path)
+                        .unwrap_or_else(|_| spec.store_path.clone())
+                        .display()
+                        .to_string(),
+                );
+            }
+            let log_dir = a
+                .log_dir
+                .clone()
+                .unwrap_or_else(|| spec.base_dir.join(".affmap/slurm"));
+            crate::export::slurm_script(
+                &spec,
+                &crate::export::SlurmOptions {
+                    affmap,
+                    file,
+                    args,
+                    sbatch_args: a.sbatch_arg.clone(),
+                    log_dir: std::path::absolute(&log_dir).unwrap_or(log_dir),
+                },
+            )
+        }
+        ExportTarget::K8s => {
+            let text = std::fs::read_to_string(&file)
+                .map_err(|e| Fail::Usage(format!("{}: {e}", file.display())))?;
+            let rel = file
+                .strip_prefix(std::env::current_dir().unwrap_or_default())
+                .map(Path::to_path_buf)
+                .unwrap_or_else(|_| PathBuf::from(file.file_name().unwrap_or_default()));
+            crate::export::k8s_manifest(
+                &spec,
+                &crate::export::K8sOptions {
+                    affmap: a.affmap.clone().unwrap_or_else(|| "affmap".into()),
+                    image: a.image.clone(),
+                    workdir: a.workdir.clone(),
+                    pipeline_rel: rel.display().to_string(),
+                    pipeline_text: text,
+                    args,
+                    env_secret: a.env_secret.clone(),
+                },
+            )
+        }
+    };
+    match &a.output {
+        Some(p) => {
+            crate::cache::store::write_atomic(p, text.as_bytes())
+                .map_err(|e| Fail::Other(e.to_string()))?;
+            #[cfg(unix)]
+            if matches!(a.target, ExportTarget::Slurm) {
+                use std::os::unix::fs::PermissionsExt as _;
+                let _ = std::fs::set_permissions(p, std::fs::Permissions::from_mode(0o755));
+            }
+        }
+        None => {
+            let mut o = out();
+            o.write_all(text.as_bytes())?;
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// "stage X scene Y (key K), made by task N" for every missing input of a task run.
+fn missing_inputs(spec: &PipelineSpec, r: &RunReport) -> Vec<String> {
+    let mut out = Vec::new();
+    for s in &r.stages {
+        for j in s.jobs.iter().filter(|j| j.cache == JobStatus::Missing) {
+            let producer = match &j.scene {
+                None => crate::tasks::index_of(spec, &s.name, None)
+                    .map(|i| format!(", made by task {i}"))
+                    .unwrap_or_default(),
+                Some(_) => format!(", made by one of the {} tasks of stage {:?}", spec.scene_batches, s.name),
+            };
+            let key = j.key.as_ref().map_or("-", |k| k.short());
+            let why = if j.reasons.is_empty() {
+                String::new()
+            } else {
+                format!(": {}", j.reasons.join("; "))
+            };
+            match &j.scene {
+                Some(sc) => out.push(format!(
+                    "stage {:?}, scene {sc:?} (key {key}){producer}{why}",
+                    s.name
+                )),
+                None => out.push(format!("stage {:?} (key {key}){producer}{why}", s.name)),
+            }
+        }
+    }
+    out
+}
+
+fn write_tasks_text(
+    o: &mut impl std::io::Write,
+    plan: &crate::tasks::TaskPlan,
+) -> std::io::Result<()> {
+    writeln!(
+        o,
+        "pipeline {} ({}), store {}: {} tasks ({} per per-scene stage)",
+        plan.pipeline,
+        plan.file.display(),
+        plan.store,
+        plan.tasks.len(),
+        plan.scene_batches
+    )?;
+    for t in &plan.tasks {
+        let what = match t.batch {
+            Some(b) => format!("{} batch {b}", t.stage),
+            None => t.stage.clone(),
+        };
+        let deps = if t.deps.is_empty() {
+            String::new()
+        } else {
+            format!(
+                " after {}",
+                t.deps
+                    .iter()
+                    .map(ToString::to_string)
+                    .collect::<Vec<_>>()
+                    .join(",")
+            )
+        };
+        let scenes = t
+            .scenes
+            .as_ref()
+            .map(|s| format!(" [{}]", s.join(", ")))
+            .unwrap_or_default();
+        writeln!(o, "{:>4} {what} ({}): {}{deps}{scenes}", t.index, t.kind, t.state)?;
+    }
+    Ok(())
 }
 
 fn same_dir(a: &Path, b: &Path) -> bool {

@@ -8,6 +8,8 @@
 //!   [`stage::Registry`] of kinds.
 //! - [`cache`] computes keys, stores artefacts atomically and explains re-runs.
 //! - [`runner`] walks the DAG: keys, cache lookups, parallel execution, reports.
+//! - [`tasks`] cuts a pipeline into tasks (stage × scene batch) for cluster schedulers;
+//!   [`export`] writes Slurm and Kubernetes job definitions that run them.
 //! - [`cli`] is the `affmap` command line as a library function.
 //!
 //! This crate knows nothing about point clouds or SVMs; `stages` depends on it, never the
@@ -16,10 +18,12 @@
 pub mod cache;
 pub mod cli;
 pub mod config;
+pub mod export;
 pub mod graph;
 pub mod hint;
 pub mod progress;
 pub mod runner;
 pub mod stage;
+pub mod tasks;
 
 pub use stage::{Input, Mode, ParamError, Registry, RunSummary, Slot, Stage, StageCtx, StageError};

@@ -46,6 +46,40 @@ pub struct RunOptions {
     pub quiet: bool,
     /// How thoroughly cached entries are checked before reuse.
     pub verify: Verify,
+    /// Run one task only (`run-task`): its jobs run, the artefacts they read are looked up
+    /// (never built), the rest of their ancestry is only keyed.
+    pub task: Option<TaskSelection>,
+}
+
+/// One task of a task plan: a stage, and for a per-scene stage one batch of its scenes.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TaskSelection {
+    /// The stage instance.
+    pub stage: String,
+    /// The batch (per-scene stages): scene i of the sorted scene list is in batch
+    /// i mod `batches`.
+    pub batch: Option<usize>,
+    /// How many batches a per-scene stage is cut into.
+    pub batches: usize,
+    /// Only look the task's own jobs up (used first, so that a task whose outputs exist
+    /// exits without fetching its inputs).
+    pub probe: bool,
+}
+
+/// Which batch scene number `index` (in sorted order) falls in.
+pub fn batch_of(index: usize, batches: usize) -> usize {
+    index % batches.max(1)
+}
+
+/// What a job is to a walk restricted to one task.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Role {
+    /// Compute its key only (an ancestor nobody reads directly).
+    Keys,
+    /// Look it up; it must be in the store (an input of the task, or a dataset source).
+    Need,
+    /// Run it (unless cached).
+    Run,
 }
 
 impl Default for RunOptions {
@@ -56,6 +90,7 @@ impl Default for RunOptions {
             wait_for_lock: true,
             quiet: false,
             verify: Verify::Sizes,
+            task: None,
         }
     }
 }
@@ -76,6 +111,10 @@ pub enum JobStatus {
     Skipped,
     /// Inspect mode: the key cannot be computed until an upstream generator has run.
     Pending,
+    /// Task mode: an ancestor whose key was computed; the store was not consulted.
+    Keyed,
+    /// Task mode: an artefact the task reads is not in the store.
+    Missing,
 }
 
 /// One job's record.
@@ -100,6 +139,10 @@ pub struct JobReport {
     /// The error, for failed jobs.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub error: Option<String>,
+    /// For failed jobs: whether the failure is permanent (bad input data, a bug) rather than
+    /// transient (I/O), i.e. whether a retry is pointless.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub permanent: bool,
     /// Warnings the stage recorded.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub warnings: Vec<String>,
@@ -119,6 +162,7 @@ impl JobReport {
             outputs: BTreeMap::new(),
             reasons: vec![],
             error: None,
+            permanent: false,
             warnings: vec![],
             key_inputs: None,
             entry: None,
@@ -174,7 +218,7 @@ impl RunReport {
 /// Resolved inputs of one job, by slot.
 type JobInputs = BTreeMap<&'static str, Input>;
 /// A job ready to look up or run.
-type ReadyJob<'s> = (&'s StageSpec, Option<String>, KeyInputs, JobInputs);
+type ReadyJob<'s> = (&'s StageSpec, Option<String>, KeyInputs, JobInputs, Role);
 
 /// A resolved scene: where its source is and its content hash.
 #[derive(Debug, Clone)]
@@ -251,7 +295,7 @@ impl<'a> Engine<'a> {
     pub fn inspect(&self) -> Result<RunReport, RunError> {
         let t0 = Instant::now();
         let bars = Bars::new(true);
-        let walk = self.walk(&Mode2::Inspect, &bars, None)?;
+        let walk = self.walk(&Mode2::Inspect, &bars, None, None)?;
         let _ = self.hasher.save();
         Ok(self.report(walk, t0))
     }
@@ -272,15 +316,32 @@ impl<'a> Engine<'a> {
                 });
             }
         }
-        let _lock = self.store.lock(opts.wait_for_lock, &|holder| {
+        let on_wait = |holder: &str| {
             tracing::warn!(
                 "waiting for the artefact store lock held by pid {holder}: {}",
                 self.store.location()
             );
-        })?;
-        let cleaned = self.store.clean_staging()?;
-        if cleaned > 0 {
-            tracing::info!("removed {cleaned} unfinished entries left by an interrupted run");
+        };
+        // Tasks on one machine share the lock (and leave staging alone: another task may be
+        // building there); a whole run holds it alone.
+        let _lock = if opts.task.is_some() {
+            self.store.lock_shared(opts.wait_for_lock, &on_wait)?
+        } else {
+            let lock = self.store.lock(opts.wait_for_lock, &on_wait)?;
+            let cleaned = self.store.clean_staging()?;
+            if cleaned > 0 {
+                tracing::info!("removed {cleaned} unfinished entries left by an interrupted run");
+            }
+            lock
+        };
+        if let Some(t) = &opts.task
+            && self.spec.stage(&t.stage).is_none()
+        {
+            return Err(RunError::UnknownStage {
+                name: t.stage.clone(),
+                hint: crate::hint::DidYouMean::new(&t.stage, self.spec.stage_names()),
+                stages: self.spec.stage_names().collect::<Vec<_>>().join(", "),
+            });
         }
         let threads = if opts.jobs == 0 {
             std::thread::available_parallelism().map_or(1, std::num::NonZero::get)
@@ -298,7 +359,7 @@ impl<'a> Engine<'a> {
             force: opts.force.clone(),
             verify: opts.verify,
         };
-        let walk = self.walk(&mode, &bars, Some(&pool))?;
+        let walk = self.walk(&mode, &bars, Some(&pool), opts.task.as_ref())?;
         drop(bars);
         self.hasher.save()?;
         Ok(self.report(walk, t0))
@@ -337,7 +398,9 @@ impl<'a> Engine<'a> {
                 jobs,
             });
         }
-        let ok = !counts.contains_key("failed") && !counts.contains_key("skipped");
+        let ok = !counts.contains_key("failed")
+            && !counts.contains_key("skipped")
+            && !counts.contains_key("missing");
         RunReport {
             pipeline: self.spec.name.clone(),
             file: self.spec.file.clone(),
@@ -703,19 +766,86 @@ impl<'a> Engine<'a> {
         }
     }
 
+    /// For a task: every stage it needs walked, with the stages it reads directly.
+    fn task_scope(&self, t: &TaskSelection) -> (BTreeSet<String>, BTreeSet<String>) {
+        let mut closure = BTreeSet::new();
+        let mut todo = vec![t.stage.clone()];
+        while let Some(n) = todo.pop() {
+            if closure.insert(n.clone())
+                && let Some(s) = self.spec.stage(&n)
+            {
+                todo.extend(s.deps.iter().cloned());
+            }
+        }
+        let mut direct: BTreeSet<String> = self
+            .spec
+            .stage(&t.stage)
+            .map(|s| s.deps.iter().cloned().collect())
+            .unwrap_or_default();
+        // Scene lists and labels made by a stage are read from its artefact.
+        for src in [Some(&self.spec.scenes), self.spec.labels.as_ref()]
+            .into_iter()
+            .flatten()
+        {
+            if let Source::Stage { stage, .. } = src
+                && closure.contains(stage)
+            {
+                direct.insert(stage.clone());
+            }
+        }
+        (closure, direct)
+    }
+
+    fn role(
+        &self,
+        t: &TaskSelection,
+        direct: &BTreeSet<String>,
+        s: &StageSpec,
+        scene_index: Option<usize>,
+    ) -> Role {
+        let target = self.spec.stage(&t.stage);
+        let target_per_scene = target.is_some_and(|x| x.mode == Mode::PerScene);
+        let in_batch = |i: Option<usize>| match (i, t.batch) {
+            (Some(i), Some(b)) => batch_of(i, t.batches) == b,
+            _ => true,
+        };
+        if s.name == t.stage {
+            return if t.probe { Role::Need } else { Role::Run };
+        }
+        let is_source = matches!(&self.spec.scenes, Source::Stage { stage, .. } if *stage == s.name)
+            || matches!(&self.spec.labels, Some(Source::Stage { stage, .. }) if *stage == s.name);
+        if is_source {
+            return Role::Need;
+        }
+        if t.probe || !direct.contains(&s.name) {
+            return Role::Keys;
+        }
+        if s.mode == Mode::PerScene && target_per_scene && !in_batch(scene_index) {
+            return Role::Keys;
+        }
+        Role::Need
+    }
+
     fn walk(
         &self,
         mode: &Mode2,
         bars: &Bars,
         pool: Option<&rayon::ThreadPool>,
+        task: Option<&TaskSelection>,
     ) -> Result<Walk, RunError> {
         let mut walk = Walk::default();
+        let scope = task.map(|t| self.task_scope(t));
         let max_level = self.spec.stages.iter().map(|s| s.level).max().unwrap_or(0);
         for level in 0..=max_level {
             self.resolve_sources(&mut walk)?;
             // Collect this level's jobs.
             let mut ready: Vec<ReadyJob<'_>> = Vec::new();
             for s in self.spec.stages.iter().filter(|s| s.level == level) {
+                if let Some((closure, _)) = &scope
+                    && !closure.contains(&s.name)
+                {
+                    continue;
+                }
                 walk.stages.entry(s.name.clone()).or_default();
                 let scenes: Vec<Option<String>> = match s.mode {
                     Mode::DatasetWide => vec![None],
@@ -730,10 +860,31 @@ impl<'a> Engine<'a> {
                         }
                     },
                 };
+                let index: BTreeMap<&str, usize> = walk
+                    .scenes
+                    .as_ref()
+                    .map(|sc| sc.keys().enumerate().map(|(i, k)| (k.as_str(), i)).collect())
+                    .unwrap_or_default();
                 for scene in scenes {
-                    let need_paths = matches!(mode, Mode2::Execute { .. });
+                    let role = match (task, &scope) {
+                        (Some(t), Some((_, direct))) => self.role(
+                            t,
+                            direct,
+                            s,
+                            scene.as_deref().and_then(|id| index.get(id).copied()),
+                        ),
+                        _ => Role::Run,
+                    };
+                    if role == Role::Run
+                        && let Some(t) = task
+                        && let (Some(b), Some(id)) = (t.batch, scene.as_deref())
+                        && index.get(id).is_some_and(|&i| batch_of(i, t.batches) != b)
+                    {
+                        continue;
+                    }
+                    let need_paths = matches!(mode, Mode2::Execute { .. }) && role == Role::Run;
                     match self.job_inputs(&walk, s, scene.as_deref(), need_paths) {
-                        Ok((ki, inputs)) => ready.push((s, scene, ki, inputs)),
+                        Ok((ki, inputs)) => ready.push((s, scene, ki, inputs, role)),
                         Err((status, why)) => {
                             // Pending in execute mode means an upstream job did not produce.
                             let status = if need_paths && status == JobStatus::Pending {
@@ -754,15 +905,18 @@ impl<'a> Engine<'a> {
             let results: Vec<(String, Option<String>, JobReport)> = match mode {
                 Mode2::Inspect => ready
                     .into_iter()
-                    .map(|(s, scene, ki, _)| {
-                        let j = self.inspect_job(s, scene.as_deref(), ki)?;
+                    .map(|(s, scene, ki, _, _)| {
+                        let j = self.inspect_job(s, scene.as_deref(), ki, Verify::Sizes)?;
                         Ok((s.name.clone(), scene, j))
                     })
                     .collect::<Result<_, RunError>>()?,
                 Mode2::Execute { force, verify } => {
                     let mut per_stage: BTreeMap<&str, (u64, indicatif::ProgressBar)> =
                         BTreeMap::new();
-                    for (s, _, _, _) in &ready {
+                    for (s, _, _, _, role) in &ready {
+                        if *role != Role::Run {
+                            continue;
+                        }
                         per_stage
                             .entry(s.name.as_str())
                             .or_insert_with(|| (0, indicatif::ProgressBar::hidden()))
@@ -771,7 +925,23 @@ impl<'a> Engine<'a> {
                     for (name, (n, bar)) in &mut per_stage {
                         *bar = bars.stage(name, *n);
                     }
-                    let run_one = |(s, scene, ki, inputs): ReadyJob<'_>| {
+                    let run_one = |(s, scene, ki, inputs, role): ReadyJob<'_>| {
+                        match role {
+                            Role::Keys => {
+                                let mut j = JobReport::new(scene.clone(), JobStatus::Keyed);
+                                j.key = Some(ki.key());
+                                j.key_inputs = Some(ki);
+                                return Ok((s.name.clone(), scene, j));
+                            }
+                            Role::Need => {
+                                let mut j = self.inspect_job(s, scene.as_deref(), ki, *verify)?;
+                                if j.cache != JobStatus::Hit {
+                                    j.cache = JobStatus::Missing;
+                                }
+                                return Ok((s.name.clone(), scene, j));
+                            }
+                            Role::Run => {}
+                        }
                         let bar = per_stage.get(s.name.as_str()).map(|(_, b)| b.clone());
                         let j = self.execute_job(
                             s,
@@ -809,6 +979,7 @@ impl<'a> Engine<'a> {
         s: &StageSpec,
         scene: Option<&str>,
         ki: KeyInputs,
+        verify: Verify,
     ) -> Result<JobReport, RunError> {
         let key = ki.key();
         let id = ArtefactId {
@@ -816,7 +987,7 @@ impl<'a> Engine<'a> {
             key: key.clone(),
         };
         let mut j = JobReport::new(scene.map(str::to_owned), JobStatus::Stale);
-        match self.store.lookup(&id, Verify::Sizes)? {
+        match self.store.lookup(&id, verify)? {
             Lookup::Hit(e) => {
                 j.cache = JobStatus::Hit;
                 j.outputs = outputs_of(s, &e);
@@ -916,6 +1087,7 @@ impl<'a> Engine<'a> {
                 let msg = e.to_string();
                 tracing::error!("{label}: failed: {msg}");
                 j.cache = JobStatus::Failed;
+                j.permanent = !matches!(e, crate::stage::StageError::Io { .. });
                 j.error = Some(msg);
                 return Ok(j);
             }
@@ -932,6 +1104,7 @@ impl<'a> Engine<'a> {
                 );
                 tracing::error!("{label}: {msg}");
                 j.cache = JobStatus::Failed;
+                j.permanent = true;
                 j.error = Some(msg);
                 return Ok(j);
             }
@@ -947,6 +1120,7 @@ impl<'a> Engine<'a> {
             warnings: ctx.warnings,
             duration_secs: secs,
             key_inputs: ki,
+            upload: None,
         };
         if force {
             // --force replaces what is there (publishing alone keeps an existing entry).

@@ -15,6 +15,7 @@
 pub mod dirty;
 pub mod hash;
 pub mod key;
+pub mod remote;
 pub mod store;
 
 /// Why the store could not be used.
@@ -41,6 +42,25 @@ pub enum CacheError {
         path: std::path::PathBuf,
         /// Who holds it, as written in the lock file.
         holder: String,
+    },
+    /// The store URL is unusable.
+    #[error("artefact store {url:?}: {why}")]
+    Config {
+        /// The URL given.
+        url: String,
+        /// What is wrong with it.
+        why: String,
+    },
+    /// An object-store request failed (after the client's retries).
+    #[error("artefact store: {op} {location} failed: {source}")]
+    Remote {
+        /// What was being done.
+        op: &'static str,
+        /// The object's URL.
+        location: String,
+        /// Why.
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
     },
     /// Writing JSON failed (a bug).
     #[error("artefact store: cannot serialise {what}: {source} (this is a bug in affmap-pipeline)")]

@@ -87,6 +87,9 @@ pub struct Manifest {
     pub duration_secs: f64,
     /// What the key was computed from.
     pub key_inputs: KeyInputs,
+    /// On object storage: the upload (under the entry's `uploads/`) this manifest commits.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub upload: Option<String>,
 }
 
 impl Manifest {
@@ -175,6 +178,12 @@ pub trait Store: Send + Sync {
     /// # Errors
     /// If the lock is held and `wait` is false, or the lock file cannot be opened.
     fn lock(&self, wait: bool, on_wait: &dyn Fn(&str)) -> Result<StoreLock, CacheError>;
+    /// Take the run lock shared: many holders at once (concurrent `run-task` workers on one
+    /// machine), none while an exclusive holder (`run`, `gc`) has it.
+    ///
+    /// # Errors
+    /// As [`Store::lock`].
+    fn lock_shared(&self, wait: bool, on_wait: &dyn Fn(&str)) -> Result<StoreLock, CacheError>;
     /// Look an entry up.
     ///
     /// # Errors
@@ -307,8 +316,55 @@ impl LocalStore {
     }
 }
 
+impl LocalStore {
+    fn take_lock(
+        &self,
+        shared: bool,
+        wait: bool,
+        on_wait: &dyn Fn(&str),
+    ) -> Result<StoreLock, CacheError> {
+        std::fs::create_dir_all(&self.root)
+            .map_err(|e| CacheError::io("create directory", &self.root, e))?;
+        let path = self.root.join("lock");
+        let mut file = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(&path)
+            .map_err(|e| CacheError::io("open", &path, e))?;
+        let tried = if shared {
+            file.try_lock_shared()
+        } else {
+            file.try_lock()
+        };
+        match tried {
+            Ok(()) => {}
+            Err(std::fs::TryLockError::WouldBlock) => {
+                let holder = std::fs::read_to_string(&path)
+                    .unwrap_or_default()
+                    .trim()
+                    .to_owned();
+                if !wait {
+                    return Err(CacheError::Locked { path, holder });
+                }
+                on_wait(&holder);
+                let got = if shared { file.lock_shared() } else { file.lock() };
+                got.map_err(|e| CacheError::io("lock", &path, e))?;
+            }
+            Err(std::fs::TryLockError::Error(e)) => return Err(CacheError::io("lock", &path, e)),
+        }
+        if !shared {
+            file.set_len(0)
+                .map_err(|e| CacheError::io("write", &path, e))?;
+            let _ = write!(file, "{}", std::process::id());
+        }
+        Ok(StoreLock { _file: file })
+    }
+}
+
 /// Make a name safe as one path component.
-fn sanitise(s: &str) -> String {
+pub(crate) fn sanitise(s: &str) -> String {
     s.chars()
         .map(|c| {
             if c.is_ascii_alphanumeric() || "-_.".contains(c) {
@@ -370,35 +426,11 @@ impl Store for LocalStore {
     }
 
     fn lock(&self, wait: bool, on_wait: &dyn Fn(&str)) -> Result<StoreLock, CacheError> {
-        std::fs::create_dir_all(&self.root)
-            .map_err(|e| CacheError::io("create directory", &self.root, e))?;
-        let path = self.root.join("lock");
-        let mut file = std::fs::OpenOptions::new()
-            .read(true)
-            .write(true)
-            .create(true)
-            .truncate(false)
-            .open(&path)
-            .map_err(|e| CacheError::io("open", &path, e))?;
-        match file.try_lock() {
-            Ok(()) => {}
-            Err(std::fs::TryLockError::WouldBlock) => {
-                let holder = std::fs::read_to_string(&path)
-                    .unwrap_or_default()
-                    .trim()
-                    .to_owned();
-                if !wait {
-                    return Err(CacheError::Locked { path, holder });
-                }
-                on_wait(&holder);
-                file.lock().map_err(|e| CacheError::io("lock", &path, e))?;
-            }
-            Err(std::fs::TryLockError::Error(e)) => return Err(CacheError::io("lock", &path, e)),
-        }
-        file.set_len(0)
-            .map_err(|e| CacheError::io("write", &path, e))?;
-        let _ = write!(file, "{}", std::process::id());
-        Ok(StoreLock { _file: file })
+        self.take_lock(false, wait, on_wait)
+    }
+
+    fn lock_shared(&self, wait: bool, on_wait: &dyn Fn(&str)) -> Result<StoreLock, CacheError> {
+        self.take_lock(true, wait, on_wait)
     }
 
     fn lookup(&self, id: &ArtefactId, verify: Verify) -> Result<Lookup, CacheError> {
@@ -610,6 +642,7 @@ mod tests {
                 scene: None,
                 inputs: BTreeMap::new(),
             },
+            upload: None,
         }
     }
 

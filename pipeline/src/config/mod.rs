@@ -164,8 +164,12 @@ pub struct PipelineSpec {
     pub base_dir: PathBuf,
     /// The pipeline name.
     pub name: String,
-    /// The store directory.
+    /// The store directory (with `store_url`: the local cache).
     pub store_path: PathBuf,
+    /// The object-store URL, when artefacts live on object storage.
+    pub store_url: Option<String>,
+    /// Tasks per per-scene stage (`[tasks] scene_batches`).
+    pub scene_batches: usize,
     /// The scene source.
     pub scenes: Source,
     /// The label source.
@@ -194,6 +198,14 @@ pub struct Override {
     pub path: Vec<String>,
     /// The value, parsed as a TOML value (a bare word that is not valid TOML is a string).
     pub value: toml::Value,
+}
+
+impl fmt::Display for Override {
+    /// As given on the command line: `path=value`, the value written as TOML (so it parses
+    /// back to the same type).
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}={}", self.path.join("."), self.value)
+    }
 }
 
 impl std::str::FromStr for Override {
@@ -475,6 +487,27 @@ pub fn load_str(
         );
     }
     let store_path = base_dir.join(raw.store.path.as_deref().unwrap_or(".affmap/store"));
+    let store_url = raw.store.url.clone();
+    if let Some(u) = &store_url
+        && !crate::cache::remote::is_url(u)
+    {
+        ctx.err(
+            &["store", "url"],
+            false,
+            format!(
+                "store.url {u:?} is not a URL: use s3://bucket/prefix, gs://, az:// or \
+                 file:///dir (a directory goes in store.path)"
+            ),
+        );
+    }
+    let scene_batches = raw.tasks.scene_batches.unwrap_or(4) as usize;
+    if scene_batches == 0 {
+        ctx.err(
+            &["tasks", "scene_batches"],
+            false,
+            "tasks.scene_batches must be at least 1".to_owned(),
+        );
+    }
 
     let scenes = source(&mut ctx, "scenes", Some(&raw.dataset.scenes));
     let labels = raw
@@ -560,6 +593,8 @@ pub fn load_str(
         base_dir,
         name,
         store_path,
+        store_url,
+        scene_batches,
         scenes: scenes.unwrap_or(Source::Files {
             patterns: vec![],
             is_glob: true,

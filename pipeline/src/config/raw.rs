@@ -22,6 +22,9 @@ pub struct PipelineToml {
     /// Where artefacts go.
     #[serde(default)]
     pub store: StoreToml,
+    /// How the pipeline is cut into tasks for a cluster.
+    #[serde(default)]
+    pub tasks: TasksToml,
     /// The stages, by instance name.
     pub stages: BTreeMap<String, StageToml>,
 }
@@ -102,9 +105,24 @@ impl InputToml {
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct StoreToml {
-    /// Store directory relative to the pipeline file (default `.affmap/store`).
+    /// Store directory relative to the pipeline file (default `.affmap/store`); with `url`,
+    /// the local cache of the object store.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub path: Option<String>,
+    /// An object-store URL (`s3://bucket/prefix`, `gs://…`, `az://…`, `file:///dir`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub url: Option<String>,
+}
+
+/// `[tasks]`: how `plan --tasks`, `run-task` and `export` cut the pipeline into tasks.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TasksToml {
+    /// Tasks per per-scene stage; scene i (in sorted order) goes to batch i mod n
+    /// (default 4). Fixed by the file, not by the scene count, so a plan made before a
+    /// generator has run indexes the same tasks as one made after.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scene_batches: Option<u32>,
 }
 
 /// `[stages.<name>]`.

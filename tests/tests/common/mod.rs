@@ -171,3 +171,96 @@ pub fn python_check(script: &str, arg: &Path) {
         text(&py.stderr)
     );
 }
+
+/// The S3-compatible server of `scripts/s3-up.sh` (SeaweedFS on 127.0.0.1), started on first
+/// use; the environment affmap needs to reach it.
+pub fn s3_env() -> &'static Vec<(String, String)> {
+    static ENV: std::sync::OnceLock<Vec<(String, String)>> = std::sync::OnceLock::new();
+    ENV.get_or_init(|| {
+        let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scripts/s3-up.sh");
+        let out = Command::new("bash")
+            .arg(&script)
+            .output()
+            .expect("run scripts/s3-up.sh");
+        assert!(
+            out.status.success(),
+            "scripts/s3-up.sh could not start the S3 server: {}",
+            text(&out.stderr)
+        );
+        text(&out.stdout)
+            .lines()
+            .filter_map(|l| l.strip_prefix("export "))
+            .filter_map(|l| l.split_once('='))
+            .map(|(k, v)| (k.to_owned(), v.to_owned()))
+            .collect()
+    })
+}
+
+/// A fresh `s3://bucket/<prefix>` URL on the test server.
+pub fn s3_url(what: &str) -> String {
+    let bucket = s3_env()
+        .iter()
+        .find(|(k, _)| k == "AFFMAP_TEST_S3_BUCKET")
+        .map(|(_, v)| v.clone())
+        .unwrap();
+    static N: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let n = N.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let t = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_nanos();
+    format!("s3://{bucket}/{what}-{}-{t}-{n}", std::process::id())
+}
+
+/// Run `bin` in `dir` with the S3 environment and `extra` variables.
+pub fn run_s3(bin: &str, dir: &Path, args: &[&str], extra: &[(&str, &str)]) -> Output {
+    let mut c = Command::new(bin);
+    c.args(args).current_dir(dir).env_remove("RUST_LOG");
+    for var in [
+        "SLURM_ARRAY_TASK_ID",
+        "JOB_COMPLETION_INDEX",
+        "AWS_BATCH_JOB_ARRAY_INDEX",
+    ] {
+        c.env_remove(var);
+    }
+    for (k, v) in s3_env() {
+        c.env(k, v);
+    }
+    for (k, v) in extra {
+        c.env(k, v);
+    }
+    c.output().expect("run binary")
+}
+
+/// Like [`store_outputs`], with wall-clock measurements taken out: files named `timings.*`
+/// are left out, and from JSON files every number under a key that names a time in seconds
+/// (`*_s`, `*_secs`) is dropped. Everything else is compared byte for byte.
+pub fn store_outputs_untimed(store: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
+    fn strip(v: &mut serde_json::Value) {
+        match v {
+            serde_json::Value::Object(m) => {
+                m.retain(|k, v| !(v.is_number() && (k.ends_with("_s") || k.ends_with("_secs"))));
+                m.values_mut().for_each(strip);
+            }
+            serde_json::Value::Array(a) => a.iter_mut().for_each(strip),
+            _ => {}
+        }
+    }
+    store_outputs(store)
+        .into_iter()
+        .filter(|(k, _)| {
+            !k.rsplit('/')
+                .next()
+                .is_some_and(|f| f.starts_with("timings."))
+        })
+        .map(|(k, v)| {
+            if k.ends_with(".json")
+                && let Ok(mut j) = serde_json::from_slice::<serde_json::Value>(&v)
+            {
+                strip(&mut j);
+                return (k, serde_json::to_vec(&j).unwrap());
+            }
+            (k, v)
+        })
+        .collect()
+}

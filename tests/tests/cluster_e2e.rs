@@ -1,0 +1,380 @@
+//! Beyond one machine: the artefact store on a real S3-compatible server (SeaweedFS, started
+//! by `scripts/s3-up.sh`), task plans, `run-task` and its exit codes.
+#![allow(missing_docs, clippy::unwrap_used)]
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::sync::{Arc, Barrier};
+
+use common::{
+    PIPELINE, run_s3, s3_env, s3_url, standard, store_outputs, store_outputs_untimed, text,
+};
+use pipeline::cache::key::{ArtefactKey, CACHE_FORMAT, KeyInputs};
+use pipeline::cache::remote::RemoteStore;
+use pipeline::cache::store::{ArtefactId, Lookup, MANIFEST_FORMAT, Manifest, Store, Verify};
+
+const TESTKIT: &str = env!("CARGO_BIN_EXE_affmap-testkit");
+
+fn client_options() -> Vec<(String, String)> {
+    s3_env()
+        .iter()
+        .filter(|(k, _)| k.starts_with("AWS_"))
+        .map(|(k, v)| (k.to_ascii_lowercase(), v.clone()))
+        .collect()
+}
+
+fn manifest(id: &ArtefactId) -> Manifest {
+    Manifest {
+        format: MANIFEST_FORMAT,
+        kind: id.kind.clone(),
+        key: id.key.clone(),
+        scene: None,
+        files: vec![],
+        rows: BTreeMap::new(),
+        metrics: BTreeMap::new(),
+        warnings: vec![],
+        duration_secs: 0.0,
+        key_inputs: KeyInputs {
+            cache_format: CACHE_FORMAT,
+            kind: id.kind.clone(),
+            stage_version: 1,
+            params: serde_json::json!({}),
+            scene: None,
+            inputs: BTreeMap::new(),
+        },
+        upload: None,
+    }
+}
+
+fn publish(store: &RemoteStore, id: &ArtefactId, body: &[u8]) -> Vec<u8> {
+    let st = store.begin(id).unwrap();
+    std::fs::create_dir_all(st.out_dir().join("slot")).unwrap();
+    std::fs::write(st.out_dir().join("slot/data.bin"), body).unwrap();
+    std::fs::write(st.out_dir().join("slot/other.txt"), b"same in both").unwrap();
+    let e = store.publish(st, manifest(id)).unwrap();
+    std::fs::read(e.slot_dir("slot").join("data.bin")).unwrap()
+}
+
+/// A raw client on the test bucket, to inspect and damage what affmap wrote.
+fn raw_bucket(url: &str) -> (Arc<dyn object_store::ObjectStore>, object_store::path::Path) {
+    let mut b = object_store::aws::AmazonS3Builder::new().with_url(url);
+    for (k, v) in client_options() {
+        b = b.with_config(k.parse().unwrap(), v);
+    }
+    let prefix = url.splitn(4, '/').nth(3).unwrap_or_default().to_owned();
+    (Arc::new(b.build().unwrap()), object_store::path::Path::from(prefix))
+}
+
+fn block_on<F: std::future::Future>(f: F) -> F::Output {
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap()
+        .block_on(f)
+}
+
+fn list(
+    store: &Arc<dyn object_store::ObjectStore>,
+    prefix: &object_store::path::Path,
+) -> Vec<String> {
+    use futures::TryStreamExt as _;
+    let mut v: Vec<String> = block_on(store.list(Some(prefix)).try_collect::<Vec<_>>())
+        .unwrap()
+        .into_iter()
+        .map(|m| m.location.to_string())
+        .collect();
+    v.sort();
+    v
+}
+
+#[test]
+fn publishing_is_create_if_absent_and_reads_verify_the_manifest() {
+    use object_store::ObjectStoreExt as _;
+    let url = s3_url("race");
+    let opts = client_options();
+    let id = ArtefactId {
+        kind: "k".into(),
+        key: ArtefactKey("cd".repeat(32)),
+    };
+    // Two workers, two caches, the same key, different bytes (as two runs of a stage whose
+    // output holds a timing would give), published at the same moment: both succeed, and
+    // both end up holding the one artefact the store kept.
+    let caches: Vec<tempfile::TempDir> = (0..4).map(|_| tempfile::tempdir().unwrap()).collect();
+    let barrier = Arc::new(Barrier::new(2));
+    let results: Vec<Vec<u8>> = std::thread::scope(|sc| {
+        let hs: Vec<_> = (0..2)
+            .map(|i| {
+                let (url, opts, id, barrier) = (&url, &opts, &id, barrier.clone());
+                let cache = caches[i].path().to_path_buf();
+                sc.spawn(move || {
+                    let store = RemoteStore::open_with_options(url, cache, opts).unwrap();
+                    let body = vec![b'a' + i as u8; 300_000];
+                    barrier.wait();
+                    publish(&store, id, &body)
+                })
+            })
+            .collect();
+        hs.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    assert_eq!(results[0], results[1], "both workers must hold the same artefact");
+    let (raw, prefix) = raw_bucket(&url);
+    let objects = list(&raw, &prefix);
+    let manifests: Vec<&String> = objects
+        .iter()
+        .filter(|p| p.ends_with("/manifest.json"))
+        .collect();
+    assert_eq!(manifests.len(), 1, "{objects:#?}");
+    let uploads: std::collections::BTreeSet<&str> = objects
+        .iter()
+        .filter_map(|p| p.split("/uploads/").nth(1))
+        .filter_map(|r| r.split('/').next())
+        .collect();
+    assert_eq!(uploads.len(), 1, "the loser's upload is removed: {objects:#?}");
+
+    // A third machine reads it back, verified.
+    let reader = RemoteStore::open_with_options(&url, caches[2].path(), &opts).unwrap();
+    let Lookup::Hit(e) = reader.lookup(&id, Verify::Sizes).unwrap() else {
+        panic!("not found")
+    };
+    assert_eq!(
+        std::fs::read(e.slot_dir("slot").join("data.bin")).unwrap(),
+        results[0]
+    );
+    // Publishing again (a retried task) keeps what is there.
+    let again = RemoteStore::open_with_options(&url, caches[3].path(), &opts).unwrap();
+    assert_eq!(publish(&again, &id, &vec![b'z'; 300_000]), results[0]);
+
+    // Damage the stored file (same size, other bytes): a fresh reader refuses it.
+    let data = objects
+        .iter()
+        .find(|p| p.ends_with("/out/slot/data.bin"))
+        .unwrap();
+    let data = object_store::path::Path::from(data.as_str());
+    block_on(raw.put(&data, vec![b'q'; 300_000].into())).unwrap();
+    let fresh = tempfile::tempdir().unwrap();
+    let reader = RemoteStore::open_with_options(&url, fresh.path(), &opts).unwrap();
+    let Lookup::Corrupt(why) = reader.lookup(&id, Verify::Sizes).unwrap() else {
+        panic!("damage not noticed")
+    };
+    assert!(why.contains("does not match its content hash"), "{why}");
+    // Missing: also refused, and nothing half-written is left in the cache.
+    block_on(raw.delete(&data)).unwrap();
+    let fresh = tempfile::tempdir().unwrap();
+    let reader = RemoteStore::open_with_options(&url, fresh.path(), &opts).unwrap();
+    let Lookup::Corrupt(why) = reader.lookup(&id, Verify::Sizes).unwrap() else {
+        panic!("missing file not noticed")
+    };
+    assert!(why.contains("missing"), "{why}");
+    assert!(reader.cache().list().unwrap().is_empty());
+    // gc-style removal takes the manifest and every upload.
+    assert!(reader.remove(&id).unwrap() > 0);
+    assert!(list(&raw, &prefix).is_empty());
+}
+
+fn tasks_json(dir: &Path, file: &str, store: &str) -> serde_json::Value {
+    let out = run_s3(
+        TESTKIT,
+        dir,
+        &["plan", file, "--tasks", "--format", "json", "--store", store],
+        &[],
+    );
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+#[test]
+fn tasks_one_by_one_into_s3_equal_a_single_process_run() {
+    let ws = standard();
+    let url = s3_url("tasks");
+    // Before anything ran: the plan is already complete (fixed batches), per-scene tasks
+    // are pending on the generator.
+    let plan = tasks_json(ws.path(), "p.toml", &url);
+    let tasks = plan["tasks"].as_array().unwrap();
+    let shape: Vec<(String, Option<u64>, String)> = tasks
+        .iter()
+        .map(|t| {
+            (
+                t["stage"].as_str().unwrap().to_owned(),
+                t["batch"].as_u64(),
+                t["state"].as_str().unwrap().to_owned(),
+            )
+        })
+        .collect();
+    assert_eq!(plan["scene_batches"], 4);
+    assert_eq!(shape.len(), 8, "{shape:?}");
+    assert_eq!(shape[0], ("gen".into(), None, "todo".into()));
+    assert_eq!(shape[1], ("stats".into(), Some(0), "pending".into()));
+    assert_eq!(shape[4].1, Some(3));
+    // Dependencies: stats batch b after gen; total after every stats batch.
+    assert_eq!(tasks[2]["deps"], serde_json::json!([0]));
+    let total = tasks.iter().find(|t| t["stage"] == "total").unwrap();
+    assert_eq!(total["deps"], serde_json::json!([1, 2, 3, 4]));
+    let summary = tasks.iter().find(|t| t["stage"] == "summary").unwrap();
+    let join_index = tasks.iter().position(|t| t["stage"] == "join").unwrap();
+    assert_eq!(summary["deps"], serde_json::json!([join_index]));
+
+    // Run them in plan order, the index coming each of the ways a scheduler gives it.
+    for (i, t) in tasks.iter().enumerate() {
+        let stage = t["stage"].as_str().unwrap();
+        let batch = t["batch"].as_u64().unwrap_or(0).to_string();
+        let i_s = i.to_string();
+        let out = match i % 4 {
+            0 => run_s3(TESTKIT, ws.path(), &["run-task", "p.toml", "--index", &i_s, "--store", &url, "-q"], &[]),
+            1 => run_s3(TESTKIT, ws.path(), &["run-task", "p.toml", "--stage", stage, "--store", &url, "-q"], &[("SLURM_ARRAY_TASK_ID", &batch)]),
+            2 => run_s3(TESTKIT, ws.path(), &["run-task", "p.toml", "--stage", stage, "--store", &url, "-q"], &[("JOB_COMPLETION_INDEX", &batch)]),
+            _ => run_s3(TESTKIT, ws.path(), &["run-task", "p.toml", "--store", &url, "-q"], &[("AWS_BATCH_JOB_ARRAY_INDEX", &i_s)]),
+        };
+        assert_eq!(out.status.code(), Some(0), "task {i} ({stage}): {}", text(&out.stderr));
+    }
+    let plan = tasks_json(ws.path(), "p.toml", &url);
+    let states: Vec<&str> = plan["tasks"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| t["state"].as_str().unwrap())
+        .collect();
+    assert!(states.iter().all(|s| *s == "done"), "{states:?}");
+    // Each scene is in exactly one batch: 4 scenes over 4 batches.
+    let scenes: Vec<String> = plan["tasks"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|t| t["stage"] == "stats")
+        .flat_map(|t| t["scenes"].as_array().unwrap().clone())
+        .map(|s| s.as_str().unwrap().to_owned())
+        .collect();
+    assert_eq!(scenes, ["scene_000", "scene_001", "scene_002", "scene_003"]);
+
+    // Every task again: all exit 0 at once.
+    for i in 0..8 {
+        let out = run_s3(TESTKIT, ws.path(), &["run-task", "p.toml", "--index", &i.to_string(), "--store", &url], &[]);
+        assert_eq!(out.status.code(), Some(0));
+        assert!(text(&out.stderr).contains("every output is in the store already"), "{}", text(&out.stderr));
+    }
+
+    // The same pipeline in one process on a local store: the same bytes.
+    let (code, _) = ws.run_json("p.toml", &["--store", "local-store"]);
+    assert_eq!(code, 0);
+    // Read everything back from S3 into an empty cache: all hits, identical.
+    let out = run_s3(TESTKIT, ws.path(), &["run", "p.toml", "--json", "-q", "--store", &url, "--cache-dir", "fresh-cache"], &[]);
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(common::jobs(&v).iter().all(|(_, _, c)| c == "hit"), "{v}");
+    let local = store_outputs(&ws.path().join("local-store"));
+    assert!(local.len() >= 8);
+    assert_eq!(local, store_outputs(&ws.path().join("fresh-cache")));
+    assert_eq!(
+        store_outputs_untimed(&ws.path().join("local-store")).len(),
+        local.len()
+    );
+}
+
+#[test]
+fn a_gather_task_with_missing_inputs_fails_clearly_and_waits_if_asked() {
+    let ws = standard();
+    let url = s3_url("gather");
+    // Only the generator and one batch of the per-scene stage.
+    for args in [&["--index", "0"][..], &["--stage", "stats", "--index", "1"][..]] {
+        let mut a = vec!["run-task", "p.toml", "--store", url.as_str(), "-q"];
+        a.extend_from_slice(args);
+        let out = run_s3(TESTKIT, ws.path(), &a, &[]);
+        assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    }
+    let out = run_s3(TESTKIT, ws.path(), &["run-task", "p.toml", "--stage", "total", "--store", &url], &[]);
+    assert_eq!(out.status.code(), Some(4), "{}", text(&out.stderr));
+    let err = text(&out.stderr);
+    assert!(err.contains("3 input artefact(s) are not in the store"), "{err}");
+    for sc in ["scene_000", "scene_002", "scene_003"] {
+        assert!(err.contains(&format!("stage \"stats\", scene \"{sc}\"")), "{err}");
+    }
+    assert!(!err.contains("scene_001"), "{err}");
+    // Nothing was published for it.
+    let plan = tasks_json(ws.path(), "p.toml", &url);
+    let total = plan["tasks"].as_array().unwrap().iter().find(|t| t["stage"] == "total").unwrap().clone();
+    assert_eq!(total["state"], "todo");
+
+    // With --wait-for-inputs it picks them up once another worker has made them.
+    let dir = ws.path().to_path_buf();
+    let url2 = url.clone();
+    let waiter = std::thread::spawn(move || {
+        run_s3(TESTKIT, &dir, &["run-task", "p.toml", "--stage", "total", "--store", &url2, "--wait-for-inputs", "120"], &[])
+    });
+    std::thread::sleep(std::time::Duration::from_secs(2));
+    for b in ["0", "2", "3"] {
+        let out = run_s3(TESTKIT, ws.path(), &["run-task", "p.toml", "--stage", "stats", "--index", b, "--store", &url, "-q"], &[]);
+        assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    }
+    let out = waiter.join().unwrap();
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+
+    // Usage errors: an index past the end, a stage that does not exist, no index at all.
+    let out = run_s3(TESTKIT, ws.path(), &["run-task", "p.toml", "--index", "8", "--store", &url], &[]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(text(&out.stderr).contains("task index 8 is out of range: pipeline \"p\" has 8 tasks"), "{}", text(&out.stderr));
+    let out = run_s3(TESTKIT, ws.path(), &["run-task", "p.toml", "--stage", "totl", "--store", &url], &[]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(text(&out.stderr).contains("did you mean \"total\""), "{}", text(&out.stderr));
+    let out = run_s3(TESTKIT, ws.path(), &["run-task", "p.toml", "--store", &url], &[]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(text(&out.stderr).contains("SLURM_ARRAY_TASK_ID"), "{}", text(&out.stderr));
+    let out = run_s3(TESTKIT, ws.path(), &["run-task", "p.toml", "--store", &url], &[("SLURM_ARRAY_TASK_ID", "x1")]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(text(&out.stderr).contains("$SLURM_ARRAY_TASK_ID is \"x1\""), "{}", text(&out.stderr));
+}
+
+#[test]
+fn a_permanent_data_error_has_its_own_exit_code() {
+    let ws = common::Workspace::new();
+    ws.write(
+        "p.toml",
+        &PIPELINE.replace(
+            "scenes = { stage = \"gen.scenes\" }",
+            "scenes = { glob = \"scenes/*.txt\" }",
+        ),
+    );
+    ws.write("labels/a.csv", "scene_000,chair\n");
+    ws.write("scenes/good.txt", "1\n2\n");
+    ws.write("scenes/bad.txt", "1\nnot a number\n");
+    let url = s3_url("permanent");
+    // Batch 0 holds "bad" (sorted first), batch 1 "good".
+    let out = run_s3(TESTKIT, ws.path(), &["run-task", "p.toml", "--stage", "stats", "--index", "0", "--store", &url], &[]);
+    assert_eq!(out.status.code(), Some(65), "{}", text(&out.stderr));
+    let err = text(&out.stderr);
+    assert!(err.contains("scene \"bad\" (permanent)"), "{err}");
+    assert!(err.contains("line 2: \"not a number\" is not a number"), "{err}");
+    let out = run_s3(TESTKIT, ws.path(), &["run-task", "p.toml", "--stage", "stats", "--index", "1", "--store", &url], &[]);
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+}
+
+#[test]
+fn export_writes_a_slurm_script_and_indexed_jobs() {
+    let ws = standard();
+    let url = s3_url("export");
+    let out = run_s3(TESTKIT, ws.path(), &["export", "slurm", "p.toml", "--store", &url, "-P", "stages.stats.params.scale=3", "--sbatch-arg=--partition=debug", "-o", "submit.sh"], &[]);
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    let script = std::fs::read_to_string(ws.path().join("submit.sh")).unwrap();
+    // bash can parse it.
+    let check = std::process::Command::new("bash").args(["-n", "submit.sh"]).current_dir(ws.path()).output().unwrap();
+    assert!(check.status.success(), "{}", text(&check.stderr));
+    assert!(script.contains("jid_stats=$(submit p.stats stats \"${jid_gen}\" 0-3)"), "{script}");
+    assert!(script.contains("jid_total=$(submit p.total total \"${jid_stats}\")"), "{script}");
+    assert!(script.contains("jid_join=$(submit p.join join \"${jid_stats}\")"), "{script}");
+    assert!(script.contains(&format!("ARGS=(-P stages.stats.params.scale=3 --store {url})")), "{script}");
+    assert!(script.contains("SBATCH_ARGS=(--partition=debug)"), "{script}");
+    assert!(script.contains("afterok:$3"), "{script}");
+
+    let out = run_s3(TESTKIT, ws.path(), &["export", "k8s", "p.toml", "--store", &url, "--image", "registry.example/affmap:1", "--env-secret", "affmap-s3"], &[]);
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    let yaml = text(&out.stdout);
+    // Parsed by a real YAML reader: a ConfigMap and one Indexed Job per stage.
+    common::python_check("check_k8s.py", &ws.write("jobs.yaml", &yaml));
+    assert_eq!(yaml.matches("kind: Job").count(), 5, "{yaml}");
+    let stats_job = yaml.split("---").find(|d| d.contains("name: \"affmap-p-stats\"")).unwrap();
+    assert!(stats_job.contains("completionMode: Indexed\n  completions: 4"), "{stats_job}");
+    assert!(yaml.contains(&format!("\"--wait-for-inputs\", \"86400\", \"--store\", \"{url}\"")), "{yaml}");
+    assert!(yaml.contains("image: \"registry.example/affmap:1\""), "{yaml}");
+    assert!(yaml.contains("name: \"affmap-s3\""), "{yaml}");
+    assert!(yaml.contains("values: [2, 65]"), "{yaml}");
+}

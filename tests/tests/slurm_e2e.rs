@@ -1,0 +1,145 @@
+//! The demo pipeline on a real single-node Slurm cluster (Debian's slurmctld, slurmd and
+//! munge, installed and started by `scripts/slurm-up.sh`, which needs root), through the
+//! script `affmap export slurm` writes, into the S3-compatible store of `scripts/s3-up.sh`.
+#![allow(missing_docs, clippy::unwrap_used)]
+
+mod common;
+
+use std::path::Path;
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use common::{affmap, jobs, run_s3, s3_url, store_outputs_untimed, text};
+
+const AFFMAP: &str = env!("CARGO_BIN_EXE_affmap-e2e");
+
+fn slurm_up() {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scripts/slurm-up.sh");
+    let out = Command::new("bash").arg(&script).output().unwrap();
+    assert!(
+        out.status.success(),
+        "scripts/slurm-up.sh could not start Slurm (it needs root and apt-get): {}{}",
+        text(&out.stdout),
+        text(&out.stderr)
+    );
+}
+
+/// Submit the exported script; the job ids it printed (one per stage).
+fn submit(dir: &Path) -> Vec<String> {
+    let out = run_s3("bash", dir, &["submit.sh"], &[]);
+    assert!(out.status.success(), "submit.sh: {}", text(&out.stderr));
+    let ids: Vec<String> = text(&out.stderr)
+        .lines()
+        .filter_map(|l| l.rsplit_once(": job "))
+        .map(|(_, id)| id.trim().to_owned())
+        .collect();
+    assert!(!ids.is_empty(), "{}", text(&out.stderr));
+    ids
+}
+
+/// Wait until every job (array elements included) has left the queue; their final states.
+fn wait(ids: &[String], limit: Duration) -> Vec<String> {
+    let t0 = Instant::now();
+    loop {
+        let q = Command::new("squeue")
+            .args(["-h", "-o", "%i %T", "-j", &ids.join(",")])
+            .output()
+            .unwrap();
+        let pending = text(&q.stdout);
+        if pending.trim().is_empty() {
+            break;
+        }
+        assert!(
+            t0.elapsed() < limit,
+            "Slurm jobs still queued after {limit:?}:\n{pending}"
+        );
+        std::thread::sleep(Duration::from_secs(2));
+    }
+    let mut states = Vec::new();
+    for id in ids {
+        let out = Command::new("scontrol")
+            .args(["show", "job", id])
+            .output()
+            .unwrap();
+        for line in text(&out.stdout).lines() {
+            if let Some(rest) = line.trim().strip_prefix("JobState=") {
+                states.push(format!(
+                    "{id}: {}",
+                    rest.split_whitespace().next().unwrap_or("")
+                ));
+            }
+        }
+    }
+    states
+}
+
+#[test]
+fn the_demo_as_slurm_job_arrays_into_s3_equals_a_single_process_run() {
+    slurm_up();
+    let ws = common::Workspace::new();
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let demo = std::fs::read_to_string(repo.join("configs/demo.toml")).unwrap();
+    ws.write("configs/demo.toml", &demo);
+    let url = s3_url("slurm-demo");
+
+    let out = run_s3(
+        AFFMAP,
+        ws.path(),
+        &["export", "slurm", "configs/demo.toml", "--store", &url, "-o", "submit.sh"],
+        &[],
+    );
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    let ids = submit(ws.path());
+    let states = wait(&ids, Duration::from_secs(60 * 60));
+    let logs = ws.path().join("configs/.affmap/slurm");
+    let failed: Vec<&String> = states.iter().filter(|s| !s.ends_with("COMPLETED")).collect();
+    if !failed.is_empty() {
+        let mut all = String::new();
+        for e in std::fs::read_dir(&logs).unwrap() {
+            let p = e.unwrap().path();
+            all.push_str(&format!("== {}\n{}\n", p.display(), std::fs::read_to_string(&p).unwrap_or_default()));
+        }
+        panic!("jobs did not complete: {failed:?}\n{all}");
+    }
+    // Per-scene stages ran as arrays of 4 elements, dataset-wide ones as single jobs.
+    let plan: serde_json::Value = serde_json::from_slice(
+        &run_s3(AFFMAP, ws.path(), &["plan", "configs/demo.toml", "--tasks", "--format", "json", "--store", &url], &[]).stdout,
+    )
+    .unwrap();
+    let n_tasks = plan["tasks"].as_array().unwrap().len();
+    assert_eq!(states.len(), n_tasks, "{states:?}");
+    assert!(plan["tasks"].as_array().unwrap().iter().all(|t| t["state"] == "done"), "{plan}");
+
+    // The same pipeline in one process, on a local store.
+    let single = affmap(ws.path(), &["run", "configs/demo.toml", "--store", "single-store", "--json", "-q"]);
+    assert_eq!(single.status.code(), Some(0), "{}", text(&single.stderr));
+    // Everything the cluster put in S3, read back into an empty cache (verified on download):
+    // all hits, and the same bytes as the single-process run.
+    let back = run_s3(
+        AFFMAP,
+        ws.path(),
+        &["run", "configs/demo.toml", "--store", &url, "--cache-dir", "from-s3", "--json", "-q"],
+        &[],
+    );
+    assert_eq!(back.status.code(), Some(0), "{}", text(&back.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&back.stdout).unwrap();
+    assert!(jobs(&v).iter().all(|(_, _, c)| c == "hit"), "{v}");
+    let a = store_outputs_untimed(&ws.path().join("single-store"));
+    let b = store_outputs_untimed(&ws.path().join("from-s3"));
+    assert!(a.len() > 100, "{}", a.len());
+    let differ: Vec<&String> = a.keys().filter(|k| a.get(*k) != b.get(*k)).collect();
+    assert!(differ.is_empty(), "{} of {} files differ: {differ:?}", differ.len(), a.len());
+    assert_eq!(a.len(), b.len());
+
+    // Resubmitting: every task finds its outputs and exits at once.
+    let ids = submit(ws.path());
+    let states = wait(&ids, Duration::from_secs(15 * 60));
+    assert!(states.iter().all(|s| s.ends_with("COMPLETED")), "{states:?}");
+    let mut logs_seen = 0;
+    for e in std::fs::read_dir(&logs).unwrap() {
+        let log = std::fs::read_to_string(e.unwrap().path()).unwrap();
+        assert!(log.contains("every output is in the store already"), "{log}");
+        logs_seen += 1;
+    }
+    assert_eq!(logs_seen, n_tasks);
+}

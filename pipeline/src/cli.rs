@@ -796,6 +796,11 @@ fn cmd_gc(registry: &Registry, a: &GcArgs, quiet: bool) -> Result<ExitCode, Fail
     }
     if !a.dry_run {
         store.clean_staging().map_err(RunError::from)?;
+        // Uploads of writers killed before they committed (an hour old: younger ones may be
+        // in progress on another machine).
+        bytes += store
+            .sweep_orphans(std::time::Duration::from_secs(3600))
+            .map_err(RunError::from)?;
     }
     if !quiet {
         let verb = if a.dry_run { "would remove" } else { "removed" };
@@ -833,7 +838,9 @@ fn task_index(flag: Option<usize>) -> Result<Option<(usize, &'static str)>, Fail
     ] {
         if let Ok(v) = std::env::var(var) {
             let i = v.trim().parse::<usize>().map_err(|_| {
-                Fail::Usage(format!("${var} is {v:?}, not a task index (a whole number)"))
+                Fail::Usage(format!(
+                    "${var} is {v:?}, not a task index (a whole number)"
+                ))
             })?;
             return Ok(Some((i, var)));
         }
@@ -846,7 +853,9 @@ fn cmd_run_task(registry: &Registry, a: &RunTaskArgs, quiet: bool) -> Result<Exi
     let index = task_index(a.index)?;
     let task = match (&a.stage, index) {
         (Some(stage), i) => crate::tasks::by_stage(&spec, stage, i.map(|(i, _)| i)),
-        (None, Some((i, from))) => crate::tasks::by_index(&spec, i).map_err(|e| format!("{from}: {e}")),
+        (None, Some((i, from))) => {
+            crate::tasks::by_index(&spec, i).map_err(|e| format!("{from}: {e}"))
+        }
         (None, None) => Err(
             "which task? give --index N (see `affmap plan FILE --tasks`), or run under a job \
              array that sets SLURM_ARRAY_TASK_ID, JOB_COMPLETION_INDEX or \
@@ -911,7 +920,10 @@ fn cmd_run_task(registry: &Registry, a: &RunTaskArgs, quiet: bool) -> Result<Exi
             write_json(&probe)?;
         }
         if !quiet {
-            eprintln!("{}: {label}: every output is in the store already", spec.name);
+            eprintln!(
+                "{}: {label}: every output is in the store already",
+                spec.name
+            );
         }
         return Ok(ExitCode::SUCCESS);
     }
@@ -928,7 +940,11 @@ fn cmd_run_task(registry: &Registry, a: &RunTaskArgs, quiet: bool) -> Result<Exi
             missing.len()
         );
         std::thread::sleep(std::time::Duration::from_secs(
-            10.min(a.wait_for_inputs.saturating_sub(t0.elapsed().as_secs()).max(1)),
+            10.min(
+                a.wait_for_inputs
+                    .saturating_sub(t0.elapsed().as_secs())
+                    .max(1),
+            ),
         ));
     };
     if a.json {
@@ -958,7 +974,11 @@ fn cmd_run_task(registry: &Registry, a: &RunTaskArgs, quiet: bool) -> Result<Exi
             if j.cache == JobStatus::Failed {
                 failed = true;
                 permanent &= j.permanent;
-                let kind = if j.permanent { "permanent" } else { "transient" };
+                let kind = if j.permanent {
+                    "permanent"
+                } else {
+                    "transient"
+                };
                 eprintln!(
                     "error: {label}: {at} ({kind}): {}",
                     j.error.as_deref().unwrap_or("failed")
@@ -990,9 +1010,8 @@ fn cmd_run_task(registry: &Registry, a: &RunTaskArgs, quiet: bool) -> Result<Exi
 
 fn cmd_export(registry: &Registry, a: &ExportArgs) -> Result<ExitCode, Fail> {
     let spec = load(registry, &a.common)?;
-    let file = std::fs::canonicalize(&a.common.file).map_err(|e| {
-        Fail::Usage(format!("{}: {e}", a.common.file.display()))
-    })?;
+    let file = std::fs::canonicalize(&a.common.file)
+        .map_err(|e| Fail::Usage(format!("{}: {e}", a.common.file.display())))?;
     // What every task must be given to see the same pipeline as this command.
     let mut args: Vec<String> = Vec::new();
     for o in &a.common.set {
@@ -1094,7 +1113,10 @@ fn missing_inputs(spec: &PipelineSpec, r: &RunReport) -> Vec<String> {
                 None => crate::tasks::index_of(spec, &s.name, None)
                     .map(|i| format!(", made by task {i}"))
                     .unwrap_or_default(),
-                Some(_) => format!(", made by one of the {} tasks of stage {:?}", spec.scene_batches, s.name),
+                Some(_) => format!(
+                    ", made by one of the {} tasks of stage {:?}",
+                    spec.scene_batches, s.name
+                ),
             };
             let key = j.key.as_ref().map_or("-", |k| k.short());
             let why = if j.reasons.is_empty() {
@@ -1149,7 +1171,11 @@ fn write_tasks_text(
             .as_ref()
             .map(|s| format!(" [{}]", s.join(", ")))
             .unwrap_or_default();
-        writeln!(o, "{:>4} {what} ({}): {}{deps}{scenes}", t.index, t.kind, t.state)?;
+        writeln!(
+            o,
+            "{:>4} {what} ({}): {}{deps}{scenes}",
+            t.index, t.kind, t.state
+        )?;
     }
     Ok(())
 }

@@ -81,13 +81,13 @@ pub fn slurm_script(spec: &PipelineSpec, o: &SlurmOptions) -> String {
         "# failure (bad data), 4 a missing input. Extra sbatch options: SBATCH_EXTRA=\"...\"."
     );
     let _ = writeln!(s, "set -euo pipefail");
+    let _ = writeln!(s, "AFFMAP=${{AFFMAP:-{}}}", shell_quote(&o.affmap));
+    let _ = writeln!(s, "PIPELINE={}", shell_quote(&o.file.display().to_string()));
     let _ = writeln!(
         s,
-        "AFFMAP=${{AFFMAP:-{}}}",
-        shell_quote(&o.affmap)
+        "LOG_DIR={}",
+        shell_quote(&o.log_dir.display().to_string())
     );
-    let _ = writeln!(s, "PIPELINE={}", shell_quote(&o.file.display().to_string()));
-    let _ = writeln!(s, "LOG_DIR={}", shell_quote(&o.log_dir.display().to_string()));
     let args: Vec<String> = o.args.iter().map(|a| shell_quote(a)).collect();
     let _ = writeln!(s, "ARGS=({})", args.join(" "));
     let sb: Vec<String> = o.sbatch_args.iter().map(|a| shell_quote(a)).collect();
@@ -108,8 +108,15 @@ pub fn slurm_script(spec: &PipelineSpec, o: &SlurmOptions) -> String {
         s,
         "    # submit NAME STAGE DEPENDENCY [ARRAY]: prints the job id"
     );
-    let _ = writeln!(s, "    local opts=(--parsable --job-name=\"$1\" --chdir={})", shell_quote(&spec.base_dir.display().to_string()));
-    let _ = writeln!(s, "    if [ -n \"$3\" ]; then opts+=(--dependency=\"afterok:$3\" --kill-on-invalid-dep=yes); fi");
+    let _ = writeln!(
+        s,
+        "    local opts=(--parsable --job-name=\"$1\" --chdir={})",
+        shell_quote(&spec.base_dir.display().to_string())
+    );
+    let _ = writeln!(
+        s,
+        "    if [ -n \"$3\" ]; then opts+=(--dependency=\"afterok:$3\" --kill-on-invalid-dep=yes); fi"
+    );
     let _ = writeln!(
         s,
         "    if [ -n \"${{4:-}}\" ]; then opts+=(--array=\"$4\" --output=\"$LOG_DIR/$1-%a.log\"); else opts+=(--output=\"$LOG_DIR/$1.log\"); fi"
@@ -122,7 +129,11 @@ pub fn slurm_script(spec: &PipelineSpec, o: &SlurmOptions) -> String {
     let mut last = String::new();
     for st in &spec.stages {
         let var = shell_var(&st.name);
-        let deps: Vec<String> = st.deps.iter().map(|d| format!("${{{}}}", shell_var(d))).collect();
+        let deps: Vec<String> = st
+            .deps
+            .iter()
+            .map(|d| format!("${{{}}}", shell_var(d)))
+            .collect();
         let array = match st.mode {
             Mode::PerScene => format!(" 0-{}", spec.scene_batches.saturating_sub(1)),
             Mode::DatasetWide => String::new(),
@@ -211,8 +222,16 @@ pub fn k8s_manifest(spec: &PipelineSpec, o: &K8sOptions) -> String {
         "# Apply all at once; each task waits for its inputs in the store. Store credentials come"
     );
     let _ = writeln!(s, "# from the Secret named in envFrom (if any).");
-    let _ = writeln!(s, "apiVersion: v1\nkind: ConfigMap\nmetadata:\n  name: {}", y(&cm));
-    let _ = writeln!(s, "  labels:\n    app.kubernetes.io/name: affmap\n    affmap/pipeline: {}", y(&spec.name));
+    let _ = writeln!(
+        s,
+        "apiVersion: v1\nkind: ConfigMap\nmetadata:\n  name: {}",
+        y(&cm)
+    );
+    let _ = writeln!(
+        s,
+        "  labels:\n    app.kubernetes.io/name: affmap\n    affmap/pipeline: {}",
+        y(&spec.name)
+    );
     let _ = writeln!(s, "data:\n  {}: {}", y(&file_name), y(&o.pipeline_text));
     for st in &spec.stages {
         let completions = match st.mode {
@@ -231,7 +250,11 @@ pub fn k8s_manifest(spec: &PipelineSpec, o: &K8sOptions) -> String {
         cmd.extend(o.args.iter().cloned());
         let _ = writeln!(s, "---");
         let _ = writeln!(s, "apiVersion: batch/v1\nkind: Job\nmetadata:");
-        let _ = writeln!(s, "  name: {}", y(&k8s_name(&format!("{base}-{}", st.name))));
+        let _ = writeln!(
+            s,
+            "  name: {}",
+            y(&k8s_name(&format!("{base}-{}", st.name)))
+        );
         let _ = writeln!(
             s,
             "  labels:\n    app.kubernetes.io/name: affmap\n    affmap/pipeline: {}\n    affmap/stage: {}\n    affmap/level: {}",
@@ -241,7 +264,10 @@ pub fn k8s_manifest(spec: &PipelineSpec, o: &K8sOptions) -> String {
         );
         let _ = writeln!(s, "spec:");
         let _ = writeln!(s, "  completionMode: Indexed");
-        let _ = writeln!(s, "  completions: {completions}\n  parallelism: {completions}");
+        let _ = writeln!(
+            s,
+            "  completions: {completions}\n  parallelism: {completions}"
+        );
         let _ = writeln!(s, "  backoffLimitPerIndex: 3\n  maxFailedIndexes: 0");
         let _ = writeln!(s, "  podFailurePolicy:\n    rules:");
         let _ = writeln!(
@@ -258,7 +284,11 @@ pub fn k8s_manifest(spec: &PipelineSpec, o: &K8sOptions) -> String {
             cmd.iter().map(|c| y(c)).collect::<Vec<_>>().join(", ")
         );
         if let Some(secret) = &o.env_secret {
-            let _ = writeln!(s, "          envFrom:\n            - secretRef:\n                name: {}", y(secret));
+            let _ = writeln!(
+                s,
+                "          envFrom:\n            - secretRef:\n                name: {}",
+                y(secret)
+            );
         }
         let _ = writeln!(
             s,

@@ -863,7 +863,12 @@ impl<'a> Engine<'a> {
                 let index: BTreeMap<&str, usize> = walk
                     .scenes
                     .as_ref()
-                    .map(|sc| sc.keys().enumerate().map(|(i, k)| (k.as_str(), i)).collect())
+                    .map(|sc| {
+                        sc.keys()
+                            .enumerate()
+                            .map(|(i, k)| (k.as_str(), i))
+                            .collect()
+                    })
                     .unwrap_or_default();
                 for scene in scenes {
                     let role = match (task, &scope) {

@@ -191,7 +191,12 @@ pub fn plan(spec: &PipelineSpec, report: &RunReport) -> TaskPlan {
         }
         let sr = report.stage(stage);
         let known: Vec<&crate::runner::JobReport> = sr
-            .map(|r| r.jobs.iter().filter(|j| j.cache != JobStatus::Pending || j.scene.is_some()).collect())
+            .map(|r| {
+                r.jobs
+                    .iter()
+                    .filter(|j| j.cache != JobStatus::Pending || j.scene.is_some())
+                    .collect()
+            })
             .unwrap_or_default();
         let scenes_known = s.mode == Mode::DatasetWide
             || sr.is_some_and(|r| !r.jobs.iter().any(|j| j.scene.is_none()));
@@ -212,7 +217,9 @@ pub fn plan(spec: &PipelineSpec, report: &RunReport) -> TaskPlan {
             (Mode::DatasetWide, _) => (None, known.iter().map(|j| task_job(j)).collect()),
         };
         let state = if !scenes_known
-            || jobs.iter().any(|j| j.key.is_none() || j.cache == JobStatus::Pending)
+            || jobs
+                .iter()
+                .any(|j| j.key.is_none() || j.cache == JobStatus::Pending)
             || (s.mode == Mode::DatasetWide && jobs.is_empty())
         {
             "pending"

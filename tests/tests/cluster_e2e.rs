@@ -64,7 +64,10 @@ fn raw_bucket(url: &str) -> (Arc<dyn object_store::ObjectStore>, object_store::p
         b = b.with_config(k.parse().unwrap(), v);
     }
     let prefix = url.splitn(4, '/').nth(3).unwrap_or_default().to_owned();
-    (Arc::new(b.build().unwrap()), object_store::path::Path::from(prefix))
+    (
+        Arc::new(b.build().unwrap()),
+        object_store::path::Path::from(prefix),
+    )
 }
 
 fn block_on<F: std::future::Future>(f: F) -> F::Output {
@@ -118,7 +121,10 @@ fn publishing_is_create_if_absent_and_reads_verify_the_manifest() {
             .collect();
         hs.into_iter().map(|h| h.join().unwrap()).collect()
     });
-    assert_eq!(results[0], results[1], "both workers must hold the same artefact");
+    assert_eq!(
+        results[0], results[1],
+        "both workers must hold the same artefact"
+    );
     let (raw, prefix) = raw_bucket(&url);
     let objects = list(&raw, &prefix);
     let manifests: Vec<&String> = objects
@@ -131,7 +137,11 @@ fn publishing_is_create_if_absent_and_reads_verify_the_manifest() {
         .filter_map(|p| p.split("/uploads/").nth(1))
         .filter_map(|r| r.split('/').next())
         .collect();
-    assert_eq!(uploads.len(), 1, "the loser's upload is removed: {objects:#?}");
+    assert_eq!(
+        uploads.len(),
+        1,
+        "the loser's upload is removed: {objects:#?}"
+    );
 
     // A third machine reads it back, verified.
     let reader = RemoteStore::open_with_options(&url, caches[2].path(), &opts).unwrap();
@@ -177,7 +187,9 @@ fn tasks_json(dir: &Path, file: &str, store: &str) -> serde_json::Value {
     let out = run_s3(
         TESTKIT,
         dir,
-        &["plan", file, "--tasks", "--format", "json", "--store", store],
+        &[
+            "plan", file, "--tasks", "--format", "json", "--store", store,
+        ],
         &[],
     );
     assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
@@ -221,12 +233,41 @@ fn tasks_one_by_one_into_s3_equal_a_single_process_run() {
         let batch = t["batch"].as_u64().unwrap_or(0).to_string();
         let i_s = i.to_string();
         let out = match i % 4 {
-            0 => run_s3(TESTKIT, ws.path(), &["run-task", "p.toml", "--index", &i_s, "--store", &url, "-q"], &[]),
-            1 => run_s3(TESTKIT, ws.path(), &["run-task", "p.toml", "--stage", stage, "--store", &url, "-q"], &[("SLURM_ARRAY_TASK_ID", &batch)]),
-            2 => run_s3(TESTKIT, ws.path(), &["run-task", "p.toml", "--stage", stage, "--store", &url, "-q"], &[("JOB_COMPLETION_INDEX", &batch)]),
-            _ => run_s3(TESTKIT, ws.path(), &["run-task", "p.toml", "--store", &url, "-q"], &[("AWS_BATCH_JOB_ARRAY_INDEX", &i_s)]),
+            0 => run_s3(
+                TESTKIT,
+                ws.path(),
+                &["run-task", "p.toml", "--index", &i_s, "--store", &url, "-q"],
+                &[],
+            ),
+            1 => run_s3(
+                TESTKIT,
+                ws.path(),
+                &[
+                    "run-task", "p.toml", "--stage", stage, "--store", &url, "-q",
+                ],
+                &[("SLURM_ARRAY_TASK_ID", &batch)],
+            ),
+            2 => run_s3(
+                TESTKIT,
+                ws.path(),
+                &[
+                    "run-task", "p.toml", "--stage", stage, "--store", &url, "-q",
+                ],
+                &[("JOB_COMPLETION_INDEX", &batch)],
+            ),
+            _ => run_s3(
+                TESTKIT,
+                ws.path(),
+                &["run-task", "p.toml", "--store", &url, "-q"],
+                &[("AWS_BATCH_JOB_ARRAY_INDEX", &i_s)],
+            ),
         };
-        assert_eq!(out.status.code(), Some(0), "task {i} ({stage}): {}", text(&out.stderr));
+        assert_eq!(
+            out.status.code(),
+            Some(0),
+            "task {i} ({stage}): {}",
+            text(&out.stderr)
+        );
     }
     let plan = tasks_json(ws.path(), "p.toml", &url);
     let states: Vec<&str> = plan["tasks"]
@@ -249,16 +290,46 @@ fn tasks_one_by_one_into_s3_equal_a_single_process_run() {
 
     // Every task again: all exit 0 at once.
     for i in 0..8 {
-        let out = run_s3(TESTKIT, ws.path(), &["run-task", "p.toml", "--index", &i.to_string(), "--store", &url], &[]);
+        let out = run_s3(
+            TESTKIT,
+            ws.path(),
+            &[
+                "run-task",
+                "p.toml",
+                "--index",
+                &i.to_string(),
+                "--store",
+                &url,
+            ],
+            &[],
+        );
         assert_eq!(out.status.code(), Some(0));
-        assert!(text(&out.stderr).contains("every output is in the store already"), "{}", text(&out.stderr));
+        assert!(
+            text(&out.stderr).contains("every output is in the store already"),
+            "{}",
+            text(&out.stderr)
+        );
     }
 
     // The same pipeline in one process on a local store: the same bytes.
     let (code, _) = ws.run_json("p.toml", &["--store", "local-store"]);
     assert_eq!(code, 0);
     // Read everything back from S3 into an empty cache: all hits, identical.
-    let out = run_s3(TESTKIT, ws.path(), &["run", "p.toml", "--json", "-q", "--store", &url, "--cache-dir", "fresh-cache"], &[]);
+    let out = run_s3(
+        TESTKIT,
+        ws.path(),
+        &[
+            "run",
+            "p.toml",
+            "--json",
+            "-q",
+            "--store",
+            &url,
+            "--cache-dir",
+            "fresh-cache",
+        ],
+        &[],
+    );
     assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert!(common::jobs(&v).iter().all(|(_, _, c)| c == "hit"), "{v}");
@@ -276,52 +347,129 @@ fn a_gather_task_with_missing_inputs_fails_clearly_and_waits_if_asked() {
     let ws = standard();
     let url = s3_url("gather");
     // Only the generator and one batch of the per-scene stage.
-    for args in [&["--index", "0"][..], &["--stage", "stats", "--index", "1"][..]] {
+    for args in [
+        &["--index", "0"][..],
+        &["--stage", "stats", "--index", "1"][..],
+    ] {
         let mut a = vec!["run-task", "p.toml", "--store", url.as_str(), "-q"];
         a.extend_from_slice(args);
         let out = run_s3(TESTKIT, ws.path(), &a, &[]);
         assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
     }
-    let out = run_s3(TESTKIT, ws.path(), &["run-task", "p.toml", "--stage", "total", "--store", &url], &[]);
+    let out = run_s3(
+        TESTKIT,
+        ws.path(),
+        &["run-task", "p.toml", "--stage", "total", "--store", &url],
+        &[],
+    );
     assert_eq!(out.status.code(), Some(4), "{}", text(&out.stderr));
     let err = text(&out.stderr);
-    assert!(err.contains("3 input artefact(s) are not in the store"), "{err}");
+    assert!(
+        err.contains("3 input artefact(s) are not in the store"),
+        "{err}"
+    );
     for sc in ["scene_000", "scene_002", "scene_003"] {
-        assert!(err.contains(&format!("stage \"stats\", scene \"{sc}\"")), "{err}");
+        assert!(
+            err.contains(&format!("stage \"stats\", scene \"{sc}\"")),
+            "{err}"
+        );
     }
     assert!(!err.contains("scene_001"), "{err}");
     // Nothing was published for it.
     let plan = tasks_json(ws.path(), "p.toml", &url);
-    let total = plan["tasks"].as_array().unwrap().iter().find(|t| t["stage"] == "total").unwrap().clone();
+    let total = plan["tasks"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|t| t["stage"] == "total")
+        .unwrap()
+        .clone();
     assert_eq!(total["state"], "todo");
 
     // With --wait-for-inputs it picks them up once another worker has made them.
     let dir = ws.path().to_path_buf();
     let url2 = url.clone();
     let waiter = std::thread::spawn(move || {
-        run_s3(TESTKIT, &dir, &["run-task", "p.toml", "--stage", "total", "--store", &url2, "--wait-for-inputs", "120"], &[])
+        run_s3(
+            TESTKIT,
+            &dir,
+            &[
+                "run-task",
+                "p.toml",
+                "--stage",
+                "total",
+                "--store",
+                &url2,
+                "--wait-for-inputs",
+                "120",
+            ],
+            &[],
+        )
     });
     std::thread::sleep(std::time::Duration::from_secs(2));
     for b in ["0", "2", "3"] {
-        let out = run_s3(TESTKIT, ws.path(), &["run-task", "p.toml", "--stage", "stats", "--index", b, "--store", &url, "-q"], &[]);
+        let out = run_s3(
+            TESTKIT,
+            ws.path(),
+            &[
+                "run-task", "p.toml", "--stage", "stats", "--index", b, "--store", &url, "-q",
+            ],
+            &[],
+        );
         assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
     }
     let out = waiter.join().unwrap();
     assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
 
     // Usage errors: an index past the end, a stage that does not exist, no index at all.
-    let out = run_s3(TESTKIT, ws.path(), &["run-task", "p.toml", "--index", "8", "--store", &url], &[]);
+    let out = run_s3(
+        TESTKIT,
+        ws.path(),
+        &["run-task", "p.toml", "--index", "8", "--store", &url],
+        &[],
+    );
     assert_eq!(out.status.code(), Some(2));
-    assert!(text(&out.stderr).contains("task index 8 is out of range: pipeline \"p\" has 8 tasks"), "{}", text(&out.stderr));
-    let out = run_s3(TESTKIT, ws.path(), &["run-task", "p.toml", "--stage", "totl", "--store", &url], &[]);
+    assert!(
+        text(&out.stderr).contains("task index 8 is out of range: pipeline \"p\" has 8 tasks"),
+        "{}",
+        text(&out.stderr)
+    );
+    let out = run_s3(
+        TESTKIT,
+        ws.path(),
+        &["run-task", "p.toml", "--stage", "totl", "--store", &url],
+        &[],
+    );
     assert_eq!(out.status.code(), Some(2));
-    assert!(text(&out.stderr).contains("did you mean \"total\""), "{}", text(&out.stderr));
-    let out = run_s3(TESTKIT, ws.path(), &["run-task", "p.toml", "--store", &url], &[]);
+    assert!(
+        text(&out.stderr).contains("did you mean \"total\""),
+        "{}",
+        text(&out.stderr)
+    );
+    let out = run_s3(
+        TESTKIT,
+        ws.path(),
+        &["run-task", "p.toml", "--store", &url],
+        &[],
+    );
     assert_eq!(out.status.code(), Some(2));
-    assert!(text(&out.stderr).contains("SLURM_ARRAY_TASK_ID"), "{}", text(&out.stderr));
-    let out = run_s3(TESTKIT, ws.path(), &["run-task", "p.toml", "--store", &url], &[("SLURM_ARRAY_TASK_ID", "x1")]);
+    assert!(
+        text(&out.stderr).contains("SLURM_ARRAY_TASK_ID"),
+        "{}",
+        text(&out.stderr)
+    );
+    let out = run_s3(
+        TESTKIT,
+        ws.path(),
+        &["run-task", "p.toml", "--store", &url],
+        &[("SLURM_ARRAY_TASK_ID", "x1")],
+    );
     assert_eq!(out.status.code(), Some(2));
-    assert!(text(&out.stderr).contains("$SLURM_ARRAY_TASK_ID is \"x1\""), "{}", text(&out.stderr));
+    assert!(
+        text(&out.stderr).contains("$SLURM_ARRAY_TASK_ID is \"x1\""),
+        "{}",
+        text(&out.stderr)
+    );
 }
 
 #[test]
@@ -339,12 +487,29 @@ fn a_permanent_data_error_has_its_own_exit_code() {
     ws.write("scenes/bad.txt", "1\nnot a number\n");
     let url = s3_url("permanent");
     // Batch 0 holds "bad" (sorted first), batch 1 "good".
-    let out = run_s3(TESTKIT, ws.path(), &["run-task", "p.toml", "--stage", "stats", "--index", "0", "--store", &url], &[]);
+    let out = run_s3(
+        TESTKIT,
+        ws.path(),
+        &[
+            "run-task", "p.toml", "--stage", "stats", "--index", "0", "--store", &url,
+        ],
+        &[],
+    );
     assert_eq!(out.status.code(), Some(65), "{}", text(&out.stderr));
     let err = text(&out.stderr);
     assert!(err.contains("scene \"bad\" (permanent)"), "{err}");
-    assert!(err.contains("line 2: \"not a number\" is not a number"), "{err}");
-    let out = run_s3(TESTKIT, ws.path(), &["run-task", "p.toml", "--stage", "stats", "--index", "1", "--store", &url], &[]);
+    assert!(
+        err.contains("line 2: \"not a number\" is not a number"),
+        "{err}"
+    );
+    let out = run_s3(
+        TESTKIT,
+        ws.path(),
+        &[
+            "run-task", "p.toml", "--stage", "stats", "--index", "1", "--store", &url,
+        ],
+        &[],
+    );
     assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
 }
 
@@ -352,29 +517,95 @@ fn a_permanent_data_error_has_its_own_exit_code() {
 fn export_writes_a_slurm_script_and_indexed_jobs() {
     let ws = standard();
     let url = s3_url("export");
-    let out = run_s3(TESTKIT, ws.path(), &["export", "slurm", "p.toml", "--store", &url, "-P", "stages.stats.params.scale=3", "--sbatch-arg=--partition=debug", "-o", "submit.sh"], &[]);
+    let out = run_s3(
+        TESTKIT,
+        ws.path(),
+        &[
+            "export",
+            "slurm",
+            "p.toml",
+            "--store",
+            &url,
+            "-P",
+            "stages.stats.params.scale=3",
+            "--sbatch-arg=--partition=debug",
+            "-o",
+            "submit.sh",
+        ],
+        &[],
+    );
     assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
     let script = std::fs::read_to_string(ws.path().join("submit.sh")).unwrap();
     // bash can parse it.
-    let check = std::process::Command::new("bash").args(["-n", "submit.sh"]).current_dir(ws.path()).output().unwrap();
+    let check = std::process::Command::new("bash")
+        .args(["-n", "submit.sh"])
+        .current_dir(ws.path())
+        .output()
+        .unwrap();
     assert!(check.status.success(), "{}", text(&check.stderr));
-    assert!(script.contains("jid_stats=$(submit p.stats stats \"${jid_gen}\" 0-3)"), "{script}");
-    assert!(script.contains("jid_total=$(submit p.total total \"${jid_stats}\")"), "{script}");
-    assert!(script.contains("jid_join=$(submit p.join join \"${jid_stats}\")"), "{script}");
-    assert!(script.contains(&format!("ARGS=(-P stages.stats.params.scale=3 --store {url})")), "{script}");
-    assert!(script.contains("SBATCH_ARGS=(--partition=debug)"), "{script}");
+    assert!(
+        script.contains("jid_stats=$(submit p.stats stats \"${jid_gen}\" 0-3)"),
+        "{script}"
+    );
+    assert!(
+        script.contains("jid_total=$(submit p.total total \"${jid_stats}\")"),
+        "{script}"
+    );
+    assert!(
+        script.contains("jid_join=$(submit p.join join \"${jid_stats}\")"),
+        "{script}"
+    );
+    assert!(
+        script.contains(&format!(
+            "ARGS=(-P stages.stats.params.scale=3 --store {url})"
+        )),
+        "{script}"
+    );
+    assert!(
+        script.contains("SBATCH_ARGS=(--partition=debug)"),
+        "{script}"
+    );
     assert!(script.contains("afterok:$3"), "{script}");
 
-    let out = run_s3(TESTKIT, ws.path(), &["export", "k8s", "p.toml", "--store", &url, "--image", "registry.example/affmap:1", "--env-secret", "affmap-s3"], &[]);
+    let out = run_s3(
+        TESTKIT,
+        ws.path(),
+        &[
+            "export",
+            "k8s",
+            "p.toml",
+            "--store",
+            &url,
+            "--image",
+            "registry.example/affmap:1",
+            "--env-secret",
+            "affmap-s3",
+        ],
+        &[],
+    );
     assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
     let yaml = text(&out.stdout);
     // Parsed by a real YAML reader: a ConfigMap and one Indexed Job per stage.
     common::python_check("check_k8s.py", &ws.write("jobs.yaml", &yaml));
     assert_eq!(yaml.matches("kind: Job").count(), 5, "{yaml}");
-    let stats_job = yaml.split("---").find(|d| d.contains("name: \"affmap-p-stats\"")).unwrap();
-    assert!(stats_job.contains("completionMode: Indexed\n  completions: 4"), "{stats_job}");
-    assert!(yaml.contains(&format!("\"--wait-for-inputs\", \"86400\", \"--store\", \"{url}\"")), "{yaml}");
-    assert!(yaml.contains("image: \"registry.example/affmap:1\""), "{yaml}");
+    let stats_job = yaml
+        .split("---")
+        .find(|d| d.contains("name: \"affmap-p-stats\""))
+        .unwrap();
+    assert!(
+        stats_job.contains("completionMode: Indexed\n  completions: 4"),
+        "{stats_job}"
+    );
+    assert!(
+        yaml.contains(&format!(
+            "\"--wait-for-inputs\", \"86400\", \"--store\", \"{url}\""
+        )),
+        "{yaml}"
+    );
+    assert!(
+        yaml.contains("image: \"registry.example/affmap:1\""),
+        "{yaml}"
+    );
     assert!(yaml.contains("name: \"affmap-s3\""), "{yaml}");
     assert!(yaml.contains("values: [2, 65]"), "{yaml}");
 }

@@ -33,7 +33,10 @@ fn nightly(ws: &Path, cmd: &str) -> (i32, Option<serde_json::Value>) {
     let repo = std::fs::canonicalize(Path::new(env!("CARGO_MANIFEST_DIR")).join("..")).unwrap();
     let cmd = cmd
         .replace("/srv/affmap", &ws.display().to_string())
-        .replace("scripts/nightly.sh", &repo.join("scripts/nightly.sh").display().to_string())
+        .replace(
+            "scripts/nightly.sh",
+            &repo.join("scripts/nightly.sh").display().to_string(),
+        )
         .replace("configs/demo.toml", "p.toml");
     let out = Command::new("/bin/sh")
         .args(["-c", &cmd])
@@ -92,9 +95,11 @@ fn the_nightly_cron_recipe_reruns_only_what_a_label_edit_touches() {
     holder.lock().unwrap();
     let (code, _) = nightly(ws.path(), &cmd);
     assert_eq!(code, 3);
-    let skipped =
-        std::fs::read_to_string(ws.path().join(".affmap/nightly/skipped.log")).unwrap();
-    assert!(skipped.contains("another affmap run holds the store lock"), "{skipped}");
+    let skipped = std::fs::read_to_string(ws.path().join(".affmap/nightly/skipped.log")).unwrap();
+    assert!(
+        skipped.contains("another affmap run holds the store lock"),
+        "{skipped}"
+    );
     drop(holder);
 
     // A failing stage: a non-zero exit for cron to report, and the log names it.

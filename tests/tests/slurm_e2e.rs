@@ -85,40 +85,95 @@ fn the_demo_as_slurm_job_arrays_into_s3_equals_a_single_process_run() {
     let out = run_s3(
         AFFMAP,
         ws.path(),
-        &["export", "slurm", "configs/demo.toml", "--store", &url, "-o", "submit.sh"],
+        &[
+            "export",
+            "slurm",
+            "configs/demo.toml",
+            "--store",
+            &url,
+            "-o",
+            "submit.sh",
+        ],
         &[],
     );
     assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
     let ids = submit(ws.path());
     let states = wait(&ids, Duration::from_secs(60 * 60));
     let logs = ws.path().join("configs/.affmap/slurm");
-    let failed: Vec<&String> = states.iter().filter(|s| !s.ends_with("COMPLETED")).collect();
+    let failed: Vec<&String> = states
+        .iter()
+        .filter(|s| !s.ends_with("COMPLETED"))
+        .collect();
     if !failed.is_empty() {
         let mut all = String::new();
         for e in std::fs::read_dir(&logs).unwrap() {
             let p = e.unwrap().path();
-            all.push_str(&format!("== {}\n{}\n", p.display(), std::fs::read_to_string(&p).unwrap_or_default()));
+            all.push_str(&format!(
+                "== {}\n{}\n",
+                p.display(),
+                std::fs::read_to_string(&p).unwrap_or_default()
+            ));
         }
         panic!("jobs did not complete: {failed:?}\n{all}");
     }
     // Per-scene stages ran as arrays of 4 elements, dataset-wide ones as single jobs.
     let plan: serde_json::Value = serde_json::from_slice(
-        &run_s3(AFFMAP, ws.path(), &["plan", "configs/demo.toml", "--tasks", "--format", "json", "--store", &url], &[]).stdout,
+        &run_s3(
+            AFFMAP,
+            ws.path(),
+            &[
+                "plan",
+                "configs/demo.toml",
+                "--tasks",
+                "--format",
+                "json",
+                "--store",
+                &url,
+            ],
+            &[],
+        )
+        .stdout,
     )
     .unwrap();
     let n_tasks = plan["tasks"].as_array().unwrap().len();
     assert_eq!(states.len(), n_tasks, "{states:?}");
-    assert!(plan["tasks"].as_array().unwrap().iter().all(|t| t["state"] == "done"), "{plan}");
+    assert!(
+        plan["tasks"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|t| t["state"] == "done"),
+        "{plan}"
+    );
 
     // The same pipeline in one process, on a local store.
-    let single = affmap(ws.path(), &["run", "configs/demo.toml", "--store", "single-store", "--json", "-q"]);
+    let single = affmap(
+        ws.path(),
+        &[
+            "run",
+            "configs/demo.toml",
+            "--store",
+            "single-store",
+            "--json",
+            "-q",
+        ],
+    );
     assert_eq!(single.status.code(), Some(0), "{}", text(&single.stderr));
     // Everything the cluster put in S3, read back into an empty cache (verified on download):
     // all hits, and the same bytes as the single-process run.
     let back = run_s3(
         AFFMAP,
         ws.path(),
-        &["run", "configs/demo.toml", "--store", &url, "--cache-dir", "from-s3", "--json", "-q"],
+        &[
+            "run",
+            "configs/demo.toml",
+            "--store",
+            &url,
+            "--cache-dir",
+            "from-s3",
+            "--json",
+            "-q",
+        ],
         &[],
     );
     assert_eq!(back.status.code(), Some(0), "{}", text(&back.stderr));
@@ -128,17 +183,28 @@ fn the_demo_as_slurm_job_arrays_into_s3_equals_a_single_process_run() {
     let b = store_outputs_untimed(&ws.path().join("from-s3"));
     assert!(a.len() > 100, "{}", a.len());
     let differ: Vec<&String> = a.keys().filter(|k| a.get(*k) != b.get(*k)).collect();
-    assert!(differ.is_empty(), "{} of {} files differ: {differ:?}", differ.len(), a.len());
+    assert!(
+        differ.is_empty(),
+        "{} of {} files differ: {differ:?}",
+        differ.len(),
+        a.len()
+    );
     assert_eq!(a.len(), b.len());
 
     // Resubmitting: every task finds its outputs and exits at once.
     let ids = submit(ws.path());
     let states = wait(&ids, Duration::from_secs(15 * 60));
-    assert!(states.iter().all(|s| s.ends_with("COMPLETED")), "{states:?}");
+    assert!(
+        states.iter().all(|s| s.ends_with("COMPLETED")),
+        "{states:?}"
+    );
     let mut logs_seen = 0;
     for e in std::fs::read_dir(&logs).unwrap() {
         let log = std::fs::read_to_string(e.unwrap().path()).unwrap();
-        assert!(log.contains("every output is in the store already"), "{log}");
+        assert!(
+            log.contains("every output is in the store already"),
+            "{log}"
+        );
         logs_seen += 1;
     }
     assert_eq!(logs_seen, n_tasks);

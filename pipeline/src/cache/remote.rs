@@ -36,8 +36,8 @@ use object_store::{ObjectStore, ObjectStoreExt as _, PutMode, PutOptions, PutPay
 use super::CacheError;
 use super::key::ArtefactKey;
 use super::store::{
-    ArtefactId, Entry, LocalStore, Lookup, Manifest, RefRecord, Staging, Store, StoreLock,
-    Verify, sanitise,
+    ArtefactId, Entry, LocalStore, Lookup, Manifest, RefRecord, Staging, Store, StoreLock, Verify,
+    sanitise,
 };
 
 /// How many files of one entry are transferred at once.
@@ -65,8 +65,12 @@ impl std::fmt::Debug for RemoteStore {
 
 /// Is `s` a store URL (as opposed to a directory)?
 pub fn is_url(s: &str) -> bool {
-    s.split_once("://")
-        .is_some_and(|(scheme, _)| !scheme.is_empty() && scheme.chars().all(|c| c.is_ascii_alphanumeric() || "+-.".contains(c)))
+    s.split_once("://").is_some_and(|(scheme, _)| {
+        !scheme.is_empty()
+            && scheme
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || "+-.".contains(c))
+    })
 }
 
 impl RemoteStore {
@@ -122,7 +126,9 @@ impl RemoteStore {
                 Arc::new(b.build().map_err(|e| bad(e.to_string()))?)
             }
             _ if !options.is_empty() => {
-                return Err(bad("client options are supported for s3:// stores only".into()));
+                return Err(bad(
+                    "client options are supported for s3:// stores only".into()
+                ));
             }
             object_store::ObjectStoreScheme::GoogleCloudStorage => Arc::new(
                 object_store::gcp::GoogleCloudStorageBuilder::from_env()
@@ -197,7 +203,10 @@ impl RemoteStore {
     }
 
     /// The remote manifest of `id`, if there is one.
-    fn remote_manifest(&self, id: &ArtefactId) -> Result<Option<Result<Manifest, String>>, CacheError> {
+    fn remote_manifest(
+        &self,
+        id: &ArtefactId,
+    ) -> Result<Option<Result<Manifest, String>>, CacheError> {
         let path = self.child(&format!("{}/manifest.json", self.entry_prefix(id)));
         let got = self.rt.block_on(async {
             match self.store.get(&path).await {
@@ -230,7 +239,9 @@ impl RemoteStore {
     /// Download a remote entry into the local cache, verifying every file.
     fn fetch(&self, id: &ArtefactId, manifest: Manifest) -> Result<Lookup, CacheError> {
         let Some(upload) = manifest.upload.clone() else {
-            return Ok(Lookup::Corrupt("the remote manifest names no upload".into()));
+            return Ok(Lookup::Corrupt(
+                "the remote manifest names no upload".into(),
+            ));
         };
         let base = format!("{}/uploads/{upload}", self.entry_prefix(id));
         let staging = self.cache.begin(id)?;
@@ -334,18 +345,25 @@ impl RemoteStore {
         let base = format!("{}/uploads/{upload}", self.entry_prefix(&id));
         let mut manifest = entry.manifest.clone();
         manifest.upload = Some(upload);
-        let man_json = serde_json::to_vec_pretty(&manifest).map_err(|source| {
-            CacheError::Serialise {
+        let man_json =
+            serde_json::to_vec_pretty(&manifest).map_err(|source| CacheError::Serialise {
                 what: "manifest.json",
                 source,
-            }
-        })?;
+            })?;
         let mut files: Vec<(PathBuf, Path)> = manifest
             .files
             .iter()
-            .map(|f| (entry.dir.join("out").join(&f.path), self.child(&format!("{base}/out/{}", f.path))))
+            .map(|f| {
+                (
+                    entry.dir.join("out").join(&f.path),
+                    self.child(&format!("{base}/out/{}", f.path)),
+                )
+            })
             .collect();
-        files.push((entry.dir.join("key.json"), self.child(&format!("{base}/key.json"))));
+        files.push((
+            entry.dir.join("key.json"),
+            self.child(&format!("{base}/key.json")),
+        ));
         let manifest_path = self.child(&format!("{}/manifest.json", self.entry_prefix(&id)));
         self.rt.block_on(async {
             futures::stream::iter(files.iter().map(|(src, dst)| self.put_file(src, dst)))
@@ -432,8 +450,20 @@ impl RemoteStore {
 fn rel_to(prefix: &Path, path: &Path) -> String {
     path.prefix_match(prefix).map_or_else(
         || path.to_string(),
-        |parts| parts.map(|p| p.as_ref().to_owned()).collect::<Vec<_>>().join("/"),
+        |parts| {
+            parts
+                .map(|p| p.as_ref().to_owned())
+                .collect::<Vec<_>>()
+                .join("/")
+        },
     )
+}
+
+/// Seconds since the Unix epoch.
+fn chrono_now() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs())
 }
 
 fn hostname() -> String {
@@ -560,6 +590,54 @@ impl Store for RemoteStore {
         self.cache.clean_staging()
     }
 
+    fn sweep_orphans(&self, min_age: std::time::Duration) -> Result<u64, CacheError> {
+        let objects = self.child("objects");
+        let metas: Vec<object_store::ObjectMeta> = self
+            .rt
+            .block_on(self.store.list(Some(&objects)).try_collect())
+            .map_err(|e| self.err("list", &objects, e))?;
+        // Per entry: the upload its manifest commits, and every upload's objects.
+        let mut committed: BTreeSet<String> = BTreeSet::new();
+        let mut entries: BTreeSet<(String, String)> = BTreeSet::new();
+        for m in &metas {
+            let rel = rel_to(&objects, &m.location);
+            let parts: Vec<&str> = rel.split('/').collect();
+            if parts.len() == 4 && parts[3] == "manifest.json" {
+                entries.insert((parts[0].to_owned(), parts[2].to_owned()));
+            }
+        }
+        for (kind, key) in &entries {
+            let id = ArtefactId {
+                kind: kind.clone(),
+                key: ArtefactKey(key.clone()),
+            };
+            if let Some(Ok(m)) = self.remote_manifest(&id)?
+                && let Some(u) = m.upload
+            {
+                committed.insert(format!("{kind}/{key}/{u}"));
+            }
+        }
+        let now = chrono_now();
+        let mut freed = 0;
+        for m in metas {
+            let rel = rel_to(&objects, &m.location);
+            let parts: Vec<&str> = rel.split('/').collect();
+            if parts.len() < 5 || parts[3] != "uploads" {
+                continue;
+            }
+            let upload = format!("{}/{}/{}", parts[0], parts[2], parts[4]);
+            let age = now.saturating_sub(m.last_modified.timestamp().max(0) as u64);
+            if committed.contains(&upload) || age < min_age.as_secs() {
+                continue;
+            }
+            match self.rt.block_on(self.store.delete(&m.location)) {
+                Ok(()) | Err(object_store::Error::NotFound { .. }) => freed += m.size,
+                Err(e) => return Err(self.err("delete", &m.location, e)),
+            }
+        }
+        Ok(freed)
+    }
+
     fn read_ref(&self, pipeline: &str, stage: &str, scene: Option<&str>) -> Option<RefRecord> {
         let path = self.child(&Self::ref_rel(pipeline, stage, scene));
         let remote = self.rt.block_on(async {
@@ -593,5 +671,114 @@ impl Store for RemoteStore {
 
     fn hash_memo_path(&self) -> PathBuf {
         self.cache.hash_memo_path()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::collections::BTreeMap;
+
+    use super::*;
+    use crate::cache::key::{CACHE_FORMAT, KeyInputs};
+    use crate::cache::store::MANIFEST_FORMAT;
+
+    fn manifest(id: &ArtefactId) -> Manifest {
+        Manifest {
+            format: MANIFEST_FORMAT,
+            kind: id.kind.clone(),
+            key: id.key.clone(),
+            scene: None,
+            files: vec![],
+            rows: BTreeMap::new(),
+            metrics: BTreeMap::new(),
+            warnings: vec![],
+            duration_secs: 0.0,
+            key_inputs: KeyInputs {
+                cache_format: CACHE_FORMAT,
+                kind: id.kind.clone(),
+                stage_version: 1,
+                params: serde_json::json!({}),
+                scene: None,
+                inputs: BTreeMap::new(),
+            },
+            upload: None,
+        }
+    }
+
+    fn publish(store: &RemoteStore, id: &ArtefactId, body: &[u8]) -> Entry {
+        let st = store.begin(id).unwrap();
+        std::fs::create_dir_all(st.out_dir().join("s/deep")).unwrap();
+        std::fs::write(st.out_dir().join("s/deep/a.bin"), body).unwrap();
+        store.publish(st, manifest(id)).unwrap()
+    }
+
+    #[test]
+    fn urls_are_told_from_directories() {
+        assert!(is_url("s3://bucket/prefix"));
+        assert!(is_url("file:///tmp/x"));
+        assert!(!is_url("/tmp/x"));
+        assert!(!is_url(".affmap/store"));
+        assert!(!is_url("://x"));
+        let err = RemoteStore::open("ftp://host/x", "/tmp/unused").unwrap_err();
+        assert!(err.to_string().contains("ftp://host/x"), "{err}");
+    }
+
+    #[test]
+    fn file_url_store_round_trip_race_and_orphans() {
+        let bucket = tempfile::tempdir().unwrap();
+        let url = format!("file://{}/store", bucket.path().display());
+        let caches: Vec<tempfile::TempDir> = (0..3).map(|_| tempfile::tempdir().unwrap()).collect();
+        let id = ArtefactId {
+            kind: "k".into(),
+            key: ArtefactKey("ef".repeat(32)),
+        };
+        let a = RemoteStore::open(&url, caches[0].path()).unwrap();
+        let b = RemoteStore::open(&url, caches[1].path()).unwrap();
+        assert!(matches!(a.lookup(&id, Verify::Sizes).unwrap(), Lookup::Miss));
+        let ea = publish(&a, &id, b"first");
+        // A second writer of the same key loses and adopts the first one's bytes.
+        let eb = publish(&b, &id, b"other");
+        assert_eq!(
+            std::fs::read(eb.slot_dir("s").join("deep/a.bin")).unwrap(),
+            b"first"
+        );
+        assert_eq!(ea.manifest.files, eb.manifest.files);
+        // A fresh cache reads it back, verified.
+        let c = RemoteStore::open(&url, caches[2].path()).unwrap();
+        let Lookup::Hit(e) = c.lookup(&id, Verify::Sizes).unwrap() else {
+            panic!("miss")
+        };
+        assert_eq!(std::fs::read(e.slot_dir("s").join("deep/a.bin")).unwrap(), b"first");
+        assert_eq!(c.list().unwrap(), vec![id.clone()]);
+        // Refs live in the shared store.
+        let rec = RefRecord {
+            kind: "k".into(),
+            key: id.key.clone(),
+            key_inputs: manifest(&id).key_inputs,
+        };
+        a.write_ref("p", "st", Some("scene 1"), &rec).unwrap();
+        assert_eq!(c.read_ref("p", "st", Some("scene 1")).unwrap().key, id.key);
+
+        // An upload nobody committed (a writer killed before its manifest): swept, and the
+        // committed one kept.
+        let orphan = bucket.path().join(format!(
+            "store/objects/k/ef/{}/uploads/dead-1/out/s/x.bin",
+            id.key.0
+        ));
+        std::fs::create_dir_all(orphan.parent().unwrap()).unwrap();
+        std::fs::write(&orphan, b"half").unwrap();
+        assert_eq!(c.sweep_orphans(std::time::Duration::from_secs(3600)).unwrap(), 0);
+        assert_eq!(c.sweep_orphans(std::time::Duration::ZERO).unwrap(), 4);
+        assert!(!orphan.exists());
+        let fresh = tempfile::tempdir().unwrap();
+        let d = RemoteStore::open(&url, fresh.path()).unwrap();
+        assert!(matches!(d.lookup(&id, Verify::Hashes).unwrap(), Lookup::Hit(_)));
+
+        // The local copy of an entry the bucket lost is uploaded again on lookup.
+        assert!(d.remove(&id).unwrap() > 0);
+        assert!(matches!(c.lookup(&id, Verify::Sizes).unwrap(), Lookup::Hit(_)));
+        let again = tempfile::tempdir().unwrap();
+        let e = RemoteStore::open(&url, again.path()).unwrap();
+        assert!(matches!(e.lookup(&id, Verify::Sizes).unwrap(), Lookup::Hit(_)));
     }
 }

@@ -217,6 +217,17 @@ pub trait Store: Send + Sync {
     /// # Errors
     /// On I/O failure.
     fn clean_staging(&self) -> Result<usize, CacheError>;
+    /// Remove what interrupted writers left in a shared store: uploads that no manifest
+    /// names and that are older than `min_age` (younger ones may belong to a worker still
+    /// uploading). Returns the bytes freed. A local store has none (its staging area is
+    /// cleaned by [`Store::clean_staging`]).
+    ///
+    /// # Errors
+    /// On I/O failure.
+    fn sweep_orphans(&self, min_age: std::time::Duration) -> Result<u64, CacheError> {
+        let _ = min_age;
+        Ok(0)
+    }
     /// Read a stage instance's ref.
     fn read_ref(&self, pipeline: &str, stage: &str, scene: Option<&str>) -> Option<RefRecord>;
     /// Write a stage instance's ref.
@@ -349,7 +360,11 @@ impl LocalStore {
                     return Err(CacheError::Locked { path, holder });
                 }
                 on_wait(&holder);
-                let got = if shared { file.lock_shared() } else { file.lock() };
+                let got = if shared {
+                    file.lock_shared()
+                } else {
+                    file.lock()
+                };
                 got.map_err(|e| CacheError::io("lock", &path, e))?;
             }
             Err(std::fs::TryLockError::Error(e)) => return Err(CacheError::io("lock", &path, e)),

@@ -78,6 +78,8 @@ enum Role {
     Keys,
     /// Look it up; it must be in the store (an input of the task, or a dataset source).
     Need,
+    /// Only check that it is in the store (a task's own outputs, before running it).
+    Peek,
     /// Run it (unless cached).
     Run,
 }
@@ -796,6 +798,12 @@ impl<'a> Engine<'a> {
         (closure, direct)
     }
 
+    /// Whether the dataset's scenes or labels are this stage's artefact.
+    fn is_source(&self, s: &StageSpec) -> bool {
+        matches!(&self.spec.scenes, Source::Stage { stage, .. } if *stage == s.name)
+            || matches!(&self.spec.labels, Some(Source::Stage { stage, .. }) if *stage == s.name)
+    }
+
     fn role(
         &self,
         t: &TaskSelection,
@@ -810,11 +818,14 @@ impl<'a> Engine<'a> {
             _ => true,
         };
         if s.name == t.stage {
-            return if t.probe { Role::Need } else { Role::Run };
+            return match (t.probe, s.export.is_empty()) {
+                (false, _) => Role::Run,
+                // Exports are copied from the local cache: fetch.
+                (true, false) => Role::Need,
+                (true, true) => Role::Peek,
+            };
         }
-        let is_source = matches!(&self.spec.scenes, Source::Stage { stage, .. } if *stage == s.name)
-            || matches!(&self.spec.labels, Some(Source::Stage { stage, .. }) if *stage == s.name);
-        if is_source {
+        if self.is_source(s) {
             return Role::Need;
         }
         if t.probe || !direct.contains(&s.name) {
@@ -911,7 +922,10 @@ impl<'a> Engine<'a> {
                 Mode2::Inspect => ready
                     .into_iter()
                     .map(|(s, scene, ki, _, _)| {
-                        let j = self.inspect_job(s, scene.as_deref(), ki, Verify::Sizes)?;
+                        // Scene lists and labels are read from their artefacts; the rest is
+                        // only checked for.
+                        let fetch = self.is_source(s);
+                        let j = self.inspect_job(s, scene.as_deref(), ki, Verify::Sizes, fetch)?;
                         Ok((s.name.clone(), scene, j))
                     })
                     .collect::<Result<_, RunError>>()?,
@@ -938,8 +952,10 @@ impl<'a> Engine<'a> {
                                 j.key_inputs = Some(ki);
                                 return Ok((s.name.clone(), scene, j));
                             }
-                            Role::Need => {
-                                let mut j = self.inspect_job(s, scene.as_deref(), ki, *verify)?;
+                            Role::Need | Role::Peek => {
+                                let fetch = role == Role::Need;
+                                let mut j =
+                                    self.inspect_job(s, scene.as_deref(), ki, *verify, fetch)?;
                                 if j.cache != JobStatus::Hit {
                                     j.cache = JobStatus::Missing;
                                 }
@@ -985,6 +1001,7 @@ impl<'a> Engine<'a> {
         scene: Option<&str>,
         ki: KeyInputs,
         verify: Verify,
+        fetch: bool,
     ) -> Result<JobReport, RunError> {
         let key = ki.key();
         let id = ArtefactId {
@@ -992,7 +1009,12 @@ impl<'a> Engine<'a> {
             key: key.clone(),
         };
         let mut j = JobReport::new(scene.map(str::to_owned), JobStatus::Stale);
-        match self.store.lookup(&id, verify)? {
+        let found = if fetch {
+            self.store.lookup(&id, verify)?
+        } else {
+            self.store.peek(&id)?
+        };
+        match found {
             Lookup::Hit(e) => {
                 j.cache = JobStatus::Hit;
                 j.outputs = outputs_of(s, &e);

@@ -288,6 +288,34 @@ fn tasks_one_by_one_into_s3_equal_a_single_process_run() {
         .collect();
     assert_eq!(scenes, ["scene_000", "scene_001", "scene_002", "scene_003"]);
 
+    // Planning against the object store checks for artefacts without downloading them:
+    // only the generator's scene set (the scene list) reaches a fresh cache.
+    let out = run_s3(
+        TESTKIT,
+        ws.path(),
+        &[
+            "plan",
+            "p.toml",
+            "--tasks",
+            "--store",
+            &url,
+            "--cache-dir",
+            "plan-cache",
+        ],
+        &[],
+    );
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    assert!(
+        text(&out.stdout).contains(": done"),
+        "{}",
+        text(&out.stdout)
+    );
+    let kinds: Vec<String> = std::fs::read_dir(ws.path().join("plan-cache/objects"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(kinds, ["gen_scenes"]);
+
     // Every task again: all exit 0 at once.
     for i in 0..8 {
         let out = run_s3(
@@ -608,4 +636,39 @@ fn export_writes_a_slurm_script_and_indexed_jobs() {
     );
     assert!(yaml.contains("name: \"affmap-s3\""), "{yaml}");
     assert!(yaml.contains("values: [2, 65]"), "{yaml}");
+}
+
+#[test]
+fn the_store_url_can_be_given_in_the_pipeline_file() {
+    let ws = standard();
+    let url = s3_url("from-file");
+    let text_with_url = format!("{PIPELINE}\n[store]\nurl = \"{url}\"\npath = \"cache\"\n");
+    ws.write("q.toml", &text_with_url);
+    let out = run_s3(TESTKIT, ws.path(), &["run", "q.toml", "-q"], &[]);
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    let plan = tasks_json(ws.path(), "q.toml", &url);
+    assert_eq!(plan["store"], url.as_str());
+    assert!(ws.path().join("cache/objects").is_dir());
+    // Not a URL: a config error naming the key.
+    ws.write(
+        "r.toml",
+        &format!("{PIPELINE}\n[store]\nurl = \"bucket/prefix\"\n"),
+    );
+    let out = run_s3(TESTKIT, ws.path(), &["plan", "r.toml"], &[]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = text(&out.stderr);
+    assert!(
+        err.contains("store.url") && err.contains("is not a URL"),
+        "{err}"
+    );
+    // Credentials wrong: a clear error naming the store, not a panic.
+    let out = run_s3(
+        TESTKIT,
+        ws.path(),
+        &["run", "q.toml", "-q", "--cache-dir", "other"],
+        &[("AWS_SECRET_ACCESS_KEY", "wrong")],
+    );
+    assert_eq!(out.status.code(), Some(1), "{}", text(&out.stderr));
+    let err = text(&out.stderr);
+    assert!(err.contains(&url) && err.contains("failed"), "{err}");
 }

@@ -519,6 +519,25 @@ impl Store for RemoteStore {
         }
     }
 
+    fn peek(&self, id: &ArtefactId) -> Result<Lookup, CacheError> {
+        if let Lookup::Hit(e) = self.cache.lookup(id, Verify::Sizes)? {
+            return Ok(Lookup::Hit(e));
+        }
+        Ok(match self.remote_manifest(id)? {
+            None => Lookup::Miss,
+            Some(Err(why)) => Lookup::Corrupt(why),
+            Some(Ok(manifest)) => {
+                let dir = PathBuf::from(format!(
+                    "{}/{}/uploads/{}",
+                    self.url,
+                    self.entry_prefix(id),
+                    manifest.upload.as_deref().unwrap_or_default()
+                ));
+                Lookup::Hit(Box::new(Entry { dir, manifest }))
+            }
+        })
+    }
+
     fn begin(&self, id: &ArtefactId) -> Result<Staging, CacheError> {
         self.cache.begin(id)
     }
@@ -734,7 +753,10 @@ mod tests {
         };
         let a = RemoteStore::open(&url, caches[0].path()).unwrap();
         let b = RemoteStore::open(&url, caches[1].path()).unwrap();
-        assert!(matches!(a.lookup(&id, Verify::Sizes).unwrap(), Lookup::Miss));
+        assert!(matches!(
+            a.lookup(&id, Verify::Sizes).unwrap(),
+            Lookup::Miss
+        ));
         let ea = publish(&a, &id, b"first");
         // A second writer of the same key loses and adopts the first one's bytes.
         let eb = publish(&b, &id, b"other");
@@ -748,7 +770,10 @@ mod tests {
         let Lookup::Hit(e) = c.lookup(&id, Verify::Sizes).unwrap() else {
             panic!("miss")
         };
-        assert_eq!(std::fs::read(e.slot_dir("s").join("deep/a.bin")).unwrap(), b"first");
+        assert_eq!(
+            std::fs::read(e.slot_dir("s").join("deep/a.bin")).unwrap(),
+            b"first"
+        );
         assert_eq!(c.list().unwrap(), vec![id.clone()]);
         // Refs live in the shared store.
         let rec = RefRecord {
@@ -767,18 +792,31 @@ mod tests {
         ));
         std::fs::create_dir_all(orphan.parent().unwrap()).unwrap();
         std::fs::write(&orphan, b"half").unwrap();
-        assert_eq!(c.sweep_orphans(std::time::Duration::from_secs(3600)).unwrap(), 0);
+        assert_eq!(
+            c.sweep_orphans(std::time::Duration::from_secs(3600))
+                .unwrap(),
+            0
+        );
         assert_eq!(c.sweep_orphans(std::time::Duration::ZERO).unwrap(), 4);
         assert!(!orphan.exists());
         let fresh = tempfile::tempdir().unwrap();
         let d = RemoteStore::open(&url, fresh.path()).unwrap();
-        assert!(matches!(d.lookup(&id, Verify::Hashes).unwrap(), Lookup::Hit(_)));
+        assert!(matches!(
+            d.lookup(&id, Verify::Hashes).unwrap(),
+            Lookup::Hit(_)
+        ));
 
         // The local copy of an entry the bucket lost is uploaded again on lookup.
         assert!(d.remove(&id).unwrap() > 0);
-        assert!(matches!(c.lookup(&id, Verify::Sizes).unwrap(), Lookup::Hit(_)));
+        assert!(matches!(
+            c.lookup(&id, Verify::Sizes).unwrap(),
+            Lookup::Hit(_)
+        ));
         let again = tempfile::tempdir().unwrap();
         let e = RemoteStore::open(&url, again.path()).unwrap();
-        assert!(matches!(e.lookup(&id, Verify::Sizes).unwrap(), Lookup::Hit(_)));
+        assert!(matches!(
+            e.lookup(&id, Verify::Sizes).unwrap(),
+            Lookup::Hit(_)
+        ));
     }
 }

@@ -189,6 +189,14 @@ pub trait Store: Send + Sync {
     /// # Errors
     /// On I/O failure (a missing entry is `Ok(Lookup::Miss)`).
     fn lookup(&self, id: &ArtefactId, verify: Verify) -> Result<Lookup, CacheError>;
+    /// Whether an entry is there, without fetching it (for `plan`, `status` and a task's
+    /// check of its own outputs). A hit's `dir` may then be a remote location.
+    ///
+    /// # Errors
+    /// On I/O failure.
+    fn peek(&self, id: &ArtefactId) -> Result<Lookup, CacheError> {
+        self.lookup(id, Verify::Sizes)
+    }
     /// Start building an entry.
     ///
     /// # Errors

@@ -189,6 +189,8 @@ pub fn plan(spec: &PipelineSpec, report: &RunReport) -> TaskPlan {
                 }
             }
         }
+        deps.sort_unstable();
+        deps.dedup();
         let sr = report.stage(stage);
         let known: Vec<&crate::runner::JobReport> = sr
             .map(|r| {

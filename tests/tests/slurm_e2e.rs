@@ -97,8 +97,10 @@ fn the_demo_as_slurm_job_arrays_into_s3_equals_a_single_process_run() {
         &[],
     );
     assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    let t0 = Instant::now();
     let ids = submit(ws.path());
     let states = wait(&ids, Duration::from_secs(60 * 60));
+    let cluster_s = t0.elapsed().as_secs_f64();
     let logs = ws.path().join("configs/.affmap/slurm");
     let failed: Vec<&String> = states
         .iter()
@@ -147,6 +149,7 @@ fn the_demo_as_slurm_job_arrays_into_s3_equals_a_single_process_run() {
     );
 
     // The same pipeline in one process, on a local store.
+    let t0 = Instant::now();
     let single = affmap(
         ws.path(),
         &[
@@ -159,6 +162,7 @@ fn the_demo_as_slurm_job_arrays_into_s3_equals_a_single_process_run() {
         ],
     );
     assert_eq!(single.status.code(), Some(0), "{}", text(&single.stderr));
+    let single_s = t0.elapsed().as_secs_f64();
     // Everything the cluster put in S3, read back into an empty cache (verified on download):
     // all hits, and the same bytes as the single-process run.
     let back = run_s3(
@@ -191,9 +195,23 @@ fn the_demo_as_slurm_job_arrays_into_s3_equals_a_single_process_run() {
     );
     assert_eq!(a.len(), b.len());
 
+    let raw_differ = {
+        let (x, y) = (
+            common::store_outputs(&ws.path().join("single-store")),
+            common::store_outputs(&ws.path().join("from-s3")),
+        );
+        x.keys().filter(|k| x.get(*k) != y.get(*k)).count()
+    };
     // Resubmitting: every task finds its outputs and exits at once.
+    let t0 = Instant::now();
     let ids = submit(ws.path());
     let states = wait(&ids, Duration::from_secs(15 * 60));
+    let resubmit_s = t0.elapsed().as_secs_f64();
+    eprintln!(
+        "slurm e2e: {n_tasks} tasks; cluster run {cluster_s:.0} s, single process {single_s:.0} s, \
+         resubmission {resubmit_s:.0} s; {} files compared, {raw_differ} differ only in timings",
+        a.len()
+    );
     assert!(
         states.iter().all(|s| s.ends_with("COMPLETED")),
         "{states:?}"

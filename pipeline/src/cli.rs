@@ -1032,23 +1032,15 @@ fn cmd_export(registry: &Registry, a: &ExportArgs) -> Result<ExitCode, Fail> {
                     .display()
                     .to_string(),
             };
+            let store_dir = std::path::absolute(&spec.store_path)
+                .unwrap_or_else(|_| spec.store_path.clone())
+                .display()
+                .to_string();
             if spec.store_url.is_none() {
                 // A directory store works when every node mounts it at the same path.
-                args.push("--store".into());
-                args.push(
-                    std::path::absolute(&spec.store_path)
-                        .unwrap_or_else(|_| spec.store_path.clone())
-                        .display()
-                        .to_string(),
-                );
+                args.extend(["--store".into(), store_dir]);
             } else if a.common.cache_dir.is_some() {
-                args.push("--cache-dir".into());
-                args.push(
-                    std::path::absolute(&spec.store_path)
-                        .unwrap_or_else(|_| spec.store_path.clone())
-                        .display()
-                        .to_string(),
-                );
+                args.extend(["--cache-dir".into(), store_dir]);
             }
             let log_dir = a
                 .log_dir

@@ -111,7 +111,12 @@ pub fn slurm_script(spec: &PipelineSpec, o: &SlurmOptions) -> String {
     let _ = writeln!(
         s,
         "    local opts=(--parsable --job-name=\"$1\" --chdir={})",
-        shell_quote(&spec.base_dir.display().to_string())
+        shell_quote(
+            &std::path::absolute(&spec.base_dir)
+                .unwrap_or_else(|_| spec.base_dir.clone())
+                .display()
+                .to_string()
+        )
     );
     let _ = writeln!(
         s,

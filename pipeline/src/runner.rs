@@ -26,9 +26,7 @@ use crate::cache::CacheError;
 use crate::cache::dirty::{self, DirtyReason};
 use crate::cache::hash::Hasher;
 use crate::cache::key::{ArtefactKey, CACHE_FORMAT, KeyInput, KeyInputs};
-use crate::cache::store::{
-    ArtefactId, Entry, Lookup, MANIFEST_FORMAT, Manifest, RefRecord, Store, Verify,
-};
+use crate::cache::store::{ArtefactId, Entry, Lookup, Manifest, RefRecord, Store, Verify};
 use crate::config::{InputRef, PipelineSpec, Source, StageSpec};
 use crate::progress::{Bars, Progress};
 use crate::stage::{Input, Mode, StageCtx};
@@ -1137,17 +1135,11 @@ impl<'a> Engine<'a> {
             }
         };
         let manifest = Manifest {
-            format: MANIFEST_FORMAT,
-            kind: s.kind.to_owned(),
-            key: key.clone(),
-            scene: scene.map(str::to_owned),
-            files: vec![],
             rows: summary.rows,
             metrics: summary.metrics,
             warnings: ctx.warnings,
             duration_secs: secs,
-            key_inputs: ki,
-            upload: None,
+            ..Manifest::new(&id, ki)
         };
         if force {
             // --force replaces what is there (publishing alone keeps an existing entry).

@@ -4,16 +4,15 @@
 
 mod common;
 
-use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::{Arc, Barrier};
 
 use common::{
     PIPELINE, run_s3, s3_env, s3_url, standard, store_outputs, store_outputs_untimed, text,
 };
-use pipeline::cache::key::{ArtefactKey, CACHE_FORMAT, KeyInputs};
+use pipeline::cache::key::{ArtefactKey, KeyInputs};
 use pipeline::cache::remote::RemoteStore;
-use pipeline::cache::store::{ArtefactId, Lookup, MANIFEST_FORMAT, Manifest, Store, Verify};
+use pipeline::cache::store::{ArtefactId, Lookup, Manifest, Store, Verify};
 
 const TESTKIT: &str = env!("CARGO_BIN_EXE_affmap-testkit");
 
@@ -26,26 +25,7 @@ fn client_options() -> Vec<(String, String)> {
 }
 
 fn manifest(id: &ArtefactId) -> Manifest {
-    Manifest {
-        format: MANIFEST_FORMAT,
-        kind: id.kind.clone(),
-        key: id.key.clone(),
-        scene: None,
-        files: vec![],
-        rows: BTreeMap::new(),
-        metrics: BTreeMap::new(),
-        warnings: vec![],
-        duration_secs: 0.0,
-        key_inputs: KeyInputs {
-            cache_format: CACHE_FORMAT,
-            kind: id.kind.clone(),
-            stage_version: 1,
-            params: serde_json::json!({}),
-            scene: None,
-            inputs: BTreeMap::new(),
-        },
-        upload: None,
-    }
+    Manifest::new(id, KeyInputs::bare(&id.kind))
 }
 
 fn publish(store: &RemoteStore, id: &ArtefactId, body: &[u8]) -> Vec<u8> {
@@ -449,55 +429,33 @@ fn a_gather_task_with_missing_inputs_fails_clearly_and_waits_if_asked() {
     let out = waiter.join().unwrap();
     assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
 
-    // Usage errors: an index past the end, a stage that does not exist, no index at all.
-    let out = run_s3(
-        TESTKIT,
-        ws.path(),
-        &["run-task", "p.toml", "--index", "8", "--store", &url],
-        &[],
-    );
-    assert_eq!(out.status.code(), Some(2));
-    assert!(
-        text(&out.stderr).contains("task index 8 is out of range: pipeline \"p\" has 8 tasks"),
-        "{}",
-        text(&out.stderr)
-    );
-    let out = run_s3(
-        TESTKIT,
-        ws.path(),
-        &["run-task", "p.toml", "--stage", "totl", "--store", &url],
-        &[],
-    );
-    assert_eq!(out.status.code(), Some(2));
-    assert!(
-        text(&out.stderr).contains("did you mean \"total\""),
-        "{}",
-        text(&out.stderr)
-    );
-    let out = run_s3(
-        TESTKIT,
-        ws.path(),
-        &["run-task", "p.toml", "--store", &url],
-        &[],
-    );
-    assert_eq!(out.status.code(), Some(2));
-    assert!(
-        text(&out.stderr).contains("SLURM_ARRAY_TASK_ID"),
-        "{}",
-        text(&out.stderr)
-    );
-    let out = run_s3(
-        TESTKIT,
-        ws.path(),
-        &["run-task", "p.toml", "--store", &url],
-        &[("SLURM_ARRAY_TASK_ID", "x1")],
-    );
-    assert_eq!(out.status.code(), Some(2));
-    assert!(
-        text(&out.stderr).contains("$SLURM_ARRAY_TASK_ID is \"x1\""),
-        "{}",
-        text(&out.stderr)
-    );
+    // Usage errors: an index past the end, a stage that does not exist, no index at all, an
+    // index variable that is not a number.
+    let cases: [(&[&str], &[(&str, &str)], &str); 4] = [
+        (
+            &["--index", "8"],
+            &[],
+            "task index 8 is out of range: pipeline \"p\" has 8 tasks",
+        ),
+        (&["--stage", "totl"], &[], "did you mean \"total\""),
+        (&[], &[], "SLURM_ARRAY_TASK_ID"),
+        (
+            &[],
+            &[("SLURM_ARRAY_TASK_ID", "x1")],
+            "$SLURM_ARRAY_TASK_ID is \"x1\"",
+        ),
+    ];
+    for (args, env, message) in cases {
+        let mut a = vec!["run-task", "p.toml", "--store", url.as_str()];
+        a.extend_from_slice(args);
+        let out = run_s3(TESTKIT, ws.path(), &a, env);
+        assert_eq!(out.status.code(), Some(2), "{args:?}");
+        assert!(
+            text(&out.stderr).contains(message),
+            "{args:?}: {}",
+            text(&out.stderr)
+        );
+    }
 }
 
 #[test]

@@ -46,7 +46,7 @@ fn unknown_keys_name_the_key_and_suggest() {
     check(
         &format!("[store]\npth = \"x\"\n{GEN}"),
         &[],
-        "bad.toml:5:1: store.pth: unknown key \"pth\"; did you mean \"path\"? (allowed keys: path)",
+        "bad.toml:5:1: store.pth: unknown key \"pth\"; did you mean \"path\"? (allowed keys: path, url)",
     );
 }
 

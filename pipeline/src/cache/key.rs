@@ -64,6 +64,18 @@ pub struct KeyInputs {
 }
 
 impl KeyInputs {
+    /// The key inputs of a version-1 stage of `kind` with no params, scene or inputs (for
+    /// tests and tools that make entries by hand).
+    pub fn bare(kind: &str) -> Self {
+        Self {
+            cache_format: CACHE_FORMAT,
+            kind: kind.to_owned(),
+            stage_version: 1,
+            params: serde_json::json!({}),
+            scene: None,
+            inputs: BTreeMap::new(),
+        }
+    }
     /// The key: BLAKE3 of the canonical JSON.
     pub fn key(&self) -> ArtefactKey {
         let bytes = canonical_bytes(self);

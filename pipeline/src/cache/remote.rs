@@ -695,33 +695,11 @@ impl Store for RemoteStore {
 
 #[cfg(test)]
 mod tests {
-    use std::collections::BTreeMap;
-
     use super::*;
-    use crate::cache::key::{CACHE_FORMAT, KeyInputs};
-    use crate::cache::store::MANIFEST_FORMAT;
+    use crate::cache::key::KeyInputs;
 
     fn manifest(id: &ArtefactId) -> Manifest {
-        Manifest {
-            format: MANIFEST_FORMAT,
-            kind: id.kind.clone(),
-            key: id.key.clone(),
-            scene: None,
-            files: vec![],
-            rows: BTreeMap::new(),
-            metrics: BTreeMap::new(),
-            warnings: vec![],
-            duration_secs: 0.0,
-            key_inputs: KeyInputs {
-                cache_format: CACHE_FORMAT,
-                kind: id.kind.clone(),
-                stage_version: 1,
-                params: serde_json::json!({}),
-                scene: None,
-                inputs: BTreeMap::new(),
-            },
-            upload: None,
-        }
+        Manifest::new(id, KeyInputs::bare(&id.kind))
     }
 
     fn publish(store: &RemoteStore, id: &ArtefactId, body: &[u8]) -> Entry {

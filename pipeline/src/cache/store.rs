@@ -3,8 +3,8 @@
 //! [`Store`] is the interface the runner uses: look up, stage, publish, list and remove entries
 //! by [`ArtefactId`], plus the run lock and the per-pipeline refs that remember what each stage
 //! instance last produced (for `status --why` and `gc`). [`LocalStore`] implements it on a
-//! directory; an object store (S3 and the like) can implement it later without touching stage
-//! code, since stages only ever see local paths handed to them by the runner.
+//! directory; [`super::remote::RemoteStore`] on object storage (S3, GCS, Azure) with a
+//! `LocalStore` as its cache — stages only ever see local paths handed to them by the runner.
 //!
 //! On disk:
 //!
@@ -93,6 +93,23 @@ pub struct Manifest {
 }
 
 impl Manifest {
+    /// The manifest of a new entry `id` with nothing recorded yet: no files (publishing
+    /// lists them), rows, metrics or warnings.
+    pub fn new(id: &ArtefactId, key_inputs: KeyInputs) -> Self {
+        Self {
+            format: MANIFEST_FORMAT,
+            kind: id.kind.clone(),
+            key: id.key.clone(),
+            scene: key_inputs.scene.clone(),
+            files: vec![],
+            rows: BTreeMap::new(),
+            metrics: BTreeMap::new(),
+            warnings: vec![],
+            duration_secs: 0.0,
+            key_inputs,
+            upload: None,
+        }
+    }
     /// Total bytes of the outputs.
     pub fn total_bytes(&self) -> u64 {
         self.files.iter().map(|f| f.size).sum()
@@ -644,29 +661,9 @@ impl Store for LocalStore {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::cache::key::CACHE_FORMAT;
 
     fn manifest(id: &ArtefactId) -> Manifest {
-        Manifest {
-            format: MANIFEST_FORMAT,
-            kind: id.kind.clone(),
-            key: id.key.clone(),
-            scene: None,
-            files: vec![],
-            rows: BTreeMap::new(),
-            metrics: BTreeMap::new(),
-            warnings: vec![],
-            duration_secs: 0.0,
-            key_inputs: KeyInputs {
-                cache_format: CACHE_FORMAT,
-                kind: id.kind.clone(),
-                stage_version: 1,
-                params: serde_json::json!({}),
-                scene: None,
-                inputs: BTreeMap::new(),
-            },
-            upload: None,
-        }
+        Manifest::new(id, KeyInputs::bare(&id.kind))
     }
 
     #[test]

@@ -8,7 +8,7 @@ use std::path::Path;
 use std::sync::{Arc, Barrier};
 
 use common::{
-    PIPELINE, run_s3, s3_env, s3_url, standard, store_outputs, store_outputs_untimed, text,
+    PIPELINE, run_s3, s3_env, s3_url, standard, store_outputs, store_outputs_except_timings, text,
 };
 use pipeline::cache::key::{ArtefactKey, KeyInputs};
 use pipeline::cache::remote::RemoteStore;
@@ -345,7 +345,7 @@ fn tasks_one_by_one_into_s3_equal_a_single_process_run() {
     assert!(local.len() >= 8);
     assert_eq!(local, store_outputs(&ws.path().join("fresh-cache")));
     assert_eq!(
-        store_outputs_untimed(&ws.path().join("local-store")).len(),
+        store_outputs_except_timings(&ws.path().join("local-store")).len(),
         local.len()
     );
 }

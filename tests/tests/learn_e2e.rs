@@ -78,6 +78,11 @@ fn models(dir: &Path) -> BTreeMap<String, Model> {
             let f = f.unwrap().path();
             if f.extension().is_some_and(|e| e == "json") {
                 let m = Model::read(&f).unwrap();
+                // The times come back from the artefact's timings.json.
+                assert!(m.train_time_s > 0.0, "{}", f.display());
+                assert!(m.candidates.iter().all(|c| c.train_time_s > 0.0));
+                let text = std::fs::read_to_string(&f).unwrap();
+                assert!(!text.contains("time_s"), "a time in {}", f.display());
                 out.insert(format!("{}/{}", m.affordance.name(), m.fold), m);
             }
         }
@@ -501,8 +506,17 @@ fn learning_pipeline_end_to_end() {
     let v2 = run_json(dir, &[]);
     assert!(jobs(&v2).iter().all(|(_, _, c)| c == "hit"), "{v2}");
 
-    // The same models with one thread.
+    // The same models with one thread: byte for byte (times live in timings.json only).
+    let trained = |store: &Path| {
+        common::store_outputs_except_timings(store)
+            .into_iter()
+            .filter(|(k, _)| k.starts_with("train/"))
+            .collect::<BTreeMap<_, _>>()
+    };
+    let before = trained(&dir.join(".affmap/store"));
+    assert!(before.len() > 20, "{}", before.len());
     let v3 = run_json(dir, &["-j", "1", "--force", "ssvm", "--force", "zsvm"]);
+    assert_eq!(before, trained(&dir.join(".affmap/store")));
     // The same models, so the same evaluation: it is a cache hit.
     assert_eq!(ran(&v3), vec!["ssvm", "zsvm"]);
     for stage in ["ssvm", "zsvm"] {

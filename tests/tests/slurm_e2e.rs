@@ -9,7 +9,7 @@ use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use common::{affmap, jobs, run_s3, s3_url, store_outputs_untimed, text};
+use common::{affmap, jobs, run_s3, s3_url, store_outputs_except_timings, text};
 
 const AFFMAP: &str = env!("CARGO_BIN_EXE_affmap-e2e");
 
@@ -183,8 +183,8 @@ fn the_demo_as_slurm_job_arrays_into_s3_equals_a_single_process_run() {
     assert_eq!(back.status.code(), Some(0), "{}", text(&back.stderr));
     let v: serde_json::Value = serde_json::from_slice(&back.stdout).unwrap();
     assert!(jobs(&v).iter().all(|(_, _, c)| c == "hit"), "{v}");
-    let a = store_outputs_untimed(&ws.path().join("single-store"));
-    let b = store_outputs_untimed(&ws.path().join("from-s3"));
+    let a = store_outputs_except_timings(&ws.path().join("single-store"));
+    let b = store_outputs_except_timings(&ws.path().join("from-s3"));
     assert!(a.len() > 100, "{}", a.len());
     let differ: Vec<&String> = a.keys().filter(|k| a.get(*k) != b.get(*k)).collect();
     assert!(
@@ -195,13 +195,7 @@ fn the_demo_as_slurm_job_arrays_into_s3_equals_a_single_process_run() {
     );
     assert_eq!(a.len(), b.len());
 
-    let raw_differ = {
-        let (x, y) = (
-            common::store_outputs(&ws.path().join("single-store")),
-            common::store_outputs(&ws.path().join("from-s3")),
-        );
-        x.keys().filter(|k| x.get(*k) != y.get(*k)).count()
-    };
+    let timing_files = common::store_outputs(&ws.path().join("single-store")).len() - a.len();
     // Resubmitting: every task finds its outputs and exits at once.
     let t0 = Instant::now();
     let ids = submit(ws.path());
@@ -209,7 +203,7 @@ fn the_demo_as_slurm_job_arrays_into_s3_equals_a_single_process_run() {
     let resubmit_s = t0.elapsed().as_secs_f64();
     eprintln!(
         "slurm e2e: {n_tasks} tasks; cluster run {cluster_s:.0} s, single process {single_s:.0} s, \
-         resubmission {resubmit_s:.0} s; {} files compared, {raw_differ} differ only in timings",
+         resubmission {resubmit_s:.0} s; {} files byte-identical, {timing_files} timings files left out",
         a.len()
     );
     assert!(

@@ -392,7 +392,8 @@ pub struct Candidate {
     pub validation: Prf,
     /// The threshold.
     pub threshold: f64,
-    /// Seconds to train it.
+    /// Seconds to train it (kept in the artefact's `timings.json`, not in the model file).
+    #[serde(skip_serializing, default)]
     pub train_time_s: f64,
     /// Solver iterations (S-SVM cutting-plane iterations; SVM sweeps, summed over its fits).
     pub solver_iterations: u32,

@@ -73,13 +73,17 @@ pub struct Iterate {
     pub train_f1: f64,
     /// Planes in the working set after this iteration.
     pub planes: usize,
-    /// Seconds scoring the training set.
+    /// Seconds scoring the training set. Kept in `timings.json`, not in the model file.
+    #[serde(skip_serializing, default)]
     pub time_score_s: f64,
-    /// Seconds sorting and in the argmax.
+    /// Seconds sorting and in the argmax. Kept in `timings.json`, not in the model file.
+    #[serde(skip_serializing, default)]
     pub time_argmax_s: f64,
-    /// Seconds building the plane.
+    /// Seconds building the plane. Kept in `timings.json`, not in the model file.
+    #[serde(skip_serializing, default)]
     pub time_plane_s: f64,
-    /// Seconds in the QP.
+    /// Seconds in the QP. Kept in `timings.json`, not in the model file.
+    #[serde(skip_serializing, default)]
     pub time_qp_s: f64,
 }
 

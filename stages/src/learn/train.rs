@@ -9,8 +9,11 @@
 //!
 //! Output `models/`: `<affordance>/fold-<k>.json` (a [`Model`]: weights, standardisation,
 //! params, selected hyper-parameters, Platt calibration on the validation scores, every candidate's validation result, the S-SVM's
-//! per-iteration trace), `<affordance>/fold-<k>.iterates.parquet` (S-SVM: every iterate's w)
-//! and `summary.json`.
+//! per-iteration trace), `<affordance>/fold-<k>.iterates.parquet` (S-SVM: every iterate's w),
+//! `summary.json`, and `timings.json`: every wall-clock measurement (training and loading
+//! times, each candidate's, the S-SVM's per-iteration phases). Timings live only there, so
+//! every other file is byte-identical whenever the stage is rerun on the same inputs — on
+//! one machine or on a cluster; [`Model::read`] puts them back into the model.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -80,7 +83,8 @@ pub struct Model {
     pub test_scenes: Vec<String>,
     /// S-SVM: per-iteration trace of the selected C.
     pub trace: Vec<IterateTrace>,
-    /// Seconds to train (all candidates).
+    /// Seconds to train (all candidates). Kept in `timings.json`, not in the model file.
+    #[serde(skip_serializing, default)]
     pub train_time_s: f64,
 }
 
@@ -102,7 +106,60 @@ impl Model {
                 ),
             ));
         }
+        let mut m = m;
+        m.restore_timings(path)?;
         Ok(m)
+    }
+
+    fn timings_key(&self) -> String {
+        format!("{}/fold-{}", self.affordance.name(), self.fold)
+    }
+
+    /// The model's wall-clock measurements, as kept in `timings.json`.
+    fn timings(&self, load_time_s: f64) -> serde_json::Value {
+        serde_json::json!({
+            "train_time_s": self.train_time_s,
+            "load_time_s": load_time_s,
+            "candidates_train_time_s": self.candidates.iter().map(|c| c.train_time_s).collect::<Vec<_>>(),
+            "trace": self.trace.iter().map(|t| serde_json::json!({
+                "time_score_s": t.it.time_score_s, "time_argmax_s": t.it.time_argmax_s,
+                "time_plane_s": t.it.time_plane_s, "time_qp_s": t.it.time_qp_s,
+            })).collect::<Vec<_>>(),
+        })
+    }
+
+    /// Fill the times in from the `timings.json` beside the affordance directories of the
+    /// model file at `path` (absent: they stay 0).
+    fn restore_timings(&mut self, path: &Path) -> Result<(), StageError> {
+        let Some(tp) = path
+            .parent()
+            .and_then(Path::parent)
+            .map(|d| d.join("timings.json"))
+        else {
+            return Ok(());
+        };
+        let Ok(text) = std::fs::read_to_string(&tp) else {
+            return Ok(());
+        };
+        let all: serde_json::Value = serde_json::from_str(&text)
+            .map_err(|e| StageError::invalid_input(&tp, format!("not a timings file: {e}")))?;
+        let t = &all["models"][self.timings_key()];
+        let f = |v: &serde_json::Value| v.as_f64().unwrap_or(0.0);
+        self.train_time_s = f(&t["train_time_s"]);
+        if let Some(c) = t["candidates_train_time_s"].as_array() {
+            for (cand, v) in self.candidates.iter_mut().zip(c) {
+                cand.train_time_s = f(v);
+            }
+        }
+        if let Some(tr) = t["trace"].as_array() {
+            for (it, v) in self.trace.iter_mut().zip(tr) {
+                it.it.time_score_s = f(&v["time_score_s"]);
+                it.it.time_argmax_s = f(&v["time_argmax_s"]);
+                it.it.time_plane_s = f(&v["time_plane_s"]);
+                it.it.time_qp_s = f(&v["time_qp_s"]);
+            }
+        }
+        Ok(())
     }
 }
 
@@ -114,7 +171,7 @@ pub struct Train {
 
 impl Stage for Train {
     const KIND: &'static str = "train";
-    const VERSION: u32 = 2;
+    const VERSION: u32 = 3;
     const MODE: Mode = Mode::DatasetWide;
     type Params = MethodParams;
 
@@ -182,6 +239,7 @@ impl Stage for Train {
             .set_length((affordances.len() * folds.len()) as u64, "models");
         let out = ctx.output_dir("models")?;
         let mut summary_rows = Vec::new();
+        let mut timings = serde_json::Map::new();
         let mut summary = RunSummary::default();
         for a in &affordances {
             let t = Instant::now();
@@ -270,8 +328,8 @@ impl Stage for Train {
                     "affordance": a.name(), "fold": k, "hyper": model.hyper,
                     "threshold": model.threshold, "validation": model.validation,
                     "train_examples": model.train_examples, "converged": model.converged,
-                    "train_time_s": secs, "load_time_s": load_s,
                 }));
+                timings.insert(model.timings_key(), model.timings(load_s));
                 summary = summary.with_metric(
                     &format!("validation_f1_{}_fold{k}", a.name()),
                     (model.validation.f1 * 1e4).round() / 1e4,
@@ -285,6 +343,12 @@ impl Stage for Train {
         }))
         .map_err(|e| StageError::Failed(e.to_string()))?;
         std::fs::write(&sp, text).map_err(|e| StageError::io("write", &sp, e))?;
+        let tp = out.join("timings.json");
+        let text = serde_json::to_string_pretty(&serde_json::json!({
+            "method": p.method.name(), "models": timings,
+        }))
+        .map_err(|e| StageError::Failed(e.to_string()))?;
+        std::fs::write(&tp, text).map_err(|e| StageError::io("write", &tp, e))?;
         Ok(summary)
     }
 }

@@ -232,35 +232,16 @@ pub fn run_s3(bin: &str, dir: &Path, args: &[&str], extra: &[(&str, &str)]) -> O
     c.output().expect("run binary")
 }
 
-/// Like [`store_outputs`], with wall-clock measurements taken out: files named `timings.*`
-/// are left out, and from JSON files every number under a key that names a time in seconds
-/// (`*_s`, `*_secs`) is dropped. Everything else is compared byte for byte.
-pub fn store_outputs_untimed(store: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
-    fn strip(v: &mut serde_json::Value) {
-        match v {
-            serde_json::Value::Object(m) => {
-                m.retain(|k, v| !(v.is_number() && (k.ends_with("_s") || k.ends_with("_secs"))));
-                m.values_mut().for_each(strip);
-            }
-            serde_json::Value::Array(a) => a.iter_mut().for_each(strip),
-            _ => {}
-        }
-    }
+/// Like [`store_outputs`] without the files that hold wall-clock measurements (named
+/// `timings.*`: stages keep every time they measure there and nowhere else, so every other
+/// file must be byte-identical whenever the same inputs are rebuilt).
+pub fn store_outputs_except_timings(store: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
     store_outputs(store)
         .into_iter()
         .filter(|(k, _)| {
             !k.rsplit('/')
                 .next()
                 .is_some_and(|f| f.starts_with("timings."))
-        })
-        .map(|(k, v)| {
-            if k.ends_with(".json")
-                && let Ok(mut j) = serde_json::from_slice::<serde_json::Value>(&v)
-            {
-                strip(&mut j);
-                return (k, serde_json::to_vec(&j).unwrap());
-            }
-            (k, v)
         })
         .collect()
 }

@@ -520,10 +520,16 @@ impl Store for RemoteStore {
     }
 
     fn peek(&self, id: &ArtefactId) -> Result<Lookup, CacheError> {
-        if let Lookup::Hit(e) = self.cache.lookup(id, Verify::Sizes)? {
-            return Ok(Lookup::Hit(e));
+        let local = self.cache.lookup(id, Verify::Sizes)?;
+        let remote = self.remote_manifest(id)?;
+        if matches!(local, Lookup::Hit(_)) {
+            // In the cache but not in the bucket: the lookup uploads it again.
+            return match remote {
+                Some(Ok(_)) => Ok(local),
+                _ => self.lookup(id, Verify::Sizes),
+            };
         }
-        Ok(match self.remote_manifest(id)? {
+        Ok(match remote {
             None => Lookup::Miss,
             Some(Err(why)) => Lookup::Corrupt(why),
             Some(Ok(manifest)) => {

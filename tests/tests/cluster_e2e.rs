@@ -431,7 +431,8 @@ fn a_gather_task_with_missing_inputs_fails_clearly_and_waits_if_asked() {
 
     // Usage errors: an index past the end, a stage that does not exist, no index at all, an
     // index variable that is not a number.
-    let cases: [(&[&str], &[(&str, &str)], &str); 4] = [
+    type Case<'a> = (&'a [&'a str], &'a [(&'a str, &'a str)], &'a str);
+    let cases: [Case<'_>; 4] = [
         (
             &["--index", "8"],
             &[],
@@ -629,4 +630,61 @@ fn the_store_url_can_be_given_in_the_pipeline_file() {
     assert_eq!(out.status.code(), Some(1), "{}", text(&out.stderr));
     let err = text(&out.stderr);
     assert!(err.contains(&url) && err.contains("failed"), "{err}");
+}
+
+#[test]
+fn gc_on_the_object_store_keeps_what_the_pipeline_references() {
+    let ws = standard();
+    let url = s3_url("gc");
+    for extra in [&["-P", "stages.stats.params.scale=3"][..], &[][..]] {
+        let mut a = vec!["run", "p.toml", "-q", "--store", url.as_str()];
+        a.extend_from_slice(extra);
+        let out = run_s3(TESTKIT, ws.path(), &a, &[]);
+        assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    }
+    let out = run_s3(TESTKIT, ws.path(), &["gc", "p.toml", "--store", &url], &[]);
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    let removed = text(&out.stdout)
+        .lines()
+        .filter(|l| l.starts_with("removed "))
+        .count();
+    assert_eq!(removed, 7, "{}", text(&out.stdout));
+    // What the file references is still in the bucket (a fresh cache gets it all as hits);
+    // the overridden run's artefacts are gone from it.
+    let out = run_s3(
+        TESTKIT,
+        ws.path(),
+        &[
+            "run",
+            "p.toml",
+            "--json",
+            "-q",
+            "--store",
+            &url,
+            "--cache-dir",
+            "c2",
+        ],
+        &[],
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(common::jobs(&v).iter().all(|(_, _, c)| c == "hit"), "{v}");
+    let out = run_s3(
+        TESTKIT,
+        ws.path(),
+        &[
+            "run",
+            "p.toml",
+            "--json",
+            "-q",
+            "--store",
+            &url,
+            "--cache-dir",
+            "c3",
+            "-P",
+            "stages.stats.params.scale=3",
+        ],
+        &[],
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(common::ran(&v).len(), 7, "{v}");
 }

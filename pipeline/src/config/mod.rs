@@ -677,3 +677,25 @@ impl GraphCtx<'_, '_> {
         !self.inner.errors.is_empty()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::Override;
+
+    #[test]
+    fn overrides_print_back_as_they_parse() {
+        for given in [
+            "stages.voxels.params.voxel_size_m=0.05",
+            "stages.rooms.params.rooms=3",
+            "stages.x.params.name=plain word",
+            "stages.x.params.flag=true",
+            "stages.x.params.grid=[0.1, 1.0]",
+        ] {
+            let o: Override = given.parse().unwrap();
+            let again: Override = o.to_string().parse().unwrap();
+            assert_eq!(o, again, "{given} → {o}");
+        }
+        let o: Override = "a.b=plain word".parse().unwrap();
+        assert_eq!(o.to_string(), "a.b=\"plain word\"");
+    }
+}

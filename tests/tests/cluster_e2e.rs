@@ -323,23 +323,7 @@ fn tasks_one_by_one_into_s3_equal_a_single_process_run() {
     let (code, _) = ws.run_json("p.toml", &["--store", "local-store"]);
     assert_eq!(code, 0);
     // Read everything back from S3 into an empty cache: all hits, identical.
-    let out = run_s3(
-        TESTKIT,
-        ws.path(),
-        &[
-            "run",
-            "p.toml",
-            "--json",
-            "-q",
-            "--store",
-            &url,
-            "--cache-dir",
-            "fresh-cache",
-        ],
-        &[],
-    );
-    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let v = common::run_from_store(TESTKIT, ws.path(), "p.toml", &url, "fresh-cache", &[]);
     assert!(common::jobs(&v).iter().all(|(_, _, c)| c == "hit"), "{v}");
     let local = store_outputs(&ws.path().join("local-store"));
     assert!(local.len() >= 8);
@@ -651,40 +635,15 @@ fn gc_on_the_object_store_keeps_what_the_pipeline_references() {
     assert_eq!(removed, 7, "{}", text(&out.stdout));
     // What the file references is still in the bucket (a fresh cache gets it all as hits);
     // the overridden run's artefacts are gone from it.
-    let out = run_s3(
-        TESTKIT,
-        ws.path(),
-        &[
-            "run",
-            "p.toml",
-            "--json",
-            "-q",
-            "--store",
-            &url,
-            "--cache-dir",
-            "c2",
-        ],
-        &[],
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let v = common::run_from_store(TESTKIT, ws.path(), "p.toml", &url, "c2", &[]);
     assert!(common::jobs(&v).iter().all(|(_, _, c)| c == "hit"), "{v}");
-    let out = run_s3(
+    let v = common::run_from_store(
         TESTKIT,
         ws.path(),
-        &[
-            "run",
-            "p.toml",
-            "--json",
-            "-q",
-            "--store",
-            &url,
-            "--cache-dir",
-            "c3",
-            "-P",
-            "stages.stats.params.scale=3",
-        ],
-        &[],
+        "p.toml",
+        &url,
+        "c3",
+        &["-P", "stages.stats.params.scale=3"],
     );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(common::ran(&v).len(), 7, "{v}");
 }

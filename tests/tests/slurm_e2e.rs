@@ -165,23 +165,7 @@ fn the_demo_as_slurm_job_arrays_into_s3_equals_a_single_process_run() {
     let single_s = t0.elapsed().as_secs_f64();
     // Everything the cluster put in S3, read back into an empty cache (verified on download):
     // all hits, and the same bytes as the single-process run.
-    let back = run_s3(
-        AFFMAP,
-        ws.path(),
-        &[
-            "run",
-            "configs/demo.toml",
-            "--store",
-            &url,
-            "--cache-dir",
-            "from-s3",
-            "--json",
-            "-q",
-        ],
-        &[],
-    );
-    assert_eq!(back.status.code(), Some(0), "{}", text(&back.stderr));
-    let v: serde_json::Value = serde_json::from_slice(&back.stdout).unwrap();
+    let v = common::run_from_store(AFFMAP, ws.path(), "configs/demo.toml", &url, "from-s3", &[]);
     assert!(jobs(&v).iter().all(|(_, _, c)| c == "hit"), "{v}");
     let a = store_outputs_except_timings(&ws.path().join("single-store"));
     let b = store_outputs_except_timings(&ws.path().join("from-s3"));

@@ -245,3 +245,29 @@ pub fn store_outputs_except_timings(store: &Path) -> std::collections::BTreeMap<
         })
         .collect()
 }
+
+/// `run FILE --json -q --store URL --cache-dir CACHE [extra…]` with `bin` and the S3
+/// environment: the parsed summary (the run must succeed).
+pub fn run_from_store(
+    bin: &str,
+    dir: &Path,
+    file: &str,
+    url: &str,
+    cache: &str,
+    extra: &[&str],
+) -> serde_json::Value {
+    let mut args = vec![
+        "run",
+        file,
+        "--json",
+        "-q",
+        "--store",
+        url,
+        "--cache-dir",
+        cache,
+    ];
+    args.extend_from_slice(extra);
+    let out = run_s3(bin, dir, &args, &[]);
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap()
+}

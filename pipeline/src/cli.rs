@@ -850,7 +850,17 @@ fn task_index(flag: Option<usize>) -> Result<Option<(usize, &'static str)>, Fail
 
 fn cmd_run_task(registry: &Registry, a: &RunTaskArgs, quiet: bool) -> Result<ExitCode, Fail> {
     let spec = load(registry, &a.common)?;
-    let index = task_index(a.index)?;
+    let mut index = task_index(a.index)?;
+    // A dataset-wide stage is one task: an array index inherited from the environment (a
+    // submit script run inside an array job) is not meant for it.
+    if let (Some(stage), Some((_, from))) = (&a.stage, index)
+        && from != "--index"
+        && spec
+            .stage(stage)
+            .is_some_and(|s| s.mode == crate::stage::Mode::DatasetWide)
+    {
+        index = None;
+    }
     let task = match (&a.stage, index) {
         (Some(stage), i) => crate::tasks::by_stage(&spec, stage, i.map(|(i, _)| i)),
         (None, Some((i, from))) => {

@@ -766,7 +766,8 @@ impl<'a> Engine<'a> {
         }
     }
 
-    /// For a task: every stage it needs walked, with the stages it reads directly.
+    /// For a task: every stage it needs walked, and the stages it reads directly (the
+    /// dataset's source stages are always read: see [`Engine::role`]).
     fn task_scope(&self, t: &TaskSelection) -> (BTreeSet<String>, BTreeSet<String>) {
         let mut closure = BTreeSet::new();
         let mut todo = vec![t.stage.clone()];
@@ -777,22 +778,11 @@ impl<'a> Engine<'a> {
                 todo.extend(s.deps.iter().cloned());
             }
         }
-        let mut direct: BTreeSet<String> = self
+        let direct: BTreeSet<String> = self
             .spec
             .stage(&t.stage)
             .map(|s| s.deps.iter().cloned().collect())
             .unwrap_or_default();
-        // Scene lists and labels made by a stage are read from its artefact.
-        for src in [Some(&self.spec.scenes), self.spec.labels.as_ref()]
-            .into_iter()
-            .flatten()
-        {
-            if let Source::Stage { stage, .. } = src
-                && closure.contains(stage)
-            {
-                direct.insert(stage.clone());
-            }
-        }
         (closure, direct)
     }
 

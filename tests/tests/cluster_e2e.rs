@@ -210,7 +210,8 @@ fn tasks_one_by_one_into_s3_equal_a_single_process_run() {
     // Run them in plan order, the index coming each of the ways a scheduler gives it.
     for (i, t) in tasks.iter().enumerate() {
         let stage = t["stage"].as_str().unwrap();
-        let batch = t["batch"].as_u64().unwrap_or(0).to_string();
+        // A dataset-wide stage ignores an array index inherited from the environment.
+        let batch = t["batch"].as_u64().unwrap_or(3).to_string();
         let i_s = i.to_string();
         let out = match i % 4 {
             0 => run_s3(

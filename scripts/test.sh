@@ -2,7 +2,8 @@
 # The test suite, exactly as CI runs it (.ci/run calls this script).
 # Installs what the tests need beyond Rust (Python readers for the Parquet interop check,
 # Pillow for the report screenshot check, PyYAML for the Kubernetes manifest check, Debian's
-# Chromium to render the report, SeaweedFS and Slurm for the object-store and cluster tests),
+# Chromium to render the report, SeaweedFS, Azurite and Slurm for the object-store and cluster
+# tests),
 # then runs every crate's tests. Large-data tests and benchmarks are opt-in (see README).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -17,9 +18,10 @@ if ! command -v chromium >/dev/null 2>&1; then
     fi
 fi
 # The object-store tests run against a real S3-compatible server on 127.0.0.1 (SeaweedFS from
-# PyPI), the cluster test against a real single-node Slurm (Debian's slurmctld, slurmd, munge;
+# PyPI) and Azure's emulator (Azurite from npm), the cluster test against a real single-node Slurm (Debian's slurmctld, slurmd, munge;
 # root only). The tests start both themselves if needed; starting them here fails early.
 eval "$(bash scripts/s3-up.sh)"
+eval "$(bash scripts/azurite-up.sh)"
 if [ "$(id -u)" = 0 ]; then
     bash scripts/slurm-up.sh >/dev/null
 fi

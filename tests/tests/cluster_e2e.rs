@@ -16,10 +16,15 @@ use pipeline::cache::store::{ArtefactId, Lookup, Manifest, Store, Verify};
 
 const TESTKIT: &str = env!("CARGO_BIN_EXE_affmap-testkit");
 
-fn client_options() -> Vec<(String, String)> {
-    s3_env()
-        .iter()
-        .filter(|(k, _)| k.starts_with("AWS_"))
+/// The client options (environment variables, lower-cased) for a store URL's service.
+fn client_options(url: &str) -> Vec<(String, String)> {
+    let (env, prefix) = if url.starts_with("az://") {
+        (common::az_env(), "AZURE_")
+    } else {
+        (s3_env(), "AWS_")
+    };
+    env.iter()
+        .filter(|(k, _)| k.starts_with(prefix))
         .map(|(k, v)| (k.to_ascii_lowercase(), v.clone()))
         .collect()
 }
@@ -39,15 +44,9 @@ fn publish(store: &RemoteStore, id: &ArtefactId, body: &[u8]) -> Vec<u8> {
 
 /// A raw client on the test bucket, to inspect and damage what affmap wrote.
 fn raw_bucket(url: &str) -> (Arc<dyn object_store::ObjectStore>, object_store::path::Path) {
-    let mut b = object_store::aws::AmazonS3Builder::new().with_url(url);
-    for (k, v) in client_options() {
-        b = b.with_config(k.parse().unwrap(), v);
-    }
-    let prefix = url.splitn(4, '/').nth(3).unwrap_or_default().to_owned();
-    (
-        Arc::new(b.build().unwrap()),
-        object_store::path::Path::from(prefix),
-    )
+    let (store, prefix) =
+        object_store::parse_url_opts(&url.parse().unwrap(), client_options(url)).unwrap();
+    (Arc::from(store), prefix)
 }
 
 fn block_on<F: std::future::Future>(f: F) -> F::Output {
@@ -74,9 +73,59 @@ fn list(
 
 #[test]
 fn publishing_is_create_if_absent_and_reads_verify_the_manifest() {
+    store_semantics(&s3_url("race"));
+}
+
+/// The same on Azure Blob Storage (Azurite, the Azure emulator, on 127.0.0.1).
+#[test]
+fn publishing_on_azure_blob_storage_too() {
+    store_semantics(&common::az_url("race"));
+    // And a pipeline through az://: read back into an empty cache, the same bytes as a run on
+    // a local store.
+    let ws = standard();
+    let url = common::az_url("pipeline");
+    let run = |args: &[&str]| {
+        let mut c = std::process::Command::new(TESTKIT);
+        c.args(args).current_dir(ws.path()).env_remove("RUST_LOG");
+        for (k, v) in common::az_env() {
+            c.env(k, v);
+        }
+        let out = c.output().unwrap();
+        assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+        serde_json::from_slice::<serde_json::Value>(&out.stdout).unwrap()
+    };
+    run(&[
+        "run",
+        "p.toml",
+        "--json",
+        "-q",
+        "--store",
+        &url,
+        "--cache-dir",
+        "c1",
+    ]);
+    let v = run(&[
+        "run",
+        "p.toml",
+        "--json",
+        "-q",
+        "--store",
+        &url,
+        "--cache-dir",
+        "c2",
+    ]);
+    assert!(common::jobs(&v).iter().all(|(_, _, c)| c == "hit"), "{v}");
+    let (code, _) = ws.run_json("p.toml", &["--store", "local"]);
+    assert_eq!(code, 0);
+    let local = store_outputs(&ws.path().join("local"));
+    assert!(local.len() >= 8);
+    assert_eq!(local, store_outputs(&ws.path().join("c2")));
+}
+
+fn store_semantics(url: &str) {
     use object_store::ObjectStoreExt as _;
-    let url = s3_url("race");
-    let opts = client_options();
+    let url = url.to_owned();
+    let opts = client_options(&url);
     let id = ArtefactId {
         kind: "k".into(),
         key: ArtefactKey("cd".repeat(32)),

@@ -89,7 +89,8 @@ impl RemoteStore {
     }
 
     /// As [`RemoteStore::open`], with client options on top of the environment, named as
-    /// the environment variables are (`aws_endpoint`, `aws_access_key_id`, …; S3 only).
+    /// the environment variables are (`aws_endpoint`, `azure_storage_use_emulator`,
+    /// `google_service_account`, …).
     ///
     /// # Errors
     /// As [`RemoteStore::open`], and for an option the client does not know.
@@ -125,23 +126,33 @@ impl RemoteStore {
                 }
                 Arc::new(b.build().map_err(|e| bad(e.to_string()))?)
             }
+            object_store::ObjectStoreScheme::GoogleCloudStorage => {
+                let mut b = object_store::gcp::GoogleCloudStorageBuilder::from_env().with_url(url);
+                for (k, v) in options {
+                    let key: object_store::gcp::GoogleConfigKey = k
+                        .to_ascii_lowercase()
+                        .parse()
+                        .map_err(|e: object_store::Error| bad(format!("option {k:?}: {e}")))?;
+                    b = b.with_config(key, v);
+                }
+                Arc::new(b.build().map_err(|e| bad(e.to_string()))?)
+            }
+            object_store::ObjectStoreScheme::MicrosoftAzure => {
+                let mut b = object_store::azure::MicrosoftAzureBuilder::from_env().with_url(url);
+                for (k, v) in options {
+                    let key: object_store::azure::AzureConfigKey =
+                        k.to_ascii_lowercase()
+                            .parse()
+                            .map_err(|e: object_store::Error| bad(format!("option {k:?}: {e}")))?;
+                    b = b.with_config(key, v);
+                }
+                Arc::new(b.build().map_err(|e| bad(e.to_string()))?)
+            }
             _ if !options.is_empty() => {
                 return Err(bad(
-                    "client options are supported for s3:// stores only".into()
+                    "client options are for s3://, gs:// and az:// stores only".into(),
                 ));
             }
-            object_store::ObjectStoreScheme::GoogleCloudStorage => Arc::new(
-                object_store::gcp::GoogleCloudStorageBuilder::from_env()
-                    .with_url(url)
-                    .build()
-                    .map_err(|e| bad(e.to_string()))?,
-            ),
-            object_store::ObjectStoreScheme::MicrosoftAzure => Arc::new(
-                object_store::azure::MicrosoftAzureBuilder::from_env()
-                    .with_url(url)
-                    .build()
-                    .map_err(|e| bad(e.to_string()))?,
-            ),
             object_store::ObjectStoreScheme::Local => {
                 std::fs::create_dir_all(format!("/{prefix}"))
                     .map_err(|e| CacheError::io("create directory", format!("/{prefix}"), e))?;

@@ -176,24 +176,56 @@ pub fn python_check(script: &str, arg: &Path) {
 /// use; the environment affmap needs to reach it.
 pub fn s3_env() -> &'static Vec<(String, String)> {
     static ENV: std::sync::OnceLock<Vec<(String, String)>> = std::sync::OnceLock::new();
-    ENV.get_or_init(|| {
-        let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scripts/s3-up.sh");
-        let out = Command::new("bash")
-            .arg(&script)
-            .output()
-            .expect("run scripts/s3-up.sh");
-        assert!(
-            out.status.success(),
-            "scripts/s3-up.sh could not start the S3 server: {}",
-            text(&out.stderr)
-        );
-        text(&out.stdout)
-            .lines()
-            .filter_map(|l| l.strip_prefix("export "))
-            .filter_map(|l| l.split_once('='))
-            .map(|(k, v)| (k.to_owned(), v.to_owned()))
-            .collect()
-    })
+    ENV.get_or_init(|| script_env("s3-up.sh"))
+}
+
+/// The Azure emulator of `scripts/azurite-up.sh` (Azurite on 127.0.0.1), started on first use;
+/// the environment affmap needs to reach it.
+pub fn az_env() -> &'static Vec<(String, String)> {
+    static ENV: std::sync::OnceLock<Vec<(String, String)>> = std::sync::OnceLock::new();
+    ENV.get_or_init(|| script_env("azurite-up.sh"))
+}
+
+/// A fresh `az://container/<prefix>` URL on the emulator.
+pub fn az_url(what: &str) -> String {
+    let container = az_env()
+        .iter()
+        .find(|(k, _)| k == "AFFMAP_TEST_AZ_CONTAINER")
+        .map(|(_, v)| v.clone())
+        .unwrap();
+    unique_url("az", &container, what)
+}
+
+/// Run one of the server scripts in `scripts/` and read the `export K=V` lines it prints.
+fn script_env(script: &str) -> Vec<(String, String)> {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../scripts")
+        .join(script);
+    let out = Command::new("bash")
+        .arg(&path)
+        .output()
+        .unwrap_or_else(|e| panic!("run scripts/{script}: {e}"));
+    assert!(
+        out.status.success(),
+        "scripts/{script} could not start its server: {}",
+        text(&out.stderr)
+    );
+    text(&out.stdout)
+        .lines()
+        .filter_map(|l| l.strip_prefix("export "))
+        .filter_map(|l| l.split_once('='))
+        .map(|(k, v)| (k.to_owned(), v.to_owned()))
+        .collect()
+}
+
+fn unique_url(scheme: &str, bucket: &str, what: &str) -> String {
+    static N: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let n = N.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let t = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_nanos();
+    format!("{scheme}://{bucket}/{what}-{}-{t}-{n}", std::process::id())
 }
 
 /// A fresh `s3://bucket/<prefix>` URL on the test server.
@@ -203,13 +235,7 @@ pub fn s3_url(what: &str) -> String {
         .find(|(k, _)| k == "AFFMAP_TEST_S3_BUCKET")
         .map(|(_, v)| v.clone())
         .unwrap();
-    static N: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
-    let n = N.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-    let t = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .unwrap()
-        .as_nanos();
-    format!("s3://{bucket}/{what}-{}-{t}-{n}", std::process::id())
+    unique_url("s3", &bucket, what)
 }
 
 /// Run `bin` in `dir` with the S3 environment and `extra` variables.

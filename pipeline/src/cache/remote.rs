@@ -109,14 +109,10 @@ impl RemoteStore {
         let prefix = path;
         let store: Arc<dyn ObjectStore> = match scheme {
             object_store::ObjectStoreScheme::AmazonS3 => {
-                let mut b = object_store::aws::AmazonS3Builder::from_env().with_url(url);
-                for (k, v) in options {
-                    let key: object_store::aws::AmazonS3ConfigKey = k
-                        .to_ascii_lowercase()
-                        .parse()
-                        .map_err(|e: object_store::Error| bad(format!("option {k:?}: {e}")))?;
-                    b = b.with_config(key, v);
-                }
+                let b = object_store::aws::AmazonS3Builder::from_env().with_url(url);
+                let mut b =
+                    with_options(b, options, object_store::aws::AmazonS3Builder::with_config)
+                        .map_err(bad)?;
                 if std::env::var_os("AWS_CONDITIONAL_PUT").is_none()
                     && !options
                         .iter()
@@ -127,25 +123,23 @@ impl RemoteStore {
                 Arc::new(b.build().map_err(|e| bad(e.to_string()))?)
             }
             object_store::ObjectStoreScheme::GoogleCloudStorage => {
-                let mut b = object_store::gcp::GoogleCloudStorageBuilder::from_env().with_url(url);
-                for (k, v) in options {
-                    let key: object_store::gcp::GoogleConfigKey = k
-                        .to_ascii_lowercase()
-                        .parse()
-                        .map_err(|e: object_store::Error| bad(format!("option {k:?}: {e}")))?;
-                    b = b.with_config(key, v);
-                }
+                let b = object_store::gcp::GoogleCloudStorageBuilder::from_env().with_url(url);
+                let b = with_options(
+                    b,
+                    options,
+                    object_store::gcp::GoogleCloudStorageBuilder::with_config,
+                )
+                .map_err(bad)?;
                 Arc::new(b.build().map_err(|e| bad(e.to_string()))?)
             }
             object_store::ObjectStoreScheme::MicrosoftAzure => {
-                let mut b = object_store::azure::MicrosoftAzureBuilder::from_env().with_url(url);
-                for (k, v) in options {
-                    let key: object_store::azure::AzureConfigKey =
-                        k.to_ascii_lowercase()
-                            .parse()
-                            .map_err(|e: object_store::Error| bad(format!("option {k:?}: {e}")))?;
-                    b = b.with_config(key, v);
-                }
+                let b = object_store::azure::MicrosoftAzureBuilder::from_env().with_url(url);
+                let b = with_options(
+                    b,
+                    options,
+                    object_store::azure::MicrosoftAzureBuilder::with_config,
+                )
+                .map_err(bad)?;
                 Arc::new(b.build().map_err(|e| bad(e.to_string()))?)
             }
             _ if !options.is_empty() => {
@@ -455,6 +449,25 @@ impl RemoteStore {
             ),
         }
     }
+}
+
+/// Apply client options (named as the environment variables are, any case) to a builder.
+fn with_options<B, K>(
+    mut builder: B,
+    options: &[(String, String)],
+    set: impl Fn(B, K, String) -> B,
+) -> Result<B, String>
+where
+    K: std::str::FromStr<Err = object_store::Error>,
+{
+    for (k, v) in options {
+        let key: K = k
+            .to_ascii_lowercase()
+            .parse()
+            .map_err(|e: object_store::Error| format!("option {k:?}: {e}"))?;
+        builder = set(builder, key, v.clone());
+    }
+    Ok(builder)
 }
 
 /// `path` relative to `prefix`, for messages.

@@ -8,7 +8,7 @@
 # stages only; nothing changed: every job is a cache hit). A run still going when the next
 # one starts is not waited for: the newcomer exits 3 at once (--no-wait) and is logged as
 # skipped. Summaries go to $AFFMAP_NIGHTLY_DIR (default: .affmap/nightly beside the
-# pipeline file) as <UTC time>.json and .log, with latest.json pointing at the newest.
+# pipeline file) as <UTC time>-<pid>.json and .log, with latest.json pointing at the newest.
 # $AFFMAP is the binary to run (default: affmap on PATH).
 set -uo pipefail
 if [ $# -lt 1 ]; then
@@ -20,14 +20,28 @@ shift
 affmap=${AFFMAP:-affmap}
 dir=${AFFMAP_NIGHTLY_DIR:-$(dirname "$file")/.affmap/nightly}
 mkdir -p "$dir" || exit 2
-stamp=$(date -u +%Y%m%dT%H%M%SZ)
-"$affmap" run "$file" --no-wait --json -q "$@" >"$dir/$stamp.json" 2>"$dir/$stamp.log"
+# One id per start: the UTC second and this shell's pid, so two starts in the same second
+# (a retry, two crontab lines) never share a file.
+id=$(date -u +%Y%m%dT%H%M%SZ)-$$
+json=$dir/$id.json
+log=$dir/$id.log
+# The summary is written under a temporary name and renamed when affmap has finished, so a
+# summary file is always complete (a killed run leaves only its .partial).
+"$affmap" run "$file" --no-wait --json -q "$@" >"$json.partial" 2>"$log"
 code=$?
+mv -f "$json.partial" "$json"
+# latest.json: a symbolic link replaced in one rename, only ever pointing at a complete,
+# non-empty summary.
+point_latest() {
+    if [ -s "$json" ]; then
+        ln -sfn "$id.json" "$dir/.latest.$$" && mv -Tf "$dir/.latest.$$" "$dir/latest.json"
+    fi
+}
 case $code in
-    0) ln -sfn "$stamp.json" "$dir/latest.json" ;;
-    3) echo "$(date -u +%FT%TZ) skipped: another affmap run holds the store lock" >>"$dir/skipped.log"
-       rm -f "$dir/$stamp.json" ;;
-    *) ln -sfn "$stamp.json" "$dir/latest.json"
-       echo "affmap run $file failed (exit $code): see $dir/$stamp.log" >&2 ;;
+    0) point_latest ;;
+    3) echo "$(date -u +%FT%TZ) $id skipped: another affmap run holds the store lock" >>"$dir/skipped.log"
+       rm -f "$json" ;;
+    *) point_latest
+       echo "affmap run $file failed (exit $code): see $log" >&2 ;;
 esac
 exit $code

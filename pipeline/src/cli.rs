@@ -272,6 +272,7 @@ pub fn main_from(
         }
     };
     init_logging(matches.get_flag("quiet"));
+    crate::interrupt::install();
     if let Some((name, sub)) = matches.subcommand()
         && let Some(ext) = extensions.iter().find(|e| e.command.get_name() == name)
     {
@@ -399,8 +400,8 @@ fn cmd_run(registry: &Registry, a: &RunArgs, quiet: bool) -> Result<ExitCode, Fa
         },
         task: None,
     };
-    let report = engine.run(&opts)?;
-    let exported = export_artefacts(&spec, &report);
+    check_exports(&spec)?;
+    let (report, exported) = engine.run_then(&opts, |r| crate::export_dir::export_all(&spec, r))?;
     if a.json {
         write_json(&report)?;
     }
@@ -409,6 +410,9 @@ fn cmd_run(registry: &Registry, a: &RunArgs, quiet: bool) -> Result<ExitCode, Fa
     }
     if !quiet {
         eprintln!("{}", summary_line(&report));
+        for e in exported.iter().flatten() {
+            eprintln!("exported {} to {}", e.artefact, e.dest.display());
+        }
     }
     for s in &report.stages {
         for j in &s.jobs {
@@ -434,87 +438,19 @@ fn cmd_run(registry: &Registry, a: &RunArgs, quiet: bool) -> Result<ExitCode, Fa
     })
 }
 
-/// Copy every `export`ed artefact of a finished run to its directory, replacing what was
-/// there (built beside it, then renamed), with a `provenance.json`: the pipeline file and its
-/// hash, every stage's kind, version, keys and this run's cache status and timings.
-fn export_artefacts(spec: &PipelineSpec, report: &RunReport) -> Result<(), String> {
-    let base = spec
-        .file
-        .parent()
-        .map(Path::to_path_buf)
-        .unwrap_or_default();
-    for s in &spec.stages {
-        for (slot, target) in &s.export {
-            let Some(sr) = report.stage(&s.name) else {
-                continue;
-            };
-            let Some(job) = sr.jobs.first() else { continue };
-            if !matches!(job.cache, JobStatus::Hit | JobStatus::Ran) {
-                continue;
-            }
-            let Some(src) = job.outputs.get(slot) else {
-                continue;
-            };
-            let dest = base.join(target.replace("{name}", &spec.name));
-            let tmp = dest.with_extension(format!("tmp-{}", std::process::id()));
-            let fail = |what: &str, p: &Path, e: std::io::Error| {
-                format!(
-                    "export of {}.{slot} to {}: {what} {}: {e}",
-                    s.name,
-                    dest.display(),
-                    p.display()
-                )
-            };
-            if tmp.exists() {
-                std::fs::remove_dir_all(&tmp).map_err(|e| fail("remove", &tmp, e))?;
-            }
-            copy_tree(src, &tmp).map_err(|e| fail("copy", src, e))?;
-            let pipeline_text = std::fs::read(&spec.file).unwrap_or_default();
-            let provenance = serde_json::json!({
-                "pipeline": spec.name,
-                "file": spec.file,
-                "file_blake3": blake3::hash(&pipeline_text).to_hex().to_string(),
-                "pipeline_toml": String::from_utf8_lossy(&pipeline_text),
-                "affmap_version": env!("CARGO_PKG_VERSION"),
-                "exported": format!("{}.{slot}", s.name),
-                "run": { "duration_secs": report.duration_secs, "counts": report.counts },
-                "stages": spec.stages.iter().zip(&report.stages).map(|(st, r)| serde_json::json!({
-                    "name": st.name, "kind": st.kind, "version": st.version,
-                    "jobs": r.jobs.iter().map(|j| serde_json::json!({
-                        "scene": j.scene, "key": j.key, "cache": j.cache,
-                        "duration_secs": j.duration_secs,
-                    })).collect::<Vec<_>>(),
-                })).collect::<Vec<_>>(),
-            });
-            let pp = tmp.join("provenance.json");
-            let text = serde_json::to_string_pretty(&provenance).map_err(|e| e.to_string())?;
-            std::fs::write(&pp, text).map_err(|e| fail("write", &pp, e))?;
-            if dest.exists() {
-                std::fs::remove_dir_all(&dest).map_err(|e| fail("remove", &dest, e))?;
-            }
-            if let Some(parent) = dest.parent() {
-                std::fs::create_dir_all(parent).map_err(|e| fail("create", parent, e))?;
-            }
-            std::fs::rename(&tmp, &dest).map_err(|e| fail("rename", &tmp, e))?;
-        }
+/// Before a run: every export destination (with the store the command line chose) is one
+/// affmap may write to, so a long run does not end by refusing to publish.
+fn check_exports(spec: &PipelineSpec) -> Result<(), Fail> {
+    let problems = crate::export_dir::preflight(spec);
+    if problems.is_empty() {
+        Ok(())
+    } else {
+        Err(Fail::Usage(format!(
+            "{}: {}",
+            spec.file.display(),
+            problems.join(&format!("\n{}: ", spec.file.display()))
+        )))
     }
-    Ok(())
-}
-
-fn copy_tree(src: &Path, dst: &Path) -> std::io::Result<()> {
-    std::fs::create_dir_all(dst)?;
-    let mut entries: Vec<_> = std::fs::read_dir(src)?.collect::<Result<_, _>>()?;
-    entries.sort_by_key(std::fs::DirEntry::file_name);
-    for e in entries {
-        let p = e.path();
-        let to = dst.join(e.file_name());
-        if p.is_dir() {
-            copy_tree(&p, &to)?;
-        } else {
-            std::fs::copy(&p, &to)?;
-        }
-    }
-    Ok(())
 }
 
 fn summary_line(r: &RunReport) -> String {
@@ -745,8 +681,7 @@ fn cmd_config_show(registry: &Registry, c: &Common) -> Result<ExitCode, Fail> {
 }
 
 fn cmd_gc(registry: &Registry, a: &GcArgs, quiet: bool) -> Result<ExitCode, Fail> {
-    let mut keep = BTreeSet::new();
-    let mut first: Option<PipelineSpec> = None;
+    let mut specs: Vec<PipelineSpec> = Vec::new();
     for f in &a.files {
         let c = Common {
             file: f.clone(),
@@ -755,7 +690,7 @@ fn cmd_gc(registry: &Registry, a: &GcArgs, quiet: bool) -> Result<ExitCode, Fail
             cache_dir: a.cache_dir.clone(),
         };
         let spec = load(registry, &c)?;
-        if let Some(fs) = &first
+        if let Some(fs) = specs.first()
             && !same_store(fs, &spec)
         {
             return Err(Fail::Usage(format!(
@@ -765,20 +700,34 @@ fn cmd_gc(registry: &Registry, a: &GcArgs, quiet: bool) -> Result<ExitCode, Fail
                 store_name(fs)
             )));
         }
-        let store = open_store(&spec)?;
-        let report = Engine::new(&spec, store.as_ref()).inspect()?;
-        keep.extend(crate::runner::referenced_keys(&report));
-        first.get_or_insert(spec);
+        specs.push(spec);
     }
-    let Some(spec) = first else {
+    let Some(spec) = specs.first() else {
         return Ok(ExitCode::SUCCESS);
     };
-    let store = open_store(&spec)?;
+    let store = open_store(spec)?;
+    // The lock first, then what to keep: a run that finishes while gc waits for the lock
+    // may publish artefacts (a generator's scenes, what depends on them) that only then
+    // become computable keys.
     let _lock = if a.dry_run {
         None
     } else {
-        Some(store.lock(true, &|_| {}).map_err(RunError::from)?)
+        Some(
+            store
+                .lock(true, &|holder| {
+                    tracing::warn!(
+                        "gc: waiting for the artefact store lock held by pid {holder}: {}",
+                        store.location()
+                    );
+                })
+                .map_err(RunError::from)?,
+        )
     };
+    let mut keep = BTreeSet::new();
+    for spec in &specs {
+        let report = Engine::new(spec, store.as_ref()).inspect()?;
+        keep.extend(crate::runner::referenced_keys(&report));
+    }
     let mut removed = 0usize;
     let mut bytes = 0u64;
     let mut o = out();
@@ -887,6 +836,7 @@ fn cmd_run_task(registry: &Registry, a: &RunTaskArgs, quiet: bool) -> Result<Exi
             task.stage
         ),
     };
+    check_exports(&spec)?;
     let store = open_store(&spec)?;
     let engine = Engine::new(&spec, store.as_ref());
     let mut opts = RunOptions {
@@ -906,7 +856,17 @@ fn cmd_run_task(registry: &Registry, a: &RunTaskArgs, quiet: bool) -> Result<Exi
     };
     // First only look the task's own outputs up: a finished task exits at once, without
     // fetching what it would read.
-    let probe = engine.run(&opts)?;
+    let exports_if_done = |r: &RunReport| {
+        let done = r
+            .stage(&task.stage)
+            .is_some_and(|s| s.jobs.iter().all(|j| j.cache == JobStatus::Hit));
+        if done && r.ok {
+            crate::export_dir::export_all(&spec, r).map(|_| ())
+        } else {
+            Ok(())
+        }
+    };
+    let (probe, probe_export) = engine.run_then(&opts, exports_if_done)?;
     let own = |r: &RunReport| -> Vec<JobStatus> {
         r.stage(&task.stage)
             .map(|s| s.jobs.iter().map(|j| j.cache.clone()).collect())
@@ -922,7 +882,7 @@ fn cmd_run_task(registry: &Registry, a: &RunTaskArgs, quiet: bool) -> Result<Exi
         && probe_jobs.iter().all(|c| *c == JobStatus::Hit)
         && (task.batch.is_some() || !probe_jobs.is_empty())
     {
-        if let Err(e) = export_artefacts(&spec, &probe) {
+        if let Err(e) = probe_export {
             eprintln!("error: {e}");
             return Ok(ExitCode::from(EXIT_FAILED));
         }
@@ -939,11 +899,21 @@ fn cmd_run_task(registry: &Registry, a: &RunTaskArgs, quiet: bool) -> Result<Exi
     }
     opts.task = Some(task.clone());
     let t0 = std::time::Instant::now();
-    let report = loop {
-        let report = engine.run(&opts)?;
+    let (report, exported) = loop {
+        let (report, exported) = engine.run_then(&opts, |r| {
+            let failed = r
+                .stages
+                .iter()
+                .any(|s| s.jobs.iter().any(|j| j.cache == JobStatus::Failed));
+            if failed || !missing_inputs(&spec, r).is_empty() {
+                Ok(())
+            } else {
+                crate::export_dir::export_all(&spec, r).map(|_| ())
+            }
+        })?;
         let missing = missing_inputs(&spec, &report);
         if missing.is_empty() || t0.elapsed().as_secs() >= a.wait_for_inputs {
-            break report;
+            break (report, exported);
         }
         tracing::info!(
             "{label}: {} input artefacts not in the store yet; waiting for them",
@@ -996,11 +966,6 @@ fn cmd_run_task(registry: &Registry, a: &RunTaskArgs, quiet: bool) -> Result<Exi
             }
         }
     }
-    let exported = if failed {
-        Ok(())
-    } else {
-        export_artefacts(&spec, &report)
-    };
     if let Err(e) = &exported {
         eprintln!("error: {e}");
         failed = true;

@@ -33,6 +33,8 @@ pub fn wire(
     built: Vec<Built<'_>>,
     scenes: &Option<Source>,
     labels: &Option<Source>,
+    base_dir: &std::path::Path,
+    pipeline_name: &str,
 ) -> Vec<StageSpec> {
     let by_name: BTreeMap<String, Arc<dyn DynStage>> = built
         .iter()
@@ -136,7 +138,9 @@ pub fn wire(
                     );
                     continue;
                 };
-                // What the target provides.
+                // What the target provides (and, for a stage output, its format when it is
+                // not the one this input reads).
+                let mut wrong_format = None;
                 let provided: SlotKind = if tstage == "dataset" {
                     match tslot {
                         "scenes" => {
@@ -196,6 +200,16 @@ pub fn wire(
                         );
                         continue;
                     };
+                    if !(out.format == slot.format
+                        || out.format.is_empty()
+                        || slot.format.is_empty())
+                    {
+                        wrong_format = Some(format!(
+                            "input {slot_name:?} of kind {kind:?} reads a {:?} artefact ({}), but \
+                             {target:?} is a {:?} artefact ({}); wire it to a stage's {:?} output",
+                            slot.format, slot.doc, out.format, out.doc, slot.format
+                        ));
+                    }
                     deps.insert(tstage.to_owned());
                     refs.push(InputRef::Stage {
                         stage: tstage.into(),
@@ -228,6 +242,8 @@ pub fn wire(
                             slot_kind_name(provided)
                         ),
                     );
+                } else if let Some(msg) = wrong_format {
+                    ctx.err(&path, false, msg);
                 }
             }
             if is_list {
@@ -292,7 +308,23 @@ pub fn wire(
                 params,
                 inputs,
                 deps: deps.into_iter().collect(),
-                export: st_toml.export.clone().unwrap_or_default(),
+                export: st_toml
+                    .export
+                    .iter()
+                    .flatten()
+                    .map(|(slot, e)| {
+                        (
+                            slot.clone(),
+                            crate::export_dir::ExportTarget {
+                                written: e.path().to_owned(),
+                                dest: crate::export_dir::normalise(
+                                    &base_dir.join(e.path().replace("{name}", pipeline_name)),
+                                ),
+                                outside_project: e.outside_project(),
+                            },
+                        )
+                    })
+                    .collect(),
                 level: 0,
             },
         );

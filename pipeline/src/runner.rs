@@ -256,6 +256,8 @@ pub struct Engine<'a> {
     spec: &'a PipelineSpec,
     store: &'a dyn Store,
     hasher: Hasher,
+    /// Whether a failed ref write was reported already (a read-only store: once is enough).
+    ref_warned: std::sync::atomic::AtomicBool,
 }
 
 enum Mode2 {
@@ -285,6 +287,7 @@ impl<'a> Engine<'a> {
             spec,
             store,
             hasher: Hasher::with_memo(store.hash_memo_path()),
+            ref_warned: std::sync::atomic::AtomicBool::new(false),
         }
     }
 
@@ -306,6 +309,19 @@ impl<'a> Engine<'a> {
     /// If the store is locked (and not waiting), the dataset's files are missing, or the store
     /// fails. A failing stage is not an error here: it is recorded in the report.
     pub fn run(&self, opts: &RunOptions) -> Result<RunReport, RunError> {
+        self.run_then(opts, |_| ()).map(|(r, ())| r)
+    }
+
+    /// As [`Engine::run`], then `after` with the report while the store lock is still held
+    /// (exports are published there, so a concurrent run never sees them half-replaced).
+    ///
+    /// # Errors
+    /// As [`Engine::run`].
+    pub fn run_then<R>(
+        &self,
+        opts: &RunOptions,
+        after: impl FnOnce(&RunReport) -> R,
+    ) -> Result<(RunReport, R), RunError> {
         let t0 = Instant::now();
         for f in &opts.force {
             if self.spec.stage(f).is_none() {
@@ -361,8 +377,13 @@ impl<'a> Engine<'a> {
         };
         let walk = self.walk(&mode, &bars, Some(&pool), opts.task.as_ref())?;
         drop(bars);
-        self.hasher.save()?;
-        Ok(self.report(walk, t0))
+        if let Err(e) = self.hasher.save() {
+            // Only an accelerator: a read-only store still runs.
+            tracing::debug!("hash memo not saved: {e}");
+        }
+        let report = self.report(walk, t0);
+        let r = after(&report);
+        Ok((report, r))
     }
 
     fn report(&self, walk: Walk, t0: Instant) -> RunReport {
@@ -838,7 +859,7 @@ impl<'a> Engine<'a> {
         for level in 0..=max_level {
             self.resolve_sources(&mut walk)?;
             // Collect this level's jobs.
-            let mut ready: Vec<ReadyJob<'_>> = Vec::new();
+            let mut ready: Vec<ReadyJob<'a>> = Vec::new();
             for s in self.spec.stages.iter().filter(|s| s.level == level) {
                 if let Some((closure, _)) = &scope
                     && !closure.contains(&s.name)
@@ -932,48 +953,108 @@ impl<'a> Engine<'a> {
                     for (name, (n, bar)) in &mut per_stage {
                         *bar = bars.stage(name, *n);
                     }
-                    let run_one = |(s, scene, ki, inputs, role): ReadyJob<'_>| {
-                        match role {
-                            Role::Keys => {
-                                let mut j = JobReport::new(scene.clone(), JobStatus::Keyed);
-                                j.key = Some(ki.key());
-                                j.key_inputs = Some(ki);
-                                return Ok((s.name.clone(), scene, j));
-                            }
-                            Role::Need | Role::Peek => {
-                                let fetch = role == Role::Need;
-                                let mut j =
-                                    self.inspect_job(s, scene.as_deref(), ki, *verify, fetch)?;
-                                if j.cache != JobStatus::Hit {
-                                    j.cache = JobStatus::Missing;
+                    // 1. Look every job's own artefact up (no stage code runs: safe to do
+                    //    in parallel without re-entering the walk).
+                    let first =
+                        |(s, scene, ki, inputs, role): ReadyJob<'a>| -> Result<Step<'a>, RunError> {
+                            match role {
+                                Role::Keys => {
+                                    let mut j = JobReport::new(scene.clone(), JobStatus::Keyed);
+                                    j.key = Some(ki.key());
+                                    j.key_inputs = Some(ki);
+                                    Ok(Step::Done(s.name.clone(), scene, Box::new(j)))
                                 }
-                                return Ok((s.name.clone(), scene, j));
+                                Role::Need | Role::Peek => {
+                                    let fetch = role == Role::Need;
+                                    let mut j =
+                                        self.inspect_job(s, scene.as_deref(), ki, *verify, fetch)?;
+                                    if j.cache != JobStatus::Hit {
+                                        j.cache = JobStatus::Missing;
+                                    }
+                                    Ok(Step::Done(s.name.clone(), scene, Box::new(j)))
+                                }
+                                Role::Run => {
+                                    let forced = force.contains(&s.name);
+                                    match self.look_own(
+                                        s,
+                                        scene.as_deref(),
+                                        &ki,
+                                        forced,
+                                        *verify,
+                                    )? {
+                                        Ok(j) => {
+                                            if let Some(b) = per_stage.get(s.name.as_str()) {
+                                                b.1.inc(1);
+                                            }
+                                            Ok(Step::Done(s.name.clone(), scene, Box::new(j)))
+                                        }
+                                        Err(damaged) => Ok(Step::Build(BuildJob {
+                                            s,
+                                            scene,
+                                            ki,
+                                            inputs,
+                                            force: forced,
+                                            damaged,
+                                        })),
+                                    }
+                                }
                             }
-                            Role::Run => {}
+                        };
+                    let steps: Vec<Result<Step<'a>, RunError>> = match pool {
+                        Some(p) => p.install(|| ready.into_par_iter().map(first).collect()),
+                        None => ready.into_iter().map(first).collect(),
+                    };
+                    let steps: Vec<Step<'a>> = steps.into_iter().collect::<Result<_, _>>()?;
+                    let mut out = Vec::new();
+                    let mut builds = Vec::new();
+                    for st in steps {
+                        match st {
+                            Step::Done(n, sc, j) => out.push((n, sc, *j)),
+                            Step::Build(b) => builds.push(b),
                         }
+                    }
+                    // 2. Check the content of every artefact the jobs that will run read, and
+                    //    rebuild a damaged one before anything reads it.
+                    let (repaired, rebuilt) =
+                        self.check_inputs(&walk, &builds, task, bars, pool)?;
+                    out.extend(rebuilt);
+                    // 3. Run them.
+                    let build_one = |b: BuildJob<'_>| {
+                        let s = b.s;
+                        let scene = b.scene.clone();
                         let bar = per_stage.get(s.name.as_str()).map(|(_, b)| b.clone());
-                        let j = self.execute_job(
-                            s,
-                            scene.as_deref(),
-                            ki,
-                            inputs,
-                            force.contains(&s.name),
-                            *verify,
-                            bars,
-                        );
+                        let key = (s.name.clone(), scene.clone());
+                        let j = match repaired.get(&key) {
+                            Some(Err(why)) => {
+                                let mut j = JobReport::new(scene.clone(), JobStatus::Failed);
+                                j.key = Some(b.ki.key());
+                                j.key_inputs = Some(b.ki);
+                                j.permanent = false;
+                                j.error = Some(why.clone());
+                                tracing::error!("{}: {why}", job_label(&s.name, scene.as_deref()));
+                                Ok(j)
+                            }
+                            done => self.build_job(b, bars).map(|mut j| {
+                                if let Some(Ok(notes)) = done {
+                                    j.reasons.extend(notes.iter().cloned());
+                                }
+                                j
+                            }),
+                        };
                         if let Some(b) = bar {
                             b.inc(1);
                         }
                         j.map(|j| (s.name.clone(), scene, j))
                     };
-                    let out: Result<Vec<_>, RunError> = match pool {
-                        Some(p) => p.install(|| ready.into_par_iter().map(run_one).collect()),
-                        None => ready.into_iter().map(run_one).collect(),
+                    let built: Result<Vec<_>, RunError> = match pool {
+                        Some(p) => p.install(|| builds.into_par_iter().map(build_one).collect()),
+                        None => builds.into_iter().map(build_one).collect(),
                     };
                     for (_, (_, bar)) in per_stage {
                         bar.finish();
                     }
-                    out?
+                    out.extend(built?);
+                    out
                 }
             };
             for (name, scene, j) in results {
@@ -1020,58 +1101,308 @@ impl<'a> Engine<'a> {
         Ok(j)
     }
 
-    #[allow(clippy::too_many_arguments)]
-    fn execute_job(
+    /// A job's own artefact: `Ok(report)` when it is cached (a hit), `Err(damaged)` when it
+    /// must be built (a damaged entry is removed first, and `damaged` says what was wrong).
+    fn look_own(
         &self,
         s: &StageSpec,
         scene: Option<&str>,
-        ki: KeyInputs,
-        inputs: BTreeMap<&'static str, Input>,
+        ki: &KeyInputs,
         force: bool,
         verify: Verify,
-        bars: &Bars,
-    ) -> Result<JobReport, RunError> {
+    ) -> Result<Result<JobReport, Option<String>>, RunError> {
+        if force {
+            return Ok(Err(None));
+        }
         let key = ki.key();
         let id = ArtefactId {
             kind: s.kind.to_owned(),
             key: key.clone(),
         };
-        let label = match scene {
-            Some(sc) => format!("{}[{sc}]", s.name),
-            None => s.name.clone(),
+        match self.store.lookup(&id, verify)? {
+            Lookup::Hit(e) => {
+                let mut j = JobReport::new(scene.map(str::to_owned), JobStatus::Hit);
+                j.key = Some(key.clone());
+                j.outputs = outputs_of(s, &e);
+                j.entry = Some(*e);
+                let rec = RefRecord {
+                    kind: s.kind.to_owned(),
+                    key: key.clone(),
+                    key_inputs: ki.clone(),
+                };
+                self.write_ref(s, scene, &rec);
+                crate::interrupt::cached();
+                tracing::debug!("{}: cached ({})", job_label(&s.name, scene), key.short());
+                Ok(Ok(j))
+            }
+            Lookup::Miss => Ok(Err(None)),
+            Lookup::Corrupt(why) => {
+                tracing::warn!(
+                    "{}: cached entry {} is damaged ({why}); rebuilding it",
+                    job_label(&s.name, scene),
+                    key.short()
+                );
+                self.store.remove(&id)?;
+                Ok(Err(Some(why)))
+            }
+        }
+    }
+
+    /// Remember what a stage instance produced. A store that cannot be written (read-only)
+    /// only loses the memory for `status --why`, so this warns instead of failing.
+    fn write_ref(&self, s: &StageSpec, scene: Option<&str>, rec: &RefRecord) {
+        if let Err(e) = self.store.write_ref(&self.spec.name, &s.name, scene, rec)
+            && !self
+                .ref_warned
+                .swap(true, std::sync::atomic::Ordering::Relaxed)
+        {
+            tracing::warn!(
+                "{}: could not record what it produced ({e})",
+                job_label(&s.name, scene)
+            );
+        }
+    }
+
+    /// The (stage, scene) jobs whose artefacts job `s`/`scene` reads.
+    fn upstream_jobs<'s>(
+        &'s self,
+        walk: &Walk,
+        s: &StageSpec,
+        scene: Option<&str>,
+    ) -> Vec<(&'s StageSpec, Option<String>)> {
+        let mut out: Vec<(&StageSpec, Option<String>)> = Vec::new();
+        let mut add = |up: &str| {
+            let Some(u) = self.spec.stage(up) else { return };
+            if u.mode == Mode::PerScene {
+                match scene {
+                    Some(id) => out.push((u, Some(id.to_owned()))),
+                    None => {
+                        for id in walk.scenes.iter().flat_map(BTreeMap::keys) {
+                            out.push((u, Some(id.clone())));
+                        }
+                    }
+                }
+            } else {
+                out.push((u, None));
+            }
         };
+        for r in s.inputs.values() {
+            match r {
+                InputRef::Stage { stage, .. } => add(stage),
+                InputRef::Many(list) => {
+                    for r in list {
+                        if let InputRef::Stage { stage, .. } = r {
+                            add(stage);
+                        }
+                    }
+                }
+                InputRef::Scenes => {
+                    if let Source::Stage { stage, .. } = &self.spec.scenes {
+                        add(stage);
+                    }
+                }
+                InputRef::Labels => {
+                    if let Some(Source::Stage { stage, .. }) = &self.spec.labels {
+                        add(stage);
+                    }
+                }
+            }
+        }
+        out.sort_by(|a, b| (&a.0.name, &a.1).cmp(&(&b.0.name, &b.1)));
+        out.dedup_by(|a, b| a.0.name == b.0.name && a.1 == b.1);
+        out
+    }
+
+    /// Check every artefact the `builds` read against its manifest (the files present, their
+    /// sizes and BLAKE3 hashes) before any of them runs. A damaged one is rebuilt in place
+    /// (same key, same directory) — or, in a task, which cannot rebuild another task's
+    /// output, reported. Returns, per build job, the notes to add to its reasons or the error
+    /// that stops it, and the reports of the jobs rebuilt.
+    fn check_inputs(
+        &self,
+        walk: &Walk,
+        builds: &[BuildJob<'_>],
+        task: Option<&TaskSelection>,
+        bars: &Bars,
+        pool: Option<&rayon::ThreadPool>,
+    ) -> Result<(InputChecks, Vec<Settled>), RunError> {
+        let mut wanted: BTreeMap<(String, Option<String>), &StageSpec> = BTreeMap::new();
+        let mut per_job = Vec::new();
+        for BuildJob { s, scene, .. } in builds {
+            let ups = self.upstream_jobs(walk, s, scene.as_deref());
+            for (u, sc) in &ups {
+                wanted.insert((u.name.clone(), sc.clone()), u);
+            }
+            per_job.push(((s.name.clone(), scene.clone()), ups));
+        }
+        let t0 = Instant::now();
+        let check = |((name, sc), u): (&(String, Option<String>), &&StageSpec)| {
+            let Some(j) = walk.stages.get(name).and_then(|m| m.get(sc)) else {
+                return Ok(None);
+            };
+            // Built by this run: hashed when it was published, moments ago.
+            let (Some(key), Some(_), false) = (&j.key, &j.entry, j.cache == JobStatus::Ran) else {
+                return Ok(None);
+            };
+            let id = ArtefactId {
+                kind: u.kind.to_owned(),
+                key: key.clone(),
+            };
+            Ok(match self.store.lookup(&id, Verify::Hashes)? {
+                Lookup::Hit(_) => None,
+                Lookup::Miss => Some("the entry vanished from the store".to_owned()),
+                Lookup::Corrupt(why) => Some(why),
+            })
+        };
+        let results: Vec<Result<Option<String>, RunError>> = match pool {
+            Some(p) => p.install(|| {
+                use rayon::prelude::*;
+                wanted.par_iter().map(check).collect()
+            }),
+            None => wanted.iter().map(check).collect(),
+        };
+        if !wanted.is_empty() {
+            tracing::debug!(
+                "checked the content of {} input artefacts in {:.2} s",
+                wanted.len(),
+                t0.elapsed().as_secs_f64()
+            );
+        }
+        let mut damaged: BTreeMap<(String, Option<String>), String> = BTreeMap::new();
+        for (k, r) in wanted.keys().zip(results) {
+            if let Some(why) = r? {
+                damaged.insert(k.clone(), why);
+            }
+        }
+        // Rebuild each damaged input once (its own inputs are checked the same way).
+        let mut outcome: BTreeMap<(String, Option<String>), Result<String, String>> =
+            BTreeMap::new();
+        let mut rebuilt = Vec::new();
+        for ((name, sc), why) in &damaged {
+            let label = job_label(name, sc.as_deref());
+            let res = if task.is_some() {
+                Err(format!(
+                    "its input {label} is damaged in the local cache ({why}) and was not read;                      run this task again to fetch it anew, or `affmap run` to rebuild it"
+                ))
+            } else {
+                tracing::warn!(
+                    "{label}: cached entry is damaged ({why}); rebuilding it before it is read"
+                );
+                self.rebuild(walk, name, sc.as_deref(), bars, pool, &mut rebuilt)
+                    .map(|()| {
+                        format!("its input {label} was damaged ({why}) and was rebuilt first")
+                    })
+                    .map_err(|e| {
+                        format!(
+                            "its input {label} was damaged ({why}) and rebuilding it failed: {e}"
+                        )
+                    })
+            };
+            outcome.insert((name.clone(), sc.clone()), res);
+        }
+        let mut out = BTreeMap::new();
+        for (job, ups) in per_job {
+            let mut notes = Vec::new();
+            let mut err = None;
+            for (u, sc) in ups {
+                match outcome.get(&(u.name.clone(), sc)) {
+                    Some(Ok(n)) => notes.push(n.clone()),
+                    Some(Err(e)) => err = err.or(Some(e.clone())),
+                    None => {}
+                }
+            }
+            if let Some(e) = err {
+                out.insert(job, Err(e));
+            } else if !notes.is_empty() {
+                out.insert(job, Ok(notes));
+            }
+        }
+        Ok((out, rebuilt))
+    }
+
+    /// Rebuild the cached artefact of job `name`/`scene` in place, its inputs checked first;
+    /// its report (and those of inputs rebuilt for it) go to `rebuilt`.
+    fn rebuild(
+        &self,
+        walk: &Walk,
+        name: &str,
+        scene: Option<&str>,
+        bars: &Bars,
+        pool: Option<&rayon::ThreadPool>,
+        rebuilt: &mut Vec<Settled>,
+    ) -> Result<(), String> {
+        let s = self
+            .spec
+            .stage(name)
+            .ok_or_else(|| format!("no stage {name:?}"))?;
+        let (ki, inputs) = self
+            .job_inputs(walk, s, scene, true)
+            .map_err(|(_, why)| why)?;
+        let me = BuildJob {
+            s,
+            scene: scene.map(str::to_owned),
+            ki,
+            inputs,
+            force: true,
+            damaged: None,
+        };
+        let (checked, inner) = self
+            .check_inputs(walk, std::slice::from_ref(&me), None, bars, pool)
+            .map_err(|e| e.to_string())?;
+        rebuilt.extend(inner);
+        let notes = match checked.into_values().next() {
+            Some(Err(e)) => return Err(e),
+            Some(Ok(n)) => n,
+            None => vec![],
+        };
+        let run = || self.build_job(me, bars);
+        let mut j = match pool {
+            Some(p) => p.install(run),
+            None => run(),
+        }
+        .map_err(|e| e.to_string())?;
+        let res = match j.cache {
+            JobStatus::Ran => Ok(()),
+            _ => Err(j.error.clone().unwrap_or_else(|| "it failed".into())),
+        };
+        j.reasons = vec!["its cached entry was damaged and was rebuilt before it was read".into()];
+        j.reasons.extend(notes);
+        rebuilt.push((s.name.clone(), scene.map(str::to_owned), j));
+        res
+    }
+
+    /// Run a stage job and publish its artefact.
+    fn build_job(&self, b: BuildJob<'_>, bars: &Bars) -> Result<JobReport, RunError> {
+        let BuildJob {
+            s,
+            scene,
+            ki,
+            inputs,
+            force,
+            damaged,
+        } = b;
+        let scene = scene.as_deref();
+        let key = ki.key();
+        let id = ArtefactId {
+            kind: s.kind.to_owned(),
+            key: key.clone(),
+        };
+        let label = job_label(&s.name, scene);
         let mut j = JobReport::new(scene.map(str::to_owned), JobStatus::Ran);
         j.key = Some(key.clone());
+        j.reasons = match (force, damaged) {
+            (_, Some(why)) => vec![format!("the cached entry was damaged ({why})")],
+            (true, None) => vec!["forced with --force".into()],
+            (false, None) => self.reasons(s, scene, &ki, &key),
+        };
         let rec = RefRecord {
             kind: s.kind.to_owned(),
             key: key.clone(),
             key_inputs: ki.clone(),
         };
-        if !force {
-            match self.store.lookup(&id, verify)? {
-                Lookup::Hit(e) => {
-                    j.cache = JobStatus::Hit;
-                    j.outputs = outputs_of(s, &e);
-                    j.entry = Some(*e);
-                    self.store
-                        .write_ref(&self.spec.name, &s.name, scene, &rec)?;
-                    tracing::debug!("{label}: cached ({})", key.short());
-                    return Ok(j);
-                }
-                Lookup::Miss => j.reasons = self.reasons(s, scene, &ki, &key),
-                Lookup::Corrupt(why) => {
-                    tracing::warn!(
-                        "{label}: cached entry {} is damaged ({why}); rebuilding it",
-                        key.short()
-                    );
-                    j.reasons = vec![format!("the cached entry was damaged ({why})")];
-                    self.store.remove(&id)?;
-                }
-            }
-        } else {
-            j.reasons = vec!["forced with --force".into()];
-        }
+        let running = crate::interrupt::Running::start(&label);
         let staging = self.store.begin(&id)?;
+        let _cleanup = crate::interrupt::Cleanup::register(&staging.dir);
         for out in s.stage.outputs() {
             let d = staging.out_dir().join(out.name);
             std::fs::create_dir_all(&d).map_err(|e| CacheError::io("create directory", &d, e))?;
@@ -1099,6 +1430,7 @@ impl<'a> Engine<'a> {
             Ok(Ok(summary)) => summary,
             Ok(Err(e)) => {
                 self.store.abandon(staging);
+                running.finish(false);
                 let msg = e.to_string();
                 tracing::error!("{label}: failed: {msg}");
                 j.cache = JobStatus::Failed;
@@ -1108,6 +1440,7 @@ impl<'a> Engine<'a> {
             }
             Err(panic) => {
                 self.store.abandon(staging);
+                running.finish(false);
                 let what = panic
                     .downcast_ref::<&str>()
                     .map(|s| (*s).to_owned())
@@ -1136,13 +1469,45 @@ impl<'a> Engine<'a> {
             self.store.remove(&id)?;
         }
         let entry = self.store.publish(staging, manifest)?;
-        self.store
-            .write_ref(&self.spec.name, &s.name, scene, &rec)?;
+        running.finish(true);
+        self.write_ref(s, scene, &rec);
         tracing::info!("{label}: built {} in {secs:.2} s", key.short());
         j.outputs = outputs_of(s, &entry);
         j.entry = Some(entry);
         Ok(j)
     }
+}
+
+/// `stage` or `stage[scene]`, for messages.
+fn job_label(stage: &str, scene: Option<&str>) -> String {
+    match scene {
+        Some(sc) => format!("{stage}[{sc}]"),
+        None => stage.to_owned(),
+    }
+}
+
+/// A job's final report: (stage, scene, report).
+type Settled = (String, Option<String>, JobReport);
+
+/// Per build job: notes for its reasons, or the error that stops it.
+type InputChecks = BTreeMap<(String, Option<String>), Result<Vec<String>, String>>;
+
+/// A job the walk looked up: cached or otherwise settled, or to be built.
+enum Step<'s> {
+    Done(String, Option<String>, Box<JobReport>),
+    Build(BuildJob<'s>),
+}
+
+/// A job to build.
+struct BuildJob<'s> {
+    s: &'s StageSpec,
+    scene: Option<String>,
+    ki: KeyInputs,
+    inputs: JobInputs,
+    /// `--force`d (or a rebuild of a damaged entry): replace what is there.
+    force: bool,
+    /// Why its cached entry was thrown away, if it was damaged.
+    damaged: Option<String>,
 }
 
 fn outputs_of(s: &StageSpec, e: &Entry) -> BTreeMap<String, PathBuf> {

@@ -61,6 +61,10 @@ pub struct Slot {
     /// A single input slot that may be wired to a list of stages' outputs
     /// (`inputs = { models = ["a.models", "b.models"] }`); it resolves to [`Input::Many`].
     pub many: bool,
+    /// What the artefact is (`"grid"`, `"features"`, …): an input reads only outputs of the
+    /// same format. The slot's name unless [`Slot::format`] sets another; `""` on either
+    /// side accepts any.
+    pub format: &'static str,
 }
 
 impl Slot {
@@ -72,6 +76,7 @@ impl Slot {
             doc,
             required: true,
             many: false,
+            format: name,
         }
     }
     /// A single (dataset-wide) slot.
@@ -82,6 +87,7 @@ impl Slot {
             doc,
             required: true,
             many: false,
+            format: name,
         }
     }
     /// This input may be left unwired.
@@ -94,6 +100,11 @@ impl Slot {
         self.many = true;
         self
     }
+    /// The artefact's format, where the slot's name is not it.
+    pub const fn format(mut self, format: &'static str) -> Self {
+        self.format = format;
+        self
+    }
     /// A scene-set output slot.
     pub const fn scene_set(name: &'static str, doc: &'static str) -> Self {
         Self {
@@ -102,6 +113,7 @@ impl Slot {
             doc,
             required: true,
             many: false,
+            format: name,
         }
     }
 }
@@ -139,6 +151,40 @@ impl ParamError {
             value: format!("{value:?}"),
             constraint: why.to_owned(),
         }
+    }
+    /// Params that would make the stage allocate (or write) more than it may: `what` says
+    /// what would be that large, `needed` and `limit` are in bytes.
+    pub fn too_large(
+        field: &str,
+        value: impl std::fmt::Debug,
+        what: &str,
+        needed: u64,
+        limit: u64,
+    ) -> Self {
+        Self {
+            field: field.to_owned(),
+            value: format!("{value:?}"),
+            constraint: format!(
+                "{what} would need about {}, more than the {} a stage may use; lower it",
+                human_bytes(needed),
+                human_bytes(limit)
+            ),
+        }
+    }
+}
+
+/// `1.5 GiB`, `300 MiB`, `12 KiB`.
+pub fn human_bytes(b: u64) -> String {
+    #[allow(clippy::cast_precision_loss)]
+    let f = b as f64;
+    if f >= (1u64 << 30) as f64 {
+        format!("{:.1} GiB", f / (1u64 << 30) as f64)
+    } else if f >= (1u64 << 20) as f64 {
+        format!("{:.0} MiB", f / (1u64 << 20) as f64)
+    } else if f >= 1024.0 {
+        format!("{:.0} KiB", f / 1024.0)
+    } else {
+        format!("{b} B")
     }
 }
 

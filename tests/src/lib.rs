@@ -261,7 +261,8 @@ impl Stage for LabelJoin {
     fn inputs(&self) -> &'static [Slot] {
         const I: &[Slot] = &[
             Slot::per_scene("stats", "every scene's stats"),
-            Slot::single("labels", "scene,label CSV files"),
+            // Any CSV artefact will do (the engine tests wire tables here too).
+            Slot::single("labels", "scene,label CSV files").format(""),
         ];
         I
     }

@@ -28,8 +28,9 @@ fn crontab_command() -> String {
     fields[5].to_owned()
 }
 
-fn nightly(ws: &Path, cmd: &str) -> (i32, Option<serde_json::Value>) {
-    // Cron runs the command with /bin/sh and a minimal environment.
+/// The crontab command as cron would start it (/bin/sh, a minimal environment), in `ws`;
+/// `path_first` goes before /usr/bin:/bin on PATH.
+fn cron_command(ws: &Path, cmd: &str, path_first: Option<&Path>) -> Command {
     let repo = std::fs::canonicalize(Path::new(env!("CARGO_MANIFEST_DIR")).join("..")).unwrap();
     let cmd = cmd
         .replace("/srv/affmap", &ws.display().to_string())
@@ -38,14 +39,21 @@ fn nightly(ws: &Path, cmd: &str) -> (i32, Option<serde_json::Value>) {
             &repo.join("scripts/nightly.sh").display().to_string(),
         )
         .replace("configs/demo.toml", "p.toml");
-    let out = Command::new("/bin/sh")
-        .args(["-c", &cmd])
+    let path = match path_first {
+        Some(p) => format!("{}:/usr/bin:/bin", p.display()),
+        None => "/usr/bin:/bin".to_owned(),
+    };
+    let mut c = Command::new("/bin/sh");
+    c.args(["-c", &cmd])
         .env_clear()
-        .env("PATH", "/usr/bin:/bin")
+        .env("PATH", path)
         .env("HOME", ws)
-        .env("AFFMAP", env!("CARGO_BIN_EXE_affmap-testkit"))
-        .output()
-        .unwrap();
+        .env("AFFMAP", env!("CARGO_BIN_EXE_affmap-testkit"));
+    c
+}
+
+fn nightly(ws: &Path, cmd: &str) -> (i32, Option<serde_json::Value>) {
+    let out = cron_command(ws, cmd, None).output().unwrap();
     let latest = ws.join(".affmap/nightly/latest.json");
     let v = std::fs::read(&latest)
         .ok()
@@ -84,10 +92,11 @@ fn the_nightly_cron_recipe_reruns_only_what_a_label_edit_touches() {
                 .unwrap()
                 .file_name()
                 .to_string_lossy()
-                .ends_with("Z.json")
+                .ends_with(".json")
         })
         .count();
-    assert!(summaries >= 1);
+    // Three runs, three summaries (plus latest.json).
+    assert_eq!(summaries, 4);
 
     // A run still going when the next starts: the newcomer exits 3 at once and says so.
     let lock = ws.path().join(".affmap/store/lock");
@@ -106,4 +115,67 @@ fn the_nightly_cron_recipe_reruns_only_what_a_label_edit_touches() {
     ws.write("labels/a.csv", "scene_000\n");
     let (code, _) = nightly(ws.path(), &cmd);
     assert_ne!(code, 0);
+}
+
+#[test]
+fn two_nightly_starts_in_the_same_second_keep_both_records() {
+    let cmd = crontab_command();
+    let ws = standard();
+    ws.write(
+        "p.toml",
+        &common::PIPELINE.replace(
+            "[stages.stats]\nkind = \"scene_stats\"\n",
+            "[stages.stats]\nkind = \"scene_stats\"\nparams = { delay_ms = 1500 }\n",
+        ),
+    );
+    // Both starts see the same clock second.
+    let shim = ws.path().join("shim");
+    ws.write(
+        "shim/date",
+        "#!/bin/sh\ncase \"$*\" in *%Y%m%dT*) echo 20261216T023000Z ;; *) exec /bin/date \"$@\" ;; esac\n",
+    );
+    Command::new("chmod")
+        .args(["+x", &shim.join("date").display().to_string()])
+        .status()
+        .unwrap();
+    let first = cron_command(ws.path(), &cmd, Some(&shim)).spawn().unwrap();
+    let tmp = ws.path().join(".affmap/store/tmp");
+    let t0 = std::time::Instant::now();
+    while std::fs::read_dir(&tmp).map_or(true, |mut r| r.next().is_none()) {
+        assert!(t0.elapsed().as_secs() < 60, "the first run did not start");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    let second = cron_command(ws.path(), &cmd, Some(&shim)).output().unwrap();
+    assert_eq!(second.status.code(), Some(3));
+    let first = first.wait_with_output().unwrap();
+    assert_eq!(first.status.code(), Some(0));
+    let dir = ws.path().join(".affmap/nightly");
+    let mut names: Vec<String> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    let summaries: Vec<&String> = names
+        .iter()
+        .filter(|n| n.starts_with("20261216T023000Z-") && n.ends_with(".json"))
+        .collect();
+    assert_eq!(summaries.len(), 1, "{names:?}");
+    let logs = names
+        .iter()
+        .filter(|n| n.ends_with(".log") && n.starts_with("2026"))
+        .count();
+    assert_eq!(logs, 2, "{names:?}");
+    assert!(!names.iter().any(|n| n.contains("partial")), "{names:?}");
+    // The running one's summary is whole, and latest.json is it.
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join(summaries[0])).unwrap()).unwrap();
+    assert_eq!(ran(&summary).len(), 8);
+    let latest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("latest.json")).unwrap()).unwrap();
+    assert_eq!(latest, summary);
+    // The skipped one is on record under its own id.
+    let skipped = std::fs::read_to_string(dir.join("skipped.log")).unwrap();
+    let first_id = summaries[0].trim_end_matches(".json");
+    assert!(skipped.contains("20261216T023000Z-"), "{skipped}");
+    assert!(!skipped.contains(first_id), "{skipped}");
 }

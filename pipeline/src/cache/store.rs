@@ -182,7 +182,7 @@ pub struct RefRecord {
 /// Held while a run writes to the store; released on drop.
 #[derive(Debug)]
 pub struct StoreLock {
-    _file: std::fs::File,
+    _file: Option<std::fs::File>,
 }
 
 /// The store interface the runner uses.
@@ -322,6 +322,20 @@ impl LocalStore {
             ));
         }
         let out = dir.join("out");
+        // Stages read whole slot directories: a file the manifest does not list (added by
+        // hand, or left by something else) would be read unchecked.
+        let mut present = Vec::new();
+        if out.exists() {
+            super::hash::list_files(&out, &out, &mut present).map_err(|e| e.to_string())?;
+        }
+        if let Some(extra) = present
+            .iter()
+            .find(|p| !manifest.files.iter().any(|f| &f.path == *p))
+        {
+            return Err(format!(
+                "out/{extra} is not listed in the manifest (a file was added to the entry)"
+            ));
+        }
         for f in &manifest.files {
             let p = out.join(&f.path);
             let meta = std::fs::metadata(&p).map_err(|e| {
@@ -359,16 +373,34 @@ impl LocalStore {
         wait: bool,
         on_wait: &dyn Fn(&str),
     ) -> Result<StoreLock, CacheError> {
-        std::fs::create_dir_all(&self.root)
-            .map_err(|e| CacheError::io("create directory", &self.root, e))?;
         let path = self.root.join("lock");
-        let mut file = std::fs::OpenOptions::new()
-            .read(true)
-            .write(true)
-            .create(true)
-            .truncate(false)
-            .open(&path)
-            .map_err(|e| CacheError::io("open", &path, e))?;
+        let opened = std::fs::create_dir_all(&self.root).and_then(|()| {
+            std::fs::OpenOptions::new()
+                .read(true)
+                .write(true)
+                .create(true)
+                .truncate(false)
+                .open(&path)
+        });
+        let (mut file, writable) = match opened {
+            Ok(f) => (f, true),
+            Err(e) if read_only(&e) && self.root.is_dir() => {
+                // A store this user cannot write (a read-only mount, another user's store):
+                // no run can write it through this path, so a fully cached run needs no
+                // exclusive hold; take the lock file's flock if it can be opened at all.
+                match std::fs::File::open(&path) {
+                    Ok(f) => (f, false),
+                    Err(_) => {
+                        tracing::debug!(
+                            "the store {} is read-only and has no lock file; not locking",
+                            self.root.display()
+                        );
+                        return Ok(StoreLock { _file: None });
+                    }
+                }
+            }
+            Err(e) => return Err(CacheError::io("open", &path, e)),
+        };
         let tried = if shared {
             file.try_lock_shared()
         } else {
@@ -394,13 +426,21 @@ impl LocalStore {
             }
             Err(std::fs::TryLockError::Error(e)) => return Err(CacheError::io("lock", &path, e)),
         }
-        if !shared {
+        if !shared && writable {
             file.set_len(0)
                 .map_err(|e| CacheError::io("write", &path, e))?;
             let _ = write!(file, "{}", std::process::id());
         }
-        Ok(StoreLock { _file: file })
+        Ok(StoreLock { _file: Some(file) })
     }
+}
+
+/// Whether an I/O error means "this may not be written here".
+fn read_only(e: &std::io::Error) -> bool {
+    matches!(
+        e.kind(),
+        std::io::ErrorKind::PermissionDenied | std::io::ErrorKind::ReadOnlyFilesystem
+    )
 }
 
 /// Make a name safe as one path component.
@@ -621,14 +661,25 @@ impl Store for LocalStore {
 
     fn clean_staging(&self) -> Result<usize, CacheError> {
         let tmp = self.root.join("tmp");
+        if std::fs::symlink_metadata(&tmp).is_ok_and(|m| !m.is_dir()) {
+            std::fs::remove_file(&tmp).map_err(|e| CacheError::io("remove", &tmp, e))?;
+            return Ok(1);
+        }
         let Ok(rd) = std::fs::read_dir(&tmp) else {
             return Ok(0);
         };
         let mut n = 0;
         for e in rd {
             let e = e.map_err(|e| CacheError::io("list directory", &tmp, e))?;
-            std::fs::remove_dir_all(e.path())
-                .map_err(|err| CacheError::io("remove", e.path(), err))?;
+            let is_dir = e.file_type().is_ok_and(|t| t.is_dir());
+            let removed = if is_dir {
+                std::fs::remove_dir_all(e.path())
+            } else {
+                // A stray file (nothing affmap writes): it would block nothing, but tmp/ is
+                // affmap's own scratch area.
+                std::fs::remove_file(e.path())
+            };
+            removed.map_err(|err| CacheError::io("remove", e.path(), err))?;
             n += 1;
         }
         Ok(n)

@@ -17,6 +17,10 @@ use std::sync::Arc;
 use crate::hint::DidYouMean;
 use crate::stage::{BuildError, DynStage, Mode, Registry};
 
+/// Stages one pipeline file may define: a file past this size is a generator gone wrong
+/// (one of 120 000 stages kept `affmap` busy for minutes before saying anything).
+pub const MAX_STAGES: usize = 10_000;
+
 /// The pipeline-file schema version this engine reads.
 pub const PIPELINE_VERSION: u32 = 1;
 
@@ -138,8 +142,8 @@ pub struct StageSpec {
     pub inputs: BTreeMap<&'static str, InputRef>,
     /// Stage instances this one depends on (directly), sorted.
     pub deps: Vec<String>,
-    /// Output slot → export directory as written (`{name}` not yet replaced).
-    pub export: BTreeMap<String, String>,
+    /// Output slot → export destination (checked: see [`crate::export_dir`]).
+    pub export: BTreeMap<String, crate::export_dir::ExportTarget>,
     /// Depth in the graph: 0 for stages with no upstream stage.
     pub level: usize,
 }
@@ -439,6 +443,31 @@ pub fn load_str(
         }
     };
     for o in overrides {
+        // `-P stages.<name>.…` sets a key of a stage the file has; a misspelt name would
+        // otherwise create a stage with no kind, and the error would point at the file.
+        if let [first, name, ..] = o.path.as_slice()
+            && first == "stages"
+        {
+            let stages = table.get("stages").and_then(toml::Value::as_table);
+            if !stages.is_some_and(|t| t.contains_key(name)) {
+                let names: Vec<&str> = stages
+                    .map(|t| t.keys().map(String::as_str).collect())
+                    .unwrap_or_default();
+                let hint = DidYouMean::new(name, names.iter().copied());
+                ctx.errors.push(ConfigError {
+                    file: file.to_path_buf(),
+                    line_col: None,
+                    path: o.path.join("."),
+                    message: format!(
+                        "-P {o}: the file has no stage {name:?}{hint} (stages: {}); -P sets keys \
+                         of the stages the file defines",
+                        names.join(", ")
+                    ),
+                    from_override: false,
+                });
+                continue;
+            }
+        }
         if let Err(msg) = apply_override(&mut table, o) {
             let p: Vec<&str> = o.path.iter().map(String::as_str).collect();
             ctx.err(&p, false, msg);
@@ -457,6 +486,18 @@ pub fn load_str(
                 return Err(ConfigErrors(ctx.errors));
             }
         };
+    if raw.stages.len() > MAX_STAGES {
+        ctx.err(
+            &["stages"],
+            true,
+            format!(
+                "the file defines {} stages; a pipeline may have at most {MAX_STAGES} (split it \
+                 into several pipeline files sharing one store)",
+                raw.stages.len()
+            ),
+        );
+        return Err(ConfigErrors(ctx.errors));
+    }
     if raw.version != PIPELINE_VERSION {
         ctx.err(
             &["version"],
@@ -587,7 +628,15 @@ pub fn load_str(
     if !ctx.errors.is_empty() {
         return Err(ConfigErrors(ctx.errors));
     }
-    let stages = crate::graph::wire(&mut GraphCtx { inner: &mut ctx }, built, &scenes, &labels);
+    let stages = crate::graph::wire(
+        &mut GraphCtx { inner: &mut ctx },
+        built,
+        &scenes,
+        &labels,
+        &base_dir,
+        &name,
+    );
+    check_exports(&mut ctx, &stages, &base_dir, &store_path, &scenes, &labels);
     let spec = PipelineSpec {
         file: file.to_path_buf(),
         base_dir,
@@ -604,6 +653,36 @@ pub fn load_str(
         resolved,
     };
     ctx.into_result(spec)
+}
+
+/// Export destinations that could touch a user's files are config errors (see
+/// [`crate::export_dir`]).
+fn check_exports(
+    ctx: &mut Ctx<'_>,
+    stages: &[StageSpec],
+    base_dir: &Path,
+    store_path: &Path,
+    scenes: &Option<Source>,
+    labels: &Option<Source>,
+) {
+    let sources: Vec<(&str, &Source)> = [("scenes", scenes), ("labels", labels)]
+        .into_iter()
+        .filter_map(|(w, s)| s.as_ref().map(|s| (w, s)))
+        .collect();
+    let exports: Vec<(&str, &str, &crate::export_dir::ExportTarget)> = stages
+        .iter()
+        .flat_map(|s| {
+            s.export
+                .iter()
+                .map(move |(slot, t)| (s.name.as_str(), slot.as_str(), t))
+        })
+        .collect();
+    let file = ctx.file.to_path_buf();
+    for (stage, slot, msg) in
+        crate::export_dir::check_destinations(&file, base_dir, store_path, &sources, &exports)
+    {
+        ctx.err(&["stages", &stage, "export", &slot], false, msg);
+    }
 }
 
 fn source(ctx: &mut Ctx<'_>, which: &str, s: Option<&raw::SourceToml>) -> Option<Source> {

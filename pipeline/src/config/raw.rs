@@ -145,5 +145,43 @@ pub struct StageToml {
     /// name) to copy the artefact to after each successful run, with a `provenance.json`.
     /// Not part of any key.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub export: Option<BTreeMap<String, String>>,
+    pub export: Option<BTreeMap<String, ExportToml>>,
+}
+
+/// One `export` destination: a path, or `{ path = "…", outside_project = true }` to allow a
+/// directory outside the project (the git work tree holding the pipeline file).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(
+    untagged,
+    expecting = "a directory path, or { path = \"<dir>\", outside_project = true }"
+)]
+pub enum ExportToml {
+    /// A directory relative to the pipeline file.
+    Path(String),
+    /// A directory with options.
+    Table(ExportTable),
+}
+
+/// `{ path = "…", outside_project = true }`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExportTable {
+    /// The directory, relative to the pipeline file.
+    pub path: String,
+    /// Allow a destination outside the project.
+    #[serde(default)]
+    pub outside_project: bool,
+}
+
+impl ExportToml {
+    /// The destination as written.
+    pub fn path(&self) -> &str {
+        match self {
+            Self::Path(p) | Self::Table(ExportTable { path: p, .. }) => p,
+        }
+    }
+    /// Whether a destination outside the project is allowed.
+    pub fn outside_project(&self) -> bool {
+        matches!(self, Self::Table(t) if t.outside_project)
+    }
 }

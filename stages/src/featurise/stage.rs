@@ -152,6 +152,21 @@ impl Stage for Featurise {
                 "> 0",
             ));
         }
+        // Headings past a full turn are the same poses again (and multiply the work): the
+        // last heading, (theta_steps - 1) × theta_step_rad, must stay below 2π.
+        let last = f64::from(p.theta_steps - 1) * p.theta_step_rad;
+        if last >= std::f64::consts::TAU - 1e-9 {
+            return Err(ParamError::invalid(
+                "theta_steps",
+                (p.theta_steps, p.theta_step_rad),
+                &format!(
+                    "the last heading, (theta_steps - 1) × theta_step_rad = {last:.3} rad, goes \
+                     round the circle {:.1} times and repeats poses; it must stay below 2π \
+                     (the paper: 63 × 0.1 rad)",
+                    last / std::f64::consts::TAU
+                ),
+            ));
+        }
         if p.z_levels.is_empty() {
             return Err(ParamError::invalid(
                 "z_levels",

@@ -208,7 +208,21 @@ pub fn read_positives(
 /// A missing column, a non-finite or inverted bound, or an unknown affordance, naming the file
 /// and row.
 pub fn read_labels(files: &[PathBuf]) -> Result<BTreeMap<String, Vec<LabelRow>>, StageError> {
+    read_labels_located(files).map(|(rows, _)| rows)
+}
+
+/// Where a scene is first named in the label files: (file, 1-based row).
+pub type LabelOrigins = BTreeMap<String, (PathBuf, usize)>;
+
+/// As [`read_labels`], with where each scene is first named.
+///
+/// # Errors
+/// As [`read_labels`].
+pub fn read_labels_located(
+    files: &[PathBuf],
+) -> Result<(BTreeMap<String, Vec<LabelRow>>, LabelOrigins), StageError> {
     let mut out: BTreeMap<String, Vec<LabelRow>> = BTreeMap::new();
+    let mut origins = LabelOrigins::new();
     let mut any = false;
     for path in files {
         if path.extension().is_none_or(|e| e != "parquet") {
@@ -262,10 +276,33 @@ pub fn read_labels(files: &[PathBuf]) -> Result<BTreeMap<String, Vec<LabelRow>>,
             let strs = |c: &str| -> Result<StringArray, StageError> {
                 Ok(cast(c, &DataType::Utf8)?.as_string::<i32>().clone())
             };
+            // A number column: a string that is no number, or a boolean, names its row and
+            // value (a cast alone would turn "abc" into a null and true into 1.0).
             let f64s = |c: &str| -> Result<Float64Array, StageError> {
-                Ok(cast(c, &DataType::Float64)?
+                let a = b.column_by_name(c).ok_or_else(|| {
+                    StageError::invalid_input(path, format!("label file lacks column {c:?}"))
+                })?;
+                if a.data_type() == &DataType::Boolean {
+                    return Err(StageError::invalid_input(
+                        path,
+                        format!("column {c} holds true/false values, not numbers"),
+                    ));
+                }
+                let out = cast(c, &DataType::Float64)?
                     .as_primitive::<Float64Type>()
-                    .clone())
+                    .clone();
+                if let Some(i) = (0..a.len()).find(|&i| a.is_valid(i) && out.is_null(i)) {
+                    let shown = arrow::util::display::array_value_to_string(a, i)
+                        .unwrap_or_else(|_| "?".into());
+                    return Err(StageError::invalid_input(
+                        path,
+                        format!(
+                            "row {}: column {c} holds {shown:?}, which is not a number",
+                            row0 + i + 1
+                        ),
+                    ));
+                }
+                Ok(out)
             };
             let scene = strs("scene")?;
             let aff = strs("affordance")?;
@@ -310,6 +347,9 @@ pub fn read_labels(files: &[PathBuf]) -> Result<BTreeMap<String, Vec<LabelRow>>,
                         ));
                     }
                 }
+                origins
+                    .entry(scene.value(i).to_owned())
+                    .or_insert_with(|| (path.clone(), row));
                 out.entry(scene.value(i).to_owned())
                     .or_default()
                     .push(LabelRow {
@@ -328,7 +368,33 @@ pub fn read_labels(files: &[PathBuf]) -> Result<BTreeMap<String, Vec<LabelRow>>,
             "the label input holds no .parquet label file",
         ));
     }
-    Ok(out)
+    Ok((out, origins))
+}
+
+/// A label for a scene the dataset does not hold is a typo or a stale file: its boxes would
+/// be dropped silently, so it is an error naming the file, the row and the scenes there are.
+///
+/// # Errors
+/// For the first such scene.
+pub fn check_label_scenes(origins: &LabelOrigins, scenes: &[String]) -> Result<(), StageError> {
+    let Some((s, (file, row))) = origins.iter().find(|(s, _)| !scenes.contains(*s)) else {
+        return Ok(());
+    };
+    let hint = pipeline::hint::DidYouMean::new(s, scenes.iter().map(String::as_str));
+    let known: Vec<&str> = scenes.iter().map(String::as_str).take(8).collect();
+    Err(StageError::invalid_input(
+        file,
+        format!(
+            "row {row}: labels name scene {s:?}, which the dataset does not hold{hint} \
+             (scenes: {}{}); fix the scene name or remove the row",
+            known.join(", "),
+            if scenes.len() > known.len() {
+                ", …"
+            } else {
+                ""
+            }
+        ),
+    ))
 }
 
 /// Positive rows of one shard set: poses (grid frame) against boxes (map frame).
@@ -553,14 +619,8 @@ impl Stage for Split {
         let p = &self.p;
         let features = ctx.input("features")?.per_scene()?.clone();
         let grids = ctx.input("grid")?.per_scene()?.clone();
-        let labels = read_labels(&ctx.input("labels")?.files()?)?;
-        for s in labels.keys() {
-            if !features.contains_key(s) {
-                ctx.warn(format!(
-                    "labels name scene {s:?}, which the dataset does not hold"
-                ));
-            }
-        }
+        let (labels, origins) = read_labels_located(&ctx.input("labels")?.files()?)?;
+        check_label_scenes(&origins, &features.keys().cloned().collect::<Vec<_>>())?;
         let names: Vec<&str> = p.affordances.iter().map(|a| a.name()).collect();
         ctx.progress().set_length(features.len() as u64, "scenes");
         // Per scene: for each affordance, (rows, positive rows, pose indices of positives).
@@ -798,6 +858,107 @@ pub fn write_parquet(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A label file with one row; `x_min` and `theta_min` are given as Arrow arrays so a test
+    /// can make them strings or booleans.
+    fn label_file(dir: &Path, scene: &str, x_min: ArrayRef, theta_min: ArrayRef) -> PathBuf {
+        let f = |v: f64| -> ArrayRef { Arc::new(Float64Array::from(vec![v])) };
+        let s = |v: &str| -> ArrayRef { Arc::new(StringArray::from(vec![v])) };
+        let cols: Vec<(&str, ArrayRef)> = vec![
+            ("scene", s(scene)),
+            ("affordance", s("sitting_working")),
+            ("x_min_m", x_min),
+            ("x_max_m", f(2.0)),
+            ("y_min_m", f(1.0)),
+            ("y_max_m", f(2.0)),
+            ("z_min_m", f(0.4)),
+            ("z_max_m", f(0.6)),
+            ("theta_min_rad", theta_min),
+            ("theta_max_rad", f(0.5)),
+        ];
+        let batch = RecordBatch::try_from_iter(cols).unwrap();
+        let path = dir.join(format!("{scene}.parquet"));
+        let mut w =
+            ArrowWriter::try_new(std::fs::File::create(&path).unwrap(), batch.schema(), None)
+                .unwrap();
+        w.write(&batch).unwrap();
+        w.close().unwrap();
+        path
+    }
+
+    #[test]
+    fn bad_label_values_name_their_row_and_value() {
+        let d = tempfile::tempdir().unwrap();
+        let num = |v: f64| -> ArrayRef { Arc::new(Float64Array::from(vec![v])) };
+        let ok = label_file(d.path(), "room_01", num(1.0), num(-0.5));
+        let (rows, origins) = read_labels_located(std::slice::from_ref(&ok)).unwrap();
+        assert_eq!(rows["room_01"].len(), 1);
+        assert_eq!(origins["room_01"], (ok.clone(), 1));
+
+        let abc = label_file(
+            d.path(),
+            "room_02",
+            Arc::new(StringArray::from(vec!["abc"])),
+            num(0.0),
+        );
+        let e = read_labels(std::slice::from_ref(&abc))
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            e,
+            format!(
+                "row 1: column x_min_m holds \"abc\", which is not a number: {}",
+                abc.display()
+            )
+        );
+        let boolean = label_file(
+            d.path(),
+            "room_03",
+            num(1.0),
+            Arc::new(arrow::array::BooleanArray::from(vec![true])),
+        );
+        let e = read_labels(std::slice::from_ref(&boolean))
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            e,
+            format!(
+                "column theta_min_rad holds true/false values, not numbers: {}",
+                boolean.display()
+            )
+        );
+        // A string that is a number is still read (pandas may write any type).
+        let text = label_file(
+            d.path(),
+            "room_04",
+            Arc::new(StringArray::from(vec!["1.25"])),
+            num(0.0),
+        );
+        assert_eq!(read_labels(&[text]).unwrap()["room_04"][0].min[0], 1.25);
+    }
+
+    #[test]
+    fn a_label_for_a_scene_the_dataset_lacks_is_an_error() {
+        let d = tempfile::tempdir().unwrap();
+        let num = |v: f64| -> ArrayRef { Arc::new(Float64Array::from(vec![v])) };
+        let f = label_file(d.path(), "room_1", num(1.0), num(0.0));
+        let (_, origins) = read_labels_located(std::slice::from_ref(&f)).unwrap();
+        let scenes = vec!["room_01".to_owned(), "room_02".to_owned()];
+        let e = check_label_scenes(&origins, &scenes)
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            e,
+            format!(
+                "row 1: labels name scene \"room_1\", which the dataset does not hold; did you \
+                 mean \"room_01\"? (scenes: room_01, room_02); fix the scene name or remove the \
+                 row: {}",
+                f.display()
+            )
+        );
+        let scenes = vec!["room_1".to_owned()];
+        assert!(check_label_scenes(&origins, &scenes).is_ok());
+    }
 
     fn scenes(n: usize) -> Vec<String> {
         (0..n).map(|i| format!("s{i:02}")).collect()

@@ -322,6 +322,17 @@ pub fn free_map(grid: &Grid, radius: f64) -> FreeMap {
 }
 
 impl ObjectSearch {
+    /// The simulated detector's draws for one room and plan: a stream of the detector's seed
+    /// named by both, so rooms and plans draw independently (one shared stream made every
+    /// room's snaps draw the same numbers).
+    fn detector_rng(&self, scene: &str, plan: &str) -> Rng {
+        let h = blake3::hash(format!("{scene}\0{plan}").as_bytes());
+        let mut k = [0u8; 8];
+        k.copy_from_slice(&h.as_bytes()[..8]);
+        Rng::stream(self.p.detector.seed, u64::from_le_bytes(k))
+    }
+
+    #[allow(clippy::too_many_arguments)]
     fn simulate(
         &self,
         vps: &[Viewpoint],
@@ -329,6 +340,7 @@ impl ObjectSearch {
         room: Option<&Room>,
         map_from_grid: &Matrix4<f64>,
         floor_z: f64,
+        mut rng: Rng,
     ) -> (Vec<Vec<String>>, Option<TableI>) {
         let Some(room) = room else {
             return (vec![], None);
@@ -377,7 +389,6 @@ impl ObjectSearch {
             }
             visible.push(seen);
         }
-        let mut rng = Rng::new(self.p.detector.seed);
         let mut found = std::collections::BTreeSet::new();
         let mut seen_any = std::collections::BTreeSet::new();
         let (mut reported, mut reported_true, mut with_monitor) = (0u32, 0u32, 0u32);
@@ -420,7 +431,7 @@ impl ObjectSearch {
 
 impl Stage for ObjectSearch {
     const KIND: &'static str = "object_search";
-    const VERSION: u32 = 2;
+    const VERSION: u32 = 3;
     const MODE: Mode = Mode::PerScene;
     type Params = SearchParams;
 
@@ -473,6 +484,22 @@ impl Stage for ObjectSearch {
                 "budget",
                 (p.budget, p.headings),
                 "budget and headings >= 1",
+            ));
+        }
+        // The viewpoint likelihood holds cells × headings values; 0.1° is finer than any
+        // robot turns.
+        if p.headings > 3600 {
+            return Err(ParamError::out_of_range(
+                "headings",
+                p.headings,
+                "in 1..=3600 (a full turn in 0.1° steps)",
+            ));
+        }
+        if p.budget > 10_000 {
+            return Err(ParamError::out_of_range(
+                "budget",
+                p.budget,
+                "in 1..=10000 snaps",
             ));
         }
         let rel = match &p.robot_examples {
@@ -619,8 +646,22 @@ impl Stage for ObjectSearch {
         let map_from_grid = grid.aligned_from_map().try_inverse().ok_or_else(|| {
             StageError::invalid_input(&gdir, "the grid's aligned_from_map is singular")
         })?;
-        let (vis, table) = self.simulate(&vps, &t, room.as_ref(), &map_from_grid, 0.0);
-        let (bvis, btable) = self.simulate(&base_vps, &bt, room.as_ref(), &map_from_grid, 0.0);
+        let (vis, table) = self.simulate(
+            &vps,
+            &t,
+            room.as_ref(),
+            &map_from_grid,
+            0.0,
+            self.detector_rng(&scene, "affordance"),
+        );
+        let (bvis, btable) = self.simulate(
+            &base_vps,
+            &bt,
+            room.as_ref(),
+            &map_from_grid,
+            0.0,
+            self.detector_rng(&scene, "lawnmower"),
+        );
         let result = |v: &[Viewpoint],
                       t: &Tour,
                       visible: Vec<Vec<String>>,
@@ -846,7 +887,14 @@ mod tests {
             path: vec![],
             unreachable: vec![],
         };
-        let (vis, table) = s.simulate(&vps, &t, Some(&room(false)), &id, -0.2);
+        let (vis, table) = s.simulate(
+            &vps,
+            &t,
+            Some(&room(false)),
+            &id,
+            -0.2,
+            s.detector_rng("r", "p"),
+        );
         assert_eq!(vis, vec![vec!["monitor_0".to_owned()], vec![]]);
         let table = table.unwrap();
         assert_eq!(
@@ -858,7 +906,14 @@ mod tests {
             ),
             (1, 2, 1, 1)
         );
-        let (vis, _) = s.simulate(&vps, &t, Some(&room(true)), &id, -0.2);
+        let (vis, _) = s.simulate(
+            &vps,
+            &t,
+            Some(&room(true)),
+            &id,
+            -0.2,
+            s.detector_rng("r", "p"),
+        );
         assert_eq!(
             vis,
             vec![Vec::<String>::new(), vec![]],
@@ -878,9 +933,74 @@ mod tests {
             unreachable: vec![],
         };
         assert_eq!(
-            s.simulate(&far, &t1, Some(&room(false)), &id, -0.2).0,
+            s.simulate(
+                &far,
+                &t1,
+                Some(&room(false)),
+                &id,
+                -0.2,
+                s.detector_rng("r", "p")
+            )
+            .0,
             vec![Vec::<String>::new()]
         );
+    }
+
+    #[test]
+    fn the_detector_draws_differently_per_room_and_plan() {
+        let s = ObjectSearch::from_params(serde_json::from_str("{}").unwrap()).unwrap();
+        let id = Matrix4::identity();
+        // 104 snaps that see no monitor (facing away from it): only false alarms.
+        let vps: Vec<Viewpoint> = (0..104)
+            .map(|_| Viewpoint {
+                cell: 0,
+                xy: [2.0, 1.0],
+                theta: PI_,
+                likelihood: 1.0,
+            })
+            .collect();
+        let t = Tour {
+            order: (0..104).collect(),
+            legs_m: vec![0.0; 104],
+            path: vec![],
+            unreachable: vec![],
+        };
+        let alarms = |scene: &str, plan: &str| {
+            let (_, table) = s.simulate(
+                &vps,
+                &t,
+                Some(&room(false)),
+                &id,
+                -0.2,
+                s.detector_rng(scene, plan),
+            );
+            // Every report is a false alarm: precision 0 when anything was reported.
+            table.unwrap().precision
+        };
+        // Over 20 rooms × 2 plans at a 5 % false-alarm rate, 104 snaps each: every one
+        // reports some (P(none) = 0.95^104 ≈ 0.5 %), and they do not all draw alike.
+        let draws: Vec<Option<f64>> = (0..20)
+            .flat_map(|i| {
+                let room = format!("room_{i:02}");
+                [alarms(&room, "affordance"), alarms(&room, "lawnmower")]
+            })
+            .collect();
+        let reported = draws.iter().filter(|p| **p == Some(0.0)).count();
+        assert!(
+            reported >= 36,
+            "false alarms in only {reported} of 40 plans"
+        );
+        // The same room and plan draw the same (the stage's bytes are reproducible).
+        assert_eq!(
+            alarms("room_00", "affordance"),
+            alarms("room_00", "affordance")
+        );
+        let a: Vec<u64> = (0..8)
+            .map(|_| s.detector_rng("room_00", "affordance").next_u64())
+            .collect();
+        let b = s.detector_rng("room_01", "affordance").next_u64();
+        let c = s.detector_rng("room_00", "lawnmower").next_u64();
+        assert!(a.iter().all(|x| *x == a[0]) && a[0] != b && a[0] != c && b != c);
     }
 
     const PI_: f64 = std::f64::consts::PI;

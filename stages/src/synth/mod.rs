@@ -107,6 +107,64 @@ impl SynthScenes {
     }
 }
 
+/// Pitches per heading at most.
+const MAX_PITCHES: usize = 64;
+/// Headings per viewpoint at most (0.1° apart).
+const MAX_HEADINGS: u32 = 3600;
+/// What one frame may hold while it is rendered: every ray's hit, colour and the
+/// PointCloud2 message built from them, about 48 bytes a ray.
+const BYTES_PER_RAY: u64 = 48;
+const MAX_FRAME_BYTES: u64 = 1 << 30;
+/// What one room's recording may hold, uncompressed (16 bytes a point in the MCAP).
+const BYTES_PER_POINT: u64 = 16;
+const MAX_ROOM_SCAN_BYTES: u64 = 64 << 30;
+
+/// Refuse camera settings whose frames or recordings would not fit, before allocating.
+fn check_scan_size(p: &SynthParams) -> Result<(), ParamError> {
+    let c = &p.camera;
+    if c.headings > MAX_HEADINGS {
+        return Err(ParamError::out_of_range(
+            "camera.headings",
+            c.headings,
+            &format!("in 1..={MAX_HEADINGS} (a full turn in 0.1° steps)"),
+        ));
+    }
+    let ds = c.downsample.max(1);
+    let rays = u64::from(c.width_px / ds) * u64::from(c.height_px / ds);
+    let frame = rays * BYTES_PER_RAY;
+    if frame > MAX_FRAME_BYTES {
+        return Err(ParamError::too_large(
+            "camera.width_px",
+            (c.width_px, c.height_px, c.downsample),
+            &format!(
+                "one frame of {} × {} rays (width_px × height_px / downsample²)",
+                c.width_px / ds,
+                c.height_px / ds
+            ),
+            frame,
+            MAX_FRAME_BYTES,
+        ));
+    }
+    // The viewpoint grid of the largest room (see camera::trajectory).
+    let spacing = c.viewpoint_spacing_m.max(0.5);
+    let per_side = ((p.room_size_m[1] - 1.0).max(0.0) / spacing).floor() as u64 + 1;
+    let frames = per_side * per_side * u64::from(c.headings) * c.pitches_deg.len() as u64;
+    let room = frames * rays * BYTES_PER_POINT;
+    if room > MAX_ROOM_SCAN_BYTES {
+        return Err(ParamError::too_large(
+            "camera.headings",
+            (c.headings, c.pitches_deg.len(), c.viewpoint_spacing_m),
+            &format!(
+                "a room's recording of {frames} frames ({per_side}² viewpoints × headings × \
+                 pitches) of {rays} points"
+            ),
+            room,
+            MAX_ROOM_SCAN_BYTES,
+        ));
+    }
+    Ok(())
+}
+
 impl Stage for SynthScenes {
     const KIND: &'static str = "synth_scenes";
     const VERSION: u32 = 1;
@@ -177,15 +235,17 @@ impl Stage for SynthScenes {
             ));
         }
         if c.pitches_deg.is_empty()
+            || c.pitches_deg.len() > MAX_PITCHES
             || c.pitches_deg.iter().any(|p| !(-89.0..=89.0).contains(p))
             || c.headings == 0
         {
             return Err(ParamError::invalid(
                 "camera.pitches_deg",
                 &c.pitches_deg,
-                "needs at least one pitch in [-89, 89] and headings >= 1",
+                &format!("needs 1 to {MAX_PITCHES} pitches in [-89, 89] and headings >= 1"),
             ));
         }
+        check_scan_size(&p)?;
         Ok(Self { params: p })
     }
     fn inputs(&self) -> &'static [Slot] {

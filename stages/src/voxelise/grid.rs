@@ -211,11 +211,18 @@ impl Grid {
         let batch = RecordBatch::try_new(schema.clone(), cols)
             .map_err(|e| StageError::Failed(e.to_string()))?;
         let f = File::create(path).map_err(|e| StageError::io("create", path, e))?;
-        let mut w =
-            FileWriter::try_new(f, &schema).map_err(|e| StageError::Failed(e.to_string()))?;
-        w.write(&batch)
-            .map_err(|e| StageError::Failed(e.to_string()))?;
-        w.finish().map_err(|e| StageError::Failed(e.to_string()))?;
+        // A full disk or a file-size limit surfaces here: name the file.
+        let failed = |e: arrow::error::ArrowError| match e {
+            arrow::error::ArrowError::IoError(_, io) => StageError::io("write", path, io),
+            other => StageError::Failed(format!("writing {}: {other}", path.display())),
+        };
+        let mut w = FileWriter::try_new(f, &schema).map_err(failed)?;
+        w.write(&batch).map_err(failed)?;
+        w.finish().map_err(failed)?;
+        w.into_inner()
+            .map_err(failed)?
+            .sync_all()
+            .map_err(|e| StageError::io("write", path, e))?;
         Ok(())
     }
     /// Read `grid.arrow`.

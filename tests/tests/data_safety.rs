@@ -9,7 +9,7 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use common::{PIPELINE, Workspace, jobs, ran, standard, text};
+use common::{PIPELINE, Workspace, jobs, ran, stage_json, standard, text};
 
 /// Every file under `dir` (relative path → bytes).
 fn snapshot(dir: &Path) -> BTreeMap<String, Vec<u8>> {
@@ -228,13 +228,7 @@ fn entry_dir(
     stage: &str,
     scene: Option<&str>,
 ) -> std::path::PathBuf {
-    let s = v["stages"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .find(|s| s["name"] == stage)
-        .unwrap();
-    let j = s["jobs"]
+    let j = stage_json(v, stage)["jobs"]
         .as_array()
         .unwrap()
         .iter()
@@ -263,13 +257,7 @@ fn a_flipped_byte_upstream_is_rebuilt_before_anything_reads_it() {
     let (code, v) = ws.run_json("p.toml", &[]);
     assert_eq!(code, 0);
     assert_eq!(ran(&v), ["join", "stats[scene_000]", "summary"]);
-    let join = v["stages"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .find(|s| s["name"] == "join")
-        .unwrap();
-    let reasons = join["jobs"][0]["reasons"].to_string();
+    let reasons = stage_json(&v, "join")["jobs"][0]["reasons"].to_string();
     assert!(
         reasons.contains("its input stats[scene_000] was damaged")
             && reasons.contains("does not match its content hash")
@@ -299,13 +287,7 @@ fn a_file_added_to_an_entry_makes_it_damaged() {
     let (code, v) = ws.run_json("p.toml", &[]);
     assert_eq!(code, 0);
     assert_eq!(ran(&v), ["stats[scene_001]"]);
-    let s = v["stages"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .find(|s| s["name"] == "stats")
-        .unwrap();
-    let why = s["jobs"].to_string();
+    let why = stage_json(&v, "stats")["jobs"].to_string();
     assert!(
         why.contains("out/stats/extra.json is not listed in the manifest"),
         "{why}"

@@ -48,13 +48,7 @@ fn scene_outputs(
     stage: &str,
     slot: &str,
 ) -> BTreeMap<String, PathBuf> {
-    let s = v["stages"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .find(|s| s["name"] == stage)
-        .unwrap();
-    s["jobs"]
+    common::stage_json(v, stage)["jobs"]
         .as_array()
         .unwrap()
         .iter()

@@ -70,6 +70,16 @@ pub fn jobs(v: &serde_json::Value) -> Vec<(String, String, String)> {
     out
 }
 
+/// A stage's record in a JSON run summary.
+pub fn stage_json<'a>(v: &'a serde_json::Value, name: &str) -> &'a serde_json::Value {
+    v["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["name"] == name)
+        .unwrap_or_else(|| panic!("no stage {name:?} in the summary"))
+}
+
 /// The jobs that ran, as "stage" or "stage[scene]", sorted.
 pub fn ran(v: &serde_json::Value) -> Vec<String> {
     let mut r: Vec<String> = jobs(v)

@@ -317,3 +317,30 @@ impl Grid {
         Matrix4::from_fn(|r, c| m[r][c])
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_failed_write_names_the_file() {
+        let g = Grid::from_occupancy(
+            0.1,
+            [0.0; 3],
+            [40, 40, 20],
+            vec![false; 40 * 40 * 20],
+            vec![[0.0; 3]; 40 * 40 * 20],
+            serde_json::json!({}),
+        );
+        // /dev/full takes the open and fails every write, as a full disk does.
+        let e = g.write(Path::new("/dev/full")).unwrap_err().to_string();
+        assert!(
+            e.starts_with("write failed: No space left on device") && e.ends_with(": /dev/full"),
+            "{e}"
+        );
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("grid.arrow");
+        g.write(&p).unwrap();
+        assert_eq!(Grid::read(&p).unwrap(), g);
+    }
+}

@@ -31,9 +31,10 @@ pub const EXIT_MISSING_INPUT: u8 = 4;
 /// Exit code (`run-task`): the task failed permanently (bad data, a bug); do not retry.
 pub const EXIT_PERMANENT: u8 = 65;
 
-/// affmap: learn spatial affordance maps from 3-D scans of rooms.
+/// affmap: learn from 3-D scans of rooms where a person could sit or stand to relax or work
+/// (spatial affordance maps), with cached, reproducible pipelines and benchmark reports.
 #[derive(Debug, Parser)]
-#[command(name = "affmap", version, about, propagate_version = true)]
+#[command(name = "affmap", version, propagate_version = true)]
 struct Cli {
     /// Only print errors (no progress bars, no log lines).
     #[arg(short, long, global = true)]
@@ -44,7 +45,8 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
-    /// Run a pipeline: reuse cached artefacts, run what is missing.
+    /// Run a pipeline: reuse cached artefacts, run what is missing (try `affmap run
+    /// configs/demo.toml`: the demo, with its report in reports/demo/).
     Run(RunArgs),
     /// Print the stage graph with each stage's key and cache state.
     Plan(PlanArgs),

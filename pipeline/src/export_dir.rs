@@ -253,8 +253,8 @@ pub fn check_destinations(
         if !t.outside_project && !d.starts_with(&root) {
             say(format!(
                 "{shown} is outside the project {} (the git work tree holding the pipeline \
-                 file, or its folder); to allow it write {slot} = {{ path = {:?}, \
-                 outside_project = true }}",
+                 file, else the folder above the pipeline's); to allow it write \
+                 {slot} = {{ path = {:?}, outside_project = true }}",
                 root.display(),
                 t.written
             ));

@@ -369,7 +369,8 @@ fn pid_alive(pid: u32) -> bool {
 
 /// Remove what killed exports of `dest` left beside it: `.<name>.affmap-{tmp,old}-…` of a
 /// process that no longer runs on this host (or over a day old), and the `<name>.tmp-<pid>`
-/// folders of earlier affmap versions whose process is gone. Returns how many.
+/// folders of earlier affmap versions whose process is gone, if empty or holding affmap's
+/// provenance. Returns how many.
 pub fn sweep_stale(dest: &Path) -> usize {
     let (Some(parent), Some(name)) = (dest.parent(), dest.file_name()) else {
         return 0;
@@ -398,7 +399,10 @@ pub fn sweep_stale(dest: &Path) -> usize {
                 .is_some_and(|a| a.as_secs() > 86_400);
             old || (h == Some(me.as_str()) && pid.is_some_and(|p| !pid_alive(p)))
         } else if let Some(pid) = file.strip_prefix(&format!("{name}.tmp-")) {
+            // An earlier version's name, which a user's folder could also have: only when
+            // its process is gone and it is empty or holds affmap's provenance.
             pid.parse::<u32>().is_ok_and(|p| !pid_alive(p))
+                && (check_replaceable(&e.path()).is_ok())
         } else {
             false
         };
@@ -602,11 +606,14 @@ mod tests {
         let live = sibling(&dest, "tmp");
         let legacy = d.path().join("rep.tmp-4000000001");
         let other = d.path().join("rep.tmp-notapid");
-        for p in [&dead, &live, &legacy, &other] {
+        // A user's folder that happens to have the old name: kept.
+        let users = d.path().join("rep.tmp-4000000002");
+        for p in [&dead, &live, &legacy, &other, &users] {
             std::fs::create_dir_all(p).unwrap();
         }
+        std::fs::write(users.join("notes.txt"), "mine").unwrap();
         assert_eq!(sweep_stale(&dest), 2);
         assert!(!dead.exists() && !legacy.exists());
-        assert!(live.exists() && other.exists());
+        assert!(live.exists() && other.exists() && users.join("notes.txt").exists());
     }
 }

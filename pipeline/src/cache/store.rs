@@ -328,10 +328,9 @@ impl LocalStore {
         if out.exists() {
             super::hash::list_files(&out, &out, &mut present).map_err(|e| e.to_string())?;
         }
-        if let Some(extra) = present
-            .iter()
-            .find(|p| !manifest.files.iter().any(|f| &f.path == *p))
-        {
+        let listed: std::collections::BTreeSet<&str> =
+            manifest.files.iter().map(|f| f.path.as_str()).collect();
+        if let Some(extra) = present.iter().find(|p| !listed.contains(p.as_str())) {
             return Err(format!(
                 "out/{extra} is not listed in the manifest (a file was added to the entry)"
             ));
@@ -675,8 +674,8 @@ impl Store for LocalStore {
             let removed = if is_dir {
                 std::fs::remove_dir_all(e.path())
             } else {
-                // A stray file (nothing affmap writes): it would block nothing, but tmp/ is
-                // affmap's own scratch area.
+                // A stray file (affmap puts only directories here): removing it as a
+                // directory would fail and block every run.
                 std::fs::remove_file(e.path())
             };
             removed.map_err(|err| CacheError::io("remove", e.path(), err))?;

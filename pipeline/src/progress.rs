@@ -4,9 +4,13 @@
 //! The runner owns a [`Bars`] for the whole run: one bar per stage counting its jobs (scenes),
 //! and one transient bar per running job that the stage drives through its [`Progress`]
 //! handle (`set_length`, `inc`). When stderr is not a terminal, or with `-q`, every bar is
-//! hidden and the runner logs one line per finished job instead.
+//! hidden and the runner logs one line per finished job instead; without `-q`, a running job
+//! also logs a progress line every 30 s (`AFFMAP_PROGRESS_SECS` sets another interval):
+//! `featurise[room_03]: 1.2M/1.9M poses (61%, 40k/s, eta 17s)`.
 
+use std::collections::BTreeMap;
 use std::io::IsTerminal as _;
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
@@ -15,6 +19,7 @@ use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 #[derive(Clone, Debug)]
 pub struct Progress {
     bar: ProgressBar,
+    unit: Arc<Mutex<String>>,
 }
 
 impl Progress {
@@ -22,6 +27,7 @@ impl Progress {
     pub fn hidden() -> Self {
         Self {
             bar: ProgressBar::hidden(),
+            unit: Arc::default(),
         }
     }
     /// Set the total amount of work, in `unit`s (e.g. "poses", "messages").
@@ -30,6 +36,35 @@ impl Progress {
         self.bar.set_position(0);
         self.bar.set_style(job_style(unit));
         self.bar.reset_eta();
+        if let Ok(mut u) = self.unit.lock() {
+            unit.clone_into(&mut u);
+        }
+    }
+    /// `label: pos/len unit (pct, rate, eta)`, for the log.
+    fn line(&self, label: &str) -> String {
+        let pos = self.bar.position();
+        let unit = self.unit.lock().map(|u| u.clone()).unwrap_or_default();
+        match self.bar.length().filter(|l| *l > 0) {
+            Some(len) => {
+                let pct = 100 * pos / len;
+                let rate = self.bar.per_sec();
+                let eta = if rate > 0.0 && pos > 0 {
+                    format!(", eta {}", secs((len.saturating_sub(pos)) as f64 / rate))
+                } else {
+                    String::new()
+                };
+                format!(
+                    "{label}: {}/{} {unit} ({pct}%, {}/s{eta})",
+                    count(pos),
+                    count(len),
+                    count(rate as u64)
+                )
+            }
+            None => format!(
+                "{label}: running for {}",
+                secs(self.bar.elapsed().as_secs_f64())
+            ),
+        }
     }
     /// Advance by `n` units.
     pub fn inc(&self, n: u64) {
@@ -59,10 +94,40 @@ fn stage_style() -> ProgressStyle {
     .progress_chars("=> ")
 }
 
+/// `1.2M`, `40k`, `812`.
+fn count(n: u64) -> String {
+    #[allow(clippy::cast_precision_loss)]
+    let f = n as f64;
+    if n >= 1_000_000 {
+        format!("{:.1}M", f / 1e6)
+    } else if n >= 10_000 {
+        format!("{:.0}k", f / 1e3)
+    } else {
+        n.to_string()
+    }
+}
+
+/// `17s`, `4m05s`, `1h02m`.
+fn secs(s: f64) -> String {
+    let s = s.max(0.0).round() as u64;
+    if s < 60 {
+        format!("{s}s")
+    } else if s < 3600 {
+        format!("{}m{:02}s", s / 60, s % 60)
+    } else {
+        format!("{}h{:02}m", s / 3600, (s % 3600) / 60)
+    }
+}
+
+/// The running jobs a log ticker reports on.
+type Running = Arc<Mutex<BTreeMap<String, Progress>>>;
+
 /// All bars of one run.
 pub struct Bars {
     multi: MultiProgress,
     visible: bool,
+    /// Without bars (and without `-q`): the running jobs and the ticker that logs them.
+    logged: Option<(Running, std::sync::mpsc::Sender<()>)>,
 }
 
 impl Bars {
@@ -74,9 +139,36 @@ impl Bars {
         } else {
             ProgressDrawTarget::hidden()
         };
+        let logged = (!visible && !quiet).then(|| {
+            let running: Running = Arc::default();
+            let (stop, stopped) = std::sync::mpsc::channel::<()>();
+            let every = std::env::var("AFFMAP_PROGRESS_SECS")
+                .ok()
+                .and_then(|v| v.parse::<f64>().ok())
+                .filter(|v| *v > 0.0)
+                .map_or(Duration::from_secs(30), Duration::from_secs_f64);
+            let jobs = Arc::clone(&running);
+            let _ = std::thread::Builder::new()
+                .name("affmap-progress".into())
+                .spawn(move || {
+                    while let Err(std::sync::mpsc::RecvTimeoutError::Timeout) =
+                        stopped.recv_timeout(every)
+                    {
+                        let lines: Vec<String> = jobs
+                            .lock()
+                            .map(|m| m.iter().map(|(l, p)| p.line(l)).collect())
+                            .unwrap_or_default();
+                        for l in lines {
+                            tracing::info!("{l}");
+                        }
+                    }
+                });
+            (running, stop)
+        });
         Self {
             multi: MultiProgress::with_draw_target(target),
             visible,
+            logged,
         }
     }
     /// Whether bars are drawn (otherwise the runner logs plain lines).
@@ -98,12 +190,26 @@ impl Bars {
         let bar = self.multi.add(ProgressBar::new_spinner());
         bar.set_style(job_style("items"));
         bar.set_prefix(label.to_owned());
-        Progress { bar }
+        let p = Progress {
+            bar,
+            unit: Arc::default(),
+        };
+        if let Some((running, _)) = &self.logged
+            && let Ok(mut m) = running.lock()
+        {
+            m.insert(label.to_owned(), p.clone());
+        }
+        p
     }
     /// Remove a finished job's bar.
     pub fn finish_job(&self, p: &Progress) {
         p.bar.finish_and_clear();
         self.multi.remove(&p.bar);
+        if let Some((running, _)) = &self.logged
+            && let Ok(mut m) = running.lock()
+        {
+            m.retain(|_, q| !Arc::ptr_eq(&q.unit, &p.unit));
+        }
     }
 }
 

@@ -559,3 +559,39 @@ fn a_generated_file_of_too_many_stages_is_refused_at_once() {
     );
     eprintln!("refused in {:.2} s", t0.elapsed().as_secs_f64());
 }
+
+#[test]
+fn a_long_job_logs_its_progress_when_stderr_is_no_terminal() {
+    let ws = standard();
+    ws.write("p.toml", &slow_pipeline(2_500));
+    let out = Command::new(env!("CARGO_BIN_EXE_affmap-testkit"))
+        .args(["run", "p.toml", "-j", "1"])
+        .current_dir(ws.path())
+        .env_remove("RUST_LOG")
+        .env("AFFMAP_PROGRESS_SECS", "1")
+        .output()
+        .unwrap();
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(0), "{err}");
+    // Each scene's job sleeps 2.5 s after reading its 1000 values: logged while it waits.
+    assert!(
+        err.contains("stats[scene_000]: 0/1000 values (0%, 0/s)"),
+        "{err}"
+    );
+    // -q silences it.
+    let ws = standard();
+    ws.write("p.toml", &slow_pipeline(1_500));
+    let out = Command::new(env!("CARGO_BIN_EXE_affmap-testkit"))
+        .args(["run", "p.toml", "-j", "1", "-q"])
+        .current_dir(ws.path())
+        .env_remove("RUST_LOG")
+        .env("AFFMAP_PROGRESS_SECS", "1")
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(0));
+    assert!(
+        !text(&out.stderr).contains("values ("),
+        "{}",
+        text(&out.stderr)
+    );
+}

@@ -152,6 +152,27 @@ impl ParamError {
             constraint: why.to_owned(),
         }
     }
+    /// `Ok` when `lo <= value <= hi`; else "must be in lo..=hi{note}, got value".
+    ///
+    /// # Errors
+    /// The out-of-range error.
+    pub fn check_range<T: PartialOrd + std::fmt::Debug + std::fmt::Display>(
+        field: &str,
+        value: T,
+        lo: T,
+        hi: T,
+        note: &str,
+    ) -> Result<(), Self> {
+        if lo <= value && value <= hi {
+            Ok(())
+        } else {
+            Err(Self::out_of_range(
+                field,
+                value,
+                &format!("in {lo}..={hi}{note}"),
+            ))
+        }
+    }
     /// Params that would make the stage allocate (or write) more than it may: `what` says
     /// what would be that large, `needed` and `limit` are in bytes.
     pub fn too_large(

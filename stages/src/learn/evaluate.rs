@@ -181,13 +181,13 @@ impl Stage for Evaluate {
     type Params = EvaluateParams;
 
     fn from_params(p: EvaluateParams) -> Result<Self, ParamError> {
-        if !(2..=100_000).contains(&p.pr_points) {
-            return Err(ParamError::out_of_range(
-                "pr_points",
-                p.pr_points,
-                "in 2..=100000 (points of each PR curve)",
-            ));
-        }
+        ParamError::check_range(
+            "pr_points",
+            p.pr_points,
+            2,
+            100_000,
+            " (points of each PR curve)",
+        )?;
         Ok(Self { p })
     }
     fn inputs(&self) -> &'static [Slot] {

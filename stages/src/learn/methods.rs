@@ -275,20 +275,14 @@ impl MethodParams {
             ));
         }
         // Every S-SVM iteration keeps its trace row, its cutting plane and its iterate.
-        if self.max_iterations > 100_000 {
-            return Err(ParamError::out_of_range(
-                "max_iterations",
-                self.max_iterations,
-                "in 1..=100000 (each iteration keeps its plane and iterate in memory)",
-            ));
-        }
-        if self.svm_max_epochs > 1_000_000 {
-            return Err(ParamError::out_of_range(
-                "svm_max_epochs",
-                self.svm_max_epochs,
-                "in 1..=1000000",
-            ));
-        }
+        ParamError::check_range(
+            "max_iterations",
+            self.max_iterations,
+            1,
+            100_000,
+            " (each iteration keeps its plane and iterate in memory)",
+        )?;
+        ParamError::check_range("svm_max_epochs", self.svm_max_epochs, 1, 1_000_000, "")?;
         let f = self.features;
         if !(f.distance || f.collision || f.normals) {
             return Err(ParamError::invalid(

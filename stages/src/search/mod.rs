@@ -488,20 +488,14 @@ impl Stage for ObjectSearch {
         }
         // The viewpoint likelihood holds cells × headings values; 0.1° is finer than any
         // robot turns.
-        if p.headings > 3600 {
-            return Err(ParamError::out_of_range(
-                "headings",
-                p.headings,
-                "in 1..=3600 (a full turn in 0.1° steps)",
-            ));
-        }
-        if p.budget > 10_000 {
-            return Err(ParamError::out_of_range(
-                "budget",
-                p.budget,
-                "in 1..=10000 snaps",
-            ));
-        }
+        ParamError::check_range(
+            "headings",
+            p.headings,
+            1,
+            3600,
+            " (a full turn in 0.1° steps)",
+        )?;
+        ParamError::check_range("budget", p.budget, 1, 10_000, " snaps")?;
         let rel = match &p.robot_examples {
             Some(ex) => RobotRelation::fit(ex)
                 .map_err(|e| ParamError::invalid("robot_examples", ex.len(), &e))?,

@@ -122,13 +122,13 @@ const MAX_ROOM_SCAN_BYTES: u64 = 64 << 30;
 /// Refuse camera settings whose frames or recordings would not fit, before allocating.
 fn check_scan_size(p: &SynthParams) -> Result<(), ParamError> {
     let c = &p.camera;
-    if c.headings > MAX_HEADINGS {
-        return Err(ParamError::out_of_range(
-            "camera.headings",
-            c.headings,
-            &format!("in 1..={MAX_HEADINGS} (a full turn in 0.1° steps)"),
-        ));
-    }
+    ParamError::check_range(
+        "camera.headings",
+        c.headings,
+        1,
+        MAX_HEADINGS,
+        " (a full turn in 0.1° steps)",
+    )?;
     let ds = c.downsample.max(1);
     let rays = u64::from(c.width_px / ds) * u64::from(c.height_px / ds);
     let frame = rays * BYTES_PER_RAY;

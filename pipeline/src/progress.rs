@@ -36,6 +36,7 @@ impl Progress {
         self.bar.set_position(0);
         self.bar.set_style(job_style(unit));
         self.bar.reset_eta();
+        self.bar.reset_elapsed();
         if let Ok(mut u) = self.unit.lock() {
             unit.clone_into(&mut u);
         }
@@ -47,17 +48,30 @@ impl Progress {
         match self.bar.length().filter(|l| *l > 0) {
             Some(len) => {
                 let pct = 100 * pos / len;
-                let rate = self.bar.per_sec();
+                // The mean rate since the length was set: indicatif's smoothed estimate is
+                // meaningless when each step takes minutes.
+                let elapsed = self.bar.elapsed().as_secs_f64();
+                let rate = if elapsed > 0.0 {
+                    pos as f64 / elapsed
+                } else {
+                    0.0
+                };
                 let eta = if rate > 0.0 && pos > 0 {
                     format!(", eta {}", secs((len.saturating_sub(pos)) as f64 / rate))
                 } else {
                     String::new()
                 };
+                let rate = if rate >= 1.0 || pos == 0 {
+                    format!("{}/s", count(rate as u64))
+                } else if rate * 60.0 >= 1.0 {
+                    format!("{:.1}/min", rate * 60.0)
+                } else {
+                    format!("{:.1}/h", rate * 3600.0)
+                };
                 format!(
-                    "{label}: {}/{} {unit} ({pct}%, {}/s{eta})",
+                    "{label}: {}/{} {unit} ({pct}%, {rate}{eta})",
                     count(pos),
-                    count(len),
-                    count(rate as u64)
+                    count(len)
                 )
             }
             None => format!(

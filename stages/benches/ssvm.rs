@@ -1,19 +1,20 @@
-//! S-SVM training at the scale of the reference measurement: 1.29 M examples × 64 dense f32
-//! features at 1 : 523, 100 cutting-plane iterations (the reference, SVM-perf 3.00 with the F1
-//! loss, took ~1070 s on one core for 100 iterations, 86–93 % of it in its O(n₊·n₋) argmax; a
-//! plain liblinear fit of the same data ~17 s).
+//! S-SVM training at the scale of an earlier reference measurement: 1.29 M examples × 64 dense
+//! f32 features at 1 : 523, trained to its certified gap ε (not for a fixed number of
+//! iterations: a speed claim compares equal results, so compare the time to the same ε and
+//! primal with another solver run on the same data).
 //!
 //! The data are synthetic but shaped like affmap's features: 15 distance-like columns (metres,
 //! ≥ 0), 15 binary collision columns and 34 normal-like columns in [−1, 1], labelled positive
 //! for the top 1/524 of a planted linear score plus noise (so the classes overlap, as real
 //! affordance data do).
 //!
-//! Prints: iterations, time per iteration split into scoring / argmax / plane / QP, total time,
+//! Prints: status, iterations, primal, gap, time per iteration split into scoring / argmax / plane / QP, total time,
 //! peak memory; the argmax speed-up over the O(n₊·n₋) oracle on the very same inputs; and our
 //! liblinear-algorithm SVM (dual coordinate descent) on the same data for comparison.
 //!
 //! `cargo bench -p affmap-stages --bench ssvm` (AFFMAP_BENCH_N: examples, AFFMAP_BENCH_D:
-//! features, default 64; AFFMAP_BENCH_C: the S-SVM's C, default 10).
+//! features, default 64; AFFMAP_BENCH_C: the S-SVM's C, default 10; AFFMAP_BENCH_EPS: ε in
+//! loss units, default 0.001 = SVM-perf's `-e 0.1`).
 #![allow(clippy::unwrap_used, clippy::print_stdout, missing_docs)]
 
 use std::time::Instant;
@@ -73,17 +74,17 @@ fn main() {
     let rows: Vec<u32> = (0..n as u32).collect();
     let st = Standardiser::fit(&m, &rows);
 
-    // 1. The S-SVM, 100 iterations (ε = 0 so it never stops early).
-    let c: f64 = std::env::var("AFFMAP_BENCH_C")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(10.0);
+    // 1. The S-SVM to its gap ε.
+    let env = |k: &str, d: f64| -> f64 {
+        std::env::var(k)
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(d)
+    };
     let settings = SsvmSettings {
-        c,
-        loss: TableLoss::F1,
-        epsilon: 0.0,
-        max_iterations: 100,
-        drop_after: 50,
+        c: env("AFFMAP_BENCH_C", 10.0),
+        epsilon: env("AFFMAP_BENCH_EPS", 1e-3),
+        ..SsvmSettings::default()
     };
     let t = Instant::now();
     let fit = ssvm::train(&m, &y, &rows, &st, &settings).unwrap();
@@ -99,28 +100,26 @@ fn main() {
     );
     let last = its.last().unwrap();
     println!(
-        "S-SVM (F1 loss, C = {}): {} iterations in {total:.2} s = {:.1} ms/iteration \
-         (scoring {:.1} ms, argmax incl. partition+sort {:.1} ms, plane {:.1} ms, QP {:.1} ms); \
-         objective {:.5}, slack {:.5}, last violation {:.5}, training F1 at 0: {:.3}, best {:.3}; peak RSS {:.0} MB",
+        "S-SVM (F1 loss, C = {}, ε = {}): {:?} after {} iterations in {total:.2} s = {:.1} ms/iteration \
+         (scoring {:.1} ms, argmax incl. line search {:.1} ms, plane {:.1} ms, QP {:.1} ms); \
+         primal {:.6}, gap {:.2e}, ξ {:.5}, P(0) {:.4}, training F1 at 0: {:.3}, best {:.3}; peak RSS {:.0} MB",
         settings.c,
+        settings.epsilon,
+        fit.stop,
         its.len() - 1,
         1e3 * total / k,
         1e3 * ts / k,
         1e3 * ta / k,
         1e3 * tp / k,
         1e3 * tq / k,
-        last.objective,
+        last.primal,
+        last.gap,
         last.slack,
-        last.violation,
+        fit.primal_at_zero,
         last.train_f1,
         its.iter().map(|i| i.train_f1).fold(0.0, f64::max),
         peak_rss_mb()
     );
-    println!(
-        "  vs the reference's ~1070 s for 100 iterations: {:.0}× faster",
-        1070.0 / (total * 100.0 / k)
-    );
-
     // 2. The argmax alone, fast vs oracle, on the scores of the iterate half-way through.
     let w = &its[its.len() / 2].w;
     let scores = RawLinear::from_standardised(w, &st).scores(&m, &rows);

@@ -114,7 +114,7 @@ fn learning_pipeline_end_to_end() {
     let v = run_json(dir, &[]);
     // 8 scenes × (ingest, voxelise, featurise, affordance map, object search) + split
     // + 4 methods + evaluate + report.
-    assert_eq!(v["counts"]["ran"], 47, "{v}");
+    assert_eq!(v["counts"]["ran"], 48, "{v}");
     let outs = single_outputs(dir, &v);
     let split_dir = &outs["split.split"];
     let split = SplitFile::read(split_dir).unwrap();
@@ -187,11 +187,21 @@ fn learning_pipeline_end_to_end() {
         }
         all.insert(stage, ms);
     }
-    // The S-SVM keeps its trace and every iterate; the chosen iterate is in range.
+    // The S-SVM solved every C to its gap (ξ ≤ P(0)/C, the primal below P(0)), keeps its trace
+    // and every iterate, and its model is the solution, not an early iterate.
     for m in all["ssvm"].values() {
         assert_eq!(m.candidates.len(), 2);
-        let it = m.hyper["iteration"] as usize;
-        assert!(it < m.trace.len() && m.trace.len() >= 2);
+        for c in &m.candidates {
+            let st = c.ssvm.expect("S-SVM status");
+            assert_eq!(st.status, stages::learn::ssvm::Stop::Converged, "{c:?}");
+            assert!(st.gap <= m.params.epsilon && st.primal <= st.primal_at_zero + 1e-9);
+        }
+        assert!(m.trace.len() >= 2);
+        let last = &m.trace.last().unwrap().it;
+        assert!(last.gap <= m.params.epsilon);
+        // Both operating points, each with its own selection.
+        assert_eq!(m.operating_points.len(), 2);
+        assert_eq!(m.operating_points[0].threshold, 0.0);
         assert!(
             m.trace
                 .windows(2)
@@ -233,14 +243,26 @@ fn learning_pipeline_end_to_end() {
 
     // Evaluation: one result per model, each the model's own threshold on its test scenes.
     let ev = stages::learn::evaluate::Evaluation::read(&outs["evaluate.evaluation"]).unwrap();
-    assert_eq!(ev.folds.len(), 4 * 3 * 2);
+    assert_eq!(ev.folds.len(), 5 * 3 * 2);
+    // Two train stages of one method are two rows, named by their stages (not pooled).
+    let names: Vec<&str> = ev.runs.iter().map(|r| r.0.as_str()).collect();
+    assert_eq!(names, ["ssvm", "svm", "svm_c1", "zsvm", "gaussian"]);
+    assert_eq!(ev.summary.len(), 5 * 3);
+    assert!(ev.summary.iter().all(|s| s.folds == 2));
+    for s in &ev.summary {
+        assert_eq!(s.points.len(), 2);
+        for p in &s.points {
+            assert!(
+                p.pooled_f1_ci[0] <= p.pooled_f1 + 1e-12
+                    && p.pooled_f1 <= p.pooled_f1_ci[1] + 1e-12
+            );
+        }
+    }
     for fr in &ev.folds {
-        let stage = match fr.method {
-            stages::learn::methods::Method::SsvmF1 => "ssvm",
-            stages::learn::methods::Method::LinearSvmTuned => "svm",
-            stages::learn::methods::Method::ZSvm => "zsvm",
-            _ => "gaussian",
-        };
+        let stage = fr.name.as_str();
+        if stage == "svm_c1" {
+            continue;
+        }
         let m = &all[stage][&format!("{}/{}", fr.affordance.name(), fr.fold)];
         let ex = &examples[fr.affordance.name()];
         let rows = ex.rows_of(&m.test_scenes);
@@ -256,7 +278,7 @@ fn learning_pipeline_end_to_end() {
         let f1: Vec<f64> = ev
             .folds
             .iter()
-            .filter(|f| f.method == s.method && f.affordance == s.affordance)
+            .filter(|f| f.name == s.name && f.affordance == s.affordance)
             .map(|f| f.test.f1)
             .collect();
         assert!((s.f1.mean - f1.iter().sum::<f64>() / f1.len() as f64).abs() < 1e-12);
@@ -292,7 +314,21 @@ fn learning_pipeline_end_to_end() {
         "the report fetches something"
     );
     let md = std::fs::read_to_string(rep.join("report.md")).unwrap();
-    assert!(md.contains("| sitting_working | ssvm_f1 |") && md.contains("**"));
+    assert!(md.contains("| sitting_working | ssvm (ssvm_f1) |") && md.contains("**"));
+    // Both operating points, the S-SVM's solutions and the protocol are in the report.
+    for part in [
+        "F1 @ s > 0",
+        "F1 @ tuned",
+        "pooled F1 [95 % CI]",
+        "## S-SVM solutions",
+        "| ssvm | sitting_working | 0 | 0.01 | converged |",
+        "## Protocol and deviations from the papers",
+        "synthetic rooms",
+        "| svm_c1 | linear_svm_tuned |",
+    ] {
+        assert!(md.contains(part), "{part} missing from report.md");
+    }
+    assert!(html.contains("S-SVM solutions") && html.contains("Protocol and deviations"));
     let prov: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(rep.join("provenance.json")).unwrap())
             .unwrap();
@@ -549,6 +585,7 @@ fn learning_pipeline_end_to_end() {
                 "split".to_owned(),
                 "ssvm".into(),
                 "svm".into(),
+                "svm_c1".into(),
                 "zsvm".into()
             ],
         ]

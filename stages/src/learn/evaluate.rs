@@ -29,7 +29,7 @@ use serde::{Deserialize, Serialize};
 use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
 use super::data::{Poses, load_examples, read_poses, shard_files};
-use super::methods::Method;
+use super::methods::{Candidate, Method, ThresholdRule};
 use super::metrics::{PrPoint, Prf, pr_curve, prf_at, thin};
 use super::split::{SplitFile, read_positives, write_parquet};
 use super::train::Model;
@@ -54,15 +54,51 @@ fn d_det() -> u32 {
     5000
 }
 
+/// Test counts of one scene.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SceneCounts {
+    /// The scene.
+    pub scene: String,
+    /// True positives.
+    pub tp: u64,
+    /// False positives.
+    pub fp: u64,
+    /// False negatives.
+    pub fn_: u64,
+}
+
+/// A model's test result at one operating point.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PointResult {
+    /// The threshold rule.
+    pub rule: ThresholdRule,
+    /// The threshold.
+    pub threshold: f64,
+    /// Its selected hyper-parameters.
+    pub hyper: BTreeMap<String, f64>,
+    /// Hyper-parameters selected at a grid edge.
+    pub at_grid_edge: Vec<String>,
+    /// Test P/R/F1.
+    pub test: Prf,
+    /// Predicted positives.
+    pub predicted_positives: u64,
+    /// Per test scene.
+    pub scenes: Vec<SceneCounts>,
+}
+
 /// One model's test result.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FoldResult {
+    /// The train stage the model came from.
+    pub name: String,
     /// Method.
     pub method: Method,
     /// Affordance.
     pub affordance: Affordance,
     /// Fold.
     pub fold: u32,
+    /// The model's primary threshold rule.
+    pub rule: ThresholdRule,
     /// At the model's threshold.
     pub test: Prf,
     /// Average precision.
@@ -79,6 +115,12 @@ pub struct FoldResult {
     pub hyper: BTreeMap<String, f64>,
     /// The PR curve (thinned).
     pub pr_curve: Vec<PrPoint>,
+    /// Both operating points: score > 0, then the validation-tuned threshold.
+    pub points: Vec<PointResult>,
+    /// Whether every solver run of the model converged.
+    pub converged: bool,
+    /// The model's candidates (validation results, S-SVM status per C).
+    pub candidates: Vec<Candidate>,
 }
 
 /// Mean ± std over folds.
@@ -86,7 +128,7 @@ pub struct FoldResult {
 pub struct MeanStd {
     /// Mean.
     pub mean: f64,
-    /// Population standard deviation.
+    /// Sample standard deviation (n − 1; 0 for one value).
     pub std: f64,
 }
 
@@ -98,7 +140,11 @@ impl MeanStd {
         }
         let n = v.len() as f64;
         let mean = v.iter().sum::<f64>() / n;
-        let var = v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n;
+        let var = if v.len() > 1 {
+            v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)
+        } else {
+            0.0
+        };
         Self {
             mean,
             std: var.sqrt(),
@@ -106,9 +152,66 @@ impl MeanStd {
     }
 }
 
+/// A method × affordance at one operating point, pooled over the test scenes of every fold.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PointSummary {
+    /// The threshold rule.
+    pub rule: ThresholdRule,
+    /// F1 over folds.
+    pub f1: MeanStd,
+    /// Precision over folds.
+    pub precision: MeanStd,
+    /// Recall over folds.
+    pub recall: MeanStd,
+    /// F1 of the test counts pooled over every test scene.
+    pub pooled_f1: f64,
+    /// 95 % percentile bootstrap interval of the pooled F1, resampling test scenes.
+    pub pooled_f1_ci: [f64; 2],
+    /// Predicted positives over true positives on the test scenes (≫ 1 or ≪ 1: degenerate).
+    pub predicted_over_true: f64,
+    /// Why this operating point is degenerate, if it is: predicts (nearly) nothing or
+    /// (nearly) everything.
+    pub degenerate: Option<String>,
+}
+
+/// Bootstrap resamples of the per-scene interval.
+pub const BOOTSTRAP_RESAMPLES: u32 = 2000;
+
+/// The pooled F1 and its 95 % percentile bootstrap interval over scenes (deterministic: a
+/// fixed seed).
+pub fn pooled_f1_ci(scenes: &[SceneCounts]) -> (f64, [f64; 2]) {
+    let f1 = |tp: u64, fp: u64, fn_: u64| Prf::from_table(tp, fp, fn_).f1;
+    let sum = |idx: &mut dyn Iterator<Item = usize>| {
+        let (mut tp, mut fp, mut fn_) = (0, 0, 0);
+        for i in idx {
+            tp += scenes[i].tp;
+            fp += scenes[i].fp;
+            fn_ += scenes[i].fn_;
+        }
+        f1(tp, fp, fn_)
+    };
+    let n = scenes.len();
+    let point = sum(&mut (0..n));
+    if n < 2 {
+        return (point, [point, point]);
+    }
+    let mut rng = crate::synth::rng::Rng::new(0xb007);
+    let mut v: Vec<f64> = (0..BOOTSTRAP_RESAMPLES)
+        .map(|_| {
+            let picks: Vec<usize> = (0..n).map(|_| rng.below(n as u64) as usize).collect();
+            sum(&mut picks.into_iter())
+        })
+        .collect();
+    v.sort_unstable_by(f64::total_cmp);
+    let q = |p: f64| v[((p * (v.len() - 1) as f64).round() as usize).min(v.len() - 1)];
+    (point, [q(0.025), q(0.975)])
+}
+
 /// One method × affordance over its folds.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Summary {
+    /// The train stage.
+    pub name: String,
     /// Method.
     pub method: Method,
     /// Affordance.
@@ -123,6 +226,10 @@ pub struct Summary {
     pub f1: MeanStd,
     /// Average precision.
     pub average_precision: MeanStd,
+    /// Both operating points.
+    pub points: Vec<PointSummary>,
+    /// Folds whose model did not converge.
+    pub not_converged: u32,
 }
 
 /// `evaluation.json`.
@@ -132,6 +239,8 @@ pub struct Evaluation {
     pub format: u32,
     /// Methods in the order wired.
     pub methods: Vec<Method>,
+    /// Train stages in the order wired, with their methods.
+    pub runs: Vec<(String, Method)>,
     /// Affordances.
     pub affordances: Vec<Affordance>,
     /// Features per pose.
@@ -161,6 +270,7 @@ pub struct Evaluate {
 }
 
 struct Detection {
+    name: String,
     method: Method,
     affordance: Affordance,
     fold: u32,
@@ -176,7 +286,7 @@ struct Detection {
 
 impl Stage for Evaluate {
     const KIND: &'static str = "evaluate";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const MODE: Mode = Mode::DatasetWide;
     type Params = EvaluateParams;
 
@@ -215,10 +325,13 @@ impl Stage for Evaluate {
         let split = SplitFile::read(&split_dir)?;
         let positives = read_positives(&split_dir)?;
         let model_dirs = ctx.input("models")?.many()?;
-        // Every model, grouped by affordance so each affordance's data is loaded once.
-        let mut by_aff: BTreeMap<Affordance, Vec<Model>> = BTreeMap::new();
+        // Every model, grouped by affordance so each affordance's data is loaded once, each with
+        // the train stage it came from (two stages may train the same method differently).
+        let mut by_aff: BTreeMap<Affordance, Vec<(String, Model)>> = BTreeMap::new();
         let mut methods = Vec::new();
-        for (_, dir) in &model_dirs {
+        let mut runs: Vec<(String, Method)> = Vec::new();
+        for (source, dir) in &model_dirs {
+            let stage_name = source.split('.').next().unwrap_or_default().to_owned();
             for a in Affordance::ALL {
                 let adir = dir.join(a.name());
                 if !adir.is_dir() {
@@ -232,10 +345,18 @@ impl Stage for Evaluate {
                 files.sort();
                 for f in files {
                     let m = Model::read(&f)?;
+                    let name = if stage_name.is_empty() {
+                        m.method.name().to_owned()
+                    } else {
+                        stage_name.clone()
+                    };
                     if !methods.contains(&m.method) {
                         methods.push(m.method);
                     }
-                    by_aff.entry(a).or_default().push(m);
+                    if !runs.iter().any(|r| r.0 == name) {
+                        runs.push((name.clone(), m.method));
+                    }
+                    by_aff.entry(a).or_default().push((name, m));
                 }
             }
         }
@@ -255,12 +376,12 @@ impl Stage for Evaluate {
             let ex = load_examples(
                 &features,
                 a.name(),
-                models[0].params.features,
+                models[0].1.params.features,
                 positives.get(a.name()).unwrap_or(&empty),
             )?;
             n_features = n_features.max(ex.names.len());
             let mut poses_cache: BTreeMap<String, Poses> = BTreeMap::new();
-            for m in models {
+            for (name, m) in models {
                 if m.feature_names != ex.names {
                     return Err(StageError::Failed(format!(
                         "model {} {} fold {} was trained on other features ({} columns, the shards \
@@ -294,6 +415,40 @@ impl Stage for Evaluate {
                 let infer = t.elapsed().as_secs_f64();
                 let test = prf_at(&s, &y, m.threshold);
                 let (curve, ap) = pr_curve(&s, &y);
+                // Both operating points, with per-scene counts for the bootstrap.
+                let mut points = Vec::with_capacity(m.operating_points.len());
+                for op in &m.operating_points {
+                    let sc = if op.scorer == m.scorer {
+                        None
+                    } else {
+                        Some(op.scorer.scores(&ex.m, &rows))
+                    };
+                    let sv = sc.as_deref().unwrap_or(&s);
+                    let mut scenes = Vec::with_capacity(fs.test.len());
+                    for scene in &fs.test {
+                        // `rows` ascend, and a scene's rows are one range.
+                        let r = ex.scenes.get(scene).cloned().unwrap_or(0..0);
+                        let k0 = rows.partition_point(|&i| (i as usize) < r.start);
+                        let k1 = rows.partition_point(|&i| (i as usize) < r.end);
+                        let p = prf_at(&sv[k0..k1], &y[k0..k1], op.threshold);
+                        scenes.push(SceneCounts {
+                            scene: scene.clone(),
+                            tp: p.tp,
+                            fp: p.fp,
+                            fn_: p.fn_,
+                        });
+                    }
+                    let t = prf_at(sv, &y, op.threshold);
+                    points.push(PointResult {
+                        rule: op.rule,
+                        threshold: op.threshold,
+                        hyper: op.hyper.clone(),
+                        at_grid_edge: op.at_grid_edge.clone(),
+                        test: t,
+                        predicted_positives: t.tp + t.fp,
+                        scenes,
+                    });
+                }
                 // Detections: the highest predicted positives.
                 let mut pred: Vec<usize> =
                     (0..rows.len()).filter(|&k| s[k] > m.threshold).collect();
@@ -317,6 +472,7 @@ impl Stage for Evaluate {
                     let p = &poses_cache[scene];
                     let i = row - range.start;
                     detections.push(Detection {
+                        name: name.clone(),
                         method: m.method,
                         affordance: *a,
                         fold: m.fold,
@@ -331,14 +487,16 @@ impl Stage for Evaluate {
                     });
                 }
                 timings.push(serde_json::json!({
-                    "method": m.method, "affordance": a, "fold": m.fold,
+                    "name": name, "method": m.method, "affordance": a, "fold": m.fold,
                     "train_time_s": m.train_time_s, "inference_time_s": infer,
                     "test_poses": rows.len(),
                 }));
                 folds.push(FoldResult {
+                    name: name.clone(),
                     method: m.method,
                     affordance: *a,
                     fold: m.fold,
+                    rule: m.threshold_rule,
                     test,
                     average_precision: ap,
                     test_poses: rows.len() as u64,
@@ -347,25 +505,28 @@ impl Stage for Evaluate {
                     predicted_positives: predicted,
                     hyper: m.hyper.clone(),
                     pr_curve: thin(&curve, self.p.pr_points as usize),
+                    points,
+                    converged: m.converged,
+                    candidates: m.candidates.clone(),
                 });
                 ctx.progress().inc(1);
             }
         }
-        // Methods in the order wired, then affordance, then fold.
+        // Train stages in the order wired, then affordance, then fold.
         folds.sort_by_key(|f| {
             (
-                methods.iter().position(|m| *m == f.method),
+                runs.iter().position(|r| r.0 == f.name),
                 f.affordance,
                 f.fold,
             )
         });
         let affordances: Vec<Affordance> = by_aff.keys().copied().collect();
         let mut summary = Vec::new();
-        for m in &methods {
+        for (name, method) in &runs {
             for a in &affordances {
                 let fr: Vec<&FoldResult> = folds
                     .iter()
-                    .filter(|f| f.method == *m && f.affordance == *a)
+                    .filter(|f| f.name == *name && f.affordance == *a)
                     .collect();
                 if fr.is_empty() {
                     continue;
@@ -373,20 +534,27 @@ impl Stage for Evaluate {
                 let g = |f: &dyn Fn(&FoldResult) -> f64| {
                     MeanStd::of(&fr.iter().map(|x| f(x)).collect::<Vec<_>>())
                 };
+                let points = (0..fr[0].points.len())
+                    .map(|k| point_summary(&fr, k))
+                    .collect();
                 summary.push(Summary {
-                    method: *m,
+                    name: name.clone(),
+                    method: *method,
                     affordance: *a,
                     folds: fr.len() as u32,
                     precision: g(&|x| x.test.precision),
                     recall: g(&|x| x.test.recall),
                     f1: g(&|x| x.test.f1),
                     average_precision: g(&|x| x.average_precision),
+                    points,
+                    not_converged: fr.iter().filter(|f| !f.converged).count() as u32,
                 });
             }
         }
         let ev = Evaluation {
-            format: 1,
+            format: 2,
             methods: methods.clone(),
+            runs,
             affordances,
             features: n_features,
             folds,
@@ -406,11 +574,50 @@ impl Stage for Evaluate {
             .with_rows("evaluation/detections.parquet", detections.len() as u64);
         for s in &ev.summary {
             rs = rs.with_metric(
-                &format!("f1_{}_{}", s.method.name(), s.affordance.name()),
+                &format!("f1_{}_{}", s.name, s.affordance.name()),
                 (s.f1.mean * 1e4).round() / 1e4,
             );
         }
         Ok(rs)
+    }
+}
+
+/// Operating point `k` of a method × affordance over its folds.
+fn point_summary(fr: &[&FoldResult], k: usize) -> PointSummary {
+    let pts: Vec<&PointResult> = fr.iter().map(|f| &f.points[k]).collect();
+    let g = |f: fn(&PointResult) -> f64| MeanStd::of(&pts.iter().map(|p| f(p)).collect::<Vec<_>>());
+    let scenes: Vec<SceneCounts> = pts.iter().flat_map(|p| p.scenes.iter().cloned()).collect();
+    let (pooled_f1, ci) = pooled_f1_ci(&scenes);
+    let predicted: u64 = pts.iter().map(|p| p.predicted_positives).sum();
+    let truth: u64 = fr.iter().map(|f| f.test_positives).sum();
+    let poses: u64 = fr.iter().map(|f| f.test_poses).sum();
+    let ratio = predicted as f64 / truth.max(1) as f64;
+    let degenerate = if predicted == 0 {
+        Some("predicts nothing".to_owned())
+    } else if predicted as f64 >= 0.5 * poses as f64 {
+        Some(format!(
+            "predicts {:.0} % of all poses positive",
+            100.0 * predicted as f64 / poses.max(1) as f64
+        ))
+    } else if ratio >= 20.0 {
+        Some(format!("predicts {ratio:.0}× the true positives"))
+    } else if ratio <= 0.05 {
+        Some(format!(
+            "predicts {:.1} % of the true positives",
+            100.0 * ratio
+        ))
+    } else {
+        None
+    };
+    PointSummary {
+        rule: pts[0].rule,
+        f1: g(|p| p.test.f1),
+        precision: g(|p| p.test.precision),
+        recall: g(|p| p.test.recall),
+        pooled_f1,
+        pooled_f1_ci: ci,
+        predicted_over_true: ratio,
+        degenerate,
     }
 }
 
@@ -426,6 +633,7 @@ fn write_tables(
     let field = |n: &str, t: DataType| Field::new(n, t, false);
     // metrics.parquet
     let schema = Arc::new(Schema::new(vec![
+        field("name", DataType::Utf8),
         field("method", DataType::Utf8),
         field("affordance", DataType::Utf8),
         field("fold", DataType::UInt32),
@@ -438,8 +646,17 @@ fn write_tables(
         field("fn", DataType::UInt64),
         field("test_poses", DataType::UInt64),
         field("test_positives", DataType::UInt64),
+        field("f1_at_zero", DataType::Float64),
+        field("f1_at_tuned", DataType::Float64),
     ]));
+    let at = |x: &FoldResult, r: ThresholdRule| {
+        x.points
+            .iter()
+            .find(|p| p.rule == r)
+            .map_or(f64::NAN, |p| p.test.f1)
+    };
     let cols = vec![
+        s(f.iter().map(|x| x.name.as_str()).collect()),
         s(f.iter().map(|x| x.method.name()).collect()),
         s(f.iter().map(|x| x.affordance.name()).collect()),
         Arc::new(UInt32Array::from_iter_values(f.iter().map(|x| x.fold))) as ArrayRef,
@@ -452,16 +669,24 @@ fn write_tables(
         u64c(f.iter().map(|x| x.test.fn_).collect()),
         u64c(f.iter().map(|x| x.test_poses).collect()),
         u64c(f.iter().map(|x| x.test_positives).collect()),
+        f64c(f.iter().map(|x| at(x, ThresholdRule::Zero)).collect()),
+        f64c(
+            f.iter()
+                .map(|x| at(x, ThresholdRule::ValidationF1))
+                .collect(),
+        ),
     ];
     write_parquet(&out.join("metrics.parquet"), schema, cols)?;
     // summary.parquet
     let m = &ev.summary;
     let mut fields = vec![
+        field("name", DataType::Utf8),
         field("method", DataType::Utf8),
         field("affordance", DataType::Utf8),
         field("folds", DataType::UInt32),
     ];
     let mut cols: Vec<ArrayRef> = vec![
+        s(m.iter().map(|x| x.name.as_str()).collect()),
         s(m.iter().map(|x| x.method.name()).collect()),
         s(m.iter().map(|x| x.affordance.name()).collect()),
         Arc::new(UInt32Array::from_iter_values(m.iter().map(|x| x.folds))),
@@ -479,6 +704,29 @@ fn write_tables(
         cols.push(f64c(m.iter().map(|x| g(x).mean).collect()));
         cols.push(f64c(m.iter().map(|x| g(x).std).collect()));
     }
+    for (tag, r) in [
+        ("zero", ThresholdRule::Zero),
+        ("tuned", ThresholdRule::ValidationF1),
+    ] {
+        let pt = |x: &Summary| x.points.iter().find(|p| p.rule == r).cloned();
+        for (name, get) in [
+            (
+                "f1_mean",
+                (|p: &PointSummary| p.f1.mean) as fn(&PointSummary) -> f64,
+            ),
+            ("f1_std", |p| p.f1.std),
+            ("pooled_f1", |p| p.pooled_f1),
+            ("pooled_f1_ci_low", |p| p.pooled_f1_ci[0]),
+            ("pooled_f1_ci_high", |p| p.pooled_f1_ci[1]),
+        ] {
+            fields.push(field(&format!("{name}_at_{tag}"), DataType::Float64));
+            cols.push(f64c(
+                m.iter()
+                    .map(|x| pt(x).map_or(f64::NAN, |p| get(&p)))
+                    .collect(),
+            ));
+        }
+    }
     write_parquet(
         &out.join("summary.parquet"),
         Arc::new(Schema::new(fields)),
@@ -490,6 +738,7 @@ fn write_tables(
         .flat_map(|x| x.pr_curve.iter().map(move |p| (x, p)))
         .collect();
     let schema = Arc::new(Schema::new(vec![
+        field("name", DataType::Utf8),
         field("method", DataType::Utf8),
         field("affordance", DataType::Utf8),
         field("fold", DataType::UInt32),
@@ -498,6 +747,7 @@ fn write_tables(
         field("recall", DataType::Float64),
     ]));
     let cols = vec![
+        s(pts.iter().map(|x| x.0.name.as_str()).collect()),
         s(pts.iter().map(|x| x.0.method.name()).collect()),
         s(pts.iter().map(|x| x.0.affordance.name()).collect()),
         Arc::new(UInt32Array::from_iter_values(pts.iter().map(|x| x.0.fold))) as ArrayRef,
@@ -508,6 +758,7 @@ fn write_tables(
     write_parquet(&out.join("pr_curves.parquet"), schema, cols)?;
     // detections.parquet
     let schema = Arc::new(Schema::new(vec![
+        field("name", DataType::Utf8),
         field("method", DataType::Utf8),
         field("affordance", DataType::Utf8),
         field("fold", DataType::UInt32),
@@ -529,6 +780,7 @@ fn write_tables(
         ))
     };
     let cols: Vec<ArrayRef> = vec![
+        s(det.iter().map(|d| d.name.as_str()).collect()),
         s(det.iter().map(|d| d.method.name()).collect()),
         s(det.iter().map(|d| d.affordance.name()).collect()),
         Arc::new(UInt32Array::from_iter_values(det.iter().map(|d| d.fold))),

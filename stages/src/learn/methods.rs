@@ -4,7 +4,7 @@
 //!
 //! | method | trains | hyper-parameters (default grid) | threshold (default) |
 //! |---|---|---|---|
-//! | `ssvm_f1` | structural SVM, contingency loss (F1) | C ∈ {0.001, 0.01, 0.1, 1}, and the iterate | validation F1 |
+//! | `ssvm_f1` | structural SVM, contingency loss (F1), solved to its gap ε | C ∈ {0.01, 0.1, …, 1000} | validation F1 |
 //! | `linear_svm_tuned` | SVM, one cost | C ∈ {0.01, 0.1, 1} | validation F1 |
 //! | `random_undersampling` | SVM on all positives + r·n₊ random negatives | r ∈ {1, 3, 10, 30} × C | zero |
 //! | `focused_resampling` | SVM on all positives + the r·n₊ negatives an initial SVM scores highest (nearest the boundary) | r × C | zero |
@@ -12,11 +12,14 @@
 //! | `different_cost` | SVM with C₊ / C₋ = n₋ / n₊ | C₋ = C | zero |
 //! | `gaussian` | per-joint N(μ_i, σ_i) of distances on positives × collision probability | — | validation F1 |
 //!
-//! Every choice (hyper-parameters, the S-SVM iterate, tuned thresholds) is made on the
-//! validation scenes by F1. "zero" is the method's own decision rule (score > 0) as published;
-//! `threshold = "validation_f1"` tunes any method's offset instead. For the S-SVM the offset is
-//! tuned by default: measured on our imbalanced data (see the train stage's trace), sign(w·z)
-//! of the F1-optimal w predicts several times too many positives, as does SVM-perf's.
+//! Every choice (hyper-parameters, tuned thresholds) is made on the validation scenes by F1,
+//! once per threshold rule, so every model has both operating points under the same rules:
+//! "zero", the paper's decision rule (score > 0, eq. 11), with the hyper-parameters that are
+//! best at it, and "validation_f1", the validation-F1-best threshold with the hyper-parameters
+//! best at theirs. The `threshold` param (default per method, the column above) picks the
+//! primary point, the one maps and search use; evaluate and the report show both. A selected
+//! value at the edge of its grid is recorded (`at_grid_edge`). The S-SVM is the solution of its
+//! QP at each C (certified to ε), never an early iterate.
 
 use std::collections::BTreeMap;
 use std::time::Instant;
@@ -28,7 +31,7 @@ use super::contingency::TableLoss;
 use super::data::{Examples, Matrix, RawLinear, Standardiser};
 use super::dcd::{self, DcdSettings};
 use super::metrics::{Prf, best_f1_threshold, prf_at};
-use super::ssvm::{self, Iterate, SsvmSettings, Stop};
+use super::ssvm::{self, Iterate, SsvmSettings, Stop, dot};
 use crate::synth::rng::Rng;
 
 /// A training method.
@@ -158,10 +161,10 @@ fn d_eps() -> f64 {
     1e-3
 }
 fn d_iters() -> u32 {
-    200
+    1000
 }
 fn d_drop() -> u32 {
-    50
+    20
 }
 fn d_dcd_eps() -> f64 {
     0.1
@@ -303,7 +306,7 @@ impl MethodParams {
     /// The C grid in effect.
     pub fn c_grid(&self, m: Method) -> Vec<f64> {
         self.c_grid.clone().unwrap_or_else(|| match m {
-            Method::SsvmF1 => vec![0.001, 0.01, 0.1, 1.0],
+            Method::SsvmF1 => vec![0.01, 0.1, 1.0, 10.0, 100.0, 1000.0],
             Method::Gaussian => vec![],
             _ => vec![0.01, 0.1, 1.0],
         })
@@ -392,20 +395,65 @@ impl Scorer {
     }
 }
 
-/// One hyper-parameter candidate and how it did on validation.
-#[derive(Debug, Clone, Serialize, Deserialize)]
+/// One hyper-parameter candidate and how it did on validation, at both operating points.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Candidate {
     /// The hyper-parameters.
     pub hyper: BTreeMap<String, f64>,
-    /// Validation P/R/F1 at the threshold rule.
-    pub validation: Prf,
-    /// The threshold.
-    pub threshold: f64,
+    /// Validation P/R/F1 at score > 0 (the paper's rule, eq. 11).
+    pub validation_zero: Prf,
+    /// Validation P/R/F1 at the validation-F1-best threshold.
+    pub validation_tuned: Prf,
+    /// That threshold.
+    pub tuned_threshold: f64,
     /// Seconds to train it (kept in the artefact's `timings.json`, not in the model file).
     #[serde(skip_serializing, default)]
     pub train_time_s: f64,
     /// Solver iterations (S-SVM cutting-plane iterations; SVM sweeps, summed over its fits).
     pub solver_iterations: u32,
+    /// Whether its solver reached its tolerance.
+    pub converged: bool,
+    /// The S-SVM's solution: status, gap, ξ and P(0).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ssvm: Option<SsvmStatus>,
+}
+
+/// Where an S-SVM run ended.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SsvmStatus {
+    /// `converged` (gap ≤ ε) or `stopped_at_cap`.
+    pub status: Stop,
+    /// Cutting-plane iterations.
+    pub iterations: u32,
+    /// The certified gap (P − bound) / C at the end, loss units.
+    pub gap: f64,
+    /// P(w) at the solution.
+    pub primal: f64,
+    /// ξ = R(w) at the solution: the structural bound on the training loss (≥ 1: vacuous).
+    pub slack: f64,
+    /// P(0) = C·R(0), the objective of w = 0.
+    pub primal_at_zero: f64,
+    /// ‖w‖ without the bias (standardised space).
+    pub w_norm: f64,
+}
+
+/// A method's model at one operating point: hyper-parameters selected on validation F1 under
+/// one threshold rule.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct OperatingPoint {
+    /// The rule.
+    pub rule: ThresholdRule,
+    /// The selected hyper-parameters.
+    pub hyper: BTreeMap<String, f64>,
+    /// Predict positive where score > threshold.
+    pub threshold: f64,
+    /// Validation P/R/F1 there.
+    pub validation: Prf,
+    /// Hyper-parameters whose selected value is at an edge of a grid of several values (the
+    /// grid may be too narrow there).
+    pub at_grid_edge: Vec<String>,
+    /// The scoring function.
+    pub scorer: Scorer,
 }
 
 /// The S-SVM's per-iteration trace.
@@ -425,35 +473,28 @@ pub struct IterateTrace {
 /// What training a method produced.
 #[derive(Debug, Clone)]
 pub struct Trained {
-    /// The model.
-    pub scorer: Scorer,
-    /// Predict positive where score > threshold.
-    pub threshold: f64,
-    /// The rule that set it.
-    pub threshold_rule: ThresholdRule,
-    /// The selected hyper-parameters.
-    pub hyper: BTreeMap<String, f64>,
+    /// The operating point of the method's threshold rule.
+    pub primary: OperatingPoint,
+    /// Both operating points: [`ThresholdRule::Zero`] first, then [`ThresholdRule::ValidationF1`].
+    pub points: Vec<OperatingPoint>,
     /// Every candidate tried.
     pub candidates: Vec<Candidate>,
-    /// Validation P/R/F1 of the model.
-    pub validation: Prf,
-    /// S-SVM: the selected C's iterations (every iterate's w in `iterates`).
+    /// S-SVM: the iterations of the primary point's C.
     pub trace: Vec<IterateTrace>,
-    /// S-SVM: every iterate's w of the selected C.
+    /// S-SVM: every iteration's w of the primary point's C.
     pub iterates: Vec<Vec<f64>>,
-    /// S-SVM: why it stopped; SVMs: whether every fit converged.
+    /// Whether every solver run converged.
     pub converged: bool,
 }
 
-/// A trained linear candidate: (hyper-parameters, w, seconds, converged, solver sweeps).
-type LinearCandidate = (BTreeMap<String, f64>, Vec<f64>, f64, bool, u32);
-
-/// Apply a threshold rule to validation scores.
-fn decide(rule: ThresholdRule, scores: &[f64], y: &[bool]) -> (f64, Prf) {
-    match rule {
-        ThresholdRule::Zero => (0.0, prf_at(scores, y, 0.0)),
-        ThresholdRule::ValidationF1 => best_f1_threshold(scores, y),
-    }
+/// A trained linear candidate.
+struct LinearCandidate {
+    hyper: BTreeMap<String, f64>,
+    w: Vec<f64>,
+    secs: f64,
+    converged: bool,
+    iterations: u32,
+    ssvm: Option<(SsvmStatus, Vec<Iterate>)>,
 }
 
 /// The training context shared by the candidates.
@@ -499,7 +540,7 @@ impl Fold<'_> {
 /// Train `method` on a fold, selecting everything on its validation rows.
 ///
 /// # Errors
-/// When the fold has no positives in training or validation, the QP solver fails, or the
+/// When the fold has no positives in training or validation, a solver fails, or the
 /// Gaussian model lacks distance features.
 pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
     let method = p.method;
@@ -514,20 +555,23 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
     let rule = p.threshold.unwrap_or(method.default_threshold());
     let yv = f.val_labels();
     let m = &f.ex.m;
-    // Linear candidates: (hyper-parameters, w, seconds, converged, solver sweeps).
-    // (Assigned in the match arms below, which also return early for the non-linear methods.)
-    #[allow(clippy::needless_late_init)]
-    let linear: Vec<LinearCandidate>;
     let hy = |pairs: &[(&str, f64)]| -> BTreeMap<String, f64> {
         pairs.iter().map(|(k, v)| ((*k).to_owned(), *v)).collect()
     };
-    match method {
-        Method::SsvmF1 => return fit_ssvm(p, f, rule, &yv),
+    let cand = |hyper, fit: &dcd::DcdFit, t: Instant| LinearCandidate {
+        hyper,
+        w: fit.w.clone(),
+        secs: t.elapsed().as_secs_f64(),
+        converged: fit.converged,
+        iterations: fit.epochs,
+        ssvm: None,
+    };
+    let linear: Vec<LinearCandidate> = match method {
         Method::Gaussian => return fit_gaussian(p, f, rule, &yv),
+        Method::SsvmF1 => fit_ssvm(p, f)?,
         Method::LinearSvmTuned | Method::DifferentCost => {
             let ratio = tn as f64 / tp as f64;
-            linear = p
-                .c_grid(method)
+            p.c_grid(method)
                 .par_iter()
                 .map(|&c| {
                     let t = Instant::now();
@@ -541,15 +585,9 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
                     if method == Method::DifferentCost {
                         h.insert("c_pos".into(), cp);
                     }
-                    (
-                        h,
-                        fit.w,
-                        t.elapsed().as_secs_f64(),
-                        fit.converged,
-                        fit.epochs,
-                    )
+                    cand(h, &fit, t)
                 })
-                .collect();
+                .collect()
         }
         Method::RandomUndersampling => {
             let (pos, mut neg) = super::data::split_by_label(&f.ex.y, f.train);
@@ -559,28 +597,20 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
                 .iter()
                 .flat_map(|&r| p.c_grid(method).into_iter().map(move |c| (r, c)))
                 .collect();
-            linear = jobs
-                .par_iter()
+            jobs.par_iter()
                 .map(|&(r, c)| {
                     let t = Instant::now();
                     let k = ((r * pos.len() as f64).round() as usize).clamp(1, neg.len());
                     let mut rows: Vec<u32> = pos.iter().chain(&neg[..k]).copied().collect();
                     rows.sort_unstable();
                     let fit = f.svm(&rows, c, c, p);
-                    (
-                        hy(&[("ratio", r), ("c", c)]),
-                        fit.w,
-                        t.elapsed().as_secs_f64(),
-                        fit.converged,
-                        fit.epochs,
-                    )
+                    cand(hy(&[("ratio", r), ("c", c)]), &fit, t)
                 })
-                .collect();
+                .collect()
         }
         Method::FocusedResampling => {
             let (pos, neg) = super::data::split_by_label(&f.ex.y, f.train);
-            linear = p
-                .c_grid(method)
+            p.c_grid(method)
                 .par_iter()
                 .flat_map(|&c| {
                     let t = Instant::now();
@@ -599,153 +629,199 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
                             rows.extend(order[..k].iter().map(|&o| neg[o]));
                             rows.sort_unstable();
                             let fit = f.svm(&rows, c, c, p);
-                            (
-                                hy(&[("ratio", r), ("c", c)]),
-                                fit.w,
-                                t_first + t.elapsed().as_secs_f64(),
-                                fit.converged && first.converged,
-                                first.epochs + fit.epochs,
-                            )
+                            let mut lc = cand(hy(&[("ratio", r), ("c", c)]), &fit, t);
+                            lc.secs += t_first;
+                            lc.converged &= first.converged;
+                            lc.iterations += first.epochs;
+                            lc
                         })
                         .collect::<Vec<_>>()
                 })
-                .collect();
+                .collect()
         }
-        Method::ZSvm => {
-            linear = p
-                .c_grid(method)
-                .par_iter()
-                .flat_map(|&c| {
-                    let t = Instant::now();
-                    let fit = f.svm(f.train, c, c, p);
-                    let wp = fit.positive_part(m, &f.ex.y, f.train, f.st);
-                    let secs = t.elapsed().as_secs_f64();
-                    p.z_grid()
-                        .into_iter()
-                        .map(|z| {
-                            let w: Vec<f64> = fit
-                                .w
-                                .iter()
-                                .zip(&wp)
-                                .map(|(w, wp)| (w - wp) + z * wp)
-                                .collect();
-                            (
-                                hy(&[("c", c), ("z", z)]),
-                                w,
-                                secs,
-                                fit.converged,
-                                fit.epochs,
-                            )
-                        })
-                        .collect::<Vec<_>>()
-                })
-                .collect();
-        }
-    }
-    // Select among linear candidates by validation F1 (ties: first in grid order).
-    let mut candidates = Vec::with_capacity(linear.len());
-    let mut best: Option<(usize, f64, Prf)> = None;
-    for (k, (h, w, secs, _, epochs)) in linear.iter().enumerate() {
-        let s = RawLinear::from_standardised(w, f.st).scores(m, f.validation);
-        let (thr, prf) = decide(rule, &s, &yv);
-        if best.is_none_or(|b| prf.f1 > b.2.f1) {
-            best = Some((k, thr, prf));
-        }
-        candidates.push(Candidate {
-            hyper: h.clone(),
-            validation: prf,
-            threshold: thr,
-            train_time_s: *secs,
-            solver_iterations: *epochs,
-        });
-    }
-    let (k, threshold, validation) = best.ok_or("empty hyper-parameter grid")?;
-    Ok(Trained {
-        scorer: Scorer::linear(&linear[k].1, f.st),
-        threshold,
-        threshold_rule: rule,
-        hyper: linear[k].0.clone(),
-        candidates,
-        validation,
-        trace: vec![],
-        iterates: vec![],
-        converged: linear.iter().all(|c| c.3),
-    })
+        Method::ZSvm => p
+            .c_grid(method)
+            .par_iter()
+            .flat_map(|&c| {
+                let t = Instant::now();
+                let fit = f.svm(f.train, c, c, p);
+                let wp = fit.positive_part(m, &f.ex.y, f.train, f.st);
+                let base = cand(BTreeMap::new(), &fit, t);
+                p.z_grid()
+                    .into_iter()
+                    .map(|z| LinearCandidate {
+                        hyper: hy(&[("c", c), ("z", z)]),
+                        w: fit
+                            .w
+                            .iter()
+                            .zip(&wp)
+                            .map(|(w, wp)| (w - wp) + z * wp)
+                            .collect(),
+                        ssvm: None,
+                        ..base.clone_stats()
+                    })
+                    .collect::<Vec<_>>()
+            })
+            .collect(),
+    };
+    select_linear(linear, f, rule, &yv)
 }
 
-fn fit_ssvm(
-    p: &MethodParams,
+impl LinearCandidate {
+    fn clone_stats(&self) -> Self {
+        Self {
+            hyper: self.hyper.clone(),
+            w: vec![],
+            secs: self.secs,
+            converged: self.converged,
+            iterations: self.iterations,
+            ssvm: None,
+        }
+    }
+}
+
+/// Hyper-parameters of `chosen` at an edge of their grid (grids of one value have no edge).
+fn grid_edges(all: &[&BTreeMap<String, f64>], chosen: &BTreeMap<String, f64>) -> Vec<String> {
+    let mut out = Vec::new();
+    for (k, v) in chosen {
+        let vals: Vec<f64> = all.iter().filter_map(|h| h.get(k).copied()).collect();
+        let (lo, hi) = vals
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| {
+                (a.min(*x), b.max(*x))
+            });
+        if lo < hi && (*v == lo || *v == hi) {
+            out.push(format!(
+                "{k} = {v} ({})",
+                if *v == lo { "lowest" } else { "highest" }
+            ));
+        }
+    }
+    out
+}
+
+/// Select the best candidate on validation F1 under each threshold rule (ties: first in grid
+/// order) and build both operating points.
+fn select_linear(
+    linear: Vec<LinearCandidate>,
     f: &Fold<'_>,
     rule: ThresholdRule,
     yv: &[bool],
 ) -> Result<Trained, String> {
     let m = &f.ex.m;
-    let mut best: Option<(f64, Trained)> = None;
-    let mut candidates = Vec::new();
-    for c in p.c_grid(Method::SsvmF1) {
-        let t = Instant::now();
-        let settings = SsvmSettings {
-            c,
-            loss: p.loss,
-            epsilon: p.epsilon,
-            max_iterations: p.max_iterations,
-            drop_after: p.drop_after,
-        };
-        let fit = ssvm::train(m, &f.ex.y, f.train, f.st, &settings).map_err(|e| e.to_string())?;
-        let secs = t.elapsed().as_secs_f64();
-        let true_pos = yv.iter().filter(|v| **v).count().max(1) as f64;
-        let mut trace = Vec::with_capacity(fit.iterates.len());
-        let mut pick: Option<(usize, f64, Prf)> = None;
-        for (k, it) in fit.iterates.iter().enumerate() {
-            let s = RawLinear::from_standardised(&it.w, f.st).scores(m, f.validation);
-            let zero = prf_at(&s, yv, 0.0);
-            let tuned = best_f1_threshold(&s, yv);
-            let (thr, prf) = match rule {
-                ThresholdRule::Zero => (0.0, zero),
-                ThresholdRule::ValidationF1 => tuned,
-            };
-            // The first iterate is w = 0; it can only be chosen if nothing better exists.
-            if pick.is_none_or(|b| prf.f1 > b.2.f1) {
-                pick = Some((k, thr, prf));
+    let mut candidates = Vec::with_capacity(linear.len());
+    let mut best: [Option<(usize, f64, Prf)>; 2] = [None, None];
+    for (k, c) in linear.iter().enumerate() {
+        let s = RawLinear::from_standardised(&c.w, f.st).scores(m, f.validation);
+        let zero = prf_at(&s, yv, 0.0);
+        let (thr, tuned) = best_f1_threshold(&s, yv);
+        for (slot, (t, prf)) in best.iter_mut().zip([(0.0, zero), (thr, tuned)]) {
+            if slot.is_none_or(|b| prf.f1 > b.2.f1) {
+                *slot = Some((k, t, prf));
             }
-            trace.push(IterateTrace {
-                it: it.clone(),
-                validation_f1_zero: zero.f1,
-                validation_f1_tuned: tuned.1.f1,
-                validation_predicted_over_true_zero: (zero.tp + zero.fp) as f64 / true_pos,
-            });
         }
-        let (k, thr, prf) = pick.ok_or("no iterate")?;
-        let mut hyper = BTreeMap::new();
-        hyper.insert("c".to_owned(), c);
-        hyper.insert("iteration".to_owned(), k as f64);
         candidates.push(Candidate {
-            hyper: hyper.clone(),
-            validation: prf,
-            threshold: thr,
-            train_time_s: secs,
-            solver_iterations: fit.iterates.len().saturating_sub(1) as u32,
+            hyper: c.hyper.clone(),
+            validation_zero: zero,
+            validation_tuned: tuned,
+            tuned_threshold: thr,
+            train_time_s: c.secs,
+            solver_iterations: c.iterations,
+            converged: c.converged,
+            ssvm: c.ssvm.as_ref().map(|x| x.0),
         });
-        if best.as_ref().is_none_or(|b| prf.f1 > b.0) {
-            best = Some((
-                prf.f1,
-                Trained {
-                    scorer: Scorer::linear(&fit.iterates[k].w, f.st),
-                    threshold: thr,
-                    threshold_rule: rule,
-                    hyper,
-                    candidates: vec![],
-                    validation: prf,
-                    iterates: fit.iterates.iter().map(|i| i.w.clone()).collect(),
-                    trace,
-                    converged: fit.stop == Stop::Converged,
-                },
-            ));
-        }
     }
-    let (_, mut t) = best.ok_or("empty C grid")?;
-    t.candidates = candidates;
-    Ok(t)
+    let hypers: Vec<&BTreeMap<String, f64>> = linear.iter().map(|c| &c.hyper).collect();
+    let mut points = Vec::with_capacity(2);
+    for (r, b) in [ThresholdRule::Zero, ThresholdRule::ValidationF1]
+        .into_iter()
+        .zip(best)
+    {
+        let (k, threshold, validation) = b.ok_or("empty hyper-parameter grid")?;
+        points.push(OperatingPoint {
+            rule: r,
+            hyper: linear[k].hyper.clone(),
+            threshold,
+            validation,
+            at_grid_edge: grid_edges(&hypers, &linear[k].hyper),
+            scorer: Scorer::linear(&linear[k].w, f.st),
+        });
+    }
+    let primary_k = best[usize::from(rule == ThresholdRule::ValidationF1)]
+        .map(|b| b.0)
+        .unwrap_or(0);
+    // The S-SVM's trace: every iteration of the primary point's C, scored on validation.
+    let (trace, iterates) = match &linear[primary_k].ssvm {
+        Some((_, its)) => {
+            let true_pos = yv.iter().filter(|v| **v).count().max(1) as f64;
+            let trace = its
+                .iter()
+                .map(|it| {
+                    let s = RawLinear::from_standardised(&it.w, f.st).scores(m, f.validation);
+                    let zero = prf_at(&s, yv, 0.0);
+                    IterateTrace {
+                        it: it.clone(),
+                        validation_f1_zero: zero.f1,
+                        validation_f1_tuned: best_f1_threshold(&s, yv).1.f1,
+                        validation_predicted_over_true_zero: (zero.tp + zero.fp) as f64 / true_pos,
+                    }
+                })
+                .collect();
+            (trace, its.iter().map(|i| i.w.clone()).collect())
+        }
+        None => (vec![], vec![]),
+    };
+    Ok(Trained {
+        primary: points[usize::from(rule == ThresholdRule::ValidationF1)].clone(),
+        points,
+        candidates,
+        trace,
+        iterates,
+        converged: linear.iter().all(|c| c.converged),
+    })
+}
+
+/// The S-SVM at every C of the grid, each to its solution (one warm-started path).
+fn fit_ssvm(p: &MethodParams, f: &Fold<'_>) -> Result<Vec<LinearCandidate>, String> {
+    let cs = p.c_grid(Method::SsvmF1);
+    let settings = SsvmSettings {
+        c: cs[0],
+        loss: p.loss,
+        epsilon: p.epsilon,
+        max_iterations: p.max_iterations,
+        drop_after: p.drop_after,
+    };
+    let fits = ssvm::train_path(&f.ex.m, &f.ex.y, f.train, f.st, &settings, &cs)?;
+    Ok(cs
+        .iter()
+        .zip(fits)
+        .map(|(&c, fit)| {
+            let sol = fit.solution();
+            let d = sol.w.len() - 1;
+            let status = SsvmStatus {
+                status: fit.stop,
+                iterations: sol.iteration,
+                gap: sol.gap,
+                primal: sol.primal,
+                slack: sol.slack,
+                primal_at_zero: fit.primal_at_zero,
+                w_norm: dot(&sol.w[..d], &sol.w[..d]).sqrt(),
+            };
+            let secs = fit
+                .iterates
+                .iter()
+                .map(|i| i.time_score_s + i.time_argmax_s + i.time_plane_s + i.time_qp_s)
+                .sum();
+            LinearCandidate {
+                hyper: BTreeMap::from([("c".to_owned(), c)]),
+                w: sol.w.clone(),
+                secs,
+                converged: fit.stop == Stop::Converged,
+                iterations: sol.iteration,
+                ssvm: Some((status, fit.iterates)),
+            }
+        })
+        .collect())
 }
 
 fn fit_gaussian(
@@ -802,21 +878,34 @@ fn fit_gaussian(
     let secs = t.elapsed().as_secs_f64();
     let scorer = Scorer::Gaussian(g);
     let s = scorer.scores(&f.ex.m, f.validation);
-    let (threshold, validation) = decide(rule, &s, yv);
+    let zero = prf_at(&s, yv, 0.0);
+    let (thr, tuned) = best_f1_threshold(&s, yv);
     let hyper = BTreeMap::from([("min_sigma_m".to_owned(), p.min_sigma_m)]);
-    Ok(Trained {
-        scorer,
-        threshold,
-        threshold_rule: rule,
+    let point = |rule, threshold, validation| OperatingPoint {
+        rule,
         hyper: hyper.clone(),
+        threshold,
+        validation,
+        at_grid_edge: vec![],
+        scorer: scorer.clone(),
+    };
+    let points = vec![
+        point(ThresholdRule::Zero, 0.0, zero),
+        point(ThresholdRule::ValidationF1, thr, tuned),
+    ];
+    Ok(Trained {
+        primary: points[usize::from(rule == ThresholdRule::ValidationF1)].clone(),
+        points,
         candidates: vec![Candidate {
-            hyper,
-            validation,
-            threshold,
+            hyper: hyper.clone(),
+            validation_zero: zero,
+            validation_tuned: tuned,
+            tuned_threshold: thr,
             train_time_s: secs,
             solver_iterations: 1,
+            converged: true,
+            ssvm: None,
         }],
-        validation,
         trace: vec![],
         iterates: vec![],
         converged: true,

@@ -1,30 +1,42 @@
 //! The multivariate structural SVM optimised for a contingency-table loss (eqs. 4–15 of the
-//! S-SVM paper; Joachims 2005), trained by the 1-slack cutting-plane algorithm with margin
-//! rescaling (Joachims, Finley & Yu 2009):
+//! S-SVM paper; Joachims 2005), 1-slack formulation with margin rescaling (Joachims, Finley &
+//! Yu 2009):
 //!
-//! min ½‖w‖² + C·ξ  s.t.  ∀ȳ′: w·[Ψ(x̄, ȳ) − Ψ(x̄, ȳ′)] ≥ Δ(ȳ′, ȳ) − ξ,
+//! min P(w) = ½‖w‖² + C·R(w),  R(w) = max_ȳ′ Δ(ȳ′, ȳ) − w·[Ψ(x̄, ȳ) − Ψ(x̄, ȳ′)],
 //!
 //! with Ψ(x̄, ȳ) = (1/n₊) Σ y_i z_i, z_i the standardised features with a bias feature 1
 //! appended, y_i ∈ {−1, +1} and n₊ the number of positives. The 1/n₊ (eq. 5 has none) only
 //! rescales C; it keeps C meaningful across dataset sizes and imbalance ratios, since a plane
 //! g then has the size of a mean over positives. Δ is the loss in [0, 1] (SVM-perf reports
-//! it in percent).
+//! it in percent). R(0) = max Δ, so P(0) = C for the F1 loss: a solution with ξ = R(w) ≥ 1
+//! is no better than w = 0 on the bound, whatever its direction.
 //!
-//! Each iteration: score every training example once (parallel, f32 features, f64
-//! accumulation), find the most violated labelling by the exact contingency-table argmax
-//! ([`super::contingency::argmax`]), stop if it is violated by no more than ξ + ε, otherwise add
-//! its cutting plane g = (2/n₊)·(Σ_{false negatives} z_i − Σ_{false positives} z_i) and re-solve the
-//! dual QP over the working set (clarabel). Planes whose α stayed 0 for `drop_after` iterations
-//! leave the working set. Every iterate's w is returned; the caller picks one on validation data.
+//! Solved by cutting planes with a line search (OCAS, Franc & Sonnenburg, JMLR 2009; the
+//! line-search BMRM of Teo et al., JMLR 2010), which needs far fewer iterations than the plain
+//! cutting-plane method at the same certified accuracy:
+//!
+//! 1. w_t = argmin of the working-set model ½‖w‖² + C·max(0, max_k Δ_k − w·g_k), by the
+//!    warm-started SMO dual ([`super::qp::WorkingSetDual`]); its dual value D is a lower bound
+//!    of min P.
+//! 2. A line search on P between the best point so far w_b and w_t: scores are linear in w, so
+//!    every point of the line is scored from the two score vectors, and R there is one exact
+//!    argmax (no pass over the features). w_b moves to the best point found.
+//! 3. A new plane at w_c = (1 − μ)·w_b + μ·w_t (μ = 0.1): the most violated labelling by the
+//!    exact contingency-table argmax ([`super::contingency::argmax`]), g = (2/n₊)·(Σ_FN z − Σ_FP z).
+//! 4. Stop when the certified gap P(w_b) − D ≤ C·ε (ε in loss units, as SVM-perf's `-e`
+//!    divided by 100) — `converged` — or at the iteration cap — `stopped_at_cap`, with the gap.
+//!
+//! Planes whose α has been exactly 0 for `drop_after` iterations leave the working set. Every
+//! iteration's w_b, primal and bound is kept in the trace.
 
 use std::time::Instant;
 
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::contingency::{TableLoss, Tables, argmax};
-use super::data::{Matrix, RawLinear, Standardiser, row_sum};
-use super::qp::{QpError, cutting_plane_dual};
+use super::contingency::{TableLoss, Tables, Violator, argmax};
+use super::data::{CHUNK, Matrix, RawLinear, Standardiser, row_sum};
+use super::qp::WorkingSetDual;
 
 /// Training settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -33,9 +45,9 @@ pub struct SsvmSettings {
     pub c: f64,
     /// The loss optimised.
     pub loss: TableLoss,
-    /// Stop when the most violated constraint exceeds the slack by at most ε (loss units).
+    /// Stop when P(w) − (lower bound) ≤ C·ε (loss units).
     pub epsilon: f64,
-    /// Iteration cap.
+    /// Iteration cap (a safety net; reaching it is recorded as `stopped_at_cap`).
     pub max_iterations: u32,
     /// Drop a plane after this many iterations with α = 0.
     pub drop_after: u32,
@@ -47,36 +59,42 @@ impl Default for SsvmSettings {
             c: 10.0,
             loss: TableLoss::F1,
             epsilon: 1e-3,
-            max_iterations: 200,
-            drop_after: 50,
+            max_iterations: 1000,
+            drop_after: 20,
         }
     }
 }
 
-/// One iterate of the cutting-plane algorithm and what it cost.
+/// One iteration of the solver and what it cost.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Iterate {
-    /// 0 for the start (w = 0), then one per QP solve.
+    /// 0 for the start (w = 0), then one per working-set solve.
     pub iteration: u32,
-    /// Weights in the standardised space, bias last.
+    /// The best point so far w_b, standardised space, bias last.
     #[serde(skip)]
     pub w: Vec<f64>,
-    /// ½‖w‖² + C·ξ over the working set.
-    pub objective: f64,
-    /// ξ over the working set.
+    /// P(w_b) = ½‖w_b‖² + C·R(w_b), the primal objective.
+    pub primal: f64,
+    /// The lower bound D on min P (the working-set dual).
+    pub dual_bound: f64,
+    /// (P(w_b) − D) / C: the certified gap in loss units, compared with ε.
+    pub gap: f64,
+    /// R(w_b): the structural slack ξ at w_b (≥ 1 means the bound is vacuous there).
     pub slack: f64,
-    /// Δ − w·g of the most violated constraint found at this w (before adding it).
-    pub violation: f64,
-    /// The loss of the most violated labelling.
+    /// The line-search step from w_b towards the working-set solution (0 at the start).
+    pub step: f64,
+    /// The loss Δ of the plane added at this iteration.
     pub violator_loss: f64,
-    /// Training F1 of sign(w·z) at this w.
+    /// Training F1 of sign(w_b·z).
     pub train_f1: f64,
     /// Planes in the working set after this iteration.
     pub planes: usize,
+    /// SMO pair steps of this iteration's working-set solve.
+    pub qp_steps: u32,
     /// Seconds scoring the training set. Kept in `timings.json`, not in the model file.
     #[serde(skip_serializing, default)]
     pub time_score_s: f64,
-    /// Seconds sorting and in the argmax. Kept in `timings.json`, not in the model file.
+    /// Seconds in the argmax (line search and new plane). Kept in `timings.json`.
     #[serde(skip_serializing, default)]
     pub time_argmax_s: f64,
     /// Seconds building the plane. Kept in `timings.json`, not in the model file.
@@ -91,25 +109,28 @@ pub struct Iterate {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Stop {
-    /// No constraint violated by more than ε.
+    /// The certified gap reached ε.
     Converged,
-    /// `max_iterations` reached.
-    IterationCap,
+    /// `max_iterations` reached first.
+    StoppedAtCap,
 }
 
 /// The result of training.
 #[derive(Debug, Clone)]
 pub struct SsvmFit {
-    /// Every iterate, the last one the final solution.
+    /// Every iteration; the last one's w is the solution.
     pub iterates: Vec<Iterate>,
     /// Why it stopped.
     pub stop: Stop,
+    /// P(0) = C·R(0): what the solution is compared with.
+    pub primal_at_zero: f64,
 }
 
-struct Plane {
-    g: Vec<f64>,
-    delta: f64,
-    idle: u32,
+impl SsvmFit {
+    /// The solution (the best point found).
+    pub fn solution(&self) -> &Iterate {
+        self.iterates.last().expect("at least the start")
+    }
 }
 
 /// F1 of positives predicted where score > 0.
@@ -139,204 +160,484 @@ pub fn f1(tp: usize, fp: usize, p: usize) -> f64 {
     }
 }
 
-/// Train on `rows` of `m` (labels `y` indexed by row), standardised by `st`.
-///
-/// # Errors
-/// When the QP solver fails.
-pub fn train(
-    m: &Matrix,
-    y: &[bool],
-    rows: &[u32],
-    st: &Standardiser,
-    s: &SsvmSettings,
-) -> Result<SsvmFit, QpError> {
-    let d = m.d;
-    let dim = d + 1;
-    let (pos_rows, neg_rows) = super::data::split_by_label(y, rows);
-    let labels: Vec<bool> = rows.iter().map(|&i| y[i as usize]).collect();
-    let scale = 1.0 / pos_rows.len().max(1) as f64;
-    let pos_total = row_sum(m, &pos_rows);
-    let neg_total = row_sum(m, &neg_rows);
-    // Σ_S z for a set S given its raw sum and size.
-    let zsum = |raw: &[f64], count: usize| -> Vec<f64> {
-        let mut out: Vec<f64> = (0..d)
-            .map(|j| (raw[j] - count as f64 * st.mean[j]) * st.inv_std[j])
-            .collect();
-        out.push(count as f64);
-        out
-    };
-    let mut w = vec![0.0; dim];
-    let mut planes: Vec<Plane> = Vec::new();
-    let mut gram: Vec<Vec<f64>> = Vec::new();
-    let mut iterates = Vec::new();
-    let (mut objective, mut slack) = (0.0, 0.0);
-    let mut iteration = 0u32;
-    loop {
-        let t0 = Instant::now();
-        let scorer = RawLinear::from_standardised(&w, st);
-        let scores = scorer.scores(m, rows);
-        let time_score_s = t0.elapsed().as_secs_f64();
-        let t1 = Instant::now();
-        // Only the highest negatives can be labelled positive: keep those above the rank-0 cut,
-        // then select the top B (B growing ×4) until the one ranked B is below the rank-B cut,
-        // and sort only those B. O(n) selection instead of an O(n log n) sort of everything.
-        let (np, nn) = (pos_rows.len(), neg_rows.len());
-        let cut = Tables::negative_cut(&s.loss, np, nn, scale, 0);
-        let mut pos: Vec<(f64, u32)> = Vec::with_capacity(pos_rows.len());
+/// The training problem: rows, labels and what every argmax needs.
+struct Problem<'a> {
+    m: &'a Matrix,
+    st: &'a Standardiser,
+    rows: &'a [u32],
+    labels: Vec<bool>,
+    pos_rows: Vec<u32>,
+    neg_rows: Vec<u32>,
+    scale: f64,
+    loss: TableLoss,
+    /// The number of top negatives the last argmax needed: the first guess of the next.
+    top_hint: std::sync::atomic::AtomicUsize,
+}
+
+/// The most violated labelling at one score vector.
+struct Found {
+    v: Violator,
+    /// R at these scores.
+    risk: f64,
+    /// Positives (score, row), descending.
+    pos: Vec<(f64, u32)>,
+    /// The highest negatives (score, row), descending.
+    neg: Vec<(f64, u32)>,
+}
+
+impl Problem<'_> {
+    /// The exact loss-augmented argmax at `scores` (one per row of `rows`).
+    fn most_violated(&self, scores: &[f64]) -> Found {
+        let (np, nn) = (self.pos_rows.len(), self.neg_rows.len());
+        // Only the highest negatives can be labelled positive: keep those above the rank-0 cut.
+        let cut = Tables::negative_cut(&self.loss, np, nn, self.scale, 0);
+        let mut pos: Vec<(f64, u32)> = Vec::with_capacity(np);
         let mut neg: Vec<(f64, u32)> = Vec::new();
-        for (k, &i) in rows.iter().enumerate() {
-            if labels[k] {
+        for (k, &i) in self.rows.iter().enumerate() {
+            if self.labels[k] {
                 pos.push((scores[k], i));
             } else if scores[k] > cut {
                 neg.push((scores[k], i));
             }
         }
         let neg_score_total: f64 = scores
-            .par_chunks(super::data::CHUNK)
-            .zip(labels.par_chunks(super::data::CHUNK))
+            .par_chunks(CHUNK)
+            .zip(self.labels.par_chunks(CHUNK))
             .map(|(s, l)| s.iter().zip(l).filter(|x| !*x.1).map(|x| x.0).sum::<f64>())
             .collect::<Vec<f64>>()
             .iter()
             .sum();
+        self.argmax_of(pos, neg, neg_score_total, usize::MAX)
+            .expect("every negative above the cut is present")
+    }
+
+    /// The argmax from the positives and the negatives above the rank-0 cut (`neg`, any order)
+    /// and the sum of all negative scores. When `trusted` is finite, `neg` holds only
+    /// candidates known to include the `trusted` highest negatives: then the result is exact if
+    /// the argmax needs no more than those, and `None` otherwise.
+    fn argmax_of(
+        &self,
+        mut pos: Vec<(f64, u32)>,
+        mut neg: Vec<(f64, u32)>,
+        neg_score_total: f64,
+        trusted: usize,
+    ) -> Option<Found> {
+        let (np, nn) = (self.pos_rows.len(), self.neg_rows.len());
         let order = |a: &(f64, u32), b: &(f64, u32)| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1));
         pos.par_sort_unstable_by(order);
-        let mut bsel = (4 * np).max(1024);
+        // Select the top B (B growing ×4) until the one ranked B is below the rank-B cut, and
+        // sort only those B: O(n) selection instead of an O(n log n) sort of everything. Start
+        // from twice what the previous argmax (a nearby w) needed: usually one selection.
+        let hint = self.top_hint.load(std::sync::atomic::Ordering::Relaxed);
+        let mut bsel = (4 * np).max(1024).max(2 * hint);
+        let mut verified = false;
         while bsel < neg.len() {
+            if bsel >= trusted {
+                return None;
+            }
             neg.select_nth_unstable_by(bsel, order);
-            if neg[bsel].0 <= Tables::negative_cut(&s.loss, np, nn, scale, bsel) {
+            if neg[bsel].0 <= Tables::negative_cut(&self.loss, np, nn, self.scale, bsel) {
                 neg.truncate(bsel);
+                verified = true;
                 break;
             }
             bsel *= 4;
+        }
+        if !verified && trusted != usize::MAX {
+            return None;
         }
         neg.par_sort_unstable_by(order);
         let t = Tables::from_top_negatives(
             pos.iter().map(|p| p.0).collect(),
             neg.iter().map(|p| p.0).collect(),
-            neg_rows.len(),
+            nn,
             neg_score_total,
-            scale,
+            self.scale,
         );
-        let v = argmax(&t, &s.loss);
-        let time_argmax_s = t1.elapsed().as_secs_f64();
-        let t2 = Instant::now();
+        let v = argmax(&t, &self.loss);
+        self.top_hint
+            .store(v.b, std::sync::atomic::Ordering::Relaxed);
+        // objective(a, b) = Δ − w·g + scale·(Σ_pos s − Σ_neg s), so R = objective − that.
+        let risk = v.objective - self.scale * (t.pos_prefix[np] - neg_score_total);
+        Some(Found { v, risk, pos, neg })
+    }
+
+    /// R on the line s_a + t·(s_b − s_a), t ∈ [0, 1], evaluated on a candidate set built once:
+    /// with K the number of top negatives an argmax is expected to need and L the K-th highest
+    /// min(s_a, s_b) over negatives, at least K negatives score ≥ L everywhere on the line, so
+    /// the K highest at any t are among those with max(s_a, s_b) ≥ L. An evaluation that would
+    /// need more than K falls back to the full argmax, so every value is exact.
+    fn line<'a>(&'a self, sa: &'a [f64], sb: &'a [f64]) -> Line<'a> {
+        let np = self.pos_rows.len();
+        let hint = self.top_hint.load(std::sync::atomic::Ordering::Relaxed);
+        let k = 4 * (4 * np).max(1024).max(2 * hint);
+        let sum = |s: &[f64]| -> f64 {
+            s.par_chunks(CHUNK)
+                .zip(self.labels.par_chunks(CHUNK))
+                .map(|(s, l)| s.iter().zip(l).filter(|x| !*x.1).map(|x| x.0).sum::<f64>())
+                .collect::<Vec<f64>>()
+                .iter()
+                .sum()
+        };
+        let mut lows: Vec<f64> = (0..self.rows.len())
+            .filter(|&k| !self.labels[k])
+            .map(|k| sa[k].min(sb[k]))
+            .collect();
+        let (pos, neg) = if k < lows.len() {
+            let (_, l, _) = lows.select_nth_unstable_by(k, |a, b| b.total_cmp(a));
+            let l = *l;
+            let mut pos = Vec::with_capacity(np);
+            let mut neg = Vec::new();
+            for (j, &i) in self.rows.iter().enumerate() {
+                if self.labels[j] {
+                    pos.push((sa[j], sb[j], i));
+                } else if sa[j].max(sb[j]) >= l {
+                    neg.push((sa[j], sb[j], i));
+                }
+            }
+            (pos, Some(neg))
+        } else {
+            (vec![], None)
+        };
+        Line {
+            p: self,
+            sa,
+            sb,
+            trusted: k,
+            pos,
+            neg,
+            totals: (sum(sa), sum(sb)),
+        }
+    }
+}
+
+/// A line of score vectors and its candidate negatives (see [`Problem::line`]).
+struct Line<'a> {
+    p: &'a Problem<'a>,
+    sa: &'a [f64],
+    sb: &'a [f64],
+    trusted: usize,
+    pos: Vec<(f64, f64, u32)>,
+    neg: Option<Vec<(f64, f64, u32)>>,
+    totals: (f64, f64),
+}
+
+impl Line<'_> {
+    /// R at s_a + t·(s_b − s_a).
+    fn risk(&self, t: f64) -> f64 {
+        let at = |a: f64, b: f64| a + t * (b - a);
+        if let Some(neg) = &self.neg {
+            let p = self.p;
+            let cut = Tables::negative_cut(&p.loss, p.pos_rows.len(), p.neg_rows.len(), p.scale, 0);
+            let pos = self.pos.iter().map(|x| (at(x.0, x.1), x.2)).collect();
+            let neg = neg
+                .iter()
+                .map(|x| (at(x.0, x.1), x.2))
+                .filter(|x| x.0 > cut)
+                .collect();
+            let total = at(self.totals.0, self.totals.1);
+            if let Some(f) = p.argmax_of(pos, neg, total, self.trusted) {
+                return f.risk;
+            }
+        }
+        self.p.most_violated(&lerp_par(self.sa, self.sb, t)).risk
+    }
+}
+
+impl Problem<'_> {
+    /// The cutting plane g of the labelling found.
+    fn plane(&self, f: &Found, pos_total: &[f64], neg_total: &[f64]) -> Vec<f64> {
+        let (m, st, d) = (self.m, self.st, self.m.d);
+        let (pos, neg, v) = (&f.pos, &f.neg, &f.v);
+        // Σ_S z for a set S given its raw sum and size.
+        let zsum = |raw: &[f64], count: usize| -> Vec<f64> {
+            let mut out: Vec<f64> = (0..d)
+                .map(|j| (raw[j] - count as f64 * st.mean[j]) * st.inv_std[j])
+                .collect();
+            out.push(count as f64);
+            out
+        };
         // False negatives: positives after the a-th; false positives: the first b negatives.
         let fn_sum = if pos.len() - v.a <= pos.len() / 2 {
             let r: Vec<u32> = pos[v.a..].iter().map(|p| p.1).collect();
             row_sum(m, &sorted(r))
         } else {
             let r: Vec<u32> = pos[..v.a].iter().map(|p| p.1).collect();
-            sub(&pos_total, &row_sum(m, &sorted(r)))
+            sub(pos_total, &row_sum(m, &sorted(r)))
         };
-        let fp_sum = if v.b <= neg_rows.len() / 2 {
+        let fp_sum = if v.b <= self.neg_rows.len() / 2 {
             let r: Vec<u32> = neg[..v.b].iter().map(|p| p.1).collect();
             row_sum(m, &sorted(r))
         } else {
             // Most negatives are false positives: sum the others (kept ones past b and every
             // negative at or below the cut).
             let chosen: std::collections::HashSet<u32> = neg[..v.b].iter().map(|p| p.1).collect();
-            let r: Vec<u32> = neg_rows
+            let r: Vec<u32> = self
+                .neg_rows
                 .iter()
                 .copied()
                 .filter(|i| !chosen.contains(i))
                 .collect();
-            sub(&neg_total, &row_sum(m, &r))
+            sub(neg_total, &row_sum(m, &r))
         };
         let zf = zsum(&fn_sum, pos.len() - v.a);
         let zp = zsum(&fp_sum, v.b);
-        let g: Vec<f64> = zf
-            .iter()
+        zf.iter()
             .zip(&zp)
-            .map(|(a, b)| 2.0 * scale * (a - b))
-            .collect();
-        let violation = v.loss - dot(&w, &g);
-        let time_plane_s = t2.elapsed().as_secs_f64();
-        let mut it = Iterate {
-            iteration,
-            w: w.clone(),
-            objective,
-            slack,
-            violation,
-            violator_loss: v.loss,
-            train_f1: sign_f1(&scores, &labels),
-            planes: planes.len(),
-            time_score_s,
-            time_argmax_s,
-            time_plane_s,
-            time_qp_s: 0.0,
-        };
-        if violation <= slack + s.epsilon {
-            iterates.push(it);
-            return Ok(SsvmFit {
-                iterates,
-                stop: Stop::Converged,
-            });
-        }
-        if iteration >= s.max_iterations {
-            iterates.push(it);
-            return Ok(SsvmFit {
-                iterates,
-                stop: Stop::IterationCap,
-            });
-        }
-        // Add the plane, solve the QP.
-        let t3 = Instant::now();
-        let row: Vec<f64> = planes.iter().map(|p| dot(&p.g, &g)).collect();
-        for (k, r) in gram.iter_mut().enumerate() {
-            r.push(row[k]);
-        }
-        let mut own = row;
-        own.push(dot(&g, &g));
-        gram.push(own);
-        planes.push(Plane {
-            g,
-            delta: v.loss,
-            idle: 0,
+            .map(|(a, b)| 2.0 * self.scale * (a - b))
+            .collect()
+    }
+}
+
+/// `a + t·(b − a)` elementwise.
+fn lerp(a: &[f64], b: &[f64], t: f64) -> Vec<f64> {
+    a.iter().zip(b).map(|(x, y)| x + t * (y - x)).collect()
+}
+
+fn lerp_par(a: &[f64], b: &[f64], t: f64) -> Vec<f64> {
+    let mut out = vec![0.0; a.len()];
+    out.par_chunks_mut(CHUNK)
+        .zip(a.par_chunks(CHUNK).zip(b.par_chunks(CHUNK)))
+        .for_each(|(o, (x, y))| {
+            for ((o, x), y) in o.iter_mut().zip(x).zip(y) {
+                *o = x + t * (y - x);
+            }
         });
-        let deltas: Vec<f64> = planes.iter().map(|p| p.delta).collect();
-        let sol = cutting_plane_dual(&gram, &deltas, s.c)?;
-        w = vec![0.0; dim];
-        for (a, p) in sol.x.iter().zip(&planes) {
-            if *a > 0.0 {
-                for (wj, gj) in w.iter_mut().zip(&p.g) {
-                    *wj += a * gj;
+    out
+}
+
+/// Train on `rows` of `m` (labels `y` indexed by row), standardised by `st`, at `s.c`.
+///
+/// # Errors
+/// Never at present (kept for solver failures).
+pub fn train(
+    m: &Matrix,
+    y: &[bool],
+    rows: &[u32],
+    st: &Standardiser,
+    s: &SsvmSettings,
+) -> Result<SsvmFit, String> {
+    let mut fits = train_path(m, y, rows, st, s, &[s.c])?;
+    Ok(fits.remove(0))
+}
+
+/// Train at every C of `cs` (each to its own gap ε), returned in the order given.
+///
+/// The C values are solved in increasing order, each warm-started from the previous one:
+/// cutting planes are lower bounds of R whatever C is, so the working set carries over (its α
+/// rescaled to the new C, a feasible start), and the previous solution is the starting w_b. The
+/// planes that pin R near w = 0 — most of the work at small C — are then found once.
+///
+/// # Errors
+/// Never at present (kept for solver failures).
+pub fn train_path(
+    m: &Matrix,
+    y: &[bool],
+    rows: &[u32],
+    st: &Standardiser,
+    s: &SsvmSettings,
+    cs: &[f64],
+) -> Result<Vec<SsvmFit>, String> {
+    let dim = m.d + 1;
+    let (pos_rows, neg_rows) = super::data::split_by_label(y, rows);
+    let pr = Problem {
+        m,
+        st,
+        rows,
+        labels: rows.iter().map(|&i| y[i as usize]).collect(),
+        scale: 1.0 / pos_rows.len().max(1) as f64,
+        pos_rows,
+        neg_rows,
+        loss: s.loss,
+        top_hint: 0.into(),
+    };
+    let pos_total = row_sum(m, &pr.pos_rows);
+    let neg_total = row_sum(m, &pr.neg_rows);
+    let mut order: Vec<usize> = (0..cs.len()).collect();
+    order.sort_by(|&a, &b| cs[a].total_cmp(&cs[b]).then(a.cmp(&b)));
+    let trace = std::env::var_os("AFFMAP_SSVM_TRACE").is_some();
+    // Start: w_b = 0, all scores 0.
+    let mut w_b = vec![0.0; dim];
+    let mut s_b = vec![0.0; rows.len()];
+    let t1 = Instant::now();
+    let mut found = pr.most_violated(&s_b);
+    let risk_at_zero = found.risk;
+    let mut risk_b = found.risk;
+    let mut time_argmax_s = t1.elapsed().as_secs_f64();
+    let mut ws = WorkingSetDual::new(cs.first().copied().unwrap_or(1.0));
+    let mut planes: Vec<(Vec<f64>, u32)> = Vec::new(); // (g, iterations idle)
+    let mut fits: Vec<Option<SsvmFit>> = vec![None; cs.len()];
+    for &ci in &order {
+        let c = cs[ci];
+        let primal = |w: &[f64], risk: f64| 0.5 * dot(w, w) + c * risk.max(0.0);
+        if ws.c() != c {
+            ws.set_c(c);
+            ws.solve(1e-2 * s.epsilon, 200_000);
+            found = pr.most_violated(&s_b);
+        }
+        let mut p_b = primal(&w_b, risk_b);
+        let mut iterates = Vec::new();
+        let (mut step, mut time_score_s, mut qp_steps, mut time_qp_s) = (0.0, 0.0, 0u32, 0.0);
+        let mut iteration = 0u32;
+        let stop = loop {
+            // The plane at the current cutting point (its labelling is in `found`).
+            let t2 = Instant::now();
+            let g = pr.plane(&found, &pos_total, &neg_total);
+            let time_plane_s = t2.elapsed().as_secs_f64();
+            let dual = ws.objective();
+            let gap = (p_b - dual) / c;
+            if trace {
+                eprintln!(
+                    "C={c} it={iteration} P={p_b:.6} D={dual:.6} gap={gap:.2e} xi={risk_b:.4} \
+                     step={step:.3} planes={} qp={qp_steps} |w|={:.3}",
+                    ws.planes(),
+                    dot(&w_b, &w_b).sqrt()
+                );
+            }
+            iterates.push(Iterate {
+                iteration,
+                w: w_b.clone(),
+                primal: p_b,
+                dual_bound: dual,
+                gap,
+                slack: risk_b,
+                step,
+                violator_loss: found.v.loss,
+                train_f1: sign_f1(&s_b, &pr.labels),
+                planes: ws.planes(),
+                qp_steps,
+                time_score_s,
+                time_argmax_s,
+                time_plane_s,
+                time_qp_s,
+            });
+            if gap <= s.epsilon {
+                break Stop::Converged;
+            }
+            if iteration >= s.max_iterations {
+                break Stop::StoppedAtCap;
+            }
+            iteration += 1;
+            // 1. The working-set model's minimiser.
+            let t3 = Instant::now();
+            let mut row: Vec<f64> = planes.iter().map(|p| dot(&p.0, &g)).collect();
+            row.push(dot(&g, &g));
+            ws.push(found.v.loss, &row);
+            planes.push((g, 0));
+            // An inexact working-set solve only weakens the bound D (still valid) and w_t.
+            let (steps, _) = ws.solve(1e-2 * s.epsilon, 200_000);
+            qp_steps = steps as u32;
+            let mut w_t = vec![0.0; dim];
+            for (a, p) in ws.alpha().iter().zip(&planes) {
+                if *a > 0.0 {
+                    for (wj, gj) in w_t.iter_mut().zip(&p.0) {
+                        *wj += a * gj;
+                    }
                 }
             }
-        }
-        slack = planes
-            .iter()
-            .map(|p| p.delta - dot(&w, &p.g))
-            .fold(0.0, f64::max);
-        objective = 0.5 * dot(&w, &w) + s.c * slack;
-        let threshold = 1e-9 * s.c;
-        for (a, p) in sol.x.iter().zip(planes.iter_mut()) {
-            p.idle = if *a > threshold { 0 } else { p.idle + 1 };
-        }
-        // Drop planes idle too long (never the newest).
-        let keep: Vec<bool> = planes.iter().map(|p| p.idle <= s.drop_after).collect();
-        if keep.iter().any(|k| !k) {
-            let mut k = 0;
-            planes.retain(|_| {
-                k += 1;
-                keep[k - 1]
-            });
-            gram = gram
-                .into_iter()
-                .zip(&keep)
-                .filter(|(_, k)| **k)
-                .map(|(r, _)| {
-                    r.into_iter()
-                        .zip(&keep)
-                        .filter(|(_, k)| **k)
-                        .map(|(v, _)| v)
-                        .collect()
+            // Idle planes (α exactly 0) leave after `drop_after` iterations; never the newest.
+            let keep: Vec<bool> = ws
+                .alpha()
+                .iter()
+                .zip(planes.iter_mut())
+                .map(|(a, p)| {
+                    p.1 = if *a > 0.0 { 0 } else { p.1 + 1 };
+                    p.1 <= s.drop_after
                 })
                 .collect();
-        }
-        it.time_qp_s = t3.elapsed().as_secs_f64();
-        iterates.push(it);
-        iteration += 1;
+            if keep.iter().any(|k| !k) {
+                ws.retain(&keep);
+                let mut k = 0;
+                planes.retain(|_| {
+                    k += 1;
+                    keep[k - 1]
+                });
+            }
+            time_qp_s = t3.elapsed().as_secs_f64();
+            // 2. Score w_t, line search between w_b and w_t.
+            let t0 = Instant::now();
+            let s_t = RawLinear::from_standardised(&w_t, st).scores(m, rows);
+            time_score_s = t0.elapsed().as_secs_f64();
+            let t1 = Instant::now();
+            let line = pr.line(&s_b, &s_t);
+            let f_at = |t: f64| -> f64 { primal(&lerp(&w_b, &w_t, t), line.risk(t)) };
+            let (t_best, p_best) = golden_min(f_at, p_b);
+            step = t_best;
+            if t_best > 0.0 {
+                w_b = lerp(&w_b, &w_t, t_best);
+                s_b = lerp_par(&s_b, &s_t, t_best);
+                // f(t) = ½‖w‖² + C·max(R, 0), and R ≥ 0 (the labelling ȳ itself has Δ = 0).
+                p_b = p_best;
+                risk_b = (p_b - 0.5 * dot(&w_b, &w_b)) / c;
+            }
+            // 3. The next plane at w_c = w_b + μ·(w_t − w_b).
+            let w_c = lerp(&w_b, &w_t, MU);
+            let s_c = lerp_par(&s_b, &s_t, MU);
+            found = pr.most_violated(&s_c);
+            let p_c = primal(&w_c, found.risk);
+            if p_c < p_b {
+                (w_b, s_b, p_b, risk_b) = (w_c, s_c, p_c, found.risk);
+            }
+            time_argmax_s = t1.elapsed().as_secs_f64();
+        };
+        fits[ci] = Some(SsvmFit {
+            iterates,
+            stop,
+            primal_at_zero: c * risk_at_zero,
+        });
     }
+    Ok(fits.into_iter().flatten().collect())
+}
+
+/// OCAS's cutting point: this far from the best point towards the working-set solution.
+const MU: f64 = 0.1;
+
+/// The t ∈ [0, 1] minimising the convex `f` on a line, with f(0) = `f0` known, and f there;
+/// (0, f0) when nothing beats f0. If f(δ) ≥ f(0) for a small δ, convexity puts the minimum in
+/// [0, δ]: t = 0, after one evaluation (the common case while the bound is flat around w_b).
+/// Otherwise golden-section search on [δ, 1] (9 evaluations, then t = 1).
+fn golden_min(f: impl Fn(f64) -> f64, f0: f64) -> (f64, f64) {
+    const DELTA: f64 = 1e-3;
+    let fd = f(DELTA);
+    if fd >= f0 {
+        return (0.0, f0);
+    }
+    let r = 0.5 * (5f64.sqrt() - 1.0);
+    let (mut lo, mut hi) = (DELTA, 1.0f64);
+    let mut x1 = hi - r * (hi - lo);
+    let mut x2 = lo + r * (hi - lo);
+    let (mut f1, mut f2) = (f(x1), f(x2));
+    let mut best = (DELTA, fd);
+    for e in [(x1, f1), (x2, f2)] {
+        if e.1 < best.1 {
+            best = e;
+        }
+    }
+    for _ in 0..7 {
+        let e = if f1 <= f2 {
+            hi = x2;
+            x2 = x1;
+            f2 = f1;
+            x1 = hi - r * (hi - lo);
+            f1 = f(x1);
+            (x1, f1)
+        } else {
+            lo = x1;
+            x1 = x2;
+            f1 = f2;
+            x2 = lo + r * (hi - lo);
+            f2 = f(x2);
+            (x2, f2)
+        };
+        if e.1 < best.1 {
+            best = e;
+        }
+    }
+    let one = f(1.0);
+    if one < best.1 {
+        best = (1.0, one);
+    }
+    best
 }
 
 fn sorted(mut v: Vec<u32>) -> Vec<u32> {
@@ -415,7 +716,7 @@ mod tests {
                 loss,
                 epsilon: 1e-4,
                 max_iterations: 500,
-                drop_after: 1000,
+                drop_after: [1000, 1, 5][case % 3],
             };
             let all: Vec<u32> = (0..n as u32).collect();
             let fit = train(&m, &y, &all, &st, &settings).unwrap();
@@ -426,17 +727,18 @@ mod tests {
                 .map(|r| vec![f64::from(r[0]), f64::from(r[1]), 1.0])
                 .collect();
             let (w_star, opt) = exact(&z, &y, c, &loss);
-            // The working-set objective is a lower bound; (w, ξ + ε) is feasible.
+            // The bound is below the optimum, the primal above it, within Cε of each other.
             assert!(
-                last.objective <= opt + 1e-6,
+                last.dual_bound <= opt + 1e-6,
                 "case {case}: {} > {opt}",
-                last.objective
+                last.dual_bound
             );
             assert!(
-                last.objective + c * settings.epsilon >= opt - 1e-6,
-                "case {case}: {} + Cε < {opt}",
-                last.objective
+                last.primal >= opt - 1e-6 && last.primal <= opt + c * settings.epsilon + 1e-6,
+                "case {case}: primal {} vs {opt}",
+                last.primal
             );
+            assert!(last.gap <= settings.epsilon);
             // Strong convexity: ‖w − w*‖² ≤ 2Cε.
             let dist2: f64 = last
                 .w

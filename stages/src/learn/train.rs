@@ -28,14 +28,14 @@ use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
 use super::data::{Standardiser, load_examples};
 use super::methods::{
-    Candidate, Fold, IterateTrace, Method, MethodParams, Scorer, ThresholdRule, fit,
+    Candidate, Fold, IterateTrace, Method, MethodParams, OperatingPoint, Scorer, ThresholdRule, fit,
 };
 use super::metrics::Prf;
 use super::split::{SplitFile, read_positives, write_parquet};
 use crate::synth::room::Affordance;
 
 /// Model file format.
-pub const MODEL_FORMAT: u32 = 1;
+pub const MODEL_FORMAT: u32 = 2;
 
 /// A trained model, as written to `<affordance>/fold-<k>.json`.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -65,6 +65,9 @@ pub struct Model {
     pub calibration: Option<[f64; 2]>,
     /// Selected hyper-parameters.
     pub hyper: BTreeMap<String, f64>,
+    /// Both operating points (score > 0, then the validation-tuned threshold), each with its
+    /// own selected hyper-parameters and scorer; the fields above are the primary one's.
+    pub operating_points: Vec<OperatingPoint>,
     /// Every candidate tried.
     pub candidates: Vec<Candidate>,
     /// Validation P/R/F1.
@@ -171,7 +174,7 @@ pub struct Train {
 
 impl Stage for Train {
     const KIND: &'static str = "train";
-    const VERSION: u32 = 3;
+    const VERSION: u32 = 4;
     const MODE: Mode = Mode::DatasetWide;
     type Params = MethodParams;
 
@@ -278,7 +281,7 @@ impl Stage for Train {
                 let secs = t.elapsed().as_secs_f64();
                 let yv: Vec<bool> = val_rows.iter().map(|&i| ex.y[i as usize]).collect();
                 let calibration = Some(super::metrics::platt(
-                    &tr.scorer.scores(&ex.m, &val_rows),
+                    &tr.primary.scorer.scores(&ex.m, &val_rows),
                     &yv,
                 ));
                 let (tp, tn) = ex.counts(&train_rows);
@@ -291,13 +294,14 @@ impl Stage for Train {
                     params: p.clone(),
                     feature_names: ex.names.clone(),
                     standardiser: st,
-                    scorer: tr.scorer,
-                    threshold: tr.threshold,
-                    threshold_rule: tr.threshold_rule,
+                    scorer: tr.primary.scorer,
+                    threshold: tr.primary.threshold,
+                    threshold_rule: tr.primary.rule,
                     calibration,
-                    hyper: tr.hyper.clone(),
+                    hyper: tr.primary.hyper.clone(),
+                    operating_points: tr.points,
                     candidates: tr.candidates,
-                    validation: tr.validation,
+                    validation: tr.primary.validation,
                     converged: tr.converged,
                     train_examples: [tp as u64, tn as u64],
                     validation_examples: [vp as u64, vn as u64],

@@ -30,7 +30,7 @@ use serde::{Deserialize, Serialize};
 use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
 use crate::learn::evaluate::{Evaluation, MeanStd};
-use crate::learn::methods::Method;
+use crate::learn::methods::{Method, ThresholdRule};
 use crate::learn::split::SplitFile;
 use crate::synth::room::Affordance;
 use crate::voxelise::grid::Grid;
@@ -118,7 +118,9 @@ fn read_detections(path: &Path) -> Result<Vec<Det>, StageError> {
                 .and_then(|a| a.as_primitive_opt::<Float32Type>().cloned())
                 .ok_or_else(|| bad(c))
         };
-        let (m, a, s) = (st("method")?, st("affordance")?, st("scene")?);
+        // The train stage's name (files of evaluate 1 have only the method).
+        let m = st("name").or_else(|_| st("method"))?;
+        let (a, s) = (st("affordance")?, st("scene")?);
         let fold = b
             .column_by_name("fold")
             .and_then(|a| a.as_primitive_opt::<UInt32Type>().cloned())
@@ -233,6 +235,12 @@ impl Stage for Report {
             .or_else(|| ev.methods.iter().copied().find(|m| *m == Method::SsvmF1))
             .or_else(|| ev.methods.first().copied())
             .ok_or_else(|| StageError::Failed("the evaluation holds no method".into()))?;
+        // The first train stage of that method.
+        let qm_name = ev
+            .runs
+            .iter()
+            .find(|r| r.1 == qm)
+            .map_or_else(|| qm.name().to_owned(), |r| r.0.clone());
 
         let mut md = String::new();
         let mut html = String::new();
@@ -315,37 +323,75 @@ impl Stage for Report {
         t1.push_str("</table>");
         // Table 3.
         let _ = writeln!(md, "\n## Comparison on the test folds (Table 3)\n");
-        let _ = writeln!(
-            md,
-            "Mean ± standard deviation over folds at each method's operating point; the best of each \
-             column per affordance in bold. The paper's figures (its own dataset) for reference.\n"
-        );
-        let _ = writeln!(
-            md,
-            "| affordance | method | precision | recall | F1 | average precision | paper P | paper R | paper F1 |\n|---|---|---|---|---|---|---:|---:|---:|"
-        );
-        let mut t3 = String::from(
-            "<table><tr><th>affordance</th><th>method</th><th>precision</th><th>recall</th><th>F1</th><th>average precision</th><th>paper P</th><th>paper R</th><th>paper F1</th></tr>",
-        );
+        let t3_intro = "P, R, F1: mean ± sample standard deviation over folds at each model's \
+             primary operating point (its `threshold` rule, marked); AP: average precision. Every \
+             method is also shown at both operating points under the same rules: \"F1 @ s > 0\" \
+             is the paper's decision rule (eq. 11) with the hyper-parameters best at it on \
+             validation, \"F1 @ tuned\" the validation-F1-best threshold with the hyper-parameters \
+             best at theirs. \"pooled F1 [95 % CI]\": F1 of the test counts pooled over every test \
+             room at the primary point, with a percentile bootstrap interval resampling rooms \
+             (2 000 resamples). The best mean of each column per affordance in bold. The paper's \
+             figures were measured on its own real scans (see the protocol section), for \
+             reference only.";
+        let _ = writeln!(md, "{t3_intro}\n");
+        let header = [
+            "affordance",
+            "method",
+            "point",
+            "precision",
+            "recall",
+            "F1",
+            "AP",
+            "F1 @ s > 0",
+            "F1 @ tuned",
+            "pooled F1 [95 % CI]",
+            "paper P",
+            "paper R",
+            "paper F1",
+            "notes",
+        ];
+        let mut t3_rows: Vec<Vec<String>> = Vec::new();
         for a in &ev.affordances {
             let rows: Vec<_> = ev.summary.iter().filter(|s| s.affordance == *a).collect();
-            let best = |g: fn(&crate::learn::evaluate::Summary) -> f64| {
+            let best = |g: &dyn Fn(&crate::learn::evaluate::Summary) -> f64| {
                 rows.iter().map(|s| g(s)).fold(f64::NEG_INFINITY, f64::max)
             };
-            let (bp, br, bf, ba) = (
-                best(|s| s.precision.mean),
-                best(|s| s.recall.mean),
-                best(|s| s.f1.mean),
-                best(|s| s.average_precision.mean),
+            let pt = |s: &crate::learn::evaluate::Summary, r: ThresholdRule| {
+                s.points.iter().find(|p| p.rule == r).cloned()
+            };
+            let f1_at = |s: &crate::learn::evaluate::Summary, r: ThresholdRule| {
+                pt(s, r).map_or(f64::NEG_INFINITY, |p| p.f1.mean)
+            };
+            let (bp, br, bf, ba, bz, bt) = (
+                best(&|s| s.precision.mean),
+                best(&|s| s.recall.mean),
+                best(&|s| s.f1.mean),
+                best(&|s| s.average_precision.mean),
+                best(&|s| f1_at(s, ThresholdRule::Zero)),
+                best(&|s| f1_at(s, ThresholdRule::ValidationF1)),
             );
             for s in &rows {
-                let cell = |v: &MeanStd, b: f64| (ms(v), v.mean == b);
-                let c = [
-                    cell(&s.precision, bp),
-                    cell(&s.recall, br),
-                    cell(&s.f1, bf),
-                    cell(&s.average_precision, ba),
-                ];
+                let bold = |v: &MeanStd, b: f64| {
+                    if v.mean == b {
+                        format!("**{}**", ms(v))
+                    } else {
+                        ms(v)
+                    }
+                };
+                let at = |r: ThresholdRule, b: f64| {
+                    pt(s, r).map_or("—".to_owned(), |p| bold(&p.f1, b))
+                };
+                let primary_rule = ev
+                    .folds
+                    .iter()
+                    .find(|f| f.name == s.name && f.affordance == *a)
+                    .map_or(ThresholdRule::ValidationF1, |f| f.rule);
+                let pooled = pt(s, primary_rule).map_or("—".to_owned(), |p| {
+                    format!(
+                        "{:.2} [{:.2}, {:.2}]",
+                        p.pooled_f1, p.pooled_f1_ci[0], p.pooled_f1_ci[1]
+                    )
+                });
                 let paper = PAPER_TABLE3.iter().find(|p| p.0 == *a && p.1 == s.method);
                 let pc = paper.map_or(["—".to_owned(), "—".into(), "—".into()], |p| {
                     [
@@ -354,51 +400,80 @@ impl Stage for Report {
                         format!("{:.2}", p.4),
                     ]
                 });
-                let mdc: Vec<String> = c
+                let mut notes = Vec::new();
+                for p in &s.points {
+                    if let Some(d) = &p.degenerate {
+                        notes.push(format!("{}: {d}", rule_label(p.rule)));
+                    }
+                }
+                if s.not_converged > 0 {
+                    notes.push(format!(
+                        "solver stopped at its cap in {} of {} folds",
+                        s.not_converged, s.folds
+                    ));
+                }
+                let edges: std::collections::BTreeSet<String> = ev
+                    .folds
                     .iter()
-                    .map(|(t, b)| if *b { format!("**{t}**") } else { t.clone() })
-                    .collect();
-                let _ = writeln!(
-                    md,
-                    "| {} | {} | {} | {} |",
-                    a.name(),
-                    s.method.name(),
-                    mdc.join(" | "),
-                    pc.join(" | ")
-                );
-                let hc: String = c
-                    .iter()
-                    .map(|(t, b)| {
-                        if *b {
-                            format!("<td><b>{t}</b></td>")
-                        } else {
-                            format!("<td>{t}</td>")
-                        }
+                    .filter(|f| f.name == s.name && f.affordance == *a)
+                    .flat_map(|f| {
+                        f.points
+                            .iter()
+                            .flat_map(|p| p.at_grid_edge.iter().map(|e| e.replace(" = ", " at ")))
                     })
                     .collect();
-                let _ = write!(
-                    t3,
-                    "<tr><td>{}</td><td>{}</td>{hc}{}</tr>",
-                    a.name(),
-                    s.method.name(),
-                    pc.iter()
-                        .map(|v| format!("<td>{v}</td>"))
-                        .collect::<String>()
-                );
+                if !edges.is_empty() {
+                    notes.push(format!(
+                        "selected at a grid edge: {}",
+                        edges.into_iter().collect::<Vec<_>>().join(", ")
+                    ));
+                }
+                let label = if s.name == s.method.name() {
+                    s.method.name().to_owned()
+                } else {
+                    format!("{} ({})", s.name, s.method.name())
+                };
+                let mut row = vec![
+                    a.name().to_owned(),
+                    label,
+                    rule_label(primary_rule).to_owned(),
+                    bold(&s.precision, bp),
+                    bold(&s.recall, br),
+                    bold(&s.f1, bf),
+                    bold(&s.average_precision, ba),
+                    at(ThresholdRule::Zero, bz),
+                    at(ThresholdRule::ValidationF1, bt),
+                    pooled,
+                ];
+                row.extend(pc);
+                row.push(if notes.is_empty() {
+                    String::new()
+                } else {
+                    notes.join("; ")
+                });
+                t3_rows.push(row);
             }
         }
-        t3.push_str("</table>");
+        let t3 = table(&mut md, &header, &t3_rows);
+        let t3 = format!("<p>{}</p>{t3}", esc(t3_intro));
+        // The S-SVM's solutions.
+        let (conv_md, conv_html) = convergence_section(&ev);
+        md.push_str(&conv_md);
+        let synthetic = ctx.input_opt("search").is_some();
+        let (proto_md, proto_html) = protocol_section(&ev, &split, synthetic);
+        md.push_str(&proto_md);
+        let t3 = format!("{t3}{proto_html}");
         // PR curves.
         let _ = writeln!(md, "\n## Precision–recall curves\n");
         let mut figs_html = String::new();
         let mut figures = Vec::new();
         for a in &ev.affordances {
             let mut series = Vec::new();
-            for m in &ev.methods {
+            for (name, _) in &ev.runs {
                 let curves: Vec<Vec<f64>> = ev
                     .folds
                     .iter()
-                    .filter(|f| f.affordance == *a && f.method == *m)
+                    .filter(|f| f.affordance == *a && f.name == *name)
                     .map(|f| interpolated(&f.pr_curve, 50))
                     .collect();
                 if curves.is_empty() {
@@ -413,7 +488,7 @@ impl Stage for Report {
                     })
                     .collect();
                 series.push(Series {
-                    label: m.name().to_owned(),
+                    label: name.clone(),
                     points: pts,
                 });
             }
@@ -468,7 +543,7 @@ impl Stage for Report {
             let mut d: Vec<&Det> = dets
                 .iter()
                 .filter(|d| {
-                    d.method == qm.name()
+                    d.method == qm_name
                         && d.affordance == a.name()
                         && d.fold == f0.fold
                         && d.scene == *room
@@ -680,33 +755,41 @@ impl Stage for Report {
             std::fs::write(&p, svg).map_err(|e| StageError::io("write", &p, e))?;
         }
         // Provenance known to the stage: methods and their selected hyper-parameters.
-        let _ = writeln!(
-            md,
-            "## Selected hyper-parameters\n\n| method | affordance | fold | hyper-parameters |\n|---|---|---|---|"
+        let _ = writeln!(md, "## Selected hyper-parameters\n");
+        let hp_rows: Vec<Vec<String>> = ev
+            .folds
+            .iter()
+            .flat_map(|f| {
+                f.points.iter().map(move |p| {
+                    let h: Vec<String> =
+                        p.hyper.iter().map(|(k, v)| format!("{k} = {v}")).collect();
+                    vec![
+                        f.name.clone(),
+                        f.affordance.name().to_owned(),
+                        f.fold.to_string(),
+                        rule_label(p.rule).to_owned(),
+                        format!("{:.4}", p.threshold),
+                        h.join(", "),
+                        p.at_grid_edge.join(", "),
+                    ]
+                })
+            })
+            .collect();
+        let mut hp = table(
+            &mut md,
+            &[
+                "stage",
+                "affordance",
+                "fold",
+                "point",
+                "threshold",
+                "hyper-parameters",
+                "at a grid edge",
+            ],
+            &hp_rows,
         );
-        let mut hp = String::from(
-            "<table><tr><th>method</th><th>affordance</th><th>fold</th><th>hyper-parameters</th></tr>",
-        );
-        for f in &ev.folds {
-            let h: Vec<String> = f.hyper.iter().map(|(k, v)| format!("{k} = {v}")).collect();
-            let _ = writeln!(
-                md,
-                "| {} | {} | {} | {} |",
-                f.method.name(),
-                f.affordance.name(),
-                f.fold,
-                h.join(", ")
-            );
-            let _ = write!(
-                hp,
-                "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
-                f.method.name(),
-                f.affordance.name(),
-                f.fold,
-                esc(&h.join(", "))
-            );
-        }
-        hp.push_str("</table>");
+        hp.push_str(&conv_html);
+
         let _ = writeln!(
             md,
             "\nSplit: k = {}, seed {}, validation fraction {}, position tolerance {} m. Timings: \
@@ -722,7 +805,7 @@ impl Stage for Report {
             "<!DOCTYPE html><html><head><meta charset=\"utf-8\"><title>{t}</title><style>{css}</style></head><body><h1>{t}</h1>\
              <h2>Dataset</h2><p>{scenes} scenes, {} folds (grouped by scene, stratified), {} features per pose.</p>\
              <h2>Class imbalance (Table 1)</h2>{t1}\
-             <h2>Comparison on the test folds (Table 3)</h2><p>Mean ± standard deviation over folds at each method's operating point; the best of each column per affordance in bold; the paper's figures (its own dataset) for reference.</p>{t3}\
+             <h2>Comparison on the test folds (Table 3)</h2>{t3}\
              <h2>Precision–recall curves</h2>{figs_html}\
              <h2>Detections in test rooms ({qm})</h2><p>Circles: detected torso positions; lines: the direction the skeleton faces; green squares: labelled torso positions.</p>{plans_html}\
              {search_html}<h2>Selected hyper-parameters</h2>{hp}\
@@ -743,8 +826,9 @@ impl Stage for Report {
         let results = serde_json::json!({
             "title": title, "imbalance": split.imbalance, "folds": split.folds,
             "summary": ev.summary, "per_fold": ev.folds.iter().map(|f| serde_json::json!({
-                "method": f.method, "affordance": f.affordance, "fold": f.fold, "test": f.test,
-                "average_precision": f.average_precision, "hyper": f.hyper,
+                "name": f.name, "method": f.method, "affordance": f.affordance, "fold": f.fold,
+                "test": f.test, "average_precision": f.average_precision, "hyper": f.hyper,
+                "points": f.points, "converged": f.converged,
             })).collect::<Vec<_>>(),
         });
         write(
@@ -757,12 +841,13 @@ impl Stage for Report {
             std::fs::read_to_string(ev_dir.join("timings.json")).unwrap_or_else(|_| "[]".into());
         let tv: Vec<serde_json::Value> = serde_json::from_str(&tj).unwrap_or_default();
         let mut tm = String::from(
-            "# Timings\n\n| method | affordance | fold | training (s) | inference (s) | test poses |\n|---|---|---|---:|---:|---:|\n",
+            "# Timings\n\n| stage | method | affordance | fold | training (s) | inference (s) | test poses |\n|---|---|---|---|---:|---:|---:|\n",
         );
         for t in &tv {
             let _ = writeln!(
                 tm,
-                "| {} | {} | {} | {:.2} | {:.3} | {} |",
+                "| {} | {} | {} | {} | {:.2} | {:.3} | {} |",
+                t["name"].as_str().unwrap_or(""),
                 t["method"].as_str().unwrap_or(""),
                 t["affordance"].as_str().unwrap_or(""),
                 t["fold"],
@@ -774,6 +859,216 @@ impl Stage for Report {
         write("timings.md", &tm)?;
         Ok(RunSummary::default().with_metric("figures", figures.len() as u64))
     }
+}
+
+/// What each method optimises, as the report's protocol section states it.
+fn formulation(m: Method) -> &'static str {
+    match m {
+        Method::SsvmF1 => {
+            "1-slack structural SVM, margin rescaling, F1 loss, Ψ normalised by n₊, standardised \
+             features with a bias feature; solved to its cutting-plane gap ε at each C \
+             (OCAS-style line search, warm-started over the C grid). The paper: the same loss \
+             and Ψ (eq. 5, without 1/n₊), one slack per scene (eq. 6), SVM-perf's solver."
+        }
+        Method::LinearSvmTuned => {
+            "L2-regularised hinge-loss SVM (dual coordinate descent), one cost C"
+        }
+        Method::RandomUndersampling => "SVM on all positives and r·n₊ random negatives",
+        Method::FocusedResampling => {
+            "SVM on all positives and the r·n₊ negatives an initial SVM scores highest"
+        }
+        Method::ZSvm => "SVM, then the positive support vectors' weight scaled by z",
+        Method::DifferentCost => "SVM with C₊ / C₋ = n₋ / n₊",
+        Method::Gaussian => {
+            "per-joint Gaussian likelihood of distances on positives × collision probability \
+             (the object-search paper's eqs. 6–7); no training beyond the fit"
+        }
+    }
+}
+
+/// "Protocol and deviations from the papers": what the numbers above were measured on and how
+/// that differs from the papers' own settings.
+fn protocol_section(
+    ev: &Evaluation,
+    split: &crate::learn::split::SplitFile,
+    synthetic: bool,
+) -> (String, String) {
+    let mut md = String::new();
+    let poses: u64 = split
+        .scenes
+        .values()
+        .flat_map(|m| m.values().map(|v| v[0]))
+        .sum();
+    let data = if synthetic {
+        format!(
+            "{} synthetic rooms from affmap's generator (`synth_scenes`: furniture placed by \
+             rule, scanned by a simulated depth camera into MCAP, labels from the furniture's \
+             known seats and work surfaces), not real scans",
+            split.scenes.len()
+        )
+    } else {
+        format!(
+            "{} scenes from the pipeline's `[dataset] scenes`, labels from its label files",
+            split.scenes.len()
+        )
+    };
+    let items = [
+        format!("**Data**: {data}. The paper: real 3-D scans of indoor rooms, every conceivable location labelled by hand."),
+        "**Skeletons**: affmap's built-in 15-joint prototypes (`data/skeletons/*.json`; `affmap skeletons` derives them from CAD-60), one per affordance, as in the paper.".to_owned(),
+        format!(
+            "**Pose grid and features**: {poses} poses over all affordances, {} features per pose. \
+             The paper: 63 headings × 0.1 rad, every voxel column, z ± 1 level, distance, collision \
+             and the 1 m normal cube of 10 cm cells — 3 030 features, 1.89 M poses per 10 m room.",
+            ev.features
+        ),
+        format!(
+            "**Labels**: a pose is positive if it lies within {} m and {:.3} rad of a labelled pose \
+             box. Folds: k = {} grouped by scene and stratified, validation rooms held out of each \
+             training part for every selection (C, ratios, z, thresholds).",
+            split.params.position_tol_m, split.params.theta_tol_rad, split.params.k
+        ),
+        "**Thresholds**: every method is reported at both operating points (the paper's score > 0, and the validation-tuned threshold), each with its own validation-selected hyper-parameters; the primary point is the method's `threshold` rule.".to_owned(),
+        "**Statistics**: sample standard deviation over folds (n − 1); 95 % bootstrap intervals over test rooms of the pooled F1.".to_owned(),
+        "**Paper figures** (Table 3 columns \"paper\"): measured on the paper's own dataset and protocol, not on these data; they are a reference, not a comparison under the same conditions.".to_owned(),
+    ];
+    let _ = writeln!(md, "\n## Protocol and deviations from the papers\n");
+    let mut html = String::from("<h2>Protocol and deviations from the papers</h2><ul>");
+    for i in &items {
+        let _ = writeln!(md, "- {i}");
+        let e = esc(i);
+        let e = e.replacen("**", "<b>", 1).replacen("**", "</b>", 1);
+        let _ = write!(html, "<li>{e}</li>");
+    }
+    html.push_str("</ul>");
+    md.push('\n');
+    let rows: Vec<Vec<String>> = ev
+        .runs
+        .iter()
+        .map(|(name, m)| {
+            let fr: Vec<_> = ev.folds.iter().filter(|f| f.name == *name).collect();
+            let bad = fr.iter().filter(|f| !f.converged).count();
+            let rule = fr.first().map_or("—", |f| rule_label(f.rule));
+            vec![
+                name.clone(),
+                m.name().to_owned(),
+                formulation(*m).to_owned(),
+                rule.to_owned(),
+                if bad == 0 {
+                    format!("all {} models converged", fr.len())
+                } else {
+                    format!("**{bad} of {} models stopped at a cap**", fr.len())
+                },
+            ]
+        })
+        .collect();
+    let t = table(
+        &mut md,
+        &["stage", "method", "formulation", "primary point", "solver"],
+        &rows,
+    );
+    html.push_str(&t);
+    (md, html)
+}
+
+/// The label of a threshold rule in tables.
+fn rule_label(r: ThresholdRule) -> &'static str {
+    match r {
+        ThresholdRule::Zero => "s > 0",
+        ThresholdRule::ValidationF1 => "tuned",
+    }
+}
+
+/// A table as Markdown (appended to `md`, `**bold**` kept) and as HTML (returned, bold as
+/// `<b>`).
+fn table(md: &mut String, header: &[&str], rows: &[Vec<String>]) -> String {
+    let _ = writeln!(
+        md,
+        "| {} |\n|{}",
+        header.join(" | "),
+        "---|".repeat(header.len())
+    );
+    let mut html = String::from("<table><tr>");
+    for h in header {
+        let _ = write!(html, "<th>{}</th>", esc(h));
+    }
+    html.push_str("</tr>");
+    for r in rows {
+        let _ = writeln!(md, "| {} |", r.join(" | "));
+        html.push_str("<tr>");
+        for c in r {
+            let e = esc(c);
+            let cell = match e.strip_prefix("**").and_then(|x| x.strip_suffix("**")) {
+                Some(b) => format!("<b>{b}</b>"),
+                None => e,
+            };
+            let _ = write!(html, "<td>{cell}</td>");
+        }
+        html.push_str("</tr>");
+    }
+    html.push_str("</table>");
+    md.push('\n');
+    html
+}
+
+/// The S-SVM's solution per affordance, fold and C: whether it converged, its gap, ξ against
+/// P(0) = C·R(0), and validation F1 at both operating points.
+fn convergence_section(ev: &Evaluation) -> (String, String) {
+    let mut md = String::new();
+    let rows: Vec<Vec<String>> = ev
+        .folds
+        .iter()
+        .flat_map(|f| {
+            f.candidates.iter().filter_map(move |c| {
+                let st = c.ssvm?;
+                Some(vec![
+                    f.name.clone(),
+                    f.affordance.name().to_owned(),
+                    f.fold.to_string(),
+                    format!("{}", c.hyper.get("c").copied().unwrap_or(f64::NAN)),
+                    match st.status {
+                        crate::learn::ssvm::Stop::Converged => "converged".to_owned(),
+                        crate::learn::ssvm::Stop::StoppedAtCap => "**stopped at cap**".to_owned(),
+                    },
+                    st.iterations.to_string(),
+                    format!("{:.1e}", st.gap),
+                    format!("{:.4}", st.slack),
+                    format!("{:.4}", st.primal),
+                    format!("{:.4}", st.primal_at_zero),
+                    format!("{:.3}", st.w_norm),
+                    format!("{:.2}", c.validation_zero.f1),
+                    format!("{:.2}", c.validation_tuned.f1),
+                ])
+            })
+        })
+        .collect();
+    if rows.is_empty() {
+        return (md, String::new());
+    }
+    let intro = "Each S-SVM model is the solution of its QP at each C of its grid, certified by          the cutting-plane gap (P(w) − lower bound) / C ≤ ε in loss units, or marked          \"stopped at cap\" with its gap. ξ = R(w) is the structural slack at the solution: an          upper bound on the training F1 loss of the loss-augmented prediction; ξ ≥ 1 means the          bound is vacuous (no better than w = 0, whose objective is P(0) = C). The selected C          per fold and operating point is in the hyper-parameter table.";
+    let _ = writeln!(md, "\n## S-SVM solutions\n\n{intro}\n");
+    let html = table(
+        &mut md,
+        &[
+            "stage",
+            "affordance",
+            "fold",
+            "C",
+            "status",
+            "iterations",
+            "gap",
+            "ξ",
+            "P(w)",
+            "P(0)",
+            "‖w‖",
+            "val. F1 @ s > 0",
+            "val. F1 @ tuned",
+        ],
+        &rows,
+    );
+    (
+        md,
+        format!("<h2>S-SVM solutions</h2><p>{}</p>{html}", esc(intro)),
+    )
 }
 
 /// (ix, iy) of a scene's positive poses from the split's `positives.parquet`.

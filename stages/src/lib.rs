@@ -24,7 +24,11 @@ use pipeline::Registry;
 pub fn cli_main() -> std::process::ExitCode {
     pipeline::cli::main(
         registry(),
-        vec![synth::cli_extension(), synth::skeletons_extension()],
+        vec![
+            synth::cli_extension(),
+            synth::skeletons_extension(),
+            report::diff::extension(),
+        ],
     )
 }
 

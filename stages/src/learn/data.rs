@@ -180,6 +180,20 @@ impl RawLinear {
         }
         self.c + t
     }
+    /// Scores of `rows` of a raw matrix, each row expanded by `plan` first.
+    pub fn scores_expanded(&self, plan: &HatPlan, m: &Matrix, rows: &[u32]) -> Vec<f64> {
+        let mut out = vec![0.0; rows.len()];
+        out.par_chunks_mut(CHUNK)
+            .zip(rows.par_chunks(CHUNK))
+            .for_each(|(o, r)| {
+                let mut buf = vec![0.0f32; plan.width()];
+                for (s, &i) in o.iter_mut().zip(r) {
+                    plan.expand_into(m.row(i as usize), &mut buf);
+                    *s = self.score(&buf);
+                }
+            });
+        out
+    }
     /// Scores of `rows`, in parallel (each score is computed by one thread, so the result does
     /// not depend on the thread count).
     pub fn scores(&self, m: &Matrix, rows: &[u32]) -> Vec<f64> {
@@ -192,6 +206,113 @@ impl RawLinear {
                 }
             });
         out
+    }
+}
+
+/// An expansion of the distance features into a piecewise-linear (hat) basis at fixed knots,
+/// applied in learning only (the shards are untouched): for each `dist_<joint>` column d and
+/// knots c₀ < … < c_{K−1}, K columns `hat_<joint>_<k>` with hat_k(d) the linear interpolation
+/// weight of knot k (1 at c_k, falling linearly to 0 at its neighbours; hat₀ = 1 below c₀ and
+/// hat_{K−1} = 1 above c_{K−1}). A linear model on them is any continuous piecewise-linear
+/// function of each distance — "hip a few centimetres above a seat" is not monotone in the
+/// distance, which a linear score on the raw distance cannot express — and the model stays
+/// linear, so the S-SVM's argmax stays exact. The raw columns are kept.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HatExpansion {
+    /// The knots, metres, strictly increasing.
+    pub distance_knots_m: Vec<f64>,
+}
+
+/// A [`HatExpansion`] resolved against a feature layout: which raw columns it expands.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct HatPlan {
+    /// The knots.
+    pub knots: Vec<f64>,
+    /// Raw columns expanded (the `dist_*` columns), in order.
+    pub columns: Vec<usize>,
+    /// Raw column count.
+    pub raw_d: usize,
+}
+
+impl HatExpansion {
+    /// Check the knots.
+    ///
+    /// # Errors
+    /// A message naming the problem.
+    pub fn validate(&self) -> Result<(), String> {
+        let k = &self.distance_knots_m;
+        if k.len() < 2 || k.len() > 64 {
+            return Err(format!("needs 2 to 64 knots, has {}", k.len()));
+        }
+        if k.iter().any(|v| !v.is_finite()) || k.windows(2).any(|w| w[1] <= w[0]) {
+            return Err("knots must be finite and strictly increasing".into());
+        }
+        Ok(())
+    }
+    /// The plan for feature columns `names`, and the expanded column names.
+    pub fn plan(&self, names: &[String]) -> (HatPlan, Vec<String>) {
+        let columns: Vec<usize> = (0..names.len())
+            .filter(|&j| names[j].starts_with("dist_"))
+            .collect();
+        let mut out = names.to_vec();
+        for &j in &columns {
+            let joint = &names[j]["dist_".len()..];
+            for k in 0..self.distance_knots_m.len() {
+                out.push(format!("hat_{joint}_{k}"));
+            }
+        }
+        (
+            HatPlan {
+                knots: self.distance_knots_m.clone(),
+                columns,
+                raw_d: names.len(),
+            },
+            out,
+        )
+    }
+}
+
+impl HatPlan {
+    /// Expanded width.
+    pub fn width(&self) -> usize {
+        self.raw_d + self.columns.len() * self.knots.len()
+    }
+    /// Write the expanded row of `raw` into `out` (`width()` values).
+    pub fn expand_into(&self, raw: &[f32], out: &mut [f32]) {
+        out[..self.raw_d].copy_from_slice(raw);
+        let k = self.knots.len();
+        let tail = &mut out[self.raw_d..];
+        tail.fill(0.0);
+        for (c, &j) in self.columns.iter().enumerate() {
+            let d = f64::from(raw[j]);
+            let h = &mut tail[c * k..(c + 1) * k];
+            let kn = &self.knots;
+            if d <= kn[0] {
+                h[0] = 1.0;
+            } else if d >= kn[k - 1] {
+                h[k - 1] = 1.0;
+            } else {
+                // The interval [c_i, c_{i+1}) holding d.
+                let i = kn.partition_point(|c| *c <= d) - 1;
+                let t = (d - kn[i]) / (kn[i + 1] - kn[i]);
+                h[i] = (1.0 - t) as f32;
+                h[i + 1] = t as f32;
+            }
+        }
+    }
+    /// The expanded matrix.
+    pub fn expand(&self, m: &Matrix) -> Matrix {
+        let w = self.width();
+        let mut x = vec![0.0f32; m.n * w];
+        x.par_chunks_mut(w * CHUNK)
+            .enumerate()
+            .for_each(|(c, block)| {
+                for (r, out) in block.chunks_mut(w).enumerate() {
+                    self.expand_into(m.row(c * CHUNK + r), out);
+                }
+            });
+        Matrix { n: m.n, d: w, x }
     }
 }
 
@@ -589,4 +710,87 @@ pub fn read_poses(path: &Path, out: &mut Poses) -> Result<usize, StageError> {
         rows += batch.num_rows();
     }
     Ok(rows)
+}
+
+#[cfg(test)]
+mod expansion_tests {
+    use super::*;
+
+    /// hat_k(d) from its definition, one basis function at a time.
+    fn hat_naive(knots: &[f64], k: usize, d: f64) -> f64 {
+        let n = knots.len();
+        if (k == 0 && d <= knots[0]) || (k == n - 1 && d >= knots[n - 1]) {
+            return 1.0;
+        }
+        if k > 0 && d >= knots[k - 1] && d <= knots[k] {
+            return (d - knots[k - 1]) / (knots[k] - knots[k - 1]);
+        }
+        if k + 1 < n && d >= knots[k] && d <= knots[k + 1] {
+            return (knots[k + 1] - d) / (knots[k + 1] - knots[k]);
+        }
+        0.0
+    }
+
+    #[test]
+    fn hat_expansion_matches_the_naive_definition() {
+        let names: Vec<String> = ["dist_head", "coll_head", "dist_hip", "normal_0_0_0_x"]
+            .iter()
+            .map(|s| (*s).to_owned())
+            .collect();
+        let e = HatExpansion {
+            distance_knots_m: vec![0.0, 0.05, 0.2, 0.25, 0.7],
+        };
+        e.validate().unwrap();
+        let (plan, out_names) = e.plan(&names);
+        assert_eq!(plan.columns, [0, 2]);
+        assert_eq!(out_names.len(), 4 + 2 * 5);
+        assert_eq!(out_names[4], "hat_head_0");
+        assert_eq!(out_names[13], "hat_hip_4");
+        let mut rng = crate::synth::rng::Rng::new(7);
+        let rows: Vec<Vec<f32>> = (0..500)
+            .map(|i| {
+                // Knots themselves, points outside the range and random ones.
+                let d = match i % 5 {
+                    0 => e.distance_knots_m[i / 5 % 5],
+                    1 => -0.1,
+                    2 => 1.5,
+                    _ => rng.range(-0.05, 0.9),
+                };
+                vec![d as f32, 1.0, rng.range(0.0, 0.8) as f32, 0.5]
+            })
+            .collect();
+        let m = Matrix::from_rows(&rows);
+        let x = plan.expand(&m);
+        assert_eq!(x.d, plan.width());
+        for (i, r) in rows.iter().enumerate() {
+            let got = x.row(i);
+            assert_eq!(&got[..4], &r[..]);
+            for (c, &j) in plan.columns.iter().enumerate() {
+                let d = f64::from(r[j]);
+                let mut sum = 0.0;
+                for k in 0..5 {
+                    let want = hat_naive(&e.distance_knots_m, k, d);
+                    let v = f64::from(got[4 + c * 5 + k]);
+                    assert!(
+                        (v - want).abs() < 1e-6,
+                        "row {i} col {j} knot {k}: {v} vs {want}"
+                    );
+                    sum += v;
+                }
+                assert!((sum - 1.0).abs() < 1e-6);
+            }
+        }
+        // Scoring a raw row through the plan equals scoring the expanded row.
+        let v: Vec<f64> = (0..plan.width()).map(|j| 0.1 * j as f64 - 0.3).collect();
+        let lin = RawLinear { v, c: 0.25 };
+        let all: Vec<u32> = (0..rows.len() as u32).collect();
+        assert_eq!(lin.scores_expanded(&plan, &m, &all), lin.scores(&x, &all));
+        assert!(
+            HatExpansion {
+                distance_knots_m: vec![0.1, 0.1]
+            }
+            .validate()
+            .is_err()
+        );
+    }
 }

@@ -8,7 +8,7 @@
 //! | `linear_svm_tuned` | SVM, one cost | C ∈ {0.01, 0.1, 1} | validation F1 |
 //! | `random_undersampling` | SVM on all positives + r·n₊ random negatives | r ∈ {1, 3, 10, 30} × C | zero |
 //! | `focused_resampling` | SVM on all positives + the r·n₊ negatives an initial SVM scores highest (nearest the boundary) | r × C | zero |
-//! | `z_svm` | SVM, then positive support vectors' weight × z | z ∈ 1…1000 (25 log steps) × C | zero |
+//! | `z_svm` | SVM, then positive support vectors' weight × z | z ∈ 1…1000 (73 log steps) × C | zero |
 //! | `different_cost` | SVM with C₊ / C₋ = n₋ / n₊ | C₋ = C | zero |
 //! | `gaussian` | per-joint N(μ_i, σ_i) of distances on positives × collision probability | — | validation F1 |
 //!
@@ -149,6 +149,10 @@ pub struct MethodParams {
     /// The Gaussian model's smallest σ, metres.
     #[serde(default = "d_sigma")]
     pub min_sigma_m: f64,
+    /// Expand the distance features into a hat basis at these knots (linear methods only;
+    /// see [`super::data::HatExpansion`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub expand: Option<super::data::HatExpansion>,
 }
 
 fn d_seed() -> u64 {
@@ -196,6 +200,7 @@ impl MethodParams {
             svm_epsilon: d_dcd_eps(),
             svm_max_epochs: d_epochs(),
             min_sigma_m: d_sigma(),
+            expand: None,
         }
     }
 }
@@ -294,6 +299,25 @@ impl MethodParams {
                 "must select at least one group",
             ));
         }
+        if let Some(e) = &self.expand {
+            if m == Gaussian {
+                return Err(ParamError::invalid(
+                    "expand",
+                    e,
+                    "applies to the linear methods, not gaussian",
+                ));
+            }
+            if !f.distance {
+                return Err(ParamError::invalid(
+                    "expand",
+                    e,
+                    "expands the distance features, which `features` leaves out",
+                ));
+            }
+            e.validate().map_err(|msg| {
+                ParamError::invalid("expand.distance_knots_m", &e.distance_knots_m, &msg)
+            })?;
+        }
         if m == Gaussian && !f.distance {
             return Err(ParamError::invalid(
                 "features.distance",
@@ -319,9 +343,11 @@ impl MethodParams {
     }
     /// The z grid in effect.
     pub fn z_grid(&self) -> Vec<f64> {
+        // 24 steps per decade: fine enough that the predicted-positive count at score > 0
+        // moves through the operating range rather than jumping across it.
         self.z_grid.clone().unwrap_or_else(|| {
-            (0..25)
-                .map(|k| 10f64.powf(3.0 * f64::from(k) / 24.0))
+            (0..73)
+                .map(|k| 10f64.powf(3.0 * f64::from(k) / 72.0))
                 .collect()
         })
     }
@@ -367,24 +393,39 @@ impl GaussianModel {
 pub enum Scorer {
     /// A linear model on raw features (standardisation folded in).
     Linear {
-        /// s(x) = c + v·x.
+        /// s(x) = c + v·x, x the raw features (expanded by `expand` first when present).
         raw: RawLinear,
         /// The same model in the standardised space, bias last.
         w_standardised: Vec<f64>,
+        /// The feature expansion the model was trained on.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        expand: Option<super::data::HatPlan>,
     },
     /// The Gaussian likelihood model.
     Gaussian(GaussianModel),
 }
 
 impl Scorer {
-    fn linear(w: &[f64], st: &Standardiser) -> Self {
+    fn linear(w: &[f64], st: &Standardiser, expand: Option<&super::data::HatPlan>) -> Self {
         Scorer::Linear {
             raw: RawLinear::from_standardised(w, st),
             w_standardised: w.to_vec(),
+            expand: expand.cloned(),
         }
     }
-    /// Scores of `rows` (parallel, deterministic).
+    /// Scores of `rows` of a matrix of raw features (parallel, deterministic).
     pub fn scores(&self, m: &Matrix, rows: &[u32]) -> Vec<f64> {
+        match self {
+            Scorer::Linear {
+                raw,
+                expand: Some(plan),
+                ..
+            } => raw.scores_expanded(plan, m, rows),
+            _ => self.scores_prepared(m, rows),
+        }
+    }
+    /// Scores of `rows` of a matrix already expanded (training's matrix).
+    pub fn scores_prepared(&self, m: &Matrix, rows: &[u32]) -> Vec<f64> {
         match self {
             Scorer::Linear { raw, .. } => raw.scores(m, rows),
             Scorer::Gaussian(g) => rows
@@ -507,6 +548,8 @@ pub struct Fold<'a> {
     pub validation: &'a [u32],
     /// Standardisation fitted on `train`.
     pub st: &'a Standardiser,
+    /// The expansion `ex` was built with, for the exported scorers.
+    pub expand: Option<&'a super::data::HatPlan>,
     /// Seed.
     pub seed: u64,
 }
@@ -744,7 +787,7 @@ fn select_linear(
             threshold,
             validation,
             at_grid_edge: grid_edges(&hypers, &linear[k].hyper),
-            scorer: Scorer::linear(&linear[k].w, f.st),
+            scorer: Scorer::linear(&linear[k].w, f.st, f.expand),
         });
     }
     let primary_k = best[usize::from(rule == ThresholdRule::ValidationF1)]

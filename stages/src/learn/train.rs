@@ -247,12 +247,21 @@ impl Stage for Train {
         for a in &affordances {
             let t = Instant::now();
             let empty = BTreeMap::new();
-            let ex = load_examples(
+            let mut ex = load_examples(
                 &features,
                 a.name(),
                 p.features,
                 positives.get(a.name()).unwrap_or(&empty),
             )?;
+            let raw_names = ex.names.clone();
+            // The expansion is learning-side: models keep the shards' names and expand on
+            // scoring.
+            let plan = p.expand.as_ref().map(|e| {
+                let (plan, names) = e.plan(&ex.names);
+                ex.m = plan.expand(&ex.m);
+                ex.names = names;
+                plan
+            });
             let load_s = t.elapsed().as_secs_f64();
             let dir = out.join(a.name());
             std::fs::create_dir_all(&dir)
@@ -273,6 +282,7 @@ impl Stage for Train {
                     train: &train_rows,
                     validation: &val_rows,
                     st: &st,
+                    expand: plan.as_ref(),
                     seed: p.seed.wrapping_add(u64::from(k)),
                 };
                 let tr = fit(p, &fold).map_err(|e| {
@@ -281,7 +291,7 @@ impl Stage for Train {
                 let secs = t.elapsed().as_secs_f64();
                 let yv: Vec<bool> = val_rows.iter().map(|&i| ex.y[i as usize]).collect();
                 let calibration = Some(super::metrics::platt(
-                    &tr.primary.scorer.scores(&ex.m, &val_rows),
+                    &tr.primary.scorer.scores_prepared(&ex.m, &val_rows),
                     &yv,
                 ));
                 let (tp, tn) = ex.counts(&train_rows);
@@ -292,7 +302,7 @@ impl Stage for Train {
                     affordance: *a,
                     fold: k,
                     params: p.clone(),
-                    feature_names: ex.names.clone(),
+                    feature_names: raw_names.clone(),
                     standardiser: st,
                     scorer: tr.primary.scorer,
                     threshold: tr.primary.threshold,

@@ -17,6 +17,7 @@
 //!
 //! Use the pipeline's `export` to copy the report to `reports/<pipeline name>/`.
 
+pub mod diff;
 pub mod svg;
 
 use std::collections::BTreeMap;

@@ -727,6 +727,10 @@ impl LinearCandidate {
 fn grid_edges(all: &[&BTreeMap<String, f64>], chosen: &BTreeMap<String, f64>) -> Vec<String> {
     let mut out = Vec::new();
     for (k, v) in chosen {
+        // Derived values (different cost's C₊ = C·n₋/n₊) have no grid of their own.
+        if k == "c_pos" {
+            continue;
+        }
         let vals: Vec<f64> = all.iter().filter_map(|h| h.get(k).copied()).collect();
         let (lo, hi) = vals
             .iter()

@@ -185,7 +185,28 @@ struct Found {
     neg: Vec<(f64, u32)>,
 }
 
-impl Problem<'_> {
+impl<'a> Problem<'a> {
+    fn new(
+        m: &'a Matrix,
+        y: &[bool],
+        rows: &'a [u32],
+        st: &'a Standardiser,
+        loss: TableLoss,
+    ) -> Self {
+        let (pos_rows, neg_rows) = super::data::split_by_label(y, rows);
+        Problem {
+            m,
+            st,
+            rows,
+            labels: rows.iter().map(|&i| y[i as usize]).collect(),
+            scale: 1.0 / pos_rows.len().max(1) as f64,
+            pos_rows,
+            neg_rows,
+            loss,
+            top_hint: 0.into(),
+        }
+    }
+
     /// The exact loss-augmented argmax at `scores` (one per row of `rows`).
     fn most_violated(&self, scores: &[f64]) -> Found {
         let (np, nn) = (self.pos_rows.len(), self.neg_rows.len());
@@ -267,7 +288,7 @@ impl Problem<'_> {
     /// min(s_a, s_b) over negatives, at least K negatives score ≥ L everywhere on the line, so
     /// the K highest at any t are among those with max(s_a, s_b) ≥ L. An evaluation that would
     /// need more than K falls back to the full argmax, so every value is exact.
-    fn line<'a>(&'a self, sa: &'a [f64], sb: &'a [f64]) -> Line<'a> {
+    fn line<'l>(&'l self, sa: &'l [f64], sb: &'l [f64]) -> Line<'l> {
         let np = self.pos_rows.len();
         let hint = self.top_hint.load(std::sync::atomic::Ordering::Relaxed);
         let k = 4 * (4 * np).max(1024).max(2 * hint);
@@ -439,18 +460,7 @@ pub fn train_path(
     cs: &[f64],
 ) -> Result<Vec<SsvmFit>, String> {
     let dim = m.d + 1;
-    let (pos_rows, neg_rows) = super::data::split_by_label(y, rows);
-    let pr = Problem {
-        m,
-        st,
-        rows,
-        labels: rows.iter().map(|&i| y[i as usize]).collect(),
-        scale: 1.0 / pos_rows.len().max(1) as f64,
-        pos_rows,
-        neg_rows,
-        loss: s.loss,
-        top_hint: 0.into(),
-    };
+    let pr = Problem::new(m, y, rows, st, s.loss);
     let pos_total = row_sum(m, &pr.pos_rows);
     let neg_total = row_sum(m, &pr.neg_rows);
     let mut order: Vec<usize> = (0..cs.len()).collect();
@@ -750,6 +760,92 @@ mod tests {
                 dist2 <= 2.0 * c * settings.epsilon + 1e-6,
                 "case {case}: {dist2}"
             );
+        }
+    }
+
+    /// SVM-perf's algorithm (plain 1-slack cutting planes, the plane at the QP's solution, the
+    /// working-set QP by clarabel from scratch) until the most violated constraint exceeds ξ
+    /// by at most ε: an independent route to the same certified objective.
+    fn reference_primal(
+        m: &Matrix,
+        y: &[bool],
+        rows: &[u32],
+        st: &Standardiser,
+        c: f64,
+        eps: f64,
+    ) -> f64 {
+        let pr = Problem::new(m, y, rows, st, TableLoss::F1);
+        let (pt, nt) = (row_sum(m, &pr.pos_rows), row_sum(m, &pr.neg_rows));
+        let dim = m.d + 1;
+        let mut w = vec![0.0; dim];
+        let mut planes: Vec<Vec<f64>> = Vec::new();
+        let mut deltas = Vec::new();
+        for _ in 0..5000 {
+            let s = RawLinear::from_standardised(&w, st).scores(m, rows);
+            let f = pr.most_violated(&s);
+            let xi = planes
+                .iter()
+                .zip(&deltas)
+                .map(|(g, d)| d - dot(&w, g))
+                .fold(0.0, f64::max);
+            if f.risk <= xi + eps {
+                return 0.5 * dot(&w, &w) + c * f.risk.max(0.0);
+            }
+            planes.push(pr.plane(&f, &pt, &nt));
+            deltas.push(f.v.loss);
+            let gram: Vec<Vec<f64>> = planes
+                .iter()
+                .map(|a| planes.iter().map(|b| dot(a, b)).collect())
+                .collect();
+            let sol = crate::learn::qp::cutting_plane_dual(&gram, &deltas, c).unwrap();
+            w = vec![0.0; dim];
+            for (a, g) in sol.x.iter().zip(&planes) {
+                for (wj, gj) in w.iter_mut().zip(g) {
+                    *wj += a * gj;
+                }
+            }
+        }
+        panic!("the reference did not converge");
+    }
+
+    #[test]
+    fn matches_svm_perf_style_objectives_at_large_c() {
+        let mut rng = Rng::new(21);
+        let n = 400;
+        let rows: Vec<Vec<f32>> = (0..n)
+            .map(|_| (0..4).map(|_| rng.normal() as f32).collect())
+            .collect();
+        // Overlapping classes at about 1:25.
+        let y: Vec<bool> = rows
+            .iter()
+            .map(|r| f64::from(r[0]) + 0.7 * f64::from(r[1]) + 0.8 * rng.normal() > 2.3)
+            .collect();
+        let p = y.iter().filter(|v| **v).count();
+        assert!(p > 5 && p < 40, "{p} positives");
+        let m = Matrix::from_rows(&rows);
+        let all: Vec<u32> = (0..n as u32).collect();
+        let st = Standardiser::fit(&m, &all);
+        let eps = 1e-3;
+        let cs = [1.0, 10.0, 100.0, 1000.0];
+        let s = SsvmSettings {
+            epsilon: eps,
+            max_iterations: 5000,
+            ..SsvmSettings::default()
+        };
+        let path = train_path(&m, &y, &all, &st, &s, &cs).unwrap();
+        for (fit, &c) in path.iter().zip(&cs) {
+            assert_eq!(fit.stop, Stop::Converged, "C = {c}");
+            let ours = fit.solution().primal;
+            let reference = reference_primal(&m, &y, &all, &st, c, eps);
+            // Both lie in [opt, opt + Cε].
+            assert!(
+                (ours - reference).abs() <= c * eps * (1.0 + 1e-9),
+                "C = {c}: ours {ours}, reference {reference}"
+            );
+            assert!(ours <= fit.primal_at_zero + 1e-9);
+            // Cold (one C) and warm (the path) agree to the same certificate.
+            let cold = train(&m, &y, &all, &st, &SsvmSettings { c, ..s.clone() }).unwrap();
+            assert!((cold.solution().primal - ours).abs() <= c * eps * (1.0 + 1e-9));
         }
     }
 

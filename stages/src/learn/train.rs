@@ -276,7 +276,16 @@ impl Stage for Train {
                 let train_rows = ex.rows_of(&fs.train);
                 let val_rows = ex.rows_of(&fs.validation);
                 let t = Instant::now();
-                let st = Standardiser::fit(&ex.m, &train_rows);
+                let mut st = Standardiser::fit(&ex.m, &train_rows);
+                // Hat columns are already in [0, 1] and mostly 0: standardising them would
+                // blow up the rare ones (a knot few training poses reach) into features of
+                // huge scale that a few positives can be fitted with. They keep their scale.
+                if let Some(plan) = &plan {
+                    for j in plan.raw_d..plan.width() {
+                        st.mean[j] = 0.0;
+                        st.inv_std[j] = 1.0;
+                    }
+                }
                 let fold = Fold {
                     ex: &ex,
                     train: &train_rows,

@@ -1045,7 +1045,7 @@ fn convergence_section(ev: &Evaluation) -> (String, String) {
     if rows.is_empty() {
         return (md, String::new());
     }
-    let intro = "Each S-SVM model is the solution of its QP at each C of its grid, certified by          the cutting-plane gap (P(w) − lower bound) / C ≤ ε in loss units, or marked          \"stopped at cap\" with its gap. ξ = R(w) is the structural slack at the solution: an          upper bound on the training F1 loss of the loss-augmented prediction; ξ ≥ 1 means the          bound is vacuous (no better than w = 0, whose objective is P(0) = C). The selected C          per fold and operating point is in the hyper-parameter table.";
+    let intro = "Each S-SVM model is the solution of its QP at each C of its grid, certified by the cutting-plane gap (P(w) − lower bound) / C ≤ ε in loss units, or marked \"stopped at cap\" with its gap. ξ = R(w) is the structural slack at the solution: an upper bound on the training F1 loss of the loss-augmented prediction; ξ ≥ 1 means the bound is vacuous (no better than w = 0, whose objective is P(0) = C). The selected C per fold and operating point is in the hyper-parameter table.";
     let _ = writeln!(md, "\n## S-SVM solutions\n\n{intro}\n");
     let html = table(
         &mut md,

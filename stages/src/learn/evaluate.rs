@@ -121,6 +121,12 @@ pub struct FoldResult {
     pub converged: bool,
     /// The model's candidates (validation results, S-SVM status per C).
     pub candidates: Vec<Candidate>,
+    /// The learning-side expansion of the distance features, if the model used one.
+    #[serde(default)]
+    pub expand: Option<super::data::HatExpansion>,
+    /// Features the model weighs (after any expansion).
+    #[serde(default)]
+    pub model_features: usize,
 }
 
 /// Mean ± std over folds.
@@ -508,6 +514,8 @@ impl Stage for Evaluate {
                     points,
                     converged: m.converged,
                     candidates: m.candidates.clone(),
+                    expand: m.params.expand.clone(),
+                    model_features: m.standardiser.mean.len(),
                 });
                 ctx.progress().inc(1);
             }

@@ -949,10 +949,29 @@ fn protocol_section(
             let fr: Vec<_> = ev.folds.iter().filter(|f| f.name == *name).collect();
             let bad = fr.iter().filter(|f| !f.converged).count();
             let rule = fr.first().map_or("—", |f| rule_label(f.rule));
+            let mut form = formulation(*m).to_owned();
+            if let Some(f) = fr.first() {
+                match &f.expand {
+                    Some(e) => {
+                        let _ = write!(
+                            form,
+                            " Features: each distance expanded into {} hat functions at knots \
+                             {:?} m (learning-side), {} in all.",
+                            e.distance_knots_m.len(),
+                            e.distance_knots_m,
+                            f.model_features
+                        );
+                    }
+                    None if f.model_features > 0 => {
+                        let _ = write!(form, " Features: the shards' {}.", f.model_features);
+                    }
+                    None => {}
+                }
+            }
             vec![
                 name.clone(),
                 m.name().to_owned(),
-                formulation(*m).to_owned(),
+                form,
                 rule.to_owned(),
                 if bad == 0 {
                     format!("all {} models converged", fr.len())

@@ -405,7 +405,16 @@ fn cmd_run(registry: &Registry, a: &RunArgs, quiet: bool) -> Result<ExitCode, Fa
     check_exports(&spec)?;
     let (report, exported) = engine.run_then(&opts, |r| crate::export_dir::export_all(&spec, r))?;
     if a.json {
-        write_json(&report)?;
+        // The run report with the exported destinations beside it.
+        let mut v = serde_json::to_value(&report).map_err(|e| Fail::Other(e.to_string()))?;
+        if let Some(o) = v.as_object_mut() {
+            let list = exported.as_ref().map(Vec::as_slice).unwrap_or_default();
+            o.insert(
+                "exported".into(),
+                serde_json::to_value(list).map_err(|e| Fail::Other(e.to_string()))?,
+            );
+        }
+        write_json(&v)?;
     }
     if let Err(e) = &exported {
         eprintln!("error: {e}");
@@ -414,6 +423,11 @@ fn cmd_run(registry: &Registry, a: &RunArgs, quiet: bool) -> Result<ExitCode, Fa
         eprintln!("{}", summary_line(&report));
         for e in exported.iter().flatten() {
             eprintln!("exported {} to {}", e.artefact, e.dest.display());
+            // The first time a report lands somewhere, say how to look at it.
+            let index = e.dest.join("index.html");
+            if e.first && index.is_file() {
+                eprintln!("open {} in a browser to read it", index.display());
+            }
         }
     }
     for s in &report.stages {

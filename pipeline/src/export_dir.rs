@@ -440,6 +440,8 @@ pub struct Exported {
     pub artefact: String,
     /// Where it now is.
     pub dest: PathBuf,
+    /// Whether this run created the destination (nothing was there before).
+    pub first: bool,
 }
 
 /// Copy every `export`ed artefact of a finished run to its directory (see the module docs),
@@ -478,6 +480,7 @@ pub fn export_all(spec: &PipelineSpec, report: &RunReport) -> Result<Vec<Exporte
             }
             let tmp = sibling(dest, "tmp");
             let _guard = crate::interrupt::Cleanup::register(&tmp);
+            let first = std::fs::symlink_metadata(dest).is_err();
             let result = (|| {
                 copy_tree(src, &tmp).map_err(|e| fail("copy", src, &e))?;
                 let pp = tmp.join(MARKER);
@@ -504,6 +507,7 @@ pub fn export_all(spec: &PipelineSpec, report: &RunReport) -> Result<Vec<Exporte
             done.push(Exported {
                 artefact: format!("{}.{slot}", s.name),
                 dest: dest.clone(),
+                first,
             });
         }
     }

@@ -113,8 +113,13 @@ fn learning_pipeline_end_to_end() {
 
     let v = run_json(dir, &[]);
     // 8 scenes × (ingest, voxelise, featurise, affordance map, object search) + split
-    // + 4 methods + evaluate + report.
+    // + 5 train stages + evaluate + report.
     assert_eq!(v["counts"]["ran"], 48, "{v}");
+    // --json names what the run exported, and that this run created it.
+    let ex = &v["exported"][0];
+    assert_eq!(ex["artefact"], "report.report", "{v}");
+    assert!(ex["dest"].as_str().unwrap().ends_with("reports/ci_learn"));
+    assert_eq!(ex["first"], true);
     let outs = single_outputs(dir, &v);
     let split_dir = &outs["split.split"];
     let split = SplitFile::read(split_dir).unwrap();
@@ -534,6 +539,7 @@ fn learning_pipeline_end_to_end() {
 
     // Nothing changed: all hits.
     let v2 = run_json(dir, &[]);
+    assert_eq!(v2["exported"][0]["first"], false, "{v2}");
     assert!(jobs(&v2).iter().all(|(_, _, c)| c == "hit"), "{v2}");
 
     // The same models with one thread: byte for byte (times live in timings.json only).
@@ -613,4 +619,15 @@ fn learning_pipeline_end_to_end() {
         err.contains("has positives in 4 scene(s); 5-fold cross-validation with a validation part needs at least 5"),
         "{err}"
     );
+
+    // A run that exports a report somewhere new says how to open it; the next one does not.
+    std::fs::remove_dir_all(dir.join("reports/ci_learn")).unwrap();
+    for first in [true, false] {
+        let out = affmap(dir, &["run", "ci_learn.toml"]);
+        let err = text(&out.stderr);
+        assert_eq!(out.status.code(), Some(0), "{err}");
+        assert!(err.contains("exported report.report to "), "{err}");
+        let says = err.contains("reports/ci_learn/index.html in a browser to read it");
+        assert_eq!(says, first, "{err}");
+    }
 }

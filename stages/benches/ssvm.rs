@@ -87,7 +87,7 @@ fn main() {
         ..SsvmSettings::default()
     };
     let t = Instant::now();
-    let fit = ssvm::train(&m, &y, &rows, &st, &settings).unwrap();
+    let fit = ssvm::train(&m, &y, &rows, &st, &settings);
     let total = t.elapsed().as_secs_f64();
     let its = &fit.iterates;
     let k = (its.len() - 1).max(1) as f64;

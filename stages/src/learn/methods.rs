@@ -98,6 +98,15 @@ pub enum ThresholdRule {
     ValidationF1,
 }
 
+impl ThresholdRule {
+    /// Both rules, in the order operating points are kept.
+    pub const BOTH: [ThresholdRule; 2] = [ThresholdRule::Zero, ThresholdRule::ValidationF1];
+    /// This rule's place in [`Self::BOTH`] (and in a model's operating points).
+    pub fn index(self) -> usize {
+        usize::from(self == ThresholdRule::ValidationF1)
+    }
+}
+
 /// The `train` stage's params: the method and its settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -274,13 +283,6 @@ impl MethodParams {
             if !(v.is_finite() && v > 0.0) {
                 return Err(ParamError::out_of_range(k, v, "> 0"));
             }
-        }
-        if self.max_iterations == 0 || self.svm_max_epochs == 0 {
-            return Err(ParamError::out_of_range(
-                "max_iterations",
-                (self.max_iterations, self.svm_max_epochs),
-                "max_iterations and svm_max_epochs >= 1",
-            ));
         }
         // Every S-SVM iteration keeps its trace row, its cutting plane and its iterate.
         ParamError::check_range(
@@ -601,9 +603,9 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
     let hy = |pairs: &[(&str, f64)]| -> BTreeMap<String, f64> {
         pairs.iter().map(|(k, v)| ((*k).to_owned(), *v)).collect()
     };
-    let cand = |hyper, fit: &dcd::DcdFit, t: Instant| LinearCandidate {
+    let cand = |hyper, fit: dcd::DcdFit, t: Instant| LinearCandidate {
         hyper,
-        w: fit.w.clone(),
+        w: fit.w,
         secs: t.elapsed().as_secs_f64(),
         converged: fit.converged,
         iterations: fit.epochs,
@@ -628,7 +630,7 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
                     if method == Method::DifferentCost {
                         h.insert("c_pos".into(), cp);
                     }
-                    cand(h, &fit, t)
+                    cand(h, fit, t)
                 })
                 .collect()
         }
@@ -647,7 +649,7 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
                     let mut rows: Vec<u32> = pos.iter().chain(&neg[..k]).copied().collect();
                     rows.sort_unstable();
                     let fit = f.svm(&rows, c, c, p);
-                    cand(hy(&[("ratio", r), ("c", c)]), &fit, t)
+                    cand(hy(&[("ratio", r), ("c", c)]), fit, t)
                 })
                 .collect()
         }
@@ -672,7 +674,7 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
                             rows.extend(order[..k].iter().map(|&o| neg[o]));
                             rows.sort_unstable();
                             let fit = f.svm(&rows, c, c, p);
-                            let mut lc = cand(hy(&[("ratio", r), ("c", c)]), &fit, t);
+                            let mut lc = cand(hy(&[("ratio", r), ("c", c)]), fit, t);
                             lc.secs += t_first;
                             lc.converged &= first.converged;
                             lc.iterations += first.epochs;
@@ -689,7 +691,7 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
                 let t = Instant::now();
                 let fit = f.svm(f.train, c, c, p);
                 let wp = fit.positive_part(m, &f.ex.y, f.train, f.st);
-                let base = cand(BTreeMap::new(), &fit, t);
+                let secs = t.elapsed().as_secs_f64();
                 p.z_grid()
                     .into_iter()
                     .map(|z| LinearCandidate {
@@ -700,27 +702,16 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
                             .zip(&wp)
                             .map(|(w, wp)| (w - wp) + z * wp)
                             .collect(),
+                        secs,
+                        converged: fit.converged,
+                        iterations: fit.epochs,
                         ssvm: None,
-                        ..base.clone_stats()
                     })
                     .collect::<Vec<_>>()
             })
             .collect(),
     };
     select_linear(linear, f, rule, &yv)
-}
-
-impl LinearCandidate {
-    fn clone_stats(&self) -> Self {
-        Self {
-            hyper: self.hyper.clone(),
-            w: vec![],
-            secs: self.secs,
-            converged: self.converged,
-            iterations: self.iterations,
-            ssvm: None,
-        }
-    }
 }
 
 /// Hyper-parameters of `chosen` at an edge of their grid (grids of one value have no edge).
@@ -780,10 +771,7 @@ fn select_linear(
     }
     let hypers: Vec<&BTreeMap<String, f64>> = linear.iter().map(|c| &c.hyper).collect();
     let mut points = Vec::with_capacity(2);
-    for (r, b) in [ThresholdRule::Zero, ThresholdRule::ValidationF1]
-        .into_iter()
-        .zip(best)
-    {
+    for (r, b) in ThresholdRule::BOTH.into_iter().zip(best) {
         let (k, threshold, validation) = b.ok_or("empty hyper-parameter grid")?;
         points.push(OperatingPoint {
             rule: r,
@@ -794,9 +782,7 @@ fn select_linear(
             scorer: Scorer::linear(&linear[k].w, f.st, f.expand),
         });
     }
-    let primary_k = best[usize::from(rule == ThresholdRule::ValidationF1)]
-        .map(|b| b.0)
-        .unwrap_or(0);
+    let primary_k = best[rule.index()].map(|b| b.0).unwrap_or(0);
     // The S-SVM's trace: every iteration of the primary point's C, scored on validation.
     let (trace, iterates) = match &linear[primary_k].ssvm {
         Some((_, its)) => {
@@ -819,7 +805,7 @@ fn select_linear(
         None => (vec![], vec![]),
     };
     Ok(Trained {
-        primary: points[usize::from(rule == ThresholdRule::ValidationF1)].clone(),
+        primary: points[rule.index()].clone(),
         points,
         candidates,
         trace,
@@ -838,7 +824,7 @@ fn fit_ssvm(p: &MethodParams, f: &Fold<'_>) -> Result<Vec<LinearCandidate>, Stri
         max_iterations: p.max_iterations,
         drop_after: p.drop_after,
     };
-    let fits = ssvm::train_path(&f.ex.m, &f.ex.y, f.train, f.st, &settings, &cs)?;
+    let fits = ssvm::train_path(&f.ex.m, &f.ex.y, f.train, f.st, &settings, &cs);
     Ok(cs
         .iter()
         .zip(fits)
@@ -941,7 +927,7 @@ fn fit_gaussian(
         point(ThresholdRule::ValidationF1, thr, tuned),
     ];
     Ok(Trained {
-        primary: points[usize::from(rule == ThresholdRule::ValidationF1)].clone(),
+        primary: points[rule.index()].clone(),
         points,
         candidates: vec![Candidate {
             hyper: hyper.clone(),

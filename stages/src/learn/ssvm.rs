@@ -221,15 +221,19 @@ impl<'a> Problem<'a> {
                 neg.push((scores[k], i));
             }
         }
-        let neg_score_total: f64 = scores
+        self.argmax_of(pos, neg, self.negative_sum(scores), usize::MAX)
+            .expect("every negative above the cut is present")
+    }
+
+    /// Σ of the negatives' scores (fixed chunks, ordered reduction: thread-count independent).
+    fn negative_sum(&self, scores: &[f64]) -> f64 {
+        scores
             .par_chunks(CHUNK)
             .zip(self.labels.par_chunks(CHUNK))
             .map(|(s, l)| s.iter().zip(l).filter(|x| !*x.1).map(|x| x.0).sum::<f64>())
             .collect::<Vec<f64>>()
             .iter()
-            .sum();
-        self.argmax_of(pos, neg, neg_score_total, usize::MAX)
-            .expect("every negative above the cut is present")
+            .sum()
     }
 
     /// The argmax from the positives and the negatives above the rank-0 cut (`neg`, any order)
@@ -292,14 +296,6 @@ impl<'a> Problem<'a> {
         let np = self.pos_rows.len();
         let hint = self.top_hint.load(std::sync::atomic::Ordering::Relaxed);
         let k = 4 * (4 * np).max(1024).max(2 * hint);
-        let sum = |s: &[f64]| -> f64 {
-            s.par_chunks(CHUNK)
-                .zip(self.labels.par_chunks(CHUNK))
-                .map(|(s, l)| s.iter().zip(l).filter(|x| !*x.1).map(|x| x.0).sum::<f64>())
-                .collect::<Vec<f64>>()
-                .iter()
-                .sum()
-        };
         let mut lows: Vec<f64> = (0..self.rows.len())
             .filter(|&k| !self.labels[k])
             .map(|k| sa[k].min(sb[k]))
@@ -327,7 +323,7 @@ impl<'a> Problem<'a> {
             trusted: k,
             pos,
             neg,
-            totals: (sum(sa), sum(sb)),
+            totals: (self.negative_sum(sa), self.negative_sum(sb)),
         }
     }
 }
@@ -410,6 +406,19 @@ impl Problem<'_> {
     }
 }
 
+/// Σ_k α_k g_k: the w of a dual solution.
+fn combine<'g>(alpha: &[f64], planes: impl Iterator<Item = &'g [f64]>, dim: usize) -> Vec<f64> {
+    let mut w = vec![0.0; dim];
+    for (a, g) in alpha.iter().zip(planes) {
+        if *a > 0.0 {
+            for (wj, gj) in w.iter_mut().zip(g) {
+                *wj += a * gj;
+            }
+        }
+    }
+    w
+}
+
 /// `a + t·(b − a)` elementwise.
 fn lerp(a: &[f64], b: &[f64], t: f64) -> Vec<f64> {
     a.iter().zip(b).map(|(x, y)| x + t * (y - x)).collect()
@@ -428,18 +437,8 @@ fn lerp_par(a: &[f64], b: &[f64], t: f64) -> Vec<f64> {
 }
 
 /// Train on `rows` of `m` (labels `y` indexed by row), standardised by `st`, at `s.c`.
-///
-/// # Errors
-/// Never at present (kept for solver failures).
-pub fn train(
-    m: &Matrix,
-    y: &[bool],
-    rows: &[u32],
-    st: &Standardiser,
-    s: &SsvmSettings,
-) -> Result<SsvmFit, String> {
-    let mut fits = train_path(m, y, rows, st, s, &[s.c])?;
-    Ok(fits.remove(0))
+pub fn train(m: &Matrix, y: &[bool], rows: &[u32], st: &Standardiser, s: &SsvmSettings) -> SsvmFit {
+    train_path(m, y, rows, st, s, &[s.c]).remove(0)
 }
 
 /// Train at every C of `cs` (each to its own gap ε), returned in the order given.
@@ -448,9 +447,6 @@ pub fn train(
 /// cutting planes are lower bounds of R whatever C is, so the working set carries over (its α
 /// rescaled to the new C, a feasible start), and the previous solution is the starting w_b. The
 /// planes that pin R near w = 0 — most of the work at small C — are then found once.
-///
-/// # Errors
-/// Never at present (kept for solver failures).
 pub fn train_path(
     m: &Matrix,
     y: &[bool],
@@ -458,7 +454,7 @@ pub fn train_path(
     st: &Standardiser,
     s: &SsvmSettings,
     cs: &[f64],
-) -> Result<Vec<SsvmFit>, String> {
+) -> Vec<SsvmFit> {
     let dim = m.d + 1;
     let pr = Problem::new(m, y, rows, st, s.loss);
     let pos_total = row_sum(m, &pr.pos_rows);
@@ -474,7 +470,7 @@ pub fn train_path(
     let risk_at_zero = found.risk;
     let mut risk_b = found.risk;
     let mut time_argmax_s = t1.elapsed().as_secs_f64();
-    let mut ws = WorkingSetDual::new(cs.first().copied().unwrap_or(1.0));
+    let mut ws = WorkingSetDual::new(order.first().map_or(1.0, |&i| cs[i]));
     let mut planes: Vec<(Vec<f64>, u32)> = Vec::new(); // (g, iterations idle)
     let mut fits: Vec<Option<SsvmFit>> = vec![None; cs.len()];
     for &ci in &order {
@@ -488,12 +484,9 @@ pub fn train_path(
         let mut p_b = primal(&w_b, risk_b);
         let mut iterates = Vec::new();
         let (mut step, mut time_score_s, mut qp_steps, mut time_qp_s) = (0.0, 0.0, 0u32, 0.0);
+        let mut time_plane_s = 0.0;
         let mut iteration = 0u32;
         let stop = loop {
-            // The plane at the current cutting point (its labelling is in `found`).
-            let t2 = Instant::now();
-            let g = pr.plane(&found, &pos_total, &neg_total);
-            let time_plane_s = t2.elapsed().as_secs_f64();
             let dual = ws.objective();
             let gap = (p_b - dual) / c;
             if trace {
@@ -528,6 +521,10 @@ pub fn train_path(
                 break Stop::StoppedAtCap;
             }
             iteration += 1;
+            // The plane at the current cutting point (its labelling is in `found`).
+            let t2 = Instant::now();
+            let g = pr.plane(&found, &pos_total, &neg_total);
+            time_plane_s = t2.elapsed().as_secs_f64();
             // 1. The working-set model's minimiser.
             let t3 = Instant::now();
             let mut row: Vec<f64> = planes.iter().map(|p| dot(&p.0, &g)).collect();
@@ -537,14 +534,7 @@ pub fn train_path(
             // An inexact working-set solve only weakens the bound D (still valid) and w_t.
             let (steps, _) = ws.solve(1e-2 * s.epsilon, 200_000);
             qp_steps = steps as u32;
-            let mut w_t = vec![0.0; dim];
-            for (a, p) in ws.alpha().iter().zip(&planes) {
-                if *a > 0.0 {
-                    for (wj, gj) in w_t.iter_mut().zip(&p.0) {
-                        *wj += a * gj;
-                    }
-                }
-            }
+            let w_t = combine(ws.alpha(), planes.iter().map(|p| p.0.as_slice()), dim);
             // Idle planes (α exactly 0) leave after `drop_after` iterations; never the newest.
             let keep: Vec<bool> = ws
                 .alpha()
@@ -596,7 +586,7 @@ pub fn train_path(
             primal_at_zero: c * risk_at_zero,
         });
     }
-    Ok(fits.into_iter().flatten().collect())
+    fits.into_iter().flatten().collect()
 }
 
 /// OCAS's cutting point: this far from the best point towards the working-set solution.
@@ -729,7 +719,7 @@ mod tests {
                 drop_after: [1000, 1, 5][case % 3],
             };
             let all: Vec<u32> = (0..n as u32).collect();
-            let fit = train(&m, &y, &all, &st, &settings).unwrap();
+            let fit = train(&m, &y, &all, &st, &settings);
             assert_eq!(fit.stop, Stop::Converged);
             let last = fit.iterates.last().unwrap();
             let z: Vec<Vec<f64>> = rows
@@ -798,12 +788,7 @@ mod tests {
                 .map(|a| planes.iter().map(|b| dot(a, b)).collect())
                 .collect();
             let sol = crate::learn::qp::cutting_plane_dual(&gram, &deltas, c).unwrap();
-            w = vec![0.0; dim];
-            for (a, g) in sol.x.iter().zip(&planes) {
-                for (wj, gj) in w.iter_mut().zip(g) {
-                    *wj += a * gj;
-                }
-            }
+            w = combine(&sol.x, planes.iter().map(Vec::as_slice), dim);
         }
         panic!("the reference did not converge");
     }
@@ -832,7 +817,7 @@ mod tests {
             max_iterations: 5000,
             ..SsvmSettings::default()
         };
-        let path = train_path(&m, &y, &all, &st, &s, &cs).unwrap();
+        let path = train_path(&m, &y, &all, &st, &s, &cs);
         for (fit, &c) in path.iter().zip(&cs) {
             assert_eq!(fit.stop, Stop::Converged, "C = {c}");
             let ours = fit.solution().primal;
@@ -844,7 +829,7 @@ mod tests {
             );
             assert!(ours <= fit.primal_at_zero + 1e-9);
             // Cold (one C) and warm (the path) agree to the same certificate.
-            let cold = train(&m, &y, &all, &st, &SsvmSettings { c, ..s.clone() }).unwrap();
+            let cold = train(&m, &y, &all, &st, &SsvmSettings { c, ..s.clone() });
             assert!((cold.solution().primal - ours).abs() <= c * eps * (1.0 + 1e-9));
         }
     }
@@ -869,7 +854,7 @@ mod tests {
             c: 100.0,
             ..SsvmSettings::default()
         };
-        let a = train(&m, &y, &all, &st, &s).unwrap();
+        let a = train(&m, &y, &all, &st, &s);
         let best = a.iterates.iter().map(|i| i.train_f1).fold(0.0, f64::max);
         assert!(best > 0.8, "training F1 {best}");
         // Same result on one thread.
@@ -877,7 +862,7 @@ mod tests {
             .num_threads(1)
             .build()
             .unwrap();
-        let b = pool.install(|| train(&m, &y, &all, &st, &s).unwrap());
+        let b = pool.install(|| train(&m, &y, &all, &st, &s));
         assert_eq!(a.iterates.len(), b.iterates.len());
         for (x, z) in a.iterates.iter().zip(&b.iterates) {
             assert_eq!(x.w, z.w);

@@ -25,4 +25,8 @@ eval "$(bash scripts/azurite-up.sh)"
 if [ "$(id -u)" = 0 ]; then
     bash scripts/slurm-up.sh >/dev/null
 fi
-cargo test --workspace --locked
+# The release profile, as the README's first command builds: the dependencies it compiled are
+# reused, so on a fresh machine this compiles only affmap's own test targets and the test-only
+# dependencies — as long as the two builds unify features alike, which this checks first.
+bash scripts/check-feature-unification.sh
+cargo test --workspace --locked --release

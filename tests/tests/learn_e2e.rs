@@ -13,9 +13,11 @@ use std::path::{Path, PathBuf};
 use arrow::array::AsArray;
 use common::{affmap, jobs, ran, text};
 use stages::learn::data::{FeatureGroups, load_examples};
+use stages::learn::methods::ThresholdRule;
 use stages::learn::metrics::prf_at;
 use stages::learn::split::{SplitFile, read_positives};
 use stages::learn::train::Model;
+use stages::synth::room::Affordance;
 
 fn run_json(dir: &Path, extra: &[&str]) -> serde_json::Value {
     let mut args = vec!["run", "ci_learn.toml", "--json", "-q"];
@@ -201,7 +203,8 @@ fn learning_pipeline_end_to_end() {
             assert_eq!(st.status, stages::learn::ssvm::Stop::Converged, "{c:?}");
             assert!(st.gap <= m.params.epsilon && st.primal <= st.primal_at_zero + 1e-9);
         }
-        assert!(m.trace.len() >= 2);
+        // (One entry where the zero plane certifies w = 0 at once, at every C.)
+        assert!(!m.trace.is_empty());
         let last = &m.trace.last().unwrap().it;
         assert!(last.gap <= m.params.epsilon);
         // Both operating points, each with its own selection.
@@ -334,6 +337,28 @@ fn learning_pipeline_end_to_end() {
         assert!(md.contains(part), "{part} missing from report.md");
     }
     assert!(html.contains("S-SVM solutions") && html.contains("Protocol and deviations"));
+    // The paired comparison: one row per other stage, its cells the paired bootstrap of the
+    // pooled tuned-point F1 over the same test rooms.
+    assert!(
+        md.contains("## Paired comparison with the S-SVM") && html.contains("Paired comparison")
+    );
+    let tuned_scenes = |name: &str| -> Vec<stages::learn::evaluate::SceneCounts> {
+        ev.folds
+            .iter()
+            .filter(|f| f.name == name && f.affordance == Affordance::SittingWorking)
+            .flat_map(|f| f.points[ThresholdRule::ValidationF1.index()].scenes.clone())
+            .collect()
+    };
+    for other in ["svm", "svm_c1", "zsvm", "gaussian"] {
+        let p = stages::learn::evaluate::paired_f1(&tuned_scenes("ssvm"), &tuned_scenes(other))
+            .expect("the same test rooms");
+        let line = md
+            .lines()
+            .find(|l| l.starts_with(&format!("| ssvm | {other} |")))
+            .unwrap_or_else(|| panic!("no paired row against {other}"));
+        let cell = format!("{:+.2} [{:+.2}, {:+.2}]", p.delta, p.ci[0], p.ci[1]);
+        assert!(line.contains(&cell), "{line} lacks {cell}");
+    }
     let prov: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(rep.join("provenance.json")).unwrap())
             .unwrap();

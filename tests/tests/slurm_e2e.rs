@@ -73,12 +73,31 @@ fn wait(ids: &[String], limit: Duration) -> Vec<String> {
     states
 }
 
+/// The demo with every learning grid cut to one C (and the S-SVM to ε = 0.05): every stage,
+/// task and artefact kind is still there, but the test runs the demo's learning twice (on the
+/// cluster and in one process), and the full grids made it most of the suite's time.
+fn lighter_learning(demo: &str) -> String {
+    let mut out = String::new();
+    for line in demo.lines() {
+        let mut l = line.to_owned();
+        if let Some(start) = l.find("c_grid = [") {
+            let open = start + "c_grid = ".len();
+            let close = open + l[open..].find(']').unwrap();
+            l.replace_range(open..=close, "[1.0]");
+        }
+        out.push_str(&l.replace("epsilon = 0.01", "epsilon = 0.05"));
+        out.push('\n');
+    }
+    assert!(out != demo && out.contains("c_grid = [1.0]"), "{out}");
+    out
+}
+
 #[test]
 fn the_demo_as_slurm_job_arrays_into_s3_equals_a_single_process_run() {
     slurm_up();
     let ws = common::Workspace::new();
     let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let demo = std::fs::read_to_string(repo.join("configs/demo.toml")).unwrap();
+    let demo = lighter_learning(&std::fs::read_to_string(repo.join("configs/demo.toml")).unwrap());
     ws.write("configs/demo.toml", &demo);
     let url = s3_url("slurm-demo");
 

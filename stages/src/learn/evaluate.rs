@@ -183,34 +183,97 @@ pub struct PointSummary {
 /// Bootstrap resamples of the per-scene interval.
 pub const BOOTSTRAP_RESAMPLES: u32 = 2000;
 
+/// F1 of the test counts of `scenes[i]` for the given indices, pooled.
+fn pooled_f1_of(scenes: &[SceneCounts], idx: impl Iterator<Item = usize>) -> f64 {
+    let (mut tp, mut fp, mut fn_) = (0, 0, 0);
+    for i in idx {
+        tp += scenes[i].tp;
+        fp += scenes[i].fp;
+        fn_ += scenes[i].fn_;
+    }
+    Prf::from_table(tp, fp, fn_).f1
+}
+
+/// [`BOOTSTRAP_RESAMPLES`] resamples (with replacement) of `n` scenes, the same for every call
+/// (a fixed seed), so two models' intervals resample the same rooms.
+fn bootstrap_resamples(n: usize) -> impl Iterator<Item = Vec<usize>> {
+    let mut rng = crate::synth::rng::Rng::new(0xb007);
+    (0..BOOTSTRAP_RESAMPLES).map(move |_| (0..n).map(|_| rng.below(n as u64) as usize).collect())
+}
+
+/// The 2.5 % and 97.5 % percentiles of `v` (sorted here).
+fn interval95(mut v: Vec<f64>) -> [f64; 2] {
+    v.sort_unstable_by(f64::total_cmp);
+    let q = |p: f64| v[((p * (v.len() - 1) as f64).round() as usize).min(v.len() - 1)];
+    [q(0.025), q(0.975)]
+}
+
 /// The pooled F1 and its 95 % percentile bootstrap interval over scenes (deterministic: a
 /// fixed seed).
 pub fn pooled_f1_ci(scenes: &[SceneCounts]) -> (f64, [f64; 2]) {
-    let f1 = |tp: u64, fp: u64, fn_: u64| Prf::from_table(tp, fp, fn_).f1;
-    let sum = |idx: &mut dyn Iterator<Item = usize>| {
-        let (mut tp, mut fp, mut fn_) = (0, 0, 0);
-        for i in idx {
-            tp += scenes[i].tp;
-            fp += scenes[i].fp;
-            fn_ += scenes[i].fn_;
-        }
-        f1(tp, fp, fn_)
-    };
     let n = scenes.len();
-    let point = sum(&mut (0..n));
+    let point = pooled_f1_of(scenes, 0..n);
     if n < 2 {
         return (point, [point, point]);
     }
-    let mut rng = crate::synth::rng::Rng::new(0xb007);
-    let mut v: Vec<f64> = (0..BOOTSTRAP_RESAMPLES)
-        .map(|_| {
-            let picks: Vec<usize> = (0..n).map(|_| rng.below(n as u64) as usize).collect();
-            sum(&mut picks.into_iter())
-        })
+    let v = bootstrap_resamples(n)
+        .map(|picks| pooled_f1_of(scenes, picks.into_iter()))
         .collect();
-    v.sort_unstable_by(f64::total_cmp);
-    let q = |p: f64| v[((p * (v.len() - 1) as f64).round() as usize).min(v.len() - 1)];
-    (point, [q(0.025), q(0.975)])
+    (point, interval95(v))
+}
+
+/// Two models compared on the same test scenes: the difference of their pooled F1 with a
+/// paired bootstrap (both resampled with the same rooms, so room difficulty cancels).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PairedF1 {
+    /// Pooled F1 of the first model minus the second's.
+    pub delta: f64,
+    /// 95 % percentile interval of the difference over room resamples.
+    pub ci: [f64; 2],
+    /// The share of resamples in which the first model's pooled F1 is higher.
+    pub first_better: f64,
+    /// Test scenes compared.
+    pub scenes: usize,
+}
+
+/// [`PairedF1`] of `a` against `b`; `None` unless both hold the same test scenes (by name,
+/// each once) — models of different splits are not paired.
+pub fn paired_f1(a: &[SceneCounts], b: &[SceneCounts]) -> Option<PairedF1> {
+    let mut b_sorted: Vec<&SceneCounts> = b.iter().collect();
+    b_sorted.sort_by(|x, y| x.scene.cmp(&y.scene));
+    let mut a_sorted: Vec<&SceneCounts> = a.iter().collect();
+    a_sorted.sort_by(|x, y| x.scene.cmp(&y.scene));
+    let same = a_sorted.len() == b_sorted.len()
+        && a_sorted
+            .iter()
+            .zip(&b_sorted)
+            .all(|(x, y)| x.scene == y.scene)
+        && a_sorted.windows(2).all(|w| w[0].scene != w[1].scene);
+    if !same || a_sorted.is_empty() {
+        return None;
+    }
+    let a: Vec<SceneCounts> = a_sorted.into_iter().cloned().collect();
+    let b: Vec<SceneCounts> = b_sorted.into_iter().cloned().collect();
+    let n = a.len();
+    let delta = pooled_f1_of(&a, 0..n) - pooled_f1_of(&b, 0..n);
+    if n < 2 {
+        return Some(PairedF1 {
+            delta,
+            ci: [delta, delta],
+            first_better: f64::from(u8::from(delta > 0.0)),
+            scenes: n,
+        });
+    }
+    let d: Vec<f64> = bootstrap_resamples(n)
+        .map(|p| pooled_f1_of(&a, p.iter().copied()) - pooled_f1_of(&b, p.into_iter()))
+        .collect();
+    let first_better = d.iter().filter(|x| **x > 0.0).count() as f64 / d.len() as f64;
+    Some(PairedF1 {
+        delta,
+        ci: interval95(d),
+        first_better,
+        scenes: n,
+    })
 }
 
 /// One method × affordance over its folds.
@@ -807,4 +870,70 @@ fn write_tables(
         )),
     ];
     write_parquet(&out.join("detections.parquet"), schema, cols)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn counts(v: &[(u64, u64, u64)]) -> Vec<SceneCounts> {
+        v.iter()
+            .enumerate()
+            .map(|(i, &(tp, fp, fn_))| SceneCounts {
+                scene: format!("room_{i:02}"),
+                tp,
+                fp,
+                fn_,
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_paired_bootstrap_cancels_room_difficulty() {
+        // Rooms from easy to hard; `a` is a little better than `b` in every room.
+        let a = counts(&[
+            (40, 10, 10),
+            (30, 30, 30),
+            (5, 40, 40),
+            (20, 15, 20),
+            (2, 30, 30),
+        ]);
+        let b = counts(&[
+            (38, 12, 12),
+            (28, 32, 32),
+            (4, 41, 41),
+            (18, 17, 22),
+            (1, 31, 31),
+        ]);
+        let p = paired_f1(&a, &b).expect("same rooms");
+        let (fa, ia) = pooled_f1_ci(&a);
+        let (fb, ib) = pooled_f1_ci(&b);
+        assert!((p.delta - (fa - fb)).abs() < 1e-12);
+        assert_eq!(p.scenes, 5);
+        // Unpaired, the two intervals overlap; paired, the difference is clearly positive.
+        assert!(ia[0] < ib[1] && ib[0] < ia[1], "{ia:?} {ib:?}");
+        assert!(p.ci[0] > 0.0, "{p:?}");
+        assert!((p.first_better - 1.0).abs() < 1e-12);
+        // Scene order does not matter; a model against itself differs by exactly 0.
+        let mut rev = b.clone();
+        rev.reverse();
+        assert_eq!(paired_f1(&a, &rev), Some(p));
+        let same = paired_f1(&a, &a).unwrap();
+        assert_eq!(
+            (same.delta, same.ci, same.first_better),
+            (0.0, [0.0, 0.0], 0.0)
+        );
+    }
+
+    #[test]
+    fn models_of_different_rooms_are_not_paired() {
+        let a = counts(&[(1, 1, 1), (2, 2, 2)]);
+        let mut b = a.clone();
+        b[1].scene = "elsewhere".into();
+        assert_eq!(paired_f1(&a, &b), None);
+        assert_eq!(paired_f1(&a, &a[..1]), None);
+        let twice = [a[0].clone(), a[0].clone()];
+        assert_eq!(paired_f1(&twice, &twice), None);
+        assert_eq!(paired_f1(&[], &[]), None);
+    }
 }

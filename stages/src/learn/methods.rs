@@ -30,6 +30,7 @@ use serde::{Deserialize, Serialize};
 use super::contingency::TableLoss;
 use super::data::{Examples, Matrix, RawLinear, Standardiser};
 use super::dcd::{self, DcdSettings};
+use super::logistic;
 use super::metrics::{Prf, best_f1_threshold, prf_at};
 use super::ssvm::{self, Iterate, SsvmSettings, Stop, dot};
 use crate::synth::rng::Rng;
@@ -52,11 +53,14 @@ pub enum Method {
     DifferentCost,
     /// The Gaussian likelihood model.
     Gaussian,
+    /// L2-regularised logistic regression: the plug-in route (a probability estimate with the
+    /// F1-best threshold). Not in the papers.
+    LogisticRegression,
 }
 
 impl Method {
     /// Every method, in report order.
-    pub const ALL: [Method; 7] = [
+    pub const ALL: [Method; 8] = [
         Method::SsvmF1,
         Method::LinearSvmTuned,
         Method::RandomUndersampling,
@@ -64,6 +68,7 @@ impl Method {
         Method::ZSvm,
         Method::DifferentCost,
         Method::Gaussian,
+        Method::LogisticRegression,
     ];
     /// The snake_case name.
     pub fn name(self) -> &'static str {
@@ -75,14 +80,16 @@ impl Method {
             Method::ZSvm => "z_svm",
             Method::DifferentCost => "different_cost",
             Method::Gaussian => "gaussian",
+            Method::LogisticRegression => "logistic_regression",
         }
     }
     /// The default threshold rule.
     pub fn default_threshold(self) -> ThresholdRule {
         match self {
-            Method::SsvmF1 | Method::LinearSvmTuned | Method::Gaussian => {
-                ThresholdRule::ValidationF1
-            }
+            Method::SsvmF1
+            | Method::LinearSvmTuned
+            | Method::Gaussian
+            | Method::LogisticRegression => ThresholdRule::ValidationF1,
             _ => ThresholdRule::Zero,
         }
     }
@@ -261,6 +268,7 @@ impl MethodParams {
                 FocusedResampling,
                 ZSvm,
                 DifferentCost,
+                LogisticRegression,
             ],
         )?;
         grid(
@@ -334,6 +342,7 @@ impl MethodParams {
         self.c_grid.clone().unwrap_or_else(|| match m {
             Method::SsvmF1 => vec![0.01, 0.1, 1.0, 10.0, 100.0, 1000.0],
             Method::Gaussian => vec![],
+            Method::LogisticRegression => vec![0.001, 0.01, 0.1, 1.0, 10.0, 100.0],
             _ => vec![0.01, 0.1, 1.0],
         })
     }
@@ -684,6 +693,35 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
                 })
                 .collect()
         }
+        Method::LogisticRegression => {
+            // Increasing C, each fit warm-started from the previous solution (each pass over
+            // the rows is parallel); candidates stay in grid order.
+            let cs = p.c_grid(method);
+            let mut order: Vec<usize> = (0..cs.len()).collect();
+            order.sort_by(|&a, &b| cs[a].total_cmp(&cs[b]).then(a.cmp(&b)));
+            let mut out: Vec<Option<LinearCandidate>> = (0..cs.len()).map(|_| None).collect();
+            let mut prev: Option<Vec<f64>> = None;
+            for k in order {
+                let t = Instant::now();
+                let settings = logistic::LogisticSettings {
+                    c: cs[k],
+                    epsilon: LOGISTIC_EPSILON,
+                    max_iterations: LOGISTIC_MAX_NEWTON,
+                };
+                let fit =
+                    logistic::train_from(m, &f.ex.y, f.train, f.st, &settings, prev.as_deref());
+                prev = Some(fit.w.clone());
+                out[k] = Some(LinearCandidate {
+                    hyper: hy(&[("c", cs[k])]),
+                    w: fit.w,
+                    secs: t.elapsed().as_secs_f64(),
+                    converged: fit.converged,
+                    iterations: fit.iterations,
+                    ssvm: None,
+                });
+            }
+            out.into_iter().flatten().collect()
+        }
         Method::ZSvm => p
             .c_grid(method)
             .par_iter()
@@ -713,6 +751,12 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
     };
     select_linear(linear, f, rule, &yv)
 }
+
+/// Logistic regression stops when ‖∇f‖ ≤ this × ‖∇f(0)‖ (liblinear's primal solvers stop at
+/// 10⁻²-scaled tolerances; F1 needs only the ranking, which has settled well before this).
+const LOGISTIC_EPSILON: f64 = 1e-4;
+/// Logistic regression's Newton-step cap.
+const LOGISTIC_MAX_NEWTON: u32 = 100;
 
 /// Hyper-parameters of `chosen` at an edge of their grid (grids of one value have no edge).
 fn grid_edges(all: &[&BTreeMap<String, f64>], chosen: &BTreeMap<String, f64>) -> Vec<String> {

@@ -9,6 +9,7 @@ pub mod contingency;
 pub mod data;
 pub mod dcd;
 pub mod evaluate;
+pub mod logistic;
 pub mod methods;
 pub mod metrics;
 pub mod qp;

@@ -406,6 +406,74 @@ impl Problem<'_> {
     }
 }
 
+impl Problem<'_> {
+    /// One cutting plane that holds all of R's subdifferential at w = 0, when the loss is an
+    /// F_β loss. At w = 0 every score ties and every labelling with no true positive attains
+    /// R(0) = Δ = 1, so ∂R(0) contains g(λ) = 2·scale·(Σ_pos z − Σ_neg λ_i z_i) for every
+    /// λ ∈ [0, 1]^{n₋} (λ_i: the probability that negative i is labelled positive, a product
+    /// distribution over those labellings; g(λ) is the mixture of their planes, itself a valid
+    /// plane with Δ = 1). Its minimum-norm element, by projected coordinate descent on the
+    /// box-constrained least squares min ‖Σ_pos z − Σ λ_i z_i‖², bounds the primal from below
+    /// by C − ½C²‖g‖² at once (descent runs until ‖g‖² ≤ `target`): where w = 0 is optimal (or nearly), the gap closes in one
+    /// iteration instead of the hundreds of single-labelling planes it takes to rebuild this
+    /// mixture. `None` for other losses or when R(0) ≠ 1.
+    fn zero_plane(&self, pos_total: &[f64], risk_at_zero: f64, target: f64) -> Option<Vec<f64>> {
+        if !matches!(self.loss, TableLoss::FBeta { .. })
+            || self.pos_rows.is_empty()
+            || (risk_at_zero - 1.0).abs() > 1e-12
+        {
+            return None;
+        }
+        let (m, st, d) = (self.m, self.st, self.m.d);
+        let np = self.pos_rows.len() as f64;
+        // r = Σ_pos z − Σ λ_i z_i, from λ = 0.
+        let mut r: Vec<f64> = (0..d)
+            .map(|j| (pos_total[j] - np * st.mean[j]) * st.inv_std[j])
+            .collect();
+        r.push(np);
+        let mut lambda = vec![0.0f64; self.neg_rows.len()];
+        let mut z = vec![0.0; d + 1];
+        let mut norm2 = dot(&r, &r);
+        let start = norm2;
+        // ‖g‖² = (2·scale)²·‖r‖² ≤ target closes the gap at w = 0 to ½·C·target.
+        let target_r = target / (2.0 * self.scale).powi(2);
+        let mut sweeps = 0;
+        while sweeps < ZERO_PLANE_SWEEPS && norm2 > target_r {
+            sweeps += 1;
+            for (l, &i) in lambda.iter_mut().zip(&self.neg_rows) {
+                st.z_into(m.row(i as usize), &mut z);
+                let q = dot(&z, &z);
+                let next = (*l + dot(&r, &z) / q).clamp(0.0, 1.0);
+                let step = next - *l;
+                if step != 0.0 {
+                    for (rj, zj) in r.iter_mut().zip(&z) {
+                        *rj -= step * zj;
+                    }
+                    *l = next;
+                }
+            }
+            let now = dot(&r, &r);
+            let gain = norm2 - now;
+            norm2 = now;
+            if gain <= 1e-6 * start {
+                break;
+            }
+        }
+        if std::env::var_os("AFFMAP_SSVM_TRACE").is_some() {
+            eprintln!(
+                "zero plane: {sweeps} sweeps, |g|² {:.3e} (target {target:.3e})",
+                norm2 * (2.0 * self.scale).powi(2)
+            );
+        }
+        Some(r.iter().map(|x| 2.0 * self.scale * x).collect())
+    }
+}
+
+/// Sweeps of the coordinate descent behind [`Problem::zero_plane`] (each one pass over the
+/// training negatives; it stops earlier at its target or once a sweep gains < 10⁻⁶ of the
+/// start).
+const ZERO_PLANE_SWEEPS: usize = 100;
+
 /// Σ_k α_k g_k: the w of a dual solution.
 fn combine<'g>(alpha: &[f64], planes: impl Iterator<Item = &'g [f64]>, dim: usize) -> Vec<f64> {
     let mut w = vec![0.0; dim];
@@ -472,6 +540,15 @@ pub fn train_path(
     let mut time_argmax_s = t1.elapsed().as_secs_f64();
     let mut ws = WorkingSetDual::new(order.first().map_or(1.0, |&i| cs[i]));
     let mut planes: Vec<(Vec<f64>, u32)> = Vec::new(); // (g, iterations idle)
+    let t0 = Instant::now();
+    // A gap of at most ε/10 at w = 0 for the largest C.
+    let c_max = cs.iter().copied().fold(0.0, f64::max);
+    if let Some(g0) = pr.zero_plane(&pos_total, risk_at_zero, 0.2 * s.epsilon / c_max) {
+        ws.push(1.0, &[dot(&g0, &g0)]);
+        ws.solve(1e-2 * s.epsilon, 200_000);
+        planes.push((g0, 0));
+    }
+    time_argmax_s += t0.elapsed().as_secs_f64();
     let mut fits: Vec<Option<SsvmFit>> = vec![None; cs.len()];
     for &ci in &order {
         let c = cs[ci];
@@ -867,5 +944,57 @@ mod tests {
         for (x, z) in a.iterates.iter().zip(&b.iterates) {
             assert_eq!(x.w, z.w);
         }
+    }
+
+    #[test]
+    fn the_zero_plane_is_a_valid_cut_and_certifies_an_uninformative_problem_at_once() {
+        // Labels independent of the features: w = 0 is (nearly) optimal at every C.
+        let mut rng = Rng::new(21);
+        let n = 4000;
+        let rows: Vec<Vec<f32>> = (0..n)
+            .map(|_| (0..4).map(|_| rng.normal() as f32).collect())
+            .collect();
+        let y: Vec<bool> = (0..n).map(|_| rng.chance(0.02)).collect();
+        let m = Matrix::from_rows(&rows);
+        let all: Vec<u32> = (0..n as u32).collect();
+        let st = Standardiser::fit(&m, &all);
+        let pr = Problem::new(&m, &y, &all, &st, TableLoss::F1);
+        let pos_total = row_sum(&m, &pr.pos_rows);
+        let r0 = pr.most_violated(&vec![0.0; n]).risk;
+        assert!((r0 - 1.0).abs() < 1e-12, "R(0) = {r0}");
+        let g0 = pr
+            .zero_plane(&pos_total, r0, 1e-8)
+            .expect("an F1 loss with R(0) = 1");
+        // A valid cut: R(w) ≥ 1 − w·g0 for any w (R is computed exactly by the argmax).
+        for k in 0..50 {
+            let w: Vec<f64> = (0..5)
+                .map(|_| rng.normal() * 0.3 * (1 + k % 5) as f64)
+                .collect();
+            let sc = RawLinear::from_standardised(&w, &st).scores(&m, &all);
+            let r = pr.most_violated(&sc).risk;
+            assert!(r >= 1.0 - dot(&w, &g0) - 1e-9, "R(w) = {r} below the cut");
+        }
+        // It closes the gap at w = 0 without a single further plane at small and large C.
+        for c in [0.1, 10.0] {
+            let fit = train(
+                &m,
+                &y,
+                &all,
+                &st,
+                &SsvmSettings {
+                    c,
+                    epsilon: 1e-3,
+                    ..SsvmSettings::default()
+                },
+            );
+            let sol = fit.solution();
+            assert_eq!(fit.stop, Stop::Converged);
+            assert!(sol.iteration <= 1, "C = {c}: {} iterations", sol.iteration);
+            assert!(sol.primal <= fit.primal_at_zero + 1e-12);
+        }
+        // Not for the error rate: there Δ varies over the no-true-positive labellings.
+        let er = Problem::new(&m, &y, &all, &st, TableLoss::ErrorRate);
+        let r_er = er.most_violated(&vec![0.0; n]).risk;
+        assert!(er.zero_plane(&pos_total, r_er, 1e-8).is_none());
     }
 }

@@ -174,7 +174,7 @@ pub struct Train {
 
 impl Stage for Train {
     const KIND: &'static str = "train";
-    const VERSION: u32 = 4;
+    const VERSION: u32 = 6;
     const MODE: Mode = Mode::DatasetWide;
     type Params = MethodParams;
 

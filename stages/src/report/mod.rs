@@ -30,7 +30,7 @@ use serde::{Deserialize, Serialize};
 
 use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
-use crate::learn::evaluate::{Evaluation, MeanStd};
+use crate::learn::evaluate::{Evaluation, MeanStd, SceneCounts, paired_f1};
 use crate::learn::methods::{Method, ThresholdRule};
 use crate::learn::split::SplitFile;
 use crate::synth::room::Affordance;
@@ -457,6 +457,9 @@ impl Stage for Report {
         }
         let t3 = table(&mut md, &header, &t3_rows);
         let t3 = format!("<p>{}</p>{t3}", esc(t3_intro));
+        let (paired_md, paired_html) = paired_section(&ev);
+        md.push_str(&paired_md);
+        let t3 = format!("{t3}{paired_html}");
         // The S-SVM's solutions.
         let (conv_md, conv_html) = convergence_section(&ev);
         md.push_str(&conv_md);
@@ -884,6 +887,11 @@ fn formulation(m: Method) -> &'static str {
             "per-joint Gaussian likelihood of distances on positives × collision probability \
              (the object-search paper's eqs. 6–7); no training beyond the fit"
         }
+        Method::LogisticRegression => {
+            "L2-regularised logistic regression (truncated Newton), one cost C: the plug-in \
+             route to F1 (a probability estimate, thresholded where validation F1 is best; \
+             Koyejo et al. 2014, Narasimhan et al. 2014). Not in the papers"
+        }
     }
 }
 
@@ -923,10 +931,17 @@ fn protocol_section(
             ev.features
         ),
         format!(
-            "**Labels**: a pose is positive if it lies within {} m and {:.3} rad of a labelled pose \
-             box. Folds: k = {} grouped by scene and stratified, validation rooms held out of each \
-             training part for every selection (C, ratios, z, thresholds).",
-            split.params.position_tol_m, split.params.theta_tol_rad, split.params.k
+            "**Labels**: a pose is positive if its torso lies in a labelled box widened by {} m \
+             on each side and its heading in the box's own θ range{}. Folds: k = {} grouped by \
+             scene and stratified, validation rooms held out of each training part for every \
+             selection (C, ratios, z, thresholds).",
+            split.params.position_tol_m,
+            if split.params.theta_tol_rad > 0.0 {
+                format!(" widened by {:.3} rad", split.params.theta_tol_rad)
+            } else {
+                String::new()
+            },
+            split.params.k
         ),
         "**Thresholds**: every method is reported at both operating points (the paper's score > 0, and the validation-tuned threshold), each with its own validation-selected hyper-parameters; the primary point is the method's `threshold` rule.".to_owned(),
         "**Statistics**: sample standard deviation over folds (n − 1); 95 % bootstrap intervals over test rooms of the pooled F1.".to_owned(),
@@ -950,6 +965,9 @@ fn protocol_section(
             let bad = fr.iter().filter(|f| !f.converged).count();
             let rule = fr.first().map_or("—", |f| rule_label(f.rule));
             let mut form = formulation(*m).to_owned();
+            if !form.ends_with('.') {
+                form.push('.');
+            }
             if let Some(f) = fr.first() {
                 match &f.expand {
                     Some(e) => {
@@ -1028,6 +1046,81 @@ fn table(md: &mut String, header: &[&str], rows: &[Vec<String>]) -> String {
     html.push_str("</table>");
     md.push('\n');
     html
+}
+
+/// Every S-SVM stage against every other stage, per affordance, at the validation-tuned
+/// point (the one rule every method has): the pooled-F1 difference on the same test rooms with
+/// a paired bootstrap interval, and the folds the S-SVM wins.
+fn paired_section(ev: &Evaluation) -> (String, String) {
+    let tuned = |name: &str, a: Affordance| -> Vec<(u32, f64, Vec<SceneCounts>)> {
+        ev.folds
+            .iter()
+            .filter(|f| f.name == name && f.affordance == a)
+            .filter_map(|f| {
+                let p = f
+                    .points
+                    .iter()
+                    .find(|p| p.rule == ThresholdRule::ValidationF1)?;
+                Some((f.fold, p.test.f1, p.scenes.clone()))
+            })
+            .collect()
+    };
+    let mut rows = Vec::new();
+    for (s, _) in ev.runs.iter().filter(|(_, m)| *m == Method::SsvmF1) {
+        for (o, _) in ev.runs.iter().filter(|(o, _)| o != s) {
+            let mut row = vec![s.clone(), o.clone()];
+            for a in &ev.affordances {
+                let (fs, fo) = (tuned(s, *a), tuned(o, *a));
+                let scenes = |v: &[(u32, f64, Vec<SceneCounts>)]| -> Vec<SceneCounts> {
+                    v.iter().flat_map(|x| x.2.iter().cloned()).collect()
+                };
+                let wins = fs
+                    .iter()
+                    .filter(|(k, f1, _)| fo.iter().any(|(ko, g, _)| ko == k && f1 > g))
+                    .count();
+                row.push(match paired_f1(&scenes(&fs), &scenes(&fo)) {
+                    Some(p) => {
+                        let cell = format!(
+                            "{:+.2} [{:+.2}, {:+.2}], {wins}/{} folds",
+                            p.delta,
+                            p.ci[0],
+                            p.ci[1],
+                            fs.len()
+                        );
+                        if p.ci[0] > 0.0 || p.ci[1] < 0.0 {
+                            format!("**{cell}**")
+                        } else {
+                            cell
+                        }
+                    }
+                    None => "—".to_owned(),
+                });
+            }
+            rows.push(row);
+        }
+    }
+    let mut md = String::new();
+    if rows.is_empty() {
+        return (md, String::new());
+    }
+    let intro = "Each S-SVM stage against every other stage at the validation-tuned operating \
+         point (both with their own validation-selected hyper-parameters): the pooled test F1 \
+         of the S-SVM minus the other's, on the same test rooms, with a 95 % paired bootstrap \
+         interval (both models resampled with the same rooms, 2 000 resamples), and the folds \
+         in which the S-SVM's test F1 is higher. In bold where the interval excludes 0. With \
+         few rooms per fold the interval is wide; it is not corrected for the many \
+         comparisons.";
+    let _ = writeln!(md, "\n## Paired comparison with the S-SVM\n\n{intro}\n");
+    let mut header = vec!["S-SVM stage", "against"];
+    header.extend(ev.affordances.iter().map(|a| a.name()));
+    let html = table(&mut md, &header, &rows);
+    (
+        md,
+        format!(
+            "<h2>Paired comparison with the S-SVM</h2><p>{}</p>{html}",
+            esc(intro)
+        ),
+    )
 }
 
 /// The S-SVM's solution per affordance, fold and C: whether it converged, its gap, ξ against

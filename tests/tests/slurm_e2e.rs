@@ -73,22 +73,28 @@ fn wait(ids: &[String], limit: Duration) -> Vec<String> {
     states
 }
 
-/// The demo with every learning grid cut to one C (and the S-SVM to ε = 0.05): every stage,
-/// task and artefact kind is still there, but the test runs the demo's learning twice (on the
-/// cluster and in one process), and the full grids made it most of the suite's time.
+/// The demo with every learning grid cut to its first (smallest) C, and the S-SVM to ε = 0.05:
+/// every stage, task and artefact kind is still there, but the test runs the demo's learning
+/// twice (on the cluster and in one process), and the full grids made it most of the suite's
+/// time. (The smallest C is also the cheapest for every solver: the SVMs' coordinate descent
+/// slows with C, and the S-SVM's zero plane settles C = 0.1 at once.)
 fn lighter_learning(demo: &str) -> String {
     let mut out = String::new();
     for line in demo.lines() {
         let mut l = line.to_owned();
         if let Some(start) = l.find("c_grid = [") {
-            let open = start + "c_grid = ".len();
-            let close = open + l[open..].find(']').unwrap();
-            l.replace_range(open..=close, "[1.0]");
+            let open = start + "c_grid = [".len();
+            let close = open + l[open..].find(']').expect("a c_grid list ends on its line");
+            let first = l[open..close].split(',').next().unwrap_or("").trim().to_owned();
+            l.replace_range(open..close, &first);
         }
         out.push_str(&l.replace("epsilon = 0.01", "epsilon = 0.05"));
         out.push('\n');
     }
-    assert!(out != demo && out.contains("c_grid = [1.0]"), "{out}");
+    assert!(
+        out != demo && out.contains("c_grid = [0.1]") && out.contains("c_grid = [0.01]"),
+        "{out}"
+    );
     out
 }
 

@@ -13,7 +13,7 @@
 
 use rayon::prelude::*;
 
-use super::data::{CHUNK, Matrix, RawLinear, Standardiser};
+use super::data::{CHUNK, Matrix, RawLinear, Standardiser, chunked_sum};
 use super::ssvm::dot;
 
 /// Solver settings.
@@ -61,31 +61,32 @@ fn sigmoid(m: f64) -> f64 {
     }
 }
 
+/// `width` sums over `rows` (each with its `coef`), accumulated by `add(acc, row, coef)`:
+/// [`chunked_sum`] over the positions in `rows`, so the same bits whatever the thread count.
+fn weighted_sum(
+    m: &Matrix,
+    rows: &[u32],
+    coef: &[f64],
+    width: usize,
+    add: impl Fn(&mut [f64], &[f32], f64) + Sync + Send,
+) -> Vec<f64> {
+    let positions: Vec<u32> = (0..rows.len() as u32).collect();
+    chunked_sum(&positions, width, |k, acc| {
+        add(acc, m.row(rows[k] as usize), coef[k]);
+    })
+}
+
 /// Σ_k coef_k z_k in the standardised space (bias last), from one pass over the raw rows.
 fn weighted_z_sum(m: &Matrix, rows: &[u32], coef: &[f64], st: &Standardiser) -> Vec<f64> {
     let d = m.d;
-    let parts: Vec<Vec<f64>> = rows
-        .par_chunks(CHUNK)
-        .zip(coef.par_chunks(CHUNK))
-        .map(|(r, c)| {
-            let mut acc = vec![0.0; d + 1];
-            for (&i, &ck) in r.iter().zip(c) {
-                if ck != 0.0 {
-                    for (a, v) in acc.iter_mut().zip(m.row(i as usize)) {
-                        *a += ck * f64::from(*v);
-                    }
-                    acc[d] += ck;
-                }
+    let raw = weighted_sum(m, rows, coef, d + 1, |acc, row, ck| {
+        if ck != 0.0 {
+            for (a, v) in acc.iter_mut().zip(row) {
+                *a += ck * f64::from(*v);
             }
-            acc
-        })
-        .collect();
-    let mut raw = vec![0.0; d + 1];
-    for p in parts {
-        for (t, v) in raw.iter_mut().zip(p) {
-            *t += v;
+            acc[d] += ck;
         }
-    }
+    });
     let total = raw[d];
     let mut out: Vec<f64> = (0..d)
         .map(|j| (raw[j] - st.mean[j] * total) * st.inv_std[j])
@@ -98,28 +99,14 @@ fn weighted_z_sum(m: &Matrix, rows: &[u32], coef: &[f64], st: &Standardiser) -> 
 fn hessian_diagonal(m: &Matrix, rows: &[u32], dk: &[f64], st: &Standardiser) -> Vec<f64> {
     let d = m.d;
     // Per column Σ D x and Σ D x² (raw), then z = (x − μ)·s expanded.
-    let parts: Vec<Vec<f64>> = rows
-        .par_chunks(CHUNK)
-        .zip(dk.par_chunks(CHUNK))
-        .map(|(r, c)| {
-            let mut acc = vec![0.0; 2 * d + 1];
-            for (&i, &ck) in r.iter().zip(c) {
-                for (j, v) in m.row(i as usize).iter().enumerate() {
-                    let x = f64::from(*v);
-                    acc[j] += ck * x;
-                    acc[d + j] += ck * x * x;
-                }
-                acc[2 * d] += ck;
-            }
-            acc
-        })
-        .collect();
-    let mut t = vec![0.0; 2 * d + 1];
-    for p in parts {
-        for (a, v) in t.iter_mut().zip(p) {
-            *a += v;
+    let t = weighted_sum(m, rows, dk, 2 * d + 1, |acc, row, ck| {
+        for (j, v) in row.iter().enumerate() {
+            let x = f64::from(*v);
+            acc[j] += ck * x;
+            acc[d + j] += ck * x * x;
         }
-    }
+        acc[2 * d] += ck;
+    });
     let total = t[2 * d];
     let mut out: Vec<f64> = (0..d)
         .map(|j| {

@@ -308,7 +308,8 @@ mod tests {
 
     #[test]
     fn reaches_the_optimum_and_is_thread_count_independent() {
-        let (m, y) = problem(3000, 7);
+        // More rows than three reduction chunks, so the thread count could matter.
+        let (m, y) = problem(3 * CHUNK + 1000, 7);
         let rows: Vec<u32> = (0..m.n as u32).collect();
         let st = Standardiser::fit(&m, &rows);
         let s = LogisticSettings {
@@ -342,12 +343,14 @@ mod tests {
             "{:?}",
             fit.w
         );
-        let one = rayon::ThreadPoolBuilder::new()
-            .num_threads(1)
-            .build()
-            .unwrap()
-            .install(|| train(&m, &y, &rows, &st, &s));
-        assert_eq!(one.w, fit.w);
+        for threads in [1, 3] {
+            let other = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| train(&m, &y, &rows, &st, &s));
+            assert_eq!(other.w, fit.w, "{threads} threads");
+        }
     }
 
     #[test]

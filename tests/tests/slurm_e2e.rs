@@ -85,7 +85,12 @@ fn lighter_learning(demo: &str) -> String {
         if let Some(start) = l.find("c_grid = [") {
             let open = start + "c_grid = [".len();
             let close = open + l[open..].find(']').expect("a c_grid list ends on its line");
-            let first = l[open..close].split(',').next().unwrap_or("").trim().to_owned();
+            let first = l[open..close]
+                .split(',')
+                .next()
+                .unwrap_or("")
+                .trim()
+                .to_owned();
             l.replace_range(open..close, &first);
         }
         out.push_str(&l.replace("epsilon = 0.01", "epsilon = 0.05"));

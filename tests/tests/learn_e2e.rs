@@ -12,8 +12,8 @@ use std::path::{Path, PathBuf};
 
 use arrow::array::AsArray;
 use common::{affmap, jobs, ran, text};
-use stages::learn::data::{FeatureGroups, load_examples};
-use stages::learn::methods::ThresholdRule;
+use stages::learn::data::{FeatureGroups, Standardiser, load_examples};
+use stages::learn::methods::{Selection, ThresholdRule};
 use stages::learn::metrics::prf_at;
 use stages::learn::split::{SplitFile, read_positives};
 use stages::learn::train::Model;
@@ -175,12 +175,55 @@ fn learning_pipeline_end_to_end() {
             assert_eq!(m.feature_names, ex.names);
             assert_eq!(m.standardiser.mean.len(), ex.names.len());
             let fold = &split.folds[m.fold as usize];
-            assert_eq!(m.validation_scenes, fold.validation);
-            let rows = ex.rows_of(&fold.validation);
-            let y: Vec<bool> = rows.iter().map(|&i| ex.y[i as usize]).collect();
-            let s = m.scorer.scores(&ex.m, &rows);
-            let prf = prf_at(&s, &y, m.threshold);
-            assert_eq!(prf, m.validation, "{stage} {k}");
+            let trained_on = if stage == "zsvm" {
+                // Holdout selection: the stored validation result is what the weights and
+                // threshold give on the validation scenes.
+                assert_eq!(m.selection, Selection::Holdout);
+                assert_eq!(m.validation_scenes, fold.validation);
+                let rows = ex.rows_of(&fold.validation);
+                let y: Vec<bool> = rows.iter().map(|&i| ex.y[i as usize]).collect();
+                let s = m.scorer.scores(&ex.m, &rows);
+                let prf = prf_at(&s, &y, m.threshold);
+                assert_eq!(prf, m.validation, "{stage} {k}");
+                fold.train.clone()
+            } else {
+                // Rotated selection over every training scene of the fold, in 2 groups; the
+                // model is refitted on all of them; the selected point's validation result is
+                // its candidate's pooled one, whose zero-rule counts are the rotations' sums.
+                assert_eq!(m.selection, Selection::Rotated, "{stage}");
+                let mut all: Vec<String> =
+                    fold.train.iter().chain(&fold.validation).cloned().collect();
+                all.sort();
+                assert_eq!(m.validation_scenes, all);
+                assert_eq!(m.train_scenes, all);
+                assert_eq!(m.rotation_groups.len(), 2);
+                let mut dealt: Vec<String> = m.rotation_groups.concat();
+                dealt.sort();
+                assert_eq!(dealt, all);
+                let c = m
+                    .candidates
+                    .iter()
+                    .find(|c| c.hyper == m.hyper)
+                    .expect("the selected candidate");
+                assert_eq!(m.validation, c.validation_tuned, "{stage} {k}");
+                assert_eq!(m.threshold, c.tuned_threshold);
+                assert_eq!(
+                    c.rotations
+                        .iter()
+                        .map(|r| r.validation_zero.tp)
+                        .sum::<u64>(),
+                    c.validation_zero.tp
+                );
+                let mut chosen: Vec<&BTreeMap<String, f64>> =
+                    m.operating_points.iter().map(|p| &p.hyper).collect();
+                chosen.dedup();
+                assert_eq!(m.refits.len(), chosen.len());
+                for r in &m.refits {
+                    assert!(m.operating_points.iter().any(|p| p.hyper == r.hyper));
+                }
+                assert_eq!(m.standardiser, Standardiser::fit(&ex.m, &ex.rows_of(&all)));
+                all
+            };
             // Platt calibration: finite, increasing in the score (a > 0) for a useful model.
             let [a, b] = m.calibration.unwrap();
             assert!(
@@ -189,7 +232,7 @@ fn learning_pipeline_end_to_end() {
             );
             assert_eq!(
                 m.train_examples[0] as usize,
-                ex.counts(&ex.rows_of(&fold.train)).0
+                ex.counts(&ex.rows_of(&trained_on)).0
             );
         }
         all.insert(stage, ms);
@@ -198,9 +241,16 @@ fn learning_pipeline_end_to_end() {
     // and every iterate, and its model is the solution, not an early iterate.
     for m in all["ssvm"].values() {
         assert_eq!(m.candidates.len(), 2);
-        for c in &m.candidates {
-            let st = c.ssvm.expect("S-SVM status");
-            assert_eq!(st.status, stages::learn::ssvm::Stop::Converged, "{c:?}");
+        // (Rotated selection: one solution per candidate and rotation, and the refits.)
+        let solutions: Vec<_> = m
+            .candidates
+            .iter()
+            .flat_map(|c| c.rotations.iter().map(|r| r.ssvm.expect("S-SVM status")))
+            .chain(m.refits.iter().map(|r| r.ssvm.expect("S-SVM status")))
+            .collect();
+        assert_eq!(solutions.len(), 2 * 2 + m.refits.len());
+        for st in solutions {
+            assert_eq!(st.status, stages::learn::ssvm::Stop::Converged, "{st:?}");
             assert!(st.gap <= m.params.epsilon && st.primal <= st.primal_at_zero + 1e-9);
         }
         // (One entry where the zero plane certifies w = 0 at once, at every C.)
@@ -329,7 +379,10 @@ fn learning_pipeline_end_to_end() {
         "F1 @ tuned",
         "pooled F1 [95 % CI]",
         "## S-SVM solutions",
-        "| ssvm | sitting_working | 0 | 0.01 | converged |",
+        "| ssvm | sitting_working | 0 | rotation 1/2 | 0.01 | converged |",
+        "| ssvm | sitting_working | 0 | refit |",
+        "**Selection** of C, ratios, z and thresholds",
+        "rotated validation for ssvm (2 rotations), svm (2 rotations), gaussian (2 rotations)",
         "## Protocol and deviations from the papers",
         "synthetic rooms",
         "| svm_c1 | linear_svm_tuned |",
@@ -642,6 +695,27 @@ fn learning_pipeline_end_to_end() {
     let err = text(&out.stderr);
     assert!(
         err.contains("has positives in 4 scene(s); 5-fold cross-validation with a validation part needs at least 5"),
+        "{err}"
+    );
+
+    // More rotations than training scenes with positives: a clear error naming the key.
+    let out = affmap(
+        dir,
+        &[
+            "run",
+            "ci_learn.toml",
+            "-q",
+            "-P",
+            "stages.ssvm.params.rotations=5",
+        ],
+    );
+    assert_eq!(out.status.code(), Some(1));
+    let err = text(&out.stderr);
+    assert!(
+        err.contains(
+            "rotated selection with rotations = 5 needs positives in at least 5 of the fold's"
+        ) && err.contains("ssvm_f1 sitting_relaxing fold 0")
+            && err.contains("lower `rotations`"),
         "{err}"
     );
 

@@ -77,7 +77,9 @@ fn wait(ids: &[String], limit: Duration) -> Vec<String> {
 /// every stage, task and artefact kind is still there, but the test runs the demo's learning
 /// twice (on the cluster and in one process), and the full grids made it most of the suite's
 /// time. (The smallest C is also the cheapest for every solver: the SVMs' coordinate descent
-/// slows with C, and the S-SVM's zero plane settles C = 0.1 at once.)
+/// slows with C, and the S-SVM's zero plane settles C = 0.1 at once.) Selection on the split's
+/// validation rooms (`holdout`), not rotated: one fit per candidate instead of one per rotation
+/// plus a refit (rotated selection is tested in learn_e2e and the learning unit tests).
 fn lighter_learning(demo: &str) -> String {
     let mut out = String::new();
     for line in demo.lines() {
@@ -93,11 +95,18 @@ fn lighter_learning(demo: &str) -> String {
                 .to_owned();
             l.replace_range(open..close, &first);
         }
-        out.push_str(&l.replace("epsilon = 0.01", "epsilon = 0.05"));
+        let l = l.replace("epsilon = 0.01", "epsilon = 0.05");
+        out.push_str(&l.replace(
+            "params = { method = ",
+            "params = { selection = \"holdout\", method = ",
+        ));
         out.push('\n');
     }
     assert!(
-        out != demo && out.contains("c_grid = [0.1]") && out.contains("c_grid = [0.01]"),
+        out != demo
+            && out.contains("c_grid = [0.1]")
+            && out.contains("c_grid = [0.01]")
+            && out.matches("selection = \"holdout\"").count() == 10,
         "{out}"
     );
     out

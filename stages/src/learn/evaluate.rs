@@ -29,7 +29,7 @@ use serde::{Deserialize, Serialize};
 use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
 use super::data::{Poses, load_examples, read_poses, shard_files};
-use super::methods::{Candidate, Method, ThresholdRule};
+use super::methods::{Candidate, Method, Refit, Selection, ThresholdRule};
 use super::metrics::{PrPoint, Prf, pr_curve, prf_at, thin};
 use super::split::{SplitFile, read_positives, write_parquet};
 use super::train::Model;
@@ -127,6 +127,19 @@ pub struct FoldResult {
     /// Features the model weighs (after any expansion).
     #[serde(default)]
     pub model_features: usize,
+    /// How the model's hyper-parameters and thresholds were selected.
+    #[serde(default = "holdout")]
+    pub selection: Selection,
+    /// Rotated selection: the validation groups (scene ids).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub rotation_groups: Vec<Vec<String>>,
+    /// Rotated selection: the selected candidates refitted on every training scene.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub refits: Vec<Refit>,
+}
+
+fn holdout() -> Selection {
+    Selection::Holdout
 }
 
 /// Mean ± std over folds.
@@ -355,7 +368,7 @@ struct Detection {
 
 impl Stage for Evaluate {
     const KIND: &'static str = "evaluate";
-    const VERSION: u32 = 2;
+    const VERSION: u32 = 3;
     const MODE: Mode = Mode::DatasetWide;
     type Params = EvaluateParams;
 
@@ -579,6 +592,9 @@ impl Stage for Evaluate {
                     candidates: m.candidates.clone(),
                     expand: m.params.expand.clone(),
                     model_features: m.standardiser.mean.len(),
+                    selection: m.selection,
+                    rotation_groups: m.rotation_groups.clone(),
+                    refits: m.refits.clone(),
                 });
                 ctx.progress().inc(1);
             }

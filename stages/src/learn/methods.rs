@@ -12,8 +12,11 @@
 //! | `different_cost` | SVM with C₊ / C₋ = n₋ / n₊ | C₋ = C | zero |
 //! | `gaussian` | per-joint N(μ_i, σ_i) of distances on positives × collision probability | — | validation F1 |
 //!
-//! Every choice (hyper-parameters, tuned thresholds) is made on the validation scenes by F1,
-//! once per threshold rule, so every model has both operating points under the same rules:
+//! Every choice (hyper-parameters, tuned thresholds) is made on validation F1 — by default
+//! (`selection = "rotated"`, [`Selection`]) on scores pooled over every training scene of the
+//! fold, each scored by candidates trained without it (`rotations` groups, default 3), the
+//! selected candidates then refitted on all training scenes; or (`selection = "holdout"`) on the
+//! split's validation scenes alone, as the papers do — once per threshold rule, so every model has both operating points under the same rules:
 //! "zero", the paper's decision rule (score > 0, eq. 11), with the hyper-parameters that are
 //! best at it, and "validation_f1", the validation-F1-best threshold with the hyper-parameters
 //! best at theirs. The `threshold` param (default per method, the column above) picks the
@@ -169,6 +172,39 @@ pub struct MethodParams {
     /// see [`super::data::HatExpansion`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub expand: Option<super::data::HatExpansion>,
+    /// How hyper-parameters and thresholds are selected (see [`Selection`]).
+    #[serde(default = "d_selection")]
+    pub selection: Selection,
+    /// Rotations of `selection = "rotated"`: the fold's training scenes are dealt into this many
+    /// groups, each validated once by models trained on the others.
+    #[serde(default = "d_rotations")]
+    pub rotations: u32,
+}
+
+/// How a fold's hyper-parameters and thresholds are selected.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Selection {
+    /// On the split's validation scenes (1–2 rooms of a small dataset); the model is trained on
+    /// the fold's other training scenes.
+    Holdout,
+    /// Validation rotated over every training scene of the fold: the scenes (the split's
+    /// training and validation parts) are dealt into `rotations` groups stratified by the
+    /// affordance's positives; each group is scored by the candidates trained on the others,
+    /// and every choice is made on the scores pooled over all groups. The model is then refitted
+    /// on all of the fold's training scenes with the selected hyper-parameters and keeps the
+    /// pooled threshold.
+    Rotated,
+}
+
+impl Selection {
+    /// The name used in configs.
+    pub fn name(self) -> &'static str {
+        match self {
+            Selection::Holdout => "holdout",
+            Selection::Rotated => "rotated",
+        }
+    }
 }
 
 fn d_seed() -> u64 {
@@ -195,6 +231,12 @@ fn d_epochs() -> u32 {
 fn d_sigma() -> f64 {
     0.01
 }
+fn d_selection() -> Selection {
+    Selection::Rotated
+}
+fn d_rotations() -> u32 {
+    3
+}
 
 impl MethodParams {
     /// Defaults for `method`.
@@ -217,6 +259,8 @@ impl MethodParams {
             svm_max_epochs: d_epochs(),
             min_sigma_m: d_sigma(),
             expand: None,
+            selection: d_selection(),
+            rotations: d_rotations(),
         }
     }
 }
@@ -301,6 +345,13 @@ impl MethodParams {
             " (each iteration keeps its plane and iterate in memory)",
         )?;
         ParamError::check_range("svm_max_epochs", self.svm_max_epochs, 1, 1_000_000, "")?;
+        ParamError::check_range(
+            "rotations",
+            self.rotations,
+            2,
+            100,
+            " (each rotation trains every candidate once)",
+        )?;
         let f = self.features;
         if !(f.distance || f.collision || f.normals) {
             return Err(ParamError::invalid(
@@ -465,9 +516,48 @@ pub struct Candidate {
     pub solver_iterations: u32,
     /// Whether its solver reached its tolerance.
     pub converged: bool,
-    /// The S-SVM's solution: status, gap, ξ and P(0).
+    /// The S-SVM's solution: status, gap, ξ and P(0) (holdout selection; rotated selection
+    /// keeps one per rotation in `rotations` and the refitted ones in the model's `refits`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ssvm: Option<SsvmStatus>,
+    /// Rotated selection: the candidate's fit in each rotation, in group order (the fields
+    /// above are then pooled over the rotations, or summed / all-of for iterations and
+    /// convergence).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub rotations: Vec<RotationFit>,
+}
+
+/// One candidate's fit in one rotation of rotated selection.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RotationFit {
+    /// P/R/F1 on this rotation's validation group at score > 0.
+    pub validation_zero: Prf,
+    /// P/R/F1 there at this group's own F1-best threshold.
+    pub validation_tuned: Prf,
+    /// Solver iterations.
+    pub solver_iterations: u32,
+    /// Whether its solver reached its tolerance.
+    pub converged: bool,
+    /// The S-SVM's solution.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ssvm: Option<SsvmStatus>,
+}
+
+/// Rotated selection: a selected candidate refitted on all of the fold's training scenes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Refit {
+    /// Its hyper-parameters (different cost's derived `c_pos` from all training scenes).
+    pub hyper: BTreeMap<String, f64>,
+    /// Solver iterations.
+    pub solver_iterations: u32,
+    /// Whether its solver reached its tolerance.
+    pub converged: bool,
+    /// The S-SVM's solution.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ssvm: Option<SsvmStatus>,
+    /// Seconds to train it (in `timings.json`, not in the model file).
+    #[serde(skip_serializing, default)]
+    pub train_time_s: f64,
 }
 
 /// Where an S-SVM run ended.
@@ -514,12 +604,12 @@ pub struct IterateTrace {
     /// The iterate's statistics.
     #[serde(flatten)]
     pub it: Iterate,
-    /// Validation F1 at threshold 0.
-    pub validation_f1_zero: f64,
+    /// Validation F1 at threshold 0 (holdout selection; a refit has no held-out scenes).
+    pub validation_f1_zero: Option<f64>,
     /// Validation F1 at its best threshold.
-    pub validation_f1_tuned: f64,
+    pub validation_f1_tuned: Option<f64>,
     /// Predicted positives on validation at threshold 0, over the true count.
-    pub validation_predicted_over_true_zero: f64,
+    pub validation_predicted_over_true_zero: Option<f64>,
 }
 
 /// What training a method produced.
@@ -537,16 +627,57 @@ pub struct Trained {
     pub iterates: Vec<Vec<f64>>,
     /// Whether every solver run converged.
     pub converged: bool,
+    /// The standardisation of the scorers (fitted on the rows they were trained on).
+    pub standardiser: Standardiser,
+    /// The primary point's validation scores (pooled over rotations) and labels, for
+    /// calibration.
+    pub validation_scores: (Vec<f64>, Vec<bool>),
+    /// Rotated selection: the selected candidates refitted on every training row.
+    pub refits: Vec<Refit>,
 }
 
-/// A trained linear candidate.
-struct LinearCandidate {
+/// What a candidate's training produced.
+enum CandModel {
+    /// Weights in the standardised space, bias last.
+    Linear(Vec<f64>),
+    /// The Gaussian likelihood model (raw features).
+    Gaussian(GaussianModel),
+}
+
+/// A trained candidate.
+struct Cand {
     hyper: BTreeMap<String, f64>,
-    w: Vec<f64>,
+    model: CandModel,
     secs: f64,
     converged: bool,
     iterations: u32,
     ssvm: Option<(SsvmStatus, Vec<Iterate>)>,
+}
+
+impl Cand {
+    /// Scores of `rows` of the (expanded) training matrix.
+    fn scores(&self, m: &Matrix, rows: &[u32], st: &Standardiser) -> Vec<f64> {
+        match &self.model {
+            CandModel::Linear(w) => RawLinear::from_standardised(w, st).scores(m, rows),
+            CandModel::Gaussian(g) => rows
+                .par_iter()
+                .map(|&i| g.score(m.row(i as usize)))
+                .collect(),
+        }
+    }
+    fn scorer(&self, st: &Standardiser, expand: Option<&super::data::HatPlan>) -> Scorer {
+        match &self.model {
+            CandModel::Linear(w) => Scorer::linear(w, st, expand),
+            CandModel::Gaussian(g) => Scorer::Gaussian(g.clone()),
+        }
+    }
+    /// The hyper-parameters that name the candidate in its grid (without values derived from
+    /// the data, such as different cost's `c_pos`).
+    fn grid_key(&self) -> BTreeMap<String, f64> {
+        let mut h = self.hyper.clone();
+        h.remove("c_pos");
+        h
+    }
 }
 
 /// The training context shared by the candidates.
@@ -555,7 +686,7 @@ pub struct Fold<'a> {
     pub ex: &'a Examples,
     /// Training rows.
     pub train: &'a [u32],
-    /// Validation rows.
+    /// Validation rows (holdout selection).
     pub validation: &'a [u32],
     /// Standardisation fitted on `train`.
     pub st: &'a Standardiser,
@@ -566,11 +697,8 @@ pub struct Fold<'a> {
 }
 
 impl Fold<'_> {
-    fn val_labels(&self) -> Vec<bool> {
-        self.validation
-            .iter()
-            .map(|&i| self.ex.y[i as usize])
-            .collect()
+    fn labels(&self, rows: &[u32]) -> Vec<bool> {
+        rows.iter().map(|&i| self.ex.y[i as usize]).collect()
     }
     fn svm(&self, rows: &[u32], c_pos: f64, c_neg: f64, p: &MethodParams) -> dcd::DcdFit {
         dcd::train(
@@ -589,40 +717,328 @@ impl Fold<'_> {
             },
         )
     }
+    /// An error unless `train` holds positives and negatives and `validation` positives.
+    fn check(&self, train: &[u32], validation: &[u32], what: &str) -> Result<(), String> {
+        let (tp, tn) = self.ex.counts(train);
+        let (vp, _) = self.ex.counts(validation);
+        if tp == 0 || tn == 0 || vp == 0 {
+            return Err(format!(
+                "{what} has {tp} positive and {tn} negative training examples and {vp} positive \
+                 validation examples; every part needs positives (and training negatives)"
+            ));
+        }
+        Ok(())
+    }
 }
 
-/// Train `method` on a fold, selecting everything on its validation rows.
+/// Train `method` on a fold, selecting everything on its validation rows (holdout selection).
 ///
 /// # Errors
 /// When the fold has no positives in training or validation, a solver fails, or the
 /// Gaussian model lacks distance features.
 pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
-    let method = p.method;
-    let (tp, tn) = f.ex.counts(f.train);
-    let (vp, _) = f.ex.counts(f.validation);
-    if tp == 0 || tn == 0 || vp == 0 {
+    f.check(f.train, f.validation, "the fold")?;
+    let rule = p.threshold.unwrap_or(p.method.default_threshold());
+    let yv = f.labels(f.validation);
+    let cands = train_candidates(p, f)?;
+    let scores: Vec<Vec<f64>> = cands
+        .iter()
+        .map(|c| c.scores(&f.ex.m, f.validation, f.st))
+        .collect();
+    let hypers: Vec<BTreeMap<String, f64>> = cands.iter().map(|c| c.hyper.clone()).collect();
+    let (best, mut candidates) = select(&scores, &yv, &hypers)?;
+    for (cd, c) in candidates.iter_mut().zip(&cands) {
+        cd.train_time_s = c.secs;
+        cd.solver_iterations = c.iterations;
+        cd.converged = c.converged;
+        cd.ssvm = c.ssvm.as_ref().map(|x| x.0);
+    }
+    let mut points = Vec::with_capacity(2);
+    for (r, (k, threshold, validation)) in ThresholdRule::BOTH.into_iter().zip(best) {
+        points.push(OperatingPoint {
+            rule: r,
+            hyper: cands[k].hyper.clone(),
+            threshold,
+            validation,
+            at_grid_edge: grid_edges(&hypers, &cands[k].hyper),
+            scorer: cands[k].scorer(f.st, f.expand),
+        });
+    }
+    let primary_k = best[rule.index()].0;
+    // The S-SVM's trace: every iteration of the primary point's C, scored on validation.
+    let (trace, iterates) = match &cands[primary_k].ssvm {
+        Some((_, its)) => {
+            let true_pos = yv.iter().filter(|v| **v).count().max(1) as f64;
+            let trace = its
+                .iter()
+                .map(|it| {
+                    let s = RawLinear::from_standardised(&it.w, f.st).scores(&f.ex.m, f.validation);
+                    let zero = prf_at(&s, &yv, 0.0);
+                    IterateTrace {
+                        it: it.clone(),
+                        validation_f1_zero: Some(zero.f1),
+                        validation_f1_tuned: Some(best_f1_threshold(&s, &yv).1.f1),
+                        validation_predicted_over_true_zero: Some(
+                            (zero.tp + zero.fp) as f64 / true_pos,
+                        ),
+                    }
+                })
+                .collect();
+            (trace, its.iter().map(|i| i.w.clone()).collect())
+        }
+        None => (vec![], vec![]),
+    };
+    Ok(Trained {
+        primary: points[rule.index()].clone(),
+        points,
+        candidates,
+        trace,
+        iterates,
+        converged: cands.iter().all(|c| c.converged),
+        standardiser: f.st.clone(),
+        validation_scores: (scores[primary_k].clone(), yv),
+        refits: vec![],
+    })
+}
+
+/// The fold's training scenes dealt into `r` groups for rotated selection, stratified by the
+/// affordance's positives: scenes by positive count (most first, then by id) dealt in a snake
+/// order (0, 1, …, r − 1, r − 1, …, 0, …), so each group gets one of the r scenes richest in
+/// positives and the counts stay balanced. Groups keep their scenes in id order.
+///
+/// # Errors
+/// When fewer than `r` scenes hold positives (a group would have none to validate on).
+pub fn rotation_groups(scenes: &[(String, u64)], r: usize) -> Result<Vec<Vec<String>>, String> {
+    let with = scenes.iter().filter(|s| s.1 > 0).count();
+    if with < r {
         return Err(format!(
-            "the fold has {tp} positive and {tn} negative training examples and {vp} positive \
-             validation examples; every part needs positives (and training negatives)"
+            "rotated selection with rotations = {r} needs positives in at least {r} of the fold's \
+             {} training scenes; {with} have any: lower `rotations` (≥ 2), or use \
+             `selection = \"holdout\"`",
+            scenes.len()
         ));
     }
-    let rule = p.threshold.unwrap_or(method.default_threshold());
-    let yv = f.val_labels();
+    let mut order: Vec<&(String, u64)> = scenes.iter().collect();
+    order.sort_by(|a, b| b.1.cmp(&a.1).then_with(|| a.0.cmp(&b.0)));
+    let mut groups = vec![Vec::new(); r];
+    for (i, s) in order.into_iter().enumerate() {
+        let (lap, k) = (i / r, i % r);
+        let g = if lap % 2 == 0 { k } else { r - 1 - k };
+        groups[g].push(s.0.clone());
+    }
+    for g in &mut groups {
+        g.sort();
+    }
+    Ok(groups)
+}
+
+/// Train `method` with rotated selection (see [`Selection::Rotated`]): `groups` are the rows
+/// of each validation group (ascending, disjoint), `standardise` fits the standardisation on
+/// a set of training rows, `f.train` holds every training row (the groups' union) and
+/// `f.st` its standardisation; `f.validation` is not read.
+///
+/// # Errors
+/// As [`fit`], for any rotation or the refit.
+pub fn fit_rotated(
+    p: &MethodParams,
+    f: &Fold<'_>,
+    groups: &[Vec<u32>],
+    standardise: &dyn Fn(&[u32]) -> Standardiser,
+) -> Result<Trained, String> {
+    let rule = p.threshold.unwrap_or(p.method.default_threshold());
+    let m = &f.ex.m;
+    // Each rotation: train every candidate on the other groups, score this one.
+    let mut pooled: Vec<Vec<f64>> = Vec::new();
+    let mut yv: Vec<bool> = Vec::new();
+    let mut fits: Vec<Vec<RotationFit>> = Vec::new();
+    let mut secs: Vec<f64> = Vec::new();
+    let mut keys: Vec<BTreeMap<String, f64>> = Vec::new();
+    for (g, val) in groups.iter().enumerate() {
+        let train: Vec<u32> = groups
+            .iter()
+            .enumerate()
+            .filter(|(h, _)| *h != g)
+            .flat_map(|(_, r)| r.iter().copied())
+            .collect::<std::collections::BTreeSet<u32>>()
+            .into_iter()
+            .collect();
+        let st = standardise(&train);
+        let rf = Fold {
+            ex: f.ex,
+            train: &train,
+            validation: val,
+            st: &st,
+            expand: f.expand,
+            seed: f.seed.wrapping_add(1_000 * (g as u64 + 1)),
+        };
+        rf.check(
+            &train,
+            val,
+            &format!("rotation {} of {}", g + 1, groups.len()),
+        )?;
+        let cands = train_candidates(p, &rf)?;
+        if g == 0 {
+            keys = cands.iter().map(Cand::grid_key).collect();
+            pooled = vec![Vec::new(); cands.len()];
+            fits = vec![Vec::new(); cands.len()];
+            secs = vec![0.0; cands.len()];
+        }
+        if cands.len() != keys.len() {
+            return Err("the candidate grid changed between rotations".into());
+        }
+        let y = rf.labels(val);
+        for (k, c) in cands.iter().enumerate() {
+            let s = c.scores(m, val, &st);
+            fits[k].push(RotationFit {
+                validation_zero: prf_at(&s, &y, 0.0),
+                validation_tuned: best_f1_threshold(&s, &y).1,
+                solver_iterations: c.iterations,
+                converged: c.converged,
+                ssvm: c.ssvm.as_ref().map(|x| x.0),
+            });
+            secs[k] += c.secs;
+            pooled[k].extend(s);
+        }
+        yv.extend(y);
+    }
+    let (best, mut candidates) = select(&pooled, &yv, &keys)?;
+    for (k, cd) in candidates.iter_mut().enumerate() {
+        cd.train_time_s = secs[k];
+        cd.solver_iterations = fits[k].iter().map(|r| r.solver_iterations).sum();
+        cd.converged = fits[k].iter().all(|r| r.converged);
+        cd.rotations = std::mem::take(&mut fits[k]);
+    }
+    // Refit the selected candidates on every training row: the grids cut to their values.
+    let mut chosen: Vec<usize> = best.iter().map(|b| b.0).collect();
+    chosen.dedup();
+    let cut = |key: &str| -> Option<Vec<f64>> {
+        let mut v: Vec<f64> = chosen
+            .iter()
+            .filter_map(|&k| keys[k].get(key).copied())
+            .collect();
+        v.sort_by(f64::total_cmp);
+        v.dedup();
+        (!v.is_empty()).then_some(v)
+    };
+    let mut q = p.clone();
+    q.c_grid = cut("c").or(q.c_grid);
+    q.ratio_grid = cut("ratio").or(q.ratio_grid);
+    q.z_grid = cut("z").or(q.z_grid);
+    f.check(f.train, f.train, "the refit on every training scene")?;
+    let refitted = train_candidates(&q, f)?;
+    let find = |k: usize| -> Result<&Cand, String> {
+        refitted
+            .iter()
+            .find(|c| c.grid_key() == keys[k])
+            .ok_or_else(|| format!("the refit lacks the selected candidate {:?}", keys[k]))
+    };
+    let mut points = Vec::with_capacity(2);
+    for (r, (k, threshold, validation)) in ThresholdRule::BOTH.into_iter().zip(best) {
+        let c = find(k)?;
+        points.push(OperatingPoint {
+            rule: r,
+            hyper: c.hyper.clone(),
+            threshold,
+            validation,
+            at_grid_edge: grid_edges(&keys, &keys[k]),
+            scorer: c.scorer(f.st, f.expand),
+        });
+    }
+    let mut refits = Vec::new();
+    for &k in &chosen {
+        let c = find(k)?;
+        refits.push(Refit {
+            hyper: c.hyper.clone(),
+            solver_iterations: c.iterations,
+            converged: c.converged,
+            ssvm: c.ssvm.as_ref().map(|x| x.0),
+            train_time_s: c.secs,
+        });
+    }
+    let primary_k = best[rule.index()].0;
+    let primary = find(primary_k)?;
+    let (trace, iterates) = match &primary.ssvm {
+        Some((_, its)) => (
+            its.iter()
+                .map(|it| IterateTrace {
+                    it: it.clone(),
+                    validation_f1_zero: None,
+                    validation_f1_tuned: None,
+                    validation_predicted_over_true_zero: None,
+                })
+                .collect(),
+            its.iter().map(|i| i.w.clone()).collect(),
+        ),
+        None => (vec![], vec![]),
+    };
+    Ok(Trained {
+        primary: points[rule.index()].clone(),
+        points,
+        converged: candidates.iter().all(|c| c.converged) && refits.iter().all(|r| r.converged),
+        candidates,
+        trace,
+        iterates,
+        standardiser: f.st.clone(),
+        validation_scores: (std::mem::take(&mut pooled[primary_k]), yv),
+        refits,
+    })
+}
+
+/// Validation results of every candidate from its scores on the validation rows, and the best
+/// candidate under each threshold rule (ties: first in grid order): (index, threshold, P/R/F1)
+/// for [`ThresholdRule::BOTH`]. The candidates' training fields are left for the caller.
+fn select(
+    scores: &[Vec<f64>],
+    yv: &[bool],
+    hypers: &[BTreeMap<String, f64>],
+) -> Result<([(usize, f64, Prf); 2], Vec<Candidate>), String> {
+    let mut candidates = Vec::with_capacity(scores.len());
+    let mut best: [Option<(usize, f64, Prf)>; 2] = [None, None];
+    for (k, s) in scores.iter().enumerate() {
+        let zero = prf_at(s, yv, 0.0);
+        let (thr, tuned) = best_f1_threshold(s, yv);
+        for (slot, (t, prf)) in best.iter_mut().zip([(0.0, zero), (thr, tuned)]) {
+            if slot.is_none_or(|b| prf.f1 > b.2.f1) {
+                *slot = Some((k, t, prf));
+            }
+        }
+        candidates.push(Candidate {
+            hyper: hypers[k].clone(),
+            validation_zero: zero,
+            validation_tuned: tuned,
+            tuned_threshold: thr,
+            train_time_s: 0.0,
+            solver_iterations: 0,
+            converged: true,
+            ssvm: None,
+            rotations: vec![],
+        });
+    }
+    match best {
+        [Some(a), Some(b)] => Ok(([a, b], candidates)),
+        _ => Err("empty hyper-parameter grid".into()),
+    }
+}
+
+/// Every candidate of the method's grids, trained on `f.train` (validation is not read).
+fn train_candidates(p: &MethodParams, f: &Fold<'_>) -> Result<Vec<Cand>, String> {
+    let method = p.method;
+    let (tp, tn) = f.ex.counts(f.train);
     let m = &f.ex.m;
     let hy = |pairs: &[(&str, f64)]| -> BTreeMap<String, f64> {
         pairs.iter().map(|(k, v)| ((*k).to_owned(), *v)).collect()
     };
-    let cand = |hyper, fit: dcd::DcdFit, t: Instant| LinearCandidate {
+    let cand = |hyper, fit: dcd::DcdFit, t: Instant| Cand {
         hyper,
-        w: fit.w,
+        model: CandModel::Linear(fit.w),
         secs: t.elapsed().as_secs_f64(),
         converged: fit.converged,
         iterations: fit.epochs,
         ssvm: None,
     };
-    let linear: Vec<LinearCandidate> = match method {
-        Method::Gaussian => return fit_gaussian(p, f, rule, &yv),
-        Method::SsvmF1 => fit_ssvm(p, f)?,
+    Ok(match method {
+        Method::Gaussian => vec![fit_gaussian(p, f)?],
+        Method::SsvmF1 => fit_ssvm(p, f),
         Method::LinearSvmTuned | Method::DifferentCost => {
             let ratio = tn as f64 / tp as f64;
             p.c_grid(method)
@@ -699,7 +1115,7 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
             let cs = p.c_grid(method);
             let mut order: Vec<usize> = (0..cs.len()).collect();
             order.sort_by(|&a, &b| cs[a].total_cmp(&cs[b]).then(a.cmp(&b)));
-            let mut out: Vec<Option<LinearCandidate>> = (0..cs.len()).map(|_| None).collect();
+            let mut out: Vec<Option<Cand>> = (0..cs.len()).map(|_| None).collect();
             let mut prev: Option<Vec<f64>> = None;
             for k in order {
                 let t = Instant::now();
@@ -711,9 +1127,9 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
                 let fit =
                     logistic::train_from(m, &f.ex.y, f.train, f.st, &settings, prev.as_deref());
                 prev = Some(fit.w.clone());
-                out[k] = Some(LinearCandidate {
+                out[k] = Some(Cand {
                     hyper: hy(&[("c", cs[k])]),
-                    w: fit.w,
+                    model: CandModel::Linear(fit.w),
                     secs: t.elapsed().as_secs_f64(),
                     converged: fit.converged,
                     iterations: fit.iterations,
@@ -732,14 +1148,15 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
                 let secs = t.elapsed().as_secs_f64();
                 p.z_grid()
                     .into_iter()
-                    .map(|z| LinearCandidate {
+                    .map(|z| Cand {
                         hyper: hy(&[("c", c), ("z", z)]),
-                        w: fit
-                            .w
-                            .iter()
-                            .zip(&wp)
-                            .map(|(w, wp)| (w - wp) + z * wp)
-                            .collect(),
+                        model: CandModel::Linear(
+                            fit.w
+                                .iter()
+                                .zip(&wp)
+                                .map(|(w, wp)| (w - wp) + z * wp)
+                                .collect(),
+                        ),
                         secs,
                         converged: fit.converged,
                         iterations: fit.epochs,
@@ -748,8 +1165,7 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
                     .collect::<Vec<_>>()
             })
             .collect(),
-    };
-    select_linear(linear, f, rule, &yv)
+    })
 }
 
 /// Logistic regression stops when ‖∇f‖ ≤ this × ‖∇f(0)‖ (liblinear's primal solvers stop at
@@ -759,7 +1175,7 @@ const LOGISTIC_EPSILON: f64 = 1e-4;
 const LOGISTIC_MAX_NEWTON: u32 = 100;
 
 /// Hyper-parameters of `chosen` at an edge of their grid (grids of one value have no edge).
-fn grid_edges(all: &[&BTreeMap<String, f64>], chosen: &BTreeMap<String, f64>) -> Vec<String> {
+fn grid_edges(all: &[BTreeMap<String, f64>], chosen: &BTreeMap<String, f64>) -> Vec<String> {
     let mut out = Vec::new();
     for (k, v) in chosen {
         // Derived values (different cost's C₊ = C·n₋/n₊) have no grid of their own.
@@ -782,84 +1198,8 @@ fn grid_edges(all: &[&BTreeMap<String, f64>], chosen: &BTreeMap<String, f64>) ->
     out
 }
 
-/// Select the best candidate on validation F1 under each threshold rule (ties: first in grid
-/// order) and build both operating points.
-fn select_linear(
-    linear: Vec<LinearCandidate>,
-    f: &Fold<'_>,
-    rule: ThresholdRule,
-    yv: &[bool],
-) -> Result<Trained, String> {
-    let m = &f.ex.m;
-    let mut candidates = Vec::with_capacity(linear.len());
-    let mut best: [Option<(usize, f64, Prf)>; 2] = [None, None];
-    for (k, c) in linear.iter().enumerate() {
-        let s = RawLinear::from_standardised(&c.w, f.st).scores(m, f.validation);
-        let zero = prf_at(&s, yv, 0.0);
-        let (thr, tuned) = best_f1_threshold(&s, yv);
-        for (slot, (t, prf)) in best.iter_mut().zip([(0.0, zero), (thr, tuned)]) {
-            if slot.is_none_or(|b| prf.f1 > b.2.f1) {
-                *slot = Some((k, t, prf));
-            }
-        }
-        candidates.push(Candidate {
-            hyper: c.hyper.clone(),
-            validation_zero: zero,
-            validation_tuned: tuned,
-            tuned_threshold: thr,
-            train_time_s: c.secs,
-            solver_iterations: c.iterations,
-            converged: c.converged,
-            ssvm: c.ssvm.as_ref().map(|x| x.0),
-        });
-    }
-    let hypers: Vec<&BTreeMap<String, f64>> = linear.iter().map(|c| &c.hyper).collect();
-    let mut points = Vec::with_capacity(2);
-    for (r, b) in ThresholdRule::BOTH.into_iter().zip(best) {
-        let (k, threshold, validation) = b.ok_or("empty hyper-parameter grid")?;
-        points.push(OperatingPoint {
-            rule: r,
-            hyper: linear[k].hyper.clone(),
-            threshold,
-            validation,
-            at_grid_edge: grid_edges(&hypers, &linear[k].hyper),
-            scorer: Scorer::linear(&linear[k].w, f.st, f.expand),
-        });
-    }
-    let primary_k = best[rule.index()].map(|b| b.0).unwrap_or(0);
-    // The S-SVM's trace: every iteration of the primary point's C, scored on validation.
-    let (trace, iterates) = match &linear[primary_k].ssvm {
-        Some((_, its)) => {
-            let true_pos = yv.iter().filter(|v| **v).count().max(1) as f64;
-            let trace = its
-                .iter()
-                .map(|it| {
-                    let s = RawLinear::from_standardised(&it.w, f.st).scores(m, f.validation);
-                    let zero = prf_at(&s, yv, 0.0);
-                    IterateTrace {
-                        it: it.clone(),
-                        validation_f1_zero: zero.f1,
-                        validation_f1_tuned: best_f1_threshold(&s, yv).1.f1,
-                        validation_predicted_over_true_zero: (zero.tp + zero.fp) as f64 / true_pos,
-                    }
-                })
-                .collect();
-            (trace, its.iter().map(|i| i.w.clone()).collect())
-        }
-        None => (vec![], vec![]),
-    };
-    Ok(Trained {
-        primary: points[rule.index()].clone(),
-        points,
-        candidates,
-        trace,
-        iterates,
-        converged: linear.iter().all(|c| c.converged),
-    })
-}
-
 /// The S-SVM at every C of the grid, each to its solution (one warm-started path).
-fn fit_ssvm(p: &MethodParams, f: &Fold<'_>) -> Result<Vec<LinearCandidate>, String> {
+fn fit_ssvm(p: &MethodParams, f: &Fold<'_>) -> Vec<Cand> {
     let cs = p.c_grid(Method::SsvmF1);
     let settings = SsvmSettings {
         c: cs[0],
@@ -869,8 +1209,7 @@ fn fit_ssvm(p: &MethodParams, f: &Fold<'_>) -> Result<Vec<LinearCandidate>, Stri
         drop_after: p.drop_after,
     };
     let fits = ssvm::train_path(&f.ex.m, &f.ex.y, f.train, f.st, &settings, &cs);
-    Ok(cs
-        .iter()
+    cs.iter()
         .zip(fits)
         .map(|(&c, fit)| {
             let sol = fit.solution();
@@ -889,24 +1228,20 @@ fn fit_ssvm(p: &MethodParams, f: &Fold<'_>) -> Result<Vec<LinearCandidate>, Stri
                 .iter()
                 .map(|i| i.time_score_s + i.time_argmax_s + i.time_plane_s + i.time_qp_s)
                 .sum();
-            LinearCandidate {
+            Cand {
                 hyper: BTreeMap::from([("c".to_owned(), c)]),
-                w: sol.w.clone(),
+                model: CandModel::Linear(sol.w.clone()),
                 secs,
                 converged: fit.stop == Stop::Converged,
                 iterations: sol.iteration,
                 ssvm: Some((status, fit.iterates)),
             }
         })
-        .collect())
+        .collect()
 }
 
-fn fit_gaussian(
-    p: &MethodParams,
-    f: &Fold<'_>,
-    rule: ThresholdRule,
-    yv: &[bool],
-) -> Result<Trained, String> {
+/// The Gaussian model of the training positives.
+fn fit_gaussian(p: &MethodParams, f: &Fold<'_>) -> Result<Cand, String> {
     let names = &f.ex.names;
     let dist_cols: Vec<usize> = (0..names.len())
         .filter(|&j| names[j].starts_with("dist_"))
@@ -946,45 +1281,220 @@ fn fit_gaussian(
         .iter()
         .map(|v| (v / n).sqrt().max(p.min_sigma_m))
         .collect();
-    let g = GaussianModel {
-        dist_cols,
-        coll_cols,
-        mu,
-        sigma,
-    };
-    let secs = t.elapsed().as_secs_f64();
-    let scorer = Scorer::Gaussian(g);
-    let s = scorer.scores(&f.ex.m, f.validation);
-    let zero = prf_at(&s, yv, 0.0);
-    let (thr, tuned) = best_f1_threshold(&s, yv);
-    let hyper = BTreeMap::from([("min_sigma_m".to_owned(), p.min_sigma_m)]);
-    let point = |rule, threshold, validation| OperatingPoint {
-        rule,
-        hyper: hyper.clone(),
-        threshold,
-        validation,
-        at_grid_edge: vec![],
-        scorer: scorer.clone(),
-    };
-    let points = vec![
-        point(ThresholdRule::Zero, 0.0, zero),
-        point(ThresholdRule::ValidationF1, thr, tuned),
-    ];
-    Ok(Trained {
-        primary: points[rule.index()].clone(),
-        points,
-        candidates: vec![Candidate {
-            hyper: hyper.clone(),
-            validation_zero: zero,
-            validation_tuned: tuned,
-            tuned_threshold: thr,
-            train_time_s: secs,
-            solver_iterations: 1,
-            converged: true,
-            ssvm: None,
-        }],
-        trace: vec![],
-        iterates: vec![],
+    Ok(Cand {
+        hyper: BTreeMap::from([("min_sigma_m".to_owned(), p.min_sigma_m)]),
+        model: CandModel::Gaussian(GaussianModel {
+            dist_cols,
+            coll_cols,
+            mu,
+            sigma,
+        }),
+        secs: t.elapsed().as_secs_f64(),
         converged: true,
+        iterations: 1,
+        ssvm: None,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `scenes` scenes of `per` rows, three features, positives rare (≈ 1:20) and learnable;
+    /// scene 1 holds none.
+    fn examples(scenes: usize, per: usize, seed: u64) -> Examples {
+        let mut rng = Rng::new(seed);
+        let mut rows = Vec::new();
+        let mut y = Vec::new();
+        let mut map = BTreeMap::new();
+        for s in 0..scenes {
+            let start = rows.len();
+            for _ in 0..per {
+                let a = rng.normal() as f32;
+                let b = rng.normal() as f32;
+                let c = rng.normal() as f32;
+                let pos = s != 1 && f64::from(a) - 0.5 * f64::from(b) + 0.4 * rng.normal() > 1.9;
+                rows.push(vec![a, b, c]);
+                y.push(pos);
+            }
+            map.insert(format!("s{s}"), start..rows.len());
+        }
+        Examples {
+            names: vec!["dist_a".into(), "dist_b".into(), "coll_c".into()],
+            m: Matrix::from_rows(&rows),
+            y,
+            scenes: map,
+        }
+    }
+
+    #[test]
+    fn rotation_groups_deal_the_positive_scenes_in_a_snake() {
+        let s: Vec<(String, u64)> = [("a", 5), ("b", 0), ("c", 9), ("d", 1), ("e", 3), ("f", 0)]
+            .iter()
+            .map(|(n, k)| ((*n).to_owned(), *k))
+            .collect();
+        // c9 a5 e3 | d1 b0 f0 → groups 0 1 2 | 2 1 0.
+        let g = rotation_groups(&s, 3).unwrap();
+        assert_eq!(g, [vec!["c", "f"], vec!["a", "b"], vec!["d", "e"]]);
+        let g = rotation_groups(&s, 4).unwrap();
+        assert!(
+            g.iter()
+                .all(|g| g.iter().any(|n| s.iter().any(|x| x.0 == *n && x.1 > 0)))
+        );
+        let e = rotation_groups(&s, 5).unwrap_err();
+        assert!(
+            e.contains("rotations = 5") && e.contains("4 have any") && e.contains("holdout"),
+            "{e}"
+        );
+    }
+
+    /// Rotated selection's pieces, checked against doing each step by hand: pooled zero-rule
+    /// counts are the sums over rotations, every choice is the best on the pooled scores, the
+    /// refit is the selected candidate trained on every row, and calibration sees every row.
+    fn check_rotated(p: &MethodParams) -> Trained {
+        let ex = examples(6, 400, 5);
+        let scenes: Vec<(String, u64)> = ex
+            .scenes
+            .iter()
+            .map(|(s, r)| (s.clone(), r.clone().filter(|&i| ex.y[i]).count() as u64))
+            .collect();
+        let groups = rotation_groups(&scenes, 3).unwrap();
+        let group_rows: Vec<Vec<u32>> = groups.iter().map(|g| ex.rows_of(g)).collect();
+        let all: Vec<u32> = (0..ex.m.n as u32).collect();
+        let st = Standardiser::fit(&ex.m, &all);
+        let standardise = |r: &[u32]| Standardiser::fit(&ex.m, r);
+        let f = Fold {
+            ex: &ex,
+            train: &all,
+            validation: &[],
+            st: &st,
+            expand: None,
+            seed: 9,
+        };
+        let tr = fit_rotated(p, &f, &group_rows, &standardise).unwrap();
+        assert_eq!(tr.validation_scores.0.len(), all.len());
+        assert_eq!(tr.standardiser, st);
+        for c in &tr.candidates {
+            assert_eq!(c.rotations.len(), 3);
+            let sum = |g: fn(&Prf) -> u64| {
+                c.rotations
+                    .iter()
+                    .map(|r| g(&r.validation_zero))
+                    .sum::<u64>()
+            };
+            assert_eq!(
+                (sum(|p| p.tp), sum(|p| p.fp), sum(|p| p.fn_)),
+                (
+                    c.validation_zero.tp,
+                    c.validation_zero.fp,
+                    c.validation_zero.fn_
+                )
+            );
+            assert_eq!(
+                c.solver_iterations,
+                c.rotations.iter().map(|r| r.solver_iterations).sum::<u32>()
+            );
+        }
+        for (i, op) in tr.points.iter().enumerate() {
+            let f1 = |c: &Candidate| [c.validation_zero.f1, c.validation_tuned.f1][i];
+            let best = tr.candidates.iter().map(f1).fold(f64::MIN, f64::max);
+            assert_eq!(op.validation.f1, best);
+            let k = tr.candidates.iter().position(|c| f1(c) == best).unwrap();
+            let mut key = op.hyper.clone();
+            key.remove("c_pos");
+            assert_eq!(key, tr.candidates[k].hyper);
+            if i == 1 {
+                assert_eq!(op.threshold, tr.candidates[k].tuned_threshold);
+            } else {
+                assert_eq!(op.threshold, 0.0);
+            }
+            // The refit: the selected candidates trained on every row by the holdout code
+            // path, the grids cut to the selected values (one warm-started S-SVM path).
+            let mut q = p.clone();
+            for (name, grid) in [
+                ("c", &mut q.c_grid),
+                ("ratio", &mut q.ratio_grid),
+                ("z", &mut q.z_grid),
+            ] {
+                let mut v: Vec<f64> = tr
+                    .points
+                    .iter()
+                    .filter_map(|o| o.hyper.get(name).copied())
+                    .collect();
+                v.sort_by(f64::total_cmp);
+                v.dedup();
+                if !v.is_empty() {
+                    *grid = Some(v);
+                }
+            }
+            let direct = train_candidates(&q, &f).unwrap();
+            let d = direct.iter().find(|c| c.grid_key() == key).unwrap();
+            assert_eq!(d.scorer(&st, None), op.scorer);
+            assert!(tr.refits.iter().any(|r| r.hyper == op.hyper));
+        }
+        tr
+    }
+
+    #[test]
+    fn rotated_selection_of_the_svms_and_the_gaussian_model() {
+        let mut p = MethodParams::new(Method::LinearSvmTuned);
+        p.c_grid = Some(vec![0.01, 1.0]);
+        check_rotated(&p);
+        let mut p = MethodParams::new(Method::ZSvm);
+        p.c_grid = Some(vec![0.01, 0.1]);
+        p.z_grid = Some(vec![1.0, 3.0, 10.0]);
+        let tr = check_rotated(&p);
+        assert_eq!(tr.candidates.len(), 6);
+        let mut p = MethodParams::new(Method::DifferentCost);
+        p.c_grid = Some(vec![0.01, 0.1]);
+        check_rotated(&p);
+        let tr = check_rotated(&MethodParams::new(Method::Gaussian));
+        assert_eq!(tr.refits.len(), 1);
+    }
+
+    #[test]
+    fn rotated_selection_of_the_ssvm_keeps_every_solution() {
+        let mut p = MethodParams::new(Method::SsvmF1);
+        p.c_grid = Some(vec![0.1, 10.0]);
+        p.epsilon = 0.01;
+        let tr = check_rotated(&p);
+        for c in &tr.candidates {
+            assert!(c.ssvm.is_none());
+            assert!(c.rotations.iter().all(|r| r.ssvm.is_some()));
+        }
+        assert!(tr.refits.iter().all(|r| r.ssvm.is_some()));
+        // The trace is the refit's: consecutive iterations, no held-out scores.
+        assert!(!tr.trace.is_empty());
+        assert!(tr.trace.iter().all(|t| t.validation_f1_zero.is_none()));
+        assert_eq!(tr.iterates.len(), tr.trace.len());
+    }
+
+    #[test]
+    fn a_rotation_without_training_positives_is_an_error() {
+        let ex = examples(2, 300, 1);
+        let all: Vec<u32> = (0..ex.m.n as u32).collect();
+        let st = Standardiser::fit(&ex.m, &all);
+        let standardise = |r: &[u32]| Standardiser::fit(&ex.m, r);
+        let f = Fold {
+            ex: &ex,
+            train: &all,
+            validation: &[],
+            st: &st,
+            expand: None,
+            seed: 1,
+        };
+        // Group 1 is scene s1, which has no positives; validating on it fails.
+        let groups = vec![ex.rows_of(&["s0".into()]), ex.rows_of(&["s1".into()])];
+        let e = fit_rotated(
+            &MethodParams::new(Method::Gaussian),
+            &f,
+            &groups,
+            &standardise,
+        )
+        .unwrap_err();
+        assert!(
+            e.contains("rotation 1 of 2") || e.contains("rotation 2 of 2"),
+            "{e}"
+        );
+    }
 }

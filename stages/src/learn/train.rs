@@ -2,10 +2,14 @@
 //! affordance × fold of a split. One pipeline stage per method, so changing one method's
 //! settings retrains only it, and relabelling (a new split) retrains all without featurising.
 //!
-//! Each fold: the affordance's examples of the fold's training scenes (validation scenes held
-//! out for selection, test scenes never read), features standardised with mean and standard
-//! deviation fitted on the training scenes only, the method's candidates trained and the best
-//! on validation F1 kept.
+//! Each fold: the affordance's examples of the fold's training scenes (test scenes never read),
+//! features standardised with mean and standard deviation fitted on the rows each model is
+//! trained on, the method's candidates trained and the best on validation F1 kept. Selection
+//! (`selection`, see [`super::methods::Selection`]): `rotated` (default) deals the fold's
+//! training and validation scenes into `rotations` groups stratified by the affordance's
+//! positives, validates every candidate on each group with models trained on the others, selects
+//! on the pooled scores and refits the selected candidates on all of them; `holdout` selects on
+//! the split's validation scenes with models trained on the rest.
 //!
 //! Output `models/`: `<affordance>/fold-<k>.json` (a [`Model`]: weights, standardisation,
 //! params, selected hyper-parameters, Platt calibration on the validation scores, every candidate's validation result, the S-SVM's
@@ -28,7 +32,8 @@ use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
 use super::data::{Standardiser, load_examples};
 use super::methods::{
-    Candidate, Fold, IterateTrace, Method, MethodParams, OperatingPoint, Scorer, ThresholdRule, fit,
+    Candidate, Fold, IterateTrace, Method, MethodParams, OperatingPoint, Refit, Scorer, Selection,
+    ThresholdRule, fit, fit_rotated, rotation_groups,
 };
 use super::metrics::Prf;
 use super::split::{SplitFile, read_positives, write_parquet};
@@ -36,6 +41,10 @@ use crate::synth::room::Affordance;
 
 /// Model file format.
 pub const MODEL_FORMAT: u32 = 2;
+
+fn holdout() -> Selection {
+    Selection::Holdout
+}
 
 /// A trained model, as written to `<affordance>/fold-<k>.json`.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -78,12 +87,22 @@ pub struct Model {
     pub train_examples: [u64; 2],
     /// (positives, negatives) in validation.
     pub validation_examples: [u64; 2],
-    /// Scenes used.
+    /// Scenes the model was trained on.
     pub train_scenes: Vec<String>,
-    /// Validation scenes.
+    /// Scenes its selection was validated on (rotated selection: every training scene, each
+    /// out of its rotation).
     pub validation_scenes: Vec<String>,
     /// Test scenes (not read here).
     pub test_scenes: Vec<String>,
+    /// How hyper-parameters and thresholds were selected.
+    #[serde(default = "holdout")]
+    pub selection: Selection,
+    /// Rotated selection: the validation groups, in rotation order.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub rotation_groups: Vec<Vec<String>>,
+    /// Rotated selection: the selected candidates refitted on every training scene.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub refits: Vec<Refit>,
     /// S-SVM: per-iteration trace of the selected C.
     pub trace: Vec<IterateTrace>,
     /// Seconds to train (all candidates). Kept in `timings.json`, not in the model file.
@@ -124,6 +143,7 @@ impl Model {
             "train_time_s": self.train_time_s,
             "load_time_s": load_time_s,
             "candidates_train_time_s": self.candidates.iter().map(|c| c.train_time_s).collect::<Vec<_>>(),
+            "refits_train_time_s": self.refits.iter().map(|r| r.train_time_s).collect::<Vec<_>>(),
             "trace": self.trace.iter().map(|t| serde_json::json!({
                 "time_score_s": t.it.time_score_s, "time_argmax_s": t.it.time_argmax_s,
                 "time_plane_s": t.it.time_plane_s, "time_qp_s": t.it.time_qp_s,
@@ -154,6 +174,11 @@ impl Model {
                 cand.train_time_s = f(v);
             }
         }
+        if let Some(c) = t["refits_train_time_s"].as_array() {
+            for (r, v) in self.refits.iter_mut().zip(c) {
+                r.train_time_s = f(v);
+            }
+        }
         if let Some(tr) = t["trace"].as_array() {
             for (it, v) in self.trace.iter_mut().zip(tr) {
                 it.it.time_score_s = f(&v["time_score_s"]);
@@ -174,7 +199,7 @@ pub struct Train {
 
 impl Stage for Train {
     const KIND: &'static str = "train";
-    const VERSION: u32 = 6;
+    const VERSION: u32 = 7;
     const MODE: Mode = Mode::DatasetWide;
     type Params = MethodParams;
 
@@ -273,36 +298,78 @@ impl Stage for Train {
                     .find(|f| f.fold == k)
                     .ok_or_else(|| StageError::Failed(format!("fold {k} vanished")))?;
                 ctx.progress().set_message(format!("{} fold {k}", a.name()));
-                let train_rows = ex.rows_of(&fs.train);
-                let val_rows = ex.rows_of(&fs.validation);
-                let t = Instant::now();
-                let mut st = Standardiser::fit(&ex.m, &train_rows);
-                // Hat columns are already in [0, 1] and mostly 0: standardising them would
-                // blow up the rare ones (a knot few training poses reach) into features of
-                // huge scale that a few positives can be fitted with. They keep their scale.
-                if let Some(plan) = &plan {
-                    for j in plan.raw_d..plan.width() {
-                        st.mean[j] = 0.0;
-                        st.inv_std[j] = 1.0;
+                // Standardisation fitted on the rows a model is trained on. Hat columns are
+                // already in [0, 1] and mostly 0: standardising them would blow up the rare
+                // ones (a knot few training poses reach) into features of huge scale that a few
+                // positives can be fitted with. They keep their scale.
+                let standardise = |rows: &[u32]| {
+                    let mut st = Standardiser::fit(&ex.m, rows);
+                    if let Some(plan) = &plan {
+                        for j in plan.raw_d..plan.width() {
+                            st.mean[j] = 0.0;
+                            st.inv_std[j] = 1.0;
+                        }
                     }
-                }
-                let fold = Fold {
-                    ex: &ex,
-                    train: &train_rows,
-                    validation: &val_rows,
-                    st: &st,
-                    expand: plan.as_ref(),
-                    seed: p.seed.wrapping_add(u64::from(k)),
+                    st
                 };
-                let tr = fit(p, &fold).map_err(|e| {
+                let seed = p.seed.wrapping_add(u64::from(k));
+                let t = Instant::now();
+                let failed = |e: String| {
                     StageError::Failed(format!("{} {} fold {k}: {e}", p.method.name(), a.name()))
-                })?;
+                };
+                let (tr, train_scenes, validation_scenes, groups) = match p.selection {
+                    Selection::Holdout => {
+                        let train_rows = ex.rows_of(&fs.train);
+                        let val_rows = ex.rows_of(&fs.validation);
+                        let st = standardise(&train_rows);
+                        let fold = Fold {
+                            ex: &ex,
+                            train: &train_rows,
+                            validation: &val_rows,
+                            st: &st,
+                            expand: plan.as_ref(),
+                            seed,
+                        };
+                        let tr = fit(p, &fold).map_err(failed)?;
+                        (tr, fs.train.clone(), fs.validation.clone(), vec![])
+                    }
+                    Selection::Rotated => {
+                        let mut all: Vec<String> =
+                            fs.train.iter().chain(&fs.validation).cloned().collect();
+                        all.sort();
+                        let counted: Vec<(String, u64)> = all
+                            .iter()
+                            .map(|s| {
+                                let r = ex.rows_of(std::slice::from_ref(s));
+                                (s.clone(), ex.counts(&r).0 as u64)
+                            })
+                            .collect();
+                        let groups =
+                            rotation_groups(&counted, p.rotations as usize).map_err(failed)?;
+                        let group_rows: Vec<Vec<u32>> =
+                            groups.iter().map(|g| ex.rows_of(g)).collect();
+                        let train_rows = ex.rows_of(&all);
+                        let st = standardise(&train_rows);
+                        let fold = Fold {
+                            ex: &ex,
+                            train: &train_rows,
+                            validation: &[],
+                            st: &st,
+                            expand: plan.as_ref(),
+                            seed,
+                        };
+                        let tr =
+                            fit_rotated(p, &fold, &group_rows, &standardise).map_err(failed)?;
+                        (tr, all.clone(), all, groups)
+                    }
+                };
                 let secs = t.elapsed().as_secs_f64();
-                let yv: Vec<bool> = val_rows.iter().map(|&i| ex.y[i as usize]).collect();
                 let calibration = Some(super::metrics::platt(
-                    &tr.primary.scorer.scores_prepared(&ex.m, &val_rows),
-                    &yv,
+                    &tr.validation_scores.0,
+                    &tr.validation_scores.1,
                 ));
+                let train_rows = ex.rows_of(&train_scenes);
+                let val_rows = ex.rows_of(&validation_scenes);
                 let (tp, tn) = ex.counts(&train_rows);
                 let (vp, vn) = ex.counts(&val_rows);
                 let model = Model {
@@ -312,7 +379,7 @@ impl Stage for Train {
                     fold: k,
                     params: p.clone(),
                     feature_names: raw_names.clone(),
-                    standardiser: st,
+                    standardiser: tr.standardiser,
                     scorer: tr.primary.scorer,
                     threshold: tr.primary.threshold,
                     threshold_rule: tr.primary.rule,
@@ -324,9 +391,12 @@ impl Stage for Train {
                     converged: tr.converged,
                     train_examples: [tp as u64, tn as u64],
                     validation_examples: [vp as u64, vn as u64],
-                    train_scenes: fs.train.clone(),
-                    validation_scenes: fs.validation.clone(),
+                    train_scenes,
+                    validation_scenes,
                     test_scenes: fs.test.clone(),
+                    selection: p.selection,
+                    rotation_groups: groups,
+                    refits: tr.refits,
                     trace: tr.trace,
                     train_time_s: secs,
                 };

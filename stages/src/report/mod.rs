@@ -170,7 +170,7 @@ fn interpolated(curve: &[crate::learn::metrics::PrPoint], levels: usize) -> Vec<
 
 impl Stage for Report {
     const KIND: &'static str = "report";
-    const VERSION: u32 = 2;
+    const VERSION: u32 = 3;
     const MODE: Mode = Mode::DatasetWide;
     type Params = ReportParams;
 
@@ -933,8 +933,7 @@ fn protocol_section(
         format!(
             "**Labels**: a pose is positive if its torso lies in a labelled box widened by {} m \
              on each side and its heading in the box's own θ range{}. Folds: k = {} grouped by \
-             scene and stratified, validation rooms held out of each training part for every \
-             selection (C, ratios, z, thresholds).",
+             scene and stratified.",
             split.params.position_tol_m,
             if split.params.theta_tol_rad > 0.0 {
                 format!(" widened by {:.3} rad", split.params.theta_tol_rad)
@@ -943,6 +942,7 @@ fn protocol_section(
             },
             split.params.k
         ),
+        selection_item(ev),
         "**Thresholds**: every method is reported at both operating points (the paper's score > 0, and the validation-tuned threshold), each with its own validation-selected hyper-parameters; the primary point is the method's `threshold` rule.".to_owned(),
         "**Statistics**: sample standard deviation over folds (n − 1); 95 % bootstrap intervals over test rooms of the pooled F1.".to_owned(),
         "**Paper figures** (Table 3 columns \"paper\"): measured on the paper's own dataset and protocol, not on these data; they are a reference, not a comparison under the same conditions.".to_owned(),
@@ -1123,41 +1123,116 @@ fn paired_section(ev: &Evaluation) -> (String, String) {
     )
 }
 
+/// The protocol's line on how every choice (C, ratios, z, thresholds) was made, per train stage.
+fn selection_item(ev: &Evaluation) -> String {
+    use crate::learn::methods::Selection;
+    let mut rotated = Vec::new();
+    let mut holdout = Vec::new();
+    for (name, _) in &ev.runs {
+        let Some(f) = ev.folds.iter().find(|f| f.name == *name) else {
+            continue;
+        };
+        match f.selection {
+            Selection::Rotated => {
+                rotated.push(format!("{name} ({} rotations)", f.rotation_groups.len()))
+            }
+            Selection::Holdout => holdout.push(name.clone()),
+        }
+    }
+    let mut parts = Vec::new();
+    if !rotated.is_empty() {
+        parts.push(format!(
+            "rotated validation for {}: each fold's training scenes dealt into groups stratified \
+             by positives, each group scored by the candidates trained on the others, every \
+             choice made on the scores pooled over all groups, and the selected candidate refitted \
+             on all of the fold's training scenes (it keeps the pooled threshold)",
+            rotated.join(", ")
+        ));
+    }
+    if !holdout.is_empty() {
+        parts.push(format!(
+            "the split's validation scenes held out of each fold's training scenes for {}",
+            holdout.join(", ")
+        ));
+    }
+    format!(
+        "**Selection** of C, ratios, z and thresholds, on validation F1: {}.",
+        parts.join("; ")
+    )
+}
+
 /// The S-SVM's solution per affordance, fold and C: whether it converged, its gap, ξ against
 /// P(0) = C·R(0), and validation F1 at both operating points.
 fn convergence_section(ev: &Evaluation) -> (String, String) {
     let mut md = String::new();
-    let rows: Vec<Vec<String>> = ev
-        .folds
-        .iter()
-        .flat_map(|f| {
-            f.candidates.iter().filter_map(move |c| {
-                let st = c.ssvm?;
-                Some(vec![
-                    f.name.clone(),
-                    f.affordance.name().to_owned(),
-                    f.fold.to_string(),
-                    format!("{}", c.hyper.get("c").copied().unwrap_or(f64::NAN)),
-                    match st.status {
-                        crate::learn::ssvm::Stop::Converged => "converged".to_owned(),
-                        crate::learn::ssvm::Stop::StoppedAtCap => "**stopped at cap**".to_owned(),
-                    },
-                    st.iterations.to_string(),
-                    format!("{:.1e}", st.gap),
-                    format!("{:.4}", st.slack),
-                    format!("{:.4}", st.primal),
-                    format!("{:.4}", st.primal_at_zero),
-                    format!("{:.3}", st.w_norm),
-                    format!("{:.2}", c.validation_zero.f1),
-                    format!("{:.2}", c.validation_tuned.f1),
-                ])
-            })
-        })
-        .collect();
+    let row = |f: &crate::learn::evaluate::FoldResult,
+               fit: String,
+               c: Option<f64>,
+               st: &crate::learn::methods::SsvmStatus,
+               val: [Option<f64>; 2]| {
+        let v = |x: Option<f64>| x.map_or("—".to_owned(), |x| format!("{x:.2}"));
+        vec![
+            f.name.clone(),
+            f.affordance.name().to_owned(),
+            f.fold.to_string(),
+            fit,
+            format!("{}", c.unwrap_or(f64::NAN)),
+            match st.status {
+                crate::learn::ssvm::Stop::Converged => "converged".to_owned(),
+                crate::learn::ssvm::Stop::StoppedAtCap => "**stopped at cap**".to_owned(),
+            },
+            st.iterations.to_string(),
+            format!("{:.1e}", st.gap),
+            format!("{:.4}", st.slack),
+            format!("{:.4}", st.primal),
+            format!("{:.4}", st.primal_at_zero),
+            format!("{:.3}", st.w_norm),
+            v(val[0]),
+            v(val[1]),
+        ]
+    };
+    let mut rows: Vec<Vec<String>> = Vec::new();
+    for f in &ev.folds {
+        for c in &f.candidates {
+            let cv = c.hyper.get("c").copied();
+            if let Some(st) = &c.ssvm {
+                rows.push(row(
+                    f,
+                    "holdout".into(),
+                    cv,
+                    st,
+                    [Some(c.validation_zero.f1), Some(c.validation_tuned.f1)],
+                ));
+            }
+            let n = c.rotations.len();
+            for (g, r) in c.rotations.iter().enumerate() {
+                if let Some(st) = &r.ssvm {
+                    rows.push(row(
+                        f,
+                        format!("rotation {}/{n}", g + 1),
+                        cv,
+                        st,
+                        [Some(r.validation_zero.f1), Some(r.validation_tuned.f1)],
+                    ));
+                }
+            }
+        }
+        for r in &f.refits {
+            if let Some(st) = &r.ssvm {
+                rows.push(row(
+                    f,
+                    "refit".into(),
+                    r.hyper.get("c").copied(),
+                    st,
+                    [None, None],
+                ));
+            }
+        }
+    }
     if rows.is_empty() {
         return (md, String::new());
     }
-    let intro = "Each S-SVM model is the solution of its QP at each C of its grid, certified by the cutting-plane gap (P(w) − lower bound) / C ≤ ε in loss units, or marked \"stopped at cap\" with its gap. ξ = R(w) is the structural slack at the solution: an upper bound on the training F1 loss of the loss-augmented prediction; ξ ≥ 1 means the bound is vacuous (no better than w = 0, whose objective is P(0) = C). The selected C per fold and operating point is in the hyper-parameter table.";
+    let intro = "Each S-SVM model is the solution of its QP at each C of its grid, certified by the cutting-plane gap (P(w) − lower bound) / C ≤ ε in loss units, or marked \"stopped at cap\" with its gap. \"fit\": holdout (trained on the fold's training scenes less its validation scenes), rotation g/R (rotated selection: trained without validation group g, validation F1 on that group), or refit (the selected C on every training scene of the fold; no held-out scenes, so no validation F1). ξ = R(w) is the structural slack at the solution: an upper bound on the training F1 loss of the loss-augmented prediction; ξ ≥ 1 means the bound is vacuous (no better than w = 0, whose objective is P(0) = C). The selected C per fold and operating point is in the hyper-parameter table.";
     let _ = writeln!(md, "\n## S-SVM solutions\n\n{intro}\n");
     let html = table(
         &mut md,
@@ -1165,6 +1240,7 @@ fn convergence_section(ev: &Evaluation) -> (String, String) {
             "stage",
             "affordance",
             "fold",
+            "fit",
             "C",
             "status",
             "iterations",

@@ -214,10 +214,13 @@ fn learning_pipeline_end_to_end() {
                         .sum::<u64>(),
                     c.validation_zero.tp
                 );
+                // The Gaussian model is refitted on every training scene; a linear model is
+                // the mean of its rotation models.
                 let mut chosen: Vec<&BTreeMap<String, f64>> =
                     m.operating_points.iter().map(|p| &p.hyper).collect();
                 chosen.dedup();
-                assert_eq!(m.refits.len(), chosen.len());
+                let refits = if stage == "gaussian" { chosen.len() } else { 0 };
+                assert_eq!(m.refits.len(), refits);
                 for r in &m.refits {
                     assert!(m.operating_points.iter().any(|p| p.hyper == r.hyper));
                 }
@@ -380,7 +383,6 @@ fn learning_pipeline_end_to_end() {
         "pooled F1 [95 % CI]",
         "## S-SVM solutions",
         "| ssvm | sitting_working | 0 | rotation 1/2 | 0.01 | converged |",
-        "| ssvm | sitting_working | 0 | refit |",
         "**Selection** of C, ratios, z and thresholds",
         "rotated validation for ssvm (2 rotations), svm (2 rotations), gaussian (2 rotations)",
         "## Protocol and deviations from the papers",

@@ -15,7 +15,7 @@
 //! Every choice (hyper-parameters, tuned thresholds) is made on validation F1 — by default
 //! (`selection = "rotated"`, [`Selection`]) on scores pooled over every training scene of the
 //! fold, each scored by candidates trained without it (`rotations` groups, default 3), the
-//! selected candidates then refitted on all training scenes; or (`selection = "holdout"`) on the
+//! model being the mean of the selected candidate's rotation models; or (`selection = "holdout"`) on the
 //! split's validation scenes alone, as the papers do — once per threshold rule, so every model has both operating points under the same rules:
 //! "zero", the paper's decision rule (score > 0, eq. 11), with the hyper-parameters that are
 //! best at it, and "validation_f1", the validation-F1-best threshold with the hyper-parameters
@@ -191,9 +191,9 @@ pub enum Selection {
     /// Validation rotated over every training scene of the fold: the scenes (the split's
     /// training and validation parts) are dealt into `rotations` groups stratified by the
     /// affordance's positives; each group is scored by the candidates trained on the others,
-    /// and every choice is made on the scores pooled over all groups. The model is then refitted
-    /// on all of the fold's training scenes with the selected hyper-parameters and keeps the
-    /// pooled threshold.
+    /// and every choice is made on the scores pooled over all groups. The model of a linear
+    /// method is the mean of the selected candidate's rotation models (one linear model), which
+    /// keeps the pooled threshold; the Gaussian model is refitted on all training scenes.
     Rotated,
 }
 
@@ -475,6 +475,44 @@ impl Scorer {
             expand: expand.cloned(),
         }
     }
+    /// The mean of linear models (raw-space weights and offsets averaged): one linear model
+    /// whose score is the members' mean score; `st` gives its standardised form.
+    fn mean_linear(
+        members: &[RawLinear],
+        st: &Standardiser,
+        expand: Option<&super::data::HatPlan>,
+    ) -> Self {
+        let n = members.len().max(1) as f64;
+        let d = st.mean.len();
+        let mut v = vec![0.0; d];
+        let mut c = 0.0;
+        for r in members {
+            for (a, b) in v.iter_mut().zip(&r.v) {
+                *a += b;
+            }
+            c += r.c;
+        }
+        for a in &mut v {
+            *a /= n;
+        }
+        c /= n;
+        // In `st`'s space: w_j = v_j / inv_std_j; the bias absorbs the means.
+        let mut w: Vec<f64> = (0..d)
+            .map(|j| {
+                if st.inv_std[j] > 0.0 {
+                    v[j] / st.inv_std[j]
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        w.push(c + v.iter().zip(&st.mean).map(|(a, b)| a * b).sum::<f64>());
+        Scorer::Linear {
+            raw: RawLinear { v, c },
+            w_standardised: w,
+            expand: expand.cloned(),
+        }
+    }
     /// Scores of `rows` of a matrix of raw features (parallel, deterministic).
     pub fn scores(&self, m: &Matrix, rows: &[u32]) -> Vec<f64> {
         match self {
@@ -543,7 +581,8 @@ pub struct RotationFit {
     pub ssvm: Option<SsvmStatus>,
 }
 
-/// Rotated selection: a selected candidate refitted on all of the fold's training scenes.
+/// Rotated selection of the Gaussian model: the selected candidate refitted on all of the fold's
+/// training scenes (linear methods use the mean of their rotation models instead).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Refit {
     /// Its hyper-parameters (different cost's derived `c_pos` from all training scenes).
@@ -632,7 +671,8 @@ pub struct Trained {
     /// The primary point's validation scores (pooled over rotations) and labels, for
     /// calibration.
     pub validation_scores: (Vec<f64>, Vec<bool>),
-    /// Rotated selection: the selected candidates refitted on every training row.
+    /// Rotated selection of the Gaussian model: the selected candidates refitted on every
+    /// training row.
     pub refits: Vec<Refit>,
 }
 
@@ -837,8 +877,13 @@ pub fn rotation_groups(scenes: &[(String, u64)], r: usize) -> Result<Vec<Vec<Str
 /// a set of training rows, `f.train` holds every training row (the groups' union) and
 /// `f.st` its standardisation; `f.validation` is not read.
 ///
+/// The model of a selected linear candidate is the mean of its rotation models (one linear
+/// model, the mean of their raw-space weights), so the pooled threshold applies to the scores it
+/// was chosen on, averaged. The Gaussian model (a density, not a linear score) is refitted on
+/// every training row.
+///
 /// # Errors
-/// As [`fit`], for any rotation or the refit.
+/// As [`fit`], for any rotation.
 pub fn fit_rotated(
     p: &MethodParams,
     f: &Fold<'_>,
@@ -853,6 +898,11 @@ pub fn fit_rotated(
     let mut fits: Vec<Vec<RotationFit>> = Vec::new();
     let mut secs: Vec<f64> = Vec::new();
     let mut keys: Vec<BTreeMap<String, f64>> = Vec::new();
+    // Per candidate, each rotation's raw-space linear model (linear methods).
+    let mut raws: Vec<Vec<RawLinear>> = Vec::new();
+    // Rotation 1's S-SVM iterates per candidate, its standardisation and validation rows.
+    let mut first: Vec<Vec<Iterate>> = Vec::new();
+    let mut first_st: Option<Standardiser> = None;
     for (g, val) in groups.iter().enumerate() {
         let train: Vec<u32> = groups
             .iter()
@@ -882,12 +932,13 @@ pub fn fit_rotated(
             pooled = vec![Vec::new(); cands.len()];
             fits = vec![Vec::new(); cands.len()];
             secs = vec![0.0; cands.len()];
+            raws = vec![Vec::new(); cands.len()];
         }
         if cands.len() != keys.len() {
             return Err("the candidate grid changed between rotations".into());
         }
         let y = rf.labels(val);
-        for (k, c) in cands.iter().enumerate() {
+        for (k, c) in cands.into_iter().enumerate() {
             let s = c.scores(m, val, &st);
             fits[k].push(RotationFit {
                 validation_zero: prf_at(&s, &y, 0.0),
@@ -898,6 +949,15 @@ pub fn fit_rotated(
             });
             secs[k] += c.secs;
             pooled[k].extend(s);
+            if let CandModel::Linear(w) = &c.model {
+                raws[k].push(RawLinear::from_standardised(w, &st));
+            }
+            if g == 0 {
+                first.push(c.ssvm.map(|x| x.1).unwrap_or_default());
+            }
+        }
+        if g == 0 {
+            first_st = Some(st);
         }
         yv.extend(y);
     }
@@ -908,68 +968,72 @@ pub fn fit_rotated(
         cd.converged = fits[k].iter().all(|r| r.converged);
         cd.rotations = std::mem::take(&mut fits[k]);
     }
-    // Refit the selected candidates on every training row: the grids cut to their values.
-    let mut chosen: Vec<usize> = best.iter().map(|b| b.0).collect();
-    chosen.dedup();
-    let cut = |key: &str| -> Option<Vec<f64>> {
-        let mut v: Vec<f64> = chosen
-            .iter()
-            .filter_map(|&k| keys[k].get(key).copied())
-            .collect();
-        v.sort_by(f64::total_cmp);
-        v.dedup();
-        (!v.is_empty()).then_some(v)
-    };
-    let mut q = p.clone();
-    q.c_grid = cut("c").or(q.c_grid);
-    q.ratio_grid = cut("ratio").or(q.ratio_grid);
-    q.z_grid = cut("z").or(q.z_grid);
-    f.check(f.train, f.train, "the refit on every training scene")?;
-    let refitted = train_candidates(&q, f)?;
-    let find = |k: usize| -> Result<&Cand, String> {
-        refitted
-            .iter()
-            .find(|c| c.grid_key() == keys[k])
-            .ok_or_else(|| format!("the refit lacks the selected candidate {:?}", keys[k]))
-    };
+    // The final scorers: the rotation models' mean, or (Gaussian) a refit on every row.
+    let mut refits = Vec::new();
+    let mut scorers: BTreeMap<usize, (BTreeMap<String, f64>, Scorer)> = BTreeMap::new();
+    for &(k, _, _) in &best {
+        if scorers.contains_key(&k) {
+            continue;
+        }
+        let out = if raws[k].len() == groups.len() {
+            (
+                keys[k].clone(),
+                Scorer::mean_linear(&raws[k], f.st, f.expand),
+            )
+        } else {
+            f.check(f.train, f.train, "the refit on every training scene")?;
+            let c = train_candidates(p, f)?
+                .into_iter()
+                .find(|c| c.grid_key() == keys[k])
+                .ok_or_else(|| format!("the refit lacks the selected candidate {:?}", keys[k]))?;
+            refits.push(Refit {
+                hyper: c.hyper.clone(),
+                solver_iterations: c.iterations,
+                converged: c.converged,
+                ssvm: c.ssvm.as_ref().map(|x| x.0),
+                train_time_s: c.secs,
+            });
+            (c.hyper.clone(), c.scorer(f.st, f.expand))
+        };
+        scorers.insert(k, out);
+    }
     let mut points = Vec::with_capacity(2);
     for (r, (k, threshold, validation)) in ThresholdRule::BOTH.into_iter().zip(best) {
-        let c = find(k)?;
+        let (hyper, scorer) = scorers[&k].clone();
         points.push(OperatingPoint {
             rule: r,
-            hyper: c.hyper.clone(),
+            hyper,
             threshold,
             validation,
             at_grid_edge: grid_edges(&keys, &keys[k]),
-            scorer: c.scorer(f.st, f.expand),
+            scorer,
         });
     }
-    let mut refits = Vec::new();
-    for &k in &chosen {
-        let c = find(k)?;
-        refits.push(Refit {
-            hyper: c.hyper.clone(),
-            solver_iterations: c.iterations,
-            converged: c.converged,
-            ssvm: c.ssvm.as_ref().map(|x| x.0),
-            train_time_s: c.secs,
-        });
-    }
+    // The S-SVM's trace: rotation 1's iterations at the primary point's C, scored on its
+    // validation group.
     let primary_k = best[rule.index()].0;
-    let primary = find(primary_k)?;
-    let (trace, iterates) = match &primary.ssvm {
-        Some((_, its)) => (
+    let its = std::mem::take(&mut first[primary_k]);
+    let trace = match &first_st {
+        Some(st) if !its.is_empty() => {
+            let val = &groups[0];
+            let y = f.labels(val);
+            let true_pos = y.iter().filter(|v| **v).count().max(1) as f64;
             its.iter()
-                .map(|it| IterateTrace {
-                    it: it.clone(),
-                    validation_f1_zero: None,
-                    validation_f1_tuned: None,
-                    validation_predicted_over_true_zero: None,
+                .map(|it| {
+                    let s = RawLinear::from_standardised(&it.w, st).scores(m, val);
+                    let zero = prf_at(&s, &y, 0.0);
+                    IterateTrace {
+                        it: it.clone(),
+                        validation_f1_zero: Some(zero.f1),
+                        validation_f1_tuned: Some(best_f1_threshold(&s, &y).1.f1),
+                        validation_predicted_over_true_zero: Some(
+                            (zero.tp + zero.fp) as f64 / true_pos,
+                        ),
+                    }
                 })
-                .collect(),
-            its.iter().map(|i| i.w.clone()).collect(),
-        ),
-        None => (vec![], vec![]),
+                .collect()
+        }
+        _ => vec![],
     };
     Ok(Trained {
         primary: points[rule.index()].clone(),
@@ -977,12 +1041,15 @@ pub fn fit_rotated(
         converged: candidates.iter().all(|c| c.converged) && refits.iter().all(|r| r.converged),
         candidates,
         trace,
-        iterates,
+        iterates: its.iter().map(|i| i.w.clone()).collect(),
         standardiser: f.st.clone(),
         validation_scores: (std::mem::take(&mut pooled[primary_k]), yv),
         refits,
     })
 }
+
+/// The best candidate under each rule of [`ThresholdRule::BOTH`]: (index, threshold, P/R/F1).
+type BestPerRule = [(usize, f64, Prf); 2];
 
 /// Validation results of every candidate from its scores on the validation rows, and the best
 /// candidate under each threshold rule (ties: first in grid order): (index, threshold, P/R/F1)
@@ -991,7 +1058,7 @@ fn select(
     scores: &[Vec<f64>],
     yv: &[bool],
     hypers: &[BTreeMap<String, f64>],
-) -> Result<([(usize, f64, Prf); 2], Vec<Candidate>), String> {
+) -> Result<(BestPerRule, Vec<Candidate>), String> {
     let mut candidates = Vec::with_capacity(scores.len());
     let mut best: [Option<(usize, f64, Prf)>; 2] = [None, None];
     for (k, s) in scores.iter().enumerate() {
@@ -1408,29 +1475,54 @@ mod tests {
             } else {
                 assert_eq!(op.threshold, 0.0);
             }
-            // The refit: the selected candidates trained on every row by the holdout code
-            // path, the grids cut to the selected values (one warm-started S-SVM path).
-            let mut q = p.clone();
-            for (name, grid) in [
-                ("c", &mut q.c_grid),
-                ("ratio", &mut q.ratio_grid),
-                ("z", &mut q.z_grid),
-            ] {
-                let mut v: Vec<f64> = tr
-                    .points
-                    .iter()
-                    .filter_map(|o| o.hyper.get(name).copied())
-                    .collect();
-                v.sort_by(f64::total_cmp);
-                v.dedup();
-                if !v.is_empty() {
-                    *grid = Some(v);
-                }
+            // The model: the mean of the candidate's rotation models, each trained by hand on
+            // the other groups with the holdout code path; the Gaussian model refitted on all.
+            if p.method == Method::Gaussian {
+                let direct = train_candidates(p, &f).unwrap();
+                assert_eq!(direct[0].scorer(&st, None), op.scorer);
+                assert!(tr.refits.iter().any(|r| r.hyper == op.hyper));
+                continue;
             }
-            let direct = train_candidates(&q, &f).unwrap();
-            let d = direct.iter().find(|c| c.grid_key() == key).unwrap();
-            assert_eq!(d.scorer(&st, None), op.scorer);
-            assert!(tr.refits.iter().any(|r| r.hyper == op.hyper));
+            let mut members = Vec::new();
+            for (g, val) in group_rows.iter().enumerate() {
+                let train: Vec<u32> = all.iter().copied().filter(|i| !val.contains(i)).collect();
+                let sg = Standardiser::fit(&ex.m, &train);
+                let rf = Fold {
+                    ex: &ex,
+                    train: &train,
+                    validation: val,
+                    st: &sg,
+                    expand: None,
+                    seed: 9 + 1_000 * (g as u64 + 1),
+                };
+                let c = train_candidates(p, &rf).unwrap();
+                let c = c.into_iter().find(|c| c.grid_key() == key).unwrap();
+                let CandModel::Linear(w) = &c.model else {
+                    panic!("linear")
+                };
+                members.push(RawLinear::from_standardised(w, &sg));
+            }
+            let Scorer::Linear {
+                raw,
+                w_standardised,
+                ..
+            } = &op.scorer
+            else {
+                panic!("linear")
+            };
+            for j in 0..raw.v.len() {
+                let mean = (members[0].v[j] + members[1].v[j] + members[2].v[j]) / 3.0;
+                assert!((raw.v[j] - mean).abs() <= 1e-12 * (1.0 + mean.abs()), "{j}");
+            }
+            // Its standardised form scores as the raw one.
+            let back = RawLinear::from_standardised(w_standardised, &st);
+            let (x, y) = (back.scores(&ex.m, &all), raw.scores(&ex.m, &all));
+            assert!(
+                x.iter()
+                    .zip(&y)
+                    .all(|(a, b)| (a - b).abs() < 1e-9 * (1.0 + b.abs()))
+            );
+            assert!(tr.refits.is_empty());
         }
         tr
     }
@@ -1462,10 +1554,14 @@ mod tests {
             assert!(c.ssvm.is_none());
             assert!(c.rotations.iter().all(|r| r.ssvm.is_some()));
         }
-        assert!(tr.refits.iter().all(|r| r.ssvm.is_some()));
-        // The trace is the refit's: consecutive iterations, no held-out scores.
+        // The trace is rotation 1's at the primary C, scored on its validation group.
         assert!(!tr.trace.is_empty());
-        assert!(tr.trace.iter().all(|t| t.validation_f1_zero.is_none()));
+        assert!(tr.trace.iter().all(|t| t.validation_f1_zero.is_some()));
+        assert!(
+            tr.trace
+                .windows(2)
+                .all(|w| w[1].it.iteration == w[0].it.iteration + 1)
+        );
         assert_eq!(tr.iterates.len(), tr.trace.len());
     }
 

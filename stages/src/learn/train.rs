@@ -8,8 +8,9 @@
 //! (`selection`, see [`super::methods::Selection`]): `rotated` (default) deals the fold's
 //! training and validation scenes into `rotations` groups stratified by the affordance's
 //! positives, validates every candidate on each group with models trained on the others, selects
-//! on the pooled scores and refits the selected candidates on all of them; `holdout` selects on
-//! the split's validation scenes with models trained on the rest.
+//! on the pooled scores and keeps the mean of the selected candidate's rotation models (the
+//! Gaussian model is refitted on all scenes); `holdout` selects on the split's validation scenes
+//! with models trained on the rest.
 //!
 //! Output `models/`: `<affordance>/fold-<k>.json` (a [`Model`]: weights, standardisation,
 //! params, selected hyper-parameters, Platt calibration on the validation scores, every candidate's validation result, the S-SVM's
@@ -100,7 +101,8 @@ pub struct Model {
     /// Rotated selection: the validation groups, in rotation order.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub rotation_groups: Vec<Vec<String>>,
-    /// Rotated selection: the selected candidates refitted on every training scene.
+    /// Rotated selection of the Gaussian model: the selected candidates refitted on every
+    /// training scene (a linear model is the mean of its rotation models).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub refits: Vec<Refit>,
     /// S-SVM: per-iteration trace of the selected C.
@@ -199,7 +201,7 @@ pub struct Train {
 
 impl Stage for Train {
     const KIND: &'static str = "train";
-    const VERSION: u32 = 7;
+    const VERSION: u32 = 8;
     const MODE: Mode = Mode::DatasetWide;
     type Params = MethodParams;
 

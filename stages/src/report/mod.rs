@@ -1144,8 +1144,10 @@ fn selection_item(ev: &Evaluation) -> String {
         parts.push(format!(
             "rotated validation for {}: each fold's training scenes dealt into groups stratified \
              by positives, each group scored by the candidates trained on the others, every \
-             choice made on the scores pooled over all groups, and the selected candidate refitted \
-             on all of the fold's training scenes (it keeps the pooled threshold)",
+             choice made on the scores pooled over all groups; the model of a linear method is the \
+             mean of the selected candidate's rotation models (one linear model, which keeps the \
+             pooled threshold), the Gaussian model is refitted on all of the fold's training \
+             scenes",
             rotated.join(", ")
         ));
     }
@@ -1232,7 +1234,7 @@ fn convergence_section(ev: &Evaluation) -> (String, String) {
     if rows.is_empty() {
         return (md, String::new());
     }
-    let intro = "Each S-SVM model is the solution of its QP at each C of its grid, certified by the cutting-plane gap (P(w) − lower bound) / C ≤ ε in loss units, or marked \"stopped at cap\" with its gap. \"fit\": holdout (trained on the fold's training scenes less its validation scenes), rotation g/R (rotated selection: trained without validation group g, validation F1 on that group), or refit (the selected C on every training scene of the fold; no held-out scenes, so no validation F1). ξ = R(w) is the structural slack at the solution: an upper bound on the training F1 loss of the loss-augmented prediction; ξ ≥ 1 means the bound is vacuous (no better than w = 0, whose objective is P(0) = C). The selected C per fold and operating point is in the hyper-parameter table.";
+    let intro = "Each S-SVM model is the solution of its QP at each C of its grid, certified by the cutting-plane gap (P(w) − lower bound) / C ≤ ε in loss units, or marked \"stopped at cap\" with its gap. \"fit\": holdout (trained on the fold's training scenes less its validation scenes) or rotation g/R (rotated selection: trained without validation group g, validation F1 on that group; the model is the mean of the rotations' solutions at the selected C). ξ = R(w) is the structural slack at the solution: an upper bound on the training F1 loss of the loss-augmented prediction; ξ ≥ 1 means the bound is vacuous (no better than w = 0, whose objective is P(0) = C). The selected C per fold and operating point is in the hyper-parameter table.";
     let _ = writeln!(md, "\n## S-SVM solutions\n\n{intro}\n");
     let html = table(
         &mut md,

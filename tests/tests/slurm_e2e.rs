@@ -106,7 +106,11 @@ fn lighter_learning(demo: &str) -> String {
         out != demo
             && out.contains("c_grid = [0.1]")
             && out.contains("c_grid = [0.01]")
-            && out.matches("selection = \"holdout\"").count() == 10,
+            && out
+                .lines()
+                .filter(|l| l.starts_with("params = { selection = \"holdout\", method = "))
+                .count()
+                == 10,
         "{out}"
     );
     out

@@ -1416,8 +1416,9 @@ mod tests {
     }
 
     /// Rotated selection's pieces, checked against doing each step by hand: pooled zero-rule
-    /// counts are the sums over rotations, every choice is the best on the pooled scores, the
-    /// refit is the selected candidate trained on every row, and calibration sees every row.
+    /// counts are the sums over rotations, every choice is the best on the pooled scores, a
+    /// linear model is the mean of the selected candidate's rotation models (the Gaussian model
+    /// its refit on every row), and calibration sees every row.
     fn check_rotated(p: &MethodParams) -> Trained {
         let ex = examples(6, 400, 5);
         let scenes: Vec<(String, u64)> = ex

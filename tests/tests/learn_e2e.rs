@@ -244,14 +244,15 @@ fn learning_pipeline_end_to_end() {
     // and every iterate, and its model is the solution, not an early iterate.
     for m in all["ssvm"].values() {
         assert_eq!(m.candidates.len(), 2);
-        // (Rotated selection: one solution per candidate and rotation, and the refits.)
+        // (Rotated selection: one solution per candidate and rotation; no refit, the model is
+        // the rotations' mean.)
         let solutions: Vec<_> = m
             .candidates
             .iter()
             .flat_map(|c| c.rotations.iter().map(|r| r.ssvm.expect("S-SVM status")))
-            .chain(m.refits.iter().map(|r| r.ssvm.expect("S-SVM status")))
             .collect();
-        assert_eq!(solutions.len(), 2 * 2 + m.refits.len());
+        assert!(m.refits.is_empty());
+        assert_eq!(solutions.len(), 2 * 2);
         for st in solutions {
             assert_eq!(st.status, stages::learn::ssvm::Stop::Converged, "{st:?}");
             assert!(st.gap <= m.params.epsilon && st.primal <= st.primal_at_zero + 1e-9);

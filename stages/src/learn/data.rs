@@ -162,6 +162,19 @@ impl RawLinear {
         let c = w[d] - v.iter().zip(&st.mean).map(|(a, b)| a * b).sum::<f64>();
         Self { v, c }
     }
+    /// The same model in `st`'s standardised space (d + 1 values, bias last); the inverse of
+    /// [`Self::from_standardised`] (a feature constant under `st` gets weight 0, its part of the
+    /// score being constant too).
+    pub fn to_standardised(&self, st: &Standardiser) -> Vec<f64> {
+        let mut w: Vec<f64> = self
+            .v
+            .iter()
+            .zip(&st.inv_std)
+            .map(|(v, s)| if *s > 0.0 { v / s } else { 0.0 })
+            .collect();
+        w.push(self.c + self.v.iter().zip(&st.mean).map(|(a, b)| a * b).sum::<f64>());
+        w
+    }
     /// The score of one row.
     #[inline]
     pub fn score(&self, row: &[f32]) -> f64 {
@@ -792,5 +805,31 @@ mod expansion_tests {
             .validate()
             .is_err()
         );
+    }
+}
+
+#[cfg(test)]
+mod linear_tests {
+    use super::*;
+
+    #[test]
+    fn to_standardised_inverts_from_standardised() {
+        // Three features, the second constant (inv_std = 0, so its weight drops out).
+        let rows: Vec<Vec<f32>> = (0..50)
+            .map(|i| vec![i as f32 * 0.3, 2.0, ((i * 7) % 11) as f32 - 4.0])
+            .collect();
+        let m = Matrix::from_rows(&rows);
+        let all: Vec<u32> = (0..50).collect();
+        let st = Standardiser::fit(&m, &all);
+        assert_eq!(st.inv_std[1], 0.0);
+        let w = [0.7, 5.0, -1.3, 0.2];
+        let raw = RawLinear::from_standardised(&w, &st);
+        let back = raw.to_standardised(&st);
+        for (j, (a, b)) in back.iter().zip([0.7, 0.0, -1.3, 0.2]).enumerate() {
+            assert!((a - b).abs() < 1e-12, "{j}: {a} vs {b}");
+        }
+        let again = RawLinear::from_standardised(&back, &st);
+        let (x, y) = (raw.scores(&m, &all), again.scores(&m, &all));
+        assert!(x.iter().zip(&y).all(|(a, b)| (a - b).abs() < 1e-12));
     }
 }

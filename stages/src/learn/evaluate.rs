@@ -128,7 +128,7 @@ pub struct FoldResult {
     #[serde(default)]
     pub model_features: usize,
     /// How the model's hyper-parameters and thresholds were selected.
-    #[serde(default = "holdout")]
+    #[serde(default = "Selection::recorded_default")]
     pub selection: Selection,
     /// Rotated selection: the validation groups (scene ids).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -136,10 +136,6 @@ pub struct FoldResult {
     /// Rotated selection: the selected candidates refitted on every training scene.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub refits: Vec<Refit>,
-}
-
-fn holdout() -> Selection {
-    Selection::Holdout
 }
 
 /// Mean ± std over folds.

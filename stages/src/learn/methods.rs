@@ -198,12 +198,9 @@ pub enum Selection {
 }
 
 impl Selection {
-    /// The name used in configs.
-    pub fn name(self) -> &'static str {
-        match self {
-            Selection::Holdout => "holdout",
-            Selection::Rotated => "rotated",
-        }
+    /// The selection of files written before selection was recorded (serde default).
+    pub fn recorded_default() -> Self {
+        Selection::Holdout
     }
 }
 
@@ -496,20 +493,10 @@ impl Scorer {
             *a /= n;
         }
         c /= n;
-        // In `st`'s space: w_j = v_j / inv_std_j; the bias absorbs the means.
-        let mut w: Vec<f64> = (0..d)
-            .map(|j| {
-                if st.inv_std[j] > 0.0 {
-                    v[j] / st.inv_std[j]
-                } else {
-                    0.0
-                }
-            })
-            .collect();
-        w.push(c + v.iter().zip(&st.mean).map(|(a, b)| a * b).sum::<f64>());
+        let raw = RawLinear { v, c };
         Scorer::Linear {
-            raw: RawLinear { v, c },
-            w_standardised: w,
+            w_standardised: raw.to_standardised(st),
+            raw,
             expand: expand.cloned(),
         }
     }
@@ -555,7 +542,7 @@ pub struct Candidate {
     /// Whether its solver reached its tolerance.
     pub converged: bool,
     /// The S-SVM's solution: status, gap, ξ and P(0) (holdout selection; rotated selection
-    /// keeps one per rotation in `rotations` and the refitted ones in the model's `refits`).
+    /// keeps one per rotation in `rotations`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ssvm: Option<SsvmStatus>,
     /// Rotated selection: the candidate's fit in each rotation, in group order (the fields
@@ -591,9 +578,6 @@ pub struct Refit {
     pub solver_iterations: u32,
     /// Whether its solver reached its tolerance.
     pub converged: bool,
-    /// The S-SVM's solution.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub ssvm: Option<SsvmStatus>,
     /// Seconds to train it (in `timings.json`, not in the model file).
     #[serde(skip_serializing, default)]
     pub train_time_s: f64,
@@ -643,12 +627,12 @@ pub struct IterateTrace {
     /// The iterate's statistics.
     #[serde(flatten)]
     pub it: Iterate,
-    /// Validation F1 at threshold 0 (holdout selection; a refit has no held-out scenes).
-    pub validation_f1_zero: Option<f64>,
+    /// Validation F1 at threshold 0.
+    pub validation_f1_zero: f64,
     /// Validation F1 at its best threshold.
-    pub validation_f1_tuned: Option<f64>,
+    pub validation_f1_tuned: f64,
     /// Predicted positives on validation at threshold 0, over the true count.
-    pub validation_predicted_over_true_zero: Option<f64>,
+    pub validation_predicted_over_true_zero: f64,
 }
 
 /// What training a method produced.
@@ -807,25 +791,10 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
     let primary_k = best[rule.index()].0;
     // The S-SVM's trace: every iteration of the primary point's C, scored on validation.
     let (trace, iterates) = match &cands[primary_k].ssvm {
-        Some((_, its)) => {
-            let true_pos = yv.iter().filter(|v| **v).count().max(1) as f64;
-            let trace = its
-                .iter()
-                .map(|it| {
-                    let s = RawLinear::from_standardised(&it.w, f.st).scores(&f.ex.m, f.validation);
-                    let zero = prf_at(&s, &yv, 0.0);
-                    IterateTrace {
-                        it: it.clone(),
-                        validation_f1_zero: Some(zero.f1),
-                        validation_f1_tuned: Some(best_f1_threshold(&s, &yv).1.f1),
-                        validation_predicted_over_true_zero: Some(
-                            (zero.tp + zero.fp) as f64 / true_pos,
-                        ),
-                    }
-                })
-                .collect();
-            (trace, its.iter().map(|i| i.w.clone()).collect())
-        }
+        Some((_, its)) => (
+            trace_on(its, &f.ex.m, f.validation, &yv, f.st),
+            its.iter().map(|i| i.w.clone()).collect(),
+        ),
         None => (vec![], vec![]),
     };
     Ok(Trained {
@@ -904,13 +873,11 @@ pub fn fit_rotated(
     let mut first: Vec<Vec<Iterate>> = Vec::new();
     let mut first_st: Option<Standardiser> = None;
     for (g, val) in groups.iter().enumerate() {
-        let train: Vec<u32> = groups
+        let train: Vec<u32> = f
+            .train
             .iter()
-            .enumerate()
-            .filter(|(h, _)| *h != g)
-            .flat_map(|(_, r)| r.iter().copied())
-            .collect::<std::collections::BTreeSet<u32>>()
-            .into_iter()
+            .copied()
+            .filter(|i| val.binary_search(i).is_err())
             .collect();
         let st = standardise(&train);
         let rf = Fold {
@@ -990,7 +957,6 @@ pub fn fit_rotated(
                 hyper: c.hyper.clone(),
                 solver_iterations: c.iterations,
                 converged: c.converged,
-                ssvm: c.ssvm.as_ref().map(|x| x.0),
                 train_time_s: c.secs,
             });
             (c.hyper.clone(), c.scorer(f.st, f.expand))
@@ -1010,30 +976,17 @@ pub fn fit_rotated(
         });
     }
     // The S-SVM's trace: rotation 1's iterations at the primary point's C, scored on its
-    // validation group.
+    // validation group; the iterates re-expressed in the model's standardisation.
     let primary_k = best[rule.index()].0;
     let its = std::mem::take(&mut first[primary_k]);
-    let trace = match &first_st {
-        Some(st) if !its.is_empty() => {
-            let val = &groups[0];
-            let y = f.labels(val);
-            let true_pos = y.iter().filter(|v| **v).count().max(1) as f64;
+    let (trace, iterates) = match &first_st {
+        Some(st) if !its.is_empty() => (
+            trace_on(&its, m, &groups[0], &f.labels(&groups[0]), st),
             its.iter()
-                .map(|it| {
-                    let s = RawLinear::from_standardised(&it.w, st).scores(m, val);
-                    let zero = prf_at(&s, &y, 0.0);
-                    IterateTrace {
-                        it: it.clone(),
-                        validation_f1_zero: Some(zero.f1),
-                        validation_f1_tuned: Some(best_f1_threshold(&s, &y).1.f1),
-                        validation_predicted_over_true_zero: Some(
-                            (zero.tp + zero.fp) as f64 / true_pos,
-                        ),
-                    }
-                })
-                .collect()
-        }
-        _ => vec![],
+                .map(|i| RawLinear::from_standardised(&i.w, st).to_standardised(f.st))
+                .collect(),
+        ),
+        _ => (vec![], vec![]),
     };
     Ok(Trained {
         primary: points[rule.index()].clone(),
@@ -1041,11 +994,34 @@ pub fn fit_rotated(
         converged: candidates.iter().all(|c| c.converged) && refits.iter().all(|r| r.converged),
         candidates,
         trace,
-        iterates: its.iter().map(|i| i.w.clone()).collect(),
+        iterates,
         standardiser: f.st.clone(),
         validation_scores: (std::mem::take(&mut pooled[primary_k]), yv),
         refits,
     })
+}
+
+/// Each S-SVM iterate (weights in `st`'s space) scored on the validation `rows` (labels `y`).
+fn trace_on(
+    its: &[Iterate],
+    m: &Matrix,
+    rows: &[u32],
+    y: &[bool],
+    st: &Standardiser,
+) -> Vec<IterateTrace> {
+    let true_pos = y.iter().filter(|v| **v).count().max(1) as f64;
+    its.iter()
+        .map(|it| {
+            let s = RawLinear::from_standardised(&it.w, st).scores(m, rows);
+            let zero = prf_at(&s, y, 0.0);
+            IterateTrace {
+                it: it.clone(),
+                validation_f1_zero: zero.f1,
+                validation_f1_tuned: best_f1_threshold(&s, y).1.f1,
+                validation_predicted_over_true_zero: (zero.tp + zero.fp) as f64 / true_pos,
+            }
+        })
+        .collect()
 }
 
 /// The best candidate under each rule of [`ThresholdRule::BOTH`]: (index, threshold, P/R/F1).
@@ -1557,7 +1533,11 @@ mod tests {
         }
         // The trace is rotation 1's at the primary C, scored on its validation group.
         assert!(!tr.trace.is_empty());
-        assert!(tr.trace.iter().all(|t| t.validation_f1_zero.is_some()));
+        assert!(
+            tr.trace
+                .iter()
+                .all(|t| (0.0..=1.0).contains(&t.validation_f1_zero))
+        );
         assert!(
             tr.trace
                 .windows(2)

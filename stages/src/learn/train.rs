@@ -43,10 +43,6 @@ use crate::synth::room::Affordance;
 /// Model file format.
 pub const MODEL_FORMAT: u32 = 2;
 
-fn holdout() -> Selection {
-    Selection::Holdout
-}
-
 /// A trained model, as written to `<affordance>/fold-<k>.json`.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Model {
@@ -96,7 +92,7 @@ pub struct Model {
     /// Test scenes (not read here).
     pub test_scenes: Vec<String>,
     /// How hyper-parameters and thresholds were selected.
-    #[serde(default = "holdout")]
+    #[serde(default = "Selection::recorded_default")]
     pub selection: Selection,
     /// Rotated selection: the validation groups, in rotation order.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -105,7 +101,8 @@ pub struct Model {
     /// training scene (a linear model is the mean of its rotation models).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub refits: Vec<Refit>,
-    /// S-SVM: per-iteration trace of the selected C.
+    /// S-SVM: per-iteration trace of the selected C (rotated selection: rotation 1's run,
+    /// validated on its group; the iterates file has its w in this model's standardisation).
     pub trace: Vec<IterateTrace>,
     /// Seconds to train (all candidates). Kept in `timings.json`, not in the model file.
     #[serde(skip_serializing, default)]
@@ -201,7 +198,7 @@ pub struct Train {
 
 impl Stage for Train {
     const KIND: &'static str = "train";
-    const VERSION: u32 = 8;
+    const VERSION: u32 = 9;
     const MODE: Mode = Mode::DatasetWide;
     type Params = MethodParams;
 

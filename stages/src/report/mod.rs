@@ -1171,8 +1171,7 @@ fn convergence_section(ev: &Evaluation) -> (String, String) {
                fit: String,
                c: Option<f64>,
                st: &crate::learn::methods::SsvmStatus,
-               val: [Option<f64>; 2]| {
-        let v = |x: Option<f64>| x.map_or("—".to_owned(), |x| format!("{x:.2}"));
+               val: [f64; 2]| {
         vec![
             f.name.clone(),
             f.affordance.name().to_owned(),
@@ -1189,8 +1188,8 @@ fn convergence_section(ev: &Evaluation) -> (String, String) {
             format!("{:.4}", st.primal),
             format!("{:.4}", st.primal_at_zero),
             format!("{:.3}", st.w_norm),
-            v(val[0]),
-            v(val[1]),
+            format!("{:.2}", val[0]),
+            format!("{:.2}", val[1]),
         ]
     };
     let mut rows: Vec<Vec<String>> = Vec::new();
@@ -1203,7 +1202,7 @@ fn convergence_section(ev: &Evaluation) -> (String, String) {
                     "holdout".into(),
                     cv,
                     st,
-                    [Some(c.validation_zero.f1), Some(c.validation_tuned.f1)],
+                    [c.validation_zero.f1, c.validation_tuned.f1],
                 ));
             }
             let n = c.rotations.len();
@@ -1214,20 +1213,9 @@ fn convergence_section(ev: &Evaluation) -> (String, String) {
                         format!("rotation {}/{n}", g + 1),
                         cv,
                         st,
-                        [Some(r.validation_zero.f1), Some(r.validation_tuned.f1)],
+                        [r.validation_zero.f1, r.validation_tuned.f1],
                     ));
                 }
-            }
-        }
-        for r in &f.refits {
-            if let Some(st) = &r.ssvm {
-                rows.push(row(
-                    f,
-                    "refit".into(),
-                    r.hyper.get("c").copied(),
-                    st,
-                    [None, None],
-                ));
             }
         }
     }

@@ -12,10 +12,13 @@ use std::path::{Path, PathBuf};
 
 use arrow::array::AsArray;
 use common::{affmap, jobs, ran, text};
+use stages::learn::affordance_map::nms;
 use stages::learn::data::{FeatureGroups, Standardiser, load_examples};
+use stages::learn::data::{Poses, read_poses, shard_files};
+use stages::learn::detection::match_room;
 use stages::learn::methods::{Selection, ThresholdRule};
 use stages::learn::metrics::prf_at;
-use stages::learn::split::{SplitFile, read_positives};
+use stages::learn::split::{SplitFile, read_labels, read_positives, read_regions};
 use stages::learn::train::Model;
 use stages::synth::room::Affordance;
 
@@ -346,6 +349,115 @@ fn learning_pipeline_end_to_end() {
         assert!((s.f1.mean - f1.iter().sum::<f64>() / f1.len() as f64).abs() < 1e-12);
     }
 
+    // Detection-level scores. The regions: one per label box of the room holding a pose, whose
+    // rows together are exactly the room's positives; the split counts every box.
+    let regions = read_regions(split_dir).unwrap();
+    let labels = read_labels(&[dir.join("labels.parquet")]).unwrap();
+    for (scene, per) in &split.regions {
+        for (a, [boxes, reached]) in per {
+            let want = labels
+                .get(scene)
+                .map_or(0, |v| v.iter().filter(|b| b.affordance.name() == a).count());
+            assert_eq!(*boxes as usize, want, "{scene} {a}");
+            let rs = regions.get(a).and_then(|m| m.get(scene));
+            assert_eq!(rs.map_or(0, BTreeMap::len) as u64, *reached, "{scene} {a}");
+            let mut union: Vec<u32> = rs
+                .into_iter()
+                .flat_map(|m| m.values().flatten())
+                .copied()
+                .collect();
+            union.sort_unstable();
+            union.dedup();
+            let pos = positives
+                .get(a)
+                .and_then(|m| m.get(scene))
+                .cloned()
+                .unwrap_or_default();
+            assert_eq!(union, pos, "{scene} {a}");
+        }
+    }
+    assert!(
+        split
+            .regions
+            .values()
+            .flat_map(|m| m.values())
+            .map(|c| c[1])
+            .sum::<u64>()
+            >= 8
+    );
+    // Every model's detection counts at both points are its scores' NMS detections matched to
+    // those regions, room by room, with the evaluation's tolerances.
+    let dm = ev.detection.clone().expect("detection tolerances recorded");
+    assert_eq!(dm, stages::learn::detection::DetectionMatch::default());
+    for fr in ev
+        .folds
+        .iter()
+        .filter(|f| f.name == "ssvm" || f.name == "gaussian")
+    {
+        let m = &all[fr.name.as_str()][&format!("{}/{}", fr.affordance.name(), fr.fold)];
+        let ex = &examples[fr.affordance.name()];
+        for (op, pr) in m.operating_points.iter().zip(&fr.points) {
+            let d = pr.detection.as_ref().expect("detection-level result");
+            assert_eq!(d.scenes.len(), m.test_scenes.len());
+            for (scene, got) in m.test_scenes.iter().zip(&d.scenes) {
+                assert_eq!(&got.scene, scene);
+                let rows = ex.rows_of(std::slice::from_ref(scene));
+                let s = op.scorer.scores(&ex.m, &rows);
+                let mut poses = Poses::default();
+                for f in shard_files(&features[scene], fr.affordance.name()).unwrap() {
+                    read_poses(&f, &mut poses).unwrap();
+                }
+                let det = nms(
+                    &poses.pose,
+                    &s,
+                    op.threshold,
+                    dm.nms_radius_m,
+                    dm.max_per_room as usize,
+                );
+                let rs: Vec<&[u32]> = regions
+                    .get(fr.affordance.name())
+                    .and_then(|m| m.get(scene))
+                    .map(|m| m.values().map(Vec::as_slice).collect())
+                    .unwrap_or_default();
+                let mm = match_room(&det, &poses.pose, &rs, &dm);
+                assert_eq!(
+                    (got.tp, got.fp, got.fn_),
+                    (mm.tp, mm.fp, mm.fn_),
+                    "{} {scene}",
+                    fr.name
+                );
+                assert_eq!(got.tp + got.fn_, rs.len() as u64);
+            }
+            let (tp, fp, fn_) = d
+                .scenes
+                .iter()
+                .fold((0, 0, 0), |a, c| (a.0 + c.tp, a.1 + c.fp, a.2 + c.fn_));
+            assert_eq!((d.test.tp, d.test.fp, d.test.fn_), (tp, fp, fn_));
+        }
+    }
+    for s in &ev.summary {
+        for p in &s.points {
+            let d = p.detection.as_ref().expect("detection summary");
+            assert!(
+                d.pooled_f1_ci[0] <= d.pooled_f1 + 1e-12
+                    && d.pooled_f1 <= d.pooled_f1_ci[1] + 1e-12
+            );
+            assert!(d.regions > 0 && d.detections <= 50 * 8);
+        }
+    }
+    let expect = serde_json::json!({
+        split_dir.join("regions.parquet").to_str().unwrap(): {
+            "rows": regions.values().flat_map(|m| m.values().flat_map(|r| r.values())).map(Vec::len).sum::<usize>(),
+            "columns": ["affordance", "scene", "region", "row"]},
+        outs["evaluate.evaluation"].join("detection_metrics.parquet").to_str().unwrap(): {
+            "rows": ev.folds.iter().flat_map(|f| f.points.iter().map(|p| p.detection.as_ref().unwrap().scenes.len())).sum::<usize>(),
+            "columns": ["name", "method", "affordance", "fold", "rule", "scene", "regions",
+                        "detections", "matched", "precision", "recall", "f1"]},
+    });
+    let ef = dir.join("expect_detection.json");
+    std::fs::write(&ef, expect.to_string()).unwrap();
+    common::python_check("check_parquet.py", &ef);
+
     // The report: exported with its provenance, self-contained, byte-identical when rebuilt.
     let rep = dir.join("reports/ci_learn");
     for f in [
@@ -387,6 +499,9 @@ fn learning_pipeline_end_to_end() {
         "**Selection** of C, ratios, z and thresholds",
         "rotated validation for ssvm (2 rotations), svm (2 rotations), gaussian (2 rotations)",
         "## Protocol and deviations from the papers",
+        "## Detection-level scores",
+        "pose-level pooled F1 @ tuned",
+        "Per test room, ssvm at its primary point",
         "synthetic rooms",
         "| svm_c1 | linear_svm_tuned |",
     ] {
@@ -446,7 +561,7 @@ fn learning_pipeline_end_to_end() {
     let shot = dir.join("report.png");
     let url = format!("file://{}", rep.join("index.html").display());
     let chrome = std::process::Command::new("chromium")
-        .args(["--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars", "--window-size=1200,4000"])
+        .args(["--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars", "--window-size=1200,8000"])
         .arg(format!("--screenshot={}", shot.display()))
         .arg(&url)
         .output()

@@ -4,7 +4,23 @@
 //! Per method × affordance × fold: precision, recall and F1 at the model's own operating point
 //! (its threshold), the precision–recall curve and average precision from the scores, the test
 //! counts, training time (from the model) and inference time (measured here); per method ×
-//! affordance the mean ± standard deviation (population, over folds) of P, R, F1 and AP.
+//! affordance the mean ± sample standard deviation over folds of P, R, F1 and AP.
+//!
+//! Beside the paper's pose-level scores, at both operating points: **detection-level** scores
+//! (see [`super::detection`]): per test room, the poses above the threshold after greedy NMS
+//! (`detection.nms_radius_m`, at most `detection.max_per_room`, as `affordance_map` makes them)
+//! matched one-to-one to the room's labelled regions (the split's `regions.parquet`) within
+//! `detection.position_tol_m` and `detection.heading_tol_rad`; precision, recall and F1 per room,
+//! per fold and pooled with a bootstrap interval over rooms.
+//!
+//! | param | default | meaning |
+//! |---|---|---|
+//! | `pr_points` | `200` | points kept per PR curve |
+//! | `max_detections` | `5000` | predicted positives kept per model in `detections.parquet` |
+//! | `detection.nms_radius_m` | `0.3` | NMS radius (horizontal torso distance) |
+//! | `detection.max_per_room` | `50` | detections kept per room after NMS |
+//! | `detection.position_tol_m` | `0.2` | a detection is at a region when one of its poses is this close (3-D) … |
+//! | `detection.heading_tol_rad` | `0.8` | … with a heading this close (one heading step of the demo's 8) |
 //!
 //! Input `models` is a list: `models = ["ssvm.models", "svm.models", …]`.
 //!
@@ -12,8 +28,11 @@
 //! method × affordance), `pr_curves.parquet` (method, affordance, fold, threshold, precision,
 //! recall; thinned to `pr_points` per curve), `detections.parquet` (the highest-scoring predicted
 //! positives on the test scenes, at most `max_detections` per model: scene, pose indices, the
-//! pose in the grid frame, score, label) and `evaluation.json` (all of it, plus the feature
-//! count). Timings live only in `timings.json`, so every other file is byte-identical on rerun.
+//! pose in the grid frame, score, label), `detection_metrics.parquet` (per model, rule and test
+//! room: regions, detections, matched, precision, recall, F1 — NaN where undefined: precision
+//! without detections, recall without regions) and `evaluation.json` (all of it,
+//! plus the feature count). Timings live only in `timings.json`, so every other file is
+//! byte-identical on rerun.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -28,10 +47,12 @@ use serde::{Deserialize, Serialize};
 
 use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
+use super::affordance_map::nms;
 use super::data::{Poses, load_examples, read_poses, shard_files};
+use super::detection::{DetectionMatch, match_room};
 use super::methods::{Candidate, Method, Refit, Selection, ThresholdRule};
 use super::metrics::{PrPoint, Prf, pr_curve, prf_at, thin};
-use super::split::{SplitFile, read_positives, write_parquet};
+use super::split::{SplitFile, read_positives, read_regions, write_parquet};
 use super::train::Model;
 use crate::synth::room::Affordance;
 
@@ -45,6 +66,9 @@ pub struct EvaluateParams {
     /// Predicted positives kept per model for maps and figures.
     #[serde(default = "d_det")]
     pub max_detections: u32,
+    /// Detection-level scores: NMS and the match tolerances (see [`super::detection`]).
+    #[serde(default)]
+    pub detection: DetectionMatch,
 }
 
 fn d_points() -> u32 {
@@ -84,6 +108,23 @@ pub struct PointResult {
     pub predicted_positives: u64,
     /// Per test scene.
     pub scenes: Vec<SceneCounts>,
+    /// Detection-level result at this point (absent in evaluations before it existed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub detection: Option<DetectionResult>,
+}
+
+/// Detection-level result of one model at one operating point on its test rooms: detections
+/// after NMS matched one-to-one to the labelled regions ([`super::detection`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DetectionResult {
+    /// Matched detections (tp), unmatched ones (fp), unmatched regions (fn_), pooled.
+    pub test: Prf,
+    /// Per test room: tp, fp (detections without a region) and fn_ (regions without a
+    /// detection). A room's regions are tp + fn_, its detections tp + fp.
+    pub scenes: Vec<SceneCounts>,
+    /// Label boxes of the test rooms that hold no pose of the grid: no detection can match
+    /// them, so they are left out of the regions (and counted here).
+    pub unreached_regions: u64,
 }
 
 /// One model's test result.
@@ -187,6 +228,30 @@ pub struct PointSummary {
     /// Why this operating point is degenerate, if it is: predicts (nearly) nothing or
     /// (nearly) everything.
     pub degenerate: Option<String>,
+    /// Detection-level scores at this point, over folds and pooled over test rooms.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub detection: Option<DetectionSummary>,
+}
+
+/// A method × affordance's detection-level scores at one operating point.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DetectionSummary {
+    /// F1 over folds.
+    pub f1: MeanStd,
+    /// Precision over folds.
+    pub precision: MeanStd,
+    /// Recall over folds.
+    pub recall: MeanStd,
+    /// F1 of the counts pooled over every test room.
+    pub pooled_f1: f64,
+    /// Its 95 % percentile bootstrap interval, resampling rooms.
+    pub pooled_f1_ci: [f64; 2],
+    /// Labelled regions (that hold a pose) in the test rooms.
+    pub regions: u64,
+    /// Detections after NMS in the test rooms.
+    pub detections: u64,
+    /// Label boxes holding no pose, left out.
+    pub unreached_regions: u64,
 }
 
 /// Bootstrap resamples of the per-scene interval.
@@ -327,6 +392,9 @@ pub struct Evaluation {
     pub folds: Vec<FoldResult>,
     /// Per method × affordance.
     pub summary: Vec<Summary>,
+    /// The NMS and match tolerances of the detection-level scores.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub detection: Option<DetectionMatch>,
 }
 
 impl Evaluation {
@@ -364,7 +432,7 @@ struct Detection {
 
 impl Stage for Evaluate {
     const KIND: &'static str = "evaluate";
-    const VERSION: u32 = 3;
+    const VERSION: u32 = 4;
     const MODE: Mode = Mode::DatasetWide;
     type Params = EvaluateParams;
 
@@ -376,6 +444,7 @@ impl Stage for Evaluate {
             100_000,
             " (points of each PR curve)",
         )?;
+        p.detection.check()?;
         Ok(Self { p })
     }
     fn inputs(&self) -> &'static [Slot] {
@@ -402,6 +471,8 @@ impl Stage for Evaluate {
         let split_dir = ctx.input("split")?.path()?.to_path_buf();
         let split = SplitFile::read(&split_dir)?;
         let positives = read_positives(&split_dir)?;
+        let regions = read_regions(&split_dir)?;
+        let no_regions = BTreeMap::new();
         let model_dirs = ctx.input("models")?.many()?;
         // Every model, grouped by affordance so each affordance's data is loaded once, each with
         // the train stage it came from (two stages may train the same method differently).
@@ -488,6 +559,16 @@ impl Stage for Evaluate {
                 }
                 let rows = ex.rows_of(&fs.test);
                 let y: Vec<bool> = rows.iter().map(|&i| ex.y[i as usize]).collect();
+                for scene in &fs.test {
+                    if !poses_cache.contains_key(scene) && features.contains_key(scene) {
+                        let mut p = Poses::default();
+                        for f in shard_files(&features[scene], a.name())? {
+                            read_poses(&f, &mut p)?;
+                        }
+                        poses_cache.insert(scene.clone(), p);
+                    }
+                }
+                let aff_regions = regions.get(a.name()).unwrap_or(&no_regions);
                 let t = Instant::now();
                 let s = m.scorer.scores(&ex.m, &rows);
                 let infer = t.elapsed().as_secs_f64();
@@ -503,6 +584,8 @@ impl Stage for Evaluate {
                     };
                     let sv = sc.as_deref().unwrap_or(&s);
                     let mut scenes = Vec::with_capacity(fs.test.len());
+                    let mut det_scenes = Vec::with_capacity(fs.test.len());
+                    let mut unreached = 0;
                     for scene in &fs.test {
                         // `rows` ascend, and a scene's rows are one range.
                         let r = ex.scenes.get(scene).cloned().unwrap_or(0..0);
@@ -515,7 +598,57 @@ impl Stage for Evaluate {
                             fp: p.fp,
                             fn_: p.fn_,
                         });
+                        // Detection level: NMS over the room's poses, matched to its regions.
+                        let poses = poses_cache.get(scene).map_or(&[][..], |p| &p.pose[..]);
+                        if poses.len() != k1 - k0 {
+                            return Err(StageError::Failed(format!(
+                                "scene {scene:?} {}: {} poses in the shards but {} feature rows",
+                                a.name(),
+                                poses.len(),
+                                k1 - k0
+                            )));
+                        }
+                        let dm = &self.p.detection;
+                        let det = nms(
+                            poses,
+                            &sv[k0..k1],
+                            op.threshold,
+                            dm.nms_radius_m,
+                            dm.max_per_room as usize,
+                        );
+                        let region_rows: Vec<&[u32]> = aff_regions
+                            .get(scene)
+                            .map(|m| m.values().map(Vec::as_slice).collect())
+                            .unwrap_or_default();
+                        if let Some(&bad) = region_rows
+                            .iter()
+                            .flat_map(|r| r.iter())
+                            .find(|&&r| r as usize >= poses.len())
+                        {
+                            return Err(StageError::Failed(format!(
+                                "scene {scene:?} {}: the split's regions.parquet names row {bad}, \
+                                 but the scene has {} poses: the split is from other features; \
+                                 rerun it",
+                                a.name(),
+                                poses.len()
+                            )));
+                        }
+                        let m = match_room(&det, poses, &region_rows, dm);
+                        det_scenes.push(SceneCounts {
+                            scene: scene.clone(),
+                            tp: m.tp,
+                            fp: m.fp,
+                            fn_: m.fn_,
+                        });
+                        unreached += split
+                            .regions
+                            .get(scene)
+                            .and_then(|x| x.get(a.name()))
+                            .map_or(0, |c| c[0] - c[1]);
                     }
+                    let (dtp, dfp, dfn) = det_scenes.iter().fold((0, 0, 0), |acc, c| {
+                        (acc.0 + c.tp, acc.1 + c.fp, acc.2 + c.fn_)
+                    });
                     let t = prf_at(sv, &y, op.threshold);
                     points.push(PointResult {
                         rule: op.rule,
@@ -525,6 +658,11 @@ impl Stage for Evaluate {
                         test: t,
                         predicted_positives: t.tp + t.fp,
                         scenes,
+                        detection: Some(DetectionResult {
+                            test: Prf::from_table(dtp, dfp, dfn),
+                            scenes: det_scenes,
+                            unreached_regions: unreached,
+                        }),
                     });
                 }
                 // Detections: the highest predicted positives.
@@ -540,14 +678,9 @@ impl Stage for Evaluate {
                         .iter()
                         .find(|(_, r)| r.contains(&row))
                         .ok_or_else(|| StageError::Failed("row outside every scene".into()))?;
-                    if !poses_cache.contains_key(scene) {
-                        let mut p = Poses::default();
-                        for f in shard_files(&features[scene], a.name())? {
-                            read_poses(&f, &mut p)?;
-                        }
-                        poses_cache.insert(scene.clone(), p);
-                    }
-                    let p = &poses_cache[scene];
+                    let p = poses_cache.get(scene).ok_or_else(|| {
+                        StageError::Failed(format!("scene {scene:?} has no feature shards"))
+                    })?;
                     let i = row - range.start;
                     detections.push(Detection {
                         name: name.clone(),
@@ -642,6 +775,7 @@ impl Stage for Evaluate {
             features: n_features,
             folds,
             summary,
+            detection: Some(self.p.detection.clone()),
         };
         let out = ctx.output_dir("evaluation")?;
         write_tables(&out, &ev, &detections)?;
@@ -692,8 +826,27 @@ fn point_summary(fr: &[&FoldResult], k: usize) -> PointSummary {
     } else {
         None
     };
+    let detection = if pts.iter().all(|p| p.detection.is_some()) {
+        let d: Vec<&DetectionResult> = pts.iter().filter_map(|p| p.detection.as_ref()).collect();
+        let g = |f: fn(&Prf) -> f64| MeanStd::of(&d.iter().map(|x| f(&x.test)).collect::<Vec<_>>());
+        let scenes: Vec<SceneCounts> = d.iter().flat_map(|x| x.scenes.iter().cloned()).collect();
+        let (pooled_f1, pooled_f1_ci) = pooled_f1_ci(&scenes);
+        Some(DetectionSummary {
+            f1: g(|t| t.f1),
+            precision: g(|t| t.precision),
+            recall: g(|t| t.recall),
+            pooled_f1,
+            pooled_f1_ci,
+            regions: d.iter().map(|x| x.test.tp + x.test.fn_).sum(),
+            detections: d.iter().map(|x| x.test.tp + x.test.fp).sum(),
+            unreached_regions: d.iter().map(|x| x.unreached_regions).sum(),
+        })
+    } else {
+        None
+    };
     PointSummary {
         rule: pts[0].rule,
+        detection,
         f1: g(|p| p.test.f1),
         precision: g(|p| p.test.precision),
         recall: g(|p| p.test.recall),
@@ -801,6 +954,15 @@ fn write_tables(
             ("pooled_f1", |p| p.pooled_f1),
             ("pooled_f1_ci_low", |p| p.pooled_f1_ci[0]),
             ("pooled_f1_ci_high", |p| p.pooled_f1_ci[1]),
+            ("detection_f1_mean", |p| {
+                p.detection.as_ref().map_or(f64::NAN, |d| d.f1.mean)
+            }),
+            ("detection_f1_std", |p| {
+                p.detection.as_ref().map_or(f64::NAN, |d| d.f1.std)
+            }),
+            ("detection_pooled_f1", |p| {
+                p.detection.as_ref().map_or(f64::NAN, |d| d.pooled_f1)
+            }),
         ] {
             fields.push(field(&format!("{name}_at_{tag}"), DataType::Float64));
             cols.push(f64c(
@@ -839,6 +1001,65 @@ fn write_tables(
         f64c(pts.iter().map(|x| x.1.recall).collect()),
     ];
     write_parquet(&out.join("pr_curves.parquet"), schema, cols)?;
+    // detection_metrics.parquet: per model, operating point and test room.
+    let mut rows: Vec<(&FoldResult, ThresholdRule, &SceneCounts)> = Vec::new();
+    for x in f {
+        for p in &x.points {
+            for c in p.detection.iter().flat_map(|d| &d.scenes) {
+                rows.push((x, p.rule, c));
+            }
+        }
+    }
+    // Undefined ratios are NaN: precision without detections, recall without regions, F1
+    // without either.
+    let ratio = |a: u64, b: u64| {
+        if b == 0 {
+            f64::NAN
+        } else {
+            a as f64 / b as f64
+        }
+    };
+    let schema = Arc::new(Schema::new(vec![
+        field("name", DataType::Utf8),
+        field("method", DataType::Utf8),
+        field("affordance", DataType::Utf8),
+        field("fold", DataType::UInt32),
+        field("rule", DataType::Utf8),
+        field("scene", DataType::Utf8),
+        field("regions", DataType::UInt64),
+        field("detections", DataType::UInt64),
+        field("matched", DataType::UInt64),
+        field("precision", DataType::Float64),
+        field("recall", DataType::Float64),
+        field("f1", DataType::Float64),
+    ]));
+    let cols = vec![
+        s(rows.iter().map(|x| x.0.name.as_str()).collect()),
+        s(rows.iter().map(|x| x.0.method.name()).collect()),
+        s(rows.iter().map(|x| x.0.affordance.name()).collect()),
+        Arc::new(UInt32Array::from_iter_values(rows.iter().map(|x| x.0.fold))) as ArrayRef,
+        s(rows.iter().map(|x| x.1.name()).collect()),
+        s(rows.iter().map(|x| x.2.scene.as_str()).collect()),
+        u64c(rows.iter().map(|x| x.2.tp + x.2.fn_).collect()),
+        u64c(rows.iter().map(|x| x.2.tp + x.2.fp).collect()),
+        u64c(rows.iter().map(|x| x.2.tp).collect()),
+        f64c(
+            rows.iter()
+                .map(|x| ratio(x.2.tp, x.2.tp + x.2.fp))
+                .collect(),
+        ),
+        f64c(
+            rows.iter()
+                .map(|x| ratio(x.2.tp, x.2.tp + x.2.fn_))
+                .collect(),
+        ),
+        f64c(
+            rows.iter()
+                .map(|x| ratio(2 * x.2.tp, 2 * x.2.tp + x.2.fp + x.2.fn_))
+                .collect(),
+        ),
+    ];
+    write_parquet(&out.join("detection_metrics.parquet"), schema, cols)?;
     // detections.parquet
     let schema = Arc::new(Schema::new(vec![
         field("name", DataType::Utf8),

@@ -115,6 +115,13 @@ impl ThresholdRule {
     pub fn index(self) -> usize {
         usize::from(self == ThresholdRule::ValidationF1)
     }
+    /// Its name in files (as serialised).
+    pub fn name(self) -> &'static str {
+        match self {
+            ThresholdRule::Zero => "zero",
+            ThresholdRule::ValidationF1 => "validation_f1",
+        }
+    }
 }
 
 /// The `train` stage's params: the method and its settings.

@@ -27,8 +27,12 @@
 //!
 //! Output `split/`: `split.json` (folds, per-scene counts, the imbalance table), `imbalance.parquet`
 //! (affordance, scenes, scenes_with_positives, positives, negatives, ratio), `assignment.parquet`
-//! (fold, scene, role = train/validation/test) and `positives.parquet` (affordance, scene, row —
-//! the row index within the scene's shards — and the pose indices ix, iy, iz, itheta).
+//! (fold, scene, role = train/validation/test), `positives.parquet` (affordance, scene, row —
+//! the row index within the scene's shards — and the pose indices ix, iy, iz, itheta) and
+//! `regions.parquet` (affordance, scene, region, row: the rows each label box holds, `region`
+//! numbering the scene's boxes of that affordance in label-file order; the labelled regions
+//! that `evaluate`'s detection-level scores match detections to; `split.json`'s `regions` counts
+//! the boxes and those holding a pose).
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -155,6 +159,10 @@ pub struct SplitFile {
     pub imbalance: Vec<Imbalance>,
     /// scene → affordance → (poses, positives).
     pub scenes: BTreeMap<String, BTreeMap<String, [u64; 2]>>,
+    /// scene → affordance → (label boxes, boxes holding at least one pose): the labelled regions
+    /// of detection-level scores (`regions.parquet` lists the rows of the second kind).
+    #[serde(default)]
+    pub regions: BTreeMap<String, BTreeMap<String, [u64; 2]>>,
 }
 
 impl SplitFile {
@@ -397,7 +405,8 @@ pub fn check_label_scenes(origins: &LabelOrigins, scenes: &[String]) -> Result<(
     ))
 }
 
-/// Positive rows of one shard set: poses (grid frame) against boxes (map frame).
+/// Positive rows of one shard set: poses (grid frame) against boxes (map frame). A pose is
+/// positive if any box holds it (the union of [`positives_by_box`]).
 pub fn positives_of(
     poses: &Poses,
     map_from_aligned: &Matrix4<f64>,
@@ -405,7 +414,25 @@ pub fn positives_of(
     pos_tol: f64,
     theta_tol: f64,
 ) -> Vec<u32> {
-    let mut out = Vec::new();
+    let mut out: Vec<u32> = positives_by_box(poses, map_from_aligned, boxes, pos_tol, theta_tol)
+        .into_iter()
+        .flatten()
+        .collect();
+    out.sort_unstable();
+    out.dedup();
+    out
+}
+
+/// The rows each box holds (ascending), one list per box in order: the labelled regions that
+/// detection-level scores match detections to. A pose in two boxes is in both lists.
+pub fn positives_by_box(
+    poses: &Poses,
+    map_from_aligned: &Matrix4<f64>,
+    boxes: &[&LabelRow],
+    pos_tol: f64,
+    theta_tol: f64,
+) -> Vec<Vec<u32>> {
+    let mut out = vec![Vec::new(); boxes.len()];
     if boxes.is_empty() {
         return out;
     }
@@ -415,16 +442,67 @@ pub fn positives_of(
         let th = f64::from(p[3]);
         let h = map_from_aligned * Vector4::new(-th.sin(), th.cos(), 0.0, 0.0);
         let theta = theta_facing(h[0], h[1]);
-        let hit = boxes.iter().any(|b| {
-            (0..3).all(|k| q[k] >= b.min[k] - pos_tol && q[k] <= b.max[k] + pos_tol)
+        for (b, rows) in boxes.iter().zip(&mut out) {
+            if (0..3).all(|k| q[k] >= b.min[k] - pos_tol && q[k] <= b.max[k] + pos_tol)
                 && angle_in_range(theta, b.theta[0], b.theta[1], theta_tol)
-        });
-        if hit {
-            out.push(i as u32);
+            {
+                rows.push(i as u32);
+            }
         }
     }
     out
 }
+
+/// Read `regions.parquet`: affordance → scene → the rows of each labelled region (label box) in
+/// label-file order; regions holding no pose are absent (`split.json`'s `regions` counts them).
+///
+/// # Errors
+/// When missing (a split from before detection-level scores: rerun it) or unreadable.
+pub fn read_regions(dir: &Path) -> Result<Regions, StageError> {
+    let p = dir.join("regions.parquet");
+    if !p.is_file() {
+        return Err(StageError::invalid_input(
+            &p,
+            "the split has no regions.parquet (written since split version 2): rerun the split \
+             stage (`affmap run` does when its version changed)",
+        ));
+    }
+    let mut out: Regions = BTreeMap::new();
+    for b in crate::learn::data::read_batches(&p)? {
+        let bad = || StageError::invalid_input(&p, "unexpected column types");
+        let a = b.column(0).as_string_opt::<i32>().ok_or_else(bad)?;
+        let s = b.column(1).as_string_opt::<i32>().ok_or_else(bad)?;
+        let g = b
+            .column(2)
+            .as_primitive_opt::<arrow::datatypes::UInt32Type>()
+            .ok_or_else(bad)?;
+        let r = b
+            .column(3)
+            .as_primitive_opt::<arrow::datatypes::UInt32Type>()
+            .ok_or_else(bad)?;
+        for i in 0..b.num_rows() {
+            out.entry(a.value(i).to_owned())
+                .or_default()
+                .entry(s.value(i).to_owned())
+                .or_default()
+                .entry(g.value(i))
+                .or_default()
+                .push(r.value(i));
+        }
+    }
+    for m in out.values_mut() {
+        for regions in m.values_mut() {
+            for rows in regions.values_mut() {
+                rows.sort_unstable();
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// affordance → scene → region index (the box's place among the scene's boxes of that
+/// affordance, in label-file order) → its rows.
+pub type Regions = BTreeMap<String, BTreeMap<String, BTreeMap<u32, Vec<u32>>>>;
 
 /// Assign scenes to folds. `pos[s][a]` = positives of affordance a in scene s.
 ///
@@ -558,7 +636,7 @@ pub fn assign_folds(
 
 impl Stage for Split {
     const KIND: &'static str = "split";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const MODE: Mode = Mode::DatasetWide;
     type Params = SplitParams;
 
@@ -607,7 +685,8 @@ impl Stage for Split {
     fn outputs(&self) -> &'static [Slot] {
         const O: &[Slot] = &[Slot::single(
             "split",
-            "split.json, imbalance.parquet, assignment.parquet, positives.parquet",
+            "split.json, imbalance.parquet, assignment.parquet, positives.parquet, \
+             regions.parquet",
         )];
         O
     }
@@ -623,8 +702,9 @@ impl Stage for Split {
         check_label_scenes(&origins, &features.keys().cloned().collect::<Vec<_>>())?;
         let names: Vec<&str> = p.affordances.iter().map(|a| a.name()).collect();
         ctx.progress().set_length(features.len() as u64, "scenes");
-        // Per scene: for each affordance, (rows, positive rows, pose indices of positives).
-        type Joined = Vec<(u64, Vec<u32>, Poses)>;
+        // Per scene: for each affordance, (rows, positive rows, pose indices of positives, the
+        // rows of each label box).
+        type Joined = Vec<(u64, Vec<u32>, Poses, Vec<Vec<u32>>)>;
         let joined: Vec<(String, Joined)> = features
             .par_iter()
             .map(|(scene, dir)| -> Result<(String, Joined), StageError> {
@@ -646,13 +726,16 @@ impl Stage for Split {
                         .get(scene)
                         .map(|v| v.iter().filter(|b| b.affordance == *a).collect())
                         .unwrap_or_default();
-                    let rows = positives_of(
+                    let by_box = positives_by_box(
                         &poses,
                         &map_from_aligned,
                         &boxes,
                         p.position_tol_m,
                         p.theta_tol_rad,
                     );
+                    let mut rows: Vec<u32> = by_box.iter().flatten().copied().collect();
+                    rows.sort_unstable();
+                    rows.dedup();
                     let mut pp = Poses::default();
                     for &r in &rows {
                         let r = r as usize;
@@ -661,7 +744,7 @@ impl Stage for Split {
                         pp.iz.push(poses.iz[r]);
                         pp.itheta.push(poses.itheta[r]);
                     }
-                    per.push((n, rows, pp));
+                    per.push((n, rows, pp, by_box));
                 }
                 ctx.progress().inc(1);
                 Ok((scene.clone(), per))
@@ -716,12 +799,29 @@ impl Stage for Split {
                 )
             })
             .collect();
+        let region_table = joined
+            .iter()
+            .map(|(s, per)| {
+                (
+                    s.clone(),
+                    p.affordances
+                        .iter()
+                        .zip(per)
+                        .map(|(a, x)| {
+                            let reached = x.3.iter().filter(|r| !r.is_empty()).count();
+                            (a.name().to_owned(), [x.3.len() as u64, reached as u64])
+                        })
+                        .collect(),
+                )
+            })
+            .collect();
         let file = SplitFile {
             format: 1,
             params: p.clone(),
             folds: folds.clone(),
             imbalance: imbalance.clone(),
             scenes: scene_table,
+            regions: region_table,
         };
         let json =
             serde_json::to_string_pretty(&file).map_err(|e| StageError::Failed(e.to_string()))?;
@@ -787,7 +887,7 @@ impl Stage for Split {
         let (mut ix, mut iy, mut iz, mut it) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for (a, aff) in p.affordances.iter().enumerate() {
             for (scene, per) in &joined {
-                let (_, r, pp) = &per[a];
+                let (_, r, pp, _) = &per[a];
                 for (k, &row) in r.iter().enumerate() {
                     a_col.push(aff.name());
                     s_col.push(scene.as_str());
@@ -819,6 +919,34 @@ impl Stage for Split {
             Arc::new(UInt16Array::from(it)),
         ];
         write_parquet(&out.join("positives.parquet"), schema, cols)?;
+        // regions.parquet: the rows of each label box that holds any pose.
+        let (mut a_col, mut s_col, mut g_col, mut r_col) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for (a, aff) in p.affordances.iter().enumerate() {
+            for (scene, per) in &joined {
+                for (g, rows) in per[a].3.iter().enumerate() {
+                    for &row in rows {
+                        a_col.push(aff.name());
+                        s_col.push(scene.as_str());
+                        g_col.push(g as u32);
+                        r_col.push(row);
+                    }
+                }
+            }
+        }
+        let schema = Arc::new(Schema::new(vec![
+            Field::new("affordance", DataType::Utf8, false),
+            Field::new("scene", DataType::Utf8, false),
+            Field::new("region", DataType::UInt32, false),
+            Field::new("row", DataType::UInt32, false),
+        ]));
+        let cols: Vec<ArrayRef> = vec![
+            Arc::new(StringArray::from(a_col)),
+            Arc::new(StringArray::from(s_col)),
+            Arc::new(UInt32Array::from(g_col)),
+            Arc::new(UInt32Array::from(r_col)),
+        ];
+        write_parquet(&out.join("regions.parquet"), schema, cols)?;
         let mut summary = RunSummary::default()
             .with_rows("split/positives.parquet", npos)
             .with_metric("folds", p.k);
@@ -1067,6 +1195,24 @@ mod tests {
         assert_eq!(
             positives_of(&poses, &map_from_aligned, &[&b], 0.0, 0.0),
             vec![0, 4]
+        );
+        // Per box: a second box overlapping the first's right edge holds rows 2 and 3; row 2 is
+        // in both boxes' regions and once in the union; an empty box gives an empty region.
+        let c = LabelRow {
+            min: [2.42, 3.0, 0.5],
+            max: [2.6, 3.2, 0.7],
+            ..b.clone()
+        };
+        let none = LabelRow {
+            min: [9.0, 9.0, 0.5],
+            max: [9.1, 9.1, 0.7],
+            ..b.clone()
+        };
+        let by_box = positives_by_box(&poses, &map_from_aligned, &[&b, &c, &none], 0.05, 0.0);
+        assert_eq!(by_box, vec![vec![0, 2, 4], vec![2, 3], vec![]]);
+        assert_eq!(
+            positives_of(&poses, &map_from_aligned, &[&b, &c, &none], 0.05, 0.0),
+            vec![0, 2, 3, 4]
         );
     }
 }

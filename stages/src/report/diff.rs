@@ -7,10 +7,10 @@ use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::Path;
 
-/// One report's numbers: (stage, affordance) → (F1 primary, F1 @ s > 0, F1 @ tuned), and its
-/// pipeline file's settings flattened to `a.b.c = value`.
+/// One report's numbers: (stage, affordance) → (F1 primary, F1 @ s > 0, F1 @ tuned,
+/// detection-level F1 @ tuned), and its pipeline file's settings flattened to `a.b.c = value`.
 struct Side {
-    f1: BTreeMap<(String, String), [Option<f64>; 3]>,
+    f1: BTreeMap<(String, String), [Option<f64>; 4]>,
     settings: BTreeMap<String, String>,
 }
 
@@ -31,16 +31,21 @@ fn read_side(dir: &Path) -> Result<Side, String> {
             .unwrap_or("?")
             .to_owned();
         let aff = r["affordance"].as_str().unwrap_or("?").to_owned();
-        let at = |rule: &str| {
-            r["points"].as_array().and_then(|ps| {
-                ps.iter()
-                    .find(|p| p["rule"] == rule)
-                    .and_then(|p| p["f1"]["mean"].as_f64())
-            })
+        let point = |rule: &str| {
+            r["points"]
+                .as_array()
+                .and_then(|ps| ps.iter().find(|p| p["rule"] == rule))
         };
+        let at = |rule: &str| point(rule).and_then(|p| p["f1"]["mean"].as_f64());
+        let det = point("validation_f1").and_then(|p| p["detection"]["f1"]["mean"].as_f64());
         f1.insert(
             (name, aff),
-            [r["f1"]["mean"].as_f64(), at("zero"), at("validation_f1")],
+            [
+                r["f1"]["mean"].as_f64(),
+                at("zero"),
+                at("validation_f1"),
+                det,
+            ],
         );
     }
     let mut settings = BTreeMap::new();
@@ -85,7 +90,7 @@ pub fn diff_reports(a: &Path, b: &Path) -> Result<String, String> {
     let _ = writeln!(md, "# {} → {}\n", a.display(), b.display());
     let _ = writeln!(
         md,
-        "| stage | affordance | F1 A | F1 B | Δ F1 | Δ F1 @ s > 0 | Δ F1 @ tuned |\n|---|---|---:|---:|---:|---:|---:|"
+        "| stage | affordance | F1 A | F1 B | Δ F1 | Δ F1 @ s > 0 | Δ F1 @ tuned | Δ detection F1 @ tuned |\n|---|---|---:|---:|---:|---:|---:|---:|"
     );
     let keys: std::collections::BTreeSet<_> = sa.f1.keys().chain(sb.f1.keys()).cloned().collect();
     let f = |v: Option<f64>| v.map_or("—".to_owned(), |x| format!("{x:.3}"));
@@ -95,10 +100,10 @@ pub fn diff_reports(a: &Path, b: &Path) -> Result<String, String> {
     };
     for k in &keys {
         let (x, y) = (sa.f1.get(k), sb.f1.get(k));
-        let g = |s: Option<&[Option<f64>; 3]>, i: usize| s.and_then(|v| v[i]);
+        let g = |s: Option<&[Option<f64>; 4]>, i: usize| s.and_then(|v| v[i]);
         let _ = writeln!(
             md,
-            "| {} | {} | {} | {} | {} | {} | {} |",
+            "| {} | {} | {} | {} | {} | {} | {} | {} |",
             k.0,
             k.1,
             f(g(x, 0)),
@@ -106,6 +111,7 @@ pub fn diff_reports(a: &Path, b: &Path) -> Result<String, String> {
             d(g(x, 0), g(y, 0)),
             d(g(x, 1), g(y, 1)),
             d(g(x, 2), g(y, 2)),
+            d(g(x, 3), g(y, 3)),
         );
     }
     let names: std::collections::BTreeSet<&String> =
@@ -177,7 +183,8 @@ mod tests {
             "name": "ssvm", "method": "ssvm_f1", "affordance": "sitting_working",
             "f1": {"mean": f1, "std": 0.0},
             "points": [{"rule": "zero", "f1": {"mean": zero, "std": 0.0}},
-                       {"rule": "validation_f1", "f1": {"mean": f1, "std": 0.0}}],
+                       {"rule": "validation_f1", "f1": {"mean": f1, "std": 0.0},
+                        "detection": {"f1": {"mean": f1 + 0.3, "std": 0.0}}}],
         }]});
         std::fs::write(dir.join("results.json"), summary.to_string()).unwrap();
         let toml = format!(
@@ -195,7 +202,9 @@ mod tests {
         write(&b, 0.40, 0.1, "[0.1, 1.0]");
         let md = diff_reports(&a, &b).unwrap();
         assert!(
-            md.contains("| ssvm | sitting_working | 0.250 | 0.400 | +0.150 | +0.000 | +0.150 |"),
+            md.contains(
+                "| ssvm | sitting_working | 0.250 | 0.400 | +0.150 | +0.000 | +0.150 | +0.150 |"
+            ),
             "{md}"
         );
         assert!(

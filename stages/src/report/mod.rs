@@ -170,7 +170,7 @@ fn interpolated(curve: &[crate::learn::metrics::PrPoint], levels: usize) -> Vec<
 
 impl Stage for Report {
     const KIND: &'static str = "report";
-    const VERSION: u32 = 3;
+    const VERSION: u32 = 4;
     const MODE: Mode = Mode::DatasetWide;
     type Params = ReportParams;
 
@@ -457,6 +457,9 @@ impl Stage for Report {
         }
         let t3 = table(&mut md, &header, &t3_rows);
         let t3 = format!("<p>{}</p>{t3}", esc(t3_intro));
+        let (det_md, det_html) = detection_section(&ev, &qm_name);
+        md.push_str(&det_md);
+        let t3 = format!("{t3}{det_html}");
         let (paired_md, paired_html) = paired_section(&ev);
         md.push_str(&paired_md);
         let t3 = format!("{t3}{paired_html}");
@@ -1046,6 +1049,184 @@ fn table(md: &mut String, header: &[&str], rows: &[Vec<String>]) -> String {
     html.push_str("</table>");
     md.push('\n');
     html
+}
+
+/// Detection-level scores: per stage and affordance at both operating points, and per test
+/// room for the qualitative stage at its primary point. Empty for evaluations without them.
+fn detection_section(ev: &Evaluation, qm_name: &str) -> (String, String) {
+    let Some(dm) = &ev.detection else {
+        return (String::new(), String::new());
+    };
+    let mut md = String::new();
+    let intro = format!(
+        "What a map user sees: in each test room, the poses scoring above the threshold after \
+         greedy non-maximum suppression ({} m, at most {} per room, as the maps), matched \
+         one-to-one to the room's labelled regions (each label box, as the poses it holds), best \
+         score first, each to the nearest free region it is at: some pose of the region within \
+         {} m and, at that pose, {} rad of heading. A second detection on a region already taken \
+         is a false positive. Precision = matched / detections, recall = matched / regions; mean \
+         ± sample std over folds, and F1 pooled over the test rooms with a 95 % bootstrap \
+         interval over rooms. The last column is the pose-level pooled F1 of Table 3 at the same \
+         point, for comparison. The paper reports pose-level scores only.",
+        dm.nms_radius_m, dm.max_per_room, dm.position_tol_m, dm.heading_tol_rad
+    );
+    let _ = writeln!(md, "\n## Detection-level scores\n\n{intro}\n");
+    let header = [
+        "affordance",
+        "method",
+        "regions",
+        "detections @ tuned",
+        "precision @ tuned",
+        "recall @ tuned",
+        "F1 @ tuned",
+        "pooled F1 @ tuned [95 % CI]",
+        "F1 @ s > 0",
+        "pose-level pooled F1 @ tuned",
+    ];
+    let mut rows = Vec::new();
+    let mut unreached = 0;
+    for a in &ev.affordances {
+        let sums: Vec<_> = ev.summary.iter().filter(|s| s.affordance == *a).collect();
+        let at = |s: &crate::learn::evaluate::Summary, r: ThresholdRule| {
+            s.points.iter().find(|p| p.rule == r).cloned()
+        };
+        let best = sums
+            .iter()
+            .filter_map(|s| {
+                at(s, ThresholdRule::ValidationF1)?
+                    .detection
+                    .map(|d| d.f1.mean)
+            })
+            .fold(f64::NEG_INFINITY, f64::max);
+        let mut aff_unreached = 0;
+        for s in &sums {
+            let Some(t) = at(s, ThresholdRule::ValidationF1) else {
+                continue;
+            };
+            let Some(d) = &t.detection else {
+                continue;
+            };
+            aff_unreached = aff_unreached.max(d.unreached_regions);
+            let z = at(s, ThresholdRule::Zero)
+                .and_then(|p| p.detection)
+                .map_or("—".to_owned(), |d| ms(&d.f1));
+            let label = if s.name == s.method.name() {
+                s.method.name().to_owned()
+            } else {
+                format!("{} ({})", s.name, s.method.name())
+            };
+            let f1 = if d.f1.mean == best {
+                format!("**{}**", ms(&d.f1))
+            } else {
+                ms(&d.f1)
+            };
+            rows.push(vec![
+                a.name().to_owned(),
+                label,
+                d.regions.to_string(),
+                d.detections.to_string(),
+                ms(&d.precision),
+                ms(&d.recall),
+                f1,
+                format!(
+                    "{:.2} [{:.2}, {:.2}]",
+                    d.pooled_f1, d.pooled_f1_ci[0], d.pooled_f1_ci[1]
+                ),
+                z,
+                format!("{:.2}", t.pooled_f1),
+            ]);
+        }
+        unreached += aff_unreached;
+    }
+    if rows.is_empty() {
+        return (String::new(), String::new());
+    }
+    let t = table(&mut md, &header, &rows);
+    let mut note = String::new();
+    if unreached > 0 {
+        note = format!(
+            "{unreached} label box(es) of the test rooms hold no pose of the grid (the grid is \
+             coarser than the box); no detection can reach them, so they are left out of the \
+             regions."
+        );
+        let _ = writeln!(md, "{note}\n");
+    }
+    // Per room, the qualitative stage at its primary point.
+    let mut per_room = String::new();
+    let folds: Vec<_> = ev.folds.iter().filter(|f| f.name == qm_name).collect();
+    let mut rooms: BTreeMap<String, Vec<String>> = BTreeMap::new();
+    for (k, a) in ev.affordances.iter().enumerate() {
+        for f in folds.iter().filter(|f| f.affordance == *a) {
+            let Some(d) = f
+                .points
+                .iter()
+                .find(|p| p.rule == f.rule)
+                .and_then(|p| p.detection.as_ref())
+            else {
+                continue;
+            };
+            for c in &d.scenes {
+                let cells = rooms
+                    .entry(c.scene.clone())
+                    .or_insert_with(|| vec!["—".to_owned(); ev.affordances.len()]);
+                let ratio = |a: u64, b: u64| {
+                    if b == 0 {
+                        "—".to_owned()
+                    } else {
+                        format!("{:.2}", a as f64 / b as f64)
+                    }
+                };
+                cells[k] = if c.tp + c.fn_ == 0 && c.tp + c.fp == 0 {
+                    "no region, no detection".to_owned()
+                } else {
+                    format!(
+                        "{}/{} regions, {} detections: P {}, R {}, F1 {}",
+                        c.tp,
+                        c.tp + c.fn_,
+                        c.tp + c.fp,
+                        ratio(c.tp, c.tp + c.fp),
+                        ratio(c.tp, c.tp + c.fn_),
+                        ratio(2 * c.tp, 2 * c.tp + c.fp + c.fn_)
+                    )
+                };
+            }
+        }
+    }
+    let mut room_html = String::new();
+    if !rooms.is_empty() {
+        let rule = folds.first().map_or("—", |f| rule_label(f.rule));
+        let _ = writeln!(
+            md,
+            "Per test room, {qm_name} at its primary point ({rule}): matched / regions, \
+             detections, and the room's detection-level P, R, F1.\n"
+        );
+        let mut h = vec!["room"];
+        h.extend(ev.affordances.iter().map(|a| a.name()));
+        let rows: Vec<Vec<String>> = rooms
+            .into_iter()
+            .map(|(r, mut c)| {
+                c.insert(0, r);
+                c
+            })
+            .collect();
+        room_html = table(&mut per_room, &h, &rows);
+        md.push_str(&per_room);
+        room_html = format!(
+            "<p>Per test room, {} at its primary point ({}): matched / regions, detections, and the room's detection-level P, R, F1.</p>{room_html}",
+            esc(qm_name),
+            esc(rule)
+        );
+    }
+    let html = format!(
+        "<h2>Detection-level scores</h2><p>{}</p>{t}{}{room_html}",
+        esc(&intro),
+        if note.is_empty() {
+            String::new()
+        } else {
+            format!("<p>{}</p>", esc(&note))
+        }
+    );
+    (md, html)
 }
 
 /// Every S-SVM stage against every other stage, per affordance, at the validation-tuned

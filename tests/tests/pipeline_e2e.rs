@@ -1,5 +1,6 @@
 //! The real affmap pipeline through the CLI on `configs/ci_tiny.toml`: it runs end to end,
-//! a second run is all cache hits, and its Parquet outputs load in pandas, polars and DuckDB.
+//! a second run is all cache hits, and its Parquet outputs load in pandas, polars and DuckDB;
+//! every self-contained pipeline file shipped in `configs/` resolves.
 #![allow(clippy::unwrap_used)]
 
 mod common;
@@ -90,4 +91,34 @@ fn real_stages_are_byte_identical_with_one_or_two_threads() {
         );
     }
     assert_eq!(outs[0].len(), outs[1].len());
+}
+
+/// Every self-contained pipeline file shipped in `configs/` (scenes from a generator stage)
+/// resolves: its params parse, its inputs wire, its defaults fill in — a typo in an opt-in
+/// config such as the benchmark fails CI, not its user. (`ci_learn.toml` reads files its own
+/// test writes beside it, and runs there.)
+#[test]
+fn every_shipped_config_resolves() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+    let mut names: Vec<String> = std::fs::read_dir(&dir)
+        .unwrap()
+        .filter_map(|e| e.ok().map(|e| e.file_name().to_string_lossy().into_owned()))
+        .filter(|n| n.ends_with(".toml"))
+        .collect();
+    names.sort();
+    let standalone = ["benchmark.toml", "ci_tiny.toml", "demo.toml", "paper.toml"];
+    let others: Vec<&String> = names
+        .iter()
+        .filter(|n| !standalone.contains(&n.as_str()) && n.as_str() != "ci_learn.toml")
+        .collect();
+    assert!(
+        others.is_empty(),
+        "new pipeline files {others:?}: add them to this test"
+    );
+    let ws = tempfile::tempdir().unwrap();
+    for n in standalone {
+        let f = dir.join(n);
+        let out = affmap(ws.path(), &["config", "show", f.to_str().unwrap()]);
+        assert!(out.status.success(), "{n}: {}", text(&out.stderr));
+    }
 }

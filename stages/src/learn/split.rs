@@ -184,30 +184,49 @@ impl SplitFile {
 pub fn read_positives(
     dir: &Path,
 ) -> Result<BTreeMap<String, BTreeMap<String, Vec<u32>>>, StageError> {
-    let p = dir.join("positives.parquet");
     let mut out: BTreeMap<String, BTreeMap<String, Vec<u32>>> = BTreeMap::new();
-    for b in crate::learn::data::read_batches(&p)? {
-        let bad = || StageError::invalid_input(&p, "unexpected column types");
-        let a = b.column(0).as_string_opt::<i32>().ok_or_else(bad)?;
-        let s = b.column(1).as_string_opt::<i32>().ok_or_else(bad)?;
-        let r = b
-            .column(2)
-            .as_primitive_opt::<arrow::datatypes::UInt32Type>()
-            .ok_or_else(bad)?;
-        for i in 0..b.num_rows() {
-            out.entry(a.value(i).to_owned())
-                .or_default()
-                .entry(s.value(i).to_owned())
-                .or_default()
-                .push(r.value(i));
-        }
-    }
+    for_each_scene_row(&dir.join("positives.parquet"), 1, |a, s, v| {
+        out.entry(a.to_owned())
+            .or_default()
+            .entry(s.to_owned())
+            .or_default()
+            .push(v[0]);
+    })?;
     for m in out.values_mut() {
         for v in m.values_mut() {
             v.sort_unstable();
         }
     }
     Ok(out)
+}
+
+/// Every row of a split table whose columns start with affordance, scene (strings) and then
+/// `n` uint32 columns: `f(affordance, scene, those n values)`.
+fn for_each_scene_row(
+    p: &Path,
+    n: usize,
+    mut f: impl FnMut(&str, &str, &[u32]),
+) -> Result<(), StageError> {
+    let mut vals = vec![0u32; n];
+    for b in crate::learn::data::read_batches(p)? {
+        let bad = || StageError::invalid_input(p, "unexpected column types");
+        let a = b.column(0).as_string_opt::<i32>().ok_or_else(bad)?;
+        let s = b.column(1).as_string_opt::<i32>().ok_or_else(bad)?;
+        let cols = (0..n)
+            .map(|k| {
+                b.column(2 + k)
+                    .as_primitive_opt::<arrow::datatypes::UInt32Type>()
+                    .ok_or_else(bad)
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        for i in 0..b.num_rows() {
+            for (v, c) in vals.iter_mut().zip(&cols) {
+                *v = c.value(i);
+            }
+            f(a.value(i), s.value(i), &vals);
+        }
+    }
+    Ok(())
 }
 
 /// Read label boxes from Parquet files with the synth stage's label columns.
@@ -468,28 +487,15 @@ pub fn read_regions(dir: &Path) -> Result<Regions, StageError> {
         ));
     }
     let mut out: Regions = BTreeMap::new();
-    for b in crate::learn::data::read_batches(&p)? {
-        let bad = || StageError::invalid_input(&p, "unexpected column types");
-        let a = b.column(0).as_string_opt::<i32>().ok_or_else(bad)?;
-        let s = b.column(1).as_string_opt::<i32>().ok_or_else(bad)?;
-        let g = b
-            .column(2)
-            .as_primitive_opt::<arrow::datatypes::UInt32Type>()
-            .ok_or_else(bad)?;
-        let r = b
-            .column(3)
-            .as_primitive_opt::<arrow::datatypes::UInt32Type>()
-            .ok_or_else(bad)?;
-        for i in 0..b.num_rows() {
-            out.entry(a.value(i).to_owned())
-                .or_default()
-                .entry(s.value(i).to_owned())
-                .or_default()
-                .entry(g.value(i))
-                .or_default()
-                .push(r.value(i));
-        }
-    }
+    for_each_scene_row(&p, 2, |a, s, v| {
+        out.entry(a.to_owned())
+            .or_default()
+            .entry(s.to_owned())
+            .or_default()
+            .entry(v[0])
+            .or_default()
+            .push(v[1]);
+    })?;
     for m in out.values_mut() {
         for regions in m.values_mut() {
             for rows in regions.values_mut() {

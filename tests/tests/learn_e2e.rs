@@ -501,13 +501,36 @@ fn learning_pipeline_end_to_end() {
         "## Protocol and deviations from the papers",
         "## Detection-level scores",
         "pose-level pooled F1 @ tuned",
-        "Per test room, ssvm at its primary point",
+        "Per test room, for each affordance the stage with the highest pooled detection F1",
         "synthetic rooms",
         "| svm_c1 | linear_svm_tuned |",
     ] {
         assert!(md.contains(part), "{part} missing from report.md");
     }
     assert!(html.contains("S-SVM solutions") && html.contains("Protocol and deviations"));
+    // The per-room detection table: each affordance's column is its best stage by pooled
+    // detection F1 at the tuned point.
+    let mut head = String::from("| room |");
+    for a in &ev.affordances {
+        let mut best: Option<(&str, f64)> = None;
+        for (name, _) in &ev.runs {
+            let s = ev
+                .summary
+                .iter()
+                .find(|s| &s.name == name && s.affordance == *a)
+                .unwrap();
+            let f = s.points[ThresholdRule::ValidationF1.index()]
+                .detection
+                .as_ref()
+                .unwrap()
+                .pooled_f1;
+            if best.is_none_or(|b| f > b.1) {
+                best = Some((name, f));
+            }
+        }
+        head.push_str(&format!(" {} ({}) |", a.name(), best.unwrap().0));
+    }
+    assert!(md.contains(&head), "{head} missing from report.md");
     // The paired comparison: one row per other stage, its cells the paired bootstrap of the
     // pooled tuned-point F1 over the same test rooms.
     assert!(

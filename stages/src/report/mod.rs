@@ -170,7 +170,7 @@ fn interpolated(curve: &[crate::learn::metrics::PrPoint], levels: usize) -> Vec<
 
 impl Stage for Report {
     const KIND: &'static str = "report";
-    const VERSION: u32 = 4;
+    const VERSION: u32 = 5;
     const MODE: Mode = Mode::DatasetWide;
     type Params = ReportParams;
 
@@ -457,7 +457,7 @@ impl Stage for Report {
         }
         let t3 = table(&mut md, &header, &t3_rows);
         let t3 = format!("<p>{}</p>{t3}", esc(t3_intro));
-        let (det_md, det_html) = detection_section(&ev, &qm_name);
+        let (det_md, det_html) = detection_section(&ev);
         md.push_str(&det_md);
         let t3 = format!("{t3}{det_html}");
         let (paired_md, paired_html) = paired_section(&ev);
@@ -1052,8 +1052,9 @@ fn table(md: &mut String, header: &[&str], rows: &[Vec<String>]) -> String {
 }
 
 /// Detection-level scores: per stage and affordance at both operating points, and per test
-/// room for the qualitative stage at its primary point. Empty for evaluations without them.
-fn detection_section(ev: &Evaluation, qm_name: &str) -> (String, String) {
+/// room for each affordance's best stage at the tuned point. Empty for evaluations without
+/// them.
+fn detection_section(ev: &Evaluation) -> (String, String) {
     let Some(dm) = &ev.detection else {
         return (String::new(), String::new());
     };
@@ -1151,16 +1152,46 @@ fn detection_section(ev: &Evaluation, qm_name: &str) -> (String, String) {
         );
         let _ = writeln!(md, "{note}\n");
     }
-    // Per room, the qualitative stage at its primary point.
+    // Per room, for each affordance the stage with the best pooled detection F1 at the tuned
+    // point (ties: the first wired).
     let mut per_room = String::new();
-    let folds: Vec<_> = ev.folds.iter().filter(|f| f.name == qm_name).collect();
     let mut rooms: BTreeMap<String, Vec<String>> = BTreeMap::new();
+    let mut heads: Vec<String> = Vec::new();
     for (k, a) in ev.affordances.iter().enumerate() {
-        for f in folds.iter().filter(|f| f.affordance == *a) {
+        let pooled = |name: &str| {
+            ev.summary
+                .iter()
+                .find(|s| s.name == name && s.affordance == *a)
+                .and_then(|s| {
+                    s.points
+                        .iter()
+                        .find(|p| p.rule == ThresholdRule::ValidationF1)
+                })
+                .and_then(|p| p.detection.as_ref())
+                .map(|d| d.pooled_f1)
+        };
+        let mut best: Option<(&str, f64)> = None;
+        for (name, _) in &ev.runs {
+            if let Some(f) = pooled(name)
+                && best.is_none_or(|b| f > b.1)
+            {
+                best = Some((name, f));
+            }
+        }
+        let Some((stage, _)) = best else {
+            heads.push(a.name().to_owned());
+            continue;
+        };
+        heads.push(format!("{} ({stage})", a.name()));
+        for f in ev
+            .folds
+            .iter()
+            .filter(|f| f.name == stage && f.affordance == *a)
+        {
             let Some(d) = f
                 .points
                 .iter()
-                .find(|p| p.rule == f.rule)
+                .find(|p| p.rule == ThresholdRule::ValidationF1)
                 .and_then(|p| p.detection.as_ref())
             else {
                 continue;
@@ -1194,14 +1225,12 @@ fn detection_section(ev: &Evaluation, qm_name: &str) -> (String, String) {
     }
     let mut room_html = String::new();
     if !rooms.is_empty() {
-        let rule = folds.first().map_or("—", |f| rule_label(f.rule));
-        let _ = writeln!(
-            md,
-            "Per test room, {qm_name} at its primary point ({rule}): matched / regions, \
-             detections, and the room's detection-level P, R, F1.\n"
-        );
+        let intro = "Per test room, for each affordance the stage with the highest pooled \
+             detection F1 at the tuned point (named in the column): matched / regions, \
+             detections, and the room's detection-level P, R, F1 (— where undefined).";
+        let _ = writeln!(md, "{intro}\n");
         let mut h = vec!["room"];
-        h.extend(ev.affordances.iter().map(|a| a.name()));
+        h.extend(heads.iter().map(String::as_str));
         let rows: Vec<Vec<String>> = rooms
             .into_iter()
             .map(|(r, mut c)| {
@@ -1211,11 +1240,7 @@ fn detection_section(ev: &Evaluation, qm_name: &str) -> (String, String) {
             .collect();
         room_html = table(&mut per_room, &h, &rows);
         md.push_str(&per_room);
-        room_html = format!(
-            "<p>Per test room, {} at its primary point ({}): matched / regions, detections, and the room's detection-level P, R, F1.</p>{room_html}",
-            esc(qm_name),
-            esc(rule)
-        );
+        room_html = format!("<p>{}</p>{room_html}", esc(intro));
     }
     let html = format!(
         "<h2>Detection-level scores</h2><p>{}</p>{t}{}{room_html}",

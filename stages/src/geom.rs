@@ -7,7 +7,7 @@
 //! - Angles of label boxes are in radians; a range [θ_min, θ_max] with θ_max − θ_min < 2π is
 //!   read modulo 2π ([`angle_in_range`]), so ranges may straddle 0.
 
-use std::f64::consts::TAU;
+use std::f64::consts::{PI, TAU};
 
 /// The θ at which a skeleton faces the horizontal direction (dx, dy).
 pub fn theta_facing(dx: f64, dy: f64) -> f64 {
@@ -17,6 +17,12 @@ pub fn theta_facing(dx: f64, dy: f64) -> f64 {
 /// The horizontal unit direction a skeleton at θ faces.
 pub fn facing(theta: f64) -> (f64, f64) {
     (-theta.sin(), theta.cos())
+}
+
+/// Wrap an angle to (−π, π]; `wrap(a − b).abs()` is the difference of two headings.
+pub fn wrap(a: f64) -> f64 {
+    let r = a.rem_euclid(TAU);
+    if r > PI { r - TAU } else { r }
 }
 
 /// Whether angle `a` lies in [lo, hi] read modulo 2π (hi ≥ lo; a full turn if hi − lo ≥ 2π).

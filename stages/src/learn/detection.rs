@@ -17,6 +17,7 @@ use serde::{Deserialize, Serialize};
 use pipeline::ParamError;
 
 use super::affordance_map::Detection;
+use crate::geom::wrap;
 
 /// `evaluate`'s `detection` params.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -92,12 +93,6 @@ impl DetectionMatch {
     }
 }
 
-/// The absolute difference of two headings, in [0, π].
-pub fn heading_difference(a: f64, b: f64) -> f64 {
-    let d = (a - b).rem_euclid(std::f64::consts::TAU);
-    d.min(std::f64::consts::TAU - d)
-}
-
 /// One room's match.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct RoomMatch {
@@ -134,8 +129,7 @@ pub fn match_room(
                 .filter_map(|&r| {
                     let p = poses[r as usize].map(f64::from);
                     let e2 = (0..3).map(|k| (p[k] - d.pose[k]).powi(2)).sum::<f64>();
-                    (e2 <= r2 && heading_difference(p[3], d.pose[3]) <= tol.heading_tol_rad)
-                        .then_some(e2)
+                    (e2 <= r2 && wrap(p[3] - d.pose[3]).abs() <= tol.heading_tol_rad).then_some(e2)
                 })
                 .reduce(f64::min);
             if let Some(e2) = near
@@ -172,12 +166,11 @@ mod tests {
 
     #[test]
     fn heading_difference_wraps() {
-        assert!((heading_difference(0.1, std::f64::consts::TAU - 0.1) - 0.2).abs() < 1e-12);
-        assert!((heading_difference(3.0, -3.0) - (std::f64::consts::TAU - 6.0)).abs() < 1e-12);
-        assert_eq!(heading_difference(1.0, 1.0), 0.0);
-        assert!(
-            (heading_difference(0.0, std::f64::consts::PI) - std::f64::consts::PI).abs() < 1e-12
-        );
+        let diff = |a: f64, b: f64| wrap(a - b).abs();
+        assert!((diff(0.1, std::f64::consts::TAU - 0.1) - 0.2).abs() < 1e-12);
+        assert!((diff(3.0, -3.0) - (std::f64::consts::TAU - 6.0)).abs() < 1e-12);
+        assert_eq!(diff(1.0, 1.0), 0.0);
+        assert!((diff(0.0, std::f64::consts::PI) - std::f64::consts::PI).abs() < 1e-12);
     }
 
     #[test]

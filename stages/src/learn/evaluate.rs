@@ -530,6 +530,8 @@ impl Stage for Evaluate {
             )?;
             n_features = n_features.max(ex.names.len());
             let mut poses_cache: BTreeMap<String, Poses> = BTreeMap::new();
+            let aff_regions = regions.get(a.name()).unwrap_or(&no_regions);
+            let mut regions_cache: BTreeMap<String, Vec<&[u32]>> = BTreeMap::new();
             for (name, m) in models {
                 if m.feature_names != ex.names {
                     return Err(StageError::Failed(format!(
@@ -559,16 +561,42 @@ impl Stage for Evaluate {
                 }
                 let rows = ex.rows_of(&fs.test);
                 let y: Vec<bool> = rows.iter().map(|&i| ex.y[i as usize]).collect();
+                // Each test room's poses and labelled regions, read and checked once per
+                // affordance.
                 for scene in &fs.test {
                     if !poses_cache.contains_key(scene) && features.contains_key(scene) {
                         let mut p = Poses::default();
                         for f in shard_files(&features[scene], a.name())? {
                             read_poses(&f, &mut p)?;
                         }
+                        let rows: Vec<&[u32]> = aff_regions
+                            .get(scene)
+                            .map(|m| m.values().map(Vec::as_slice).collect())
+                            .unwrap_or_default();
+                        if let Some(&bad) = rows
+                            .iter()
+                            .flat_map(|r| r.iter())
+                            .find(|&&r| r as usize >= p.pose.len())
+                        {
+                            return Err(StageError::Failed(format!(
+                                "scene {scene:?} {}: the split's regions.parquet names row {bad}, \
+                                 but the scene has {} poses: the split is from other features; \
+                                 rerun it",
+                                a.name(),
+                                p.pose.len()
+                            )));
+                        }
+                        regions_cache.insert(scene.clone(), rows);
                         poses_cache.insert(scene.clone(), p);
                     }
                 }
-                let aff_regions = regions.get(a.name()).unwrap_or(&no_regions);
+                // Label boxes of the test rooms that no grid pose reaches.
+                let unreached: u64 = fs
+                    .test
+                    .iter()
+                    .filter_map(|scene| split.regions.get(scene)?.get(a.name()))
+                    .map(|c| c[0] - c[1])
+                    .sum();
                 let t = Instant::now();
                 let s = m.scorer.scores(&ex.m, &rows);
                 let infer = t.elapsed().as_secs_f64();
@@ -585,7 +613,6 @@ impl Stage for Evaluate {
                     let sv = sc.as_deref().unwrap_or(&s);
                     let mut scenes = Vec::with_capacity(fs.test.len());
                     let mut det_scenes = Vec::with_capacity(fs.test.len());
-                    let mut unreached = 0;
                     for scene in &fs.test {
                         // `rows` ascend, and a scene's rows are one range.
                         let r = ex.scenes.get(scene).cloned().unwrap_or(0..0);
@@ -616,35 +643,14 @@ impl Stage for Evaluate {
                             dm.nms_radius_m,
                             dm.max_per_room as usize,
                         );
-                        let region_rows: Vec<&[u32]> = aff_regions
-                            .get(scene)
-                            .map(|m| m.values().map(Vec::as_slice).collect())
-                            .unwrap_or_default();
-                        if let Some(&bad) = region_rows
-                            .iter()
-                            .flat_map(|r| r.iter())
-                            .find(|&&r| r as usize >= poses.len())
-                        {
-                            return Err(StageError::Failed(format!(
-                                "scene {scene:?} {}: the split's regions.parquet names row {bad}, \
-                                 but the scene has {} poses: the split is from other features; \
-                                 rerun it",
-                                a.name(),
-                                poses.len()
-                            )));
-                        }
-                        let m = match_room(&det, poses, &region_rows, dm);
+                        let region_rows = regions_cache.get(scene).map_or(&[][..], |r| &r[..]);
+                        let m = match_room(&det, poses, region_rows, dm);
                         det_scenes.push(SceneCounts {
                             scene: scene.clone(),
                             tp: m.tp,
                             fp: m.fp,
                             fn_: m.fn_,
                         });
-                        unreached += split
-                            .regions
-                            .get(scene)
-                            .and_then(|x| x.get(a.name()))
-                            .map_or(0, |c| c[0] - c[1]);
                     }
                     let (dtp, dfp, dfn) = det_scenes.iter().fold((0, 0, 0), |acc, c| {
                         (acc.0 + c.tp, acc.1 + c.fp, acc.2 + c.fn_)

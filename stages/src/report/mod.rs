@@ -1157,6 +1157,13 @@ fn detection_section(ev: &Evaluation) -> (String, String) {
     let mut per_room = String::new();
     let mut rooms: BTreeMap<String, Vec<String>> = BTreeMap::new();
     let mut heads: Vec<String> = Vec::new();
+    let ratio = |a: u64, b: u64| {
+        if b == 0 {
+            "—".to_owned()
+        } else {
+            format!("{:.2}", a as f64 / b as f64)
+        }
+    };
     for (k, a) in ev.affordances.iter().enumerate() {
         let pooled = |name: &str| {
             ev.summary
@@ -1200,13 +1207,6 @@ fn detection_section(ev: &Evaluation) -> (String, String) {
                 let cells = rooms
                     .entry(c.scene.clone())
                     .or_insert_with(|| vec!["—".to_owned(); ev.affordances.len()]);
-                let ratio = |a: u64, b: u64| {
-                    if b == 0 {
-                        "—".to_owned()
-                    } else {
-                        format!("{:.2}", a as f64 / b as f64)
-                    }
-                };
                 cells[k] = if c.tp + c.fn_ == 0 && c.tp + c.fp == 0 {
                     "no region, no detection".to_owned()
                 } else {

@@ -10,6 +10,8 @@ use std::f64::consts::{PI, TAU};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::geom::wrap;
+
 /// The robot pose distribution in a skeleton's frame (x right, y forward, θ relative to the
 /// skeleton's heading): R_s ~ N(μ_s, Σ_s), Σ_s diagonal (eq. 8; z is the camera height, fixed).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -110,12 +112,6 @@ impl WorldGaussian {
             self.inv[0] * dx * dx + 2.0 * self.inv[1] * dx * dy + self.inv[2] * dy * dy + dt * dt;
         self.norm * (-0.5 * q).exp()
     }
-}
-
-/// Wrap an angle to (−π, π].
-pub fn wrap(a: f64) -> f64 {
-    let r = a.rem_euclid(TAU);
-    if r > PI { r - TAU } else { r }
 }
 
 /// A 2-D free-space grid (x, y cells of the voxel grid).

@@ -30,6 +30,7 @@ use std::time::Instant;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use super::boosting::{Boosted, BoostingParams};
 use super::contingency::TableLoss;
 use super::data::{Examples, Matrix, RawLinear, Standardiser};
 use super::dcd::{self, DcdSettings};
@@ -59,11 +60,13 @@ pub enum Method {
     /// L2-regularised logistic regression: the plug-in route (a probability estimate with the
     /// F1-best threshold). Not in the papers.
     LogisticRegression,
+    /// Gradient-boosted trees (logistic loss): the nonlinear reference. Not in the papers.
+    GradientBoosting,
 }
 
 impl Method {
     /// Every method, in report order.
-    pub const ALL: [Method; 8] = [
+    pub const ALL: [Method; 9] = [
         Method::SsvmF1,
         Method::LinearSvmTuned,
         Method::RandomUndersampling,
@@ -72,6 +75,7 @@ impl Method {
         Method::DifferentCost,
         Method::Gaussian,
         Method::LogisticRegression,
+        Method::GradientBoosting,
     ];
     /// The snake_case name.
     pub fn name(self) -> &'static str {
@@ -84,6 +88,7 @@ impl Method {
             Method::DifferentCost => "different_cost",
             Method::Gaussian => "gaussian",
             Method::LogisticRegression => "logistic_regression",
+            Method::GradientBoosting => "gradient_boosting",
         }
     }
     /// The default threshold rule.
@@ -92,7 +97,8 @@ impl Method {
             Method::SsvmF1
             | Method::LinearSvmTuned
             | Method::Gaussian
-            | Method::LogisticRegression => ThresholdRule::ValidationF1,
+            | Method::LogisticRegression
+            | Method::GradientBoosting => ThresholdRule::ValidationF1,
             _ => ThresholdRule::Zero,
         }
     }
@@ -186,6 +192,9 @@ pub struct MethodParams {
     /// groups, each validated once by models trained on the others.
     #[serde(default = "d_rotations")]
     pub rotations: u32,
+    /// Gradient boosting's settings (default: [`BoostingParams::default`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gbt: Option<BoostingParams>,
 }
 
 /// How a fold's hyper-parameters and thresholds are selected.
@@ -265,6 +274,7 @@ impl MethodParams {
             expand: None,
             selection: d_selection(),
             rotations: d_rotations(),
+            gbt: None,
         }
     }
 }
@@ -364,12 +374,25 @@ impl MethodParams {
                 "must select at least one group",
             ));
         }
+        if let Some(g) = &self.gbt {
+            if m != GradientBoosting {
+                return Err(ParamError::invalid(
+                    "gbt",
+                    g,
+                    &format!("applies to gradient_boosting, not {}", m.name()),
+                ));
+            }
+            g.validate()?;
+        }
         if let Some(e) = &self.expand {
-            if m == Gaussian {
+            if m == Gaussian || m == GradientBoosting {
                 return Err(ParamError::invalid(
                     "expand",
                     e,
-                    "applies to the linear methods, not gaussian",
+                    &format!(
+                        "applies to the linear methods, not {} (which needs no expansion)",
+                        m.name()
+                    ),
                 ));
             }
             if !f.distance {
@@ -396,7 +419,7 @@ impl MethodParams {
     pub fn c_grid(&self, m: Method) -> Vec<f64> {
         self.c_grid.clone().unwrap_or_else(|| match m {
             Method::SsvmF1 => vec![0.01, 0.1, 1.0, 10.0, 100.0, 1000.0],
-            Method::Gaussian => vec![],
+            Method::Gaussian | Method::GradientBoosting => vec![],
             Method::LogisticRegression => vec![0.001, 0.01, 0.1, 1.0, 10.0, 100.0],
             _ => vec![0.01, 0.1, 1.0],
         })
@@ -469,9 +492,31 @@ pub enum Scorer {
     },
     /// The Gaussian likelihood model.
     Gaussian(GaussianModel),
+    /// Gradient-boosted trees on raw features: the mean log-odds of the members (rotated
+    /// selection: one ensemble per rotation, as a linear method keeps the mean of its rotation
+    /// models).
+    Boosted {
+        /// The ensembles.
+        members: Vec<Boosted>,
+    },
 }
 
 impl Scorer {
+    /// Check what a model file holds before it is used (a boosted ensemble parses).
+    ///
+    /// # Errors
+    /// The reason, for the model file's error.
+    pub fn check(&self) -> Result<(), String> {
+        match self {
+            Scorer::Boosted { members } => {
+                if members.is_empty() {
+                    return Err("a boosted scorer without members".into());
+                }
+                members.iter().try_for_each(Boosted::check)
+            }
+            _ => Ok(()),
+        }
+    }
     fn linear(w: &[f64], st: &Standardiser, expand: Option<&super::data::HatPlan>) -> Self {
         Scorer::Linear {
             raw: RawLinear::from_standardised(w, st),
@@ -526,8 +571,24 @@ impl Scorer {
                 .par_iter()
                 .map(|&i| g.score(m.row(i as usize)))
                 .collect(),
+            Scorer::Boosted { members } => mean_scores(members, m, rows),
         }
     }
+}
+
+/// The members' mean log-odds, summed in member order.
+fn mean_scores(members: &[Boosted], m: &Matrix, rows: &[u32]) -> Vec<f64> {
+    let mut out = vec![0.0; rows.len()];
+    for b in members {
+        for (o, s) in out.iter_mut().zip(b.scores(m, rows)) {
+            *o += s;
+        }
+    }
+    let n = members.len().max(1) as f64;
+    for o in &mut out {
+        *o /= n;
+    }
+    out
 }
 
 /// One hyper-parameter candidate and how it did on validation, at both operating points.
@@ -673,6 +734,8 @@ enum CandModel {
     Linear(Vec<f64>),
     /// The Gaussian likelihood model (raw features).
     Gaussian(GaussianModel),
+    /// Gradient-boosted trees (raw features).
+    Boosted(Boosted),
 }
 
 /// A trained candidate.
@@ -694,12 +757,16 @@ impl Cand {
                 .par_iter()
                 .map(|&i| g.score(m.row(i as usize)))
                 .collect(),
+            CandModel::Boosted(b) => b.scores(m, rows),
         }
     }
     fn scorer(&self, st: &Standardiser, expand: Option<&super::data::HatPlan>) -> Scorer {
         match &self.model {
             CandModel::Linear(w) => Scorer::linear(w, st, expand),
             CandModel::Gaussian(g) => Scorer::Gaussian(g.clone()),
+            CandModel::Boosted(b) => Scorer::Boosted {
+                members: vec![b.clone()],
+            },
         }
     }
     /// The hyper-parameters that name the candidate in its grid (without values derived from
@@ -874,8 +941,10 @@ pub fn fit_rotated(
     let mut fits: Vec<Vec<RotationFit>> = Vec::new();
     let mut secs: Vec<f64> = Vec::new();
     let mut keys: Vec<BTreeMap<String, f64>> = Vec::new();
-    // Per candidate, each rotation's raw-space linear model (linear methods).
+    // Per candidate, each rotation's raw-space linear model (linear methods) or ensemble
+    // (boosting).
     let mut raws: Vec<Vec<RawLinear>> = Vec::new();
+    let mut ensembles: Vec<Vec<Boosted>> = Vec::new();
     // Rotation 1's S-SVM iterates per candidate, its standardisation and validation rows.
     let mut first: Vec<Vec<Iterate>> = Vec::new();
     let mut first_st: Option<Standardiser> = None;
@@ -907,6 +976,7 @@ pub fn fit_rotated(
             fits = vec![Vec::new(); cands.len()];
             secs = vec![0.0; cands.len()];
             raws = vec![Vec::new(); cands.len()];
+            ensembles = vec![Vec::new(); cands.len()];
         }
         if cands.len() != keys.len() {
             return Err("the candidate grid changed between rotations".into());
@@ -923,8 +993,10 @@ pub fn fit_rotated(
             });
             secs[k] += c.secs;
             pooled[k].extend(s);
-            if let CandModel::Linear(w) = &c.model {
-                raws[k].push(RawLinear::from_standardised(w, &st));
+            match &c.model {
+                CandModel::Linear(w) => raws[k].push(RawLinear::from_standardised(w, &st)),
+                CandModel::Boosted(b) => ensembles[k].push(b.clone()),
+                CandModel::Gaussian(_) => {}
             }
             if g == 0 {
                 first.push(c.ssvm.map(|x| x.1).unwrap_or_default());
@@ -953,6 +1025,13 @@ pub fn fit_rotated(
             (
                 keys[k].clone(),
                 Scorer::mean_linear(&raws[k], f.st, f.expand),
+            )
+        } else if ensembles[k].len() == groups.len() {
+            (
+                keys[k].clone(),
+                Scorer::Boosted {
+                    members: std::mem::take(&mut ensembles[k]),
+                },
             )
         } else {
             f.check(f.train, f.train, "the refit on every training scene")?;
@@ -1088,6 +1167,19 @@ fn train_candidates(p: &MethodParams, f: &Fold<'_>) -> Result<Vec<Cand>, String>
     };
     Ok(match method {
         Method::Gaussian => vec![fit_gaussian(p, f)?],
+        Method::GradientBoosting => {
+            let g = p.gbt.unwrap_or_default();
+            let t = Instant::now();
+            let model = Boosted::fit(m, &f.ex.y, f.train, &g, f.seed)?;
+            vec![Cand {
+                hyper: g.hyper(),
+                model: CandModel::Boosted(model),
+                secs: t.elapsed().as_secs_f64(),
+                converged: true,
+                iterations: g.trees,
+                ssvm: None,
+            }]
+        }
         Method::SsvmF1 => fit_ssvm(p, f),
         Method::LinearSvmTuned | Method::DifferentCost => {
             let ratio = tn as f64 / tp as f64;
@@ -1467,6 +1559,30 @@ mod tests {
                 assert!(tr.refits.iter().any(|r| r.hyper == op.hyper));
                 continue;
             }
+            if p.method == Method::GradientBoosting {
+                let mut ensembles = Vec::new();
+                for (g, val) in group_rows.iter().enumerate() {
+                    let train: Vec<u32> =
+                        all.iter().copied().filter(|i| !val.contains(i)).collect();
+                    let sg = Standardiser::fit(&ex.m, &train);
+                    let rf = Fold {
+                        ex: &ex,
+                        train: &train,
+                        validation: val,
+                        st: &sg,
+                        expand: None,
+                        seed: 9 + 1_000 * (g as u64 + 1),
+                    };
+                    let c = train_candidates(p, &rf).unwrap().remove(0);
+                    let CandModel::Boosted(b) = c.model else {
+                        panic!("boosted")
+                    };
+                    ensembles.push(b);
+                }
+                assert_eq!(op.scorer, Scorer::Boosted { members: ensembles });
+                assert!(tr.refits.is_empty());
+                continue;
+            }
             let mut members = Vec::new();
             for (g, val) in group_rows.iter().enumerate() {
                 let train: Vec<u32> = all.iter().copied().filter(|i| !val.contains(i)).collect();
@@ -1526,6 +1642,50 @@ mod tests {
         check_rotated(&p);
         let tr = check_rotated(&MethodParams::new(Method::Gaussian));
         assert_eq!(tr.refits.len(), 1);
+        let mut p = MethodParams::new(Method::GradientBoosting);
+        p.gbt = Some(BoostingParams {
+            trees: 20,
+            ..BoostingParams::default()
+        });
+        let tr = check_rotated(&p);
+        // The rotation ensembles learn the planted rule: validation F1 well above chance.
+        assert!(
+            tr.primary.validation.f1 > 0.5,
+            "{:?}",
+            tr.primary.validation
+        );
+    }
+
+    #[test]
+    fn gradient_boosting_params_are_checked() {
+        let mut p = MethodParams::new(Method::GradientBoosting);
+        p.gbt = Some(BoostingParams {
+            learning_rate: 0.0,
+            ..BoostingParams::default()
+        });
+        let e = p.validate().unwrap_err().to_string();
+        assert!(e.contains("gbt.learning_rate"), "{e}");
+        p.gbt = Some(BoostingParams {
+            trees: 0,
+            ..BoostingParams::default()
+        });
+        assert!(p.validate().unwrap_err().to_string().contains("gbt.trees"));
+        p.gbt = None;
+        p.expand = Some(super::super::data::HatExpansion {
+            distance_knots_m: vec![0.0, 0.1],
+        });
+        let e = p.validate().unwrap_err().to_string();
+        assert!(
+            e.contains("expand") && e.contains("gradient_boosting"),
+            "{e}"
+        );
+        let mut p = MethodParams::new(Method::LogisticRegression);
+        p.gbt = Some(BoostingParams::default());
+        let e = p.validate().unwrap_err().to_string();
+        assert!(
+            e.contains("gbt") && e.contains("logistic_regression"),
+            "{e}"
+        );
     }
 
     #[test]

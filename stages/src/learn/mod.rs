@@ -6,6 +6,7 @@
 //! parallel kernels: [`data`].
 
 pub mod affordance_map;
+pub mod boosting;
 pub mod contingency;
 pub mod data;
 pub mod dcd;

@@ -128,6 +128,9 @@ impl Model {
             ));
         }
         let mut m = m;
+        for s in std::iter::once(&m.scorer).chain(m.operating_points.iter().map(|p| &p.scorer)) {
+            s.check().map_err(|e| StageError::invalid_input(path, e))?;
+        }
         m.restore_timings(path)?;
         Ok(m)
     }

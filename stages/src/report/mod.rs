@@ -895,6 +895,12 @@ fn formulation(m: Method) -> &'static str {
              route to F1 (a probability estimate, thresholded where validation F1 is best; \
              Koyejo et al. 2014, Narasimhan et al. 2014). Not in the papers"
         }
+        Method::GradientBoosting => {
+            "gradient-boosted trees (forust-ml: histogram boosting, logistic loss; raw \
+             features), the score its log-odds: a nonlinear reference for what the same \
+             features allow a learner. Rotated selection keeps the mean log-odds of the \
+             rotation ensembles. Not in the papers"
+        }
     }
 }
 

@@ -118,8 +118,8 @@ fn learning_pipeline_end_to_end() {
 
     let v = run_json(dir, &[]);
     // 8 scenes × (ingest, voxelise, featurise, affordance map, object search) + split
-    // + 5 train stages + evaluate + report.
-    assert_eq!(v["counts"]["ran"], 48, "{v}");
+    // + 6 train stages + evaluate + report.
+    assert_eq!(v["counts"]["ran"], 49, "{v}");
     // --json names what the run exported, and that this run created it.
     let ex = &v["exported"][0];
     assert_eq!(ex["artefact"], "report.report", "{v}");
@@ -170,7 +170,7 @@ fn learning_pipeline_end_to_end() {
         );
     }
     let mut all = BTreeMap::new();
-    for stage in ["ssvm", "svm", "zsvm", "gaussian"] {
+    for stage in ["ssvm", "svm", "zsvm", "gaussian", "gbt"] {
         let ms = models(&outs[&format!("{stage}.models")]);
         assert_eq!(ms.len(), 6, "{stage}");
         for (k, m) in &ms {
@@ -308,11 +308,11 @@ fn learning_pipeline_end_to_end() {
 
     // Evaluation: one result per model, each the model's own threshold on its test scenes.
     let ev = stages::learn::evaluate::Evaluation::read(&outs["evaluate.evaluation"]).unwrap();
-    assert_eq!(ev.folds.len(), 5 * 3 * 2);
+    assert_eq!(ev.folds.len(), 6 * 3 * 2);
     // Two train stages of one method are two rows, named by their stages (not pooled).
     let names: Vec<&str> = ev.runs.iter().map(|r| r.0.as_str()).collect();
-    assert_eq!(names, ["ssvm", "svm", "svm_c1", "zsvm", "gaussian"]);
-    assert_eq!(ev.summary.len(), 5 * 3);
+    assert_eq!(names, ["ssvm", "svm", "svm_c1", "zsvm", "gaussian", "gbt"]);
+    assert_eq!(ev.summary.len(), 6 * 3);
     assert!(ev.summary.iter().all(|s| s.folds == 2));
     for s in &ev.summary {
         assert_eq!(s.points.len(), 2);
@@ -504,6 +504,7 @@ fn learning_pipeline_end_to_end() {
         "Per test room, for each affordance the stage with the highest pooled detection F1",
         "synthetic rooms",
         "| svm_c1 | linear_svm_tuned |",
+        "| gbt | gradient_boosting | gradient-boosted trees",
     ] {
         assert!(md.contains(part), "{part} missing from report.md");
     }
@@ -543,7 +544,7 @@ fn learning_pipeline_end_to_end() {
             .flat_map(|f| f.points[ThresholdRule::ValidationF1.index()].scenes.clone())
             .collect()
     };
-    for other in ["svm", "svm_c1", "zsvm", "gaussian"] {
+    for other in ["svm", "svm_c1", "zsvm", "gaussian", "gbt"] {
         let p = stages::learn::evaluate::paired_f1(&tuned_scenes("ssvm"), &tuned_scenes(other))
             .expect("the same test rooms");
         let line = md
@@ -802,7 +803,7 @@ fn learning_pipeline_end_to_end() {
     assert_eq!(
         ran(&v4),
         [
-            vec!["evaluate".to_owned(), "gaussian".into()],
+            vec!["evaluate".to_owned(), "gaussian".into(), "gbt".into()],
             (0..8).map(|k| format!("maps[room_{k:03}]")).collect(),
             vec!["report".to_owned()],
             (0..8).map(|k| format!("search[room_{k:03}]")).collect(),

@@ -66,9 +66,9 @@ fn write_svmlight(path: &Path, m: &Matrix, y: &[bool]) {
     let f = std::fs::File::create(path).unwrap();
     let mut w = std::io::BufWriter::new(f);
     let mut line = String::new();
-    for i in 0..m.n {
+    for (i, yi) in y.iter().enumerate().take(m.n) {
         line.clear();
-        line.push_str(if y[i] { "1" } else { "-1" });
+        line.push_str(if *yi { "1" } else { "-1" });
         for (j, v) in m.row(i).iter().enumerate() {
             if *v != 0.0 {
                 write!(line, " {}:{v}", j + 1).unwrap();
@@ -117,7 +117,7 @@ fn standardised(m: &Matrix, rows: &[u32], st: &Standardiser) -> Matrix {
 fn f1_at_zero(w: &[f64], m: &Matrix, y: &[bool]) -> f64 {
     let (mut tp, mut fp, mut p) = (0usize, 0usize, 0usize);
     let d = m.d;
-    for i in 0..m.n {
+    for (i, &yi) in y.iter().enumerate().take(m.n) {
         let s: f64 = m
             .row(i)
             .iter()
@@ -125,9 +125,9 @@ fn f1_at_zero(w: &[f64], m: &Matrix, y: &[bool]) -> f64 {
             .map(|(x, w)| f64::from(*x) * w)
             .sum::<f64>()
             + w[d];
-        p += usize::from(y[i]);
+        p += usize::from(yi);
         if s > 0.0 {
-            if y[i] {
+            if yi {
                 tp += 1;
             } else {
                 fp += 1;

@@ -1559,31 +1559,7 @@ mod tests {
                 assert!(tr.refits.iter().any(|r| r.hyper == op.hyper));
                 continue;
             }
-            if p.method == Method::GradientBoosting {
-                let mut ensembles = Vec::new();
-                for (g, val) in group_rows.iter().enumerate() {
-                    let train: Vec<u32> =
-                        all.iter().copied().filter(|i| !val.contains(i)).collect();
-                    let sg = Standardiser::fit(&ex.m, &train);
-                    let rf = Fold {
-                        ex: &ex,
-                        train: &train,
-                        validation: val,
-                        st: &sg,
-                        expand: None,
-                        seed: 9 + 1_000 * (g as u64 + 1),
-                    };
-                    let c = train_candidates(p, &rf).unwrap().remove(0);
-                    let CandModel::Boosted(b) = c.model else {
-                        panic!("boosted")
-                    };
-                    ensembles.push(b);
-                }
-                assert_eq!(op.scorer, Scorer::Boosted { members: ensembles });
-                assert!(tr.refits.is_empty());
-                continue;
-            }
-            let mut members = Vec::new();
+            let (mut members, mut ensembles) = (Vec::new(), Vec::new());
             for (g, val) in group_rows.iter().enumerate() {
                 let train: Vec<u32> = all.iter().copied().filter(|i| !val.contains(i)).collect();
                 let sg = Standardiser::fit(&ex.m, &train);
@@ -1597,10 +1573,17 @@ mod tests {
                 };
                 let c = train_candidates(p, &rf).unwrap();
                 let c = c.into_iter().find(|c| c.grid_key() == key).unwrap();
-                let CandModel::Linear(w) = &c.model else {
-                    panic!("linear")
-                };
-                members.push(RawLinear::from_standardised(w, &sg));
+                match &c.model {
+                    CandModel::Linear(w) => members.push(RawLinear::from_standardised(w, &sg)),
+                    CandModel::Boosted(b) => ensembles.push(b.clone()),
+                    CandModel::Gaussian(_) => panic!("the Gaussian model is refitted"),
+                }
+            }
+            // Boosting: the rotation ensembles themselves, averaged when scoring.
+            if p.method == Method::GradientBoosting {
+                assert_eq!(op.scorer, Scorer::Boosted { members: ensembles });
+                assert!(tr.refits.is_empty());
+                continue;
             }
             let Scorer::Linear {
                 raw,

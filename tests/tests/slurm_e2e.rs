@@ -76,7 +76,8 @@ fn wait(ids: &[String], limit: Duration) -> Vec<String> {
 /// The demo with every learning grid cut to its first (smallest) C, and the S-SVM to ε = 0.05:
 /// every stage, task and artefact kind is still there, but the test runs the demo's learning
 /// twice (on the cluster and in one process), and the full grids made it most of the suite's
-/// time. (The smallest C is also the cheapest for every solver: the SVMs' coordinate descent
+/// time; the boosted trees get 10 trees instead of 100. (The smallest C is also the cheapest
+/// for every solver: the SVMs' coordinate descent
 /// slows with C, and the S-SVM's zero plane settles C = 0.1 at once.) Selection on the split's
 /// validation rooms (`holdout`), not rotated: one fit per candidate instead of one per rotation
 /// plus a refit (rotated selection is tested in learn_e2e and the learning unit tests).
@@ -95,7 +96,12 @@ fn lighter_learning(demo: &str) -> String {
                 .to_owned();
             l.replace_range(open..close, &first);
         }
-        let l = l.replace("epsilon = 0.01", "epsilon = 0.05");
+        let l = l
+            .replace("epsilon = 0.01", "epsilon = 0.05")
+            .replace(
+                "\"gradient_boosting\",",
+                "\"gradient_boosting\", gbt = { trees = 10 },",
+            );
         out.push_str(&l.replace(
             "params = { method = ",
             "params = { selection = \"holdout\", method = ",
@@ -110,7 +116,8 @@ fn lighter_learning(demo: &str) -> String {
                 .lines()
                 .filter(|l| l.starts_with("params = { selection = \"holdout\", method = "))
                 .count()
-                == 10,
+                == 11
+            && out.contains("gbt = { trees = 10 }"),
         "{out}"
     );
     out

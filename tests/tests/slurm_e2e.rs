@@ -96,12 +96,10 @@ fn lighter_learning(demo: &str) -> String {
                 .to_owned();
             l.replace_range(open..close, &first);
         }
-        let l = l
-            .replace("epsilon = 0.01", "epsilon = 0.05")
-            .replace(
-                "\"gradient_boosting\",",
-                "\"gradient_boosting\", gbt = { trees = 10 },",
-            );
+        let l = l.replace("epsilon = 0.01", "epsilon = 0.05").replace(
+            "\"gradient_boosting\",",
+            "\"gradient_boosting\", gbt = { trees = 10 },",
+        );
         out.push_str(&l.replace(
             "params = { method = ",
             "params = { selection = \"holdout\", method = ",

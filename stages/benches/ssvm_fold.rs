@@ -261,6 +261,7 @@ fn main() {
 
     let rows: Vec<u32> = (0..n as u32).collect();
     let id = Standardiser::identity(d);
+    println!("S-SVM solved cold at each C (ε = {epsilon}):");
     let mut results = Vec::new();
     let mut table = String::from(
         "| C | SVM-perf -c | status | iterations | wall s | CPU s | primal | primal (SVM-perf scale) | gap | ξ | P(0) = C | test F1 (s > 0) |\n|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
@@ -294,6 +295,8 @@ fn main() {
             fit.primal_at_zero,
         )
         .unwrap();
+        // Each C's row as soon as it is solved (large C can take minutes).
+        println!("{}", table.lines().last().unwrap_or(""));
         results.push(serde_json::json!({
             "c": c, "svm_perf_c": c * scale / 100.0, "status": status,
             "iterations": sol.iteration, "wall_s": wall, "cpu_s": cpu,
@@ -314,7 +317,7 @@ fn main() {
     let path = ssvm::train_path(&m, &y, &rows, &id, &s, &cs);
     let (wall, cpu) = (t.elapsed().as_secs_f64(), cpu_s() - c0);
     let its: u32 = path.iter().map(|f| f.solution().iteration).sum();
-    println!("{table}");
+    println!("\n{table}");
     println!(
         "warm-started path over the {} C values: {its} iterations, {wall:.2} s wall, {cpu:.2} CPU s; {} threads; peak RSS {:.0} MB",
         cs.len(),

@@ -40,8 +40,9 @@ use std::time::Instant;
 use pipeline::cache::store::LocalStore;
 use pipeline::config::InputRef;
 use pipeline::runner::Engine;
-use stages::learn::data::{Matrix, Standardiser, load_examples};
+use stages::learn::data::{Matrix, RawLinear, Standardiser, load_examples};
 use stages::learn::methods::MethodParams;
+use stages::learn::metrics::prf_at;
 use stages::learn::split::{SplitFile, read_positives};
 use stages::learn::ssvm::{self, SsvmSettings, Stop};
 
@@ -114,29 +115,6 @@ fn standardised(m: &Matrix, rows: &[u32], st: &Standardiser) -> Matrix {
     }
 }
 
-fn f1_at_zero(w: &[f64], m: &Matrix, y: &[bool]) -> f64 {
-    let (mut tp, mut fp, mut p) = (0usize, 0usize, 0usize);
-    let d = m.d;
-    for (i, &yi) in y.iter().enumerate().take(m.n) {
-        let s: f64 = m
-            .row(i)
-            .iter()
-            .zip(w)
-            .map(|(x, w)| f64::from(*x) * w)
-            .sum::<f64>()
-            + w[d];
-        p += usize::from(yi);
-        if s > 0.0 {
-            if yi {
-                tp += 1;
-            } else {
-                fp += 1;
-            }
-        }
-    }
-    ssvm::f1(tp, fp, p)
-}
-
 fn main() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let file = root.join(env("AFFMAP_FOLD_PIPELINE", "configs/demo.toml"));
@@ -155,6 +133,17 @@ fn main() {
             .join(format!("target/ssvm-fold/{stage}-{affordance}-{fold}"))
             .to_string_lossy(),
     ));
+    // Only an empty folder or one this bench wrote before (its meta.json) is written into.
+    if let Ok(mut entries) = std::fs::read_dir(&out)
+        && entries.next().is_some()
+        && !out.join("meta.json").is_file()
+    {
+        eprintln!(
+            "error: AFFMAP_FOLD_OUT={} holds files this bench did not write; name an empty or new folder",
+            out.display()
+        );
+        std::process::exit(2);
+    }
     std::fs::create_dir_all(&out).unwrap();
 
     // The pipeline's artefacts: the train stage's feature shards and split.
@@ -260,6 +249,7 @@ fn main() {
     .unwrap();
 
     let rows: Vec<u32> = (0..n as u32).collect();
+    let test_all: Vec<u32> = (0..mt.n as u32).collect();
     let id = Standardiser::identity(d);
     println!("S-SVM solved cold at each C (ε = {epsilon}):");
     let mut results = Vec::new();
@@ -278,7 +268,12 @@ fn main() {
         let fit = ssvm::train(&m, &y, &rows, &id, &s);
         let (wall, cpu) = (t.elapsed().as_secs_f64(), cpu_s() - c0);
         let sol = fit.solution();
-        let f1 = f1_at_zero(&sol.w, &mt, &yt);
+        let f1 = prf_at(
+            &RawLinear::from_standardised(&sol.w, &id).scores(&mt, &test_all),
+            &yt,
+            0.0,
+        )
+        .f1;
         let status = match fit.stop {
             Stop::Converged => "converged",
             Stop::StoppedAtCap => "stopped_at_cap",

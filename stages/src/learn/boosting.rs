@@ -118,33 +118,19 @@ impl BoostingParams {
     }
 }
 
-/// A trained ensemble. Serialised as the crate's own JSON model (nested in the model file);
-/// parsed once, on first use, for scoring.
-#[derive(Serialize, Deserialize)]
+/// A trained ensemble: the crate's own compact JSON model, one string in the model file (a
+/// nested, pretty-printed tree would be 2.5× larger); parsed once, on first use, for scoring.
+#[derive(Clone, Serialize, Deserialize)]
 pub struct Boosted {
-    /// The crate's model, as it writes it.
-    pub model: serde_json::Value,
+    /// The crate's model, as it writes it (`GradientBooster::json_dump`).
+    pub model: String,
     #[serde(skip)]
     parsed: OnceLock<Arc<GradientBooster>>,
 }
 
 impl std::fmt::Debug for Boosted {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let trees = self
-            .model
-            .get("trees")
-            .and_then(serde_json::Value::as_array)
-            .map_or(0, Vec::len);
-        write!(f, "Boosted {{ {trees} trees }}")
-    }
-}
-
-impl Clone for Boosted {
-    fn clone(&self) -> Self {
-        Self {
-            model: self.model.clone(),
-            parsed: self.parsed.clone(),
-        }
+        write!(f, "Boosted {{ {} bytes of model }}", self.model.len())
     }
 }
 
@@ -192,11 +178,9 @@ impl Boosted {
             .set_seed(seed);
         b.fit_unweighted(&FMatrix::new(&x, rows.len(), m.d), &labels, None)
             .map_err(|e| format!("gradient boosting failed: {e}"))?;
-        let json = b
+        let model = b
             .json_dump()
             .map_err(|e| format!("gradient boosting model not serialisable: {e}"))?;
-        let model = serde_json::from_str(&json)
-            .map_err(|e| format!("gradient boosting model not JSON: {e}"))?;
         let parsed = OnceLock::new();
         let _ = parsed.set(Arc::new(b));
         Ok(Self { model, parsed })
@@ -206,7 +190,7 @@ impl Boosted {
         self.parsed.get_or_init(|| {
             // The model came from `fit` (or a model file written from it): it parses.
             Arc::new(
-                serde_json::from_value(self.model.clone()).unwrap_or_else(|e| {
+                GradientBooster::from_json(&self.model).unwrap_or_else(|e| {
                     panic!("a gradient boosting model that does not parse: {e}")
                 }),
             )
@@ -221,7 +205,7 @@ impl Boosted {
         if self.parsed.get().is_some() {
             return Ok(());
         }
-        let b: GradientBooster = serde_json::from_value(self.model.clone())
+        let b = GradientBooster::from_json(&self.model)
             .map_err(|e| format!("not a gradient boosting model: {e}"))?;
         let _ = self.parsed.set(Arc::new(b));
         Ok(())
@@ -313,7 +297,7 @@ mod tests {
         let back: Boosted = serde_json::from_str(&text).unwrap();
         back.check().unwrap();
         assert_eq!(back.scores(&m, &rows), s1);
-        let bad: Boosted = serde_json::from_str(r#"{"model": {"trees": 3}}"#).unwrap();
+        let bad: Boosted = serde_json::from_str(r#"{"model": "{\"trees\": 3}"}"#).unwrap();
         assert!(bad.check().is_err());
     }
 }

@@ -993,13 +993,13 @@ pub fn fit_rotated(
             });
             secs[k] += c.secs;
             pooled[k].extend(s);
-            match &c.model {
-                CandModel::Linear(w) => raws[k].push(RawLinear::from_standardised(w, &st)),
-                CandModel::Boosted(b) => ensembles[k].push(b.clone()),
-                CandModel::Gaussian(_) => {}
-            }
             if g == 0 {
                 first.push(c.ssvm.map(|x| x.1).unwrap_or_default());
+            }
+            match c.model {
+                CandModel::Linear(w) => raws[k].push(RawLinear::from_standardised(&w, &st)),
+                CandModel::Boosted(b) => ensembles[k].push(b),
+                CandModel::Gaussian(_) => {}
             }
         }
         if g == 0 {

@@ -128,8 +128,18 @@ impl Model {
             ));
         }
         let mut m = m;
-        for s in std::iter::once(&m.scorer).chain(m.operating_points.iter().map(|p| &p.scorer)) {
-            s.check().map_err(|e| StageError::invalid_input(path, e))?;
+        // Every scorer parses; a point's copy of the model's own scorer shares its parse.
+        m.scorer
+            .check()
+            .map_err(|e| StageError::invalid_input(path, e))?;
+        for op in &mut m.operating_points {
+            if op.scorer == m.scorer {
+                op.scorer = m.scorer.clone();
+            } else {
+                op.scorer
+                    .check()
+                    .map_err(|e| StageError::invalid_input(path, e))?;
+            }
         }
         m.restore_timings(path)?;
         Ok(m)

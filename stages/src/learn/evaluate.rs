@@ -165,6 +165,9 @@ pub struct FoldResult {
     /// The learning-side expansion of the distance features, if the model used one.
     #[serde(default)]
     pub expand: Option<super::data::HatExpansion>,
+    /// The S-SVM's formulation, when not the default (from the model's params).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub formulation: Option<super::methods::Formulation>,
     /// Features the model weighs (after any expansion).
     #[serde(default)]
     pub model_features: usize,
@@ -726,6 +729,10 @@ impl Stage for Evaluate {
                     converged: m.converged,
                     candidates: m.candidates.clone(),
                     expand: m.params.expand.clone(),
+                    formulation: m
+                        .params
+                        .formulation
+                        .filter(|f| *f != super::methods::Formulation::default()),
                     model_features: m.standardiser.mean.len(),
                     selection: m.selection,
                     rotation_groups: m.rotation_groups.clone(),

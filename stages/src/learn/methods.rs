@@ -195,6 +195,42 @@ pub struct MethodParams {
     /// Gradient boosting's settings (default: [`BoostingParams::default`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub gbt: Option<BoostingParams>,
+    /// The S-SVM's formulation (default: [`Formulation::default`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub formulation: Option<Formulation>,
+}
+
+/// The S-SVM's formulation: where the loss is measured, whether Ψ has a bias feature, and
+/// whether features are standardised. The default is the project's form; the paper's eq. 6 is
+/// `slack = "per_scene"` (the paper does not say whether it used a bias or scaled features).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Formulation {
+    /// `pooled` (one slack, F1 of all training poses) or `per_scene` (one slack per training
+    /// scene, the mean of the scenes' F1 losses: eq. 6).
+    #[serde(default)]
+    pub slack: ssvm::Slack,
+    /// A bias feature 1 appended to every pose (its weight regularised like the others).
+    #[serde(default = "d_true")]
+    pub bias: bool,
+    /// Features standardised on the training rows (false: raw metres, 0/1 and normal
+    /// components).
+    #[serde(default = "d_true")]
+    pub standardise: bool,
+}
+
+impl Default for Formulation {
+    fn default() -> Self {
+        Self {
+            slack: ssvm::Slack::Pooled,
+            bias: true,
+            standardise: true,
+        }
+    }
+}
+
+fn d_true() -> bool {
+    true
 }
 
 /// How a fold's hyper-parameters and thresholds are selected.
@@ -275,6 +311,7 @@ impl MethodParams {
             selection: d_selection(),
             rotations: d_rotations(),
             gbt: None,
+            formulation: None,
         }
     }
 }
@@ -384,6 +421,15 @@ impl MethodParams {
             }
             g.validate()?;
         }
+        if let Some(fm) = &self.formulation
+            && m != SsvmF1
+        {
+            return Err(ParamError::invalid(
+                "formulation",
+                fm,
+                &format!("applies to ssvm_f1, not {}", m.name()),
+            ));
+        }
         if let Some(e) = &self.expand {
             if m == Gaussian || m == GradientBoosting {
                 return Err(ParamError::invalid(
@@ -414,6 +460,10 @@ impl MethodParams {
             ));
         }
         Ok(())
+    }
+    /// The S-SVM's formulation in effect.
+    pub fn formulation(&self) -> Formulation {
+        self.formulation.unwrap_or_default()
     }
     /// The C grid in effect.
     pub fn c_grid(&self, m: Method) -> Vec<f64> {
@@ -1343,14 +1393,18 @@ fn grid_edges(all: &[BTreeMap<String, f64>], chosen: &BTreeMap<String, f64>) -> 
 /// The S-SVM at every C of the grid, each to its solution (one warm-started path).
 fn fit_ssvm(p: &MethodParams, f: &Fold<'_>) -> Vec<Cand> {
     let cs = p.c_grid(Method::SsvmF1);
+    let fm = p.formulation();
     let settings = SsvmSettings {
         c: cs[0],
         loss: p.loss,
         epsilon: p.epsilon,
         max_iterations: p.max_iterations,
         drop_after: p.drop_after,
+        slack: fm.slack,
+        bias: fm.bias,
     };
-    let fits = ssvm::train_path(&f.ex.m, &f.ex.y, f.train, f.st, &settings, &cs);
+    let scenes = scene_ranges(f.ex, f.train);
+    let fits = ssvm::train_path_scenes(&f.ex.m, &f.ex.y, f.train, &scenes, f.st, &settings, &cs);
     cs.iter()
         .zip(fits)
         .map(|(&c, fit)| {
@@ -1379,6 +1433,18 @@ fn fit_ssvm(p: &MethodParams, f: &Fold<'_>) -> Vec<Cand> {
                 ssvm: Some((status, fit.iterates)),
             }
         })
+        .collect()
+}
+
+/// The position ranges in `rows` (ascending) of each scene's rows, in row order.
+fn scene_ranges(ex: &Examples, rows: &[u32]) -> Vec<std::ops::Range<usize>> {
+    let mut bounds: Vec<std::ops::Range<usize>> = ex.scenes.values().cloned().collect();
+    bounds.sort_by_key(|r| r.start);
+    let at = |x: usize| rows.partition_point(|&r| (r as usize) < x);
+    bounds
+        .iter()
+        .map(|r| at(r.start)..at(r.end))
+        .filter(|r| !r.is_empty())
         .collect()
 }
 
@@ -1669,6 +1735,80 @@ mod tests {
             e.contains("gbt") && e.contains("logistic_regression"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn the_ssvm_formulation_reaches_the_solver_and_is_checked() {
+        let ex = examples(5, 300, 3);
+        // Scenes s0, s1 (no positives) and s3: positions 0..300, 300..600, 600..900.
+        let train = ex.rows_of(&["s0".into(), "s1".into(), "s3".into()]);
+        assert_eq!(
+            scene_ranges(&ex, &train),
+            vec![0..300, 300..600, 600..900]
+        );
+        let st = Standardiser::fit(&ex.m, &train);
+        let f = Fold {
+            ex: &ex,
+            train: &train,
+            validation: &[],
+            st: &st,
+            expand: None,
+            seed: 1,
+        };
+        let mut p = MethodParams::new(Method::SsvmF1);
+        p.c_grid = Some(vec![10.0]);
+        p.epsilon = 1e-3;
+        let w_of = |p: &MethodParams| match &fit_ssvm(p, &f)[0].model {
+            CandModel::Linear(w) => w.clone(),
+            _ => unreachable!(),
+        };
+        let pooled = w_of(&p);
+        p.formulation = Some(Formulation {
+            slack: ssvm::Slack::PerScene,
+            bias: false,
+            standardise: true,
+        });
+        let per_scene = w_of(&p);
+        let s = SsvmSettings {
+            c: 10.0,
+            epsilon: 1e-3,
+            max_iterations: p.max_iterations,
+            drop_after: p.drop_after,
+            slack: ssvm::Slack::PerScene,
+            bias: false,
+            loss: p.loss,
+        };
+        let direct = ssvm::train_path_scenes(
+            &ex.m,
+            &ex.y,
+            &train,
+            &[0..300, 300..600, 600..900],
+            &st,
+            &s,
+            &[10.0],
+        );
+        assert_eq!(per_scene, direct[0].solution().w);
+        assert_eq!(per_scene[3], 0.0, "no bias");
+        assert_ne!(per_scene, pooled);
+        assert!(p.validate().is_ok());
+        // Only the S-SVM has a formulation; unknown keys and values are refused.
+        let mut q = MethodParams::new(Method::LogisticRegression);
+        q.formulation = Some(Formulation::default());
+        let e = q.validate().unwrap_err().to_string();
+        assert!(
+            e.contains("formulation") && e.contains("logistic_regression"),
+            "{e}"
+        );
+        for bad in [
+            r#"{"method":"ssvm_f1","formulation":{"slack":"per_image"}}"#,
+            r#"{"method":"ssvm_f1","formulation":{"scale":false}}"#,
+        ] {
+            let e = serde_json::from_str::<MethodParams>(bad).unwrap_err().to_string();
+            assert!(e.contains("per_image") || e.contains("scale"), "{e}");
+        }
+        // The default formulation is not written, so existing params keep their cache key.
+        let json = serde_json::to_string(&MethodParams::new(Method::SsvmF1)).unwrap();
+        assert!(!json.contains("formulation"), "{json}");
     }
 
     #[test]

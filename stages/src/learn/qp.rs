@@ -288,26 +288,47 @@ impl WorkingSetDual {
 /// # Errors
 /// When clarabel fails.
 pub fn structural_primal(planes: &[(Vec<f64>, f64)], c: f64) -> Result<QpSolution, QpError> {
-    let dim = planes.first().map_or(0, |p| p.0.len());
-    let nv = dim + 1;
+    let tagged: Vec<(usize, Vec<f64>, f64)> =
+        planes.iter().map(|(g, d)| (0, g.clone(), *d)).collect();
+    n_slack_primal(&tagged, 1, c)
+}
+
+/// The n-slack structural SVM primal (one slack per example, e.g. per scene as in eq. 6 of
+/// the S-SVM paper): min ½‖w‖² + C·Σ_s ξ_s s.t. w·g_k ≥ Δ_k − ξ_{s_k} for every
+/// (s_k, g_k, Δ_k), ξ ≥ 0, with `slacks` slacks. Returns x = (w, ξ_0, …).
+///
+/// # Errors
+/// When clarabel fails.
+pub fn n_slack_primal(
+    planes: &[(usize, Vec<f64>, f64)],
+    slacks: usize,
+    c: f64,
+) -> Result<QpSolution, QpError> {
+    let dim = planes.first().map_or(0, |p| p.1.len());
+    let nv = dim + slacks;
     let mut p = vec![vec![0.0; nv]; nv];
     for (j, row) in p.iter_mut().enumerate().take(dim) {
         row[j] = 1.0;
     }
     let mut q = vec![0.0; nv];
-    q[dim] = c;
-    let mut a = Vec::with_capacity(planes.len() + 1);
-    let mut b = Vec::with_capacity(planes.len() + 1);
-    for (g, d) in planes {
+    for v in &mut q[dim..] {
+        *v = c;
+    }
+    let mut a = Vec::with_capacity(planes.len() + slacks);
+    let mut b = Vec::with_capacity(planes.len() + slacks);
+    for (k, g, d) in planes {
         let mut row: Vec<f64> = g.iter().map(|v| -v).collect();
-        row.push(-1.0);
+        row.resize(nv, 0.0);
+        row[dim + k] = -1.0;
         a.push(row);
         b.push(-d);
     }
-    let mut row = vec![0.0; nv];
-    row[dim] = -1.0;
-    a.push(row);
-    b.push(0.0);
+    for k in 0..slacks {
+        let mut row = vec![0.0; nv];
+        row[dim + k] = -1.0;
+        a.push(row);
+        b.push(0.0);
+    }
     solve_dense(&p, &q, &a, &b, true, "structural primal")
 }
 

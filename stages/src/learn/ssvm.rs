@@ -51,6 +51,11 @@ pub struct SsvmSettings {
     pub max_iterations: u32,
     /// Drop a plane after this many iterations with α = 0.
     pub drop_after: u32,
+    /// One slack for the pooled training set, or one per training scene (eq. 6).
+    pub slack: Slack,
+    /// Whether Ψ carries the bias feature 1 (false: the learnt w has no offset in the space it
+    /// is learnt in).
+    pub bias: bool,
 }
 
 impl Default for SsvmSettings {
@@ -61,8 +66,22 @@ impl Default for SsvmSettings {
             epsilon: 1e-3,
             max_iterations: 1000,
             drop_after: 20,
+            slack: Slack::Pooled,
+            bias: true,
         }
     }
+}
+
+/// Where the structural loss is measured.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Slack {
+    /// One slack, the loss of the labelling of all training poses pooled (Joachims 2005).
+    #[default]
+    Pooled,
+    /// One slack per training scene, the loss of each scene's labelling (the S-SVM paper's
+    /// eq. 6): R(w) = (1/m)·Σ_s R_s(w) over the m training scenes.
+    PerScene,
 }
 
 /// One iteration of the solver and what it cost.
@@ -170,6 +189,8 @@ struct Problem<'a> {
     neg_rows: Vec<u32>,
     scale: f64,
     loss: TableLoss,
+    /// The bias feature's value: 1, or 0 without a bias.
+    bias: f64,
     /// The number of top negatives the last argmax needed: the first guess of the next.
     top_hint: std::sync::atomic::AtomicUsize,
 }
@@ -186,12 +207,15 @@ struct Found {
 }
 
 impl<'a> Problem<'a> {
+    /// The problem over `rows` with Ψ's factor `scale` (1/n₊ for the pooled form).
     fn new(
         m: &'a Matrix,
         y: &[bool],
         rows: &'a [u32],
         st: &'a Standardiser,
         loss: TableLoss,
+        scale: f64,
+        bias: bool,
     ) -> Self {
         let (pos_rows, neg_rows) = super::data::split_by_label(y, rows);
         Problem {
@@ -199,10 +223,11 @@ impl<'a> Problem<'a> {
             st,
             rows,
             labels: rows.iter().map(|&i| y[i as usize]).collect(),
-            scale: 1.0 / pos_rows.len().max(1) as f64,
+            scale,
             pos_rows,
             neg_rows,
             loss,
+            bias: if bias { 1.0 } else { 0.0 },
             top_hint: 0.into(),
         }
     }
@@ -371,7 +396,7 @@ impl Problem<'_> {
             let mut out: Vec<f64> = (0..d)
                 .map(|j| (raw[j] - count as f64 * st.mean[j]) * st.inv_std[j])
                 .collect();
-            out.push(count as f64);
+            out.push(count as f64 * self.bias);
             out
         };
         // False negatives: positives after the a-th; false positives: the first b negatives.
@@ -406,43 +431,189 @@ impl Problem<'_> {
     }
 }
 
-impl Problem<'_> {
+/// The structural risk R as a weighted sum of independent argmax problems over disjoint row
+/// ranges: one problem for the pooled form, one per training scene for eq. 6. Ψ's factor is
+/// the same for every part, (number of parts)/n₊, and each part's weight is 1/(number of
+/// parts), so Σ_parts weight·Ψ_part equals the pooled Ψ: the two forms differ only in where
+/// the loss is measured, and C means the same in both.
+struct Parts<'a> {
+    parts: Vec<Part<'a>>,
+    /// Every row's label, in the order of `rows`.
+    labels: Vec<bool>,
+    loss: TableLoss,
+    /// Training positives in all.
+    n_pos: usize,
+}
+
+struct Part<'a> {
+    /// Its positions in `rows` (and in every score vector).
+    at: std::ops::Range<usize>,
+    pr: Problem<'a>,
+    weight: f64,
+    /// Raw feature sums of its positives and of its negatives.
+    pos_total: Vec<f64>,
+    neg_total: Vec<f64>,
+}
+
+/// The most violated labelling of every part at one score vector.
+struct Violated {
+    found: Vec<Found>,
+    /// R there: Σ weight·R_part.
+    risk: f64,
+    /// Δ of the joint labelling: Σ weight·Δ_part.
+    loss: f64,
+}
+
+impl<'a> Parts<'a> {
+    /// `scenes`: the scenes' position ranges in `rows`, in order and covering it (used when
+    /// `s.slack` is per scene; empty scenes are skipped).
+    fn new(
+        m: &'a Matrix,
+        y: &[bool],
+        rows: &'a [u32],
+        scenes: &[std::ops::Range<usize>],
+        st: &'a Standardiser,
+        s: &SsvmSettings,
+    ) -> Self {
+        let labels: Vec<bool> = rows.iter().map(|&i| y[i as usize]).collect();
+        let n_pos = labels.iter().filter(|l| **l).count();
+        let ranges: Vec<std::ops::Range<usize>> = match s.slack {
+            Slack::Pooled => vec![0..rows.len()],
+            Slack::PerScene => scenes.iter().filter(|r| !r.is_empty()).cloned().collect(),
+        };
+        let k = ranges.len().max(1) as f64;
+        let scale = k / n_pos.max(1) as f64;
+        let parts = ranges
+            .into_iter()
+            .map(|at| {
+                let pr = Problem::new(m, y, &rows[at.clone()], st, s.loss, scale, s.bias);
+                Part {
+                    pos_total: row_sum(m, &pr.pos_rows),
+                    neg_total: row_sum(m, &pr.neg_rows),
+                    at,
+                    pr,
+                    weight: 1.0 / k,
+                }
+            })
+            .collect();
+        Parts {
+            parts,
+            labels,
+            loss: s.loss,
+            n_pos,
+        }
+    }
+
+    /// The exact loss-augmented argmax of every part at `scores` (one per row of `rows`).
+    fn most_violated(&self, scores: &[f64]) -> Violated {
+        let found: Vec<Found> = self
+            .parts
+            .par_iter()
+            .map(|p| p.pr.most_violated(&scores[p.at.clone()]))
+            .collect();
+        self.violated(found)
+    }
+
+    fn violated(&self, found: Vec<Found>) -> Violated {
+        let (mut risk, mut loss) = (0.0, 0.0);
+        for (p, f) in self.parts.iter().zip(&found) {
+            risk += p.weight * f.risk;
+            loss += p.weight * f.v.loss;
+        }
+        Violated { found, risk, loss }
+    }
+
+    /// The cutting plane of the joint labelling: Σ weight·g_part.
+    fn plane(&self, v: &Violated) -> Vec<f64> {
+        let gs: Vec<Vec<f64>> = self
+            .parts
+            .par_iter()
+            .zip(&v.found)
+            .map(|(p, f)| p.pr.plane(f, &p.pos_total, &p.neg_total))
+            .collect();
+        let mut g = vec![0.0; gs[0].len()];
+        for (p, gp) in self.parts.iter().zip(&gs) {
+            for (a, b) in g.iter_mut().zip(gp) {
+                *a += p.weight * b;
+            }
+        }
+        g
+    }
+
+    /// R on the line s_a + t·(s_b − s_a), t ∈ [0, 1].
+    fn line<'l>(&'l self, sa: &'l [f64], sb: &'l [f64]) -> Vec<(f64, Line<'l>)> {
+        self.parts
+            .par_iter()
+            .map(|p| (p.weight, p.pr.line(&sa[p.at.clone()], &sb[p.at.clone()])))
+            .collect()
+    }
+
     /// One cutting plane that holds all of R's subdifferential at w = 0, when the loss is an
-    /// F_β loss. At w = 0 every score ties and every labelling with no true positive attains
-    /// R(0) = Δ = 1, so ∂R(0) contains g(λ) = 2·scale·(Σ_pos z − Σ_neg λ_i z_i) for every
-    /// λ ∈ [0, 1]^{n₋} (λ_i: the probability that negative i is labelled positive, a product
-    /// distribution over those labellings; g(λ) is the mixture of their planes, itself a valid
-    /// plane with Δ = 1). Its minimum-norm element, by projected coordinate descent on the
-    /// box-constrained least squares min ‖Σ_pos z − Σ λ_i z_i‖², bounds the primal from below
-    /// by C − ½C²‖g‖² at once (descent runs until ‖g‖² ≤ `target`): where w = 0 is optimal (or nearly), the gap closes in one
-    /// iteration instead of the hundreds of single-labelling planes it takes to rebuild this
-    /// mixture. `None` for other losses or when R(0) ≠ 1.
-    fn zero_plane(&self, pos_total: &[f64], risk_at_zero: f64, target: f64) -> Option<Vec<f64>> {
+    /// F_β loss. At w = 0 every score ties and, in a part with positives, every labelling with
+    /// no true positive attains R_part(0) = Δ = 1; in a part without positives, every labelling
+    /// with a false positive does. So ∂R(0) contains g(λ) = (2/n₊)·(Σ_pos z − Σ_neg λ_i z_i)
+    /// for every λ ∈ [0, 1]^{n₋} that labels at least one negative of each positive-free part
+    /// (λ_i: the probability that negative i is labelled positive, a product distribution over
+    /// those labellings; g(λ) is the mixture of their planes, itself a valid plane with Δ = 1).
+    /// One negative of each positive-free part is fixed at λ = 1; over the others, the
+    /// minimum-norm element by projected coordinate descent on the box-constrained least
+    /// squares min ‖Σ_pos z − Σ λ_i z_i‖² bounds the primal from below by C − ½C²‖g‖² at once
+    /// (descent runs until ‖g‖² ≤ `target`): where w = 0 is optimal (or nearly), the gap closes
+    /// in one iteration instead of the hundreds of single-labelling planes it takes to rebuild
+    /// this mixture. `None` for other losses or when R(0) ≠ 1.
+    fn zero_plane(&self, risk_at_zero: f64, target: f64) -> Option<Vec<f64>> {
         if !matches!(self.loss, TableLoss::FBeta { .. })
-            || self.pos_rows.is_empty()
+            || self.n_pos == 0
             || (risk_at_zero - 1.0).abs() > 1e-12
         {
             return None;
         }
-        let (m, st, d) = (self.m, self.st, self.m.d);
-        let np = self.pos_rows.len() as f64;
-        // r = Σ_pos z − Σ λ_i z_i, from λ = 0.
-        let mut r: Vec<f64> = (0..d)
-            .map(|j| (pos_total[j] - np * st.mean[j]) * st.inv_std[j])
-            .collect();
-        r.push(np);
-        let mut lambda = vec![0.0f64; self.neg_rows.len()];
+        let first = &self.parts[0].pr;
+        let (m, st, d, bias) = (first.m, first.st, first.m.d, first.bias);
+        // Every part's weight × scale is 1/n₊.
+        let factor = 2.0 * self.parts[0].weight * first.scale;
+        let mut pos_total = vec![0.0; d];
         let mut z = vec![0.0; d + 1];
+        let mut r = vec![0.0; d + 1];
+        let mut free: Vec<u32> = Vec::new();
+        for p in &self.parts {
+            for (a, b) in pos_total.iter_mut().zip(&p.pos_total) {
+                *a += b;
+            }
+            if p.pr.pos_rows.is_empty() {
+                if let Some((&fixed, rest)) = p.pr.neg_rows.split_first() {
+                    st.z_into(m.row(fixed as usize), &mut z);
+                    z[d] = bias;
+                    for (rj, zj) in r.iter_mut().zip(&z) {
+                        *rj -= zj;
+                    }
+                    free.extend_from_slice(rest);
+                }
+            } else {
+                free.extend_from_slice(&p.pr.neg_rows);
+            }
+        }
+        // r = Σ_pos z − Σ_fixed z − Σ λ_i z_i, from λ = 0.
+        let np = self.n_pos as f64;
+        for j in 0..d {
+            r[j] += (pos_total[j] - np * st.mean[j]) * st.inv_std[j];
+        }
+        r[d] += np * bias;
+        let mut lambda = vec![0.0f64; free.len()];
         let mut norm2 = dot(&r, &r);
         let start = norm2;
-        // ‖g‖² = (2·scale)²·‖r‖² ≤ target closes the gap at w = 0 to ½·C·target.
-        let target_r = target / (2.0 * self.scale).powi(2);
+        // ‖g‖² = factor²·‖r‖² ≤ target closes the gap at w = 0 to ½·C·target.
+        let target_r = target / factor.powi(2);
         let mut sweeps = 0;
         while sweeps < ZERO_PLANE_SWEEPS && norm2 > target_r {
             sweeps += 1;
-            for (l, &i) in lambda.iter_mut().zip(&self.neg_rows) {
+            for (l, &i) in lambda.iter_mut().zip(&free) {
                 st.z_into(m.row(i as usize), &mut z);
+                z[d] = bias;
                 let q = dot(&z, &z);
+                if q == 0.0 {
+                    continue;
+                }
                 let next = (*l + dot(&r, &z) / q).clamp(0.0, 1.0);
                 let step = next - *l;
                 if step != 0.0 {
@@ -462,14 +633,20 @@ impl Problem<'_> {
         if std::env::var_os("AFFMAP_SSVM_TRACE").is_some() {
             eprintln!(
                 "zero plane: {sweeps} sweeps, |g|² {:.3e} (target {target:.3e})",
-                norm2 * (2.0 * self.scale).powi(2)
+                norm2 * factor.powi(2)
             );
         }
-        Some(r.iter().map(|x| 2.0 * self.scale * x).collect())
+        Some(r.iter().map(|x| factor * x).collect())
     }
 }
 
-/// Sweeps of the coordinate descent behind [`Problem::zero_plane`] (each one pass over the
+/// R on a line, summed over the parts.
+fn line_risk(lines: &[(f64, Line<'_>)], t: f64) -> f64 {
+    let risks: Vec<f64> = lines.par_iter().map(|(_, l)| l.risk(t)).collect();
+    lines.iter().zip(&risks).map(|((w, _), r)| w * r).sum()
+}
+
+/// Sweeps of the coordinate descent behind [`Parts::zero_plane`] (each one pass over the
 /// training negatives; it stops earlier at its target or once a sweep gains < 10⁻⁶ of the
 /// start).
 const ZERO_PLANE_SWEEPS: usize = 100;
@@ -523,10 +700,22 @@ pub fn train_path(
     s: &SsvmSettings,
     cs: &[f64],
 ) -> Vec<SsvmFit> {
+    train_path_scenes(m, y, rows, &[0..rows.len()], st, s, cs)
+}
+
+/// [`train_path`] with the training scenes' position ranges in `rows` (in order, covering
+/// it), which the per-scene slack ([`Slack::PerScene`]) measures its loss on.
+pub fn train_path_scenes(
+    m: &Matrix,
+    y: &[bool],
+    rows: &[u32],
+    scenes: &[std::ops::Range<usize>],
+    st: &Standardiser,
+    s: &SsvmSettings,
+    cs: &[f64],
+) -> Vec<SsvmFit> {
     let dim = m.d + 1;
-    let pr = Problem::new(m, y, rows, st, s.loss);
-    let pos_total = row_sum(m, &pr.pos_rows);
-    let neg_total = row_sum(m, &pr.neg_rows);
+    let pr = Parts::new(m, y, rows, scenes, st, s);
     let mut order: Vec<usize> = (0..cs.len()).collect();
     order.sort_by(|&a, &b| cs[a].total_cmp(&cs[b]).then(a.cmp(&b)));
     let trace = std::env::var_os("AFFMAP_SSVM_TRACE").is_some();
@@ -543,7 +732,7 @@ pub fn train_path(
     let t0 = Instant::now();
     // A gap of at most ε/10 at w = 0 for the largest C.
     let c_max = cs.iter().copied().fold(0.0, f64::max);
-    if let Some(g0) = pr.zero_plane(&pos_total, risk_at_zero, 0.2 * s.epsilon / c_max) {
+    if let Some(g0) = pr.zero_plane(risk_at_zero, 0.2 * s.epsilon / c_max) {
         ws.push(1.0, &[dot(&g0, &g0)]);
         ws.solve(1e-2 * s.epsilon, 200_000);
         planes.push((g0, 0));
@@ -582,7 +771,7 @@ pub fn train_path(
                 gap,
                 slack: risk_b,
                 step,
-                violator_loss: found.v.loss,
+                violator_loss: found.loss,
                 train_f1: sign_f1(&s_b, &pr.labels),
                 planes: ws.planes(),
                 qp_steps,
@@ -600,13 +789,13 @@ pub fn train_path(
             iteration += 1;
             // The plane at the current cutting point (its labelling is in `found`).
             let t2 = Instant::now();
-            let g = pr.plane(&found, &pos_total, &neg_total);
+            let g = pr.plane(&found);
             time_plane_s = t2.elapsed().as_secs_f64();
             // 1. The working-set model's minimiser.
             let t3 = Instant::now();
             let mut row: Vec<f64> = planes.iter().map(|p| dot(&p.0, &g)).collect();
             row.push(dot(&g, &g));
-            ws.push(found.v.loss, &row);
+            ws.push(found.loss, &row);
             planes.push((g, 0));
             // An inexact working-set solve only weakens the bound D (still valid) and w_t.
             let (steps, _) = ws.solve(1e-2 * s.epsilon, 200_000);
@@ -637,7 +826,7 @@ pub fn train_path(
             time_score_s = t0.elapsed().as_secs_f64();
             let t1 = Instant::now();
             let line = pr.line(&s_b, &s_t);
-            let f_at = |t: f64| -> f64 { primal(&lerp(&w_b, &w_t, t), line.risk(t)) };
+            let f_at = |t: f64| -> f64 { primal(&lerp(&w_b, &w_t, t), line_risk(&line, t)) };
             let (t_best, p_best) = golden_min(f_at, p_b);
             step = t_best;
             if t_best > 0.0 {
@@ -735,7 +924,7 @@ pub fn dot(a: &[f64], b: &[f64]) -> f64 {
 mod tests {
     use super::*;
     use crate::learn::contingency::TableLoss;
-    use crate::learn::qp::structural_primal;
+    use crate::learn::qp::{self, structural_primal};
     use crate::synth::rng::Rng;
 
     /// The exact structural SVM: one constraint per labelling ȳ′ (2^n of them).
@@ -794,6 +983,7 @@ mod tests {
                 epsilon: 1e-4,
                 max_iterations: 500,
                 drop_after: [1000, 1, 5][case % 3],
+                ..SsvmSettings::default()
             };
             let all: Vec<u32> = (0..n as u32).collect();
             let fit = train(&m, &y, &all, &st, &settings);
@@ -841,7 +1031,8 @@ mod tests {
         c: f64,
         eps: f64,
     ) -> f64 {
-        let pr = Problem::new(m, y, rows, st, TableLoss::F1);
+        let np = rows.iter().filter(|&&i| y[i as usize]).count();
+        let pr = Problem::new(m, y, rows, st, TableLoss::F1, 1.0 / np as f64, true);
         let (pt, nt) = (row_sum(m, &pr.pos_rows), row_sum(m, &pr.neg_rows));
         let dim = m.d + 1;
         let mut w = vec![0.0; dim];
@@ -948,53 +1139,249 @@ mod tests {
 
     #[test]
     fn the_zero_plane_is_a_valid_cut_and_certifies_an_uninformative_problem_at_once() {
-        // Labels independent of the features: w = 0 is (nearly) optimal at every C.
+        // Labels independent of the features: w = 0 is (nearly) optimal at every C. Eight
+        // scenes of 500 rows, the third without positives.
         let mut rng = Rng::new(21);
         let n = 4000;
         let rows: Vec<Vec<f32>> = (0..n)
             .map(|_| (0..4).map(|_| rng.normal() as f32).collect())
             .collect();
-        let y: Vec<bool> = (0..n).map(|_| rng.chance(0.02)).collect();
+        let y: Vec<bool> = (0..n)
+            .map(|i| rng.chance(0.02) && !(1000..1500).contains(&i))
+            .collect();
         let m = Matrix::from_rows(&rows);
         let all: Vec<u32> = (0..n as u32).collect();
+        let scenes: Vec<std::ops::Range<usize>> = (0..8).map(|k| 500 * k..500 * (k + 1)).collect();
         let st = Standardiser::fit(&m, &all);
-        let pr = Problem::new(&m, &y, &all, &st, TableLoss::F1);
-        let pos_total = row_sum(&m, &pr.pos_rows);
-        let r0 = pr.most_violated(&vec![0.0; n]).risk;
-        assert!((r0 - 1.0).abs() < 1e-12, "R(0) = {r0}");
-        let g0 = pr
-            .zero_plane(&pos_total, r0, 1e-8)
-            .expect("an F1 loss with R(0) = 1");
-        // A valid cut: R(w) ≥ 1 − w·g0 for any w (R is computed exactly by the argmax).
-        for k in 0..50 {
-            let w: Vec<f64> = (0..5)
-                .map(|_| rng.normal() * 0.3 * (1 + k % 5) as f64)
-                .collect();
-            let sc = RawLinear::from_standardised(&w, &st).scores(&m, &all);
-            let r = pr.most_violated(&sc).risk;
-            assert!(r >= 1.0 - dot(&w, &g0) - 1e-9, "R(w) = {r} below the cut");
-        }
-        // It closes the gap at w = 0 without a single further plane at small and large C.
-        for c in [0.1, 10.0] {
-            let fit = train(
-                &m,
-                &y,
-                &all,
-                &st,
-                &SsvmSettings {
-                    c,
-                    epsilon: 1e-3,
-                    ..SsvmSettings::default()
-                },
-            );
-            let sol = fit.solution();
-            assert_eq!(fit.stop, Stop::Converged);
-            assert!(sol.iteration <= 1, "C = {c}: {} iterations", sol.iteration);
-            assert!(sol.primal <= fit.primal_at_zero + 1e-12);
+        for (slack, bias) in [
+            (Slack::Pooled, true),
+            (Slack::PerScene, true),
+            (Slack::PerScene, false),
+        ] {
+            let s = SsvmSettings {
+                slack,
+                bias,
+                ..SsvmSettings::default()
+            };
+            let pr = Parts::new(&m, &y, &all, &scenes, &st, &s);
+            let r0 = pr.most_violated(&vec![0.0; n]).risk;
+            assert!((r0 - 1.0).abs() < 1e-12, "R(0) = {r0}");
+            let g0 = pr.zero_plane(r0, 1e-8).expect("an F1 loss with R(0) = 1");
+            if !bias {
+                assert_eq!(g0[4], 0.0);
+            }
+            // A valid cut: R(w) ≥ 1 − w·g0 for any w (R is computed exactly by the argmax).
+            for k in 0..50 {
+                let mut w: Vec<f64> = (0..5)
+                    .map(|_| rng.normal() * 0.3 * (1 + k % 5) as f64)
+                    .collect();
+                if !bias {
+                    w[4] = 0.0;
+                }
+                let sc = RawLinear::from_standardised(&w, &st).scores(&m, &all);
+                let r = pr.most_violated(&sc).risk;
+                assert!(
+                    r >= 1.0 - dot(&w, &g0) - 1e-9,
+                    "{slack:?}: R(w) = {r} below the cut"
+                );
+            }
+            // It closes the gap at w = 0 without a single further plane at small and large C.
+            for c in [0.1, 10.0] {
+                let fit = train_path_scenes(
+                    &m,
+                    &y,
+                    &all,
+                    &scenes,
+                    &st,
+                    &SsvmSettings {
+                        c,
+                        epsilon: 1e-3,
+                        ..s.clone()
+                    },
+                    &[c],
+                )
+                .remove(0);
+                let sol = fit.solution();
+                assert_eq!(fit.stop, Stop::Converged);
+                assert!(sol.iteration <= 1, "C = {c}: {} iterations", sol.iteration);
+                assert!(sol.primal <= fit.primal_at_zero + 1e-12);
+            }
         }
         // Not for the error rate: there Δ varies over the no-true-positive labellings.
-        let er = Problem::new(&m, &y, &all, &st, TableLoss::ErrorRate);
+        let s = SsvmSettings {
+            loss: TableLoss::ErrorRate,
+            ..SsvmSettings::default()
+        };
+        let er = Parts::new(&m, &y, &all, &scenes, &st, &s);
         let r_er = er.most_violated(&vec![0.0; n]).risk;
-        assert!(er.zero_plane(&pos_total, r_er, 1e-8).is_none());
+        assert!(er.zero_plane(r_er, 1e-8).is_none());
+    }
+
+    /// Every labelling of every scene with Ψ's factor `scale` on the raw sums: the planes of
+    /// eq. 6, tagged by scene.
+    fn scene_planes(
+        z: &[Vec<f64>],
+        y: &[bool],
+        scenes: &[std::ops::Range<usize>],
+        scale: f64,
+        loss: &TableLoss,
+    ) -> Vec<(usize, Vec<f64>, f64)> {
+        let dim = z[0].len();
+        let mut planes = Vec::new();
+        for (k, sc) in scenes.iter().enumerate() {
+            let len = sc.len();
+            let p = sc.clone().filter(|&i| y[i]).count();
+            for mask in 0u32..(1 << len) {
+                let mut g = vec![0.0; dim];
+                let (mut a, mut b) = (0, 0);
+                for (bit, i) in sc.clone().enumerate() {
+                    let pred = mask >> bit & 1 == 1;
+                    match (y[i], pred) {
+                        (true, true) => a += 1,
+                        (false, true) => b += 1,
+                        _ => {}
+                    }
+                    if y[i] != pred {
+                        let sgn = if y[i] { 2.0 } else { -2.0 };
+                        for j in 0..dim {
+                            g[j] += sgn * scale * z[i][j];
+                        }
+                    }
+                }
+                planes.push((k, g, loss.loss(a, b, p, len - p)));
+            }
+        }
+        planes
+    }
+
+    #[test]
+    fn per_scene_slack_equals_the_exact_n_slack_qp_and_the_papers_scaling() {
+        let mut rng = Rng::new(5);
+        let mut differs = 0;
+        for case in 0..18 {
+            let k = 2 + case % 2; // scenes
+            let lens: Vec<usize> = (0..k).map(|j| 3 + (case + j) % 3).collect();
+            let n: usize = lens.iter().sum();
+            let rows: Vec<Vec<f32>> = (0..n)
+                .map(|_| vec![rng.normal() as f32, rng.normal() as f32])
+                .collect();
+            let mut y: Vec<bool> = (0..n)
+                .map(|i| rows[i][0] + 0.5 * rows[i][1] > 0.4)
+                .collect();
+            y[0] = true;
+            let mut scenes = Vec::new();
+            let mut at = 0;
+            for l in &lens {
+                scenes.push(at..at + l);
+                at += l;
+            }
+            // Every other case, the last scene has no positives.
+            if case % 2 == 1 {
+                for i in scenes[k - 1].clone() {
+                    y[i] = false;
+                }
+            }
+            let bias = case % 3 != 2;
+            let loss = [TableLoss::F1, TableLoss::FBeta { beta: 2.0 }][case % 2];
+            let c = [1.0, 10.0, 100.0][case % 3];
+            let m = Matrix::from_rows(&rows);
+            let st = Standardiser::identity(2);
+            let settings = SsvmSettings {
+                c,
+                loss,
+                epsilon: 1e-4,
+                max_iterations: 2000,
+                slack: Slack::PerScene,
+                bias,
+                ..SsvmSettings::default()
+            };
+            let all: Vec<u32> = (0..n as u32).collect();
+            let fit = train_path_scenes(&m, &y, &all, &scenes, &st, &settings, &[c]).remove(0);
+            assert_eq!(fit.stop, Stop::Converged, "case {case}");
+            let last = fit.solution();
+            let z: Vec<Vec<f64>> = rows
+                .iter()
+                .map(|r| vec![f64::from(r[0]), f64::from(r[1]), if bias { 1.0 } else { 0.0 }])
+                .collect();
+            let np = y.iter().filter(|v| **v).count() as f64;
+            let scale = k as f64 / np;
+            let planes = scene_planes(&z, &y, &scenes, scale, &loss);
+            let sol = qp::n_slack_primal(&planes, k, c / k as f64).unwrap();
+            let (w_star, opt) = (sol.x[..3].to_vec(), sol.objective);
+            assert!(
+                last.dual_bound <= opt + 1e-6,
+                "case {case}: {} > {opt}",
+                last.dual_bound
+            );
+            assert!(
+                last.primal >= opt - 1e-6 && last.primal <= opt + c * settings.epsilon + 1e-6,
+                "case {case}: primal {} vs {opt}",
+                last.primal
+            );
+            let dist2: f64 = last
+                .w
+                .iter()
+                .zip(&w_star)
+                .map(|(a, b)| (a - b).powi(2))
+                .sum();
+            assert!(dist2 <= 2.0 * c * settings.epsilon + 1e-6, "case {case}: {dist2}");
+            if !bias {
+                assert_eq!(last.w[2], 0.0);
+            }
+            // The pooled problem is a different one.
+            let (_, pooled) = exact(&z, &y, c, &loss);
+            if (pooled - opt).abs() > 1e-3 * opt {
+                differs += 1;
+            }
+            // The paper's eq. 6 as written (Ψ = Σ y_i z_i, C_paper·Σ ξ_s) has the solution
+            // v* = (m/n₊)·w* at C_paper = C·m/n₊² (the mapping the README documents).
+            let paper = scene_planes(&z, &y, &scenes, 1.0, &loss);
+            let c_paper = c * k as f64 / (np * np);
+            let v = qp::n_slack_primal(&paper, k, c_paper).unwrap();
+            for j in 0..3 {
+                assert!(
+                    (v.x[j] - scale * w_star[j]).abs() <= 1e-5 * (1.0 + v.x[j].abs()),
+                    "case {case}: v {:?} vs (m/n₊)·w* {:?}",
+                    &v.x[..3],
+                    w_star.iter().map(|x| x * scale).collect::<Vec<_>>()
+                );
+            }
+        }
+        assert!(differs >= 9, "only {differs} of 18 differ from the pooled optimum");
+    }
+
+    #[test]
+    fn per_scene_training_is_thread_count_independent() {
+        let mut rng = Rng::new(13);
+        let n = 3000;
+        let rows: Vec<Vec<f32>> = (0..n)
+            .map(|_| (0..4).map(|_| rng.normal() as f32).collect())
+            .collect();
+        let y: Vec<bool> = rows.iter().map(|r| r[0] + r[1] > 2.6).collect();
+        let m = Matrix::from_rows(&rows);
+        let all: Vec<u32> = (0..n as u32).collect();
+        let scenes: Vec<std::ops::Range<usize>> = (0..6).map(|k| 500 * k..500 * (k + 1)).collect();
+        let st = Standardiser::fit(&m, &all);
+        let s = SsvmSettings {
+            slack: Slack::PerScene,
+            epsilon: 1e-3,
+            ..SsvmSettings::default()
+        };
+        let a = train_path_scenes(&m, &y, &all, &scenes, &st, &s, &[1.0, 100.0]);
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap();
+        let b = pool.install(|| train_path_scenes(&m, &y, &all, &scenes, &st, &s, &[1.0, 100.0]));
+        for (fa, fb) in a.iter().zip(&b) {
+            assert_eq!(fa.stop, Stop::Converged);
+            assert_eq!(fa.iterates.len(), fb.iterates.len());
+            for (x, z) in fa.iterates.iter().zip(&fb.iterates) {
+                assert_eq!(x.w, z.w);
+                assert_eq!(x.primal, z.primal);
+            }
+        }
+        // It learns: training F1 at s > 0 well above the base rate at C = 100.
+        assert!(a[1].solution().train_f1 > 0.6, "{}", a[1].solution().train_f1);
     }
 }

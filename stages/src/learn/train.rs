@@ -315,6 +315,9 @@ impl Stage for Train {
                 // ones (a knot few training poses reach) into features of huge scale that a few
                 // positives can be fitted with. They keep their scale.
                 let standardise = |rows: &[u32]| {
+                    if !p.formulation().standardise {
+                        return Standardiser::identity(ex.m.d);
+                    }
                     let mut st = Standardiser::fit(&ex.m, rows);
                     if let Some(plan) = &plan {
                         for j in plan.raw_d..plan.width() {

@@ -170,7 +170,7 @@ fn interpolated(curve: &[crate::learn::metrics::PrPoint], levels: usize) -> Vec<
 
 impl Stage for Report {
     const KIND: &'static str = "report";
-    const VERSION: u32 = 5;
+    const VERSION: u32 = 6;
     const MODE: Mode = Mode::DatasetWide;
     type Params = ReportParams;
 
@@ -869,13 +869,30 @@ impl Stage for Report {
 }
 
 /// What each method optimises, as the report's protocol section states it.
-fn formulation(m: Method) -> &'static str {
-    match m {
+fn formulation(m: Method, fm: crate::learn::methods::Formulation) -> String {
+    let s = match m {
         Method::SsvmF1 => {
-            "1-slack structural SVM, margin rescaling, F1 loss, Ψ normalised by n₊, standardised \
-             features with a bias feature; solved to its cutting-plane gap ε at each C \
-             (OCAS-style line search, warm-started over the C grid). The paper: the same loss \
-             and Ψ (eq. 5, without 1/n₊), one slack per scene (eq. 6), SVM-perf's solver."
+            return format!(
+                "{}, margin rescaling, F1 loss, Ψ normalised by n₊, {} features {}; solved to \
+                 its cutting-plane gap ε at each C (OCAS-style line search, warm-started over \
+                 the C grid). The paper: the same loss and Ψ (eq. 5, without 1/n₊), one slack \
+                 per scene (eq. 6), SVM-perf's solver.",
+                match fm.slack {
+                    crate::learn::ssvm::Slack::Pooled => {
+                        "1-slack structural SVM (one slack, the F1 loss of all training poses pooled)"
+                    }
+                    crate::learn::ssvm::Slack::PerScene => {
+                        "structural SVM with one slack per training scene as in the paper's eq. 6 \
+                         (the mean of the scenes' F1 losses; solved in its equivalent 1-slack form)"
+                    }
+                },
+                if fm.standardise { "standardised" } else { "raw" },
+                if fm.bias {
+                    "with a bias feature"
+                } else {
+                    "without a bias feature"
+                },
+            );
         }
         Method::LinearSvmTuned => {
             "L2-regularised hinge-loss SVM (dual coordinate descent), one cost C"
@@ -901,7 +918,8 @@ fn formulation(m: Method) -> &'static str {
              features allow a learner. Rotated selection keeps the mean log-odds of the \
              rotation ensembles. Not in the papers"
         }
-    }
+    };
+    s.to_owned()
 }
 
 /// "Protocol and deviations from the papers": what the numbers above were measured on and how
@@ -973,7 +991,8 @@ fn protocol_section(
             let fr: Vec<_> = ev.folds.iter().filter(|f| f.name == *name).collect();
             let bad = fr.iter().filter(|f| !f.converged).count();
             let rule = fr.first().map_or("—", |f| rule_label(f.rule));
-            let mut form = formulation(*m).to_owned();
+            let fm = fr.first().and_then(|f| f.formulation).unwrap_or_default();
+            let mut form = formulation(*m, fm);
             if !form.ends_with('.') {
                 form.push('.');
             }

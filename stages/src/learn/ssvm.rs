@@ -555,9 +555,10 @@ impl<'a> Parts<'a> {
     /// for every λ ∈ [0, 1]^{n₋} that labels at least one negative of each positive-free part
     /// (λ_i: the probability that negative i is labelled positive, a product distribution over
     /// those labellings; g(λ) is the mixture of their planes, itself a valid plane with Δ = 1).
-    /// One negative of each positive-free part is fixed at λ = 1; over the others, the
-    /// minimum-norm element by projected coordinate descent on the box-constrained least
-    /// squares min ‖Σ_pos z − Σ λ_i z_i‖² bounds the primal from below by C − ½C²‖g‖² at once
+    /// In a positive-free part with n₋ negatives, λ_i ≥ 1/n₋ keeps the part's λ sum ≥ 1 (its
+    /// labellings' hull is {λ ∈ [0, 1]^{n₋} : Σ λ ≥ 1}). Over that box the minimum-norm
+    /// element, by projected coordinate descent on the box-constrained least squares
+    /// min ‖Σ_pos z − Σ λ_i z_i‖², bounds the primal from below by C − ½C²‖g‖² at once
     /// (descent runs until ‖g‖² ≤ `target`): where w = 0 is optimal (or nearly), the gap closes
     /// in one iteration instead of the hundreds of single-labelling planes it takes to rebuild
     /// this mixture. `None` for other losses or when R(0) ≠ 1.
@@ -575,31 +576,36 @@ impl<'a> Parts<'a> {
         let mut pos_total = vec![0.0; d];
         let mut z = vec![0.0; d + 1];
         let mut r = vec![0.0; d + 1];
-        let mut free: Vec<u32> = Vec::new();
+        // Each negative with its lower bound on λ: 0, or 1/n₋ in a positive-free part (so its
+        // λ sum is ≥ 1 whatever the descent does: a box, not a coupled constraint).
+        let mut free: Vec<(u32, f64)> = Vec::new();
         for p in &self.parts {
             for (a, b) in pos_total.iter_mut().zip(&p.pos_total) {
                 *a += b;
             }
-            if p.pr.pos_rows.is_empty() {
-                if let Some((&fixed, rest)) = p.pr.neg_rows.split_first() {
-                    st.z_into(m.row(fixed as usize), &mut z);
-                    z[d] = bias;
-                    for (rj, zj) in r.iter_mut().zip(&z) {
-                        *rj -= zj;
-                    }
-                    free.extend_from_slice(rest);
-                }
+            let lo = if p.pr.pos_rows.is_empty() {
+                1.0 / p.pr.neg_rows.len().max(1) as f64
             } else {
-                free.extend_from_slice(&p.pr.neg_rows);
-            }
+                0.0
+            };
+            free.extend(p.pr.neg_rows.iter().map(|&i| (i, lo)));
         }
-        // r = Σ_pos z − Σ_fixed z − Σ λ_i z_i, from λ = 0.
+        // r = Σ_pos z − Σ λ_i z_i, from λ at its lower bounds.
         let np = self.n_pos as f64;
         for j in 0..d {
             r[j] += (pos_total[j] - np * st.mean[j]) * st.inv_std[j];
         }
         r[d] += np * bias;
-        let mut lambda = vec![0.0f64; free.len()];
+        for &(i, lo) in &free {
+            if lo > 0.0 {
+                st.z_into(m.row(i as usize), &mut z);
+                z[d] = bias;
+                for (rj, zj) in r.iter_mut().zip(&z) {
+                    *rj -= lo * zj;
+                }
+            }
+        }
+        let mut lambda: Vec<f64> = free.iter().map(|f| f.1).collect();
         let mut norm2 = dot(&r, &r);
         let start = norm2;
         // ‖g‖² = factor²·‖r‖² ≤ target closes the gap at w = 0 to ½·C·target.
@@ -607,14 +613,14 @@ impl<'a> Parts<'a> {
         let mut sweeps = 0;
         while sweeps < ZERO_PLANE_SWEEPS && norm2 > target_r {
             sweeps += 1;
-            for (l, &i) in lambda.iter_mut().zip(&free) {
+            for (l, &(i, lo)) in lambda.iter_mut().zip(&free) {
                 st.z_into(m.row(i as usize), &mut z);
                 z[d] = bias;
                 let q = dot(&z, &z);
                 if q == 0.0 {
                     continue;
                 }
-                let next = (*l + dot(&r, &z) / q).clamp(0.0, 1.0);
+                let next = (*l + dot(&r, &z) / q).clamp(lo, 1.0);
                 let step = next - *l;
                 if step != 0.0 {
                     for (rj, zj) in r.iter_mut().zip(&z) {

@@ -263,6 +263,7 @@ fn main() {
             epsilon,
             max_iterations: max_iter,
             drop_after: params.drop_after,
+            ..SsvmSettings::default()
         };
         let (t, c0) = (Instant::now(), cpu_s());
         let fit = ssvm::train(&m, &y, &rows, &id, &s);
@@ -307,6 +308,7 @@ fn main() {
         epsilon,
         max_iterations: max_iter,
         drop_after: params.drop_after,
+        ..SsvmSettings::default()
     };
     let (t, c0) = (Instant::now(), cpu_s());
     let path = ssvm::train_path(&m, &y, &rows, &id, &s, &cs);

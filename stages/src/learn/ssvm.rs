@@ -610,31 +610,59 @@ impl<'a> Parts<'a> {
         let start = norm2;
         // ‖g‖² = factor²·‖r‖² ≤ target closes the gap at w = 0 to ½·C·target.
         let target_r = target / factor.powi(2);
+        // Shrinking (as liblinear's): a λ that stayed at a bound, pushed outwards, for
+        // `ZERO_PLANE_SHRINK` sweeps in a row leaves the sweeps; when the others stall, one
+        // full sweep over every λ decides whether to stop or to carry on with all of them.
+        // Any λ in the box gives a valid plane, so this only changes how fast ‖g‖ falls.
+        let mut q: Vec<f64> = vec![f64::NAN; free.len()];
+        let mut idle = vec![0u8; free.len()];
+        let mut active: Vec<usize> = (0..free.len()).collect();
         let mut sweeps = 0;
+        let mut full = true;
         while sweeps < ZERO_PLANE_SWEEPS && norm2 > target_r {
             sweeps += 1;
-            for (l, &(i, lo)) in lambda.iter_mut().zip(&free) {
+            let mut kept = Vec::with_capacity(active.len());
+            for &k in &active {
+                let (i, lo) = free[k];
                 st.z_into(m.row(i as usize), &mut z);
                 z[d] = bias;
-                let q = dot(&z, &z);
-                if q == 0.0 {
+                if q[k].is_nan() {
+                    q[k] = dot(&z, &z);
+                }
+                if q[k] == 0.0 {
                     continue;
                 }
-                let next = (*l + dot(&r, &z) / q).clamp(lo, 1.0);
+                let l = &mut lambda[k];
+                let next = (*l + dot(&r, &z) / q[k]).clamp(lo, 1.0);
                 let step = next - *l;
                 if step != 0.0 {
                     for (rj, zj) in r.iter_mut().zip(&z) {
                         *rj -= step * zj;
                     }
                     *l = next;
+                    idle[k] = 0;
+                } else {
+                    idle[k] = idle[k].saturating_add(1);
+                }
+                if full || idle[k] < ZERO_PLANE_SHRINK {
+                    kept.push(k);
                 }
             }
             let now = dot(&r, &r);
             let gain = norm2 - now;
             norm2 = now;
-            if gain <= 1e-6 * start {
+            let stalled = gain <= 1e-6 * start;
+            if stalled && full {
                 break;
             }
+            // After a stall on the shrunk set, or a full sweep that still gained: the next
+            // sweep is over everything once more, then shrinking resumes.
+            full = stalled;
+            if full {
+                kept = (0..free.len()).collect();
+                idle.iter_mut().for_each(|x| *x = 0);
+            }
+            active = kept;
         }
         if std::env::var_os("AFFMAP_SSVM_TRACE").is_some() {
             eprintln!(
@@ -656,6 +684,9 @@ fn line_risk(lines: &[(f64, Line<'_>)], t: f64) -> f64 {
 /// training negatives; it stops earlier at its target or once a sweep gains < 10⁻⁶ of the
 /// start).
 const ZERO_PLANE_SWEEPS: usize = 100;
+
+/// Sweeps a λ may sit at a bound, pushed outwards, before the zero plane's descent skips it.
+const ZERO_PLANE_SHRINK: u8 = 2;
 
 /// Σ_k α_k g_k: the w of a dual solution.
 fn combine<'g>(alpha: &[f64], planes: impl Iterator<Item = &'g [f64]>, dim: usize) -> Vec<f64> {

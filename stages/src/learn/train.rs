@@ -211,7 +211,7 @@ pub struct Train {
 
 impl Stage for Train {
     const KIND: &'static str = "train";
-    const VERSION: u32 = 9;
+    const VERSION: u32 = 10;
     const MODE: Mode = Mode::DatasetWide;
     type Params = MethodParams;
 

@@ -1742,10 +1742,7 @@ mod tests {
         let ex = examples(5, 300, 3);
         // Scenes s0, s1 (no positives) and s3: positions 0..300, 300..600, 600..900.
         let train = ex.rows_of(&["s0".into(), "s1".into(), "s3".into()]);
-        assert_eq!(
-            scene_ranges(&ex, &train),
-            vec![0..300, 300..600, 600..900]
-        );
+        assert_eq!(scene_ranges(&ex, &train), vec![0..300, 300..600, 600..900]);
         let st = Standardiser::fit(&ex.m, &train);
         let f = Fold {
             ex: &ex,
@@ -1803,7 +1800,9 @@ mod tests {
             r#"{"method":"ssvm_f1","formulation":{"slack":"per_image"}}"#,
             r#"{"method":"ssvm_f1","formulation":{"scale":false}}"#,
         ] {
-            let e = serde_json::from_str::<MethodParams>(bad).unwrap_err().to_string();
+            let e = serde_json::from_str::<MethodParams>(bad)
+                .unwrap_err()
+                .to_string();
             assert!(e.contains("per_image") || e.contains("scale"), "{e}");
         }
         // The default formulation is not written, so existing params keep their cache key.

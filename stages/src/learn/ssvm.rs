@@ -478,7 +478,7 @@ impl<'a> Parts<'a> {
         let labels: Vec<bool> = rows.iter().map(|&i| y[i as usize]).collect();
         let n_pos = labels.iter().filter(|l| **l).count();
         let ranges: Vec<std::ops::Range<usize>> = match s.slack {
-            Slack::Pooled => vec![0..rows.len()],
+            Slack::Pooled => std::iter::once(0..rows.len()).collect(),
             Slack::PerScene => scenes.iter().filter(|r| !r.is_empty()).cloned().collect(),
         };
         let k = ranges.len().max(1) as f64;
@@ -737,7 +737,8 @@ pub fn train_path(
     s: &SsvmSettings,
     cs: &[f64],
 ) -> Vec<SsvmFit> {
-    train_path_scenes(m, y, rows, &[0..rows.len()], st, s, cs)
+    let all = std::iter::once(0..rows.len()).collect::<Vec<_>>();
+    train_path_scenes(m, y, rows, &all, st, s, cs)
 }
 
 /// [`train_path`] with the training scenes' position ranges in `rows` (in order, covering
@@ -1338,7 +1339,13 @@ mod tests {
             let last = fit.solution();
             let z: Vec<Vec<f64>> = rows
                 .iter()
-                .map(|r| vec![f64::from(r[0]), f64::from(r[1]), if bias { 1.0 } else { 0.0 }])
+                .map(|r| {
+                    vec![
+                        f64::from(r[0]),
+                        f64::from(r[1]),
+                        if bias { 1.0 } else { 0.0 },
+                    ]
+                })
                 .collect();
             let np = y.iter().filter(|v| **v).count() as f64;
             let scale = k as f64 / np;
@@ -1361,7 +1368,10 @@ mod tests {
                 .zip(&w_star)
                 .map(|(a, b)| (a - b).powi(2))
                 .sum();
-            assert!(dist2 <= 2.0 * c * settings.epsilon + 1e-6, "case {case}: {dist2}");
+            assert!(
+                dist2 <= 2.0 * c * settings.epsilon + 1e-6,
+                "case {case}: {dist2}"
+            );
             if !bias {
                 assert_eq!(last.w[2], 0.0);
             }
@@ -1384,7 +1394,10 @@ mod tests {
                 );
             }
         }
-        assert!(differs >= 9, "only {differs} of 18 differ from the pooled optimum");
+        assert!(
+            differs >= 9,
+            "only {differs} of 18 differ from the pooled optimum"
+        );
     }
 
     #[test]
@@ -1419,6 +1432,10 @@ mod tests {
             }
         }
         // It learns: training F1 at s > 0 well above the base rate at C = 100.
-        assert!(a[1].solution().train_f1 > 0.6, "{}", a[1].solution().train_f1);
+        assert!(
+            a[1].solution().train_f1 > 0.6,
+            "{}",
+            a[1].solution().train_f1
+        );
     }
 }

@@ -886,7 +886,11 @@ fn formulation(m: Method, fm: crate::learn::methods::Formulation) -> String {
                          (the mean of the scenes' F1 losses; solved in its equivalent 1-slack form)"
                     }
                 },
-                if fm.standardise { "standardised" } else { "raw" },
+                if fm.standardise {
+                    "standardised"
+                } else {
+                    "raw"
+                },
                 if fm.bias {
                     "with a bias feature"
                 } else {

@@ -247,6 +247,11 @@ fn learning_pipeline_end_to_end() {
     // and every iterate, and its model is the solution, not an early iterate.
     for m in all["ssvm"].values() {
         assert_eq!(m.candidates.len(), 2);
+        // The formulation of the pipeline file, recorded in the model.
+        assert_eq!(
+            m.params.formulation().slack,
+            stages::learn::ssvm::Slack::PerScene
+        );
         // (Rotated selection: one solution per candidate and rotation; no refit, the model is
         // the rotations' mean.)
         let solutions: Vec<_> = m
@@ -312,6 +317,10 @@ fn learning_pipeline_end_to_end() {
     // Two train stages of one method are two rows, named by their stages (not pooled).
     let names: Vec<&str> = ev.runs.iter().map(|r| r.0.as_str()).collect();
     assert_eq!(names, ["ssvm", "svm", "svm_c1", "zsvm", "gaussian", "gbt"]);
+    // Only the S-SVM's non-default formulation is carried into the evaluation.
+    for f in &ev.folds {
+        assert_eq!(f.formulation.is_some(), f.name == "ssvm", "{}", f.name);
+    }
     assert_eq!(ev.summary.len(), 6 * 3);
     assert!(ev.summary.iter().all(|s| s.folds == 2));
     for s in &ev.summary {
@@ -505,6 +514,7 @@ fn learning_pipeline_end_to_end() {
         "synthetic rooms",
         "| svm_c1 | linear_svm_tuned |",
         "| gbt | gradient_boosting | gradient-boosted trees",
+        "structural SVM with one slack per training scene as in the paper's eq. 6",
     ] {
         assert!(md.contains(part), "{part} missing from report.md");
     }

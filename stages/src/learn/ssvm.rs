@@ -28,6 +28,14 @@
 //!
 //! Planes whose α has been exactly 0 for `drop_after` iterations leave the working set. Every
 //! iteration's w_b, primal and bound is kept in the trace.
+//!
+//! [`Slack::PerScene`] is the paper's eq. 6, one slack per training scene: R(w) = (1/m)·Σ_s
+//! R_s(w), each R_s the same structural hinge on scene s's own rows and loss. Its n-slack
+//! problem equals the 1-slack problem whose planes are means of one labelling per scene
+//! (Joachims, Finley & Yu 2009), so the solver above runs unchanged on `Parts`: every argmax,
+//! plane and line evaluation is a fixed-order sum over the scenes' own. Ψ's factor is m/n₊ in
+//! every scene (Σ_s Ψ_s/m is then the pooled Ψ, and C means the same in both forms); the paper's
+//! unnormalised form at C_paper = C·m/n₊² has the solution (m/n₊)·w.
 
 use std::time::Instant;
 
@@ -970,26 +978,11 @@ mod tests {
         let n = z.len();
         let p = y.iter().filter(|v| **v).count();
         let dim = z[0].len();
-        let mut planes = Vec::new();
-        for mask in 0u32..(1 << n) {
-            let mut g = vec![0.0; dim];
-            let (mut a, mut b) = (0, 0);
-            for i in 0..n {
-                let pred = mask >> i & 1 == 1;
-                match (y[i], pred) {
-                    (true, true) => a += 1,
-                    (false, true) => b += 1,
-                    _ => {}
-                }
-                if y[i] != pred {
-                    let sgn = if y[i] { 2.0 } else { -2.0 };
-                    for j in 0..dim {
-                        g[j] += sgn * z[i][j] / p.max(1) as f64;
-                    }
-                }
-            }
-            planes.push((g, loss.loss(a, b, p, n - p)));
-        }
+        let all = std::iter::once(0..n).collect::<Vec<_>>();
+        let planes: Vec<(Vec<f64>, f64)> = scene_planes(z, y, &all, 1.0 / p.max(1) as f64, loss)
+            .into_iter()
+            .map(|(_, g, d)| (g, d))
+            .collect();
         let s = structural_primal(&planes, c).unwrap();
         (s.x[..dim].to_vec(), s.objective)
     }

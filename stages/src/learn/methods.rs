@@ -22,7 +22,9 @@
 //! best at theirs. The `threshold` param (default per method, the column above) picks the
 //! primary point, the one maps and search use; evaluate and the report show both. A selected
 //! value at the edge of its grid is recorded (`at_grid_edge`). The S-SVM is the solution of its
-//! QP at each C (certified to ε), never an early iterate.
+//! QP at each C (certified to ε), never an early iterate; its `formulation` ([`Formulation`]:
+//! one slack pooled or per scene as in eq. 6, bias, standardisation) is recorded in the model's
+//! params.
 
 use std::collections::BTreeMap;
 use std::time::Instant;

@@ -1025,30 +1025,32 @@ mod tests {
                 .map(|r| vec![f64::from(r[0]), f64::from(r[1]), 1.0])
                 .collect();
             let (w_star, opt) = exact(&z, &y, c, &loss);
-            // The bound is below the optimum, the primal above it, within Cε of each other.
-            assert!(
-                last.dual_bound <= opt + 1e-6,
-                "case {case}: {} > {opt}",
-                last.dual_bound
-            );
-            assert!(
-                last.primal >= opt - 1e-6 && last.primal <= opt + c * settings.epsilon + 1e-6,
-                "case {case}: primal {} vs {opt}",
-                last.primal
-            );
-            assert!(last.gap <= settings.epsilon);
-            // Strong convexity: ‖w − w*‖² ≤ 2Cε.
-            let dist2: f64 = last
-                .w
-                .iter()
-                .zip(&w_star)
-                .map(|(a, b)| (a - b).powi(2))
-                .sum();
-            assert!(
-                dist2 <= 2.0 * c * settings.epsilon + 1e-6,
-                "case {case}: {dist2}"
-            );
+            assert_certified(last, &w_star, opt, c, settings.epsilon, case);
         }
+    }
+
+    /// The solution `last` is certified against the exact optimum (w*, opt): the bound is below
+    /// the optimum, the primal above it within Cε, the gap ≤ ε, and by strong convexity
+    /// ‖w − w*‖² ≤ 2Cε.
+    fn assert_certified(last: &Iterate, w_star: &[f64], opt: f64, c: f64, eps: f64, case: usize) {
+        assert!(
+            last.dual_bound <= opt + 1e-6,
+            "case {case}: {} > {opt}",
+            last.dual_bound
+        );
+        assert!(
+            last.primal >= opt - 1e-6 && last.primal <= opt + c * eps + 1e-6,
+            "case {case}: primal {} vs {opt}",
+            last.primal
+        );
+        assert!(last.gap <= eps);
+        let dist2: f64 = last
+            .w
+            .iter()
+            .zip(w_star)
+            .map(|(a, b)| (a - b).powi(2))
+            .sum();
+        assert!(dist2 <= 2.0 * c * eps + 1e-6, "case {case}: {dist2}");
     }
 
     /// SVM-perf's algorithm (plain 1-slack cutting planes, the plane at the QP's solution, the
@@ -1345,26 +1347,7 @@ mod tests {
             let planes = scene_planes(&z, &y, &scenes, scale, &loss);
             let sol = qp::n_slack_primal(&planes, k, c / k as f64).unwrap();
             let (w_star, opt) = (sol.x[..3].to_vec(), sol.objective);
-            assert!(
-                last.dual_bound <= opt + 1e-6,
-                "case {case}: {} > {opt}",
-                last.dual_bound
-            );
-            assert!(
-                last.primal >= opt - 1e-6 && last.primal <= opt + c * settings.epsilon + 1e-6,
-                "case {case}: primal {} vs {opt}",
-                last.primal
-            );
-            let dist2: f64 = last
-                .w
-                .iter()
-                .zip(&w_star)
-                .map(|(a, b)| (a - b).powi(2))
-                .sum();
-            assert!(
-                dist2 <= 2.0 * c * settings.epsilon + 1e-6,
-                "case {case}: {dist2}"
-            );
+            assert_certified(last, &w_star, opt, c, settings.epsilon, case);
             if !bias {
                 assert_eq!(last.w[2], 0.0);
             }

@@ -78,6 +78,13 @@ impl Examples {
         out.sort_unstable();
         out
     }
+    /// The positions in `rows` (ascending) of `scene`'s rows, one range since a scene's rows
+    /// are one range of the matrix (empty for a scene it lacks).
+    pub fn positions_of(&self, scene: &str, rows: &[u32]) -> std::ops::Range<usize> {
+        let r = self.scenes.get(scene).cloned().unwrap_or(0..0);
+        let at = |x: usize| rows.partition_point(|&i| (i as usize) < x);
+        at(r.start)..at(r.end)
+    }
     /// (positives, negatives) among `rows`.
     pub fn counts(&self, rows: &[u32]) -> (usize, usize) {
         let p = rows.iter().filter(|&&i| self.y[i as usize]).count();

@@ -617,10 +617,7 @@ impl Stage for Evaluate {
                     let mut scenes = Vec::with_capacity(fs.test.len());
                     let mut det_scenes = Vec::with_capacity(fs.test.len());
                     for scene in &fs.test {
-                        // `rows` ascend, and a scene's rows are one range.
-                        let r = ex.scenes.get(scene).cloned().unwrap_or(0..0);
-                        let k0 = rows.partition_point(|&i| (i as usize) < r.start);
-                        let k1 = rows.partition_point(|&i| (i as usize) < r.end);
+                        let std::ops::Range { start: k0, end: k1 } = ex.positions_of(scene, &rows);
                         let p = prf_at(&sv[k0..k1], &y[k0..k1], op.threshold);
                         scenes.push(SceneCounts {
                             scene: scene.clone(),

@@ -1440,14 +1440,14 @@ fn fit_ssvm(p: &MethodParams, f: &Fold<'_>) -> Vec<Cand> {
 
 /// The position ranges in `rows` (ascending) of each scene's rows, in row order.
 fn scene_ranges(ex: &Examples, rows: &[u32]) -> Vec<std::ops::Range<usize>> {
-    let mut bounds: Vec<std::ops::Range<usize>> = ex.scenes.values().cloned().collect();
-    bounds.sort_by_key(|r| r.start);
-    let at = |x: usize| rows.partition_point(|&r| (r as usize) < x);
-    bounds
-        .iter()
-        .map(|r| at(r.start)..at(r.end))
+    let mut out: Vec<std::ops::Range<usize>> = ex
+        .scenes
+        .keys()
+        .map(|s| ex.positions_of(s, rows))
         .filter(|r| !r.is_empty())
-        .collect()
+        .collect();
+    out.sort_by_key(|r| r.start);
+    out
 }
 
 /// The Gaussian model of the training positives.

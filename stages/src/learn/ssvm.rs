@@ -489,6 +489,14 @@ impl<'a> Parts<'a> {
             Slack::Pooled => std::iter::once(0..rows.len()).collect(),
             Slack::PerScene => scenes.iter().filter(|r| !r.is_empty()).cloned().collect(),
         };
+        debug_assert!(
+            ranges.first().is_none_or(|r| r.start == 0)
+                && ranges.windows(2).all(|w| w[0].end == w[1].start)
+                && ranges
+                    .last()
+                    .map_or(rows.is_empty(), |r| r.end == rows.len()),
+            "the scenes must cover the rows, in order"
+        );
         let k = ranges.len().max(1) as f64;
         let scale = k / n_pos.max(1) as f64;
         let parts = ranges
@@ -519,10 +527,6 @@ impl<'a> Parts<'a> {
             .par_iter()
             .map(|p| p.pr.most_violated(&scores[p.at.clone()]))
             .collect();
-        self.violated(found)
-    }
-
-    fn violated(&self, found: Vec<Found>) -> Violated {
         let (mut risk, mut loss) = (0.0, 0.0);
         for (p, f) in self.parts.iter().zip(&found) {
             risk += p.weight * f.risk;
@@ -624,13 +628,15 @@ impl<'a> Parts<'a> {
         // Any λ in the box gives a valid plane, so this only changes how fast ‖g‖ falls.
         let mut q: Vec<f64> = vec![f64::NAN; free.len()];
         let mut idle = vec![0u8; free.len()];
-        let mut active: Vec<usize> = (0..free.len()).collect();
+        let all = || (0..free.len() as u32).collect::<Vec<u32>>();
+        let mut active = all();
         let mut sweeps = 0;
         let mut full = true;
         while sweeps < ZERO_PLANE_SWEEPS && norm2 > target_r {
             sweeps += 1;
             let mut kept = Vec::with_capacity(active.len());
             for &k in &active {
+                let k = k as usize;
                 let (i, lo) = free[k];
                 st.z_into(m.row(i as usize), &mut z);
                 z[d] = bias;
@@ -653,7 +659,7 @@ impl<'a> Parts<'a> {
                     idle[k] = idle[k].saturating_add(1);
                 }
                 if full || idle[k] < ZERO_PLANE_SHRINK {
-                    kept.push(k);
+                    kept.push(k as u32);
                 }
             }
             let now = dot(&r, &r);
@@ -667,7 +673,7 @@ impl<'a> Parts<'a> {
             // sweep is over everything once more, then shrinking resumes.
             full = stalled;
             if full {
-                kept = (0..free.len()).collect();
+                kept = all();
                 idle.iter_mut().for_each(|x| *x = 0);
             }
             active = kept;

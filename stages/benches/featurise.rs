@@ -4,7 +4,12 @@
 //! Prints poses/s, joint lookups/s, bytes written and peak memory. One timed run each (a
 //! criterion loop would write tens of gigabytes).
 //!
+//! Then the two sources of the normal features on one synthetic 10 m office scanned, ingested
+//! and voxelised as `configs/paper.toml` does (with `point_normals`): the voxel at each cube
+//! cell's centre against the paper's mean of the points inside each cell, same poses.
+//!
 //! `cargo bench -p affmap-stages --bench featurise` (needs ~6 GB of free disk in the temp dir).
+//! `AFFMAP_BENCH_SECTIONS=sources` runs only the normal-source comparison.
 #![allow(clippy::unwrap_used, clippy::print_stdout, missing_docs)]
 
 use std::time::Instant;
@@ -15,6 +20,7 @@ use stages::peak_rss_mb;
 use stages::synth::rng::Rng;
 use stages::synth::room::{Affordance, RoomKind, generate};
 use stages::voxelise::grid::Grid;
+use stages::voxelise::points::CellPoints;
 
 /// A 10 × 10 × 3 m office grid from the room's solids (surfaces only), with normals.
 fn room_grid() -> Grid {
@@ -54,6 +60,159 @@ fn room_grid() -> Grid {
 }
 
 fn main() {
+    let sections = std::env::var("AFFMAP_BENCH_SECTIONS").unwrap_or_else(|_| "all".into());
+    if sections != "sources" {
+        grid_sections();
+    }
+    normal_sources();
+}
+
+/// One scanned 10 m office: ingest, voxelise with points, featurise with each normal source.
+fn normal_sources() {
+    use rayon::prelude::*;
+    use stages::featurise::features::{CellNormals, Lookup, NormalCube, pose_features};
+    use stages::ingest_mcap::{IngestMcapParams, ingest_file};
+    use stages::voxelise::{PointNormalsParams, VoxeliseParams, voxelise_with_points};
+    let dir = tempfile::tempdir().unwrap();
+    let sub = |n: &str| {
+        let d = dir.path().join(n);
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    };
+    let out = stages::synth::OutDirs {
+        scans: sub("scans"),
+        maps: sub("maps"),
+        labels: sub("labels"),
+        objects: sub("objects"),
+        rooms: sub("rooms"),
+    };
+    let sp: stages::synth::SynthParams = serde_json::from_value(serde_json::json!({
+        "rooms": 1, "seed": 2024, "room_kinds": ["office"], "room_size_m": [10.0, 10.0]
+    }))
+    .unwrap();
+    stages::synth::generate_dataset(&sp, &out, &|| {}).unwrap();
+    let (cloud, _) = ingest_file(
+        &out.scans.join("room_000.mcap"),
+        &IngestMcapParams::default(),
+        |_| {},
+    )
+    .unwrap();
+    let t0 = Instant::now();
+    let vp = VoxeliseParams {
+        point_normals: Some(PointNormalsParams::default()),
+        ..VoxeliseParams::default()
+    };
+    let (grid, exact) = voxelise_with_points(&cloud, &vp).unwrap();
+    let exact = exact.unwrap();
+    println!(
+        "voxelise with point normals: {} points, {} kept, {:.1} s",
+        cloud.len(),
+        exact.meta.points_kept,
+        t0.elapsed().as_secs_f64()
+    );
+    let s = builtin(Affordance::SittingWorking);
+    // A sample of the paper grid's poses: every 97th of (column, level, heading).
+    let cols = pose_cells(&grid, 1);
+    let (v, o) = (grid.meta.voxel_size_m, grid.meta.origin_m);
+    let poses: Vec<[f64; 4]> = (0..cols.len() * 189)
+        .step_by(97)
+        .map(|k| {
+            let (c, r) = (cols[k / 189], k % 189);
+            [
+                o[0] + (f64::from(c.0) + 0.5) * v,
+                o[1] + (f64::from(c.1) + 0.5) * v,
+                s.torso_height_m + ((r / 63) as f64 - 1.0) * v,
+                (r % 63) as f64 * 0.1,
+            ]
+        })
+        .collect();
+    let cube: NormalCube = serde_json::from_value(serde_json::json!({
+        "size_m": 1.0, "cell_m": 0.1, "components": [0, 1, 2]
+    }))
+    .unwrap();
+    let centres = cube.cell_centres();
+    let sample = |pts: Option<&CellPoints>| -> (Vec<Vec<f32>>, f64) {
+        let t0 = Instant::now();
+        let out = poses
+            .par_iter()
+            .map_init(
+                || pts.map(CellNormals::new),
+                |sampler, pose| {
+                    let mut f = Vec::with_capacity(3030);
+                    match sampler {
+                        Some(c) => {
+                            c.pose_features(&grid, &s, *pose, Lookup::Nearest, &cube, &mut f)
+                        }
+                        None => pose_features(
+                            &grid,
+                            &s,
+                            *pose,
+                            Lookup::Nearest,
+                            &cube,
+                            &centres,
+                            &mut f,
+                        ),
+                    }
+                    f
+                },
+            )
+            .collect();
+        (out, t0.elapsed().as_secs_f64())
+    };
+    let threads = rayon::current_num_threads() as f64;
+    let (reference, secs) = sample(Some(&exact));
+    println!(
+        "normal features on {} sampled poses: cell_points, every point ({} entries): {:.0} µs/pose/core",
+        poses.len(),
+        exact.len(),
+        secs * threads / poses.len() as f64 * 1e6
+    );
+    let (vc, secs) = sample(None);
+    println!(
+        "  voxel_centre: {:.0} µs/pose/core; {}",
+        secs * threads / poses.len() as f64 * 1e6,
+        difference(&vc, &reference)
+    );
+    for merge in [0.005, 0.01, 0.02, 0.05] {
+        let vp = VoxeliseParams {
+            point_normals: Some(PointNormalsParams { merge_m: merge }),
+            ..VoxeliseParams::default()
+        };
+        let (_, merged) = voxelise_with_points(&cloud, &vp).unwrap();
+        let merged = merged.unwrap();
+        let (m, secs) = sample(Some(&merged));
+        println!(
+            "  cell_points, merge_m = {merge} ({} entries): {:.0} µs/pose/core; {}",
+            merged.len(),
+            secs * threads / poses.len() as f64 * 1e6,
+            difference(&m, &reference)
+        );
+    }
+}
+
+/// How far normal features are from the per-point reference: mean and max |Δ| over every
+/// normal value, and the share of values off by more than the int8 encoding's step.
+fn difference(a: &[Vec<f32>], reference: &[Vec<f32>]) -> String {
+    let (mut sum, mut max, mut off, mut n) = (0.0f64, 0.0f64, 0u64, 0u64);
+    for (x, r) in a.iter().zip(reference) {
+        for (p, q) in x[30..].iter().zip(&r[30..]) {
+            let d = f64::from((p - q).abs());
+            sum += d;
+            max = max.max(d);
+            off += u64::from(d > 1.0 / 127.0);
+            n += 1;
+        }
+    }
+    format!(
+        "vs every point: mean |Δ| {:.4}, max |Δ| {:.3}, {:.2} % of values off by > 1/127",
+        sum / n as f64,
+        max,
+        100.0 * off as f64 / n as f64
+    )
+}
+
+/// The synthetic grid's sections: lookups alone, then every feature group, then no normals.
+fn grid_sections() {
     let grid = room_grid();
     let s = builtin(Affordance::SittingWorking);
     let dir = tempfile::tempdir().unwrap();
@@ -66,6 +225,7 @@ fn main() {
             size_m: 1.0,
             cell_m: 1.0,
             components: vec![],
+            ..NormalCube::default()
         };
         let poses: Vec<[f64; 4]> = (0..cells * 3 * 63)
             .map(|k| {

@@ -54,6 +54,7 @@ fn shards_hold_every_pose_once_and_match_the_reference() {
         size_m: 0.6,
         cell_m: 0.2,
         components: vec![0, 1, 2],
+        ..NormalCube::default()
     };
     let cells = cube.cell_centres();
     let mut seen = std::collections::BTreeSet::new();
@@ -133,4 +134,125 @@ fn pruning_skips_torsos_inside_obstacles_and_reports_it() {
     assert!(pruned.pruned > 0);
     assert_eq!(pruned.poses + pruned.pruned, full.poses);
     assert!(pruned.bytes < full.bytes);
+}
+
+/// The paper's normal features: every cube cell's value is the mean normal of the cloud points
+/// inside it, checked against a brute-force pass over every point at sampled poses.
+#[test]
+fn cell_point_normals_match_a_brute_force_mean_over_every_point() {
+    use nalgebra::{Rotation3, Vector3};
+    use stages::featurise::stage::featurise_skeleton_with;
+    use stages::voxelise::points::CellPoints;
+    use stages::voxelise::{PointNormalsParams, voxelise_with_points};
+    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../shared/external/mcap/derived/office1_map_ps16_rgb_zstd.mcap");
+    let (cloud, _) = ingest_file(&p, &IngestMcapParams::default(), |_| {}).unwrap();
+    let vp = VoxeliseParams {
+        point_normals: Some(PointNormalsParams::default()),
+        ..VoxeliseParams::default()
+    };
+    let (grid, pts) = voxelise_with_points(&cloud, &vp).unwrap();
+    let pts = pts.unwrap();
+    assert_eq!(
+        pts.meta.points_kept + pts.meta.points_dropped,
+        cloud.len() as u64
+    );
+    assert!(pts.weight.iter().all(|w| *w == 1));
+    // Read back from disk, as the stage does.
+    let dir = tempfile::tempdir().unwrap();
+    let file = stages::voxelise::points::points_file(dir.path());
+    pts.write(&file).unwrap();
+    let pts = CellPoints::read(&file).unwrap();
+    let params: FeaturiseParams = serde_json::from_value(serde_json::json!({
+        "theta_steps": 5, "theta_step_rad": 1.3, "xy_stride": 5, "z_levels": [0],
+        "normal_cube": { "size_m": 1.0, "cell_m": 0.1, "components": [0, 1, 2], "source": "cell_points" }
+    }))
+    .unwrap();
+    let s = builtin(Affordance::SittingWorking);
+    let out = dir.path().join("sw");
+    std::fs::create_dir_all(&out).unwrap();
+    // Without points the sweep refuses, naming the setting.
+    let e = featurise_skeleton(&grid, &s, "office", &params, &out, &|_| {}).unwrap_err();
+    assert!(e.to_string().contains("point_normals"), "{e}");
+    let r =
+        featurise_skeleton_with(&grid, Some(&pts), &s, "office", &params, &out, &|_| {}).unwrap();
+    assert_eq!(r.poses, pose_cells(&grid, 5).len() as u64 * 5);
+    let f = std::fs::File::open(out.join("part-00000.parquet")).unwrap();
+    let mut nonzero = 0;
+    let mut checked = 0;
+    for batch in ParquetRecordBatchReaderBuilder::try_new(f)
+        .unwrap()
+        .build()
+        .unwrap()
+    {
+        let batch = batch.unwrap();
+        let col = |n: &str| batch.column_by_name(n).unwrap().clone();
+        let (ix, iy, iz, it) = (col("ix"), col("iy"), col("iz"), col("itheta"));
+        let ix = ix.as_any().downcast_ref::<UInt32Array>().unwrap();
+        let iy = iy.as_any().downcast_ref::<UInt32Array>().unwrap();
+        let iz = iz.as_any().downcast_ref::<Int8Array>().unwrap();
+        let it = it.as_any().downcast_ref::<UInt16Array>().unwrap();
+        let normals = col("normals");
+        let normals = normals
+            .as_any()
+            .downcast_ref::<FixedSizeListArray>()
+            .unwrap();
+        for i in (0..batch.num_rows()).step_by(7) {
+            // The pose as the stage computes it, from the grid indices.
+            let o = grid.meta.origin_m;
+            let theta = f64::from(it.value(i)) * 1.3;
+            let pose = [
+                o[0] + (f64::from(ix.value(i)) + 0.5) * 0.1,
+                o[1] + (f64::from(iy.value(i)) + 0.5) * 0.1,
+                s.torso_height_m + f64::from(iz.value(i)) * 0.1,
+                theta,
+            ];
+            let torso = stages::featurise::features::place(&s, pose)[2];
+            let rot = Rotation3::from_axis_angle(&Vector3::z_axis(), -theta);
+            let mut sum = vec![Vector3::zeros(); 1000];
+            let mut count = vec![0.0; 1000];
+            for (q, nn) in pts.pos.iter().zip(&pts.normal) {
+                let d = Vector3::new(
+                    f64::from(q[0]) - torso[0],
+                    f64::from(q[1]) - torso[1],
+                    f64::from(q[2]) - torso[2],
+                );
+                let l = rot * d;
+                let cell = [
+                    ((l.x + 0.5) / 0.1).floor(),
+                    (l.y / 0.1).floor(),
+                    ((l.z + 0.5) / 0.1).floor(),
+                ];
+                if cell.iter().all(|c| (0.0..10.0).contains(c)) {
+                    let c = (cell[0] as usize * 10 + cell[1] as usize) * 10 + cell[2] as usize;
+                    sum[c] += Vector3::new(nn[0].into(), nn[1].into(), nn[2].into());
+                    count[c] += 1.0;
+                }
+            }
+            let nv = normals.value(i);
+            let nv = nv.as_any().downcast_ref::<Int8Array>().unwrap();
+            assert_eq!(nv.len(), 3000);
+            for c in 0..1000 {
+                let expect = if count[c] > 0.0 {
+                    rot * (sum[c] / count[c])
+                } else {
+                    Vector3::zeros()
+                };
+                for a in 0..3 {
+                    let got = f64::from(nv.value(3 * c + a)) / 127.0;
+                    assert!(
+                        (got - expect[a]).abs() <= 0.5 / 127.0 + 1e-6,
+                        "pose {pose:?} cell {c} axis {a}: {got} vs {}",
+                        expect[a]
+                    );
+                }
+                nonzero += usize::from(count[c] > 0.0);
+            }
+            checked += 1;
+        }
+    }
+    assert!(
+        checked > 20 && nonzero > 1000,
+        "{checked} poses, {nonzero} filled cells"
+    );
 }

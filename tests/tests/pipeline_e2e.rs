@@ -122,3 +122,47 @@ fn every_shipped_config_resolves() {
         assert!(out.status.success(), "{n}: {}", text(&out.stderr));
     }
 }
+
+/// The paper's normal features through the CLI: `source = "cell_points"` without points in
+/// the grid fails at featurise with an error that names the file and the voxelise setting;
+/// with `point_normals` the grid slot holds `points.arrow` (read by pyarrow, rows in voxel
+/// order) and the run completes.
+#[test]
+fn cell_point_normals_need_and_use_the_grids_points() {
+    let ws = tempfile::tempdir().unwrap();
+    let cfg = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/ci_tiny.toml");
+    std::fs::copy(&cfg, ws.path().join("ci_tiny.toml")).unwrap();
+    let source = "stages.features.params.normal_cube.source=\"cell_points\"";
+    let out = affmap(
+        ws.path(),
+        &["run", "ci_tiny.toml", "-q", "-P", source, "--json"],
+    );
+    assert_ne!(out.status.code(), Some(0));
+    let err = text(&out.stderr);
+    assert!(
+        err.contains("points.arrow")
+            && err.contains("add `point_normals = {}` to the voxelise stage's params"),
+        "{err}"
+    );
+    let out = affmap(
+        ws.path(),
+        &[
+            "run",
+            "ci_tiny.toml",
+            "-q",
+            "-P",
+            source,
+            "-P",
+            "stages.voxels.params.point_normals.merge_m=0.0",
+            "--json",
+        ],
+    );
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let grid = ws.path().join(
+        v["stages"][2]["jobs"][0]["outputs"]["grid"]
+            .as_str()
+            .unwrap(),
+    );
+    common::python_check("check_points.py", &grid.join("points.arrow"));
+}

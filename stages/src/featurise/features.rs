@@ -3,8 +3,11 @@
 //! - distance features d_i = DT(H_w,i) (eq. 2), by nearest-voxel or trilinear lookup;
 //! - collision features c_i = OC(H_w,i) ∈ {0, 1} (eq. 3);
 //! - normal features: a cube in front of the torso, in the skeleton's frame, split into
-//!   cells; each cell holds the mean surface normal of the voxel at its centre, rotated into
-//!   the skeleton's frame (zero where empty).
+//!   cells; each cell holds, rotated into the skeleton's frame (zero where empty), either
+//!   the mean surface normal of the voxel at its centre (`source = "voxel_centre"`, the
+//!   default), or the paper's own definition (section III.C.2), the mean of the normals of
+//!   the cloud's points inside the cell (`source = "cell_points"`, from the grid's
+//!   `points.arrow`, see [`crate::voxelise::points`]).
 //!
 //! Coordinates are the grid's floor-aligned frame.
 
@@ -12,6 +15,24 @@ use serde::{Deserialize, Serialize};
 
 use super::skeleton::Skeleton;
 use crate::voxelise::grid::Grid;
+use crate::voxelise::points::CellPoints;
+
+/// Where a cube cell's normal comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum NormalSource {
+    /// The mean normal of the grid voxel at the cell's centre.
+    #[default]
+    VoxelCentre,
+    /// The mean normal of the points inside the cell (the paper's definition).
+    CellPoints,
+}
+
+impl NormalSource {
+    fn is_default(&self) -> bool {
+        *self == Self::VoxelCentre
+    }
+}
 
 /// How DT is sampled at a joint.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -33,6 +54,9 @@ pub struct NormalCube {
     pub cell_m: f64,
     /// Which normal components to keep (0 = x, 1 = y, 2 = z of the skeleton frame).
     pub components: Vec<usize>,
+    /// Where each cell's normal comes from.
+    #[serde(default, skip_serializing_if = "NormalSource::is_default")]
+    pub source: NormalSource,
 }
 
 impl Default for NormalCube {
@@ -41,6 +65,7 @@ impl Default for NormalCube {
             size_m: 1.0,
             cell_m: 0.1,
             components: vec![0, 1, 2],
+            source: NormalSource::VoxelCentre,
         }
     }
 }
@@ -133,7 +158,7 @@ pub fn dt(grid: &Grid, p: [f64; 3], lookup: Lookup) -> f64 {
 }
 
 /// Features of one pose, appended to `out`: 15 distances, 15 collisions (0/1), then the
-/// normal cube's values.
+/// normal cube's values sampled at the voxels of the cells' centres (`cube_cells`).
 pub fn pose_features(
     grid: &Grid,
     s: &Skeleton,
@@ -143,16 +168,7 @@ pub fn pose_features(
     cube_cells: &[[f64; 3]],
     out: &mut Vec<f32>,
 ) {
-    let joints = place(s, pose);
-    for j in &joints {
-        out.push(dt(grid, *j, lookup) as f32);
-    }
-    for j in &joints {
-        let c = grid
-            .voxel_of(*j)
-            .is_some_and(|v| grid.occupied[grid.index(v[0], v[1], v[2])]);
-        out.push(if c { 1.0 } else { 0.0 });
-    }
+    let joints = joint_features(grid, s, pose, lookup, out);
     let (sn, cs) = pose[3].sin_cos();
     let torso = joints[2];
     for c in cube_cells {
@@ -164,11 +180,169 @@ pub fn pose_features(
         let n = grid
             .voxel_of(w)
             .map_or([0.0f32; 3], |v| grid.normal[grid.index(v[0], v[1], v[2])]);
-        // Into the skeleton frame: R_z(−θ).
-        let (nx, ny) = (f64::from(n[0]), f64::from(n[1]));
-        let local = [cs * nx + sn * ny, -sn * nx + cs * ny, f64::from(n[2])];
-        for &k in &cube.components {
-            out.push(local[k] as f32);
+        push_local(cube, [n[0].into(), n[1].into(), n[2].into()], sn, cs, out);
+    }
+}
+
+/// The 15 distances and 15 collisions of a pose, appended to `out`; returns the joints.
+fn joint_features(
+    grid: &Grid,
+    s: &Skeleton,
+    pose: [f64; 4],
+    lookup: Lookup,
+    out: &mut Vec<f32>,
+) -> [[f64; 3]; 15] {
+    let joints = place(s, pose);
+    for j in &joints {
+        out.push(dt(grid, *j, lookup) as f32);
+    }
+    for j in &joints {
+        let c = grid
+            .voxel_of(*j)
+            .is_some_and(|v| grid.occupied[grid.index(v[0], v[1], v[2])]);
+        out.push(if c { 1.0 } else { 0.0 });
+    }
+    joints
+}
+
+/// A grid-frame normal into the skeleton frame (R_z(−θ)), its kept components appended.
+fn push_local(cube: &NormalCube, n: [f64; 3], sn: f64, cs: f64, out: &mut Vec<f32>) {
+    let local = [cs * n[0] + sn * n[1], -sn * n[0] + cs * n[1], n[2]];
+    for &k in &cube.components {
+        out.push(local[k] as f32);
+    }
+}
+
+/// The paper's normal features from a grid's points, with per-thread scratch sums: make one
+/// per thread.
+#[derive(Debug)]
+pub struct CellNormals<'a> {
+    points: &'a CellPoints,
+    sum: Vec<[f64; 3]>,
+    count: Vec<f64>,
+    touched: Vec<usize>,
+}
+
+impl<'a> CellNormals<'a> {
+    /// A sampler over `points`.
+    pub fn new(points: &'a CellPoints) -> Self {
+        Self {
+            points,
+            sum: vec![],
+            count: vec![],
+            touched: vec![],
+        }
+    }
+
+    /// Features of one pose, appended to `out`, with the paper's normal features: each cube
+    /// cell holds the mean normal of the points inside it (weighted by each entry's point
+    /// count), rotated into the skeleton frame, zero where the cell holds no point. A cell is
+    /// half-open, [lo, lo + cell) along each skeleton axis, so a point on a shared face counts
+    /// once.
+    pub fn pose_features(
+        &mut self,
+        grid: &Grid,
+        s: &Skeleton,
+        pose: [f64; 4],
+        lookup: Lookup,
+        cube: &NormalCube,
+        out: &mut Vec<f32>,
+    ) {
+        let joints = joint_features(grid, s, pose, lookup, out);
+        self.cube_normals(joints[2], pose[3], cube, out);
+    }
+
+    /// The cube's values for a torso at `t` facing `theta`.
+    fn cube_normals(&mut self, t: [f64; 3], theta: f64, cube: &NormalCube, out: &mut Vec<f32>) {
+        let (sn, cs) = theta.sin_cos();
+        let points = self.points;
+        let n = cube.cells();
+        let cell = cube.size_m / n as f64;
+        let half = cube.size_m / 2.0;
+        if self.sum.len() != n * n * n {
+            self.sum = vec![[0.0; 3]; n * n * n];
+            self.count = vec![0.0; n * n * n];
+            self.touched.clear();
+        }
+        // The voxels the rotated cube's bounding box covers.
+        let m = &points.meta;
+        let (v, o, dims) = (m.voxel_size_m, m.origin_m, m.dims);
+        let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+        for (lx, ly) in [
+            (-half, 0.0),
+            (half, 0.0),
+            (-half, cube.size_m),
+            (half, cube.size_m),
+        ] {
+            let w = [t[0] + cs * lx - sn * ly, t[1] + sn * lx + cs * ly];
+            for a in 0..2 {
+                lo[a] = lo[a].min(w[a]);
+                hi[a] = hi[a].max(w[a]);
+            }
+        }
+        let range = |lo: f64, hi: f64, a: usize| -> Option<(usize, usize)> {
+            let i0 = ((lo - o[a]) / v).floor();
+            let i1 = ((hi - o[a]) / v).floor();
+            if i1 < 0.0 || i0 > dims[a] as f64 - 1.0 {
+                return None;
+            }
+            Some((i0.max(0.0) as usize, (i1 as usize).min(dims[a] - 1)))
+        };
+        if let (Some((x0, x1)), Some((y0, y1)), Some((z0, z1))) = (
+            range(lo[0], hi[0], 0),
+            range(lo[1], hi[1], 1),
+            range(t[2] - half, t[2] + half, 2),
+        ) {
+            for ix in x0..=x1 {
+                for iy in y0..=y1 {
+                    let base = (ix * dims[1] + iy) * dims[2];
+                    let (e0, e1) = (
+                        points.start[base + z0] as usize,
+                        points.start[base + z1 + 1] as usize,
+                    );
+                    for e in e0..e1 {
+                        let p = points.pos[e];
+                        let d = [
+                            f64::from(p[0]) - t[0],
+                            f64::from(p[1]) - t[1],
+                            f64::from(p[2]) - t[2],
+                        ];
+                        let fi = (cs * d[0] + sn * d[1] + half) / cell;
+                        let fj = (-sn * d[0] + cs * d[1]) / cell;
+                        let fk = (d[2] + half) / cell;
+                        let nf = n as f64;
+                        if !(0.0..nf).contains(&fi)
+                            || !(0.0..nf).contains(&fj)
+                            || !(0.0..nf).contains(&fk)
+                        {
+                            continue;
+                        }
+                        let c = (fi as usize * n + fj as usize) * n + fk as usize;
+                        let w = f64::from(points.weight[e]);
+                        if self.count[c] == 0.0 {
+                            self.touched.push(c);
+                        }
+                        self.count[c] += w;
+                        let nn = points.normal[e];
+                        for (acc, x) in self.sum[c].iter_mut().zip(nn) {
+                            *acc += w * f64::from(x);
+                        }
+                    }
+                }
+            }
+        }
+        for c in 0..n * n * n {
+            let k = self.count[c];
+            let mean = if k > 0.0 {
+                self.sum[c].map(|x| x / k)
+            } else {
+                [0.0; 3]
+            };
+            push_local(cube, mean, sn, cs, out);
+        }
+        for c in self.touched.drain(..) {
+            self.sum[c] = [0.0; 3];
+            self.count[c] = 0.0;
         }
     }
 }
@@ -311,6 +485,149 @@ mod tests {
             f[11],
             f[12]
         );
+    }
+
+    #[test]
+    fn the_default_source_stays_out_of_the_params_so_keys_do_not_change() {
+        let d = serde_json::to_value(NormalCube::default()).unwrap();
+        assert_eq!(
+            d,
+            serde_json::json!({"size_m": 1.0, "cell_m": 0.1, "components": [0, 1, 2]})
+        );
+        let c: NormalCube = serde_json::from_value(serde_json::json!({
+            "size_m": 1.0, "cell_m": 0.1, "components": [0], "source": "cell_points"
+        }))
+        .unwrap();
+        assert_eq!(c.source, NormalSource::CellPoints);
+        assert_eq!(serde_json::to_value(&c).unwrap()["source"], "cell_points");
+        let e = serde_json::from_value::<NormalCube>(serde_json::json!({
+            "size_m": 1.0, "cell_m": 0.1, "components": [0], "source": "points"
+        }))
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("voxel_centre") && e.contains("cell_points"),
+            "{e}"
+        );
+    }
+
+    /// A wall of points facing the skeleton: the cells on it see the wall's normal pointing
+    /// back at the skeleton (−y in its frame), weighted by each entry's count, whatever θ.
+    #[test]
+    fn cell_points_average_weighted_entries_in_the_skeleton_frame() {
+        let g = grid();
+        let s = crate::featurise::skeleton::builtin(Affordance::StandingWorking);
+        let cube = NormalCube {
+            size_m: 0.6,
+            cell_m: 0.2,
+            components: vec![0, 1, 2],
+            source: NormalSource::CellPoints,
+        };
+        // Points on the plane x = 1.5 (facing −x), one merged entry of 3 points with a
+        // tilted normal among them.
+        let (mut pts, mut nrm, mut w) = (vec![], vec![], vec![]);
+        for a in 0..40 {
+            for b in 0..40 {
+                pts.push([
+                    1.5f64,
+                    0.5 + 0.025 * f64::from(a),
+                    0.6 + 0.025 * f64::from(b),
+                ]);
+                nrm.push([-1.0f64, 0.0, 0.0]);
+                w.push(1u32);
+            }
+        }
+        pts.push([1.5, 1.11, 1.21]);
+        nrm.push([-0.6, 0.0, 0.8]);
+        w.push(3);
+        let idx = |p: &[f64; 3]| {
+            ((p[0] / 0.1) as usize * 20 + (p[1] / 0.1) as usize) * 20 + (p[2] / 0.1) as usize
+        };
+        let mut cp = CellPoints::build(
+            &pts,
+            &nrm,
+            &|i| Some(idx(&pts[i])),
+            0.1,
+            [0.0; 3],
+            [20; 3],
+            0.0,
+        );
+        // Give the tilted entry its weight of 3 (as a merge would).
+        let tilted = cp.pos.iter().position(|p| p[1] == 1.11).unwrap();
+        cp.weight[tilted] = w[w.len() - 1];
+        let mut sampler = CellNormals::new(&cp);
+        for theta in [0.0f64, 0.3] {
+            // Facing +x (the skeleton's y axis is its forward direction, R_z(θ) of +y):
+            // θ = −π/2 + small turns keep the wall in front of the torso.
+            let pose = [1.2, 1.05, 1.25, -std::f64::consts::FRAC_PI_2 + theta];
+            let mut f = Vec::new();
+            sampler.pose_features(&g, &s, pose, Lookup::Nearest, &cube, &mut f);
+            let mut fv = Vec::new();
+            pose_features(
+                &g,
+                &s,
+                pose,
+                Lookup::Nearest,
+                &cube,
+                &cube.cell_centres(),
+                &mut fv,
+            );
+            assert_eq!(f[..30], fv[..30], "distances and collisions are shared");
+            assert_eq!(f.len(), 30 + 27 * 3);
+            // Brute force over the entries, weighted.
+            let (sn, cs) = pose[3].sin_cos();
+            let torso = place(&s, pose)[2];
+            let mut sum = [[0.0f64; 3]; 27];
+            let mut cnt = [0.0f64; 27];
+            for e in 0..cp.len() {
+                let d: Vec<f64> = (0..3).map(|a| f64::from(cp.pos[e][a]) - torso[a]).collect();
+                let l = [cs * d[0] + sn * d[1], -sn * d[0] + cs * d[1], d[2]];
+                let c = [
+                    ((l[0] + 0.3) / 0.2).floor(),
+                    (l[1] / 0.2).floor(),
+                    ((l[2] + 0.3) / 0.2).floor(),
+                ];
+                if c.iter().all(|x| (0.0..3.0).contains(x)) {
+                    let k = (c[0] as usize * 3 + c[1] as usize) * 3 + c[2] as usize;
+                    let wt = f64::from(cp.weight[e]);
+                    cnt[k] += wt;
+                    for (acc, x) in sum[k].iter_mut().zip(cp.normal[e]) {
+                        *acc += wt * f64::from(x);
+                    }
+                }
+            }
+            let mut on_wall = 0;
+            for k in 0..27 {
+                let m = if cnt[k] > 0.0 {
+                    sum[k].map(|x| x / cnt[k])
+                } else {
+                    [0.0; 3]
+                };
+                let local = [cs * m[0] + sn * m[1], -sn * m[0] + cs * m[1], m[2]];
+                for a in 0..3 {
+                    assert!(
+                        (f64::from(f[30 + 3 * k + a]) - local[a]).abs() < 1e-6,
+                        "θ {theta} cell {k}"
+                    );
+                }
+                if cnt[k] > 0.0 {
+                    on_wall += 1;
+                    assert!(local[1] < -0.5, "θ {theta} cell {k}: {local:?}");
+                }
+            }
+            assert!(on_wall >= 6, "{on_wall} cells on the wall");
+        }
+        // The scratch sums are left clean: a pose with nothing in reach gives zeros.
+        let mut f = Vec::new();
+        sampler.pose_features(
+            &g,
+            &s,
+            [0.3, 0.3, 1.25, 0.0],
+            Lookup::Nearest,
+            &cube,
+            &mut f,
+        );
+        assert!(f[30..].iter().all(|x| *x == 0.0));
     }
 
     #[test]

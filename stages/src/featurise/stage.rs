@@ -14,7 +14,8 @@
 //! | `z_levels` | [int] | `[-1, 0, 1]` | voxel steps around the torso height |
 //! | `xy_stride` | int ≥ 1 | `1` | every n-th voxel in x and y |
 //! | `lookup` | `nearest`/`trilinear` | `nearest` | DT sampling |
-//! | `normal_cube` | table or absent | 1 m cube, 0.1 m cells, x/y/z | normal features (`{}` for the paper's) |
+//! | `normal_cube` | table or absent | 1 m cube, 0.1 m cells, x/y/z | normal features (`{}` for the paper's size) |
+//! | `normal_cube.source` | `voxel_centre`/`cell_points` | `voxel_centre` | a cell's normal: the voxel at its centre, or the mean of the points inside it (the paper's; needs voxelise's `point_normals`) |
 //! | `normals` | bool | `true` | include the normal features |
 //! | `chunk_poses` | int | `65536` | poses per chunk / row group |
 //! | `prune_torso_in_obstacle` | bool | `false` | skip poses whose torso is in an occupied voxel |
@@ -45,10 +46,11 @@ use serde::{Deserialize, Serialize};
 
 use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
-use super::features::{Lookup, NormalCube, pose_features};
+use super::features::{CellNormals, Lookup, NormalCube, NormalSource, pose_features};
 use super::skeleton::{JOINTS, Skeleton, builtin};
 use crate::synth::room::Affordance;
 use crate::voxelise::grid::Grid;
+use crate::voxelise::points::{CellPoints, points_file};
 
 /// `featurise` params.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -220,8 +222,10 @@ impl Stage for Featurise {
         )
     }
     fn run(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
-        let gpath = crate::voxelise::grid_file(ctx.input("grid")?.path()?);
+        let gdir = ctx.input("grid")?.path()?.to_path_buf();
+        let gpath = crate::voxelise::grid_file(&gdir);
         let grid = Grid::read(&gpath)?;
+        let points = self.cell_points(&gdir, &grid)?;
         let scene = ctx.scene_id()?.to_owned();
         let out = ctx.output_dir("features")?;
         let progress = ctx.progress().clone();
@@ -238,8 +242,15 @@ impl Stage for Featurise {
             std::fs::create_dir_all(&dir)
                 .map_err(|e| StageError::io("create directory", &dir, e))?;
             let s = builtin(*a);
-            let r =
-                featurise_skeleton(&grid, &s, &scene, &self.params, &dir, &|n| progress.inc(n))?;
+            let r = featurise_skeleton_with(
+                &grid,
+                points.as_ref(),
+                &s,
+                &scene,
+                &self.params,
+                &dir,
+                &|n| progress.inc(n),
+            )?;
             summary = summary
                 .with_metric(&format!("{}_poses", a.name()), r.poses)
                 .with_metric(&format!("{}_pruned", a.name()), r.pruned)
@@ -253,6 +264,38 @@ impl Stage for Featurise {
             }
         }
         Ok(summary)
+    }
+}
+
+impl Featurise {
+    /// The grid's points when the normal cube averages cell points.
+    fn cell_points(&self, gdir: &Path, grid: &Grid) -> Result<Option<CellPoints>, StageError> {
+        if !self.params.normals || self.params.normal_cube.source != NormalSource::CellPoints {
+            return Ok(None);
+        }
+        let path = points_file(gdir);
+        if !path.exists() {
+            return Err(StageError::invalid_input(
+                &path,
+                "normal_cube.source = \"cell_points\" averages the normals of the points in \
+                 each cube cell, but the voxel grid has no points.arrow: add \
+                 `point_normals = {}` to the voxelise stage's params (or use source = \
+                 \"voxel_centre\")",
+            ));
+        }
+        let pts = CellPoints::read(&path)?;
+        let (gm, pm) = (&grid.meta, &pts.meta);
+        if gm.dims != pm.dims || gm.origin_m != pm.origin_m || gm.voxel_size_m != pm.voxel_size_m {
+            return Err(StageError::invalid_input(
+                &path,
+                format!(
+                    "the points are indexed for a grid of dims {:?}, origin {:?}, voxel {} m, \
+                     but grid.arrow has dims {:?}, origin {:?}, voxel {} m; rerun voxelise",
+                    pm.dims, pm.origin_m, pm.voxel_size_m, gm.dims, gm.origin_m, gm.voxel_size_m
+                ),
+            ));
+        }
+        Ok(Some(pts))
     }
 }
 
@@ -315,10 +358,11 @@ fn pq(path: &Path, e: impl std::fmt::Display) -> StageError {
     StageError::Failed(format!("cannot write {}: {e}", path.display()))
 }
 
-/// Sweep every pose of `grid` with skeleton `s`, writing shards into `dir`.
+/// Sweep every pose of `grid` with skeleton `s`, writing shards into `dir` (normal features
+/// sampled at the voxels of the cube cells' centres).
 ///
 /// # Errors
-/// On write failure.
+/// On write failure, or when `p.normal_cube.source` needs points.
 pub fn featurise_skeleton(
     grid: &Grid,
     s: &Skeleton,
@@ -327,6 +371,34 @@ pub fn featurise_skeleton(
     dir: &Path,
     tick: &(dyn Fn(u64) + Sync),
 ) -> Result<SweepReport, StageError> {
+    featurise_skeleton_with(grid, None, s, scene, p, dir, tick)
+}
+
+/// [`featurise_skeleton`] with the grid's points, which `normal_cube.source = "cell_points"`
+/// needs.
+///
+/// # Errors
+/// On write failure, or when the source needs points and `points` is `None`.
+pub fn featurise_skeleton_with(
+    grid: &Grid,
+    points: Option<&CellPoints>,
+    s: &Skeleton,
+    scene: &str,
+    p: &FeaturiseParams,
+    dir: &Path,
+    tick: &(dyn Fn(u64) + Sync),
+) -> Result<SweepReport, StageError> {
+    let points = match (p.normals, p.normal_cube.source, points) {
+        (true, NormalSource::CellPoints, None) => {
+            return Err(StageError::Failed(
+                "normal_cube.source = \"cell_points\" needs the grid's points (voxelise with \
+                 point_normals)"
+                    .into(),
+            ));
+        }
+        (true, NormalSource::CellPoints, Some(pts)) => Some(pts),
+        _ => None,
+    };
     let cells = pose_cells(grid, p.xy_stride);
     let v = grid.meta.voxel_size_m;
     let o = grid.meta.origin_m;
@@ -398,32 +470,39 @@ pub fn featurise_skeleton(
         // Compute the chunk's poses in parallel; order is kept.
         let rows: Vec<Option<PoseRow>> = (start..end)
             .into_par_iter()
-            .map(|k| {
-                let (ci, rest) = (k / per_cell, k % per_cell);
-                let (li, ti) = (rest / p.theta_steps as usize, rest % p.theta_steps as usize);
-                let (ix, iy) = cells[ci];
-                let lvl = p.z_levels[li];
-                let x = o[0] + (f64::from(ix) + 0.5) * v;
-                let y = o[1] + (f64::from(iy) + 0.5) * v;
-                let z = s.torso_height_m + f64::from(lvl) * v;
-                let th = ti as f64 * p.theta_step_rad;
-                if p.prune_torso_in_obstacle
-                    && grid
-                        .voxel_of([x, y, z])
-                        .is_some_and(|vx| grid.occupied[grid.index(vx[0], vx[1], vx[2])])
-                {
-                    return None;
-                }
-                let mut f = Vec::with_capacity(30 + nvals);
-                pose_features(grid, s, [x, y, z, th], p.lookup, cube, &cube_cells, &mut f);
-                Some((
-                    [ix, iy],
-                    lvl,
-                    ti as u16,
-                    [x as f32, y as f32, z as f32, th as f32],
-                    f,
-                ))
-            })
+            .map_init(
+                || points.map(CellNormals::new),
+                |sampler, k| {
+                    let (ci, rest) = (k / per_cell, k % per_cell);
+                    let (li, ti) = (rest / p.theta_steps as usize, rest % p.theta_steps as usize);
+                    let (ix, iy) = cells[ci];
+                    let lvl = p.z_levels[li];
+                    let x = o[0] + (f64::from(ix) + 0.5) * v;
+                    let y = o[1] + (f64::from(iy) + 0.5) * v;
+                    let z = s.torso_height_m + f64::from(lvl) * v;
+                    let th = ti as f64 * p.theta_step_rad;
+                    if p.prune_torso_in_obstacle
+                        && grid
+                            .voxel_of([x, y, z])
+                            .is_some_and(|vx| grid.occupied[grid.index(vx[0], vx[1], vx[2])])
+                    {
+                        return None;
+                    }
+                    let mut f = Vec::with_capacity(30 + nvals);
+                    let pose = [x, y, z, th];
+                    match sampler {
+                        Some(c) => c.pose_features(grid, s, pose, p.lookup, cube, &mut f),
+                        None => pose_features(grid, s, pose, p.lookup, cube, &cube_cells, &mut f),
+                    }
+                    Some((
+                        [ix, iy],
+                        lvl,
+                        ti as u16,
+                        [x as f32, y as f32, z as f32, th as f32],
+                        f,
+                    ))
+                },
+            )
             .collect();
         tick((end - start) as u64);
         let kept: Vec<_> = rows.into_iter().flatten().collect();

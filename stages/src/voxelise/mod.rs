@@ -31,16 +31,20 @@
 //! | `surface_angle_deg` | float | `20` | tolerance of the normal test |
 //! | `occupancy` | `all`/`surfaces` | `all` | OC from every voxel, or OC_h ∪ OC_v (eq. 2) |
 //! | `dt_source` | `occupied`/`horizontal` | `occupied` | what `dt_m` measures distance to |
+//! | `point_normals` | table or absent | absent | also write `points.arrow` ([`points`]): `{}` keeps every point, `{ merge_m = 0.01 }` merges each 1 cm cube |
 //!
 //! With `floor_alignment = false` the grid origin is a multiple of the voxel size, so voxel
 //! indices are `floor(p / voxel_size)` offset by a constant (as the shared truth files count
 //! them). With alignment on, the floor lies in the middle of voxel layer 0's neighbours: the
 //! z origin is −voxel/2, so floor points at z ≈ 0 fall in one layer.
 //!
-//! Input `cloud` (an `ingest_mcap` artefact). Output `grid` (`grid.arrow`, see [`grid`]).
+//! Input `cloud` (an `ingest_mcap` artefact). Output `grid` (`grid.arrow`, see [`grid`], and
+//! with `point_normals` set, `points.arrow`, see [`points`]: what featurise's
+//! `normal_cube.source = "cell_points"` reads).
 
 pub mod edt;
 pub mod grid;
+pub mod points;
 
 use std::collections::BTreeMap;
 
@@ -182,6 +186,19 @@ pub struct VoxeliseParams {
     /// DT source.
     #[serde(default = "d_dt")]
     pub dt_source: DtSource,
+    /// Also write the points with their normals (`points.arrow`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub point_normals: Option<PointNormalsParams>,
+}
+
+/// `point_normals` settings.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PointNormalsParams {
+    /// Merge the points of each cube of this edge (metres, aligned to the grid origin) into
+    /// one entry; 0 keeps every point.
+    #[serde(default)]
+    pub merge_m: f64,
 }
 
 fn d_voxel() -> f64 {
@@ -233,6 +250,7 @@ impl Default for VoxeliseParams {
             surface_angle_deg: d_angle(),
             occupancy: d_occ(),
             dt_source: d_dt(),
+            point_normals: None,
         }
     }
 }
@@ -288,6 +306,15 @@ impl Stage for Voxelise {
                 "in (0, 45) degrees",
             ));
         }
+        if let Some(pn) = &p.point_normals
+            && !(pn.merge_m.is_finite() && pn.merge_m >= 0.0 && pn.merge_m <= p.voxel_size_m)
+        {
+            return Err(ParamError::out_of_range(
+                "point_normals.merge_m",
+                pn.merge_m,
+                "in [0, voxel_size_m] m (0 keeps every point)",
+            ));
+        }
         let f = &p.floor;
         if !(f.max_height_m > 0.0
             && f.normal_tolerance_deg > 0.0
@@ -310,7 +337,7 @@ impl Stage for Voxelise {
     fn outputs(&self) -> &'static [Slot] {
         const O: &[Slot] = &[Slot::per_scene(
             "grid",
-            "grid.arrow: occupancy, DT, normals, surfaces",
+            "grid.arrow: occupancy, DT, normals, surfaces; points.arrow with point_normals",
         )];
         O
     }
@@ -329,12 +356,20 @@ impl Stage for Voxelise {
         let dir = ctx.input("cloud")?.path()?.to_path_buf();
         let path = crate::ingest_mcap::cloud_file(&dir);
         let cloud = read_parquet(&path)?;
-        let grid =
-            voxelise(&cloud, &self.params).map_err(|m| StageError::invalid_input(&path, m))?;
-        let out = grid_file(&ctx.output_dir("grid")?);
-        grid.write(&out)?;
+        let (grid, points) = voxelise_with_points(&cloud, &self.params)
+            .map_err(|m| StageError::invalid_input(&path, m))?;
+        let slot = ctx.output_dir("grid")?;
+        grid.write(&grid_file(&slot))?;
+        let mut summary = RunSummary::default();
+        if let Some(pts) = &points {
+            pts.write(&points::points_file(&slot))?;
+            summary = summary
+                .with_rows("grid/points.arrow", pts.len() as u64)
+                .with_metric("points_kept", pts.meta.points_kept)
+                .with_metric("points_dropped", pts.meta.points_dropped);
+        }
         let occ = grid.occupied.iter().filter(|o| **o).count();
-        Ok(RunSummary::default()
+        Ok(summary
             .with_rows("grid/grid.arrow", grid.len() as u64)
             .with_metric("occupied_voxels", occ)
             .with_metric(
@@ -550,6 +585,17 @@ fn fit_floor(
 /// # Errors
 /// A message when the cloud is empty or the floor cannot be found.
 pub fn voxelise(cloud: &SceneCloud, p: &VoxeliseParams) -> Result<Grid, String> {
+    voxelise_with_points(cloud, p).map(|(g, _)| g)
+}
+
+/// The grid and, when `p.point_normals` is set, the points indexed by voxel.
+///
+/// # Errors
+/// A message when the cloud is empty or the floor cannot be found.
+pub fn voxelise_with_points(
+    cloud: &SceneCloud,
+    p: &VoxeliseParams,
+) -> Result<(Grid, Option<points::CellPoints>), String> {
     if cloud.is_empty() {
         return Err("the scene cloud is empty".into());
     }
@@ -664,6 +710,20 @@ pub fn voxelise(cloud: &SceneCloud, p: &VoxeliseParams) -> Result<Grid, String> 
         }
     }
     let occupied_pts: Vec<bool> = count.iter().map(|c| *c >= p.min_points_per_voxel).collect();
+    let cell_points = p.point_normals.as_ref().map(|pn| {
+        points::CellPoints::build(
+            &pts,
+            &normals,
+            &|i| {
+                let k = idx(&pts[i]);
+                occupied_pts[k].then_some(k)
+            },
+            v,
+            origin,
+            dims,
+            pn.merge_m,
+        )
+    });
     let normal: Vec<[f32; 3]> = (0..total)
         .map(|k| {
             if count[k] == 0 || !occupied_pts[k] {
@@ -709,7 +769,7 @@ pub fn voxelise(cloud: &SceneCloud, p: &VoxeliseParams) -> Result<Grid, String> 
         "normal_orientation": match orientation { Orientation::Sensor => "sensor", _ => "inward" },
         "occupied_voxels": occupied.iter().filter(|o| **o).count(),
     });
-    Ok(Grid {
+    let grid = Grid {
         meta: GridMeta {
             format_version: GRID_FORMAT,
             voxel_size_m: v,
@@ -736,7 +796,8 @@ pub fn voxelise(cloud: &SceneCloud, p: &VoxeliseParams) -> Result<Grid, String> 
         dt,
         dt_h,
         normal,
-    })
+    };
+    Ok((grid, cell_points))
 }
 
 /// OC_h and OC_v.
@@ -826,5 +887,34 @@ fn surfaces(
             }
             (h, vv)
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn point_normals_stay_out_of_the_key_unless_set_and_merge_m_is_checked() {
+        let d = serde_json::to_value(VoxeliseParams::default()).unwrap();
+        assert!(d.get("point_normals").is_none(), "{d}");
+        let p: VoxeliseParams =
+            serde_json::from_value(serde_json::json!({"point_normals": {}})).unwrap();
+        assert_eq!(p.point_normals, Some(PointNormalsParams { merge_m: 0.0 }));
+        assert!(Voxelise::from_params(p).is_ok());
+        for bad in [-0.01, 0.2, f64::NAN] {
+            let p = VoxeliseParams {
+                point_normals: Some(PointNormalsParams { merge_m: bad }),
+                ..VoxeliseParams::default()
+            };
+            let e = Voxelise::from_params(p).unwrap_err().to_string();
+            assert!(e.contains("point_normals.merge_m"), "{e}");
+        }
+        let e = serde_json::from_value::<VoxeliseParams>(
+            serde_json::json!({"point_normals": {"merge": 0.01}}),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("merge_m"), "{e}");
     }
 }

@@ -29,4 +29,10 @@ fi
 # reused, so on a fresh machine this compiles only affmap's own test targets and the test-only
 # dependencies — as long as the two builds unify features alike, which this checks first.
 bash scripts/check-feature-unification.sh
+# Formatting first: it takes a second and fails fast.
+cargo fmt --all --check
 cargo test --workspace --locked --release
+# Lints and API docs as gates: warnings fail CI (release profile, so the check reuses the
+# build scripts compiled above).
+cargo clippy --workspace --all-targets --locked --release -- -D warnings
+RUSTDOCFLAGS="-D warnings" cargo doc --workspace --no-deps --locked --release

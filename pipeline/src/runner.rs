@@ -762,6 +762,7 @@ impl<'a> Engine<'a> {
             params: s.params.clone(),
             scene: scene.map(str::to_owned),
             inputs: key_in,
+            embedded: s.stage.embedded().map(crate::cache::key::canonical_json),
         };
         Ok((ki, inputs))
     }

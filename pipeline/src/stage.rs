@@ -310,6 +310,14 @@ pub trait Stage: Send + Sync + 'static {
     fn describe(&self) -> String {
         Self::KIND.to_owned()
     }
+    /// Data built into the stage's code that decides its output bytes beside its params and
+    /// inputs — files compiled in with `include_str!`, tables, shipped models — as JSON (a
+    /// content hash per file is enough). It enters the cache key (`embedded` in the key
+    /// inputs), so editing such a file and rebuilding reruns the stage without a `VERSION`
+    /// bump, and `affmap plan` names what changed. `None` (the default) adds nothing to the key.
+    fn embedded(&self) -> Option<serde_json::Value> {
+        None
+    }
     /// Read inputs from `ctx`, write every declared output into `ctx.output_dir(..)`.
     ///
     /// # Errors
@@ -331,6 +339,8 @@ pub trait DynStage: Send + Sync {
     fn outputs(&self) -> &'static [Slot];
     /// See [`Stage::describe`].
     fn describe(&self) -> String;
+    /// See [`Stage::embedded`].
+    fn embedded(&self) -> Option<serde_json::Value>;
     /// See [`Stage::run`].
     ///
     /// # Errors
@@ -356,6 +366,9 @@ impl<S: Stage> DynStage for S {
     }
     fn describe(&self) -> String {
         Stage::describe(self)
+    }
+    fn embedded(&self) -> Option<serde_json::Value> {
+        Stage::embedded(self)
     }
     fn run(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
         Stage::run(self, ctx)

@@ -10,7 +10,7 @@
 //!
 //! | param | type | default | meaning |
 //! |---|---|---|---|
-//! | `topics` | [string] | `[]` (all) | PointCloud2 topics to read |
+//! | `topics` | `[string]` | `[]` (all) | PointCloud2 topics to read |
 //! | `target_frame` | string | `"map"` | frame the scene cloud is expressed in |
 //! | `assume_target_frame` | bool | `false` | a cloud whose frame has no TF path to the target is taken as already in it (else an error) |
 //! | `tf_tolerance_secs` | float ≥ 0 | `0.05` | how far a stamp may lie outside the TF samples |

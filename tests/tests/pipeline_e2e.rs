@@ -21,6 +21,20 @@ fn ci_tiny_runs_caches_and_its_parquet_is_readable() {
     let out = affmap(ws.path(), &["run", "ci_tiny.toml", "--json", "-q"]);
     let v2: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert!(jobs(&v2).iter().all(|(_, _, c)| c == "hit"), "{v2}");
+    // The compiled-in skeletons are in featurise's key: one content hash per skeleton placed.
+    let refs = ws.path().join(".affmap/store/refs/ci_tiny/features");
+    let r = std::fs::read_dir(&refs)
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path();
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(r).unwrap()).unwrap();
+    let skeletons = r["key_inputs"]["embedded"]["skeletons"]
+        .as_object()
+        .unwrap();
+    assert_eq!(skeletons.len(), 3, "{r}");
+    assert!(skeletons.values().all(|h| h.as_str().unwrap().len() == 64));
 
     // Interop: pandas, polars and DuckDB read the labels, objects and a scene cloud.
     let rooms = &v["stages"][0]["jobs"][0]["outputs"];

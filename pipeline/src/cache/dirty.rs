@@ -145,6 +145,12 @@ pub fn diff(old: &KeyInputs, new: &KeyInputs) -> Vec<DirtyReason> {
         });
     }
     diff_json("params", Some(&old.params), Some(&new.params), &mut out);
+    diff_json(
+        "embedded",
+        old.embedded.as_ref(),
+        new.embedded.as_ref(),
+        &mut out,
+    );
     let slots: BTreeSet<&String> = old.inputs.keys().chain(new.inputs.keys()).collect();
     for slot in slots {
         match (old.inputs.get(slot), new.inputs.get(slot)) {
@@ -245,6 +251,7 @@ mod tests {
                     ("b".into(), "2".into()),
                 ])),
             )]),
+            embedded: None,
         };
         let mut new = old.clone();
         new.params = serde_json::json!({"voxel_size_m": 0.05, "nested": {"a": 1, "b": true}});
@@ -267,5 +274,25 @@ mod tests {
                 "input \"voxels\" changed (scenes a; scenes added c; scenes removed b)",
             ]
         );
+    }
+
+    #[test]
+    fn explains_embedded_data_changes() {
+        let old = KeyInputs {
+            embedded: Some(serde_json::json!({"skeletons": {"sitting": "aa", "standing": "bb"}})),
+            ..KeyInputs::bare("featurise")
+        };
+        let mut new = old.clone();
+        new.embedded = Some(serde_json::json!({"skeletons": {"sitting": "cc", "standing": "bb"}}));
+        let text: Vec<String> = diff(&old, &new).iter().map(ToString::to_string).collect();
+        assert_eq!(
+            text,
+            ["embedded.skeletons.sitting changed (\"aa\" → \"cc\")"]
+        );
+        assert_ne!(old.key(), new.key());
+        // A stage without embedded data keeps the key it had before the field existed.
+        let bare = KeyInputs::bare("featurise");
+        let json = serde_json::to_string(&bare).unwrap();
+        assert!(!json.contains("embedded"), "{json}");
     }
 }

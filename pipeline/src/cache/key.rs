@@ -61,6 +61,10 @@ pub struct KeyInputs {
     pub scene: Option<String>,
     /// Input slot → how it enters the key.
     pub inputs: BTreeMap<String, KeyInput>,
+    /// Data compiled into the stage that decides its bytes ([`crate::Stage::embedded`]);
+    /// absent for stages without any, so their keys are what they were.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub embedded: Option<serde_json::Value>,
 }
 
 impl KeyInputs {
@@ -74,6 +78,7 @@ impl KeyInputs {
             params: serde_json::json!({}),
             scene: None,
             inputs: BTreeMap::new(),
+            embedded: None,
         }
     }
     /// The key: BLAKE3 of the canonical JSON.
@@ -127,6 +132,7 @@ mod tests {
                 "cloud".to_owned(),
                 KeyInput::Artefact(ArtefactKey("ab".repeat(32))),
             )]),
+            embedded: None,
         }
     }
 

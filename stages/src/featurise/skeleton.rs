@@ -85,9 +85,9 @@ pub fn parse(text: &str) -> Result<Skeleton, String> {
     })
 }
 
-/// The shipped skeleton for `a`.
-pub fn builtin(a: Affordance) -> Skeleton {
-    let text = match a {
+/// The shipped JSON of `a`'s skeleton (`data/skeletons/<name>.json`, compiled in).
+fn shipped_text(a: Affordance) -> &'static str {
+    match a {
         Affordance::SittingRelaxing => {
             include_str!("../../../data/skeletons/sitting_relaxing.json")
         }
@@ -95,7 +95,31 @@ pub fn builtin(a: Affordance) -> Skeleton {
         Affordance::StandingWorking => {
             include_str!("../../../data/skeletons/standing_working.json")
         }
-    };
+    }
+}
+
+/// What the compiled-in skeletons of `affordances` contribute to a stage's cache key
+/// ([`pipeline::Stage::embedded`]): `{"skeletons": {name: BLAKE3 of the JSON file}}`, so an
+/// edited `data/skeletons/*.json` reruns the stages that place or draw skeletons.
+pub fn key_data(affordances: &[Affordance]) -> serde_json::Value {
+    let files: serde_json::Map<String, serde_json::Value> = affordances
+        .iter()
+        .map(|a| {
+            (
+                a.name().to_owned(),
+                blake3::hash(shipped_text(*a).as_bytes())
+                    .to_hex()
+                    .to_string()
+                    .into(),
+            )
+        })
+        .collect();
+    serde_json::json!({ "skeletons": files })
+}
+
+/// The shipped skeleton for `a`.
+pub fn builtin(a: Affordance) -> Skeleton {
+    let text = shipped_text(a);
     // The shipped files are checked by the tests below; a parse failure here is a packaging bug.
     parse(text).unwrap_or_else(|e| unreachable_skeleton(a, &e))
 }
@@ -108,6 +132,23 @@ fn unreachable_skeleton(a: Affordance, e: &str) -> Skeleton {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The key data hashes the files as they are in `data/skeletons/`, one entry per
+    /// affordance asked for, so an edited file changes the key of every stage that uses it.
+    #[test]
+    fn the_key_data_is_the_hash_of_each_shipped_file() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../data/skeletons");
+        let k = key_data(&Affordance::ALL);
+        let files = k["skeletons"].as_object().unwrap();
+        assert_eq!(files.len(), 3);
+        for a in Affordance::ALL {
+            let bytes = std::fs::read(dir.join(format!("{}.json", a.name()))).unwrap();
+            assert_eq!(files[a.name()], blake3::hash(&bytes).to_hex().to_string());
+        }
+        let one = key_data(&[Affordance::SittingWorking]);
+        assert_eq!(one["skeletons"].as_object().unwrap().len(), 1);
+        assert_ne!(one, k);
+    }
 
     #[test]
     fn shipped_skeletons_are_plausible() {

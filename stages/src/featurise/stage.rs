@@ -8,10 +8,10 @@
 //!
 //! | param | type | default | meaning |
 //! |---|---|---|---|
-//! | `affordances` | [name] | all three | which skeletons |
+//! | `affordances` | `[name]` | all three | which skeletons |
 //! | `theta_steps` | int ≥ 1 | `63` | headings |
 //! | `theta_step_rad` | float > 0 | `0.1` | heading step |
-//! | `z_levels` | [int] | `[-1, 0, 1]` | voxel steps around the torso height |
+//! | `z_levels` | `[int]` | `[-1, 0, 1]` | voxel steps around the torso height |
 //! | `xy_stride` | int ≥ 1 | `1` | every n-th voxel in x and y |
 //! | `lookup` | `nearest`/`trilinear` | `nearest` | DT sampling |
 //! | `normal_cube` | table or absent | 1 m cube, 0.1 m cells, x/y/z | normal features (`{}` for the paper's size) |
@@ -212,6 +212,10 @@ impl Stage for Featurise {
             "<affordance>/part-NNNNN.parquet shards",
         )];
         O
+    }
+    /// The compiled-in skeletons it places.
+    fn embedded(&self) -> Option<serde_json::Value> {
+        Some(super::skeleton::key_data(&self.params.affordances))
     }
     fn describe(&self) -> String {
         format!(

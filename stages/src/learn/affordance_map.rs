@@ -168,6 +168,12 @@ impl Stage for AffordanceMap {
         )];
         O
     }
+    /// The compiled-in skeletons it draws.
+    fn embedded(&self) -> Option<serde_json::Value> {
+        Some(crate::featurise::skeleton::key_data(
+            &crate::synth::room::Affordance::ALL,
+        ))
+    }
     fn describe(&self) -> String {
         format!("affordance map, NMS {} m", self.p.nms_radius_m)
     }

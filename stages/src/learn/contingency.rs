@@ -94,9 +94,9 @@ pub struct Tables {
     pub pos: Vec<f64>,
     /// Negatives' scores, descending.
     pub neg: Vec<f64>,
-    /// pos_prefix[a] = sum of the a highest positive scores.
+    /// `pos_prefix[a]` = sum of the a highest positive scores.
     pub pos_prefix: Vec<f64>,
-    /// neg_prefix[b] = sum of the b highest negative scores.
+    /// `neg_prefix[b]` = sum of the b highest negative scores.
     pub neg_prefix: Vec<f64>,
     /// Negatives in all (≥ `neg.len()` when only the top negatives are kept).
     pub n_neg: usize,

@@ -205,6 +205,12 @@ impl Stage for Report {
         )];
         O
     }
+    /// The compiled-in skeletons it draws.
+    fn embedded(&self) -> Option<serde_json::Value> {
+        Some(crate::featurise::skeleton::key_data(
+            &crate::synth::room::Affordance::ALL,
+        ))
+    }
     fn describe(&self) -> String {
         "report: tables, PR curves, room plans".into()
     }

@@ -7,7 +7,7 @@
 //! |---|---|---|---|
 //! | `rooms` | int 1..=1000 | — | number of rooms |
 //! | `seed` | int | `0` | everything follows from it |
-//! | `room_kinds` | [kind] | all four | `office`, `living_room`, `kitchen`, `mixed`, cycled |
+//! | `room_kinds` | `[kind]` | all four | `office`, `living_room`, `kitchen`, `mixed`, cycled |
 //! | `room_size_m` | [min, max] | `[3.0, 10.0]` | side lengths, metres (3 ≤ min ≤ max ≤ 10) |
 //! | `camera` | table | Xtion-like | see [`camera::CameraParams`] |
 //! | `compression` | `zstd`/`lz4`/`none` | `zstd` | MCAP chunk compression |

@@ -210,20 +210,7 @@ impl Grid {
         ];
         let batch = RecordBatch::try_new(schema.clone(), cols)
             .map_err(|e| StageError::Failed(e.to_string()))?;
-        let f = File::create(path).map_err(|e| StageError::io("create", path, e))?;
-        // A full disk or a file-size limit surfaces here: name the file.
-        let failed = |e: arrow::error::ArrowError| match e {
-            arrow::error::ArrowError::IoError(_, io) => StageError::io("write", path, io),
-            other => StageError::Failed(format!("writing {}: {other}", path.display())),
-        };
-        let mut w = FileWriter::try_new(f, &schema).map_err(failed)?;
-        w.write(&batch).map_err(failed)?;
-        w.finish().map_err(failed)?;
-        w.into_inner()
-            .map_err(failed)?
-            .sync_all()
-            .map_err(|e| StageError::io("write", path, e))?;
-        Ok(())
+        write_ipc(path, &schema, &batch)
     }
     /// Read `grid.arrow`.
     ///
@@ -231,15 +218,8 @@ impl Grid {
     /// If the file is missing or not a grid of this format.
     pub fn read(path: &Path) -> Result<Self, StageError> {
         let bad = |m: String| StageError::invalid_input(path, m);
-        let f = File::open(path).map_err(|e| StageError::io("open", path, e))?;
-        let r =
-            FileReader::try_new(f, None).map_err(|e| bad(format!("not an Arrow IPC file: {e}")))?;
-        let schema = r.schema();
-        let meta_s = schema
-            .metadata()
-            .get("affmap.grid")
-            .ok_or_else(|| bad("no affmap.grid metadata".into()))?;
-        let meta: GridMeta = serde_json::from_str(meta_s)
+        let (r, meta_s) = open_ipc(path, "affmap.grid")?;
+        let meta: GridMeta = serde_json::from_str(&meta_s)
             .map_err(|e| bad(format!("bad affmap.grid metadata: {e}")))?;
         if meta.format_version != GRID_FORMAT {
             return Err(bad(format!(
@@ -316,6 +296,48 @@ impl Grid {
         let m = &self.meta.aligned_from_map;
         Matrix4::from_fn(|r, c| m[r][c])
     }
+}
+
+/// Write one record batch as an Arrow IPC file, synced to disk; a full disk or a file-size
+/// limit is an error naming the file.
+///
+/// # Errors
+/// On I/O failure.
+pub(crate) fn write_ipc(
+    path: &Path,
+    schema: &Arc<Schema>,
+    batch: &RecordBatch,
+) -> Result<(), StageError> {
+    let f = File::create(path).map_err(|e| StageError::io("create", path, e))?;
+    let failed = |e: arrow::error::ArrowError| match e {
+        arrow::error::ArrowError::IoError(_, io) => StageError::io("write", path, io),
+        other => StageError::Failed(format!("writing {}: {other}", path.display())),
+    };
+    let mut w = FileWriter::try_new(f, schema).map_err(failed)?;
+    w.write(batch).map_err(failed)?;
+    w.finish().map_err(failed)?;
+    w.into_inner()
+        .map_err(failed)?
+        .sync_all()
+        .map_err(|e| StageError::io("write", path, e))
+}
+
+/// Open an Arrow IPC file: its reader and the schema metadata under `key` (affmap's JSON
+/// self-description).
+///
+/// # Errors
+/// If the file is missing, not Arrow IPC, or has no `key` metadata, naming the file.
+pub(crate) fn open_ipc(path: &Path, key: &str) -> Result<(FileReader<File>, String), StageError> {
+    let bad = |m: String| StageError::invalid_input(path, m);
+    let f = File::open(path).map_err(|e| StageError::io("open", path, e))?;
+    let r = FileReader::try_new(f, None).map_err(|e| bad(format!("not an Arrow IPC file: {e}")))?;
+    let meta = r
+        .schema()
+        .metadata()
+        .get(key)
+        .cloned()
+        .ok_or_else(|| bad(format!("no {key} metadata")))?;
+    Ok((r, meta))
 }
 
 #[cfg(test)]

@@ -19,14 +19,11 @@
 //! metadata `affmap.points` is JSON: format version, voxel size, origin, dims, `merge_m`,
 //! the points kept and dropped.
 
-use std::fs::File;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use arrow::array::{Array, ArrayRef, Float32Array, RecordBatch, UInt32Array};
 use arrow::datatypes::{DataType, Field, Schema};
-use arrow::ipc::reader::FileReader;
-use arrow::ipc::writer::FileWriter;
 use serde::{Deserialize, Serialize};
 
 use pipeline::StageError;
@@ -201,19 +198,7 @@ impl CellPoints {
         cols.push(Arc::new(UInt32Array::from(self.weight.clone())));
         let batch = RecordBatch::try_new(schema.clone(), cols)
             .map_err(|e| StageError::Failed(e.to_string()))?;
-        let f = File::create(path).map_err(|e| StageError::io("create", path, e))?;
-        let failed = |e: arrow::error::ArrowError| match e {
-            arrow::error::ArrowError::IoError(_, io) => StageError::io("write", path, io),
-            other => StageError::Failed(format!("writing {}: {other}", path.display())),
-        };
-        let mut w = FileWriter::try_new(f, &schema).map_err(failed)?;
-        w.write(&batch).map_err(failed)?;
-        w.finish().map_err(failed)?;
-        w.into_inner()
-            .map_err(failed)?
-            .sync_all()
-            .map_err(|e| StageError::io("write", path, e))?;
-        Ok(())
+        super::grid::write_ipc(path, &schema, &batch)
     }
 
     /// Read `points.arrow`.
@@ -222,16 +207,9 @@ impl CellPoints {
     /// If the file is missing, of another format, or its voxels are out of order or range.
     pub fn read(path: &Path) -> Result<Self, StageError> {
         let bad = |m: String| StageError::invalid_input(path, m);
-        let f = File::open(path).map_err(|e| StageError::io("open", path, e))?;
-        let r =
-            FileReader::try_new(f, None).map_err(|e| bad(format!("not an Arrow IPC file: {e}")))?;
-        let meta: PointsMeta = serde_json::from_str(
-            r.schema()
-                .metadata()
-                .get("affmap.points")
-                .ok_or_else(|| bad("no affmap.points metadata".into()))?,
-        )
-        .map_err(|e| bad(format!("bad affmap.points metadata: {e}")))?;
+        let (r, meta) = super::grid::open_ipc(path, "affmap.points")?;
+        let meta: PointsMeta = serde_json::from_str(&meta)
+            .map_err(|e| bad(format!("bad affmap.points metadata: {e}")))?;
         if meta.format_version != POINTS_FORMAT {
             return Err(bad(format!(
                 "points format {} (this affmap reads {POINTS_FORMAT}); rerun voxelise",

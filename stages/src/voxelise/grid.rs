@@ -242,33 +242,11 @@ impl Grid {
         let mut nz = vec![];
         for b in r {
             let b = b.map_err(|e| bad(e.to_string()))?;
-            let col = |n: &str| {
-                b.column_by_name(n)
-                    .ok_or_else(|| bad(format!("no column {n:?}")))
-            };
-            let u = |n: &str| -> Result<Vec<u32>, StageError> {
-                Ok(col(n)?
-                    .as_any()
-                    .downcast_ref::<UInt32Array>()
-                    .ok_or_else(|| bad(format!("{n}: wrong type")))?
-                    .values()
-                    .to_vec())
-            };
-            let bo = |n: &str| -> Result<Vec<bool>, StageError> {
-                let a = col(n)?
-                    .as_any()
-                    .downcast_ref::<BooleanArray>()
-                    .ok_or_else(|| bad(format!("{n}: wrong type")))?
-                    .clone();
-                Ok((0..a.len()).map(|i| a.value(i)).collect())
-            };
-            let fl = |n: &str| -> Result<Vec<f32>, StageError> {
-                Ok(col(n)?
-                    .as_any()
-                    .downcast_ref::<Float32Array>()
-                    .ok_or_else(|| bad(format!("{n}: wrong type")))?
-                    .values()
-                    .to_vec())
+            let u = |n: &str| typed::<UInt32Array>(&b, n, path).map(|a| a.values().to_vec());
+            let fl = |n: &str| typed::<Float32Array>(&b, n, path).map(|a| a.values().to_vec());
+            let bo = |n: &str| {
+                typed::<BooleanArray>(&b, n, path)
+                    .map(|a| (0..a.len()).map(|i| a.value(i)).collect::<Vec<_>>())
             };
             g.count.extend(u("count")?);
             g.occupied.extend(bo("occupied")?);
@@ -320,6 +298,23 @@ pub(crate) fn write_ipc(
         .map_err(failed)?
         .sync_all()
         .map_err(|e| StageError::io("write", path, e))
+}
+
+/// Column `name` of a batch read from `path`, as Arrow array type `A`; a missing column or
+/// another type is an error naming the file and the column.
+///
+/// # Errors
+/// As above.
+pub(crate) fn typed<'b, A: Array + 'static>(
+    b: &'b RecordBatch,
+    name: &str,
+    path: &Path,
+) -> Result<&'b A, StageError> {
+    b.column_by_name(name)
+        .ok_or_else(|| StageError::invalid_input(path, format!("no column {name:?}")))?
+        .as_any()
+        .downcast_ref::<A>()
+        .ok_or_else(|| StageError::invalid_input(path, format!("{name}: wrong type")))
 }
 
 /// Open an Arrow IPC file: its reader and the schema metadata under `key` (affmap's JSON

@@ -696,14 +696,17 @@ pub fn voxelise_with_points(
     }
     let mut count = vec![0u32; total];
     let mut nsum = vec![[0f64; 3]; total];
-    let idx = |q: &[f64; 3]| -> usize {
-        let i: Vec<usize> = (0..3)
-            .map(|a| (((q[a] - origin[a]) / v).floor().max(0.0) as usize).min(dims[a] - 1))
-            .collect();
-        (i[0] * dims[1] + i[1]) * dims[2] + i[2]
-    };
-    for (q, n) in pts.iter().zip(&normals) {
-        let k = idx(q);
+    // Each point's voxel, once (the counts, the normal sums and the point index use it).
+    let vox: Vec<u32> = pts
+        .iter()
+        .map(|q| {
+            let i = [0, 1, 2]
+                .map(|a| (((q[a] - origin[a]) / v).floor().max(0.0) as usize).min(dims[a] - 1));
+            ((i[0] * dims[1] + i[1]) * dims[2] + i[2]) as u32
+        })
+        .collect();
+    for (&k, n) in vox.iter().zip(&normals) {
+        let k = k as usize;
         count[k] += 1;
         for a in 0..3 {
             nsum[k][a] += n[a];
@@ -715,7 +718,7 @@ pub fn voxelise_with_points(
             &pts,
             &normals,
             &|i| {
-                let k = idx(&pts[i]);
+                let k = vox[i] as usize;
                 occupied_pts[k].then_some(k)
             },
             v,

@@ -22,11 +22,13 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use arrow::array::{Array, ArrayRef, Float32Array, RecordBatch, UInt32Array};
+use arrow::array::{ArrayRef, Float32Array, RecordBatch, UInt32Array};
 use arrow::datatypes::{DataType, Field, Schema};
 use serde::{Deserialize, Serialize};
 
 use pipeline::StageError;
+
+use super::grid::{open_ipc, typed, write_ipc};
 
 /// Format version of `points.arrow`.
 pub const POINTS_FORMAT: u32 = 1;
@@ -198,7 +200,7 @@ impl CellPoints {
         cols.push(Arc::new(UInt32Array::from(self.weight.clone())));
         let batch = RecordBatch::try_new(schema.clone(), cols)
             .map_err(|e| StageError::Failed(e.to_string()))?;
-        super::grid::write_ipc(path, &schema, &batch)
+        write_ipc(path, &schema, &batch)
     }
 
     /// Read `points.arrow`.
@@ -207,7 +209,7 @@ impl CellPoints {
     /// If the file is missing, of another format, or its voxels are out of order or range.
     pub fn read(path: &Path) -> Result<Self, StageError> {
         let bad = |m: String| StageError::invalid_input(path, m);
-        let (r, meta) = super::grid::open_ipc(path, "affmap.points")?;
+        let (r, meta) = open_ipc(path, "affmap.points")?;
         let meta: PointsMeta = serde_json::from_str(&meta)
             .map_err(|e| bad(format!("bad affmap.points metadata: {e}")))?;
         if meta.format_version != POINTS_FORMAT {
@@ -220,30 +222,14 @@ impl CellPoints {
         let (mut vox, mut cols, mut weight) = (Vec::new(), vec![Vec::new(); 6], Vec::new());
         for b in r {
             let b = b.map_err(|e| bad(e.to_string()))?;
-            let col = |n: &str| {
-                b.column_by_name(n)
-                    .ok_or_else(|| bad(format!("no column {n:?}")))
-            };
-            let u = |n: &str| -> Result<Vec<u32>, StageError> {
-                Ok(col(n)?
-                    .as_any()
-                    .downcast_ref::<UInt32Array>()
-                    .ok_or_else(|| bad(format!("{n}: wrong type")))?
-                    .values()
-                    .to_vec())
-            };
+            let u = |n: &str| typed::<UInt32Array>(&b, n, path).map(|a| a.values().to_vec());
             vox.extend(u("voxel")?);
             weight.extend(u("points")?);
             for (c, n) in cols
                 .iter_mut()
                 .zip(["x_m", "y_m", "z_m", "normal_x", "normal_y", "normal_z"])
             {
-                let a = col(n)?;
-                let a = a
-                    .as_any()
-                    .downcast_ref::<Float32Array>()
-                    .ok_or_else(|| bad(format!("{n}: wrong type")))?;
-                c.extend(a.values().iter().copied());
+                c.extend(typed::<Float32Array>(&b, n, path)?.values().iter().copied());
             }
         }
         let mut start = vec![0u32; total + 1];

@@ -9,7 +9,10 @@
 //! cell's centre against the paper's mean of the points inside each cell, same poses.
 //!
 //! `cargo bench -p affmap-stages --bench featurise` (needs ~6 GB of free disk in the temp dir).
-//! `AFFMAP_BENCH_SECTIONS=sources` runs only the normal-source comparison.
+//! `AFFMAP_BENCH_SECTIONS=grid`, `sweep` or `sources` (comma-separated) runs only those
+//! sections: `sweep` is the whole paper-settings sweep of the scanned office with each normal
+//! source, every skeleton, Parquet included (the figure `configs/paper.toml` pays per room);
+//! `AFFMAP_BENCH_SOURCE=voxel_centre` or `cell_points` sweeps with that source only.
 #![allow(clippy::unwrap_used, clippy::print_stdout, missing_docs)]
 
 use std::time::Instant;
@@ -61,18 +64,81 @@ fn room_grid() -> Grid {
 
 fn main() {
     let sections = std::env::var("AFFMAP_BENCH_SECTIONS").unwrap_or_else(|_| "all".into());
-    if sections != "sources" {
+    let on = |name: &str| sections == "all" || sections.split(',').any(|s| s.trim() == name);
+    if on("grid") {
         grid_sections();
     }
-    normal_sources();
+    if on("sources") || on("sweep") {
+        let (cloud, _dir) = scanned_office();
+        if on("sweep") {
+            sweeps(&cloud);
+        }
+        if on("sources") {
+            normal_sources(&cloud);
+        }
+    }
 }
 
-/// One scanned 10 m office: ingest, voxelise with points, featurise with each normal source.
-fn normal_sources() {
-    use rayon::prelude::*;
-    use stages::featurise::features::{CellNormals, Lookup, NormalCube, pose_features};
-    use stages::ingest_mcap::{IngestMcapParams, ingest_file};
+/// The whole paper-settings sweep of the scanned office, as `configs/paper.toml` runs it
+/// (voxelise with 2 cm merged points, then featurise with each normal source), every skeleton.
+fn sweeps(cloud: &stages::cloud::SceneCloud) {
+    use stages::featurise::stage::featurise_skeleton_with;
     use stages::voxelise::{PointNormalsParams, VoxeliseParams, voxelise_with_points};
+    let vp = VoxeliseParams {
+        point_normals: Some(PointNormalsParams { merge_m: 0.02 }),
+        ..VoxeliseParams::default()
+    };
+    let (grid, pts) = voxelise_with_points(cloud, &vp).unwrap();
+    let pts = pts.unwrap();
+    let threads = rayon::current_num_threads();
+    let only = std::env::var("AFFMAP_BENCH_SOURCE").ok();
+    for source in ["voxel_centre", "cell_points"] {
+        if only.as_deref().is_some_and(|o| o != source) {
+            continue;
+        }
+        let p: FeaturiseParams = serde_json::from_value(serde_json::json!({
+            "normal_cube": { "size_m": 1.0, "cell_m": 0.1, "components": [0, 1, 2], "source": source }
+        }))
+        .unwrap();
+        for a in Affordance::ALL {
+            let s = builtin(a);
+            let dir = tempfile::tempdir().unwrap();
+            let t0 = Instant::now();
+            let r =
+                featurise_skeleton_with(&grid, Some(&pts), &s, "office", &p, dir.path(), &|_| {})
+                    .unwrap();
+            let secs = t0.elapsed().as_secs_f64();
+            let f = std::fs::File::open(dir.path().join("part-00000.parquet")).unwrap();
+            let meta = parquet::file::reader::SerializedFileReader::new(f).unwrap();
+            let kv = parquet::file::reader::FileReader::metadata(&meta)
+                .file_metadata()
+                .key_value_metadata()
+                .unwrap()
+                .iter()
+                .find(|k| k.key == "affmap.bytes_per_pose")
+                .and_then(|k| k.value.clone())
+                .unwrap();
+            let bpp: serde_json::Value = serde_json::from_str(&kv).unwrap();
+            println!(
+                "sweep, scanned 10 m office, paper settings, {source}, {}: {} poses in {secs:.1} s \
+                 = {:.0} k poses/s ({:.1} µs/pose/core, Parquet included); {:.0} normal values \
+                 stored per pose of 3000; {:.1} B/pose on disk; peak RSS {:.0} MB; {threads} threads",
+                a.name(),
+                r.poses,
+                r.poses as f64 / secs / 1e3,
+                secs * threads as f64 / r.poses as f64 * 1e6,
+                bpp["normal_values_stored"].as_f64().unwrap(),
+                r.bytes as f64 / r.poses as f64,
+                peak_rss_mb()
+            );
+        }
+    }
+}
+
+/// One synthetic 10 m office, scanned and ingested as the paper pipeline does; the temp dir
+/// that holds its files.
+fn scanned_office() -> (stages::cloud::SceneCloud, tempfile::TempDir) {
+    use stages::ingest_mcap::{IngestMcapParams, ingest_file};
     let dir = tempfile::tempdir().unwrap();
     let sub = |n: &str| {
         let d = dir.path().join(n);
@@ -97,12 +163,20 @@ fn normal_sources() {
         |_| {},
     )
     .unwrap();
+    (cloud, dir)
+}
+
+/// The two normal sources on a sample of the scanned office's poses, per pose (no Parquet).
+fn normal_sources(cloud: &stages::cloud::SceneCloud) {
+    use rayon::prelude::*;
+    use stages::featurise::features::{CellNormals, Lookup, NormalCube, pose_features};
+    use stages::voxelise::{PointNormalsParams, VoxeliseParams, voxelise_with_points};
     let t0 = Instant::now();
     let vp = VoxeliseParams {
         point_normals: Some(PointNormalsParams::default()),
         ..VoxeliseParams::default()
     };
-    let (grid, exact) = voxelise_with_points(&cloud, &vp).unwrap();
+    let (grid, exact) = voxelise_with_points(cloud, &vp).unwrap();
     let exact = exact.unwrap();
     println!(
         "voxelise with point normals: {} points, {} kept, {:.1} s",
@@ -178,7 +252,7 @@ fn normal_sources() {
             point_normals: Some(PointNormalsParams { merge_m: merge }),
             ..VoxeliseParams::default()
         };
-        let (_, merged) = voxelise_with_points(&cloud, &vp).unwrap();
+        let (_, merged) = voxelise_with_points(cloud, &vp).unwrap();
         let merged = merged.unwrap();
         let (m, secs) = sample(Some(&merged));
         println!(

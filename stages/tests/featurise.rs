@@ -4,9 +4,7 @@
 
 use std::path::Path;
 
-use arrow::array::{
-    Array, FixedSizeListArray, Float32Array, Int8Array, UInt8Array, UInt16Array, UInt32Array,
-};
+use arrow::array::{Array, Float32Array, Int8Array, UInt8Array, UInt16Array, UInt32Array};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use stages::featurise::features::{Lookup, NormalCube, pose_features};
 use stages::featurise::skeleton::builtin;
@@ -14,6 +12,36 @@ use stages::featurise::stage::{FeaturiseParams, featurise_skeleton, pose_cells};
 use stages::ingest_mcap::{IngestMcapParams, ingest_file};
 use stages::synth::room::Affordance;
 use stages::voxelise::{VoxeliseParams, voxelise};
+
+/// Row `i`'s normal values, dense (zeros where the sparse columns store none), checking the
+/// positions ascend and the two lists pair up.
+fn dense_normals(batch: &arrow::array::RecordBatch, i: usize, width: usize) -> Vec<i8> {
+    use arrow::array::AsArray;
+    use arrow::datatypes::{Int8Type, UInt16Type};
+    let idx = batch
+        .column_by_name("normal_index")
+        .unwrap()
+        .as_list::<i32>();
+    let val = batch
+        .column_by_name("normal_value")
+        .unwrap()
+        .as_list::<i32>();
+    let (iv, vv) = (idx.value(i), val.value(i));
+    let (iv, vv) = (
+        iv.as_primitive::<UInt16Type>(),
+        vv.as_primitive::<Int8Type>(),
+    );
+    assert_eq!(iv.len(), vv.len());
+    let mut out = vec![0i8; width];
+    let mut last = None;
+    for (j, v) in iv.values().iter().zip(vv.values()) {
+        assert!(last < Some(*j), "positions ascend");
+        assert_ne!(*v, 0, "zeros are left out");
+        last = Some(*j);
+        out[*j as usize] = *v;
+    }
+    out
+}
 
 fn office_grid() -> stages::voxelise::grid::Grid {
     let p = Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -76,11 +104,6 @@ fn shards_hold_every_pose_once_and_match_the_reference() {
         let it = it.as_any().downcast_ref::<UInt16Array>().unwrap();
         let iz = col("iz");
         let iz = iz.as_any().downcast_ref::<Int8Array>().unwrap();
-        let normals = col("normals");
-        let normals = normals
-            .as_any()
-            .downcast_ref::<FixedSizeListArray>()
-            .unwrap();
         for i in (0..batch.num_rows()).step_by(37) {
             assert!(seen.insert((ix.value(i), iy.value(i), iz.value(i), it.value(i))));
             let pose = [
@@ -107,11 +130,9 @@ fn shards_hold_every_pose_once_and_match_the_reference() {
                 let c = c.as_any().downcast_ref::<UInt8Array>().unwrap();
                 assert_eq!(f32::from(c.value(i)), f[15 + j], "coll_{name}");
             }
-            let nv = normals.value(i);
-            let nv = nv.as_any().downcast_ref::<Int8Array>().unwrap();
-            assert_eq!(nv.len(), 81);
+            let nv = dense_normals(&batch, i, 81);
             for k in 0..81 {
-                assert!((f32::from(nv.value(k)) / 127.0 - f[30 + k]).abs() <= 0.5 / 127.0 + 1e-6);
+                assert!((f32::from(nv[k]) / 127.0 - f[30 + k]).abs() <= 0.5 / 127.0 + 1e-6);
             }
         }
         rows += batch.num_rows();
@@ -192,11 +213,6 @@ fn cell_point_normals_match_a_brute_force_mean_over_every_point() {
         let iy = iy.as_any().downcast_ref::<UInt32Array>().unwrap();
         let iz = iz.as_any().downcast_ref::<Int8Array>().unwrap();
         let it = it.as_any().downcast_ref::<UInt16Array>().unwrap();
-        let normals = col("normals");
-        let normals = normals
-            .as_any()
-            .downcast_ref::<FixedSizeListArray>()
-            .unwrap();
         for i in (0..batch.num_rows()).step_by(7) {
             // The pose as the stage computes it, from the grid indices.
             let o = grid.meta.origin_m;
@@ -229,9 +245,7 @@ fn cell_point_normals_match_a_brute_force_mean_over_every_point() {
                     count[c] += 1.0;
                 }
             }
-            let nv = normals.value(i);
-            let nv = nv.as_any().downcast_ref::<Int8Array>().unwrap();
-            assert_eq!(nv.len(), 3000);
+            let nv = dense_normals(&batch, i, 3000);
             for c in 0..1000 {
                 let expect = if count[c] > 0.0 {
                     rot * (sum[c] / count[c])
@@ -239,7 +253,7 @@ fn cell_point_normals_match_a_brute_force_mean_over_every_point() {
                     Vector3::zeros()
                 };
                 for a in 0..3 {
-                    let got = f64::from(nv.value(3 * c + a)) / 127.0;
+                    let got = f64::from(nv[3 * c + a]) / 127.0;
                     assert!(
                         (got - expect[a]).abs() <= 0.5 / 127.0 + 1e-6,
                         "pose {pose:?} cell {c} axis {a}: {got} vs {}",

@@ -24,6 +24,23 @@ def main() -> int:
             if n != want["rows"] or c != want["columns"]:
                 print(f"{path}: {reader} reads {n} rows, columns {c}; expected {want}")
                 return 1
+        # List columns (the features' sparse normals): the same number of elements and the
+        # same sum of values in every reader.
+        for c in cols:
+            if not str(plf.schema[c]).startswith("List"):
+                continue
+            got = {
+                "pandas": (int(pdf[c].map(len).sum()), int(pdf[c].map(lambda a: int(a.astype("int64").sum())).sum())),
+                "polars": (int(plf[c].list.len().sum()), int(plf[c].explode().cast(pl.Int64).sum())),
+                "duckdb": tuple(int(x or 0) for x in con.execute(
+                    f'SELECT sum(len("{c}")), sum(list_sum("{c}")::BIGINT) FROM read_parquet(\'{path}\')').fetchone()),
+            }
+            if len(set(got.values())) != 1:
+                print(f"{path}: readers disagree on list column {c}: {got}")
+                return 1
+            if want.get("list_elements", {}).get(c) not in (None, got["duckdb"][0]):
+                print(f"{path}: list column {c} holds {got['duckdb'][0]} elements; expected {want['list_elements'][c]}")
+                return 1
         # Values agree between readers (first numeric column).
         num = [c for c in pdf.columns if pdf[c].dtype.kind == "f"]
         if num and abs(float(pdf[num[0]].sum()) - float(plf[num[0]].sum())) > 1e-6 * max(1.0, abs(float(pdf[num[0]].sum()))):

@@ -71,11 +71,33 @@ fn ci_tiny_runs_caches_and_its_parquet_is_readable() {
                 .unwrap(),
         )
         .join("sitting_working/part-00000.parquet");
+    // The shard's sparse normals: the readers must see as many list elements as arrow does.
+    let mut shard_expect = rows(&shard);
+    let mut elements = 0usize;
+    for batch in parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(
+        std::fs::File::open(&shard).unwrap(),
+    )
+    .unwrap()
+    .build()
+    .unwrap()
+    {
+        use arrow::array::AsArray;
+        let batch = batch.unwrap();
+        elements += batch
+            .column_by_name("normal_index")
+            .unwrap()
+            .as_list::<i32>()
+            .values()
+            .len();
+    }
+    assert!(elements > 0);
+    shard_expect["list_elements"] =
+        serde_json::json!({"normal_index": elements, "normal_value": elements});
     let expect = serde_json::json!({
         labels.to_str().unwrap(): rows(&labels),
         objects.to_str().unwrap(): rows(&objects),
         cloud.to_str().unwrap(): rows(&cloud),
-        shard.to_str().unwrap(): rows(&shard),
+        shard.to_str().unwrap(): shard_expect,
     });
     assert_eq!(
         expect[cloud.to_str().unwrap()]["columns"],

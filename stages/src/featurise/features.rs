@@ -213,6 +213,227 @@ fn push_local(cube: &NormalCube, n: [f64; 3], sn: f64, cs: f64, out: &mut Vec<f3
     }
 }
 
+/// A normal component as the shards store it: round(v × 127), clamped to −127..=127.
+#[inline]
+pub fn quantise(v: f32) -> i8 {
+    (v * 127.0).round().clamp(-127.0, 127.0) as i8
+}
+
+/// One or more poses' normal features, sparse: the non-zero int8 values (see [`quantise`])
+/// and their positions in the cube's value order ([`feature_names`] after the 30 joint
+/// features), ascending within a pose.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct SparseNormals {
+    /// Positions in the cube's value order.
+    pub index: Vec<u16>,
+    /// Their values.
+    pub value: Vec<i8>,
+}
+
+impl SparseNormals {
+    /// Values stored.
+    pub fn len(&self) -> usize {
+        self.index.len()
+    }
+    /// Whether none is stored.
+    pub fn is_empty(&self) -> bool {
+        self.index.is_empty()
+    }
+    /// Empty both vectors.
+    pub fn clear(&mut self) {
+        self.index.clear();
+        self.value.clear();
+    }
+    /// The cell at `base` (its first value's position) holding grid-frame normal `n`, rotated
+    /// into the skeleton frame (R_z(−θ)): its kept components that quantise to non-zero.
+    #[inline]
+    fn push_cell(&mut self, cube: &NormalCube, n: [f64; 3], sn: f64, cs: f64, base: usize) {
+        let local = [cs * n[0] + sn * n[1], -sn * n[0] + cs * n[1], n[2]];
+        for (q, &k) in cube.components.iter().enumerate() {
+            let v = quantise(local[k] as f32);
+            if v != 0 {
+                self.index.push((base + q) as u16);
+                self.value.push(v);
+            }
+        }
+    }
+}
+
+/// The most values per pose the sparse positions (uint16) can address.
+pub const MAX_CUBE_VALUES: usize = 1 << 16;
+
+/// The voxel-centre sampler of a whole sweep, with the cube's geometry worked out once: poses
+/// stand at voxel-column centres, so for each heading the voxel offset of every cell's centre
+/// from the pose's column is the same everywhere in the room, and for each z level so is the
+/// voxel layer of every cell's centre; and each voxel's normal, rotated into the skeleton
+/// frame and quantised, is the same for every pose at one heading. Per pose it is then n³
+/// table reads, no trigonometry, division or rounding; [`pose_features`] (the per-pose definition) gives the same
+/// values except where a cell's centre lies exactly on a voxel face (to rounding), where the
+/// table puts it in the upper voxel ([lo, hi) as everywhere else) while the per-pose
+/// arithmetic goes either way, depending on the column's rounding.
+#[derive(Debug, Clone)]
+pub struct CubeTables {
+    n: usize,
+    ncomp: usize,
+    /// Per heading: (sin θ, cos θ).
+    rot: Vec<(f64, f64)>,
+    /// Per heading, per cube column (i, j): the voxel offset (dx, dy) of its cells' centres.
+    xy: Vec<[i64; 2]>,
+    /// Per z level, per cube layer k: the voxel layer of its cells' centres.
+    z: Vec<i64>,
+    /// Per voxel: its index among the voxels with a normal, or `u32::MAX`.
+    surface: Vec<u32>,
+    /// Per heading, per voxel with a normal: the kept components of that normal in the
+    /// skeleton frame, quantised ([`quantise`]).
+    rotated: Vec<[i8; 3]>,
+    /// Per z level: the cube layers inside the grid, as (k, voxel layer).
+    layers: Vec<Vec<(usize, usize)>>,
+    /// Per z level, per voxel column: whether any of those layers has a normal there.
+    busy: Vec<Vec<bool>>,
+}
+
+impl CubeTables {
+    /// Tables for skeleton `s` at headings `thetas` (rad) and pose heights `zs` (m), on
+    /// `grid`.
+    pub fn new(grid: &Grid, s: &Skeleton, cube: &NormalCube, thetas: &[f64], zs: &[f64]) -> Self {
+        let n = cube.cells();
+        let centres = cube.cell_centres();
+        let v = grid.meta.voxel_size_m;
+        let o = grid.meta.origin_m;
+        let torso = s.joints[2];
+        let rot: Vec<(f64, f64)> = thetas.iter().map(|t| t.sin_cos()).collect();
+        let mut xy = Vec::with_capacity(thetas.len() * n * n);
+        for &(sn, cs) in &rot {
+            for i in 0..n {
+                for j in 0..n {
+                    let c = centres[(i * n + j) * n];
+                    // The pose sits at its column's centre, (i + 0.5) voxels from the origin.
+                    let rx = (cs * torso[0] - sn * torso[1] + cs * c[0] - sn * c[1]) / v;
+                    let ry = (sn * torso[0] + cs * torso[1] + sn * c[0] + cs * c[1]) / v;
+                    xy.push([(0.5 + rx).floor() as i64, (0.5 + ry).floor() as i64]);
+                }
+            }
+        }
+        let mut z = Vec::with_capacity(zs.len() * n);
+        for &pz in zs {
+            for c in centres.iter().take(n) {
+                // As `place` and `pose_features` compute it.
+                let w = (pz + torso[2]) + c[2];
+                z.push(((w - o[2]) / v).floor() as i64);
+            }
+        }
+        let mut surface = vec![u32::MAX; grid.normal.len()];
+        let mut normals = Vec::new();
+        for (k, nv) in grid.normal.iter().enumerate() {
+            if *nv != [0.0; 3] {
+                surface[k] = normals.len() as u32;
+                normals.push(nv.map(f64::from));
+            }
+        }
+        let mut rotated = Vec::with_capacity(rot.len() * normals.len());
+        for &(sn, cs) in &rot {
+            for nv in &normals {
+                let local = [cs * nv[0] + sn * nv[1], -sn * nv[0] + cs * nv[1], nv[2]];
+                let mut q = [0i8; 3];
+                for (o, &k) in q.iter_mut().zip(&cube.components) {
+                    *o = quantise(local[k] as f32);
+                }
+                rotated.push(q);
+            }
+        }
+        let nz = grid.meta.dims[2];
+        let layers: Vec<Vec<(usize, usize)>> = z
+            .chunks(n.max(1))
+            .map(|zs| {
+                zs.iter()
+                    .enumerate()
+                    .filter(|(_, gz)| (0..nz as i64).contains(gz))
+                    .map(|(k, gz)| (k, *gz as usize))
+                    .collect()
+            })
+            .collect();
+        let busy = layers
+            .iter()
+            .map(|ls| {
+                surface
+                    .chunks(nz.max(1))
+                    .map(|col| ls.iter().any(|(_, gz)| col[*gz] != u32::MAX))
+                    .collect()
+            })
+            .collect();
+        Self {
+            n,
+            ncomp: cube.components.len(),
+            rot,
+            xy,
+            z,
+            surface,
+            rotated,
+            layers,
+            busy,
+        }
+    }
+
+    /// Bytes the tables hold (most of it the rotated normals: 3 per heading and surface voxel).
+    pub fn bytes(&self) -> usize {
+        self.xy.len() * 16
+            + self.z.len() * 8
+            + self.surface.len() * 4
+            + self.rotated.len() * 3
+            + self.busy.iter().map(Vec::len).sum::<usize>()
+    }
+
+    /// The normal features of the pose at voxel column (ix, iy), z level `li` and heading
+    /// `ti` (indices into the tables' heights and headings), appended to `out`.
+    pub fn voxel_centre(
+        &self,
+        grid: &Grid,
+        [ix, iy]: [u32; 2],
+        li: usize,
+        ti: usize,
+        out: &mut SparseNormals,
+    ) {
+        let n = self.n;
+        let nsurf = self.rotated.len() / self.rot.len().max(1);
+        let rotated = &self.rotated[ti * nsurf..(ti + 1) * nsurf];
+        let [nx, ny, nz] = grid.meta.dims.map(|d| d as i64);
+        let (layers, busy) = (&self.layers[li], &self.busy[li]);
+        for i in 0..n {
+            for j in 0..n {
+                let [dx, dy] = self.xy[(ti * n + i) * n + j];
+                let (gx, gy) = (i64::from(ix) + dx, i64::from(iy) + dy);
+                if gx < 0 || gx >= nx || gy < 0 || gy >= ny {
+                    continue;
+                }
+                let c = (gx * ny + gy) as usize;
+                if !busy[c] {
+                    continue;
+                }
+                let column = &self.surface[c * nz as usize..(c + 1) * nz as usize];
+                for &(k, gz) in layers {
+                    let id = column[gz];
+                    if id == u32::MAX {
+                        continue;
+                    }
+                    let q = rotated[id as usize];
+                    let base = ((i * n + j) * n + k) * self.ncomp;
+                    for (c, &v) in q[..self.ncomp].iter().enumerate() {
+                        if v != 0 {
+                            out.index.push((base + c) as u16);
+                            out.value.push(v);
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The 15 distances and 15 collisions of a pose (distances first), appended to `out`.
+pub fn joint_values(grid: &Grid, s: &Skeleton, pose: [f64; 4], lookup: Lookup, out: &mut Vec<f32>) {
+    joint_features(grid, s, pose, lookup, out);
+}
+
 /// The paper's normal features from a grid's points, with per-thread scratch sums: make one
 /// per thread.
 #[derive(Debug)]
@@ -252,9 +473,55 @@ impl<'a> CellNormals<'a> {
         self.cube_normals(joints[2], pose[3], cube, out);
     }
 
+    /// The normal features of `pose` (skeleton `s`), sparse, appended to `out`: the values
+    /// [`CellNormals::pose_features`] writes, quantised, zeros left out.
+    pub fn sparse(
+        &mut self,
+        s: &Skeleton,
+        pose: [f64; 4],
+        cube: &NormalCube,
+        out: &mut SparseNormals,
+    ) {
+        let torso = place(s, pose)[2];
+        let (sn, cs) = pose[3].sin_cos();
+        self.bin(torso, sn, cs, cube);
+        self.touched.sort_unstable();
+        let ncomp = cube.components.len();
+        for &c in &self.touched {
+            let k = self.count[c];
+            out.push_cell(cube, self.sum[c].map(|x| x / k), sn, cs, c * ncomp);
+        }
+        self.reset();
+    }
+
     /// The cube's values for a torso at `t` facing `theta`.
     fn cube_normals(&mut self, t: [f64; 3], theta: f64, cube: &NormalCube, out: &mut Vec<f32>) {
         let (sn, cs) = theta.sin_cos();
+        self.bin(t, sn, cs, cube);
+        let n = cube.cells();
+        for c in 0..n * n * n {
+            let k = self.count[c];
+            let mean = if k > 0.0 {
+                self.sum[c].map(|x| x / k)
+            } else {
+                [0.0; 3]
+            };
+            push_local(cube, mean, sn, cs, out);
+        }
+        self.reset();
+    }
+
+    /// Clear the sums of the cells the last pose touched.
+    fn reset(&mut self) {
+        for c in self.touched.drain(..) {
+            self.sum[c] = [0.0; 3];
+            self.count[c] = 0.0;
+        }
+    }
+
+    /// Sum the weighted normals of the points in each cell of the cube of a torso at `t`
+    /// facing (sin, cos) = (`sn`, `cs`); the cells touched are listed in `touched`.
+    fn bin(&mut self, t: [f64; 3], sn: f64, cs: f64, cube: &NormalCube) {
         let points = self.points;
         let n = cube.cells();
         let cell = cube.size_m / n as f64;
@@ -293,8 +560,34 @@ impl<'a> CellNormals<'a> {
             range(lo[1], hi[1], 1),
             range(t[2] - half, t[2] + half, 2),
         ) {
+            let inv = 1.0 / cell;
+            let nf = n as f64;
             for ix in x0..=x1 {
                 for iy in y0..=y1 {
+                    // Skip a column whose square lies wholly outside the cube's footprint
+                    // along one of the cube's axes (the bounding box took care of the grid's
+                    // axes); the margin keeps the test conservative to rounding.
+                    let (mut lx, mut ly) = (
+                        [f64::INFINITY, f64::NEG_INFINITY],
+                        [f64::INFINITY, f64::NEG_INFINITY],
+                    );
+                    for (cx, cy) in [(0.0, 0.0), (v, 0.0), (0.0, v), (v, v)] {
+                        let d = [
+                            o[0] + ix as f64 * v + cx - t[0],
+                            o[1] + iy as f64 * v + cy - t[1],
+                        ];
+                        let (a, b) = (cs * d[0] + sn * d[1], -sn * d[0] + cs * d[1]);
+                        lx = [lx[0].min(a), lx[1].max(a)];
+                        ly = [ly[0].min(b), ly[1].max(b)];
+                    }
+                    const MARGIN: f64 = 1e-6;
+                    if lx[1] < -half - MARGIN
+                        || lx[0] > half + MARGIN
+                        || ly[1] < -MARGIN
+                        || ly[0] > cube.size_m + MARGIN
+                    {
+                        continue;
+                    }
                     let base = (ix * dims[1] + iy) * dims[2];
                     let (e0, e1) = (
                         points.start[base + z0] as usize,
@@ -307,10 +600,9 @@ impl<'a> CellNormals<'a> {
                             f64::from(p[1]) - t[1],
                             f64::from(p[2]) - t[2],
                         ];
-                        let fi = (cs * d[0] + sn * d[1] + half) / cell;
-                        let fj = (-sn * d[0] + cs * d[1]) / cell;
-                        let fk = (d[2] + half) / cell;
-                        let nf = n as f64;
+                        let fi = (cs * d[0] + sn * d[1] + half) * inv;
+                        let fj = (-sn * d[0] + cs * d[1]) * inv;
+                        let fk = (d[2] + half) * inv;
                         if !(0.0..nf).contains(&fi)
                             || !(0.0..nf).contains(&fj)
                             || !(0.0..nf).contains(&fk)
@@ -330,19 +622,6 @@ impl<'a> CellNormals<'a> {
                     }
                 }
             }
-        }
-        for c in 0..n * n * n {
-            let k = self.count[c];
-            let mean = if k > 0.0 {
-                self.sum[c].map(|x| x / k)
-            } else {
-                [0.0; 3]
-            };
-            push_local(cube, mean, sn, cs, out);
-        }
-        for c in self.touched.drain(..) {
-            self.sum[c] = [0.0; 3];
-            self.count[c] = 0.0;
         }
     }
 }
@@ -485,6 +764,97 @@ mod tests {
             f[11],
             f[12]
         );
+    }
+
+    /// The sparse form of dense f32 features: what the shards store.
+    fn sparse_of(dense: &[f32]) -> SparseNormals {
+        let mut out = SparseNormals::default();
+        for (j, v) in dense.iter().enumerate() {
+            let q = quantise(*v);
+            if q != 0 {
+                out.index.push(j as u16);
+                out.value.push(q);
+            }
+        }
+        out
+    }
+
+    /// The per-heading tables give the per-pose definition's values at every pose of a sweep
+    /// (off-lattice origin, random surface normals, every skeleton, the paper's 63 headings and
+    /// the demo's 8, the grid border), except at θ = 0, where the paper's cell centres lie on
+    /// voxel faces: there the tables put each in the upper voxel.
+    #[test]
+    fn cube_tables_equal_the_per_pose_definition_over_a_sweep() {
+        let dims = [16, 14, 20];
+        let n: usize = dims.iter().product();
+        let mut rng = crate::synth::rng::Rng::new(5);
+        let mut occupied = vec![false; n];
+        let mut normal = vec![[0.0f32; 3]; n];
+        for k in 0..n {
+            if rng.unit() < 0.3 {
+                occupied[k] = true;
+                let v = [rng.normal(), rng.normal(), rng.normal()];
+                let l = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+                normal[k] = v.map(|x| (x / l) as f32);
+            }
+        }
+        let origin = [-0.37, 0.21, -0.05];
+        let g = Grid::from_occupancy(0.1, origin, dims, occupied, normal, serde_json::Value::Null);
+        for (cube, steps, step) in [
+            (NormalCube::default(), 63, 0.1),
+            (
+                NormalCube {
+                    size_m: 0.6,
+                    cell_m: 0.2,
+                    components: vec![0, 2],
+                    ..NormalCube::default()
+                },
+                8,
+                std::f64::consts::FRAC_PI_4,
+            ),
+        ] {
+            let cells = cube.cell_centres();
+            for a in Affordance::ALL {
+                let s = crate::featurise::skeleton::builtin(a);
+                let thetas: Vec<f64> = (0..steps).map(|t| f64::from(t) * step).collect();
+                let zs: Vec<f64> = [-1.0, 0.0, 1.0]
+                    .iter()
+                    .map(|l| s.torso_height_m + l * 0.1)
+                    .collect();
+                let t = CubeTables::new(&g, &s, &cube, &thetas, &zs);
+                let (mut same, mut ties) = (0, 0);
+                for ix in (0..16u32).step_by(3) {
+                    for iy in (0..14u32).step_by(3) {
+                        for (li, z) in zs.iter().enumerate() {
+                            for (ti, th) in thetas.iter().enumerate() {
+                                let pose = [
+                                    origin[0] + (f64::from(ix) + 0.5) * 0.1,
+                                    origin[1] + (f64::from(iy) + 0.5) * 0.1,
+                                    *z,
+                                    *th,
+                                ];
+                                let mut f = Vec::new();
+                                pose_features(&g, &s, pose, Lookup::Nearest, &cube, &cells, &mut f);
+                                let want = sparse_of(&f[30..]);
+                                let mut got = SparseNormals::default();
+                                t.voxel_centre(&g, [ix, iy], li, ti, &mut got);
+                                if got == want {
+                                    same += 1;
+                                } else {
+                                    assert_eq!(ti, 0, "{a:?} pose {pose:?}");
+                                    ties += 1;
+                                }
+                            }
+                        }
+                    }
+                }
+                assert!(
+                    same > 500 && ties <= same / 20,
+                    "{a:?}: {same} same, {ties} ties"
+                );
+                eprintln!("{a:?}, {steps} headings: {same} poses equal, {ties} ties at θ = 0");
+            }
+        }
     }
 
     #[test]

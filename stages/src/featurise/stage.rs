@@ -23,22 +23,29 @@
 //!
 //! Shard columns: `scene` (string), `ix`, `iy` (uint32), `iz` (int8, the z level), `itheta`
 //! (uint16), `x_m`, `y_m`, `z_m`, `theta_rad` (float32, the grid's floor-aligned frame),
-//! `dist_<joint>` (float32, metres), `coll_<joint>` (uint8, 0/1), and `normals`
-//! (fixed-size list of int8: each normal component × 127, rounded, so ±0.004 precision; the
-//! cell order and names are in the `affmap.features` metadata; `affmap.bytes_per_pose` gives
-//! the raw and the encoded bytes per pose). No labels: they are joined later, so relabelling
-//! never re-featurises.
+//! `dist_<joint>` (float32, metres), `coll_<joint>` (uint8, 0/1), and the normal features,
+//! sparse (most cells of the cube are empty): `normal_value` (list of int8: each normal
+//! component × 127, rounded, so ±0.004 precision; zeros left out) and `normal_index` (list of
+//! uint16, the same length: each value's position in the cube's value order, ascending). The
+//! cube's value names and count are in the `affmap.features` metadata (`normal_names`,
+//! `normal_values_per_pose`); `affmap.bytes_per_pose` gives the dense layout's bytes per pose,
+//! the encoded bytes and the normal values stored per pose. No labels: they are joined later,
+//! so relabelling never re-featurises.
+//!
+//! The voxel-centre normals are read through per-heading tables of the cells' voxel offsets
+//! ([`CubeTables`]); each parallel task computes a block of [`BLOCK`] poses into columns.
 
 use std::path::Path;
 use std::sync::Arc;
 
 use arrow::array::{
-    ArrayRef, FixedSizeListArray, FixedSizeListBuilder, Float32Array, Int8Array, Int8Builder,
-    RecordBatch, StringArray, UInt8Array, UInt16Array, UInt32Array,
+    ArrayRef, Float32Array, Int8Array, ListArray, RecordBatch, StringArray, UInt8Array,
+    UInt16Array, UInt32Array,
 };
+use arrow::buffer::{OffsetBuffer, ScalarBuffer};
 use arrow::datatypes::{DataType, Field, Schema};
 use parquet::arrow::ArrowWriter;
-use parquet::basic::{Compression, ZstdLevel};
+use parquet::basic::{Compression, Encoding, ZstdLevel};
 use parquet::file::metadata::KeyValue;
 use parquet::file::properties::WriterProperties;
 use rayon::prelude::*;
@@ -46,7 +53,10 @@ use serde::{Deserialize, Serialize};
 
 use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
-use super::features::{CellNormals, Lookup, NormalCube, NormalSource, pose_features};
+use super::features::{
+    CellNormals, CubeTables, Lookup, MAX_CUBE_VALUES, NormalCube, NormalSource, SparseNormals,
+    joint_values,
+};
 use super::skeleton::{JOINTS, Skeleton, builtin};
 use crate::synth::room::Affordance;
 use crate::voxelise::grid::Grid;
@@ -128,7 +138,7 @@ pub struct Featurise {
 
 impl Stage for Featurise {
     const KIND: &'static str = "featurise";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const MODE: Mode = Mode::PerScene;
     type Params = FeaturiseParams;
 
@@ -198,6 +208,19 @@ impl Stage for Featurise {
                 "normal_cube",
                 c,
                 "needs 0 < cell_m <= size_m <= 3 and components from 0, 1, 2",
+            ));
+        }
+        if p.normals && c.len() > MAX_CUBE_VALUES {
+            return Err(ParamError::invalid(
+                "normal_cube",
+                c,
+                &format!(
+                    "gives {} values per pose ({}³ cells × {} components); the shards address \
+                     at most {MAX_CUBE_VALUES}: use larger cells or fewer components",
+                    c.len(),
+                    c.cells(),
+                    c.components.len()
+                ),
             ));
         }
         Ok(Self { params: p })
@@ -355,8 +378,87 @@ pub struct SweepReport {
     pub shards: Vec<(String, u64)>,
 }
 
-/// One computed pose: (ix, iy), z level, heading index, metric pose, features.
-type PoseRow = ([u32; 2], i8, u16, [f32; 4], Vec<f32>);
+/// Poses per parallel task.
+const BLOCK: usize = 256;
+
+/// A block of computed poses, column by column.
+#[derive(Debug, Default)]
+struct Block {
+    /// (ix, iy) of each pose.
+    cell: Vec<[u32; 2]>,
+    /// z level.
+    level: Vec<i8>,
+    /// Heading index.
+    heading: Vec<u16>,
+    /// Metric pose.
+    pose: Vec<[f32; 4]>,
+    /// 15 distances then 15 collisions per pose.
+    joint: Vec<f32>,
+    /// Normal values stored per pose.
+    len: Vec<u32>,
+    /// The poses' normal values, one after the other.
+    normals: SparseNormals,
+}
+
+/// What every block of one skeleton's sweep shares.
+struct SweepCtx<'a> {
+    grid: &'a Grid,
+    s: &'a Skeleton,
+    p: &'a FeaturiseParams,
+    cells: &'a [(u32, u32)],
+    /// The voxel-centre sampler (when the normals come from voxel centres).
+    tables: Option<CubeTables>,
+    /// The grid's points (when the normals are the mean of the points in each cell).
+    points: Option<&'a CellPoints>,
+}
+
+impl SweepCtx<'_> {
+    /// Poses `range` of the sweep's fixed order (column, then level, then heading).
+    fn block(&self, sampler: Option<&mut CellNormals<'_>>, range: std::ops::Range<usize>) -> Block {
+        let (grid, s, p) = (self.grid, self.s, self.p);
+        let (v, o) = (grid.meta.voxel_size_m, grid.meta.origin_m);
+        let steps = p.theta_steps as usize;
+        let per_cell = p.z_levels.len() * steps;
+        let mut b = Block::default();
+        let mut sampler = sampler;
+        for k in range {
+            let (ci, rest) = (k / per_cell, k % per_cell);
+            let (li, ti) = (rest / steps, rest % steps);
+            let (ix, iy) = self.cells[ci];
+            let lvl = p.z_levels[li];
+            let x = o[0] + (f64::from(ix) + 0.5) * v;
+            let y = o[1] + (f64::from(iy) + 0.5) * v;
+            let z = s.torso_height_m + f64::from(lvl) * v;
+            let th = ti as f64 * p.theta_step_rad;
+            if p.prune_torso_in_obstacle
+                && grid
+                    .voxel_of([x, y, z])
+                    .is_some_and(|vx| grid.occupied[grid.index(vx[0], vx[1], vx[2])])
+            {
+                continue;
+            }
+            let pose = [x, y, z, th];
+            joint_values(grid, s, pose, p.lookup, &mut b.joint);
+            let before = b.normals.len();
+            if let Some(t) = &self.tables {
+                t.voxel_centre(grid, [ix, iy], li, ti, &mut b.normals);
+            } else if let Some(c) = sampler.as_deref_mut() {
+                c.sparse(s, pose, &p.normal_cube, &mut b.normals);
+            }
+            b.len.push((b.normals.len() - before) as u32);
+            b.cell.push([ix, iy]);
+            b.level.push(lvl);
+            b.heading.push(ti as u16);
+            b.pose.push([x as f32, y as f32, z as f32, th as f32]);
+        }
+        b
+    }
+}
+
+/// The Parquet path of a list column's values.
+fn list_item(column: &str) -> parquet::schema::types::ColumnPath {
+    parquet::schema::types::ColumnPath::new(vec![column.into(), "list".into(), "item".into()])
+}
 
 fn pq(path: &Path, e: impl std::fmt::Display) -> StageError {
     StageError::Failed(format!("cannot write {}: {e}", path.display()))
@@ -405,13 +507,7 @@ pub fn featurise_skeleton_with(
     };
     let cells = pose_cells(grid, p.xy_stride);
     let v = grid.meta.voxel_size_m;
-    let o = grid.meta.origin_m;
     let cube = &p.normal_cube;
-    let cube_cells = if p.normals {
-        cube.cell_centres()
-    } else {
-        vec![]
-    };
     let nvals = if p.normals { cube.len() } else { 0 };
     // Every pose as (cell index, level index, heading index), in a fixed order.
     let per_cell = p.z_levels.len() * p.theta_steps as usize;
@@ -426,7 +522,8 @@ pub fn featurise_skeleton_with(
     let meta = serde_json::json!({
         "scene": scene, "affordance": s.affordance.name(), "torso_height_m": s.torso_height_m,
         "joints": JOINTS, "lookup": p.lookup, "normal_cube": if p.normals { serde_json::to_value(cube).unwrap_or_default() } else { serde_json::Value::Null },
-        "normal_encoding": "int8: round(component * 127)", "normal_names": &names[30..],
+        "normal_encoding": "sparse: normal_index lists the positions (in normal_names order) of the values that are not zero, normal_value their int8 values, round(component * 127)",
+        "normal_values_per_pose": nvals, "normal_names": &names[30..],
         "frame": "grid floor-aligned frame (see the voxel grid's aligned_from_map)",
         "theta_step_rad": p.theta_step_rad, "z_levels": p.z_levels,
     });
@@ -447,11 +544,17 @@ pub fn featurise_skeleton_with(
     for j in JOINTS {
         fields.push(Field::new(format!("coll_{j}"), DataType::UInt8, false));
     }
-    let item = Arc::new(Field::new("item", DataType::Int8, false));
+    let index_item = Arc::new(Field::new("item", DataType::UInt16, false));
+    let value_item = Arc::new(Field::new("item", DataType::Int8, false));
     if p.normals {
         fields.push(Field::new(
-            "normals",
-            DataType::FixedSizeList(item.clone(), nvals as i32),
+            "normal_index",
+            DataType::List(index_item.clone()),
+            false,
+        ));
+        fields.push(Field::new(
+            "normal_value",
+            DataType::List(value_item.clone()),
             false,
         ));
     }
@@ -459,6 +562,9 @@ pub fn featurise_skeleton_with(
     let props = WriterProperties::builder()
         .set_compression(Compression::ZSTD(ZstdLevel::try_new(1).unwrap_or_default()))
         .set_max_row_group_row_count(Some(chunk))
+        // The sparse positions ascend within a row: delta-encoded (no dictionary).
+        .set_column_dictionary_enabled(list_item("normal_index"), false)
+        .set_column_encoding(list_item("normal_index"), Encoding::DELTA_BINARY_PACKED)
         .set_key_value_metadata(Some(vec![KeyValue::new(
             "affmap.features".into(),
             meta.to_string(),
@@ -468,101 +574,111 @@ pub fn featurise_skeleton_with(
     let mut w =
         ArrowWriter::try_new(file, schema.clone(), Some(props)).map_err(|e| pq(&path, e))?;
     let mut report = SweepReport::default();
+    let ctx = SweepCtx {
+        grid,
+        s,
+        p,
+        cells: &cells,
+        tables: (p.normals && points.is_none()).then(|| {
+            let thetas: Vec<f64> = (0..p.theta_steps)
+                .map(|t| f64::from(t) * p.theta_step_rad)
+                .collect();
+            let zs: Vec<f64> = p
+                .z_levels
+                .iter()
+                .map(|l| s.torso_height_m + f64::from(*l) * v)
+                .collect();
+            CubeTables::new(grid, s, cube, &thetas, &zs)
+        }),
+        points,
+    };
+    let mut nonzero = 0u64;
     let mut start = 0;
     while start < total {
         let end = (start + chunk).min(total);
-        // Compute the chunk's poses in parallel; order is kept.
-        let rows: Vec<Option<PoseRow>> = (start..end)
+        // Compute the chunk's poses in parallel, a block of poses per task; order is kept.
+        let starts: Vec<usize> = (start..end).step_by(BLOCK).collect();
+        let blocks: Vec<Block> = starts
             .into_par_iter()
             .map_init(
-                || points.map(CellNormals::new),
-                |sampler, k| {
-                    let (ci, rest) = (k / per_cell, k % per_cell);
-                    let (li, ti) = (rest / p.theta_steps as usize, rest % p.theta_steps as usize);
-                    let (ix, iy) = cells[ci];
-                    let lvl = p.z_levels[li];
-                    let x = o[0] + (f64::from(ix) + 0.5) * v;
-                    let y = o[1] + (f64::from(iy) + 0.5) * v;
-                    let z = s.torso_height_m + f64::from(lvl) * v;
-                    let th = ti as f64 * p.theta_step_rad;
-                    if p.prune_torso_in_obstacle
-                        && grid
-                            .voxel_of([x, y, z])
-                            .is_some_and(|vx| grid.occupied[grid.index(vx[0], vx[1], vx[2])])
-                    {
-                        return None;
-                    }
-                    let mut f = Vec::with_capacity(30 + nvals);
-                    let pose = [x, y, z, th];
-                    match sampler {
-                        Some(c) => c.pose_features(grid, s, pose, p.lookup, cube, &mut f),
-                        None => pose_features(grid, s, pose, p.lookup, cube, &cube_cells, &mut f),
-                    }
-                    Some((
-                        [ix, iy],
-                        lvl,
-                        ti as u16,
-                        [x as f32, y as f32, z as f32, th as f32],
-                        f,
-                    ))
-                },
+                || ctx.points.map(CellNormals::new),
+                |sampler, b0| ctx.block(sampler.as_mut(), b0..(b0 + BLOCK).min(end)),
             )
             .collect();
         tick((end - start) as u64);
-        let kept: Vec<_> = rows.into_iter().flatten().collect();
-        report.pruned += ((end - start) - kept.len()) as u64;
+        let n: usize = blocks.iter().map(|b| b.cell.len()).sum();
+        report.pruned += ((end - start) - n) as u64;
         start = end;
-        if kept.is_empty() {
+        if n == 0 {
             continue;
         }
-        let n = kept.len();
+        let cat = |f: &dyn Fn(&Block, &mut Vec<f32>)| {
+            let mut out = Vec::with_capacity(n);
+            for b in &blocks {
+                f(b, &mut out);
+            }
+            out
+        };
         let mut cols: Vec<ArrayRef> = vec![
             Arc::new(StringArray::from(vec![scene; n])),
-            Arc::new(UInt32Array::from(
-                kept.iter().map(|r| r.0[0]).collect::<Vec<_>>(),
+            Arc::new(UInt32Array::from_iter_values(
+                blocks.iter().flat_map(|b| b.cell.iter().map(|c| c[0])),
             )),
-            Arc::new(UInt32Array::from(
-                kept.iter().map(|r| r.0[1]).collect::<Vec<_>>(),
+            Arc::new(UInt32Array::from_iter_values(
+                blocks.iter().flat_map(|b| b.cell.iter().map(|c| c[1])),
             )),
-            Arc::new(Int8Array::from(
-                kept.iter().map(|r| r.1).collect::<Vec<_>>(),
+            Arc::new(Int8Array::from_iter_values(
+                blocks.iter().flat_map(|b| b.level.iter().copied()),
             )),
-            Arc::new(UInt16Array::from(
-                kept.iter().map(|r| r.2).collect::<Vec<_>>(),
+            Arc::new(UInt16Array::from_iter_values(
+                blocks.iter().flat_map(|b| b.heading.iter().copied()),
             )),
         ];
         for c in 0..4 {
-            cols.push(Arc::new(Float32Array::from(
-                kept.iter().map(|r| r.3[c]).collect::<Vec<_>>(),
-            )));
+            cols.push(Arc::new(Float32Array::from(cat(&|b, out| {
+                out.extend(b.pose.iter().map(|q| q[c]));
+            }))));
         }
         for j in 0..15 {
-            cols.push(Arc::new(Float32Array::from(
-                kept.iter().map(|r| r.4[j]).collect::<Vec<_>>(),
-            )));
+            cols.push(Arc::new(Float32Array::from(cat(&|b, out| {
+                out.extend(b.joint.chunks_exact(30).map(|r| r[j]));
+            }))));
         }
         for j in 0..15 {
-            cols.push(Arc::new(UInt8Array::from(
-                kept.iter().map(|r| r.4[15 + j] as u8).collect::<Vec<_>>(),
+            cols.push(Arc::new(UInt8Array::from_iter_values(
+                blocks
+                    .iter()
+                    .flat_map(|b| b.joint.chunks_exact(30).map(move |r| r[15 + j] as u8)),
             )));
         }
         if p.normals {
-            let mut b = FixedSizeListBuilder::with_capacity(
-                Int8Builder::with_capacity(n * nvals),
-                nvals as i32,
-                n,
-            )
-            .with_field(item.clone());
-            for r in &kept {
-                for val in &r.4[30..] {
-                    b.values()
-                        .append_value((val * 127.0).round().clamp(-127.0, 127.0) as i8);
+            let mut offsets = Vec::with_capacity(n + 1);
+            offsets.push(0i32);
+            let (mut index, mut value) = (Vec::new(), Vec::new());
+            for b in &blocks {
+                for &l in &b.len {
+                    let last = offsets[offsets.len() - 1];
+                    offsets.push(last + l as i32);
                 }
-                b.append(true);
+                index.extend_from_slice(&b.normals.index);
+                value.extend_from_slice(&b.normals.value);
             }
-            let arr: FixedSizeListArray = b.finish();
-            cols.push(Arc::new(arr));
+            nonzero += index.len() as u64;
+            let offsets = OffsetBuffer::new(ScalarBuffer::from(offsets));
+            cols.push(Arc::new(ListArray::new(
+                index_item.clone(),
+                offsets.clone(),
+                Arc::new(UInt16Array::from(index)),
+                None,
+            )));
+            cols.push(Arc::new(ListArray::new(
+                value_item.clone(),
+                offsets,
+                Arc::new(Int8Array::from(value)),
+                None,
+            )));
         }
+        drop(blocks);
         let batch = RecordBatch::try_new(schema.clone(), cols).map_err(|e| pq(&path, e))?;
         w.write(&batch).map_err(|e| pq(&path, e))?;
         // Flush each chunk as its own row group so memory stays at one chunk.
@@ -571,10 +687,15 @@ pub fn featurise_skeleton_with(
     }
     // Bytes per pose: the raw layout, and as encoded and compressed in this shard's row groups.
     let raw = 2 * 4 + 1 + 2 + 4 * 4 + 15 * 4 + 15 + nvals;
-    let encoded = w.bytes_written() as f64 / report.poses.max(1) as f64;
+    let poses = report.poses.max(1) as f64;
+    let encoded = w.bytes_written() as f64 / poses;
     w.append_key_value_metadata(KeyValue::new(
         "affmap.bytes_per_pose".into(),
-        serde_json::json!({"raw": raw, "encoded": encoded, "poses": report.poses, "pruned": report.pruned}).to_string(),
+        serde_json::json!({
+            "raw": raw, "encoded": encoded, "poses": report.poses, "pruned": report.pruned,
+            "normal_values_stored": nonzero as f64 / poses,
+        })
+        .to_string(),
     ));
     w.close().map_err(|e| pq(&path, e))?;
     report.bytes = std::fs::metadata(&path).map(|m| m.len()).unwrap_or(0);

@@ -10,7 +10,7 @@ use std::fs::File;
 use std::path::{Path, PathBuf};
 
 use arrow::array::{Array, AsArray, FixedSizeListArray};
-use arrow::datatypes::{DataType, Float32Type, Int8Type, UInt8Type};
+use arrow::datatypes::{DataType, Float32Type, Int8Type, UInt8Type, UInt16Type};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -486,12 +486,21 @@ pub fn read_shard(
         }
     }
     let mut width_normals = 0usize;
-    if groups.normals
-        && let Ok(k) = schema.index_of("normals")
-        && let DataType::FixedSizeList(_, len) = schema.field(k).data_type()
-    {
-        width_normals = *len as usize;
-        normals = Some(k);
+    let mut sparse = None;
+    if groups.normals {
+        if let Ok(k) = schema.index_of("normals")
+            && let DataType::FixedSizeList(_, len) = schema.field(k).data_type()
+        {
+            // Shards written before the sparse layout (featurise version 1).
+            width_normals = *len as usize;
+            normals = Some(k);
+        } else if let (Ok(ki), Ok(kv)) = (
+            schema.index_of("normal_index"),
+            schema.index_of("normal_value"),
+        ) {
+            width_normals = sparse_width(path, builder.metadata())?;
+            sparse = Some((ki, kv));
+        }
         for j in 0..width_normals {
             my_names.push(format!("normal_{j}"));
         }
@@ -582,6 +591,47 @@ pub fn read_shard(
                 }
             }
         }
+        if let Some((ki, kv)) = sparse {
+            let (idx, val) = (batch.column(ki), batch.column(kv));
+            let (Some(idx), Some(val)) = (idx.as_list_opt::<i32>(), val.as_list_opt::<i32>())
+            else {
+                return Err(bad(path, "normal_index and normal_value are not lists"));
+            };
+            if idx.offsets() != val.offsets() {
+                return Err(bad(
+                    path,
+                    "normal_index and normal_value differ in length in some row; they are \
+                     written in pairs",
+                ));
+            }
+            let (Some(iv), Some(vv)) = (
+                idx.values().as_primitive_opt::<UInt16Type>(),
+                val.values().as_primitive_opt::<Int8Type>(),
+            ) else {
+                return Err(bad(
+                    path,
+                    "normal_index is not uint16 or normal_value not int8",
+                ));
+            };
+            let offs = idx.offsets();
+            for i in 0..n {
+                let row = &mut out[i * d + col..i * d + col + width_normals];
+                for e in offs[i] as usize..offs[i + 1] as usize {
+                    let j = iv.value(e) as usize;
+                    if j >= width_normals {
+                        return Err(bad(
+                            path,
+                            format!(
+                                "normal_index {j} at row {} is beyond the cube's \
+                                 {width_normals} values",
+                                rows + i
+                            ),
+                        ));
+                    }
+                    row[j] = f32::from(vv.value(e)) / 127.0;
+                }
+            }
+        }
         if batch.columns().iter().any(|c| c.null_count() > 0) {
             return Err(bad(
                 path,
@@ -591,6 +641,28 @@ pub fn read_shard(
         rows += n;
     }
     Ok(rows)
+}
+
+/// Normal values per pose of a sparse shard, from its `affmap.features` metadata.
+fn sparse_width(
+    path: &Path,
+    meta: &parquet::file::metadata::ParquetMetaData,
+) -> Result<usize, StageError> {
+    let kv = meta.file_metadata().key_value_metadata();
+    let v = kv
+        .and_then(|kv| kv.iter().find(|k| k.key == "affmap.features"))
+        .and_then(|k| k.value.as_deref())
+        .and_then(|v| serde_json::from_str::<serde_json::Value>(v).ok());
+    v.as_ref()
+        .and_then(|v| v["normal_values_per_pose"].as_u64())
+        .map(|w| w as usize)
+        .ok_or_else(|| {
+            bad(
+                path,
+                "has sparse normal columns but no affmap.features metadata giving \
+                 normal_values_per_pose; it was not written by affmap featurise (rerun it)",
+            )
+        })
 }
 
 /// Load one affordance's examples from every scene's feature directory (scene id → the
@@ -660,7 +732,7 @@ pub fn read_batches(path: &Path) -> Result<Vec<arrow::array::RecordBatch>, Stage
 /// # Errors
 /// When the file is unreadable or lacks a pose column.
 pub fn read_poses(path: &Path, out: &mut Poses) -> Result<usize, StageError> {
-    use arrow::datatypes::{UInt16Type, UInt32Type};
+    use arrow::datatypes::UInt32Type;
     use parquet::arrow::ProjectionMask;
     const COLS: [&str; 8] = ["ix", "iy", "iz", "itheta", "x_m", "y_m", "z_m", "theta_rad"];
     let f = File::open(path).map_err(|e| StageError::io("open", path, e))?;

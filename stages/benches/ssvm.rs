@@ -50,7 +50,7 @@ fn data(n: usize, dim: usize) -> (Matrix, Vec<bool>) {
     sorted.sort_unstable_by(|a, b| b.total_cmp(a));
     let cut = sorted[n / 524];
     let y = s.iter().map(|v| *v > cut).collect();
-    (Matrix { n, d: dim, x }, y)
+    (Matrix::dense(n, dim, x), y)
 }
 
 fn main() {

@@ -70,11 +70,13 @@ fn write_svmlight(path: &Path, m: &Matrix, y: &[bool]) {
     for (i, yi) in y.iter().enumerate().take(m.n) {
         line.clear();
         line.push_str(if *yi { "1" } else { "-1" });
-        for (j, v) in m.row(i).iter().enumerate() {
-            if *v != 0.0 {
-                write!(line, " {}:{v}", j + 1).unwrap();
+        m.with_row(i, |r| {
+            for (j, v) in r.iter().enumerate() {
+                if *v != 0.0 {
+                    write!(line, " {}:{v}", j + 1).unwrap();
+                }
             }
-        }
+        });
         line.push('\n');
         w.write_all(line.as_bytes()).unwrap();
     }
@@ -97,7 +99,7 @@ fn read_svmlight(path: &Path, d: usize) -> (Matrix, Vec<bool>) {
             x[start + j - 1] = v.parse().unwrap();
         }
     }
-    (Matrix { n: y.len(), d, x }, y)
+    (Matrix::dense(y.len(), d, x), y)
 }
 
 /// Standardised rows of `rows` (as the train stage standardises; hat columns keep their scale).
@@ -105,14 +107,10 @@ fn standardised(m: &Matrix, rows: &[u32], st: &Standardiser) -> Matrix {
     let mut x = Vec::with_capacity(rows.len() * m.d);
     let mut z = vec![0.0f64; m.d + 1];
     for &r in rows {
-        st.z_into(m.row(r as usize), &mut z);
+        m.with_row(r as usize, |r| st.z_into(r, &mut z));
         x.extend(z[..m.d].iter().map(|v| *v as f32));
     }
-    Matrix {
-        n: rows.len(),
-        d: m.d,
-        x,
-    }
+    Matrix::dense(rows.len(), m.d, x)
 }
 
 fn main() {
@@ -192,6 +190,16 @@ fn main() {
     )
     .unwrap();
     let raw_d = ex.m.d;
+    println!(
+        "loaded {} rows × {} features of {affordance} in {:.1} s: {:.1} MB in memory ({} B/row; \
+         dense f32 would take {:.1} MB)",
+        ex.m.n,
+        ex.m.d,
+        t.elapsed().as_secs_f64(),
+        ex.m.bytes() as f64 / 1e6,
+        ex.m.bytes() / ex.m.n.max(1),
+        (ex.m.n * ex.m.d * 4) as f64 / 1e6
+    );
     if let Some(e) = &params.expand {
         let (plan, names) = e.plan(&ex.names);
         ex.m = plan.expand(&ex.m);

@@ -145,9 +145,11 @@ fn column_major(m: &Matrix, rows: &[u32]) -> Vec<f64> {
     let n = rows.len();
     let mut out = vec![0.0; n * m.d];
     for (i, &r) in rows.iter().enumerate() {
-        for (j, v) in m.row(r as usize).iter().enumerate() {
-            out[j * n + i] = f64::from(*v);
-        }
+        m.with_row(r as usize, |row| {
+            for (j, v) in row.iter().enumerate() {
+                out[j * n + i] = f64::from(*v);
+            }
+        });
     }
     out
 }
@@ -260,7 +262,9 @@ mod tests {
         let at_zero = prf_at(&s, &yt, 0.0);
         assert!(at_zero.f1 > 0.9, "{at_zero:?}");
         // Any score monotone in x (every linear one) is at best a one-sided cut.
-        let x: Vec<f64> = (0..mt.n).map(|i| f64::from(mt.row(i)[0])).collect();
+        let x: Vec<f64> = (0..mt.n)
+            .map(|i| mt.with_row(i, |r| f64::from(r[0])))
+            .collect();
         let neg: Vec<f64> = x.iter().map(|v| -v).collect();
         let monotone = best_f1_threshold(&x, &yt)
             .1

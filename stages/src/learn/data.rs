@@ -20,22 +20,113 @@ use pipeline::StageError;
 /// Rows per chunk of the parallel kernels.
 pub const CHUNK: usize = 4096;
 
-/// A dense row-major feature matrix.
+/// A feature matrix: each row's leading columns dense (f32, row-major) and, for the feature
+/// shards' normal values, the trailing columns sparse (the non-zero int8 values, each read as
+/// v / 127, with their column offsets) — the layout the shards store, so memory per row is
+/// what the pose's non-zero values take, not 4 bytes per column. Rows are read whole and dense
+/// through [`Matrix::with_row`]: every value equals the dense f32 the shards decode to, so
+/// models come out the same bytes whichever layout holds them.
 #[derive(Debug, Clone, Default)]
 pub struct Matrix {
     /// Rows.
     pub n: usize,
     /// Columns.
     pub d: usize,
-    /// n × d values, row-major.
-    pub x: Vec<f32>,
+    /// Dense leading columns per row.
+    dd: usize,
+    /// n × dd values, row-major.
+    dense: Vec<f32>,
+    /// Row offsets into `index` / `value` (n + 1 of them; empty when no column is sparse).
+    start: Vec<u64>,
+    /// Column of each stored value, counted from `dd`.
+    index: Vec<u16>,
+    /// The stored values, × 127.
+    value: Vec<i8>,
+}
+
+thread_local! {
+    /// Scratch row for [`Matrix::with_row`] on a sparse matrix, one per thread.
+    static ROW: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
 impl Matrix {
-    /// Row `i`.
+    /// A dense matrix of `n` rows of `d` values, row-major.
+    pub fn dense(n: usize, d: usize, x: Vec<f32>) -> Self {
+        assert_eq!(x.len(), n * d, "dense matrix of {n} × {d} needs n·d values");
+        Self {
+            n,
+            d,
+            dd: d,
+            dense: x,
+            ..Self::default()
+        }
+    }
+    /// An empty matrix of `dd` dense then `sd` sparse (int8 / 127) columns, to fill with
+    /// [`Self::push_row`].
+    pub fn with_sparse_tail(dd: usize, sd: usize) -> Self {
+        Self {
+            n: 0,
+            d: dd + sd,
+            dd,
+            start: if sd > 0 { vec![0] } else { vec![] },
+            ..Self::default()
+        }
+    }
+    /// Append a row: `dense` (the dense columns) and the sparse columns' (offset, value × 127)
+    /// pairs.
+    fn push_row(
+        &mut self,
+        dense: impl IntoIterator<Item = f32>,
+        sparse: impl IntoIterator<Item = (u16, i8)>,
+    ) {
+        let before = self.dense.len();
+        self.dense.extend(dense);
+        debug_assert_eq!(self.dense.len() - before, self.dd);
+        if !self.start.is_empty() {
+            for (j, v) in sparse {
+                self.index.push(j);
+                self.value.push(v);
+            }
+            self.start.push(self.index.len() as u64);
+        }
+        self.n += 1;
+    }
+    /// Whether some columns are held sparse.
+    pub fn is_sparse(&self) -> bool {
+        !self.start.is_empty()
+    }
+    /// Bytes the values take in memory.
+    pub fn bytes(&self) -> usize {
+        self.dense.len() * 4 + self.start.len() * 8 + self.index.len() * 3
+    }
+    /// Run `f` on row `i`, dense (`d` values).
     #[inline]
-    pub fn row(&self, i: usize) -> &[f32] {
-        &self.x[i * self.d..(i + 1) * self.d]
+    pub fn with_row<R>(&self, i: usize, f: impl FnOnce(&[f32]) -> R) -> R {
+        if self.start.is_empty() {
+            return f(&self.dense[i * self.dd..(i + 1) * self.dd]);
+        }
+        ROW.with(|cell| match cell.try_borrow_mut() {
+            Ok(mut buf) => {
+                self.fill_row(i, &mut buf);
+                f(&buf)
+            }
+            // A row read while another is held on this thread: a buffer of its own.
+            Err(_) => {
+                let mut buf = Vec::new();
+                self.fill_row(i, &mut buf);
+                f(&buf)
+            }
+        })
+    }
+    /// Row `i`, dense, into `buf`.
+    fn fill_row(&self, i: usize, buf: &mut Vec<f32>) {
+        buf.clear();
+        buf.extend_from_slice(&self.dense[i * self.dd..(i + 1) * self.dd]);
+        buf.resize(self.d, 0.0);
+        let tail = &mut buf[self.dd..];
+        for e in self.start[i] as usize..self.start[i + 1] as usize {
+            tail[usize::from(self.index[e])] = f32::from(self.value[e]) / 127.0;
+        }
     }
     /// A matrix from rows (tests, small problems).
     pub fn from_rows(rows: &[Vec<f32>]) -> Self {
@@ -45,11 +136,7 @@ impl Matrix {
             assert_eq!(r.len(), d, "ragged rows");
             x.extend_from_slice(r);
         }
-        Self {
-            n: rows.len(),
-            d,
-            x,
-        }
+        Self::dense(rows.len(), d, x)
     }
 }
 
@@ -113,16 +200,20 @@ impl Standardiser {
         let d = m.d;
         let n = rows.len().max(1) as f64;
         let sums = chunked_sum(rows, d, |i, acc| {
-            for (a, v) in acc.iter_mut().zip(m.row(i)) {
-                *a += f64::from(*v);
-            }
+            m.with_row(i, |r| {
+                for (a, v) in acc.iter_mut().zip(r) {
+                    *a += f64::from(*v);
+                }
+            });
         });
         let mean: Vec<f64> = sums.iter().map(|s| s / n).collect();
         let sq = chunked_sum(rows, d, |i, acc| {
-            for ((a, v), mu) in acc.iter_mut().zip(m.row(i)).zip(&mean) {
-                let e = f64::from(*v) - mu;
-                *a += e * e;
-            }
+            m.with_row(i, |r| {
+                for ((a, v), mu) in acc.iter_mut().zip(r).zip(&mean) {
+                    let e = f64::from(*v) - mu;
+                    *a += e * e;
+                }
+            });
         });
         let inv_std = sq
             .iter()
@@ -208,7 +299,7 @@ impl RawLinear {
             .for_each(|(o, r)| {
                 let mut buf = vec![0.0f32; plan.width()];
                 for (s, &i) in o.iter_mut().zip(r) {
-                    plan.expand_into(m.row(i as usize), &mut buf);
+                    m.with_row(i as usize, |r| plan.expand_into(r, &mut buf));
                     *s = self.score(&buf);
                 }
             });
@@ -222,7 +313,7 @@ impl RawLinear {
             .zip(rows.par_chunks(CHUNK))
             .for_each(|(o, r)| {
                 for (s, &i) in o.iter_mut().zip(r) {
-                    *s = self.score(m.row(i as usize));
+                    *s = m.with_row(i as usize, |r| self.score(r));
                 }
             });
         out
@@ -329,10 +420,10 @@ impl HatPlan {
             .enumerate()
             .for_each(|(c, block)| {
                 for (r, out) in block.chunks_mut(w).enumerate() {
-                    self.expand_into(m.row(c * CHUNK + r), out);
+                    m.with_row(c * CHUNK + r, |row| self.expand_into(row, out));
                 }
             });
-        Matrix { n: m.n, d: w, x }
+        Matrix::dense(m.n, w, x)
     }
 }
 
@@ -365,9 +456,11 @@ pub fn chunked_sum(
 /// Σ of the raw rows listed (f64).
 pub fn row_sum(m: &Matrix, rows: &[u32]) -> Vec<f64> {
     chunked_sum(rows, m.d, |i, acc| {
-        for (a, v) in acc.iter_mut().zip(m.row(i)) {
-            *a += f64::from(*v);
-        }
+        m.with_row(i, |r| {
+            for (a, v) in acc.iter_mut().zip(r) {
+                *a += f64::from(*v);
+            }
+        });
     })
 }
 
@@ -454,14 +547,92 @@ pub struct Poses {
     pub pose: Vec<[f32; 4]>,
 }
 
-/// Read one shard: appends its features to `x` (row-major); returns its rows.
+/// One record batch's normal values.
+enum NormalRows<'a> {
+    /// Not read.
+    None,
+    /// The dense layout of featurise version 1: `width` int8 values per row.
+    Dense(&'a [i8]),
+    /// The sparse layout: row offsets, positions, values.
+    Sparse(&'a [i32], &'a [u16], &'a [i8]),
+}
+
+/// The normal values of `batch` in whichever layout the shard has, checked.
+fn normal_rows<'a>(
+    path: &Path,
+    batch: &'a arrow::array::RecordBatch,
+    dense: Option<usize>,
+    sparse: Option<(usize, usize)>,
+    width: usize,
+    first_row: usize,
+) -> Result<NormalRows<'a>, StageError> {
+    if let Some(k) = dense {
+        let l: &FixedSizeListArray = batch
+            .column(k)
+            .as_fixed_size_list_opt()
+            .ok_or_else(|| bad(path, "column normals is not a fixed-size list"))?;
+        let vals = l
+            .values()
+            .as_primitive_opt::<Int8Type>()
+            .ok_or_else(|| bad(path, "normals values are not int8"))?;
+        let start = l.offset() * width;
+        return Ok(NormalRows::Dense(
+            &vals.values()[start..start + l.len() * width],
+        ));
+    }
+    let Some((ki, kv)) = sparse else {
+        return Ok(NormalRows::None);
+    };
+    let (Some(idx), Some(val)) = (
+        batch.column(ki).as_list_opt::<i32>(),
+        batch.column(kv).as_list_opt::<i32>(),
+    ) else {
+        return Err(bad(path, "normal_index and normal_value are not lists"));
+    };
+    if idx.offsets() != val.offsets() {
+        return Err(bad(
+            path,
+            "normal_index and normal_value differ in length in some row; they are written \
+             in pairs",
+        ));
+    }
+    let (Some(iv), Some(vv)) = (
+        idx.values().as_primitive_opt::<UInt16Type>(),
+        val.values().as_primitive_opt::<Int8Type>(),
+    ) else {
+        return Err(bad(
+            path,
+            "normal_index is not uint16 or normal_value not int8",
+        ));
+    };
+    let offs: &[i32] = idx.offsets();
+    let (o0, o1) = (offs[0] as usize, offs[offs.len() - 1] as usize);
+    if let Some(e) = iv.values()[o0..o1]
+        .iter()
+        .position(|j| usize::from(*j) >= width)
+    {
+        let row = offs.partition_point(|o| *o as usize <= o0 + e) - 1;
+        return Err(bad(
+            path,
+            format!(
+                "normal_index {} at row {} is beyond the cube's {width} values",
+                iv.value(o0 + e),
+                first_row + row
+            ),
+        ));
+    }
+    Ok(NormalRows::Sparse(offs, iv.values(), vv.values()))
+}
+
+/// Read one shard: appends its rows to `m` (made on the first shard: the distance and
+/// collision columns dense, the normal values sparse); returns its rows.
 ///
 /// # Errors
 /// A clear error naming the file when it is unreadable or lacks a column.
 pub fn read_shard(
     path: &Path,
     groups: FeatureGroups,
-    x: &mut Vec<f32>,
+    m: &mut Option<Matrix>,
     names: &mut Option<Vec<String>>,
 ) -> Result<usize, StageError> {
     let f = File::open(path).map_err(|e| StageError::io("open", path, e))?;
@@ -526,7 +697,8 @@ pub fn read_shard(
         Some(_) => {}
         None => *names = Some(my_names.clone()),
     }
-    let d = my_names.len();
+    let dd = dist.len() + coll.len();
+    let m = m.get_or_insert_with(|| Matrix::with_sparse_tail(dd, width_normals));
     let reader = builder
         .with_batch_size(8192)
         .build()
@@ -534,11 +706,14 @@ pub fn read_shard(
     let mut rows = 0usize;
     for batch in reader {
         let batch = batch.map_err(|e| bad(path, format!("unreadable row group: {e}")))?;
+        if batch.columns().iter().any(|c| c.null_count() > 0) {
+            return Err(bad(
+                path,
+                "holds null values; feature shards are written without nulls",
+            ));
+        }
         let n = batch.num_rows();
-        let start = x.len();
-        x.resize(start + n * d, 0.0);
-        let out = &mut x[start..];
-        let mut col = 0usize;
+        let mut dists = Vec::with_capacity(dist.len());
         for &k in &dist {
             let a = batch
                 .column(k)
@@ -549,17 +724,15 @@ pub fn read_shard(
                         format!("column {} is not float32", schema.field(k).name()),
                     )
                 })?;
-            for (i, v) in a.values().iter().enumerate() {
-                if !v.is_finite() {
-                    return Err(bad(
-                        path,
-                        format!("non-finite {} at row {}", schema.field(k).name(), rows + i),
-                    ));
-                }
-                out[i * d + col] = *v;
+            if let Some(i) = a.values().iter().position(|v| !v.is_finite()) {
+                return Err(bad(
+                    path,
+                    format!("non-finite {} at row {}", schema.field(k).name(), rows + i),
+                ));
             }
-            col += 1;
+            dists.push(a.values());
         }
+        let mut colls = Vec::with_capacity(coll.len());
         for &k in &coll {
             let a = batch
                 .column(k)
@@ -570,73 +743,33 @@ pub fn read_shard(
                         format!("column {} is not uint8", schema.field(k).name()),
                     )
                 })?;
-            for (i, v) in a.values().iter().enumerate() {
-                out[i * d + col] = f32::from(*v);
-            }
-            col += 1;
+            colls.push(a.values());
         }
-        if let Some(k) = normals {
-            let l: &FixedSizeListArray = batch
-                .column(k)
-                .as_fixed_size_list_opt()
-                .ok_or_else(|| bad(path, "column normals is not a fixed-size list"))?;
-            let vals = l
-                .values()
-                .as_primitive_opt::<Int8Type>()
-                .ok_or_else(|| bad(path, "normals values are not int8"))?;
-            let vals = &vals.values()[l.offset() * width_normals..];
-            for i in 0..n {
-                for j in 0..width_normals {
-                    out[i * d + col + j] = f32::from(vals[i * width_normals + j]) / 127.0;
+        // The normal values of each row as (offset, value × 127), from either layout.
+        let normal_rows = normal_rows(path, &batch, normals, sparse, width_normals, rows)?;
+        for i in 0..n {
+            let dense = dists
+                .iter()
+                .map(|a| a[i])
+                .chain(colls.iter().map(|a| f32::from(a[i])));
+            match &normal_rows {
+                NormalRows::None => m.push_row(dense, std::iter::empty()),
+                NormalRows::Dense(vals) => m.push_row(
+                    dense,
+                    vals[i * width_normals..(i + 1) * width_normals]
+                        .iter()
+                        .enumerate()
+                        .filter(|(_, v)| **v != 0)
+                        .map(|(j, v)| (j as u16, *v)),
+                ),
+                NormalRows::Sparse(offs, idx, val) => {
+                    let r = offs[i] as usize..offs[i + 1] as usize;
+                    m.push_row(
+                        dense,
+                        idx[r.clone()].iter().copied().zip(val[r].iter().copied()),
+                    );
                 }
             }
-        }
-        if let Some((ki, kv)) = sparse {
-            let (idx, val) = (batch.column(ki), batch.column(kv));
-            let (Some(idx), Some(val)) = (idx.as_list_opt::<i32>(), val.as_list_opt::<i32>())
-            else {
-                return Err(bad(path, "normal_index and normal_value are not lists"));
-            };
-            if idx.offsets() != val.offsets() {
-                return Err(bad(
-                    path,
-                    "normal_index and normal_value differ in length in some row; they are \
-                     written in pairs",
-                ));
-            }
-            let (Some(iv), Some(vv)) = (
-                idx.values().as_primitive_opt::<UInt16Type>(),
-                val.values().as_primitive_opt::<Int8Type>(),
-            ) else {
-                return Err(bad(
-                    path,
-                    "normal_index is not uint16 or normal_value not int8",
-                ));
-            };
-            let offs = idx.offsets();
-            for i in 0..n {
-                let row = &mut out[i * d + col..i * d + col + width_normals];
-                for e in offs[i] as usize..offs[i + 1] as usize {
-                    let j = iv.value(e) as usize;
-                    if j >= width_normals {
-                        return Err(bad(
-                            path,
-                            format!(
-                                "normal_index {j} at row {} is beyond the cube's \
-                                 {width_normals} values",
-                                rows + i
-                            ),
-                        ));
-                    }
-                    row[j] = f32::from(vv.value(e)) / 127.0;
-                }
-            }
-        }
-        if batch.columns().iter().any(|c| c.null_count() > 0) {
-            return Err(bad(
-                path,
-                "holds null values; feature shards are written without nulls",
-            ));
         }
         rows += n;
     }
@@ -677,19 +810,19 @@ pub fn load_examples(
     groups: FeatureGroups,
     positives: &BTreeMap<String, Vec<u32>>,
 ) -> Result<Examples, StageError> {
-    let mut x = Vec::new();
+    let mut m = None;
     let mut names = None;
     let mut scenes = BTreeMap::new();
     let mut n = 0usize;
     for (scene, dir) in features {
         let start = n;
         for f in shard_files(dir, affordance)? {
-            n += read_shard(&f, groups, &mut x, &mut names)?;
+            n += read_shard(&f, groups, &mut m, &mut names)?;
         }
         scenes.insert(scene.clone(), start..n);
     }
     let names = names.unwrap_or_default();
-    let d = names.len();
+    let m = m.unwrap_or_else(|| Matrix::dense(0, names.len(), vec![]));
     let mut y = vec![false; n];
     for (scene, rows) in positives {
         let Some(r) = scenes.get(scene) else { continue };
@@ -707,7 +840,7 @@ pub fn load_examples(
     }
     Ok(Examples {
         names,
-        m: Matrix { n, d, x },
+        m,
         y,
         scenes,
     })
@@ -855,7 +988,7 @@ mod expansion_tests {
         let x = plan.expand(&m);
         assert_eq!(x.d, plan.width());
         for (i, r) in rows.iter().enumerate() {
-            let got = x.row(i);
+            let got = x.with_row(i, <[f32]>::to_vec);
             assert_eq!(&got[..4], &r[..]);
             for (c, &j) in plan.columns.iter().enumerate() {
                 let d = f64::from(r[j]);
@@ -910,5 +1043,94 @@ mod linear_tests {
         let again = RawLinear::from_standardised(&back, &st);
         let (x, y) = (raw.scores(&m, &all), again.scores(&m, &all));
         assert!(x.iter().zip(&y).all(|(a, b)| (a - b).abs() < 1e-12));
+    }
+}
+
+#[cfg(test)]
+mod layout_tests {
+    use super::*;
+    use crate::synth::rng::Rng;
+
+    /// Rows shaped like feature rows: 4 dense columns, then 40 normal-like columns mostly
+    /// zero, each a multiple of 1/127 as the shards store them; every third row positive-ish.
+    /// A row's dense head and sparse (column, value × 127) tail.
+    type Parts = (Vec<f32>, Vec<(u16, i8)>);
+
+    fn rows(n: usize) -> (Vec<Vec<f32>>, Vec<Parts>, Vec<bool>) {
+        let mut rng = Rng::new(11);
+        let (mut dense, mut parts, mut y) = (vec![], vec![], vec![]);
+        for i in 0..n {
+            let head: Vec<f32> = (0..4).map(|_| rng.range(0.0, 2.0) as f32).collect();
+            let mut tail = vec![0.0f32; 40];
+            let mut sparse = vec![];
+            for (j, t) in tail.iter_mut().enumerate() {
+                if rng.chance(0.15) {
+                    let q = rng.int(0, 254) as i32 - 127;
+                    if q != 0 {
+                        *t = f32::from(q as i8) / 127.0;
+                        sparse.push((j as u16, q as i8));
+                    }
+                }
+            }
+            let score = f64::from(head[0]) - f64::from(head[1]) + f64::from(tail[3]);
+            y.push(score + rng.normal() * 0.3 > 0.8 || i % 37 == 0);
+            let mut full = head.clone();
+            full.extend_from_slice(&tail);
+            dense.push(full);
+            parts.push((head, sparse));
+        }
+        (dense, parts, y)
+    }
+
+    /// The sparse layout reads back every row as the dense one holds it (also a row read inside
+    /// another's), and the learners fitted on either give bit-identical weights.
+    #[test]
+    fn sparse_tail_rows_and_fits_equal_the_dense_matrix() {
+        let (dense, parts, y) = rows(600);
+        let a = Matrix::from_rows(&dense);
+        let mut b = Matrix::with_sparse_tail(4, 40);
+        for (head, sparse) in &parts {
+            b.push_row(head.iter().copied(), sparse.iter().copied());
+        }
+        assert!(b.is_sparse() && !a.is_sparse());
+        assert_eq!((b.n, b.d), (a.n, a.d));
+        assert!(b.bytes() < a.bytes() / 2, "{} vs {}", b.bytes(), a.bytes());
+        for i in 0..a.n {
+            let (ra, rb) = (
+                a.with_row(i, <[f32]>::to_vec),
+                b.with_row(i, <[f32]>::to_vec),
+            );
+            assert_eq!(ra, rb, "row {i}");
+            let j = (i * 7) % a.n;
+            let nested = b.with_row(i, |r| b.with_row(j, |s| (r.to_vec(), s.to_vec())));
+            assert_eq!(nested, (ra, a.with_row(j, <[f32]>::to_vec)));
+        }
+        let all: Vec<u32> = (0..a.n as u32).collect();
+        let (sa, sb) = (Standardiser::fit(&a, &all), Standardiser::fit(&b, &all));
+        assert_eq!(sa, sb);
+        let s = crate::learn::ssvm::SsvmSettings {
+            c: 10.0,
+            epsilon: 1e-3,
+            ..crate::learn::ssvm::SsvmSettings::default()
+        };
+        let (fa, fb) = (
+            crate::learn::ssvm::train(&a, &y, &all, &sa, &s),
+            crate::learn::ssvm::train(&b, &y, &all, &sb, &s),
+        );
+        let bits = |w: &[f64]| w.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+        let (wa, wb) = (
+            &fa.iterates.last().unwrap().w,
+            &fb.iterates.last().unwrap().w,
+        );
+        assert!(wa.iter().any(|v| *v != 0.0));
+        assert_eq!(bits(wa), bits(wb));
+        let d = crate::learn::dcd::DcdSettings::default();
+        let (da, db) = (
+            crate::learn::dcd::train(&a, &y, &all, &sa, &d),
+            crate::learn::dcd::train(&b, &y, &all, &sb, &d),
+        );
+        assert_eq!(bits(&da.w), bits(&db.w));
+        let raw = RawLinear::from_standardised(wa, &sa);
+        assert_eq!(raw.scores(&a, &all), raw.scores(&b, &all));
     }
 }

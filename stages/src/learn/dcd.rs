@@ -87,7 +87,7 @@ impl DcdFit {
         let mut z = vec![0.0; m.d + 1];
         for (k, &i) in rows.iter().enumerate() {
             if y[i as usize] && self.alpha[k] > 0.0 {
-                st.z_into(m.row(i as usize), &mut z);
+                m.with_row(i as usize, |r| st.z_into(r, &mut z));
                 for (a, b) in wp.iter_mut().zip(&z) {
                     *a += self.alpha[k] * b;
                 }
@@ -109,7 +109,7 @@ pub fn primal_objective(
     let mut z = vec![0.0; m.d + 1];
     let mut loss = 0.0;
     for (k, &i) in rows.iter().enumerate() {
-        st.z_into(m.row(i as usize), &mut z);
+        m.with_row(i as usize, |r| st.z_into(r, &mut z));
         let yi = y[i as usize];
         let sgn = if yi { 1.0 } else { -1.0 };
         let c = s.cost(k, yi);
@@ -128,7 +128,7 @@ pub fn train(m: &Matrix, y: &[bool], rows: &[u32], st: &Standardiser, s: &DcdSet
     let qd: Vec<f64> = rows
         .iter()
         .map(|&i| {
-            st.z_into(m.row(i as usize), &mut z);
+            m.with_row(i as usize, |r| st.z_into(r, &mut z));
             dot(&z, &z)
         })
         .collect();
@@ -149,7 +149,7 @@ pub fn train(m: &Matrix, y: &[bool], rows: &[u32], st: &Standardiser, s: &DcdSet
             let yi = y[row];
             let sgn = if yi { 1.0 } else { -1.0 };
             let u = s.cost(idx, yi);
-            st.z_into(m.row(row), &mut z);
+            m.with_row(row, |r| st.z_into(r, &mut z));
             let g = sgn * dot(&w, &z) - 1.0;
             let a = alpha[idx];
             let mut pg = 0.0;

@@ -72,7 +72,7 @@ fn weighted_sum(
 ) -> Vec<f64> {
     let positions: Vec<u32> = (0..rows.len() as u32).collect();
     chunked_sum(&positions, width, |k, acc| {
-        add(acc, m.row(rows[k] as usize), coef[k]);
+        m.with_row(rows[k] as usize, |r| add(acc, r, coef[k]));
     })
 }
 
@@ -299,7 +299,7 @@ mod tests {
         let mut z = vec![0.0; m.d + 1];
         let mut loss = 0.0;
         for (i, &yi) in y.iter().enumerate() {
-            st.z_into(m.row(i), &mut z);
+            m.with_row(i, |r| st.z_into(r, &mut z));
             let sgn = if yi { 1.0 } else { -1.0 };
             loss += (1.0 + (-sgn * dot(w, &z)).exp()).ln();
         }

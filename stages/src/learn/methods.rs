@@ -621,7 +621,7 @@ impl Scorer {
             Scorer::Linear { raw, .. } => raw.scores(m, rows),
             Scorer::Gaussian(g) => rows
                 .par_iter()
-                .map(|&i| g.score(m.row(i as usize)))
+                .map(|&i| m.with_row(i as usize, |r| g.score(r)))
                 .collect(),
             Scorer::Boosted { members } => mean_scores(members, m, rows),
         }
@@ -807,7 +807,7 @@ impl Cand {
             CandModel::Linear(w) => RawLinear::from_standardised(w, st).scores(m, rows),
             CandModel::Gaussian(g) => rows
                 .par_iter()
-                .map(|&i| g.score(m.row(i as usize)))
+                .map(|&i| m.with_row(i as usize, |r| g.score(r)))
                 .collect(),
             CandModel::Boosted(b) => b.scores(m, rows),
         }
@@ -1472,20 +1472,22 @@ fn fit_gaussian(p: &MethodParams, f: &Fold<'_>) -> Result<Cand, String> {
     let n = pos.len() as f64;
     let mut mu = vec![0.0; dist_cols.len()];
     for &i in &pos {
-        let r = f.ex.m.row(i as usize);
-        for (k, &j) in dist_cols.iter().enumerate() {
-            mu[k] += f64::from(r[j]);
-        }
+        f.ex.m.with_row(i as usize, |r| {
+            for (k, &j) in dist_cols.iter().enumerate() {
+                mu[k] += f64::from(r[j]);
+            }
+        });
     }
     for v in &mut mu {
         *v /= n;
     }
     let mut var = vec![0.0; dist_cols.len()];
     for &i in &pos {
-        let r = f.ex.m.row(i as usize);
-        for (k, &j) in dist_cols.iter().enumerate() {
-            var[k] += (f64::from(r[j]) - mu[k]).powi(2);
-        }
+        f.ex.m.with_row(i as usize, |r| {
+            for (k, &j) in dist_cols.iter().enumerate() {
+                var[k] += (f64::from(r[j]) - mu[k]).powi(2);
+            }
+        });
     }
     let sigma = var
         .iter()

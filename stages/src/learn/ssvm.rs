@@ -610,7 +610,7 @@ impl<'a> Parts<'a> {
         r[d] += np * bias;
         for &(i, lo) in &free {
             if lo > 0.0 {
-                st.z_into(m.row(i as usize), &mut z);
+                m.with_row(i as usize, |r| st.z_into(r, &mut z));
                 z[d] = bias;
                 for (rj, zj) in r.iter_mut().zip(&z) {
                     *rj -= lo * zj;
@@ -638,7 +638,7 @@ impl<'a> Parts<'a> {
             for &k in &active {
                 let k = k as usize;
                 let (i, lo) = free[k];
-                st.z_into(m.row(i as usize), &mut z);
+                m.with_row(i as usize, |r| st.z_into(r, &mut z));
                 z[d] = bias;
                 if q[k].is_nan() {
                     q[k] = dot(&z, &z);

@@ -33,7 +33,7 @@
 //! so relabelling never re-featurises.
 //!
 //! The voxel-centre normals are read through per-heading tables of the cells' voxel offsets
-//! ([`CubeTables`]); each parallel task computes a block of [`BLOCK`] poses into columns.
+//! ([`CubeTables`]); each parallel task computes a block of 256 poses into columns.
 
 use std::path::Path;
 use std::sync::Arc;

@@ -62,8 +62,8 @@ impl Matrix {
         }
     }
     /// An empty matrix of `dd` dense then `sd` sparse (int8 / 127) columns, to fill with
-    /// [`Self::push_row`].
-    pub fn with_sparse_tail(dd: usize, sd: usize) -> Self {
+    /// `push_row` (the shard reader does).
+    pub(crate) fn with_sparse_tail(dd: usize, sd: usize) -> Self {
         Self {
             n: 0,
             d: dd + sd,
@@ -74,7 +74,7 @@ impl Matrix {
     }
     /// Append a row: `dense` (the dense columns) and the sparse columns' (offset, value × 127)
     /// pairs.
-    fn push_row(
+    pub(crate) fn push_row(
         &mut self,
         dense: impl IntoIterator<Item = f32>,
         sparse: impl IntoIterator<Item = (u16, i8)>,

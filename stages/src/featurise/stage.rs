@@ -559,12 +559,17 @@ pub fn featurise_skeleton_with(
         ));
     }
     let schema = Arc::new(Schema::new(fields));
+    let zstd3 = Compression::ZSTD(ZstdLevel::try_new(3).unwrap_or_default());
     let props = WriterProperties::builder()
         .set_compression(Compression::ZSTD(ZstdLevel::try_new(1).unwrap_or_default()))
         .set_max_row_group_row_count(Some(chunk))
-        // The sparse positions ascend within a row: delta-encoded (no dictionary).
+        // The sparse positions ascend within a row: delta-encoded (no dictionary). The two
+        // normal columns are most of a shard's bytes: zstd level 3 there (pyarrow on a paper
+        // room: a fifth smaller than level 1 for a tenth more write time).
         .set_column_dictionary_enabled(list_item("normal_index"), false)
         .set_column_encoding(list_item("normal_index"), Encoding::DELTA_BINARY_PACKED)
+        .set_column_compression(list_item("normal_index"), zstd3)
+        .set_column_compression(list_item("normal_value"), zstd3)
         .set_key_value_metadata(Some(vec![KeyValue::new(
             "affmap.features".into(),
             meta.to_string(),

@@ -185,7 +185,7 @@ pub fn pose_features(
 }
 
 /// The 15 distances and 15 collisions of a pose, appended to `out`; returns the joints.
-fn joint_features(
+pub fn joint_features(
     grid: &Grid,
     s: &Skeleton,
     pose: [f64; 4],
@@ -239,11 +239,6 @@ impl SparseNormals {
     pub fn is_empty(&self) -> bool {
         self.index.is_empty()
     }
-    /// Empty both vectors.
-    pub fn clear(&mut self) {
-        self.index.clear();
-        self.value.clear();
-    }
     /// The cell at `base` (its first value's position) holding grid-frame normal `n`, rotated
     /// into the skeleton frame (R_z(−θ)): its kept components that quantise to non-zero.
     #[inline]
@@ -275,18 +270,17 @@ pub const MAX_CUBE_VALUES: usize = 1 << 16;
 pub struct CubeTables {
     n: usize,
     ncomp: usize,
-    /// Per heading: (sin θ, cos θ).
-    rot: Vec<(f64, f64)>,
     /// Per heading, per cube column (i, j): the voxel offset (dx, dy) of its cells' centres.
     xy: Vec<[i64; 2]>,
-    /// Per z level, per cube layer k: the voxel layer of its cells' centres.
-    z: Vec<i64>,
+    /// Voxels with a normal (the length of each heading's part of `rotated`).
+    surfaces: usize,
     /// Per voxel: its index among the voxels with a normal, or `u32::MAX`.
     surface: Vec<u32>,
     /// Per heading, per voxel with a normal: the kept components of that normal in the
     /// skeleton frame, quantised ([`quantise`]).
     rotated: Vec<[i8; 3]>,
-    /// Per z level: the cube layers inside the grid, as (k, voxel layer).
+    /// Per z level: the cube layers whose cells' centres lie inside the grid, as (k, voxel
+    /// layer).
     layers: Vec<Vec<(usize, usize)>>,
     /// Per z level, per voxel column: whether any of those layers has a normal there.
     busy: Vec<Vec<bool>>,
@@ -364,23 +358,13 @@ impl CubeTables {
         Self {
             n,
             ncomp: cube.components.len(),
-            rot,
             xy,
-            z,
+            surfaces: normals.len(),
             surface,
             rotated,
             layers,
             busy,
         }
-    }
-
-    /// Bytes the tables hold (most of it the rotated normals: 3 per heading and surface voxel).
-    pub fn bytes(&self) -> usize {
-        self.xy.len() * 16
-            + self.z.len() * 8
-            + self.surface.len() * 4
-            + self.rotated.len() * 3
-            + self.busy.iter().map(Vec::len).sum::<usize>()
     }
 
     /// The normal features of the pose at voxel column (ix, iy), z level `li` and heading
@@ -394,8 +378,7 @@ impl CubeTables {
         out: &mut SparseNormals,
     ) {
         let n = self.n;
-        let nsurf = self.rotated.len() / self.rot.len().max(1);
-        let rotated = &self.rotated[ti * nsurf..(ti + 1) * nsurf];
+        let rotated = &self.rotated[ti * self.surfaces..(ti + 1) * self.surfaces];
         let [nx, ny, nz] = grid.meta.dims.map(|d| d as i64);
         let (layers, busy) = (&self.layers[li], &self.busy[li]);
         for i in 0..n {
@@ -427,11 +410,6 @@ impl CubeTables {
             }
         }
     }
-}
-
-/// The 15 distances and 15 collisions of a pose (distances first), appended to `out`.
-pub fn joint_values(grid: &Grid, s: &Skeleton, pose: [f64; 4], lookup: Lookup, out: &mut Vec<f32>) {
-    joint_features(grid, s, pose, lookup, out);
 }
 
 /// The paper's normal features from a grid's points, with per-thread scratch sums: make one

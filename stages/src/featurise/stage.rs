@@ -55,7 +55,7 @@ use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
 use super::features::{
     CellNormals, CubeTables, Lookup, MAX_CUBE_VALUES, NormalCube, NormalSource, SparseNormals,
-    joint_values,
+    joint_features,
 };
 use super::skeleton::{JOINTS, Skeleton, builtin};
 use crate::synth::room::Affordance;
@@ -438,7 +438,7 @@ impl SweepCtx<'_> {
                 continue;
             }
             let pose = [x, y, z, th];
-            joint_values(grid, s, pose, p.lookup, &mut b.joint);
+            joint_features(grid, s, pose, p.lookup, &mut b.joint);
             let before = b.normals.len();
             if let Some(t) = &self.tables {
                 t.voxel_centre(grid, [ix, iy], li, ti, &mut b.normals);
@@ -617,13 +617,6 @@ pub fn featurise_skeleton_with(
         if n == 0 {
             continue;
         }
-        let cat = |f: &dyn Fn(&Block, &mut Vec<f32>)| {
-            let mut out = Vec::with_capacity(n);
-            for b in &blocks {
-                f(b, &mut out);
-            }
-            out
-        };
         let mut cols: Vec<ArrayRef> = vec![
             Arc::new(StringArray::from(vec![scene; n])),
             Arc::new(UInt32Array::from_iter_values(
@@ -640,14 +633,16 @@ pub fn featurise_skeleton_with(
             )),
         ];
         for c in 0..4 {
-            cols.push(Arc::new(Float32Array::from(cat(&|b, out| {
-                out.extend(b.pose.iter().map(|q| q[c]));
-            }))));
+            cols.push(Arc::new(Float32Array::from_iter_values(
+                blocks.iter().flat_map(|b| b.pose.iter().map(move |q| q[c])),
+            )));
         }
         for j in 0..15 {
-            cols.push(Arc::new(Float32Array::from(cat(&|b, out| {
-                out.extend(b.joint.chunks_exact(30).map(|r| r[j]));
-            }))));
+            cols.push(Arc::new(Float32Array::from_iter_values(
+                blocks
+                    .iter()
+                    .flat_map(|b| b.joint.chunks_exact(30).map(move |r| r[j])),
+            )));
         }
         for j in 0..15 {
             cols.push(Arc::new(UInt8Array::from_iter_values(

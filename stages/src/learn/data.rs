@@ -1,5 +1,6 @@
-//! The training data in memory: one dense f32 matrix per affordance (every scene's poses of that
-//! skeleton, scenes in id order), label vectors, fold row sets, standardisation, and the
+//! The training data in memory: one [`Matrix`] per affordance (every scene's poses of that
+//! skeleton, scenes in id order; distances and collisions dense, normal values sparse as the
+//! shards store them), label vectors, fold row sets, standardisation, and the
 //! deterministic parallel kernels the learners share (scoring, weighted row sums).
 //!
 //! Kernels split rows into fixed chunks of [`CHUNK`] rows and reduce the per-chunk partial sums

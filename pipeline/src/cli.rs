@@ -93,6 +93,10 @@ struct RunTaskArgs {
     /// Worker threads (default: one per core).
     #[arg(short, long, default_value_t = 0)]
     jobs: usize,
+    /// Memory budget in MiB, shared among the jobs running at once (default: the pipeline's
+    /// `[resources] memory_mb`, else half the machine's memory).
+    #[arg(long, value_name = "MIB", value_parser = clap::value_parser!(u64).range(64..))]
+    memory_mb: Option<u64>,
     /// Print a machine-readable summary on stdout.
     #[arg(long)]
     json: bool,
@@ -150,6 +154,10 @@ struct RunArgs {
     /// Worker threads (default: one per core).
     #[arg(short, long, default_value_t = 0)]
     jobs: usize,
+    /// Memory budget in MiB, shared among the jobs running at once (default: the pipeline's
+    /// `[resources] memory_mb`, else half the machine's memory).
+    #[arg(long, value_name = "MIB", value_parser = clap::value_parser!(u64).range(64..))]
+    memory_mb: Option<u64>,
     /// Re-run this stage even if cached (repeatable).
     #[arg(long, value_name = "STAGE")]
     force: Vec<String>,
@@ -401,6 +409,7 @@ fn cmd_run(registry: &Registry, a: &RunArgs, quiet: bool) -> Result<ExitCode, Fa
             Verify::Sizes
         },
         task: None,
+        memory_budget: a.memory_mb.map(|mb| mb.saturating_mul(1 << 20)),
     };
     check_exports(&spec)?;
     let (report, exported) = engine.run_then(&opts, |r| crate::export_dir::export_all(&spec, r))?;
@@ -680,6 +689,20 @@ fn cmd_config_show(registry: &Registry, c: &Common) -> Result<ExitCode, Fail> {
     )?;
     writeln!(o, "{}", text.trim_end())?;
     writeln!(o)?;
+    let (budget, from) = match spec.memory_budget {
+        Some(b) => (b, "[resources] memory_mb"),
+        None => (
+            crate::config::default_memory_budget(),
+            "the default: half of what this process may use here",
+        ),
+    };
+    writeln!(
+        o,
+        "# memory budget: {} MiB ({from}), shared among the jobs running at once (up to 4 per -j thread); \
+         --memory-mb overrides it",
+        budget >> 20
+    )?;
+    writeln!(o)?;
     writeln!(o, "# stage keys")?;
     for s in &report.stages {
         for j in &s.jobs {
@@ -869,6 +892,7 @@ fn cmd_run_task(registry: &Registry, a: &RunTaskArgs, quiet: bool) -> Result<Exi
             probe: true,
             ..task.clone()
         }),
+        memory_budget: a.memory_mb.map(|mb| mb.saturating_mul(1 << 20)),
     };
     // First only look the task's own outputs up: a finished task exits at once, without
     // fetching what it would read.

@@ -51,12 +51,14 @@ const SLURM_PRELUDE: &str = r#"#!/usr/bin/env bash
 # `affmap run-task --stage S` with its batch from SLURM_ARRAY_TASK_ID. Resubmitting is safe:
 # a task whose artefacts are in the store exits 0 at once. Exit code 65 marks a permanent
 # failure (bad data), 4 a missing input. Extra sbatch options: SBATCH_EXTRA="...".
+# Memory: @MEM_TEXT@
 set -euo pipefail
 AFFMAP=${AFFMAP:-@AFFMAP@}
 PIPELINE=@FILE@
 LOG_DIR=@LOG_DIR@
 ARGS=(@ARGS@)
 SBATCH_ARGS=(@SBATCH_ARGS@)
+MEM=@MEM@
 mkdir -p "$LOG_DIR"
 # The command a job runs, quoted once for sbatch --wrap.
 task_cmd() {
@@ -67,6 +69,7 @@ submit() {
     local opts=(--parsable --job-name="$1" --chdir=@CHDIR@)
     if [ -n "$3" ]; then opts+=(--dependency="afterok:$3" --kill-on-invalid-dep=yes); fi
     if [ -n "${4:-}" ]; then opts+=(--array="$4" --output="$LOG_DIR/$1-%a.log"); else opts+=(--output="$LOG_DIR/$1.log"); fi
+    if [ -n "$MEM" ]; then opts+=(--mem="$MEM"); fi
     # shellcheck disable=SC2086
     sbatch "${opts[@]}" "${SBATCH_ARGS[@]}" ${SBATCH_EXTRA:-} --wrap="exec $(task_cmd "$2")" | cut -d';' -f1
 }
@@ -84,6 +87,27 @@ pub fn slurm_script(spec: &PipelineSpec, o: &SlurmOptions) -> String {
             .join(" ")
     };
     let chdir = std::path::absolute(&spec.base_dir).unwrap_or_else(|_| spec.base_dir.clone());
+    // A job asks for its budget and a quarter more: the budget bounds what a stage holds, the
+    // process's own code and buffers come on top.
+    let (mem, mem_text) = match spec.memory_budget {
+        Some(b) => {
+            let mb = (b >> 20) + (b >> 22);
+            (
+                format!("{mb}M"),
+                format!(
+                    "every job asks for --mem={mb}M ([resources] memory_mb = {} and a quarter \
+                     more for the process itself).",
+                    b >> 20
+                ),
+            )
+        }
+        None => (
+            "''".to_owned(),
+            "no --mem ([resources] memory_mb is not set); each task takes half of what its \
+             job may use."
+                .to_owned(),
+        ),
+    };
     let mut s = SLURM_PRELUDE
         .replace("@PIPELINE_NAME@", &format!("{:?}", spec.name))
         .replace("@FILE_TEXT@", &o.file.display().to_string())
@@ -95,6 +119,8 @@ pub fn slurm_script(spec: &PipelineSpec, o: &SlurmOptions) -> String {
         .replace("@LOG_DIR@", &shell_quote(&o.log_dir.display().to_string()))
         .replace("@ARGS@", &quoted(&o.args))
         .replace("@SBATCH_ARGS@", &quoted(&o.sbatch_args))
+        .replace("@MEM@", &mem)
+        .replace("@MEM_TEXT@", &mem_text)
         .replace("@CHDIR@", &shell_quote(&chdir.display().to_string()));
     let mut last = String::new();
     for st in &spec.stages {

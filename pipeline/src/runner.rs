@@ -3,8 +3,9 @@
 //!
 //! A *job* is one stage run: one per scene for a per-scene stage, one for a dataset-wide stage.
 //! The [`Engine`] walks the stages level by level (a level's stages depend only on earlier
-//! levels); within a level every job runs in parallel on a rayon pool of `-j` threads, which
-//! the stages' own rayon work shares. For each job it computes the key inputs, looks the key up
+//! levels); within a level the jobs run in parallel on a rayon pool of `-j` threads, which
+//! the stages' own rayon work shares, at most [`JOBS_PER_THREAD`] per thread at once (each
+//! with that share of the run's memory budget). For each job it computes the key inputs, looks the key up
 //! in the store, and on a miss stages, runs and publishes the artefact.
 //!
 //! The same walk, with execution switched off, serves `plan`, `status --why`, `config show`
@@ -47,6 +48,10 @@ pub struct RunOptions {
     /// Run one task only (`run-task`): its jobs run, the artefacts they read are looked up
     /// (never built), the rest of their ancestry is only keyed.
     pub task: Option<TaskSelection>,
+    /// Memory budget of the run in bytes (`--memory-mb`); `None`: the pipeline's
+    /// `[resources] memory_mb`, else [`crate::config::default_memory_budget`]. Each job gets
+    /// an equal share of it among the jobs running at once ([`StageCtx::memory_budget`]).
+    pub memory_budget: Option<u64>,
 }
 
 /// One task of a task plan: a stage, and for a per-scene stage one batch of its scenes.
@@ -91,6 +96,7 @@ impl Default for RunOptions {
             quiet: false,
             verify: Verify::Sizes,
             task: None,
+            memory_budget: None,
         }
     }
 }
@@ -258,6 +264,8 @@ pub struct Engine<'a> {
     hasher: Hasher,
     /// Whether a failed ref write was reported already (a read-only store: once is enough).
     ref_warned: std::sync::atomic::AtomicBool,
+    /// The run's memory budget, bytes (set by `run`).
+    memory_budget: std::sync::atomic::AtomicU64,
 }
 
 enum Mode2 {
@@ -288,6 +296,7 @@ impl<'a> Engine<'a> {
             store,
             hasher: Hasher::with_memo(store.hash_memo_path()),
             ref_warned: std::sync::atomic::AtomicBool::new(false),
+            memory_budget: std::sync::atomic::AtomicU64::new(u64::MAX),
         }
     }
 
@@ -369,6 +378,12 @@ impl<'a> Engine<'a> {
             .thread_name(|i| format!("affmap-worker-{i}"))
             .build()
             .map_err(|_| RunError::Threads(threads))?;
+        let budget = opts
+            .memory_budget
+            .or(self.spec.memory_budget)
+            .unwrap_or_else(crate::config::default_memory_budget);
+        self.memory_budget
+            .store(budget, std::sync::atomic::Ordering::Relaxed);
         let bars = Bars::new(opts.quiet);
         bars.activate();
         let mode = Mode2::Execute {
@@ -996,6 +1011,7 @@ impl<'a> Engine<'a> {
                                             inputs,
                                             force: forced,
                                             damaged,
+                                            memory: u64::MAX,
                                         })),
                                     }
                                 }
@@ -1047,8 +1063,18 @@ impl<'a> Engine<'a> {
                         }
                         j.map(|j| (s.name.clone(), scene, j))
                     };
+                    // Each job's memory: an equal share among the jobs that run at once.
+                    let at_once = pool.map_or(1, |p| {
+                        (p.current_num_threads() * JOBS_PER_THREAD).min(builds.len())
+                    });
+                    let share = self.job_memory(at_once);
+                    for b in &mut builds {
+                        b.memory = share;
+                    }
                     let built: Result<Vec<_>, RunError> = match pool {
-                        Some(p) => p.install(|| builds.into_par_iter().map(build_one).collect()),
+                        Some(p) => bounded_map(p, at_once, builds, build_one)
+                            .into_iter()
+                            .collect(),
                         None => builds.into_iter().map(build_one).collect(),
                     };
                     for (_, (_, bar)) in per_stage {
@@ -1063,6 +1089,13 @@ impl<'a> Engine<'a> {
             }
         }
         Ok(walk)
+    }
+
+    /// One job's memory budget when `at_once` jobs run together.
+    fn job_memory(&self, at_once: usize) -> u64 {
+        self.memory_budget
+            .load(std::sync::atomic::Ordering::Relaxed)
+            / at_once.max(1) as u64
     }
 
     fn inspect_job(
@@ -1346,6 +1379,7 @@ impl<'a> Engine<'a> {
             inputs,
             force: true,
             damaged: None,
+            memory: self.job_memory(pool.map_or(1, |p| p.current_num_threads() * JOBS_PER_THREAD)),
         };
         let (checked, inner) = self
             .check_inputs(walk, std::slice::from_ref(&me), None, bars, pool)
@@ -1381,6 +1415,7 @@ impl<'a> Engine<'a> {
             inputs,
             force,
             damaged,
+            memory,
         } = b;
         let scene = scene.as_deref();
         let key = ki.key();
@@ -1415,11 +1450,18 @@ impl<'a> Engine<'a> {
             inputs,
             outputs: s.stage.outputs(),
             out_root: staging.out_dir(),
+            scratch: staging.scratch_dir(),
+            memory_budget: memory,
             progress: progress.clone(),
             warnings: Vec::new(),
         };
         let t0 = Instant::now();
         let result = std::panic::catch_unwind(AssertUnwindSafe(|| s.stage.run(&mut ctx)));
+        // Scratch files are the stage's own (spilled data); never part of the artefact.
+        let scratch = staging.scratch_dir();
+        if scratch.exists() {
+            let _ = std::fs::remove_dir_all(&scratch);
+        }
         let secs = t0.elapsed().as_secs_f64();
         bars.finish_job(&progress);
         j.duration_secs = secs;
@@ -1509,6 +1551,52 @@ struct BuildJob<'s> {
     force: bool,
     /// Why its cached entry was thrown away, if it was damaged.
     damaged: Option<String>,
+    /// Its memory budget, bytes.
+    memory: u64,
+}
+
+/// Jobs in flight per pool thread. More than one: a thread waiting inside one job's parallel
+/// loop works on another job meanwhile, which keeps the cores busy when jobs have serial
+/// stretches (on the demo's train level, 2 threads: one per thread took 1 110 s, four 946 s,
+/// unbounded about 760 s).
+pub const JOBS_PER_THREAD: usize = 4;
+
+/// `f` over `items` with at most `workers` of them in flight, each run inside the pool (so
+/// their own parallel work shares its threads), results in item order. The items are not
+/// rayon tasks: as such, a pool thread waiting inside one job's parallel section could steal
+/// and start any other, and a level of jobs could all be in flight — all holding their
+/// memory — at once.
+fn bounded_map<T: Send, R: Send>(
+    pool: &rayon::ThreadPool,
+    workers: usize,
+    items: Vec<T>,
+    f: impl Fn(T) -> R + Sync,
+) -> Vec<R> {
+    let n = items.len();
+    let workers = workers.min(n);
+    if workers <= 1 {
+        return items.into_iter().map(|t| pool.install(|| f(t))).collect();
+    }
+    let queue = std::sync::Mutex::new(items.into_iter().enumerate());
+    let done: std::sync::Mutex<Vec<Option<R>>> =
+        std::sync::Mutex::new((0..n).map(|_| None).collect());
+    std::thread::scope(|sc| {
+        for _ in 0..workers {
+            sc.spawn(|| {
+                loop {
+                    let next = queue.lock().unwrap_or_else(|e| e.into_inner()).next();
+                    let Some((i, t)) = next else { break };
+                    let r = pool.install(|| f(t));
+                    done.lock().unwrap_or_else(|e| e.into_inner())[i] = Some(r);
+                }
+            });
+        }
+    });
+    done.into_inner()
+        .unwrap_or_else(|e| e.into_inner())
+        .into_iter()
+        .map(|r| r.expect("every item ran"))
+        .collect()
 }
 
 fn outputs_of(s: &StageSpec, e: &Entry) -> BTreeMap<String, PathBuf> {

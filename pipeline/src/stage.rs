@@ -584,13 +584,16 @@ pub struct StageCtx<'a> {
     pub(crate) inputs: BTreeMap<&'static str, Input>,
     pub(crate) outputs: &'static [Slot],
     pub(crate) out_root: PathBuf,
+    pub(crate) scratch: PathBuf,
+    pub(crate) memory_budget: u64,
     pub(crate) progress: Progress,
     pub(crate) warnings: Vec<Warning>,
 }
 
 impl<'a> StageCtx<'a> {
     /// A context for running a stage outside the engine (tests, benchmarks, other tools):
-    /// outputs go under `out_root/<slot>/`.
+    /// outputs go under `out_root/<slot>/`, temporary files under `<out_root>.scratch/` (left
+    /// to the caller); no memory budget.
     pub fn standalone(
         stage_name: &'a str,
         scene: Option<&'a str>,
@@ -603,10 +606,35 @@ impl<'a> StageCtx<'a> {
             scene,
             inputs,
             outputs,
+            scratch: out_root.with_extension("scratch"),
             out_root,
+            memory_budget: u64::MAX,
             progress: Progress::hidden(),
             warnings: Vec::new(),
         }
+    }
+    /// The same context with a memory budget of `bytes` (tests of out-of-core paths; a
+    /// standalone context has none).
+    #[must_use]
+    pub fn with_memory_budget(mut self, bytes: u64) -> Self {
+        self.memory_budget = bytes;
+        self
+    }
+    /// The bytes this run may hold in memory: its share of the run's budget (`[resources]
+    /// memory_mb`, `--memory-mb`) among the jobs running at once. A stage that needs more
+    /// keeps the rest in [`Self::scratch_dir`].
+    pub fn memory_budget(&self) -> u64 {
+        self.memory_budget
+    }
+    /// A directory for this run's temporary files (created on first call), removed when the
+    /// run ends, never part of the artefact.
+    ///
+    /// # Errors
+    /// If it cannot be created.
+    pub fn scratch_dir(&self) -> Result<PathBuf, StageError> {
+        std::fs::create_dir_all(&self.scratch)
+            .map_err(|e| StageError::io("create directory", &self.scratch, e))?;
+        Ok(self.scratch.clone())
     }
     /// The stage's instance name in the pipeline (for messages only; never write it into
     /// outputs, since it is not part of the cache key).

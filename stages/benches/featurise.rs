@@ -13,6 +13,12 @@
 //! sections: `sweep` is the whole paper-settings sweep of the scanned office with each normal
 //! source, every skeleton, Parquet included (the figure `configs/paper.toml` pays per room);
 //! `AFFMAP_BENCH_SOURCE=voxel_centre` or `cell_points` sweeps with that source only.
+//! `learn`: the sitting-working shard of that sweep (voxel centres) loaded as `train` loads
+//! it — in memory, or with `AFFMAP_BENCH_SPILL_MB=n` at most n MiB of it in memory and the rest
+//! in a spill file — and the S-SVM run for `AFFMAP_BENCH_ITERATIONS` (default 20) cutting-plane
+//! iterations on a stand-in label (the 2 % of poses nearest a surface with the first distance
+//! column): seconds per iteration and per phase, peak RSS. Run it once per setting: the peak is
+//! the process's.
 #![allow(clippy::unwrap_used, clippy::print_stdout, missing_docs)]
 
 use std::time::Instant;
@@ -68,10 +74,13 @@ fn main() {
     if on("grid") {
         grid_sections();
     }
-    if on("sources") || on("sweep") {
+    if on("sources") || on("sweep") || on("learn") {
         let (cloud, _dir) = scanned_office();
         if on("sweep") {
             sweeps(&cloud);
+        }
+        if on("learn") {
+            learn(&cloud);
         }
         if on("sources") {
             normal_sources(&cloud);
@@ -133,6 +142,114 @@ fn sweeps(cloud: &stages::cloud::SceneCloud) {
             );
         }
     }
+}
+
+/// The S-SVM's cutting-plane iterations on one paper-scale room's sitting-working examples.
+fn learn(cloud: &stages::cloud::SceneCloud) {
+    use stages::featurise::stage::featurise_skeleton_with;
+    use stages::learn::data::{FeatureGroups, SpillTo, Standardiser, load_examples};
+    use stages::learn::ssvm::{SsvmSettings, train};
+    use stages::voxelise::{VoxeliseParams, voxelise_with_points};
+    let (grid, _) = voxelise_with_points(cloud, &VoxeliseParams::default()).unwrap();
+    let p: FeaturiseParams = serde_json::from_value(serde_json::json!({
+        "normal_cube": { "size_m": 1.0, "cell_m": 0.1, "components": [0, 1, 2] }
+    }))
+    .unwrap();
+    let a = Affordance::SittingWorking;
+    let dir = tempfile::tempdir().unwrap();
+    let scene = dir.path().join("office");
+    let shards = scene.join("features").join(a.name());
+    std::fs::create_dir_all(&shards).unwrap();
+    let t0 = Instant::now();
+    featurise_skeleton_with(&grid, None, &builtin(a), "office", &p, &shards, &|_| {}).unwrap();
+    let feat_s = t0.elapsed().as_secs_f64();
+    let feat_rss = peak_rss_mb();
+    // The peak from here on is learning's alone (Linux ≥ 4.0 resets VmHWM on "5").
+    let reset = std::fs::write("/proc/self/clear_refs", "5").is_ok();
+    let rss_before = std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmRSS:"))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
+        })
+        .map_or(0.0, |kb| kb / 1024.0);
+    let spill = std::env::var("AFFMAP_BENCH_SPILL_MB")
+        .ok()
+        .map(|v| SpillTo {
+            dir: dir.path().join("scratch"),
+            limit: v.parse::<usize>().expect("AFFMAP_BENCH_SPILL_MB: MiB") << 20,
+        });
+    let features =
+        std::collections::BTreeMap::from([("office".to_owned(), scene.join("features"))]);
+    let t0 = Instant::now();
+    let ex = load_examples(
+        &features,
+        a.name(),
+        FeatureGroups::ALL,
+        &std::collections::BTreeMap::new(),
+        spill.as_ref(),
+    )
+    .unwrap();
+    let load_s = t0.elapsed().as_secs_f64();
+    let rows: Vec<u32> = (0..ex.m.n as u32).collect();
+    let first: Vec<f32> = rows
+        .iter()
+        .map(|&i| ex.m.with_parts(i as usize, |h, _, _| h[0]))
+        .collect();
+    let mut sorted = first.clone();
+    sorted.sort_by(f32::total_cmp);
+    let cut = sorted[sorted.len() / 50];
+    let y: Vec<bool> = first.iter().map(|v| *v < cut).collect();
+    let t0 = Instant::now();
+    let st = Standardiser::fit(&ex.m, &rows);
+    let std_s = t0.elapsed().as_secs_f64();
+    let iterations: u32 = std::env::var("AFFMAP_BENCH_ITERATIONS")
+        .ok()
+        .map_or(20, |v| v.parse().expect("AFFMAP_BENCH_ITERATIONS: a count"));
+    let s = SsvmSettings {
+        c: 1.0,
+        epsilon: 1e-9,
+        max_iterations: iterations,
+        ..SsvmSettings::default()
+    };
+    let t0 = Instant::now();
+    let fit = train(&ex.m, &y, &rows, &st, &s);
+    let secs = t0.elapsed().as_secs_f64();
+    let its = fit.iterates.len().saturating_sub(1).max(1) as f64;
+    let sum =
+        |f: fn(&stages::learn::ssvm::Iterate) -> f64| fit.iterates.iter().map(f).sum::<f64>() / its;
+    let mpf = ex.m.n as f64 * ex.m.d as f64 / 1e6;
+    println!(
+        "learn, scanned 10 m office, paper settings (voxel centres), {}: featurised {} poses in \
+         {feat_s:.1} s; loaded {} × {} in {load_s:.1} s ({:.0} MB in memory, {:.0} MB on disk{}); \
+         standardiser fitted in {std_s:.1} s; S-SVM {} iterations in {secs:.1} s = {:.2} s per \
+         iteration (score {:.2}, argmax {:.2}, plane {:.2}, QP {:.2}) = {:.3} s per iteration per \
+         10⁹ pose-features; peak RSS {:.0} MB {} (from {rss_before:.0} MB before loading; featurise's peak {feat_rss:.0} MB); {} threads",
+        a.name(),
+        ex.m.n,
+        ex.m.n,
+        ex.m.d,
+        ex.m.bytes() as f64 / 1e6,
+        ex.m.disk_bytes() as f64 / 1e6,
+        spill
+            .as_ref()
+            .map_or(String::new(), |s| format!(", limit {} MiB", s.limit >> 20)),
+        fit.iterates.len() - 1,
+        secs / its,
+        sum(|i| i.time_score_s),
+        sum(|i| i.time_argmax_s),
+        sum(|i| i.time_plane_s),
+        sum(|i| i.time_qp_s),
+        secs / its / mpf * 1e3,
+        peak_rss_mb(),
+        if reset {
+            "loading and training"
+        } else {
+            "of the process"
+        },
+        rayon::current_num_threads()
+    );
 }
 
 /// One synthetic 10 m office, scanned and ingested as the paper pipeline does; the temp dir

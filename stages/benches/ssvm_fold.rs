@@ -46,6 +46,65 @@ use stages::learn::metrics::prf_at;
 use stages::learn::split::{SplitFile, read_positives};
 use stages::learn::ssvm::{self, SsvmSettings, Stop};
 
+/// One scoring pass over every row (what each S-SVM iteration, evaluation and map does) on
+/// the loaded sparse-tailed matrix — from its stored values, and from each row decoded to
+/// dense first (the way before the sparse kernels) — and on a dense copy; prints the best of 5
+/// of each and checks the three give the same bits.
+fn score_passes(m: &Matrix) {
+    let rows: Vec<u32> = (0..m.n as u32).collect();
+    let mut rng = 1u64;
+    let v: Vec<f64> = (0..m.d)
+        .map(|_| {
+            rng = rng.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1);
+            (rng >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        })
+        .collect();
+    let lin = RawLinear { v, c: 0.1 };
+    let dense = Matrix::from_rows(
+        &rows
+            .iter()
+            .map(|&i| m.with_row(i as usize, <[f32]>::to_vec))
+            .collect::<Vec<_>>(),
+    );
+    let best = |f: &dyn Fn() -> Vec<f64>| {
+        let mut t = f64::MAX;
+        let mut out = vec![];
+        for _ in 0..5 {
+            let s = Instant::now();
+            out = f();
+            t = t.min(s.elapsed().as_secs_f64());
+        }
+        (t, out)
+    };
+    let (ts, a) = best(&|| lin.scores(m, &rows));
+    let (td, b) = best(&|| {
+        use rayon::prelude::*;
+        rows.par_chunks(4096)
+            .flat_map_iter(|c| {
+                c.iter()
+                    .map(|&i| m.with_row(i as usize, |r| lin.score(r)))
+                    .collect::<Vec<_>>()
+            })
+            .collect()
+    });
+    let (tf, c) = best(&|| lin.scores(&dense, &rows));
+    let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert!(
+        bits(&a) == bits(&b) && bits(&b) == bits(&c),
+        "scores differ"
+    );
+    println!(
+        "one scoring pass over {} rows × {} (best of 5, {} threads): sparse kernel {:.1} ms, \
+         rows decoded to dense {:.1} ms, a dense matrix {:.1} ms (same bits)",
+        m.n,
+        m.d,
+        rayon::current_num_threads(),
+        ts * 1e3,
+        td * 1e3,
+        tf * 1e3
+    );
+}
+
 fn env(k: &str, d: &str) -> String {
     std::env::var(k).unwrap_or_else(|_| d.to_owned())
 }
@@ -187,6 +246,7 @@ fn main() {
         &affordance,
         params.features,
         positives.get(&affordance).unwrap_or(&empty),
+        None,
     )
     .unwrap();
     let raw_d = ex.m.d;
@@ -200,9 +260,12 @@ fn main() {
         ex.m.bytes() / ex.m.n.max(1),
         (ex.m.n * ex.m.d * 4) as f64 / 1e6
     );
+    if ex.m.is_sparse() {
+        score_passes(&ex.m);
+    }
     if let Some(e) = &params.expand {
         let (plan, names) = e.plan(&ex.names);
-        ex.m = plan.expand(&ex.m);
+        ex.m = plan.expand(&ex.m, None).unwrap();
         ex.names = names;
     }
     let fs = split.folds.iter().find(|f| f.fold == fold).unwrap();

@@ -114,6 +114,36 @@ pub struct SceneStatsParams {
     /// Sleep this long per scene (to test interruption).
     #[serde(default)]
     pub delay_ms: u64,
+    /// Sleep this long in each of 8 parallel tasks: a job whose own work is parallel, to test
+    /// how many jobs the engine runs at once (the manifest's `most_jobs_in_flight`).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub nested_sleep_ms: u64,
+}
+
+fn is_zero(v: &u64) -> bool {
+    *v == 0
+}
+
+/// `scene_stats` jobs running in this process now, and the most seen at once.
+static IN_FLIGHT: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+static MOST_IN_FLIGHT: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+
+/// Counts a running job for as long as it lives.
+struct InFlight;
+
+impl InFlight {
+    fn enter() -> Self {
+        use std::sync::atomic::Ordering::SeqCst;
+        let now = IN_FLIGHT.fetch_add(1, SeqCst) + 1;
+        MOST_IN_FLIGHT.fetch_max(now, SeqCst);
+        Self
+    }
+}
+
+impl Drop for InFlight {
+    fn drop(&mut self) {
+        IN_FLIGHT.fetch_sub(1, std::sync::atomic::Ordering::SeqCst);
+    }
 }
 fn one() -> f64 {
     1.0
@@ -155,6 +185,7 @@ impl Stage for SceneStats {
         O
     }
     fn run(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
+        let _counted = InFlight::enter();
         let path = ctx.input("scene")?.path()?.to_path_buf();
         let text = read(&path)?;
         let lines: Vec<&str> = text.lines().collect();
@@ -173,6 +204,11 @@ impl Stage for SceneStats {
             .collect::<Result<_, _>>()?;
         if self.0.delay_ms > 0 {
             std::thread::sleep(std::time::Duration::from_millis(self.0.delay_ms));
+        }
+        if self.0.nested_sleep_ms > 0 {
+            (0..8).into_par_iter().for_each(|_| {
+                std::thread::sleep(std::time::Duration::from_millis(self.0.nested_sleep_ms));
+            });
         }
         // Fixed chunks reduced in index order: the same bytes whatever the thread count.
         let partial: Vec<f64> = values.par_chunks(64).map(|c| c.iter().sum()).collect();
@@ -193,7 +229,12 @@ impl Stage for SceneStats {
         let json =
             serde_json::to_vec_pretty(&stats).map_err(|e| StageError::Failed(e.to_string()))?;
         write(&out, &json)?;
-        Ok(RunSummary::default().with_rows("stats/stats.json", 1))
+        Ok(RunSummary::default()
+            .with_rows("stats/stats.json", 1)
+            .with_metric(
+                "most_jobs_in_flight",
+                MOST_IN_FLIGHT.load(std::sync::atomic::Ordering::SeqCst),
+            ))
     }
 }
 

@@ -534,36 +534,38 @@ fn a_permanent_data_error_has_its_own_exit_code() {
     assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
 }
 
+/// `export slurm p.toml --store URL EXTRA… -o OUT` in `ws`: the script, checked to parse.
+fn export_slurm(ws: &Path, url: &str, extra: &[&str], out_file: &str) -> String {
+    let mut args = vec!["export", "slurm", "p.toml", "--store", url];
+    args.extend_from_slice(extra);
+    args.extend(["-o", out_file]);
+    let out = run_s3(TESTKIT, ws, &args, &[]);
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    let script = std::fs::read_to_string(ws.join(out_file)).unwrap();
+    // bash can parse it.
+    let check = std::process::Command::new("bash")
+        .args(["-n", out_file])
+        .current_dir(ws)
+        .output()
+        .unwrap();
+    assert!(check.status.success(), "{}", text(&check.stderr));
+    script
+}
+
 #[test]
 fn export_writes_a_slurm_script_and_indexed_jobs() {
     let ws = standard();
     let url = s3_url("export");
-    let out = run_s3(
-        TESTKIT,
+    let script = export_slurm(
         ws.path(),
+        &url,
         &[
-            "export",
-            "slurm",
-            "p.toml",
-            "--store",
-            &url,
             "-P",
             "stages.stats.params.scale=3",
             "--sbatch-arg=--partition=debug",
-            "-o",
-            "submit.sh",
         ],
-        &[],
+        "submit.sh",
     );
-    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
-    let script = std::fs::read_to_string(ws.path().join("submit.sh")).unwrap();
-    // bash can parse it.
-    let check = std::process::Command::new("bash")
-        .args(["-n", "submit.sh"])
-        .current_dir(ws.path())
-        .output()
-        .unwrap();
-    assert!(check.status.success(), "{}", text(&check.stderr));
     assert!(
         script.contains("jid_stats=$(submit p.stats stats \"${jid_gen}\" 0-3)"),
         "{script}"
@@ -587,6 +589,19 @@ fn export_writes_a_slurm_script_and_indexed_jobs() {
         "{script}"
     );
     assert!(script.contains("afterok:$3"), "{script}");
+    assert!(
+        script.contains("MEM=''"),
+        "no --mem without a budget: {script}"
+    );
+    // With a memory budget every job asks for it and a quarter more.
+    let with_mem = export_slurm(
+        ws.path(),
+        &url,
+        &["-P", "resources.memory_mb=2048"],
+        "submit-mem.sh",
+    );
+    assert!(with_mem.contains("MEM=2560M"), "{with_mem}");
+    assert!(with_mem.contains(r#"opts+=(--mem="$MEM")"#), "{with_mem}");
 
     let out = run_s3(
         TESTKIT,

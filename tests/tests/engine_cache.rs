@@ -259,6 +259,20 @@ fn cache_key_snapshot() {
     ws.run_json("p.toml", &[]);
     let t = text(&ws.testkit(&["config", "show", "p.toml"]).stdout);
     assert!(t.contains("# stats[scene_000] = 0d9ae4e5fee1"), "{t}");
+    // The memory budget is shown, and is in no key.
+    assert!(
+        t.contains("# memory budget: ") && t.contains("(the default: half"),
+        "{t}"
+    );
+    let m = text(
+        &ws.testkit(&["config", "show", "p.toml", "-P", "resources.memory_mb=100"])
+            .stdout,
+    );
+    assert!(
+        m.contains("# memory budget: 100 MiB ([resources] memory_mb)")
+            && m.contains("# stats[scene_000] = 0d9ae4e5fee1"),
+        "{m}"
+    );
 }
 
 #[test]
@@ -460,4 +474,43 @@ fn list_inputs_gather_several_stages_in_order() {
     );
     let (_, v) = ws.run_json("p.toml", &[]);
     assert_eq!(ran(&v), ["summary"]);
+}
+
+/// A level's jobs run at most 4 per `-j` thread at once, also when each job's own work is
+/// parallel (a pool thread waiting inside one job's parallel loop must not start any other
+/// job, which would put a whole level's memory in flight): 24 scenes whose stats jobs each
+/// sleep in 8 parallel tasks.
+#[test]
+fn at_most_four_jobs_per_thread_run_at_once_with_nested_parallel_work() {
+    let ws = Workspace::new();
+    ws.write(
+        "p.toml",
+        "version = 1\n[dataset]\nscenes = { stage = \"gen.scenes\" }\n[stages.gen]\nkind = \
+         \"gen_scenes\"\nparams = { count = 24 }\n[stages.stats]\nkind = \"scene_stats\"\n\
+         inputs = { scene = \"dataset.scenes\" }\nparams = { nested_sleep_ms = 20 }\n",
+    );
+    for j in ["1", "2", "3"] {
+        let out = ws.testkit(&["run", "p.toml", "-j", j, "--json", "-q", "--force", "stats"]);
+        assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let most = common::stage_json(&v, "stats")["jobs"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|job| {
+                let out = std::path::PathBuf::from(job["outputs"]["stats"].as_str().unwrap());
+                let entry = ws.path().join(out).join("../..");
+                let m: serde_json::Value =
+                    serde_json::from_slice(&std::fs::read(entry.join("manifest.json")).unwrap())
+                        .unwrap();
+                m["metrics"]["most_jobs_in_flight"].as_u64().unwrap()
+            })
+            .max()
+            .unwrap();
+        let j: u64 = j.parse().unwrap();
+        assert!(
+            most >= j && most <= 4 * j,
+            "-j {j}: {most} jobs were in flight at once"
+        );
+    }
 }

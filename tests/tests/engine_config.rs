@@ -70,6 +70,12 @@ fn wrong_types_and_ranges_name_the_value() {
         "bad.toml:10:20: stages.stats.params.scale: must be > 0, got -0.5",
     );
     check(
+        &format!("[resources]\nmemory_mb = 10\n{GEN}"),
+        &[],
+        "bad.toml:5:13: resources.memory_mb: must be at least 64 (MiB: what a run needs for its \
+         own buffers), got 10",
+    );
+    check(
         GEN,
         &["-P", "version=2"],
         "bad.toml: version: unsupported pipeline file version 2; this affmap reads version 1 (set by -P)",

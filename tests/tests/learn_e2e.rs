@@ -166,7 +166,7 @@ fn learning_pipeline_end_to_end() {
     for a in ["sitting_relaxing", "sitting_working", "standing_working"] {
         examples.insert(
             a,
-            load_examples(&features, a, FeatureGroups::ALL, &positives[a]).unwrap(),
+            load_examples(&features, a, FeatureGroups::ALL, &positives[a], None).unwrap(),
         );
     }
     let mut all = BTreeMap::new();
@@ -796,6 +796,57 @@ fn learning_pipeline_end_to_end() {
             );
         }
     }
+
+    // Out of core: a 256 MiB budget, shared by up to 8 jobs at once, leaves no room for any
+    // feature matrix (each stage sets 256 MiB aside for itself; the booster's copy still fits), so every training, the evaluation and the maps read their examples back from
+    // spill files; every artefact is the same bytes (times apart), and no spill file is left.
+    let learned = |store: &Path| {
+        common::store_outputs_except_timings(store)
+            .into_iter()
+            .filter(|(k, _)| {
+                ["train/", "evaluate/", "affordance_map/"]
+                    .iter()
+                    .any(|p| k.starts_with(p))
+            })
+            .collect::<BTreeMap<_, _>>()
+    };
+    let store = dir.join(".affmap/store");
+    let in_memory = learned(&store);
+    let mut args = vec!["--memory-mb", "256"];
+    for s in [
+        "ssvm", "svm", "svm_c1", "zsvm", "gaussian", "gbt", "evaluate", "maps",
+    ] {
+        args.extend(["--force", s]);
+    }
+    let v5 = run_json(dir, &args);
+    assert_eq!(in_memory, learned(&store));
+    let t: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(single_outputs(dir, &v5)["ssvm.models"].join("timings.json")).unwrap(),
+    )
+    .unwrap();
+    for a in ["sitting_relaxing", "sitting_working", "standing_working"] {
+        let held = &t["examples"][a];
+        assert!(held["disk_bytes"].as_u64().unwrap() > 0, "{t}");
+        // Its share of the budget among the jobs that ran at once.
+        let share = held["budget_bytes"].as_u64().unwrap();
+        assert!(share > 0 && share <= 256 << 20, "{t}");
+    }
+    fn spilled(dir: &Path, out: &mut Vec<PathBuf>) {
+        for e in std::fs::read_dir(dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.file_name().is_some_and(|n| n == "scratch")
+                || p.extension().is_some_and(|e| e == "rows")
+            {
+                out.push(p.clone());
+            }
+            if p.is_dir() {
+                spilled(&p, out);
+            }
+        }
+    }
+    let mut left = vec![];
+    spilled(&store, &mut left);
+    assert!(left.is_empty(), "{left:?}");
 
     // Relabel: drop room_003's sitting_working boxes. Only the split and the models rerun.
     let py = std::process::Command::new("python3")

@@ -166,6 +166,11 @@ impl Staging {
     pub fn out_dir(&self) -> PathBuf {
         self.dir.join("out")
     }
+    /// Where the running stage's temporary files go (`<tmp>/scratch`; removed before the
+    /// entry is published).
+    pub fn scratch_dir(&self) -> PathBuf {
+        self.dir.join("scratch")
+    }
 }
 
 /// What a stage instance last produced, remembered per pipeline.

@@ -159,6 +159,92 @@ impl fmt::Debug for StageSpec {
     }
 }
 
+/// The smallest `[resources] memory_mb` accepted.
+pub const MIN_MEMORY_MB: u64 = 64;
+
+/// The memory budget of a run when `[resources] memory_mb` is not set: half the memory the
+/// process may use — the machine's (`MemTotal` of `/proc/meminfo`) or, when less, the lowest
+/// limit on its control group and the groups above it (cgroup v2 `memory.max`, v1
+/// `memory.limit_in_bytes`, found from `/proc/self/cgroup`: what Slurm's `--mem` and a
+/// Kubernetes memory limit set) — 8 GiB where neither can be read.
+pub fn default_memory_budget() -> u64 {
+    let total = std::fs::read_to_string("/proc/meminfo").ok().and_then(|t| {
+        t.lines()
+            .find_map(|l| l.strip_prefix("MemTotal:"))
+            .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok())
+            .map(|kb| kb * 1024)
+    });
+    let cgroup = std::fs::read_to_string("/proc/self/cgroup")
+        .ok()
+        .and_then(|t| cgroup_limit(&t, |p| std::fs::read_to_string(p).ok()));
+    match (total, cgroup) {
+        (Some(t), Some(c)) => t.min(c) / 2,
+        (Some(t), None) => t / 2,
+        (None, Some(c)) => c / 2,
+        (None, None) => 8 << 30,
+    }
+}
+
+/// The lowest memory limit on the control group named in `proc_self_cgroup` (the text of
+/// `/proc/self/cgroup`) and every group above it, reading files with `read`; `None` when none
+/// is set ("max") or readable.
+fn cgroup_limit(proc_self_cgroup: &str, read: impl Fn(&str) -> Option<String>) -> Option<u64> {
+    let mut limits = Vec::new();
+    for line in proc_self_cgroup.lines() {
+        let mut f = line.splitn(3, ':');
+        let (Some(_), Some(controllers), Some(path)) = (f.next(), f.next(), f.next()) else {
+            continue;
+        };
+        let (root, file) = if controllers.is_empty() {
+            ("/sys/fs/cgroup", "memory.max")
+        } else if controllers.split(',').any(|c| c == "memory") {
+            ("/sys/fs/cgroup/memory", "memory.limit_in_bytes")
+        } else {
+            continue;
+        };
+        let mut dir = path.trim_end_matches('/').to_owned();
+        loop {
+            if let Some(v) =
+                read(&format!("{root}{dir}/{file}")).and_then(|t| t.trim().parse::<u64>().ok())
+            {
+                limits.push(v);
+            }
+            match dir.rfind('/') {
+                Some(k) => dir.truncate(k),
+                None => break,
+            }
+        }
+    }
+    limits.into_iter().min()
+}
+
+#[cfg(test)]
+mod memory_tests {
+    use super::cgroup_limit;
+
+    /// The lowest limit on the path up from the process's group, v2 and v1; "max" is none.
+    #[test]
+    fn the_cgroup_limit_is_the_lowest_on_the_way_up() {
+        let files = |p: &str| -> Option<String> {
+            match p {
+                "/sys/fs/cgroup/slurm/job_7/memory.max" => Some("max\n".into()),
+                "/sys/fs/cgroup/slurm/memory.max" => Some("4294967296\n".into()),
+                "/sys/fs/cgroup/memory/kube/pod1/memory.limit_in_bytes" => {
+                    Some("1073741824".into())
+                }
+                _ => None,
+            }
+        };
+        assert_eq!(cgroup_limit("0::/slurm/job_7\n", files), Some(4 << 30));
+        assert_eq!(
+            cgroup_limit("5:cpu,cpuacct:/kube/pod1\n4:memory:/kube/pod1\n", files),
+            Some(1 << 30)
+        );
+        assert_eq!(cgroup_limit("0::/\n", files), None);
+        assert_eq!(cgroup_limit("0::/other\n", files), None);
+    }
+}
+
 /// A validated pipeline, ready to plan or run.
 #[derive(Debug, Clone)]
 pub struct PipelineSpec {
@@ -174,6 +260,8 @@ pub struct PipelineSpec {
     pub store_url: Option<String>,
     /// Tasks per per-scene stage (`[tasks] scene_batches`).
     pub scene_batches: usize,
+    /// `[resources] memory_mb`, in bytes (`None`: the default, see [`default_memory_budget`]).
+    pub memory_budget: Option<u64>,
     /// The scene source.
     pub scenes: Source,
     /// The label source.
@@ -541,6 +629,18 @@ pub fn load_str(
             ),
         );
     }
+    let memory_budget = raw.resources.memory_mb.map(|mb| mb.saturating_mul(1 << 20));
+    if raw.resources.memory_mb.is_some_and(|mb| mb < MIN_MEMORY_MB) {
+        ctx.err(
+            &["resources", "memory_mb"],
+            false,
+            format!(
+                "must be at least {MIN_MEMORY_MB} (MiB: what a run needs for its own buffers), \
+                 got {}",
+                raw.resources.memory_mb.unwrap_or(0)
+            ),
+        );
+    }
     let scene_batches = raw.tasks.scene_batches.unwrap_or(4) as usize;
     if scene_batches == 0 {
         ctx.err(
@@ -644,6 +744,7 @@ pub fn load_str(
         store_path,
         store_url,
         scene_batches,
+        memory_budget,
         scenes: scenes.unwrap_or(Source::Files {
             patterns: vec![],
             is_glob: true,

@@ -25,6 +25,9 @@ pub struct PipelineToml {
     /// How the pipeline is cut into tasks for a cluster.
     #[serde(default)]
     pub tasks: TasksToml,
+    /// What a run may use of the machine.
+    #[serde(default)]
+    pub resources: ResourcesToml,
     /// The stages, by instance name.
     pub stages: BTreeMap<String, StageToml>,
 }
@@ -123,6 +126,17 @@ pub struct TasksToml {
     /// generator has run indexes the same tasks as one made after.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub scene_batches: Option<u32>,
+}
+
+/// `[resources]`: what a run may use. Not part of any key: no output byte depends on it.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ResourcesToml {
+    /// Memory budget of one `affmap run` / `run-task` process, MiB (default: half the
+    /// machine's memory). Shared out among the jobs that run at once; a stage that would
+    /// hold more keeps the rest on disk (training: the feature matrix).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub memory_mb: Option<u64>,
 }
 
 /// `[stages.<name>]`.

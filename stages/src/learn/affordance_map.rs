@@ -27,7 +27,7 @@ use serde::{Deserialize, Serialize};
 
 use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
-use super::data::{Poses, load_examples, read_poses, shard_files};
+use super::data::{Poses, load_examples, read_poses, shard_files, spill_for};
 use super::split::{SplitFile, write_parquet};
 use super::train::Model;
 use crate::featurise::features::place;
@@ -258,7 +258,14 @@ impl Stage for AffordanceMap {
                 continue;
             }
             let model = Model::read(&mp)?;
-            let ex = load_examples(&features, a.name(), model.params.features, &BTreeMap::new())?;
+            let spill = spill_for(ctx, &features, a.name())?;
+            let ex = load_examples(
+                &features,
+                a.name(),
+                model.params.features,
+                &BTreeMap::new(),
+                spill.as_ref(),
+            )?;
             if ex.names != model.feature_names {
                 return Err(StageError::Failed(format!(
                     "{}: the model was trained on other features ({} columns, the shards have {})",

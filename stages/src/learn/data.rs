@@ -1,14 +1,19 @@
-//! The training data in memory: one [`Matrix`] per affordance (every scene's poses of that
-//! skeleton, scenes in id order; distances and collisions dense, normal values sparse as the
-//! shards store them), label vectors, fold row sets, standardisation, and the
-//! deterministic parallel kernels the learners share (scoring, weighted row sums).
+//! The training data: one [`Matrix`] per affordance (every scene's poses of that skeleton,
+//! scenes in id order; distances and collisions dense, normal values sparse as the shards
+//! store them; in memory up to a stage's budget, the rest in a spill file — see [`SpillTo`],
+//! [`spill_for`]), label vectors, fold row sets, standardisation, and the deterministic
+//! parallel kernels the learners share (scoring, row sums).
 //!
 //! Kernels split rows into fixed chunks of [`CHUNK`] rows and reduce the per-chunk partial sums
-//! in chunk order, so every result is bit-identical whatever the thread count.
+//! in chunk order, so every result is bit-identical whatever the thread count. The linear
+//! kernels (scores, row sums) read a sparse row's stored values only and still give the dense
+//! row's bits (see [`RawLinear::score_parts`]); the ones in the standardised space read rows
+//! dense.
 
 use std::collections::BTreeMap;
 use std::fs::File;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use arrow::array::{Array, AsArray, FixedSizeListArray};
 use arrow::datatypes::{DataType, Float32Type, Int8Type, UInt8Type, UInt16Type};
@@ -25,8 +30,17 @@ pub const CHUNK: usize = 4096;
 /// shards' normal values, the trailing columns sparse (the non-zero int8 values, each read as
 /// v / 127, with their column offsets) — the layout the shards store, so memory per row is
 /// what the pose's non-zero values take, not 4 bytes per column. Rows are read whole and dense
-/// through [`Matrix::with_row`]: every value equals the dense f32 the shards decode to, so
-/// models come out the same bytes whichever layout holds them.
+/// through [`Matrix::with_row`], or as stored through [`Matrix::with_parts`]: every value
+/// equals the dense f32 the shards decode to, so models come out the same bytes whichever
+/// layout holds them.
+///
+/// **Out of core.** A matrix built with a [`SpillTo`] keeps its first rows in memory up to the
+/// limit and writes the rest to a file in the scratch directory (the same values, each row's
+/// dense f32 then its sparse columns and values, rows back to back), read back with
+/// positioned reads — a block of rows at a time when a thread reads forward, one row when it
+/// jumps — into a per-thread buffer; of the rows on disk only their offsets (8 B per row) stay
+/// in memory. The values read are the same bits, so every model, score and metric is the same
+/// bytes in or out of core; the operating system's page cache holds what fits of the file.
 #[derive(Debug, Clone, Default)]
 pub struct Matrix {
     /// Rows.
@@ -35,19 +49,99 @@ pub struct Matrix {
     pub d: usize,
     /// Dense leading columns per row.
     dd: usize,
-    /// n × dd values, row-major.
+    /// Rows `0..mem` are in memory (`dense`, `index`, `value`).
+    mem: usize,
+    /// Rows `mem..disk_end` are in `disk`; rows `disk_end..n` wait in `pending` to go there.
+    disk_end: usize,
+    /// The dense values of rows `0..mem`, row-major.
     dense: Vec<f32>,
-    /// Row offsets into `index` / `value` (n + 1 of them; empty when no column is sparse).
+    /// Sparse entry offsets of every row (n + 1 of them; empty when no column is sparse).
     start: Vec<u64>,
-    /// Column of each stored value, counted from `dd`.
+    /// Column of each stored value of rows `0..mem`, counted from `dd`.
     index: Vec<u16>,
-    /// The stored values, × 127.
+    /// The stored values of rows `0..mem`, × 127.
     value: Vec<i8>,
+    /// The file holding rows `mem..disk_end`.
+    disk: Option<Arc<Disk>>,
+    /// Rows built past the memory limit, not yet written.
+    pending: Pending,
+    /// While building: where rows go past the limit.
+    spill: Option<SpillTo>,
+    /// While building: the limit was reached, new rows go to disk.
+    spilling: bool,
+}
+
+/// Rows waiting to be appended to the spill file.
+#[derive(Debug, Clone, Default)]
+struct Pending {
+    dense: Vec<f32>,
+    index: Vec<u16>,
+    value: Vec<i8>,
+}
+
+/// Where a matrix being built keeps its rows once they take more memory than `limit` bytes.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SpillTo {
+    /// Directory of the spill file (a stage's [`pipeline::StageCtx::scratch_dir`]).
+    pub dir: PathBuf,
+    /// Bytes of row values held in memory; the rows after go to disk.
+    pub limit: usize,
+}
+
+/// A matrix's rows on disk; the file is removed when the last handle drops.
+#[derive(Debug)]
+struct Disk {
+    file: File,
+    path: PathBuf,
+    /// Identifies the file in the per-thread read buffers.
+    id: u64,
+    /// Bytes written.
+    len: u64,
+}
+
+impl Drop for Disk {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.path);
+    }
+}
+
+/// Rows buffered before they are appended to the spill file.
+const FLUSH_BYTES: usize = 8 << 20;
+/// Bytes a forward read fetches at once.
+const READ_BYTES: u64 = 1 << 20;
+
+static DISK_ID: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
+
+/// One thread's last read from a spill file.
+#[derive(Default)]
+struct Block {
+    id: u64,
+    rows: std::ops::Range<usize>,
+    /// File offset of `rows.start`.
+    base: u64,
+    bytes: Vec<u8>,
+    /// The last row read.
+    last: usize,
 }
 
 thread_local! {
     /// Scratch row for [`Matrix::with_row`] on a sparse matrix, one per thread.
     static ROW: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    /// Rows read from a spill file, one block per thread.
+    static BLOCK: std::cell::RefCell<Block> = std::cell::RefCell::new(Block::default());
+    /// A spilled row's parts for [`Matrix::with_parts`], one per thread.
+    static PARTS: std::cell::RefCell<(Vec<f32>, Vec<u16>, Vec<i8>)> =
+        const { std::cell::RefCell::new((Vec::new(), Vec::new(), Vec::new())) };
+}
+
+/// Where row `i` of a matrix is.
+enum At {
+    /// In memory, at dense row `k` with sparse entries `e`.
+    Memory(usize, std::ops::Range<usize>),
+    /// In the spill file.
+    Disk,
+    /// Pending, at dense row `k` with entries `e` of the pending buffers.
+    Pending(usize, std::ops::Range<usize>),
 }
 
 impl Matrix {
@@ -58,52 +152,187 @@ impl Matrix {
             n,
             d,
             dd: d,
+            mem: n,
+            disk_end: n,
             dense: x,
             ..Self::default()
         }
     }
     /// An empty matrix of `dd` dense then `sd` sparse (int8 / 127) columns, to fill with
-    /// `push_row` (the shard reader does).
-    pub(crate) fn with_sparse_tail(dd: usize, sd: usize) -> Self {
+    /// `push_row` (the shard reader does), the rows past `spill`'s limit going to disk.
+    pub(crate) fn with_sparse_tail(dd: usize, sd: usize, spill: Option<SpillTo>) -> Self {
         Self {
             n: 0,
             d: dd + sd,
             dd,
             start: if sd > 0 { vec![0] } else { vec![] },
+            spill,
             ..Self::default()
         }
     }
     /// Append a row: `dense` (the dense columns) and the sparse columns' (offset, value × 127)
     /// pairs.
+    ///
+    /// # Errors
+    /// When the rows go to disk and the spill file cannot be written.
     pub(crate) fn push_row(
         &mut self,
         dense: impl IntoIterator<Item = f32>,
         sparse: impl IntoIterator<Item = (u16, i8)>,
-    ) {
-        let before = self.dense.len();
-        self.dense.extend(dense);
-        debug_assert_eq!(self.dense.len() - before, self.dd);
-        if !self.start.is_empty() {
-            for (j, v) in sparse {
-                self.index.push(j);
-                self.value.push(v);
+    ) -> Result<(), StageError> {
+        let sparse_tail = !self.start.is_empty();
+        let entries = self.start.last().copied().unwrap_or(0);
+        let (d, j, v) = if self.spilling {
+            let p = &mut self.pending;
+            (&mut p.dense, &mut p.index, &mut p.value)
+        } else {
+            (&mut self.dense, &mut self.index, &mut self.value)
+        };
+        let before = d.len();
+        d.extend(dense);
+        debug_assert_eq!(d.len() - before, self.dd);
+        if sparse_tail {
+            let k = j.len();
+            for (c, x) in sparse {
+                j.push(c);
+                v.push(x);
             }
-            self.start.push(self.index.len() as u64);
+            self.start.push(entries + (j.len() - k) as u64);
         }
         self.n += 1;
+        if self.spilling {
+            let p = &self.pending;
+            if p.dense.len() * 4 + p.index.len() * 3 > FLUSH_BYTES {
+                self.flush()?;
+            }
+        } else {
+            self.mem = self.n;
+            self.disk_end = self.n;
+            if let Some(sp) = &self.spill
+                && self.dense.len() * 4 + self.index.len() * 3 > sp.limit
+            {
+                self.spilling = true;
+            }
+        }
+        Ok(())
+    }
+    /// Finish building: rows still pending are written to the spill file.
+    ///
+    /// # Errors
+    /// When the spill file cannot be written.
+    pub(crate) fn finish(&mut self) -> Result<(), StageError> {
+        if self.disk_end < self.n {
+            self.flush()?;
+        }
+        self.pending = Pending::default();
+        self.spill = None;
+        self.spilling = false;
+        Ok(())
+    }
+    /// File offset of row `r` (of `mem..=disk_end`).
+    fn offset(&self, r: usize) -> u64 {
+        let sparse = match (self.start.get(r), self.start.get(self.mem)) {
+            (Some(a), Some(b)) => a - b,
+            _ => 0,
+        };
+        ((r - self.mem) * self.dd * 4) as u64 + sparse * 3
+    }
+    /// Append the pending rows to the spill file (made on the first call).
+    fn flush(&mut self) -> Result<(), StageError> {
+        use std::os::unix::fs::FileExt;
+        let Some(sp) = &self.spill else {
+            return Ok(());
+        };
+        if self.disk.is_none() {
+            std::fs::create_dir_all(&sp.dir)
+                .map_err(|e| StageError::io("create directory", &sp.dir, e))?;
+            let id = DISK_ID.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            let path = sp
+                .dir
+                .join(format!("matrix-{}-{id}.rows", std::process::id()));
+            let file = std::fs::OpenOptions::new()
+                .read(true)
+                .write(true)
+                .create_new(true)
+                .open(&path)
+                .map_err(|e| StageError::io("create", &path, e))?;
+            self.disk = Some(Arc::new(Disk {
+                file,
+                path,
+                id,
+                len: 0,
+            }));
+        }
+        let p = &self.pending;
+        let mut bytes = Vec::with_capacity(p.dense.len() * 4 + p.index.len() * 3);
+        let base = self.start.get(self.disk_end).copied().unwrap_or(0);
+        for r in self.disk_end..self.n {
+            let k = r - self.disk_end;
+            for v in &p.dense[k * self.dd..(k + 1) * self.dd] {
+                bytes.extend_from_slice(&v.to_le_bytes());
+            }
+            if !self.start.is_empty() {
+                let e = (self.start[r] - base) as usize..(self.start[r + 1] - base) as usize;
+                for j in &p.index[e.clone()] {
+                    bytes.extend_from_slice(&j.to_le_bytes());
+                }
+                bytes.extend(p.value[e].iter().map(|v| v.to_le_bytes()[0]));
+            }
+        }
+        let disk = Arc::get_mut(self.disk.as_mut().expect("made above"))
+            .expect("a matrix being built is not shared");
+        disk.file
+            .write_all_at(&bytes, disk.len)
+            .map_err(|e| StageError::io("write", &disk.path, e))?;
+        disk.len += bytes.len() as u64;
+        self.disk_end = self.n;
+        self.pending.dense.clear();
+        self.pending.index.clear();
+        self.pending.value.clear();
+        Ok(())
+    }
+    /// Where row `i` is.
+    #[inline]
+    fn at(&self, i: usize) -> At {
+        let entries = |k0: usize| {
+            if self.start.is_empty() {
+                0..0
+            } else {
+                let b = self.start[k0];
+                (self.start[i] - b) as usize..(self.start[i + 1] - b) as usize
+            }
+        };
+        if i < self.mem {
+            At::Memory(i, entries(0))
+        } else if i < self.disk_end {
+            At::Disk
+        } else {
+            At::Pending(i - self.disk_end, entries(self.disk_end))
+        }
     }
     /// Whether some columns are held sparse.
     pub fn is_sparse(&self) -> bool {
         !self.start.is_empty()
     }
-    /// Bytes the values take in memory.
+    /// Whether some rows are on disk.
+    pub fn is_on_disk(&self) -> bool {
+        self.disk.is_some()
+    }
+    /// Bytes the values take in memory (the row offsets included).
     pub fn bytes(&self) -> usize {
-        self.dense.len() * 4 + self.start.len() * 8 + self.index.len() * 3
+        let p = &self.pending;
+        (self.dense.len() + p.dense.len()) * 4
+            + (self.index.len() + p.index.len()) * 3
+            + self.start.len() * 8
+    }
+    /// Bytes of the spill file (0 in memory).
+    pub fn disk_bytes(&self) -> u64 {
+        self.disk.as_ref().map_or(0, |d| d.len)
     }
     /// Run `f` on row `i`, dense (`d` values).
     #[inline]
     pub fn with_row<R>(&self, i: usize, f: impl FnOnce(&[f32]) -> R) -> R {
-        if self.start.is_empty() {
+        if self.start.is_empty() && i < self.mem {
             return f(&self.dense[i * self.dd..(i + 1) * self.dd]);
         }
         ROW.with(|cell| match cell.try_borrow_mut() {
@@ -119,15 +348,119 @@ impl Matrix {
             }
         })
     }
+    /// Run `f` on row `i` as stored: its dense leading values, and its sparse columns'
+    /// offsets (from the first sparse column, ascending) and values × 127 — every column the
+    /// dense row has non-zero is in one or the other. Kernels that are sums over the columns
+    /// skip the zeros this way and get the dense row's bits (see [`RawLinear::score_parts`]).
+    #[inline]
+    pub fn with_parts<R>(&self, i: usize, f: impl FnOnce(&[f32], &[u16], &[i8]) -> R) -> R {
+        let dd = self.dd;
+        match self.at(i) {
+            At::Memory(k, e) => f(
+                &self.dense[k * dd..(k + 1) * dd],
+                &self.index[e.clone()],
+                &self.value[e],
+            ),
+            At::Pending(k, e) => {
+                let p = &self.pending;
+                f(
+                    &p.dense[k * dd..(k + 1) * dd],
+                    &p.index[e.clone()],
+                    &p.value[e],
+                )
+            }
+            At::Disk => PARTS.with(|cell| match cell.try_borrow_mut() {
+                Ok(mut p) => {
+                    let (h, j, v) = &mut *p;
+                    self.parts_from_disk(i, h, j, v);
+                    f(h, j, v)
+                }
+                Err(_) => {
+                    let (mut h, mut j, mut v) = (Vec::new(), Vec::new(), Vec::new());
+                    self.parts_from_disk(i, &mut h, &mut j, &mut v);
+                    f(&h, &j, &v)
+                }
+            }),
+        }
+    }
+    /// Row `i`'s parts from the spill file.
+    fn parts_from_disk(
+        &self,
+        i: usize,
+        head: &mut Vec<f32>,
+        idx: &mut Vec<u16>,
+        val: &mut Vec<i8>,
+    ) {
+        head.clear();
+        idx.clear();
+        val.clear();
+        self.read_disk_row(i, |dense, sidx, sval| {
+            head.extend(
+                dense
+                    .chunks_exact(4)
+                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])),
+            );
+            idx.extend(
+                sidx.chunks_exact(2)
+                    .map(|c| u16::from_le_bytes([c[0], c[1]])),
+            );
+            val.extend(sval.iter().map(|v| i8::from_le_bytes([*v])));
+        });
+    }
     /// Row `i`, dense, into `buf`.
     fn fill_row(&self, i: usize, buf: &mut Vec<f32>) {
         buf.clear();
-        buf.extend_from_slice(&self.dense[i * self.dd..(i + 1) * self.dd]);
-        buf.resize(self.d, 0.0);
-        let tail = &mut buf[self.dd..];
-        for e in self.start[i] as usize..self.start[i + 1] as usize {
-            tail[usize::from(self.index[e])] = f32::from(self.value[e]) / 127.0;
-        }
+        self.with_parts(i, |head, idx, val| {
+            buf.extend_from_slice(head);
+            buf.resize(self.d, 0.0);
+            let tail = &mut buf[self.dd..];
+            for (j, v) in idx.iter().zip(val) {
+                tail[usize::from(*j)] = f32::from(*v) / 127.0;
+            }
+        });
+    }
+    /// `f` on row `i`'s bytes in the spill file (dense values, sparse columns, sparse values),
+    /// from this thread's block, else after a read — of the rows from `i` on (about
+    /// [`READ_BYTES`]) when the thread reads forward, of row `i` alone when it jumps.
+    fn read_disk_row(&self, i: usize, f: impl FnOnce(&[u8], &[u8], &[u8])) {
+        use std::os::unix::fs::FileExt;
+        let disk = self.disk.as_ref().expect("rows on disk have a file");
+        BLOCK.with(|cell| {
+            let mut b = cell.borrow_mut();
+            if b.id != disk.id || !b.rows.contains(&i) {
+                let forward = b.id == disk.id && i > b.last && i - b.last <= 64;
+                let end = if forward {
+                    let on_disk = (self.disk_end - self.mem).max(1) as u64;
+                    let per_row = (disk.len / on_disk).max(1);
+                    (i + (READ_BYTES / per_row).max(1) as usize).min(self.disk_end)
+                } else {
+                    i + 1
+                };
+                let (from, to) = (self.offset(i), self.offset(end));
+                b.bytes.resize((to - from) as usize, 0);
+                if let Err(e) = disk.file.read_exact_at(&mut b.bytes, from) {
+                    panic!(
+                        "reading rows back from the spill file {} failed: {e} (the scratch \
+                         directory's disk)",
+                        disk.path.display()
+                    );
+                }
+                b.id = disk.id;
+                b.rows = i..end;
+                b.base = from;
+            }
+            b.last = i;
+            let at = (self.offset(i) - b.base) as usize;
+            let nnz = if self.start.is_empty() {
+                0
+            } else {
+                (self.start[i + 1] - self.start[i]) as usize
+            };
+            let bytes = &b.bytes[at..at + self.dd * 4 + nnz * 3];
+            let (dense, rest) = bytes.split_at(self.dd * 4);
+            let (idx, val) = rest.split_at(nnz * 2);
+            f(dense, idx, val);
+        });
     }
     /// A matrix from rows (tests, small problems).
     pub fn from_rows(rows: &[Vec<f32>]) -> Self {
@@ -200,13 +533,7 @@ impl Standardiser {
     pub fn fit(m: &Matrix, rows: &[u32]) -> Self {
         let d = m.d;
         let n = rows.len().max(1) as f64;
-        let sums = chunked_sum(rows, d, |i, acc| {
-            m.with_row(i, |r| {
-                for (a, v) in acc.iter_mut().zip(r) {
-                    *a += f64::from(*v);
-                }
-            });
-        });
+        let sums = row_sum(m, rows);
         let mean: Vec<f64> = sums.iter().map(|s| s / n).collect();
         let sq = chunked_sum(rows, d, |i, acc| {
             m.with_row(i, |r| {
@@ -292,6 +619,43 @@ impl RawLinear {
         }
         self.c + t
     }
+    /// The score of a row given as [`Matrix::with_parts`] gives it: the same bits as
+    /// [`Self::score`] on the dense row. Each column's product goes to the accumulator and in
+    /// the order the dense loop gives it (lane j mod 4 below the last multiple of 4, then the
+    /// remainder in column order); the columns left out are exact zeros, whose products (±0)
+    /// leave a sum unchanged, since a sum that starts at +0 never becomes −0.
+    #[inline]
+    pub fn score_parts(&self, head: &[f32], idx: &[u16], val: &[i8]) -> f64 {
+        let d = self.v.len();
+        let q = d - d % 4;
+        let dd = head.len();
+        let mut s = [0.0f64; 4];
+        let mut rest = [(0usize, 0.0f32); 3];
+        let mut nrest = 0;
+        for (j, x) in head.iter().enumerate() {
+            if j < q {
+                s[j % 4] += f64::from(*x) * self.v[j];
+            } else {
+                rest[nrest] = (j, *x);
+                nrest += 1;
+            }
+        }
+        for (o, v) in idx.iter().zip(val) {
+            let j = dd + usize::from(*o);
+            let x = f32::from(*v) / 127.0;
+            if j < q {
+                s[j % 4] += f64::from(x) * self.v[j];
+            } else {
+                rest[nrest] = (j, x);
+                nrest += 1;
+            }
+        }
+        let mut t = (s[0] + s[1]) + (s[2] + s[3]);
+        for &(j, x) in &rest[..nrest] {
+            t += f64::from(x) * self.v[j];
+        }
+        self.c + t
+    }
     /// Scores of `rows` of a raw matrix, each row expanded by `plan` first.
     pub fn scores_expanded(&self, plan: &HatPlan, m: &Matrix, rows: &[u32]) -> Vec<f64> {
         let mut out = vec![0.0; rows.len()];
@@ -314,7 +678,11 @@ impl RawLinear {
             .zip(rows.par_chunks(CHUNK))
             .for_each(|(o, r)| {
                 for (s, &i) in o.iter_mut().zip(r) {
-                    *s = m.with_row(i as usize, |r| self.score(r));
+                    *s = if m.is_sparse() {
+                        m.with_parts(i as usize, |h, j, v| self.score_parts(h, j, v))
+                    } else {
+                        m.with_row(i as usize, |r| self.score(r))
+                    };
                 }
             });
         out
@@ -413,18 +781,37 @@ impl HatPlan {
             }
         }
     }
-    /// The expanded matrix.
-    pub fn expand(&self, m: &Matrix) -> Matrix {
+    /// The expanded matrix (dense), moved to disk past `spill`'s limit.
+    ///
+    /// # Errors
+    /// When the spill file cannot be written.
+    pub fn expand(&self, m: &Matrix, spill: Option<SpillTo>) -> Result<Matrix, StageError> {
         let w = self.width();
-        let mut x = vec![0.0f32; m.n * w];
-        x.par_chunks_mut(w * CHUNK)
-            .enumerate()
-            .for_each(|(c, block)| {
-                for (r, out) in block.chunks_mut(w).enumerate() {
-                    m.with_row(c * CHUNK + r, |row| self.expand_into(row, out));
-                }
-            });
-        Matrix::dense(m.n, w, x)
+        // Rows `first..first + len` expanded, chunks in parallel.
+        let rows = |first: usize, len: usize| {
+            let mut x = vec![0.0f32; len * w];
+            x.par_chunks_mut(w * CHUNK)
+                .enumerate()
+                .for_each(|(c, block)| {
+                    for (r, o) in block.chunks_mut(w).enumerate() {
+                        m.with_row(first + c * CHUNK + r, |row| self.expand_into(row, o));
+                    }
+                });
+            x
+        };
+        if spill.as_ref().is_none_or(|s| m.n * w * 4 <= s.limit) {
+            return Ok(Matrix::dense(m.n, w, rows(0, m.n)));
+        }
+        // Out of core: a few chunks at a time, appended in order.
+        let mut out = Matrix::with_sparse_tail(w, 0, spill);
+        let step = CHUNK * rayon::current_num_threads().max(1);
+        for first in (0..m.n).step_by(step) {
+            for r in rows(first, step.min(m.n - first)).chunks_exact(w) {
+                out.push_row(r.iter().copied(), std::iter::empty())?;
+            }
+        }
+        out.finish()?;
+        Ok(out)
     }
 }
 
@@ -454,12 +841,18 @@ pub fn chunked_sum(
     total
 }
 
-/// Σ of the raw rows listed (f64).
+/// Σ of the raw rows listed (f64). A sparse matrix's rows are summed from their stored
+/// values only: the zeros left out would add +0, which changes no sum, so the bits are the
+/// dense sum's.
 pub fn row_sum(m: &Matrix, rows: &[u32]) -> Vec<f64> {
     chunked_sum(rows, m.d, |i, acc| {
-        m.with_row(i, |r| {
-            for (a, v) in acc.iter_mut().zip(r) {
+        m.with_parts(i, |head, idx, val| {
+            for (a, v) in acc.iter_mut().zip(head) {
                 *a += f64::from(*v);
+            }
+            let tail = &mut acc[head.len()..];
+            for (j, v) in idx.iter().zip(val) {
+                tail[usize::from(*j)] += f64::from(f32::from(*v) / 127.0);
             }
         });
     })
@@ -622,6 +1015,24 @@ fn normal_rows<'a>(
             ),
         ));
     }
+    // Each row's positions strictly ascending, as featurise writes them (the kernels that
+    // skip the zeros rely on it).
+    let ivs = iv.values();
+    for (r, w) in offs.windows(2).enumerate() {
+        let row = &ivs[w[0] as usize..w[1] as usize];
+        if let Some(k) = row.windows(2).position(|p| p[1] <= p[0]) {
+            return Err(bad(
+                path,
+                format!(
+                    "normal_index at row {} is not strictly ascending ({} then {}); featurise \
+                     writes each row's positions in ascending order (rerun it)",
+                    first_row + r,
+                    row[k],
+                    row[k + 1]
+                ),
+            ));
+        }
+    }
     Ok(NormalRows::Sparse(offs, iv.values(), vv.values()))
 }
 
@@ -635,6 +1046,7 @@ pub fn read_shard(
     groups: FeatureGroups,
     m: &mut Option<Matrix>,
     names: &mut Option<Vec<String>>,
+    spill: Option<&SpillTo>,
 ) -> Result<usize, StageError> {
     let f = File::open(path).map_err(|e| StageError::io("open", path, e))?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(f)
@@ -699,7 +1111,7 @@ pub fn read_shard(
         None => *names = Some(my_names.clone()),
     }
     let dd = dist.len() + coll.len();
-    let m = m.get_or_insert_with(|| Matrix::with_sparse_tail(dd, width_normals));
+    let m = m.get_or_insert_with(|| Matrix::with_sparse_tail(dd, width_normals, spill.cloned()));
     let reader = builder
         .with_batch_size(8192)
         .build()
@@ -754,7 +1166,7 @@ pub fn read_shard(
                 .map(|a| a[i])
                 .chain(colls.iter().map(|a| f32::from(a[i])));
             match &normal_rows {
-                NormalRows::None => m.push_row(dense, std::iter::empty()),
+                NormalRows::None => m.push_row(dense, std::iter::empty())?,
                 NormalRows::Dense(vals) => m.push_row(
                     dense,
                     vals[i * width_normals..(i + 1) * width_normals]
@@ -762,13 +1174,13 @@ pub fn read_shard(
                         .enumerate()
                         .filter(|(_, v)| **v != 0)
                         .map(|(j, v)| (j as u16, *v)),
-                ),
+                )?,
                 NormalRows::Sparse(offs, idx, val) => {
                     let r = offs[i] as usize..offs[i + 1] as usize;
                     m.push_row(
                         dense,
                         idx[r.clone()].iter().copied().zip(val[r].iter().copied()),
-                    );
+                    )?;
                 }
             }
         }
@@ -810,6 +1222,7 @@ pub fn load_examples(
     affordance: &str,
     groups: FeatureGroups,
     positives: &BTreeMap<String, Vec<u32>>,
+    spill: Option<&SpillTo>,
 ) -> Result<Examples, StageError> {
     let mut m = None;
     let mut names = None;
@@ -818,12 +1231,13 @@ pub fn load_examples(
     for (scene, dir) in features {
         let start = n;
         for f in shard_files(dir, affordance)? {
-            n += read_shard(&f, groups, &mut m, &mut names)?;
+            n += read_shard(&f, groups, &mut m, &mut names, spill)?;
         }
         scenes.insert(scene.clone(), start..n);
     }
     let names = names.unwrap_or_default();
-    let m = m.unwrap_or_else(|| Matrix::dense(0, names.len(), vec![]));
+    let mut m = m.unwrap_or_else(|| Matrix::dense(0, names.len(), vec![]));
+    m.finish()?;
     let mut y = vec![false; n];
     for (scene, rows) in positives {
         let Some(r) = scenes.get(scene) else { continue };
@@ -845,6 +1259,65 @@ pub fn load_examples(
         y,
         scenes,
     })
+}
+
+/// Rows of one affordance's shards over every scene, from the Parquet footers (nothing else
+/// is read).
+///
+/// # Errors
+/// When a shard is unreadable.
+pub fn count_rows(
+    features: &BTreeMap<String, PathBuf>,
+    affordance: &str,
+) -> Result<u64, StageError> {
+    let mut n = 0u64;
+    for dir in features.values() {
+        for f in shard_files(dir, affordance)? {
+            let file = File::open(&f).map_err(|e| StageError::io("open", &f, e))?;
+            let meta = parquet::file::reader::SerializedFileReader::new(file)
+                .map_err(|e| bad(&f, format!("not a readable Parquet feature shard: {e}")))?;
+            n += parquet::file::reader::FileReader::metadata(&meta)
+                .file_metadata()
+                .num_rows()
+                .max(0) as u64;
+        }
+    }
+    Ok(n)
+}
+
+/// Memory a learning stage keeps for itself besides the feature matrix and its per-row
+/// vectors (model state, Parquet read buffers, the allocator's slack).
+pub const BASE_BYTES: u64 = 256 << 20;
+
+/// Bytes a learning stage holds per example row besides its features (labels, row lists of
+/// the folds and rotations, scores and sort buffers of the solvers, validation scores).
+/// Measured: one S-SVM run on a paper-scale room's 1.97 M rows added 89 B per row besides its
+/// matrix (the featurise bench's `learn` section); rotations and candidates' validation
+/// scores add to that.
+pub const ROW_BYTES: u64 = 128;
+
+/// Where a stage keeps the examples of one affordance (`features` as [`load_examples`] takes
+/// them) within its memory budget: in memory up to what is left of the budget once
+/// [`ROW_BYTES`] per row (counted from the shards' footers) and [`BASE_BYTES`] are set
+/// aside, the rest in its scratch directory. `None` (no limit) for an unlimited budget.
+///
+/// # Errors
+/// When a shard's footer is unreadable or the scratch directory cannot be made.
+pub fn spill_for(
+    ctx: &pipeline::StageCtx<'_>,
+    features: &BTreeMap<String, PathBuf>,
+    affordance: &str,
+) -> Result<Option<SpillTo>, StageError> {
+    let budget = ctx.memory_budget();
+    if budget == u64::MAX {
+        return Ok(None);
+    }
+    let rows = count_rows(features, affordance)?;
+    let reserve = BASE_BYTES.saturating_add(rows.saturating_mul(ROW_BYTES));
+    Ok(Some(SpillTo {
+        dir: ctx.scratch_dir()?,
+        limit: usize::try_from(budget.saturating_sub(reserve)).unwrap_or(usize::MAX),
+    }))
 }
 
 /// Every record batch of a (small) Parquet file, with errors that name the file.
@@ -986,8 +1459,22 @@ mod expansion_tests {
             })
             .collect();
         let m = Matrix::from_rows(&rows);
-        let x = plan.expand(&m);
+        let x = plan.expand(&m, None).unwrap();
         assert_eq!(x.d, plan.width());
+        // Out of core (the rows past a 1 kB limit on disk): the same values.
+        let dir = tempfile::tempdir().unwrap();
+        let spill = SpillTo {
+            dir: dir.path().to_path_buf(),
+            limit: 1000,
+        };
+        let y = plan.expand(&m, Some(spill)).unwrap();
+        assert!(y.is_on_disk() && !x.is_on_disk());
+        for i in 0..x.n {
+            assert_eq!(
+                x.with_row(i, <[f32]>::to_vec),
+                y.with_row(i, <[f32]>::to_vec)
+            );
+        }
         for (i, r) in rows.iter().enumerate() {
             let got = x.with_row(i, <[f32]>::to_vec);
             assert_eq!(&got[..4], &r[..]);
@@ -1083,19 +1570,129 @@ mod layout_tests {
         (dense, parts, y)
     }
 
+    /// A matrix of `parts`, sparse-tailed, moved to disk past `spill`.
+    fn sparse(parts: &[Parts], spill: Option<SpillTo>) -> Matrix {
+        let mut b = Matrix::with_sparse_tail(4, 40, spill);
+        for (head, sparse) in parts {
+            b.push_row(head.iter().copied(), sparse.iter().copied())
+                .unwrap();
+        }
+        b.finish().unwrap();
+        b
+    }
+
     /// The sparse layout reads back every row as the dense one holds it (also a row read inside
     /// another's), and the learners fitted on either give bit-identical weights.
     #[test]
     fn sparse_tail_rows_and_fits_equal_the_dense_matrix() {
         let (dense, parts, y) = rows(600);
         let a = Matrix::from_rows(&dense);
-        let mut b = Matrix::with_sparse_tail(4, 40);
-        for (head, sparse) in &parts {
-            b.push_row(head.iter().copied(), sparse.iter().copied());
-        }
+        let b = sparse(&parts, None);
         assert!(b.is_sparse() && !a.is_sparse());
         assert_eq!((b.n, b.d), (a.n, a.d));
         assert!(b.bytes() < a.bytes() / 2, "{} vs {}", b.bytes(), a.bytes());
+        same_rows_and_fits(&a, &b, &y);
+    }
+
+    /// Out of core: matrices whose rows went to disk past a limit — sparse-tailed after a few
+    /// rows, or dense after the first — read back every row as the in-memory one holds it, forward, in
+    /// a random order, nested and from many threads, fit the same bits, and remove their file
+    /// when dropped.
+    #[test]
+    fn rows_moved_to_disk_read_back_and_fit_the_same_bits() {
+        let (dense, parts, y) = rows(20_000);
+        let a = Matrix::from_rows(&dense);
+        let dir = tempfile::tempdir().unwrap();
+        let spill = |limit| {
+            Some(SpillTo {
+                dir: dir.path().join("scratch"),
+                limit,
+            })
+        };
+        let b = sparse(&parts, spill(10_000));
+        assert!(b.is_on_disk() && b.disk_bytes() > 0);
+        // The first rows up to the limit stay in memory, then only the row offsets.
+        assert!(b.mem > 100 && b.mem < 1000 && b.mem < b.n, "{}", b.mem);
+        assert!(b.bytes() <= b.n * 8 + 16 + 10_000 + 100, "{}", b.bytes());
+        let mut c = Matrix::with_sparse_tail(44, 0, spill(0));
+        for r in &dense {
+            c.push_row(r.iter().copied(), std::iter::empty()).unwrap();
+        }
+        c.finish().unwrap();
+        // A limit of 0: the first row in memory, the others on disk.
+        assert!(c.is_on_disk() && c.disk_bytes() == ((dense.len() - 1) * 44 * 4) as u64);
+        // A limit the rows fit under: nothing written.
+        let m = sparse(&parts, spill(usize::MAX));
+        assert!(!m.is_on_disk());
+        for m in [&b, &c] {
+            let mut rng = Rng::new(5);
+            for _ in 0..3000 {
+                let i = rng.int(0, a.n as u32 - 1) as usize;
+                assert_eq!(
+                    m.with_row(i, <[f32]>::to_vec),
+                    a.with_row(i, <[f32]>::to_vec)
+                );
+            }
+            same_rows_and_fits(&a, m, &y);
+        }
+        let files = || {
+            std::fs::read_dir(dir.path().join("scratch"))
+                .unwrap()
+                .count()
+        };
+        assert_eq!(files(), 2);
+        drop((b, c));
+        assert_eq!(files(), 0, "spill files are removed with their matrix");
+    }
+
+    /// The sparse kernels (scores, row sums) give the dense ones' bits at every shape: the
+    /// remainder columns past the last multiple of 4 dense, sparse or both, rows with no
+    /// stored value, weights of both signs.
+    #[test]
+    fn sparse_kernels_give_the_dense_bits() {
+        let mut rng = Rng::new(3);
+        for (dd, sd) in [(4, 40), (3, 38), (2, 1), (5, 0), (0, 7), (30, 3000)] {
+            let mut b = Matrix::with_sparse_tail(dd, sd, None);
+            let mut rows = vec![];
+            for i in 0..300 {
+                let head: Vec<f32> = (0..dd).map(|_| rng.range(-1.0, 2.0) as f32).collect();
+                let mut full = head.clone();
+                full.resize(dd + sd, 0.0);
+                let mut tail = vec![];
+                for j in 0..sd {
+                    if i % 7 != 0 && rng.chance(0.2) {
+                        let q = rng.int(1, 254) as i32 - 127;
+                        if q != 0 {
+                            tail.push((j as u16, q as i8));
+                            full[dd + j] = f32::from(q as i8) / 127.0;
+                        }
+                    }
+                }
+                b.push_row(head, tail).unwrap();
+                rows.push(full);
+            }
+            b.finish().unwrap();
+            let a = Matrix::from_rows(&rows);
+            let lin = RawLinear {
+                v: (0..dd + sd).map(|_| rng.range(-3.0, 3.0)).collect(),
+                c: 0.25,
+            };
+            let all: Vec<u32> = (0..rows.len() as u32).collect();
+            let bits = |v: Vec<f64>| v.into_iter().map(f64::to_bits).collect::<Vec<_>>();
+            assert_eq!(
+                bits(lin.scores(&a, &all)),
+                bits(lin.scores(&b, &all)),
+                "{dd}+{sd}"
+            );
+            assert_eq!(
+                bits(row_sum(&a, &all)),
+                bits(row_sum(&b, &all)),
+                "{dd}+{sd}"
+            );
+        }
+    }
+
+    fn same_rows_and_fits(a: &Matrix, b: &Matrix, y: &[bool]) {
         for i in 0..a.n {
             let (ra, rb) = (
                 a.with_row(i, <[f32]>::to_vec),
@@ -1107,7 +1704,7 @@ mod layout_tests {
             assert_eq!(nested, (ra, a.with_row(j, <[f32]>::to_vec)));
         }
         let all: Vec<u32> = (0..a.n as u32).collect();
-        let (sa, sb) = (Standardiser::fit(&a, &all), Standardiser::fit(&b, &all));
+        let (sa, sb) = (Standardiser::fit(a, &all), Standardiser::fit(b, &all));
         assert_eq!(sa, sb);
         let s = crate::learn::ssvm::SsvmSettings {
             c: 10.0,
@@ -1115,8 +1712,8 @@ mod layout_tests {
             ..crate::learn::ssvm::SsvmSettings::default()
         };
         let (fa, fb) = (
-            crate::learn::ssvm::train(&a, &y, &all, &sa, &s),
-            crate::learn::ssvm::train(&b, &y, &all, &sb, &s),
+            crate::learn::ssvm::train(a, y, &all, &sa, &s),
+            crate::learn::ssvm::train(b, y, &all, &sb, &s),
         );
         let bits = |w: &[f64]| w.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
         let (wa, wb) = (
@@ -1127,11 +1724,11 @@ mod layout_tests {
         assert_eq!(bits(wa), bits(wb));
         let d = crate::learn::dcd::DcdSettings::default();
         let (da, db) = (
-            crate::learn::dcd::train(&a, &y, &all, &sa, &d),
-            crate::learn::dcd::train(&b, &y, &all, &sb, &d),
+            crate::learn::dcd::train(a, y, &all, &sa, &d),
+            crate::learn::dcd::train(b, y, &all, &sb, &d),
         );
         assert_eq!(bits(&da.w), bits(&db.w));
         let raw = RawLinear::from_standardised(wa, &sa);
-        assert_eq!(raw.scores(&a, &all), raw.scores(&b, &all));
+        assert_eq!(raw.scores(a, &all), raw.scores(b, &all));
     }
 }

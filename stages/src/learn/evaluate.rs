@@ -48,7 +48,7 @@ use serde::{Deserialize, Serialize};
 use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
 use super::affordance_map::nms;
-use super::data::{Poses, load_examples, read_poses, shard_files};
+use super::data::{Poses, load_examples, read_poses, shard_files, spill_for};
 use super::detection::{DetectionMatch, match_room};
 use super::methods::{Candidate, Method, Refit, Selection, ThresholdRule};
 use super::metrics::{PrPoint, Prf, pr_curve, prf_at, thin};
@@ -525,11 +525,13 @@ impl Stage for Evaluate {
         let mut n_features = 0;
         let empty = BTreeMap::new();
         for (a, models) in &by_aff {
+            let spill = spill_for(ctx, &features, a.name())?;
             let ex = load_examples(
                 &features,
                 a.name(),
                 models[0].1.params.features,
                 positives.get(a.name()).unwrap_or(&empty),
+                spill.as_ref(),
             )?;
             n_features = n_features.max(ex.names.len());
             let mut poses_cache: BTreeMap<String, Poses> = BTreeMap::new();

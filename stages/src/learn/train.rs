@@ -16,7 +16,10 @@
 //! params, selected hyper-parameters, Platt calibration on the validation scores, every candidate's validation result, the S-SVM's
 //! per-iteration trace), `<affordance>/fold-<k>.iterates.parquet` (S-SVM: every iterate's w),
 //! `summary.json`, and `timings.json`: every wall-clock measurement (training and loading
-//! times, each candidate's, the S-SVM's per-iteration phases). Timings live only there, so
+//! times, each candidate's, the S-SVM's per-iteration phases) and, per affordance, the bytes
+//! its examples held in memory and on disk under the job's memory budget
+//! ([`pipeline::StageCtx::memory_budget`]; past it the feature matrix goes to a spill file,
+//! see [`super::data::spill_for`], read back as the same bits). Timings live only there, so
 //! every other file is byte-identical whenever the stage is rerun on the same inputs — on
 //! one machine or on a cluster; [`Model::read`] puts them back into the model.
 
@@ -31,7 +34,7 @@ use serde::{Deserialize, Serialize};
 
 use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
-use super::data::{Standardiser, load_examples};
+use super::data::{SpillTo, Standardiser, load_examples, spill_for};
 use super::methods::{
     Candidate, Fold, IterateTrace, Method, MethodParams, OperatingPoint, Refit, Scorer, Selection,
     ThresholdRule, fit, fit_rotated, rotation_groups,
@@ -280,26 +283,45 @@ impl Stage for Train {
         let out = ctx.output_dir("models")?;
         let mut summary_rows = Vec::new();
         let mut timings = serde_json::Map::new();
+        let mut held_by_affordance = serde_json::Map::new();
         let mut summary = RunSummary::default();
         for a in &affordances {
             let t = Instant::now();
             let empty = BTreeMap::new();
+            let spill = spill_for(ctx, &features, a.name())?;
             let mut ex = load_examples(
                 &features,
                 a.name(),
                 p.features,
                 positives.get(a.name()).unwrap_or(&empty),
+                spill.as_ref(),
             )?;
             let raw_names = ex.names.clone();
             // The expansion is learning-side: models keep the shards' names and expand on
             // scoring.
-            let plan = p.expand.as_ref().map(|e| {
-                let (plan, names) = e.plan(&ex.names);
-                ex.m = plan.expand(&ex.m);
-                ex.names = names;
-                plan
-            });
+            let plan = match p.expand.as_ref() {
+                None => None,
+                Some(e) => {
+                    let (plan, names) = e.plan(&ex.names);
+                    // What the raw matrix holds in memory is not left for the expanded one.
+                    let left = spill.clone().map(|s| SpillTo {
+                        limit: s.limit.saturating_sub(ex.m.bytes()),
+                        ..s
+                    });
+                    ex.m = plan.expand(&ex.m, left)?;
+                    ex.names = names;
+                    Some(plan)
+                }
+            };
             let load_s = t.elapsed().as_secs_f64();
+            let held = serde_json::json!({
+                "memory_bytes": ex.m.bytes(), "disk_bytes": ex.m.disk_bytes(),
+                "budget_bytes": (ctx.memory_budget() != u64::MAX).then_some(ctx.memory_budget()),
+            });
+            held_by_affordance.insert(a.name().to_owned(), held);
+            if p.method == Method::GradientBoosting {
+                booster_fits(ctx.memory_budget(), &ex, &split.folds, &folds, a.name())?;
+            }
             let dir = out.join(a.name());
             std::fs::create_dir_all(&dir)
                 .map_err(|e| StageError::io("create directory", &dir, e))?;
@@ -453,12 +475,41 @@ impl Stage for Train {
         std::fs::write(&sp, text).map_err(|e| StageError::io("write", &sp, e))?;
         let tp = out.join("timings.json");
         let text = serde_json::to_string_pretty(&serde_json::json!({
-            "method": p.method.name(), "models": timings,
+            "method": p.method.name(), "models": timings, "examples": held_by_affordance,
         }))
         .map_err(|e| StageError::Failed(e.to_string()))?;
         std::fs::write(&tp, text).map_err(|e| StageError::io("write", &tp, e))?;
         Ok(summary)
     }
+}
+
+/// The gradient-boosting crate takes its training rows as one dense column-major f64 matrix:
+/// refuse, before any training, a fold whose copy would not fit the job's memory budget.
+fn booster_fits(
+    budget: u64,
+    ex: &super::data::Examples,
+    split: &[super::split::FoldScenes],
+    folds: &[u32],
+    affordance: &str,
+) -> Result<(), StageError> {
+    for fs in split.iter().filter(|f| folds.contains(&f.fold)) {
+        let scenes: Vec<String> = fs.train.iter().chain(&fs.validation).cloned().collect();
+        let n = ex.rows_of(&scenes).len() as u64;
+        let need = n.saturating_mul(ex.m.d as u64).saturating_mul(8);
+        if need > budget {
+            return Err(StageError::Failed(format!(
+                "gradient_boosting {affordance} fold {}: the booster needs a dense copy of its {n} \
+                 training rows × {} features ({}), more than this job's memory budget ({}); \
+                 train it on fewer features (`features = {{ normals = false }}`) or give the run \
+                 more memory (`[resources] memory_mb`, `--memory-mb`)",
+                fs.fold,
+                ex.m.d,
+                pipeline::stage::human_bytes(need),
+                pipeline::stage::human_bytes(budget)
+            )));
+        }
+    }
+    Ok(())
 }
 
 fn write_iterates(path: &Path, its: &[Vec<f64>]) -> Result<(), StageError> {
@@ -485,4 +536,44 @@ fn write_iterates(path: &Path, its: &[Vec<f64>]) -> Result<(), StageError> {
         Arc::new(list),
     ];
     write_parquet(path, schema, cols)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::learn::data::{Examples, Matrix};
+    use crate::learn::split::FoldScenes;
+
+    /// A booster whose dense copy would not fit the job's budget is refused before training,
+    /// with the sizes and what to change; one that fits passes.
+    #[test]
+    fn a_booster_beyond_the_memory_budget_is_refused_with_the_sizes() {
+        let ex = Examples {
+            names: (0..10).map(|j| format!("f{j}")).collect(),
+            m: Matrix::dense(300, 10, vec![0.0; 3000]),
+            y: vec![false; 300],
+            scenes: [("a", 0..100), ("b", 100..200), ("c", 200..300)]
+                .into_iter()
+                .map(|(s, r)| (s.to_owned(), r))
+                .collect(),
+        };
+        let folds = [FoldScenes {
+            fold: 0,
+            train: vec!["a".into()],
+            validation: vec!["b".into()],
+            test: vec!["c".into()],
+        }];
+        assert!(booster_fits(16_000, &ex, &folds, &[0], "sitting_working").is_ok());
+        let e = booster_fits(15_999, &ex, &folds, &[0], "sitting_working")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("sitting_working fold 0")
+                && e.contains("200 training rows × 10 features")
+                && e.contains("memory_mb"),
+            "{e}"
+        );
+        // Folds not trained are not checked.
+        assert!(booster_fits(0, &ex, &folds, &[], "sitting_working").is_ok());
+    }
 }

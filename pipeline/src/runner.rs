@@ -4,8 +4,9 @@
 //! A *job* is one stage run: one per scene for a per-scene stage, one for a dataset-wide stage.
 //! The [`Engine`] walks the stages level by level (a level's stages depend only on earlier
 //! levels); within a level the jobs run in parallel on a rayon pool of `-j` threads, which
-//! the stages' own rayon work shares, at most [`JOBS_PER_THREAD`] per thread at once (each
-//! with that share of the run's memory budget). For each job it computes the key inputs, looks the key up
+//! the stages' own rayon work shares, as many at once as the run's memory budget gives
+//! [`MIN_JOB_MEMORY`] each but at least [`JOBS_PER_THREAD`] per thread (each with an equal
+//! share of the budget). For each job it computes the key inputs, looks the key up
 //! in the store, and on a miss stages, runs and publishes the artefact.
 //!
 //! The same walk, with execution switched off, serves `plan`, `status --why`, `config show`
@@ -1065,7 +1066,7 @@ impl<'a> Engine<'a> {
                     };
                     // Each job's memory: an equal share among the jobs that run at once.
                     let at_once = pool.map_or(1, |p| {
-                        (p.current_num_threads() * JOBS_PER_THREAD).min(builds.len())
+                        self.jobs_at_once(p.current_num_threads(), builds.len())
                     });
                     let share = self.job_memory(at_once);
                     for b in &mut builds {
@@ -1089,6 +1090,17 @@ impl<'a> Engine<'a> {
             }
         }
         Ok(walk)
+    }
+
+    /// How many of a level's `n` jobs run at once on `threads` threads: as many as the memory
+    /// budget gives [`MIN_JOB_MEMORY`] each, and at least [`JOBS_PER_THREAD`] per thread.
+    fn jobs_at_once(&self, threads: usize, n: usize) -> usize {
+        jobs_at_once(
+            self.memory_budget
+                .load(std::sync::atomic::Ordering::Relaxed),
+            threads,
+            n,
+        )
     }
 
     /// One job's memory budget when `at_once` jobs run together.
@@ -1379,7 +1391,9 @@ impl<'a> Engine<'a> {
             inputs,
             force: true,
             damaged: None,
-            memory: self.job_memory(pool.map_or(1, |p| p.current_num_threads() * JOBS_PER_THREAD)),
+            memory: self.job_memory(
+                pool.map_or(1, |p| self.jobs_at_once(p.current_num_threads(), usize::MAX)),
+            ),
         };
         let (checked, inner) = self
             .check_inputs(walk, std::slice::from_ref(&me), None, bars, pool)
@@ -1481,6 +1495,19 @@ impl<'a> Engine<'a> {
                 j.error = Some(msg);
                 return Ok(j);
             }
+            Err(panic) if panic.is::<crate::stage::IoAbort>() => {
+                self.store.abandon(staging);
+                running.finish(false);
+                let msg = panic
+                    .downcast_ref::<crate::stage::IoAbort>()
+                    .map(|a| a.0.clone())
+                    .unwrap_or_default();
+                tracing::error!("{label}: failed: {msg}");
+                j.cache = JobStatus::Failed;
+                j.permanent = false;
+                j.error = Some(msg);
+                return Ok(j);
+            }
             Err(panic) => {
                 self.store.abandon(staging);
                 running.finish(false);
@@ -1555,11 +1582,24 @@ struct BuildJob<'s> {
     memory: u64,
 }
 
-/// Jobs in flight per pool thread. More than one: a thread waiting inside one job's parallel
-/// loop works on another job meanwhile, which keeps the cores busy when jobs have serial
-/// stretches (on the demo's train level, 2 threads: one per thread took 1 110 s, four 946 s,
-/// unbounded about 760 s).
+/// Jobs in flight per pool thread, at least (more when the memory budget allows, see
+/// [`MIN_JOB_MEMORY`]). More than one: a thread waiting inside one job's parallel loop works
+/// on another job meanwhile, which keeps the cores busy when jobs have serial stretches.
 pub const JOBS_PER_THREAD: usize = 4;
+
+/// The least memory a job gets when the budget, not [`JOBS_PER_THREAD`], decides how many run
+/// at once. Jobs with serial stretches (the train stages' QPs and argmaxes) keep the cores busy
+/// best when all of a level runs together; the cap only matters where memory does. On the
+/// demo's train level (11 jobs, 2 threads, the default budget of about 11.5 GiB, so all 11 at
+/// once) see the README's Learning, out of core.
+pub const MIN_JOB_MEMORY: u64 = 1 << 30;
+
+/// How many of `n` jobs run at once on `threads` threads with a memory budget of `budget`
+/// bytes (see [`Engine`]'s `jobs_at_once`).
+fn jobs_at_once(budget: u64, threads: usize, n: usize) -> usize {
+    let by_memory = usize::try_from(budget / MIN_JOB_MEMORY).unwrap_or(usize::MAX);
+    (threads * JOBS_PER_THREAD).max(by_memory).min(n).max(1)
+}
 
 /// `f` over `items` with at most `workers` of them in flight, each run inside the pool (so
 /// their own parallel work shares its threads), results in item order. The items are not
@@ -1643,4 +1683,40 @@ pub fn referenced_keys(report: &RunReport) -> BTreeSet<ArtefactId> {
             })
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn jobs_at_once_is_what_the_budget_allows_but_at_least_four_per_thread() {
+        let gib = 1u64 << 30;
+        // Small budgets: four per thread, never more than the level has.
+        assert_eq!(jobs_at_once(64 << 20, 2, 100), 8);
+        assert_eq!(jobs_at_once(64 << 20, 2, 3), 3);
+        assert_eq!(jobs_at_once(0, 1, 0), 1);
+        // Large budgets: a GiB each (the demo's train level: 11 jobs, about 11.5 GiB).
+        assert_eq!(jobs_at_once(11 * gib + gib / 2, 2, 11), 11);
+        assert_eq!(jobs_at_once(11 * gib + gib / 2, 2, 48), 11);
+        assert_eq!(jobs_at_once(8 * gib, 2, 11), 8);
+        assert_eq!(jobs_at_once(20 * gib, 3, 24), 20);
+        assert_eq!(jobs_at_once(u64::MAX, 2, usize::MAX), (u64::MAX >> 30) as usize);
+    }
+
+    #[test]
+    fn bounded_map_keeps_item_order_and_the_bound() {
+        use std::sync::atomic::{AtomicUsize, Ordering::SeqCst};
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+        let (now, most) = (AtomicUsize::new(0), AtomicUsize::new(0));
+        let out = bounded_map(&pool, 3, (0..40).collect(), |i: usize| {
+            let n = now.fetch_add(1, SeqCst) + 1;
+            most.fetch_max(n, SeqCst);
+            std::thread::sleep(std::time::Duration::from_millis(2));
+            now.fetch_sub(1, SeqCst);
+            i * 10
+        });
+        assert_eq!(out, (0..40).map(|i| i * 10).collect::<Vec<_>>());
+        assert!(most.load(SeqCst) <= 3, "{} in flight", most.load(SeqCst));
+    }
 }

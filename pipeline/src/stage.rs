@@ -209,6 +209,21 @@ pub fn human_bytes(b: u64) -> String {
     }
 }
 
+/// The way out of code that cannot return a [`StageError`] — a read deep inside a learner's
+/// loop over rows, on several threads — when the cause is the machine, not a bug: unwind with
+/// `std::panic::resume_unwind(Box::new(IoAbort(message)))` (which prints nothing; rayon carries
+/// the payload to the caller's thread). The engine reports the job as failed with the message,
+/// as an I/O error (retried by the next run), not as a panic.
+#[derive(Debug, Clone)]
+pub struct IoAbort(pub String);
+
+impl IoAbort {
+    /// Unwind with this message.
+    pub fn raise(message: String) -> ! {
+        std::panic::resume_unwind(Box::new(Self(message)))
+    }
+}
+
 /// Why a stage run failed. The runner adds the stage name and scene.
 #[derive(Debug, thiserror::Error)]
 pub enum StageError {

@@ -118,6 +118,10 @@ pub struct SceneStatsParams {
     /// how many jobs the engine runs at once (the manifest's `most_jobs_in_flight`).
     #[serde(default, skip_serializing_if = "is_zero")]
     pub nested_sleep_ms: u64,
+    /// Fail the scene with this id from inside a parallel loop the way a stage does when the
+    /// machine fails it ([`pipeline::IoAbort`]), to test how the engine reports it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub io_abort_scene: Option<String>,
 }
 
 fn is_zero(v: &u64) -> bool {
@@ -204,6 +208,13 @@ impl Stage for SceneStats {
             .collect::<Result<_, _>>()?;
         if self.0.delay_ms > 0 {
             std::thread::sleep(std::time::Duration::from_millis(self.0.delay_ms));
+        }
+        if self.0.io_abort_scene.as_deref() == Some(ctx.scene_id()?) {
+            (0..8).into_par_iter().for_each(|i| {
+                if i == 5 {
+                    pipeline::IoAbort::raise("reading scratch.bin failed: disk gone".into());
+                }
+            });
         }
         if self.0.nested_sleep_ms > 0 {
             (0..8).into_par_iter().for_each(|_| {

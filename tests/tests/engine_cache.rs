@@ -480,8 +480,37 @@ fn list_inputs_gather_several_stages_in_order() {
 /// parallel (a pool thread waiting inside one job's parallel loop must not start any other
 /// job, which would put a whole level's memory in flight): 24 scenes whose stats jobs each
 /// sleep in 8 parallel tasks.
+/// A stage failing the job from deep inside a parallel loop because of the machine (a spill
+/// file that cannot be read back) is a failed job with that message — not a panic reported as
+/// a bug — and the other scenes still run and are cached.
 #[test]
-fn at_most_four_jobs_per_thread_run_at_once_with_nested_parallel_work() {
+fn an_io_abort_inside_a_stage_is_a_clean_job_failure() {
+    let ws = Workspace::new();
+    ws.write(
+        "p.toml",
+        "version = 1\n[dataset]\nscenes = { stage = \"gen.scenes\" }\n[stages.gen]\nkind = \
+         \"gen_scenes\"\nparams = { count = 3 }\n[stages.stats]\nkind = \"scene_stats\"\n\
+         inputs = { scene = \"dataset.scenes\" }\nparams = { io_abort_scene = \"scene_001\" }\n",
+    );
+    let out = ws.testkit(&["run", "p.toml", "--json", "-q"]);
+    assert_ne!(out.status.code(), Some(0));
+    let err = text(&out.stderr);
+    assert!(!err.contains("panicked") && !err.contains("bug"), "{err}");
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let jobs = common::stage_json(&v, "stats")["jobs"].as_array().unwrap().clone();
+    let failed: Vec<_> = jobs.iter().filter(|j| j["cache"] == "failed").collect();
+    assert_eq!(failed.len(), 1, "{jobs:?}");
+    assert_eq!(failed[0]["scene"], "scene_001");
+    assert_eq!(
+        failed[0]["error"],
+        "reading scratch.bin failed: disk gone",
+        "{jobs:?}"
+    );
+    assert_eq!(jobs.len(), 3);
+}
+
+#[test]
+fn jobs_in_flight_follow_the_memory_budget_at_least_four_per_thread() {
     let ws = Workspace::new();
     ws.write(
         "p.toml",
@@ -489,8 +518,21 @@ fn at_most_four_jobs_per_thread_run_at_once_with_nested_parallel_work() {
          \"gen_scenes\"\nparams = { count = 24 }\n[stages.stats]\nkind = \"scene_stats\"\n\
          inputs = { scene = \"dataset.scenes\" }\nparams = { nested_sleep_ms = 20 }\n",
     );
-    for j in ["1", "2", "3"] {
-        let out = ws.testkit(&["run", "p.toml", "-j", j, "--json", "-q", "--force", "stats"]);
+    // (threads, budget MiB, the most jobs allowed at once): a small budget allows four per
+    // thread; a large one a GiB each.
+    for (j, mb, cap) in [("1", "64", 4), ("2", "64", 8), ("3", "64", 12), ("1", "10240", 10)] {
+        let out = ws.testkit(&[
+            "run",
+            "p.toml",
+            "-j",
+            j,
+            "--memory-mb",
+            mb,
+            "--json",
+            "-q",
+            "--force",
+            "stats",
+        ]);
         assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
         let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
         let most = common::stage_json(&v, "stats")["jobs"]
@@ -509,8 +551,8 @@ fn at_most_four_jobs_per_thread_run_at_once_with_nested_parallel_work() {
             .unwrap();
         let j: u64 = j.parse().unwrap();
         assert!(
-            most >= j && most <= 4 * j,
-            "-j {j}: {most} jobs were in flight at once"
+            most >= j && most <= cap,
+            "-j {j} --memory-mb {mb}: {most} jobs were in flight at once (at most {cap})"
         );
     }
 }

@@ -437,13 +437,18 @@ impl Matrix {
                     i + 1
                 };
                 let (from, to) = (self.offset(i), self.offset(end));
+                // Nothing cached until the read succeeds.
+                b.rows = 0..0;
                 b.bytes.resize((to - from) as usize, 0);
                 if let Err(e) = disk.file.read_exact_at(&mut b.bytes, from) {
-                    panic!(
-                        "reading rows back from the spill file {} failed: {e} (the scratch \
-                         directory's disk)",
+                    drop(b);
+                    pipeline::IoAbort::raise(format!(
+                        "reading rows {i}..{end} back from the spill file {} failed: {e} (the \
+                         job's scratch directory is under the store's staging directory: check \
+                         that disk, or give the run more memory with --memory-mb / [resources] \
+                         memory_mb so fewer rows are spilled)",
                         disk.path.display()
-                    );
+                    ));
                 }
                 b.id = disk.id;
                 b.rows = i..end;
@@ -1592,6 +1597,44 @@ mod layout_tests {
         assert_eq!((b.n, b.d), (a.n, a.d));
         assert!(b.bytes() < a.bytes() / 2, "{} vs {}", b.bytes(), a.bytes());
         same_rows_and_fits(&a, &b, &y);
+    }
+
+    /// A spill file that cannot be read back (here: cut short behind the matrix's back)
+    /// unwinds with an [`pipeline::IoAbort`] naming the file — the engine's clean I/O failure,
+    /// not a panic reported as a bug — and the thread's read block stays usable.
+    #[test]
+    fn a_spill_file_that_cannot_be_read_back_aborts_with_its_name() {
+        let (dense, parts, _) = rows(2_000);
+        let dir = tempfile::tempdir().unwrap();
+        let b = sparse(
+            &parts,
+            Some(SpillTo {
+                dir: dir.path().join("scratch"),
+                limit: 0,
+            }),
+        );
+        assert!(b.is_on_disk());
+        let path = b.disk.as_ref().unwrap().path.clone();
+        std::fs::OpenOptions::new()
+            .write(true)
+            .open(&path)
+            .unwrap()
+            .set_len(0)
+            .unwrap();
+        let last = b.n - 1;
+        let err = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            b.with_row(last, |r| r.len())
+        }))
+        .unwrap_err();
+        let abort = err.downcast_ref::<pipeline::IoAbort>().expect("an IoAbort");
+        assert!(
+            abort.0.contains(&path.display().to_string()) && abort.0.contains("--memory-mb"),
+            "{}",
+            abort.0
+        );
+        // Rows in memory still read.
+        let a = Matrix::from_rows(&dense);
+        b.with_row(0, |r| a.with_row(0, |s| assert_eq!(r, s)));
     }
 
     /// Out of core: matrices whose rows went to disk past a limit — sparse-tailed after a few

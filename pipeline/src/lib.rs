@@ -28,4 +28,6 @@ pub mod runner;
 pub mod stage;
 pub mod tasks;
 
-pub use stage::{Input, IoAbort, Mode, ParamError, Registry, RunSummary, Slot, Stage, StageCtx, StageError};
+pub use stage::{
+    Input, IoAbort, Mode, ParamError, Registry, RunSummary, Slot, Stage, StageCtx, StageError,
+};

@@ -1391,9 +1391,9 @@ impl<'a> Engine<'a> {
             inputs,
             force: true,
             damaged: None,
-            memory: self.job_memory(
-                pool.map_or(1, |p| self.jobs_at_once(p.current_num_threads(), usize::MAX)),
-            ),
+            memory: self.job_memory(pool.map_or(1, |p| {
+                self.jobs_at_once(p.current_num_threads(), usize::MAX)
+            })),
         };
         let (checked, inner) = self
             .check_inputs(walk, std::slice::from_ref(&me), None, bars, pool)
@@ -1701,13 +1701,19 @@ mod tests {
         assert_eq!(jobs_at_once(11 * gib + gib / 2, 2, 48), 11);
         assert_eq!(jobs_at_once(8 * gib, 2, 11), 8);
         assert_eq!(jobs_at_once(20 * gib, 3, 24), 20);
-        assert_eq!(jobs_at_once(u64::MAX, 2, usize::MAX), (u64::MAX >> 30) as usize);
+        assert_eq!(
+            jobs_at_once(u64::MAX, 2, usize::MAX),
+            (u64::MAX >> 30) as usize
+        );
     }
 
     #[test]
     fn bounded_map_keeps_item_order_and_the_bound() {
         use std::sync::atomic::{AtomicUsize, Ordering::SeqCst};
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .unwrap();
         let (now, most) = (AtomicUsize::new(0), AtomicUsize::new(0));
         let out = bounded_map(&pool, 3, (0..40).collect(), |i: usize| {
             let n = now.fetch_add(1, SeqCst) + 1;

@@ -497,13 +497,15 @@ fn an_io_abort_inside_a_stage_is_a_clean_job_failure() {
     let err = text(&out.stderr);
     assert!(!err.contains("panicked") && !err.contains("bug"), "{err}");
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    let jobs = common::stage_json(&v, "stats")["jobs"].as_array().unwrap().clone();
+    let jobs = common::stage_json(&v, "stats")["jobs"]
+        .as_array()
+        .unwrap()
+        .clone();
     let failed: Vec<_> = jobs.iter().filter(|j| j["cache"] == "failed").collect();
     assert_eq!(failed.len(), 1, "{jobs:?}");
     assert_eq!(failed[0]["scene"], "scene_001");
     assert_eq!(
-        failed[0]["error"],
-        "reading scratch.bin failed: disk gone",
+        failed[0]["error"], "reading scratch.bin failed: disk gone",
         "{jobs:?}"
     );
     assert_eq!(jobs.len(), 3);
@@ -520,7 +522,12 @@ fn jobs_in_flight_follow_the_memory_budget_at_least_four_per_thread() {
     );
     // (threads, budget MiB, the most jobs allowed at once): a small budget allows four per
     // thread; a large one a GiB each.
-    for (j, mb, cap) in [("1", "64", 4), ("2", "64", 8), ("3", "64", 12), ("1", "10240", 10)] {
+    for (j, mb, cap) in [
+        ("1", "64", 4),
+        ("2", "64", 8),
+        ("3", "64", 12),
+        ("1", "10240", 10),
+    ] {
         let out = ws.testkit(&[
             "run",
             "p.toml",

@@ -476,22 +476,28 @@ fn list_inputs_gather_several_stages_in_order() {
     assert_eq!(ran(&v), ["summary"]);
 }
 
-/// A level's jobs run at most 4 per `-j` thread at once, also when each job's own work is
-/// parallel (a pool thread waiting inside one job's parallel loop must not start any other
-/// job, which would put a whole level's memory in flight): 24 scenes whose stats jobs each
-/// sleep in 8 parallel tasks.
+/// `p.toml`: `count` generated scenes and a `scene_stats` stage with `params` (TOML inline
+/// table body) over them.
+fn stats_of_generated(count: usize, params: &str) -> Workspace {
+    let ws = Workspace::new();
+    ws.write(
+        "p.toml",
+        &format!(
+            "version = 1\n[dataset]\nscenes = {{ stage = \"gen.scenes\" }}\n[stages.gen]\n\
+             kind = \"gen_scenes\"\nparams = {{ count = {count} }}\n[stages.stats]\n\
+             kind = \"scene_stats\"\ninputs = {{ scene = \"dataset.scenes\" }}\n\
+             params = {{ {params} }}\n"
+        ),
+    );
+    ws
+}
+
 /// A stage failing the job from deep inside a parallel loop because of the machine (a spill
 /// file that cannot be read back) is a failed job with that message — not a panic reported as
 /// a bug — and the other scenes still run and are cached.
 #[test]
 fn an_io_abort_inside_a_stage_is_a_clean_job_failure() {
-    let ws = Workspace::new();
-    ws.write(
-        "p.toml",
-        "version = 1\n[dataset]\nscenes = { stage = \"gen.scenes\" }\n[stages.gen]\nkind = \
-         \"gen_scenes\"\nparams = { count = 3 }\n[stages.stats]\nkind = \"scene_stats\"\n\
-         inputs = { scene = \"dataset.scenes\" }\nparams = { io_abort_scene = \"scene_001\" }\n",
-    );
+    let ws = stats_of_generated(3, "io_abort_scene = \"scene_001\"");
     let out = ws.testkit(&["run", "p.toml", "--json", "-q"]);
     assert_ne!(out.status.code(), Some(0));
     let err = text(&out.stderr);
@@ -511,15 +517,13 @@ fn an_io_abort_inside_a_stage_is_a_clean_job_failure() {
     assert_eq!(jobs.len(), 3);
 }
 
+/// A level's jobs run at most as many at once as the memory budget gives 1 GiB each, and at
+/// least 4 per `-j` thread, also when each job's own work is parallel (a pool thread waiting
+/// inside one job's parallel loop must not start any other job, which would put a whole
+/// level's memory in flight): 24 scenes whose stats jobs each sleep in 8 parallel tasks.
 #[test]
 fn jobs_in_flight_follow_the_memory_budget_at_least_four_per_thread() {
-    let ws = Workspace::new();
-    ws.write(
-        "p.toml",
-        "version = 1\n[dataset]\nscenes = { stage = \"gen.scenes\" }\n[stages.gen]\nkind = \
-         \"gen_scenes\"\nparams = { count = 24 }\n[stages.stats]\nkind = \"scene_stats\"\n\
-         inputs = { scene = \"dataset.scenes\" }\nparams = { nested_sleep_ms = 20 }\n",
-    );
+    let ws = stats_of_generated(24, "nested_sleep_ms = 20");
     // (threads, budget MiB, the most jobs allowed at once): a small budget allows four per
     // thread; a large one a GiB each.
     for (j, mb, cap) in [

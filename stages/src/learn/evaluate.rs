@@ -279,6 +279,14 @@ fn bootstrap_resamples(n: usize) -> impl Iterator<Item = Vec<usize>> {
 }
 
 /// The 2.5 % and 97.5 % percentiles of `v` (sorted here).
+/// Puts `v[from..]`, whose items came from the models `of` (their indices in the models'
+/// order), in the models' order, keeping the order among one model's items.
+fn in_model_order<T>(v: &mut Vec<T>, from: usize, of: &[usize]) {
+    let mut tail: Vec<(usize, T)> = of.iter().copied().zip(v.drain(from..)).collect();
+    tail.sort_by_key(|(k, _)| *k);
+    v.extend(tail.into_iter().map(|(_, t)| t));
+}
+
 fn interval95(mut v: Vec<f64>) -> [f64; 2] {
     v.sort_unstable_by(f64::total_cmp);
     let q = |p: f64| v[((p * (v.len() - 1) as f64).round() as usize).min(v.len() - 1)];
@@ -537,7 +545,20 @@ impl Stage for Evaluate {
             let mut poses_cache: BTreeMap<String, Poses> = BTreeMap::new();
             let aff_regions = regions.get(a.name()).unwrap_or(&no_regions);
             let mut regions_cache: BTreeMap<String, Vec<&[u32]>> = BTreeMap::new();
-            for (name, m) in models {
+            // Fold by fold (each room is a test room of one fold only), so the caches hold one
+            // fold's test rooms; the detections and timings are put back in the models' order.
+            let mut order: Vec<usize> = (0..models.len()).collect();
+            order.sort_by_key(|&k| models[k].1.fold);
+            let (detections_from, timings_from) = (detections.len(), timings.len());
+            let (mut detection_of, mut timing_of) = (Vec::new(), Vec::new());
+            let mut cached_fold = None;
+            for &which in &order {
+                let (name, m) = &models[which];
+                if cached_fold != Some(m.fold) {
+                    poses_cache.clear();
+                    regions_cache.clear();
+                    cached_fold = Some(m.fold);
+                }
                 if m.feature_names != ex.names {
                     return Err(StageError::Failed(format!(
                         "model {} {} fold {} was trained on other features ({} columns, the shards \
@@ -690,6 +711,7 @@ impl Stage for Evaluate {
                         StageError::Failed(format!("scene {scene:?} has no feature shards"))
                     })?;
                     let i = row - range.start;
+                    detection_of.push(which);
                     detections.push(Detection {
                         name: name.clone(),
                         method: m.method,
@@ -705,6 +727,7 @@ impl Stage for Evaluate {
                         label: ex.y[row],
                     });
                 }
+                timing_of.push(which);
                 timings.push(serde_json::json!({
                     "name": name, "method": m.method, "affordance": a, "fold": m.fold,
                     "train_time_s": m.train_time_s, "inference_time_s": infer,
@@ -739,6 +762,8 @@ impl Stage for Evaluate {
                 });
                 ctx.progress().inc(1);
             }
+            in_model_order(&mut detections, detections_from, &detection_of);
+            in_model_order(&mut timings, timings_from, &timing_of);
         }
         // Train stages in the order wired, then affordance, then fold.
         folds.sort_by_key(|f| {
@@ -1120,6 +1145,27 @@ fn write_tables(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Items made model by model in fold order go back to the models' order, each model's
+    /// own items in the order they were made; what came before `from` is left alone.
+    #[test]
+    fn items_made_fold_by_fold_go_back_to_the_models_order() {
+        let mut v = vec!["kept"];
+        // Models 0..4 with folds [1, 0, 1, 0] were run in the order 1, 3, 0, 2.
+        let made = [
+            (1, "b1"),
+            (1, "b2"),
+            (3, "d1"),
+            (0, "a1"),
+            (0, "a2"),
+            (0, "a3"),
+            (2, "c1"),
+        ];
+        let of: Vec<usize> = made.iter().map(|m| m.0).collect();
+        v.extend(made.iter().map(|m| m.1));
+        in_model_order(&mut v, 1, &of);
+        assert_eq!(v, ["kept", "a1", "a2", "a3", "b1", "b2", "c1", "d1"]);
+    }
 
     fn counts(v: &[(u64, u64, u64)]) -> Vec<SceneCounts> {
         v.iter()

@@ -698,8 +698,8 @@ fn cmd_config_show(registry: &Registry, c: &Common) -> Result<ExitCode, Fail> {
     };
     writeln!(
         o,
-        "# memory budget: {} MiB ({from}), shared among the jobs running at once (up to 4 per -j thread); \
-         --memory-mb overrides it",
+        "# memory budget: {} MiB ({from}), shared among the jobs running at once (as many as it gives 1 GiB \
+         each, at least 4 per -j thread); --memory-mb overrides it",
         budget >> 20
     )?;
     writeln!(o)?;

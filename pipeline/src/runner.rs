@@ -1483,34 +1483,23 @@ impl<'a> Engine<'a> {
         for w in &j.warnings {
             tracing::warn!("{label}: {w}");
         }
-        let summary = match result {
-            Ok(Ok(summary)) => summary,
+        // A failure: its message, whether a retry cannot help, and the log line.
+        let failure = match result {
+            Ok(Ok(summary)) => Ok(summary),
             Ok(Err(e)) => {
-                self.store.abandon(staging);
-                running.finish(false);
+                let permanent = !matches!(e, crate::stage::StageError::Io { .. });
                 let msg = e.to_string();
-                tracing::error!("{label}: failed: {msg}");
-                j.cache = JobStatus::Failed;
-                j.permanent = !matches!(e, crate::stage::StageError::Io { .. });
-                j.error = Some(msg);
-                return Ok(j);
+                Err((format!("{label}: failed: {msg}"), msg, permanent))
             }
+            // The machine failed the stage where it could not return an error.
             Err(panic) if panic.is::<crate::stage::IoAbort>() => {
-                self.store.abandon(staging);
-                running.finish(false);
                 let msg = panic
                     .downcast_ref::<crate::stage::IoAbort>()
                     .map(|a| a.0.clone())
                     .unwrap_or_default();
-                tracing::error!("{label}: failed: {msg}");
-                j.cache = JobStatus::Failed;
-                j.permanent = false;
-                j.error = Some(msg);
-                return Ok(j);
+                Err((format!("{label}: failed: {msg}"), msg, false))
             }
             Err(panic) => {
-                self.store.abandon(staging);
-                running.finish(false);
                 let what = panic
                     .downcast_ref::<&str>()
                     .map(|s| (*s).to_owned())
@@ -1520,9 +1509,17 @@ impl<'a> Engine<'a> {
                     "stage kind {:?} panicked: {what} (this is a bug in affmap)",
                     s.kind
                 );
-                tracing::error!("{label}: {msg}");
+                Err((format!("{label}: {msg}"), msg, true))
+            }
+        };
+        let summary = match failure {
+            Ok(summary) => summary,
+            Err((log, msg, permanent)) => {
+                self.store.abandon(staging);
+                running.finish(false);
+                tracing::error!("{log}");
                 j.cache = JobStatus::Failed;
-                j.permanent = true;
+                j.permanent = permanent;
                 j.error = Some(msg);
                 return Ok(j);
             }

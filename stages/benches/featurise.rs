@@ -166,14 +166,7 @@ fn learn(cloud: &stages::cloud::SceneCloud) {
     let feat_rss = peak_rss_mb();
     // The peak from here on is learning's alone (Linux ≥ 4.0 resets VmHWM on "5").
     let reset = std::fs::write("/proc/self/clear_refs", "5").is_ok();
-    let rss_before = std::fs::read_to_string("/proc/self/status")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("VmRSS:"))
-                .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
-        })
-        .map_or(0.0, |kb| kb / 1024.0);
+    let rss_before = stages::rss_mb();
     let spill = std::env::var("AFFMAP_BENCH_SPILL_MB")
         .ok()
         .map(|v| SpillTo {

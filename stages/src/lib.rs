@@ -35,11 +35,21 @@ pub fn cli_main() -> std::process::ExitCode {
 /// This process's peak resident memory (VmHWM) in MiB, 0 where /proc is unavailable. For
 /// benchmarks and run summaries.
 pub fn peak_rss_mb() -> f64 {
+    status_mb("VmHWM:")
+}
+
+/// This process's resident memory now (VmRSS) in MiB, 0 where /proc is unavailable.
+pub fn rss_mb() -> f64 {
+    status_mb("VmRSS:")
+}
+
+/// A kB field of `/proc/self/status`, in MiB.
+fn status_mb(field: &str) -> f64 {
     std::fs::read_to_string("/proc/self/status")
         .ok()
         .and_then(|s| {
             s.lines()
-                .find(|l| l.starts_with("VmHWM:"))
+                .find(|l| l.starts_with(field))
                 .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
         })
         .unwrap_or(0.0)

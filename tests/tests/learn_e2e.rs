@@ -798,7 +798,8 @@ fn learning_pipeline_end_to_end() {
     }
 
     // Out of core: a 256 MiB budget, shared by up to 8 jobs at once, leaves no room for any
-    // feature matrix (each stage sets 256 MiB aside for itself; the booster's copy still fits), so every training, the evaluation and the maps read their examples back from
+    // feature matrix (each stage sets 256 MiB aside for itself; the booster's copy still
+    // fits), so every training, the evaluation and the maps read their examples back from
     // spill files; every artefact is the same bytes (times apart), and no spill file is left.
     let learned = |store: &Path| {
         common::store_outputs_except_timings(store)

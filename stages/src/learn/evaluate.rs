@@ -278,7 +278,6 @@ fn bootstrap_resamples(n: usize) -> impl Iterator<Item = Vec<usize>> {
     (0..BOOTSTRAP_RESAMPLES).map(move |_| (0..n).map(|_| rng.below(n as u64) as usize).collect())
 }
 
-/// The 2.5 % and 97.5 % percentiles of `v` (sorted here).
 /// Puts `v[from..]`, whose items came from the models `of` (their indices in the models'
 /// order), in the models' order, keeping the order among one model's items.
 fn in_model_order<T>(v: &mut Vec<T>, from: usize, of: &[usize]) {
@@ -287,6 +286,7 @@ fn in_model_order<T>(v: &mut Vec<T>, from: usize, of: &[usize]) {
     v.extend(tail.into_iter().map(|(_, t)| t));
 }
 
+/// The 2.5 % and 97.5 % percentiles of `v` (sorted here).
 fn interval95(mut v: Vec<f64>) -> [f64; 2] {
     v.sort_unstable_by(f64::total_cmp);
     let q = |p: f64| v[((p * (v.len() - 1) as f64).round() as usize).min(v.len() - 1)];
@@ -550,7 +550,7 @@ impl Stage for Evaluate {
             let mut order: Vec<usize> = (0..models.len()).collect();
             order.sort_by_key(|&k| models[k].1.fold);
             let (detections_from, timings_from) = (detections.len(), timings.len());
-            let (mut detection_of, mut timing_of) = (Vec::new(), Vec::new());
+            let mut detection_of = Vec::new();
             let mut cached_fold = None;
             for &which in &order {
                 let (name, m) = &models[which];
@@ -727,7 +727,6 @@ impl Stage for Evaluate {
                         label: ex.y[row],
                     });
                 }
-                timing_of.push(which);
                 timings.push(serde_json::json!({
                     "name": name, "method": m.method, "affordance": a, "fold": m.fold,
                     "train_time_s": m.train_time_s, "inference_time_s": infer,
@@ -763,7 +762,8 @@ impl Stage for Evaluate {
                 ctx.progress().inc(1);
             }
             in_model_order(&mut detections, detections_from, &detection_of);
-            in_model_order(&mut timings, timings_from, &timing_of);
+            // One timing per model, in `order`.
+            in_model_order(&mut timings, timings_from, &order);
         }
         // Train stages in the order wired, then affordance, then fold.
         folds.sort_by_key(|f| {

@@ -18,7 +18,9 @@
 //! in a spill file — and the S-SVM run for `AFFMAP_BENCH_ITERATIONS` (default 20) cutting-plane
 //! iterations on a stand-in label (the 2 % of poses nearest a surface with the first distance
 //! column): seconds per iteration and per phase, peak RSS. Run it once per setting: the peak is
-//! the process's.
+//! the process's. `AFFMAP_BENCH_PATHS=k` then trains `k` paths on `k` overlapping row sets
+//! (each leaving out a k-th of the rows, as folds leave out rooms) one after the other and in
+//! lockstep, and prints both times (the same bits, checked).
 #![allow(clippy::unwrap_used, clippy::print_stdout, missing_docs)]
 
 use std::time::Instant;
@@ -243,6 +245,83 @@ fn learn(cloud: &stages::cloud::SceneCloud) {
         },
         rayon::current_num_threads()
     );
+    if let Ok(k) = std::env::var("AFFMAP_BENCH_PATHS") {
+        lockstep(
+            &ex.m,
+            &y,
+            k.parse().expect("AFFMAP_BENCH_PATHS: a count ≥ 2"),
+            &s,
+        );
+    }
+}
+
+/// `k` training problems over one matrix, problem j leaving out the j-th of `k` bands of rows
+/// (as folds leave out rooms), each with its own standardisation: their C paths trained one
+/// after the other, then in lockstep (one scoring pass per round for all), checked to be the
+/// same bits.
+fn lockstep(
+    m: &stages::learn::data::Matrix,
+    y: &[bool],
+    k: u32,
+    s: &stages::learn::ssvm::SsvmSettings,
+) {
+    use stages::learn::data::Standardiser;
+    use stages::learn::ssvm::{PathProblem, train_path_scenes, train_paths_lockstep};
+    let n = m.n as u32;
+    let sets: Vec<Vec<u32>> = (0..k)
+        .map(|j| {
+            (0..n)
+                .filter(|i| u64::from(*i) * u64::from(k) / u64::from(n) != u64::from(j))
+                .collect()
+        })
+        .collect();
+    let sts: Vec<Standardiser> = sets.iter().map(|r| Standardiser::fit(m, r)).collect();
+    let problems: Vec<PathProblem<'_>> = sets
+        .iter()
+        .zip(&sts)
+        .map(|(r, st)| PathProblem {
+            rows: r,
+            scenes: std::iter::once(0..r.len()).collect(),
+            st,
+        })
+        .collect();
+    let t0 = Instant::now();
+    let alone: Vec<_> = problems
+        .iter()
+        .map(|p| train_path_scenes(m, y, p.rows, &p.scenes, p.st, s, &[s.c]))
+        .collect();
+    let alone_s = t0.elapsed().as_secs_f64();
+    let t0 = Instant::now();
+    let together = train_paths_lockstep(m, y, &problems, s, &[s.c]);
+    let together_s = t0.elapsed().as_secs_f64();
+    let bits = |f: &[stages::learn::ssvm::SsvmFit]| {
+        f.iter()
+            .flat_map(|f| {
+                f.iterates
+                    .iter()
+                    .flat_map(|i| i.w.iter().map(|v| v.to_bits()))
+            })
+            .collect::<Vec<_>>()
+    };
+    let same = alone.iter().zip(&together).all(|(a, b)| bits(a) == bits(b));
+    let rounds: usize = alone.iter().map(|f| f[0].iterates.len() - 1).sum();
+    let score = |f: &[Vec<stages::learn::ssvm::SsvmFit>]| {
+        f.iter()
+            .flat_map(|f| f[0].iterates.iter().map(|i| i.time_score_s))
+            .sum::<f64>()
+    };
+    println!(
+        "lockstep, {k} paths of {} rows each ({} iterations in all): one after the other \
+         {alone_s:.1} s (scoring {:.1} s), in lockstep {together_s:.1} s (scoring {:.1} s); \
+         {:.2}× faster; same bits: {same}; peak RSS {:.0} MB",
+        sets[0].len(),
+        rounds,
+        score(&alone),
+        score(&together),
+        alone_s / together_s,
+        peak_rss_mb()
+    );
+    assert!(same, "lockstep changed a path");
 }
 
 /// One synthetic 10 m office, scanned and ingested as the paper pipeline does; the temp dir

@@ -258,7 +258,7 @@ impl Stage for AffordanceMap {
                 continue;
             }
             let model = Model::read(&mp)?;
-            let spill = spill_for(ctx, &features, a.name())?;
+            let spill = spill_for(ctx, &features, a.name(), 0)?;
             let ex = load_examples(
                 &features,
                 a.name(),

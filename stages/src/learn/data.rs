@@ -675,6 +675,65 @@ impl RawLinear {
             });
         out
     }
+    /// The scores of several models, each on its own rows (ascending), in one pass over the
+    /// union of those rows: each row is read once — from memory or the spill file — and scored
+    /// by every model whose rows hold it. Each model's scores are the bits [`Self::scores`]
+    /// gives (every score is one row's own sum).
+    pub fn scores_many(m: &Matrix, models: &[(&RawLinear, &[u32])]) -> Vec<Vec<f64>> {
+        debug_assert!(
+            models
+                .iter()
+                .all(|(_, r)| r.windows(2).all(|w| w[0] < w[1])),
+            "rows ascend"
+        );
+        let mut out: Vec<Vec<f64>> = models.iter().map(|(_, r)| vec![0.0; r.len()]).collect();
+        // Blocks of CHUNK row numbers; each model's positions in a block by binary search.
+        let blocks = m.n.div_ceil(CHUNK);
+        let at = |rows: &[u32], b: usize| rows.partition_point(|&i| (i as usize) < b * CHUNK);
+        let mut pieces: Vec<Vec<&mut [f64]>> = (0..blocks).map(|_| Vec::new()).collect();
+        let mut starts: Vec<Vec<usize>> = vec![Vec::with_capacity(models.len()); blocks];
+        for (o, (_, rows)) in out.iter_mut().zip(models) {
+            let mut rest: &mut [f64] = o;
+            for (b, piece) in pieces.iter_mut().enumerate() {
+                let (from, to) = (at(rows, b), at(rows, b + 1));
+                let (head, tail) = std::mem::take(&mut rest).split_at_mut(to - from);
+                piece.push(head);
+                starts[b].push(from);
+                rest = tail;
+            }
+        }
+        pieces
+            .into_par_iter()
+            .zip(starts)
+            .for_each(|(mut piece, start)| {
+                // Per model, how many of its rows in this block are scored.
+                let mut k = vec![0usize; models.len()];
+                let row_of = |j: usize, k: usize| models[j].1[start[j] + k];
+                // The lowest row a model has left in this block, until none has any.
+                while let Some(row) = (0..models.len())
+                    .filter(|&j| k[j] < piece[j].len())
+                    .map(|j| row_of(j, k[j]))
+                    .min()
+                {
+                    let mut each = |f: &dyn Fn(&RawLinear) -> f64| {
+                        for (j, p) in piece.iter_mut().enumerate() {
+                            if k[j] < p.len() && row_of(j, k[j]) == row {
+                                p[k[j]] = f(models[j].0);
+                                k[j] += 1;
+                            }
+                        }
+                    };
+                    if m.is_sparse() {
+                        m.with_parts(row as usize, |h, ix, v| {
+                            each(&|w: &RawLinear| w.score_parts(h, ix, v));
+                        });
+                    } else {
+                        m.with_row(row as usize, |r| each(&|w: &RawLinear| w.score(r)));
+                    }
+                }
+            });
+        out
+    }
     /// Scores of `rows`, in parallel (each score is computed by one thread, so the result does
     /// not depend on the thread count).
     pub fn scores(&self, m: &Matrix, rows: &[u32]) -> Vec<f64> {
@@ -1303,8 +1362,9 @@ pub const ROW_BYTES: u64 = 128;
 
 /// Where a stage keeps the examples of one affordance (`features` as [`load_examples`] takes
 /// them) within its memory budget: in memory up to what is left of the budget once
-/// [`ROW_BYTES`] per row (counted from the shards' footers) and [`BASE_BYTES`] are set
-/// aside, the rest in its scratch directory. `None` (no limit) for an unlimited budget.
+/// [`ROW_BYTES`] + `extra_row_bytes` per row (counted from the shards' footers) and
+/// [`BASE_BYTES`] are set aside, the rest in its scratch directory. `None` (no limit) for an
+/// unlimited budget.
 ///
 /// # Errors
 /// When a shard's footer is unreadable or the scratch directory cannot be made.
@@ -1312,13 +1372,15 @@ pub fn spill_for(
     ctx: &pipeline::StageCtx<'_>,
     features: &BTreeMap<String, PathBuf>,
     affordance: &str,
+    extra_row_bytes: u64,
 ) -> Result<Option<SpillTo>, StageError> {
     let budget = ctx.memory_budget();
     if budget == u64::MAX {
         return Ok(None);
     }
     let rows = count_rows(features, affordance)?;
-    let reserve = BASE_BYTES.saturating_add(rows.saturating_mul(ROW_BYTES));
+    let per_row = ROW_BYTES.saturating_add(extra_row_bytes);
+    let reserve = BASE_BYTES.saturating_add(rows.saturating_mul(per_row));
     Ok(Some(SpillTo {
         dir: ctx.scratch_dir()?,
         limit: usize::try_from(budget.saturating_sub(reserve)).unwrap_or(usize::MAX),
@@ -1688,6 +1750,88 @@ mod layout_tests {
         assert_eq!(files(), 0, "spill files are removed with their matrix");
     }
 
+    /// One pass scoring several models on their own rows gives each model's own scores, and
+    /// S-SVM paths trained in lockstep over it — from a spill file — are the bits of each path
+    /// trained alone on the matrix in memory.
+    #[test]
+    fn lockstep_paths_and_shared_scores_are_each_models_own_bits() {
+        use crate::learn::ssvm::{PathProblem, Slack, SsvmSettings, train_path_scenes};
+        let (dense, parts, y) = rows(9_000);
+        let a = Matrix::from_rows(&dense);
+        let dir = tempfile::tempdir().unwrap();
+        let spill = SpillTo {
+            dir: dir.path().join("scratch"),
+            limit: 20_000,
+        };
+        let b = sparse(&parts, Some(spill));
+        assert!(b.is_on_disk());
+        let n = a.n as u32;
+        let sets: Vec<Vec<u32>> = vec![
+            (0..n).filter(|i| i % 3 != 0).collect(),
+            (0..n).filter(|i| i % 3 != 1).collect(),
+            (0..n / 2).collect(),
+            (n - 10..n).collect(),
+            vec![],
+        ];
+        let mut rng = Rng::new(2);
+        let models: Vec<RawLinear> = sets
+            .iter()
+            .map(|_| RawLinear {
+                v: (0..a.d).map(|_| rng.normal()).collect(),
+                c: rng.normal(),
+            })
+            .collect();
+        let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        let asks: Vec<(&RawLinear, &[u32])> = models
+            .iter()
+            .zip(&sets)
+            .map(|(w, r)| (w, r.as_slice()))
+            .collect();
+        for m in [&a, &b] {
+            let many = RawLinear::scores_many(m, &asks);
+            for ((w, r), got) in asks.iter().zip(&many) {
+                assert_eq!(bits(got), bits(&w.scores(&a, r)));
+            }
+        }
+        let s = SsvmSettings {
+            epsilon: 1e-2,
+            slack: Slack::PerScene,
+            ..SsvmSettings::default()
+        };
+        let sts: Vec<Standardiser> = sets[..3].iter().map(|r| Standardiser::fit(&a, r)).collect();
+        let scenes = |r: &[u32]| {
+            let cut = r.partition_point(|&i| i < n / 3);
+            vec![0..cut, cut..r.len()]
+        };
+        let problems: Vec<PathProblem<'_>> = sets[..3]
+            .iter()
+            .zip(&sts)
+            .map(|(r, st)| PathProblem {
+                rows: r,
+                scenes: scenes(r),
+                st,
+            })
+            .collect();
+        let cs = [10.0, 1.0];
+        let together = crate::learn::ssvm::train_paths_lockstep(&b, &y, &problems, &s, &cs);
+        assert_eq!(together.len(), 3);
+        for (p, fits) in problems.iter().zip(&together) {
+            let alone = train_path_scenes(&a, &y, p.rows, &p.scenes, p.st, &s, &cs);
+            assert_eq!(fits.len(), alone.len());
+            for (x, z) in fits.iter().zip(&alone) {
+                assert_eq!(x.stop, z.stop);
+                assert_eq!(x.iterates.len(), z.iterates.len());
+                assert!(x.iterates.len() > 2, "{} iterates", x.iterates.len());
+                for (i, j) in x.iterates.iter().zip(&z.iterates) {
+                    assert_eq!(bits(&i.w), bits(&j.w));
+                    assert_eq!(i.primal.to_bits(), j.primal.to_bits());
+                    assert_eq!(i.dual_bound.to_bits(), j.dual_bound.to_bits());
+                }
+            }
+            assert!(alone[0].solution().w.iter().any(|v| *v != 0.0));
+        }
+    }
+
     /// The sparse kernels (scores, row sums) give the dense ones' bits at every shape: the
     /// remainder columns past the last multiple of 4 dense, sparse or both, rows with no
     /// stored value, weights of both signs.
@@ -1730,6 +1874,31 @@ mod layout_tests {
             assert_eq!(
                 bits(row_sum(&a, &all)),
                 bits(row_sum(&b, &all)),
+                "{dd}+{sd}"
+            );
+            // Several models in one pass over overlapping rows: each its own bits.
+            let other = RawLinear {
+                v: (0..dd + sd).map(|_| rng.range(-3.0, 3.0)).collect(),
+                c: -1.5,
+            };
+            let (odd, low): (Vec<u32>, Vec<u32>) = (
+                all.iter().copied().filter(|i| i % 2 == 1).collect(),
+                all[..150].to_vec(),
+            );
+            let many = RawLinear::scores_many(&b, &[(&lin, &all), (&other, &odd), (&lin, &low)]);
+            assert_eq!(
+                bits(many[0].clone()),
+                bits(lin.scores(&a, &all)),
+                "{dd}+{sd}"
+            );
+            assert_eq!(
+                bits(many[1].clone()),
+                bits(other.scores(&a, &odd)),
+                "{dd}+{sd}"
+            );
+            assert_eq!(
+                bits(many[2].clone()),
+                bits(lin.scores(&a, &low)),
                 "{dd}+{sd}"
             );
         }

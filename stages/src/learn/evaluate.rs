@@ -533,7 +533,7 @@ impl Stage for Evaluate {
         let mut n_features = 0;
         let empty = BTreeMap::new();
         for (a, models) in &by_aff {
-            let spill = spill_for(ctx, &features, a.name())?;
+            let spill = spill_for(ctx, &features, a.name(), 0)?;
             let ex = load_examples(
                 &features,
                 a.name(),

@@ -844,6 +844,9 @@ pub struct Fold<'a> {
     pub expand: Option<&'a super::data::HatPlan>,
     /// Seed.
     pub seed: u64,
+    /// S-SVM paths trained ahead in lockstep ([`train_ssvm_lockstep`]); a fit whose rows and
+    /// standardisation are there takes its path instead of training it.
+    pub paths: Option<&'a SsvmPaths>,
 }
 
 impl Fold<'_> {
@@ -1001,12 +1004,7 @@ pub fn fit_rotated(
     let mut first: Vec<Vec<Iterate>> = Vec::new();
     let mut first_st: Option<Standardiser> = None;
     for (g, val) in groups.iter().enumerate() {
-        let train: Vec<u32> = f
-            .train
-            .iter()
-            .copied()
-            .filter(|i| val.binary_search(i).is_err())
-            .collect();
+        let train = rotation_train(f.train, val);
         let st = standardise(&train);
         let rf = Fold {
             ex: f.ex,
@@ -1015,6 +1013,7 @@ pub fn fit_rotated(
             st: &st,
             expand: f.expand,
             seed: f.seed.wrapping_add(1_000 * (g as u64 + 1)),
+            paths: f.paths,
         };
         rf.check(
             &train,
@@ -1394,19 +1393,14 @@ fn grid_edges(all: &[BTreeMap<String, f64>], chosen: &BTreeMap<String, f64>) -> 
 
 /// The S-SVM at every C of the grid, each to its solution (one warm-started path).
 fn fit_ssvm(p: &MethodParams, f: &Fold<'_>) -> Vec<Cand> {
-    let cs = p.c_grid(Method::SsvmF1);
-    let fm = p.formulation();
-    let settings = SsvmSettings {
-        c: cs[0],
-        loss: p.loss,
-        epsilon: p.epsilon,
-        max_iterations: p.max_iterations,
-        drop_after: p.drop_after,
-        slack: fm.slack,
-        bias: fm.bias,
+    let (settings, cs) = ssvm_settings(p);
+    let fits = match f.paths.and_then(|x| x.take(f.train, f.st)) {
+        Some(fits) => fits,
+        None => {
+            let scenes = scene_ranges(f.ex, f.train);
+            ssvm::train_path_scenes(&f.ex.m, &f.ex.y, f.train, &scenes, f.st, &settings, &cs)
+        }
     };
-    let scenes = scene_ranges(f.ex, f.train);
-    let fits = ssvm::train_path_scenes(&f.ex.m, &f.ex.y, f.train, &scenes, f.st, &settings, &cs);
     cs.iter()
         .zip(fits)
         .map(|(&c, fit)| {
@@ -1435,6 +1429,111 @@ fn fit_ssvm(p: &MethodParams, f: &Fold<'_>) -> Vec<Cand> {
                 ssvm: Some((status, fit.iterates)),
             }
         })
+        .collect()
+}
+
+/// The S-SVM's solver settings and C grid from the method's params.
+fn ssvm_settings(p: &MethodParams) -> (SsvmSettings, Vec<f64>) {
+    let cs = p.c_grid(Method::SsvmF1);
+    let fm = p.formulation();
+    let settings = SsvmSettings {
+        c: cs[0],
+        loss: p.loss,
+        epsilon: p.epsilon,
+        max_iterations: p.max_iterations,
+        drop_after: p.drop_after,
+        slack: fm.slack,
+        bias: fm.bias,
+    };
+    (settings, cs)
+}
+
+/// S-SVM C paths trained ahead ([`train_ssvm_lockstep`]), each kept with the training rows
+/// and standardisation it was trained on until the fit of those takes it.
+#[derive(Default)]
+pub struct SsvmPaths {
+    paths: std::sync::Mutex<Vec<TrainedPath>>,
+}
+
+/// One path of [`SsvmPaths`]: its rows (count and hash), standardisation and fits.
+struct TrainedPath {
+    rows: (usize, u64),
+    st: Standardiser,
+    fits: Vec<ssvm::SsvmFit>,
+}
+
+/// Rows' count and hash: which training rows a path is for.
+fn rows_id(rows: &[u32]) -> (usize, u64) {
+    use std::hash::{Hash, Hasher};
+    let mut h = std::collections::hash_map::DefaultHasher::new();
+    rows.hash(&mut h);
+    (rows.len(), h.finish())
+}
+
+impl SsvmPaths {
+    /// The path trained on `rows` with `st`, removed from the store.
+    fn take(&self, rows: &[u32], st: &Standardiser) -> Option<Vec<ssvm::SsvmFit>> {
+        let id = rows_id(rows);
+        let mut paths = self.paths.lock().unwrap_or_else(|e| e.into_inner());
+        let k = paths.iter().position(|p| p.rows == id && p.st == *st)?;
+        Some(paths.swap_remove(k).fits)
+    }
+    /// Paths held.
+    pub fn len(&self) -> usize {
+        self.paths.lock().unwrap_or_else(|e| e.into_inner()).len()
+    }
+    /// Whether no path is held.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// Training state of one S-SVM path per training row held while other paths run in lockstep
+/// with it (labels, the rows split by label, the best point's scores and the shared pass's
+/// scores; the sort buffers of the argmax and line search are one path's at a time, in
+/// [`super::data::ROW_BYTES`]). The train stage sets this aside for every path a row is in.
+pub const SSVM_PATH_ROW_BYTES: u64 = 32;
+
+/// Train the S-SVM's C path of every `(rows, standardisation)` pair (the folds and rotations
+/// of one affordance) in lockstep ([`ssvm::train_paths_lockstep`]: one read of the examples
+/// per cutting-plane round serves every path). The fits are the bits each path trains to
+/// alone, taken by [`fit`] / [`fit_rotated`] through [`Fold::paths`].
+pub fn train_ssvm_lockstep(
+    p: &MethodParams,
+    ex: &Examples,
+    trainings: Vec<(Vec<u32>, Standardiser)>,
+) -> SsvmPaths {
+    let (settings, cs) = ssvm_settings(p);
+    let problems: Vec<ssvm::PathProblem<'_>> = trainings
+        .iter()
+        .map(|(rows, st)| ssvm::PathProblem {
+            rows,
+            scenes: scene_ranges(ex, rows),
+            st,
+        })
+        .collect();
+    let fits = ssvm::train_paths_lockstep(&ex.m, &ex.y, &problems, &settings, &cs);
+    let paths = trainings
+        .into_iter()
+        .zip(fits)
+        .map(|((rows, st), fits)| TrainedPath {
+            rows: rows_id(&rows),
+            st,
+            fits,
+        })
+        .collect();
+    SsvmPaths {
+        paths: std::sync::Mutex::new(paths),
+    }
+}
+
+/// The training rows of one rotation: the fold's training rows (ascending) without those of
+/// the rotation's validation group (ascending).
+pub fn rotation_train(train: &[u32], validation: &[u32]) -> Vec<u32> {
+    train
+        .iter()
+        .copied()
+        .filter(|i| validation.binary_search(i).is_err())
         .collect()
 }
 
@@ -1583,6 +1682,7 @@ mod tests {
             st: &st,
             expand: None,
             seed: 9,
+            paths: None,
         };
         let tr = fit_rotated(p, &f, &group_rows, &standardise).unwrap();
         assert_eq!(tr.validation_scores.0.len(), all.len());
@@ -1640,6 +1740,7 @@ mod tests {
                     st: &sg,
                     expand: None,
                     seed: 9 + 1_000 * (g as u64 + 1),
+                    paths: None,
                 };
                 let c = train_candidates(p, &rf).unwrap();
                 let c = c.into_iter().find(|c| c.grid_key() == key).unwrap();
@@ -1755,6 +1856,7 @@ mod tests {
             st: &st,
             expand: None,
             seed: 1,
+            paths: None,
         };
         let mut p = MethodParams::new(Method::SsvmF1);
         p.c_grid = Some(vec![10.0]);
@@ -1839,6 +1941,56 @@ mod tests {
         assert_eq!(tr.iterates.len(), tr.trace.len());
     }
 
+    /// Rotated selection with the S-SVM paths trained ahead in lockstep gives the model it
+    /// gives when each rotation trains its own path, and takes every path it was given.
+    #[test]
+    fn a_fit_from_lockstep_paths_is_the_fit_that_trains_them() {
+        let ex = examples(6, 400, 5);
+        let scenes: Vec<(String, u64)> = ex
+            .scenes
+            .iter()
+            .map(|(s, r)| (s.clone(), r.clone().filter(|&i| ex.y[i]).count() as u64))
+            .collect();
+        let groups = rotation_groups(&scenes, 3).unwrap();
+        let group_rows: Vec<Vec<u32>> = groups.iter().map(|g| ex.rows_of(g)).collect();
+        let all: Vec<u32> = (0..ex.m.n as u32).collect();
+        let st = Standardiser::fit(&ex.m, &all);
+        let standardise = |r: &[u32]| Standardiser::fit(&ex.m, r);
+        let mut p = MethodParams::new(Method::SsvmF1);
+        p.c_grid = Some(vec![0.1, 10.0]);
+        p.epsilon = 1e-2;
+        let fold = |paths| Fold {
+            ex: &ex,
+            train: &all,
+            validation: &[],
+            st: &st,
+            expand: None,
+            seed: 9,
+            paths,
+        };
+        let alone = fit_rotated(&p, &fold(None), &group_rows, &standardise).unwrap();
+        let json = |t: &Trained| {
+            serde_json::to_string(&(&t.primary, &t.points, &t.trace, &t.iterates)).unwrap()
+        };
+        let trainings = group_rows
+            .iter()
+            .map(|val| {
+                let train = rotation_train(&all, val);
+                let st = standardise(&train);
+                (train, st)
+            })
+            .collect();
+        let paths = train_ssvm_lockstep(&p, &ex, trainings);
+        assert_eq!(paths.len(), 3);
+        let f = Fold {
+            paths: Some(&paths),
+            ..fold(None)
+        };
+        let shared = fit_rotated(&p, &f, &group_rows, &standardise).unwrap();
+        assert!(paths.is_empty(), "every path is taken");
+        assert_eq!(json(&shared), json(&alone));
+    }
+
     #[test]
     fn a_rotation_without_training_positives_is_an_error() {
         let ex = examples(2, 300, 1);
@@ -1852,6 +2004,7 @@ mod tests {
             st: &st,
             expand: None,
             seed: 1,
+            paths: None,
         };
         // Group 1 is scene s1, which has no positives; validating on it fails.
         let groups = vec![ex.rows_of(&["s0".into()]), ex.rows_of(&["s1".into()])];

@@ -766,145 +766,331 @@ pub fn train_path_scenes(
     s: &SsvmSettings,
     cs: &[f64],
 ) -> Vec<SsvmFit> {
-    let dim = m.d + 1;
-    let pr = Parts::new(m, y, rows, scenes, st, s);
-    let mut order: Vec<usize> = (0..cs.len()).collect();
-    order.sort_by(|&a, &b| cs[a].total_cmp(&cs[b]).then(a.cmp(&b)));
-    let trace = std::env::var_os("AFFMAP_SSVM_TRACE").is_some();
-    // Start: w_b = 0, all scores 0.
-    let mut w_b = vec![0.0; dim];
-    let mut s_b = vec![0.0; rows.len()];
-    let t1 = Instant::now();
-    let mut found = pr.most_violated(&s_b);
-    let risk_at_zero = found.risk;
-    let mut risk_b = found.risk;
-    let mut time_argmax_s = t1.elapsed().as_secs_f64();
-    let mut ws = WorkingSetDual::new(order.first().map_or(1.0, |&i| cs[i]));
-    let mut planes: Vec<(Vec<f64>, u32)> = Vec::new(); // (g, iterations idle)
-    let t0 = Instant::now();
-    // A gap of at most ε/10 at w = 0 for the largest C.
-    let c_max = cs.iter().copied().fold(0.0, f64::max);
-    if let Some(g0) = pr.zero_plane(risk_at_zero, 0.2 * s.epsilon / c_max) {
-        ws.push(1.0, &[dot(&g0, &g0)]);
-        ws.solve(1e-2 * s.epsilon, 200_000);
-        planes.push((g0, 0));
+    let mut path = PathSolver::new(m, y, rows, scenes, st, s, cs);
+    while let Some(raw) = path.advance() {
+        let t = Instant::now();
+        let s_t = raw.scores(m, rows);
+        path.resume(s_t, t.elapsed().as_secs_f64());
     }
-    time_argmax_s += t0.elapsed().as_secs_f64();
-    let mut fits: Vec<Option<SsvmFit>> = vec![None; cs.len()];
-    for &ci in &order {
-        let c = cs[ci];
-        let primal = |w: &[f64], risk: f64| 0.5 * dot(w, w) + c * risk.max(0.0);
-        if ws.c() != c {
-            ws.set_c(c);
-            ws.solve(1e-2 * s.epsilon, 200_000);
-            found = pr.most_violated(&s_b);
+    path.finish()
+}
+
+/// One training problem of [`train_paths_lockstep`]: rows (ascending), their scenes' position
+/// ranges (as [`train_path_scenes`] takes them) and the standardisation.
+pub struct PathProblem<'a> {
+    /// Training rows, ascending.
+    pub rows: &'a [u32],
+    /// The scenes' position ranges in `rows`.
+    pub scenes: Vec<std::ops::Range<usize>>,
+    /// The standardisation fitted on `rows`.
+    pub st: &'a Standardiser,
+}
+
+/// [`train_path_scenes`] for several problems over one matrix at once (the folds and
+/// rotations of one affordance), in lockstep: each round, every path not yet finished runs to
+/// the point where it needs its working-set solution scored on its rows, and one pass over the
+/// union of their rows ([`RawLinear::scores_many`]) scores them all, each row read once. Every
+/// path makes the same steps on the same numbers as alone, so the fits are the same bits; each
+/// iterate's `time_score_s` is the shared pass's time times its share of the rows scored.
+pub fn train_paths_lockstep(
+    m: &Matrix,
+    y: &[bool],
+    problems: &[PathProblem<'_>],
+    s: &SsvmSettings,
+    cs: &[f64],
+) -> Vec<Vec<SsvmFit>> {
+    let mut paths: Vec<PathSolver<'_>> = problems
+        .iter()
+        .map(|p| PathSolver::new(m, y, p.rows, &p.scenes, p.st, s, cs))
+        .collect();
+    loop {
+        let asks: Vec<(usize, RawLinear)> = paths
+            .iter_mut()
+            .enumerate()
+            .filter_map(|(k, p)| p.advance().map(|raw| (k, raw)))
+            .collect();
+        if asks.is_empty() {
+            break;
         }
-        let mut p_b = primal(&w_b, risk_b);
-        let mut iterates = Vec::new();
-        let (mut step, mut time_score_s, mut qp_steps, mut time_qp_s) = (0.0, 0.0, 0u32, 0.0);
-        let mut time_plane_s = 0.0;
-        let mut iteration = 0u32;
-        let stop = loop {
-            let dual = ws.objective();
-            let gap = (p_b - dual) / c;
-            if trace {
+        let t = Instant::now();
+        let models: Vec<(&RawLinear, &[u32])> =
+            asks.iter().map(|(k, r)| (r, problems[*k].rows)).collect();
+        let scores = RawLinear::scores_many(m, &models);
+        let secs = t.elapsed().as_secs_f64();
+        let total: usize = models.iter().map(|x| x.1.len()).sum::<usize>().max(1);
+        for ((k, _), s_t) in asks.iter().zip(scores) {
+            let share = secs * problems[*k].rows.len() as f64 / total as f64;
+            paths[*k].resume(s_t, share);
+        }
+    }
+    paths.into_iter().map(PathSolver::finish).collect()
+}
+
+/// The solver of one warm-started C path, advanced a step at a time: [`Self::advance`] runs
+/// to where the next working-set solution must be scored on the training rows (or to the end
+/// of the path), [`Self::resume`] takes those scores and carries on. The C values are solved
+/// in increasing order, each warm-started from the previous one (see [`train_path`]).
+struct PathSolver<'a> {
+    st: &'a Standardiser,
+    s: SsvmSettings,
+    pr: Parts<'a>,
+    cs: Vec<f64>,
+    /// Indices of `cs`, increasing C; `next` is the next to start.
+    order: Vec<usize>,
+    next: usize,
+    dim: usize,
+    trace: bool,
+    risk_at_zero: f64,
+    /// The best point so far, its scores and R there.
+    w_b: Vec<f64>,
+    s_b: Vec<f64>,
+    risk_b: f64,
+    /// The most violated labelling at the last cutting point.
+    found: Violated,
+    time_argmax_s: f64,
+    ws: WorkingSetDual,
+    /// The working set's planes and how many iterations each has been idle.
+    planes: Vec<(Vec<f64>, u32)>,
+    fits: Vec<Option<SsvmFit>>,
+    /// The C being solved.
+    at: Option<AtC>,
+    /// The working-set solution waiting for its scores.
+    w_t: Vec<f64>,
+}
+
+/// A [`PathSolver`]'s state within one C.
+struct AtC {
+    ci: usize,
+    c: f64,
+    p_b: f64,
+    iterates: Vec<Iterate>,
+    iteration: u32,
+    step: f64,
+    qp_steps: u32,
+    time_score_s: f64,
+    time_plane_s: f64,
+    time_qp_s: f64,
+}
+
+impl<'a> PathSolver<'a> {
+    fn new(
+        m: &'a Matrix,
+        y: &[bool],
+        rows: &'a [u32],
+        scenes: &[std::ops::Range<usize>],
+        st: &'a Standardiser,
+        s: &SsvmSettings,
+        cs: &[f64],
+    ) -> Self {
+        let dim = m.d + 1;
+        let pr = Parts::new(m, y, rows, scenes, st, s);
+        let mut order: Vec<usize> = (0..cs.len()).collect();
+        order.sort_by(|&a, &b| cs[a].total_cmp(&cs[b]).then(a.cmp(&b)));
+        let trace = std::env::var_os("AFFMAP_SSVM_TRACE").is_some();
+        // Start: w_b = 0, all scores 0.
+        let w_b = vec![0.0; dim];
+        let s_b = vec![0.0; rows.len()];
+        let t1 = Instant::now();
+        let found = pr.most_violated(&s_b);
+        let risk_at_zero = found.risk;
+        let risk_b = found.risk;
+        let mut time_argmax_s = t1.elapsed().as_secs_f64();
+        let mut ws = WorkingSetDual::new(order.first().map_or(1.0, |&i| cs[i]));
+        let mut planes: Vec<(Vec<f64>, u32)> = Vec::new();
+        let t0 = Instant::now();
+        // A gap of at most ε/10 at w = 0 for the largest C.
+        let c_max = cs.iter().copied().fold(0.0, f64::max);
+        if let Some(g0) = pr.zero_plane(risk_at_zero, 0.2 * s.epsilon / c_max) {
+            ws.push(1.0, &[dot(&g0, &g0)]);
+            ws.solve(1e-2 * s.epsilon, 200_000);
+            planes.push((g0, 0));
+        }
+        time_argmax_s += t0.elapsed().as_secs_f64();
+        PathSolver {
+            st,
+            s: s.clone(),
+            pr,
+            cs: cs.to_vec(),
+            order,
+            next: 0,
+            dim,
+            trace,
+            risk_at_zero,
+            w_b,
+            s_b,
+            risk_b,
+            found,
+            time_argmax_s,
+            ws,
+            planes,
+            fits: vec![None; cs.len()],
+            at: None,
+            w_t: Vec::new(),
+        }
+    }
+
+    /// Run to the next working-set solution to be scored and return it (raw space), or
+    /// `None` when every C is solved.
+    fn advance(&mut self) -> Option<RawLinear> {
+        let s = &self.s;
+        loop {
+            if self.at.is_none() {
+                let &ci = self.order.get(self.next)?;
+                self.next += 1;
+                let c = self.cs[ci];
+                if self.ws.c() != c {
+                    self.ws.set_c(c);
+                    self.ws.solve(1e-2 * s.epsilon, 200_000);
+                    self.found = self.pr.most_violated(&self.s_b);
+                }
+                self.at = Some(AtC {
+                    ci,
+                    c,
+                    p_b: 0.5 * dot(&self.w_b, &self.w_b) + c * self.risk_b.max(0.0),
+                    iterates: Vec::new(),
+                    iteration: 0,
+                    step: 0.0,
+                    qp_steps: 0,
+                    time_score_s: 0.0,
+                    time_plane_s: 0.0,
+                    time_qp_s: 0.0,
+                });
+            }
+            let at = self.at.as_mut().expect("a C is being solved");
+            let c = at.c;
+            let dual = self.ws.objective();
+            let gap = (at.p_b - dual) / c;
+            if self.trace {
                 eprintln!(
-                    "C={c} it={iteration} P={p_b:.6} D={dual:.6} gap={gap:.2e} xi={risk_b:.4} \
-                     step={step:.3} planes={} qp={qp_steps} |w|={:.3}",
-                    ws.planes(),
-                    dot(&w_b, &w_b).sqrt()
+                    "C={c} it={} P={:.6} D={dual:.6} gap={gap:.2e} xi={:.4} step={:.3} \
+                     planes={} qp={} |w|={:.3}",
+                    at.iteration,
+                    at.p_b,
+                    self.risk_b,
+                    at.step,
+                    self.ws.planes(),
+                    at.qp_steps,
+                    dot(&self.w_b, &self.w_b).sqrt()
                 );
             }
-            iterates.push(Iterate {
-                iteration,
-                w: w_b.clone(),
-                primal: p_b,
+            at.iterates.push(Iterate {
+                iteration: at.iteration,
+                w: self.w_b.clone(),
+                primal: at.p_b,
                 dual_bound: dual,
                 gap,
-                slack: risk_b,
-                step,
-                violator_loss: found.loss,
-                train_f1: sign_f1(&s_b, &pr.labels),
-                planes: ws.planes(),
-                qp_steps,
-                time_score_s,
-                time_argmax_s,
-                time_plane_s,
-                time_qp_s,
+                slack: self.risk_b,
+                step: at.step,
+                violator_loss: self.found.loss,
+                train_f1: sign_f1(&self.s_b, &self.pr.labels),
+                planes: self.ws.planes(),
+                qp_steps: at.qp_steps,
+                time_score_s: at.time_score_s,
+                time_argmax_s: self.time_argmax_s,
+                time_plane_s: at.time_plane_s,
+                time_qp_s: at.time_qp_s,
             });
-            if gap <= s.epsilon {
-                break Stop::Converged;
+            let stop = if gap <= s.epsilon {
+                Some(Stop::Converged)
+            } else if at.iteration >= s.max_iterations {
+                Some(Stop::StoppedAtCap)
+            } else {
+                None
+            };
+            if let Some(stop) = stop {
+                let at = self.at.take().expect("a C is being solved");
+                self.fits[at.ci] = Some(SsvmFit {
+                    iterates: at.iterates,
+                    stop,
+                    primal_at_zero: c * self.risk_at_zero,
+                });
+                continue;
             }
-            if iteration >= s.max_iterations {
-                break Stop::StoppedAtCap;
-            }
-            iteration += 1;
+            at.iteration += 1;
             // The plane at the current cutting point (its labelling is in `found`).
             let t2 = Instant::now();
-            let g = pr.plane(&found);
-            time_plane_s = t2.elapsed().as_secs_f64();
+            let g = self.pr.plane(&self.found);
+            at.time_plane_s = t2.elapsed().as_secs_f64();
             // 1. The working-set model's minimiser.
             let t3 = Instant::now();
-            let mut row: Vec<f64> = planes.iter().map(|p| dot(&p.0, &g)).collect();
+            let mut row: Vec<f64> = self.planes.iter().map(|p| dot(&p.0, &g)).collect();
             row.push(dot(&g, &g));
-            ws.push(found.loss, &row);
-            planes.push((g, 0));
+            self.ws.push(self.found.loss, &row);
+            self.planes.push((g, 0));
             // An inexact working-set solve only weakens the bound D (still valid) and w_t.
-            let (steps, _) = ws.solve(1e-2 * s.epsilon, 200_000);
-            qp_steps = steps as u32;
-            let w_t = combine(ws.alpha(), planes.iter().map(|p| p.0.as_slice()), dim);
+            let (steps, _) = self.ws.solve(1e-2 * s.epsilon, 200_000);
+            at.qp_steps = steps as u32;
+            let w_t = combine(
+                self.ws.alpha(),
+                self.planes.iter().map(|p| p.0.as_slice()),
+                self.dim,
+            );
             // Idle planes (α exactly 0) leave after `drop_after` iterations; never the newest.
-            let keep: Vec<bool> = ws
+            let keep: Vec<bool> = self
+                .ws
                 .alpha()
                 .iter()
-                .zip(planes.iter_mut())
+                .zip(self.planes.iter_mut())
                 .map(|(a, p)| {
                     p.1 = if *a > 0.0 { 0 } else { p.1 + 1 };
                     p.1 <= s.drop_after
                 })
                 .collect();
             if keep.iter().any(|k| !k) {
-                ws.retain(&keep);
+                self.ws.retain(&keep);
                 let mut k = 0;
-                planes.retain(|_| {
+                self.planes.retain(|_| {
                     k += 1;
                     keep[k - 1]
                 });
             }
-            time_qp_s = t3.elapsed().as_secs_f64();
-            // 2. Score w_t, line search between w_b and w_t.
-            let t0 = Instant::now();
-            let s_t = RawLinear::from_standardised(&w_t, st).scores(m, rows);
-            time_score_s = t0.elapsed().as_secs_f64();
-            let t1 = Instant::now();
-            let line = pr.line(&s_b, &s_t);
-            let f_at = |t: f64| -> f64 { primal(&lerp(&w_b, &w_t, t), line_risk(&line, t)) };
-            let (t_best, p_best) = golden_min(f_at, p_b);
-            step = t_best;
-            if t_best > 0.0 {
-                w_b = lerp(&w_b, &w_t, t_best);
-                s_b = lerp_par(&s_b, &s_t, t_best);
-                // f(t) = ½‖w‖² + C·max(R, 0), and R ≥ 0 (the labelling ȳ itself has Δ = 0).
-                p_b = p_best;
-                risk_b = (p_b - 0.5 * dot(&w_b, &w_b)) / c;
-            }
-            // 3. The next plane at w_c = w_b + μ·(w_t − w_b).
-            let w_c = lerp(&w_b, &w_t, MU);
-            let s_c = lerp_par(&s_b, &s_t, MU);
-            found = pr.most_violated(&s_c);
-            let p_c = primal(&w_c, found.risk);
-            if p_c < p_b {
-                (w_b, s_b, p_b, risk_b) = (w_c, s_c, p_c, found.risk);
-            }
-            time_argmax_s = t1.elapsed().as_secs_f64();
-        };
-        fits[ci] = Some(SsvmFit {
-            iterates,
-            stop,
-            primal_at_zero: c * risk_at_zero,
-        });
+            at.time_qp_s = t3.elapsed().as_secs_f64();
+            // 2. w_t is scored by the caller.
+            let raw = RawLinear::from_standardised(&w_t, self.st);
+            self.w_t = w_t;
+            return Some(raw);
+        }
     }
-    fits.into_iter().flatten().collect()
+
+    /// Carry on from [`Self::advance`] with the scores `s_t` of the solution it returned on
+    /// the training rows (taking `secs` to compute): the line search between w_b and w_t, then
+    /// the next cutting point.
+    fn resume(&mut self, s_t: Vec<f64>, secs: f64) {
+        let at = self.at.as_mut().expect("resume follows advance");
+        let c = at.c;
+        let primal = |w: &[f64], risk: f64| 0.5 * dot(w, w) + c * risk.max(0.0);
+        let w_t = std::mem::take(&mut self.w_t);
+        at.time_score_s = secs;
+        let t1 = Instant::now();
+        let (w_b, s_b) = (&self.w_b, &self.s_b);
+        let line = self.pr.line(s_b, &s_t);
+        let f_at = |t: f64| -> f64 { primal(&lerp(w_b, &w_t, t), line_risk(&line, t)) };
+        let (t_best, p_best) = golden_min(f_at, at.p_b);
+        drop(line);
+        at.step = t_best;
+        if t_best > 0.0 {
+            self.w_b = lerp(&self.w_b, &w_t, t_best);
+            self.s_b = lerp_par(&self.s_b, &s_t, t_best);
+            // f(t) = ½‖w‖² + C·max(R, 0), and R ≥ 0 (the labelling ȳ itself has Δ = 0).
+            at.p_b = p_best;
+            self.risk_b = (at.p_b - 0.5 * dot(&self.w_b, &self.w_b)) / c;
+        }
+        // 3. The next plane at w_c = w_b + μ·(w_t − w_b).
+        let w_c = lerp(&self.w_b, &w_t, MU);
+        let s_c = lerp_par(&self.s_b, &s_t, MU);
+        self.found = self.pr.most_violated(&s_c);
+        let p_c = primal(&w_c, self.found.risk);
+        if p_c < at.p_b {
+            (self.w_b, self.s_b, at.p_b, self.risk_b) = (w_c, s_c, p_c, self.found.risk);
+        }
+        self.time_argmax_s = t1.elapsed().as_secs_f64();
+    }
+
+    /// The fits, in the order of the C values given.
+    fn finish(self) -> Vec<SsvmFit> {
+        debug_assert!(self.at.is_none(), "finish after advance returned None");
+        self.fits.into_iter().flatten().collect()
+    }
 }
 
 /// OCAS's cutting point: this far from the best point towards the working-set solution.

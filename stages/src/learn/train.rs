@@ -10,7 +10,10 @@
 //! positives, validates every candidate on each group with models trained on the others, selects
 //! on the pooled scores and keeps the mean of the selected candidate's rotation models (the
 //! Gaussian model is refitted on all scenes); `holdout` selects on the split's validation scenes
-//! with models trained on the rest.
+//! with models trained on the rest. The S-SVM trains every fold's and rotation's C path of an
+//! affordance first, in lockstep ([`super::methods::train_ssvm_lockstep`]: one read of the
+//! examples per cutting-plane round serves them all, the same bits as one by one), and each
+//! fold then takes its paths.
 //!
 //! Output `models/`: `<affordance>/fold-<k>.json` (a [`Model`]: weights, standardisation,
 //! params, selected hyper-parameters, Platt calibration on the validation scores, every candidate's validation result, the S-SVM's
@@ -36,8 +39,9 @@ use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
 use super::data::{SpillTo, Standardiser, load_examples, spill_for};
 use super::methods::{
-    Candidate, Fold, IterateTrace, Method, MethodParams, OperatingPoint, Refit, Scorer, Selection,
-    ThresholdRule, fit, fit_rotated, rotation_groups,
+    Candidate, Fold, IterateTrace, Method, MethodParams, OperatingPoint, Refit,
+    SSVM_PATH_ROW_BYTES, Scorer, Selection, ThresholdRule, fit, fit_rotated, rotation_groups,
+    rotation_train, train_ssvm_lockstep,
 };
 use super::metrics::Prf;
 use super::split::{SplitFile, read_positives, write_parquet};
@@ -288,7 +292,20 @@ impl Stage for Train {
         for a in &affordances {
             let t = Instant::now();
             let empty = BTreeMap::new();
-            let spill = spill_for(ctx, &features, a.name())?;
+            // The S-SVM's paths train side by side: their state is set aside for each path a
+            // row is in — under rotated selection a row is in the R − 1 rotations of the
+            // k − 1 folds that do not test its scene, under holdout in at most k − 1 folds.
+            let other_folds = folds.len().saturating_sub(1).max(1);
+            let paths_per_row = match p.selection {
+                Selection::Holdout => other_folds,
+                Selection::Rotated => other_folds * (p.rotations as usize).saturating_sub(1).max(1),
+            } as u64;
+            let extra = if p.method == Method::SsvmF1 {
+                SSVM_PATH_ROW_BYTES * paths_per_row
+            } else {
+                0
+            };
+            let spill = spill_for(ctx, &features, a.name(), extra)?;
             let mut ex = load_examples(
                 &features,
                 a.name(),
@@ -325,30 +342,85 @@ impl Stage for Train {
             let dir = out.join(a.name());
             std::fs::create_dir_all(&dir)
                 .map_err(|e| StageError::io("create directory", &dir, e))?;
-            for &k in &folds {
-                let fs = split
+            // Standardisation fitted on the rows a model is trained on. Hat columns are
+            // already in [0, 1] and mostly 0: standardising them would blow up the rare ones
+            // (a knot few training poses reach) into features of huge scale that a few
+            // positives can be fitted with. They keep their scale.
+            let standardise = |rows: &[u32]| {
+                if !p.formulation().standardise {
+                    return Standardiser::identity(ex.m.d);
+                }
+                let mut st = Standardiser::fit(&ex.m, rows);
+                if let Some(plan) = &plan {
+                    for j in plan.raw_d..plan.width() {
+                        st.mean[j] = 0.0;
+                        st.inv_std[j] = 1.0;
+                    }
+                }
+                st
+            };
+            let fold_of = |k: u32| {
+                split
                     .folds
                     .iter()
                     .find(|f| f.fold == k)
-                    .ok_or_else(|| StageError::Failed(format!("fold {k} vanished")))?;
-                ctx.progress().set_message(format!("{} fold {k}", a.name()));
-                // Standardisation fitted on the rows a model is trained on. Hat columns are
-                // already in [0, 1] and mostly 0: standardising them would blow up the rare
-                // ones (a knot few training poses reach) into features of huge scale that a few
-                // positives can be fitted with. They keep their scale.
-                let standardise = |rows: &[u32]| {
-                    if !p.formulation().standardise {
-                        return Standardiser::identity(ex.m.d);
-                    }
-                    let mut st = Standardiser::fit(&ex.m, rows);
-                    if let Some(plan) = &plan {
-                        for j in plan.raw_d..plan.width() {
-                            st.mean[j] = 0.0;
-                            st.inv_std[j] = 1.0;
+                    .ok_or_else(|| StageError::Failed(format!("fold {k} vanished")))
+            };
+            // Rotated selection: the fold's scenes (train and validation, sorted), their
+            // rotation groups and those groups' rows.
+            let rotated = |fs: &super::split::FoldScenes| -> Result<Rotated, String> {
+                let mut all: Vec<String> = fs.train.iter().chain(&fs.validation).cloned().collect();
+                all.sort();
+                let counted: Vec<(String, u64)> = all
+                    .iter()
+                    .map(|s| {
+                        let r = ex.rows_of(std::slice::from_ref(s));
+                        (s.clone(), ex.counts(&r).0 as u64)
+                    })
+                    .collect();
+                let groups = rotation_groups(&counted, p.rotations as usize)?;
+                let group_rows = groups.iter().map(|g| ex.rows_of(g)).collect();
+                Ok(Rotated {
+                    all,
+                    groups,
+                    group_rows,
+                })
+            };
+            // The S-SVM trains every fold's (and rotation's) C path in lockstep first.
+            let paths = if p.method == Method::SsvmF1 {
+                ctx.progress()
+                    .set_message(format!("{} folds in lockstep", a.name()));
+                let mut trainings = Vec::new();
+                for &k in &folds {
+                    let fs = fold_of(k)?;
+                    let wanted = |train: Vec<u32>, val: &[u32]| {
+                        let ((tp, tn), (vp, _)) = (ex.counts(&train), ex.counts(val));
+                        // Trainings the fit refuses are left to it to report.
+                        (tp > 0 && tn > 0 && vp > 0).then(|| {
+                            let st = standardise(&train);
+                            (train, st)
+                        })
+                    };
+                    match p.selection {
+                        Selection::Holdout => trainings
+                            .extend(wanted(ex.rows_of(&fs.train), &ex.rows_of(&fs.validation))),
+                        Selection::Rotated => {
+                            if let Ok(r) = rotated(fs) {
+                                let train_rows = ex.rows_of(&r.all);
+                                for val in &r.group_rows {
+                                    trainings.extend(wanted(rotation_train(&train_rows, val), val));
+                                }
+                            }
                         }
                     }
-                    st
-                };
+                }
+                Some(train_ssvm_lockstep(p, &ex, trainings))
+            } else {
+                None
+            };
+            for &k in &folds {
+                let fs = fold_of(k)?;
+                ctx.progress().set_message(format!("{} fold {k}", a.name()));
                 let seed = p.seed.wrapping_add(u64::from(k));
                 let t = Instant::now();
                 let failed = |e: String| {
@@ -366,25 +438,17 @@ impl Stage for Train {
                             st: &st,
                             expand: plan.as_ref(),
                             seed,
+                            paths: paths.as_ref(),
                         };
                         let tr = fit(p, &fold).map_err(failed)?;
                         (tr, fs.train.clone(), fs.validation.clone(), vec![])
                     }
                     Selection::Rotated => {
-                        let mut all: Vec<String> =
-                            fs.train.iter().chain(&fs.validation).cloned().collect();
-                        all.sort();
-                        let counted: Vec<(String, u64)> = all
-                            .iter()
-                            .map(|s| {
-                                let r = ex.rows_of(std::slice::from_ref(s));
-                                (s.clone(), ex.counts(&r).0 as u64)
-                            })
-                            .collect();
-                        let groups =
-                            rotation_groups(&counted, p.rotations as usize).map_err(failed)?;
-                        let group_rows: Vec<Vec<u32>> =
-                            groups.iter().map(|g| ex.rows_of(g)).collect();
+                        let Rotated {
+                            all,
+                            groups,
+                            group_rows,
+                        } = rotated(fs).map_err(failed)?;
                         let train_rows = ex.rows_of(&all);
                         let st = standardise(&train_rows);
                         let fold = Fold {
@@ -394,6 +458,7 @@ impl Stage for Train {
                             st: &st,
                             expand: plan.as_ref(),
                             seed,
+                            paths: paths.as_ref(),
                         };
                         let tr =
                             fit_rotated(p, &fold, &group_rows, &standardise).map_err(failed)?;
@@ -481,6 +546,16 @@ impl Stage for Train {
         std::fs::write(&tp, text).map_err(|e| StageError::io("write", &tp, e))?;
         Ok(summary)
     }
+}
+
+/// A fold's pieces under rotated selection.
+struct Rotated {
+    /// Its training and validation scenes, sorted.
+    all: Vec<String>,
+    /// The rotation groups of those scenes.
+    groups: Vec<Vec<String>>,
+    /// Each group's rows.
+    group_rows: Vec<Vec<u32>>,
 }
 
 /// The gradient-boosting crate takes its training rows as one dense column-major f64 matrix:

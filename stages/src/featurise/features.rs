@@ -231,6 +231,11 @@ pub struct SparseNormals {
 }
 
 impl SparseNormals {
+    /// Append `other`'s values.
+    pub fn append(&mut self, other: &SparseNormals) {
+        self.index.extend_from_slice(&other.index);
+        self.value.extend_from_slice(&other.value);
+    }
     /// Values stored.
     pub fn len(&self) -> usize {
         self.index.len()
@@ -417,9 +422,30 @@ impl CubeTables {
 #[derive(Debug)]
 pub struct CellNormals<'a> {
     points: &'a CellPoints,
-    sum: Vec<[f64; 3]>,
-    count: Vec<f64>,
+    /// One cube's sums per height binned at once.
+    heights: Vec<CellSums>,
+}
+
+/// One cube's weighted normal sums and weights per cell — (x, y, z, weight), one cache line
+/// apart from its neighbour's — and the cells touched.
+#[derive(Debug, Default)]
+struct CellSums {
+    cells: Vec<[f64; 4]>,
     touched: Vec<usize>,
+}
+
+impl CellSums {
+    /// Clear the sums of the cells the last pose touched (sized for `cells` cells).
+    fn reset(&mut self, cells: usize) {
+        if self.cells.len() == cells {
+            for c in self.touched.drain(..) {
+                self.cells[c] = [0.0; 4];
+            }
+        } else {
+            self.cells = vec![[0.0; 4]; cells];
+            self.touched.clear();
+        }
+    }
 }
 
 impl<'a> CellNormals<'a> {
@@ -427,9 +453,7 @@ impl<'a> CellNormals<'a> {
     pub fn new(points: &'a CellPoints) -> Self {
         Self {
             points,
-            sum: vec![],
-            count: vec![],
-            touched: vec![],
+            heights: vec![],
         }
     }
 
@@ -460,55 +484,73 @@ impl<'a> CellNormals<'a> {
         cube: &NormalCube,
         out: &mut SparseNormals,
     ) {
-        let torso = place(s, pose)[2];
+        self.sparse_heights(s, pose, &[pose[2]], cube, std::slice::from_mut(out));
+    }
+
+    /// [`CellNormals::sparse`] of the poses at `pose`'s x, y and θ at each height of `zs`,
+    /// pose i's values appended to `outs[i]`, the same bits. Which cell of the rotated square
+    /// a point falls in does not depend on the height, so each point of the column is placed
+    /// in x and y once and only its z is binned per height (the sweep's z levels share it).
+    pub fn sparse_heights(
+        &mut self,
+        s: &Skeleton,
+        pose: [f64; 4],
+        zs: &[f64],
+        cube: &NormalCube,
+        outs: &mut [SparseNormals],
+    ) {
+        debug_assert_eq!(zs.len(), outs.len());
+        let torsos: Vec<[f64; 3]> = zs
+            .iter()
+            .map(|z| place(s, [pose[0], pose[1], *z, pose[3]])[2])
+            .collect();
         let (sn, cs) = pose[3].sin_cos();
-        self.bin(torso, sn, cs, cube);
-        self.touched.sort_unstable();
+        self.bin(&torsos, sn, cs, cube);
         let ncomp = cube.components.len();
-        for &c in &self.touched {
-            let k = self.count[c];
-            out.push_cell(cube, self.sum[c].map(|x| x / k), sn, cs, c * ncomp);
+        for (h, out) in self.heights.iter_mut().zip(outs) {
+            h.touched.sort_unstable();
+            for &c in &h.touched {
+                let [x, y, z, k] = h.cells[c];
+                out.push_cell(cube, [x / k, y / k, z / k], sn, cs, c * ncomp);
+            }
         }
-        self.reset();
     }
 
     /// The cube's values for a torso at `t` facing `theta`.
     fn cube_normals(&mut self, t: [f64; 3], theta: f64, cube: &NormalCube, out: &mut Vec<f32>) {
         let (sn, cs) = theta.sin_cos();
-        self.bin(t, sn, cs, cube);
+        self.bin(&[t], sn, cs, cube);
+        let h = &self.heights[0];
         let n = cube.cells();
         for c in 0..n * n * n {
-            let k = self.count[c];
+            let [x, y, z, k] = h.cells[c];
             let mean = if k > 0.0 {
-                self.sum[c].map(|x| x / k)
+                [x / k, y / k, z / k]
             } else {
                 [0.0; 3]
             };
             push_local(cube, mean, sn, cs, out);
         }
-        self.reset();
     }
 
-    /// Clear the sums of the cells the last pose touched.
-    fn reset(&mut self) {
-        for c in self.touched.drain(..) {
-            self.sum[c] = [0.0; 3];
-            self.count[c] = 0.0;
-        }
-    }
-
-    /// Sum the weighted normals of the points in each cell of the cube of a torso at `t`
-    /// facing (sin, cos) = (`sn`, `cs`); the cells touched are listed in `touched`.
-    fn bin(&mut self, t: [f64; 3], sn: f64, cs: f64, cube: &NormalCube) {
+    /// Sum the weighted normals of the points in each cell of the cube of a torso at each of
+    /// `torsos` (the same x and y) facing (sin, cos) = (`sn`, `cs`) into `heights[i]`, whose
+    /// cells touched are listed in its `touched`. Per torso, the points are visited voxel
+    /// column by column, each column's from its lowest voxel in reach up, as for one torso
+    /// alone: every sum is added in the same order, so the bits do not depend on the others.
+    fn bin(&mut self, torsos: &[[f64; 3]], sn: f64, cs: f64, cube: &NormalCube) {
         let points = self.points;
         let n = cube.cells();
         let cell = cube.size_m / n as f64;
         let half = cube.size_m / 2.0;
-        if self.sum.len() != n * n * n {
-            self.sum = vec![[0.0; 3]; n * n * n];
-            self.count = vec![0.0; n * n * n];
-            self.touched.clear();
+        self.heights.resize_with(torsos.len(), CellSums::default);
+        self.heights.truncate(torsos.len());
+        for h in &mut self.heights {
+            h.reset(n * n * n);
         }
+        let Some(t) = torsos.first().copied() else {
+            return;
+        };
         // The voxels the rotated cube's bounding box covers.
         let m = &points.meta;
         let (v, o, dims) = (m.voxel_size_m, m.origin_m, m.dims);
@@ -533,69 +575,87 @@ impl<'a> CellNormals<'a> {
             }
             Some((i0.max(0.0) as usize, (i1 as usize).min(dims[a] - 1)))
         };
-        if let (Some((x0, x1)), Some((y0, y1)), Some((z0, z1))) = (
-            range(lo[0], hi[0], 0),
-            range(lo[1], hi[1], 1),
-            range(t[2] - half, t[2] + half, 2),
-        ) {
-            let inv = 1.0 / cell;
-            let nf = n as f64;
-            for ix in x0..=x1 {
-                for iy in y0..=y1 {
-                    // Skip a column whose square lies wholly outside the cube's footprint
-                    // along one of the cube's axes (the bounding box took care of the grid's
-                    // axes); the margin keeps the test conservative to rounding.
-                    let (mut lx, mut ly) = (
-                        [f64::INFINITY, f64::NEG_INFINITY],
-                        [f64::INFINITY, f64::NEG_INFINITY],
-                    );
-                    for (cx, cy) in [(0.0, 0.0), (v, 0.0), (0.0, v), (v, v)] {
-                        let d = [
-                            o[0] + ix as f64 * v + cx - t[0],
-                            o[1] + iy as f64 * v + cy - t[1],
-                        ];
-                        let (a, b) = (cs * d[0] + sn * d[1], -sn * d[0] + cs * d[1]);
-                        lx = [lx[0].min(a), lx[1].max(a)];
-                        ly = [ly[0].min(b), ly[1].max(b)];
-                    }
-                    const MARGIN: f64 = 1e-6;
-                    if lx[1] < -half - MARGIN
-                        || lx[0] > half + MARGIN
-                        || ly[1] < -MARGIN
-                        || ly[0] > cube.size_m + MARGIN
-                    {
-                        continue;
-                    }
-                    let base = (ix * dims[1] + iy) * dims[2];
+        // Each torso's voxel layers, and all of them together.
+        let layers: Vec<Option<(usize, usize)>> = torsos
+            .iter()
+            .map(|t| range(t[2] - half, t[2] + half, 2))
+            .collect();
+        let Some((z0, z1)) = layers
+            .iter()
+            .flatten()
+            .fold(None, |acc, &(a, b)| match acc {
+                None => Some((a, b)),
+                Some((x, y)) => Some((a.min(x), b.max(y))),
+            })
+        else {
+            return;
+        };
+        let (Some((x0, x1)), Some((y0, y1))) = (range(lo[0], hi[0], 0), range(lo[1], hi[1], 1))
+        else {
+            return;
+        };
+        let inv = 1.0 / cell;
+        let nf = n as f64;
+        for ix in x0..=x1 {
+            for iy in y0..=y1 {
+                // Skip a column whose square lies wholly outside the cube's footprint along
+                // one of the cube's axes (the bounding box took care of the grid's axes); the
+                // margin keeps the test conservative to rounding.
+                let (mut lx, mut ly) = (
+                    [f64::INFINITY, f64::NEG_INFINITY],
+                    [f64::INFINITY, f64::NEG_INFINITY],
+                );
+                for (cx, cy) in [(0.0, 0.0), (v, 0.0), (0.0, v), (v, v)] {
+                    let d = [
+                        o[0] + ix as f64 * v + cx - t[0],
+                        o[1] + iy as f64 * v + cy - t[1],
+                    ];
+                    let (a, b) = (cs * d[0] + sn * d[1], -sn * d[0] + cs * d[1]);
+                    lx = [lx[0].min(a), lx[1].max(a)];
+                    ly = [ly[0].min(b), ly[1].max(b)];
+                }
+                const MARGIN: f64 = 1e-6;
+                if lx[1] < -half - MARGIN
+                    || lx[0] > half + MARGIN
+                    || ly[1] < -MARGIN
+                    || ly[0] > cube.size_m + MARGIN
+                {
+                    continue;
+                }
+                let base = (ix * dims[1] + iy) * dims[2];
+                for iz in z0..=z1 {
                     let (e0, e1) = (
-                        points.start[base + z0] as usize,
-                        points.start[base + z1 + 1] as usize,
+                        points.start[base + iz] as usize,
+                        points.start[base + iz + 1] as usize,
                     );
                     for e in e0..e1 {
                         let p = points.pos[e];
-                        let d = [
-                            f64::from(p[0]) - t[0],
-                            f64::from(p[1]) - t[1],
-                            f64::from(p[2]) - t[2],
-                        ];
+                        let d = [f64::from(p[0]) - t[0], f64::from(p[1]) - t[1]];
                         let fi = (cs * d[0] + sn * d[1] + half) * inv;
                         let fj = (-sn * d[0] + cs * d[1]) * inv;
-                        let fk = (d[2] + half) * inv;
-                        if !(0.0..nf).contains(&fi)
-                            || !(0.0..nf).contains(&fj)
-                            || !(0.0..nf).contains(&fk)
-                        {
+                        if !(0.0..nf).contains(&fi) || !(0.0..nf).contains(&fj) {
                             continue;
                         }
-                        let c = (fi as usize * n + fj as usize) * n + fk as usize;
                         let w = f64::from(points.weight[e]);
-                        if self.count[c] == 0.0 {
-                            self.touched.push(c);
-                        }
-                        self.count[c] += w;
                         let nn = points.normal[e];
-                        for (acc, x) in self.sum[c].iter_mut().zip(nn) {
-                            *acc += w * f64::from(x);
+                        let ij = (fi as usize * n + fj as usize) * n;
+                        for ((h, tz), layer) in self.heights.iter_mut().zip(torsos).zip(&layers) {
+                            if !layer.is_some_and(|(a, b)| (a..=b).contains(&iz)) {
+                                continue;
+                            }
+                            let fk = (f64::from(p[2]) - tz[2] + half) * inv;
+                            if !(0.0..nf).contains(&fk) {
+                                continue;
+                            }
+                            let c = ij + fk as usize;
+                            let cell = &mut h.cells[c];
+                            if cell[3] == 0.0 {
+                                h.touched.push(c);
+                            }
+                            cell[3] += w;
+                            for (acc, x) in cell.iter_mut().zip(nn) {
+                                *acc += w * f64::from(x);
+                            }
                         }
                     }
                 }
@@ -857,6 +917,82 @@ mod tests {
             e.contains("voxel_centre") && e.contains("cell_points"),
             "{e}"
         );
+    }
+
+    /// Binning the z levels of a column together gives each level the bits it gets alone:
+    /// random weighted points in a 2 m grid, poses at three heights a voxel apart (and one
+    /// out of reach), headings including the quarter turns, cube cells on voxel faces.
+    #[test]
+    fn cell_points_of_several_heights_are_each_heights_own_bits() {
+        use crate::synth::rng::Rng;
+        let mut rng = Rng::new(4);
+        let (mut pts, mut nrm) = (vec![], vec![]);
+        for _ in 0..6000 {
+            pts.push([
+                rng.range(0.0, 2.0),
+                rng.range(0.0, 2.0),
+                rng.range(0.0, 2.0),
+            ]);
+            let n = [rng.normal(), rng.normal(), rng.normal()];
+            let l = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt().max(1e-9);
+            nrm.push(n.map(|x| x / l));
+        }
+        let idx = |p: &[f64; 3]| {
+            let c = p.map(|x| ((x / 0.1) as usize).min(19));
+            (c[0] * 20 + c[1]) * 20 + c[2]
+        };
+        let mut cp = CellPoints::build(
+            &pts,
+            &nrm,
+            &|i| Some(idx(&pts[i])),
+            0.1,
+            [0.0; 3],
+            [20; 3],
+            0.0,
+        );
+        for w in cp.weight.iter_mut() {
+            *w = rng.int(1, 4);
+        }
+        let s = crate::featurise::skeleton::builtin(Affordance::SittingWorking);
+        let mut sampler = CellNormals::new(&cp);
+        for cube in [
+            NormalCube {
+                size_m: 1.0,
+                cell_m: 0.1,
+                components: vec![0, 1, 2],
+                source: NormalSource::CellPoints,
+            },
+            NormalCube {
+                size_m: 0.6,
+                cell_m: 0.2,
+                components: vec![2],
+                source: NormalSource::CellPoints,
+            },
+        ] {
+            let mut stored = 0;
+            for (x, y) in [(0.55, 0.65), (1.05, 1.25), (1.85, 0.15)] {
+                for theta in [
+                    0.0,
+                    0.1,
+                    std::f64::consts::FRAC_PI_2,
+                    2.0,
+                    std::f64::consts::PI,
+                ] {
+                    let zs = [0.5, 0.6, 0.7, 3.5];
+                    let pose = [x, y, 0.0, theta];
+                    let mut together = vec![SparseNormals::default(); zs.len()];
+                    sampler.sparse_heights(&s, pose, &zs, &cube, &mut together);
+                    for (z, got) in zs.iter().zip(&together) {
+                        let mut alone = SparseNormals::default();
+                        sampler.sparse(&s, [x, y, *z, theta], &cube, &mut alone);
+                        assert_eq!(*got, alone, "({x}, {y}, {z}, {theta})");
+                        stored += alone.len();
+                    }
+                    assert!(together[3].is_empty(), "out of reach");
+                }
+            }
+            assert!(stored > 100, "{stored} values");
+        }
     }
 
     /// A wall of points facing the skeleton: the cells on it see the wall's normal pointing

@@ -421,6 +421,16 @@ impl SweepCtx<'_> {
         let per_cell = p.z_levels.len() * steps;
         let mut b = Block::default();
         let mut sampler = sampler;
+        // Cell-point normals: the z levels of one column and heading are binned together, at
+        // the column's first pose of that heading (the order is column, level, heading), and
+        // kept here for its other levels.
+        let zs: Vec<f64> = p
+            .z_levels
+            .iter()
+            .map(|l| s.torso_height_m + f64::from(*l) * v)
+            .collect();
+        let mut levels: Vec<Option<Vec<SparseNormals>>> = vec![None; steps];
+        let mut levels_of = usize::MAX;
         for k in range {
             let (ci, rest) = (k / per_cell, k % per_cell);
             let (li, ti) = (rest / steps, rest % steps);
@@ -443,7 +453,16 @@ impl SweepCtx<'_> {
             if let Some(t) = &self.tables {
                 t.voxel_centre(grid, [ix, iy], li, ti, &mut b.normals);
             } else if let Some(c) = sampler.as_deref_mut() {
-                c.sparse(s, pose, &p.normal_cube, &mut b.normals);
+                if levels_of != ci {
+                    levels.iter_mut().for_each(|l| *l = None);
+                    levels_of = ci;
+                }
+                let at = levels[ti].get_or_insert_with(|| {
+                    let mut outs = vec![SparseNormals::default(); zs.len()];
+                    c.sparse_heights(s, pose, &zs, &p.normal_cube, &mut outs);
+                    outs
+                });
+                b.normals.append(&at[li]);
             }
             b.len.push((b.normals.len() - before) as u32);
             b.cell.push([ix, iy]);
@@ -597,17 +616,35 @@ pub fn featurise_skeleton_with(
         }),
         points,
     };
+    // Poses per task: whole voxel columns for the cell-point normals, whose levels share
+    // their binning (a column cut between tasks would be binned in both).
+    let per_cell = p.z_levels.len() * p.theta_steps as usize;
+    let block = if ctx.points.is_some() {
+        per_cell * (BLOCK / per_cell).max(1)
+    } else {
+        BLOCK
+    };
     let mut nonzero = 0u64;
     let mut start = 0;
     while start < total {
         let end = (start + chunk).min(total);
         // Compute the chunk's poses in parallel, a block of poses per task; order is kept.
-        let starts: Vec<usize> = (start..end).step_by(BLOCK).collect();
+        // Task boundaries at multiples of `block` (whole columns), whatever the chunk's start.
+        let starts: Vec<usize> = std::iter::once(start)
+            .chain(
+                (start / block + 1..)
+                    .map(|i| i * block)
+                    .take_while(|&b| b < end),
+            )
+            .collect();
         let blocks: Vec<Block> = starts
             .into_par_iter()
             .map_init(
                 || ctx.points.map(CellNormals::new),
-                |sampler, b0| ctx.block(sampler.as_mut(), b0..(b0 + BLOCK).min(end)),
+                |sampler, b0| {
+                    let b1 = ((b0 / block + 1) * block).min(end);
+                    ctx.block(sampler.as_mut(), b0..b1)
+                },
             )
             .collect();
         tick((end - start) as u64);

@@ -36,7 +36,9 @@ pub fn shell_quote(s: &str) -> String {
 }
 
 fn shell_var(stage: &str) -> String {
+    // A part `<stage>@<part>` (`[tasks] split_parts`) keeps its `@` visible.
     let clean: String = stage
+        .replace('@', "_at_")
         .chars()
         .map(|c| if c.is_ascii_alphanumeric() { c } else { '_' })
         .collect();

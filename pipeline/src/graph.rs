@@ -35,6 +35,7 @@ pub fn wire(
     labels: &Option<Source>,
     base_dir: &std::path::Path,
     pipeline_name: &str,
+    split_parts: bool,
 ) -> Vec<StageSpec> {
     let by_name: BTreeMap<String, Arc<dyn DynStage>> = built
         .iter()
@@ -326,6 +327,7 @@ pub fn wire(
                     })
                     .collect(),
                 level: 0,
+                parts: Vec::new(),
             },
         );
     }
@@ -340,7 +342,69 @@ pub fn wire(
         );
         return Vec::new();
     }
+    if split_parts {
+        cut_into_parts(ctx, &mut specs);
+    }
     topo_order(specs)
+}
+
+/// `[tasks] split_parts`: every dataset-wide stage whose kind cuts it into parts
+/// ([`crate::stage::Stage::parts`]) becomes one stage instance `<name>@<part>` per part —
+/// the same kind, inputs and dependencies, the part's params — and, under its own name, the
+/// gather of their outputs: its exports and every reader of its outputs stay as written.
+fn cut_into_parts(ctx: &mut GraphCtx<'_, '_>, specs: &mut BTreeMap<String, StageSpec>) {
+    let names: Vec<String> = specs.keys().cloned().collect();
+    for name in names {
+        let Some(s) = specs.get(&name) else { continue };
+        if s.mode != Mode::DatasetWide {
+            continue;
+        }
+        let parts = match s.stage.parts() {
+            Ok(p) => p,
+            Err(e) => {
+                ctx.err(&["stages", name.as_str(), "params"], false, e);
+                continue;
+            }
+        };
+        if parts.is_empty() {
+            continue;
+        }
+        let mut refs = Vec::new();
+        let mut part_names = Vec::new();
+        let mut part_specs = Vec::new();
+        for part in parts {
+            let pn = format!("{name}@{}", part.name);
+            refs.extend(s.stage.outputs().iter().map(|o| InputRef::Stage {
+                stage: pn.clone(),
+                slot: o.name.to_owned(),
+            }));
+            part_specs.push(StageSpec {
+                name: pn.clone(),
+                kind: s.kind,
+                version: s.version,
+                mode: Mode::DatasetWide,
+                stage: part.stage,
+                params: part.params,
+                inputs: s.inputs.clone(),
+                deps: s.deps.clone(),
+                export: BTreeMap::new(),
+                level: 0,
+                parts: Vec::new(),
+            });
+            part_names.push(pn);
+        }
+        for p in part_specs {
+            specs.insert(p.name.clone(), p);
+        }
+        if let Some(s) = specs.get_mut(&name) {
+            s.stage = Arc::new(crate::stage::Gather(Arc::clone(&s.stage)));
+            s.inputs = BTreeMap::from([("parts", InputRef::Many(refs))]);
+            let mut deps = part_names.clone();
+            deps.sort();
+            s.deps = deps;
+            s.parts = part_names;
+        }
+    }
 }
 
 /// A cycle as a list of names whose first and last entries are equal, if any.

@@ -387,8 +387,15 @@ impl<'a> Engine<'a> {
             .store(budget, std::sync::atomic::Ordering::Relaxed);
         let bars = Bars::new(opts.quiet);
         bars.activate();
+        // Forcing a stage cut into parts forces its parts too.
+        let mut force = opts.force.clone();
+        for f in &opts.force {
+            if let Some(s) = self.spec.stage(f) {
+                force.extend(s.parts.iter().cloned());
+            }
+        }
         let mode = Mode2::Execute {
-            force: opts.force.clone(),
+            force,
             verify: opts.verify,
         };
         let walk = self.walk(&mode, &bars, Some(&pool), opts.task.as_ref())?;

@@ -338,6 +338,38 @@ pub trait Stage: Send + Sync + 'static {
     /// # Errors
     /// A [`StageError`]; the engine then publishes nothing for this run.
     fn run(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError>;
+    /// The independent parts this configured dataset-wide stage can be cut into, for a
+    /// scheduler to spread (`[tasks] split_parts = true`): each a name and the params of the
+    /// stage that computes that part alone. Empty (the default): never cut. A cut stage runs
+    /// as one stage instance `<name>@<part>` per part (its own key, job and task, reading the
+    /// stage's inputs) and then as their gather ([`Stage::gather`]), whose outputs are the
+    /// stage's: downstream stages read them as before.
+    fn parts(&self) -> Vec<(String, Self::Params)> {
+        Vec::new()
+    }
+    /// Merge the parts' outputs into this stage's outputs — the bytes the uncut stage writes
+    /// (timings aside). Input `parts` is a list ([`Input::Many`]) of every part's every output
+    /// slot, `("<name>@<part>.<slot>", directory)`, in part order.
+    ///
+    /// # Errors
+    /// A [`StageError`], as [`Stage::run`].
+    fn gather(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
+        Err(StageError::Failed(format!(
+            "stage kind {} declares parts but cannot gather them (a bug in the stage kind); \
+             set `[tasks] split_parts = false`",
+            ctx.stage_name()
+        )))
+    }
+}
+
+/// One part of a stage cut into parts ([`Stage::parts`]), configured.
+pub struct Part {
+    /// Its name (`<stage>@<name>` is its stage instance).
+    pub name: String,
+    /// The stage that computes it.
+    pub stage: Arc<dyn DynStage>,
+    /// Its params re-serialised canonically: what goes into its key.
+    pub params: serde_json::Value,
 }
 
 /// The object-safe face of a configured [`Stage`], as the engine sees it.
@@ -361,6 +393,16 @@ pub trait DynStage: Send + Sync {
     /// # Errors
     /// As [`Stage::run`].
     fn run(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError>;
+    /// See [`Stage::parts`], each part configured.
+    ///
+    /// # Errors
+    /// When a part's params do not build a stage (a bug in the stage kind), naming the part.
+    fn parts(&self) -> Result<Vec<Part>, String>;
+    /// See [`Stage::gather`].
+    ///
+    /// # Errors
+    /// As [`Stage::gather`].
+    fn gather(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError>;
 }
 
 impl<S: Stage> DynStage for S {
@@ -387,6 +429,63 @@ impl<S: Stage> DynStage for S {
     }
     fn run(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
         Stage::run(self, ctx)
+    }
+    fn parts(&self) -> Result<Vec<Part>, String> {
+        Stage::parts(self)
+            .into_iter()
+            .map(|(name, params)| {
+                let json = serde_json::to_value(&params)
+                    .map_err(|e| format!("part {name:?}: params cannot be serialised: {e}"))?;
+                let stage = S::from_params(params).map_err(|e| format!("part {name:?}: {e}"))?;
+                Ok(Part {
+                    name,
+                    stage: Arc::new(stage),
+                    params: crate::cache::key::canonical_json(json),
+                })
+            })
+            .collect()
+    }
+    fn gather(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
+        Stage::gather(self, ctx)
+    }
+}
+
+/// A stage cut into parts, as the engine runs it after them: its input is the parts'
+/// outputs (slot `parts`), its outputs are the stage's, its run is [`Stage::gather`].
+pub(crate) struct Gather(pub(crate) Arc<dyn DynStage>);
+
+impl DynStage for Gather {
+    fn kind(&self) -> &'static str {
+        self.0.kind()
+    }
+    fn version(&self) -> u32 {
+        self.0.version()
+    }
+    fn mode(&self) -> Mode {
+        Mode::DatasetWide
+    }
+    fn inputs(&self) -> &'static [Slot] {
+        const I: &[Slot] = &[Slot::single("parts", "every part's outputs, in part order").many()];
+        I
+    }
+    fn outputs(&self) -> &'static [Slot] {
+        self.0.outputs()
+    }
+    fn describe(&self) -> String {
+        format!("{} (gathers its parts)", self.0.describe())
+    }
+    fn embedded(&self) -> Option<serde_json::Value> {
+        // The parts' keys hold it.
+        None
+    }
+    fn run(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
+        self.0.gather(ctx)
+    }
+    fn parts(&self) -> Result<Vec<Part>, String> {
+        Ok(Vec::new())
+    }
+    fn gather(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
+        self.0.gather(ctx)
     }
 }
 

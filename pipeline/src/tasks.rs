@@ -5,7 +5,10 @@
 //! depends on the pipeline file only, never on the store: a plan made before a generator
 //! stage has produced the scene list indexes exactly the same tasks as one made after, so a
 //! job array submitted up front and the workers that run it agree on what index N means.
-//! Keys and cache states are filled in as far as the store allows.
+//! Keys and cache states are filled in as far as the store allows. With `[tasks]
+//! split_parts`, a dataset-wide stage whose kind has independent parts is already cut in the
+//! spec (see [`crate::stage::Stage::parts`]): a task per part, `<stage>@<part>`, and one for
+//! the gather, which depends on them.
 //!
 //! Dependencies: a per-scene task needs the same batch of each per-scene stage it reads and
 //! the whole of each dataset-wide stage; a dataset-wide task needs every batch of the

@@ -283,6 +283,7 @@ fn lockstep(
             rows: r,
             scenes: std::iter::once(0..r.len()).collect(),
             st,
+            keep_iterates: true,
         })
         .collect();
     let t0 = Instant::now();

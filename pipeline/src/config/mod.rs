@@ -146,6 +146,9 @@ pub struct StageSpec {
     pub export: BTreeMap<String, crate::export_dir::ExportTarget>,
     /// Depth in the graph: 0 for stages with no upstream stage.
     pub level: usize,
+    /// A stage cut into parts (`[tasks] split_parts`): its part instances, `<name>@<part>`,
+    /// in part order (this spec is then their gather). Empty otherwise.
+    pub parts: Vec<String>,
 }
 
 impl fmt::Debug for StageSpec {
@@ -735,6 +738,7 @@ pub fn load_str(
         &labels,
         &base_dir,
         &name,
+        raw.tasks.split_parts.unwrap_or(false),
     );
     check_exports(&mut ctx, &stages, &base_dir, &store_path, &scenes, &labels);
     let spec = PipelineSpec {

@@ -126,6 +126,12 @@ pub struct TasksToml {
     /// generator has run indexes the same tasks as one made after.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub scene_batches: Option<u32>,
+    /// Cut every dataset-wide stage whose kind has independent parts into one task per part
+    /// and a gather task (`train`: one per affordance), default false. The outputs are the
+    /// same bytes either way; the parts' keys are their own, so turning it on reruns those
+    /// stages once.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub split_parts: Option<bool>,
 }
 
 /// `[resources]`: what a run may use. Not part of any key: no output byte depends on it.

@@ -919,6 +919,23 @@ mod tests {
         );
     }
 
+    /// Points (and their normals) in a grid of 20³ voxels of 10 cm at the origin.
+    fn points_in_20_cube(pts: &[[f64; 3]], nrm: &[[f64; 3]]) -> CellPoints {
+        let idx = |p: &[f64; 3]| {
+            let c = p.map(|x| ((x / 0.1) as usize).min(19));
+            (c[0] * 20 + c[1]) * 20 + c[2]
+        };
+        CellPoints::build(
+            pts,
+            nrm,
+            &|i| Some(idx(&pts[i])),
+            0.1,
+            [0.0; 3],
+            [20; 3],
+            0.0,
+        )
+    }
+
     /// Binning the z levels of a column together gives each level the bits it gets alone:
     /// random weighted points in a 2 m grid, poses at three heights a voxel apart (and one
     /// out of reach), headings including the quarter turns, cube cells on voxel faces.
@@ -937,19 +954,7 @@ mod tests {
             let l = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt().max(1e-9);
             nrm.push(n.map(|x| x / l));
         }
-        let idx = |p: &[f64; 3]| {
-            let c = p.map(|x| ((x / 0.1) as usize).min(19));
-            (c[0] * 20 + c[1]) * 20 + c[2]
-        };
-        let mut cp = CellPoints::build(
-            &pts,
-            &nrm,
-            &|i| Some(idx(&pts[i])),
-            0.1,
-            [0.0; 3],
-            [20; 3],
-            0.0,
-        );
+        let mut cp = points_in_20_cube(&pts, &nrm);
         for w in cp.weight.iter_mut() {
             *w = rng.int(1, 4);
         }
@@ -1024,18 +1029,7 @@ mod tests {
         pts.push([1.5, 1.11, 1.21]);
         nrm.push([-0.6, 0.0, 0.8]);
         w.push(3);
-        let idx = |p: &[f64; 3]| {
-            ((p[0] / 0.1) as usize * 20 + (p[1] / 0.1) as usize) * 20 + (p[2] / 0.1) as usize
-        };
-        let mut cp = CellPoints::build(
-            &pts,
-            &nrm,
-            &|i| Some(idx(&pts[i])),
-            0.1,
-            [0.0; 3],
-            [20; 3],
-            0.0,
-        );
+        let mut cp = points_in_20_cube(&pts, &nrm);
         // Give the tilted entry its weight of 3 (as a merge would).
         let tilted = cp.pos.iter().position(|p| p[1] == 1.11).unwrap();
         cp.weight[tilted] = w[w.len() - 1];

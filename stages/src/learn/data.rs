@@ -1803,13 +1803,16 @@ mod layout_tests {
             let cut = r.partition_point(|&i| i < n / 3);
             vec![0..cut, cut..r.len()]
         };
+        // The second path keeps only each C's solution.
         let problems: Vec<PathProblem<'_>> = sets[..3]
             .iter()
             .zip(&sts)
-            .map(|(r, st)| PathProblem {
+            .enumerate()
+            .map(|(k, (r, st))| PathProblem {
                 rows: r,
                 scenes: scenes(r),
                 st,
+                keep_iterates: k != 1,
             })
             .collect();
         let cs = [10.0, 1.0];
@@ -1822,8 +1825,13 @@ mod layout_tests {
                 assert_eq!(x.stop, z.stop);
                 assert_eq!(x.iterates.len(), z.iterates.len());
                 assert!(x.iterates.len() > 2, "{} iterates", x.iterates.len());
-                for (i, j) in x.iterates.iter().zip(&z.iterates) {
-                    assert_eq!(bits(&i.w), bits(&j.w));
+                let last = x.iterates.len() - 1;
+                for (t, (i, j)) in x.iterates.iter().zip(&z.iterates).enumerate() {
+                    if p.keep_iterates || t == last {
+                        assert_eq!(bits(&i.w), bits(&j.w));
+                    } else {
+                        assert!(i.w.is_empty());
+                    }
                     assert_eq!(i.primal.to_bits(), j.primal.to_bits());
                     assert_eq!(i.dual_bound.to_bits(), j.dual_bound.to_bits());
                 }

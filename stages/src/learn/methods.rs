@@ -141,6 +141,11 @@ pub struct MethodParams {
     /// Affordances to train (default: every affordance of the split).
     #[serde(default)]
     pub affordances: Option<Vec<crate::synth::room::Affordance>>,
+    /// Set by the engine on a part of a train stage cut per affordance (`[tasks]
+    /// split_parts`): train only this one of the affordances the stage would train (nothing
+    /// when the split lacks it). Not written into models.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub part: Option<crate::synth::room::Affordance>,
     /// Folds to train (default: all).
     #[serde(default)]
     pub folds: Option<Vec<u32>>,
@@ -295,6 +300,7 @@ impl MethodParams {
         Self {
             method,
             affordances: None,
+            part: None,
             folds: None,
             features: super::data::FeatureGroups::ALL,
             seed: d_seed(),
@@ -326,6 +332,15 @@ impl MethodParams {
     pub fn validate(&self) -> Result<(), pipeline::ParamError> {
         use pipeline::ParamError;
         let m = self.method;
+        if let (Some(a), Some(set)) = (self.part, &self.affordances)
+            && !set.contains(&a)
+        {
+            return Err(ParamError::invalid(
+                "part",
+                a.name(),
+                "must be one of `affordances` (the engine sets it when it cuts the stage)",
+            ));
+        }
         let grid = |key: &str, g: &Option<Vec<f64>>, lo: f64, applies: &[Method]| {
             if let Some(v) = g {
                 if !applies.contains(&m) {
@@ -1494,29 +1509,45 @@ impl SsvmPaths {
 /// [`super::data::ROW_BYTES`]). The train stage sets this aside for every path a row is in.
 pub const SSVM_PATH_ROW_BYTES: u64 = 32;
 
-/// Train the S-SVM's C path of every `(rows, standardisation)` pair (the folds and rotations
-/// of one affordance) in lockstep ([`ssvm::train_paths_lockstep`]: one read of the examples
+/// Train the S-SVM's C path of every `(rows, standardisation, keep iterates)` training (the
+/// folds and rotations of one affordance; the iterates' w are kept where the fit traces them:
+/// holdout folds and each fold's first rotation) in lockstep ([`ssvm::train_paths_lockstep`]: one read of the examples
 /// per cutting-plane round serves every path). The fits are the bits each path trains to
 /// alone, taken by [`fit`] / [`fit_rotated`] through [`Fold::paths`].
 pub fn train_ssvm_lockstep(
     p: &MethodParams,
     ex: &Examples,
-    trainings: Vec<(Vec<u32>, Standardiser)>,
+    trainings: Vec<(Vec<u32>, Standardiser, bool)>,
 ) -> SsvmPaths {
     let (settings, cs) = ssvm_settings(p);
+    // One path per distinct training (two folds with the same rows train the same path; the
+    // second fit to ask trains its own), keeping iterates if any of them asks.
+    let mut trainings = trainings;
+    let mut k = 0;
+    while k < trainings.len() {
+        if let Some(j) =
+            (0..k).find(|&j| trainings[j].0 == trainings[k].0 && trainings[j].1 == trainings[k].1)
+        {
+            trainings[j].2 |= trainings[k].2;
+            trainings.remove(k);
+        } else {
+            k += 1;
+        }
+    }
     let problems: Vec<ssvm::PathProblem<'_>> = trainings
         .iter()
-        .map(|(rows, st)| ssvm::PathProblem {
+        .map(|(rows, st, keep)| ssvm::PathProblem {
             rows,
             scenes: scene_ranges(ex, rows),
             st,
+            keep_iterates: *keep,
         })
         .collect();
     let fits = ssvm::train_paths_lockstep(&ex.m, &ex.y, &problems, &settings, &cs);
     let paths = trainings
         .into_iter()
         .zip(fits)
-        .map(|((rows, st), fits)| TrainedPath {
+        .map(|((rows, st, _), fits)| TrainedPath {
             rows: rows_id(&rows),
             st,
             fits,
@@ -1659,11 +1690,9 @@ mod tests {
         );
     }
 
-    /// Rotated selection's pieces, checked against doing each step by hand: pooled zero-rule
-    /// counts are the sums over rotations, every choice is the best on the pooled scores, a
-    /// linear model is the mean of the selected candidate's rotation models (the Gaussian model
-    /// its refit on every row), and calibration sees every row.
-    fn check_rotated(p: &MethodParams) -> Trained {
+    /// Six scenes of examples, their three rotation groups' rows, every row and the
+    /// standardisation fitted on them.
+    fn rotated_fixture() -> (Examples, Vec<Vec<u32>>, Vec<u32>, Standardiser) {
         let ex = examples(6, 400, 5);
         let scenes: Vec<(String, u64)> = ex
             .scenes
@@ -1674,6 +1703,15 @@ mod tests {
         let group_rows: Vec<Vec<u32>> = groups.iter().map(|g| ex.rows_of(g)).collect();
         let all: Vec<u32> = (0..ex.m.n as u32).collect();
         let st = Standardiser::fit(&ex.m, &all);
+        (ex, group_rows, all, st)
+    }
+
+    /// Rotated selection's pieces, checked against doing each step by hand: pooled zero-rule
+    /// counts are the sums over rotations, every choice is the best on the pooled scores, a
+    /// linear model is the mean of the selected candidate's rotation models (the Gaussian model
+    /// its refit on every row), and calibration sees every row.
+    fn check_rotated(p: &MethodParams) -> Trained {
+        let (ex, group_rows, all, st) = rotated_fixture();
         let standardise = |r: &[u32]| Standardiser::fit(&ex.m, r);
         let f = Fold {
             ex: &ex,
@@ -1945,16 +1983,7 @@ mod tests {
     /// gives when each rotation trains its own path, and takes every path it was given.
     #[test]
     fn a_fit_from_lockstep_paths_is_the_fit_that_trains_them() {
-        let ex = examples(6, 400, 5);
-        let scenes: Vec<(String, u64)> = ex
-            .scenes
-            .iter()
-            .map(|(s, r)| (s.clone(), r.clone().filter(|&i| ex.y[i]).count() as u64))
-            .collect();
-        let groups = rotation_groups(&scenes, 3).unwrap();
-        let group_rows: Vec<Vec<u32>> = groups.iter().map(|g| ex.rows_of(g)).collect();
-        let all: Vec<u32> = (0..ex.m.n as u32).collect();
-        let st = Standardiser::fit(&ex.m, &all);
+        let (ex, group_rows, all, st) = rotated_fixture();
         let standardise = |r: &[u32]| Standardiser::fit(&ex.m, r);
         let mut p = MethodParams::new(Method::SsvmF1);
         p.c_grid = Some(vec![0.1, 10.0]);
@@ -1977,7 +2006,7 @@ mod tests {
             .map(|val| {
                 let train = rotation_train(&all, val);
                 let st = standardise(&train);
-                (train, st)
+                (train, st, true)
             })
             .collect();
         let paths = train_ssvm_lockstep(&p, &ex, trainings);

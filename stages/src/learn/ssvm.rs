@@ -784,6 +784,9 @@ pub struct PathProblem<'a> {
     pub scenes: Vec<std::ops::Range<usize>>,
     /// The standardisation fitted on `rows`.
     pub st: &'a Standardiser,
+    /// Whether every iterate keeps its w (else only each C's solution does: the others are
+    /// left empty, which is all the caller needs when it reads only the solutions).
+    pub keep_iterates: bool,
 }
 
 /// [`train_path_scenes`] for several problems over one matrix at once (the folds and
@@ -801,7 +804,11 @@ pub fn train_paths_lockstep(
 ) -> Vec<Vec<SsvmFit>> {
     let mut paths: Vec<PathSolver<'_>> = problems
         .iter()
-        .map(|p| PathSolver::new(m, y, p.rows, &p.scenes, p.st, s, cs))
+        .map(|p| {
+            let mut path = PathSolver::new(m, y, p.rows, &p.scenes, p.st, s, cs);
+            path.keep_iterates = p.keep_iterates;
+            path
+        })
         .collect();
     loop {
         let asks: Vec<(usize, RawLinear)> = paths
@@ -856,6 +863,8 @@ struct PathSolver<'a> {
     at: Option<AtC>,
     /// The working-set solution waiting for its scores.
     w_t: Vec<f64>,
+    /// Whether iterates before each C's last keep their w.
+    keep_iterates: bool,
 }
 
 /// A [`PathSolver`]'s state within one C.
@@ -926,6 +935,7 @@ impl<'a> PathSolver<'a> {
             fits: vec![None; cs.len()],
             at: None,
             w_t: Vec::new(),
+            keep_iterates: true,
         }
     }
 
@@ -972,6 +982,11 @@ impl<'a> PathSolver<'a> {
                     at.qp_steps,
                     dot(&self.w_b, &self.w_b).sqrt()
                 );
+            }
+            if !self.keep_iterates
+                && let Some(last) = at.iterates.last_mut()
+            {
+                last.w = Vec::new();
             }
             at.iterates.push(Iterate {
                 iteration: at.iteration,

@@ -241,7 +241,82 @@ impl Stage for Train {
         O
     }
     fn describe(&self) -> String {
-        format!("train {}", self.p.method.name())
+        match self.p.part {
+            Some(a) => format!("train {} ({})", self.p.method.name(), a.name()),
+            None => format!("train {}", self.p.method.name()),
+        }
+    }
+
+    /// One part per affordance it trains (its `affordances`, or all three: a part whose
+    /// affordance the split lacks trains nothing). An affordance's folds and rotations stay
+    /// together, so the S-SVM still trains them in lockstep.
+    fn parts(&self) -> Vec<(String, MethodParams)> {
+        if self.p.part.is_some() {
+            return Vec::new();
+        }
+        let set = self
+            .p
+            .affordances
+            .clone()
+            .unwrap_or_else(|| Affordance::ALL.to_vec());
+        if set.len() < 2 {
+            return Vec::new();
+        }
+        set.into_iter()
+            .map(|a| {
+                let mut p = self.p.clone();
+                p.part = Some(a);
+                (a.name().to_owned(), p)
+            })
+            .collect()
+    }
+
+    /// The parts' affordance directories side by side, their summaries' and timings' rows
+    /// concatenated in part order.
+    fn gather(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
+        let parts = ctx.input("parts")?.many()?;
+        let out = ctx.output_dir("models")?;
+        let mut rows = Vec::new();
+        let mut timings = serde_json::Map::new();
+        let mut held = serde_json::Map::new();
+        let mut summary = RunSummary::default();
+        for (_, dir) in &parts {
+            let read = |f: &str| -> Result<serde_json::Value, StageError> {
+                let p = dir.join(f);
+                let text =
+                    std::fs::read_to_string(&p).map_err(|e| StageError::io("read", &p, e))?;
+                serde_json::from_str(&text)
+                    .map_err(|e| StageError::invalid_input(&p, format!("not JSON: {e}")))
+            };
+            let s = read("summary.json")?;
+            for r in s["models"].as_array().into_iter().flatten() {
+                if let (Some(a), Some(k), Some(f1)) = (
+                    r["affordance"].as_str(),
+                    r["fold"].as_u64(),
+                    r["validation"]["f1"].as_f64(),
+                ) {
+                    summary = summary.with_metric(
+                        &format!("validation_f1_{a}_fold{k}"),
+                        (f1 * 1e4).round() / 1e4,
+                    );
+                }
+                rows.push(r.clone());
+            }
+            let t = read("timings.json")?;
+            for (map, key) in [(&mut timings, "models"), (&mut held, "examples")] {
+                if let Some(o) = t[key].as_object() {
+                    map.extend(o.iter().map(|(k, v)| (k.clone(), v.clone())));
+                }
+            }
+            for e in std::fs::read_dir(dir).map_err(|e| StageError::io("list", dir, e))? {
+                let e = e.map_err(|e| StageError::io("list", dir, e))?;
+                if e.path().is_dir() {
+                    copy_tree(&e.path(), &out.join(e.file_name()))?;
+                }
+            }
+        }
+        write_summaries(&out, self.p.method, rows, timings, held)?;
+        Ok(summary)
     }
 
     fn run(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
@@ -250,7 +325,7 @@ impl Stage for Train {
         let split_dir = ctx.input("split")?.path()?.to_path_buf();
         let split = SplitFile::read(&split_dir)?;
         let positives = read_positives(&split_dir)?;
-        let affordances = p
+        let mut affordances = p
             .affordances
             .clone()
             .unwrap_or_else(|| split.params.affordances.clone());
@@ -269,6 +344,9 @@ impl Stage for Train {
                         .join(", ")
                 )));
             }
+        }
+        if let Some(part) = p.part {
+            affordances.retain(|a| *a == part);
         }
         let folds: Vec<u32> = p
             .folds
@@ -393,22 +471,27 @@ impl Stage for Train {
                 let mut trainings = Vec::new();
                 for &k in &folds {
                     let fs = fold_of(k)?;
-                    let wanted = |train: Vec<u32>, val: &[u32]| {
+                    // Trainings the fit refuses are left to it to report; the iterates' w are
+                    // kept where the fit traces them (holdout, a fold's first rotation).
+                    let wanted = |train: Vec<u32>, val: &[u32], keep: bool| {
                         let ((tp, tn), (vp, _)) = (ex.counts(&train), ex.counts(val));
-                        // Trainings the fit refuses are left to it to report.
                         (tp > 0 && tn > 0 && vp > 0).then(|| {
                             let st = standardise(&train);
-                            (train, st)
+                            (train, st, keep)
                         })
                     };
                     match p.selection {
-                        Selection::Holdout => trainings
-                            .extend(wanted(ex.rows_of(&fs.train), &ex.rows_of(&fs.validation))),
+                        Selection::Holdout => trainings.extend(wanted(
+                            ex.rows_of(&fs.train),
+                            &ex.rows_of(&fs.validation),
+                            true,
+                        )),
                         Selection::Rotated => {
                             if let Ok(r) = rotated(fs) {
                                 let train_rows = ex.rows_of(&r.all);
-                                for val in &r.group_rows {
-                                    trainings.extend(wanted(rotation_train(&train_rows, val), val));
+                                for (g, val) in r.group_rows.iter().enumerate() {
+                                    let train = rotation_train(&train_rows, val);
+                                    trainings.extend(wanted(train, val, g == 0));
                                 }
                             }
                         }
@@ -479,7 +562,11 @@ impl Stage for Train {
                     method: p.method,
                     affordance: *a,
                     fold: k,
-                    params: p.clone(),
+                    // A part's model is the uncut stage's.
+                    params: MethodParams {
+                        part: None,
+                        ..p.clone()
+                    },
                     feature_names: raw_names.clone(),
                     standardiser: tr.standardiser,
                     scorer: tr.primary.scorer,
@@ -532,20 +619,50 @@ impl Stage for Train {
                 ctx.progress().inc(1);
             }
         }
-        let sp = out.join("summary.json");
-        let text = serde_json::to_string_pretty(&serde_json::json!({
-            "method": p.method.name(), "models": summary_rows,
-        }))
-        .map_err(|e| StageError::Failed(e.to_string()))?;
-        std::fs::write(&sp, text).map_err(|e| StageError::io("write", &sp, e))?;
-        let tp = out.join("timings.json");
-        let text = serde_json::to_string_pretty(&serde_json::json!({
-            "method": p.method.name(), "models": timings, "examples": held_by_affordance,
-        }))
-        .map_err(|e| StageError::Failed(e.to_string()))?;
-        std::fs::write(&tp, text).map_err(|e| StageError::io("write", &tp, e))?;
+        write_summaries(&out, p.method, summary_rows, timings, held_by_affordance)?;
         Ok(summary)
     }
+}
+
+/// `summary.json` and `timings.json` of a models directory.
+fn write_summaries(
+    out: &Path,
+    method: Method,
+    rows: Vec<serde_json::Value>,
+    timings: serde_json::Map<String, serde_json::Value>,
+    held: serde_json::Map<String, serde_json::Value>,
+) -> Result<(), StageError> {
+    for (file, v) in [
+        (
+            "summary.json",
+            serde_json::json!({ "method": method.name(), "models": rows }),
+        ),
+        (
+            "timings.json",
+            serde_json::json!({ "method": method.name(), "models": timings, "examples": held }),
+        ),
+    ] {
+        let p = out.join(file);
+        let text =
+            serde_json::to_string_pretty(&v).map_err(|e| StageError::Failed(e.to_string()))?;
+        std::fs::write(&p, text).map_err(|e| StageError::io("write", &p, e))?;
+    }
+    Ok(())
+}
+
+/// Copy the directory `from` to `to`, recursively.
+fn copy_tree(from: &Path, to: &Path) -> Result<(), StageError> {
+    std::fs::create_dir_all(to).map_err(|e| StageError::io("create directory", to, e))?;
+    for e in std::fs::read_dir(from).map_err(|e| StageError::io("list", from, e))? {
+        let e = e.map_err(|e| StageError::io("list", from, e))?;
+        let (src, dst) = (e.path(), to.join(e.file_name()));
+        if src.is_dir() {
+            copy_tree(&src, &dst)?;
+        } else {
+            std::fs::copy(&src, &dst).map_err(|e| StageError::io("copy", &src, e))?;
+        }
+    }
+    Ok(())
 }
 
 /// A fold's pieces under rotated selection.

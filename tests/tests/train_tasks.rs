@@ -1,0 +1,285 @@
+//! A train stage cut into one task per affordance (`[tasks] split_parts = true`): the parts
+//! and their gather in `affmap plan --tasks`, run one by one through `run-task`, give the
+//! same bytes as a single `affmap run` of the same file and as the uncut stage; the Slurm
+//! script submits each part and the gather after them.
+#![allow(clippy::unwrap_used)]
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use common::{affmap, text};
+
+const PIPELINE: &str = r#"version = 1
+name = "parts"
+
+[dataset]
+scenes = { glob = "scans/*.mcap" }
+labels = { files = ["labels.parquet"] }
+
+[tasks]
+split_parts = SPLIT
+
+[stages.clouds]
+kind = "ingest_mcap"
+inputs = { scan = "dataset.scenes" }
+
+[stages.voxels]
+kind = "voxelise"
+inputs = { cloud = "clouds.cloud" }
+params = { voxel_size_m = 0.1 }
+
+[stages.features]
+kind = "featurise"
+inputs = { grid = "voxels.grid" }
+params = { theta_steps = 8, theta_step_rad = 0.785398, xy_stride = 2, normal_cube = { size_m = 0.6, cell_m = 0.3, components = [2] } }
+
+[stages.split]
+kind = "split"
+inputs = { features = "features.features", grid = "voxels.grid", labels = "dataset.labels" }
+params = { k = 2, seed = 3 }
+
+[stages.ssvm]
+kind = "train"
+inputs = { features = "features.features", split = "split.split" }
+params = { method = "ssvm_f1", c_grid = [0.1], rotations = 2, epsilon = 0.05 }
+
+[stages.gaussian]
+kind = "train"
+inputs = { features = "features.features", split = "split.split" }
+params = { method = "gaussian", selection = "holdout", affordances = ["sitting_working", "sitting_relaxing"] }
+
+[stages.evaluate]
+kind = "evaluate"
+inputs = { features = "features.features", split = "split.split", models = ["ssvm.models", "gaussian.models"] }
+"#;
+
+fn run_json(dir: &Path, file: &str, store: &str) -> serde_json::Value {
+    let out = affmap(dir, &["run", file, "--json", "-q", "--store", store]);
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+/// "stage.slot" → output directory, for dataset-wide stages.
+fn outputs(dir: &Path, v: &serde_json::Value) -> BTreeMap<String, PathBuf> {
+    let mut out = BTreeMap::new();
+    for s in v["stages"].as_array().unwrap() {
+        let jobs = s["jobs"].as_array().unwrap();
+        if jobs.len() == 1 && jobs[0]["scene"].is_null() {
+            for (slot, p) in jobs[0]["outputs"].as_object().unwrap() {
+                out.insert(
+                    format!("{}.{slot}", s["name"].as_str().unwrap()),
+                    dir.join(p.as_str().unwrap()),
+                );
+            }
+        }
+    }
+    out
+}
+
+/// Relative path → bytes of every file under `dir` but `timings.json`.
+fn tree(dir: &Path) -> BTreeMap<String, Vec<u8>> {
+    fn walk(root: &Path, d: &Path, out: &mut BTreeMap<String, Vec<u8>>) {
+        for e in std::fs::read_dir(d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                walk(root, &p, out);
+            } else if p.file_name().is_some_and(|f| f != "timings.json") {
+                let rel = p.strip_prefix(root).unwrap().to_string_lossy().into_owned();
+                out.insert(rel, std::fs::read(&p).unwrap());
+            }
+        }
+    }
+    let mut out = BTreeMap::new();
+    walk(dir, dir, &mut out);
+    out
+}
+
+#[test]
+fn train_parts_run_as_tasks_give_the_bytes_of_one_run_and_of_the_uncut_stage() {
+    let ws = tempfile::tempdir().unwrap();
+    let dir = ws.path();
+    let synth = affmap(
+        dir,
+        &[
+            "synth",
+            "-q",
+            "--rooms",
+            "8",
+            "--seed",
+            "3",
+            "--min-size",
+            "4",
+            "--max-size",
+            "5",
+            "--downsample",
+            "16",
+            "--out",
+            ".",
+        ],
+    );
+    assert!(synth.status.success(), "{}", text(&synth.stderr));
+    std::fs::write(dir.join("cut.toml"), PIPELINE.replace("SPLIT", "true")).unwrap();
+    std::fs::write(dir.join("whole.toml"), PIPELINE.replace("SPLIT", "false")).unwrap();
+
+    // The plan: a task per part, named stage@affordance, and a gather task after them.
+    let out = affmap(
+        dir,
+        &[
+            "plan", "cut.toml", "--tasks", "--format", "json", "--store", "tasks",
+        ],
+    );
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    let plan: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let tasks = plan["tasks"].as_array().unwrap();
+    let names: Vec<&str> = tasks.iter().map(|t| t["stage"].as_str().unwrap()).collect();
+    let index = |n: &str| names.iter().position(|x| *x == n).unwrap();
+    for a in ["sitting_relaxing", "sitting_working", "standing_working"] {
+        let part = &tasks[index(&format!("ssvm@{a}"))];
+        assert_eq!(part["kind"], "train");
+        // A part reads what the stage reads: every features batch and the split.
+        let mut want: Vec<usize> = tasks
+            .iter()
+            .enumerate()
+            .filter(|(_, t)| t["stage"] == "features" || t["stage"] == "split")
+            .map(|(i, _)| i)
+            .collect();
+        want.sort_unstable();
+        assert_eq!(part["deps"], serde_json::json!(want), "{part}");
+    }
+    // The Gaussian stage names two affordances: two parts, in its order.
+    assert!(names.contains(&"gaussian@sitting_working"));
+    assert!(names.contains(&"gaussian@sitting_relaxing"));
+    assert!(!names.contains(&"gaussian@standing_working"));
+    let gather = &tasks[index("ssvm")];
+    let want: Vec<usize> = [
+        "ssvm@sitting_relaxing",
+        "ssvm@sitting_working",
+        "ssvm@standing_working",
+    ]
+    .iter()
+    .map(|n| index(n))
+    .collect();
+    assert_eq!(gather["deps"], serde_json::json!(want), "{gather}");
+    assert!(index("ssvm") > want.into_iter().max().unwrap());
+    assert!(index("evaluate") > index("ssvm") && index("evaluate") > index("gaussian"));
+
+    // One by one through run-task, in plan order.
+    for (i, name) in names.iter().enumerate() {
+        let out = affmap(
+            dir,
+            &[
+                "run-task",
+                "cut.toml",
+                "--index",
+                &i.to_string(),
+                "--store",
+                "tasks",
+                "-q",
+            ],
+        );
+        assert_eq!(
+            out.status.code(),
+            Some(0),
+            "task {i} ({name}): {}",
+            text(&out.stderr)
+        );
+    }
+    let tasks_run = run_json(dir, "cut.toml", "tasks");
+    assert!(
+        common::ran(&tasks_run).is_empty() && tasks_run["counts"]["hit"].as_u64() > Some(0),
+        "the tasks left work: {}",
+        tasks_run["counts"]
+    );
+    let one = run_json(dir, "cut.toml", "one");
+    let whole = run_json(dir, "whole.toml", "whole");
+    // The uncut file has no part stages.
+    assert!(
+        whole["stages"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|s| !s["name"].as_str().unwrap().contains('@'))
+    );
+    let (t, o, w) = (
+        outputs(dir, &tasks_run),
+        outputs(dir, &one),
+        outputs(dir, &whole),
+    );
+    for slot in ["ssvm.models", "gaussian.models", "evaluate.evaluation"] {
+        let (a, b, c) = (tree(&t[slot]), tree(&o[slot]), tree(&w[slot]));
+        assert!(!a.is_empty(), "{slot} is empty");
+        assert_eq!(
+            a.keys().collect::<Vec<_>>(),
+            c.keys().collect::<Vec<_>>(),
+            "{slot}: files differ"
+        );
+        for (k, v) in &a {
+            assert!(v == &b[k], "{slot}/{k}: tasks and one run differ");
+            assert!(v == &c[k], "{slot}/{k}: cut and uncut stages differ");
+        }
+    }
+    // Three parts' models, each affordance's folds.
+    let models = tree(&t["ssvm.models"]);
+    for a in ["sitting_relaxing", "sitting_working", "standing_working"] {
+        for k in 0..2 {
+            assert!(
+                models.contains_key(&format!("{a}/fold-{k}.json")),
+                "{a} fold {k}"
+            );
+        }
+    }
+    // The gather's timings hold every part's models.
+    let timings: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(t["ssvm.models"].join("timings.json")).unwrap())
+            .unwrap();
+    assert_eq!(timings["models"].as_object().unwrap().len(), 6, "{timings}");
+
+    // --force on the stage reruns its parts and the gather, nothing upstream.
+    let out = affmap(
+        dir,
+        &[
+            "run", "cut.toml", "--json", "-q", "--store", "one", "--force", "ssvm",
+        ],
+    );
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(
+        common::ran(&v),
+        [
+            "ssvm",
+            "ssvm@sitting_relaxing",
+            "ssvm@sitting_working",
+            "ssvm@standing_working"
+        ]
+    );
+
+    // The Slurm script submits each part after its inputs and the gather after the parts.
+    let out = affmap(
+        dir,
+        &[
+            "export",
+            "slurm",
+            "cut.toml",
+            "--store",
+            "tasks",
+            "-o",
+            "submit.sh",
+        ],
+    );
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    let script = std::fs::read_to_string(dir.join("submit.sh")).unwrap();
+    let line = |name: &str| {
+        script
+            .lines()
+            .find(|l| l.contains(&format!("=$(submit parts.{name} ")))
+            .unwrap_or_else(|| panic!("no submit line for {name}:\n{script}"))
+            .to_owned()
+    };
+    assert!(line("ssvm@sitting_working").contains("${jid_split}"));
+    let g = line("ssvm");
+    for a in ["sitting_relaxing", "sitting_working", "standing_working"] {
+        assert!(g.contains(&format!("${{jid_ssvm_at_{a}}}")), "{g}");
+    }
+}

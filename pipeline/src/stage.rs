@@ -317,6 +317,13 @@ pub trait Stage: Send + Sync + 'static {
     fn from_params(params: Self::Params) -> Result<Self, ParamError>
     where
         Self: Sized;
+    /// The params as checked, when `from_params` resolves defaults the file leaves out (a
+    /// default that depends on another param, say): they go into the cache key in place of
+    /// the params as parsed, so changing such a default changes the key. `None` (the
+    /// default): the params as parsed, serde defaults filled in, are the key's.
+    fn checked_params(&self) -> Option<Self::Params> {
+        None
+    }
     /// Input slots.
     fn inputs(&self) -> &'static [Slot];
     /// Output slots.
@@ -437,10 +444,12 @@ impl<S: Stage> DynStage for S {
                 let json = serde_json::to_value(&params)
                     .map_err(|e| format!("part {name:?}: params cannot be serialised: {e}"))?;
                 let stage = S::from_params(params).map_err(|e| format!("part {name:?}: {e}"))?;
+                let json = key_params(&stage, json)
+                    .map_err(|e| format!("part {name:?}: params cannot be serialised: {e}"))?;
                 Ok(Part {
                     name,
                     stage: Arc::new(stage),
-                    params: crate::cache::key::canonical_json(json),
+                    params: json,
                 })
             })
             .collect()
@@ -546,7 +555,24 @@ fn build_stage<S: Stage>(
         message: format!("params cannot be serialised for the cache key: {e}"),
     })?;
     let stage = S::from_params(typed).map_err(BuildError::Param)?;
-    Ok((Arc::new(stage), crate::cache::key::canonical_json(json)))
+    let json = key_params(&stage, json).map_err(|e| BuildError::Parse {
+        path: String::new(),
+        message: format!("params cannot be serialised for the cache key: {e}"),
+    })?;
+    Ok((Arc::new(stage), json))
+}
+
+/// What of a configured stage's params goes into its key: its checked params
+/// ([`Stage::checked_params`]) or, without them, `parsed`; canonical JSON.
+fn key_params<S: Stage>(
+    stage: &S,
+    parsed: serde_json::Value,
+) -> Result<serde_json::Value, serde_json::Error> {
+    let json = match stage.checked_params() {
+        Some(c) => serde_json::to_value(&c)?,
+        None => parsed,
+    };
+    Ok(crate::cache::key::canonical_json(json))
 }
 
 /// The stage kinds a binary knows, by `kind`. Built once with a consuming builder:

@@ -478,6 +478,32 @@ impl MethodParams {
         }
         Ok(())
     }
+    /// Fill in every default that depends on the method, so that the params say what runs
+    /// and the cache key holds it ([`pipeline::Stage::checked_params`]): the grids the
+    /// method searches, its threshold rule, the boosting settings and the S-SVM's
+    /// formulation. Params of other methods stay unset.
+    #[must_use]
+    pub fn resolved(mut self) -> Self {
+        use Method::*;
+        let m = self.method;
+        if !matches!(m, Gaussian | GradientBoosting) {
+            self.c_grid = Some(self.c_grid(m));
+        }
+        if matches!(m, RandomUndersampling | FocusedResampling) {
+            self.ratio_grid = Some(self.ratio_grid());
+        }
+        if m == ZSvm {
+            self.z_grid = Some(self.z_grid());
+        }
+        self.threshold = Some(self.threshold.unwrap_or(m.default_threshold()));
+        if m == GradientBoosting {
+            self.gbt = Some(self.gbt.unwrap_or_default());
+        }
+        if m == SsvmF1 {
+            self.formulation = Some(self.formulation());
+        }
+        self
+    }
     /// The S-SVM's formulation in effect.
     pub fn formulation(&self) -> Formulation {
         self.formulation.unwrap_or_default()
@@ -1949,7 +1975,7 @@ mod tests {
                 .to_string();
             assert!(e.contains("per_image") || e.contains("scale"), "{e}");
         }
-        // The default formulation is not written, so existing params keep their cache key.
+        // `new` leaves the formulation unset (the train stage resolves it for its key).
         let json = serde_json::to_string(&MethodParams::new(Method::SsvmF1)).unwrap();
         assert!(!json.contains("formulation"), "{json}");
     }

@@ -25,6 +25,12 @@
 //! see [`super::data::spill_for`], read back as the same bits). Timings live only there, so
 //! every other file is byte-identical whenever the stage is rerun on the same inputs — on
 //! one machine or on a cluster; [`Model::read`] puts them back into the model.
+//!
+//! Key: the method params with every method-dependent default resolved
+//! ([`MethodParams::resolved`]: the C / ratio / z grids, the threshold rule, the boosting
+//! settings, the S-SVM's formulation — a changed default is a changed key), the keys of the
+//! feature shards and of the split, and `VERSION`. Cut into parts (`[tasks] split_parts`),
+//! each part's key adds `part` (its affordance); the gather's holds its parts' keys.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -224,7 +230,13 @@ impl Stage for Train {
 
     fn from_params(p: MethodParams) -> Result<Self, ParamError> {
         p.validate()?;
+        let p = p.resolved();
+        p.validate()?;
         Ok(Self { p })
+    }
+    /// The params with the method's defaults resolved ([`MethodParams::resolved`]).
+    fn checked_params(&self) -> Option<MethodParams> {
+        Some(self.p.clone())
     }
     fn inputs(&self) -> &'static [Slot] {
         const I: &[Slot] = &[
@@ -735,6 +747,66 @@ mod tests {
     use super::*;
     use crate::learn::data::{Examples, Matrix};
     use crate::learn::split::FoldScenes;
+
+    /// The key holds every default a method runs with: the params as the engine hashes them
+    /// for `{ method = m }` are those with each default written out, and they name the
+    /// grids, rule and settings `MethodParams` falls back on — so a changed default changes
+    /// the key.
+    #[test]
+    fn the_key_holds_every_method_dependent_default() {
+        let reg = crate::registry();
+        let entry = reg.get("train").unwrap();
+        let key = |t: &str| entry.build(toml::from_str(t).unwrap()).unwrap().1;
+        for m in [
+            Method::SsvmF1,
+            Method::LinearSvmTuned,
+            Method::RandomUndersampling,
+            Method::FocusedResampling,
+            Method::ZSvm,
+            Method::DifferentCost,
+            Method::Gaussian,
+            Method::LogisticRegression,
+            Method::GradientBoosting,
+        ] {
+            let bare = key(&format!("method = \"{}\"", m.name()));
+            let defaults = MethodParams::new(m);
+            let get = |k: &str| bare.get(k).cloned().unwrap_or(serde_json::Value::Null);
+            let uses_c = !matches!(m, Method::Gaussian | Method::GradientBoosting);
+            assert_eq!(
+                get("c_grid"),
+                if uses_c {
+                    serde_json::json!(defaults.c_grid(m))
+                } else {
+                    serde_json::Value::Null
+                },
+                "{m:?}"
+            );
+            let resampling = matches!(m, Method::RandomUndersampling | Method::FocusedResampling);
+            assert_eq!(get("ratio_grid").is_null(), !resampling, "{m:?}");
+            assert_eq!(get("z_grid").is_null(), m != Method::ZSvm, "{m:?}");
+            assert_eq!(
+                get("threshold"),
+                serde_json::json!(m.default_threshold()),
+                "{m:?}"
+            );
+            assert_eq!(get("gbt").is_null(), m != Method::GradientBoosting, "{m:?}");
+            assert_eq!(get("formulation").is_null(), m != Method::SsvmF1, "{m:?}");
+            // Writing the defaults out is the same stage, the same key.
+            let mut written = defaults.clone().resolved();
+            written.method = m;
+            let explicit = serde_json::to_value(&written).unwrap();
+            assert_eq!(
+                pipeline::cache::key::canonical_json(explicit),
+                bare,
+                "{m:?}"
+            );
+            // Another value is another key.
+            if uses_c {
+                let other = key(&format!("method = \"{}\"\nc_grid = [0.5]", m.name()));
+                assert_ne!(other, bare, "{m:?}");
+            }
+        }
+    }
 
     /// A booster whose dense copy would not fit the job's budget is refused before training,
     /// with the sizes and what to change; one that fits passes.

@@ -424,6 +424,10 @@ pub struct CellNormals<'a> {
     points: &'a CellPoints,
     /// One cube's sums per height binned at once.
     heights: Vec<CellSums>,
+    /// The heights' sums in one stack of cells (see [`CellNormals::bin`]).
+    stack: CellSums,
+    /// Calls binned through the stack.
+    stacked: u64,
 }
 
 /// One cube's weighted normal sums and weights per cell — (x, y, z, weight), one cache line
@@ -435,6 +439,18 @@ struct CellSums {
 }
 
 impl CellSums {
+    /// Add an entry of weight `w` and normal `nn` to cell `c`.
+    #[inline]
+    fn add(&mut self, c: usize, w: f64, nn: [f32; 3]) {
+        let cell = &mut self.cells[c];
+        if cell[3] == 0.0 {
+            self.touched.push(c);
+        }
+        cell[3] += w;
+        for (acc, x) in cell.iter_mut().zip(nn) {
+            *acc += w * f64::from(x);
+        }
+    }
     /// Clear the sums of the cells the last pose touched (sized for `cells` cells).
     fn reset(&mut self, cells: usize) {
         if self.cells.len() == cells {
@@ -454,6 +470,8 @@ impl<'a> CellNormals<'a> {
         Self {
             points,
             heights: vec![],
+            stack: CellSums::default(),
+            stacked: 0,
         }
     }
 
@@ -538,19 +556,205 @@ impl<'a> CellNormals<'a> {
     /// cells touched are listed in its `touched`. Per torso, the points are visited voxel
     /// column by column, each column's from its lowest voxel in reach up, as for one torso
     /// alone: every sum is added in the same order, so the bits do not depend on the others.
+    ///
+    /// Torsos a whole number of cells apart in z (the sweep's z levels, one voxel apart, with
+    /// cells of a voxel) share their sums: cell (i, j, k) of a torso is cell (i, j, k + its
+    /// offset) of one stack of cells covering them all, so each point is added once instead of
+    /// once per torso, and each torso's cells are then read off the stack. That is exact only
+    /// if every point lands in the stack cell each torso's own arithmetic puts it in; every
+    /// point is checked, and at the first that does not (a point on a cell face, to rounding)
+    /// the torsos are binned one by one instead.
     fn bin(&mut self, torsos: &[[f64; 3]], sn: f64, cs: f64, cube: &NormalCube) {
-        let points = self.points;
         let n = cube.cells();
-        let cell = cube.size_m / n as f64;
-        let half = cube.size_m / 2.0;
         self.heights.resize_with(torsos.len(), CellSums::default);
         self.heights.truncate(torsos.len());
         for h in &mut self.heights {
             h.reset(n * n * n);
         }
-        let Some(t) = torsos.first().copied() else {
+        let Some(scan) = Scan::new(self.points, torsos, sn, cs, cube) else {
             return;
         };
+        if let Some(offsets) = stack_offsets(torsos, cube) {
+            if self.bin_stacked(&scan, torsos, &offsets) {
+                return;
+            }
+            for h in &mut self.heights {
+                h.reset(n * n * n);
+            }
+        }
+        let (points, heights) = (self.points, &mut self.heights);
+        scan.each(points, |iz, e, ij| {
+            let pz = f64::from(points.pos[e][2]);
+            let w = f64::from(points.weight[e]);
+            let nn = points.normal[e];
+            for ((h, tz), layer) in heights.iter_mut().zip(torsos).zip(&scan.layers) {
+                let Some(k) = scan.level_cell(pz, tz[2], *layer, iz) else {
+                    continue;
+                };
+                h.add(ij * n + k, w, nn);
+            }
+            true
+        });
+    }
+
+    /// [`CellNormals::bin`] through one stack of cells, torso `h`'s cell k at stack cell
+    /// k + `offsets[h]`; false (the sums left unfinished) where a point's cells disagree.
+    ///
+    /// A point's stack cell is worked out from the lowest torso alone: the others stand a
+    /// whole number of cells higher (to 1e-9 of a cell), so where the point's position in the
+    /// lowest torso's cells is more than 1e-6 of a cell from a face, each torso's own
+    /// arithmetic puts it in the same stack cell (rounding moves it by < 1e-12 of a cell) and
+    /// which torsos hold it is a matter of their windows and voxel layers. Nearer a face each
+    /// torso's arithmetic is run and compared, as it is.
+    fn bin_stacked(&mut self, scan: &Scan, torsos: &[[f64; 3]], offsets: &[usize]) -> bool {
+        const SAFE: f64 = 1e-6;
+        let n = scan.n;
+        let nz = n + offsets.iter().copied().max().unwrap_or(0);
+        let points = self.points;
+        let stack = &mut self.stack;
+        stack.reset(n * n * nz);
+        // Bit h: torso h's window covers stack cell k / its voxel layers hold layer z.
+        let window: Vec<u32> = (0..nz)
+            .map(|k| {
+                offsets
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, o)| (**o..**o + n).contains(&k))
+                    .fold(0, |m, (h, _)| m | 1 << h)
+            })
+            .collect();
+        let layer_bits: Vec<u32> = (scan.z.0..=scan.z.1)
+            .map(|iz| {
+                scan.layers
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, l)| l.is_some_and(|(a, b)| (a..=b).contains(&iz)))
+                    .fold(0, |m, (h, _)| m | 1 << h)
+            })
+            .collect();
+        let low = offsets.iter().position(|o| *o == 0).unwrap_or(0);
+        let (tlow, half, inv, nzf) = (torsos[low][2], scan.half, scan.inv, nz as f64);
+        let exact = scan.each(points, |iz, e, ij| {
+            let pz = f64::from(points.pos[e][2]);
+            let u = (pz - tlow + half) * inv;
+            // Far below or above every torso's cube: no torso holds it.
+            if !(u > -SAFE && u < nzf + SAFE) {
+                return true;
+            }
+            // u > 0 off the faces, so truncation is the floor (no libm call).
+            let k = u as usize;
+            let frac = u - k as f64;
+            let at = if u < SAFE || !(SAFE..=1.0 - SAFE).contains(&frac) {
+                // Each torso's own cell, as alone.
+                let mut at = None;
+                for ((tz, layer), off) in torsos.iter().zip(&scan.layers).zip(offsets) {
+                    if let Some(k) = scan.level_cell(pz, tz[2], *layer, iz) {
+                        match at {
+                            None => at = Some(k + off),
+                            Some(a) if a != k + off => return false,
+                            Some(_) => {}
+                        }
+                    }
+                }
+                let Some(k) = at else {
+                    return true;
+                };
+                for ((tz, layer), off) in torsos.iter().zip(&scan.layers).zip(offsets) {
+                    if (*off..off + n).contains(&k)
+                        && scan.level_cell(pz, tz[2], *layer, iz).is_none()
+                    {
+                        return false;
+                    }
+                }
+                k
+            } else {
+                if k >= nz {
+                    return true;
+                }
+                let (w, l) = (window[k], layer_bits[iz - scan.z.0]);
+                // A torso whose window covers the cell but whose layers leave the point out
+                // would not hold it: the stack cannot serve it.
+                if w & !l != 0 {
+                    return false;
+                }
+                if w == 0 {
+                    return true;
+                }
+                k
+            };
+            stack.add(ij * nz + at, f64::from(points.weight[e]), points.normal[e]);
+            true
+        });
+        if !exact {
+            return false;
+        }
+        stack.touched.sort_unstable();
+        for (h, off) in self.heights.iter_mut().zip(offsets) {
+            for &c in &stack.touched {
+                let (ij, k) = (c / nz, c % nz);
+                if (*off..off + n).contains(&k) {
+                    let at = ij * n + (k - off);
+                    h.cells[at] = stack.cells[c];
+                    h.touched.push(at);
+                }
+            }
+        }
+        self.stacked += 1;
+        true
+    }
+}
+
+/// Where torso h's cells sit in one stack of cells (its lowest cell's index there), when
+/// there are several torsos and each stands a whole number of cells above the lowest (to
+/// 1e-9 of a cell; the check of every point decides the rest).
+fn stack_offsets(torsos: &[[f64; 3]], cube: &NormalCube) -> Option<Vec<usize>> {
+    // Up to 32 torsos (a bit each).
+    if !(2..=32).contains(&torsos.len()) {
+        return None;
+    }
+    let cell = cube.size_m / cube.cells() as f64;
+    let low = torsos.iter().map(|t| t[2]).fold(f64::INFINITY, f64::min);
+    torsos
+        .iter()
+        .map(|t| {
+            let k = (t[2] - low) / cell;
+            let r = k.round();
+            // A stack taller than four cubes would hold more sums than binning one by one.
+            ((k - r).abs() < 1e-9 && r <= 4.0 * cube.cells() as f64).then_some(r as usize)
+        })
+        .collect()
+}
+
+/// The voxels the cubes of torsos at one x, y and heading cover, and the arithmetic that
+/// places a point in a cube cell.
+struct Scan {
+    t: [f64; 3],
+    sn: f64,
+    cs: f64,
+    half: f64,
+    inv: f64,
+    n: usize,
+    size_m: f64,
+    /// Each torso's voxel layers.
+    layers: Vec<Option<(usize, usize)>>,
+    /// All of them together, and the columns of the rotated square's bounding box.
+    z: (usize, usize),
+    x: (usize, usize),
+    y: (usize, usize),
+}
+
+impl Scan {
+    fn new(
+        points: &CellPoints,
+        torsos: &[[f64; 3]],
+        sn: f64,
+        cs: f64,
+        cube: &NormalCube,
+    ) -> Option<Self> {
+        let n = cube.cells();
+        let cell = cube.size_m / n as f64;
+        let half = cube.size_m / 2.0;
+        let t = torsos.first().copied()?;
         // The voxels the rotated cube's bounding box covers.
         let m = &points.meta;
         let (v, o, dims) = (m.voxel_size_m, m.origin_m, m.dims);
@@ -575,29 +779,60 @@ impl<'a> CellNormals<'a> {
             }
             Some((i0.max(0.0) as usize, (i1 as usize).min(dims[a] - 1)))
         };
-        // Each torso's voxel layers, and all of them together.
         let layers: Vec<Option<(usize, usize)>> = torsos
             .iter()
             .map(|t| range(t[2] - half, t[2] + half, 2))
             .collect();
-        let Some((z0, z1)) = layers
+        let z = layers
             .iter()
             .flatten()
             .fold(None, |acc, &(a, b)| match acc {
                 None => Some((a, b)),
                 Some((x, y)) => Some((a.min(x), b.max(y))),
-            })
-        else {
-            return;
-        };
-        let (Some((x0, x1)), Some((y0, y1))) = (range(lo[0], hi[0], 0), range(lo[1], hi[1], 1))
-        else {
-            return;
-        };
-        let inv = 1.0 / cell;
+            })?;
+        Some(Self {
+            t,
+            sn,
+            cs,
+            half,
+            inv: 1.0 / cell,
+            n,
+            size_m: cube.size_m,
+            layers,
+            z,
+            x: range(lo[0], hi[0], 0)?,
+            y: range(lo[1], hi[1], 1)?,
+        })
+    }
+
+    /// The cube cell along z of a point at height `pz` in voxel layer `iz` for a torso at
+    /// height `tz` whose voxel layers are `layer`.
+    #[inline]
+    fn level_cell(
+        &self,
+        pz: f64,
+        tz: f64,
+        layer: Option<(usize, usize)>,
+        iz: usize,
+    ) -> Option<usize> {
+        if !layer.is_some_and(|(a, b)| (a..=b).contains(&iz)) {
+            return None;
+        }
+        let fk = (pz - tz + self.half) * self.inv;
+        (0.0..self.n as f64).contains(&fk).then_some(fk as usize)
+    }
+
+    /// Call `f(iz, entry, i·n + j)` for every entry inside the rotated square, voxel column
+    /// by column, each column's from its lowest voxel in reach up; stop (returning false) when
+    /// `f` returns false.
+    #[inline]
+    fn each(&self, points: &CellPoints, mut f: impl FnMut(usize, usize, usize) -> bool) -> bool {
+        let (t, sn, cs, half, inv, n) = (self.t, self.sn, self.cs, self.half, self.inv, self.n);
         let nf = n as f64;
-        for ix in x0..=x1 {
-            for iy in y0..=y1 {
+        let m = &points.meta;
+        let (v, o, dims) = (m.voxel_size_m, m.origin_m, m.dims);
+        for ix in self.x.0..=self.x.1 {
+            for iy in self.y.0..=self.y.1 {
                 // Skip a column whose square lies wholly outside the cube's footprint along
                 // one of the cube's axes (the bounding box took care of the grid's axes); the
                 // margin keeps the test conservative to rounding.
@@ -618,12 +853,12 @@ impl<'a> CellNormals<'a> {
                 if lx[1] < -half - MARGIN
                     || lx[0] > half + MARGIN
                     || ly[1] < -MARGIN
-                    || ly[0] > cube.size_m + MARGIN
+                    || ly[0] > self.size_m + MARGIN
                 {
                     continue;
                 }
                 let base = (ix * dims[1] + iy) * dims[2];
-                for iz in z0..=z1 {
+                for iz in self.z.0..=self.z.1 {
                     let (e0, e1) = (
                         points.start[base + iz] as usize,
                         points.start[base + iz + 1] as usize,
@@ -636,31 +871,14 @@ impl<'a> CellNormals<'a> {
                         if !(0.0..nf).contains(&fi) || !(0.0..nf).contains(&fj) {
                             continue;
                         }
-                        let w = f64::from(points.weight[e]);
-                        let nn = points.normal[e];
-                        let ij = (fi as usize * n + fj as usize) * n;
-                        for ((h, tz), layer) in self.heights.iter_mut().zip(torsos).zip(&layers) {
-                            if !layer.is_some_and(|(a, b)| (a..=b).contains(&iz)) {
-                                continue;
-                            }
-                            let fk = (f64::from(p[2]) - tz[2] + half) * inv;
-                            if !(0.0..nf).contains(&fk) {
-                                continue;
-                            }
-                            let c = ij + fk as usize;
-                            let cell = &mut h.cells[c];
-                            if cell[3] == 0.0 {
-                                h.touched.push(c);
-                            }
-                            cell[3] += w;
-                            for (acc, x) in cell.iter_mut().zip(nn) {
-                                *acc += w * f64::from(x);
-                            }
+                        if !f(iz, e, fi as usize * n + fj as usize) {
+                            return false;
                         }
                     }
                 }
             }
         }
+        true
     }
 }
 
@@ -944,12 +1162,15 @@ mod tests {
         use crate::synth::rng::Rng;
         let mut rng = Rng::new(4);
         let (mut pts, mut nrm) = (vec![], vec![]);
-        for _ in 0..6000 {
-            pts.push([
-                rng.range(0.0, 2.0),
-                rng.range(0.0, 2.0),
-                rng.range(0.0, 2.0),
-            ]);
+        for i in 0..6000 {
+            // A sixth of them on the heights of cell faces (to rounding), where the stack of
+            // the three heights' cells and each height's own arithmetic may disagree.
+            let z = if i % 6 == 0 {
+                f64::from(rng.int(0, 19)) * 0.1
+            } else {
+                rng.range(0.0, 2.0)
+            };
+            pts.push([rng.range(0.0, 2.0), rng.range(0.0, 2.0), z]);
             let n = [rng.normal(), rng.normal(), rng.normal()];
             let l = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt().max(1e-9);
             nrm.push(n.map(|x| x / l));
@@ -975,6 +1196,7 @@ mod tests {
             },
         ] {
             let mut stored = 0;
+            let stacked = sampler.stacked;
             for (x, y) in [(0.55, 0.65), (1.05, 1.25), (1.85, 0.15)] {
                 for theta in [
                     0.0,
@@ -997,6 +1219,14 @@ mod tests {
                 }
             }
             assert!(stored > 100, "{stored} values");
+            // Cells of a voxel: the heights share one stack of cells (where every point
+            // agrees); cells of two voxels: never.
+            let shared = sampler.stacked - stacked;
+            if cube.cell_m == 0.1 {
+                assert!(shared > 0, "the stack was never used");
+            } else {
+                assert_eq!(shared, 0);
+            }
         }
     }
 

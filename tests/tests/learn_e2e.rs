@@ -93,26 +93,7 @@ fn models(dir: &Path) -> BTreeMap<String, Model> {
 fn learning_pipeline_end_to_end() {
     let ws = tempfile::tempdir().unwrap();
     let dir = ws.path();
-    let synth = affmap(
-        dir,
-        &[
-            "synth",
-            "-q",
-            "--rooms",
-            "8",
-            "--seed",
-            "3",
-            "--min-size",
-            "4",
-            "--max-size",
-            "5",
-            "--downsample",
-            "16",
-            "--out",
-            ".",
-        ],
-    );
-    assert!(synth.status.success(), "{}", text(&synth.stderr));
+    common::synth_learning_rooms(dir);
     let cfg = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/ci_learn.toml");
     std::fs::copy(&cfg, dir.join("ci_learn.toml")).unwrap();
 

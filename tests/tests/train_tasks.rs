@@ -100,26 +100,7 @@ fn tree(dir: &Path) -> BTreeMap<String, Vec<u8>> {
 fn train_parts_run_as_tasks_give_the_bytes_of_one_run_and_of_the_uncut_stage() {
     let ws = tempfile::tempdir().unwrap();
     let dir = ws.path();
-    let synth = affmap(
-        dir,
-        &[
-            "synth",
-            "-q",
-            "--rooms",
-            "8",
-            "--seed",
-            "3",
-            "--min-size",
-            "4",
-            "--max-size",
-            "5",
-            "--downsample",
-            "16",
-            "--out",
-            ".",
-        ],
-    );
-    assert!(synth.status.success(), "{}", text(&synth.stderr));
+    common::synth_learning_rooms(dir);
     std::fs::write(dir.join("cut.toml"), PIPELINE.replace("SPLIT", "true")).unwrap();
     std::fs::write(dir.join("whole.toml"), PIPELINE.replace("SPLIT", "false")).unwrap();
 

@@ -757,17 +757,7 @@ mod tests {
         let reg = crate::registry();
         let entry = reg.get("train").unwrap();
         let key = |t: &str| entry.build(toml::from_str(t).unwrap()).unwrap().1;
-        for m in [
-            Method::SsvmF1,
-            Method::LinearSvmTuned,
-            Method::RandomUndersampling,
-            Method::FocusedResampling,
-            Method::ZSvm,
-            Method::DifferentCost,
-            Method::Gaussian,
-            Method::LogisticRegression,
-            Method::GradientBoosting,
-        ] {
+        for m in Method::ALL {
             let bare = key(&format!("method = \"{}\"", m.name()));
             let defaults = MethodParams::new(m);
             let get = |k: &str| bare.get(k).cloned().unwrap_or(serde_json::Value::Null);

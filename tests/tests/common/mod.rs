@@ -155,6 +155,31 @@ pub fn standard() -> Workspace {
     ws
 }
 
+/// The learning tests' rooms in `dir`: `affmap synth` of 8 small rooms (seed 3, 4–5 m,
+/// clouds downsampled 16×), scans and labels as files.
+pub fn synth_learning_rooms(dir: &Path) {
+    let synth = affmap(
+        dir,
+        &[
+            "synth",
+            "-q",
+            "--rooms",
+            "8",
+            "--seed",
+            "3",
+            "--min-size",
+            "4",
+            "--max-size",
+            "5",
+            "--downsample",
+            "16",
+            "--out",
+            ".",
+        ],
+    );
+    assert!(synth.status.success(), "{}", text(&synth.stderr));
+}
+
 /// Run the real `affmap` CLI (the `affmap-e2e` binary) in `dir`.
 pub fn affmap(dir: &Path, args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_affmap-e2e"))

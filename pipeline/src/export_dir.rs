@@ -417,7 +417,11 @@ pub fn sweep_stale(dest: &Path) -> usize {
     n
 }
 
-fn copy_tree(src: &Path, dst: &Path) -> std::io::Result<()> {
+/// Copy directory `src` to `dst` (created), recursively, entries in name order.
+///
+/// # Errors
+/// The first I/O error.
+pub fn copy_tree(src: &Path, dst: &Path) -> std::io::Result<()> {
     std::fs::create_dir_all(dst)?;
     let mut entries: Vec<_> = std::fs::read_dir(src)?.collect::<Result<_, _>>()?;
     entries.sort_by_key(std::fs::DirEntry::file_name);

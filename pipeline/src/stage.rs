@@ -362,9 +362,10 @@ pub trait Stage: Send + Sync + 'static {
     /// A [`StageError`], as [`Stage::run`].
     fn gather(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
         Err(StageError::Failed(format!(
-            "stage kind {} declares parts but cannot gather them (a bug in the stage kind); \
-             set `[tasks] split_parts = false`",
-            ctx.stage_name()
+            "stage {} (kind {}) declares parts but cannot gather them (a bug in the stage \
+             kind); set `[tasks] split_parts = false`",
+            ctx.stage_name(),
+            Self::KIND
         )))
     }
 }

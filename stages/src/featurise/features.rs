@@ -428,6 +428,10 @@ pub struct CellNormals<'a> {
     stack: CellSums,
     /// Calls binned through the stack.
     stacked: u64,
+    /// Scratch of the stack: per stack cell the torsos whose window covers it, per voxel
+    /// layer the torsos whose layers hold it (a bit each).
+    window: Vec<u32>,
+    layer_bits: Vec<u32>,
 }
 
 /// One cube's weighted normal sums and weights per cell — (x, y, z, weight), one cache line
@@ -472,6 +476,8 @@ impl<'a> CellNormals<'a> {
             heights: vec![],
             stack: CellSums::default(),
             stacked: 0,
+            window: vec![],
+            layer_bits: vec![],
         }
     }
 
@@ -614,24 +620,23 @@ impl<'a> CellNormals<'a> {
         let stack = &mut self.stack;
         stack.reset(n * n * nz);
         // Bit h: torso h's window covers stack cell k / its voxel layers hold layer z.
-        let window: Vec<u32> = (0..nz)
-            .map(|k| {
-                offsets
-                    .iter()
-                    .enumerate()
-                    .filter(|(_, o)| (**o..**o + n).contains(&k))
-                    .fold(0, |m, (h, _)| m | 1 << h)
-            })
-            .collect();
-        let layer_bits: Vec<u32> = (scan.z.0..=scan.z.1)
-            .map(|iz| {
-                scan.layers
-                    .iter()
-                    .enumerate()
-                    .filter(|(_, l)| l.is_some_and(|(a, b)| (a..=b).contains(&iz)))
-                    .fold(0, |m, (h, _)| m | 1 << h)
-            })
-            .collect();
+        let (window, layer_bits) = (&mut self.window, &mut self.layer_bits);
+        window.clear();
+        window.extend((0..nz).map(|k| {
+            offsets
+                .iter()
+                .enumerate()
+                .filter(|(_, o)| (**o..**o + n).contains(&k))
+                .fold(0, |m, (h, _)| m | 1 << h)
+        }));
+        layer_bits.clear();
+        layer_bits.extend((scan.z.0..=scan.z.1).map(|iz| {
+            scan.layers
+                .iter()
+                .enumerate()
+                .filter(|(_, l)| l.is_some_and(|(a, b)| (a..=b).contains(&iz)))
+                .fold(0, |m, (h, _)| m | 1 << h)
+        }));
         let low = offsets.iter().position(|o| *o == 0).unwrap_or(0);
         let (tlow, half, inv, nzf) = (torsos[low][2], scan.half, scan.inv, nz as f64);
         let exact = scan.each(points, |iz, e, ij| {

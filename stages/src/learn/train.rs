@@ -323,7 +323,8 @@ impl Stage for Train {
             for e in std::fs::read_dir(dir).map_err(|e| StageError::io("list", dir, e))? {
                 let e = e.map_err(|e| StageError::io("list", dir, e))?;
                 if e.path().is_dir() {
-                    copy_tree(&e.path(), &out.join(e.file_name()))?;
+                    pipeline::export_dir::copy_tree(&e.path(), &out.join(e.file_name()))
+                        .map_err(|err| StageError::io("copy", e.path(), err))?;
                 }
             }
         }
@@ -662,21 +663,6 @@ fn write_summaries(
     Ok(())
 }
 
-/// Copy the directory `from` to `to`, recursively.
-fn copy_tree(from: &Path, to: &Path) -> Result<(), StageError> {
-    std::fs::create_dir_all(to).map_err(|e| StageError::io("create directory", to, e))?;
-    for e in std::fs::read_dir(from).map_err(|e| StageError::io("list", from, e))? {
-        let e = e.map_err(|e| StageError::io("list", from, e))?;
-        let (src, dst) = (e.path(), to.join(e.file_name()));
-        if src.is_dir() {
-            copy_tree(&src, &dst)?;
-        } else {
-            std::fs::copy(&src, &dst).map_err(|e| StageError::io("copy", &src, e))?;
-        }
-    }
-    Ok(())
-}
-
 /// A fold's pieces under rotated selection.
 struct Rotated {
     /// Its training and validation scenes, sorted.
@@ -781,15 +767,9 @@ mod tests {
             );
             assert_eq!(get("gbt").is_null(), m != Method::GradientBoosting, "{m:?}");
             assert_eq!(get("formulation").is_null(), m != Method::SsvmF1, "{m:?}");
-            // Writing the defaults out is the same stage, the same key.
-            let mut written = defaults.clone().resolved();
-            written.method = m;
-            let explicit = serde_json::to_value(&written).unwrap();
-            assert_eq!(
-                pipeline::cache::key::canonical_json(explicit),
-                bare,
-                "{m:?}"
-            );
+            // Writing the defaults out in the file is the same stage, the same key.
+            let written = toml::to_string(&defaults.clone().resolved()).unwrap();
+            assert_eq!(key(&written), bare, "{m:?}: {written}");
             // Another value is another key.
             if uses_c {
                 let other = key(&format!("method = \"{}\"\nc_grid = [0.5]", m.name()));

@@ -29,5 +29,6 @@ pub mod stage;
 pub mod tasks;
 
 pub use stage::{
-    Input, IoAbort, Mode, ParamError, Registry, RunSummary, Slot, Stage, StageCtx, StageError,
+    Input, IoAbort, MemoryClaim, MemoryPool, Mode, ParamError, Registry, RunSummary, Slot, Stage,
+    StageCtx, StageError,
 };

@@ -6,7 +6,8 @@
 //! levels); within a level the jobs run in parallel on a rayon pool of `-j` threads, which
 //! the stages' own rayon work shares, as many at once as the run's memory budget gives
 //! [`MIN_JOB_MEMORY`] each but at least [`JOBS_PER_THREAD`] per thread (each with an equal
-//! share of the budget). For each job it computes the key inputs, looks the key up
+//! share of the budget, [`StageCtx::memory_budget`], and able to claim more of what the jobs
+//! running at that moment leave free, [`StageCtx::claim_memory`]). For each job it computes the key inputs, looks the key up
 //! in the store, and on a miss stages, runs and publishes the artefact.
 //!
 //! The same walk, with execution switched off, serves `plan`, `status --why`, `config show`
@@ -51,7 +52,8 @@ pub struct RunOptions {
     pub task: Option<TaskSelection>,
     /// Memory budget of the run in bytes (`--memory-mb`); `None`: the pipeline's
     /// `[resources] memory_mb`, else [`crate::config::default_memory_budget`]. Each job gets
-    /// an equal share of it among the jobs running at once ([`StageCtx::memory_budget`]).
+    /// an equal share of it among the jobs running at once ([`StageCtx::memory_budget`]) and
+    /// claims what its data take of what is free ([`StageCtx::claim_memory`]).
     pub memory_budget: Option<u64>,
 }
 
@@ -267,6 +269,8 @@ pub struct Engine<'a> {
     ref_warned: std::sync::atomic::AtomicBool,
     /// The run's memory budget, bytes (set by `run`).
     memory_budget: std::sync::atomic::AtomicU64,
+    /// The budget as the run's jobs claim it (set by `run`).
+    memory_pool: std::sync::Mutex<Option<std::sync::Arc<crate::stage::MemoryPool>>>,
 }
 
 enum Mode2 {
@@ -298,6 +302,7 @@ impl<'a> Engine<'a> {
             hasher: Hasher::with_memo(store.hash_memo_path()),
             ref_warned: std::sync::atomic::AtomicBool::new(false),
             memory_budget: std::sync::atomic::AtomicU64::new(u64::MAX),
+            memory_pool: std::sync::Mutex::new(None),
         }
     }
 
@@ -385,6 +390,11 @@ impl<'a> Engine<'a> {
             .unwrap_or_else(crate::config::default_memory_budget);
         self.memory_budget
             .store(budget, std::sync::atomic::Ordering::Relaxed);
+        *self
+            .memory_pool
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner) =
+            Some(crate::stage::MemoryPool::new(budget));
         let bars = Bars::new(opts.quiet);
         bars.activate();
         // Forcing a stage cut into parts forces its parts too.
@@ -1473,6 +1483,11 @@ impl<'a> Engine<'a> {
             out_root: staging.out_dir(),
             scratch: staging.scratch_dir(),
             memory_budget: memory,
+            memory_pool: self
+                .memory_pool
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner)
+                .clone(),
             progress: progress.clone(),
             warnings: Vec::new(),
         };

@@ -718,6 +718,87 @@ pub struct Warning {
     pub message: String,
 }
 
+/// A run's memory budget as its jobs claim it ([`StageCtx::claim_memory`]): every claim is
+/// granted what it asks for while the claims together stay within the budget, and less —
+/// down to nothing — once they would not; a claim is given back when it is dropped. The jobs
+/// that actually run at once (on a 2-core machine: about two) so get what their data takes,
+/// instead of an equal share among every job that could be in flight; the grants never add
+/// up to more than the budget. Nothing waits on a claim: a job granted less keeps the rest of
+/// its data in its scratch directory (the same bits), so which job gets how much depends on
+/// timing, never what a job writes.
+#[derive(Debug)]
+pub struct MemoryPool {
+    budget: u64,
+    claimed: std::sync::Mutex<u64>,
+}
+
+impl MemoryPool {
+    /// A pool of `budget` bytes.
+    pub fn new(budget: u64) -> Arc<Self> {
+        Arc::new(Self {
+            budget,
+            claimed: std::sync::Mutex::new(0),
+        })
+    }
+    /// Bytes claimed now.
+    pub fn claimed(&self) -> u64 {
+        *self
+            .claimed
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+    /// Grant up to `want` bytes of what is free.
+    fn take(&self, want: u64) -> u64 {
+        let mut c = self
+            .claimed
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        let grant = want.min(self.budget.saturating_sub(*c));
+        *c += grant;
+        grant
+    }
+    fn give_back(&self, bytes: u64) {
+        let mut c = self
+            .claimed
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        *c = c.saturating_sub(bytes);
+    }
+}
+
+/// Memory a job holds of its run's [`MemoryPool`] until dropped ([`StageCtx::claim_memory`]).
+#[derive(Debug)]
+pub struct MemoryClaim {
+    pool: Option<Arc<MemoryPool>>,
+    bytes: u64,
+}
+
+impl MemoryClaim {
+    /// The bytes granted (`u64::MAX` when the run has no budget).
+    pub fn bytes(&self) -> u64 {
+        self.bytes
+    }
+    /// Ask for `more` bytes on top (for data built after the first claim); returns what was
+    /// granted of them.
+    pub fn grow(&mut self, more: u64) -> u64 {
+        let got = match &self.pool {
+            Some(p) => p.take(more),
+            None if self.bytes == u64::MAX => return u64::MAX,
+            None => 0,
+        };
+        self.bytes += got;
+        got
+    }
+}
+
+impl Drop for MemoryClaim {
+    fn drop(&mut self) {
+        if let Some(p) = &self.pool {
+            p.give_back(self.bytes);
+        }
+    }
+}
+
 /// Everything a running stage may touch.
 pub struct StageCtx<'a> {
     pub(crate) stage_name: &'a str,
@@ -727,6 +808,7 @@ pub struct StageCtx<'a> {
     pub(crate) out_root: PathBuf,
     pub(crate) scratch: PathBuf,
     pub(crate) memory_budget: u64,
+    pub(crate) memory_pool: Option<Arc<MemoryPool>>,
     pub(crate) progress: Progress,
     pub(crate) warnings: Vec<Warning>,
 }
@@ -750,6 +832,7 @@ impl<'a> StageCtx<'a> {
             scratch: out_root.with_extension("scratch"),
             out_root,
             memory_budget: u64::MAX,
+            memory_pool: None,
             progress: Progress::hidden(),
             warnings: Vec::new(),
         }
@@ -766,6 +849,26 @@ impl<'a> StageCtx<'a> {
     /// keeps the rest in [`Self::scratch_dir`].
     pub fn memory_budget(&self) -> u64 {
         self.memory_budget
+    }
+    /// Claim up to `want` bytes of the run's memory for data this job is about to hold (see
+    /// [`MemoryPool`]): all of it while the run's claims stay within its budget, less once
+    /// they would not. Without a pool (a standalone context) the grant is at most
+    /// [`Self::memory_budget`]; without a budget it is unlimited (`u64::MAX`).
+    pub fn claim_memory(&self, want: u64) -> MemoryClaim {
+        match &self.memory_pool {
+            _ if self.memory_budget == u64::MAX => MemoryClaim {
+                pool: None,
+                bytes: u64::MAX,
+            },
+            Some(p) => MemoryClaim {
+                pool: Some(Arc::clone(p)),
+                bytes: p.take(want),
+            },
+            None => MemoryClaim {
+                pool: None,
+                bytes: want.min(self.memory_budget),
+            },
+        }
     }
     /// A directory for this run's temporary files (created on first call), removed when the
     /// run ends, never part of the artefact.
@@ -833,5 +936,49 @@ impl<'a> StageCtx<'a> {
     /// The warnings recorded so far.
     pub fn warnings(&self) -> &[Warning] {
         &self.warnings
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Claims get what they ask while the pool has it, less (down to nothing) once it has not,
+    /// never more than the budget in all; dropping one gives its bytes back; growing asks again.
+    #[test]
+    fn claims_stay_within_the_budget_and_are_given_back() {
+        let pool = MemoryPool::new(10);
+        let ctx = |pool: &Arc<MemoryPool>| StageCtx {
+            memory_budget: 5,
+            memory_pool: Some(Arc::clone(pool)),
+            ..StageCtx::standalone(
+                "s",
+                None,
+                BTreeMap::new(),
+                &[],
+                PathBuf::from("/nonexistent"),
+            )
+        };
+        let c = ctx(&pool);
+        let a = c.claim_memory(6);
+        assert_eq!(a.bytes(), 6, "more than the equal share when free");
+        let mut b = c.claim_memory(6);
+        assert_eq!(b.bytes(), 4);
+        let z = c.claim_memory(3);
+        assert_eq!(z.bytes(), 0);
+        assert_eq!(pool.claimed(), 10);
+        drop(a);
+        assert_eq!(pool.claimed(), 4);
+        assert_eq!(b.grow(5), 5);
+        assert_eq!(b.bytes(), 9);
+        assert_eq!(b.grow(5), 1);
+        drop((b, z));
+        assert_eq!(pool.claimed(), 0);
+        // A standalone context: at most its budget; without one, unlimited.
+        let s = StageCtx::standalone("s", None, BTreeMap::new(), &[], PathBuf::from("/x"));
+        assert_eq!(s.claim_memory(7).bytes(), u64::MAX);
+        let s = s.with_memory_budget(5);
+        assert_eq!(s.claim_memory(7).bytes(), 5);
+        assert_eq!(s.claim_memory(3).bytes(), 3);
     }
 }

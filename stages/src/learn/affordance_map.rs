@@ -264,7 +264,7 @@ impl Stage for AffordanceMap {
                 a.name(),
                 model.params.features,
                 &BTreeMap::new(),
-                spill.as_ref(),
+                spill.to.as_ref(),
             )?;
             if ex.names != model.feature_names {
                 return Err(StageError::Failed(format!(

@@ -1325,28 +1325,60 @@ pub fn load_examples(
     })
 }
 
-/// Rows of one affordance's shards over every scene, from the Parquet footers (nothing else
-/// is read).
+/// What an affordance's examples take, from the shards' footers: rows, stored normal values
+/// (every value of a dense normal column, so an upper bound there) and dense feature columns.
 ///
 /// # Errors
-/// When a shard is unreadable.
-pub fn count_rows(
+/// When a shard is missing or its footer unreadable.
+pub fn footprint(
     features: &BTreeMap<String, PathBuf>,
     affordance: &str,
-) -> Result<u64, StageError> {
-    let mut n = 0u64;
+) -> Result<Footprint, StageError> {
+    let mut fp = Footprint::default();
     for dir in features.values() {
         for f in shard_files(dir, affordance)? {
             let file = File::open(&f).map_err(|e| StageError::io("open", &f, e))?;
             let meta = parquet::file::reader::SerializedFileReader::new(file)
                 .map_err(|e| bad(&f, format!("not a readable Parquet feature shard: {e}")))?;
-            n += parquet::file::reader::FileReader::metadata(&meta)
-                .file_metadata()
-                .num_rows()
-                .max(0) as u64;
+            let meta = parquet::file::reader::FileReader::metadata(&meta);
+            fp.rows += meta.file_metadata().num_rows().max(0) as u64;
+            let mut dense = 0;
+            for rg in meta.row_groups() {
+                dense = 0;
+                for c in rg.columns() {
+                    let top = c.column_path().parts().first().map_or("", String::as_str);
+                    if top == "normal_value" || top == "normals" {
+                        fp.values += c.num_values().max(0) as u64;
+                    } else if top.starts_with("dist_") || top.starts_with("coll_") {
+                        dense += 1;
+                    }
+                }
+            }
+            fp.dense_columns = fp.dense_columns.max(dense);
         }
     }
-    Ok(n)
+    Ok(fp)
+}
+
+/// See [`footprint`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Footprint {
+    /// Example rows.
+    pub rows: u64,
+    /// Stored normal values.
+    pub values: u64,
+    /// Distance and collision columns.
+    pub dense_columns: u64,
+}
+
+impl Footprint {
+    /// Bytes a [`Matrix`] of these examples takes in memory (its layout: dense f32, 3 B per
+    /// stored value, an 8 B offset per row).
+    pub fn matrix_bytes(&self) -> u64 {
+        self.rows
+            .saturating_mul(4 * self.dense_columns + 8)
+            .saturating_add(self.values.saturating_mul(3))
+    }
 }
 
 /// Memory a learning stage keeps for itself besides the feature matrix and its per-row
@@ -1360,11 +1392,21 @@ pub const BASE_BYTES: u64 = 256 << 20;
 /// scores add to that.
 pub const ROW_BYTES: u64 = 128;
 
+/// Where a stage keeps the examples of one affordance, and the memory it claimed for them.
+#[derive(Debug)]
+pub struct Spill {
+    /// Past `limit` bytes the matrix goes to this scratch directory; `None`: no limit.
+    pub to: Option<SpillTo>,
+    /// The run's memory this job holds for them until dropped (keep it while the matrix
+    /// lives; grow it for data built from the matrix).
+    pub claim: pipeline::MemoryClaim,
+}
+
 /// Where a stage keeps the examples of one affordance (`features` as [`load_examples`] takes
-/// them) within its memory budget: in memory up to what is left of the budget once
-/// [`ROW_BYTES`] + `extra_row_bytes` per row (counted from the shards' footers) and
-/// [`BASE_BYTES`] are set aside, the rest in its scratch directory. `None` (no limit) for an
-/// unlimited budget.
+/// them): it claims of the run's memory ([`pipeline::StageCtx::claim_memory`]) what they take
+/// (the matrix as the shards' footers size it, [`ROW_BYTES`] + `extra_row_bytes` per row and
+/// [`BASE_BYTES`]), keeps the matrix in memory up to what it was granted less the rest, and
+/// the rows past that in its scratch directory. No limit without a budget.
 ///
 /// # Errors
 /// When a shard's footer is unreadable or the scratch directory cannot be made.
@@ -1373,18 +1415,20 @@ pub fn spill_for(
     features: &BTreeMap<String, PathBuf>,
     affordance: &str,
     extra_row_bytes: u64,
-) -> Result<Option<SpillTo>, StageError> {
-    let budget = ctx.memory_budget();
-    if budget == u64::MAX {
-        return Ok(None);
-    }
-    let rows = count_rows(features, affordance)?;
+) -> Result<Spill, StageError> {
+    let fp = footprint(features, affordance)?;
     let per_row = ROW_BYTES.saturating_add(extra_row_bytes);
-    let reserve = BASE_BYTES.saturating_add(rows.saturating_mul(per_row));
-    Ok(Some(SpillTo {
-        dir: ctx.scratch_dir()?,
-        limit: usize::try_from(budget.saturating_sub(reserve)).unwrap_or(usize::MAX),
-    }))
+    let reserve = BASE_BYTES.saturating_add(fp.rows.saturating_mul(per_row));
+    let claim = ctx.claim_memory(reserve.saturating_add(fp.matrix_bytes()));
+    let to = if claim.bytes() == u64::MAX {
+        None
+    } else {
+        Some(SpillTo {
+            dir: ctx.scratch_dir()?,
+            limit: usize::try_from(claim.bytes().saturating_sub(reserve)).unwrap_or(usize::MAX),
+        })
+    };
+    Ok(Spill { to, claim })
 }
 
 /// Every record batch of a (small) Parquet file, with errors that name the file.

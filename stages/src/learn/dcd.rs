@@ -11,6 +11,9 @@
 
 use serde::{Deserialize, Serialize};
 
+use rayon::prelude::*;
+
+use super::affine::{Affine, AffineVec};
 use super::data::{Matrix, Standardiser};
 use super::ssvm::dot;
 use crate::synth::rng::Rng;
@@ -83,17 +86,14 @@ impl DcdFit {
         rows: &[u32],
         st: &Standardiser,
     ) -> Vec<f64> {
-        let mut wp = vec![0.0; m.d + 1];
-        let mut z = vec![0.0; m.d + 1];
+        let aff = Affine::new(st, 1.0);
+        let mut wp = AffineVec::zeros(&aff);
         for (k, &i) in rows.iter().enumerate() {
             if y[i as usize] && self.alpha[k] > 0.0 {
-                m.with_row(i as usize, |r| st.z_into(r, &mut z));
-                for (a, b) in wp.iter_mut().zip(&z) {
-                    *a += self.alpha[k] * b;
-                }
+                wp.add_row(&aff, m, i as usize, self.alpha[k]);
             }
         }
-        wp
+        wp.to_dense(&aff)
     }
 }
 
@@ -106,32 +106,42 @@ pub fn primal_objective(
     s: &DcdSettings,
     w: &[f64],
 ) -> f64 {
-    let mut z = vec![0.0; m.d + 1];
+    let aff = Affine::new(st, 1.0);
+    let wv = AffineVec::from_dense(&aff, w.to_vec());
     let mut loss = 0.0;
     for (k, &i) in rows.iter().enumerate() {
-        m.with_row(i as usize, |r| st.z_into(r, &mut z));
         let yi = y[i as usize];
         let sgn = if yi { 1.0 } else { -1.0 };
         let c = s.cost(k, yi);
-        loss += c * (1.0 - sgn * dot(w, &z)).max(0.0);
+        loss += c * (1.0 - sgn * wv.dot_row(&aff, m, i as usize)).max(0.0);
     }
     0.5 * dot(w, w) + loss
 }
 
-/// Train on `rows`.
+/// What one coordinate step did.
+enum Step {
+    /// The variable left the active set.
+    Shrunk,
+    /// Its projected gradient, and its new value if it moved.
+    Done(f64, Option<f64>),
+}
+
+/// Train on `rows`. Each step reads the row's stored values only ([`super::affine`]): w is
+/// kept as w̃ + γ·u, so a step costs the row's non-zeros, not the d columns of its dense
+/// standardised form.
 pub fn train(m: &Matrix, y: &[bool], rows: &[u32], st: &Standardiser, s: &DcdSettings) -> DcdFit {
-    let dim = m.d + 1;
+    let aff = Affine::new(st, 1.0);
     let n = rows.len();
-    let mut w = vec![0.0; dim];
+    let mut w = AffineVec::zeros(&aff);
     let mut alpha = vec![0.0; n];
-    let mut z = vec![0.0; dim];
-    let qd: Vec<f64> = rows
-        .iter()
+    // Per row: p = u·(a ⊙ x) and Q_ii = ‖z_i‖² (each row's own sums: thread-count free).
+    let (p, qd): (Vec<f64>, Vec<f64>) = rows
+        .par_iter()
         .map(|&i| {
-            m.with_row(i as usize, |r| st.z_into(r, &mut z));
-            dot(&z, &z)
+            let c = aff.consts(m, i as usize);
+            (c.p, aff.z_norm2(c))
         })
-        .collect();
+        .unzip();
     let mut rng = Rng::new(s.seed);
     let mut active: Vec<usize> = (0..n).collect();
     let mut active_len = n;
@@ -140,6 +150,7 @@ pub fn train(m: &Matrix, y: &[bool], rows: &[u32], st: &Standardiser, s: &DcdSet
     let mut converged = false;
     while epochs < s.max_epochs {
         epochs += 1;
+        w.refresh(&aff);
         rng.shuffle(&mut active[..active_len]);
         let (mut pg_max, mut pg_min) = (f64::NEG_INFINITY, f64::INFINITY);
         let mut k = 0;
@@ -149,37 +160,45 @@ pub fn train(m: &Matrix, y: &[bool], rows: &[u32], st: &Standardiser, s: &DcdSet
             let yi = y[row];
             let sgn = if yi { 1.0 } else { -1.0 };
             let u = s.cost(idx, yi);
-            m.with_row(row, |r| st.z_into(r, &mut z));
-            let g = sgn * dot(&w, &z) - 1.0;
             let a = alpha[idx];
-            let mut pg = 0.0;
-            if a == 0.0 {
-                if s.shrinking && g > pg_max_old {
+            let step = m.with_parts(row, |h, ix, v| {
+                let g = sgn * w.dot_parts(&aff, h, ix, v, p[idx]) - 1.0;
+                let mut pg = 0.0;
+                if a == 0.0 {
+                    if s.shrinking && g > pg_max_old {
+                        return Step::Shrunk;
+                    } else if g < 0.0 {
+                        pg = g;
+                    }
+                } else if a == u {
+                    if s.shrinking && g < pg_min_old {
+                        return Step::Shrunk;
+                    } else if g > 0.0 {
+                        pg = g;
+                    }
+                } else {
+                    pg = g;
+                }
+                if pg.abs() > 1e-12 {
+                    let new = (a - g / qd[idx]).clamp(0.0, u);
+                    w.add_parts(&aff, h, ix, v, (new - a) * sgn, p[idx]);
+                    Step::Done(pg, Some(new))
+                } else {
+                    Step::Done(pg, None)
+                }
+            });
+            match step {
+                Step::Shrunk => {
                     active_len -= 1;
                     active.swap(k, active_len);
                     continue;
-                } else if g < 0.0 {
-                    pg = g;
                 }
-            } else if a == u {
-                if s.shrinking && g < pg_min_old {
-                    active_len -= 1;
-                    active.swap(k, active_len);
-                    continue;
-                } else if g > 0.0 {
-                    pg = g;
-                }
-            } else {
-                pg = g;
-            }
-            pg_max = pg_max.max(pg);
-            pg_min = pg_min.min(pg);
-            if pg.abs() > 1e-12 {
-                let new = (a - g / qd[idx]).clamp(0.0, u);
-                let step = (new - a) * sgn;
-                alpha[idx] = new;
-                for (wj, zj) in w.iter_mut().zip(&z) {
-                    *wj += step * zj;
+                Step::Done(pg, new) => {
+                    pg_max = pg_max.max(pg);
+                    pg_min = pg_min.min(pg);
+                    if let Some(new) = new {
+                        alpha[idx] = new;
+                    }
                 }
             }
             k += 1;
@@ -203,7 +222,7 @@ pub fn train(m: &Matrix, y: &[bool], rows: &[u32], st: &Standardiser, s: &DcdSet
         };
     }
     DcdFit {
-        w,
+        w: w.to_dense(&aff),
         alpha,
         epochs,
         converged,
@@ -285,6 +304,174 @@ mod tests {
             for j in 0..=d {
                 assert!((wp[j] + wn[j] - fit.w[j]).abs() < 1e-9);
             }
+        }
+    }
+
+    /// The DCD as it was written before its steps read the stored values only: every row
+    /// standardised densely, w a dense vector.
+    fn dense_reference(
+        m: &Matrix,
+        y: &[bool],
+        rows: &[u32],
+        st: &Standardiser,
+        s: &DcdSettings,
+    ) -> DcdFit {
+        let dim = m.d + 1;
+        let n = rows.len();
+        let mut w = vec![0.0; dim];
+        let mut alpha = vec![0.0; n];
+        let mut z = vec![0.0; dim];
+        let qd: Vec<f64> = rows
+            .iter()
+            .map(|&i| {
+                m.with_row(i as usize, |r| st.z_into(r, &mut z));
+                dot(&z, &z)
+            })
+            .collect();
+        let mut rng = Rng::new(s.seed);
+        let mut active: Vec<usize> = (0..n).collect();
+        let mut active_len = n;
+        let (mut pg_max_old, mut pg_min_old) = (f64::INFINITY, f64::NEG_INFINITY);
+        let mut epochs = 0;
+        let mut converged = false;
+        while epochs < s.max_epochs {
+            epochs += 1;
+            rng.shuffle(&mut active[..active_len]);
+            let (mut pg_max, mut pg_min) = (f64::NEG_INFINITY, f64::INFINITY);
+            let mut k = 0;
+            while k < active_len {
+                let idx = active[k];
+                let row = rows[idx] as usize;
+                let yi = y[row];
+                let sgn = if yi { 1.0 } else { -1.0 };
+                let u = s.cost(idx, yi);
+                m.with_row(row, |r| st.z_into(r, &mut z));
+                let g = sgn * dot(&w, &z) - 1.0;
+                let a = alpha[idx];
+                let mut pg = 0.0;
+                if a == 0.0 {
+                    if s.shrinking && g > pg_max_old {
+                        active_len -= 1;
+                        active.swap(k, active_len);
+                        continue;
+                    } else if g < 0.0 {
+                        pg = g;
+                    }
+                } else if a == u {
+                    if s.shrinking && g < pg_min_old {
+                        active_len -= 1;
+                        active.swap(k, active_len);
+                        continue;
+                    } else if g > 0.0 {
+                        pg = g;
+                    }
+                } else {
+                    pg = g;
+                }
+                pg_max = pg_max.max(pg);
+                pg_min = pg_min.min(pg);
+                if pg.abs() > 1e-12 {
+                    let new = (a - g / qd[idx]).clamp(0.0, u);
+                    let step = (new - a) * sgn;
+                    alpha[idx] = new;
+                    for (wj, zj) in w.iter_mut().zip(&z) {
+                        *wj += step * zj;
+                    }
+                }
+                k += 1;
+            }
+            if pg_max - pg_min <= s.epsilon {
+                if active_len == n {
+                    converged = true;
+                    break;
+                }
+                // Re-check every variable without shrinking.
+                active_len = n;
+                pg_max_old = f64::INFINITY;
+                pg_min_old = f64::NEG_INFINITY;
+                continue;
+            }
+            pg_max_old = if pg_max <= 0.0 { f64::INFINITY } else { pg_max };
+            pg_min_old = if pg_min >= 0.0 {
+                f64::NEG_INFINITY
+            } else {
+                pg_min
+            };
+        }
+        DcdFit {
+            w,
+            alpha,
+            epochs,
+            converged,
+        }
+    }
+
+    /// On sparse rows with non-zero column means (so every dense standardised row is dense),
+    /// the sparse steps make the dense loop's decisions: the same epochs, w and α to 1e-9.
+    #[test]
+    fn sparse_steps_follow_the_dense_loop() {
+        for (case, (c_pos, c_neg)) in [(1.0, 1.0), (20.0, 0.5), (0.05, 0.05)]
+            .into_iter()
+            .enumerate()
+        {
+            let m = crate::learn::affine::tests::sparse_problem(400, 5, 60, 7 + case as u64);
+            let mut rng = Rng::new(case as u64);
+            let y: Vec<bool> = (0..m.n)
+                .map(|i| {
+                    m.with_row(i, |r| {
+                        f64::from(r[0]) + 2.0 * f64::from(r[7]) - f64::from(r[20])
+                    }) + 0.5 * rng.normal()
+                        > 0.9
+                })
+                .collect();
+            let rows: Vec<u32> = (0..m.n as u32).filter(|i| i % 5 != 0).collect();
+            let st = Standardiser::fit(&m, &rows);
+            let s = DcdSettings {
+                c_pos,
+                c_neg,
+                epsilon: 1e-4,
+                max_epochs: 2000,
+                seed: 3,
+                shrinking: true,
+                example_costs: None,
+            };
+            let (a, b) = (
+                train(&m, &y, &rows, &st, &s),
+                dense_reference(&m, &y, &rows, &st, &s),
+            );
+            assert_eq!(
+                (a.epochs, a.converged),
+                (b.epochs, b.converged),
+                "case {case}"
+            );
+            for (x, r) in a.w.iter().zip(&b.w) {
+                assert!(
+                    (x - r).abs() <= 1e-9 * r.abs().max(1.0),
+                    "case {case}: w {x} vs {r}"
+                );
+            }
+            for (x, r) in a.alpha.iter().zip(&b.alpha) {
+                assert!(
+                    (x - r).abs() <= 1e-9 * r.abs().max(1.0),
+                    "case {case}: α {x} vs {r}"
+                );
+            }
+            let obj = primal_objective(&m, &y, &rows, &st, &s, &a.w);
+            let want = {
+                let mut z = vec![0.0; m.d + 1];
+                let mut loss = 0.0;
+                for (k, &i) in rows.iter().enumerate() {
+                    m.with_row(i as usize, |r| st.z_into(r, &mut z));
+                    let yi = y[i as usize];
+                    let sg = if yi { 1.0 } else { -1.0 };
+                    loss += s.cost(k, yi) * (1.0 - sg * dot(&a.w, &z)).max(0.0);
+                }
+                0.5 * dot(&a.w, &a.w) + loss
+            };
+            assert!(
+                (obj - want).abs() <= 1e-9 * want,
+                "case {case}: {obj} vs {want}"
+            );
         }
     }
 }

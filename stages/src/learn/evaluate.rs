@@ -539,7 +539,7 @@ impl Stage for Evaluate {
                 a.name(),
                 models[0].1.params.features,
                 positives.get(a.name()).unwrap_or(&empty),
-                spill.as_ref(),
+                spill.to.as_ref(),
             )?;
             n_features = n_features.max(ex.names.len());
             let mut poses_cache: BTreeMap<String, Poses> = BTreeMap::new();

@@ -5,6 +5,7 @@
 //! matching ([`detection`]) and the `train` stage ([`train`]). Data in memory and the shared
 //! parallel kernels: [`data`].
 
+pub mod affine;
 pub mod affordance_map;
 pub mod boosting;
 pub mod contingency;

@@ -42,6 +42,7 @@ use std::time::Instant;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use super::affine::{Affine, AffineVec};
 use super::contingency::{TableLoss, Tables, Violator, argmax};
 use super::data::{CHUNK, Matrix, RawLinear, Standardiser, row_sum};
 use super::qp::WorkingSetDual;
@@ -586,8 +587,6 @@ impl<'a> Parts<'a> {
         // Every part's weight × scale is 1/n₊.
         let factor = 2.0 * self.parts[0].weight * first.scale;
         let mut pos_total = vec![0.0; d];
-        let mut z = vec![0.0; d + 1];
-        let mut r = vec![0.0; d + 1];
         // Each negative with its lower bound on λ: 0, or 1/n₋ in a positive-free part (so its
         // λ sum is ≥ 1 whatever the descent does: a box, not a coupled constraint).
         let mut free: Vec<(u32, f64)> = Vec::new();
@@ -602,23 +601,27 @@ impl<'a> Parts<'a> {
             };
             free.extend(p.pr.neg_rows.iter().map(|&i| (i, lo)));
         }
-        // r = Σ_pos z − Σ λ_i z_i, from λ at its lower bounds.
+        // r = Σ_pos z − Σ λ_i z_i, from λ at its lower bounds; kept as r̃ + γ·u so that each
+        // step reads a row's stored values only (see `affine`).
+        let aff = Affine::new(st, bias);
         let np = self.n_pos as f64;
+        let mut r0 = vec![0.0; d + 1];
         for j in 0..d {
-            r[j] += (pos_total[j] - np * st.mean[j]) * st.inv_std[j];
+            r0[j] += (pos_total[j] - np * st.mean[j]) * st.inv_std[j];
         }
-        r[d] += np * bias;
+        r0[d] += np * bias;
+        let mut r = AffineVec::from_dense(&aff, r0);
         for &(i, lo) in &free {
             if lo > 0.0 {
-                m.with_row(i as usize, |r| st.z_into(r, &mut z));
-                z[d] = bias;
-                for (rj, zj) in r.iter_mut().zip(&z) {
-                    *rj -= lo * zj;
-                }
+                r.add_row(&aff, m, i as usize, -lo);
             }
         }
         let mut lambda: Vec<f64> = free.iter().map(|f| f.1).collect();
-        let mut norm2 = dot(&r, &r);
+        let norm2_of = |r: &AffineVec| {
+            let v = r.to_dense(&aff);
+            dot(&v, &v)
+        };
+        let mut norm2 = norm2_of(&r);
         let start = norm2;
         // ‖g‖² = factor²·‖r‖² ≤ target closes the gap at w = 0 to ½·C·target.
         let target_r = target / factor.powi(2);
@@ -626,7 +629,8 @@ impl<'a> Parts<'a> {
         // `ZERO_PLANE_SHRINK` sweeps in a row leaves the sweeps; when the others stall, one
         // full sweep over every λ decides whether to stop or to carry on with all of them.
         // Any λ in the box gives a valid plane, so this only changes how fast ‖g‖ falls.
-        let mut q: Vec<f64> = vec![f64::NAN; free.len()];
+        // Per negative: p = u·(a ⊙ x) and ‖z‖², worked out on its first visit.
+        let mut q: Vec<(f64, f64)> = vec![(f64::NAN, f64::NAN); free.len()];
         let mut idle = vec![0u8; free.len()];
         let all = || (0..free.len() as u32).collect::<Vec<u32>>();
         let mut active = all();
@@ -634,26 +638,34 @@ impl<'a> Parts<'a> {
         let mut full = true;
         while sweeps < ZERO_PLANE_SWEEPS && norm2 > target_r {
             sweeps += 1;
+            r.refresh(&aff);
             let mut kept = Vec::with_capacity(active.len());
             for &k in &active {
                 let k = k as usize;
                 let (i, lo) = free[k];
-                m.with_row(i as usize, |r| st.z_into(r, &mut z));
-                z[d] = bias;
-                if q[k].is_nan() {
-                    q[k] = dot(&z, &z);
-                }
-                if q[k] == 0.0 {
-                    continue;
-                }
                 let l = &mut lambda[k];
-                let next = (*l + dot(&r, &z) / q[k]).clamp(lo, 1.0);
-                let step = next - *l;
-                if step != 0.0 {
-                    for (rj, zj) in r.iter_mut().zip(&z) {
-                        *rj -= step * zj;
+                let qk = &mut q[k];
+                let moved = m.with_parts(i as usize, |h, ix, v| {
+                    if qk.1.is_nan() {
+                        let c = aff.consts_parts(h, ix, v);
+                        *qk = (c.p, aff.z_norm2(c));
                     }
-                    *l = next;
+                    let (p, qq) = *qk;
+                    if qq == 0.0 {
+                        return None;
+                    }
+                    let next = (*l + r.dot_parts(&aff, h, ix, v, p) / qq).clamp(lo, 1.0);
+                    let step = next - *l;
+                    if step != 0.0 {
+                        r.add_parts(&aff, h, ix, v, -step, p);
+                        *l = next;
+                    }
+                    Some(step != 0.0)
+                });
+                let Some(moved) = moved else {
+                    continue;
+                };
+                if moved {
                     idle[k] = 0;
                 } else {
                     idle[k] = idle[k].saturating_add(1);
@@ -662,7 +674,7 @@ impl<'a> Parts<'a> {
                     kept.push(k as u32);
                 }
             }
-            let now = dot(&r, &r);
+            let now = norm2_of(&r);
             let gain = norm2 - now;
             norm2 = now;
             let stalled = gain <= 1e-6 * start;
@@ -684,7 +696,7 @@ impl<'a> Parts<'a> {
                 norm2 * factor.powi(2)
             );
         }
-        Some(r.iter().map(|x| factor * x).collect())
+        Some(r.to_dense(&aff).iter().map(|x| factor * x).collect())
     }
 }
 

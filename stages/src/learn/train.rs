@@ -20,9 +20,9 @@
 //! per-iteration trace), `<affordance>/fold-<k>.iterates.parquet` (S-SVM: every iterate's w),
 //! `summary.json`, and `timings.json`: every wall-clock measurement (training and loading
 //! times, each candidate's, the S-SVM's per-iteration phases) and, per affordance, the bytes
-//! its examples held in memory and on disk under the job's memory budget
-//! ([`pipeline::StageCtx::memory_budget`]; past it the feature matrix goes to a spill file,
-//! see [`super::data::spill_for`], read back as the same bits). Timings live only there, so
+//! its examples held in memory and on disk and the memory the job claimed of the run's budget
+//! for them ([`pipeline::StageCtx::claim_memory`]; past it the feature matrix goes to a spill
+//! file, see [`super::data::spill_for`], read back as the same bits). Timings live only there, so
 //! every other file is byte-identical whenever the stage is rerun on the same inputs — on
 //! one machine or on a cluster; [`Model::read`] puts them back into the model.
 //!
@@ -224,7 +224,7 @@ pub struct Train {
 
 impl Stage for Train {
     const KIND: &'static str = "train";
-    const VERSION: u32 = 10;
+    const VERSION: u32 = 11;
     const MODE: Mode = Mode::DatasetWide;
     type Params = MethodParams;
 
@@ -396,13 +396,13 @@ impl Stage for Train {
             } else {
                 0
             };
-            let spill = spill_for(ctx, &features, a.name(), extra)?;
+            let mut spill = spill_for(ctx, &features, a.name(), extra)?;
             let mut ex = load_examples(
                 &features,
                 a.name(),
                 p.features,
                 positives.get(a.name()).unwrap_or(&empty),
-                spill.as_ref(),
+                spill.to.as_ref(),
             )?;
             let raw_names = ex.names.clone();
             // The expansion is learning-side: models keep the shards' names and expand on
@@ -411,9 +411,15 @@ impl Stage for Train {
                 None => None,
                 Some(e) => {
                     let (plan, names) = e.plan(&ex.names);
-                    // What the raw matrix holds in memory is not left for the expanded one.
-                    let left = spill.clone().map(|s| SpillTo {
-                        limit: s.limit.saturating_sub(ex.m.bytes()),
+                    // The expanded matrix (dense f32) is claimed on top; what the raw matrix
+                    // holds in memory is not left for it.
+                    let more = (ex.m.n as u64).saturating_mul(4 * plan.width() as u64);
+                    let got = spill.claim.grow(more);
+                    let left = spill.to.clone().map(|s| SpillTo {
+                        limit: s
+                            .limit
+                            .saturating_add(usize::try_from(got).unwrap_or(usize::MAX))
+                            .saturating_sub(ex.m.bytes()),
                         ..s
                     });
                     ex.m = plan.expand(&ex.m, left)?;
@@ -425,6 +431,7 @@ impl Stage for Train {
             let held = serde_json::json!({
                 "memory_bytes": ex.m.bytes(), "disk_bytes": ex.m.disk_bytes(),
                 "budget_bytes": (ctx.memory_budget() != u64::MAX).then_some(ctx.memory_budget()),
+                "claimed_bytes": (spill.claim.bytes() != u64::MAX).then_some(spill.claim.bytes()),
             });
             held_by_affordance.insert(a.name().to_owned(), held);
             if p.method == Method::GradientBoosting {

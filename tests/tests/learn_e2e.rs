@@ -145,10 +145,30 @@ fn learning_pipeline_end_to_end() {
     let features = scene_outputs(dir, &v, "features", "features");
     let mut examples = BTreeMap::new();
     for a in ["sitting_relaxing", "sitting_working", "standing_working"] {
-        examples.insert(
-            a,
-            load_examples(&features, a, FeatureGroups::ALL, &positives[a], None).unwrap(),
+        let ex = load_examples(&features, a, FeatureGroups::ALL, &positives[a], None).unwrap();
+        // What the learning stages claim memory for is what the matrix holds.
+        let fp = stages::learn::data::footprint(&features, a).unwrap();
+        let (mut values, mut dense) = (0u64, 0u64);
+        for i in 0..ex.m.n {
+            ex.m.with_parts(i, |h, ix, _| {
+                values += ix.len() as u64;
+                dense = h.len() as u64;
+            });
+        }
+        // Parquet's value count holds one slot per empty list too: at most one per row over.
+        assert_eq!((fp.rows, fp.dense_columns), (ex.m.n as u64, dense), "{a}");
+        assert!(
+            (values..=values + fp.rows).contains(&fp.values),
+            "{a}: {} for {values} values",
+            fp.values
         );
+        let bytes = ex.m.bytes() as u64;
+        assert!(
+            (bytes - 8..=bytes - 8 + 3 * fp.rows).contains(&fp.matrix_bytes()),
+            "{a}: {} for {bytes} B",
+            fp.matrix_bytes()
+        );
+        examples.insert(a, ex);
     }
     let mut all = BTreeMap::new();
     for stage in ["ssvm", "svm", "zsvm", "gaussian", "gbt"] {

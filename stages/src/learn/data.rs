@@ -1326,7 +1326,8 @@ pub fn load_examples(
 }
 
 /// What an affordance's examples take, from the shards' footers: rows, stored normal values
-/// (every value of a dense normal column, so an upper bound there) and dense feature columns.
+/// (Parquet's count of the value column, which holds a slot for each empty list too, and every
+/// value of a dense normal column: an upper bound) and dense feature columns.
 ///
 /// # Errors
 /// When a shard is missing or its footer unreadable.
@@ -1365,7 +1366,7 @@ pub fn footprint(
 pub struct Footprint {
     /// Example rows.
     pub rows: u64,
-    /// Stored normal values.
+    /// Stored normal values (an upper bound: see [`footprint`]).
     pub values: u64,
     /// Distance and collision columns.
     pub dense_columns: u64,

@@ -1343,19 +1343,25 @@ pub fn footprint(
                 .map_err(|e| bad(&f, format!("not a readable Parquet feature shard: {e}")))?;
             let meta = parquet::file::reader::FileReader::metadata(&meta);
             fp.rows += meta.file_metadata().num_rows().max(0) as u64;
-            let mut dense = 0;
-            for rg in meta.row_groups() {
-                dense = 0;
-                for c in rg.columns() {
-                    let top = c.column_path().parts().first().map_or("", String::as_str);
-                    if top == "normal_value" || top == "normals" {
-                        fp.values += c.num_values().max(0) as u64;
-                    } else if top.starts_with("dist_") || top.starts_with("coll_") {
-                        dense += 1;
-                    }
+            let top = |c: &parquet::schema::types::ColumnDescriptor| {
+                c.path().parts().first().cloned().unwrap_or_default()
+            };
+            let dense = meta
+                .file_metadata()
+                .schema_descr()
+                .columns()
+                .iter()
+                .filter(|c| {
+                    let t = top(c);
+                    t.starts_with("dist_") || t.starts_with("coll_")
+                })
+                .count() as u64;
+            fp.dense_columns = fp.dense_columns.max(dense);
+            for c in meta.row_groups().iter().flat_map(|rg| rg.columns()) {
+                if matches!(top(c.column_descr()).as_str(), "normal_value" | "normals") {
+                    fp.values += c.num_values().max(0) as u64;
                 }
             }
-            fp.dense_columns = fp.dense_columns.max(dense);
         }
     }
     Ok(fp)
@@ -1417,18 +1423,21 @@ pub fn spill_for(
     affordance: &str,
     extra_row_bytes: u64,
 ) -> Result<Spill, StageError> {
+    if ctx.memory_budget() == u64::MAX {
+        // No budget: nothing to size, nothing to spill.
+        return Ok(Spill {
+            to: None,
+            claim: ctx.claim_memory(0),
+        });
+    }
     let fp = footprint(features, affordance)?;
     let per_row = ROW_BYTES.saturating_add(extra_row_bytes);
     let reserve = BASE_BYTES.saturating_add(fp.rows.saturating_mul(per_row));
     let claim = ctx.claim_memory(reserve.saturating_add(fp.matrix_bytes()));
-    let to = if claim.bytes() == u64::MAX {
-        None
-    } else {
-        Some(SpillTo {
-            dir: ctx.scratch_dir()?,
-            limit: usize::try_from(claim.bytes().saturating_sub(reserve)).unwrap_or(usize::MAX),
-        })
-    };
+    let to = Some(SpillTo {
+        dir: ctx.scratch_dir()?,
+        limit: usize::try_from(claim.bytes().saturating_sub(reserve)).unwrap_or(usize::MAX),
+    });
     Ok(Spill { to, claim })
 }
 

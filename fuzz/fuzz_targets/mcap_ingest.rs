@@ -7,5 +7,5 @@ use stages::ingest_mcap::{IngestMcapParams, ingest_reader};
 
 fuzz_target!(|data: &[u8]| {
     let p = IngestMcapParams { assume_target_frame: true, max_bad_messages: 1000, ..IngestMcapParams::default() };
-    let _ = ingest_reader(std::path::Path::new("fuzz.mcap"), data, &p, |_| {}, &pipeline::progress::Progress::hidden());
+    let _ = ingest_reader(std::path::Path::new("fuzz.mcap"), || Ok(data), &p, |_| {}, &pipeline::progress::Progress::hidden());
 });

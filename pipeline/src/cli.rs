@@ -689,6 +689,16 @@ fn cmd_config_show(registry: &Registry, c: &Common) -> Result<ExitCode, Fail> {
     )?;
     writeln!(o, "{}", text.trim_end())?;
     writeln!(o)?;
+    if !spec.unset.is_empty() {
+        writeln!(
+            o,
+            "# optional params left unset (none by default; each stage kind's docs say what they do):"
+        )?;
+        for (stage, names) in &spec.unset {
+            writeln!(o, "#   {stage}: {}", names.join(", "))?;
+        }
+        writeln!(o)?;
+    }
     let (budget, from) = match spec.memory_budget {
         Some(b) => (b, "[resources] memory_mb"),
         None => (

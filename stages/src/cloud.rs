@@ -5,7 +5,8 @@
 //! message), and whichever attributes the source carried: `r`, `g`, `b` (uint8),
 //! `intensity` (float32), `normal_x`, `normal_y`, `normal_z` (float32, map frame). File
 //! key-value metadata holds `affmap.*` entries (source file, frames used, point counts), the
-//! JSON in `affmap.cloud`.
+//! JSON in `affmap.cloud`; the Arrow schema's metadata holds the same entries (pyarrow's
+//! `read_table(...).schema.metadata`, polars). [`CloudWriter`] writes a cloud piece by piece.
 
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -16,8 +17,9 @@ use arrow::array::{
     Array, ArrayRef, Float32Array, Float64Array, RecordBatch, UInt8Array, UInt32Array,
 };
 use arrow::datatypes::{DataType, Field, Schema};
-use parquet::arrow::ArrowWriter;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use parquet::arrow::arrow_writer::ArrowWriterOptions;
+use parquet::arrow::{ARROW_SCHEMA_META_KEY, ArrowWriter, encode_arrow_schema};
 use parquet::basic::{Compression, ZstdLevel};
 use parquet::file::metadata::KeyValue;
 use parquet::file::properties::WriterProperties;
@@ -87,87 +89,186 @@ fn pq_err(path: &Path, e: impl std::fmt::Display) -> StageError {
 /// Rows per Parquet row group.
 pub const ROW_GROUP: usize = 1 << 20;
 
+/// Which attribute columns a scene cloud carries beside x, y, z and frame.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Columns {
+    /// `r`, `g`, `b`.
+    pub rgb: bool,
+    /// `intensity`.
+    pub intensity: bool,
+    /// `normal_x`, `normal_y`, `normal_z`.
+    pub normals: bool,
+}
+
+impl Columns {
+    /// The columns `cloud` carries.
+    pub fn of(cloud: &SceneCloud) -> Self {
+        Self {
+            rgb: cloud.rgb.is_some(),
+            intensity: cloud.intensity.is_some(),
+            normals: cloud.normals.is_some(),
+        }
+    }
+}
+
+/// Writes a scene cloud to Parquet a piece at a time (row groups of [`ROW_GROUP`] rows), so a
+/// cloud never has to be held whole; the metadata, known only at the end, goes in at
+/// [`Self::finish`] — as `affmap.*` file key-value entries and in the Arrow schema's metadata
+/// (what pyarrow's `read_table(...).schema.metadata` and polars show).
+pub struct CloudWriter {
+    path: std::path::PathBuf,
+    schema: Arc<Schema>,
+    columns: Columns,
+    w: ArrowWriter<File>,
+    rows: u64,
+}
+
+impl CloudWriter {
+    /// Create `path` for a cloud with `columns`.
+    ///
+    /// # Errors
+    /// If the file cannot be created.
+    pub fn create(path: &Path, columns: Columns) -> Result<Self, StageError> {
+        let mut fields = vec![
+            Field::new("x", DataType::Float64, false),
+            Field::new("y", DataType::Float64, false),
+            Field::new("z", DataType::Float64, false),
+            Field::new("frame", DataType::UInt32, false),
+        ];
+        if columns.rgb {
+            for n in ["r", "g", "b"] {
+                fields.push(Field::new(n, DataType::UInt8, false));
+            }
+        }
+        if columns.intensity {
+            fields.push(Field::new("intensity", DataType::Float32, false));
+        }
+        if columns.normals {
+            for n in ["normal_x", "normal_y", "normal_z"] {
+                fields.push(Field::new(n, DataType::Float32, false));
+            }
+        }
+        let schema = Arc::new(Schema::new(fields));
+        // Coordinates are nearly all distinct: dictionary encoding only costs time before the
+        // writer falls back, so it is off; byte-stream-split makes the floats compress well.
+        let mut props = WriterProperties::builder()
+            .set_compression(Compression::ZSTD(ZstdLevel::try_new(1).unwrap_or_default()))
+            .set_dictionary_enabled(false)
+            .set_max_row_group_row_count(Some(ROW_GROUP));
+        for c in [
+            "x",
+            "y",
+            "z",
+            "intensity",
+            "normal_x",
+            "normal_y",
+            "normal_z",
+        ] {
+            props =
+                props.set_column_encoding(c.into(), parquet::basic::Encoding::BYTE_STREAM_SPLIT);
+        }
+        // The Arrow schema (with the metadata) is encoded at the end, by `finish`.
+        let options = ArrowWriterOptions::new()
+            .with_properties(props.build())
+            .with_skip_arrow_metadata(true);
+        let file = File::create(path).map_err(|e| StageError::io("create", path, e))?;
+        let w = ArrowWriter::try_new_with_options(file, schema.clone(), options)
+            .map_err(|e| pq_err(path, e))?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            schema,
+            columns,
+            w,
+            rows: 0,
+        })
+    }
+    /// Append the points of `part` (its metadata is not read; its columns must be the
+    /// writer's).
+    ///
+    /// # Errors
+    /// If `part` carries other columns than the writer's, or on I/O failure.
+    pub fn write(&mut self, part: &SceneCloud) -> Result<(), StageError> {
+        let path = &self.path;
+        if Columns::of(part) != self.columns {
+            return Err(StageError::invalid_input(
+                path,
+                format!(
+                    "a piece of the cloud carries columns {:?}, the file {:?}",
+                    Columns::of(part),
+                    self.columns
+                ),
+            ));
+        }
+        let n = part.len();
+        let mut start = 0;
+        while start < n {
+            let len = (n - start).min(ROW_GROUP);
+            let r = start..start + len;
+            let mut cols: Vec<ArrayRef> = vec![
+                Arc::new(Float64Array::from(part.x[r.clone()].to_vec())),
+                Arc::new(Float64Array::from(part.y[r.clone()].to_vec())),
+                Arc::new(Float64Array::from(part.z[r.clone()].to_vec())),
+                Arc::new(UInt32Array::from(part.frame[r.clone()].to_vec())),
+            ];
+            if let Some(rgb) = &part.rgb {
+                for i in 0..3 {
+                    cols.push(Arc::new(UInt8Array::from(
+                        rgb[r.clone()].iter().map(|c| c[i]).collect::<Vec<_>>(),
+                    )));
+                }
+            }
+            if let Some(v) = &part.intensity {
+                cols.push(Arc::new(Float32Array::from(v[r.clone()].to_vec())));
+            }
+            if let Some(nv) = &part.normals {
+                for i in 0..3 {
+                    cols.push(Arc::new(Float32Array::from(
+                        nv[r.clone()].iter().map(|c| c[i]).collect::<Vec<_>>(),
+                    )));
+                }
+            }
+            let batch =
+                RecordBatch::try_new(self.schema.clone(), cols).map_err(|e| pq_err(path, e))?;
+            self.w.write(&batch).map_err(|e| pq_err(path, e))?;
+            start += len;
+        }
+        self.rows += n as u64;
+        Ok(())
+    }
+    /// Close the file with `metadata` (keys without the `affmap.` prefix); returns the rows
+    /// written.
+    ///
+    /// # Errors
+    /// On I/O failure.
+    pub fn finish(mut self, metadata: &BTreeMap<String, String>) -> Result<u64, StageError> {
+        let prefixed: std::collections::HashMap<String, String> = metadata
+            .iter()
+            .map(|(k, v)| (format!("affmap.{k}"), v.clone()))
+            .collect();
+        let mut sorted: Vec<(&String, &String)> = prefixed.iter().collect();
+        sorted.sort();
+        for (k, v) in sorted {
+            self.w
+                .append_key_value_metadata(KeyValue::new(k.clone(), v.clone()));
+        }
+        let schema = self.schema.as_ref().clone().with_metadata(prefixed);
+        self.w.append_key_value_metadata(KeyValue::new(
+            ARROW_SCHEMA_META_KEY.to_owned(),
+            encode_arrow_schema(&schema),
+        ));
+        self.w.close().map_err(|e| pq_err(&self.path, e))?;
+        Ok(self.rows)
+    }
+}
+
 /// Write `cloud` to `path`.
 ///
 /// # Errors
 /// On I/O failure.
 pub fn write_parquet(path: &Path, cloud: &SceneCloud) -> Result<u64, StageError> {
-    let mut fields = vec![
-        Field::new("x", DataType::Float64, false),
-        Field::new("y", DataType::Float64, false),
-        Field::new("z", DataType::Float64, false),
-        Field::new("frame", DataType::UInt32, false),
-    ];
-    let mut cols: Vec<ArrayRef> = vec![
-        Arc::new(Float64Array::from(cloud.x.clone())),
-        Arc::new(Float64Array::from(cloud.y.clone())),
-        Arc::new(Float64Array::from(cloud.z.clone())),
-        Arc::new(UInt32Array::from(cloud.frame.clone())),
-    ];
-    if let Some(rgb) = &cloud.rgb {
-        for (i, n) in ["r", "g", "b"].iter().enumerate() {
-            fields.push(Field::new(*n, DataType::UInt8, false));
-            cols.push(Arc::new(UInt8Array::from(
-                rgb.iter().map(|c| c[i]).collect::<Vec<_>>(),
-            )));
-        }
-    }
-    if let Some(v) = &cloud.intensity {
-        fields.push(Field::new("intensity", DataType::Float32, false));
-        cols.push(Arc::new(Float32Array::from(v.clone())));
-    }
-    if let Some(nv) = &cloud.normals {
-        for (i, n) in ["normal_x", "normal_y", "normal_z"].iter().enumerate() {
-            fields.push(Field::new(*n, DataType::Float32, false));
-            cols.push(Arc::new(Float32Array::from(
-                nv.iter().map(|c| c[i]).collect::<Vec<_>>(),
-            )));
-        }
-    }
-    let schema = Arc::new(Schema::new(fields));
-    let kv: Vec<KeyValue> = cloud
-        .metadata
-        .iter()
-        .map(|(k, v)| KeyValue::new(format!("affmap.{k}"), v.clone()))
-        .collect();
-    // Coordinates are nearly all distinct: dictionary encoding only costs time before the
-    // writer falls back, so it is off; byte-stream-split makes the floats compress well.
-    let mut props = WriterProperties::builder()
-        .set_compression(Compression::ZSTD(ZstdLevel::try_new(1).unwrap_or_default()))
-        .set_dictionary_enabled(false)
-        .set_max_row_group_row_count(Some(ROW_GROUP));
-    for c in [
-        "x",
-        "y",
-        "z",
-        "intensity",
-        "normal_x",
-        "normal_y",
-        "normal_z",
-    ] {
-        props = props.set_column_encoding(c.into(), parquet::basic::Encoding::BYTE_STREAM_SPLIT);
-    }
-    let props = props.set_key_value_metadata(Some(kv)).build();
-    let file = File::create(path).map_err(|e| StageError::io("create", path, e))?;
-    let mut w =
-        ArrowWriter::try_new(file, schema.clone(), Some(props)).map_err(|e| pq_err(path, e))?;
-    let n = cloud.len();
-    let mut start = 0;
-    while start < n || (n == 0 && start == 0) {
-        let len = (n - start).min(ROW_GROUP);
-        let batch = RecordBatch::try_new(
-            schema.clone(),
-            cols.iter().map(|c| c.slice(start, len)).collect(),
-        )
-        .map_err(|e| pq_err(path, e))?;
-        w.write(&batch).map_err(|e| pq_err(path, e))?;
-        start += len;
-        if n == 0 {
-            break;
-        }
-    }
-    w.close().map_err(|e| pq_err(path, e))?;
-    Ok(n as u64)
+    let mut w = CloudWriter::create(path, Columns::of(cloud))?;
+    w.write(cloud)?;
+    w.finish(&cloud.metadata)
 }
 
 fn col<'a, T: 'static>(
@@ -267,6 +368,25 @@ mod tests {
             metadata: BTreeMap::from([("source".to_owned(), "x.mcap".to_owned())]),
         };
         write_parquet(&p, &cloud).unwrap();
+        assert_eq!(read_parquet(&p).unwrap(), cloud);
+        // The metadata is in the Arrow schema too (what pyarrow and polars show).
+        let b = ParquetRecordBatchReaderBuilder::try_new(File::open(&p).unwrap()).unwrap();
+        assert_eq!(
+            b.schema()
+                .metadata()
+                .get("affmap.source")
+                .map(String::as_str),
+            Some("x.mcap")
+        );
+        // Written a piece at a time, the file reads back as the whole.
+        let mut w = CloudWriter::create(&p, Columns::of(&cloud)).unwrap();
+        for i in 0..2 {
+            let mut one = cloud.clone();
+            one.retain_mask(&[i == 0, i == 1]);
+            w.write(&one).unwrap();
+        }
+        assert!(w.write(&SceneCloud::default()).is_err(), "other columns");
+        assert_eq!(w.finish(&cloud.metadata).unwrap(), 2);
         assert_eq!(read_parquet(&p).unwrap(), cloud);
         let empty = SceneCloud::default();
         write_parquet(&p, &empty).unwrap();

@@ -12,14 +12,22 @@
 //! |---|---|---|---|
 //! | `topics` | `[string]` | `[]` (all) | PointCloud2 topics to read |
 //! | `target_frame` | string | `"map"` | frame the scene cloud is expressed in |
-//! | `assume_target_frame` | bool | `false` | a cloud whose frame has no TF path to the target is taken as already in it (else an error) |
-//! | `tf_tolerance_secs` | float ≥ 0 | `0.05` | how far a stamp may lie outside the TF samples |
+//! | `on_missing_tf` | `"fail"`, `"skip"`, `"identity"` | `"fail"` | a cloud that cannot be registered (its frame has no TF path to the target, or its stamp lies outside the TF samples by more than the tolerance): the scene fails naming it; the cloud is left out (counted and named in the cloud's metadata, `skipped_frames`, and the run summary); or, for a frame with no TF path only, the cloud is taken as already in the target frame (a connected frame whose stamp is out of range still fails: it is not in the target frame) |
+//! | `assume_target_frame` | bool | `false` | the older spelling of `on_missing_tf = "identity"` |
+//! | `tf_tolerance_secs` | float ≥ 0 | `0.05` | how far a stamp may lie outside the TF samples (clamped to the nearest) |
 //! | `crop` | `{ min_m, max_m }` | none | keep points inside this box (target frame) |
 //! | `outliers` | `{ radius_m, min_neighbours }` | none | drop points with fewer neighbours within the radius |
 //! | `max_bad_messages` | int | `0` | undecodable clouds tolerated (each a warning) before the scene fails |
 //!
 //! Input `scan`: the scene's `.mcap`. Output `cloud`: `cloud.parquet`. Errors name the file,
-//! topic and message index.
+//! the topic, the message's index among that topic's messages and its index in the file.
+//!
+//! The recording is read twice — TF, the clouds' headers and layouts first, then the points a
+//! few clouds at a time, registered and written as they come — so memory holds the TF tree and
+//! a batch of clouds, not the recording (outlier removal, which needs every point's
+//! neighbours, holds the registered cloud). A recording cut off before its footer (or inside
+//! its last record) is read as far as it is whole, with a warning and `cut_off` in the
+//! metadata.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -31,10 +39,10 @@ use serde::{Deserialize, Serialize};
 use pipeline::progress::Progress;
 use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
-use crate::cloud::{SceneCloud, write_parquet};
-use crate::mcapio::{ReadError, for_each_message_in};
+use crate::cloud::{CloudWriter, Columns, SceneCloud, write_parquet};
+use crate::mcapio::{ReadError, ReadStats, for_each_message_in};
 use crate::ros::msgs::{POINTCLOUD2, PointCloud2, TFMESSAGE, TfMessage, datatype};
-use crate::ros::tf::TfBuffer;
+use crate::ros::tf::{TfBuffer, TfError, secs};
 
 /// An axis-aligned box, metres.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -66,21 +74,58 @@ pub struct IngestMcapParams {
     /// Frame of the output cloud.
     #[serde(default = "default_target")]
     pub target_frame: String,
-    /// Take unconnected clouds as already in the target frame.
+    /// What to do with a cloud that cannot be registered.
+    #[serde(default)]
+    pub on_missing_tf: OnMissingTf,
+    /// The older spelling of `on_missing_tf = "identity"`.
     #[serde(default)]
     pub assume_target_frame: bool,
     /// TF stamp tolerance, seconds.
     #[serde(default = "default_tol")]
     pub tf_tolerance_secs: f64,
-    /// Crop box.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    /// Crop box (serialised as `null` when unset, so `affmap config show` lists it).
+    #[serde(default)]
     pub crop: Option<CropBox>,
-    /// Outlier removal.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    /// Outlier removal (as `crop`).
+    #[serde(default)]
     pub outliers: Option<OutlierParams>,
     /// Undecodable clouds tolerated.
     #[serde(default)]
     pub max_bad_messages: u64,
+}
+
+/// What ingest does with a cloud it cannot register into the target frame.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum OnMissingTf {
+    /// The scene fails, naming the cloud and what would help.
+    #[default]
+    Fail,
+    /// The cloud is left out, counted and named in the metadata and the run summary.
+    Skip,
+    /// A cloud whose frame has no TF path to the target is taken as already in it.
+    Identity,
+}
+
+impl OnMissingTf {
+    fn name(self) -> &'static str {
+        match self {
+            Self::Fail => "fail",
+            Self::Skip => "skip",
+            Self::Identity => "identity",
+        }
+    }
+}
+
+impl IngestMcapParams {
+    /// The registration policy in force (`assume_target_frame = true` is `identity`).
+    pub fn policy(&self) -> OnMissingTf {
+        if self.assume_target_frame {
+            OnMissingTf::Identity
+        } else {
+            self.on_missing_tf
+        }
+    }
 }
 
 fn default_target() -> String {
@@ -95,6 +140,7 @@ impl Default for IngestMcapParams {
         Self {
             topics: vec![],
             target_frame: default_target(),
+            on_missing_tf: OnMissingTf::Fail,
             assume_target_frame: false,
             tf_tolerance_secs: default_tol(),
             crop: None,
@@ -112,11 +158,23 @@ pub struct IngestMcap {
 
 impl Stage for IngestMcap {
     const KIND: &'static str = "ingest_mcap";
-    const VERSION: u32 = 1;
+    // 2: the cloud's metadata in the Arrow schema too; per-topic message numbers and
+    // `topic_message` in the frames' metadata; skipped frames and cut-off recordings.
+    const VERSION: u32 = 2;
     const MODE: Mode = Mode::PerScene;
     type Params = IngestMcapParams;
 
     fn from_params(p: IngestMcapParams) -> Result<Self, ParamError> {
+        if p.assume_target_frame && p.on_missing_tf == OnMissingTf::Skip {
+            return Err(ParamError::invalid(
+                "assume_target_frame",
+                &p.assume_target_frame,
+                &format!(
+                    "is the older spelling of on_missing_tf = \"identity\", which contradicts on_missing_tf = \"{}\"; set on_missing_tf only",
+                    p.on_missing_tf.name()
+                ),
+            ));
+        }
         if p.target_frame.trim().is_empty() {
             return Err(ParamError::invalid(
                 "target_frame",
@@ -171,13 +229,15 @@ impl Stage for IngestMcap {
         let path = ctx.input("scan")?.path()?.to_path_buf();
         let progress = ctx.progress().clone();
         let mut warnings = Vec::new();
-        let (cloud, report) =
-            ingest_file_with_progress(&path, &self.params, |w| warnings.push(w), &progress)?;
+        let out = ctx.output_dir("cloud")?.join("cloud.parquet");
+        let report = ingest_to_parquet(&path, &self.params, &out, |w| warnings.push(w), &progress)?;
         for w in warnings {
             ctx.warn(w);
         }
-        let out = ctx.output_dir("cloud")?.join("cloud.parquet");
-        let n = write_parquet(&out, &cloud)?;
+        let n = report
+            .get("points")
+            .and_then(serde_json::Value::as_u64)
+            .unwrap_or(0);
         let mut s = RunSummary::default().with_rows("cloud/cloud.parquet", n);
         for (k, v) in report {
             s = s.with_metric(&k, v);
@@ -186,22 +246,24 @@ impl Stage for IngestMcap {
     }
 }
 
-/// A decoded cloud, or why it could not be decoded.
-type DecodeResult<'a> = Result<(PointCloud2<'a>, Decoded), String>;
-
-/// One PointCloud2 message kept for registration.
-struct PendingCloud {
-    topic: String,
-    index: u64,
-    payload: Vec<u8>,
-}
-
+/// Why the callback of a pass over the file stopped it.
 #[derive(Debug, thiserror::Error)]
-#[error("{0}")]
-struct Refused(String);
+enum Refused {
+    /// A message affmap cannot take, said in words.
+    #[error("{0}")]
+    Msg(String),
+    /// Writing the cloud failed.
+    #[error(transparent)]
+    Stage(#[from] StageError),
+}
 
 fn invalid(path: &Path, msg: impl Into<String>) -> StageError {
     StageError::invalid_input(path, msg)
+}
+
+/// Where a message is: its topic, its index among that topic's messages, and the file's.
+fn at(topic: &str, n: u64, index: u64) -> String {
+    format!("topic {topic:?}, message {n} (message {index} of the file)")
 }
 
 /// Points of one cloud in its own frame.
@@ -270,203 +332,433 @@ pub fn count_valid_points(payload: &[u8]) -> Result<usize, String> {
     Ok(decode_points(&pc)?.xyz.len())
 }
 
-/// Decode a PointCloud2's points. Errors are messages (the caller adds file/topic/index).
+/// Decode a PointCloud2's points, its layout checked first.
 fn decode_points(pc: &PointCloud2<'_>) -> Result<Decoded, String> {
-    let step = pc.point_step as usize;
-    let (w, h) = (pc.width as usize, pc.height as usize);
-    let total = w.checked_mul(h).ok_or("width × height overflows")?;
-    if total == 0 {
-        return Ok(Decoded::default());
-    }
-    if step == 0 {
-        return Err("point_step is 0".into());
-    }
-    let row_step = if h == 1 && pc.row_step == 0 {
-        w * step
-    } else {
-        pc.row_step as usize
-    };
-    if row_step < w.saturating_mul(step) {
-        return Err(format!(
-            "row_step {row_step} is smaller than width × point_step = {}",
-            w * step
-        ));
-    }
-    let needed = (h - 1)
-        .checked_mul(row_step)
-        .and_then(|v| v.checked_add(w * step))
-        .ok_or("size overflows")?;
-    if pc.data.len() < needed {
-        return Err(format!(
-            "data holds {} bytes, but {h} rows of {w} points (point_step {step}, row_step {row_step}) need {needed}",
-            pc.data.len()
-        ));
-    }
-    let field = |name: &str| -> Result<Option<FieldReader>, String> {
-        let Some(f) = pc.fields.iter().find(|f| f.name == name) else {
-            return Ok(None);
+    Ok(Layout::of(pc)?.decode(pc))
+}
+
+/// A PointCloud2's layout, checked: everything that can be wrong with a cloud is wrong here,
+/// so a first pass over a file finds every undecodable cloud without decoding any points.
+struct Layout {
+    step: usize,
+    w: usize,
+    h: usize,
+    row_step: usize,
+    total: usize,
+    xyz: Option<[FieldReader; 3]>,
+    colour: Option<FieldReader>,
+    intensity: Option<FieldReader>,
+    normals: Option<[FieldReader; 3]>,
+}
+
+impl Layout {
+    /// Check `pc`'s layout. Errors are messages (the caller adds file/topic/index).
+    fn of(pc: &PointCloud2<'_>) -> Result<Self, String> {
+        let step = pc.point_step as usize;
+        let (w, h) = (pc.width as usize, pc.height as usize);
+        let total = w.checked_mul(h).ok_or("width × height overflows")?;
+        let mut l = Layout {
+            step,
+            w,
+            h,
+            row_step: 0,
+            total,
+            xyz: None,
+            colour: None,
+            intensity: None,
+            normals: None,
         };
-        let size = datatype::size(f.datatype)
-            .ok_or_else(|| format!("field {name:?} has unknown datatype {}", f.datatype))?;
-        if f.offset as usize + size > step {
+        if total == 0 {
+            return Ok(l);
+        }
+        if step == 0 {
+            return Err("point_step is 0".into());
+        }
+        l.row_step = if h == 1 && pc.row_step == 0 {
+            w * step
+        } else {
+            pc.row_step as usize
+        };
+        let row_step = l.row_step;
+        if row_step < w.saturating_mul(step) {
             return Err(format!(
-                "field {name:?} at offset {} (size {size}) overruns point_step {step}",
-                f.offset
+                "row_step {row_step} is smaller than width × point_step = {}",
+                w * step
             ));
         }
-        Ok(Some(FieldReader {
-            offset: f.offset as usize,
-            dt: f.datatype,
-            big: pc.is_bigendian,
-        }))
-    };
-    let names: Vec<&str> = pc.fields.iter().map(|f| f.name.as_str()).collect();
-    let xyz_field = |n: &str| -> Result<FieldReader, String> {
-        let f = field(n)?
-            .ok_or_else(|| format!("cloud has no {n:?} field (fields: {})", names.join(", ")))?;
-        if f.dt != datatype::FLOAT32 && f.dt != datatype::FLOAT64 {
+        let needed = (h - 1)
+            .checked_mul(row_step)
+            .and_then(|v| v.checked_add(w * step))
+            .ok_or("size overflows")?;
+        if pc.data.len() < needed {
             return Err(format!(
-                "field {n:?} has datatype {}; x, y, z must be float32 (7) or float64 (8)",
-                f.dt
+                "data holds {} bytes, but {h} rows of {w} points (point_step {step}, row_step {row_step}) need {needed}",
+                pc.data.len()
             ));
         }
-        Ok(f)
-    };
-    let (fx, fy, fz) = (xyz_field("x")?, xyz_field("y")?, xyz_field("z")?);
-    let colour = match (field("rgb")?, field("rgba")?) {
-        (Some(f), _) | (None, Some(f)) if datatype::size(f.dt) == Some(4) => Some(f),
-        (Some(_), _) | (None, Some(_)) => {
-            return Err("rgb/rgba field must be 4 bytes (float32 or uint32)".into());
-        }
-        (None, None) => None,
-    };
-    let fi = field("intensity")?;
-    let normals = match (field("normal_x")?, field("normal_y")?, field("normal_z")?) {
-        (Some(a), Some(b), Some(c)) => Some((a, b, c)),
-        _ => None,
-    };
-    let mut d = Decoded {
-        rgb: colour.map(|_| Vec::new()),
-        intensity: fi.map(|_| Vec::new()),
-        normals: normals.map(|_| Vec::new()),
-        total: total as u64,
-        ..Decoded::default()
-    };
-    d.xyz.reserve(total);
-    for r in 0..h {
-        let row = &pc.data[r * row_step..r * row_step + w * step];
-        for p in row.chunks_exact(step) {
-            let (x, y, z) = (fx.get(p), fy.get(p), fz.get(p));
-            if !(x.is_finite() && y.is_finite() && z.is_finite())
-                || (x == 0.0 && y == 0.0 && z == 0.0)
-            {
-                continue;
+        let field = |name: &str| -> Result<Option<FieldReader>, String> {
+            let Some(f) = pc.fields.iter().find(|f| f.name == name) else {
+                return Ok(None);
+            };
+            let size = datatype::size(f.datatype)
+                .ok_or_else(|| format!("field {name:?} has unknown datatype {}", f.datatype))?;
+            if f.offset as usize + size > step {
+                return Err(format!(
+                    "field {name:?} at offset {} (size {size}) overruns point_step {step}",
+                    f.offset
+                ));
             }
-            d.xyz.push([x, y, z]);
-            if let (Some(f), Some(v)) = (colour, d.rgb.as_mut()) {
-                let bits = f.bits32(p);
-                v.push([(bits >> 16) as u8, (bits >> 8) as u8, bits as u8]);
+            Ok(Some(FieldReader {
+                offset: f.offset as usize,
+                dt: f.datatype,
+                big: pc.is_bigendian,
+            }))
+        };
+        let names: Vec<&str> = pc.fields.iter().map(|f| f.name.as_str()).collect();
+        let xyz_field = |n: &str| -> Result<FieldReader, String> {
+            let f = field(n)?.ok_or_else(|| {
+                format!("cloud has no {n:?} field (fields: {})", names.join(", "))
+            })?;
+            if f.dt != datatype::FLOAT32 && f.dt != datatype::FLOAT64 {
+                return Err(format!(
+                    "field {n:?} has datatype {}; x, y, z must be float32 (7) or float64 (8)",
+                    f.dt
+                ));
             }
-            if let (Some(f), Some(v)) = (fi, d.intensity.as_mut()) {
-                v.push(f.get(p) as f32);
+            Ok(f)
+        };
+        l.xyz = Some([xyz_field("x")?, xyz_field("y")?, xyz_field("z")?]);
+        l.colour = match (field("rgb")?, field("rgba")?) {
+            (Some(f), _) | (None, Some(f)) if datatype::size(f.dt) == Some(4) => Some(f),
+            (Some(_), _) | (None, Some(_)) => {
+                return Err("rgb/rgba field must be 4 bytes (float32 or uint32)".into());
             }
-            if let (Some((a, b, c)), Some(v)) = (normals, d.normals.as_mut()) {
-                v.push([a.get(p), b.get(p), c.get(p)]);
-            }
+            (None, None) => None,
+        };
+        l.intensity = field("intensity")?;
+        l.normals = match (field("normal_x")?, field("normal_y")?, field("normal_z")?) {
+            (Some(a), Some(b), Some(c)) => Some([a, b, c]),
+            _ => None,
+        };
+        Ok(l)
+    }
+    /// The attribute columns this cloud carries.
+    fn columns(&self) -> Columns {
+        Columns {
+            rgb: self.colour.is_some(),
+            intensity: self.intensity.is_some(),
+            normals: self.normals.is_some(),
         }
     }
-    Ok(d)
+    /// The cloud's valid points (NaN and (0,0,0) no-returns dropped) and their attributes.
+    fn decode(&self, pc: &PointCloud2<'_>) -> Decoded {
+        let Some([fx, fy, fz]) = self.xyz else {
+            return Decoded::default();
+        };
+        let (step, w, row_step) = (self.step, self.w, self.row_step);
+        let mut d = Decoded {
+            rgb: self.colour.map(|_| Vec::new()),
+            intensity: self.intensity.map(|_| Vec::new()),
+            normals: self.normals.map(|_| Vec::new()),
+            total: self.total as u64,
+            ..Decoded::default()
+        };
+        d.xyz.reserve(self.total);
+        for r in 0..self.h {
+            let row = &pc.data[r * row_step..r * row_step + w * step];
+            for p in row.chunks_exact(step) {
+                let (x, y, z) = (fx.get(p), fy.get(p), fz.get(p));
+                if !(x.is_finite() && y.is_finite() && z.is_finite())
+                    || (x == 0.0 && y == 0.0 && z == 0.0)
+                {
+                    continue;
+                }
+                d.xyz.push([x, y, z]);
+                if let (Some(f), Some(v)) = (self.colour, d.rgb.as_mut()) {
+                    let bits = f.bits32(p);
+                    v.push([(bits >> 16) as u8, (bits >> 8) as u8, bits as u8]);
+                }
+                if let (Some(f), Some(v)) = (self.intensity, d.intensity.as_mut()) {
+                    v.push(f.get(p) as f32);
+                }
+                if let (Some([a, b, c]), Some(v)) = (self.normals, d.normals.as_mut()) {
+                    v.push([a.get(p), b.get(p), c.get(p)]);
+                }
+            }
+        }
+        d
+    }
 }
 
-/// Ingest one MCAP file into a scene cloud. `warn` receives partial-failure warnings.
-///
-/// # Errors
-/// Bad input (naming file, topic, message index), or I/O failure.
-pub fn ingest_file(
-    path: &Path,
-    p: &IngestMcapParams,
-    warn: impl FnMut(String),
-) -> Result<(SceneCloud, BTreeMap<String, serde_json::Value>), StageError> {
-    ingest_file_with_progress(path, p, warn, &Progress::hidden())
+/// A PointCloud2 message as the first pass saw it.
+struct Scanned {
+    topic: String,
+    /// Its index among its topic's messages.
+    n: u64,
+    /// Its index in the file.
+    index: u64,
+    /// Its header and layout, or why it cannot be decoded.
+    head: Result<Head, String>,
 }
 
-/// As [`ingest_file`], reporting progress per decoded cloud.
-///
-/// # Errors
-/// As [`ingest_file`].
-pub fn ingest_file_with_progress(
-    path: &Path,
-    p: &IngestMcapParams,
-    warn: impl FnMut(String),
-    progress: &Progress,
-) -> Result<(SceneCloud, BTreeMap<String, serde_json::Value>), StageError> {
-    let file = std::fs::File::open(path).map_err(|e| StageError::io("open", path, e))?;
-    ingest_reader(
-        path,
-        std::io::BufReader::with_capacity(1 << 20, file),
-        p,
-        warn,
-        progress,
+/// What the first pass keeps of a decodable cloud.
+struct Head {
+    frame: String,
+    stamp: i64,
+    columns: Columns,
+}
+
+impl Scanned {
+    fn at(&self) -> String {
+        at(&self.topic, self.n, self.index)
+    }
+}
+
+/// Where the registered points go, a cloud at a time.
+trait Sink {
+    /// Called once, before any points, with the columns every point will carry.
+    fn begin(&mut self, columns: Columns) -> Result<(), StageError>;
+    /// The next registered (and cropped) points.
+    fn write(&mut self, part: SceneCloud) -> Result<(), StageError>;
+}
+
+impl Sink for SceneCloud {
+    fn begin(&mut self, c: Columns) -> Result<(), StageError> {
+        self.rgb = c.rgb.then(Vec::new);
+        self.intensity = c.intensity.then(Vec::new);
+        self.normals = c.normals.then(Vec::new);
+        Ok(())
+    }
+    fn write(&mut self, part: SceneCloud) -> Result<(), StageError> {
+        self.x.extend(part.x);
+        self.y.extend(part.y);
+        self.z.extend(part.z);
+        self.frame.extend(part.frame);
+        if let (Some(v), Some(s)) = (self.rgb.as_mut(), part.rgb) {
+            v.extend(s);
+        }
+        if let (Some(v), Some(s)) = (self.intensity.as_mut(), part.intensity) {
+            v.extend(s);
+        }
+        if let (Some(v), Some(s)) = (self.normals.as_mut(), part.normals) {
+            v.extend(s);
+        }
+        Ok(())
+    }
+}
+
+/// Streams the points into the scene cloud's Parquet file.
+struct FileSink<'p> {
+    path: &'p Path,
+    w: Option<CloudWriter>,
+}
+
+impl Sink for FileSink<'_> {
+    fn begin(&mut self, c: Columns) -> Result<(), StageError> {
+        self.w = Some(CloudWriter::create(self.path, c)?);
+        Ok(())
+    }
+    fn write(&mut self, part: SceneCloud) -> Result<(), StageError> {
+        match &mut self.w {
+            Some(w) => w.write(&part),
+            None => Err(invalid(self.path, "points before the columns were known")),
+        }
+    }
+}
+
+/// What streaming a recording into a sink found.
+struct Streamed {
+    frames_meta: Vec<serde_json::Value>,
+    skipped: Vec<serde_json::Value>,
+    bad: u64,
+    registered: usize,
+    cropped: usize,
+    stats: ReadStats,
+}
+
+impl Streamed {
+    /// The `affmap.*` metadata of the finished cloud and the run-summary metrics.
+    fn finish(
+        &self,
+        path: &Path,
+        p: &IngestMcapParams,
+        outliers: usize,
+        points: usize,
+    ) -> (
+        BTreeMap<String, String>,
+        BTreeMap<String, serde_json::Value>,
+    ) {
+        let source = path
+            .file_name()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let mut summary = serde_json::json!({
+            "source": source,
+            "target_frame": p.target_frame,
+            "frames": self.frames_meta,
+            "registered_points": self.registered,
+            "cropped_points": self.cropped,
+            "outlier_points": outliers,
+            "points": points,
+            "bad_messages": self.bad,
+            "file_bytes": self.stats.file_bytes,
+            "messages": self.stats.messages,
+        });
+        if p.policy() == OnMissingTf::Skip {
+            summary["skipped_frames"] = serde_json::json!(self.skipped);
+        }
+        if let Some(c) = &self.stats.cut_off {
+            summary["cut_off"] = serde_json::json!(c);
+        }
+        let mut meta = BTreeMap::new();
+        meta.insert("cloud".to_owned(), summary.to_string());
+        meta.insert("source".to_owned(), source);
+        meta.insert("frame".to_owned(), p.target_frame.clone());
+        let mut report = BTreeMap::new();
+        report.insert("points".to_owned(), serde_json::json!(points));
+        report.insert(
+            "frames".to_owned(),
+            serde_json::json!(self.frames_meta.len()),
+        );
+        report.insert("cropped_points".to_owned(), serde_json::json!(self.cropped));
+        report.insert("outlier_points".to_owned(), serde_json::json!(outliers));
+        report.insert("bad_messages".to_owned(), serde_json::json!(self.bad));
+        report.insert(
+            "skipped_frames".to_owned(),
+            serde_json::json!(self.skipped.len()),
+        );
+        (meta, report)
+    }
+}
+
+/// Which cloud could not be registered and why.
+fn tf_failure(sc: &Scanned, h: &Head, e: &TfError) -> String {
+    format!(
+        "{} (frame {:?}, stamp {}): {e}",
+        sc.at(),
+        h.frame,
+        secs(h.stamp)
     )
 }
 
-/// As [`ingest_file`], from any reader; `path` only names the source in messages.
-///
-/// # Errors
-/// As [`ingest_file`].
-pub fn ingest_reader(
+/// What would register a cloud that failed with `e`.
+fn tf_help(e: &TfError, p: &IngestMcapParams) -> String {
+    match e {
+        TfError::OutOfRange { .. } => {
+            let gap = e.gap_ns().unwrap_or(0);
+            // The smallest tolerance in whole ms that covers the gap.
+            let need = (gap as f64 / 1e6).ceil() / 1e3;
+            format!(
+                "the nearest TF sample is {} away: raise tf_tolerance_secs (now {}) to at least \
+                 {need} to use it, or set on_missing_tf = \"skip\" to leave such clouds out",
+                secs(gap),
+                p.tf_tolerance_secs
+            )
+        }
+        _ => "set target_frame to a frame of this recording, on_missing_tf = \"skip\" to leave \
+              out the clouds that cannot be registered, or on_missing_tf = \"identity\" if they \
+              are already in the target frame"
+            .to_owned(),
+    }
+}
+
+fn read_failure(path: &Path, e: ReadError<Refused>) -> StageError {
+    match e {
+        ReadError::Io(io) => StageError::io("read", path, io),
+        ReadError::Mcap { .. } => invalid(
+            path,
+            format!("{e}; the file is corrupt (re-copy or re-record it)"),
+        ),
+        ReadError::Callback(Refused::Msg(m)) => invalid(path, m),
+        ReadError::Callback(Refused::Stage(e)) => e,
+    }
+}
+
+/// Clouds decoded at once in the second pass: this many, or fewer once their payloads reach
+/// [`BATCH_BYTES`] — what bounds the memory whatever the recording's length.
+fn batch_clouds() -> usize {
+    rayon::current_num_threads().max(1)
+}
+
+/// Payload bytes of one second-pass batch (at least one cloud).
+const BATCH_BYTES: usize = 64 << 20;
+
+/// Read the recording twice — first its TF, the clouds' headers and layouts (no points), then
+/// each registered cloud's points, a few clouds at a time — and send the registered, cropped
+/// points to `sink` in file order. Memory holds the TF tree, one small record per cloud and
+/// one batch of clouds, never the file's clouds all at once.
+fn stream<R: std::io::Read>(
     path: &Path,
-    reader: impl std::io::Read,
+    open: &dyn Fn() -> std::io::Result<R>,
     p: &IngestMcapParams,
-    mut warn: impl FnMut(String),
+    warn: &mut dyn FnMut(String),
     progress: &Progress,
-) -> Result<(SceneCloud, BTreeMap<String, serde_json::Value>), StageError> {
-    progress.set_message("reading");
+    sink: &mut dyn Sink,
+) -> Result<Streamed, StageError> {
+    let open_failure = |e| StageError::io("open", path, e);
+    progress.set_message("reading TF and headers");
     let mut tf = TfBuffer::new();
-    let mut pending: Vec<PendingCloud> = Vec::new();
+    let mut scanned: Vec<Scanned> = Vec::new();
     let mut topics_seen: BTreeMap<String, (String, String, u64)> = BTreeMap::new();
-    let stats = for_each_message_in(reader, |m| {
+    let wanted = |topic: &str| p.topics.is_empty() || p.topics.iter().any(|t| t == topic);
+    let cdr_only = |topic: &str, n: u64, index: u64, enc: &str| -> Result<(), Refused> {
+        if enc == "cdr" {
+            Ok(())
+        } else {
+            Err(Refused::Msg(format!(
+                "{}: message encoding {enc:?} is not supported; affmap reads ROS 2 CDR (convert \
+                 the recording to ROS 2, e.g. with rosbags-convert)",
+                at(topic, n, index)
+            )))
+        }
+    };
+    // ROS 1 names drop the "/msg/" part: recognise them so the encoding error is precise.
+    let tf_schema = TFMESSAGE.replace("/msg/", "/");
+    let cloud_schema = POINTCLOUD2.replace("/msg/", "/");
+    let stats = for_each_message_in(open().map_err(open_failure)?, |m| {
         let ch = m.channel;
         let e = topics_seen
             .entry(ch.topic.clone())
             .or_insert_with(|| (ch.schema_name.clone(), ch.message_encoding.clone(), 0));
+        let n = e.2;
         e.2 += 1;
-        let wanted = p.topics.is_empty() || p.topics.iter().any(|t| t == &ch.topic);
-        // ROS 1 names drop the "/msg/" part: recognise them so the encoding error is precise.
         let schema = ch.schema_name.replace("/msg/", "/");
-        if schema == TFMESSAGE.replace("/msg/", "/") {
-            if ch.message_encoding != "cdr" {
-                return Err(Refused(format!(
-                    "topic {:?}, message {}: message encoding {:?} is not supported; affmap reads ROS 2 \
-                     CDR (convert the recording to ROS 2, e.g. with rosbags-convert)",
-                    ch.topic, m.index, ch.message_encoding
-                )));
-            }
+        if schema == tf_schema {
+            cdr_only(&ch.topic, n, m.index, &ch.message_encoding)?;
             let msg = TfMessage::decode(m.data).map_err(|e| {
-                Refused(format!("topic {:?}, message {}: cannot decode TFMessage: {e}", ch.topic, m.index))
+                Refused::Msg(format!(
+                    "{}: cannot decode TFMessage: {e}",
+                    at(&ch.topic, n, m.index)
+                ))
             })?;
             let is_static = ch.topic.ends_with("tf_static");
             for t in &msg.transforms {
                 tf.insert(t, is_static)
-                    .map_err(|e| Refused(format!("topic {:?}, message {}: {e}", ch.topic, m.index)))?;
+                    .map_err(|e| Refused::Msg(format!("{}: {e}", at(&ch.topic, n, m.index))))?;
             }
-        } else if schema == POINTCLOUD2.replace("/msg/", "/") && wanted {
-            if ch.message_encoding != "cdr" {
-                return Err(Refused(format!(
-                    "topic {:?}, message {}: message encoding {:?} is not supported; affmap reads ROS 2 \
-                     CDR (convert the recording to ROS 2, e.g. with rosbags-convert)",
-                    ch.topic, m.index, ch.message_encoding
-                )));
-            }
-            pending.push(PendingCloud { topic: ch.topic.clone(), index: m.index, payload: m.data.to_vec() });
+        } else if schema == cloud_schema && wanted(&ch.topic) {
+            cdr_only(&ch.topic, n, m.index, &ch.message_encoding)?;
+            let head = PointCloud2::decode(m.data)
+                .map_err(|e| e.to_string())
+                .and_then(|pc| {
+                    let l = Layout::of(&pc)?;
+                    Ok(Head {
+                        frame: pc.header.frame_id.trim_start_matches('/').to_owned(),
+                        stamp: pc.header.stamp.as_nanos(),
+
+                        columns: l.columns(),
+                    })
+                });
+            scanned.push(Scanned {
+                topic: ch.topic.clone(),
+                n,
+                index: m.index,
+                head,
+            });
         }
         Ok(())
     })
-    .map_err(|e| match e {
-        ReadError::Io(io) => StageError::io("read", path, io),
-        ReadError::Mcap { .. } => invalid(path, format!("{e}; the file is truncated or corrupt (re-copy or re-record it)")),
-        ReadError::Callback(Refused(m)) => invalid(path, m),
-    })?;
+    .map_err(|e| read_failure(path, e))?;
     for t in &p.topics {
         match topics_seen.get(t) {
             None => {
@@ -479,9 +771,7 @@ pub fn ingest_reader(
                     ),
                 ));
             }
-            Some((schema, _, _))
-                if schema.replace("/msg/", "/") != POINTCLOUD2.replace("/msg/", "/") =>
-            {
+            Some((schema, _, _)) if schema.replace("/msg/", "/") != cloud_schema => {
                 return Err(invalid(
                     path,
                     format!("topic {t:?} carries {schema:?}, not {POINTCLOUD2}"),
@@ -490,7 +780,7 @@ pub fn ingest_reader(
             _ => {}
         }
     }
-    if pending.is_empty() {
+    if scanned.is_empty() {
         let list: Vec<String> = topics_seen
             .iter()
             .map(|(t, (s, _, n))| format!("{t} [{s}, {n} msgs]"))
@@ -507,40 +797,26 @@ pub fn ingest_reader(
             ),
         ));
     }
+    if let Some(c) = &stats.cut_off {
+        warn(format!(
+            "{}: {c} (a recording cut off: re-copy it if the copy is what was cut short)",
+            path.display()
+        ));
+    }
 
-    // Decode every cloud in parallel, then register it.
-    progress.set_length(pending.len() as u64, "clouds");
-    progress.set_message("decoding");
+    // Register every cloud (file order), as the policy says for those that cannot be.
+    let policy = p.policy();
     let tol = (p.tf_tolerance_secs * 1e9) as i64;
-    let decoded: Vec<(usize, DecodeResult<'_>)> = pending
-        .par_iter()
-        .enumerate()
-        .map(|(i, pc)| {
-            let r = PointCloud2::decode(&pc.payload)
-                .map_err(|e| e.to_string())
-                .and_then(|m| decode_points(&m).map(|d| (m, d)));
-            progress.inc(1);
-            (i, r)
-        })
-        .collect();
-    let mut cloud = SceneCloud::default();
-    let mut frames_meta = Vec::new();
+    let mut plan: Vec<(usize, Isometry3<f64>)> = Vec::new();
+    let mut skipped = Vec::new();
     let mut bad = 0u64;
     let mut unconnected: BTreeMap<String, u64> = BTreeMap::new();
-    let mut has_rgb = true;
-    let mut has_int = true;
-    let mut has_normals = true;
-    let mut parts: Vec<(usize, Isometry3<f64>, Decoded)> = Vec::new();
-    for (i, r) in decoded {
-        let pc = &pending[i];
-        let (msg, d) = match r {
-            Ok(v) => v,
+    for (k, sc) in scanned.iter().enumerate() {
+        let h = match &sc.head {
+            Ok(h) => h,
             Err(e) => {
                 bad += 1;
-                let m = format!(
-                    "topic {:?}, message {}: cannot decode PointCloud2: {e}",
-                    pc.topic, pc.index
-                );
+                let m = format!("{}: cannot decode PointCloud2: {e}", sc.at());
                 if bad > p.max_bad_messages {
                     return Err(invalid(
                         path,
@@ -551,65 +827,42 @@ pub fn ingest_reader(
                 continue;
             }
         };
-        let frame = msg.header.frame_id.trim_start_matches('/').to_owned();
-        let stamp = msg.header.stamp.as_nanos();
-        let t = match tf.lookup(&p.target_frame, &frame, stamp, tol) {
+        let t = match tf.lookup(&p.target_frame, &h.frame, h.stamp, tol) {
             Ok(t) => t,
-            Err(crate::ros::tf::TfError::NoPath { .. }) if p.assume_target_frame => {
-                *unconnected.entry(frame.clone()).or_default() += 1;
+            Err(TfError::NoPath { .. }) if policy == OnMissingTf::Identity => {
+                *unconnected.entry(h.frame.clone()).or_default() += 1;
                 Isometry3::identity()
+            }
+            Err(e) if policy == OnMissingTf::Skip => {
+                skipped.push(serde_json::json!({
+                    "topic": sc.topic, "topic_message": sc.n, "message_index": sc.index,
+                    "frame_id": h.frame, "stamp_ns": h.stamp, "reason": e.to_string(),
+                }));
+                if skipped.len() == 1 {
+                    warn(format!(
+                        "{}; left out (on_missing_tf = \"skip\")",
+                        tf_failure(sc, h, &e)
+                    ));
+                }
+                continue;
             }
             Err(e) => {
                 return Err(invalid(
                     path,
-                    format!(
-                        "topic {:?}, message {} (frame {frame:?}): {e}; set target_frame to a frame of this \
-                         recording, or assume_target_frame = true if the clouds are already in it",
-                        pc.topic, pc.index
-                    ),
+                    format!("{}; {}", tf_failure(sc, h, &e), tf_help(&e, p)),
                 ));
             }
         };
-        if d.xyz.is_empty() {
-            warn(format!(
-                "topic {:?}, message {}: the cloud has no valid points",
-                pc.topic, pc.index
-            ));
-        }
-        let m = t.to_homogeneous();
-        let rows: Vec<Vec<f64>> = (0..4)
-            .map(|r| (0..4).map(|c| m[(r, c)]).collect())
-            .collect();
-        frames_meta.push(serde_json::json!({
-            "topic": pc.topic, "message_index": pc.index, "frame_id": frame, "stamp_ns": stamp,
-            "points": d.total, "valid_points": d.xyz.len(), "height": msg.height,
-            "target_from_cloud": rows,
-        }));
-        has_rgb &= d.rgb.is_some();
-        has_int &= d.intensity.is_some();
-        has_normals &= d.normals.is_some();
-        parts.push((frames_meta.len() - 1, t, d));
+        plan.push((k, t));
     }
-    for (name, count) in [
-        (
-            "rgb/rgba",
-            parts.iter().filter(|p| p.2.rgb.is_some()).count(),
-        ),
-        (
-            "intensity",
-            parts.iter().filter(|p| p.2.intensity.is_some()).count(),
-        ),
-        (
-            "normals",
-            parts.iter().filter(|p| p.2.normals.is_some()).count(),
-        ),
-    ] {
-        if count > 0 && count < parts.len() {
-            warn(format!(
-                "only {count} of {} clouds carry {name}; the scene cloud omits it (columns must cover every point)",
-                parts.len()
-            ));
-        }
+    if skipped.len() > 1 {
+        warn(format!(
+            "{} of {} clouds could not be registered into {:?} and were left out (on_missing_tf = \
+             \"skip\"; each is named in the cloud's metadata, `skipped_frames`)",
+            skipped.len(),
+            scanned.len(),
+            p.target_frame
+        ));
     }
     for (k, n) in &unconnected {
         warn(format!(
@@ -617,100 +870,283 @@ pub fn ingest_reader(
             p.target_frame
         ));
     }
-    let total: usize = parts.iter().map(|(_, _, d)| d.xyz.len()).sum();
-    cloud.x.reserve(total);
-    cloud.y.reserve(total);
-    cloud.z.reserve(total);
-    cloud.frame.reserve(total);
-    if has_rgb && !parts.is_empty() {
-        cloud.rgb = Some(Vec::with_capacity(total));
+    if plan.is_empty() {
+        return Err(invalid(
+            path,
+            format!(
+                "none of the {} clouds can be used: {} could not be registered into {:?} \
+                 (on_missing_tf = \"skip\"), {bad} could not be decoded",
+                scanned.len(),
+                skipped.len(),
+                p.target_frame
+            ),
+        ));
     }
-    if has_int && !parts.is_empty() {
-        cloud.intensity = Some(Vec::with_capacity(total));
-    }
-    if has_normals && !parts.is_empty() {
-        cloud.normals = Some(Vec::with_capacity(total));
-    }
-    for (fi, t, d) in &parts {
-        let rot = t.rotation.to_rotation_matrix();
-        let tr = t.translation.vector;
-        for p in &d.xyz {
-            let q = rot * Vector3::new(p[0], p[1], p[2]) + tr;
-            cloud.x.push(q.x);
-            cloud.y.push(q.y);
-            cloud.z.push(q.z);
-        }
-        cloud
-            .frame
-            .extend(std::iter::repeat_n(*fi as u32, d.xyz.len()));
-        if let (Some(v), Some(src)) = (cloud.rgb.as_mut(), &d.rgb) {
-            v.extend_from_slice(src);
-        }
-        if let (Some(v), Some(src)) = (cloud.intensity.as_mut(), &d.intensity) {
-            v.extend_from_slice(src);
-        }
-        if let (Some(v), Some(src)) = (cloud.normals.as_mut(), &d.normals) {
-            v.extend(src.iter().map(|n| {
-                let r = rot * Vector3::new(n[0], n[1], n[2]);
-                [r.x as f32, r.y as f32, r.z as f32]
-            }));
+    let heads: Vec<&Head> = plan
+        .iter()
+        .filter_map(|(k, _)| scanned[*k].head.as_ref().ok())
+        .collect();
+    let count = |f: fn(&Columns) -> bool| heads.iter().filter(|h| f(&h.columns)).count();
+    let columns = Columns {
+        rgb: count(|c| c.rgb) == heads.len(),
+        intensity: count(|c| c.intensity) == heads.len(),
+        normals: count(|c| c.normals) == heads.len(),
+    };
+    for (name, n) in [
+        ("rgb/rgba", count(|c| c.rgb)),
+        ("intensity", count(|c| c.intensity)),
+        ("normals", count(|c| c.normals)),
+    ] {
+        if n > 0 && n < heads.len() {
+            warn(format!(
+                "only {n} of {} clouds carry {name}; the scene cloud omits it (columns must cover every point)",
+                heads.len()
+            ));
         }
     }
-    let registered = cloud.len();
-    let mut cropped = 0;
-    if let Some(c) = &p.crop {
-        let keep: Vec<bool> = (0..cloud.len())
-            .map(|i| {
-                let v = [cloud.x[i], cloud.y[i], cloud.z[i]];
-                (0..3).all(|a| v[a] >= c.min_m[a] && v[a] <= c.max_m[a])
+    sink.begin(columns)?;
+
+    // Second pass: decode, register and crop the planned clouds a batch at a time.
+    progress.set_length(plan.len() as u64, "clouds");
+    progress.set_message("registering");
+    let mut out = Streamed {
+        frames_meta: Vec::with_capacity(plan.len()),
+        skipped,
+        bad,
+        registered: 0,
+        cropped: 0,
+        stats,
+    };
+    let mut next = 0usize;
+    let mut batch: Vec<(usize, Vec<u8>)> = Vec::new();
+    let mut batch_bytes = 0usize;
+    let mut flush = |batch: &mut Vec<(usize, Vec<u8>)>,
+                     out: &mut Streamed,
+                     warn: &mut dyn FnMut(String)|
+     -> Result<(), StageError> {
+        let decoded: Vec<Result<(PointCloud2<'_>, Decoded), String>> = batch
+            .par_iter()
+            .map(|(_, payload)| {
+                let r = PointCloud2::decode(payload)
+                    .map_err(|e| e.to_string())
+                    .and_then(|pc| decode_points(&pc).map(|d| (pc, d)));
+                progress.inc(1);
+                r
             })
             .collect();
-        cropped = keep.iter().filter(|k| !**k).count();
-        cloud.retain_mask(&keep);
+        for ((j, _), r) in batch.iter().zip(decoded) {
+            let (k, t) = &plan[*j];
+            let sc = &scanned[*k];
+            let (msg, d) = r.map_err(|e| {
+                invalid(
+                    path,
+                    format!(
+                        "{}: the message changed between the two reads of the file ({e})",
+                        sc.at()
+                    ),
+                )
+            })?;
+            if d.xyz.is_empty() {
+                warn(format!("{}: the cloud has no valid points", sc.at()));
+            }
+            let fi = out.frames_meta.len();
+            let m = t.to_homogeneous();
+            let rows: Vec<Vec<f64>> = (0..4)
+                .map(|r| (0..4).map(|c| m[(r, c)]).collect())
+                .collect();
+            let frame = msg.header.frame_id.trim_start_matches('/');
+            out.frames_meta.push(serde_json::json!({
+                "topic": sc.topic, "topic_message": sc.n, "message_index": sc.index,
+                "frame_id": frame, "stamp_ns": msg.header.stamp.as_nanos(),
+                "points": d.total, "valid_points": d.xyz.len(), "height": msg.height,
+                "target_from_cloud": rows,
+            }));
+            out.registered += d.xyz.len();
+            let part = register(&d, t, fi as u32, columns, p.crop.as_ref());
+            out.cropped += d.xyz.len() - part.len();
+            sink.write(part)?;
+        }
+        batch.clear();
+        Ok(())
+    };
+    let stats2 = for_each_message_in(open().map_err(open_failure)?, |m| {
+        let Some(&(k, _)) = plan.get(next) else {
+            return Ok(());
+        };
+        if m.index != scanned[k].index {
+            return Ok(());
+        }
+        batch_bytes += m.data.len();
+        batch.push((next, m.data.to_vec()));
+        next += 1;
+        if batch.len() >= batch_clouds() || batch_bytes >= BATCH_BYTES {
+            flush(&mut batch, &mut out, &mut *warn)?;
+            batch_bytes = 0;
+        }
+        Ok(())
+    })
+    .map_err(|e| read_failure(path, e))?;
+    flush(&mut batch, &mut out, &mut *warn)?;
+    if next != plan.len() || stats2.messages != out.stats.messages {
+        return Err(invalid(
+            path,
+            format!(
+                "the file changed while it was read: the second read found {next} of the {} \
+                 clouds and {} of {} messages",
+                plan.len(),
+                stats2.messages,
+                out.stats.messages
+            ),
+        ));
     }
+    Ok(out)
+}
+
+/// One cloud's points in the target frame (`t` applied), inside the crop box, as frame `fi`
+/// with the scene's `columns`.
+fn register(
+    d: &Decoded,
+    t: &Isometry3<f64>,
+    fi: u32,
+    columns: Columns,
+    crop: Option<&CropBox>,
+) -> SceneCloud {
+    let rot = t.rotation.to_rotation_matrix();
+    let tr = t.translation.vector;
+    let mut c = SceneCloud {
+        rgb: columns.rgb.then(Vec::new),
+        intensity: columns.intensity.then(Vec::new),
+        normals: columns.normals.then(Vec::new),
+        ..SceneCloud::default()
+    };
+    for (i, p) in d.xyz.iter().enumerate() {
+        let q = rot * Vector3::new(p[0], p[1], p[2]) + tr;
+        if let Some(b) = crop
+            && !(0..3).all(|a| q[a] >= b.min_m[a] && q[a] <= b.max_m[a])
+        {
+            continue;
+        }
+        c.x.push(q.x);
+        c.y.push(q.y);
+        c.z.push(q.z);
+        c.frame.push(fi);
+        if let (Some(v), Some(src)) = (c.rgb.as_mut(), &d.rgb) {
+            v.push(src[i]);
+        }
+        if let (Some(v), Some(src)) = (c.intensity.as_mut(), &d.intensity) {
+            v.push(src[i]);
+        }
+        if let (Some(v), Some(src)) = (c.normals.as_mut(), &d.normals) {
+            let r = rot * Vector3::new(src[i][0], src[i][1], src[i][2]);
+            v.push([r.x as f32, r.y as f32, r.z as f32]);
+        }
+    }
+    c
+}
+
+/// Ingest one MCAP file into a scene cloud in memory. `warn` receives partial-failure
+/// warnings.
+///
+/// # Errors
+/// Bad input (naming file, topic, message index), or I/O failure.
+pub fn ingest_file(
+    path: &Path,
+    p: &IngestMcapParams,
+    warn: impl FnMut(String),
+) -> Result<(SceneCloud, BTreeMap<String, serde_json::Value>), StageError> {
+    ingest_file_with_progress(path, p, warn, &Progress::hidden())
+}
+
+fn open_file(path: &Path) -> std::io::Result<std::io::BufReader<std::fs::File>> {
+    std::fs::File::open(path).map(|f| std::io::BufReader::with_capacity(1 << 20, f))
+}
+
+/// As [`ingest_file`], reporting progress per decoded cloud.
+///
+/// # Errors
+/// As [`ingest_file`].
+pub fn ingest_file_with_progress(
+    path: &Path,
+    p: &IngestMcapParams,
+    warn: impl FnMut(String),
+    progress: &Progress,
+) -> Result<(SceneCloud, BTreeMap<String, serde_json::Value>), StageError> {
+    ingest_reader(path, || open_file(path), p, warn, progress)
+}
+
+/// As [`ingest_file`], from any source that `open` opens afresh for each of the two reads;
+/// `path` only names the source in messages.
+///
+/// # Errors
+/// As [`ingest_file`].
+pub fn ingest_reader<R: std::io::Read>(
+    path: &Path,
+    open: impl Fn() -> std::io::Result<R>,
+    p: &IngestMcapParams,
+    mut warn: impl FnMut(String),
+    progress: &Progress,
+) -> Result<(SceneCloud, BTreeMap<String, serde_json::Value>), StageError> {
+    let mut cloud = SceneCloud::default();
+    let s = stream(path, &open, p, &mut warn, progress, &mut cloud)?;
     let mut outliers = 0;
     if let Some(o) = &p.outliers {
         let keep = radius_filter(&cloud, o.radius_m, o.min_neighbours);
         outliers = keep.iter().filter(|k| !**k).count();
         cloud.retain_mask(&keep);
     }
-    if cloud.is_empty() {
+    empty_check(path, &s, outliers, cloud.len())?;
+    let (meta, report) = s.finish(path, p, outliers, cloud.len());
+    cloud.metadata = meta;
+    Ok((cloud, report))
+}
+
+/// Ingest `path` into the scene cloud file `out`. Without outlier removal the points stream
+/// from the recording to the file (bounded memory, see [`stream`]); outlier removal needs
+/// every point's neighbours, so with it the cloud is held in memory.
+///
+/// # Errors
+/// As [`ingest_file`].
+pub fn ingest_to_parquet(
+    path: &Path,
+    p: &IngestMcapParams,
+    out: &Path,
+    mut warn: impl FnMut(String),
+    progress: &Progress,
+) -> Result<BTreeMap<String, serde_json::Value>, StageError> {
+    if p.outliers.is_some() {
+        let (cloud, report) = ingest_file_with_progress(path, p, warn, progress)?;
+        write_parquet(out, &cloud)?;
+        return Ok(report);
+    }
+    let mut sink = FileSink { path: out, w: None };
+    let s = stream(path, &|| open_file(path), p, &mut warn, progress, &mut sink)?;
+    let points = s.registered - s.cropped;
+    empty_check(path, &s, 0, points)?;
+    let (meta, report) = s.finish(path, p, 0, points);
+    match sink.w {
+        Some(w) => w.finish(&meta)?,
+        None => return Err(invalid(path, "no cloud was written")),
+    };
+    Ok(report)
+}
+
+fn empty_check(
+    path: &Path,
+    s: &Streamed,
+    outliers: usize,
+    points: usize,
+) -> Result<(), StageError> {
+    if points == 0 {
         return Err(invalid(
             path,
             format!(
-                "the scan is empty: {registered} points registered, {cropped} cropped away, {outliers} \
-                 removed as outliers; check the crop box and topics"
+                "the scan is empty: {} points registered, {} cropped away, {outliers} \
+                 removed as outliers; check the crop box and topics",
+                s.registered, s.cropped
             ),
         ));
     }
-    let source = path
-        .file_name()
-        .map(|s| s.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let summary = serde_json::json!({
-        "source": source,
-        "target_frame": p.target_frame,
-        "frames": frames_meta,
-        "registered_points": registered,
-        "cropped_points": cropped,
-        "outlier_points": outliers,
-        "points": cloud.len(),
-        "bad_messages": bad,
-        "file_bytes": stats.file_bytes,
-        "messages": stats.messages,
-    });
-    cloud.metadata.insert("cloud".into(), summary.to_string());
-    cloud.metadata.insert("source".into(), source);
-    cloud
-        .metadata
-        .insert("frame".into(), p.target_frame.clone());
-    let mut report = BTreeMap::new();
-    report.insert("points".to_owned(), serde_json::json!(cloud.len()));
-    report.insert("frames".to_owned(), serde_json::json!(parts.len()));
-    report.insert("cropped_points".to_owned(), serde_json::json!(cropped));
-    report.insert("outlier_points".to_owned(), serde_json::json!(outliers));
-    report.insert("bad_messages".to_owned(), serde_json::json!(bad));
-    Ok((cloud, report))
+    Ok(())
 }
 
 /// Keep points with at least `min_n` other points within `r` (a hash grid of cell `r`).

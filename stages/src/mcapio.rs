@@ -56,6 +56,9 @@ pub struct ReadStats {
     pub messages: u64,
     /// Chunks seen.
     pub chunks: u64,
+    /// The file ended inside a record or before its footer (a recording cut off): every
+    /// complete record before that point was read, and this says where it stopped.
+    pub cut_off: Option<String>,
 }
 
 /// Why a file could not be read.
@@ -79,7 +82,9 @@ pub enum ReadError<E: std::error::Error + 'static> {
     Callback(E),
 }
 
-/// Stream every message of `path` to `f`, in file order.
+/// Stream every message of `path` to `f`, in file order. A file that ends early (no footer,
+/// or a last record cut short) is read up to its last complete record and reported in
+/// [`ReadStats::cut_off`], not refused.
 ///
 /// # Errors
 /// I/O failure, invalid MCAP, or the callback's own error.
@@ -321,7 +326,31 @@ where
         topic: topic.clone(),
     };
     while let Some(event) = reader.next_event() {
-        let event = event.map_err(|e| bad(e.to_string(), &st.stats, &st.last_topic))?;
+        let event = match event {
+            // A recording cut off (the recorder killed, a disk full, a copy stopped): what
+            // came before is whole — every chunk read was complete and its CRC checked — so
+            // it is kept, as `mcap recover` does; the caller says so.
+            // (Past 8 bytes the magic was checked: a wrong one is `BadMagic`.)
+            Err(mcap::McapError::UnexpectedEof) if st.stats.file_bytes >= 8 => {
+                st.stats.cut_off = Some(format!(
+                    "the file ends after {} bytes, inside a record or before its footer; the {} \
+                     messages of its complete records were read",
+                    st.stats.file_bytes, st.stats.messages
+                ));
+                break;
+            }
+            Err(mcap::McapError::UnexpectedEof) => {
+                return Err(bad(
+                    format!(
+                        "the file is {} bytes, shorter than the MCAP magic",
+                        st.stats.file_bytes
+                    ),
+                    &st.stats,
+                    &st.last_topic,
+                ));
+            }
+            e => e.map_err(|e| bad(e.to_string(), &st.stats, &st.last_topic))?,
+        };
         match event {
             LinearReadEvent::ReadRequest(n) => {
                 let buf = reader.insert(n.clamp(1 << 16, 1 << 24));

@@ -272,14 +272,29 @@ fn named_topics_must_exist_and_be_clouds() {
 }
 
 #[test]
-fn truncated_and_corrupt_files_fail_cleanly() {
+fn cut_files_are_read_as_far_as_they_are_whole_and_corrupt_ones_fail_cleanly() {
     let src =
         std::fs::read(external().join("derived/pcl_grabber_seq3_tfchain_ps16_lz4.mcap")).unwrap();
+    let (whole, _) = ingest_file(
+        &external().join("derived/pcl_grabber_seq3_tfchain_ps16_lz4.mcap"),
+        &IngestMcapParams::default(),
+        |_| {},
+    )
+    .unwrap();
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("cut.mcap");
+    for cut in [0, 7] {
+        std::fs::write(&p, &src[..cut]).unwrap();
+        let err = ingest_file(&p, &IngestMcapParams::default(), |_| {})
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("cut.mcap"), "cut {cut}: {err}");
+        assert!(
+            err.contains("shorter than the MCAP magic"),
+            "cut {cut}: {err}"
+        );
+    }
     for cut in [
-        0,
-        7,
         8,
         100,
         src.len() / 3,
@@ -288,15 +303,32 @@ fn truncated_and_corrupt_files_fail_cleanly() {
         src.len() - 1,
     ] {
         std::fs::write(&p, &src[..cut]).unwrap();
-        let err = ingest_file(&p, &IngestMcapParams::default(), |_| {})
-            .unwrap_err()
-            .to_string();
-        assert!(err.contains("cut.mcap"), "cut {cut}: {err}");
-        assert!(
-            err.contains("invalid MCAP") || err.contains("no sensor_msgs"),
-            "cut {cut}: {err}"
-        );
+        let mut warnings = Vec::new();
+        match ingest_file(&p, &IngestMcapParams::default(), |w| warnings.push(w)) {
+            // What was read is the whole file's first frames.
+            Ok((c, _)) => {
+                assert_eq!(c.x, whole.x[..c.len()], "cut {cut}");
+                assert!(
+                    warnings.iter().any(|w| w.contains("before its footer")),
+                    "cut {cut}: {warnings:?}"
+                );
+            }
+            Err(e) => {
+                let err = e.to_string();
+                assert!(err.contains("cut.mcap"), "cut {cut}: {err}");
+                assert!(err.contains("no sensor_msgs"), "cut {cut}: {err}");
+            }
+        }
     }
+    // Cut in the summary: every frame is there.
+    std::fs::write(&p, &src[..src.len() - 1]).unwrap();
+    assert_eq!(
+        ingest_file(&p, &IngestMcapParams::default(), |_| {})
+            .unwrap()
+            .0
+            .len(),
+        whole.len()
+    );
     // Flip bytes inside the first chunk: the chunk CRC (or decompression) catches it.
     let mut bad = src.clone();
     for b in &mut bad[2000..2010] {

@@ -1,8 +1,9 @@
 """Read affmap Parquet outputs with pandas, polars and DuckDB and check they agree.
 
 Usage: check_parquet.py EXPECT.json
-EXPECT.json maps a Parquet path to {"rows": N, "columns": [...]}. Exits non-zero, naming the
-file and the reader, on any disagreement.
+EXPECT.json maps a Parquet path to {"rows": N, "columns": [...]}, optionally with
+"schema_metadata": [keys] that pyarrow's read_table(...).schema.metadata must hold. Exits
+non-zero, naming the file and the reader, on any disagreement.
 """
 import json
 import sys
@@ -10,6 +11,7 @@ import sys
 import duckdb
 import pandas as pd
 import polars as pl
+import pyarrow.parquet as pq
 
 
 def main() -> int:
@@ -23,6 +25,11 @@ def main() -> int:
         for reader, n, c in (("pandas", len(pdf), list(pdf.columns)), ("polars", plf.height, plf.columns), ("duckdb", rows, cols)):
             if n != want["rows"] or c != want["columns"]:
                 print(f"{path}: {reader} reads {n} rows, columns {c}; expected {want}")
+                return 1
+        meta = pq.read_table(path).schema.metadata or {}
+        for k in want.get("schema_metadata", []):
+            if k.encode() not in meta:
+                print(f"{path}: pyarrow's schema metadata has no {k!r} (keys: {sorted(meta)})")
                 return 1
         # List columns (the features' sparse normals): the same number of elements and the
         # same sum of values in every reader.

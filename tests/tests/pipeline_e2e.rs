@@ -93,10 +93,14 @@ fn ci_tiny_runs_caches_and_its_parquet_is_readable() {
     assert!(elements > 0);
     shard_expect["list_elements"] =
         serde_json::json!({"normal_index": elements, "normal_value": elements});
+    // The cloud's metadata is in the Arrow schema, where pyarrow and pandas look.
+    let mut cloud_expect = rows(&cloud);
+    cloud_expect["schema_metadata"] =
+        serde_json::json!(["affmap.cloud", "affmap.source", "affmap.frame"]);
     let expect = serde_json::json!({
         labels.to_str().unwrap(): rows(&labels),
         objects.to_str().unwrap(): rows(&objects),
-        cloud.to_str().unwrap(): rows(&cloud),
+        cloud.to_str().unwrap(): cloud_expect,
         shard.to_str().unwrap(): shard_expect,
     });
     assert_eq!(
@@ -156,6 +160,13 @@ fn every_shipped_config_resolves() {
         let f = dir.join(n);
         let out = affmap(ws.path(), &["config", "show", f.to_str().unwrap()]);
         assert!(out.status.success(), "{n}: {}", text(&out.stderr));
+        // Every param is shown: the ones with no default value are listed as unset.
+        let shown = text(&out.stdout);
+        assert!(
+            shown.contains("#   clouds: crop, outliers"),
+            "{n}: the ingest stage's optional params are not listed:\n{shown}"
+        );
+        assert!(shown.contains("on_missing_tf = \"fail\""), "{n}:\n{shown}");
     }
 }
 

@@ -273,6 +273,9 @@ pub struct PipelineSpec {
     pub stages: Vec<StageSpec>,
     /// The file with overrides applied and every stage's params completed with defaults.
     pub resolved: toml::Table,
+    /// Per stage, the optional params left unset (dotted names): TOML has no "none", so
+    /// `resolved` cannot show them and `affmap config show` lists them beside it.
+    pub unset: BTreeMap<String, Vec<String>>,
 }
 
 impl PipelineSpec {
@@ -663,6 +666,7 @@ pub fn load_str(
     // Build every stage's typed params.
     let mut built: Vec<crate::graph::Built<'_>> = Vec::new();
     let mut resolved = table;
+    let mut unset: BTreeMap<String, Vec<String>> = BTreeMap::new();
     for (sname, st) in &raw.stages {
         if sname == "dataset" {
             ctx.err(
@@ -703,11 +707,17 @@ pub fn load_str(
             .unwrap_or_else(|| toml::Value::Table(toml::Table::new()));
         match entry.build(params) {
             Ok((stage, json)) => {
+                let mut shown = json.clone();
+                let mut none = Vec::new();
+                strip_nulls(&mut shown, "", &mut none);
+                if !none.is_empty() {
+                    unset.insert(sname.clone(), none);
+                }
                 if let Some(t) = resolved
                     .get_mut("stages")
                     .and_then(|s| s.get_mut(sname.as_str()))
                     .and_then(toml::Value::as_table_mut)
-                    && let Ok(v) = toml::Value::try_from(&json)
+                    && let Ok(v) = toml::Value::try_from(&shown)
                 {
                     t.insert("params".into(), v);
                 }
@@ -756,8 +766,27 @@ pub fn load_str(
         labels,
         stages,
         resolved,
+        unset,
     };
     ctx.into_result(spec)
+}
+
+/// Remove the `null`s (unset optional params) from `v`'s objects, recording their dotted
+/// names under `prefix` in `out`.
+fn strip_nulls(v: &mut serde_json::Value, prefix: &str, out: &mut Vec<String>) {
+    if let serde_json::Value::Object(m) = v {
+        m.retain(|k, x| {
+            if x.is_null() {
+                out.push(format!("{prefix}{k}"));
+                false
+            } else {
+                true
+            }
+        });
+        for (k, x) in m.iter_mut() {
+            strip_nulls(x, &format!("{prefix}{k}."), out);
+        }
+    }
 }
 
 /// Export destinations that could touch a user's files are config errors (see

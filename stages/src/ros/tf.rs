@@ -49,7 +49,8 @@ pub enum TfError {
     },
     /// The stamp lies outside the recorded samples of a dynamic transform.
     #[error(
-        "no TF for {parent:?} -> {child:?} at t = {stamp_ns} ns: samples cover {first_ns}..{last_ns} ns"
+        "no TF for {parent:?} -> {child:?} at t = {}: its samples cover {} to {}",
+        secs(*stamp_ns), secs(*first_ns), secs(*last_ns)
     )]
     OutOfRange {
         /// Parent.
@@ -63,6 +64,33 @@ pub enum TfError {
         /// Last sample.
         last_ns: i64,
     },
+}
+
+impl TfError {
+    /// For a stamp outside the samples: how far it is from the nearest one, ns.
+    pub fn gap_ns(&self) -> Option<i64> {
+        match self {
+            Self::OutOfRange {
+                stamp_ns,
+                first_ns,
+                last_ns,
+                ..
+            } => Some(if stamp_ns < first_ns {
+                first_ns - stamp_ns
+            } else {
+                stamp_ns - last_ns
+            }),
+            _ => None,
+        }
+    }
+}
+
+/// A stamp in ns as seconds with every digit (`1712345678.000000123 s`): an f64 would round
+/// an epoch stamp to a quarter of a microsecond.
+pub fn secs(ns: i64) -> String {
+    let sign = if ns < 0 { "-" } else { "" };
+    let a = ns.unsigned_abs();
+    format!("{sign}{}.{:09} s", a / 1_000_000_000, a % 1_000_000_000)
 }
 
 #[derive(Debug, Clone, Default)]
@@ -287,10 +315,15 @@ mod tests {
         // The inverse direction.
         let inv = b.lookup("cam", "map", 500, 0).unwrap();
         assert!((inv * m).translation.vector.norm() < 1e-12);
-        assert!(matches!(
-            b.lookup("map", "cam", 2_000, 0),
-            Err(TfError::OutOfRange { .. })
-        ));
+        let e = b.lookup("map", "cam", 2_000, 0).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "no TF for \"map\" -> \"base_link\" at t = 0.000002000 s: its samples cover \
+             0.000000000 s to 0.000001000 s"
+        );
+        assert_eq!(e.gap_ns(), Some(1_000));
+        assert_eq!(secs(1_712_345_678_000_000_123), "1712345678.000000123 s");
+        assert_eq!(secs(-1_500_000_000), "-1.500000000 s");
         assert!(b.lookup("map", "cam", 1_050, 100).is_ok());
         assert!(matches!(
             b.lookup("map", "lidar", 0, 0),

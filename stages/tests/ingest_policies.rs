@@ -367,18 +367,20 @@ fn the_streamed_file_is_the_in_memory_cloud() {
     let d = tempfile::tempdir().unwrap();
     let p = recording(d.path());
     let par = params(OnMissingTf::Skip);
-    let (mem, report) = ingest_file(&p, &par, |_| {}).unwrap();
     let out = d.path().join("cloud.parquet");
-    let r2 = ingest_to_parquet(
-        &p,
-        &par,
-        &out,
-        |_| {},
-        &pipeline::progress::Progress::hidden(),
-    )
-    .unwrap();
-    assert_eq!(read_parquet(&out).unwrap(), mem);
-    assert_eq!(report, r2);
+    // What the stage writes, read back, with its run summary.
+    let streamed = |src: &Path, par: &IngestMcapParams| {
+        let r = ingest_to_parquet(
+            src,
+            par,
+            &out,
+            |_| {},
+            &pipeline::progress::Progress::hidden(),
+        )
+        .unwrap();
+        (read_parquet(&out).unwrap(), r)
+    };
+    assert_eq!(streamed(&p, &par), ingest_file(&p, &par, |_| {}).unwrap());
     // With a crop box too, over the shared recordings' multi-frame files.
     let ext = Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("../../shared/external/mcap/derived/office1_frames6_tfchain_ps32_zstd.mcap");
@@ -395,14 +397,6 @@ fn the_streamed_file_is_the_in_memory_cloud() {
         ..IngestMcapParams::default()
     };
     let (mem, report) = ingest_file(&ext, &par, |_| {}).unwrap();
-    ingest_to_parquet(
-        &ext,
-        &par,
-        &out,
-        |_| {},
-        &pipeline::progress::Progress::hidden(),
-    )
-    .unwrap();
-    assert_eq!(read_parquet(&out).unwrap(), mem);
+    assert_eq!(streamed(&ext, &par), (mem, report.clone()));
     assert!(report["cropped_points"].as_u64().unwrap() > 0);
 }

@@ -168,7 +168,7 @@ impl Stage for IngestMcap {
         if p.assume_target_frame && p.on_missing_tf == OnMissingTf::Skip {
             return Err(ParamError::invalid(
                 "assume_target_frame",
-                &p.assume_target_frame,
+                p.assume_target_frame,
                 &format!(
                     "is the older spelling of on_missing_tf = \"identity\", which contradicts on_missing_tf = \"{}\"; set on_missing_tf only",
                     p.on_missing_tf.name()

@@ -831,6 +831,13 @@ enum CandModel {
     Boosted(Boosted),
 }
 
+/// The Gaussian model's scores of `rows`.
+fn gaussian_scores(g: &GaussianModel, m: &Matrix, rows: &[u32]) -> Vec<f64> {
+    rows.par_iter()
+        .map(|&i| m.with_row(i as usize, |r| g.score(r)))
+        .collect()
+}
+
 /// A trained candidate.
 struct Cand {
     hyper: BTreeMap<String, f64>,
@@ -846,10 +853,7 @@ impl Cand {
     fn scores(&self, m: &Matrix, rows: &[u32], st: &Standardiser) -> Vec<f64> {
         match &self.model {
             CandModel::Linear(w) => RawLinear::from_standardised(w, st).scores(m, rows),
-            CandModel::Gaussian(g) => rows
-                .par_iter()
-                .map(|&i| m.with_row(i as usize, |r| g.score(r)))
-                .collect(),
+            CandModel::Gaussian(g) => gaussian_scores(g, m, rows),
             CandModel::Boosted(b) => b.scores(m, rows),
         }
     }
@@ -935,12 +939,11 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
     let rule = p.threshold.unwrap_or(p.method.default_threshold());
     let yv = f.labels(f.validation);
     let cands = train_candidates(p, f)?;
-    let scores: Vec<Vec<f64>> = cands
-        .iter()
-        .map(|c| c.scores(&f.ex.m, f.validation, f.st))
-        .collect();
     let hypers: Vec<BTreeMap<String, f64>> = cands.iter().map(|c| c.hyper.clone()).collect();
-    let (best, mut candidates) = select(&scores, &yv, &hypers)?;
+    let (best, mut candidates, primary_scores) =
+        select(cands.len(), &yv, &hypers, rule.index(), |k| {
+            cands[k].scores(&f.ex.m, f.validation, f.st)
+        })?;
     for (cd, c) in candidates.iter_mut().zip(&cands) {
         cd.train_time_s = c.secs;
         cd.solver_iterations = c.iterations;
@@ -975,7 +978,7 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
         iterates,
         converged: cands.iter().all(|c| c.converged),
         standardiser: f.st.clone(),
-        validation_scores: (scores[primary_k].clone(), yv),
+        validation_scores: (primary_scores, yv),
         refits: vec![],
     })
 }
@@ -1031,16 +1034,19 @@ pub fn fit_rotated(
 ) -> Result<Trained, String> {
     let rule = p.threshold.unwrap_or(p.method.default_threshold());
     let m = &f.ex.m;
-    // Each rotation: train every candidate on the other groups, score this one.
-    let mut pooled: Vec<Vec<f64>> = Vec::new();
-    let mut yv: Vec<bool> = Vec::new();
+    // Each rotation: train every candidate on the other groups (its models are kept, to score
+    // this group when the candidate is selected on: one candidate's scores in memory at a time).
+    let mut ys: Vec<Vec<bool>> = Vec::new();
     let mut fits: Vec<Vec<RotationFit>> = Vec::new();
+    // Per candidate and rotation: solver iterations, convergence, the S-SVM's status.
+    let mut solved: Vec<Vec<(u32, bool, Option<SsvmStatus>)>> = Vec::new();
     let mut secs: Vec<f64> = Vec::new();
     let mut keys: Vec<BTreeMap<String, f64>> = Vec::new();
     // Per candidate, each rotation's raw-space linear model (linear methods) or ensemble
     // (boosting).
     let mut raws: Vec<Vec<RawLinear>> = Vec::new();
     let mut ensembles: Vec<Vec<Boosted>> = Vec::new();
+    let mut gaussians: Vec<Vec<GaussianModel>> = Vec::new();
     // Rotation 1's S-SVM iterates per candidate, its standardisation and validation rows.
     let mut first: Vec<Vec<Iterate>> = Vec::new();
     let mut first_st: Option<Standardiser> = None;
@@ -1064,42 +1070,61 @@ pub fn fit_rotated(
         let cands = train_candidates(p, &rf)?;
         if g == 0 {
             keys = cands.iter().map(Cand::grid_key).collect();
-            pooled = vec![Vec::new(); cands.len()];
             fits = vec![Vec::new(); cands.len()];
+            solved = vec![Vec::new(); cands.len()];
             secs = vec![0.0; cands.len()];
             raws = vec![Vec::new(); cands.len()];
             ensembles = vec![Vec::new(); cands.len()];
+            gaussians = vec![Vec::new(); cands.len()];
         }
         if cands.len() != keys.len() {
             return Err("the candidate grid changed between rotations".into());
         }
-        let y = rf.labels(val);
         for (k, c) in cands.into_iter().enumerate() {
-            let s = c.scores(m, val, &st);
-            fits[k].push(RotationFit {
-                validation_zero: prf_at(&s, &y, 0.0),
-                validation_tuned: best_f1_threshold(&s, &y).1,
-                solver_iterations: c.iterations,
-                converged: c.converged,
-                ssvm: c.ssvm.as_ref().map(|x| x.0),
-            });
+            solved[k].push((c.iterations, c.converged, c.ssvm.as_ref().map(|x| x.0)));
             secs[k] += c.secs;
-            pooled[k].extend(s);
             if g == 0 {
                 first.push(c.ssvm.map(|x| x.1).unwrap_or_default());
             }
+            // Each is what `Cand::scores` scores with (the same bits).
             match c.model {
                 CandModel::Linear(w) => raws[k].push(RawLinear::from_standardised(&w, &st)),
                 CandModel::Boosted(b) => ensembles[k].push(b),
-                CandModel::Gaussian(_) => {}
+                CandModel::Gaussian(gm) => gaussians[k].push(gm),
             }
         }
+        ys.push(rf.labels(val));
         if g == 0 {
             first_st = Some(st);
         }
-        yv.extend(y);
     }
-    let (best, mut candidates) = select(&pooled, &yv, &keys)?;
+    let yv: Vec<bool> = ys.concat();
+    // Candidate k's scores on every group, pooled in group order; each group's own P/R/F1
+    // recorded on the way.
+    let (best, mut candidates, primary_scores) =
+        select(keys.len(), &yv, &keys, rule.index(), |k| {
+            let mut pooled = Vec::with_capacity(yv.len());
+            for (g, y) in ys.iter().enumerate() {
+                let val = &groups[g];
+                let s = if let Some(r) = raws[k].get(g) {
+                    r.scores(m, val)
+                } else if let Some(b) = ensembles[k].get(g) {
+                    b.scores(m, val)
+                } else {
+                    gaussian_scores(&gaussians[k][g], m, val)
+                };
+                let (iterations, converged, ssvm) = solved[k][g];
+                fits[k].push(RotationFit {
+                    validation_zero: prf_at(&s, y, 0.0),
+                    validation_tuned: best_f1_threshold(&s, y).1,
+                    solver_iterations: iterations,
+                    converged,
+                    ssvm,
+                });
+                pooled.extend(s);
+            }
+            pooled
+        })?;
     for (k, cd) in candidates.iter_mut().enumerate() {
         cd.train_time_s = secs[k];
         cd.solver_iterations = fits[k].iter().map(|r| r.solver_iterations).sum();
@@ -1174,7 +1199,7 @@ pub fn fit_rotated(
         trace,
         iterates,
         standardiser: f.st.clone(),
-        validation_scores: (std::mem::take(&mut pooled[primary_k]), yv),
+        validation_scores: (primary_scores, yv),
         refits,
     })
 }
@@ -1207,21 +1232,34 @@ type BestPerRule = [(usize, f64, Prf); 2];
 
 /// Validation results of every candidate from its scores on the validation rows, and the best
 /// candidate under each threshold rule (ties: first in grid order): (index, threshold, P/R/F1)
-/// for [`ThresholdRule::BOTH`]. The candidates' training fields are left for the caller.
+/// for [`ThresholdRule::BOTH`], with the scores of the best under rule `keep` (what
+/// calibration reads). The scores of candidate k come from `scores_of(k)`, called once each in
+/// grid order, and are dropped once read: a grid of many candidates (the Z-SVM's 146) holds
+/// one candidate's scores at a time, not all of them. The candidates' training fields are left
+/// for the caller.
 fn select(
-    scores: &[Vec<f64>],
+    n: usize,
     yv: &[bool],
     hypers: &[BTreeMap<String, f64>],
-) -> Result<(BestPerRule, Vec<Candidate>), String> {
-    let mut candidates = Vec::with_capacity(scores.len());
+    keep: usize,
+    mut scores_of: impl FnMut(usize) -> Vec<f64>,
+) -> Result<(BestPerRule, Vec<Candidate>, Vec<f64>), String> {
+    let mut candidates = Vec::with_capacity(n);
     let mut best: [Option<(usize, f64, Prf)>; 2] = [None, None];
-    for (k, s) in scores.iter().enumerate() {
-        let zero = prf_at(s, yv, 0.0);
-        let (thr, tuned) = best_f1_threshold(s, yv);
-        for (slot, (t, prf)) in best.iter_mut().zip([(0.0, zero), (thr, tuned)]) {
+    let mut kept = Vec::new();
+    for k in 0..n {
+        let s = scores_of(k);
+        let zero = prf_at(&s, yv, 0.0);
+        let (thr, tuned) = best_f1_threshold(&s, yv);
+        let mut keep_this = false;
+        for (r, (slot, (t, prf))) in best.iter_mut().zip([(0.0, zero), (thr, tuned)]).enumerate() {
             if slot.is_none_or(|b| prf.f1 > b.2.f1) {
                 *slot = Some((k, t, prf));
+                keep_this |= r == keep;
             }
+        }
+        if keep_this {
+            kept = s;
         }
         candidates.push(Candidate {
             hyper: hypers[k].clone(),
@@ -1236,7 +1274,7 @@ fn select(
         });
     }
     match best {
-        [Some(a), Some(b)] => Ok(([a, b], candidates)),
+        [Some(a), Some(b)] => Ok(([a, b], candidates, kept)),
         _ => Err("empty hyper-parameter grid".into()),
     }
 }
@@ -2074,5 +2112,37 @@ mod tests {
             e.contains("rotation 1 of 2") || e.contains("rotation 2 of 2"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn selection_reads_each_candidates_scores_once_and_keeps_the_best_ones() {
+        let yv = [true, false, true, false];
+        let scores = [
+            vec![-1.0, 1.0, -1.0, 1.0],
+            // Perfect at zero and tuned.
+            vec![1.0, -1.0, 2.0, -1.0],
+            // A false positive at zero; no threshold separates it from a positive.
+            vec![1.0, 1.0, 1.0, -1.0],
+        ];
+        let hypers: Vec<BTreeMap<String, f64>> = (0..3)
+            .map(|k| BTreeMap::from([("c".to_owned(), f64::from(k))]))
+            .collect();
+        for keep in [0, 1] {
+            let mut asked = Vec::new();
+            let (best, cands, kept) = select(3, &yv, &hypers, keep, |k| {
+                asked.push(k);
+                scores[k].clone()
+            })
+            .unwrap();
+            assert_eq!(
+                asked,
+                vec![0, 1, 2],
+                "each candidate scored once, in grid order"
+            );
+            assert_eq!((best[0].0, best[1].0), (1, 1));
+            assert_eq!(kept, scores[1]);
+            assert_eq!(cands.len(), 3);
+            assert!((cands[2].validation_zero.f1 - 0.8).abs() < 1e-12);
+        }
     }
 }

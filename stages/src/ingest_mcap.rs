@@ -1101,8 +1101,9 @@ pub fn ingest_reader<R: std::io::Read>(
 }
 
 /// Ingest `path` into the scene cloud file `out`. Without outlier removal the points stream
-/// from the recording to the file (bounded memory, see [`stream`]); outlier removal needs
-/// every point's neighbours, so with it the cloud is held in memory.
+/// from the recording to the file (bounded memory: the recording is read twice, the points a
+/// batch of clouds at a time); outlier removal needs every point's neighbours, so with it the
+/// cloud is held in memory.
 ///
 /// # Errors
 /// As [`ingest_file`].

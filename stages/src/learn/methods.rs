@@ -940,10 +940,9 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
     let yv = f.labels(f.validation);
     let cands = train_candidates(p, f)?;
     let hypers: Vec<BTreeMap<String, f64>> = cands.iter().map(|c| c.hyper.clone()).collect();
-    let (best, mut candidates, primary_scores) =
-        select(cands.len(), &yv, &hypers, rule.index(), |k| {
-            cands[k].scores(&f.ex.m, f.validation, f.st)
-        })?;
+    let (best, mut candidates, primary_scores) = select(&yv, &hypers, rule.index(), |k| {
+        cands[k].scores(&f.ex.m, f.validation, f.st)
+    })?;
     for (cd, c) in candidates.iter_mut().zip(&cands) {
         cd.train_time_s = c.secs;
         cd.solver_iterations = c.iterations;
@@ -1101,30 +1100,29 @@ pub fn fit_rotated(
     let yv: Vec<bool> = ys.concat();
     // Candidate k's scores on every group, pooled in group order; each group's own P/R/F1
     // recorded on the way.
-    let (best, mut candidates, primary_scores) =
-        select(keys.len(), &yv, &keys, rule.index(), |k| {
-            let mut pooled = Vec::with_capacity(yv.len());
-            for (g, y) in ys.iter().enumerate() {
-                let val = &groups[g];
-                let s = if let Some(r) = raws[k].get(g) {
-                    r.scores(m, val)
-                } else if let Some(b) = ensembles[k].get(g) {
-                    b.scores(m, val)
-                } else {
-                    gaussian_scores(&gaussians[k][g], m, val)
-                };
-                let (iterations, converged, ssvm) = solved[k][g];
-                fits[k].push(RotationFit {
-                    validation_zero: prf_at(&s, y, 0.0),
-                    validation_tuned: best_f1_threshold(&s, y).1,
-                    solver_iterations: iterations,
-                    converged,
-                    ssvm,
-                });
-                pooled.extend(s);
-            }
-            pooled
-        })?;
+    let (best, mut candidates, primary_scores) = select(&yv, &keys, rule.index(), |k| {
+        let mut pooled = Vec::with_capacity(yv.len());
+        for (g, y) in ys.iter().enumerate() {
+            let val = &groups[g];
+            let s = if let Some(r) = raws[k].get(g) {
+                r.scores(m, val)
+            } else if let Some(b) = ensembles[k].get(g) {
+                b.scores(m, val)
+            } else {
+                gaussian_scores(&gaussians[k][g], m, val)
+            };
+            let (iterations, converged, ssvm) = solved[k][g];
+            fits[k].push(RotationFit {
+                validation_zero: prf_at(&s, y, 0.0),
+                validation_tuned: best_f1_threshold(&s, y).1,
+                solver_iterations: iterations,
+                converged,
+                ssvm,
+            });
+            pooled.extend(s);
+        }
+        pooled
+    })?;
     for (k, cd) in candidates.iter_mut().enumerate() {
         cd.train_time_s = secs[k];
         cd.solver_iterations = fits[k].iter().map(|r| r.solver_iterations).sum();
@@ -1233,21 +1231,20 @@ type BestPerRule = [(usize, f64, Prf); 2];
 /// Validation results of every candidate from its scores on the validation rows, and the best
 /// candidate under each threshold rule (ties: first in grid order): (index, threshold, P/R/F1)
 /// for [`ThresholdRule::BOTH`], with the scores of the best under rule `keep` (what
-/// calibration reads). The scores of candidate k come from `scores_of(k)`, called once each in
-/// grid order, and are dropped once read: a grid of many candidates (the Z-SVM's 146) holds
+/// calibration reads). The scores of candidate k (`hypers[k]`) come from `scores_of(k)`,
+/// called once each in grid order, and are dropped once read: a grid of many candidates (the Z-SVM's 146) holds
 /// one candidate's scores at a time, not all of them. The candidates' training fields are left
 /// for the caller.
 fn select(
-    n: usize,
     yv: &[bool],
     hypers: &[BTreeMap<String, f64>],
     keep: usize,
     mut scores_of: impl FnMut(usize) -> Vec<f64>,
 ) -> Result<(BestPerRule, Vec<Candidate>, Vec<f64>), String> {
-    let mut candidates = Vec::with_capacity(n);
+    let mut candidates = Vec::with_capacity(hypers.len());
     let mut best: [Option<(usize, f64, Prf)>; 2] = [None, None];
     let mut kept = Vec::new();
-    for k in 0..n {
+    for (k, hyper) in hypers.iter().enumerate() {
         let s = scores_of(k);
         let zero = prf_at(&s, yv, 0.0);
         let (thr, tuned) = best_f1_threshold(&s, yv);
@@ -1262,7 +1259,7 @@ fn select(
             kept = s;
         }
         candidates.push(Candidate {
-            hyper: hypers[k].clone(),
+            hyper: hyper.clone(),
             validation_zero: zero,
             validation_tuned: tuned,
             tuned_threshold: thr,
@@ -2129,7 +2126,7 @@ mod tests {
             .collect();
         for keep in [0, 1] {
             let mut asked = Vec::new();
-            let (best, cands, kept) = select(3, &yv, &hypers, keep, |k| {
+            let (best, cands, kept) = select(&yv, &hypers, keep, |k| {
                 asked.push(k);
                 scores[k].clone()
             })

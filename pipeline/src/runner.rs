@@ -1030,6 +1030,7 @@ impl<'a> Engine<'a> {
                                             force: forced,
                                             damaged,
                                             memory: u64::MAX,
+                                            reserved: None,
                                         })),
                                     }
                                 }
@@ -1054,7 +1055,8 @@ impl<'a> Engine<'a> {
                         self.check_inputs(&walk, &builds, task, bars, pool)?;
                     out.extend(rebuilt);
                     // 3. Run them.
-                    let build_one = |b: BuildJob<'_>| {
+                    let build_one = |mut b: BuildJob<'_>, reserved| {
+                        b.reserved = reserved;
                         let s = b.s;
                         let scene = b.scene.clone();
                         let bar = per_stage.get(s.name.as_str()).map(|(_, b)| b.clone());
@@ -1089,11 +1091,30 @@ impl<'a> Engine<'a> {
                     for b in &mut builds {
                         b.memory = share;
                     }
+                    // What each will claim, so that it starts when that is free.
+                    let wanted: Vec<(BuildJob<'_>, u64)> = builds
+                        .into_iter()
+                        .map(|b| {
+                            let want = match repaired.get(&(b.s.name.clone(), b.scene.clone())) {
+                                Some(Err(_)) => 0,
+                                _ => b.s.stage.memory_want(&b.inputs),
+                            };
+                            (b, want)
+                        })
+                        .collect();
+                    let memory = self
+                        .memory_pool
+                        .lock()
+                        .unwrap_or_else(std::sync::PoisonError::into_inner)
+                        .clone();
                     let built: Result<Vec<_>, RunError> = match pool {
-                        Some(p) => bounded_map(p, at_once, builds, build_one)
+                        Some(p) => bounded_map(p, at_once, wanted, memory.as_ref(), build_one)
                             .into_iter()
                             .collect(),
-                        None => builds.into_iter().map(build_one).collect(),
+                        None => wanted
+                            .into_iter()
+                            .map(|(b, _)| build_one(b, None))
+                            .collect(),
                     };
                     for (_, (_, bar)) in per_stage {
                         bar.finish();
@@ -1411,6 +1432,7 @@ impl<'a> Engine<'a> {
             memory: self.job_memory(pool.map_or(1, |p| {
                 self.jobs_at_once(p.current_num_threads(), usize::MAX)
             })),
+            reserved: None,
         };
         let (checked, inner) = self
             .check_inputs(walk, std::slice::from_ref(&me), None, bars, pool)
@@ -1447,6 +1469,7 @@ impl<'a> Engine<'a> {
             force,
             damaged,
             memory,
+            reserved,
         } = b;
         let scene = scene.as_deref();
         let key = ki.key();
@@ -1482,12 +1505,14 @@ impl<'a> Engine<'a> {
             outputs: s.stage.outputs(),
             out_root: staging.out_dir(),
             scratch: staging.scratch_dir(),
-            memory_budget: memory,
-            memory_pool: self
-                .memory_pool
-                .lock()
-                .unwrap_or_else(std::sync::PoisonError::into_inner)
-                .clone(),
+            // An admitted job may hold its reservation, whatever the equal share.
+            memory_budget: reserved.as_ref().map_or(memory, |r| memory.max(r.budget())),
+            memory_pool: reserved.or_else(|| {
+                self.memory_pool
+                    .lock()
+                    .unwrap_or_else(std::sync::PoisonError::into_inner)
+                    .clone()
+            }),
             progress: progress.clone(),
             warnings: Vec::new(),
         };
@@ -1599,6 +1624,9 @@ struct BuildJob<'s> {
     damaged: Option<String>,
     /// Its memory budget, bytes.
     memory: u64,
+    /// The memory reserved for it when it was admitted ([`bounded_map`]): its claims draw
+    /// from it; `None`: from the run's pool.
+    reserved: Option<std::sync::Arc<crate::stage::MemoryPool>>,
 }
 
 /// Jobs in flight per pool thread, at least (more when the memory budget allows, see
@@ -1625,27 +1653,65 @@ fn jobs_at_once(budget: u64, threads: usize, n: usize) -> usize {
 /// rayon tasks: as such, a pool thread waiting inside one job's parallel section could steal
 /// and start any other, and a level of jobs could all be in flight — all holding their
 /// memory — at once.
+///
+/// With `memory`, item `i` starts only once `wants[i]` bytes of it are free (or none are
+/// claimed: [`crate::stage::MemoryPool::admit`]) and runs with that reservation; a worker
+/// takes the first item in order that fits and waits, outside the pool, while none does —
+/// never inside it, where a thread waiting could sit on top of work stolen from a job that
+/// holds memory, which would then never finish and give it back.
 fn bounded_map<T: Send, R: Send>(
     pool: &rayon::ThreadPool,
     workers: usize,
-    items: Vec<T>,
-    f: impl Fn(T) -> R + Sync,
+    items: Vec<(T, u64)>,
+    memory: Option<&std::sync::Arc<crate::stage::MemoryPool>>,
+    f: impl Fn(T, Option<std::sync::Arc<crate::stage::MemoryPool>>) -> R + Sync,
 ) -> Vec<R> {
     let n = items.len();
     let workers = workers.min(n);
     if workers <= 1 {
-        return items.into_iter().map(|t| pool.install(|| f(t))).collect();
+        // One at a time: each fits (nothing else holds memory), unless a caller outside this
+        // map holds some; never wait for it.
+        return items
+            .into_iter()
+            .map(|(t, want)| {
+                let reserved = memory.and_then(|m| m.admit(want));
+                pool.install(|| f(t, reserved))
+            })
+            .collect();
     }
-    let queue = std::sync::Mutex::new(items.into_iter().enumerate());
+    let queue = std::sync::Mutex::new(
+        items
+            .into_iter()
+            .enumerate()
+            .collect::<std::collections::VecDeque<_>>(),
+    );
     let done: std::sync::Mutex<Vec<Option<R>>> =
         std::sync::Mutex::new((0..n).map(|_| None).collect());
     std::thread::scope(|sc| {
         for _ in 0..workers {
             sc.spawn(|| {
                 loop {
-                    let next = queue.lock().unwrap_or_else(|e| e.into_inner()).next();
-                    let Some((i, t)) = next else { break };
-                    let r = pool.install(|| f(t));
+                    let mut q = queue.lock().unwrap_or_else(|e| e.into_inner());
+                    if q.is_empty() {
+                        break;
+                    }
+                    let picked = match memory {
+                        None => Some((0, None)),
+                        Some(m) => q
+                            .iter()
+                            .enumerate()
+                            .find_map(|(at, (_, (_, want)))| m.admit(*want).map(|r| (at, Some(r)))),
+                    };
+                    let Some((at, reserved)) = picked else {
+                        drop(q);
+                        if let Some(m) = memory {
+                            m.wait_freed(std::time::Duration::from_millis(200));
+                        }
+                        continue;
+                    };
+                    let (i, (t, _)) = q.remove(at).expect("the item picked is queued");
+                    drop(q);
+                    let r = pool.install(|| f(t, reserved));
                     done.lock().unwrap_or_else(|e| e.into_inner())[i] = Some(r);
                 }
             });
@@ -1734,7 +1800,8 @@ mod tests {
             .build()
             .unwrap();
         let (now, most) = (AtomicUsize::new(0), AtomicUsize::new(0));
-        let out = bounded_map(&pool, 3, (0..40).collect(), |i: usize| {
+        let items = (0..40).map(|i| (i, 0)).collect();
+        let out = bounded_map(&pool, 3, items, None, |i: usize, _| {
             let n = now.fetch_add(1, SeqCst) + 1;
             most.fetch_max(n, SeqCst);
             std::thread::sleep(std::time::Duration::from_millis(2));
@@ -1743,5 +1810,74 @@ mod tests {
         });
         assert_eq!(out, (0..40).map(|i| i * 10).collect::<Vec<_>>());
         assert!(most.load(SeqCst) <= 3, "{} in flight", most.load(SeqCst));
+    }
+
+    /// Jobs start when what they want of the memory is free: never more wanted in flight
+    /// than the budget (but one alone that wants more than all of it), each gets its want
+    /// when it claims it, small jobs pass a waiting big one, and jobs whose own parallel work
+    /// fills the pool while others wait all finish (the wait is outside the pool).
+    #[test]
+    fn jobs_start_when_their_memory_is_free() {
+        use crate::stage::MemoryPool;
+        use std::sync::atomic::{AtomicU64, Ordering::SeqCst};
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .unwrap();
+        let memory = MemoryPool::new(10);
+        // Wants: big ones that fit two at a time, one past the budget, small ones in between.
+        let wants: Vec<u64> = (0..30)
+            .map(|i| match i % 5 {
+                0 | 1 => 4,
+                2 => 0,
+                3 if i == 13 => 25,
+                _ => 1,
+            })
+            .collect();
+        let (now, most, alone) = (AtomicU64::new(0), AtomicU64::new(0), AtomicU64::new(0));
+        let items = wants.iter().enumerate().map(|(i, w)| (i, *w)).collect();
+        let out = bounded_map(&pool, 6, items, Some(&memory), |i: usize, r| {
+            let want = wants[i];
+            let r = r.expect("a reservation");
+            // Its claim gets all it wanted (the whole budget for the one past it).
+            let grant = r.take(want);
+            assert_eq!(grant, want.min(10), "job {i}");
+            let n = now.fetch_add(want, SeqCst) + want;
+            most.fetch_max(n, SeqCst);
+            if want > 10 {
+                alone.store(n, SeqCst);
+            }
+            // Parallel work of its own, so that pool threads are busy with it.
+            let sum: u64 = (0..20_000u64).into_par_iter().map(|x| x % 7).sum();
+            std::thread::sleep(std::time::Duration::from_millis(3));
+            now.fetch_sub(want, SeqCst);
+            r.give_back(grant);
+            (i, sum)
+        });
+        assert_eq!(out.len(), 30);
+        assert!(
+            out.iter().enumerate().all(|(k, (i, _))| k == *i),
+            "item order"
+        );
+        assert!(most.load(SeqCst) <= 25, "{}", most.load(SeqCst));
+        assert_eq!(alone.load(SeqCst), 25, "the job past the budget ran alone");
+        assert_eq!(memory.claimed(), 0, "every reservation was given back");
+        // Without the big one, never more than the budget in flight.
+        let wants: Vec<u64> = (0..24).map(|i| [4, 4, 0, 1][i % 4]).collect();
+        most.store(0, SeqCst);
+        let items = wants.iter().enumerate().map(|(i, w)| (i, *w)).collect();
+        bounded_map(&pool, 6, items, Some(&memory), |i: usize, r| {
+            let _r = r;
+            let n = now.fetch_add(wants[i], SeqCst) + wants[i];
+            most.fetch_max(n, SeqCst);
+            std::thread::sleep(std::time::Duration::from_millis(2));
+            now.fetch_sub(wants[i], SeqCst);
+        });
+        assert!(
+            most.load(SeqCst) <= 10,
+            "{} wanted in flight",
+            most.load(SeqCst)
+        );
+        assert_eq!(memory.claimed(), 0);
     }
 }

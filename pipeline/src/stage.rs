@@ -340,6 +340,18 @@ pub trait Stage: Send + Sync + 'static {
     fn embedded(&self) -> Option<serde_json::Value> {
         None
     }
+    /// The bytes this job will claim ([`StageCtx::claim_memory`]) once it runs on `inputs`,
+    /// as the stage can tell from them beforehand (file footers, say). The engine starts the
+    /// job only when that much of the run's memory budget is free, or when nothing else holds
+    /// any ([`MemoryPool::admit`]), so a learning job keeps its data in memory instead of
+    /// spilling it because the jobs started before it claimed the budget; its claims draw from
+    /// that reservation. Called on an engine thread outside the thread pool, before the job.
+    /// An estimate only: it never changes what the job writes. 0 (the default): start at once,
+    /// claims take what is free.
+    fn memory_want(&self, inputs: &BTreeMap<&'static str, Input>) -> u64 {
+        let _ = inputs;
+        0
+    }
     /// Read inputs from `ctx`, write every declared output into `ctx.output_dir(..)`.
     ///
     /// # Errors
@@ -396,6 +408,8 @@ pub trait DynStage: Send + Sync {
     fn describe(&self) -> String;
     /// See [`Stage::embedded`].
     fn embedded(&self) -> Option<serde_json::Value>;
+    /// See [`Stage::memory_want`].
+    fn memory_want(&self, inputs: &BTreeMap<&'static str, Input>) -> u64;
     /// See [`Stage::run`].
     ///
     /// # Errors
@@ -434,6 +448,9 @@ impl<S: Stage> DynStage for S {
     }
     fn embedded(&self) -> Option<serde_json::Value> {
         Stage::embedded(self)
+    }
+    fn memory_want(&self, inputs: &BTreeMap<&'static str, Input>) -> u64 {
+        Stage::memory_want(self, inputs)
     }
     fn run(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
         Stage::run(self, ctx)
@@ -487,6 +504,10 @@ impl DynStage for Gather {
     fn embedded(&self) -> Option<serde_json::Value> {
         // The parts' keys hold it.
         None
+    }
+    fn memory_want(&self, _inputs: &BTreeMap<&'static str, Input>) -> u64 {
+        // A gather copies the parts' outputs.
+        0
     }
     fn run(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
         self.0.gather(ctx)
@@ -723,13 +744,20 @@ pub struct Warning {
 /// down to nothing — once they would not; a claim is given back when it is dropped. The jobs
 /// that actually run at once (on a 2-core machine: about two) so get what their data takes,
 /// instead of an equal share among every job that could be in flight; the grants never add
-/// up to more than the budget. Nothing waits on a claim: a job granted less keeps the rest of
-/// its data in its scratch directory (the same bits), so which job gets how much depends on
-/// timing, never what a job writes.
+/// up to more than the budget. A claim never waits (a job granted less keeps the rest of its
+/// data in its scratch directory: the same bits); the engine instead *admits* a job whose
+/// stage says beforehand what it will claim ([`Stage::memory_want`]) only once that fits
+/// ([`MemoryPool::admit`], outside the thread pool), and the admitted job claims from that
+/// reservation. Which job gets how much depends on timing, never what a job writes.
 #[derive(Debug)]
 pub struct MemoryPool {
     budget: u64,
     claimed: std::sync::Mutex<u64>,
+    /// Signalled whenever bytes are given back (admission waits on it).
+    freed: std::sync::Condvar,
+    /// A reservation ([`MemoryPool::admit`]): its parent pool, which holds `budget` bytes of
+    /// it for this one; claims past `budget` are taken from the parent as they come.
+    parent: Option<Arc<MemoryPool>>,
 }
 
 impl MemoryPool {
@@ -738,31 +766,86 @@ impl MemoryPool {
         Arc::new(Self {
             budget,
             claimed: std::sync::Mutex::new(0),
+            freed: std::sync::Condvar::new(),
+            parent: None,
         })
     }
-    /// Bytes claimed now.
-    pub fn claimed(&self) -> u64 {
-        *self
-            .claimed
+    fn lock(&self) -> std::sync::MutexGuard<'_, u64> {
+        self.claimed
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner)
     }
-    /// Grant up to `want` bytes of what is free.
-    fn take(&self, want: u64) -> u64 {
-        let mut c = self
-            .claimed
-            .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner);
-        let grant = want.min(self.budget.saturating_sub(*c));
-        *c += grant;
-        grant
+    /// Bytes claimed now.
+    pub fn claimed(&self) -> u64 {
+        *self.lock()
     }
-    fn give_back(&self, bytes: u64) {
-        let mut c = self
-            .claimed
-            .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner);
+    /// The pool's budget, bytes.
+    pub fn budget(&self) -> u64 {
+        self.budget
+    }
+    /// Reserve `want` bytes for one job if they fit, as a pool of its own that the job's
+    /// claims draw from (past it, from this pool as free bytes allow); the reservation is
+    /// given back when the returned pool and every claim on it are dropped. Fits: `want` is
+    /// free, or nothing at all is claimed (a job that wants more than the whole budget then
+    /// gets all of it — it runs alone, and keeps the rest on disk). `None`: it does not fit
+    /// now; [`MemoryPool::wait_freed`] and ask again.
+    pub fn admit(self: &Arc<Self>, want: u64) -> Option<Arc<MemoryPool>> {
+        let mut c = self.lock();
+        let grant = if want <= self.budget.saturating_sub(*c) {
+            want
+        } else if *c == 0 {
+            self.budget
+        } else {
+            return None;
+        };
+        *c += grant;
+        drop(c);
+        Some(Arc::new(Self {
+            budget: grant,
+            claimed: std::sync::Mutex::new(0),
+            freed: std::sync::Condvar::new(),
+            parent: Some(Arc::clone(self)),
+        }))
+    }
+    /// Wait until bytes are given back (or `timeout` passes; a spurious wake-up is harmless:
+    /// the caller asks [`MemoryPool::admit`] again).
+    pub fn wait_freed(&self, timeout: std::time::Duration) {
+        let c = self.lock();
+        let _ = self.freed.wait_timeout(c, timeout);
+    }
+    /// Grant up to `want` bytes of what is free.
+    pub(crate) fn take(&self, want: u64) -> u64 {
+        let mut c = self.lock();
+        let own = want.min(self.budget.saturating_sub(*c));
+        let more = match &self.parent {
+            Some(p) if own < want => p.take(want - own),
+            _ => 0,
+        };
+        *c += own + more;
+        own + more
+    }
+    pub(crate) fn give_back(&self, bytes: u64) {
+        let mut c = self.lock();
+        let before = *c;
         *c = c.saturating_sub(bytes);
+        // What was taken from the parent past this pool's own budget goes back first.
+        let over = |x: u64| x.saturating_sub(self.budget);
+        let to_parent = over(before) - over(*c);
+        drop(c);
+        if let Some(p) = &self.parent
+            && to_parent > 0
+        {
+            p.give_back(to_parent);
+        }
+        self.freed.notify_all();
+    }
+}
+
+impl Drop for MemoryPool {
+    fn drop(&mut self) {
+        if let Some(p) = &self.parent {
+            p.give_back(self.budget);
+        }
     }
 }
 
@@ -845,8 +928,9 @@ impl<'a> StageCtx<'a> {
         self
     }
     /// The bytes this run may hold in memory: its share of the run's budget (`[resources]
-    /// memory_mb`, `--memory-mb`) among the jobs running at once. A stage that needs more
-    /// keeps the rest in [`Self::scratch_dir`].
+    /// memory_mb`, `--memory-mb`) among the jobs running at once, or what was reserved for it
+    /// when it was admitted ([`Stage::memory_want`]) where that is more. A stage that needs
+    /// more keeps the rest in [`Self::scratch_dir`].
     pub fn memory_budget(&self) -> u64 {
         self.memory_budget
     }
@@ -980,5 +1064,58 @@ mod tests {
         let s = s.with_memory_budget(5);
         assert_eq!(s.claim_memory(7).bytes(), 5);
         assert_eq!(s.claim_memory(3).bytes(), 3);
+    }
+
+    /// Admission reserves a job's want when it is free (the whole budget when nothing is
+    /// claimed), the job's claims draw from the reservation first and from what the run has
+    /// free past it, and every byte goes back to where it came from.
+    #[test]
+    fn admitted_jobs_claim_from_their_reservation() {
+        let pool = MemoryPool::new(10);
+        let a = pool.admit(6).expect("free");
+        assert_eq!((a.budget(), pool.claimed()), (6, 6));
+        assert!(pool.admit(5).is_none(), "5 of 4 free does not fit");
+        let b = pool.admit(3).expect("3 of 4 fits");
+        let ctx = |r: &Arc<MemoryPool>| StageCtx {
+            memory_budget: 5,
+            memory_pool: Some(Arc::clone(r)),
+            ..StageCtx::standalone("s", None, BTreeMap::new(), &[], PathBuf::from("/x"))
+        };
+        let ca = ctx(&a);
+        let mut first = ca.claim_memory(4);
+        assert_eq!((first.bytes(), a.claimed(), pool.claimed()), (4, 4, 9));
+        // Past the reservation: its 2 left and the run's 1 free.
+        assert_eq!(first.grow(5), 3);
+        assert_eq!((a.claimed(), pool.claimed()), (7, 10));
+        let none = ca.claim_memory(2);
+        assert_eq!(none.bytes(), 0);
+        drop(none);
+        drop(first);
+        assert_eq!(
+            (a.claimed(), pool.claimed()),
+            (0, 9),
+            "the extra byte went back"
+        );
+        let again = ca.claim_memory(6);
+        assert_eq!(
+            again.bytes(),
+            6,
+            "the reservation is kept for the job's next claim"
+        );
+        drop((again, ca));
+        drop(a);
+        assert_eq!(pool.claimed(), 3);
+        drop(b);
+        assert_eq!(pool.claimed(), 0);
+        // Nothing claimed: a want past the budget gets all of it; then nothing fits.
+        let big = pool.admit(25).expect("alone");
+        assert_eq!(big.budget(), 10);
+        assert!(
+            pool.admit(0).is_some(),
+            "a job that claims nothing always starts"
+        );
+        assert!(pool.admit(1).is_none());
+        drop(big);
+        assert_eq!(pool.claimed(), 0);
     }
 }

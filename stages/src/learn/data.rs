@@ -1100,21 +1100,27 @@ fn normal_rows<'a>(
     Ok(NormalRows::Sparse(offs, iv.values(), vv.values()))
 }
 
-/// Read one shard: appends its rows to `m` (made on the first shard: the distance and
-/// collision columns dense, the normal values sparse); returns its rows.
-///
-/// # Errors
-/// A clear error naming the file when it is unreadable or lacks a column.
-pub fn read_shard(
+/// The feature columns of a shard, as its schema (footer) has them.
+struct ShardColumns {
+    /// The feature names, in matrix column order.
+    names: Vec<String>,
+    /// Distance columns.
+    dist: Vec<usize>,
+    /// Collision columns.
+    coll: Vec<usize>,
+    /// The dense normal list column (shards before the sparse layout).
+    normals: Option<usize>,
+    /// The sparse normal columns (index, value).
+    sparse: Option<(usize, usize)>,
+    /// Normal features.
+    width_normals: usize,
+}
+
+fn shard_columns(
     path: &Path,
+    builder: &ParquetRecordBatchReaderBuilder<File>,
     groups: FeatureGroups,
-    m: &mut Option<Matrix>,
-    names: &mut Option<Vec<String>>,
-    spill: Option<&SpillTo>,
-) -> Result<usize, StageError> {
-    let f = File::open(path).map_err(|e| StageError::io("open", path, e))?;
-    let builder = ParquetRecordBatchReaderBuilder::try_new(f)
-        .map_err(|e| bad(path, format!("not a readable Parquet feature shard: {e}")))?;
+) -> Result<ShardColumns, StageError> {
     let schema = builder.schema().clone();
     let mut dist = Vec::new();
     let mut coll = Vec::new();
@@ -1153,6 +1159,61 @@ pub fn read_shard(
             my_names.push(format!("normal_{j}"));
         }
     }
+    Ok(ShardColumns {
+        names: my_names,
+        dist,
+        coll,
+        normals,
+        sparse,
+        width_normals,
+    })
+}
+
+/// The feature names of `affordance`'s examples with `groups`, from the first shard's footer
+/// (every shard has the same; [`load_examples`] checks that).
+///
+/// # Errors
+/// When a shard is unreadable.
+pub fn feature_names(
+    features: &BTreeMap<String, PathBuf>,
+    affordance: &str,
+    groups: FeatureGroups,
+) -> Result<Vec<String>, StageError> {
+    for dir in features.values() {
+        if let Some(f) = shard_files(dir, affordance)?.first() {
+            let file = File::open(f).map_err(|e| StageError::io("open", f, e))?;
+            let builder = ParquetRecordBatchReaderBuilder::try_new(file)
+                .map_err(|e| bad(f, format!("not a readable Parquet feature shard: {e}")))?;
+            return Ok(shard_columns(f, &builder, groups)?.names);
+        }
+    }
+    Ok(Vec::new())
+}
+
+/// Read one shard: appends its rows to `m` (made on the first shard: the distance and
+/// collision columns dense, the normal values sparse); returns its rows.
+///
+/// # Errors
+/// A clear error naming the file when it is unreadable or lacks a column.
+pub fn read_shard(
+    path: &Path,
+    groups: FeatureGroups,
+    m: &mut Option<Matrix>,
+    names: &mut Option<Vec<String>>,
+    spill: Option<&SpillTo>,
+) -> Result<usize, StageError> {
+    let f = File::open(path).map_err(|e| StageError::io("open", path, e))?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(f)
+        .map_err(|e| bad(path, format!("not a readable Parquet feature shard: {e}")))?;
+    let schema = builder.schema().clone();
+    let ShardColumns {
+        names: my_names,
+        dist,
+        coll,
+        normals,
+        sparse,
+        width_normals,
+    } = shard_columns(path, &builder, groups)?;
     if my_names.is_empty() {
         return Err(bad(
             path,
@@ -1430,15 +1491,55 @@ pub fn spill_for(
             claim: ctx.claim_memory(0),
         });
     }
-    let fp = footprint(features, affordance)?;
-    let per_row = ROW_BYTES.saturating_add(extra_row_bytes);
-    let reserve = BASE_BYTES.saturating_add(fp.rows.saturating_mul(per_row));
-    let claim = ctx.claim_memory(reserve.saturating_add(fp.matrix_bytes()));
+    let (reserve, matrix) = wanted(features, affordance, extra_row_bytes)?;
+    let claim = ctx.claim_memory(reserve.saturating_add(matrix));
     let to = Some(SpillTo {
         dir: ctx.scratch_dir()?,
         limit: usize::try_from(claim.bytes().saturating_sub(reserve)).unwrap_or(usize::MAX),
     });
     Ok(Spill { to, claim })
+}
+
+/// What [`spill_for`] claims for the examples of `affordance`: the bytes besides the matrix
+/// and the matrix's, as the shards' footers size them.
+fn wanted(
+    features: &BTreeMap<String, PathBuf>,
+    affordance: &str,
+    extra_row_bytes: u64,
+) -> Result<(u64, u64), StageError> {
+    let fp = footprint(features, affordance)?;
+    let per_row = ROW_BYTES.saturating_add(extra_row_bytes);
+    let reserve = BASE_BYTES.saturating_add(fp.rows.saturating_mul(per_row));
+    Ok((reserve, fp.matrix_bytes()))
+}
+
+/// The most a learning job claims for any one of `affordances` (it holds one affordance's
+/// examples at a time): what [`spill_for`] claims, and with `expand` (the hat expansion of
+/// the examples with these feature groups) its dense matrix on top — what its stage tells the
+/// engine beforehand ([`pipeline::Stage::memory_want`]). 0 when a footer cannot be read: the
+/// job then fails on it with the proper error.
+pub fn memory_wanted<'a>(
+    features: &BTreeMap<String, PathBuf>,
+    affordances: impl IntoIterator<Item = &'a str>,
+    extra_row_bytes: u64,
+    expand: Option<(&HatExpansion, FeatureGroups)>,
+) -> u64 {
+    affordances
+        .into_iter()
+        .filter_map(|a| {
+            let (reserve, matrix) = wanted(features, a, extra_row_bytes).ok()?;
+            let expanded = match expand {
+                None => 0,
+                Some((e, groups)) => {
+                    let names = feature_names(features, a, groups).ok()?;
+                    let rows = footprint(features, a).ok()?.rows;
+                    rows.saturating_mul(4 * e.plan(&names).0.width() as u64)
+                }
+            };
+            Some(reserve.saturating_add(matrix).saturating_add(expanded))
+        })
+        .max()
+        .unwrap_or(0)
 }
 
 /// Every record batch of a (small) Parquet file, with errors that name the file.

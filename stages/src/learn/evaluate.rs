@@ -45,10 +45,10 @@ use arrow::array::{
 use arrow::datatypes::{DataType, Field, Schema};
 use serde::{Deserialize, Serialize};
 
-use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
+use pipeline::{Input, Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
 use super::affordance_map::nms;
-use super::data::{Poses, load_examples, read_poses, shard_files, spill_for};
+use super::data::{Poses, load_examples, memory_wanted, read_poses, shard_files, spill_for};
 use super::detection::{DetectionMatch, match_room};
 use super::methods::{Candidate, Method, Refit, Selection, ThresholdRule};
 use super::metrics::{PrPoint, Prf, pr_curve, prf_at, thin};
@@ -475,6 +475,24 @@ impl Stage for Evaluate {
     }
     fn describe(&self) -> String {
         "evaluate on each fold's test scenes".to_owned()
+    }
+
+    fn memory_want(&self, inputs: &BTreeMap<&'static str, Input>) -> u64 {
+        // What `run` claims for the largest affordance of the split (one is held at a time).
+        let (Some(Ok(features)), Some(Ok(split_dir))) = (
+            inputs.get("features").map(Input::per_scene),
+            inputs.get("split").map(Input::path),
+        ) else {
+            return 0;
+        };
+        SplitFile::read(split_dir).map_or(0, |split| {
+            memory_wanted(
+                features,
+                split.params.affordances.iter().map(|a| a.name()),
+                0,
+                None,
+            )
+        })
     }
 
     fn run(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {

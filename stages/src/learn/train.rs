@@ -41,9 +41,9 @@ use arrow::array::{ArrayRef, FixedSizeListArray, Float64Array, UInt32Array};
 use arrow::datatypes::{DataType, Field, Schema};
 use serde::{Deserialize, Serialize};
 
-use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
+use pipeline::{Input, Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
-use super::data::{SpillTo, Standardiser, load_examples, spill_for};
+use super::data::{SpillTo, Standardiser, load_examples, memory_wanted, spill_for};
 use super::methods::{
     Candidate, Fold, IterateTrace, Method, MethodParams, OperatingPoint, Refit,
     SSVM_PATH_ROW_BYTES, Scorer, Selection, ThresholdRule, fit, fit_rotated, rotation_groups,
@@ -222,6 +222,26 @@ pub struct Train {
     p: MethodParams,
 }
 
+impl Train {
+    /// Bytes the method holds per example row besides [`super::data::ROW_BYTES`], with `folds`
+    /// folds trained: the S-SVM's paths train side by side and their state is set aside for
+    /// each path a row is in — under rotated selection a row is in the R − 1 rotations of the
+    /// k − 1 folds that do not test its scene, under holdout in at most k − 1 folds.
+    fn extra_row_bytes(&self, folds: usize) -> u64 {
+        let p = &self.p;
+        let other_folds = folds.saturating_sub(1).max(1);
+        let paths_per_row = match p.selection {
+            Selection::Holdout => other_folds,
+            Selection::Rotated => other_folds * (p.rotations as usize).saturating_sub(1).max(1),
+        } as u64;
+        if p.method == Method::SsvmF1 {
+            SSVM_PATH_ROW_BYTES * paths_per_row
+        } else {
+            0
+        }
+    }
+}
+
 impl Stage for Train {
     const KIND: &'static str = "train";
     const VERSION: u32 = 11;
@@ -332,6 +352,48 @@ impl Stage for Train {
         Ok(summary)
     }
 
+    fn memory_want(&self, inputs: &BTreeMap<&'static str, Input>) -> u64 {
+        // What `run` claims, for the largest of its affordances (one is held at a time), the
+        // expansion's matrix included.
+        let (Some(Ok(features)), Some(Ok(split_dir))) = (
+            inputs.get("features").map(Input::per_scene),
+            inputs.get("split").map(Input::path),
+        ) else {
+            return 0;
+        };
+        let Ok(split) = SplitFile::read(split_dir) else {
+            return 0;
+        };
+        let affordances: Vec<&str> = self
+            .p
+            .affordances
+            .as_ref()
+            .unwrap_or(&split.params.affordances)
+            .iter()
+            .filter(|a| self.p.part.is_none_or(|part| part == **a))
+            .map(|a| a.name())
+            .collect();
+        let folds = self.p.folds.as_ref().map_or(split.folds.len(), Vec::len);
+        let want = memory_wanted(
+            features,
+            affordances.iter().copied(),
+            self.extra_row_bytes(folds),
+            self.p.expand.as_ref().map(|e| (e, self.p.features)),
+        );
+        if self.p.method != Method::GradientBoosting {
+            return want;
+        }
+        // The booster's dense f64 copy of a fold's training rows (at most every row).
+        let copy = affordances.iter().filter_map(|a| {
+            let rows = super::data::footprint(features, a).ok()?.rows;
+            let d = super::data::feature_names(features, a, self.p.features)
+                .ok()?
+                .len();
+            Some(rows.saturating_mul(8 * d as u64))
+        });
+        want.saturating_add(copy.max().unwrap_or(0))
+    }
+
     fn run(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
         let p = &self.p;
         let features = ctx.input("features")?.per_scene()?.clone();
@@ -383,19 +445,7 @@ impl Stage for Train {
         for a in &affordances {
             let t = Instant::now();
             let empty = BTreeMap::new();
-            // The S-SVM's paths train side by side: their state is set aside for each path a
-            // row is in — under rotated selection a row is in the R − 1 rotations of the
-            // k − 1 folds that do not test its scene, under holdout in at most k − 1 folds.
-            let other_folds = folds.len().saturating_sub(1).max(1);
-            let paths_per_row = match p.selection {
-                Selection::Holdout => other_folds,
-                Selection::Rotated => other_folds * (p.rotations as usize).saturating_sub(1).max(1),
-            } as u64;
-            let extra = if p.method == Method::SsvmF1 {
-                SSVM_PATH_ROW_BYTES * paths_per_row
-            } else {
-                0
-            };
+            let extra = self.extra_row_bytes(folds.len());
             let mut spill = spill_for(ctx, &features, a.name(), extra)?;
             let mut ex = load_examples(
                 &features,

@@ -66,7 +66,17 @@ fn scene_outputs(
         .collect()
 }
 
+/// The folds' models of a train stage's output, by `<affordance>/<fold>`.
 fn models(dir: &Path) -> BTreeMap<String, Model> {
+    read_models(dir, false)
+}
+
+/// Its final models, by `<affordance>/final`.
+fn final_models(dir: &Path) -> BTreeMap<String, Model> {
+    read_models(dir, true)
+}
+
+fn read_models(dir: &Path, finals: bool) -> BTreeMap<String, Model> {
     let mut out = BTreeMap::new();
     for a in std::fs::read_dir(dir).unwrap() {
         let a = a.unwrap().path();
@@ -75,14 +85,21 @@ fn models(dir: &Path) -> BTreeMap<String, Model> {
         }
         for f in std::fs::read_dir(&a).unwrap() {
             let f = f.unwrap().path();
-            if f.extension().is_some_and(|e| e == "json") {
+            let is_final = f.file_name().is_some_and(|n| n == "final.json");
+            if f.extension().is_some_and(|e| e == "json") && is_final == finals {
                 let m = Model::read(&f).unwrap();
+                assert_eq!(m.final_model, finals, "{}", f.display());
                 // The times come back from the artefact's timings.json.
                 assert!(m.train_time_s > 0.0, "{}", f.display());
                 assert!(m.candidates.iter().all(|c| c.train_time_s > 0.0));
                 let text = std::fs::read_to_string(&f).unwrap();
                 assert!(!text.contains("time_s"), "a time in {}", f.display());
-                out.insert(format!("{}/{}", m.affordance.name(), m.fold), m);
+                let key = if finals {
+                    format!("{}/final", m.affordance.name())
+                } else {
+                    format!("{}/{}", m.affordance.name(), m.fold)
+                };
+                out.insert(key, m);
             }
         }
     }
@@ -292,6 +309,57 @@ fn learning_pipeline_end_to_end() {
             m.trace.len()
         );
     }
+    // The final models: one per stage and affordance, trained on every scene of the split with
+    // the candidate whose validation F1 under the primary rule, averaged over the two folds, is
+    // best (ties: the first in grid order), selected by rotation over all the scenes.
+    let scenes_all: Vec<String> = split.scenes.keys().cloned().collect();
+    for stage in ["ssvm", "svm", "svm_c1", "zsvm", "gaussian", "gbt"] {
+        let dir_models = &outs[&format!("{stage}.models")];
+        let (folds, finals) = (models(dir_models), final_models(dir_models));
+        assert_eq!(finals.len(), 3, "{stage}");
+        for a in ["sitting_relaxing", "sitting_working", "standing_working"] {
+            let m = &finals[&format!("{a}/final")];
+            let ex = &examples[a];
+            assert_eq!(m.selection, Selection::Rotated, "{stage} {a}");
+            assert_eq!(m.train_scenes, scenes_all);
+            assert_eq!(m.validation_scenes, scenes_all);
+            assert!(m.test_scenes.is_empty());
+            let mut dealt: Vec<String> = m.rotation_groups.concat();
+            dealt.sort();
+            assert_eq!(dealt, scenes_all);
+            let rows = ex.rows_of(&scenes_all);
+            assert_eq!(m.standardiser, Standardiser::fit(&ex.m, &rows));
+            assert_eq!(m.train_examples[0] as usize, ex.counts(&rows).0);
+            let fs: Vec<&Model> = (0..2).map(|k| &folds[&format!("{a}/{k}")]).collect();
+            let rule = m.threshold_rule;
+            assert!(fs.iter().all(|f| f.threshold_rule == rule));
+            let f1 = |c: &stages::learn::methods::Candidate| match rule {
+                ThresholdRule::Zero => c.validation_zero.f1,
+                ThresholdRule::ValidationF1 => c.validation_tuned.f1,
+            };
+            let mean = |i: usize| fs.iter().map(|f| f1(&f.candidates[i])).sum::<f64>() / 2.0;
+            let n = fs[0].candidates.len();
+            let best = (0..n).fold(0, |b, i| if mean(i) > mean(b) { i } else { b });
+            let grid_key = |h: &BTreeMap<String, f64>| {
+                let mut h = h.clone();
+                h.remove("c_pos");
+                h
+            };
+            assert_eq!(
+                grid_key(&m.hyper),
+                grid_key(&fs[0].candidates[best].hyper),
+                "{stage} {a}"
+            );
+            assert_eq!(
+                m.candidates.len(),
+                1,
+                "{stage} {a}: the grid narrowed to the choice"
+            );
+            let [ca, cb] = m.calibration.unwrap();
+            assert!(ca.is_finite() && cb.is_finite());
+        }
+    }
+
     // Z-SVM picked z from its grid; the tuned SVM tuned its threshold.
     for m in all["zsvm"].values() {
         assert!([1.0, 10.0, 100.0].contains(&m.hyper["z"]));
@@ -923,6 +991,64 @@ fn learning_pipeline_end_to_end() {
             && err.contains("lower `rotations`"),
         "{err}"
     );
+
+    // A room outside every fold (here: a map stage without the split) is mapped with the
+    // final model, and its map says so.
+    let mut cfg = std::fs::read_to_string(dir.join("ci_learn.toml")).unwrap();
+    cfg.push_str(
+        "\n[stages.deployed]\nkind = \"affordance_map\"\ninputs = { features = \
+         \"features.features\", grid = \"voxels.grid\", cloud = \"clouds.cloud\", models = \
+         \"ssvm.models\" }\n",
+    );
+    std::fs::write(dir.join("ci_learn.toml"), cfg).unwrap();
+    let vd = run_json(dir, &[]);
+    assert_eq!(
+        ran(&vd),
+        (0..8)
+            .map(|k| format!("deployed[room_{k:03}]"))
+            .collect::<Vec<_>>(),
+        "{vd}"
+    );
+    let finals = final_models(&single_outputs(dir, &vd)["ssvm.models"]);
+    for (scene, mdir) in scene_outputs(dir, &vd, "deployed", "map") {
+        for a in ["sitting_relaxing", "sitting_working", "standing_working"] {
+            let meta: serde_json::Value =
+                serde_json::from_slice(&std::fs::read(mdir.join(a).join("model.json")).unwrap())
+                    .unwrap();
+            assert_eq!(meta["model"], "final", "{scene} {a}: {meta}");
+            assert!(meta["fold"].is_null());
+            let m = &finals[&format!("{a}/final")];
+            assert_eq!(meta["threshold"].as_f64(), Some(m.threshold));
+            let ex = &examples[a];
+            let want = m
+                .scorer
+                .scores(&ex.m, &ex.rows_of(std::slice::from_ref(&scene)));
+            let b = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(
+                std::fs::File::open(mdir.join(a).join("scores.parquet")).unwrap(),
+            )
+            .unwrap()
+            .build()
+            .unwrap();
+            let mut got = Vec::new();
+            for batch in b {
+                let batch = batch.unwrap();
+                let c = arrow::compute::cast(
+                    batch.column_by_name("score").unwrap(),
+                    &arrow::datatypes::DataType::Float64,
+                )
+                .unwrap();
+                got.extend(
+                    c.as_primitive::<arrow::datatypes::Float64Type>()
+                        .values()
+                        .iter()
+                        .copied(),
+                );
+            }
+            assert_eq!(got, want, "{scene} {a}");
+            let svg = std::fs::read_to_string(mdir.join(a).join("heatmap.svg")).unwrap();
+            assert!(svg.contains("(final model)"), "{scene} {a}");
+        }
+    }
 
     // A run that exports a report somewhere new says how to open it; the next one does not.
     std::fs::remove_dir_all(dir.join("reports/ci_learn")).unwrap();

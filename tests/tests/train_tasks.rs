@@ -201,21 +201,18 @@ fn train_parts_run_as_tasks_give_the_bytes_of_one_run_and_of_the_uncut_stage() {
             assert!(v == &c[k], "{slot}/{k}: cut and uncut stages differ");
         }
     }
-    // Three parts' models, each affordance's folds.
+    // Three parts' models, each affordance's folds and final model.
     let models = tree(&t["ssvm.models"]);
     for a in ["sitting_relaxing", "sitting_working", "standing_working"] {
-        for k in 0..2 {
-            assert!(
-                models.contains_key(&format!("{a}/fold-{k}.json")),
-                "{a} fold {k}"
-            );
+        for f in ["fold-0", "fold-1", "final"] {
+            assert!(models.contains_key(&format!("{a}/{f}.json")), "{a} {f}");
         }
     }
     // The gather's timings hold every part's models.
     let timings: serde_json::Value =
         serde_json::from_slice(&std::fs::read(t["ssvm.models"].join("timings.json")).unwrap())
             .unwrap();
-    assert_eq!(timings["models"].as_object().unwrap().len(), 6, "{timings}");
+    assert_eq!(timings["models"].as_object().unwrap().len(), 9, "{timings}");
 
     // --force on the stage reruns its parts and the gather, nothing upstream.
     let out = affmap(

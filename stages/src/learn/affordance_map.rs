@@ -10,12 +10,16 @@
 //! affordance, the detected skeletons as `foxglove.SceneUpdate` line lists and torso spheres
 //! (`/affmap/<affordance>`, JSON), in the map frame.
 //!
-//! Which fold's model: `fold` if set; otherwise the fold whose test scenes hold this room (so a
-//! labelled room is mapped by a model that never saw it), and fold 0 for rooms in no fold.
+//! Which model: fold `fold`'s if set; otherwise the fold whose test scenes hold this room (so a
+//! labelled room is mapped by a model that never saw it), and for a room in no fold (or without
+//! the split) the train stage's final model (`<affordance>/final.json`: trained on every
+//! labelled scene with the hyper-parameters the folds chose, see [`super::train`]); a train
+//! stage with `final_model = false` has none, and such a room is then mapped with fold 0's model,
+//! with a warning. `model.json` and the heat-map's title say which.
 //!
 //! Output `map/`: `<affordance>/scores.parquet`, `<affordance>/cells.parquet`,
 //! `<affordance>/detections.parquet`, `<affordance>/heatmap.svg`, `<affordance>/model.json`
-//! (method, fold, threshold, calibration), `map.mcap`.
+//! (method, `model` — `final` or `fold-<k>` —, fold, threshold, calibration), `map.mcap`.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -42,7 +46,8 @@ use crate::voxelise::grid::Grid;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct MapParams {
-    /// The fold whose models to use (default: the one testing this room, else 0).
+    /// The fold whose models to use (default: the one testing this room, else the final
+    /// model).
     #[serde(default)]
     pub fold: Option<u32>,
     /// NMS radius, metres (torso positions, horizontal).
@@ -126,7 +131,7 @@ fn vec3(v: [f64; 3]) -> serde_json::Value {
 
 impl Stage for AffordanceMap {
     const KIND: &'static str = "affordance_map";
-    const VERSION: u32 = 3;
+    const VERSION: u32 = 4;
     const MODE: Mode = Mode::PerScene;
     type Params = MapParams;
 
@@ -185,17 +190,18 @@ impl Stage for AffordanceMap {
         let gdir = ctx.input("grid")?.path()?.to_path_buf();
         let cdir = ctx.input("cloud")?.path()?.to_path_buf();
         let mdir = ctx.input("models")?.path()?.to_path_buf();
-        let fold = match (self.p.fold, ctx.input_opt("split")) {
-            (Some(f), _) => f,
+        // `None`: the room is in no fold — the final model.
+        let fold: Option<u32> = match (self.p.fold, ctx.input_opt("split")) {
+            (Some(f), _) => Some(f),
             (None, Some(s)) => {
                 let split = SplitFile::read(s.path()?)?;
                 split
                     .folds
                     .iter()
                     .find(|f| f.test.contains(&scene))
-                    .map_or(0, |f| f.fold)
+                    .map(|f| f.fold)
             }
-            (None, None) => 0,
+            (None, None) => None,
         };
         let grid = Grid::read(&crate::voxelise::grid_file(&gdir))?;
         let map_from_grid: Matrix4<f64> =
@@ -251,13 +257,40 @@ impl Stage for AffordanceMap {
             )
             .map_err(mcap_err)?;
         w.write(ch, 0, &pc.encode()).map_err(mcap_err)?;
-        let mut summary = RunSummary::default().with_metric("fold", fold);
+        let mut summary = match fold {
+            Some(k) => RunSummary::default().with_metric("fold", k),
+            None => RunSummary::default(),
+        };
         for a in Affordance::ALL {
-            let mp = mdir.join(a.name()).join(format!("fold-{fold}.json"));
+            let adir_in = mdir.join(a.name());
+            let mp = match fold {
+                Some(k) => adir_in.join(format!("fold-{k}.json")),
+                None if adir_in.join("final.json").is_file() => adir_in.join("final.json"),
+                None => {
+                    let f0 = adir_in.join("fold-0.json");
+                    if f0.is_file() {
+                        ctx.warn(format!(
+                            "{scene} is in no fold and {} has no final model (its train stage \
+                             has final_model = false): mapped with fold 0's model, trained on \
+                             part of the labelled scenes",
+                            a.name()
+                        ));
+                    }
+                    f0
+                }
+            };
             if !mp.is_file() {
                 continue;
             }
             let model = Model::read(&mp)?;
+            let which = if model.final_model {
+                "final model".to_owned()
+            } else {
+                format!("fold {}", model.fold)
+            };
+            if model.final_model {
+                summary = summary.with_metric("final_model", 1);
+            }
             let spill = spill_for(ctx, &features, a.name(), 0)?;
             let ex = load_examples(
                 &features,
@@ -398,7 +431,7 @@ impl Stage for AffordanceMap {
                 .max(1);
             let svg = plan(&Plan {
                 title: format!(
-                    "{} — {scene}, {} (fold {fold}): best score per cell",
+                    "{} — {scene}, {} ({which}): best score per cell",
                     a.name(),
                     model.method.name()
                 ),
@@ -417,7 +450,8 @@ impl Stage for AffordanceMap {
                 marker_label: String::new(),
             });
             let meta = serde_json::json!({
-                "method": model.method, "affordance": a, "fold": fold, "threshold": model.threshold,
+                "method": model.method, "affordance": a, "model": model.file_stem(),
+                "fold": (!model.final_model).then_some(model.fold), "threshold": model.threshold,
                 "calibration": model.calibration,
                 "threshold_rule": model.threshold_rule, "poses": scores.len(), "detections": det.len(),
             });

@@ -518,7 +518,12 @@ impl Stage for Evaluate {
                 let mut files: Vec<_> = std::fs::read_dir(&adir)
                     .map_err(|e| StageError::io("list directory", &adir, e))?
                     .filter_map(|e| e.ok().map(|e| e.path()))
-                    .filter(|p| p.extension().is_some_and(|x| x == "json"))
+                    // The folds' models (the final model has no test scenes).
+                    .filter(|p| {
+                        p.extension().is_some_and(|x| x == "json")
+                            && p.file_name()
+                                .is_some_and(|n| n.to_string_lossy().starts_with("fold-"))
+                    })
                     .collect();
                 files.sort();
                 for f in files {

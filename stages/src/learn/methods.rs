@@ -205,6 +205,12 @@ pub struct MethodParams {
     /// The S-SVM's formulation (default: [`Formulation::default`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub formulation: Option<Formulation>,
+    /// Also train a final model per affordance (the train stage's `<affordance>/final.json`):
+    /// on every labelled scene of the split, with the hyper-parameters the folds chose and its
+    /// threshold set by rotated selection over those scenes; `affordance_map` maps a scene
+    /// outside every fold with it. Default true.
+    #[serde(default = "d_true")]
+    pub final_model: bool,
 }
 
 /// The S-SVM's formulation: where the loss is measured, whether Ψ has a bias feature, and
@@ -320,6 +326,7 @@ impl MethodParams {
             rotations: d_rotations(),
             gbt: None,
             formulation: None,
+            final_model: true,
         }
     }
 }

@@ -15,7 +15,14 @@
 //! examples per cutting-plane round serves them all, the same bits as one by one), and each
 //! fold then takes its paths.
 //!
-//! Output `models/`: `<affordance>/fold-<k>.json` (a [`Model`]: weights, standardisation,
+//! The final model (`final_model`, default on): after the folds, each affordance's method is
+//! trained once more on every labelled scene of the split, with the candidate the folds chose
+//! (best validation F1 under the primary rule, averaged over the folds) and its threshold and
+//! calibration set by rotated selection over all those scenes, as a fold's are — the model to
+//! deploy, which `affordance_map` uses for scenes outside every fold. It has no test scenes, so
+//! `evaluate` never reads it.
+//!
+//! Output `models/`: `<affordance>/fold-<k>.json` and `<affordance>/final.json` (a [`Model`]: weights, standardisation,
 //! params, selected hyper-parameters, Platt calibration on the validation scores, every candidate's validation result, the S-SVM's
 //! per-iteration trace), `<affordance>/fold-<k>.iterates.parquet` (S-SVM: every iterate's w),
 //! `summary.json`, and `timings.json`: every wall-clock measurement (training and loading
@@ -65,8 +72,13 @@ pub struct Model {
     pub method: Method,
     /// The affordance.
     pub affordance: Affordance,
-    /// The fold.
+    /// The fold (0 for the final model).
     pub fold: u32,
+    /// The final model ([`MethodParams::final_model`]): trained on every labelled scene of the
+    /// split with the hyper-parameters the folds chose, for scenes outside every fold — what
+    /// one would deploy. Written to `<affordance>/final.json`.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub final_model: bool,
     /// The train stage's params.
     pub params: MethodParams,
     /// Feature names (columns of the scorer's raw input).
@@ -158,8 +170,17 @@ impl Model {
         Ok(m)
     }
 
+    /// Its file's name without the extension: `fold-<k>`, or `final`.
+    pub fn file_stem(&self) -> String {
+        if self.final_model {
+            "final".to_owned()
+        } else {
+            format!("fold-{}", self.fold)
+        }
+    }
+
     fn timings_key(&self) -> String {
-        format!("{}/fold-{}", self.affordance.name(), self.fold)
+        format!("{}/{}", self.affordance.name(), self.file_stem())
     }
 
     /// The model's wall-clock measurements, as kept in `timings.json`.
@@ -244,7 +265,7 @@ impl Train {
 
 impl Stage for Train {
     const KIND: &'static str = "train";
-    const VERSION: u32 = 11;
+    const VERSION: u32 = 12;
     const MODE: Mode = Mode::DatasetWide;
     type Params = MethodParams;
 
@@ -268,7 +289,7 @@ impl Stage for Train {
     fn outputs(&self) -> &'static [Slot] {
         const O: &[Slot] = &[Slot::single(
             "models",
-            "<affordance>/fold-<k>.json models, S-SVM iterates, summary.json",
+            "<affordance>/fold-<k>.json and final.json models, S-SVM iterates, summary.json",
         )];
         O
     }
@@ -322,15 +343,12 @@ impl Stage for Train {
             };
             let s = read("summary.json")?;
             for r in s["models"].as_array().into_iter().flatten() {
-                if let (Some(a), Some(k), Some(f1)) = (
-                    r["affordance"].as_str(),
-                    r["fold"].as_u64(),
-                    r["validation"]["f1"].as_f64(),
-                ) {
-                    summary = summary.with_metric(
-                        &format!("validation_f1_{a}_fold{k}"),
-                        (f1 * 1e4).round() / 1e4,
-                    );
+                if let (Some(a), Some(f1)) =
+                    (r["affordance"].as_str(), r["validation"]["f1"].as_f64())
+                {
+                    let fold = r["fold"].as_u64().and_then(|k| u32::try_from(k).ok());
+                    summary =
+                        summary.with_metric(&validation_metric(a, fold), (f1 * 1e4).round() / 1e4);
                 }
                 rows.push(r.clone());
             }
@@ -534,15 +552,14 @@ impl Stage for Train {
                     group_rows,
                 })
             };
-            // The S-SVM trains every fold's (and rotation's) C path in lockstep first.
-            let paths = if p.method == Method::SsvmF1 {
-                ctx.progress()
-                    .set_message(format!("{} folds in lockstep", a.name()));
-                let mut trainings = Vec::new();
-                for &k in &folds {
-                    let fs = fold_of(k)?;
-                    // Trainings the fit refuses are left to it to report; the iterates' w are
-                    // kept where the fit traces them (holdout, a fold's first rotation).
+            // The S-SVM trains every fold's (and rotation's) C path in lockstep first (and the
+            // final model's rotations, once the folds have chosen its C, in a second lockstep).
+            // Trainings the fit refuses are left to it to report; the iterates' w are kept
+            // where the fit traces them (holdout, a fold's first rotation).
+            let lockstep_trainings =
+                |fs: &super::split::FoldScenes,
+                 selection: Selection,
+                 trainings: &mut Vec<(Vec<u32>, Standardiser, bool)>| {
                     let wanted = |train: Vec<u32>, val: &[u32], keep: bool| {
                         let ((tp, tn), (vp, _)) = (ex.counts(&train), ex.counts(val));
                         (tp > 0 && tn > 0 && vp > 0).then(|| {
@@ -550,7 +567,7 @@ impl Stage for Train {
                             (train, st, keep)
                         })
                     };
-                    match p.selection {
+                    match selection {
                         Selection::Holdout => trainings.extend(wanted(
                             ex.rows_of(&fs.train),
                             &ex.rows_of(&fs.validation),
@@ -566,18 +583,63 @@ impl Stage for Train {
                             }
                         }
                     }
+                };
+            let mut paths = if p.method == Method::SsvmF1 {
+                ctx.progress()
+                    .set_message(format!("{} folds in lockstep", a.name()));
+                let mut trainings = Vec::new();
+                for &k in &folds {
+                    lockstep_trainings(fold_of(k)?, p.selection, &mut trainings);
                 }
                 Some(train_ssvm_lockstep(p, &ex, trainings))
             } else {
                 None
             };
-            for &k in &folds {
-                let fs = fold_of(k)?;
-                ctx.progress().set_message(format!("{} fold {k}", a.name()));
-                let seed = p.seed.wrapping_add(u64::from(k));
+            // The final model: every labelled scene of the split, selected by rotation.
+            let final_scenes = super::split::FoldScenes {
+                fold: 0,
+                train: split_scenes(&split),
+                validation: Vec::new(),
+                test: Vec::new(),
+            };
+            let mut fold_candidates: Vec<Vec<super::methods::Candidate>> = Vec::new();
+            let steps = folds
+                .iter()
+                .map(|&k| Some(k))
+                .chain(p.final_model.then_some(None));
+            for step in steps {
+                let (fs, pp, what) = match step {
+                    Some(k) => (fold_of(k)?, p.clone(), format!("fold {k}")),
+                    None => {
+                        let pf = final_params(p, &fold_candidates).map_err(|e| {
+                            StageError::Failed(format!(
+                                "{} {} final model: {e}",
+                                p.method.name(),
+                                a.name()
+                            ))
+                        })?;
+                        if pf.method == Method::SsvmF1 {
+                            ctx.progress()
+                                .set_message(format!("{} final model in lockstep", a.name()));
+                            let mut trainings = Vec::new();
+                            lockstep_trainings(&final_scenes, Selection::Rotated, &mut trainings);
+                            paths = Some(train_ssvm_lockstep(&pf, &ex, trainings));
+                        }
+                        (&final_scenes, pf, "final model".to_owned())
+                    }
+                };
+                let p = &pp;
+                let k = fs.fold;
+                let is_final = step.is_none();
+                ctx.progress().set_message(format!("{} {what}", a.name()));
+                let seed = if is_final {
+                    p.seed.wrapping_add(FINAL_SEED)
+                } else {
+                    p.seed.wrapping_add(u64::from(k))
+                };
                 let t = Instant::now();
                 let failed = |e: String| {
-                    StageError::Failed(format!("{} {} fold {k}: {e}", p.method.name(), a.name()))
+                    StageError::Failed(format!("{} {} {what}: {e}", p.method.name(), a.name()))
                 };
                 let (tr, train_scenes, validation_scenes, groups) = match p.selection {
                     Selection::Holdout => {
@@ -632,7 +694,9 @@ impl Stage for Train {
                     method: p.method,
                     affordance: *a,
                     fold: k,
-                    // A part's model is the uncut stage's.
+                    final_model: is_final,
+                    // A part's model is the uncut stage's (the final model's: the stage's,
+                    // its grids narrowed to the choice).
                     params: MethodParams {
                         part: None,
                         ..p.clone()
@@ -659,34 +723,38 @@ impl Stage for Train {
                     trace: tr.trace,
                     train_time_s: secs,
                 };
-                let mp = dir.join(format!("fold-{k}.json"));
+                let stem = model.file_stem();
+                let mp = dir.join(format!("{stem}.json"));
                 let json = serde_json::to_string_pretty(&model)
                     .map_err(|e| StageError::Failed(e.to_string()))?;
                 std::fs::write(&mp, json).map_err(|e| StageError::io("write", &mp, e))?;
                 if !tr.iterates.is_empty() {
-                    write_iterates(
-                        &dir.join(format!("fold-{k}.iterates.parquet")),
-                        &tr.iterates,
-                    )?;
+                    write_iterates(&dir.join(format!("{stem}.iterates.parquet")), &tr.iterates)?;
                 }
                 if !model.converged {
                     ctx.warn(format!(
-                        "{} {} fold {k}: a solver stopped at its iteration cap",
+                        "{} {} {what}: a solver stopped at its iteration cap",
                         p.method.name(),
                         a.name()
                     ));
                 }
                 summary_rows.push(serde_json::json!({
-                    "affordance": a.name(), "fold": k, "hyper": model.hyper,
+                    "affordance": a.name(),
+                    "fold": (!is_final).then_some(k),
+                    "final": is_final,
+                    "hyper": model.hyper,
                     "threshold": model.threshold, "validation": model.validation,
                     "train_examples": model.train_examples, "converged": model.converged,
                 }));
                 timings.insert(model.timings_key(), model.timings(load_s));
                 summary = summary.with_metric(
-                    &format!("validation_f1_{}_fold{k}", a.name()),
+                    &validation_metric(a.name(), (!is_final).then_some(k)),
                     (model.validation.f1 * 1e4).round() / 1e4,
                 );
-                ctx.progress().inc(1);
+                if !is_final {
+                    fold_candidates.push(model.candidates);
+                    ctx.progress().inc(1);
+                }
             }
         }
         write_summaries(&out, p.method, summary_rows, timings, held_by_affordance)?;
@@ -718,6 +786,88 @@ fn write_summaries(
         std::fs::write(&p, text).map_err(|e| StageError::io("write", &p, e))?;
     }
     Ok(())
+}
+
+/// Added to the seed for the final model's solvers (the folds add their index).
+const FINAL_SEED: u64 = 1 << 20;
+
+/// Every scene of the split's folds (each is one fold's test scene), sorted.
+fn split_scenes(split: &SplitFile) -> Vec<String> {
+    let mut all: Vec<String> = split
+        .folds
+        .iter()
+        .flat_map(|f| f.train.iter().chain(&f.validation).chain(&f.test))
+        .cloned()
+        .collect();
+    all.sort();
+    all.dedup();
+    all
+}
+
+/// The run summary's metric for a model's validation F1.
+fn validation_metric(affordance: &str, fold: Option<u32>) -> String {
+    match fold {
+        Some(k) => format!("validation_f1_{affordance}_fold{k}"),
+        None => format!("validation_f1_{affordance}_final"),
+    }
+}
+
+/// The final model's params: the stage's, selected by rotation over every labelled scene,
+/// with the candidate grid narrowed to the one candidate the folds chose — the one whose
+/// validation F1 under the primary threshold rule, averaged over the folds, is best (what each
+/// fold's selection maximises, pooled over the folds; ties go to the first in grid order).
+/// Its threshold and calibration are then set on its own rotations' validation scores, as a
+/// fold's are.
+///
+/// # Errors
+/// When no fold was trained or the folds' grids differ.
+fn final_params(
+    p: &MethodParams,
+    folds: &[Vec<super::methods::Candidate>],
+) -> Result<MethodParams, String> {
+    let first = folds
+        .first()
+        .ok_or("no fold was trained to choose its hyper-parameters")?;
+    let key = |c: &super::methods::Candidate| {
+        let mut h = c.hyper.clone();
+        // Derived from the data (different cost's positive cost), not a grid value.
+        h.remove("c_pos");
+        h
+    };
+    let rule = p.threshold.unwrap_or(p.method.default_threshold());
+    let f1 = |c: &super::methods::Candidate| match rule {
+        ThresholdRule::Zero => c.validation_zero.f1,
+        ThresholdRule::ValidationF1 => c.validation_tuned.f1,
+    };
+    let mut best: Option<(f64, usize)> = None;
+    for (i, c) in first.iter().enumerate() {
+        let mut sum = 0.0;
+        for cands in folds {
+            let other = cands
+                .get(i)
+                .filter(|o| key(o) == key(c))
+                .ok_or("the folds' candidate grids differ")?;
+            sum += f1(other);
+        }
+        let mean = sum / folds.len() as f64;
+        if best.is_none_or(|(b, _)| mean > b) {
+            best = Some((mean, i));
+        }
+    }
+    let (_, i) = best.ok_or("the folds tried no candidate")?;
+    let chosen = key(&first[i]);
+    let mut pf = p.clone();
+    pf.selection = Selection::Rotated;
+    for (name, grid) in [
+        ("c", &mut pf.c_grid),
+        ("ratio", &mut pf.ratio_grid),
+        ("z", &mut pf.z_grid),
+    ] {
+        if let Some(v) = chosen.get(name) {
+            *grid = Some(vec![*v]);
+        }
+    }
+    Ok(pf)
 }
 
 /// A fold's pieces under rotated selection.
@@ -789,7 +939,81 @@ fn write_iterates(path: &Path, its: &[Vec<f64>]) -> Result<(), StageError> {
 mod tests {
     use super::*;
     use crate::learn::data::{Examples, Matrix};
+    use crate::learn::methods::Candidate;
     use crate::learn::split::FoldScenes;
+
+    fn cand(hyper: &[(&str, f64)], zero_f1: f64, tuned_f1: f64) -> Candidate {
+        let prf = |f1| super::super::metrics::Prf {
+            f1,
+            ..Default::default()
+        };
+        Candidate {
+            hyper: hyper.iter().map(|(k, v)| ((*k).to_owned(), *v)).collect(),
+            validation_zero: prf(zero_f1),
+            validation_tuned: prf(tuned_f1),
+            tuned_threshold: 0.0,
+            train_time_s: 0.0,
+            solver_iterations: 0,
+            converged: true,
+            ssvm: None,
+            rotations: vec![],
+        }
+    }
+
+    /// The final model's choice: the candidate with the best validation F1 under the primary
+    /// rule averaged over the folds (not any one fold's pick), ties to the first; its grids
+    /// narrowed to it, a derived value (different cost's c_pos) left out; rotated selection.
+    #[test]
+    fn the_final_model_takes_the_best_mean_candidate_of_the_folds() {
+        let mut p = MethodParams::new(Method::RandomUndersampling);
+        p.selection = Selection::Holdout;
+        p.threshold = Some(ThresholdRule::ValidationF1);
+        let grid = |f: [(f64, f64); 3]| {
+            vec![
+                cand(&[("c", 0.1), ("ratio", 1.0)], f[0].0, f[0].1),
+                cand(&[("c", 0.1), ("ratio", 3.0)], f[1].0, f[1].1),
+                cand(&[("c", 1.0), ("ratio", 1.0)], f[2].0, f[2].1),
+            ]
+        };
+        // Fold 0 picks the third, fold 1 the first; the second is best on average (tuned).
+        let folds = vec![
+            grid([(0.9, 0.5), (0.0, 0.6), (0.0, 0.7)]),
+            grid([(0.0, 0.9), (0.0, 0.85), (0.0, 0.1)]),
+        ];
+        let pf = final_params(&p, &folds).unwrap();
+        assert_eq!(
+            (pf.c_grid.clone(), pf.ratio_grid.clone()),
+            (Some(vec![0.1]), Some(vec![3.0]))
+        );
+        assert_eq!(pf.selection, Selection::Rotated);
+        // Under the zero rule: the first (0.45 against 0).
+        p.threshold = Some(ThresholdRule::Zero);
+        let pf = final_params(&p, &folds).unwrap();
+        assert_eq!(pf.ratio_grid, Some(vec![1.0]));
+        // A tie goes to the first in grid order.
+        p.threshold = Some(ThresholdRule::ValidationF1);
+        let tie = vec![grid([(0.0, 0.5), (0.0, 0.5), (0.0, 0.2)])];
+        assert_eq!(final_params(&p, &tie).unwrap().ratio_grid, Some(vec![1.0]));
+        // Different cost (a tie again, exact in binary): the folds' c_pos differ (their class
+        // ratios); only c is a grid value.
+        let mut p = MethodParams::new(Method::DifferentCost);
+        p.threshold = Some(ThresholdRule::ValidationF1);
+        let folds = vec![
+            vec![
+                cand(&[("c", 0.01), ("c_pos", 5.0)], 0.0, 0.5),
+                cand(&[("c", 0.1), ("c_pos", 50.0)], 0.0, 0.75),
+            ],
+            vec![
+                cand(&[("c", 0.01), ("c_pos", 6.0)], 0.0, 0.5),
+                cand(&[("c", 0.1), ("c_pos", 60.0)], 0.0, 0.25),
+            ],
+        ];
+        assert_eq!(final_params(&p, &folds).unwrap().c_grid, Some(vec![0.01]));
+        // Folds whose grids differ, or none: errors.
+        let odd = vec![folds[0].clone(), vec![cand(&[("c", 1.0)], 0.0, 0.1)]];
+        assert!(final_params(&p, &odd).unwrap_err().contains("grids differ"));
+        assert!(final_params(&p, &[]).unwrap_err().contains("no fold"));
+    }
 
     /// The key holds every default a method runs with: the params as the engine hashes them
     /// for `{ method = m }` are those with each default written out, and they name the

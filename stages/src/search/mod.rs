@@ -431,7 +431,7 @@ impl ObjectSearch {
 
 impl Stage for ObjectSearch {
     const KIND: &'static str = "object_search";
-    const VERSION: u32 = 3;
+    const VERSION: u32 = 4;
     const MODE: Mode = Mode::PerScene;
     type Params = SearchParams;
 
@@ -670,7 +670,8 @@ impl Stage for ObjectSearch {
         let base = result(&base_vps, &bt, bvis, btable);
         let out = ctx.output_dir("search")?;
         let json = serde_json::json!({
-            "scene": scene, "affordance": p.affordance, "method": meta["method"], "fold": meta["fold"],
+            "scene": scene, "affordance": p.affordance, "method": meta["method"],
+            "model": meta["model"], "fold": meta["fold"],
             "contributing_poses": keep, "robot": self.rel, "start_m": fm.centre(start),
             "affordance_search": ours, "baseline_sweep": base,
         });

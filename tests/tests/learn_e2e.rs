@@ -66,6 +66,32 @@ fn scene_outputs(
         .collect()
 }
 
+/// A numeric column of a Parquet file, as f64.
+fn f64_column(path: &Path, col: &str) -> Vec<f64> {
+    let b = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(
+        std::fs::File::open(path).unwrap(),
+    )
+    .unwrap()
+    .build()
+    .unwrap();
+    let mut out = Vec::new();
+    for batch in b {
+        let batch = batch.unwrap();
+        let c = arrow::compute::cast(
+            batch.column_by_name(col).unwrap(),
+            &arrow::datatypes::DataType::Float64,
+        )
+        .unwrap();
+        out.extend(
+            c.as_primitive::<arrow::datatypes::Float64Type>()
+                .values()
+                .iter()
+                .copied(),
+        );
+    }
+    out
+}
+
 /// The folds' models of a train stage's output, by `<affordance>/<fold>`.
 fn models(dir: &Path) -> BTreeMap<String, Model> {
     read_models(dir, false)
@@ -691,30 +717,7 @@ fn learning_pipeline_end_to_end() {
             let m = &all["ssvm"][&format!("{a}/{fold}")];
             let rows = ex.rows_of(std::slice::from_ref(scene));
             let want = m.scorer.scores(&ex.m, &rows);
-            let read = |f: &str, col: &str| -> Vec<f64> {
-                let b = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(
-                    std::fs::File::open(mdir.join(a).join(f)).unwrap(),
-                )
-                .unwrap()
-                .build()
-                .unwrap();
-                let mut out = Vec::new();
-                for batch in b {
-                    let batch = batch.unwrap();
-                    let c = arrow::compute::cast(
-                        batch.column_by_name(col).unwrap(),
-                        &arrow::datatypes::DataType::Float64,
-                    )
-                    .unwrap();
-                    out.extend(
-                        c.as_primitive::<arrow::datatypes::Float64Type>()
-                            .values()
-                            .iter()
-                            .copied(),
-                    );
-                }
-                out
-            };
+            let read = |f: &str, col: &str| f64_column(&mdir.join(a).join(f), col);
             assert_eq!(read("scores.parquet", "score"), want, "{scene} {a}");
             let det = read("detections.parquet", "score");
             let (dx, dy) = (
@@ -1023,27 +1026,7 @@ fn learning_pipeline_end_to_end() {
             let want = m
                 .scorer
                 .scores(&ex.m, &ex.rows_of(std::slice::from_ref(&scene)));
-            let b = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(
-                std::fs::File::open(mdir.join(a).join("scores.parquet")).unwrap(),
-            )
-            .unwrap()
-            .build()
-            .unwrap();
-            let mut got = Vec::new();
-            for batch in b {
-                let batch = batch.unwrap();
-                let c = arrow::compute::cast(
-                    batch.column_by_name("score").unwrap(),
-                    &arrow::datatypes::DataType::Float64,
-                )
-                .unwrap();
-                got.extend(
-                    c.as_primitive::<arrow::datatypes::Float64Type>()
-                        .values()
-                        .iter()
-                        .copied(),
-                );
-            }
+            let got = f64_column(&mdir.join(a).join("scores.parquet"), "score");
             assert_eq!(got, want, "{scene} {a}");
             let svg = std::fs::read_to_string(mdir.join(a).join("heatmap.svg")).unwrap();
             assert!(svg.contains("(final model)"), "{scene} {a}");

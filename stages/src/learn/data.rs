@@ -1169,6 +1169,23 @@ fn shard_columns(
     })
 }
 
+/// A feature shard opened for reading (its footer read), with errors that name it.
+fn open_shard(path: &Path) -> Result<ParquetRecordBatchReaderBuilder<File>, StageError> {
+    let f = File::open(path).map_err(|e| StageError::io("open", path, e))?;
+    ParquetRecordBatchReaderBuilder::try_new(f)
+        .map_err(|e| bad(path, format!("not a readable Parquet feature shard: {e}")))
+}
+
+/// The feature shards and the split a learning stage's `inputs` name, before it runs (for
+/// [`pipeline::Stage::memory_want`]); `None` when either is missing or unreadable.
+pub fn features_and_split<'a>(
+    inputs: &'a BTreeMap<&'static str, pipeline::Input>,
+) -> Option<(&'a BTreeMap<String, PathBuf>, super::split::SplitFile)> {
+    let features = inputs.get("features")?.per_scene().ok()?;
+    let split = super::split::SplitFile::read(inputs.get("split")?.path().ok()?).ok()?;
+    Some((features, split))
+}
+
 /// The feature names of `affordance`'s examples with `groups`, from the first shard's footer
 /// (every shard has the same; [`load_examples`] checks that).
 ///
@@ -1181,10 +1198,7 @@ pub fn feature_names(
 ) -> Result<Vec<String>, StageError> {
     for dir in features.values() {
         if let Some(f) = shard_files(dir, affordance)?.first() {
-            let file = File::open(f).map_err(|e| StageError::io("open", f, e))?;
-            let builder = ParquetRecordBatchReaderBuilder::try_new(file)
-                .map_err(|e| bad(f, format!("not a readable Parquet feature shard: {e}")))?;
-            return Ok(shard_columns(f, &builder, groups)?.names);
+            return Ok(shard_columns(f, &open_shard(f)?, groups)?.names);
         }
     }
     Ok(Vec::new())
@@ -1202,9 +1216,7 @@ pub fn read_shard(
     names: &mut Option<Vec<String>>,
     spill: Option<&SpillTo>,
 ) -> Result<usize, StageError> {
-    let f = File::open(path).map_err(|e| StageError::io("open", path, e))?;
-    let builder = ParquetRecordBatchReaderBuilder::try_new(f)
-        .map_err(|e| bad(path, format!("not a readable Parquet feature shard: {e}")))?;
+    let builder = open_shard(path)?;
     let schema = builder.schema().clone();
     let ShardColumns {
         names: my_names,

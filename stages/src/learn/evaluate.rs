@@ -48,7 +48,9 @@ use serde::{Deserialize, Serialize};
 use pipeline::{Input, Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
 use super::affordance_map::nms;
-use super::data::{Poses, load_examples, memory_wanted, read_poses, shard_files, spill_for};
+use super::data::{
+    Poses, features_and_split, load_examples, memory_wanted, read_poses, shard_files, spill_for,
+};
 use super::detection::{DetectionMatch, match_room};
 use super::methods::{Candidate, Method, Refit, Selection, ThresholdRule};
 use super::metrics::{PrPoint, Prf, pr_curve, prf_at, thin};
@@ -479,13 +481,7 @@ impl Stage for Evaluate {
 
     fn memory_want(&self, inputs: &BTreeMap<&'static str, Input>) -> u64 {
         // What `run` claims for the largest affordance of the split (one is held at a time).
-        let (Some(Ok(features)), Some(Ok(split_dir))) = (
-            inputs.get("features").map(Input::per_scene),
-            inputs.get("split").map(Input::path),
-        ) else {
-            return 0;
-        };
-        SplitFile::read(split_dir).map_or(0, |split| {
+        features_and_split(inputs).map_or(0, |(features, split)| {
             memory_wanted(
                 features,
                 split.params.affordances.iter().map(|a| a.name()),

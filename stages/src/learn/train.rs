@@ -373,13 +373,7 @@ impl Stage for Train {
     fn memory_want(&self, inputs: &BTreeMap<&'static str, Input>) -> u64 {
         // What `run` claims, for the largest of its affordances (one is held at a time), the
         // expansion's matrix included.
-        let (Some(Ok(features)), Some(Ok(split_dir))) = (
-            inputs.get("features").map(Input::per_scene),
-            inputs.get("split").map(Input::path),
-        ) else {
-            return 0;
-        };
-        let Ok(split) = SplitFile::read(split_dir) else {
+        let Some((features, split)) = super::data::features_and_split(inputs) else {
             return 0;
         };
         let affordances: Vec<&str> = self

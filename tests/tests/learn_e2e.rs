@@ -386,6 +386,38 @@ fn learning_pipeline_end_to_end() {
         }
     }
 
+    // What each train stage tells the engine beforehand that a job will claim (admission) is
+    // what its job claimed for its largest affordance (the default budget grants claims in
+    // full), with the booster's dense f64 copy of the examples on top for gradient boosting.
+    let spec =
+        pipeline::config::load(&dir.join("ci_learn.toml"), &[], &stages::registry()).unwrap();
+    let inputs = BTreeMap::from([
+        ("features", pipeline::Input::PerScene(features.clone())),
+        ("split", pipeline::Input::Path(split_dir.clone())),
+    ]);
+    for stage in ["ssvm", "svm", "svm_c1", "zsvm", "gaussian", "gbt"] {
+        let t: serde_json::Value = serde_json::from_slice(
+            &std::fs::read(outs[&format!("{stage}.models")].join("timings.json")).unwrap(),
+        )
+        .unwrap();
+        let want = ["sitting_relaxing", "sitting_working", "standing_working"]
+            .iter()
+            .map(|a| {
+                let claimed = t["examples"][a]["claimed_bytes"].as_u64().unwrap();
+                let ex = &examples[a];
+                let copy = if stage == "gbt" {
+                    ex.m.n as u64 * 8 * ex.names.len() as u64
+                } else {
+                    0
+                };
+                claimed + copy
+            })
+            .max()
+            .unwrap();
+        let got = spec.stage(stage).unwrap().stage.memory_want(&inputs);
+        assert_eq!(got, want, "{stage}");
+    }
+
     // Z-SVM picked z from its grid; the tuned SVM tuned its threshold.
     for m in all["zsvm"].values() {
         assert!([1.0, 10.0, 100.0].contains(&m.hyper["z"]));

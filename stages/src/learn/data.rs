@@ -1503,7 +1503,7 @@ pub fn spill_for(
             claim: ctx.claim_memory(0),
         });
     }
-    let (reserve, matrix) = wanted(features, affordance, extra_row_bytes)?;
+    let (reserve, matrix) = claim_of(&footprint(features, affordance)?, extra_row_bytes);
     let claim = ctx.claim_memory(reserve.saturating_add(matrix));
     let to = Some(SpillTo {
         dir: ctx.scratch_dir()?,
@@ -1512,43 +1512,42 @@ pub fn spill_for(
     Ok(Spill { to, claim })
 }
 
-/// What [`spill_for`] claims for the examples of `affordance`: the bytes besides the matrix
-/// and the matrix's, as the shards' footers size them.
-fn wanted(
-    features: &BTreeMap<String, PathBuf>,
-    affordance: &str,
-    extra_row_bytes: u64,
-) -> Result<(u64, u64), StageError> {
-    let fp = footprint(features, affordance)?;
+/// What [`spill_for`] claims for examples of this footprint: the bytes besides the matrix,
+/// and the matrix's.
+fn claim_of(fp: &Footprint, extra_row_bytes: u64) -> (u64, u64) {
     let per_row = ROW_BYTES.saturating_add(extra_row_bytes);
     let reserve = BASE_BYTES.saturating_add(fp.rows.saturating_mul(per_row));
-    Ok((reserve, fp.matrix_bytes()))
+    (reserve, fp.matrix_bytes())
 }
 
+/// Bytes per example row of the dense copies a learning job makes, from the feature names.
+pub type DenseCopies<'a> = dyn Fn(&[String]) -> u64 + 'a;
+
 /// The most a learning job claims for any one of `affordances` (it holds one affordance's
-/// examples at a time): what [`spill_for`] claims, and with `expand` (the hat expansion of
-/// the examples with these feature groups) its dense matrix on top — what its stage tells the
-/// engine beforehand ([`pipeline::Stage::memory_want`]). 0 when a footer cannot be read: the
-/// job then fails on it with the proper error.
+/// examples at a time): what [`spill_for`] claims, and with `dense_copies` (the feature
+/// groups it loads and the bytes per row of the dense copies it makes of the examples, from
+/// their feature names: the hat expansion's matrix, the booster's copy) those on top — what its
+/// stage tells the engine beforehand ([`pipeline::Stage::memory_want`]). 0 when a footer
+/// cannot be read: the job then fails on it with the proper error.
 pub fn memory_wanted<'a>(
     features: &BTreeMap<String, PathBuf>,
     affordances: impl IntoIterator<Item = &'a str>,
     extra_row_bytes: u64,
-    expand: Option<(&HatExpansion, FeatureGroups)>,
+    dense_copies: Option<(FeatureGroups, &DenseCopies<'_>)>,
 ) -> u64 {
     affordances
         .into_iter()
         .filter_map(|a| {
-            let (reserve, matrix) = wanted(features, a, extra_row_bytes).ok()?;
-            let expanded = match expand {
+            let fp = footprint(features, a).ok()?;
+            let (reserve, matrix) = claim_of(&fp, extra_row_bytes);
+            let copies = match dense_copies {
                 None => 0,
-                Some((e, groups)) => {
+                Some((groups, per_row)) => {
                     let names = feature_names(features, a, groups).ok()?;
-                    let rows = footprint(features, a).ok()?.rows;
-                    rows.saturating_mul(4 * e.plan(&names).0.width() as u64)
+                    fp.rows.saturating_mul(per_row(&names))
                 }
             };
-            Some(reserve.saturating_add(matrix).saturating_add(expanded))
+            Some(reserve.saturating_add(matrix).saturating_add(copies))
         })
         .max()
         .unwrap_or(0)

@@ -873,13 +873,18 @@ impl Cand {
             },
         }
     }
-    /// The hyper-parameters that name the candidate in its grid (without values derived from
-    /// the data, such as different cost's `c_pos`).
+    /// The hyper-parameters that name the candidate in its grid ([`grid_key`]).
     fn grid_key(&self) -> BTreeMap<String, f64> {
-        let mut h = self.hyper.clone();
-        h.remove("c_pos");
-        h
+        grid_key(&self.hyper)
     }
+}
+
+/// The hyper-parameters that name a candidate in its grid: `hyper` without the values derived
+/// from the data, such as different cost's `c_pos` (which differs between folds).
+pub fn grid_key(hyper: &BTreeMap<String, f64>) -> BTreeMap<String, f64> {
+    let mut h = hyper.clone();
+    h.remove("c_pos");
+    h
 }
 
 /// The training context shared by the candidates.

@@ -372,7 +372,7 @@ impl Stage for Train {
 
     fn memory_want(&self, inputs: &BTreeMap<&'static str, Input>) -> u64 {
         // What `run` claims, for the largest of its affordances (one is held at a time), the
-        // expansion's matrix included.
+        // dense copies it makes included.
         let Some((features, split)) = super::data::features_and_split(inputs) else {
             return 0;
         };
@@ -386,24 +386,20 @@ impl Stage for Train {
             .map(|a| a.name())
             .collect();
         let folds = self.p.folds.as_ref().map_or(split.folds.len(), Vec::len);
-        let want = memory_wanted(
+        // Dense copies made from the examples, per row: the hat expansion's f32 matrix, the
+        // booster's f64 copy of a fold's training rows (counted for every row).
+        let expand = self.p.expand.as_ref();
+        let booster = self.p.method == Method::GradientBoosting;
+        let dense_copies = |names: &[String]| {
+            let d = expand.map_or(names.len(), |e| e.plan(names).0.width()) as u64;
+            u64::from(expand.is_some()) * 4 * d + u64::from(booster) * 8 * d
+        };
+        memory_wanted(
             features,
             affordances.iter().copied(),
             self.extra_row_bytes(folds),
-            self.p.expand.as_ref().map(|e| (e, self.p.features)),
-        );
-        if self.p.method != Method::GradientBoosting {
-            return want;
-        }
-        // The booster's dense f64 copy of a fold's training rows (at most every row).
-        let copy = affordances.iter().filter_map(|a| {
-            let rows = super::data::footprint(features, a).ok()?.rows;
-            let d = super::data::feature_names(features, a, self.p.features)
-                .ok()?
-                .len();
-            Some(rows.saturating_mul(8 * d as u64))
-        });
-        want.saturating_add(copy.max().unwrap_or(0))
+            (expand.is_some() || booster).then_some((self.p.features, &dense_copies as _)),
+        )
     }
 
     fn run(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
@@ -612,6 +608,8 @@ impl Stage for Train {
                                 a.name()
                             ))
                         })?;
+                        // The folds have taken their paths.
+                        paths = None;
                         if pf.method == Method::SsvmF1 {
                             ctx.progress()
                                 .set_message(format!("{} final model in lockstep", a.name()));
@@ -822,12 +820,7 @@ fn final_params(
     let first = folds
         .first()
         .ok_or("no fold was trained to choose its hyper-parameters")?;
-    let key = |c: &super::methods::Candidate| {
-        let mut h = c.hyper.clone();
-        // Derived from the data (different cost's positive cost), not a grid value.
-        h.remove("c_pos");
-        h
-    };
+    let key = |c: &super::methods::Candidate| super::methods::grid_key(&c.hyper);
     let rule = p.threshold.unwrap_or(p.method.default_threshold());
     let f1 = |c: &super::methods::Candidate| match rule {
         ThresholdRule::Zero => c.validation_zero.f1,

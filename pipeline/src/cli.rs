@@ -584,7 +584,7 @@ fn cmd_plan(registry: &Registry, a: &PlanArgs) -> Result<ExitCode, Fail> {
             writeln!(o, "  rankdir=LR;")?;
             writeln!(o, "  node [shape=box, fontname=\"monospace\"];")?;
             writeln!(o, "  \"dataset.scenes\" [shape=folder];")?;
-            if spec.labels.is_some() {
+            if spec.has_labels() {
                 writeln!(o, "  \"dataset.labels\" [shape=folder];")?;
             }
             for (s, sr) in spec.stages.iter().zip(&report.stages) {
@@ -616,11 +616,15 @@ fn cmd_plan(registry: &Registry, a: &PlanArgs) -> Result<ExitCode, Fail> {
                     }
                 }
             }
-            if let config::Source::Stage { stage, .. } = &spec.scenes {
-                writeln!(o, "  {stage:?} -> \"dataset.scenes\";")?;
-            }
-            if let Some(config::Source::Stage { stage, .. }) = &spec.labels {
-                writeln!(o, "  {stage:?} -> \"dataset.labels\";")?;
+            for src in &spec.sources {
+                let what = src.name.as_ref().map(|n| format!(" [label={n:?}]"));
+                let what = what.unwrap_or_default();
+                if let config::Source::Stage { stage, .. } = &src.scenes {
+                    writeln!(o, "  {stage:?} -> \"dataset.scenes\"{what};")?;
+                }
+                if let Some(config::Source::Stage { stage, .. }) = &src.labels {
+                    writeln!(o, "  {stage:?} -> \"dataset.labels\"{what};")?;
+                }
             }
             writeln!(o, "}}")?;
         }

@@ -196,9 +196,15 @@ pub fn check_destinations(
     let inputs: Vec<(String, InputDir)> = sources
         .iter()
         .flat_map(|(which, s)| {
-            source_dirs(base_dir, s)
-                .into_iter()
-                .map(move |d| (format!("dataset.{which}"), d))
+            source_dirs(base_dir, s).into_iter().map(move |d| {
+                // A stage's bundle input is named in full; the dataset's sources by slot.
+                let name = if which.contains('.') {
+                    (*which).to_owned()
+                } else {
+                    format!("dataset.{which}")
+                };
+                (name, d)
+            })
         })
         .collect();
     let mut seen: Vec<(String, &Path)> = Vec::new();

@@ -5,7 +5,7 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::sync::Arc;
 
-use crate::config::{GraphCtx, InputRef, Source, StageSpec, raw::StageToml};
+use crate::config::{GraphCtx, InputRef, SceneSource, Source, StageSpec, raw::StageToml};
 use crate::hint::DidYouMean;
 use crate::stage::{DynStage, Mode, SlotKind};
 
@@ -31,8 +31,7 @@ fn slot_kind_name(k: SlotKind) -> &'static str {
 pub fn wire(
     ctx: &mut GraphCtx<'_, '_>,
     built: Vec<Built<'_>>,
-    scenes: &Option<Source>,
-    labels: &Option<Source>,
+    sources: &[SceneSource],
     base_dir: &std::path::Path,
     pipeline_name: &str,
     split_parts: bool,
@@ -43,52 +42,67 @@ pub fn wire(
         .collect();
     let names: Vec<&str> = by_name.keys().map(String::as_str).collect();
 
-    // Sources that are stage outputs.
-    let mut source_dep: BTreeMap<&str, String> = BTreeMap::new();
-    for (which, src) in [("scenes", scenes), ("labels", labels)] {
-        let Some(Source::Stage { stage, slot }) = src else {
-            continue;
-        };
-        let path = ["dataset", which, "stage"];
-        let Some(st) = by_name.get(stage.as_str()) else {
-            let hint = DidYouMean::new(stage, names.iter().copied());
-            ctx.err(&path, false, format!("no stage named {stage:?}{hint}"));
-            continue;
-        };
-        let want = if which == "scenes" {
-            SlotKind::SceneSet
-        } else {
-            SlotKind::Single
-        };
-        match st.outputs().iter().find(|s| s.name == slot) {
-            None => {
-                let outs: Vec<&str> = st.outputs().iter().map(|s| s.name).collect();
-                let hint = DidYouMean::new(slot, outs.iter().copied());
-                ctx.err(
+    // Sources that are stage outputs: which = "scenes" | "labels" → the stages.
+    let mut source_dep: BTreeMap<&str, BTreeSet<String>> = BTreeMap::new();
+    for src in sources {
+        for (which, s) in [
+            ("scenes", Some(&src.scenes)),
+            ("labels", src.labels.as_ref()),
+        ] {
+            let Some(Source::Stage { stage, slot }) = s else {
+                continue;
+            };
+            let mut path: Vec<&str> = vec!["dataset", "scenes"];
+            if let Some(n) = &src.name {
+                path.push(n);
+                if which == "labels" {
+                    path.push("labels");
+                }
+            } else if which == "labels" {
+                path = vec!["dataset", "labels"];
+            }
+            path.push("stage");
+            let Some(st) = by_name.get(stage.as_str()) else {
+                let hint = DidYouMean::new(stage, names.iter().copied());
+                ctx.err(&path, false, format!("no stage named {stage:?}{hint}"));
+                continue;
+            };
+            let want = if which == "scenes" {
+                SlotKind::SceneSet
+            } else {
+                SlotKind::Single
+            };
+            match st.outputs().iter().find(|s| s.name == slot) {
+                None => {
+                    let outs: Vec<&str> = st.outputs().iter().map(|s| s.name).collect();
+                    let hint = DidYouMean::new(slot, outs.iter().copied());
+                    ctx.err(
+                        &path,
+                        false,
+                        format!(
+                            "stage {stage:?} ({}) has no output {slot:?}{hint} (outputs: {})",
+                            st.kind(),
+                            outs.join(", ")
+                        ),
+                    );
+                }
+                Some(s) if s.kind != want || st.mode() != Mode::DatasetWide => ctx.err(
                     &path,
                     false,
                     format!(
-                        "stage {stage:?} ({}) has no output {slot:?}{hint} (outputs: {})",
-                        st.kind(),
-                        outs.join(", ")
+                        "{stage}.{slot} is a {} output; dataset.{which} needs a {} output of a \
+                         dataset-wide stage",
+                        slot_kind_name(s.kind),
+                        slot_kind_name(want)
                     ),
-                );
-            }
-            Some(s) if s.kind != want || st.mode() != Mode::DatasetWide => ctx.err(
-                &path,
-                false,
-                format!(
-                    "{stage}.{slot} is a {} output; dataset.{which} needs a {} output of a \
-                     dataset-wide stage",
-                    slot_kind_name(s.kind),
-                    slot_kind_name(want)
                 ),
-            ),
-            Some(_) => {
-                source_dep.insert(which, stage.clone());
+                Some(_) => {
+                    source_dep.entry(which).or_default().insert(stage.clone());
+                }
             }
         }
     }
+    let has_labels = sources.iter().any(|s| s.labels.is_some());
 
     let mut specs: BTreeMap<String, StageSpec> = BTreeMap::new();
     for (name, st_toml, kind, stage, params) in built {
@@ -127,6 +141,35 @@ pub fn wire(
                 ctx.err(&path, false, "the list names no artefact".to_owned());
                 continue;
             }
+            if let crate::config::raw::InputToml::Bundle { bundle } = wiring {
+                if slot.kind != SlotKind::Single {
+                    ctx.err(
+                        &path,
+                        false,
+                        format!(
+                            "input {slot_name:?} of kind {kind:?} takes a {} input; a bundle \
+                             directory is a single artefact",
+                            slot_kind_name(slot.kind)
+                        ),
+                    );
+                } else if bundle.is_empty() {
+                    ctx.err(&path, false, "the bundle directory is empty".to_owned());
+                } else if !base_dir.join(bundle).is_dir() {
+                    ctx.err(
+                        &path,
+                        false,
+                        format!(
+                            "the bundle directory {bundle:?} ({}) does not exist: export one from \
+                             the training pipeline (a bundle stage with export = {{ bundle = \
+                             \"…\" }}); the path is relative to the pipeline file's directory",
+                            base_dir.join(bundle).display()
+                        ),
+                    );
+                } else {
+                    inputs.insert(slot.name, InputRef::Bundle(base_dir.join(bundle)));
+                }
+                continue;
+            }
             let mut refs: Vec<InputRef> = Vec::new();
             for target in wiring.targets() {
                 let Some((tstage, tslot)) = target.split_once('.') else {
@@ -145,25 +188,22 @@ pub fn wire(
                 let provided: SlotKind = if tstage == "dataset" {
                     match tslot {
                         "scenes" => {
-                            if let Some(d) = source_dep.get("scenes") {
-                                deps.insert(d.clone());
-                            }
+                            deps.extend(source_dep.get("scenes").into_iter().flatten().cloned());
                             refs.push(InputRef::Scenes);
                             SlotKind::PerScene
                         }
                         "labels" => {
-                            if labels.is_none() {
+                            if !has_labels {
                                 ctx.err(
                                     &path,
                                     false,
-                                    "reads \"dataset.labels\", but [dataset] declares no labels; add \
-                                     labels = { glob = \"…\" } or labels = { stage = \"…\" }",
+                                    "reads \"dataset.labels\", but the dataset declares no labels; \
+                                     add labels = { glob = \"…\" } or labels = { stage = \"…\" } \
+                                     ([dataset], or the table of the named source they label)",
                                 );
                                 continue;
                             }
-                            if let Some(d) = source_dep.get("labels") {
-                                deps.insert(d.clone());
-                            }
+                            deps.extend(source_dep.get("labels").into_iter().flatten().cloned());
                             refs.push(InputRef::Labels);
                             SlotKind::Single
                         }
@@ -269,7 +309,8 @@ pub fn wire(
                     &["stages", name.as_str(), "export", slot.as_str()],
                     true,
                     format!(
-                        "only a dataset-wide stage's output can be exported; {kind:?} has no such                          output {slot:?}{hint}"
+                        "only a dataset-wide stage's output can be exported; {kind:?} has no such \
+                         output {slot:?}{hint}"
                     ),
                 );
             }

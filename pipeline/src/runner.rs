@@ -28,9 +28,9 @@ use serde::Serialize;
 use crate::cache::CacheError;
 use crate::cache::dirty::{self, DirtyReason};
 use crate::cache::hash::Hasher;
-use crate::cache::key::{ArtefactKey, CACHE_FORMAT, KeyInput, KeyInputs};
+use crate::cache::key::{ArtefactKey, CACHE_FORMAT, ContentHash, KeyInput, KeyInputs};
 use crate::cache::store::{ArtefactId, Entry, Lookup, Manifest, RefRecord, Store, Verify};
-use crate::config::{InputRef, PipelineSpec, Source, StageSpec};
+use crate::config::{InputRef, PipelineSpec, SceneSource, Source, StageSpec};
 use crate::progress::{Bars, Progress};
 use crate::stage::{Input, Mode, StageCtx};
 
@@ -234,6 +234,8 @@ type ReadyJob<'s> = (&'s StageSpec, Option<String>, KeyInputs, JobInputs, Role);
 struct Scene {
     path: PathBuf,
     hash: String,
+    /// Whether its source is labelled ([`crate::config::SceneSource::labelled`]).
+    labelled: bool,
 }
 
 /// Errors that stop a walk before or between jobs (not a job's own failure).
@@ -515,84 +517,167 @@ impl<'a> Engine<'a> {
         Ok(out)
     }
 
-    /// Scenes from a list of files or the entries of a scene-set directory.
+    /// Scenes from a list of files or the entries of a scene-set directory, added to `scenes`
+    /// under `src`'s ids.
     fn scenes_from(
         &self,
+        scenes: &mut BTreeMap<String, Scene>,
+        src: &SceneSource,
         items: Vec<(String, PathBuf)>,
         origin: &str,
-    ) -> Result<BTreeMap<String, Scene>, RunError> {
-        let mut scenes: BTreeMap<String, Scene> = BTreeMap::new();
+    ) -> Result<(), RunError> {
+        let before = scenes.len();
         for (_, path) in items {
-            let id = scene_id(&path);
+            let id = src.scene_id(&scene_id(&path));
             let hash = self.hasher.hash_path(&path)?;
             if let Some(prev) = scenes.get(&id) {
                 return Err(RunError::Dataset(format!(
                     "{origin}: two scenes have the id {id:?}: {} and {} (scene ids are file names \
-                     without their extension)",
+                     without their extension{})",
                     prev.path.display(),
-                    path.display()
+                    path.display(),
+                    if src.name.is_some() {
+                        ", after the source's name"
+                    } else {
+                        ""
+                    }
                 )));
             }
-            scenes.insert(id, Scene { path, hash });
+            scenes.insert(
+                id,
+                Scene {
+                    path,
+                    hash,
+                    labelled: src.labelled(),
+                },
+            );
         }
-        if scenes.is_empty() {
-            return Err(RunError::Dataset(format!(
-                "{origin}: the dataset has no scenes"
-            )));
+        if scenes.len() == before {
+            return Err(RunError::Dataset(match &src.name {
+                None => format!("{origin}: the dataset has no scenes"),
+                Some(n) => format!("{origin}: scene source {n:?} has no scenes"),
+            }));
         }
-        Ok(scenes)
+        Ok(())
     }
 
     fn resolve_sources(&self, walk: &mut Walk) -> Result<(), RunError> {
         if walk.scenes.is_none() && walk.scenes_why.is_none() {
-            match &self.spec.scenes {
-                Source::Files { patterns, is_glob } => {
-                    let files = self.resolve_files("scenes", patterns, *is_glob)?;
-                    walk.scenes =
-                        Some(self.scenes_from(files, &self.spec.file.display().to_string())?);
-                }
-                Source::Stage { stage, slot } => {
-                    if let Some(dir) = stage_output(walk, stage, slot) {
-                        let rd = std::fs::read_dir(&dir)
-                            .map_err(|e| CacheError::io("list directory", &dir, e))?;
-                        let mut items = Vec::new();
-                        for e in rd {
-                            let e = e.map_err(|e| CacheError::io("list directory", &dir, e))?;
-                            items.push((String::new(), e.path()));
+            let mut scenes = BTreeMap::new();
+            let mut why = None;
+            let mut later = false;
+            for src in &self.spec.sources {
+                let origin = match &src.name {
+                    None => self.spec.file.display().to_string(),
+                    Some(n) => format!("{} (dataset.scenes.{n})", self.spec.file.display()),
+                };
+                match &src.scenes {
+                    Source::Files { patterns, is_glob } => {
+                        let what = match &src.name {
+                            None => "scenes".to_owned(),
+                            Some(n) => format!("scenes.{n}"),
+                        };
+                        let files = self.resolve_files(&what, patterns, *is_glob)?;
+                        self.scenes_from(&mut scenes, src, files, &origin)?;
+                    }
+                    Source::Stage { stage, slot } => {
+                        if let Some(dir) = stage_output(walk, stage, slot) {
+                            let rd = std::fs::read_dir(&dir)
+                                .map_err(|e| CacheError::io("list directory", &dir, e))?;
+                            let mut items = Vec::new();
+                            for e in rd {
+                                let e = e.map_err(|e| CacheError::io("list directory", &dir, e))?;
+                                items.push((String::new(), e.path()));
+                            }
+                            items.sort();
+                            self.scenes_from(&mut scenes, src, items, &format!("{stage}.{slot}"))?;
+                        } else if walk.stages.contains_key(stage) {
+                            why.get_or_insert(format!(
+                                "the scene list comes from stage {stage:?}, which has not been \
+                                 built"
+                            ));
+                        } else {
+                            // Not walked yet: the list is decided on a later call.
+                            later = true;
                         }
-                        items.sort();
-                        walk.scenes = Some(self.scenes_from(items, &format!("{stage}.{slot}"))?);
-                    } else if walk.stages.contains_key(stage) {
-                        walk.scenes_why = Some(format!(
-                            "the scene list comes from stage {stage:?}, which has not been built"
-                        ));
                     }
                 }
             }
+            match why {
+                Some(w) => walk.scenes_why = Some(w),
+                None if !later => walk.scenes = Some(scenes),
+                None => {}
+            }
         }
         if walk.labels.is_none() && walk.labels_why.is_none() {
-            match &self.spec.labels {
-                None => {}
-                Some(Source::Files { patterns, is_glob }) => {
-                    let files = self.resolve_files("labels", patterns, *is_glob)?;
-                    let mut hashes = BTreeMap::new();
-                    let mut paths = Vec::new();
-                    for (rel, p) in files {
-                        hashes.insert(rel, self.hasher.hash_path(&p)?);
-                        paths.push(p);
+            // (source name or "", key entries, paths)
+            let mut hashes: BTreeMap<String, ContentHash> = BTreeMap::new();
+            let mut named: BTreeMap<String, Vec<PathBuf>> = BTreeMap::new();
+            let mut single: Option<Input> = None;
+            let mut tree_hash: Option<ContentHash> = None;
+            let mut why = None;
+            let mut later = false;
+            for src in &self.spec.sources {
+                let prefix = src
+                    .name
+                    .as_ref()
+                    .map(|n| format!("{n}:"))
+                    .unwrap_or_default();
+                match &src.labels {
+                    None => {}
+                    Some(Source::Files { patterns, is_glob }) => {
+                        let what = match &src.name {
+                            None => "labels".to_owned(),
+                            Some(n) => format!("scenes.{n}.labels"),
+                        };
+                        let files = self.resolve_files(&what, patterns, *is_glob)?;
+                        let mut paths = Vec::new();
+                        for (rel, p) in files {
+                            hashes.insert(format!("{prefix}{rel}"), self.hasher.hash_path(&p)?);
+                            paths.push(p);
+                        }
+                        match &src.name {
+                            Some(n) => {
+                                named.insert(n.clone(), paths);
+                            }
+                            None => single = Some(Input::Files(paths)),
+                        }
                     }
-                    walk.labels = Some((KeyInput::Sources(hashes), Input::Files(paths)));
-                }
-                Some(Source::Stage { stage, slot }) => {
-                    if let Some(dir) = stage_output(walk, stage, slot) {
-                        let h = self.hasher.hash_tree(&dir)?;
-                        walk.labels = Some((KeyInput::Source(h), Input::Path(dir)));
-                    } else if walk.stages.contains_key(stage) {
-                        walk.labels_why = Some(format!(
-                            "the labels come from stage {stage:?}, which has not been built"
-                        ));
+                    Some(Source::Stage { stage, slot }) => {
+                        if let Some(dir) = stage_output(walk, stage, slot) {
+                            let h = self.hasher.hash_tree(&dir)?;
+                            match &src.name {
+                                Some(n) => {
+                                    hashes.insert(n.clone(), h);
+                                    named.insert(n.clone(), vec![dir]);
+                                }
+                                None => {
+                                    tree_hash = Some(h);
+                                    single = Some(Input::Path(dir));
+                                }
+                            }
+                        } else if walk.stages.contains_key(stage) {
+                            why.get_or_insert(format!(
+                                "the labels come from stage {stage:?}, which has not been built"
+                            ));
+                        } else {
+                            later = true;
+                        }
                     }
                 }
+            }
+            if let Some(w) = why {
+                walk.labels_why = Some(w);
+            } else if later {
+            } else if let Some(i) = single {
+                // The unnamed source: the key and input as they always were.
+                let k = match tree_hash {
+                    Some(h) => KeyInput::Source(h),
+                    None => KeyInput::Sources(hashes),
+                };
+                walk.labels = Some((k, i));
+            } else if !named.is_empty() {
+                walk.labels = Some((KeyInput::Sources(hashes), Input::SourceLabels(named)));
             }
         }
         Ok(())
@@ -645,6 +730,12 @@ impl<'a> Engine<'a> {
         let mut key_in: BTreeMap<String, KeyInput> = BTreeMap::new();
         let mut inputs: BTreeMap<&'static str, Input> = BTreeMap::new();
         for (slot, r) in &s.inputs {
+            let labelled_only = s
+                .stage
+                .inputs()
+                .iter()
+                .any(|d| d.name == *slot && d.labelled);
+            let keep = |sc: &Scene| !labelled_only || sc.labelled;
             match r {
                 InputRef::Scenes => {
                     let Some(scenes) = &walk.scenes else {
@@ -667,6 +758,7 @@ impl<'a> Engine<'a> {
                                 KeyInput::Scenes(
                                     scenes
                                         .iter()
+                                        .filter(|(_, v)| keep(v))
                                         .map(|(k, v)| (k.clone(), v.hash.clone()))
                                         .collect(),
                                 ),
@@ -676,12 +768,32 @@ impl<'a> Engine<'a> {
                                 Input::PerScene(
                                     scenes
                                         .iter()
+                                        .filter(|(_, v)| keep(v))
                                         .map(|(k, v)| (k.clone(), v.path.clone()))
                                         .collect(),
                                 ),
                             );
                         }
                     }
+                }
+                InputRef::Bundle(dir) => {
+                    if !dir.is_dir() {
+                        return Err((
+                            JobStatus::Failed,
+                            format!(
+                                "input {slot:?}: the bundle directory {} does not exist (export \
+                                 one from the training pipeline: a bundle stage with export = \
+                                 {{ bundle = \"…\" }})",
+                                dir.display()
+                            ),
+                        ));
+                    }
+                    let h = self
+                        .hasher
+                        .hash_tree_without(dir, Some(crate::export_dir::MARKER))
+                        .map_err(|e| (JobStatus::Failed, format!("input {slot:?}: {e}")))?;
+                    key_in.insert((*slot).into(), KeyInput::Source(h));
+                    inputs.insert(slot, Input::Path(dir.clone()));
                 }
                 InputRef::Labels => {
                     let Some((k, i)) = &walk.labels else {
@@ -745,7 +857,12 @@ impl<'a> Engine<'a> {
                                 let mut keys = BTreeMap::new();
                                 let mut paths = BTreeMap::new();
                                 let mut failed = Vec::new();
-                                for id in scenes.keys() {
+                                let ids: Vec<&String> = scenes
+                                    .iter()
+                                    .filter(|(_, v)| keep(v))
+                                    .map(|(k, _)| k)
+                                    .collect();
+                                for id in ids.iter().copied() {
                                     match get(Some(id)) {
                                         Ok((k, p)) => {
                                             keys.insert(id.clone(), k.0);
@@ -767,7 +884,7 @@ impl<'a> Engine<'a> {
                                     ));
                                 }
                                 key_in.insert((*slot).into(), KeyInput::Scenes(keys));
-                                if paths.len() == scenes.len() {
+                                if paths.len() == ids.len() {
                                     inputs.insert(slot, Input::PerScene(paths));
                                 }
                             }
@@ -843,8 +960,7 @@ impl<'a> Engine<'a> {
 
     /// Whether the dataset's scenes or labels are this stage's artefact.
     fn is_source(&self, s: &StageSpec) -> bool {
-        matches!(&self.spec.scenes, Source::Stage { stage, .. } if *stage == s.name)
-            || matches!(&self.spec.labels, Some(Source::Stage { stage, .. }) if *stage == s.name)
+        self.spec.source_stages().any(|st| st == s.name)
     }
 
     fn role(
@@ -1272,6 +1388,7 @@ impl<'a> Engine<'a> {
         };
         for r in s.inputs.values() {
             match r {
+                InputRef::Bundle(_) => {}
                 InputRef::Stage { stage, .. } => add(stage),
                 InputRef::Many(list) => {
                     for r in list {
@@ -1281,13 +1398,17 @@ impl<'a> Engine<'a> {
                     }
                 }
                 InputRef::Scenes => {
-                    if let Source::Stage { stage, .. } = &self.spec.scenes {
-                        add(stage);
+                    for src in &self.spec.sources {
+                        if let Source::Stage { stage, .. } = &src.scenes {
+                            add(stage);
+                        }
                     }
                 }
                 InputRef::Labels => {
-                    if let Some(Source::Stage { stage, .. }) = &self.spec.labels {
-                        add(stage);
+                    for src in &self.spec.sources {
+                        if let Some(Source::Stage { stage, .. }) = &src.labels {
+                            add(stage);
+                        }
                     }
                 }
             }
@@ -1498,9 +1619,15 @@ impl<'a> Engine<'a> {
             std::fs::create_dir_all(&d).map_err(|e| CacheError::io("create directory", &d, e))?;
         }
         let progress: Progress = bars.job(&label);
+        let named = self.spec.sources.iter().any(|src| src.name.is_some());
         let mut ctx = StageCtx {
             stage_name: &s.name,
             scene,
+            // Source names have no '.', so a named source's prefix ends at the first one.
+            scene_prefix: scene
+                .filter(|_| named)
+                .and_then(|id| id.find('.'))
+                .map_or(0, |i| i + 1),
             inputs,
             outputs: s.stage.outputs(),
             out_root: staging.out_dir(),

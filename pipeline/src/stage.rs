@@ -65,6 +65,10 @@ pub struct Slot {
     /// same format. The slot's name unless [`Slot::format`] sets another; `""` on either
     /// side accepts any.
     pub format: &'static str,
+    /// A gathered per-scene input of a dataset-wide stage that holds the labelled scenes only
+    /// (see [`crate::config::SceneSource::labelled`]): the scenes of sources without labels are
+    /// neither given to the stage nor part of its key, so adding a scan to map retrains nothing.
+    pub labelled: bool,
 }
 
 impl Slot {
@@ -77,6 +81,7 @@ impl Slot {
             required: true,
             many: false,
             format: name,
+            labelled: false,
         }
     }
     /// A single (dataset-wide) slot.
@@ -88,6 +93,7 @@ impl Slot {
             required: true,
             many: false,
             format: name,
+            labelled: false,
         }
     }
     /// This input may be left unwired.
@@ -98,6 +104,11 @@ impl Slot {
     /// This single input takes a list of artefacts (see [`Slot::many`]).
     pub const fn many(mut self) -> Self {
         self.many = true;
+        self
+    }
+    /// This gathered per-scene input holds the labelled scenes only (see [`Slot::labelled`]).
+    pub const fn labelled(mut self) -> Self {
+        self.labelled = true;
         self
     }
     /// The artefact's format, where the slot's name is not it.
@@ -114,6 +125,7 @@ impl Slot {
             required: true,
             many: false,
             format: name,
+            labelled: false,
         }
     }
 }
@@ -650,6 +662,10 @@ pub enum Input {
     Many(Vec<(String, PathBuf)>),
     /// A gathered per-scene input of a dataset-wide stage: scene id → path, sorted by id.
     PerScene(BTreeMap<String, PathBuf>),
+    /// `dataset.labels` of named scene sources: source name → its label files (or its
+    /// labelling stage's slot directory). The labels name scenes as their source does (file
+    /// names); the scene ids are `<source>.<file name>`.
+    SourceLabels(BTreeMap<String, Vec<PathBuf>>),
 }
 
 impl Input {
@@ -676,9 +692,35 @@ impl Input {
                     collect_files(p, &mut out)?;
                 }
             }
+            Input::SourceLabels(m) => {
+                for p in m.values().flatten() {
+                    collect_files(p, &mut out)?;
+                }
+            }
         }
         out.sort();
         Ok(out)
+    }
+    /// Label files by the prefix their scene names take: `[("", files)]` for the dataset's one
+    /// unnamed source, `[("<source>.", files), …]` for named sources (sorted by name).
+    ///
+    /// # Errors
+    /// If a directory cannot be listed.
+    pub fn label_files(&self) -> Result<Vec<(String, Vec<PathBuf>)>, StageError> {
+        match self {
+            Input::SourceLabels(m) => m
+                .iter()
+                .map(|(name, paths)| {
+                    let mut out = Vec::new();
+                    for p in paths {
+                        collect_files(p, &mut out)?;
+                    }
+                    out.sort();
+                    Ok((format!("{name}."), out))
+                })
+                .collect(),
+            other => Ok(vec![(String::new(), other.files()?)]),
+        }
     }
     /// The single path, for inputs that must be one.
     ///
@@ -886,6 +928,8 @@ impl Drop for MemoryClaim {
 pub struct StageCtx<'a> {
     pub(crate) stage_name: &'a str,
     pub(crate) scene: Option<&'a str>,
+    /// The length of the scene id's `<source>.` prefix (0 for the unnamed source).
+    pub(crate) scene_prefix: usize,
     pub(crate) inputs: BTreeMap<&'static str, Input>,
     pub(crate) outputs: &'static [Slot],
     pub(crate) out_root: PathBuf,
@@ -910,6 +954,7 @@ impl<'a> StageCtx<'a> {
         Self {
             stage_name,
             scene,
+            scene_prefix: 0,
             inputs,
             outputs,
             scratch: out_root.with_extension("scratch"),
@@ -981,6 +1026,29 @@ impl<'a> StageCtx<'a> {
         self.scene.ok_or_else(|| {
             StageError::Failed("scene_id() called in a dataset-wide stage (this is a bug)".into())
         })
+    }
+    /// The scene's name within its source: its file name without extension (the scene id
+    /// without the `<source>.` of a named source), as the source's own files (labels, a
+    /// generator's `rooms.json`) name it.
+    ///
+    /// # Errors
+    /// When called from a dataset-wide stage.
+    pub fn scene_name(&self) -> Result<&str, StageError> {
+        Ok(&self.scene_id()?[self.scene_prefix..])
+    }
+    /// The named source the scene comes from (`None` for the dataset's unnamed source).
+    ///
+    /// # Errors
+    /// When called from a dataset-wide stage.
+    pub fn scene_source(&self) -> Result<Option<&str>, StageError> {
+        let id = self.scene_id()?;
+        Ok((self.scene_prefix > 0).then(|| &id[..self.scene_prefix - 1]))
+    }
+    /// The same context with the scene's id prefixed by its named source (engine and tests).
+    #[must_use]
+    pub fn with_scene_source_prefix(mut self, len: usize) -> Self {
+        self.scene_prefix = len;
+        self
     }
     /// The resolved input for `slot`.
     ///

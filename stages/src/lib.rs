@@ -68,5 +68,6 @@ pub fn registry() -> Registry {
         .with::<learn::evaluate::Evaluate>()
         .with::<report::Report>()
         .with::<learn::affordance_map::AffordanceMap>()
+        .with::<learn::bundle::Bundle>()
         .with::<search::ObjectSearch>()
 }

@@ -167,6 +167,9 @@ pub struct Stats {
     pub sum: f64,
     /// `scale * sum / count`.
     pub scaled_mean: f64,
+    /// The named source the scene comes from and its name there (none for the unnamed source).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub source: Option<[String; 2]>,
 }
 
 impl Stage for SceneStats {
@@ -234,6 +237,10 @@ impl Stage for SceneStats {
                 self.0.scale * sum / count as f64
             } else {
                 0.0
+            },
+            source: match ctx.scene_source()? {
+                Some(src) => Some([src.to_owned(), ctx.scene_name()?.to_owned()]),
+                None => None,
             },
         };
         let out = ctx.output_dir("stats")?.join("stats.json");
@@ -312,7 +319,7 @@ impl Stage for LabelJoin {
     }
     fn inputs(&self) -> &'static [Slot] {
         const I: &[Slot] = &[
-            Slot::per_scene("stats", "every scene's stats"),
+            Slot::per_scene("stats", "every labelled scene's stats").labelled(),
             // Any CSV artefact will do (the engine tests wire tables here too).
             Slot::single("labels", "scene,label CSV files").format(""),
         ];
@@ -325,15 +332,18 @@ impl Stage for LabelJoin {
     fn run(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
         let stats = load_stats(ctx.input("stats")?)?;
         let mut labels: BTreeMap<String, String> = BTreeMap::new();
-        for f in ctx.input("labels")?.files()? {
-            for (i, line) in read(&f)?.lines().enumerate() {
-                let Some((scene, label)) = line.split_once(',') else {
-                    return Err(StageError::invalid_input(
-                        &f,
-                        format!("line {}: expected scene,label", i + 1),
-                    ));
-                };
-                labels.insert(scene.trim().to_owned(), label.trim().to_owned());
+        // Named sources' labels name their scenes by file name: the id adds the source.
+        for (prefix, files) in ctx.input("labels")?.label_files()? {
+            for f in files {
+                for (i, line) in read(&f)?.lines().enumerate() {
+                    let Some((scene, label)) = line.split_once(',') else {
+                        return Err(StageError::invalid_input(
+                            &f,
+                            format!("line {}: expected scene,label", i + 1),
+                        ));
+                    };
+                    labels.insert(format!("{prefix}{}", scene.trim()), label.trim().to_owned());
+                }
             }
         }
         let mut csv = String::from("scene,scaled_mean,label\n");

@@ -567,3 +567,156 @@ fn jobs_in_flight_follow_the_memory_budget_at_least_four_per_thread() {
         );
     }
 }
+
+/// The output directory of `stage`'s job for `scene` ("" for a dataset-wide stage) in a run's
+/// JSON report.
+fn output_of(
+    ws: &Workspace,
+    v: &serde_json::Value,
+    stage: &str,
+    scene: &str,
+    slot: &str,
+) -> std::path::PathBuf {
+    let st = v["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["name"] == stage)
+        .unwrap();
+    let job = st["jobs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|j| j["scene"].as_str().unwrap_or("") == scene)
+        .unwrap_or_else(|| panic!("no job {stage}[{scene}]: {st}"));
+    ws.path().join(job["outputs"][slot].as_str().unwrap())
+}
+
+const NAMED: &str = r#"version = 1
+[dataset.scenes.gen]
+stage = "gen.scenes"
+labels = { glob = "labels/*.csv" }
+
+[dataset.scenes.recorded]
+glob = "recorded/*.txt"
+
+[stages.gen]
+kind = "gen_scenes"
+params = { count = 3, seed = 7 }
+
+[stages.stats]
+kind = "scene_stats"
+inputs = { scene = "dataset.scenes" }
+
+[stages.total]
+kind = "aggregate"
+inputs = { stats = "stats.stats" }
+
+[stages.join]
+kind = "label_join"
+inputs = { stats = "stats.stats", labels = "dataset.labels" }
+"#;
+
+#[test]
+fn named_sources_prefix_their_scene_ids_and_unlabelled_ones_stay_out_of_labelled_inputs() {
+    let ws = Workspace::new();
+    ws.write("n.toml", NAMED);
+    // The labels name the generator's scenes as it does; one recorded scene, no labels.
+    ws.write("labels/a.csv", "scene_000,chair\nscene_002,desk\n");
+    ws.write("recorded/office.txt", "1\n2\n3\n");
+    let (code, v) = ws.run_json("n.toml", &[]);
+    assert_eq!(code, 0, "{v}");
+    assert_eq!(
+        ran(&v),
+        [
+            "gen",
+            "join",
+            "stats[gen.scene_000]",
+            "stats[gen.scene_001]",
+            "stats[gen.scene_002]",
+            "stats[recorded.office]",
+            "total"
+        ]
+    );
+    // Per-scene stages see the source and the scene's name in it.
+    let stats: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(
+            output_of(&ws, &v, "stats", "recorded.office", "stats").join("stats.json"),
+        )
+        .unwrap(),
+    )
+    .unwrap();
+    assert_eq!(stats["scene"], "recorded.office");
+    assert_eq!(stats["source"], serde_json::json!(["recorded", "office"]));
+    // The labelled gather holds the generator's scenes only, their labels joined by name.
+    let table =
+        std::fs::read_to_string(output_of(&ws, &v, "join", "", "table").join("table.csv")).unwrap();
+    let rows: Vec<(&str, &str)> = table
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            (f[0], f[2])
+        })
+        .collect();
+    assert_eq!(
+        rows,
+        [
+            ("gen.scene_000", "chair"),
+            ("gen.scene_001", ""),
+            ("gen.scene_002", "desk")
+        ]
+    );
+    // The plain gather holds every scene.
+    let total =
+        std::fs::read_to_string(output_of(&ws, &v, "total", "", "total").join("total.json"))
+            .unwrap();
+    assert!(total.contains("\"scenes\":4"), "{total}");
+
+    // Another recording: its own jobs and the plain gather rerun; nothing labelled does.
+    ws.write("recorded/lab.txt", "4\n");
+    let (_, v) = ws.run_json("n.toml", &[]);
+    assert_eq!(ran(&v), ["stats[recorded.lab]", "total"]);
+    // A label edit reruns the join only.
+    ws.write("labels/a.csv", "scene_000,sofa\n");
+    let (_, v) = ws.run_json("n.toml", &[]);
+    assert_eq!(ran(&v), ["join"]);
+    // A dot plan names the sources.
+    let out = ws.testkit(&["plan", "n.toml", "--format", "dot"]);
+    assert!(
+        text(&out.stdout).contains("\"gen\" -> \"dataset.scenes\" [label=\"gen\"];"),
+        "{}",
+        text(&out.stdout)
+    );
+}
+
+#[test]
+fn a_named_source_that_matches_nothing_or_repeats_an_id_is_a_clear_error() {
+    let ws = Workspace::new();
+    ws.write("n.toml", NAMED);
+    ws.write("labels/a.csv", "scene_000,chair\n");
+    let out = ws.testkit(&["run", "n.toml", "-q"]);
+    assert_eq!(out.status.code(), Some(2), "{}", text(&out.stderr));
+    assert!(
+        text(&out.stderr)
+            .contains("dataset.scenes.recorded.glob: \"recorded/*.txt\" matches no files"),
+        "{}",
+        text(&out.stderr)
+    );
+    ws.write("recorded/a.txt", "1\n");
+    ws.write("recorded/a.csv", "1\n");
+    ws.write(
+        "n.toml",
+        &NAMED.replace("glob = \"recorded/*.txt\"", "glob = \"recorded/a.*\""),
+    );
+    let out = ws.testkit(&["run", "n.toml", "-q"]);
+    assert_ne!(out.status.code(), Some(0));
+    let err = text(&out.stderr);
+    assert!(
+        err.contains("two scenes have the id \"recorded.a\"")
+            && err.contains(
+                "(scene ids are file names without their extension, after the source's name)"
+            ),
+        "{err}"
+    );
+}

@@ -124,8 +124,9 @@ fn unknown_kinds_and_missing_inputs() {
             "{GEN}{STATS}[stages.j]\nkind = \"label_join\"\ninputs = {{ stats = \"stats.stats\", labels = \"dataset.labels\" }}\n"
         ),
         &[],
-        "bad.toml:12:44: stages.j.inputs.labels: reads \"dataset.labels\", but [dataset] declares \
-         no labels; add labels = { glob = \"…\" } or labels = { stage = \"…\" }",
+        "bad.toml:12:44: stages.j.inputs.labels: reads \"dataset.labels\", but the dataset \
+         declares no labels; add labels = { glob = \"…\" } or labels = { stage = \"…\" } \
+         ([dataset], or the table of the named source they label)",
     );
 }
 
@@ -159,7 +160,8 @@ fn list_inputs() {
         &format!("{GEN}[stages.sum]\nkind = \"summarise\"\ninputs = {{ table = 5 }}\n"),
         &[],
         "bad.toml:9:20: stages.sum.inputs.table: invalid type: integer `5`, expected \
-         \"<stage>.<slot>\" (or \"dataset.scenes\", \"dataset.labels\"), or a list of \"<stage>.<slot>\"",
+         \"<stage>.<slot>\" (or \"dataset.scenes\", \"dataset.labels\"), a list of \"<stage>.<slot>\", \
+         or { bundle = \"<dir>\" }",
     );
     check(
         &format!("{GEN}[stages.sum]\nkind = \"summarise\"\ninputs = {{ table = [] }}\n"),
@@ -234,5 +236,98 @@ fn missing_file() {
         text(&out.stderr).trim_end(),
         "error: nope.toml: cannot read the pipeline file: No such file or directory (os error 2) \
          (check the path; pipeline files live in configs/)"
+    );
+}
+
+/// As [`check`], for a whole file (no [`HEAD`]).
+fn check_file(file: &str, expected: &str) {
+    let ws = Workspace::new();
+    ws.write("bad.toml", file);
+    let out = ws.testkit(&["plan", "bad.toml"]);
+    assert_eq!(out.status.code(), Some(2), "{file}\n{}", text(&out.stderr));
+    let err = text(&out.stderr);
+    assert_eq!(err.trim_end(), format!("error: {expected}"), "for:\n{file}");
+}
+
+#[test]
+fn named_scene_sources_are_checked_key_by_key() {
+    let stats = "[stages.stats]\nkind = \"scene_stats\"\ninputs = { scene = \"dataset.scenes\" }\n";
+    check_file(
+        &format!(
+            "version = 1\n[dataset]\nlabels = {{ glob = \"l/*.csv\" }}\n[dataset.scenes.a]\nglob = \
+             \"s/*.txt\"\n{stats}"
+        ),
+        "bad.toml:3:1: dataset.labels: with named scene sources, labels belong to the source they \
+         label: move them into its table ([dataset.scenes.<name>] labels = { … }); a source \
+         without labels is mapped but not trained on",
+    );
+    check_file(
+        &format!(
+            "version = 1\n[dataset.scenes.a]\nglob = \"s/*.txt\"\nlables = {{ glob = \"l/*.csv\" }}\n{stats}"
+        ),
+        "bad.toml:4:1: dataset.scenes.a.lables: unknown key \"lables\"; did you mean \"labels\"? \
+         (allowed keys: glob, files, stage, labels)",
+    );
+    check_file(
+        &format!(
+            "version = 1\n[dataset.scenes.a]\nglob = \"s/*.txt\"\nfiles = [\"x.txt\"]\n{stats}"
+        ),
+        "bad.toml:2:17: dataset.scenes.a: give exactly one of glob = \"…\", files = [\"…\"] or \
+         stage = \"<stage>.<slot>\"",
+    );
+    check_file(
+        &format!("version = 1\n[dataset]\nscenes = {{ glbo = \"s/*.txt\" }}\n{stats}"),
+        "bad.toml:3:10: dataset.scenes: \"glbo\" is neither a source key (glob, files, stage) nor \
+         a named source (a table [dataset.scenes.glbo] with glob, files or stage, and labels if it \
+         has any)",
+    );
+    check_file(
+        &format!("version = 1\n[dataset.scenes.my-scans_2]\nstage = \"nope.scenes\"\n{stats}"),
+        "bad.toml:3:9: dataset.scenes.my-scans_2.stage: no stage named \"nope\"",
+    );
+    check_file(
+        &format!(
+            "version = 1\n[dataset.scenes.a]\nglob = \"s/*.txt\"\nlabels = {{ stage = \"x\" }}\n{stats}"
+        ),
+        "bad.toml:4:20: dataset.scenes.a.labels.stage: expected \"<stage>.<slot>\", got \"x\"",
+    );
+}
+
+#[test]
+fn bundle_inputs_are_single_existing_directories() {
+    check(
+        &format!(
+            "{GEN}[stages.sum]\nkind = \"summarise\"\ninputs = {{ table = {{ bundel = \"m\" }} }}\n"
+        ),
+        &[],
+        "bad.toml:9:22: stages.sum.inputs.table.bundel: unknown key \"bundel\"; did you mean \
+         \"bundle\"? (allowed keys: bundle)",
+    );
+    check(
+        &format!(
+            "{GEN}[stages.stats]\nkind = \"scene_stats\"\ninputs = {{ scene = {{ bundle = \".\" }} }}\n"
+        ),
+        &[],
+        "bad.toml:9:20: stages.stats.inputs.scene: input \"scene\" of kind \"scene_stats\" takes \
+         a per-scene input; a bundle directory is a single artefact",
+    );
+    let ws = Workspace::new();
+    ws.write(
+        "bad.toml",
+        &format!(
+            "{HEAD}{GEN}[stages.sum]\nkind = \"summarise\"\ninputs = {{ table = {{ bundle = \"models/x\" }} }}\n"
+        ),
+    );
+    let out = ws.testkit(&["plan", "bad.toml"]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = text(&out.stderr);
+    assert!(
+        err.starts_with(
+            "error: bad.toml:9:20: stages.sum.inputs.table: the bundle directory \"models/x\" ("
+        ) && err.contains(
+            ") does not exist: export one from the training pipeline (a bundle stage with export \
+             = { bundle = \"…\" }); the path is relative to the pipeline file's directory"
+        ),
+        "{err}"
     );
 }

@@ -127,6 +127,9 @@ fn the_demo_as_slurm_job_arrays_into_s3_equals_a_single_process_run() {
     let ws = common::Workspace::new();
     let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let demo = lighter_learning(&std::fs::read_to_string(repo.join("configs/demo.toml")).unwrap());
+    // The office recordings, from where the copy lives.
+    let shared = std::fs::canonicalize(repo.join("../shared/external")).unwrap();
+    let demo = demo.replace("../../shared/external", &shared.display().to_string());
     ws.write("configs/demo.toml", &demo);
     let url = s3_url("slurm-demo");
 

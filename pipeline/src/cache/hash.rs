@@ -89,8 +89,22 @@ impl Hasher {
     /// # Errors
     /// If a file cannot be read.
     pub fn hash_tree(&self, dir: &Path) -> Result<ContentHash, CacheError> {
+        self.hash_tree_without(dir, None)
+    }
+
+    /// As [`Hasher::hash_tree`], leaving out the top-level file `skip` (an exported
+    /// directory's `provenance.json`, rewritten by every export with that run's timings).
+    ///
+    /// # Errors
+    /// As [`Hasher::hash_tree`].
+    pub fn hash_tree_without(
+        &self,
+        dir: &Path,
+        skip: Option<&str>,
+    ) -> Result<ContentHash, CacheError> {
         let mut files = Vec::new();
         list_files(dir, dir, &mut files)?;
+        files.retain(|f| Some(f.as_str()) != skip);
         files.sort();
         let mut h = blake3::Hasher::new();
         for rel in files {

@@ -107,6 +107,9 @@ pub enum InputRef {
     Labels,
     /// A list of stage outputs (list slots only).
     Many(Vec<InputRef>),
+    /// An exported artefact directory outside the store (`{ bundle = "<dir>" }`), keyed by its
+    /// content.
+    Bundle(PathBuf),
 }
 
 impl fmt::Display for InputRef {
@@ -119,6 +122,7 @@ impl fmt::Display for InputRef {
             }
             Self::Scenes => f.write_str("dataset.scenes"),
             Self::Labels => f.write_str("dataset.labels"),
+            Self::Bundle(p) => write!(f, "{{ bundle = {:?} }}", p.display().to_string()),
         }
     }
 }
@@ -265,10 +269,8 @@ pub struct PipelineSpec {
     pub scene_batches: usize,
     /// `[resources] memory_mb`, in bytes (`None`: the default, see [`default_memory_budget`]).
     pub memory_budget: Option<u64>,
-    /// The scene source.
-    pub scenes: Source,
-    /// The label source.
-    pub labels: Option<Source>,
+    /// The scene sources (one unnamed, or named ones sorted by name).
+    pub sources: Vec<SceneSource>,
     /// Stages in a deterministic topological order.
     pub stages: Vec<StageSpec>,
     /// The file with overrides applied and every stage's params completed with defaults.
@@ -278,7 +280,52 @@ pub struct PipelineSpec {
     pub unset: BTreeMap<String, Vec<String>>,
 }
 
+/// One scene source of the dataset and its labels.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SceneSource {
+    /// `[dataset.scenes.<name>]`'s name; `None` for the one unnamed source
+    /// (`[dataset] scenes = …`), whose scene ids are the file names.
+    pub name: Option<String>,
+    /// Where the scenes come from.
+    pub scenes: Source,
+    /// Where its labels come from, if its scenes are labelled.
+    pub labels: Option<Source>,
+}
+
+impl SceneSource {
+    /// The id of the scene this source names `stem`: the stem itself for the unnamed source,
+    /// `<name>.<stem>` for a named one.
+    pub fn scene_id(&self, stem: &str) -> String {
+        match &self.name {
+            Some(n) => format!("{n}.{stem}"),
+            None => stem.to_owned(),
+        }
+    }
+    /// Whether this source's scenes are training and test data: those of a source with labels,
+    /// and every scene of the unnamed source (a pipeline with one source and no labels trains
+    /// nothing, so the distinction never matters there).
+    pub fn labelled(&self) -> bool {
+        self.name.is_none() || self.labels.is_some()
+    }
+}
+
 impl PipelineSpec {
+    /// Whether any source has labels (`dataset.labels` can be wired).
+    pub fn has_labels(&self) -> bool {
+        self.sources.iter().any(|s| s.labels.is_some())
+    }
+    /// The stages whose outputs are a source's scenes or labels.
+    pub fn source_stages(&self) -> impl Iterator<Item = &str> {
+        self.sources.iter().flat_map(|s| {
+            [Some(&s.scenes), s.labels.as_ref()]
+                .into_iter()
+                .flatten()
+                .filter_map(|x| match x {
+                    Source::Stage { stage, .. } => Some(stage.as_str()),
+                    Source::Files { .. } => None,
+                })
+        })
+    }
     /// A stage by instance name.
     pub fn stage(&self, name: &str) -> Option<&StageSpec> {
         self.stages.iter().find(|s| s.name == name)
@@ -656,12 +703,7 @@ pub fn load_str(
         );
     }
 
-    let scenes = source(&mut ctx, "scenes", Some(&raw.dataset.scenes));
-    let labels = raw
-        .dataset
-        .labels
-        .as_ref()
-        .and_then(|l| source(&mut ctx, "labels", Some(l)));
+    let sources = scene_sources(&mut ctx, &raw.dataset);
 
     // Build every stage's typed params.
     let mut built: Vec<crate::graph::Built<'_>> = Vec::new();
@@ -744,13 +786,12 @@ pub fn load_str(
     let stages = crate::graph::wire(
         &mut GraphCtx { inner: &mut ctx },
         built,
-        &scenes,
-        &labels,
+        &sources,
         &base_dir,
         &name,
         raw.tasks.split_parts.unwrap_or(false),
     );
-    check_exports(&mut ctx, &stages, &base_dir, &store_path, &scenes, &labels);
+    check_exports(&mut ctx, &stages, &base_dir, &store_path, &sources);
     let spec = PipelineSpec {
         file: file.to_path_buf(),
         base_dir,
@@ -759,11 +800,7 @@ pub fn load_str(
         store_url,
         scene_batches,
         memory_budget,
-        scenes: scenes.unwrap_or(Source::Files {
-            patterns: vec![],
-            is_glob: true,
-        }),
-        labels,
+        sources,
         stages,
         resolved,
         unset,
@@ -796,12 +833,32 @@ fn check_exports(
     stages: &[StageSpec],
     base_dir: &Path,
     store_path: &Path,
-    scenes: &Option<Source>,
-    labels: &Option<Source>,
+    sources: &[SceneSource],
 ) {
-    let sources: Vec<(&str, &Source)> = [("scenes", scenes), ("labels", labels)]
-        .into_iter()
-        .filter_map(|(w, s)| s.as_ref().map(|s| (w, s)))
+    // Bundle inputs are folders of input files too: an export must not replace them.
+    let bundles: Vec<(String, Source)> = stages
+        .iter()
+        .flat_map(|s| {
+            s.inputs.iter().filter_map(move |(slot, r)| match r {
+                InputRef::Bundle(dir) => Some((
+                    format!("stages.{}.inputs.{slot}", s.name),
+                    Source::Files {
+                        patterns: vec![dir.join("bundle.json").to_string_lossy().into_owned()],
+                        is_glob: false,
+                    },
+                )),
+                _ => None,
+            })
+        })
+        .collect();
+    let sources: Vec<(&str, &Source)> = sources
+        .iter()
+        .flat_map(|s| {
+            [("scenes", Some(&s.scenes)), ("labels", s.labels.as_ref())]
+                .into_iter()
+                .filter_map(|(w, x)| x.map(|x| (w, x)))
+        })
+        .chain(bundles.iter().map(|(w, s)| (w.as_str(), s)))
         .collect();
     let exports: Vec<(&str, &str, &crate::export_dir::ExportTarget)> = stages
         .iter()
@@ -819,12 +876,96 @@ fn check_exports(
     }
 }
 
-fn source(ctx: &mut Ctx<'_>, which: &str, s: Option<&raw::SourceToml>) -> Option<Source> {
-    let s = s?;
+/// The dataset's scene sources, validated: one unnamed source, or named ones (sorted by name)
+/// with their labels. Problems go to `ctx` (the result is then meaningless).
+fn scene_sources(ctx: &mut Ctx<'_>, d: &raw::DatasetToml) -> Vec<SceneSource> {
+    let scenes = match raw::ScenesToml::from_value(&d.scenes) {
+        Ok(s) => s,
+        Err((path, message)) => {
+            serde_error(ctx, &["dataset", "scenes"], &path, &message);
+            return Vec::new();
+        }
+    };
+    match &scenes {
+        raw::ScenesToml::One(s) => {
+            let scenes = source(ctx, &["dataset", "scenes"], s);
+            let labels = d
+                .labels
+                .as_ref()
+                .and_then(|l| source(ctx, &["dataset", "labels"], l));
+            scenes
+                .map(|scenes| {
+                    vec![SceneSource {
+                        name: None,
+                        scenes,
+                        labels,
+                    }]
+                })
+                .unwrap_or_default()
+        }
+        raw::ScenesToml::Named(named) => {
+            if d.labels.is_some() {
+                ctx.err(
+                    &["dataset", "labels"],
+                    true,
+                    "with named scene sources, labels belong to the source they label: move \
+                     them into its table ([dataset.scenes.<name>] labels = { … }); a source \
+                     without labels is mapped but not trained on",
+                );
+            }
+            if named.is_empty() {
+                ctx.err(
+                    &["dataset", "scenes"],
+                    true,
+                    "the dataset has no scene source: give one ({ glob = \"…\" }) or named ones \
+                     ([dataset.scenes.<name>])",
+                );
+            }
+            let mut out = Vec::new();
+            for (name, n) in named {
+                let path = ["dataset", "scenes", name.as_str()];
+                if name.is_empty()
+                    || !name
+                        .chars()
+                        .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
+                {
+                    ctx.err(
+                        &path,
+                        true,
+                        format!(
+                            "scene source name {name:?} must be non-empty and use only letters, \
+                             digits, - and _ (it starts the ids of its scenes: \
+                             \"{name}.<file name>\")"
+                        ),
+                    );
+                    continue;
+                }
+                let scenes = source(ctx, &path, &n.source());
+                let lpath = ["dataset", "scenes", name.as_str(), "labels"];
+                let labels = n.labels.as_ref().and_then(|l| source(ctx, &lpath, l));
+                if let Some(scenes) = scenes {
+                    out.push(SceneSource {
+                        name: Some(name.clone()),
+                        scenes,
+                        labels,
+                    });
+                }
+            }
+            out
+        }
+    }
+}
+
+fn source(ctx: &mut Ctx<'_>, path: &[&str], s: &raw::SourceToml) -> Option<Source> {
+    let with = |k: &'static str| -> Vec<&str> {
+        let mut p = path.to_vec();
+        p.push(k);
+        p
+    };
     let set = [s.glob.is_some(), s.files.is_some(), s.stage.is_some()];
     if set.iter().filter(|b| **b).count() != 1 {
         ctx.err(
-            &["dataset", which],
+            path,
             true,
             "give exactly one of glob = \"…\", files = [\"…\"] or stage = \"<stage>.<slot>\"",
         );
@@ -832,11 +973,7 @@ fn source(ctx: &mut Ctx<'_>, which: &str, s: Option<&raw::SourceToml>) -> Option
     }
     if let Some(g) = &s.glob {
         if let Err(e) = glob::Pattern::new(g) {
-            ctx.err(
-                &["dataset", which, "glob"],
-                false,
-                format!("invalid glob {g:?}: {e}"),
-            );
+            ctx.err(&with("glob"), false, format!("invalid glob {g:?}: {e}"));
             return None;
         }
         return Some(Source::Files {
@@ -846,11 +983,7 @@ fn source(ctx: &mut Ctx<'_>, which: &str, s: Option<&raw::SourceToml>) -> Option
     }
     if let Some(f) = &s.files {
         if f.is_empty() {
-            ctx.err(
-                &["dataset", which, "files"],
-                false,
-                "the file list is empty",
-            );
+            ctx.err(&with("files"), false, "the file list is empty");
             return None;
         }
         return Some(Source::Files {
@@ -866,7 +999,7 @@ fn source(ctx: &mut Ctx<'_>, which: &str, s: Option<&raw::SourceToml>) -> Option
         }),
         _ => {
             ctx.err(
-                &["dataset", which, "stage"],
+                &with("stage"),
                 false,
                 format!("expected \"<stage>.<slot>\", got {st:?}"),
             );

@@ -36,11 +36,98 @@ pub struct PipelineToml {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DatasetToml {
-    /// The scene source. Per-scene stages fan out over its scenes.
-    pub scenes: SourceToml,
-    /// The label source, if any. Only stages that wire `dataset.labels` depend on it.
+    /// The scene source, or named scene sources ([`ScenesToml::from_value`]). Per-scene
+    /// stages fan out over their scenes.
+    pub scenes: toml::Value,
+    /// The label source, if any (one unnamed scene source only: named sources carry their own).
+    /// Only stages that wire `dataset.labels` depend on it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub labels: Option<SourceToml>,
+}
+
+/// `[dataset] scenes`: one source (`scenes = { glob = "…" }`, scene ids are the file names) or
+/// named sources (`[dataset.scenes.<name>]`, scene ids `<name>.<file name>`), each with its
+/// own labels or none.
+#[derive(Debug, Clone)]
+pub enum ScenesToml {
+    /// One unnamed source.
+    One(SourceToml),
+    /// Named sources, by name.
+    Named(BTreeMap<String, NamedSourceToml>),
+}
+
+/// The keys that make a `scenes` table one source rather than a table of named sources.
+const SOURCE_KEYS: [&str; 3] = ["glob", "files", "stage"];
+
+impl ScenesToml {
+    /// Read `[dataset] scenes` (kept as a TOML value by the file's schema, so that errors
+    /// inside a named source keep their path): one source when the table has a source key,
+    /// else a table of named sources.
+    ///
+    /// # Errors
+    /// (path below `dataset.scenes`, message) for the first problem.
+    pub fn from_value(v: &toml::Value) -> Result<Self, (String, String)> {
+        let Some(t) = v.as_table() else {
+            return Err((
+                String::new(),
+                "expected a table: one source { glob = \"…\" | files = [\"…\"] | stage = \
+                 \"<stage>.<slot>\" } or named sources [dataset.scenes.<name>]"
+                    .into(),
+            ));
+        };
+        let inner = |e: serde_path_to_error::Error<toml::de::Error>| {
+            (e.path().to_string(), e.into_inner().message().to_owned())
+        };
+        if t.keys().any(|k| SOURCE_KEYS.contains(&k.as_str())) || t.is_empty() {
+            return serde_path_to_error::deserialize(v.clone())
+                .map(ScenesToml::One)
+                .map_err(inner);
+        }
+        if let Some((k, _)) = t.iter().find(|(_, x)| !x.is_table()) {
+            return Err((
+                String::new(),
+                format!(
+                    "{k:?} is neither a source key (glob, files, stage) nor a named source (a \
+                     table [dataset.scenes.{k}] with glob, files or stage, and labels if it has \
+                     any)"
+                ),
+            ));
+        }
+        serde_path_to_error::deserialize(v.clone())
+            .map(ScenesToml::Named)
+            .map_err(inner)
+    }
+}
+
+/// `[dataset.scenes.<name>]`: a scene source (exactly one of `glob`, `files` or `stage`) and
+/// its labels, if its scenes are labelled.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NamedSourceToml {
+    /// As [`SourceToml::glob`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub glob: Option<String>,
+    /// As [`SourceToml::files`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub files: Option<Vec<String>>,
+    /// As [`SourceToml::stage`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stage: Option<String>,
+    /// This source's label boxes, naming its scenes by file name (without the source's prefix).
+    /// A source without labels is mapped but never trained on or scored.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub labels: Option<SourceToml>,
+}
+
+impl NamedSourceToml {
+    /// The scene source part.
+    pub fn source(&self) -> SourceToml {
+        SourceToml {
+            glob: self.glob.clone(),
+            files: self.files.clone(),
+            stage: self.stage.clone(),
+        }
+    }
 }
 
 /// A source of files: exactly one of `glob`, `files` or `stage`.
@@ -66,6 +153,12 @@ pub enum InputToml {
     One(String),
     /// `["<stage>.<slot>", …]`.
     Many(Vec<String>),
+    /// `{ bundle = "<dir>" }`: an exported artefact directory (a model bundle), relative to the
+    /// pipeline file's directory, keyed by its content.
+    Bundle {
+        /// The directory.
+        bundle: String,
+    },
 }
 
 impl<'de> Deserialize<'de> for InputToml {
@@ -74,7 +167,24 @@ impl<'de> Deserialize<'de> for InputToml {
         impl<'de> serde::de::Visitor<'de> for V {
             type Value = InputToml;
             fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-                f.write_str("\"<stage>.<slot>\" (or \"dataset.scenes\", \"dataset.labels\"), or a list of \"<stage>.<slot>\"")
+                f.write_str("\"<stage>.<slot>\" (or \"dataset.scenes\", \"dataset.labels\"), a list of \"<stage>.<slot>\", or { bundle = \"<dir>\" }")
+            }
+            fn visit_map<A: serde::de::MapAccess<'de>>(
+                self,
+                mut map: A,
+            ) -> Result<InputToml, A::Error> {
+                use serde::de::Error;
+                let mut bundle = None;
+                while let Some(k) = map.next_key::<String>()? {
+                    if k == "bundle" && bundle.is_none() {
+                        bundle = Some(map.next_value::<String>()?);
+                    } else {
+                        return Err(A::Error::unknown_field(&k, &["bundle"]));
+                    }
+                }
+                bundle
+                    .map(|bundle| InputToml::Bundle { bundle })
+                    .ok_or_else(|| A::Error::missing_field("bundle"))
             }
             fn visit_str<E: serde::de::Error>(self, v: &str) -> Result<InputToml, E> {
                 Ok(InputToml::One(v.to_owned()))
@@ -100,6 +210,7 @@ impl InputToml {
         match self {
             InputToml::One(s) => vec![s.as_str()],
             InputToml::Many(v) => v.iter().map(String::as_str).collect(),
+            InputToml::Bundle { .. } => vec![],
         }
     }
 }

@@ -86,7 +86,7 @@ pub fn parse(text: &str) -> Result<Skeleton, String> {
 }
 
 /// The shipped JSON of `a`'s skeleton (`data/skeletons/<name>.json`, compiled in).
-fn shipped_text(a: Affordance) -> &'static str {
+pub fn shipped_text(a: Affordance) -> &'static str {
     match a {
         Affordance::SittingRelaxing => {
             include_str!("../../../data/skeletons/sitting_relaxing.json")

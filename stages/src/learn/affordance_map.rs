@@ -42,6 +42,38 @@ use crate::ros::msgs::{Header, PointCloud2, PointField, datatype, pointcloud2_sc
 use crate::synth::room::Affordance;
 use crate::voxelise::grid::Grid;
 
+/// The poses of a map's `scores.parquet`, `cells.parquet` or `detections.parquet`, in the
+/// file's order: ((x, y, z, θ) in the grid's aligned frame, score).
+///
+/// # Errors
+/// When the file is unreadable or lacks a column.
+pub fn read_map_poses(path: &std::path::Path) -> Result<Vec<([f64; 4], f64)>, StageError> {
+    use arrow::array::AsArray;
+    use arrow::datatypes::{Float32Type, Float64Type};
+    let mut out = Vec::new();
+    for b in super::data::read_batches(path)? {
+        let bad =
+            |c: &str| StageError::invalid_input(path, format!("column {c} missing or mistyped"));
+        let f32c = |c: &str| {
+            b.column_by_name(c)
+                .and_then(|a| a.as_primitive_opt::<Float32Type>().cloned())
+                .ok_or_else(|| bad(c))
+        };
+        let (x, y, z, t) = (f32c("x_m")?, f32c("y_m")?, f32c("z_m")?, f32c("theta_rad")?);
+        let s = b
+            .column_by_name("score")
+            .and_then(|a| a.as_primitive_opt::<Float64Type>().cloned())
+            .ok_or_else(|| bad("score"))?;
+        for i in 0..b.num_rows() {
+            out.push((
+                [x.value(i), y.value(i), z.value(i), t.value(i)].map(f64::from),
+                s.value(i),
+            ));
+        }
+    }
+    Ok(out)
+}
+
 /// `affordance_map` params.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -131,7 +163,7 @@ fn vec3(v: [f64; 3]) -> serde_json::Value {
 
 impl Stage for AffordanceMap {
     const KIND: &'static str = "affordance_map";
-    const VERSION: u32 = 4;
+    const VERSION: u32 = 5;
     const MODE: Mode = Mode::PerScene;
     type Params = MapParams;
 
@@ -261,6 +293,12 @@ impl Stage for AffordanceMap {
             Some(k) => RunSummary::default().with_metric("fold", k),
             None => RunSummary::default(),
         };
+        // A model bundle (from another pipeline): its models must read features like these.
+        let bundle = if mdir.join("bundle.json").is_file() {
+            Some(super::bundle::BundleFile::read(&mdir)?)
+        } else {
+            None
+        };
         for a in Affordance::ALL {
             let adir_in = mdir.join(a.name());
             let mp = match fold {
@@ -283,6 +321,11 @@ impl Stage for AffordanceMap {
                 continue;
             }
             let model = Model::read(&mp)?;
+            if let Some(b) = &bundle
+                && let Some(sf) = shard_files(&fdir, a.name())?.first()
+            {
+                b.check_features(&mdir, a, sf, grid.meta.voxel_size_m)?;
+            }
             let which = if model.final_model {
                 "final model".to_owned()
             } else {

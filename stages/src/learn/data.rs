@@ -1326,16 +1326,41 @@ pub fn read_shard(
     Ok(rows)
 }
 
+/// A shard's `affmap.features` metadata, if it has it.
+fn features_meta(meta: &parquet::file::metadata::ParquetMetaData) -> Option<serde_json::Value> {
+    meta.file_metadata()
+        .key_value_metadata()
+        .and_then(|kv| kv.iter().find(|k| k.key == "affmap.features"))
+        .and_then(|k| k.value.as_deref())
+        .and_then(|v| serde_json::from_str::<serde_json::Value>(v).ok())
+}
+
+/// What decides the features of a shard's poses, from its `affmap.features` metadata: every
+/// entry but the scene (torso height, joints, distance lookup, normal cube and encoding,
+/// headings, levels, frame).
+///
+/// # Errors
+/// When the shard is unreadable or has no such metadata.
+pub fn shard_spec(path: &Path) -> Result<serde_json::Value, StageError> {
+    let builder = open_shard(path)?;
+    let mut v = features_meta(builder.metadata()).ok_or_else(|| {
+        bad(
+            path,
+            "has no affmap.features metadata: it was not written by affmap featurise (rerun it)",
+        )
+    })?;
+    if let Some(m) = v.as_object_mut() {
+        m.remove("scene");
+    }
+    Ok(v)
+}
+
 /// Normal values per pose of a sparse shard, from its `affmap.features` metadata.
 fn sparse_width(
     path: &Path,
     meta: &parquet::file::metadata::ParquetMetaData,
 ) -> Result<usize, StageError> {
-    let kv = meta.file_metadata().key_value_metadata();
-    let v = kv
-        .and_then(|kv| kv.iter().find(|k| k.key == "affmap.features"))
-        .and_then(|k| k.value.as_deref())
-        .and_then(|v| serde_json::from_str::<serde_json::Value>(v).ok());
+    let v = features_meta(meta);
     v.as_ref()
         .and_then(|v| v["normal_values_per_pose"].as_u64())
         .map(|w| w as usize)

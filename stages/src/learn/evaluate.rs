@@ -462,7 +462,7 @@ impl Stage for Evaluate {
     }
     fn inputs(&self) -> &'static [Slot] {
         const I: &[Slot] = &[
-            Slot::per_scene("features", "feature shards (featurise)"),
+            Slot::per_scene("features", "feature shards (featurise)").labelled(),
             Slot::single("split", "the split (split)"),
             Slot::single("models", "a list of train stages' models").many(),
         ];

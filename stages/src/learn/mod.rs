@@ -8,6 +8,7 @@
 pub mod affine;
 pub mod affordance_map;
 pub mod boosting;
+pub mod bundle;
 pub mod contingency;
 pub mod data;
 pub mod dcd;

@@ -682,8 +682,8 @@ impl Stage for Split {
     }
     fn inputs(&self) -> &'static [Slot] {
         const I: &[Slot] = &[
-            Slot::per_scene("features", "feature shards (featurise)"),
-            Slot::per_scene("grid", "voxel grids (voxelise), for their map frame"),
+            Slot::per_scene("features", "feature shards (featurise)").labelled(),
+            Slot::per_scene("grid", "voxel grids (voxelise), for their map frame").labelled(),
             Slot::single("labels", "label-box Parquet files (dataset.labels)"),
         ];
         I
@@ -704,7 +704,13 @@ impl Stage for Split {
         let p = &self.p;
         let features = ctx.input("features")?.per_scene()?.clone();
         let grids = ctx.input("grid")?.per_scene()?.clone();
-        let (labels, origins) = read_labels_located(&ctx.input("labels")?.files()?)?;
+        let mut labels = BTreeMap::new();
+        let mut origins = LabelOrigins::new();
+        for (prefix, files) in ctx.input("labels")?.label_files()? {
+            let (l, o) = read_labels_located(&files)?;
+            labels.extend(l.into_iter().map(|(k, v)| (format!("{prefix}{k}"), v)));
+            origins.extend(o.into_iter().map(|(k, v)| (format!("{prefix}{k}"), v)));
+        }
         check_label_scenes(&origins, &features.keys().cloned().collect::<Vec<_>>())?;
         let names: Vec<&str> = p.affordances.iter().map(|a| a.name()).collect();
         ctx.progress().set_length(features.len() as u64, "scenes");

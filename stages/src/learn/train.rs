@@ -281,7 +281,7 @@ impl Stage for Train {
     }
     fn inputs(&self) -> &'static [Slot] {
         const I: &[Slot] = &[
-            Slot::per_scene("features", "feature shards (featurise)"),
+            Slot::per_scene("features", "feature shards (featurise)").labelled(),
             Slot::single("split", "the split (split)"),
         ];
         I

@@ -170,7 +170,7 @@ fn interpolated(curve: &[crate::learn::metrics::PrPoint], levels: usize) -> Vec<
 
 impl Stage for Report {
     const KIND: &'static str = "report";
-    const VERSION: u32 = 6;
+    const VERSION: u32 = 7;
     const MODE: Mode = Mode::DatasetWide;
     type Params = ReportParams;
 
@@ -194,6 +194,12 @@ impl Stage for Report {
                 "search",
                 "object searches (object_search), for their Table I and figures",
             )
+            .optional(),
+            Slot::per_scene(
+                "maps",
+                "affordance maps (affordance_map), for the rooms without labels",
+            )
+            .format("map")
             .optional(),
         ];
         I
@@ -602,43 +608,20 @@ impl Stage for Report {
             figures.push((name, svg));
             // The 3-D view: the room's cloud (map frame) with the top detections' skeletons.
             if let Some(cdir) = clouds.as_ref().and_then(|c| c.get(room)) {
-                let cloud = crate::cloud::read_parquet(&crate::ingest_mcap::cloud_file(cdir))?;
-                let map_from_grid = g.aligned_from_map().try_inverse().ok_or_else(|| {
-                    StageError::invalid_input(gp, "the grid's aligned_from_map is singular")
-                })?;
-                let to_map = |p: [f64; 3]| {
-                    let q = map_from_grid * nalgebra::Vector4::new(p[0], p[1], p[2], 1.0);
-                    [q[0], q[1], q[2]]
-                };
-                // Points below 2.2 m (no ceiling), evenly subsampled to ~12 k.
-                let keep: Vec<usize> = (0..cloud.len()).filter(|&i| cloud.z[i] < 2.2).collect();
-                let step = (keep.len() / 12_000).max(1);
-                let points = keep
-                    .iter()
-                    .step_by(step)
-                    .map(|&i| [cloud.x[i], cloud.y[i], cloud.z[i]])
-                    .collect();
-                let skel = crate::featurise::skeleton::builtin(*a);
-                let skeletons = d
-                    .iter()
-                    .take(12)
-                    .map(|d| {
-                        (
-                            crate::featurise::features::place(&skel, d.pose).map(to_map),
-                            d.label,
-                        )
-                    })
-                    .collect();
-                let svg3 = svg::view3d(&svg::View3d {
-                    title: format!(
+                let poses: Vec<([f64; 4], bool)> =
+                    d.iter().take(12).map(|d| (d.pose, d.label)).collect();
+                let svg3 = cloud_view(
+                    cdir,
+                    &g,
+                    gp,
+                    *a,
+                    &poses,
+                    format!(
                         "{} — {room}: {}'s top detections on the point cloud",
                         a.name(),
                         qm.name()
                     ),
-                    points,
-                    skeletons,
-                    bones: crate::featurise::skeleton::BONES.to_vec(),
-                });
+                )?;
                 let name = format!("view3d_{}.svg", a.name());
                 let _ = writeln!(
                     md,
@@ -647,6 +630,106 @@ impl Stage for Report {
                 );
                 let _ = write!(plans_html, "<figure>{svg3}</figure>");
                 figures.push((name, svg3));
+            }
+        }
+        // Rooms of sources without labels: their maps, no scores.
+        let mut unlabelled_html = String::new();
+        if let Some(maps) = ctx.input_opt("maps") {
+            let maps = maps.per_scene()?.clone();
+            let rooms: Vec<(&String, &std::path::PathBuf)> = maps
+                .iter()
+                .filter(|(s, _)| !split.scenes.contains_key(*s))
+                .collect();
+            if !rooms.is_empty() {
+                let intro = "These rooms come from scene sources without labels: nothing was \
+                             trained or scored on them. Each is mapped by the model named under \
+                             its figures (the final model: trained on every labelled room with \
+                             the folds' choice of hyper-parameters and threshold). Heat: the best \
+                             score per cell; circles: detections after non-maximum suppression \
+                             (above the model's threshold); the 3-D views show the top \
+                             detections' skeletons on the room's point cloud.";
+                let _ = writeln!(md, "## Maps of rooms without labels\n\n{intro}\n");
+                let _ = write!(
+                    unlabelled_html,
+                    "<h2>Maps of rooms without labels</h2><p>{}</p>",
+                    esc(intro)
+                );
+                for (room, mdir) in rooms {
+                    for a in &ev.affordances {
+                        let adir = mdir.join(a.name());
+                        let mp = adir.join("model.json");
+                        if !mp.exists() {
+                            continue;
+                        }
+                        let meta: serde_json::Value = std::fs::read_to_string(&mp)
+                            .map_err(|e| StageError::io("read", &mp, e))
+                            .and_then(|t| {
+                                serde_json::from_str(&t)
+                                    .map_err(|e| StageError::invalid_input(&mp, e.to_string()))
+                            })?;
+                        let str_of = |k: &str| meta[k].as_str().unwrap_or("?").to_owned();
+                        let which = match &meta["fold"] {
+                            serde_json::Value::Number(f) => format!("fold {f}'s model"),
+                            _ => format!("{} model", str_of("model")),
+                        };
+                        let n_det = meta["detections"].as_u64().unwrap_or(0);
+                        let caption = format!(
+                            "{room}, {}: {} ({which}), {n_det} detection{} of {} poses, \
+                             threshold {:.4}",
+                            a.name(),
+                            str_of("method"),
+                            if n_det == 1 { "" } else { "s" },
+                            meta["poses"],
+                            meta["threshold"].as_f64().unwrap_or(f64::NAN)
+                        );
+                        let hp = adir.join("heatmap.svg");
+                        let heat = std::fs::read_to_string(&hp)
+                            .map_err(|e| StageError::io("read", &hp, e))?;
+                        let name = format!("map_{room}_{}.svg", a.name());
+                        let _ = writeln!(md, "![{caption}](figures/{name})\n\n{caption}\n");
+                        let _ = write!(
+                            unlabelled_html,
+                            "<figure>{heat}<figcaption>{}</figcaption></figure>",
+                            esc(&caption)
+                        );
+                        figures.push((name, heat));
+                        if let (Some(cdir), Some(gp), true) = (
+                            clouds.as_ref().and_then(|c| c.get(room)),
+                            grids.get(room),
+                            n_det > 0,
+                        ) {
+                            let g = Grid::read(&crate::voxelise::grid_file(gp))?;
+                            let dets = crate::learn::affordance_map::read_map_poses(
+                                &adir.join("detections.parquet"),
+                            )?;
+                            let poses: Vec<([f64; 4], bool)> = dets
+                                .iter()
+                                .take(self.p.figure_detections.min(12) as usize)
+                                .map(|(p, _)| (*p, true))
+                                .collect();
+                            let svg3 = cloud_view(
+                                cdir,
+                                &g,
+                                gp,
+                                *a,
+                                &poses,
+                                format!(
+                                    "{} — {room}: the top {} detections on the point cloud",
+                                    a.name(),
+                                    poses.len()
+                                ),
+                            )?;
+                            let name = format!("view3d_{room}_{}.svg", a.name());
+                            let _ = writeln!(
+                                md,
+                                "![{} skeletons in 3-D, {room}](figures/{name})\n",
+                                a.name()
+                            );
+                            let _ = write!(unlabelled_html, "<figure>{svg3}</figure>");
+                            figures.push((name, svg3));
+                        }
+                    }
+                }
             }
         }
         // The object search (second paper): Table I over the rooms, figures of one room.
@@ -821,7 +904,7 @@ impl Stage for Report {
              <h2>Comparison on the test folds (Table 3)</h2>{t3}\
              <h2>Precision–recall curves</h2>{figs_html}\
              <h2>Detections in test rooms ({qm})</h2><p>Circles: detected torso positions; lines: the direction the skeleton faces; green squares: labelled torso positions.</p>{plans_html}\
-             {search_html}<h2>Selected hyper-parameters</h2>{hp}\
+             {unlabelled_html}{search_html}<h2>Selected hyper-parameters</h2>{hp}\
              <h2>Provenance</h2><p>Split k = {}, seed {}. Timings: <a href=\"timings.md\">timings.md</a>; stage keys, versions and the pipeline file: <a href=\"provenance.json\">provenance.json</a> (written where the report is exported).</p></body></html>",
             split.folds.len(),
             ev.features,
@@ -872,6 +955,51 @@ impl Stage for Report {
         write("timings.md", &tm)?;
         Ok(RunSummary::default().with_metric("figures", figures.len() as u64))
     }
+}
+
+/// The 3-D view of skeletons at `poses` ((x, y, z, θ) in the grid's aligned frame, and whether
+/// each detection is right) on the room's cloud: its points below 2.2 m (no ceiling), evenly
+/// subsampled to about 12 k, in the map frame.
+fn cloud_view(
+    cdir: &Path,
+    g: &Grid,
+    gp: &Path,
+    a: Affordance,
+    poses: &[([f64; 4], bool)],
+    title: String,
+) -> Result<String, StageError> {
+    let cloud = crate::cloud::read_parquet(&crate::ingest_mcap::cloud_file(cdir))?;
+    let map_from_grid = g
+        .aligned_from_map()
+        .try_inverse()
+        .ok_or_else(|| StageError::invalid_input(gp, "the grid's aligned_from_map is singular"))?;
+    let to_map = |p: [f64; 3]| {
+        let q = map_from_grid * nalgebra::Vector4::new(p[0], p[1], p[2], 1.0);
+        [q[0], q[1], q[2]]
+    };
+    let keep: Vec<usize> = (0..cloud.len()).filter(|&i| cloud.z[i] < 2.2).collect();
+    let step = (keep.len() / 12_000).max(1);
+    let points = keep
+        .iter()
+        .step_by(step)
+        .map(|&i| [cloud.x[i], cloud.y[i], cloud.z[i]])
+        .collect();
+    let skel = crate::featurise::skeleton::builtin(a);
+    let skeletons = poses
+        .iter()
+        .map(|(p, ok)| {
+            (
+                crate::featurise::features::place(&skel, *p).map(to_map),
+                *ok,
+            )
+        })
+        .collect();
+    Ok(svg::view3d(&svg::View3d {
+        title,
+        points,
+        skeletons,
+        bones: crate::featurise::skeleton::BONES.to_vec(),
+    }))
 }
 
 /// What each method optimises, as the report's protocol section states it.

@@ -154,13 +154,45 @@ pub fn viridis(t: f64) -> String {
     format!("#{:02x}{:02x}{:02x}", c[0], c[1], c[2])
 }
 
+/// A figure title broken at spaces into lines that fit `width` pixels of 14 px bold sans-serif
+/// (about 7.8 px a character), each line as an SVG `<text>` from `y = 22` down, and the extra
+/// height the lines after the first take. A title that fits is one line, as it always was.
+fn title_lines(title: &str, x: f64, width: f64) -> (String, f64) {
+    let per_line = ((width / 7.8) as usize).max(16);
+    let mut lines: Vec<String> = Vec::new();
+    let mut cur = String::new();
+    for word in title.split(' ') {
+        if !cur.is_empty() && cur.chars().count() + 1 + word.chars().count() > per_line {
+            lines.push(std::mem::take(&mut cur));
+        }
+        if !cur.is_empty() {
+            cur.push(' ');
+        }
+        cur.push_str(word);
+    }
+    lines.push(cur);
+    let mut s = String::new();
+    for (k, line) in lines.iter().enumerate() {
+        let _ = write!(
+            s,
+            r#"<text x="{x}" y="{}" font-size="14" font-weight="bold">{}</text>"#,
+            22 + 17 * k,
+            esc(line)
+        );
+    }
+    (s, 17.0 * (lines.len() - 1) as f64)
+}
+
 /// Render a [`Plan`] as SVG (the S-SVM paper's Fig. 4 layout: circles for torsos, lines for the
 /// direction the skeleton faces).
 pub fn plan(p: &Plan) -> String {
     let ext = [p.dims[0] as f64 * p.cell_m, p.dims[1] as f64 * p.cell_m];
     let scale = 420.0 / ext[0].max(ext[1]).max(1e-6);
-    let (l, t) = (20.0, 36.0);
-    let (w, h) = (l * 2.0 + ext[0] * scale + 190.0, t + ext[1] * scale + 40.0);
+    let l = 20.0;
+    let w = l * 2.0 + ext[0] * scale + 190.0;
+    let (title, extra) = title_lines(&p.title, l, w - l - 8.0);
+    let t = 36.0 + extra;
+    let h = t + ext[1] * scale + 40.0;
     // y up in the room, down on screen.
     let sx = |x: f64| l + (x - p.origin[0]) * scale;
     let sy = |y: f64| t + (ext[1] - (y - p.origin[1])) * scale;
@@ -170,11 +202,7 @@ pub fn plan(p: &Plan) -> String {
         r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w:.0}" height="{h:.0}" viewBox="0 0 {w:.0} {h:.0}" font-family="sans-serif" font-size="12">"#
     );
     let _ = write!(s, r#"<rect width="{w:.0}" height="{h:.0}" fill="white"/>"#);
-    let _ = write!(
-        s,
-        r#"<text x="{l}" y="22" font-size="14" font-weight="bold">{}</text>"#,
-        esc(&p.title)
-    );
+    s.push_str(&title);
     let cs = p.cell_m * scale;
     for (k, h) in p.heat.iter().enumerate() {
         if let Some(h) = h {
@@ -337,17 +365,15 @@ pub fn view3d(v: &View3d) -> String {
         .map(proj)
         .chain(v.skeletons.iter().flat_map(|s| s.0.iter().map(proj)))
         .collect();
-    let (w, h) = (640.0, 460.0);
+    let w = 640.0;
+    let (title, extra) = title_lines(&v.title, 16.0, w - 24.0);
+    let h = 460.0 + extra;
     let mut s = String::new();
     let _ = write!(
         s,
         r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" viewBox="0 0 {w} {h}" font-family="sans-serif" font-size="12"><rect width="{w}" height="{h}" fill="white"/>"#
     );
-    let _ = write!(
-        s,
-        r#"<text x="16" y="22" font-size="14" font-weight="bold">{}</text>"#,
-        esc(&v.title)
-    );
+    s.push_str(&title);
     if all.is_empty() {
         s.push_str("</svg>");
         return s;
@@ -359,8 +385,8 @@ pub fn view3d(v: &View3d) -> String {
         v0 = v0.min(*vv);
         v1 = v1.max(*vv);
     }
-    let sc = ((w - 40.0) / (u1 - u0).max(1e-6)).min((h - 60.0) / (v1 - v0).max(1e-6));
-    let px = |u: f64, vv: f64| (20.0 + (u - u0) * sc, 40.0 + (vv - v0) * sc);
+    let sc = ((w - 40.0) / (u1 - u0).max(1e-6)).min((h - extra - 60.0) / (v1 - v0).max(1e-6));
+    let px = |u: f64, vv: f64| (20.0 + (u - u0) * sc, 40.0 + extra + (vv - v0) * sc);
     let mut pts: Vec<(f64, usize)> = v
         .points
         .iter()
@@ -406,6 +432,48 @@ pub fn view3d(v: &View3d) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn long_titles_wrap_at_spaces_and_short_ones_stay_one_line() {
+        let (one, extra) = title_lines("room & plan", 20.0, 600.0);
+        assert_eq!(
+            one,
+            r#"<text x="20" y="22" font-size="14" font-weight="bold">room &amp; plan</text>"#
+        );
+        assert_eq!(extra, 0.0);
+        let long = "sitting_relaxing — office.office1_frames6_tfchain_ps32_zstd, gradient_boosting \
+                    (final model): best score per cell";
+        let (s, extra) = title_lines(long, 20.0, 400.0);
+        let lines: Vec<&str> = s
+            .split("</text>")
+            .filter(|l| !l.is_empty())
+            .map(|l| l.rsplit('>').next().unwrap())
+            .collect();
+        assert!(lines.len() >= 2, "{s}");
+        assert_eq!(extra, 17.0 * (lines.len() - 1) as f64);
+        assert!(lines.iter().all(|l| l.chars().count() <= 51), "{lines:?}");
+        assert_eq!(lines.join(" "), long);
+        assert!(s.contains(r#"y="39""#));
+        // The plan grows by the extra lines.
+        let p = |title: &str| Plan {
+            title: title.into(),
+            cell_m: 0.1,
+            origin: [0.0, 0.0],
+            dims: [10, 10],
+            cells: vec![0; 100],
+            heat: vec![],
+            heat_stride: 1,
+            truth: vec![],
+            detections: vec![],
+            path: vec![],
+            marker_label: String::new(),
+        };
+        let height = |svg: &str| -> f64 {
+            let h = svg.split("height=\"").nth(1).unwrap();
+            h[..h.find('"').unwrap()].parse().unwrap()
+        };
+        assert!(height(&plan(&p(long))) > height(&plan(&p("short"))));
+    }
 
     #[test]
     fn figures_are_well_formed_and_deterministic() {

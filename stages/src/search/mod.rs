@@ -34,8 +34,8 @@ pub mod plan;
 
 use std::sync::Arc;
 
-use arrow::array::{ArrayRef, AsArray, Float64Array, StringArray, UInt32Array};
-use arrow::datatypes::{DataType, Field, Float32Type, Float64Type, Schema};
+use arrow::array::{ArrayRef, Float64Array, StringArray, UInt32Array};
+use arrow::datatypes::{DataType, Field, Schema};
 use nalgebra::{Matrix4, Vector4};
 use serde::{Deserialize, Serialize};
 
@@ -262,32 +262,10 @@ pub struct ObjectSearch {
 }
 
 fn read_scores(path: &std::path::Path) -> Result<Vec<([f64; 3], f64)>, StageError> {
-    let mut out = Vec::new();
-    for b in crate::learn::data::read_batches(path)? {
-        let bad =
-            |c: &str| StageError::invalid_input(path, format!("column {c} missing or mistyped"));
-        let f32c = |c: &str| {
-            b.column_by_name(c)
-                .and_then(|a| a.as_primitive_opt::<Float32Type>().cloned())
-                .ok_or_else(|| bad(c))
-        };
-        let (x, y, t) = (f32c("x_m")?, f32c("y_m")?, f32c("theta_rad")?);
-        let s = b
-            .column_by_name("score")
-            .and_then(|a| a.as_primitive_opt::<Float64Type>().cloned())
-            .ok_or_else(|| bad("score"))?;
-        for i in 0..b.num_rows() {
-            out.push((
-                [
-                    f64::from(x.value(i)),
-                    f64::from(y.value(i)),
-                    f64::from(t.value(i)),
-                ],
-                s.value(i),
-            ));
-        }
-    }
-    Ok(out)
+    Ok(crate::learn::affordance_map::read_map_poses(path)?
+        .into_iter()
+        .map(|(p, s)| ([p[0], p[1], p[3]], s))
+        .collect())
 }
 
 /// Free space from the grid: obstacles are columns with an occupied voxel between 5 cm and
@@ -431,7 +409,7 @@ impl ObjectSearch {
 
 impl Stage for ObjectSearch {
     const KIND: &'static str = "object_search";
-    const VERSION: u32 = 4;
+    const VERSION: u32 = 5;
     const MODE: Mode = Mode::PerScene;
     type Params = SearchParams;
 
@@ -568,7 +546,8 @@ impl Stage for ObjectSearch {
                             .map_err(|e| StageError::io("read", &f, e))?;
                         let rooms: Vec<Room> = serde_json::from_str(&t)
                             .map_err(|e| StageError::invalid_input(&f, e.to_string()))?;
-                        rooms.into_iter().find(|r| r.id == scene)
+                        let name = ctx.scene_name()?;
+                        rooms.into_iter().find(|r| r.id == name)
                     }
                     None => None,
                 }
@@ -576,8 +555,14 @@ impl Stage for ObjectSearch {
             None => None,
         };
         if ctx.input_opt("rooms").is_some() && room.is_none() {
+            let name = ctx.scene_name()?;
+            let of = if name == scene {
+                String::new()
+            } else {
+                format!(" (scene {scene:?})")
+            };
             ctx.warn(format!(
-                "rooms.json has no room {scene:?}: no simulated evaluation"
+                "rooms.json has no room {name:?}{of}: no simulated evaluation"
             ));
         }
         // 1. Likelihoods of the top poses.

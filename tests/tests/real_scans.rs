@@ -323,15 +323,44 @@ fn generated_rooms_train_and_real_recordings_are_mapped_by_the_final_model() {
         json(&maps[MAP].join("sitting_working/model.json"))["threshold"]
     );
 
+    // The final model is retrained only when what it is trained on or with changes: a map
+    // setting reruns the maps and what reads them; a training setting reruns that train stage
+    // (its folds and final model), its bundle and what reads them, not the split.
+    let with = |kv: &str| -> serde_json::Value {
+        let out = affmap(dir, &["run", "real.toml", "--json", "-q", "-P", kv]);
+        assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+        serde_json::from_slice(&out.stdout).unwrap()
+    };
+    let r = ran(&with("stages.maps.params.nms_radius_m=0.4"));
+    assert!(
+        r.iter()
+            .all(|j| j.starts_with("maps[") || j.starts_with("search[") || j == "report"),
+        "{r:?}"
+    );
+    let r = ran(&with("stages.gaussian.params.min_sigma_m=0.02"));
+    for j in ["gaussian", "bundle", "evaluate", "report"] {
+        assert!(r.contains(&j.to_owned()), "{j} did not rerun: {r:?}");
+    }
+    assert!(
+        !r.iter()
+            .any(|j| j == "split" || j == "gaussian_folds" || j.starts_with("features[")),
+        "{r:?}"
+    );
+
+    // Back to the file's settings: every artefact cached, the bundle exported from them again.
+    let r = ran(&run(dir));
+    assert!(r.is_empty(), "{r:?}");
+
     // The bundle: the final models byte for byte, with what their features must be.
     let bundle = dir.join("models/real");
     let b = stages::learn::bundle::BundleFile::read(&bundle).unwrap();
     assert_eq!(b.trained_on, labelled);
     assert_eq!(b.voxel_size_m, 0.1);
     for a in ["sitting_relaxing", "sitting_working", "standing_working"] {
-        assert_eq!(
-            std::fs::read(bundle.join(a).join("final.json")).unwrap(),
-            std::fs::read(models.join(a).join("final.json")).unwrap()
+        assert!(
+            std::fs::read(bundle.join(a).join("final.json")).unwrap()
+                == std::fs::read(models.join(a).join("final.json")).unwrap(),
+            "{a}: the bundle's final.json is not the train stage's"
         );
         let m = &b.models[a];
         assert_eq!(m.method, "gaussian");
@@ -359,7 +388,10 @@ fn generated_rooms_train_and_real_recordings_are_mapped_by_the_final_model() {
     );
     let first = tree_bytes(&maps2[MAP]);
     assert!(first.len() >= 16, "{first:?}");
-    assert_eq!(tree_bytes(&mmaps[MAP]), first);
+    assert!(
+        tree_bytes(&mmaps[MAP]) == first,
+        "the bundle's maps of {MAP} differ from the training pipeline's"
+    );
     assert_eq!(
         json(&mmaps[KINECT].join("standing_working/model.json"))["model"],
         "final"

@@ -53,17 +53,7 @@ fn scene_outputs(
     stage: &str,
     slot: &str,
 ) -> BTreeMap<String, PathBuf> {
-    common::stage_json(v, stage)["jobs"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|j| {
-            (
-                j["scene"].as_str().unwrap().to_owned(),
-                dir.join(j["outputs"][slot].as_str().unwrap()),
-            )
-        })
-        .collect()
+    common::job_outputs(dir, v, stage, slot)
 }
 
 /// A numeric column of a Parquet file, as f64.

@@ -7,7 +7,7 @@
 mod common;
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use common::{affmap, ran, text};
 use stages::learn::data::load_examples;
@@ -23,6 +23,22 @@ fn office(name: &str) -> String {
         .display()
         .to_string()
 }
+
+/// Ingest, voxels and features, the same in both pipelines (so the maps can be compared).
+const PER_SCENE: &str = r#"[stages.clouds]
+kind = "ingest_mcap"
+inputs = { scan = "dataset.scenes" }
+
+[stages.voxels]
+kind = "voxelise"
+inputs = { cloud = "clouds.cloud" }
+params = { voxel_size_m = 0.1 }
+
+[stages.features]
+kind = "featurise"
+inputs = { grid = "voxels.grid" }
+params = { theta_steps = 8, theta_step_rad = 0.785398, xy_stride = 2, normal_cube = { size_m = 0.6, cell_m = 0.3, components = [2] } }
+"#;
 
 fn pipeline(office_files: &[&str]) -> String {
     let files: Vec<String> = office_files
@@ -44,20 +60,7 @@ files = [{}]
 kind = "synth_scenes"
 params = {{ rooms = 8, seed = 3, room_size_m = [4.0, 5.0], camera = {{ downsample = 16 }} }}
 
-[stages.clouds]
-kind = "ingest_mcap"
-inputs = {{ scan = "dataset.scenes" }}
-
-[stages.voxels]
-kind = "voxelise"
-inputs = {{ cloud = "clouds.cloud" }}
-params = {{ voxel_size_m = 0.1 }}
-
-[stages.features]
-kind = "featurise"
-inputs = {{ grid = "voxels.grid" }}
-params = {{ theta_steps = 8, theta_step_rad = 0.785398, xy_stride = 2, normal_cube = {{ size_m = 0.6, cell_m = 0.3, components = [2] }} }}
-
+{per_scene}
 [stages.split]
 kind = "split"
 inputs = {{ features = "features.features", grid = "voxels.grid", labels = "dataset.labels" }}
@@ -98,7 +101,8 @@ export = {{ bundle = "models/{{name}}" }}
 kind = "report"
 inputs = {{ evaluation = "evaluate.evaluation", split = "split.split", grid = "voxels.grid", cloud = "clouds.cloud", search = "search.search", maps = "maps.map" }}
 "#,
-        files.join(", ")
+        files.join(", "),
+        per_scene = PER_SCENE
     )
 }
 
@@ -106,26 +110,6 @@ fn run(dir: &Path) -> serde_json::Value {
     let out = affmap(dir, &["run", "real.toml", "--json", "-q"]);
     assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
     serde_json::from_slice(&out.stdout).unwrap()
-}
-
-/// scene ("" for a dataset-wide stage) → the job's `slot` directory.
-fn outputs(
-    dir: &Path,
-    v: &serde_json::Value,
-    stage: &str,
-    slot: &str,
-) -> BTreeMap<String, PathBuf> {
-    common::stage_json(v, stage)["jobs"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|j| {
-            (
-                j["scene"].as_str().unwrap_or("").to_owned(),
-                dir.join(j["outputs"][slot].as_str().unwrap()),
-            )
-        })
-        .collect()
 }
 
 fn warnings(v: &serde_json::Value, stage: &str, scene: &str) -> Vec<String> {
@@ -142,24 +126,6 @@ fn warnings(v: &serde_json::Value, stage: &str, scene: &str) -> Vec<String> {
                 .collect()
         })
         .unwrap_or_default()
-}
-
-/// Every file under `dir` (relative path → bytes).
-fn tree_bytes(dir: &Path) -> BTreeMap<String, Vec<u8>> {
-    fn walk(root: &Path, d: &Path, out: &mut BTreeMap<String, Vec<u8>>) {
-        for e in std::fs::read_dir(d).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                walk(root, &p, out);
-            } else {
-                let rel = p.strip_prefix(root).unwrap().to_string_lossy().into_owned();
-                out.insert(rel, std::fs::read(&p).unwrap());
-            }
-        }
-    }
-    let mut out = BTreeMap::new();
-    walk(dir, dir, &mut out);
-    out
 }
 
 fn json(p: &Path) -> serde_json::Value {
@@ -183,18 +149,18 @@ fn generated_rooms_train_and_real_recordings_are_mapped_by_the_final_model() {
     let v = run(dir);
 
     // Only the labelled rooms are split (and so trained on and scored).
-    let split = SplitFile::read(&outputs(dir, &v, "split", "split")[""]).unwrap();
+    let split = SplitFile::read(&common::job_outputs(dir, &v, "split", "split")[""]).unwrap();
     let labelled: Vec<String> = (0..8).map(|i| format!("synthetic.room_{i:03}")).collect();
     assert_eq!(split.scenes.keys().cloned().collect::<Vec<_>>(), labelled);
     // Every per-scene stage ran for the office too, under an id that says its source.
-    let features = outputs(dir, &v, "features", "features");
+    let features = common::job_outputs(dir, &v, "features", "features");
     assert_eq!(features.len(), 9);
     assert!(features.contains_key(MAP), "{:?}", features.keys());
 
     // The office is mapped by the final model (trained on every labelled room), and its
     // scores are that model's on the office's features.
-    let models = &outputs(dir, &v, "gaussian", "models")[""];
-    let maps = outputs(dir, &v, "maps", "map");
+    let models = &common::job_outputs(dir, &v, "gaussian", "models")[""];
+    let maps = common::job_outputs(dir, &v, "maps", "map");
     for a in ["sitting_relaxing", "sitting_working", "standing_working"] {
         let meta = json(&maps[MAP].join(a).join("model.json"));
         assert_eq!(meta["model"], "final", "{meta}");
@@ -234,12 +200,12 @@ fn generated_rooms_train_and_real_recordings_are_mapped_by_the_final_model() {
             )),
         "{w:?}"
     );
-    let fm = outputs(dir, &v, "maps_folds", "map");
+    let fm = common::job_outputs(dir, &v, "maps_folds", "map");
     assert_eq!(json(&fm[MAP].join("sitting_working/model.json"))["fold"], 0);
 
     // The search finds the generated rooms' monitors in rooms.json by the rooms' own names;
     // the office has none, so no simulated evaluation.
-    let search = outputs(dir, &v, "search", "search");
+    let search = common::job_outputs(dir, &v, "search", "search");
     let room = json(&search["synthetic.room_000"].join("search.json"));
     assert!(!room["affordance_search"]["table"].is_null(), "{room}");
     let off = json(&search[MAP].join("search.json"));
@@ -253,7 +219,7 @@ fn generated_rooms_train_and_real_recordings_are_mapped_by_the_final_model() {
     );
 
     // The report: the test rooms' scores as before, and the office's maps without scores.
-    let rep = &outputs(dir, &v, "report", "report")[""];
+    let rep = &common::job_outputs(dir, &v, "report", "report")[""];
     let md = std::fs::read_to_string(rep.join("report.md")).unwrap();
     let html = std::fs::read_to_string(rep.join("index.html")).unwrap();
     assert!(md.contains("## Maps of rooms without labels"), "{md}");
@@ -307,14 +273,14 @@ fn generated_rooms_train_and_real_recordings_are_mapped_by_the_final_model() {
             format!("voxels[{FRAMES}]"),
         ]
     );
-    let rep2 = &outputs(dir, &v2, "report", "report")[""];
+    let rep2 = &common::job_outputs(dir, &v2, "report", "report")[""];
     assert!(
         rep2.join("figures")
             .join(format!("map_{FRAMES}_sitting_working.svg"))
             .is_file()
     );
     // The same room from two recordings: mapped by the same model, to the same extent.
-    let maps2 = outputs(dir, &v2, "maps", "map");
+    let maps2 = common::job_outputs(dir, &v2, "maps", "map");
     assert_eq!(maps2[MAP], maps[MAP], "the first recording's map is reused");
     let m2 = json(&maps2[FRAMES].join("sitting_working/model.json"));
     assert_eq!(m2["model"], "final");
@@ -379,17 +345,17 @@ fn generated_rooms_train_and_real_recordings_are_mapped_by_the_final_model() {
     );
     assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
     let mv: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    let mmaps = outputs(dir, &mv, "maps", "map");
+    let mmaps = common::job_outputs(dir, &mv, "maps", "map");
     assert_eq!(
         mmaps.keys().collect::<Vec<_>>(),
         [KINECT, MAP],
         "{:?}",
         mmaps.keys()
     );
-    let first = tree_bytes(&maps2[MAP]);
+    let first = common::snapshot(&maps2[MAP]);
     assert!(first.len() >= 16, "{first:?}");
     assert!(
-        tree_bytes(&mmaps[MAP]) == first,
+        common::snapshot(&mmaps[MAP]) == first,
         "the bundle's maps of {MAP} differ from the training pipeline's"
     );
     assert_eq!(
@@ -461,26 +427,14 @@ name = "mapper"
 [dataset.scenes.office]
 files = [{:?}, {:?}]
 
-[stages.clouds]
-kind = "ingest_mcap"
-inputs = {{ scan = "dataset.scenes" }}
-
-[stages.voxels]
-kind = "voxelise"
-inputs = {{ cloud = "clouds.cloud" }}
-params = {{ voxel_size_m = 0.1 }}
-
-[stages.features]
-kind = "featurise"
-inputs = {{ grid = "voxels.grid" }}
-params = {{ theta_steps = 8, theta_step_rad = 0.785398, xy_stride = 2, normal_cube = {{ size_m = 0.6, cell_m = 0.3, components = [2] }} }}
-
+{per_scene}
 [stages.maps]
 kind = "affordance_map"
 inputs = {{ features = "features.features", grid = "voxels.grid", cloud = "clouds.cloud", models = {{ bundle = {:?} }} }}
 "#,
         office("office1_map_ps16_rgb_zstd.mcap"),
         office("office1_kinect_organized_ps32_lz4.mcap"),
-        bundle.display().to_string()
+        bundle.display().to_string(),
+        per_scene = PER_SCENE
     )
 }

@@ -622,14 +622,12 @@ impl Stage for Report {
                         qm.name()
                     ),
                 )?;
-                let name = format!("view3d_{}.svg", a.name());
-                let _ = writeln!(
-                    md,
-                    "![{} skeletons in 3-D, {room}](figures/{name})\n",
-                    a.name()
+                add_figure(
+                    (&mut md, &mut plans_html, &mut figures),
+                    format!("view3d_{}.svg", a.name()),
+                    &format!("{} skeletons in 3-D, {room}", a.name()),
+                    svg3,
                 );
-                let _ = write!(plans_html, "<figure>{svg3}</figure>");
-                figures.push((name, svg3));
             }
         }
         // Rooms of sources without labels: their maps, no scores.
@@ -719,14 +717,12 @@ impl Stage for Report {
                                     poses.len()
                                 ),
                             )?;
-                            let name = format!("view3d_{room}_{}.svg", a.name());
-                            let _ = writeln!(
-                                md,
-                                "![{} skeletons in 3-D, {room}](figures/{name})\n",
-                                a.name()
+                            add_figure(
+                                (&mut md, &mut unlabelled_html, &mut figures),
+                                format!("view3d_{room}_{}.svg", a.name()),
+                                &format!("{} skeletons in 3-D, {room}", a.name()),
+                                svg3,
                             );
-                            let _ = write!(unlabelled_html, "<figure>{svg3}</figure>");
-                            figures.push((name, svg3));
                         }
                     }
                 }
@@ -955,6 +951,19 @@ impl Stage for Report {
         write("timings.md", &tm)?;
         Ok(RunSummary::default().with_metric("figures", figures.len() as u64))
     }
+}
+
+/// One figure in the report's three outputs: a Markdown image line, an inline HTML figure and
+/// the file under `figures/`.
+fn add_figure(
+    (md, html, figures): (&mut String, &mut String, &mut Vec<(String, String)>),
+    name: String,
+    alt: &str,
+    svg: String,
+) {
+    let _ = writeln!(md, "![{alt}](figures/{name})\n");
+    let _ = write!(html, "<figure>{svg}</figure>");
+    figures.push((name, svg));
 }
 
 /// The 3-D view of skeletons at `poses` ((x, y, z, θ) in the grid's aligned frame, and whether

@@ -332,3 +332,42 @@ pub fn run_from_store(
     assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
     serde_json::from_slice(&out.stdout).unwrap()
 }
+
+/// Every file under `dir` (relative path → bytes; an unreadable file as no bytes).
+pub fn snapshot(dir: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
+    fn walk(root: &Path, dir: &Path, out: &mut std::collections::BTreeMap<String, Vec<u8>>) {
+        for e in std::fs::read_dir(dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                walk(root, &p, out);
+            } else {
+                let rel = p.strip_prefix(root).unwrap().to_string_lossy().into_owned();
+                out.insert(rel, std::fs::read(&p).unwrap_or_default());
+            }
+        }
+    }
+    let mut out = std::collections::BTreeMap::new();
+    walk(dir, dir, &mut out);
+    out
+}
+
+/// Per job of `stage` in a run's JSON report: its scene ("" for a dataset-wide stage) → its
+/// `slot` directory under `dir`.
+pub fn job_outputs(
+    dir: &Path,
+    v: &serde_json::Value,
+    stage: &str,
+    slot: &str,
+) -> std::collections::BTreeMap<String, PathBuf> {
+    stage_json(v, stage)["jobs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|j| {
+            (
+                j["scene"].as_str().unwrap_or("").to_owned(),
+                dir.join(j["outputs"][slot].as_str().unwrap()),
+            )
+        })
+        .collect()
+}

@@ -181,7 +181,9 @@ fn overlap(dest: &Path, other: &Path) -> Option<&'static str> {
     }
 }
 
-/// Every problem with a pipeline's export destinations, as (stage, slot, message).
+/// Every problem with a pipeline's export destinations, as (stage, slot, message). `sources`
+/// are the folders inputs are read from, each with the key that names it in the file
+/// (`dataset.labels`, `dataset.scenes.office`, `stages.maps.inputs.models`).
 pub fn check_destinations(
     spec_file: &Path,
     base_dir: &Path,
@@ -196,15 +198,9 @@ pub fn check_destinations(
     let inputs: Vec<(String, InputDir)> = sources
         .iter()
         .flat_map(|(which, s)| {
-            source_dirs(base_dir, s).into_iter().map(move |d| {
-                // A stage's bundle input is named in full; the dataset's sources by slot.
-                let name = if which.contains('.') {
-                    (*which).to_owned()
-                } else {
-                    format!("dataset.{which}")
-                };
-                (name, d)
-            })
+            source_dirs(base_dir, s)
+                .into_iter()
+                .map(move |d| ((*which).to_owned(), d))
         })
         .collect();
     let mut seen: Vec<(String, &Path)> = Vec::new();

@@ -238,6 +238,14 @@ struct Scene {
     labelled: bool,
 }
 
+/// Whether `s`'s input `slot` gathers the labelled scenes only ([`crate::stage::Slot::labelled`]).
+fn labelled_only(s: &StageSpec, slot: &str) -> bool {
+    s.stage
+        .inputs()
+        .iter()
+        .any(|d| d.name == slot && d.labelled)
+}
+
 /// Errors that stop a walk before or between jobs (not a job's own failure).
 #[derive(Debug, thiserror::Error)]
 pub enum RunError {
@@ -610,7 +618,7 @@ impl<'a> Engine<'a> {
             }
         }
         if walk.labels.is_none() && walk.labels_why.is_none() {
-            // (source name or "", key entries, paths)
+            // Key entries ("<source>:<file>" or "<source>" for named sources) and inputs.
             let mut hashes: BTreeMap<String, ContentHash> = BTreeMap::new();
             let mut named: BTreeMap<String, Vec<PathBuf>> = BTreeMap::new();
             let mut single: Option<Input> = None;
@@ -668,16 +676,16 @@ impl<'a> Engine<'a> {
             }
             if let Some(w) = why {
                 walk.labels_why = Some(w);
-            } else if later {
-            } else if let Some(i) = single {
-                // The unnamed source: the key and input as they always were.
-                let k = match tree_hash {
-                    Some(h) => KeyInput::Source(h),
-                    None => KeyInput::Sources(hashes),
+            } else if !later {
+                walk.labels = match (single, tree_hash) {
+                    // The unnamed source: the key and input as they always were.
+                    (Some(i), Some(h)) => Some((KeyInput::Source(h), i)),
+                    (Some(i), None) => Some((KeyInput::Sources(hashes), i)),
+                    (None, _) if !named.is_empty() => {
+                        Some((KeyInput::Sources(hashes), Input::SourceLabels(named)))
+                    }
+                    (None, _) => None,
                 };
-                walk.labels = Some((k, i));
-            } else if !named.is_empty() {
-                walk.labels = Some((KeyInput::Sources(hashes), Input::SourceLabels(named)));
             }
         }
         Ok(())
@@ -730,12 +738,8 @@ impl<'a> Engine<'a> {
         let mut key_in: BTreeMap<String, KeyInput> = BTreeMap::new();
         let mut inputs: BTreeMap<&'static str, Input> = BTreeMap::new();
         for (slot, r) in &s.inputs {
-            let labelled_only = s
-                .stage
-                .inputs()
-                .iter()
-                .any(|d| d.name == *slot && d.labelled);
-            let keep = |sc: &Scene| !labelled_only || sc.labelled;
+            let labelled = labelled_only(s, slot);
+            let keep = |sc: &Scene| !labelled || sc.labelled;
             match r {
                 InputRef::Scenes => {
                     let Some(scenes) = &walk.scenes else {
@@ -1371,14 +1375,17 @@ impl<'a> Engine<'a> {
         scene: Option<&str>,
     ) -> Vec<(&'s StageSpec, Option<String>)> {
         let mut out: Vec<(&StageSpec, Option<String>)> = Vec::new();
-        let mut add = |up: &str| {
+        // `labelled`: the slot gathers the labelled scenes only (it reads no other scene's).
+        let mut add = |up: &str, labelled: bool| {
             let Some(u) = self.spec.stage(up) else { return };
             if u.mode == Mode::PerScene {
                 match scene {
                     Some(id) => out.push((u, Some(id.to_owned()))),
                     None => {
-                        for id in walk.scenes.iter().flat_map(BTreeMap::keys) {
-                            out.push((u, Some(id.clone())));
+                        for (id, sc) in walk.scenes.iter().flatten() {
+                            if !labelled || sc.labelled {
+                                out.push((u, Some(id.clone())));
+                            }
                         }
                     }
                 }
@@ -1386,7 +1393,9 @@ impl<'a> Engine<'a> {
                 out.push((u, None));
             }
         };
-        for r in s.inputs.values() {
+        for (slot, r) in &s.inputs {
+            let labelled = labelled_only(s, slot);
+            let mut add = |up: &str| add(up, labelled);
             match r {
                 InputRef::Bundle(_) => {}
                 InputRef::Stage { stage, .. } => add(stage),

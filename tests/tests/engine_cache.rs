@@ -681,6 +681,17 @@ fn named_sources_prefix_their_scene_ids_and_unlabelled_ones_stay_out_of_labelled
     ws.write("labels/a.csv", "scene_000,sofa\n");
     let (_, v) = ws.run_json("n.toml", &[]);
     assert_eq!(ran(&v), ["join"]);
+    // What a labelled gather reads is checked before it runs, and nothing else: a recorded
+    // scene's damaged stats (same size, so only a content check finds it) are not its input.
+    let rec = output_of(&ws, &v, "stats", "recorded.office", "stats").join("stats.json");
+    let good = std::fs::read(&rec).unwrap();
+    let mut bad = good.clone();
+    bad[0] = b' ';
+    std::fs::write(&rec, &bad).unwrap();
+    let (_, v) = ws.run_json("n.toml", &["--force", "join"]);
+    assert_eq!(ran(&v), ["join"]);
+    assert_eq!(std::fs::read(&rec).unwrap(), bad);
+    std::fs::write(&rec, &good).unwrap();
     // A dot plan names the sources.
     let out = ws.testkit(&["plan", "n.toml", "--format", "dot"]);
     assert!(

@@ -851,15 +851,25 @@ fn check_exports(
             })
         })
         .collect();
-    let sources: Vec<(&str, &Source)> = sources
+    // Each input folder by the key that names it.
+    let named: Vec<(String, &Source)> = sources
         .iter()
         .flat_map(|s| {
-            [("scenes", Some(&s.scenes)), ("labels", s.labels.as_ref())]
+            let base = match &s.name {
+                Some(n) => format!("dataset.scenes.{n}"),
+                None => "dataset.scenes".to_owned(),
+            };
+            let labels = match &s.name {
+                Some(n) => format!("dataset.scenes.{n}.labels"),
+                None => "dataset.labels".to_owned(),
+            };
+            [(base, Some(&s.scenes)), (labels, s.labels.as_ref())]
                 .into_iter()
                 .filter_map(|(w, x)| x.map(|x| (w, x)))
         })
-        .chain(bundles.iter().map(|(w, s)| (w.as_str(), s)))
+        .chain(bundles.iter().map(|(w, s)| (w.clone(), s)))
         .collect();
+    let sources: Vec<(&str, &Source)> = named.iter().map(|(w, s)| (w.as_str(), *s)).collect();
     let exports: Vec<(&str, &str, &crate::export_dir::ExportTarget)> = stages
         .iter()
         .flat_map(|s| {

@@ -225,8 +225,7 @@ impl Stage for Bundle {
         let grids = ctx.input("grid")?.per_scene()?.clone();
         let mut voxel: Option<(f64, PathBuf)> = None;
         for gdir in grids.values() {
-            let g = Grid::read(&crate::voxelise::grid_file(gdir))?;
-            let v = g.meta.voxel_size_m;
+            let v = Grid::read_meta(&crate::voxelise::grid_file(gdir))?.voxel_size_m;
             match &voxel {
                 None => voxel = Some((v, gdir.clone())),
                 Some((v0, g0)) if (v - v0).abs() > 1e-12 => {
@@ -254,16 +253,16 @@ impl Stage for Bundle {
                 continue;
             }
             let model = Model::read(&src)?;
-            let shard = features
-                .values()
-                .find_map(|d| {
-                    shard_files(d, a.name())
-                        .ok()
-                        .and_then(|f| f.into_iter().next())
-                })
-                .ok_or_else(|| {
-                    StageError::Failed(format!("no feature shard of {} to describe", a.name()))
-                })?;
+            let mut shard = None;
+            for d in features.values() {
+                if let Some(f) = shard_files(d, a.name())?.into_iter().next() {
+                    shard = Some(f);
+                    break;
+                }
+            }
+            let shard = shard.ok_or_else(|| {
+                StageError::Failed(format!("no feature shard of {} to describe", a.name()))
+            })?;
             let adir = out.join(a.name());
             std::fs::create_dir_all(&adir)
                 .map_err(|e| StageError::io("create directory", &adir, e))?;

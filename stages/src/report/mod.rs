@@ -610,8 +610,9 @@ impl Stage for Report {
             if let Some(cdir) = clouds.as_ref().and_then(|c| c.get(room)) {
                 let poses: Vec<([f64; 4], bool)> =
                     d.iter().take(12).map(|d| (d.pose, d.label)).collect();
+                let cloud = crate::cloud::read_parquet(&crate::ingest_mcap::cloud_file(cdir))?;
                 let svg3 = cloud_view(
-                    cdir,
+                    &cloud,
                     &g,
                     gp,
                     *a,
@@ -653,6 +654,8 @@ impl Stage for Report {
                     esc(intro)
                 );
                 for (room, mdir) in rooms {
+                    // The room's grid and cloud, read once for its 3-D views.
+                    let mut loaded: Option<(Grid, crate::cloud::SceneCloud)> = None;
                     for a in &ev.affordances {
                         let adir = mdir.join(a.name());
                         let mp = adir.join("model.json");
@@ -696,7 +699,15 @@ impl Stage for Report {
                             grids.get(room),
                             n_det > 0,
                         ) {
-                            let g = Grid::read(&crate::voxelise::grid_file(gp))?;
+                            if loaded.is_none() {
+                                loaded = Some((
+                                    Grid::read(&crate::voxelise::grid_file(gp))?,
+                                    crate::cloud::read_parquet(&crate::ingest_mcap::cloud_file(
+                                        cdir,
+                                    ))?,
+                                ));
+                            }
+                            let Some((g, cloud)) = &loaded else { continue };
                             let dets = crate::learn::affordance_map::read_map_poses(
                                 &adir.join("detections.parquet"),
                             )?;
@@ -706,8 +717,8 @@ impl Stage for Report {
                                 .map(|(p, _)| (*p, true))
                                 .collect();
                             let svg3 = cloud_view(
-                                cdir,
-                                &g,
+                                cloud,
+                                g,
                                 gp,
                                 *a,
                                 &poses,
@@ -970,14 +981,13 @@ fn add_figure(
 /// each detection is right) on the room's cloud: its points below 2.2 m (no ceiling), evenly
 /// subsampled to about 12 k, in the map frame.
 fn cloud_view(
-    cdir: &Path,
+    cloud: &crate::cloud::SceneCloud,
     g: &Grid,
     gp: &Path,
     a: Affordance,
     poses: &[([f64; 4], bool)],
     title: String,
 ) -> Result<String, StageError> {
-    let cloud = crate::cloud::read_parquet(&crate::ingest_mcap::cloud_file(cdir))?;
     let map_from_grid = g
         .aligned_from_map()
         .try_inverse()

@@ -218,15 +218,7 @@ impl Grid {
     /// If the file is missing or not a grid of this format.
     pub fn read(path: &Path) -> Result<Self, StageError> {
         let bad = |m: String| StageError::invalid_input(path, m);
-        let (r, meta_s) = open_ipc(path, "affmap.grid")?;
-        let meta: GridMeta = serde_json::from_str(&meta_s)
-            .map_err(|e| bad(format!("bad affmap.grid metadata: {e}")))?;
-        if meta.format_version != GRID_FORMAT {
-            return Err(bad(format!(
-                "grid format {} (this affmap reads {GRID_FORMAT}); rerun voxelise",
-                meta.format_version
-            )));
-        }
+        let (r, meta) = open_grid(path)?;
         let mut g = Grid {
             meta,
             count: vec![],
@@ -322,6 +314,31 @@ pub(crate) fn typed<'b, A: Array + 'static>(
 ///
 /// # Errors
 /// If the file is missing, not Arrow IPC, or has no `key` metadata, naming the file.
+/// Open `grid.arrow` and read its metadata (the format checked); the columns are not read.
+fn open_grid(path: &Path) -> Result<(FileReader<File>, GridMeta), StageError> {
+    let bad = |m: String| StageError::invalid_input(path, m);
+    let (r, meta_s) = open_ipc(path, "affmap.grid")?;
+    let meta: GridMeta =
+        serde_json::from_str(&meta_s).map_err(|e| bad(format!("bad affmap.grid metadata: {e}")))?;
+    if meta.format_version != GRID_FORMAT {
+        return Err(bad(format!(
+            "grid format {} (this affmap reads {GRID_FORMAT}); rerun voxelise",
+            meta.format_version
+        )));
+    }
+    Ok((r, meta))
+}
+
+impl Grid {
+    /// The metadata of `grid.arrow` (dimensions, voxel size, frames) without its columns.
+    ///
+    /// # Errors
+    /// As [`Grid::read`].
+    pub fn read_meta(path: &Path) -> Result<GridMeta, StageError> {
+        open_grid(path).map(|(_, m)| m)
+    }
+}
+
 pub(crate) fn open_ipc(path: &Path, key: &str) -> Result<(FileReader<File>, String), StageError> {
     let bad = |m: String| StageError::invalid_input(path, m);
     let f = File::open(path).map_err(|e| StageError::io("open", path, e))?;

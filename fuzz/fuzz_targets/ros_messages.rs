@@ -3,8 +3,8 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use stages::ros::msgs::TfMessage;
-use stages::ros::tf::TfBuffer;
+use stages::core::ros::msgs::TfMessage;
+use stages::core::ros::tf::TfBuffer;
 
 fuzz_target!(|data: &[u8]| {
     let _ = stages::ingest_mcap::count_valid_points(data);

@@ -12,13 +12,13 @@
 use std::hint::black_box;
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
-use stages::synth::rng::Rng;
-use stages::voxelise::edt::{edt, edt_brute_force};
+use stages::core::edt::{edt, edt_brute_force};
+use stages::core::rng::Rng;
 
 fn room_grid(voxel: f64) -> (Vec<bool>, [usize; 3]) {
-    let room = stages::synth::room::generate(
+    let room = stages::synth_scenes::room::generate(
         "bench",
-        stages::synth::room::RoomKind::Office,
+        stages::core::formats::rooms::RoomKind::Office,
         [10.0, 10.0],
         &mut Rng::new(7),
     );

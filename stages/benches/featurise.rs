@@ -25,13 +25,16 @@
 
 use std::time::Instant;
 
-use stages::featurise::skeleton::builtin;
-use stages::featurise::stage::{FeaturiseParams, featurise_skeleton, pose_cells};
+use stages::core::affordance::Affordance;
+use stages::core::formats::grid::Grid;
+use stages::core::formats::points::CellPoints;
+use stages::core::formats::rooms::RoomKind;
+use stages::core::pose::pose_cells;
+use stages::core::rng::Rng;
+use stages::core::skeleton::builtin;
+use stages::featurise::stage::{FeaturiseParams, featurise_skeleton};
 use stages::peak_rss_mb;
-use stages::synth::rng::Rng;
-use stages::synth::room::{Affordance, RoomKind, generate};
-use stages::voxelise::grid::Grid;
-use stages::voxelise::points::CellPoints;
+use stages::synth_scenes::room::generate;
 
 /// A 10 × 10 × 3 m office grid from the room's solids (surfaces only), with normals.
 fn room_grid() -> Grid {
@@ -92,7 +95,7 @@ fn main() {
 
 /// The whole paper-settings sweep of the scanned office, as `configs/paper.toml` runs it
 /// (voxelise with 2 cm merged points, then featurise with each normal source), every skeleton.
-fn sweeps(cloud: &stages::cloud::SceneCloud) {
+fn sweeps(cloud: &stages::core::formats::cloud::SceneCloud) {
     use stages::featurise::stage::featurise_skeleton_with;
     use stages::voxelise::{PointNormalsParams, VoxeliseParams, voxelise_with_points};
     let vp = VoxeliseParams {
@@ -147,7 +150,7 @@ fn sweeps(cloud: &stages::cloud::SceneCloud) {
 }
 
 /// The S-SVM's cutting-plane iterations on one paper-scale room's sitting-working examples.
-fn learn(cloud: &stages::cloud::SceneCloud) {
+fn learn(cloud: &stages::core::formats::cloud::SceneCloud) {
     use stages::featurise::stage::featurise_skeleton_with;
     use stages::learn::data::{FeatureGroups, SpillTo, Standardiser, load_examples};
     use stages::learn::ssvm::{SsvmSettings, train};
@@ -327,7 +330,7 @@ fn lockstep(
 
 /// One synthetic 10 m office, scanned and ingested as the paper pipeline does; the temp dir
 /// that holds its files.
-fn scanned_office() -> (stages::cloud::SceneCloud, tempfile::TempDir) {
+fn scanned_office() -> (stages::core::formats::cloud::SceneCloud, tempfile::TempDir) {
     use stages::ingest_mcap::{IngestMcapParams, ingest_file};
     let dir = tempfile::tempdir().unwrap();
     let sub = |n: &str| {
@@ -335,18 +338,18 @@ fn scanned_office() -> (stages::cloud::SceneCloud, tempfile::TempDir) {
         std::fs::create_dir_all(&d).unwrap();
         d
     };
-    let out = stages::synth::OutDirs {
+    let out = stages::synth_scenes::OutDirs {
         scans: sub("scans"),
         maps: sub("maps"),
         labels: sub("labels"),
         objects: sub("objects"),
         rooms: sub("rooms"),
     };
-    let sp: stages::synth::SynthParams = serde_json::from_value(serde_json::json!({
+    let sp: stages::synth_scenes::SynthParams = serde_json::from_value(serde_json::json!({
         "rooms": 1, "seed": 2024, "room_kinds": ["office"], "room_size_m": [10.0, 10.0]
     }))
     .unwrap();
-    stages::synth::generate_dataset(&sp, &out, &|| {}).unwrap();
+    stages::synth_scenes::generate_dataset(&sp, &out, &|| {}).unwrap();
     let (cloud, _) = ingest_file(
         &out.scans.join("room_000.mcap"),
         &IngestMcapParams::default(),
@@ -357,7 +360,7 @@ fn scanned_office() -> (stages::cloud::SceneCloud, tempfile::TempDir) {
 }
 
 /// The two normal sources on a sample of the scanned office's poses, per pose (no Parquet).
-fn normal_sources(cloud: &stages::cloud::SceneCloud) {
+fn normal_sources(cloud: &stages::core::formats::cloud::SceneCloud) {
     use rayon::prelude::*;
     use stages::featurise::features::{CellNormals, Lookup, NormalCube, pose_features};
     use stages::voxelise::{PointNormalsParams, VoxeliseParams, voxelise_with_points};
@@ -376,7 +379,7 @@ fn normal_sources(cloud: &stages::cloud::SceneCloud) {
     );
     let s = builtin(Affordance::SittingWorking);
     // A sample of the paper grid's poses: every 97th of (column, level, heading).
-    let cols = pose_cells(&grid, 1);
+    let cols = pose_cells(&grid, 1).unwrap();
     let (v, o) = (grid.meta.voxel_size_m, grid.meta.origin_m);
     let poses: Vec<[f64; 4]> = (0..cols.len() * 189)
         .step_by(97)
@@ -480,7 +483,7 @@ fn grid_sections() {
     let grid = room_grid();
     let s = builtin(Affordance::SittingWorking);
     let dir = tempfile::tempdir().unwrap();
-    let cells = pose_cells(&grid, 1).len();
+    let cells = pose_cells(&grid, 1).unwrap().len();
     // The lookups alone, no Parquet: every pose's 15 DT + 15 OC lookups, in parallel.
     {
         use rayon::prelude::*;

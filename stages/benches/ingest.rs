@@ -16,11 +16,11 @@ use std::hint::black_box;
 use std::time::Instant;
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
+use stages::core::mcapio::{ChunkCompression, Ros2Writer, for_each_message};
+use stages::core::rng::Rng;
+use stages::core::ros::msgs::*;
 use stages::ingest_mcap::{IngestMcapParams, ingest_file, ingest_to_parquet};
-use stages::mcapio::{ChunkCompression, Ros2Writer, for_each_message};
-use stages::ros::msgs::*;
-use stages::synth::camera::{self, CameraParams};
-use stages::synth::rng::Rng;
+use stages::synth_scenes::camera::{self, CameraParams};
 
 const FRAMES: usize = 60;
 
@@ -33,9 +33,9 @@ fn make_file_with(
     n_frames: usize,
     compression: ChunkCompression,
 ) -> (std::path::PathBuf, u64) {
-    let room = stages::synth::room::generate(
+    let room = stages::synth_scenes::room::generate(
         "bench",
-        stages::synth::room::RoomKind::Office,
+        stages::core::formats::rooms::RoomKind::Office,
         [8.0, 8.0],
         &mut Rng::new(1),
     );
@@ -43,7 +43,7 @@ fn make_file_with(
         downsample: 1,
         ..CameraParams::default()
     };
-    let caster = camera::Caster::new(&room);
+    let caster = stages::core::raycast::Caster::new(&room);
     let frames = camera::trajectory(&room, &cam, 0, &mut Rng::new(2));
     let path = path.to_path_buf();
     let mut w = Ros2Writer::create(&path, compression).unwrap();

@@ -19,12 +19,12 @@
 
 use std::time::Instant;
 
+use stages::core::rng::Rng;
 use stages::learn::contingency::{TableLoss, Tables, argmax, argmax_oracle};
 use stages::learn::data::{Matrix, RawLinear, Standardiser};
 use stages::learn::dcd::{self, DcdSettings};
 use stages::learn::ssvm::{self, SsvmSettings};
 use stages::peak_rss_mb;
-use stages::synth::rng::Rng;
 
 fn data(n: usize, dim: usize) -> (Matrix, Vec<bool>) {
     let mut rng = Rng::new(2024);

@@ -40,10 +40,10 @@ use std::time::Instant;
 use pipeline::cache::store::LocalStore;
 use pipeline::config::InputRef;
 use pipeline::runner::Engine;
+use stages::core::formats::split::{SplitFile, read_positives};
 use stages::learn::data::{Matrix, RawLinear, Standardiser, load_examples};
 use stages::learn::methods::MethodParams;
 use stages::learn::metrics::prf_at;
-use stages::learn::split::{SplitFile, read_positives};
 use stages::learn::ssvm::{self, SsvmSettings, Stop};
 
 /// One scoring pass over every row (what each S-SVM iteration, evaluation and map does) on

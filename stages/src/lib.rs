@@ -1,32 +1,37 @@
-//! affmap's stage kinds. Each module implements one `kind`; [`registry`] lists them all.
-//! Depends on the `pipeline` engine, never the reverse.
+//! affmap's stage kinds. Each stage kind has a folder named after its `kind`, the stage in its
+//! `stage.rs`; [`registry`] lists them all. Depends on the `pipeline` engine, never the reverse.
 //!
-//! Shared pieces: [`ros`] (CDR, PointCloud2/TF messages, the TF buffer), [`mcapio`] (reading
-//! and writing MCAP), [`cloud`] (the scene-cloud Parquet format), [`geom`] (frame and heading
-//! conventions).
+//! Layers: [`core`] is the shared vocabulary (affordances, skeletons, geometry, figures, tables,
+//! the typed files stages hand each other) and imports no stage; [`learn`] is the learning
+//! library (solvers, methods, model files, metrics) the learning stages share; a stage reads
+//! another stage's output only through `core`'s formats or `learn`'s model and evaluation
+//! files, never through the other stage's module.
 
-pub mod cloud;
-pub mod featurise;
-pub mod geom;
-pub mod ingest_mcap;
+pub mod core;
 pub mod learn;
-pub mod mcapio;
+
+pub mod affordance_map;
+pub mod bundle;
+pub mod evaluate;
+pub mod featurise;
+pub mod ingest_mcap;
+pub mod object_search;
 pub mod report;
-pub mod ros;
-pub mod search;
-pub mod synth;
+pub mod split;
+pub mod synth_scenes;
+pub mod train;
 pub mod voxelise;
 
 use pipeline::Registry;
 
 /// The `affmap` command line: the engine's CLI with every stage kind and the stages' own
-/// subcommands (`affmap synth`).
+/// subcommands (`affmap synth`, `affmap skeletons`, `affmap diff`).
 pub fn cli_main() -> std::process::ExitCode {
     pipeline::cli::main(
         registry(),
         vec![
-            synth::cli_extension(),
-            synth::skeletons_extension(),
+            synth_scenes::cli_extension(),
+            featurise::prototypes::skeletons_extension(),
             report::diff::extension(),
         ],
     )
@@ -59,15 +64,15 @@ fn status_mb(field: &str) -> f64 {
 /// Every stage kind the `affmap` binary knows.
 pub fn registry() -> Registry {
     Registry::new()
-        .with::<synth::SynthScenes>()
+        .with::<synth_scenes::SynthScenes>()
         .with::<ingest_mcap::IngestMcap>()
         .with::<voxelise::Voxelise>()
         .with::<featurise::stage::Featurise>()
-        .with::<learn::split::Split>()
-        .with::<learn::train::Train>()
-        .with::<learn::evaluate::Evaluate>()
+        .with::<split::Split>()
+        .with::<train::Train>()
+        .with::<evaluate::Evaluate>()
         .with::<report::Report>()
-        .with::<learn::affordance_map::AffordanceMap>()
-        .with::<learn::bundle::Bundle>()
-        .with::<search::ObjectSearch>()
+        .with::<affordance_map::AffordanceMap>()
+        .with::<bundle::Bundle>()
+        .with::<object_search::ObjectSearch>()
 }

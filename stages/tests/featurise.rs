@@ -6,11 +6,12 @@ use std::path::Path;
 
 use arrow::array::{Array, Float32Array, Int8Array, UInt8Array, UInt16Array, UInt32Array};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use stages::core::affordance::Affordance;
+use stages::core::pose::pose_cells;
+use stages::core::skeleton::builtin;
 use stages::featurise::features::{Lookup, NormalCube, pose_features};
-use stages::featurise::skeleton::builtin;
-use stages::featurise::stage::{FeaturiseParams, featurise_skeleton, pose_cells};
+use stages::featurise::stage::{FeaturiseParams, featurise_skeleton};
 use stages::ingest_mcap::{IngestMcapParams, ingest_file};
-use stages::synth::room::Affordance;
 use stages::voxelise::{VoxeliseParams, voxelise};
 
 /// Row `i`'s normal values, dense (zeros where the sparse columns store none), checking the
@@ -43,7 +44,7 @@ fn dense_normals(batch: &arrow::array::RecordBatch, i: usize, width: usize) -> V
     out
 }
 
-fn office_grid() -> stages::voxelise::grid::Grid {
+fn office_grid() -> stages::core::formats::grid::Grid {
     let p = Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("../../shared/external/mcap/derived/office1_map_ps16_rgb_zstd.mcap");
     let (c, _) = ingest_file(&p, &IngestMcapParams::default(), |_| {}).unwrap();
@@ -61,7 +62,7 @@ fn shards_hold_every_pose_once_and_match_the_reference() {
     let dir = tempfile::tempdir().unwrap();
     let s = builtin(Affordance::SittingWorking);
     let r = featurise_skeleton(&grid, &s, "office", &params, dir.path(), &|_| {}).unwrap();
-    let expect = pose_cells(&grid, 4).len() as u64 * 3 * 8;
+    let expect = pose_cells(&grid, 4).unwrap().len() as u64 * 3 * 8;
     assert_eq!(r.poses, expect);
     let f = std::fs::File::open(dir.path().join("part-00000.parquet")).unwrap();
     let b = ParquetRecordBatchReaderBuilder::try_new(f).unwrap();
@@ -122,7 +123,7 @@ fn shards_hold_every_pose_once_and_match_the_reference() {
             );
             let mut f = Vec::new();
             pose_features(&grid, &s, pose, Lookup::Trilinear, &cube, &cells, &mut f);
-            for (j, name) in stages::featurise::skeleton::JOINTS.iter().enumerate() {
+            for (j, name) in stages::core::skeleton::JOINTS.iter().enumerate() {
                 let d = col(&format!("dist_{name}"));
                 let d = d.as_any().downcast_ref::<Float32Array>().unwrap();
                 assert_eq!(d.value(i), f[j], "dist_{name}");
@@ -162,8 +163,8 @@ fn pruning_skips_torsos_inside_obstacles_and_reports_it() {
 #[test]
 fn cell_point_normals_match_a_brute_force_mean_over_every_point() {
     use nalgebra::{Rotation3, Vector3};
+    use stages::core::formats::points::CellPoints;
     use stages::featurise::stage::featurise_skeleton_with;
-    use stages::voxelise::points::CellPoints;
     use stages::voxelise::{PointNormalsParams, voxelise_with_points};
     let p = Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("../../shared/external/mcap/derived/office1_map_ps16_rgb_zstd.mcap");
@@ -181,7 +182,7 @@ fn cell_point_normals_match_a_brute_force_mean_over_every_point() {
     assert!(pts.weight.iter().all(|w| *w == 1));
     // Read back from disk, as the stage does.
     let dir = tempfile::tempdir().unwrap();
-    let file = stages::voxelise::points::points_file(dir.path());
+    let file = stages::core::formats::points::points_file(dir.path());
     pts.write(&file).unwrap();
     let pts = CellPoints::read(&file).unwrap();
     let params: FeaturiseParams = serde_json::from_value(serde_json::json!({
@@ -197,7 +198,7 @@ fn cell_point_normals_match_a_brute_force_mean_over_every_point() {
     assert!(e.to_string().contains("point_normals"), "{e}");
     let r =
         featurise_skeleton_with(&grid, Some(&pts), &s, "office", &params, &out, &|_| {}).unwrap();
-    assert_eq!(r.poses, pose_cells(&grid, 5).len() as u64 * 5);
+    assert_eq!(r.poses, pose_cells(&grid, 5).unwrap().len() as u64 * 5);
     let f = std::fs::File::open(out.join("part-00000.parquet")).unwrap();
     let mut nonzero = 0;
     let mut checked = 0;
@@ -223,7 +224,7 @@ fn cell_point_normals_match_a_brute_force_mean_over_every_point() {
                 s.torso_height_m + f64::from(iz.value(i)) * 0.1,
                 theta,
             ];
-            let torso = stages::featurise::features::place(&s, pose)[2];
+            let torso = stages::core::skeleton::place(&s, pose)[2];
             let rot = Rotation3::from_axis_angle(&Vector3::z_axis(), -theta);
             let mut sum = vec![Vector3::zeros(); 1000];
             let mut count = vec![0.0; 1000];

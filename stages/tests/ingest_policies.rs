@@ -7,13 +7,13 @@
 use std::borrow::Cow;
 use std::path::Path;
 
-use stages::cloud::read_parquet;
-use stages::ingest_mcap::{IngestMcapParams, OnMissingTf, ingest_file, ingest_to_parquet};
-use stages::mcapio::{ChunkCompression, Ros2Writer};
-use stages::ros::msgs::{
+use stages::core::formats::cloud::read_parquet;
+use stages::core::mcapio::{ChunkCompression, Ros2Writer};
+use stages::core::ros::msgs::{
     Header, POINTCLOUD2, PointCloud2, PointField, TFMESSAGE, TfMessage, Time, TransformStamped,
     datatype, pointcloud2_schema, tfmessage_schema,
 };
+use stages::ingest_mcap::{IngestMcapParams, OnMissingTf, ingest_file, ingest_to_parquet};
 
 const S: i64 = 1_000_000_000;
 

@@ -8,14 +8,14 @@ use std::path::Path;
 
 use parquet::file::reader::{FileReader as _, SerializedFileReader};
 use stages::ingest_mcap::{IngestMcapParams, ingest_file};
-use stages::synth::camera::CameraParams;
-use stages::synth::{LABEL_COLUMNS, OutDirs, SynthParams, generate_dataset, rooms};
+use stages::synth_scenes::camera::CameraParams;
+use stages::synth_scenes::{LABEL_COLUMNS, OutDirs, SynthParams, generate_dataset, rooms};
 
 fn params(noise: bool) -> SynthParams {
     SynthParams {
         rooms: 4,
         seed: 11,
-        room_kinds: stages::synth::room::RoomKind::ALL.to_vec(),
+        room_kinds: stages::core::formats::rooms::RoomKind::ALL.to_vec(),
         room_size_m: [4.0, 5.5],
         camera: CameraParams {
             downsample: 16,
@@ -23,7 +23,7 @@ fn params(noise: bool) -> SynthParams {
             dropout: 0.0,
             ..CameraParams::default()
         },
-        compression: stages::synth::CompressionParam::Zstd,
+        compression: stages::synth_scenes::CompressionParam::Zstd,
         write_map_cloud: true,
     }
 }
@@ -82,7 +82,7 @@ fn noisy_scans_stay_near_the_surfaces() {
     p.rooms = 1;
     p.write_map_cloud = false;
     // Chunked but uncompressed MCAP this time.
-    p.compression = stages::synth::CompressionParam::None;
+    p.compression = stages::synth_scenes::CompressionParam::None;
     generate_dataset(&p, &dirs(tmp.path()), &|| {}).unwrap();
     let room = &rooms(&p)[0];
     let (cloud, _) = ingest_file(

@@ -5,9 +5,9 @@
 use std::path::{Path, PathBuf};
 
 use nalgebra::{Rotation3, Vector3};
-use stages::cloud::SceneCloud;
+use stages::core::formats::cloud::SceneCloud;
+use stages::core::formats::grid::Grid;
 use stages::ingest_mcap::{IngestMcapParams, ingest_file};
-use stages::voxelise::grid::Grid;
 use stages::voxelise::{VoxeliseParams, point_normals, voxelise};
 
 fn external(rel: &str) -> PathBuf {
@@ -133,7 +133,7 @@ fn angle_deg(a: [f64; 3], b: [f64; 3]) -> f64 {
 
 #[test]
 fn normals_on_a_plane_and_a_box_are_within_3_degrees() {
-    let mut rng = stages::synth::rng::Rng::new(4);
+    let mut rng = stages::core::rng::Rng::new(4);
     // A tilted plane through the origin, with 2 mm noise.
     let n_true = Vector3::new(0.2, -0.1, 1.0).normalize();
     let (u, v) = (
@@ -215,12 +215,12 @@ fn empty_and_non_finite_clouds_are_errors() {
 
 #[test]
 fn a_tilted_synthetic_room_comes_out_exactly_level() {
-    use stages::synth::camera::CameraParams;
+    use stages::synth_scenes::camera::CameraParams;
     let dir = tempfile::tempdir().unwrap();
-    let p = stages::synth::SynthParams {
+    let p = stages::synth_scenes::SynthParams {
         rooms: 1,
         seed: 3,
-        room_kinds: vec![stages::synth::room::RoomKind::LivingRoom],
+        room_kinds: vec![stages::core::formats::rooms::RoomKind::LivingRoom],
         room_size_m: [4.0, 4.5],
         camera: CameraParams {
             downsample: 8,
@@ -228,10 +228,10 @@ fn a_tilted_synthetic_room_comes_out_exactly_level() {
             dropout: 0.0,
             ..CameraParams::default()
         },
-        compression: stages::synth::CompressionParam::Lz4,
+        compression: stages::synth_scenes::CompressionParam::Lz4,
         write_map_cloud: false,
     };
-    let out = stages::synth::OutDirs {
+    let out = stages::synth_scenes::OutDirs {
         scans: dir.path().join("scans"),
         maps: dir.path().join("maps"),
         labels: dir.path().to_path_buf(),
@@ -240,7 +240,7 @@ fn a_tilted_synthetic_room_comes_out_exactly_level() {
     };
     std::fs::create_dir_all(&out.scans).unwrap();
     std::fs::create_dir_all(&out.maps).unwrap();
-    stages::synth::generate_dataset(&p, &out, &|| {}).unwrap();
+    stages::synth_scenes::generate_dataset(&p, &out, &|| {}).unwrap();
     let (mut c, _) = ingest_file(
         &out.scans.join("room_000.mcap"),
         &IngestMcapParams::default(),

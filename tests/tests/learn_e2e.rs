@@ -12,15 +12,16 @@ use std::path::{Path, PathBuf};
 
 use arrow::array::AsArray;
 use common::{affmap, jobs, ran, text};
-use stages::learn::affordance_map::nms;
+use stages::core::affordance::Affordance;
+use stages::core::formats::features::{Poses, read_poses, shard_files};
+use stages::core::formats::split::{SplitFile, read_positives, read_regions};
 use stages::learn::data::{FeatureGroups, Standardiser, load_examples};
-use stages::learn::data::{Poses, read_poses, shard_files};
 use stages::learn::detection::match_room;
+use stages::learn::detection::nms;
 use stages::learn::methods::{Selection, ThresholdRule};
 use stages::learn::metrics::prf_at;
-use stages::learn::split::{SplitFile, read_labels, read_positives, read_regions};
-use stages::learn::train::Model;
-use stages::synth::room::Affordance;
+use stages::learn::model::Model;
+use stages::split::read_labels;
 
 fn run_json(dir: &Path, extra: &[&str]) -> serde_json::Value {
     let mut args = vec!["run", "ci_learn.toml", "--json", "-q"];
@@ -429,7 +430,7 @@ fn learning_pipeline_end_to_end() {
     common::python_check("check_parquet.py", &ef);
 
     // Evaluation: one result per model, each the model's own threshold on its test scenes.
-    let ev = stages::learn::evaluate::Evaluation::read(&outs["evaluate.evaluation"]).unwrap();
+    let ev = stages::learn::evaluation::Evaluation::read(&outs["evaluate.evaluation"]).unwrap();
     assert_eq!(ev.folds.len(), 6 * 3 * 2);
     // Two train stages of one method are two rows, named by their stages (not pooled).
     let names: Vec<&str> = ev.runs.iter().map(|r| r.0.as_str()).collect();
@@ -664,7 +665,7 @@ fn learning_pipeline_end_to_end() {
     assert!(
         md.contains("## Paired comparison with the S-SVM") && html.contains("Paired comparison")
     );
-    let tuned_scenes = |name: &str| -> Vec<stages::learn::evaluate::SceneCounts> {
+    let tuned_scenes = |name: &str| -> Vec<stages::learn::evaluation::SceneCounts> {
         ev.folds
             .iter()
             .filter(|f| f.name == name && f.affordance == Affordance::SittingWorking)
@@ -672,7 +673,7 @@ fn learning_pipeline_end_to_end() {
             .collect()
     };
     for other in ["svm", "svm_c1", "zsvm", "gaussian", "gbt"] {
-        let p = stages::learn::evaluate::paired_f1(&tuned_scenes("ssvm"), &tuned_scenes(other))
+        let p = stages::learn::evaluation::paired_f1(&tuned_scenes("ssvm"), &tuned_scenes(other))
             .expect("the same test rooms");
         let line = md
             .lines()
@@ -768,7 +769,7 @@ fn learning_pipeline_end_to_end() {
             assert!(mdir.join(a).join("heatmap.svg").is_file());
         }
         let mut topics = BTreeMap::new();
-        stages::mcapio::for_each_message::<std::io::Error, _>(&mdir.join("map.mcap"), |m| {
+        stages::core::mcapio::for_each_message::<std::io::Error, _>(&mdir.join("map.mcap"), |m| {
             let c = m.channel;
             if c.message_encoding == "json" {
                 let v: serde_json::Value =

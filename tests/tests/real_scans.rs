@@ -10,9 +10,9 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use common::{affmap, ran, text};
+use stages::core::formats::split::SplitFile;
 use stages::learn::data::load_examples;
-use stages::learn::split::SplitFile;
-use stages::learn::train::Model;
+use stages::learn::model::Model;
 
 fn office(name: &str) -> String {
     let p = Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -171,13 +171,12 @@ fn generated_rooms_train_and_real_recordings_are_mapped_by_the_final_model() {
         let ex = load_examples(&one, a, model.params.features, &BTreeMap::new(), None).unwrap();
         let rows: Vec<u32> = (0..ex.m.n as u32).collect();
         let want = model.scorer.scores(&ex.m, &rows);
-        let got: Vec<f64> = stages::learn::affordance_map::read_map_poses(
-            &maps[MAP].join(a).join("scores.parquet"),
-        )
-        .unwrap()
-        .into_iter()
-        .map(|(_, s)| s)
-        .collect();
+        let got: Vec<f64> =
+            stages::core::formats::map::read_map_poses(&maps[MAP].join(a).join("scores.parquet"))
+                .unwrap()
+                .into_iter()
+                .map(|(_, s)| s)
+                .collect();
         assert_eq!(got, want, "{a}");
         assert_eq!(meta["poses"].as_u64().unwrap() as usize, want.len());
         // A labelled room is mapped by the fold that did not train on it.
@@ -319,7 +318,7 @@ fn generated_rooms_train_and_real_recordings_are_mapped_by_the_final_model() {
 
     // The bundle: the final models byte for byte, with what their features must be.
     let bundle = dir.join("models/real");
-    let b = stages::learn::bundle::BundleFile::read(&bundle).unwrap();
+    let b = stages::core::formats::bundle::BundleFile::read(&bundle).unwrap();
     assert_eq!(b.trained_on, labelled);
     assert_eq!(b.voxel_size_m, 0.1);
     for a in ["sitting_relaxing", "sitting_working", "standing_working"] {

@@ -7,15 +7,15 @@
 //!   the mean surface normal of the voxel at its centre (`source = "voxel_centre"`, the
 //!   default), or the paper's own definition (section III.C.2), the mean of the normals of
 //!   the cloud's points inside the cell (`source = "cell_points"`, from the grid's
-//!   `points.arrow`, see [`crate::voxelise::points`]).
+//!   `points.arrow`, see [`crate::core::formats::points`]).
 //!
 //! Coordinates are the grid's floor-aligned frame.
 
 use serde::{Deserialize, Serialize};
 
-use super::skeleton::Skeleton;
-use crate::voxelise::grid::Grid;
-use crate::voxelise::points::CellPoints;
+use crate::core::formats::grid::Grid;
+use crate::core::formats::points::CellPoints;
+use crate::core::skeleton::{Skeleton, place};
 
 /// Where a cube cell's normal comes from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -102,20 +102,6 @@ impl NormalCube {
         }
         out
     }
-}
-
-/// A skeleton placed at a pose: joint positions in the grid frame.
-pub fn place(s: &Skeleton, pose: [f64; 4]) -> [[f64; 3]; 15] {
-    let (sn, cs) = pose[3].sin_cos();
-    let mut out = [[0.0; 3]; 15];
-    for (o, j) in out.iter_mut().zip(&s.joints) {
-        *o = [
-            pose[0] + cs * j[0] - sn * j[1],
-            pose[1] + sn * j[0] + cs * j[1],
-            pose[2] + j[2],
-        ];
-    }
-    out
 }
 
 /// DT at `p` by `lookup`.
@@ -889,11 +875,15 @@ impl Scan {
 
 /// Feature names in the order [`pose_features`] writes them.
 pub fn feature_names(cube: &NormalCube) -> Vec<String> {
-    let mut v: Vec<String> = super::skeleton::JOINTS
+    let mut v: Vec<String> = crate::core::skeleton::JOINTS
         .iter()
         .map(|j| format!("dist_{j}"))
         .collect();
-    v.extend(super::skeleton::JOINTS.iter().map(|j| format!("coll_{j}")));
+    v.extend(
+        crate::core::skeleton::JOINTS
+            .iter()
+            .map(|j| format!("coll_{j}")),
+    );
     let n = cube.cells();
     for i in 0..n {
         for j in 0..n {
@@ -910,7 +900,7 @@ pub fn feature_names(cube: &NormalCube) -> Vec<String> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::synth::room::Affordance;
+    use crate::core::affordance::Affordance;
 
     /// A 2 m × 2 m × 2 m grid at 0.1 m with a wall at ix = 15 and the floor at iz = 0.
     fn grid() -> Grid {
@@ -969,7 +959,7 @@ mod tests {
     #[test]
     fn features_equal_the_naive_reference_including_quarter_turns() {
         let g = grid();
-        let s = crate::featurise::skeleton::builtin(Affordance::StandingWorking);
+        let s = crate::core::skeleton::builtin(Affordance::StandingWorking);
         let cube = NormalCube::default();
         let cells = cube.cell_centres();
         // Mid-room, and at the grid border where the skeleton's limbs leave the grid.
@@ -1048,7 +1038,7 @@ mod tests {
     fn cube_tables_equal_the_per_pose_definition_over_a_sweep() {
         let dims = [16, 14, 20];
         let n: usize = dims.iter().product();
-        let mut rng = crate::synth::rng::Rng::new(5);
+        let mut rng = crate::core::rng::Rng::new(5);
         let mut occupied = vec![false; n];
         let mut normal = vec![[0.0f32; 3]; n];
         for k in 0..n {
@@ -1076,7 +1066,7 @@ mod tests {
         ] {
             let cells = cube.cell_centres();
             for a in Affordance::ALL {
-                let s = crate::featurise::skeleton::builtin(a);
+                let s = crate::core::skeleton::builtin(a);
                 let thetas: Vec<f64> = (0..steps).map(|t| f64::from(t) * step).collect();
                 let zs: Vec<f64> = [-1.0, 0.0, 1.0]
                     .iter()
@@ -1164,7 +1154,7 @@ mod tests {
     /// out of reach), headings including the quarter turns, cube cells on voxel faces.
     #[test]
     fn cell_points_of_several_heights_are_each_heights_own_bits() {
-        use crate::synth::rng::Rng;
+        use crate::core::rng::Rng;
         let mut rng = Rng::new(4);
         let (mut pts, mut nrm) = (vec![], vec![]);
         for i in 0..6000 {
@@ -1184,7 +1174,7 @@ mod tests {
         for w in cp.weight.iter_mut() {
             *w = rng.int(1, 4);
         }
-        let s = crate::featurise::skeleton::builtin(Affordance::SittingWorking);
+        let s = crate::core::skeleton::builtin(Affordance::SittingWorking);
         let mut sampler = CellNormals::new(&cp);
         for cube in [
             NormalCube {
@@ -1240,7 +1230,7 @@ mod tests {
     #[test]
     fn cell_points_average_weighted_entries_in_the_skeleton_frame() {
         let g = grid();
-        let s = crate::featurise::skeleton::builtin(Affordance::StandingWorking);
+        let s = crate::core::skeleton::builtin(Affordance::StandingWorking);
         let cube = NormalCube {
             size_m: 0.6,
             cell_m: 0.2,

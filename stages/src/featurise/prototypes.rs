@@ -15,8 +15,8 @@
 
 use std::path::Path;
 
-use super::skeleton::JOINTS;
-use crate::synth::rng::Rng;
+use crate::core::rng::Rng;
+use crate::core::skeleton::JOINTS;
 
 /// A posture: 15 joint positions.
 pub type Posture = [[f64; 3]; 15];
@@ -273,11 +273,49 @@ pub fn derive_files(
     Ok(written)
 }
 
+/// `affmap skeletons`: derive skeleton prototypes by k-means from CAD-60 recordings.
+pub fn skeletons_extension() -> pipeline::cli::Extension {
+    let command = clap::Command::new("skeletons")
+        .about("Derive skeleton prototypes (k-means, most frequent posture per cluster) from CAD-60 skeleton files")
+        .arg(clap::Arg::new("k").long("k").value_parser(clap::value_parser!(usize)).default_value("3").help("clusters"))
+        .arg(clap::Arg::new("seed").long("seed").value_parser(clap::value_parser!(u64)).default_value("0").help("seed"))
+        .arg(clap::Arg::new("out").long("out").required(true).value_parser(clap::value_parser!(std::path::PathBuf)).help("output directory"))
+        .arg(clap::Arg::new("files").required(true).num_args(1..).value_parser(clap::value_parser!(std::path::PathBuf)).help("CAD-60 text files"));
+    pipeline::cli::Extension {
+        command,
+        handler: run_skeletons,
+    }
+}
+
+fn run_skeletons(m: &clap::ArgMatches) -> std::process::ExitCode {
+    let files: Vec<std::path::PathBuf> = m
+        .get_many::<std::path::PathBuf>("files")
+        .map(|v| v.cloned().collect())
+        .unwrap_or_default();
+    let k = m.get_one::<usize>("k").copied().unwrap_or(3);
+    let seed = m.get_one::<u64>("seed").copied().unwrap_or(0);
+    let Some(out) = m.get_one::<std::path::PathBuf>("out") else {
+        return std::process::ExitCode::from(2);
+    };
+    match derive_files(&files, k, seed, out) {
+        Ok(w) => {
+            for p in w {
+                eprintln!("wrote {}", p.display());
+            }
+            std::process::ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("error: affmap skeletons: {e}");
+            std::process::ExitCode::from(pipeline::cli::EXIT_USAGE)
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::featurise::skeleton::builtin;
-    use crate::synth::room::Affordance;
+    use crate::core::affordance::Affordance;
+    use crate::core::skeleton::builtin;
 
     #[test]
     fn jittered_recordings_give_back_the_shipped_skeletons() {

@@ -57,10 +57,11 @@ use super::features::{
     CellNormals, CubeTables, Lookup, MAX_CUBE_VALUES, NormalCube, NormalSource, SparseNormals,
     joint_features,
 };
-use super::skeleton::{JOINTS, Skeleton, builtin};
-use crate::synth::room::Affordance;
-use crate::voxelise::grid::Grid;
-use crate::voxelise::points::{CellPoints, points_file};
+use crate::core::affordance::Affordance;
+use crate::core::formats::grid::Grid;
+use crate::core::formats::points::{CellPoints, points_file};
+use crate::core::pose::pose_cells;
+use crate::core::skeleton::{JOINTS, Skeleton, builtin};
 
 /// `featurise` params.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -238,7 +239,7 @@ impl Stage for Featurise {
     }
     /// The compiled-in skeletons it places.
     fn embedded(&self) -> Option<serde_json::Value> {
-        Some(super::skeleton::key_data(&self.params.affordances))
+        Some(crate::core::skeleton::key_data(&self.params.affordances))
     }
     fn describe(&self) -> String {
         format!(
@@ -250,14 +251,16 @@ impl Stage for Featurise {
     }
     fn run(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
         let gdir = ctx.input("grid")?.path()?.to_path_buf();
-        let gpath = crate::voxelise::grid_file(&gdir);
+        let gpath = crate::core::formats::grid::grid_file(&gdir);
         let grid = Grid::read(&gpath)?;
         let points = self.cell_points(&gdir, &grid)?;
         let scene = ctx.scene_id()?.to_owned();
         let out = ctx.output_dir("features")?;
         let progress = ctx.progress().clone();
         let mut summary = RunSummary::default();
-        let poses_per_skeleton = pose_cells(&grid, self.params.xy_stride).len() as u64
+        let poses_per_skeleton = pose_cells(&grid, self.params.xy_stride)
+            .map_err(|e| StageError::invalid_input(&gpath, e))?
+            .len() as u64
             * self.params.z_levels.len() as u64
             * u64::from(self.params.theta_steps);
         progress.set_length(
@@ -324,45 +327,6 @@ impl Featurise {
         }
         Ok(Some(pts))
     }
-}
-
-/// (ix, iy) of the voxel columns poses stand on: inside the room's recorded extent.
-pub fn pose_cells(grid: &Grid, stride: u32) -> Vec<(u32, u32)> {
-    let v = grid.meta.voxel_size_m;
-    let o = grid.meta.origin_m;
-    let lo = grid.meta.info["extent_min_m"]
-        .as_array()
-        .map(|a| {
-            [
-                a[0].as_f64().unwrap_or(f64::MIN),
-                a[1].as_f64().unwrap_or(f64::MIN),
-            ]
-        })
-        .unwrap_or([f64::MIN; 2]);
-    let hi = grid.meta.info["extent_max_m"]
-        .as_array()
-        .map(|a| {
-            [
-                a[0].as_f64().unwrap_or(f64::MAX),
-                a[1].as_f64().unwrap_or(f64::MAX),
-            ]
-        })
-        .unwrap_or([f64::MAX; 2]);
-    let mut out = Vec::new();
-    let s = stride.max(1) as usize;
-    for ix in (0..grid.meta.dims[0]).step_by(s) {
-        let x = o[0] + (ix as f64 + 0.5) * v;
-        if x < lo[0] || x > hi[0] {
-            continue;
-        }
-        for iy in (0..grid.meta.dims[1]).step_by(s) {
-            let y = o[1] + (iy as f64 + 0.5) * v;
-            if y >= lo[1] && y <= hi[1] {
-                out.push((ix as u32, iy as u32));
-            }
-        }
-    }
-    out
 }
 
 /// What one skeleton's sweep wrote.
@@ -524,7 +488,7 @@ pub fn featurise_skeleton_with(
         (true, NormalSource::CellPoints, Some(pts)) => Some(pts),
         _ => None,
     };
-    let cells = pose_cells(grid, p.xy_stride);
+    let cells = pose_cells(grid, p.xy_stride).map_err(StageError::Failed)?;
     let v = grid.meta.voxel_size_m;
     let cube = &p.normal_cube;
     let nvals = if p.normals { cube.len() } else { 0 };

@@ -186,7 +186,7 @@ impl AffineVec {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
-    use crate::synth::rng::Rng;
+    use crate::core::rng::Rng;
 
     /// A sparse matrix with dense leading columns and mostly-zero trailing ones.
     pub(crate) fn sparse_problem(n: usize, dd: usize, sd: usize, seed: u64) -> Matrix {

@@ -229,8 +229,8 @@ impl Boosted {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::core::rng::Rng;
     use crate::learn::metrics::{best_f1_threshold, prf_at};
-    use crate::synth::rng::Rng;
 
     /// x uniform in [0, 1], positive in a band 0.45 < x < 0.55 (not monotone in x), plus a
     /// noise column.

@@ -259,7 +259,7 @@ pub fn argmax_oracle(t: &Tables, loss: &TableLoss) -> Violator {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::synth::rng::Rng;
+    use crate::core::rng::Rng;
 
     fn losses() -> Vec<TableLoss> {
         vec![

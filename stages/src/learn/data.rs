@@ -23,6 +23,8 @@ use serde::{Deserialize, Serialize};
 
 use pipeline::StageError;
 
+use crate::core::formats::features::{features_meta, open_shard, shard_files};
+
 /// Rows per chunk of the parallel kernels.
 pub const CHUNK: usize = 4096;
 
@@ -922,36 +924,6 @@ pub fn row_sum(m: &Matrix, rows: &[u32]) -> Vec<f64> {
     })
 }
 
-/// The feature-shard files of one scene and affordance, sorted.
-///
-/// # Errors
-/// When the directory cannot be listed or holds no shard.
-pub fn shard_files(scene_dir: &Path, affordance: &str) -> Result<Vec<PathBuf>, StageError> {
-    let dir = scene_dir.join(affordance);
-    let rd = std::fs::read_dir(&dir).map_err(|e| {
-        StageError::invalid_input(
-            &dir,
-            format!(
-                "no feature shards for affordance {affordance:?} ({e}); featurise must list it \
-                 in its `affordances` param"
-            ),
-        )
-    })?;
-    let mut out = Vec::new();
-    for e in rd {
-        let e = e.map_err(|e| StageError::io("list directory", &dir, e))?;
-        let p = e.path();
-        if p.extension().is_some_and(|x| x == "parquet") {
-            out.push(p);
-        }
-    }
-    out.sort();
-    if out.is_empty() {
-        return Err(StageError::invalid_input(&dir, "holds no .parquet shard"));
-    }
-    Ok(out)
-}
-
 fn bad(path: &Path, msg: impl Into<String>) -> StageError {
     StageError::invalid_input(path, msg)
 }
@@ -988,21 +960,6 @@ impl FeatureGroups {
         collision: true,
         normals: true,
     };
-}
-
-/// Pose columns read with the features (for maps and label joins).
-#[derive(Debug, Clone, Default)]
-pub struct Poses {
-    /// Grid cell and level/heading indices.
-    pub ix: Vec<u32>,
-    /// Grid cell y index.
-    pub iy: Vec<u32>,
-    /// z level.
-    pub iz: Vec<i8>,
-    /// Heading index.
-    pub itheta: Vec<u16>,
-    /// Pose in the grid's aligned frame: x, y, z (m), θ (rad).
-    pub pose: Vec<[f32; 4]>,
 }
 
 /// One record batch's normal values.
@@ -1169,20 +1126,17 @@ fn shard_columns(
     })
 }
 
-/// A feature shard opened for reading (its footer read), with errors that name it.
-fn open_shard(path: &Path) -> Result<ParquetRecordBatchReaderBuilder<File>, StageError> {
-    let f = File::open(path).map_err(|e| StageError::io("open", path, e))?;
-    ParquetRecordBatchReaderBuilder::try_new(f)
-        .map_err(|e| bad(path, format!("not a readable Parquet feature shard: {e}")))
-}
-
 /// The feature shards and the split a learning stage's `inputs` name, before it runs (for
 /// [`pipeline::Stage::memory_want`]); `None` when either is missing or unreadable.
 pub fn features_and_split<'a>(
     inputs: &'a BTreeMap<&'static str, pipeline::Input>,
-) -> Option<(&'a BTreeMap<String, PathBuf>, super::split::SplitFile)> {
+) -> Option<(
+    &'a BTreeMap<String, PathBuf>,
+    crate::core::formats::split::SplitFile,
+)> {
     let features = inputs.get("features")?.per_scene().ok()?;
-    let split = super::split::SplitFile::read(inputs.get("split")?.path().ok()?).ok()?;
+    let split =
+        crate::core::formats::split::SplitFile::read(inputs.get("split")?.path().ok()?).ok()?;
     Some((features, split))
 }
 
@@ -1324,35 +1278,6 @@ pub fn read_shard(
         rows += n;
     }
     Ok(rows)
-}
-
-/// A shard's `affmap.features` metadata, if it has it.
-fn features_meta(meta: &parquet::file::metadata::ParquetMetaData) -> Option<serde_json::Value> {
-    meta.file_metadata()
-        .key_value_metadata()
-        .and_then(|kv| kv.iter().find(|k| k.key == "affmap.features"))
-        .and_then(|k| k.value.as_deref())
-        .and_then(|v| serde_json::from_str::<serde_json::Value>(v).ok())
-}
-
-/// What decides the features of a shard's poses, from its `affmap.features` metadata: every
-/// entry but the scene (torso height, joints, distance lookup, normal cube and encoding,
-/// headings, levels, frame).
-///
-/// # Errors
-/// When the shard is unreadable or has no such metadata.
-pub fn shard_spec(path: &Path) -> Result<serde_json::Value, StageError> {
-    let builder = open_shard(path)?;
-    let mut v = features_meta(builder.metadata()).ok_or_else(|| {
-        bad(
-            path,
-            "has no affmap.features metadata: it was not written by affmap featurise (rerun it)",
-        )
-    })?;
-    if let Some(m) = v.as_object_mut() {
-        m.remove("scene");
-    }
-    Ok(v)
 }
 
 /// Normal values per pose of a sparse shard, from its `affmap.features` metadata.
@@ -1578,97 +1503,6 @@ pub fn memory_wanted<'a>(
         .unwrap_or(0)
 }
 
-/// Every record batch of a (small) Parquet file, with errors that name the file.
-///
-/// # Errors
-/// When the file is missing or not readable Parquet.
-pub fn read_batches(path: &Path) -> Result<Vec<arrow::array::RecordBatch>, StageError> {
-    let f = File::open(path).map_err(|e| StageError::io("open", path, e))?;
-    let reader = ParquetRecordBatchReaderBuilder::try_new(f)
-        .and_then(|b| b.build())
-        .map_err(|e| bad(path, format!("not readable Parquet: {e}")))?;
-    reader
-        .map(|b| b.map_err(|e| bad(path, format!("unreadable row group: {e}"))))
-        .collect()
-}
-
-/// Read only the pose columns of one shard (for label joins and maps).
-///
-/// # Errors
-/// When the file is unreadable or lacks a pose column.
-pub fn read_poses(path: &Path, out: &mut Poses) -> Result<usize, StageError> {
-    use arrow::datatypes::UInt32Type;
-    use parquet::arrow::ProjectionMask;
-    const COLS: [&str; 8] = ["ix", "iy", "iz", "itheta", "x_m", "y_m", "z_m", "theta_rad"];
-    let f = File::open(path).map_err(|e| StageError::io("open", path, e))?;
-    let builder = ParquetRecordBatchReaderBuilder::try_new(f)
-        .map_err(|e| bad(path, format!("not a readable Parquet feature shard: {e}")))?;
-    for c in COLS {
-        if builder.schema().index_of(c).is_err() {
-            return Err(bad(path, format!("lacks the pose column {c:?}")));
-        }
-    }
-    let mask = ProjectionMask::columns(builder.parquet_schema(), COLS);
-    let reader = builder
-        .with_projection(mask)
-        .with_batch_size(65536)
-        .build()
-        .map_err(|e| bad(path, e.to_string()))?;
-    let mut rows = 0;
-    for batch in reader {
-        let batch = batch.map_err(|e| bad(path, format!("unreadable row group: {e}")))?;
-        let col = |c: &str| {
-            batch
-                .column_by_name(c)
-                .ok_or_else(|| bad(path, format!("lacks {c}")))
-        };
-        let err = |c: &str| bad(path, format!("pose column {c} has the wrong type"));
-        let ix = col("ix")?
-            .as_primitive_opt::<UInt32Type>()
-            .ok_or_else(|| err("ix"))?
-            .clone();
-        let iy = col("iy")?
-            .as_primitive_opt::<UInt32Type>()
-            .ok_or_else(|| err("iy"))?
-            .clone();
-        let iz = col("iz")?
-            .as_primitive_opt::<Int8Type>()
-            .ok_or_else(|| err("iz"))?
-            .clone();
-        let it = col("itheta")?
-            .as_primitive_opt::<UInt16Type>()
-            .ok_or_else(|| err("itheta"))?
-            .clone();
-        let mut f32s = Vec::new();
-        for c in ["x_m", "y_m", "z_m", "theta_rad"] {
-            f32s.push(
-                col(c)?
-                    .as_primitive_opt::<Float32Type>()
-                    .ok_or_else(|| err(c))?
-                    .clone(),
-            );
-        }
-        out.ix.extend_from_slice(ix.values());
-        out.iy.extend_from_slice(iy.values());
-        out.iz.extend_from_slice(iz.values());
-        out.itheta.extend_from_slice(it.values());
-        for i in 0..batch.num_rows() {
-            let p = [
-                f32s[0].value(i),
-                f32s[1].value(i),
-                f32s[2].value(i),
-                f32s[3].value(i),
-            ];
-            if p.iter().any(|v| !v.is_finite()) {
-                return Err(bad(path, format!("non-finite pose at row {}", rows + i)));
-            }
-            out.pose.push(p);
-        }
-        rows += batch.num_rows();
-    }
-    Ok(rows)
-}
-
 #[cfg(test)]
 mod expansion_tests {
     use super::*;
@@ -1703,7 +1537,7 @@ mod expansion_tests {
         assert_eq!(out_names.len(), 4 + 2 * 5);
         assert_eq!(out_names[4], "hat_head_0");
         assert_eq!(out_names[13], "hat_hip_4");
-        let mut rng = crate::synth::rng::Rng::new(7);
+        let mut rng = crate::core::rng::Rng::new(7);
         let rows: Vec<Vec<f32>> = (0..500)
             .map(|i| {
                 // Knots themselves, points outside the range and random ones.
@@ -1795,7 +1629,7 @@ mod linear_tests {
 #[cfg(test)]
 mod layout_tests {
     use super::*;
-    use crate::synth::rng::Rng;
+    use crate::core::rng::Rng;
 
     /// Rows shaped like feature rows: 4 dense columns, then 40 normal-like columns mostly
     /// zero, each a multiple of 1/127 as the shards store them; every third row positive-ish.

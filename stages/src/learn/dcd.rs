@@ -16,7 +16,7 @@ use rayon::prelude::*;
 use super::affine::{Affine, AffineVec};
 use super::data::{Matrix, Standardiser};
 use super::ssvm::dot;
-use crate::synth::rng::Rng;
+use crate::core::rng::Rng;
 
 /// Solver settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -16,8 +16,7 @@ use serde::{Deserialize, Serialize};
 
 use pipeline::ParamError;
 
-use super::affordance_map::Detection;
-use crate::geom::wrap;
+use crate::core::geom::wrap;
 
 /// `evaluate`'s `detection` params.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -106,7 +105,7 @@ pub struct RoomMatch {
     pub fn_: u64,
 }
 
-/// Match one room's detections (best first, as [`super::affordance_map::nms`] returns them) to its
+/// Match one room's detections (best first, as [`nms`] returns them) to its
 /// regions, each a list of rows into `poses` (the room's poses: x, y, z, θ in one frame).
 pub fn match_room(
     detections: &[Detection],
@@ -150,6 +149,50 @@ pub fn match_room(
         fn_: regions.len() as u64 - tp,
         matched,
     }
+}
+
+/// One kept detection.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Detection {
+    /// Row within the scene's shards.
+    pub row: usize,
+    /// Pose in the grid frame (x, y, z, θ).
+    pub pose: [f64; 4],
+    /// Score.
+    pub score: f64,
+}
+
+/// Greedy non-maximum suppression over (pose, score), scores above `threshold`.
+pub fn nms(
+    poses: &[[f32; 4]],
+    scores: &[f64],
+    threshold: f64,
+    radius: f64,
+    max: usize,
+) -> Vec<Detection> {
+    let mut cand: Vec<usize> = (0..scores.len())
+        .filter(|&i| scores[i] > threshold)
+        .collect();
+    cand.sort_unstable_by(|&a, &b| scores[b].total_cmp(&scores[a]).then(a.cmp(&b)));
+    let mut kept: Vec<Detection> = Vec::new();
+    let r2 = radius * radius;
+    for i in cand {
+        if kept.len() >= max {
+            break;
+        }
+        let p = poses[i].map(f64::from);
+        if kept
+            .iter()
+            .all(|k| (k.pose[0] - p[0]).powi(2) + (k.pose[1] - p[1]).powi(2) > r2)
+        {
+            kept.push(Detection {
+                row: i,
+                pose: p,
+                score: scores[i],
+            });
+        }
+    }
+    kept
 }
 
 #[cfg(test)]
@@ -221,7 +264,7 @@ mod tests {
     /// quadratic procedure written independently (all pairs' distances, then assign in order).
     #[test]
     fn matches_a_naive_reference() {
-        let mut rng = crate::synth::rng::Rng::new(5);
+        let mut rng = crate::core::rng::Rng::new(5);
         let tol = DetectionMatch::default();
         for _ in 0..200 {
             let n = 1 + (rng.range(0.0, 30.0) as usize);

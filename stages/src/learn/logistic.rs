@@ -276,7 +276,7 @@ fn s_c(m: f64) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::synth::rng::Rng;
+    use crate::core::rng::Rng;
 
     /// A small generated problem: two informative features, one noise feature.
     fn problem(n: usize, seed: u64) -> (Matrix, Vec<bool>) {

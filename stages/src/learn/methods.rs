@@ -39,7 +39,7 @@ use super::dcd::{self, DcdSettings};
 use super::logistic;
 use super::metrics::{Prf, best_f1_threshold, prf_at};
 use super::ssvm::{self, Iterate, SsvmSettings, Stop, dot};
-use crate::synth::rng::Rng;
+use crate::core::rng::Rng;
 
 /// A training method.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
@@ -140,12 +140,12 @@ pub struct MethodParams {
     pub method: Method,
     /// Affordances to train (default: every affordance of the split).
     #[serde(default)]
-    pub affordances: Option<Vec<crate::synth::room::Affordance>>,
+    pub affordances: Option<Vec<crate::core::affordance::Affordance>>,
     /// Set by the engine on a part of a train stage cut per affordance (`[tasks]
     /// split_parts`): train only this one of the affordances the stage would train (nothing
     /// when the split lacks it). Not written into models.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub part: Option<crate::synth::room::Affordance>,
+    pub part: Option<crate::core::affordance::Affordance>,
     /// Folds to train (default: all).
     #[serde(default)]
     pub folds: Option<Vec<u32>>,

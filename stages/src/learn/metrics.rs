@@ -237,7 +237,7 @@ mod tests {
 
     #[test]
     fn platt_recovers_a_logistic() {
-        let mut rng = crate::synth::rng::Rng::new(4);
+        let mut rng = crate::core::rng::Rng::new(4);
         let (a, b) = (2.0, -3.0);
         let s: Vec<f64> = (0..20000).map(|_| rng.range(-2.0, 5.0)).collect();
         let y: Vec<bool> = s

@@ -390,7 +390,7 @@ mod tests {
 
     #[test]
     fn smo_matches_clarabel_on_random_working_sets() {
-        let mut rng = crate::synth::rng::Rng::new(5);
+        let mut rng = crate::core::rng::Rng::new(5);
         for case in 0..30 {
             let m = 1 + case % 12;
             let dim = 2 + case % 5;

@@ -1188,9 +1188,9 @@ pub fn dot(a: &[f64], b: &[f64]) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::core::rng::Rng;
     use crate::learn::contingency::TableLoss;
     use crate::learn::qp::{self, structural_primal};
-    use crate::synth::rng::Rng;
 
     /// The exact structural SVM: one constraint per labelling ȳ′ (2^n of them).
     fn exact(z: &[Vec<f64>], y: &[bool], c: f64, loss: &TableLoss) -> (Vec<f64>, f64) {

@@ -1,0 +1,205 @@
+//! The split as `split` writes it and the learning stages read it: `split.json` ([`SplitFile`]:
+//! the params, the folds' scenes, Table 1's class balance, per-scene counts),
+//! `positives.parquet` (the positive rows per affordance and scene, [`read_positives`]) and
+//! `regions.parquet` (the rows each label box holds, [`read_regions`]).
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use arrow::array::AsArray;
+use serde::{Deserialize, Serialize};
+
+use pipeline::StageError;
+
+use crate::core::affordance::Affordance;
+
+/// `split` params.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SplitParams {
+    /// Folds.
+    #[serde(default = "d_k")]
+    pub k: u32,
+    /// Share of each fold's training scenes for validation.
+    #[serde(default = "d_val")]
+    pub validation_fraction: f64,
+    /// Seed.
+    #[serde(default = "d_seed")]
+    pub seed: u64,
+    /// Affordances.
+    #[serde(default = "all")]
+    pub affordances: Vec<Affordance>,
+    /// Box widening, metres.
+    #[serde(default = "d_pos_tol")]
+    pub position_tol_m: f64,
+    /// θ widening, radians.
+    #[serde(default)]
+    pub theta_tol_rad: f64,
+}
+
+fn d_k() -> u32 {
+    3
+}
+fn d_val() -> f64 {
+    0.25
+}
+fn d_seed() -> u64 {
+    1
+}
+fn all() -> Vec<Affordance> {
+    Affordance::ALL.to_vec()
+}
+fn d_pos_tol() -> f64 {
+    0.05
+}
+
+/// One fold's scenes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FoldScenes {
+    /// Fold index.
+    pub fold: u32,
+    /// Training scenes (validation excluded).
+    pub train: Vec<String>,
+    /// Validation scenes (from the training side).
+    pub validation: Vec<String>,
+    /// Test scenes.
+    pub test: Vec<String>,
+}
+
+/// Table 1: one affordance's class balance.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Imbalance {
+    /// Affordance.
+    pub affordance: Affordance,
+    /// Scenes.
+    pub scenes: u32,
+    /// Scenes holding at least one positive.
+    pub scenes_with_positives: u32,
+    /// Positive poses.
+    pub positives: u64,
+    /// Negative poses.
+    pub negatives: u64,
+    /// negatives / positives (the "1 : ratio" of Table 1).
+    pub ratio: f64,
+}
+
+/// `split.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SplitFile {
+    /// Format version.
+    pub format: u32,
+    /// The params used.
+    pub params: SplitParams,
+    /// The folds.
+    pub folds: Vec<FoldScenes>,
+    /// Table 1.
+    pub imbalance: Vec<Imbalance>,
+    /// scene → affordance → (poses, positives).
+    pub scenes: BTreeMap<String, BTreeMap<String, [u64; 2]>>,
+    /// scene → affordance → (label boxes, boxes holding at least one pose): the labelled regions
+    /// of detection-level scores (`regions.parquet` lists the rows of the second kind).
+    #[serde(default)]
+    pub regions: BTreeMap<String, BTreeMap<String, [u64; 2]>>,
+}
+
+impl SplitFile {
+    /// Read `split.json` from a split output directory.
+    ///
+    /// # Errors
+    /// When missing or malformed.
+    pub fn read(dir: &Path) -> Result<Self, StageError> {
+        let p = dir.join("split.json");
+        let text = std::fs::read_to_string(&p).map_err(|e| StageError::io("read", &p, e))?;
+        serde_json::from_str(&text).map_err(|e| StageError::invalid_input(&p, e.to_string()))
+    }
+}
+
+/// Read `positives.parquet`: affordance → scene → sorted rows.
+///
+/// # Errors
+/// When unreadable.
+pub fn read_positives(
+    dir: &Path,
+) -> Result<BTreeMap<String, BTreeMap<String, Vec<u32>>>, StageError> {
+    let mut out: BTreeMap<String, BTreeMap<String, Vec<u32>>> = BTreeMap::new();
+    for_each_scene_row(&dir.join("positives.parquet"), 1, |a, s, v| {
+        out.entry(a.to_owned())
+            .or_default()
+            .entry(s.to_owned())
+            .or_default()
+            .push(v[0]);
+    })?;
+    for m in out.values_mut() {
+        for v in m.values_mut() {
+            v.sort_unstable();
+        }
+    }
+    Ok(out)
+}
+
+/// Every row of a split table whose columns start with affordance, scene (strings) and then
+/// `n` uint32 columns: `f(affordance, scene, those n values)`.
+fn for_each_scene_row(
+    p: &Path,
+    n: usize,
+    mut f: impl FnMut(&str, &str, &[u32]),
+) -> Result<(), StageError> {
+    let mut vals = vec![0u32; n];
+    for b in crate::core::table::read_batches(p)? {
+        let bad = || StageError::invalid_input(p, "unexpected column types");
+        let a = b.column(0).as_string_opt::<i32>().ok_or_else(bad)?;
+        let s = b.column(1).as_string_opt::<i32>().ok_or_else(bad)?;
+        let cols = (0..n)
+            .map(|k| {
+                b.column(2 + k)
+                    .as_primitive_opt::<arrow::datatypes::UInt32Type>()
+                    .ok_or_else(bad)
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        for i in 0..b.num_rows() {
+            for (v, c) in vals.iter_mut().zip(&cols) {
+                *v = c.value(i);
+            }
+            f(a.value(i), s.value(i), &vals);
+        }
+    }
+    Ok(())
+}
+
+/// Read `regions.parquet`: affordance → scene → the rows of each labelled region (label box) in
+/// label-file order; regions holding no pose are absent (`split.json`'s `regions` counts them).
+///
+/// # Errors
+/// When missing (a split from before detection-level scores: rerun it) or unreadable.
+pub fn read_regions(dir: &Path) -> Result<Regions, StageError> {
+    let p = dir.join("regions.parquet");
+    if !p.is_file() {
+        return Err(StageError::invalid_input(
+            &p,
+            "the split has no regions.parquet (written since split version 2): rerun the split \
+             stage (`affmap run` does when its version changed)",
+        ));
+    }
+    let mut out: Regions = BTreeMap::new();
+    for_each_scene_row(&p, 2, |a, s, v| {
+        out.entry(a.to_owned())
+            .or_default()
+            .entry(s.to_owned())
+            .or_default()
+            .entry(v[0])
+            .or_default()
+            .push(v[1]);
+    })?;
+    for m in out.values_mut() {
+        for regions in m.values_mut() {
+            for rows in regions.values_mut() {
+                rows.sort_unstable();
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// affordance → scene → region index (the box's place among the scene's boxes of that
+/// affordance, in label-file order) → its rows.
+pub type Regions = BTreeMap<String, BTreeMap<String, BTreeMap<u32, Vec<u32>>>>;

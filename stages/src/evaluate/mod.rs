@@ -1,0 +1,39 @@
+//! Stage kind `evaluate` (dataset-wide): every model of every wired `train` stage applied to its
+//! fold's test scenes (never seen in training or selection).
+//!
+//! Per method × affordance × fold: precision, recall and F1 at the model's own operating point
+//! (its threshold), the precision–recall curve and average precision from the scores, the test
+//! counts, training time (from the model) and inference time (measured here); per method ×
+//! affordance the mean ± sample standard deviation over folds of P, R, F1 and AP.
+//!
+//! Beside the paper's pose-level scores, at both operating points: **detection-level** scores
+//! (see [`crate::learn::detection`]): per test room, the poses above the threshold after greedy NMS
+//! (`detection.nms_radius_m`, at most `detection.max_per_room`, as `affordance_map` makes them)
+//! matched one-to-one to the room's labelled regions (the split's `regions.parquet`) within
+//! `detection.position_tol_m` and `detection.heading_tol_rad`; precision, recall and F1 per room,
+//! per fold and pooled with a bootstrap interval over rooms.
+//!
+//! | param | default | meaning |
+//! |---|---|---|
+//! | `pr_points` | `200` | points kept per PR curve |
+//! | `max_detections` | `5000` | predicted positives kept per model in `detections.parquet` |
+//! | `detection.nms_radius_m` | `0.3` | NMS radius (horizontal torso distance) |
+//! | `detection.max_per_room` | `50` | detections kept per room after NMS |
+//! | `detection.position_tol_m` | `0.2` | a detection is at a region when one of its poses is this close (3-D) … |
+//! | `detection.heading_tol_rad` | `0.8` | … with a heading this close (one heading step of the demo's 8) |
+//!
+//! Input `models` is a list: `models = ["ssvm.models", "svm.models", …]`.
+//!
+//! Output `evaluation/`: `metrics.parquet` (one row per model), `summary.parquet` (one row per
+//! method × affordance), `pr_curves.parquet` (method, affordance, fold, threshold, precision,
+//! recall; thinned to `pr_points` per curve), `detections.parquet` (the highest-scoring predicted
+//! positives on the test scenes, at most `max_detections` per model: scene, pose indices, the
+//! pose in the grid frame, score, label), `detection_metrics.parquet` (per model, rule and test
+//! room: regions, detections, matched, precision, recall, F1 — NaN where undefined: precision
+//! without detections, recall without regions) and `evaluation.json` (all of it,
+//! plus the feature count). Timings live only in `timings.json`, so every other file is
+//! byte-identical on rerun.
+
+pub mod stage;
+
+pub use stage::*;

@@ -1,0 +1,196 @@
+//! Model files: a trained model as `train` writes it (`<affordance>/fold-<k>.json`,
+//! `final.json`) and `evaluate`, `affordance_map`, `bundle` and `report` read it.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use pipeline::StageError;
+
+use crate::core::affordance::Affordance;
+use crate::learn::data::Standardiser;
+use std::collections::BTreeMap;
+
+use crate::learn::methods::{
+    Candidate, IterateTrace, Method, MethodParams, OperatingPoint, Refit, Scorer, Selection,
+    ThresholdRule,
+};
+use crate::learn::metrics::Prf;
+
+/// Model file format.
+pub const MODEL_FORMAT: u32 = 2;
+
+/// A trained model, as written to `<affordance>/fold-<k>.json`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Model {
+    /// [`MODEL_FORMAT`].
+    pub format: u32,
+    /// The method.
+    pub method: Method,
+    /// The affordance.
+    pub affordance: Affordance,
+    /// The fold (0 for the final model).
+    pub fold: u32,
+    /// The final model ([`MethodParams::final_model`]): trained on every labelled scene of the
+    /// split with the hyper-parameters the folds chose, for scenes outside every fold — what
+    /// one would deploy. Written to `<affordance>/final.json`.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub final_model: bool,
+    /// The train stage's params.
+    pub params: MethodParams,
+    /// Feature names (columns of the scorer's raw input).
+    pub feature_names: Vec<String>,
+    /// The standardisation fitted on the training scenes.
+    pub standardiser: Standardiser,
+    /// The scoring function.
+    pub scorer: Scorer,
+    /// Predict positive where score > threshold.
+    pub threshold: f64,
+    /// How the threshold was set.
+    pub threshold_rule: ThresholdRule,
+    /// Platt scaling fitted on the validation scores: P(positive | s) = σ(a·s + b).
+    #[serde(default)]
+    pub calibration: Option<[f64; 2]>,
+    /// Selected hyper-parameters.
+    pub hyper: BTreeMap<String, f64>,
+    /// Both operating points (score > 0, then the validation-tuned threshold), each with its
+    /// own selected hyper-parameters and scorer; the fields above are the primary one's.
+    pub operating_points: Vec<OperatingPoint>,
+    /// Every candidate tried.
+    pub candidates: Vec<Candidate>,
+    /// Validation P/R/F1.
+    pub validation: Prf,
+    /// Whether every solver run converged.
+    pub converged: bool,
+    /// (positives, negatives) in training.
+    pub train_examples: [u64; 2],
+    /// (positives, negatives) in validation.
+    pub validation_examples: [u64; 2],
+    /// Scenes the model was trained on.
+    pub train_scenes: Vec<String>,
+    /// Scenes its selection was validated on (rotated selection: every training scene, each
+    /// out of its rotation).
+    pub validation_scenes: Vec<String>,
+    /// Test scenes (not read here).
+    pub test_scenes: Vec<String>,
+    /// How hyper-parameters and thresholds were selected.
+    #[serde(default = "Selection::recorded_default")]
+    pub selection: Selection,
+    /// Rotated selection: the validation groups, in rotation order.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub rotation_groups: Vec<Vec<String>>,
+    /// Rotated selection of the Gaussian model: the selected candidates refitted on every
+    /// training scene (a linear model is the mean of its rotation models).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub refits: Vec<Refit>,
+    /// S-SVM: per-iteration trace of the selected C (rotated selection: rotation 1's run,
+    /// validated on its group; the iterates file has its w in this model's standardisation).
+    pub trace: Vec<IterateTrace>,
+    /// Seconds to train (all candidates). Kept in `timings.json`, not in the model file.
+    #[serde(skip_serializing, default)]
+    pub train_time_s: f64,
+}
+
+impl Model {
+    /// Read a model file.
+    ///
+    /// # Errors
+    /// When unreadable or of another format.
+    pub fn read(path: &Path) -> Result<Self, StageError> {
+        let text = std::fs::read_to_string(path).map_err(|e| StageError::io("read", path, e))?;
+        let m: Model = serde_json::from_str(&text)
+            .map_err(|e| StageError::invalid_input(path, format!("not a model file: {e}")))?;
+        if m.format != MODEL_FORMAT {
+            return Err(StageError::invalid_input(
+                path,
+                format!(
+                    "model format {} (this affmap reads {MODEL_FORMAT}); retrain",
+                    m.format
+                ),
+            ));
+        }
+        let mut m = m;
+        // Every scorer parses; a point's copy of the model's own scorer shares its parse.
+        m.scorer
+            .check()
+            .map_err(|e| StageError::invalid_input(path, e))?;
+        for op in &mut m.operating_points {
+            if op.scorer == m.scorer {
+                op.scorer = m.scorer.clone();
+            } else {
+                op.scorer
+                    .check()
+                    .map_err(|e| StageError::invalid_input(path, e))?;
+            }
+        }
+        m.restore_timings(path)?;
+        Ok(m)
+    }
+
+    /// Its file's name without the extension: `fold-<k>`, or `final`.
+    pub fn file_stem(&self) -> String {
+        if self.final_model {
+            "final".to_owned()
+        } else {
+            format!("fold-{}", self.fold)
+        }
+    }
+
+    /// Its entry's key in the train stage's `timings.json`: `<affordance>/<file stem>`.
+    pub fn timings_key(&self) -> String {
+        format!("{}/{}", self.affordance.name(), self.file_stem())
+    }
+
+    /// The model's wall-clock measurements, as kept in `timings.json`.
+    pub fn timings(&self, load_time_s: f64) -> serde_json::Value {
+        serde_json::json!({
+            "train_time_s": self.train_time_s,
+            "load_time_s": load_time_s,
+            "candidates_train_time_s": self.candidates.iter().map(|c| c.train_time_s).collect::<Vec<_>>(),
+            "refits_train_time_s": self.refits.iter().map(|r| r.train_time_s).collect::<Vec<_>>(),
+            "trace": self.trace.iter().map(|t| serde_json::json!({
+                "time_score_s": t.it.time_score_s, "time_argmax_s": t.it.time_argmax_s,
+                "time_plane_s": t.it.time_plane_s, "time_qp_s": t.it.time_qp_s,
+            })).collect::<Vec<_>>(),
+        })
+    }
+
+    /// Fill the times in from the `timings.json` beside the affordance directories of the
+    /// model file at `path` (absent: they stay 0).
+    fn restore_timings(&mut self, path: &Path) -> Result<(), StageError> {
+        let Some(tp) = path
+            .parent()
+            .and_then(Path::parent)
+            .map(|d| d.join("timings.json"))
+        else {
+            return Ok(());
+        };
+        let Ok(text) = std::fs::read_to_string(&tp) else {
+            return Ok(());
+        };
+        let all: serde_json::Value = serde_json::from_str(&text)
+            .map_err(|e| StageError::invalid_input(&tp, format!("not a timings file: {e}")))?;
+        let t = &all["models"][self.timings_key()];
+        let f = |v: &serde_json::Value| v.as_f64().unwrap_or(0.0);
+        self.train_time_s = f(&t["train_time_s"]);
+        if let Some(c) = t["candidates_train_time_s"].as_array() {
+            for (cand, v) in self.candidates.iter_mut().zip(c) {
+                cand.train_time_s = f(v);
+            }
+        }
+        if let Some(c) = t["refits_train_time_s"].as_array() {
+            for (r, v) in self.refits.iter_mut().zip(c) {
+                r.train_time_s = f(v);
+            }
+        }
+        if let Some(tr) = t["trace"].as_array() {
+            for (it, v) in self.trace.iter_mut().zip(tr) {
+                it.it.time_score_s = f(&v["time_score_s"]);
+                it.it.time_argmax_s = f(&v["time_argmax_s"]);
+                it.it.time_plane_s = f(&v["time_plane_s"]);
+                it.it.time_qp_s = f(&v["time_qp_s"]);
+            }
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,1641 @@
+//! The `report` stage kind (see the module docs of [`super`]).
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::Path;
+
+use arrow::array::{Array, AsArray};
+use arrow::datatypes::{Float32Type, Float64Type, UInt32Type};
+use serde::{Deserialize, Serialize};
+
+use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
+
+use crate::core::affordance::Affordance;
+use crate::core::formats::grid::Grid;
+use crate::core::formats::map::MapModel;
+use crate::core::formats::split::SplitFile;
+use crate::core::svg::{Plan, Series, esc, plan, unit_line_chart};
+use crate::learn::evaluation::{Evaluation, MeanStd, SceneCounts, paired_f1};
+use crate::learn::methods::{Method, ThresholdRule};
+
+/// `report` params.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ReportParams {
+    /// Title (default: "affmap benchmark report").
+    #[serde(default)]
+    pub title: Option<String>,
+    /// The method drawn in the room plans (default `ssvm_f1`, else the first).
+    #[serde(default)]
+    pub qualitative_method: Option<Method>,
+    /// Detections drawn per plan (the highest-scoring).
+    #[serde(default = "d_det")]
+    pub figure_detections: u32,
+}
+
+fn d_det() -> u32 {
+    60
+}
+
+/// The S-SVM paper's Table 3: (affordance, method, P, R, F1).
+pub const PAPER_TABLE3: [(Affordance, Method, f64, f64, f64); 15] = {
+    use Affordance::*;
+    use Method::*;
+    [
+        (SittingRelaxing, RandomUndersampling, 0.36, 0.33, 0.35),
+        (SittingRelaxing, FocusedResampling, 0.32, 0.37, 0.35),
+        (SittingRelaxing, ZSvm, 0.51, 0.35, 0.35),
+        (SittingRelaxing, DifferentCost, 0.28, 0.44, 0.34),
+        (SittingRelaxing, SsvmF1, 0.65, 0.80, 0.72),
+        (StandingWorking, RandomUndersampling, 0.09, 0.49, 0.13),
+        (StandingWorking, FocusedResampling, 0.17, 0.30, 0.22),
+        (StandingWorking, ZSvm, 0.12, 0.31, 0.15),
+        (StandingWorking, DifferentCost, 0.10, 0.42, 0.14),
+        (StandingWorking, SsvmF1, 0.28, 0.81, 0.42),
+        (SittingWorking, RandomUndersampling, 0.55, 0.52, 0.50),
+        (SittingWorking, FocusedResampling, 0.34, 0.51, 0.38),
+        (SittingWorking, ZSvm, 0.27, 0.84, 0.37),
+        (SittingWorking, DifferentCost, 0.50, 0.55, 0.52),
+        (SittingWorking, SsvmF1, 0.40, 0.77, 0.48),
+    ]
+};
+
+/// The S-SVM paper's Table 1: (affordance, positives, negatives, "1:ratio").
+pub const PAPER_TABLE1: [(Affordance, u64, u64, u64); 3] = [
+    (Affordance::SittingRelaxing, 2457, 1_285_326, 523),
+    (Affordance::SittingWorking, 213, 2_570_439, 12_067),
+    (Affordance::StandingWorking, 391, 1_284_935, 3286),
+];
+
+/// The stage.
+#[derive(Debug, Clone)]
+pub struct Report {
+    p: ReportParams,
+}
+
+/// One detection row read back.
+#[derive(Debug, Clone)]
+struct Det {
+    method: String,
+    affordance: String,
+    fold: u32,
+    scene: String,
+    pose: [f64; 4],
+    score: f64,
+    label: bool,
+}
+
+fn read_detections(path: &Path) -> Result<Vec<Det>, StageError> {
+    let mut out = Vec::new();
+    for b in crate::core::table::read_batches(path)? {
+        let bad =
+            |c: &str| StageError::invalid_input(path, format!("column {c} missing or mistyped"));
+        let st = |c: &str| {
+            b.column_by_name(c)
+                .and_then(|a| a.as_string_opt::<i32>().cloned())
+                .ok_or_else(|| bad(c))
+        };
+        let f32c = |c: &str| {
+            b.column_by_name(c)
+                .and_then(|a| a.as_primitive_opt::<Float32Type>().cloned())
+                .ok_or_else(|| bad(c))
+        };
+        // The train stage's name (files of evaluate 1 have only the method).
+        let m = st("name").or_else(|_| st("method"))?;
+        let (a, s) = (st("affordance")?, st("scene")?);
+        let fold = b
+            .column_by_name("fold")
+            .and_then(|a| a.as_primitive_opt::<UInt32Type>().cloned())
+            .ok_or_else(|| bad("fold"))?;
+        let score = b
+            .column_by_name("score")
+            .and_then(|a| a.as_primitive_opt::<Float64Type>().cloned())
+            .ok_or_else(|| bad("score"))?;
+        let label = b
+            .column_by_name("label")
+            .and_then(|a| a.as_boolean_opt().cloned())
+            .ok_or_else(|| bad("label"))?;
+        let (x, y, z, t) = (f32c("x_m")?, f32c("y_m")?, f32c("z_m")?, f32c("theta_rad")?);
+        for i in 0..b.num_rows() {
+            out.push(Det {
+                method: m.value(i).to_owned(),
+                affordance: a.value(i).to_owned(),
+                fold: fold.value(i),
+                scene: s.value(i).to_owned(),
+                pose: [x.value(i), y.value(i), z.value(i), t.value(i)].map(f64::from),
+                score: score.value(i),
+                label: label.value(i),
+            });
+        }
+    }
+    Ok(out)
+}
+
+fn ms(v: &MeanStd) -> String {
+    format!("{:.2} ± {:.2}", v.mean, v.std)
+}
+
+/// Interpolated precision at `levels` recall points (max precision at recall ≥ r).
+fn interpolated(curve: &[crate::learn::metrics::PrPoint], levels: usize) -> Vec<f64> {
+    (0..levels)
+        .map(|k| {
+            let r = k as f64 / (levels - 1) as f64;
+            curve
+                .iter()
+                .filter(|p| p.recall >= r - 1e-12)
+                .map(|p| p.precision)
+                .fold(0.0, f64::max)
+        })
+        .collect()
+}
+
+impl Stage for Report {
+    const KIND: &'static str = "report";
+    const VERSION: u32 = 7;
+    const MODE: Mode = Mode::DatasetWide;
+    type Params = ReportParams;
+
+    fn from_params(p: ReportParams) -> Result<Self, ParamError> {
+        if p.figure_detections == 0 {
+            return Err(ParamError::out_of_range(
+                "figure_detections",
+                p.figure_detections,
+                ">= 1",
+            ));
+        }
+        Ok(Self { p })
+    }
+    fn inputs(&self) -> &'static [Slot] {
+        const I: &[Slot] = &[
+            Slot::single("evaluation", "the evaluation (evaluate)"),
+            Slot::single("split", "the split (split)"),
+            Slot::per_scene("grid", "voxel grids (voxelise), for the room plans"),
+            Slot::per_scene("cloud", "scene clouds (ingest_mcap), for the 3-D views").optional(),
+            Slot::per_scene(
+                "search",
+                "object searches (object_search), for their Table I and figures",
+            )
+            .optional(),
+            Slot::per_scene(
+                "maps",
+                "affordance maps (affordance_map), for the rooms without labels",
+            )
+            .format("map")
+            .optional(),
+        ];
+        I
+    }
+    fn outputs(&self) -> &'static [Slot] {
+        const O: &[Slot] = &[Slot::single(
+            "report",
+            "index.html, report.md, results.json, figures/, timings.md",
+        )];
+        O
+    }
+    /// The compiled-in skeletons it draws.
+    fn embedded(&self) -> Option<serde_json::Value> {
+        Some(crate::core::skeleton::key_data(
+            &crate::core::affordance::Affordance::ALL,
+        ))
+    }
+    fn describe(&self) -> String {
+        "report: tables, PR curves, room plans".into()
+    }
+
+    fn run(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
+        let ev_dir = ctx.input("evaluation")?.path()?.to_path_buf();
+        let ev = Evaluation::read(&ev_dir)?;
+        let split_dir = ctx.input("split")?.path()?.to_path_buf();
+        let split = SplitFile::read(&split_dir)?;
+        let grids = ctx.input("grid")?.per_scene()?.clone();
+        let clouds = match ctx.input_opt("cloud") {
+            Some(c) => Some(c.per_scene()?.clone()),
+            None => None,
+        };
+        let dets = read_detections(&ev_dir.join("detections.parquet"))?;
+        let out = ctx.output_dir("report")?;
+        let figdir = out.join("figures");
+        std::fs::create_dir_all(&figdir)
+            .map_err(|e| StageError::io("create directory", &figdir, e))?;
+        let title = self
+            .p
+            .title
+            .clone()
+            .unwrap_or_else(|| "affmap benchmark report".into());
+        let qm = self
+            .p
+            .qualitative_method
+            .filter(|m| ev.methods.contains(m))
+            .or_else(|| ev.methods.iter().copied().find(|m| *m == Method::SsvmF1))
+            .or_else(|| ev.methods.first().copied())
+            .ok_or_else(|| StageError::Failed("the evaluation holds no method".into()))?;
+        // The first train stage of that method.
+        let qm_name = ev
+            .runs
+            .iter()
+            .find(|r| r.1 == qm)
+            .map_or_else(|| qm.name().to_owned(), |r| r.0.clone());
+
+        let mut md = String::new();
+        let mut html = String::new();
+        let _ = writeln!(md, "# {title}\n");
+        // Dataset.
+        let scenes = split.scenes.len();
+        let poses: BTreeMap<&str, u64> = ev
+            .affordances
+            .iter()
+            .map(|a| {
+                (
+                    a.name(),
+                    split
+                        .scenes
+                        .values()
+                        .map(|m| m.get(a.name()).map_or(0, |v| v[0]))
+                        .sum(),
+                )
+            })
+            .collect();
+        let _ = writeln!(
+            md,
+            "## Dataset\n\n{scenes} scenes, {} folds (grouped by scene, stratified), {} features per pose.\n",
+            split.folds.len(),
+            ev.features
+        );
+        let _ = writeln!(
+            md,
+            "| fold | train scenes | validation scenes | test scenes |\n|---|---|---|---|"
+        );
+        for f in &split.folds {
+            let _ = writeln!(
+                md,
+                "| {} | {} | {} | {} |",
+                f.fold,
+                f.train.join(", "),
+                f.validation.join(", "),
+                f.test.join(", ")
+            );
+        }
+        // Table 1.
+        let _ = writeln!(md, "\n## Class imbalance (Table 1)\n");
+        let _ = writeln!(
+            md,
+            "| affordance | poses | positives | negatives | ratio | scenes with positives | paper: positives | paper: negatives | paper: ratio |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|"
+        );
+        let mut t1 = String::from(
+            "<table><tr><th>affordance</th><th>poses</th><th>positives</th><th>negatives</th><th>ratio</th><th>scenes with positives</th><th>paper: positives</th><th>paper: negatives</th><th>paper: ratio</th></tr>",
+        );
+        for r in &split.imbalance {
+            let paper = PAPER_TABLE1.iter().find(|p| p.0 == r.affordance);
+            let (pp, pn, pr) = paper.map_or(("—".into(), "—".into(), "—".into()), |p| {
+                (p.1.to_string(), p.2.to_string(), format!("1:{}", p.3))
+            });
+            let cells = [
+                r.affordance.name().to_owned(),
+                poses
+                    .get(r.affordance.name())
+                    .copied()
+                    .unwrap_or(0)
+                    .to_string(),
+                r.positives.to_string(),
+                r.negatives.to_string(),
+                format!("1:{:.0}", r.ratio),
+                format!("{} of {}", r.scenes_with_positives, r.scenes),
+                pp,
+                pn,
+                pr,
+            ];
+            let _ = writeln!(md, "| {} |", cells.join(" | "));
+            let _ = write!(
+                t1,
+                "<tr>{}</tr>",
+                cells
+                    .iter()
+                    .map(|c| format!("<td>{}</td>", esc(c)))
+                    .collect::<String>()
+            );
+        }
+        t1.push_str("</table>");
+        // Table 3.
+        let _ = writeln!(md, "\n## Comparison on the test folds (Table 3)\n");
+        let t3_intro = "P, R, F1: mean ± sample standard deviation over folds at each model's \
+             primary operating point (its `threshold` rule, marked); AP: average precision. Every \
+             method is also shown at both operating points under the same rules: \"F1 @ s > 0\" \
+             is the paper's decision rule (eq. 11) with the hyper-parameters best at it on \
+             validation, \"F1 @ tuned\" the validation-F1-best threshold with the hyper-parameters \
+             best at theirs. \"pooled F1 [95 % CI]\": F1 of the test counts pooled over every test \
+             room at the primary point, with a percentile bootstrap interval resampling rooms \
+             (2 000 resamples). The best mean of each column per affordance in bold. The paper's \
+             figures were measured on its own real scans (see the protocol section), for \
+             reference only.";
+        let _ = writeln!(md, "{t3_intro}\n");
+        let header = [
+            "affordance",
+            "method",
+            "point",
+            "precision",
+            "recall",
+            "F1",
+            "AP",
+            "F1 @ s > 0",
+            "F1 @ tuned",
+            "pooled F1 [95 % CI]",
+            "paper P",
+            "paper R",
+            "paper F1",
+            "notes",
+        ];
+        let mut t3_rows: Vec<Vec<String>> = Vec::new();
+        for a in &ev.affordances {
+            let rows: Vec<_> = ev.summary.iter().filter(|s| s.affordance == *a).collect();
+            let best = |g: &dyn Fn(&crate::learn::evaluation::Summary) -> f64| {
+                rows.iter().map(|s| g(s)).fold(f64::NEG_INFINITY, f64::max)
+            };
+            let pt = |s: &crate::learn::evaluation::Summary, r: ThresholdRule| {
+                s.points.iter().find(|p| p.rule == r).cloned()
+            };
+            let f1_at = |s: &crate::learn::evaluation::Summary, r: ThresholdRule| {
+                pt(s, r).map_or(f64::NEG_INFINITY, |p| p.f1.mean)
+            };
+            let (bp, br, bf, ba, bz, bt) = (
+                best(&|s| s.precision.mean),
+                best(&|s| s.recall.mean),
+                best(&|s| s.f1.mean),
+                best(&|s| s.average_precision.mean),
+                best(&|s| f1_at(s, ThresholdRule::Zero)),
+                best(&|s| f1_at(s, ThresholdRule::ValidationF1)),
+            );
+            for s in &rows {
+                let bold = |v: &MeanStd, b: f64| {
+                    if v.mean == b {
+                        format!("**{}**", ms(v))
+                    } else {
+                        ms(v)
+                    }
+                };
+                let at = |r: ThresholdRule, b: f64| {
+                    pt(s, r).map_or("—".to_owned(), |p| bold(&p.f1, b))
+                };
+                let primary_rule = ev
+                    .folds
+                    .iter()
+                    .find(|f| f.name == s.name && f.affordance == *a)
+                    .map_or(ThresholdRule::ValidationF1, |f| f.rule);
+                let pooled = pt(s, primary_rule).map_or("—".to_owned(), |p| {
+                    format!(
+                        "{:.2} [{:.2}, {:.2}]",
+                        p.pooled_f1, p.pooled_f1_ci[0], p.pooled_f1_ci[1]
+                    )
+                });
+                let paper = PAPER_TABLE3.iter().find(|p| p.0 == *a && p.1 == s.method);
+                let pc = paper.map_or(["—".to_owned(), "—".into(), "—".into()], |p| {
+                    [
+                        format!("{:.2}", p.2),
+                        format!("{:.2}", p.3),
+                        format!("{:.2}", p.4),
+                    ]
+                });
+                let mut notes = Vec::new();
+                for p in &s.points {
+                    if let Some(d) = &p.degenerate {
+                        notes.push(format!("{}: {d}", rule_label(p.rule)));
+                    }
+                }
+                if s.not_converged > 0 {
+                    notes.push(format!(
+                        "solver stopped at its cap in {} of {} folds",
+                        s.not_converged, s.folds
+                    ));
+                }
+                let edges: std::collections::BTreeSet<String> = ev
+                    .folds
+                    .iter()
+                    .filter(|f| f.name == s.name && f.affordance == *a)
+                    .flat_map(|f| {
+                        f.points
+                            .iter()
+                            .flat_map(|p| p.at_grid_edge.iter().map(|e| e.replace(" = ", " at ")))
+                    })
+                    .collect();
+                if !edges.is_empty() {
+                    notes.push(format!(
+                        "selected at a grid edge: {}",
+                        edges.into_iter().collect::<Vec<_>>().join(", ")
+                    ));
+                }
+                let label = if s.name == s.method.name() {
+                    s.method.name().to_owned()
+                } else {
+                    format!("{} ({})", s.name, s.method.name())
+                };
+                let mut row = vec![
+                    a.name().to_owned(),
+                    label,
+                    rule_label(primary_rule).to_owned(),
+                    bold(&s.precision, bp),
+                    bold(&s.recall, br),
+                    bold(&s.f1, bf),
+                    bold(&s.average_precision, ba),
+                    at(ThresholdRule::Zero, bz),
+                    at(ThresholdRule::ValidationF1, bt),
+                    pooled,
+                ];
+                row.extend(pc);
+                row.push(if notes.is_empty() {
+                    String::new()
+                } else {
+                    notes.join("; ")
+                });
+                t3_rows.push(row);
+            }
+        }
+        let t3 = table(&mut md, &header, &t3_rows);
+        let t3 = format!("<p>{}</p>{t3}", esc(t3_intro));
+        let (det_md, det_html) = detection_section(&ev);
+        md.push_str(&det_md);
+        let t3 = format!("{t3}{det_html}");
+        let (paired_md, paired_html) = paired_section(&ev);
+        md.push_str(&paired_md);
+        let t3 = format!("{t3}{paired_html}");
+        // The S-SVM's solutions.
+        let (conv_md, conv_html) = convergence_section(&ev);
+        md.push_str(&conv_md);
+        let synthetic = ctx.input_opt("search").is_some();
+        let (proto_md, proto_html) = protocol_section(&ev, &split, synthetic);
+        md.push_str(&proto_md);
+        let t3 = format!("{t3}{proto_html}");
+        // PR curves.
+        let _ = writeln!(md, "\n## Precision–recall curves\n");
+        let mut figs_html = String::new();
+        let mut figures = Vec::new();
+        for a in &ev.affordances {
+            let mut series = Vec::new();
+            for (name, _) in &ev.runs {
+                let curves: Vec<Vec<f64>> = ev
+                    .folds
+                    .iter()
+                    .filter(|f| f.affordance == *a && f.name == *name)
+                    .map(|f| interpolated(&f.pr_curve, 50))
+                    .collect();
+                if curves.is_empty() {
+                    continue;
+                }
+                let pts = (0..50)
+                    .map(|k| {
+                        (
+                            k as f64 / 49.0,
+                            curves.iter().map(|c| c[k]).sum::<f64>() / curves.len() as f64,
+                        )
+                    })
+                    .collect();
+                series.push(Series {
+                    label: name.clone(),
+                    points: pts,
+                });
+            }
+            let svg = unit_line_chart(
+                &format!("{}: precision–recall (test folds, mean)", a.name()),
+                "recall",
+                "precision",
+                &series,
+            );
+            let name = format!("pr_{}.svg", a.name());
+            let _ = writeln!(md, "![PR curves, {}](figures/{name})\n", a.name());
+            let _ = write!(figs_html, "<figure>{svg}</figure>");
+            figures.push((name, svg));
+        }
+        // Room plans.
+        let _ = writeln!(md, "## Detections in test rooms ({})\n", qm.name());
+        let mut plans_html = String::new();
+        for a in &ev.affordances {
+            let f0 = &split.folds[0];
+            let Some(room) = f0.test.iter().max_by_key(|s| {
+                (
+                    split.scenes[*s].get(a.name()).map_or(0, |v| v[1]),
+                    std::cmp::Reverse((*s).clone()),
+                )
+            }) else {
+                continue;
+            };
+            let gp = grids
+                .get(room)
+                .ok_or_else(|| StageError::Failed(format!("no grid for scene {room:?}")))?;
+            let g = Grid::read(&crate::core::formats::grid::grid_file(gp))?;
+            let [nx, ny, nz] = g.meta.dims;
+            let v = g.meta.voxel_size_m;
+            let oz = g.meta.origin_m[2];
+            let mut cells = vec![0u8; nx * ny];
+            for ix in 0..nx {
+                for iy in 0..ny {
+                    let mut c = 0u8;
+                    for iz in 0..nz {
+                        let z = oz + (iz as f64 + 0.5) * v;
+                        let k = g.index(ix, iy, iz);
+                        if z > 0.15 && z < 2.0 && g.occupied[k] {
+                            c = c.max(1);
+                            if g.horizontal[k] && z > 0.3 && z < 1.2 {
+                                c = 2;
+                            }
+                        }
+                    }
+                    cells[ix * ny + iy] = c;
+                }
+            }
+            let mut d: Vec<&Det> = dets
+                .iter()
+                .filter(|d| {
+                    d.method == qm_name
+                        && d.affordance == a.name()
+                        && d.fold == f0.fold
+                        && d.scene == *room
+                })
+                .collect();
+            d.sort_by(|x, y| y.score.total_cmp(&x.score));
+            d.truncate(self.p.figure_detections as usize);
+            let truth: Vec<[f64; 2]> = positive_cells(&split_dir, a.name(), room)?
+                .into_iter()
+                .map(|(ix, iy)| {
+                    [
+                        g.meta.origin_m[0] + (f64::from(ix) + 0.5) * v,
+                        g.meta.origin_m[1] + (f64::from(iy) + 0.5) * v,
+                    ]
+                })
+                .collect();
+            let pl = Plan {
+                title: format!(
+                    "{} — {room} (fold {}), {}: {} of its detections",
+                    a.name(),
+                    f0.fold,
+                    qm.name(),
+                    d.len()
+                ),
+                cell_m: v,
+                origin: [g.meta.origin_m[0], g.meta.origin_m[1]],
+                dims: [nx, ny],
+                cells,
+                heat: vec![],
+                heat_stride: 1,
+                truth,
+                detections: d
+                    .iter()
+                    .map(|d| ([d.pose[0], d.pose[1], d.pose[3]], d.label))
+                    .collect(),
+                path: vec![],
+                marker_label: String::new(),
+            };
+            let svg = plan(&pl);
+            let name = format!("plan_{}.svg", a.name());
+            let _ = writeln!(md, "![{} detections in {room}](figures/{name})\n", a.name());
+            let _ = write!(plans_html, "<figure>{svg}</figure>");
+            figures.push((name, svg));
+            // The 3-D view: the room's cloud (map frame) with the top detections' skeletons.
+            if let Some(cdir) = clouds.as_ref().and_then(|c| c.get(room)) {
+                let poses: Vec<([f64; 4], bool)> =
+                    d.iter().take(12).map(|d| (d.pose, d.label)).collect();
+                let cloud = crate::core::formats::cloud::read_parquet(
+                    &crate::core::formats::cloud::cloud_file(cdir),
+                )?;
+                let svg3 = cloud_view(
+                    &cloud,
+                    &g,
+                    gp,
+                    *a,
+                    &poses,
+                    format!(
+                        "{} — {room}: {}'s top detections on the point cloud",
+                        a.name(),
+                        qm.name()
+                    ),
+                )?;
+                add_figure(
+                    (&mut md, &mut plans_html, &mut figures),
+                    format!("view3d_{}.svg", a.name()),
+                    &format!("{} skeletons in 3-D, {room}", a.name()),
+                    svg3,
+                );
+            }
+        }
+        // Rooms of sources without labels: their maps, no scores.
+        let mut unlabelled_html = String::new();
+        if let Some(maps) = ctx.input_opt("maps") {
+            let maps = maps.per_scene()?.clone();
+            let rooms: Vec<(&String, &std::path::PathBuf)> = maps
+                .iter()
+                .filter(|(s, _)| !split.scenes.contains_key(*s))
+                .collect();
+            if !rooms.is_empty() {
+                let intro = "These rooms come from scene sources without labels: nothing was \
+                             trained or scored on them. Each is mapped by the model named under \
+                             its figures (the final model: trained on every labelled room with \
+                             the folds' choice of hyper-parameters and threshold). Heat: the best \
+                             score per cell; circles: detections after non-maximum suppression \
+                             (above the model's threshold); the 3-D views show the top \
+                             detections' skeletons on the room's point cloud.";
+                let _ = writeln!(md, "## Maps of rooms without labels\n\n{intro}\n");
+                let _ = write!(
+                    unlabelled_html,
+                    "<h2>Maps of rooms without labels</h2><p>{}</p>",
+                    esc(intro)
+                );
+                for (room, mdir) in rooms {
+                    // The room's grid and cloud, read once for its 3-D views.
+                    let mut loaded: Option<(Grid, crate::core::formats::cloud::SceneCloud)> = None;
+                    for a in &ev.affordances {
+                        let adir = mdir.join(a.name());
+                        if !MapModel::file(&adir).exists() {
+                            continue;
+                        }
+                        let meta = MapModel::read(&adir)?;
+                        let which = match meta.fold {
+                            Some(f) => format!("fold {f}'s model"),
+                            None => format!("{} model", meta.model),
+                        };
+                        let n_det = meta.detections;
+                        let caption = format!(
+                            "{room}, {}: {} ({which}), {n_det} detection{} of {} poses, \
+                             threshold {:.4}",
+                            a.name(),
+                            meta.method,
+                            if n_det == 1 { "" } else { "s" },
+                            meta.poses,
+                            meta.threshold
+                        );
+                        let hp = adir.join("heatmap.svg");
+                        let heat = std::fs::read_to_string(&hp)
+                            .map_err(|e| StageError::io("read", &hp, e))?;
+                        let name = format!("map_{room}_{}.svg", a.name());
+                        let _ = writeln!(md, "![{caption}](figures/{name})\n\n{caption}\n");
+                        let _ = write!(
+                            unlabelled_html,
+                            "<figure>{heat}<figcaption>{}</figcaption></figure>",
+                            esc(&caption)
+                        );
+                        figures.push((name, heat));
+                        if let (Some(cdir), Some(gp), true) = (
+                            clouds.as_ref().and_then(|c| c.get(room)),
+                            grids.get(room),
+                            n_det > 0,
+                        ) {
+                            if loaded.is_none() {
+                                loaded = Some((
+                                    Grid::read(&crate::core::formats::grid::grid_file(gp))?,
+                                    crate::core::formats::cloud::read_parquet(
+                                        &crate::core::formats::cloud::cloud_file(cdir),
+                                    )?,
+                                ));
+                            }
+                            let Some((g, cloud)) = &loaded else { continue };
+                            let dets = crate::core::formats::map::read_map_poses(
+                                &adir.join("detections.parquet"),
+                            )?;
+                            let poses: Vec<([f64; 4], bool)> = dets
+                                .iter()
+                                .take(self.p.figure_detections.min(12) as usize)
+                                .map(|(p, _)| (*p, true))
+                                .collect();
+                            let svg3 = cloud_view(
+                                cloud,
+                                g,
+                                gp,
+                                *a,
+                                &poses,
+                                format!(
+                                    "{} — {room}: the top {} detections on the point cloud",
+                                    a.name(),
+                                    poses.len()
+                                ),
+                            )?;
+                            add_figure(
+                                (&mut md, &mut unlabelled_html, &mut figures),
+                                format!("view3d_{room}_{}.svg", a.name()),
+                                &format!("{} skeletons in 3-D, {room}", a.name()),
+                                svg3,
+                            );
+                        }
+                    }
+                }
+            }
+        }
+        // The object search (second paper): Table I over the rooms, figures of one room.
+        let mut search_html = String::new();
+        if let Some(search) = ctx.input_opt("search") {
+            let dirs = search.per_scene()?.clone();
+            let _ = writeln!(
+                md,
+                "## Affordance-driven object search (second paper, Table I)\n"
+            );
+            let _ = writeln!(
+                md,
+                "Per room: monitors in the room, snaps, snaps holding a monitor, monitors found by the \
+                 simulated detector, its precision and recall, and the tour length — for the \
+                 affordance-driven plan and a lawn-mower sweep with the same number of snaps.\n"
+            );
+            let head = "| room | monitors | plan | snaps | snaps with a monitor | monitors found | precision | recall | path (m) |";
+            let _ = writeln!(md, "{head}\n|---|---:|---|---:|---:|---:|---:|---:|---:|");
+            let mut th = String::from(
+                "<table><tr><th>room</th><th>monitors</th><th>plan</th><th>snaps</th><th>snaps with a monitor</th><th>monitors found</th><th>precision</th><th>recall</th><th>path (m)</th></tr>",
+            );
+            let mut totals: BTreeMap<&str, [f64; 5]> = BTreeMap::new();
+            let mut best_room: Option<(u64, String)> = None;
+            for (room, dir) in &dirs {
+                let jp = dir.join("search.json");
+                let text =
+                    std::fs::read_to_string(&jp).map_err(|e| StageError::io("read", &jp, e))?;
+                let v: serde_json::Value = serde_json::from_str(&text)
+                    .map_err(|e| StageError::invalid_input(&jp, e.to_string()))?;
+                for (key, label) in [
+                    ("affordance_search", "affordance"),
+                    ("baseline_sweep", "sweep"),
+                ] {
+                    let t = &v[key]["table"];
+                    if t.is_null() {
+                        continue;
+                    }
+                    let g = |k: &str| t[k].as_f64().unwrap_or(0.0);
+                    let precision = t["precision"]
+                        .as_f64()
+                        .map_or("—".to_owned(), |p| format!("{p:.2}"));
+                    let row = format!(
+                        "| {room} | {} | {label} | {} | {} | {} | {precision} | {:.2} | {:.1} |",
+                        g("monitors_in_room"),
+                        g("snaps"),
+                        g("snaps_with_monitor"),
+                        g("monitors_found"),
+                        g("recall"),
+                        g("path_m")
+                    );
+                    let _ = writeln!(md, "{row}");
+                    let cells: String = row
+                        .trim_matches('|')
+                        .split('|')
+                        .map(|c| format!("<td>{}</td>", esc(c.trim())))
+                        .collect();
+                    let _ = write!(th, "<tr>{cells}</tr>");
+                    let e = totals.entry(label).or_default();
+                    for (i, k) in [
+                        "monitors_in_room",
+                        "snaps",
+                        "snaps_with_monitor",
+                        "monitors_found",
+                        "path_m",
+                    ]
+                    .iter()
+                    .enumerate()
+                    {
+                        e[i] += g(k);
+                    }
+                    let m = g("monitors_in_room") as u64;
+                    if label == "affordance" && best_room.as_ref().is_none_or(|b| m > b.0) {
+                        best_room = Some((m, room.clone()));
+                    }
+                }
+            }
+            for (label, t) in &totals {
+                let recall = if t[0] > 0.0 { t[3] / t[0] } else { 0.0 };
+                let row = format!(
+                    "| **all rooms** | {} | {label} | {} | {} | {} | — | {recall:.2} | {:.1} |",
+                    t[0], t[1], t[2], t[3], t[4]
+                );
+                let _ = writeln!(md, "{row}");
+                let cells: String = row
+                    .trim_matches('|')
+                    .split('|')
+                    .map(|c| format!("<td>{}</td>", esc(c.trim().trim_matches('*'))))
+                    .collect();
+                let _ = write!(th, "<tr style=\"font-weight:bold\">{cells}</tr>");
+            }
+            th.push_str("</table>");
+            let mut figs = String::new();
+            if let Some((_, room)) = best_room {
+                for (f, what) in [
+                    ("likelihood.svg", "affordance probability (Fig. 4)"),
+                    (
+                        "plan.svg",
+                        "viewpoints, view directions and tour (Figs. 5–7)",
+                    ),
+                    ("baseline.svg", "the lawn-mower baseline"),
+                ] {
+                    let fp = dirs[&room].join(f);
+                    let svg =
+                        std::fs::read_to_string(&fp).map_err(|e| StageError::io("read", &fp, e))?;
+                    let name = format!("search_{}", f);
+                    let _ = writeln!(md, "\n![{room}: {what}](figures/{name})");
+                    let _ = write!(figs, "<figure>{svg}</figure>");
+                    figures.push((name, svg));
+                }
+                let _ = writeln!(md);
+            }
+            let _ = write!(
+                search_html,
+                "<h2>Affordance-driven object search (Table I of the second paper)</h2><p>Per room, for the affordance-driven plan and a lawn-mower sweep with the same number of snaps; figures for the room with the most monitors.</p>{th}{figs}"
+            );
+        }
+        for (name, svg) in &figures {
+            let p = figdir.join(name);
+            std::fs::write(&p, svg).map_err(|e| StageError::io("write", &p, e))?;
+        }
+        // Provenance known to the stage: methods and their selected hyper-parameters.
+        let _ = writeln!(md, "## Selected hyper-parameters\n");
+        let hp_rows: Vec<Vec<String>> = ev
+            .folds
+            .iter()
+            .flat_map(|f| {
+                f.points.iter().map(move |p| {
+                    let h: Vec<String> =
+                        p.hyper.iter().map(|(k, v)| format!("{k} = {v}")).collect();
+                    vec![
+                        f.name.clone(),
+                        f.affordance.name().to_owned(),
+                        f.fold.to_string(),
+                        rule_label(p.rule).to_owned(),
+                        format!("{:.4}", p.threshold),
+                        h.join(", "),
+                        p.at_grid_edge.join(", "),
+                    ]
+                })
+            })
+            .collect();
+        let mut hp = table(
+            &mut md,
+            &[
+                "stage",
+                "affordance",
+                "fold",
+                "point",
+                "threshold",
+                "hyper-parameters",
+                "at a grid edge",
+            ],
+            &hp_rows,
+        );
+        hp.push_str(&conv_html);
+
+        let _ = writeln!(
+            md,
+            "\nSplit: k = {}, seed {}, validation fraction {}, position tolerance {} m. Timings: \
+             `timings.md`; stage keys and versions: `provenance.json` where the report is exported.",
+            split.params.k,
+            split.params.seed,
+            split.params.validation_fraction,
+            split.params.position_tol_m
+        );
+        let css = "body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:4px 8px;font-size:13px}th{background:#f3f3f3}figure{display:inline-block;margin:8px}";
+        let _ = write!(
+            html,
+            "<!DOCTYPE html><html><head><meta charset=\"utf-8\"><title>{t}</title><style>{css}</style></head><body><h1>{t}</h1>\
+             <h2>Dataset</h2><p>{scenes} scenes, {} folds (grouped by scene, stratified), {} features per pose.</p>\
+             <h2>Class imbalance (Table 1)</h2>{t1}\
+             <h2>Comparison on the test folds (Table 3)</h2>{t3}\
+             <h2>Precision–recall curves</h2>{figs_html}\
+             <h2>Detections in test rooms ({qm})</h2><p>Circles: detected torso positions; lines: the direction the skeleton faces; green squares: labelled torso positions.</p>{plans_html}\
+             {unlabelled_html}{search_html}<h2>Selected hyper-parameters</h2>{hp}\
+             <h2>Provenance</h2><p>Split k = {}, seed {}. Timings: <a href=\"timings.md\">timings.md</a>; stage keys, versions and the pipeline file: <a href=\"provenance.json\">provenance.json</a> (written where the report is exported).</p></body></html>",
+            split.folds.len(),
+            ev.features,
+            split.params.k,
+            split.params.seed,
+            t = esc(&title),
+            qm = qm.name(),
+        );
+        let write = |name: &str, text: &str| -> Result<(), StageError> {
+            let p = out.join(name);
+            std::fs::write(&p, text).map_err(|e| StageError::io("write", &p, e))
+        };
+        write("index.html", &html)?;
+        write("report.md", &md)?;
+        let results = serde_json::json!({
+            "title": title, "imbalance": split.imbalance, "folds": split.folds,
+            "summary": ev.summary, "per_fold": ev.folds.iter().map(|f| serde_json::json!({
+                "name": f.name, "method": f.method, "affordance": f.affordance, "fold": f.fold,
+                "test": f.test, "average_precision": f.average_precision, "hyper": f.hyper,
+                "points": f.points, "converged": f.converged,
+            })).collect::<Vec<_>>(),
+        });
+        write(
+            "results.json",
+            &serde_json::to_string_pretty(&results)
+                .map_err(|e| StageError::Failed(e.to_string()))?,
+        )?;
+        // Timings: the non-deterministic part.
+        let tj =
+            std::fs::read_to_string(ev_dir.join("timings.json")).unwrap_or_else(|_| "[]".into());
+        let tv: Vec<serde_json::Value> = serde_json::from_str(&tj).unwrap_or_default();
+        let mut tm = String::from(
+            "# Timings\n\n| stage | method | affordance | fold | training (s) | inference (s) | test poses |\n|---|---|---|---|---:|---:|---:|\n",
+        );
+        for t in &tv {
+            let _ = writeln!(
+                tm,
+                "| {} | {} | {} | {} | {:.2} | {:.3} | {} |",
+                t["name"].as_str().unwrap_or(""),
+                t["method"].as_str().unwrap_or(""),
+                t["affordance"].as_str().unwrap_or(""),
+                t["fold"],
+                t["train_time_s"].as_f64().unwrap_or(0.0),
+                t["inference_time_s"].as_f64().unwrap_or(0.0),
+                t["test_poses"]
+            );
+        }
+        write("timings.md", &tm)?;
+        Ok(RunSummary::default().with_metric("figures", figures.len() as u64))
+    }
+}
+
+/// One figure in the report's three outputs: a Markdown image line, an inline HTML figure and
+/// the file under `figures/`.
+fn add_figure(
+    (md, html, figures): (&mut String, &mut String, &mut Vec<(String, String)>),
+    name: String,
+    alt: &str,
+    svg: String,
+) {
+    let _ = writeln!(md, "![{alt}](figures/{name})\n");
+    let _ = write!(html, "<figure>{svg}</figure>");
+    figures.push((name, svg));
+}
+
+/// The 3-D view of skeletons at `poses` ((x, y, z, θ) in the grid's aligned frame, and whether
+/// each detection is right) on the room's cloud: its points below 2.2 m (no ceiling), evenly
+/// subsampled to about 12 k, in the map frame.
+fn cloud_view(
+    cloud: &crate::core::formats::cloud::SceneCloud,
+    g: &Grid,
+    gp: &Path,
+    a: Affordance,
+    poses: &[([f64; 4], bool)],
+    title: String,
+) -> Result<String, StageError> {
+    let map_from_grid = g
+        .aligned_from_map()
+        .try_inverse()
+        .ok_or_else(|| StageError::invalid_input(gp, "the grid's aligned_from_map is singular"))?;
+    let to_map = |p: [f64; 3]| {
+        let q = map_from_grid * nalgebra::Vector4::new(p[0], p[1], p[2], 1.0);
+        [q[0], q[1], q[2]]
+    };
+    let keep: Vec<usize> = (0..cloud.len()).filter(|&i| cloud.z[i] < 2.2).collect();
+    let step = (keep.len() / 12_000).max(1);
+    let points = keep
+        .iter()
+        .step_by(step)
+        .map(|&i| [cloud.x[i], cloud.y[i], cloud.z[i]])
+        .collect();
+    let skel = crate::core::skeleton::builtin(a);
+    let skeletons = poses
+        .iter()
+        .map(|(p, ok)| (crate::core::skeleton::place(&skel, *p).map(to_map), *ok))
+        .collect();
+    Ok(crate::core::svg::view3d(&crate::core::svg::View3d {
+        title,
+        points,
+        skeletons,
+        bones: crate::core::skeleton::BONES.to_vec(),
+    }))
+}
+
+/// What each method optimises, as the report's protocol section states it.
+fn formulation(m: Method, fm: crate::learn::methods::Formulation) -> String {
+    let s = match m {
+        Method::SsvmF1 => {
+            return format!(
+                "{}, margin rescaling, F1 loss, Ψ normalised by n₊, {} features {}; solved to \
+                 its cutting-plane gap ε at each C (OCAS-style line search, warm-started over \
+                 the C grid). The paper: the same loss and Ψ (eq. 5, without 1/n₊), one slack \
+                 per scene (eq. 6), SVM-perf's solver.",
+                match fm.slack {
+                    crate::learn::ssvm::Slack::Pooled => {
+                        "1-slack structural SVM (one slack, the F1 loss of all training poses pooled)"
+                    }
+                    crate::learn::ssvm::Slack::PerScene => {
+                        "structural SVM with one slack per training scene as in the paper's eq. 6 \
+                         (the mean of the scenes' F1 losses; solved in its equivalent 1-slack form)"
+                    }
+                },
+                if fm.standardise {
+                    "standardised"
+                } else {
+                    "raw"
+                },
+                if fm.bias {
+                    "with a bias feature"
+                } else {
+                    "without a bias feature"
+                },
+            );
+        }
+        Method::LinearSvmTuned => {
+            "L2-regularised hinge-loss SVM (dual coordinate descent), one cost C"
+        }
+        Method::RandomUndersampling => "SVM on all positives and r·n₊ random negatives",
+        Method::FocusedResampling => {
+            "SVM on all positives and the r·n₊ negatives an initial SVM scores highest"
+        }
+        Method::ZSvm => "SVM, then the positive support vectors' weight scaled by z",
+        Method::DifferentCost => "SVM with C₊ / C₋ = n₋ / n₊",
+        Method::Gaussian => {
+            "per-joint Gaussian likelihood of distances on positives × collision probability \
+             (the object-search paper's eqs. 6–7); no training beyond the fit"
+        }
+        Method::LogisticRegression => {
+            "L2-regularised logistic regression (truncated Newton), one cost C: the plug-in \
+             route to F1 (a probability estimate, thresholded where validation F1 is best; \
+             Koyejo et al. 2014, Narasimhan et al. 2014). Not in the papers"
+        }
+        Method::GradientBoosting => {
+            "gradient-boosted trees (forust-ml: histogram boosting, logistic loss; raw \
+             features), the score its log-odds: a nonlinear reference for what the same \
+             features allow a learner. Rotated selection keeps the mean log-odds of the \
+             rotation ensembles. Not in the papers"
+        }
+    };
+    s.to_owned()
+}
+
+/// "Protocol and deviations from the papers": what the numbers above were measured on and how
+/// that differs from the papers' own settings.
+fn protocol_section(
+    ev: &Evaluation,
+    split: &crate::core::formats::split::SplitFile,
+    synthetic: bool,
+) -> (String, String) {
+    let mut md = String::new();
+    let poses: u64 = split
+        .scenes
+        .values()
+        .flat_map(|m| m.values().map(|v| v[0]))
+        .sum();
+    let data = if synthetic {
+        format!(
+            "{} synthetic rooms from affmap's generator (`synth_scenes`: furniture placed by \
+             rule, scanned by a simulated depth camera into MCAP, labels from the furniture's \
+             known seats and work surfaces), not real scans",
+            split.scenes.len()
+        )
+    } else {
+        format!(
+            "{} scenes from the pipeline's `[dataset] scenes`, labels from its label files",
+            split.scenes.len()
+        )
+    };
+    let items = [
+        format!("**Data**: {data}. The paper: real 3-D scans of indoor rooms, every conceivable location labelled by hand."),
+        "**Skeletons**: affmap's built-in 15-joint prototypes (`data/skeletons/*.json`; `affmap skeletons` derives them from CAD-60), one per affordance, as in the paper.".to_owned(),
+        format!(
+            "**Pose grid and features**: {poses} poses over all affordances, {} features per pose. \
+             The paper: 63 headings × 0.1 rad, every voxel column, z ± 1 level, distance, collision \
+             and the 1 m normal cube of 10 cm cells — 3 030 features, 1.89 M poses per 10 m room.",
+            ev.features
+        ),
+        format!(
+            "**Labels**: a pose is positive if its torso lies in a labelled box widened by {} m \
+             on each side and its heading in the box's own θ range{}. Folds: k = {} grouped by \
+             scene and stratified.",
+            split.params.position_tol_m,
+            if split.params.theta_tol_rad > 0.0 {
+                format!(" widened by {:.3} rad", split.params.theta_tol_rad)
+            } else {
+                String::new()
+            },
+            split.params.k
+        ),
+        selection_item(ev),
+        "**Thresholds**: every method is reported at both operating points (the paper's score > 0, and the validation-tuned threshold), each with its own validation-selected hyper-parameters; the primary point is the method's `threshold` rule.".to_owned(),
+        "**Statistics**: sample standard deviation over folds (n − 1); 95 % bootstrap intervals over test rooms of the pooled F1.".to_owned(),
+        "**Paper figures** (Table 3 columns \"paper\"): measured on the paper's own dataset and protocol, not on these data; they are a reference, not a comparison under the same conditions.".to_owned(),
+    ];
+    let _ = writeln!(md, "\n## Protocol and deviations from the papers\n");
+    let mut html = String::from("<h2>Protocol and deviations from the papers</h2><ul>");
+    for i in &items {
+        let _ = writeln!(md, "- {i}");
+        let e = esc(i);
+        let e = e.replacen("**", "<b>", 1).replacen("**", "</b>", 1);
+        let _ = write!(html, "<li>{e}</li>");
+    }
+    html.push_str("</ul>");
+    md.push('\n');
+    let rows: Vec<Vec<String>> = ev
+        .runs
+        .iter()
+        .map(|(name, m)| {
+            let fr: Vec<_> = ev.folds.iter().filter(|f| f.name == *name).collect();
+            let bad = fr.iter().filter(|f| !f.converged).count();
+            let rule = fr.first().map_or("—", |f| rule_label(f.rule));
+            let fm = fr.first().and_then(|f| f.formulation).unwrap_or_default();
+            let mut form = formulation(*m, fm);
+            if !form.ends_with('.') {
+                form.push('.');
+            }
+            if let Some(f) = fr.first() {
+                match &f.expand {
+                    Some(e) => {
+                        let _ = write!(
+                            form,
+                            " Features: each distance expanded into {} hat functions at knots \
+                             {:?} m (learning-side), {} in all.",
+                            e.distance_knots_m.len(),
+                            e.distance_knots_m,
+                            f.model_features
+                        );
+                    }
+                    None if f.model_features > 0 => {
+                        let _ = write!(form, " Features: the shards' {}.", f.model_features);
+                    }
+                    None => {}
+                }
+            }
+            vec![
+                name.clone(),
+                m.name().to_owned(),
+                form,
+                rule.to_owned(),
+                if bad == 0 {
+                    format!("all {} models converged", fr.len())
+                } else {
+                    format!("**{bad} of {} models stopped at a cap**", fr.len())
+                },
+            ]
+        })
+        .collect();
+    let t = table(
+        &mut md,
+        &["stage", "method", "formulation", "primary point", "solver"],
+        &rows,
+    );
+    html.push_str(&t);
+    (md, html)
+}
+
+/// The label of a threshold rule in tables.
+fn rule_label(r: ThresholdRule) -> &'static str {
+    match r {
+        ThresholdRule::Zero => "s > 0",
+        ThresholdRule::ValidationF1 => "tuned",
+    }
+}
+
+/// A table as Markdown (appended to `md`, `**bold**` kept) and as HTML (returned, bold as
+/// `<b>`).
+fn table(md: &mut String, header: &[&str], rows: &[Vec<String>]) -> String {
+    let _ = writeln!(
+        md,
+        "| {} |\n|{}",
+        header.join(" | "),
+        "---|".repeat(header.len())
+    );
+    let mut html = String::from("<table><tr>");
+    for h in header {
+        let _ = write!(html, "<th>{}</th>", esc(h));
+    }
+    html.push_str("</tr>");
+    for r in rows {
+        let _ = writeln!(md, "| {} |", r.join(" | "));
+        html.push_str("<tr>");
+        for c in r {
+            let e = esc(c);
+            let cell = match e.strip_prefix("**").and_then(|x| x.strip_suffix("**")) {
+                Some(b) => format!("<b>{b}</b>"),
+                None => e,
+            };
+            let _ = write!(html, "<td>{cell}</td>");
+        }
+        html.push_str("</tr>");
+    }
+    html.push_str("</table>");
+    md.push('\n');
+    html
+}
+
+/// Detection-level scores: per stage and affordance at both operating points, and per test
+/// room for each affordance's best stage at the tuned point. Empty for evaluations without
+/// them.
+fn detection_section(ev: &Evaluation) -> (String, String) {
+    let Some(dm) = &ev.detection else {
+        return (String::new(), String::new());
+    };
+    let mut md = String::new();
+    let intro = format!(
+        "What a map user sees: in each test room, the poses scoring above the threshold after \
+         greedy non-maximum suppression ({} m, at most {} per room, as the maps), matched \
+         one-to-one to the room's labelled regions (each label box, as the poses it holds), best \
+         score first, each to the nearest free region it is at: some pose of the region within \
+         {} m and, at that pose, {} rad of heading. A second detection on a region already taken \
+         is a false positive. Precision = matched / detections, recall = matched / regions; mean \
+         ± sample std over folds, and F1 pooled over the test rooms with a 95 % bootstrap \
+         interval over rooms. The last column is the pose-level pooled F1 of Table 3 at the same \
+         point, for comparison. The paper reports pose-level scores only.",
+        dm.nms_radius_m, dm.max_per_room, dm.position_tol_m, dm.heading_tol_rad
+    );
+    let _ = writeln!(md, "\n## Detection-level scores\n\n{intro}\n");
+    let header = [
+        "affordance",
+        "method",
+        "regions",
+        "detections @ tuned",
+        "precision @ tuned",
+        "recall @ tuned",
+        "F1 @ tuned",
+        "pooled F1 @ tuned [95 % CI]",
+        "F1 @ s > 0",
+        "pose-level pooled F1 @ tuned",
+    ];
+    let mut rows = Vec::new();
+    let mut unreached = 0;
+    for a in &ev.affordances {
+        let sums: Vec<_> = ev.summary.iter().filter(|s| s.affordance == *a).collect();
+        let at = |s: &crate::learn::evaluation::Summary, r: ThresholdRule| {
+            s.points.iter().find(|p| p.rule == r).cloned()
+        };
+        let best = sums
+            .iter()
+            .filter_map(|s| {
+                at(s, ThresholdRule::ValidationF1)?
+                    .detection
+                    .map(|d| d.f1.mean)
+            })
+            .fold(f64::NEG_INFINITY, f64::max);
+        let mut aff_unreached = 0;
+        for s in &sums {
+            let Some(t) = at(s, ThresholdRule::ValidationF1) else {
+                continue;
+            };
+            let Some(d) = &t.detection else {
+                continue;
+            };
+            aff_unreached = aff_unreached.max(d.unreached_regions);
+            let z = at(s, ThresholdRule::Zero)
+                .and_then(|p| p.detection)
+                .map_or("—".to_owned(), |d| ms(&d.f1));
+            let label = if s.name == s.method.name() {
+                s.method.name().to_owned()
+            } else {
+                format!("{} ({})", s.name, s.method.name())
+            };
+            let f1 = if d.f1.mean == best {
+                format!("**{}**", ms(&d.f1))
+            } else {
+                ms(&d.f1)
+            };
+            rows.push(vec![
+                a.name().to_owned(),
+                label,
+                d.regions.to_string(),
+                d.detections.to_string(),
+                ms(&d.precision),
+                ms(&d.recall),
+                f1,
+                format!(
+                    "{:.2} [{:.2}, {:.2}]",
+                    d.pooled_f1, d.pooled_f1_ci[0], d.pooled_f1_ci[1]
+                ),
+                z,
+                format!("{:.2}", t.pooled_f1),
+            ]);
+        }
+        unreached += aff_unreached;
+    }
+    if rows.is_empty() {
+        return (String::new(), String::new());
+    }
+    let t = table(&mut md, &header, &rows);
+    let mut note = String::new();
+    if unreached > 0 {
+        note = format!(
+            "{unreached} label box(es) of the test rooms hold no pose of the grid (the grid is \
+             coarser than the box); no detection can reach them, so they are left out of the \
+             regions."
+        );
+        let _ = writeln!(md, "{note}\n");
+    }
+    // Per room, for each affordance the stage with the best pooled detection F1 at the tuned
+    // point (ties: the first wired).
+    let mut per_room = String::new();
+    let mut rooms: BTreeMap<String, Vec<String>> = BTreeMap::new();
+    let mut heads: Vec<String> = Vec::new();
+    let ratio = |a: u64, b: u64| {
+        if b == 0 {
+            "—".to_owned()
+        } else {
+            format!("{:.2}", a as f64 / b as f64)
+        }
+    };
+    for (k, a) in ev.affordances.iter().enumerate() {
+        let pooled = |name: &str| {
+            ev.summary
+                .iter()
+                .find(|s| s.name == name && s.affordance == *a)
+                .and_then(|s| {
+                    s.points
+                        .iter()
+                        .find(|p| p.rule == ThresholdRule::ValidationF1)
+                })
+                .and_then(|p| p.detection.as_ref())
+                .map(|d| d.pooled_f1)
+        };
+        let mut best: Option<(&str, f64)> = None;
+        for (name, _) in &ev.runs {
+            if let Some(f) = pooled(name)
+                && best.is_none_or(|b| f > b.1)
+            {
+                best = Some((name, f));
+            }
+        }
+        let Some((stage, _)) = best else {
+            heads.push(a.name().to_owned());
+            continue;
+        };
+        heads.push(format!("{} ({stage})", a.name()));
+        for f in ev
+            .folds
+            .iter()
+            .filter(|f| f.name == stage && f.affordance == *a)
+        {
+            let Some(d) = f
+                .points
+                .iter()
+                .find(|p| p.rule == ThresholdRule::ValidationF1)
+                .and_then(|p| p.detection.as_ref())
+            else {
+                continue;
+            };
+            for c in &d.scenes {
+                let cells = rooms
+                    .entry(c.scene.clone())
+                    .or_insert_with(|| vec!["—".to_owned(); ev.affordances.len()]);
+                cells[k] = if c.tp + c.fn_ == 0 && c.tp + c.fp == 0 {
+                    "no region, no detection".to_owned()
+                } else {
+                    format!(
+                        "{}/{} regions, {} detections: P {}, R {}, F1 {}",
+                        c.tp,
+                        c.tp + c.fn_,
+                        c.tp + c.fp,
+                        ratio(c.tp, c.tp + c.fp),
+                        ratio(c.tp, c.tp + c.fn_),
+                        ratio(2 * c.tp, 2 * c.tp + c.fp + c.fn_)
+                    )
+                };
+            }
+        }
+    }
+    let mut room_html = String::new();
+    if !rooms.is_empty() {
+        let intro = "Per test room, for each affordance the stage with the highest pooled \
+             detection F1 at the tuned point (named in the column): matched / regions, \
+             detections, and the room's detection-level P, R, F1 (— where undefined).";
+        let _ = writeln!(md, "{intro}\n");
+        let mut h = vec!["room"];
+        h.extend(heads.iter().map(String::as_str));
+        let rows: Vec<Vec<String>> = rooms
+            .into_iter()
+            .map(|(r, mut c)| {
+                c.insert(0, r);
+                c
+            })
+            .collect();
+        room_html = table(&mut per_room, &h, &rows);
+        md.push_str(&per_room);
+        room_html = format!("<p>{}</p>{room_html}", esc(intro));
+    }
+    let html = format!(
+        "<h2>Detection-level scores</h2><p>{}</p>{t}{}{room_html}",
+        esc(&intro),
+        if note.is_empty() {
+            String::new()
+        } else {
+            format!("<p>{}</p>", esc(&note))
+        }
+    );
+    (md, html)
+}
+
+/// Every S-SVM stage against every other stage, per affordance, at the validation-tuned
+/// point (the one rule every method has): the pooled-F1 difference on the same test rooms with
+/// a paired bootstrap interval, and the folds the S-SVM wins.
+fn paired_section(ev: &Evaluation) -> (String, String) {
+    let tuned = |name: &str, a: Affordance| -> Vec<(u32, f64, Vec<SceneCounts>)> {
+        ev.folds
+            .iter()
+            .filter(|f| f.name == name && f.affordance == a)
+            .filter_map(|f| {
+                let p = f
+                    .points
+                    .iter()
+                    .find(|p| p.rule == ThresholdRule::ValidationF1)?;
+                Some((f.fold, p.test.f1, p.scenes.clone()))
+            })
+            .collect()
+    };
+    let mut rows = Vec::new();
+    for (s, _) in ev.runs.iter().filter(|(_, m)| *m == Method::SsvmF1) {
+        for (o, _) in ev.runs.iter().filter(|(o, _)| o != s) {
+            let mut row = vec![s.clone(), o.clone()];
+            for a in &ev.affordances {
+                let (fs, fo) = (tuned(s, *a), tuned(o, *a));
+                let scenes = |v: &[(u32, f64, Vec<SceneCounts>)]| -> Vec<SceneCounts> {
+                    v.iter().flat_map(|x| x.2.iter().cloned()).collect()
+                };
+                let wins = fs
+                    .iter()
+                    .filter(|(k, f1, _)| fo.iter().any(|(ko, g, _)| ko == k && f1 > g))
+                    .count();
+                row.push(match paired_f1(&scenes(&fs), &scenes(&fo)) {
+                    Some(p) => {
+                        let cell = format!(
+                            "{:+.2} [{:+.2}, {:+.2}], {wins}/{} folds",
+                            p.delta,
+                            p.ci[0],
+                            p.ci[1],
+                            fs.len()
+                        );
+                        if p.ci[0] > 0.0 || p.ci[1] < 0.0 {
+                            format!("**{cell}**")
+                        } else {
+                            cell
+                        }
+                    }
+                    None => "—".to_owned(),
+                });
+            }
+            rows.push(row);
+        }
+    }
+    let mut md = String::new();
+    if rows.is_empty() {
+        return (md, String::new());
+    }
+    let intro = "Each S-SVM stage against every other stage at the validation-tuned operating \
+         point (both with their own validation-selected hyper-parameters): the pooled test F1 \
+         of the S-SVM minus the other's, on the same test rooms, with a 95 % paired bootstrap \
+         interval (both models resampled with the same rooms, 2 000 resamples), and the folds \
+         in which the S-SVM's test F1 is higher. In bold where the interval excludes 0. With \
+         few rooms per fold the interval is wide; it is not corrected for the many \
+         comparisons.";
+    let _ = writeln!(md, "\n## Paired comparison with the S-SVM\n\n{intro}\n");
+    let mut header = vec!["S-SVM stage", "against"];
+    header.extend(ev.affordances.iter().map(|a| a.name()));
+    let html = table(&mut md, &header, &rows);
+    (
+        md,
+        format!(
+            "<h2>Paired comparison with the S-SVM</h2><p>{}</p>{html}",
+            esc(intro)
+        ),
+    )
+}
+
+/// The protocol's line on how every choice (C, ratios, z, thresholds) was made, per train stage.
+fn selection_item(ev: &Evaluation) -> String {
+    use crate::learn::methods::Selection;
+    let mut rotated = Vec::new();
+    let mut holdout = Vec::new();
+    for (name, _) in &ev.runs {
+        let Some(f) = ev.folds.iter().find(|f| f.name == *name) else {
+            continue;
+        };
+        match f.selection {
+            Selection::Rotated => {
+                rotated.push(format!("{name} ({} rotations)", f.rotation_groups.len()))
+            }
+            Selection::Holdout => holdout.push(name.clone()),
+        }
+    }
+    let mut parts = Vec::new();
+    if !rotated.is_empty() {
+        parts.push(format!(
+            "rotated validation for {}: each fold's training scenes dealt into groups stratified \
+             by positives, each group scored by the candidates trained on the others, every \
+             choice made on the scores pooled over all groups; the model of a linear method is the \
+             mean of the selected candidate's rotation models (one linear model, which keeps the \
+             pooled threshold), the Gaussian model is refitted on all of the fold's training \
+             scenes",
+            rotated.join(", ")
+        ));
+    }
+    if !holdout.is_empty() {
+        parts.push(format!(
+            "the split's validation scenes held out of each fold's training scenes for {}",
+            holdout.join(", ")
+        ));
+    }
+    format!(
+        "**Selection** of C, ratios, z and thresholds, on validation F1: {}.",
+        parts.join("; ")
+    )
+}
+
+/// The S-SVM's solution per affordance, fold and C: whether it converged, its gap, ξ against
+/// P(0) = C·R(0), and validation F1 at both operating points.
+fn convergence_section(ev: &Evaluation) -> (String, String) {
+    let mut md = String::new();
+    let row = |f: &crate::learn::evaluation::FoldResult,
+               fit: String,
+               c: Option<f64>,
+               st: &crate::learn::methods::SsvmStatus,
+               val: [f64; 2]| {
+        vec![
+            f.name.clone(),
+            f.affordance.name().to_owned(),
+            f.fold.to_string(),
+            fit,
+            format!("{}", c.unwrap_or(f64::NAN)),
+            match st.status {
+                crate::learn::ssvm::Stop::Converged => "converged".to_owned(),
+                crate::learn::ssvm::Stop::StoppedAtCap => "**stopped at cap**".to_owned(),
+            },
+            st.iterations.to_string(),
+            format!("{:.1e}", st.gap),
+            format!("{:.4}", st.slack),
+            format!("{:.4}", st.primal),
+            format!("{:.4}", st.primal_at_zero),
+            format!("{:.3}", st.w_norm),
+            format!("{:.2}", val[0]),
+            format!("{:.2}", val[1]),
+        ]
+    };
+    let mut rows: Vec<Vec<String>> = Vec::new();
+    for f in &ev.folds {
+        for c in &f.candidates {
+            let cv = c.hyper.get("c").copied();
+            if let Some(st) = &c.ssvm {
+                rows.push(row(
+                    f,
+                    "holdout".into(),
+                    cv,
+                    st,
+                    [c.validation_zero.f1, c.validation_tuned.f1],
+                ));
+            }
+            let n = c.rotations.len();
+            for (g, r) in c.rotations.iter().enumerate() {
+                if let Some(st) = &r.ssvm {
+                    rows.push(row(
+                        f,
+                        format!("rotation {}/{n}", g + 1),
+                        cv,
+                        st,
+                        [r.validation_zero.f1, r.validation_tuned.f1],
+                    ));
+                }
+            }
+        }
+    }
+    if rows.is_empty() {
+        return (md, String::new());
+    }
+    let intro = "Each S-SVM model is the solution of its QP at each C of its grid, certified by the cutting-plane gap (P(w) − lower bound) / C ≤ ε in loss units, or marked \"stopped at cap\" with its gap. \"fit\": holdout (trained on the fold's training scenes less its validation scenes) or rotation g/R (rotated selection: trained without validation group g, validation F1 on that group; the model is the mean of the rotations' solutions at the selected C). ξ = R(w) is the structural slack at the solution: an upper bound on the training F1 loss of the loss-augmented prediction; ξ ≥ 1 means the bound is vacuous (no better than w = 0, whose objective is P(0) = C). The selected C per fold and operating point is in the hyper-parameter table.";
+    let _ = writeln!(md, "\n## S-SVM solutions\n\n{intro}\n");
+    let html = table(
+        &mut md,
+        &[
+            "stage",
+            "affordance",
+            "fold",
+            "fit",
+            "C",
+            "status",
+            "iterations",
+            "gap",
+            "ξ",
+            "P(w)",
+            "P(0)",
+            "‖w‖",
+            "val. F1 @ s > 0",
+            "val. F1 @ tuned",
+        ],
+        &rows,
+    );
+    (
+        md,
+        format!("<h2>S-SVM solutions</h2><p>{}</p>{html}", esc(intro)),
+    )
+}
+
+/// (ix, iy) of a scene's positive poses from the split's `positives.parquet`.
+fn positive_cells(
+    split_dir: &Path,
+    affordance: &str,
+    scene: &str,
+) -> Result<Vec<(u32, u32)>, StageError> {
+    let p = split_dir.join("positives.parquet");
+    let mut out = Vec::new();
+    for b in crate::core::table::read_batches(&p)? {
+        let bad = || StageError::invalid_input(&p, "unexpected column types");
+        let a = b.column(0).as_string_opt::<i32>().ok_or_else(bad)?;
+        let s = b.column(1).as_string_opt::<i32>().ok_or_else(bad)?;
+        let ix = b
+            .column(3)
+            .as_primitive_opt::<UInt32Type>()
+            .ok_or_else(bad)?;
+        let iy = b
+            .column(4)
+            .as_primitive_opt::<UInt32Type>()
+            .ok_or_else(bad)?;
+        for i in 0..b.num_rows() {
+            if a.value(i) == affordance && s.value(i) == scene && !a.is_null(i) {
+                out.push((ix.value(i), iy.value(i)));
+            }
+        }
+    }
+    out.sort_unstable();
+    out.dedup();
+    Ok(out)
+}

@@ -1,0 +1,985 @@
+//! The `split` stage kind (see the module docs of [`super`]).
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use arrow::array::{
+    Array, ArrayRef, AsArray, Float64Array, Int8Array, StringArray, UInt16Array, UInt32Array,
+    UInt64Array,
+};
+use arrow::datatypes::{DataType, Field, Float64Type, Schema};
+use nalgebra::{Matrix4, Vector4};
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use rayon::prelude::*;
+
+use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
+
+use crate::core::affordance::Affordance;
+use crate::core::formats::features::{Poses, read_poses, shard_files};
+use crate::core::formats::grid::Grid;
+use crate::core::formats::split::{FoldScenes, Imbalance, SplitFile, SplitParams};
+use crate::core::geom::{angle_in_range, theta_facing};
+use crate::core::rng::Rng;
+use crate::core::table::write_parquet;
+
+/// The stage.
+#[derive(Debug, Clone)]
+pub struct Split {
+    p: SplitParams,
+}
+
+/// One label box, map frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LabelRow {
+    /// Affordance.
+    pub affordance: Affordance,
+    /// [x, y, z] minima.
+    pub min: [f64; 3],
+    /// [x, y, z] maxima.
+    pub max: [f64; 3],
+    /// θ range.
+    pub theta: [f64; 2],
+}
+
+/// Read label boxes from Parquet files with the synth stage's label columns.
+///
+/// # Errors
+/// A missing column, a non-finite or inverted bound, or an unknown affordance, naming the file
+/// and row.
+pub fn read_labels(files: &[PathBuf]) -> Result<BTreeMap<String, Vec<LabelRow>>, StageError> {
+    read_labels_located(files).map(|(rows, _)| rows)
+}
+
+/// Where a scene is first named in the label files: (file, 1-based row).
+pub type LabelOrigins = BTreeMap<String, (PathBuf, usize)>;
+
+/// As [`read_labels`], with where each scene is first named.
+///
+/// # Errors
+/// As [`read_labels`].
+pub fn read_labels_located(
+    files: &[PathBuf],
+) -> Result<(BTreeMap<String, Vec<LabelRow>>, LabelOrigins), StageError> {
+    let mut out: BTreeMap<String, Vec<LabelRow>> = BTreeMap::new();
+    let mut origins = LabelOrigins::new();
+    let mut any = false;
+    for path in files {
+        if path.extension().is_none_or(|e| e != "parquet") {
+            continue;
+        }
+        any = true;
+        let f = std::fs::File::open(path).map_err(|e| StageError::io("open", path, e))?;
+        let builder = ParquetRecordBatchReaderBuilder::try_new(f).map_err(|e| {
+            StageError::invalid_input(path, format!("not a Parquet label file: {e}"))
+        })?;
+        let schema = builder.schema().clone();
+        let need = [
+            "scene",
+            "affordance",
+            "x_min_m",
+            "x_max_m",
+            "y_min_m",
+            "y_max_m",
+            "z_min_m",
+            "z_max_m",
+            "theta_min_rad",
+            "theta_max_rad",
+        ];
+        for c in need {
+            if schema.index_of(c).is_err() {
+                return Err(StageError::invalid_input(
+                    path,
+                    format!("label file lacks column {c:?} (needs {})", need.join(", ")),
+                ));
+            }
+        }
+        let reader = builder
+            .build()
+            .map_err(|e| StageError::invalid_input(path, e.to_string()))?;
+        let mut row0 = 0usize;
+        for b in reader {
+            let b = b.map_err(|e| StageError::invalid_input(path, e.to_string()))?;
+            // Any string or number type a writer may choose (pandas writes large strings,
+            // dictionaries; float32 bounds) is cast to Utf8 / Float64.
+            let cast = |c: &str, to: &DataType| -> Result<ArrayRef, StageError> {
+                let a = b.column_by_name(c).ok_or_else(|| {
+                    StageError::invalid_input(path, format!("label file lacks column {c:?}"))
+                })?;
+                arrow::compute::cast(a, to).map_err(|e| {
+                    StageError::invalid_input(
+                        path,
+                        format!("column {c} ({}) cannot be read as {to}: {e}", a.data_type()),
+                    )
+                })
+            };
+            let strs = |c: &str| -> Result<StringArray, StageError> {
+                Ok(cast(c, &DataType::Utf8)?.as_string::<i32>().clone())
+            };
+            // A number column: a string that is no number, or a boolean, names its row and
+            // value (a cast alone would turn "abc" into a null and true into 1.0).
+            let f64s = |c: &str| -> Result<Float64Array, StageError> {
+                let a = b.column_by_name(c).ok_or_else(|| {
+                    StageError::invalid_input(path, format!("label file lacks column {c:?}"))
+                })?;
+                if a.data_type() == &DataType::Boolean {
+                    return Err(StageError::invalid_input(
+                        path,
+                        format!("column {c} holds true/false values, not numbers"),
+                    ));
+                }
+                let out = cast(c, &DataType::Float64)?
+                    .as_primitive::<Float64Type>()
+                    .clone();
+                if let Some(i) = (0..a.len()).find(|&i| a.is_valid(i) && out.is_null(i)) {
+                    let shown = arrow::util::display::array_value_to_string(a, i)
+                        .unwrap_or_else(|_| "?".into());
+                    return Err(StageError::invalid_input(
+                        path,
+                        format!(
+                            "row {}: column {c} holds {shown:?}, which is not a number",
+                            row0 + i + 1
+                        ),
+                    ));
+                }
+                Ok(out)
+            };
+            let scene = strs("scene")?;
+            let aff = strs("affordance")?;
+            let v: Vec<Float64Array> = need[2..]
+                .iter()
+                .map(|c| f64s(c))
+                .collect::<Result<_, _>>()?;
+            for i in 0..b.num_rows() {
+                let row = row0 + i + 1;
+                if scene.is_null(i) || aff.is_null(i) || v.iter().any(|c| c.is_null(i)) {
+                    return Err(StageError::invalid_input(
+                        path,
+                        format!("row {row} holds a null value"),
+                    ));
+                }
+                let name = aff.value(i);
+                let a = Affordance::from_name(name).ok_or_else(|| {
+                    StageError::invalid_input(
+                        path,
+                        format!(
+                            "row {row}: unknown affordance {name:?} (known: {})",
+                            Affordance::ALL.map(Affordance::name).join(", ")
+                        ),
+                    )
+                })?;
+                let x: Vec<f64> = v.iter().map(|c| c.value(i)).collect();
+                if let Some(k) = x.iter().position(|t| !t.is_finite()) {
+                    return Err(StageError::invalid_input(
+                        path,
+                        format!("row {row}: {} is {}", need[2 + k], x[k]),
+                    ));
+                }
+                for (k, axis) in ["x", "y", "z", "theta"].iter().enumerate() {
+                    if x[2 * k] > x[2 * k + 1] {
+                        return Err(StageError::invalid_input(
+                            path,
+                            format!(
+                                "row {row}: {axis} range [{}, {}] is inverted",
+                                x[2 * k],
+                                x[2 * k + 1]
+                            ),
+                        ));
+                    }
+                }
+                origins
+                    .entry(scene.value(i).to_owned())
+                    .or_insert_with(|| (path.clone(), row));
+                out.entry(scene.value(i).to_owned())
+                    .or_default()
+                    .push(LabelRow {
+                        affordance: a,
+                        min: [x[0], x[2], x[4]],
+                        max: [x[1], x[3], x[5]],
+                        theta: [x[6], x[7]],
+                    });
+            }
+            row0 += b.num_rows();
+        }
+    }
+    if !any {
+        return Err(StageError::invalid_input(
+            files.first().cloned().unwrap_or_default(),
+            "the label input holds no .parquet label file",
+        ));
+    }
+    Ok((out, origins))
+}
+
+/// A label for a scene the dataset does not hold is a typo or a stale file: its boxes would
+/// be dropped silently, so it is an error naming the file, the row and the scenes there are.
+///
+/// # Errors
+/// For the first such scene.
+pub fn check_label_scenes(origins: &LabelOrigins, scenes: &[String]) -> Result<(), StageError> {
+    let Some((s, (file, row))) = origins.iter().find(|(s, _)| !scenes.contains(*s)) else {
+        return Ok(());
+    };
+    let hint = pipeline::hint::DidYouMean::new(s, scenes.iter().map(String::as_str));
+    let known: Vec<&str> = scenes.iter().map(String::as_str).take(8).collect();
+    Err(StageError::invalid_input(
+        file,
+        format!(
+            "row {row}: labels name scene {s:?}, which the dataset does not hold{hint} \
+             (scenes: {}{}); fix the scene name or remove the row",
+            known.join(", "),
+            if scenes.len() > known.len() {
+                ", …"
+            } else {
+                ""
+            }
+        ),
+    ))
+}
+
+/// Positive rows of one shard set: poses (grid frame) against boxes (map frame). A pose is
+/// positive if any box holds it (the union of [`positives_by_box`]).
+pub fn positives_of(
+    poses: &Poses,
+    map_from_aligned: &Matrix4<f64>,
+    boxes: &[&LabelRow],
+    pos_tol: f64,
+    theta_tol: f64,
+) -> Vec<u32> {
+    let mut out: Vec<u32> = positives_by_box(poses, map_from_aligned, boxes, pos_tol, theta_tol)
+        .into_iter()
+        .flatten()
+        .collect();
+    out.sort_unstable();
+    out.dedup();
+    out
+}
+
+/// The rows each box holds (ascending), one list per box in order: the labelled regions that
+/// detection-level scores match detections to. A pose in two boxes is in both lists.
+pub fn positives_by_box(
+    poses: &Poses,
+    map_from_aligned: &Matrix4<f64>,
+    boxes: &[&LabelRow],
+    pos_tol: f64,
+    theta_tol: f64,
+) -> Vec<Vec<u32>> {
+    let mut out = vec![Vec::new(); boxes.len()];
+    if boxes.is_empty() {
+        return out;
+    }
+    for (i, p) in poses.pose.iter().enumerate() {
+        let q =
+            map_from_aligned * Vector4::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]), 1.0);
+        let th = f64::from(p[3]);
+        let h = map_from_aligned * Vector4::new(-th.sin(), th.cos(), 0.0, 0.0);
+        let theta = theta_facing(h[0], h[1]);
+        for (b, rows) in boxes.iter().zip(&mut out) {
+            if (0..3).all(|k| q[k] >= b.min[k] - pos_tol && q[k] <= b.max[k] + pos_tol)
+                && angle_in_range(theta, b.theta[0], b.theta[1], theta_tol)
+            {
+                rows.push(i as u32);
+            }
+        }
+    }
+    out
+}
+
+/// Assign scenes to folds. `pos[s][a]` = positives of affordance a in scene s.
+///
+/// # Errors
+/// When an affordance has positives in fewer scenes than needed.
+pub fn assign_folds(
+    scenes: &[String],
+    pos: &BTreeMap<String, Vec<u64>>,
+    names: &[&str],
+    k: usize,
+    validation_fraction: f64,
+    seed: u64,
+) -> Result<Vec<FoldScenes>, String> {
+    let mut order = scenes.to_vec();
+    Rng::new(seed).shuffle(&mut order);
+    let has = |s: &str, a: usize| pos.get(s).is_some_and(|v| v[a] > 0);
+    // Each affordance needs a positive scene in every test fold (m ≥ k) and, in every fold, two
+    // outside its test part (one for training, one for validation). With the balanced
+    // assignment below the largest test part holds ⌈m/k⌉, so m − ⌈m/k⌉ ≥ 2.
+    let need = (k..).find(|&m| m - m.div_ceil(k) >= 2).unwrap_or(k);
+    for (a, name) in names.iter().enumerate() {
+        let c = order.iter().filter(|s| has(s, a)).count();
+        if c < need {
+            return Err(format!(
+                "affordance {name} has positives in {c} scene(s); {k}-fold cross-validation with a \
+                 validation part needs at least {need}: lower `k`, add labelled scenes, or drop \
+                 the affordance from `affordances`"
+            ));
+        }
+    }
+    let mut folds: Vec<Vec<String>> = vec![Vec::new(); k];
+    let mut assigned: BTreeSet<String> = BTreeSet::new();
+    let mut by_rarity: Vec<usize> = (0..names.len()).collect();
+    by_rarity.sort_by_key(|&a| (order.iter().filter(|s| has(s, a)).count(), a));
+    for &a in &by_rarity {
+        let todo: Vec<&String> = order
+            .iter()
+            .filter(|s| has(s, a) && !assigned.contains(*s))
+            .collect();
+        for s in todo {
+            let target = (0..k)
+                .min_by_key(|&f| {
+                    (
+                        folds[f].iter().filter(|t| has(t, a)).count(),
+                        folds[f].len(),
+                        f,
+                    )
+                })
+                .unwrap_or(0);
+            folds[target].push(s.clone());
+            assigned.insert(s.clone());
+        }
+    }
+    for s in &order {
+        if !assigned.contains(s) {
+            let target = (0..k).min_by_key(|&f| (folds[f].len(), f)).unwrap_or(0);
+            folds[target].push(s.clone());
+        }
+    }
+    let mut out = Vec::with_capacity(k);
+    for (f, test) in folds.iter().enumerate() {
+        let test = test.clone();
+        let rest: Vec<String> = order
+            .iter()
+            .filter(|s| !test.contains(s))
+            .cloned()
+            .collect();
+        for (a, name) in names.iter().enumerate() {
+            if !test.iter().any(|s| has(s, a)) {
+                return Err(format!("fold {f} has no test scene with {name} positives"));
+            }
+        }
+        // Validation: cover every affordance (rarest first), keeping one for training.
+        let mut val: Vec<String> = Vec::new();
+        for &a in &by_rarity {
+            if val.iter().any(|s| has(s, a)) {
+                continue;
+            }
+            let cand: Vec<&String> = rest
+                .iter()
+                .filter(|s| has(s, a) && !val.contains(s))
+                .collect();
+            // The candidate whose removal leaves the most affordances still in training.
+            let pick = cand.into_iter().find(|s| {
+                (0..names.len()).all(|b| {
+                    rest.iter()
+                        .any(|t| t != *s && !val.contains(t) && has(t, b))
+                })
+            });
+            match pick {
+                Some(s) => val.push(s.clone()),
+                None => {
+                    return Err(format!(
+                        "fold {f}: cannot carve a validation part with {} positives and keep \
+                         some in training; add labelled scenes or lower `k`",
+                        names[a]
+                    ));
+                }
+            }
+        }
+        let want = (validation_fraction * rest.len() as f64).round() as usize;
+        for s in &rest {
+            if val.len() >= want.min(rest.len().saturating_sub(1)) {
+                break;
+            }
+            if !val.contains(s) {
+                val.push(s.clone());
+            }
+        }
+        let mut train: Vec<String> = rest.iter().filter(|s| !val.contains(s)).cloned().collect();
+        for (a, name) in names.iter().enumerate() {
+            if !train.iter().any(|s| has(s, a)) {
+                return Err(format!(
+                    "fold {f} has no training scene with {name} positives"
+                ));
+            }
+        }
+        let mut test = test;
+        train.sort();
+        val.sort();
+        test.sort();
+        out.push(FoldScenes {
+            fold: f as u32,
+            train,
+            validation: val,
+            test,
+        });
+    }
+    Ok(out)
+}
+
+impl Stage for Split {
+    const KIND: &'static str = "split";
+    const VERSION: u32 = 2;
+    const MODE: Mode = Mode::DatasetWide;
+    type Params = SplitParams;
+
+    fn from_params(p: SplitParams) -> Result<Self, ParamError> {
+        if p.k < 2 || p.k > 100 {
+            return Err(ParamError::out_of_range("k", p.k, "in 2..=100"));
+        }
+        if !(p.validation_fraction > 0.0 && p.validation_fraction < 1.0) {
+            return Err(ParamError::out_of_range(
+                "validation_fraction",
+                p.validation_fraction,
+                "in (0, 1)",
+            ));
+        }
+        if p.affordances.is_empty() {
+            return Err(ParamError::invalid(
+                "affordances",
+                &p.affordances,
+                "must name at least one",
+            ));
+        }
+        if !(p.position_tol_m.is_finite() && p.position_tol_m >= 0.0) {
+            return Err(ParamError::out_of_range(
+                "position_tol_m",
+                p.position_tol_m,
+                ">= 0",
+            ));
+        }
+        if !(p.theta_tol_rad.is_finite() && p.theta_tol_rad >= 0.0) {
+            return Err(ParamError::out_of_range(
+                "theta_tol_rad",
+                p.theta_tol_rad,
+                ">= 0",
+            ));
+        }
+        Ok(Self { p })
+    }
+    fn inputs(&self) -> &'static [Slot] {
+        const I: &[Slot] = &[
+            Slot::per_scene("features", "feature shards (featurise)").labelled(),
+            Slot::per_scene("grid", "voxel grids (voxelise), for their map frame").labelled(),
+            Slot::single("labels", "label-box Parquet files (dataset.labels)"),
+        ];
+        I
+    }
+    fn outputs(&self) -> &'static [Slot] {
+        const O: &[Slot] = &[Slot::single(
+            "split",
+            "split.json, imbalance.parquet, assignment.parquet, positives.parquet, \
+             regions.parquet",
+        )];
+        O
+    }
+    fn describe(&self) -> String {
+        format!("split: {}-fold by scene, labels joined to poses", self.p.k)
+    }
+
+    fn run(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
+        let p = &self.p;
+        let features = ctx.input("features")?.per_scene()?.clone();
+        let grids = ctx.input("grid")?.per_scene()?.clone();
+        let mut labels = BTreeMap::new();
+        let mut origins = LabelOrigins::new();
+        for (prefix, files) in ctx.input("labels")?.label_files()? {
+            let (l, o) = read_labels_located(&files)?;
+            labels.extend(l.into_iter().map(|(k, v)| (format!("{prefix}{k}"), v)));
+            origins.extend(o.into_iter().map(|(k, v)| (format!("{prefix}{k}"), v)));
+        }
+        check_label_scenes(&origins, &features.keys().cloned().collect::<Vec<_>>())?;
+        let names: Vec<&str> = p.affordances.iter().map(|a| a.name()).collect();
+        ctx.progress().set_length(features.len() as u64, "scenes");
+        // Per scene: for each affordance, (rows, positive rows, pose indices of positives, the
+        // rows of each label box).
+        type Joined = Vec<(u64, Vec<u32>, Poses, Vec<Vec<u32>>)>;
+        let joined: Vec<(String, Joined)> = features
+            .par_iter()
+            .map(|(scene, dir)| -> Result<(String, Joined), StageError> {
+                let gpath = grids.get(scene).ok_or_else(|| {
+                    StageError::Failed(format!("scene {scene:?} has features but no grid"))
+                })?;
+                let grid = Grid::read(&crate::core::formats::grid::grid_file(gpath))?;
+                let map_from_aligned = grid.aligned_from_map().try_inverse().ok_or_else(|| {
+                    StageError::invalid_input(gpath, "the grid's aligned_from_map is singular")
+                })?;
+                let mut per = Vec::new();
+                for a in &p.affordances {
+                    let mut poses = Poses::default();
+                    let mut n = 0u64;
+                    for f in shard_files(dir, a.name())? {
+                        n += read_poses(&f, &mut poses)? as u64;
+                    }
+                    let boxes: Vec<&LabelRow> = labels
+                        .get(scene)
+                        .map(|v| v.iter().filter(|b| b.affordance == *a).collect())
+                        .unwrap_or_default();
+                    let by_box = positives_by_box(
+                        &poses,
+                        &map_from_aligned,
+                        &boxes,
+                        p.position_tol_m,
+                        p.theta_tol_rad,
+                    );
+                    let mut rows: Vec<u32> = by_box.iter().flatten().copied().collect();
+                    rows.sort_unstable();
+                    rows.dedup();
+                    let mut pp = Poses::default();
+                    for &r in &rows {
+                        let r = r as usize;
+                        pp.ix.push(poses.ix[r]);
+                        pp.iy.push(poses.iy[r]);
+                        pp.iz.push(poses.iz[r]);
+                        pp.itheta.push(poses.itheta[r]);
+                    }
+                    per.push((n, rows, pp, by_box));
+                }
+                ctx.progress().inc(1);
+                Ok((scene.clone(), per))
+            })
+            .collect::<Result<_, _>>()?;
+        let scenes: Vec<String> = joined.iter().map(|(s, _)| s.clone()).collect();
+        let pos_counts: BTreeMap<String, Vec<u64>> = joined
+            .iter()
+            .map(|(s, per)| (s.clone(), per.iter().map(|x| x.1.len() as u64).collect()))
+            .collect();
+        let folds = assign_folds(
+            &scenes,
+            &pos_counts,
+            &names,
+            p.k as usize,
+            p.validation_fraction,
+            p.seed,
+        )
+        .map_err(StageError::Failed)?;
+        let mut imbalance = Vec::new();
+        for (a, aff) in p.affordances.iter().enumerate() {
+            let positives: u64 = joined.iter().map(|(_, per)| per[a].1.len() as u64).sum();
+            let total: u64 = joined.iter().map(|(_, per)| per[a].0).sum();
+            let with = joined
+                .iter()
+                .filter(|(_, per)| !per[a].1.is_empty())
+                .count() as u32;
+            imbalance.push(Imbalance {
+                affordance: *aff,
+                scenes: scenes.len() as u32,
+                scenes_with_positives: with,
+                positives,
+                negatives: total - positives,
+                ratio: if positives == 0 {
+                    f64::INFINITY
+                } else {
+                    (total - positives) as f64 / positives as f64
+                },
+            });
+        }
+        let out = ctx.output_dir("split")?;
+        let scene_table = joined
+            .iter()
+            .map(|(s, per)| {
+                (
+                    s.clone(),
+                    p.affordances
+                        .iter()
+                        .zip(per)
+                        .map(|(a, x)| (a.name().to_owned(), [x.0, x.1.len() as u64]))
+                        .collect(),
+                )
+            })
+            .collect();
+        let region_table = joined
+            .iter()
+            .map(|(s, per)| {
+                (
+                    s.clone(),
+                    p.affordances
+                        .iter()
+                        .zip(per)
+                        .map(|(a, x)| {
+                            let reached = x.3.iter().filter(|r| !r.is_empty()).count();
+                            (a.name().to_owned(), [x.3.len() as u64, reached as u64])
+                        })
+                        .collect(),
+                )
+            })
+            .collect();
+        let file = SplitFile {
+            format: 1,
+            params: p.clone(),
+            folds: folds.clone(),
+            imbalance: imbalance.clone(),
+            scenes: scene_table,
+            regions: region_table,
+        };
+        let json =
+            serde_json::to_string_pretty(&file).map_err(|e| StageError::Failed(e.to_string()))?;
+        let jp = out.join("split.json");
+        std::fs::write(&jp, json).map_err(|e| StageError::io("write", &jp, e))?;
+        // imbalance.parquet
+        let schema = Arc::new(Schema::new(vec![
+            Field::new("affordance", DataType::Utf8, false),
+            Field::new("scenes", DataType::UInt32, false),
+            Field::new("scenes_with_positives", DataType::UInt32, false),
+            Field::new("positives", DataType::UInt64, false),
+            Field::new("negatives", DataType::UInt64, false),
+            Field::new("ratio", DataType::Float64, false),
+        ]));
+        let cols: Vec<ArrayRef> = vec![
+            Arc::new(StringArray::from_iter_values(
+                imbalance.iter().map(|i| i.affordance.name()),
+            )),
+            Arc::new(UInt32Array::from_iter_values(
+                imbalance.iter().map(|i| i.scenes),
+            )),
+            Arc::new(UInt32Array::from_iter_values(
+                imbalance.iter().map(|i| i.scenes_with_positives),
+            )),
+            Arc::new(UInt64Array::from_iter_values(
+                imbalance.iter().map(|i| i.positives),
+            )),
+            Arc::new(UInt64Array::from_iter_values(
+                imbalance.iter().map(|i| i.negatives),
+            )),
+            Arc::new(Float64Array::from_iter_values(
+                imbalance.iter().map(|i| i.ratio),
+            )),
+        ];
+        write_parquet(&out.join("imbalance.parquet"), schema, cols)?;
+        // assignment.parquet
+        let mut rows: Vec<(u32, &str, &str)> = Vec::new();
+        for f in &folds {
+            for (role, list) in [
+                ("train", &f.train),
+                ("validation", &f.validation),
+                ("test", &f.test),
+            ] {
+                for s in list {
+                    rows.push((f.fold, s, role));
+                }
+            }
+        }
+        rows.sort();
+        let schema = Arc::new(Schema::new(vec![
+            Field::new("fold", DataType::UInt32, false),
+            Field::new("scene", DataType::Utf8, false),
+            Field::new("role", DataType::Utf8, false),
+        ]));
+        let cols: Vec<ArrayRef> = vec![
+            Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| r.0))),
+            Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.1))),
+            Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.2))),
+        ];
+        write_parquet(&out.join("assignment.parquet"), schema, cols)?;
+        // positives.parquet
+        let (mut a_col, mut s_col, mut r_col) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut ix, mut iy, mut iz, mut it) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for (a, aff) in p.affordances.iter().enumerate() {
+            for (scene, per) in &joined {
+                let (_, r, pp, _) = &per[a];
+                for (k, &row) in r.iter().enumerate() {
+                    a_col.push(aff.name());
+                    s_col.push(scene.as_str());
+                    r_col.push(row);
+                    ix.push(pp.ix[k]);
+                    iy.push(pp.iy[k]);
+                    iz.push(pp.iz[k]);
+                    it.push(pp.itheta[k]);
+                }
+            }
+        }
+        let npos = r_col.len() as u64;
+        let schema = Arc::new(Schema::new(vec![
+            Field::new("affordance", DataType::Utf8, false),
+            Field::new("scene", DataType::Utf8, false),
+            Field::new("row", DataType::UInt32, false),
+            Field::new("ix", DataType::UInt32, false),
+            Field::new("iy", DataType::UInt32, false),
+            Field::new("iz", DataType::Int8, false),
+            Field::new("itheta", DataType::UInt16, false),
+        ]));
+        let cols: Vec<ArrayRef> = vec![
+            Arc::new(StringArray::from(a_col)),
+            Arc::new(StringArray::from(s_col)),
+            Arc::new(UInt32Array::from(r_col)),
+            Arc::new(UInt32Array::from(ix)),
+            Arc::new(UInt32Array::from(iy)),
+            Arc::new(Int8Array::from(iz)),
+            Arc::new(UInt16Array::from(it)),
+        ];
+        write_parquet(&out.join("positives.parquet"), schema, cols)?;
+        // regions.parquet: the rows of each label box that holds any pose.
+        let (mut a_col, mut s_col, mut g_col, mut r_col) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for (a, aff) in p.affordances.iter().enumerate() {
+            for (scene, per) in &joined {
+                for (g, rows) in per[a].3.iter().enumerate() {
+                    for &row in rows {
+                        a_col.push(aff.name());
+                        s_col.push(scene.as_str());
+                        g_col.push(g as u32);
+                        r_col.push(row);
+                    }
+                }
+            }
+        }
+        let schema = Arc::new(Schema::new(vec![
+            Field::new("affordance", DataType::Utf8, false),
+            Field::new("scene", DataType::Utf8, false),
+            Field::new("region", DataType::UInt32, false),
+            Field::new("row", DataType::UInt32, false),
+        ]));
+        let cols: Vec<ArrayRef> = vec![
+            Arc::new(StringArray::from(a_col)),
+            Arc::new(StringArray::from(s_col)),
+            Arc::new(UInt32Array::from(g_col)),
+            Arc::new(UInt32Array::from(r_col)),
+        ];
+        write_parquet(&out.join("regions.parquet"), schema, cols)?;
+        let mut summary = RunSummary::default()
+            .with_rows("split/positives.parquet", npos)
+            .with_metric("folds", p.k);
+        for i in &imbalance {
+            summary = summary.with_metric(
+                &format!("ratio_{}", i.affordance.name()),
+                serde_json::json!(format!("1:{:.0}", i.ratio)),
+            );
+        }
+        Ok(summary)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use arrow::array::RecordBatch;
+    use parquet::arrow::ArrowWriter;
+    use std::path::Path;
+
+    /// A label file with one row; `x_min` and `theta_min` are given as Arrow arrays so a test
+    /// can make them strings or booleans.
+    fn label_file(dir: &Path, scene: &str, x_min: ArrayRef, theta_min: ArrayRef) -> PathBuf {
+        let f = |v: f64| -> ArrayRef { Arc::new(Float64Array::from(vec![v])) };
+        let s = |v: &str| -> ArrayRef { Arc::new(StringArray::from(vec![v])) };
+        let cols: Vec<(&str, ArrayRef)> = vec![
+            ("scene", s(scene)),
+            ("affordance", s("sitting_working")),
+            ("x_min_m", x_min),
+            ("x_max_m", f(2.0)),
+            ("y_min_m", f(1.0)),
+            ("y_max_m", f(2.0)),
+            ("z_min_m", f(0.4)),
+            ("z_max_m", f(0.6)),
+            ("theta_min_rad", theta_min),
+            ("theta_max_rad", f(0.5)),
+        ];
+        let batch = RecordBatch::try_from_iter(cols).unwrap();
+        let path = dir.join(format!("{scene}.parquet"));
+        let mut w =
+            ArrowWriter::try_new(std::fs::File::create(&path).unwrap(), batch.schema(), None)
+                .unwrap();
+        w.write(&batch).unwrap();
+        w.close().unwrap();
+        path
+    }
+
+    #[test]
+    fn bad_label_values_name_their_row_and_value() {
+        let d = tempfile::tempdir().unwrap();
+        let num = |v: f64| -> ArrayRef { Arc::new(Float64Array::from(vec![v])) };
+        let ok = label_file(d.path(), "room_01", num(1.0), num(-0.5));
+        let (rows, origins) = read_labels_located(std::slice::from_ref(&ok)).unwrap();
+        assert_eq!(rows["room_01"].len(), 1);
+        assert_eq!(origins["room_01"], (ok.clone(), 1));
+
+        let abc = label_file(
+            d.path(),
+            "room_02",
+            Arc::new(StringArray::from(vec!["abc"])),
+            num(0.0),
+        );
+        let e = read_labels(std::slice::from_ref(&abc))
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            e,
+            format!(
+                "row 1: column x_min_m holds \"abc\", which is not a number: {}",
+                abc.display()
+            )
+        );
+        let boolean = label_file(
+            d.path(),
+            "room_03",
+            num(1.0),
+            Arc::new(arrow::array::BooleanArray::from(vec![true])),
+        );
+        let e = read_labels(std::slice::from_ref(&boolean))
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            e,
+            format!(
+                "column theta_min_rad holds true/false values, not numbers: {}",
+                boolean.display()
+            )
+        );
+        // A string that is a number is still read (pandas may write any type).
+        let text = label_file(
+            d.path(),
+            "room_04",
+            Arc::new(StringArray::from(vec!["1.25"])),
+            num(0.0),
+        );
+        assert_eq!(read_labels(&[text]).unwrap()["room_04"][0].min[0], 1.25);
+    }
+
+    #[test]
+    fn a_label_for_a_scene_the_dataset_lacks_is_an_error() {
+        let d = tempfile::tempdir().unwrap();
+        let num = |v: f64| -> ArrayRef { Arc::new(Float64Array::from(vec![v])) };
+        let f = label_file(d.path(), "room_1", num(1.0), num(0.0));
+        let (_, origins) = read_labels_located(std::slice::from_ref(&f)).unwrap();
+        let scenes = vec!["room_01".to_owned(), "room_02".to_owned()];
+        let e = check_label_scenes(&origins, &scenes)
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            e,
+            format!(
+                "row 1: labels name scene \"room_1\", which the dataset does not hold; did you \
+                 mean \"room_01\"? (scenes: room_01, room_02); fix the scene name or remove the \
+                 row: {}",
+                f.display()
+            )
+        );
+        let scenes = vec!["room_1".to_owned()];
+        assert!(check_label_scenes(&origins, &scenes).is_ok());
+    }
+
+    fn scenes(n: usize) -> Vec<String> {
+        (0..n).map(|i| format!("s{i:02}")).collect()
+    }
+
+    #[test]
+    fn folds_are_grouped_stratified_and_deterministic() {
+        let s = scenes(12);
+        // Affordance 0 in 6 scenes, 1 in 4, 2 in 9.
+        let pos: BTreeMap<String, Vec<u64>> = s
+            .iter()
+            .enumerate()
+            .map(|(i, n)| {
+                (
+                    n.clone(),
+                    vec![
+                        u64::from(i % 2 == 0),
+                        u64::from(i % 3 == 0),
+                        u64::from(i % 4 != 3),
+                    ],
+                )
+            })
+            .collect();
+        let names = ["a", "b", "c"];
+        let f = assign_folds(&s, &pos, &names, 3, 0.25, 7).unwrap();
+        assert_eq!(f, assign_folds(&s, &pos, &names, 3, 0.25, 7).unwrap());
+        let mut tested = BTreeSet::new();
+        for fold in &f {
+            for t in &fold.test {
+                assert!(tested.insert(t.clone()), "{t} tested twice");
+                assert!(!fold.train.contains(t) && !fold.validation.contains(t));
+            }
+            for v in &fold.validation {
+                assert!(!fold.train.contains(v));
+            }
+            assert_eq!(
+                fold.train.len() + fold.validation.len() + fold.test.len(),
+                12
+            );
+            #[allow(clippy::needless_range_loop)]
+            for a in 0..names.len() {
+                for part in [&fold.train, &fold.validation, &fold.test] {
+                    assert!(
+                        part.iter().any(|x| pos[x][a] > 0),
+                        "fold {} lacks {a}",
+                        fold.fold
+                    );
+                }
+            }
+        }
+        assert_eq!(tested.len(), 12);
+        // Too few positive scenes is a clear error.
+        let e = assign_folds(&s, &pos, &names, 5, 0.25, 7).unwrap_err();
+        assert!(
+            e.contains("affordance b has positives in 4 scene(s); 5-fold"),
+            "{e}"
+        );
+        // k = 2 needs four positive scenes: three leave a fold with one outside its test part.
+        let three: BTreeMap<String, Vec<u64>> = s
+            .iter()
+            .enumerate()
+            .map(|(i, n)| (n.clone(), vec![u64::from(i < 3)]))
+            .collect();
+        let e = assign_folds(&s, &three, &["a"], 2, 0.25, 7).unwrap_err();
+        assert!(e.contains("needs at least 4"), "{e}");
+        assert!(assign_folds(&s, &three, &["a"], 3, 0.25, 7).is_ok());
+    }
+
+    #[test]
+    fn label_join_respects_frames_tolerance_and_headings() {
+        // Grid frame = map frame shifted by +1 m in x and rotated by 90° about z.
+        let mut aligned_from_map = Matrix4::<f64>::identity();
+        aligned_from_map[(0, 0)] = 0.0;
+        aligned_from_map[(0, 1)] = -1.0;
+        aligned_from_map[(1, 0)] = 1.0;
+        aligned_from_map[(1, 1)] = 0.0;
+        aligned_from_map[(0, 3)] = 1.0;
+        let map_from_aligned = aligned_from_map.try_inverse().unwrap();
+        let b = LabelRow {
+            affordance: Affordance::SittingWorking,
+            min: [2.0, 3.0, 0.5],
+            max: [2.4, 3.2, 0.7],
+            theta: [-0.3, 0.3],
+        };
+        let to_aligned = |x: f64, y: f64, z: f64, th_map: f64| {
+            let q = aligned_from_map * Vector4::new(x, y, z, 1.0);
+            [
+                q[0] as f32,
+                q[1] as f32,
+                q[2] as f32,
+                (th_map + std::f64::consts::FRAC_PI_2) as f32,
+            ]
+        };
+        let poses = Poses {
+            pose: vec![
+                to_aligned(2.2, 3.1, 0.6, 0.1),                          // inside
+                to_aligned(2.2, 3.1, 0.6, 2.0),                          // wrong heading
+                to_aligned(2.43, 3.1, 0.6, 0.0), // inside the 5 cm tolerance
+                to_aligned(2.5, 3.1, 0.6, 0.0),  // outside
+                to_aligned(2.2, 3.1, 0.6, -0.2 + std::f64::consts::TAU), // θ modulo 2π
+            ],
+            ..Poses::default()
+        };
+        let rows = positives_of(&poses, &map_from_aligned, &[&b], 0.05, 0.0);
+        assert_eq!(rows, vec![0, 2, 4]);
+        assert_eq!(
+            positives_of(&poses, &map_from_aligned, &[&b], 0.0, 0.0),
+            vec![0, 4]
+        );
+        // Per box: a second box overlapping the first's right edge holds rows 2 and 3; row 2 is
+        // in both boxes' regions and once in the union; an empty box gives an empty region.
+        let c = LabelRow {
+            min: [2.42, 3.0, 0.5],
+            max: [2.6, 3.2, 0.7],
+            ..b.clone()
+        };
+        let none = LabelRow {
+            min: [9.0, 9.0, 0.5],
+            max: [9.1, 9.1, 0.7],
+            ..b.clone()
+        };
+        let by_box = positives_by_box(&poses, &map_from_aligned, &[&b, &c, &none], 0.05, 0.0);
+        assert_eq!(by_box, vec![vec![0, 2, 4], vec![2, 3], vec![]]);
+        assert_eq!(
+            positives_of(&poses, &map_from_aligned, &[&b, &c, &none], 0.05, 0.0),
+            vec![0, 2, 3, 4]
+        );
+    }
+}

@@ -1,0 +1,744 @@
+//! Room layouts: floor, walls, ceiling and furniture as oriented boxes, with the ground-truth
+//! affordance boxes and object list that follow from the furniture's semantics.
+//!
+//! Every furniture item is built in a local frame — origin on the floor at the centre of its
+//! footprint, +y towards the side a person uses it from ("front"), z up — and placed by a yaw
+//! that is a multiple of 90°, so its label boxes stay exact axis-aligned boxes in the map frame.
+//! Placement is rejection sampling: an item's footprint plus the clear floor it needs in front
+//! (its usage zone) may overlap no other item's footprint or usage zone, and must lie inside
+//! the room.
+//!
+//! Ground truth (torso positions of the virtual skeletons, see `data/skeletons/`):
+//! - **sitting-relaxing**: on a sofa or armchair seat, torso 0.15–0.35 m in front of the
+//!   backrest cushion, 0.22–0.40 m above the seat, facing out of the backrest;
+//! - **sitting-working**: on a chair at a desk with knee space or at a dining table, torso over
+//!   the seat (±0.1 m), 0.25–0.45 m above it, facing the desk;
+//! - **standing-working**: standing 0.18–0.42 m in front of a counter or workbench top (0.85–
+//!   0.95 m high) along its length less 0.25 m at each end, torso 1.08–1.32 m above the floor,
+//!   facing it, on floor that is clear of other furniture.
+//!
+//! θ ranges are ±0.3 rad around the facing direction ([`crate::core::geom::theta_facing`]).
+
+use std::f64::consts::FRAC_PI_2;
+
+use crate::core::affordance::Affordance;
+use crate::core::formats::rooms::*;
+use crate::core::geom::theta_facing;
+use crate::core::rng::Rng;
+
+const WOOD: [u8; 3] = [150, 111, 72];
+const DARK: [u8; 3] = [60, 60, 66];
+const FABRIC: [u8; 3] = [70, 98, 140];
+const WHITE: [u8; 3] = [225, 225, 218];
+const GREY: [u8; 3] = [150, 150, 150];
+const STEEL: [u8; 3] = [175, 180, 186];
+const BLACK: [u8; 3] = [25, 25, 28];
+
+/// A furniture item under construction, in its local frame.
+struct Item {
+    class: &'static str,
+    half: [f64; 2],
+    /// Clear floor needed in front (local +y), metres.
+    front_clear: f64,
+    parts: Vec<Part>,
+    labels: Vec<LocalLabel>,
+    objects: Vec<(&'static str, [f64; 3], [f64; 3], f64)>,
+}
+
+/// A label in the item's local frame: ranges in x/y/z, facing as a local direction.
+struct LocalLabel {
+    affordance: Affordance,
+    x: [f64; 2],
+    y: [f64; 2],
+    z: [f64; 2],
+    /// Local facing direction (unit, axis-aligned).
+    facing: [f64; 2],
+}
+
+fn bx(c: [f64; 3], size: [f64; 3], colour: [u8; 3]) -> Part {
+    Part {
+        center: c,
+        half: [size[0] / 2.0, size[1] / 2.0, size[2] / 2.0],
+        yaw: 0.0,
+        colour,
+    }
+}
+
+/// A box from its min corner and size (local).
+fn bmin(min: [f64; 3], size: [f64; 3], colour: [u8; 3]) -> Part {
+    bx(
+        [
+            min[0] + size[0] / 2.0,
+            min[1] + size[1] / 2.0,
+            min[2] + size[2] / 2.0,
+        ],
+        size,
+        colour,
+    )
+}
+
+impl Item {
+    fn new(class: &'static str, w: f64, d: f64, front_clear: f64) -> Self {
+        Self {
+            class,
+            half: [w / 2.0, d / 2.0],
+            front_clear,
+            parts: vec![],
+            labels: vec![],
+            objects: vec![],
+        }
+    }
+    fn legs(&mut self, w: f64, d: f64, h: f64, t: f64, colour: [u8; 3]) {
+        for sx in [-1.0, 1.0] {
+            for sy in [-1.0, 1.0] {
+                self.parts.push(bx(
+                    [sx * (w / 2.0 - t / 2.0), sy * (d / 2.0 - t / 2.0), h / 2.0],
+                    [t, t, h],
+                    colour,
+                ));
+            }
+        }
+    }
+}
+
+fn sofa(rng: &mut Rng, seats: u32) -> Item {
+    let arm = 0.16;
+    let seat_w = rng.range(0.55, 0.65);
+    let w = f64::from(seats) * seat_w + 2.0 * arm;
+    let d = rng.range(0.82, 0.95);
+    let seat_h = rng.range(0.40, 0.45);
+    let back_t = 0.2;
+    let back_h = rng.range(0.78, 0.88);
+    let mut it = Item::new(if seats == 1 { "armchair" } else { "sofa" }, w, d, 0.6);
+    let (y0, y1) = (-d / 2.0, d / 2.0);
+    it.parts.push(bmin(
+        [-w / 2.0 + arm, y0 + back_t, 0.08],
+        [w - 2.0 * arm, d - back_t, seat_h - 0.08],
+        FABRIC,
+    ));
+    it.parts.push(bmin(
+        [-w / 2.0, y0, 0.08],
+        [w, back_t, back_h - 0.08],
+        FABRIC,
+    ));
+    for sx in [-1.0, 1.0] {
+        let x0 = if sx < 0.0 { -w / 2.0 } else { w / 2.0 - arm };
+        it.parts.push(bmin(
+            [x0, y0 + back_t, 0.08],
+            [arm, d - back_t, 0.6 - 0.08],
+            FABRIC,
+        ));
+    }
+    it.legs(w, d, 0.08, 0.05, DARK);
+    let ly = y0 + back_t;
+    it.labels.push(LocalLabel {
+        affordance: Affordance::SittingRelaxing,
+        x: [-w / 2.0 + arm + 0.2, w / 2.0 - arm - 0.2],
+        y: [ly + 0.15, ly + 0.35],
+        z: [seat_h + 0.22, seat_h + 0.40],
+        facing: [0.0, 1.0],
+    });
+    let _ = y1;
+    it
+}
+
+fn office_chair(rng: &mut Rng) -> (Vec<Part>, f64) {
+    // Centred at the seat centre, backrest towards local −y (the user faces +y).
+    let s = rng.range(0.46, 0.52);
+    let h = rng.range(0.44, 0.50);
+    let mut p = vec![
+        bx([0.0, 0.0, 0.03], [0.62, 0.62, 0.06], DARK),
+        bx(
+            [0.0, 0.0, (h - 0.06) / 2.0 + 0.06],
+            [0.06, 0.06, h - 0.06 - 0.06],
+            STEEL,
+        ),
+        bx([0.0, 0.0, h - 0.04], [s, s, 0.08], BLACK),
+        bx([0.0, -s / 2.0 + 0.04, h + 0.3], [s * 0.9, 0.06, 0.5], BLACK),
+    ];
+    p.push(bx(
+        [0.0, -s / 2.0 + 0.04, h + 0.03],
+        [0.05, 0.05, 0.1],
+        STEEL,
+    ));
+    (p, h)
+}
+
+fn dining_chair(rng: &mut Rng) -> (Vec<Part>, f64) {
+    let s = rng.range(0.40, 0.45);
+    let h = rng.range(0.44, 0.47);
+    let t = 0.035;
+    let mut p = Vec::new();
+    for sx in [-1.0, 1.0] {
+        for sy in [-1.0, 1.0] {
+            p.push(bx(
+                [
+                    sx * (s / 2.0 - t / 2.0),
+                    sy * (s / 2.0 - t / 2.0),
+                    (h - 0.03) / 2.0,
+                ],
+                [t, t, h - 0.03],
+                WOOD,
+            ));
+        }
+    }
+    p.push(bx([0.0, 0.0, h - 0.015], [s, s, 0.03], WOOD));
+    p.push(bx([0.0, -s / 2.0 + 0.015, h + 0.25], [s, 0.03, 0.45], WOOD));
+    (p, h)
+}
+
+fn place_local(parts: &[Part], dx: f64, dy: f64, yaw: f64) -> Vec<Part> {
+    let (s, c) = yaw.sin_cos();
+    parts
+        .iter()
+        .map(|p| Part {
+            center: [
+                dx + c * p.center[0] - s * p.center[1],
+                dy + s * p.center[0] + c * p.center[1],
+                p.center[2],
+            ],
+            half: p.half,
+            yaw: p.yaw + yaw,
+            colour: p.colour,
+        })
+        .collect()
+}
+
+fn desk(rng: &mut Rng, with_chair: bool, drawers: bool, monitors: u32) -> Item {
+    let w = rng.range(1.2, 1.6);
+    let d = rng.range(0.7, 0.8);
+    let h = rng.range(0.72, 0.76);
+    // Footprint includes the chair zone in front: the desk top spans local y ∈ [−D/2, D/2 − 0.75].
+    let chair_zone = 0.75;
+    let total_d = d + chair_zone;
+    let mut it = Item::new("desk", w, total_d, 0.35);
+    let y0 = -total_d / 2.0;
+    let top_front = y0 + d;
+    it.parts
+        .push(bmin([-w / 2.0, y0, h - 0.03], [w, d, 0.03], WOOD));
+    // Side panels leave the knee space open; a drawer block replaces one side.
+    let t = 0.03;
+    it.parts
+        .push(bmin([-w / 2.0, y0, 0.0], [t, d, h - 0.03], WOOD));
+    if drawers {
+        it.parts.push(bmin(
+            [w / 2.0 - 0.42, y0, 0.0],
+            [0.42, d - 0.05, h - 0.03],
+            WHITE,
+        ));
+    } else {
+        it.parts
+            .push(bmin([w / 2.0 - t, y0, 0.0], [t, d, h - 0.03], WOOD));
+    }
+    it.parts
+        .push(bmin([-w / 2.0, y0, 0.3], [w, 0.02, h - 0.33], WOOD));
+    let knee_cx = if drawers { -0.21 } else { 0.0 };
+    for k in 0..monitors {
+        let mw = rng.range(0.5, 0.62);
+        let cx = if monitors == 1 {
+            knee_cx
+        } else {
+            knee_cx + (f64::from(k) - 0.5) * (mw + 0.04)
+        };
+        let my = y0 + 0.18;
+        it.parts
+            .push(bx([cx, my, h + 0.01], [0.22, 0.18, 0.02], DARK));
+        it.parts
+            .push(bx([cx, my - 0.03, h + 0.11], [0.05, 0.03, 0.2], DARK));
+        let mh = rng.range(0.32, 0.38);
+        let screen = [cx, my, h + 0.12 + mh / 2.0];
+        it.parts.push(bx(screen, [mw, 0.04, mh], BLACK));
+        it.objects.push(("monitor", screen, [mw, 0.04, mh], 0.0));
+    }
+    let kb = [knee_cx, top_front - 0.2, h + 0.015];
+    it.parts.push(bx(kb, [0.44, 0.14, 0.03], GREY));
+    it.objects.push(("keyboard", kb, [0.44, 0.14, 0.03], 0.0));
+    if with_chair {
+        let (cp, sh) = office_chair(rng);
+        let cy = top_front + rng.range(0.32, 0.45);
+        // The chair's user faces the desk (local −y): rotate the chair by π.
+        it.parts
+            .extend(place_local(&cp, knee_cx, cy, std::f64::consts::PI));
+        it.objects.push((
+            "chair",
+            [knee_cx, cy, sh / 2.0],
+            [0.6, 0.6, sh + 0.55],
+            std::f64::consts::PI,
+        ));
+        it.labels.push(LocalLabel {
+            affordance: Affordance::SittingWorking,
+            x: [knee_cx - 0.1, knee_cx + 0.1],
+            y: [cy - 0.1 + 0.03, cy + 0.1 + 0.03],
+            z: [sh + 0.25, sh + 0.45],
+            facing: [0.0, -1.0],
+        });
+    }
+    it
+}
+
+fn dining_set(rng: &mut Rng) -> Item {
+    let tw = rng.range(1.2, 1.7);
+    let td = rng.range(0.8, 0.95);
+    let th = rng.range(0.73, 0.76);
+    let chair_zone = 0.65;
+    let mut it = Item::new("dining_table", tw, td + 2.0 * chair_zone, 0.0);
+    it.parts
+        .push(bx([0.0, 0.0, th - 0.02], [tw, td, 0.04], WOOD));
+    it.legs(tw - 0.1, td - 0.1, th - 0.04, 0.06, WOOD);
+    let per_side = if tw > 1.45 { 2 } else { 1 };
+    for side in [-1.0f64, 1.0] {
+        for k in 0..per_side {
+            if rng.chance(0.15) {
+                continue; // an empty place
+            }
+            let cx = if per_side == 1 {
+                0.0
+            } else {
+                (f64::from(k) - 0.5) * tw / 2.0
+            };
+            let cy = side * (td / 2.0 + rng.range(0.22, 0.32));
+            let (cp, sh) = dining_chair(rng);
+            // Chair backrest away from the table: the sitter faces the table (−side · y).
+            let yaw = if side > 0.0 {
+                std::f64::consts::PI
+            } else {
+                0.0
+            };
+            it.parts.extend(place_local(&cp, cx, cy, yaw));
+            it.objects
+                .push(("chair", [cx, cy, sh / 2.0], [0.45, 0.45, sh + 0.45], yaw));
+            it.labels.push(LocalLabel {
+                affordance: Affordance::SittingWorking,
+                x: [cx - 0.1, cx + 0.1],
+                y: [cy - 0.1 + side * 0.03, cy + 0.1 + side * 0.03],
+                z: [sh + 0.25, sh + 0.45],
+                facing: [0.0, -side],
+            });
+        }
+    }
+    it
+}
+
+fn counter(rng: &mut Rng, wall_cabinets: bool) -> Item {
+    let l = rng.range(1.2, 2.6);
+    let d = 0.6;
+    let h = rng.range(0.88, 0.92);
+    let mut it = Item::new("counter", l, d, 0.8);
+    it.parts.push(bmin(
+        [-l / 2.0, -d / 2.0 + 0.05, 0.0],
+        [l, d - 0.1, 0.1],
+        DARK,
+    ));
+    it.parts.push(bmin(
+        [-l / 2.0, -d / 2.0, 0.1],
+        [l, d - 0.05, h - 0.14],
+        WHITE,
+    ));
+    it.parts
+        .push(bmin([-l / 2.0, -d / 2.0, h - 0.04], [l, d, 0.04], GREY));
+    if wall_cabinets {
+        it.parts
+            .push(bmin([-l / 2.0, -d / 2.0, 1.45], [l, 0.35, 0.7], WHITE));
+    }
+    standing_label(&mut it, l, d / 2.0);
+    it
+}
+
+fn workbench(rng: &mut Rng) -> Item {
+    let l = rng.range(1.4, 2.0);
+    let d = rng.range(0.7, 0.8);
+    let h = rng.range(0.86, 0.94);
+    let mut it = Item::new("workbench", l, d, 0.8);
+    it.parts.push(bx([0.0, 0.0, h - 0.03], [l, d, 0.06], WOOD));
+    it.legs(l, d, h - 0.06, 0.07, STEEL);
+    it.parts
+        .push(bx([0.0, 0.0, 0.2], [l - 0.1, d - 0.1, 0.03], WOOD));
+    standing_label(&mut it, l, d / 2.0);
+    it
+}
+
+fn standing_label(it: &mut Item, l: f64, front: f64) {
+    it.labels.push(LocalLabel {
+        affordance: Affordance::StandingWorking,
+        x: [-l / 2.0 + 0.25, l / 2.0 - 0.25],
+        y: [front + 0.18, front + 0.42],
+        z: [1.08, 1.32],
+        facing: [0.0, -1.0],
+    });
+}
+
+fn shelf(rng: &mut Rng) -> Item {
+    let w = rng.range(0.8, 1.2);
+    let d = rng.range(0.3, 0.4);
+    let h = rng.range(1.6, 2.0);
+    let mut it = Item::new("shelf", w, d, 0.3);
+    let t = 0.025;
+    for sx in [-1.0, 1.0] {
+        it.parts.push(bx(
+            [sx * (w / 2.0 - t / 2.0), 0.0, h / 2.0],
+            [t, d, h],
+            WOOD,
+        ));
+    }
+    it.parts
+        .push(bx([0.0, -d / 2.0 + 0.005, h / 2.0], [w, 0.01, h], WOOD));
+    let boards = rng.int(4, 5);
+    for k in 0..=boards {
+        let z = f64::from(k) * (h - t) / f64::from(boards) + t / 2.0;
+        it.parts.push(bx([0.0, 0.0, z], [w - 2.0 * t, d, t], WOOD));
+    }
+    it
+}
+
+fn cabinet(rng: &mut Rng) -> Item {
+    let w = rng.range(0.6, 1.2);
+    let d = rng.range(0.4, 0.55);
+    let h = rng.range(0.75, 1.25);
+    let mut it = Item::new("cabinet", w, d, 0.3);
+    it.parts.push(bx([0.0, 0.0, h / 2.0], [w, d, h], WHITE));
+    it
+}
+
+fn partition(rng: &mut Rng) -> Item {
+    let l = rng.range(1.2, 1.8);
+    let h = rng.range(1.2, 1.6);
+    let mut it = Item::new("partition", l, 0.06, 0.0);
+    it.parts.push(bx([0.0, 0.0, h / 2.0], [l, 0.05, h], GREY));
+    it
+}
+
+fn coffee_table(rng: &mut Rng) -> Item {
+    let w = rng.range(0.9, 1.2);
+    let d = rng.range(0.5, 0.6);
+    let h = rng.range(0.4, 0.46);
+    let mut it = Item::new("coffee_table", w, d, 0.0);
+    it.parts.push(bx([0.0, 0.0, h - 0.02], [w, d, 0.04], WOOD));
+    it.legs(w, d, h - 0.04, 0.05, WOOD);
+    it
+}
+
+fn clutter(rng: &mut Rng) -> Item {
+    let s = [
+        rng.range(0.2, 0.6),
+        rng.range(0.2, 0.6),
+        rng.range(0.15, 0.5),
+    ];
+    let mut it = Item::new("box", s[0], s[1], 0.0);
+    it.parts.push(bx([0.0, 0.0, s[2] / 2.0], s, [160, 130, 90]));
+    it
+}
+
+struct Placer {
+    size: [f64; 2],
+    taken: Vec<([f64; 2], [f64; 2], f64)>,
+}
+
+impl Placer {
+    /// The footprint and the usage zone of an item placed at (c, yaw).
+    fn zones(it: &Item, c: [f64; 2], yaw: f64) -> Vec<([f64; 2], [f64; 2], f64)> {
+        let (s, co) = yaw.sin_cos();
+        let mut z = vec![(c, [it.half[0] + 0.03, it.half[1] + 0.03], yaw)];
+        if it.front_clear > 0.0 {
+            let ly = it.half[1] + it.front_clear / 2.0;
+            z.push((
+                [c[0] - s * ly, c[1] + co * ly],
+                [it.half[0], it.front_clear / 2.0],
+                yaw,
+            ));
+        }
+        z
+    }
+    fn fits(&self, it: &Item, c: [f64; 2], yaw: f64) -> bool {
+        let zones = Self::zones(it, c, yaw);
+        for (zc, zh, zy) in &zones {
+            let (s, co) = zy.sin_cos();
+            let ex = zh[0] * co.abs() + zh[1] * s.abs();
+            let ey = zh[0] * s.abs() + zh[1] * co.abs();
+            // The 3 cm clearance may touch the walls.
+            let tol = 0.035;
+            if zc[0] - ex < -tol
+                || zc[0] + ex > self.size[0] + tol
+                || zc[1] - ey < -tol
+                || zc[1] + ey > self.size[1] + tol
+            {
+                return false;
+            }
+            if self.taken.iter().any(|t| obb_overlap(*t, (*zc, *zh, *zy))) {
+                return false;
+            }
+        }
+        true
+    }
+    /// Try to place against a wall (back to the wall) or free-standing.
+    fn place(&mut self, rng: &mut Rng, it: &Item, against_wall: bool) -> Option<([f64; 2], f64)> {
+        for _ in 0..200 {
+            let (c, yaw) = if against_wall {
+                let wall = rng.int(0, 3);
+                // yaw so that local +y points into the room.
+                match wall {
+                    0 => (
+                        [
+                            rng.range(it.half[0], self.size[0] - it.half[0]),
+                            it.half[1] + 0.01,
+                        ],
+                        0.0,
+                    ),
+                    1 => (
+                        [
+                            self.size[0] - it.half[1] - 0.01,
+                            rng.range(it.half[0], self.size[1] - it.half[0]),
+                        ],
+                        FRAC_PI_2,
+                    ),
+                    2 => (
+                        [
+                            rng.range(it.half[0], self.size[0] - it.half[0]),
+                            self.size[1] - it.half[1] - 0.01,
+                        ],
+                        std::f64::consts::PI,
+                    ),
+                    _ => (
+                        [
+                            it.half[1] + 0.01,
+                            rng.range(it.half[0], self.size[1] - it.half[0]),
+                        ],
+                        3.0 * FRAC_PI_2,
+                    ),
+                }
+            } else {
+                let yaw = f64::from(rng.int(0, 3)) * FRAC_PI_2;
+                let m = it.half[0].max(it.half[1]) + 0.3;
+                if self.size[0] < 2.0 * m || self.size[1] < 2.0 * m {
+                    return None;
+                }
+                (
+                    [
+                        rng.range(m, self.size[0] - m),
+                        rng.range(m, self.size[1] - m),
+                    ],
+                    yaw,
+                )
+            };
+            if self.fits(it, c, yaw) {
+                self.taken.extend(Self::zones(it, c, yaw));
+                return Some((c, yaw));
+            }
+        }
+        None
+    }
+}
+
+/// Generate one room.
+pub fn generate(id: &str, kind: RoomKind, size_range: [f64; 2], rng: &mut Rng) -> Room {
+    let size = [
+        rng.range(size_range[0], size_range[1]),
+        rng.range(size_range[0], size_range[1]),
+    ];
+    let height = rng.range(2.5, 2.9);
+    let mut room = Room {
+        id: id.to_owned(),
+        kind,
+        size,
+        height,
+        parts: vec![],
+        footprints: vec![],
+        labels: vec![],
+        objects: vec![],
+    };
+    let t = 0.1;
+    let (w, d) = (size[0], size[1]);
+    room.parts.push(bmin(
+        [-t, -t, -t],
+        [w + 2.0 * t, d + 2.0 * t, t],
+        [120, 110, 100],
+    ));
+    room.parts
+        .push(bmin([-t, -t, height], [w + 2.0 * t, d + 2.0 * t, t], WHITE));
+    room.parts
+        .push(bmin([-t, -t, 0.0], [w + 2.0 * t, t, height], WHITE));
+    room.parts
+        .push(bmin([-t, d, 0.0], [w + 2.0 * t, t, height], WHITE));
+    room.parts.push(bmin([-t, 0.0, 0.0], [t, d, height], WHITE));
+    room.parts.push(bmin([w, 0.0, 0.0], [t, d, height], WHITE));
+
+    let area = w * d;
+    let mut plan: Vec<(Item, bool)> = Vec::new();
+    let n_big = ((area / 9.0).ceil() as u32).clamp(1, 6);
+    match kind {
+        RoomKind::Office => {
+            for _ in 0..n_big.max(2) {
+                let drawers = rng.chance(0.5);
+                let mons = rng.int(1, 2);
+                let chair = rng.chance(0.85);
+                let item = desk(rng, chair, drawers, mons);
+                plan.push((item, rng.chance(0.7)));
+            }
+            if rng.chance(0.6) {
+                plan.push((partition(rng), false));
+            }
+            plan.push((shelf(rng), true));
+            plan.push((cabinet(rng), true));
+        }
+        RoomKind::LivingRoom => {
+            let seats = rng.int(2, 3);
+            plan.push((sofa(rng, seats), true));
+            for _ in 0..rng.int(1, 2) {
+                plan.push((sofa(rng, 1), rng.chance(0.5)));
+            }
+            if n_big > 2 {
+                let seats = rng.int(2, 3);
+                plan.push((sofa(rng, seats), true));
+            }
+            plan.push((coffee_table(rng), false));
+            plan.push((shelf(rng), true));
+            plan.push((cabinet(rng), true));
+        }
+        RoomKind::Kitchen => {
+            let cab = rng.chance(0.6);
+            plan.push((counter(rng, cab), true));
+            if n_big > 1 {
+                let cab = rng.chance(0.5);
+                plan.push((counter(rng, cab), true));
+            }
+            plan.push((workbench(rng), rng.chance(0.5)));
+            plan.push((dining_set(rng), false));
+            plan.push((shelf(rng), true));
+        }
+        RoomKind::Mixed => {
+            let drawers = rng.chance(0.5);
+            plan.push((desk(rng, true, drawers, 1), true));
+            let seats = rng.int(1, 3);
+            plan.push((sofa(rng, seats), true));
+            plan.push((counter(rng, false), true));
+            if rng.chance(0.5) {
+                plan.push((dining_set(rng), false));
+            }
+            plan.push((cabinet(rng), true));
+        }
+    }
+    for _ in 0..rng.int(1, 3 + (area / 12.0) as u32) {
+        plan.push((clutter(rng), rng.chance(0.3)));
+    }
+
+    let mut placer = Placer {
+        size,
+        taken: vec![],
+    };
+    let mut counts: std::collections::BTreeMap<&str, u32> = std::collections::BTreeMap::new();
+    for (it, wall) in plan {
+        let Some((c, yaw)) = placer.place(rng, &it, wall) else {
+            continue;
+        };
+        let n = counts.entry(it.class).or_default();
+        let item_id = format!("{}_{n}", it.class);
+        *n += 1;
+        room.footprints.push((c, it.half, yaw));
+        room.parts.extend(place_local(&it.parts, c[0], c[1], yaw));
+        let (s, co) = yaw.sin_cos();
+        let to_world = |x: f64, y: f64| [c[0] + co * x - s * y, c[1] + s * x + co * y];
+        for l in &it.labels {
+            let a = to_world(l.x[0], l.y[0]);
+            let b = to_world(l.x[1], l.y[1]);
+            let f = [
+                co * l.facing[0] - s * l.facing[1],
+                s * l.facing[0] + co * l.facing[1],
+            ];
+            let th = theta_facing(f[0], f[1]);
+            room.labels.push(LabelBox {
+                affordance: l.affordance,
+                x: [a[0].min(b[0]), a[0].max(b[0])],
+                y: [a[1].min(b[1]), a[1].max(b[1])],
+                z: l.z,
+                theta: [th - THETA_TOL_RAD, th + THETA_TOL_RAD],
+                source: item_id.clone(),
+            });
+        }
+        let top = it
+            .parts
+            .iter()
+            .map(|p| p.center[2] + p.half[2])
+            .fold(0.0, f64::max);
+        room.objects.push(Object {
+            id: item_id.clone(),
+            class: it.class.to_owned(),
+            center: [c[0], c[1], top / 2.0],
+            yaw,
+            size: [2.0 * it.half[0], 2.0 * it.half[1], top],
+            on: String::new(),
+        });
+        for (k, (class, lc, sz, oyaw)) in it.objects.iter().enumerate() {
+            let p = to_world(lc[0], lc[1]);
+            room.objects.push(Object {
+                id: format!("{item_id}/{class}_{k}"),
+                class: (*class).to_owned(),
+                center: [p[0], p[1], lc[2]],
+                yaw: (yaw + oyaw).rem_euclid(std::f64::consts::TAU),
+                size: *sz,
+                on: if *class == "chair" {
+                    String::new()
+                } else {
+                    item_id.clone()
+                },
+            });
+        }
+    }
+    room
+}
+
+impl Room {
+    /// Distance from `p` to the nearest solid (floor, walls, ceiling, furniture).
+    pub fn distance_to_solids(&self, p: [f64; 3]) -> f64 {
+        self.parts
+            .iter()
+            .map(|b| b.distance(p))
+            .fold(f64::INFINITY, f64::min)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rooms_are_deterministic_and_non_overlapping() {
+        for (i, kind) in RoomKind::ALL.iter().enumerate() {
+            let a = generate("r", *kind, [4.0, 8.0], &mut Rng::stream(5, i as u64));
+            let b = generate("r", *kind, [4.0, 8.0], &mut Rng::stream(5, i as u64));
+            assert_eq!(a, b);
+            for (j, f) in a.footprints.iter().enumerate() {
+                for g in &a.footprints[j + 1..] {
+                    assert!(!obb_overlap(*f, *g), "{kind:?}: overlapping furniture");
+                }
+            }
+            assert!(!a.labels.is_empty(), "{kind:?} has no affordances");
+            for l in &a.labels {
+                assert!(l.x[0] <= l.x[1] && l.y[0] <= l.y[1] && l.z[0] < l.z[1]);
+                assert!(
+                    l.x[0] >= 0.0 && l.x[1] <= a.size[0] && l.y[0] >= 0.0 && l.y[1] <= a.size[1],
+                    "{l:?}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn offices_have_monitors_on_desks() {
+        let r = generate("r", RoomKind::Office, [6.0, 8.0], &mut Rng::new(3));
+        let mons: Vec<&Object> = r.objects.iter().filter(|o| o.class == "monitor").collect();
+        assert!(!mons.is_empty());
+        for m in mons {
+            assert!(m.on.starts_with("desk_"));
+            assert!(m.center[2] > 0.8 && m.center[2] < 1.3, "{m:?}");
+        }
+    }
+
+    #[test]
+    fn sofa_label_faces_out_of_the_backrest() {
+        let mut rng = Rng::new(9);
+        let it = sofa(&mut rng, 3);
+        let l = &it.labels[0];
+        assert_eq!(l.facing, [0.0, 1.0]);
+        let seat_top = it.parts[0].center[2] + it.parts[0].half[2];
+        assert!(l.z[0] > seat_top && l.z[1] < seat_top + 0.5);
+    }
+}

@@ -1,0 +1,866 @@
+//! The `train` stage kind (see the module docs of [`super`]).
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::sync::Arc;
+use std::time::Instant;
+
+use arrow::array::{ArrayRef, FixedSizeListArray, Float64Array, UInt32Array};
+use arrow::datatypes::{DataType, Field, Schema};
+
+use pipeline::{Input, Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
+
+use crate::core::affordance::Affordance;
+use crate::core::formats::split::{SplitFile, read_positives};
+use crate::core::table::write_parquet;
+use crate::learn::data::{SpillTo, Standardiser, load_examples, memory_wanted, spill_for};
+use crate::learn::methods::{
+    Fold, Method, MethodParams, SSVM_PATH_ROW_BYTES, Selection, ThresholdRule, fit, fit_rotated,
+    rotation_groups, rotation_train, train_ssvm_lockstep,
+};
+use crate::learn::model::{MODEL_FORMAT, Model};
+
+/// The stage.
+#[derive(Debug, Clone)]
+pub struct Train {
+    p: MethodParams,
+}
+
+impl Train {
+    /// Bytes the method holds per example row besides [`crate::learn::data::ROW_BYTES`], with `folds`
+    /// folds trained: the S-SVM's paths train side by side and their state is set aside for
+    /// each path a row is in — under rotated selection a row is in the R − 1 rotations of the
+    /// k − 1 folds that do not test its scene, under holdout in at most k − 1 folds.
+    fn extra_row_bytes(&self, folds: usize) -> u64 {
+        let p = &self.p;
+        let other_folds = folds.saturating_sub(1).max(1);
+        let paths_per_row = match p.selection {
+            Selection::Holdout => other_folds,
+            Selection::Rotated => other_folds * (p.rotations as usize).saturating_sub(1).max(1),
+        } as u64;
+        if p.method == Method::SsvmF1 {
+            SSVM_PATH_ROW_BYTES * paths_per_row
+        } else {
+            0
+        }
+    }
+}
+
+impl Stage for Train {
+    const KIND: &'static str = "train";
+    const VERSION: u32 = 12;
+    const MODE: Mode = Mode::DatasetWide;
+    type Params = MethodParams;
+
+    fn from_params(p: MethodParams) -> Result<Self, ParamError> {
+        p.validate()?;
+        let p = p.resolved();
+        p.validate()?;
+        Ok(Self { p })
+    }
+    /// The params with the method's defaults resolved ([`MethodParams::resolved`]).
+    fn checked_params(&self) -> Option<MethodParams> {
+        Some(self.p.clone())
+    }
+    fn inputs(&self) -> &'static [Slot] {
+        const I: &[Slot] = &[
+            Slot::per_scene("features", "feature shards (featurise)").labelled(),
+            Slot::single("split", "the split (split)"),
+        ];
+        I
+    }
+    fn outputs(&self) -> &'static [Slot] {
+        const O: &[Slot] = &[Slot::single(
+            "models",
+            "<affordance>/fold-<k>.json and final.json models, S-SVM iterates, summary.json",
+        )];
+        O
+    }
+    fn describe(&self) -> String {
+        match self.p.part {
+            Some(a) => format!("train {} ({})", self.p.method.name(), a.name()),
+            None => format!("train {}", self.p.method.name()),
+        }
+    }
+
+    /// One part per affordance it trains (its `affordances`, or all three: a part whose
+    /// affordance the split lacks trains nothing). An affordance's folds and rotations stay
+    /// together, so the S-SVM still trains them in lockstep.
+    fn parts(&self) -> Vec<(String, MethodParams)> {
+        if self.p.part.is_some() {
+            return Vec::new();
+        }
+        let set = self
+            .p
+            .affordances
+            .clone()
+            .unwrap_or_else(|| Affordance::ALL.to_vec());
+        if set.len() < 2 {
+            return Vec::new();
+        }
+        set.into_iter()
+            .map(|a| {
+                let mut p = self.p.clone();
+                p.part = Some(a);
+                (a.name().to_owned(), p)
+            })
+            .collect()
+    }
+
+    /// The parts' affordance directories side by side, their summaries' and timings' rows
+    /// concatenated in part order.
+    fn gather(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
+        let parts = ctx.input("parts")?.many()?;
+        let out = ctx.output_dir("models")?;
+        let mut rows = Vec::new();
+        let mut timings = serde_json::Map::new();
+        let mut held = serde_json::Map::new();
+        let mut summary = RunSummary::default();
+        for (_, dir) in &parts {
+            let read = |f: &str| -> Result<serde_json::Value, StageError> {
+                let p = dir.join(f);
+                let text =
+                    std::fs::read_to_string(&p).map_err(|e| StageError::io("read", &p, e))?;
+                serde_json::from_str(&text)
+                    .map_err(|e| StageError::invalid_input(&p, format!("not JSON: {e}")))
+            };
+            let s = read("summary.json")?;
+            for r in s["models"].as_array().into_iter().flatten() {
+                if let (Some(a), Some(f1)) =
+                    (r["affordance"].as_str(), r["validation"]["f1"].as_f64())
+                {
+                    let fold = r["fold"].as_u64().and_then(|k| u32::try_from(k).ok());
+                    summary =
+                        summary.with_metric(&validation_metric(a, fold), (f1 * 1e4).round() / 1e4);
+                }
+                rows.push(r.clone());
+            }
+            let t = read("timings.json")?;
+            for (map, key) in [(&mut timings, "models"), (&mut held, "examples")] {
+                if let Some(o) = t[key].as_object() {
+                    map.extend(o.iter().map(|(k, v)| (k.clone(), v.clone())));
+                }
+            }
+            for e in std::fs::read_dir(dir).map_err(|e| StageError::io("list", dir, e))? {
+                let e = e.map_err(|e| StageError::io("list", dir, e))?;
+                if e.path().is_dir() {
+                    pipeline::export_dir::copy_tree(&e.path(), &out.join(e.file_name()))
+                        .map_err(|err| StageError::io("copy", e.path(), err))?;
+                }
+            }
+        }
+        write_summaries(&out, self.p.method, rows, timings, held)?;
+        Ok(summary)
+    }
+
+    fn memory_want(&self, inputs: &BTreeMap<&'static str, Input>) -> u64 {
+        // What `run` claims, for the largest of its affordances (one is held at a time), the
+        // dense copies it makes included.
+        let Some((features, split)) = crate::learn::data::features_and_split(inputs) else {
+            return 0;
+        };
+        let affordances: Vec<&str> = self
+            .p
+            .affordances
+            .as_ref()
+            .unwrap_or(&split.params.affordances)
+            .iter()
+            .filter(|a| self.p.part.is_none_or(|part| part == **a))
+            .map(|a| a.name())
+            .collect();
+        let folds = self.p.folds.as_ref().map_or(split.folds.len(), Vec::len);
+        // Dense copies made from the examples, per row: the hat expansion's f32 matrix, the
+        // booster's f64 copy of a fold's training rows (counted for every row).
+        let expand = self.p.expand.as_ref();
+        let booster = self.p.method == Method::GradientBoosting;
+        let dense_copies = |names: &[String]| {
+            let d = expand.map_or(names.len(), |e| e.plan(names).0.width()) as u64;
+            u64::from(expand.is_some()) * 4 * d + u64::from(booster) * 8 * d
+        };
+        memory_wanted(
+            features,
+            affordances.iter().copied(),
+            self.extra_row_bytes(folds),
+            (expand.is_some() || booster).then_some((self.p.features, &dense_copies as _)),
+        )
+    }
+
+    fn run(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
+        let p = &self.p;
+        let features = ctx.input("features")?.per_scene()?.clone();
+        let split_dir = ctx.input("split")?.path()?.to_path_buf();
+        let split = SplitFile::read(&split_dir)?;
+        let positives = read_positives(&split_dir)?;
+        let mut affordances = p
+            .affordances
+            .clone()
+            .unwrap_or_else(|| split.params.affordances.clone());
+        for a in &affordances {
+            if !split.params.affordances.contains(a) {
+                return Err(StageError::Failed(format!(
+                    "affordance {} is not in the split (it has {}); add it to the split's \
+                     `affordances`",
+                    a.name(),
+                    split
+                        .params
+                        .affordances
+                        .iter()
+                        .map(|a| a.name())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                )));
+            }
+        }
+        if let Some(part) = p.part {
+            affordances.retain(|a| *a == part);
+        }
+        let folds: Vec<u32> = p
+            .folds
+            .clone()
+            .unwrap_or_else(|| split.folds.iter().map(|f| f.fold).collect());
+        for f in &folds {
+            if !split.folds.iter().any(|s| s.fold == *f) {
+                return Err(StageError::Failed(format!(
+                    "fold {f} is not in the split (it has {} folds)",
+                    split.folds.len()
+                )));
+            }
+        }
+        ctx.progress()
+            .set_length((affordances.len() * folds.len()) as u64, "models");
+        let out = ctx.output_dir("models")?;
+        let mut summary_rows = Vec::new();
+        let mut timings = serde_json::Map::new();
+        let mut held_by_affordance = serde_json::Map::new();
+        let mut summary = RunSummary::default();
+        for a in &affordances {
+            let t = Instant::now();
+            let empty = BTreeMap::new();
+            let extra = self.extra_row_bytes(folds.len());
+            let mut spill = spill_for(ctx, &features, a.name(), extra)?;
+            let mut ex = load_examples(
+                &features,
+                a.name(),
+                p.features,
+                positives.get(a.name()).unwrap_or(&empty),
+                spill.to.as_ref(),
+            )?;
+            let raw_names = ex.names.clone();
+            // The expansion is learning-side: models keep the shards' names and expand on
+            // scoring.
+            let plan = match p.expand.as_ref() {
+                None => None,
+                Some(e) => {
+                    let (plan, names) = e.plan(&ex.names);
+                    // The expanded matrix (dense f32) is claimed on top; what the raw matrix
+                    // holds in memory is not left for it.
+                    let more = (ex.m.n as u64).saturating_mul(4 * plan.width() as u64);
+                    let got = spill.claim.grow(more);
+                    let left = spill.to.clone().map(|s| SpillTo {
+                        limit: s
+                            .limit
+                            .saturating_add(usize::try_from(got).unwrap_or(usize::MAX))
+                            .saturating_sub(ex.m.bytes()),
+                        ..s
+                    });
+                    ex.m = plan.expand(&ex.m, left)?;
+                    ex.names = names;
+                    Some(plan)
+                }
+            };
+            let load_s = t.elapsed().as_secs_f64();
+            let held = serde_json::json!({
+                "memory_bytes": ex.m.bytes(), "disk_bytes": ex.m.disk_bytes(),
+                "budget_bytes": (ctx.memory_budget() != u64::MAX).then_some(ctx.memory_budget()),
+                "claimed_bytes": (spill.claim.bytes() != u64::MAX).then_some(spill.claim.bytes()),
+            });
+            held_by_affordance.insert(a.name().to_owned(), held);
+            if p.method == Method::GradientBoosting {
+                booster_fits(ctx.memory_budget(), &ex, &split.folds, &folds, a.name())?;
+            }
+            let dir = out.join(a.name());
+            std::fs::create_dir_all(&dir)
+                .map_err(|e| StageError::io("create directory", &dir, e))?;
+            // Standardisation fitted on the rows a model is trained on. Hat columns are
+            // already in [0, 1] and mostly 0: standardising them would blow up the rare ones
+            // (a knot few training poses reach) into features of huge scale that a few
+            // positives can be fitted with. They keep their scale.
+            let standardise = |rows: &[u32]| {
+                if !p.formulation().standardise {
+                    return Standardiser::identity(ex.m.d);
+                }
+                let mut st = Standardiser::fit(&ex.m, rows);
+                if let Some(plan) = &plan {
+                    for j in plan.raw_d..plan.width() {
+                        st.mean[j] = 0.0;
+                        st.inv_std[j] = 1.0;
+                    }
+                }
+                st
+            };
+            let fold_of = |k: u32| {
+                split
+                    .folds
+                    .iter()
+                    .find(|f| f.fold == k)
+                    .ok_or_else(|| StageError::Failed(format!("fold {k} vanished")))
+            };
+            // Rotated selection: the fold's scenes (train and validation, sorted), their
+            // rotation groups and those groups' rows.
+            let rotated =
+                |fs: &crate::core::formats::split::FoldScenes| -> Result<Rotated, String> {
+                    let mut all: Vec<String> =
+                        fs.train.iter().chain(&fs.validation).cloned().collect();
+                    all.sort();
+                    let counted: Vec<(String, u64)> = all
+                        .iter()
+                        .map(|s| {
+                            let r = ex.rows_of(std::slice::from_ref(s));
+                            (s.clone(), ex.counts(&r).0 as u64)
+                        })
+                        .collect();
+                    let groups = rotation_groups(&counted, p.rotations as usize)?;
+                    let group_rows = groups.iter().map(|g| ex.rows_of(g)).collect();
+                    Ok(Rotated {
+                        all,
+                        groups,
+                        group_rows,
+                    })
+                };
+            // The S-SVM trains every fold's (and rotation's) C path in lockstep first (and the
+            // final model's rotations, once the folds have chosen its C, in a second lockstep).
+            // Trainings the fit refuses are left to it to report; the iterates' w are kept
+            // where the fit traces them (holdout, a fold's first rotation).
+            let lockstep_trainings =
+                |fs: &crate::core::formats::split::FoldScenes,
+                 selection: Selection,
+                 trainings: &mut Vec<(Vec<u32>, Standardiser, bool)>| {
+                    let wanted = |train: Vec<u32>, val: &[u32], keep: bool| {
+                        let ((tp, tn), (vp, _)) = (ex.counts(&train), ex.counts(val));
+                        (tp > 0 && tn > 0 && vp > 0).then(|| {
+                            let st = standardise(&train);
+                            (train, st, keep)
+                        })
+                    };
+                    match selection {
+                        Selection::Holdout => trainings.extend(wanted(
+                            ex.rows_of(&fs.train),
+                            &ex.rows_of(&fs.validation),
+                            true,
+                        )),
+                        Selection::Rotated => {
+                            if let Ok(r) = rotated(fs) {
+                                let train_rows = ex.rows_of(&r.all);
+                                for (g, val) in r.group_rows.iter().enumerate() {
+                                    let train = rotation_train(&train_rows, val);
+                                    trainings.extend(wanted(train, val, g == 0));
+                                }
+                            }
+                        }
+                    }
+                };
+            let mut paths = if p.method == Method::SsvmF1 {
+                ctx.progress()
+                    .set_message(format!("{} folds in lockstep", a.name()));
+                let mut trainings = Vec::new();
+                for &k in &folds {
+                    lockstep_trainings(fold_of(k)?, p.selection, &mut trainings);
+                }
+                Some(train_ssvm_lockstep(p, &ex, trainings))
+            } else {
+                None
+            };
+            // The final model: every labelled scene of the split, selected by rotation.
+            let final_scenes = crate::core::formats::split::FoldScenes {
+                fold: 0,
+                train: split_scenes(&split),
+                validation: Vec::new(),
+                test: Vec::new(),
+            };
+            let mut fold_candidates: Vec<Vec<crate::learn::methods::Candidate>> = Vec::new();
+            let steps = folds
+                .iter()
+                .map(|&k| Some(k))
+                .chain(p.final_model.then_some(None));
+            for step in steps {
+                let (fs, pp, what) = match step {
+                    Some(k) => (fold_of(k)?, p.clone(), format!("fold {k}")),
+                    None => {
+                        let pf = final_params(p, &fold_candidates).map_err(|e| {
+                            StageError::Failed(format!(
+                                "{} {} final model: {e}",
+                                p.method.name(),
+                                a.name()
+                            ))
+                        })?;
+                        // The folds have taken their paths.
+                        paths = None;
+                        if pf.method == Method::SsvmF1 {
+                            ctx.progress()
+                                .set_message(format!("{} final model in lockstep", a.name()));
+                            let mut trainings = Vec::new();
+                            lockstep_trainings(&final_scenes, Selection::Rotated, &mut trainings);
+                            paths = Some(train_ssvm_lockstep(&pf, &ex, trainings));
+                        }
+                        (&final_scenes, pf, "final model".to_owned())
+                    }
+                };
+                let p = &pp;
+                let k = fs.fold;
+                let is_final = step.is_none();
+                ctx.progress().set_message(format!("{} {what}", a.name()));
+                let seed = if is_final {
+                    p.seed.wrapping_add(FINAL_SEED)
+                } else {
+                    p.seed.wrapping_add(u64::from(k))
+                };
+                let t = Instant::now();
+                let failed = |e: String| {
+                    StageError::Failed(format!("{} {} {what}: {e}", p.method.name(), a.name()))
+                };
+                let (tr, train_scenes, validation_scenes, groups) = match p.selection {
+                    Selection::Holdout => {
+                        let train_rows = ex.rows_of(&fs.train);
+                        let val_rows = ex.rows_of(&fs.validation);
+                        let st = standardise(&train_rows);
+                        let fold = Fold {
+                            ex: &ex,
+                            train: &train_rows,
+                            validation: &val_rows,
+                            st: &st,
+                            expand: plan.as_ref(),
+                            seed,
+                            paths: paths.as_ref(),
+                        };
+                        let tr = fit(p, &fold).map_err(failed)?;
+                        (tr, fs.train.clone(), fs.validation.clone(), vec![])
+                    }
+                    Selection::Rotated => {
+                        let Rotated {
+                            all,
+                            groups,
+                            group_rows,
+                        } = rotated(fs).map_err(failed)?;
+                        let train_rows = ex.rows_of(&all);
+                        let st = standardise(&train_rows);
+                        let fold = Fold {
+                            ex: &ex,
+                            train: &train_rows,
+                            validation: &[],
+                            st: &st,
+                            expand: plan.as_ref(),
+                            seed,
+                            paths: paths.as_ref(),
+                        };
+                        let tr =
+                            fit_rotated(p, &fold, &group_rows, &standardise).map_err(failed)?;
+                        (tr, all.clone(), all, groups)
+                    }
+                };
+                let secs = t.elapsed().as_secs_f64();
+                let calibration = Some(crate::learn::metrics::platt(
+                    &tr.validation_scores.0,
+                    &tr.validation_scores.1,
+                ));
+                let train_rows = ex.rows_of(&train_scenes);
+                let val_rows = ex.rows_of(&validation_scenes);
+                let (tp, tn) = ex.counts(&train_rows);
+                let (vp, vn) = ex.counts(&val_rows);
+                let model = Model {
+                    format: MODEL_FORMAT,
+                    method: p.method,
+                    affordance: *a,
+                    fold: k,
+                    final_model: is_final,
+                    // A part's model is the uncut stage's (the final model's: the stage's,
+                    // its grids narrowed to the choice).
+                    params: MethodParams {
+                        part: None,
+                        ..p.clone()
+                    },
+                    feature_names: raw_names.clone(),
+                    standardiser: tr.standardiser,
+                    scorer: tr.primary.scorer,
+                    threshold: tr.primary.threshold,
+                    threshold_rule: tr.primary.rule,
+                    calibration,
+                    hyper: tr.primary.hyper.clone(),
+                    operating_points: tr.points,
+                    candidates: tr.candidates,
+                    validation: tr.primary.validation,
+                    converged: tr.converged,
+                    train_examples: [tp as u64, tn as u64],
+                    validation_examples: [vp as u64, vn as u64],
+                    train_scenes,
+                    validation_scenes,
+                    test_scenes: fs.test.clone(),
+                    selection: p.selection,
+                    rotation_groups: groups,
+                    refits: tr.refits,
+                    trace: tr.trace,
+                    train_time_s: secs,
+                };
+                let stem = model.file_stem();
+                let mp = dir.join(format!("{stem}.json"));
+                let json = serde_json::to_string_pretty(&model)
+                    .map_err(|e| StageError::Failed(e.to_string()))?;
+                std::fs::write(&mp, json).map_err(|e| StageError::io("write", &mp, e))?;
+                if !tr.iterates.is_empty() {
+                    write_iterates(&dir.join(format!("{stem}.iterates.parquet")), &tr.iterates)?;
+                }
+                if !model.converged {
+                    ctx.warn(format!(
+                        "{} {} {what}: a solver stopped at its iteration cap",
+                        p.method.name(),
+                        a.name()
+                    ));
+                }
+                summary_rows.push(serde_json::json!({
+                    "affordance": a.name(),
+                    "fold": (!is_final).then_some(k),
+                    "final": is_final,
+                    "hyper": model.hyper,
+                    "threshold": model.threshold, "validation": model.validation,
+                    "train_examples": model.train_examples, "converged": model.converged,
+                }));
+                timings.insert(model.timings_key(), model.timings(load_s));
+                summary = summary.with_metric(
+                    &validation_metric(a.name(), (!is_final).then_some(k)),
+                    (model.validation.f1 * 1e4).round() / 1e4,
+                );
+                if !is_final {
+                    fold_candidates.push(model.candidates);
+                    ctx.progress().inc(1);
+                }
+            }
+        }
+        write_summaries(&out, p.method, summary_rows, timings, held_by_affordance)?;
+        Ok(summary)
+    }
+}
+
+/// `summary.json` and `timings.json` of a models directory.
+fn write_summaries(
+    out: &Path,
+    method: Method,
+    rows: Vec<serde_json::Value>,
+    timings: serde_json::Map<String, serde_json::Value>,
+    held: serde_json::Map<String, serde_json::Value>,
+) -> Result<(), StageError> {
+    for (file, v) in [
+        (
+            "summary.json",
+            serde_json::json!({ "method": method.name(), "models": rows }),
+        ),
+        (
+            "timings.json",
+            serde_json::json!({ "method": method.name(), "models": timings, "examples": held }),
+        ),
+    ] {
+        let p = out.join(file);
+        let text =
+            serde_json::to_string_pretty(&v).map_err(|e| StageError::Failed(e.to_string()))?;
+        std::fs::write(&p, text).map_err(|e| StageError::io("write", &p, e))?;
+    }
+    Ok(())
+}
+
+/// Added to the seed for the final model's solvers (the folds add their index).
+const FINAL_SEED: u64 = 1 << 20;
+
+/// Every scene of the split's folds (each is one fold's test scene), sorted.
+fn split_scenes(split: &SplitFile) -> Vec<String> {
+    let mut all: Vec<String> = split
+        .folds
+        .iter()
+        .flat_map(|f| f.train.iter().chain(&f.validation).chain(&f.test))
+        .cloned()
+        .collect();
+    all.sort();
+    all.dedup();
+    all
+}
+
+/// The run summary's metric for a model's validation F1.
+fn validation_metric(affordance: &str, fold: Option<u32>) -> String {
+    match fold {
+        Some(k) => format!("validation_f1_{affordance}_fold{k}"),
+        None => format!("validation_f1_{affordance}_final"),
+    }
+}
+
+/// The final model's params: the stage's, selected by rotation over every labelled scene,
+/// with the candidate grid narrowed to the one candidate the folds chose — the one whose
+/// validation F1 under the primary threshold rule, averaged over the folds, is best (what each
+/// fold's selection maximises, pooled over the folds; ties go to the first in grid order).
+/// Its threshold and calibration are then set on its own rotations' validation scores, as a
+/// fold's are.
+///
+/// # Errors
+/// When no fold was trained or the folds' grids differ.
+fn final_params(
+    p: &MethodParams,
+    folds: &[Vec<crate::learn::methods::Candidate>],
+) -> Result<MethodParams, String> {
+    let first = folds
+        .first()
+        .ok_or("no fold was trained to choose its hyper-parameters")?;
+    let key = |c: &crate::learn::methods::Candidate| crate::learn::methods::grid_key(&c.hyper);
+    let rule = p.threshold.unwrap_or(p.method.default_threshold());
+    let f1 = |c: &crate::learn::methods::Candidate| match rule {
+        ThresholdRule::Zero => c.validation_zero.f1,
+        ThresholdRule::ValidationF1 => c.validation_tuned.f1,
+    };
+    let mut best: Option<(f64, usize)> = None;
+    for (i, c) in first.iter().enumerate() {
+        let mut sum = 0.0;
+        for cands in folds {
+            let other = cands
+                .get(i)
+                .filter(|o| key(o) == key(c))
+                .ok_or("the folds' candidate grids differ")?;
+            sum += f1(other);
+        }
+        let mean = sum / folds.len() as f64;
+        if best.is_none_or(|(b, _)| mean > b) {
+            best = Some((mean, i));
+        }
+    }
+    let (_, i) = best.ok_or("the folds tried no candidate")?;
+    let chosen = key(&first[i]);
+    let mut pf = p.clone();
+    pf.selection = Selection::Rotated;
+    for (name, grid) in [
+        ("c", &mut pf.c_grid),
+        ("ratio", &mut pf.ratio_grid),
+        ("z", &mut pf.z_grid),
+    ] {
+        if let Some(v) = chosen.get(name) {
+            *grid = Some(vec![*v]);
+        }
+    }
+    Ok(pf)
+}
+
+/// A fold's pieces under rotated selection.
+struct Rotated {
+    /// Its training and validation scenes, sorted.
+    all: Vec<String>,
+    /// The rotation groups of those scenes.
+    groups: Vec<Vec<String>>,
+    /// Each group's rows.
+    group_rows: Vec<Vec<u32>>,
+}
+
+/// The gradient-boosting crate takes its training rows as one dense column-major f64 matrix:
+/// refuse, before any training, a fold whose copy would not fit the job's memory budget.
+fn booster_fits(
+    budget: u64,
+    ex: &crate::learn::data::Examples,
+    split: &[crate::core::formats::split::FoldScenes],
+    folds: &[u32],
+    affordance: &str,
+) -> Result<(), StageError> {
+    for fs in split.iter().filter(|f| folds.contains(&f.fold)) {
+        let scenes: Vec<String> = fs.train.iter().chain(&fs.validation).cloned().collect();
+        let n = ex.rows_of(&scenes).len() as u64;
+        let need = n.saturating_mul(ex.m.d as u64).saturating_mul(8);
+        if need > budget {
+            return Err(StageError::Failed(format!(
+                "gradient_boosting {affordance} fold {}: the booster needs a dense copy of its {n} \
+                 training rows × {} features ({}), more than this job's memory budget ({}); \
+                 train it on fewer features (`features = {{ normals = false }}`) or give the run \
+                 more memory (`[resources] memory_mb`, `--memory-mb`)",
+                fs.fold,
+                ex.m.d,
+                pipeline::stage::human_bytes(need),
+                pipeline::stage::human_bytes(budget)
+            )));
+        }
+    }
+    Ok(())
+}
+
+fn write_iterates(path: &Path, its: &[Vec<f64>]) -> Result<(), StageError> {
+    let dim = its.first().map_or(0, Vec::len);
+    let values: Vec<f64> = its.iter().flatten().copied().collect();
+    let item = Arc::new(Field::new("item", DataType::Float64, false));
+    let list = FixedSizeListArray::try_new(
+        item.clone(),
+        dim as i32,
+        Arc::new(Float64Array::from(values)),
+        None,
+    )
+    .map_err(|e| StageError::Failed(e.to_string()))?;
+    let schema = Arc::new(Schema::new(vec![
+        Field::new("iteration", DataType::UInt32, false),
+        Field::new(
+            "w_standardised",
+            DataType::FixedSizeList(item, dim as i32),
+            false,
+        ),
+    ]));
+    let cols: Vec<ArrayRef> = vec![
+        Arc::new(UInt32Array::from_iter_values(0..its.len() as u32)),
+        Arc::new(list),
+    ];
+    write_parquet(path, schema, cols)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::formats::split::FoldScenes;
+    use crate::learn::data::{Examples, Matrix};
+    use crate::learn::methods::Candidate;
+
+    fn cand(hyper: &[(&str, f64)], zero_f1: f64, tuned_f1: f64) -> Candidate {
+        let prf = |f1| crate::learn::metrics::Prf {
+            f1,
+            ..Default::default()
+        };
+        Candidate {
+            hyper: hyper.iter().map(|(k, v)| ((*k).to_owned(), *v)).collect(),
+            validation_zero: prf(zero_f1),
+            validation_tuned: prf(tuned_f1),
+            tuned_threshold: 0.0,
+            train_time_s: 0.0,
+            solver_iterations: 0,
+            converged: true,
+            ssvm: None,
+            rotations: vec![],
+        }
+    }
+
+    /// The final model's choice: the candidate with the best validation F1 under the primary
+    /// rule averaged over the folds (not any one fold's pick), ties to the first; its grids
+    /// narrowed to it, a derived value (different cost's c_pos) left out; rotated selection.
+    #[test]
+    fn the_final_model_takes_the_best_mean_candidate_of_the_folds() {
+        let mut p = MethodParams::new(Method::RandomUndersampling);
+        p.selection = Selection::Holdout;
+        p.threshold = Some(ThresholdRule::ValidationF1);
+        let grid = |f: [(f64, f64); 3]| {
+            vec![
+                cand(&[("c", 0.1), ("ratio", 1.0)], f[0].0, f[0].1),
+                cand(&[("c", 0.1), ("ratio", 3.0)], f[1].0, f[1].1),
+                cand(&[("c", 1.0), ("ratio", 1.0)], f[2].0, f[2].1),
+            ]
+        };
+        // Fold 0 picks the third, fold 1 the first; the second is best on average (tuned).
+        let folds = vec![
+            grid([(0.9, 0.5), (0.0, 0.6), (0.0, 0.7)]),
+            grid([(0.0, 0.9), (0.0, 0.85), (0.0, 0.1)]),
+        ];
+        let pf = final_params(&p, &folds).unwrap();
+        assert_eq!(
+            (pf.c_grid.clone(), pf.ratio_grid.clone()),
+            (Some(vec![0.1]), Some(vec![3.0]))
+        );
+        assert_eq!(pf.selection, Selection::Rotated);
+        // Under the zero rule: the first (0.45 against 0).
+        p.threshold = Some(ThresholdRule::Zero);
+        let pf = final_params(&p, &folds).unwrap();
+        assert_eq!(pf.ratio_grid, Some(vec![1.0]));
+        // A tie goes to the first in grid order.
+        p.threshold = Some(ThresholdRule::ValidationF1);
+        let tie = vec![grid([(0.0, 0.5), (0.0, 0.5), (0.0, 0.2)])];
+        assert_eq!(final_params(&p, &tie).unwrap().ratio_grid, Some(vec![1.0]));
+        // Different cost (a tie again, exact in binary): the folds' c_pos differ (their class
+        // ratios); only c is a grid value.
+        let mut p = MethodParams::new(Method::DifferentCost);
+        p.threshold = Some(ThresholdRule::ValidationF1);
+        let folds = vec![
+            vec![
+                cand(&[("c", 0.01), ("c_pos", 5.0)], 0.0, 0.5),
+                cand(&[("c", 0.1), ("c_pos", 50.0)], 0.0, 0.75),
+            ],
+            vec![
+                cand(&[("c", 0.01), ("c_pos", 6.0)], 0.0, 0.5),
+                cand(&[("c", 0.1), ("c_pos", 60.0)], 0.0, 0.25),
+            ],
+        ];
+        assert_eq!(final_params(&p, &folds).unwrap().c_grid, Some(vec![0.01]));
+        // Folds whose grids differ, or none: errors.
+        let odd = vec![folds[0].clone(), vec![cand(&[("c", 1.0)], 0.0, 0.1)]];
+        assert!(final_params(&p, &odd).unwrap_err().contains("grids differ"));
+        assert!(final_params(&p, &[]).unwrap_err().contains("no fold"));
+    }
+
+    /// The key holds every default a method runs with: the params as the engine hashes them
+    /// for `{ method = m }` are those with each default written out, and they name the
+    /// grids, rule and settings `MethodParams` falls back on — so a changed default changes
+    /// the key.
+    #[test]
+    fn the_key_holds_every_method_dependent_default() {
+        let reg = crate::registry();
+        let entry = reg.get("train").unwrap();
+        let key = |t: &str| entry.build(toml::from_str(t).unwrap()).unwrap().1;
+        for m in Method::ALL {
+            let bare = key(&format!("method = \"{}\"", m.name()));
+            let defaults = MethodParams::new(m);
+            let get = |k: &str| bare.get(k).cloned().unwrap_or(serde_json::Value::Null);
+            let uses_c = !matches!(m, Method::Gaussian | Method::GradientBoosting);
+            assert_eq!(
+                get("c_grid"),
+                if uses_c {
+                    serde_json::json!(defaults.c_grid(m))
+                } else {
+                    serde_json::Value::Null
+                },
+                "{m:?}"
+            );
+            let resampling = matches!(m, Method::RandomUndersampling | Method::FocusedResampling);
+            assert_eq!(get("ratio_grid").is_null(), !resampling, "{m:?}");
+            assert_eq!(get("z_grid").is_null(), m != Method::ZSvm, "{m:?}");
+            assert_eq!(
+                get("threshold"),
+                serde_json::json!(m.default_threshold()),
+                "{m:?}"
+            );
+            assert_eq!(get("gbt").is_null(), m != Method::GradientBoosting, "{m:?}");
+            assert_eq!(get("formulation").is_null(), m != Method::SsvmF1, "{m:?}");
+            // Writing the defaults out in the file is the same stage, the same key.
+            let written = toml::to_string(&defaults.clone().resolved()).unwrap();
+            assert_eq!(key(&written), bare, "{m:?}: {written}");
+            // Another value is another key.
+            if uses_c {
+                let other = key(&format!("method = \"{}\"\nc_grid = [0.5]", m.name()));
+                assert_ne!(other, bare, "{m:?}");
+            }
+        }
+    }
+
+    /// A booster whose dense copy would not fit the job's budget is refused before training,
+    /// with the sizes and what to change; one that fits passes.
+    #[test]
+    fn a_booster_beyond_the_memory_budget_is_refused_with_the_sizes() {
+        let ex = Examples {
+            names: (0..10).map(|j| format!("f{j}")).collect(),
+            m: Matrix::dense(300, 10, vec![0.0; 3000]),
+            y: vec![false; 300],
+            scenes: [("a", 0..100), ("b", 100..200), ("c", 200..300)]
+                .into_iter()
+                .map(|(s, r)| (s.to_owned(), r))
+                .collect(),
+        };
+        let folds = [FoldScenes {
+            fold: 0,
+            train: vec!["a".into()],
+            validation: vec!["b".into()],
+            test: vec!["c".into()],
+        }];
+        assert!(booster_fits(16_000, &ex, &folds, &[0], "sitting_working").is_ok());
+        let e = booster_fits(15_999, &ex, &folds, &[0], "sitting_working")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("sitting_working fold 0")
+                && e.contains("200 training rows × 10 features")
+                && e.contains("memory_mb"),
+            "{e}"
+        );
+        // Folds not trained are not checked.
+        assert!(booster_fits(0, &ex, &folds, &[], "sitting_working").is_ok());
+    }
+}

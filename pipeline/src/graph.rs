@@ -141,32 +141,49 @@ pub fn wire(
                 ctx.err(&path, false, "the list names no artefact".to_owned());
                 continue;
             }
-            if let crate::config::raw::InputToml::Bundle { bundle } = wiring {
+            let outside = match wiring {
+                crate::config::raw::InputToml::Bundle { bundle } => Some((bundle, true)),
+                crate::config::raw::InputToml::Dir { dir } => Some((dir, false)),
+                _ => None,
+            };
+            if let Some((dir, is_bundle)) = outside {
+                let what = if is_bundle {
+                    "bundle directory"
+                } else {
+                    "directory"
+                };
                 if slot.kind != SlotKind::Single {
                     ctx.err(
                         &path,
                         false,
                         format!(
-                            "input {slot_name:?} of kind {kind:?} takes a {} input; a bundle \
-                             directory is a single artefact",
+                            "input {slot_name:?} of kind {kind:?} takes a {} input; a {what} \
+                             is a single artefact",
                             slot_kind_name(slot.kind)
                         ),
                     );
-                } else if bundle.is_empty() {
-                    ctx.err(&path, false, "the bundle directory is empty".to_owned());
-                } else if !base_dir.join(bundle).is_dir() {
+                } else if dir.is_empty() {
+                    ctx.err(&path, false, format!("the {what} is empty"));
+                } else if !base_dir.join(dir).is_dir() {
+                    let how = if is_bundle {
+                        "export one from the training pipeline (a bundle stage with export = \
+                         { bundle = \"…\" })"
+                    } else {
+                        "make it, or correct the path"
+                    };
                     ctx.err(
                         &path,
                         false,
                         format!(
-                            "the bundle directory {bundle:?} ({}) does not exist: export one from \
-                             the training pipeline (a bundle stage with export = {{ bundle = \
-                             \"…\" }}); the path is relative to the pipeline file's directory",
-                            base_dir.join(bundle).display()
+                            "the {what} {dir:?} ({}) does not exist: {how}; the path is relative \
+                             to the pipeline file's directory",
+                            base_dir.join(dir).display()
                         ),
                     );
+                } else if is_bundle {
+                    inputs.insert(slot.name, InputRef::Bundle(base_dir.join(dir)));
                 } else {
-                    inputs.insert(slot.name, InputRef::Bundle(base_dir.join(bundle)));
+                    inputs.insert(slot.name, InputRef::Dir(base_dir.join(dir)));
                 }
                 continue;
             }

@@ -780,21 +780,32 @@ impl<'a> Engine<'a> {
                         }
                     }
                 }
-                InputRef::Bundle(dir) => {
+                InputRef::Bundle(dir) | InputRef::Dir(dir) => {
+                    let bundle = matches!(r, InputRef::Bundle(_));
                     if !dir.is_dir() {
                         return Err((
                             JobStatus::Failed,
-                            format!(
-                                "input {slot:?}: the bundle directory {} does not exist (export \
-                                 one from the training pipeline: a bundle stage with export = \
-                                 {{ bundle = \"…\" }})",
-                                dir.display()
-                            ),
+                            if bundle {
+                                format!(
+                                    "input {slot:?}: the bundle directory {} does not exist \
+                                     (export one from the training pipeline: a bundle stage \
+                                     with export = {{ bundle = \"…\" }})",
+                                    dir.display()
+                                )
+                            } else {
+                                format!(
+                                    "input {slot:?}: the directory {} does not exist",
+                                    dir.display()
+                                )
+                            },
                         ));
                     }
+                    // A bundle's provenance.json is rewritten by every export with that run's
+                    // timings; it does not decide what a stage reads.
+                    let skip = bundle.then_some(crate::export_dir::MARKER);
                     let h = self
                         .hasher
-                        .hash_tree_without(dir, Some(crate::export_dir::MARKER))
+                        .hash_tree_without(dir, skip)
                         .map_err(|e| (JobStatus::Failed, format!("input {slot:?}: {e}")))?;
                     key_in.insert((*slot).into(), KeyInput::Source(h));
                     inputs.insert(slot, Input::Path(dir.clone()));
@@ -1397,7 +1408,7 @@ impl<'a> Engine<'a> {
             let labelled = labelled_only(s, slot);
             let mut add = |up: &str| add(up, labelled);
             match r {
-                InputRef::Bundle(_) => {}
+                InputRef::Bundle(_) | InputRef::Dir(_) => {}
                 InputRef::Stage { stage, .. } => add(stage),
                 InputRef::Many(list) => {
                     for r in list {

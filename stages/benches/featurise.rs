@@ -31,7 +31,7 @@ use stages::core::formats::points::CellPoints;
 use stages::core::formats::rooms::RoomKind;
 use stages::core::pose::pose_cells;
 use stages::core::rng::Rng;
-use stages::core::skeleton::builtin;
+use stages::core::skeleton::Placed;
 use stages::featurise::stage::{FeaturiseParams, featurise_skeleton};
 use stages::peak_rss_mb;
 use stages::synth_scenes::room::generate;
@@ -114,8 +114,8 @@ fn sweeps(cloud: &stages::core::formats::cloud::SceneCloud) {
             "normal_cube": { "size_m": 1.0, "cell_m": 0.1, "components": [0, 1, 2], "source": source }
         }))
         .unwrap();
-        for a in Affordance::ALL {
-            let s = builtin(a);
+        for a in Affordance::BUILTIN {
+            let s = Placed::builtin(a).unwrap();
             let dir = tempfile::tempdir().unwrap();
             let t0 = Instant::now();
             let r =
@@ -160,13 +160,22 @@ fn learn(cloud: &stages::core::formats::cloud::SceneCloud) {
         "normal_cube": { "size_m": 1.0, "cell_m": 0.1, "components": [0, 1, 2] }
     }))
     .unwrap();
-    let a = Affordance::SittingWorking;
+    let a = Affordance::SITTING_WORKING;
     let dir = tempfile::tempdir().unwrap();
     let scene = dir.path().join("office");
     let shards = scene.join("features").join(a.name());
     std::fs::create_dir_all(&shards).unwrap();
     let t0 = Instant::now();
-    featurise_skeleton_with(&grid, None, &builtin(a), "office", &p, &shards, &|_| {}).unwrap();
+    featurise_skeleton_with(
+        &grid,
+        None,
+        &Placed::builtin(a).unwrap(),
+        "office",
+        &p,
+        &shards,
+        &|_| {},
+    )
+    .unwrap();
     let feat_s = t0.elapsed().as_secs_f64();
     let feat_rss = peak_rss_mb();
     // The peak from here on is learning's alone (Linux ≥ 4.0 resets VmHWM on "5").
@@ -377,7 +386,7 @@ fn normal_sources(cloud: &stages::core::formats::cloud::SceneCloud) {
         exact.meta.points_kept,
         t0.elapsed().as_secs_f64()
     );
-    let s = builtin(Affordance::SittingWorking);
+    let s = Placed::builtin(Affordance::SITTING_WORKING).unwrap();
     // A sample of the paper grid's poses: every 97th of (column, level, heading).
     let cols = pose_cells(&grid, 1).unwrap();
     let (v, o) = (grid.meta.voxel_size_m, grid.meta.origin_m);
@@ -481,7 +490,7 @@ fn difference(a: &[Vec<f32>], reference: &[Vec<f32>]) -> String {
 /// The synthetic grid's sections: lookups alone, then every feature group, then no normals.
 fn grid_sections() {
     let grid = room_grid();
-    let s = builtin(Affordance::SittingWorking);
+    let s = Placed::builtin(Affordance::SITTING_WORKING).unwrap();
     let dir = tempfile::tempdir().unwrap();
     let cells = pose_cells(&grid, 1).unwrap().len();
     // The lookups alone, no Parquet: every pose's 15 DT + 15 OC lookups, in parallel.

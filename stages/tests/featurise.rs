@@ -8,7 +8,7 @@ use arrow::array::{Array, Float32Array, Int8Array, UInt8Array, UInt16Array, UInt
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use stages::core::affordance::Affordance;
 use stages::core::pose::pose_cells;
-use stages::core::skeleton::builtin;
+use stages::core::skeleton::Placed;
 use stages::featurise::features::{Lookup, NormalCube, pose_features};
 use stages::featurise::stage::{FeaturiseParams, featurise_skeleton};
 use stages::ingest_mcap::{IngestMcapParams, ingest_file};
@@ -60,7 +60,7 @@ fn shards_hold_every_pose_once_and_match_the_reference() {
     }))
     .unwrap();
     let dir = tempfile::tempdir().unwrap();
-    let s = builtin(Affordance::SittingWorking);
+    let s = Placed::builtin(Affordance::SITTING_WORKING).unwrap();
     let r = featurise_skeleton(&grid, &s, "office", &params, dir.path(), &|_| {}).unwrap();
     let expect = pose_cells(&grid, 4).unwrap().len() as u64 * 3 * 8;
     assert_eq!(r.poses, expect);
@@ -149,7 +149,7 @@ fn pruning_skips_torsos_inside_obstacles_and_reports_it() {
     }))
     .unwrap();
     let dir = tempfile::tempdir().unwrap();
-    let s = builtin(Affordance::StandingWorking);
+    let s = Placed::builtin(Affordance::STANDING_WORKING).unwrap();
     let full = featurise_skeleton(&grid, &s, "office", &params, dir.path(), &|_| {}).unwrap();
     params.prune_torso_in_obstacle = true;
     let pruned = featurise_skeleton(&grid, &s, "office", &params, dir.path(), &|_| {}).unwrap();
@@ -190,7 +190,7 @@ fn cell_point_normals_match_a_brute_force_mean_over_every_point() {
         "normal_cube": { "size_m": 1.0, "cell_m": 0.1, "components": [0, 1, 2], "source": "cell_points" }
     }))
     .unwrap();
-    let s = builtin(Affordance::SittingWorking);
+    let s = Placed::builtin(Affordance::SITTING_WORKING).unwrap();
     let out = dir.path().join("sw");
     std::fs::create_dir_all(&out).unwrap();
     // Without points the sweep refuses, naming the setting.

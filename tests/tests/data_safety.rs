@@ -578,7 +578,7 @@ fn a_long_job_logs_its_progress_when_stderr_is_no_terminal() {
 }
 
 #[test]
-fn an_export_may_not_replace_a_bundle_a_stage_reads() {
+fn an_export_may_not_replace_a_bundle_or_a_directory_a_stage_reads() {
     let ws = standard();
     // An exported bundle (affmap's provenance.json in it, so an export could replace it).
     ws.write("models/m/provenance.json", "{}\n");
@@ -588,6 +588,27 @@ fn an_export_may_not_replace_a_bundle_a_stage_reads() {
             "p.toml",
             &format!(
                 "{}[stages.mapped]\nkind = \"summarise\"\ninputs = {{ table = {{ bundle = \"models/m\" }} }}\n",
+                with_export(dest)
+            ),
+        );
+        let before = snapshot(ws.path());
+        let out = ws.testkit(&["run", "p.toml", "-q"]);
+        let err = text(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{dest}: {err}");
+        assert!(
+            err.contains("stages.total.export.total")
+                && err.contains("which stages.mapped.inputs.table reads its input files from"),
+            "{dest}: {err}"
+        );
+        assert_eq!(snapshot(ws.path()), before, "{dest} changed files");
+    }
+    // A `{ dir = … }` input folder likewise (skeleton files, say), even without provenance.json.
+    ws.write("inputs/d/table.csv", "scene,scaled_mean,label\n");
+    for dest in ["\"inputs/d\"", "\"inputs\""] {
+        ws.write(
+            "p.toml",
+            &format!(
+                "{}[stages.mapped]\nkind = \"summarise\"\ninputs = {{ table = {{ dir = \"inputs/d\" }} }}\n",
                 with_export(dest)
             ),
         );

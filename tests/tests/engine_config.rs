@@ -161,7 +161,7 @@ fn list_inputs() {
         &[],
         "bad.toml:9:20: stages.sum.inputs.table: invalid type: integer `5`, expected \
          \"<stage>.<slot>\" (or \"dataset.scenes\", \"dataset.labels\"), a list of \"<stage>.<slot>\", \
-         or { bundle = \"<dir>\" }",
+         { bundle = \"<dir>\" } or { dir = \"<dir>\" }",
     );
     check(
         &format!("{GEN}[stages.sum]\nkind = \"summarise\"\ninputs = {{ table = [] }}\n"),
@@ -294,14 +294,14 @@ fn named_scene_sources_are_checked_key_by_key() {
 }
 
 #[test]
-fn bundle_inputs_are_single_existing_directories() {
+fn bundle_and_dir_inputs_are_single_existing_directories() {
     check(
         &format!(
             "{GEN}[stages.sum]\nkind = \"summarise\"\ninputs = {{ table = {{ bundel = \"m\" }} }}\n"
         ),
         &[],
         "bad.toml:9:22: stages.sum.inputs.table.bundel: unknown key \"bundel\"; did you mean \
-         \"bundle\"? (allowed keys: bundle)",
+         \"bundle\"? (allowed keys: bundle, dir)",
     );
     check(
         &format!(
@@ -327,6 +327,33 @@ fn bundle_inputs_are_single_existing_directories() {
         ) && err.contains(
             ") does not exist: export one from the training pipeline (a bundle stage with export \
              = { bundle = \"…\" }); the path is relative to the pipeline file's directory"
+        ),
+        "{err}"
+    );
+    // `{ dir = "<dir>" }`: the same rules, its own words.
+    check(
+        &format!(
+            "{GEN}[stages.stats]\nkind = \"scene_stats\"\ninputs = {{ scene = {{ dir = \".\" }} }}\n"
+        ),
+        &[],
+        "bad.toml:9:20: stages.stats.inputs.scene: input \"scene\" of kind \"scene_stats\" takes \
+         a per-scene input; a directory is a single artefact",
+    );
+    ws.write(
+        "bad.toml",
+        &format!(
+            "{HEAD}{GEN}[stages.sum]\nkind = \"summarise\"\ninputs = {{ table = {{ dir = \"skeletons\" }} }}\n"
+        ),
+    );
+    let out = ws.testkit(&["plan", "bad.toml"]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = text(&out.stderr);
+    assert!(
+        err.starts_with(
+            "error: bad.toml:9:20: stages.sum.inputs.table: the directory \"skeletons\" ("
+        ) && err.contains(
+            ") does not exist: make it, or correct the path; the path is relative to the \
+             pipeline file's directory"
         ),
         "{err}"
     );

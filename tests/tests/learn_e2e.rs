@@ -668,7 +668,7 @@ fn learning_pipeline_end_to_end() {
     let tuned_scenes = |name: &str| -> Vec<stages::learn::evaluation::SceneCounts> {
         ev.folds
             .iter()
-            .filter(|f| f.name == name && f.affordance == Affordance::SittingWorking)
+            .filter(|f| f.name == name && f.affordance == Affordance::SITTING_WORKING)
             .flat_map(|f| f.points[ThresholdRule::ValidationF1.index()].scenes.clone())
             .collect()
     };

@@ -110,6 +110,9 @@ pub enum InputRef {
     /// An exported artefact directory outside the store (`{ bundle = "<dir>" }`), keyed by its
     /// content.
     Bundle(PathBuf),
+    /// A directory of input files outside the store (`{ dir = "<dir>" }`), keyed by its
+    /// content.
+    Dir(PathBuf),
 }
 
 impl fmt::Display for InputRef {
@@ -123,6 +126,7 @@ impl fmt::Display for InputRef {
             Self::Scenes => f.write_str("dataset.scenes"),
             Self::Labels => f.write_str("dataset.labels"),
             Self::Bundle(p) => write!(f, "{{ bundle = {:?} }}", p.display().to_string()),
+            Self::Dir(p) => write!(f, "{{ dir = {:?} }}", p.display().to_string()),
         }
     }
 }
@@ -845,6 +849,13 @@ fn check_exports(
                     Source::Files {
                         patterns: vec![dir.join("bundle.json").to_string_lossy().into_owned()],
                         is_glob: false,
+                    },
+                )),
+                InputRef::Dir(dir) => Some((
+                    format!("stages.{}.inputs.{slot}", s.name),
+                    Source::Files {
+                        patterns: vec![dir.join("*").to_string_lossy().into_owned()],
+                        is_glob: true,
                     },
                 )),
                 _ => None,

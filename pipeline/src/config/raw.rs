@@ -159,6 +159,12 @@ pub enum InputToml {
         /// The directory.
         bundle: String,
     },
+    /// `{ dir = "<dir>" }`: a directory of input files (skeletons, say), relative to the
+    /// pipeline file's directory, keyed by its content.
+    Dir {
+        /// The directory.
+        dir: String,
+    },
 }
 
 impl<'de> Deserialize<'de> for InputToml {
@@ -167,24 +173,26 @@ impl<'de> Deserialize<'de> for InputToml {
         impl<'de> serde::de::Visitor<'de> for V {
             type Value = InputToml;
             fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-                f.write_str("\"<stage>.<slot>\" (or \"dataset.scenes\", \"dataset.labels\"), a list of \"<stage>.<slot>\", or { bundle = \"<dir>\" }")
+                f.write_str("\"<stage>.<slot>\" (or \"dataset.scenes\", \"dataset.labels\"), a list of \"<stage>.<slot>\", { bundle = \"<dir>\" } or { dir = \"<dir>\" }")
             }
             fn visit_map<A: serde::de::MapAccess<'de>>(
                 self,
                 mut map: A,
             ) -> Result<InputToml, A::Error> {
                 use serde::de::Error;
-                let mut bundle = None;
+                let mut found: Option<(String, String)> = None;
                 while let Some(k) = map.next_key::<String>()? {
-                    if k == "bundle" && bundle.is_none() {
-                        bundle = Some(map.next_value::<String>()?);
+                    if (k == "bundle" || k == "dir") && found.is_none() {
+                        found = Some((k, map.next_value::<String>()?));
                     } else {
-                        return Err(A::Error::unknown_field(&k, &["bundle"]));
+                        return Err(A::Error::unknown_field(&k, &["bundle", "dir"]));
                     }
                 }
-                bundle
-                    .map(|bundle| InputToml::Bundle { bundle })
-                    .ok_or_else(|| A::Error::missing_field("bundle"))
+                match found {
+                    Some((k, bundle)) if k == "bundle" => Ok(InputToml::Bundle { bundle }),
+                    Some((_, dir)) => Ok(InputToml::Dir { dir }),
+                    None => Err(A::Error::missing_field("bundle")),
+                }
             }
             fn visit_str<E: serde::de::Error>(self, v: &str) -> Result<InputToml, E> {
                 Ok(InputToml::One(v.to_owned()))
@@ -210,7 +218,7 @@ impl InputToml {
         match self {
             InputToml::One(s) => vec![s.as_str()],
             InputToml::Many(v) => v.iter().map(String::as_str).collect(),
-            InputToml::Bundle { .. } => vec![],
+            InputToml::Bundle { .. } | InputToml::Dir { .. } => vec![],
         }
     }
 }

@@ -11,14 +11,14 @@ use serde::{Deserialize, Serialize};
 use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
 use crate::core::affordance::Affordance;
-use crate::core::formats::features::{Poses, read_poses, shard_files};
+use crate::core::formats::features::{Poses, read_poses, shard_files, shard_skeleton};
 use crate::core::formats::grid::Grid;
 use crate::core::formats::map::MapModel;
 use crate::core::formats::split::SplitFile;
 use crate::core::mcapio::{ChunkCompression, Ros2Writer};
 use crate::core::ros::msgs::{Header, PointCloud2, PointField, datatype, pointcloud2_schema};
+use crate::core::skeleton::BONES;
 use crate::core::skeleton::place;
-use crate::core::skeleton::{BONES, builtin};
 use crate::core::svg::{Plan, plan};
 use crate::core::table::write_parquet;
 use crate::learn::data::{load_examples, spill_for};
@@ -112,12 +112,6 @@ impl Stage for AffordanceMap {
         )];
         O
     }
-    /// The compiled-in skeletons it draws.
-    fn embedded(&self) -> Option<serde_json::Value> {
-        Some(crate::core::skeleton::key_data(
-            &crate::core::affordance::Affordance::ALL,
-        ))
-    }
     fn describe(&self) -> String {
         format!("affordance map, NMS {} m", self.p.nms_radius_m)
     }
@@ -208,7 +202,7 @@ impl Stage for AffordanceMap {
         } else {
             None
         };
-        for a in Affordance::ALL {
+        for a in Affordance::folders_in(&mdir)? {
             let adir_in = mdir.join(a.name());
             let mp = match fold {
                 Some(k) => adir_in.join(format!("fold-{k}.json")),
@@ -416,7 +410,9 @@ impl Stage for AffordanceMap {
             let hp = adir.join("heatmap.svg");
             std::fs::write(&hp, svg).map_err(|e| StageError::io("write", &hp, e))?;
             // Foxglove: skeleton line lists and torso spheres, map frame.
-            let skel = builtin(a);
+            // The skeleton the features placed, as featurise recorded it.
+            let first = shard_files(&fdir, a.name())?;
+            let (skel, _) = shard_skeleton(first.first().unwrap_or(&fdir))?;
             let mut points = Vec::new();
             let mut spheres = Vec::new();
             for d in &det {

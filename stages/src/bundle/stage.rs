@@ -9,7 +9,7 @@ use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
 use crate::core::affordance::Affordance;
 use crate::core::formats::bundle::{BUNDLE_FORMAT, BundleFile, BundledModel};
-use crate::core::formats::features::{shard_files, shard_spec};
+use crate::core::formats::features::{shard_files, split_spec};
 use crate::core::formats::grid::Grid;
 use crate::core::formats::split::SplitFile;
 use crate::learn::model::Model;
@@ -53,10 +53,6 @@ impl Stage for Bundle {
         .format("models")];
         O
     }
-    /// The compiled-in skeletons it records.
-    fn embedded(&self) -> Option<serde_json::Value> {
-        Some(crate::core::skeleton::key_data(&Affordance::ALL))
-    }
     fn describe(&self) -> String {
         "model bundle: the final models with their feature spec".into()
     }
@@ -87,9 +83,8 @@ impl Stage for Bundle {
             StageError::Failed("the bundle's models were trained on no labelled scene".into())
         })?;
         let out = ctx.output_dir("bundle")?;
-        let skeletons = crate::core::skeleton::key_data(&Affordance::ALL);
         let mut models = BTreeMap::new();
-        for a in Affordance::ALL {
+        for a in Affordance::folders_in(&mdir)? {
             let src = mdir.join(a.name()).join("final.json");
             if !src.is_file() {
                 continue;
@@ -110,9 +105,7 @@ impl Stage for Bundle {
                 .map_err(|e| StageError::io("create directory", &adir, e))?;
             let dst = adir.join("final.json");
             std::fs::copy(&src, &dst).map_err(|e| StageError::io("copy", &src, e))?;
-            let skeleton: serde_json::Value =
-                serde_json::from_str(crate::core::skeleton::shipped_text(a))
-                    .map_err(|e| StageError::Failed(format!("shipped skeleton: {e}")))?;
+            let (feature_spec, skeleton_blake3, skeleton) = split_spec(&shard)?;
             models.insert(
                 a.name().to_owned(),
                 BundledModel {
@@ -123,11 +116,8 @@ impl Stage for Bundle {
                         .map_err(|e| StageError::Failed(e.to_string()))?,
                     hyper: model.hyper.clone(),
                     features: model.feature_names.len(),
-                    feature_spec: shard_spec(&shard)?,
-                    skeleton_blake3: skeletons["skeletons"][a.name()]
-                        .as_str()
-                        .unwrap_or_default()
-                        .to_owned(),
+                    feature_spec,
+                    skeleton_blake3,
                     skeleton,
                 },
             );

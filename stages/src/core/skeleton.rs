@@ -1,5 +1,10 @@
-//! The virtual humans: one 15-joint skeleton (CAD-60 order) per affordance, shipped as JSON in
-//! `data/skeletons/` and embedded in the binary so it is self-contained.
+//! The virtual humans: one 15-joint skeleton (CAD-60 order) per affordance, as JSON files
+//! (`affordance`, `torso_height_m`, `joints`). The three built-in affordances' files ship in
+//! `data/skeletons/` and are compiled in ([`builtin`]); any other affordance's file is read at
+//! run time ([`read_dir`]: featurise's `skeletons` input), and replaces a built-in one of the
+//! same name. Featurise records the skeleton it placed in every shard's `affmap.features`
+//! metadata ([`Placed`]), so every later stage draws or checks the skeleton the features were
+//! made with, whatever its source.
 
 use serde::Deserialize;
 
@@ -53,12 +58,11 @@ struct File {
 /// Parse a skeleton file.
 ///
 /// # Errors
-/// A message naming what is wrong (unknown affordance, missing or misordered joints,
+/// A message naming what is wrong (a malformed affordance name, missing or misordered joints,
 /// non-finite values).
 pub fn parse(text: &str) -> Result<Skeleton, String> {
     let f: File = serde_json::from_str(text).map_err(|e| format!("not a skeleton file: {e}"))?;
-    let affordance = Affordance::from_name(&f.affordance)
-        .ok_or_else(|| format!("unknown affordance {:?}", f.affordance))?;
+    let affordance = Affordance::parse(&f.affordance)?;
     if f.joints.len() != 15 {
         return Err(format!("{} joints, expected 15", f.joints.len()));
     }
@@ -78,6 +82,12 @@ pub fn parse(text: &str) -> Result<Skeleton, String> {
         }
         joints[i] = [j.x_m, j.y_m, j.z_m];
     }
+    if !(f.torso_height_m > 0.0 && f.torso_height_m < 3.0) {
+        return Err(format!(
+            "torso_height_m = {} is not a person's torso height (0 < h < 3 m)",
+            f.torso_height_m
+        ));
+    }
     Ok(Skeleton {
         affordance,
         torso_height_m: f.torso_height_m,
@@ -85,42 +95,146 @@ pub fn parse(text: &str) -> Result<Skeleton, String> {
     })
 }
 
-/// The shipped JSON of `a`'s skeleton (`data/skeletons/<name>.json`, compiled in).
-pub fn shipped_text(a: Affordance) -> &'static str {
-    match a {
-        Affordance::SittingRelaxing => {
-            include_str!("../../../data/skeletons/sitting_relaxing.json")
-        }
-        Affordance::SittingWorking => include_str!("../../../data/skeletons/sitting_working.json"),
-        Affordance::StandingWorking => {
-            include_str!("../../../data/skeletons/standing_working.json")
-        }
+/// The shipped JSON of a built-in affordance's skeleton (`data/skeletons/<name>.json`,
+/// compiled in); `None` for any other affordance.
+pub fn shipped_text(a: Affordance) -> Option<&'static str> {
+    Some(match a.name() {
+        "sitting_relaxing" => include_str!("../../../data/skeletons/sitting_relaxing.json"),
+        "sitting_working" => include_str!("../../../data/skeletons/sitting_working.json"),
+        "standing_working" => include_str!("../../../data/skeletons/standing_working.json"),
+        _ => return None,
+    })
+}
+
+/// A skeleton with the file it came from: what featurise places and records in its shards'
+/// metadata (`skeleton`: the file's BLAKE3 and its JSON), and what later stages read back
+/// ([`Placed::from_meta`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Placed {
+    /// The skeleton.
+    pub skeleton: Skeleton,
+    /// The file's text.
+    pub text: String,
+}
+
+impl std::ops::Deref for Placed {
+    type Target = Skeleton;
+    fn deref(&self) -> &Skeleton {
+        &self.skeleton
     }
 }
 
+impl Placed {
+    /// Parse a skeleton file's text.
+    ///
+    /// # Errors
+    /// As [`parse`].
+    pub fn from_text(text: String) -> Result<Self, String> {
+        Ok(Self {
+            skeleton: parse(&text)?,
+            text,
+        })
+    }
+
+    /// The built-in skeleton of `a`, if it has one.
+    pub fn builtin(a: Affordance) -> Option<Self> {
+        shipped_text(a).map(|t| Self {
+            skeleton: builtin_parsed(a, t),
+            text: t.to_owned(),
+        })
+    }
+
+    /// BLAKE3 of the file's bytes, hex.
+    pub fn blake3(&self) -> String {
+        blake3::hash(self.text.as_bytes()).to_hex().to_string()
+    }
+
+    /// `{"blake3": …, "file": <the file's JSON>}`, as featurise records it.
+    pub fn to_meta(&self) -> serde_json::Value {
+        let file: serde_json::Value =
+            serde_json::from_str(&self.text).unwrap_or(serde_json::Value::Null);
+        serde_json::json!({ "blake3": self.blake3(), "file": file })
+    }
+
+    /// The skeleton recorded by [`Placed::to_meta`] (the file's JSON re-serialised: the same
+    /// skeleton, not necessarily the same bytes, so the recorded BLAKE3 is returned beside it).
+    ///
+    /// # Errors
+    /// When the value is not such a record.
+    pub fn from_meta(v: &serde_json::Value) -> Result<(Skeleton, String), String> {
+        let blake3 = v["blake3"]
+            .as_str()
+            .ok_or("the skeleton record has no blake3")?
+            .to_owned();
+        let skeleton = parse(&v["file"].to_string())?;
+        Ok((skeleton, blake3))
+    }
+}
+
+/// Every skeleton file (`*.json`) in `dir`, by the affordance each names; two files naming
+/// one affordance are an error.
+///
+/// # Errors
+/// When the directory cannot be read, a file is not a skeleton (the message names it), or two
+/// files name the same affordance.
+pub fn read_dir(
+    dir: &std::path::Path,
+) -> Result<std::collections::BTreeMap<Affordance, (std::path::PathBuf, Placed)>, String> {
+    let rd = std::fs::read_dir(dir).map_err(|e| format!("cannot list {}: {e}", dir.display()))?;
+    let mut files: Vec<std::path::PathBuf> = Vec::new();
+    for e in rd {
+        let p = e
+            .map_err(|e| format!("cannot list {}: {e}", dir.display()))?
+            .path();
+        if p.extension().is_some_and(|x| x == "json") {
+            files.push(p);
+        }
+    }
+    files.sort();
+    let mut out = std::collections::BTreeMap::new();
+    for p in files {
+        let text =
+            std::fs::read_to_string(&p).map_err(|e| format!("cannot read {}: {e}", p.display()))?;
+        let placed = Placed::from_text(text).map_err(|e| format!("{}: {e}", p.display()))?;
+        let a = placed.skeleton.affordance;
+        if let Some((first, _)) = out.insert(a, (p.clone(), placed)) {
+            return Err(format!(
+                "{} and {} are both skeletons of affordance {a}: keep one",
+                first.display(),
+                p.display()
+            ));
+        }
+    }
+    Ok(out)
+}
+
 /// What the compiled-in skeletons of `affordances` contribute to a stage's cache key
-/// ([`pipeline::Stage::embedded`]): `{"skeletons": {name: BLAKE3 of the JSON file}}`, so an
-/// edited `data/skeletons/*.json` reruns the stages that place or draw skeletons.
+/// ([`pipeline::Stage::embedded`]): `{"skeletons": {name: BLAKE3 of the JSON file}}` for the
+/// built-in ones (others come from input files, which the key holds by content), so an edited
+/// `data/skeletons/*.json` reruns the stages that place or draw skeletons.
 pub fn key_data(affordances: &[Affordance]) -> serde_json::Value {
     let files: serde_json::Map<String, serde_json::Value> = affordances
         .iter()
-        .map(|a| {
-            (
-                a.name().to_owned(),
-                blake3::hash(shipped_text(*a).as_bytes())
-                    .to_hex()
-                    .to_string()
-                    .into(),
-            )
+        .filter_map(|a| {
+            shipped_text(*a).map(|t| {
+                (
+                    a.name().to_owned(),
+                    blake3::hash(t.as_bytes()).to_hex().to_string().into(),
+                )
+            })
         })
         .collect();
     serde_json::json!({ "skeletons": files })
 }
 
-/// The shipped skeleton for `a`.
-pub fn builtin(a: Affordance) -> Skeleton {
-    let text = shipped_text(a);
-    // The shipped files are checked by the tests below; a parse failure here is a packaging bug.
+/// The shipped skeleton of a built-in affordance; `None` for any other.
+pub fn builtin(a: Affordance) -> Option<Skeleton> {
+    shipped_text(a).map(|t| builtin_parsed(a, t))
+}
+
+/// A shipped file, parsed. The shipped files are checked by the tests below; a parse failure
+/// here is a packaging bug.
+fn builtin_parsed(a: Affordance, text: &str) -> Skeleton {
     parse(text).unwrap_or_else(|e| unreachable_skeleton(a, &e))
 }
 
@@ -152,28 +266,28 @@ mod tests {
     #[test]
     fn the_key_data_is_the_hash_of_each_shipped_file() {
         let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../data/skeletons");
-        let k = key_data(&Affordance::ALL);
+        let k = key_data(&Affordance::BUILTIN);
         let files = k["skeletons"].as_object().unwrap();
         assert_eq!(files.len(), 3);
-        for a in Affordance::ALL {
+        for a in Affordance::BUILTIN {
             let bytes = std::fs::read(dir.join(format!("{}.json", a.name()))).unwrap();
             assert_eq!(files[a.name()], blake3::hash(&bytes).to_hex().to_string());
         }
-        let one = key_data(&[Affordance::SittingWorking]);
+        let one = key_data(&[Affordance::SITTING_WORKING]);
         assert_eq!(one["skeletons"].as_object().unwrap().len(), 1);
         assert_ne!(one, k);
     }
 
     #[test]
     fn shipped_skeletons_are_plausible() {
-        for a in Affordance::ALL {
-            let s = builtin(a);
+        for a in Affordance::BUILTIN {
+            let s = builtin(a).unwrap();
             assert_eq!(s.affordance, a);
             let head = s.torso_height_m + s.joints[0][2];
             let foot = s.torso_height_m + s.joints[13][2];
             assert!(foot.abs() < 0.1, "{a:?}: feet at {foot}");
             match a {
-                Affordance::StandingWorking => {
+                Affordance::STANDING_WORKING => {
                     assert!((head - 1.7).abs() < 0.08, "{a:?}: head at {head}")
                 }
                 _ => assert!((1.1..1.4).contains(&head), "{a:?}: head at {head}"),
@@ -217,8 +331,8 @@ pub fn skeletons_svg() -> String {
         "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w:.0}\" height=\"{h:.0}\" viewBox=\"0 0 {w:.0} {h:.0}\" font-family=\"sans-serif\" font-size=\"11\">\n<rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n"
     );
     let floor = 1.95 * scale + 20.0;
-    for (i, a) in Affordance::ALL.iter().enumerate() {
-        let sk = builtin(*a);
+    for (i, a) in Affordance::BUILTIN.iter().enumerate() {
+        let sk = builtin_parsed(*a, shipped_text(*a).unwrap_or_default());
         for (v, (axis, label)) in [(0usize, "front"), (1usize, "side")].iter().enumerate() {
             let cx = 20.0 + (i as f64 * 2.0 + v as f64) * 0.9 * scale + 0.45 * scale;
             let px = |p: &[f64; 3]| {

@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 use pipeline::{Input, Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
 use crate::core::affordance::Affordance;
-use crate::core::formats::features::{Poses, read_poses, shard_files};
+use crate::core::formats::features::{Poses, read_poses, shard_files, split_spec};
 use crate::core::formats::split::{SplitFile, read_positives, read_regions};
 use crate::core::table::write_parquet;
 use crate::learn::data::{features_and_split, load_examples, memory_wanted, spill_for};
@@ -80,7 +80,8 @@ struct Detection {
 
 impl Stage for Evaluate {
     const KIND: &'static str = "evaluate";
-    const VERSION: u32 = 4;
+    /// 5: `evaluation.json` records each affordance's skeleton (`skeletons`).
+    const VERSION: u32 = 5;
     const MODE: Mode = Mode::DatasetWide;
     type Params = EvaluateParams;
 
@@ -141,7 +142,7 @@ impl Stage for Evaluate {
         let mut runs: Vec<(String, Method)> = Vec::new();
         for (source, dir) in &model_dirs {
             let stage_name = source.split('.').next().unwrap_or_default().to_owned();
-            for a in Affordance::ALL {
+            for a in Affordance::folders_in(dir)? {
                 let adir = dir.join(a.name());
                 if !adir.is_dir() {
                     continue;
@@ -458,6 +459,16 @@ impl Stage for Evaluate {
                 });
             }
         }
+        let mut skeletons = BTreeMap::new();
+        for a in &affordances {
+            for d in features.values() {
+                if let Some(sf) = shard_files(d, a.name())?.first() {
+                    let (_, _, file) = split_spec(sf)?;
+                    skeletons.insert(*a, file);
+                    break;
+                }
+            }
+        }
         let ev = Evaluation {
             format: 2,
             methods: methods.clone(),
@@ -467,6 +478,7 @@ impl Stage for Evaluate {
             folds,
             summary,
             detection: Some(self.p.detection.clone()),
+            skeletons,
         };
         let out = ctx.output_dir("evaluation")?;
         write_tables(&out, &ev, &detections)?;

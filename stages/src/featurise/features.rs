@@ -959,7 +959,7 @@ mod tests {
     #[test]
     fn features_equal_the_naive_reference_including_quarter_turns() {
         let g = grid();
-        let s = crate::core::skeleton::builtin(Affordance::StandingWorking);
+        let s = crate::core::skeleton::builtin(Affordance::STANDING_WORKING).unwrap();
         let cube = NormalCube::default();
         let cells = cube.cell_centres();
         // Mid-room, and at the grid border where the skeleton's limbs leave the grid.
@@ -1065,8 +1065,8 @@ mod tests {
             ),
         ] {
             let cells = cube.cell_centres();
-            for a in Affordance::ALL {
-                let s = crate::core::skeleton::builtin(a);
+            for a in Affordance::BUILTIN {
+                let s = crate::core::skeleton::builtin(a).unwrap();
                 let thetas: Vec<f64> = (0..steps).map(|t| f64::from(t) * step).collect();
                 let zs: Vec<f64> = [-1.0, 0.0, 1.0]
                     .iter()
@@ -1174,7 +1174,7 @@ mod tests {
         for w in cp.weight.iter_mut() {
             *w = rng.int(1, 4);
         }
-        let s = crate::core::skeleton::builtin(Affordance::SittingWorking);
+        let s = crate::core::skeleton::builtin(Affordance::SITTING_WORKING).unwrap();
         let mut sampler = CellNormals::new(&cp);
         for cube in [
             NormalCube {
@@ -1230,7 +1230,7 @@ mod tests {
     #[test]
     fn cell_points_average_weighted_entries_in_the_skeleton_frame() {
         let g = grid();
-        let s = crate::core::skeleton::builtin(Affordance::StandingWorking);
+        let s = crate::core::skeleton::builtin(Affordance::STANDING_WORKING).unwrap();
         let cube = NormalCube {
             size_m: 0.6,
             cell_m: 0.2,

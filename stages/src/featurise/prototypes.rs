@@ -321,8 +321,8 @@ mod tests {
     fn jittered_recordings_give_back_the_shipped_skeletons() {
         let mut rng = Rng::new(21);
         let mut text_files = Vec::new();
-        for (ai, a) in Affordance::ALL.iter().enumerate() {
-            let s = builtin(*a);
+        for (ai, a) in Affordance::BUILTIN.iter().enumerate() {
+            let s = builtin(*a).unwrap();
             let mut lines = Vec::new();
             // 200 frames near the posture, plus 40 transitional frames between postures.
             for n in 0..240 {
@@ -358,8 +358,8 @@ mod tests {
         assert_eq!(frames.len(), 720);
         let protos = prototypes(&frames, 3, 5, 0.05).unwrap();
         assert_eq!(protos.len(), 3);
-        for a in Affordance::ALL {
-            let s = builtin(a);
+        for a in Affordance::BUILTIN {
+            let s = builtin(a).unwrap();
             let truth = normalise(&s.joints);
             let best = protos
                 .iter()

@@ -8,7 +8,7 @@
 //!
 //! | param | type | default | meaning |
 //! |---|---|---|---|
-//! | `affordances` | `[name]` | all three | which skeletons |
+//! | `affordances` | `[name]` | the three built-in | which affordances' skeletons |
 //! | `theta_steps` | int ≥ 1 | `63` | headings |
 //! | `theta_step_rad` | float > 0 | `0.1` | heading step |
 //! | `z_levels` | `[int]` | `[-1, 0, 1]` | voxel steps around the torso height |
@@ -21,6 +21,13 @@
 //! | `prune_torso_in_obstacle` | bool | `false` | skip poses whose torso is in an occupied voxel |
 //! | `memory_budget_mb` | int | `512` | chunks shrink so one chunk's buffers stay within this |
 //!
+//! Inputs: `grid` (voxelise), and optionally `skeletons` = `{ dir = "<dir>" }`: a directory of
+//! skeleton files (`*.json`, the format of `data/skeletons/`), each naming its affordance. An
+//! affordance in `affordances` takes its file from there when there is one, else the built-in
+//! skeleton; one with neither is an error. The directory's content is in the key (editing a
+//! file reruns featurise and what reads its shards), and so are the compiled-in skeletons it
+//! places (`embedded`).
+//!
 //! Shard columns: `scene` (string), `ix`, `iy` (uint32), `iz` (int8, the z level), `itheta`
 //! (uint16), `x_m`, `y_m`, `z_m`, `theta_rad` (float32, the grid's floor-aligned frame),
 //! `dist_<joint>` (float32, metres), `coll_<joint>` (uint8, 0/1), and the normal features,
@@ -28,7 +35,8 @@
 //! component × 127, rounded, so ±0.004 precision; zeros left out) and `normal_index` (list of
 //! uint16, the same length: each value's position in the cube's value order, ascending). The
 //! cube's value names and count are in the `affmap.features` metadata (`normal_names`,
-//! `normal_values_per_pose`); `affmap.bytes_per_pose` gives the dense layout's bytes per pose,
+//! `normal_values_per_pose`), with the skeleton placed (`skeleton`: its file's BLAKE3 and JSON,
+//! what the map, evaluate, report and bundle stages draw and check); `affmap.bytes_per_pose` gives the dense layout's bytes per pose,
 //! the encoded bytes and the normal values stored per pose. No labels: they are joined later,
 //! so relabelling never re-featurises.
 //!
@@ -61,7 +69,7 @@ use crate::core::affordance::Affordance;
 use crate::core::formats::grid::Grid;
 use crate::core::formats::points::{CellPoints, points_file};
 use crate::core::pose::pose_cells;
-use crate::core::skeleton::{JOINTS, Skeleton, builtin};
+use crate::core::skeleton::{JOINTS, Placed, Skeleton, read_dir};
 
 /// `featurise` params.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -107,7 +115,7 @@ fn d_budget() -> u32 {
 }
 
 fn all_affordances() -> Vec<Affordance> {
-    Affordance::ALL.to_vec()
+    Affordance::BUILTIN.to_vec()
 }
 fn d_steps() -> u32 {
     63
@@ -139,7 +147,8 @@ pub struct Featurise {
 
 impl Stage for Featurise {
     const KIND: &'static str = "featurise";
-    const VERSION: u32 = 2;
+    /// 3: shards record the skeleton they place (`skeleton` in `affmap.features`).
+    const VERSION: u32 = 3;
     const MODE: Mode = Mode::PerScene;
     type Params = FeaturiseParams;
 
@@ -227,7 +236,15 @@ impl Stage for Featurise {
         Ok(Self { params: p })
     }
     fn inputs(&self) -> &'static [Slot] {
-        const I: &[Slot] = &[Slot::per_scene("grid", "the voxel grid (voxelise)")];
+        const I: &[Slot] = &[
+            Slot::per_scene("grid", "the voxel grid (voxelise)"),
+            Slot::single(
+                "skeletons",
+                "a directory of skeleton files (`{ dir = \"…\" }`): one per affordance that is \
+                 not built in, or to replace a built-in one",
+            )
+            .optional(),
+        ];
         I
     }
     fn outputs(&self) -> &'static [Slot] {
@@ -267,15 +284,15 @@ impl Stage for Featurise {
             poses_per_skeleton * self.params.affordances.len() as u64,
             "poses",
         );
-        for a in &self.params.affordances {
+        let skeletons = self.skeletons(ctx)?;
+        for (a, s) in self.params.affordances.iter().zip(&skeletons) {
             let dir = out.join(a.name());
             std::fs::create_dir_all(&dir)
                 .map_err(|e| StageError::io("create directory", &dir, e))?;
-            let s = builtin(*a);
             let r = featurise_skeleton_with(
                 &grid,
                 points.as_ref(),
-                &s,
+                s,
                 &scene,
                 &self.params,
                 &dir,
@@ -298,6 +315,33 @@ impl Stage for Featurise {
 }
 
 impl Featurise {
+    /// The skeleton of each of its affordances, in order: the `skeletons` input's file for it
+    /// when there is one, else the built-in one.
+    fn skeletons(&self, ctx: &StageCtx<'_>) -> Result<Vec<Placed>, StageError> {
+        let given = match ctx.input_opt("skeletons") {
+            Some(i) => {
+                let dir = i.path()?;
+                read_dir(dir).map_err(|e| StageError::invalid_input(dir, e))?
+            }
+            None => std::collections::BTreeMap::new(),
+        };
+        self.params
+            .affordances
+            .iter()
+            .map(|a| match given.get(a) {
+                Some((_, p)) => Ok(p.clone()),
+                None => Placed::builtin(*a).ok_or_else(|| {
+                    StageError::Failed(format!(
+                        "affordance {a} has no skeleton: affmap ships skeletons for {} only; \
+                         give featurise a skeleton file for it (`inputs = {{ skeletons = {{ dir = \
+                         \"<dir>\" }} }}`, a JSON file per affordance as in data/skeletons/)",
+                        Affordance::list(&Affordance::BUILTIN)
+                    ))
+                }),
+            })
+            .collect()
+    }
+
     /// The grid's points when the normal cube averages cell points.
     fn cell_points(&self, gdir: &Path, grid: &Grid) -> Result<Option<CellPoints>, StageError> {
         if !self.params.normals || self.params.normal_cube.source != NormalSource::CellPoints {
@@ -454,7 +498,7 @@ fn pq(path: &Path, e: impl std::fmt::Display) -> StageError {
 /// On write failure, or when `p.normal_cube.source` needs points.
 pub fn featurise_skeleton(
     grid: &Grid,
-    s: &Skeleton,
+    s: &Placed,
     scene: &str,
     p: &FeaturiseParams,
     dir: &Path,
@@ -471,12 +515,13 @@ pub fn featurise_skeleton(
 pub fn featurise_skeleton_with(
     grid: &Grid,
     points: Option<&CellPoints>,
-    s: &Skeleton,
+    placed: &Placed,
     scene: &str,
     p: &FeaturiseParams,
     dir: &Path,
     tick: &(dyn Fn(u64) + Sync),
 ) -> Result<SweepReport, StageError> {
+    let s: &Skeleton = placed;
     let points = match (p.normals, p.normal_cube.source, points) {
         (true, NormalSource::CellPoints, None) => {
             return Err(StageError::Failed(
@@ -509,6 +554,7 @@ pub fn featurise_skeleton_with(
         "normal_values_per_pose": nvals, "normal_names": &names[30..],
         "frame": "grid floor-aligned frame (see the voxel grid's aligned_from_map)",
         "theta_step_rad": p.theta_step_rad, "z_levels": p.z_levels,
+        "skeleton": placed.to_meta(),
     });
     let mut fields = vec![
         Field::new("scene", DataType::Utf8, false),

@@ -333,6 +333,10 @@ pub struct Evaluation {
     /// The NMS and match tolerances of the detection-level scores.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub detection: Option<DetectionMatch>,
+    /// The skeleton file (JSON) each affordance's features placed, as featurise recorded it in
+    /// the shards: what the report draws.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub skeletons: BTreeMap<Affordance, serde_json::Value>,
 }
 
 impl Evaluation {

@@ -139,7 +139,7 @@ pub struct SearchParams {
 }
 
 fn d_aff() -> Affordance {
-    Affordance::SittingWorking
+    Affordance::SITTING_WORKING
 }
 fn d_lik() -> Likelihood {
     Likelihood::Calibrated

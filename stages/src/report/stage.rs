@@ -14,6 +14,7 @@ use crate::core::affordance::Affordance;
 use crate::core::formats::grid::Grid;
 use crate::core::formats::map::MapModel;
 use crate::core::formats::split::SplitFile;
+use crate::core::skeleton::Skeleton;
 use crate::core::svg::{Plan, Series, esc, plan, unit_line_chart};
 use crate::learn::evaluation::{Evaluation, MeanStd, SceneCounts, paired_f1};
 use crate::learn::methods::{Method, ThresholdRule};
@@ -39,32 +40,34 @@ fn d_det() -> u32 {
 
 /// The S-SVM paper's Table 3: (affordance, method, P, R, F1).
 pub const PAPER_TABLE3: [(Affordance, Method, f64, f64, f64); 15] = {
-    use Affordance::*;
     use Method::*;
+    const SITTING_RELAXING: Affordance = Affordance::SITTING_RELAXING;
+    const SITTING_WORKING: Affordance = Affordance::SITTING_WORKING;
+    const STANDING_WORKING: Affordance = Affordance::STANDING_WORKING;
     [
-        (SittingRelaxing, RandomUndersampling, 0.36, 0.33, 0.35),
-        (SittingRelaxing, FocusedResampling, 0.32, 0.37, 0.35),
-        (SittingRelaxing, ZSvm, 0.51, 0.35, 0.35),
-        (SittingRelaxing, DifferentCost, 0.28, 0.44, 0.34),
-        (SittingRelaxing, SsvmF1, 0.65, 0.80, 0.72),
-        (StandingWorking, RandomUndersampling, 0.09, 0.49, 0.13),
-        (StandingWorking, FocusedResampling, 0.17, 0.30, 0.22),
-        (StandingWorking, ZSvm, 0.12, 0.31, 0.15),
-        (StandingWorking, DifferentCost, 0.10, 0.42, 0.14),
-        (StandingWorking, SsvmF1, 0.28, 0.81, 0.42),
-        (SittingWorking, RandomUndersampling, 0.55, 0.52, 0.50),
-        (SittingWorking, FocusedResampling, 0.34, 0.51, 0.38),
-        (SittingWorking, ZSvm, 0.27, 0.84, 0.37),
-        (SittingWorking, DifferentCost, 0.50, 0.55, 0.52),
-        (SittingWorking, SsvmF1, 0.40, 0.77, 0.48),
+        (SITTING_RELAXING, RandomUndersampling, 0.36, 0.33, 0.35),
+        (SITTING_RELAXING, FocusedResampling, 0.32, 0.37, 0.35),
+        (SITTING_RELAXING, ZSvm, 0.51, 0.35, 0.35),
+        (SITTING_RELAXING, DifferentCost, 0.28, 0.44, 0.34),
+        (SITTING_RELAXING, SsvmF1, 0.65, 0.80, 0.72),
+        (STANDING_WORKING, RandomUndersampling, 0.09, 0.49, 0.13),
+        (STANDING_WORKING, FocusedResampling, 0.17, 0.30, 0.22),
+        (STANDING_WORKING, ZSvm, 0.12, 0.31, 0.15),
+        (STANDING_WORKING, DifferentCost, 0.10, 0.42, 0.14),
+        (STANDING_WORKING, SsvmF1, 0.28, 0.81, 0.42),
+        (SITTING_WORKING, RandomUndersampling, 0.55, 0.52, 0.50),
+        (SITTING_WORKING, FocusedResampling, 0.34, 0.51, 0.38),
+        (SITTING_WORKING, ZSvm, 0.27, 0.84, 0.37),
+        (SITTING_WORKING, DifferentCost, 0.50, 0.55, 0.52),
+        (SITTING_WORKING, SsvmF1, 0.40, 0.77, 0.48),
     ]
 };
 
 /// The S-SVM paper's Table 1: (affordance, positives, negatives, "1:ratio").
 pub const PAPER_TABLE1: [(Affordance, u64, u64, u64); 3] = [
-    (Affordance::SittingRelaxing, 2457, 1_285_326, 523),
-    (Affordance::SittingWorking, 213, 2_570_439, 12_067),
-    (Affordance::StandingWorking, 391, 1_284_935, 3286),
+    (Affordance::SITTING_RELAXING, 2457, 1_285_326, 523),
+    (Affordance::SITTING_WORKING, 213, 2_570_439, 12_067),
+    (Affordance::STANDING_WORKING, 391, 1_284_935, 3286),
 ];
 
 /// The stage.
@@ -191,12 +194,6 @@ impl Stage for Report {
             "index.html, report.md, results.json, figures/, timings.md",
         )];
         O
-    }
-    /// The compiled-in skeletons it draws.
-    fn embedded(&self) -> Option<serde_json::Value> {
-        Some(crate::core::skeleton::key_data(
-            &crate::core::affordance::Affordance::ALL,
-        ))
     }
     fn describe(&self) -> String {
         "report: tables, PR curves, room plans".into()
@@ -598,7 +595,7 @@ impl Stage for Report {
                     &cloud,
                     &g,
                     gp,
-                    *a,
+                    &skeleton_of(&ev, *a)?,
                     &poses,
                     format!(
                         "{} — {room}: {}'s top detections on the point cloud",
@@ -696,7 +693,7 @@ impl Stage for Report {
                                 cloud,
                                 g,
                                 gp,
-                                *a,
+                                &skeleton_of(&ev, *a)?,
                                 &poses,
                                 format!(
                                     "{} — {room}: the top {} detections on the point cloud",
@@ -960,7 +957,7 @@ fn cloud_view(
     cloud: &crate::core::formats::cloud::SceneCloud,
     g: &Grid,
     gp: &Path,
-    a: Affordance,
+    skel: &Skeleton,
     poses: &[([f64; 4], bool)],
     title: String,
 ) -> Result<String, StageError> {
@@ -979,10 +976,9 @@ fn cloud_view(
         .step_by(step)
         .map(|&i| [cloud.x[i], cloud.y[i], cloud.z[i]])
         .collect();
-    let skel = crate::core::skeleton::builtin(a);
     let skeletons = poses
         .iter()
-        .map(|(p, ok)| (crate::core::skeleton::place(&skel, *p).map(to_map), *ok))
+        .map(|(p, ok)| (crate::core::skeleton::place(skel, *p).map(to_map), *ok))
         .collect();
     Ok(crate::core::svg::view3d(&crate::core::svg::View3d {
         title,
@@ -990,6 +986,51 @@ fn cloud_view(
         skeletons,
         bones: crate::core::skeleton::BONES.to_vec(),
     }))
+}
+
+/// The skeleton `a`'s features placed, as the evaluation recorded it (the built-in one for an
+/// evaluation that records none).
+///
+/// # Errors
+/// When it has neither.
+fn skeleton_of(ev: &Evaluation, a: Affordance) -> Result<Skeleton, StageError> {
+    match ev.skeletons.get(&a) {
+        Some(v) => crate::core::skeleton::parse(&v.to_string())
+            .map_err(|e| StageError::Failed(format!("the evaluation's {a} skeleton: {e}"))),
+        None => crate::core::skeleton::builtin(a).ok_or_else(|| {
+            StageError::Failed(format!(
+                "the evaluation records no skeleton for {a}, which is not built in: rerun evaluate"
+            ))
+        }),
+    }
+}
+
+/// The protocol's skeleton line: the built-in prototypes, and the affordances whose skeleton
+/// came from the pipeline's skeleton files.
+fn skeletons_item(ev: &Evaluation) -> String {
+    let given: Vec<&str> = ev
+        .affordances
+        .iter()
+        .filter(|a| {
+            let shipped = crate::core::skeleton::shipped_text(**a)
+                .and_then(|t| serde_json::from_str::<serde_json::Value>(t).ok());
+            match (ev.skeletons.get(a), shipped) {
+                (Some(v), Some(s)) => *v != s,
+                (Some(_), None) => true,
+                (None, _) => false,
+            }
+        })
+        .map(|a| a.name())
+        .collect();
+    let builtin = "**Skeletons**: affmap's built-in 15-joint prototypes (`data/skeletons/*.json`; `affmap skeletons` derives them from CAD-60), one per affordance, as in the paper.";
+    if given.is_empty() {
+        builtin.to_owned()
+    } else {
+        format!(
+            "{builtin} From the pipeline's skeleton files (featurise's `skeletons` input): {}.",
+            given.join(", ")
+        )
+    }
 }
 
 /// What each method optimises, as the report's protocol section states it.
@@ -1078,7 +1119,7 @@ fn protocol_section(
     };
     let items = [
         format!("**Data**: {data}. The paper: real 3-D scans of indoor rooms, every conceivable location labelled by hand."),
-        "**Skeletons**: affmap's built-in 15-joint prototypes (`data/skeletons/*.json`; `affmap skeletons` derives them from CAD-60), one per affordance, as in the paper.".to_owned(),
+        skeletons_item(ev),
         format!(
             "**Pose grid and features**: {poses} poses over all affordances, {} features per pose. \
              The paper: 63 headings × 0.1 rad, every voxel column, z ± 1 level, distance, collision \

@@ -42,24 +42,34 @@ pub struct LabelRow {
     pub theta: [f64; 2],
 }
 
-/// Read label boxes from Parquet files with the synth stage's label columns.
+/// Read label boxes from Parquet files with the synth stage's label columns, of the built-in
+/// affordances.
 ///
 /// # Errors
-/// A missing column, a non-finite or inverted bound, or an unknown affordance, naming the file
-/// and row.
+/// A missing column, a non-finite or inverted bound, or an undeclared affordance, naming the
+/// file and row.
 pub fn read_labels(files: &[PathBuf]) -> Result<BTreeMap<String, Vec<LabelRow>>, StageError> {
-    read_labels_located(files).map(|(rows, _)| rows)
+    read_labels_located(files, &Affordance::BUILTIN).map(|(rows, _)| rows)
+}
+
+/// The built-in affordances and those `declared`, for messages.
+fn known(declared: &[Affordance]) -> String {
+    let mut all: Vec<Affordance> = Affordance::BUILTIN.to_vec();
+    all.extend(declared.iter().filter(|a| !a.is_builtin()));
+    Affordance::list(&all)
 }
 
 /// Where a scene is first named in the label files: (file, 1-based row).
 pub type LabelOrigins = BTreeMap<String, (PathBuf, usize)>;
 
-/// As [`read_labels`], with where each scene is first named.
+/// As [`read_labels`], with where each scene is first named; rows may name the built-in
+/// affordances and those `declared`.
 ///
 /// # Errors
 /// As [`read_labels`].
 pub fn read_labels_located(
     files: &[PathBuf],
+    declared: &[Affordance],
 ) -> Result<(BTreeMap<String, Vec<LabelRow>>, LabelOrigins), StageError> {
     let mut out: BTreeMap<String, Vec<LabelRow>> = BTreeMap::new();
     let mut origins = LabelOrigins::new();
@@ -159,15 +169,18 @@ pub fn read_labels_located(
                     ));
                 }
                 let name = aff.value(i);
-                let a = Affordance::from_name(name).ok_or_else(|| {
-                    StageError::invalid_input(
-                        path,
-                        format!(
-                            "row {row}: unknown affordance {name:?} (known: {})",
-                            Affordance::ALL.map(Affordance::name).join(", ")
-                        ),
-                    )
-                })?;
+                let a = Affordance::from_name(name)
+                    .filter(|a| a.is_builtin() || declared.contains(a))
+                    .ok_or_else(|| {
+                        StageError::invalid_input(
+                            path,
+                            format!(
+                                "row {row}: unknown affordance {name:?} (known: {}): declare it \
+                                 in the split's `affordances` (with a skeleton for featurise)",
+                                known(declared)
+                            ),
+                        )
+                    })?;
                 let x: Vec<f64> = v.iter().map(|c| c.value(i)).collect();
                 if let Some(k) = x.iter().position(|t| !t.is_finite()) {
                     return Err(StageError::invalid_input(
@@ -482,7 +495,7 @@ impl Stage for Split {
         let mut labels = BTreeMap::new();
         let mut origins = LabelOrigins::new();
         for (prefix, files) in ctx.input("labels")?.label_files()? {
-            let (l, o) = read_labels_located(&files)?;
+            let (l, o) = read_labels_located(&files, &p.affordances)?;
             labels.extend(l.into_iter().map(|(k, v)| (format!("{prefix}{k}"), v)));
             origins.extend(o.into_iter().map(|(k, v)| (format!("{prefix}{k}"), v)));
         }
@@ -786,7 +799,7 @@ mod tests {
         let d = tempfile::tempdir().unwrap();
         let num = |v: f64| -> ArrayRef { Arc::new(Float64Array::from(vec![v])) };
         let ok = label_file(d.path(), "room_01", num(1.0), num(-0.5));
-        let (rows, origins) = read_labels_located(std::slice::from_ref(&ok)).unwrap();
+        let (rows, origins) = read_labels_located(std::slice::from_ref(&ok), &[]).unwrap();
         assert_eq!(rows["room_01"].len(), 1);
         assert_eq!(origins["room_01"], (ok.clone(), 1));
 
@@ -837,7 +850,7 @@ mod tests {
         let d = tempfile::tempdir().unwrap();
         let num = |v: f64| -> ArrayRef { Arc::new(Float64Array::from(vec![v])) };
         let f = label_file(d.path(), "room_1", num(1.0), num(0.0));
-        let (_, origins) = read_labels_located(std::slice::from_ref(&f)).unwrap();
+        let (_, origins) = read_labels_located(std::slice::from_ref(&f), &[]).unwrap();
         let scenes = vec!["room_01".to_owned(), "room_02".to_owned()];
         let e = check_label_scenes(&origins, &scenes)
             .unwrap_err()
@@ -933,7 +946,7 @@ mod tests {
         aligned_from_map[(0, 3)] = 1.0;
         let map_from_aligned = aligned_from_map.try_inverse().unwrap();
         let b = LabelRow {
-            affordance: Affordance::SittingWorking,
+            affordance: Affordance::SITTING_WORKING,
             min: [2.0, 3.0, 0.5],
             max: [2.4, 3.2, 0.7],
             theta: [-0.3, 0.3],

@@ -132,7 +132,7 @@ fn sofa(rng: &mut Rng, seats: u32) -> Item {
     it.legs(w, d, 0.08, 0.05, DARK);
     let ly = y0 + back_t;
     it.labels.push(LocalLabel {
-        affordance: Affordance::SittingRelaxing,
+        affordance: Affordance::SITTING_RELAXING,
         x: [-w / 2.0 + arm + 0.2, w / 2.0 - arm - 0.2],
         y: [ly + 0.15, ly + 0.35],
         z: [seat_h + 0.22, seat_h + 0.40],
@@ -266,7 +266,7 @@ fn desk(rng: &mut Rng, with_chair: bool, drawers: bool, monitors: u32) -> Item {
             std::f64::consts::PI,
         ));
         it.labels.push(LocalLabel {
-            affordance: Affordance::SittingWorking,
+            affordance: Affordance::SITTING_WORKING,
             x: [knee_cx - 0.1, knee_cx + 0.1],
             y: [cy - 0.1 + 0.03, cy + 0.1 + 0.03],
             z: [sh + 0.25, sh + 0.45],
@@ -308,7 +308,7 @@ fn dining_set(rng: &mut Rng) -> Item {
             it.objects
                 .push(("chair", [cx, cy, sh / 2.0], [0.45, 0.45, sh + 0.45], yaw));
             it.labels.push(LocalLabel {
-                affordance: Affordance::SittingWorking,
+                affordance: Affordance::SITTING_WORKING,
                 x: [cx - 0.1, cx + 0.1],
                 y: [cy - 0.1 + side * 0.03, cy + 0.1 + side * 0.03],
                 z: [sh + 0.25, sh + 0.45],
@@ -359,7 +359,7 @@ fn workbench(rng: &mut Rng) -> Item {
 
 fn standing_label(it: &mut Item, l: f64, front: f64) {
     it.labels.push(LocalLabel {
-        affordance: Affordance::StandingWorking,
+        affordance: Affordance::STANDING_WORKING,
         x: [-l / 2.0 + 0.25, l / 2.0 - 0.25],
         y: [front + 0.18, front + 0.42],
         z: [1.08, 1.32],

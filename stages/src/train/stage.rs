@@ -94,7 +94,7 @@ impl Stage for Train {
             .p
             .affordances
             .clone()
-            .unwrap_or_else(|| Affordance::ALL.to_vec());
+            .unwrap_or_else(|| Affordance::BUILTIN.to_vec());
         if set.len() < 2 {
             return Vec::new();
         }

@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 use pipeline::StageError;
 
 use crate::core::affordance::Affordance;
-use crate::core::formats::features::shard_spec;
+use crate::core::formats::features::split_spec;
 
 /// `bundle.json`'s format.
 pub const BUNDLE_FORMAT: u32 = 1;
@@ -106,7 +106,21 @@ impl BundleFile {
         let Some(m) = self.models.get(affordance.name()) else {
             return Ok(());
         };
-        let ours = shard_spec(shard)?;
+        let (ours, here, _) = split_spec(shard)?;
+        if here != m.skeleton_blake3 {
+            return Err(StageError::invalid_input(
+                &bp,
+                format!(
+                    "the bundle's {a} model was trained with another {a} skeleton (BLAKE3 {}) \
+                     than this pipeline's features ({}, BLAKE3 {here}): its features would not \
+                     match; featurise with the bundle's skeleton (its bundle.json holds it) or \
+                     map with a bundle trained on this one",
+                    m.skeleton_blake3,
+                    shard.display(),
+                    a = affordance.name(),
+                ),
+            ));
+        }
         if let Some((key, theirs, mine)) = first_difference(&m.feature_spec, &ours) {
             return Err(StageError::invalid_input(
                 &bp,
@@ -115,23 +129,6 @@ impl BundleFile {
                      this pipeline's features ({}) have {key} = {mine}: {fix}",
                     affordance.name(),
                     shard.display()
-                ),
-            ));
-        }
-        let shipped = crate::core::skeleton::key_data(&[affordance]);
-        let here = shipped["skeletons"][affordance.name()]
-            .as_str()
-            .unwrap_or_default();
-        if here != m.skeleton_blake3 {
-            return Err(StageError::invalid_input(
-                &bp,
-                format!(
-                    "the bundle's {} model was trained with another {} skeleton (BLAKE3 {}) than \
-                     this affmap's (BLAKE3 {here}): its features would not match; map with a \
-                     bundle trained by this affmap",
-                    affordance.name(),
-                    affordance.name(),
-                    m.skeleton_blake3
                 ),
             ));
         }

@@ -173,3 +173,46 @@ pub fn read_poses(path: &Path, out: &mut Poses) -> Result<usize, StageError> {
     }
     Ok(rows)
 }
+
+/// The skeleton a shard's poses place, from its `affmap.features` metadata (`skeleton`, as
+/// [`crate::core::skeleton::Placed::to_meta`] records it): the skeleton and its file's BLAKE3.
+///
+/// # Errors
+/// When the shard is unreadable or records no skeleton (written by featurise before version
+/// 3: rerun it).
+pub fn shard_skeleton(
+    path: &Path,
+) -> Result<(crate::core::skeleton::Skeleton, String), StageError> {
+    let builder = open_shard(path)?;
+    let meta = features_meta(builder.metadata())
+        .ok_or_else(|| bad(path, "has no affmap.features metadata: rerun featurise"))?;
+    if meta["skeleton"].is_null() {
+        return Err(bad(
+            path,
+            "records no skeleton (written by an older featurise): rerun featurise",
+        ));
+    }
+    crate::core::skeleton::Placed::from_meta(&meta["skeleton"])
+        .map_err(|e| bad(path, format!("its skeleton record is malformed: {e}")))
+}
+
+/// A shard's feature spec ([`shard_spec`]) split into the spec without the skeleton, the skeleton file's BLAKE3, and the skeleton file's JSON.
+///
+/// # Errors
+/// When the shard is unreadable or records no well-formed skeleton.
+pub fn split_spec(
+    shard: &Path,
+) -> Result<(serde_json::Value, String, serde_json::Value), StageError> {
+    let mut spec = shard_spec(shard)?;
+    let rec = spec
+        .as_object_mut()
+        .and_then(|m| m.remove("skeleton"))
+        .unwrap_or(serde_json::Value::Null);
+    let (Some(blake3), Some(file)) = (rec["blake3"].as_str(), rec.get("file")) else {
+        return Err(StageError::invalid_input(
+            shard,
+            "records no skeleton (written by an older featurise): rerun featurise",
+        ));
+    };
+    Ok((spec, blake3.to_owned(), file.clone()))
+}

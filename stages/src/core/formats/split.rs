@@ -47,7 +47,7 @@ fn d_seed() -> u64 {
     1
 }
 fn all() -> Vec<Affordance> {
-    Affordance::ALL.to_vec()
+    Affordance::BUILTIN.to_vec()
 }
 fn d_pos_tol() -> f64 {
     0.05

@@ -1,7 +1,8 @@
 //! "Did you mean …?" hints for near-miss names (stage kinds, stage names, slots, param keys).
 //!
 //! The distance is the optimal-string-alignment edit distance (Levenshtein plus adjacent
-//! transpositions), the measure cargo's `edit_distance.rs` uses for the same purpose.
+//! transpositions, `strsim::osa_distance`), the measure cargo's `edit_distance.rs` uses for the
+//! same purpose.
 
 use std::fmt;
 
@@ -42,27 +43,7 @@ pub fn closest<'a>(name: &str, candidates: impl IntoIterator<Item = &'a str>) ->
 
 /// Optimal string alignment distance between `a` and `b`, counted in chars.
 pub fn edit_distance(a: &str, b: &str) -> usize {
-    let a: Vec<char> = a.chars().collect();
-    let b: Vec<char> = b.chars().collect();
-    let (n, m) = (a.len(), b.len());
-    // Three rolling rows: i-2, i-1, i.
-    let mut prev2 = vec![0usize; m + 1];
-    let mut prev: Vec<usize> = (0..=m).collect();
-    let mut cur = vec![0usize; m + 1];
-    for i in 1..=n {
-        cur[0] = i;
-        for j in 1..=m {
-            let cost = usize::from(a[i - 1] != b[j - 1]);
-            let mut v = (prev[j] + 1).min(cur[j - 1] + 1).min(prev[j - 1] + cost);
-            if i > 1 && j > 1 && a[i - 1] == b[j - 2] && a[i - 2] == b[j - 1] {
-                v = v.min(prev2[j - 2] + 1);
-            }
-            cur[j] = v;
-        }
-        std::mem::swap(&mut prev2, &mut prev);
-        std::mem::swap(&mut prev, &mut cur);
-    }
-    prev[m]
+    strsim::osa_distance(a, b)
 }
 
 #[cfg(test)]

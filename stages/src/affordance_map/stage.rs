@@ -27,31 +27,28 @@ use crate::learn::model::Model;
 
 /// `affordance_map` params.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct MapParams {
     /// The fold whose models to use (default: the one testing this room, else the final
     /// model).
-    #[serde(default)]
     pub fold: Option<u32>,
     /// NMS radius, metres (torso positions, horizontal).
-    #[serde(default = "d_radius")]
     pub nms_radius_m: f64,
     /// Detections kept per affordance.
-    #[serde(default = "d_max")]
     pub max_detections: u32,
     /// Cloud points written to the MCAP file at most (evenly subsampled).
-    #[serde(default = "d_points")]
     pub mcap_max_points: u32,
 }
 
-fn d_radius() -> f64 {
-    0.3
-}
-fn d_max() -> u32 {
-    50
-}
-fn d_points() -> u32 {
-    300_000
+impl Default for MapParams {
+    fn default() -> Self {
+        Self {
+            fold: Default::default(),
+            nms_radius_m: 0.3,
+            max_detections: 50,
+            mcap_max_points: 300_000,
+        }
+    }
 }
 
 /// The stage.

@@ -29,24 +29,24 @@ use crate::learn::model::Model;
 
 /// `evaluate` params.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct EvaluateParams {
     /// Points kept per precision–recall curve.
-    #[serde(default = "d_points")]
     pub pr_points: u32,
     /// Predicted positives kept per model for maps and figures.
-    #[serde(default = "d_det")]
     pub max_detections: u32,
     /// Detection-level scores: NMS and the match tolerances (see [`crate::learn::detection`]).
-    #[serde(default)]
     pub detection: DetectionMatch,
 }
 
-fn d_points() -> u32 {
-    200
-}
-fn d_det() -> u32 {
-    5000
+impl Default for EvaluateParams {
+    fn default() -> Self {
+        Self {
+            pr_points: 200,
+            max_detections: 5000,
+            detection: Default::default(),
+        }
+    }
 }
 
 /// Puts `v[from..]`, whose items came from the models `of` (their indices in the models'

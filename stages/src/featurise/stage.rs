@@ -73,70 +73,48 @@ use crate::core::skeleton::{JOINTS, Placed, Skeleton, read_dir};
 
 /// `featurise` params.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct FeaturiseParams {
     /// Skeletons to place.
-    #[serde(default = "all_affordances")]
     pub affordances: Vec<Affordance>,
     /// Headings.
-    #[serde(default = "d_steps")]
     pub theta_steps: u32,
     /// Heading step, radians.
-    #[serde(default = "d_step")]
     pub theta_step_rad: f64,
     /// Voxel steps around the torso height.
-    #[serde(default = "d_levels")]
     pub z_levels: Vec<i8>,
     /// Every n-th voxel in x and y.
-    #[serde(default = "d_one")]
     pub xy_stride: u32,
     /// DT sampling.
-    #[serde(default = "d_lookup")]
     pub lookup: Lookup,
     /// Include the normal features.
-    #[serde(default = "d_true")]
     pub normals: bool,
     /// The normal cube.
-    #[serde(default)]
     pub normal_cube: NormalCube,
     /// Poses per chunk.
-    #[serde(default = "d_chunk")]
     pub chunk_poses: u32,
     /// Skip poses whose torso is inside an occupied voxel.
-    #[serde(default)]
     pub prune_torso_in_obstacle: bool,
     /// Memory for one chunk, MiB: chunks shrink below `chunk_poses` to stay within it.
-    #[serde(default = "d_budget")]
     pub memory_budget_mb: u32,
 }
 
-fn d_budget() -> u32 {
-    512
-}
-
-fn all_affordances() -> Vec<Affordance> {
-    Affordance::BUILTIN.to_vec()
-}
-fn d_steps() -> u32 {
-    63
-}
-fn d_step() -> f64 {
-    0.1
-}
-fn d_levels() -> Vec<i8> {
-    vec![-1, 0, 1]
-}
-fn d_one() -> u32 {
-    1
-}
-fn d_lookup() -> Lookup {
-    Lookup::Nearest
-}
-fn d_true() -> bool {
-    true
-}
-fn d_chunk() -> u32 {
-    65536
+impl Default for FeaturiseParams {
+    fn default() -> Self {
+        Self {
+            affordances: Affordance::BUILTIN.to_vec(),
+            theta_steps: 63,
+            theta_step_rad: 0.1,
+            z_levels: vec![-1, 0, 1],
+            xy_stride: 1,
+            lookup: Lookup::Nearest,
+            normals: true,
+            normal_cube: Default::default(),
+            chunk_poses: 65536,
+            prune_torso_in_obstacle: Default::default(),
+            memory_budget_mb: 512,
+        }
+    }
 }
 
 /// The stage.

@@ -37,31 +37,23 @@ pub struct OutlierParams {
 
 /// `ingest_mcap` params.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct IngestMcapParams {
     /// PointCloud2 topics to read (empty: all).
-    #[serde(default)]
     pub topics: Vec<String>,
     /// Frame of the output cloud.
-    #[serde(default = "default_target")]
     pub target_frame: String,
     /// What to do with a cloud that cannot be registered.
-    #[serde(default)]
     pub on_missing_tf: OnMissingTf,
     /// The older spelling of `on_missing_tf = "identity"`.
-    #[serde(default)]
     pub assume_target_frame: bool,
     /// TF stamp tolerance, seconds.
-    #[serde(default = "default_tol")]
     pub tf_tolerance_secs: f64,
     /// Crop box (serialised as `null` when unset, so `affmap config show` lists it).
-    #[serde(default)]
     pub crop: Option<CropBox>,
     /// Outlier removal (as `crop`).
-    #[serde(default)]
     pub outliers: Option<OutlierParams>,
     /// Undecodable clouds tolerated.
-    #[serde(default)]
     pub max_bad_messages: u64,
 }
 
@@ -99,21 +91,14 @@ impl IngestMcapParams {
     }
 }
 
-fn default_target() -> String {
-    "map".into()
-}
-fn default_tol() -> f64 {
-    0.05
-}
-
 impl Default for IngestMcapParams {
     fn default() -> Self {
         Self {
             topics: vec![],
-            target_frame: default_target(),
+            target_frame: "map".into(),
             on_missing_tf: OnMissingTf::Fail,
             assume_target_frame: false,
-            tf_tolerance_secs: default_tol(),
+            tf_tolerance_secs: 0.05,
             crop: None,
             outliers: None,
             max_bad_messages: 0,

@@ -20,49 +20,28 @@ const SCORE_CHUNK: usize = 16_384;
 
 /// The boosting settings (`gbt` in the train stage's params).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct BoostingParams {
     /// Trees in the ensemble.
-    #[serde(default = "d_trees")]
     pub trees: u32,
     /// Each tree's leaf values are scaled by this step.
-    #[serde(default = "d_rate")]
     pub learning_rate: f64,
     /// The deepest a tree may grow.
-    #[serde(default = "d_depth")]
     pub max_depth: u32,
     /// L2 penalty on the leaf values.
-    #[serde(default = "d_l2")]
     pub l2: f64,
     /// Smallest hessian sum a leaf may hold (the logistic loss's hessian is p(1 − p) per row).
-    #[serde(default = "d_min_leaf")]
     pub min_leaf_weight: f64,
-}
-
-fn d_trees() -> u32 {
-    100
-}
-fn d_rate() -> f64 {
-    0.3
-}
-fn d_depth() -> u32 {
-    6
-}
-fn d_l2() -> f64 {
-    1.0
-}
-fn d_min_leaf() -> f64 {
-    1.0
 }
 
 impl Default for BoostingParams {
     fn default() -> Self {
         Self {
-            trees: d_trees(),
-            learning_rate: d_rate(),
-            max_depth: d_depth(),
-            l2: d_l2(),
-            min_leaf_weight: d_min_leaf(),
+            trees: 100,
+            learning_rate: 0.3,
+            max_depth: 6,
+            l2: 1.0,
+            min_leaf_weight: 1.0,
         }
     }
 }

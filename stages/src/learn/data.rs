@@ -930,21 +930,14 @@ fn bad(path: &Path, msg: impl Into<String>) -> StageError {
 
 /// Which columns of a shard become features.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct FeatureGroups {
     /// `dist_*` columns.
-    #[serde(default = "yes")]
     pub distance: bool,
     /// `coll_*` columns.
-    #[serde(default = "yes")]
     pub collision: bool,
     /// The `normals` list (int8 ÷ 127).
-    #[serde(default = "yes")]
     pub normals: bool,
-}
-
-fn yes() -> bool {
-    true
 }
 
 impl Default for FeatureGroups {

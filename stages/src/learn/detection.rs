@@ -20,42 +20,25 @@ use crate::core::geom::wrap;
 
 /// `evaluate`'s `detection` params.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct DetectionMatch {
     /// NMS radius between detections, metres (horizontal torso distance), as `affordance_map`.
-    #[serde(default = "d_nms")]
     pub nms_radius_m: f64,
     /// Detections kept per room after NMS, best first.
-    #[serde(default = "d_max")]
     pub max_per_room: u32,
     /// A detection is at a region when a pose of the region is this close (3-D torso distance).
-    #[serde(default = "d_pos")]
     pub position_tol_m: f64,
     /// … and, at that pose, the headings differ by at most this much.
-    #[serde(default = "d_heading")]
     pub heading_tol_rad: f64,
-}
-
-fn d_nms() -> f64 {
-    0.3
-}
-fn d_max() -> u32 {
-    50
-}
-fn d_pos() -> f64 {
-    0.2
-}
-fn d_heading() -> f64 {
-    0.8
 }
 
 impl Default for DetectionMatch {
     fn default() -> Self {
         Self {
-            nms_radius_m: d_nms(),
-            max_per_room: d_max(),
-            position_tol_m: d_pos(),
-            heading_tol_rad: d_heading(),
+            nms_radius_m: 0.3,
+            max_per_room: 50,
+            position_tol_m: 0.2,
+            heading_tol_rad: 0.8,
         }
     }
 }

@@ -217,18 +217,15 @@ pub struct MethodParams {
 /// whether features are standardised. The default is the project's form; the paper's eq. 6 is
 /// `slack = "per_scene"` (the paper does not say whether it used a bias or scaled features).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct Formulation {
     /// `pooled` (one slack, F1 of all training poses) or `per_scene` (one slack per training
     /// scene, the mean of the scenes' F1 losses: eq. 6).
-    #[serde(default)]
     pub slack: ssvm::Slack,
     /// A bias feature 1 appended to every pose (its weight regularised like the others).
-    #[serde(default = "d_true")]
     pub bias: bool,
     /// Features standardised on the training rows (false: raw metres, 0/1 and normal
     /// components).
-    #[serde(default = "d_true")]
     pub standardise: bool,
 }
 

@@ -35,156 +35,107 @@ pub enum Likelihood {
 
 /// The camera.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct SearchCamera {
     /// Height above the floor, metres.
-    #[serde(default = "d_cam_h")]
     pub height_m: f64,
     /// Horizontal field of view, degrees.
-    #[serde(default = "d_hfov")]
     pub hfov_deg: f64,
     /// Vertical field of view, degrees.
-    #[serde(default = "d_vfov")]
     pub vfov_deg: f64,
     /// Range, metres.
-    #[serde(default = "d_range")]
     pub range_m: f64,
 }
 
 impl Default for SearchCamera {
     fn default() -> Self {
         Self {
-            height_m: d_cam_h(),
-            hfov_deg: d_hfov(),
-            vfov_deg: d_vfov(),
-            range_m: d_range(),
+            height_m: 1.2,
+            hfov_deg: 58.0,
+            vfov_deg: 45.0,
+            range_m: 3.5,
         }
     }
 }
 
 /// The simulated detector.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct Detector {
     /// P(a visible monitor is found).
-    #[serde(default = "d_hit")]
     pub hit_rate: f64,
     /// P(a snap without a monitor reports one).
-    #[serde(default = "d_fa")]
     pub false_alarm_rate: f64,
     /// Seed.
-    #[serde(default = "d_seed")]
     pub seed: u64,
 }
 
 impl Default for Detector {
     fn default() -> Self {
         Self {
-            hit_rate: d_hit(),
-            false_alarm_rate: d_fa(),
-            seed: d_seed(),
+            hit_rate: 0.9,
+            false_alarm_rate: 0.05,
+            seed: 1,
         }
     }
 }
 
 /// `object_search` params.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct SearchParams {
     /// The affordance whose map guides the search.
-    #[serde(default = "d_aff")]
     pub affordance: Affordance,
     /// Score → likelihood.
-    #[serde(default = "d_lik")]
     pub likelihood: Likelihood,
     /// Temperature of the sigmoid.
-    #[serde(default = "d_temp")]
     pub temperature: f64,
     /// Share of the most likely poses that contribute.
-    #[serde(default = "d_top")]
     pub top_fraction: f64,
     /// Of those, only poses at least this likely contribute.
-    #[serde(default)]
     pub min_likelihood: f64,
     /// The robot–human relationship (skeleton frame).
-    #[serde(default)]
     pub robot: RobotRelation,
     /// Example viewing poses (x, y, θ in the skeleton frame) to fit `robot` from instead.
-    #[serde(default)]
     pub robot_examples: Option<Vec<[f64; 3]>>,
     /// Robot footprint radius, metres.
-    #[serde(default = "d_radius")]
     pub robot_radius_m: f64,
     /// Headings per cell.
-    #[serde(default = "d_headings")]
     pub headings: u32,
     /// Snaps (viewpoints) at most.
-    #[serde(default = "d_budget")]
     pub budget: u32,
     /// NMS radius between viewpoints, metres.
-    #[serde(default = "d_nms")]
     pub nms_radius_m: f64,
     /// Start (x, y) in the grid frame; default the free cell nearest the room centre.
-    #[serde(default)]
     pub start_m: Option<[f64; 2]>,
     /// The camera.
-    #[serde(default)]
     pub camera: SearchCamera,
     /// The detector.
-    #[serde(default)]
     pub detector: Detector,
     /// Row spacing of the lawn-mower baseline, metres.
-    #[serde(default = "d_spacing")]
     pub sweep_spacing_m: f64,
 }
 
-fn d_aff() -> Affordance {
-    Affordance::SITTING_WORKING
-}
-fn d_lik() -> Likelihood {
-    Likelihood::Calibrated
-}
-fn d_temp() -> f64 {
-    0.5
-}
-fn d_top() -> f64 {
-    0.02
-}
-fn d_radius() -> f64 {
-    0.3
-}
-fn d_headings() -> u32 {
-    16
-}
-fn d_budget() -> u32 {
-    6
-}
-fn d_nms() -> f64 {
-    0.8
-}
-fn d_cam_h() -> f64 {
-    1.2
-}
-fn d_hfov() -> f64 {
-    58.0
-}
-fn d_vfov() -> f64 {
-    45.0
-}
-fn d_range() -> f64 {
-    3.5
-}
-fn d_hit() -> f64 {
-    0.9
-}
-fn d_fa() -> f64 {
-    0.05
-}
-fn d_seed() -> u64 {
-    1
-}
-fn d_spacing() -> f64 {
-    1.2
+impl Default for SearchParams {
+    fn default() -> Self {
+        Self {
+            affordance: Affordance::SITTING_WORKING,
+            likelihood: Likelihood::Calibrated,
+            temperature: 0.5,
+            top_fraction: 0.02,
+            min_likelihood: Default::default(),
+            robot: Default::default(),
+            robot_examples: Default::default(),
+            robot_radius_m: 0.3,
+            headings: 16,
+            budget: 6,
+            nms_radius_m: 0.8,
+            start_m: Default::default(),
+            camera: Default::default(),
+            detector: Default::default(),
+            sweep_spacing_m: 1.2,
+        }
+    }
 }
 
 /// Table I for one plan.

@@ -21,21 +21,24 @@ use crate::learn::methods::{Method, ThresholdRule};
 
 /// `report` params.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct ReportParams {
     /// Title (default: "affmap benchmark report").
-    #[serde(default)]
     pub title: Option<String>,
     /// The method drawn in the room plans (default `ssvm_f1`, else the first).
-    #[serde(default)]
     pub qualitative_method: Option<Method>,
     /// Detections drawn per plan (the highest-scoring).
-    #[serde(default = "d_det")]
     pub figure_detections: u32,
 }
 
-fn d_det() -> u32 {
-    60
+impl Default for ReportParams {
+    fn default() -> Self {
+        Self {
+            title: Default::default(),
+            qualitative_method: Default::default(),
+            figure_detections: 60,
+        }
+    }
 }
 
 /// The S-SVM paper's Table 3: (affordance, method, P, R, F1).

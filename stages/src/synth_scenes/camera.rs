@@ -22,105 +22,52 @@ use crate::core::rng::Rng;
 
 /// Camera and scanning settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct CameraParams {
     /// Sensor width, pixels.
-    #[serde(default = "d_w")]
     pub width_px: u32,
     /// Sensor height, pixels.
-    #[serde(default = "d_h")]
     pub height_px: u32,
     /// Horizontal field of view, degrees.
-    #[serde(default = "d_hfov")]
     pub hfov_deg: f64,
     /// Vertical field of view, degrees.
-    #[serde(default = "d_vfov")]
     pub vfov_deg: f64,
     /// Nearest valid depth, metres.
-    #[serde(default = "d_min")]
     pub min_range_m: f64,
     /// Farthest valid depth, metres.
-    #[serde(default = "d_max")]
     pub max_range_m: f64,
     /// Keep every n-th pixel in each direction (1 = full resolution).
-    #[serde(default = "d_ds")]
     pub downsample: u32,
     /// Add depth noise and quantisation.
-    #[serde(default = "d_true")]
     pub noise: bool,
     /// Fraction of returns dropped at random.
-    #[serde(default = "d_drop")]
     pub dropout: f64,
     /// Height of the camera above the floor, metres.
-    #[serde(default = "d_cam_h")]
     pub height_m: f64,
     /// Pitch angles visited at each heading, degrees (negative: looking down).
-    #[serde(default = "d_pitches")]
     pub pitches_deg: Vec<f64>,
     /// Headings per viewpoint (a full turn).
-    #[serde(default = "d_yaws")]
     pub headings: u32,
     /// Spacing of the viewpoint grid, metres.
-    #[serde(default = "d_spacing")]
     pub viewpoint_spacing_m: f64,
-}
-
-fn d_w() -> u32 {
-    640
-}
-fn d_h() -> u32 {
-    480
-}
-fn d_hfov() -> f64 {
-    58.0
-}
-fn d_vfov() -> f64 {
-    45.0
-}
-fn d_min() -> f64 {
-    0.5
-}
-fn d_max() -> f64 {
-    4.0
-}
-fn d_ds() -> u32 {
-    4
-}
-fn d_true() -> bool {
-    true
-}
-fn d_drop() -> f64 {
-    0.01
-}
-fn d_cam_h() -> f64 {
-    1.1
-}
-fn d_pitches() -> Vec<f64> {
-    vec![-12.0, -40.0]
-}
-fn d_yaws() -> u32 {
-    8
-}
-fn d_spacing() -> f64 {
-    1.8
 }
 
 impl Default for CameraParams {
     fn default() -> Self {
         Self {
-            width_px: d_w(),
-            height_px: d_h(),
-            hfov_deg: d_hfov(),
-            vfov_deg: d_vfov(),
-            min_range_m: d_min(),
-            max_range_m: d_max(),
-            downsample: d_ds(),
+            width_px: 640,
+            height_px: 480,
+            hfov_deg: 58.0,
+            vfov_deg: 45.0,
+            min_range_m: 0.5,
+            max_range_m: 4.0,
+            downsample: 4,
             noise: true,
-            dropout: d_drop(),
-            height_m: d_cam_h(),
-            pitches_deg: d_pitches(),
-            headings: d_yaws(),
-            viewpoint_spacing_m: d_spacing(),
+            dropout: 0.01,
+            height_m: 1.1,
+            pitches_deg: vec![-12.0, -40.0],
+            headings: 8,
+            viewpoint_spacing_m: 1.8,
         }
     }
 }

@@ -14,45 +14,27 @@ use crate::core::rng::Rng;
 
 /// Floor RANSAC settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct FloorParams {
     /// Candidates lie at most this far above the 1st percentile of z, metres.
-    #[serde(default = "d_band")]
     pub max_height_m: f64,
     /// Candidate normals within this angle of vertical, degrees.
-    #[serde(default = "d_floor_angle")]
     pub normal_tolerance_deg: f64,
     /// Inlier distance, metres.
-    #[serde(default = "d_inlier")]
     pub inlier_m: f64,
     /// RANSAC iterations.
-    #[serde(default = "d_iters")]
     pub iterations: u32,
     /// Seed.
-    #[serde(default)]
     pub seed: u64,
-}
-
-fn d_band() -> f64 {
-    0.3
-}
-fn d_floor_angle() -> f64 {
-    15.0
-}
-fn d_inlier() -> f64 {
-    0.02
-}
-fn d_iters() -> u32 {
-    300
 }
 
 impl Default for FloorParams {
     fn default() -> Self {
         Self {
-            max_height_m: d_band(),
-            normal_tolerance_deg: d_floor_angle(),
-            inlier_m: d_inlier(),
-            iterations: d_iters(),
+            max_height_m: 0.3,
+            normal_tolerance_deg: 15.0,
+            inlier_m: 0.02,
+            iterations: 300,
             seed: 0,
         }
     }

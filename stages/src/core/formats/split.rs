@@ -15,42 +15,33 @@ use crate::core::affordance::Affordance;
 
 /// `split` params.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct SplitParams {
     /// Folds.
-    #[serde(default = "d_k")]
     pub k: u32,
     /// Share of each fold's training scenes for validation.
-    #[serde(default = "d_val")]
     pub validation_fraction: f64,
     /// Seed.
-    #[serde(default = "d_seed")]
     pub seed: u64,
     /// Affordances.
-    #[serde(default = "all")]
     pub affordances: Vec<Affordance>,
     /// Box widening, metres.
-    #[serde(default = "d_pos_tol")]
     pub position_tol_m: f64,
     /// θ widening, radians.
-    #[serde(default)]
     pub theta_tol_rad: f64,
 }
 
-fn d_k() -> u32 {
-    3
-}
-fn d_val() -> f64 {
-    0.25
-}
-fn d_seed() -> u64 {
-    1
-}
-fn all() -> Vec<Affordance> {
-    Affordance::BUILTIN.to_vec()
-}
-fn d_pos_tol() -> f64 {
-    0.05
+impl Default for SplitParams {
+    fn default() -> Self {
+        Self {
+            k: 3,
+            validation_fraction: 0.25,
+            seed: 1,
+            affordances: Affordance::BUILTIN.to_vec(),
+            position_tol_m: 0.05,
+            theta_tol_rad: Default::default(),
+        }
+    }
 }
 
 /// One fold's scenes.

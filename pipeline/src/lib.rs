@@ -9,16 +9,18 @@
 //! - [`cache`] computes keys, stores artefacts atomically and explains re-runs.
 //! - [`runner`] walks the DAG: keys, cache lookups, parallel execution, reports.
 //! - [`tasks`] cuts a pipeline into tasks (stage × scene batch) for cluster schedulers;
-//!   [`export`] writes Slurm and Kubernetes job definitions that run them.
-//! - [`cli`] is the `affmap` command line as a library function.
+//!   [`cluster`] writes Slurm and Kubernetes job definitions that run them.
+//! - [`export_dir`] copies artefacts out of the store (`export = { … }`): "export" means that
+//!   alone; `affmap export slurm|k8s` is the command-line name of [`cluster`].
+//! - [`cli`] is the `affmap` command line as a library function, one module per command.
 //!
 //! This crate knows nothing about point clouds or SVMs; `stages` depends on it, never the
 //! reverse.
 
 pub mod cache;
 pub mod cli;
+pub mod cluster;
 pub mod config;
-pub mod export;
 pub mod export_dir;
 pub mod graph;
 pub mod hint;

@@ -124,12 +124,10 @@ fn run(dir: &Path) -> serde_json::Value {
     serde_json::from_slice(&out.stdout).unwrap()
 }
 
-fn single(dir: &Path, v: &serde_json::Value, stage: &str, slot: &str) -> std::path::PathBuf {
-    common::job_outputs(dir, v, stage, slot)[""].clone()
-}
-
-#[test]
-fn a_fourth_affordance_runs_end_to_end_from_its_skeleton_file_and_labels() {
+/// The learning rooms, the leaning skeleton file, `leaning.parquet` with the rooms' standing
+/// boxes relabelled as `label_affordance`, and `fourth.toml` featurising and splitting
+/// sitting-working and standing-leaning.
+fn workspace(label_affordance: &str) -> tempfile::TempDir {
     let ws = tempfile::tempdir().unwrap();
     let dir = ws.path();
     common::synth_learning_rooms(dir);
@@ -139,12 +137,23 @@ fn a_fourth_affordance_runs_end_to_end_from_its_skeleton_file_and_labels() {
         leaning_skeleton(),
     )
     .unwrap();
-    relabel(dir, "standing_leaning", "leaning.parquet");
+    relabel(dir, label_affordance, "leaning.parquet");
     std::fs::write(
         dir.join("fourth.toml"),
         PIPELINE.replace("AFFORDANCES", TWO),
     )
     .unwrap();
+    ws
+}
+
+fn single(dir: &Path, v: &serde_json::Value, stage: &str, slot: &str) -> std::path::PathBuf {
+    common::job_outputs(dir, v, stage, slot)[""].clone()
+}
+
+#[test]
+fn a_fourth_affordance_runs_end_to_end_from_its_skeleton_file_and_labels() {
+    let ws = workspace("standing_leaning");
+    let dir = ws.path();
     let v = run(dir);
 
     // Featurise placed the file's skeleton and recorded it in every shard.
@@ -242,22 +251,9 @@ fn a_fourth_affordance_runs_end_to_end_from_its_skeleton_file_and_labels() {
 
 #[test]
 fn undeclared_affordances_and_missing_skeletons_are_clear_errors() {
-    let ws = tempfile::tempdir().unwrap();
-    let dir = ws.path();
-    common::synth_learning_rooms(dir);
-    std::fs::create_dir(dir.join("skeletons")).unwrap();
-    std::fs::write(
-        dir.join("skeletons/standing_leaning.json"),
-        leaning_skeleton(),
-    )
-    .unwrap();
     // Label rows of an affordance the split does not declare.
-    relabel(dir, "lying_down", "leaning.parquet");
-    std::fs::write(
-        dir.join("fourth.toml"),
-        PIPELINE.replace("AFFORDANCES", TWO),
-    )
-    .unwrap();
+    let ws = workspace("lying_down");
+    let dir = ws.path();
     let out = affmap(dir, &["run", "fourth.toml", "-q"]);
     assert_ne!(out.status.code(), Some(0));
     let e = text(&out.stderr);

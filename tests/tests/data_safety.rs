@@ -580,47 +580,33 @@ fn a_long_job_logs_its_progress_when_stderr_is_no_terminal() {
 #[test]
 fn an_export_may_not_replace_a_bundle_or_a_directory_a_stage_reads() {
     let ws = standard();
-    // An exported bundle (affmap's provenance.json in it, so an export could replace it).
+    // An exported bundle (affmap's provenance.json in it, so an export could replace it), and a
+    // `{ dir = … }` input folder (skeleton files, say), which has none.
     ws.write("models/m/provenance.json", "{}\n");
     ws.write("models/m/table.csv", "scene,scaled_mean,label\n");
-    for dest in ["\"models/m\"", "\"models\""] {
-        ws.write(
-            "p.toml",
-            &format!(
-                "{}[stages.mapped]\nkind = \"summarise\"\ninputs = {{ table = {{ bundle = \"models/m\" }} }}\n",
-                with_export(dest)
-            ),
-        );
-        let before = snapshot(ws.path());
-        let out = ws.testkit(&["run", "p.toml", "-q"]);
-        let err = text(&out.stderr);
-        assert_eq!(out.status.code(), Some(2), "{dest}: {err}");
-        assert!(
-            err.contains("stages.total.export.total")
-                && err.contains("which stages.mapped.inputs.table reads its input files from"),
-            "{dest}: {err}"
-        );
-        assert_eq!(snapshot(ws.path()), before, "{dest} changed files");
-    }
-    // A `{ dir = … }` input folder likewise (skeleton files, say), even without provenance.json.
     ws.write("inputs/d/table.csv", "scene,scaled_mean,label\n");
-    for dest in ["\"inputs/d\"", "\"inputs\""] {
-        ws.write(
-            "p.toml",
-            &format!(
-                "{}[stages.mapped]\nkind = \"summarise\"\ninputs = {{ table = {{ dir = \"inputs/d\" }} }}\n",
-                with_export(dest)
-            ),
-        );
-        let before = snapshot(ws.path());
-        let out = ws.testkit(&["run", "p.toml", "-q"]);
-        let err = text(&out.stderr);
-        assert_eq!(out.status.code(), Some(2), "{dest}: {err}");
-        assert!(
-            err.contains("stages.total.export.total")
-                && err.contains("which stages.mapped.inputs.table reads its input files from"),
-            "{dest}: {err}"
-        );
-        assert_eq!(snapshot(ws.path()), before, "{dest} changed files");
+    for (form, dests) in [
+        ("bundle = \"models/m\"", ["\"models/m\"", "\"models\""]),
+        ("dir = \"inputs/d\"", ["\"inputs/d\"", "\"inputs\""]),
+    ] {
+        for dest in dests {
+            ws.write(
+                "p.toml",
+                &format!(
+                    "{}[stages.mapped]\nkind = \"summarise\"\ninputs = {{ table = {{ {form} }} }}\n",
+                    with_export(dest)
+                ),
+            );
+            let before = snapshot(ws.path());
+            let out = ws.testkit(&["run", "p.toml", "-q"]);
+            let err = text(&out.stderr);
+            assert_eq!(out.status.code(), Some(2), "{form} → {dest}: {err}");
+            assert!(
+                err.contains("stages.total.export.total")
+                    && err.contains("which stages.mapped.inputs.table reads its input files from"),
+                "{form} → {dest}: {err}"
+            );
+            assert_eq!(snapshot(ws.path()), before, "{dest} changed files");
+        }
     }
 }

@@ -20,6 +20,12 @@
 //! Output `map/`: `<affordance>/scores.parquet`, `<affordance>/cells.parquet`,
 //! `<affordance>/detections.parquet`, `<affordance>/heatmap.svg`, `<affordance>/model.json`
 //! (method, `model` — `final` or `fold-<k>` —, fold, threshold, calibration), `map.mcap`.
+//!
+//! Cache key: its params (NMS, heat-map and MCAP settings), the scene's feature shards, grid and
+//! cloud, the models (a train stage's output, or a bundle directory's content without its
+//! provenance.json) and the split when wired. The skeletons it draws come from the shards, so they
+//! are in the key through them (the engine adds the cache format, the kind, its `VERSION` and, per
+//! scene, the scene id; timings, warnings and `[resources]` never enter it).
 
 pub mod stage;
 

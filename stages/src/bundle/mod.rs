@@ -12,6 +12,10 @@
 //! (`export = { bundle = "../models/{name}" }`) it gains `provenance.json` (the pipeline file and
 //! every stage's key). A mapping pipeline keys its maps on the bundle's content, and its
 //! `affordance_map` refuses a bundle whose feature spec differs from its own features'.
+//!
+//! Cache key: the train stage's models, the labelled scenes' feature shards and grids and the split
+//! when wired; it has no params (the engine adds the cache format, the kind, its `VERSION` and, per
+//! scene, the scene id; timings, warnings and `[resources]` never enter it).
 
 pub mod stage;
 

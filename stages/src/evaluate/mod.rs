@@ -33,6 +33,11 @@
 //! without detections, recall without regions) and `evaluation.json` (all of it,
 //! plus the feature count). Timings live only in `timings.json`, so every other file is
 //! byte-identical on rerun.
+//!
+//! Cache key: its params (PR-curve points, detection matching), the labelled scenes' feature
+//! shards, the split and every wired train stage's models (the engine adds the cache format, the
+//! kind, its `VERSION` and, per scene, the scene id; timings, warnings and `[resources]` never
+//! enter it).
 
 pub mod stage;
 

@@ -42,6 +42,12 @@
 //!
 //! The voxel-centre normals are read through per-heading tables of the cells' voxel offsets
 //! ([`CubeTables`]); each parallel task computes a block of 256 poses into columns.
+//!
+//! Cache key: its params (affordances, headings, levels, stride, lookup, normal cube, chunking),
+//! the grid's content (and the cell points' with `normal_cube.source = "cell_points"`), the
+//! `skeletons` directory's content when wired, and the BLAKE3 of each compiled-in skeleton it
+//! places (`embedded`) (the engine adds the cache format, the kind, its `VERSION` and the scene id;
+//! timings, warnings and `[resources]` never enter it).
 
 use std::path::Path;
 use std::sync::Arc;

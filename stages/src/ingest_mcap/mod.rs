@@ -28,6 +28,10 @@
 //! neighbours, holds the registered cloud). A recording cut off before its footer (or inside
 //! its last record) is read as far as it is whole, with a warning and `cut_off` in the
 //! metadata.
+//!
+//! Cache key: its params (target frame, TF policy and tolerance, crop, outliers, colours) and the
+//! recording's content hash (the engine adds the cache format, the kind, its `VERSION` and, per
+//! scene, the scene id; timings, warnings and `[resources]` never enter it).
 
 pub mod stage;
 

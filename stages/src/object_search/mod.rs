@@ -29,6 +29,11 @@
 //! Output `search/`: `search.json` (both plans, their tours and Table I), `viewpoints.parquet`,
 //! and figures `likelihood.svg` (the affordance probability on the 2-D map, the paper's Fig. 4),
 //! `plan.svg` (viewpoints with view directions and the tour, Figs. 5–7) and `baseline.svg`.
+//!
+//! Cache key: its params (affordance, budget, camera, detector, likelihood, robot), the scene's map
+//! and grid, and the generated rooms' ground truth when wired (the engine adds the cache format,
+//! the kind, its `VERSION` and, per scene, the scene id; timings, warnings and `[resources]` never
+//! enter it).
 
 pub mod plan;
 pub mod stage;

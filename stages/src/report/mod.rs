@@ -16,6 +16,10 @@
 //! top detections' skeletons on the room's point cloud.
 //!
 //! Use the pipeline's `export` to copy the report to `reports/<pipeline name>/`.
+//!
+//! Cache key: its params, the evaluation, the split, the grids, and the clouds, searches and maps
+//! when wired (the engine adds the cache format, the kind, its `VERSION` and, per scene, the scene
+//! id; timings, warnings and `[resources]` never enter it).
 
 pub mod diff;
 pub mod stage;

@@ -21,7 +21,7 @@
 //! | `k` | `3` | folds (≥ 2) |
 //! | `validation_fraction` | `0.25` | share of each fold's training scenes used for validation |
 //! | `seed` | `1` | shuffling seed |
-//! | `affordances` | all three | which affordances |
+//! | `affordances` | the three built-in | which affordances (label rows of others must be declared here) |
 //! | `position_tol_m` | `0.05` | box widening (half a 10 cm voxel) |
 //! | `theta_tol_rad` | `0.0` | θ range widening (the boxes' ranges already hold ±0.3 rad) |
 //!
@@ -33,6 +33,11 @@
 //! numbering the scene's boxes of that affordance in label-file order; the labelled regions
 //! that `evaluate`'s detection-level scores match detections to; `split.json`'s `regions` counts
 //! the boxes and those holding a pose).
+//!
+//! Cache key: its params (k, validation fraction, seed, affordances, label tolerances), the
+//! labelled scenes' feature shards and grids, and the label files' content (so a label edit reruns
+//! it and what follows, and nothing before it) (the engine adds the cache format, the kind, its
+//! `VERSION` and, per scene, the scene id; timings, warnings and `[resources]` never enter it).
 
 pub mod stage;
 

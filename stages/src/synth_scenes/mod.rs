@@ -17,6 +17,10 @@
 //! `write_map_cloud`), `labels` (`labels.parquet`: scene, affordance, x/y/z min/max in m,
 //! theta min/max in rad, source), `objects` (`objects.parquet`), `rooms` (`rooms.json`: the
 //! full layouts, for figures and the object-search simulation).
+//!
+//! Cache key: its params (rooms, seed, sizes, kinds, camera, compression) — it has no inputs (the
+//! engine adds the cache format, the kind, its `VERSION` and, per scene, the scene id; timings,
+//! warnings and `[resources]` never enter it).
 
 pub mod camera;
 pub mod room;

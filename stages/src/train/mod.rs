@@ -38,6 +38,11 @@
 //! settings, the S-SVM's formulation — a changed default is a changed key), the keys of the
 //! feature shards and of the split, and `VERSION`. Cut into parts (`[tasks] split_parts`),
 //! each part's key adds `part` (its affordance); the gather's holds its parts' keys.
+//!
+//! Cache key: its checked params with every method-dependent default resolved (C/ratio/z grids,
+//! threshold rule, selection, boosting settings, S-SVM formulation; `Stage::checked_params`), the
+//! labelled scenes' feature shards and the split (the engine adds the cache format, the kind, its
+//! `VERSION` and, per scene, the scene id; timings, warnings and `[resources]` never enter it).
 
 pub mod stage;
 

@@ -83,8 +83,9 @@ impl Stage for Train {
         }
     }
 
-    /// One part per affordance it trains (its `affordances`, or all three: a part whose
-    /// affordance the split lacks trains nothing). An affordance's folds and rotations stay
+    /// One part per affordance it trains (its `affordances`, or the three built-in ones: a
+    /// part whose affordance the split lacks trains nothing; a pipeline with other affordances
+    /// names them here to cut them into parts). An affordance's folds and rotations stay
     /// together, so the S-SVM still trains them in lockstep.
     fn parts(&self) -> Vec<(String, MethodParams)> {
         if self.p.part.is_some() {

@@ -41,6 +41,10 @@
 //! Input `cloud` (an `ingest_mcap` artefact). Output `grid` (`grid.arrow`, see [`crate::core::formats::grid`], and
 //! with `point_normals` set, `points.arrow`, see [`crate::core::formats::points`]: what featurise's
 //! `normal_cube.source = "cell_points"` reads).
+//!
+//! Cache key: its params (voxel size, occupancy, floor alignment, normals, surfaces, point normals)
+//! and the scene cloud's content hash (the engine adds the cache format, the kind, its `VERSION`
+//! and, per scene, the scene id; timings, warnings and `[resources]` never enter it).
 
 pub mod stage;
 

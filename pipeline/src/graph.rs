@@ -40,10 +40,62 @@ pub fn wire(
         .iter()
         .map(|(n, _, _, s, _)| (n.clone(), Arc::clone(s)))
         .collect();
-    let names: Vec<&str> = by_name.keys().map(String::as_str).collect();
+    let source_dep = source_stages(ctx, &by_name, sources);
+    let w = Wiring {
+        by_name,
+        source_dep,
+        has_labels: sources.iter().any(|s| s.labels.is_some()),
+        base_dir,
+    };
+    let mut specs: BTreeMap<String, StageSpec> = BTreeMap::new();
+    for (name, st_toml, kind, stage, params) in built {
+        let (inputs, deps) = w.inputs(ctx, &name, st_toml, kind, stage.as_ref());
+        check_exports(ctx, &name, st_toml, kind, stage.as_ref());
+        check_declared_inputs(ctx, &name, st_toml, kind, stage.as_ref());
+        let export = export_targets(st_toml, base_dir, pipeline_name);
+        specs.insert(
+            name.clone(),
+            StageSpec {
+                name,
+                kind,
+                version: stage.version(),
+                mode: stage.mode(),
+                stage,
+                params,
+                inputs,
+                deps: deps.into_iter().collect(),
+                export,
+                level: 0,
+                parts: Vec::new(),
+            },
+        );
+    }
+    if ctx.has_errors() {
+        return Vec::new();
+    }
+    if let Some(cycle) = find_cycle(&specs) {
+        ctx.err(
+            &["stages", cycle[0].as_str()],
+            true,
+            format!("stages form a cycle: {}", cycle.join(" -> ")),
+        );
+        return Vec::new();
+    }
+    if split_parts {
+        cut_into_parts(ctx, &mut specs);
+    }
+    topo_order(specs)
+}
 
-    // Sources that are stage outputs: which = "scenes" | "labels" → the stages.
-    let mut source_dep: BTreeMap<&str, BTreeSet<String>> = BTreeMap::new();
+/// The dataset's sources that are stage outputs (`scenes = { stage = "…" }`, labels likewise):
+/// `"scenes"` | `"labels"` → the stages that make them. Each must name a dataset-wide stage's
+/// output of the right kind.
+fn source_stages(
+    ctx: &mut GraphCtx<'_, '_>,
+    by_name: &BTreeMap<String, Arc<dyn DynStage>>,
+    sources: &[SceneSource],
+) -> BTreeMap<&'static str, BTreeSet<String>> {
+    let mut source_dep: BTreeMap<&'static str, BTreeSet<String>> = BTreeMap::new();
     for src in sources {
         for (which, s) in [
             ("scenes", Some(&src.scenes)),
@@ -63,7 +115,7 @@ pub fn wire(
             }
             path.push("stage");
             let Some(st) = by_name.get(stage.as_str()) else {
-                let hint = DidYouMean::new(stage, names.iter().copied());
+                let hint = DidYouMean::new(stage, by_name.keys().map(String::as_str));
                 ctx.err(&path, false, format!("no stage named {stage:?}{hint}"));
                 continue;
             };
@@ -102,15 +154,34 @@ pub fn wire(
             }
         }
     }
-    let has_labels = sources.iter().any(|s| s.labels.is_some());
+    source_dep
+}
 
-    let mut specs: BTreeMap<String, StageSpec> = BTreeMap::new();
-    for (name, st_toml, kind, stage, params) in built {
+/// What wiring one stage's inputs needs to know of the whole pipeline.
+struct Wiring<'a> {
+    by_name: BTreeMap<String, Arc<dyn DynStage>>,
+    /// [`source_stages`].
+    source_dep: BTreeMap<&'static str, BTreeSet<String>>,
+    has_labels: bool,
+    base_dir: &'a std::path::Path,
+}
+
+impl Wiring<'_> {
+    /// A stage's inputs as written, each checked against the slot it fills, and the stages
+    /// they make it depend on.
+    fn inputs(
+        &self,
+        ctx: &mut GraphCtx<'_, '_>,
+        name: &str,
+        st_toml: &StageToml,
+        kind: &str,
+        stage: &dyn DynStage,
+    ) -> (BTreeMap<&'static str, InputRef>, BTreeSet<String>) {
         let mut inputs: BTreeMap<&'static str, InputRef> = BTreeMap::new();
         let mut deps: BTreeSet<String> = BTreeSet::new();
         let declared = stage.inputs();
         for (slot_name, wiring) in &st_toml.inputs {
-            let path = ["stages", name.as_str(), "inputs", slot_name.as_str()];
+            let path = ["stages", name, "inputs", slot_name.as_str()];
             let Some(slot) = declared.iter().find(|s| s.name == slot_name) else {
                 let hint = DidYouMean::new(slot_name, declared.iter().map(|s| s.name));
                 let list: Vec<&str> = declared.iter().map(|s| s.name).collect();
@@ -147,162 +218,14 @@ pub fn wire(
                 _ => None,
             };
             if let Some((dir, is_bundle)) = outside {
-                let what = if is_bundle {
-                    "bundle directory"
-                } else {
-                    "directory"
-                };
-                if slot.kind != SlotKind::Single {
-                    ctx.err(
-                        &path,
-                        false,
-                        format!(
-                            "input {slot_name:?} of kind {kind:?} takes a {} input; a {what} \
-                             is a single artefact",
-                            slot_kind_name(slot.kind)
-                        ),
-                    );
-                } else if dir.is_empty() {
-                    ctx.err(&path, false, format!("the {what} is empty"));
-                } else if !base_dir.join(dir).is_dir() {
-                    let how = if is_bundle {
-                        "export one from the training pipeline (a bundle stage with export = \
-                         { bundle = \"…\" })"
-                    } else {
-                        "make it, or correct the path"
-                    };
-                    ctx.err(
-                        &path,
-                        false,
-                        format!(
-                            "the {what} {dir:?} ({}) does not exist: {how}; the path is relative \
-                             to the pipeline file's directory",
-                            base_dir.join(dir).display()
-                        ),
-                    );
-                } else if is_bundle {
-                    inputs.insert(slot.name, InputRef::Bundle(base_dir.join(dir)));
-                } else {
-                    inputs.insert(slot.name, InputRef::Dir(base_dir.join(dir)));
+                if let Some(r) = self.outside(ctx, &path, slot, kind, dir, is_bundle) {
+                    inputs.insert(slot.name, r);
                 }
                 continue;
             }
             let mut refs: Vec<InputRef> = Vec::new();
             for target in wiring.targets() {
-                let Some((tstage, tslot)) = target.split_once('.') else {
-                    ctx.err(
-                        &path,
-                        false,
-                        format!(
-                            "expected \"<stage>.<slot>\" or \"dataset.scenes\", got {target:?}"
-                        ),
-                    );
-                    continue;
-                };
-                // What the target provides (and, for a stage output, its format when it is
-                // not the one this input reads).
-                let mut wrong_format = None;
-                let provided: SlotKind = if tstage == "dataset" {
-                    match tslot {
-                        "scenes" => {
-                            deps.extend(source_dep.get("scenes").into_iter().flatten().cloned());
-                            refs.push(InputRef::Scenes);
-                            SlotKind::PerScene
-                        }
-                        "labels" => {
-                            if !has_labels {
-                                ctx.err(
-                                    &path,
-                                    false,
-                                    "reads \"dataset.labels\", but the dataset declares no labels; \
-                                     add labels = { glob = \"…\" } or labels = { stage = \"…\" } \
-                                     ([dataset], or the table of the named source they label)",
-                                );
-                                continue;
-                            }
-                            deps.extend(source_dep.get("labels").into_iter().flatten().cloned());
-                            refs.push(InputRef::Labels);
-                            SlotKind::Single
-                        }
-                        other => {
-                            let hint = DidYouMean::new(other, ["scenes", "labels"]);
-                            ctx.err(
-                                &path,
-                                false,
-                                format!("the dataset has no {other:?}{hint} (use dataset.scenes or dataset.labels)"),
-                            );
-                            continue;
-                        }
-                    }
-                } else {
-                    let Some(up) = by_name.get(tstage) else {
-                        let hint = DidYouMean::new(tstage, names.iter().copied());
-                        ctx.err(
-                            &path,
-                            false,
-                            format!("reads {target:?}, but no stage is named {tstage:?}{hint}"),
-                        );
-                        continue;
-                    };
-                    let Some(out) = up.outputs().iter().find(|s| s.name == tslot) else {
-                        let outs: Vec<&str> = up.outputs().iter().map(|s| s.name).collect();
-                        let hint = DidYouMean::new(tslot, outs.iter().copied());
-                        ctx.err(
-                            &path,
-                            false,
-                            format!(
-                                "reads {target:?}, but stage {tstage:?} ({}) has no output {tslot:?}{hint} (outputs: {})",
-                                up.kind(),
-                                outs.join(", ")
-                            ),
-                        );
-                        continue;
-                    };
-                    if !(out.format == slot.format
-                        || out.format.is_empty()
-                        || slot.format.is_empty())
-                    {
-                        wrong_format = Some(format!(
-                            "input {slot_name:?} of kind {kind:?} reads a {:?} artefact ({}), but \
-                             {target:?} is a {:?} artefact ({}); wire it to a stage's {:?} output",
-                            slot.format, slot.doc, out.format, out.doc, slot.format
-                        ));
-                    }
-                    deps.insert(tstage.to_owned());
-                    refs.push(InputRef::Stage {
-                        stage: tstage.into(),
-                        slot: tslot.into(),
-                    });
-                    if out.kind == SlotKind::SceneSet {
-                        ctx.err(
-                            &path,
-                            false,
-                            format!(
-                                "{target:?} is a scene set: name it as [dataset] scenes = {{ stage = \
-                                 \"{target}\" }} and read \"dataset.scenes\" instead"
-                            ),
-                        );
-                        continue;
-                    }
-                    if up.mode() == Mode::PerScene {
-                        SlotKind::PerScene
-                    } else {
-                        out.kind
-                    }
-                };
-                if provided != slot.kind {
-                    ctx.err(
-                        &path,
-                        false,
-                        format!(
-                            "input {slot_name:?} of kind {kind:?} takes a {} input, but {target:?} is {}",
-                            slot_kind_name(slot.kind),
-                            slot_kind_name(provided)
-                        ),
-                    );
-                } else if let Some(msg) = wrong_format {
-                    ctx.err(&path, false, msg);
-                }
+                refs.extend(self.target(ctx, &path, slot, kind, target, &mut deps));
             }
             if is_list {
                 if refs.iter().any(|r| !matches!(r, InputRef::Stage { .. })) {
@@ -318,92 +241,280 @@ pub fn wire(
                 inputs.insert(slot.name, r);
             }
         }
-        for slot in st_toml.export.iter().flat_map(|e| e.keys()) {
-            let outs = stage.outputs();
-            if !outs.iter().any(|o| o.name == slot) || stage.mode() == Mode::PerScene {
-                let hint = DidYouMean::new(slot, outs.iter().map(|o| o.name));
-                ctx.err(
-                    &["stages", name.as_str(), "export", slot.as_str()],
-                    true,
-                    format!(
-                        "only a dataset-wide stage's output can be exported; {kind:?} has no such \
-                         output {slot:?}{hint}"
-                    ),
-                );
-            }
-        }
-        for slot in declared {
-            if slot.required && !st_toml.inputs.contains_key(slot.name) {
-                ctx.err(
-                    &["stages", name.as_str(), "inputs"],
-                    true,
-                    format!(
-                        "missing input {:?} ({}): {}",
-                        slot.name,
-                        slot_kind_name(slot.kind),
-                        slot.doc
-                    ),
-                );
-            }
-        }
-        if stage.mode() == Mode::PerScene && !declared.iter().any(|s| s.kind == SlotKind::PerScene)
-        {
+        (inputs, deps)
+    }
+
+    /// An input from outside the store: a bundle directory or a plain directory, relative to
+    /// the pipeline file's directory; it must exist and fill a single slot.
+    fn outside(
+        &self,
+        ctx: &mut GraphCtx<'_, '_>,
+        path: &[&str],
+        slot: &crate::stage::Slot,
+        kind: &str,
+        dir: &str,
+        is_bundle: bool,
+    ) -> Option<InputRef> {
+        let what = if is_bundle {
+            "bundle directory"
+        } else {
+            "directory"
+        };
+        let slot_name = slot.name;
+        if slot.kind != SlotKind::Single {
             ctx.err(
-                &["stages", name.as_str(), "kind"],
+                path,
                 false,
                 format!(
-                    "per-scene kind {kind:?} declares no per-scene input (a bug in the stage kind)"
+                    "input {slot_name:?} of kind {kind:?} takes a {} input; a {what} is a \
+                     single artefact",
+                    slot_kind_name(slot.kind)
+                ),
+            );
+            return None;
+        }
+        if dir.is_empty() {
+            ctx.err(path, false, format!("the {what} is empty"));
+            return None;
+        }
+        let full = self.base_dir.join(dir);
+        if !full.is_dir() {
+            let how = if is_bundle {
+                "export one from the training pipeline (a bundle stage with export = \
+                 { bundle = \"…\" })"
+            } else {
+                "make it, or correct the path"
+            };
+            ctx.err(
+                path,
+                false,
+                format!(
+                    "the {what} {dir:?} ({}) does not exist: {how}; the path is relative to the \
+                     pipeline file's directory",
+                    full.display()
+                ),
+            );
+            return None;
+        }
+        Some(if is_bundle {
+            InputRef::Bundle(full)
+        } else {
+            InputRef::Dir(full)
+        })
+    }
+
+    /// One `"<stage>.<slot>"` or `"dataset.…"` an input names: what it refers to (also when
+    /// it is then found to be of the wrong kind or format, reported to `ctx`), adding the
+    /// stages it depends on to `deps`; `None` when it names nothing.
+    fn target(
+        &self,
+        ctx: &mut GraphCtx<'_, '_>,
+        path: &[&str],
+        slot: &crate::stage::Slot,
+        kind: &str,
+        target: &str,
+        deps: &mut BTreeSet<String>,
+    ) -> Option<InputRef> {
+        let slot_name = slot.name;
+        let Some((tstage, tslot)) = target.split_once('.') else {
+            ctx.err(
+                path,
+                false,
+                format!("expected \"<stage>.<slot>\" or \"dataset.scenes\", got {target:?}"),
+            );
+            return None;
+        };
+        // What the target provides (and, for a stage output, its format when it is not the
+        // one this input reads).
+        let (r, provided, wrong_format) = if tstage == "dataset" {
+            match tslot {
+                "scenes" => {
+                    deps.extend(self.source_dep.get("scenes").into_iter().flatten().cloned());
+                    (InputRef::Scenes, SlotKind::PerScene, None)
+                }
+                "labels" => {
+                    if !self.has_labels {
+                        ctx.err(
+                            path,
+                            false,
+                            "reads \"dataset.labels\", but the dataset declares no labels; \
+                             add labels = { glob = \"…\" } or labels = { stage = \"…\" } \
+                             ([dataset], or the table of the named source they label)",
+                        );
+                        return None;
+                    }
+                    deps.extend(self.source_dep.get("labels").into_iter().flatten().cloned());
+                    (InputRef::Labels, SlotKind::Single, None)
+                }
+                other => {
+                    let hint = DidYouMean::new(other, ["scenes", "labels"]);
+                    ctx.err(
+                        path,
+                        false,
+                        format!(
+                            "the dataset has no {other:?}{hint} (use dataset.scenes or \
+                             dataset.labels)"
+                        ),
+                    );
+                    return None;
+                }
+            }
+        } else {
+            let Some(up) = self.by_name.get(tstage) else {
+                let hint = DidYouMean::new(tstage, self.by_name.keys().map(String::as_str));
+                ctx.err(
+                    path,
+                    false,
+                    format!("reads {target:?}, but no stage is named {tstage:?}{hint}"),
+                );
+                return None;
+            };
+            let Some(out) = up.outputs().iter().find(|s| s.name == tslot) else {
+                let outs: Vec<&str> = up.outputs().iter().map(|s| s.name).collect();
+                let hint = DidYouMean::new(tslot, outs.iter().copied());
+                ctx.err(
+                    path,
+                    false,
+                    format!(
+                        "reads {target:?}, but stage {tstage:?} ({}) has no output \
+                         {tslot:?}{hint} (outputs: {})",
+                        up.kind(),
+                        outs.join(", ")
+                    ),
+                );
+                return None;
+            };
+            let wrong_format =
+                (!(out.format == slot.format || out.format.is_empty() || slot.format.is_empty()))
+                    .then(|| {
+                        format!(
+                            "input {slot_name:?} of kind {kind:?} reads a {:?} artefact ({}), but \
+                     {target:?} is a {:?} artefact ({}); wire it to a stage's {:?} output",
+                            slot.format, slot.doc, out.format, out.doc, slot.format
+                        )
+                    });
+            deps.insert(tstage.to_owned());
+            let r = InputRef::Stage {
+                stage: tstage.into(),
+                slot: tslot.into(),
+            };
+            if out.kind == SlotKind::SceneSet {
+                ctx.err(
+                    path,
+                    false,
+                    format!(
+                        "{target:?} is a scene set: name it as [dataset] scenes = {{ stage = \
+                         \"{target}\" }} and read \"dataset.scenes\" instead"
+                    ),
+                );
+                return Some(r);
+            }
+            let provided = if up.mode() == Mode::PerScene {
+                SlotKind::PerScene
+            } else {
+                out.kind
+            };
+            (r, provided, wrong_format)
+        };
+        if provided != slot.kind {
+            ctx.err(
+                path,
+                false,
+                format!(
+                    "input {slot_name:?} of kind {kind:?} takes a {} input, but {target:?} is {}",
+                    slot_kind_name(slot.kind),
+                    slot_kind_name(provided)
+                ),
+            );
+        } else if let Some(msg) = wrong_format {
+            ctx.err(path, false, msg);
+        }
+        Some(r)
+    }
+}
+
+/// Only a dataset-wide stage's outputs can be exported, and only those it has.
+fn check_exports(
+    ctx: &mut GraphCtx<'_, '_>,
+    name: &str,
+    st_toml: &StageToml,
+    kind: &str,
+    stage: &dyn DynStage,
+) {
+    for slot in st_toml.export.iter().flat_map(|e| e.keys()) {
+        let outs = stage.outputs();
+        if !outs.iter().any(|o| o.name == slot) || stage.mode() == Mode::PerScene {
+            let hint = DidYouMean::new(slot, outs.iter().map(|o| o.name));
+            ctx.err(
+                &["stages", name, "export", slot.as_str()],
+                true,
+                format!(
+                    "only a dataset-wide stage's output can be exported; {kind:?} has no such \
+                     output {slot:?}{hint}"
                 ),
             );
         }
-        specs.insert(
-            name.clone(),
-            StageSpec {
-                name,
-                kind,
-                version: stage.version(),
-                mode: stage.mode(),
-                stage,
-                params,
-                inputs,
-                deps: deps.into_iter().collect(),
-                export: st_toml
-                    .export
-                    .iter()
-                    .flatten()
-                    .map(|(slot, e)| {
-                        (
-                            slot.clone(),
-                            crate::export_dir::ExportTarget {
-                                written: e.path().to_owned(),
-                                dest: crate::export_dir::normalise(
-                                    &base_dir.join(e.path().replace("{name}", pipeline_name)),
-                                ),
-                                outside_project: e.outside_project(),
-                            },
-                        )
-                    })
-                    .collect(),
-                level: 0,
-                parts: Vec::new(),
-            },
-        );
     }
-    if ctx.has_errors() {
-        return Vec::new();
+}
+
+/// Every required input is wired, and a per-scene kind has a per-scene input to fan out over.
+fn check_declared_inputs(
+    ctx: &mut GraphCtx<'_, '_>,
+    name: &str,
+    st_toml: &StageToml,
+    kind: &str,
+    stage: &dyn DynStage,
+) {
+    let declared = stage.inputs();
+    for slot in declared {
+        if slot.required && !st_toml.inputs.contains_key(slot.name) {
+            ctx.err(
+                &["stages", name, "inputs"],
+                true,
+                format!(
+                    "missing input {:?} ({}): {}",
+                    slot.name,
+                    slot_kind_name(slot.kind),
+                    slot.doc
+                ),
+            );
+        }
     }
-    if let Some(cycle) = find_cycle(&specs) {
+    if stage.mode() == Mode::PerScene && !declared.iter().any(|s| s.kind == SlotKind::PerScene) {
         ctx.err(
-            &["stages", cycle[0].as_str()],
-            true,
-            format!("stages form a cycle: {}", cycle.join(" -> ")),
+            &["stages", name, "kind"],
+            false,
+            format!(
+                "per-scene kind {kind:?} declares no per-scene input (a bug in the stage kind)"
+            ),
         );
-        return Vec::new();
     }
-    if split_parts {
-        cut_into_parts(ctx, &mut specs);
-    }
-    topo_order(specs)
+}
+
+/// Where each exported slot goes: `{name}` is the pipeline's name, relative paths are the
+/// pipeline file's directory's.
+fn export_targets(
+    st_toml: &StageToml,
+    base_dir: &std::path::Path,
+    pipeline_name: &str,
+) -> BTreeMap<String, crate::export_dir::ExportTarget> {
+    st_toml
+        .export
+        .iter()
+        .flatten()
+        .map(|(slot, e)| {
+            (
+                slot.clone(),
+                crate::export_dir::ExportTarget {
+                    written: e.path().to_owned(),
+                    dest: crate::export_dir::normalise(
+                        &base_dir.join(e.path().replace("{name}", pipeline_name)),
+                    ),
+                    outside_project: e.outside_project(),
+                },
+            )
+        })
+        .collect()
 }
 
 /// `[tasks] split_parts`: every dataset-wide stage whose kind cuts it into parts

@@ -17,6 +17,16 @@
 //! This crate knows nothing about point clouds or SVMs; `stages` depends on it, never the
 //! reverse.
 
+// Unused dependencies are kept out: a dependency the library no longer uses warns (and
+// fails CI, which denies warnings). Test builds are exempt: they also link dev-dependencies.
+#![cfg_attr(not(test), warn(unused_crate_dependencies))]
+
+// Not called, but depended on for their features: the test build's dev-dependencies turn
+// those on, and naming them here keeps `cargo test --release` from rebuilding the binary's
+// dependency tree (the workspace Cargo.toml says more).
+use bitflags as _;
+use regex_syntax as _;
+
 pub mod cache;
 pub mod cli;
 pub mod cluster;
@@ -31,6 +41,6 @@ pub mod stage;
 pub mod tasks;
 
 pub use stage::{
-    Input, IoAbort, MemoryClaim, MemoryPool, Mode, ParamError, Registry, RunSummary, Slot, Stage,
-    StageCtx, StageError,
+    Bound, Input, IoAbort, MemoryClaim, MemoryPool, Mode, ParamError, Registry, RunSummary, Slot,
+    Stage, StageCtx, StageError,
 };

@@ -130,6 +130,17 @@ impl Slot {
     }
 }
 
+/// One end of the interval a float param must lie in ([`ParamError::check_within`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Bound {
+    /// The value may equal this end: `[lo` or `hi]`.
+    Closed(f64),
+    /// The value must stay strictly beyond this end: `(lo` or `hi)`.
+    Open(f64),
+    /// No limit on this side (the value must still be finite).
+    Unbounded,
+}
+
 /// A parameter that parsed but is not acceptable. Raised only by [`Stage::from_params`].
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error("{field}: {constraint}, got {value}")]
@@ -184,6 +195,75 @@ impl ParamError {
                 &format!("in {lo}..={hi}{note}"),
             ))
         }
+    }
+    /// `Ok` when `value` is finite and > 0; else "must be > 0{note}, got value".
+    ///
+    /// # Errors
+    /// The out-of-range error.
+    pub fn check_positive(field: &str, value: f64, note: &str) -> Result<(), Self> {
+        Self::check_within(field, value, Bound::Open(0.0), Bound::Unbounded, note)
+    }
+    /// `Ok` when `value` is finite and >= 0; else "must be >= 0{note}, got value".
+    ///
+    /// # Errors
+    /// The out-of-range error.
+    pub fn check_non_negative(field: &str, value: f64, note: &str) -> Result<(), Self> {
+        Self::check_within(field, value, Bound::Closed(0.0), Bound::Unbounded, note)
+    }
+    /// `Ok` when `value >= lo`; else "must be >= lo{note}, got value" (counts, sizes).
+    ///
+    /// # Errors
+    /// The out-of-range error.
+    pub fn check_at_least<T: PartialOrd + std::fmt::Debug + std::fmt::Display>(
+        field: &str,
+        value: T,
+        lo: T,
+        note: &str,
+    ) -> Result<(), Self> {
+        if value >= lo {
+            Ok(())
+        } else {
+            Err(Self::out_of_range(field, value, &format!(">= {lo}{note}")))
+        }
+    }
+    /// `Ok` when `value` is finite and lies between `lo` and `hi` (each end open or closed);
+    /// else "must be in (lo, hi]{note}, got value" — or "> lo" / "<= hi" when the other end
+    /// is [`Bound::Unbounded`]. NaN and infinities are always out of range.
+    ///
+    /// # Errors
+    /// The out-of-range error.
+    pub fn check_within(
+        field: &str,
+        value: f64,
+        lo: Bound,
+        hi: Bound,
+        note: &str,
+    ) -> Result<(), Self> {
+        let above = match lo {
+            Bound::Closed(l) => value >= l,
+            Bound::Open(l) => value > l,
+            Bound::Unbounded => true,
+        };
+        let below = match hi {
+            Bound::Closed(h) => value <= h,
+            Bound::Open(h) => value < h,
+            Bound::Unbounded => true,
+        };
+        if value.is_finite() && above && below {
+            return Ok(());
+        }
+        let text = match (lo, hi) {
+            (Bound::Unbounded, Bound::Unbounded) => "finite".to_owned(),
+            (Bound::Closed(l), Bound::Unbounded) => format!(">= {l}"),
+            (Bound::Open(l), Bound::Unbounded) => format!("> {l}"),
+            (Bound::Unbounded, Bound::Closed(h)) => format!("<= {h}"),
+            (Bound::Unbounded, Bound::Open(h)) => format!("< {h}"),
+            (Bound::Closed(l), Bound::Closed(h)) => format!("in [{l}, {h}]"),
+            (Bound::Closed(l), Bound::Open(h)) => format!("in [{l}, {h})"),
+            (Bound::Open(l), Bound::Closed(h)) => format!("in ({l}, {h}]"),
+            (Bound::Open(l), Bound::Open(h)) => format!("in ({l}, {h})"),
+        };
+        Err(Self::out_of_range(field, value, &format!("{text}{note}")))
     }
     /// Params that would make the stage allocate (or write) more than it may: `what` says
     /// what would be that large, `needed` and `limit` are in bytes.
@@ -1094,6 +1174,68 @@ impl<'a> StageCtx<'a> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The range helpers accept the interval's points, refuse the rest (NaN and infinities
+    /// always), and say the interval the way it is written.
+    #[test]
+    fn param_range_checks_accept_the_interval_and_name_it() {
+        use Bound::{Closed, Open, Unbounded};
+        let msg = |r: Result<(), ParamError>| r.unwrap_err().to_string();
+        assert!(ParamError::check_within("f", 0.0, Closed(0.0), Open(1.0), "").is_ok());
+        assert_eq!(
+            msg(ParamError::check_within(
+                "f",
+                1.0,
+                Closed(0.0),
+                Open(1.0),
+                " m"
+            )),
+            "f: must be in [0, 1) m, got 1.0"
+        );
+        assert_eq!(
+            msg(ParamError::check_within(
+                "f",
+                0.0,
+                Open(0.0),
+                Closed(0.5),
+                ""
+            )),
+            "f: must be in (0, 0.5], got 0.0"
+        );
+        assert!(ParamError::check_within("f", 0.5, Open(0.0), Closed(0.5), "").is_ok());
+        assert_eq!(
+            msg(ParamError::check_within(
+                "f",
+                11.0,
+                Unbounded,
+                Closed(10.0),
+                " m"
+            )),
+            "f: must be <= 10 m, got 11.0"
+        );
+        for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
+            assert!(ParamError::check_within("f", bad, Unbounded, Unbounded, "").is_err());
+            assert!(ParamError::check_non_negative("f", bad, "").is_err());
+        }
+        assert!(ParamError::check_positive("f", 1e-300, "").is_ok());
+        assert_eq!(
+            msg(ParamError::check_positive("beta", 0.0, "")),
+            "beta: must be > 0, got 0.0"
+        );
+        assert_eq!(
+            msg(ParamError::check_non_negative("tol", -0.1, " (metres)")),
+            "tol: must be >= 0 (metres), got -0.1"
+        );
+        assert!(ParamError::check_at_least("n", 16u32, 16, "").is_ok());
+        assert_eq!(
+            msg(ParamError::check_at_least("n", 15u32, 16, " MiB")),
+            "n: must be >= 16 MiB, got 15"
+        );
+        assert_eq!(
+            msg(ParamError::check_range("k", 1u32, 2, 100, "")),
+            "k: must be in 2..=100, got 1"
+        );
+    }
 
     /// Claims get what they ask while the pool has it, less (down to nothing) once it has not,
     /// never more than the budget in all; dropping one gives its bytes back; growing asks again.

@@ -7,6 +7,10 @@
 //! another stage's output only through `core`'s formats or `learn`'s model and evaluation
 //! files, never through the other stage's module.
 
+// Unused dependencies are kept out: a dependency the library no longer uses warns (and
+// fails CI, which denies warnings). Test builds are exempt: they also link dev-dependencies.
+#![cfg_attr(not(test), warn(unused_crate_dependencies))]
+
 pub mod core;
 pub mod learn;
 

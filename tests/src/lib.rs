@@ -9,6 +9,13 @@
 //! - `label_join` (dataset-wide) joins the stats with `scene,label` CSV label files.
 //! - `summarise` (dataset-wide) reduces the joined table.
 
+// Unused dependencies are kept out: a dependency the library no longer uses warns (and
+// fails CI, which denies warnings). Test builds are exempt: they also link dev-dependencies.
+#![cfg_attr(not(test), warn(unused_crate_dependencies))]
+
+// The `affmap-e2e` binary's stage kinds; the library itself does not call them.
+use stages as _;
+
 use std::collections::BTreeMap;
 use std::path::Path;
 
@@ -72,9 +79,7 @@ impl Stage for GenScenes {
     const MODE: Mode = Mode::DatasetWide;
     type Params = GenScenesParams;
     fn from_params(p: GenScenesParams) -> Result<Self, ParamError> {
-        if !(1..=1000).contains(&p.count) {
-            return Err(ParamError::out_of_range("count", p.count, "in 1..=1000"));
-        }
+        ParamError::check_range("count", p.count, 1, 1000, "")?;
         Ok(Self(p))
     }
     fn inputs(&self) -> &'static [Slot] {
@@ -178,9 +183,7 @@ impl Stage for SceneStats {
     const MODE: Mode = Mode::PerScene;
     type Params = SceneStatsParams;
     fn from_params(p: SceneStatsParams) -> Result<Self, ParamError> {
-        if !(p.scale.is_finite() && p.scale > 0.0) {
-            return Err(ParamError::out_of_range("scale", p.scale, "> 0"));
-        }
+        ParamError::check_positive("scale", p.scale, "")?;
         Ok(Self(p))
     }
     fn inputs(&self) -> &'static [Slot] {

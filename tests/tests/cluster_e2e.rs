@@ -623,27 +623,43 @@ fn export_writes_a_slurm_script_and_indexed_jobs() {
     let yaml = text(&out.stdout);
     // Parsed by a real YAML reader: a ConfigMap and one Indexed Job per stage.
     common::python_check("check_k8s.py", &ws.write("jobs.yaml", &yaml));
-    assert_eq!(yaml.matches("kind: Job").count(), 5, "{yaml}");
-    let stats_job = yaml
-        .split("---")
-        .find(|d| d.contains("name: \"affmap-p-stats\""))
+    // Each document is a JSON object (JSON is YAML): read them back as serde values.
+    let body: String = yaml
+        .lines()
+        .filter(|l| !l.starts_with('#'))
+        .map(|l| format!("{l}\n"))
+        .collect();
+    let docs: Vec<serde_json::Value> = body
+        .split("\n---\n")
+        .map(|d| serde_json::from_str(d).unwrap_or_else(|e| panic!("{e}: {d}")))
+        .collect();
+    assert_eq!(docs.len(), 6, "{yaml}");
+    assert_eq!(docs[0]["kind"], "ConfigMap");
+    let jobs = &docs[1..];
+    assert!(jobs.iter().all(|j| j["kind"] == "Job"), "{yaml}");
+    let stats_job = jobs
+        .iter()
+        .find(|j| j["metadata"]["name"] == "affmap-p-stats")
         .unwrap();
+    assert_eq!(stats_job["spec"]["completionMode"], "Indexed");
+    assert_eq!(stats_job["spec"]["completions"], 4);
+    let container = &stats_job["spec"]["template"]["spec"]["containers"][0];
+    let cmd: Vec<&str> = container["command"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c.as_str().unwrap())
+        .collect();
     assert!(
-        stats_job.contains("completionMode: Indexed\n  completions: 4"),
-        "{stats_job}"
+        cmd.ends_with(&["--wait-for-inputs", "86400", "--store", url.as_str()]),
+        "{cmd:?}"
     );
-    assert!(
-        yaml.contains(&format!(
-            "\"--wait-for-inputs\", \"86400\", \"--store\", \"{url}\""
-        )),
-        "{yaml}"
+    assert_eq!(container["image"], "registry.example/affmap:1");
+    assert_eq!(container["envFrom"][0]["secretRef"]["name"], "affmap-s3");
+    assert_eq!(
+        stats_job["spec"]["podFailurePolicy"]["rules"][0]["onExitCodes"]["values"],
+        serde_json::json!([2, 65])
     );
-    assert!(
-        yaml.contains("image: \"registry.example/affmap:1\""),
-        "{yaml}"
-    );
-    assert!(yaml.contains("name: \"affmap-s3\""), "{yaml}");
-    assert!(yaml.contains("values: [2, 65]"), "{yaml}");
 }
 
 #[test]

@@ -50,6 +50,7 @@ pub(super) fn cmd_export(registry: &Registry, a: &ExportArgs) -> Result<ExitCode
                     log_dir: std::path::absolute(&log_dir).unwrap_or(log_dir),
                 },
             )
+            .map_err(|e| Fail::Other(format!("the Slurm script template: {e:#}")))?
         }
         ExportTarget::K8s => {
             let text = std::fs::read_to_string(&file)

@@ -10,7 +10,7 @@
 
 use std::collections::BTreeMap;
 use std::fs::File;
-use std::io::{BufWriter, Read as _};
+use std::io::BufWriter;
 use std::path::Path;
 
 use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
@@ -54,8 +54,6 @@ pub struct ReadStats {
     pub file_bytes: u64,
     /// Messages seen.
     pub messages: u64,
-    /// Chunks seen.
-    pub chunks: u64,
     /// The file ended inside a record or before its footer (a recording cut off): every
     /// complete record before that point was read, and this says where it stopped.
     pub cut_off: Option<String>,
@@ -150,7 +148,6 @@ impl<'a> Body<'a> {
 const OP_SCHEMA: u8 = 0x03;
 const OP_CHANNEL: u8 = 0x04;
 const OP_MESSAGE: u8 = 0x05;
-const OP_CHUNK: u8 = 0x06;
 
 struct State<'f, F> {
     schemas: BTreeMap<u16, (String, String)>,
@@ -166,7 +163,7 @@ enum Fail<E> {
 }
 
 impl<F> State<'_, F> {
-    fn record<E>(&mut self, opcode: u8, data: &[u8], in_chunk: bool) -> Result<(), Fail<E>>
+    fn record<E>(&mut self, opcode: u8, data: &[u8]) -> Result<(), Fail<E>>
     where
         F: FnMut(RawMsg<'_>) -> Result<(), E>,
     {
@@ -227,68 +224,6 @@ impl<F> State<'_, F> {
                     self.last_topic = Some(ch.topic.clone());
                 }
             }
-            OP_CHUNK if in_chunk => return Err(Fail::Bad("a chunk inside a chunk".into())),
-            OP_CHUNK => {
-                self.stats.chunks += 1;
-                let _start = b.u64().map_err(Fail::Bad)?;
-                let _end = b.u64().map_err(Fail::Bad)?;
-                let size = b.u64().map_err(Fail::Bad)?;
-                let crc = b.u32().map_err(Fail::Bad)?;
-                let compression = b.string().map_err(Fail::Bad)?;
-                let len = b.u64().map_err(Fail::Bad)?;
-                let compressed = b
-                    .take(usize::try_from(len).unwrap_or(usize::MAX))
-                    .map_err(Fail::Bad)?;
-                if size > MAX_RECORD_BYTES as u64 {
-                    return Err(Fail::Bad(format!(
-                        "chunk claims {size} uncompressed bytes (limit {MAX_RECORD_BYTES})"
-                    )));
-                }
-                let size = size as usize;
-                let owned;
-                let records: &[u8] = match compression.as_str() {
-                    "" => compressed,
-                    "zstd" => {
-                        owned = zstd::bulk::decompress(compressed, size)
-                            .map_err(|e| Fail::Bad(format!("zstd chunk: {e}")))?;
-                        &owned
-                    }
-                    "lz4" => {
-                        let mut out = Vec::with_capacity(size);
-                        let mut dec = lz4::Decoder::new(compressed)
-                            .map_err(|e| Fail::Bad(format!("lz4 chunk: {e}")))?;
-                        // Never read past the size the chunk declares.
-                        std::io::Read::take(&mut dec, size as u64 + 1)
-                            .read_to_end(&mut out)
-                            .map_err(|e| Fail::Bad(format!("lz4 chunk: {e}")))?;
-                        owned = out;
-                        &owned
-                    }
-                    other => {
-                        return Err(Fail::Bad(format!(
-                            "unsupported chunk compression {other:?}"
-                        )));
-                    }
-                };
-                if records.len() != size {
-                    return Err(Fail::Bad(format!(
-                        "chunk decompresses to {} bytes, its header says {size}",
-                        records.len()
-                    )));
-                }
-                if crc != 0 && crc32fast::hash(records) != crc {
-                    return Err(Fail::Bad("chunk CRC mismatch: the chunk is corrupt".into()));
-                }
-                let mut inner = Body { b: records, pos: 0 };
-                while inner.pos < records.len() {
-                    let op = inner.take(1).map_err(Fail::Bad)?[0];
-                    let n = inner.u64().map_err(Fail::Bad)?;
-                    let body = inner
-                        .take(usize::try_from(n).unwrap_or(usize::MAX))
-                        .map_err(Fail::Bad)?;
-                    self.record(op, body, true)?;
-                }
-            }
             _ => {}
         }
         Ok(())
@@ -305,11 +240,15 @@ where
     E: std::error::Error + 'static,
     F: FnMut(RawMsg<'_>) -> Result<(), E>,
 {
-    // The linear reader frames the records (magic, opcodes, lengths, data-section CRC) and
-    // hands chunks over whole; a corrupt length field must not make us allocate gigabytes, so
-    // records over MAX_RECORD_BYTES are rejected and reads are capped at 16 MiB at a time.
+    // The linear reader frames the records (magic, opcodes, lengths, data-section CRC),
+    // decompresses each chunk (zstd, lz4, none) and checks its CRC before it yields any of
+    // its records, so a corrupt chunk gives none of its messages and a recording cut off
+    // inside a chunk keeps only whole, checked chunks. A corrupt length field must not make
+    // us allocate gigabytes: records and chunks (compressed or not) over MAX_RECORD_BYTES
+    // are rejected, and reads are capped at 16 MiB at a time.
     let opts = LinearReaderOptions::default()
-        .with_emit_chunks(true)
+        .with_emit_chunks(false)
+        .with_prevalidate_chunk_crcs(true)
         .with_validate_data_section_crc(true)
         .with_record_length_limit(MAX_RECORD_BYTES);
     let mut reader = LinearReader::new_with_options(opts);
@@ -358,7 +297,7 @@ where
                 st.stats.file_bytes += got as u64;
                 reader.notify_read(got);
             }
-            LinearReadEvent::Record { opcode, data } => match st.record(opcode, data, false) {
+            LinearReadEvent::Record { opcode, data } => match st.record(opcode, data) {
                 Ok(()) => {}
                 Err(Fail::Bad(m)) => return Err(bad(m, &st.stats, &st.last_topic)),
                 Err(Fail::Callback(e)) => return Err(ReadError::Callback(e)),

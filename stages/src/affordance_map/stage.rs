@@ -1,6 +1,7 @@
 //! The `affordance_map` stage kind (see the module docs of [`super`]).
 
 use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use arrow::array::{ArrayRef, Float32Array, Float64Array, Int8Array, UInt16Array, UInt32Array};
@@ -72,20 +73,8 @@ impl Stage for AffordanceMap {
     type Params = MapParams;
 
     fn from_params(p: MapParams) -> Result<Self, ParamError> {
-        if !(p.nms_radius_m.is_finite() && p.nms_radius_m >= 0.0) {
-            return Err(ParamError::out_of_range(
-                "nms_radius_m",
-                p.nms_radius_m,
-                ">= 0",
-            ));
-        }
-        if p.max_detections == 0 {
-            return Err(ParamError::out_of_range(
-                "max_detections",
-                p.max_detections,
-                ">= 1",
-            ));
-        }
+        ParamError::check_non_negative("nms_radius_m", p.nms_radius_m, "")?;
+        ParamError::check_at_least("max_detections", p.max_detections, 1, "")?;
         Ok(Self { p })
     }
     fn inputs(&self) -> &'static [Slot] {
@@ -113,47 +102,345 @@ impl Stage for AffordanceMap {
         format!("affordance map, NMS {} m", self.p.nms_radius_m)
     }
 
-    #[allow(clippy::too_many_lines)]
     fn run(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
         let scene = ctx.scene_id()?.to_owned();
         let fdir = ctx.input("features")?.path()?.to_path_buf();
         let gdir = ctx.input("grid")?.path()?.to_path_buf();
         let cdir = ctx.input("cloud")?.path()?.to_path_buf();
         let mdir = ctx.input("models")?.path()?.to_path_buf();
-        // `None`: the room is in no fold — the final model.
-        let fold: Option<u32> = match (self.p.fold, ctx.input_opt("split")) {
+        let fold = self.fold_of(ctx, &scene)?;
+        let grid = Grid::read(&crate::core::formats::grid::grid_file(&gdir))?;
+        let map_from_grid: Matrix4<f64> =
+            grid.aligned_from_map().try_inverse().ok_or_else(|| {
+                StageError::invalid_input(&gdir, "the grid's aligned_from_map is singular")
+            })?;
+        let out = ctx.output_dir("map")?;
+        let features = BTreeMap::from([(scene.clone(), fdir.clone())]);
+        let mut mcap = MapMcap::create(&out.join("map.mcap"), map_from_grid)?;
+        mcap.write_cloud(&cdir, self.p.mcap_max_points)?;
+        let mut summary = match fold {
+            Some(k) => RunSummary::default().with_metric("fold", k),
+            None => RunSummary::default(),
+        };
+        // A model bundle (from another pipeline): its models must read features like these.
+        let bundle = if mdir.join("bundle.json").is_file() {
+            Some(crate::core::formats::bundle::BundleFile::read(&mdir)?)
+        } else {
+            None
+        };
+        for a in Affordance::folders_in(&mdir)? {
+            let Some(mp) = model_file(ctx, &mdir, a, fold, &scene) else {
+                continue;
+            };
+            let model = Model::read(&mp)?;
+            if let Some(b) = &bundle
+                && let Some(sf) = shard_files(&fdir, a.name())?.first()
+            {
+                b.check_features(&mdir, a, sf, grid.meta.voxel_size_m)?;
+            }
+            if model.final_model {
+                summary = summary.with_metric("final_model", 1);
+            }
+            // 1. Score every pose of the room.
+            let spill = spill_for(ctx, &features, a.name(), 0)?;
+            let ex = load_examples(
+                &features,
+                a.name(),
+                model.params.features,
+                &BTreeMap::new(),
+                spill.to.as_ref(),
+            )?;
+            if ex.names != model.feature_names {
+                return Err(StageError::Failed(format!(
+                    "{}: the model was trained on other features ({} columns, the shards have {})",
+                    mp.display(),
+                    model.feature_names.len(),
+                    ex.names.len()
+                )));
+            }
+            let mut poses = Poses::default();
+            for sf in shard_files(&fdir, a.name())? {
+                read_poses(&sf, &mut poses)?;
+            }
+            let rows: Vec<u32> = (0..ex.m.n as u32).collect();
+            let scores = model.scorer.scores(&ex.m, &rows);
+            // 2. The best pose per cell and the detections after NMS.
+            let best = best_per_cell(&poses, &scores);
+            let det = nms(
+                &poses.pose,
+                &scores,
+                model.threshold,
+                self.p.nms_radius_m,
+                self.p.max_detections as usize,
+            );
+            // 3. The tables, the heat map and what the map says of its model.
+            let adir = out.join(a.name());
+            std::fs::create_dir_all(&adir)
+                .map_err(|e| StageError::io("create directory", &adir, e))?;
+            write_map_tables(&adir, &poses, &scores, &best, &det)?;
+            let which = if model.final_model {
+                "final model".to_owned()
+            } else {
+                format!("fold {}", model.fold)
+            };
+            let title = format!(
+                "{} — {scene}, {} ({which}): best score per cell",
+                a.name(),
+                model.method.name()
+            );
+            let hp = adir.join("heatmap.svg");
+            std::fs::write(&hp, heat_map(&grid, &scores, &best, &det, title))
+                .map_err(|e| StageError::io("write", &hp, e))?;
+            MapModel {
+                affordance: a,
+                calibration: model.calibration,
+                detections: det.len(),
+                fold: (!model.final_model).then_some(model.fold),
+                method: model.method.name().to_owned(),
+                model: model.file_stem(),
+                poses: scores.len(),
+                threshold: model.threshold,
+                threshold_rule: model.threshold_rule.name().to_owned(),
+            }
+            .write(&adir)?;
+            // 4. Foxglove: the detections' skeletons — the skeleton the features placed, as
+            // featurise recorded it — as line lists and torso spheres, map frame.
+            let shards = shard_files(&fdir, a.name())?;
+            let (skel, _) = shard_skeleton(shards.first().unwrap_or(&fdir))?;
+            mcap.write_detections(a, model.method.name(), &skel, &det)?;
+            summary = summary
+                .with_rows(
+                    &format!("map/{}/scores.parquet", a.name()),
+                    scores.len() as u64,
+                )
+                .with_metric(&format!("detections_{}", a.name()), det.len() as u64);
+        }
+        mcap.finish()?;
+        Ok(summary)
+    }
+}
+
+impl AffordanceMap {
+    /// The fold whose models map `scene`: the `fold` param, else the fold testing it (from the
+    /// split, when wired); `None` when it is in no fold (the final model maps it).
+    fn fold_of(&self, ctx: &StageCtx<'_>, scene: &str) -> Result<Option<u32>, StageError> {
+        Ok(match (self.p.fold, ctx.input_opt("split")) {
             (Some(f), _) => Some(f),
             (None, Some(s)) => {
                 let split = SplitFile::read(s.path()?)?;
                 split
                     .folds
                     .iter()
-                    .find(|f| f.test.contains(&scene))
+                    .find(|f| f.test.iter().any(|t| t == scene))
                     .map(|f| f.fold)
             }
             (None, None) => None,
+        })
+    }
+}
+
+/// The model file of `a` that maps a scene of `fold` (`None`: in no fold — the final model,
+/// or fold 0's with a warning when the train stage made none); `None` when there is none.
+fn model_file(
+    ctx: &mut StageCtx<'_>,
+    mdir: &Path,
+    a: Affordance,
+    fold: Option<u32>,
+    scene: &str,
+) -> Option<PathBuf> {
+    let adir_in = mdir.join(a.name());
+    let mp = match fold {
+        Some(k) => adir_in.join(format!("fold-{k}.json")),
+        None if adir_in.join("final.json").is_file() => adir_in.join("final.json"),
+        None => {
+            let f0 = adir_in.join("fold-0.json");
+            if f0.is_file() {
+                ctx.warn(format!(
+                    "{scene} is in no fold and {} has no final model (its train stage has \
+                     final_model = false): mapped with fold 0's model, trained on part of the \
+                     labelled scenes",
+                    a.name()
+                ));
+            }
+            f0
+        }
+    };
+    mp.is_file().then_some(mp)
+}
+
+/// The row of the best-scoring pose of each (ix, iy) cell.
+fn best_per_cell(poses: &Poses, scores: &[f64]) -> BTreeMap<(u32, u32), usize> {
+    let mut best: BTreeMap<(u32, u32), usize> = BTreeMap::new();
+    for i in 0..scores.len() {
+        let k = (poses.ix[i], poses.iy[i]);
+        let e = best.entry(k).or_insert(i);
+        if scores[i] > scores[*e] {
+            *e = i;
+        }
+    }
+    best
+}
+
+/// `scores.parquet` (every pose), `cells.parquet` (the best per cell) and
+/// `detections.parquet` (after NMS), one schema.
+fn write_map_tables(
+    adir: &Path,
+    poses: &Poses,
+    scores: &[f64],
+    best: &BTreeMap<(u32, u32), usize>,
+    det: &[crate::learn::detection::Detection],
+) -> Result<(), StageError> {
+    let field = |n: &str, t: DataType| Field::new(n, t, false);
+    let pose_cols = |sel: &[usize]| -> Vec<ArrayRef> {
+        let f32s = |k: usize| -> ArrayRef {
+            Arc::new(Float32Array::from_iter_values(
+                sel.iter().map(|&i| poses.pose[i][k]),
+            ))
         };
-        let grid = Grid::read(&crate::core::formats::grid::grid_file(&gdir))?;
-        let map_from_grid: Matrix4<f64> =
-            grid.aligned_from_map().try_inverse().ok_or_else(|| {
-                StageError::invalid_input(&gdir, "the grid's aligned_from_map is singular")
-            })?;
-        let to_map = |p: [f64; 3]| {
-            let q = map_from_grid * Vector4::new(p[0], p[1], p[2], 1.0);
-            [q[0], q[1], q[2]]
-        };
-        let out = ctx.output_dir("map")?;
-        let features = BTreeMap::from([(scene.clone(), fdir.clone())]);
-        let mcap_path = out.join("map.mcap");
-        let mcap_err = |e: mcap::McapError| {
-            StageError::Failed(format!("cannot write {}: {e}", mcap_path.display()))
-        };
-        let mut w = Ros2Writer::create(&mcap_path, ChunkCompression::Zstd).map_err(mcap_err)?;
-        // The scene cloud, map frame, subsampled.
+        vec![
+            Arc::new(UInt32Array::from_iter_values(
+                sel.iter().map(|&i| poses.ix[i]),
+            )),
+            Arc::new(UInt32Array::from_iter_values(
+                sel.iter().map(|&i| poses.iy[i]),
+            )),
+            Arc::new(Int8Array::from_iter_values(
+                sel.iter().map(|&i| poses.iz[i]),
+            )),
+            Arc::new(UInt16Array::from_iter_values(
+                sel.iter().map(|&i| poses.itheta[i]),
+            )),
+            f32s(0),
+            f32s(1),
+            f32s(2),
+            f32s(3),
+            Arc::new(Float64Array::from_iter_values(
+                sel.iter().map(|&i| scores[i]),
+            )),
+        ]
+    };
+    let schema = Arc::new(Schema::new(vec![
+        field("ix", DataType::UInt32),
+        field("iy", DataType::UInt32),
+        field("iz", DataType::Int8),
+        field("itheta", DataType::UInt16),
+        field("x_m", DataType::Float32),
+        field("y_m", DataType::Float32),
+        field("z_m", DataType::Float32),
+        field("theta_rad", DataType::Float32),
+        field("score", DataType::Float64),
+    ]));
+    let all: Vec<usize> = (0..scores.len()).collect();
+    write_parquet(
+        &adir.join("scores.parquet"),
+        schema.clone(),
+        pose_cols(&all),
+    )?;
+    let cells: Vec<usize> = best.values().copied().collect();
+    write_parquet(
+        &adir.join("cells.parquet"),
+        schema.clone(),
+        pose_cols(&cells),
+    )?;
+    let det_rows: Vec<usize> = det.iter().map(|d| d.row).collect();
+    write_parquet(
+        &adir.join("detections.parquet"),
+        schema,
+        pose_cols(&det_rows),
+    )
+}
+
+/// The heat-map SVG: the best score per cell scaled over the room's cells, obstacles, and
+/// the detections.
+fn heat_map(
+    grid: &Grid,
+    scores: &[f64],
+    best: &BTreeMap<(u32, u32), usize>,
+    det: &[crate::learn::detection::Detection],
+    title: String,
+) -> String {
+    let [nx, ny, nz] = grid.meta.dims;
+    let v = grid.meta.voxel_size_m;
+    let mut occ = vec![0u8; nx * ny];
+    for ix in 0..nx {
+        for iy in 0..ny {
+            for iz in 0..nz {
+                let z = grid.meta.origin_m[2] + (iz as f64 + 0.5) * v;
+                if z > 0.15 && z < 2.0 && grid.occupied[grid.index(ix, iy, iz)] {
+                    occ[ix * ny + iy] = 1;
+                }
+            }
+        }
+    }
+    let vals: Vec<f64> = best
+        .values()
+        .map(|&i| scores[i])
+        .filter(|s| s.is_finite() && *s > -1e29)
+        .collect();
+    let lo = vals.iter().copied().fold(f64::INFINITY, f64::min);
+    let hi = vals.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let mut heat = vec![None; nx * ny];
+    for (&(ix, iy), &i) in best {
+        let (ix, iy) = (ix as usize, iy as usize);
+        if ix < nx && iy < ny && hi > lo {
+            heat[ix * ny + iy] = Some(((scores[i] - lo) / (hi - lo)).clamp(0.0, 1.0));
+        }
+    }
+    let mut xs: Vec<u32> = best.keys().map(|k| k.0).collect();
+    xs.dedup();
+    let stride = xs
+        .windows(2)
+        .map(|w| (w[1] - w[0]) as usize)
+        .min()
+        .unwrap_or(1)
+        .max(1);
+    plan(&Plan {
+        title,
+        cell_m: v,
+        origin: [grid.meta.origin_m[0], grid.meta.origin_m[1]],
+        dims: [nx, ny],
+        cells: occ,
+        heat,
+        heat_stride: stride,
+        truth: vec![],
+        detections: det
+            .iter()
+            .map(|d| ([d.pose[0], d.pose[1], d.pose[3]], true))
+            .collect(),
+        path: vec![],
+        marker_label: String::new(),
+    })
+}
+
+/// `map.mcap`: the scene cloud and, per affordance, a Foxglove scene update with the
+/// detections' skeletons, in the map frame.
+struct MapMcap {
+    w: Ros2Writer,
+    path: PathBuf,
+    map_from_grid: Matrix4<f64>,
+}
+
+impl MapMcap {
+    fn create(path: &Path, map_from_grid: Matrix4<f64>) -> Result<Self, StageError> {
+        let w = Ros2Writer::create(path, ChunkCompression::Zstd).map_err(|e| mcap_err(path, e))?;
+        Ok(Self {
+            w,
+            path: path.to_path_buf(),
+            map_from_grid,
+        })
+    }
+
+    fn to_map(&self, p: [f64; 3]) -> [f64; 3] {
+        let q = self.map_from_grid * Vector4::new(p[0], p[1], p[2], 1.0);
+        [q[0], q[1], q[2]]
+    }
+
+    /// The scene cloud (map frame), evenly subsampled to at most `max_points`.
+    fn write_cloud(&mut self, cdir: &Path, max_points: u32) -> Result<(), StageError> {
         let cloud = crate::core::formats::cloud::read_parquet(
-            &crate::core::formats::cloud::cloud_file(&cdir),
+            &crate::core::formats::cloud::cloud_file(cdir),
         )?;
-        let step = (cloud.len() / self.p.mcap_max_points.max(1) as usize).max(1);
+        let step = (cloud.len() / max_points.max(1) as usize).max(1);
         let idx: Vec<usize> = (0..cloud.len()).step_by(step).collect();
         let mut data = Vec::with_capacity(idx.len() * 12);
         for &i in &idx {
@@ -181,283 +468,77 @@ impl Stage for AffordanceMap {
             data: std::borrow::Cow::Owned(data),
             is_dense: true,
         };
-        let ch = w
+        let ch = self
+            .w
             .add_topic(
                 "/affmap/cloud",
                 "sensor_msgs/msg/PointCloud2",
                 &pointcloud2_schema(),
             )
-            .map_err(mcap_err)?;
-        w.write(ch, 0, &pc.encode()).map_err(mcap_err)?;
-        let mut summary = match fold {
-            Some(k) => RunSummary::default().with_metric("fold", k),
-            None => RunSummary::default(),
-        };
-        // A model bundle (from another pipeline): its models must read features like these.
-        let bundle = if mdir.join("bundle.json").is_file() {
-            Some(crate::core::formats::bundle::BundleFile::read(&mdir)?)
-        } else {
-            None
-        };
-        for a in Affordance::folders_in(&mdir)? {
-            let adir_in = mdir.join(a.name());
-            let mp = match fold {
-                Some(k) => adir_in.join(format!("fold-{k}.json")),
-                None if adir_in.join("final.json").is_file() => adir_in.join("final.json"),
-                None => {
-                    let f0 = adir_in.join("fold-0.json");
-                    if f0.is_file() {
-                        ctx.warn(format!(
-                            "{scene} is in no fold and {} has no final model (its train stage \
-                             has final_model = false): mapped with fold 0's model, trained on \
-                             part of the labelled scenes",
-                            a.name()
-                        ));
-                    }
-                    f0
-                }
-            };
-            if !mp.is_file() {
-                continue;
-            }
-            let model = Model::read(&mp)?;
-            if let Some(b) = &bundle
-                && let Some(sf) = shard_files(&fdir, a.name())?.first()
-            {
-                b.check_features(&mdir, a, sf, grid.meta.voxel_size_m)?;
-            }
-            let which = if model.final_model {
-                "final model".to_owned()
-            } else {
-                format!("fold {}", model.fold)
-            };
-            if model.final_model {
-                summary = summary.with_metric("final_model", 1);
-            }
-            let spill = spill_for(ctx, &features, a.name(), 0)?;
-            let ex = load_examples(
-                &features,
-                a.name(),
-                model.params.features,
-                &BTreeMap::new(),
-                spill.to.as_ref(),
-            )?;
-            if ex.names != model.feature_names {
-                return Err(StageError::Failed(format!(
-                    "{}: the model was trained on other features ({} columns, the shards have {})",
-                    mp.display(),
-                    model.feature_names.len(),
-                    ex.names.len()
-                )));
-            }
-            let mut poses = Poses::default();
-            for sf in shard_files(&fdir, a.name())? {
-                read_poses(&sf, &mut poses)?;
-            }
-            let rows: Vec<u32> = (0..ex.m.n as u32).collect();
-            let scores = model.scorer.scores(&ex.m, &rows);
-            let adir = out.join(a.name());
-            std::fs::create_dir_all(&adir)
-                .map_err(|e| StageError::io("create directory", &adir, e))?;
-            let field = |n: &str, t: DataType| Field::new(n, t, false);
-            let pose_cols = |sel: &[usize]| -> Vec<ArrayRef> {
-                vec![
-                    Arc::new(UInt32Array::from_iter_values(
-                        sel.iter().map(|&i| poses.ix[i]),
-                    )),
-                    Arc::new(UInt32Array::from_iter_values(
-                        sel.iter().map(|&i| poses.iy[i]),
-                    )),
-                    Arc::new(Int8Array::from_iter_values(
-                        sel.iter().map(|&i| poses.iz[i]),
-                    )),
-                    Arc::new(UInt16Array::from_iter_values(
-                        sel.iter().map(|&i| poses.itheta[i]),
-                    )),
-                    Arc::new(Float32Array::from_iter_values(
-                        sel.iter().map(|&i| poses.pose[i][0]),
-                    )),
-                    Arc::new(Float32Array::from_iter_values(
-                        sel.iter().map(|&i| poses.pose[i][1]),
-                    )),
-                    Arc::new(Float32Array::from_iter_values(
-                        sel.iter().map(|&i| poses.pose[i][2]),
-                    )),
-                    Arc::new(Float32Array::from_iter_values(
-                        sel.iter().map(|&i| poses.pose[i][3]),
-                    )),
-                    Arc::new(Float64Array::from_iter_values(
-                        sel.iter().map(|&i| scores[i]),
-                    )),
-                ]
-            };
-            let schema = Arc::new(Schema::new(vec![
-                field("ix", DataType::UInt32),
-                field("iy", DataType::UInt32),
-                field("iz", DataType::Int8),
-                field("itheta", DataType::UInt16),
-                field("x_m", DataType::Float32),
-                field("y_m", DataType::Float32),
-                field("z_m", DataType::Float32),
-                field("theta_rad", DataType::Float32),
-                field("score", DataType::Float64),
-            ]));
-            let all: Vec<usize> = (0..scores.len()).collect();
-            write_parquet(
-                &adir.join("scores.parquet"),
-                schema.clone(),
-                pose_cols(&all),
-            )?;
-            // Best pose per cell.
-            let mut best: BTreeMap<(u32, u32), usize> = BTreeMap::new();
-            for i in 0..scores.len() {
-                let k = (poses.ix[i], poses.iy[i]);
-                let e = best.entry(k).or_insert(i);
-                if scores[i] > scores[*e] {
-                    *e = i;
-                }
-            }
-            let cells: Vec<usize> = best.values().copied().collect();
-            write_parquet(
-                &adir.join("cells.parquet"),
-                schema.clone(),
-                pose_cols(&cells),
-            )?;
-            let det = nms(
-                &poses.pose,
-                &scores,
-                model.threshold,
-                self.p.nms_radius_m,
-                self.p.max_detections as usize,
-            );
-            let det_rows: Vec<usize> = det.iter().map(|d| d.row).collect();
-            write_parquet(
-                &adir.join("detections.parquet"),
-                schema,
-                pose_cols(&det_rows),
-            )?;
-            // Heat map: best score per cell, scaled over the room's cells.
-            let [nx, ny, nz] = grid.meta.dims;
-            let v = grid.meta.voxel_size_m;
-            let mut occ = vec![0u8; nx * ny];
-            for ix in 0..nx {
-                for iy in 0..ny {
-                    for iz in 0..nz {
-                        let z = grid.meta.origin_m[2] + (iz as f64 + 0.5) * v;
-                        if z > 0.15 && z < 2.0 && grid.occupied[grid.index(ix, iy, iz)] {
-                            occ[ix * ny + iy] = 1;
-                        }
-                    }
-                }
-            }
-            let vals: Vec<f64> = cells
-                .iter()
-                .map(|&i| scores[i])
-                .filter(|s| s.is_finite() && *s > -1e29)
-                .collect();
-            let lo = vals.iter().copied().fold(f64::INFINITY, f64::min);
-            let hi = vals.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-            let mut heat = vec![None; nx * ny];
-            for (&(ix, iy), &i) in &best {
-                let (ix, iy) = (ix as usize, iy as usize);
-                if ix < nx && iy < ny && hi > lo {
-                    heat[ix * ny + iy] = Some(((scores[i] - lo) / (hi - lo)).clamp(0.0, 1.0));
-                }
-            }
-            let mut xs: Vec<u32> = best.keys().map(|k| k.0).collect();
-            xs.dedup();
-            let stride = xs
-                .windows(2)
-                .map(|w| (w[1] - w[0]) as usize)
-                .min()
-                .unwrap_or(1)
-                .max(1);
-            let svg = plan(&Plan {
-                title: format!(
-                    "{} — {scene}, {} ({which}): best score per cell",
-                    a.name(),
-                    model.method.name()
-                ),
-                cell_m: v,
-                origin: [grid.meta.origin_m[0], grid.meta.origin_m[1]],
-                dims: [nx, ny],
-                cells: occ,
-                heat,
-                heat_stride: stride,
-                truth: vec![],
-                detections: det
-                    .iter()
-                    .map(|d| ([d.pose[0], d.pose[1], d.pose[3]], true))
-                    .collect(),
-                path: vec![],
-                marker_label: String::new(),
-            });
-            MapModel {
-                affordance: a,
-                calibration: model.calibration,
-                detections: det.len(),
-                fold: (!model.final_model).then_some(model.fold),
-                method: model.method.name().to_owned(),
-                model: model.file_stem(),
-                poses: scores.len(),
-                threshold: model.threshold,
-                threshold_rule: model.threshold_rule.name().to_owned(),
-            }
-            .write(&adir)?;
-            let hp = adir.join("heatmap.svg");
-            std::fs::write(&hp, svg).map_err(|e| StageError::io("write", &hp, e))?;
-            // Foxglove: skeleton line lists and torso spheres, map frame.
-            // The skeleton the features placed, as featurise recorded it.
-            let first = shard_files(&fdir, a.name())?;
-            let (skel, _) = shard_skeleton(first.first().unwrap_or(&fdir))?;
-            let mut points = Vec::new();
-            let mut spheres = Vec::new();
-            for d in &det {
-                let joints = place(&skel, d.pose);
-                for (b0, b1) in BONES {
-                    points.push(vec3(to_map(joints[b0])));
-                    points.push(vec3(to_map(joints[b1])));
-                }
-                spheres.push(serde_json::json!({
-                    "pose": {"position": vec3(to_map([d.pose[0], d.pose[1], d.pose[2]])), "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
-                    "size": {"x": 0.12, "y": 0.12, "z": 0.12},
-                    "color": {"r": 0.84, "g": 0.37, "b": 0.0, "a": 1.0},
-                }));
-            }
-            let zero = serde_json::json!({"sec": 0, "nsec": 0});
-            let msg = serde_json::json!({
-                "deletions": [],
-                "entities": [{
-                    "timestamp": zero, "frame_id": "map", "id": a.name(), "lifetime": zero,
-                    "frame_locked": true, "metadata": [{"key": "method", "value": model.method.name()}],
-                    "arrows": [], "cubes": [], "spheres": spheres, "cylinders": [],
-                    "lines": [{
-                        "type": 2, "pose": {"position": vec3([0.0; 3]), "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
-                        "thickness": 0.02, "scale_invariant": false, "points": points,
-                        "color": {"r": 0.0, "g": 0.45, "b": 0.7, "a": 1.0}, "colors": [], "indices": [],
-                    }],
-                    "triangles": [], "texts": [], "models": [],
-                }],
-            });
-            let ch = w
-                .add_json_topic(
-                    &format!("/affmap/{}", a.name()),
-                    "foxglove.SceneUpdate",
-                    json_schema(),
-                )
-                .map_err(mcap_err)?;
-            w.write(ch, 0, msg.to_string().as_bytes())
-                .map_err(mcap_err)?;
-            summary = summary
-                .with_rows(
-                    &format!("map/{}/scores.parquet", a.name()),
-                    scores.len() as u64,
-                )
-                .with_metric(&format!("detections_{}", a.name()), det.len() as u64);
-        }
-        w.finish().map_err(mcap_err)?;
-        Ok(summary)
+            .map_err(|e| mcap_err(&self.path, e))?;
+        self.w
+            .write(ch, 0, &pc.encode())
+            .map_err(|e| mcap_err(&self.path, e))
     }
+
+    /// `/affmap/<affordance>`: the detections' skeletons as line lists, torsos as spheres.
+    fn write_detections(
+        &mut self,
+        a: Affordance,
+        method: &str,
+        skel: &crate::core::skeleton::Skeleton,
+        det: &[crate::learn::detection::Detection],
+    ) -> Result<(), StageError> {
+        let mut points = Vec::new();
+        let mut spheres = Vec::new();
+        for d in det {
+            let joints = place(skel, d.pose);
+            for (b0, b1) in BONES {
+                points.push(vec3(self.to_map(joints[b0])));
+                points.push(vec3(self.to_map(joints[b1])));
+            }
+            spheres.push(serde_json::json!({
+                "pose": {"position": vec3(self.to_map([d.pose[0], d.pose[1], d.pose[2]])), "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
+                "size": {"x": 0.12, "y": 0.12, "z": 0.12},
+                "color": {"r": 0.84, "g": 0.37, "b": 0.0, "a": 1.0},
+            }));
+        }
+        let zero = serde_json::json!({"sec": 0, "nsec": 0});
+        let msg = serde_json::json!({
+            "deletions": [],
+            "entities": [{
+                "timestamp": zero, "frame_id": "map", "id": a.name(), "lifetime": zero,
+                "frame_locked": true, "metadata": [{"key": "method", "value": method}],
+                "arrows": [], "cubes": [], "spheres": spheres, "cylinders": [],
+                "lines": [{
+                    "type": 2, "pose": {"position": vec3([0.0; 3]), "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
+                    "thickness": 0.02, "scale_invariant": false, "points": points,
+                    "color": {"r": 0.0, "g": 0.45, "b": 0.7, "a": 1.0}, "colors": [], "indices": [],
+                }],
+                "triangles": [], "texts": [], "models": [],
+            }],
+        });
+        let ch = self
+            .w
+            .add_json_topic(
+                &format!("/affmap/{}", a.name()),
+                "foxglove.SceneUpdate",
+                json_schema(),
+            )
+            .map_err(|e| mcap_err(&self.path, e))?;
+        self.w
+            .write(ch, 0, msg.to_string().as_bytes())
+            .map_err(|e| mcap_err(&self.path, e))
+    }
+
+    fn finish(self) -> Result<(), StageError> {
+        let path = self.path;
+        self.w.finish().map_err(|e| mcap_err(&path, e))
+    }
+}
+
+fn mcap_err(path: &Path, e: mcap::McapError) -> StageError {
+    StageError::Failed(format!("cannot write {}: {e}", path.display()))
 }
 
 #[cfg(test)]

@@ -135,51 +135,11 @@ impl Stage for Evaluate {
         let regions = read_regions(&split_dir)?;
         let no_regions = BTreeMap::new();
         let model_dirs = ctx.input("models")?.many()?;
-        // Every model, grouped by affordance so each affordance's data is loaded once, each with
-        // the train stage it came from (two stages may train the same method differently).
-        let mut by_aff: BTreeMap<Affordance, Vec<(String, Model)>> = BTreeMap::new();
-        let mut methods = Vec::new();
-        let mut runs: Vec<(String, Method)> = Vec::new();
-        for (source, dir) in &model_dirs {
-            let stage_name = source.split('.').next().unwrap_or_default().to_owned();
-            for a in Affordance::folders_in(dir)? {
-                let adir = dir.join(a.name());
-                if !adir.is_dir() {
-                    continue;
-                }
-                let mut files: Vec<_> = std::fs::read_dir(&adir)
-                    .map_err(|e| StageError::io("list directory", &adir, e))?
-                    .filter_map(|e| e.ok().map(|e| e.path()))
-                    // The folds' models (the final model has no test scenes).
-                    .filter(|p| {
-                        p.extension().is_some_and(|x| x == "json")
-                            && p.file_name()
-                                .is_some_and(|n| n.to_string_lossy().starts_with("fold-"))
-                    })
-                    .collect();
-                files.sort();
-                for f in files {
-                    let m = Model::read(&f)?;
-                    let name = if stage_name.is_empty() {
-                        m.method.name().to_owned()
-                    } else {
-                        stage_name.clone()
-                    };
-                    if !methods.contains(&m.method) {
-                        methods.push(m.method);
-                    }
-                    if !runs.iter().any(|r| r.0 == name) {
-                        runs.push((name.clone(), m.method));
-                    }
-                    by_aff.entry(a).or_default().push((name, m));
-                }
-            }
-        }
-        if by_aff.is_empty() {
-            return Err(StageError::Failed(
-                "the wired train stages hold no model".into(),
-            ));
-        }
+        let Gathered {
+            by_aff,
+            methods,
+            runs,
+        } = gather_models(&model_dirs)?;
         let total: usize = by_aff.values().map(Vec::len).sum();
         ctx.progress().set_length(total as u64, "models");
         let mut folds = Vec::new();
@@ -244,33 +204,14 @@ impl Stage for Evaluate {
                 let y: Vec<bool> = rows.iter().map(|&i| ex.y[i as usize]).collect();
                 // Each test room's poses and labelled regions, read and checked once per
                 // affordance.
-                for scene in &fs.test {
-                    if !poses_cache.contains_key(scene) && features.contains_key(scene) {
-                        let mut p = Poses::default();
-                        for f in shard_files(&features[scene], a.name())? {
-                            read_poses(&f, &mut p)?;
-                        }
-                        let rows: Vec<&[u32]> = aff_regions
-                            .get(scene)
-                            .map(|m| m.values().map(Vec::as_slice).collect())
-                            .unwrap_or_default();
-                        if let Some(&bad) = rows
-                            .iter()
-                            .flat_map(|r| r.iter())
-                            .find(|&&r| r as usize >= p.pose.len())
-                        {
-                            return Err(StageError::Failed(format!(
-                                "scene {scene:?} {}: the split's regions.parquet names row {bad}, \
-                                 but the scene has {} poses: the split is from other features; \
-                                 rerun it",
-                                a.name(),
-                                p.pose.len()
-                            )));
-                        }
-                        regions_cache.insert(scene.clone(), rows);
-                        poses_cache.insert(scene.clone(), p);
-                    }
-                }
+                cache_test_rooms(
+                    &fs.test,
+                    *a,
+                    &features,
+                    aff_regions,
+                    &mut poses_cache,
+                    &mut regions_cache,
+                )?;
                 // Label boxes of the test rooms that no grid pose reaches.
                 let unreached: u64 = fs
                     .test
@@ -291,63 +232,20 @@ impl Stage for Evaluate {
                     } else {
                         Some(op.scorer.scores(&ex.m, &rows))
                     };
-                    let sv = sc.as_deref().unwrap_or(&s);
-                    let mut scenes = Vec::with_capacity(fs.test.len());
-                    let mut det_scenes = Vec::with_capacity(fs.test.len());
-                    for scene in &fs.test {
-                        let std::ops::Range { start: k0, end: k1 } = ex.positions_of(scene, &rows);
-                        let p = prf_at(&sv[k0..k1], &y[k0..k1], op.threshold);
-                        scenes.push(SceneCounts {
-                            scene: scene.clone(),
-                            tp: p.tp,
-                            fp: p.fp,
-                            fn_: p.fn_,
-                        });
-                        // Detection level: NMS over the room's poses, matched to its regions.
-                        let poses = poses_cache.get(scene).map_or(&[][..], |p| &p.pose[..]);
-                        if poses.len() != k1 - k0 {
-                            return Err(StageError::Failed(format!(
-                                "scene {scene:?} {}: {} poses in the shards but {} feature rows",
-                                a.name(),
-                                poses.len(),
-                                k1 - k0
-                            )));
-                        }
-                        let dm = &self.p.detection;
-                        let det = nms(
-                            poses,
-                            &sv[k0..k1],
-                            op.threshold,
-                            dm.nms_radius_m,
-                            dm.max_per_room as usize,
-                        );
-                        let region_rows = regions_cache.get(scene).map_or(&[][..], |r| &r[..]);
-                        let m = match_room(&det, poses, region_rows, dm);
-                        det_scenes.push(SceneCounts {
-                            scene: scene.clone(),
-                            tp: m.tp,
-                            fp: m.fp,
-                            fn_: m.fn_,
-                        });
-                    }
-                    let (dtp, dfp, dfn) = det_scenes.iter().fold((0, 0, 0), |acc, c| {
-                        (acc.0 + c.tp, acc.1 + c.fp, acc.2 + c.fn_)
-                    });
-                    let t = prf_at(sv, &y, op.threshold);
-                    points.push(PointResult {
-                        rule: op.rule,
-                        threshold: op.threshold,
-                        hyper: op.hyper.clone(),
-                        at_grid_edge: op.at_grid_edge.clone(),
-                        test: t,
-                        predicted_positives: t.tp + t.fp,
-                        scenes,
-                        detection: Some(DetectionResult {
-                            test: Prf::from_table(dtp, dfp, dfn),
-                            scenes: det_scenes,
-                            unreached_regions: unreached,
-                        }),
-                    });
+                    points.push(self.operating_point(
+                        op,
+                        sc.as_deref().unwrap_or(&s),
+                        &y,
+                        &Room {
+                            a: *a,
+                            ex: &ex,
+                            rows: &rows,
+                            test: &fs.test,
+                            poses: &poses_cache,
+                            regions: &regions_cache,
+                        },
+                        unreached,
+                    )?);
                 }
                 // Detections: the highest predicted positives.
                 let mut pred: Vec<usize> =
@@ -429,46 +327,8 @@ impl Stage for Evaluate {
             )
         });
         let affordances: Vec<Affordance> = by_aff.keys().copied().collect();
-        let mut summary = Vec::new();
-        for (name, method) in &runs {
-            for a in &affordances {
-                let fr: Vec<&FoldResult> = folds
-                    .iter()
-                    .filter(|f| f.name == *name && f.affordance == *a)
-                    .collect();
-                if fr.is_empty() {
-                    continue;
-                }
-                let g = |f: &dyn Fn(&FoldResult) -> f64| {
-                    MeanStd::of(&fr.iter().map(|x| f(x)).collect::<Vec<_>>())
-                };
-                let points = (0..fr[0].points.len())
-                    .map(|k| point_summary(&fr, k))
-                    .collect();
-                summary.push(Summary {
-                    name: name.clone(),
-                    method: *method,
-                    affordance: *a,
-                    folds: fr.len() as u32,
-                    precision: g(&|x| x.test.precision),
-                    recall: g(&|x| x.test.recall),
-                    f1: g(&|x| x.test.f1),
-                    average_precision: g(&|x| x.average_precision),
-                    points,
-                    not_converged: fr.iter().filter(|f| !f.converged).count() as u32,
-                });
-            }
-        }
-        let mut skeletons = BTreeMap::new();
-        for a in &affordances {
-            for d in features.values() {
-                if let Some(sf) = shard_files(d, a.name())?.first() {
-                    let (_, _, file) = split_spec(sf)?;
-                    skeletons.insert(*a, file);
-                    break;
-                }
-            }
-        }
+        let summary = summarise(&runs, &affordances, &folds);
+        let skeletons = recorded_skeletons(&features, &affordances)?;
         let ev = Evaluation {
             format: 2,
             methods: methods.clone(),
@@ -500,6 +360,249 @@ impl Stage for Evaluate {
         }
         Ok(rs)
     }
+}
+
+/// A fold's test rooms as [`Evaluate::operating_point`] reads them.
+struct Room<'a> {
+    a: Affordance,
+    ex: &'a crate::learn::data::Examples,
+    /// The test rows of `ex`, ascending.
+    rows: &'a [u32],
+    test: &'a [String],
+    poses: &'a BTreeMap<String, Poses>,
+    regions: &'a BTreeMap<String, Vec<&'a [u32]>>,
+}
+
+impl Evaluate {
+    /// One operating point of a model on its fold's test rooms: pose-level counts per room
+    /// (for the bootstrap) and detections after non-maximum suppression matched to each
+    /// room's labelled regions.
+    fn operating_point(
+        &self,
+        op: &crate::learn::methods::OperatingPoint,
+        sv: &[f64],
+        y: &[bool],
+        r: &Room<'_>,
+        unreached: u64,
+    ) -> Result<PointResult, StageError> {
+        let mut scenes = Vec::with_capacity(r.test.len());
+        let mut det_scenes = Vec::with_capacity(r.test.len());
+        for scene in r.test {
+            let std::ops::Range { start: k0, end: k1 } = r.ex.positions_of(scene, r.rows);
+            let p = prf_at(&sv[k0..k1], &y[k0..k1], op.threshold);
+            scenes.push(SceneCounts {
+                scene: scene.clone(),
+                tp: p.tp,
+                fp: p.fp,
+                fn_: p.fn_,
+            });
+            // Detection level: NMS over the room's poses, matched to its regions.
+            let poses = r.poses.get(scene).map_or(&[][..], |p| &p.pose[..]);
+            if poses.len() != k1 - k0 {
+                return Err(StageError::Failed(format!(
+                    "scene {scene:?} {}: {} poses in the shards but {} feature rows",
+                    r.a.name(),
+                    poses.len(),
+                    k1 - k0
+                )));
+            }
+            let dm = &self.p.detection;
+            let det = nms(
+                poses,
+                &sv[k0..k1],
+                op.threshold,
+                dm.nms_radius_m,
+                dm.max_per_room as usize,
+            );
+            let region_rows = r.regions.get(scene).map_or(&[][..], |r| &r[..]);
+            let m = match_room(&det, poses, region_rows, dm);
+            det_scenes.push(SceneCounts {
+                scene: scene.clone(),
+                tp: m.tp,
+                fp: m.fp,
+                fn_: m.fn_,
+            });
+        }
+        let (dtp, dfp, dfn) = det_scenes.iter().fold((0, 0, 0), |acc, c| {
+            (acc.0 + c.tp, acc.1 + c.fp, acc.2 + c.fn_)
+        });
+        let t = prf_at(sv, &y, op.threshold);
+        Ok(PointResult {
+            rule: op.rule,
+            threshold: op.threshold,
+            hyper: op.hyper.clone(),
+            at_grid_edge: op.at_grid_edge.clone(),
+            test: t,
+            predicted_positives: t.tp + t.fp,
+            scenes,
+            detection: Some(DetectionResult {
+                test: Prf::from_table(dtp, dfp, dfn),
+                scenes: det_scenes,
+                unreached_regions: unreached,
+            }),
+        })
+    }
+}
+
+/// The wired train stages' models.
+struct Gathered {
+    /// Every fold's model by affordance (so each affordance's data is loaded once), each with
+    /// the train stage it came from (two stages may train the same method differently).
+    by_aff: BTreeMap<Affordance, Vec<(String, Model)>>,
+    /// The methods, in the order first met.
+    methods: Vec<Method>,
+    /// (train stage, method), in the order wired.
+    runs: Vec<(String, Method)>,
+}
+
+/// Every fold's model in the wired train stages' folders (the final model, which has no test
+/// scenes, is not evaluated).
+fn gather_models(model_dirs: &[(String, std::path::PathBuf)]) -> Result<Gathered, StageError> {
+    let mut by_aff: BTreeMap<Affordance, Vec<(String, Model)>> = BTreeMap::new();
+    let mut methods = Vec::new();
+    let mut runs: Vec<(String, Method)> = Vec::new();
+    for (source, dir) in model_dirs {
+        let stage_name = source.split('.').next().unwrap_or_default().to_owned();
+        for a in Affordance::folders_in(dir)? {
+            let adir = dir.join(a.name());
+            if !adir.is_dir() {
+                continue;
+            }
+            let mut files: Vec<_> = std::fs::read_dir(&adir)
+                .map_err(|e| StageError::io("list directory", &adir, e))?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                // The folds' models (the final model has no test scenes).
+                .filter(|p| {
+                    p.extension().is_some_and(|x| x == "json")
+                        && p.file_name()
+                            .is_some_and(|n| n.to_string_lossy().starts_with("fold-"))
+                })
+                .collect();
+            files.sort();
+            for f in files {
+                let m = Model::read(&f)?;
+                let name = if stage_name.is_empty() {
+                    m.method.name().to_owned()
+                } else {
+                    stage_name.clone()
+                };
+                if !methods.contains(&m.method) {
+                    methods.push(m.method);
+                }
+                if !runs.iter().any(|r| r.0 == name) {
+                    runs.push((name.clone(), m.method));
+                }
+                by_aff.entry(a).or_default().push((name, m));
+            }
+        }
+    }
+    if by_aff.is_empty() {
+        return Err(StageError::Failed(
+            "the wired train stages hold no model".into(),
+        ));
+    }
+    Ok(Gathered {
+        by_aff,
+        methods,
+        runs,
+    })
+}
+
+/// Read the poses of each of `test`'s rooms not yet in `poses_cache`, and its labelled regions'
+/// pose rows, checking that every region row is one of the room's poses.
+fn cache_test_rooms<'r>(
+    test: &[String],
+    a: Affordance,
+    features: &BTreeMap<String, std::path::PathBuf>,
+    aff_regions: &'r BTreeMap<String, BTreeMap<u32, Vec<u32>>>,
+    poses_cache: &mut BTreeMap<String, Poses>,
+    regions_cache: &mut BTreeMap<String, Vec<&'r [u32]>>,
+) -> Result<(), StageError> {
+    for scene in test {
+        if !poses_cache.contains_key(scene) && features.contains_key(scene) {
+            let mut p = Poses::default();
+            for f in shard_files(&features[scene], a.name())? {
+                read_poses(&f, &mut p)?;
+            }
+            let rows: Vec<&[u32]> = aff_regions
+                .get(scene)
+                .map(|m| m.values().map(Vec::as_slice).collect())
+                .unwrap_or_default();
+            if let Some(&bad) = rows
+                .iter()
+                .flat_map(|r| r.iter())
+                .find(|&&r| r as usize >= p.pose.len())
+            {
+                return Err(StageError::Failed(format!(
+                    "scene {scene:?} {}: the split's regions.parquet names row {bad}, \
+                     but the scene has {} poses: the split is from other features; \
+                     rerun it",
+                    a.name(),
+                    p.pose.len()
+                )));
+            }
+            regions_cache.insert(scene.clone(), rows);
+            poses_cache.insert(scene.clone(), p);
+        }
+    }
+    Ok(())
+}
+
+/// Mean ± std over folds of every train stage × affordance, in the order wired.
+fn summarise(
+    runs: &[(String, Method)],
+    affordances: &[Affordance],
+    folds: &[FoldResult],
+) -> Vec<Summary> {
+    let mut summary = Vec::new();
+    for (name, method) in runs {
+        for a in affordances {
+            let fr: Vec<&FoldResult> = folds
+                .iter()
+                .filter(|f| f.name == *name && f.affordance == *a)
+                .collect();
+            if fr.is_empty() {
+                continue;
+            }
+            let g = |f: &dyn Fn(&FoldResult) -> f64| {
+                MeanStd::of(&fr.iter().map(|x| f(x)).collect::<Vec<_>>())
+            };
+            let points = (0..fr[0].points.len())
+                .map(|k| point_summary(&fr, k))
+                .collect();
+            summary.push(Summary {
+                name: name.clone(),
+                method: *method,
+                affordance: *a,
+                folds: fr.len() as u32,
+                precision: g(&|x| x.test.precision),
+                recall: g(&|x| x.test.recall),
+                f1: g(&|x| x.test.f1),
+                average_precision: g(&|x| x.average_precision),
+                points,
+                not_converged: fr.iter().filter(|f| !f.converged).count() as u32,
+            });
+        }
+    }
+    summary
+}
+
+/// The skeleton each affordance's shards record (evaluation.json keeps it for the report).
+fn recorded_skeletons(
+    features: &BTreeMap<String, std::path::PathBuf>,
+    affordances: &[Affordance],
+) -> Result<BTreeMap<Affordance, serde_json::Value>, StageError> {
+    let mut skeletons = BTreeMap::new();
+    for a in affordances {
+        for d in features.values() {
+            if let Some(sf) = shard_files(d, a.name())?.first() {
+                let (_, _, file) = split_spec(sf)?;
+                skeletons.insert(*a, file);
+                break;
+            }
+        }
+    }
+    Ok(skeletons)
 }
 
 /// Operating point `k` of a method × affordance over its folds.

@@ -144,20 +144,8 @@ impl Stage for Featurise {
                 "must name at least one affordance",
             ));
         }
-        if p.theta_steps == 0 || p.theta_steps > 3600 {
-            return Err(ParamError::out_of_range(
-                "theta_steps",
-                p.theta_steps,
-                "in 1..=3600",
-            ));
-        }
-        if !(p.theta_step_rad.is_finite() && p.theta_step_rad > 0.0) {
-            return Err(ParamError::out_of_range(
-                "theta_step_rad",
-                p.theta_step_rad,
-                "> 0",
-            ));
-        }
+        ParamError::check_range("theta_steps", p.theta_steps, 1, 3600, "")?;
+        ParamError::check_positive("theta_step_rad", p.theta_step_rad, "")?;
         // Headings past a full turn are the same poses again (and multiply the work): the
         // last heading, (theta_steps - 1) × theta_step_rad, must stay below 2π.
         let last = f64::from(p.theta_steps - 1) * p.theta_step_rad;
@@ -180,20 +168,9 @@ impl Stage for Featurise {
                 "must list at least one level",
             ));
         }
-        if p.memory_budget_mb < 16 {
-            return Err(ParamError::out_of_range(
-                "memory_budget_mb",
-                p.memory_budget_mb,
-                ">= 16",
-            ));
-        }
-        if p.xy_stride == 0 || p.chunk_poses == 0 {
-            return Err(ParamError::out_of_range(
-                "xy_stride",
-                (p.xy_stride, p.chunk_poses),
-                "xy_stride and chunk_poses >= 1",
-            ));
-        }
+        ParamError::check_at_least("memory_budget_mb", p.memory_budget_mb, 16, "")?;
+        ParamError::check_at_least("xy_stride", p.xy_stride, 1, "")?;
+        ParamError::check_at_least("chunk_poses", p.chunk_poses, 1, "")?;
         let c = &p.normal_cube;
         if !(c.size_m > 0.0 && c.cell_m > 0.0 && c.cell_m <= c.size_m && c.size_m <= 3.0)
             || c.components.iter().any(|k| *k > 2)

@@ -138,13 +138,7 @@ impl Stage for IngestMcap {
                 "must not be empty",
             ));
         }
-        if !(p.tf_tolerance_secs.is_finite() && p.tf_tolerance_secs >= 0.0) {
-            return Err(ParamError::out_of_range(
-                "tf_tolerance_secs",
-                p.tf_tolerance_secs,
-                ">= 0",
-            ));
-        }
+        ParamError::check_non_negative("tf_tolerance_secs", p.tf_tolerance_secs, "")?;
         if let Some(c) = &p.crop
             && !(0..3).all(|i| {
                 c.min_m[i].is_finite() && c.max_m[i].is_finite() && c.min_m[i] < c.max_m[i]
@@ -156,14 +150,8 @@ impl Stage for IngestMcap {
                 "needs finite min_m < max_m on every axis",
             ));
         }
-        if let Some(o) = &p.outliers
-            && !(o.radius_m.is_finite() && o.radius_m > 0.0)
-        {
-            return Err(ParamError::out_of_range(
-                "outliers.radius_m",
-                o.radius_m,
-                "> 0",
-            ));
+        if let Some(o) = &p.outliers {
+            ParamError::check_positive("outliers.radius_m", o.radius_m, "")?;
         }
         Ok(Self { params: p })
     }

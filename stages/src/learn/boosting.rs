@@ -61,24 +61,15 @@ impl BoostingParams {
             " (each tree is kept in the model file)",
         )?;
         ParamError::check_range("gbt.max_depth", self.max_depth, 1, 16, "")?;
-        if !(self.learning_rate.is_finite()
-            && self.learning_rate > 0.0
-            && self.learning_rate <= 1.0)
-        {
-            return Err(ParamError::out_of_range(
-                "gbt.learning_rate",
-                self.learning_rate,
-                "in (0, 1]",
-            ));
-        }
-        for (k, v) in [
-            ("gbt.l2", self.l2),
-            ("gbt.min_leaf_weight", self.min_leaf_weight),
-        ] {
-            if !(v.is_finite() && v >= 0.0) {
-                return Err(ParamError::out_of_range(k, v, "≥ 0"));
-            }
-        }
+        ParamError::check_within(
+            "gbt.learning_rate",
+            self.learning_rate,
+            pipeline::Bound::Open(0.0),
+            pipeline::Bound::Closed(1.0),
+            "",
+        )?;
+        ParamError::check_non_negative("gbt.l2", self.l2, "")?;
+        ParamError::check_non_negative("gbt.min_leaf_weight", self.min_leaf_weight, "")?;
         Ok(())
     }
 

@@ -53,9 +53,7 @@ impl DetectionMatch {
             ("detection.nms_radius_m", self.nms_radius_m),
             ("detection.position_tol_m", self.position_tol_m),
         ] {
-            if !(v.is_finite() && v >= 0.0) {
-                return Err(ParamError::out_of_range(k, v, ">= 0 (metres)"));
-            }
+            ParamError::check_non_negative(k, v, " (metres)")?;
         }
         let h = self.heading_tol_rad;
         if !(h.is_finite() && (0.0..=std::f64::consts::PI).contains(&h)) {

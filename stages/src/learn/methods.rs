@@ -394,19 +394,15 @@ impl MethodParams {
             &[RandomUndersampling, FocusedResampling],
         )?;
         grid("z_grid", &self.z_grid, 0.0, &[ZSvm])?;
-        if let TableLoss::FBeta { beta } = self.loss
-            && !(beta.is_finite() && beta > 0.0)
-        {
-            return Err(ParamError::out_of_range("loss.beta", beta, "> 0"));
+        if let TableLoss::FBeta { beta } = self.loss {
+            ParamError::check_positive("loss.beta", beta, "")?;
         }
         for (k, v) in [
             ("epsilon", self.epsilon),
             ("svm_epsilon", self.svm_epsilon),
             ("min_sigma_m", self.min_sigma_m),
         ] {
-            if !(v.is_finite() && v > 0.0) {
-                return Err(ParamError::out_of_range(k, v, "> 0"));
-            }
+            ParamError::check_positive(k, v, "")?;
         }
         // Every S-SVM iteration keeps its trace row, its cutting plane and its iterate.
         ParamError::check_range(

@@ -1,5 +1,6 @@
 //! The `object_search` stage kind (see the module docs of [`super`]).
 
+use std::path::Path;
 use std::sync::Arc;
 
 use arrow::array::{ArrayRef, Float64Array, StringArray, UInt32Array};
@@ -7,7 +8,7 @@ use arrow::datatypes::{DataType, Field, Schema};
 use nalgebra::{Matrix4, Vector4};
 use serde::{Deserialize, Serialize};
 
-use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
+use pipeline::{Bound, Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
 use super::plan::{
     FreeMap, RobotRelation, Tour, Viewpoint, select_viewpoints, sweep, tour, viewpoint_likelihood,
@@ -15,7 +16,7 @@ use super::plan::{
 use crate::core::affordance::Affordance;
 use crate::core::formats::grid::Grid;
 use crate::core::formats::map::MapModel;
-use crate::core::formats::rooms::Room;
+use crate::core::formats::rooms::{ROOMS_FILE, Room, read_rooms};
 use crate::core::raycast::Caster;
 use crate::core::rng::Rng;
 use crate::core::svg::{Plan as PlanFig, plan as plan_svg};
@@ -334,54 +335,36 @@ impl Stage for ObjectSearch {
     type Params = SearchParams;
 
     fn from_params(p: SearchParams) -> Result<Self, ParamError> {
-        let pos = |k: &str, v: f64| {
-            if v.is_finite() && v > 0.0 {
-                Ok(())
-            } else {
-                Err(ParamError::out_of_range(k, v, "> 0"))
-            }
-        };
-        pos("temperature", p.temperature)?;
-        pos("robot_radius_m", p.robot_radius_m)?;
-        pos("nms_radius_m", p.nms_radius_m)?;
-        pos("sweep_spacing_m", p.sweep_spacing_m)?;
-        pos("camera.range_m", p.camera.range_m)?;
-        pos("camera.hfov_deg", p.camera.hfov_deg)?;
-        pos("camera.vfov_deg", p.camera.vfov_deg)?;
-        if !(0.0..=1.0).contains(&p.min_likelihood) {
-            return Err(ParamError::out_of_range(
-                "min_likelihood",
-                p.min_likelihood,
-                "in [0, 1]",
-            ));
-        }
-        if !(p.top_fraction > 0.0 && p.top_fraction <= 1.0) {
-            return Err(ParamError::out_of_range(
-                "top_fraction",
-                p.top_fraction,
-                "in (0, 1]",
-            ));
+        for (k, v) in [
+            ("temperature", p.temperature),
+            ("robot_radius_m", p.robot_radius_m),
+            ("nms_radius_m", p.nms_radius_m),
+            ("sweep_spacing_m", p.sweep_spacing_m),
+            ("camera.range_m", p.camera.range_m),
+            ("camera.hfov_deg", p.camera.hfov_deg),
+            ("camera.vfov_deg", p.camera.vfov_deg),
+        ] {
+            ParamError::check_positive(k, v, "")?;
         }
         for (k, v) in [
+            ("min_likelihood", p.min_likelihood),
             ("detector.hit_rate", p.detector.hit_rate),
             ("detector.false_alarm_rate", p.detector.false_alarm_rate),
         ] {
-            if !(0.0..=1.0).contains(&v) {
-                return Err(ParamError::out_of_range(k, v, "in [0, 1]"));
-            }
+            ParamError::check_within(k, v, Bound::Closed(0.0), Bound::Closed(1.0), "")?;
         }
+        ParamError::check_within(
+            "top_fraction",
+            p.top_fraction,
+            Bound::Open(0.0),
+            Bound::Closed(1.0),
+            "",
+        )?;
         if p.robot.sigma.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
             return Err(ParamError::invalid(
                 "robot.sigma",
                 p.robot.sigma,
                 "must be three numbers > 0",
-            ));
-        }
-        if p.budget == 0 || p.headings == 0 {
-            return Err(ParamError::out_of_range(
-                "budget",
-                (p.budget, p.headings),
-                "budget and headings >= 1",
             ));
         }
         // The viewpoint likelihood holds cells × headings values; 0.1° is finer than any
@@ -448,37 +431,7 @@ impl Stage for ObjectSearch {
             }
             (None, _) => [1.0, 0.0],
         };
-        let room: Option<Room> = match ctx.input_opt("rooms") {
-            Some(i) => {
-                let f = i
-                    .files()?
-                    .into_iter()
-                    .find(|f| f.file_name().is_some_and(|n| n == "rooms.json"));
-                match f {
-                    Some(f) => {
-                        let t = std::fs::read_to_string(&f)
-                            .map_err(|e| StageError::io("read", &f, e))?;
-                        let rooms: Vec<Room> = serde_json::from_str(&t)
-                            .map_err(|e| StageError::invalid_input(&f, e.to_string()))?;
-                        let name = ctx.scene_name()?;
-                        rooms.into_iter().find(|r| r.id == name)
-                    }
-                    None => None,
-                }
-            }
-            None => None,
-        };
-        if ctx.input_opt("rooms").is_some() && room.is_none() {
-            let name = ctx.scene_name()?;
-            let of = if name == scene {
-                String::new()
-            } else {
-                format!(" (scene {scene:?})")
-            };
-            ctx.warn(format!(
-                "rooms.json has no room {name:?}{of}: no simulated evaluation"
-            ));
-        }
+        let room = room_truth(ctx, &scene)?;
         // 1. Likelihoods of the top poses.
         let scores = read_scores(&mdir.join("scores.parquet"))?;
         if scores.is_empty() {
@@ -487,22 +440,7 @@ impl Stage for ObjectSearch {
                 "the affordance map has no poses",
             ));
         }
-        let smax = scores.iter().map(|s| s.1).fold(f64::NEG_INFINITY, f64::max);
-        let mut lik: Vec<([f64; 3], f64)> = scores
-            .iter()
-            .map(|(pose, s)| {
-                let l = match p.likelihood {
-                    Likelihood::Exp => (s - smax).exp(),
-                    Likelihood::Sigmoid => 1.0 / (1.0 + (-(s - threshold) / p.temperature).exp()),
-                    Likelihood::Calibrated => 1.0 / (1.0 + (-(calib[0] * s + calib[1])).exp()),
-                };
-                (*pose, l)
-            })
-            .collect();
-        lik.sort_by(|a, b| b.1.total_cmp(&a.1));
-        let keep = ((lik.len() as f64 * p.top_fraction).ceil() as usize).max(1);
-        lik.truncate(keep);
-        lik.retain(|l| l.1 >= p.min_likelihood);
+        let lik = self.likelihoods(&scores, threshold, calib);
         let keep = lik.len();
         if keep == 0 {
             ctx.warn(format!(
@@ -580,48 +518,7 @@ impl Stage for ObjectSearch {
             serde_json::to_string_pretty(&json).map_err(|e| StageError::Failed(e.to_string()))?,
         )
         .map_err(|e| StageError::io("write", &jp, e))?;
-        // viewpoints.parquet: both plans.
-        let rows: Vec<(&str, usize, &Viewpoint, f64)> = ours
-            .viewpoints
-            .iter()
-            .enumerate()
-            .map(|(k, v)| ("affordance", k, v, ours.legs_m[k]))
-            .chain(
-                base.viewpoints
-                    .iter()
-                    .enumerate()
-                    .map(|(k, v)| ("sweep", k, v, base.legs_m[k])),
-            )
-            .collect();
-        let schema = Arc::new(Schema::new(vec![
-            Field::new("plan", DataType::Utf8, false),
-            Field::new("order", DataType::UInt32, false),
-            Field::new("x_m", DataType::Float64, false),
-            Field::new("y_m", DataType::Float64, false),
-            Field::new("theta_rad", DataType::Float64, false),
-            Field::new("likelihood", DataType::Float64, false),
-            Field::new("leg_m", DataType::Float64, false),
-        ]));
-        let cols: Vec<ArrayRef> = vec![
-            Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.0))),
-            Arc::new(UInt32Array::from_iter_values(
-                rows.iter().map(|r| r.1 as u32),
-            )),
-            Arc::new(Float64Array::from_iter_values(
-                rows.iter().map(|r| r.2.xy[0]),
-            )),
-            Arc::new(Float64Array::from_iter_values(
-                rows.iter().map(|r| r.2.xy[1]),
-            )),
-            Arc::new(Float64Array::from_iter_values(
-                rows.iter().map(|r| r.2.theta),
-            )),
-            Arc::new(Float64Array::from_iter_values(
-                rows.iter().map(|r| r.2.likelihood),
-            )),
-            Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.3))),
-        ];
-        write_parquet(&out.join("viewpoints.parquet"), schema, cols)?;
+        write_viewpoints(&out, &ours, &base)?;
         // Figures.
         let [nx, ny] = fm.dims;
         let occ: Vec<u8> = (0..nx * ny).map(|k| u8::from(!fm.free[k])).collect();
@@ -715,6 +612,109 @@ impl Stage for ObjectSearch {
         }
         Ok(summary)
     }
+}
+
+/// The generated room's ground truth for `scene` from the wired `rooms` input (its
+/// `rooms.json`), with a warning when the file has no such room; `None` without the input.
+fn room_truth(ctx: &mut StageCtx<'_>, scene: &str) -> Result<Option<Room>, StageError> {
+    let Some(i) = ctx.input_opt("rooms") else {
+        return Ok(None);
+    };
+    let file = i
+        .files()?
+        .into_iter()
+        .find(|f| f.file_name().is_some_and(|n| n == ROOMS_FILE));
+    let name = ctx.scene_name()?.to_owned();
+    let room = match file {
+        Some(f) => read_rooms(&f)?.into_iter().find(|r| r.id == name),
+        None => None,
+    };
+    if room.is_none() {
+        let of = if name == scene {
+            String::new()
+        } else {
+            format!(" (scene {scene:?})")
+        };
+        ctx.warn(format!(
+            "rooms.json has no room {name:?}{of}: no simulated evaluation"
+        ));
+    }
+    Ok(room)
+}
+
+impl ObjectSearch {
+    /// Step 1: each pose's affordance likelihood (by the `likelihood` param), best first, the
+    /// top `top_fraction` of them that reach `min_likelihood`.
+    fn likelihoods(
+        &self,
+        scores: &[([f64; 3], f64)],
+        threshold: f64,
+        calib: [f64; 2],
+    ) -> Vec<([f64; 3], f64)> {
+        let p = &self.p;
+        let smax = scores.iter().map(|s| s.1).fold(f64::NEG_INFINITY, f64::max);
+        let mut lik: Vec<([f64; 3], f64)> = scores
+            .iter()
+            .map(|(pose, s)| {
+                let l = match p.likelihood {
+                    Likelihood::Exp => (s - smax).exp(),
+                    Likelihood::Sigmoid => 1.0 / (1.0 + (-(s - threshold) / p.temperature).exp()),
+                    Likelihood::Calibrated => 1.0 / (1.0 + (-(calib[0] * s + calib[1])).exp()),
+                };
+                (*pose, l)
+            })
+            .collect();
+        lik.sort_by(|a, b| b.1.total_cmp(&a.1));
+        let keep = ((lik.len() as f64 * p.top_fraction).ceil() as usize).max(1);
+        lik.truncate(keep);
+        lik.retain(|l| l.1 >= p.min_likelihood);
+        lik
+    }
+}
+
+/// `viewpoints.parquet`: both plans' viewpoints in visiting order with their legs.
+fn write_viewpoints(out: &Path, ours: &PlanResult, base: &PlanResult) -> Result<(), StageError> {
+    let rows: Vec<(&str, usize, &Viewpoint, f64)> = ours
+        .viewpoints
+        .iter()
+        .enumerate()
+        .map(|(k, v)| ("affordance", k, v, ours.legs_m[k]))
+        .chain(
+            base.viewpoints
+                .iter()
+                .enumerate()
+                .map(|(k, v)| ("sweep", k, v, base.legs_m[k])),
+        )
+        .collect();
+    let schema = Arc::new(Schema::new(vec![
+        Field::new("plan", DataType::Utf8, false),
+        Field::new("order", DataType::UInt32, false),
+        Field::new("x_m", DataType::Float64, false),
+        Field::new("y_m", DataType::Float64, false),
+        Field::new("theta_rad", DataType::Float64, false),
+        Field::new("likelihood", DataType::Float64, false),
+        Field::new("leg_m", DataType::Float64, false),
+    ]));
+    let cols: Vec<ArrayRef> = vec![
+        Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.0))),
+        Arc::new(UInt32Array::from_iter_values(
+            rows.iter().map(|r| r.1 as u32),
+        )),
+        Arc::new(Float64Array::from_iter_values(
+            rows.iter().map(|r| r.2.xy[0]),
+        )),
+        Arc::new(Float64Array::from_iter_values(
+            rows.iter().map(|r| r.2.xy[1]),
+        )),
+        Arc::new(Float64Array::from_iter_values(
+            rows.iter().map(|r| r.2.theta),
+        )),
+        Arc::new(Float64Array::from_iter_values(
+            rows.iter().map(|r| r.2.likelihood),
+        )),
+        Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.3))),
+    ];
+    write_parquet(&out.join("viewpoints.parquet"), schema, cols)
 }
 
 #[cfg(test)]

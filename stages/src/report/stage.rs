@@ -23,7 +23,7 @@ use crate::learn::methods::{Method, ThresholdRule};
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ReportParams {
-    /// Title (default: "affmap benchmark report").
+    /// Title (default: [`DEFAULT_TITLE`]).
     pub title: Option<String>,
     /// The method drawn in the room plans (default `ssvm_f1`, else the first).
     pub qualitative_method: Option<Method>,
@@ -162,14 +162,15 @@ impl Stage for Report {
     type Params = ReportParams;
 
     fn from_params(p: ReportParams) -> Result<Self, ParamError> {
-        if p.figure_detections == 0 {
-            return Err(ParamError::out_of_range(
-                "figure_detections",
-                p.figure_detections,
-                ">= 1",
-            ));
-        }
+        ParamError::check_at_least("figure_detections", p.figure_detections, 1, "")?;
         Ok(Self { p })
+    }
+    /// The params with the default title filled in, so the key holds the title written.
+    fn checked_params(&self) -> Option<ReportParams> {
+        Some(ReportParams {
+            title: Some(self.title()),
+            ..self.p.clone()
+        })
     }
     fn inputs(&self) -> &'static [Slot] {
         const I: &[Slot] = &[
@@ -217,11 +218,7 @@ impl Stage for Report {
         let figdir = out.join("figures");
         std::fs::create_dir_all(&figdir)
             .map_err(|e| StageError::io("create directory", &figdir, e))?;
-        let title = self
-            .p
-            .title
-            .clone()
-            .unwrap_or_else(|| "affmap benchmark report".into());
+        let title = self.title();
         let qm = self
             .p
             .qualitative_method
@@ -236,274 +233,105 @@ impl Stage for Report {
             .find(|r| r.1 == qm)
             .map_or_else(|| qm.name().to_owned(), |r| r.0.clone());
 
-        let mut md = String::new();
-        let mut html = String::new();
-        let _ = writeln!(md, "# {title}\n");
-        // Dataset.
-        let scenes = split.scenes.len();
-        let poses: BTreeMap<&str, u64> = ev
-            .affordances
-            .iter()
-            .map(|a| {
-                (
-                    a.name(),
-                    split
-                        .scenes
-                        .values()
-                        .map(|m| m.get(a.name()).map_or(0, |v| v[0]))
-                        .sum(),
-                )
-            })
-            .collect();
-        let _ = writeln!(
-            md,
-            "## Dataset\n\n{scenes} scenes, {} folds (grouped by scene, stratified), {} features per pose.\n",
-            split.folds.len(),
-            ev.features
-        );
-        let _ = writeln!(
-            md,
-            "| fold | train scenes | validation scenes | test scenes |\n|---|---|---|---|"
-        );
-        for f in &split.folds {
-            let _ = writeln!(
-                md,
-                "| {} | {} | {} | {} |",
-                f.fold,
-                f.train.join(", "),
-                f.validation.join(", "),
-                f.test.join(", ")
-            );
-        }
-        // Table 1.
-        let _ = writeln!(md, "\n## Class imbalance (Table 1)\n");
-        let _ = writeln!(
-            md,
-            "| affordance | poses | positives | negatives | ratio | scenes with positives | paper: positives | paper: negatives | paper: ratio |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|"
-        );
-        let mut t1 = String::from(
-            "<table><tr><th>affordance</th><th>poses</th><th>positives</th><th>negatives</th><th>ratio</th><th>scenes with positives</th><th>paper: positives</th><th>paper: negatives</th><th>paper: ratio</th></tr>",
-        );
-        for r in &split.imbalance {
-            let paper = PAPER_TABLE1.iter().find(|p| p.0 == r.affordance);
-            let (pp, pn, pr) = paper.map_or(("—".into(), "—".into(), "—".into()), |p| {
-                (p.1.to_string(), p.2.to_string(), format!("1:{}", p.3))
-            });
-            let cells = [
-                r.affordance.name().to_owned(),
-                poses
-                    .get(r.affordance.name())
-                    .copied()
-                    .unwrap_or(0)
-                    .to_string(),
-                r.positives.to_string(),
-                r.negatives.to_string(),
-                format!("1:{:.0}", r.ratio),
-                format!("{} of {}", r.scenes_with_positives, r.scenes),
-                pp,
-                pn,
-                pr,
-            ];
-            let _ = writeln!(md, "| {} |", cells.join(" | "));
-            let _ = write!(
-                t1,
-                "<tr>{}</tr>",
-                cells
-                    .iter()
-                    .map(|c| format!("<td>{}</td>", esc(c)))
-                    .collect::<String>()
-            );
-        }
-        t1.push_str("</table>");
-        // Table 3.
-        let _ = writeln!(md, "\n## Comparison on the test folds (Table 3)\n");
-        let t3_intro = "P, R, F1: mean ± sample standard deviation over folds at each model's \
-             primary operating point (its `threshold` rule, marked); AP: average precision. Every \
-             method is also shown at both operating points under the same rules: \"F1 @ s > 0\" \
-             is the paper's decision rule (eq. 11) with the hyper-parameters best at it on \
-             validation, \"F1 @ tuned\" the validation-F1-best threshold with the hyper-parameters \
-             best at theirs. \"pooled F1 [95 % CI]\": F1 of the test counts pooled over every test \
-             room at the primary point, with a percentile bootstrap interval resampling rooms \
-             (2 000 resamples). The best mean of each column per affordance in bold. The paper's \
-             figures were measured on its own real scans (see the protocol section), for \
-             reference only.";
-        let _ = writeln!(md, "{t3_intro}\n");
-        let header = [
-            "affordance",
-            "method",
-            "point",
-            "precision",
-            "recall",
-            "F1",
-            "AP",
-            "F1 @ s > 0",
-            "F1 @ tuned",
-            "pooled F1 [95 % CI]",
-            "paper P",
-            "paper R",
-            "paper F1",
-            "notes",
-        ];
-        let mut t3_rows: Vec<Vec<String>> = Vec::new();
-        for a in &ev.affordances {
-            let rows: Vec<_> = ev.summary.iter().filter(|s| s.affordance == *a).collect();
-            let best = |g: &dyn Fn(&crate::learn::evaluation::Summary) -> f64| {
-                rows.iter().map(|s| g(s)).fold(f64::NEG_INFINITY, f64::max)
-            };
-            let pt = |s: &crate::learn::evaluation::Summary, r: ThresholdRule| {
-                s.points.iter().find(|p| p.rule == r).cloned()
-            };
-            let f1_at = |s: &crate::learn::evaluation::Summary, r: ThresholdRule| {
-                pt(s, r).map_or(f64::NEG_INFINITY, |p| p.f1.mean)
-            };
-            let (bp, br, bf, ba, bz, bt) = (
-                best(&|s| s.precision.mean),
-                best(&|s| s.recall.mean),
-                best(&|s| s.f1.mean),
-                best(&|s| s.average_precision.mean),
-                best(&|s| f1_at(s, ThresholdRule::Zero)),
-                best(&|s| f1_at(s, ThresholdRule::ValidationF1)),
-            );
-            for s in &rows {
-                let bold = |v: &MeanStd, b: f64| {
-                    if v.mean == b {
-                        format!("**{}**", ms(v))
-                    } else {
-                        ms(v)
-                    }
-                };
-                let at = |r: ThresholdRule, b: f64| {
-                    pt(s, r).map_or("—".to_owned(), |p| bold(&p.f1, b))
-                };
-                let primary_rule = ev
-                    .folds
-                    .iter()
-                    .find(|f| f.name == s.name && f.affordance == *a)
-                    .map_or(ThresholdRule::ValidationF1, |f| f.rule);
-                let pooled = pt(s, primary_rule).map_or("—".to_owned(), |p| {
-                    format!(
-                        "{:.2} [{:.2}, {:.2}]",
-                        p.pooled_f1, p.pooled_f1_ci[0], p.pooled_f1_ci[1]
-                    )
-                });
-                let paper = PAPER_TABLE3.iter().find(|p| p.0 == *a && p.1 == s.method);
-                let pc = paper.map_or(["—".to_owned(), "—".into(), "—".into()], |p| {
-                    [
-                        format!("{:.2}", p.2),
-                        format!("{:.2}", p.3),
-                        format!("{:.2}", p.4),
-                    ]
-                });
-                let mut notes = Vec::new();
-                for p in &s.points {
-                    if let Some(d) = &p.degenerate {
-                        notes.push(format!("{}: {d}", rule_label(p.rule)));
-                    }
-                }
-                if s.not_converged > 0 {
-                    notes.push(format!(
-                        "solver stopped at its cap in {} of {} folds",
-                        s.not_converged, s.folds
-                    ));
-                }
-                let edges: std::collections::BTreeSet<String> = ev
-                    .folds
-                    .iter()
-                    .filter(|f| f.name == s.name && f.affordance == *a)
-                    .flat_map(|f| {
-                        f.points
-                            .iter()
-                            .flat_map(|p| p.at_grid_edge.iter().map(|e| e.replace(" = ", " at ")))
-                    })
-                    .collect();
-                if !edges.is_empty() {
-                    notes.push(format!(
-                        "selected at a grid edge: {}",
-                        edges.into_iter().collect::<Vec<_>>().join(", ")
-                    ));
-                }
-                let label = if s.name == s.method.name() {
-                    s.method.name().to_owned()
-                } else {
-                    format!("{} ({})", s.name, s.method.name())
-                };
-                let mut row = vec![
-                    a.name().to_owned(),
-                    label,
-                    rule_label(primary_rule).to_owned(),
-                    bold(&s.precision, bp),
-                    bold(&s.recall, br),
-                    bold(&s.f1, bf),
-                    bold(&s.average_precision, ba),
-                    at(ThresholdRule::Zero, bz),
-                    at(ThresholdRule::ValidationF1, bt),
-                    pooled,
-                ];
-                row.extend(pc);
-                row.push(if notes.is_empty() {
-                    String::new()
-                } else {
-                    notes.join("; ")
-                });
-                t3_rows.push(row);
-            }
-        }
-        let t3 = table(&mut md, &header, &t3_rows);
-        let t3 = format!("<p>{}</p>{t3}", esc(t3_intro));
-        let (det_md, det_html) = detection_section(&ev);
-        md.push_str(&det_md);
+        let inp = Inputs {
+            ev,
+            split,
+            split_dir,
+            grids,
+            clouds,
+            dets,
+        };
+        let mut doc = Doc::default();
+        let _ = writeln!(doc.md, "# {title}\n");
+        dataset_section(&mut doc, &inp);
+        let t1 = imbalance_table(&mut doc, &inp);
+        let t3 = comparison_table(&mut doc, &inp.ev);
+        let (det_md, det_html) = detection_section(&inp.ev);
+        doc.md.push_str(&det_md);
         let t3 = format!("{t3}{det_html}");
-        let (paired_md, paired_html) = paired_section(&ev);
-        md.push_str(&paired_md);
+        let (paired_md, paired_html) = paired_section(&inp.ev);
+        doc.md.push_str(&paired_md);
         let t3 = format!("{t3}{paired_html}");
         // The S-SVM's solutions.
-        let (conv_md, conv_html) = convergence_section(&ev);
-        md.push_str(&conv_md);
+        let (conv_md, conv_html) = convergence_section(&inp.ev);
+        doc.md.push_str(&conv_md);
         let synthetic = ctx.input_opt("search").is_some();
-        let (proto_md, proto_html) = protocol_section(&ev, &split, synthetic);
-        md.push_str(&proto_md);
+        let (proto_md, proto_html) = protocol_section(&inp.ev, &inp.split, synthetic);
+        doc.md.push_str(&proto_md);
         let t3 = format!("{t3}{proto_html}");
-        // PR curves.
-        let _ = writeln!(md, "\n## Precision–recall curves\n");
-        let mut figs_html = String::new();
-        let mut figures = Vec::new();
-        for a in &ev.affordances {
-            let mut series = Vec::new();
-            for (name, _) in &ev.runs {
-                let curves: Vec<Vec<f64>> = ev
-                    .folds
-                    .iter()
-                    .filter(|f| f.affordance == *a && f.name == *name)
-                    .map(|f| interpolated(&f.pr_curve, 50))
-                    .collect();
-                if curves.is_empty() {
-                    continue;
-                }
-                let pts = (0..50)
-                    .map(|k| {
-                        (
-                            k as f64 / 49.0,
-                            curves.iter().map(|c| c[k]).sum::<f64>() / curves.len() as f64,
-                        )
-                    })
-                    .collect();
-                series.push(Series {
-                    label: name.clone(),
-                    points: pts,
-                });
-            }
-            let svg = unit_line_chart(
-                &format!("{}: precision–recall (test folds, mean)", a.name()),
-                "recall",
-                "precision",
-                &series,
-            );
-            let name = format!("pr_{}.svg", a.name());
-            let _ = writeln!(md, "![PR curves, {}](figures/{name})\n", a.name());
-            let _ = write!(figs_html, "<figure>{svg}</figure>");
-            figures.push((name, svg));
+        let figs_html = pr_curves(&mut doc, &inp.ev);
+        let plans_html = self.room_plans(&mut doc, &inp, qm, &qm_name)?;
+        let maps = match ctx.input_opt("maps") {
+            Some(m) => Some(m.per_scene()?.clone()),
+            None => None,
+        };
+        let unlabelled_html = self.unlabelled_maps(&mut doc, &inp, maps.as_ref())?;
+        let search = match ctx.input_opt("search") {
+            Some(s) => Some(s.per_scene()?.clone()),
+            None => None,
+        };
+        let search_html = search_section(&mut doc, search.as_ref())?;
+        for (name, svg) in &doc.figures {
+            let p = figdir.join(name);
+            std::fs::write(&p, svg).map_err(|e| StageError::io("write", &p, e))?;
         }
-        // Room plans.
+        let mut hp = hyper_parameter_table(&mut doc, &inp);
+        hp.push_str(&conv_html);
+        let html = index_html(
+            &title,
+            qm,
+            &inp,
+            &Sections {
+                t1,
+                t3,
+                figs_html,
+                plans_html,
+                unlabelled_html,
+                search_html,
+                hp,
+            },
+        );
+        let write = |name: &str, text: &str| -> Result<(), StageError> {
+            let p = out.join(name);
+            std::fs::write(&p, text).map_err(|e| StageError::io("write", &p, e))
+        };
+        write("index.html", &html)?;
+        write("report.md", &doc.md)?;
+        write("results.json", &results_json(&title, &inp)?)?;
+        write("timings.md", &timings_md(&ev_dir))?;
+        Ok(RunSummary::default().with_metric("figures", doc.figures.len() as u64))
+    }
+}
+
+/// The report's title when the params give none.
+pub const DEFAULT_TITLE: &str = "affmap benchmark report";
+
+impl Report {
+    /// The title the report is written with.
+    fn title(&self) -> String {
+        self.p
+            .title
+            .clone()
+            .unwrap_or_else(|| DEFAULT_TITLE.to_owned())
+    }
+    /// The room plans: per affordance, the test room of fold 0 with the most labelled
+    /// cells, with the qualitative method's top detections (and the 3-D view on its cloud).
+    fn room_plans(
+        &self,
+        doc: &mut Doc,
+        inp: &Inputs,
+        qm: Method,
+        qm_name: &str,
+    ) -> Result<String, StageError> {
+        let Doc { md, figures } = doc;
+        let (ev, split, split_dir, grids, clouds, dets) = (
+            &inp.ev,
+            &inp.split,
+            &inp.split_dir,
+            &inp.grids,
+            &inp.clouds,
+            &inp.dets,
+        );
         let _ = writeln!(md, "## Detections in test rooms ({})\n", qm.name());
         let mut plans_html = String::new();
         for a in &ev.affordances {
@@ -607,17 +435,26 @@ impl Stage for Report {
                     ),
                 )?;
                 add_figure(
-                    (&mut md, &mut plans_html, &mut figures),
+                    (&mut *md, &mut plans_html, &mut *figures),
                     format!("view3d_{}.svg", a.name()),
                     &format!("{} skeletons in 3-D, {room}", a.name()),
                     svg3,
                 );
             }
         }
-        // Rooms of sources without labels: their maps, no scores.
+        Ok(plans_html)
+    }
+    /// Rooms of sources without labels: their maps, no scores.
+    fn unlabelled_maps(
+        &self,
+        doc: &mut Doc,
+        inp: &Inputs,
+        maps: Option<&BTreeMap<String, std::path::PathBuf>>,
+    ) -> Result<String, StageError> {
+        let Doc { md, figures } = doc;
+        let (ev, split, grids, clouds) = (&inp.ev, &inp.split, &inp.grids, &inp.clouds);
         let mut unlabelled_html = String::new();
-        if let Some(maps) = ctx.input_opt("maps") {
-            let maps = maps.per_scene()?.clone();
+        if let Some(maps) = maps {
             let rooms: Vec<(&String, &std::path::PathBuf)> = maps
                 .iter()
                 .filter(|(s, _)| !split.scenes.contains_key(*s))
@@ -705,7 +542,7 @@ impl Stage for Report {
                                 ),
                             )?;
                             add_figure(
-                                (&mut md, &mut unlabelled_html, &mut figures),
+                                (&mut *md, &mut unlabelled_html, &mut *figures),
                                 format!("view3d_{room}_{}.svg", a.name()),
                                 &format!("{} skeletons in 3-D, {room}", a.name()),
                                 svg3,
@@ -715,229 +552,549 @@ impl Stage for Report {
                 }
             }
         }
-        // The object search (second paper): Table I over the rooms, figures of one room.
-        let mut search_html = String::new();
-        if let Some(search) = ctx.input_opt("search") {
-            let dirs = search.per_scene()?.clone();
-            let _ = writeln!(
-                md,
-                "## Affordance-driven object search (second paper, Table I)\n"
-            );
-            let _ = writeln!(
-                md,
-                "Per room: monitors in the room, snaps, snaps holding a monitor, monitors found by the \
-                 simulated detector, its precision and recall, and the tour length — for the \
-                 affordance-driven plan and a lawn-mower sweep with the same number of snaps.\n"
-            );
-            let head = "| room | monitors | plan | snaps | snaps with a monitor | monitors found | precision | recall | path (m) |";
-            let _ = writeln!(md, "{head}\n|---|---:|---|---:|---:|---:|---:|---:|---:|");
-            let mut th = String::from(
-                "<table><tr><th>room</th><th>monitors</th><th>plan</th><th>snaps</th><th>snaps with a monitor</th><th>monitors found</th><th>precision</th><th>recall</th><th>path (m)</th></tr>",
-            );
-            let mut totals: BTreeMap<&str, [f64; 5]> = BTreeMap::new();
-            let mut best_room: Option<(u64, String)> = None;
-            for (room, dir) in &dirs {
-                let jp = dir.join("search.json");
-                let text =
-                    std::fs::read_to_string(&jp).map_err(|e| StageError::io("read", &jp, e))?;
-                let v: serde_json::Value = serde_json::from_str(&text)
-                    .map_err(|e| StageError::invalid_input(&jp, e.to_string()))?;
-                for (key, label) in [
-                    ("affordance_search", "affordance"),
-                    ("baseline_sweep", "sweep"),
-                ] {
-                    let t = &v[key]["table"];
-                    if t.is_null() {
-                        continue;
-                    }
-                    let g = |k: &str| t[k].as_f64().unwrap_or(0.0);
-                    let precision = t["precision"]
-                        .as_f64()
-                        .map_or("—".to_owned(), |p| format!("{p:.2}"));
-                    let row = format!(
-                        "| {room} | {} | {label} | {} | {} | {} | {precision} | {:.2} | {:.1} |",
-                        g("monitors_in_room"),
-                        g("snaps"),
-                        g("snaps_with_monitor"),
-                        g("monitors_found"),
-                        g("recall"),
-                        g("path_m")
-                    );
-                    let _ = writeln!(md, "{row}");
-                    let cells: String = row
-                        .trim_matches('|')
-                        .split('|')
-                        .map(|c| format!("<td>{}</td>", esc(c.trim())))
-                        .collect();
-                    let _ = write!(th, "<tr>{cells}</tr>");
-                    let e = totals.entry(label).or_default();
-                    for (i, k) in [
-                        "monitors_in_room",
-                        "snaps",
-                        "snaps_with_monitor",
-                        "monitors_found",
-                        "path_m",
-                    ]
-                    .iter()
-                    .enumerate()
-                    {
-                        e[i] += g(k);
-                    }
-                    let m = g("monitors_in_room") as u64;
-                    if label == "affordance" && best_room.as_ref().is_none_or(|b| m > b.0) {
-                        best_room = Some((m, room.clone()));
-                    }
+        Ok(unlabelled_html)
+    }
+}
+
+/// `results.json`: the tables' numbers for scripts.
+fn results_json(title: &str, inp: &Inputs) -> Result<String, StageError> {
+    let (ev, split) = (&inp.ev, &inp.split);
+    let results = serde_json::json!({
+        "title": title, "imbalance": split.imbalance, "folds": split.folds,
+        "summary": ev.summary, "per_fold": ev.folds.iter().map(|f| serde_json::json!({
+            "name": f.name, "method": f.method, "affordance": f.affordance, "fold": f.fold,
+            "test": f.test, "average_precision": f.average_precision, "hyper": f.hyper,
+            "points": f.points, "converged": f.converged,
+        })).collect::<Vec<_>>(),
+    });
+    serde_json::to_string_pretty(&results).map_err(|e| StageError::Failed(e.to_string()))
+}
+
+/// `timings.md`: training and inference time of every fold (the report's one
+/// non-deterministic file).
+fn timings_md(ev_dir: &Path) -> String {
+    // Timings: the non-deterministic part.
+    let tj = std::fs::read_to_string(ev_dir.join("timings.json")).unwrap_or_else(|_| "[]".into());
+    let tv: Vec<serde_json::Value> = serde_json::from_str(&tj).unwrap_or_default();
+    let mut tm = String::from(
+        "# Timings\n\n| stage | method | affordance | fold | training (s) | inference (s) | test poses |\n|---|---|---|---|---:|---:|---:|\n",
+    );
+    for t in &tv {
+        let _ = writeln!(
+            tm,
+            "| {} | {} | {} | {} | {:.2} | {:.3} | {} |",
+            t["name"].as_str().unwrap_or(""),
+            t["method"].as_str().unwrap_or(""),
+            t["affordance"].as_str().unwrap_or(""),
+            t["fold"],
+            t["train_time_s"].as_f64().unwrap_or(0.0),
+            t["inference_time_s"].as_f64().unwrap_or(0.0),
+            t["test_poses"]
+        );
+    }
+    tm
+}
+
+/// What the report's sections read.
+struct Inputs {
+    ev: Evaluation,
+    split: SplitFile,
+    split_dir: std::path::PathBuf,
+    grids: BTreeMap<String, std::path::PathBuf>,
+    clouds: Option<BTreeMap<String, std::path::PathBuf>>,
+    dets: Vec<Det>,
+}
+
+/// The report as it is written: its Markdown, and its figures (file name, SVG) for
+/// `figures/`. Each section appends its Markdown and figures and returns its HTML.
+#[derive(Default)]
+struct Doc {
+    md: String,
+    figures: Vec<(String, String)>,
+}
+
+/// The HTML of the sections [`index_html`] puts together.
+struct Sections {
+    t1: String,
+    t3: String,
+    figs_html: String,
+    plans_html: String,
+    unlabelled_html: String,
+    search_html: String,
+    hp: String,
+}
+
+/// The dataset: scenes, folds, features per pose (Markdown; the HTML has its line).
+fn dataset_section(doc: &mut Doc, inp: &Inputs) {
+    let (md, ev, split) = (&mut doc.md, &inp.ev, &inp.split);
+    let scenes = split.scenes.len();
+    let _ = writeln!(
+        md,
+        "## Dataset\n\n{scenes} scenes, {} folds (grouped by scene, stratified), {} features per pose.\n",
+        split.folds.len(),
+        ev.features
+    );
+    let _ = writeln!(
+        md,
+        "| fold | train scenes | validation scenes | test scenes |\n|---|---|---|---|"
+    );
+    for f in &split.folds {
+        let _ = writeln!(
+            md,
+            "| {} | {} | {} | {} |",
+            f.fold,
+            f.train.join(", "),
+            f.validation.join(", "),
+            f.test.join(", ")
+        );
+    }
+}
+
+/// Table 1: class imbalance per affordance, beside the paper's.
+fn imbalance_table(doc: &mut Doc, inp: &Inputs) -> String {
+    let (md, ev, split) = (&mut doc.md, &inp.ev, &inp.split);
+    let poses: BTreeMap<&str, u64> = ev
+        .affordances
+        .iter()
+        .map(|a| {
+            (
+                a.name(),
+                split
+                    .scenes
+                    .values()
+                    .map(|m| m.get(a.name()).map_or(0, |v| v[0]))
+                    .sum(),
+            )
+        })
+        .collect();
+    let _ = writeln!(md, "\n## Class imbalance (Table 1)\n");
+    let _ = writeln!(
+        md,
+        "| affordance | poses | positives | negatives | ratio | scenes with positives | paper: positives | paper: negatives | paper: ratio |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|"
+    );
+    let mut t1 = String::from(
+        "<table><tr><th>affordance</th><th>poses</th><th>positives</th><th>negatives</th><th>ratio</th><th>scenes with positives</th><th>paper: positives</th><th>paper: negatives</th><th>paper: ratio</th></tr>",
+    );
+    for r in &split.imbalance {
+        let paper = PAPER_TABLE1.iter().find(|p| p.0 == r.affordance);
+        let (pp, pn, pr) = paper.map_or(("—".into(), "—".into(), "—".into()), |p| {
+            (p.1.to_string(), p.2.to_string(), format!("1:{}", p.3))
+        });
+        let cells = [
+            r.affordance.name().to_owned(),
+            poses
+                .get(r.affordance.name())
+                .copied()
+                .unwrap_or(0)
+                .to_string(),
+            r.positives.to_string(),
+            r.negatives.to_string(),
+            format!("1:{:.0}", r.ratio),
+            format!("{} of {}", r.scenes_with_positives, r.scenes),
+            pp,
+            pn,
+            pr,
+        ];
+        let _ = writeln!(md, "| {} |", cells.join(" | "));
+        let _ = write!(
+            t1,
+            "<tr>{}</tr>",
+            cells
+                .iter()
+                .map(|c| format!("<td>{}</td>", esc(c)))
+                .collect::<String>()
+        );
+    }
+    t1.push_str("</table>");
+    t1
+}
+
+/// Table 3: every method on the test folds, with the intro that says how to read it.
+fn comparison_table(doc: &mut Doc, ev: &Evaluation) -> String {
+    let md = &mut doc.md;
+    let _ = writeln!(md, "\n## Comparison on the test folds (Table 3)\n");
+    let t3_intro = "P, R, F1: mean ± sample standard deviation over folds at each model's \
+         primary operating point (its `threshold` rule, marked); AP: average precision. Every \
+         method is also shown at both operating points under the same rules: \"F1 @ s > 0\" \
+         is the paper's decision rule (eq. 11) with the hyper-parameters best at it on \
+         validation, \"F1 @ tuned\" the validation-F1-best threshold with the hyper-parameters \
+         best at theirs. \"pooled F1 [95 % CI]\": F1 of the test counts pooled over every test \
+         room at the primary point, with a percentile bootstrap interval resampling rooms \
+         (2 000 resamples). The best mean of each column per affordance in bold. The paper's \
+         figures were measured on its own real scans (see the protocol section), for \
+         reference only.";
+    let _ = writeln!(md, "{t3_intro}\n");
+    let header = [
+        "affordance",
+        "method",
+        "point",
+        "precision",
+        "recall",
+        "F1",
+        "AP",
+        "F1 @ s > 0",
+        "F1 @ tuned",
+        "pooled F1 [95 % CI]",
+        "paper P",
+        "paper R",
+        "paper F1",
+        "notes",
+    ];
+    let mut t3_rows: Vec<Vec<String>> = Vec::new();
+    for a in &ev.affordances {
+        let rows: Vec<_> = ev.summary.iter().filter(|s| s.affordance == *a).collect();
+        let best = |g: &dyn Fn(&crate::learn::evaluation::Summary) -> f64| {
+            rows.iter().map(|s| g(s)).fold(f64::NEG_INFINITY, f64::max)
+        };
+        let pt = |s: &crate::learn::evaluation::Summary, r: ThresholdRule| {
+            s.points.iter().find(|p| p.rule == r).cloned()
+        };
+        let f1_at = |s: &crate::learn::evaluation::Summary, r: ThresholdRule| {
+            pt(s, r).map_or(f64::NEG_INFINITY, |p| p.f1.mean)
+        };
+        let (bp, br, bf, ba, bz, bt) = (
+            best(&|s| s.precision.mean),
+            best(&|s| s.recall.mean),
+            best(&|s| s.f1.mean),
+            best(&|s| s.average_precision.mean),
+            best(&|s| f1_at(s, ThresholdRule::Zero)),
+            best(&|s| f1_at(s, ThresholdRule::ValidationF1)),
+        );
+        for s in &rows {
+            let bold = |v: &MeanStd, b: f64| {
+                if v.mean == b {
+                    format!("**{}**", ms(v))
+                } else {
+                    ms(v)
+                }
+            };
+            let at =
+                |r: ThresholdRule, b: f64| pt(s, r).map_or("—".to_owned(), |p| bold(&p.f1, b));
+            let primary_rule = ev
+                .folds
+                .iter()
+                .find(|f| f.name == s.name && f.affordance == *a)
+                .map_or(ThresholdRule::ValidationF1, |f| f.rule);
+            let pooled = pt(s, primary_rule).map_or("—".to_owned(), |p| {
+                format!(
+                    "{:.2} [{:.2}, {:.2}]",
+                    p.pooled_f1, p.pooled_f1_ci[0], p.pooled_f1_ci[1]
+                )
+            });
+            let paper = PAPER_TABLE3.iter().find(|p| p.0 == *a && p.1 == s.method);
+            let pc = paper.map_or(["—".to_owned(), "—".into(), "—".into()], |p| {
+                [
+                    format!("{:.2}", p.2),
+                    format!("{:.2}", p.3),
+                    format!("{:.2}", p.4),
+                ]
+            });
+            let mut notes = Vec::new();
+            for p in &s.points {
+                if let Some(d) = &p.degenerate {
+                    notes.push(format!("{}: {d}", rule_label(p.rule)));
                 }
             }
-            for (label, t) in &totals {
-                let recall = if t[0] > 0.0 { t[3] / t[0] } else { 0.0 };
+            if s.not_converged > 0 {
+                notes.push(format!(
+                    "solver stopped at its cap in {} of {} folds",
+                    s.not_converged, s.folds
+                ));
+            }
+            let edges: std::collections::BTreeSet<String> = ev
+                .folds
+                .iter()
+                .filter(|f| f.name == s.name && f.affordance == *a)
+                .flat_map(|f| {
+                    f.points
+                        .iter()
+                        .flat_map(|p| p.at_grid_edge.iter().map(|e| e.replace(" = ", " at ")))
+                })
+                .collect();
+            if !edges.is_empty() {
+                notes.push(format!(
+                    "selected at a grid edge: {}",
+                    edges.into_iter().collect::<Vec<_>>().join(", ")
+                ));
+            }
+            let label = if s.name == s.method.name() {
+                s.method.name().to_owned()
+            } else {
+                format!("{} ({})", s.name, s.method.name())
+            };
+            let mut row = vec![
+                a.name().to_owned(),
+                label,
+                rule_label(primary_rule).to_owned(),
+                bold(&s.precision, bp),
+                bold(&s.recall, br),
+                bold(&s.f1, bf),
+                bold(&s.average_precision, ba),
+                at(ThresholdRule::Zero, bz),
+                at(ThresholdRule::ValidationF1, bt),
+                pooled,
+            ];
+            row.extend(pc);
+            row.push(if notes.is_empty() {
+                String::new()
+            } else {
+                notes.join("; ")
+            });
+            t3_rows.push(row);
+        }
+    }
+    let t3 = table(md, &header, &t3_rows);
+    let t3 = format!("<p>{}</p>{t3}", esc(t3_intro));
+    t3
+}
+
+/// The precision–recall curves, one figure per affordance (mean over test folds).
+fn pr_curves(doc: &mut Doc, ev: &Evaluation) -> String {
+    let Doc { md, figures } = doc;
+    let _ = writeln!(md, "\n## Precision–recall curves\n");
+    let mut figs_html = String::new();
+    for a in &ev.affordances {
+        let mut series = Vec::new();
+        for (name, _) in &ev.runs {
+            let curves: Vec<Vec<f64>> = ev
+                .folds
+                .iter()
+                .filter(|f| f.affordance == *a && f.name == *name)
+                .map(|f| interpolated(&f.pr_curve, 50))
+                .collect();
+            if curves.is_empty() {
+                continue;
+            }
+            let pts = (0..50)
+                .map(|k| {
+                    (
+                        k as f64 / 49.0,
+                        curves.iter().map(|c| c[k]).sum::<f64>() / curves.len() as f64,
+                    )
+                })
+                .collect();
+            series.push(Series {
+                label: name.clone(),
+                points: pts,
+            });
+        }
+        let svg = unit_line_chart(
+            &format!("{}: precision–recall (test folds, mean)", a.name()),
+            "recall",
+            "precision",
+            &series,
+        );
+        let name = format!("pr_{}.svg", a.name());
+        let _ = writeln!(md, "![PR curves, {}](figures/{name})\n", a.name());
+        let _ = write!(figs_html, "<figure>{svg}</figure>");
+        figures.push((name, svg));
+    }
+    figs_html
+}
+
+/// Every section's HTML in one page.
+fn index_html(title: &str, qm: Method, inp: &Inputs, s: &Sections) -> String {
+    let (ev, split) = (&inp.ev, &inp.split);
+    let scenes = split.scenes.len();
+    let Sections {
+        t1,
+        t3,
+        figs_html,
+        plans_html,
+        unlabelled_html,
+        search_html,
+        hp,
+    } = s;
+    let mut html = String::new();
+    let css = "body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:4px 8px;font-size:13px}th{background:#f3f3f3}figure{display:inline-block;margin:8px}";
+    let _ = write!(
+        html,
+        "<!DOCTYPE html><html><head><meta charset=\"utf-8\"><title>{t}</title><style>{css}</style></head><body><h1>{t}</h1>\
+         <h2>Dataset</h2><p>{scenes} scenes, {} folds (grouped by scene, stratified), {} features per pose.</p>\
+         <h2>Class imbalance (Table 1)</h2>{t1}\
+         <h2>Comparison on the test folds (Table 3)</h2>{t3}\
+         <h2>Precision–recall curves</h2>{figs_html}\
+         <h2>Detections in test rooms ({qm})</h2><p>Circles: detected torso positions; lines: the direction the skeleton faces; green squares: labelled torso positions.</p>{plans_html}\
+         {unlabelled_html}{search_html}<h2>Selected hyper-parameters</h2>{hp}\
+         <h2>Provenance</h2><p>Split k = {}, seed {}. Timings: <a href=\"timings.md\">timings.md</a>; stage keys, versions and the pipeline file: <a href=\"provenance.json\">provenance.json</a> (written where the report is exported).</p></body></html>",
+        split.folds.len(),
+        ev.features,
+        split.params.k,
+        split.params.seed,
+        t = esc(&title),
+        qm = qm.name(),
+    );
+    html
+}
+
+/// The selected hyper-parameters of every fold and operating point, and the split's
+/// settings (the HTML table; the caller appends the S-SVM's solutions).
+fn hyper_parameter_table(doc: &mut Doc, inp: &Inputs) -> String {
+    let (md, ev, split) = (&mut doc.md, &inp.ev, &inp.split);
+    let _ = writeln!(md, "## Selected hyper-parameters\n");
+    let hp_rows: Vec<Vec<String>> = ev
+        .folds
+        .iter()
+        .flat_map(|f| {
+            f.points.iter().map(move |p| {
+                let h: Vec<String> = p.hyper.iter().map(|(k, v)| format!("{k} = {v}")).collect();
+                vec![
+                    f.name.clone(),
+                    f.affordance.name().to_owned(),
+                    f.fold.to_string(),
+                    rule_label(p.rule).to_owned(),
+                    format!("{:.4}", p.threshold),
+                    h.join(", "),
+                    p.at_grid_edge.join(", "),
+                ]
+            })
+        })
+        .collect();
+    let hp = table(
+        md,
+        &[
+            "stage",
+            "affordance",
+            "fold",
+            "point",
+            "threshold",
+            "hyper-parameters",
+            "at a grid edge",
+        ],
+        &hp_rows,
+    );
+
+    let _ = writeln!(
+        md,
+        "\nSplit: k = {}, seed {}, validation fraction {}, position tolerance {} m. Timings: \
+         `timings.md`; stage keys and versions: `provenance.json` where the report is exported.",
+        split.params.k,
+        split.params.seed,
+        split.params.validation_fraction,
+        split.params.position_tol_m
+    );
+    hp
+}
+
+/// The second paper's object search: Table I over the rooms, the figures of the room with
+/// the most monitors.
+fn search_section(
+    doc: &mut Doc,
+    search: Option<&BTreeMap<String, std::path::PathBuf>>,
+) -> Result<String, StageError> {
+    let Doc { md, figures } = doc;
+    let mut search_html = String::new();
+    if let Some(dirs) = search {
+        let _ = writeln!(
+            md,
+            "## Affordance-driven object search (second paper, Table I)\n"
+        );
+        let _ = writeln!(
+            md,
+            "Per room: monitors in the room, snaps, snaps holding a monitor, monitors found by the \
+             simulated detector, its precision and recall, and the tour length — for the \
+             affordance-driven plan and a lawn-mower sweep with the same number of snaps.\n"
+        );
+        let head = "| room | monitors | plan | snaps | snaps with a monitor | monitors found | precision | recall | path (m) |";
+        let _ = writeln!(md, "{head}\n|---|---:|---|---:|---:|---:|---:|---:|---:|");
+        let mut th = String::from(
+            "<table><tr><th>room</th><th>monitors</th><th>plan</th><th>snaps</th><th>snaps with a monitor</th><th>monitors found</th><th>precision</th><th>recall</th><th>path (m)</th></tr>",
+        );
+        let mut totals: BTreeMap<&str, [f64; 5]> = BTreeMap::new();
+        let mut best_room: Option<(u64, String)> = None;
+        for (room, dir) in dirs {
+            let jp = dir.join("search.json");
+            let text = std::fs::read_to_string(&jp).map_err(|e| StageError::io("read", &jp, e))?;
+            let v: serde_json::Value = serde_json::from_str(&text)
+                .map_err(|e| StageError::invalid_input(&jp, e.to_string()))?;
+            for (key, label) in [
+                ("affordance_search", "affordance"),
+                ("baseline_sweep", "sweep"),
+            ] {
+                let t = &v[key]["table"];
+                if t.is_null() {
+                    continue;
+                }
+                let g = |k: &str| t[k].as_f64().unwrap_or(0.0);
+                let precision = t["precision"]
+                    .as_f64()
+                    .map_or("—".to_owned(), |p| format!("{p:.2}"));
                 let row = format!(
-                    "| **all rooms** | {} | {label} | {} | {} | {} | — | {recall:.2} | {:.1} |",
-                    t[0], t[1], t[2], t[3], t[4]
+                    "| {room} | {} | {label} | {} | {} | {} | {precision} | {:.2} | {:.1} |",
+                    g("monitors_in_room"),
+                    g("snaps"),
+                    g("snaps_with_monitor"),
+                    g("monitors_found"),
+                    g("recall"),
+                    g("path_m")
                 );
                 let _ = writeln!(md, "{row}");
                 let cells: String = row
                     .trim_matches('|')
                     .split('|')
-                    .map(|c| format!("<td>{}</td>", esc(c.trim().trim_matches('*'))))
+                    .map(|c| format!("<td>{}</td>", esc(c.trim())))
                     .collect();
-                let _ = write!(th, "<tr style=\"font-weight:bold\">{cells}</tr>");
-            }
-            th.push_str("</table>");
-            let mut figs = String::new();
-            if let Some((_, room)) = best_room {
-                for (f, what) in [
-                    ("likelihood.svg", "affordance probability (Fig. 4)"),
-                    (
-                        "plan.svg",
-                        "viewpoints, view directions and tour (Figs. 5–7)",
-                    ),
-                    ("baseline.svg", "the lawn-mower baseline"),
-                ] {
-                    let fp = dirs[&room].join(f);
-                    let svg =
-                        std::fs::read_to_string(&fp).map_err(|e| StageError::io("read", &fp, e))?;
-                    let name = format!("search_{}", f);
-                    let _ = writeln!(md, "\n![{room}: {what}](figures/{name})");
-                    let _ = write!(figs, "<figure>{svg}</figure>");
-                    figures.push((name, svg));
+                let _ = write!(th, "<tr>{cells}</tr>");
+                let e = totals.entry(label).or_default();
+                for (i, k) in [
+                    "monitors_in_room",
+                    "snaps",
+                    "snaps_with_monitor",
+                    "monitors_found",
+                    "path_m",
+                ]
+                .iter()
+                .enumerate()
+                {
+                    e[i] += g(k);
                 }
-                let _ = writeln!(md);
+                let m = g("monitors_in_room") as u64;
+                if label == "affordance" && best_room.as_ref().is_none_or(|b| m > b.0) {
+                    best_room = Some((m, room.clone()));
+                }
             }
-            let _ = write!(
-                search_html,
-                "<h2>Affordance-driven object search (Table I of the second paper)</h2><p>Per room, for the affordance-driven plan and a lawn-mower sweep with the same number of snaps; figures for the room with the most monitors.</p>{th}{figs}"
+        }
+        for (label, t) in &totals {
+            let recall = if t[0] > 0.0 { t[3] / t[0] } else { 0.0 };
+            let row = format!(
+                "| **all rooms** | {} | {label} | {} | {} | {} | — | {recall:.2} | {:.1} |",
+                t[0], t[1], t[2], t[3], t[4]
             );
+            let _ = writeln!(md, "{row}");
+            let cells: String = row
+                .trim_matches('|')
+                .split('|')
+                .map(|c| format!("<td>{}</td>", esc(c.trim().trim_matches('*'))))
+                .collect();
+            let _ = write!(th, "<tr style=\"font-weight:bold\">{cells}</tr>");
         }
-        for (name, svg) in &figures {
-            let p = figdir.join(name);
-            std::fs::write(&p, svg).map_err(|e| StageError::io("write", &p, e))?;
+        th.push_str("</table>");
+        let mut figs = String::new();
+        if let Some((_, room)) = best_room {
+            for (f, what) in [
+                ("likelihood.svg", "affordance probability (Fig. 4)"),
+                (
+                    "plan.svg",
+                    "viewpoints, view directions and tour (Figs. 5–7)",
+                ),
+                ("baseline.svg", "the lawn-mower baseline"),
+            ] {
+                let fp = dirs[&room].join(f);
+                let svg =
+                    std::fs::read_to_string(&fp).map_err(|e| StageError::io("read", &fp, e))?;
+                let name = format!("search_{}", f);
+                let _ = writeln!(md, "\n![{room}: {what}](figures/{name})");
+                let _ = write!(figs, "<figure>{svg}</figure>");
+                figures.push((name, svg));
+            }
+            let _ = writeln!(md);
         }
-        // Provenance known to the stage: methods and their selected hyper-parameters.
-        let _ = writeln!(md, "## Selected hyper-parameters\n");
-        let hp_rows: Vec<Vec<String>> = ev
-            .folds
-            .iter()
-            .flat_map(|f| {
-                f.points.iter().map(move |p| {
-                    let h: Vec<String> =
-                        p.hyper.iter().map(|(k, v)| format!("{k} = {v}")).collect();
-                    vec![
-                        f.name.clone(),
-                        f.affordance.name().to_owned(),
-                        f.fold.to_string(),
-                        rule_label(p.rule).to_owned(),
-                        format!("{:.4}", p.threshold),
-                        h.join(", "),
-                        p.at_grid_edge.join(", "),
-                    ]
-                })
-            })
-            .collect();
-        let mut hp = table(
-            &mut md,
-            &[
-                "stage",
-                "affordance",
-                "fold",
-                "point",
-                "threshold",
-                "hyper-parameters",
-                "at a grid edge",
-            ],
-            &hp_rows,
-        );
-        hp.push_str(&conv_html);
-
-        let _ = writeln!(
-            md,
-            "\nSplit: k = {}, seed {}, validation fraction {}, position tolerance {} m. Timings: \
-             `timings.md`; stage keys and versions: `provenance.json` where the report is exported.",
-            split.params.k,
-            split.params.seed,
-            split.params.validation_fraction,
-            split.params.position_tol_m
-        );
-        let css = "body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:4px 8px;font-size:13px}th{background:#f3f3f3}figure{display:inline-block;margin:8px}";
         let _ = write!(
-            html,
-            "<!DOCTYPE html><html><head><meta charset=\"utf-8\"><title>{t}</title><style>{css}</style></head><body><h1>{t}</h1>\
-             <h2>Dataset</h2><p>{scenes} scenes, {} folds (grouped by scene, stratified), {} features per pose.</p>\
-             <h2>Class imbalance (Table 1)</h2>{t1}\
-             <h2>Comparison on the test folds (Table 3)</h2>{t3}\
-             <h2>Precision–recall curves</h2>{figs_html}\
-             <h2>Detections in test rooms ({qm})</h2><p>Circles: detected torso positions; lines: the direction the skeleton faces; green squares: labelled torso positions.</p>{plans_html}\
-             {unlabelled_html}{search_html}<h2>Selected hyper-parameters</h2>{hp}\
-             <h2>Provenance</h2><p>Split k = {}, seed {}. Timings: <a href=\"timings.md\">timings.md</a>; stage keys, versions and the pipeline file: <a href=\"provenance.json\">provenance.json</a> (written where the report is exported).</p></body></html>",
-            split.folds.len(),
-            ev.features,
-            split.params.k,
-            split.params.seed,
-            t = esc(&title),
-            qm = qm.name(),
+            search_html,
+            "<h2>Affordance-driven object search (Table I of the second paper)</h2><p>Per room, for the affordance-driven plan and a lawn-mower sweep with the same number of snaps; figures for the room with the most monitors.</p>{th}{figs}"
         );
-        let write = |name: &str, text: &str| -> Result<(), StageError> {
-            let p = out.join(name);
-            std::fs::write(&p, text).map_err(|e| StageError::io("write", &p, e))
-        };
-        write("index.html", &html)?;
-        write("report.md", &md)?;
-        let results = serde_json::json!({
-            "title": title, "imbalance": split.imbalance, "folds": split.folds,
-            "summary": ev.summary, "per_fold": ev.folds.iter().map(|f| serde_json::json!({
-                "name": f.name, "method": f.method, "affordance": f.affordance, "fold": f.fold,
-                "test": f.test, "average_precision": f.average_precision, "hyper": f.hyper,
-                "points": f.points, "converged": f.converged,
-            })).collect::<Vec<_>>(),
-        });
-        write(
-            "results.json",
-            &serde_json::to_string_pretty(&results)
-                .map_err(|e| StageError::Failed(e.to_string()))?,
-        )?;
-        // Timings: the non-deterministic part.
-        let tj =
-            std::fs::read_to_string(ev_dir.join("timings.json")).unwrap_or_else(|_| "[]".into());
-        let tv: Vec<serde_json::Value> = serde_json::from_str(&tj).unwrap_or_default();
-        let mut tm = String::from(
-            "# Timings\n\n| stage | method | affordance | fold | training (s) | inference (s) | test poses |\n|---|---|---|---|---:|---:|---:|\n",
-        );
-        for t in &tv {
-            let _ = writeln!(
-                tm,
-                "| {} | {} | {} | {} | {:.2} | {:.3} | {} |",
-                t["name"].as_str().unwrap_or(""),
-                t["method"].as_str().unwrap_or(""),
-                t["affordance"].as_str().unwrap_or(""),
-                t["fold"],
-                t["train_time_s"].as_f64().unwrap_or(0.0),
-                t["inference_time_s"].as_f64().unwrap_or(0.0),
-                t["test_poses"]
-            );
-        }
-        write("timings.md", &tm)?;
-        Ok(RunSummary::default().with_metric("figures", figures.len() as u64))
     }
+    Ok(search_html)
 }
 
 /// One figure in the report's three outputs: a Markdown image line, an inline HTML figure and

@@ -2,26 +2,23 @@
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
-use std::sync::Arc;
 
-use arrow::array::{
-    Array, ArrayRef, AsArray, Float64Array, Int8Array, StringArray, UInt16Array, UInt32Array,
-    UInt64Array,
-};
-use arrow::datatypes::{DataType, Field, Float64Type, Schema};
+use arrow::array::{Array, ArrayRef, AsArray, Float64Array, StringArray};
+use arrow::datatypes::{DataType, Float64Type};
 use nalgebra::{Matrix4, Vector4};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use rayon::prelude::*;
 
-use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
+use pipeline::{Bound, Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
 use crate::core::affordance::Affordance;
 use crate::core::formats::features::{Poses, read_poses, shard_files};
 use crate::core::formats::grid::Grid;
-use crate::core::formats::split::{FoldScenes, Imbalance, SplitFile, SplitParams};
+use crate::core::formats::split::{
+    self as split_format, FoldScenes, Imbalance, SplitFile, SplitParams,
+};
 use crate::core::geom::{angle_in_range, theta_facing};
 use crate::core::rng::Rng;
-use crate::core::table::write_parquet;
 
 /// The stage.
 #[derive(Debug, Clone)]
@@ -84,18 +81,7 @@ pub fn read_labels_located(
             StageError::invalid_input(path, format!("not a Parquet label file: {e}"))
         })?;
         let schema = builder.schema().clone();
-        let need = [
-            "scene",
-            "affordance",
-            "x_min_m",
-            "x_max_m",
-            "y_min_m",
-            "y_max_m",
-            "z_min_m",
-            "z_max_m",
-            "theta_min_rad",
-            "theta_max_rad",
-        ];
+        let need = crate::core::formats::labels::REQUIRED_LABEL_COLUMNS;
         for c in need {
             if schema.index_of(c).is_err() {
                 return Err(StageError::invalid_input(
@@ -435,16 +421,14 @@ impl Stage for Split {
     type Params = SplitParams;
 
     fn from_params(p: SplitParams) -> Result<Self, ParamError> {
-        if p.k < 2 || p.k > 100 {
-            return Err(ParamError::out_of_range("k", p.k, "in 2..=100"));
-        }
-        if !(p.validation_fraction > 0.0 && p.validation_fraction < 1.0) {
-            return Err(ParamError::out_of_range(
-                "validation_fraction",
-                p.validation_fraction,
-                "in (0, 1)",
-            ));
-        }
+        ParamError::check_range("k", p.k, 2, 100, "")?;
+        ParamError::check_within(
+            "validation_fraction",
+            p.validation_fraction,
+            Bound::Open(0.0),
+            Bound::Open(1.0),
+            "",
+        )?;
         if p.affordances.is_empty() {
             return Err(ParamError::invalid(
                 "affordances",
@@ -452,20 +436,8 @@ impl Stage for Split {
                 "must name at least one",
             ));
         }
-        if !(p.position_tol_m.is_finite() && p.position_tol_m >= 0.0) {
-            return Err(ParamError::out_of_range(
-                "position_tol_m",
-                p.position_tol_m,
-                ">= 0",
-            ));
-        }
-        if !(p.theta_tol_rad.is_finite() && p.theta_tol_rad >= 0.0) {
-            return Err(ParamError::out_of_range(
-                "theta_tol_rad",
-                p.theta_tol_rad,
-                ">= 0",
-            ));
-        }
+        ParamError::check_non_negative("position_tol_m", p.position_tol_m, "")?;
+        ParamError::check_non_negative("theta_tol_rad", p.theta_tol_rad, "")?;
         Ok(Self { p })
     }
     fn inputs(&self) -> &'static [Slot] {
@@ -502,58 +474,20 @@ impl Stage for Split {
         check_label_scenes(&origins, &features.keys().cloned().collect::<Vec<_>>())?;
         let names: Vec<&str> = p.affordances.iter().map(|a| a.name()).collect();
         ctx.progress().set_length(features.len() as u64, "scenes");
-        // Per scene: for each affordance, (rows, positive rows, pose indices of positives, the
-        // rows of each label box).
-        type Joined = Vec<(u64, Vec<u32>, Poses, Vec<Vec<u32>>)>;
-        let joined: Vec<(String, Joined)> = features
+        let joined: Vec<(String, Vec<Joined>)> = features
             .par_iter()
-            .map(|(scene, dir)| -> Result<(String, Joined), StageError> {
-                let gpath = grids.get(scene).ok_or_else(|| {
-                    StageError::Failed(format!("scene {scene:?} has features but no grid"))
-                })?;
-                let grid = Grid::read(&crate::core::formats::grid::grid_file(gpath))?;
-                let map_from_aligned = grid.aligned_from_map().try_inverse().ok_or_else(|| {
-                    StageError::invalid_input(gpath, "the grid's aligned_from_map is singular")
-                })?;
-                let mut per = Vec::new();
-                for a in &p.affordances {
-                    let mut poses = Poses::default();
-                    let mut n = 0u64;
-                    for f in shard_files(dir, a.name())? {
-                        n += read_poses(&f, &mut poses)? as u64;
-                    }
-                    let boxes: Vec<&LabelRow> = labels
-                        .get(scene)
-                        .map(|v| v.iter().filter(|b| b.affordance == *a).collect())
-                        .unwrap_or_default();
-                    let by_box = positives_by_box(
-                        &poses,
-                        &map_from_aligned,
-                        &boxes,
-                        p.position_tol_m,
-                        p.theta_tol_rad,
-                    );
-                    let mut rows: Vec<u32> = by_box.iter().flatten().copied().collect();
-                    rows.sort_unstable();
-                    rows.dedup();
-                    let mut pp = Poses::default();
-                    for &r in &rows {
-                        let r = r as usize;
-                        pp.ix.push(poses.ix[r]);
-                        pp.iy.push(poses.iy[r]);
-                        pp.iz.push(poses.iz[r]);
-                        pp.itheta.push(poses.itheta[r]);
-                    }
-                    per.push((n, rows, pp, by_box));
-                }
-                ctx.progress().inc(1);
-                Ok((scene.clone(), per))
-            })
+            .map(
+                |(scene, dir)| -> Result<(String, Vec<Joined>), StageError> {
+                    let per = join_scene(p, scene, dir, &grids, &labels)?;
+                    ctx.progress().inc(1);
+                    Ok((scene.clone(), per))
+                },
+            )
             .collect::<Result<_, _>>()?;
         let scenes: Vec<String> = joined.iter().map(|(s, _)| s.clone()).collect();
         let pos_counts: BTreeMap<String, Vec<u64>> = joined
             .iter()
-            .map(|(s, per)| (s.clone(), per.iter().map(|x| x.1.len() as u64).collect()))
+            .map(|(s, per)| (s.clone(), per.iter().map(|x| x.rows.len() as u64).collect()))
             .collect();
         let folds = assign_folds(
             &scenes,
@@ -564,193 +498,41 @@ impl Stage for Split {
             p.seed,
         )
         .map_err(StageError::Failed)?;
-        let mut imbalance = Vec::new();
-        for (a, aff) in p.affordances.iter().enumerate() {
-            let positives: u64 = joined.iter().map(|(_, per)| per[a].1.len() as u64).sum();
-            let total: u64 = joined.iter().map(|(_, per)| per[a].0).sum();
-            let with = joined
-                .iter()
-                .filter(|(_, per)| !per[a].1.is_empty())
-                .count() as u32;
-            imbalance.push(Imbalance {
-                affordance: *aff,
-                scenes: scenes.len() as u32,
-                scenes_with_positives: with,
-                positives,
-                negatives: total - positives,
-                ratio: if positives == 0 {
-                    f64::INFINITY
-                } else {
-                    (total - positives) as f64 / positives as f64
-                },
-            });
-        }
+        let imbalance = imbalance_of(&p.affordances, &joined);
         let out = ctx.output_dir("split")?;
-        let scene_table = joined
-            .iter()
-            .map(|(s, per)| {
-                (
-                    s.clone(),
-                    p.affordances
-                        .iter()
-                        .zip(per)
-                        .map(|(a, x)| (a.name().to_owned(), [x.0, x.1.len() as u64]))
-                        .collect(),
-                )
-            })
-            .collect();
-        let region_table = joined
-            .iter()
-            .map(|(s, per)| {
-                (
-                    s.clone(),
-                    p.affordances
-                        .iter()
-                        .zip(per)
-                        .map(|(a, x)| {
-                            let reached = x.3.iter().filter(|r| !r.is_empty()).count();
-                            (a.name().to_owned(), [x.3.len() as u64, reached as u64])
-                        })
-                        .collect(),
-                )
-            })
-            .collect();
         let file = SplitFile {
             format: 1,
             params: p.clone(),
-            folds: folds.clone(),
-            imbalance: imbalance.clone(),
-            scenes: scene_table,
-            regions: region_table,
+            folds,
+            imbalance,
+            scenes: per_scene_counts(&p.affordances, &joined, |x| [x.poses, x.rows.len() as u64]),
+            regions: per_scene_counts(&p.affordances, &joined, |x| {
+                let reached = x.by_box.iter().filter(|r| !r.is_empty()).count();
+                [x.by_box.len() as u64, reached as u64]
+            }),
         };
-        let json =
-            serde_json::to_string_pretty(&file).map_err(|e| StageError::Failed(e.to_string()))?;
-        let jp = out.join("split.json");
-        std::fs::write(&jp, json).map_err(|e| StageError::io("write", &jp, e))?;
-        // imbalance.parquet
-        let schema = Arc::new(Schema::new(vec![
-            Field::new("affordance", DataType::Utf8, false),
-            Field::new("scenes", DataType::UInt32, false),
-            Field::new("scenes_with_positives", DataType::UInt32, false),
-            Field::new("positives", DataType::UInt64, false),
-            Field::new("negatives", DataType::UInt64, false),
-            Field::new("ratio", DataType::Float64, false),
-        ]));
-        let cols: Vec<ArrayRef> = vec![
-            Arc::new(StringArray::from_iter_values(
-                imbalance.iter().map(|i| i.affordance.name()),
-            )),
-            Arc::new(UInt32Array::from_iter_values(
-                imbalance.iter().map(|i| i.scenes),
-            )),
-            Arc::new(UInt32Array::from_iter_values(
-                imbalance.iter().map(|i| i.scenes_with_positives),
-            )),
-            Arc::new(UInt64Array::from_iter_values(
-                imbalance.iter().map(|i| i.positives),
-            )),
-            Arc::new(UInt64Array::from_iter_values(
-                imbalance.iter().map(|i| i.negatives),
-            )),
-            Arc::new(Float64Array::from_iter_values(
-                imbalance.iter().map(|i| i.ratio),
-            )),
-        ];
-        write_parquet(&out.join("imbalance.parquet"), schema, cols)?;
-        // assignment.parquet
-        let mut rows: Vec<(u32, &str, &str)> = Vec::new();
-        for f in &folds {
-            for (role, list) in [
-                ("train", &f.train),
-                ("validation", &f.validation),
-                ("test", &f.test),
-            ] {
-                for s in list {
-                    rows.push((f.fold, s, role));
-                }
-            }
-        }
-        rows.sort();
-        let schema = Arc::new(Schema::new(vec![
-            Field::new("fold", DataType::UInt32, false),
-            Field::new("scene", DataType::Utf8, false),
-            Field::new("role", DataType::Utf8, false),
-        ]));
-        let cols: Vec<ArrayRef> = vec![
-            Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| r.0))),
-            Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.1))),
-            Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.2))),
-        ];
-        write_parquet(&out.join("assignment.parquet"), schema, cols)?;
-        // positives.parquet
-        let (mut a_col, mut s_col, mut r_col) = (Vec::new(), Vec::new(), Vec::new());
-        let (mut ix, mut iy, mut iz, mut it) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        split_format::write_split_json(&out, &file)?;
+        split_format::write_imbalance(&out, &file.imbalance)?;
+        split_format::write_assignment(&out, &file.folds)?;
+        let mut positives = Vec::new();
+        let mut regions = Vec::new();
         for (a, aff) in p.affordances.iter().enumerate() {
             for (scene, per) in &joined {
-                let (_, r, pp, _) = &per[a];
-                for (k, &row) in r.iter().enumerate() {
-                    a_col.push(aff.name());
-                    s_col.push(scene.as_str());
-                    r_col.push(row);
-                    ix.push(pp.ix[k]);
-                    iy.push(pp.iy[k]);
-                    iz.push(pp.iz[k]);
-                    it.push(pp.itheta[k]);
-                }
+                positives.push(split_format::ScenePositives {
+                    affordance: *aff,
+                    scene,
+                    rows: &per[a].rows,
+                    poses: &per[a].positive_poses,
+                });
+                regions.push((*aff, scene.as_str(), per[a].by_box.as_slice()));
             }
         }
-        let npos = r_col.len() as u64;
-        let schema = Arc::new(Schema::new(vec![
-            Field::new("affordance", DataType::Utf8, false),
-            Field::new("scene", DataType::Utf8, false),
-            Field::new("row", DataType::UInt32, false),
-            Field::new("ix", DataType::UInt32, false),
-            Field::new("iy", DataType::UInt32, false),
-            Field::new("iz", DataType::Int8, false),
-            Field::new("itheta", DataType::UInt16, false),
-        ]));
-        let cols: Vec<ArrayRef> = vec![
-            Arc::new(StringArray::from(a_col)),
-            Arc::new(StringArray::from(s_col)),
-            Arc::new(UInt32Array::from(r_col)),
-            Arc::new(UInt32Array::from(ix)),
-            Arc::new(UInt32Array::from(iy)),
-            Arc::new(Int8Array::from(iz)),
-            Arc::new(UInt16Array::from(it)),
-        ];
-        write_parquet(&out.join("positives.parquet"), schema, cols)?;
-        // regions.parquet: the rows of each label box that holds any pose.
-        let (mut a_col, mut s_col, mut g_col, mut r_col) =
-            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-        for (a, aff) in p.affordances.iter().enumerate() {
-            for (scene, per) in &joined {
-                for (g, rows) in per[a].3.iter().enumerate() {
-                    for &row in rows {
-                        a_col.push(aff.name());
-                        s_col.push(scene.as_str());
-                        g_col.push(g as u32);
-                        r_col.push(row);
-                    }
-                }
-            }
-        }
-        let schema = Arc::new(Schema::new(vec![
-            Field::new("affordance", DataType::Utf8, false),
-            Field::new("scene", DataType::Utf8, false),
-            Field::new("region", DataType::UInt32, false),
-            Field::new("row", DataType::UInt32, false),
-        ]));
-        let cols: Vec<ArrayRef> = vec![
-            Arc::new(StringArray::from(a_col)),
-            Arc::new(StringArray::from(s_col)),
-            Arc::new(UInt32Array::from(g_col)),
-            Arc::new(UInt32Array::from(r_col)),
-        ];
-        write_parquet(&out.join("regions.parquet"), schema, cols)?;
+        let npos = split_format::write_positives(&out, &positives)?;
+        split_format::write_regions(&out, &regions)?;
         let mut summary = RunSummary::default()
             .with_rows("split/positives.parquet", npos)
             .with_metric("folds", p.k);
-        for i in &imbalance {
+        for i in &file.imbalance {
             summary = summary.with_metric(
                 &format!("ratio_{}", i.affordance.name()),
                 serde_json::json!(format!("1:{:.0}", i.ratio)),
@@ -760,12 +542,127 @@ impl Stage for Split {
     }
 }
 
+/// One scene's poses of one affordance joined with its label boxes.
+struct Joined {
+    /// The scene's poses.
+    poses: u64,
+    /// The rows (within the scene's shards) of the poses some label box holds, ascending.
+    rows: Vec<u32>,
+    /// Those poses' grid indices.
+    positive_poses: Poses,
+    /// The rows each label box holds, in label-file order.
+    by_box: Vec<Vec<u32>>,
+}
+
+/// One scene's poses, per affordance of the split, joined with the scene's label boxes in
+/// the map frame (the grid gives the transform).
+fn join_scene(
+    p: &SplitParams,
+    scene: &str,
+    dir: &std::path::Path,
+    grids: &BTreeMap<String, PathBuf>,
+    labels: &BTreeMap<String, Vec<LabelRow>>,
+) -> Result<Vec<Joined>, StageError> {
+    let gpath = grids
+        .get(scene)
+        .ok_or_else(|| StageError::Failed(format!("scene {scene:?} has features but no grid")))?;
+    let grid = Grid::read(&crate::core::formats::grid::grid_file(gpath))?;
+    let map_from_aligned = grid.aligned_from_map().try_inverse().ok_or_else(|| {
+        StageError::invalid_input(gpath, "the grid's aligned_from_map is singular")
+    })?;
+    let mut per = Vec::new();
+    for a in &p.affordances {
+        let mut poses = Poses::default();
+        let mut n = 0u64;
+        for f in shard_files(dir, a.name())? {
+            n += read_poses(&f, &mut poses)? as u64;
+        }
+        let boxes: Vec<&LabelRow> = labels
+            .get(scene)
+            .map(|v| v.iter().filter(|b| b.affordance == *a).collect())
+            .unwrap_or_default();
+        let by_box = positives_by_box(
+            &poses,
+            &map_from_aligned,
+            &boxes,
+            p.position_tol_m,
+            p.theta_tol_rad,
+        );
+        let mut rows: Vec<u32> = by_box.iter().flatten().copied().collect();
+        rows.sort_unstable();
+        rows.dedup();
+        let mut pp = Poses::default();
+        for &r in &rows {
+            let r = r as usize;
+            pp.ix.push(poses.ix[r]);
+            pp.iy.push(poses.iy[r]);
+            pp.iz.push(poses.iz[r]);
+            pp.itheta.push(poses.itheta[r]);
+        }
+        per.push(Joined {
+            poses: n,
+            rows,
+            positive_poses: pp,
+            by_box,
+        });
+    }
+    Ok(per)
+}
+
+/// Table 1: positives and negatives per affordance over every scene.
+fn imbalance_of(affordances: &[Affordance], joined: &[(String, Vec<Joined>)]) -> Vec<Imbalance> {
+    let mut imbalance = Vec::new();
+    for (a, aff) in affordances.iter().enumerate() {
+        let positives: u64 = joined.iter().map(|(_, per)| per[a].rows.len() as u64).sum();
+        let total: u64 = joined.iter().map(|(_, per)| per[a].poses).sum();
+        let with = joined
+            .iter()
+            .filter(|(_, per)| !per[a].rows.is_empty())
+            .count() as u32;
+        imbalance.push(Imbalance {
+            affordance: *aff,
+            scenes: joined.len() as u32,
+            scenes_with_positives: with,
+            positives,
+            negatives: total - positives,
+            ratio: if positives == 0 {
+                f64::INFINITY
+            } else {
+                (total - positives) as f64 / positives as f64
+            },
+        });
+    }
+    imbalance
+}
+
+/// scene → affordance → two counts of its join, for split.json.
+fn per_scene_counts(
+    affordances: &[Affordance],
+    joined: &[(String, Vec<Joined>)],
+    counts: impl Fn(&Joined) -> [u64; 2],
+) -> BTreeMap<String, BTreeMap<String, [u64; 2]>> {
+    joined
+        .iter()
+        .map(|(s, per)| {
+            (
+                s.clone(),
+                affordances
+                    .iter()
+                    .zip(per)
+                    .map(|(a, x)| (a.name().to_owned(), counts(x)))
+                    .collect(),
+            )
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use arrow::array::RecordBatch;
     use parquet::arrow::ArrowWriter;
     use std::path::Path;
+    use std::sync::Arc;
 
     /// A label file with one row; `x_min` and `theta_min` are given as Arrow arrays so a test
     /// can make them strings or booleans.

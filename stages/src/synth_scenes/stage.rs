@@ -9,7 +9,7 @@ use nalgebra::Isometry3;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
+use pipeline::{Bound, Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
 use super::camera::{self, CameraParams, FramePose};
 use super::room;
@@ -150,9 +150,7 @@ impl Stage for SynthScenes {
     type Params = SynthParams;
 
     fn from_params(p: SynthParams) -> Result<Self, ParamError> {
-        if !(1..=1000).contains(&p.rooms) {
-            return Err(ParamError::out_of_range("rooms", p.rooms, "in 1..=1000"));
-        }
+        ParamError::check_range("rooms", p.rooms, 1, 1000, "")?;
         let [lo, hi] = p.room_size_m;
         if !(lo.is_finite()
             && hi.is_finite()
@@ -198,20 +196,20 @@ impl Stage for SynthScenes {
                 "0 < min_range_m < max_range_m <= 20",
             ));
         }
-        if !(0.0..0.9).contains(&c.dropout) {
-            return Err(ParamError::out_of_range(
-                "camera.dropout",
-                c.dropout,
-                "in [0, 0.9)",
-            ));
-        }
-        if !(0.3..2.5).contains(&c.height_m) {
-            return Err(ParamError::out_of_range(
-                "camera.height_m",
-                c.height_m,
-                "in [0.3, 2.5) m",
-            ));
-        }
+        ParamError::check_within(
+            "camera.dropout",
+            c.dropout,
+            Bound::Closed(0.0),
+            Bound::Open(0.9),
+            "",
+        )?;
+        ParamError::check_within(
+            "camera.height_m",
+            c.height_m,
+            Bound::Closed(0.3),
+            Bound::Open(2.5),
+            " m",
+        )?;
         if c.pitches_deg.is_empty()
             || c.pitches_deg.len() > MAX_PITCHES
             || c.pitches_deg.iter().any(|p| !(-89.0..=89.0).contains(p))
@@ -337,9 +335,7 @@ pub fn generate_dataset(
         .collect::<Result<_, _>>()?;
     write_labels(&out.labels.join("labels.parquet"), &rooms)?;
     write_objects(&out.objects.join("objects.parquet"), &rooms)?;
-    let json = serde_json::to_vec_pretty(&rooms).map_err(|e| StageError::Failed(e.to_string()))?;
-    let rp = out.rooms.join("rooms.json");
-    std::fs::write(&rp, json).map_err(|e| StageError::io("write", &rp, e))?;
+    crate::core::formats::rooms::write_rooms(&out.rooms, &rooms)?;
     Ok(DatasetSummary {
         rooms: rooms.len() as u64,
         frames: per_room.iter().map(|x| x.0).sum(),
@@ -574,20 +570,7 @@ fn strcol(v: Vec<String>) -> ArrayRef {
     Arc::new(StringArray::from(v))
 }
 
-/// Label columns, in order.
-pub const LABEL_COLUMNS: [&str; 11] = [
-    "scene",
-    "affordance",
-    "x_min_m",
-    "x_max_m",
-    "y_min_m",
-    "y_max_m",
-    "z_min_m",
-    "z_max_m",
-    "theta_min_rad",
-    "theta_max_rad",
-    "source",
-];
+pub use crate::core::formats::labels::LABEL_COLUMNS;
 
 fn write_labels(path: &Path, rooms: &[Room]) -> Result<(), StageError> {
     let rows: Vec<(&Room, &crate::core::formats::rooms::LabelBox)> = rooms

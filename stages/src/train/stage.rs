@@ -27,6 +27,47 @@ pub struct Train {
 }
 
 impl Train {
+    /// The affordances (of the split; this part's alone when the stage is cut) and folds
+    /// this stage trains: its `affordances` and `folds`, or all the split has.
+    fn what_to_train(&self, split: &SplitFile) -> Result<(Vec<Affordance>, Vec<u32>), StageError> {
+        let p = &self.p;
+        let mut affordances = p
+            .affordances
+            .clone()
+            .unwrap_or_else(|| split.params.affordances.clone());
+        for a in &affordances {
+            if !split.params.affordances.contains(a) {
+                return Err(StageError::Failed(format!(
+                    "affordance {} is not in the split (it has {}); add it to the split's \
+                     `affordances`",
+                    a.name(),
+                    split
+                        .params
+                        .affordances
+                        .iter()
+                        .map(|a| a.name())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                )));
+            }
+        }
+        if let Some(part) = p.part {
+            affordances.retain(|a| *a == part);
+        }
+        let folds: Vec<u32> = p
+            .folds
+            .clone()
+            .unwrap_or_else(|| split.folds.iter().map(|f| f.fold).collect());
+        for f in &folds {
+            if !split.folds.iter().any(|s| s.fold == *f) {
+                return Err(StageError::Failed(format!(
+                    "fold {f} is not in the split (it has {} folds)",
+                    split.folds.len()
+                )));
+            }
+        }
+        Ok((affordances, folds))
+    }
     /// Bytes the method holds per example row besides [`crate::learn::data::ROW_BYTES`], with `folds`
     /// folds trained: the S-SVM's paths train side by side and their state is set aside for
     /// each path a row is in — under rotated selection a row is in the R − 1 rotations of the
@@ -192,41 +233,7 @@ impl Stage for Train {
         let split_dir = ctx.input("split")?.path()?.to_path_buf();
         let split = SplitFile::read(&split_dir)?;
         let positives = read_positives(&split_dir)?;
-        let mut affordances = p
-            .affordances
-            .clone()
-            .unwrap_or_else(|| split.params.affordances.clone());
-        for a in &affordances {
-            if !split.params.affordances.contains(a) {
-                return Err(StageError::Failed(format!(
-                    "affordance {} is not in the split (it has {}); add it to the split's \
-                     `affordances`",
-                    a.name(),
-                    split
-                        .params
-                        .affordances
-                        .iter()
-                        .map(|a| a.name())
-                        .collect::<Vec<_>>()
-                        .join(", ")
-                )));
-            }
-        }
-        if let Some(part) = p.part {
-            affordances.retain(|a| *a == part);
-        }
-        let folds: Vec<u32> = p
-            .folds
-            .clone()
-            .unwrap_or_else(|| split.folds.iter().map(|f| f.fold).collect());
-        for f in &folds {
-            if !split.folds.iter().any(|s| s.fold == *f) {
-                return Err(StageError::Failed(format!(
-                    "fold {f} is not in the split (it has {} folds)",
-                    split.folds.len()
-                )));
-            }
-        }
+        let (affordances, folds) = self.what_to_train(&split)?;
         ctx.progress()
             .set_length((affordances.len() * folds.len()) as u64, "models");
         let out = ctx.output_dir("models")?;
@@ -501,14 +508,7 @@ impl Stage for Train {
                     trace: tr.trace,
                     train_time_s: secs,
                 };
-                let stem = model.file_stem();
-                let mp = dir.join(format!("{stem}.json"));
-                let json = serde_json::to_string_pretty(&model)
-                    .map_err(|e| StageError::Failed(e.to_string()))?;
-                std::fs::write(&mp, json).map_err(|e| StageError::io("write", &mp, e))?;
-                if !tr.iterates.is_empty() {
-                    write_iterates(&dir.join(format!("{stem}.iterates.parquet")), &tr.iterates)?;
-                }
+                write_model(&dir, &model, &tr.iterates)?;
                 if !model.converged {
                     ctx.warn(format!(
                         "{} {} {what}: a solver stopped at its iteration cap",
@@ -538,6 +538,20 @@ impl Stage for Train {
         write_summaries(&out, p.method, summary_rows, timings, held_by_affordance)?;
         Ok(summary)
     }
+}
+
+/// A model's file (`<stem>.json`) and, where the fit traced them, its S-SVM iterates
+/// (`<stem>.iterates.parquet`).
+fn write_model(dir: &Path, model: &Model, iterates: &[Vec<f64>]) -> Result<(), StageError> {
+    let stem = model.file_stem();
+    let mp = dir.join(format!("{stem}.json"));
+    let json =
+        serde_json::to_string_pretty(model).map_err(|e| StageError::Failed(e.to_string()))?;
+    std::fs::write(&mp, json).map_err(|e| StageError::io("write", &mp, e))?;
+    if !iterates.is_empty() {
+        write_iterates(&dir.join(format!("{stem}.iterates.parquet")), iterates)?;
+    }
+    Ok(())
 }
 
 /// `summary.json` and `timings.json` of a models directory.

@@ -204,52 +204,45 @@ impl Stage for Voxelise {
     type Params = VoxeliseParams;
 
     fn from_params(p: VoxeliseParams) -> Result<Self, ParamError> {
-        if !(p.voxel_size_m.is_finite() && p.voxel_size_m >= 0.005 && p.voxel_size_m <= 1.0) {
-            return Err(ParamError::out_of_range(
-                "voxel_size_m",
-                p.voxel_size_m,
-                "in [0.005, 1] m",
-            ));
-        }
-        if p.min_points_per_voxel == 0 {
-            return Err(ParamError::out_of_range("min_points_per_voxel", 0, ">= 1"));
-        }
-        if !(p.margin_m.is_finite() && (0.0..=5.0).contains(&p.margin_m)) {
-            return Err(ParamError::out_of_range(
-                "margin_m",
-                p.margin_m,
-                "in [0, 5] m",
-            ));
-        }
-        if !(p.min_height_m.is_finite() && p.min_height_m <= 10.0) {
-            return Err(ParamError::out_of_range(
-                "min_height_m",
-                p.min_height_m,
-                "<= 10 m",
-            ));
-        }
-        if !(p.normal_cell_m.is_finite() && p.normal_cell_m > 0.0 && p.normal_cell_m <= 0.5) {
-            return Err(ParamError::out_of_range(
-                "normal_cell_m",
-                p.normal_cell_m,
-                "in (0, 0.5] m",
-            ));
-        }
-        if !(p.surface_angle_deg > 0.0 && p.surface_angle_deg < 45.0) {
-            return Err(ParamError::out_of_range(
-                "surface_angle_deg",
-                p.surface_angle_deg,
-                "in (0, 45) degrees",
-            ));
-        }
-        if let Some(pn) = &p.point_normals
-            && !(pn.merge_m.is_finite() && pn.merge_m >= 0.0 && pn.merge_m <= p.voxel_size_m)
-        {
-            return Err(ParamError::out_of_range(
+        use pipeline::Bound::{Closed, Open, Unbounded};
+        ParamError::check_within(
+            "voxel_size_m",
+            p.voxel_size_m,
+            Closed(0.005),
+            Closed(1.0),
+            " m",
+        )?;
+        ParamError::check_at_least("min_points_per_voxel", p.min_points_per_voxel, 1, "")?;
+        ParamError::check_within("margin_m", p.margin_m, Closed(0.0), Closed(5.0), " m")?;
+        ParamError::check_within(
+            "min_height_m",
+            p.min_height_m,
+            Unbounded,
+            Closed(10.0),
+            " m",
+        )?;
+        ParamError::check_within(
+            "normal_cell_m",
+            p.normal_cell_m,
+            Open(0.0),
+            Closed(0.5),
+            " m",
+        )?;
+        ParamError::check_within(
+            "surface_angle_deg",
+            p.surface_angle_deg,
+            Open(0.0),
+            Open(45.0),
+            " degrees",
+        )?;
+        if let Some(pn) = &p.point_normals {
+            ParamError::check_within(
                 "point_normals.merge_m",
                 pn.merge_m,
-                "in [0, voxel_size_m] m (0 keeps every point)",
-            ));
+                Closed(0.0),
+                Closed(p.voxel_size_m),
+                " m (at most voxel_size_m; 0 keeps every point)",
+            )?;
         }
         let f = &p.floor;
         if !(f.max_height_m > 0.0

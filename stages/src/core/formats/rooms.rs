@@ -1,9 +1,37 @@
 //! `rooms.json`, the synth_scenes stage's ground truth per generated room: its solids, the
 //! furniture's footprints, the affordance label boxes and the objects (for object search).
 
+use std::path::Path;
+
 use serde::{Deserialize, Serialize};
 
+use pipeline::StageError;
+
 use crate::core::affordance::Affordance;
+
+/// `rooms.json`'s name in the synth stage's `rooms` slot.
+pub const ROOMS_FILE: &str = "rooms.json";
+
+/// Write `rooms` as `rooms.json` (pretty JSON) into `dir`.
+///
+/// # Errors
+/// On write failure.
+pub fn write_rooms(dir: &Path, rooms: &[Room]) -> Result<(), StageError> {
+    let json = serde_json::to_vec_pretty(rooms).map_err(|e| StageError::Failed(e.to_string()))?;
+    let p = dir.join(ROOMS_FILE);
+    std::fs::write(&p, json).map_err(|e| StageError::io("write", &p, e))
+}
+
+/// Read a `rooms.json`.
+///
+/// # Errors
+/// When unreadable or not a list of rooms (the message names the file).
+pub fn read_rooms(path: &Path) -> Result<Vec<Room>, StageError> {
+    let t = std::fs::read_to_string(path).map_err(|e| StageError::io("read", path, e))?;
+    serde_json::from_str(&t).map_err(|e| {
+        StageError::invalid_input(path, format!("not the synth stage's rooms.json: {e}"))
+    })
+}
 
 /// Tolerance of label θ ranges around the facing direction, radians.
 pub const THETA_TOL_RAD: f64 = 0.3;

@@ -1,17 +1,26 @@
 //! The split as `split` writes it and the learning stages read it: `split.json` ([`SplitFile`]:
 //! the params, the folds' scenes, Table 1's class balance, per-scene counts),
+//! `imbalance.parquet` (Table 1), `assignment.parquet` (`fold, scene, role`),
 //! `positives.parquet` (the positive rows per affordance and scene, [`read_positives`]) and
-//! `regions.parquet` (the rows each label box holds, [`read_regions`]).
+//! `regions.parquet` (the rows each label box holds, [`read_regions`]). Each is written here
+//! too ([`write_split_json`], [`write_imbalance`], [`write_assignment`], [`write_positives`],
+//! [`write_regions`]).
 
 use std::collections::BTreeMap;
 use std::path::Path;
+use std::sync::Arc;
 
-use arrow::array::AsArray;
+use arrow::array::{
+    ArrayRef, AsArray, Float64Array, Int8Array, StringArray, UInt16Array, UInt32Array, UInt64Array,
+};
+use arrow::datatypes::{DataType, Field, Schema};
 use serde::{Deserialize, Serialize};
 
 use pipeline::StageError;
 
 use crate::core::affordance::Affordance;
+use crate::core::formats::features::Poses;
+use crate::core::table::write_parquet;
 
 /// `split` params.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -194,3 +203,171 @@ pub fn read_regions(dir: &Path) -> Result<Regions, StageError> {
 /// affordance → scene → region index (the box's place among the scene's boxes of that
 /// affordance, in label-file order) → its rows.
 pub type Regions = BTreeMap<String, BTreeMap<String, BTreeMap<u32, Vec<u32>>>>;
+
+/// `split.json` in `dir`.
+///
+/// # Errors
+/// A write failure, naming the file.
+pub fn write_split_json(dir: &Path, file: &SplitFile) -> Result<(), StageError> {
+    let json = serde_json::to_string_pretty(file).map_err(|e| StageError::Failed(e.to_string()))?;
+    let jp = dir.join("split.json");
+    std::fs::write(&jp, json).map_err(|e| StageError::io("write", &jp, e))
+}
+
+/// `imbalance.parquet` in `dir`: Table 1, one row per affordance.
+///
+/// # Errors
+/// A write failure, naming the file.
+pub fn write_imbalance(dir: &Path, imbalance: &[Imbalance]) -> Result<(), StageError> {
+    let schema = Arc::new(Schema::new(vec![
+        Field::new("affordance", DataType::Utf8, false),
+        Field::new("scenes", DataType::UInt32, false),
+        Field::new("scenes_with_positives", DataType::UInt32, false),
+        Field::new("positives", DataType::UInt64, false),
+        Field::new("negatives", DataType::UInt64, false),
+        Field::new("ratio", DataType::Float64, false),
+    ]));
+    let cols: Vec<ArrayRef> = vec![
+        Arc::new(StringArray::from_iter_values(
+            imbalance.iter().map(|i| i.affordance.name()),
+        )),
+        Arc::new(UInt32Array::from_iter_values(
+            imbalance.iter().map(|i| i.scenes),
+        )),
+        Arc::new(UInt32Array::from_iter_values(
+            imbalance.iter().map(|i| i.scenes_with_positives),
+        )),
+        Arc::new(UInt64Array::from_iter_values(
+            imbalance.iter().map(|i| i.positives),
+        )),
+        Arc::new(UInt64Array::from_iter_values(
+            imbalance.iter().map(|i| i.negatives),
+        )),
+        Arc::new(Float64Array::from_iter_values(
+            imbalance.iter().map(|i| i.ratio),
+        )),
+    ];
+    write_parquet(&dir.join("imbalance.parquet"), schema, cols)
+}
+
+/// `assignment.parquet` in `dir`: `fold, scene, role` (train, validation, test), sorted.
+///
+/// # Errors
+/// A write failure, naming the file.
+pub fn write_assignment(dir: &Path, folds: &[FoldScenes]) -> Result<(), StageError> {
+    let mut rows: Vec<(u32, &str, &str)> = Vec::new();
+    for f in folds {
+        for (role, list) in [
+            ("train", &f.train),
+            ("validation", &f.validation),
+            ("test", &f.test),
+        ] {
+            for s in list {
+                rows.push((f.fold, s, role));
+            }
+        }
+    }
+    rows.sort();
+    let schema = Arc::new(Schema::new(vec![
+        Field::new("fold", DataType::UInt32, false),
+        Field::new("scene", DataType::Utf8, false),
+        Field::new("role", DataType::Utf8, false),
+    ]));
+    let cols: Vec<ArrayRef> = vec![
+        Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| r.0))),
+        Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.1))),
+        Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.2))),
+    ];
+    write_parquet(&dir.join("assignment.parquet"), schema, cols)
+}
+
+/// One scene's positives of one affordance, for [`write_positives`].
+pub struct ScenePositives<'a> {
+    /// The affordance.
+    pub affordance: Affordance,
+    /// The scene id.
+    pub scene: &'a str,
+    /// The positive rows within the scene's shards, ascending.
+    pub rows: &'a [u32],
+    /// Their grid indices, one per row.
+    pub poses: &'a Poses,
+}
+
+/// `positives.parquet` in `dir`: `affordance, scene, row, ix, iy, iz, itheta`, in the order
+/// given. Returns the rows written.
+///
+/// # Errors
+/// A write failure, naming the file.
+pub fn write_positives(dir: &Path, positives: &[ScenePositives<'_>]) -> Result<u64, StageError> {
+    let (mut a_col, mut s_col, mut r_col) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut ix, mut iy, mut iz, mut it) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for sp in positives {
+        for (k, &row) in sp.rows.iter().enumerate() {
+            a_col.push(sp.affordance.name());
+            s_col.push(sp.scene);
+            r_col.push(row);
+            ix.push(sp.poses.ix[k]);
+            iy.push(sp.poses.iy[k]);
+            iz.push(sp.poses.iz[k]);
+            it.push(sp.poses.itheta[k]);
+        }
+    }
+    let n = r_col.len() as u64;
+    let schema = Arc::new(Schema::new(vec![
+        Field::new("affordance", DataType::Utf8, false),
+        Field::new("scene", DataType::Utf8, false),
+        Field::new("row", DataType::UInt32, false),
+        Field::new("ix", DataType::UInt32, false),
+        Field::new("iy", DataType::UInt32, false),
+        Field::new("iz", DataType::Int8, false),
+        Field::new("itheta", DataType::UInt16, false),
+    ]));
+    let cols: Vec<ArrayRef> = vec![
+        Arc::new(StringArray::from(a_col)),
+        Arc::new(StringArray::from(s_col)),
+        Arc::new(UInt32Array::from(r_col)),
+        Arc::new(UInt32Array::from(ix)),
+        Arc::new(UInt32Array::from(iy)),
+        Arc::new(Int8Array::from(iz)),
+        Arc::new(UInt16Array::from(it)),
+    ];
+    write_parquet(&dir.join("positives.parquet"), schema, cols)?;
+    Ok(n)
+}
+
+/// `regions.parquet` in `dir`: `affordance, scene, region, row` — the rows each label box
+/// holds, `region` numbering a scene's boxes of an affordance in label-file order; from
+/// (affordance, scene, each box's rows) in the order given.
+///
+/// # Errors
+/// A write failure, naming the file.
+pub fn write_regions(
+    dir: &Path,
+    regions: &[(Affordance, &str, &[Vec<u32>])],
+) -> Result<(), StageError> {
+    let (mut a_col, mut s_col, mut g_col, mut r_col) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for (aff, scene, boxes) in regions {
+        for (g, rows) in boxes.iter().enumerate() {
+            for &row in rows {
+                a_col.push(aff.name());
+                s_col.push(*scene);
+                g_col.push(g as u32);
+                r_col.push(row);
+            }
+        }
+    }
+    let schema = Arc::new(Schema::new(vec![
+        Field::new("affordance", DataType::Utf8, false),
+        Field::new("scene", DataType::Utf8, false),
+        Field::new("region", DataType::UInt32, false),
+        Field::new("row", DataType::UInt32, false),
+    ]));
+    let cols: Vec<ArrayRef> = vec![
+        Arc::new(StringArray::from(a_col)),
+        Arc::new(StringArray::from(s_col)),
+        Arc::new(UInt32Array::from(g_col)),
+        Arc::new(UInt32Array::from(r_col)),
+    ];
+    write_parquet(&dir.join("regions.parquet"), schema, cols)
+}

@@ -1,0 +1,176 @@
+//! Every default a stage runs with is in its cache key.
+//!
+//! A stage's key holds its params as parsed with serde's defaults filled in, or, where
+//! `from_params` resolves a default that depends on another param, the params as checked
+//! (`Stage::checked_params`). Three ways a default could still escape the key, and so change
+//! the bytes of a cached artefact without a rebuild, are checked here for every kind the
+//! binary knows, built at its defaults:
+//!
+//! - an optional param left unset (`null` in the key) whose value the stage picks from a
+//!   constant while it runs: every `null` must be a param whose absence is the setting itself
+//!   or is decided by the stage's inputs (which the key holds), listed below with the reason;
+//! - a param the key leaves out altogether (`skip_serializing_if`): every param the stage
+//!   accepts must be in its key at its defaults, or be listed below likewise;
+//! - params the key does not spell out: writing the key's params back into a pipeline file
+//!   must give the same stage and the same key.
+
+use serde_json::Value;
+
+/// Why a param may be unset (or absent) in the key of a kind built at its defaults, or
+/// `None`: then it must be there. `method` is the train stage's method.
+fn may_be_unset(kind: &str, method: &str, param: &str) -> Option<&'static str> {
+    let resampling = matches!(method, "random_undersampling" | "focused_resampling");
+    Some(match (kind, param) {
+        ("ingest_mcap", "crop") => "no crop box",
+        ("ingest_mcap", "outliers") => "no outlier filter",
+        ("voxelise", "point_normals") => "no per-point normals output",
+        ("object_search", "robot_examples") => "the robot relation `robot` gives, not fitted",
+        ("object_search", "start_m") => "the free cell nearest the room's centre (the grid's)",
+        ("affordance_map", "fold") => "the fold testing the room, else the final model (split)",
+        ("report", "qualitative_method") => "the S-SVM if evaluated, else the first (evaluation)",
+        ("train", "affordances") => "every affordance of the split (an input)",
+        ("train", "folds") => "every fold of the split (an input)",
+        ("train", "part") => "the whole stage (the engine sets it on a stage cut into parts)",
+        ("train", "expand") => "no hat expansion",
+        ("train", "c_grid") if matches!(method, "gaussian" | "gradient_boosting") => {
+            "the method has no C"
+        }
+        ("train", "ratio_grid") if !resampling => "the method does not resample",
+        ("train", "z_grid") if method != "z_svm" => "the method is not the Z-SVM",
+        ("train", "gbt") if method != "gradient_boosting" => "the method is not boosting",
+        ("train", "formulation") if method != "ssvm_f1" => "the method is not the S-SVM",
+        _ => return None,
+    })
+}
+
+/// Every kind's params at their defaults; kinds with a required param get each choice.
+fn default_params(kind: &str) -> Vec<toml::Table> {
+    match kind {
+        "train" => stages::learn::methods::Method::ALL
+            .iter()
+            .map(|m| {
+                let mut t = toml::Table::new();
+                t.insert("method".into(), toml::Value::String(m.name().into()));
+                t
+            })
+            .collect(),
+        // `rooms` has no default: how many rooms to make is the user's to say.
+        "synth_scenes" => vec![toml::toml! { rooms = 4 }],
+        _ => vec![toml::Table::new()],
+    }
+}
+
+fn nulls(v: &Value, path: &str, out: &mut Vec<String>) {
+    match v {
+        Value::Null => out.push(path.to_owned()),
+        Value::Object(m) => {
+            for (k, x) in m {
+                let p = if path.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{path}.{k}")
+                };
+                nulls(x, &p, out);
+            }
+        }
+        Value::Array(a) => {
+            for (i, x) in a.iter().enumerate() {
+                nulls(x, &format!("{path}[{i}]"), out);
+            }
+        }
+        _ => {}
+    }
+}
+
+/// The key's params as TOML (TOML has no null: unset params are left out).
+fn to_toml(v: &Value) -> toml::Value {
+    match v {
+        Value::Object(m) => toml::Value::Table(
+            m.iter()
+                .filter(|(_, x)| !x.is_null())
+                .map(|(k, x)| (k.clone(), to_toml(x)))
+                .collect(),
+        ),
+        Value::Array(a) => toml::Value::Array(a.iter().map(to_toml).collect()),
+        Value::Bool(b) => toml::Value::Boolean(*b),
+        Value::String(s) => toml::Value::String(s.clone()),
+        Value::Number(n) => match n.as_i64() {
+            Some(i) => toml::Value::Integer(i),
+            None => toml::Value::Float(n.as_f64().unwrap_or(f64::NAN)),
+        },
+        Value::Null => toml::Value::Table(toml::Table::new()),
+    }
+}
+
+/// The top-level params a kind accepts, from serde's refusal of an unknown one
+/// ("unknown field `…`, expected one of `a`, `b`, …"; every params struct denies unknown
+/// fields).
+fn accepted(entry: &pipeline::stage::KindEntry, params: &toml::Table) -> Vec<String> {
+    let mut t = params.clone();
+    t.insert("not_a_param".into(), toml::Value::Integer(1));
+    let Err(e) = entry.build(toml::Value::Table(t)) else {
+        panic!("an unknown param was accepted: {params:?}")
+    };
+    let msg = format!("{e:?}");
+    if msg.contains("there are no fields") {
+        return Vec::new();
+    }
+    let list = msg
+        .split_once("expected one of")
+        .or_else(|| msg.split_once("expected"))
+        .unwrap_or_else(|| panic!("no list of params in {msg}"))
+        .1;
+    list.split('`')
+        .skip(1)
+        .step_by(2)
+        .map(str::to_owned)
+        .collect()
+}
+
+#[test]
+fn every_default_a_stage_runs_with_is_in_its_key() {
+    let reg = stages::registry();
+    let kinds: Vec<&str> = reg.kind_names().collect();
+    assert!(kinds.len() >= 11, "{kinds:?}");
+    let mut escaped = Vec::new();
+    for kind in kinds {
+        let entry = reg.get(kind).unwrap();
+        for params in default_params(kind) {
+            let method = params
+                .get("method")
+                .and_then(toml::Value::as_str)
+                .unwrap_or("")
+                .to_owned();
+            let label = format!("{kind} {params:?}");
+            let (_, key) = entry
+                .build(toml::Value::Table(params.clone()))
+                .unwrap_or_else(|e| panic!("{label}: {e:?}"));
+            let mut unset = Vec::new();
+            nulls(&key, "", &mut unset);
+            // Params the key leaves out at their defaults.
+            let names = accepted(entry, &params);
+            for k in key.as_object().into_iter().flat_map(|m| m.keys()) {
+                assert!(names.contains(k), "{label}: `{k}` not in {names:?}");
+            }
+            unset.extend(names.into_iter().filter(|n| key.get(n).is_none()));
+            escaped.extend(
+                unset
+                    .into_iter()
+                    .filter(|path| may_be_unset(kind, &method, path).is_none())
+                    .map(|path| format!("{label}: `{path}`")),
+            );
+            // The key spells every param out: written back into a file, it is the same
+            // stage with the same key.
+            let (_, again) = entry
+                .build(to_toml(&key))
+                .unwrap_or_else(|e| panic!("{label}: its key's params do not build: {e:?}"));
+            assert_eq!(again, key, "{label}");
+        }
+    }
+    assert!(
+        escaped.is_empty(),
+        "unset in the cache key: {escaped:#?}. If the stage picks such a value while it runs, \
+         resolve it in from_params and return it from checked_params so the key holds it; if \
+         unset is itself the setting, or the stage's inputs decide it, say so in may_be_unset"
+    );
+}

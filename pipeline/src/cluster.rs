@@ -287,9 +287,9 @@ fn json_doc<T: serde::Serialize>(v: &T) -> String {
 
 /// A YAML stream: a ConfigMap with the pipeline file, and one Indexed Job per stage
 /// (`completions` = its number of tasks), each document a JSON object built from serde
-/// values ([`k8s`]). Kubernetes has no dependencies between Jobs, so every task polls for
-/// its inputs (`run-task --wait-for-inputs`); exit codes 2 and 65 fail the index at once
-/// instead of retrying it (`podFailurePolicy`).
+/// values (the private `k8s` module). Kubernetes has no dependencies between Jobs, so every
+/// task polls for its inputs (`run-task --wait-for-inputs`); exit codes 2 and 65 fail the
+/// index at once instead of retrying it (`podFailurePolicy`).
 pub fn k8s_manifest(spec: &PipelineSpec, o: &K8sOptions) -> String {
     use std::collections::BTreeMap;
 

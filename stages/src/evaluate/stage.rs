@@ -426,7 +426,7 @@ impl Evaluate {
         let (dtp, dfp, dfn) = det_scenes.iter().fold((0, 0, 0), |acc, c| {
             (acc.0 + c.tp, acc.1 + c.fp, acc.2 + c.fn_)
         });
-        let t = prf_at(sv, &y, op.threshold);
+        let t = prf_at(sv, y, op.threshold);
         Ok(PointResult {
             rule: op.rule,
             threshold: op.threshold,

@@ -637,6 +637,24 @@ fn learning_pipeline_end_to_end() {
         assert!(md.contains(part), "{part} missing from report.md");
     }
     assert!(html.contains("S-SVM solutions") && html.contains("Protocol and deviations"));
+    // One document, two renderings: the same sections in the same order, every figure of
+    // report.md inline in index.html, every table in both.
+    let md_sections: Vec<&str> = md.lines().filter_map(|l| l.strip_prefix("## ")).collect();
+    let html_sections: Vec<String> = html
+        .split("<h2>")
+        .skip(1)
+        .map(|s| s.split("</h2>").next().unwrap().replace("&amp;", "&"))
+        .collect();
+    assert!(md_sections.len() >= 10, "{md_sections:?}");
+    assert_eq!(md_sections, html_sections);
+    assert_eq!(
+        md.matches("](figures/").count(),
+        html.matches("<figure>").count()
+    );
+    assert_eq!(
+        md.lines().filter(|l| l.starts_with("|---")).count(),
+        html.matches("<table>").count()
+    );
     // The per-room detection table: each affordance's column is its best stage by pooled
     // detection F1 at the tuned point.
     let mut head = String::from("| room |");

@@ -15,6 +15,9 @@
 //! direction), coloured by correctness; and, with the `cloud` input wired, a 3-D view of the
 //! top detections' skeletons on the room's point cloud.
 //!
+//! Both pages come from one data model ([`document::Document`]) rendered by the templates in
+//! `stages/templates/` (minijinja; the HTML one autoescapes).
+//!
 //! Use the pipeline's `export` to copy the report to `reports/<pipeline name>/`.
 //!
 //! Cache key: its params, the evaluation, the split, the grids, and the clouds, searches and maps
@@ -22,6 +25,7 @@
 //! id; timings, warnings and `[resources]` never enter it).
 
 pub mod diff;
+pub mod document;
 pub mod stage;
 
 pub use stage::*;

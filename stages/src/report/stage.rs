@@ -15,7 +15,9 @@ use crate::core::formats::grid::Grid;
 use crate::core::formats::map::MapModel;
 use crate::core::formats::split::SplitFile;
 use crate::core::skeleton::Skeleton;
-use crate::core::svg::{Plan, Series, esc, plan, unit_line_chart};
+use crate::core::svg::{Plan, Series, plan, unit_line_chart};
+
+use super::document::{Block, Document, Section};
 use crate::learn::evaluation::{Evaluation, MeanStd, SceneCounts, paired_f1};
 use crate::learn::methods::{Method, ThresholdRule};
 
@@ -157,7 +159,9 @@ fn interpolated(curve: &[crate::learn::metrics::PrPoint], levels: usize) -> Vec<
 
 impl Stage for Report {
     const KIND: &'static str = "report";
-    const VERSION: u32 = 7;
+    /// 8: both pages rendered from one document by templates (the HTML gains the folds table,
+    /// the legend paragraphs and links; sections in one order).
+    const VERSION: u32 = 8;
     const MODE: Mode = Mode::DatasetWide;
     type Params = ReportParams;
 
@@ -241,65 +245,50 @@ impl Stage for Report {
             clouds,
             dets,
         };
-        let mut doc = Doc::default();
-        let _ = writeln!(doc.md, "# {title}\n");
-        dataset_section(&mut doc, &inp);
-        let t1 = imbalance_table(&mut doc, &inp);
-        let t3 = comparison_table(&mut doc, &inp.ev);
-        let (det_md, det_html) = detection_section(&inp.ev);
-        doc.md.push_str(&det_md);
-        let t3 = format!("{t3}{det_html}");
-        let (paired_md, paired_html) = paired_section(&inp.ev);
-        doc.md.push_str(&paired_md);
-        let t3 = format!("{t3}{paired_html}");
-        // The S-SVM's solutions.
-        let (conv_md, conv_html) = convergence_section(&inp.ev);
-        doc.md.push_str(&conv_md);
-        let synthetic = ctx.input_opt("search").is_some();
-        let (proto_md, proto_html) = protocol_section(&inp.ev, &inp.split, synthetic);
-        doc.md.push_str(&proto_md);
-        let t3 = format!("{t3}{proto_html}");
-        let figs_html = pr_curves(&mut doc, &inp.ev);
-        let plans_html = self.room_plans(&mut doc, &inp, qm, &qm_name)?;
         let maps = match ctx.input_opt("maps") {
             Some(m) => Some(m.per_scene()?.clone()),
             None => None,
         };
-        let unlabelled_html = self.unlabelled_maps(&mut doc, &inp, maps.as_ref())?;
         let search = match ctx.input_opt("search") {
             Some(s) => Some(s.per_scene()?.clone()),
             None => None,
         };
-        let search_html = search_section(&mut doc, search.as_ref())?;
-        for (name, svg) in &doc.figures {
+        let synthetic = search.is_some();
+        let sections = [
+            Some(dataset_section(&inp)),
+            Some(imbalance_table(&inp)),
+            Some(comparison_table(&inp.ev)),
+            detection_section(&inp.ev),
+            paired_section(&inp.ev),
+            convergence_section(&inp.ev),
+            Some(protocol_section(&inp.ev, &inp.split, synthetic)),
+            Some(pr_curves(&inp.ev)),
+            Some(self.room_plans(&inp, qm, &qm_name)?),
+            self.unlabelled_maps(&inp, maps.as_ref())?,
+            search_section(search.as_ref())?,
+            Some(hyper_parameter_table(&inp)),
+            Some(provenance_section()),
+        ];
+        let doc = Document {
+            title: title.clone(),
+            sections: sections.into_iter().flatten().collect(),
+        };
+        let mut figures = 0;
+        for (name, svg) in doc.figures() {
             let p = figdir.join(name);
             std::fs::write(&p, svg).map_err(|e| StageError::io("write", &p, e))?;
+            figures += 1;
         }
-        let mut hp = hyper_parameter_table(&mut doc, &inp);
-        hp.push_str(&conv_html);
-        let html = index_html(
-            &title,
-            qm,
-            &inp,
-            &Sections {
-                t1,
-                t3,
-                figs_html,
-                plans_html,
-                unlabelled_html,
-                search_html,
-                hp,
-            },
-        );
+        let (md, html) = doc.render()?;
         let write = |name: &str, text: &str| -> Result<(), StageError> {
             let p = out.join(name);
             std::fs::write(&p, text).map_err(|e| StageError::io("write", &p, e))
         };
         write("index.html", &html)?;
-        write("report.md", &doc.md)?;
+        write("report.md", &md)?;
         write("results.json", &results_json(&title, &inp)?)?;
-        write("timings.md", &timings_md(&ev_dir))?;
-        Ok(RunSummary::default().with_metric("figures", doc.figures.len() as u64))
+        write("timings.md", &timings_md(&ev_dir)?)?;
+        Ok(RunSummary::default().with_metric("figures", figures))
     }
 }
 
@@ -316,14 +305,7 @@ impl Report {
     }
     /// The room plans: per affordance, the test room of fold 0 with the most labelled
     /// cells, with the qualitative method's top detections (and the 3-D view on its cloud).
-    fn room_plans(
-        &self,
-        doc: &mut Doc,
-        inp: &Inputs,
-        qm: Method,
-        qm_name: &str,
-    ) -> Result<String, StageError> {
-        let Doc { md, figures } = doc;
+    fn room_plans(&self, inp: &Inputs, qm: Method, qm_name: &str) -> Result<Section, StageError> {
         let (ev, split, split_dir, grids, clouds, dets) = (
             &inp.ev,
             &inp.split,
@@ -332,8 +314,11 @@ impl Report {
             &inp.clouds,
             &inp.dets,
         );
-        let _ = writeln!(md, "## Detections in test rooms ({})\n", qm.name());
-        let mut plans_html = String::new();
+        let mut s = Section::new(format!("Detections in test rooms ({})", qm.name()));
+        s.text(
+            "Circles: detected torso positions; lines: the direction the skeleton faces; green \
+             squares: labelled torso positions.",
+        );
         for a in &ev.affordances {
             let f0 = &split.folds[0];
             let Some(room) = f0.test.iter().max_by_key(|s| {
@@ -379,7 +364,7 @@ impl Report {
                 .collect();
             d.sort_by(|x, y| y.score.total_cmp(&x.score));
             d.truncate(self.p.figure_detections as usize);
-            let truth: Vec<[f64; 2]> = positive_cells(&split_dir, a.name(), room)?
+            let truth: Vec<[f64; 2]> = positive_cells(split_dir, a.name(), room)?
                 .into_iter()
                 .map(|(ix, iy)| {
                     [
@@ -410,11 +395,11 @@ impl Report {
                 path: vec![],
                 marker_label: String::new(),
             };
-            let svg = plan(&pl);
-            let name = format!("plan_{}.svg", a.name());
-            let _ = writeln!(md, "![{} detections in {room}](figures/{name})\n", a.name());
-            let _ = write!(plans_html, "<figure>{svg}</figure>");
-            figures.push((name, svg));
+            s.figure(
+                format!("plan_{}.svg", a.name()),
+                format!("{} detections in {room}", a.name()),
+                plan(&pl),
+            );
             // The 3-D view: the room's cloud (map frame) with the top detections' skeletons.
             if let Some(cdir) = clouds.as_ref().and_then(|c| c.get(room)) {
                 let poses: Vec<([f64; 4], bool)> =
@@ -426,7 +411,7 @@ impl Report {
                     &cloud,
                     &g,
                     gp,
-                    &skeleton_of(&ev, *a)?,
+                    &skeleton_of(ev, *a)?,
                     &poses,
                     format!(
                         "{} — {room}: {}'s top detections on the point cloud",
@@ -434,125 +419,114 @@ impl Report {
                         qm.name()
                     ),
                 )?;
-                add_figure(
-                    (&mut *md, &mut plans_html, &mut *figures),
+                s.figure(
                     format!("view3d_{}.svg", a.name()),
-                    &format!("{} skeletons in 3-D, {room}", a.name()),
+                    format!("{} skeletons in 3-D, {room}", a.name()),
                     svg3,
                 );
             }
         }
-        Ok(plans_html)
+        Ok(s)
     }
     /// Rooms of sources without labels: their maps, no scores.
     fn unlabelled_maps(
         &self,
-        doc: &mut Doc,
         inp: &Inputs,
         maps: Option<&BTreeMap<String, std::path::PathBuf>>,
-    ) -> Result<String, StageError> {
-        let Doc { md, figures } = doc;
+    ) -> Result<Option<Section>, StageError> {
         let (ev, split, grids, clouds) = (&inp.ev, &inp.split, &inp.grids, &inp.clouds);
-        let mut unlabelled_html = String::new();
-        if let Some(maps) = maps {
-            let rooms: Vec<(&String, &std::path::PathBuf)> = maps
-                .iter()
-                .filter(|(s, _)| !split.scenes.contains_key(*s))
-                .collect();
-            if !rooms.is_empty() {
-                let intro = "These rooms come from scene sources without labels: nothing was \
-                             trained or scored on them. Each is mapped by the model named under \
-                             its figures (the final model: trained on every labelled room with \
-                             the folds' choice of hyper-parameters and threshold). Heat: the best \
-                             score per cell; circles: detections after non-maximum suppression \
-                             (above the model's threshold); the 3-D views show the top \
-                             detections' skeletons on the room's point cloud.";
-                let _ = writeln!(md, "## Maps of rooms without labels\n\n{intro}\n");
-                let _ = write!(
-                    unlabelled_html,
-                    "<h2>Maps of rooms without labels</h2><p>{}</p>",
-                    esc(intro)
+        let Some(maps) = maps else { return Ok(None) };
+        let rooms: Vec<(&String, &std::path::PathBuf)> = maps
+            .iter()
+            .filter(|(s, _)| !split.scenes.contains_key(*s))
+            .collect();
+        if rooms.is_empty() {
+            return Ok(None);
+        }
+        let intro = "These rooms come from scene sources without labels: nothing was \
+                     trained or scored on them. Each is mapped by the model named under \
+                     its figures (the final model: trained on every labelled room with \
+                     the folds' choice of hyper-parameters and threshold). Heat: the best \
+                     score per cell; circles: detections after non-maximum suppression \
+                     (above the model's threshold); the 3-D views show the top \
+                     detections' skeletons on the room's point cloud.";
+        let mut s = Section::new("Maps of rooms without labels");
+        s.text(intro);
+        for (room, mdir) in rooms {
+            // The room's grid and cloud, read once for its 3-D views.
+            let mut loaded: Option<(Grid, crate::core::formats::cloud::SceneCloud)> = None;
+            for a in &ev.affordances {
+                let adir = mdir.join(a.name());
+                if !MapModel::file(&adir).exists() {
+                    continue;
+                }
+                let meta = MapModel::read(&adir)?;
+                let which = match meta.fold {
+                    Some(f) => format!("fold {f}'s model"),
+                    None => format!("{} model", meta.model),
+                };
+                let n_det = meta.detections;
+                let caption = format!(
+                    "{room}, {}: {} ({which}), {n_det} detection{} of {} poses, \
+                     threshold {:.4}",
+                    a.name(),
+                    meta.method,
+                    if n_det == 1 { "" } else { "s" },
+                    meta.poses,
+                    meta.threshold
                 );
-                for (room, mdir) in rooms {
-                    // The room's grid and cloud, read once for its 3-D views.
-                    let mut loaded: Option<(Grid, crate::core::formats::cloud::SceneCloud)> = None;
-                    for a in &ev.affordances {
-                        let adir = mdir.join(a.name());
-                        if !MapModel::file(&adir).exists() {
-                            continue;
-                        }
-                        let meta = MapModel::read(&adir)?;
-                        let which = match meta.fold {
-                            Some(f) => format!("fold {f}'s model"),
-                            None => format!("{} model", meta.model),
-                        };
-                        let n_det = meta.detections;
-                        let caption = format!(
-                            "{room}, {}: {} ({which}), {n_det} detection{} of {} poses, \
-                             threshold {:.4}",
-                            a.name(),
-                            meta.method,
-                            if n_det == 1 { "" } else { "s" },
-                            meta.poses,
-                            meta.threshold
-                        );
-                        let hp = adir.join("heatmap.svg");
-                        let heat = std::fs::read_to_string(&hp)
-                            .map_err(|e| StageError::io("read", &hp, e))?;
-                        let name = format!("map_{room}_{}.svg", a.name());
-                        let _ = writeln!(md, "![{caption}](figures/{name})\n\n{caption}\n");
-                        let _ = write!(
-                            unlabelled_html,
-                            "<figure>{heat}<figcaption>{}</figcaption></figure>",
-                            esc(&caption)
-                        );
-                        figures.push((name, heat));
-                        if let (Some(cdir), Some(gp), true) = (
-                            clouds.as_ref().and_then(|c| c.get(room)),
-                            grids.get(room),
-                            n_det > 0,
-                        ) {
-                            if loaded.is_none() {
-                                loaded = Some((
-                                    Grid::read(&crate::core::formats::grid::grid_file(gp))?,
-                                    crate::core::formats::cloud::read_parquet(
-                                        &crate::core::formats::cloud::cloud_file(cdir),
-                                    )?,
-                                ));
-                            }
-                            let Some((g, cloud)) = &loaded else { continue };
-                            let dets = crate::core::formats::map::read_map_poses(
-                                &adir.join("detections.parquet"),
-                            )?;
-                            let poses: Vec<([f64; 4], bool)> = dets
-                                .iter()
-                                .take(self.p.figure_detections.min(12) as usize)
-                                .map(|(p, _)| (*p, true))
-                                .collect();
-                            let svg3 = cloud_view(
-                                cloud,
-                                g,
-                                gp,
-                                &skeleton_of(&ev, *a)?,
-                                &poses,
-                                format!(
-                                    "{} — {room}: the top {} detections on the point cloud",
-                                    a.name(),
-                                    poses.len()
-                                ),
-                            )?;
-                            add_figure(
-                                (&mut *md, &mut unlabelled_html, &mut *figures),
-                                format!("view3d_{room}_{}.svg", a.name()),
-                                &format!("{} skeletons in 3-D, {room}", a.name()),
-                                svg3,
-                            );
-                        }
+                let hp = adir.join("heatmap.svg");
+                let heat =
+                    std::fs::read_to_string(&hp).map_err(|e| StageError::io("read", &hp, e))?;
+                s.blocks.push(Block::Figure {
+                    file: format!("map_{room}_{}.svg", a.name()),
+                    alt: caption.clone(),
+                    caption: Some(caption),
+                    svg: heat,
+                });
+                if let (Some(cdir), Some(gp), true) = (
+                    clouds.as_ref().and_then(|c| c.get(room)),
+                    grids.get(room),
+                    n_det > 0,
+                ) {
+                    if loaded.is_none() {
+                        loaded = Some((
+                            Grid::read(&crate::core::formats::grid::grid_file(gp))?,
+                            crate::core::formats::cloud::read_parquet(
+                                &crate::core::formats::cloud::cloud_file(cdir),
+                            )?,
+                        ));
                     }
+                    let Some((g, cloud)) = &loaded else { continue };
+                    let dets = crate::core::formats::map::read_map_poses(
+                        &adir.join("detections.parquet"),
+                    )?;
+                    let poses: Vec<([f64; 4], bool)> = dets
+                        .iter()
+                        .take(self.p.figure_detections.min(12) as usize)
+                        .map(|(p, _)| (*p, true))
+                        .collect();
+                    let svg3 = cloud_view(
+                        cloud,
+                        g,
+                        gp,
+                        &skeleton_of(ev, *a)?,
+                        &poses,
+                        format!(
+                            "{} — {room}: the top {} detections on the point cloud",
+                            a.name(),
+                            poses.len()
+                        ),
+                    )?;
+                    s.figure(
+                        format!("view3d_{room}_{}.svg", a.name()),
+                        format!("{} skeletons in 3-D, {room}", a.name()),
+                        svg3,
+                    );
                 }
             }
         }
-        Ok(unlabelled_html)
+        Ok(Some(s))
     }
 }
 
@@ -572,10 +546,11 @@ fn results_json(title: &str, inp: &Inputs) -> Result<String, StageError> {
 
 /// `timings.md`: training and inference time of every fold (the report's one
 /// non-deterministic file).
-fn timings_md(ev_dir: &Path) -> String {
-    // Timings: the non-deterministic part.
-    let tj = std::fs::read_to_string(ev_dir.join("timings.json")).unwrap_or_else(|_| "[]".into());
-    let tv: Vec<serde_json::Value> = serde_json::from_str(&tj).unwrap_or_default();
+fn timings_md(ev_dir: &Path) -> Result<String, StageError> {
+    let p = ev_dir.join("timings.json");
+    let tj = std::fs::read_to_string(&p).map_err(|e| StageError::io("read", &p, e))?;
+    let tv: Vec<serde_json::Value> = serde_json::from_str(&tj)
+        .map_err(|e| StageError::invalid_input(&p, format!("not a list of timings: {e}")))?;
     let mut tm = String::from(
         "# Timings\n\n| stage | method | affordance | fold | training (s) | inference (s) | test poses |\n|---|---|---|---|---:|---:|---:|\n",
     );
@@ -592,7 +567,7 @@ fn timings_md(ev_dir: &Path) -> String {
             t["test_poses"]
         );
     }
-    tm
+    Ok(tm)
 }
 
 /// What the report's sections read.
@@ -605,54 +580,37 @@ struct Inputs {
     dets: Vec<Det>,
 }
 
-/// The report as it is written: its Markdown, and its figures (file name, SVG) for
-/// `figures/`. Each section appends its Markdown and figures and returns its HTML.
-#[derive(Default)]
-struct Doc {
-    md: String,
-    figures: Vec<(String, String)>,
-}
-
-/// The HTML of the sections [`index_html`] puts together.
-struct Sections {
-    t1: String,
-    t3: String,
-    figs_html: String,
-    plans_html: String,
-    unlabelled_html: String,
-    search_html: String,
-    hp: String,
-}
-
-/// The dataset: scenes, folds, features per pose (Markdown; the HTML has its line).
-fn dataset_section(doc: &mut Doc, inp: &Inputs) {
-    let (md, ev, split) = (&mut doc.md, &inp.ev, &inp.split);
-    let scenes = split.scenes.len();
-    let _ = writeln!(
-        md,
-        "## Dataset\n\n{scenes} scenes, {} folds (grouped by scene, stratified), {} features per pose.\n",
+/// The dataset: scenes, folds, features per pose, and each fold's scenes.
+fn dataset_section(inp: &Inputs) -> Section {
+    let (ev, split) = (&inp.ev, &inp.split);
+    let mut s = Section::new("Dataset");
+    s.text(format!(
+        "{} scenes, {} folds (grouped by scene, stratified), {} features per pose.",
+        split.scenes.len(),
         split.folds.len(),
         ev.features
+    ));
+    s.table(
+        &["fold", "train scenes", "validation scenes", "test scenes"],
+        split
+            .folds
+            .iter()
+            .map(|f| {
+                vec![
+                    f.fold.to_string(),
+                    f.train.join(", "),
+                    f.validation.join(", "),
+                    f.test.join(", "),
+                ]
+            })
+            .collect(),
     );
-    let _ = writeln!(
-        md,
-        "| fold | train scenes | validation scenes | test scenes |\n|---|---|---|---|"
-    );
-    for f in &split.folds {
-        let _ = writeln!(
-            md,
-            "| {} | {} | {} | {} |",
-            f.fold,
-            f.train.join(", "),
-            f.validation.join(", "),
-            f.test.join(", ")
-        );
-    }
+    s
 }
 
 /// Table 1: class imbalance per affordance, beside the paper's.
-fn imbalance_table(doc: &mut Doc, inp: &Inputs) -> String {
-    let (md, ev, split) = (&mut doc.md, &inp.ev, &inp.split);
+fn imbalance_table(inp: &Inputs) -> Section {
+    let (ev, split) = (&inp.ev, &inp.split);
     let poses: BTreeMap<&str, u64> = ev
         .affordances
         .iter()
@@ -667,53 +625,55 @@ fn imbalance_table(doc: &mut Doc, inp: &Inputs) -> String {
             )
         })
         .collect();
-    let _ = writeln!(md, "\n## Class imbalance (Table 1)\n");
-    let _ = writeln!(
-        md,
-        "| affordance | poses | positives | negatives | ratio | scenes with positives | paper: positives | paper: negatives | paper: ratio |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|"
+    let rows = split
+        .imbalance
+        .iter()
+        .map(|r| {
+            let paper = PAPER_TABLE1.iter().find(|p| p.0 == r.affordance);
+            let (pp, pn, pr) = paper.map_or(("—".into(), "—".into(), "—".into()), |p| {
+                (p.1.to_string(), p.2.to_string(), format!("1:{}", p.3))
+            });
+            vec![
+                r.affordance.name().to_owned(),
+                poses
+                    .get(r.affordance.name())
+                    .copied()
+                    .unwrap_or(0)
+                    .to_string(),
+                r.positives.to_string(),
+                r.negatives.to_string(),
+                format!("1:{:.0}", r.ratio),
+                format!("{} of {}", r.scenes_with_positives, r.scenes),
+                pp,
+                pn,
+                pr,
+            ]
+        })
+        .collect();
+    let mut s = Section::new("Class imbalance (Table 1)");
+    s.table_aligned(
+        &[
+            "affordance",
+            "poses",
+            "positives",
+            "negatives",
+            "ratio",
+            "scenes with positives",
+            "paper: positives",
+            "paper: negatives",
+            "paper: ratio",
+        ],
+        &[false, true, true, true, true, true, true, true, true],
+        rows,
     );
-    let mut t1 = String::from(
-        "<table><tr><th>affordance</th><th>poses</th><th>positives</th><th>negatives</th><th>ratio</th><th>scenes with positives</th><th>paper: positives</th><th>paper: negatives</th><th>paper: ratio</th></tr>",
-    );
-    for r in &split.imbalance {
-        let paper = PAPER_TABLE1.iter().find(|p| p.0 == r.affordance);
-        let (pp, pn, pr) = paper.map_or(("—".into(), "—".into(), "—".into()), |p| {
-            (p.1.to_string(), p.2.to_string(), format!("1:{}", p.3))
-        });
-        let cells = [
-            r.affordance.name().to_owned(),
-            poses
-                .get(r.affordance.name())
-                .copied()
-                .unwrap_or(0)
-                .to_string(),
-            r.positives.to_string(),
-            r.negatives.to_string(),
-            format!("1:{:.0}", r.ratio),
-            format!("{} of {}", r.scenes_with_positives, r.scenes),
-            pp,
-            pn,
-            pr,
-        ];
-        let _ = writeln!(md, "| {} |", cells.join(" | "));
-        let _ = write!(
-            t1,
-            "<tr>{}</tr>",
-            cells
-                .iter()
-                .map(|c| format!("<td>{}</td>", esc(c)))
-                .collect::<String>()
-        );
-    }
-    t1.push_str("</table>");
-    t1
+    s
 }
 
 /// Table 3: every method on the test folds, with the intro that says how to read it.
-fn comparison_table(doc: &mut Doc, ev: &Evaluation) -> String {
-    let md = &mut doc.md;
-    let _ = writeln!(md, "\n## Comparison on the test folds (Table 3)\n");
-    let t3_intro = "P, R, F1: mean ± sample standard deviation over folds at each model's \
+fn comparison_table(ev: &Evaluation) -> Section {
+    let mut s = Section::new("Comparison on the test folds (Table 3)");
+    s.text(
+        "P, R, F1: mean ± sample standard deviation over folds at each model's \
          primary operating point (its `threshold` rule, marked); AP: average precision. Every \
          method is also shown at both operating points under the same rules: \"F1 @ s > 0\" \
          is the paper's decision rule (eq. 11) with the hyper-parameters best at it on \
@@ -722,8 +682,8 @@ fn comparison_table(doc: &mut Doc, ev: &Evaluation) -> String {
          room at the primary point, with a percentile bootstrap interval resampling rooms \
          (2 000 resamples). The best mean of each column per affordance in bold. The paper's \
          figures were measured on its own real scans (see the protocol section), for \
-         reference only.";
-    let _ = writeln!(md, "{t3_intro}\n");
+         reference only.",
+    );
     let header = [
         "affordance",
         "method",
@@ -843,16 +803,13 @@ fn comparison_table(doc: &mut Doc, ev: &Evaluation) -> String {
             t3_rows.push(row);
         }
     }
-    let t3 = table(md, &header, &t3_rows);
-    let t3 = format!("<p>{}</p>{t3}", esc(t3_intro));
-    t3
+    s.table(&header, t3_rows);
+    s
 }
 
 /// The precision–recall curves, one figure per affordance (mean over test folds).
-fn pr_curves(doc: &mut Doc, ev: &Evaluation) -> String {
-    let Doc { md, figures } = doc;
-    let _ = writeln!(md, "\n## Precision–recall curves\n");
-    let mut figs_html = String::new();
+fn pr_curves(ev: &Evaluation) -> Section {
+    let mut s = Section::new("Precision–recall curves");
     for a in &ev.affordances {
         let mut series = Vec::new();
         for (name, _) in &ev.runs {
@@ -884,54 +841,19 @@ fn pr_curves(doc: &mut Doc, ev: &Evaluation) -> String {
             "precision",
             &series,
         );
-        let name = format!("pr_{}.svg", a.name());
-        let _ = writeln!(md, "![PR curves, {}](figures/{name})\n", a.name());
-        let _ = write!(figs_html, "<figure>{svg}</figure>");
-        figures.push((name, svg));
+        s.figure(
+            format!("pr_{}.svg", a.name()),
+            format!("PR curves, {}", a.name()),
+            svg,
+        );
     }
-    figs_html
-}
-
-/// Every section's HTML in one page.
-fn index_html(title: &str, qm: Method, inp: &Inputs, s: &Sections) -> String {
-    let (ev, split) = (&inp.ev, &inp.split);
-    let scenes = split.scenes.len();
-    let Sections {
-        t1,
-        t3,
-        figs_html,
-        plans_html,
-        unlabelled_html,
-        search_html,
-        hp,
-    } = s;
-    let mut html = String::new();
-    let css = "body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:4px 8px;font-size:13px}th{background:#f3f3f3}figure{display:inline-block;margin:8px}";
-    let _ = write!(
-        html,
-        "<!DOCTYPE html><html><head><meta charset=\"utf-8\"><title>{t}</title><style>{css}</style></head><body><h1>{t}</h1>\
-         <h2>Dataset</h2><p>{scenes} scenes, {} folds (grouped by scene, stratified), {} features per pose.</p>\
-         <h2>Class imbalance (Table 1)</h2>{t1}\
-         <h2>Comparison on the test folds (Table 3)</h2>{t3}\
-         <h2>Precision–recall curves</h2>{figs_html}\
-         <h2>Detections in test rooms ({qm})</h2><p>Circles: detected torso positions; lines: the direction the skeleton faces; green squares: labelled torso positions.</p>{plans_html}\
-         {unlabelled_html}{search_html}<h2>Selected hyper-parameters</h2>{hp}\
-         <h2>Provenance</h2><p>Split k = {}, seed {}. Timings: <a href=\"timings.md\">timings.md</a>; stage keys, versions and the pipeline file: <a href=\"provenance.json\">provenance.json</a> (written where the report is exported).</p></body></html>",
-        split.folds.len(),
-        ev.features,
-        split.params.k,
-        split.params.seed,
-        t = esc(&title),
-        qm = qm.name(),
-    );
-    html
+    s
 }
 
 /// The selected hyper-parameters of every fold and operating point, and the split's
-/// settings (the HTML table; the caller appends the S-SVM's solutions).
-fn hyper_parameter_table(doc: &mut Doc, inp: &Inputs) -> String {
-    let (md, ev, split) = (&mut doc.md, &inp.ev, &inp.split);
-    let _ = writeln!(md, "## Selected hyper-parameters\n");
+/// settings.
+fn hyper_parameter_table(inp: &Inputs) -> Section {
+    let (ev, split) = (&inp.ev, &inp.split);
     let hp_rows: Vec<Vec<String>> = ev
         .folds
         .iter()
@@ -950,8 +872,8 @@ fn hyper_parameter_table(doc: &mut Doc, inp: &Inputs) -> String {
             })
         })
         .collect();
-    let hp = table(
-        md,
+    let mut s = Section::new("Selected hyper-parameters");
+    s.table(
         &[
             "stage",
             "affordance",
@@ -961,153 +883,137 @@ fn hyper_parameter_table(doc: &mut Doc, inp: &Inputs) -> String {
             "hyper-parameters",
             "at a grid edge",
         ],
-        &hp_rows,
+        hp_rows,
     );
-
-    let _ = writeln!(
-        md,
-        "\nSplit: k = {}, seed {}, validation fraction {}, position tolerance {} m. Timings: \
-         `timings.md`; stage keys and versions: `provenance.json` where the report is exported.",
+    s.text(format!(
+        "Split: k = {}, seed {}, validation fraction {}, position tolerance {} m.",
         split.params.k,
         split.params.seed,
         split.params.validation_fraction,
         split.params.position_tol_m
+    ));
+    s
+}
+
+/// Where the rest of the run's record is.
+fn provenance_section() -> Section {
+    let mut s = Section::new("Provenance");
+    s.text(
+        "Timings: [timings.md](timings.md); stage keys, versions and the pipeline file: \
+         [provenance.json](provenance.json) (written where the report is exported).",
     );
-    hp
+    s
 }
 
 /// The second paper's object search: Table I over the rooms, the figures of the room with
 /// the most monitors.
 fn search_section(
-    doc: &mut Doc,
     search: Option<&BTreeMap<String, std::path::PathBuf>>,
-) -> Result<String, StageError> {
-    let Doc { md, figures } = doc;
-    let mut search_html = String::new();
-    if let Some(dirs) = search {
-        let _ = writeln!(
-            md,
-            "## Affordance-driven object search (second paper, Table I)\n"
-        );
-        let _ = writeln!(
-            md,
-            "Per room: monitors in the room, snaps, snaps holding a monitor, monitors found by the \
-             simulated detector, its precision and recall, and the tour length — for the \
-             affordance-driven plan and a lawn-mower sweep with the same number of snaps.\n"
-        );
-        let head = "| room | monitors | plan | snaps | snaps with a monitor | monitors found | precision | recall | path (m) |";
-        let _ = writeln!(md, "{head}\n|---|---:|---|---:|---:|---:|---:|---:|---:|");
-        let mut th = String::from(
-            "<table><tr><th>room</th><th>monitors</th><th>plan</th><th>snaps</th><th>snaps with a monitor</th><th>monitors found</th><th>precision</th><th>recall</th><th>path (m)</th></tr>",
-        );
-        let mut totals: BTreeMap<&str, [f64; 5]> = BTreeMap::new();
-        let mut best_room: Option<(u64, String)> = None;
-        for (room, dir) in dirs {
-            let jp = dir.join("search.json");
-            let text = std::fs::read_to_string(&jp).map_err(|e| StageError::io("read", &jp, e))?;
-            let v: serde_json::Value = serde_json::from_str(&text)
-                .map_err(|e| StageError::invalid_input(&jp, e.to_string()))?;
-            for (key, label) in [
-                ("affordance_search", "affordance"),
-                ("baseline_sweep", "sweep"),
-            ] {
-                let t = &v[key]["table"];
-                if t.is_null() {
-                    continue;
-                }
-                let g = |k: &str| t[k].as_f64().unwrap_or(0.0);
-                let precision = t["precision"]
-                    .as_f64()
-                    .map_or("—".to_owned(), |p| format!("{p:.2}"));
-                let row = format!(
-                    "| {room} | {} | {label} | {} | {} | {} | {precision} | {:.2} | {:.1} |",
-                    g("monitors_in_room"),
-                    g("snaps"),
-                    g("snaps_with_monitor"),
-                    g("monitors_found"),
-                    g("recall"),
-                    g("path_m")
-                );
-                let _ = writeln!(md, "{row}");
-                let cells: String = row
-                    .trim_matches('|')
-                    .split('|')
-                    .map(|c| format!("<td>{}</td>", esc(c.trim())))
-                    .collect();
-                let _ = write!(th, "<tr>{cells}</tr>");
-                let e = totals.entry(label).or_default();
-                for (i, k) in [
-                    "monitors_in_room",
-                    "snaps",
-                    "snaps_with_monitor",
-                    "monitors_found",
-                    "path_m",
-                ]
-                .iter()
-                .enumerate()
-                {
-                    e[i] += g(k);
-                }
-                let m = g("monitors_in_room") as u64;
-                if label == "affordance" && best_room.as_ref().is_none_or(|b| m > b.0) {
-                    best_room = Some((m, room.clone()));
-                }
+) -> Result<Option<Section>, StageError> {
+    let Some(dirs) = search else {
+        return Ok(None);
+    };
+    let mut s = Section::new("Affordance-driven object search (second paper, Table I)");
+    s.text(
+        "Per room: monitors in the room, snaps, snaps holding a monitor, monitors found by the \
+         simulated detector, its precision and recall, and the tour length — for the \
+         affordance-driven plan and a lawn-mower sweep with the same number of snaps. The \
+         figures show the room with the most monitors.",
+    );
+    let mut rows = Vec::new();
+    let mut totals: BTreeMap<&str, [f64; 5]> = BTreeMap::new();
+    let mut best_room: Option<(u64, String)> = None;
+    for (room, dir) in dirs {
+        let jp = dir.join("search.json");
+        let text = std::fs::read_to_string(&jp).map_err(|e| StageError::io("read", &jp, e))?;
+        let v: serde_json::Value = serde_json::from_str(&text)
+            .map_err(|e| StageError::invalid_input(&jp, e.to_string()))?;
+        for (key, label) in [
+            ("affordance_search", "affordance"),
+            ("baseline_sweep", "sweep"),
+        ] {
+            let t = &v[key]["table"];
+            if t.is_null() {
+                continue;
+            }
+            let g = |k: &str| t[k].as_f64().unwrap_or(0.0);
+            let precision = t["precision"]
+                .as_f64()
+                .map_or("—".to_owned(), |p| format!("{p:.2}"));
+            rows.push(vec![
+                room.clone(),
+                g("monitors_in_room").to_string(),
+                label.to_owned(),
+                g("snaps").to_string(),
+                g("snaps_with_monitor").to_string(),
+                g("monitors_found").to_string(),
+                precision,
+                format!("{:.2}", g("recall")),
+                format!("{:.1}", g("path_m")),
+            ]);
+            let e = totals.entry(label).or_default();
+            for (i, k) in [
+                "monitors_in_room",
+                "snaps",
+                "snaps_with_monitor",
+                "monitors_found",
+                "path_m",
+            ]
+            .iter()
+            .enumerate()
+            {
+                e[i] += g(k);
+            }
+            let m = g("monitors_in_room") as u64;
+            if label == "affordance" && best_room.as_ref().is_none_or(|b| m > b.0) {
+                best_room = Some((m, room.clone()));
             }
         }
-        for (label, t) in &totals {
-            let recall = if t[0] > 0.0 { t[3] / t[0] } else { 0.0 };
-            let row = format!(
-                "| **all rooms** | {} | {label} | {} | {} | {} | — | {recall:.2} | {:.1} |",
-                t[0], t[1], t[2], t[3], t[4]
-            );
-            let _ = writeln!(md, "{row}");
-            let cells: String = row
-                .trim_matches('|')
-                .split('|')
-                .map(|c| format!("<td>{}</td>", esc(c.trim().trim_matches('*'))))
-                .collect();
-            let _ = write!(th, "<tr style=\"font-weight:bold\">{cells}</tr>");
-        }
-        th.push_str("</table>");
-        let mut figs = String::new();
-        if let Some((_, room)) = best_room {
-            for (f, what) in [
-                ("likelihood.svg", "affordance probability (Fig. 4)"),
-                (
-                    "plan.svg",
-                    "viewpoints, view directions and tour (Figs. 5–7)",
-                ),
-                ("baseline.svg", "the lawn-mower baseline"),
-            ] {
-                let fp = dirs[&room].join(f);
-                let svg =
-                    std::fs::read_to_string(&fp).map_err(|e| StageError::io("read", &fp, e))?;
-                let name = format!("search_{}", f);
-                let _ = writeln!(md, "\n![{room}: {what}](figures/{name})");
-                let _ = write!(figs, "<figure>{svg}</figure>");
-                figures.push((name, svg));
-            }
-            let _ = writeln!(md);
-        }
-        let _ = write!(
-            search_html,
-            "<h2>Affordance-driven object search (Table I of the second paper)</h2><p>Per room, for the affordance-driven plan and a lawn-mower sweep with the same number of snaps; figures for the room with the most monitors.</p>{th}{figs}"
-        );
     }
-    Ok(search_html)
-}
-
-/// One figure in the report's three outputs: a Markdown image line, an inline HTML figure and
-/// the file under `figures/`.
-fn add_figure(
-    (md, html, figures): (&mut String, &mut String, &mut Vec<(String, String)>),
-    name: String,
-    alt: &str,
-    svg: String,
-) {
-    let _ = writeln!(md, "![{alt}](figures/{name})\n");
-    let _ = write!(html, "<figure>{svg}</figure>");
-    figures.push((name, svg));
+    for (label, t) in &totals {
+        let recall = if t[0] > 0.0 { t[3] / t[0] } else { 0.0 };
+        rows.push(vec![
+            "**all rooms**".to_owned(),
+            t[0].to_string(),
+            (*label).to_owned(),
+            t[1].to_string(),
+            t[2].to_string(),
+            t[3].to_string(),
+            "—".to_owned(),
+            format!("{recall:.2}"),
+            format!("{:.1}", t[4]),
+        ]);
+    }
+    s.table_aligned(
+        &[
+            "room",
+            "monitors",
+            "plan",
+            "snaps",
+            "snaps with a monitor",
+            "monitors found",
+            "precision",
+            "recall",
+            "path (m)",
+        ],
+        &[false, true, false, true, true, true, true, true, true],
+        rows,
+    );
+    if let Some((_, room)) = best_room {
+        for (f, what) in [
+            ("likelihood.svg", "affordance probability (Fig. 4)"),
+            (
+                "plan.svg",
+                "viewpoints, view directions and tour (Figs. 5–7)",
+            ),
+            ("baseline.svg", "the lawn-mower baseline"),
+        ] {
+            let fp = dirs[&room].join(f);
+            let svg = std::fs::read_to_string(&fp).map_err(|e| StageError::io("read", &fp, e))?;
+            s.figure(format!("search_{f}"), format!("{room}: {what}"), svg);
+        }
+    }
+    Ok(Some(s))
 }
 
 /// The 3-D view of skeletons at `poses` ((x, y, z, θ) in the grid's aligned frame, and whether
@@ -1257,8 +1163,7 @@ fn protocol_section(
     ev: &Evaluation,
     split: &crate::core::formats::split::SplitFile,
     synthetic: bool,
-) -> (String, String) {
-    let mut md = String::new();
+) -> Section {
     let poses: u64 = split
         .scenes
         .values()
@@ -1303,16 +1208,10 @@ fn protocol_section(
         "**Statistics**: sample standard deviation over folds (n − 1); 95 % bootstrap intervals over test rooms of the pooled F1.".to_owned(),
         "**Paper figures** (Table 3 columns \"paper\"): measured on the paper's own dataset and protocol, not on these data; they are a reference, not a comparison under the same conditions.".to_owned(),
     ];
-    let _ = writeln!(md, "\n## Protocol and deviations from the papers\n");
-    let mut html = String::from("<h2>Protocol and deviations from the papers</h2><ul>");
-    for i in &items {
-        let _ = writeln!(md, "- {i}");
-        let e = esc(i);
-        let e = e.replacen("**", "<b>", 1).replacen("**", "</b>", 1);
-        let _ = write!(html, "<li>{e}</li>");
-    }
-    html.push_str("</ul>");
-    md.push('\n');
+    let mut s = Section::new("Protocol and deviations from the papers");
+    s.blocks.push(Block::List {
+        items: Vec::from(items),
+    });
     let rows: Vec<Vec<String>> = ev
         .runs
         .iter()
@@ -1356,13 +1255,11 @@ fn protocol_section(
             ]
         })
         .collect();
-    let t = table(
-        &mut md,
+    s.table(
         &["stage", "method", "formulation", "primary point", "solver"],
-        &rows,
+        rows,
     );
-    html.push_str(&t);
-    (md, html)
+    s
 }
 
 /// The label of a threshold rule in tables.
@@ -1373,46 +1270,11 @@ fn rule_label(r: ThresholdRule) -> &'static str {
     }
 }
 
-/// A table as Markdown (appended to `md`, `**bold**` kept) and as HTML (returned, bold as
-/// `<b>`).
-fn table(md: &mut String, header: &[&str], rows: &[Vec<String>]) -> String {
-    let _ = writeln!(
-        md,
-        "| {} |\n|{}",
-        header.join(" | "),
-        "---|".repeat(header.len())
-    );
-    let mut html = String::from("<table><tr>");
-    for h in header {
-        let _ = write!(html, "<th>{}</th>", esc(h));
-    }
-    html.push_str("</tr>");
-    for r in rows {
-        let _ = writeln!(md, "| {} |", r.join(" | "));
-        html.push_str("<tr>");
-        for c in r {
-            let e = esc(c);
-            let cell = match e.strip_prefix("**").and_then(|x| x.strip_suffix("**")) {
-                Some(b) => format!("<b>{b}</b>"),
-                None => e,
-            };
-            let _ = write!(html, "<td>{cell}</td>");
-        }
-        html.push_str("</tr>");
-    }
-    html.push_str("</table>");
-    md.push('\n');
-    html
-}
-
 /// Detection-level scores: per stage and affordance at both operating points, and per test
 /// room for each affordance's best stage at the tuned point. Empty for evaluations without
 /// them.
-fn detection_section(ev: &Evaluation) -> (String, String) {
-    let Some(dm) = &ev.detection else {
-        return (String::new(), String::new());
-    };
-    let mut md = String::new();
+fn detection_section(ev: &Evaluation) -> Option<Section> {
+    let dm = ev.detection.as_ref()?;
     let intro = format!(
         "What a map user sees: in each test room, the poses scoring above the threshold after \
          greedy non-maximum suppression ({} m, at most {} per room, as the maps), matched \
@@ -1425,7 +1287,6 @@ fn detection_section(ev: &Evaluation) -> (String, String) {
          point, for comparison. The paper reports pose-level scores only.",
         dm.nms_radius_m, dm.max_per_room, dm.position_tol_m, dm.heading_tol_rad
     );
-    let _ = writeln!(md, "\n## Detection-level scores\n\n{intro}\n");
     let header = [
         "affordance",
         "method",
@@ -1494,21 +1355,20 @@ fn detection_section(ev: &Evaluation) -> (String, String) {
         unreached += aff_unreached;
     }
     if rows.is_empty() {
-        return (String::new(), String::new());
+        return None;
     }
-    let t = table(&mut md, &header, &rows);
-    let mut note = String::new();
+    let mut s = Section::new("Detection-level scores");
+    s.text(intro);
+    s.table(&header, rows);
     if unreached > 0 {
-        note = format!(
+        s.text(format!(
             "{unreached} label box(es) of the test rooms hold no pose of the grid (the grid is \
              coarser than the box); no detection can reach them, so they are left out of the \
              regions."
-        );
-        let _ = writeln!(md, "{note}\n");
+        ));
     }
     // Per room, for each affordance the stage with the best pooled detection F1 at the tuned
     // point (ties: the first wired).
-    let mut per_room = String::new();
     let mut rooms: BTreeMap<String, Vec<String>> = BTreeMap::new();
     let mut heads: Vec<String> = Vec::new();
     let ratio = |a: u64, b: u64| {
@@ -1577,12 +1437,12 @@ fn detection_section(ev: &Evaluation) -> (String, String) {
             }
         }
     }
-    let mut room_html = String::new();
     if !rooms.is_empty() {
-        let intro = "Per test room, for each affordance the stage with the highest pooled \
-             detection F1 at the tuned point (named in the column): matched / regions, \
-             detections, and the room's detection-level P, R, F1 (— where undefined).";
-        let _ = writeln!(md, "{intro}\n");
+        s.text(
+            "Per test room, for each affordance the stage with the highest pooled detection F1 \
+             at the tuned point (named in the column): matched / regions, detections, and the \
+             room's detection-level P, R, F1 (— where undefined).",
+        );
         let mut h = vec!["room"];
         h.extend(heads.iter().map(String::as_str));
         let rows: Vec<Vec<String>> = rooms
@@ -1592,26 +1452,15 @@ fn detection_section(ev: &Evaluation) -> (String, String) {
                 c
             })
             .collect();
-        room_html = table(&mut per_room, &h, &rows);
-        md.push_str(&per_room);
-        room_html = format!("<p>{}</p>{room_html}", esc(intro));
+        s.table(&h, rows);
     }
-    let html = format!(
-        "<h2>Detection-level scores</h2><p>{}</p>{t}{}{room_html}",
-        esc(&intro),
-        if note.is_empty() {
-            String::new()
-        } else {
-            format!("<p>{}</p>", esc(&note))
-        }
-    );
-    (md, html)
+    Some(s)
 }
 
 /// Every S-SVM stage against every other stage, per affordance, at the validation-tuned
 /// point (the one rule every method has): the pooled-F1 difference on the same test rooms with
 /// a paired bootstrap interval, and the folds the S-SVM wins.
-fn paired_section(ev: &Evaluation) -> (String, String) {
+fn paired_section(ev: &Evaluation) -> Option<Section> {
     let tuned = |name: &str, a: Affordance| -> Vec<(u32, f64, Vec<SceneCounts>)> {
         ev.folds
             .iter()
@@ -1659,28 +1508,22 @@ fn paired_section(ev: &Evaluation) -> (String, String) {
             rows.push(row);
         }
     }
-    let mut md = String::new();
     if rows.is_empty() {
-        return (md, String::new());
+        return None;
     }
-    let intro = "Each S-SVM stage against every other stage at the validation-tuned operating \
-         point (both with their own validation-selected hyper-parameters): the pooled test F1 \
-         of the S-SVM minus the other's, on the same test rooms, with a 95 % paired bootstrap \
-         interval (both models resampled with the same rooms, 2 000 resamples), and the folds \
-         in which the S-SVM's test F1 is higher. In bold where the interval excludes 0. With \
-         few rooms per fold the interval is wide; it is not corrected for the many \
-         comparisons.";
-    let _ = writeln!(md, "\n## Paired comparison with the S-SVM\n\n{intro}\n");
+    let mut s = Section::new("Paired comparison with the S-SVM");
+    s.text(
+        "Each S-SVM stage against every other stage at the validation-tuned operating point \
+         (both with their own validation-selected hyper-parameters): the pooled test F1 of the \
+         S-SVM minus the other's, on the same test rooms, with a 95 % paired bootstrap interval \
+         (both models resampled with the same rooms, 2 000 resamples), and the folds in which \
+         the S-SVM's test F1 is higher. In bold where the interval excludes 0. With few rooms \
+         per fold the interval is wide; it is not corrected for the many comparisons.",
+    );
     let mut header = vec!["S-SVM stage", "against"];
     header.extend(ev.affordances.iter().map(|a| a.name()));
-    let html = table(&mut md, &header, &rows);
-    (
-        md,
-        format!(
-            "<h2>Paired comparison with the S-SVM</h2><p>{}</p>{html}",
-            esc(intro)
-        ),
-    )
+    s.table(&header, rows);
+    Some(s)
 }
 
 /// The protocol's line on how every choice (C, ratios, z, thresholds) was made, per train stage.
@@ -1725,8 +1568,7 @@ fn selection_item(ev: &Evaluation) -> String {
 
 /// The S-SVM's solution per affordance, fold and C: whether it converged, its gap, ξ against
 /// P(0) = C·R(0), and validation F1 at both operating points.
-fn convergence_section(ev: &Evaluation) -> (String, String) {
-    let mut md = String::new();
+fn convergence_section(ev: &Evaluation) -> Option<Section> {
     let row = |f: &crate::learn::evaluation::FoldResult,
                fit: String,
                c: Option<f64>,
@@ -1780,12 +1622,11 @@ fn convergence_section(ev: &Evaluation) -> (String, String) {
         }
     }
     if rows.is_empty() {
-        return (md, String::new());
+        return None;
     }
-    let intro = "Each S-SVM model is the solution of its QP at each C of its grid, certified by the cutting-plane gap (P(w) − lower bound) / C ≤ ε in loss units, or marked \"stopped at cap\" with its gap. \"fit\": holdout (trained on the fold's training scenes less its validation scenes) or rotation g/R (rotated selection: trained without validation group g, validation F1 on that group; the model is the mean of the rotations' solutions at the selected C). ξ = R(w) is the structural slack at the solution: an upper bound on the training F1 loss of the loss-augmented prediction; ξ ≥ 1 means the bound is vacuous (no better than w = 0, whose objective is P(0) = C). The selected C per fold and operating point is in the hyper-parameter table.";
-    let _ = writeln!(md, "\n## S-SVM solutions\n\n{intro}\n");
-    let html = table(
-        &mut md,
+    let mut s = Section::new("S-SVM solutions");
+    s.text("Each S-SVM model is the solution of its QP at each C of its grid, certified by the cutting-plane gap (P(w) − lower bound) / C ≤ ε in loss units, or marked \"stopped at cap\" with its gap. \"fit\": holdout (trained on the fold's training scenes less its validation scenes) or rotation g/R (rotated selection: trained without validation group g, validation F1 on that group; the model is the mean of the rotations' solutions at the selected C). ξ = R(w) is the structural slack at the solution: an upper bound on the training F1 loss of the loss-augmented prediction; ξ ≥ 1 means the bound is vacuous (no better than w = 0, whose objective is P(0) = C). The selected C per fold and operating point is in the hyper-parameter table.");
+    s.table(
         &[
             "stage",
             "affordance",
@@ -1802,12 +1643,9 @@ fn convergence_section(ev: &Evaluation) -> (String, String) {
             "val. F1 @ s > 0",
             "val. F1 @ tuned",
         ],
-        &rows,
+        rows,
     );
-    (
-        md,
-        format!("<h2>S-SVM solutions</h2><p>{}</p>{html}", esc(intro)),
-    )
+    Some(s)
 }
 
 /// (ix, iy) of a scene's positive poses from the split's `positives.parquet`.

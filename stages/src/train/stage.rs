@@ -242,142 +242,33 @@ impl Stage for Train {
         let mut held_by_affordance = serde_json::Map::new();
         let mut summary = RunSummary::default();
         for a in &affordances {
-            let t = Instant::now();
             let empty = BTreeMap::new();
-            let extra = self.extra_row_bytes(folds.len());
-            let mut spill = spill_for(ctx, &features, a.name(), extra)?;
-            let mut ex = load_examples(
-                &features,
-                a.name(),
-                p.features,
-                positives.get(a.name()).unwrap_or(&empty),
-                spill.to.as_ref(),
-            )?;
-            let raw_names = ex.names.clone();
-            // The expansion is learning-side: models keep the shards' names and expand on
-            // scoring.
-            let plan = match p.expand.as_ref() {
-                None => None,
-                Some(e) => {
-                    let (plan, names) = e.plan(&ex.names);
-                    // The expanded matrix (dense f32) is claimed on top; what the raw matrix
-                    // holds in memory is not left for it.
-                    let more = (ex.m.n as u64).saturating_mul(4 * plan.width() as u64);
-                    let got = spill.claim.grow(more);
-                    let left = spill.to.clone().map(|s| SpillTo {
-                        limit: s
-                            .limit
-                            .saturating_add(usize::try_from(got).unwrap_or(usize::MAX))
-                            .saturating_sub(ex.m.bytes()),
-                        ..s
-                    });
-                    ex.m = plan.expand(&ex.m, left)?;
-                    ex.names = names;
-                    Some(plan)
-                }
-            };
-            let load_s = t.elapsed().as_secs_f64();
-            let held = serde_json::json!({
-                "memory_bytes": ex.m.bytes(), "disk_bytes": ex.m.disk_bytes(),
-                "budget_bytes": (ctx.memory_budget() != u64::MAX).then_some(ctx.memory_budget()),
-                "claimed_bytes": (spill.claim.bytes() != u64::MAX).then_some(spill.claim.bytes()),
-            });
-            held_by_affordance.insert(a.name().to_owned(), held);
+            let positives = positives.get(a.name()).unwrap_or(&empty);
+            let (held, load_s) = self.load(ctx, &features, *a, positives, &split, folds.len())?;
+            held_by_affordance.insert(a.name().to_owned(), held.memory(ctx.memory_budget()));
             if p.method == Method::GradientBoosting {
-                booster_fits(ctx.memory_budget(), &ex, &split.folds, &folds, a.name())?;
+                booster_fits(
+                    ctx.memory_budget(),
+                    &held.ex,
+                    &split.folds,
+                    &folds,
+                    a.name(),
+                )?;
             }
             let dir = out.join(a.name());
             std::fs::create_dir_all(&dir)
                 .map_err(|e| StageError::io("create directory", &dir, e))?;
-            // Standardisation fitted on the rows a model is trained on. Hat columns are
-            // already in [0, 1] and mostly 0: standardising them would blow up the rare ones
-            // (a knot few training poses reach) into features of huge scale that a few
-            // positives can be fitted with. They keep their scale.
-            let standardise = |rows: &[u32]| {
-                if !p.formulation().standardise {
-                    return Standardiser::identity(ex.m.d);
-                }
-                let mut st = Standardiser::fit(&ex.m, rows);
-                if let Some(plan) = &plan {
-                    for j in plan.raw_d..plan.width() {
-                        st.mean[j] = 0.0;
-                        st.inv_std[j] = 1.0;
-                    }
-                }
-                st
-            };
-            let fold_of = |k: u32| {
-                split
-                    .folds
-                    .iter()
-                    .find(|f| f.fold == k)
-                    .ok_or_else(|| StageError::Failed(format!("fold {k} vanished")))
-            };
-            // Rotated selection: the fold's scenes (train and validation, sorted), their
-            // rotation groups and those groups' rows.
-            let rotated =
-                |fs: &crate::core::formats::split::FoldScenes| -> Result<Rotated, String> {
-                    let mut all: Vec<String> =
-                        fs.train.iter().chain(&fs.validation).cloned().collect();
-                    all.sort();
-                    let counted: Vec<(String, u64)> = all
-                        .iter()
-                        .map(|s| {
-                            let r = ex.rows_of(std::slice::from_ref(s));
-                            (s.clone(), ex.counts(&r).0 as u64)
-                        })
-                        .collect();
-                    let groups = rotation_groups(&counted, p.rotations as usize)?;
-                    let group_rows = groups.iter().map(|g| ex.rows_of(g)).collect();
-                    Ok(Rotated {
-                        all,
-                        groups,
-                        group_rows,
-                    })
-                };
+            let fold_scenes = folds
+                .iter()
+                .map(|&k| held.fold_of(k))
+                .collect::<Result<Vec<_>, _>>()?;
             // The S-SVM trains every fold's (and rotation's) C path in lockstep first (and the
             // final model's rotations, once the folds have chosen its C, in a second lockstep).
-            // Trainings the fit refuses are left to it to report; the iterates' w are kept
-            // where the fit traces them (holdout, a fold's first rotation).
-            let lockstep_trainings =
-                |fs: &crate::core::formats::split::FoldScenes,
-                 selection: Selection,
-                 trainings: &mut Vec<(Vec<u32>, Standardiser, bool)>| {
-                    let wanted = |train: Vec<u32>, val: &[u32], keep: bool| {
-                        let ((tp, tn), (vp, _)) = (ex.counts(&train), ex.counts(val));
-                        (tp > 0 && tn > 0 && vp > 0).then(|| {
-                            let st = standardise(&train);
-                            (train, st, keep)
-                        })
-                    };
-                    match selection {
-                        Selection::Holdout => trainings.extend(wanted(
-                            ex.rows_of(&fs.train),
-                            &ex.rows_of(&fs.validation),
-                            true,
-                        )),
-                        Selection::Rotated => {
-                            if let Ok(r) = rotated(fs) {
-                                let train_rows = ex.rows_of(&r.all);
-                                for (g, val) in r.group_rows.iter().enumerate() {
-                                    let train = rotation_train(&train_rows, val);
-                                    trainings.extend(wanted(train, val, g == 0));
-                                }
-                            }
-                        }
-                    }
-                };
-            let mut paths = if p.method == Method::SsvmF1 {
+            let mut paths = (p.method == Method::SsvmF1).then(|| {
                 ctx.progress()
                     .set_message(format!("{} folds in lockstep", a.name()));
-                let mut trainings = Vec::new();
-                for &k in &folds {
-                    lockstep_trainings(fold_of(k)?, p.selection, &mut trainings);
-                }
-                Some(train_ssvm_lockstep(p, &ex, trainings))
-            } else {
-                None
-            };
+                held.lockstep(p, &fold_scenes, p.selection)
+            });
             // The final model: every labelled scene of the split, selected by rotation.
             let final_scenes = crate::core::formats::split::FoldScenes {
                 fold: 0,
@@ -386,13 +277,13 @@ impl Stage for Train {
                 test: Vec::new(),
             };
             let mut fold_candidates: Vec<Vec<crate::learn::methods::Candidate>> = Vec::new();
-            let steps = folds
+            let steps = fold_scenes
                 .iter()
-                .map(|&k| Some(k))
+                .map(|fs| Some(*fs))
                 .chain(p.final_model.then_some(None));
             for step in steps {
                 let (fs, pp, what) = match step {
-                    Some(k) => (fold_of(k)?, p.clone(), format!("fold {k}")),
+                    Some(fs) => (fs, p.clone(), format!("fold {}", fs.fold)),
                     None => {
                         let pf = final_params(p, &fold_candidates).map_err(|e| {
                             StageError::Failed(format!(
@@ -402,123 +293,39 @@ impl Stage for Train {
                             ))
                         })?;
                         // The folds have taken their paths.
-                        paths = None;
-                        if pf.method == Method::SsvmF1 {
+                        paths = (pf.method == Method::SsvmF1).then(|| {
                             ctx.progress()
                                 .set_message(format!("{} final model in lockstep", a.name()));
-                            let mut trainings = Vec::new();
-                            lockstep_trainings(&final_scenes, Selection::Rotated, &mut trainings);
-                            paths = Some(train_ssvm_lockstep(&pf, &ex, trainings));
-                        }
+                            held.lockstep(&pf, &[&final_scenes], Selection::Rotated)
+                        });
                         (&final_scenes, pf, "final model".to_owned())
                     }
                 };
-                let p = &pp;
-                let k = fs.fold;
                 let is_final = step.is_none();
                 ctx.progress().set_message(format!("{} {what}", a.name()));
                 let seed = if is_final {
-                    p.seed.wrapping_add(FINAL_SEED)
+                    pp.seed.wrapping_add(FINAL_SEED)
                 } else {
-                    p.seed.wrapping_add(u64::from(k))
+                    pp.seed.wrapping_add(u64::from(fs.fold))
                 };
                 let t = Instant::now();
-                let failed = |e: String| {
-                    StageError::Failed(format!("{} {} {what}: {e}", p.method.name(), a.name()))
-                };
-                let (tr, train_scenes, validation_scenes, groups) = match p.selection {
-                    Selection::Holdout => {
-                        let train_rows = ex.rows_of(&fs.train);
-                        let val_rows = ex.rows_of(&fs.validation);
-                        let st = standardise(&train_rows);
-                        let fold = Fold {
-                            ex: &ex,
-                            train: &train_rows,
-                            validation: &val_rows,
-                            st: &st,
-                            expand: plan.as_ref(),
-                            seed,
-                            paths: paths.as_ref(),
-                        };
-                        let tr = fit(p, &fold).map_err(failed)?;
-                        (tr, fs.train.clone(), fs.validation.clone(), vec![])
-                    }
-                    Selection::Rotated => {
-                        let Rotated {
-                            all,
-                            groups,
-                            group_rows,
-                        } = rotated(fs).map_err(failed)?;
-                        let train_rows = ex.rows_of(&all);
-                        let st = standardise(&train_rows);
-                        let fold = Fold {
-                            ex: &ex,
-                            train: &train_rows,
-                            validation: &[],
-                            st: &st,
-                            expand: plan.as_ref(),
-                            seed,
-                            paths: paths.as_ref(),
-                        };
-                        let tr =
-                            fit_rotated(p, &fold, &group_rows, &standardise).map_err(failed)?;
-                        (tr, all.clone(), all, groups)
-                    }
-                };
+                let fitted = held.fit(&pp, fs, seed, paths.as_ref()).map_err(|e| {
+                    StageError::Failed(format!("{} {} {what}: {e}", pp.method.name(), a.name()))
+                })?;
                 let secs = t.elapsed().as_secs_f64();
-                let calibration = Some(crate::learn::metrics::platt(
-                    &tr.validation_scores.0,
-                    &tr.validation_scores.1,
-                ));
-                let train_rows = ex.rows_of(&train_scenes);
-                let val_rows = ex.rows_of(&validation_scenes);
-                let (tp, tn) = ex.counts(&train_rows);
-                let (vp, vn) = ex.counts(&val_rows);
-                let model = Model {
-                    format: MODEL_FORMAT,
-                    method: p.method,
-                    affordance: *a,
-                    fold: k,
-                    final_model: is_final,
-                    // A part's model is the uncut stage's (the final model's: the stage's,
-                    // its grids narrowed to the choice).
-                    params: MethodParams {
-                        part: None,
-                        ..p.clone()
-                    },
-                    feature_names: raw_names.clone(),
-                    standardiser: tr.standardiser,
-                    scorer: tr.primary.scorer,
-                    threshold: tr.primary.threshold,
-                    threshold_rule: tr.primary.rule,
-                    calibration,
-                    hyper: tr.primary.hyper.clone(),
-                    operating_points: tr.points,
-                    candidates: tr.candidates,
-                    validation: tr.primary.validation,
-                    converged: tr.converged,
-                    train_examples: [tp as u64, tn as u64],
-                    validation_examples: [vp as u64, vn as u64],
-                    train_scenes,
-                    validation_scenes,
-                    test_scenes: fs.test.clone(),
-                    selection: p.selection,
-                    rotation_groups: groups,
-                    refits: tr.refits,
-                    trace: tr.trace,
-                    train_time_s: secs,
-                };
-                write_model(&dir, &model, &tr.iterates)?;
+                let (model, iterates) = held.model(&pp, fs, is_final, fitted, secs);
+                write_model(&dir, &model, &iterates)?;
                 if !model.converged {
                     ctx.warn(format!(
                         "{} {} {what}: a solver stopped at its iteration cap",
-                        p.method.name(),
+                        pp.method.name(),
                         a.name()
                     ));
                 }
+                let fold = (!is_final).then_some(fs.fold);
                 summary_rows.push(serde_json::json!({
                     "affordance": a.name(),
-                    "fold": (!is_final).then_some(k),
+                    "fold": fold,
                     "final": is_final,
                     "hyper": model.hyper,
                     "threshold": model.threshold, "validation": model.validation,
@@ -526,7 +333,7 @@ impl Stage for Train {
                 }));
                 timings.insert(model.timings_key(), model.timings(load_s));
                 summary = summary.with_metric(
-                    &validation_metric(a.name(), (!is_final).then_some(k)),
+                    &validation_metric(a.name(), fold),
                     (model.validation.f1 * 1e4).round() / 1e4,
                 );
                 if !is_final {
@@ -538,6 +345,306 @@ impl Stage for Train {
         write_summaries(&out, p.method, summary_rows, timings, held_by_affordance)?;
         Ok(summary)
     }
+}
+
+impl Train {
+    /// Affordance `a`'s examples (the hat expansion applied when the params ask for it) and the
+    /// seconds loading them took.
+    fn load<'a>(
+        &'a self,
+        ctx: &StageCtx<'_>,
+        features: &BTreeMap<String, std::path::PathBuf>,
+        a: Affordance,
+        positives: &BTreeMap<String, Vec<u32>>,
+        split: &'a SplitFile,
+        folds: usize,
+    ) -> Result<(Held<'a>, f64), StageError> {
+        let p = &self.p;
+        let t = Instant::now();
+        let mut spill = spill_for(ctx, features, a.name(), self.extra_row_bytes(folds))?;
+        let mut ex = load_examples(features, a.name(), p.features, positives, spill.to.as_ref())?;
+        let raw_names = ex.names.clone();
+        // The expansion is learning-side: models keep the shards' names and expand on scoring.
+        let plan = match p.expand.as_ref() {
+            None => None,
+            Some(e) => {
+                let (plan, names) = e.plan(&ex.names);
+                // The expanded matrix (dense f32) is claimed on top; what the raw matrix holds
+                // in memory is not left for it.
+                let more = (ex.m.n as u64).saturating_mul(4 * plan.width() as u64);
+                let got = spill.claim.grow(more);
+                let left = spill.to.clone().map(|s| SpillTo {
+                    limit: s
+                        .limit
+                        .saturating_add(usize::try_from(got).unwrap_or(usize::MAX))
+                        .saturating_sub(ex.m.bytes()),
+                    ..s
+                });
+                ex.m = plan.expand(&ex.m, left)?;
+                ex.names = names;
+                Some(plan)
+            }
+        };
+        let held = Held {
+            p,
+            split,
+            affordance: a,
+            ex,
+            plan,
+            raw_names,
+            spill,
+        };
+        Ok((held, t.elapsed().as_secs_f64()))
+    }
+}
+
+/// One affordance's examples while its models train, and what every fold's training of them
+/// shares.
+struct Held<'a> {
+    /// The stage's params.
+    p: &'a MethodParams,
+    /// The split.
+    split: &'a SplitFile,
+    /// The affordance.
+    affordance: Affordance,
+    /// Its examples (expanded where the params expand distances).
+    ex: crate::learn::data::Examples,
+    /// The hat expansion, when the params ask for one.
+    plan: Option<crate::learn::data::HatPlan>,
+    /// The shards' feature names: models keep them and expand on scoring.
+    raw_names: Vec<String>,
+    /// The examples' place on disk past the budget, and their claim on the run's memory
+    /// (held while they live).
+    spill: crate::learn::data::Spill,
+}
+
+impl Held<'_> {
+    /// What `timings.json` records of the memory the examples held.
+    fn memory(&self, budget: u64) -> serde_json::Value {
+        serde_json::json!({
+            "memory_bytes": self.ex.m.bytes(), "disk_bytes": self.ex.m.disk_bytes(),
+            "budget_bytes": (budget != u64::MAX).then_some(budget),
+            "claimed_bytes": (self.spill.claim.bytes() != u64::MAX).then_some(self.spill.claim.bytes()),
+        })
+    }
+
+    /// Standardisation fitted on the rows a model is trained on. Hat columns are already in
+    /// [0, 1] and mostly 0: standardising them would blow up the rare ones (a knot few training
+    /// poses reach) into features of huge scale that a few positives can be fitted with. They
+    /// keep their scale.
+    fn standardise(&self, rows: &[u32]) -> Standardiser {
+        if !self.p.formulation().standardise {
+            return Standardiser::identity(self.ex.m.d);
+        }
+        let mut st = Standardiser::fit(&self.ex.m, rows);
+        if let Some(plan) = &self.plan {
+            for j in plan.raw_d..plan.width() {
+                st.mean[j] = 0.0;
+                st.inv_std[j] = 1.0;
+            }
+        }
+        st
+    }
+
+    /// Fold `k` of the split.
+    fn fold_of(&self, k: u32) -> Result<&crate::core::formats::split::FoldScenes, StageError> {
+        self.split
+            .folds
+            .iter()
+            .find(|f| f.fold == k)
+            .ok_or_else(|| StageError::Failed(format!("fold {k} vanished")))
+    }
+
+    /// Rotated selection: the fold's scenes (train and validation, sorted), their rotation
+    /// groups and those groups' rows.
+    fn rotated(&self, fs: &crate::core::formats::split::FoldScenes) -> Result<Rotated, String> {
+        let ex = &self.ex;
+        let mut all: Vec<String> = fs.train.iter().chain(&fs.validation).cloned().collect();
+        all.sort();
+        let counted: Vec<(String, u64)> = all
+            .iter()
+            .map(|s| {
+                let r = ex.rows_of(std::slice::from_ref(s));
+                (s.clone(), ex.counts(&r).0 as u64)
+            })
+            .collect();
+        let groups = rotation_groups(&counted, self.p.rotations as usize)?;
+        let group_rows = groups.iter().map(|g| ex.rows_of(g)).collect();
+        Ok(Rotated {
+            all,
+            groups,
+            group_rows,
+        })
+    }
+
+    /// The S-SVM's C paths of these folds' trainings (holdout: the fold's; rotated: one per
+    /// rotation), trained in lockstep. Trainings the fit refuses are left to it to report; the
+    /// iterates' w are kept where the fit traces them (holdout, a fold's first rotation).
+    fn lockstep(
+        &self,
+        p: &MethodParams,
+        folds: &[&crate::core::formats::split::FoldScenes],
+        selection: Selection,
+    ) -> crate::learn::methods::SsvmPaths {
+        let ex = &self.ex;
+        let mut trainings = Vec::new();
+        let wanted = |train: Vec<u32>, val: &[u32], keep: bool| {
+            let ((tp, tn), (vp, _)) = (ex.counts(&train), ex.counts(val));
+            (tp > 0 && tn > 0 && vp > 0).then(|| {
+                let st = self.standardise(&train);
+                (train, st, keep)
+            })
+        };
+        for fs in folds {
+            match selection {
+                Selection::Holdout => trainings.extend(wanted(
+                    ex.rows_of(&fs.train),
+                    &ex.rows_of(&fs.validation),
+                    true,
+                )),
+                Selection::Rotated => {
+                    if let Ok(r) = self.rotated(fs) {
+                        let train_rows = ex.rows_of(&r.all);
+                        for (g, val) in r.group_rows.iter().enumerate() {
+                            let train = rotation_train(&train_rows, val);
+                            trainings.extend(wanted(train, val, g == 0));
+                        }
+                    }
+                }
+            }
+        }
+        train_ssvm_lockstep(p, ex, trainings)
+    }
+
+    /// One model's training on fold `fs` (its training and validation scenes, or their
+    /// rotations) with params `p`.
+    fn fit(
+        &self,
+        p: &MethodParams,
+        fs: &crate::core::formats::split::FoldScenes,
+        seed: u64,
+        paths: Option<&crate::learn::methods::SsvmPaths>,
+    ) -> Result<Fitted, String> {
+        let ex = &self.ex;
+        match p.selection {
+            Selection::Holdout => {
+                let train_rows = ex.rows_of(&fs.train);
+                let val_rows = ex.rows_of(&fs.validation);
+                let st = self.standardise(&train_rows);
+                let fold = Fold {
+                    ex,
+                    train: &train_rows,
+                    validation: &val_rows,
+                    st: &st,
+                    expand: self.plan.as_ref(),
+                    seed,
+                    paths,
+                };
+                Ok(Fitted {
+                    tr: fit(p, &fold)?,
+                    train_scenes: fs.train.clone(),
+                    validation_scenes: fs.validation.clone(),
+                    groups: vec![],
+                })
+            }
+            Selection::Rotated => {
+                let Rotated {
+                    all,
+                    groups,
+                    group_rows,
+                } = self.rotated(fs)?;
+                let train_rows = ex.rows_of(&all);
+                let st = self.standardise(&train_rows);
+                let fold = Fold {
+                    ex,
+                    train: &train_rows,
+                    validation: &[],
+                    st: &st,
+                    expand: self.plan.as_ref(),
+                    seed,
+                    paths,
+                };
+                let tr = fit_rotated(p, &fold, &group_rows, &|rows| self.standardise(rows))?;
+                Ok(Fitted {
+                    tr,
+                    train_scenes: all.clone(),
+                    validation_scenes: all,
+                    groups,
+                })
+            }
+        }
+    }
+
+    /// The model file of a training (and the S-SVM iterates it traced).
+    fn model(
+        &self,
+        p: &MethodParams,
+        fs: &crate::core::formats::split::FoldScenes,
+        is_final: bool,
+        fitted: Fitted,
+        train_time_s: f64,
+    ) -> (Model, Vec<Vec<f64>>) {
+        let Fitted {
+            tr,
+            train_scenes,
+            validation_scenes,
+            groups,
+        } = fitted;
+        let ex = &self.ex;
+        let calibration = Some(crate::learn::metrics::platt(
+            &tr.validation_scores.0,
+            &tr.validation_scores.1,
+        ));
+        let (tp, tn) = ex.counts(&ex.rows_of(&train_scenes));
+        let (vp, vn) = ex.counts(&ex.rows_of(&validation_scenes));
+        let model = Model {
+            format: MODEL_FORMAT,
+            method: p.method,
+            affordance: self.affordance,
+            fold: fs.fold,
+            final_model: is_final,
+            // A part's model is the uncut stage's (the final model's: the stage's, its grids
+            // narrowed to the choice).
+            params: MethodParams {
+                part: None,
+                ..p.clone()
+            },
+            feature_names: self.raw_names.clone(),
+            standardiser: tr.standardiser,
+            scorer: tr.primary.scorer,
+            threshold: tr.primary.threshold,
+            threshold_rule: tr.primary.rule,
+            calibration,
+            hyper: tr.primary.hyper.clone(),
+            operating_points: tr.points,
+            candidates: tr.candidates,
+            validation: tr.primary.validation,
+            converged: tr.converged,
+            train_examples: [tp as u64, tn as u64],
+            validation_examples: [vp as u64, vn as u64],
+            train_scenes,
+            validation_scenes,
+            test_scenes: fs.test.clone(),
+            selection: p.selection,
+            rotation_groups: groups,
+            refits: tr.refits,
+            trace: tr.trace,
+            train_time_s,
+        };
+        (model, tr.iterates)
+    }
+}
+
+/// A training's result and the scenes it was trained and validated on.
+struct Fitted {
+    /// What the method's fit returned.
+    tr: crate::learn::methods::Trained,
+    /// Training scenes.
+    train_scenes: Vec<String>,
+    /// Validation scenes (rotated selection: the training scenes, each validated in turn).
+    validation_scenes: Vec<String>,
+    /// The rotation groups (rotated selection).
+    groups: Vec<Vec<String>>,
 }
 
 /// A model's file (`<stem>.json`) and, where the fit traced them, its S-SVM iterates

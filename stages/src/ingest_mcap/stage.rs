@@ -641,6 +641,36 @@ fn stream<R: std::io::Read>(
 ) -> Result<Streamed, StageError> {
     let open_failure = |e| StageError::io("open", path, e);
     progress.set_message("reading TF and headers");
+    let mut first =
+        first_pass(open().map_err(open_failure)?, p).map_err(|e| read_failure(path, e))?;
+    check_topics(path, p, &first)?;
+    if let Some(c) = &first.stats.cut_off {
+        warn(format!(
+            "{}: {c} (a recording cut off: re-copy it if the copy is what was cut short)",
+            path.display()
+        ));
+    }
+    let reg = register_all(path, p, &mut first, warn)?;
+    let columns = common_columns(&reg.plan, &first.scanned, warn);
+    sink.begin(columns)?;
+    second_pass(path, open, p, warn, progress, sink, first, reg, columns)
+}
+
+/// What the first read of a recording finds: its TF, one record per cloud of the wanted
+/// topics (header and layout, no points), and per topic its schema, encoding and message
+/// count.
+struct FirstPass {
+    tf: TfBuffer,
+    scanned: Vec<Scanned>,
+    topics: BTreeMap<String, (String, String, u64)>,
+    stats: ReadStats,
+}
+
+/// The first read: TF and the clouds' headers.
+fn first_pass<R: std::io::Read>(
+    file: R,
+    p: &IngestMcapParams,
+) -> Result<FirstPass, ReadError<Refused>> {
     let mut tf = TfBuffer::new();
     let mut scanned: Vec<Scanned> = Vec::new();
     let mut topics_seen: BTreeMap<String, (String, String, u64)> = BTreeMap::new();
@@ -659,7 +689,7 @@ fn stream<R: std::io::Read>(
     // ROS 1 names drop the "/msg/" part: recognise them so the encoding error is precise.
     let tf_schema = TFMESSAGE.replace("/msg/", "/");
     let cloud_schema = POINTCLOUD2.replace("/msg/", "/");
-    let stats = for_each_message_in(open().map_err(open_failure)?, |m| {
+    let stats = for_each_message_in(file, |m| {
         let ch = m.channel;
         let e = topics_seen
             .entry(ch.topic.clone())
@@ -701,8 +731,20 @@ fn stream<R: std::io::Read>(
             });
         }
         Ok(())
+    })?;
+    Ok(FirstPass {
+        tf,
+        scanned,
+        topics: topics_seen,
+        stats,
     })
-    .map_err(|e| read_failure(path, e))?;
+}
+
+/// Every topic the params name is in the file and carries clouds, and there are clouds to
+/// ingest.
+fn check_topics(path: &Path, p: &IngestMcapParams, first: &FirstPass) -> Result<(), StageError> {
+    let (topics_seen, scanned) = (&first.topics, &first.scanned);
+    let cloud_schema = POINTCLOUD2.replace("/msg/", "/");
     for t in &p.topics {
         match topics_seen.get(t) {
             None => {
@@ -741,13 +783,28 @@ fn stream<R: std::io::Read>(
             ),
         ));
     }
-    if let Some(c) = &stats.cut_off {
-        warn(format!(
-            "{}: {c} (a recording cut off: re-copy it if the copy is what was cut short)",
-            path.display()
-        ));
-    }
+    Ok(())
+}
 
+/// The registration of every cloud (file order) into the target frame, as the policy says for
+/// those that cannot be; the clouds left out and those that could not be decoded, warned of.
+struct Registered {
+    /// (index into the scanned clouds, target_from_cloud) of the clouds to ingest.
+    plan: Vec<(usize, Isometry3<f64>)>,
+    /// The clouds left out (`on_missing_tf = "skip"`), as the metadata records them.
+    skipped: Vec<serde_json::Value>,
+    /// Clouds that could not be decoded.
+    bad: u64,
+}
+
+/// Registers every cloud the first pass found.
+fn register_all(
+    path: &Path,
+    p: &IngestMcapParams,
+    first: &mut FirstPass,
+    warn: &mut dyn FnMut(String),
+) -> Result<Registered, StageError> {
+    let (tf, scanned) = (&mut first.tf, &first.scanned);
     // Register every cloud (file order), as the policy says for those that cannot be.
     let policy = p.policy();
     let tol = (p.tf_tolerance_secs * 1e9) as i64;
@@ -826,6 +883,15 @@ fn stream<R: std::io::Read>(
             ),
         ));
     }
+    Ok(Registered { plan, skipped, bad })
+}
+
+/// The columns every planned cloud carries (a column some clouds lack is left out, warned of).
+fn common_columns(
+    plan: &[(usize, Isometry3<f64>)],
+    scanned: &[Scanned],
+    warn: &mut dyn FnMut(String),
+) -> Columns {
     let heads: Vec<&Head> = plan
         .iter()
         .filter_map(|(k, _)| scanned[*k].head.as_ref().ok())
@@ -848,9 +914,26 @@ fn stream<R: std::io::Read>(
             ));
         }
     }
-    sink.begin(columns)?;
+    columns
+}
 
-    // Second pass: decode, register and crop the planned clouds a batch at a time.
+/// The second read: decode, register and crop the planned clouds a batch at a time, in file
+/// order, into `sink`.
+#[allow(clippy::too_many_arguments)]
+fn second_pass<R: std::io::Read>(
+    path: &Path,
+    open: &dyn Fn() -> std::io::Result<R>,
+    p: &IngestMcapParams,
+    warn: &mut dyn FnMut(String),
+    progress: &Progress,
+    sink: &mut dyn Sink,
+    first: FirstPass,
+    reg: Registered,
+    columns: Columns,
+) -> Result<Streamed, StageError> {
+    let open_failure = |e| StageError::io("open", path, e);
+    let FirstPass { scanned, stats, .. } = first;
+    let Registered { plan, skipped, bad } = reg;
     progress.set_length(plan.len() as u64, "clouds");
     progress.set_message("registering");
     let mut out = Streamed {

@@ -517,54 +517,8 @@ pub fn featurise_skeleton_with(
         "theta_step_rad": p.theta_step_rad, "z_levels": p.z_levels,
         "skeleton": placed.to_meta(),
     });
-    let mut fields = vec![
-        Field::new("scene", DataType::Utf8, false),
-        Field::new("ix", DataType::UInt32, false),
-        Field::new("iy", DataType::UInt32, false),
-        Field::new("iz", DataType::Int8, false),
-        Field::new("itheta", DataType::UInt16, false),
-        Field::new("x_m", DataType::Float32, false),
-        Field::new("y_m", DataType::Float32, false),
-        Field::new("z_m", DataType::Float32, false),
-        Field::new("theta_rad", DataType::Float32, false),
-    ];
-    for j in JOINTS {
-        fields.push(Field::new(format!("dist_{j}"), DataType::Float32, false));
-    }
-    for j in JOINTS {
-        fields.push(Field::new(format!("coll_{j}"), DataType::UInt8, false));
-    }
-    let index_item = Arc::new(Field::new("item", DataType::UInt16, false));
-    let value_item = Arc::new(Field::new("item", DataType::Int8, false));
-    if p.normals {
-        fields.push(Field::new(
-            "normal_index",
-            DataType::List(index_item.clone()),
-            false,
-        ));
-        fields.push(Field::new(
-            "normal_value",
-            DataType::List(value_item.clone()),
-            false,
-        ));
-    }
-    let schema = Arc::new(Schema::new(fields));
-    let zstd3 = Compression::ZSTD(ZstdLevel::try_new(3).unwrap_or_default());
-    let props = WriterProperties::builder()
-        .set_compression(Compression::ZSTD(ZstdLevel::try_new(1).unwrap_or_default()))
-        .set_max_row_group_row_count(Some(chunk))
-        // The sparse positions ascend within a row: delta-encoded (no dictionary). The two
-        // normal columns are most of a shard's bytes: zstd level 3 there (pyarrow on a paper
-        // room: a fifth smaller than level 1 for a tenth more write time).
-        .set_column_dictionary_enabled(list_item("normal_index"), false)
-        .set_column_encoding(list_item("normal_index"), Encoding::DELTA_BINARY_PACKED)
-        .set_column_compression(list_item("normal_index"), zstd3)
-        .set_column_compression(list_item("normal_value"), zstd3)
-        .set_key_value_metadata(Some(vec![KeyValue::new(
-            "affmap.features".into(),
-            meta.to_string(),
-        )]))
-        .build();
+    let (schema, index_item, value_item) = shard_schema(p.normals);
+    let props = shard_properties(chunk, &meta);
     let file = std::fs::File::create(&path).map_err(|e| StageError::io("create", &path, e))?;
     let mut w =
         ArrowWriter::try_new(file, schema.clone(), Some(props)).map_err(|e| pq(&path, e))?;
@@ -625,67 +579,9 @@ pub fn featurise_skeleton_with(
         if n == 0 {
             continue;
         }
-        let mut cols: Vec<ArrayRef> = vec![
-            Arc::new(StringArray::from(vec![scene; n])),
-            Arc::new(UInt32Array::from_iter_values(
-                blocks.iter().flat_map(|b| b.cell.iter().map(|c| c[0])),
-            )),
-            Arc::new(UInt32Array::from_iter_values(
-                blocks.iter().flat_map(|b| b.cell.iter().map(|c| c[1])),
-            )),
-            Arc::new(Int8Array::from_iter_values(
-                blocks.iter().flat_map(|b| b.level.iter().copied()),
-            )),
-            Arc::new(UInt16Array::from_iter_values(
-                blocks.iter().flat_map(|b| b.heading.iter().copied()),
-            )),
-        ];
-        for c in 0..4 {
-            cols.push(Arc::new(Float32Array::from_iter_values(
-                blocks.iter().flat_map(|b| b.pose.iter().map(move |q| q[c])),
-            )));
-        }
-        for j in 0..15 {
-            cols.push(Arc::new(Float32Array::from_iter_values(
-                blocks
-                    .iter()
-                    .flat_map(|b| b.joint.chunks_exact(30).map(move |r| r[j])),
-            )));
-        }
-        for j in 0..15 {
-            cols.push(Arc::new(UInt8Array::from_iter_values(
-                blocks
-                    .iter()
-                    .flat_map(|b| b.joint.chunks_exact(30).map(move |r| r[15 + j] as u8)),
-            )));
-        }
-        if p.normals {
-            let mut offsets = Vec::with_capacity(n + 1);
-            offsets.push(0i32);
-            let (mut index, mut value) = (Vec::new(), Vec::new());
-            for b in &blocks {
-                for &l in &b.len {
-                    let last = offsets[offsets.len() - 1];
-                    offsets.push(last + l as i32);
-                }
-                index.extend_from_slice(&b.normals.index);
-                value.extend_from_slice(&b.normals.value);
-            }
-            nonzero += index.len() as u64;
-            let offsets = OffsetBuffer::new(ScalarBuffer::from(offsets));
-            cols.push(Arc::new(ListArray::new(
-                index_item.clone(),
-                offsets.clone(),
-                Arc::new(UInt16Array::from(index)),
-                None,
-            )));
-            cols.push(Arc::new(ListArray::new(
-                value_item.clone(),
-                offsets,
-                Arc::new(Int8Array::from(value)),
-                None,
-            )));
-        }
+        let (cols, stored) =
+            chunk_columns(&blocks, n, scene, p.normals, (&index_item, &value_item));
+        nonzero += stored;
         drop(blocks);
         let batch = RecordBatch::try_new(schema.clone(), cols).map_err(|e| pq(&path, e))?;
         w.write(&batch).map_err(|e| pq(&path, e))?;
@@ -711,4 +607,135 @@ pub fn featurise_skeleton_with(
         .shards
         .push(("part-00000.parquet".into(), report.poses));
     Ok(report)
+}
+
+/// A shard's schema (the pose and joint columns; the sparse normal columns when `normals`)
+/// and the item fields of its two list columns.
+fn shard_schema(normals: bool) -> (Arc<Schema>, Arc<Field>, Arc<Field>) {
+    let mut fields = vec![
+        Field::new("scene", DataType::Utf8, false),
+        Field::new("ix", DataType::UInt32, false),
+        Field::new("iy", DataType::UInt32, false),
+        Field::new("iz", DataType::Int8, false),
+        Field::new("itheta", DataType::UInt16, false),
+        Field::new("x_m", DataType::Float32, false),
+        Field::new("y_m", DataType::Float32, false),
+        Field::new("z_m", DataType::Float32, false),
+        Field::new("theta_rad", DataType::Float32, false),
+    ];
+    for j in JOINTS {
+        fields.push(Field::new(format!("dist_{j}"), DataType::Float32, false));
+    }
+    for j in JOINTS {
+        fields.push(Field::new(format!("coll_{j}"), DataType::UInt8, false));
+    }
+    let index_item = Arc::new(Field::new("item", DataType::UInt16, false));
+    let value_item = Arc::new(Field::new("item", DataType::Int8, false));
+    if normals {
+        fields.push(Field::new(
+            "normal_index",
+            DataType::List(index_item.clone()),
+            false,
+        ));
+        fields.push(Field::new(
+            "normal_value",
+            DataType::List(value_item.clone()),
+            false,
+        ));
+    }
+    (Arc::new(Schema::new(fields)), index_item, value_item)
+}
+
+/// A shard's writer settings: row groups of `chunk` poses, the features' metadata `meta`.
+fn shard_properties(chunk: usize, meta: &serde_json::Value) -> WriterProperties {
+    let zstd3 = Compression::ZSTD(ZstdLevel::try_new(3).unwrap_or_default());
+    WriterProperties::builder()
+        .set_compression(Compression::ZSTD(ZstdLevel::try_new(1).unwrap_or_default()))
+        .set_max_row_group_row_count(Some(chunk))
+        // The sparse positions ascend within a row: delta-encoded (no dictionary). The two
+        // normal columns are most of a shard's bytes: zstd level 3 there (pyarrow on a paper
+        // room: a fifth smaller than level 1 for a tenth more write time).
+        .set_column_dictionary_enabled(list_item("normal_index"), false)
+        .set_column_encoding(list_item("normal_index"), Encoding::DELTA_BINARY_PACKED)
+        .set_column_compression(list_item("normal_index"), zstd3)
+        .set_column_compression(list_item("normal_value"), zstd3)
+        .set_key_value_metadata(Some(vec![KeyValue::new(
+            "affmap.features".into(),
+            meta.to_string(),
+        )]))
+        .build()
+}
+
+/// One chunk's columns in the shard's order, from its blocks of computed poses, and the
+/// number of normal values stored.
+fn chunk_columns(
+    blocks: &[Block],
+    n: usize,
+    scene: &str,
+    normals: bool,
+    (index_item, value_item): (&Arc<Field>, &Arc<Field>),
+) -> (Vec<ArrayRef>, u64) {
+    let mut cols: Vec<ArrayRef> = vec![
+        Arc::new(StringArray::from(vec![scene; n])),
+        Arc::new(UInt32Array::from_iter_values(
+            blocks.iter().flat_map(|b| b.cell.iter().map(|c| c[0])),
+        )),
+        Arc::new(UInt32Array::from_iter_values(
+            blocks.iter().flat_map(|b| b.cell.iter().map(|c| c[1])),
+        )),
+        Arc::new(Int8Array::from_iter_values(
+            blocks.iter().flat_map(|b| b.level.iter().copied()),
+        )),
+        Arc::new(UInt16Array::from_iter_values(
+            blocks.iter().flat_map(|b| b.heading.iter().copied()),
+        )),
+    ];
+    for c in 0..4 {
+        cols.push(Arc::new(Float32Array::from_iter_values(
+            blocks.iter().flat_map(|b| b.pose.iter().map(move |q| q[c])),
+        )));
+    }
+    for j in 0..15 {
+        cols.push(Arc::new(Float32Array::from_iter_values(
+            blocks
+                .iter()
+                .flat_map(|b| b.joint.chunks_exact(30).map(move |r| r[j])),
+        )));
+    }
+    for j in 0..15 {
+        cols.push(Arc::new(UInt8Array::from_iter_values(
+            blocks
+                .iter()
+                .flat_map(|b| b.joint.chunks_exact(30).map(move |r| r[15 + j] as u8)),
+        )));
+    }
+    let mut nonzero = 0u64;
+    if normals {
+        let mut offsets = Vec::with_capacity(n + 1);
+        offsets.push(0i32);
+        let (mut index, mut value) = (Vec::new(), Vec::new());
+        for b in blocks {
+            for &l in &b.len {
+                let last = offsets[offsets.len() - 1];
+                offsets.push(last + l as i32);
+            }
+            index.extend_from_slice(&b.normals.index);
+            value.extend_from_slice(&b.normals.value);
+        }
+        nonzero += index.len() as u64;
+        let offsets = OffsetBuffer::new(ScalarBuffer::from(offsets));
+        cols.push(Arc::new(ListArray::new(
+            index_item.clone(),
+            offsets.clone(),
+            Arc::new(UInt16Array::from(index)),
+            None,
+        )));
+        cols.push(Arc::new(ListArray::new(
+            value_item.clone(),
+            offsets,
+            Arc::new(Int8Array::from(value)),
+            None,
+        )));
+    }
+    (cols, nonzero)
 }

@@ -21,6 +21,7 @@ pub mod featurise;
 pub mod ingest_mcap;
 pub mod object_search;
 pub mod report;
+pub mod show;
 pub mod split;
 pub mod synth_scenes;
 pub mod train;
@@ -37,6 +38,7 @@ pub fn cli_main() -> std::process::ExitCode {
             synth_scenes::cli_extension(),
             featurise::prototypes::skeletons_extension(),
             report::diff::extension(),
+            show::extension(),
         ],
     )
 }

@@ -36,6 +36,66 @@ fn ci_tiny_runs_caches_and_its_parquet_is_readable() {
     assert_eq!(skeletons.len(), 3, "{r}");
     assert!(skeletons.values().all(|h| h.as_str().unwrap().len() == 64));
 
+    // `affmap show`: a stage's output as the file resolves it, its table's first rows.
+    let feature_dirs: Vec<&str> = v["stages"][3]["jobs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|j| j["outputs"]["features"].as_str().unwrap())
+        .collect();
+    let show = |args: &[&str]| {
+        let o = affmap(ws.path(), &[&["show", "ci_tiny.toml"], args].concat());
+        (o.status.code(), text(&o.stdout), text(&o.stderr))
+    };
+    let (code, out, err) = show(&["features", "-n", "2", "-c", "scene,itheta,dist_head"]);
+    assert_eq!(code, Some(0), "{err}");
+    assert!(err.contains("(the first; --scene picks another)"), "{err}");
+    let lines: Vec<&str> = out.lines().collect();
+    assert!(lines[0].ends_with(feature_dirs[0]), "{out}");
+    assert!(
+        out.contains("  metadata: affmap.features (") && out.contains("\n  dist_head: Float32\n"),
+        "{out}"
+    );
+    let head = lines.iter().position(|l| l.starts_with("scene ")).unwrap();
+    assert!(
+        lines[head]
+            .split_whitespace()
+            .eq(["scene", "itheta", "dist_head"])
+    );
+    assert_eq!(
+        lines[head + 1..].len(),
+        3,
+        "two rows and the count line: {out}"
+    );
+    let (code, csv, _) = show(&[
+        "features",
+        "--file",
+        "sitting_working/part-00000.parquet",
+        "--csv",
+        "-n",
+        "3",
+        "-c",
+        "ix,iy",
+    ]);
+    assert_eq!(code, Some(0));
+    assert_eq!(csv.lines().next(), Some("ix,iy"));
+    assert_eq!(csv.lines().count(), 4, "{csv}");
+    let (code, _, err) = show(&["featurs"]);
+    assert_eq!(code, Some(2));
+    assert!(
+        err.contains("no stage \"featurs\" (did you mean \"features\"?"),
+        "{err}"
+    );
+    let (code, _, err) = show(&["features", "--scene", "nope"]);
+    assert_eq!(code, Some(2));
+    assert!(err.contains("has no scene \"nope\""), "{err}");
+    let (code, _, err) = show(&["features", "-P", "stages.features.params.xy_stride=2"]);
+    assert_eq!(code, Some(2));
+    assert!(
+        err.contains("is not built for ci_tiny.toml as it is now"),
+        "{err}"
+    );
+
     // Interop: pandas, polars and DuckDB read the labels, objects and a scene cloud.
     let rooms = &v["stages"][0]["jobs"][0]["outputs"];
     let cloud_dir = v["stages"][1]["jobs"][0]["outputs"]["cloud"]

@@ -365,6 +365,124 @@ fn load(registry: &Registry, c: &Common) -> Result<PipelineSpec, Fail> {
     Ok(spec)
 }
 
+/// One built artefact of a stage's output: the scene (per-scene stages) and its directory.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ArtefactDir {
+    /// The scene, for a per-scene stage.
+    pub scene: Option<String>,
+    /// The output's directory in the store.
+    pub dir: PathBuf,
+}
+
+/// Where the output `output` of stage `stage` is, as the pipeline file `file` (with
+/// `overrides`, and `store` instead of its `[store]` when given) resolves it now: one
+/// directory per scene of a per-scene stage (`scene` picks one), one for a dataset-wide
+/// stage. `output` may be left out when the stage has one output. For `affmap show` and
+/// other tools that read artefacts.
+///
+/// # Errors
+/// A config error, an unknown stage, output or scene, or an artefact that is not built for the
+/// file as it is now (the message says what to run).
+pub fn artefact_dirs(
+    registry: &Registry,
+    file: &std::path::Path,
+    overrides: &[Override],
+    store: Option<&str>,
+    stage: &str,
+    output: Option<&str>,
+    scene: Option<&str>,
+) -> Result<Vec<ArtefactDir>, String> {
+    let fail = |f: Fail| match f {
+        Fail::Usage(m) | Fail::Locked(m) | Fail::Other(m) => m,
+        Fail::BrokenPipe => "broken pipe".to_owned(),
+    };
+    let common = Common {
+        file: file.to_path_buf(),
+        set: overrides.to_vec(),
+        store: store.map(str::to_owned),
+        cache_dir: None,
+    };
+    let spec = load(registry, &common).map_err(fail)?;
+    let Some(st) = spec.stage(stage) else {
+        let names: Vec<&str> = spec.stages.iter().map(|s| s.name.as_str()).collect();
+        let hint = crate::hint::closest(stage, names.iter().copied())
+            .map_or_else(String::new, |c| format!("did you mean {c:?}? "));
+        return Err(format!(
+            "{}: no stage {stage:?} ({hint}stages: {})",
+            file.display(),
+            names.join(", ")
+        ));
+    };
+    let slots: Vec<&str> = st.stage.outputs().iter().map(|o| o.name).collect();
+    let output = match output {
+        Some(o) if slots.contains(&o) => o.to_owned(),
+        Some(o) => {
+            return Err(format!(
+                "stage {stage:?} ({}) has no output {o:?} (outputs: {})",
+                st.kind,
+                slots.join(", ")
+            ));
+        }
+        None if slots.len() == 1 => slots[0].to_owned(),
+        None => {
+            return Err(format!(
+                "stage {stage:?} ({}) has outputs {}: name one as {stage}.<output>",
+                st.kind,
+                slots.join(", ")
+            ));
+        }
+    };
+    let store = open_store(&spec).map_err(fail)?;
+    let report = Engine::new(&spec, store.as_ref())
+        .inspect()
+        .map_err(|e| fail(e.into()))?;
+    let jobs = report
+        .stage(stage)
+        .map(|s| s.jobs.as_slice())
+        .unwrap_or(&[]);
+    if let Some(sc) = scene
+        && !jobs.iter().any(|j| j.scene.as_deref() == Some(sc))
+    {
+        let known: Vec<&str> = jobs.iter().filter_map(|j| j.scene.as_deref()).collect();
+        return Err(format!(
+            "stage {stage:?} has no scene {sc:?} (scenes: {})",
+            if known.is_empty() {
+                "none: a dataset-wide stage, or scenes not known until an earlier stage has run"
+                    .to_owned()
+            } else {
+                known.join(", ")
+            }
+        ));
+    }
+    let mut out = Vec::new();
+    for j in jobs
+        .iter()
+        .filter(|j| scene.is_none_or(|sc| j.scene.as_deref() == Some(sc)))
+    {
+        let who = j
+            .scene
+            .as_ref()
+            .map_or_else(|| stage.to_owned(), |sc| format!("{stage} [{sc}]"));
+        let dir = match (j.cache == JobStatus::Hit, j.outputs.get(&output)) {
+            (true, Some(d)) if d.exists() => d.clone(),
+            _ => {
+                return Err(format!(
+                    "{who}.{output} is not built for {} as it is now ({}): run `affmap run {}` \
+                     first",
+                    file.display(),
+                    state_word(&j.cache),
+                    file.display()
+                ));
+            }
+        };
+        out.push(ArtefactDir {
+            scene: j.scene.clone(),
+            dir,
+        });
+    }
+    Ok(out)
+}
+
 /// The store a pipeline names: its object-store URL (with the store path as local cache) or
 /// its directory.
 fn open_store(spec: &PipelineSpec) -> Result<Box<dyn Store>, Fail> {

@@ -1,0 +1,554 @@
+//! `affmap show`: print an artefact — a stage's output as the pipeline file resolves it now
+//! (`affmap show PIPELINE STAGE[.OUTPUT] [--scene S]`), or a file or folder given by path
+//! (`affmap show PATH`). A folder lists its files; a Parquet table prints its schema, row
+//! count, row groups, the keys of its metadata and its first rows (`--rows`, `--columns`, as
+//! an aligned text table or `--csv`); JSON and text files print as they are.
+//!
+//! Parquet is read through the footer and the first row group(s) it needs, so showing ten
+//! rows of a paper-scale shard reads ten rows, not the shard.
+
+use std::path::{Path, PathBuf};
+
+use arrow::array::{Array, RecordBatch};
+use arrow::util::display::{ArrayFormatter, FormatOptions};
+use parquet::arrow::ProjectionMask;
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+
+/// What to print of a table.
+#[derive(Debug, Clone)]
+pub struct ShowOptions {
+    /// Rows printed (from the first).
+    pub rows: usize,
+    /// Only these columns (all when empty).
+    pub columns: Vec<String>,
+    /// Rows as CSV (header line, then rows) instead of the aligned table, and nothing else.
+    pub csv: bool,
+    /// A cell wider than this is cut with `…` (text table only).
+    pub max_width: usize,
+}
+
+impl Default for ShowOptions {
+    fn default() -> Self {
+        Self {
+            rows: 10,
+            columns: Vec::new(),
+            csv: false,
+            max_width: 40,
+        }
+    }
+}
+
+/// The `show` subcommand.
+pub fn extension() -> pipeline::cli::Extension {
+    use clap::{Arg, ArgAction, value_parser};
+    let command = clap::Command::new("show")
+        .about("Print an artefact: a stage's output (affmap show PIPELINE STAGE[.OUTPUT] [--scene S]) or a file or folder (affmap show PATH); Parquet tables show schema, metadata keys and their first rows")
+        .arg(Arg::new("target").required(true).value_parser(value_parser!(PathBuf)).help("a pipeline file (with STAGE[.OUTPUT]), or a Parquet/JSON file or folder to show"))
+        .arg(Arg::new("artefact").help("STAGE or STAGE.OUTPUT of the pipeline (e.g. features, split.split)"))
+        .arg(Arg::new("scene").long("scene").help("the scene, for a per-scene stage (default: the first)"))
+        .arg(Arg::new("file").long("file").value_name("PATH").help("the file within the artefact to show (default: its only or first table)"))
+        .arg(Arg::new("rows").long("rows").short('n').value_parser(value_parser!(usize)).default_value("10").help("rows to print"))
+        .arg(Arg::new("columns").long("columns").short('c').value_delimiter(',').help("only these columns (comma-separated)"))
+        .arg(Arg::new("csv").long("csv").action(ArgAction::SetTrue).help("the rows as CSV, nothing else"))
+        .arg(Arg::new("set").short('P').value_name("PATH=VALUE").action(ArgAction::Append).help("override a value of the pipeline file, as for `affmap run`"))
+        .arg(Arg::new("store").long("store").value_name("DIR|URL").help("the artefact store instead of the file's [store]"));
+    pipeline::cli::Extension {
+        command,
+        handler: run,
+    }
+}
+
+fn run(m: &clap::ArgMatches) -> std::process::ExitCode {
+    let opts = ShowOptions {
+        rows: m.get_one::<usize>("rows").copied().unwrap_or(10),
+        columns: m
+            .get_many::<String>("columns")
+            .map(|v| v.cloned().collect())
+            .unwrap_or_default(),
+        csv: m.get_flag("csv"),
+        ..ShowOptions::default()
+    };
+    let result = (|| -> Result<(), Failure> {
+        let target = m
+            .get_one::<PathBuf>("target")
+            .ok_or_else(|| Failure::Usage("a target is required".into()))?;
+        let path = match m.get_one::<String>("artefact") {
+            Some(a) => resolve(m, target, a)?,
+            None => {
+                if !target.exists() {
+                    return Err(Failure::Usage(format!(
+                        "{}: no such file",
+                        target.display()
+                    )));
+                }
+                target.clone()
+            }
+        };
+        let path = match m.get_one::<String>("file") {
+            Some(f) if path.is_dir() => path.join(f),
+            Some(_) => {
+                return Err(Failure::Usage(format!(
+                    "--file needs a folder to look in; {} is a file",
+                    path.display()
+                )));
+            }
+            None => path,
+        };
+        let stdout = std::io::stdout();
+        let mut out = stdout.lock();
+        show(&path, &opts, &mut out).map_err(Failure::Other)
+    })();
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(Failure::Other(e)) if e.contains("Broken pipe") => std::process::ExitCode::SUCCESS,
+        Err(Failure::Usage(e)) => {
+            eprintln!("error: affmap show: {e}");
+            std::process::ExitCode::from(pipeline::cli::EXIT_USAGE)
+        }
+        Err(Failure::Other(e)) => {
+            eprintln!("error: affmap show: {e}");
+            std::process::ExitCode::from(pipeline::cli::EXIT_FAILED)
+        }
+    }
+}
+
+/// Why `show` stopped: bad arguments (exit 2) or a file it could not read (exit 1).
+enum Failure {
+    Usage(String),
+    Other(String),
+}
+
+/// The directory of `STAGE[.OUTPUT]` of pipeline `file`.
+fn resolve(m: &clap::ArgMatches, file: &Path, artefact: &str) -> Result<PathBuf, Failure> {
+    let overrides = m
+        .get_many::<String>("set")
+        .into_iter()
+        .flatten()
+        .map(|s| s.parse::<pipeline::config::Override>())
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| Failure::Usage(format!("-P: {e}")))?;
+    let (stage, output) = match artefact.split_once('.') {
+        Some((s, o)) => (s, Some(o)),
+        None => (artefact, None),
+    };
+    let scene = m.get_one::<String>("scene").map(String::as_str);
+    let dirs = pipeline::cli::artefact_dirs(
+        &crate::registry(),
+        file,
+        &overrides,
+        m.get_one::<String>("store").map(String::as_str),
+        stage,
+        output,
+        scene,
+    )
+    .map_err(Failure::Usage)?;
+    let first = dirs
+        .into_iter()
+        .next()
+        .ok_or_else(|| Failure::Usage(format!("stage {stage:?} has no jobs (no scenes yet)")))?;
+    if let Some(sc) = &first.scene
+        && scene.is_none()
+    {
+        eprintln!("scene {sc} (the first; --scene picks another)");
+    }
+    Ok(first.dir)
+}
+
+/// Print `path` (a folder, a Parquet table, or a text file) to `out`.
+///
+/// # Errors
+/// A file that cannot be read, a table that is not Parquet, a column not in the table.
+pub fn show(path: &Path, opts: &ShowOptions, out: &mut dyn std::io::Write) -> Result<(), String> {
+    let w = |e: std::io::Error| e.to_string();
+    if path.is_dir() {
+        let files = list_files(path)?;
+        if !opts.csv {
+            writeln!(out, "{}", path.display()).map_err(w)?;
+            for (rel, bytes) in &files {
+                writeln!(out, "  {rel}  ({})", pipeline::stage::human_bytes(*bytes)).map_err(w)?;
+            }
+        }
+        // The table shown: the only one, or the first in file order.
+        let Some((rel, _)) = files.iter().find(|(r, _)| r.ends_with(".parquet")) else {
+            return Ok(());
+        };
+        if !opts.csv {
+            writeln!(out).map_err(w)?;
+        }
+        return show_parquet(&path.join(rel), opts, out);
+    }
+    if path.extension().is_some_and(|e| e == "parquet") {
+        return show_parquet(path, opts, out);
+    }
+    let bytes = std::fs::read(path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+    match std::str::from_utf8(&bytes) {
+        Ok(text) => out.write_all(text.as_bytes()).map_err(w),
+        Err(_) => writeln!(
+            out,
+            "{}: {} of binary data (not a table affmap prints)",
+            path.display(),
+            pipeline::stage::human_bytes(bytes.len() as u64)
+        )
+        .map_err(w),
+    }
+}
+
+/// Every file under `dir` (relative path, bytes), sorted.
+fn list_files(dir: &Path) -> Result<Vec<(String, u64)>, String> {
+    let mut out = Vec::new();
+    let mut todo = vec![dir.to_path_buf()];
+    while let Some(d) = todo.pop() {
+        let entries =
+            std::fs::read_dir(&d).map_err(|e| format!("cannot list {}: {e}", d.display()))?;
+        for e in entries {
+            let e = e.map_err(|e| format!("cannot list {}: {e}", d.display()))?;
+            let p = e.path();
+            if p.is_dir() {
+                todo.push(p);
+            } else {
+                let rel = p.strip_prefix(dir).unwrap_or(&p).display().to_string();
+                out.push((rel, e.metadata().map_or(0, |m| m.len())));
+            }
+        }
+    }
+    out.sort();
+    Ok(out)
+}
+
+/// A Parquet table: its shape and metadata keys, then its first rows.
+fn show_parquet(
+    path: &Path,
+    opts: &ShowOptions,
+    out: &mut dyn std::io::Write,
+) -> Result<(), String> {
+    let w = |e: std::io::Error| e.to_string();
+    let bad = |e: &dyn std::fmt::Display| {
+        format!("{}: not a readable Parquet table: {e}", path.display())
+    };
+    let file =
+        std::fs::File::open(path).map_err(|e| format!("cannot open {}: {e}", path.display()))?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| bad(&e))?;
+    let schema = builder.schema().clone();
+    let meta = builder.metadata().clone();
+    let picked: Vec<usize> = if opts.columns.is_empty() {
+        (0..schema.fields().len()).collect()
+    } else {
+        opts.columns
+            .iter()
+            .map(|c| {
+                schema.index_of(c).map_err(|_| {
+                    let names: Vec<&str> =
+                        schema.fields().iter().map(|f| f.name().as_str()).collect();
+                    format!(
+                        "{}: no column {c:?} (columns: {})",
+                        path.display(),
+                        names.join(", ")
+                    )
+                })
+            })
+            .collect::<Result<_, _>>()?
+    };
+    if !opts.csv {
+        let fm = meta.file_metadata();
+        writeln!(
+            out,
+            "{}: {} rows, {} columns, {} row groups",
+            path.display(),
+            fm.num_rows(),
+            schema.fields().len(),
+            meta.num_row_groups()
+        )
+        .map_err(w)?;
+        for f in schema.fields() {
+            writeln!(
+                out,
+                "  {}: {}{}",
+                f.name(),
+                f.data_type(),
+                if f.is_nullable() { " (nullable)" } else { "" }
+            )
+            .map_err(w)?;
+        }
+        if let Some(kv) = fm.key_value_metadata() {
+            let keys: Vec<String> = kv
+                .iter()
+                .filter(|k| k.key != "ARROW:schema")
+                .map(|k| {
+                    let n = k.value.as_ref().map_or(0, String::len);
+                    format!("{} ({n} bytes)", k.key)
+                })
+                .collect();
+            if !keys.is_empty() {
+                writeln!(out, "  metadata: {}", keys.join(", ")).map_err(w)?;
+            }
+        }
+        writeln!(out).map_err(w)?;
+    }
+    let mask = ProjectionMask::roots(builder.parquet_schema(), picked.iter().copied());
+    let reader = builder
+        .with_projection(mask)
+        .with_limit(opts.rows)
+        .with_batch_size(opts.rows.clamp(1, 8192))
+        .build()
+        .map_err(|e| bad(&e))?;
+    let mut batches: Vec<RecordBatch> = Vec::new();
+    let mut got = 0;
+    for b in reader {
+        let b = b.map_err(|e| bad(&e))?;
+        got += b.num_rows();
+        batches.push(b);
+        if got >= opts.rows {
+            break;
+        }
+    }
+    // The projected batches hold the picked columns in file order: reorder as asked.
+    let names: Vec<String> = picked
+        .iter()
+        .map(|&i| schema.field(i).name().clone())
+        .collect();
+    let mut rows: Vec<Vec<String>> = Vec::new();
+    let fo = FormatOptions::default().with_null("null");
+    for b in &batches {
+        let cols: Vec<ArrayFormatter<'_>> = names
+            .iter()
+            .map(|n| {
+                let c = b.column_by_name(n).map(|c| c.as_ref() as &dyn Array);
+                c.ok_or_else(|| bad(&format!("column {n} missing from a batch")))
+                    .and_then(|c| ArrayFormatter::try_new(c, &fo).map_err(|e| bad(&e)))
+            })
+            .collect::<Result<_, _>>()?;
+        for i in 0..b.num_rows() {
+            if rows.len() == opts.rows {
+                break;
+            }
+            rows.push(cols.iter().map(|f| f.value(i).to_string()).collect());
+        }
+    }
+    if opts.csv {
+        writeln!(
+            out,
+            "{}",
+            names
+                .iter()
+                .map(|n| csv_cell(n))
+                .collect::<Vec<_>>()
+                .join(",")
+        )
+        .map_err(w)?;
+        for r in &rows {
+            writeln!(
+                out,
+                "{}",
+                r.iter().map(|c| csv_cell(c)).collect::<Vec<_>>().join(",")
+            )
+            .map_err(w)?;
+        }
+        return Ok(());
+    }
+    let cut = |s: &str| -> String {
+        if s.chars().count() <= opts.max_width {
+            s.to_owned()
+        } else {
+            let mut t: String = s.chars().take(opts.max_width.saturating_sub(1)).collect();
+            t.push('…');
+            t
+        }
+    };
+    let cells: Vec<Vec<String>> = rows
+        .iter()
+        .map(|r| r.iter().map(|c| cut(c)).collect())
+        .collect();
+    let widths: Vec<usize> = (0..names.len())
+        .map(|j| {
+            cells
+                .iter()
+                .map(|r| r[j].chars().count())
+                .chain(std::iter::once(names[j].chars().count()))
+                .max()
+                .unwrap_or(0)
+        })
+        .collect();
+    let line = |r: &[String]| -> String {
+        r.iter()
+            .zip(&widths)
+            .map(|(c, w)| format!("{c:<w$}"))
+            .collect::<Vec<_>>()
+            .join("  ")
+            .trim_end()
+            .to_owned()
+    };
+    writeln!(out, "{}", line(&names)).map_err(w)?;
+    for r in &cells {
+        writeln!(out, "{}", line(r)).map_err(w)?;
+    }
+    let total = meta.file_metadata().num_rows();
+    if (rows.len() as i64) < total {
+        writeln!(out, "… {} of {total} rows shown (--rows)", rows.len()).map_err(w)?;
+    }
+    Ok(())
+}
+
+/// A CSV field, quoted where it holds a comma, a quote or a line break.
+fn csv_cell(s: &str) -> String {
+    if s.contains([',', '"', '\n', '\r']) {
+        format!("\"{}\"", s.replace('"', "\"\""))
+    } else {
+        s.to_owned()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use arrow::array::{Float32Array, ListArray, StringArray, UInt32Array};
+    use arrow::datatypes::{DataType, Field, Int32Type, Schema};
+    use std::sync::Arc;
+
+    fn table(dir: &Path) -> PathBuf {
+        let schema = Arc::new(Schema::new(vec![
+            Field::new("scene", DataType::Utf8, false),
+            Field::new("ix", DataType::UInt32, false),
+            Field::new("score", DataType::Float32, true),
+            Field::new(
+                "list",
+                DataType::List(Arc::new(Field::new("item", DataType::Int32, true))),
+                true,
+            ),
+        ]));
+        let n = 25u32;
+        let batch = RecordBatch::try_new(
+            schema.clone(),
+            vec![
+                Arc::new(StringArray::from_iter_values((0..n).map(|i| {
+                    if i == 0 {
+                        "a,\"b\"".to_owned()
+                    } else {
+                        format!("room_{i:03}")
+                    }
+                }))),
+                Arc::new(UInt32Array::from_iter_values(0..n)),
+                Arc::new(Float32Array::from_iter(
+                    (0..n).map(|i| (i != 1).then_some(i as f32 * 0.5)),
+                )),
+                Arc::new(ListArray::from_iter_primitive::<Int32Type, _, _>(
+                    (0..n).map(|i| Some(vec![Some(i as i32), Some(-1)])),
+                )),
+            ],
+        )
+        .unwrap();
+        let p = dir.join("t.parquet");
+        let f = std::fs::File::create(&p).unwrap();
+        let props = parquet::file::properties::WriterProperties::builder()
+            .set_max_row_group_row_count(Some(10))
+            .set_key_value_metadata(Some(vec![parquet::file::metadata::KeyValue::new(
+                "affmap.features".into(),
+                "{\"x\": 1}".to_owned(),
+            )]))
+            .build();
+        let mut wr = parquet::arrow::ArrowWriter::try_new(f, schema, Some(props)).unwrap();
+        wr.write(&batch).unwrap();
+        wr.close().unwrap();
+        p
+    }
+
+    fn shown(path: &Path, opts: &ShowOptions) -> Result<String, String> {
+        let mut out = Vec::new();
+        show(path, opts, &mut out)?;
+        Ok(String::from_utf8(out).unwrap())
+    }
+
+    #[test]
+    fn a_table_shows_its_shape_metadata_keys_and_first_rows() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = table(dir.path());
+        let o = shown(
+            &p,
+            &ShowOptions {
+                rows: 3,
+                ..ShowOptions::default()
+            },
+        )
+        .unwrap();
+        let lines: Vec<&str> = o.lines().collect();
+        assert!(
+            lines[0].ends_with("t.parquet: 25 rows, 4 columns, 3 row groups"),
+            "{o}"
+        );
+        assert_eq!(lines[1], "  scene: Utf8");
+        assert_eq!(lines[3], "  score: Float32 (nullable)");
+        assert_eq!(lines[5], "  metadata: affmap.features (8 bytes)");
+        assert_eq!(lines[7], "scene     ix  score  list");
+        assert_eq!(lines[8], "a,\"b\"     0   0.0    [0, -1]");
+        assert_eq!(lines[9], "room_001  1   null   [1, -1]");
+        assert_eq!(lines[11], "… 3 of 25 rows shown (--rows)");
+        assert_eq!(lines.len(), 12);
+    }
+
+    #[test]
+    fn columns_pick_and_order_and_csv_quotes() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = table(dir.path());
+        let opts = ShowOptions {
+            rows: 2,
+            columns: vec!["ix".into(), "scene".into()],
+            csv: true,
+            ..ShowOptions::default()
+        };
+        assert_eq!(
+            shown(&p, &opts).unwrap(),
+            "ix,scene\n0,\"a,\"\"b\"\"\"\n1,room_001\n"
+        );
+        // Rows past the first row group are read too.
+        let opts = ShowOptions {
+            rows: 30,
+            columns: vec!["ix".into()],
+            csv: true,
+            ..opts
+        };
+        assert_eq!(shown(&p, &opts).unwrap().lines().count(), 26);
+        let e = shown(
+            &p,
+            &ShowOptions {
+                columns: vec!["nope".into()],
+                ..ShowOptions::default()
+            },
+        )
+        .unwrap_err();
+        assert!(
+            e.contains("no column \"nope\" (columns: scene, ix, score, list)"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_folder_lists_its_files_and_shows_its_table() {
+        let dir = tempfile::tempdir().unwrap();
+        table(dir.path());
+        std::fs::create_dir(dir.path().join("sub")).unwrap();
+        std::fs::write(dir.path().join("sub/info.json"), "{\"a\": 1}\n").unwrap();
+        let o = shown(
+            dir.path(),
+            &ShowOptions {
+                rows: 1,
+                ..ShowOptions::default()
+            },
+        )
+        .unwrap();
+        assert!(
+            o.contains("\n  sub/info.json  (9 B)\n") && o.contains("\n  t.parquet  ("),
+            "{o}"
+        );
+        assert!(o.contains("t.parquet: 25 rows"), "{o}");
+        assert_eq!(
+            shown(&dir.path().join("sub/info.json"), &ShowOptions::default()).unwrap(),
+            "{\"a\": 1}\n"
+        );
+        let bad = dir.path().join("bad.parquet");
+        std::fs::write(&bad, "not parquet").unwrap();
+        let e = shown(&bad, &ShowOptions::default()).unwrap_err();
+        assert!(
+            e.contains("bad.parquet: not a readable Parquet table"),
+            "{e}"
+        );
+    }
+}

@@ -4,8 +4,9 @@
 //! count, row groups, the keys of its metadata and its first rows (`--rows`, `--columns`, as
 //! an aligned text table or `--csv`); JSON and text files print as they are.
 //!
-//! Parquet is read through the footer and the first row group(s) it needs, so showing ten
-//! rows of a paper-scale shard reads ten rows, not the shard.
+//! Parquet is read through its footer and only the picked columns of the row groups holding
+//! the rows printed (the reader stops at `--rows`), so a look at a paper-scale shard does not
+//! decode the shard.
 
 use std::path::{Path, PathBuf};
 

@@ -319,17 +319,9 @@ fn write_map_tables(
             )),
         ]
     };
-    let schema = Arc::new(Schema::new(vec![
-        field("ix", DataType::UInt32),
-        field("iy", DataType::UInt32),
-        field("iz", DataType::Int8),
-        field("itheta", DataType::UInt16),
-        field("x_m", DataType::Float32),
-        field("y_m", DataType::Float32),
-        field("z_m", DataType::Float32),
-        field("theta_rad", DataType::Float32),
-        field("score", DataType::Float64),
-    ]));
+    let mut fields = crate::core::formats::features::pose_fields().to_vec();
+    fields.push(field("score", DataType::Float64));
+    let schema = Arc::new(Schema::new(fields));
     let all: Vec<usize> = (0..scores.len()).collect();
     write_parquet(
         &adir.join("scores.parquet"),

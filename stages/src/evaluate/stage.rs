@@ -867,23 +867,19 @@ fn write_tables(
     ];
     write_parquet(&out.join("detection_metrics.parquet"), schema, cols)?;
     // detections.parquet
-    let schema = Arc::new(Schema::new(vec![
+    let mut fields = vec![
         field("name", DataType::Utf8),
         field("method", DataType::Utf8),
         field("affordance", DataType::Utf8),
         field("fold", DataType::UInt32),
         field("scene", DataType::Utf8),
-        field("ix", DataType::UInt32),
-        field("iy", DataType::UInt32),
-        field("iz", DataType::Int8),
-        field("itheta", DataType::UInt16),
-        field("x_m", DataType::Float32),
-        field("y_m", DataType::Float32),
-        field("z_m", DataType::Float32),
-        field("theta_rad", DataType::Float32),
+    ];
+    fields.extend(crate::core::formats::features::pose_fields());
+    fields.extend([
         field("score", DataType::Float64),
         field("label", DataType::Boolean),
-    ]));
+    ]);
+    let schema = Arc::new(Schema::new(fields));
     let f32c = |k: usize| -> ArrayRef {
         Arc::new(Float32Array::from_iter_values(
             det.iter().map(|d| d.pose[k]),

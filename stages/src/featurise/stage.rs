@@ -612,17 +612,8 @@ pub fn featurise_skeleton_with(
 /// A shard's schema (the pose and joint columns; the sparse normal columns when `normals`)
 /// and the item fields of its two list columns.
 fn shard_schema(normals: bool) -> (Arc<Schema>, Arc<Field>, Arc<Field>) {
-    let mut fields = vec![
-        Field::new("scene", DataType::Utf8, false),
-        Field::new("ix", DataType::UInt32, false),
-        Field::new("iy", DataType::UInt32, false),
-        Field::new("iz", DataType::Int8, false),
-        Field::new("itheta", DataType::UInt16, false),
-        Field::new("x_m", DataType::Float32, false),
-        Field::new("y_m", DataType::Float32, false),
-        Field::new("z_m", DataType::Float32, false),
-        Field::new("theta_rad", DataType::Float32, false),
-    ];
+    let mut fields = vec![Field::new("scene", DataType::Utf8, false)];
+    fields.extend(crate::core::formats::features::pose_fields());
     for j in JOINTS {
         fields.push(Field::new(format!("dist_{j}"), DataType::Float32, false));
     }

@@ -7,10 +7,27 @@ use std::fs::File;
 use std::path::{Path, PathBuf};
 
 use arrow::array::AsArray;
-use arrow::datatypes::{Float32Type, Int8Type, UInt16Type};
+use arrow::datatypes::{DataType, Field, Float32Type, Int8Type, UInt16Type};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 
 use pipeline::StageError;
+
+/// The pose columns every per-pose table carries (feature shards, a map's scores, the
+/// evaluation's detections), in this order: the pose's grid cell, level and heading indices,
+/// then the pose in metres and radians in the grid's floor-aligned frame.
+pub fn pose_fields() -> [Field; 8] {
+    let f = |n: &str, t: DataType| Field::new(n, t, false);
+    [
+        f("ix", DataType::UInt32),
+        f("iy", DataType::UInt32),
+        f("iz", DataType::Int8),
+        f("itheta", DataType::UInt16),
+        f("x_m", DataType::Float32),
+        f("y_m", DataType::Float32),
+        f("z_m", DataType::Float32),
+        f("theta_rad", DataType::Float32),
+    ]
+}
 
 fn bad(path: &Path, msg: impl Into<String>) -> StageError {
     StageError::invalid_input(path, msg)

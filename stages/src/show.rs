@@ -101,7 +101,8 @@ fn run(m: &clap::ArgMatches) -> std::process::ExitCode {
     })();
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
-        Err(Failure::Other(e)) if e.contains("Broken pipe") => std::process::ExitCode::SUCCESS,
+        // `affmap show … | head`: the reader has what it wanted.
+        Err(Failure::Other(e)) if e == BROKEN_PIPE => std::process::ExitCode::SUCCESS,
         Err(Failure::Usage(e)) => {
             eprintln!("error: affmap show: {e}");
             std::process::ExitCode::from(pipeline::cli::EXIT_USAGE)
@@ -110,6 +111,18 @@ fn run(m: &clap::ArgMatches) -> std::process::ExitCode {
             eprintln!("error: affmap show: {e}");
             std::process::ExitCode::from(pipeline::cli::EXIT_FAILED)
         }
+    }
+}
+
+/// What [`show`] returns when its output was closed early.
+const BROKEN_PIPE: &str = "output closed";
+
+/// A failed write to the output, as [`show`] reports it.
+fn write_failure(e: std::io::Error) -> String {
+    if e.kind() == std::io::ErrorKind::BrokenPipe {
+        BROKEN_PIPE.to_owned()
+    } else {
+        format!("cannot write output: {e}")
     }
 }
 
@@ -160,7 +173,7 @@ fn resolve(m: &clap::ArgMatches, file: &Path, artefact: &str) -> Result<PathBuf,
 /// # Errors
 /// A file that cannot be read, a table that is not Parquet, a column not in the table.
 pub fn show(path: &Path, opts: &ShowOptions, out: &mut dyn std::io::Write) -> Result<(), String> {
-    let w = |e: std::io::Error| e.to_string();
+    let w = write_failure;
     if path.is_dir() {
         let files = list_files(path)?;
         if !opts.csv {
@@ -222,7 +235,7 @@ fn show_parquet(
     opts: &ShowOptions,
     out: &mut dyn std::io::Write,
 ) -> Result<(), String> {
-    let w = |e: std::io::Error| e.to_string();
+    let w = write_failure;
     let bad = |e: &dyn std::fmt::Display| {
         format!("{}: not a readable Parquet table: {e}", path.display())
     };

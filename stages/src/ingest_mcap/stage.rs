@@ -666,6 +666,12 @@ struct FirstPass {
     stats: ReadStats,
 }
 
+/// A schema name as the readers compare it: ROS 1 names drop ROS 2's "/msg/" part, so both
+/// spellings of a type are recognised (and a ROS 1 recording gets the precise encoding error).
+fn schema_key(name: &str) -> String {
+    name.replace("/msg/", "/")
+}
+
 /// The first read: TF and the clouds' headers.
 fn first_pass<R: std::io::Read>(
     file: R,
@@ -686,9 +692,8 @@ fn first_pass<R: std::io::Read>(
             )))
         }
     };
-    // ROS 1 names drop the "/msg/" part: recognise them so the encoding error is precise.
-    let tf_schema = TFMESSAGE.replace("/msg/", "/");
-    let cloud_schema = POINTCLOUD2.replace("/msg/", "/");
+    let tf_schema = schema_key(TFMESSAGE);
+    let cloud_schema = schema_key(POINTCLOUD2);
     let stats = for_each_message_in(file, |m| {
         let ch = m.channel;
         let e = topics_seen
@@ -696,7 +701,7 @@ fn first_pass<R: std::io::Read>(
             .or_insert_with(|| (ch.schema_name.clone(), ch.message_encoding.clone(), 0));
         let n = e.2;
         e.2 += 1;
-        let schema = ch.schema_name.replace("/msg/", "/");
+        let schema = schema_key(&ch.schema_name);
         if schema == tf_schema {
             cdr_only(&ch.topic, n, m.index, &ch.message_encoding)?;
             let msg = TfMessage::decode(m.data).map_err(|e| {
@@ -744,7 +749,7 @@ fn first_pass<R: std::io::Read>(
 /// ingest.
 fn check_topics(path: &Path, p: &IngestMcapParams, first: &FirstPass) -> Result<(), StageError> {
     let (topics_seen, scanned) = (&first.topics, &first.scanned);
-    let cloud_schema = POINTCLOUD2.replace("/msg/", "/");
+    let cloud_schema = schema_key(POINTCLOUD2);
     for t in &p.topics {
         match topics_seen.get(t) {
             None => {
@@ -757,7 +762,7 @@ fn check_topics(path: &Path, p: &IngestMcapParams, first: &FirstPass) -> Result<
                     ),
                 ));
             }
-            Some((schema, _, _)) if schema.replace("/msg/", "/") != cloud_schema => {
+            Some((schema, _, _)) if schema_key(schema) != cloud_schema => {
                 return Err(invalid(
                     path,
                     format!("topic {t:?} carries {schema:?}, not {POINTCLOUD2}"),

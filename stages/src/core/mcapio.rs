@@ -244,8 +244,10 @@ where
     // decompresses each chunk (zstd, lz4, none) and checks its CRC before it yields any of
     // its records, so a corrupt chunk gives none of its messages and a recording cut off
     // inside a chunk keeps only whole, checked chunks. A corrupt length field must not make
-    // us allocate gigabytes: records and chunks (compressed or not) over MAX_RECORD_BYTES
-    // are rejected, and reads are capped at 16 MiB at a time.
+    // us allocate gigabytes: records, compressed chunks and the chunks decompressed whole for
+    // their CRC check over MAX_RECORD_BYTES are rejected (a chunk without a CRC is streamed
+    // record by record, each record under the same limit), and reads are capped at 16 MiB at
+    // a time.
     let opts = LinearReaderOptions::default()
         .with_emit_chunks(false)
         .with_prevalidate_chunk_crcs(true)

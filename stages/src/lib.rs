@@ -19,6 +19,7 @@ pub mod bundle;
 pub mod evaluate;
 pub mod featurise;
 pub mod ingest_mcap;
+pub mod label;
 pub mod object_search;
 pub mod report;
 pub mod show;
@@ -39,6 +40,7 @@ pub fn cli_main() -> std::process::ExitCode {
             featurise::prototypes::skeletons_extension(),
             report::diff::extension(),
             show::extension(),
+            label::extension(),
         ],
     )
 }

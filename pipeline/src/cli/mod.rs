@@ -365,6 +365,109 @@ fn load(registry: &Registry, c: &Common) -> Result<PipelineSpec, Fail> {
     Ok(spec)
 }
 
+/// The pipeline file `file` (with `overrides`, and `store` instead of its `[store]` when
+/// given), loaded and checked as `affmap run` loads it: for tools that read a pipeline's
+/// artefacts or inputs (`affmap label`).
+///
+/// # Errors
+/// A config error, as `affmap run` reports it.
+pub fn load_spec(
+    registry: &Registry,
+    file: &std::path::Path,
+    overrides: &[Override],
+    store: Option<&str>,
+) -> Result<PipelineSpec, String> {
+    let common = Common {
+        file: file.to_path_buf(),
+        set: overrides.to_vec(),
+        store: store.map(str::to_owned),
+        cache_dir: None,
+    };
+    load(registry, &common).map_err(|f| match f {
+        Fail::Usage(m) | Fail::Locked(m) | Fail::Other(m) => m,
+        Fail::BrokenPipe => "broken pipe".to_owned(),
+    })
+}
+
+/// A labelled scene source's label files, as a label editor edits them.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct LabelFiles {
+    /// The source's name (`None` for the unnamed source).
+    pub source: Option<String>,
+    /// What the source puts before its scenes' names to make their ids (`""` or `<name>.`).
+    pub prefix: String,
+    /// Its Parquet label files: those a glob matches, or those listed (a listed file that does
+    /// not exist yet is included: an editor creates it).
+    pub files: Vec<PathBuf>,
+}
+
+/// The Parquet label files of every labelled source of `spec`, resolved as a run resolves them
+/// (relative to the pipeline file's directory).
+///
+/// # Errors
+/// A source whose labels a stage writes (an editor cannot edit them: the message says how to
+/// label by file), a bad glob, or a source with no Parquet label file.
+pub fn label_files(spec: &PipelineSpec) -> Result<Vec<LabelFiles>, String> {
+    let mut out = Vec::new();
+    for s in &spec.sources {
+        let Some(labels) = &s.labels else { continue };
+        let key = match &s.name {
+            Some(n) => format!("dataset.scenes.{n}.labels"),
+            None => "dataset.labels".to_owned(),
+        };
+        let (patterns, is_glob) = match labels {
+            config::Source::Files { patterns, is_glob } => (patterns, *is_glob),
+            config::Source::Stage { stage, slot } => {
+                return Err(format!(
+                    "{}: {key} comes from stage output {stage}.{slot}, which a rerun rewrites: \
+                     to edit labels, write them to a Parquet file (e.g. `affmap show {} \
+                     {stage}.{slot}` shows where they are) and set {key} = {{ files = \
+                     [\"labels.parquet\"] }}",
+                    spec.file.display(),
+                    spec.file.display()
+                ));
+            }
+        };
+        let mut files = Vec::new();
+        for pat in patterns {
+            let full = spec.base_dir.join(pat);
+            if is_glob {
+                let g = glob::glob(&full.to_string_lossy())
+                    .map_err(|e| format!("{key}: invalid glob {pat:?}: {e}"))?;
+                let mut m: Vec<PathBuf> = g
+                    .filter_map(Result::ok)
+                    .filter(|p| p.is_file() && p.extension().is_some_and(|e| e == "parquet"))
+                    .collect();
+                m.sort();
+                files.extend(m);
+            } else if full.extension().is_some_and(|e| e == "parquet") {
+                files.push(full);
+            }
+        }
+        if files.is_empty() {
+            return Err(format!(
+                "{}: {key} names no Parquet label file (its patterns: {}); list one, e.g. \
+                 labels = {{ files = [\"labels.parquet\"] }}",
+                spec.file.display(),
+                patterns.join(", ")
+            ));
+        }
+        out.push(LabelFiles {
+            source: s.name.clone(),
+            prefix: s.scene_id(""),
+            files,
+        });
+    }
+    if out.is_empty() {
+        return Err(format!(
+            "{}: no scene source has labels (set [dataset] labels = {{ files = \
+             [\"labels.parquet\"] }}, or labels in a [dataset.scenes.<name>] table)",
+            spec.file.display()
+        ));
+    }
+    Ok(out)
+}
+
 /// One built artefact of a stage's output: the scene (per-scene stages) and its directory.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ArtefactDir {

@@ -37,6 +37,140 @@ pub struct LabelRow {
     pub max: [f64; 3],
     /// θ range.
     pub theta: [f64; 2],
+    /// Where the box is written: the label file and its 1-based row.
+    pub at: LabelAt,
+}
+
+/// A label row's place: its file and 1-based row.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct LabelAt {
+    /// The label file.
+    pub file: PathBuf,
+    /// Its 1-based row.
+    pub row: usize,
+}
+
+/// The names of a label row's eight bounds, in column order.
+pub const BOUND_COLUMNS: [&str; 8] = [
+    "x_min_m",
+    "x_max_m",
+    "y_min_m",
+    "y_max_m",
+    "z_min_m",
+    "z_max_m",
+    "theta_min_rad",
+    "theta_max_rad",
+];
+
+/// One label row as written, before the split's checks: what a file's row or the label
+/// editor holds.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RawLabel<'a> {
+    /// The scene column.
+    pub scene: Option<&'a str>,
+    /// The affordance column.
+    pub affordance: Option<&'a str>,
+    /// The bounds, in [`BOUND_COLUMNS`] order.
+    pub bounds: [Option<f64>; 8],
+}
+
+/// The split's checks of one label row (`row`, 1-based, for the message): no null value, an
+/// affordance that is built in or `declared`, finite bounds, no inverted range. The label
+/// editor refuses an edit with these same messages.
+///
+/// # Errors
+/// The first failed check's message, starting `row <row>`.
+pub fn check_label_row(
+    row: usize,
+    raw: &RawLabel<'_>,
+    declared: &[Affordance],
+) -> Result<(Affordance, [f64; 8]), String> {
+    let (Some(_), Some(name)) = (raw.scene, raw.affordance) else {
+        return Err(format!("row {row} holds a null value"));
+    };
+    let mut x = [0.0; 8];
+    for (o, v) in x.iter_mut().zip(&raw.bounds) {
+        *o = v.ok_or_else(|| format!("row {row} holds a null value"))?;
+    }
+    let a = Affordance::from_name(name)
+        .filter(|a| a.is_builtin() || declared.contains(a))
+        .ok_or_else(|| {
+            format!(
+                "row {row}: unknown affordance {name:?} (known: {}): declare it \
+                 in the split's `affordances` (with a skeleton for featurise)",
+                known(declared)
+            )
+        })?;
+    if let Some(k) = x.iter().position(|t| !t.is_finite()) {
+        return Err(format!("row {row}: {} is {}", BOUND_COLUMNS[k], x[k]));
+    }
+    for (k, axis) in ["x", "y", "z", "theta"].iter().enumerate() {
+        if x[2 * k] > x[2 * k + 1] {
+            return Err(format!(
+                "row {row}: {axis} range [{}, {}] is inverted",
+                x[2 * k],
+                x[2 * k + 1]
+            ));
+        }
+    }
+    Ok((a, x))
+}
+
+/// The map-frame box a grid spans: the bounds of its voxels in the aligned frame, mapped to
+/// the map frame (the axis-aligned box around the eight corners).
+pub fn room_bounds(grid: &crate::core::formats::grid::GridMeta) -> ([f64; 3], [f64; 3]) {
+    let m = nalgebra::Matrix4::from_fn(|r, c| grid.aligned_from_map[r][c])
+        .try_inverse()
+        .unwrap_or_else(Matrix4::identity);
+    let lo = grid.origin_m;
+    let hi: [f64; 3] = std::array::from_fn(|k| lo[k] + grid.dims[k] as f64 * grid.voxel_size_m);
+    let mut min = [f64::INFINITY; 3];
+    let mut max = [f64::NEG_INFINITY; 3];
+    for c in 0..8 {
+        let p: [f64; 3] = std::array::from_fn(|k| if c >> k & 1 == 0 { lo[k] } else { hi[k] });
+        let q = m * Vector4::new(p[0], p[1], p[2], 1.0);
+        for k in 0..3 {
+            min[k] = min[k].min(q[k]);
+            max[k] = max[k].max(q[k]);
+        }
+    }
+    (min, max)
+}
+
+/// The split's check that a box (row `row`) of scene `scene` overlaps the room, whose grid
+/// spans `room` ([`room_bounds`]): a box beside the room holds no pose and is a typo or a box
+/// of another scene.
+///
+/// # Errors
+/// The message, starting `row <row>`.
+pub fn check_box_in_room(
+    row: usize,
+    scene: &str,
+    min: [f64; 3],
+    max: [f64; 3],
+    room: &([f64; 3], [f64; 3]),
+) -> Result<(), String> {
+    if (0..3).all(|k| max[k] >= room.0[k] && min[k] <= room.1[k]) {
+        return Ok(());
+    }
+    let r = |v: f64| (v * 1000.0).round() / 1000.0;
+    Err(format!(
+        "row {row}: the box x [{}, {}], y [{}, {}], z [{}, {}] lies outside scene {scene:?}'s \
+         room (its grid spans x [{}, {}], y [{}, {}], z [{}, {}] m in the map frame): move it \
+         into the room or fix its scene",
+        r(min[0]),
+        r(max[0]),
+        r(min[1]),
+        r(max[1]),
+        r(min[2]),
+        r(max[2]),
+        r(room.0[0]),
+        r(room.1[0]),
+        r(room.0[1]),
+        r(room.1[1]),
+        r(room.0[2]),
+        r(room.1[2]),
+    ))
 }
 
 /// Read label boxes from Parquet files with the synth stage's label columns, of the built-in
@@ -148,44 +282,13 @@ pub fn read_labels_located(
                 .collect::<Result<_, _>>()?;
             for i in 0..b.num_rows() {
                 let row = row0 + i + 1;
-                if scene.is_null(i) || aff.is_null(i) || v.iter().any(|c| c.is_null(i)) {
-                    return Err(StageError::invalid_input(
-                        path,
-                        format!("row {row} holds a null value"),
-                    ));
-                }
-                let name = aff.value(i);
-                let a = Affordance::from_name(name)
-                    .filter(|a| a.is_builtin() || declared.contains(a))
-                    .ok_or_else(|| {
-                        StageError::invalid_input(
-                            path,
-                            format!(
-                                "row {row}: unknown affordance {name:?} (known: {}): declare it \
-                                 in the split's `affordances` (with a skeleton for featurise)",
-                                known(declared)
-                            ),
-                        )
-                    })?;
-                let x: Vec<f64> = v.iter().map(|c| c.value(i)).collect();
-                if let Some(k) = x.iter().position(|t| !t.is_finite()) {
-                    return Err(StageError::invalid_input(
-                        path,
-                        format!("row {row}: {} is {}", need[2 + k], x[k]),
-                    ));
-                }
-                for (k, axis) in ["x", "y", "z", "theta"].iter().enumerate() {
-                    if x[2 * k] > x[2 * k + 1] {
-                        return Err(StageError::invalid_input(
-                            path,
-                            format!(
-                                "row {row}: {axis} range [{}, {}] is inverted",
-                                x[2 * k],
-                                x[2 * k + 1]
-                            ),
-                        ));
-                    }
-                }
+                let raw = RawLabel {
+                    scene: scene.is_valid(i).then(|| scene.value(i)),
+                    affordance: aff.is_valid(i).then(|| aff.value(i)),
+                    bounds: std::array::from_fn(|k| v[k].is_valid(i).then(|| v[k].value(i))),
+                };
+                let (a, x) = check_label_row(row, &raw, declared)
+                    .map_err(|m| StageError::invalid_input(path, m))?;
                 origins
                     .entry(scene.value(i).to_owned())
                     .or_insert_with(|| (path.clone(), row));
@@ -196,6 +299,10 @@ pub fn read_labels_located(
                         min: [x[0], x[2], x[4]],
                         max: [x[1], x[3], x[5]],
                         theta: [x[6], x[7]],
+                        at: LabelAt {
+                            file: path.clone(),
+                            row,
+                        },
                     });
             }
             row0 += b.num_rows();
@@ -219,21 +326,26 @@ pub fn check_label_scenes(origins: &LabelOrigins, scenes: &[String]) -> Result<(
     let Some((s, (file, row))) = origins.iter().find(|(s, _)| !scenes.contains(*s)) else {
         return Ok(());
     };
-    let hint = pipeline::hint::DidYouMean::new(s, scenes.iter().map(String::as_str));
-    let known: Vec<&str> = scenes.iter().map(String::as_str).take(8).collect();
     Err(StageError::invalid_input(
         file,
-        format!(
-            "row {row}: labels name scene {s:?}, which the dataset does not hold{hint} \
-             (scenes: {}{}); fix the scene name or remove the row",
-            known.join(", "),
-            if scenes.len() > known.len() {
-                ", …"
-            } else {
-                ""
-            }
-        ),
+        unknown_scene_message(s, *row, scenes),
     ))
+}
+
+/// The message for row `row`'s scene `s`, which `scenes` (the dataset's) lacks.
+pub fn unknown_scene_message(s: &str, row: usize, scenes: &[String]) -> String {
+    let hint = pipeline::hint::DidYouMean::new(s, scenes.iter().map(String::as_str));
+    let known: Vec<&str> = scenes.iter().map(String::as_str).take(8).collect();
+    format!(
+        "row {row}: labels name scene {s:?}, which the dataset does not hold{hint} \
+         (scenes: {}{}); fix the scene name or remove the row",
+        known.join(", "),
+        if scenes.len() > known.len() {
+            ", …"
+        } else {
+            ""
+        }
+    )
 }
 
 /// Positive rows of one shard set: poses (grid frame) against boxes (map frame). A pose is
@@ -570,6 +682,11 @@ fn join_scene(
     let map_from_aligned = grid.aligned_from_map().try_inverse().ok_or_else(|| {
         StageError::invalid_input(gpath, "the grid's aligned_from_map is singular")
     })?;
+    let room = room_bounds(&grid.meta);
+    for b in labels.get(scene).into_iter().flatten() {
+        check_box_in_room(b.at.row, scene, b.min, b.max, &room)
+            .map_err(|m| StageError::invalid_input(&b.at.file, m))?;
+    }
     let mut per = Vec::new();
     for a in &p.affordances {
         let mut poses = Poses::default();
@@ -847,6 +964,7 @@ mod tests {
             min: [2.0, 3.0, 0.5],
             max: [2.4, 3.2, 0.7],
             theta: [-0.3, 0.3],
+            at: LabelAt::default(),
         };
         let to_aligned = |x: f64, y: f64, z: f64, th_map: f64| {
             let q = aligned_from_map * Vector4::new(x, y, z, 1.0);

@@ -571,41 +571,23 @@ fn strcol(v: Vec<String>) -> ArrayRef {
 }
 
 pub use crate::core::formats::labels::LABEL_COLUMNS;
+use crate::core::formats::labels::LabelRecord;
 
 fn write_labels(path: &Path, rooms: &[Room]) -> Result<(), StageError> {
-    let rows: Vec<(&Room, &crate::core::formats::rooms::LabelBox)> = rooms
+    let rows: Vec<LabelRecord> = rooms
         .iter()
-        .flat_map(|r| r.labels.iter().map(move |l| (r, l)))
+        .flat_map(|r| {
+            r.labels.iter().map(|l| LabelRecord {
+                scene: r.id.clone(),
+                affordance: l.affordance.name().to_owned(),
+                bounds: [
+                    l.x[0], l.x[1], l.y[0], l.y[1], l.z[0], l.z[1], l.theta[0], l.theta[1],
+                ],
+                source: l.source.clone(),
+            })
+        })
         .collect();
-    let mut fields = vec![
-        Field::new("scene", DataType::Utf8, false),
-        Field::new("affordance", DataType::Utf8, false),
-    ];
-    for n in &LABEL_COLUMNS[2..10] {
-        fields.push(Field::new(*n, DataType::Float64, false));
-    }
-    fields.push(Field::new("source", DataType::Utf8, false));
-    let g = |f: &dyn Fn(&crate::core::formats::rooms::LabelBox) -> f64| {
-        f64col(rows.iter().map(|(_, l)| f(l)).collect())
-    };
-    let cols = vec![
-        strcol(rows.iter().map(|(r, _)| r.id.clone()).collect()),
-        strcol(
-            rows.iter()
-                .map(|(_, l)| l.affordance.name().to_owned())
-                .collect(),
-        ),
-        g(&|l| l.x[0]),
-        g(&|l| l.x[1]),
-        g(&|l| l.y[0]),
-        g(&|l| l.y[1]),
-        g(&|l| l.z[0]),
-        g(&|l| l.z[1]),
-        g(&|l| l.theta[0]),
-        g(&|l| l.theta[1]),
-        strcol(rows.iter().map(|(_, l)| l.source.clone()).collect()),
-    ];
-    write_batch(path, fields, cols)
+    crate::core::formats::labels::write_label_file(path, &rows)
 }
 
 fn write_objects(path: &Path, rooms: &[Room]) -> Result<(), StageError> {

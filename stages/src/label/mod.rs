@@ -644,6 +644,8 @@ struct SceneView {
     defaults: BTreeMap<String, Defaults>,
     /// Per affordance: the map's detections.
     suggestions: BTreeMap<String, Suggestions>,
+    /// The skeleton's bones (pairs of joint indices), to draw a detection's joints as a figure.
+    bones: Vec<(usize, usize)>,
 }
 
 #[derive(Debug, Serialize)]
@@ -809,6 +811,7 @@ fn scene_view(
         room: room_bounds(meta),
         defaults,
         suggestions,
+        bones: crate::core::skeleton::BONES.to_vec(),
     })
 }
 

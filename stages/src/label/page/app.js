@@ -248,7 +248,12 @@ function drawSuggestions(g) {
     if (done.has(i)) return;
     const sel = ed.suggestion === i;
     g.fillStyle = sel ? "rgba(22, 163, 74, 0.9)" : "rgba(22, 163, 74, 0.55)";
-    for (const j of d.joints) { const [px, py] = toScreen(j[0], j[1]); g.fillRect(px - 1.5, py - 1.5, 3, 3); }
+    const js = d.joints.map((j) => toScreen(j[0], j[1]));
+    g.strokeStyle = sel ? "rgba(20, 83, 45, 0.9)" : "rgba(22, 163, 74, 0.45)";
+    g.beginPath();
+    for (const [a, b] of ed.scene.bones) { if (js[a] && js[b]) { g.moveTo(...js[a]); g.lineTo(...js[b]); } }
+    g.stroke();
+    for (const [px, py] of js) g.fillRect(px - 1.5, py - 1.5, 3, 3);
     const [px, py] = toScreen(d.x, d.y);
     const [fx, fy] = facing(d.theta);
     g.strokeStyle = sel ? "#14532d" : "#16a34a"; g.lineWidth = sel ? 3 : 2;

@@ -118,6 +118,17 @@ pub fn primal_objective(
     0.5 * dot(w, w) + loss
 }
 
+/// The dual objective D(α) = Σ α_i − ½‖w‖² of a solver state whose w is Σ α_i y_i z_i: a lower
+/// bound of the primal optimum, so [`primal_objective`] of w minus it bounds how far w is from
+/// optimal (the duality gap; the projected-gradient test that stops [`train`] does not bound
+/// it).
+pub fn dual_objective(alpha: &[f64], w: &[f64]) -> f64 {
+    alpha.iter().sum::<f64>() - 0.5 * dot(w, w)
+}
+
+/// Sweeps between two duality-gap lines of `AFFMAP_DCD_TRACE`.
+const TRACE_EVERY: u32 = 10;
+
 /// What one coordinate step did.
 enum Step {
     /// The variable left the active set.
@@ -148,6 +159,9 @@ pub fn train(m: &Matrix, y: &[bool], rows: &[u32], st: &Standardiser, s: &DcdSet
     let (mut pg_max_old, mut pg_min_old) = (f64::INFINITY, f64::NEG_INFINITY);
     let mut epochs = 0;
     let mut converged = false;
+    // A diagnostic, as the S-SVM's AFFMAP_SSVM_TRACE: every few sweeps, P(w), D(α) and their
+    // relative gap on stderr (reads the state only: the fit is the same bits with or without).
+    let trace = std::env::var_os("AFFMAP_DCD_TRACE").is_some();
     while epochs < s.max_epochs {
         epochs += 1;
         w.refresh(&aff);
@@ -214,6 +228,19 @@ pub fn train(m: &Matrix, y: &[bool], rows: &[u32], st: &Standardiser, s: &DcdSet
             pg_min_old = f64::NEG_INFINITY;
             continue;
         }
+        if trace && epochs % TRACE_EVERY == 0 {
+            let wd = w.to_dense(&aff);
+            let primal = primal_objective(m, y, rows, st, s, &wd);
+            let dual = dual_objective(&alpha, &wd);
+            eprintln!(
+                "dcd n={n} c+={} c-={} epoch {epochs}: P {primal:.6e} D {dual:.6e} relative gap \
+                 {:.3e} active {active_len} pg spread {:.3e}",
+                s.c_pos,
+                s.c_neg,
+                (primal - dual) / primal.abs(),
+                pg_max - pg_min
+            );
+        }
         pg_max_old = if pg_max <= 0.0 { f64::INFINITY } else { pg_max };
         pg_min_old = if pg_min >= 0.0 {
             f64::NEG_INFINITY
@@ -221,8 +248,20 @@ pub fn train(m: &Matrix, y: &[bool], rows: &[u32], st: &Standardiser, s: &DcdSet
             pg_min
         };
     }
+    let w = w.to_dense(&aff);
+    if trace {
+        let primal = primal_objective(m, y, rows, st, s, &w);
+        let dual = dual_objective(&alpha, &w);
+        eprintln!(
+            "dcd n={n} c+={} c-={} done after {epochs} sweeps, converged {converged}: P \
+             {primal:.6e} D {dual:.6e} relative gap {:.3e}",
+            s.c_pos,
+            s.c_neg,
+            (primal - dual) / primal.abs()
+        );
+    }
     DcdFit {
-        w: w.to_dense(&aff),
+        w,
         alpha,
         epochs,
         converged,
@@ -233,6 +272,42 @@ pub fn train(m: &Matrix, y: &[bool], rows: &[u32], st: &Standardiser, s: &DcdSet
 mod tests {
     use super::*;
     use crate::learn::qp::svm_primal;
+
+    /// P(w) − D(α) ≥ 0 always; tiny at a tight ε, larger after a single sweep.
+    #[test]
+    fn the_duality_gap_bounds_the_fit() {
+        let mut rng = Rng::new(5);
+        let (n, d) = (300, 4);
+        let rows: Vec<Vec<f32>> = (0..n)
+            .map(|_| (0..d).map(|_| rng.normal() as f32).collect())
+            .collect();
+        let y: Vec<bool> = rows
+            .iter()
+            .map(|r| f64::from(r[0]) + 0.5 * f64::from(r[1]) + 0.8 * rng.normal() > 1.5)
+            .collect();
+        let m = Matrix::from_rows(&rows);
+        let all: Vec<u32> = (0..n as u32).collect();
+        let st = Standardiser::fit(&m, &all);
+        let gap = |max_epochs: u32| {
+            let s = DcdSettings {
+                c_pos: 8.0,
+                c_neg: 0.5,
+                epsilon: 1e-6,
+                max_epochs,
+                ..DcdSettings::default()
+            };
+            let fit = train(&m, &y, &all, &st, &s);
+            let p = primal_objective(&m, &y, &all, &st, &s, &fit.w);
+            let dual = dual_objective(&fit.alpha, &fit.w);
+            assert!(p >= dual - 1e-9 * p.abs(), "{p} < {dual}");
+            (fit.converged, (p - dual) / p)
+        };
+        let (tight, g_tight) = gap(100_000);
+        let (one, g_one) = gap(1);
+        assert!(tight && !one);
+        assert!(g_tight < 1e-5, "{g_tight}");
+        assert!(g_one > 100.0 * g_tight, "{g_one} vs {g_tight}");
+    }
 
     #[test]
     fn matches_the_direct_qp() {

@@ -50,6 +50,23 @@ fn a_person_edits_labels_in_the_browser_and_only_the_label_stages_rerun() {
     let original = read_label_file(&label_file).unwrap();
     let original_bytes = std::fs::read(&label_file).unwrap();
 
+    // Pipelines it cannot edit, and a scene it does not have: clear errors, exit 2.
+    let tiny = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/ci_tiny.toml");
+    let e = affmap(dir, &["label", tiny.to_str().unwrap()]);
+    assert_eq!(e.status.code(), Some(2));
+    assert!(
+        text(&e.stderr).contains("dataset.labels comes from stage output rooms.labels"),
+        "{}",
+        text(&e.stderr)
+    );
+    let e = affmap(dir, &["label", "ci_learn.toml", "--scene", "room_0"]);
+    assert_eq!(e.status.code(), Some(2));
+    assert!(
+        text(&e.stderr).contains("--scene \"room_0\": no labelled scene of that name"),
+        "{}",
+        text(&e.stderr)
+    );
+
     // The editor: its first line says where the page is.
     let mut child = Command::new(env!("CARGO_BIN_EXE_affmap-e2e"))
         .args(["label", "ci_learn.toml", "--scene", "room_000"])
@@ -69,6 +86,36 @@ fn a_person_edits_labels_in_the_browser_and_only_the_label_stages_rerun() {
         .find(|w| w.starts_with("http://127.0.0.1:"))
         .unwrap_or_else(|| panic!("no address in {line:?}"))
         .to_owned();
+
+    // Requests not addressed to it (DNS rebinding), and POSTs a form of another site could
+    // send, are refused.
+    let addr = url
+        .trim_start_matches("http://")
+        .trim_end_matches('/')
+        .to_owned();
+    let raw = |req: String| {
+        use std::io::{Read as _, Write as _};
+        let mut c = std::net::TcpStream::connect(&addr).unwrap();
+        c.write_all(req.as_bytes()).unwrap();
+        let mut out = String::new();
+        c.read_to_string(&mut out).unwrap();
+        out
+    };
+    let r =
+        raw("GET /api/session HTTP/1.1\r\nHost: evil.example\r\nConnection: close\r\n\r\n".into());
+    assert!(r.starts_with("HTTP/1.1 403"), "{r}");
+    let r = raw(format!(
+        "POST /api/save HTTP/1.1\r\nHost: {addr}\r\nContent-Type: text/plain\r\n\
+         Content-Length: 2\r\nConnection: close\r\n\r\n{{}}"
+    ));
+    assert!(r.starts_with("HTTP/1.1 415"), "{r}");
+    let r = raw(format!(
+        "GET /api/session HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n"
+    ));
+    assert!(
+        r.starts_with("HTTP/1.1 200") && r.contains("\"labels.parquet\""),
+        "{r}"
+    );
 
     let spec = serde_json::json!({
         "scene": "room_000",

@@ -132,15 +132,19 @@ enum Failure {
     Other(String),
 }
 
-/// The directory of `STAGE[.OUTPUT]` of pipeline `file`.
-fn resolve(m: &clap::ArgMatches, file: &Path, artefact: &str) -> Result<PathBuf, Failure> {
-    let overrides = m
-        .get_many::<String>("set")
+/// The `-P PATH=VALUE` overrides of a command that reads a pipeline file (`show`, `label`).
+pub(crate) fn overrides(m: &clap::ArgMatches) -> Result<Vec<pipeline::config::Override>, String> {
+    m.get_many::<String>("set")
         .into_iter()
         .flatten()
         .map(|s| s.parse::<pipeline::config::Override>())
         .collect::<Result<Vec<_>, _>>()
-        .map_err(|e| Failure::Usage(format!("-P: {e}")))?;
+        .map_err(|e| format!("-P: {e}"))
+}
+
+/// The directory of `STAGE[.OUTPUT]` of pipeline `file`.
+fn resolve(m: &clap::ArgMatches, file: &Path, artefact: &str) -> Result<PathBuf, Failure> {
+    let overrides = overrides(m).map_err(Failure::Usage)?;
     let (stage, output) = match artefact.split_once('.') {
         Some((s, o)) => (s, Some(o)),
         None => (artefact, None),

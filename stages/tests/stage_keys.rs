@@ -32,6 +32,7 @@ fn may_be_unset(kind: &str, method: &str, param: &str) -> Option<&'static str> {
         ("train", "folds") => "every fold of the split (an input)",
         ("train", "part") => "the whole stage (the engine sets it on a stage cut into parts)",
         ("train", "expand") => "no hat expansion",
+        ("train", "svm_solver") => "dual coordinate descent (the keys made before the option)",
         ("train", "c_grid") if matches!(method, "gaussian" | "gradient_boosting") => {
             "the method has no C"
         }

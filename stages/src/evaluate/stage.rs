@@ -81,7 +81,7 @@ struct Detection {
 impl Stage for Evaluate {
     const KIND: &'static str = "evaluate";
     /// 5: `evaluation.json` records each affordance's skeleton (`skeletons`).
-    const VERSION: u32 = 5;
+    const VERSION: u32 = 6;
     const MODE: Mode = Mode::DatasetWide;
     type Params = EvaluateParams;
 
@@ -303,6 +303,7 @@ impl Stage for Evaluate {
                     converged: m.converged,
                     candidates: m.candidates.clone(),
                     expand: m.params.expand.clone(),
+                    svm_solver: m.params.svm_solver.clone(),
                     formulation: m
                         .params
                         .formulation

@@ -65,13 +65,7 @@ fn run(m: &clap::ArgMatches) -> std::process::ExitCode {
         let file = m
             .get_one::<PathBuf>("pipeline")
             .ok_or("a pipeline file is required")?;
-        let overrides = m
-            .get_many::<String>("set")
-            .into_iter()
-            .flatten()
-            .map(|s| s.parse::<pipeline::config::Override>())
-            .collect::<Result<Vec<_>, _>>()
-            .map_err(|e| format!("-P: {e}"))?;
+        let overrides = crate::show::overrides(m)?;
         let opts = Options {
             overrides,
             store: m.get_one::<String>("store").cloned(),

@@ -75,6 +75,9 @@ pub struct DcdFit {
     pub epochs: u32,
     /// Whether ε was reached before the sweep cap.
     pub converged: bool,
+    /// The positive examples' part of w when the solver gives it directly (cutting planes,
+    /// which keep no α per example); else it is worked out from α.
+    pub positive: Option<Vec<f64>>,
 }
 
 impl DcdFit {
@@ -86,6 +89,9 @@ impl DcdFit {
         rows: &[u32],
         st: &Standardiser,
     ) -> Vec<f64> {
+        if let Some(p) = &self.positive {
+            return p.clone();
+        }
         let aff = Affine::new(st, 1.0);
         let mut wp = AffineVec::zeros(&aff);
         for (k, &i) in rows.iter().enumerate() {
@@ -265,6 +271,7 @@ pub fn train(m: &Matrix, y: &[bool], rows: &[u32], st: &Standardiser, s: &DcdSet
         alpha,
         epochs,
         converged,
+        positive: None,
     }
 }
 
@@ -478,6 +485,7 @@ mod tests {
             alpha,
             epochs,
             converged,
+            positive: None,
         }
     }
 

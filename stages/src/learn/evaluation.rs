@@ -103,6 +103,10 @@ pub struct FoldResult {
     /// The S-SVM's formulation, when not the default (from the model's params).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub formulation: Option<super::methods::Formulation>,
+    /// The SVM baselines' solver, when not the dual coordinate descent (from the model's
+    /// params).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub svm_solver: Option<super::methods::SvmSolver>,
     /// Features the model weighs (after any expansion).
     #[serde(default)]
     pub model_features: usize,

@@ -24,7 +24,11 @@
 //! value at the edge of its grid is recorded (`at_grid_edge`). The S-SVM is the solution of its
 //! QP at each C (certified to ε), never an early iterate; its `formulation` ([`Formulation`]:
 //! one slack pooled or per scene as in eq. 6, bias, standardisation) is recorded in the model's
-//! params.
+//! params. The SVM baselines solve their QP by dual coordinate descent ([`dcd`]: to the
+//! projected-gradient spread `svm_epsilon`, at most `svm_max_epochs` sweeps) or, with
+//! `svm_solver = { cutting_plane_gap = g }`, by cutting planes to a certified relative duality
+//! gap g ([`super::hinge_cp`]; the choice for the different-cost SVM, whose class costs leave
+//! the dual solver at its cap far from the optimum).
 
 use std::collections::BTreeMap;
 use std::time::Instant;
@@ -182,9 +186,14 @@ pub struct MethodParams {
     /// The SVM solver's ε (projected-gradient spread).
     #[serde(default = "d_dcd_eps")]
     pub svm_epsilon: f64,
-    /// The SVM solver's sweep cap.
+    /// The SVM solver's sweep cap (dual coordinate descent) or iteration cap (cutting planes).
     #[serde(default = "d_epochs")]
     pub svm_max_epochs: u32,
+    /// The linear SVM's solver: unset, dual coordinate descent to the projected-gradient
+    /// spread `svm_epsilon` ([`super::dcd`]); `{ cutting_plane_gap = g }`, cutting planes in
+    /// the primal to the certified relative duality gap g ([`super::hinge_cp`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub svm_solver: Option<SvmSolver>,
     /// The Gaussian model's smallest σ, metres.
     #[serde(default = "d_sigma")]
     pub min_sigma_m: f64,
@@ -317,6 +326,7 @@ impl MethodParams {
             drop_after: d_drop(),
             svm_epsilon: d_dcd_eps(),
             svm_max_epochs: d_epochs(),
+            svm_solver: None,
             min_sigma_m: d_sigma(),
             expand: None,
             selection: d_selection(),
@@ -403,6 +413,15 @@ impl MethodParams {
             ("min_sigma_m", self.min_sigma_m),
         ] {
             ParamError::check_positive(k, v, "")?;
+        }
+        if let Some(SvmSolver { cutting_plane_gap }) = &self.svm_solver {
+            ParamError::check_within(
+                "svm_solver.cutting_plane_gap",
+                *cutting_plane_gap,
+                pipeline::Bound::Open(0.0),
+                pipeline::Bound::Open(1.0),
+                "",
+            )?;
         }
         // Every S-SVM iteration keeps its trace row, its cutting plane and its iterate.
         ParamError::check_range(
@@ -880,6 +899,14 @@ pub fn grid_key(hyper: &BTreeMap<String, f64>) -> BTreeMap<String, f64> {
     h
 }
 
+/// The linear SVM solver of `svm_solver` (see [`MethodParams::svm_solver`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SvmSolver {
+    /// Cutting planes to this relative duality gap: P(w) − D ≤ gap·P(w).
+    pub cutting_plane_gap: f64,
+}
+
 /// The training context shared by the candidates.
 pub struct Fold<'a> {
     /// All examples of the affordance.
@@ -904,21 +931,39 @@ impl Fold<'_> {
         rows.iter().map(|&i| self.ex.y[i as usize]).collect()
     }
     fn svm(&self, rows: &[u32], c_pos: f64, c_neg: f64, p: &MethodParams) -> dcd::DcdFit {
-        dcd::train(
-            &self.ex.m,
-            &self.ex.y,
-            rows,
-            self.st,
-            &DcdSettings {
-                c_pos,
-                c_neg,
-                epsilon: p.svm_epsilon,
-                max_epochs: p.svm_max_epochs,
-                seed: self.seed,
-                shrinking: true,
-                example_costs: None,
-            },
-        )
+        let s = DcdSettings {
+            c_pos,
+            c_neg,
+            epsilon: p.svm_epsilon,
+            max_epochs: p.svm_max_epochs,
+            seed: self.seed,
+            shrinking: true,
+            example_costs: None,
+        };
+        match &p.svm_solver {
+            None => dcd::train(&self.ex.m, &self.ex.y, rows, self.st, &s),
+            Some(SvmSolver { cutting_plane_gap }) => {
+                let f = super::hinge_cp::train(
+                    &self.ex.m,
+                    &self.ex.y,
+                    rows,
+                    self.st,
+                    &s,
+                    super::hinge_cp::CpSettings {
+                        gap: *cutting_plane_gap,
+                        max_iterations: p.svm_max_epochs,
+                        drop_after: p.drop_after,
+                    },
+                );
+                dcd::DcdFit {
+                    w: f.w,
+                    alpha: Vec::new(),
+                    epochs: f.iterations,
+                    converged: f.converged,
+                    positive: Some(f.positive_part),
+                }
+            }
+        }
     }
     /// An error unless `train` holds positives and negatives and `validation` positives.
     fn check(&self, train: &[u32], validation: &[u32], what: &str) -> Result<(), String> {
@@ -1946,6 +1991,62 @@ mod tests {
         );
     }
 
+    /// A fold training on `train` with no validation rows, seed 1.
+    fn training_fold<'a>(ex: &'a Examples, train: &'a [u32], st: &'a Standardiser) -> Fold<'a> {
+        Fold {
+            ex,
+            train,
+            validation: &[],
+            st,
+            expand: None,
+            seed: 1,
+            paths: None,
+        }
+    }
+
+    /// `svm_solver = { cutting_plane_gap }` reaches the different-cost SVM's trainings: each
+    /// converges to the certified gap, at an objective no worse than the dual solver's beyond
+    /// that gap; a gap outside (0, 1) is refused naming the param.
+    #[test]
+    fn the_cutting_plane_svm_solver_is_used_and_checked() {
+        let ex = examples(4, 300, 7);
+        let train = ex.rows_of(&["s0".into(), "s1".into(), "s2".into()]);
+        let st = Standardiser::fit(&ex.m, &train);
+        let f = training_fold(&ex, &train, &st);
+        let mut p = MethodParams::new(Method::DifferentCost);
+        let (np, nn) = ex.counts(&train);
+        let (cp, c) = (0.1 * nn as f64 / np as f64, 0.1);
+        let dual = f.svm(&train, cp, c, &p);
+        p.svm_solver = Some(SvmSolver {
+            cutting_plane_gap: 1e-4,
+        });
+        assert!(p.validate().is_ok());
+        let planes = f.svm(&train, cp, c, &p);
+        assert!(planes.converged && planes.alpha.is_empty());
+        let s = DcdSettings {
+            c_pos: cp,
+            c_neg: c,
+            ..DcdSettings::default()
+        };
+        let obj = |w: &[f64]| dcd::primal_objective(&ex.m, &ex.y, &train, &st, &s, w);
+        assert!(
+            obj(&planes.w) <= obj(&dual.w) * (1.0 + 1e-4),
+            "{} vs {}",
+            obj(&planes.w),
+            obj(&dual.w)
+        );
+        // Z-SVM's positive part comes from the planes.
+        let wp = planes.positive_part(&ex.m, &ex.y, &train, &st);
+        assert_eq!(Some(&wp), planes.positive.as_ref());
+        for bad in [0.0, 1.0] {
+            p.svm_solver = Some(SvmSolver {
+                cutting_plane_gap: bad,
+            });
+            let e = p.validate().unwrap_err().to_string();
+            assert!(e.contains("svm_solver.cutting_plane_gap"), "{e}");
+        }
+    }
+
     #[test]
     fn the_ssvm_formulation_reaches_the_solver_and_is_checked() {
         let ex = examples(5, 300, 3);
@@ -1953,15 +2054,7 @@ mod tests {
         let train = ex.rows_of(&["s0".into(), "s1".into(), "s3".into()]);
         assert_eq!(scene_ranges(&ex, &train), vec![0..300, 300..600, 600..900]);
         let st = Standardiser::fit(&ex.m, &train);
-        let f = Fold {
-            ex: &ex,
-            train: &train,
-            validation: &[],
-            st: &st,
-            expand: None,
-            seed: 1,
-            paths: None,
-        };
+        let f = training_fold(&ex, &train, &st);
         let mut p = MethodParams::new(Method::SsvmF1);
         p.c_grid = Some(vec![10.0]);
         p.epsilon = 1e-3;

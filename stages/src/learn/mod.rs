@@ -1,7 +1,7 @@
 //! The learning library (sections IV–VI of the S-SVM paper) that the `split`, `train`,
 //! `evaluate`, `affordance_map` and `bundle` stages share; no stage kind lives here. The
 //! F1-optimised structural SVM ([`ssvm`], its contingency-table argmax in [`contingency`], its
-//! QP in [`qp`]), the linear SVM solver the baselines use ([`dcd`]), logistic regression
+//! QP in [`qp`]), the linear SVM solvers the baselines use ([`dcd`], [`hinge_cp`]), logistic regression
 //! ([`logistic`]), boosted trees ([`boosting`]), the methods with their selection rules and
 //! model files ([`methods`]), metrics ([`metrics`]), detection-level matching
 //! ([`detection`]), standardisation ([`affine`]). Feature matrices in memory or spilled and
@@ -14,6 +14,7 @@ pub mod data;
 pub mod dcd;
 pub mod detection;
 pub mod evaluation;
+pub mod hinge_cp;
 pub mod logistic;
 pub mod methods;
 pub mod metrics;

@@ -1127,7 +1127,7 @@ const MU: f64 = 0.1;
 /// (0, f0) when nothing beats f0. If f(δ) ≥ f(0) for a small δ, convexity puts the minimum in
 /// [0, δ]: t = 0, after one evaluation (the common case while the bound is flat around w_b).
 /// Otherwise golden-section search on [δ, 1] (9 evaluations, then t = 1).
-fn golden_min(f: impl Fn(f64) -> f64, f0: f64) -> (f64, f64) {
+pub(crate) fn golden_min(f: impl Fn(f64) -> f64, f0: f64) -> (f64, f64) {
     const DELTA: f64 = 1e-3;
     let fd = f(DELTA);
     if fd >= f0 {

@@ -161,7 +161,7 @@ impl Stage for Report {
     const KIND: &'static str = "report";
     /// 8: both pages rendered from one document by templates (the HTML gains the folds table,
     /// the legend paragraphs and links; sections in one order).
-    const VERSION: u32 = 8;
+    const VERSION: u32 = 9;
     const MODE: Mode = Mode::DatasetWide;
     type Params = ReportParams;
 
@@ -1129,9 +1129,7 @@ fn formulation(m: Method, fm: crate::learn::methods::Formulation) -> String {
                 },
             );
         }
-        Method::LinearSvmTuned => {
-            "L2-regularised hinge-loss SVM (dual coordinate descent), one cost C"
-        }
+        Method::LinearSvmTuned => "L2-regularised hinge-loss SVM, one cost C",
         Method::RandomUndersampling => "SVM on all positives and r·n₊ random negatives",
         Method::FocusedResampling => {
             "SVM on all positives and the r·n₊ negatives an initial SVM scores highest"
@@ -1225,6 +1223,33 @@ fn protocol_section(
                 form.push('.');
             }
             if let Some(f) = fr.first() {
+                let svm = matches!(
+                    m,
+                    Method::LinearSvmTuned
+                        | Method::RandomUndersampling
+                        | Method::FocusedResampling
+                        | Method::ZSvm
+                        | Method::DifferentCost
+                );
+                match &f.svm_solver {
+                    Some(sv) => {
+                        let _ = write!(
+                            form,
+                            " Solved by cutting planes in the primal to a certified relative \
+                             duality gap of {}.",
+                            sv.cutting_plane_gap
+                        );
+                    }
+                    None if svm => {
+                        let _ = write!(
+                            form,
+                            " Solved by dual coordinate descent (liblinear's algorithm) to its \
+                             projected-gradient test or sweep cap, which do not bound the \
+                             distance to the optimum."
+                        );
+                    }
+                    None => {}
+                }
                 match &f.expand {
                     Some(e) => {
                         let _ = write!(

@@ -14,6 +14,7 @@ use pipeline::{Bound, Mode, ParamError, RunSummary, Slot, Stage, StageCtx, Stage
 use crate::core::affordance::Affordance;
 use crate::core::formats::features::{Poses, read_poses, shard_files};
 use crate::core::formats::grid::Grid;
+use crate::core::formats::labels::BOUND_COLUMNS;
 use crate::core::formats::split::{
     self as split_format, FoldScenes, Imbalance, SplitFile, SplitParams,
 };
@@ -49,18 +50,6 @@ pub struct LabelAt {
     /// Its 1-based row.
     pub row: usize,
 }
-
-/// The names of a label row's eight bounds, in column order.
-pub const BOUND_COLUMNS: [&str; 8] = [
-    "x_min_m",
-    "x_max_m",
-    "y_min_m",
-    "y_max_m",
-    "z_min_m",
-    "z_max_m",
-    "theta_min_rad",
-    "theta_max_rad",
-];
 
 /// One label row as written, before the split's checks: what a file's row or the label
 /// editor holds.

@@ -24,6 +24,9 @@ pub const LABEL_COLUMNS: [&str; 11] = [
 /// The columns a label file must have: all but `source`, which is optional.
 pub const REQUIRED_LABEL_COLUMNS: &[&str] = LABEL_COLUMNS.split_at(10).0;
 
+/// The eight bounds of a label row, in column order (`x_min_m` … `theta_max_rad`).
+pub const BOUND_COLUMNS: &[&str] = REQUIRED_LABEL_COLUMNS.split_at(2).1;
+
 /// One row of a label file as written: the scene as its source names it, the affordance's
 /// name, the eight bounds in [`LABEL_COLUMNS`] order (metres, radians) and where the box came
 /// from (`source`: who or what labelled it).

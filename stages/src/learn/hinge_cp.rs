@@ -10,7 +10,7 @@
 //! bound of min P, so the run stops when P(w_b) − D ≤ `tolerance`·P(w_b): w_b's objective is
 //! then within that fraction of the optimum — a guarantee the dual coordinate descent's
 //! projected-gradient test does not give (measured in the README: at liblinear's ε = 0.1 and
-//! the class costs of the different-cost SVM its fits were 0.1–70 % from the optimum).
+//! the class costs of the different-cost SVM its fits were 0.1–79 % from the optimum).
 //!
 //! Each iteration scores the training rows once (at the working-set solution) and sums the
 //! violators' rows once (the plane); sums are over fixed chunks in order, so the bits do not
@@ -21,7 +21,7 @@ use rayon::prelude::*;
 use super::data::{CHUNK, Matrix, RawLinear, Standardiser};
 use super::dcd::DcdSettings;
 use super::qp::WorkingSetDual;
-use super::ssvm::dot;
+use super::ssvm::{MU, combine, dot, lerp};
 
 /// A cutting-plane fit.
 #[derive(Debug, Clone)]
@@ -41,9 +41,6 @@ pub struct CpFit {
     /// The lower bound of min P at the end.
     pub dual: f64,
 }
-
-/// OCAS's cutting point: this far from the best point towards the working-set solution.
-const MU: f64 = 0.1;
 
 /// When to stop.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -95,12 +92,8 @@ pub fn train(
     };
     let primal = |w: &[f64], r: f64| 0.5 * dot(w, w) + scale * r;
     let plane_at = |sc: &[f64]| -> Plane {
-        let (raw, raw_pos, wsum, wsum_pos) = violator_sums(m, rows, &cost, &sgn, y, sc);
-        let delta = chunked(n, |ks| {
-            ks.filter(|&k| sgn[k] * sc[k] < 1.0)
-                .map(|k| cost[k])
-                .sum::<f64>()
-        }) / scale;
+        let v = violator_sums(m, rows, &cost, &sgn, y, sc);
+        let delta = v.cost / scale;
         let to_z = |raw: &[f64], w: f64| -> Vec<f64> {
             let mut g: Vec<f64> = (0..m.d)
                 .map(|j| (raw[j] - w * st.mean[j]) * st.inv_std[j] / scale)
@@ -110,8 +103,8 @@ pub fn train(
         };
         Plane {
             delta,
-            g: to_z(&raw, wsum),
-            g_pos: to_z(&raw_pos, wsum_pos),
+            g: to_z(&v.all, v.weight),
+            g_pos: to_z(&v.pos, v.weight_pos),
         }
     };
     // w_b and its positives' part wp_b: every point is a mix of the planes, so its part is
@@ -140,8 +133,8 @@ pub fn train(
             1000.max(20 * planes.len()),
         );
         dual = ws.objective();
-        let w_t = mix(ws.alpha(), planes.iter().map(|p| p.g.as_slice()), dim);
-        let wp_t = mix(ws.alpha(), planes.iter().map(|p| p.g_pos.as_slice()), dim);
+        let w_t = combine(ws.alpha(), planes.iter().map(|p| p.g.as_slice()), dim);
+        let wp_t = combine(ws.alpha(), planes.iter().map(|p| p.g_pos.as_slice()), dim);
         if p_b - dual <= tolerance * p_b.abs() {
             converged = true;
             break;
@@ -210,10 +203,6 @@ pub fn train(
     }
 }
 
-fn lerp(a: &[f64], b: &[f64], t: f64) -> Vec<f64> {
-    a.iter().zip(b).map(|(x, y)| x + t * (y - x)).collect()
-}
-
 fn lerp_into(a: &mut [f64], b: &[f64], t: f64) {
     for (x, y) in a.iter_mut().zip(b) {
         *x += t * (y - *x);
@@ -230,21 +219,21 @@ fn chunked(n: usize, f: impl Fn(std::ops::Range<usize>) -> f64 + Sync) -> f64 {
     parts.iter().sum()
 }
 
-/// Σ α_k v_k.
-fn mix<'v>(alpha: &[f64], vs: impl Iterator<Item = &'v [f64]>, dim: usize) -> Vec<f64> {
-    let mut out = vec![0.0; dim];
-    for (a, v) in alpha.iter().zip(vs) {
-        if *a != 0.0 {
-            for (o, x) in out.iter_mut().zip(v) {
-                *o += a * x;
-            }
-        }
-    }
-    out
+/// Sums over the margin violators at some scores.
+struct Violators {
+    /// Σ_V c_k y_k x_k (raw features).
+    all: Vec<f64>,
+    /// The same over the positive violators.
+    pos: Vec<f64>,
+    /// Σ_V c_k y_k.
+    weight: f64,
+    /// The same over the positive violators.
+    weight_pos: f64,
+    /// Σ_V c_k (the plane's Δ times S).
+    cost: f64,
 }
 
-/// The raw sums Σ_V c_k y_k x_k over the margin violators at scores `sc`, and over the
-/// positive violators, with their weight sums Σ_V c_k y_k (fixed chunks, in order).
+/// [`Violators`] at scores `sc`, in one pass (fixed chunks, in order).
 fn violator_sums(
     m: &Matrix,
     rows: &[u32],
@@ -252,15 +241,21 @@ fn violator_sums(
     sgn: &[f64],
     y: &[bool],
     sc: &[f64],
-) -> (Vec<f64>, Vec<f64>, f64, f64) {
+) -> Violators {
     let d = m.d;
     let n = rows.len();
+    let zero = || Violators {
+        all: vec![0.0; d],
+        pos: vec![0.0; d],
+        weight: 0.0,
+        weight_pos: 0.0,
+        cost: 0.0,
+    };
     let starts: Vec<usize> = (0..n).step_by(CHUNK).collect();
-    let parts: Vec<(Vec<f64>, Vec<f64>, f64, f64)> = starts
+    let parts: Vec<Violators> = starts
         .par_iter()
         .map(|&a| {
-            let (mut all, mut pos) = (vec![0.0; d], vec![0.0; d]);
-            let (mut wa, mut wp) = (0.0, 0.0);
+            let mut v = zero();
             for k in a..(a + CHUNK).min(n) {
                 if sgn[k] * sc[k] >= 1.0 {
                     continue;
@@ -268,44 +263,46 @@ fn violator_sums(
                 let i = rows[k] as usize;
                 let wk = cost[k] * sgn[k];
                 let is_pos = y[i];
+                let (all, pos) = (&mut v.all, &mut v.pos);
                 m.with_parts(i, |head, idx, val| {
-                    for (j, v) in head.iter().enumerate() {
-                        let x = wk * f64::from(*v);
+                    for (j, x) in head.iter().enumerate() {
+                        let x = wk * f64::from(*x);
                         all[j] += x;
                         if is_pos {
                             pos[j] += x;
                         }
                     }
                     let off = head.len();
-                    for (j, v) in idx.iter().zip(val) {
-                        let x = wk * f64::from(f32::from(*v) / 127.0);
+                    for (j, x) in idx.iter().zip(val) {
+                        let x = wk * f64::from(f32::from(*x) / 127.0);
                         all[off + usize::from(*j)] += x;
                         if is_pos {
                             pos[off + usize::from(*j)] += x;
                         }
                     }
                 });
-                wa += wk;
+                v.weight += wk;
+                v.cost += cost[k];
                 if is_pos {
-                    wp += wk;
+                    v.weight_pos += wk;
                 }
             }
-            (all, pos, wa, wp)
+            v
         })
         .collect();
-    let (mut all, mut pos) = (vec![0.0; d], vec![0.0; d]);
-    let (mut wa, mut wp) = (0.0, 0.0);
-    for (a, p, x, z) in parts {
-        for (t, v) in all.iter_mut().zip(a) {
-            *t += v;
+    let mut total = zero();
+    for p in parts {
+        for (t, x) in total.all.iter_mut().zip(p.all) {
+            *t += x;
         }
-        for (t, v) in pos.iter_mut().zip(p) {
-            *t += v;
+        for (t, x) in total.pos.iter_mut().zip(p.pos) {
+            *t += x;
         }
-        wa += x;
-        wp += z;
+        total.weight += p.weight;
+        total.weight_pos += p.weight_pos;
+        total.cost += p.cost;
     }
-    (all, pos, wa, wp)
+    total
 }
 
 #[cfg(test)]

@@ -715,7 +715,11 @@ const ZERO_PLANE_SWEEPS: usize = 100;
 const ZERO_PLANE_SHRINK: u8 = 2;
 
 /// Σ_k α_k g_k: the w of a dual solution.
-fn combine<'g>(alpha: &[f64], planes: impl Iterator<Item = &'g [f64]>, dim: usize) -> Vec<f64> {
+pub(crate) fn combine<'g>(
+    alpha: &[f64],
+    planes: impl Iterator<Item = &'g [f64]>,
+    dim: usize,
+) -> Vec<f64> {
     let mut w = vec![0.0; dim];
     for (a, g) in alpha.iter().zip(planes) {
         if *a > 0.0 {
@@ -728,7 +732,7 @@ fn combine<'g>(alpha: &[f64], planes: impl Iterator<Item = &'g [f64]>, dim: usiz
 }
 
 /// `a + t·(b − a)` elementwise.
-fn lerp(a: &[f64], b: &[f64], t: f64) -> Vec<f64> {
+pub(crate) fn lerp(a: &[f64], b: &[f64], t: f64) -> Vec<f64> {
     a.iter().zip(b).map(|(x, y)| x + t * (y - x)).collect()
 }
 
@@ -1121,7 +1125,7 @@ impl<'a> PathSolver<'a> {
 }
 
 /// OCAS's cutting point: this far from the best point towards the working-set solution.
-const MU: f64 = 0.1;
+pub(crate) const MU: f64 = 0.1;
 
 /// The t ∈ [0, 1] minimising the convex `f` on a line, with f(0) = `f0` known, and f there;
 /// (0, f0) when nothing beats f0. If f(δ) ≥ f(0) for a small δ, convexity puts the minimum in

@@ -637,6 +637,44 @@ fn learning_pipeline_end_to_end() {
         assert!(md.contains(part), "{part} missing from report.md");
     }
     assert!(html.contains("S-SVM solutions") && html.contains("Protocol and deviations"));
+    // Every linear SVM fit records its certified relative duality gap (the S-SVM, with its own
+    // gap, and the other methods none); the protocol table states the largest over the fits.
+    for (name, _) in &ev.runs {
+        let fits: Vec<Option<f64>> = ev
+            .folds
+            .iter()
+            .filter(|f| &f.name == name)
+            .flat_map(|f| &f.candidates)
+            .flat_map(|c| {
+                if c.rotations.is_empty() {
+                    vec![c.duality_gap]
+                } else {
+                    c.rotations.iter().map(|r| r.duality_gap).collect()
+                }
+            })
+            .collect();
+        assert!(!fits.is_empty(), "{name}");
+        let line = md
+            .lines()
+            .find(|l| l.starts_with(&format!("| {name} |")) && l.contains("models"))
+            .unwrap_or_else(|| panic!("no protocol row for {name}"));
+        if ["svm", "svm_c1", "zsvm"].contains(&name.as_str()) {
+            let gaps: Vec<f64> = fits.iter().map(|g| g.expect("an SVM fit's gap")).collect();
+            assert!(
+                gaps.iter().all(|g| (0.0..1.0).contains(g)),
+                "{name}: {gaps:?}"
+            );
+            let worst = gaps.iter().copied().fold(0.0, f64::max);
+            let cell = format!("largest {:.2} %", 100.0 * worst);
+            assert!(
+                line.contains("certified within") && line.contains(&cell),
+                "{cell}: {line}"
+            );
+        } else {
+            assert!(fits.iter().all(Option::is_none), "{name}: {fits:?}");
+            assert!(!line.contains("certified within"), "{line}");
+        }
+    }
     // One document, two renderings: the same sections in the same order, every figure of
     // report.md inline in index.html, every table in both.
     let md_sections: Vec<&str> = md.lines().filter_map(|l| l.strip_prefix("## ")).collect();

@@ -81,7 +81,8 @@ struct Detection {
 impl Stage for Evaluate {
     const KIND: &'static str = "evaluate";
     /// 5: `evaluation.json` records each affordance's skeleton (`skeletons`).
-    const VERSION: u32 = 6;
+    /// 7: the SVM baselines' candidates record their certified duality gap.
+    const VERSION: u32 = 7;
     const MODE: Mode = Mode::DatasetWide;
     type Params = EvaluateParams;
 

@@ -28,6 +28,17 @@ use crate::core::formats::features::{features_meta, open_shard, shard_files};
 /// Rows per chunk of the parallel kernels.
 pub const CHUNK: usize = 4096;
 
+/// Σ over positions 0..n in fixed chunks of [`CHUNK`], the chunks' sums added in order, so the
+/// bits do not depend on the thread count.
+pub fn chunked_total(n: usize, f: impl Fn(std::ops::Range<usize>) -> f64 + Sync) -> f64 {
+    let starts: Vec<usize> = (0..n).step_by(CHUNK).collect();
+    let parts: Vec<f64> = starts
+        .par_iter()
+        .map(|&a| f(a..(a + CHUNK).min(n)))
+        .collect();
+    parts.iter().sum()
+}
+
 /// A feature matrix: each row's leading columns dense (f32, row-major) and, for the feature
 /// shards' normal values, the trailing columns sparse (the non-zero int8 values, each read as
 /// v / 127, with their column offsets) — the layout the shards store, so memory per row is

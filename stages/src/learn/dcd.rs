@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 use rayon::prelude::*;
 
 use super::affine::{Affine, AffineVec};
-use super::data::{Matrix, Standardiser};
+use super::data::{Matrix, RawLinear, Standardiser, chunked_total};
 use super::ssvm::dot;
 use crate::core::rng::Rng;
 
@@ -75,6 +75,9 @@ pub struct DcdFit {
     pub epochs: u32,
     /// Whether ε was reached before the sweep cap.
     pub converged: bool,
+    /// The relative duality gap (P(w) − D) / P(w) where the solver stopped: a certificate
+    /// that w's objective is within this fraction of the optimum, whatever the stopping test.
+    pub relative_gap: f64,
     /// The positive examples' part of w when the solver gives it directly (cutting planes,
     /// which keep no α per example); else it is worked out from α.
     pub positive: Option<Vec<f64>>,
@@ -112,16 +115,25 @@ pub fn primal_objective(
     s: &DcdSettings,
     w: &[f64],
 ) -> f64 {
-    let aff = Affine::new(st, 1.0);
-    let wv = AffineVec::from_dense(&aff, w.to_vec());
-    let mut loss = 0.0;
-    for (k, &i) in rows.iter().enumerate() {
-        let yi = y[i as usize];
-        let sgn = if yi { 1.0 } else { -1.0 };
-        let c = s.cost(k, yi);
-        loss += c * (1.0 - sgn * wv.dot_row(&aff, m, i as usize)).max(0.0);
-    }
+    let sc = RawLinear::from_standardised(w, st).scores(m, rows);
+    let loss = chunked_total(rows.len(), |ks| {
+        ks.map(|k| {
+            let yi = y[rows[k] as usize];
+            let sgn = if yi { 1.0 } else { -1.0 };
+            s.cost(k, yi) * (1.0 - sgn * sc[k]).max(0.0)
+        })
+        .sum::<f64>()
+    });
     0.5 * dot(w, w) + loss
+}
+
+/// (P(w) − D(α)) / P(w): w's objective is within this fraction of the optimum (0 when P is 0).
+pub fn relative_gap(primal: f64, dual: f64) -> f64 {
+    if primal > 0.0 {
+        ((primal - dual) / primal).max(0.0)
+    } else {
+        0.0
+    }
 }
 
 /// The dual objective D(α) = Σ α_i − ½‖w‖² of a solver state whose w is Σ α_i y_i z_i: a lower
@@ -255,15 +267,14 @@ pub fn train(m: &Matrix, y: &[bool], rows: &[u32], st: &Standardiser, s: &DcdSet
         };
     }
     let w = w.to_dense(&aff);
+    let primal = primal_objective(m, y, rows, st, s, &w);
+    let dual = dual_objective(&alpha, &w);
+    let relative_gap = relative_gap(primal, dual);
     if trace {
-        let primal = primal_objective(m, y, rows, st, s, &w);
-        let dual = dual_objective(&alpha, &w);
         eprintln!(
             "dcd n={n} c+={} c-={} done after {epochs} sweeps, converged {converged}: P \
-             {primal:.6e} D {dual:.6e} relative gap {:.3e}",
-            s.c_pos,
-            s.c_neg,
-            (primal - dual) / primal.abs()
+             {primal:.6e} D {dual:.6e} relative gap {relative_gap:.3e}",
+            s.c_pos, s.c_neg,
         );
     }
     DcdFit {
@@ -271,6 +282,7 @@ pub fn train(m: &Matrix, y: &[bool], rows: &[u32], st: &Standardiser, s: &DcdSet
         alpha,
         epochs,
         converged,
+        relative_gap,
         positive: None,
     }
 }
@@ -480,11 +492,16 @@ mod tests {
                 pg_min
             };
         }
+        let relative_gap = relative_gap(
+            primal_objective(m, y, rows, st, s, &w),
+            dual_objective(&alpha, &w),
+        );
         DcdFit {
             w,
             alpha,
             epochs,
             converged,
+            relative_gap,
             positive: None,
         }
     }

@@ -18,7 +18,7 @@
 
 use rayon::prelude::*;
 
-use super::data::{CHUNK, Matrix, RawLinear, Standardiser};
+use super::data::{CHUNK, Matrix, RawLinear, Standardiser, chunked_total};
 use super::dcd::DcdSettings;
 use super::qp::WorkingSetDual;
 use super::ssvm::{MU, combine, dot, lerp};
@@ -40,6 +40,8 @@ pub struct CpFit {
     pub primal: f64,
     /// The lower bound of min P at the end.
     pub dual: f64,
+    /// Seconds this fit took (on a path, its own multiplier's iterations).
+    pub seconds: f64,
 }
 
 /// When to stop.
@@ -58,6 +60,8 @@ struct Plane {
     delta: f64,
     g: Vec<f64>,
     g_pos: Vec<f64>,
+    /// How many rows violated the margin where it was taken.
+    violators: usize,
 }
 
 /// Train on `rows` with the costs of `s` (its ε, sweep cap, seed and shrinking are the dual
@@ -70,6 +74,26 @@ pub fn train(
     s: &DcdSettings,
     cp: CpSettings,
 ) -> CpFit {
+    train_path(m, y, rows, st, s, &[1.0], cp).remove(0)
+}
+
+/// Train at every cost multiplier of `scales` — example k's cost `scales[i] · s.cost(k)` — each
+/// to the certified gap of `cp`, returned in the order given.
+///
+/// The multipliers are solved in increasing order, each warm-started from the previous one:
+/// with every cost scaled alike the normalised risk R = Σ C_k·hinge_k / Σ C_k is the same
+/// function, so every plane found so far is still a lower bound of it. The working set
+/// carries over (its α rescaled to the new box, a feasible start, so its bound is valid from
+/// the first step) and the previous solution is the starting point.
+pub fn train_path(
+    m: &Matrix,
+    y: &[bool],
+    rows: &[u32],
+    st: &Standardiser,
+    s: &DcdSettings,
+    scales: &[f64],
+    cp: CpSettings,
+) -> Vec<CpFit> {
     let CpSettings {
         gap: tolerance,
         max_iterations,
@@ -83,140 +107,164 @@ pub fn train(
         .map(|&i| if y[i as usize] { 1.0 } else { -1.0 })
         .collect();
     let total: f64 = cost.iter().sum();
-    let scale = if total > 0.0 { total } else { 1.0 };
+    // R and the planes are in units of the base costs' total; P at multiplier μ is
+    // ½‖w‖² + μ·norm·R.
+    let norm = if total > 0.0 { total } else { 1.0 };
     let risk = |sc: &[f64]| -> f64 {
-        chunked(n, |ks| {
+        chunked_total(n, |ks| {
             ks.map(|k| cost[k] * (1.0 - sgn[k] * sc[k]).max(0.0))
                 .sum::<f64>()
-        }) / scale
+        }) / norm
     };
-    let primal = |w: &[f64], r: f64| 0.5 * dot(w, w) + scale * r;
     let plane_at = |sc: &[f64]| -> Plane {
         let v = violator_sums(m, rows, &cost, &sgn, y, sc);
-        let delta = v.cost / scale;
+        let delta = v.cost / norm;
         let to_z = |raw: &[f64], w: f64| -> Vec<f64> {
             let mut g: Vec<f64> = (0..m.d)
-                .map(|j| (raw[j] - w * st.mean[j]) * st.inv_std[j] / scale)
+                .map(|j| (raw[j] - w * st.mean[j]) * st.inv_std[j] / norm)
                 .collect();
-            g.push(w / scale);
+            g.push(w / norm);
             g
         };
         Plane {
             delta,
             g: to_z(&v.all, v.weight),
             g_pos: to_z(&v.pos, v.weight_pos),
+            violators: v.count,
         }
     };
+    let mut order: Vec<usize> = (0..scales.len()).collect();
+    order.sort_by(|&a, &b| scales[a].total_cmp(&scales[b]).then(a.cmp(&b)));
     // w_b and its positives' part wp_b: every point is a mix of the planes, so its part is
     // the same mix of theirs.
     let mut w_b = vec![0.0; dim];
     let mut wp_b = vec![0.0; dim];
     let mut s_b = vec![0.0; n];
-    let mut p_b = primal(&w_b, risk(&s_b));
-    let mut ws = WorkingSetDual::new(scale);
+    let mut r_b = risk(&s_b);
+    let mut ws = WorkingSetDual::new(norm * order.first().map_or(1.0, |&i| scales[i]));
     let mut planes: Vec<Plane> = Vec::new();
     let mut idle: Vec<u32> = Vec::new();
-    let mut next = plane_at(&s_b);
-    let mut iterations = 0;
-    let mut converged = false;
-    let mut dual = 0.0;
-    while iterations < max_iterations {
-        iterations += 1;
-        let mut row: Vec<f64> = planes.iter().map(|p| dot(&p.g, &next.g)).collect();
-        row.push(dot(&next.g, &next.g));
-        ws.push(next.delta, &row);
-        planes.push(next);
-        idle.push(0);
-        // The working set solved to a tenth of the gap asked for (in risk units).
-        ws.solve(
-            0.1 * tolerance * p_b.abs() / scale,
-            1000.max(20 * planes.len()),
-        );
-        dual = ws.objective();
-        let w_t = combine(ws.alpha(), planes.iter().map(|p| p.g.as_slice()), dim);
-        let wp_t = combine(ws.alpha(), planes.iter().map(|p| p.g_pos.as_slice()), dim);
-        if p_b - dual <= tolerance * p_b.abs() {
-            converged = true;
-            break;
+    let mut next = Some(plane_at(&s_b));
+    let trace = std::env::var_os("AFFMAP_CP_TRACE").is_some();
+    let mut fits: Vec<Option<CpFit>> = vec![None; scales.len()];
+    for ci in order {
+        let scale = norm * scales[ci];
+        let primal = |w: &[f64], r: f64| 0.5 * dot(w, w) + scale * r;
+        if ws.c() != scale {
+            ws.set_c(scale);
         }
-        let s_t = RawLinear::from_standardised(&w_t, st).scores(m, rows);
-        // The best point on the segment [w_b, w_t]: ½‖w(t)‖² is a quadratic in t and the
-        // risk a sum over the two score vectors, so no point of the line is built until the
-        // best is known.
-        let (bb, bd, dd) = {
-            let d: Vec<f64> = w_t.iter().zip(&w_b).map(|(t, b)| t - b).collect();
-            (dot(&w_b, &w_b), dot(&w_b, &d), dot(&d, &d))
-        };
-        let line_risk = |t: f64| -> f64 {
-            chunked(n, |ks| {
-                ks.map(|k| {
-                    let sc = s_b[k] + t * (s_t[k] - s_b[k]);
-                    cost[k] * (1.0 - sgn[k] * sc).max(0.0)
+        let mut p_b = primal(&w_b, r_b);
+        let mut iterations = 0;
+        let mut converged = false;
+        let mut dual = 0.0;
+        let started = std::time::Instant::now();
+        while iterations < max_iterations {
+            iterations += 1;
+            // A new plane (none at the first step of a warm start: the working set's own
+            // solution at the new box comes first).
+            if let Some(pl) = next.take() {
+                let mut row: Vec<f64> = planes.iter().map(|p| dot(&p.g, &pl.g)).collect();
+                row.push(dot(&pl.g, &pl.g));
+                ws.push(pl.delta, &row);
+                planes.push(pl);
+                idle.push(0);
+            }
+            // The working set solved to a tenth of the gap asked for (in risk units).
+            ws.solve(
+                0.1 * tolerance * p_b.abs() / scale,
+                1000.max(20 * planes.len()),
+            );
+            dual = ws.objective();
+            if trace && (iterations % 10 == 1 || p_b - dual <= tolerance * p_b.abs()) {
+                eprintln!(
+                    "hinge_cp n={n} c_neg={} it={iterations} planes={} P={p_b:.6e} D={dual:.6e} \
+                     gap={:.3e} violators={} t={:.1}s",
+                    scales[ci] * s.c_neg,
+                    planes.len(),
+                    (p_b - dual) / p_b.abs().max(f64::MIN_POSITIVE),
+                    planes.last().map_or(0, |p| p.violators),
+                    started.elapsed().as_secs_f64()
+                );
+            }
+            if p_b - dual <= tolerance * p_b.abs() {
+                converged = true;
+                break;
+            }
+            let w_t = combine(ws.alpha(), planes.iter().map(|p| p.g.as_slice()), dim);
+            let wp_t = combine(ws.alpha(), planes.iter().map(|p| p.g_pos.as_slice()), dim);
+            let s_t = RawLinear::from_standardised(&w_t, st).scores(m, rows);
+            // The best point on the segment [w_b, w_t]: ½‖w(t)‖² is a quadratic in t and the
+            // risk a sum over the two score vectors, so no point of the line is built until
+            // the best is known.
+            let (bb, bd, dd) = {
+                let d: Vec<f64> = w_t.iter().zip(&w_b).map(|(t, b)| t - b).collect();
+                (dot(&w_b, &w_b), dot(&w_b, &d), dot(&d, &d))
+            };
+            let line_risk = |t: f64| -> f64 {
+                chunked_total(n, |ks| {
+                    ks.map(|k| {
+                        let sc = s_b[k] + t * (s_t[k] - s_b[k]);
+                        cost[k] * (1.0 - sgn[k] * sc).max(0.0)
+                    })
+                    .sum::<f64>()
+                }) / norm
+            };
+            let f = |t: f64| 0.5 * (bb + 2.0 * t * bd + t * t * dd) + scale * line_risk(t);
+            let (t, p_t) = super::ssvm::golden_min(f, p_b);
+            if t > 0.0 {
+                lerp_into(&mut w_b, &w_t, t);
+                lerp_into(&mut s_b, &s_t, t);
+                lerp_into(&mut wp_b, &wp_t, t);
+                p_b = p_t;
+                r_b = risk(&s_b);
+            }
+            // The next plane at w_c = w_b + μ·(w_t − w_b).
+            let w_c = lerp(&w_b, &w_t, MU);
+            let s_c = lerp(&s_b, &s_t, MU);
+            let r_c = risk(&s_c);
+            let p_c = primal(&w_c, r_c);
+            next = Some(plane_at(&s_c));
+            if p_c < p_b {
+                (w_b, s_b, p_b, r_b) = (w_c, s_c, p_c, r_c);
+                lerp_into(&mut wp_b, &wp_t, MU);
+            }
+            // Idle planes (α exactly 0 for `drop_after` iterations) leave the working set.
+            let keep: Vec<bool> = ws
+                .alpha()
+                .iter()
+                .zip(idle.iter_mut())
+                .map(|(a, i)| {
+                    *i = if *a > 0.0 { 0 } else { *i + 1 };
+                    *i <= drop_after
                 })
-                .sum::<f64>()
-            }) / scale
-        };
-        let f = |t: f64| 0.5 * (bb + 2.0 * t * bd + t * t * dd) + scale * line_risk(t);
-        let (t, p_t) = super::ssvm::golden_min(f, p_b);
-        if t > 0.0 {
-            lerp_into(&mut w_b, &w_t, t);
-            lerp_into(&mut s_b, &s_t, t);
-            lerp_into(&mut wp_b, &wp_t, t);
-            p_b = p_t;
+                .collect();
+            if keep.iter().any(|k| !k) {
+                ws.retain(&keep);
+                let mut k = 0;
+                planes.retain(|_| {
+                    k += 1;
+                    keep[k - 1]
+                });
+                idle.retain(|i| *i <= drop_after);
+            }
         }
-        // The next plane at w_c = w_b + μ·(w_t − w_b).
-        let w_c = lerp(&w_b, &w_t, MU);
-        let s_c = lerp(&s_b, &s_t, MU);
-        let p_c = primal(&w_c, risk(&s_c));
-        next = plane_at(&s_c);
-        if p_c < p_b {
-            (w_b, s_b, p_b) = (w_c, s_c, p_c);
-            lerp_into(&mut wp_b, &wp_t, MU);
-        }
-        // Idle planes (α exactly 0 for `drop_after` iterations) leave the working set.
-        let keep: Vec<bool> = ws
-            .alpha()
-            .iter()
-            .zip(idle.iter_mut())
-            .map(|(a, i)| {
-                *i = if *a > 0.0 { 0 } else { *i + 1 };
-                *i <= drop_after
-            })
-            .collect();
-        if keep.iter().any(|k| !k) {
-            ws.retain(&keep);
-            let mut k = 0;
-            planes.retain(|_| {
-                k += 1;
-                keep[k - 1]
-            });
-            idle.retain(|i| *i <= drop_after);
-        }
+        fits[ci] = Some(CpFit {
+            positive_part: wp_b.clone(),
+            w: w_b.clone(),
+            iterations,
+            converged,
+            primal: p_b,
+            dual,
+            seconds: started.elapsed().as_secs_f64(),
+        });
     }
-    CpFit {
-        positive_part: wp_b,
-        w: w_b,
-        iterations,
-        converged,
-        primal: p_b,
-        dual,
-    }
+    fits.into_iter().flatten().collect()
 }
 
 fn lerp_into(a: &mut [f64], b: &[f64], t: f64) {
     for (x, y) in a.iter_mut().zip(b) {
         *x += t * (y - *x);
     }
-}
-
-/// Σ over positions in fixed chunks of `CHUNK`, in order.
-fn chunked(n: usize, f: impl Fn(std::ops::Range<usize>) -> f64 + Sync) -> f64 {
-    let starts: Vec<usize> = (0..n).step_by(CHUNK).collect();
-    let parts: Vec<f64> = starts
-        .par_iter()
-        .map(|&a| f(a..(a + CHUNK).min(n)))
-        .collect();
-    parts.iter().sum()
 }
 
 /// Sums over the margin violators at some scores.
@@ -231,6 +279,8 @@ struct Violators {
     weight_pos: f64,
     /// Σ_V c_k (the plane's Δ times S).
     cost: f64,
+    /// |V|.
+    count: usize,
 }
 
 /// [`Violators`] at scores `sc`, in one pass (fixed chunks, in order).
@@ -250,6 +300,7 @@ fn violator_sums(
         weight: 0.0,
         weight_pos: 0.0,
         cost: 0.0,
+        count: 0,
     };
     let starts: Vec<usize> = (0..n).step_by(CHUNK).collect();
     let parts: Vec<Violators> = starts
@@ -283,6 +334,7 @@ fn violator_sums(
                 });
                 v.weight += wk;
                 v.cost += cost[k];
+                v.count += 1;
                 if is_pos {
                     v.weight_pos += wk;
                 }
@@ -301,6 +353,7 @@ fn violator_sums(
         total.weight += p.weight;
         total.weight_pos += p.weight_pos;
         total.cost += p.cost;
+        total.count += p.count;
     }
     total
 }
@@ -365,5 +418,62 @@ mod tests {
                 "case {case}: {p} vs {p_star}"
             );
         }
+    }
+
+    /// A warm-started path over cost multipliers reaches every multiplier's optimum within the
+    /// certified gap (each against the dual solver run tight at those costs), in the order
+    /// asked for, in fewer iterations in all than cold fits.
+    #[test]
+    fn a_path_over_cost_multipliers_reaches_each_optimum() {
+        let mut rng = Rng::new(23);
+        let (n, d) = (600, 5);
+        let rows: Vec<Vec<f32>> = (0..n)
+            .map(|_| (0..d).map(|_| rng.normal() as f32).collect())
+            .collect();
+        let y: Vec<bool> = rows
+            .iter()
+            .map(|r| f64::from(r[1]) + 0.4 * f64::from(r[2]) + 0.8 * rng.normal() > 1.4)
+            .collect();
+        let m = Matrix::from_rows(&rows);
+        let all: Vec<u32> = (0..n as u32).collect();
+        let st = Standardiser::fit(&m, &all);
+        let base = DcdSettings {
+            c_pos: 6.0,
+            c_neg: 1.0,
+            ..DcdSettings::default()
+        };
+        let cp = CpSettings {
+            gap: 1e-4,
+            max_iterations: 10_000,
+            drop_after: 20,
+        };
+        let scales = [0.1, 0.01, 1.0];
+        let path = train_path(&m, &y, &all, &st, &base, &scales, cp);
+        assert_eq!(path.len(), 3);
+        let mut cold_iterations = 0;
+        for (fit, &c) in path.iter().zip(&scales) {
+            let s = DcdSettings {
+                c_pos: c * base.c_pos,
+                c_neg: c * base.c_neg,
+                epsilon: 1e-7,
+                max_epochs: 1_000_000,
+                ..DcdSettings::default()
+            };
+            let exact = dcd::train(&m, &y, &all, &st, &s);
+            let p_star = dcd::primal_objective(&m, &y, &all, &st, &s, &exact.w);
+            let p = dcd::primal_objective(&m, &y, &all, &st, &s, &fit.w);
+            assert!(fit.converged, "C×{c}");
+            assert!(
+                (p - fit.primal).abs() <= 1e-9 * p,
+                "C×{c}: {p} vs {}",
+                fit.primal
+            );
+            assert!(fit.dual <= p_star * (1.0 + 1e-9), "C×{c}: not a bound");
+            assert!(p <= p_star * (1.0 + 1e-4), "C×{c}: {p} vs {p_star}");
+            let cold = train(&m, &y, &all, &st, &s, cp);
+            cold_iterations += cold.iterations;
+        }
+        let warm: u32 = path.iter().map(|f| f.iterations).sum();
+        assert!(warm < cold_iterations, "{warm} vs {cold_iterations}");
     }
 }

@@ -721,6 +721,11 @@ pub struct Candidate {
     pub solver_iterations: u32,
     /// Whether its solver reached its tolerance.
     pub converged: bool,
+    /// The linear SVM baselines: the relative duality gap (P(w) − D)/P(w) where the solver
+    /// stopped, the largest over its fits — w's objective is certified within this fraction of
+    /// the optimum, whichever test stopped the solver.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub duality_gap: Option<f64>,
     /// The S-SVM's solution: status, gap, ξ and P(0) (holdout selection; rotated selection
     /// keeps one per rotation in `rotations`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -743,6 +748,9 @@ pub struct RotationFit {
     pub solver_iterations: u32,
     /// Whether its solver reached its tolerance.
     pub converged: bool,
+    /// The relative duality gap where the SVM solver stopped (see [`Candidate::duality_gap`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub duality_gap: Option<f64>,
     /// The S-SVM's solution.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ssvm: Option<SsvmStatus>,
@@ -758,6 +766,9 @@ pub struct Refit {
     pub solver_iterations: u32,
     /// Whether its solver reached its tolerance.
     pub converged: bool,
+    /// The relative duality gap where the SVM solver stopped (see [`Candidate::duality_gap`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub duality_gap: Option<f64>,
     /// Seconds to train it (in `timings.json`, not in the model file).
     #[serde(skip_serializing, default)]
     pub train_time_s: f64,
@@ -864,6 +875,8 @@ struct Cand {
     secs: f64,
     converged: bool,
     iterations: u32,
+    /// The SVM solvers' relative duality gap at the end (the largest of its fits').
+    gap: Option<f64>,
     ssvm: Option<(SsvmStatus, Vec<Iterate>)>,
 }
 
@@ -907,6 +920,10 @@ pub struct SvmSolver {
     pub cutting_plane_gap: f64,
 }
 
+/// How one fit of a candidate ended: solver iterations, convergence, the SVM's certified
+/// relative gap, the S-SVM's status.
+type Solved = (u32, bool, Option<f64>, Option<SsvmStatus>);
+
 /// The training context shared by the candidates.
 pub struct Fold<'a> {
     /// All examples of the affordance.
@@ -942,28 +959,47 @@ impl Fold<'_> {
         };
         match &p.svm_solver {
             None => dcd::train(&self.ex.m, &self.ex.y, rows, self.st, &s),
-            Some(SvmSolver { cutting_plane_gap }) => {
-                let f = super::hinge_cp::train(
-                    &self.ex.m,
-                    &self.ex.y,
-                    rows,
-                    self.st,
-                    &s,
-                    super::hinge_cp::CpSettings {
-                        gap: *cutting_plane_gap,
-                        max_iterations: p.svm_max_epochs,
-                        drop_after: p.drop_after,
-                    },
-                );
-                dcd::DcdFit {
-                    w: f.w,
-                    alpha: Vec::new(),
-                    epochs: f.iterations,
-                    converged: f.converged,
-                    positive: Some(f.positive_part),
-                }
-            }
+            Some(_) => self.svm_path(rows, c_pos, c_neg, &[1.0], p).remove(0).0,
         }
+    }
+    /// Cutting-plane fits at costs `scales[i]`·(c_pos, c_neg), one warm-started path
+    /// ([`super::hinge_cp::train_path`]), in the order of `scales`, each with its seconds.
+    /// `p.svm_solver` must be set.
+    fn svm_path(
+        &self,
+        rows: &[u32],
+        c_pos: f64,
+        c_neg: f64,
+        scales: &[f64],
+        p: &MethodParams,
+    ) -> Vec<(dcd::DcdFit, f64)> {
+        let gap = p.svm_solver.as_ref().map_or(0.0, |s| s.cutting_plane_gap);
+        let s = DcdSettings {
+            c_pos,
+            c_neg,
+            ..DcdSettings::default()
+        };
+        let cp = super::hinge_cp::CpSettings {
+            gap,
+            max_iterations: p.svm_max_epochs,
+            drop_after: p.drop_after,
+        };
+        super::hinge_cp::train_path(&self.ex.m, &self.ex.y, rows, self.st, &s, scales, cp)
+            .into_iter()
+            .map(|f| {
+                (
+                    dcd::DcdFit {
+                        w: f.w,
+                        alpha: Vec::new(),
+                        epochs: f.iterations,
+                        converged: f.converged,
+                        relative_gap: dcd::relative_gap(f.primal, f.dual),
+                        positive: Some(f.positive_part),
+                    },
+                    f.seconds,
+                )
+            })
+            .collect()
     }
     /// An error unless `train` holds positives and negatives and `validation` positives.
     fn check(&self, train: &[u32], validation: &[u32], what: &str) -> Result<(), String> {
@@ -997,6 +1033,7 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
         cd.train_time_s = c.secs;
         cd.solver_iterations = c.iterations;
         cd.converged = c.converged;
+        cd.duality_gap = c.gap;
         cd.ssvm = c.ssvm.as_ref().map(|x| x.0);
     }
     let mut points = Vec::with_capacity(2);
@@ -1087,8 +1124,8 @@ pub fn fit_rotated(
     // this group when the candidate is selected on: one candidate's scores in memory at a time).
     let mut ys: Vec<Vec<bool>> = Vec::new();
     let mut fits: Vec<Vec<RotationFit>> = Vec::new();
-    // Per candidate and rotation: solver iterations, convergence, the S-SVM's status.
-    let mut solved: Vec<Vec<(u32, bool, Option<SsvmStatus>)>> = Vec::new();
+    // Per candidate and rotation: how its fit ended.
+    let mut solved: Vec<Vec<Solved>> = Vec::new();
     let mut secs: Vec<f64> = Vec::new();
     let mut keys: Vec<BTreeMap<String, f64>> = Vec::new();
     // Per candidate, each rotation's raw-space linear model (linear methods) or ensemble
@@ -1130,7 +1167,12 @@ pub fn fit_rotated(
             return Err("the candidate grid changed between rotations".into());
         }
         for (k, c) in cands.into_iter().enumerate() {
-            solved[k].push((c.iterations, c.converged, c.ssvm.as_ref().map(|x| x.0)));
+            solved[k].push((
+                c.iterations,
+                c.converged,
+                c.gap,
+                c.ssvm.as_ref().map(|x| x.0),
+            ));
             secs[k] += c.secs;
             if g == 0 {
                 first.push(c.ssvm.map(|x| x.1).unwrap_or_default());
@@ -1161,12 +1203,13 @@ pub fn fit_rotated(
             } else {
                 gaussian_scores(&gaussians[k][g], m, val)
             };
-            let (iterations, converged, ssvm) = solved[k][g];
+            let (iterations, converged, duality_gap, ssvm) = solved[k][g];
             fits[k].push(RotationFit {
                 validation_zero: prf_at(&s, y, 0.0),
                 validation_tuned: best_f1_threshold(&s, y).1,
                 solver_iterations: iterations,
                 converged,
+                duality_gap,
                 ssvm,
             });
             pooled.extend(s);
@@ -1177,6 +1220,10 @@ pub fn fit_rotated(
         cd.train_time_s = secs[k];
         cd.solver_iterations = fits[k].iter().map(|r| r.solver_iterations).sum();
         cd.converged = fits[k].iter().all(|r| r.converged);
+        cd.duality_gap = fits[k]
+            .iter()
+            .filter_map(|r| r.duality_gap)
+            .reduce(f64::max);
         cd.rotations = std::mem::take(&mut fits[k]);
     }
     // The final scorers: the rotation models' mean, or (Gaussian) a refit on every row.
@@ -1208,6 +1255,7 @@ pub fn fit_rotated(
                 hyper: c.hyper.clone(),
                 solver_iterations: c.iterations,
                 converged: c.converged,
+                duality_gap: c.gap,
                 train_time_s: c.secs,
             });
             (c.hyper.clone(), c.scorer(f.st, f.expand))
@@ -1316,6 +1364,7 @@ fn select(
             train_time_s: 0.0,
             solver_iterations: 0,
             converged: true,
+            duality_gap: None,
             ssvm: None,
             rotations: vec![],
         });
@@ -1340,6 +1389,7 @@ fn train_candidates(p: &MethodParams, f: &Fold<'_>) -> Result<Vec<Cand>, String>
         secs: t.elapsed().as_secs_f64(),
         converged: fit.converged,
         iterations: fit.epochs,
+        gap: Some(fit.relative_gap),
         ssvm: None,
     };
     Ok(match method {
@@ -1354,10 +1404,35 @@ fn train_candidates(p: &MethodParams, f: &Fold<'_>) -> Result<Vec<Cand>, String>
                 secs: t.elapsed().as_secs_f64(),
                 converged: true,
                 iterations: g.trees,
+                gap: None,
                 ssvm: None,
             }]
         }
         Method::SsvmF1 => fit_ssvm(p, f),
+        Method::LinearSvmTuned | Method::DifferentCost if p.svm_solver.is_some() => {
+            // Cutting planes: one warm-started path over the C grid (every cost scales with
+            // C, so the planes carry over), each C to the certified gap.
+            let ratio = tn as f64 / tp as f64;
+            let cs = p.c_grid(method);
+            let pos = if method == Method::DifferentCost {
+                ratio
+            } else {
+                1.0
+            };
+            f.svm_path(f.train, pos, 1.0, &cs, p)
+                .into_iter()
+                .zip(&cs)
+                .map(|((fit, secs), &c)| {
+                    let mut h = hy(&[("c", c)]);
+                    if method == Method::DifferentCost {
+                        h.insert("c_pos".into(), c * ratio);
+                    }
+                    let mut cd = cand(h, fit, Instant::now());
+                    cd.secs = secs;
+                    cd
+                })
+                .collect()
+        }
         Method::LinearSvmTuned | Method::DifferentCost => {
             let ratio = tn as f64 / tp as f64;
             p.c_grid(method)
@@ -1422,6 +1497,7 @@ fn train_candidates(p: &MethodParams, f: &Fold<'_>) -> Result<Vec<Cand>, String>
                             lc.secs += t_first;
                             lc.converged &= first.converged;
                             lc.iterations += first.epochs;
+                            lc.gap = lc.gap.map(|g| g.max(first.relative_gap));
                             lc
                         })
                         .collect::<Vec<_>>()
@@ -1451,6 +1527,7 @@ fn train_candidates(p: &MethodParams, f: &Fold<'_>) -> Result<Vec<Cand>, String>
                     model: CandModel::Linear(fit.w),
                     secs: t.elapsed().as_secs_f64(),
                     converged: fit.converged,
+                    gap: None,
                     iterations: fit.iterations,
                     ssvm: None,
                 });
@@ -1479,6 +1556,7 @@ fn train_candidates(p: &MethodParams, f: &Fold<'_>) -> Result<Vec<Cand>, String>
                         secs,
                         converged: fit.converged,
                         iterations: fit.epochs,
+                        gap: Some(fit.relative_gap),
                         ssvm: None,
                     })
                     .collect::<Vec<_>>()
@@ -1550,6 +1628,7 @@ fn fit_ssvm(p: &MethodParams, f: &Fold<'_>) -> Vec<Cand> {
                 hyper: BTreeMap::from([("c".to_owned(), c)]),
                 model: CandModel::Linear(sol.w.clone()),
                 secs,
+                gap: None,
                 converged: fit.stop == Stop::Converged,
                 iterations: sol.iteration,
                 ssvm: Some((status, fit.iterates)),
@@ -1742,6 +1821,7 @@ fn fit_gaussian(p: &MethodParams, f: &Fold<'_>) -> Result<Cand, String> {
             mu,
             sigma,
         }),
+        gap: None,
         secs: t.elapsed().as_secs_f64(),
         converged: true,
         iterations: 1,
@@ -2038,12 +2118,114 @@ mod tests {
         // Z-SVM's positive part comes from the planes.
         let wp = planes.positive_part(&ex.m, &ex.y, &train, &st);
         assert_eq!(Some(&wp), planes.positive.as_ref());
+        // The C grid as one warm-started path: each C certified, at C₊ = C·n₋/n₊, no worse
+        // than the dual solver's fit at that C beyond the gap.
+        p.c_grid = Some(vec![0.1, 0.01]);
+        let cands = train_candidates(&p, &f).expect("trains");
+        assert_eq!(cands.len(), 2);
+        for (cd, c) in cands.iter().zip([0.1, 0.01]) {
+            assert_eq!(cd.hyper["c"], c);
+            assert_eq!(cd.hyper["c_pos"], c * nn as f64 / np as f64);
+            assert!(
+                cd.converged && cd.gap.is_some_and(|g| g <= 1e-4),
+                "{:?}",
+                cd.gap
+            );
+            let s = DcdSettings {
+                c_pos: c * nn as f64 / np as f64,
+                c_neg: c,
+                ..DcdSettings::default()
+            };
+            let CandModel::Linear(w) = &cd.model else {
+                panic!("a linear model")
+            };
+            let dual = f.svm(
+                &train,
+                s.c_pos,
+                c,
+                &MethodParams::new(Method::DifferentCost),
+            );
+            let obj = |w: &[f64]| dcd::primal_objective(&ex.m, &ex.y, &train, &st, &s, w);
+            assert!(obj(w) <= obj(&dual.w) * (1.0 + 1e-4), "C = {c}");
+        }
+        p.c_grid = None;
         for bad in [0.0, 1.0] {
             p.svm_solver = Some(SvmSolver {
                 cutting_plane_gap: bad,
             });
             let e = p.validate().unwrap_err().to_string();
             assert!(e.contains("svm_solver.cutting_plane_gap"), "{e}");
+        }
+    }
+
+    /// Every SVM fit records its relative duality gap: (P(w) − D)/P(w), P worked out here from
+    /// the dense standardised rows, D = Σα − ½‖w‖² for the dual solver and the planes' bound
+    /// (at most the gap asked for) for cutting planes; the candidates carry it, the largest of
+    /// a candidate's fits (focused re-sampling's two).
+    #[test]
+    fn every_svm_fit_records_its_certified_duality_gap() {
+        let ex = examples(4, 300, 7);
+        let train = ex.rows_of(&["s0".into(), "s1".into(), "s2".into()]);
+        let st = Standardiser::fit(&ex.m, &train);
+        let f = training_fold(&ex, &train, &st);
+        let (np, nn) = ex.counts(&train);
+        let (cp, c) = (0.1 * nn as f64 / np as f64, 0.1);
+        let dense_primal = |w: &[f64]| {
+            let mut z = vec![0.0; w.len()];
+            let mut loss = 0.0;
+            for &i in &train {
+                ex.m.with_row(i as usize, |r| st.z_into(r, &mut z));
+                let yi = ex.y[i as usize];
+                let (sgn, ci) = if yi { (1.0, cp) } else { (-1.0, c) };
+                loss += ci * (1.0 - sgn * dot(w, &z)).max(0.0);
+            }
+            0.5 * dot(w, w) + loss
+        };
+        let mut p = MethodParams::new(Method::DifferentCost);
+        for max_epochs in [3, 1000] {
+            p.svm_max_epochs = max_epochs;
+            let fit = f.svm(&train, cp, c, &p);
+            let pd = dense_primal(&fit.w);
+            let want = (pd - dcd::dual_objective(&fit.alpha, &fit.w)) / pd;
+            assert!(
+                (fit.relative_gap - want).abs() <= 1e-9,
+                "{} vs {want}",
+                fit.relative_gap
+            );
+            if max_epochs == 3 {
+                assert!(fit.relative_gap > 1e-3, "{}", fit.relative_gap);
+            }
+        }
+        p.svm_max_epochs = 1000;
+        p.svm_solver = Some(SvmSolver {
+            cutting_plane_gap: 1e-3,
+        });
+        let planes = f.svm(&train, cp, c, &p);
+        assert!(planes.converged && planes.relative_gap <= 1e-3 && planes.relative_gap >= 0.0);
+        // The planes' bound is a bound: the dual solver run tight cannot beat it.
+        let tight = f.svm(
+            &train,
+            cp,
+            c,
+            &MethodParams {
+                svm_epsilon: 1e-8,
+                svm_max_epochs: 1_000_000,
+                ..MethodParams::new(Method::DifferentCost)
+            },
+        );
+        let p_star = dense_primal(&tight.w);
+        let bound = dense_primal(&planes.w) * (1.0 - planes.relative_gap);
+        assert!(bound <= p_star * (1.0 + 1e-9), "{bound} > {p_star}");
+        // The candidates carry them: the dual solver's, and focused re-sampling's largest of
+        // its two fits.
+        let mut fr = MethodParams::new(Method::FocusedResampling);
+        fr.c_grid = Some(vec![0.1]);
+        fr.ratio_grid = Some(vec![2.0]);
+        let cands = train_candidates(&fr, &f).expect("trains");
+        let first = f.svm(&train, 0.1, 0.1, &fr);
+        for cd in &cands {
+            let g = cd.gap.expect("an SVM candidate has a gap");
+            assert!(g >= first.relative_gap && g.is_finite(), "{g}");
         }
     }
 

@@ -161,7 +161,8 @@ impl Stage for Report {
     const KIND: &'static str = "report";
     /// 8: both pages rendered from one document by templates (the HTML gains the folds table,
     /// the legend paragraphs and links; sections in one order).
-    const VERSION: u32 = 9;
+    /// 10: the linear SVM baselines' certified duality gaps in the protocol table.
+    const VERSION: u32 = 10;
     const MODE: Mode = Mode::DatasetWide;
     type Params = ReportParams;
 
@@ -1267,16 +1268,20 @@ fn protocol_section(
                     None => {}
                 }
             }
+            let mut solver = if bad == 0 {
+                format!("all {} models converged", fr.len())
+            } else {
+                format!("**{bad} of {} models stopped at a cap**", fr.len())
+            };
+            if let Some(g) = gap_summary(&fr) {
+                let _ = write!(solver, "; {g}");
+            }
             vec![
                 name.clone(),
                 m.name().to_owned(),
                 form,
                 rule.to_owned(),
-                if bad == 0 {
-                    format!("all {} models converged", fr.len())
-                } else {
-                    format!("**{bad} of {} models stopped at a cap**", fr.len())
-                },
+                solver,
             ]
         })
         .collect();
@@ -1285,6 +1290,69 @@ fn protocol_section(
         rows,
     );
     s
+}
+
+/// The certified relative duality gaps of a linear SVM baseline's fits, as a table cell: the
+/// largest among the fits behind each fold's primary model, and the median and largest over
+/// every fit of the grid. `None` for methods without one (the S-SVM reports its own gap).
+fn gap_summary(fr: &[&crate::learn::evaluation::FoldResult]) -> Option<String> {
+    use crate::learn::methods::{Candidate, grid_key};
+    let fits = |c: &Candidate| -> Vec<f64> {
+        if c.rotations.is_empty() {
+            c.duality_gap.into_iter().collect()
+        } else {
+            c.rotations.iter().filter_map(|r| r.duality_gap).collect()
+        }
+    };
+    // A fit is named by its hyper-parameters less the Z-SVM's z, which shifts one fit after
+    // training (its candidates at one C share that fit).
+    let fit_key = |h: &BTreeMap<String, f64>| {
+        let mut k = grid_key(h);
+        k.remove("z");
+        k
+    };
+    let mut all: Vec<f64> = Vec::new();
+    let mut chosen: Vec<f64> = Vec::new();
+    for f in fr {
+        let key = fit_key(&f.hyper);
+        let mut seen = Vec::new();
+        for c in &f.candidates {
+            let k = fit_key(&c.hyper);
+            if seen.contains(&k) {
+                continue;
+            }
+            let g = fits(c);
+            if k == key {
+                chosen.extend(&g);
+            }
+            all.extend(g);
+            seen.push(k);
+        }
+        chosen.extend(f.refits.iter().filter_map(|r| r.duality_gap));
+        all.extend(f.refits.iter().filter_map(|r| r.duality_gap));
+    }
+    if all.is_empty() {
+        return None;
+    }
+    all.sort_by(f64::total_cmp);
+    let pct = |g: f64| {
+        if g < 1e-4 {
+            format!("{:.1e} %", 100.0 * g)
+        } else {
+            format!("{:.2} %", 100.0 * g)
+        }
+    };
+    let median = all[all.len() / 2];
+    let worst = all[all.len() - 1];
+    let sel = chosen.iter().copied().fold(0.0, f64::max);
+    Some(format!(
+        "certified within {} of the optimum (largest relative duality gap of the fits behind \
+         the selected models; median {}, largest {} over all {} fits)",
+        pct(sel),
+        pct(median),
+        pct(worst),
+        all.len()
+    ))
 }
 
 /// The label of a threshold rule in tables.

@@ -89,7 +89,8 @@ impl Train {
 
 impl Stage for Train {
     const KIND: &'static str = "train";
-    const VERSION: u32 = 12;
+    /// 13: the linear SVM baselines record each fit's relative duality gap (`duality_gap`).
+    const VERSION: u32 = 13;
     const MODE: Mode = Mode::DatasetWide;
     type Params = MethodParams;
 
@@ -849,6 +850,7 @@ mod tests {
             train_time_s: 0.0,
             solver_iterations: 0,
             converged: true,
+            duality_gap: None,
             ssvm: None,
             rotations: vec![],
         }

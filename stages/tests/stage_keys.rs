@@ -33,6 +33,7 @@ fn may_be_unset(kind: &str, method: &str, param: &str) -> Option<&'static str> {
         ("train", "part") => "the whole stage (the engine sets it on a stage cut into parts)",
         ("train", "expand") => "no hat expansion",
         ("train", "svm_solver") => "dual coordinate descent (the keys made before the option)",
+        ("train", "scale_normals") => "standardised (the keys made before the option)",
         ("train", "c_grid") if matches!(method, "gaussian" | "gradient_boosting") => {
             "the method has no C"
         }

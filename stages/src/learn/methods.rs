@@ -194,6 +194,13 @@ pub struct MethodParams {
     /// the primal to the certified relative duality gap g ([`super::hinge_cp`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub svm_solver: Option<SvmSolver>,
+    /// Linear methods: whether the normal cube's values are standardised on the training rows
+    /// like the other features (unset: yes) or keep their scale (`false`: the components in
+    /// [−1, 1], as the hat columns do). Each normal column is non-zero at a few per cent of the
+    /// poses, so standardising multiplies it by up to hundreds and the solvers' problems
+    /// become badly conditioned at the paper's 3 000 columns (the README's measurements).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scale_normals: Option<bool>,
     /// The Gaussian model's smallest σ, metres.
     #[serde(default = "d_sigma")]
     pub min_sigma_m: f64,
@@ -327,6 +334,7 @@ impl MethodParams {
             svm_epsilon: d_dcd_eps(),
             svm_max_epochs: d_epochs(),
             svm_solver: None,
+            scale_normals: None,
             min_sigma_m: d_sigma(),
             expand: None,
             selection: d_selection(),
@@ -456,6 +464,25 @@ impl MethodParams {
                 ));
             }
             g.validate()?;
+        }
+        if let Some(sn) = self.scale_normals {
+            if m == Gaussian || m == GradientBoosting {
+                return Err(ParamError::invalid(
+                    "scale_normals",
+                    sn,
+                    &format!(
+                        "applies to the linear methods, not {} (which does not standardise)",
+                        m.name()
+                    ),
+                ));
+            }
+            if !self.features.normals {
+                return Err(ParamError::invalid(
+                    "scale_normals",
+                    sn,
+                    "needs the normal features (`features.normals = true`)",
+                ));
+            }
         }
         if let Some(fm) = &self.formulation
             && m != SsvmF1

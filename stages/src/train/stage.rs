@@ -429,22 +429,9 @@ impl Held<'_> {
         })
     }
 
-    /// Standardisation fitted on the rows a model is trained on. Hat columns are already in
-    /// [0, 1] and mostly 0: standardising them would blow up the rare ones (a knot few training
-    /// poses reach) into features of huge scale that a few positives can be fitted with. They
-    /// keep their scale.
+    /// Standardisation fitted on the rows a model is trained on ([`fit_standardiser`]).
     fn standardise(&self, rows: &[u32]) -> Standardiser {
-        if !self.p.formulation().standardise {
-            return Standardiser::identity(self.ex.m.d);
-        }
-        let mut st = Standardiser::fit(&self.ex.m, rows);
-        if let Some(plan) = &self.plan {
-            for j in plan.raw_d..plan.width() {
-                st.mean[j] = 0.0;
-                st.inv_std[j] = 1.0;
-            }
-        }
-        st
+        fit_standardiser(self.p, &self.ex, self.plan.as_ref(), rows)
     }
 
     /// Fold `k` of the split.
@@ -830,6 +817,38 @@ fn write_iterates(path: &Path, its: &[Vec<f64>]) -> Result<(), StageError> {
     write_parquet(path, schema, cols)
 }
 
+/// Standardisation fitted on the rows a model is trained on. Hat columns are already in
+/// [0, 1] and mostly 0: standardising them would blow up the rare ones (a knot few training
+/// poses reach) into features of huge scale that a few positives can be fitted with. They
+/// keep their scale, and so do the normal cube's columns (components in [−1, 1], each non-zero
+/// at a few per cent of the poses) under `scale_normals = false`.
+fn fit_standardiser(
+    p: &MethodParams,
+    ex: &crate::learn::data::Examples,
+    plan: Option<&crate::learn::data::HatPlan>,
+    rows: &[u32],
+) -> Standardiser {
+    if !p.formulation().standardise {
+        return Standardiser::identity(ex.m.d);
+    }
+    let mut st = Standardiser::fit(&ex.m, rows);
+    if let Some(plan) = plan {
+        for j in plan.raw_d..plan.width() {
+            st.mean[j] = 0.0;
+            st.inv_std[j] = 1.0;
+        }
+    }
+    if p.scale_normals == Some(false) {
+        for (j, name) in ex.names.iter().enumerate() {
+            if name.starts_with("normal_") && j < st.mean.len() {
+                st.mean[j] = 0.0;
+                st.inv_std[j] = 1.0;
+            }
+        }
+    }
+    st
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -952,6 +971,73 @@ mod tests {
                 let other = key(&format!("method = \"{}\"\nc_grid = [0.5]", m.name()));
                 assert_ne!(other, bare, "{m:?}");
             }
+        }
+    }
+
+    /// `scale_normals = false` keeps the normal cube's columns at their scale (mean 0 and
+    /// factor 1) and standardises the others as before; unset, every column is standardised;
+    /// the S-SVM's `standardise = false` scales nothing.
+    #[test]
+    fn scale_normals_false_keeps_the_normal_columns_raw() {
+        let names: Vec<String> = ["dist_head", "coll_head", "normal_0", "normal_7"]
+            .iter()
+            .map(|s| (*s).to_owned())
+            .collect();
+        let rows: Vec<Vec<f32>> = (0..40)
+            .map(|i| {
+                let t = i as f32;
+                vec![
+                    0.1 * t,
+                    (i % 2) as f32,
+                    if i % 10 == 0 { 0.5 } else { 0.0 },
+                    -0.25,
+                ]
+            })
+            .collect();
+        let ex = Examples {
+            names,
+            m: Matrix::from_rows(&rows),
+            y: vec![false; 40],
+            scenes: BTreeMap::from([("a".to_owned(), 0..40)]),
+        };
+        let all: Vec<u32> = (0..40).collect();
+        let full = Standardiser::fit(&ex.m, &all);
+        let mut p = MethodParams::new(Method::DifferentCost);
+        assert_eq!(fit_standardiser(&p, &ex, None, &all), full);
+        p.scale_normals = Some(false);
+        assert!(p.validate().is_ok());
+        let st = fit_standardiser(&p, &ex, None, &all);
+        assert_eq!(st.mean[..2], full.mean[..2]);
+        assert_eq!(st.inv_std[..2], full.inv_std[..2]);
+        assert_eq!(
+            (st.mean[2..].to_vec(), st.inv_std[2..].to_vec()),
+            (vec![0.0; 2], vec![1.0; 2])
+        );
+        assert!(
+            full.inv_std[2] > 3.0,
+            "the rare column is blown up when standardised"
+        );
+        let mut q = MethodParams::new(Method::SsvmF1);
+        q.scale_normals = Some(true);
+        q.formulation = Some(crate::learn::methods::Formulation {
+            standardise: false,
+            ..Default::default()
+        });
+        assert_eq!(
+            fit_standardiser(&q, &ex, None, &all),
+            Standardiser::identity(4)
+        );
+        // Refused where it cannot apply, naming the param.
+        for (m, normals) in [
+            (Method::Gaussian, true),
+            (Method::GradientBoosting, true),
+            (Method::ZSvm, false),
+        ] {
+            let mut r = MethodParams::new(m);
+            r.scale_normals = Some(false);
+            r.features.normals = normals;
+            let e = r.validate().unwrap_err().to_string();
+            assert!(e.contains("scale_normals"), "{e}");
         }
     }
 

@@ -202,7 +202,13 @@ fn push_local(cube: &NormalCube, n: [f64; 3], sn: f64, cs: f64, out: &mut Vec<f3
 /// A normal component as the shards store it: round(v × 127), clamped to −127..=127.
 #[inline]
 pub fn quantise(v: f32) -> i8 {
-    (v * 127.0).round().clamp(-127.0, 127.0) as i8
+    // Clamped first (the same result: the clamp's bounds are whole numbers), then rounded
+    // half away from zero as `f32::round` does, without its libm call: x − trunc(x) is exact
+    // for |x| ≤ 127 (Sterbenz), and NaN gives 0 as the cast of a NaN does.
+    let x = (v * 127.0).clamp(-127.0, 127.0);
+    let t = x as i32;
+    let f = x - t as f32;
+    (t + i32::from(f >= 0.5) - i32::from(f <= -0.5)) as i8
 }
 
 /// One or more poses' normal features, sparse: the non-zero int8 values (see [`quantise`])
@@ -632,9 +638,12 @@ impl<'a> CellNormals<'a> {
             if !(u > -SAFE && u < nzf + SAFE) {
                 return true;
             }
-            // u > 0 off the faces, so truncation is the floor (no libm call).
-            let k = u as usize;
-            let frac = u - k as f64;
+            // u > 0 off the faces, so truncation is the floor (no libm call); through i32,
+            // which converts in one instruction each way (u < nz + 1e-6, far below 2³¹;
+            // for u in (−1e-6, 0) it gives 0, as the saturating conversion to usize did).
+            let ki = u as i32;
+            let frac = u - f64::from(ki);
+            let k = ki as usize;
             let at = if u < SAFE || !(SAFE..=1.0 - SAFE).contains(&frac) {
                 // Each torso's own cell, as alone.
                 let mut at = None;
@@ -810,7 +819,10 @@ impl Scan {
             return None;
         }
         let fk = (pz - tz + self.half) * self.inv;
-        (0.0..self.n as f64).contains(&fk).then_some(fk as usize)
+        // In [0, n): the conversion through u32 is the truncation, and cheaper than to usize.
+        (0.0..self.n as f64)
+            .contains(&fk)
+            .then_some(fk as u32 as usize)
     }
 
     /// Call `f(iz, entry, i·n + j)` for every entry inside the rotated square, voxel column
@@ -862,7 +874,8 @@ impl Scan {
                         if !(0.0..nf).contains(&fi) || !(0.0..nf).contains(&fj) {
                             continue;
                         }
-                        if !f(iz, e, fi as usize * n + fj as usize) {
+                        // Both in [0, n): through u32 is the truncation, in one instruction.
+                        if !f(iz, e, fi as u32 as usize * n + fj as u32 as usize) {
                             return false;
                         }
                     }
@@ -899,6 +912,28 @@ pub fn feature_names(cube: &NormalCube) -> Vec<String> {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn quantise_rounds_as_f32_round_does() {
+        let old = |v: f32| (v * 127.0).round().clamp(-127.0, 127.0) as i8;
+        // Every 61st f32 up to 4 (and the same negated), the halfway points, and the edges.
+        let vs = (0..0x4080_0000u32)
+            .step_by(61)
+            .map(f32::from_bits)
+            .chain((-300..=300).map(|k| (k as f32 + 0.5) / 127.0))
+            .chain([
+                f32::NAN,
+                f32::INFINITY,
+                f32::MAX,
+                f32::MIN_POSITIVE,
+                0.0,
+                -0.0,
+            ]);
+        for v in vs {
+            assert_eq!(quantise(v), old(v), "{v:e}");
+            assert_eq!(quantise(-v), old(-v), "{:e}", -v);
+        }
+    }
+
     use super::*;
     use crate::core::affordance::Affordance;
 

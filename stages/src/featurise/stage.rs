@@ -4,7 +4,8 @@
 //! The pose grid: x, y at the centres of the grid's voxels inside the room's extent (every
 //! `xy_stride`-th), z at the skeleton's torso height plus `z_levels` voxel steps, θ in
 //! `theta_steps` steps of `theta_step_rad`. Poses are produced and written in chunks of
-//! `chunk_poses` (one Parquet row group each), so memory stays bounded whatever the room size.
+//! `chunk_poses` (one Parquet row group each), so memory stays bounded whatever the room size;
+//! a writer thread encodes each chunk while the threads compute the next.
 //!
 //! | param | type | default | meaning |
 //! |---|---|---|---|
@@ -19,7 +20,7 @@
 //! | `normals` | bool | `true` | include the normal features |
 //! | `chunk_poses` | int | `65536` | poses per chunk / row group |
 //! | `prune_torso_in_obstacle` | bool | `false` | skip poses whose torso is in an occupied voxel |
-//! | `memory_budget_mb` | int | `512` | chunks shrink so one chunk's buffers stay within this |
+//! | `memory_budget_mb` | int | `512` | chunks shrink so the chunk being computed and the one being written stay within this |
 //!
 //! Inputs: `grid` (voxelise), and optionally `skeletons` = `{ dir = "<dir>" }`: a directory of
 //! skeleton files (`*.json`, the format of `data/skeletons/`), each naming its affordance. An
@@ -101,7 +102,8 @@ pub struct FeaturiseParams {
     pub chunk_poses: u32,
     /// Skip poses whose torso is inside an occupied voxel.
     pub prune_torso_in_obstacle: bool,
-    /// Memory for one chunk, MiB: chunks shrink below `chunk_poses` to stay within it.
+    /// Memory for the chunks in flight (the one computed, the one written), MiB: chunks
+    /// shrink below `chunk_poses` to stay within it.
     pub memory_budget_mb: u32,
 }
 
@@ -549,46 +551,73 @@ pub fn featurise_skeleton_with(
     } else {
         BLOCK
     };
-    let mut nonzero = 0u64;
-    let mut start = 0;
-    while start < total {
-        let end = (start + chunk).min(total);
-        // Compute the chunk's poses in parallel, a block of poses per task; order is kept.
-        // Task boundaries at multiples of `block` (whole columns), whatever the chunk's start.
-        let starts: Vec<usize> = std::iter::once(start)
-            .chain(
-                (start / block + 1..)
-                    .map(|i| i * block)
-                    .take_while(|&b| b < end),
-            )
-            .collect();
-        let blocks: Vec<Block> = starts
-            .into_par_iter()
-            .map_init(
-                || ctx.points.map(CellNormals::new),
-                |sampler, b0| {
-                    let b1 = ((b0 / block + 1) * block).min(end);
-                    ctx.block(sampler.as_mut(), b0..b1)
-                },
-            )
-            .collect();
-        tick((end - start) as u64);
-        let n: usize = blocks.iter().map(|b| b.cell.len()).sum();
-        report.pruned += ((end - start) - n) as u64;
-        start = end;
-        if n == 0 {
-            continue;
+    // Chunks are computed and written side by side: a writer thread turns each computed
+    // chunk into columns and encodes it (one row group) while the threads compute the next,
+    // so at most two chunks are in flight — the one being computed, whose blocks hold its
+    // values in the compact form the shard stores (≈ 3 B per stored normal value), and the one
+    // being written (its columns and the writer's buffers) — inside the 16 B per value the
+    // chunk is sized by. The row groups and their bytes are those of writing each chunk in
+    // turn.
+    let (nonzero, w) = std::thread::scope(|scope| -> Result<_, StageError> {
+        let (send, recv) = std::sync::mpsc::sync_channel::<(Vec<Block>, usize)>(0);
+        let (schema, path) = (&schema, &path);
+        let (index_item, value_item) = (&index_item, &value_item);
+        let writer = scope.spawn(move || -> Result<_, StageError> {
+            let mut nonzero = 0u64;
+            for (blocks, n) in recv {
+                let (cols, stored) =
+                    chunk_columns(&blocks, n, scene, p.normals, (index_item, value_item));
+                nonzero += stored;
+                drop(blocks);
+                let batch = RecordBatch::try_new(schema.clone(), cols).map_err(|e| pq(path, e))?;
+                w.write(&batch).map_err(|e| pq(path, e))?;
+                // Flush each chunk as its own row group so memory stays at one chunk.
+                w.flush().map_err(|e| pq(path, e))?;
+            }
+            Ok((nonzero, w))
+        });
+        let mut start = 0;
+        while start < total {
+            let end = (start + chunk).min(total);
+            // Compute the chunk's poses in parallel, a block of poses per task; order is
+            // kept. Task boundaries at multiples of `block` (whole columns), whatever the
+            // chunk's start.
+            let starts: Vec<usize> = std::iter::once(start)
+                .chain(
+                    (start / block + 1..)
+                        .map(|i| i * block)
+                        .take_while(|&b| b < end),
+                )
+                .collect();
+            let blocks: Vec<Block> = starts
+                .into_par_iter()
+                .map_init(
+                    || ctx.points.map(CellNormals::new),
+                    |sampler, b0| {
+                        let b1 = ((b0 / block + 1) * block).min(end);
+                        ctx.block(sampler.as_mut(), b0..b1)
+                    },
+                )
+                .collect();
+            tick((end - start) as u64);
+            let n: usize = blocks.iter().map(|b| b.cell.len()).sum();
+            report.pruned += ((end - start) - n) as u64;
+            start = end;
+            if n == 0 {
+                continue;
+            }
+            report.poses += n as u64;
+            // A closed channel means the writer stopped on an error: it is reported below.
+            if send.send((blocks, n)).is_err() {
+                break;
+            }
         }
-        let (cols, stored) =
-            chunk_columns(&blocks, n, scene, p.normals, (&index_item, &value_item));
-        nonzero += stored;
-        drop(blocks);
-        let batch = RecordBatch::try_new(schema.clone(), cols).map_err(|e| pq(&path, e))?;
-        w.write(&batch).map_err(|e| pq(&path, e))?;
-        // Flush each chunk as its own row group so memory stays at one chunk.
-        w.flush().map_err(|e| pq(&path, e))?;
-        report.poses += n as u64;
-    }
+        drop(send);
+        writer
+            .join()
+            .map_err(|_| StageError::Failed(format!("writing {} panicked", path.display())))?
+    })?;
+    let mut w = w;
     // Bytes per pose: the raw layout, and as encoded and compressed in this shard's row groups.
     let raw = 2 * 4 + 1 + 2 + 4 * 4 + 15 * 4 + 15 + nvals;
     let poses = report.poses.max(1) as f64;

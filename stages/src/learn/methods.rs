@@ -975,6 +975,9 @@ impl Fold<'_> {
         rows.iter().map(|&i| self.ex.y[i as usize]).collect()
     }
     fn svm(&self, rows: &[u32], c_pos: f64, c_neg: f64, p: &MethodParams) -> dcd::DcdFit {
+        if p.svm_solver.is_some() {
+            return self.svm_path(rows, c_pos, c_neg, &[1.0], p).remove(0).0;
+        }
         let s = DcdSettings {
             c_pos,
             c_neg,
@@ -984,10 +987,7 @@ impl Fold<'_> {
             shrinking: true,
             example_costs: None,
         };
-        match &p.svm_solver {
-            None => dcd::train(&self.ex.m, &self.ex.y, rows, self.st, &s),
-            Some(_) => self.svm_path(rows, c_pos, c_neg, &[1.0], p).remove(0).0,
-        }
+        dcd::train(&self.ex.m, &self.ex.y, rows, self.st, &s)
     }
     /// Cutting-plane fits at costs `scales[i]`·(c_pos, c_neg), one warm-started path
     /// ([`super::hinge_cp::train_path`]), in the order of `scales`, each with its seconds.
@@ -1410,10 +1410,10 @@ fn train_candidates(p: &MethodParams, f: &Fold<'_>) -> Result<Vec<Cand>, String>
     let hy = |pairs: &[(&str, f64)]| -> BTreeMap<String, f64> {
         pairs.iter().map(|(k, v)| ((*k).to_owned(), *v)).collect()
     };
-    let cand = |hyper, fit: dcd::DcdFit, t: Instant| Cand {
+    let cand = |hyper, fit: dcd::DcdFit, secs: f64| Cand {
         hyper,
         model: CandModel::Linear(fit.w),
-        secs: t.elapsed().as_secs_f64(),
+        secs,
         converged: fit.converged,
         iterations: fit.epochs,
         gap: Some(fit.relative_gap),
@@ -1454,9 +1454,7 @@ fn train_candidates(p: &MethodParams, f: &Fold<'_>) -> Result<Vec<Cand>, String>
                     if method == Method::DifferentCost {
                         h.insert("c_pos".into(), c * ratio);
                     }
-                    let mut cd = cand(h, fit, Instant::now());
-                    cd.secs = secs;
-                    cd
+                    cand(h, fit, secs)
                 })
                 .collect()
         }
@@ -1476,7 +1474,7 @@ fn train_candidates(p: &MethodParams, f: &Fold<'_>) -> Result<Vec<Cand>, String>
                     if method == Method::DifferentCost {
                         h.insert("c_pos".into(), cp);
                     }
-                    cand(h, fit, t)
+                    cand(h, fit, t.elapsed().as_secs_f64())
                 })
                 .collect()
         }
@@ -1495,7 +1493,11 @@ fn train_candidates(p: &MethodParams, f: &Fold<'_>) -> Result<Vec<Cand>, String>
                     let mut rows: Vec<u32> = pos.iter().chain(&neg[..k]).copied().collect();
                     rows.sort_unstable();
                     let fit = f.svm(&rows, c, c, p);
-                    cand(hy(&[("ratio", r), ("c", c)]), fit, t)
+                    cand(
+                        hy(&[("ratio", r), ("c", c)]),
+                        fit,
+                        t.elapsed().as_secs_f64(),
+                    )
                 })
                 .collect()
         }
@@ -1520,7 +1522,11 @@ fn train_candidates(p: &MethodParams, f: &Fold<'_>) -> Result<Vec<Cand>, String>
                             rows.extend(order[..k].iter().map(|&o| neg[o]));
                             rows.sort_unstable();
                             let fit = f.svm(&rows, c, c, p);
-                            let mut lc = cand(hy(&[("ratio", r), ("c", c)]), fit, t);
+                            let mut lc = cand(
+                                hy(&[("ratio", r), ("c", c)]),
+                                fit,
+                                t.elapsed().as_secs_f64(),
+                            );
                             lc.secs += t_first;
                             lc.converged &= first.converged;
                             lc.iterations += first.epochs;

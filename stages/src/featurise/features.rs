@@ -912,6 +912,9 @@ pub fn feature_names(cube: &NormalCube) -> Vec<String> {
 
 #[cfg(test)]
 mod tests {
+    use super::*;
+    use crate::core::affordance::Affordance;
+
     #[test]
     fn quantise_rounds_as_f32_round_does() {
         let old = |v: f32| (v * 127.0).round().clamp(-127.0, 127.0) as i8;
@@ -933,9 +936,6 @@ mod tests {
             assert_eq!(quantise(-v), old(-v), "{:e}", -v);
         }
     }
-
-    use super::*;
-    use crate::core::affordance::Affordance;
 
     /// A 2 m × 2 m × 2 m grid at 0.1 m with a wall at ix = 15 and the floor at iz = 0.
     fn grid() -> Grid {

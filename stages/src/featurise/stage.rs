@@ -558,7 +558,7 @@ pub fn featurise_skeleton_with(
     // being written (its columns and the writer's buffers) — inside the 16 B per value the
     // chunk is sized by. The row groups and their bytes are those of writing each chunk in
     // turn.
-    let (nonzero, w) = std::thread::scope(|scope| -> Result<_, StageError> {
+    let (nonzero, mut w) = std::thread::scope(|scope| -> Result<_, StageError> {
         let (send, recv) = std::sync::mpsc::sync_channel::<(Vec<Block>, usize)>(0);
         let (schema, path) = (&schema, &path);
         let (index_item, value_item) = (&index_item, &value_item);
@@ -571,7 +571,7 @@ pub fn featurise_skeleton_with(
                 drop(blocks);
                 let batch = RecordBatch::try_new(schema.clone(), cols).map_err(|e| pq(path, e))?;
                 w.write(&batch).map_err(|e| pq(path, e))?;
-                // Flush each chunk as its own row group so memory stays at one chunk.
+                // Flush each chunk as its own row group so memory stays at the chunks in flight.
                 w.flush().map_err(|e| pq(path, e))?;
             }
             Ok((nonzero, w))
@@ -617,7 +617,6 @@ pub fn featurise_skeleton_with(
             .join()
             .map_err(|_| StageError::Failed(format!("writing {} panicked", path.display())))?
     })?;
-    let mut w = w;
     // Bytes per pose: the raw layout, and as encoded and compressed in this shard's row groups.
     let raw = 2 * 4 + 1 + 2 + 4 * 4 + 15 * 4 + 15 + nvals;
     let poses = report.poses.max(1) as f64;

@@ -3,7 +3,7 @@
 # Installs what the tests need beyond Rust (Python readers for the Parquet interop check,
 # Pillow for the report screenshot check, PyYAML for the Kubernetes manifest check, Debian's
 # Chromium to render the report, SeaweedFS, Azurite and Slurm for the object-store and cluster
-# tests),
+# tests, OpenMPI and libclang for the training shared over MPI ranks),
 # then runs every crate's tests. Large-data tests and benchmarks are opt-in (see README).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -25,14 +25,30 @@ eval "$(bash scripts/azurite-up.sh)"
 if [ "$(id -u)" = 0 ]; then
     bash scripts/slurm-up.sh >/dev/null
 fi
+# MPI: the tests build with the `mpi` feature (trainings shared over ranks, run under mpirun
+# and as Slurm MPI jobs), which needs an MPI library and libclang for the mpi crate's bindings
+# (Debian's OpenMPI, as root). Without them (not root) the suite runs without the feature and
+# says so.
+FEATURES=()
+mpi_ok() { command -v mpirun >/dev/null 2>&1 && command -v mpicc >/dev/null 2>&1 && ls /usr/lib/llvm-*/lib/libclang*.so >/dev/null 2>&1; }
+if ! mpi_ok && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+    apt-get install -y -qq libopenmpi-dev openmpi-bin libclang-dev >/dev/null 2>&1 || { apt-get update -qq && apt-get install -y -qq libopenmpi-dev openmpi-bin libclang-dev >/dev/null; }
+fi
+if mpi_ok; then
+    FEATURES=(--features affmap-tests/mpi)
+else
+    echo "warning: no MPI (OpenMPI and libclang; installing them needs root and apt-get): testing without the mpi feature" >&2
+fi
 # The release profile, as the README's first command builds: the dependencies it compiled are
 # reused, so on a fresh machine this compiles only affmap's own test targets and the test-only
 # dependencies — as long as the two builds unify features alike, which this checks first.
-bash scripts/check-feature-unification.sh
+bash scripts/check-feature-unification.sh "${FEATURES[@]}"
 # Formatting first: it takes a second and fails fast.
 cargo fmt --all --check
-cargo test --workspace --locked --release
+cargo test --workspace --locked --release "${FEATURES[@]}"
 # Lints and API docs as gates: warnings fail CI (release profile, so the check reuses the
 # build scripts compiled above).
+cargo clippy --workspace --all-targets --locked --release "${FEATURES[@]}" -- -D warnings
+# And the default build, without MPI (what the README's first command builds).
 cargo clippy --workspace --all-targets --locked --release -- -D warnings
-RUSTDOCFLAGS="-D warnings" cargo doc --workspace --no-deps --locked --release
+RUSTDOCFLAGS="-D warnings" cargo doc --workspace --no-deps --locked --release "${FEATURES[@]}"

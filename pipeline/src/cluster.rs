@@ -59,6 +59,11 @@ struct SlurmJob {
     deps: Vec<String>,
     /// The array range of a per-scene stage (one element per scene batch).
     array: Option<String>,
+    /// MPI ranks (`--ntasks`) of a stage that shares its work over ranks, with `[tasks]
+    /// ranks` above 1.
+    ranks: Option<usize>,
+    /// Their nodes (`--nodes`), when `[tasks] nodes` is set.
+    nodes: Option<usize>,
 }
 
 /// A bash script that submits the pipeline with `sbatch`: one job per dataset-wide stage, one
@@ -108,6 +113,9 @@ pub fn slurm_script(spec: &PipelineSpec, o: &SlurmOptions) -> Result<String, min
                 Mode::PerScene => Some(format!("0-{}", spec.scene_batches.saturating_sub(1))),
                 Mode::DatasetWide => None,
             },
+            ranks: (spec.ranks > 1 && st.mode == Mode::DatasetWide && st.stage.ranks())
+                .then_some(spec.ranks),
+            nodes: spec.nodes,
         })
         .collect();
     let mut env = minijinja::Environment::new();
@@ -128,6 +136,7 @@ pub fn slurm_script(spec: &PipelineSpec, o: &SlurmOptions) -> Result<String, min
         mem,
         mem_text,
         chdir => chdir.display().to_string(),
+        any_mpi => jobs.iter().any(|j| j.ranks.is_some()),
         jobs,
     })
 }

@@ -12,6 +12,8 @@
 //!   [`cluster`] writes Slurm and Kubernetes job definitions that run them.
 //! - [`export_dir`] copies artefacts out of the store (`export = { … }`): "export" means that
 //!   alone; `affmap export slurm|k8s` is the command-line name of [`cluster`].
+//! - [`ranks`] is how the processes (or threads) of one job that share its data exchange
+//!   values, for the stages that run across ranks.
 //! - [`cli`] is the `affmap` command line as a library function, one module per command.
 //!
 //! This crate knows nothing about point clouds or SVMs; `stages` depends on it, never the
@@ -36,6 +38,7 @@ pub mod graph;
 pub mod hint;
 pub mod interrupt;
 pub mod progress;
+pub mod ranks;
 pub mod runner;
 pub mod stage;
 pub mod tasks;

@@ -55,6 +55,10 @@ pub struct RunOptions {
     /// an equal share of it among the jobs running at once ([`StageCtx::memory_budget`]) and
     /// claims what its data take of what is free ([`StageCtx::claim_memory`]).
     pub memory_budget: Option<u64>,
+    /// The ranks of an MPI launch (`run-task` under `mpirun` / `srun`): a stage that runs across
+    /// ranks ([`crate::stage::Stage::ranks`]) runs on every rank with this transport, rank 0
+    /// publishing; `None`: one process.
+    pub comm: Option<std::sync::Arc<dyn crate::ranks::Comm>>,
 }
 
 /// One task of a task plan: a stage, and for a per-scene stage one batch of its scenes.
@@ -100,6 +104,7 @@ impl Default for RunOptions {
             verify: Verify::Sizes,
             task: None,
             memory_budget: None,
+            comm: None,
         }
     }
 }
@@ -281,6 +286,8 @@ pub struct Engine<'a> {
     memory_budget: std::sync::atomic::AtomicU64,
     /// The budget as the run's jobs claim it (set by `run`).
     memory_pool: std::sync::Mutex<Option<std::sync::Arc<crate::stage::MemoryPool>>>,
+    /// The ranks of the run (set by `run`, [`RunOptions::comm`]).
+    comm: std::sync::Mutex<Option<std::sync::Arc<dyn crate::ranks::Comm>>>,
 }
 
 enum Mode2 {
@@ -313,6 +320,7 @@ impl<'a> Engine<'a> {
             ref_warned: std::sync::atomic::AtomicBool::new(false),
             memory_budget: std::sync::atomic::AtomicU64::new(u64::MAX),
             memory_pool: std::sync::Mutex::new(None),
+            comm: std::sync::Mutex::new(None),
         }
     }
 
@@ -405,6 +413,10 @@ impl<'a> Engine<'a> {
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner) =
             Some(crate::stage::MemoryPool::new(budget));
+        *self
+            .comm
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner) = opts.comm.clone();
         let bars = Bars::new(opts.quiet);
         bars.activate();
         // Forcing a stage cut into parts forces its parts too.
@@ -1662,6 +1674,12 @@ impl<'a> Engine<'a> {
             }),
             progress: progress.clone(),
             warnings: Vec::new(),
+            comm: self
+                .comm
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner)
+                .clone()
+                .filter(|c| c.size() > 1 && s.stage.ranks()),
         };
         let t0 = Instant::now();
         let result = std::panic::catch_unwind(AssertUnwindSafe(|| s.stage.run(&mut ctx)));
@@ -1718,6 +1736,19 @@ impl<'a> Engine<'a> {
                 return Ok(j);
             }
         };
+        // Ranks other than 0 computed their share with rank 0, which publishes the artefact.
+        if let Some(c) = &ctx.comm
+            && c.rank() != 0
+        {
+            self.store.abandon(staging);
+            running.finish(true);
+            tracing::info!(
+                "{label}: rank {} of {} done in {secs:.2} s",
+                c.rank(),
+                c.size()
+            );
+            return Ok(j);
+        }
         let manifest = Manifest {
             rows: summary.rows,
             metrics: summary.metrics,

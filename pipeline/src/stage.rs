@@ -444,6 +444,13 @@ pub trait Stage: Send + Sync + 'static {
         let _ = inputs;
         0
     }
+    /// Whether this configured stage's job can run across the ranks of one launch (MPI): every
+    /// rank runs it with [`StageCtx::comm`] set, each holding its share of the data, and rank
+    /// 0's outputs are published — the bytes one process would write. `false` (the default):
+    /// rank 0 runs the job alone.
+    fn ranks(&self) -> bool {
+        false
+    }
     /// Read inputs from `ctx`, write every declared output into `ctx.output_dir(..)`.
     ///
     /// # Errors
@@ -502,6 +509,8 @@ pub trait DynStage: Send + Sync {
     fn embedded(&self) -> Option<serde_json::Value>;
     /// See [`Stage::memory_want`].
     fn memory_want(&self, inputs: &BTreeMap<&'static str, Input>) -> u64;
+    /// See [`Stage::ranks`].
+    fn ranks(&self) -> bool;
     /// See [`Stage::run`].
     ///
     /// # Errors
@@ -543,6 +552,9 @@ impl<S: Stage> DynStage for S {
     }
     fn memory_want(&self, inputs: &BTreeMap<&'static str, Input>) -> u64 {
         Stage::memory_want(self, inputs)
+    }
+    fn ranks(&self) -> bool {
+        Stage::ranks(self)
     }
     fn run(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
         Stage::run(self, ctx)
@@ -600,6 +612,9 @@ impl DynStage for Gather {
     fn memory_want(&self, _inputs: &BTreeMap<&'static str, Input>) -> u64 {
         // A gather copies the parts' outputs.
         0
+    }
+    fn ranks(&self) -> bool {
+        false
     }
     fn run(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
         self.0.gather(ctx)
@@ -1018,6 +1033,8 @@ pub struct StageCtx<'a> {
     pub(crate) memory_pool: Option<Arc<MemoryPool>>,
     pub(crate) progress: Progress,
     pub(crate) warnings: Vec<Warning>,
+    /// The ranks this job runs on, when it runs on several ([`Stage::ranks`]).
+    pub(crate) comm: Option<Arc<dyn crate::ranks::Comm>>,
 }
 
 impl<'a> StageCtx<'a> {
@@ -1043,7 +1060,20 @@ impl<'a> StageCtx<'a> {
             memory_pool: None,
             progress: Progress::hidden(),
             warnings: Vec::new(),
+            comm: None,
         }
+    }
+    /// The same context as one of the ranks `comm` holds (tests of stages that run across
+    /// ranks, [`Stage::ranks`]).
+    #[must_use]
+    pub fn with_comm(mut self, comm: Arc<dyn crate::ranks::Comm>) -> Self {
+        self.comm = Some(comm);
+        self
+    }
+    /// The ranks this job runs on: `None` for one process (or a stage that does not run
+    /// across ranks), else this rank's transport ([`Stage::ranks`]).
+    pub fn comm(&self) -> Option<&Arc<dyn crate::ranks::Comm>> {
+        self.comm.as_ref()
     }
     /// The same context with a memory budget of `bytes` (tests of out-of-core paths; a
     /// standalone context has none).

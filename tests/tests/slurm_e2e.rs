@@ -26,7 +26,16 @@ fn slurm_up() {
 
 /// Submit the exported script; the job ids it printed (one per stage).
 fn submit(dir: &Path) -> Vec<String> {
-    let out = run_s3("bash", dir, &["submit.sh"], &[]);
+    // mpirun refuses root unless told (the MPI jobs, built with the `mpi` feature).
+    let out = run_s3(
+        "bash",
+        dir,
+        &["submit.sh"],
+        &[
+            ("OMPI_ALLOW_RUN_AS_ROOT", "1"),
+            ("OMPI_ALLOW_RUN_AS_ROOT_CONFIRM", "1"),
+        ],
+    );
     assert!(out.status.success(), "submit.sh: {}", text(&out.stderr));
     let ids: Vec<String> = text(&out.stderr)
         .lines()
@@ -130,6 +139,14 @@ fn the_demo_as_slurm_job_arrays_into_s3_equals_a_single_process_run() {
     // The office recordings, from where the copy lives.
     let shared = std::fs::canonicalize(repo.join("../shared/external")).unwrap();
     let demo = demo.replace("../../shared/external", &shared.display().to_string());
+    // Built with MPI, each S-SVM training task runs as one MPI job of two processes, each
+    // holding half the scenes (and must still give the single process's bytes).
+    #[cfg(feature = "mpi")]
+    let demo = if demo.contains("\n[tasks]\n") {
+        demo.replacen("\n[tasks]\n", "\n[tasks]\nranks = 2\n", 1)
+    } else {
+        format!("{demo}\n[tasks]\nranks = 2\n")
+    };
     ws.write("configs/demo.toml", &demo);
     let url = s3_url("slurm-demo");
 
@@ -148,6 +165,15 @@ fn the_demo_as_slurm_job_arrays_into_s3_equals_a_single_process_run() {
         &[],
     );
     assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    #[cfg(feature = "mpi")]
+    {
+        let script = std::fs::read_to_string(ws.path().join("submit.sh")).unwrap();
+        let mpi_jobs = script
+            .lines()
+            .filter(|l| l.contains("=$(submit_mpi "))
+            .count();
+        assert!(mpi_jobs >= 1, "no MPI job in the script:\n{script}");
+    }
     let t0 = Instant::now();
     let ids = submit(ws.path());
     let states = wait(&ids, Duration::from_secs(60 * 60));

@@ -146,6 +146,37 @@ fn train_parts_run_as_tasks_give_the_bytes_of_one_run_and_of_the_uncut_stage() {
     assert!(index("ssvm") > want.into_iter().max().unwrap());
     assert!(index("evaluate") > index("ssvm") && index("evaluate") > index("gaussian"));
 
+    // Started as one of several ranks by an MPI launcher: a task whose stage does not share
+    // its work over ranks runs on rank 0 alone (rank 1 leaves at once, building nothing).
+    let as_rank = |task: &[&str]| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_affmap-e2e"))
+            .args(["run-task", "cut.toml", "--store", "tasks"])
+            .args(task)
+            .current_dir(dir)
+            .env("OMPI_COMM_WORLD_RANK", "1")
+            .env("OMPI_COMM_WORLD_SIZE", "3")
+            .output()
+            .unwrap()
+    };
+    let out = as_rank(&["--index", "0"]);
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    assert!(
+        text(&out.stderr).contains("rank 1 of 3: this task runs on rank 0 alone"),
+        "{}",
+        text(&out.stderr)
+    );
+    // The S-SVM's task shares its work over ranks: without MPI built in, the launch is refused
+    // with what to do.
+    #[cfg(not(feature = "mpi"))]
+    {
+        let out = as_rank(&["--stage", "ssvm@sitting_relaxing"]);
+        assert_eq!(out.status.code(), Some(2), "{}", text(&out.stderr));
+        assert!(
+            text(&out.stderr).contains("built without MPI: build it with `cargo build --release --features affmap-stages/mpi`"),
+            "{}",
+            text(&out.stderr)
+        );
+    }
     // One by one through run-task, in plan order.
     for (i, name) in names.iter().enumerate() {
         let out = affmap(
@@ -260,4 +291,54 @@ fn train_parts_run_as_tasks_give_the_bytes_of_one_run_and_of_the_uncut_stage() {
     for a in ["sitting_relaxing", "sitting_working", "standing_working"] {
         assert!(g.contains(&format!("${{jid_ssvm_at_{a}}}")), "{g}");
     }
+
+    // With `[tasks] ranks`, each S-SVM part is one MPI job of that many processes; the
+    // Gaussian model's parts and the gathers stay one process each.
+    std::fs::write(
+        dir.join("mpi.toml"),
+        PIPELINE.replace("SPLIT", "true\nranks = 3\nnodes = 1"),
+    )
+    .unwrap();
+    let out = affmap(
+        dir,
+        &[
+            "export", "slurm", "mpi.toml", "--store", "tasks", "-o", "mpi.sh",
+        ],
+    );
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    let script = std::fs::read_to_string(dir.join("mpi.sh")).unwrap();
+    for a in ["sitting_relaxing", "sitting_working", "standing_working"] {
+        let want = format!("=$(submit_mpi parts.ssvm@{a} ssvm@{a} ");
+        let line = script.lines().find(|l| l.contains(&want));
+        assert!(
+            line.is_some_and(|l| l.contains("${jid_split}") && l.ends_with("\" 3 1)")),
+            "no {want}… 3 1):\n{script}"
+        );
+    }
+    assert!(
+        script.contains("=$(submit parts.gaussian@sitting_working ")
+            && script.contains("=$(submit parts.ssvm ")
+            && script.contains("--ntasks=\"$4\"")
+            && script.contains("exec $MPIRUN $(task_cmd"),
+        "{script}"
+    );
+    let check = std::process::Command::new("bash")
+        .args(["-n", "mpi.sh"])
+        .current_dir(dir)
+        .output()
+        .unwrap();
+    assert!(check.status.success(), "{}", text(&check.stderr));
+    // Ranks need at least one rank per node.
+    std::fs::write(
+        dir.join("bad.toml"),
+        PIPELINE.replace("SPLIT", "true\nranks = 2\nnodes = 3"),
+    )
+    .unwrap();
+    let out = affmap(dir, &["plan", "bad.toml", "--store", "tasks"]);
+    assert_ne!(out.status.code(), Some(0));
+    assert!(
+        text(&out.stderr).contains("tasks.nodes must be between 1 and tasks.ranks (2), got 3"),
+        "{}",
+        text(&out.stderr)
+    );
 }

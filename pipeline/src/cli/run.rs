@@ -28,6 +28,7 @@ pub(super) fn cmd_run(registry: &Registry, a: &RunArgs, quiet: bool) -> Result<E
         },
         task: None,
         memory_budget: a.memory_mb.map(|mb| mb.saturating_mul(1 << 20)),
+        comm: None,
     };
     check_exports(&spec)?;
     let (report, exported) = engine.run_then(&opts, |r| crate::export_dir::export_all(&spec, r))?;

@@ -1,5 +1,7 @@
 //! `affmap run-task`: one task of the task plan, for cluster job arrays.
 
+use std::sync::Arc;
+
 use super::*;
 
 /// The task index from the flag or the scheduler's environment.
@@ -29,6 +31,8 @@ pub(super) fn cmd_run_task(
     a: &RunTaskArgs,
     quiet: bool,
 ) -> Result<ExitCode, Fail> {
+    // One of several ranks of an MPI launch (`mpirun`, `srun --ntasks`): see below.
+    let launched = crate::ranks::launched_as().filter(|(_, size)| *size > 1);
     let spec = load(registry, &a.common)?;
     let mut index = task_index(a.index)?;
     // A dataset-wide stage is one task: an array index inherited from the environment (a
@@ -67,6 +71,29 @@ pub(super) fn cmd_run_task(
             task.stage
         ),
     };
+    // Under an MPI launch a stage that shares its work over ranks runs on all of them (rank 0
+    // publishes); any other task runs on rank 0 alone, the other ranks leaving at once (each
+    // would otherwise build the whole task).
+    let comm = match launched {
+        None => None,
+        Some((rank, size)) => {
+            if spec.stage(&task.stage).is_some_and(|s| s.stage.ranks()) {
+                Some(mpi_world(rank, size)?)
+            } else if rank == 0 {
+                None
+            } else {
+                if !quiet {
+                    eprintln!(
+                        "{}: {label}: rank {rank} of {size}: this task runs on rank 0 alone (its \
+                         stage does not share its work over ranks)",
+                        spec.name
+                    );
+                }
+                return Ok(ExitCode::SUCCESS);
+            }
+        }
+    };
+    let lead = comm.as_ref().is_none_or(|c| c.rank() == 0);
     check_exports(&spec)?;
     let store = open_store(&spec)?;
     let engine = Engine::new(&spec, store.as_ref());
@@ -85,6 +112,7 @@ pub(super) fn cmd_run_task(
             ..task.clone()
         }),
         memory_budget: a.memory_mb.map(|mb| mb.saturating_mul(1 << 20)),
+        comm,
     };
     // First only look the task's own outputs up: a finished task exits at once, without
     // fetching what it would read.
@@ -92,7 +120,7 @@ pub(super) fn cmd_run_task(
         let done = r
             .stage(&task.stage)
             .is_some_and(|s| s.jobs.iter().all(|j| j.cache == JobStatus::Hit));
-        if done && r.ok {
+        if done && r.ok && lead {
             crate::export_dir::export_all(&spec, r).map(|_| ())
         } else {
             Ok(())
@@ -118,7 +146,7 @@ pub(super) fn cmd_run_task(
             eprintln!("error: {e}");
             return Ok(ExitCode::from(EXIT_FAILED));
         }
-        if a.json {
+        if a.json && lead {
             write_json(&probe)?;
         }
         if !quiet {
@@ -137,7 +165,7 @@ pub(super) fn cmd_run_task(
                 .stages
                 .iter()
                 .any(|s| s.jobs.iter().any(|j| j.cache == JobStatus::Failed));
-            if failed || !missing_inputs(&spec, r).is_empty() {
+            if failed || !missing_inputs(&spec, r).is_empty() || !lead {
                 Ok(())
             } else {
                 crate::export_dir::export_all(&spec, r).map(|_| ())
@@ -159,7 +187,7 @@ pub(super) fn cmd_run_task(
             ),
         ));
     };
-    if a.json {
+    if a.json && lead {
         write_json(&report)?;
     }
     let missing = missing_inputs(&spec, &report);
@@ -245,4 +273,32 @@ fn missing_inputs(spec: &PipelineSpec, r: &RunReport) -> Vec<String> {
         }
     }
     out
+}
+
+/// The MPI world this process is rank `rank` of `size` in.
+#[cfg(feature = "mpi")]
+fn mpi_world(rank: usize, size: usize) -> Result<Arc<dyn crate::ranks::Comm>, Fail> {
+    use crate::ranks::Comm as _;
+    let w = crate::ranks::mpi_world::World::init().map_err(Fail::Other)?;
+    if (w.rank(), w.size()) != (rank, size) {
+        return Err(Fail::Other(format!(
+            "MPI says this is rank {} of {}, the launcher's environment rank {rank} of {size}",
+            w.rank(),
+            w.size()
+        )));
+    }
+    Ok(Arc::new(w))
+}
+
+/// Built without MPI: what to do.
+#[cfg(not(feature = "mpi"))]
+fn mpi_world(rank: usize, size: usize) -> Result<Arc<dyn crate::ranks::Comm>, Fail> {
+    Err(Fail::Usage(format!(
+        "this process is rank {rank} of {size} (started by an MPI launcher such as mpirun or srun \
+         --ntasks={size}) and the task's stage shares its work over ranks, but this affmap was \
+         built without MPI: build it with `cargo build --release --features affmap-stages/mpi` \
+         (needs an MPI library and libclang, e.g. Debian's libopenmpi-dev and libclang-dev), or \
+         run the task \
+         as one process (`--ntasks=1`)"
+    )))
 }

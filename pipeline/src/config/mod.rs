@@ -271,6 +271,11 @@ pub struct PipelineSpec {
     pub store_url: Option<String>,
     /// Tasks per per-scene stage (`[tasks] scene_batches`).
     pub scene_batches: usize,
+    /// MPI ranks per task of a stage that shares its work over ranks (`[tasks] ranks`, 1:
+    /// none) and the nodes they spread over (`[tasks] nodes`).
+    pub ranks: usize,
+    /// See [`Self::ranks`].
+    pub nodes: Option<usize>,
     /// `[resources] memory_mb`, in bytes (`None`: the default, see [`default_memory_budget`]).
     pub memory_budget: Option<u64>,
     /// The scene sources (one unnamed, or named ones sorted by name).
@@ -707,6 +712,28 @@ pub fn load_str(
         );
     }
 
+    let ranks = raw.tasks.ranks.unwrap_or(1) as usize;
+    let nodes = raw.tasks.nodes.map(|n| n as usize);
+    if ranks == 0 {
+        ctx.err(
+            &["tasks", "ranks"],
+            false,
+            "tasks.ranks must be at least 1 (1: one process per task)".to_owned(),
+        );
+    }
+    if let Some(n) = nodes
+        && (n == 0 || n > ranks.max(1))
+    {
+        ctx.err(
+            &["tasks", "nodes"],
+            false,
+            format!(
+                "tasks.nodes must be between 1 and tasks.ranks ({ranks}), got {n}: each node \
+                 runs at least one rank"
+            ),
+        );
+    }
+
     let sources = scene_sources(&mut ctx, &raw.dataset);
 
     // Build every stage's typed params.
@@ -803,6 +830,8 @@ pub fn load_str(
         store_path,
         store_url,
         scene_batches,
+        ranks,
+        nodes,
         memory_budget,
         sources,
         stages,

@@ -251,6 +251,14 @@ pub struct TasksToml {
     /// stages once.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub split_parts: Option<bool>,
+    /// Processes (MPI ranks) that share each task whose stage can share its work over ranks —
+    /// the S-SVM's train stage — in `affmap export slurm` (`--ntasks`); default 1: one
+    /// process, no MPI. Never changes an output byte.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ranks: Option<u32>,
+    /// Nodes those ranks are spread over (`--nodes`); default: as Slurm places them.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub nodes: Option<u32>,
 }
 
 /// `[resources]`: what a run may use. Not part of any key: no output byte depends on it.

@@ -173,6 +173,19 @@ impl AffineVec {
     pub fn refresh(&mut self, aff: &Affine) {
         self.wu = dot(&self.wt, &aff.u);
     }
+    /// The state as values (w̃, then γ and w̃·u), to pass to another rank.
+    pub fn to_flat(&self) -> Vec<f64> {
+        let mut v = self.wt.clone();
+        v.push(self.gamma);
+        v.push(self.wu);
+        v
+    }
+    /// The vector [`Self::to_flat`] gave.
+    pub fn from_flat(mut v: Vec<f64>) -> Self {
+        let wu = v.pop().expect("w̃·u");
+        let gamma = v.pop().expect("γ");
+        Self { wt: v, gamma, wu }
+    }
     /// w, densely (d + 1 values, bias last).
     pub fn to_dense(&self, aff: &Affine) -> Vec<f64> {
         self.wt

@@ -570,6 +570,48 @@ impl Standardiser {
             .collect();
         Self { mean, inv_std }
     }
+    /// [`Self::fit`] with every sum taken per scene and the scenes' partial sums folded in
+    /// scene order over every rank ([`super::ranks`]): the same bits however the scenes are
+    /// dealt. `rows` are this rank's, `scenes` their scenes' position ranges in `rows` (in
+    /// order, covering it).
+    pub fn fit_on(
+        net: super::ranks::Net<'_>,
+        m: &Matrix,
+        rows: &[u32],
+        scenes: &[std::ops::Range<usize>],
+    ) -> Self {
+        let d = m.d;
+        let n = net.sum_counts(&[rows.len() as u64])[0].max(1) as f64;
+        let segs: Vec<&[u32]> = scenes
+            .iter()
+            .filter(|r| !r.is_empty())
+            .map(|r| &rows[r.clone()])
+            .collect();
+        let sums: Vec<Vec<f64>> = segs.iter().map(|r| row_sum(m, r)).collect();
+        let mean: Vec<f64> = net.fold(&sums, d).iter().map(|s| s / n).collect();
+        let sq: Vec<Vec<f64>> = segs
+            .iter()
+            .map(|r| {
+                chunked_sum(r, d, |i, acc| {
+                    m.with_row(i, |r| {
+                        for ((a, v), mu) in acc.iter_mut().zip(r).zip(&mean) {
+                            let e = f64::from(*v) - mu;
+                            *a += e * e;
+                        }
+                    });
+                })
+            })
+            .collect();
+        let inv_std = net
+            .fold(&sq, d)
+            .iter()
+            .map(|s| {
+                let sd = (s / n).sqrt();
+                if sd < 1e-9 { 0.0 } else { 1.0 / sd }
+            })
+            .collect();
+        Self { mean, inv_std }
+    }
     /// The identity (no scaling).
     pub fn identity(d: usize) -> Self {
         Self {
@@ -1607,6 +1649,90 @@ mod expansion_tests {
 #[cfg(test)]
 mod linear_tests {
     use super::*;
+
+    #[test]
+    fn standardisation_over_ranks_is_the_single_process_bits() {
+        use crate::learn::ranks::{Group, Net, deal};
+        let sizes = [700usize, 1300, 400, 900, 1100];
+        let n: usize = sizes.iter().sum();
+        let m = crate::learn::affine::tests::sparse_problem(n, 3, 20, 8);
+        let bounds: Vec<usize> = std::iter::once(0)
+            .chain(sizes.iter().scan(0, |a, s| {
+                *a += s;
+                Some(*a)
+            }))
+            .collect();
+        // Every third row of scene 1 left out, scene 3 not trained on.
+        let rows: Vec<u32> = (0..n as u32)
+            .filter(|&i| {
+                let i = i as usize;
+                let left_out = (bounds[3]..bounds[4]).contains(&i)
+                    || ((bounds[1]..bounds[2]).contains(&i) && i.is_multiple_of(3));
+                !left_out
+            })
+            .collect();
+        let positions = |rows: &[u32], ks: std::ops::Range<usize>, offset: usize| {
+            ks.map(|k| {
+                let at = |x: usize| rows.partition_point(|&i| (i as usize + offset) < x);
+                at(bounds[k])..at(bounds[k + 1])
+            })
+            .collect::<Vec<_>>()
+        };
+        let one = Standardiser::fit_on(Net::solo(n), &m, &rows, &positions(&rows, 0..5, 0));
+        // Close to the pooled fit (the same sums, reassociated), and non-trivial.
+        let pooled = Standardiser::fit(&m, &rows);
+        for (a, b) in one.inv_std.iter().zip(&pooled.inv_std) {
+            assert!((a - b).abs() <= 1e-12 * b.abs(), "{a} vs {b}");
+        }
+        assert!(one.inv_std.iter().all(|s| *s > 0.0));
+        for ranks in [2, 3] {
+            let shares = deal(&sizes, ranks);
+            let members = Group::members(ranks);
+            let got: Vec<Standardiser> = std::thread::scope(|sc| {
+                let hs: Vec<_> = shares
+                    .iter()
+                    .enumerate()
+                    .map(|(r, share)| {
+                        let (members, m, rows, bounds) = (&members, &m, &rows, &bounds);
+                        let share = share.clone();
+                        sc.spawn(move || {
+                            let (lo, hi) = (bounds[share.start], bounds[share.end]);
+                            let mut mm = Matrix::with_sparse_tail(3, 20, None);
+                            for i in lo..hi {
+                                m.with_parts(i, |h, ix, v| {
+                                    mm.push_row(
+                                        h.iter().copied(),
+                                        ix.iter().copied().zip(v.iter().copied()),
+                                    )
+                                    .unwrap()
+                                });
+                            }
+                            mm.finish().unwrap();
+                            let local: Vec<u32> = rows
+                                .iter()
+                                .filter(|&&i| (lo..hi).contains(&(i as usize)))
+                                .map(|&i| i - lo as u32)
+                                .collect();
+                            let member = &members[r];
+                            let net = Net::new(member, lo as u32, hi - lo);
+                            Standardiser::fit_on(net, &mm, &local, &positions(&local, share, lo))
+                        })
+                    })
+                    .collect();
+                hs.into_iter().map(|h| h.join().unwrap()).collect()
+            });
+            for st in got {
+                let bits = |s: &Standardiser| {
+                    s.mean
+                        .iter()
+                        .chain(&s.inv_std)
+                        .map(|x| x.to_bits())
+                        .collect::<Vec<u64>>()
+                };
+                assert_eq!(bits(&st), bits(&one), "{ranks} ranks");
+            }
+        }
+    }
 
     #[test]
     fn to_standardised_inverts_from_standardised() {

@@ -42,6 +42,7 @@ use super::data::{Examples, Matrix, RawLinear, Standardiser};
 use super::dcd::{self, DcdSettings};
 use super::logistic;
 use super::metrics::{Prf, best_f1_threshold, prf_at};
+use super::ranks::Net;
 use super::ssvm::{self, Iterate, SsvmSettings, Stop, dot};
 use crate::core::rng::Rng;
 
@@ -968,11 +969,29 @@ pub struct Fold<'a> {
     /// S-SVM paths trained ahead in lockstep ([`train_ssvm_lockstep`]); a fit whose rows and
     /// standardisation are there takes its path instead of training it.
     pub paths: Option<&'a SsvmPaths>,
+    /// The ranks the examples are dealt over (one process: [`Net::solo`]); `ex` and the rows
+    /// are this rank's, and every count, score list and label list a selection reads is
+    /// gathered over the ranks in scene order ([`super::ranks`]).
+    pub net: Net<'a>,
 }
 
 impl Fold<'_> {
     fn labels(&self, rows: &[u32]) -> Vec<bool> {
         rows.iter().map(|&i| self.ex.y[i as usize]).collect()
+    }
+    /// The labels of `rows` over every rank, in scene order.
+    fn labels_all(&self, rows: &[u32]) -> Vec<bool> {
+        self.net.concat_bools(self.labels(rows))
+    }
+    /// Scores of this rank's rows, as every rank's in scene order.
+    fn pooled(&self, scores: Vec<f64>) -> Vec<f64> {
+        self.net.concat(scores)
+    }
+    /// (positives, negatives) among `rows` over every rank.
+    fn counts(&self, rows: &[u32]) -> (usize, usize) {
+        let (p, n) = self.ex.counts(rows);
+        let c = self.net.sum_counts(&[p as u64, n as u64]);
+        (c[0] as usize, c[1] as usize)
     }
     fn svm(&self, rows: &[u32], c_pos: f64, c_neg: f64, p: &MethodParams) -> dcd::DcdFit {
         if p.svm_solver.is_some() {
@@ -1030,8 +1049,8 @@ impl Fold<'_> {
     }
     /// An error unless `train` holds positives and negatives and `validation` positives.
     fn check(&self, train: &[u32], validation: &[u32], what: &str) -> Result<(), String> {
-        let (tp, tn) = self.ex.counts(train);
-        let (vp, _) = self.ex.counts(validation);
+        let (tp, tn) = self.counts(train);
+        let (vp, _) = self.counts(validation);
         if tp == 0 || tn == 0 || vp == 0 {
             return Err(format!(
                 "{what} has {tp} positive and {tn} negative training examples and {vp} positive \
@@ -1050,11 +1069,11 @@ impl Fold<'_> {
 pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
     f.check(f.train, f.validation, "the fold")?;
     let rule = p.threshold.unwrap_or(p.method.default_threshold());
-    let yv = f.labels(f.validation);
+    let yv = f.labels_all(f.validation);
     let cands = train_candidates(p, f)?;
     let hypers: Vec<BTreeMap<String, f64>> = cands.iter().map(|c| c.hyper.clone()).collect();
     let (best, mut candidates, primary_scores) = select(&yv, &hypers, rule.index(), |k| {
-        cands[k].scores(&f.ex.m, f.validation, f.st)
+        f.pooled(cands[k].scores(&f.ex.m, f.validation, f.st))
     })?;
     for (cd, c) in candidates.iter_mut().zip(&cands) {
         cd.train_time_s = c.secs;
@@ -1078,7 +1097,7 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
     // The S-SVM's trace: every iteration of the primary point's C, scored on validation.
     let (trace, iterates) = match &cands[primary_k].ssvm {
         Some((_, its)) => (
-            trace_on(its, &f.ex.m, f.validation, &yv, f.st),
+            trace_on(its, f, f.validation, f.st),
             its.iter().map(|i| i.w.clone()).collect(),
         ),
         None => (vec![], vec![]),
@@ -1174,6 +1193,7 @@ pub fn fit_rotated(
             expand: f.expand,
             seed: f.seed.wrapping_add(1_000 * (g as u64 + 1)),
             paths: f.paths,
+            net: f.net,
         };
         rf.check(
             &train,
@@ -1211,7 +1231,7 @@ pub fn fit_rotated(
                 CandModel::Gaussian(gm) => gaussians[k].push(gm),
             }
         }
-        ys.push(rf.labels(val));
+        ys.push(rf.labels_all(val));
         if g == 0 {
             first_st = Some(st);
         }
@@ -1223,13 +1243,13 @@ pub fn fit_rotated(
         let mut pooled = Vec::with_capacity(yv.len());
         for (g, y) in ys.iter().enumerate() {
             let val = &groups[g];
-            let s = if let Some(r) = raws[k].get(g) {
+            let s = f.pooled(if let Some(r) = raws[k].get(g) {
                 r.scores(m, val)
             } else if let Some(b) = ensembles[k].get(g) {
                 b.scores(m, val)
             } else {
                 gaussian_scores(&gaussians[k][g], m, val)
-            };
+            });
             let (iterations, converged, duality_gap, ssvm) = solved[k][g];
             fits[k].push(RotationFit {
                 validation_zero: prf_at(&s, y, 0.0),
@@ -1307,7 +1327,7 @@ pub fn fit_rotated(
     let its = std::mem::take(&mut first[primary_k]);
     let (trace, iterates) = match &first_st {
         Some(st) if !its.is_empty() => (
-            trace_on(&its, m, &groups[0], &f.labels(&groups[0]), st),
+            trace_on(&its, f, &groups[0], st),
             its.iter()
                 .map(|i| RawLinear::from_standardised(&i.w, st).to_standardised(f.st))
                 .collect(),
@@ -1327,18 +1347,14 @@ pub fn fit_rotated(
     })
 }
 
-/// Each S-SVM iterate (weights in `st`'s space) scored on the validation `rows` (labels `y`).
-fn trace_on(
-    its: &[Iterate],
-    m: &Matrix,
-    rows: &[u32],
-    y: &[bool],
-    st: &Standardiser,
-) -> Vec<IterateTrace> {
+/// Each S-SVM iterate (weights in `st`'s space) scored on the validation `rows` of `f`'s
+/// examples (over every rank).
+fn trace_on(its: &[Iterate], f: &Fold<'_>, rows: &[u32], st: &Standardiser) -> Vec<IterateTrace> {
+    let y = &f.labels_all(rows);
     let true_pos = y.iter().filter(|v| **v).count().max(1) as f64;
     its.iter()
         .map(|it| {
-            let s = RawLinear::from_standardised(&it.w, st).scores(m, rows);
+            let s = f.pooled(RawLinear::from_standardised(&it.w, st).scores(&f.ex.m, rows));
             let zero = prf_at(&s, y, 0.0);
             IterateTrace {
                 it: it.clone(),
@@ -1405,7 +1421,7 @@ fn select(
 /// Every candidate of the method's grids, trained on `f.train` (validation is not read).
 fn train_candidates(p: &MethodParams, f: &Fold<'_>) -> Result<Vec<Cand>, String> {
     let method = p.method;
-    let (tp, tn) = f.ex.counts(f.train);
+    let (tp, tn) = f.counts(f.train);
     let m = &f.ex.m;
     let hy = |pairs: &[(&str, f64)]| -> BTreeMap<String, f64> {
         pairs.iter().map(|(k, v)| ((*k).to_owned(), *v)).collect()
@@ -1635,7 +1651,9 @@ fn fit_ssvm(p: &MethodParams, f: &Fold<'_>) -> Vec<Cand> {
         Some(fits) => fits,
         None => {
             let scenes = scene_ranges(f.ex, f.train);
-            ssvm::train_path_scenes(&f.ex.m, &f.ex.y, f.train, &scenes, f.st, &settings, &cs)
+            ssvm::train_path_on(
+                f.net, &f.ex.m, &f.ex.y, f.train, &scenes, f.st, &settings, &cs,
+            )
         }
     };
     cs.iter()
@@ -1741,6 +1759,7 @@ pub fn train_ssvm_lockstep(
     p: &MethodParams,
     ex: &Examples,
     trainings: Vec<(Vec<u32>, Standardiser, bool)>,
+    net: Net<'_>,
 ) -> SsvmPaths {
     let (settings, cs) = ssvm_settings(p);
     // One path per distinct training (two folds with the same rows train the same path; the
@@ -1766,7 +1785,7 @@ pub fn train_ssvm_lockstep(
             keep_iterates: *keep,
         })
         .collect();
-    let fits = ssvm::train_paths_lockstep(&ex.m, &ex.y, &problems, &settings, &cs);
+    let fits = ssvm::train_paths_lockstep_on(net, &ex.m, &ex.y, &problems, &settings, &cs);
     let paths = trainings
         .into_iter()
         .zip(fits)
@@ -1792,7 +1811,7 @@ pub fn rotation_train(train: &[u32], validation: &[u32]) -> Vec<u32> {
 }
 
 /// The position ranges in `rows` (ascending) of each scene's rows, in row order.
-fn scene_ranges(ex: &Examples, rows: &[u32]) -> Vec<std::ops::Range<usize>> {
+pub fn scene_ranges(ex: &Examples, rows: &[u32]) -> Vec<std::ops::Range<usize>> {
     let mut out: Vec<std::ops::Range<usize>> = ex
         .scenes
         .keys()
@@ -1945,6 +1964,7 @@ mod tests {
             expand: None,
             seed: 9,
             paths: None,
+            net: Net::solo(ex.m.n),
         };
         let tr = fit_rotated(p, &f, &group_rows, &standardise).unwrap();
         assert_eq!(tr.validation_scores.0.len(), all.len());
@@ -2003,6 +2023,7 @@ mod tests {
                     expand: None,
                     seed: 9 + 1_000 * (g as u64 + 1),
                     paths: None,
+                    net: Net::solo(ex.m.n),
                 };
                 let c = train_candidates(p, &rf).unwrap();
                 let c = c.into_iter().find(|c| c.grid_key() == key).unwrap();
@@ -2114,6 +2135,7 @@ mod tests {
             expand: None,
             seed: 1,
             paths: None,
+            net: Net::solo(ex.m.n),
         }
     }
 
@@ -2370,6 +2392,7 @@ mod tests {
             expand: None,
             seed: 9,
             paths,
+            net: Net::solo(ex.m.n),
         };
         let alone = fit_rotated(&p, &fold(None), &group_rows, &standardise).unwrap();
         let json = |t: &Trained| {
@@ -2383,7 +2406,7 @@ mod tests {
                 (train, st, true)
             })
             .collect();
-        let paths = train_ssvm_lockstep(&p, &ex, trainings);
+        let paths = train_ssvm_lockstep(&p, &ex, trainings, Net::solo(ex.m.n));
         assert_eq!(paths.len(), 3);
         let f = Fold {
             paths: Some(&paths),
@@ -2408,6 +2431,7 @@ mod tests {
             expand: None,
             seed: 1,
             paths: None,
+            net: Net::solo(ex.m.n),
         };
         // Group 1 is scene s1, which has no positives; validating on it fails.
         let groups = vec![ex.rows_of(&["s0".into()]), ex.rows_of(&["s1".into()])];

@@ -4,7 +4,7 @@
 //! QP in [`qp`]), the linear SVM solvers the baselines use ([`dcd`], [`hinge_cp`]), logistic regression
 //! ([`logistic`]), boosted trees ([`boosting`]), the methods with their selection rules and
 //! model files ([`methods`]), metrics ([`metrics`]), detection-level matching
-//! ([`detection`]), standardisation ([`affine`]). Feature matrices in memory or spilled and
+//! ([`detection`]), standardisation ([`affine`]), the ranks one training is split over ([`ranks`]). Feature matrices in memory or spilled and
 //! the shared parallel kernels: [`data`].
 
 pub mod affine;
@@ -20,4 +20,5 @@ pub mod methods;
 pub mod metrics;
 pub mod model;
 pub mod qp;
+pub mod ranks;
 pub mod ssvm;

@@ -36,6 +36,14 @@
 //! plane and line evaluation is a fixed-order sum over the scenes' own. Ψ's factor is m/n₊ in
 //! every scene (Σ_s Ψ_s/m is then the pooled Ψ, and C means the same in both forms); the paper's
 //! unnormalised form at C_paper = C·m/n₊² has the solution (m/n₊)·w.
+//!
+//! **Over ranks** ([`train_path_on`], [`train_paths_lockstep_on`]; see [`super::ranks`]) each
+//! process holds a share of the scenes and scores only its rows; every sum over rows is a fold
+//! of per-scene partial sums in scene order (so one process computes the same bits), the
+//! argmax gathers each rank's positives and top negatives, the line search's candidate
+//! negatives likewise, and the zero plane's coordinate descent visits the ranks in turn. The
+//! working set, its QP and every w are computed the same on every rank, so every rank ends with
+//! the model one process trains, whatever the number of ranks.
 
 use std::time::Instant;
 
@@ -46,6 +54,7 @@ use super::affine::{Affine, AffineVec};
 use super::contingency::{TableLoss, Tables, Violator, argmax};
 use super::data::{CHUNK, Matrix, RawLinear, Standardiser, row_sum};
 use super::qp::WorkingSetDual;
+use super::ranks::Net;
 
 /// Training settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -188,14 +197,25 @@ pub fn f1(tp: usize, fp: usize, p: usize) -> f64 {
     }
 }
 
-/// The training problem: rows, labels and what every argmax needs.
+/// The training problem: rows, labels and what every argmax needs. Its rows may be split
+/// over ranks ([`Net`]): `rows`, `labels`, `pos_rows` and `neg_rows` are this rank's, `np`
+/// and `nn` count every rank's, and the rows in [`Found`] and [`Line`] are global.
 struct Problem<'a> {
     m: &'a Matrix,
     st: &'a Standardiser,
+    net: Net<'a>,
     rows: &'a [u32],
     labels: Vec<bool>,
     pos_rows: Vec<u32>,
     neg_rows: Vec<u32>,
+    /// Positives and negatives over every rank.
+    np: usize,
+    nn: usize,
+    /// The scenes' position ranges in `rows` (non-empty, in order) and their first rows:
+    /// every sum over rows is a fold of per-scene partial sums (see [`super::ranks`]), so it
+    /// is the same bits however the scenes are dealt.
+    segs: Vec<std::ops::Range<usize>>,
+    starts: Vec<u32>,
     scale: f64,
     loss: TableLoss,
     /// The bias feature's value: 1, or 0 without a bias.
@@ -209,29 +229,46 @@ struct Found {
     v: Violator,
     /// R at these scores.
     risk: f64,
-    /// Positives (score, row), descending.
+    /// Positives (score, global row), descending.
     pos: Vec<(f64, u32)>,
-    /// The highest negatives (score, row), descending.
+    /// The highest negatives (score, global row), descending.
     neg: Vec<(f64, u32)>,
 }
 
 impl<'a> Problem<'a> {
-    /// The problem over `rows` with Ψ's factor `scale` (1/n₊ for the pooled form).
+    /// The problem over `rows` (its scenes at the position ranges `segs`, covering it) with
+    /// Ψ's factor `scale` (1/n₊ for the pooled form).
+    #[allow(clippy::too_many_arguments)]
     fn new(
+        net: Net<'a>,
         m: &'a Matrix,
         y: &[bool],
         rows: &'a [u32],
+        segs: &[std::ops::Range<usize>],
         st: &'a Standardiser,
         loss: TableLoss,
         scale: f64,
         bias: bool,
     ) -> Self {
         let (pos_rows, neg_rows) = super::data::split_by_label(y, rows);
+        let counts = net.sum_counts(&[pos_rows.len() as u64, neg_rows.len() as u64]);
+        let segs: Vec<std::ops::Range<usize>> =
+            segs.iter().filter(|r| !r.is_empty()).cloned().collect();
+        debug_assert_eq!(
+            segs.iter().map(|r| r.len()).sum::<usize>(),
+            rows.len(),
+            "the scenes must cover the rows"
+        );
         Problem {
             m,
             st,
+            net,
             rows,
             labels: rows.iter().map(|&i| y[i as usize]).collect(),
+            np: counts[0] as usize,
+            nn: counts[1] as usize,
+            starts: segs.iter().map(|r| rows[r.start]).collect(),
+            segs,
             scale,
             pos_rows,
             neg_rows,
@@ -241,12 +278,40 @@ impl<'a> Problem<'a> {
         }
     }
 
+    /// Σ of the raw rows `rows` (this rank's, ascending, among the problem's): per-scene
+    /// partial sums folded in scene order over every rank.
+    fn sum_rows(&self, rows: &[u32]) -> Vec<f64> {
+        let mut partials = Vec::with_capacity(self.starts.len());
+        let mut from = 0;
+        for k in 0..self.starts.len() {
+            let end = match self.starts.get(k + 1) {
+                Some(&next) => from + rows[from..].partition_point(|&i| i < next),
+                None => rows.len(),
+            };
+            if end > from {
+                partials.push(row_sum(self.m, &rows[from..end]));
+            }
+            from = end;
+        }
+        self.net.fold(&partials, self.m.d)
+    }
+
+    /// The rows of `list` this rank holds, as local ids, ascending.
+    fn mine(&self, list: &[(f64, u32)]) -> Vec<u32> {
+        sorted(list.iter().filter_map(|p| self.net.mine(p.1)).collect())
+    }
+
+    /// The first number of top negatives [`Self::argmax_of`] selects.
+    fn first_selection(&self) -> usize {
+        let hint = self.top_hint.load(std::sync::atomic::Ordering::Relaxed);
+        (4 * self.np).max(1024).max(2 * hint)
+    }
+
     /// The exact loss-augmented argmax at `scores` (one per row of `rows`).
     fn most_violated(&self, scores: &[f64]) -> Found {
-        let (np, nn) = (self.pos_rows.len(), self.neg_rows.len());
         // Only the highest negatives can be labelled positive: keep those above the rank-0 cut.
-        let cut = Tables::negative_cut(&self.loss, np, nn, self.scale, 0);
-        let mut pos: Vec<(f64, u32)> = Vec::with_capacity(np);
+        let cut = Tables::negative_cut(&self.loss, self.np, self.nn, self.scale, 0);
+        let mut pos: Vec<(f64, u32)> = Vec::with_capacity(self.pos_rows.len());
         let mut neg: Vec<(f64, u32)> = Vec::new();
         for (k, &i) in self.rows.iter().enumerate() {
             if self.labels[k] {
@@ -255,19 +320,44 @@ impl<'a> Problem<'a> {
                 neg.push((scores[k], i));
             }
         }
-        self.argmax_of(pos, neg, self.negative_sum(scores), usize::MAX)
+        let total = self.negative_sum(scores);
+        let (pos, _) = self.net.top(pos, usize::MAX);
+        if self.net.size() > 1 {
+            // Over ranks, each sends its highest few first: enough unless the argmax needs
+            // more than they hold (then every candidate, below).
+            let keep = 4 * self.first_selection();
+            let (top, some_left) = self.net.top(neg.clone(), keep);
+            if !some_left {
+                return self
+                    .argmax_of(pos, top, total, usize::MAX)
+                    .expect("every negative above the cut is present");
+            }
+            if let Some(f) = self.argmax_of(pos.clone(), top, total, keep) {
+                return f;
+            }
+        }
+        let (neg, _) = self.net.top(neg, usize::MAX);
+        self.argmax_of(pos, neg, total, usize::MAX)
             .expect("every negative above the cut is present")
     }
 
-    /// Σ of the negatives' scores (fixed chunks, ordered reduction: thread-count independent).
+    /// Σ of the negatives' scores (fixed chunks within each scene, the scenes' partial sums
+    /// folded in order: thread- and rank-count independent).
     fn negative_sum(&self, scores: &[f64]) -> f64 {
-        scores
-            .par_chunks(CHUNK)
-            .zip(self.labels.par_chunks(CHUNK))
-            .map(|(s, l)| s.iter().zip(l).filter(|x| !*x.1).map(|x| x.0).sum::<f64>())
-            .collect::<Vec<f64>>()
+        let partials: Vec<f64> = self
+            .segs
             .iter()
-            .sum()
+            .map(|r| {
+                scores[r.clone()]
+                    .par_chunks(CHUNK)
+                    .zip(self.labels[r.clone()].par_chunks(CHUNK))
+                    .map(|(s, l)| s.iter().zip(l).filter(|x| !*x.1).map(|x| x.0).sum::<f64>())
+                    .collect::<Vec<f64>>()
+                    .iter()
+                    .sum()
+            })
+            .collect();
+        self.net.fold1(&partials)
     }
 
     /// The argmax from the positives and the negatives above the rank-0 cut (`neg`, any order)
@@ -281,14 +371,13 @@ impl<'a> Problem<'a> {
         neg_score_total: f64,
         trusted: usize,
     ) -> Option<Found> {
-        let (np, nn) = (self.pos_rows.len(), self.neg_rows.len());
-        let order = |a: &(f64, u32), b: &(f64, u32)| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1));
+        let (np, nn) = (self.np, self.nn);
+        let order = super::ranks::desc;
         pos.par_sort_unstable_by(order);
         // Select the top B (B growing ×4) until the one ranked B is below the rank-B cut, and
         // sort only those B: O(n) selection instead of an O(n log n) sort of everything. Start
         // from twice what the previous argmax (a nearby w) needed: usually one selection.
-        let hint = self.top_hint.load(std::sync::atomic::Ordering::Relaxed);
-        let mut bsel = (4 * np).max(1024).max(2 * hint);
+        let mut bsel = self.first_selection();
         let mut verified = false;
         while bsel < neg.len() {
             if bsel >= trusted {
@@ -327,17 +416,21 @@ impl<'a> Problem<'a> {
     /// the K highest at any t are among those with max(s_a, s_b) ≥ L. An evaluation that would
     /// need more than K falls back to the full argmax, so every value is exact.
     fn line<'l>(&'l self, sa: &'l [f64], sb: &'l [f64]) -> Line<'l> {
-        let np = self.pos_rows.len();
-        let hint = self.top_hint.load(std::sync::atomic::Ordering::Relaxed);
-        let k = 4 * (4 * np).max(1024).max(2 * hint);
-        let mut lows: Vec<f64> = (0..self.rows.len())
-            .filter(|&k| !self.labels[k])
-            .map(|k| sa[k].min(sb[k]))
-            .collect();
-        let (pos, neg) = if k < lows.len() {
+        let k = 4 * self.first_selection();
+        let (pos, neg) = if k < self.nn {
+            let mut lows: Vec<f64> = (0..self.rows.len())
+                .filter(|&j| !self.labels[j])
+                .map(|j| sa[j].min(sb[j]))
+                .collect();
+            // The one ranked k over every rank is among each rank's k + 1 highest.
+            if lows.len() > k + 1 {
+                lows.select_nth_unstable_by(k, |a, b| b.total_cmp(a));
+                lows.truncate(k + 1);
+            }
+            let mut lows = self.net.f64s(&lows).concat();
             let (_, l, _) = lows.select_nth_unstable_by(k, |a, b| b.total_cmp(a));
             let l = *l;
-            let mut pos = Vec::with_capacity(np);
+            let mut pos = Vec::with_capacity(self.pos_rows.len());
             let mut neg = Vec::new();
             for (j, &i) in self.rows.iter().enumerate() {
                 if self.labels[j] {
@@ -346,7 +439,7 @@ impl<'a> Problem<'a> {
                     neg.push((sa[j], sb[j], i));
                 }
             }
-            (pos, Some(neg))
+            (self.net.pairs(pos), Some(self.net.pairs(neg)))
         } else {
             (vec![], None)
         };
@@ -379,7 +472,7 @@ impl Line<'_> {
         let at = |a: f64, b: f64| a + t * (b - a);
         if let Some(neg) = &self.neg {
             let p = self.p;
-            let cut = Tables::negative_cut(&p.loss, p.pos_rows.len(), p.neg_rows.len(), p.scale, 0);
+            let cut = Tables::negative_cut(&p.loss, p.np, p.nn, p.scale, 0);
             let pos = self.pos.iter().map(|x| (at(x.0, x.1), x.2)).collect();
             let neg = neg
                 .iter()
@@ -398,7 +491,7 @@ impl Line<'_> {
 impl Problem<'_> {
     /// The cutting plane g of the labelling found.
     fn plane(&self, f: &Found, pos_total: &[f64], neg_total: &[f64]) -> Vec<f64> {
-        let (m, st, d) = (self.m, self.st, self.m.d);
+        let (st, d) = (self.st, self.m.d);
         let (pos, neg, v) = (&f.pos, &f.neg, &f.v);
         // Σ_S z for a set S given its raw sum and size.
         let zsum = |raw: &[f64], count: usize| -> Vec<f64> {
@@ -410,26 +503,24 @@ impl Problem<'_> {
         };
         // False negatives: positives after the a-th; false positives: the first b negatives.
         let fn_sum = if pos.len() - v.a <= pos.len() / 2 {
-            let r: Vec<u32> = pos[v.a..].iter().map(|p| p.1).collect();
-            row_sum(m, &sorted(r))
+            self.sum_rows(&self.mine(&pos[v.a..]))
         } else {
-            let r: Vec<u32> = pos[..v.a].iter().map(|p| p.1).collect();
-            sub(pos_total, &row_sum(m, &sorted(r)))
+            sub(pos_total, &self.sum_rows(&self.mine(&pos[..v.a])))
         };
-        let fp_sum = if v.b <= self.neg_rows.len() / 2 {
-            let r: Vec<u32> = neg[..v.b].iter().map(|p| p.1).collect();
-            row_sum(m, &sorted(r))
+        let fp_sum = if v.b <= self.nn / 2 {
+            self.sum_rows(&self.mine(&neg[..v.b]))
         } else {
             // Most negatives are false positives: sum the others (kept ones past b and every
             // negative at or below the cut).
-            let chosen: std::collections::HashSet<u32> = neg[..v.b].iter().map(|p| p.1).collect();
+            let chosen: std::collections::HashSet<u32> =
+                self.mine(&neg[..v.b]).into_iter().collect();
             let r: Vec<u32> = self
                 .neg_rows
                 .iter()
                 .copied()
                 .filter(|i| !chosen.contains(i))
                 .collect();
-            sub(neg_total, &row_sum(m, &r))
+            sub(neg_total, &self.sum_rows(&r))
         };
         let zf = zsum(&fn_sum, pos.len() - v.a);
         let zp = zsum(&fp_sum, v.b);
@@ -445,11 +536,25 @@ impl Problem<'_> {
 /// the same for every part, (number of parts)/n₊, and each part's weight is 1/(number of
 /// parts), so Σ_parts weight·Ψ_part equals the pooled Ψ: the two forms differ only in where
 /// the loss is measured, and C means the same in both.
+///
+/// Over ranks ([`Net`]) the pooled problem spans them (its steps exchange candidates and
+/// partial sums), while a scene's problem lies wholly on the rank that holds the scene: each
+/// rank solves its own parts, and their risks and planes are gathered and added in scene order.
 struct Parts<'a> {
+    net: Net<'a>,
+    m: &'a Matrix,
+    st: &'a Standardiser,
+    /// This rank's parts: the pooled problem, or one per scene of this rank.
     parts: Vec<Part<'a>>,
-    /// Every row's label, in the order of `rows`.
+    pooled: bool,
+    /// Every part's weight: 1 / (parts over every rank).
+    weight: f64,
+    /// Ψ's factor, (parts over every rank) / n₊.
+    scale: f64,
+    /// This rank's labels, in the order of `rows`.
     labels: Vec<bool>,
     loss: TableLoss,
+    bias: f64,
     /// Training positives in all.
     n_pos: usize,
 }
@@ -458,7 +563,6 @@ struct Part<'a> {
     /// Its positions in `rows` (and in every score vector).
     at: std::ops::Range<usize>,
     pr: Problem<'a>,
-    weight: f64,
     /// Raw feature sums of its positives and of its negatives.
     pos_total: Vec<f64>,
     neg_total: Vec<f64>,
@@ -466,6 +570,7 @@ struct Part<'a> {
 
 /// The most violated labelling of every part at one score vector.
 struct Violated {
+    /// This rank's parts' labellings.
     found: Vec<Found>,
     /// R there: Σ weight·R_part.
     risk: f64,
@@ -474,9 +579,11 @@ struct Violated {
 }
 
 impl<'a> Parts<'a> {
-    /// `scenes`: the scenes' position ranges in `rows`, in order and covering it (used when
-    /// `s.slack` is per scene; empty scenes are skipped).
+    /// `scenes`: the scenes' position ranges in `rows`, in order and covering it (per-scene
+    /// sums, and the per-scene slack's parts; empty scenes are skipped).
+    #[allow(clippy::too_many_arguments)]
     fn new(
+        net: Net<'a>,
         m: &'a Matrix,
         y: &[bool],
         rows: &'a [u32],
@@ -485,80 +592,168 @@ impl<'a> Parts<'a> {
         s: &SsvmSettings,
     ) -> Self {
         let labels: Vec<bool> = rows.iter().map(|&i| y[i as usize]).collect();
-        let n_pos = labels.iter().filter(|l| **l).count();
-        let ranges: Vec<std::ops::Range<usize>> = match s.slack {
-            Slack::Pooled => std::iter::once(0..rows.len()).collect(),
-            Slack::PerScene => scenes.iter().filter(|r| !r.is_empty()).cloned().collect(),
-        };
+        let segs: Vec<std::ops::Range<usize>> =
+            scenes.iter().filter(|r| !r.is_empty()).cloned().collect();
         debug_assert!(
-            ranges.first().is_none_or(|r| r.start == 0)
-                && ranges.windows(2).all(|w| w[0].end == w[1].start)
-                && ranges
-                    .last()
-                    .map_or(rows.is_empty(), |r| r.end == rows.len()),
+            segs.first().is_none_or(|r| r.start == 0)
+                && segs.windows(2).all(|w| w[0].end == w[1].start)
+                && segs.last().map_or(rows.is_empty(), |r| r.end == rows.len()),
             "the scenes must cover the rows, in order"
         );
-        let k = ranges.len().max(1) as f64;
+        let pooled = s.slack == Slack::Pooled;
+        let mine = [
+            labels.iter().filter(|l| **l).count() as u64,
+            segs.len() as u64,
+        ];
+        let counts = net.sum_counts(&mine);
+        let n_pos = counts[0] as usize;
+        let k = if pooled { 1.0 } else { counts[1].max(1) as f64 };
         let scale = k / n_pos.max(1) as f64;
-        let parts = ranges
-            .into_iter()
-            .map(|at| {
-                let pr = Problem::new(m, y, &rows[at.clone()], st, s.loss, scale, s.bias);
-                Part {
-                    pos_total: row_sum(m, &pr.pos_rows),
-                    neg_total: row_sum(m, &pr.neg_rows),
-                    at,
-                    pr,
-                    weight: 1.0 / k,
-                }
-            })
-            .collect();
+        let part = |net: Net<'a>, at: std::ops::Range<usize>, segs: &[std::ops::Range<usize>]| {
+            let pr = Problem::new(
+                net,
+                m,
+                y,
+                &rows[at.clone()],
+                segs,
+                st,
+                s.loss,
+                scale,
+                s.bias,
+            );
+            Part {
+                pos_total: pr.sum_rows(&pr.pos_rows),
+                neg_total: pr.sum_rows(&pr.neg_rows),
+                at,
+                pr,
+            }
+        };
+        let parts = if pooled {
+            vec![part(net, 0..rows.len(), &segs)]
+        } else {
+            segs.iter()
+                .map(|at| {
+                    part(
+                        net.local(),
+                        at.clone(),
+                        std::slice::from_ref(&(0..at.len())),
+                    )
+                })
+                .collect()
+        };
         Parts {
+            net,
+            m,
+            st,
             parts,
+            pooled,
+            weight: 1.0 / k,
+            scale,
             labels,
             loss: s.loss,
+            bias: if s.bias { 1.0 } else { 0.0 },
             n_pos,
         }
     }
 
+    /// Every part's values over every rank, in scene order (this rank's given): the pooled
+    /// problem's are already global.
+    fn gathered(&self, mine: Vec<f64>) -> Vec<f64> {
+        if self.pooled {
+            mine
+        } else {
+            self.net.f64s(&mine).concat()
+        }
+    }
+
+    /// Training F1 of sign(scores) over every rank.
+    fn sign_f1(&self, scores: &[f64]) -> f64 {
+        let (mut tp, mut fp, mut p) = (0u64, 0u64, 0u64);
+        for (s, &l) in scores.iter().zip(&self.labels) {
+            p += u64::from(l);
+            if *s > 0.0 {
+                if l {
+                    tp += 1;
+                } else {
+                    fp += 1;
+                }
+            }
+        }
+        let c = self.net.sum_counts(&[tp, fp, p]);
+        f1(c[0] as usize, c[1] as usize, c[2] as usize)
+    }
+
     /// The exact loss-augmented argmax of every part at `scores` (one per row of `rows`).
     fn most_violated(&self, scores: &[f64]) -> Violated {
-        let found: Vec<Found> = self
-            .parts
-            .par_iter()
-            .map(|p| p.pr.most_violated(&scores[p.at.clone()]))
-            .collect();
+        let found: Vec<Found> = if self.pooled {
+            let p = &self.parts[0];
+            vec![p.pr.most_violated(&scores[p.at.clone()])]
+        } else {
+            self.parts
+                .par_iter()
+                .map(|p| p.pr.most_violated(&scores[p.at.clone()]))
+                .collect()
+        };
+        let all = self.gathered(found.iter().flat_map(|f| [f.risk, f.v.loss]).collect());
         let (mut risk, mut loss) = (0.0, 0.0);
-        for (p, f) in self.parts.iter().zip(&found) {
-            risk += p.weight * f.risk;
-            loss += p.weight * f.v.loss;
+        for x in all.chunks_exact(2) {
+            risk += self.weight * x[0];
+            loss += self.weight * x[1];
         }
         Violated { found, risk, loss }
     }
 
     /// The cutting plane of the joint labelling: Σ weight·g_part.
     fn plane(&self, v: &Violated) -> Vec<f64> {
-        let gs: Vec<Vec<f64>> = self
-            .parts
-            .par_iter()
-            .zip(&v.found)
-            .map(|(p, f)| p.pr.plane(f, &p.pos_total, &p.neg_total))
+        let gs: Vec<Vec<f64>> = if self.pooled {
+            let p = &self.parts[0];
+            vec![p.pr.plane(&v.found[0], &p.pos_total, &p.neg_total)]
+        } else {
+            self.parts
+                .par_iter()
+                .zip(&v.found)
+                .map(|(p, f)| p.pr.plane(f, &p.pos_total, &p.neg_total))
+                .collect()
+        };
+        let weighted: Vec<Vec<f64>> = gs
+            .iter()
+            .map(|g| g.iter().map(|b| self.weight * b).collect())
             .collect();
-        let mut g = vec![0.0; gs[0].len()];
-        for (p, gp) in self.parts.iter().zip(&gs) {
-            for (a, b) in g.iter_mut().zip(gp) {
-                *a += p.weight * b;
-            }
-        }
-        g
+        let net = if self.pooled {
+            self.net.local()
+        } else {
+            self.net
+        };
+        net.fold(&weighted, self.m.d + 1)
     }
 
-    /// R on the line s_a + t·(s_b − s_a), t ∈ [0, 1].
-    fn line<'l>(&'l self, sa: &'l [f64], sb: &'l [f64]) -> Vec<(f64, Line<'l>)> {
-        self.parts
-            .par_iter()
-            .map(|p| (p.weight, p.pr.line(&sa[p.at.clone()], &sb[p.at.clone()])))
-            .collect()
+    /// R on the line s_a + t·(s_b − s_a), t ∈ [0, 1]: this rank's parts' lines.
+    fn line<'l>(&'l self, sa: &'l [f64], sb: &'l [f64]) -> Vec<Line<'l>> {
+        let one = |p: &'l Part<'a>| p.pr.line(&sa[p.at.clone()], &sb[p.at.clone()]);
+        if self.pooled {
+            vec![one(&self.parts[0])]
+        } else {
+            self.parts.par_iter().map(one).collect()
+        }
+    }
+
+    /// R at `t` on the lines [`Self::line`] gave, summed over every part.
+    fn line_risk(&self, lines: &[Line<'_>], t: f64) -> f64 {
+        let risks: Vec<f64> = if self.pooled {
+            lines.iter().map(|l| l.risk(t)).collect()
+        } else {
+            lines.par_iter().map(|l| l.risk(t)).collect()
+        };
+        self.gathered(risks).iter().map(|r| self.weight * r).sum()
+    }
+
+    /// `r` as rank `from` left it, on every rank.
+    fn pass(&self, r: AffineVec, from: usize) -> AffineVec {
+        if self.net.size() == 1 {
+            r
+        } else {
+            AffineVec::from_flat(self.net.pass(&r.to_flat(), from))
+        }
     }
 
     /// One cutting plane that holds all of R's subdifferential at w = 0, when the loss is an
@@ -575,6 +770,9 @@ impl<'a> Parts<'a> {
     /// (descent runs until ‖g‖² ≤ `target`): where w = 0 is optimal (or nearly), the gap closes
     /// in one iteration instead of the hundreds of single-labelling planes it takes to rebuild
     /// this mixture. `None` for other losses or when R(0) ≠ 1.
+    ///
+    /// Over ranks each sweep visits the negatives rank after rank, r passed along: the same
+    /// steps in the same order as one process.
     fn zero_plane(&self, risk_at_zero: f64, target: f64) -> Option<Vec<f64>> {
         if !matches!(self.loss, TableLoss::FBeta { .. })
             || self.n_pos == 0
@@ -582,20 +780,23 @@ impl<'a> Parts<'a> {
         {
             return None;
         }
-        let first = &self.parts[0].pr;
-        let (m, st, d, bias) = (first.m, first.st, first.m.d, first.bias);
+        let (m, st, d, bias) = (self.m, self.st, self.m.d, self.bias);
+        let (rank, ranks) = (self.net.rank(), self.net.size());
         // Every part's weight × scale is 1/n₊.
-        let factor = 2.0 * self.parts[0].weight * first.scale;
-        let mut pos_total = vec![0.0; d];
+        let factor = 2.0 * self.weight * self.scale;
+        let totals: Vec<Vec<f64>> = self.parts.iter().map(|p| p.pos_total.clone()).collect();
+        let net = if self.pooled {
+            self.net.local()
+        } else {
+            self.net
+        };
+        let pos_total = net.fold(&totals, d);
         // Each negative with its lower bound on λ: 0, or 1/n₋ in a positive-free part (so its
         // λ sum is ≥ 1 whatever the descent does: a box, not a coupled constraint).
         let mut free: Vec<(u32, f64)> = Vec::new();
         for p in &self.parts {
-            for (a, b) in pos_total.iter_mut().zip(&p.pos_total) {
-                *a += b;
-            }
-            let lo = if p.pr.pos_rows.is_empty() {
-                1.0 / p.pr.neg_rows.len().max(1) as f64
+            let lo = if p.pr.np == 0 {
+                1.0 / p.pr.nn.max(1) as f64
             } else {
                 0.0
             };
@@ -611,10 +812,15 @@ impl<'a> Parts<'a> {
         }
         r0[d] += np * bias;
         let mut r = AffineVec::from_dense(&aff, r0);
-        for &(i, lo) in &free {
-            if lo > 0.0 {
-                r.add_row(&aff, m, i as usize, -lo);
+        for turn in 0..ranks {
+            if turn == rank {
+                for &(i, lo) in &free {
+                    if lo > 0.0 {
+                        r.add_row(&aff, m, i as usize, -lo);
+                    }
+                }
             }
+            r = self.pass(r, turn);
         }
         let mut lambda: Vec<f64> = free.iter().map(|f| f.1).collect();
         let norm2_of = |r: &AffineVec| {
@@ -640,39 +846,44 @@ impl<'a> Parts<'a> {
             sweeps += 1;
             r.refresh(&aff);
             let mut kept = Vec::with_capacity(active.len());
-            for &k in &active {
-                let k = k as usize;
-                let (i, lo) = free[k];
-                let l = &mut lambda[k];
-                let qk = &mut q[k];
-                let moved = m.with_parts(i as usize, |h, ix, v| {
-                    if qk.1.is_nan() {
-                        let c = aff.consts_parts(h, ix, v);
-                        *qk = (c.p, aff.z_norm2(c));
+            for turn in 0..ranks {
+                if turn == rank {
+                    for &k in &active {
+                        let k = k as usize;
+                        let (i, lo) = free[k];
+                        let l = &mut lambda[k];
+                        let qk = &mut q[k];
+                        let moved = m.with_parts(i as usize, |h, ix, v| {
+                            if qk.1.is_nan() {
+                                let c = aff.consts_parts(h, ix, v);
+                                *qk = (c.p, aff.z_norm2(c));
+                            }
+                            let (p, qq) = *qk;
+                            if qq == 0.0 {
+                                return None;
+                            }
+                            let next = (*l + r.dot_parts(&aff, h, ix, v, p) / qq).clamp(lo, 1.0);
+                            let step = next - *l;
+                            if step != 0.0 {
+                                r.add_parts(&aff, h, ix, v, -step, p);
+                                *l = next;
+                            }
+                            Some(step != 0.0)
+                        });
+                        let Some(moved) = moved else {
+                            continue;
+                        };
+                        if moved {
+                            idle[k] = 0;
+                        } else {
+                            idle[k] = idle[k].saturating_add(1);
+                        }
+                        if full || idle[k] < ZERO_PLANE_SHRINK {
+                            kept.push(k as u32);
+                        }
                     }
-                    let (p, qq) = *qk;
-                    if qq == 0.0 {
-                        return None;
-                    }
-                    let next = (*l + r.dot_parts(&aff, h, ix, v, p) / qq).clamp(lo, 1.0);
-                    let step = next - *l;
-                    if step != 0.0 {
-                        r.add_parts(&aff, h, ix, v, -step, p);
-                        *l = next;
-                    }
-                    Some(step != 0.0)
-                });
-                let Some(moved) = moved else {
-                    continue;
-                };
-                if moved {
-                    idle[k] = 0;
-                } else {
-                    idle[k] = idle[k].saturating_add(1);
                 }
-                if full || idle[k] < ZERO_PLANE_SHRINK {
-                    kept.push(k as u32);
-                }
+                r = self.pass(r, turn);
             }
             let now = norm2_of(&r);
             let gain = norm2 - now;
@@ -698,12 +909,6 @@ impl<'a> Parts<'a> {
         }
         Some(r.to_dense(&aff).iter().map(|x| factor * x).collect())
     }
-}
-
-/// R on a line, summed over the parts.
-fn line_risk(lines: &[(f64, Line<'_>)], t: f64) -> f64 {
-    let risks: Vec<f64> = lines.par_iter().map(|(_, l)| l.risk(t)).collect();
-    lines.iter().zip(&risks).map(|((w, _), r)| w * r).sum()
 }
 
 /// Sweeps of the coordinate descent behind [`Parts::zero_plane`] (each one pass over the
@@ -782,7 +987,23 @@ pub fn train_path_scenes(
     s: &SsvmSettings,
     cs: &[f64],
 ) -> Vec<SsvmFit> {
-    let mut path = PathSolver::new(m, y, rows, scenes, st, s, cs);
+    train_path_on(Net::solo(m.n), m, y, rows, scenes, st, s, cs)
+}
+
+/// [`train_path_scenes`] on this rank's share of the scenes (see [`super::ranks`]): `m`, `y`,
+/// `rows` and `scenes` are this rank's, and every rank gets the fits one process would.
+#[allow(clippy::too_many_arguments)]
+pub fn train_path_on(
+    net: Net<'_>,
+    m: &Matrix,
+    y: &[bool],
+    rows: &[u32],
+    scenes: &[std::ops::Range<usize>],
+    st: &Standardiser,
+    s: &SsvmSettings,
+    cs: &[f64],
+) -> Vec<SsvmFit> {
+    let mut path = PathSolver::new(net, m, y, rows, scenes, st, s, cs);
     while let Some(raw) = path.advance() {
         let t = Instant::now();
         let s_t = raw.scores(m, rows);
@@ -818,10 +1039,22 @@ pub fn train_paths_lockstep(
     s: &SsvmSettings,
     cs: &[f64],
 ) -> Vec<Vec<SsvmFit>> {
+    train_paths_lockstep_on(Net::solo(m.n), m, y, problems, s, cs)
+}
+
+/// [`train_paths_lockstep`] on this rank's share of the scenes (see [`train_path_on`]).
+pub fn train_paths_lockstep_on(
+    net: Net<'_>,
+    m: &Matrix,
+    y: &[bool],
+    problems: &[PathProblem<'_>],
+    s: &SsvmSettings,
+    cs: &[f64],
+) -> Vec<Vec<SsvmFit>> {
     let mut paths: Vec<PathSolver<'_>> = problems
         .iter()
         .map(|p| {
-            let mut path = PathSolver::new(m, y, p.rows, &p.scenes, p.st, s, cs);
+            let mut path = PathSolver::new(net, m, y, p.rows, &p.scenes, p.st, s, cs);
             path.keep_iterates = p.keep_iterates;
             path
         })
@@ -898,7 +1131,9 @@ struct AtC {
 }
 
 impl<'a> PathSolver<'a> {
+    #[allow(clippy::too_many_arguments)]
     fn new(
+        net: Net<'a>,
         m: &'a Matrix,
         y: &[bool],
         rows: &'a [u32],
@@ -908,7 +1143,7 @@ impl<'a> PathSolver<'a> {
         cs: &[f64],
     ) -> Self {
         let dim = m.d + 1;
-        let pr = Parts::new(m, y, rows, scenes, st, s);
+        let pr = Parts::new(net, m, y, rows, scenes, st, s);
         let mut order: Vec<usize> = (0..cs.len()).collect();
         order.sort_by(|&a, &b| cs[a].total_cmp(&cs[b]).then(a.cmp(&b)));
         let trace = std::env::var_os("AFFMAP_SSVM_TRACE").is_some();
@@ -1013,7 +1248,7 @@ impl<'a> PathSolver<'a> {
                 slack: self.risk_b,
                 step: at.step,
                 violator_loss: self.found.loss,
-                train_f1: sign_f1(&self.s_b, &self.pr.labels),
+                train_f1: self.pr.sign_f1(&self.s_b),
                 planes: self.ws.planes(),
                 qp_steps: at.qp_steps,
                 time_score_s: at.time_score_s,
@@ -1095,7 +1330,7 @@ impl<'a> PathSolver<'a> {
         let t1 = Instant::now();
         let (w_b, s_b) = (&self.w_b, &self.s_b);
         let line = self.pr.line(s_b, &s_t);
-        let f_at = |t: f64| -> f64 { primal(&lerp(w_b, &w_t, t), line_risk(&line, t)) };
+        let f_at = |t: f64| -> f64 { primal(&lerp(w_b, &w_t, t), self.pr.line_risk(&line, t)) };
         let (t_best, p_best) = golden_min(f_at, at.p_b);
         drop(line);
         at.step = t_best;
@@ -1288,7 +1523,17 @@ mod tests {
         eps: f64,
     ) -> f64 {
         let np = rows.iter().filter(|&&i| y[i as usize]).count();
-        let pr = Problem::new(m, y, rows, st, TableLoss::F1, 1.0 / np as f64, true);
+        let pr = Problem::new(
+            Net::solo(m.n),
+            m,
+            y,
+            rows,
+            std::slice::from_ref(&(0..rows.len())),
+            st,
+            TableLoss::F1,
+            1.0 / np as f64,
+            true,
+        );
         let (pt, nt) = (row_sum(m, &pr.pos_rows), row_sum(m, &pr.neg_rows));
         let dim = m.d + 1;
         let mut w = vec![0.0; dim];
@@ -1419,7 +1664,7 @@ mod tests {
                 bias,
                 ..SsvmSettings::default()
             };
-            let pr = Parts::new(&m, &y, &all, &scenes, &st, &s);
+            let pr = Parts::new(Net::solo(m.n), &m, &y, &all, &scenes, &st, &s);
             let r0 = pr.most_violated(&vec![0.0; n]).risk;
             assert!((r0 - 1.0).abs() < 1e-12, "R(0) = {r0}");
             let g0 = pr.zero_plane(r0, 1e-8).expect("an F1 loss with R(0) = 1");
@@ -1468,7 +1713,7 @@ mod tests {
             loss: TableLoss::ErrorRate,
             ..SsvmSettings::default()
         };
-        let er = Parts::new(&m, &y, &all, &scenes, &st, &s);
+        let er = Parts::new(Net::solo(m.n), &m, &y, &all, &scenes, &st, &s);
         let r_er = er.most_violated(&vec![0.0; n]).risk;
         assert!(er.zero_plane(r_er, 1e-8).is_none());
     }
@@ -1636,5 +1881,217 @@ mod tests {
             "{}",
             a[1].solution().train_f1
         );
+    }
+
+    /// Every field of two paths' fits, bit for bit.
+    fn same_fits(a: &[SsvmFit], b: &[SsvmFit], what: &str) {
+        assert_eq!(a.len(), b.len(), "{what}");
+        for (fa, fb) in a.iter().zip(b) {
+            assert_eq!(fa.stop, fb.stop, "{what}");
+            assert_eq!(
+                fa.primal_at_zero.to_bits(),
+                fb.primal_at_zero.to_bits(),
+                "{what}"
+            );
+            assert_eq!(fa.iterates.len(), fb.iterates.len(), "{what}");
+            for (x, z) in fa.iterates.iter().zip(&fb.iterates) {
+                let bits = |i: &Iterate| {
+                    let mut v: Vec<u64> = i.w.iter().map(|x| x.to_bits()).collect();
+                    v.extend(
+                        [
+                            i.primal,
+                            i.dual_bound,
+                            i.gap,
+                            i.slack,
+                            i.step,
+                            i.violator_loss,
+                            i.train_f1,
+                        ]
+                        .map(f64::to_bits),
+                    );
+                    v.extend([i.iteration as u64, i.planes as u64, u64::from(i.qp_steps)]);
+                    v
+                };
+                assert_eq!(bits(x), bits(z), "{what}, iteration {}", x.iteration);
+            }
+        }
+    }
+
+    #[test]
+    fn ranks_holding_shares_of_the_scenes_train_the_single_process_bits() {
+        use crate::learn::ranks::{Group, deal};
+        // Seven scenes of unequal sizes, sparse trailing columns, rare positives (none in the
+        // fourth scene): more negatives per rank than a rank sends of its top ones, so the
+        // truncated exchanges and their fallbacks are exercised too.
+        let sizes = [3000usize, 4200, 2500, 3300, 4000, 2600, 3400];
+        let n: usize = sizes.iter().sum();
+        let m = crate::learn::affine::tests::sparse_problem(n, 4, 30, 5);
+        let mut rng = Rng::new(17);
+        let bounds: Vec<usize> = std::iter::once(0)
+            .chain(sizes.iter().scan(0, |a, s| {
+                *a += s;
+                Some(*a)
+            }))
+            .collect();
+        let y: Vec<bool> = (0..n)
+            .map(|i| {
+                let h = m.with_row(i, |r| r[0] + r[1] + 0.3 * r[5]);
+                !(bounds[3]..bounds[4]).contains(&i) && f64::from(h) + 0.7 * rng.normal() > 3.0
+            })
+            .collect();
+        let p = y.iter().filter(|v| **v).count();
+        assert!(p > 100 && p < n / 20, "{p} positives");
+        // Two trainings: every scene but the third (every 5th row left out), every scene but
+        // the sixth.
+        let train_a: Vec<u32> = (0..n as u32)
+            .filter(|&i| !(bounds[2]..bounds[3]).contains(&(i as usize)) && i % 5 != 1)
+            .collect();
+        let train_b: Vec<u32> = (0..n as u32)
+            .filter(|&i| !(bounds[5]..bounds[6]).contains(&(i as usize)))
+            .collect();
+        let positions = |rows: &[u32], scenes: std::ops::Range<usize>, offset: usize| {
+            scenes
+                .map(|k| {
+                    let at = |x: usize| rows.partition_point(|&i| (i as usize + offset) < x);
+                    at(bounds[k])..at(bounds[k + 1])
+                })
+                .collect::<Vec<_>>()
+        };
+        let st_a = Standardiser::fit(&m, &train_a);
+        let st_b = Standardiser::fit(&m, &train_b);
+        let cs = [0.01, 1.0, 30.0];
+        // On `ranks` ranks: each rank's share of the matrix, labels and rows, trained as one.
+        let run = |ranks: usize, slack: Slack, lockstep: bool| -> Vec<Vec<Vec<SsvmFit>>> {
+            let s = SsvmSettings {
+                slack,
+                epsilon: 1e-3,
+                ..SsvmSettings::default()
+            };
+            let shares = deal(&sizes, ranks);
+            let members = Group::members(ranks);
+            std::thread::scope(|sc| {
+                let handles: Vec<_> = shares
+                    .iter()
+                    .enumerate()
+                    .map(|(r, share)| {
+                        let (members, s, m, y, bounds) = (&members, &s, &m, &y, &bounds);
+                        let (st_a, st_b, train_a, train_b) = (&st_a, &st_b, &train_a, &train_b);
+                        let share = share.clone();
+                        sc.spawn(move || {
+                            let (lo, hi) = (bounds[share.start], bounds[share.end]);
+                            let mut mm = Matrix::with_sparse_tail(4, 30, None);
+                            for i in lo..hi {
+                                m.with_parts(i, |h, ix, v| {
+                                    mm.push_row(
+                                        h.iter().copied(),
+                                        ix.iter().copied().zip(v.iter().copied()),
+                                    )
+                                    .unwrap()
+                                });
+                            }
+                            mm.finish().unwrap();
+                            let yy = &y[lo..hi];
+                            let local = |rows: &[u32]| -> Vec<u32> {
+                                rows.iter()
+                                    .filter(|&&i| (lo..hi).contains(&(i as usize)))
+                                    .map(|&i| i - lo as u32)
+                                    .collect()
+                            };
+                            let (ra, rb) = (local(train_a), local(train_b));
+                            let member = &members[r];
+                            let net = Net::new(member, lo as u32, hi - lo);
+                            let sa = positions(&ra, share.clone(), lo);
+                            let sb = positions(&rb, share.clone(), lo);
+                            if lockstep {
+                                let problems = [
+                                    PathProblem {
+                                        rows: &ra,
+                                        scenes: sa,
+                                        st: st_a,
+                                        keep_iterates: true,
+                                    },
+                                    PathProblem {
+                                        rows: &rb,
+                                        scenes: sb,
+                                        st: st_b,
+                                        keep_iterates: true,
+                                    },
+                                ];
+                                train_paths_lockstep_on(net, &mm, yy, &problems, s, &cs)
+                            } else {
+                                vec![train_path_on(net, &mm, yy, &ra, &sa, st_a, s, &cs)]
+                            }
+                        })
+                    })
+                    .collect();
+                handles.into_iter().map(|h| h.join().unwrap()).collect()
+            })
+        };
+        for slack in [Slack::Pooled, Slack::PerScene] {
+            // One process, as the stages call it.
+            let one = train_path_scenes(
+                &m,
+                &y,
+                &train_a,
+                &positions(&train_a, 0..7, 0),
+                &st_a,
+                &SsvmSettings {
+                    slack,
+                    epsilon: 1e-3,
+                    ..SsvmSettings::default()
+                },
+                &cs,
+            );
+            assert!(
+                one.iter().any(
+                    |f| f.solution().iteration >= 3 && f.solution().w.iter().any(|x| *x != 0.0)
+                ),
+                "{slack:?}: a non-trivial path"
+            );
+            assert!(one.iter().all(|f| f.stop == Stop::Converged), "{slack:?}");
+            for ranks in [1, 2, 3] {
+                for (r, fits) in run(ranks, slack, false).iter().enumerate() {
+                    same_fits(
+                        &one,
+                        &fits[0],
+                        &format!("{slack:?}, {ranks} ranks, rank {r}"),
+                    );
+                }
+            }
+            let together = train_paths_lockstep(
+                &m,
+                &y,
+                &[
+                    PathProblem {
+                        rows: &train_a,
+                        scenes: positions(&train_a, 0..7, 0),
+                        st: &st_a,
+                        keep_iterates: true,
+                    },
+                    PathProblem {
+                        rows: &train_b,
+                        scenes: positions(&train_b, 0..7, 0),
+                        st: &st_b,
+                        keep_iterates: true,
+                    },
+                ],
+                &SsvmSettings {
+                    slack,
+                    epsilon: 1e-3,
+                    ..SsvmSettings::default()
+                },
+                &cs,
+            );
+            same_fits(&one, &together[0], &format!("{slack:?}, lockstep"));
+            for (r, fits) in run(3, slack, true).iter().enumerate() {
+                for (k, f) in fits.iter().enumerate() {
+                    same_fits(
+                        &together[k],
+                        f,
+                        &format!("{slack:?}, lockstep on 3 ranks, rank {r}, path {k}"),
+                    );
+                }
+            }
+        }
     }
 }

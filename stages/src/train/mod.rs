@@ -15,6 +15,13 @@
 //! examples per cutting-plane round serves them all, the same bits as one by one), and each
 //! fold then takes its paths.
 //!
+//! Over ranks (the S-SVM only, [`pipeline::stage::Stage::ranks`]: `affmap run-task` under
+//! `mpirun` or a Slurm MPI job, `[tasks] ranks`): the scenes are dealt to the ranks in order,
+//! whole, by their rows ([`crate::learn::ranks::deal`]); each rank loads only its share, the
+//! standardisation, the lockstep paths and the selection exchange what they need
+//! ([`crate::learn::ranks`]), and every rank writes the models one process writes — rank 0's
+//! are published. Every sum over rows is per scene, folded in scene order, in one process too.
+//!
 //! The final model (`final_model`, default on): after the folds, each affordance's method is
 //! trained once more on every labelled scene of the split, with the candidate the folds chose
 //! (best validation F1 under the primary rule, averaged over the folds) and its threshold and

@@ -19,6 +19,7 @@ use crate::learn::methods::{
     rotation_groups, rotation_train, train_ssvm_lockstep,
 };
 use crate::learn::model::{MODEL_FORMAT, Model};
+use crate::learn::ranks::{Comm, Net, deal};
 
 /// The stage.
 #[derive(Debug, Clone)]
@@ -90,7 +91,7 @@ impl Train {
 impl Stage for Train {
     const KIND: &'static str = "train";
     /// 13: the linear SVM baselines record each fit's relative duality gap (`duality_gap`).
-    const VERSION: u32 = 13;
+    const VERSION: u32 = 14;
     const MODE: Mode = Mode::DatasetWide;
     type Params = MethodParams;
 
@@ -228,8 +229,16 @@ impl Stage for Train {
         )
     }
 
+    fn ranks(&self) -> bool {
+        // The S-SVM's training and selection share their work over ranks (see
+        // `learn::ranks`); the other methods run on one process.
+        self.p.method == Method::SsvmF1
+    }
+
     fn run(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
         let p = &self.p;
+        // Over ranks (an MPI launch) each rank holds a share of the scenes.
+        let comm = ctx.comm().cloned();
         let features = ctx.input("features")?.per_scene()?.clone();
         let split_dir = ctx.input("split")?.path()?.to_path_buf();
         let split = SplitFile::read(&split_dir)?;
@@ -245,8 +254,17 @@ impl Stage for Train {
         for a in &affordances {
             let empty = BTreeMap::new();
             let positives = positives.get(a.name()).unwrap_or(&empty);
-            let (held, load_s) = self.load(ctx, &features, *a, positives, &split, folds.len())?;
+            let (held, load_s) = self.load(
+                ctx,
+                &features,
+                *a,
+                positives,
+                &split,
+                folds.len(),
+                comm.as_deref(),
+            )?;
             held_by_affordance.insert(a.name().to_owned(), held.memory(ctx.memory_budget()));
+            let sent_before = held.net.sent();
             if p.method == Method::GradientBoosting {
                 booster_fits(
                     ctx.memory_budget(),
@@ -342,6 +360,19 @@ impl Stage for Train {
                     ctx.progress().inc(1);
                 }
             }
+            // Over ranks: this rank's share and what it sent (the timings only).
+            if held.net.size() > 1
+                && let Some(serde_json::Value::Object(m)) = held_by_affordance.get_mut(a.name())
+            {
+                m.insert(
+                    "ranks".into(),
+                    serde_json::json!({
+                        "rank": held.net.rank(), "size": held.net.size(),
+                        "rows": held.ex.m.n, "scenes": held.ex.scenes.len(),
+                        "sent_bytes": held.net.sent() - sent_before,
+                    }),
+                );
+            }
         }
         write_summaries(&out, p.method, summary_rows, timings, held_by_affordance)?;
         Ok(summary)
@@ -351,6 +382,7 @@ impl Stage for Train {
 impl Train {
     /// Affordance `a`'s examples (the hat expansion applied when the params ask for it) and the
     /// seconds loading them took.
+    #[allow(clippy::too_many_arguments)]
     fn load<'a>(
         &'a self,
         ctx: &StageCtx<'_>,
@@ -359,9 +391,12 @@ impl Train {
         positives: &BTreeMap<String, Vec<u32>>,
         split: &'a SplitFile,
         folds: usize,
+        comm: Option<&'a dyn Comm>,
     ) -> Result<(Held<'a>, f64), StageError> {
         let p = &self.p;
         let t = Instant::now();
+        let (features, offset) = share_of(features, a, comm)?;
+        let features = &features;
         let mut spill = spill_for(ctx, features, a.name(), self.extra_row_bytes(folds))?;
         let mut ex = load_examples(features, a.name(), p.features, positives, spill.to.as_ref())?;
         let raw_names = ex.names.clone();
@@ -386,6 +421,10 @@ impl Train {
                 Some(plan)
             }
         };
+        let net = match comm {
+            Some(c) => Net::new(c, offset, ex.m.n),
+            None => Net::solo(ex.m.n),
+        };
         let held = Held {
             p,
             split,
@@ -394,6 +433,7 @@ impl Train {
             plan,
             raw_names,
             spill,
+            net,
         };
         Ok((held, t.elapsed().as_secs_f64()))
     }
@@ -417,6 +457,8 @@ struct Held<'a> {
     /// The examples' place on disk past the budget, and their claim on the run's memory
     /// (held while they live).
     spill: crate::learn::data::Spill,
+    /// The ranks the scenes are dealt over ([`Net::solo`]: one process holds them all).
+    net: Net<'a>,
 }
 
 impl Held<'_> {
@@ -431,7 +473,14 @@ impl Held<'_> {
 
     /// Standardisation fitted on the rows a model is trained on ([`fit_standardiser`]).
     fn standardise(&self, rows: &[u32]) -> Standardiser {
-        fit_standardiser(self.p, &self.ex, self.plan.as_ref(), rows)
+        fit_standardiser(self.p, &self.ex, self.plan.as_ref(), rows, self.net)
+    }
+
+    /// (positives, negatives) among `rows` over every rank.
+    fn counts(&self, rows: &[u32]) -> (usize, usize) {
+        let (p, n) = self.ex.counts(rows);
+        let c = self.net.sum_counts(&[p as u64, n as u64]);
+        (c[0] as usize, c[1] as usize)
     }
 
     /// Fold `k` of the split.
@@ -449,12 +498,14 @@ impl Held<'_> {
         let ex = &self.ex;
         let mut all: Vec<String> = fs.train.iter().chain(&fs.validation).cloned().collect();
         all.sort();
+        let here: Vec<u64> = all
+            .iter()
+            .map(|s| ex.counts(&ex.rows_of(std::slice::from_ref(s))).0 as u64)
+            .collect();
         let counted: Vec<(String, u64)> = all
             .iter()
-            .map(|s| {
-                let r = ex.rows_of(std::slice::from_ref(s));
-                (s.clone(), ex.counts(&r).0 as u64)
-            })
+            .cloned()
+            .zip(self.net.sum_counts(&here))
             .collect();
         let groups = rotation_groups(&counted, self.p.rotations as usize)?;
         let group_rows = groups.iter().map(|g| ex.rows_of(g)).collect();
@@ -477,7 +528,7 @@ impl Held<'_> {
         let ex = &self.ex;
         let mut trainings = Vec::new();
         let wanted = |train: Vec<u32>, val: &[u32], keep: bool| {
-            let ((tp, tn), (vp, _)) = (ex.counts(&train), ex.counts(val));
+            let ((tp, tn), (vp, _)) = (self.counts(&train), self.counts(val));
             (tp > 0 && tn > 0 && vp > 0).then(|| {
                 let st = self.standardise(&train);
                 (train, st, keep)
@@ -501,7 +552,7 @@ impl Held<'_> {
                 }
             }
         }
-        train_ssvm_lockstep(p, ex, trainings)
+        train_ssvm_lockstep(p, ex, trainings, self.net)
     }
 
     /// One model's training on fold `fs` (its training and validation scenes, or their
@@ -527,6 +578,7 @@ impl Held<'_> {
                     expand: self.plan.as_ref(),
                     seed,
                     paths,
+                    net: self.net,
                 };
                 Ok(Fitted {
                     tr: fit(p, &fold)?,
@@ -551,6 +603,7 @@ impl Held<'_> {
                     expand: self.plan.as_ref(),
                     seed,
                     paths,
+                    net: self.net,
                 };
                 let tr = fit_rotated(p, &fold, &group_rows, &|rows| self.standardise(rows))?;
                 Ok(Fitted {
@@ -583,8 +636,8 @@ impl Held<'_> {
             &tr.validation_scores.0,
             &tr.validation_scores.1,
         ));
-        let (tp, tn) = ex.counts(&ex.rows_of(&train_scenes));
-        let (vp, vn) = ex.counts(&ex.rows_of(&validation_scenes));
+        let (tp, tn) = self.counts(&ex.rows_of(&train_scenes));
+        let (vp, vn) = self.counts(&ex.rows_of(&validation_scenes));
         let model = Model {
             format: MODEL_FORMAT,
             method: p.method,
@@ -621,6 +674,37 @@ impl Held<'_> {
         };
         (model, tr.iterates)
     }
+}
+
+/// This rank's share of the scenes (all of them in one process) and the number of rows of the
+/// scenes before it: the scenes are dealt to the ranks in order, whole, by their rows of
+/// affordance `a` ([`deal`]).
+fn share_of(
+    features: &BTreeMap<String, std::path::PathBuf>,
+    a: Affordance,
+    comm: Option<&dyn Comm>,
+) -> Result<(BTreeMap<String, std::path::PathBuf>, u32), StageError> {
+    let Some(c) = comm.filter(|c| c.size() > 1) else {
+        return Ok((features.clone(), 0));
+    };
+    let rows = features
+        .iter()
+        .map(|(s, d)| {
+            let one = BTreeMap::from([(s.clone(), d.clone())]);
+            Ok(crate::learn::data::footprint(&one, a.name())?.rows as usize)
+        })
+        .collect::<Result<Vec<usize>, StageError>>()?;
+    let share = deal(&rows, c.size())[c.rank()].clone();
+    let offset = u32::try_from(rows[..share.start].iter().sum::<usize>()).map_err(|_| {
+        StageError::Failed("more than 2^32 example rows: too many for one training".into())
+    })?;
+    let mine = features
+        .iter()
+        .skip(share.start)
+        .take(share.len())
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
+    Ok((mine, offset))
 }
 
 /// A training's result and the scenes it was trained and validated on.
@@ -827,11 +911,13 @@ fn fit_standardiser(
     ex: &crate::learn::data::Examples,
     plan: Option<&crate::learn::data::HatPlan>,
     rows: &[u32],
+    net: Net<'_>,
 ) -> Standardiser {
     if !p.formulation().standardise {
         return Standardiser::identity(ex.m.d);
     }
-    let mut st = Standardiser::fit(&ex.m, rows);
+    let scenes = crate::learn::methods::scene_ranges(ex, rows);
+    let mut st = Standardiser::fit_on(net, &ex.m, rows, &scenes);
     if let Some(plan) = plan {
         for j in plan.raw_d..plan.width() {
             st.mean[j] = 0.0;
@@ -1003,10 +1089,10 @@ mod tests {
         let all: Vec<u32> = (0..40).collect();
         let full = Standardiser::fit(&ex.m, &all);
         let mut p = MethodParams::new(Method::DifferentCost);
-        assert_eq!(fit_standardiser(&p, &ex, None, &all), full);
+        assert_eq!(fit_standardiser(&p, &ex, None, &all, Net::solo(40)), full);
         p.scale_normals = Some(false);
         assert!(p.validate().is_ok());
-        let st = fit_standardiser(&p, &ex, None, &all);
+        let st = fit_standardiser(&p, &ex, None, &all, Net::solo(40));
         assert_eq!(st.mean[..2], full.mean[..2]);
         assert_eq!(st.inv_std[..2], full.inv_std[..2]);
         assert_eq!(
@@ -1024,7 +1110,7 @@ mod tests {
             ..Default::default()
         });
         assert_eq!(
-            fit_standardiser(&q, &ex, None, &all),
+            fit_standardiser(&q, &ex, None, &all, Net::solo(40)),
             Standardiser::identity(4)
         );
         // Refused where it cannot apply, naming the param.

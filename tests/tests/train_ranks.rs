@@ -1,0 +1,208 @@
+//! The S-SVM's training shared over ranks (issue 20) writes the bytes one process writes: its
+//! train stage run by 1, 2 and 3 ranks — threads of this process, each holding only its share
+//! of the scenes — against `affmap run`'s models; and, built with the `mpi` feature, the
+//! stage's task run by `run-task` under `mpirun` with 1, 2 and 3 processes.
+#![allow(clippy::unwrap_used)]
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::sync::Arc;
+
+use common::{affmap, text};
+use pipeline::stage::{Input, Stage, StageCtx};
+
+const UPSTREAM: &str = r#"version = 1
+name = "ranks"
+
+[dataset]
+scenes = { glob = "scans/*.mcap" }
+labels = { files = ["labels.parquet"] }
+
+[stages.clouds]
+kind = "ingest_mcap"
+inputs = { scan = "dataset.scenes" }
+
+[stages.voxels]
+kind = "voxelise"
+inputs = { cloud = "clouds.cloud" }
+params = { voxel_size_m = 0.1 }
+
+[stages.features]
+kind = "featurise"
+inputs = { grid = "voxels.grid" }
+params = { theta_steps = 8, theta_step_rad = 0.785398, xy_stride = 2, normal_cube = { size_m = 0.6, cell_m = 0.3, components = [2] } }
+
+[stages.split]
+kind = "split"
+inputs = { features = "features.features", grid = "voxels.grid", labels = "dataset.labels" }
+params = { k = 2, seed = 3 }
+"#;
+
+/// The trained stage: two C values, rotated selection, the final model, one affordance.
+const SSVM: &str = r#"
+[stages.ssvm]
+kind = "train"
+inputs = { features = "features.features", split = "split.split" }
+params = { method = "ssvm_f1", c_grid = [0.1, 1.0], rotations = 2, epsilon = 0.05, affordances = ["sitting_working"] }
+"#;
+
+fn run_json(dir: &Path, file: &str, store: &str) -> serde_json::Value {
+    let out = affmap(dir, &["run", file, "--json", "-q", "--store", store]);
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+/// Relative path → bytes of every file under `dir` but `timings.json`.
+fn tree(dir: &Path) -> BTreeMap<String, Vec<u8>> {
+    fn walk(root: &Path, d: &Path, out: &mut BTreeMap<String, Vec<u8>>) {
+        for e in std::fs::read_dir(d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                walk(root, &p, out);
+            } else if p.file_name().is_some_and(|f| f != "timings.json") {
+                let rel = p.strip_prefix(root).unwrap().to_string_lossy().into_owned();
+                out.insert(rel, std::fs::read(&p).unwrap());
+            }
+        }
+    }
+    let mut out = BTreeMap::new();
+    walk(dir, dir, &mut out);
+    out
+}
+
+/// The rooms, `affmap run` of the whole pipeline into store `one`, and its report.
+fn one_process(dir: &Path) -> serde_json::Value {
+    common::synth_learning_rooms(dir);
+    std::fs::write(dir.join("up.toml"), UPSTREAM).unwrap();
+    std::fs::write(dir.join("p.toml"), format!("{UPSTREAM}{SSVM}")).unwrap();
+    run_json(dir, "p.toml", "one")
+}
+
+fn same_trees(a: &BTreeMap<String, Vec<u8>>, b: &BTreeMap<String, Vec<u8>>, what: &str) {
+    assert!(!a.is_empty(), "{what}: no files");
+    assert_eq!(
+        a.keys().collect::<Vec<_>>(),
+        b.keys().collect::<Vec<_>>(),
+        "{what}: the files differ"
+    );
+    for (k, v) in a {
+        assert!(v == &b[k], "{what}: {k} differs");
+    }
+}
+
+#[test]
+fn ranks_holding_shares_of_the_scenes_write_the_one_process_models() {
+    let ws = tempfile::tempdir().unwrap();
+    let dir = ws.path();
+    let one = one_process(dir);
+    let features = common::job_outputs(dir, &one, "features", "features");
+    let split = common::job_outputs(dir, &one, "split", "split")[""].clone();
+    let models = common::job_outputs(dir, &one, "ssvm", "models")[""].clone();
+    let want = tree(&models);
+    // The stage as the engine configured it: its params are in every model file.
+    let model: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(models.join("sitting_working").join("fold-0.json")).unwrap(),
+    )
+    .unwrap();
+    let train =
+        stages::train::Train::from_params(serde_json::from_value(model["params"].clone()).unwrap())
+            .unwrap();
+    assert!(
+        Stage::ranks(&train),
+        "the S-SVM's train stage runs across ranks"
+    );
+    let inputs = BTreeMap::from([
+        ("features", Input::PerScene(features.clone())),
+        ("split", Input::Path(split.clone())),
+    ]);
+    for ranks in [1, 2, 3] {
+        let members = pipeline::ranks::Group::members(ranks);
+        let outs: Vec<_> = (0..ranks)
+            .map(|r| dir.join(format!("ranks-{ranks}-{r}")))
+            .collect();
+        std::thread::scope(|sc| {
+            let handles: Vec<_> = members
+                .into_iter()
+                .zip(&outs)
+                .map(|(member, out)| {
+                    let (train, inputs) = (&train, inputs.clone());
+                    sc.spawn(move || {
+                        let mut ctx = StageCtx::standalone(
+                            "ssvm",
+                            None,
+                            inputs,
+                            Stage::outputs(train),
+                            out.clone(),
+                        )
+                        .with_comm(Arc::new(member));
+                        Stage::run(train, &mut ctx).map(|_| ())
+                    })
+                })
+                .collect();
+            for h in handles {
+                h.join().unwrap().unwrap();
+            }
+        });
+        // Every rank ends with the model (rank 0's is the one the engine publishes).
+        for (r, out) in outs.iter().enumerate() {
+            same_trees(
+                &tree(&out.join("models")),
+                &want,
+                &format!("{ranks} ranks, rank {r}"),
+            );
+        }
+    }
+}
+
+/// The stage's task under `mpirun -n 1, 2, 3` (`run-task`, the upstream artefacts built by one
+/// process first) publishes the one-process models.
+#[cfg(feature = "mpi")]
+#[test]
+fn under_mpirun_the_train_task_publishes_the_one_process_models() {
+    let ws = tempfile::tempdir().unwrap();
+    let dir = ws.path();
+    let one = one_process(dir);
+    let want = tree(&common::job_outputs(dir, &one, "ssvm", "models")[""]);
+    for ranks in [1, 2, 3] {
+        let store = format!("mpi-{ranks}");
+        run_json(dir, "up.toml", &store);
+        let n = ranks.to_string();
+        let out = std::process::Command::new("mpirun")
+            .args([
+                "--allow-run-as-root",
+                "--oversubscribe",
+                "-n",
+                &n,
+                env!("CARGO_BIN_EXE_affmap-e2e"),
+                "run-task",
+                "p.toml",
+                "--stage",
+                "ssvm",
+                "--store",
+                &store,
+            ])
+            .current_dir(dir)
+            .env_remove("RUST_LOG")
+            .output()
+            .unwrap();
+        assert_eq!(
+            out.status.code(),
+            Some(0),
+            "{ranks} ranks: {}",
+            text(&out.stderr)
+        );
+        let got = run_json(dir, "p.toml", &store);
+        assert!(
+            common::ran(&got).is_empty(),
+            "{ranks} ranks left work: {:?}",
+            common::ran(&got)
+        );
+        same_trees(
+            &tree(&common::job_outputs(dir, &got, "ssvm", "models")[""]),
+            &want,
+            &format!("mpirun -n {ranks}"),
+        );
+    }
+}

@@ -262,7 +262,18 @@ fn learning_pipeline_end_to_end() {
                 for r in &m.refits {
                     assert!(m.operating_points.iter().any(|p| p.hyper == r.hyper));
                 }
-                assert_eq!(m.standardiser, Standardiser::fit(&ex.m, &ex.rows_of(&all)));
+                // Fitted on the training rows, its sums per scene (as over ranks).
+                let rows = ex.rows_of(&all);
+                let scenes = stages::learn::methods::scene_ranges(ex, &rows);
+                assert_eq!(
+                    m.standardiser,
+                    Standardiser::fit_on(
+                        stages::learn::ranks::Net::solo(ex.m.n),
+                        &ex.m,
+                        &rows,
+                        &scenes
+                    )
+                );
                 all
             };
             // Platt calibration: finite, increasing in the score (a > 0) for a useful model.
@@ -345,7 +356,12 @@ fn learning_pipeline_end_to_end() {
             dealt.sort();
             assert_eq!(dealt, scenes_all);
             let rows = ex.rows_of(&scenes_all);
-            assert_eq!(m.standardiser, Standardiser::fit(&ex.m, &rows));
+            let scenes = stages::learn::methods::scene_ranges(ex, &rows);
+            let solo = stages::learn::ranks::Net::solo(ex.m.n);
+            assert_eq!(
+                m.standardiser,
+                Standardiser::fit_on(solo, &ex.m, &rows, &scenes)
+            );
             assert_eq!(m.train_examples[0] as usize, ex.counts(&rows).0);
             let fs: Vec<&Model> = (0..2).map(|k| &folds[&format!("{a}/{k}")]).collect();
             let rule = m.threshold_rule;

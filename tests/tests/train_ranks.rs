@@ -10,7 +10,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::Arc;
 
-use common::{affmap, text};
+use common::{run_json, tree};
 use pipeline::stage::{Input, Stage, StageCtx};
 
 const UPSTREAM: &str = r#"version = 1
@@ -47,30 +47,6 @@ kind = "train"
 inputs = { features = "features.features", split = "split.split" }
 params = { method = "ssvm_f1", c_grid = [0.1, 1.0], rotations = 2, epsilon = 0.05, affordances = ["sitting_working"] }
 "#;
-
-fn run_json(dir: &Path, file: &str, store: &str) -> serde_json::Value {
-    let out = affmap(dir, &["run", file, "--json", "-q", "--store", store]);
-    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
-    serde_json::from_slice(&out.stdout).unwrap()
-}
-
-/// Relative path → bytes of every file under `dir` but `timings.json`.
-fn tree(dir: &Path) -> BTreeMap<String, Vec<u8>> {
-    fn walk(root: &Path, d: &Path, out: &mut BTreeMap<String, Vec<u8>>) {
-        for e in std::fs::read_dir(d).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                walk(root, &p, out);
-            } else if p.file_name().is_some_and(|f| f != "timings.json") {
-                let rel = p.strip_prefix(root).unwrap().to_string_lossy().into_owned();
-                out.insert(rel, std::fs::read(&p).unwrap());
-            }
-        }
-    }
-    let mut out = BTreeMap::new();
-    walk(dir, dir, &mut out);
-    out
-}
 
 /// The rooms, `affmap run` of the whole pipeline into store `one`, and its report.
 fn one_process(dir: &Path) -> serde_json::Value {
@@ -191,7 +167,7 @@ fn under_mpirun_the_train_task_publishes_the_one_process_models() {
             out.status.code(),
             Some(0),
             "{ranks} ranks: {}",
-            text(&out.stderr)
+            common::text(&out.stderr)
         );
         let got = run_json(dir, "p.toml", &store);
         assert!(

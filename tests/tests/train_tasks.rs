@@ -9,7 +9,7 @@ mod common;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use common::{affmap, text};
+use common::{affmap, run_json, text, tree};
 
 const PIPELINE: &str = r#"version = 1
 name = "parts"
@@ -55,12 +55,6 @@ kind = "evaluate"
 inputs = { features = "features.features", split = "split.split", models = ["ssvm.models", "gaussian.models"] }
 "#;
 
-fn run_json(dir: &Path, file: &str, store: &str) -> serde_json::Value {
-    let out = affmap(dir, &["run", file, "--json", "-q", "--store", store]);
-    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
-    serde_json::from_slice(&out.stdout).unwrap()
-}
-
 /// "stage.slot" → output directory, for dataset-wide stages.
 fn outputs(dir: &Path, v: &serde_json::Value) -> BTreeMap<String, PathBuf> {
     let mut out = BTreeMap::new();
@@ -75,24 +69,6 @@ fn outputs(dir: &Path, v: &serde_json::Value) -> BTreeMap<String, PathBuf> {
             }
         }
     }
-    out
-}
-
-/// Relative path → bytes of every file under `dir` but `timings.json`.
-fn tree(dir: &Path) -> BTreeMap<String, Vec<u8>> {
-    fn walk(root: &Path, d: &Path, out: &mut BTreeMap<String, Vec<u8>>) {
-        for e in std::fs::read_dir(d).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                walk(root, &p, out);
-            } else if p.file_name().is_some_and(|f| f != "timings.json") {
-                let rel = p.strip_prefix(root).unwrap().to_string_lossy().into_owned();
-                out.insert(rel, std::fs::read(&p).unwrap());
-            }
-        }
-    }
-    let mut out = BTreeMap::new();
-    walk(dir, dir, &mut out);
     out
 }
 

@@ -222,6 +222,20 @@ pub(crate) mod tests {
         m
     }
 
+    /// Rows `r` of `m` (`dd` dense, `sd` sparse columns) as a matrix of their own: one
+    /// rank's share of the scenes in the tests of training over ranks.
+    pub(crate) fn share(m: &Matrix, r: std::ops::Range<usize>, dd: usize, sd: usize) -> Matrix {
+        let mut out = Matrix::with_sparse_tail(dd, sd, None);
+        for i in r {
+            m.with_parts(i, |h, ix, v| {
+                out.push_row(h.iter().copied(), ix.iter().copied().zip(v.iter().copied()))
+                    .unwrap()
+            });
+        }
+        out.finish().unwrap();
+        out
+    }
+
     #[test]
     fn kernels_agree_with_the_dense_standardised_rows() {
         let m = sparse_problem(200, 4, 40, 3);

@@ -547,28 +547,14 @@ pub struct Standardiser {
 }
 
 impl Standardiser {
-    /// Fit on `rows` of `m` (two deterministic passes in f64).
+    /// Fit on `rows` of `m` (two deterministic passes in f64), the rows as one scene.
     pub fn fit(m: &Matrix, rows: &[u32]) -> Self {
-        let d = m.d;
-        let n = rows.len().max(1) as f64;
-        let sums = row_sum(m, rows);
-        let mean: Vec<f64> = sums.iter().map(|s| s / n).collect();
-        let sq = chunked_sum(rows, d, |i, acc| {
-            m.with_row(i, |r| {
-                for ((a, v), mu) in acc.iter_mut().zip(r).zip(&mean) {
-                    let e = f64::from(*v) - mu;
-                    *a += e * e;
-                }
-            });
-        });
-        let inv_std = sq
-            .iter()
-            .map(|s| {
-                let sd = (s / n).sqrt();
-                if sd < 1e-9 { 0.0 } else { 1.0 / sd }
-            })
-            .collect();
-        Self { mean, inv_std }
+        Self::fit_on(
+            super::ranks::Net::solo(m.n),
+            m,
+            rows,
+            std::slice::from_ref(&(0..rows.len())),
+        )
     }
     /// [`Self::fit`] with every sum taken per scene and the scenes' partial sums folded in
     /// scene order over every rank ([`super::ranks`]): the same bits however the scenes are
@@ -1697,17 +1683,7 @@ mod linear_tests {
                         let share = share.clone();
                         sc.spawn(move || {
                             let (lo, hi) = (bounds[share.start], bounds[share.end]);
-                            let mut mm = Matrix::with_sparse_tail(3, 20, None);
-                            for i in lo..hi {
-                                m.with_parts(i, |h, ix, v| {
-                                    mm.push_row(
-                                        h.iter().copied(),
-                                        ix.iter().copied().zip(v.iter().copied()),
-                                    )
-                                    .unwrap()
-                                });
-                            }
-                            mm.finish().unwrap();
+                            let mm = crate::learn::affine::tests::share(m, lo..hi, 3, 20);
                             let local: Vec<u32> = rows
                                 .iter()
                                 .filter(|&&i| (lo..hi).contains(&(i as usize)))

@@ -1979,17 +1979,7 @@ mod tests {
                         let share = share.clone();
                         sc.spawn(move || {
                             let (lo, hi) = (bounds[share.start], bounds[share.end]);
-                            let mut mm = Matrix::with_sparse_tail(4, 30, None);
-                            for i in lo..hi {
-                                m.with_parts(i, |h, ix, v| {
-                                    mm.push_row(
-                                        h.iter().copied(),
-                                        ix.iter().copied().zip(v.iter().copied()),
-                                    )
-                                    .unwrap()
-                                });
-                            }
-                            mm.finish().unwrap();
+                            let mm = crate::learn::affine::tests::share(m, lo..hi, 4, 30);
                             let yy = &y[lo..hi];
                             let local = |rows: &[u32]| -> Vec<u32> {
                                 rows.iter()

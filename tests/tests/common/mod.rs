@@ -371,3 +371,29 @@ pub fn job_outputs(
         })
         .collect()
 }
+
+/// Relative path → bytes of every file under `dir` but `timings.json` (an artefact's files
+/// that must be byte-identical whenever its inputs are rebuilt).
+pub fn tree(dir: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
+    fn walk(root: &Path, d: &Path, out: &mut std::collections::BTreeMap<String, Vec<u8>>) {
+        for e in std::fs::read_dir(d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                walk(root, &p, out);
+            } else if p.file_name().is_some_and(|f| f != "timings.json") {
+                let rel = p.strip_prefix(root).unwrap().to_string_lossy().into_owned();
+                out.insert(rel, std::fs::read(&p).unwrap());
+            }
+        }
+    }
+    let mut out = std::collections::BTreeMap::new();
+    walk(dir, dir, &mut out);
+    out
+}
+
+/// `affmap run FILE --json -q --store STORE` in `dir`, which must succeed: its report.
+pub fn run_json(dir: &Path, file: &str, store: &str) -> serde_json::Value {
+    let out = affmap(dir, &["run", file, "--json", "-q", "--store", store]);
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap()
+}

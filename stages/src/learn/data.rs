@@ -529,6 +529,12 @@ impl Examples {
         let p = rows.iter().filter(|&&i| self.y[i as usize]).count();
         (p, rows.len() - p)
     }
+    /// [`Self::counts`] over every rank (`rows` this rank's; see [`super::ranks`]).
+    pub fn counts_over(&self, net: super::ranks::Net<'_>, rows: &[u32]) -> (usize, usize) {
+        let (p, n) = self.counts(rows);
+        let c = net.sum_counts(&[p as u64, n as u64]);
+        (c[0] as usize, c[1] as usize)
+    }
 }
 
 /// `rows` split into (positives, negatives) by the labels `y`, each in the order given.

@@ -989,9 +989,7 @@ impl Fold<'_> {
     }
     /// (positives, negatives) among `rows` over every rank.
     fn counts(&self, rows: &[u32]) -> (usize, usize) {
-        let (p, n) = self.ex.counts(rows);
-        let c = self.net.sum_counts(&[p as u64, n as u64]);
-        (c[0] as usize, c[1] as usize)
+        self.ex.counts_over(self.net, rows)
     }
     fn svm(&self, rows: &[u32], c_pos: f64, c_neg: f64, p: &MethodParams) -> dcd::DcdFit {
         if p.svm_solver.is_some() {

@@ -168,10 +168,8 @@ impl<'c> Net<'c> {
     /// [`Self::fold`] of scalars.
     pub fn fold1(&self, partials: &[f64]) -> f64 {
         let mut total = 0.0;
-        for theirs in self.f64s(partials) {
-            for v in theirs {
-                total += v;
-            }
+        for v in self.concat(partials.to_vec()) {
+            total += v;
         }
         total
     }

@@ -170,11 +170,11 @@ impl SsvmFit {
     }
 }
 
-/// F1 of positives predicted where score > 0.
-pub fn sign_f1(scores: &[f64], y: &[bool]) -> f64 {
-    let (mut tp, mut fp, mut p) = (0usize, 0usize, 0usize);
+/// (true positives, false positives, positives) of the positives predicted where score > 0.
+pub fn sign_counts(scores: &[f64], y: &[bool]) -> [u64; 3] {
+    let (mut tp, mut fp, mut p) = (0u64, 0u64, 0u64);
     for (s, &l) in scores.iter().zip(y) {
-        p += usize::from(l);
+        p += u64::from(l);
         if *s > 0.0 {
             if l {
                 tp += 1;
@@ -183,7 +183,7 @@ pub fn sign_f1(scores: &[f64], y: &[bool]) -> f64 {
             }
         }
     }
-    f1(tp, fp, p)
+    [tp, fp, p]
 }
 
 /// F1 from true positives, false positives and the positives in all (1 when there is nothing to
@@ -427,7 +427,7 @@ impl<'a> Problem<'a> {
                 lows.select_nth_unstable_by(k, |a, b| b.total_cmp(a));
                 lows.truncate(k + 1);
             }
-            let mut lows = self.net.f64s(&lows).concat();
+            let mut lows = self.net.concat(lows);
             let (_, l, _) = lows.select_nth_unstable_by(k, |a, b| b.total_cmp(a));
             let l = *l;
             let mut pos = Vec::with_capacity(self.pos_rows.len());
@@ -668,18 +668,7 @@ impl<'a> Parts<'a> {
 
     /// Training F1 of sign(scores) over every rank.
     fn sign_f1(&self, scores: &[f64]) -> f64 {
-        let (mut tp, mut fp, mut p) = (0u64, 0u64, 0u64);
-        for (s, &l) in scores.iter().zip(&self.labels) {
-            p += u64::from(l);
-            if *s > 0.0 {
-                if l {
-                    tp += 1;
-                } else {
-                    fp += 1;
-                }
-            }
-        }
-        let c = self.net.sum_counts(&[tp, fp, p]);
+        let c = self.net.sum_counts(&sign_counts(scores, &self.labels));
         f1(c[0] as usize, c[1] as usize, c[2] as usize)
     }
 

@@ -478,9 +478,7 @@ impl Held<'_> {
 
     /// (positives, negatives) among `rows` over every rank.
     fn counts(&self, rows: &[u32]) -> (usize, usize) {
-        let (p, n) = self.ex.counts(rows);
-        let c = self.net.sum_counts(&[p as u64, n as u64]);
-        (c[0] as usize, c[1] as usize)
+        self.ex.counts_over(self.net, rows)
     }
 
     /// Fold `k` of the split.

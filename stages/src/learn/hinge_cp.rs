@@ -16,6 +16,8 @@
 //! violators' rows once (the plane); sums are over fixed chunks in order, so the bits do not
 //! depend on the thread count.
 
+use std::time::Instant;
+
 use rayon::prelude::*;
 
 use super::data::{CHUNK, Matrix, RawLinear, Standardiser, chunked_total};
@@ -94,31 +96,202 @@ pub fn train_path(
     scales: &[f64],
     cp: CpSettings,
 ) -> Vec<CpFit> {
-    let CpSettings {
-        gap: tolerance,
-        max_iterations,
-        drop_after,
-    } = cp;
-    let n = rows.len();
-    let dim = m.d + 1;
-    let cost: Vec<f64> = (0..n).map(|k| s.cost(k, y[rows[k] as usize])).collect();
-    let sgn: Vec<f64> = rows
+    let mut path = CpPath::new(m, y, rows, st, s, scales, cp);
+    while let Some(raw) = path.advance() {
+        let t = Instant::now();
+        let s_t = raw.scores(m, rows);
+        path.resume(s_t, t.elapsed().as_secs_f64());
+    }
+    path.finish()
+}
+
+/// One training of [`train_paths_lockstep`]: its rows (ascending), their standardisation and
+/// its costs (the multipliers scale them).
+pub struct CpProblem<'a> {
+    /// Training rows, ascending.
+    pub rows: &'a [u32],
+    /// The standardisation fitted on `rows`.
+    pub st: &'a Standardiser,
+    /// The base costs (class costs or per-example costs) the multipliers scale.
+    pub s: DcdSettings,
+}
+
+/// [`train_path`] for several trainings over one matrix at once (the folds and rotations of
+/// one affordance), in lockstep: each round, every path not yet finished runs to the point
+/// where its working-set solution must be scored on its rows, and one pass over the union of
+/// their rows ([`RawLinear::scores_many`]) scores them all, each row read once; the paths'
+/// own steps between passes (the working-set QP, the line search, the violators' sums) run
+/// side by side. Every path makes the same steps on the same numbers as alone (each score is
+/// one row's dot product either way; the violators' sums are each path's own pass), so the
+/// fits are the same bits; each fit's `seconds` counts its own steps and the shared pass's
+/// time times its share of the rows scored.
+pub fn train_paths_lockstep(
+    m: &Matrix,
+    y: &[bool],
+    problems: &[CpProblem<'_>],
+    scales: &[f64],
+    cp: CpSettings,
+) -> Vec<Vec<CpFit>> {
+    let mut paths: Vec<CpPath<'_>> = problems
         .iter()
-        .map(|&i| if y[i as usize] { 1.0 } else { -1.0 })
+        .map(|p| CpPath::new(m, y, p.rows, p.st, &p.s, scales, cp))
         .collect();
-    let total: f64 = cost.iter().sum();
-    // R and the planes are in units of the base costs' total; P at multiplier μ is
-    // ½‖w‖² + μ·norm·R.
-    let norm = if total > 0.0 { total } else { 1.0 };
-    let risk = |sc: &[f64]| -> f64 {
-        chunked_total(n, |ks| {
+    loop {
+        // The paths' own steps (working-set QP, line search, plane) side by side: each is
+        // one path's arithmetic, so running them at once changes no bit.
+        let asks: Vec<(usize, RawLinear)> = paths
+            .par_iter_mut()
+            .map(CpPath::advance)
+            .collect::<Vec<_>>()
+            .into_iter()
+            .enumerate()
+            .filter_map(|(k, raw)| raw.map(|raw| (k, raw)))
+            .collect();
+        if asks.is_empty() {
+            break;
+        }
+        let t = Instant::now();
+        let models: Vec<(&RawLinear, &[u32])> =
+            asks.iter().map(|(k, r)| (r, problems[*k].rows)).collect();
+        let scores = RawLinear::scores_many(m, &models);
+        let secs = t.elapsed().as_secs_f64();
+        let total: usize = models.iter().map(|x| x.1.len()).sum::<usize>().max(1);
+        let mut given: Vec<Option<(Vec<f64>, f64)>> = paths.iter().map(|_| None).collect();
+        for ((k, _), s_t) in asks.iter().zip(scores) {
+            let share = secs * problems[*k].rows.len() as f64 / total as f64;
+            given[*k] = Some((s_t, share));
+        }
+        paths.par_iter_mut().zip(given).for_each(|(p, g)| {
+            if let Some((s_t, share)) = g {
+                p.resume(s_t, share);
+            }
+        });
+    }
+    paths.into_iter().map(CpPath::finish).collect()
+}
+
+/// The solver of one warm-started multiplier path, a step at a time: [`Self::advance`] runs to
+/// where the next working-set solution must be scored on the training rows (or to the end of
+/// the path), [`Self::resume`] takes those scores and carries on.
+struct CpPath<'a> {
+    m: &'a Matrix,
+    y: &'a [bool],
+    rows: &'a [u32],
+    st: &'a Standardiser,
+    c_neg: f64,
+    cp: CpSettings,
+    scales: Vec<f64>,
+    /// Indices of `scales`, increasing; `next` is the next to start.
+    order: Vec<usize>,
+    next: usize,
+    dim: usize,
+    /// Each row's base cost and ±1 label.
+    cost: Vec<f64>,
+    sgn: Vec<f64>,
+    /// R and the planes are in units of the base costs' total; P at multiplier μ is
+    /// ½‖w‖² + μ·norm·R.
+    norm: f64,
+    /// w_b and its positives' part wp_b (every point is a mix of the planes, so its part is
+    /// the same mix of theirs), its scores and R there.
+    w_b: Vec<f64>,
+    wp_b: Vec<f64>,
+    s_b: Vec<f64>,
+    r_b: f64,
+    ws: WorkingSetDual,
+    planes: Vec<Plane>,
+    idle: Vec<u32>,
+    /// The plane to add at the next iteration (none at the first step of a warm start: the
+    /// working set's own solution at the new box comes first).
+    pending: Option<Plane>,
+    /// The working-set solution waiting for its scores, and its positives' part.
+    w_t: Vec<f64>,
+    wp_t: Vec<f64>,
+    at: Option<AtScale>,
+    fits: Vec<Option<CpFit>>,
+    trace: bool,
+}
+
+/// A [`CpPath`]'s state within one multiplier.
+struct AtScale {
+    ci: usize,
+    /// norm × the multiplier: P = ½‖w‖² + scale·R.
+    scale: f64,
+    p_b: f64,
+    iterations: u32,
+    dual: f64,
+    /// This path's own seconds so far (its steps and its share of shared passes).
+    seconds: f64,
+    started: Instant,
+}
+
+impl<'a> CpPath<'a> {
+    fn new(
+        m: &'a Matrix,
+        y: &'a [bool],
+        rows: &'a [u32],
+        st: &'a Standardiser,
+        s: &DcdSettings,
+        scales: &[f64],
+        cp: CpSettings,
+    ) -> Self {
+        let n = rows.len();
+        let cost: Vec<f64> = (0..n).map(|k| s.cost(k, y[rows[k] as usize])).collect();
+        let sgn: Vec<f64> = rows
+            .iter()
+            .map(|&i| if y[i as usize] { 1.0 } else { -1.0 })
+            .collect();
+        let total: f64 = cost.iter().sum();
+        let norm = if total > 0.0 { total } else { 1.0 };
+        let mut order: Vec<usize> = (0..scales.len()).collect();
+        order.sort_by(|&a, &b| scales[a].total_cmp(&scales[b]).then(a.cmp(&b)));
+        let dim = m.d + 1;
+        let first = norm * order.first().map_or(1.0, |&i| scales[i]);
+        let mut path = CpPath {
+            m,
+            y,
+            rows,
+            st,
+            c_neg: s.c_neg,
+            cp,
+            scales: scales.to_vec(),
+            order,
+            next: 0,
+            dim,
+            cost,
+            sgn,
+            norm,
+            w_b: vec![0.0; dim],
+            wp_b: vec![0.0; dim],
+            s_b: vec![0.0; n],
+            r_b: 0.0,
+            ws: WorkingSetDual::new(first),
+            planes: Vec::new(),
+            idle: Vec::new(),
+            pending: None,
+            w_t: Vec::new(),
+            wp_t: Vec::new(),
+            at: None,
+            fits: vec![None; scales.len()],
+            trace: std::env::var_os("AFFMAP_CP_TRACE").is_some(),
+        };
+        path.r_b = path.risk(&path.s_b);
+        path.pending = Some(path.plane_at(&path.s_b));
+        path
+    }
+
+    /// R at scores `sc` (fixed chunks, in order).
+    fn risk(&self, sc: &[f64]) -> f64 {
+        let (cost, sgn) = (&self.cost, &self.sgn);
+        chunked_total(sc.len(), |ks| {
             ks.map(|k| cost[k] * (1.0 - sgn[k] * sc[k]).max(0.0))
                 .sum::<f64>()
-        }) / norm
-    };
-    let plane_at = |sc: &[f64]| -> Plane {
-        let v = violator_sums(m, rows, &cost, &sgn, y, sc);
-        let delta = v.cost / norm;
+        }) / self.norm
+    }
+
+    /// The plane at scores `sc`: one pass over the margin violators' rows.
+    fn plane_at(&self, sc: &[f64]) -> Plane {
+        let (m, st, norm) = (self.m, self.st, self.norm);
+        let v = violator_sums(m, self.rows, &self.cost, &self.sgn, self.y, sc);
         let to_z = |raw: &[f64], w: f64| -> Vec<f64> {
             let mut g: Vec<f64> = (0..m.d)
                 .map(|j| (raw[j] - w * st.mean[j]) * st.inv_std[j] / norm)
@@ -127,138 +300,185 @@ pub fn train_path(
             g
         };
         Plane {
-            delta,
+            delta: v.cost / norm,
             g: to_z(&v.all, v.weight),
             g_pos: to_z(&v.pos, v.weight_pos),
             violators: v.count,
         }
-    };
-    let mut order: Vec<usize> = (0..scales.len()).collect();
-    order.sort_by(|&a, &b| scales[a].total_cmp(&scales[b]).then(a.cmp(&b)));
-    // w_b and its positives' part wp_b: every point is a mix of the planes, so its part is
-    // the same mix of theirs.
-    let mut w_b = vec![0.0; dim];
-    let mut wp_b = vec![0.0; dim];
-    let mut s_b = vec![0.0; n];
-    let mut r_b = risk(&s_b);
-    let mut ws = WorkingSetDual::new(norm * order.first().map_or(1.0, |&i| scales[i]));
-    let mut planes: Vec<Plane> = Vec::new();
-    let mut idle: Vec<u32> = Vec::new();
-    let mut next = Some(plane_at(&s_b));
-    let trace = std::env::var_os("AFFMAP_CP_TRACE").is_some();
-    let mut fits: Vec<Option<CpFit>> = vec![None; scales.len()];
-    for ci in order {
-        let scale = norm * scales[ci];
-        let primal = |w: &[f64], r: f64| 0.5 * dot(w, w) + scale * r;
-        if ws.c() != scale {
-            ws.set_c(scale);
+    }
+
+    /// The multiplier being solved has ended (converged or at the cap): keep its fit.
+    fn end_scale(&mut self, converged: bool) {
+        if let Some(a) = self.at.take() {
+            self.fits[a.ci] = Some(CpFit {
+                positive_part: self.wp_b.clone(),
+                w: self.w_b.clone(),
+                iterations: a.iterations,
+                converged,
+                primal: a.p_b,
+                dual: a.dual,
+                seconds: a.seconds + a.started.elapsed().as_secs_f64(),
+            });
         }
-        let mut p_b = primal(&w_b, r_b);
-        let mut iterations = 0;
-        let mut converged = false;
-        let mut dual = 0.0;
-        let started = std::time::Instant::now();
-        while iterations < max_iterations {
-            iterations += 1;
-            // A new plane (none at the first step of a warm start: the working set's own
-            // solution at the new box comes first).
-            if let Some(pl) = next.take() {
-                let mut row: Vec<f64> = planes.iter().map(|p| dot(&p.g, &pl.g)).collect();
+    }
+
+    /// Run to the next working-set solution to be scored and return it (raw space), or
+    /// `None` when every multiplier is solved.
+    fn advance(&mut self) -> Option<RawLinear> {
+        if let Some(a) = self.at.as_mut() {
+            // Other paths' steps since this path's last ran are not its time.
+            a.started = Instant::now();
+        }
+        loop {
+            if self.at.is_none() {
+                let &ci = self.order.get(self.next)?;
+                self.next += 1;
+                let scale = self.norm * self.scales[ci];
+                if self.ws.c() != scale {
+                    self.ws.set_c(scale);
+                }
+                self.at = Some(AtScale {
+                    ci,
+                    scale,
+                    p_b: 0.5 * dot(&self.w_b, &self.w_b) + scale * self.r_b,
+                    iterations: 0,
+                    dual: 0.0,
+                    seconds: 0.0,
+                    started: Instant::now(),
+                });
+            }
+            let a = self.at.as_mut()?;
+            if a.iterations >= self.cp.max_iterations {
+                self.end_scale(false);
+                continue;
+            }
+            a.iterations += 1;
+            if let Some(pl) = self.pending.take() {
+                let mut row: Vec<f64> = self.planes.iter().map(|p| dot(&p.g, &pl.g)).collect();
                 row.push(dot(&pl.g, &pl.g));
-                ws.push(pl.delta, &row);
-                planes.push(pl);
-                idle.push(0);
+                self.ws.push(pl.delta, &row);
+                self.planes.push(pl);
+                self.idle.push(0);
             }
             // The working set solved to a tenth of the gap asked for (in risk units).
-            ws.solve(
-                0.1 * tolerance * p_b.abs() / scale,
-                1000.max(20 * planes.len()),
+            let tolerance = self.cp.gap;
+            self.ws.solve(
+                0.1 * tolerance * a.p_b.abs() / a.scale,
+                1000.max(20 * self.planes.len()),
             );
-            dual = ws.objective();
-            if trace && (iterations % 10 == 1 || p_b - dual <= tolerance * p_b.abs()) {
+            a.dual = self.ws.objective();
+            let (p_b, dual) = (a.p_b, a.dual);
+            let done = p_b - dual <= tolerance * p_b.abs();
+            if self.trace && (a.iterations % 10 == 1 || done) {
                 eprintln!(
-                    "hinge_cp n={n} c_neg={} it={iterations} planes={} P={p_b:.6e} D={dual:.6e} \
+                    "hinge_cp n={} c_neg={} it={} planes={} P={p_b:.6e} D={dual:.6e} \
                      gap={:.3e} violators={} t={:.1}s",
-                    scales[ci] * s.c_neg,
-                    planes.len(),
+                    self.rows.len(),
+                    self.scales[a.ci] * self.c_neg,
+                    a.iterations,
+                    self.planes.len(),
                     (p_b - dual) / p_b.abs().max(f64::MIN_POSITIVE),
-                    planes.last().map_or(0, |p| p.violators),
-                    started.elapsed().as_secs_f64()
+                    self.planes.last().map_or(0, |p| p.violators),
+                    a.seconds + a.started.elapsed().as_secs_f64()
                 );
             }
-            if p_b - dual <= tolerance * p_b.abs() {
-                converged = true;
-                break;
+            if done {
+                self.end_scale(true);
+                continue;
             }
-            let w_t = combine(ws.alpha(), planes.iter().map(|p| p.g.as_slice()), dim);
-            let wp_t = combine(ws.alpha(), planes.iter().map(|p| p.g_pos.as_slice()), dim);
-            let s_t = RawLinear::from_standardised(&w_t, st).scores(m, rows);
-            // The best point on the segment [w_b, w_t]: ½‖w(t)‖² is a quadratic in t and the
-            // risk a sum over the two score vectors, so no point of the line is built until
-            // the best is known.
-            let (bb, bd, dd) = {
-                let d: Vec<f64> = w_t.iter().zip(&w_b).map(|(t, b)| t - b).collect();
-                (dot(&w_b, &w_b), dot(&w_b, &d), dot(&d, &d))
-            };
-            let line_risk = |t: f64| -> f64 {
-                chunked_total(n, |ks| {
-                    ks.map(|k| {
-                        let sc = s_b[k] + t * (s_t[k] - s_b[k]);
-                        cost[k] * (1.0 - sgn[k] * sc).max(0.0)
-                    })
-                    .sum::<f64>()
-                }) / norm
-            };
-            let f = |t: f64| 0.5 * (bb + 2.0 * t * bd + t * t * dd) + scale * line_risk(t);
-            let (t, p_t) = super::ssvm::golden_min(f, p_b);
-            if t > 0.0 {
-                lerp_into(&mut w_b, &w_t, t);
-                lerp_into(&mut s_b, &s_t, t);
-                lerp_into(&mut wp_b, &wp_t, t);
-                p_b = p_t;
-                r_b = risk(&s_b);
-            }
-            // The next plane at w_c = w_b + μ·(w_t − w_b).
-            let w_c = lerp(&w_b, &w_t, MU);
-            let s_c = lerp(&s_b, &s_t, MU);
-            let r_c = risk(&s_c);
-            let p_c = primal(&w_c, r_c);
-            next = Some(plane_at(&s_c));
-            if p_c < p_b {
-                (w_b, s_b, p_b, r_b) = (w_c, s_c, p_c, r_c);
-                lerp_into(&mut wp_b, &wp_t, MU);
-            }
-            // Idle planes (α exactly 0 for `drop_after` iterations) leave the working set.
-            let keep: Vec<bool> = ws
-                .alpha()
-                .iter()
-                .zip(idle.iter_mut())
-                .map(|(a, i)| {
-                    *i = if *a > 0.0 { 0 } else { *i + 1 };
-                    *i <= drop_after
-                })
-                .collect();
-            if keep.iter().any(|k| !k) {
-                ws.retain(&keep);
-                let mut k = 0;
-                planes.retain(|_| {
-                    k += 1;
-                    keep[k - 1]
-                });
-                idle.retain(|i| *i <= drop_after);
-            }
+            let alpha = self.ws.alpha();
+            self.w_t = combine(alpha, self.planes.iter().map(|p| p.g.as_slice()), self.dim);
+            self.wp_t = combine(
+                alpha,
+                self.planes.iter().map(|p| p.g_pos.as_slice()),
+                self.dim,
+            );
+            let raw = RawLinear::from_standardised(&self.w_t, self.st);
+            a.seconds += a.started.elapsed().as_secs_f64();
+            return Some(raw);
         }
-        fits[ci] = Some(CpFit {
-            positive_part: wp_b.clone(),
-            w: w_b.clone(),
-            iterations,
-            converged,
-            primal: p_b,
-            dual,
-            seconds: started.elapsed().as_secs_f64(),
-        });
     }
-    fits.into_iter().flatten().collect()
+
+    /// Carry on from the scores `s_t` of the solution [`Self::advance`] returned (`secs`: this
+    /// path's share of the pass that scored them).
+    fn resume(&mut self, s_t: Vec<f64>, secs: f64) {
+        let Some(a) = self.at.as_mut() else {
+            return;
+        };
+        a.started = Instant::now();
+        a.seconds += secs;
+        let (scale, n) = (a.scale, s_t.len());
+        let (w_t, wp_t) = (
+            std::mem::take(&mut self.w_t),
+            std::mem::take(&mut self.wp_t),
+        );
+        // The best point on the segment [w_b, w_t]: ½‖w(t)‖² is a quadratic in t and the risk
+        // a sum over the two score vectors, so no point of the line is built until the best
+        // is known.
+        let (bb, bd, dd) = {
+            let d: Vec<f64> = w_t.iter().zip(&self.w_b).map(|(t, b)| t - b).collect();
+            (dot(&self.w_b, &self.w_b), dot(&self.w_b, &d), dot(&d, &d))
+        };
+        let (cost, sgn, s_b, norm) = (&self.cost, &self.sgn, &self.s_b, self.norm);
+        let line_risk = |t: f64| -> f64 {
+            chunked_total(n, |ks| {
+                ks.map(|k| {
+                    let sc = s_b[k] + t * (s_t[k] - s_b[k]);
+                    cost[k] * (1.0 - sgn[k] * sc).max(0.0)
+                })
+                .sum::<f64>()
+            }) / norm
+        };
+        let f = |t: f64| 0.5 * (bb + 2.0 * t * bd + t * t * dd) + scale * line_risk(t);
+        let (t, p_t) = super::ssvm::golden_min(f, a.p_b);
+        if t > 0.0 {
+            lerp_into(&mut self.w_b, &w_t, t);
+            lerp_into(&mut self.s_b, &s_t, t);
+            lerp_into(&mut self.wp_b, &wp_t, t);
+            a.p_b = p_t;
+            self.r_b = self.risk(&self.s_b);
+        }
+        // The next plane at w_c = w_b + μ·(w_t − w_b).
+        let w_c = lerp(&self.w_b, &w_t, MU);
+        let s_c = lerp(&self.s_b, &s_t, MU);
+        let r_c = self.risk(&s_c);
+        let p_c = 0.5 * dot(&w_c, &w_c) + scale * r_c;
+        self.pending = Some(self.plane_at(&s_c));
+        let Some(a) = self.at.as_mut() else {
+            return;
+        };
+        if p_c < a.p_b {
+            (self.w_b, self.s_b, a.p_b, self.r_b) = (w_c, s_c, p_c, r_c);
+            lerp_into(&mut self.wp_b, &wp_t, MU);
+        }
+        // Idle planes (α exactly 0 for `drop_after` iterations) leave the working set.
+        let drop_after = self.cp.drop_after;
+        let keep: Vec<bool> = self
+            .ws
+            .alpha()
+            .iter()
+            .zip(self.idle.iter_mut())
+            .map(|(a, i)| {
+                *i = if *a > 0.0 { 0 } else { *i + 1 };
+                *i <= drop_after
+            })
+            .collect();
+        if keep.iter().any(|k| !k) {
+            self.ws.retain(&keep);
+            let mut k = 0;
+            self.planes.retain(|_| {
+                k += 1;
+                keep[k - 1]
+            });
+            self.idle.retain(|i| *i <= drop_after);
+        }
+        a.seconds += a.started.elapsed().as_secs_f64();
+    }
+
+    /// The fits, in the order of the multipliers given.
+    fn finish(self) -> Vec<CpFit> {
+        self.fits.into_iter().flatten().collect()
+    }
 }
 
 fn lerp_into(a: &mut [f64], b: &[f64], t: f64) {
@@ -475,5 +695,99 @@ mod tests {
         }
         let warm: u32 = path.iter().map(|f| f.iterations).sum();
         assert!(warm < cold_iterations, "{warm} vs {cold_iterations}");
+    }
+
+    /// Paths trained in lockstep (overlapping rows, their own standardisation and costs,
+    /// class and per-example) are the bits each path trains to alone, dense and sparse rows.
+    #[test]
+    fn paths_in_lockstep_are_the_paths_alone() {
+        let mut rng = Rng::new(31);
+        let n = 900;
+        let rows: Vec<Vec<f32>> = (0..n)
+            .map(|_| (0..6).map(|_| rng.normal() as f32).collect())
+            .collect();
+        let dense = Matrix::from_rows(&rows);
+        let sparse = crate::learn::affine::tests::sparse_problem(n, 3, 20, 7);
+        for m in [&dense, &sparse] {
+            let y: Vec<bool> = (0..n)
+                .map(|i| {
+                    let mut v = 0.8 * rng.normal();
+                    m.with_parts(i, |h, ix, val| {
+                        v += f64::from(h[0]);
+                        for (j, x) in ix.iter().zip(val) {
+                            if *j < 4 {
+                                v += f64::from(*x) / 127.0;
+                            }
+                        }
+                    });
+                    v > 1.2
+                })
+                .collect();
+            lockstep_case(m, &y);
+        }
+    }
+
+    fn lockstep_case(m: &Matrix, y: &[bool]) {
+        let n = m.n;
+        let subsets: Vec<Vec<u32>> = vec![
+            (0..n as u32).filter(|i| i % 3 != 0).collect(),
+            (0..n as u32).filter(|i| i % 3 != 1).collect(),
+            (200..n as u32).collect(),
+        ];
+        let sts: Vec<Standardiser> = subsets.iter().map(|r| Standardiser::fit(m, r)).collect();
+        let settings: Vec<DcdSettings> = subsets
+            .iter()
+            .enumerate()
+            .map(|(k, r)| DcdSettings {
+                c_pos: [4.0, 9.0, 1.0][k],
+                c_neg: 1.0,
+                example_costs: (k == 2)
+                    .then(|| (0..r.len()).map(|i| 0.5 + (i % 5) as f64).collect()),
+                ..DcdSettings::default()
+            })
+            .collect();
+        let cp = CpSettings {
+            gap: 1e-4,
+            max_iterations: 10_000,
+            drop_after: 20,
+        };
+        let scales = [0.3, 0.03, 3.0];
+        let problems: Vec<CpProblem<'_>> = subsets
+            .iter()
+            .zip(&sts)
+            .zip(&settings)
+            .map(|((rows, st), s)| CpProblem {
+                rows,
+                st,
+                s: s.clone(),
+            })
+            .collect();
+        let together = train_paths_lockstep(m, y, &problems, &scales, cp);
+        assert_eq!(together.len(), 3);
+        for (k, pr) in problems.iter().enumerate() {
+            let alone = train_path(m, y, pr.rows, pr.st, &pr.s, &scales, cp);
+            assert_eq!(alone.len(), scales.len());
+            for (a, b) in alone.iter().zip(&together[k]) {
+                let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&a.w), bits(&b.w), "path {k}");
+                assert_eq!(bits(&a.positive_part), bits(&b.positive_part), "path {k}");
+                assert_eq!(
+                    (
+                        a.iterations,
+                        a.converged,
+                        a.primal.to_bits(),
+                        a.dual.to_bits()
+                    ),
+                    (
+                        b.iterations,
+                        b.converged,
+                        b.primal.to_bits(),
+                        b.dual.to_bits()
+                    ),
+                    "path {k}"
+                );
+                assert!(a.converged && a.iterations > 1, "path {k}");
+            }
+        }
     }
 }

@@ -195,6 +195,16 @@ pub struct MethodParams {
     /// the primal to the certified relative duality gap g ([`super::hinge_cp`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub svm_solver: Option<SvmSolver>,
+    /// Whether the C paths of one affordance's folds and rotations train side by side, one
+    /// read of the examples per cutting-plane round serving them all ([`train_lockstep`]; the
+    /// same bits either way). Applies to the S-SVM and to the tuned and the different-cost SVM
+    /// under `svm_solver`. Unset: on for the S-SVM, off for the cutting-plane SVMs, whose own
+    /// per-path work between passes (line search, violators' sums) is larger, so that on the
+    /// development machine sharing the reads did not pay (the README's measurements); a
+    /// store whose reads are slow (spill files on a disk the page cache cannot hold) is where
+    /// it may.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lockstep: Option<bool>,
     /// Linear methods: whether the normal cube's values are standardised on the training rows
     /// like the other features (unset: yes) or keep their scale (`false`: the components in
     /// [−1, 1], as the hat columns do). Each normal column is non-zero at a few per cent of the
@@ -335,6 +345,7 @@ impl MethodParams {
             svm_epsilon: d_dcd_eps(),
             svm_max_epochs: d_epochs(),
             svm_solver: None,
+            lockstep: None,
             scale_normals: None,
             min_sigma_m: d_sigma(),
             expand: None,
@@ -431,6 +442,22 @@ impl MethodParams {
                 pipeline::Bound::Open(1.0),
                 "",
             )?;
+        }
+        if self.lockstep == Some(true) && !has_paths(self) {
+            return Err(ParamError::invalid(
+                "lockstep",
+                true,
+                &format!(
+                    "applies to ssvm_f1, and to linear_svm_tuned and different_cost with \
+                     `svm_solver` set (their C paths), not {}{}",
+                    m.name(),
+                    if matches!(m, LinearSvmTuned | DifferentCost) {
+                        " solved by dual coordinate descent"
+                    } else {
+                        ""
+                    }
+                ),
+            ));
         }
         // Every S-SVM iteration keeps its trace row, its cutting plane and its iterate.
         ParamError::check_range(
@@ -966,9 +993,9 @@ pub struct Fold<'a> {
     pub expand: Option<&'a super::data::HatPlan>,
     /// Seed.
     pub seed: u64,
-    /// S-SVM paths trained ahead in lockstep ([`train_ssvm_lockstep`]); a fit whose rows and
-    /// standardisation are there takes its path instead of training it.
-    pub paths: Option<&'a SsvmPaths>,
+    /// C paths trained ahead in lockstep ([`train_lockstep`]); a fit whose rows,
+    /// standardisation (and costs) are there takes its path instead of training it.
+    pub paths: Option<&'a LockstepPaths>,
     /// The ranks the examples are dealt over (one process: [`Net::solo`]); `ex` and the rows
     /// are this rank's, and every count, score list and label list a selection reads is
     /// gathered over the ranks in scene order ([`super::ranks`]).
@@ -1017,18 +1044,24 @@ impl Fold<'_> {
         scales: &[f64],
         p: &MethodParams,
     ) -> Vec<(dcd::DcdFit, f64)> {
-        let gap = p.svm_solver.as_ref().map_or(0.0, |s| s.cutting_plane_gap);
         let s = DcdSettings {
             c_pos,
             c_neg,
             ..DcdSettings::default()
         };
-        let cp = super::hinge_cp::CpSettings {
-            gap,
-            max_iterations: p.svm_max_epochs,
-            drop_after: p.drop_after,
-        };
-        super::hinge_cp::train_path(&self.ex.m, &self.ex.y, rows, self.st, &s, scales, cp)
+        self.paths
+            .and_then(|x| x.take_cp(rows, self.st, (c_pos, c_neg), scales))
+            .unwrap_or_else(|| {
+                super::hinge_cp::train_path(
+                    &self.ex.m,
+                    &self.ex.y,
+                    rows,
+                    self.st,
+                    &s,
+                    scales,
+                    cp_settings(p),
+                )
+            })
             .into_iter()
             .map(|f| {
                 (
@@ -1455,11 +1488,7 @@ fn train_candidates(p: &MethodParams, f: &Fold<'_>) -> Result<Vec<Cand>, String>
             // C, so the planes carry over), each C to the certified gap.
             let ratio = tn as f64 / tp as f64;
             let cs = p.c_grid(method);
-            let pos = if method == Method::DifferentCost {
-                ratio
-            } else {
-                1.0
-            };
+            let pos = cp_positive_cost(method, (tp, tn));
             f.svm_path(f.train, pos, 1.0, &cs, p)
                 .into_iter()
                 .zip(&cs)
@@ -1702,18 +1731,30 @@ fn ssvm_settings(p: &MethodParams) -> (SsvmSettings, Vec<f64>) {
     (settings, cs)
 }
 
-/// S-SVM C paths trained ahead ([`train_ssvm_lockstep`]), each kept with the training rows
-/// and standardisation it was trained on until the fit of those takes it.
+/// C paths trained ahead in lockstep ([`train_lockstep`]: the S-SVM's, or the cutting-plane
+/// SVM's), each kept with the training rows and standardisation it was trained on until the
+/// fit of those takes it.
 #[derive(Default)]
-pub struct SsvmPaths {
+pub struct LockstepPaths {
     paths: std::sync::Mutex<Vec<TrainedPath>>,
 }
 
-/// One path of [`SsvmPaths`]: its rows (count and hash), standardisation and fits.
+/// One path of [`LockstepPaths`]: its rows (count and hash), standardisation and fits.
 struct TrainedPath {
     rows: (usize, u64),
     st: Standardiser,
-    fits: Vec<ssvm::SsvmFit>,
+    fits: PathFits,
+}
+
+/// A path's fits: the S-SVM's, or the cutting-plane SVM's at base class costs (c_pos, c_neg)
+/// for the multipliers given.
+enum PathFits {
+    Ssvm(Vec<ssvm::SsvmFit>),
+    Cp {
+        costs: (f64, f64),
+        scales: Vec<f64>,
+        fits: Vec<super::hinge_cp::CpFit>,
+    },
 }
 
 /// Rows' count and hash: which training rows a path is for.
@@ -1724,13 +1765,56 @@ fn rows_id(rows: &[u32]) -> (usize, u64) {
     (rows.len(), h.finish())
 }
 
-impl SsvmPaths {
-    /// The path trained on `rows` with `st`, removed from the store.
-    fn take(&self, rows: &[u32], st: &Standardiser) -> Option<Vec<ssvm::SsvmFit>> {
+impl LockstepPaths {
+    /// The path trained on `rows` with `st` whose fits `pick` takes, removed from the store.
+    fn take_with<T>(
+        &self,
+        rows: &[u32],
+        st: &Standardiser,
+        pick: impl Fn(&PathFits) -> bool,
+        unwrap: impl FnOnce(PathFits) -> Option<T>,
+    ) -> Option<T> {
         let id = rows_id(rows);
         let mut paths = self.paths.lock().unwrap_or_else(|e| e.into_inner());
-        let k = paths.iter().position(|p| p.rows == id && p.st == *st)?;
-        Some(paths.swap_remove(k).fits)
+        let k = paths
+            .iter()
+            .position(|p| p.rows == id && p.st == *st && pick(&p.fits))?;
+        unwrap(paths.swap_remove(k).fits)
+    }
+    /// The S-SVM path trained on `rows` with `st`, removed from the store.
+    fn take(&self, rows: &[u32], st: &Standardiser) -> Option<Vec<ssvm::SsvmFit>> {
+        self.take_with(
+            rows,
+            st,
+            |f| matches!(f, PathFits::Ssvm(_)),
+            |f| match f {
+                PathFits::Ssvm(fits) => Some(fits),
+                PathFits::Cp { .. } => None,
+            },
+        )
+    }
+    /// The cutting-plane path trained on `rows` with `st` at class costs `costs` for the
+    /// multipliers `scales`, removed from the store.
+    fn take_cp(
+        &self,
+        rows: &[u32],
+        st: &Standardiser,
+        costs: (f64, f64),
+        scales: &[f64],
+    ) -> Option<Vec<super::hinge_cp::CpFit>> {
+        let bits = |(a, b): (f64, f64)| (a.to_bits(), b.to_bits());
+        self.take_with(
+            rows,
+            st,
+            |f| {
+                matches!(f, PathFits::Cp { costs: c, scales: sc, .. }
+                    if bits(*c) == bits(costs) && sc.as_slice() == scales)
+            },
+            |f| match f {
+                PathFits::Cp { fits, .. } => Some(fits),
+                PathFits::Ssvm(_) => None,
+            },
+        )
     }
     /// Paths held.
     pub fn len(&self) -> usize {
@@ -1748,18 +1832,55 @@ impl SsvmPaths {
 /// [`super::data::ROW_BYTES`]). The train stage sets this aside for every path a row is in.
 pub const SSVM_PATH_ROW_BYTES: u64 = 32;
 
-/// Train the S-SVM's C path of every `(rows, standardisation, keep iterates)` training (the
-/// folds and rotations of one affordance; the iterates' w are kept where the fit traces them:
-/// holdout folds and each fold's first rotation) in lockstep ([`ssvm::train_paths_lockstep`]: one read of the examples
-/// per cutting-plane round serves every path). The fits are the bits each path trains to
-/// alone, taken by [`fit`] / [`fit_rotated`] through [`Fold::paths`].
-pub fn train_ssvm_lockstep(
+/// Bytes of training state one cutting-plane SVM path holds per training row while other
+/// paths run in lockstep with it (each row's cost and label, the best point's scores, the
+/// shared pass's and the next plane's scores).
+pub const CP_PATH_ROW_BYTES: u64 = 40;
+
+/// Whether `p` trains C paths on each fold's (or rotation's) training rows: the S-SVM, and
+/// the tuned or different-cost SVM under the cutting-plane solver (a warm-started path over
+/// the C grid). The other baselines train on rows each candidate draws, or by dual
+/// coordinate descent, which has no shared pass.
+fn has_paths(p: &MethodParams) -> bool {
+    p.method == Method::SsvmF1
+        || (matches!(p.method, Method::LinearSvmTuned | Method::DifferentCost)
+            && p.svm_solver.is_some())
+}
+
+/// Whether the train stage trains `p`'s C paths of one affordance's folds and rotations ahead,
+/// in lockstep ([`train_lockstep`]): where it has paths and `lockstep` says so (unset: the
+/// S-SVM only, see [`MethodParams::lockstep`]).
+pub fn trains_in_lockstep(p: &MethodParams) -> bool {
+    has_paths(p) && p.lockstep.unwrap_or(p.method == Method::SsvmF1)
+}
+
+/// Bytes of training state per example row and lockstep path (see [`trains_in_lockstep`]): 0
+/// for a method that trains no paths ahead.
+pub fn lockstep_row_bytes(p: &MethodParams) -> u64 {
+    match p.method {
+        Method::SsvmF1 => SSVM_PATH_ROW_BYTES,
+        _ if trains_in_lockstep(p) => CP_PATH_ROW_BYTES,
+        _ => 0,
+    }
+}
+
+/// Train the C path of every `(rows, standardisation, keep iterates)` training (the folds and
+/// rotations of one affordance) in lockstep: one read of the examples per cutting-plane round
+/// serves every path ([`ssvm::train_paths_lockstep_on`] for the S-SVM, whose iterates' w are
+/// kept where the fit traces them — holdout folds and each fold's first rotation;
+/// [`super::hinge_cp::train_paths_lockstep`] for the cutting-plane SVMs, one process). The
+/// fits are the bits each path trains to alone, taken by [`fit`] / [`fit_rotated`] through
+/// [`Fold::paths`]. A method that does not train in lockstep ([`trains_in_lockstep`]) gets an
+/// empty store.
+pub fn train_lockstep(
     p: &MethodParams,
     ex: &Examples,
     trainings: Vec<(Vec<u32>, Standardiser, bool)>,
     net: Net<'_>,
-) -> SsvmPaths {
-    let (settings, cs) = ssvm_settings(p);
+) -> LockstepPaths {
+    if !trains_in_lockstep(p) {
+        return LockstepPaths::default();
+    }
     // One path per distinct training (two folds with the same rows train the same path; the
     // second fit to ask trains its own), keeping iterates if any of them asks.
     let mut trainings = trainings;
@@ -1774,16 +1895,47 @@ pub fn train_ssvm_lockstep(
             k += 1;
         }
     }
-    let problems: Vec<ssvm::PathProblem<'_>> = trainings
-        .iter()
-        .map(|(rows, st, keep)| ssvm::PathProblem {
-            rows,
-            scenes: scene_ranges(ex, rows),
-            st,
-            keep_iterates: *keep,
-        })
-        .collect();
-    let fits = ssvm::train_paths_lockstep_on(net, &ex.m, &ex.y, &problems, &settings, &cs);
+    let fits: Vec<PathFits> = if p.method == Method::SsvmF1 {
+        let (settings, cs) = ssvm_settings(p);
+        let problems: Vec<ssvm::PathProblem<'_>> = trainings
+            .iter()
+            .map(|(rows, st, keep)| ssvm::PathProblem {
+                rows,
+                scenes: scene_ranges(ex, rows),
+                st,
+                keep_iterates: *keep,
+            })
+            .collect();
+        ssvm::train_paths_lockstep_on(net, &ex.m, &ex.y, &problems, &settings, &cs)
+            .into_iter()
+            .map(PathFits::Ssvm)
+            .collect()
+    } else {
+        // As [`Fold::svm_path`] sets each training's costs: the different-cost SVM weighs the
+        // positives by the training's negatives per positive.
+        let problems: Vec<super::hinge_cp::CpProblem<'_>> = trainings
+            .iter()
+            .map(|(rows, st, _)| super::hinge_cp::CpProblem {
+                rows,
+                st,
+                s: DcdSettings {
+                    c_pos: cp_positive_cost(p.method, ex.counts_over(net, rows)),
+                    c_neg: 1.0,
+                    ..DcdSettings::default()
+                },
+            })
+            .collect();
+        let cs = p.c_grid(p.method);
+        super::hinge_cp::train_paths_lockstep(&ex.m, &ex.y, &problems, &cs, cp_settings(p))
+            .into_iter()
+            .zip(&problems)
+            .map(|(fits, pr)| PathFits::Cp {
+                costs: (pr.s.c_pos, pr.s.c_neg),
+                scales: cs.clone(),
+                fits,
+            })
+            .collect()
+    };
     let paths = trainings
         .into_iter()
         .zip(fits)
@@ -1793,8 +1945,27 @@ pub fn train_ssvm_lockstep(
             fits,
         })
         .collect();
-    SsvmPaths {
+    LockstepPaths {
         paths: std::sync::Mutex::new(paths),
+    }
+}
+
+/// The cutting-plane SVM's positive-class cost (the negatives' is 1) for a training of
+/// `(positives, negatives)`: the different-cost SVM's ratio, 1 for the tuned SVM.
+fn cp_positive_cost(method: Method, (tp, tn): (usize, usize)) -> f64 {
+    if method == Method::DifferentCost {
+        tn as f64 / tp as f64
+    } else {
+        1.0
+    }
+}
+
+/// The cutting-plane solver's stopping rule from the method's params.
+fn cp_settings(p: &MethodParams) -> super::hinge_cp::CpSettings {
+    super::hinge_cp::CpSettings {
+        gap: p.svm_solver.as_ref().map_or(0.0, |s| s.cutting_plane_gap),
+        max_iterations: p.svm_max_epochs,
+        drop_after: p.drop_after,
     }
 }
 
@@ -2209,6 +2380,28 @@ mod tests {
             let e = p.validate().unwrap_err().to_string();
             assert!(e.contains("svm_solver.cutting_plane_gap"), "{e}");
         }
+        // `lockstep` where there are C paths to train side by side, and only there.
+        p.svm_solver = Some(SvmSolver {
+            cutting_plane_gap: 0.01,
+        });
+        p.lockstep = Some(true);
+        p.validate().unwrap();
+        assert!(trains_in_lockstep(&p));
+        p.svm_solver = None;
+        let e = p.validate().unwrap_err().to_string();
+        assert!(
+            e.contains("lockstep") && e.contains("dual coordinate descent"),
+            "{e}"
+        );
+        let mut z = MethodParams::new(Method::ZSvm);
+        z.lockstep = Some(true);
+        let e = z.validate().unwrap_err().to_string();
+        assert!(e.contains("lockstep") && e.contains("z_svm"), "{e}");
+        let mut ssvm = MethodParams::new(Method::SsvmF1);
+        assert!(trains_in_lockstep(&ssvm));
+        ssvm.lockstep = Some(false);
+        ssvm.validate().unwrap();
+        assert!(!trains_in_lockstep(&ssvm));
     }
 
     /// Every SVM fit records its relative duality gap: (P(w) − D)/P(w), P worked out here from
@@ -2373,46 +2566,99 @@ mod tests {
         assert_eq!(tr.iterates.len(), tr.trace.len());
     }
 
-    /// Rotated selection with the S-SVM paths trained ahead in lockstep gives the model it
-    /// gives when each rotation trains its own path, and takes every path it was given.
+    /// Rotated selection with the C paths trained ahead in lockstep (the S-SVM's; the tuned
+    /// and the different-cost SVM's under the cutting-plane solver) gives the model it gives
+    /// when each rotation trains its own path, and takes every path it was given.
     #[test]
     fn a_fit_from_lockstep_paths_is_the_fit_that_trains_them() {
         let (ex, group_rows, all, st) = rotated_fixture();
         let standardise = |r: &[u32]| Standardiser::fit(&ex.m, r);
-        let mut p = MethodParams::new(Method::SsvmF1);
-        p.c_grid = Some(vec![0.1, 10.0]);
-        p.epsilon = 1e-2;
-        let fold = |paths| Fold {
-            ex: &ex,
-            train: &all,
-            validation: &[],
-            st: &st,
-            expand: None,
-            seed: 9,
-            paths,
-            net: Net::solo(ex.m.n),
+        let mut ssvm = MethodParams::new(Method::SsvmF1);
+        ssvm.c_grid = Some(vec![0.1, 10.0]);
+        ssvm.epsilon = 1e-2;
+        let cutting_planes = |method| {
+            let mut p = MethodParams::new(method);
+            p.c_grid = Some(vec![0.1, 0.01, 1.0]);
+            p.svm_solver = Some(SvmSolver {
+                cutting_plane_gap: 1e-3,
+            });
+            // Off unless asked for.
+            assert!(!trains_in_lockstep(&p));
+            p.lockstep = Some(true);
+            p
         };
-        let alone = fit_rotated(&p, &fold(None), &group_rows, &standardise).unwrap();
-        let json = |t: &Trained| {
-            serde_json::to_string(&(&t.primary, &t.points, &t.trace, &t.iterates)).unwrap()
-        };
-        let trainings = group_rows
-            .iter()
-            .map(|val| {
-                let train = rotation_train(&all, val);
-                let st = standardise(&train);
-                (train, st, true)
-            })
-            .collect();
-        let paths = train_ssvm_lockstep(&p, &ex, trainings, Net::solo(ex.m.n));
-        assert_eq!(paths.len(), 3);
-        let f = Fold {
-            paths: Some(&paths),
-            ..fold(None)
-        };
-        let shared = fit_rotated(&p, &f, &group_rows, &standardise).unwrap();
-        assert!(paths.is_empty(), "every path is taken");
-        assert_eq!(json(&shared), json(&alone));
+        let methods = [
+            ssvm,
+            cutting_planes(Method::DifferentCost),
+            cutting_planes(Method::LinearSvmTuned),
+        ];
+        let mut dcd = MethodParams::new(Method::DifferentCost);
+        dcd.c_grid = Some(vec![0.1]);
+        for p in methods.iter().chain([&dcd]) {
+            let fold = |paths| Fold {
+                ex: &ex,
+                train: &all,
+                validation: &[],
+                st: &st,
+                expand: None,
+                seed: 9,
+                paths,
+                net: Net::solo(ex.m.n),
+            };
+            let alone = fit_rotated(p, &fold(None), &group_rows, &standardise).unwrap();
+            let json = |t: &Trained| {
+                serde_json::to_string(&(&t.primary, &t.points, &t.trace, &t.iterates)).unwrap()
+            };
+            let trainings = group_rows
+                .iter()
+                .map(|val| {
+                    let train = rotation_train(&all, val);
+                    let st = standardise(&train);
+                    (train, st, true)
+                })
+                .collect();
+            let paths = train_lockstep(p, &ex, trainings, Net::solo(ex.m.n));
+            let name = p.method.name();
+            // The dual solver trains nothing ahead.
+            let ahead = if trains_in_lockstep(p) { 3 } else { 0 };
+            assert_eq!(paths.len(), ahead, "{name}");
+            let f = Fold {
+                paths: Some(&paths),
+                ..fold(None)
+            };
+            let shared = fit_rotated(p, &f, &group_rows, &standardise).unwrap();
+            assert!(paths.is_empty(), "{name}: every path is taken");
+            assert_eq!(json(&shared), json(&alone), "{name}");
+        }
+        // A cutting-plane path is taken only at the costs and multipliers it was trained for.
+        let p = &methods[1];
+        let train = rotation_train(&all, &group_rows[0]);
+        let st0 = standardise(&train);
+        let paths = train_lockstep(
+            p,
+            &ex,
+            vec![(train.clone(), st0.clone(), true)],
+            Net::solo(ex.m.n),
+        );
+        let c_pos = cp_positive_cost(p.method, ex.counts(&train));
+        let cs = p.c_grid(p.method);
+        assert!(
+            paths
+                .take_cp(&train, &st0, (c_pos * 2.0, 1.0), &cs)
+                .is_none()
+        );
+        assert!(
+            paths
+                .take_cp(&train, &st0, (c_pos, 1.0), &cs[..1])
+                .is_none()
+        );
+        assert!(paths.take(&train, &st0).is_none(), "not an S-SVM path");
+        assert_eq!(
+            paths
+                .take_cp(&train, &st0, (c_pos, 1.0), &cs)
+                .map(|f| f.len()),
+            Some(3)
+        );
     }
 
     #[test]

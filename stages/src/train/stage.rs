@@ -15,8 +15,8 @@ use crate::core::formats::split::{SplitFile, read_positives};
 use crate::core::table::write_parquet;
 use crate::learn::data::{SpillTo, Standardiser, load_examples, memory_wanted, spill_for};
 use crate::learn::methods::{
-    Fold, Method, MethodParams, SSVM_PATH_ROW_BYTES, Selection, ThresholdRule, fit, fit_rotated,
-    rotation_groups, rotation_train, train_ssvm_lockstep,
+    Fold, Method, MethodParams, Selection, ThresholdRule, fit, fit_rotated, lockstep_row_bytes,
+    rotation_groups, rotation_train, train_lockstep, trains_in_lockstep,
 };
 use crate::learn::model::{MODEL_FORMAT, Model};
 use crate::learn::ranks::{Comm, Net, deal};
@@ -70,7 +70,7 @@ impl Train {
         Ok((affordances, folds))
     }
     /// Bytes the method holds per example row besides [`crate::learn::data::ROW_BYTES`], with `folds`
-    /// folds trained: the S-SVM's paths train side by side and their state is set aside for
+    /// folds trained: the lockstep paths ([`trains_in_lockstep`]) train side by side and their state is set aside for
     /// each path a row is in — under rotated selection a row is in the R − 1 rotations of the
     /// k − 1 folds that do not test its scene, under holdout in at most k − 1 folds.
     fn extra_row_bytes(&self, folds: usize) -> u64 {
@@ -80,11 +80,7 @@ impl Train {
             Selection::Holdout => other_folds,
             Selection::Rotated => other_folds * (p.rotations as usize).saturating_sub(1).max(1),
         } as u64;
-        if p.method == Method::SsvmF1 {
-            SSVM_PATH_ROW_BYTES * paths_per_row
-        } else {
-            0
-        }
+        lockstep_row_bytes(p) * paths_per_row
     }
 }
 
@@ -281,12 +277,18 @@ impl Stage for Train {
                 .iter()
                 .map(|&k| held.fold_of(k))
                 .collect::<Result<Vec<_>, _>>()?;
-            // The S-SVM trains every fold's (and rotation's) C path in lockstep first (and the
-            // final model's rotations, once the folds have chosen its C, in a second lockstep).
-            let mut paths = (p.method == Method::SsvmF1).then(|| {
+            // The S-SVM (and the cutting-plane SVMs) trains every fold's (and rotation's) C
+            // path in lockstep first (and the final model's rotations, once the folds have
+            // chosen its C, in a second lockstep).
+            // Wall seconds of the lockstep trainings (timings.json: examples.<affordance>).
+            let mut lockstep_s = 0.0;
+            let mut paths = trains_in_lockstep(p).then(|| {
                 ctx.progress()
                     .set_message(format!("{} folds in lockstep", a.name()));
-                held.lockstep(p, &fold_scenes, p.selection)
+                let t = Instant::now();
+                let paths = held.lockstep(p, &fold_scenes, p.selection);
+                lockstep_s += t.elapsed().as_secs_f64();
+                paths
             });
             // The final model: every labelled scene of the split, selected by rotation.
             let final_scenes = crate::core::formats::split::FoldScenes {
@@ -312,10 +314,13 @@ impl Stage for Train {
                             ))
                         })?;
                         // The folds have taken their paths.
-                        paths = (pf.method == Method::SsvmF1).then(|| {
+                        paths = trains_in_lockstep(&pf).then(|| {
                             ctx.progress()
                                 .set_message(format!("{} final model in lockstep", a.name()));
-                            held.lockstep(&pf, &[&final_scenes], Selection::Rotated)
+                            let t = Instant::now();
+                            let paths = held.lockstep(&pf, &[&final_scenes], Selection::Rotated);
+                            lockstep_s += t.elapsed().as_secs_f64();
+                            paths
                         });
                         (&final_scenes, pf, "final model".to_owned())
                     }
@@ -359,6 +364,11 @@ impl Stage for Train {
                     fold_candidates.push(model.candidates);
                     ctx.progress().inc(1);
                 }
+            }
+            if trains_in_lockstep(p)
+                && let Some(serde_json::Value::Object(m)) = held_by_affordance.get_mut(a.name())
+            {
+                m.insert("lockstep_s".into(), serde_json::json!(lockstep_s));
             }
             // Over ranks: this rank's share and what it sent (the timings only).
             if held.net.size() > 1
@@ -514,7 +524,7 @@ impl Held<'_> {
         })
     }
 
-    /// The S-SVM's C paths of these folds' trainings (holdout: the fold's; rotated: one per
+    /// The lockstep C paths of these folds' trainings (holdout: the fold's; rotated: one per
     /// rotation), trained in lockstep. Trainings the fit refuses are left to it to report; the
     /// iterates' w are kept where the fit traces them (holdout, a fold's first rotation).
     fn lockstep(
@@ -522,7 +532,7 @@ impl Held<'_> {
         p: &MethodParams,
         folds: &[&crate::core::formats::split::FoldScenes],
         selection: Selection,
-    ) -> crate::learn::methods::SsvmPaths {
+    ) -> crate::learn::methods::LockstepPaths {
         let ex = &self.ex;
         let mut trainings = Vec::new();
         let wanted = |train: Vec<u32>, val: &[u32], keep: bool| {
@@ -550,7 +560,7 @@ impl Held<'_> {
                 }
             }
         }
-        train_ssvm_lockstep(p, ex, trainings, self.net)
+        train_lockstep(p, ex, trainings, self.net)
     }
 
     /// One model's training on fold `fs` (its training and validation scenes, or their
@@ -560,7 +570,7 @@ impl Held<'_> {
         p: &MethodParams,
         fs: &crate::core::formats::split::FoldScenes,
         seed: u64,
-        paths: Option<&crate::learn::methods::SsvmPaths>,
+        paths: Option<&crate::learn::methods::LockstepPaths>,
     ) -> Result<Fitted, String> {
         let ex = &self.ex;
         match p.selection {

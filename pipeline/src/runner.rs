@@ -37,7 +37,8 @@ use crate::stage::{Input, Mode, StageCtx};
 /// How to run.
 #[derive(Debug, Clone)]
 pub struct RunOptions {
-    /// Worker threads (`-j`); 0 means one per core.
+    /// Threads per job (`-j`; jobs in flight at once each have a pool of this many); 0 means
+    /// one per core.
     pub jobs: usize,
     /// Stage instances to re-run even when cached.
     pub force: BTreeSet<String>,
@@ -1826,11 +1827,13 @@ fn jobs_at_once(budget: u64, threads: usize, n: usize) -> usize {
     (threads * JOBS_PER_THREAD).max(by_memory).min(n).max(1)
 }
 
-/// `f` over `items` with at most `workers` of them in flight, each run inside the pool (so
-/// their own parallel work shares its threads), results in item order. The items are not
-/// rayon tasks: as such, a pool thread waiting inside one job's parallel section could steal
-/// and start any other, and a level of jobs could all be in flight — all holding their
-/// memory — at once.
+/// `f` over `items` with at most `workers` of them in flight, results in item order. One job
+/// at a time runs inside `pool`; several at once each run in a pool of the worker's own (as
+/// many threads as `pool`), so no two share threads: in one shared pool a thread waiting
+/// inside one job's parallel section picks up whatever else is queued there — the other
+/// jobs' bodies (`install` queues them) and their tasks — and sits in it until it finishes,
+/// a whole job nested inside another (measured: a fold of 87 s of fits took 1 360 s at the
+/// paper's settings). The operating system shares the cores among the workers' threads.
 ///
 /// With `memory`, item `i` starts only once `wants[i]` bytes of it are free (or none are
 /// claimed: [`crate::stage::MemoryPool::admit`]) and runs with that reservation; a worker
@@ -1865,9 +1868,18 @@ fn bounded_map<T: Send, R: Send>(
     );
     let done: std::sync::Mutex<Vec<Option<R>>> =
         std::sync::Mutex::new((0..n).map(|_| None).collect());
+    let threads = pool.current_num_threads();
     std::thread::scope(|sc| {
-        for _ in 0..workers {
-            sc.spawn(|| {
+        for w in 0..workers {
+            let (queue, done, f) = (&queue, &done, &f);
+            sc.spawn(move || {
+                // This worker's pool (the shared one if a pool cannot be built).
+                let own = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .thread_name(move |i| format!("affmap-worker-{w}-{i}"))
+                    .build()
+                    .ok();
+                let pool = own.as_ref().unwrap_or(pool);
                 loop {
                     let mut q = queue.lock().unwrap_or_else(|e| e.into_inner());
                     if q.is_empty() {
@@ -1988,6 +2000,45 @@ mod tests {
         });
         assert_eq!(out, (0..40).map(|i| i * 10).collect::<Vec<_>>());
         assert!(most.load(SeqCst) <= 3, "{} in flight", most.load(SeqCst));
+    }
+
+    /// Jobs in flight at once never run inside one another, nor run one another's parallel
+    /// work: a job waiting for its own parallel tasks does not pick up another job (queued, or
+    /// one of its tasks) on its thread, where it would sit until that one finished.
+    #[test]
+    fn jobs_in_flight_never_run_inside_one_another() {
+        use std::cell::Cell;
+        use std::sync::atomic::{AtomicUsize, Ordering::SeqCst};
+        thread_local! {
+            static IN_JOB: Cell<Option<usize>> = const { Cell::new(None) };
+        }
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .unwrap();
+        let (nested, foreign) = (AtomicUsize::new(0), AtomicUsize::new(0));
+        let items = (0..12).map(|i| (i, 0)).collect();
+        bounded_map(&pool, 4, items, None, |i: usize, _| {
+            let outer = IN_JOB.with(|c| c.replace(Some(i)));
+            if outer.is_some() {
+                nested.fetch_add(1, SeqCst);
+            }
+            // Parallel work of its own, long enough for the others to queue behind it.
+            (0..8u64).into_par_iter().for_each(|_| {
+                let on = IN_JOB.with(Cell::get);
+                if on.is_some_and(|j| j != i) {
+                    foreign.fetch_add(1, SeqCst);
+                }
+                std::thread::sleep(std::time::Duration::from_millis(3));
+            });
+            IN_JOB.with(|c| c.set(outer));
+        });
+        assert_eq!(nested.load(SeqCst), 0, "a job ran inside another");
+        assert_eq!(
+            foreign.load(SeqCst),
+            0,
+            "a job's task ran on another job's thread"
+        );
     }
 
     /// Jobs start when what they want of the memory is free: never more wanted in flight

@@ -98,7 +98,7 @@ struct RunTaskArgs {
     /// Count the index within this stage's tasks (a job array per stage).
     #[arg(long, value_name = "STAGE")]
     stage: Option<String>,
-    /// Worker threads (default: one per core).
+    /// Threads per job (default: one per core; jobs in flight at once each have their own).
     #[arg(short, long, default_value_t = 0)]
     jobs: usize,
     /// Memory budget in MiB, shared among the jobs running at once (default: the pipeline's
@@ -159,7 +159,7 @@ struct ExportArgs {
 struct RunArgs {
     #[command(flatten)]
     common: Common,
-    /// Worker threads (default: one per core).
+    /// Threads per job (default: one per core; jobs in flight at once each have their own).
     #[arg(short, long, default_value_t = 0)]
     jobs: usize,
     /// Memory budget in MiB, shared among the jobs running at once (default: the pipeline's

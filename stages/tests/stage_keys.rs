@@ -34,6 +34,9 @@ fn may_be_unset(kind: &str, method: &str, param: &str) -> Option<&'static str> {
         ("train", "expand") => "no hat expansion",
         ("train", "svm_solver") => "dual coordinate descent (the keys made before the option)",
         ("train", "scale_normals") => "standardised (the keys made before the option)",
+        ("train", "lockstep") => {
+            "the S-SVM's paths in lockstep, others' one by one (the same bits either way)"
+        }
         ("train", "c_grid") if matches!(method, "gaussian" | "gradient_boosting") => {
             "the method has no C"
         }

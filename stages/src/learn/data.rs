@@ -781,6 +781,26 @@ impl RawLinear {
             });
         out
     }
+    /// One lockstep round's shared pass ([`Self::scores_many`]): the models `asks` (each with
+    /// its path's index) scored on their paths' rows (`rows_of(path)`), each with its share
+    /// of the pass's seconds (its rows over all rows scored), in the order of `asks`.
+    pub fn score_round<'r>(
+        m: &Matrix,
+        asks: &[(usize, RawLinear)],
+        rows_of: impl Fn(usize) -> &'r [u32],
+    ) -> Vec<(Vec<f64>, f64)> {
+        let t = std::time::Instant::now();
+        let models: Vec<(&RawLinear, &[u32])> =
+            asks.iter().map(|(k, r)| (r, rows_of(*k))).collect();
+        let scores = Self::scores_many(m, &models);
+        let secs = t.elapsed().as_secs_f64();
+        let total = models.iter().map(|x| x.1.len()).sum::<usize>().max(1) as f64;
+        scores
+            .into_iter()
+            .zip(&models)
+            .map(|(s, (_, rows))| (s, secs * rows.len() as f64 / total))
+            .collect()
+    }
     /// Scores of `rows`, in parallel (each score is computed by one thread, so the result does
     /// not depend on the thread count).
     pub fn scores(&self, m: &Matrix, rows: &[u32]) -> Vec<f64> {

@@ -150,16 +150,12 @@ pub fn train_paths_lockstep(
         if asks.is_empty() {
             break;
         }
-        let t = Instant::now();
-        let models: Vec<(&RawLinear, &[u32])> =
-            asks.iter().map(|(k, r)| (r, problems[*k].rows)).collect();
-        let scores = RawLinear::scores_many(m, &models);
-        let secs = t.elapsed().as_secs_f64();
-        let total: usize = models.iter().map(|x| x.1.len()).sum::<usize>().max(1);
         let mut given: Vec<Option<(Vec<f64>, f64)>> = paths.iter().map(|_| None).collect();
-        for ((k, _), s_t) in asks.iter().zip(scores) {
-            let share = secs * problems[*k].rows.len() as f64 / total as f64;
-            given[*k] = Some((s_t, share));
+        for ((k, _), scored) in asks
+            .iter()
+            .zip(RawLinear::score_round(m, &asks, |k| problems[k].rows))
+        {
+            given[*k] = Some(scored);
         }
         paths.par_iter_mut().zip(given).for_each(|(p, g)| {
             if let Some((s_t, share)) = g {

@@ -1057,14 +1057,8 @@ pub fn train_paths_lockstep_on(
         if asks.is_empty() {
             break;
         }
-        let t = Instant::now();
-        let models: Vec<(&RawLinear, &[u32])> =
-            asks.iter().map(|(k, r)| (r, problems[*k].rows)).collect();
-        let scores = RawLinear::scores_many(m, &models);
-        let secs = t.elapsed().as_secs_f64();
-        let total: usize = models.iter().map(|x| x.1.len()).sum::<usize>().max(1);
-        for ((k, _), s_t) in asks.iter().zip(scores) {
-            let share = secs * problems[*k].rows.len() as f64 / total as f64;
+        let scored = RawLinear::score_round(m, &asks, |k| problems[k].rows);
+        for ((k, _), (s_t, share)) in asks.iter().zip(scored) {
             paths[*k].resume(s_t, share);
         }
     }

@@ -1809,9 +1809,22 @@ struct BuildJob<'s> {
 }
 
 /// Jobs in flight per pool thread, at least (more when the memory budget allows, see
-/// [`MIN_JOB_MEMORY`]). More than one: a thread waiting inside one job's parallel loop works
-/// on another job meanwhile, which keeps the cores busy when jobs have serial stretches.
+/// [`MIN_JOB_MEMORY`]; fewer where [`MAX_THREADS_OVER`] caps them). More than one keeps the
+/// cores busy when jobs have serial stretches: each job in flight has a pool of its own, and
+/// the operating system runs one job's threads while another's wait.
 pub const JOBS_PER_THREAD: usize = 4;
+
+/// The threads of the jobs in flight (each with a pool of `-j` threads) stay within
+/// `JOBS_PER_THREAD × threads + MAX_THREADS_OVER`: on a machine of many cores fewer jobs run
+/// at once, each with all of them (a 64-thread run: 5 jobs, 320 threads), not a level's
+/// worth of pools.
+pub const MAX_THREADS_OVER: usize = 64;
+
+/// How many jobs run at once with pools of `threads` threads each (see [`MAX_THREADS_OVER`]).
+fn feeders_for(threads: usize) -> usize {
+    let t = threads.max(1);
+    ((JOBS_PER_THREAD * t + MAX_THREADS_OVER) / t).max(2)
+}
 
 /// The least memory a job gets when the budget, not [`JOBS_PER_THREAD`], decides how many run
 /// at once. Jobs with serial stretches (the train stages' QPs and argmaxes) keep the cores busy
@@ -1848,7 +1861,7 @@ fn bounded_map<T: Send, R: Send>(
     f: impl Fn(T, Option<std::sync::Arc<crate::stage::MemoryPool>>) -> R + Sync,
 ) -> Vec<R> {
     let n = items.len();
-    let workers = workers.min(n);
+    let workers = workers.min(n).min(feeders_for(pool.current_num_threads()));
     if workers <= 1 {
         // One at a time: each fits (nothing else holds memory), unless a caller outside this
         // map holds some; never wait for it.
@@ -1980,6 +1993,23 @@ mod tests {
             jobs_at_once(u64::MAX, 2, usize::MAX),
             (u64::MAX >> 30) as usize
         );
+    }
+
+    /// The jobs in flight and their pools' threads stay within the cap: two threads, as many
+    /// as the budget gives; sixty-four, five jobs.
+    #[test]
+    fn the_threads_of_the_jobs_in_flight_are_bounded() {
+        assert_eq!(feeders_for(2), 36);
+        assert_eq!(feeders_for(1), 68);
+        assert_eq!(feeders_for(64), 5);
+        assert_eq!(feeders_for(256), 4);
+        for t in [1, 2, 3, 8, 16, 64, 256, 1024] {
+            assert!(
+                feeders_for(t) * t <= JOBS_PER_THREAD * t + MAX_THREADS_OVER,
+                "{t}"
+            );
+            assert!(feeders_for(t) >= 2, "{t}");
+        }
     }
 
     #[test]

@@ -149,7 +149,10 @@ def main(page):
 
     result["refused_inverted"] = refused("#f-theta_min", "2", "is inverted")
     result["refused_affordance"] = refused("#f-affordance", "sitting_on_air", "unknown affordance")
-    page.fill("#f-affordance", SPEC["affordance"])
+    # Put the affordance back and commit it here: left to the next field's focus, its change
+    # message could come first and be read as that field's.
+    expect(say(lambda: (page.fill("#f-affordance", SPEC["affordance"]),
+                        page.press("#f-affordance", "Enter"))), "set affordance: done")
     expect(say(lambda: (page.fill("#f-x_max", "30"), page.press("#f-x_max", "Enter"))),
            "set x max: done")
     m = say(lambda: (page.fill("#f-x_min", "29"), page.press("#f-x_min", "Enter")))

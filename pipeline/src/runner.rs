@@ -1845,8 +1845,9 @@ fn jobs_at_once(budget: u64, threads: usize, n: usize) -> usize {
 /// many threads as `pool`), so no two share threads: in one shared pool a thread waiting
 /// inside one job's parallel section picks up whatever else is queued there — the other
 /// jobs' bodies (`install` queues them) and their tasks — and sits in it until it finishes,
-/// a whole job nested inside another (measured: a fold of 87 s of fits took 1 360 s at the
-/// paper's settings). The operating system shares the cores among the workers' threads.
+/// a whole job nested inside another (the likely cause of a fold of 87 s of fits taking
+/// 1 360 s at the paper's settings). The operating system shares the cores among the workers'
+/// threads.
 ///
 /// With `memory`, item `i` starts only once `wants[i]` bytes of it are free (or none are
 /// claimed: [`crate::stage::MemoryPool::admit`]) and runs with that reservation; a worker
@@ -1861,7 +1862,8 @@ fn bounded_map<T: Send, R: Send>(
     f: impl Fn(T, Option<std::sync::Arc<crate::stage::MemoryPool>>) -> R + Sync,
 ) -> Vec<R> {
     let n = items.len();
-    let workers = workers.min(n).min(feeders_for(pool.current_num_threads()));
+    let threads = pool.current_num_threads();
+    let workers = workers.min(n).min(feeders_for(threads));
     if workers <= 1 {
         // One at a time: each fits (nothing else holds memory), unless a caller outside this
         // map holds some; never wait for it.
@@ -1881,7 +1883,6 @@ fn bounded_map<T: Send, R: Send>(
     );
     let done: std::sync::Mutex<Vec<Option<R>>> =
         std::sync::Mutex::new((0..n).map(|_| None).collect());
-    let threads = pool.current_num_threads();
     std::thread::scope(|sc| {
         for w in 0..workers {
             let (queue, done, f) = (&queue, &done, &f);

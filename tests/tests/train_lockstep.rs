@@ -1,11 +1,11 @@
 //! The cutting-plane SVM baselines' C paths of one affordance's folds and rotations trained
 //! in lockstep (`lockstep = true`, issue 16, item 4) through the train stage: the
 //! different-cost and the tuned SVM under `svm_solver`, with the final model, in memory and
-//! with every example matrix on disk (a 64 MiB budget, the least `--memory-mb` takes), write the same bytes, and the bytes the
-//! same stages write trained path by path (the default); the stage records the lockstep's
-//! seconds.
-//! (That a path trained in lockstep is the bits it trains to alone is the unit tests'
-//! `paths_in_lockstep_are_the_paths_alone` and `a_fit_from_lockstep_paths_is_the_fit_that_trains_them`.)
+//! with every example matrix on disk (a 64 MiB budget, the least `--memory-mb` takes), write
+//! the same bytes, and the bytes the same stages write trained path by path (the default);
+//! the stage records the lockstep's seconds. (That a path trained in lockstep is the bits it
+//! trains to alone is the unit tests' `paths_in_lockstep_are_the_paths_alone` and
+//! `a_fit_from_lockstep_paths_is_the_fit_that_trains_them`.)
 #![allow(clippy::unwrap_used)]
 
 mod common;
@@ -14,32 +14,8 @@ use std::path::Path;
 
 use common::{affmap, text, tree};
 
-const PIPELINE: &str = r#"version = 1
-name = "lockstep"
-
-[dataset]
-scenes = { glob = "scans/*.mcap" }
-labels = { files = ["labels.parquet"] }
-
-[stages.clouds]
-kind = "ingest_mcap"
-inputs = { scan = "dataset.scenes" }
-
-[stages.voxels]
-kind = "voxelise"
-inputs = { cloud = "clouds.cloud" }
-params = { voxel_size_m = 0.1 }
-
-[stages.features]
-kind = "featurise"
-inputs = { grid = "voxels.grid" }
-params = { theta_steps = 8, theta_step_rad = 0.785398, xy_stride = 2, normal_cube = { size_m = 0.6, cell_m = 0.3, components = [2] } }
-
-[stages.split]
-kind = "split"
-inputs = { features = "features.features", grid = "voxels.grid", labels = "dataset.labels" }
-params = { k = 2, seed = 3 }
-
+/// The trained stages, after `common::LEARNING_UPSTREAM`.
+const STAGES: &str = r#"
 [stages.cost]
 kind = "train"
 inputs = { features = "features.features", split = "split.split" }
@@ -64,7 +40,11 @@ fn cutting_plane_paths_in_lockstep_write_the_same_models_in_and_out_of_core() {
     let ws = tempfile::tempdir().unwrap();
     let dir = ws.path();
     common::synth_learning_rooms(dir);
-    std::fs::write(dir.join("p.toml"), PIPELINE).unwrap();
+    std::fs::write(
+        dir.join("p.toml"),
+        format!("{}{STAGES}", common::LEARNING_UPSTREAM),
+    )
+    .unwrap();
     let in_memory = run(dir, "one", &[]);
     let on_disk = run(dir, "two", &["--memory-mb", "64"]);
     let by_path = run(

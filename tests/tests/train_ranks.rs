@@ -13,32 +13,8 @@ use std::sync::Arc;
 use common::{run_json, tree};
 use pipeline::stage::{Input, Stage, StageCtx};
 
-const UPSTREAM: &str = r#"version = 1
-name = "ranks"
-
-[dataset]
-scenes = { glob = "scans/*.mcap" }
-labels = { files = ["labels.parquet"] }
-
-[stages.clouds]
-kind = "ingest_mcap"
-inputs = { scan = "dataset.scenes" }
-
-[stages.voxels]
-kind = "voxelise"
-inputs = { cloud = "clouds.cloud" }
-params = { voxel_size_m = 0.1 }
-
-[stages.features]
-kind = "featurise"
-inputs = { grid = "voxels.grid" }
-params = { theta_steps = 8, theta_step_rad = 0.785398, xy_stride = 2, normal_cube = { size_m = 0.6, cell_m = 0.3, components = [2] } }
-
-[stages.split]
-kind = "split"
-inputs = { features = "features.features", grid = "voxels.grid", labels = "dataset.labels" }
-params = { k = 2, seed = 3 }
-"#;
+/// The small learning pipeline up to its split (`common::LEARNING_UPSTREAM`).
+const UPSTREAM: &str = common::LEARNING_UPSTREAM;
 
 /// The trained stage: two C values, rotated selection, the final model, one affordance.
 const SSVM: &str = r#"

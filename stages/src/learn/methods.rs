@@ -1766,32 +1766,27 @@ fn rows_id(rows: &[u32]) -> (usize, u64) {
 }
 
 impl LockstepPaths {
-    /// The path trained on `rows` with `st` whose fits `pick` takes, removed from the store.
-    fn take_with<T>(
+    /// The first path trained on `rows` with `st` whose fits `pick` accepts, removed from the
+    /// store.
+    fn take_where(
         &self,
         rows: &[u32],
         st: &Standardiser,
         pick: impl Fn(&PathFits) -> bool,
-        unwrap: impl FnOnce(PathFits) -> Option<T>,
-    ) -> Option<T> {
+    ) -> Option<PathFits> {
         let id = rows_id(rows);
         let mut paths = self.paths.lock().unwrap_or_else(|e| e.into_inner());
         let k = paths
             .iter()
             .position(|p| p.rows == id && p.st == *st && pick(&p.fits))?;
-        unwrap(paths.swap_remove(k).fits)
+        Some(paths.swap_remove(k).fits)
     }
     /// The S-SVM path trained on `rows` with `st`, removed from the store.
     fn take(&self, rows: &[u32], st: &Standardiser) -> Option<Vec<ssvm::SsvmFit>> {
-        self.take_with(
-            rows,
-            st,
-            |f| matches!(f, PathFits::Ssvm(_)),
-            |f| match f {
-                PathFits::Ssvm(fits) => Some(fits),
-                PathFits::Cp { .. } => None,
-            },
-        )
+        match self.take_where(rows, st, |f| matches!(f, PathFits::Ssvm(_)))? {
+            PathFits::Ssvm(fits) => Some(fits),
+            PathFits::Cp { .. } => None,
+        }
     }
     /// The cutting-plane path trained on `rows` with `st` at class costs `costs` for the
     /// multipliers `scales`, removed from the store.
@@ -1803,18 +1798,14 @@ impl LockstepPaths {
         scales: &[f64],
     ) -> Option<Vec<super::hinge_cp::CpFit>> {
         let bits = |(a, b): (f64, f64)| (a.to_bits(), b.to_bits());
-        self.take_with(
-            rows,
-            st,
-            |f| {
-                matches!(f, PathFits::Cp { costs: c, scales: sc, .. }
-                    if bits(*c) == bits(costs) && sc.as_slice() == scales)
-            },
-            |f| match f {
-                PathFits::Cp { fits, .. } => Some(fits),
-                PathFits::Ssvm(_) => None,
-            },
-        )
+        let wanted = |f: &PathFits| {
+            matches!(f, PathFits::Cp { costs: c, scales: sc, .. }
+                if bits(*c) == bits(costs) && sc.as_slice() == scales)
+        };
+        match self.take_where(rows, st, wanted)? {
+            PathFits::Cp { fits, .. } => Some(fits),
+            PathFits::Ssvm(_) => None,
+        }
     }
     /// Paths held.
     pub fn len(&self) -> usize {
@@ -1858,9 +1849,9 @@ pub fn trains_in_lockstep(p: &MethodParams) -> bool {
 /// for a method that trains no paths ahead.
 pub fn lockstep_row_bytes(p: &MethodParams) -> u64 {
     match p.method {
+        _ if !trains_in_lockstep(p) => 0,
         Method::SsvmF1 => SSVM_PATH_ROW_BYTES,
-        _ if trains_in_lockstep(p) => CP_PATH_ROW_BYTES,
-        _ => 0,
+        _ => CP_PATH_ROW_BYTES,
     }
 }
 
@@ -2399,9 +2390,17 @@ mod tests {
         assert!(e.contains("lockstep") && e.contains("z_svm"), "{e}");
         let mut ssvm = MethodParams::new(Method::SsvmF1);
         assert!(trains_in_lockstep(&ssvm));
+        assert_eq!(lockstep_row_bytes(&ssvm), SSVM_PATH_ROW_BYTES);
         ssvm.lockstep = Some(false);
         ssvm.validate().unwrap();
         assert!(!trains_in_lockstep(&ssvm));
+        // Paths trained one by one set nothing aside for paths side by side.
+        assert_eq!(lockstep_row_bytes(&ssvm), 0);
+        assert_eq!(lockstep_row_bytes(&p), 0);
+        p.svm_solver = Some(SvmSolver {
+            cutting_plane_gap: 0.01,
+        });
+        assert_eq!(lockstep_row_bytes(&p), CP_PATH_ROW_BYTES);
     }
 
     /// Every SVM fit records its relative duality gap: (P(w) − D)/P(w), P worked out here from

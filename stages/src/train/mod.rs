@@ -10,9 +10,9 @@
 //! positives, validates every candidate on each group with models trained on the others, selects
 //! on the pooled scores and keeps the mean of the selected candidate's rotation models (the
 //! Gaussian model is refitted on all scenes); `holdout` selects on the split's validation scenes
-//! with models trained on the rest. The S-SVM (and the tuned or different-cost SVM under the
-//! cutting-plane solver, `svm_solver`) trains every fold's and rotation's C path of an
-//! affordance first, in lockstep ([`crate::learn::methods::train_lockstep`]: one read of the
+//! with models trained on the rest. The S-SVM (and, with `lockstep = true`, the tuned or
+//! different-cost SVM under the cutting-plane solver, `svm_solver`) trains every fold's and
+//! rotation's C path of an affordance first, in lockstep ([`crate::learn::methods::train_lockstep`]: one read of the
 //! examples per cutting-plane round serves them all, the same bits as one by one), and each
 //! fold then takes its paths.
 //!

@@ -70,8 +70,8 @@ impl Train {
         Ok((affordances, folds))
     }
     /// Bytes the method holds per example row besides [`crate::learn::data::ROW_BYTES`], with `folds`
-    /// folds trained: the lockstep paths ([`trains_in_lockstep`]) train side by side and their state is set aside for
-    /// each path a row is in — under rotated selection a row is in the R − 1 rotations of the
+    /// folds trained: the lockstep paths ([`trains_in_lockstep`]) train side by side and their
+    /// state is set aside for each path a row is in — under rotated selection a row is in the R − 1 rotations of the
     /// k − 1 folds that do not test its scene, under holdout in at most k − 1 folds.
     fn extra_row_bytes(&self, folds: usize) -> u64 {
         let p = &self.p;
@@ -277,9 +277,10 @@ impl Stage for Train {
                 .iter()
                 .map(|&k| held.fold_of(k))
                 .collect::<Result<Vec<_>, _>>()?;
-            // The S-SVM (and the cutting-plane SVMs) trains every fold's (and rotation's) C
-            // path in lockstep first (and the final model's rotations, once the folds have
-            // chosen its C, in a second lockstep).
+            // A method that trains in lockstep (the S-SVM by default; the cutting-plane SVMs
+            // with `lockstep = true`) trains every fold's (and rotation's) C path first (and
+            // the final model's rotations, once the folds have chosen its C, in a second
+            // lockstep).
             // Wall seconds of the lockstep trainings (timings.json: examples.<affordance>).
             let mut lockstep_s = 0.0;
             let mut paths = trains_in_lockstep(p).then(|| {

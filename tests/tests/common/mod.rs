@@ -397,3 +397,33 @@ pub fn run_json(dir: &Path, file: &str, store: &str) -> serde_json::Value {
     assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
     serde_json::from_slice(&out.stdout).unwrap()
 }
+
+/// A small learning pipeline up to its split, over the rooms of [`synth_learning_rooms`]
+/// (`scans/*.mcap`, `labels.parquet`): 8 headings, every second column, a 2 × 2 × 2 normal cube
+/// of one component, 2 folds. Tests add their train stages after it.
+pub const LEARNING_UPSTREAM: &str = r#"version = 1
+name = "learning"
+
+[dataset]
+scenes = { glob = "scans/*.mcap" }
+labels = { files = ["labels.parquet"] }
+
+[stages.clouds]
+kind = "ingest_mcap"
+inputs = { scan = "dataset.scenes" }
+
+[stages.voxels]
+kind = "voxelise"
+inputs = { cloud = "clouds.cloud" }
+params = { voxel_size_m = 0.1 }
+
+[stages.features]
+kind = "featurise"
+inputs = { grid = "voxels.grid" }
+params = { theta_steps = 8, theta_step_rad = 0.785398, xy_stride = 2, normal_cube = { size_m = 0.6, cell_m = 0.3, components = [2] } }
+
+[stages.split]
+kind = "split"
+inputs = { features = "features.features", grid = "voxels.grid", labels = "dataset.labels" }
+params = { k = 2, seed = 3 }
+"#;

@@ -12,7 +12,8 @@
 //! `AFFMAP_BENCH_SECTIONS=grid`, `sweep` or `sources` (comma-separated) runs only those
 //! sections: `sweep` is the whole paper-settings sweep of the scanned office with each normal
 //! source, every skeleton, Parquet included (the figure `configs/paper.toml` pays per room);
-//! `AFFMAP_BENCH_SOURCE=voxel_centre` or `cell_points` sweeps with that source only.
+//! `AFFMAP_BENCH_SOURCE=voxel_centre` or `cell_points` sweeps with that source only, and
+//! `AFFMAP_BENCH_AFFORDANCE=sitting_working` (say) that skeleton only.
 //! `learn`: the sitting-working shard of that sweep (voxel centres) loaded as `train` loads
 //! it — in memory, or with `AFFMAP_BENCH_SPILL_MB=n` at most n MiB of it in memory and the rest
 //! in a spill file — and the S-SVM run for `AFFMAP_BENCH_ITERATIONS` (default 20) cutting-plane
@@ -106,6 +107,7 @@ fn sweeps(cloud: &stages::core::formats::cloud::SceneCloud) {
     let pts = pts.unwrap();
     let threads = rayon::current_num_threads();
     let only = std::env::var("AFFMAP_BENCH_SOURCE").ok();
+    let only_affordance = std::env::var("AFFMAP_BENCH_AFFORDANCE").ok();
     for source in ["voxel_centre", "cell_points"] {
         if only.as_deref().is_some_and(|o| o != source) {
             continue;
@@ -115,6 +117,9 @@ fn sweeps(cloud: &stages::core::formats::cloud::SceneCloud) {
         }))
         .unwrap();
         for a in Affordance::BUILTIN {
+            if only_affordance.as_deref().is_some_and(|o| o != a.name()) {
+                continue;
+            }
             let s = Placed::builtin(a).unwrap();
             let dir = tempfile::tempdir().unwrap();
             let t0 = Instant::now();

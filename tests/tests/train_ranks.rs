@@ -1,7 +1,9 @@
-//! The S-SVM's training shared over ranks (issue 20) writes the bytes one process writes: its
-//! train stage run by 1, 2 and 3 ranks — threads of this process, each holding only its share
-//! of the scenes — against `affmap run`'s models; and, built with the `mpi` feature, the
-//! stage's task run by `run-task` under `mpirun` with 1, 2 and 3 processes.
+//! The cutting-plane trainings shared over ranks (issue 20) write the bytes one process writes:
+//! the S-SVM's train stage, the different-cost SVM's under `svm_solver` (its paths in lockstep)
+//! and the tuned SVM's (path by path), each run by 1, 2 and 3 ranks — threads of this process,
+//! each holding only its share of the scenes — against `affmap run`'s models; and, built with
+//! the `mpi` feature, the stages' tasks run by `run-task` under `mpirun` with 1, 2 and 3
+//! processes.
 #![allow(clippy::unwrap_used)]
 
 mod common;
@@ -16,19 +18,32 @@ use pipeline::stage::{Input, Stage, StageCtx};
 /// The small learning pipeline up to its split (`common::LEARNING_UPSTREAM`).
 const UPSTREAM: &str = common::LEARNING_UPSTREAM;
 
-/// The trained stage: two C values, rotated selection, the final model, one affordance.
-const SSVM: &str = r#"
+/// The trained stages: two C values, rotated selection, the final model, one affordance.
+const TRAINED: &str = r#"
 [stages.ssvm]
 kind = "train"
 inputs = { features = "features.features", split = "split.split" }
 params = { method = "ssvm_f1", c_grid = [0.1, 1.0], rotations = 2, epsilon = 0.05, affordances = ["sitting_working"] }
+
+[stages.cost]
+kind = "train"
+inputs = { features = "features.features", split = "split.split" }
+params = { method = "different_cost", c_grid = [0.01, 0.1], rotations = 2, svm_solver = { cutting_plane_gap = 0.01 }, lockstep = true, affordances = ["sitting_working"] }
+
+[stages.svm]
+kind = "train"
+inputs = { features = "features.features", split = "split.split" }
+params = { method = "linear_svm_tuned", c_grid = [0.1, 1.0], rotations = 2, svm_solver = { cutting_plane_gap = 0.01 }, affordances = ["sitting_working"] }
 "#;
+
+/// The stages that share their trainings over ranks.
+const STAGES: [&str; 3] = ["ssvm", "cost", "svm"];
 
 /// The rooms, `affmap run` of the whole pipeline into store `one`, and its report.
 fn one_process(dir: &Path) -> serde_json::Value {
     common::synth_learning_rooms(dir);
     std::fs::write(dir.join("up.toml"), UPSTREAM).unwrap();
-    std::fs::write(dir.join("p.toml"), format!("{UPSTREAM}{SSVM}")).unwrap();
+    std::fs::write(dir.join("p.toml"), format!("{UPSTREAM}{TRAINED}")).unwrap();
     run_json(dir, "p.toml", "one")
 }
 
@@ -51,61 +66,71 @@ fn ranks_holding_shares_of_the_scenes_write_the_one_process_models() {
     let one = one_process(dir);
     let features = common::job_outputs(dir, &one, "features", "features");
     let split = common::job_outputs(dir, &one, "split", "split")[""].clone();
-    let models = common::job_outputs(dir, &one, "ssvm", "models")[""].clone();
-    let want = tree(&models);
-    // The stage as the engine configured it: its params are in every model file.
-    let model: serde_json::Value = serde_json::from_slice(
-        &std::fs::read(models.join("sitting_working").join("fold-0.json")).unwrap(),
-    )
-    .unwrap();
-    let train =
-        stages::train::Train::from_params(serde_json::from_value(model["params"].clone()).unwrap())
-            .unwrap();
-    assert!(
-        Stage::ranks(&train),
-        "the S-SVM's train stage runs across ranks"
-    );
-    let inputs = BTreeMap::from([
-        ("features", Input::PerScene(features.clone())),
-        ("split", Input::Path(split.clone())),
-    ]);
-    for ranks in [1, 2, 3] {
-        let members = pipeline::ranks::Group::members(ranks);
-        let outs: Vec<_> = (0..ranks)
-            .map(|r| dir.join(format!("ranks-{ranks}-{r}")))
-            .collect();
-        std::thread::scope(|sc| {
-            let handles: Vec<_> = members
-                .into_iter()
-                .zip(&outs)
-                .map(|(member, out)| {
-                    let (train, inputs) = (&train, inputs.clone());
-                    sc.spawn(move || {
-                        let mut ctx = StageCtx::standalone(
-                            "ssvm",
-                            None,
-                            inputs,
-                            Stage::outputs(train),
-                            out.clone(),
-                        )
-                        .with_comm(Arc::new(member));
-                        Stage::run(train, &mut ctx).map(|_| ())
-                    })
-                })
+    for stage in STAGES {
+        let models = common::job_outputs(dir, &one, stage, "models")[""].clone();
+        let want = tree(&models);
+        // The stage as the engine configured it: its params are in every model file.
+        let model: serde_json::Value = serde_json::from_slice(
+            &std::fs::read(models.join("sitting_working").join("fold-0.json")).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(model["converged"], true, "{stage}");
+        let train = stages::train::Train::from_params(
+            serde_json::from_value(model["params"].clone()).unwrap(),
+        )
+        .unwrap();
+        assert!(
+            Stage::ranks(&train),
+            "{stage}'s train stage runs across ranks"
+        );
+        let inputs = BTreeMap::from([
+            ("features", Input::PerScene(features.clone())),
+            ("split", Input::Path(split.clone())),
+        ]);
+        for ranks in [1, 2, 3] {
+            let members = pipeline::ranks::Group::members(ranks);
+            let outs: Vec<_> = (0..ranks)
+                .map(|r| dir.join(format!("{stage}-ranks-{ranks}-{r}")))
                 .collect();
-            for h in handles {
-                h.join().unwrap().unwrap();
+            std::thread::scope(|sc| {
+                let handles: Vec<_> = members
+                    .into_iter()
+                    .zip(&outs)
+                    .map(|(member, out)| {
+                        let (train, inputs) = (&train, inputs.clone());
+                        sc.spawn(move || {
+                            let mut ctx = StageCtx::standalone(
+                                stage,
+                                None,
+                                inputs,
+                                Stage::outputs(train),
+                                out.clone(),
+                            )
+                            .with_comm(Arc::new(member));
+                            Stage::run(train, &mut ctx).map(|_| ())
+                        })
+                    })
+                    .collect();
+                for h in handles {
+                    h.join().unwrap().unwrap();
+                }
+            });
+            // Every rank ends with the model (rank 0's is the one the engine publishes).
+            for (r, out) in outs.iter().enumerate() {
+                same_trees(
+                    &tree(&out.join("models")),
+                    &want,
+                    &format!("{stage}, {ranks} ranks, rank {r}"),
+                );
             }
-        });
-        // Every rank ends with the model (rank 0's is the one the engine publishes).
-        for (r, out) in outs.iter().enumerate() {
-            same_trees(
-                &tree(&out.join("models")),
-                &want,
-                &format!("{ranks} ranks, rank {r}"),
-            );
         }
     }
+    // The dual coordinate descent baselines stay on one process.
+    let dcd = stages::train::Train::from_params(
+        serde_json::from_value(serde_json::json!({"method": "different_cost"})).unwrap(),
+    )
+    .unwrap();
+    assert!(!Stage::ranks(&dcd));
 }
 
 /// The stage's task under `mpirun -n 1, 2, 3` (`run-task`, the upstream artefacts built by one
@@ -116,45 +141,48 @@ fn under_mpirun_the_train_task_publishes_the_one_process_models() {
     let ws = tempfile::tempdir().unwrap();
     let dir = ws.path();
     let one = one_process(dir);
-    let want = tree(&common::job_outputs(dir, &one, "ssvm", "models")[""]);
     for ranks in [1, 2, 3] {
         let store = format!("mpi-{ranks}");
         run_json(dir, "up.toml", &store);
         let n = ranks.to_string();
-        let out = std::process::Command::new("mpirun")
-            .args([
-                "--allow-run-as-root",
-                "--oversubscribe",
-                "-n",
-                &n,
-                env!("CARGO_BIN_EXE_affmap-e2e"),
-                "run-task",
-                "p.toml",
-                "--stage",
-                "ssvm",
-                "--store",
-                &store,
-            ])
-            .current_dir(dir)
-            .env_remove("RUST_LOG")
-            .output()
-            .unwrap();
-        assert_eq!(
-            out.status.code(),
-            Some(0),
-            "{ranks} ranks: {}",
-            common::text(&out.stderr)
-        );
+        for stage in STAGES {
+            let out = std::process::Command::new("mpirun")
+                .args([
+                    "--allow-run-as-root",
+                    "--oversubscribe",
+                    "-n",
+                    &n,
+                    env!("CARGO_BIN_EXE_affmap-e2e"),
+                    "run-task",
+                    "p.toml",
+                    "--stage",
+                    stage,
+                    "--store",
+                    &store,
+                ])
+                .current_dir(dir)
+                .env_remove("RUST_LOG")
+                .output()
+                .unwrap();
+            assert_eq!(
+                out.status.code(),
+                Some(0),
+                "{stage}, {ranks} ranks: {}",
+                common::text(&out.stderr)
+            );
+        }
         let got = run_json(dir, "p.toml", &store);
         assert!(
             common::ran(&got).is_empty(),
             "{ranks} ranks left work: {:?}",
             common::ran(&got)
         );
-        same_trees(
-            &tree(&common::job_outputs(dir, &got, "ssvm", "models")[""]),
-            &want,
-            &format!("mpirun -n {ranks}"),
-        );
+        for stage in STAGES {
+            same_trees(
+                &tree(&common::job_outputs(dir, &got, stage, "models")[""]),
+                &tree(&common::job_outputs(dir, &one, stage, "models")[""]),
+                &format!("{stage}, mpirun -n {ranks}"),
+            );
+        }
     }
 }

@@ -13,8 +13,12 @@
 //! the class costs of the different-cost SVM its fits were 0.1–79 % from the optimum).
 //!
 //! Each iteration scores the training rows once (at the working-set solution) and sums the
-//! violators' rows once (the plane); sums are over fixed chunks in order, so the bits do not
-//! depend on the thread count.
+//! violators' rows once (the plane). Every sum over rows is a fold, in scene order, of
+//! per-scene partial sums, each over fixed chunks from its scene's first row, so the bits
+//! depend neither on the thread count nor on how the scenes are dealt over ranks
+//! ([`super::ranks`]): over ranks each holds whole scenes, scores and sums its own rows, and
+//! the partial sums are gathered; the working-set QP and the line search's steps are
+//! replicated, the same numbers on every rank.
 
 use std::time::Instant;
 
@@ -23,6 +27,7 @@ use rayon::prelude::*;
 use super::data::{CHUNK, Matrix, RawLinear, Standardiser, chunked_total};
 use super::dcd::DcdSettings;
 use super::qp::WorkingSetDual;
+use super::ranks::Net;
 use super::ssvm::{MU, combine, dot, lerp};
 
 /// A cutting-plane fit.
@@ -66,8 +71,8 @@ struct Plane {
     violators: usize,
 }
 
-/// Train on `rows` with the costs of `s` (its ε, sweep cap, seed and shrinking are the dual
-/// solver's and unused), as `cp` says when to stop.
+/// Train on `rows` (one process, one scene) with the costs of `s` (its ε, sweep cap, seed and
+/// shrinking are the dual solver's and unused), as `cp` says when to stop.
 pub fn train(
     m: &Matrix,
     y: &[bool],
@@ -87,6 +92,8 @@ pub fn train(
 /// function, so every plane found so far is still a lower bound of it. The working set
 /// carries over (its α rescaled to the new box, a feasible start, so its bound is valid from
 /// the first step) and the previous solution is the starting point.
+///
+/// One process, `rows` one scene: [`train_path_on`] says how scenes and ranks enter.
 pub fn train_path(
     m: &Matrix,
     y: &[bool],
@@ -96,7 +103,33 @@ pub fn train_path(
     scales: &[f64],
     cp: CpSettings,
 ) -> Vec<CpFit> {
-    let mut path = CpPath::new(m, y, rows, st, s, scales, cp);
+    let all = 0..rows.len();
+    let scenes = std::slice::from_ref(&all);
+    train_path_on(Net::solo(m.n), m, y, rows, scenes, st, s, scales, cp)
+}
+
+/// [`train_path`] over ranks: `rows` are this rank's (ascending), `scenes` their scenes'
+/// position ranges in `rows` (in order, whole: a scene is on one rank), `st` fitted on every
+/// rank's rows. Every rank gets the same fits, and they are the bits one process holding all
+/// the scenes gets ([`Net::solo`]). Per-example costs (`s.example_costs`) are by position in
+/// `rows`, this rank's.
+#[allow(clippy::too_many_arguments)]
+pub fn train_path_on(
+    net: Net<'_>,
+    m: &Matrix,
+    y: &[bool],
+    rows: &[u32],
+    scenes: &[std::ops::Range<usize>],
+    st: &Standardiser,
+    s: &DcdSettings,
+    scales: &[f64],
+    cp: CpSettings,
+) -> Vec<CpFit> {
+    debug_assert_eq!(
+        scenes.iter().map(ExactSizeIterator::len).sum::<usize>(),
+        rows.len()
+    );
+    let mut path = CpPath::new(net, m, y, rows, scenes, st, s, scales, cp);
     while let Some(raw) = path.advance() {
         let t = Instant::now();
         let s_t = raw.scores(m, rows);
@@ -110,6 +143,8 @@ pub fn train_path(
 pub struct CpProblem<'a> {
     /// Training rows, ascending.
     pub rows: &'a [u32],
+    /// Their scenes' position ranges in `rows`, in order (see [`train_path_on`]).
+    pub scenes: Vec<std::ops::Range<usize>>,
     /// The standardisation fitted on `rows`.
     pub st: &'a Standardiser,
     /// The base costs (class costs or per-example costs) the multipliers scale.
@@ -132,17 +167,34 @@ pub fn train_paths_lockstep(
     scales: &[f64],
     cp: CpSettings,
 ) -> Vec<Vec<CpFit>> {
+    train_paths_lockstep_on(Net::solo(m.n), m, y, problems, scales, cp)
+}
+
+/// [`train_paths_lockstep`] over ranks (as [`train_path_on`]: each problem's rows and scenes
+/// this rank's). Over several ranks the paths step in turn rather than side by side: each
+/// step's sums are collectives, which must come in the same order on every rank.
+pub fn train_paths_lockstep_on(
+    net: Net<'_>,
+    m: &Matrix,
+    y: &[bool],
+    problems: &[CpProblem<'_>],
+    scales: &[f64],
+    cp: CpSettings,
+) -> Vec<Vec<CpFit>> {
     let mut paths: Vec<CpPath<'_>> = problems
         .iter()
-        .map(|p| CpPath::new(m, y, p.rows, p.st, &p.s, scales, cp))
+        .map(|p| CpPath::new(net, m, y, p.rows, &p.scenes, p.st, &p.s, scales, cp))
         .collect();
+    let alone = net.size() == 1;
     loop {
         // The paths' own steps (working-set QP, line search, plane) side by side: each is
         // one path's arithmetic, so running them at once changes no bit.
-        let asks: Vec<(usize, RawLinear)> = paths
-            .par_iter_mut()
-            .map(CpPath::advance)
-            .collect::<Vec<_>>()
+        let advanced: Vec<Option<RawLinear>> = if alone {
+            paths.par_iter_mut().map(CpPath::advance).collect()
+        } else {
+            paths.iter_mut().map(CpPath::advance).collect()
+        };
+        let asks: Vec<(usize, RawLinear)> = advanced
             .into_iter()
             .enumerate()
             .filter_map(|(k, raw)| raw.map(|raw| (k, raw)))
@@ -157,11 +209,16 @@ pub fn train_paths_lockstep(
         {
             given[*k] = Some(scored);
         }
-        paths.par_iter_mut().zip(given).for_each(|(p, g)| {
+        let resume = |(p, g): (&mut CpPath<'_>, Option<(Vec<f64>, f64)>)| {
             if let Some((s_t, share)) = g {
                 p.resume(s_t, share);
             }
-        });
+        };
+        if alone {
+            paths.par_iter_mut().zip(given).for_each(resume);
+        } else {
+            paths.iter_mut().zip(given).for_each(resume);
+        }
     }
     paths.into_iter().map(CpPath::finish).collect()
 }
@@ -170,9 +227,12 @@ pub fn train_paths_lockstep(
 /// where the next working-set solution must be scored on the training rows (or to the end of
 /// the path), [`Self::resume`] takes those scores and carries on.
 struct CpPath<'a> {
+    net: Net<'a>,
     m: &'a Matrix,
     y: &'a [bool],
     rows: &'a [u32],
+    /// The scenes' position ranges in `rows`.
+    scenes: Vec<std::ops::Range<usize>>,
     st: &'a Standardiser,
     c_neg: f64,
     cp: CpSettings,
@@ -221,10 +281,13 @@ struct AtScale {
 }
 
 impl<'a> CpPath<'a> {
+    #[allow(clippy::too_many_arguments)]
     fn new(
+        net: Net<'a>,
         m: &'a Matrix,
         y: &'a [bool],
         rows: &'a [u32],
+        scenes: &[std::ops::Range<usize>],
         st: &'a Standardiser,
         s: &DcdSettings,
         scales: &[f64],
@@ -236,16 +299,22 @@ impl<'a> CpPath<'a> {
             .iter()
             .map(|&i| if y[i as usize] { 1.0 } else { -1.0 })
             .collect();
-        let total: f64 = cost.iter().sum();
+        let per_scene: Vec<f64> = scenes
+            .iter()
+            .map(|r| cost[r.clone()].iter().sum())
+            .collect();
+        let total = net.fold1(&per_scene);
         let norm = if total > 0.0 { total } else { 1.0 };
         let mut order: Vec<usize> = (0..scales.len()).collect();
         order.sort_by(|&a, &b| scales[a].total_cmp(&scales[b]).then(a.cmp(&b)));
         let dim = m.d + 1;
         let first = norm * order.first().map_or(1.0, |&i| scales[i]);
         let mut path = CpPath {
+            net,
             m,
             y,
             rows,
+            scenes: scenes.to_vec(),
             st,
             c_neg: s.c_neg,
             cp,
@@ -275,10 +344,10 @@ impl<'a> CpPath<'a> {
         path
     }
 
-    /// R at scores `sc` (fixed chunks, in order).
+    /// R at scores `sc`.
     fn risk(&self, sc: &[f64]) -> f64 {
         let (cost, sgn) = (&self.cost, &self.sgn);
-        chunked_total(sc.len(), |ks| {
+        scene_total(self.net, &self.scenes, |ks| {
             ks.map(|k| cost[k] * (1.0 - sgn[k] * sc[k]).max(0.0))
                 .sum::<f64>()
         }) / self.norm
@@ -287,7 +356,7 @@ impl<'a> CpPath<'a> {
     /// The plane at scores `sc`: one pass over the margin violators' rows.
     fn plane_at(&self, sc: &[f64]) -> Plane {
         let (m, st, norm) = (self.m, self.st, self.norm);
-        let v = violator_sums(m, self.rows, &self.cost, &self.sgn, self.y, sc);
+        let v = violator_sums(self, sc);
         let to_z = |raw: &[f64], w: f64| -> Vec<f64> {
             let mut g: Vec<f64> = (0..m.d)
                 .map(|j| (raw[j] - w * st.mean[j]) * st.inv_std[j] / norm)
@@ -416,8 +485,10 @@ impl<'a> CpPath<'a> {
             (dot(&self.w_b, &self.w_b), dot(&self.w_b, &d), dot(&d, &d))
         };
         let (cost, sgn, s_b, norm) = (&self.cost, &self.sgn, &self.s_b, self.norm);
+        let (net, scenes) = (self.net, &self.scenes);
+        debug_assert_eq!(n, s_b.len());
         let line_risk = |t: f64| -> f64 {
-            chunked_total(n, |ks| {
+            scene_total(net, scenes, |ks| {
                 ks.map(|k| {
                     let sc = s_b[k] + t * (s_t[k] - s_b[k]);
                     cost[k] * (1.0 - sgn[k] * sc).max(0.0)
@@ -499,79 +570,119 @@ struct Violators {
     count: usize,
 }
 
-/// [`Violators`] at scores `sc`, in one pass (fixed chunks, in order).
-fn violator_sums(
-    m: &Matrix,
-    rows: &[u32],
-    cost: &[f64],
-    sgn: &[f64],
-    y: &[bool],
-    sc: &[f64],
-) -> Violators {
+impl Violators {
+    fn zero(d: usize) -> Self {
+        Self {
+            all: vec![0.0; d],
+            pos: vec![0.0; d],
+            weight: 0.0,
+            weight_pos: 0.0,
+            cost: 0.0,
+            count: 0,
+        }
+    }
+    /// Add `p` to these sums.
+    fn add(&mut self, p: &Self) {
+        for (t, x) in self.all.iter_mut().zip(&p.all) {
+            *t += x;
+        }
+        for (t, x) in self.pos.iter_mut().zip(&p.pos) {
+            *t += x;
+        }
+        self.weight += p.weight;
+        self.weight_pos += p.weight_pos;
+        self.cost += p.cost;
+        self.count += p.count;
+    }
+    /// The sums as one vector (the count exactly, as an f64), for [`Net::fold`].
+    fn to_flat(&self) -> Vec<f64> {
+        let mut v = Vec::with_capacity(2 * self.all.len() + 4);
+        v.extend(&self.all);
+        v.extend(&self.pos);
+        v.extend([self.weight, self.weight_pos, self.cost, self.count as f64]);
+        v
+    }
+    fn from_flat(v: &[f64], d: usize) -> Self {
+        Self {
+            all: v[..d].to_vec(),
+            pos: v[d..2 * d].to_vec(),
+            weight: v[2 * d],
+            weight_pos: v[2 * d + 1],
+            cost: v[2 * d + 2],
+            count: v[2 * d + 3] as usize,
+        }
+    }
+}
+
+/// Σ over each scene of `f` over fixed chunks of its positions from the scene's first
+/// ([`chunked_total`]), the scenes' totals folded in scene order over every rank.
+fn scene_total(
+    net: Net<'_>,
+    scenes: &[std::ops::Range<usize>],
+    f: impl Fn(std::ops::Range<usize>) -> f64 + Sync,
+) -> f64 {
+    let partials: Vec<f64> = scenes
+        .iter()
+        .map(|r| chunked_total(r.len(), |ks| f(ks.start + r.start..ks.end + r.start)))
+        .collect();
+    net.fold1(&partials)
+}
+
+/// [`Violators`] of path `p` at scores `sc` in one pass: per scene over fixed chunks from its
+/// first row, the scenes' sums folded in scene order over every rank.
+fn violator_sums(p: &CpPath<'_>, sc: &[f64]) -> Violators {
+    let (m, rows, cost, sgn, y) = (p.m, p.rows, &p.cost, &p.sgn, p.y);
     let d = m.d;
-    let n = rows.len();
-    let zero = || Violators {
-        all: vec![0.0; d],
-        pos: vec![0.0; d],
-        weight: 0.0,
-        weight_pos: 0.0,
-        cost: 0.0,
-        count: 0,
-    };
-    let starts: Vec<usize> = (0..n).step_by(CHUNK).collect();
-    let parts: Vec<Violators> = starts
-        .par_iter()
-        .map(|&a| {
-            let mut v = zero();
-            for k in a..(a + CHUNK).min(n) {
-                if sgn[k] * sc[k] >= 1.0 {
-                    continue;
-                }
-                let i = rows[k] as usize;
-                let wk = cost[k] * sgn[k];
-                let is_pos = y[i];
-                let (all, pos) = (&mut v.all, &mut v.pos);
-                m.with_parts(i, |head, idx, val| {
-                    for (j, x) in head.iter().enumerate() {
-                        let x = wk * f64::from(*x);
-                        all[j] += x;
+    let partials: Vec<Vec<f64>> = p
+        .scenes
+        .iter()
+        .map(|r| {
+            let starts: Vec<usize> = r.clone().step_by(CHUNK).collect();
+            let parts: Vec<Violators> = starts
+                .par_iter()
+                .map(|&a| {
+                    let mut v = Violators::zero(d);
+                    for k in a..(a + CHUNK).min(r.end) {
+                        if sgn[k] * sc[k] >= 1.0 {
+                            continue;
+                        }
+                        let i = rows[k] as usize;
+                        let wk = cost[k] * sgn[k];
+                        let is_pos = y[i];
+                        let (all, pos) = (&mut v.all, &mut v.pos);
+                        m.with_parts(i, |head, idx, val| {
+                            for (j, x) in head.iter().enumerate() {
+                                let x = wk * f64::from(*x);
+                                all[j] += x;
+                                if is_pos {
+                                    pos[j] += x;
+                                }
+                            }
+                            let off = head.len();
+                            for (j, x) in idx.iter().zip(val) {
+                                let x = wk * f64::from(f32::from(*x) / 127.0);
+                                all[off + usize::from(*j)] += x;
+                                if is_pos {
+                                    pos[off + usize::from(*j)] += x;
+                                }
+                            }
+                        });
+                        v.weight += wk;
+                        v.cost += cost[k];
+                        v.count += 1;
                         if is_pos {
-                            pos[j] += x;
+                            v.weight_pos += wk;
                         }
                     }
-                    let off = head.len();
-                    for (j, x) in idx.iter().zip(val) {
-                        let x = wk * f64::from(f32::from(*x) / 127.0);
-                        all[off + usize::from(*j)] += x;
-                        if is_pos {
-                            pos[off + usize::from(*j)] += x;
-                        }
-                    }
-                });
-                v.weight += wk;
-                v.cost += cost[k];
-                v.count += 1;
-                if is_pos {
-                    v.weight_pos += wk;
-                }
-            }
-            v
+                    v
+                })
+                .collect();
+            let mut total = Violators::zero(d);
+            parts.iter().for_each(|x| total.add(x));
+            total.to_flat()
         })
         .collect();
-    let mut total = zero();
-    for p in parts {
-        for (t, x) in total.all.iter_mut().zip(p.all) {
-            *t += x;
-        }
-        for (t, x) in total.pos.iter_mut().zip(p.pos) {
-            *t += x;
-        }
-        total.weight += p.weight;
-        total.weight_pos += p.weight_pos;
-        total.cost += p.cost;
-        total.count += p.count;
-    }
-    total
+    Violators::from_flat(&p.net.fold(&partials, 2 * d + 4), d)
 }
 
 #[cfg(test)]
@@ -723,6 +834,187 @@ mod tests {
         }
     }
 
+    /// Bits a fit is compared by (its seconds apart).
+    fn fit_bits(f: &CpFit) -> Vec<u64> {
+        let mut v: Vec<u64> =
+            f.w.iter()
+                .chain(&f.positive_part)
+                .map(|x| x.to_bits())
+                .collect();
+        v.extend([
+            u64::from(f.iterations),
+            u64::from(f.converged),
+            f.primal.to_bits(),
+            f.dual.to_bits(),
+        ]);
+        v
+    }
+
+    #[test]
+    fn ranks_holding_shares_of_the_scenes_train_the_single_process_bits() {
+        use crate::learn::ranks::{Group, deal};
+        // Seven scenes of unequal sizes, sparse trailing columns, few positives (none in the
+        // fourth scene).
+        let sizes = [700usize, 950, 500, 800, 900, 600, 750];
+        let n: usize = sizes.iter().sum();
+        let m = crate::learn::affine::tests::sparse_problem(n, 4, 30, 5);
+        let mut rng = Rng::new(23);
+        let bounds: Vec<usize> = std::iter::once(0)
+            .chain(sizes.iter().scan(0, |a, s| {
+                *a += s;
+                Some(*a)
+            }))
+            .collect();
+        let y: Vec<bool> = (0..n)
+            .map(|i| {
+                let h = m.with_row(i, |r| r[0] + r[1] + 0.3 * r[5]);
+                !(bounds[3]..bounds[4]).contains(&i) && f64::from(h) + 0.7 * rng.normal() > 2.0
+            })
+            .collect();
+        let p = y.iter().filter(|v| **v).count();
+        assert!(p > 50 && p < n / 5, "{p} positives");
+        // Two trainings: every scene but the third (every 5th row left out), every scene but
+        // the sixth; the different-cost SVM's class costs.
+        let train_a: Vec<u32> = (0..n as u32)
+            .filter(|&i| !(bounds[2]..bounds[3]).contains(&(i as usize)) && i % 5 != 1)
+            .collect();
+        let train_b: Vec<u32> = (0..n as u32)
+            .filter(|&i| !(bounds[5]..bounds[6]).contains(&(i as usize)))
+            .collect();
+        let positions = |rows: &[u32], scenes: std::ops::Range<usize>, offset: usize| {
+            scenes
+                .map(|k| {
+                    let at = |x: usize| rows.partition_point(|&i| (i as usize + offset) < x);
+                    at(bounds[k])..at(bounds[k + 1])
+                })
+                .filter(|r| !r.is_empty())
+                .collect::<Vec<_>>()
+        };
+        let (st_a, st_b) = (
+            Standardiser::fit(&m, &train_a),
+            Standardiser::fit(&m, &train_b),
+        );
+        let costs = |rows: &[u32]| DcdSettings {
+            c_pos: (rows.len() - rows.iter().filter(|&&i| y[i as usize]).count()) as f64
+                / rows.iter().filter(|&&i| y[i as usize]).count() as f64,
+            c_neg: 1.0,
+            ..DcdSettings::default()
+        };
+        let (s_a, s_b) = (costs(&train_a), costs(&train_b));
+        let cp = CpSettings {
+            gap: 1e-4,
+            max_iterations: 10_000,
+            drop_after: 20,
+        };
+        let scales = [0.01, 0.1, 1.0];
+        let one = train_path_on(
+            Net::solo(n),
+            &m,
+            &y,
+            &train_a,
+            &positions(&train_a, 0..7, 0),
+            &st_a,
+            &s_a,
+            &scales,
+            cp,
+        );
+        assert!(one.iter().all(|f| f.converged && f.iterations >= 3));
+        let problems = [
+            CpProblem {
+                rows: &train_a,
+                scenes: positions(&train_a, 0..7, 0),
+                st: &st_a,
+                s: s_a.clone(),
+            },
+            CpProblem {
+                rows: &train_b,
+                scenes: positions(&train_b, 0..7, 0),
+                st: &st_b,
+                s: s_b.clone(),
+            },
+        ];
+        let together = train_paths_lockstep(&m, &y, &problems, &scales, cp);
+        assert_eq!(
+            together[0].iter().map(fit_bits).collect::<Vec<_>>(),
+            one.iter().map(fit_bits).collect::<Vec<_>>()
+        );
+        // Scenes dealt over 1, 2 and 3 ranks: each rank its share of the matrix and rows.
+        for ranks in [1, 2, 3] {
+            let shares = deal(&sizes, ranks);
+            let members = Group::members(ranks);
+            let out: Vec<(Vec<CpFit>, Vec<Vec<CpFit>>)> = std::thread::scope(|sc| {
+                let handles: Vec<_> = shares
+                    .iter()
+                    .enumerate()
+                    .map(|(r, share)| {
+                        let (members, m, y, bounds) = (&members, &m, &y, &bounds);
+                        let (st_a, st_b, s_a, s_b) = (&st_a, &st_b, &s_a, &s_b);
+                        let (train_a, train_b, positions) = (&train_a, &train_b, &positions);
+                        let share = share.clone();
+                        sc.spawn(move || {
+                            let (lo, hi) = (bounds[share.start], bounds[share.end]);
+                            let mm = crate::learn::affine::tests::share(m, lo..hi, 4, 30);
+                            let yy = &y[lo..hi];
+                            let local = |rows: &[u32]| -> Vec<u32> {
+                                rows.iter()
+                                    .filter(|&&i| (lo..hi).contains(&(i as usize)))
+                                    .map(|&i| i - lo as u32)
+                                    .collect()
+                            };
+                            let (ra, rb) = (local(train_a), local(train_b));
+                            let net = Net::new(&members[r], lo as u32, hi - lo);
+                            let (sa, sb) = (
+                                positions(&ra, share.clone(), lo),
+                                positions(&rb, share.clone(), lo),
+                            );
+                            let alone =
+                                train_path_on(net, &mm, yy, &ra, &sa, st_a, s_a, &scales, cp);
+                            let problems = [
+                                CpProblem {
+                                    rows: &ra,
+                                    scenes: sa,
+                                    st: st_a,
+                                    s: s_a.clone(),
+                                },
+                                CpProblem {
+                                    rows: &rb,
+                                    scenes: sb,
+                                    st: st_b,
+                                    s: s_b.clone(),
+                                },
+                            ];
+                            let lockstep =
+                                train_paths_lockstep_on(net, &mm, yy, &problems, &scales, cp);
+                            (alone, lockstep)
+                        })
+                    })
+                    .collect();
+                handles.into_iter().map(|h| h.join().unwrap()).collect()
+            });
+            for (r, (alone, lockstep)) in out.iter().enumerate() {
+                let what = format!("{ranks} ranks, rank {r}");
+                assert_eq!(
+                    alone.iter().map(fit_bits).collect::<Vec<_>>(),
+                    one.iter().map(fit_bits).collect::<Vec<_>>(),
+                    "{what}"
+                );
+                for (k, fits) in lockstep.iter().enumerate() {
+                    assert_eq!(
+                        fits.iter().map(fit_bits).collect::<Vec<_>>(),
+                        together[k].iter().map(fit_bits).collect::<Vec<_>>(),
+                        "{what}, lockstep path {k}"
+                    );
+                }
+            }
+        }
+        // Per-scene sums are not the one-scene path's chunks: the scenes are what make the
+        // bits rank-independent (a different order of the same sums, within the gap).
+        let flat = train_path(&m, &y, &train_a, &st_a, &s_a, &scales, cp);
+        for (a, b) in flat.iter().zip(&one) {
+            assert!((a.primal - b.primal).abs() <= 1e-3 * a.primal.abs());
+        }
+    }
+
     fn lockstep_case(m: &Matrix, y: &[bool]) {
         let n = m.n;
         let subsets: Vec<Vec<u32>> = vec![
@@ -754,6 +1046,7 @@ mod tests {
             .zip(&settings)
             .map(|((rows, st), s)| CpProblem {
                 rows,
+                scenes: std::iter::once(0..rows.len()).collect(),
                 st,
                 s: s.clone(),
             })

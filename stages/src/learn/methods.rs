@@ -1034,8 +1034,8 @@ impl Fold<'_> {
         dcd::train(&self.ex.m, &self.ex.y, rows, self.st, &s)
     }
     /// Cutting-plane fits at costs `scales[i]`·(c_pos, c_neg), one warm-started path
-    /// ([`super::hinge_cp::train_path`]), in the order of `scales`, each with its seconds.
-    /// `p.svm_solver` must be set.
+    /// ([`super::hinge_cp::train_path_on`], over the ranks), in the order of `scales`, each
+    /// with its seconds. `p.svm_solver` must be set.
     fn svm_path(
         &self,
         rows: &[u32],
@@ -1052,10 +1052,12 @@ impl Fold<'_> {
         self.paths
             .and_then(|x| x.take_cp(rows, self.st, (c_pos, c_neg), scales))
             .unwrap_or_else(|| {
-                super::hinge_cp::train_path(
+                super::hinge_cp::train_path_on(
+                    self.net,
                     &self.ex.m,
                     &self.ex.y,
                     rows,
+                    &scene_ranges(self.ex, rows),
                     self.st,
                     &s,
                     scales,
@@ -1833,6 +1835,14 @@ pub const CP_PATH_ROW_BYTES: u64 = 40;
 /// the C grid). The other baselines train on rows each candidate draws, or by dual
 /// coordinate descent, which has no shared pass.
 fn has_paths(p: &MethodParams) -> bool {
+    trains_over_ranks(p)
+}
+
+/// Whether `p`'s trainings can share their rows over ranks ([`super::ranks`], an MPI launch):
+/// the cutting-plane solvers (the S-SVM's, and the tuned or different-cost SVM's under
+/// `svm_solver`), whose every step is a pass over the rows and sums of per-scene partial sums.
+/// The dual coordinate descent baselines update one row at a time and stay on one process.
+pub fn trains_over_ranks(p: &MethodParams) -> bool {
     p.method == Method::SsvmF1
         || (matches!(p.method, Method::LinearSvmTuned | Method::DifferentCost)
             && p.svm_solver.is_some())
@@ -1859,7 +1869,7 @@ pub fn lockstep_row_bytes(p: &MethodParams) -> u64 {
 /// rotations of one affordance) in lockstep: one read of the examples per cutting-plane round
 /// serves every path ([`ssvm::train_paths_lockstep_on`] for the S-SVM, whose iterates' w are
 /// kept where the fit traces them — holdout folds and each fold's first rotation;
-/// [`super::hinge_cp::train_paths_lockstep`] for the cutting-plane SVMs, one process). The
+/// [`super::hinge_cp::train_paths_lockstep_on`] for the cutting-plane SVMs). The
 /// fits are the bits each path trains to alone, taken by [`fit`] / [`fit_rotated`] through
 /// [`Fold::paths`]. A method that does not train in lockstep ([`trains_in_lockstep`]) gets an
 /// empty store.
@@ -1908,6 +1918,7 @@ pub fn train_lockstep(
             .iter()
             .map(|(rows, st, _)| super::hinge_cp::CpProblem {
                 rows,
+                scenes: scene_ranges(ex, rows),
                 st,
                 s: DcdSettings {
                     c_pos: cp_positive_cost(p.method, ex.counts_over(net, rows)),
@@ -1917,7 +1928,7 @@ pub fn train_lockstep(
             })
             .collect();
         let cs = p.c_grid(p.method);
-        super::hinge_cp::train_paths_lockstep(&ex.m, &ex.y, &problems, &cs, cp_settings(p))
+        super::hinge_cp::train_paths_lockstep_on(net, &ex.m, &ex.y, &problems, &cs, cp_settings(p))
             .into_iter()
             .zip(&problems)
             .map(|(fits, pr)| PathFits::Cp {

@@ -87,7 +87,9 @@ impl Train {
 impl Stage for Train {
     const KIND: &'static str = "train";
     /// 13: the linear SVM baselines record each fit's relative duality gap (`duality_gap`).
-    const VERSION: u32 = 14;
+    /// 14: the S-SVM's sums over rows per scene (rank-independent). 15: the cutting-plane
+    /// SVMs' (`svm_solver`) likewise, so they share their rows over ranks too.
+    const VERSION: u32 = 15;
     const MODE: Mode = Mode::DatasetWide;
     type Params = MethodParams;
 
@@ -226,9 +228,10 @@ impl Stage for Train {
     }
 
     fn ranks(&self) -> bool {
-        // The S-SVM's training and selection share their work over ranks (see
-        // `learn::ranks`); the other methods run on one process.
-        self.p.method == Method::SsvmF1
+        // The cutting-plane trainings (the S-SVM's; the tuned and different-cost SVMs' under
+        // `svm_solver`) and their selection share their work over ranks (see `learn::ranks`);
+        // the other methods run on one process.
+        crate::learn::methods::trains_over_ranks(&self.p)
     }
 
     fn run(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {

@@ -857,50 +857,25 @@ mod tests {
         // fourth scene).
         let sizes = [700usize, 950, 500, 800, 900, 600, 750];
         let n: usize = sizes.iter().sum();
-        let m = crate::learn::affine::tests::sparse_problem(n, 4, 30, 5);
-        let mut rng = Rng::new(23);
-        let bounds: Vec<usize> = std::iter::once(0)
-            .chain(sizes.iter().scan(0, |a, s| {
-                *a += s;
-                Some(*a)
-            }))
-            .collect();
-        let y: Vec<bool> = (0..n)
-            .map(|i| {
-                let h = m.with_row(i, |r| r[0] + r[1] + 0.3 * r[5]);
-                !(bounds[3]..bounds[4]).contains(&i) && f64::from(h) + 0.7 * rng.normal() > 2.0
-            })
-            .collect();
+        let fx = crate::learn::ranks::fixture::Scenes::new(&sizes, 23, 2.0);
+        let (m, y, train_a, train_b) = (&fx.m, &fx.y, &fx.train_a, &fx.train_b);
         let p = y.iter().filter(|v| **v).count();
         assert!(p > 50 && p < n / 5, "{p} positives");
-        // Two trainings: every scene but the third (every 5th row left out), every scene but
-        // the sixth; the different-cost SVM's class costs.
-        let train_a: Vec<u32> = (0..n as u32)
-            .filter(|&i| !(bounds[2]..bounds[3]).contains(&(i as usize)) && i % 5 != 1)
-            .collect();
-        let train_b: Vec<u32> = (0..n as u32)
-            .filter(|&i| !(bounds[5]..bounds[6]).contains(&(i as usize)))
-            .collect();
-        let positions = |rows: &[u32], scenes: std::ops::Range<usize>, offset: usize| {
-            scenes
-                .map(|k| {
-                    let at = |x: usize| rows.partition_point(|&i| (i as usize + offset) < x);
-                    at(bounds[k])..at(bounds[k + 1])
-                })
-                .filter(|r| !r.is_empty())
-                .collect::<Vec<_>>()
+        // The different-cost SVM's class costs; scenes with no rows of a training left out,
+        // as the train stage leaves them.
+        let positions = |rows: &[u32], scenes, offset| {
+            let mut v = fx.positions(rows, scenes, offset);
+            v.retain(|r| !r.is_empty());
+            v
         };
-        let (st_a, st_b) = (
-            Standardiser::fit(&m, &train_a),
-            Standardiser::fit(&m, &train_b),
-        );
+        let (st_a, st_b) = (Standardiser::fit(m, train_a), Standardiser::fit(m, train_b));
         let costs = |rows: &[u32]| DcdSettings {
             c_pos: (rows.len() - rows.iter().filter(|&&i| y[i as usize]).count()) as f64
                 / rows.iter().filter(|&&i| y[i as usize]).count() as f64,
             c_neg: 1.0,
             ..DcdSettings::default()
         };
-        let (s_a, s_b) = (costs(&train_a), costs(&train_b));
+        let (s_a, s_b) = (costs(train_a), costs(train_b));
         let cp = CpSettings {
             gap: 1e-4,
             max_iterations: 10_000,
@@ -909,10 +884,10 @@ mod tests {
         let scales = [0.01, 0.1, 1.0];
         let one = train_path_on(
             Net::solo(n),
-            &m,
-            &y,
-            &train_a,
-            &positions(&train_a, 0..7, 0),
+            m,
+            y,
+            train_a,
+            &positions(train_a, 0..7, 0),
             &st_a,
             &s_a,
             &scales,
@@ -921,19 +896,19 @@ mod tests {
         assert!(one.iter().all(|f| f.converged && f.iterations >= 3));
         let problems = [
             CpProblem {
-                rows: &train_a,
-                scenes: positions(&train_a, 0..7, 0),
+                rows: train_a,
+                scenes: positions(train_a, 0..7, 0),
                 st: &st_a,
                 s: s_a.clone(),
             },
             CpProblem {
-                rows: &train_b,
-                scenes: positions(&train_b, 0..7, 0),
+                rows: train_b,
+                scenes: positions(train_b, 0..7, 0),
                 st: &st_b,
                 s: s_b.clone(),
             },
         ];
-        let together = train_paths_lockstep(&m, &y, &problems, &scales, cp);
+        let together = train_paths_lockstep(m, y, &problems, &scales, cp);
         assert_eq!(
             together[0].iter().map(fit_bits).collect::<Vec<_>>(),
             one.iter().map(fit_bits).collect::<Vec<_>>()
@@ -947,44 +922,34 @@ mod tests {
                     .iter()
                     .enumerate()
                     .map(|(r, share)| {
-                        let (members, m, y, bounds) = (&members, &m, &y, &bounds);
+                        let (members, fx, positions) = (&members, &fx, &positions);
                         let (st_a, st_b, s_a, s_b) = (&st_a, &st_b, &s_a, &s_b);
-                        let (train_a, train_b, positions) = (&train_a, &train_b, &positions);
                         let share = share.clone();
                         sc.spawn(move || {
-                            let (lo, hi) = (bounds[share.start], bounds[share.end]);
-                            let mm = crate::learn::affine::tests::share(m, lo..hi, 4, 30);
-                            let yy = &y[lo..hi];
-                            let local = |rows: &[u32]| -> Vec<u32> {
-                                rows.iter()
-                                    .filter(|&&i| (lo..hi).contains(&(i as usize)))
-                                    .map(|&i| i - lo as u32)
-                                    .collect()
-                            };
-                            let (ra, rb) = (local(train_a), local(train_b));
-                            let net = Net::new(&members[r], lo as u32, hi - lo);
+                            let sh = fx.share(share.clone());
+                            let (mm, yy, ra, rb) = (&sh.m, sh.y, &sh.train_a, &sh.train_b);
+                            let net = Net::new(&members[r], sh.lo as u32, sh.hi - sh.lo);
                             let (sa, sb) = (
-                                positions(&ra, share.clone(), lo),
-                                positions(&rb, share.clone(), lo),
+                                positions(ra, share.clone(), sh.lo),
+                                positions(rb, share.clone(), sh.lo),
                             );
-                            let alone =
-                                train_path_on(net, &mm, yy, &ra, &sa, st_a, s_a, &scales, cp);
+                            let alone = train_path_on(net, mm, yy, ra, &sa, st_a, s_a, &scales, cp);
                             let problems = [
                                 CpProblem {
-                                    rows: &ra,
+                                    rows: ra,
                                     scenes: sa,
                                     st: st_a,
                                     s: s_a.clone(),
                                 },
                                 CpProblem {
-                                    rows: &rb,
+                                    rows: rb,
                                     scenes: sb,
                                     st: st_b,
                                     s: s_b.clone(),
                                 },
                             ];
                             let lockstep =
-                                train_paths_lockstep_on(net, &mm, yy, &problems, &scales, cp);
+                                train_paths_lockstep_on(net, mm, yy, &problems, &scales, cp);
                             (alone, lockstep)
                         })
                     })
@@ -1009,7 +974,7 @@ mod tests {
         }
         // Per-scene sums are not the one-scene path's chunks: the scenes are what make the
         // bits rank-independent (a different order of the same sums, within the gap).
-        let flat = train_path(&m, &y, &train_a, &st_a, &s_a, &scales, cp);
+        let flat = train_path(m, y, train_a, &st_a, &s_a, &scales, cp);
         for (a, b) in flat.iter().zip(&one) {
             assert!((a.primal - b.primal).abs() <= 1e-3 * a.primal.abs());
         }

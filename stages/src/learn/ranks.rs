@@ -296,6 +296,103 @@ pub fn deal(rows: &[usize], ranks: usize) -> Vec<std::ops::Range<usize>> {
     out
 }
 
+/// Test fixtures shared by the solvers' rank tests.
+#[cfg(test)]
+pub(crate) mod fixture {
+    use crate::learn::data::Matrix;
+
+    /// Scenes of the given sizes over one sparse problem (4 dense, 30 sparse columns), labels
+    /// from its first columns and noise above `cut` (none in the fourth scene), and two
+    /// trainings: every scene but the third (every 5th row left out), every scene but the
+    /// sixth.
+    pub struct Scenes {
+        /// Row bounds of the scenes (their sizes' running sums, from 0).
+        pub bounds: Vec<usize>,
+        pub m: Matrix,
+        pub y: Vec<bool>,
+        pub train_a: Vec<u32>,
+        pub train_b: Vec<u32>,
+    }
+
+    /// One rank's share of [`Scenes`]: its rows `lo .. hi`, their matrix and labels, and the
+    /// two trainings' rows there (local ids).
+    pub struct Share<'a> {
+        pub lo: usize,
+        pub hi: usize,
+        pub m: Matrix,
+        pub y: &'a [bool],
+        pub train_a: Vec<u32>,
+        pub train_b: Vec<u32>,
+    }
+
+    impl Scenes {
+        pub fn new(sizes: &[usize], seed: u64, cut: f64) -> Self {
+            let n: usize = sizes.iter().sum();
+            let m = crate::learn::affine::tests::sparse_problem(n, 4, 30, 5);
+            let mut rng = crate::core::rng::Rng::new(seed);
+            let bounds: Vec<usize> = std::iter::once(0)
+                .chain(sizes.iter().scan(0, |a, s| {
+                    *a += s;
+                    Some(*a)
+                }))
+                .collect();
+            let y: Vec<bool> = (0..n)
+                .map(|i| {
+                    let h = m.with_row(i, |r| r[0] + r[1] + 0.3 * r[5]);
+                    !(bounds[3]..bounds[4]).contains(&i) && f64::from(h) + 0.7 * rng.normal() > cut
+                })
+                .collect();
+            let train_a: Vec<u32> = (0..n as u32)
+                .filter(|&i| !(bounds[2]..bounds[3]).contains(&(i as usize)) && i % 5 != 1)
+                .collect();
+            let train_b: Vec<u32> = (0..n as u32)
+                .filter(|&i| !(bounds[5]..bounds[6]).contains(&(i as usize)))
+                .collect();
+            Self {
+                bounds,
+                m,
+                y,
+                train_a,
+                train_b,
+            }
+        }
+
+        /// The position ranges in `rows` (ids offset by `offset`) of scenes `scenes`.
+        pub fn positions(
+            &self,
+            rows: &[u32],
+            scenes: std::ops::Range<usize>,
+            offset: usize,
+        ) -> Vec<std::ops::Range<usize>> {
+            scenes
+                .map(|k| {
+                    let at = |x: usize| rows.partition_point(|&i| (i as usize + offset) < x);
+                    at(self.bounds[k])..at(self.bounds[k + 1])
+                })
+                .collect()
+        }
+
+        /// The share of a rank holding scenes `scenes`.
+        pub fn share(&self, scenes: std::ops::Range<usize>) -> Share<'_> {
+            let (lo, hi) = (self.bounds[scenes.start], self.bounds[scenes.end]);
+            let local = |rows: &[u32]| -> Vec<u32> {
+                rows.iter()
+                    .filter(|&&i| (lo..hi).contains(&(i as usize)))
+                    .map(|&i| i - lo as u32)
+                    .collect()
+            };
+            Share {
+                lo,
+                hi,
+                m: crate::learn::affine::tests::share(&self.m, lo..hi, 4, 30),
+                y: &self.y[lo..hi],
+                train_a: local(&self.train_a),
+                train_b: local(&self.train_b),
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -1908,40 +1908,13 @@ mod tests {
         // truncated exchanges and their fallbacks are exercised too.
         let sizes = [3000usize, 4200, 2500, 3300, 4000, 2600, 3400];
         let n: usize = sizes.iter().sum();
-        let m = crate::learn::affine::tests::sparse_problem(n, 4, 30, 5);
-        let mut rng = Rng::new(17);
-        let bounds: Vec<usize> = std::iter::once(0)
-            .chain(sizes.iter().scan(0, |a, s| {
-                *a += s;
-                Some(*a)
-            }))
-            .collect();
-        let y: Vec<bool> = (0..n)
-            .map(|i| {
-                let h = m.with_row(i, |r| r[0] + r[1] + 0.3 * r[5]);
-                !(bounds[3]..bounds[4]).contains(&i) && f64::from(h) + 0.7 * rng.normal() > 3.0
-            })
-            .collect();
+        let fx = crate::learn::ranks::fixture::Scenes::new(&sizes, 17, 3.0);
+        let (m, y, train_a, train_b) = (&fx.m, &fx.y, &fx.train_a, &fx.train_b);
         let p = y.iter().filter(|v| **v).count();
         assert!(p > 100 && p < n / 20, "{p} positives");
-        // Two trainings: every scene but the third (every 5th row left out), every scene but
-        // the sixth.
-        let train_a: Vec<u32> = (0..n as u32)
-            .filter(|&i| !(bounds[2]..bounds[3]).contains(&(i as usize)) && i % 5 != 1)
-            .collect();
-        let train_b: Vec<u32> = (0..n as u32)
-            .filter(|&i| !(bounds[5]..bounds[6]).contains(&(i as usize)))
-            .collect();
-        let positions = |rows: &[u32], scenes: std::ops::Range<usize>, offset: usize| {
-            scenes
-                .map(|k| {
-                    let at = |x: usize| rows.partition_point(|&i| (i as usize + offset) < x);
-                    at(bounds[k])..at(bounds[k + 1])
-                })
-                .collect::<Vec<_>>()
-        };
-        let st_a = Standardiser::fit(&m, &train_a);
-        let st_b = Standardiser::fit(&m, &train_b);
+        let positions = |rows: &[u32], scenes, offset| fx.positions(rows, scenes, offset);
+        let st_a = Standardiser::fit(m, train_a);
+        let st_b = Standardiser::fit(m, train_b);
         let cs = [0.01, 1.0, 30.0];
         // On `ranks` ranks: each rank's share of the matrix, labels and rows, trained as one.
         let run = |ranks: usize, slack: Slack, lockstep: bool| -> Vec<Vec<Vec<SsvmFit>>> {
@@ -1957,42 +1930,33 @@ mod tests {
                     .iter()
                     .enumerate()
                     .map(|(r, share)| {
-                        let (members, s, m, y, bounds) = (&members, &s, &m, &y, &bounds);
-                        let (st_a, st_b, train_a, train_b) = (&st_a, &st_b, &train_a, &train_b);
+                        let (members, s, fx, positions) = (&members, &s, &fx, &positions);
+                        let (st_a, st_b) = (&st_a, &st_b);
                         let share = share.clone();
                         sc.spawn(move || {
-                            let (lo, hi) = (bounds[share.start], bounds[share.end]);
-                            let mm = crate::learn::affine::tests::share(m, lo..hi, 4, 30);
-                            let yy = &y[lo..hi];
-                            let local = |rows: &[u32]| -> Vec<u32> {
-                                rows.iter()
-                                    .filter(|&&i| (lo..hi).contains(&(i as usize)))
-                                    .map(|&i| i - lo as u32)
-                                    .collect()
-                            };
-                            let (ra, rb) = (local(train_a), local(train_b));
-                            let member = &members[r];
-                            let net = Net::new(member, lo as u32, hi - lo);
-                            let sa = positions(&ra, share.clone(), lo);
-                            let sb = positions(&rb, share.clone(), lo);
+                            let sh = fx.share(share.clone());
+                            let (mm, yy, ra, rb) = (&sh.m, sh.y, &sh.train_a, &sh.train_b);
+                            let net = Net::new(&members[r], sh.lo as u32, sh.hi - sh.lo);
+                            let sa = positions(ra, share.clone(), sh.lo);
+                            let sb = positions(rb, share.clone(), sh.lo);
                             if lockstep {
                                 let problems = [
                                     PathProblem {
-                                        rows: &ra,
+                                        rows: ra,
                                         scenes: sa,
                                         st: st_a,
                                         keep_iterates: true,
                                     },
                                     PathProblem {
-                                        rows: &rb,
+                                        rows: rb,
                                         scenes: sb,
                                         st: st_b,
                                         keep_iterates: true,
                                     },
                                 ];
-                                train_paths_lockstep_on(net, &mm, yy, &problems, s, &cs)
+                                train_paths_lockstep_on(net, mm, yy, &problems, s, &cs)
                             } else {
-                                vec![train_path_on(net, &mm, yy, &ra, &sa, st_a, s, &cs)]
+                                vec![train_path_on(net, mm, yy, ra, &sa, st_a, s, &cs)]
                             }
                         })
                     })
@@ -2003,10 +1967,10 @@ mod tests {
         for slack in [Slack::Pooled, Slack::PerScene] {
             // One process, as the stages call it.
             let one = train_path_scenes(
-                &m,
-                &y,
-                &train_a,
-                &positions(&train_a, 0..7, 0),
+                m,
+                y,
+                train_a,
+                &positions(train_a, 0..7, 0),
                 &st_a,
                 &SsvmSettings {
                     slack,
@@ -2032,18 +1996,18 @@ mod tests {
                 }
             }
             let together = train_paths_lockstep(
-                &m,
-                &y,
+                m,
+                y,
                 &[
                     PathProblem {
-                        rows: &train_a,
-                        scenes: positions(&train_a, 0..7, 0),
+                        rows: train_a,
+                        scenes: positions(train_a, 0..7, 0),
                         st: &st_a,
                         keep_iterates: true,
                     },
                     PathProblem {
-                        rows: &train_b,
-                        scenes: positions(&train_b, 0..7, 0),
+                        rows: train_b,
+                        scenes: positions(train_b, 0..7, 0),
                         st: &st_b,
                         keep_iterates: true,
                     },

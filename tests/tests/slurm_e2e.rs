@@ -139,8 +139,10 @@ fn the_demo_as_slurm_job_arrays_into_s3_equals_a_single_process_run() {
     // The office recordings, from where the copy lives.
     let shared = std::fs::canonicalize(repo.join("../shared/external")).unwrap();
     let demo = demo.replace("../../shared/external", &shared.display().to_string());
-    // Built with MPI, each S-SVM training task runs as one MPI job of two processes, each
-    // holding half the scenes (and must still give the single process's bytes).
+    // Built with MPI, each cutting-plane training task (the S-SVM stages', and the
+    // different-cost SVM's, which the demo trains under `svm_solver`) runs as one MPI job of
+    // two processes, each holding half the scenes (and must still give the single process's
+    // bytes).
     #[cfg(feature = "mpi")]
     let demo = if demo.contains("\n[tasks]\n") {
         demo.replacen("\n[tasks]\n", "\n[tasks]\nranks = 2\n", 1)

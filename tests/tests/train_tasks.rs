@@ -11,35 +11,17 @@ use std::path::{Path, PathBuf};
 
 use common::{affmap, run_json, text, tree};
 
-const PIPELINE: &str = r#"version = 1
-name = "parts"
+/// The small learning pipeline (`common::LEARNING_UPSTREAM`, named "parts") with `[tasks]
+/// split_parts = SPLIT` and its trained stages and evaluate.
+fn pipeline(split: &str) -> String {
+    format!(
+        "{}\n[tasks]\nsplit_parts = {split}\n{TRAINED}",
+        common::LEARNING_UPSTREAM.replacen("name = \"learning\"", "name = \"parts\"", 1)
+    )
+}
 
-[dataset]
-scenes = { glob = "scans/*.mcap" }
-labels = { files = ["labels.parquet"] }
-
-[tasks]
-split_parts = SPLIT
-
-[stages.clouds]
-kind = "ingest_mcap"
-inputs = { scan = "dataset.scenes" }
-
-[stages.voxels]
-kind = "voxelise"
-inputs = { cloud = "clouds.cloud" }
-params = { voxel_size_m = 0.1 }
-
-[stages.features]
-kind = "featurise"
-inputs = { grid = "voxels.grid" }
-params = { theta_steps = 8, theta_step_rad = 0.785398, xy_stride = 2, normal_cube = { size_m = 0.6, cell_m = 0.3, components = [2] } }
-
-[stages.split]
-kind = "split"
-inputs = { features = "features.features", grid = "voxels.grid", labels = "dataset.labels" }
-params = { k = 2, seed = 3 }
-
+/// The trained stages and evaluate.
+const TRAINED: &str = r#"
 [stages.ssvm]
 kind = "train"
 inputs = { features = "features.features", split = "split.split" }
@@ -77,8 +59,8 @@ fn train_parts_run_as_tasks_give_the_bytes_of_one_run_and_of_the_uncut_stage() {
     let ws = tempfile::tempdir().unwrap();
     let dir = ws.path();
     common::synth_learning_rooms(dir);
-    std::fs::write(dir.join("cut.toml"), PIPELINE.replace("SPLIT", "true")).unwrap();
-    std::fs::write(dir.join("whole.toml"), PIPELINE.replace("SPLIT", "false")).unwrap();
+    std::fs::write(dir.join("cut.toml"), pipeline("true")).unwrap();
+    std::fs::write(dir.join("whole.toml"), pipeline("false")).unwrap();
 
     // The plan: a task per part, named stage@affordance, and a gather task after them.
     let out = affmap(
@@ -270,11 +252,7 @@ fn train_parts_run_as_tasks_give_the_bytes_of_one_run_and_of_the_uncut_stage() {
 
     // With `[tasks] ranks`, each S-SVM part is one MPI job of that many processes; the
     // Gaussian model's parts and the gathers stay one process each.
-    std::fs::write(
-        dir.join("mpi.toml"),
-        PIPELINE.replace("SPLIT", "true\nranks = 3\nnodes = 1"),
-    )
-    .unwrap();
+    std::fs::write(dir.join("mpi.toml"), pipeline("true\nranks = 3\nnodes = 1")).unwrap();
     let out = affmap(
         dir,
         &[
@@ -305,11 +283,7 @@ fn train_parts_run_as_tasks_give_the_bytes_of_one_run_and_of_the_uncut_stage() {
         .unwrap();
     assert!(check.status.success(), "{}", text(&check.stderr));
     // Ranks need at least one rank per node.
-    std::fs::write(
-        dir.join("bad.toml"),
-        PIPELINE.replace("SPLIT", "true\nranks = 2\nnodes = 3"),
-    )
-    .unwrap();
+    std::fs::write(dir.join("bad.toml"), pipeline("true\nranks = 2\nnodes = 3")).unwrap();
     let out = affmap(dir, &["plan", "bad.toml", "--store", "tasks"]);
     assert_ne!(out.status.code(), Some(0));
     assert!(

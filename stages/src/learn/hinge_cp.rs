@@ -24,7 +24,7 @@ use std::time::Instant;
 
 use rayon::prelude::*;
 
-use super::data::{CHUNK, Matrix, RawLinear, Standardiser, chunked_total};
+use super::data::{CHUNK, Matrix, RawLinear, Standardiser};
 use super::dcd::DcdSettings;
 use super::qp::WorkingSetDual;
 use super::ranks::Net;
@@ -614,69 +614,87 @@ impl Violators {
     }
 }
 
-/// Σ over each scene of `f` over fixed chunks of its positions from the scene's first
-/// ([`chunked_total`]), the scenes' totals folded in scene order over every rank.
+/// `f` over fixed chunks of each scene's positions (from the scene's first), every scene's
+/// chunks in one parallel loop; each scene's results, in chunk order.
+fn scene_chunks<T: Send>(
+    scenes: &[std::ops::Range<usize>],
+    f: impl Fn(std::ops::Range<usize>) -> T + Sync,
+) -> Vec<Vec<T>> {
+    let chunks: Vec<(usize, std::ops::Range<usize>)> = scenes
+        .iter()
+        .enumerate()
+        .flat_map(|(k, r)| {
+            r.clone()
+                .step_by(CHUNK)
+                .map(move |a| (k, a..(a + CHUNK).min(r.end)))
+        })
+        .collect();
+    let done: Vec<T> = chunks.par_iter().map(|(_, ks)| f(ks.clone())).collect();
+    let mut out: Vec<Vec<T>> = scenes.iter().map(|_| Vec::new()).collect();
+    for ((k, _), t) in chunks.iter().zip(done) {
+        out[*k].push(t);
+    }
+    out
+}
+
+/// Σ of `f` over each scene's chunks ([`scene_chunks`]), the scenes' totals folded in scene
+/// order over every rank.
 fn scene_total(
     net: Net<'_>,
     scenes: &[std::ops::Range<usize>],
     f: impl Fn(std::ops::Range<usize>) -> f64 + Sync,
 ) -> f64 {
-    let partials: Vec<f64> = scenes
+    let partials: Vec<f64> = scene_chunks(scenes, f)
         .iter()
-        .map(|r| chunked_total(r.len(), |ks| f(ks.start + r.start..ks.end + r.start)))
+        .map(|c| c.iter().sum())
         .collect();
     net.fold1(&partials)
 }
 
-/// [`Violators`] of path `p` at scores `sc` in one pass: per scene over fixed chunks from its
-/// first row, the scenes' sums folded in scene order over every rank.
+/// [`Violators`] of path `p` at scores `sc` in one pass: per scene over its chunks
+/// ([`scene_chunks`]), the scenes' sums folded in scene order over every rank.
 fn violator_sums(p: &CpPath<'_>, sc: &[f64]) -> Violators {
     let (m, rows, cost, sgn, y) = (p.m, p.rows, &p.cost, &p.sgn, p.y);
     let d = m.d;
-    let partials: Vec<Vec<f64>> = p
-        .scenes
-        .iter()
-        .map(|r| {
-            let starts: Vec<usize> = r.clone().step_by(CHUNK).collect();
-            let parts: Vec<Violators> = starts
-                .par_iter()
-                .map(|&a| {
-                    let mut v = Violators::zero(d);
-                    for k in a..(a + CHUNK).min(r.end) {
-                        if sgn[k] * sc[k] >= 1.0 {
-                            continue;
-                        }
-                        let i = rows[k] as usize;
-                        let wk = cost[k] * sgn[k];
-                        let is_pos = y[i];
-                        let (all, pos) = (&mut v.all, &mut v.pos);
-                        m.with_parts(i, |head, idx, val| {
-                            for (j, x) in head.iter().enumerate() {
-                                let x = wk * f64::from(*x);
-                                all[j] += x;
-                                if is_pos {
-                                    pos[j] += x;
-                                }
-                            }
-                            let off = head.len();
-                            for (j, x) in idx.iter().zip(val) {
-                                let x = wk * f64::from(f32::from(*x) / 127.0);
-                                all[off + usize::from(*j)] += x;
-                                if is_pos {
-                                    pos[off + usize::from(*j)] += x;
-                                }
-                            }
-                        });
-                        v.weight += wk;
-                        v.cost += cost[k];
-                        v.count += 1;
-                        if is_pos {
-                            v.weight_pos += wk;
-                        }
+    let chunk = |ks: std::ops::Range<usize>| {
+        let mut v = Violators::zero(d);
+        for k in ks {
+            if sgn[k] * sc[k] >= 1.0 {
+                continue;
+            }
+            let i = rows[k] as usize;
+            let wk = cost[k] * sgn[k];
+            let is_pos = y[i];
+            let (all, pos) = (&mut v.all, &mut v.pos);
+            m.with_parts(i, |head, idx, val| {
+                for (j, x) in head.iter().enumerate() {
+                    let x = wk * f64::from(*x);
+                    all[j] += x;
+                    if is_pos {
+                        pos[j] += x;
                     }
-                    v
-                })
-                .collect();
+                }
+                let off = head.len();
+                for (j, x) in idx.iter().zip(val) {
+                    let x = wk * f64::from(f32::from(*x) / 127.0);
+                    all[off + usize::from(*j)] += x;
+                    if is_pos {
+                        pos[off + usize::from(*j)] += x;
+                    }
+                }
+            });
+            v.weight += wk;
+            v.cost += cost[k];
+            v.count += 1;
+            if is_pos {
+                v.weight_pos += wk;
+            }
+        }
+        v
+    };
+    let partials: Vec<Vec<f64>> = scene_chunks(&p.scenes, chunk)
+        .iter()
+        .map(|parts| {
             let mut total = Violators::zero(d);
             parts.iter().for_each(|x| total.add(x));
             total.to_flat()

@@ -1,6 +1,8 @@
 //! The cutting-plane trainings shared over ranks (issue 20) write the bytes one process writes:
-//! the S-SVM's train stage, the different-cost SVM's under `svm_solver` (its paths in lockstep)
-//! and the tuned SVM's (path by path), each run by 1, 2 and 3 ranks — threads of this process,
+//! the S-SVM's train stage, the different-cost SVM's under `svm_solver` (its paths in lockstep),
+//! the tuned SVM's (path by path), and the Z-SVM's, random under-sampling's and focused
+//! re-sampling's under `svm_solver` (candidates drawn from every rank's rows), each run by 1, 2
+//! and 3 ranks — threads of this process,
 //! each holding only its share of the scenes — against `affmap run`'s models; and, built with
 //! the `mpi` feature, the stages' tasks run by `run-task` under `mpirun` with 1, 2 and 3
 //! processes.
@@ -34,10 +36,25 @@ params = { method = "different_cost", c_grid = [0.01, 0.1], rotations = 2, svm_s
 kind = "train"
 inputs = { features = "features.features", split = "split.split" }
 params = { method = "linear_svm_tuned", c_grid = [0.1, 1.0], rotations = 2, svm_solver = { cutting_plane_gap = 0.01 }, affordances = ["sitting_working"] }
+
+[stages.zsvm]
+kind = "train"
+inputs = { features = "features.features", split = "split.split" }
+params = { method = "z_svm", c_grid = [0.1, 1.0], z_grid = [1.0, 2.0], rotations = 2, svm_solver = { cutting_plane_gap = 0.01 }, affordances = ["sitting_working"] }
+
+[stages.under]
+kind = "train"
+inputs = { features = "features.features", split = "split.split" }
+params = { method = "random_undersampling", c_grid = [0.1], ratio_grid = [1.0, 5.0], rotations = 2, svm_solver = { cutting_plane_gap = 0.01 }, affordances = ["sitting_working"] }
+
+[stages.focused]
+kind = "train"
+inputs = { features = "features.features", split = "split.split" }
+params = { method = "focused_resampling", c_grid = [0.1, 1.0], ratio_grid = [1.0, 5.0], rotations = 2, svm_solver = { cutting_plane_gap = 0.01 }, affordances = ["sitting_working"] }
 "#;
 
 /// The stages that share their trainings over ranks.
-const STAGES: [&str; 3] = ["ssvm", "cost", "svm"];
+const STAGES: [&str; 6] = ["ssvm", "cost", "svm", "zsvm", "under", "focused"];
 
 /// The rooms, `affmap run` of the whole pipeline into store `one`, and its report.
 fn one_process(dir: &Path) -> serde_json::Value {
@@ -126,11 +143,19 @@ fn ranks_holding_shares_of_the_scenes_write_the_one_process_models() {
         }
     }
     // The dual coordinate descent baselines stay on one process.
-    let dcd = stages::train::Train::from_params(
-        serde_json::from_value(serde_json::json!({"method": "different_cost"})).unwrap(),
-    )
-    .unwrap();
-    assert!(!Stage::ranks(&dcd));
+    for method in [
+        "different_cost",
+        "linear_svm_tuned",
+        "z_svm",
+        "random_undersampling",
+        "focused_resampling",
+    ] {
+        let dcd = stages::train::Train::from_params(
+            serde_json::from_value(serde_json::json!({ "method": method })).unwrap(),
+        )
+        .unwrap();
+        assert!(!Stage::ranks(&dcd), "{method}");
+    }
 }
 
 /// The stage's task under `mpirun -n 1, 2, 3` (`run-task`, the upstream artefacts built by one

@@ -1524,63 +1524,66 @@ fn train_candidates(p: &MethodParams, f: &Fold<'_>) -> Result<Vec<Cand>, String>
                 .collect()
         }
         Method::RandomUndersampling => {
-            let (pos, mut neg) = super::data::split_by_label(&f.ex.y, f.train);
-            Rng::new(f.seed ^ 0x5eed).shuffle(&mut neg);
+            // The negatives in one shuffled order over every rank: positions in the list of
+            // all ranks' negatives (rank order), each rank keeping those of its own.
+            let (pos, neg) = super::data::split_by_label(&f.ex.y, f.train);
+            let negs = Negatives::new(f.net, neg);
+            let mut order: Vec<u32> = (0..negs.total as u32).collect();
+            Rng::new(f.seed ^ 0x5eed).shuffle(&mut order);
             let jobs: Vec<(f64, f64)> = p
                 .ratio_grid()
                 .iter()
                 .flat_map(|&r| p.c_grid(method).into_iter().map(move |c| (r, c)))
                 .collect();
-            jobs.par_iter()
-                .map(|&(r, c)| {
-                    let t = Instant::now();
-                    let k = ((r * pos.len() as f64).round() as usize).clamp(1, neg.len());
-                    let mut rows: Vec<u32> = pos.iter().chain(&neg[..k]).copied().collect();
-                    rows.sort_unstable();
-                    let fit = f.svm(&rows, c, c, p);
-                    cand(
-                        hy(&[("ratio", r), ("c", c)]),
-                        fit,
-                        t.elapsed().as_secs_f64(),
-                    )
-                })
-                .collect()
+            each_candidate(f.net, &jobs, |&(r, c)| {
+                let t = Instant::now();
+                let k = ((r * tp as f64).round() as usize).clamp(1, negs.total);
+                let rows = negs.with(&pos, &order[..k]);
+                let fit = f.svm(&rows, c, c, p);
+                cand(
+                    hy(&[("ratio", r), ("c", c)]),
+                    fit,
+                    t.elapsed().as_secs_f64(),
+                )
+            })
         }
         Method::FocusedResampling => {
             let (pos, neg) = super::data::split_by_label(&f.ex.y, f.train);
-            p.c_grid(method)
-                .par_iter()
-                .flat_map(|&c| {
-                    let t = Instant::now();
-                    let first = f.svm(f.train, c, c, p);
-                    let raw = RawLinear::from_standardised(&first.w, f.st);
-                    let s = raw.scores(m, &neg);
-                    let mut order: Vec<usize> = (0..neg.len()).collect();
-                    order.sort_unstable_by(|&a, &b| s[b].total_cmp(&s[a]).then(a.cmp(&b)));
-                    let t_first = t.elapsed().as_secs_f64();
-                    p.ratio_grid()
-                        .into_iter()
-                        .map(|r| {
-                            let t = Instant::now();
-                            let k = ((r * pos.len() as f64).round() as usize).clamp(1, neg.len());
-                            let mut rows: Vec<u32> = pos.clone();
-                            rows.extend(order[..k].iter().map(|&o| neg[o]));
-                            rows.sort_unstable();
-                            let fit = f.svm(&rows, c, c, p);
-                            let mut lc = cand(
-                                hy(&[("ratio", r), ("c", c)]),
-                                fit,
-                                t.elapsed().as_secs_f64(),
-                            );
-                            lc.secs += t_first;
-                            lc.converged &= first.converged;
-                            lc.iterations += first.epochs;
-                            lc.gap = lc.gap.map(|g| g.max(first.relative_gap));
-                            lc
-                        })
-                        .collect::<Vec<_>>()
-                })
-                .collect()
+            let negs = Negatives::new(f.net, neg);
+            each_candidate(f.net, &p.c_grid(method), |&c| {
+                let t = Instant::now();
+                let first = f.svm(f.train, c, c, p);
+                let raw = RawLinear::from_standardised(&first.w, f.st);
+                // Every rank's negatives' scores, in the list's order.
+                let s = f.pooled(raw.scores(m, &negs.mine));
+                let mut order: Vec<u32> = (0..negs.total as u32).collect();
+                order.sort_unstable_by(|&a, &b| {
+                    s[b as usize].total_cmp(&s[a as usize]).then(a.cmp(&b))
+                });
+                let t_first = t.elapsed().as_secs_f64();
+                p.ratio_grid()
+                    .into_iter()
+                    .map(|r| {
+                        let t = Instant::now();
+                        let k = ((r * tp as f64).round() as usize).clamp(1, negs.total);
+                        let rows = negs.with(&pos, &order[..k]);
+                        let fit = f.svm(&rows, c, c, p);
+                        let mut lc = cand(
+                            hy(&[("ratio", r), ("c", c)]),
+                            fit,
+                            t.elapsed().as_secs_f64(),
+                        );
+                        lc.secs += t_first;
+                        lc.converged &= first.converged;
+                        lc.iterations += first.epochs;
+                        lc.gap = lc.gap.map(|g| g.max(first.relative_gap));
+                        lc
+                    })
+                    .collect::<Vec<_>>()
+            })
+            .into_iter()
+            .flatten()
+            .collect()
         }
         Method::LogisticRegression => {
             // Increasing C, each fit warm-started from the previous solution (each pass over
@@ -1612,35 +1615,83 @@ fn train_candidates(p: &MethodParams, f: &Fold<'_>) -> Result<Vec<Cand>, String>
             }
             out.into_iter().flatten().collect()
         }
-        Method::ZSvm => p
-            .c_grid(method)
-            .par_iter()
-            .flat_map(|&c| {
-                let t = Instant::now();
-                let fit = f.svm(f.train, c, c, p);
-                let wp = fit.positive_part(m, &f.ex.y, f.train, f.st);
-                let secs = t.elapsed().as_secs_f64();
-                p.z_grid()
-                    .into_iter()
-                    .map(|z| Cand {
-                        hyper: hy(&[("c", c), ("z", z)]),
-                        model: CandModel::Linear(
-                            fit.w
-                                .iter()
-                                .zip(&wp)
-                                .map(|(w, wp)| (w - wp) + z * wp)
-                                .collect(),
-                        ),
-                        secs,
-                        converged: fit.converged,
-                        iterations: fit.epochs,
-                        gap: Some(fit.relative_gap),
-                        ssvm: None,
-                    })
-                    .collect::<Vec<_>>()
-            })
-            .collect(),
+        Method::ZSvm => each_candidate(f.net, &p.c_grid(method), |&c| {
+            let t = Instant::now();
+            let fit = f.svm(f.train, c, c, p);
+            let wp = fit.positive_part(m, &f.ex.y, f.train, f.st);
+            let secs = t.elapsed().as_secs_f64();
+            p.z_grid()
+                .into_iter()
+                .map(|z| Cand {
+                    hyper: hy(&[("c", c), ("z", z)]),
+                    model: CandModel::Linear(
+                        fit.w
+                            .iter()
+                            .zip(&wp)
+                            .map(|(w, wp)| (w - wp) + z * wp)
+                            .collect(),
+                    ),
+                    secs,
+                    converged: fit.converged,
+                    iterations: fit.epochs,
+                    gap: Some(fit.relative_gap),
+                    ssvm: None,
+                })
+                .collect::<Vec<_>>()
+        })
+        .into_iter()
+        .flatten()
+        .collect(),
     })
+}
+
+/// `f` of every item, in order: in parallel in one process, in turn over several ranks (each
+/// item's training is a sequence of collectives, which every rank must call in one order).
+fn each_candidate<T: Sync, R: Send>(
+    net: Net<'_>,
+    items: &[T],
+    f: impl Fn(&T) -> R + Sync + Send,
+) -> Vec<R> {
+    if net.size() > 1 {
+        items.iter().map(f).collect()
+    } else {
+        items.par_iter().map(f).collect()
+    }
+}
+
+/// A fold's training negatives as one list over every rank: every rank's in rank order (so
+/// in global row order), this rank's at `start ..`.
+struct Negatives {
+    /// This rank's (local rows, ascending).
+    mine: Vec<u32>,
+    /// Where they start in the list.
+    start: usize,
+    /// Every rank's together.
+    total: usize,
+}
+
+impl Negatives {
+    fn new(net: Net<'_>, mine: Vec<u32>) -> Self {
+        let counts = net.f64s(&[mine.len() as f64]);
+        let before: f64 = counts[..net.rank()].iter().map(|c| c[0]).sum();
+        let total: f64 = counts.iter().map(|c| c[0]).sum();
+        Self {
+            mine,
+            start: before as usize,
+            total: total as usize,
+        }
+    }
+    /// `pos` and this rank's negatives among positions `at` of the list, ascending.
+    fn with(&self, pos: &[u32], at: &[u32]) -> Vec<u32> {
+        let mut rows = pos.to_vec();
+        rows.extend(at.iter().filter_map(|&q| {
+            (q as usize)
+                .checked_sub(self.start)
+                .and_then(|i| self.mine.get(i).copied())
+        }));
+        rows.sort_unstable();
+        rows
+    }
 }
 
 /// Logistic regression stops when ‖∇f‖ ≤ this × ‖∇f(0)‖ (liblinear's primal solvers stop at
@@ -1835,17 +1886,28 @@ pub const CP_PATH_ROW_BYTES: u64 = 40;
 /// the C grid). The other baselines train on rows each candidate draws, or by dual
 /// coordinate descent, which has no shared pass.
 fn has_paths(p: &MethodParams) -> bool {
-    trains_over_ranks(p)
-}
-
-/// Whether `p`'s trainings can share their rows over ranks ([`super::ranks`], an MPI launch):
-/// the cutting-plane solvers (the S-SVM's, and the tuned or different-cost SVM's under
-/// `svm_solver`), whose every step is a pass over the rows and sums of per-scene partial sums.
-/// The dual coordinate descent baselines update one row at a time and stay on one process.
-pub fn trains_over_ranks(p: &MethodParams) -> bool {
     p.method == Method::SsvmF1
         || (matches!(p.method, Method::LinearSvmTuned | Method::DifferentCost)
             && p.svm_solver.is_some())
+}
+
+/// Whether `p`'s trainings can share their rows over ranks ([`super::ranks`], an MPI launch):
+/// those by cutting planes — the S-SVM, and every SVM baseline under `svm_solver` (the tuned
+/// and different-cost SVMs, the Z-SVM, random under-sampling and focused re-sampling) — whose
+/// every step is a pass over the rows and sums of per-scene partial sums, and whose drawn rows
+/// (under-sampling's shuffle, focused re-sampling's highest-scored negatives) are drawn from
+/// every rank's counts and scores alike. Dual coordinate descent updates one row at a time
+/// and stays on one process.
+pub fn trains_over_ranks(p: &MethodParams) -> bool {
+    p.method == Method::SsvmF1
+        || (matches!(
+            p.method,
+            Method::LinearSvmTuned
+                | Method::DifferentCost
+                | Method::ZSvm
+                | Method::RandomUndersampling
+                | Method::FocusedResampling
+        ) && p.svm_solver.is_some())
 }
 
 /// Whether the train stage trains `p`'s C paths of one affordance's folds and rotations ahead,

@@ -16,8 +16,8 @@
 //! examples per cutting-plane round serves them all, the same bits as one by one), and each
 //! fold then takes its paths.
 //!
-//! Over ranks (the cutting-plane trainings: the S-SVM's, and the tuned and different-cost SVMs'
-//! under `svm_solver`, [`crate::learn::methods::trains_over_ranks`]; `affmap run-task` under
+//! Over ranks (the cutting-plane trainings: the S-SVM's, and every SVM baseline's under
+//! `svm_solver`, [`crate::learn::methods::trains_over_ranks`]; `affmap run-task` under
 //! `mpirun` or a Slurm MPI job, `[tasks] ranks`): the scenes are dealt to the ranks in order,
 //! whole, by their rows ([`crate::learn::ranks::deal`]); each rank loads only its share, the
 //! standardisation, the lockstep paths and the selection exchange what they need

@@ -46,6 +46,12 @@ bash scripts/check-feature-unification.sh "${FEATURES[@]}"
 # Formatting first: it takes a second and fails fast.
 cargo fmt --all --check
 cargo test --workspace --locked --release "${FEATURES[@]}"
+# Built with MPI above, so once more without it, where it matters: an MPI launch of a task that
+# shares its training over ranks is refused with what to do (tests/tests/train_tasks.rs checks
+# that message only in a build without the feature).
+if [ ${#FEATURES[@]} -gt 0 ]; then
+    cargo test --locked --release -p affmap-tests --test train_tasks
+fi
 # Lints and API docs as gates: warnings fail CI (release profile, so the check reuses the
 # build scripts compiled above).
 cargo clippy --workspace --all-targets --locked --release "${FEATURES[@]}" -- -D warnings

@@ -133,13 +133,15 @@ fn ranks_holding_shares_of_the_scenes_write_the_one_process_models() {
                 }
             });
             // Every rank ends with the model (rank 0's is the one the engine publishes).
+            let mut selection = 0;
             for (r, out) in outs.iter().enumerate() {
-                same_trees(
-                    &tree(&out.join("models")),
-                    &want,
-                    &format!("{stage}, {ranks} ranks, rank {r}"),
-                );
+                let what = format!("{stage}, {ranks} ranks, rank {r}");
+                same_trees(&tree(&out.join("models")), &want, &what);
+                if ranks > 1 {
+                    selection += sent_bytes_add_up(&out.join("models"), &what);
+                }
             }
+            assert!(ranks == 1 || selection > 0, "{stage}, {ranks} ranks");
         }
     }
     // The dual coordinate descent baselines stay on one process.
@@ -156,6 +158,35 @@ fn ranks_holding_shares_of_the_scenes_write_the_one_process_models() {
         .unwrap();
         assert!(!Stage::ranks(&dcd), "{method}");
     }
+}
+
+/// What a rank records of the bytes it sent (`timings.json`): every model's fit (of which its
+/// selection, gathering the candidates' validation scores, is a part) and the lockstep
+/// trainings add up to the affordance's total. Returns what it sent selecting (0 for a rank
+/// that holds no validation rows).
+fn sent_bytes_add_up(models: &Path, what: &str) -> u64 {
+    let t: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(models.join("timings.json")).unwrap()).unwrap();
+    let ranks = &t["examples"]["sitting_working"]["ranks"];
+    let total = ranks["sent_bytes"].as_u64().unwrap();
+    let mut parts = ranks["lockstep_sent_bytes"].as_u64().unwrap();
+    let fits = t["models"].as_object().unwrap();
+    assert!(!fits.is_empty(), "{what}: no models timed");
+    let mut selecting = 0;
+    for (k, m) in fits {
+        let (fit, selection) = (
+            m["sent_bytes"]["fit"].as_u64().unwrap(),
+            m["sent_bytes"]["selection"].as_u64().unwrap(),
+        );
+        assert!(
+            0 < fit && selection < fit,
+            "{what}, {k}: {selection} of {fit}"
+        );
+        parts += fit;
+        selecting += selection;
+    }
+    assert_eq!(parts, total, "{what}: {ranks}");
+    selecting
 }
 
 /// The stage's task under `mpirun -n 1, 2, 3` (`run-task`, the upstream artefacts built by one

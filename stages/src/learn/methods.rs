@@ -904,6 +904,9 @@ pub struct Trained {
     /// Rotated selection of the Gaussian model: the selected candidates refitted on every
     /// training row.
     pub refits: Vec<Refit>,
+    /// Over ranks: the bytes this rank sent selecting (gathering the candidates' validation
+    /// scores and labels), of all it sent in the fit (timings only; 0 in one process).
+    pub selection_sent_bytes: u64,
 }
 
 /// What a candidate's training produced.
@@ -1102,8 +1105,12 @@ impl Fold<'_> {
 pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
     f.check(f.train, f.validation, "the fold")?;
     let rule = p.threshold.unwrap_or(p.method.default_threshold());
+    // What this rank sends in all, and training the candidates.
+    let sent = f.net.sent();
     let yv = f.labels_all(f.validation);
+    let before = f.net.sent();
     let cands = train_candidates(p, f)?;
+    let training_sent = f.net.sent() - before;
     let hypers: Vec<BTreeMap<String, f64>> = cands.iter().map(|c| c.hyper.clone()).collect();
     let (best, mut candidates, primary_scores) = select(&yv, &hypers, rule.index(), |k| {
         f.pooled(cands[k].scores(&f.ex.m, f.validation, f.st))
@@ -1145,6 +1152,7 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
         standardiser: f.st.clone(),
         validation_scores: (primary_scores, yv),
         refits: vec![],
+        selection_sent_bytes: f.net.sent() - sent - training_sent,
     })
 }
 
@@ -1215,7 +1223,11 @@ pub fn fit_rotated(
     // Rotation 1's S-SVM iterates per candidate, its standardisation and validation rows.
     let mut first: Vec<Vec<Iterate>> = Vec::new();
     let mut first_st: Option<Standardiser> = None;
+    // What this rank sends in all, and training (standardising, the candidates, refits).
+    let sent = f.net.sent();
+    let mut training_sent = 0;
     for (g, val) in groups.iter().enumerate() {
+        let before = f.net.sent();
         let train = rotation_train(f.train, val);
         let st = standardise(&train);
         let rf = Fold {
@@ -1234,6 +1246,7 @@ pub fn fit_rotated(
             &format!("rotation {} of {}", g + 1, groups.len()),
         )?;
         let cands = train_candidates(p, &rf)?;
+        training_sent += f.net.sent() - before;
         if g == 0 {
             keys = cands.iter().map(Cand::grid_key).collect();
             fits = vec![Vec::new(); cands.len()];
@@ -1326,11 +1339,13 @@ pub fn fit_rotated(
                 },
             )
         } else {
+            let before = f.net.sent();
             f.check(f.train, f.train, "the refit on every training scene")?;
             let c = train_candidates(p, f)?
                 .into_iter()
                 .find(|c| c.grid_key() == keys[k])
                 .ok_or_else(|| format!("the refit lacks the selected candidate {:?}", keys[k]))?;
+            training_sent += f.net.sent() - before;
             refits.push(Refit {
                 hyper: c.hyper.clone(),
                 solver_iterations: c.iterations,
@@ -1377,6 +1392,7 @@ pub fn fit_rotated(
         standardiser: f.st.clone(),
         validation_scores: (primary_scores, yv),
         refits,
+        selection_sent_bytes: f.net.sent() - sent - training_sent,
     })
 }
 

@@ -286,12 +286,15 @@ impl Stage for Train {
             // lockstep).
             // Wall seconds of the lockstep trainings (timings.json: examples.<affordance>).
             let mut lockstep_s = 0.0;
+            // Over ranks: the bytes this rank sent training them (timings.json: ranks).
+            let mut lockstep_sent = 0;
             let mut paths = trains_in_lockstep(p).then(|| {
                 ctx.progress()
                     .set_message(format!("{} folds in lockstep", a.name()));
-                let t = Instant::now();
+                let (t, sent) = (Instant::now(), held.net.sent());
                 let paths = held.lockstep(p, &fold_scenes, p.selection);
                 lockstep_s += t.elapsed().as_secs_f64();
+                lockstep_sent += held.net.sent() - sent;
                 paths
             });
             // The final model: every labelled scene of the split, selected by rotation.
@@ -321,9 +324,10 @@ impl Stage for Train {
                         paths = trains_in_lockstep(&pf).then(|| {
                             ctx.progress()
                                 .set_message(format!("{} final model in lockstep", a.name()));
-                            let t = Instant::now();
+                            let (t, sent) = (Instant::now(), held.net.sent());
                             let paths = held.lockstep(&pf, &[&final_scenes], Selection::Rotated);
                             lockstep_s += t.elapsed().as_secs_f64();
+                            lockstep_sent += held.net.sent() - sent;
                             paths
                         });
                         (&final_scenes, pf, "final model".to_owned())
@@ -336,12 +340,14 @@ impl Stage for Train {
                 } else {
                     pp.seed.wrapping_add(u64::from(fs.fold))
                 };
-                let t = Instant::now();
+                let (t, sent) = (Instant::now(), held.net.sent());
                 let fitted = held.fit(&pp, fs, seed, paths.as_ref()).map_err(|e| {
                     StageError::Failed(format!("{} {} {what}: {e}", pp.method.name(), a.name()))
                 })?;
                 let secs = t.elapsed().as_secs_f64();
+                let selection_sent = fitted.tr.selection_sent_bytes;
                 let (model, iterates) = held.model(&pp, fs, is_final, fitted, secs);
+                let fit_sent = held.net.sent() - sent;
                 write_model(&dir, &model, &iterates)?;
                 if !model.converged {
                     ctx.warn(format!(
@@ -359,7 +365,17 @@ impl Stage for Train {
                     "threshold": model.threshold, "validation": model.validation,
                     "train_examples": model.train_examples, "converged": model.converged,
                 }));
-                timings.insert(model.timings_key(), model.timings(load_s));
+                let mut timing = model.timings(load_s);
+                // Over ranks: what this rank sent for this model, and of it selecting.
+                if held.net.size() > 1
+                    && let serde_json::Value::Object(m) = &mut timing
+                {
+                    m.insert(
+                        "sent_bytes".into(),
+                        serde_json::json!({"fit": fit_sent, "selection": selection_sent}),
+                    );
+                }
+                timings.insert(model.timings_key(), timing);
                 summary = summary.with_metric(
                     &validation_metric(a.name(), fold),
                     (model.validation.f1 * 1e4).round() / 1e4,
@@ -384,6 +400,7 @@ impl Stage for Train {
                         "rank": held.net.rank(), "size": held.net.size(),
                         "rows": held.ex.m.n, "scenes": held.ex.scenes.len(),
                         "sent_bytes": held.net.sent() - sent_before,
+                        "lockstep_sent_bytes": lockstep_sent,
                     }),
                 );
             }

@@ -31,6 +31,12 @@ fn crontab_command() -> String {
 /// The crontab command as cron would start it (/bin/sh, a minimal environment), in `ws`;
 /// `path_first` goes before /usr/bin:/bin on PATH.
 fn cron_command(ws: &Path, cmd: &str, path_first: Option<&Path>) -> Command {
+    cron_command_in(ws, cmd, path_first, false)
+}
+
+/// As [`cron_command`]; `container`: in a PID namespace of its own (`unshare --pid --fork`),
+/// as a container starts it, so every start's shell has the same pid.
+fn cron_command_in(ws: &Path, cmd: &str, path_first: Option<&Path>, container: bool) -> Command {
     let repo = std::fs::canonicalize(Path::new(env!("CARGO_MANIFEST_DIR")).join("..")).unwrap();
     let cmd = cmd
         .replace("/srv/affmap", &ws.display().to_string())
@@ -43,7 +49,13 @@ fn cron_command(ws: &Path, cmd: &str, path_first: Option<&Path>) -> Command {
         Some(p) => format!("{}:/usr/bin:/bin", p.display()),
         None => "/usr/bin:/bin".to_owned(),
     };
-    let mut c = Command::new("/bin/sh");
+    let mut c = if container {
+        let mut c = Command::new("unshare");
+        c.args(["--pid", "--fork", "/bin/sh"]);
+        c
+    } else {
+        Command::new("/bin/sh")
+    };
     c.args(["-c", &cmd])
         .env_clear()
         .env("PATH", path)
@@ -119,6 +131,31 @@ fn the_nightly_cron_recipe_reruns_only_what_a_label_edit_touches() {
 
 #[test]
 fn two_nightly_starts_in_the_same_second_keep_both_records() {
+    same_second_starts(false);
+}
+
+/// In containers (a PID namespace each) every start's shell has the same pid: the ids must
+/// not rest on it, and the skipped start must touch nothing of the running one's.
+#[test]
+fn two_nightly_starts_in_one_second_in_containers_keep_both_records() {
+    let can = Command::new("unshare")
+        .args(["--pid", "--fork", "/bin/true"])
+        .status()
+        .is_ok_and(|s| s.success());
+    if !can {
+        // Needs root (CI runs as root, where this always runs).
+        assert_ne!(
+            std::env::var("CI").as_deref(),
+            Ok("true"),
+            "unshare --pid is not available on CI"
+        );
+        eprintln!("skipped: unshare --pid needs root");
+        return;
+    }
+    same_second_starts(true);
+}
+
+fn same_second_starts(container: bool) {
     let cmd = crontab_command();
     let ws = standard();
     ws.write(
@@ -138,14 +175,18 @@ fn two_nightly_starts_in_the_same_second_keep_both_records() {
         .args(["+x", &shim.join("date").display().to_string()])
         .status()
         .unwrap();
-    let first = cron_command(ws.path(), &cmd, Some(&shim)).spawn().unwrap();
+    let first = cron_command_in(ws.path(), &cmd, Some(&shim), container)
+        .spawn()
+        .unwrap();
     let tmp = ws.path().join(".affmap/store/tmp");
     let t0 = std::time::Instant::now();
     while std::fs::read_dir(&tmp).map_or(true, |mut r| r.next().is_none()) {
         assert!(t0.elapsed().as_secs() < 60, "the first run did not start");
         std::thread::sleep(std::time::Duration::from_millis(20));
     }
-    let second = cron_command(ws.path(), &cmd, Some(&shim)).output().unwrap();
+    let second = cron_command_in(ws.path(), &cmd, Some(&shim), container)
+        .output()
+        .unwrap();
     assert_eq!(second.status.code(), Some(3));
     let first = first.wait_with_output().unwrap();
     assert_eq!(first.status.code(), Some(0));

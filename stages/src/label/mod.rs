@@ -531,6 +531,21 @@ impl Refusal {
 /// # Errors
 /// On I/O failure (the temporary file is removed; `path` is untouched).
 pub fn write_atomically(path: &Path, rows: &[LabelRecord]) -> Result<Option<PathBuf>, String> {
+    // A label file that is a symbolic link (one shared file, linked into several projects) is
+    // written through: its target is replaced, the link stays a link.
+    let resolved;
+    let path = if std::fs::symlink_metadata(path).is_ok_and(|m| m.file_type().is_symlink()) {
+        resolved = std::fs::canonicalize(path).map_err(|e| {
+            format!(
+                "{} is a symbolic link whose target cannot be resolved ({e}); fix the link or \
+                 save to the file itself",
+                path.display()
+            )
+        })?;
+        resolved.as_path()
+    } else {
+        path
+    };
     let dir = path
         .parent()
         .filter(|d| !d.as_os_str().is_empty())
@@ -857,6 +872,39 @@ mod tests {
     }
 
     #[test]
+    fn a_linked_label_file_is_written_through_its_link() {
+        let d = tempfile::tempdir().unwrap();
+        let shared = d.path().join("shared");
+        std::fs::create_dir(&shared).unwrap();
+        let target = shared.join("labels.parquet");
+        write_label_file(&target, &[rec("room_a", [1.0, 1.2], [0.0, 0.5])]).unwrap();
+        let link = d.path().join("labels.parquet");
+        std::os::unix::fs::symlink(&target, &link).unwrap();
+        let rows = vec![rec("room_a", [2.0, 2.4], [0.0, 0.5])];
+        let bak = write_atomically(&link, &rows).unwrap().unwrap();
+        assert!(
+            std::fs::symlink_metadata(&link)
+                .unwrap()
+                .file_type()
+                .is_symlink()
+        );
+        assert_eq!(read_label_file(&target).unwrap(), rows);
+        assert_eq!(
+            bak,
+            std::fs::canonicalize(&shared)
+                .unwrap()
+                .join("labels.parquet.bak")
+        );
+        // A dangling link: refused, with what to do.
+        std::fs::remove_file(&target).unwrap();
+        let e = write_atomically(&link, &rows).unwrap_err();
+        assert!(
+            e.contains("is a symbolic link whose target cannot be resolved"),
+            "{e}"
+        );
+    }
+
+    #[test]
     fn saves_are_atomic_keep_a_backup_and_refuse_stale_or_bad_rows() {
         let d = tempfile::tempdir().unwrap();
         let path = d.path().join("labels.parquet");
@@ -883,8 +931,8 @@ mod tests {
         // A bad row is refused with the split's message, naming its row; nothing is written.
         for (bad, part) in [
             (
-                rec("room_a", [1.0, 1.2], [0.5, 0.1]),
-                "row 2: theta range [0.5, 0.1] is inverted",
+                rec("room_a", [1.2, 1.0], [0.5, 0.1]),
+                "row 2: x range [1.2, 1] is inverted",
             ),
             (
                 rec("room_a", [9.0, 9.2], [0.0, 0.5]),
@@ -984,14 +1032,14 @@ mod tests {
     fn the_editor_refuses_with_the_split_stages_words() {
         let d = tempfile::tempdir().unwrap();
         let path = d.path().join("labels.parquet");
-        let bad = rec("room_a", [1.0, 1.2], [2.0, 1.0]);
+        let bad = rec("room_a", [1.2, 1.0], [2.0, 1.0]);
         write_label_file(&path, std::slice::from_ref(&bad)).unwrap();
         let split = crate::split::read_labels(std::slice::from_ref(&path))
             .unwrap_err()
             .to_string();
         let mut s = session(d.path(), &["labels.parquet"]);
         let page = s.check(0, 1, &EditedRow::of(&bad)).unwrap_err();
-        let core = "row 1: theta range [2, 1] is inverted";
+        let core = "row 1: x range [1.2, 1] is inverted";
         assert!(
             split.starts_with(core) && page.ends_with(core),
             "{split} / {page}"

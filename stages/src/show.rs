@@ -26,6 +26,9 @@ pub struct ShowOptions {
     pub csv: bool,
     /// A cell wider than this is cut with `…` (text table only).
     pub max_width: usize,
+    /// At most this many bytes of a file that is not a table are printed (0: all of it); the
+    /// file is streamed, never read whole.
+    pub max_bytes: u64,
 }
 
 impl Default for ShowOptions {
@@ -35,6 +38,7 @@ impl Default for ShowOptions {
             columns: Vec::new(),
             csv: false,
             max_width: 40,
+            max_bytes: 1 << 20,
         }
     }
 }
@@ -50,6 +54,7 @@ pub fn extension() -> pipeline::cli::Extension {
         .arg(Arg::new("file").long("file").value_name("PATH").help("the file within the artefact to show (default: its only or first table)"))
         .arg(Arg::new("rows").long("rows").short('n').value_parser(value_parser!(usize)).default_value("10").help("rows to print"))
         .arg(Arg::new("columns").long("columns").short('c').value_delimiter(',').help("only these columns (comma-separated)"))
+        .arg(Arg::new("max-bytes").long("max-bytes").value_name("N").value_parser(value_parser!(u64)).default_value("1048576").help("print at most N bytes of a file that is not a table (0: all of it)"))
         .arg(Arg::new("csv").long("csv").action(ArgAction::SetTrue).help("the rows as CSV, nothing else"))
         .arg(Arg::new("set").short('P').value_name("PATH=VALUE").action(ArgAction::Append).help("override a value of the pipeline file, as for `affmap run`"))
         .arg(Arg::new("store").long("store").value_name("DIR|URL").help("the artefact store instead of the file's [store]"));
@@ -67,6 +72,7 @@ fn run(m: &clap::ArgMatches) -> std::process::ExitCode {
             .map(|v| v.cloned().collect())
             .unwrap_or_default(),
         csv: m.get_flag("csv"),
+        max_bytes: m.get_one::<u64>("max-bytes").copied().unwrap_or(1 << 20),
         ..ShowOptions::default()
     };
     let result = (|| -> Result<(), Failure> {
@@ -195,19 +201,87 @@ pub fn show(path: &Path, opts: &ShowOptions, out: &mut dyn std::io::Write) -> Re
         }
         return show_parquet(&path.join(rel), opts, out);
     }
+    // A FIFO would block until something writes to it, a device may never end.
+    if let Ok(m) = std::fs::metadata(path)
+        && !m.is_file()
+    {
+        return Err(format!(
+            "{}: not a regular file or folder (a pipe, socket or device); show prints files \
+             and artefact folders",
+            path.display()
+        ));
+    }
     if path.extension().is_some_and(|e| e == "parquet") {
         return show_parquet(path, opts, out);
     }
-    let bytes = std::fs::read(path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
-    match std::str::from_utf8(&bytes) {
-        Ok(text) => out.write_all(text.as_bytes()).map_err(w),
-        Err(_) => writeln!(
+    show_text(path, opts.max_bytes, out)
+}
+
+/// Stream a file that is not a table: text as it is, up to `max_bytes` (0: all), then a line
+/// saying how much was left out; binary data (a NUL or bytes that are not UTF-8 in its first
+/// 64 KiB) as one line giving its size.
+fn show_text(path: &Path, max_bytes: u64, out: &mut dyn std::io::Write) -> Result<(), String> {
+    use std::io::Read;
+    let w = write_failure;
+    let cannot = |e: std::io::Error| format!("cannot read {}: {e}", path.display());
+    let mut f = std::fs::File::open(path).map_err(cannot)?;
+    let size = f.metadata().map_err(cannot)?.len();
+    let mut buf = vec![0_u8; 64 << 10];
+    let mut first = true;
+    let mut printed = 0_u64;
+    loop {
+        let n = match f.read(&mut buf) {
+            Ok(0) => break,
+            Ok(n) => n,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+            Err(e) => return Err(cannot(e)),
+        };
+        let chunk = &buf[..n];
+        if first {
+            first = false;
+            if looks_binary(chunk) {
+                return writeln!(
+                    out,
+                    "{}: {} of binary data (not a table affmap prints)",
+                    path.display(),
+                    pipeline::stage::human_bytes(size)
+                )
+                .map_err(w);
+            }
+        }
+        let room = if max_bytes == 0 {
+            n
+        } else {
+            usize::try_from(max_bytes.saturating_sub(printed)).map_or(n, |r| r.min(n))
+        };
+        out.write_all(&chunk[..room]).map_err(w)?;
+        printed += room as u64;
+        if room < n {
+            break;
+        }
+    }
+    if max_bytes != 0 && printed < size {
+        writeln!(
             out,
-            "{}: {} of binary data (not a table affmap prints)",
-            path.display(),
-            pipeline::stage::human_bytes(bytes.len() as u64)
+            "\n… {} of {} not shown (--max-bytes {} printed the first; --max-bytes 0 prints all)",
+            pipeline::stage::human_bytes(size - printed),
+            pipeline::stage::human_bytes(size),
+            max_bytes
         )
-        .map_err(w),
+        .map_err(w)?;
+    }
+    Ok(())
+}
+
+/// Whether the first bytes of a file are binary: a NUL, or not UTF-8 (a character cut at the
+/// end of the chunk does not count).
+fn looks_binary(chunk: &[u8]) -> bool {
+    if chunk.contains(&0) {
+        return true;
+    }
+    match std::str::from_utf8(chunk) {
+        Ok(_) => false,
+        Err(e) => e.error_len().is_some(),
     }
 }
 
@@ -568,5 +642,56 @@ mod tests {
             e.contains("bad.parquet: not a readable Parquet table"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn a_large_text_file_prints_its_first_bytes_and_says_how_much_is_left() {
+        let dir = tempfile::tempdir().unwrap();
+        let big = dir.path().join("big.log");
+        let line = "0123456789abcdef0123456789abcdef0123456789abcdef0123456789abcde\n";
+        std::fs::write(&big, line.repeat(3 << 14)).unwrap(); // 3 MiB
+        let opts = ShowOptions {
+            max_bytes: 100_000,
+            ..ShowOptions::default()
+        };
+        let o = shown(&big, &opts).unwrap();
+        assert!(o.len() < 100_300, "{}", o.len());
+        assert!(o.starts_with(line), "{}", &o[..80]);
+        assert!(
+            o.contains(" of 3 MiB not shown (--max-bytes 100000 printed"),
+            "{}",
+            &o[o.len() - 200..]
+        );
+        let all = shown(
+            &big,
+            &ShowOptions {
+                max_bytes: 0,
+                ..ShowOptions::default()
+            },
+        )
+        .unwrap();
+        assert_eq!(all.len(), 3 << 20);
+        let bin = dir.path().join("blob.bin");
+        let mut bytes = vec![0xff_u8; 200_000];
+        bytes[5] = 0;
+        std::fs::write(&bin, bytes).unwrap();
+        assert_eq!(
+            shown(&bin, &ShowOptions::default()).unwrap(),
+            format!(
+                "{}: 195 KiB of binary data (not a table affmap prints)\n",
+                bin.display()
+            )
+        );
+        // A FIFO nobody writes to is refused, not waited on.
+        let fifo = dir.path().join("fifo");
+        assert!(
+            std::process::Command::new("mkfifo")
+                .arg(&fifo)
+                .status()
+                .unwrap()
+                .success()
+        );
+        let err = shown(&fifo, &ShowOptions::default()).unwrap_err();
+        assert!(err.contains("not a regular file or folder"), "{err}");
     }
 }

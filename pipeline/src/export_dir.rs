@@ -21,6 +21,7 @@
 //! sees the old export or the new one, never a mix. Siblings left by killed runs are swept
 //! first (those of a process that no longer runs on this host, or older than a day).
 
+use std::collections::BTreeMap;
 use std::path::{Component, Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 
@@ -275,11 +276,17 @@ pub fn check_destinations(
 }
 
 /// Whether `dest` may be replaced: absent, an empty directory, or a directory holding an
-/// affmap `provenance.json`.
+/// affmap `provenance.json` and nothing but the files that export wrote, unchanged (an export
+/// by an affmap that did not list its files yet: nothing but what `next`, the artefact about
+/// to be exported, holds, when given).
 ///
 /// # Errors
-/// A message naming the path and what to do.
+/// A message naming the path (and the first file of the user's) and what to do.
 pub fn check_replaceable(dest: &Path) -> Result<(), String> {
+    check_replaceable_by(dest, None)
+}
+
+fn check_replaceable_by(dest: &Path, next: Option<&Path>) -> Result<(), String> {
     let meta = match std::fs::symlink_metadata(dest) {
         Ok(m) => m,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
@@ -298,12 +305,12 @@ pub fn check_replaceable(dest: &Path) -> Result<(), String> {
         ));
     }
     let marker = dest.join(MARKER);
-    let ours = std::fs::read(&marker)
+    let prov = std::fs::read(&marker)
         .ok()
         .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
-        .is_some_and(|v| v.get("exported").is_some() && v.get("affmap_version").is_some());
-    if ours {
-        return Ok(());
+        .filter(|v| v.get("exported").is_some() && v.get("affmap_version").is_some());
+    if let Some(prov) = prov {
+        return only_exported_files(dest, &prov, next);
     }
     let empty = std::fs::read_dir(dest)
         .map(|mut r| r.next().is_none())
@@ -316,6 +323,73 @@ pub fn check_replaceable(dest: &Path) -> Result<(), String> {
          in it); move them away or choose another export destination",
         dest.display()
     ))
+}
+
+/// An export's files as its provenance lists them: relative path → (size, BLAKE3 hex).
+fn listed_files(prov: &serde_json::Value) -> Option<BTreeMap<String, (u64, String)>> {
+    let files = prov.get("files")?.as_array()?;
+    let mut out = BTreeMap::new();
+    for f in files {
+        out.insert(
+            f.get("path")?.as_str()?.to_owned(),
+            (
+                f.get("size")?.as_u64()?,
+                f.get("blake3")?.as_str()?.to_owned(),
+            ),
+        );
+    }
+    Some(out)
+}
+
+/// Every file under `dest` (but the provenance) is one the export wrote, as it wrote it.
+fn only_exported_files(
+    dest: &Path,
+    prov: &serde_json::Value,
+    next: Option<&Path>,
+) -> Result<(), String> {
+    let mut present = Vec::new();
+    crate::cache::hash::list_files(dest, dest, &mut present)
+        .map_err(|e| format!("cannot list {}: {e}", dest.display()))?;
+    let refuse = |file: &str, why: &str| {
+        Err(format!(
+            "refusing to replace {}: {} {why}; move it out of the export folder (or delete it) \
+             and rerun — affmap replaces only what it exported",
+            dest.display(),
+            dest.join(file).display()
+        ))
+    };
+    match listed_files(prov) {
+        Some(listed) => {
+            for f in present.iter().filter(|f| f.as_str() != MARKER) {
+                let Some((size, hash)) = listed.get(f) else {
+                    return refuse(f, "is not a file affmap exported there");
+                };
+                let p = dest.join(f);
+                let same = std::fs::metadata(&p).is_ok_and(|m| m.len() == *size)
+                    && crate::cache::hash::hash_file(&p).is_ok_and(|h| h == *hash);
+                if !same {
+                    return refuse(f, "was changed since affmap exported it");
+                }
+            }
+            Ok(())
+        }
+        // An export of an earlier affmap, which did not list its files: what the next
+        // export brings (or what earlier exports always held) is affmap's.
+        None => {
+            let Some(next) = next else { return Ok(()) };
+            let mut coming = Vec::new();
+            crate::cache::hash::list_files(next, next, &mut coming)
+                .map_err(|e| format!("cannot list {}: {e}", next.display()))?;
+            let coming: std::collections::BTreeSet<&str> =
+                coming.iter().map(String::as_str).collect();
+            for f in present.iter().filter(|f| f.as_str() != MARKER) {
+                if !coming.contains(f.as_str()) {
+                    return refuse(f, "is not a file affmap exported there");
+                }
+            }
+            Ok(())
+        }
+    }
 }
 
 /// Before a run: export destinations that exist and may not be replaced, and those that
@@ -408,6 +482,22 @@ pub fn sweep_stale(dest: &Path) -> usize {
         } else {
             false
         };
+        let previous = file.starts_with(&format!(".{name}.affmap-old-"));
+        if stale
+            && previous
+            && e.path().is_dir()
+            && std::fs::symlink_metadata(dest).is_err()
+            && std::fs::rename(e.path(), dest).is_ok()
+        {
+            // A run killed between its two renames: the previous export goes back.
+            tracing::warn!(
+                "restored {} from {}, left by an interrupted export",
+                dest.display(),
+                e.path().display()
+            );
+            n += 1;
+            continue;
+        }
         if stale && e.path().is_dir() && std::fs::remove_dir_all(e.path()).is_ok() {
             tracing::info!(
                 "removed {}, left by an interrupted export",
@@ -479,22 +569,28 @@ pub fn export_all(spec: &PipelineSpec, report: &RunReport) -> Result<Vec<Exporte
                     p.display()
                 )
             };
-            sweep_stale(dest);
-            check_replaceable(dest).map_err(|e| format!("export of {}.{slot}: {e}", s.name))?;
             if let Some(parent) = dest.parent() {
                 std::fs::create_dir_all(parent).map_err(|e| fail("create", parent, &e))?;
             }
+            // One export into a destination at a time, whichever store or run it comes from.
+            let _dest_lock =
+                lock_destination(dest).map_err(|e| fail("lock", &lock_path(dest), &e))?;
+            sweep_stale(dest);
+            check_replaceable_by(dest, Some(src))
+                .map_err(|e| format!("export of {}.{slot}: {e}", s.name))?;
             let tmp = sibling(dest, "tmp");
             let _guard = crate::interrupt::Cleanup::register(&tmp);
             let first = std::fs::symlink_metadata(dest).is_err();
             let result = (|| {
                 copy_tree(src, &tmp).map_err(|e| fail("copy", src, &e))?;
                 let pp = tmp.join(MARKER);
-                let text = provenance(spec, report, &s.name, slot);
+                let text = provenance(spec, report, &s.name, slot, &tmp)
+                    .map_err(|e| fail("hash", &tmp, &e))?;
                 std::fs::write(&pp, text).map_err(|e| fail("write", &pp, &e))?;
                 if std::fs::symlink_metadata(dest).is_ok() {
                     let old = sibling(dest, "old");
-                    let _old_guard = crate::interrupt::Cleanup::register(&old);
+                    // Interrupted before the new one is in place: the old one goes back.
+                    let _restore = crate::interrupt::Restore::register(&old, dest);
                     std::fs::rename(dest, &old).map_err(|e| fail("rename", dest, &e))?;
                     if let Err(e) = std::fs::rename(&tmp, dest) {
                         let _ = std::fs::rename(&old, dest);
@@ -520,13 +616,79 @@ pub fn export_all(spec: &PipelineSpec, report: &RunReport) -> Result<Vec<Exporte
     Ok(done)
 }
 
-fn provenance(spec: &PipelineSpec, report: &RunReport, stage: &str, slot: &str) -> String {
-    let pipeline_text = std::fs::read(&spec.file).unwrap_or_default();
+/// The lock file that serialises exports into `dest` on this machine, whichever store or
+/// run they come from: in the system's temporary folder, named by the destination's hash, so
+/// nothing is left in the user's folders.
+fn lock_path(dest: &Path) -> PathBuf {
+    let key = blake3::hash(normalise(dest).as_os_str().as_encoded_bytes()).to_hex();
+    std::env::temp_dir().join(format!("affmap-export-{}.lock", &key[..32]))
+}
+
+fn lock_destination(dest: &Path) -> std::io::Result<std::fs::File> {
+    lock_file(&lock_path(dest))
+}
+
+/// An exclusive `flock` on `path` (created if missing, never through a symbolic link),
+/// held until the file returned is dropped; waits for another holder.
+///
+/// # Errors
+/// If the file cannot be opened (a link is `ELOOP`) or locked.
+pub fn lock_file(path: &Path) -> std::io::Result<std::fs::File> {
+    use std::os::unix::fs::OpenOptionsExt as _;
+    let open = |write: bool| {
+        std::fs::OpenOptions::new()
+            .read(true)
+            .write(write)
+            .create(write)
+            .truncate(false)
+            .custom_flags(libc::O_NOFOLLOW)
+            .open(path)
+    };
+    // Another user's lock file can be locked read-only.
+    let f = open(true).or_else(|e| {
+        if e.kind() == std::io::ErrorKind::PermissionDenied {
+            open(false)
+        } else {
+            Err(e)
+        }
+    })?;
+    f.lock()?;
+    Ok(f)
+}
+
+/// The files of an export being written (`dir`, the provenance not yet in it), as
+/// `provenance.json` lists them.
+fn file_list(dir: &Path) -> Result<Vec<serde_json::Value>, crate::cache::CacheError> {
+    let mut files = Vec::new();
+    crate::cache::hash::list_files(dir, dir, &mut files)?;
+    files.sort();
+    files
+        .iter()
+        .map(|f| {
+            let p = dir.join(f);
+            let size = std::fs::metadata(&p)
+                .map_err(|e| crate::cache::CacheError::io("read", &p, e))?
+                .len();
+            let h = crate::cache::hash::hash_file(&p)?;
+            Ok(serde_json::json!({ "path": f, "size": size, "blake3": h }))
+        })
+        .collect()
+}
+
+fn provenance(
+    spec: &PipelineSpec,
+    report: &RunReport,
+    stage: &str,
+    slot: &str,
+    dir: &Path,
+) -> Result<String, crate::cache::CacheError> {
+    let pipeline_text = spec.text.as_bytes();
+    let files = file_list(dir)?;
     let v = serde_json::json!({
         "pipeline": spec.name,
         "file": spec.file,
-        "file_blake3": blake3::hash(&pipeline_text).to_hex().to_string(),
-        "pipeline_toml": String::from_utf8_lossy(&pipeline_text),
+        "file_blake3": blake3::hash(pipeline_text).to_hex().to_string(),
+        "pipeline_toml": String::from_utf8_lossy(pipeline_text),
         "affmap_version": env!("CARGO_PKG_VERSION"),
         "exported": format!("{stage}.{slot}"),
         "run": { "duration_secs": report.duration_secs, "counts": report.counts },
@@ -537,8 +699,9 @@ fn provenance(spec: &PipelineSpec, report: &RunReport, stage: &str, slot: &str) 
                 "duration_secs": j.duration_secs,
             })).collect::<Vec<_>>(),
         })).collect::<Vec<_>>(),
+        "files": files,
     });
-    serde_json::to_string_pretty(&v).unwrap_or_default()
+    Ok(serde_json::to_string_pretty(&v).unwrap_or_default())
 }
 
 #[cfg(test)]

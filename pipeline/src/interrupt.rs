@@ -18,6 +18,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Instant;
 
 static PATHS: Mutex<BTreeMap<u64, PathBuf>> = Mutex::new(BTreeMap::new());
+static RESTORES: Mutex<BTreeMap<u64, (PathBuf, PathBuf)>> = Mutex::new(BTreeMap::new());
 static NEXT: AtomicU64 = AtomicU64::new(0);
 static LOG: Mutex<Option<JobLog>> = Mutex::new(None);
 static STOPPING: AtomicBool = AtomicBool::new(false);
@@ -49,6 +50,31 @@ impl Cleanup {
 impl Drop for Cleanup {
     fn drop(&mut self) {
         if let Ok(mut m) = PATHS.lock() {
+            m.remove(&self.0);
+        }
+    }
+}
+
+/// A directory moved aside (`from`) that goes back to where it was (`to`) if the process is
+/// interrupted while this guard lives and nothing has taken its place: the previous export
+/// while its replacement is renamed in.
+#[derive(Debug)]
+pub struct Restore(u64);
+
+impl Restore {
+    /// Register the move back of `from` to `to`.
+    pub fn register(from: &Path, to: &Path) -> Self {
+        let id = NEXT.fetch_add(1, Ordering::Relaxed);
+        if let Ok(mut m) = RESTORES.lock() {
+            m.insert(id, (from.to_path_buf(), to.to_path_buf()));
+        }
+        Self(id)
+    }
+}
+
+impl Drop for Restore {
+    fn drop(&mut self) {
+        if let Ok(mut m) = RESTORES.lock() {
             m.remove(&self.0);
         }
     }
@@ -139,6 +165,34 @@ pub fn install() {
     });
 }
 
+/// `msg` with what to do when it reports a write stopped by the file-size limit (EFBIG,
+/// "File too large", after SIGXFSZ): the limit in force and how to raise it. Other messages
+/// are returned as they are.
+pub fn explain_file_too_large(msg: String) -> String {
+    if !(msg.contains("File too large") || msg.contains("os error 27")) {
+        return msg;
+    }
+    // The soft limit, in bytes, as the kernel shows it ("Max file size  65536  unlimited  bytes").
+    let soft = std::fs::read_to_string("/proc/self/limits")
+        .ok()
+        .and_then(|t| {
+            let line = t
+                .lines()
+                .find(|l| l.starts_with("Max file size"))?
+                .to_owned();
+            line.split_whitespace().nth(3)?.parse::<u64>().ok()
+        });
+    let limit = match soft {
+        Some(b) => format!("of {} (`ulimit -f`)", crate::stage::human_bytes(b)),
+        None => "(`ulimit -f`)".to_owned(),
+    };
+    format!(
+        "{msg}: file too large for this process's file-size limit {limit}; raise it \
+         (`ulimit -f unlimited`, or the scheduler's file-size limit) and run again — what was \
+         published before is kept"
+    )
+}
+
 fn signal_name(sig: i32) -> &'static str {
     match sig {
         signal_hook::consts::SIGINT => "SIGINT",
@@ -150,6 +204,17 @@ fn signal_name(sig: i32) -> &'static str {
 
 fn stop(sig: i32) -> ! {
     STOPPING.store(true, Ordering::SeqCst);
+    // What was moved aside goes back first (a rename onto an empty place), then the
+    // unfinished directories go.
+    let restores: Vec<(PathBuf, PathBuf)> = RESTORES
+        .lock()
+        .map(|m| m.values().cloned().collect())
+        .unwrap_or_default();
+    for (from, to) in &restores {
+        if from.exists() && std::fs::symlink_metadata(to).is_err() {
+            let _ = std::fs::rename(from, to);
+        }
+    }
     let paths: Vec<PathBuf> = PATHS
         .lock()
         .map(|m| m.values().cloned().collect())

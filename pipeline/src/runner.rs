@@ -221,6 +221,10 @@ pub struct RunReport {
     pub duration_secs: f64,
     /// Per stage, in order.
     pub stages: Vec<StageReport>,
+    /// With `--verify`: the source files read again (bypassing the (path, size, mtime) memo)
+    /// and those whose bytes had changed although their size and mtime had not.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub inputs_verified: Option<crate::cache::hash::Rehashed>,
 }
 
 impl RunReport {
@@ -333,7 +337,14 @@ impl<'a> Engine<'a> {
         let t0 = Instant::now();
         let bars = Bars::new(true);
         let walk = self.walk(&Mode2::Inspect, &bars, None, None)?;
-        let _ = self.hasher.save();
+        // Only into a store: `status --store DIR` on a folder that is not one writes nothing.
+        let memo = self.store.hash_memo_path();
+        if memo
+            .parent()
+            .is_some_and(|d| d.join(crate::cache::store::MARKER).is_file())
+        {
+            let _ = self.hasher.save();
+        }
         Ok(self.report(walk, t0))
     }
 
@@ -431,13 +442,33 @@ impl<'a> Engine<'a> {
             force,
             verify: opts.verify,
         };
+        let verify_inputs = opts.verify == Verify::Hashes;
+        self.hasher.set_rehash(verify_inputs);
         let walk = self.walk(&mode, &bars, Some(&pool), opts.task.as_ref())?;
         drop(bars);
+        let inputs_verified = verify_inputs.then(|| self.hasher.rehashed());
+        if let Some(found) = &inputs_verified {
+            if found.changed.is_empty() {
+                tracing::info!(
+                    "--verify: read {} source file(s) again; each matched the hash remembered for it",
+                    found.files
+                );
+            } else {
+                tracing::warn!(
+                    "--verify: read {} source file(s) again; {} had changed although size and \
+                     mtime had not (the jobs reading them were keyed anew): {}",
+                    found.files,
+                    found.changed.len(),
+                    found.changed.join(", ")
+                );
+            }
+        }
         if let Err(e) = self.hasher.save() {
             // Only an accelerator: a read-only store still runs.
             tracing::debug!("hash memo not saved: {e}");
         }
-        let report = self.report(walk, t0);
+        let mut report = self.report(walk, t0);
+        report.inputs_verified = inputs_verified;
         let r = after(&report);
         Ok((report, r))
     }
@@ -486,6 +517,7 @@ impl<'a> Engine<'a> {
             counts,
             duration_secs: t0.elapsed().as_secs_f64(),
             stages,
+            inputs_verified: None,
         }
     }
 
@@ -509,6 +541,14 @@ impl<'a> Engine<'a> {
                     .collect()
             } else if full.is_file() {
                 vec![full.clone()]
+            } else if full.is_dir() {
+                return Err(RunError::Dataset(format!(
+                    "{}: dataset.{which}: {pat:?} is a folder, not a file ({}); name its files, \
+                     or take them all with {which}.glob = \"{}/*\"",
+                    self.spec.file.display(),
+                    full.display(),
+                    pat.trim_end_matches('/')
+                )));
             } else {
                 return Err(RunError::Dataset(format!(
                     "{}: dataset.{which}: file {pat:?} does not exist (paths are relative to the \
@@ -522,7 +562,7 @@ impl<'a> Engine<'a> {
                     "{}: dataset.{which}.glob: {pat:?} matches no files (patterns are relative to \
                      the pipeline file's directory: {})",
                     self.spec.file.display(),
-                    self.spec.base_dir.display()
+                    shown_dir(&self.spec.base_dir)
                 )));
             }
             matched.sort();
@@ -1681,6 +1721,7 @@ impl<'a> Engine<'a> {
                 .unwrap_or_else(std::sync::PoisonError::into_inner)
                 .clone()
                 .filter(|c| c.size() > 1 && s.stage.ranks()),
+            upstream_settings: self.spec.upstream_settings(&s.name),
         };
         let t0 = Instant::now();
         let result = std::panic::catch_unwind(AssertUnwindSafe(|| s.stage.run(&mut ctx)));
@@ -1701,7 +1742,7 @@ impl<'a> Engine<'a> {
             Ok(Ok(summary)) => Ok(summary),
             Ok(Err(e)) => {
                 let permanent = !matches!(e, crate::stage::StageError::Io { .. });
-                let msg = e.to_string();
+                let msg = crate::interrupt::explain_file_too_large(e.to_string());
                 Err((format!("{label}: failed: {msg}"), msg, permanent))
             }
             // The machine failed the stage where it could not return an error.
@@ -1748,6 +1789,30 @@ impl<'a> Engine<'a> {
                 c.rank(),
                 c.size()
             );
+            return Ok(j);
+        }
+        // A source read by the stage must still be the one its key was computed from: one
+        // replaced or edited while the stage ran would put the new bytes' output under the old
+        // bytes' key.
+        let read: Vec<PathBuf> = ctx
+            .inputs
+            .values()
+            .filter_map(|i| i.files().ok())
+            .flatten()
+            .collect();
+        if let Some(f) = self.hasher.changed_since_hashed(&read) {
+            self.store.abandon(staging);
+            running.finish(false);
+            let msg = format!(
+                "{} changed while the stage ran (it was hashed for this job's key before the \
+                 stage read it), so what was built is not published under that key; run again \
+                 once it has stopped changing",
+                f.display()
+            );
+            tracing::error!("{label}: failed: {msg}");
+            j.cache = JobStatus::Failed;
+            j.permanent = false;
+            j.error = Some(msg);
             return Ok(j);
         }
         let manifest = Manifest {
@@ -1972,6 +2037,20 @@ pub fn referenced_keys(report: &RunReport) -> BTreeSet<ArtefactId> {
             })
         })
         .collect()
+}
+
+/// A folder as a message shows it: absolute, so that the pipeline file's own folder (an empty
+/// relative path) is not printed as nothing.
+pub(crate) fn shown_dir(dir: &Path) -> String {
+    let d = if dir.as_os_str().is_empty() {
+        Path::new(".")
+    } else {
+        dir
+    };
+    std::path::absolute(d)
+        .unwrap_or_else(|_| d.to_path_buf())
+        .display()
+        .to_string()
 }
 
 #[cfg(test)]

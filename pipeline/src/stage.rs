@@ -141,6 +141,36 @@ pub enum Bound {
     Unbounded,
 }
 
+/// How an interval reads in messages and the docs: `in [1, 1000]`, `> 0`, `finite`.
+pub fn interval_text(lo: Bound, hi: Bound) -> String {
+    match (lo, hi) {
+        (Bound::Unbounded, Bound::Unbounded) => "finite".to_owned(),
+        (Bound::Closed(l), Bound::Unbounded) => format!(">= {l}"),
+        (Bound::Open(l), Bound::Unbounded) => format!("> {l}"),
+        (Bound::Unbounded, Bound::Closed(h)) => format!("<= {h}"),
+        (Bound::Unbounded, Bound::Open(h)) => format!("< {h}"),
+        (Bound::Closed(l), Bound::Closed(h)) => format!("in [{l}, {h}]"),
+        (Bound::Closed(l), Bound::Open(h)) => format!("in [{l}, {h})"),
+        (Bound::Open(l), Bound::Closed(h)) => format!("in ({l}, {h}]"),
+        (Bound::Open(l), Bound::Open(h)) => format!("in ({l}, {h})"),
+    }
+}
+
+/// Whether `x` is finite and lies between `lo` and `hi`.
+pub fn within(x: f64, lo: Bound, hi: Bound) -> bool {
+    let above = match lo {
+        Bound::Closed(l) => x >= l,
+        Bound::Open(l) => x > l,
+        Bound::Unbounded => true,
+    };
+    let below = match hi {
+        Bound::Closed(h) => x <= h,
+        Bound::Open(h) => x < h,
+        Bound::Unbounded => true,
+    };
+    x.is_finite() && above && below
+}
+
 /// A parameter that parsed but is not acceptable. Raised only by [`Stage::from_params`].
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error("{field}: {constraint}, got {value}")]
@@ -239,30 +269,10 @@ impl ParamError {
         hi: Bound,
         note: &str,
     ) -> Result<(), Self> {
-        let above = match lo {
-            Bound::Closed(l) => value >= l,
-            Bound::Open(l) => value > l,
-            Bound::Unbounded => true,
-        };
-        let below = match hi {
-            Bound::Closed(h) => value <= h,
-            Bound::Open(h) => value < h,
-            Bound::Unbounded => true,
-        };
-        if value.is_finite() && above && below {
+        if within(value, lo, hi) {
             return Ok(());
         }
-        let text = match (lo, hi) {
-            (Bound::Unbounded, Bound::Unbounded) => "finite".to_owned(),
-            (Bound::Closed(l), Bound::Unbounded) => format!(">= {l}"),
-            (Bound::Open(l), Bound::Unbounded) => format!("> {l}"),
-            (Bound::Unbounded, Bound::Closed(h)) => format!("<= {h}"),
-            (Bound::Unbounded, Bound::Open(h)) => format!("< {h}"),
-            (Bound::Closed(l), Bound::Closed(h)) => format!("in [{l}, {h}]"),
-            (Bound::Closed(l), Bound::Open(h)) => format!("in [{l}, {h})"),
-            (Bound::Open(l), Bound::Closed(h)) => format!("in ({l}, {h}]"),
-            (Bound::Open(l), Bound::Open(h)) => format!("in ({l}, {h})"),
-        };
+        let text = interval_text(lo, hi);
         Err(Self::out_of_range(field, value, &format!("{text}{note}")))
     }
     /// Params that would make the stage allocate (or write) more than it may: `what` says
@@ -409,12 +419,34 @@ pub trait Stage: Send + Sync + 'static {
     fn from_params(params: Self::Params) -> Result<Self, ParamError>
     where
         Self: Sized;
+    /// The bound of every numeric param ([`Bound`]), checked at load before
+    /// [`Stage::from_params`]. A test asserts every numeric param of every kind has one.
+    const BOUNDS: &'static [ParamBound] = &[];
+    /// The params (top-level keys) that decide what the features read by a model trained
+    /// downstream are, so that another pipeline scoring its own rooms with that model must set
+    /// them the same: a model bundle records them of every stage upstream of it
+    /// ([`StageCtx::upstream_settings`]), and a pipeline taking the bundle as an input is
+    /// refused at load, before anything runs, where one of its own stages upstream of that
+    /// input sets one otherwise. Settings of one room (a recording's topics, a crop box) or of
+    /// the run (chunk sizes, memory) are not among them.
+    const MODEL_SETTINGS: &'static [&'static str] = &[];
     /// The params as checked, when `from_params` resolves defaults the file leaves out (a
     /// default that depends on another param, say): they go into the cache key in place of
     /// the params as parsed, so changing such a default changes the key. `None` (the
     /// default): the params as parsed, serde defaults filled in, are the key's.
     fn checked_params(&self) -> Option<Self::Params> {
         None
+    }
+    /// Checks of this stage's params against those of the stages upstream of it (every stage
+    /// it reads from, directly or through others, nearest first; each with all its params,
+    /// defaults filled in), at load, before anything runs: a param that only makes sense
+    /// with another stage's (a fold that the split upstream makes). Default: none.
+    ///
+    /// # Errors
+    /// The param that does not fit, as a [`ParamError`] (its `field` is this stage's).
+    fn check_upstream(&self, upstream: &[UpstreamSettings]) -> Result<(), ParamError> {
+        let _ = upstream;
+        Ok(())
     }
     /// Input slots.
     fn inputs(&self) -> &'static [Slot];
@@ -511,6 +543,15 @@ pub trait DynStage: Send + Sync {
     fn memory_want(&self, inputs: &BTreeMap<&'static str, Input>) -> u64;
     /// See [`Stage::ranks`].
     fn ranks(&self) -> bool;
+    /// See [`Stage::MODEL_SETTINGS`].
+    fn model_settings(&self) -> &'static [&'static str] {
+        &[]
+    }
+    /// See [`Stage::check_upstream`].
+    fn check_upstream(&self, upstream: &[UpstreamSettings]) -> Result<(), ParamError> {
+        let _ = upstream;
+        Ok(())
+    }
     /// See [`Stage::run`].
     ///
     /// # Errors
@@ -555,6 +596,12 @@ impl<S: Stage> DynStage for S {
     }
     fn ranks(&self) -> bool {
         Stage::ranks(self)
+    }
+    fn model_settings(&self) -> &'static [&'static str] {
+        S::MODEL_SETTINGS
+    }
+    fn check_upstream(&self, upstream: &[UpstreamSettings]) -> Result<(), ParamError> {
+        Stage::check_upstream(self, upstream)
     }
     fn run(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
         Stage::run(self, ctx)
@@ -616,6 +663,9 @@ impl DynStage for Gather {
     fn ranks(&self) -> bool {
         false
     }
+    fn model_settings(&self) -> &'static [&'static str] {
+        self.0.model_settings()
+    }
     fn run(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
         self.0.gather(ctx)
     }
@@ -625,6 +675,162 @@ impl DynStage for Gather {
     fn gather(&self, ctx: &mut StageCtx<'_>) -> Result<RunSummary, StageError> {
         self.0.gather(ctx)
     }
+}
+
+/// The range a numeric param may take, checked when the pipeline file is loaded (before
+/// `from_params`, which may check more: one param against another), and listed in the table
+/// of every bound in the docs (`docs/param-bounds.md`, generated from these). Every value must
+/// be finite: NaN and ±∞ are never inside one.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ParamBound {
+    /// The param's dotted path inside the stage's `params` (`floor.iterations`); `[]` stands
+    /// for every element of an array (`room_size_m[]`).
+    pub path: &'static str,
+    /// The low end.
+    pub lo: Bound,
+    /// The high end.
+    pub hi: Bound,
+    /// Why the bound is where it is, or what the unit is (` m`, ` (a full turn in 0.1°
+    /// steps)`); appended to the message and shown in the table.
+    pub note: &'static str,
+}
+
+impl ParamBound {
+    /// The same bound with `note` appended to its message.
+    #[must_use]
+    pub const fn note(self, note: &'static str) -> Self {
+        Self {
+            path: self.path,
+            lo: self.lo,
+            hi: self.hi,
+            note,
+        }
+    }
+}
+
+/// `path` in `[lo, hi]` (counts, integers, closed ranges).
+pub const fn closed(path: &'static str, lo: f64, hi: f64) -> ParamBound {
+    bounded(path, Bound::Closed(lo), Bound::Closed(hi))
+}
+
+/// `path` in `(0, hi]` (sizes, lengths, tolerances).
+pub const fn positive(path: &'static str, hi: f64) -> ParamBound {
+    bounded(path, Bound::Open(0.0), Bound::Closed(hi))
+}
+
+/// `path` between `lo` and `hi`, each end open or closed.
+pub const fn bounded(path: &'static str, lo: Bound, hi: Bound) -> ParamBound {
+    ParamBound {
+        path,
+        lo,
+        hi,
+        note: "",
+    }
+}
+
+/// The table of every numeric param's bound, one section per stage kind, in Markdown
+/// (`docs/param-bounds.md` is this; a test keeps them equal).
+pub fn bounds_markdown(registry: &Registry) -> String {
+    let mut out = String::from(
+        "# Bounds of every numeric param\n\n\
+         Generated from the stages' code (`Stage::BOUNDS`); `cargo test -p affmap-stages \
+         --test stage_keys` checks that this file matches it and that every numeric param has a \
+         bound (`AFFMAP_BLESS=1` rewrites it). Each bound is checked when the pipeline file is \
+         loaded, before anything runs: a value outside it, NaN or ±∞ is a config error \
+         (exit 2) naming the stage, the param and its range. A stage may check more when it is \
+         built (one param against another, or the memory a setting needs). `[]` stands for \
+         every element of a list.\n",
+    );
+    let mut kinds: Vec<&str> = registry.kind_names().collect();
+    kinds.sort_unstable();
+    for kind in kinds {
+        let Some(entry) = registry.get(kind) else {
+            continue;
+        };
+        out.push_str(&format!("\n## `{kind}`\n\n"));
+        if entry.bounds.is_empty() {
+            out.push_str("No numeric params.\n");
+            continue;
+        }
+        out.push_str("| param | must be | note |\n|---|---|---|\n");
+        let mut rows: Vec<&ParamBound> = entry.bounds.iter().collect();
+        rows.sort_by_key(|b| b.path);
+        for b in rows {
+            out.push_str(&format!(
+                "| `{}` | {} | {} |\n",
+                b.path,
+                interval_text(b.lo, b.hi),
+                b.note
+                    .trim()
+                    .strip_prefix('(')
+                    .and_then(|n| n.strip_suffix(')'))
+                    .unwrap_or(b.note.trim())
+            ));
+        }
+    }
+    out
+}
+
+/// Every numeric leaf of a params table: (dotted path with `[]` for array elements, the
+/// same path with indices for messages, the value).
+pub fn numeric_leaves(v: &toml::Value) -> Vec<(String, String, f64)> {
+    fn walk(v: &toml::Value, path: &str, shown: &str, out: &mut Vec<(String, String, f64)>) {
+        let join = |base: &str, k: &str| {
+            if base.is_empty() {
+                k.to_owned()
+            } else {
+                format!("{base}.{k}")
+            }
+        };
+        match v {
+            toml::Value::Integer(i) => out.push((path.to_owned(), shown.to_owned(), *i as f64)),
+            toml::Value::Float(f) => out.push((path.to_owned(), shown.to_owned(), *f)),
+            toml::Value::Table(t) => {
+                for (k, x) in t {
+                    walk(x, &join(path, k), &join(shown, k), out);
+                }
+            }
+            toml::Value::Array(a) => {
+                for (i, x) in a.iter().enumerate() {
+                    walk(x, &format!("{path}[]"), &format!("{shown}[{i}]"), out);
+                }
+            }
+            _ => {}
+        }
+    }
+    let mut out = Vec::new();
+    walk(v, "", "", &mut out);
+    out
+}
+
+/// Every numeric value of `params` inside its bound; a number without one must at least be
+/// finite.
+///
+/// # Errors
+/// The first value outside, as a [`ParamError`].
+pub fn check_bounds(bounds: &[ParamBound], params: &toml::Value) -> Result<(), ParamError> {
+    for (path, shown, x) in numeric_leaves(params) {
+        let field = shown.split('[').next().unwrap_or(&shown).to_owned();
+        let value = if shown.contains('[') {
+            format!("{x} (at {shown})")
+        } else {
+            format!("{x}")
+        };
+        let (lo, hi, note) = bounds
+            .iter()
+            .find(|b| b.path == path)
+            .map_or((Bound::Unbounded, Bound::Unbounded, ""), |b| {
+                (b.lo, b.hi, b.note)
+            });
+        if !within(x, lo, hi) {
+            return Err(ParamError {
+                field,
+                value,
+                constraint: format!("must be {}{note}", interval_text(lo, hi)),
+            });
+        }
+    }
+    Ok(())
 }
 
 /// Why a `params` table could not become a stage.
@@ -652,6 +858,8 @@ pub struct KindEntry {
     pub mode: Mode,
     /// Its version.
     pub version: u32,
+    /// Its params' bounds ([`Stage::BOUNDS`]).
+    pub bounds: &'static [ParamBound],
     build: BuildFn,
 }
 
@@ -672,6 +880,7 @@ impl KindEntry {
 fn build_stage<S: Stage>(
     params: toml::Value,
 ) -> Result<(Arc<dyn DynStage>, serde_json::Value), BuildError> {
+    check_bounds(S::BOUNDS, &params).map_err(BuildError::Param)?;
     let typed: S::Params = serde_path_to_error::deserialize(params).map_err(|e| {
         let path = e.path().to_string();
         BuildError::Parse {
@@ -728,6 +937,7 @@ impl Registry {
             kind: S::KIND,
             mode: S::MODE,
             version: S::VERSION,
+            bounds: S::BOUNDS,
             build: build_stage::<S>,
         };
         if self.kinds.insert(S::KIND, entry).is_some() {
@@ -1035,6 +1245,20 @@ pub struct StageCtx<'a> {
     pub(crate) warnings: Vec<Warning>,
     /// The ranks this job runs on, when it runs on several ([`Stage::ranks`]).
     pub(crate) comm: Option<Arc<dyn crate::ranks::Comm>>,
+    /// The [`Stage::MODEL_SETTINGS`] of every stage upstream of this one.
+    pub(crate) upstream_settings: Vec<UpstreamSettings>,
+}
+
+/// One upstream stage's [`Stage::MODEL_SETTINGS`], as [`StageCtx::upstream_settings`] lists
+/// them.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct UpstreamSettings {
+    /// Its kind.
+    pub kind: String,
+    /// Its instance name (for messages).
+    pub stage: String,
+    /// Those params, defaults filled in, as in its key.
+    pub settings: serde_json::Map<String, serde_json::Value>,
 }
 
 impl<'a> StageCtx<'a> {
@@ -1061,7 +1285,18 @@ impl<'a> StageCtx<'a> {
             progress: Progress::hidden(),
             warnings: Vec::new(),
             comm: None,
+            upstream_settings: Vec::new(),
         }
+    }
+    /// The same context with these upstream settings (tests of stages that record them).
+    #[must_use]
+    pub fn with_upstream_settings(mut self, settings: Vec<UpstreamSettings>) -> Self {
+        self.upstream_settings = settings;
+        self
+    }
+    /// The [`Stage::MODEL_SETTINGS`] of every stage upstream of this job's, nearest first.
+    pub fn upstream_settings(&self) -> &[UpstreamSettings] {
+        &self.upstream_settings
     }
     /// The same context as one of the ranks `comm` holds (tests of stages that run across
     /// ranks, [`Stage::ranks`]).
@@ -1088,6 +1323,18 @@ impl<'a> StageCtx<'a> {
     /// more keeps the rest in [`Self::scratch_dir`].
     pub fn memory_budget(&self) -> u64 {
         self.memory_budget
+    }
+    /// The whole run's memory budget (`[resources] memory_mb`, `--memory-mb`), or this job's
+    /// where that is more: the most a job's data may ever take, when it runs alone. A stage
+    /// whose data cannot be kept on disk checks its size against this before allocating.
+    pub fn run_memory_budget(&self) -> u64 {
+        let mut pool = self.memory_pool.as_deref();
+        let mut most = self.memory_budget;
+        while let Some(p) = pool {
+            most = most.max(p.budget);
+            pool = p.parent.as_deref();
+        }
+        most
     }
     /// Claim up to `want` bytes of the run's memory for data this job is about to hold (see
     /// [`MemoryPool`]): all of it while the run's claims stay within its budget, less once

@@ -103,7 +103,7 @@ fn sweeps(cloud: &stages::core::formats::cloud::SceneCloud) {
         point_normals: Some(PointNormalsParams { merge_m: 0.02 }),
         ..VoxeliseParams::default()
     };
-    let (grid, pts) = voxelise_with_points(cloud, &vp).unwrap();
+    let (grid, pts) = voxelise_with_points(cloud, &vp, u64::MAX).unwrap();
     let pts = pts.unwrap();
     let threads = rayon::current_num_threads();
     let only = std::env::var("AFFMAP_BENCH_SOURCE").ok();
@@ -160,7 +160,7 @@ fn learn(cloud: &stages::core::formats::cloud::SceneCloud) {
     use stages::learn::data::{FeatureGroups, SpillTo, Standardiser, load_examples};
     use stages::learn::ssvm::{SsvmSettings, train};
     use stages::voxelise::{VoxeliseParams, voxelise_with_points};
-    let (grid, _) = voxelise_with_points(cloud, &VoxeliseParams::default()).unwrap();
+    let (grid, _) = voxelise_with_points(cloud, &VoxeliseParams::default(), u64::MAX).unwrap();
     let p: FeaturiseParams = serde_json::from_value(serde_json::json!({
         "normal_cube": { "size_m": 1.0, "cell_m": 0.1, "components": [0, 1, 2] }
     }))
@@ -383,7 +383,7 @@ fn normal_sources(cloud: &stages::core::formats::cloud::SceneCloud) {
         point_normals: Some(PointNormalsParams::default()),
         ..VoxeliseParams::default()
     };
-    let (grid, exact) = voxelise_with_points(cloud, &vp).unwrap();
+    let (grid, exact) = voxelise_with_points(cloud, &vp, u64::MAX).unwrap();
     let exact = exact.unwrap();
     println!(
         "voxelise with point normals: {} points, {} kept, {:.1} s",
@@ -459,7 +459,7 @@ fn normal_sources(cloud: &stages::core::formats::cloud::SceneCloud) {
             point_normals: Some(PointNormalsParams { merge_m: merge }),
             ..VoxeliseParams::default()
         };
-        let (_, merged) = voxelise_with_points(cloud, &vp).unwrap();
+        let (_, merged) = voxelise_with_points(cloud, &vp, u64::MAX).unwrap();
         let merged = merged.unwrap();
         let (m, secs) = sample(Some(&merged));
         println!(

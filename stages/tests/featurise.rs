@@ -173,7 +173,7 @@ fn cell_point_normals_match_a_brute_force_mean_over_every_point() {
         point_normals: Some(PointNormalsParams::default()),
         ..VoxeliseParams::default()
     };
-    let (grid, pts) = voxelise_with_points(&cloud, &vp).unwrap();
+    let (grid, pts) = voxelise_with_points(&cloud, &vp, u64::MAX).unwrap();
     let pts = pts.unwrap();
     assert_eq!(
         pts.meta.points_kept + pts.meta.points_dropped,

@@ -179,3 +179,129 @@ fn every_default_a_stage_runs_with_is_in_its_key() {
          unset is itself the setting, or the stage's inputs decide it, say so in may_be_unset"
     );
 }
+
+/// Params that set every optional table of a kind (each must build), so that their numeric
+/// leaves are seen too; the kinds' defaults are added to these.
+fn samples(kind: &str) -> Vec<toml::Table> {
+    let t = |s: &str| -> toml::Table { s.parse().unwrap_or_else(|e| panic!("{s}: {e}")) };
+    match kind {
+        "ingest_mcap" => vec![t(
+            "crop = { min_m = [0.0, 0.0, 0.0], max_m = [1.0, 1.0, 1.0] }\n\
+             outliers = { radius_m = 0.05, min_neighbours = 2 }",
+        )],
+        "voxelise" => vec![t("point_normals = { merge_m = 0.01 }")],
+        "train" => vec![
+            t("method = \"ssvm_f1\"\nfolds = [0]\nc_grid = [1.0]\n\
+               expand = { distance_knots_m = [0.0, 0.5] }"),
+            t("method = \"random_undersampling\"\nratio_grid = [1.0]"),
+            t("method = \"z_svm\"\nz_grid = [1.0]"),
+            t("method = \"linear_svm_tuned\"\nsvm_solver = { cutting_plane_gap = 0.01 }"),
+            t("method = \"gradient_boosting\"\ngbt = { trees = 10 }"),
+        ],
+        "affordance_map" => vec![t("fold = 0")],
+        "object_search" => vec![t(
+            "start_m = [1.0, 1.0]\nrobot_examples = [[0.6, 0.1, 3.0], [0.7, -0.1, 3.2], \
+             [0.5, 0.0, 3.1], [0.8, 0.2, 3.3]]",
+        )],
+        _ => Vec::new(),
+    }
+}
+
+/// Every integer and float param of every kind has a bound (`Stage::BOUNDS`), every bound
+/// names a param there is, and `docs/param-bounds.md` is the table made from them
+/// (`AFFMAP_BLESS=1` rewrites it).
+#[test]
+fn every_numeric_param_has_a_documented_bound() {
+    let reg = stages::registry();
+    let mut unbounded = Vec::new();
+    let mut unused = Vec::new();
+    for kind in reg.kind_names() {
+        let entry = reg.get(kind).unwrap();
+        let mut seen = std::collections::BTreeSet::new();
+        for params in default_params(kind).into_iter().chain(samples(kind)) {
+            let label = format!("{kind} {params:?}");
+            let (_, key) = entry
+                .build(toml::Value::Table(params.clone()))
+                .unwrap_or_else(|e| panic!("{label}: {e:?}"));
+            for (path, shown, _) in pipeline::stage::numeric_leaves(&to_toml(&key)) {
+                if !entry.bounds.iter().any(|b| b.path == path) {
+                    unbounded.push(format!("{kind}: `{shown}` (bound path `{path}`)"));
+                }
+                seen.insert(path);
+            }
+        }
+        unused.extend(
+            entry
+                .bounds
+                .iter()
+                .filter(|b| !seen.contains(b.path))
+                .map(|b| format!("{kind}: `{}`", b.path)),
+        );
+    }
+    unbounded.sort();
+    unbounded.dedup();
+    assert!(
+        unbounded.is_empty(),
+        "numeric params without a bound: {unbounded:#?}; add each to the stage's BOUNDS"
+    );
+    assert!(
+        unused.is_empty(),
+        "bounds on params the stage does not have (a typo, or a sample in `samples` missing): \
+         {unused:#?}"
+    );
+    let doc = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/param-bounds.md");
+    let want = pipeline::stage::bounds_markdown(&reg);
+    if std::env::var_os("AFFMAP_BLESS").is_some() {
+        std::fs::write(&doc, &want).unwrap();
+    }
+    let have = std::fs::read_to_string(&doc).unwrap_or_default();
+    assert!(
+        have == want,
+        "{} is not the table the code gives; run `AFFMAP_BLESS=1 cargo test -p affmap-stages \
+         --test stage_keys` and commit it",
+        doc.display()
+    );
+}
+
+/// A value outside its bound, NaN or infinite, is refused when the stage is built, naming
+/// the param and the range.
+#[test]
+fn a_value_outside_its_bound_is_refused_with_the_range() {
+    let reg = stages::registry();
+    let cases = [
+        (
+            "voxelise",
+            "floor = { iterations = 4294967295 }",
+            "floor.iterations: must be in [1, 100000]",
+        ),
+        (
+            "object_search",
+            "start_m = [nan, nan]",
+            "start_m: must be in [-100000, 100000] m",
+        ),
+        (
+            "object_search",
+            "temperature = inf",
+            "temperature: must be in (0, 1000]",
+        ),
+        (
+            "synth_scenes",
+            "rooms = 4\ncamera = { dropout = -inf }",
+            "camera.dropout: must be in [0, 0.9)",
+        ),
+        (
+            "train",
+            "method = \"ssvm_f1\"\nc_grid = [1.0, nan]",
+            "c_grid: must be in (0, 1000000000000]",
+        ),
+    ];
+    for (kind, params, want) in cases {
+        let t: toml::Table = params.parse().unwrap();
+        let err = match reg.get(kind).unwrap().build(toml::Value::Table(t)) {
+            Err(pipeline::stage::BuildError::Param(e)) => e.to_string(),
+            Err(e) => panic!("{kind} {params}: not a param error: {e:?}"),
+            Ok(_) => panic!("{kind} {params}: accepted"),
+        };
+        assert!(err.contains(want), "{kind} {params}: {err}");
+    }
+}

@@ -147,7 +147,7 @@ def main(page):
             raise SystemExit(f"a refused edit changed the box: {selected()}")
         return m
 
-    result["refused_inverted"] = refused("#f-theta_min", "2", "is inverted")
+    result["refused_inverted"] = refused("#f-z_min", "99", "is inverted")
     result["refused_affordance"] = refused("#f-affordance", "sitting_on_air", "unknown affordance")
     # Put the affordance back and commit it here: left to the next field's focus, its change
     # message could come first and be read as that field's.

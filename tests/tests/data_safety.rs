@@ -371,6 +371,10 @@ fn a_file_size_limit_is_an_error_naming_the_file() {
     let err = text(&out.stderr);
     assert_eq!(out.status.code(), Some(1), "{err}");
     assert!(err.contains("File too large"), "{err}");
+    assert!(
+        err.contains("file too large for this process's file-size limit of 32 KiB (`ulimit -f`)"),
+        "{err}"
+    );
     assert!(err.contains(".affmap/store/tmp/"), "{err}");
 }
 
@@ -495,7 +499,7 @@ fn oversized_params_exit_2_before_allocating() {
         ),
         (
             "stages.rooms.params.camera={ headings = 100000000 }",
-            "stages.rooms.params.camera.headings: must be in 1..=3600 (a full turn in 0.1° \
+            "stages.rooms.params.camera.headings: must be in [1, 3600] (a full turn in 0.1° \
              steps), got 100000000",
         ),
         (
@@ -609,4 +613,614 @@ fn an_export_may_not_replace_a_bundle_or_a_directory_a_stage_reads() {
             assert_eq!(snapshot(ws.path()), before, "{dest} changed files");
         }
     }
+}
+
+// ---- Issue 46: store paths, cluster exports, the generator, cache poisoning, bounds. ----
+
+/// Every file under `dir`, with its bytes.
+fn files_of(dir: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
+    common::tree(dir)
+}
+
+#[test]
+fn a_folder_of_the_users_is_never_used_as_a_store() {
+    let ws = standard();
+    ws.write("mine/tmp/draft.txt", "my draft\n");
+    ws.write("mine/thesis.tex", "\\documentclass{article}\n");
+    let before = files_of(&ws.path().join("mine"));
+    for args in [
+        vec!["run", "p.toml", "-q", "--store", "mine"],
+        vec!["gc", "p.toml", "--store", "mine"],
+    ] {
+        let out = ws.testkit(&args);
+        let err = text(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {err}");
+        assert!(
+            err.contains("is not an affmap artefact store (it has no affmap-store.json and holds"),
+            "{args:?}: {err}"
+        );
+        assert_eq!(files_of(&ws.path().join("mine")), before, "{args:?}");
+    }
+    // Commands that only read find nothing cached there, and write nothing.
+    for args in [
+        vec!["status", "p.toml", "--store", "mine"],
+        vec!["plan", "p.toml", "--store", "mine"],
+    ] {
+        let out = ws.testkit(&args);
+        assert_eq!(
+            out.status.code(),
+            Some(0),
+            "{args:?}: {}",
+            text(&out.stderr)
+        );
+        assert_eq!(files_of(&ws.path().join("mine")), before, "{args:?}");
+    }
+    // `[store] path = ".."` from a project folder: the folder above holds the user's files.
+    ws.write(
+        "proj/p.toml",
+        &PIPELINE.replace("version = 1\n", "version = 1\n[store]\npath = \"..\"\n"),
+    );
+    ws.write("proj/labels/a.csv", "scene_000,chair\n");
+    let out = common::Workspace::cmd(
+        &ws,
+        env!("CARGO_BIN_EXE_affmap-testkit"),
+        &["run", "proj/p.toml", "-q"],
+    );
+    assert_eq!(out.status.code(), Some(2), "{}", text(&out.stderr));
+    assert_eq!(files_of(&ws.path().join("mine")), before);
+    // A new folder, or an empty one, becomes a store, marked as one.
+    std::fs::create_dir(ws.path().join("empty")).unwrap();
+    for dir in ["empty", "new/store"] {
+        let out = ws.testkit(&["run", "p.toml", "-q", "--store", dir]);
+        assert_eq!(out.status.code(), Some(0), "{dir}: {}", text(&out.stderr));
+        assert!(
+            ws.path().join(dir).join("affmap-store.json").is_file(),
+            "{dir}"
+        );
+    }
+    // A store from before markers (only what affmap writes in it) is adopted.
+    std::fs::remove_file(ws.path().join("empty/affmap-store.json")).unwrap();
+    let (code, v) = ws.run_json("p.toml", &["--store", "empty"]);
+    assert_eq!(code, 0);
+    assert!(ran(&v).is_empty(), "{:?}", ran(&v));
+}
+
+#[test]
+fn a_store_lock_that_is_a_link_is_refused_and_its_target_kept() {
+    let ws = standard();
+    assert_eq!(ws.testkit(&["run", "p.toml", "-q"]).status.code(), Some(0));
+    let lock = ws.path().join(".affmap/store/lock");
+    std::fs::remove_file(&lock).unwrap();
+    ws.write("precious.txt", "do not truncate\n");
+    std::os::unix::fs::symlink(ws.path().join("precious.txt"), &lock).unwrap();
+    for args in [vec!["run", "p.toml", "-q"], vec!["gc", "p.toml"]] {
+        let out = ws.testkit(&args);
+        let err = text(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {err}");
+        assert!(err.contains("is a symbolic link"), "{args:?}: {err}");
+        assert_eq!(
+            std::fs::read_to_string(ws.path().join("precious.txt")).unwrap(),
+            "do not truncate\n"
+        );
+    }
+}
+
+#[test]
+fn export_o_writes_only_its_own_files() {
+    let ws = standard();
+    ws.write("notes.txt", "my notes\n");
+    std::fs::create_dir(ws.path().join("jobs")).unwrap();
+    let pipeline = std::fs::read(ws.path().join("p.toml")).unwrap();
+    for target in ["slurm", "k8s"] {
+        for (o, says) in [
+            ("p.toml", "it is the pipeline file this command reads"),
+            (
+                "labels/a.csv",
+                "the dataset's labels pattern \"labels/*.csv\" matches it",
+            ),
+            ("notes.txt", "is not a file affmap exported"),
+            ("jobs", "it is a folder; -o names the file to write"),
+            ("jobs/", "it is a folder; -o names the file to write"),
+            (".affmap/store/x.sh", "it is inside the artefact store"),
+            ("nowhere/x.sh", "its folder nowhere does not exist"),
+            (
+                "labels/jobs.csv",
+                "the dataset's labels pattern \"labels/*.csv\" matches it",
+            ),
+        ] {
+            let out = ws.testkit(&["export", target, "p.toml", "-o", o]);
+            let err = text(&out.stderr);
+            assert_eq!(out.status.code(), Some(2), "{target} -o {o}: {err}");
+            assert!(err.contains(says), "{target} -o {o}: {err}");
+        }
+        assert_eq!(std::fs::read(ws.path().join("p.toml")).unwrap(), pipeline);
+        assert_eq!(
+            std::fs::read_to_string(ws.path().join("notes.txt")).unwrap(),
+            "my notes\n"
+        );
+        assert_eq!(
+            std::fs::read_to_string(ws.path().join("labels/a.csv")).unwrap(),
+            "scene_000,chair\nscene_001,sofa\n"
+        );
+        // A new file, and then its own file again.
+        let o = format!("jobs/learn.{target}");
+        for _ in 0..2 {
+            let out = ws.testkit(&["export", target, "p.toml", "-o", &o]);
+            assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+        }
+        // A link is not written through.
+        std::os::unix::fs::symlink(ws.path().join("notes.txt"), ws.path().join("jobs/link"))
+            .unwrap();
+        let out = ws.testkit(&["export", target, "p.toml", "-o", "jobs/link"]);
+        assert_eq!(out.status.code(), Some(2), "{}", text(&out.stderr));
+        std::fs::remove_file(ws.path().join("jobs/link")).unwrap();
+    }
+}
+
+#[test]
+fn a_note_of_the_users_in_an_export_folder_stops_the_export_and_is_kept() {
+    let ws = standard();
+    ws.write("p.toml", &with_export("\"out\""));
+    assert_eq!(ws.testkit(&["run", "p.toml", "-q"]).status.code(), Some(0));
+    ws.write("out/my-notes.md", "what I saw in this run\n");
+    // A change upstream makes the export new.
+    ws.write(
+        "p.toml",
+        &with_export("\"out\"").replace("count = 4, seed = 7", "count = 4, seed = 8"),
+    );
+    let out = ws.testkit(&["run", "p.toml", "-q"]);
+    let err = text(&out.stderr);
+    assert_ne!(out.status.code(), Some(0), "{err}");
+    assert!(err.contains("my-notes.md"), "{err}");
+    assert_eq!(
+        std::fs::read_to_string(ws.path().join("out/my-notes.md")).unwrap(),
+        "what I saw in this run\n"
+    );
+    // A file of the export's changed by hand stops it too.
+    std::fs::remove_file(ws.path().join("out/my-notes.md")).unwrap();
+    let total = ws.path().join("out/total.json");
+    let mut edited = std::fs::read(&total).unwrap();
+    edited.extend_from_slice(b"\n");
+    std::fs::write(&total, &edited).unwrap();
+    let out = ws.testkit(&["run", "p.toml", "-q"]);
+    let err = text(&out.stderr);
+    assert_ne!(out.status.code(), Some(0), "{err}");
+    assert!(err.contains("total.json"), "{err}");
+    assert_eq!(std::fs::read(&total).unwrap(), edited);
+}
+
+#[test]
+fn concurrent_runs_with_their_own_stores_export_to_one_folder_without_a_race() {
+    let ws = standard();
+    ws.write("p.toml", &with_export("\"out\""));
+    let kids: Vec<_> = (0..6)
+        .map(|i| {
+            Command::new(env!("CARGO_BIN_EXE_affmap-testkit"))
+                .args(["run", "p.toml", "-q", "--store", &format!("store-{i}")])
+                .current_dir(ws.path())
+                .stderr(Stdio::piped())
+                .spawn()
+                .unwrap()
+        })
+        .collect();
+    for k in kids {
+        let out = k.wait_with_output().unwrap();
+        assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    }
+    let mut names = entries_in(&ws.path().join("out"));
+    names.sort();
+    assert!(names.contains(&"provenance.json".to_owned()), "{names:?}");
+    assert!(
+        entries_in(ws.path())
+            .iter()
+            .all(|n| !n.starts_with(".out.") && !n.contains("affmap-export")),
+        "{:?}",
+        entries_in(ws.path())
+    );
+}
+
+#[test]
+fn the_provenance_records_the_pipeline_text_that_ran() {
+    let ws = standard();
+    let original = with_export("\"out\"").replace(
+        "[stages.stats]\nkind = \"scene_stats\"\n",
+        "[stages.stats]\nkind = \"scene_stats\"\nparams = { delay_ms = 300 }\n",
+    );
+    ws.write("p.toml", &original);
+    let run = Command::new(env!("CARGO_BIN_EXE_affmap-testkit"))
+        .args(["run", "p.toml", "-q", "-j", "1"])
+        .current_dir(ws.path())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let tmp = ws.path().join(".affmap/store/tmp");
+    wait_for("the run to start building", 60, || {
+        !entries_in(&tmp).is_empty()
+    });
+    ws.write("p.toml", &format!("{original}\n# edited while it ran\n"));
+    let out = run.wait_with_output().unwrap();
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    let prov: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(ws.path().join("out/provenance.json")).unwrap())
+            .unwrap();
+    assert_eq!(prov["pipeline_toml"], original.as_str());
+}
+
+#[test]
+fn gc_removes_nothing_it_cannot_key_without_force() {
+    let ws = standard();
+    assert_eq!(ws.testkit(&["run", "p.toml", "-q"]).status.code(), Some(0));
+    let objects = ws.path().join(".affmap/store/objects");
+    // The generator's entry goes (a disk cleanup, a partial copy of the store).
+    std::fs::remove_dir_all(objects.join("gen_scenes")).unwrap();
+    let before = files_of(&objects);
+    let out = ws.testkit(&["gc", "p.toml"]);
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("gc cannot tell which artefacts"), "{err}");
+    assert!(err.contains("nothing was removed"), "{err}");
+    assert_eq!(files_of(&objects), before);
+    // The run rebuilds only the generator and reuses every other entry.
+    let (code, v) = ws.run_json("p.toml", &[]);
+    assert_eq!(code, 0);
+    assert_eq!(ran(&v), ["gen"], "{:?}", jobs(&v));
+    // With --force it removes what it cannot key.
+    std::fs::remove_dir_all(objects.join("gen_scenes")).unwrap();
+    let out = ws.testkit(&["gc", "p.toml", "--force"]);
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    assert!(files_of(&objects).len() < before.len());
+}
+
+#[test]
+fn a_source_replaced_while_a_run_reads_it_is_never_published_under_the_old_key() {
+    let ws = standard();
+    ws.write("p.toml", &slow_pipeline(400));
+    let old = "scene_000,chair\nscene_001,sofa\n";
+    let new = "scene_000,sofa\nscene_001,chair\nscene_002,bed\n";
+    let run = Command::new(env!("CARGO_BIN_EXE_affmap-testkit"))
+        .args(["run", "p.toml", "-q", "-j", "1"])
+        .current_dir(ws.path())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let tmp = ws.path().join(".affmap/store/tmp");
+    wait_for("the run to start building", 60, || {
+        !entries_in(&tmp).is_empty()
+    });
+    // Replaced atomically, as an editor saves.
+    ws.write("labels/.a.csv.new", new);
+    std::fs::rename(
+        ws.path().join("labels/.a.csv.new"),
+        ws.path().join("labels/a.csv"),
+    )
+    .unwrap();
+    let _ = run.wait_with_output().unwrap();
+    // Back to the old labels: whatever is served must be what the old labels give.
+    ws.write("labels/a.csv", old);
+    let out = ws.testkit(&["run", "p.toml", "-q", "--verify"]);
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    let fresh = standard();
+    fresh.write("p.toml", &slow_pipeline(400));
+    assert_eq!(
+        fresh.testkit(&["run", "p.toml", "-q"]).status.code(),
+        Some(0)
+    );
+    let served = common::store_outputs_except_timings(&ws.path().join(".affmap/store"));
+    let want = common::store_outputs_except_timings(&fresh.path().join(".affmap/store"));
+    for (k, v) in &want {
+        if k.contains("label_join") || k.contains("summarise") {
+            assert_eq!(served.get(k), Some(v), "{k}");
+        }
+    }
+}
+
+#[test]
+fn verify_rereads_a_source_edited_in_place_with_its_size_and_mtime_kept() {
+    let ws = standard();
+    assert_eq!(ws.testkit(&["run", "p.toml", "-q"]).status.code(), Some(0));
+    let labels = ws.path().join("labels/a.csv");
+    let mtime = std::fs::metadata(&labels).unwrap().modified().unwrap();
+    // Same length, same mtime.
+    std::fs::write(&labels, "scene_000,sofa_\nscene_001,sofa\n").unwrap();
+    std::fs::File::options()
+        .write(true)
+        .open(&labels)
+        .unwrap()
+        .set_modified(mtime)
+        .unwrap();
+    let out = ws.testkit(&["run", "p.toml", "--verify"]);
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(0), "{err}");
+    assert!(err.contains("--verify: read "), "{err}");
+    let (code, v) = ws.run_json("p.toml", &["--verify"]);
+    assert_eq!(code, 0);
+    assert!(ran(&v).is_empty(), "{:?}", ran(&v));
+    // The label stages were rebuilt from the edit: the join holds "sofa_".
+    let outputs = common::store_outputs(&ws.path().join(".affmap/store"));
+    assert!(
+        outputs
+            .iter()
+            .any(|(k, b)| k.contains("label_join") && text(b).contains("sofa_")),
+        "the edit was not read"
+    );
+}
+
+#[test]
+fn bad_values_and_paths_get_messages_that_say_what_is_wrong() {
+    let ws = standard();
+    // A folder where a label file is named, and a glob that matches nothing.
+    std::fs::create_dir_all(ws.path().join("labels/more")).unwrap();
+    let cases: Vec<(String, Vec<&str>, i32, String)> = vec![
+        (
+            PIPELINE.replace(
+                "labels = { glob = \"labels/*.csv\" }",
+                "labels = { files = [\"labels/more\"] }",
+            ),
+            vec![],
+            2,
+            "\"labels/more\" is a folder, not a file".into(),
+        ),
+        (
+            PIPELINE.replace("labels/*.csv", "nothere/*.csv"),
+            vec![],
+            2,
+            format!(
+                "matches no files (patterns are relative to the pipeline file's directory: {})",
+                std::fs::canonicalize(ws.path()).unwrap().display()
+            ),
+        ),
+        (
+            PIPELINE.to_owned(),
+            vec!["-j", "100000"],
+            2,
+            "100000 threads per job is more than the 1024 affmap allows".into(),
+        ),
+    ];
+    for (file, extra, code, says) in cases {
+        ws.write("q.toml", &file);
+        let mut args = vec!["run", "q.toml", "-q"];
+        args.extend(extra);
+        let t0 = Instant::now();
+        let out = ws.testkit(&args);
+        let err = text(&out.stderr);
+        assert_eq!(out.status.code(), Some(code), "{says}: {err}");
+        assert!(err.contains(&says), "{says}: {err}");
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "{says}: took {:?}",
+            t0.elapsed()
+        );
+    }
+    // A pipeline file that is not UTF-8: the line, column and byte.
+    std::fs::write(ws.path().join("q.toml"), b"version = 1\n# caf\xe9 notes\n").unwrap();
+    let out = ws.testkit(&["run", "q.toml", "-q"]);
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("q.toml:2:6"), "{err}");
+    assert!(err.contains("byte 17 (0xe9) is not valid UTF-8"), "{err}");
+}
+
+#[test]
+fn params_outside_their_bounds_are_refused_at_load_naming_the_range() {
+    let ws = Workspace::new();
+    ws.write("p.toml", SYNTH);
+    for (set, says) in [
+        (
+            "stages.voxels.params.floor={ iterations = 4294967295 }",
+            "stages.voxels.params.floor.iterations: must be in [1, 100000]",
+        ),
+        (
+            "stages.voxels.params.voxel_size_m=nan",
+            "stages.voxels.params.voxel_size_m: must be in [0.005, 1] m, got NaN",
+        ),
+        (
+            "stages.features.params.theta_step_rad=inf",
+            "stages.features.params.theta_step_rad: must be in (0, 6.283185307179586] rad, got inf",
+        ),
+        (
+            "stages.rooms.params.room_size_m=[3, -inf]",
+            "stages.rooms.params.room_size_m: must be in [3, 10] m, got -inf (at room_size_m[1])",
+        ),
+        (
+            "stages.clouds.params.outliers={ radius_m = 0.05, min_neighbours = 99999999 }",
+            "stages.clouds.params.outliers.min_neighbours: must be in [0, 10000]",
+        ),
+    ] {
+        let t0 = Instant::now();
+        let out = common::affmap(ws.path(), &["run", "p.toml", "-q", "-P", set]);
+        let err = text(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{set}: {err}");
+        assert!(err.contains(says), "{set}: {err}");
+        assert!(t0.elapsed() < Duration::from_secs(20), "{set}");
+        assert!(
+            !ws.path().join(".affmap").exists(),
+            "{set} created the store"
+        );
+    }
+}
+
+#[test]
+fn a_grid_larger_than_the_memory_budget_is_refused_before_it_is_allocated() {
+    let ws = Workspace::new();
+    ws.write("p.toml", SYNTH);
+    let t0 = Instant::now();
+    let out = common::affmap(
+        ws.path(),
+        &[
+            "run",
+            "p.toml",
+            "-q",
+            "--memory-mb",
+            "512",
+            "-P",
+            "stages.voxels.params.voxel_size_m=0.02",
+            "-P",
+            "stages.rooms.params.room_size_m=[8, 8]",
+            "-P",
+            "stages.rooms.params.camera={ downsample = 16 }",
+        ],
+    );
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("at voxel_size_m = 0.02), about "), "{err}");
+    assert!(
+        err.contains("more than this job's memory budget of"),
+        "{err}"
+    );
+    assert!(err.contains("crop"), "{err}");
+    assert!(err.contains("512 MiB"), "{err}");
+    assert!(
+        t0.elapsed() < Duration::from_secs(120),
+        "took {:?}",
+        t0.elapsed()
+    );
+}
+
+#[test]
+fn synth_never_overwrites_an_edited_file_without_keeping_it() {
+    let ws = Workspace::new();
+    let synth = |extra: &[&str]| {
+        let mut args = vec![
+            "synth",
+            "-q",
+            "--rooms",
+            "1",
+            "--min-size",
+            "3",
+            "--max-size",
+            "3",
+            "--downsample",
+            "16",
+            "--out",
+            "data",
+        ];
+        args.extend_from_slice(extra);
+        common::affmap(ws.path(), &args)
+    };
+    let out = synth(&[]);
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    // The same again replaces its own files.
+    let out = synth(&["--seed", "5"]);
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    // Labels edited (the label editor's save), and a note of the user's.
+    let labels = ws.path().join("data/labels.parquet");
+    let mut edited = std::fs::read(&labels).unwrap();
+    edited.extend_from_slice(b"edited");
+    std::fs::write(&labels, &edited).unwrap();
+    ws.write("data/rooms.json", "{\"mine\": true}\n");
+    let out = synth(&[]);
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("labels.parquet"), "{err}");
+    assert!(err.contains("--force"), "{err}");
+    assert_eq!(std::fs::read(&labels).unwrap(), edited);
+    assert_eq!(
+        std::fs::read_to_string(ws.path().join("data/rooms.json")).unwrap(),
+        "{\"mine\": true}\n"
+    );
+    // --force keeps each as a backup and says so.
+    let out = synth(&["--force"]);
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(0), "{err}");
+    assert!(err.contains("labels.parquet.bak"), "{err}");
+    assert_eq!(
+        std::fs::read(ws.path().join("data/labels.parquet.bak")).unwrap(),
+        edited
+    );
+    assert_eq!(
+        std::fs::read_to_string(ws.path().join("data/rooms.json.bak")).unwrap(),
+        "{\"mine\": true}\n"
+    );
+    assert_ne!(std::fs::read(&labels).unwrap(), edited);
+    // Three at once into one folder: one after the other, each replacing the last one's.
+    let kids: Vec<_> = ["11", "12", "13"]
+        .iter()
+        .map(|seed| {
+            Command::new(env!("CARGO_BIN_EXE_affmap-e2e"))
+                .args([
+                    "synth",
+                    "-q",
+                    "--rooms",
+                    "1",
+                    "--min-size",
+                    "3",
+                    "--max-size",
+                    "3",
+                    "--downsample",
+                    "16",
+                    "--seed",
+                    seed,
+                    "--out",
+                    "data",
+                ])
+                .current_dir(ws.path())
+                .stderr(Stdio::piped())
+                .spawn()
+                .unwrap()
+        })
+        .collect();
+    for k in kids {
+        let out = k.wait_with_output().unwrap();
+        assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    }
+    let out = synth(&[]);
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+}
+
+#[test]
+fn cluster_and_store_settings_out_of_range_are_refused_before_anything_is_written() {
+    let ws = standard();
+    ws.write("f.txt", "a file of mine\n");
+    for (args, says) in [
+        (
+            vec![
+                "export",
+                "slurm",
+                "p.toml",
+                "-P",
+                "tasks.scene_batches=4000000000",
+            ],
+            "tasks.scene_batches must be between 1 and 10000",
+        ),
+        (
+            vec!["export", "k8s", "p.toml", "-P", "tasks.ranks=4000000000"],
+            "tasks.ranks must be between 1 and 65536",
+        ),
+        (
+            vec![
+                "run",
+                "p.toml",
+                "-q",
+                "-P",
+                "resources.memory_mb=9223372036854775807",
+            ],
+            "resources.memory_mb: must be at most 67108864",
+        ),
+        (
+            vec!["run", "p.toml", "-q", "--memory-mb", "18446744073709551615"],
+            "--memory-mb",
+        ),
+        (
+            vec!["run", "p.toml", "-q", "--store", "f.txt"],
+            "f.txt is not an affmap artefact store (it is a file, not a folder)",
+        ),
+    ] {
+        let t0 = Instant::now();
+        let out = ws.testkit(&args);
+        let err = text(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {err}");
+        assert!(err.contains(says), "{args:?}: {err}");
+        assert!(t0.elapsed() < Duration::from_secs(20), "{args:?}");
+    }
+    assert_eq!(
+        std::fs::read_to_string(ws.path().join("f.txt")).unwrap(),
+        "a file of mine\n"
+    );
+    assert!(!ws.path().join(".affmap/store/objects").exists());
+    // gc with a misspelt --store makes no folder.
+    let out = ws.testkit(&["gc", "p.toml", "--store", "stroe"]);
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(0), "{err}");
+    assert!(err.contains("there is no artefact store at stroe"), "{err}");
+    assert!(!ws.path().join("stroe").exists());
 }

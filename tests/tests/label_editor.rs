@@ -149,7 +149,7 @@ fn a_person_edits_labels_in_the_browser_and_only_the_label_stages_rerun() {
 
     // The refusals carried the split's words.
     for (k, part) in [
-        ("refused_inverted", "theta range [2, "),
+        ("refused_inverted", "z range [99, "),
         (
             "refused_affordance",
             "unknown affordance \"sitting_on_air\" (known: ",

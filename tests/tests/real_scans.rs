@@ -369,31 +369,61 @@ fn generated_rooms_train_and_real_recordings_are_mapped_by_the_final_model() {
     );
     let mv2: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert!(ran(&mv2).is_empty(), "{:?}", ran(&mv2));
-    // Features unlike the bundle's are refused, naming the setting, both values and the fix.
-    let out = affmap(
-        dir,
-        &[
-            "run",
-            "mapper.toml",
-            "--store",
-            "mapstore",
-            "-q",
-            "-P",
+    // Features unlike the bundle's are refused when the pipeline is loaded, before anything is
+    // featurised: a featurise setting and the voxelise settings that decide the features,
+    // each naming the setting, both values and the fix.
+    for (set, key, want) in [
+        (
             "stages.features.params.theta_step_rad=0.5",
-        ],
-    );
-    assert_ne!(out.status.code(), Some(0));
-    let err = text(&out.stderr);
-    assert!(
-        err.contains(
-            "the bundle's sitting_relaxing model was trained on features with theta_step_rad = \
-             0.785398, but this pipeline's features ("
-        ) && err.contains(
-            ") have theta_step_rad = 0.5: set the featurise and voxelise params to the bundle's \
-             (its bundle.json lists them), or map with a bundle trained on features like these"
-        ) && err.contains("models/real/bundle.json"),
-        "{err}"
-    );
+            "stages.features.params.theta_step_rad: is 0.5",
+            "had theta_step_rad = 0.785398",
+        ),
+        (
+            "stages.voxels.params.dt_source=\"horizontal\"",
+            "stages.voxels.params.dt_source: is \"horizontal\"",
+            "had dt_source = \"occupied\"",
+        ),
+        (
+            "stages.voxels.params.min_points_per_voxel=5",
+            "stages.voxels.params.min_points_per_voxel: is 5",
+            "had min_points_per_voxel = ",
+        ),
+        (
+            "stages.voxels.params.normal_cell_m=0.5",
+            "stages.voxels.params.normal_cell_m: is 0.5",
+            "had normal_cell_m = ",
+        ),
+        (
+            "stages.voxels.params.floor_alignment=false",
+            "stages.voxels.params.floor_alignment: is false",
+            "had floor_alignment = true",
+        ),
+    ] {
+        let out = affmap(
+            dir,
+            &[
+                "run",
+                "mapper.toml",
+                "--store",
+                "mapstore",
+                "-q",
+                "--json",
+                "-P",
+                set,
+            ],
+        );
+        let err = text(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{set}: {err}");
+        assert!(
+            err.contains(key)
+                && err.contains(want)
+                && err.contains("models/real")
+                && err.contains("(stages.maps.inputs.models) was trained on features whose")
+                && err.contains("here, or map with a bundle trained with this setting"),
+            "{set}: {err}"
+        );
+        assert!(out.stdout.is_empty(), "{set}: something ran");
+    }
     // A bundle that is not there is a config error before anything runs.
     let out = affmap(
         dir,

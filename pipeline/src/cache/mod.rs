@@ -43,6 +43,31 @@ pub enum CacheError {
         /// Who holds it, as written in the lock file.
         holder: String,
     },
+    /// The store path names a folder that is not affmap's store (no marker) and is not empty:
+    /// nothing in it is touched.
+    #[error(
+        "{} is not an affmap artefact store ({why}); affmap removes files inside its store, \
+         so it will not use a folder of yours as one: set [store] path (or --store) to a new \
+         or empty folder",
+        path.display()
+    )]
+    NotAStore {
+        /// The store's root.
+        path: std::path::PathBuf,
+        /// Why not, for the message (what is in it).
+        why: String,
+    },
+    /// A file of the store's is a symbolic link (affmap never follows links for its own
+    /// files: one could point at a user's file, which would be written).
+    #[error(
+        "artefact store: {} is a symbolic link; affmap does not write through links in its \
+         store (it could be pointing at a file of yours): remove the link and rerun",
+        path.display()
+    )]
+    Link {
+        /// The link.
+        path: std::path::PathBuf,
+    },
     /// The store URL is unusable.
     #[error("artefact store {url:?}: {why}")]
     Config {

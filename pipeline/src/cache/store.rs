@@ -28,6 +28,7 @@
 
 use std::collections::BTreeMap;
 use std::io::Write as _;
+use std::os::unix::fs::OpenOptionsExt as _;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 
@@ -283,6 +284,18 @@ pub struct LocalStore {
 
 static STAGING_COUNTER: AtomicU64 = AtomicU64::new(0);
 
+/// The file that makes a folder recognisably affmap's store, written when the store is
+/// created. Nothing in a folder without it is ever removed or written (but a store made
+/// before markers existed, which holds only what affmap writes, is adopted).
+pub const MARKER: &str = "affmap-store.json";
+
+/// What affmap itself writes at a store's root (a folder holding only these, and no marker,
+/// is a store from before markers).
+const STORE_NAMES: [&str; 6] = ["objects", "refs", "tmp", "lock", "hashes.json", MARKER];
+
+/// How a store's marker reads.
+const MARKER_TEXT: &str = "{\"affmap\": \"artefact store\", \"format\": 1}\n";
+
 impl LocalStore {
     /// A store rooted at `root` (created on first write).
     pub fn new(root: impl Into<PathBuf>) -> Self {
@@ -309,6 +322,100 @@ impl LocalStore {
                 .join(format!("{}.json", sanitise(s))),
         }
     }
+    /// Make sure the root is affmap's store before anything in it is written or removed:
+    /// a missing or empty folder becomes one (the marker is written), a folder with the
+    /// marker is one, a folder holding only what affmap writes (a store made before markers)
+    /// is adopted; any other folder is refused with [`CacheError::NotAStore`].
+    ///
+    /// # Errors
+    /// [`CacheError::NotAStore`], [`CacheError::Link`] (the marker is a link), or I/O.
+    pub fn claim(&self) -> Result<(), CacheError> {
+        let marker = self.root.join(MARKER);
+        match std::fs::symlink_metadata(&marker) {
+            Ok(m) if m.is_file() => return Ok(()),
+            Ok(m) if m.file_type().is_symlink() => return Err(CacheError::Link { path: marker }),
+            Ok(_) => {
+                return Err(CacheError::NotAStore {
+                    path: self.root.clone(),
+                    why: format!("its {MARKER} is not a file"),
+                });
+            }
+            // A root that is a file is refused below.
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::NotFound | std::io::ErrorKind::NotADirectory
+                ) => {}
+            Err(e) => return Err(CacheError::io("read", &marker, e)),
+        }
+        match std::fs::symlink_metadata(&self.root) {
+            Ok(m) if !m.is_dir() => {
+                return Err(CacheError::NotAStore {
+                    path: self.root.clone(),
+                    why: "it is a file, not a folder".into(),
+                });
+            }
+            Ok(_) => {
+                let mut foreign = Vec::new();
+                let rd = std::fs::read_dir(&self.root)
+                    .map_err(|e| CacheError::io("list directory", &self.root, e))?;
+                for e in rd {
+                    let e = e.map_err(|e| CacheError::io("list directory", &self.root, e))?;
+                    let name = e.file_name().to_string_lossy().into_owned();
+                    let ours = STORE_NAMES.contains(&name.as_str())
+                        || (name.starts_with(".hashes.json.") && name.ends_with(".tmp"));
+                    if !ours {
+                        foreign.push(name);
+                    }
+                }
+                if !foreign.is_empty() {
+                    foreign.sort();
+                    let n = foreign.len();
+                    let mut found = foreign
+                        .iter()
+                        .take(3)
+                        .map(|f| format!("{f:?}"))
+                        .collect::<Vec<_>>()
+                        .join(", ");
+                    if n > 3 {
+                        found.push_str(&format!(" and {} more", n - 3));
+                    }
+                    return Err(CacheError::NotAStore {
+                        path: self.root.clone(),
+                        why: format!("it has no {MARKER} and holds {found}"),
+                    });
+                }
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                std::fs::create_dir_all(&self.root)
+                    .map_err(|e| CacheError::io("create directory", &self.root, e))?;
+            }
+            Err(e) => return Err(CacheError::io("read", &self.root, e)),
+        }
+        // Exclusive create: two runs claiming one new store at once both succeed.
+        match std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(&marker)
+        {
+            Ok(mut f) => f
+                .write_all(MARKER_TEXT.as_bytes())
+                .map_err(|e| CacheError::io("write", &marker, e)),
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => Ok(()),
+            Err(e) => Err(CacheError::io("create", &marker, e)),
+        }
+    }
+
+    /// Whether the root carries affmap's marker (checked before anything in it is removed).
+    fn is_claimed(&self) -> Result<(), CacheError> {
+        let marker = self.root.join(MARKER);
+        match std::fs::symlink_metadata(&marker) {
+            Ok(m) if m.is_file() => Ok(()),
+            Ok(m) if m.file_type().is_symlink() => Err(CacheError::Link { path: marker }),
+            _ => self.claim(),
+        }
+    }
+
     fn check(&self, dir: &Path, id: &ArtefactId, verify: Verify) -> Result<Entry, String> {
         let mpath = dir.join("manifest.json");
         let bytes = match std::fs::read(&mpath) {
@@ -378,21 +485,33 @@ impl LocalStore {
         on_wait: &dyn Fn(&str),
     ) -> Result<StoreLock, CacheError> {
         let path = self.root.join("lock");
-        let opened = std::fs::create_dir_all(&self.root).and_then(|()| {
-            std::fs::OpenOptions::new()
+        let claimed = self.claim();
+        // Never through a link: a `lock` pointing at a user's file would be truncated.
+        let no_follow = || {
+            let mut o = std::fs::OpenOptions::new();
+            o.custom_flags(libc::O_NOFOLLOW);
+            o
+        };
+        let opened = match claimed {
+            Ok(()) => no_follow()
                 .read(true)
                 .write(true)
                 .create(true)
                 .truncate(false)
-                .open(&path)
-        });
+                .open(&path),
+            Err(CacheError::Io { source, .. }) if read_only(&source) => Err(source),
+            Err(e) => return Err(e),
+        };
         let (mut file, writable) = match opened {
             Ok(f) => (f, true),
+            Err(e) if e.raw_os_error() == Some(libc::ELOOP) => {
+                return Err(CacheError::Link { path });
+            }
             Err(e) if read_only(&e) && self.root.is_dir() => {
                 // A store this user cannot write (a read-only mount, another user's store):
                 // no run can write it through this path, so a fully cached run needs no
                 // exclusive hold; take the lock file's flock if it can be opened at all.
-                match std::fs::File::open(&path) {
+                match no_follow().read(true).open(&path) {
                     Ok(f) => (f, false),
                     Err(_) => {
                         tracing::debug!(
@@ -619,6 +738,7 @@ impl Store for LocalStore {
         if !dir.exists() {
             return Ok(0);
         }
+        self.is_claimed()?;
         let size = dir_size(&dir);
         // Rename away first, so a half-deleted entry is never visible under objects/.
         let n = STAGING_COUNTER.fetch_add(1, Ordering::Relaxed);
@@ -665,6 +785,10 @@ impl Store for LocalStore {
 
     fn clean_staging(&self) -> Result<usize, CacheError> {
         let tmp = self.root.join("tmp");
+        if !tmp.exists() && std::fs::symlink_metadata(&tmp).is_err() {
+            return Ok(0);
+        }
+        self.is_claimed()?;
         if std::fs::symlink_metadata(&tmp).is_ok_and(|m| !m.is_dir()) {
             std::fs::remove_file(&tmp).map_err(|e| CacheError::io("remove", &tmp, e))?;
             return Ok(1);

@@ -27,6 +27,15 @@ pub(super) fn cmd_gc(registry: &Registry, a: &GcArgs, quiet: bool) -> Result<Exi
     let Some(spec) = specs.first() else {
         return Ok(ExitCode::SUCCESS);
     };
+    // A store that is not there has nothing to collect, and gc does not make one (a typo in
+    // --store would leave a new folder behind).
+    if spec.store_url.is_none() && std::fs::symlink_metadata(&spec.store_path).is_err() {
+        eprintln!(
+            "gc: there is no artefact store at {}; nothing to remove",
+            spec.store_path.display()
+        );
+        return Ok(ExitCode::SUCCESS);
+    }
     let store = open_store(spec)?;
     // The lock first, then what to keep: a run that finishes while gc waits for the lock
     // may publish artefacts (a generator's scenes, what depends on them) that only then
@@ -46,17 +55,41 @@ pub(super) fn cmd_gc(registry: &Registry, a: &GcArgs, quiet: bool) -> Result<Exi
         )
     };
     let mut keep = BTreeSet::new();
+    let mut unknown = Vec::new();
     for spec in &specs {
         let report = Engine::new(spec, store.as_ref()).inspect()?;
         keep.extend(crate::runner::referenced_keys(&report));
+        // Stages whose keys wait on a generator's output that is not in the store: what
+        // they would reuse once it is rebuilt (the same bytes, the same keys) is not known.
+        for s in &report.stages {
+            if s.jobs.iter().any(|j| j.cache == JobStatus::Pending) {
+                unknown.push(format!("{}: {}", spec.file.display(), s.name));
+            }
+        }
+    }
+    let ids: Vec<_> = store
+        .list()
+        .map_err(RunError::from)?
+        .into_iter()
+        .filter(|id| !keep.contains(id))
+        .collect();
+    if !unknown.is_empty() && !a.force && !ids.is_empty() {
+        let msg = format!(
+            "gc cannot tell which artefacts these stages would still reuse: their keys wait on \
+             a generator's output that is not in the store ({}); nothing was removed. Run \
+             `affmap run` on the pipeline first (it rebuilds only what is missing and reuses \
+             the rest), then gc; or pass --force to remove every artefact not keyed now",
+            unknown.join(", ")
+        );
+        if !a.dry_run {
+            return Err(Fail::Usage(msg));
+        }
+        eprintln!("gc: warning: {msg}");
     }
     let mut removed = 0usize;
     let mut bytes = 0u64;
     let mut o = out();
-    for id in store.list().map_err(RunError::from)? {
-        if keep.contains(&id) {
-            continue;
-        }
+    for id in ids {
         if a.dry_run {
             writeln!(o, "would remove {}/{}", id.kind, id.key)?;
         } else {

@@ -98,12 +98,13 @@ struct RunTaskArgs {
     /// Count the index within this stage's tasks (a job array per stage).
     #[arg(long, value_name = "STAGE")]
     stage: Option<String>,
-    /// Threads per job (default: one per core; jobs in flight at once each have their own).
-    #[arg(short, long, default_value_t = 0)]
+    /// Threads per job, 0 to 1024 (0, the default: one per core; jobs in flight at once each
+    /// have their own).
+    #[arg(short, long, default_value_t = 0, value_parser = parse_jobs)]
     jobs: usize,
     /// Memory budget in MiB, shared among the jobs running at once (default: the pipeline's
     /// `[resources] memory_mb`, else half the machine's memory).
-    #[arg(long, value_name = "MIB", value_parser = clap::value_parser!(u64).range(64..))]
+    #[arg(long, value_name = "MIB", value_parser = clap::value_parser!(u64).range(64..=crate::config::MAX_MEMORY_MB))]
     memory_mb: Option<u64>,
     /// Print a machine-readable summary on stdout.
     #[arg(long)]
@@ -112,7 +113,9 @@ struct RunTaskArgs {
     /// (for schedulers without dependencies, such as Kubernetes Indexed Jobs).
     #[arg(long, value_name = "SECS", default_value_t = 0)]
     wait_for_inputs: u64,
-    /// Check cached artefacts' content hashes, not just their sizes, before reusing them.
+    /// Check cached artefacts' content hashes, not just their sizes, before reusing them, and
+    /// read every source file again instead of trusting the (path, size, mtime) hash memo;
+    /// says which sources had changed unseen. See docs/store.md for what this proves.
     #[arg(long)]
     verify: bool,
 }
@@ -159,12 +162,13 @@ struct ExportArgs {
 struct RunArgs {
     #[command(flatten)]
     common: Common,
-    /// Threads per job (default: one per core; jobs in flight at once each have their own).
-    #[arg(short, long, default_value_t = 0)]
+    /// Threads per job, 0 to 1024 (0, the default: one per core; jobs in flight at once each
+    /// have their own).
+    #[arg(short, long, default_value_t = 0, value_parser = parse_jobs)]
     jobs: usize,
     /// Memory budget in MiB, shared among the jobs running at once (default: the pipeline's
     /// `[resources] memory_mb`, else half the machine's memory).
-    #[arg(long, value_name = "MIB", value_parser = clap::value_parser!(u64).range(64..))]
+    #[arg(long, value_name = "MIB", value_parser = clap::value_parser!(u64).range(64..=crate::config::MAX_MEMORY_MB))]
     memory_mb: Option<u64>,
     /// Re-run this stage even if cached (repeatable).
     #[arg(long, value_name = "STAGE")]
@@ -178,7 +182,9 @@ struct RunArgs {
     /// Fail at once (exit 3) if another run holds the store's lock.
     #[arg(long)]
     no_wait: bool,
-    /// Check cached artefacts' content hashes, not just their sizes, before reusing them.
+    /// Check cached artefacts' content hashes, not just their sizes, before reusing them, and
+    /// read every source file again instead of trusting the (path, size, mtime) hash memo;
+    /// says which sources had changed unseen. See docs/store.md for what this proves.
     #[arg(long)]
     verify: bool,
 }
@@ -235,6 +241,26 @@ struct GcArgs {
     /// List what would be removed, remove nothing.
     #[arg(long)]
     dry_run: bool,
+    /// Remove what is not keyed now even where gc cannot tell what a pipeline would still
+    /// reuse (stages whose keys wait on a generator's output that is not in the store).
+    #[arg(long)]
+    force: bool,
+}
+
+/// The most threads per job `-j` takes: far above any machine's cores, low enough that a
+/// slip of the keyboard (`-j 100000`) is an error rather than minutes spent starting threads.
+pub const MAX_JOBS: usize = 1024;
+
+fn parse_jobs(s: &str) -> Result<usize, String> {
+    let n: usize = s
+        .parse()
+        .map_err(|_| format!("{s:?} is not a whole number of threads"))?;
+    if n > MAX_JOBS {
+        return Err(format!(
+            "{n} threads per job is more than the {MAX_JOBS} affmap allows (0 means one per core)"
+        ));
+    }
+    Ok(n)
 }
 
 /// An extra subcommand contributed by the stages crate.
@@ -314,7 +340,7 @@ pub fn main_from(
             ExitCode::from(EXIT_LOCKED)
         }
         Err(Fail::Other(msg)) => {
-            eprintln!("error: {msg}");
+            eprintln!("error: {}", crate::interrupt::explain_file_too_large(msg));
             ExitCode::from(EXIT_FAILED)
         }
         Err(Fail::BrokenPipe) => ExitCode::SUCCESS,
@@ -332,7 +358,11 @@ impl From<RunError> for Fail {
     fn from(e: RunError) -> Self {
         match e {
             RunError::Cache(crate::cache::CacheError::Locked { .. }) => Fail::Locked(e.to_string()),
-            RunError::UnknownStage { .. } | RunError::Dataset(_) => Fail::Usage(e.to_string()),
+            RunError::UnknownStage { .. }
+            | RunError::Dataset(_)
+            | RunError::Cache(
+                crate::cache::CacheError::NotAStore { .. } | crate::cache::CacheError::Link { .. },
+            ) => Fail::Usage(e.to_string()),
             other => Fail::Other(other.to_string()),
         }
     }

@@ -172,6 +172,12 @@ impl fmt::Debug for StageSpec {
 
 /// The smallest `[resources] memory_mb` accepted.
 pub const MIN_MEMORY_MB: u64 = 64;
+/// The most tasks `[tasks] scene_batches` cuts a per-scene stage into.
+pub const MAX_SCENE_BATCHES: usize = 10_000;
+/// The most MPI ranks `[tasks] ranks` asks for.
+pub const MAX_RANKS: usize = 65_536;
+/// The largest `[resources] memory_mb` (64 TiB: more than any one machine holds, so a larger value is a typo).
+pub const MAX_MEMORY_MB: u64 = 64 << 20;
 
 /// The memory budget of a run when `[resources] memory_mb` is not set: half the memory the
 /// process may use — the machine's (`MemTotal` of `/proc/meminfo`) or, when less, the lowest
@@ -287,6 +293,9 @@ pub struct PipelineSpec {
     /// Per stage, the optional params left unset (dotted names): TOML has no "none", so
     /// `resolved` cannot show them and `affmap config show` lists them beside it.
     pub unset: BTreeMap<String, Vec<String>>,
+    /// The pipeline file's text as it was read (what provenance records: the file may be
+    /// edited while the run goes on).
+    pub text: String,
 }
 
 /// One scene source of the dataset and its labels.
@@ -343,6 +352,54 @@ impl PipelineSpec {
     pub fn stage_names(&self) -> impl Iterator<Item = &str> {
         self.stages.iter().map(|s| s.name.as_str())
     }
+    /// The [`crate::Stage::MODEL_SETTINGS`] of every stage upstream of `name`, nearest first.
+    pub fn upstream_settings(&self, name: &str) -> Vec<crate::stage::UpstreamSettings> {
+        upstream_settings(&self.stages, name)
+    }
+}
+
+/// See [`PipelineSpec::upstream_settings`].
+fn upstream_settings(stages: &[StageSpec], name: &str) -> Vec<crate::stage::UpstreamSettings> {
+    upstream_params(stages, name, true)
+}
+
+/// Every stage upstream of `name`, nearest first, with its [`crate::Stage::MODEL_SETTINGS`]
+/// (`model_only`; stages without any are left out) or with all its params.
+fn upstream_params(
+    stages: &[StageSpec],
+    name: &str,
+    model_only: bool,
+) -> Vec<crate::stage::UpstreamSettings> {
+    let by_name = |n: &str| stages.iter().find(|s| s.name == n);
+    let mut seen = std::collections::BTreeSet::new();
+    let mut queue: std::collections::VecDeque<&str> = by_name(name)
+        .map(|s| s.deps.iter().map(String::as_str).collect())
+        .unwrap_or_default();
+    let mut out = Vec::new();
+    while let Some(n) = queue.pop_front() {
+        if !seen.insert(n) {
+            continue;
+        }
+        let Some(s) = by_name(n) else { continue };
+        queue.extend(s.deps.iter().map(String::as_str));
+        let settings = if model_only {
+            let keys = s.stage.model_settings();
+            if keys.is_empty() {
+                continue;
+            }
+            keys.iter()
+                .filter_map(|k| Some(((*k).to_owned(), s.params.get(*k)?.clone())))
+                .collect()
+        } else {
+            s.params.as_object().cloned().unwrap_or_default()
+        };
+        out.push(crate::stage::UpstreamSettings {
+            kind: s.kind.to_owned(),
+            stage: s.name.clone(),
+            settings,
+        });
+    }
+    out
 }
 
 /// A `-P path=value` override.
@@ -515,18 +572,41 @@ fn serde_error(ctx: &mut Ctx<'_>, base: &[&str], inner_path: &str, message: &str
 }
 
 fn read_text(file: &Path) -> Result<String, ConfigErrors> {
-    std::fs::read_to_string(file).map_err(|e| {
-        let hint = match e.kind() {
-            std::io::ErrorKind::NotFound => " (check the path; pipeline files live in configs/)",
-            _ => "",
-        };
+    let fail = |line_col: Option<(usize, usize)>, message: String| {
         ConfigErrors(vec![ConfigError {
             file: file.to_path_buf(),
-            line_col: None,
+            line_col,
             path: String::new(),
-            message: format!("cannot read the pipeline file: {e}{hint}"),
+            message,
             from_override: false,
         }])
+    };
+    let bytes = std::fs::read(file).map_err(|e| {
+        let hint = match e.kind() {
+            std::io::ErrorKind::NotFound => " (check the path; pipeline files live in configs/)",
+            std::io::ErrorKind::IsADirectory => " (it is a folder: name the .toml file in it)",
+            _ => "",
+        };
+        fail(None, format!("cannot read the pipeline file: {e}{hint}"))
+    })?;
+    String::from_utf8(bytes).map_err(|e| {
+        let at = e.utf8_error().valid_up_to();
+        let good = &e.as_bytes()[..at];
+        let line = good.iter().filter(|&&b| b == b'\n').count() + 1;
+        let col = String::from_utf8_lossy(
+            &good[good.iter().rposition(|&b| b == b'\n').map_or(0, |i| i + 1)..],
+        )
+        .chars()
+        .count()
+            + 1;
+        fail(
+            Some((line, col)),
+            format!(
+                "the pipeline file is not UTF-8 text: byte {at} (0x{:02x}) is not valid UTF-8; \
+                 save it as UTF-8",
+                e.as_bytes()[at]
+            ),
+        )
     })
 }
 
@@ -703,22 +783,40 @@ pub fn load_str(
             ),
         );
     }
+    if raw.resources.memory_mb.is_some_and(|mb| mb > MAX_MEMORY_MB) {
+        ctx.err(
+            &["resources", "memory_mb"],
+            false,
+            format!(
+                "must be at most {MAX_MEMORY_MB} (MiB, 64 TiB: the budget bounds what the \
+                 stages allocate, so it must be memory the machine has), got {}",
+                raw.resources.memory_mb.unwrap_or(0)
+            ),
+        );
+    }
     let scene_batches = raw.tasks.scene_batches.unwrap_or(4) as usize;
-    if scene_batches == 0 {
+    if scene_batches == 0 || scene_batches > MAX_SCENE_BATCHES {
         ctx.err(
             &["tasks", "scene_batches"],
             false,
-            "tasks.scene_batches must be at least 1".to_owned(),
+            format!(
+                "tasks.scene_batches must be between 1 and {MAX_SCENE_BATCHES} (tasks per \
+                 per-scene stage; a scene is never cut, so more tasks than scenes only idle), \
+                 got {scene_batches}"
+            ),
         );
     }
 
     let ranks = raw.tasks.ranks.unwrap_or(1) as usize;
     let nodes = raw.tasks.nodes.map(|n| n as usize);
-    if ranks == 0 {
+    if ranks == 0 || ranks > MAX_RANKS {
         ctx.err(
             &["tasks", "ranks"],
             false,
-            "tasks.ranks must be at least 1 (1: one process per task)".to_owned(),
+            format!(
+                "tasks.ranks must be between 1 and {MAX_RANKS} (1: one process per task), got \
+                 {ranks}"
+            ),
         );
     }
     if let Some(n) = nodes
@@ -823,6 +921,17 @@ pub fn load_str(
         raw.tasks.split_parts.unwrap_or(false),
     );
     check_exports(&mut ctx, &stages, &base_dir, &store_path, &sources);
+    check_bundles(&mut ctx, &stages);
+    for s in &stages {
+        if let Err(e) = s
+            .stage
+            .check_upstream(&upstream_params(&stages, &s.name, false))
+        {
+            let mut path = vec!["stages", s.name.as_str(), "params"];
+            path.extend(e.field.split('.'));
+            ctx.err(&path, false, format!("{}, got {}", e.constraint, e.value));
+        }
+    }
     let spec = PipelineSpec {
         file: file.to_path_buf(),
         base_dir,
@@ -837,6 +946,7 @@ pub fn load_str(
         stages,
         resolved,
         unset,
+        text: text.to_owned(),
     };
     ctx.into_result(spec)
 }
@@ -857,6 +967,85 @@ fn strip_nulls(v: &mut serde_json::Value, prefix: &str, out: &mut Vec<String>) {
             strip_nulls(x, &format!("{prefix}{k}."), out);
         }
     }
+}
+
+/// A model bundle taken as an input records the [`crate::Stage::MODEL_SETTINGS`] of the stages
+/// upstream of the models it holds (`settings` in its `bundle.json`); this pipeline's stages of
+/// those kinds upstream of the input must set them the same, or its models would score
+/// features unlike those they were trained on. Checked here so that nothing is featurised
+/// first. An unreadable `bundle.json` is left to the stage that reads it.
+fn check_bundles(ctx: &mut Ctx<'_>, stages: &[StageSpec]) {
+    for s in stages {
+        for (slot, r) in &s.inputs {
+            let InputRef::Bundle(dir) = r else { continue };
+            let file = dir.join("bundle.json");
+            let Some(bundle) = std::fs::read(&file)
+                .ok()
+                .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
+            else {
+                continue;
+            };
+            let Some(recorded) = bundle.get("settings").and_then(|v| {
+                serde_json::from_value::<Vec<crate::stage::UpstreamSettings>>(v.clone()).ok()
+            }) else {
+                ctx.err(
+                    &["stages", &s.name, "inputs", slot],
+                    false,
+                    format!(
+                        "{} records no settings of the stages its models' features came from \
+                         (an affmap before this one exported it), so they cannot be checked \
+                         against this pipeline's before featurising: export the bundle again",
+                        file.display()
+                    ),
+                );
+                continue;
+            };
+            for mine in upstream_settings(stages, &s.name) {
+                let theirs: Vec<&crate::stage::UpstreamSettings> =
+                    recorded.iter().filter(|r| r.kind == mine.kind).collect();
+                if theirs.is_empty() || theirs.iter().any(|t| same_settings(t, &mine)) {
+                    continue;
+                }
+                let t = theirs[0];
+                let Some((key, want)) = t
+                    .settings
+                    .iter()
+                    .find(|(k, v)| mine.settings.get(*k) != Some(*v))
+                else {
+                    continue;
+                };
+                let got = mine
+                    .settings
+                    .get(key)
+                    .map_or_else(|| "unset".to_owned(), ToString::to_string);
+                ctx.err(
+                    &["stages", &mine.stage, "params", key],
+                    false,
+                    format!(
+                        "is {got}, but the model bundle {} (stages.{}.inputs.{slot}) was trained \
+                         on features whose {} stage ({:?}) had {key} = {want}: its models would \
+                         score other features than they learnt. Set {key} = {want} here, or map \
+                         with a bundle trained with this setting",
+                        dir.display(),
+                        s.name,
+                        t.kind,
+                        t.stage
+                    ),
+                );
+            }
+        }
+    }
+}
+
+/// Whether `mine` sets every setting `theirs` records as it does.
+fn same_settings(
+    theirs: &crate::stage::UpstreamSettings,
+    mine: &crate::stage::UpstreamSettings,
+) -> bool {
+    theirs
+        .settings
+        .iter()
+        .all(|(k, v)| mine.settings.get(k) == Some(v))
 }
 
 /// Export destinations that could touch a user's files are config errors (see

@@ -9,6 +9,7 @@ use arrow::datatypes::{DataType, Field, Schema};
 use nalgebra::{Matrix4, Vector4};
 use serde::{Deserialize, Serialize};
 
+use pipeline::stage::{ParamBound, UpstreamSettings, closed};
 use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
 use crate::core::affordance::Affordance;
@@ -71,11 +72,57 @@ impl Stage for AffordanceMap {
     const VERSION: u32 = 5;
     const MODE: Mode = Mode::PerScene;
     type Params = MapParams;
+    const BOUNDS: &'static [ParamBound] = &[
+        closed("fold", 0.0, 99.0).note(" (and a fold of the split)"),
+        closed("nms_radius_m", 0.0, 100.0).note(" m"),
+        closed("max_detections", 1.0, 10_000_000.0).note(" (per affordance)"),
+        closed("mcap_max_points", 0.0, 1_000_000_000.0),
+    ];
 
     fn from_params(p: MapParams) -> Result<Self, ParamError> {
         ParamError::check_non_negative("nms_radius_m", p.nms_radius_m, "")?;
         ParamError::check_at_least("max_detections", p.max_detections, 1, "")?;
         Ok(Self { p })
+    }
+    /// `fold` must be one the split upstream makes (0 to k − 1) and, where the train stage
+    /// upstream trains only some `folds`, one of those.
+    fn check_upstream(&self, upstream: &[UpstreamSettings]) -> Result<(), ParamError> {
+        let Some(fold) = self.p.fold else {
+            return Ok(());
+        };
+        let nearest = |kind: &str| upstream.iter().find(|u| u.kind == kind);
+        if let Some(train) = nearest("train")
+            && let Some(folds) = train.settings.get("folds").and_then(|v| v.as_array())
+            && !folds.iter().any(|f| f.as_u64() == Some(u64::from(fold)))
+        {
+            return Err(ParamError::invalid(
+                "fold",
+                fold,
+                &format!(
+                    "is not a fold the train stage {:?} trains (its folds are {}); set one of \
+                     them, or leave fold unset to map each room with the fold that tests it",
+                    train.stage,
+                    serde_json::Value::Array(folds.clone())
+                ),
+            ));
+        }
+        if let Some(split) = nearest("split")
+            && let Some(k) = split.settings.get("k").and_then(serde_json::Value::as_u64)
+            && u64::from(fold) >= k
+        {
+            return Err(ParamError::invalid(
+                "fold",
+                fold,
+                &format!(
+                    "is not a fold of the split {:?}, which makes folds 0 to {} (k = {k}); set \
+                     one of them, or leave fold unset to map each room with the fold that \
+                     tests it",
+                    split.stage,
+                    k - 1
+                ),
+            ));
+        }
+        Ok(())
     }
     fn inputs(&self) -> &'static [Slot] {
         const I: &[Slot] = &[
@@ -129,7 +176,7 @@ impl Stage for AffordanceMap {
             None
         };
         for a in Affordance::folders_in(&mdir)? {
-            let Some(mp) = model_file(ctx, &mdir, a, fold, &scene) else {
+            let Some(mp) = model_file(ctx, &mdir, a, fold, &scene, self.p.fold.is_some())? else {
                 continue;
             };
             let model = Model::read(&mp)?;
@@ -247,9 +294,47 @@ fn model_file(
     a: Affordance,
     fold: Option<u32>,
     scene: &str,
-) -> Option<PathBuf> {
+    fold_param: bool,
+) -> Result<Option<PathBuf>, StageError> {
     let adir_in = mdir.join(a.name());
     let mp = match fold {
+        Some(k) if fold_param && !adir_in.join(format!("fold-{k}.json")).is_file() => {
+            let mut have: Vec<u32> = std::fs::read_dir(&adir_in)
+                .map(|rd| {
+                    rd.flatten()
+                        .filter_map(|e| {
+                            e.file_name()
+                                .to_str()?
+                                .strip_prefix("fold-")?
+                                .strip_suffix(".json")?
+                                .parse()
+                                .ok()
+                        })
+                        .collect()
+                })
+                .unwrap_or_default();
+            have.sort_unstable();
+            return Err(StageError::invalid_input(
+                &adir_in,
+                format!(
+                    "param fold = {k}: the models of {} have {} (in {}); set fold to one of them, or \
+                 leave it unset to map each scene with the fold that tests it",
+                    a.name(),
+                    if have.is_empty() {
+                        "no fold models".to_owned()
+                    } else {
+                        format!(
+                            "folds {}",
+                            have.iter()
+                                .map(u32::to_string)
+                                .collect::<Vec<_>>()
+                                .join(", ")
+                        )
+                    },
+                    adir_in.display()
+                ),
+            ));
+        }
         Some(k) => adir_in.join(format!("fold-{k}.json")),
         None if adir_in.join("final.json").is_file() => adir_in.join("final.json"),
         None => {
@@ -265,7 +350,7 @@ fn model_file(
             f0
         }
     };
-    mp.is_file().then_some(mp)
+    Ok(mp.is_file().then_some(mp))
 }
 
 /// The row of the best-scoring pose of each (ix, iy) cell.

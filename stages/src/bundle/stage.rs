@@ -24,7 +24,8 @@ pub struct Bundle;
 
 impl Stage for Bundle {
     const KIND: &'static str = "bundle";
-    const VERSION: u32 = 1;
+    /// 2: bundle.json records the upstream stages' settings (`settings`).
+    const VERSION: u32 = 2;
     const MODE: Mode = Mode::DatasetWide;
     type Params = BundleParams;
 
@@ -139,6 +140,7 @@ impl Stage for Bundle {
             voxel_size_m,
             models,
             trained_on,
+            settings: ctx.upstream_settings().to_vec(),
         };
         let p = out.join("bundle.json");
         let text =

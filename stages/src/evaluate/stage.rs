@@ -11,6 +11,7 @@ use arrow::array::{
 use arrow::datatypes::{DataType, Field, Schema};
 use serde::{Deserialize, Serialize};
 
+use pipeline::stage::{ParamBound, closed};
 use pipeline::{Input, Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
 use crate::core::affordance::Affordance;
@@ -85,6 +86,15 @@ impl Stage for Evaluate {
     const VERSION: u32 = 7;
     const MODE: Mode = Mode::DatasetWide;
     type Params = EvaluateParams;
+    const BOUNDS: &'static [ParamBound] = &[
+        closed("pr_points", 2.0, 100_000.0).note(" (points of each PR curve)"),
+        closed("max_detections", 0.0, 10_000_000.0).note(" (per model)"),
+        closed("detection.nms_radius_m", 0.0, 100.0).note(" m"),
+        closed("detection.position_tol_m", 0.0, 100.0).note(" m"),
+        closed("detection.heading_tol_rad", 0.0, std::f64::consts::PI).note(" rad"),
+        closed("detection.max_per_room", 1.0, 1_000_000.0)
+            .note(" (detections kept per room after NMS)"),
+    ];
 
     fn from_params(p: EvaluateParams) -> Result<Self, ParamError> {
         ParamError::check_range(

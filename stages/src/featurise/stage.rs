@@ -66,6 +66,7 @@ use parquet::file::properties::WriterProperties;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use pipeline::stage::{ParamBound, closed, positive};
 use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
 use super::features::{
@@ -133,10 +134,31 @@ pub struct Featurise {
 
 impl Stage for Featurise {
     const KIND: &'static str = "featurise";
+    // Not the affordances (a map may score fewer), xy_stride or pruning (which poses, not
+    // their features), or the chunking and memory.
+    const MODEL_SETTINGS: &'static [&'static str] = &[
+        "theta_steps",
+        "theta_step_rad",
+        "z_levels",
+        "lookup",
+        "normals",
+        "normal_cube",
+    ];
     /// 3: shards record the skeleton they place (`skeleton` in `affmap.features`).
     const VERSION: u32 = 3;
     const MODE: Mode = Mode::PerScene;
     type Params = FeaturiseParams;
+    const BOUNDS: &'static [ParamBound] = &[
+        closed("theta_steps", 1.0, 3600.0),
+        positive("theta_step_rad", std::f64::consts::TAU).note(" rad"),
+        closed("z_levels[]", -100.0, 100.0).note(" (voxel steps from the torso height)"),
+        closed("xy_stride", 1.0, 10_000.0).note(" (voxels)"),
+        closed("chunk_poses", 1.0, 100_000_000.0),
+        closed("memory_budget_mb", 16.0, 16_777_216.0).note(" MiB"),
+        positive("normal_cube.size_m", 3.0).note(" m"),
+        positive("normal_cube.cell_m", 3.0).note(" m (at most size_m)"),
+        closed("normal_cube.components[]", 0.0, 2.0).note(" (0 = x, 1 = y, 2 = z)"),
+    ];
 
     fn from_params(p: FeaturiseParams) -> Result<Self, ParamError> {
         if p.affordances.is_empty() {

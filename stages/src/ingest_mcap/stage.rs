@@ -8,7 +8,8 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use pipeline::progress::Progress;
-use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
+use pipeline::stage::{ParamBound, bounded, closed, positive};
+use pipeline::{Bound, Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
 use crate::core::formats::cloud::{CloudFrame, CloudWriter, Columns, SceneCloud, write_parquet};
 use crate::core::mcapio::{ReadError, ReadStats, for_each_message_in};
@@ -114,11 +115,26 @@ pub struct IngestMcap {
 
 impl Stage for IngestMcap {
     const KIND: &'static str = "ingest_mcap";
+    // The rest (topics, frames, crop, tolerances) belongs to one recording.
+    const MODEL_SETTINGS: &'static [&'static str] = &["outliers"];
     // 2: the cloud's metadata in the Arrow schema too; per-topic message numbers and
     // `topic_message` in the frames' metadata; skipped frames and cut-off recordings.
     const VERSION: u32 = 2;
     const MODE: Mode = Mode::PerScene;
     type Params = IngestMcapParams;
+    const BOUNDS: &'static [ParamBound] = &[
+        bounded(
+            "tf_tolerance_secs",
+            Bound::Closed(0.0),
+            Bound::Closed(3600.0),
+        )
+        .note(" s"),
+        closed("crop.min_m[]", -100_000.0, 100_000.0).note(" m"),
+        closed("crop.max_m[]", -100_000.0, 100_000.0).note(" m"),
+        positive("outliers.radius_m", 10.0).note(" m"),
+        closed("outliers.min_neighbours", 0.0, 10_000.0),
+        bounded("max_bad_messages", Bound::Closed(0.0), Bound::Unbounded),
+    ];
 
     fn from_params(p: IngestMcapParams) -> Result<Self, ParamError> {
         if p.assume_target_frame && p.on_missing_tf == OnMissingTf::Skip {

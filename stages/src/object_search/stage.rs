@@ -8,6 +8,7 @@ use arrow::datatypes::{DataType, Field, Schema};
 use nalgebra::{Matrix4, Vector4};
 use serde::{Deserialize, Serialize};
 
+use pipeline::stage::{ParamBound, bounded, closed, positive};
 use pipeline::{Bound, Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
 use super::plan::{
@@ -333,6 +334,28 @@ impl Stage for ObjectSearch {
     const VERSION: u32 = 5;
     const MODE: Mode = Mode::PerScene;
     type Params = SearchParams;
+    const BOUNDS: &'static [ParamBound] = &[
+        positive("temperature", 1000.0),
+        bounded("top_fraction", Bound::Open(0.0), Bound::Closed(1.0)),
+        closed("min_likelihood", 0.0, 1.0),
+        closed("robot.mean[]", -100.0, 100.0).note(" (m, m, rad in the skeleton frame)"),
+        positive("robot.sigma[]", 100.0).note(" (m, m, rad)"),
+        closed("robot_examples[][]", -100.0, 100.0)
+            .note(" (x, y m and θ rad in the skeleton frame)"),
+        positive("robot_radius_m", 10.0).note(" m"),
+        closed("headings", 1.0, 3600.0).note(" (a full turn in 0.1° steps)"),
+        closed("budget", 1.0, 10_000.0).note(" snaps"),
+        positive("nms_radius_m", 100.0).note(" m"),
+        closed("start_m[]", -100_000.0, 100_000.0).note(" m (in the grid frame)"),
+        positive("camera.height_m", 10.0).note(" m"),
+        bounded("camera.hfov_deg", Bound::Open(0.0), Bound::Open(180.0)).note(" degrees"),
+        bounded("camera.vfov_deg", Bound::Open(0.0), Bound::Open(180.0)).note(" degrees"),
+        positive("camera.range_m", 100.0).note(" m"),
+        closed("detector.hit_rate", 0.0, 1.0),
+        closed("detector.false_alarm_rate", 0.0, 1.0),
+        bounded("detector.seed", Bound::Closed(0.0), Bound::Unbounded),
+        positive("sweep_spacing_m", 100.0).note(" m"),
+    ];
 
     fn from_params(p: SearchParams) -> Result<Self, ParamError> {
         for (k, v) in [

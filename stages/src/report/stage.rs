@@ -8,6 +8,7 @@ use arrow::array::{Array, AsArray};
 use arrow::datatypes::{Float32Type, Float64Type, UInt32Type};
 use serde::{Deserialize, Serialize};
 
+use pipeline::stage::{ParamBound, closed};
 use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
 use crate::core::affordance::Affordance;
@@ -165,6 +166,8 @@ impl Stage for Report {
     const VERSION: u32 = 10;
     const MODE: Mode = Mode::DatasetWide;
     type Params = ReportParams;
+    const BOUNDS: &'static [ParamBound] =
+        &[closed("figure_detections", 1.0, 100_000.0).note(" (drawn per plan)")];
 
     fn from_params(p: ReportParams) -> Result<Self, ParamError> {
         ParamError::check_at_least("figure_detections", p.figure_detections, 1, "")?;

@@ -9,6 +9,7 @@ use nalgebra::{Matrix4, Vector4};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use rayon::prelude::*;
 
+use pipeline::stage::{ParamBound, bounded, closed};
 use pipeline::{Bound, Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
 use crate::core::affordance::Affordance;
@@ -64,7 +65,9 @@ pub struct RawLabel<'a> {
 }
 
 /// The split's checks of one label row (`row`, 1-based, for the message): no null value, an
-/// affordance that is built in or `declared`, finite bounds, no inverted range. The label
+/// affordance that is built in or `declared`, finite bounds, no inverted x, y or z range (θ is
+/// read modulo 2π: a θ range whose end is below its start wraps past 2π, and is returned with
+/// its end a turn later). The label
 /// editor refuses an edit with these same messages.
 ///
 /// # Errors
@@ -93,7 +96,11 @@ pub fn check_label_row(
     if let Some(k) = x.iter().position(|t| !t.is_finite()) {
         return Err(format!("row {row}: {} is {}", BOUND_COLUMNS[k], x[k]));
     }
-    for (k, axis) in ["x", "y", "z", "theta"].iter().enumerate() {
+    // θ is read modulo 2π: a range that wraps past 2π ([5.98, 0.30]) ends a turn later.
+    if x[6] > x[7] {
+        x[7] += std::f64::consts::TAU * ((x[6] - x[7]) / std::f64::consts::TAU).ceil();
+    }
+    for (k, axis) in ["x", "y", "z"].iter().enumerate() {
         if x[2 * k] > x[2 * k + 1] {
             return Err(format!(
                 "row {row}: {axis} range [{}, {}] is inverted",
@@ -520,6 +527,13 @@ impl Stage for Split {
     const VERSION: u32 = 2;
     const MODE: Mode = Mode::DatasetWide;
     type Params = SplitParams;
+    const BOUNDS: &'static [ParamBound] = &[
+        closed("k", 2.0, 100.0).note(" (folds)"),
+        bounded("validation_fraction", Bound::Open(0.0), Bound::Open(1.0)),
+        bounded("seed", Bound::Closed(0.0), Bound::Unbounded),
+        closed("position_tol_m", 0.0, 10.0).note(" m"),
+        closed("theta_tol_rad", 0.0, std::f64::consts::PI).note(" rad"),
+    ];
 
     fn from_params(p: SplitParams) -> Result<Self, ParamError> {
         ParamError::check_range("k", p.k, 2, 100, "")?;

@@ -23,6 +23,7 @@
 //! warnings and `[resources]` never enter it).
 
 pub mod camera;
+pub mod out_dir;
 pub mod room;
 pub mod stage;
 

@@ -9,6 +9,7 @@ use nalgebra::Isometry3;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use pipeline::stage::{ParamBound, bounded, closed, positive};
 use pipeline::{Bound, Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
 use super::camera::{self, CameraParams, FramePose};
@@ -79,6 +80,10 @@ impl SynthScenes {
     /// # Errors
     /// A [`ParamError`] for the first bad value.
     pub fn new(p: SynthParams) -> Result<Self, ParamError> {
+        // The bounds a pipeline file's params are held to at load, for `affmap synth`'s flags.
+        if let Ok(v) = toml::Value::try_from(&p) {
+            pipeline::stage::check_bounds(<Self as Stage>::BOUNDS, &v)?;
+        }
         <Self as Stage>::from_params(p)
     }
 }
@@ -148,6 +153,23 @@ impl Stage for SynthScenes {
     const VERSION: u32 = 2;
     const MODE: Mode = Mode::DatasetWide;
     type Params = SynthParams;
+    const BOUNDS: &'static [ParamBound] = &[
+        closed("rooms", 1.0, 1000.0),
+        bounded("seed", Bound::Closed(0.0), Bound::Unbounded),
+        closed("room_size_m[]", 3.0, 10.0).note(" m"),
+        closed("camera.width_px", 1.0, 100_000.0),
+        closed("camera.height_px", 1.0, 100_000.0),
+        bounded("camera.hfov_deg", Bound::Open(1.0), Bound::Open(179.0)).note(" degrees"),
+        bounded("camera.vfov_deg", Bound::Open(1.0), Bound::Open(179.0)).note(" degrees"),
+        positive("camera.min_range_m", 20.0).note(" m"),
+        positive("camera.max_range_m", 20.0).note(" m"),
+        closed("camera.downsample", 1.0, 100_000.0),
+        bounded("camera.dropout", Bound::Closed(0.0), Bound::Open(0.9)),
+        bounded("camera.height_m", Bound::Closed(0.3), Bound::Open(2.5)).note(" m"),
+        closed("camera.pitches_deg[]", -89.0, 89.0).note(" degrees"),
+        closed("camera.headings", 1.0, 3600.0).note(" (a full turn in 0.1° steps)"),
+        closed("camera.viewpoint_spacing_m", 0.5, 20.0).note(" m"),
+    ];
 
     fn from_params(p: SynthParams) -> Result<Self, ParamError> {
         ParamError::check_range("rooms", p.rooms, 1, 1000, "")?;
@@ -680,6 +702,15 @@ pub fn cli_extension() -> pipeline::cli::Extension {
                 .required(true)
                 .value_parser(clap::value_parser!(std::path::PathBuf))
                 .help("output directory (created)"),
+        )
+        .arg(
+            clap::Arg::new("force")
+                .long("force")
+                .action(clap::ArgAction::SetTrue)
+                .help(
+                    "replace files in --out that were changed since synth wrote them (or that \
+                     it never wrote), keeping each as <file>.bak",
+                ),
         );
     pipeline::cli::Extension {
         command,
@@ -709,35 +740,89 @@ fn run_cli(m: &clap::ArgMatches) -> std::process::ExitCode {
     let Some(out) = m.get_one::<std::path::PathBuf>("out") else {
         return std::process::ExitCode::from(2);
     };
+    if let Err(e) = std::fs::create_dir_all(out) {
+        let why = if out.exists() && !out.is_dir() {
+            "it is a file, not a folder; name a folder for the dataset".to_owned()
+        } else {
+            e.to_string()
+        };
+        eprintln!(
+            "error: affmap synth: cannot create --out {}: {why}",
+            out.display()
+        );
+        return std::process::ExitCode::from(pipeline::cli::EXIT_USAGE);
+    }
+    // Generated beside the files it may replace, then moved in (see `out_dir`).
+    let staged = out.join(format!(".affmap-synth-tmp-{}", std::process::id()));
+    let _cleanup = pipeline::interrupt::Cleanup::register(&staged);
+    let code = generate_into(&p, out, &staged, m.get_flag("force"));
+    let _ = std::fs::remove_dir_all(&staged);
+    code
+}
+
+fn generate_into(
+    p: &SynthParams,
+    out: &Path,
+    staged: &Path,
+    force: bool,
+) -> std::process::ExitCode {
     let dirs = OutDirs {
-        scans: out.join("scans"),
-        maps: out.join("maps"),
-        labels: out.clone(),
-        objects: out.clone(),
-        rooms: out.clone(),
+        scans: staged.join("scans"),
+        maps: staged.join("maps"),
+        labels: staged.to_path_buf(),
+        objects: staged.to_path_buf(),
+        rooms: staged.to_path_buf(),
     };
-    for d in [&dirs.scans, &dirs.maps] {
+    for d in [
+        &dirs.scans,
+        &dirs.maps,
+        &out.join("scans"),
+        &out.join("maps"),
+    ] {
         if let Err(e) = std::fs::create_dir_all(d) {
             eprintln!("error: cannot create {}: {e}", d.display());
             return std::process::ExitCode::from(1);
         }
     }
-    match generate_dataset(&p, &dirs, &|| {}) {
-        Ok(s) => {
-            eprintln!(
-                "synth: {} rooms, {} frames, {} points, {} label boxes, {} objects -> {}",
-                s.rooms,
-                s.frames,
-                s.points,
-                s.labels,
-                s.objects,
-                out.display()
-            );
-            std::process::ExitCode::SUCCESS
-        }
+    let summary = match generate_dataset(p, &dirs, &|| {}) {
+        Ok(s) => s,
         Err(e) => {
             eprintln!("error: affmap synth: {e}");
-            std::process::ExitCode::from(1)
+            return std::process::ExitCode::from(1);
+        }
+    };
+    match super::out_dir::publish(staged, out, force) {
+        Ok(done) => {
+            for (file, bak) in &done.backups {
+                eprintln!(
+                    "synth: replaced {} (changed since synth wrote it); the previous version \
+                     is kept as {}",
+                    file.display(),
+                    bak.display()
+                );
+            }
+            if !done.removed.is_empty() {
+                eprintln!(
+                    "synth: removed {} files an earlier synth wrote that this one does not \
+                     (fewer rooms), unchanged since",
+                    done.removed.len()
+                );
+            }
+        }
+        Err((code, msg)) => {
+            eprintln!("error: affmap synth: {msg}");
+            return std::process::ExitCode::from(code);
         }
     }
+    let s = summary;
+    eprintln!(
+        "synth: {} rooms, {} frames, {} points, {} label boxes, {} objects -> {}",
+        s.rooms,
+        s.frames,
+        s.points,
+        s.labels,
+        s.objects,
+        out.display()
+    );
+    std::process::ExitCode::SUCCESS
 }

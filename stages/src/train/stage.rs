@@ -8,7 +8,8 @@ use std::time::Instant;
 use arrow::array::{ArrayRef, FixedSizeListArray, Float64Array, UInt32Array};
 use arrow::datatypes::{DataType, Field, Schema};
 
-use pipeline::{Input, Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
+use pipeline::stage::{ParamBound, bounded, closed, positive};
+use pipeline::{Bound, Input, Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
 use crate::core::affordance::Affordance;
 use crate::core::formats::split::{SplitFile, read_positives};
@@ -92,6 +93,33 @@ impl Stage for Train {
     const VERSION: u32 = 15;
     const MODE: Mode = Mode::DatasetWide;
     type Params = MethodParams;
+    const BOUNDS: &'static [ParamBound] = &[
+        closed("folds[]", 0.0, 99.0).note(" (a fold of the split)"),
+        bounded("seed", Bound::Closed(0.0), Bound::Unbounded),
+        positive("c_grid[]", 1e12),
+        positive("ratio_grid[]", 1e6).note(" (negatives per positive)"),
+        positive("z_grid[]", 1e6),
+        positive("loss.beta", 1000.0),
+        positive("epsilon", 1.0).note(" (of the loss, which is in [0, 1])"),
+        closed("max_iterations", 1.0, 100_000.0)
+            .note(" (each iteration keeps its plane and iterate in memory)"),
+        closed("drop_after", 0.0, 100_000.0).note(" (iterations)"),
+        positive("svm_epsilon", 1000.0),
+        closed("svm_max_epochs", 1.0, 1_000_000.0),
+        bounded(
+            "svm_solver.cutting_plane_gap",
+            Bound::Open(0.0),
+            Bound::Open(1.0),
+        ),
+        positive("min_sigma_m", 10.0).note(" m"),
+        closed("expand.distance_knots_m[]", -100.0, 100.0).note(" m (strictly increasing)"),
+        closed("rotations", 2.0, 100.0).note(" (each rotation trains every candidate once)"),
+        closed("gbt.trees", 1.0, 10_000.0).note(" (each tree is kept in the model file)"),
+        positive("gbt.learning_rate", 1.0),
+        closed("gbt.max_depth", 1.0, 16.0),
+        closed("gbt.l2", 0.0, 1e9),
+        closed("gbt.min_leaf_weight", 0.0, 1e9),
+    ];
 
     fn from_params(p: MethodParams) -> Result<Self, ParamError> {
         p.validate()?;

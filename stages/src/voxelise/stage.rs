@@ -6,7 +6,8 @@ use nalgebra::{Matrix3, Matrix4, Rotation3, SymmetricEigen, Vector3};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use pipeline::{Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
+use pipeline::stage::{ParamBound, bounded, closed, positive};
+use pipeline::{Bound, Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
 use crate::core::formats::cloud::{SceneCloud, cloud_frames, read_parquet};
 use crate::core::formats::grid::{GRID_FORMAT, Grid, GridExtent, GridInfo, GridMeta, grid_file};
@@ -199,9 +200,42 @@ pub struct Voxelise {
 
 impl Stage for Voxelise {
     const KIND: &'static str = "voxelise";
+    const MODEL_SETTINGS: &'static [&'static str] = &[
+        "voxel_size_m",
+        "min_points_per_voxel",
+        "floor_alignment",
+        "floor",
+        "normal_cell_m",
+        "normal_orientation",
+        "surface_method",
+        "surface_angle_deg",
+        "occupancy",
+        "dt_source",
+    ];
     const VERSION: u32 = 1;
     const MODE: Mode = Mode::PerScene;
     type Params = VoxeliseParams;
+    const BOUNDS: &'static [ParamBound] = &[
+        closed("voxel_size_m", 0.005, 1.0).note(" m"),
+        closed("min_points_per_voxel", 1.0, 1_000_000.0),
+        closed("margin_m", 0.0, 5.0).note(" m"),
+        bounded("min_height_m", Bound::Closed(0.0), Bound::Closed(10.0)).note(" m"),
+        positive("normal_cell_m", 0.5).note(" m"),
+        bounded("surface_angle_deg", Bound::Open(0.0), Bound::Open(45.0)).note(" degrees"),
+        closed("point_normals.merge_m", 0.0, 1.0)
+            .note(" m (at most voxel_size_m; 0 keeps every point)"),
+        positive("floor.max_height_m", 10.0).note(" m"),
+        bounded(
+            "floor.normal_tolerance_deg",
+            Bound::Open(0.0),
+            Bound::Open(60.0),
+        )
+        .note(" degrees"),
+        positive("floor.inlier_m", 1.0).note(" m"),
+        closed("floor.iterations", 1.0, 100_000.0)
+            .note(" (RANSAC tries; 300 finds a floor in any room)"),
+        bounded("floor.seed", Bound::Closed(0.0), Bound::Unbounded),
+    ];
 
     fn from_params(p: VoxeliseParams) -> Result<Self, ParamError> {
         use pipeline::Bound::{Closed, Open, Unbounded};
@@ -285,7 +319,10 @@ impl Stage for Voxelise {
         let dir = ctx.input("cloud")?.path()?.to_path_buf();
         let path = crate::core::formats::cloud::cloud_file(&dir);
         let cloud = read_parquet(&path)?;
-        let (grid, points) = voxelise_with_points(&cloud, &self.params)
+        // The whole run's budget bounds the grid; a job's equal share is only what it gets
+        // while others run beside it.
+        let budget = ctx.run_memory_budget();
+        let (grid, points) = voxelise_with_points(&cloud, &self.params, budget)
             .map_err(|m| StageError::invalid_input(&path, m))?;
         let slot = ctx.output_dir("grid")?;
         grid.write(&grid_file(&slot))?;
@@ -509,16 +546,33 @@ fn fit_floor(
 /// # Errors
 /// A message when the cloud is empty or the floor cannot be found.
 pub fn voxelise(cloud: &SceneCloud, p: &VoxeliseParams) -> Result<Grid, String> {
-    voxelise_with_points(cloud, p).map(|(g, _)| g)
+    voxelise_with_points(cloud, p, u64::MAX).map(|(g, _)| g)
+}
+
+/// Bytes the grid's build holds per voxel at its peak: the point counts (4), the normal sums
+/// (24), the mean normals (12), four occupancy masks (4), the two distance transforms as
+/// stored (8) and the one being computed (8, f64) with its working row (8).
+pub const GRID_BYTES_PER_VOXEL: u64 = 72;
+
+/// The memory a grid of `dims` voxels takes to build, bytes.
+pub fn grid_memory(dims: [usize; 3]) -> u64 {
+    dims.iter()
+        .fold(1_u64, |a, &d| a.saturating_mul(d as u64))
+        .saturating_mul(GRID_BYTES_PER_VOXEL)
 }
 
 /// The grid and, when `p.point_normals` is set, the points indexed by voxel.
 ///
 /// # Errors
 /// A message when the cloud is empty or the floor cannot be found.
+///
+/// The grid's size is known before any of it is allocated: a grid whose build would take
+/// more than `budget` bytes ([`grid_memory`]) is an error naming its extent, the voxel size
+/// and what to set.
 pub fn voxelise_with_points(
     cloud: &SceneCloud,
     p: &VoxeliseParams,
+    budget: u64,
 ) -> Result<(Grid, Option<crate::core::formats::points::CellPoints>), String> {
     if cloud.is_empty() {
         return Err("the scene cloud is empty".into());
@@ -612,10 +666,39 @@ pub fn voxelise_with_points(
         origin[a] = i0 * v;
         dims[a] = (i1 - i0 + 1.0) as usize;
     }
+    let need = grid_memory(dims);
     let total: usize = dims.iter().product();
-    if total > 400_000_000 {
+    if need > budget || total > 400_000_000 {
+        let ext: Vec<String> = (0..3)
+            .map(|a| format!("{:.1}", dims[a] as f64 * v))
+            .collect();
+        let why = if need > budget {
+            format!(
+                "more than this job's memory budget of {} ([resources] memory_mb, --memory-mb)",
+                pipeline::stage::human_bytes(budget)
+            )
+        } else {
+            "more than the 400 M voxels a grid may hold".to_owned()
+        };
         return Err(format!(
-            "the grid would have {total} voxels ({dims:?}); use a larger voxel_size_m or a crop box"
+            "the grid would be {} × {} × {} = {total} voxels ({} m × {} m × {} m of points from \
+             [{:.1}, {:.1}, {:.1}] to [{:.1}, {:.1}, {:.1}] m at voxel_size_m = {v}), about {} \
+             to build: {why}. Crop the scan to the room (the ingest stage's crop = {{ min_m = \
+             [x, y, z], max_m = [x, y, z] }}), set a larger voxel_size_m, or give the run more \
+             memory",
+            dims[0],
+            dims[1],
+            dims[2],
+            ext[0],
+            ext[1],
+            ext[2],
+            lo[0],
+            lo[1],
+            lo[2],
+            hi[0],
+            hi[1],
+            hi[2],
+            pipeline::stage::human_bytes(need),
         ));
     }
     let mut count = vec![0u32; total];

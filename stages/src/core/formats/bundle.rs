@@ -53,6 +53,11 @@ pub struct BundleFile {
     pub models: BTreeMap<String, BundledModel>,
     /// The labelled scenes the final models were trained on (from the split, when wired).
     pub trained_on: Vec<String>,
+    /// The settings that decide the features, of every stage upstream of the models
+    /// ([`pipeline::Stage::MODEL_SETTINGS`]: voxelise's, featurise's, an ingest's): a pipeline
+    /// mapping with this bundle must set its own the same, checked when it is loaded.
+    #[serde(default)]
+    pub settings: Vec<pipeline::stage::UpstreamSettings>,
 }
 
 impl BundleFile {

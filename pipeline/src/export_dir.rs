@@ -789,4 +789,22 @@ mod tests {
         assert!(!dead.exists() && !legacy.exists());
         assert!(live.exists() && other.exists() && users.join("notes.txt").exists());
     }
+
+    #[test]
+    fn a_previous_export_left_aside_by_a_killed_run_is_put_back() {
+        let d = tempfile::tempdir().unwrap();
+        let dest = d.path().join("rep");
+        // Killed (kill -9) between moving the previous export aside and the new one in.
+        let old = d
+            .path()
+            .join(format!(".rep.affmap-old-{}-4000000000-0", host()));
+        std::fs::create_dir_all(&old).unwrap();
+        std::fs::write(old.join("total.json"), "previous").unwrap();
+        sweep_stale(&dest);
+        assert_eq!(
+            std::fs::read_to_string(dest.join("total.json")).unwrap(),
+            "previous"
+        );
+        assert!(!old.exists());
+    }
 }

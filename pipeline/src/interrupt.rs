@@ -202,10 +202,11 @@ fn signal_name(sig: i32) -> &'static str {
     }
 }
 
-fn stop(sig: i32) -> ! {
-    STOPPING.store(true, Ordering::SeqCst);
-    // What was moved aside goes back first (a rename onto an empty place), then the
-    // unfinished directories go.
+/// What a stop does to the files: every [`Restore`] registered is moved back (a rename onto an
+/// empty place: an export moved aside before its replacement was in place), then every
+/// [`Cleanup`] directory is removed. Returns how many were removed.
+fn put_back_and_clean() -> usize {
+    // What was moved aside goes back first, then the unfinished directories go.
     let restores: Vec<(PathBuf, PathBuf)> = RESTORES
         .lock()
         .map(|m| m.values().cloned().collect())
@@ -225,6 +226,12 @@ fn stop(sig: i32) -> ! {
             removed += 1;
         }
     }
+    removed
+}
+
+fn stop(sig: i32) -> ! {
+    STOPPING.store(true, Ordering::SeqCst);
+    let removed = put_back_and_clean();
     let log = LOG.lock().ok().and_then(|mut l| {
         l.as_mut().map(|l| {
             (
@@ -267,4 +274,29 @@ fn stop(sig: i32) -> ! {
     }
     eprintln!("{msg}");
     std::process::exit(128 + sig);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_stop_between_an_exports_two_renames_puts_the_previous_export_back() {
+        let d = tempfile::tempdir().unwrap();
+        let dest = d.path().join("report");
+        let old = d.path().join(".report.affmap-old-h-1-0");
+        let tmp = d.path().join(".report.affmap-tmp-h-1-0");
+        std::fs::create_dir_all(&old).unwrap();
+        std::fs::write(old.join("index.html"), "previous").unwrap();
+        std::fs::create_dir_all(&tmp).unwrap();
+        // The previous export is moved aside, the new one not yet in place.
+        let _restore = Restore::register(&old, &dest);
+        let _cleanup = Cleanup::register(&tmp);
+        put_back_and_clean();
+        assert_eq!(
+            std::fs::read_to_string(dest.join("index.html")).unwrap(),
+            "previous"
+        );
+        assert!(!old.exists() && !tmp.exists());
+    }
 }

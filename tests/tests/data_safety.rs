@@ -1224,3 +1224,47 @@ fn cluster_and_store_settings_out_of_range_are_refused_before_anything_is_writte
     assert!(err.contains("there is no artefact store at stroe"), "{err}");
     assert!(!ws.path().join("stroe").exists());
 }
+
+#[test]
+fn a_map_fold_the_split_does_not_make_is_a_config_error() {
+    let ws = Workspace::new();
+    ws.write("scans/room_000.mcap", "");
+    ws.write("labels.parquet", "");
+    let pipeline = format!(
+        "{}\n[stages.svm]\nkind = \"train\"\ninputs = {{ features = \"features.features\", \
+         split = \"split.split\" }}\nparams = {{ method = \"linear_svm_tuned\"{{TRAIN}} }}\n\n\
+         [stages.maps]\nkind = \"affordance_map\"\ninputs = {{ features = \"features.features\", \
+         grid = \"voxels.grid\", cloud = \"clouds.cloud\", models = \"svm.models\", split = \
+         \"split.split\" }}\nparams = {{ fold = {{FOLD}} }}\n",
+        common::LEARNING_UPSTREAM
+    );
+    for (train, fold, says) in [
+        (
+            "",
+            "99",
+            "stages.maps.params.fold: is not a fold of the split \"split\", which makes folds 0 to 1 (k = 2)",
+        ),
+        (
+            ", folds = [0]",
+            "1",
+            "stages.maps.params.fold: is not a fold the train stage \"svm\" trains (its folds are [0])",
+        ),
+    ] {
+        ws.write(
+            "p.toml",
+            &pipeline.replace("{TRAIN}", train).replace("{FOLD}", fold),
+        );
+        let out = common::affmap(ws.path(), &["run", "p.toml", "-q"]);
+        let err = text(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{err}");
+        assert!(err.contains(says), "{err}");
+        assert!(!ws.path().join(".affmap").exists());
+    }
+    // A fold there is passes the check (and the run goes on to read the scans).
+    ws.write(
+        "p.toml",
+        &pipeline.replace("{TRAIN}", "").replace("{FOLD}", "1"),
+    );
+    let out = common::affmap(ws.path(), &["plan", "p.toml"]);
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+}

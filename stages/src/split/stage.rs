@@ -863,6 +863,39 @@ mod tests {
     }
 
     #[test]
+    fn a_theta_range_is_read_modulo_two_pi() {
+        let raw = |t0: f64, t1: f64| RawLabel {
+            scene: Some("room_00"),
+            affordance: Some("sitting_working"),
+            bounds: [
+                Some(0.0),
+                Some(1.0),
+                Some(0.0),
+                Some(1.0),
+                Some(0.0),
+                Some(1.0),
+                Some(t0),
+                Some(t1),
+            ],
+        };
+        // [5.98, 0.30] wraps past 2π: it ends a turn later, and holds headings on both sides.
+        let (_, x) = check_label_row(1, &raw(5.98, 0.30), &[]).unwrap();
+        assert!(
+            (x[7] - (0.30 + std::f64::consts::TAU)).abs() < 1e-12,
+            "{x:?}"
+        );
+        for inside in [6.1, 0.0, 0.2] {
+            assert!(angle_in_range(inside, x[6], x[7], 0.0), "{inside}");
+        }
+        assert!(!angle_in_range(3.0, x[6], x[7], 0.0));
+        // x, y and z ranges still may not be inverted.
+        let mut bad = raw(0.0, 1.0);
+        bad.bounds[4] = Some(2.0);
+        let e = check_label_row(3, &bad, &[]).unwrap_err();
+        assert!(e.contains("row 3: z range [2, 1] is inverted"), "{e}");
+    }
+
+    #[test]
     fn a_label_for_a_scene_the_dataset_lacks_is_an_error() {
         let d = tempfile::tempdir().unwrap();
         let num = |v: f64| -> ArrayRef { Arc::new(Float64Array::from(vec![v])) };

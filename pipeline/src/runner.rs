@@ -1794,12 +1794,7 @@ impl<'a> Engine<'a> {
         // A source read by the stage must still be the one its key was computed from: one
         // replaced or edited while the stage ran would put the new bytes' output under the old
         // bytes' key.
-        let read: Vec<PathBuf> = ctx
-            .inputs
-            .values()
-            .filter_map(|i| i.files().ok())
-            .flatten()
-            .collect();
+        let read: Vec<&Path> = ctx.inputs.values().flat_map(Input::roots).collect();
         if let Some(f) = self.hasher.changed_since_hashed(&read) {
             self.store.abandon(staging);
             running.finish(false);

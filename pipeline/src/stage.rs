@@ -980,31 +980,21 @@ impl Input {
     /// If a directory cannot be listed.
     pub fn files(&self) -> Result<Vec<PathBuf>, StageError> {
         let mut out = Vec::new();
-        match self {
-            Input::Path(p) => collect_files(p, &mut out)?,
-            Input::Files(v) => {
-                for p in v {
-                    collect_files(p, &mut out)?;
-                }
-            }
-            Input::PerScene(m) => {
-                for p in m.values() {
-                    collect_files(p, &mut out)?;
-                }
-            }
-            Input::Many(v) => {
-                for (_, p) in v {
-                    collect_files(p, &mut out)?;
-                }
-            }
-            Input::SourceLabels(m) => {
-                for p in m.values().flatten() {
-                    collect_files(p, &mut out)?;
-                }
-            }
+        for p in self.roots() {
+            collect_files(p, &mut out)?;
         }
         out.sort();
         Ok(out)
+    }
+    /// The paths this input names (files or folders), in its order.
+    pub fn roots(&self) -> Vec<&Path> {
+        match self {
+            Input::Path(p) => vec![p.as_path()],
+            Input::Files(v) => v.iter().map(PathBuf::as_path).collect(),
+            Input::PerScene(m) => m.values().map(PathBuf::as_path).collect(),
+            Input::Many(v) => v.iter().map(|(_, p)| p.as_path()).collect(),
+            Input::SourceLabels(m) => m.values().flatten().map(PathBuf::as_path).collect(),
+        }
     }
     /// Label files by the prefix their scene names take: `[("", files)]` for the dataset's one
     /// unnamed source, `[("<source>.", files), …]` for named sources (sorted by name).

@@ -34,6 +34,22 @@ fn entries_in(dir: &Path) -> Vec<String> {
         .unwrap_or_default()
 }
 
+/// `run p.toml -q -j 1` started in `ws`, returned once it holds the lock and is building
+/// (an entry under the store's `tmp/`).
+fn start_building(ws: &Workspace) -> std::process::Child {
+    let run = Command::new(env!("CARGO_BIN_EXE_affmap-testkit"))
+        .args(["run", "p.toml", "-q", "-j", "1"])
+        .current_dir(ws.path())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let tmp = ws.path().join(".affmap/store/tmp");
+    wait_for("the run to start building", 60, || {
+        !entries_in(&tmp).is_empty()
+    });
+    run
+}
+
 fn wait_for(what: &str, secs: u64, mut f: impl FnMut() -> bool) {
     let t0 = Instant::now();
     while !f() {
@@ -177,17 +193,8 @@ fn stale_export_leftovers_are_swept_and_concurrent_cached_runs_all_succeed() {
 fn gc_waiting_behind_a_generator_run_removes_nothing_it_published() {
     let ws = standard();
     ws.write("p.toml", &slow_pipeline(300));
-    let run = Command::new(env!("CARGO_BIN_EXE_affmap-testkit"))
-        .args(["run", "p.toml", "-q", "-j", "1"])
-        .current_dir(ws.path())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
     // The run holds the lock and is building.
-    let tmp = ws.path().join(".affmap/store/tmp");
-    wait_for("the run to start building", 60, || {
-        !entries_in(&tmp).is_empty()
-    });
+    let run = start_building(&ws);
     let gc = ws.testkit(&["gc", "p.toml"]);
     let run = run.wait_with_output().unwrap();
     assert_eq!(run.status.code(), Some(0), "{}", text(&run.stderr));
@@ -827,16 +834,8 @@ fn the_provenance_records_the_pipeline_text_that_ran() {
         "[stages.stats]\nkind = \"scene_stats\"\nparams = { delay_ms = 300 }\n",
     );
     ws.write("p.toml", &original);
-    let run = Command::new(env!("CARGO_BIN_EXE_affmap-testkit"))
-        .args(["run", "p.toml", "-q", "-j", "1"])
-        .current_dir(ws.path())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let tmp = ws.path().join(".affmap/store/tmp");
-    wait_for("the run to start building", 60, || {
-        !entries_in(&tmp).is_empty()
-    });
+    // The run holds the lock and is building.
+    let run = start_building(&ws);
     ws.write("p.toml", &format!("{original}\n# edited while it ran\n"));
     let out = run.wait_with_output().unwrap();
     assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
@@ -877,16 +876,8 @@ fn a_source_replaced_while_a_run_reads_it_is_never_published_under_the_old_key()
     ws.write("p.toml", &slow_pipeline(400));
     let old = "scene_000,chair\nscene_001,sofa\n";
     let new = "scene_000,sofa\nscene_001,chair\nscene_002,bed\n";
-    let run = Command::new(env!("CARGO_BIN_EXE_affmap-testkit"))
-        .args(["run", "p.toml", "-q", "-j", "1"])
-        .current_dir(ws.path())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let tmp = ws.path().join(".affmap/store/tmp");
-    wait_for("the run to start building", 60, || {
-        !entries_in(&tmp).is_empty()
-    });
+    // The run holds the lock and is building.
+    let run = start_building(&ws);
     // Replaced atomically, as an editor saves.
     ws.write("labels/.a.csv.new", new);
     std::fs::rename(
@@ -1079,8 +1070,9 @@ fn a_grid_larger_than_the_memory_budget_is_refused_before_it_is_allocated() {
 #[test]
 fn synth_never_overwrites_an_edited_file_without_keeping_it() {
     let ws = Workspace::new();
-    let synth = |extra: &[&str]| {
-        let mut args = vec![
+    // One small room into `data`, with `extra` flags.
+    let args = |extra: &[&'static str]| {
+        let mut a = vec![
             "synth",
             "-q",
             "--rooms",
@@ -1094,9 +1086,10 @@ fn synth_never_overwrites_an_edited_file_without_keeping_it() {
             "--out",
             "data",
         ];
-        args.extend_from_slice(extra);
-        common::affmap(ws.path(), &args)
+        a.extend_from_slice(extra);
+        a
     };
+    let synth = |extra: &[&'static str]| common::affmap(ws.path(), &args(extra));
     let out = synth(&[]);
     assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
     // The same again replaces its own files.
@@ -1134,25 +1127,10 @@ fn synth_never_overwrites_an_edited_file_without_keeping_it() {
     assert_ne!(std::fs::read(&labels).unwrap(), edited);
     // Three at once into one folder: one after the other, each replacing the last one's.
     let kids: Vec<_> = ["11", "12", "13"]
-        .iter()
+        .into_iter()
         .map(|seed| {
             Command::new(env!("CARGO_BIN_EXE_affmap-e2e"))
-                .args([
-                    "synth",
-                    "-q",
-                    "--rooms",
-                    "1",
-                    "--min-size",
-                    "3",
-                    "--max-size",
-                    "3",
-                    "--downsample",
-                    "16",
-                    "--seed",
-                    seed,
-                    "--out",
-                    "data",
-                ])
+                .args(args(&["--seed", seed]))
                 .current_dir(ws.path())
                 .stderr(Stdio::piped())
                 .spawn()

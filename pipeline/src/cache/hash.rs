@@ -210,18 +210,19 @@ impl Hasher {
         Ok(h.finalize().to_hex().to_string())
     }
 
-    /// The first of `files` this hasher hashed whose stat has changed since (rewritten,
-    /// replaced, removed): its bytes may no longer be those the key was computed from. Files it
-    /// never hashed (artefacts in the store) are not looked at.
-    pub fn changed_since_hashed(&self, files: &[PathBuf]) -> Option<PathBuf> {
+    /// The first file this hasher hashed, at or under one of `roots`, whose stat has changed
+    /// since (rewritten, replaced, removed): its bytes may no longer be those the key was
+    /// computed from. Only the hashed files are looked at (the sources), never a walk of the
+    /// roots, so artefact folders among them cost nothing.
+    pub fn changed_since_hashed<P: AsRef<Path>>(&self, roots: &[P]) -> Option<PathBuf> {
         let hashed = self.hashed.lock().ok()?;
-        files.iter().find_map(|f| {
-            let before = hashed
-                .get(f)
-                .or_else(|| hashed.get(&std::fs::canonicalize(f).ok()?))?;
-            let now = std::fs::metadata(f).ok().map(|m| Stat::of(&m));
-            (now.as_ref() != Some(before)).then(|| f.clone())
-        })
+        hashed
+            .iter()
+            .filter(|(f, _)| roots.iter().any(|r| f.starts_with(r.as_ref())))
+            .find_map(|(f, before)| {
+                let now = std::fs::metadata(f).ok().map(|m| Stat::of(&m));
+                (now.as_ref() != Some(before)).then(|| f.clone())
+            })
     }
 
     /// Write the memo back (atomically), if this hasher has a memo file.

@@ -406,16 +406,6 @@ impl LocalStore {
         }
     }
 
-    /// Whether the root carries affmap's marker (checked before anything in it is removed).
-    fn is_claimed(&self) -> Result<(), CacheError> {
-        let marker = self.root.join(MARKER);
-        match std::fs::symlink_metadata(&marker) {
-            Ok(m) if m.is_file() => Ok(()),
-            Ok(m) if m.file_type().is_symlink() => Err(CacheError::Link { path: marker }),
-            _ => self.claim(),
-        }
-    }
-
     fn check(&self, dir: &Path, id: &ArtefactId, verify: Verify) -> Result<Entry, String> {
         let mpath = dir.join("manifest.json");
         let bytes = match std::fs::read(&mpath) {
@@ -738,7 +728,7 @@ impl Store for LocalStore {
         if !dir.exists() {
             return Ok(0);
         }
-        self.is_claimed()?;
+        self.claim()?;
         let size = dir_size(&dir);
         // Rename away first, so a half-deleted entry is never visible under objects/.
         let n = STAGING_COUNTER.fetch_add(1, Ordering::Relaxed);
@@ -785,10 +775,10 @@ impl Store for LocalStore {
 
     fn clean_staging(&self) -> Result<usize, CacheError> {
         let tmp = self.root.join("tmp");
-        if !tmp.exists() && std::fs::symlink_metadata(&tmp).is_err() {
+        if std::fs::symlink_metadata(&tmp).is_err() {
             return Ok(0);
         }
-        self.is_claimed()?;
+        self.claim()?;
         if std::fs::symlink_metadata(&tmp).is_ok_and(|m| !m.is_dir()) {
             std::fs::remove_file(&tmp).map_err(|e| CacheError::io("remove", &tmp, e))?;
             return Ok(1);

@@ -19,6 +19,7 @@ pub mod bundle;
 pub mod evaluate;
 pub mod featurise;
 pub mod ingest_mcap;
+pub mod ingest_scan;
 pub mod label;
 pub mod object_search;
 pub mod report;
@@ -74,6 +75,7 @@ pub fn registry() -> Registry {
     Registry::new()
         .with::<synth_scenes::SynthScenes>()
         .with::<ingest_mcap::IngestMcap>()
+        .with::<ingest_scan::IngestScan>()
         .with::<voxelise::Voxelise>()
         .with::<featurise::stage::Featurise>()
         .with::<split::Split>()

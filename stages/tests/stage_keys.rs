@@ -23,6 +23,8 @@ fn may_be_unset(kind: &str, method: &str, param: &str) -> Option<&'static str> {
     Some(match (kind, param) {
         ("ingest_mcap", "crop") => "no crop box",
         ("ingest_mcap", "outliers") => "no outlier filter",
+        ("ingest_scan", "crop") => "no crop box",
+        ("ingest_scan", "transform") => "no transform after units and the up axis",
         ("voxelise", "point_normals") => "no per-point normals output",
         ("object_search", "robot_examples") => "the robot relation `robot` gives, not fitted",
         ("object_search", "start_m") => "the free cell nearest the room's centre (the grid's)",
@@ -188,6 +190,10 @@ fn samples(kind: &str) -> Vec<toml::Table> {
         "ingest_mcap" => vec![t(
             "crop = { min_m = [0.0, 0.0, 0.0], max_m = [1.0, 1.0, 1.0] }\n\
              outliers = { radius_m = 0.05, min_neighbours = 2 }",
+        )],
+        "ingest_scan" => vec![t(
+            "crop = { min_m = [0.0, 0.0, 0.0], max_m = [1.0, 1.0, 1.0] }\n\
+             transform = [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]",
         )],
         "voxelise" => vec![t("point_normals = { merge_m = 0.01 }")],
         "train" => vec![

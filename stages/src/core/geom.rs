@@ -57,3 +57,33 @@ mod tests {
         assert!(angle_in_range(0.95, 1.0, 2.0, 0.06));
     }
 }
+
+/// An axis-aligned box, metres (a crop box of the ingest stages).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CropBox {
+    /// Lower corner.
+    pub min_m: [f64; 3],
+    /// Upper corner.
+    pub max_m: [f64; 3],
+}
+
+impl CropBox {
+    /// Check that the box is finite and not empty on any axis.
+    ///
+    /// # Errors
+    /// Naming `key` otherwise.
+    pub fn check(&self, key: &str) -> Result<(), pipeline::ParamError> {
+        if (0..3).all(|i| {
+            self.min_m[i].is_finite() && self.max_m[i].is_finite() && self.min_m[i] < self.max_m[i]
+        }) {
+            Ok(())
+        } else {
+            Err(pipeline::ParamError::invalid(
+                key,
+                self,
+                "needs finite min_m < max_m on every axis",
+            ))
+        }
+    }
+}

@@ -16,15 +16,7 @@ use crate::core::mcapio::{ReadError, ReadStats, for_each_message_in};
 use crate::core::ros::msgs::{POINTCLOUD2, PointCloud2, TFMESSAGE, TfMessage, datatype};
 use crate::core::ros::tf::{TfBuffer, TfError, secs};
 
-/// An axis-aligned box, metres.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct CropBox {
-    /// Lower corner.
-    pub min_m: [f64; 3],
-    /// Upper corner.
-    pub max_m: [f64; 3],
-}
+pub use crate::core::geom::CropBox;
 
 /// Radius outlier removal.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -155,16 +147,8 @@ impl Stage for IngestMcap {
             ));
         }
         ParamError::check_non_negative("tf_tolerance_secs", p.tf_tolerance_secs, "")?;
-        if let Some(c) = &p.crop
-            && !(0..3).all(|i| {
-                c.min_m[i].is_finite() && c.max_m[i].is_finite() && c.min_m[i] < c.max_m[i]
-            })
-        {
-            return Err(ParamError::invalid(
-                "crop",
-                c,
-                "needs finite min_m < max_m on every axis",
-            ));
+        if let Some(c) = &p.crop {
+            c.check("crop")?;
         }
         if let Some(o) = &p.outliers {
             ParamError::check_positive("outliers.radius_m", o.radius_m, "")?;

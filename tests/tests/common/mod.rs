@@ -192,19 +192,30 @@ pub fn affmap(dir: &Path, args: &[&str]) -> Output {
 
 /// Run `tests/python/<script> <arg>` and fail the test with its output unless it succeeds.
 pub fn python_check(script: &str, arg: &Path) {
+    python_run(script, &[arg.as_os_str()]);
+}
+
+/// Run `tests/python/<script> <args…>` and fail the test with its output unless it succeeds;
+/// its standard output.
+pub fn python_run(script: &str, args: &[&std::ffi::OsStr]) -> String {
     let path = Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("python")
         .join(script);
-    let py = Command::new("python3").arg(&path).arg(arg).output().expect(
-        "python3 is needed for the interop checks; run `bash scripts/test.sh`, which installs \
+    let py = Command::new("python3")
+        .arg(&path)
+        .args(args)
+        .output()
+        .expect(
+            "python3 is needed for the interop checks; run `bash scripts/test.sh`, which installs \
          tests/python/requirements.txt",
-    );
+        );
     assert!(
         py.status.success(),
         "{script} failed (install tests/python/requirements.txt):\n{}{}",
         text(&py.stdout),
         text(&py.stderr)
     );
+    text(&py.stdout)
 }
 
 /// The S3-compatible server of `scripts/s3-up.sh` (SeaweedFS on 127.0.0.1), started on first

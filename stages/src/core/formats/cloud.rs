@@ -3,7 +3,9 @@
 //!
 //! Columns: `x`, `y`, `z` (float64, metres, map frame), `frame` (uint32, index of the source
 //! message), and whichever attributes the source carried: `r`, `g`, `b` (uint8),
-//! `intensity` (float32), `normal_x`, `normal_y`, `normal_z` (float32, map frame). File
+//! `intensity` (float32), `normal_x`, `normal_y`, `normal_z` (float32, map frame), then any
+//! per-point properties the scan carried (a PLY `label`, a LAS `classification`, an NPZ
+//! `instance`), each under its source name in the type it was stored in. File
 //! key-value metadata holds `affmap.*` entries (source file, frames used, point counts), the
 //! JSON in `affmap.cloud`; the Arrow schema's metadata holds the same entries (pyarrow's
 //! `read_table(...).schema.metadata`, polars). [`CloudWriter`] writes a cloud piece by piece.
@@ -26,6 +28,8 @@ use parquet::file::properties::WriterProperties;
 
 use pipeline::StageError;
 
+pub use super::values::{Extra, Kind, Values};
+
 /// A registered point cloud.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct SceneCloud {
@@ -43,6 +47,8 @@ pub struct SceneCloud {
     pub intensity: Option<Vec<f32>>,
     /// Normals in the map frame, if the source had them.
     pub normals: Option<Vec<[f32; 3]>>,
+    /// The source's other per-point properties, in its order.
+    pub extra: Vec<Extra>,
     /// `affmap.*` metadata (key without the prefix).
     pub metadata: BTreeMap<String, String>,
 }
@@ -79,8 +85,52 @@ impl SceneCloud {
         if let Some(v) = &mut self.normals {
             filt(v, keep);
         }
+        for e in &mut self.extra {
+            e.values.retain_mask(keep);
+        }
+    }
+    /// Append `other`'s points (its columns must be these; others are left out).
+    pub fn append(&mut self, other: &SceneCloud) {
+        self.x.extend_from_slice(&other.x);
+        self.y.extend_from_slice(&other.y);
+        self.z.extend_from_slice(&other.z);
+        self.frame.extend_from_slice(&other.frame);
+        if let (Some(a), Some(b)) = (&mut self.rgb, &other.rgb) {
+            a.extend_from_slice(b);
+        }
+        if let (Some(a), Some(b)) = (&mut self.intensity, &other.intensity) {
+            a.extend_from_slice(b);
+        }
+        if let (Some(a), Some(b)) = (&mut self.normals, &other.normals) {
+            a.extend_from_slice(b);
+        }
+        for (a, b) in self.extra.iter_mut().zip(&other.extra) {
+            a.values.extend(&b.values);
+        }
+    }
+    /// The names and kinds of the extra columns.
+    pub fn extra_kinds(&self) -> Vec<(String, Kind)> {
+        self.extra
+            .iter()
+            .map(|e| (e.name.clone(), e.values.kind()))
+            .collect()
     }
 }
+
+/// The column names a scene cloud gives its own columns; an extra property may not take one.
+pub const RESERVED_COLUMNS: &[&str] = &[
+    "x",
+    "y",
+    "z",
+    "frame",
+    "r",
+    "g",
+    "b",
+    "intensity",
+    "normal_x",
+    "normal_y",
+    "normal_z",
+];
 
 fn pq_err(path: &Path, e: impl std::fmt::Display) -> StageError {
     StageError::invalid_input(path, format!("parquet: {e}"))
@@ -119,6 +169,7 @@ pub struct CloudWriter {
     path: std::path::PathBuf,
     schema: Arc<Schema>,
     columns: Columns,
+    extra: Vec<(String, Kind)>,
     w: ArrowWriter<File>,
     rows: u64,
 }
@@ -129,6 +180,33 @@ impl CloudWriter {
     /// # Errors
     /// If the file cannot be created.
     pub fn create(path: &Path, columns: Columns) -> Result<Self, StageError> {
+        Self::create_with_extra(path, columns, Vec::new())
+    }
+    /// Create `path` for a cloud with `columns` and the extra columns `extra` (names not in
+    /// [`RESERVED_COLUMNS`], each once).
+    ///
+    /// # Errors
+    /// If the file cannot be created, or an extra column's name is reserved or repeated.
+    pub fn create_with_extra(
+        path: &Path,
+        columns: Columns,
+        extra: Vec<(String, Kind)>,
+    ) -> Result<Self, StageError> {
+        for (i, (n, _)) in extra.iter().enumerate() {
+            if RESERVED_COLUMNS.contains(&n.as_str()) || extra[..i].iter().any(|(m, _)| m == n) {
+                return Err(StageError::invalid_input(
+                    path,
+                    format!(
+                        "the extra column {n:?} is {} a column of the scene cloud",
+                        if RESERVED_COLUMNS.contains(&n.as_str()) {
+                            "already"
+                        } else {
+                            "twice"
+                        }
+                    ),
+                ));
+            }
+        }
         let mut fields = vec![
             Field::new("x", DataType::Float64, false),
             Field::new("y", DataType::Float64, false),
@@ -147,6 +225,9 @@ impl CloudWriter {
             for n in ["normal_x", "normal_y", "normal_z"] {
                 fields.push(Field::new(n, DataType::Float32, false));
             }
+        }
+        for (n, k) in &extra {
+            fields.push(Field::new(n, k.data_type(), false));
         }
         let schema = Arc::new(Schema::new(fields));
         // Coordinates are nearly all distinct: dictionary encoding only costs time before the
@@ -178,6 +259,7 @@ impl CloudWriter {
             path: path.to_path_buf(),
             schema,
             columns,
+            extra,
             w,
             rows: 0,
         })
@@ -196,6 +278,16 @@ impl CloudWriter {
                     "a piece of the cloud carries columns {:?}, the file {:?}",
                     Columns::of(part),
                     self.columns
+                ),
+            ));
+        }
+        if part.extra_kinds() != self.extra {
+            return Err(StageError::invalid_input(
+                path,
+                format!(
+                    "a piece of the cloud carries extra columns {:?}, the file {:?}",
+                    part.extra_kinds(),
+                    self.extra
                 ),
             ));
         }
@@ -226,6 +318,9 @@ impl CloudWriter {
                         nv[r.clone()].iter().map(|c| c[i]).collect::<Vec<_>>(),
                     )));
                 }
+            }
+            for e in &part.extra {
+                cols.push(e.values.array(r.clone()));
             }
             let batch =
                 RecordBatch::try_new(self.schema.clone(), cols).map_err(|e| pq_err(path, e))?;
@@ -266,7 +361,7 @@ impl CloudWriter {
 /// # Errors
 /// On I/O failure.
 pub fn write_parquet(path: &Path, cloud: &SceneCloud) -> Result<u64, StageError> {
-    let mut w = CloudWriter::create(path, Columns::of(cloud))?;
+    let mut w = CloudWriter::create_with_extra(path, Columns::of(cloud), cloud.extra_kinds())?;
     w.write(cloud)?;
     w.finish(&cloud.metadata)
 }
@@ -345,6 +440,22 @@ pub fn read_parquet(path: &Path) -> Result<SceneCloud, StageError> {
             let v = cloud.normals.get_or_insert_with(Vec::new);
             v.extend((0..x.len()).map(|i| [x.value(i), y.value(i), z.value(i)]));
         }
+        let schema = batch.schema();
+        for (f, c) in schema.fields().iter().zip(batch.columns()) {
+            if RESERVED_COLUMNS.contains(&f.name().as_str()) {
+                continue;
+            }
+            let Some(v) = Values::from_array(c.as_ref()) else {
+                continue;
+            };
+            match cloud.extra.iter_mut().find(|e| e.name == *f.name()) {
+                Some(e) => e.values.extend(&v),
+                None => cloud.extra.push(Extra {
+                    name: f.name().clone(),
+                    values: v,
+                }),
+            }
+        }
     }
     Ok(cloud)
 }
@@ -413,6 +524,10 @@ mod tests {
             rgb: Some(vec![[1, 2, 3], [4, 5, 6]]),
             intensity: None,
             normals: Some(vec![[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]]),
+            extra: vec![Extra {
+                name: "label".into(),
+                values: Values::U16(vec![3, 65535]),
+            }],
             metadata: BTreeMap::from([("source".to_owned(), "x.mcap".to_owned())]),
         };
         write_parquet(&p, &cloud).unwrap();
@@ -427,7 +542,12 @@ mod tests {
             Some("x.mcap")
         );
         // Written a piece at a time, the file reads back as the whole.
-        let mut w = CloudWriter::create(&p, Columns::of(&cloud)).unwrap();
+        let mut w =
+            CloudWriter::create_with_extra(&p, Columns::of(&cloud), cloud.extra_kinds()).unwrap();
+        assert!(
+            CloudWriter::create_with_extra(&p, Columns::of(&cloud), vec![("z".into(), Kind::F32)])
+                .is_err()
+        );
         for i in 0..2 {
             let mut one = cloud.clone();
             one.retain_mask(&[i == 0, i == 1]);

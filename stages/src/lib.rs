@@ -21,6 +21,7 @@ pub mod featurise;
 pub mod ingest_mcap;
 pub mod ingest_scan;
 pub mod label;
+pub mod object_labels;
 pub mod object_search;
 pub mod report;
 pub mod show;
@@ -84,5 +85,6 @@ pub fn registry() -> Registry {
         .with::<report::Report>()
         .with::<affordance_map::AffordanceMap>()
         .with::<bundle::Bundle>()
+        .with::<object_labels::ObjectLabels>()
         .with::<object_search::ObjectSearch>()
 }

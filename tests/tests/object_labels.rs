@@ -1,0 +1,459 @@
+//! Labels from object annotations (issue 47, items 2 and 3): a small hand-made room with
+//! per-point classes and instances gets the boxes a person would draw, through the API and
+//! through a pipeline from a PLY scan to a split.
+#![allow(clippy::unwrap_used)]
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::f64::consts::PI;
+use std::io::Write;
+
+use common::{affmap, text};
+use stages::core::formats::cloud::{Extra, SceneCloud, Values};
+use stages::core::formats::labels::{LabelRecord, read_label_file};
+use stages::core::geom::{angle_in_range, facing};
+use stages::object_labels::rules::ClassNames;
+use stages::object_labels::{ObjectLabelsParams, Unknown, label_scene};
+
+/// NYU40 ids.
+const WALL: i64 = 1;
+const FLOOR: i64 = 2;
+const CHAIR: i64 = 5;
+const SOFA: i64 = 6;
+const COUNTER: i64 = 12;
+const DESK: i64 = 14;
+
+/// A gently sloping floor (12 cm over 6 m, 0.15 m up at x = 0): labels must follow it.
+fn floor_z(x: f64) -> f64 {
+    0.15 + 0.02 * x
+}
+
+#[derive(Default)]
+struct Room {
+    pts: Vec<[f64; 3]>,
+    class: Vec<i64>,
+    inst: Vec<i64>,
+}
+
+impl Room {
+    fn add(&mut self, p: [f64; 3], c: i64, i: i64) {
+        self.pts.push(p);
+        self.class.push(c);
+        self.inst.push(i);
+    }
+    /// Points on a box in the frame of (centre, yaw): local x ∈ ±hx, y ∈ ±hy, heights above
+    /// the floor h0..h1; its top and its four sides, 2 cm apart.
+    #[allow(clippy::too_many_arguments)]
+    fn cuboid(
+        &mut self,
+        c: [f64; 2],
+        yaw: f64,
+        lx: [f64; 2],
+        ly: [f64; 2],
+        h: [f64; 2],
+        class: i64,
+        inst: i64,
+    ) {
+        let (s, co) = yaw.sin_cos();
+        let step = 0.02;
+        let n = |a: f64, b: f64| ((b - a) / step).round().max(1.0) as usize;
+        let put = |x: f64, y: f64, hh: f64, room: &mut Room| {
+            let wx = c[0] + co * x - s * y;
+            let wy = c[1] + s * x + co * y;
+            room.add([wx, wy, floor_z(wx) + hh], class, inst);
+        };
+        for i in 0..=n(lx[0], lx[1]) {
+            for j in 0..=n(ly[0], ly[1]) {
+                let x = lx[0] + (lx[1] - lx[0]) * i as f64 / n(lx[0], lx[1]) as f64;
+                let y = ly[0] + (ly[1] - ly[0]) * j as f64 / n(ly[0], ly[1]) as f64;
+                put(x, y, h[1], self);
+            }
+        }
+        for k in 0..=n(h[0], h[1]) {
+            let hh = h[0] + (h[1] - h[0]) * k as f64 / n(h[0], h[1]) as f64;
+            for i in 0..=n(lx[0], lx[1]) {
+                let x = lx[0] + (lx[1] - lx[0]) * i as f64 / n(lx[0], lx[1]) as f64;
+                put(x, ly[0], hh, self);
+                put(x, ly[1], hh, self);
+            }
+            for j in 0..=n(ly[0], ly[1]) {
+                let y = ly[0] + (ly[1] - ly[0]) * j as f64 / n(ly[0], ly[1]) as f64;
+                put(lx[0], y, hh, self);
+                put(lx[1], y, hh, self);
+            }
+        }
+    }
+    /// A sofa or armchair centred at `c`, its backrest on the local −y side.
+    fn sofa(&mut self, c: [f64; 2], yaw: f64, w: f64, inst: i64) {
+        self.cuboid(
+            c,
+            yaw,
+            [-w / 2.0, w / 2.0],
+            [-0.25, 0.45],
+            [0.1, 0.43],
+            SOFA,
+            inst,
+        );
+        self.cuboid(
+            c,
+            yaw,
+            [-w / 2.0, w / 2.0],
+            [-0.45, -0.25],
+            [0.1, 0.85],
+            SOFA,
+            inst,
+        );
+    }
+    /// A chair with its seat centred at `c`, its back on the side `back` points to.
+    fn chair(&mut self, c: [f64; 2], yaw: f64, inst: i64) {
+        self.cuboid(
+            c,
+            yaw,
+            [-0.22, 0.22],
+            [-0.22, 0.22],
+            [0.40, 0.47],
+            CHAIR,
+            inst,
+        );
+        self.cuboid(
+            c,
+            yaw,
+            [-0.22, 0.22],
+            [-0.26, -0.22],
+            [0.47, 0.9],
+            CHAIR,
+            inst,
+        );
+        for (x, y) in [(-0.2, -0.2), (0.2, -0.2), (-0.2, 0.2), (0.2, 0.2)] {
+            self.cuboid(
+                [c[0] + x, c[1] + y],
+                0.0,
+                [-0.01, 0.01],
+                [-0.01, 0.01],
+                [0.0, 0.4],
+                CHAIR,
+                inst,
+            );
+        }
+    }
+    fn build() -> Self {
+        let mut r = Room::default();
+        // Floor 6 × 5 m, 4 cm apart.
+        for i in 0..=150 {
+            for j in 0..=125 {
+                let (x, y) = (i as f64 * 0.04, j as f64 * 0.04);
+                r.add([x, y, floor_z(x)], FLOOR, 0);
+            }
+        }
+        // The wall along y = 5.
+        for i in 0..=300 {
+            for k in 0..=125 {
+                let x = i as f64 * 0.02;
+                r.add([x, 5.0, floor_z(x) + k as f64 * 0.02], WALL, 1);
+            }
+        }
+        r.sofa([1.5, 1.0], 0.0, 1.8, 2);
+        // A desk, and a chair at it facing it (+y); a chair alone.
+        r.cuboid(
+            [4.1, 4.25],
+            0.0,
+            [-0.6, 0.6],
+            [-0.35, 0.35],
+            [0.70, 0.74],
+            DESK,
+            3,
+        );
+        r.chair([4.1, 3.45], 0.0, 4);
+        r.chair([5.4, 0.8], 0.0, 5);
+        // A counter against the wall.
+        r.cuboid(
+            [1.5, 4.7],
+            0.0,
+            [-1.0, 1.0],
+            [-0.3, 0.3],
+            [0.0, 0.9],
+            COUNTER,
+            6,
+        );
+        // An armchair turned 30°.
+        r.sofa([4.0, 1.6], 30f64.to_radians(), 0.9, 7);
+        r
+    }
+    fn cloud(&self) -> SceneCloud {
+        SceneCloud {
+            x: self.pts.iter().map(|p| p[0]).collect(),
+            y: self.pts.iter().map(|p| p[1]).collect(),
+            z: self.pts.iter().map(|p| p[2]).collect(),
+            frame: vec![0; self.pts.len()],
+            extra: vec![
+                Extra {
+                    name: "class".into(),
+                    values: Values::U8(self.class.iter().map(|&c| c as u8).collect()),
+                },
+                Extra {
+                    name: "instance".into(),
+                    values: Values::I32(self.inst.iter().map(|&c| c as i32).collect()),
+                },
+            ],
+            ..SceneCloud::default()
+        }
+    }
+}
+
+fn of<'a>(rows: &'a [LabelRecord], source: &str) -> Vec<&'a LabelRecord> {
+    rows.iter().filter(|r| r.source.ends_with(source)).collect()
+}
+
+fn close(a: f64, b: f64, tol: f64) -> bool {
+    (a - b).abs() <= tol
+}
+
+#[test]
+fn a_hand_made_room_gets_the_boxes_a_person_would_draw() {
+    let room = Room::build();
+    let p = ObjectLabelsParams::default();
+    let classes = p.class_names.table().unwrap();
+    let out = label_scene(&p, &classes, "room", &room.cloud()).unwrap();
+    let rows = &out.rows;
+    assert!(out.warnings.is_empty(), "{:?}", out.warnings);
+
+    // The sofa: in front of its backrest (which ends at y = 0.75), over its 1.8 m seat less
+    // 0.2 m at each end, facing +y (θ = 0), 0.22–0.40 m above its seat on the local floor.
+    let sofa = of(rows, "sofa#2");
+    assert_eq!(sofa.len(), 1, "{rows:#?}");
+    let b = sofa[0].bounds;
+    assert_eq!(sofa[0].affordance, "sitting_relaxing");
+    assert!(close(b[0], 0.8, 0.05) && close(b[1], 2.2, 0.05), "x {b:?}");
+    assert!(close(b[2], 0.9, 0.05) && close(b[3], 1.1, 0.05), "y {b:?}");
+    let f = floor_z(1.5);
+    assert!(
+        close(b[4], f + 0.43 + 0.22, 0.02) && close(b[5], f + 0.43 + 0.40, 0.02),
+        "z {b:?}"
+    );
+    assert!(
+        angle_in_range(0.0, b[6], b[7], 0.0) && close(b[7] - b[6], 0.6, 1e-9),
+        "θ {b:?}"
+    );
+
+    // The chair at the desk: over its seat, facing the desk (+y); the lone chair: nothing.
+    let chair = of(rows, "chair#4");
+    assert_eq!(chair.len(), 1);
+    let b = chair[0].bounds;
+    assert_eq!(chair[0].affordance, "sitting_working");
+    assert!(
+        close((b[0] + b[1]) / 2.0, 4.1, 0.03) && close((b[2] + b[3]) / 2.0, 3.48, 0.03),
+        "{b:?}"
+    );
+    assert!(angle_in_range(0.0, b[6], b[7], 0.0));
+    let f = floor_z(4.1);
+    assert!(close(b[4], f + 0.47 + 0.25, 0.02), "z {b:?}");
+    assert!(of(rows, "chair#5").is_empty());
+
+    // The counter: standing in front of it (y 3.98–4.22), never behind the wall or at its
+    // short ends, facing it (+y), torso 1.08–1.32 m above the floor.
+    let counter = of(rows, "counter#6");
+    assert_eq!(counter.len(), 1, "{:#?}", out.objects);
+    let b = counter[0].bounds;
+    assert_eq!(counter[0].affordance, "standing_working");
+    assert!(
+        close(b[0], 0.75, 0.05) && close(b[1], 2.25, 0.05),
+        "x {b:?}"
+    );
+    assert!(
+        close(b[2], 3.98, 0.05) && close(b[3], 4.22, 0.05),
+        "y {b:?}"
+    );
+    assert!(angle_in_range(0.0, b[6], b[7], 0.0));
+
+    // The armchair turned 30°: facing out of its back, turned with it, and every box inside
+    // the region the rule defines (0.15–0.35 m in front of the back, ±0.25 m across).
+    let arm = of(rows, "sofa#7");
+    assert!(!arm.is_empty());
+    let yaw = 30f64.to_radians();
+    let (fx, fy) = facing((arm[0].bounds[6] + arm[0].bounds[7]) / 2.0);
+    assert!(
+        close(fx, -yaw.sin(), 0.05) && close(fy, yaw.cos(), 0.05),
+        "facing ({fx}, {fy})"
+    );
+    for r in &arm {
+        let b = r.bounds;
+        for (x, y) in [(b[0], b[2]), (b[0], b[3]), (b[1], b[2]), (b[1], b[3])] {
+            let (dx, dy) = (x - 4.0, y - 1.6);
+            let (lx, ly) = (
+                dx * yaw.cos() + dy * yaw.sin(),
+                -dx * yaw.sin() + dy * yaw.cos(),
+            );
+            assert!(lx.abs() <= 0.25 + 0.04, "{r:?}: across {lx}");
+            assert!(
+                (-0.25 + 0.15 - 0.04..=-0.25 + 0.35 + 0.04).contains(&ly),
+                "{r:?}: depth {ly}"
+            );
+        }
+    }
+    // objects.json says why the lone chair got nothing.
+    let lone = out.objects.iter().find(|o| o["instance"] == 5).unwrap();
+    assert!(
+        lone["rules"][0]["why"]
+            .as_str()
+            .unwrap()
+            .contains("within_m"),
+        "{lone}"
+    );
+    let _ = PI;
+}
+
+#[test]
+fn annotations_that_do_not_fit_get_clear_errors() {
+    let room = Room::build();
+    let p = ObjectLabelsParams::default();
+    let classes = p.class_names.table().unwrap();
+    let mut c = room.cloud();
+    c.extra[1].name = "objectId".into();
+    let e = label_scene(&p, &classes, "room", &c).unwrap_err();
+    assert!(
+        e.contains("no \"instance\" column") && e.contains("objectId"),
+        "{e}"
+    );
+    // An id the table does not name.
+    let own = ObjectLabelsParams {
+        class_names: ClassNames::Table(BTreeMap::from([
+            ("2".into(), "floor".into()),
+            ("6".into(), "Sofa".into()),
+        ])),
+        ..ObjectLabelsParams::default()
+    };
+    let t = own.class_names.table().unwrap();
+    let e = label_scene(&own, &t, "room", &room.cloud()).unwrap_err();
+    assert!(
+        e.contains("class ids the class table does not name: 1 (") && e.contains("unknown_classes"),
+        "{e}"
+    );
+    let ignore = ObjectLabelsParams {
+        unknown_classes: Unknown::Ignore,
+        ..own
+    };
+    let out = label_scene(&ignore, &t, "room", &room.cloud()).unwrap();
+    assert!(out.warnings[0].contains("left out as unannotated"));
+    // Only the two sofas are named: only sitting_relaxing boxes.
+    assert!(out.rows.iter().all(|r| r.affordance == "sitting_relaxing") && !out.rows.is_empty());
+    assert!(ClassNames::Builtin("nyu41".into()).table().is_err());
+}
+
+/// The room as a binary PLY with `class` (uchar) and `instance` (int) vertex properties.
+fn write_ply(room: &Room, path: &std::path::Path) {
+    let mut f = std::io::BufWriter::new(std::fs::File::create(path).unwrap());
+    write!(
+        f,
+        "ply\nformat binary_little_endian 1.0\nelement vertex {}\nproperty double x\n\
+         property double y\nproperty double z\nproperty uchar class\nproperty int instance\n\
+         end_header\n",
+        room.pts.len()
+    )
+    .unwrap();
+    for ((p, c), i) in room.pts.iter().zip(&room.class).zip(&room.inst) {
+        for v in p {
+            f.write_all(&v.to_le_bytes()).unwrap();
+        }
+        f.write_all(&[*c as u8]).unwrap();
+        f.write_all(&(*i as i32).to_le_bytes()).unwrap();
+    }
+}
+
+#[test]
+fn a_ply_scan_with_objects_is_labelled_and_split_in_a_pipeline() {
+    let d = tempfile::tempdir().unwrap();
+    std::fs::create_dir(d.path().join("scans")).unwrap();
+    let room = Room::build();
+    for n in ["a", "b", "c", "d"] {
+        write_ply(&room, &d.path().join(format!("scans/room_{n}.ply")));
+    }
+    std::fs::write(
+        d.path().join("p.toml"),
+        r#"version = 1
+name = "objects"
+[dataset.scenes.real]
+glob = "scans/*.ply"
+labels = { stage = "objects.labels" }
+[stages.clouds]
+kind = "ingest_scan"
+inputs = { scan = "dataset.scenes" }
+[stages.objects]
+kind = "object_labels"
+inputs = { cloud = "clouds.cloud" }
+params = { source = "real" }
+[stages.voxels]
+kind = "voxelise"
+inputs = { cloud = "clouds.cloud" }
+params = { voxel_size_m = 0.1 }
+[stages.features]
+kind = "featurise"
+inputs = { grid = "voxels.grid" }
+params = { theta_steps = 8, theta_step_rad = 0.785398, xy_stride = 2, normal_cube = { size_m = 0.6, cell_m = 0.3, components = [2] } }
+[stages.split]
+kind = "split"
+inputs = { features = "features.features", grid = "voxels.grid", labels = "dataset.labels" }
+params = { k = 2 }
+"#,
+    )
+    .unwrap();
+    let out = affmap(d.path(), &["run", "p.toml", "--quiet", "--json"]);
+    assert!(
+        out.status.success(),
+        "{}{}",
+        text(&out.stdout),
+        text(&out.stderr)
+    );
+    let labels = walk(d.path(), "labels.parquet");
+    let rows = read_label_file(&labels).unwrap();
+    assert_eq!(
+        rows.iter().filter(|r| r.scene == "room_a").count() * 4,
+        rows.len()
+    );
+    let by: BTreeMap<&str, usize> = rows.iter().fold(BTreeMap::new(), |mut m, r| {
+        if r.scene == "room_a" {
+            *m.entry(r.affordance.as_str()).or_default() += 1;
+        }
+        m
+    });
+    assert_eq!(by.get("sitting_working"), Some(&1), "{by:?}");
+    assert_eq!(by.get("standing_working"), Some(&1), "{by:?}");
+    assert!(
+        by.get("sitting_relaxing").is_some_and(|n| *n >= 2),
+        "{by:?}"
+    );
+    // The labels are the split's: the room's poses joined to them, positives of every
+    // affordance found.
+    let pos = walk(d.path(), "positives.parquet");
+    let n = parquet::file::reader::SerializedFileReader::new(std::fs::File::open(&pos).unwrap())
+        .map(|r| {
+            parquet::file::reader::FileReader::metadata(&r)
+                .file_metadata()
+                .num_rows()
+        })
+        .unwrap();
+    assert!(n > 0, "no pose joined to the object labels");
+    let json = walk(d.path(), "objects.json");
+    assert!(
+        std::fs::read_to_string(json)
+            .unwrap()
+            .contains("\"counter\"")
+    );
+}
+
+fn walk(dir: &std::path::Path, name: &str) -> std::path::PathBuf {
+    fn find(dir: &std::path::Path, name: &str) -> Option<std::path::PathBuf> {
+        for e in std::fs::read_dir(dir).ok()? {
+            let p = e.ok()?.path();
+            if p.is_dir() {
+                if let Some(f) = find(&p, name) {
+                    return Some(f);
+                }
+            } else if p.file_name().is_some_and(|f| f == name) {
+                return Some(p);
+            }
+        }
+        None
+    }
+    find(dir, name).unwrap_or_else(|| panic!("no {name} under {}", dir.display()))
+}

@@ -457,3 +457,98 @@ fn walk(dir: &std::path::Path, name: &str) -> std::path::PathBuf {
     }
     find(dir, name).unwrap_or_else(|| panic!("no {name} under {}", dir.display()))
 }
+
+/// Whether two boxes of one scene and affordance share poses: their xy overlap is at least a
+/// quarter of the smaller one (a pose grid step, 10 cm, of disagreement on a 20 cm seat), and
+/// their z and heading ranges overlap.
+fn same_place(a: &LabelRecord, b: &LabelRecord) -> bool {
+    let (p, q) = (a.bounds, b.bounds);
+    let ox = (p[1].min(q[1]) - p[0].max(q[0])).max(0.0);
+    let oy = (p[3].min(q[3]) - p[2].max(q[2])).max(0.0);
+    let area = |r: [f64; 8]| (r[1] - r[0]) * (r[3] - r[2]);
+    let z = p[5].min(q[5]) > p[4].max(q[4]);
+    let full = |r: [f64; 8]| r[7] - r[6] >= std::f64::consts::TAU - 1e-9;
+    let mid = |r: [f64; 8]| (r[6] + r[7]) / 2.0;
+    let half = |r: [f64; 8]| (r[7] - r[6]) / 2.0;
+    let th =
+        full(p) || full(q) || stages::core::geom::wrap(mid(p) - mid(q)).abs() < half(p) + half(q);
+    a.scene == b.scene
+        && a.affordance == b.affordance
+        && ox * oy >= 0.25 * area(p).min(area(q))
+        && z
+        && th
+}
+
+#[test]
+fn on_generated_rooms_the_rules_give_the_generators_boxes() {
+    let d = tempfile::tempdir().unwrap();
+    std::fs::write(
+        d.path().join("p.toml"),
+        r#"version = 1
+name = "synthetic-objects"
+[dataset.scenes.synthetic]
+stage = "rooms.scans"
+labels = { stage = "rooms.labels" }
+[stages.rooms]
+kind = "synth_scenes"
+params = { rooms = 6, seed = 2024, room_size_m = [4.0, 7.0], camera = { downsample = 8 } }
+[stages.clouds]
+kind = "ingest_mcap"
+inputs = { scan = "dataset.scenes" }
+[stages.objects]
+kind = "object_labels"
+inputs = { cloud = "clouds.cloud", objects = "rooms.objects" }
+params = { source = "synthetic" }
+"#,
+    )
+    .unwrap();
+    let out = affmap(d.path(), &["run", "p.toml", "--quiet"]);
+    assert!(
+        out.status.success(),
+        "{}{}",
+        text(&out.stdout),
+        text(&out.stderr)
+    );
+    let store = d.path().join(".affmap/store/objects");
+    let find_in = |stage: &str| walk(&store.join(stage), "labels.parquet");
+    let truth = read_label_file(&find_in("synth_scenes")).unwrap();
+    let ours = read_label_file(&find_in("object_labels")).unwrap();
+    let mut report = BTreeMap::new();
+    for a in ["sitting_relaxing", "sitting_working", "standing_working"] {
+        let t: Vec<_> = truth.iter().filter(|r| r.affordance == a).collect();
+        let o: Vec<_> = ours.iter().filter(|r| r.affordance == a).collect();
+        let found = t
+            .iter()
+            .filter(|g| o.iter().any(|x| same_place(g, x)))
+            .count();
+        // The generator labels one side of a work top, the rules every side with clear floor:
+        // a rule box on another side of a top the generator labelled is not a wrong one.
+        let matched: Vec<&str> = o
+            .iter()
+            .filter(|x| t.iter().any(|g| same_place(g, x)))
+            .map(|x| x.source.as_str())
+            .collect();
+        let right = o
+            .iter()
+            .filter(|x| {
+                t.iter().any(|g| same_place(g, x))
+                    || (a == "standing_working" && matched.contains(&x.source.as_str()))
+            })
+            .count();
+        report.insert(a, (t.len(), found, o.len(), right));
+    }
+    eprintln!(
+        "affordance: (generator boxes, found by the rules, rule boxes, matching one) {report:?}"
+    );
+    for (a, (t, found, o, right)) in &report {
+        assert!(*t > 0, "{a}: the generator made none");
+        assert!(
+            *found as f64 >= 0.8 * *t as f64,
+            "{a}: the rules found {found} of the generator's {t} boxes"
+        );
+        assert!(
+            *right as f64 >= 0.8 * *o as f64,
+            "{a}: {right} of the rules' {o} boxes are the generator's"
+        );
+    }
+}

@@ -292,7 +292,7 @@ impl FreeFloor {
         f
     }
     /// Over the cells whose centres lie in the rectangle: (share blocked, share with floor
-    /// seen).
+    /// seen in or next to them).
     pub fn shares(&self, c: [f64; 2], u: [f64; 2], half: [f64; 2]) -> (f64, f64) {
         let v = [-u[1], u[0]];
         let r = half[0].hypot(half[1]);
@@ -311,7 +311,9 @@ impl FreeFloor {
                 }
                 n += 1;
                 blocked += usize::from(self.blocked.contains(&(i, j)));
-                seen += usize::from(self.floor.contains(&(i, j)) || self.blocked.contains(&(i, j)));
+                // Sparse scans leave cells empty: floor seen within a cell of it counts.
+                let near = (-1..=1).any(|a| (-1..=1).any(|b| self.floor.contains(&(i + a, j + b))));
+                seen += usize::from(near || self.blocked.contains(&(i, j)));
             }
         }
         if n == 0 {

@@ -19,13 +19,18 @@
 //!   up, facing the nearest point of the nearest work top (`surface_classes`, top in
 //!   `surface_band_m`) if it lies within `within_m`; a chair with none gets no box.
 //! - `stand_at_surface` (counters, workbenches): at each side of the top whose strip
-//!   `from_edge_m` out (less `end_inset_m` at each end) has floor seen under at least half its
-//!   10 cm cells and at most `max_blocked` of them holding a point `clear_band_m` above the
+//!   `from_edge_m` out (less `end_inset_m` at each end) has floor seen in or next to at least
+//!   `min_floor_seen` of its 10 cm cells and at most `max_blocked` of them holding a point `clear_band_m` above the
 //!   floor, the torso `torso_above_floor_m` up, facing the top.
 //!
 //! Headings are ±`theta_tol_rad` about the facing. A footprint turned off the map axes is
 //! covered by axis-aligned squares inscribed in it (no box reaches outside the region the
 //! rule defines). The defaults are the generator's rules (`synth_scenes/room.rs`).
+//!
+//! Annotations come from the clouds' class and instance columns, or — with the optional
+//! input `objects` — from a file with one row per object and its oriented box (`scene,
+//! object_id, class, x_m, y_m, z_m, yaw_rad, size_x_m, size_y_m, size_z_m`, the layout of
+//! synth_scenes' `objects.parquet`): each point takes the smallest box that holds it.
 //!
 //! Input `cloud` (per scene). Output `labels`: `labels.parquet` (the label format, `source`
 //! naming the rule and object: `object_labels:sitting_working:chair#12`), which split,
@@ -39,6 +44,7 @@
 //!
 //! Cache key: its params (rules and tables included) and the clouds' content.
 
+pub mod boxes;
 pub mod geometry;
 pub mod rules;
 pub mod stage;

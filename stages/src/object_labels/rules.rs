@@ -68,6 +68,9 @@ pub enum Rule {
         clear_band_m: [f64; 2],
         /// The largest share of the strip's 10 cm cells that may be blocked.
         max_blocked: f64,
+        /// The smallest share of them with floor seen in or next to them (a strip beyond a
+        /// wall, outside the scan, has none).
+        min_floor_seen: f64,
     },
 }
 
@@ -144,7 +147,7 @@ pub fn default_rules() -> Vec<Rule> {
             torso_above_seat_m: [0.22, 0.40],
             from_back_m: [0.15, 0.35],
             lateral_inset_m: 0.2,
-            back_above_seat_m: 0.15,
+            back_above_seat_m: 0.25,
         },
         Rule::SeatAtSurface {
             affordance: "sitting_working".into(),
@@ -166,6 +169,7 @@ pub fn default_rules() -> Vec<Rule> {
             torso_above_floor_m: [1.08, 1.32],
             clear_band_m: [0.1, 1.8],
             max_blocked: 0.1,
+            min_floor_seen: 0.25,
         },
     ]
 }

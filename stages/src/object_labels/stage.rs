@@ -7,6 +7,7 @@ use serde::{Deserialize, Serialize};
 use pipeline::stage::{ParamBound, closed};
 use pipeline::{Bound, Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
+use super::boxes::{annotate, read_boxes};
 use super::geometry::{Floor, FreeFloor, Surface, rect_boxes, seat_surface, surface};
 use super::rules::{ClassNames, Rule, default_rules, norm};
 use crate::core::affordance::Affordance;
@@ -103,6 +104,7 @@ impl Stage for ObjectLabels {
         closed("rules[].torso_above_floor_m[]", 0.0, 3.0).note(" m"),
         closed("rules[].clear_band_m[]", 0.0, 3.0).note(" m"),
         closed("rules[].max_blocked", 0.0, 1.0),
+        closed("rules[].min_floor_seen", 0.0, 1.0),
     ];
 
     fn from_params(p: ObjectLabelsParams) -> Result<Self, ParamError> {
@@ -140,10 +142,17 @@ impl Stage for ObjectLabels {
         Ok(Self { p, classes })
     }
     fn inputs(&self) -> &'static [Slot] {
-        const I: &[Slot] = &[Slot::per_scene(
-            "cloud",
-            "scene clouds with class and instance columns (ingest_scan)",
-        )];
+        const I: &[Slot] = &[
+            Slot::per_scene(
+                "cloud",
+                "scene clouds with class and instance columns (ingest_scan)",
+            ),
+            Slot::single(
+                "objects",
+                "one row per object with an oriented box (objects.parquet, as synth_scenes writes it): annotates the clouds instead of their columns",
+            )
+            .optional(),
+        ];
         I
     }
     fn outputs(&self) -> &'static [Slot] {
@@ -175,10 +184,36 @@ impl Stage for ObjectLabels {
         let mut rows = Vec::new();
         let mut objects = serde_json::Map::new();
         let mut warnings = Vec::new();
+        let boxes = match ctx.input_opt("objects") {
+            None => None,
+            Some(i) => {
+                let files: Vec<_> = i
+                    .files()?
+                    .into_iter()
+                    .filter(|f| f.extension().is_some_and(|e| e == "parquet"))
+                    .collect();
+                let mut all = BTreeMap::new();
+                for f in &files {
+                    all.extend(read_boxes(f)?);
+                }
+                Some(all)
+            }
+        };
         for (scene, dir) in &clouds {
             let path = cloud_file(dir);
-            let cloud = read_parquet(&path)?;
-            let out = label_scene(&self.p, &self.classes, scene, &cloud)
+            let mut cloud = read_parquet(&path)?;
+            let mut classes = self.classes.clone();
+            if let Some(b) = &boxes {
+                let none = Vec::new();
+                let objs = b.get(scene).unwrap_or(&none);
+                classes = annotate(
+                    &mut cloud,
+                    objs,
+                    &self.p.class_column,
+                    &self.p.instance_column,
+                );
+            }
+            let out = label_scene(&self.p, &classes, scene, &cloud)
                 .map_err(|m| StageError::invalid_input(&path, format!("scene {scene}: {m}")))?;
             warnings.extend(out.warnings.iter().map(|w| format!("scene {scene}: {w}")));
             rows.extend(out.rows);
@@ -403,21 +438,38 @@ pub fn label_scene(
                             f + s.height + torso_above_seat_m[1],
                         ];
                         match back_of(&s, &o.pts, *back_above_seat_m) {
-                            Some((b, lateral)) => {
-                                let (hb, hl) = (s.half[b.0], s.half[1 - b.0]);
-                                let bdir = axis(&s, b);
-                                let edge = [s.centre[0] + bdir[0] * hb, s.centre[1] + bdir[1] * hb];
-                                let mid = (from_back_m[0] + from_back_m[1]) / 2.0;
-                                let c = [edge[0] - bdir[0] * mid, edge[1] - bdir[1] * mid];
-                                let half_l = (hl - lateral_inset_m).max(0.05);
+                            Some((front, lateral)) => {
+                                // The seat in the back's frame: depth along `front`, width
+                                // along `lateral`, from the seat layer's points.
+                                let layer = seat_layer(&o.pts, &s);
+                                let along = |p: &[f64; 2], a: [f64; 2]| {
+                                    (p[0] - s.centre[0]) * a[0] + (p[1] - s.centre[1]) * a[1]
+                                };
+                                let mut d: Vec<f64> =
+                                    layer.iter().map(|p| along(p, front)).collect();
+                                let mut w: Vec<f64> =
+                                    layer.iter().map(|p| along(p, lateral)).collect();
+                                d.sort_by(f64::total_cmp);
+                                w.sort_by(f64::total_cmp);
+                                let q = |v: &[f64], f: f64| {
+                                    v[((v.len() - 1) as f64 * f).round() as usize]
+                                };
+                                let back_edge = q(&d, 0.02);
+                                let (w0, w1) = (q(&w, 0.02), q(&w, 0.98));
+                                let mid = back_edge + (from_back_m[0] + from_back_m[1]) / 2.0;
+                                let wm = (w0 + w1) / 2.0;
+                                let c = [
+                                    s.centre[0] + front[0] * mid + lateral[0] * wm,
+                                    s.centre[1] + front[1] * mid + lateral[1] * wm,
+                                ];
+                                let half_l = ((w1 - w0) / 2.0 - lateral_inset_m).max(0.05);
                                 let half_d = (from_back_m[1] - from_back_m[0]) / 2.0;
-                                let lat = axis(&s, lateral);
-                                let th = theta_facing(-bdir[0], -bdir[1]);
+                                let th = theta_facing(front[0], front[1]);
                                 push(
                                     &mut out.rows,
                                     affordance,
                                     o,
-                                    rect_boxes(c, lat, [half_l, half_d]),
+                                    rect_boxes(c, lateral, [half_l, half_d]),
                                     z,
                                     th,
                                     false,
@@ -476,11 +528,14 @@ pub fn label_scene(
                                 Some((d, q, ts, t)) if d <= *within_m => {
                                     let mut dir = [q[0] - s.centre[0], q[1] - s.centre[1]];
                                     if d < 1e-6 {
-                                        // The seat centre is under the top: face its centre.
-                                        dir = [
-                                            ts.centre[0] - s.centre[0],
-                                            ts.centre[1] - s.centre[1],
-                                        ];
+                                        // The seat is pushed in under the top: face across
+                                        // the edge it is nearest, into the top.
+                                        let l = ts.local(s.centre);
+                                        let a = usize::from(
+                                            ts.half[1] - l[1].abs() < ts.half[0] - l[0].abs(),
+                                        );
+                                        let n = axis(&ts, (a, l[a].signum()));
+                                        dir = [-n[0], -n[1]];
                                     }
                                     let len = dir[0].hypot(dir[1]).max(1e-9);
                                     let dir = [dir[0] / len, dir[1] / len];
@@ -529,6 +584,7 @@ pub fn label_scene(
                     torso_above_floor_m,
                     clear_band_m,
                     max_blocked,
+                    min_floor_seen,
                     ..
                 } => match surface(&o.pts, f, *surface_band_m) {
                     None => format!(
@@ -550,7 +606,7 @@ pub fn label_scene(
                             let c = [s.centre[0] + n[0] * mid, s.centre[1] + n[1] * mid];
                             let half = [half_len, (from_edge_m[1] - from_edge_m[0]) / 2.0];
                             let (blocked, seen) = free.shares(c, along, half);
-                            if blocked > *max_blocked || seen < 0.5 {
+                            if blocked > *max_blocked || seen < *min_floor_seen {
                                 sides.push(format!(
                                     "side {}: {:.0} % blocked, {:.0} % floor seen",
                                     sides.len(),
@@ -594,16 +650,31 @@ fn axis(s: &Surface, (a, sign): (usize, f64)) -> [f64; 2] {
     [v[0] * sign, v[1] * sign]
 }
 
-/// The side of the seat its backrest stands on (the axis and sign, and the lateral axis),
-/// from the object's points between `above` and 1 m above the seat; `None` when they are
-/// fewer than 20 or a tenth of the seat's layer.
-fn back_of(s: &Surface, pts: &[[f64; 3]], above: f64) -> Option<((usize, f64), (usize, f64))> {
+/// The seat layer's points (xy) of an object, as [`surface`] found it.
+fn seat_layer(pts: &[[f64; 3]], s: &Surface) -> Vec<[f64; 2]> {
+    let (lo, hi) = (s.floor + s.height - 0.03, s.floor + s.height + 0.03);
+    let inside = |p: &[f64; 3]| {
+        let l = s.local([p[0], p[1]]);
+        l[0].abs() <= s.half[0] + 0.02 && l[1].abs() <= s.half[1] + 0.02
+    };
+    pts.iter()
+        .filter(|p| p[2] >= lo && p[2] <= hi && inside(p))
+        .map(|p| [p[0], p[1]])
+        .collect()
+}
+
+/// Where a seat faces, from its backrest — the object's points between `above` and 1 m above
+/// the seat: the backrest's long axis (its points' principal axis) is the seat's width, and it
+/// faces along the normal to it that points from the backrest to the seat. `(front,
+/// lateral)` unit vectors; `None` when the backrest has fewer than 20 points or a tenth of the
+/// seat layer's, or does not stand beside the seat.
+fn back_of(s: &Surface, pts: &[[f64; 3]], above: f64) -> Option<([f64; 2], [f64; 2])> {
     let lo = s.floor + s.height + above;
     let hi = s.floor + s.height + 1.0;
     let back: Vec<[f64; 2]> = pts
         .iter()
         .filter(|p| p[2] > lo && p[2] < hi)
-        .map(|p| s.local([p[0], p[1]]))
+        .map(|p| [p[0], p[1]])
         .collect();
     if back.len() < 20.max(s.points / 10) {
         return None;
@@ -613,11 +684,24 @@ fn back_of(s: &Surface, pts: &[[f64; 3]], above: f64) -> Option<((usize, f64), (
         back.iter().map(|p| p[0]).sum::<f64>() / n,
         back.iter().map(|p| p[1]).sum::<f64>() / n,
     ];
-    // The axis along which the back's centroid lies furthest out, relative to the extent.
-    let r = [m[0] / s.half[0].max(0.05), m[1] / s.half[1].max(0.05)];
-    let a = if r[0].abs() >= r[1].abs() { 0 } else { 1 };
-    if r[a].abs() < 0.3 {
+    let (mut sxx, mut syy, mut sxy) = (0.0, 0.0, 0.0);
+    for p in &back {
+        let (dx, dy) = (p[0] - m[0], p[1] - m[1]);
+        sxx += dx * dx;
+        syy += dy * dy;
+        sxy += dx * dy;
+    }
+    let phi = 0.5 * (2.0 * sxy).atan2(sxx - syy);
+    let lateral = [phi.cos(), phi.sin()];
+    let mut front = [-lateral[1], lateral[0]];
+    let to_seat = [s.centre[0] - m[0], s.centre[1] - m[1]];
+    let ahead = to_seat[0] * front[0] + to_seat[1] * front[1];
+    if ahead < 0.0 {
+        front = [-front[0], -front[1]];
+    }
+    // The back must stand beside the seat, not over its middle.
+    if ahead.abs() < 0.1 {
         return None;
     }
-    Some(((a, r[a].signum()), (1 - a, 1.0)))
+    Some((front, lateral))
 }

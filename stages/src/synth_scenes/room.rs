@@ -261,7 +261,9 @@ fn desk(rng: &mut Rng, with_chair: bool, drawers: bool, monitors: u32) -> Item {
             .extend(place_local(&cp, knee_cx, cy, std::f64::consts::PI));
         it.objects.push((
             "chair",
-            [knee_cx, cy, sh / 2.0],
+            // The box from the floor to the top of the backrest (it was centred at half the
+            // seat's height, cutting the backrest off at 0.275 m above the seat).
+            [knee_cx, cy, (sh + 0.55) / 2.0],
             [0.6, 0.6, sh + 0.55],
             std::f64::consts::PI,
         ));
@@ -305,8 +307,12 @@ fn dining_set(rng: &mut Rng) -> Item {
                 0.0
             };
             it.parts.extend(place_local(&cp, cx, cy, yaw));
-            it.objects
-                .push(("chair", [cx, cy, sh / 2.0], [0.45, 0.45, sh + 0.45], yaw));
+            it.objects.push((
+                "chair",
+                [cx, cy, (sh + 0.45) / 2.0],
+                [0.45, 0.45, sh + 0.45],
+                yaw,
+            ));
             it.labels.push(LocalLabel {
                 affordance: Affordance::SITTING_WORKING,
                 x: [cx - 0.1, cx + 0.1],

@@ -149,8 +149,9 @@ fn check_scan_size(p: &SynthParams) -> Result<(), ParamError> {
 impl Stage for SynthScenes {
     const KIND: &'static str = "synth_scenes";
     /// 2: `labels.parquet` and `objects.parquet` written at affmap's one zstd level (1, was 3);
-    /// same rows.
-    const VERSION: u32 = 2;
+    /// same rows. 3: a chair's box in `objects.parquet` reaches from the floor to the top of
+    /// its backrest (it was centred at half the seat's height).
+    const VERSION: u32 = 3;
     const MODE: Mode = Mode::DatasetWide;
     type Params = SynthParams;
     const BOUNDS: &'static [ParamBound] = &[

@@ -392,6 +392,15 @@ pub fn positives_by_box(
     out
 }
 
+/// The scenes with positives `k`-fold cross-validation with a validation part needs: one in
+/// every test part and, outside each, one to train on and one to validate (with the balanced
+/// assignment the largest test part holds ⌈m/k⌉, so m − ⌈m/k⌉ ≥ 2): 4 for k = 2, k above.
+pub fn scenes_needed(k: usize) -> usize {
+    (k.max(1)..)
+        .find(|&m| m - m.div_ceil(k.max(1)) >= 2)
+        .unwrap_or(k)
+}
+
 /// Assign scenes to folds. `pos[s][a]` = positives of affordance a in scene s.
 ///
 /// # Errors
@@ -410,14 +419,26 @@ pub fn assign_folds(
     // Each affordance needs a positive scene in every test fold (m ≥ k) and, in every fold, two
     // outside its test part (one for training, one for validation). With the balanced
     // assignment below the largest test part holds ⌈m/k⌉, so m − ⌈m/k⌉ ≥ 2.
-    let need = (k..).find(|&m| m - m.div_ceil(k) >= 2).unwrap_or(k);
+    let need = scenes_needed(k);
     for (a, name) in names.iter().enumerate() {
         let c = order.iter().filter(|s| has(s, a)).count();
         if c < need {
+            // Which k would do: k = 2 needs 4 scenes (each fold's other part must hold one to
+            // train on and one to validate), k ≥ 3 needs k.
+            let fits: Vec<String> = (2..=c.max(2))
+                .filter(|&j| scenes_needed(j) <= c)
+                .map(|j| j.to_string())
+                .collect();
+            let instead = if fits.is_empty() {
+                "no k does (k = 3 needs 3, k = 2 needs 4): add labelled scenes with positives"
+                    .to_owned()
+            } else {
+                format!("k = {} would do, or add labelled scenes", fits.join(" or "))
+            };
             return Err(format!(
                 "affordance {name} has positives in {c} scene(s); {k}-fold cross-validation with a \
-                 validation part needs at least {need}: lower `k`, add labelled scenes, or drop \
-                 the affordance from `affordances`"
+                 validation part needs them in at least {need}: {instead}, or drop the \
+                 affordance from `affordances`"
             ));
         }
     }
@@ -485,7 +506,7 @@ pub fn assign_folds(
                 None => {
                     return Err(format!(
                         "fold {f}: cannot carve a validation part with {} positives and keep \
-                         some in training; add labelled scenes or lower `k`",
+                         some in training; add labelled scenes with them",
                         names[a]
                     ));
                 }
@@ -599,6 +620,13 @@ impl Stage for Split {
                 },
             )
             .collect::<Result<_, _>>()?;
+        for (_, per) in &joined {
+            for j in per {
+                for w in &j.empty {
+                    ctx.warn(w.clone());
+                }
+            }
+        }
         let scenes: Vec<String> = joined.iter().map(|(s, _)| s.clone()).collect();
         let pos_counts: BTreeMap<String, Vec<u64>> = joined
             .iter()
@@ -667,6 +695,54 @@ struct Joined {
     positive_poses: Poses,
     /// The rows each label box holds, in label-file order.
     by_box: Vec<Vec<u32>>,
+    /// A warning for each box that holds no pose, saying why where it can.
+    empty: Vec<String>,
+}
+
+/// A warning for each of `boxes` that holds no pose: a heading range (with the tolerance)
+/// narrower than the pose grid's heading step holds a pose only where a grid heading falls in
+/// it, which is said; otherwise the box lies between or beside the grid's poses.
+fn empty_box_warnings(
+    scene: &str,
+    affordance: &str,
+    boxes: &[&LabelRow],
+    by_box: &[Vec<u32>],
+    poses: &Poses,
+    theta_tol: f64,
+) -> Vec<String> {
+    let mut headings: Vec<f64> = poses.pose.iter().map(|q| f64::from(q[3])).collect();
+    headings.sort_by(f64::total_cmp);
+    headings.dedup_by(|a, b| (*a - *b).abs() < 1e-6);
+    let step = headings
+        .windows(2)
+        .map(|w| w[1] - w[0])
+        .fold(std::f64::consts::TAU, f64::min);
+    boxes
+        .iter()
+        .zip(by_box)
+        .filter(|(_, rows)| rows.is_empty())
+        .map(|(b, _)| {
+            let width = b.theta[1] - b.theta[0] + 2.0 * theta_tol;
+            let why = if width < step {
+                format!(
+                    "its heading range with theta_tol_rad is {:.1}°, narrower than the pose \
+                     grid's heading step of {:.1}°, and no grid heading falls in it: widen it \
+                     (or raise theta_tol_rad)",
+                    width.to_degrees(),
+                    step.to_degrees()
+                )
+            } else {
+                "it lies between or beside the pose grid's poses (check its place, its \
+                 heights and the featurise stride)"
+                    .to_owned()
+            };
+            format!(
+                "scene {scene}: the {affordance} box in row {} of {} holds no pose: {why}",
+                b.at.row,
+                b.at.file.display()
+            )
+        })
+        .collect()
 }
 
 /// One scene's poses, per affordance of the split, joined with the scene's label boxes in
@@ -708,6 +784,7 @@ fn join_scene(
             p.position_tol_m,
             p.theta_tol_rad,
         );
+        let empty = empty_box_warnings(scene, a.name(), &boxes, &by_box, &poses, p.theta_tol_rad);
         let mut rows: Vec<u32> = by_box.iter().flatten().copied().collect();
         rows.sort_unstable();
         rows.dedup();
@@ -724,6 +801,7 @@ fn join_scene(
             rows,
             positive_poses: pp,
             by_box,
+            empty,
         });
     }
     Ok(per)
@@ -974,6 +1052,12 @@ mod tests {
             e.contains("affordance b has positives in 4 scene(s); 5-fold"),
             "{e}"
         );
+        // It says which k would do: with 4 scenes, k = 2, 3 or 4.
+        assert!(e.contains("k = 2 or 3 or 4 would do"), "{e}");
+        assert_eq!(
+            (2..=6).map(scenes_needed).collect::<Vec<_>>(),
+            vec![4, 3, 4, 5, 6]
+        );
         // k = 2 needs four positive scenes: three leave a fold with one outside its test part.
         let three: BTreeMap<String, Vec<u64>> = s
             .iter()
@@ -981,8 +1065,79 @@ mod tests {
             .map(|(i, n)| (n.clone(), vec![u64::from(i < 3)]))
             .collect();
         let e = assign_folds(&s, &three, &["a"], 2, 0.25, 7).unwrap_err();
-        assert!(e.contains("needs at least 4"), "{e}");
+        assert!(
+            e.contains("needs them in at least 4: k = 3 would do"),
+            "{e}"
+        );
+        let two: BTreeMap<String, Vec<u64>> = s
+            .iter()
+            .enumerate()
+            .map(|(i, n)| (n.clone(), vec![u64::from(i < 2)]))
+            .collect();
+        let e = assign_folds(&s, &two, &["a"], 2, 0.25, 7).unwrap_err();
+        assert!(
+            e.contains("no k does (k = 3 needs 3, k = 2 needs 4)"),
+            "{e}"
+        );
         assert!(assign_folds(&s, &three, &["a"], 3, 0.25, 7).is_ok());
+    }
+
+    #[test]
+    fn a_box_that_holds_no_pose_is_named_and_a_narrow_heading_range_said() {
+        let poses = Poses {
+            ix: vec![0; 8],
+            iy: vec![0; 8],
+            iz: vec![0; 8],
+            itheta: (0..8).collect(),
+            pose: (0..8)
+                .map(|i| [0.0, 0.0, 1.0, i as f32 * std::f32::consts::FRAC_PI_4])
+                .collect(),
+        };
+        let boxes = [
+            LabelRow {
+                affordance: Affordance::SITTING_WORKING,
+                min: [-1.0; 3],
+                max: [1.0; 3],
+                theta: [0.3, 0.4],
+                at: LabelAt {
+                    file: PathBuf::from("labels.parquet"),
+                    row: 7,
+                },
+            },
+            LabelRow {
+                affordance: Affordance::SITTING_WORKING,
+                min: [5.0; 3],
+                max: [6.0; 3],
+                theta: [0.0, 1.0],
+                at: LabelAt {
+                    file: PathBuf::from("labels.parquet"),
+                    row: 8,
+                },
+            },
+        ];
+        let refs: Vec<&LabelRow> = boxes.iter().collect();
+        let w = empty_box_warnings(
+            "s",
+            "sitting_working",
+            &refs,
+            &[vec![], vec![]],
+            &poses,
+            0.0,
+        );
+        assert_eq!(w.len(), 2);
+        assert!(
+            w[0].contains("row 7")
+                && w[0].contains("narrower than the pose grid's heading step of 45.0°"),
+            "{}",
+            w[0]
+        );
+        assert!(
+            w[1].contains("row 8") && w[1].contains("between or beside"),
+            "{}",
+            w[1]
+        );
+        // A box that holds a pose is not named.
+        assert!(empty_box_warnings("s", "a", &refs, &[vec![1], vec![2]], &poses, 0.0).is_empty());
     }
 
     #[test]

@@ -1065,7 +1065,7 @@ fn learning_pipeline_end_to_end() {
     assert_eq!(out.status.code(), Some(1));
     let err = text(&out.stderr);
     assert!(
-        err.contains("has positives in 4 scene(s); 5-fold cross-validation with a validation part needs at least 5"),
+        err.contains("has positives in 4 scene(s); 5-fold cross-validation with a validation part needs them in at least 5: k = 2 or 3 or 4 would do"),
         "{err}"
     );
 

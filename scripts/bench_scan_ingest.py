@@ -52,10 +52,14 @@ def run(work, kind, scan, runs=3):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeat", type=int, default=20)
-    ap.add_argument("--out", type=Path)
+    ap.add_argument("--out", type=Path, help="a new or empty folder to keep the files in")
     a = ap.parse_args()
     work = Path(tempfile.mkdtemp(prefix="affmap-bench-scan-"))
     out = a.out or work / "files"
+    # The files are written under fixed names (office.ply, …): never into a folder that holds
+    # anything, so a mistyped --out cannot overwrite a user's scans.
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        sys.exit(f"--out {out}: exists and is not an empty folder; name a new or empty one")
     out.mkdir(parents=True, exist_ok=True)
     # The MCAP path, and its cloud as the data for the others.
     wall, rss = run(work, "ingest_mcap", MCAP.resolve())

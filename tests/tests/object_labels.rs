@@ -9,7 +9,7 @@ use std::collections::BTreeMap;
 use std::f64::consts::PI;
 use std::io::Write;
 
-use common::{affmap, text};
+use common::{affmap, job_outputs, run_json, text};
 use stages::core::formats::cloud::{Extra, SceneCloud, Values};
 use stages::core::formats::labels::{LabelRecord, read_label_file};
 use stages::core::geom::{angle_in_range, facing};
@@ -404,7 +404,9 @@ params = { k = 2 }
         text(&out.stdout),
         text(&out.stderr)
     );
-    let labels = walk(d.path(), "labels.parquet");
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let slot = |stage: &str, name: &str| job_outputs(d.path(), &v, stage, name)[""].clone();
+    let labels = slot("objects", "labels").join("labels.parquet");
     let rows = read_label_file(&labels).unwrap();
     assert_eq!(
         rows.iter().filter(|r| r.scene == "room_a").count() * 4,
@@ -424,7 +426,7 @@ params = { k = 2 }
     );
     // The labels are the split's: the room's poses joined to them, positives of every
     // affordance found.
-    let pos = walk(d.path(), "positives.parquet");
+    let pos = slot("split", "split").join("positives.parquet");
     let n = parquet::file::reader::SerializedFileReader::new(std::fs::File::open(&pos).unwrap())
         .map(|r| {
             parquet::file::reader::FileReader::metadata(&r)
@@ -433,29 +435,12 @@ params = { k = 2 }
         })
         .unwrap();
     assert!(n > 0, "no pose joined to the object labels");
-    let json = walk(d.path(), "objects.json");
+    let json = slot("objects", "labels").join("objects.json");
     assert!(
         std::fs::read_to_string(json)
             .unwrap()
             .contains("\"counter\"")
     );
-}
-
-fn walk(dir: &std::path::Path, name: &str) -> std::path::PathBuf {
-    fn find(dir: &std::path::Path, name: &str) -> Option<std::path::PathBuf> {
-        for e in std::fs::read_dir(dir).ok()? {
-            let p = e.ok()?.path();
-            if p.is_dir() {
-                if let Some(f) = find(&p, name) {
-                    return Some(f);
-                }
-            } else if p.file_name().is_some_and(|f| f == name) {
-                return Some(p);
-            }
-        }
-        None
-    }
-    find(dir, name).unwrap_or_else(|| panic!("no {name} under {}", dir.display()))
 }
 
 /// Whether two boxes of one scene and affordance share poses: their xy overlap is at least a
@@ -502,17 +487,11 @@ params = { source = "synthetic" }
 "#,
     )
     .unwrap();
-    let out = affmap(d.path(), &["run", "p.toml", "--quiet"]);
-    assert!(
-        out.status.success(),
-        "{}{}",
-        text(&out.stdout),
-        text(&out.stderr)
-    );
-    let store = d.path().join(".affmap/store/objects");
-    let find_in = |stage: &str| walk(&store.join(stage), "labels.parquet");
-    let truth = read_label_file(&find_in("synth_scenes")).unwrap();
-    let ours = read_label_file(&find_in("object_labels")).unwrap();
+    let v = run_json(d.path(), "p.toml", ".affmap/store");
+    let labels =
+        |stage: &str| job_outputs(d.path(), &v, stage, "labels")[""].join("labels.parquet");
+    let truth = read_label_file(&labels("rooms")).unwrap();
+    let ours = read_label_file(&labels("objects")).unwrap();
     let mut report = BTreeMap::new();
     for a in ["sitting_relaxing", "sitting_working", "standing_working"] {
         let t: Vec<_> = truth.iter().filter(|r| r.affordance == a).collect();

@@ -11,7 +11,7 @@ use std::ffi::OsStr;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use common::{python_run, text};
+use common::{job_outputs, python_run, text};
 use pipeline::progress::Progress;
 use stages::core::formats::cloud::{Values, read_parquet};
 use stages::ingest_scan::{IngestScanParams, Units, UpAxis, ingest_to_parquet, read_scan};
@@ -264,7 +264,7 @@ inputs = { scan = "dataset.scenes" }
     let out = std::process::Command::new("/usr/bin/time")
         .args(["-f", "peak_rss_kb=%M"])
         .arg(env!("CARGO_BIN_EXE_affmap-e2e"))
-        .args(["run", "p.toml", "--quiet"])
+        .args(["run", "p.toml", "--quiet", "--json"])
         .current_dir(d.path())
         .output()
         .unwrap();
@@ -287,7 +287,8 @@ inputs = { scan = "dataset.scenes" }
         "peak RSS {peak_mb:.0} MiB, file {file_mb:.0} MiB: it was not streamed"
     );
     // Everything arrived.
-    let cloud = walk(d.path(), "cloud.parquet");
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let cloud = job_outputs(d.path(), &v, "clouds", "cloud")["rooms.big"].join("cloud.parquet");
     let c = read_parquet(&cloud).unwrap();
     assert_eq!(c.len(), n as usize);
     assert_eq!(c.extra[0].name, "label");
@@ -295,22 +296,4 @@ inputs = { scan = "dataset.scenes" }
         c.extra[0].values.f64_at(n as usize - 1),
         f64::from((n - 1) % 40)
     );
-}
-
-fn walk(dir: &Path, name: &str) -> PathBuf {
-    find(dir, name).unwrap_or_else(|| panic!("no {name} under {}", dir.display()))
-}
-
-fn find(dir: &Path, name: &str) -> Option<PathBuf> {
-    for e in std::fs::read_dir(dir).ok()? {
-        let p = e.ok()?.path();
-        if p.is_dir() {
-            if let Some(f) = find(&p, name) {
-                return Some(f);
-            }
-        } else if p.file_name().is_some_and(|f| f == name) {
-            return Some(p);
-        }
-    }
-    None
 }

@@ -169,6 +169,9 @@ impl ScanReader for LasReader {
         self.done += got;
         Ok(Some(c))
     }
+    fn points(&self) -> u64 {
+        self.points
+    }
     fn header(&self) -> serde_json::Value {
         self.header.clone()
     }

@@ -608,17 +608,14 @@ impl NpyReader {
                 } else {
                     vec![]
                 };
+                let base = (role_names.is_empty() && i != pi).then_some(name.as_str());
+                let a = ArrayStream::new(src, what, &role_names, base)?;
                 // A 0-d array is a scalar of the scene, not a column.
-                let mut r = src.open()?;
-                let head = read_head(&mut r, &what, &[], Some(name));
-                if let Ok(h) = &head
-                    && h.shape.is_empty()
-                {
-                    scalars.push((name.clone(), h.descr.clone()));
+                if a.head.shape.is_empty() {
+                    scalars.push((name.clone(), a.head.descr.clone()));
                     continue;
                 }
-                let base = (role_names.is_empty() && i != pi).then_some(name.as_str());
-                arrays.push(ArrayStream::new(src, what, &role_names, base)?);
+                arrays.push(a);
             }
         }
         let rows = arrays[0].head.rows;
@@ -666,6 +663,9 @@ impl ScanReader for NpyReader {
         }
         self.done += n as u64;
         Ok(Some(self.layout.assemble(cols)))
+    }
+    fn points(&self) -> u64 {
+        self.rows
     }
     fn header(&self) -> serde_json::Value {
         serde_json::json!({

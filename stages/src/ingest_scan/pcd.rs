@@ -330,6 +330,7 @@ impl ScanReader for PcdReader {
         }
         let n = (self.points - self.done).min(CHUNK as u64) as usize;
         let mut cols = self.layout.chunk(n);
+        let record: usize = self.fields.iter().map(|f| f.kind.size() * f.count).sum();
         let mut buf = Vec::new();
         for i in 0..n {
             let index = self.done + i as u64;
@@ -359,7 +360,6 @@ impl ScanReader for PcdReader {
                     }
                 }
                 Body::Binary(r) => {
-                    let record: usize = self.fields.iter().map(|f| f.kind.size() * f.count).sum();
                     buf.resize(record, 0);
                     read_exact(r, &mut buf, what)?;
                     let mut off = 0;
@@ -396,6 +396,9 @@ impl ScanReader for PcdReader {
             t.skip_line();
         }
         Ok(Some(self.layout.assemble(cols)))
+    }
+    fn points(&self) -> u64 {
+        self.points
     }
     fn header(&self) -> serde_json::Value {
         serde_json::json!({

@@ -323,29 +323,40 @@ impl PlyReader {
 
     /// Read up to `n` vertex records into columns.
     fn read_vertices(&mut self, n: usize) -> Result<Vec<Option<Values>>, String> {
-        let mut cols = self.layout.chunk(n);
         let e = &self.header.elements[self.vertex];
-        for i in 0..n as u64 {
-            let index = self.done + i;
-            let what = || format!("vertex {index}");
-            let mut f = 0;
-            for p in &e.props {
-                match p {
-                    Prop::Scalar(_, k) => {
-                        self.body.value(*k, cols[f].as_mut(), &what)?;
-                        f += 1;
-                    }
-                    Prop::List { count, item, .. } => {
-                        let c = self.body.count(*count, &what)?;
-                        for _ in 0..c {
-                            self.body.value(*item, None, &what)?;
-                        }
+        read_vertices(&mut self.body, e, &self.layout, self.done, n)
+    }
+}
+
+/// Vertices `first..first + n` of `e` into the layout's columns (list properties read past).
+fn read_vertices<R: BufRead>(
+    body: &mut Body<R>,
+    e: &Element,
+    layout: &Layout,
+    first: u64,
+    n: usize,
+) -> Result<Vec<Option<Values>>, String> {
+    let mut cols = layout.chunk(n);
+    for i in 0..n as u64 {
+        let index = first + i;
+        let what = || format!("vertex {index}");
+        let mut f = 0;
+        for p in &e.props {
+            match p {
+                Prop::Scalar(_, k) => {
+                    body.value(*k, cols[f].as_mut(), &what)?;
+                    f += 1;
+                }
+                Prop::List { count, item, .. } => {
+                    let c = body.count(*count, &what)?;
+                    for _ in 0..c {
+                        body.value(*item, None, &what)?;
                     }
                 }
             }
         }
-        Ok(cols)
     }
+    Ok(cols)
 }
 
 /// First pass: every vertex's position, then the faces' area-weighted normals.
@@ -376,26 +387,7 @@ fn face_normals(
     let mut done = 0u64;
     while done < nv {
         let n = (nv - done).min(CHUNK as u64) as usize;
-        let mut cols = layout.chunk(n);
-        for i in 0..n as u64 {
-            let index = done + i;
-            let what = || format!("vertex {index}");
-            let mut f = 0;
-            for p in &e.props {
-                match p {
-                    Prop::Scalar(_, k) => {
-                        body.value(*k, cols[f].as_mut(), &what)?;
-                        f += 1;
-                    }
-                    Prop::List { count, item, .. } => {
-                        let c = body.count(*count, &what)?;
-                        for _ in 0..c {
-                            body.value(*item, None, &what)?;
-                        }
-                    }
-                }
-            }
-        }
+        let cols = read_vertices(&mut body, e, layout, done, n)?;
         let piece = layout.assemble(cols);
         pos.extend((0..n).map(|i| [piece.x[i], piece.y[i], piece.z[i]]));
         done += n as u64;
@@ -494,6 +486,9 @@ impl ScanReader for PlyReader {
         self.done += n as u64;
         self.left -= n as u64;
         Ok(Some(piece))
+    }
+    fn points(&self) -> u64 {
+        self.header.elements[self.vertex].count
     }
     fn header(&self) -> serde_json::Value {
         serde_json::json!({

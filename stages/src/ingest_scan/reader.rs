@@ -19,6 +19,8 @@ pub trait ScanReader {
     /// # Errors
     /// Where the file is cut short or malformed, said with the record's index.
     fn next_chunk(&mut self) -> Result<Option<SceneCloud>, String>;
+    /// The points the header declares.
+    fn points(&self) -> u64;
     /// What the header said (format, declared counts, …), for the cloud's metadata.
     fn header(&self) -> serde_json::Value;
 }

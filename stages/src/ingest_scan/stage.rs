@@ -524,10 +524,7 @@ pub fn ingest_to_parquet(
     let mut ing = Ingest::open(path, p, budget)?;
     let (cols, extra) = ing.columns();
     let mut w = CloudWriter::create_with_extra(out, cols, extra)?;
-    progress.set_length(
-        ing.reader.header()["points"].as_u64().unwrap_or(0),
-        "points",
-    );
+    progress.set_length(ing.reader.points(), "points");
     while let Some(piece) = ing.next_piece()? {
         w.write(&piece)?;
         progress.inc(piece.len() as u64);

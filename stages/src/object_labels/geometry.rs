@@ -76,6 +76,35 @@ impl Floor {
     }
 }
 
+/// The mean of 2-D points and the unit direction of their largest spread (the principal axis
+/// of their covariance); the x axis for fewer than two points.
+pub fn principal_axis(points: impl Iterator<Item = [f64; 2]> + Clone) -> ([f64; 2], [f64; 2]) {
+    let (mut n, mut sx, mut sy) = (0.0, 0.0, 0.0);
+    for p in points.clone() {
+        n += 1.0;
+        sx += p[0];
+        sy += p[1];
+    }
+    if n == 0.0 {
+        return ([0.0, 0.0], [1.0, 0.0]);
+    }
+    let m = [sx / n, sy / n];
+    let (mut sxx, mut syy, mut sxy) = (0.0, 0.0, 0.0);
+    for p in points {
+        let (dx, dy) = (p[0] - m[0], p[1] - m[1]);
+        sxx += dx * dx;
+        syy += dy * dy;
+        sxy += dx * dy;
+    }
+    let phi = 0.5 * (2.0 * sxy).atan2(sxx - syy);
+    (m, [phi.cos(), phi.sin()])
+}
+
+/// The value at fraction `f` of sorted, non-empty `v` (nearest rank).
+pub fn quantile(v: &[f64], f: f64) -> f64 {
+    v[((v.len() - 1) as f64 * f).round() as usize]
+}
+
 /// A horizontal surface of an object and its oriented footprint.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Surface {
@@ -162,18 +191,7 @@ pub fn surface(pts: &[[f64; 3]], floor: f64, band: [f64; 2]) -> Option<Surface> 
         .collect();
     let mut hs: Vec<f64> = layer.iter().map(|p| p[2] - floor).collect();
     let height = median(&mut hs);
-    let n = layer.len() as f64;
-    let mx = layer.iter().map(|p| p[0]).sum::<f64>() / n;
-    let my = layer.iter().map(|p| p[1]).sum::<f64>() / n;
-    let (mut sxx, mut syy, mut sxy) = (0.0, 0.0, 0.0);
-    for p in &layer {
-        let (dx, dy) = (p[0] - mx, p[1] - my);
-        sxx += dx * dx;
-        syy += dy * dy;
-        sxy += dx * dy;
-    }
-    let phi = 0.5 * (2.0 * sxy).atan2(sxx - syy);
-    let u = [phi.cos(), phi.sin()];
+    let ([mx, my], u) = principal_axis(layer.iter().map(|p| [p[0], p[1]]));
     let v = [-u[1], u[0]];
     let mut a: Vec<f64> = layer
         .iter()
@@ -185,7 +203,7 @@ pub fn surface(pts: &[[f64; 3]], floor: f64, band: [f64; 2]) -> Option<Surface> 
         .collect();
     a.sort_by(f64::total_cmp);
     b.sort_by(f64::total_cmp);
-    let q = |s: &[f64], f: f64| s[((s.len() - 1) as f64 * f).round() as usize];
+    let q = quantile;
     let (a0, a1, b0, b1) = (q(&a, 0.02), q(&a, 0.98), q(&b, 0.02), q(&b, 0.98));
     let (ca, cb) = ((a0 + a1) / 2.0, (b0 + b1) / 2.0);
     Some(Surface {

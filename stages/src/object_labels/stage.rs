@@ -8,7 +8,9 @@ use pipeline::stage::{ParamBound, closed};
 use pipeline::{Bound, Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
 use super::boxes::{annotate, read_boxes};
-use super::geometry::{Floor, FreeFloor, Surface, rect_boxes, seat_surface, surface};
+use super::geometry::{
+    Floor, FreeFloor, Surface, principal_axis, quantile, rect_boxes, seat_surface, surface,
+};
 use super::rules::{ClassNames, Rule, default_rules, norm};
 use crate::core::affordance::Affordance;
 use crate::core::formats::cloud::{SceneCloud, cloud_file, read_parquet};
@@ -415,6 +417,23 @@ pub fn label_scene(
     };
     for rule in &p.rules {
         let wanted: Vec<String> = rule.classes().iter().map(|c| norm(c)).collect();
+        // What a rule reads of the whole scene, found once for all its objects: the work
+        // tops (and their surfaces) a seat may face; the free floor a standing strip needs.
+        let tops: Vec<(Surface, &Obj)> = match rule {
+            Rule::SeatAtSurface {
+                surface_classes,
+                surface_band_m,
+                ..
+            } => {
+                let classes: Vec<String> = surface_classes.iter().map(|c| norm(c)).collect();
+                objs.iter()
+                    .filter(|t| classes.contains(&t.class))
+                    .filter_map(|t| Some((surface(&t.pts, floor_under(t), *surface_band_m)?, t)))
+                    .collect()
+            }
+            _ => Vec::new(),
+        };
+        let mut free: Option<FreeFloor> = None;
         for o in objs.iter().filter(|o| wanted.contains(&o.class)) {
             let f = floor_under(o);
             let before = out.rows.len();
@@ -451,9 +470,7 @@ pub fn label_scene(
                                     layer.iter().map(|p| along(p, lateral)).collect();
                                 d.sort_by(f64::total_cmp);
                                 w.sort_by(f64::total_cmp);
-                                let q = |v: &[f64], f: f64| {
-                                    v[((v.len() - 1) as f64 * f).round() as usize]
-                                };
+                                let q = quantile;
                                 let back_edge = q(&d, 0.02);
                                 let (w0, w1) = (q(&w, 0.02), q(&w, 0.98));
                                 let mid = back_edge + (from_back_m[0] + from_back_m[1]) / 2.0;
@@ -513,15 +530,12 @@ pub fn label_scene(
                             seat_band_m[0], seat_band_m[1]
                         ),
                         Some(s) => {
-                            let tops: Vec<String> =
-                                surface_classes.iter().map(|c| norm(c)).collect();
-                            let best = objs
+                            let best = tops
                                 .iter()
-                                .filter(|t| t.id != o.id && tops.contains(&t.class))
-                                .filter_map(|t| {
-                                    let ts = surface(&t.pts, floor_under(t), *surface_band_m)?;
+                                .filter(|(_, t)| t.id != o.id)
+                                .map(|(ts, t)| {
                                     let (q, d) = ts.nearest(s.centre);
-                                    Some((d, q, ts, t))
+                                    (d, q, ts, *t)
                                 })
                                 .min_by(|a, b| a.0.total_cmp(&b.0));
                             match best {
@@ -534,7 +548,7 @@ pub fn label_scene(
                                         let a = usize::from(
                                             ts.half[1] - l[1].abs() < ts.half[0] - l[0].abs(),
                                         );
-                                        let n = axis(&ts, (a, l[a].signum()));
+                                        let n = axis(ts, (a, l[a].signum()));
                                         dir = [-n[0], -n[1]];
                                     }
                                     let len = dir[0].hypot(dir[1]).max(1e-9);
@@ -592,7 +606,9 @@ pub fn label_scene(
                         surface_band_m[0], surface_band_m[1]
                     ),
                     Some(s) => {
-                        let free = FreeFloor::new(&all, &is_floor, &floor, *clear_band_m);
+                        let free = free.get_or_insert_with(|| {
+                            FreeFloor::new(&all, &is_floor, &floor, *clear_band_m)
+                        });
                         let z = [f + torso_above_floor_m[0], f + torso_above_floor_m[1]];
                         let mut sides = Vec::new();
                         for (a, sign) in [(1usize, 1.0), (1, -1.0), (0, 1.0), (0, -1.0)] {
@@ -679,20 +695,7 @@ fn back_of(s: &Surface, pts: &[[f64; 3]], above: f64) -> Option<([f64; 2], [f64;
     if back.len() < 20.max(s.points / 10) {
         return None;
     }
-    let n = back.len() as f64;
-    let m = [
-        back.iter().map(|p| p[0]).sum::<f64>() / n,
-        back.iter().map(|p| p[1]).sum::<f64>() / n,
-    ];
-    let (mut sxx, mut syy, mut sxy) = (0.0, 0.0, 0.0);
-    for p in &back {
-        let (dx, dy) = (p[0] - m[0], p[1] - m[1]);
-        sxx += dx * dx;
-        syy += dy * dy;
-        sxy += dx * dy;
-    }
-    let phi = 0.5 * (2.0 * sxy).atan2(sxx - syy);
-    let lateral = [phi.cos(), phi.sin()];
+    let (m, lateral) = principal_axis(back.iter().copied());
     let mut front = [-lateral[1], lateral[0]];
     let to_seat = [s.centre[0] - m[0], s.centre[1] - m[1]];
     let ahead = to_seat[0] * front[0] + to_seat[1] * front[1];

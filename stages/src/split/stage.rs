@@ -710,9 +710,16 @@ fn empty_box_warnings(
     poses: &Poses,
     theta_tol: f64,
 ) -> Vec<String> {
-    let mut headings: Vec<f64> = poses.pose.iter().map(|q| f64::from(q[3])).collect();
+    if by_box.iter().all(|rows| !rows.is_empty()) {
+        return Vec::new();
+    }
+    // The grid's headings, one per heading index.
+    let mut by_index: BTreeMap<u16, f64> = BTreeMap::new();
+    for (i, q) in poses.itheta.iter().zip(&poses.pose) {
+        by_index.entry(*i).or_insert(f64::from(q[3]));
+    }
+    let mut headings: Vec<f64> = by_index.into_values().collect();
     headings.sort_by(f64::total_cmp);
-    headings.dedup_by(|a, b| (*a - *b).abs() < 1e-6);
     let step = headings
         .windows(2)
         .map(|w| w[1] - w[0])

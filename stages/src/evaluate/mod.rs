@@ -22,6 +22,13 @@
 //! | `detection.position_tol_m` | `0.2` | a detection is at a region when one of its poses is this close (3-D) … |
 //! | `detection.heading_tol_rad` | `0.8` | … with a heading this close (one heading step of the demo's 8) |
 //!
+//! **Held-out sources**: when the split holds dataset sources out of the folds (its
+//! `test_sources`), every train stage's final model — trained and selected on the folds' scenes
+//! only — is scored on each held-out source's scenes the same way (pose-level at both operating
+//! points with per-room counts, the pooled F1 with a bootstrap interval over the source's rooms,
+//! detection-level scores): train on `synthetic`, test on `office`. A train stage with
+//! `final_model = false` is then an error that says so.
+//!
 //! Input `models` is a list: `models = ["ssvm.models", "svm.models", …]`.
 //!
 //! Output `evaluation/`: `metrics.parquet` (one row per model), `summary.parquet` (one row per
@@ -30,8 +37,10 @@
 //! positives on the test scenes, at most `max_detections` per model: scene, pose indices, the
 //! pose in the grid frame, score, label), `detection_metrics.parquet` (per model, rule and test
 //! room: regions, detections, matched, precision, recall, F1 — NaN where undefined: precision
-//! without detections, recall without regions) and `evaluation.json` (all of it,
-//! plus the feature count). Timings live only in `timings.json`, so every other file is
+//! without detections, recall without regions), `held_out.parquet` (per held-out source, train
+//! stage, affordance and operating point: P, R, F1 with its 95 % room-bootstrap interval, AP,
+//! the counts and rooms; no rows without held-out sources) and `evaluation.json` (all of it,
+//! plus the feature count; `held_out` per source). Timings live only in `timings.json`, so every other file is
 //! byte-identical on rerun.
 //!
 //! Cache key: its params (PR-curve points, detection matching), the labelled scenes' feature

@@ -21,8 +21,8 @@ use crate::core::table::write_parquet;
 use crate::learn::data::{features_and_split, load_examples, memory_wanted, spill_for};
 use crate::learn::detection::{DetectionMatch, match_room, nms};
 use crate::learn::evaluation::{
-    DetectionResult, DetectionSummary, Evaluation, FoldResult, MeanStd, PointResult, PointSummary,
-    SceneCounts, Summary, pooled_f1_ci,
+    DetectionResult, DetectionSummary, Evaluation, FoldResult, HeldOutEvaluation, MeanStd,
+    PointResult, PointSummary, SceneCounts, Summary, pooled_f1_ci,
 };
 use crate::learn::methods::{Method, ThresholdRule};
 use crate::learn::metrics::{PrPoint, Prf, pr_curve, prf_at, thin};
@@ -83,7 +83,8 @@ impl Stage for Evaluate {
     const KIND: &'static str = "evaluate";
     /// 5: `evaluation.json` records each affordance's skeleton (`skeletons`).
     /// 7: the SVM baselines' candidates record their certified duality gap.
-    const VERSION: u32 = 7;
+    /// 8: the final models on the split's held-out sources (`held_out`, held_out.parquet).
+    const VERSION: u32 = 8;
     const MODE: Mode = Mode::DatasetWide;
     type Params = EvaluateParams;
     const BOUNDS: &'static [ParamBound] = &[
@@ -150,7 +151,12 @@ impl Stage for Evaluate {
             by_aff,
             methods,
             runs,
+            finals,
         } = gather_models(&model_dirs)?;
+        if !split.held_out.is_empty() {
+            check_finals(&runs, &by_aff, &finals, &split)?;
+        }
+        let mut held_results: Vec<Vec<FoldResult>> = vec![Vec::new(); split.held_out.len()];
         let total: usize = by_aff.values().map(Vec::len).sum();
         ctx.progress().set_length(total as u64, "models");
         let mut folds = Vec::new();
@@ -211,10 +217,6 @@ impl Stage for Evaluate {
                         m.fold
                     )));
                 }
-                let rows = ex.rows_of(&fs.test);
-                let y: Vec<bool> = rows.iter().map(|&i| ex.y[i as usize]).collect();
-                // Each test room's poses and labelled regions, read and checked once per
-                // affordance.
                 cache_test_rooms(
                     &fs.test,
                     *a,
@@ -223,112 +225,72 @@ impl Stage for Evaluate {
                     &mut poses_cache,
                     &mut regions_cache,
                 )?;
-                // Label boxes of the test rooms that no grid pose reaches.
-                let unreached: u64 = fs
-                    .test
-                    .iter()
-                    .filter_map(|scene| split.regions.get(scene)?.get(a.name()))
-                    .map(|c| c[0] - c[1])
-                    .sum();
-                let t = Instant::now();
-                let s = m.scorer.scores(&ex.m, &rows);
-                let infer = t.elapsed().as_secs_f64();
-                let test = prf_at(&s, &y, m.threshold);
-                let (curve, ap) = pr_curve(&s, &y);
-                // Both operating points, with per-scene counts for the bootstrap.
-                let mut points = Vec::with_capacity(m.operating_points.len());
-                for op in &m.operating_points {
-                    let sc = if op.scorer == m.scorer {
-                        None
-                    } else {
-                        Some(op.scorer.scores(&ex.m, &rows))
-                    };
-                    points.push(self.operating_point(
-                        op,
-                        sc.as_deref().unwrap_or(&s),
-                        &y,
-                        &Room {
-                            a: *a,
-                            ex: &ex,
-                            rows: &rows,
-                            test: &fs.test,
-                            poses: &poses_cache,
-                            regions: &regions_cache,
-                        },
-                        unreached,
-                    )?);
-                }
-                // Detections: the highest predicted positives.
-                let mut pred: Vec<usize> =
-                    (0..rows.len()).filter(|&k| s[k] > m.threshold).collect();
-                let predicted = pred.len() as u64;
-                pred.sort_unstable_by(|&x, &z| s[z].total_cmp(&s[x]).then(x.cmp(&z)));
-                pred.truncate(self.p.max_detections as usize);
-                for k in pred {
-                    let row = rows[k] as usize;
-                    let (scene, range) = ex
-                        .scenes
-                        .iter()
-                        .find(|(_, r)| r.contains(&row))
-                        .ok_or_else(|| StageError::Failed("row outside every scene".into()))?;
-                    let p = poses_cache.get(scene).ok_or_else(|| {
-                        StageError::Failed(format!("scene {scene:?} has no feature shards"))
-                    })?;
-                    let i = row - range.start;
-                    detection_of.push(which);
-                    detections.push(Detection {
-                        name: name.clone(),
-                        method: m.method,
-                        affordance: *a,
-                        fold: m.fold,
-                        scene: scene.clone(),
-                        ix: p.ix[i],
-                        iy: p.iy[i],
-                        iz: p.iz[i],
-                        itheta: p.itheta[i],
-                        pose: p.pose[i],
-                        score: s[k],
-                        label: ex.y[row],
-                    });
-                }
-                timings.push(serde_json::json!({
-                    "name": name, "method": m.method, "affordance": a, "fold": m.fold,
-                    "train_time_s": m.train_time_s, "inference_time_s": infer,
-                    "test_poses": rows.len(),
-                }));
-                folds.push(FoldResult {
-                    name: name.clone(),
-                    method: m.method,
-                    affordance: *a,
-                    fold: m.fold,
-                    rule: m.threshold_rule,
-                    test,
-                    average_precision: ap,
-                    test_poses: rows.len() as u64,
-                    test_positives: y.iter().filter(|v| **v).count() as u64,
-                    test_scenes: fs.test.clone(),
-                    predicted_positives: predicted,
-                    hyper: m.hyper.clone(),
-                    pr_curve: thin(&curve, self.p.pr_points as usize),
-                    points,
-                    converged: m.converged,
-                    candidates: m.candidates.clone(),
-                    expand: m.params.expand.clone(),
-                    svm_solver: m.params.svm_solver.clone(),
-                    formulation: m
-                        .params
-                        .formulation
-                        .filter(|f| *f != crate::learn::methods::Formulation::default()),
-                    model_features: m.standardiser.mean.len(),
-                    selection: m.selection,
-                    rotation_groups: m.rotation_groups.clone(),
-                    refits: m.refits.clone(),
-                });
+                let sc = self.score(
+                    name,
+                    m,
+                    &On {
+                        a: *a,
+                        ex: &ex,
+                        test: &fs.test,
+                        split: &split,
+                        poses: &poses_cache,
+                        regions: &regions_cache,
+                    },
+                    true,
+                )?;
+                detection_of.extend(std::iter::repeat_n(which, sc.detections.len()));
+                detections.extend(sc.detections);
+                timings.push(sc.timing);
+                folds.push(sc.result);
                 ctx.progress().inc(1);
             }
             in_model_order(&mut detections, detections_from, &detection_of);
             // One timing per model, in `order`.
             in_model_order(&mut timings, timings_from, &order);
+            // The final models on each held-out source.
+            for (h, results) in split.held_out.iter().zip(&mut held_results) {
+                poses_cache.clear();
+                regions_cache.clear();
+                cache_test_rooms(
+                    &h.scenes,
+                    *a,
+                    &features,
+                    aff_regions,
+                    &mut poses_cache,
+                    &mut regions_cache,
+                )?;
+                for (name, m) in finals.get(a).map_or(&[][..], Vec::as_slice) {
+                    if m.feature_names != ex.names {
+                        return Err(StageError::Failed(format!(
+                            "final model {name} {} was trained on other features ({} columns, \
+                             the shards have {}): retrain",
+                            a.name(),
+                            m.feature_names.len(),
+                            ex.names.len()
+                        )));
+                    }
+                    let sc = self.score(
+                        name,
+                        m,
+                        &On {
+                            a: *a,
+                            ex: &ex,
+                            test: &h.scenes,
+                            split: &split,
+                            poses: &poses_cache,
+                            regions: &regions_cache,
+                        },
+                        false,
+                    )?;
+                    let mut timing = sc.timing;
+                    if let serde_json::Value::Object(t) = &mut timing {
+                        t.remove("fold");
+                        t.insert("held_out".into(), serde_json::json!(h.source));
+                    }
+                    timings.push(timing);
+                    results.push(sc.result);
+                }
+            }
         }
         // Train stages in the order wired, then affordance, then fold.
         folds.sort_by_key(|f| {
@@ -340,6 +302,20 @@ impl Stage for Evaluate {
         });
         let affordances: Vec<Affordance> = by_aff.keys().copied().collect();
         let summary = summarise(&runs, &affordances, &folds);
+        let held_out = split
+            .held_out
+            .iter()
+            .zip(held_results)
+            .map(|(h, mut results)| {
+                results.sort_by_key(|f| (runs.iter().position(|r| r.0 == f.name), f.affordance));
+                HeldOutEvaluation {
+                    source: h.source.clone(),
+                    scenes: h.scenes.clone(),
+                    summary: summarise(&runs, &affordances, &results),
+                    results,
+                }
+            })
+            .collect();
         let skeletons = recorded_skeletons(&features, &affordances)?;
         let ev = Evaluation {
             format: 2,
@@ -351,6 +327,7 @@ impl Stage for Evaluate {
             summary,
             detection: Some(self.p.detection.clone()),
             skeletons,
+            held_out,
         };
         let out = ctx.output_dir("evaluation")?;
         write_tables(&out, &ev, &detections)?;
@@ -374,18 +351,143 @@ impl Stage for Evaluate {
     }
 }
 
-/// A fold's test rooms as [`Evaluate::operating_point`] reads them.
-struct Room<'a> {
+/// The test rooms a model is scored on (a fold's, or a held-out source's), with what
+/// [`Evaluate::score`] reads of them.
+struct On<'a> {
     a: Affordance,
     ex: &'a crate::learn::data::Examples,
-    /// The test rows of `ex`, ascending.
-    rows: &'a [u32],
     test: &'a [String],
+    split: &'a SplitFile,
     poses: &'a BTreeMap<String, Poses>,
     regions: &'a BTreeMap<String, Vec<&'a [u32]>>,
 }
 
+/// One model scored on its test rooms.
+struct Scored {
+    result: FoldResult,
+    /// Its highest predicted positives (none when not asked for).
+    detections: Vec<Detection>,
+    /// Its line of `timings.json`.
+    timing: serde_json::Value,
+}
+
 impl Evaluate {
+    /// `m` (from train stage `name`) on `on`'s test rooms: pose-level counts at its threshold and
+    /// at both operating points, per room, the PR curve, detection-level scores and, when
+    /// `keep_detections`, its highest predicted positives.
+    fn score(
+        &self,
+        name: &str,
+        m: &Model,
+        on: &On<'_>,
+        keep_detections: bool,
+    ) -> Result<Scored, StageError> {
+        let (a, ex) = (on.a, on.ex);
+        let rows = ex.rows_of(on.test);
+        let y: Vec<bool> = rows.iter().map(|&i| ex.y[i as usize]).collect();
+        // Label boxes of the test rooms that no grid pose reaches.
+        let unreached: u64 = on
+            .test
+            .iter()
+            .filter_map(|scene| on.split.regions.get(scene)?.get(a.name()))
+            .map(|c| c[0] - c[1])
+            .sum();
+        let t = Instant::now();
+        let s = m.scorer.scores(&ex.m, &rows);
+        let infer = t.elapsed().as_secs_f64();
+        let test = prf_at(&s, &y, m.threshold);
+        let (curve, ap) = pr_curve(&s, &y);
+        // Both operating points, with per-scene counts for the bootstrap.
+        let mut points = Vec::with_capacity(m.operating_points.len());
+        for op in &m.operating_points {
+            let sc = if op.scorer == m.scorer {
+                None
+            } else {
+                Some(op.scorer.scores(&ex.m, &rows))
+            };
+            points.push(self.operating_point(
+                op,
+                sc.as_deref().unwrap_or(&s),
+                &y,
+                on,
+                &rows,
+                unreached,
+            )?);
+        }
+        // Detections: the highest predicted positives.
+        let mut pred: Vec<usize> = (0..rows.len()).filter(|&k| s[k] > m.threshold).collect();
+        let predicted = pred.len() as u64;
+        let mut detections = Vec::new();
+        if keep_detections {
+            pred.sort_unstable_by(|&x, &z| s[z].total_cmp(&s[x]).then(x.cmp(&z)));
+            pred.truncate(self.p.max_detections as usize);
+            for k in pred {
+                let row = rows[k] as usize;
+                let (scene, range) = ex
+                    .scenes
+                    .iter()
+                    .find(|(_, r)| r.contains(&row))
+                    .ok_or_else(|| StageError::Failed("row outside every scene".into()))?;
+                let p = on.poses.get(scene).ok_or_else(|| {
+                    StageError::Failed(format!("scene {scene:?} has no feature shards"))
+                })?;
+                let i = row - range.start;
+                detections.push(Detection {
+                    name: name.to_owned(),
+                    method: m.method,
+                    affordance: a,
+                    fold: m.fold,
+                    scene: scene.clone(),
+                    ix: p.ix[i],
+                    iy: p.iy[i],
+                    iz: p.iz[i],
+                    itheta: p.itheta[i],
+                    pose: p.pose[i],
+                    score: s[k],
+                    label: ex.y[row],
+                });
+            }
+        }
+        let timing = serde_json::json!({
+            "name": name, "method": m.method, "affordance": a, "fold": m.fold,
+            "train_time_s": m.train_time_s, "inference_time_s": infer,
+            "test_poses": rows.len(),
+        });
+        let result = FoldResult {
+            name: name.to_owned(),
+            method: m.method,
+            affordance: a,
+            fold: m.fold,
+            rule: m.threshold_rule,
+            test,
+            average_precision: ap,
+            test_poses: rows.len() as u64,
+            test_positives: y.iter().filter(|v| **v).count() as u64,
+            test_scenes: on.test.to_vec(),
+            predicted_positives: predicted,
+            hyper: m.hyper.clone(),
+            pr_curve: thin(&curve, self.p.pr_points as usize),
+            points,
+            converged: m.converged,
+            candidates: m.candidates.clone(),
+            expand: m.params.expand.clone(),
+            svm_solver: m.params.svm_solver.clone(),
+            formulation: m
+                .params
+                .formulation
+                .filter(|f| *f != crate::learn::methods::Formulation::default()),
+            model_features: m.standardiser.mean.len(),
+            selection: m.selection,
+            rotation_groups: m.rotation_groups.clone(),
+            refits: m.refits.clone(),
+        };
+        Ok(Scored {
+            result,
+            detections,
+            timing,
+        })
+    }
+
     /// One operating point of a model on its fold's test rooms: pose-level counts per room
     /// (for the bootstrap) and detections after non-maximum suppression matched to each
     /// room's labelled regions.
@@ -394,13 +496,14 @@ impl Evaluate {
         op: &crate::learn::methods::OperatingPoint,
         sv: &[f64],
         y: &[bool],
-        r: &Room<'_>,
+        r: &On<'_>,
+        rows: &[u32],
         unreached: u64,
     ) -> Result<PointResult, StageError> {
         let mut scenes = Vec::with_capacity(r.test.len());
         let mut det_scenes = Vec::with_capacity(r.test.len());
         for scene in r.test {
-            let std::ops::Range { start: k0, end: k1 } = r.ex.positions_of(scene, r.rows);
+            let std::ops::Range { start: k0, end: k1 } = r.ex.positions_of(scene, rows);
             let p = prf_at(&sv[k0..k1], &y[k0..k1], op.threshold);
             scenes.push(SceneCounts {
                 scene: scene.clone(),
@@ -465,14 +568,17 @@ struct Gathered {
     methods: Vec<Method>,
     /// (train stage, method), in the order wired.
     runs: Vec<(String, Method)>,
+    /// Every final model (trained on all the folds' scenes) by affordance, in the order wired:
+    /// what the held-out sources are scored with.
+    finals: BTreeMap<Affordance, Vec<(String, Model)>>,
 }
 
-/// Every fold's model in the wired train stages' folders (the final model, which has no test
-/// scenes, is not evaluated).
+/// Every fold's model and every final model in the wired train stages' folders.
 fn gather_models(model_dirs: &[(String, std::path::PathBuf)]) -> Result<Gathered, StageError> {
     let mut by_aff: BTreeMap<Affordance, Vec<(String, Model)>> = BTreeMap::new();
     let mut methods = Vec::new();
     let mut runs: Vec<(String, Method)> = Vec::new();
+    let mut finals: BTreeMap<Affordance, Vec<(String, Model)>> = BTreeMap::new();
     for (source, dir) in model_dirs {
         let stage_name = source.split('.').next().unwrap_or_default().to_owned();
         for a in Affordance::folders_in(dir)? {
@@ -483,11 +589,13 @@ fn gather_models(model_dirs: &[(String, std::path::PathBuf)]) -> Result<Gathered
             let mut files: Vec<_> = std::fs::read_dir(&adir)
                 .map_err(|e| StageError::io("list directory", &adir, e))?
                 .filter_map(|e| e.ok().map(|e| e.path()))
-                // The folds' models (the final model has no test scenes).
+                // The folds' models and the final model.
                 .filter(|p| {
                     p.extension().is_some_and(|x| x == "json")
-                        && p.file_name()
-                            .is_some_and(|n| n.to_string_lossy().starts_with("fold-"))
+                        && p.file_name().is_some_and(|n| {
+                            let n = n.to_string_lossy();
+                            n.starts_with("fold-") || n == "final.json"
+                        })
                 })
                 .collect();
             files.sort();
@@ -504,7 +612,11 @@ fn gather_models(model_dirs: &[(String, std::path::PathBuf)]) -> Result<Gathered
                 if !runs.iter().any(|r| r.0 == name) {
                     runs.push((name.clone(), m.method));
                 }
-                by_aff.entry(a).or_default().push((name, m));
+                if m.final_model {
+                    finals.entry(a).or_default().push((name, m));
+                } else {
+                    by_aff.entry(a).or_default().push((name, m));
+                }
             }
         }
     }
@@ -517,7 +629,38 @@ fn gather_models(model_dirs: &[(String, std::path::PathBuf)]) -> Result<Gathered
         by_aff,
         methods,
         runs,
+        finals,
     })
+}
+
+/// With held-out sources, every train stage must have made a final model of every affordance it
+/// has folds of: the final models are what a held-out source is scored with.
+fn check_finals(
+    runs: &[(String, Method)],
+    by_aff: &BTreeMap<Affordance, Vec<(String, Model)>>,
+    finals: &BTreeMap<Affordance, Vec<(String, Model)>>,
+    split: &SplitFile,
+) -> Result<(), StageError> {
+    for (a, models) in by_aff {
+        for (name, _) in runs {
+            let has_folds = models.iter().any(|(n, _)| n == name);
+            let has_final = finals
+                .get(a)
+                .is_some_and(|f| f.iter().any(|(n, _)| n == name));
+            if has_folds && !has_final {
+                let sources: Vec<&str> = split.held_out.iter().map(|h| h.source.as_str()).collect();
+                return Err(StageError::Failed(format!(
+                    "train stage {name} made no final model of {} (`final_model = false`), and \
+                     the split holds out {} as test sets, which the final models are scored \
+                     on: set `final_model = true` on {name}, or drop `test_sources` from the \
+                     split",
+                    a.name(),
+                    sources.join(", ")
+                )));
+            }
+        }
+    }
+    Ok(())
 }
 
 /// Read the poses of each of `test`'s rooms not yet in `poses_cache`, and its labelled regions'
@@ -916,7 +1059,89 @@ fn write_tables(
             det.iter().map(|d| d.label).collect::<Vec<_>>(),
         )),
     ];
-    write_parquet(&out.join("detections.parquet"), schema, cols)
+    write_parquet(&out.join("detections.parquet"), schema, cols)?;
+    write_held_out(out, ev)
+}
+
+/// `held_out.parquet`: per held-out source, final model and operating point, the pose-level
+/// counts and scores pooled over the source's rooms with the rooms' bootstrap interval (empty
+/// when the split holds no source out).
+fn write_held_out(out: &std::path::Path, ev: &Evaluation) -> Result<(), StageError> {
+    struct Row<'a> {
+        source: &'a str,
+        f: &'a FoldResult,
+        p: &'a PointResult,
+        primary: bool,
+        ci: [f64; 2],
+    }
+    let mut rows = Vec::new();
+    for h in &ev.held_out {
+        for f in &h.results {
+            for p in &f.points {
+                let (_, ci) = pooled_f1_ci(&p.scenes);
+                rows.push(Row {
+                    source: &h.source,
+                    f,
+                    p,
+                    primary: p.rule == f.rule,
+                    ci,
+                });
+            }
+        }
+    }
+    let field = |n: &str, t: DataType| Field::new(n, t, false);
+    let schema = Arc::new(Schema::new(vec![
+        field("source", DataType::Utf8),
+        field("name", DataType::Utf8),
+        field("method", DataType::Utf8),
+        field("affordance", DataType::Utf8),
+        field("rule", DataType::Utf8),
+        field("primary", DataType::Boolean),
+        field("threshold", DataType::Float64),
+        field("precision", DataType::Float64),
+        field("recall", DataType::Float64),
+        field("f1", DataType::Float64),
+        field("f1_ci_low", DataType::Float64),
+        field("f1_ci_high", DataType::Float64),
+        field("average_precision", DataType::Float64),
+        field("tp", DataType::UInt64),
+        field("fp", DataType::UInt64),
+        field("fn", DataType::UInt64),
+        field("scenes", DataType::UInt32),
+    ]));
+    let st = |g: &dyn Fn(&Row<'_>) -> String| -> ArrayRef {
+        Arc::new(StringArray::from_iter_values(rows.iter().map(g)))
+    };
+    let fl = |g: &dyn Fn(&Row<'_>) -> f64| -> ArrayRef {
+        Arc::new(Float64Array::from_iter_values(rows.iter().map(g)))
+    };
+    let un = |g: &dyn Fn(&Row<'_>) -> u64| -> ArrayRef {
+        Arc::new(UInt64Array::from_iter_values(rows.iter().map(g)))
+    };
+    let cols: Vec<ArrayRef> = vec![
+        st(&|r| r.source.to_owned()),
+        st(&|r| r.f.name.clone()),
+        st(&|r| r.f.method.name().to_owned()),
+        st(&|r| r.f.affordance.name().to_owned()),
+        st(&|r| r.p.rule.name().to_owned()),
+        Arc::new(BooleanArray::from(
+            rows.iter().map(|r| r.primary).collect::<Vec<_>>(),
+        )),
+        fl(&|r| r.p.threshold),
+        fl(&|r| r.p.test.precision),
+        fl(&|r| r.p.test.recall),
+        fl(&|r| r.p.test.f1),
+        fl(&|r| r.ci[0]),
+        fl(&|r| r.ci[1]),
+        fl(&|r| r.f.average_precision),
+        un(&|r| r.p.test.tp),
+        un(&|r| r.p.test.fp),
+        un(&|r| r.p.test.fn_),
+        Arc::new(UInt32Array::from_iter_values(
+            rows.iter().map(|r| r.p.scenes.len() as u32),
+        )),
+    ];
+    write_parquet(&out.join("held_out.parquet"), schema, cols)
 }
 
 #[cfg(test)]

@@ -225,16 +225,22 @@ fn interval95(mut v: Vec<f64>) -> [f64; 2] {
 }
 
 /// The pooled F1 and its 95 % percentile bootstrap interval over scenes (deterministic: a
-/// fixed seed).
+/// fixed seed). A resample whose rooms hold no positive has no F1 (it would count as a perfect
+/// 1 when nothing is predicted) and is left out of the interval, so the interval is
+/// conditional on the resample holding positives; when none does, it is the point.
 pub fn pooled_f1_ci(scenes: &[SceneCounts]) -> (f64, [f64; 2]) {
     let n = scenes.len();
     let point = pooled_f1_of(scenes, 0..n);
     if n < 2 {
         return (point, [point, point]);
     }
-    let v = bootstrap_resamples(n)
+    let v: Vec<f64> = bootstrap_resamples(n)
+        .filter(|picks| picks.iter().any(|&i| scenes[i].tp + scenes[i].fn_ > 0))
         .map(|picks| pooled_f1_of(scenes, picks.into_iter()))
         .collect();
+    if v.is_empty() {
+        return (point, [point, point]);
+    }
     (point, interval95(v))
 }
 
@@ -280,9 +286,19 @@ pub fn paired_f1(a: &[SceneCounts], b: &[SceneCounts]) -> Option<PairedF1> {
             scenes: n,
         });
     }
+    // As in [`pooled_f1_ci`], resamples without a positive have no F1 and are left out.
     let d: Vec<f64> = bootstrap_resamples(n)
+        .filter(|p| p.iter().any(|&i| a[i].tp + a[i].fn_ > 0))
         .map(|p| pooled_f1_of(&a, p.iter().copied()) - pooled_f1_of(&b, p.into_iter()))
         .collect();
+    if d.is_empty() {
+        return Some(PairedF1 {
+            delta,
+            ci: [delta, delta],
+            first_better: f64::from(u8::from(delta > 0.0)),
+            scenes: n,
+        });
+    }
     let first_better = d.iter().filter(|x| **x > 0.0).count() as f64 / d.len() as f64;
     Some(PairedF1 {
         delta,
@@ -341,6 +357,27 @@ pub struct Evaluation {
     /// the shards: what the report draws.
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub skeletons: BTreeMap<Affordance, serde_json::Value>,
+    /// The final models on each source the split held out (`split`'s `test_sources`), in the
+    /// order the split names them.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub held_out: Vec<HeldOutEvaluation>,
+}
+
+/// Every final model (trained and selected on the folds' scenes only) on the scenes of one
+/// dataset source the split held out: scores across sources (train on `synthetic`, test on
+/// `office`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct HeldOutEvaluation {
+    /// The source's name.
+    pub source: String,
+    /// Its scenes.
+    pub scenes: Vec<String>,
+    /// Per train stage × affordance: the final model's result (`fold` is the final model's,
+    /// `test_scenes` the source's scenes).
+    pub results: Vec<FoldResult>,
+    /// Per train stage × affordance, as over folds (one "fold": the standard deviations are
+    /// NaN; the pooled F1's interval resamples the source's rooms).
+    pub summary: Vec<Summary>,
 }
 
 impl Evaluation {
@@ -352,5 +389,49 @@ impl Evaluation {
         let p = dir.join("evaluation.json");
         let text = std::fs::read_to_string(&p).map_err(|e| StageError::io("read", &p, e))?;
         serde_json::from_str(&text).map_err(|e| StageError::invalid_input(&p, e.to_string()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn counts(scene: &str, tp: u64, fp: u64, fn_: u64) -> SceneCounts {
+        SceneCounts {
+            scene: scene.to_owned(),
+            tp,
+            fp,
+            fn_,
+        }
+    }
+
+    /// Resamples drawing only rooms without positives have no F1: counted as 1 (nothing
+    /// predicted, nothing to find) they would stretch the interval to 1.
+    #[test]
+    fn the_bootstrap_leaves_out_resamples_without_positives() {
+        let scenes = [
+            counts("a", 1, 0, 1),
+            counts("b", 0, 0, 0),
+            counts("c", 0, 0, 0),
+        ];
+        let (f1, ci) = pooled_f1_ci(&scenes);
+        assert!((f1 - 2.0 / 3.0).abs() < 1e-12);
+        assert!(
+            (ci[0] - 2.0 / 3.0).abs() < 1e-12 && (ci[1] - 2.0 / 3.0).abs() < 1e-12,
+            "{ci:?}"
+        );
+        // A false positive in a room without positives does count where it is drawn.
+        let scenes = [
+            counts("a", 1, 0, 1),
+            counts("b", 0, 2, 0),
+            counts("c", 0, 0, 0),
+        ];
+        let (_, ci) = pooled_f1_ci(&scenes);
+        assert!(ci[1] <= 2.0 / 3.0 + 1e-12 && ci[0] < 2.0 / 3.0, "{ci:?}");
+        // No positive anywhere: the interval is the point.
+        let none = [counts("a", 0, 1, 0), counts("b", 0, 0, 0)];
+        assert_eq!(pooled_f1_ci(&none), (0.0, [0.0, 0.0]));
+        let p = paired_f1(&scenes, &scenes).unwrap();
+        assert_eq!((p.delta, p.ci), (0.0, [0.0, 0.0]));
     }
 }

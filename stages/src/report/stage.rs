@@ -19,7 +19,7 @@ use crate::core::skeleton::Skeleton;
 use crate::core::svg::{Plan, Series, plan, unit_line_chart};
 
 use super::document::{Block, Document, Section};
-use crate::learn::evaluation::{Evaluation, MeanStd, SceneCounts, paired_f1};
+use crate::learn::evaluation::{Evaluation, MeanStd, SceneCounts, paired_f1, pooled_f1_ci};
 use crate::learn::methods::{Method, ThresholdRule};
 
 /// `report` params.
@@ -262,6 +262,7 @@ impl Stage for Report {
             Some(dataset_section(&inp)),
             Some(imbalance_table(&inp)),
             Some(comparison_table(&inp.ev)),
+            held_out_section(&inp.ev, &inp.split),
             detection_section(&inp.ev),
             paired_section(&inp.ev),
             convergence_section(&inp.ev),
@@ -545,6 +546,24 @@ fn results_json(title: &str, inp: &Inputs) -> Result<String, StageError> {
             "points": f.points, "converged": f.converged,
         })).collect::<Vec<_>>(),
     });
+    let mut results = results;
+    if !ev.held_out.is_empty()
+        && let serde_json::Value::Object(m) = &mut results
+    {
+        m.insert(
+            "held_out".into(),
+            serde_json::json!(
+                ev.held_out
+                    .iter()
+                    .map(|h| serde_json::json!({
+                        "source": h.source, "scenes": h.scenes, "summary": h.summary,
+                        "imbalance": split.held_out.iter().find(|x| x.source == h.source)
+                            .map(|x| &x.imbalance),
+                    }))
+                    .collect::<Vec<_>>()
+            ),
+        );
+    }
     serde_json::to_string_pretty(&results).map_err(|e| StageError::Failed(e.to_string()))
 }
 
@@ -565,7 +584,9 @@ fn timings_md(ev_dir: &Path) -> Result<String, StageError> {
             t["name"].as_str().unwrap_or(""),
             t["method"].as_str().unwrap_or(""),
             t["affordance"].as_str().unwrap_or(""),
-            t["fold"],
+            t["held_out"]
+                .as_str()
+                .map_or_else(|| t["fold"].to_string(), |s| format!("final, on {s}")),
             t["train_time_s"].as_f64().unwrap_or(0.0),
             t["inference_time_s"].as_f64().unwrap_or(0.0),
             t["test_poses"]
@@ -594,6 +615,15 @@ fn dataset_section(inp: &Inputs) -> Section {
         split.folds.len(),
         ev.features
     ));
+    for h in &split.held_out {
+        s.text(format!(
+            "Held out of the folds as a test set (see \"Held-out sources\"): source {}, {} \
+             scene(s): {}.",
+            h.source,
+            h.scenes.len(),
+            h.scenes.join(", ")
+        ));
+    }
     s.table(
         &["fold", "train scenes", "validation scenes", "test scenes"],
         split
@@ -615,21 +645,23 @@ fn dataset_section(inp: &Inputs) -> Section {
 /// Table 1: class imbalance per affordance, beside the paper's.
 fn imbalance_table(inp: &Inputs) -> Section {
     let (ev, split) = (&inp.ev, &inp.split);
-    let poses: BTreeMap<&str, u64> = ev
-        .affordances
-        .iter()
-        .map(|a| {
-            (
-                a.name(),
-                split
-                    .scenes
-                    .values()
-                    .map(|m| m.get(a.name()).map_or(0, |v| v[0]))
-                    .sum(),
-            )
-        })
-        .collect();
-    let rows = split
+    let poses_of = |scenes: &[String]| -> BTreeMap<&str, u64> {
+        ev.affordances
+            .iter()
+            .map(|a| {
+                (
+                    a.name(),
+                    scenes
+                        .iter()
+                        .filter_map(|s| split.scenes.get(s))
+                        .map(|m| m.get(a.name()).map_or(0, |v| v[0]))
+                        .sum(),
+                )
+            })
+            .collect()
+    };
+    let poses = poses_of(&split.fold_scenes());
+    let mut rows: Vec<Vec<String>> = split
         .imbalance
         .iter()
         .map(|r| {
@@ -654,6 +686,30 @@ fn imbalance_table(inp: &Inputs) -> Section {
             ]
         })
         .collect();
+    for h in &split.held_out {
+        let poses = poses_of(&h.scenes);
+        rows.extend(h.imbalance.iter().map(|r| {
+            vec![
+                format!("{} (held-out {})", r.affordance.name(), h.source),
+                poses
+                    .get(r.affordance.name())
+                    .copied()
+                    .unwrap_or(0)
+                    .to_string(),
+                r.positives.to_string(),
+                r.negatives.to_string(),
+                if r.positives == 0 {
+                    "—".to_owned()
+                } else {
+                    format!("1:{:.0}", r.ratio)
+                },
+                format!("{} of {}", r.scenes_with_positives, r.scenes),
+                "—".into(),
+                "—".into(),
+                "—".into(),
+            ]
+        }));
+    }
     let mut s = Section::new("Class imbalance (Table 1)");
     s.table_aligned(
         &[
@@ -809,6 +865,192 @@ fn comparison_table(ev: &Evaluation) -> Section {
     }
     s.table(&header, t3_rows);
     s
+}
+
+/// The sources a list of scene ids comes from (`synthetic` of `synthetic.room_000`), sorted;
+/// scenes of an unnamed source are not named.
+fn sources_of(scenes: &[String]) -> Vec<String> {
+    let mut v: Vec<String> = scenes
+        .iter()
+        .filter_map(|s| s.split_once('.').map(|(a, _)| a.to_owned()))
+        .collect();
+    v.sort();
+    v.dedup();
+    v
+}
+
+/// Scores across sources: per held-out source a Table 3 of every method's final model, with a
+/// headline line (the best method per affordance on it, beside its k-fold F1) before it.
+fn held_out_section(ev: &Evaluation, split: &SplitFile) -> Option<Section> {
+    if ev.held_out.is_empty() {
+        return None;
+    }
+    let folds_scenes = split.fold_scenes();
+    let trained_on = sources_of(&folds_scenes);
+    let trained_on = if trained_on.is_empty() {
+        "the folds' sources".to_owned()
+    } else {
+        trained_on.join(", ")
+    };
+    let mut s = Section::new("Held-out sources: scores across sources");
+    s.text(format!(
+        "Every method's final model, trained and selected on the folds' {} rooms ({trained_on}) \
+         only, on the rooms of each source the split held out (`test_sources`): no room of a \
+         held-out source was seen in training, selection or thresholding. P, R, F1 pooled over \
+         the source's rooms at each model's primary operating point (marked); [95 % CI]: \
+         percentile bootstrap over the source's rooms (2 000 resamples; with one room it has \
+         no spread and is not shown). \"k-fold F1\": the same train stage's pooled F1 on the \
+         folds' test rooms (Table 3), the score the synthetic benchmark gives. The best F1 per \
+         affordance in bold.",
+        folds_scenes.len()
+    ));
+    fn pt(
+        f: &crate::learn::evaluation::FoldResult,
+        r: ThresholdRule,
+    ) -> Option<&crate::learn::evaluation::PointResult> {
+        f.points.iter().find(|p| p.rule == r)
+    }
+    let kfold = |name: &str, a: Affordance, r: ThresholdRule| {
+        ev.summary
+            .iter()
+            .find(|x| x.name == name && x.affordance == a)
+            .and_then(|x| x.points.iter().find(|p| p.rule == r))
+            .map(|p| p.pooled_f1)
+    };
+    for h in &ev.held_out {
+        // The headline: the best method per affordance on this source.
+        let mut head = Vec::new();
+        for a in &ev.affordances {
+            let rows: Vec<_> = h.results.iter().filter(|f| f.affordance == *a).collect();
+            // The first of the best (in the order wired).
+            let Some(best) = rows
+                .iter()
+                .copied()
+                .reduce(|x, y| if y.test.f1 > x.test.f1 { y } else { x })
+            else {
+                continue;
+            };
+            let ci =
+                pt(best, best.rule)
+                    .filter(|_| h.scenes.len() > 1)
+                    .map_or(String::new(), |p| {
+                        let c = pooled_f1_ci(&p.scenes).1;
+                        format!(" [{:.2}, {:.2}]", c[0], c[1])
+                    });
+            let paper = PAPER_TABLE3
+                .iter()
+                .find(|p| p.0 == *a && p.1 == Method::SsvmF1)
+                .map_or("—".to_owned(), |p| format!("{:.2}", p.4));
+            head.push(vec![
+                a.name().to_owned(),
+                best.name.clone(),
+                format!("**{:.2}**{ci}", best.test.f1),
+                kfold(&best.name, *a, best.rule).map_or("—".to_owned(), |k| format!("{k:.2}")),
+                paper,
+            ]);
+        }
+        s.text(format!(
+            "**Trained on {trained_on}, tested on {}** ({} room(s); positives: {}). The best \
+             method per affordance on it, beside its own k-fold F1 and the paper's S-SVM on the \
+             paper's real scans (a reference, not the same data):",
+            h.source,
+            h.scenes.len(),
+            split
+                .held_out
+                .iter()
+                .find(|x| x.source == h.source)
+                .map_or(String::new(), |x| {
+                    x.imbalance
+                        .iter()
+                        .map(|i| format!("{} {}", i.affordance.name(), i.positives))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                }),
+        ));
+        s.table(
+            &[
+                "affordance",
+                &format!("best on {}", h.source),
+                "F1 [95 % CI]",
+                &format!("its k-fold F1 ({trained_on})"),
+                "paper S-SVM F1",
+            ],
+            head,
+        );
+        let header = [
+            "affordance",
+            "method",
+            "point",
+            "precision",
+            "recall",
+            "F1 [95 % CI]",
+            "AP",
+            "F1 @ s > 0",
+            "F1 @ tuned",
+            "k-fold F1",
+            "predicted / true",
+            "notes",
+        ];
+        let mut rows_out = Vec::new();
+        for a in &ev.affordances {
+            let rows: Vec<_> = h.results.iter().filter(|f| f.affordance == *a).collect();
+            let best = rows
+                .iter()
+                .map(|f| f.test.f1)
+                .fold(f64::NEG_INFINITY, f64::max);
+            for f in rows {
+                let f1 = format!("{:.2}", f.test.f1);
+                let f1 = if f.test.f1 == best {
+                    format!("**{f1}**")
+                } else {
+                    f1
+                };
+                let ci = pt(f, f.rule)
+                    .filter(|_| h.scenes.len() > 1)
+                    .map_or(String::new(), |p| {
+                        let c = pooled_f1_ci(&p.scenes).1;
+                        format!(" [{:.2}, {:.2}]", c[0], c[1])
+                    });
+                let at = |r: ThresholdRule| {
+                    pt(f, r).map_or("—".to_owned(), |p| format!("{:.2}", p.test.f1))
+                };
+                let label = if f.name == f.method.name() {
+                    f.method.name().to_owned()
+                } else {
+                    format!("{} ({})", f.name, f.method.name())
+                };
+                let mut notes = Vec::new();
+                if f.predicted_positives == 0 {
+                    notes.push("predicts nothing".to_owned());
+                } else if f.predicted_positives as f64 >= 0.5 * f.test_poses as f64 {
+                    notes.push(format!(
+                        "predicts {:.0} % of all poses positive",
+                        100.0 * f.predicted_positives as f64 / f.test_poses.max(1) as f64
+                    ));
+                }
+                if f.test_positives == 0 {
+                    notes.push("no positives in this source: F1 undefined".to_owned());
+                }
+                rows_out.push(vec![
+                    a.name().to_owned(),
+                    label,
+                    rule_label(f.rule).to_owned(),
+                    format!("{:.2}", f.test.precision),
+                    format!("{:.2}", f.test.recall),
+                    format!("{f1}{ci}"),
+                    format!("{:.2}", f.average_precision),
+                    at(ThresholdRule::Zero),
+                    at(ThresholdRule::ValidationF1),
+                    kfold(&f.name, *a, f.rule).map_or("—".to_owned(), |k| format!("{k:.2}")),
+                    format!("{} / {}", f.predicted_positives, f.test_positives),
+                    notes.join("; "),
+                ]);
+            }
+        }
+        s.text(format!("Table 3 on {}: {}.", h.source, h.scenes.join(", ")));
+        s.table(&header, rows_out);
+    }
+    Some(s)
 }
 
 /// The precision–recall curves, one figure per affordance (mean over test folds).

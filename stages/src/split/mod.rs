@@ -24,17 +24,29 @@
 //! | `affordances` | the three built-in | which affordances (label rows of others must be declared here) |
 //! | `position_tol_m` | `0.05` | box widening (half a 10 cm voxel) |
 //! | `theta_tol_rad` | `0.0` | θ range widening (the boxes' ranges already hold ±0.3 rad) |
+//! | `test_sources` | `[]` | dataset sources held out of the folds as test sets |
+//!
+//! **Held-out sources** (`test_sources = ["office"]`): the scenes of each named dataset source
+//! (`[dataset.scenes.<name>]`, which must have labels) stay out of the folds; the folds, their
+//! validation parts and the final model use the other sources' scenes only, and `evaluate`
+//! scores every final model on each held-out source (scores across sources: train on
+//! `synthetic`, test on `office`, beside k-fold by room). `split.json`'s `held_out` lists each
+//! source's scenes and its own Table 1; `imbalance` is then over the folds' scenes. A name that
+//! is not a labelled source, a dataset whose one source has no name, or every source held out is
+//! an error saying what to do; a held-out source with no positive of an affordance is a warning.
 //!
 //! Output `split/`: `split.json` (folds, per-scene counts, the imbalance table), `imbalance.parquet`
 //! (affordance, scenes, scenes_with_positives, positives, negatives, ratio), `assignment.parquet`
-//! (fold, scene, role = train/validation/test), `positives.parquet` (affordance, scene, row —
+//! (fold, scene, role = train/validation/test; a held-out source's scenes with no fold and role
+//! `held_out`), `positives.parquet` (affordance, scene, row —
 //! the row index within the scene's shards — and the pose indices ix, iy, iz, itheta) and
 //! `regions.parquet` (affordance, scene, region, row: the rows each label box holds, `region`
 //! numbering the scene's boxes of that affordance in label-file order; the labelled regions
 //! that `evaluate`'s detection-level scores match detections to; `split.json`'s `regions` counts
 //! the boxes and those holding a pose).
 //!
-//! Cache key: its params (k, validation fraction, seed, affordances, label tolerances), the
+//! Cache key: its params (k, validation fraction, seed, affordances, label tolerances, held-out
+//! sources), the
 //! labelled scenes' feature shards and grids, and the label files' content (so a label edit reruns
 //! it and what follows, and nothing before it) (the engine adds the cache format, the kind, its
 //! `VERSION` and, per scene, the scene id; timings, warnings and `[resources]` never enter it).

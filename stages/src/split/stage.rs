@@ -17,7 +17,7 @@ use crate::core::formats::features::{Poses, read_poses, shard_files};
 use crate::core::formats::grid::Grid;
 use crate::core::formats::labels::BOUND_COLUMNS;
 use crate::core::formats::split::{
-    self as split_format, FoldScenes, Imbalance, SplitFile, SplitParams,
+    self as split_format, FoldScenes, HeldOutSource, Imbalance, SplitFile, SplitParams,
 };
 use crate::core::geom::{angle_in_range, theta_facing};
 use crate::core::rng::Rng;
@@ -392,6 +392,51 @@ pub fn positives_by_box(
     out
 }
 
+/// The scene-id prefixes (`"office."`) of the sources `test_sources` holds out, checked against
+/// the labelled sources' prefixes (`"synthetic."`; `""` for a dataset of one unnamed source).
+///
+/// # Errors
+/// A dataset whose sources have no names, a name that is not a labelled source, or every
+/// labelled source held out: each says what to do.
+pub fn held_out_prefixes(
+    test_sources: &[String],
+    labelled: &[String],
+) -> Result<Vec<String>, String> {
+    if test_sources.is_empty() {
+        return Ok(Vec::new());
+    }
+    if labelled.iter().any(String::is_empty) {
+        return Err(format!(
+            "split param test_sources = {test_sources:?} names dataset sources, but the \
+             dataset's scenes come from one unnamed source (`[dataset] scenes = …`): name the \
+             sources (`[dataset.scenes.<name>]` with their own `labels`; see \
+             docs/real-scans.md) to hold one out as a test set"
+        ));
+    }
+    let names: Vec<&str> = labelled
+        .iter()
+        .map(|p| p.strip_suffix('.').unwrap_or(p))
+        .collect();
+    for t in test_sources {
+        if !names.contains(&t.as_str()) {
+            let hint = pipeline::hint::DidYouMean::new(t, names.iter().copied());
+            return Err(format!(
+                "split param test_sources: {t:?} is not a labelled dataset source{hint} (the \
+                 labelled sources are {}); a test source needs `labels` \
+                 (`[dataset.scenes.{t}] labels = …`)",
+                names.join(", ")
+            ));
+        }
+    }
+    if names.iter().all(|n| test_sources.iter().any(|t| t == n)) {
+        return Err(format!(
+            "split param test_sources = {test_sources:?} holds out every labelled source: \
+             leave at least one for the folds to train on"
+        ));
+    }
+    Ok(test_sources.iter().map(|t| format!("{t}.")).collect())
+}
+
 /// The scenes with positives `k`-fold cross-validation with a validation part needs: one in
 /// every test part and, outside each, one to train on and one to validate (with the balanced
 /// assignment the largest test part holds ⌈m/k⌉, so m − ⌈m/k⌉ ≥ 2): 4 for k = 2, k above.
@@ -545,7 +590,8 @@ pub fn assign_folds(
 
 impl Stage for Split {
     const KIND: &'static str = "split";
-    const VERSION: u32 = 2;
+    /// 3: `assignment.parquet`'s `fold` is nullable (held-out sources' scenes have none).
+    const VERSION: u32 = 3;
     const MODE: Mode = Mode::DatasetWide;
     type Params = SplitParams;
     const BOUNDS: &'static [ParamBound] = &[
@@ -574,6 +620,18 @@ impl Stage for Split {
         }
         ParamError::check_non_negative("position_tol_m", p.position_tol_m, "")?;
         ParamError::check_non_negative("theta_tol_rad", p.theta_tol_rad, "")?;
+        for (i, t) in p.test_sources.iter().enumerate() {
+            if t.is_empty() || t.contains('.') {
+                return Err(ParamError::invalid(
+                    "test_sources",
+                    t,
+                    "must be the name of a dataset source (`[dataset.scenes.<name>]`)",
+                ));
+            }
+            if p.test_sources[..i].contains(t) {
+                return Err(ParamError::invalid("test_sources", t, "is named twice"));
+            }
+        }
         Ok(Self { p })
     }
     fn inputs(&self) -> &'static [Slot] {
@@ -602,7 +660,11 @@ impl Stage for Split {
         let grids = ctx.input("grid")?.per_scene()?.clone();
         let mut labels = BTreeMap::new();
         let mut origins = LabelOrigins::new();
-        for (prefix, files) in ctx.input("labels")?.label_files()? {
+        let label_files = ctx.input("labels")?.label_files()?;
+        let sources: Vec<String> = label_files.iter().map(|(p, _)| p.clone()).collect();
+        let held_prefixes =
+            held_out_prefixes(&p.test_sources, &sources).map_err(StageError::Failed)?;
+        for (prefix, files) in label_files {
             let (l, o) = read_labels_located(&files, &p.affordances)?;
             labels.extend(l.into_iter().map(|(k, v)| (format!("{prefix}{k}"), v)));
             origins.extend(o.into_iter().map(|(k, v)| (format!("{prefix}{k}"), v)));
@@ -627,8 +689,12 @@ impl Stage for Split {
                 }
             }
         }
-        let scenes: Vec<String> = joined.iter().map(|(s, _)| s.clone()).collect();
-        let pos_counts: BTreeMap<String, Vec<u64>> = joined
+        // The held-out sources' scenes stay out of the folds.
+        let held_of = |scene: &str| held_prefixes.iter().position(|h| scene.starts_with(h));
+        let (fold_part, held_part): (Vec<_>, Vec<_>) =
+            joined.iter().partition(|(s, _)| held_of(s).is_none());
+        let scenes: Vec<String> = fold_part.iter().map(|(s, _)| s.clone()).collect();
+        let pos_counts: BTreeMap<String, Vec<u64>> = fold_part
             .iter()
             .map(|(s, per)| (s.clone(), per.iter().map(|x| x.rows.len() as u64).collect()))
             .collect();
@@ -640,14 +706,49 @@ impl Stage for Split {
             p.validation_fraction,
             p.seed,
         )
-        .map_err(StageError::Failed)?;
-        let imbalance = imbalance_of(&p.affordances, &joined);
+        .map_err(|e| {
+            StageError::Failed(if held_prefixes.is_empty() {
+                e
+            } else {
+                format!(
+                    "{e} (the folds hold the scenes of the sources not in test_sources = {:?})",
+                    p.test_sources
+                )
+            })
+        })?;
+        let imbalance = imbalance_of(&p.affordances, &fold_part);
+        let mut held_out = Vec::new();
+        for (h, source) in p.test_sources.iter().enumerate() {
+            let part: Vec<&(String, Vec<Joined>)> = held_part
+                .iter()
+                .copied()
+                .filter(|(s, _)| held_of(s) == Some(h))
+                .collect();
+            let imbalance = imbalance_of(&p.affordances, &part);
+            for i in &imbalance {
+                if i.positives == 0 {
+                    ctx.warn(format!(
+                        "held-out source {source:?}: no pose of its {} scene(s) is a {} \
+                         positive, so its F1 for that affordance is undefined (label it, or \
+                         widen the boxes' heading ranges)",
+                        part.len(),
+                        i.affordance.name()
+                    ));
+                }
+            }
+            held_out.push(HeldOutSource {
+                source: source.clone(),
+                scenes: part.iter().map(|(s, _)| s.clone()).collect(),
+                imbalance,
+            });
+        }
         let out = ctx.output_dir("split")?;
         let file = SplitFile {
             format: 1,
             params: p.clone(),
             folds,
             imbalance,
+            held_out,
             scenes: per_scene_counts(&p.affordances, &joined, |x| [x.poses, x.rows.len() as u64]),
             regions: per_scene_counts(&p.affordances, &joined, |x| {
                 let reached = x.by_box.iter().filter(|r| !r.is_empty()).count();
@@ -656,7 +757,7 @@ impl Stage for Split {
         };
         split_format::write_split_json(&out, &file)?;
         split_format::write_imbalance(&out, &file.imbalance)?;
-        split_format::write_assignment(&out, &file.folds)?;
+        split_format::write_assignment(&out, &file.folds, &file.held_out)?;
         let mut positives = Vec::new();
         let mut regions = Vec::new();
         for (a, aff) in p.affordances.iter().enumerate() {
@@ -815,7 +916,11 @@ fn join_scene(
 }
 
 /// Table 1: positives and negatives per affordance over every scene.
-fn imbalance_of(affordances: &[Affordance], joined: &[(String, Vec<Joined>)]) -> Vec<Imbalance> {
+fn imbalance_of<J: std::borrow::Borrow<(String, Vec<Joined>)>>(
+    affordances: &[Affordance],
+    joined: &[J],
+) -> Vec<Imbalance> {
+    let joined: Vec<&(String, Vec<Joined>)> = joined.iter().map(J::borrow).collect();
     let mut imbalance = Vec::new();
     for (a, aff) in affordances.iter().enumerate() {
         let positives: u64 = joined.iter().map(|(_, per)| per[a].rows.len() as u64).sum();
@@ -1001,6 +1106,55 @@ mod tests {
         );
         let scenes = vec!["room_1".to_owned()];
         assert!(check_label_scenes(&origins, &scenes).is_ok());
+    }
+
+    #[test]
+    fn held_out_sources_are_checked_against_the_labelled_ones() {
+        let labelled = vec!["office.".to_owned(), "synthetic.".to_owned()];
+        let t = |v: &[&str]| v.iter().map(|s| (*s).to_owned()).collect::<Vec<_>>();
+        assert_eq!(
+            held_out_prefixes(&[], &labelled).unwrap(),
+            Vec::<String>::new()
+        );
+        assert_eq!(
+            held_out_prefixes(&t(&["office"]), &labelled).unwrap(),
+            ["office."]
+        );
+        let e = held_out_prefixes(&t(&["ofice"]), &labelled).unwrap_err();
+        assert!(
+            e.contains("\"ofice\" is not a labelled dataset source"),
+            "{e}"
+        );
+        assert!(e.contains("did you mean \"office\""), "{e}");
+        assert!(e.contains("office, synthetic"), "{e}");
+        let e = held_out_prefixes(&t(&["office", "synthetic"]), &labelled).unwrap_err();
+        assert!(e.contains("holds out every labelled source"), "{e}");
+        let e = held_out_prefixes(&t(&["office"]), &[String::new()]).unwrap_err();
+        assert!(e.contains("one unnamed source"), "{e}");
+        // Params: a name with a dot, or twice.
+        for bad in [vec!["office.x".to_owned()], t(&["office", "office"])] {
+            let p = SplitParams {
+                test_sources: bad.clone(),
+                ..Default::default()
+            };
+            assert!(Split::from_params(p).is_err(), "{bad:?}");
+        }
+    }
+
+    #[test]
+    fn a_ratio_without_positives_reads_back_as_infinite() {
+        let i = Imbalance {
+            affordance: Affordance::SITTING_WORKING,
+            scenes: 1,
+            scenes_with_positives: 0,
+            positives: 0,
+            negatives: 10,
+            ratio: f64::INFINITY,
+        };
+        let json = serde_json::to_string(&i).unwrap();
+        assert!(json.contains("\"ratio\":null"), "{json}");
+        let back: Imbalance = serde_json::from_str(&json).unwrap();
+        assert_eq!(back.ratio, f64::INFINITY);
     }
 
     fn scenes(n: usize) -> Vec<String> {

@@ -229,6 +229,7 @@ impl Stage for Train {
         let Some((features, split)) = crate::learn::data::features_and_split(inputs) else {
             return 0;
         };
+        let features = &fold_features(features, &split);
         let affordances: Vec<&str> = self
             .p
             .affordances
@@ -266,9 +267,10 @@ impl Stage for Train {
         let p = &self.p;
         // Over ranks (an MPI launch) each rank holds a share of the scenes.
         let comm = ctx.comm().cloned();
-        let features = ctx.input("features")?.per_scene()?.clone();
         let split_dir = ctx.input("split")?.path()?.to_path_buf();
         let split = SplitFile::read(&split_dir)?;
+        // The held-out sources' scenes are never read here.
+        let features = fold_features(ctx.input("features")?.per_scene()?, &split);
         let positives = read_positives(&split_dir)?;
         let (affordances, folds) = self.what_to_train(&split)?;
         ctx.progress()
@@ -328,7 +330,7 @@ impl Stage for Train {
             // The final model: every labelled scene of the split, selected by rotation.
             let final_scenes = crate::core::formats::split::FoldScenes {
                 fold: 0,
-                train: split_scenes(&split),
+                train: split.fold_scenes(),
                 validation: Vec::new(),
                 test: Vec::new(),
             };
@@ -816,21 +818,21 @@ fn write_summaries(
     Ok(())
 }
 
+/// The feature shards of the split's folds' scenes: training never reads a held-out source's.
+fn fold_features(
+    features: &BTreeMap<String, std::path::PathBuf>,
+    split: &SplitFile,
+) -> BTreeMap<String, std::path::PathBuf> {
+    let keep = split.fold_scenes();
+    features
+        .iter()
+        .filter(|(s, _)| keep.binary_search(s).is_ok())
+        .map(|(s, d)| (s.clone(), d.clone()))
+        .collect()
+}
+
 /// Added to the seed for the final model's solvers (the folds add their index).
 const FINAL_SEED: u64 = 1 << 20;
-
-/// Every scene of the split's folds (each is one fold's test scene), sorted.
-fn split_scenes(split: &SplitFile) -> Vec<String> {
-    let mut all: Vec<String> = split
-        .folds
-        .iter()
-        .flat_map(|f| f.train.iter().chain(&f.validation).chain(&f.test))
-        .cloned()
-        .collect();
-    all.sort();
-    all.dedup();
-    all
-}
 
 /// The run summary's metric for a model's validation F1.
 fn validation_metric(affordance: &str, fold: Option<u32>) -> String {

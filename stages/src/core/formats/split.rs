@@ -38,6 +38,9 @@ pub struct SplitParams {
     pub position_tol_m: f64,
     /// θ widening, radians.
     pub theta_tol_rad: f64,
+    /// Dataset sources held out of the folds as test sets (scored by the final models).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub test_sources: Vec<String>,
 }
 
 impl Default for SplitParams {
@@ -49,6 +52,7 @@ impl Default for SplitParams {
             affordances: Affordance::BUILTIN.to_vec(),
             position_tol_m: 0.05,
             theta_tol_rad: Default::default(),
+            test_sources: Vec::new(),
         }
     }
 }
@@ -66,6 +70,18 @@ pub struct FoldScenes {
     pub test: Vec<String>,
 }
 
+/// A dataset source held out of the folds: no model of the folds, and no final model, sees its
+/// scenes; `evaluate` scores the final models (trained and selected on the folds' scenes) on them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct HeldOutSource {
+    /// The source's name (`[dataset.scenes.<name>]`).
+    pub source: String,
+    /// Its labelled scenes, sorted.
+    pub scenes: Vec<String>,
+    /// Table 1 over its scenes.
+    pub imbalance: Vec<Imbalance>,
+}
+
 /// Table 1: one affordance's class balance.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Imbalance {
@@ -79,8 +95,15 @@ pub struct Imbalance {
     pub positives: u64,
     /// Negative poses.
     pub negatives: u64,
-    /// negatives / positives (the "1 : ratio" of Table 1).
+    /// negatives / positives (the "1 : ratio" of Table 1); ∞ without positives (JSON `null`,
+    /// which reads back as ∞).
+    #[serde(deserialize_with = "null_is_infinite")]
     pub ratio: f64,
+}
+
+/// A JSON number, or `null` (what serde_json writes for ∞) as +∞.
+fn null_is_infinite<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::INFINITY))
 }
 
 /// `split.json`.
@@ -92,8 +115,11 @@ pub struct SplitFile {
     pub params: SplitParams,
     /// The folds.
     pub folds: Vec<FoldScenes>,
-    /// Table 1.
+    /// Table 1 over the folds' scenes (the held-out sources have their own).
     pub imbalance: Vec<Imbalance>,
+    /// The sources held out as test sets (`test_sources`), in the order the params name them.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub held_out: Vec<HeldOutSource>,
     /// scene → affordance → (poses, positives).
     pub scenes: BTreeMap<String, BTreeMap<String, [u64; 2]>>,
     /// scene → affordance → (label boxes, boxes holding at least one pose): the labelled regions
@@ -103,6 +129,21 @@ pub struct SplitFile {
 }
 
 impl SplitFile {
+    /// Every scene of the folds (training, validation and test), sorted: what the final model
+    /// trains on; the held-out sources' scenes are not among them.
+    #[must_use]
+    pub fn fold_scenes(&self) -> Vec<String> {
+        let mut all: Vec<String> = self
+            .folds
+            .iter()
+            .flat_map(|f| f.train.iter().chain(&f.validation).chain(&f.test))
+            .cloned()
+            .collect();
+        all.sort();
+        all.dedup();
+        all
+    }
+
     /// Read `split.json` from a split output directory.
     ///
     /// # Errors
@@ -250,12 +291,17 @@ pub fn write_imbalance(dir: &Path, imbalance: &[Imbalance]) -> Result<(), StageE
     write_parquet(&dir.join("imbalance.parquet"), schema, cols)
 }
 
-/// `assignment.parquet` in `dir`: `fold, scene, role` (train, validation, test), sorted.
+/// `assignment.parquet` in `dir`: `fold, scene, role` (train, validation, test), sorted; a
+/// held-out source's scenes follow with no fold and role `held_out`.
 ///
 /// # Errors
 /// A write failure, naming the file.
-pub fn write_assignment(dir: &Path, folds: &[FoldScenes]) -> Result<(), StageError> {
-    let mut rows: Vec<(u32, &str, &str)> = Vec::new();
+pub fn write_assignment(
+    dir: &Path,
+    folds: &[FoldScenes],
+    held_out: &[HeldOutSource],
+) -> Result<(), StageError> {
+    let mut rows: Vec<(Option<u32>, &str, &str)> = Vec::new();
     for f in folds {
         for (role, list) in [
             ("train", &f.train),
@@ -263,18 +309,21 @@ pub fn write_assignment(dir: &Path, folds: &[FoldScenes]) -> Result<(), StageErr
             ("test", &f.test),
         ] {
             for s in list {
-                rows.push((f.fold, s, role));
+                rows.push((Some(f.fold), s, role));
             }
         }
     }
     rows.sort();
+    for h in held_out {
+        rows.extend(h.scenes.iter().map(|s| (None, s.as_str(), "held_out")));
+    }
     let schema = Arc::new(Schema::new(vec![
-        Field::new("fold", DataType::UInt32, false),
+        Field::new("fold", DataType::UInt32, true),
         Field::new("scene", DataType::Utf8, false),
         Field::new("role", DataType::Utf8, false),
     ]));
     let cols: Vec<ArrayRef> = vec![
-        Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| r.0))),
+        Arc::new(rows.iter().map(|r| r.0).collect::<UInt32Array>()),
         Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.1))),
         Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.2))),
     ];

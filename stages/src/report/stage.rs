@@ -163,7 +163,8 @@ impl Stage for Report {
     /// 8: both pages rendered from one document by templates (the HTML gains the folds table,
     /// the legend paragraphs and links; sections in one order).
     /// 10: the linear SVM baselines' certified duality gaps in the protocol table.
-    const VERSION: u32 = 10;
+    /// 11: the held-out sources' section, Table 1 rows and maps.
+    const VERSION: u32 = 11;
     const MODE: Mode = Mode::DatasetWide;
     type Params = ReportParams;
     const BOUNDS: &'static [ParamBound] =
@@ -441,21 +442,28 @@ impl Report {
     ) -> Result<Option<Section>, StageError> {
         let (ev, split, grids, clouds) = (&inp.ev, &inp.split, &inp.grids, &inp.clouds);
         let Some(maps) = maps else { return Ok(None) };
+        let held: Vec<&String> = split.held_out.iter().flat_map(|h| &h.scenes).collect();
         let rooms: Vec<(&String, &std::path::PathBuf)> = maps
             .iter()
-            .filter(|(s, _)| !split.scenes.contains_key(*s))
+            .filter(|(s, _)| !split.scenes.contains_key(*s) || held.contains(s))
             .collect();
         if rooms.is_empty() {
             return Ok(None);
         }
-        let intro = "These rooms come from scene sources without labels: nothing was \
-                     trained or scored on them. Each is mapped by the model named under \
-                     its figures (the final model: trained on every labelled room with \
-                     the folds' choice of hyper-parameters and threshold). Heat: the best \
+        let intro = "These rooms come from scene sources without labels, or from a source the \
+                     split held out as a test set (its scores are under \"Held-out sources\"): \
+                     nothing was trained or selected on them. Each is mapped by the model named \
+                     under its figures (the final model: trained on every room of the folds \
+                     with the folds' choice of hyper-parameters and threshold). Heat: the best \
                      score per cell; circles: detections after non-maximum suppression \
                      (above the model's threshold); the 3-D views show the top \
                      detections' skeletons on the room's point cloud.";
-        let mut s = Section::new("Maps of rooms without labels");
+        let heading = if held.is_empty() {
+            "Maps of rooms without labels"
+        } else {
+            "Maps of held-out rooms and rooms without labels"
+        };
+        let mut s = Section::new(heading);
         s.text(intro);
         for (room, mdir) in rooms {
             // The room's grid and cloud, read once for its 3-D views.
@@ -922,6 +930,30 @@ fn held_out_section(ev: &Evaluation, split: &SplitFile) -> Option<Section> {
         let mut head = Vec::new();
         for a in &ev.affordances {
             let rows: Vec<_> = h.results.iter().filter(|f| f.affordance == *a).collect();
+            // Without positives F1 is undefined: the fewest false positives instead.
+            if rows.iter().all(|f| f.test_positives == 0) {
+                if let Some(least) = rows
+                    .iter()
+                    .copied()
+                    .reduce(|x, y| if y.test.fp < x.test.fp { y } else { x })
+                {
+                    head.push(vec![
+                        a.name().to_owned(),
+                        least.name.clone(),
+                        format!(
+                            "— (no positives here; fewest false positives: {} of {} poses)",
+                            least.test.fp, least.test_poses
+                        ),
+                        kfold(&least.name, *a, least.rule)
+                            .map_or("—".to_owned(), |k| format!("{k:.2}")),
+                        PAPER_TABLE3
+                            .iter()
+                            .find(|p| p.0 == *a && p.1 == Method::SsvmF1)
+                            .map_or("—".to_owned(), |p| format!("{:.2}", p.4)),
+                    ]);
+                }
+                continue;
+            }
             // The first of the best (in the order wired).
             let Some(best) = rows
                 .iter()
@@ -996,23 +1028,35 @@ fn held_out_section(ev: &Evaluation, split: &SplitFile) -> Option<Section> {
             let rows: Vec<_> = h.results.iter().filter(|f| f.affordance == *a).collect();
             let best = rows
                 .iter()
+                .filter(|f| f.test_positives > 0)
                 .map(|f| f.test.f1)
                 .fold(f64::NEG_INFINITY, f64::max);
             for f in rows {
+                let undefined = f.test_positives == 0;
                 let f1 = format!("{:.2}", f.test.f1);
-                let f1 = if f.test.f1 == best {
+                let f1 = if undefined {
+                    "—".to_owned()
+                } else if f.test.f1 == best {
                     format!("**{f1}**")
                 } else {
                     f1
                 };
                 let ci = pt(f, f.rule)
-                    .filter(|_| h.scenes.len() > 1)
+                    .filter(|_| h.scenes.len() > 1 && !undefined)
                     .map_or(String::new(), |p| {
                         let c = pooled_f1_ci(&p.scenes).1;
                         format!(" [{:.2}, {:.2}]", c[0], c[1])
                     });
-                let at = |r: ThresholdRule| {
-                    pt(f, r).map_or("—".to_owned(), |p| format!("{:.2}", p.test.f1))
+                let at = |r: ThresholdRule| match pt(f, r) {
+                    Some(p) if !undefined => format!("{:.2}", p.test.f1),
+                    _ => "—".to_owned(),
+                };
+                let dash = |v: f64| {
+                    if undefined {
+                        "—".to_owned()
+                    } else {
+                        format!("{v:.2}")
+                    }
                 };
                 let label = if f.name == f.method.name() {
                     f.method.name().to_owned()
@@ -1029,16 +1073,23 @@ fn held_out_section(ev: &Evaluation, split: &SplitFile) -> Option<Section> {
                     ));
                 }
                 if f.test_positives == 0 {
-                    notes.push("no positives in this source: F1 undefined".to_owned());
+                    notes.push(format!(
+                        "no positives in this source: F1 undefined; {} false positives",
+                        f.test.fp
+                    ));
                 }
                 rows_out.push(vec![
                     a.name().to_owned(),
                     label,
                     rule_label(f.rule).to_owned(),
-                    format!("{:.2}", f.test.precision),
-                    format!("{:.2}", f.test.recall),
+                    if f.predicted_positives == 0 {
+                        "—".to_owned()
+                    } else {
+                        format!("{:.2}", f.test.precision)
+                    },
+                    dash(f.test.recall),
                     format!("{f1}{ci}"),
-                    format!("{:.2}", f.average_precision),
+                    dash(f.average_precision),
                     at(ThresholdRule::Zero),
                     at(ThresholdRule::ValidationF1),
                     kfold(&f.name, *a, f.rule).map_or("—".to_owned(), |k| format!("{k:.2}")),

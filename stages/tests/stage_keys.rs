@@ -25,6 +25,9 @@ fn may_be_unset(kind: &str, method: &str, param: &str) -> Option<&'static str> {
         ("ingest_mcap", "outliers") => "no outlier filter",
         ("ingest_scan", "crop") => "no crop box",
         ("object_labels", "source") => "every scene, under its id",
+        ("split", "test_sources") => {
+            "no source held out (absent from the key when empty, so keys made before the option stand)"
+        }
         ("ingest_scan", "transform") => "no transform after units and the up axis",
         ("voxelise", "point_normals") => "no per-point normals output",
         ("object_search", "robot_examples") => "the robot relation `robot` gives, not fitted",

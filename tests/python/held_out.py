@@ -27,8 +27,14 @@ def table(ev_dir):
     assert len(rows) == sum(len(r["points"]) for r in results), len(rows)
     primary = [x for x in rows if x["primary"]]
     assert len(primary) == len(results), (len(primary), len(results))
-    want = sorted((r["name"], r["affordance"], r["test"]["f1"]) for r in results)
-    got = sorted((x["name"], x["affordance"], x["f1"]) for x in primary)
+    # F1 is NaN in the table where the source holds no positive (evaluation.json keeps the
+    # counts' convention, 1 for an empty table).
+    def f1(r):
+        t = r["test"]
+        return t["f1"] if t["tp"] + t["fn_"] > 0 else "undefined"
+    want = sorted((r["name"], r["affordance"], f1(r)) for r in results)
+    got = sorted((x["name"], x["affordance"], "undefined" if math.isnan(x["f1"]) else x["f1"])
+                 for x in primary)
     assert got == want, (got, want)
     for x in rows:
         assert x["source"] == "other" and x["scenes"] == 3, x

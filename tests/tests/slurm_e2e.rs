@@ -139,6 +139,9 @@ fn the_demo_as_slurm_job_arrays_into_s3_equals_a_single_process_run() {
     // The office recordings, from where the copy lives.
     let shared = std::fs::canonicalize(repo.join("../shared/external")).unwrap();
     let demo = demo.replace("../../shared/external", &shared.display().to_string());
+    // The office's object boxes, from the repository.
+    let boxes = std::fs::canonicalize(repo.join("data/labels/office")).unwrap();
+    let demo = demo.replace("../data/labels/office", &boxes.display().to_string());
     // Built with MPI, each cutting-plane training task (the S-SVM stages', and the
     // different-cost SVM's, which the demo trains under `svm_solver`) runs as one MPI job of
     // two processes, each holding half the scenes (and must still give the single process's

@@ -84,7 +84,8 @@ impl Stage for Evaluate {
     /// 5: `evaluation.json` records each affordance's skeleton (`skeletons`).
     /// 7: the SVM baselines' candidates record their certified duality gap.
     /// 8: the final models on the split's held-out sources (`held_out`, held_out.parquet).
-    const VERSION: u32 = 8;
+    /// 9: held_out.parquet's scores NaN where undefined.
+    const VERSION: u32 = 9;
     const MODE: Mode = Mode::DatasetWide;
     type Params = EvaluateParams;
     const BOUNDS: &'static [ParamBound] = &[
@@ -1063,9 +1064,15 @@ fn write_tables(
     write_held_out(out, ev)
 }
 
+/// `v`, or NaN where its denominator `n` is 0 (precision without detections; recall and F1
+/// without positives: a source may hold none of an affordance).
+fn defined(n: u64, v: f64) -> f64 {
+    if n == 0 { f64::NAN } else { v }
+}
+
 /// `held_out.parquet`: per held-out source, final model and operating point, the pose-level
-/// counts and scores pooled over the source's rooms with the rooms' bootstrap interval (empty
-/// when the split holds no source out).
+/// counts and scores pooled over the source's rooms with the rooms' bootstrap interval (NaN
+/// where undefined; empty when the split holds no source out).
 fn write_held_out(out: &std::path::Path, ev: &Evaluation) -> Result<(), StageError> {
     struct Row<'a> {
         source: &'a str,
@@ -1128,11 +1135,11 @@ fn write_held_out(out: &std::path::Path, ev: &Evaluation) -> Result<(), StageErr
             rows.iter().map(|r| r.primary).collect::<Vec<_>>(),
         )),
         fl(&|r| r.p.threshold),
-        fl(&|r| r.p.test.precision),
-        fl(&|r| r.p.test.recall),
-        fl(&|r| r.p.test.f1),
-        fl(&|r| r.ci[0]),
-        fl(&|r| r.ci[1]),
+        fl(&|r| defined(r.p.test.tp + r.p.test.fp, r.p.test.precision)),
+        fl(&|r| defined(r.p.test.tp + r.p.test.fn_, r.p.test.recall)),
+        fl(&|r| defined(r.p.test.tp + r.p.test.fn_, r.p.test.f1)),
+        fl(&|r| defined(r.p.test.tp + r.p.test.fn_, r.ci[0])),
+        fl(&|r| defined(r.p.test.tp + r.p.test.fn_, r.ci[1])),
         fl(&|r| r.f.average_precision),
         un(&|r| r.p.test.tp),
         un(&|r| r.p.test.fp),

@@ -98,6 +98,58 @@ def main(page):
         raise SystemExit(f"the scene needs two boxes of {SPEC['affordance']}: {before}")
     result["boxes_before"] = [b["r"] for b in before]
 
+    # The box list names every box by where it came from and its row.
+    names = page.locator("#boxes li .name").all_text_contents()
+    for b, name in zip(before, names):
+        if b["r"]["source"] not in name or f"row {b['index'] + 1}" not in name:
+            raise SystemExit(f"the list names box {b['r']} as {name!r}")
+    result["names"] = names
+
+    # The other affordances' boxes are drawn too, dashed in their own colours, and can be hidden.
+    others = page.evaluate("labelEditor.otherBoxesHere().map(b => b.r.affordance)")
+    if others:
+        colour = page.evaluate(f"labelEditor.colourOf({json.dumps(others[0])})")
+        rgb = tuple(int(colour[k:k + 2], 16) for k in (1, 3, 5))
+        def count():
+            path = OUT / "others.png"
+            page.locator("#plan").screenshot(path=str(path))
+            im = Image.open(path).convert("RGB")
+            return dict((c, n) for n, c in im.getcolors(maxcolors=im.size[0] * im.size[1])).get(rgb, 0)
+        shown = count()
+        page.uncheck("#show-all")
+        hidden = count()
+        page.check("#show-all")
+        if shown < 20 or hidden != 0:
+            raise SystemExit(f"{others[0]}'s boxes: {shown} pixels shown, {hidden} hidden")
+        legend = page.locator("#legend").text_content()
+        if others[0] not in legend:
+            raise SystemExit(f"the legend does not name {others[0]}: {legend!r}")
+        result["others"] = {"affordances": sorted(set(others)), "pixels": shown}
+
+    # Zoom about the pointer (the map point under it stays), pan with Shift-drag (no box is
+    # drawn), and fit the room again.
+    cx, cy = centre(before[0]["r"])
+    at = screen(cx, cy)
+    canvas = page.locator("#plan").bounding_box()
+    scale0 = page.evaluate("labelEditor.view.scale")
+    page.mouse.move(*at)
+    page.mouse.wheel(0, -400)
+    page.wait_for_function(f"labelEditor.view.scale > {scale0} * 1.5", timeout=5000)
+    here = page.evaluate("([x, y]) => labelEditor.toMap(x, y)", [at[0] - canvas["x"], at[1] - canvas["y"]])
+    if math.hypot(here[0] - cx, here[1] - cy) > 0.01:
+        raise SystemExit(f"zooming moved the point under the pointer: {(cx, cy)} -> {here}")
+    ox0 = page.evaluate("labelEditor.view.ox")
+    page.keyboard.down("Shift")
+    drag((canvas["x"] + 100, canvas["y"] + 100), (canvas["x"] + 160, canvas["y"] + 130))
+    page.keyboard.up("Shift")
+    ox1 = page.evaluate("labelEditor.view.ox")
+    if abs(ox1 - ox0 - 60) > 1 or len(boxes()) != len(before):
+        raise SystemExit(f"Shift-drag did not pan by 60 px ({ox0} -> {ox1}) or drew a box")
+    result["zoom"] = {"scale": [scale0, page.evaluate("labelEditor.view.scale")], "pan_px": ox1 - ox0}
+    page.click("#fit")
+    if page.evaluate("labelEditor.view.scale") != scale0:
+        raise SystemExit("Fit did not show the whole room again")
+
     # Move a box, then undo the move.
     first = before[0]
     cx, cy = centre(first["r"])
@@ -109,6 +161,17 @@ def main(page):
     back = page.evaluate(f"labelEditor.files[{first['key']}].rows[{first['index']}].bounds")
     if back != first["r"]["bounds"]:
         raise SystemExit(f"undo did not restore the box: {back}")
+    # Redo puts the move back; Ctrl+Z undoes it again.
+    expect(say(lambda: page.click("#redo")), "redone")
+    again = page.evaluate(f"labelEditor.files[{first['key']}].rows[{first['index']}].bounds")
+    if again != moved:
+        raise SystemExit(f"redo did not redo the move: {again} vs {moved}")
+    expect(say(lambda: page.keyboard.press("Control+z")), "undone")
+    expect(say(lambda: page.click("#redo")), "redone")
+    expect(say(lambda: page.keyboard.press("Control+z")), "undone")
+    back = page.evaluate(f"labelEditor.files[{first['key']}].rows[{first['index']}].bounds")
+    if back != first["r"]["bounds"]:
+        raise SystemExit(f"undo after redo did not restore the box: {back}")
 
     # Delete a box that no other box covers at its centre.
     victim = next(b for b in reversed(before)
@@ -147,18 +210,48 @@ def main(page):
             raise SystemExit(f"a refused edit changed the box: {selected()}")
         return m
 
-    result["refused_inverted"] = refused("#f-z_min", "99", "is inverted")
+    # A typed facing range is the same whichever end is typed first.
+    def typed(field, value):
+        expect(say(lambda: (page.fill(field, value), page.press(field, "Enter"))), "done")
+    ranges = []
+    for order in (("#f-theta_min", "5.0", "#f-theta_max", "5.6"),
+                  ("#f-theta_max", "5.6", "#f-theta_min", "5.0")):
+        typed(order[0], order[1])
+        typed(order[2], order[3])
+        ranges.append(selected()["bounds"][6:8])
+        for _ in range(2):
+            expect(say(lambda: page.click("#undo")), "undone")
+        page.locator("#boxes li").last.click()
+        if selected() != faced:
+            raise SystemExit(f"undo did not restore the drawn box: {selected()} vs {faced}")
+    if any(abs(r[0] - 5.0) > 1e-9 or abs(r[1] - 5.6) > 1e-9 for r in ranges):
+        raise SystemExit(f"typed facing ranges depend on the order: {ranges}")
+    result["typed_theta"] = ranges
+
+    result["refused_inverted"] = refused("#f-z_min", "1.9", "is inverted")
+    # The refused value does not stay in the field.
+    if abs(float(page.input_value("#f-z_min")) - faced["bounds"][4]) > 1e-3:
+        raise SystemExit(f"the refused z min stayed in its field: {page.input_value('#f-z_min')}")
     result["refused_affordance"] = refused("#f-affordance", "sitting_on_air", "unknown affordance")
-    # Put the affordance back and commit it here: left to the next field's focus, its change
-    # message could come first and be read as that field's.
-    expect(say(lambda: (page.fill("#f-affordance", SPEC["affordance"]),
-                        page.press("#f-affordance", "Enter"))), "set affordance: done")
-    expect(say(lambda: (page.fill("#f-x_max", "30"), page.press("#f-x_max", "Enter"))),
-           "set x max: done")
-    m = say(lambda: (page.fill("#f-x_min", "29"), page.press("#f-x_min", "Enter")))
-    expect(m, "Refused")
-    expect(m, "lies outside scene")
+    # The refused affordance does not stay in its field either.
+    if page.input_value("#f-affordance") != SPEC["affordance"]:
+        raise SystemExit(f"the refused affordance stayed: {page.input_value('#f-affordance')!r}")
+    # A box reaching past the walls is refused, naming the wall, and the field shows the box.
+    m = refused("#f-x_max", "30", "past the room's wall at x")
+    if abs(float(page.input_value("#f-x_max")) - faced["bounds"][1]) > 1e-3:
+        raise SystemExit(f"the refused x max stayed in its field: {page.input_value('#f-x_max')}")
     result["refused_outside"] = m
+    # A box dragged past a wall is clipped to the room: its centre dragged onto the wall keeps
+    # the half inside.
+    room = page.evaluate("labelEditor.scene.room")
+    bx0, bx1 = faced["bounds"][0], faced["bounds"][1]
+    by = (faced["bounds"][2] + faced["bounds"][3]) / 2
+    m = say(lambda: drag(screen((bx0 + bx1) / 2, by), screen(room[1][0], by)))
+    expect(m, "move (clipped to the room): done")
+    clipped = selected()["bounds"]
+    if abs(clipped[1] - room[1][0]) > 1e-9 or abs(clipped[1] - clipped[0] - (bx1 - bx0) / 2) > 0.03:
+        raise SystemExit(f"a box moved onto the wall was not clipped to it: {clipped} in {room}")
+    result["clipped"] = {"message": m, "bounds": clipped}
     expect(say(lambda: page.click("#undo")), "undone")
     page.locator("#boxes li").last.click()
     if selected() != faced:
@@ -176,7 +269,11 @@ def main(page):
         raise SystemExit("no suggestion outside the boxes to accept")
     i, det = max(free, key=lambda t: t[1]["score"])
     page.mouse.move(*screen(det["x"], det["y"]))
-    page.wait_for_selector("#tooltip:not([hidden])", timeout=5000)
+    try:
+        page.wait_for_selector("#tooltip:not([hidden])", timeout=5000)
+    except Exception as e:
+        raise SystemExit(f"no tooltip over the suggestion at {screen(det['x'], det['y'])} "
+                         f"(page scrolled, or the plan moved?): {e}")
     result["tooltip"] = page.locator("#tooltip").text_content()
     page.mouse.click(*screen(det["x"], det["y"]))
     page.wait_for_selector("#suggestion-panel:not([hidden])", timeout=5000)

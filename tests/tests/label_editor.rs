@@ -149,12 +149,11 @@ fn a_person_edits_labels_in_the_browser_and_only_the_label_stages_rerun() {
 
     // The refusals carried the split's words.
     for (k, part) in [
-        ("refused_inverted", "z range [99, "),
+        ("refused_inverted", "z range [1.9, "),
         (
             "refused_affordance",
             "unknown affordance \"sitting_on_air\" (known: ",
         ),
-        ("refused_outside", "lies outside scene \"room_000\"'s room"),
     ] {
         let m = result[k].as_str().unwrap();
         assert!(
@@ -163,6 +162,31 @@ fn a_person_edits_labels_in_the_browser_and_only_the_label_stages_rerun() {
         );
         assert!(m.contains(part), "{k}: {m}");
     }
+    // A box reaching past a wall: refused in the page, naming the wall and the room's span;
+    // dragged past it: clipped.
+    let m = result["refused_outside"].as_str().unwrap();
+    assert!(
+        m.starts_with("Refused (set x max): 30 is ")
+            && m.contains("m past the room's wall at x ")
+            && m.contains("the room spans x "),
+        "{m}"
+    );
+    assert!(
+        result["clipped"]["message"]
+            .as_str()
+            .unwrap()
+            .starts_with("move (clipped to the room)")
+    );
+    // Typed facing ranges, either end first; zoom and pan; the box list's names.
+    assert_eq!(result["typed_theta"].as_array().unwrap().len(), 2);
+    assert!((result["zoom"]["pan_px"].as_f64().unwrap() - 60.0).abs() <= 1.0);
+    assert!(
+        result["names"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|n| n.as_str().unwrap().contains(" row "))
+    );
     assert!(
         result["conflict"]
             .as_str()

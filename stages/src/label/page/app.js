@@ -11,6 +11,7 @@ const ed = {
   files: [],       // [{key, path, prefix, version, rows: [record]}]; rows edited in place
   loaded: [],      // per file: JSON of its rows as on disk
   undo: [],        // snapshots of every file's rows
+  redo: [],        // snapshots undone, newest last; any new edit clears them
   scene: null,     // /api/scene/<n>
   sceneIndex: 0,
   affordance: null,
@@ -19,7 +20,8 @@ const ed = {
   suggestion: null,// index of a selected suggestion
   handled: {},     // "scene|affordance" -> Set of suggestion indices accepted or rejected
   drag: null,
-  view: null,      // {scale, ox, oy}
+  view: null,      // {scale, x0, y0, ox, oy}; zoomed and panned from `fit`
+  fit: null,       // the view that shows the whole room
   busy: false,
 };
 window.labelEditor = ed;
@@ -62,12 +64,67 @@ function fitView() {
     scale, x0: lo[0] - pad, y0: lo[1] - pad,
     ox: (c.width - w * scale) / 2, oy: c.height - (c.height - h * scale) / 2,
   };
+  ed.fit = { ...ed.view };
 }
+
+// Zoom by `factor` keeping the map point under canvas pixel (px, py) where it is; from a
+// quarter of the whole room's scale to 40 times it.
+function zoomAt(factor, px, py) {
+  const v = ed.view, [mx, my] = toMap(px, py);
+  const scale = Math.min(ed.fit.scale * 40, Math.max(ed.fit.scale / 4, v.scale * factor));
+  v.scale = scale;
+  v.ox = px - (mx - v.x0) * scale;
+  v.oy = py + (my - v.y0) * scale;
+  redraw();
+}
+function zoomCentre(factor) { const c = $("plan"); zoomAt(factor, c.width / 2, c.height / 2); }
+function panBy(dpx, dpy) { ed.view.ox += dpx; ed.view.oy += dpy; redraw(); }
+ed.zoomAt = zoomAt;
+ed.toMap = toMap;
 
 function gridToMap(gx, gy) {
   const m = ed.scene.map_from_grid;
   return [m[0] * gx + m[1] * gy + m[2], m[3] * gx + m[4] * gy + m[5]];
 }
+
+// ---- the room ------------------------------------------------------------------------------
+
+// How far past the room's grid a box may reach (half a voxel and the split's tolerance).
+const ROOM_SLACK = 0.1;
+const AXES = ["x", "y", "z"];
+
+// A rectangle [x0, x1, y0, y1] clipped to the room: null when none of it is inside.
+function clipToRoom(rect) {
+  const [lo, hi] = ed.scene.room;
+  const out = [Math.max(rect[0], lo[0]), Math.min(rect[1], hi[0]),
+    Math.max(rect[2], lo[1]), Math.min(rect[3], hi[1])];
+  return out[1] - out[0] < 0.05 || out[3] - out[2] < 0.05 ? null : out;
+}
+
+// Why a box bound (index k of BOUNDS, value v) is past the room's walls, or null.
+function pastTheRoom(k, v) {
+  if (k >= 6 || v === null || !Number.isFinite(v)) return null;
+  const [lo, hi] = ed.scene.room, a = Math.floor(k / 2);
+  const span = `the room spans ${AXES[a]} ${lo[a].toFixed(2)}–${hi[a].toFixed(2)} m`;
+  if (v > hi[a] + ROOM_SLACK) return `${v} is ${(v - hi[a]).toFixed(2)} m past the room's wall at ${AXES[a]} ${hi[a].toFixed(2)} (${span}): a box must lie within the room`;
+  if (v < lo[a] - ROOM_SLACK) return `${v} is ${(lo[a] - v).toFixed(2)} m past the room's wall at ${AXES[a]} ${lo[a].toFixed(2)} (${span}): a box must lie within the room`;
+  return null;
+}
+
+// A typed θ bound: the facing range is the arc from θ min counter-clockwise to θ max, so
+// typing either end moves only that end and keeps the other: the same range whichever end is
+// typed first (an end typed onto the other gives the full turn only when typed as such).
+function typedTheta(bounds, k, v) {
+  const [t0, t1] = [bounds[6], bounds[7]];
+  const arc = (a) => ((a % TAU) + TAU) % TAU;
+  if (k === 6) {
+    const w = arc(t1 - v);
+    return [v, v + (w === 0 && t1 !== v ? TAU : w)];
+  }
+  const w = arc(v - t0);
+  return [t0, t0 + (w === 0 && v !== t0 ? TAU : w)];
+}
+ed.typedTheta = typedTheta;
 
 function facing(theta) { return [-Math.sin(theta), Math.cos(theta)]; }
 function thetaOf(dx, dy) { return ((Math.atan2(-dx, dy) % TAU) + TAU) % TAU; }
@@ -75,7 +132,17 @@ function thetaOf(dx, dy) { return ((Math.atan2(-dx, dy) % TAU) + TAU) % TAU; }
 // ---- state ----------------------------------------------------------------------------------
 
 function snapshot() { return JSON.stringify(ed.files.map((f) => f.rows)); }
-function pushUndo() { ed.undo.push(snapshot()); if (ed.undo.length > 200) ed.undo.shift(); }
+function pushUndo() { ed.undo.push(snapshot()); if (ed.undo.length > 200) ed.undo.shift(); ed.redo = []; }
+function undo() {
+  const s = ed.undo.pop();
+  if (!s) { message("nothing to undo", "ok"); return; }
+  ed.redo.push(snapshot()); restore(s); ed.selected = null; message("undone", "ok"); redraw();
+}
+function redo() {
+  const s = ed.redo.pop();
+  if (!s) { message("nothing to redo", "ok"); return; }
+  ed.undo.push(snapshot()); restore(s); ed.selected = null; message("redone", "ok"); redraw();
+}
 function restore(s) { const rows = JSON.parse(s); ed.files.forEach((f, i) => { f.rows = rows[i]; }); }
 
 function fileOfScene(sceneId) {
@@ -103,6 +170,30 @@ function boxesHere() {
 }
 
 ed.boxesHere = boxesHere;
+
+// The room's boxes of every other affordance (drawn, not edited here).
+function otherBoxesHere() {
+  const out = [];
+  for (const f of ed.files) {
+    if (!ed.scene.id.startsWith(f.prefix)) continue;
+    const name = ed.scene.id.slice(f.prefix.length);
+    f.rows.forEach((r, index) => {
+      if (r.scene === name && r.affordance !== ed.affordance) out.push({ key: f.key, index, r });
+    });
+  }
+  return out;
+}
+ed.otherBoxesHere = otherBoxesHere;
+
+// Each affordance's colour: the chosen one is always blue; the others take these in the
+// session's order.
+const OTHER_COLOURS = ["#c026d3", "#0d9488", "#ea580c", "#65a30d", "#be123c", "#7c3aed"];
+function colourOf(affordance) {
+  const list = ed.session.affordances.filter((a) => a !== ed.affordance);
+  const k = list.indexOf(affordance);
+  return OTHER_COLOURS[(k < 0 ? list.length : k) % OTHER_COLOURS.length];
+}
+ed.colourOf = colourOf;
 
 function boxOf(sel) { return sel ? ed.files[sel.key].rows[sel.index] : null; }
 
@@ -186,6 +277,7 @@ function redraw() {
   drawCells(g);
   if ($("show-points").checked) drawPoints(g);
   if ($("show-suggestions").checked) drawSuggestions(g);
+  if ($("show-all").checked) drawOtherBoxes(g);
   drawBoxes(g);
   if (ed.drag && ed.drag.mode === "draw") {
     const [ax, ay] = toScreen(ed.drag.x0, ed.drag.y0), [bx, by] = toScreen(ed.drag.x1, ed.drag.y1);
@@ -263,6 +355,21 @@ function drawSuggestions(g) {
   });
 }
 
+function drawOtherBoxes(g) {
+  for (const b of otherBoxesHere()) {
+    const [x0, x1, y0, y1] = b.r.bounds;
+    const [ax, ay] = toScreen(x0, y1), [bx, by] = toScreen(x1, y0);
+    const col = colourOf(b.r.affordance);
+    g.setLineDash([5, 3]); g.strokeStyle = col; g.lineWidth = 1.5;
+    g.strokeRect(ax, ay, bx - ax, by - ay);
+    g.setLineDash([]); g.lineWidth = 1;
+    // Its facing: a line from the centre along the middle of its θ range.
+    const [fx, fy] = facing((b.r.bounds[6] + b.r.bounds[7]) / 2), rad = 0.25 * ed.view.scale;
+    const cx = (ax + bx) / 2, cy = (ay + by) / 2;
+    g.beginPath(); g.moveTo(cx, cy); g.lineTo(cx + fx * rad, cy - fy * rad); g.strokeStyle = col; g.stroke();
+  }
+}
+
 function drawBoxes(g) {
   for (const b of boxesHere()) {
     const r = b.r, sel = ed.selected && ed.selected.key === b.key && ed.selected.index === b.index;
@@ -304,8 +411,20 @@ function panels() {
   $("boxes").innerHTML = boxesHere().map((b) => {
     const sel = ed.selected && ed.selected.key === b.key && ed.selected.index === b.index;
     const r = b.r.bounds;
-    return `<li data-key="${b.key}" data-index="${b.index}" class="${sel ? "selected" : ""}">x ${round(r[0])}–${round(r[1])}, y ${round(r[2])}–${round(r[3])}, z ${round(r[4])}–${round(r[5])}, θ ${round(r[6])}–${round(r[7])}</li>`;
+    return `<li data-key="${b.key}" data-index="${b.index}" class="${sel ? "selected" : ""}"><span class="name">${esc(boxName(b))}</span> x ${round(r[0])}–${round(r[1])}, y ${round(r[2])}–${round(r[3])}, z ${round(r[4])}–${round(r[5])}, θ ${round(r[6])}–${round(r[7])}</li>`;
   }).join("");
+  const others = [...new Set(otherBoxesHere().map((b) => b.r.affordance))];
+  $("legend").innerHTML = $("show-all").checked && others.length
+    ? "Also drawn: " + others.map((a) => `<span style="color:${colourOf(a)}">▭ ${esc(a)} (${otherBoxesHere().filter((b) => b.r.affordance === a).length})</span>`).join(", ")
+    : "";
+}
+
+// A box's name in the list: where it came from (the label file's `source`: a rule and its
+// object, the generator, the editor) and its row in its file.
+function boxName(b) {
+  const f = ed.files[b.key];
+  const src = b.r.source ? b.r.source : "no source";
+  return `${src} — ${f.path.split("/").pop()} row ${b.index + 1}:`;
 }
 function round(v) { return Math.round(v * 1000) / 1000; }
 
@@ -389,10 +508,18 @@ function hitSuggestion(x, y) {
 function planEvents() {
   const c = $("plan");
   const pos = (e) => { const r = c.getBoundingClientRect(); return [e.clientX - r.left, e.clientY - r.top]; };
+  c.addEventListener("wheel", (e) => {
+    if (!ed.scene) return;
+    e.preventDefault();
+    const [px, py] = pos(e);
+    zoomAt(Math.exp(-e.deltaY * 0.0015), px, py);
+  }, { passive: false });
+  c.addEventListener("contextmenu", (e) => e.preventDefault());
   c.addEventListener("pointerdown", (e) => {
     if (!ed.scene || ed.busy) return;
     const [px, py] = pos(e), [x, y] = toMap(px, py);
     c.setPointerCapture(e.pointerId);
+    if (e.button === 1 || e.button === 2 || e.shiftKey) { ed.drag = { mode: "pan", px, py }; return; }
     const h = hitHandle(px, py);
     if (h) { ed.drag = { mode: "resize", handle: h, rect: boxOf(ed.selected).bounds.slice(0, 4) }; return; }
     const b = hitBox(x, y);
@@ -411,6 +538,7 @@ function planEvents() {
     const [px, py] = pos(e), [x, y] = toMap(px, py);
     tooltip(px, py, x, y);
     const d = ed.drag; if (!d) return;
+    if (d.mode === "pan") { const dx = px - d.px, dy = py - d.py; d.px = px; d.py = py; panBy(dx, dy); return; }
     if (d.mode === "draw") { d.x1 = x; d.y1 = y; }
     if (d.mode === "move") { const dx = x - d.x0, dy = y - d.y0; d.rect = [d.start[0] + dx, d.start[1] + dx, d.start[2] + dy, d.start[3] + dy]; }
     if (d.mode === "resize") { d.rect[d.handle[0]] = x; d.rect[d.handle[1]] = y; }
@@ -418,16 +546,24 @@ function planEvents() {
   });
   c.addEventListener("pointerup", async () => {
     const d = ed.drag; ed.drag = null; if (!d) return;
+    if (d.mode === "pan") { redraw(); return; }
     if (d.mode === "draw") {
       const [x0, x1] = [Math.min(d.x0, d.x1), Math.max(d.x0, d.x1)], [y0, y1] = [Math.min(d.y0, d.y1), Math.max(d.y0, d.y1)];
       if (x1 - x0 < 0.05 || y1 - y0 < 0.05) { redraw(); return; }
-      await addBox([x0, x1, y0, y1], null, "new box");
+      const rect = clipToRoom([x0, x1, y0, y1]);
+      if (!rect) { message("Refused (new box): it lies outside the room", "error"); redraw(); return; }
+      const clipped = rect.some((v, k) => v !== [x0, x1, y0, y1][k]);
+      await addBox(rect, null, clipped ? "new box (clipped to the room)" : "new box");
     } else {
       const { key, index } = ed.selected;
       const r = d.rect;
-      const rect = [Math.min(r[0], r[1]), Math.max(r[0], r[1]), Math.min(r[2], r[3]), Math.max(r[2], r[3])];
-      if (rect.every((v, k) => Math.abs(v - boxOf(ed.selected).bounds[k]) < 1e-9)) { redraw(); return; }
-      await commit(key, index, (rows) => { rect.forEach((v, k) => { rows[index].bounds[k] = v; }); }, d.mode === "move" ? "move" : "resize");
+      const raw = [Math.min(r[0], r[1]), Math.max(r[0], r[1]), Math.min(r[2], r[3]), Math.max(r[2], r[3])];
+      if (raw.every((v, k) => Math.abs(v - boxOf(ed.selected).bounds[k]) < 1e-9)) { redraw(); return; }
+      const what = d.mode === "move" ? "move" : "resize";
+      const rect = clipToRoom(raw);
+      if (!rect) { message(`Refused (${what}): the box would lie outside the room`, "error"); redraw(); return; }
+      const clipped = rect.some((v, k) => v !== raw[k]);
+      await commit(key, index, (rows) => { rect.forEach((v, k) => { rows[index].bounds[k] = v; }); }, clipped ? `${what} (clipped to the room)` : what);
     }
   });
   c.addEventListener("pointerleave", () => { $("tooltip").hidden = true; });
@@ -507,7 +643,12 @@ function wire() {
   $("slice").addEventListener("change", (e) => { ed.slice = e.target.value ? e.target.value.split(",").map(Number) : null; redraw(); });
   $("show-points").addEventListener("change", redraw);
   $("show-suggestions").addEventListener("change", redraw);
-  $("undo").addEventListener("click", () => { const s = ed.undo.pop(); if (s) { restore(s); ed.selected = null; message("undone", "ok"); redraw(); } });
+  $("show-all").addEventListener("change", redraw);
+  $("undo").addEventListener("click", undo);
+  $("redo").addEventListener("click", redo);
+  $("zoom-in").addEventListener("click", () => zoomCentre(1.5));
+  $("zoom-out").addEventListener("click", () => zoomCentre(1 / 1.5));
+  $("fit").addEventListener("click", () => { ed.view = { ...ed.fit }; redraw(); });
   $("delete").addEventListener("click", deleteSelected);
   $("save").addEventListener("click", save);
   $("accept").addEventListener("click", accept);
@@ -519,20 +660,38 @@ function wire() {
   BOUNDS.forEach((n, k) => $(`f-${n}`).addEventListener("change", async (e) => {
     if (!ed.selected) return;
     const v = e.target.value === "" ? null : Number(e.target.value);
-    const { key, index } = ed.selected;
-    await commit(key, index, (rows) => { rows[index].bounds[k] = v; }, `set ${n.replace("_", " ")}`);
+    const { key, index } = ed.selected, what = `set ${n.replace("_", " ")}`;
+    const past = pastTheRoom(k, v);
+    let ok = false;
+    if (past) {
+      message(`Refused (${what}): ${past}`, "error");
+    } else if (k >= 6 && v !== null && Number.isFinite(v)) {
+      const th = typedTheta(boxOf(ed.selected).bounds, k, v);
+      ok = await commit(key, index, (rows) => { rows[index].bounds[6] = th[0]; rows[index].bounds[7] = th[1]; }, what);
+    } else {
+      ok = await commit(key, index, (rows) => { rows[index].bounds[k] = v; }, what);
+    }
+    // A refused value does not stay in the field: it shows the box as it is.
+    if (!ok && ed.selected) e.target.value = round(boxOf(ed.selected).bounds[k]);
+    redraw();
   }));
   $("f-affordance").addEventListener("change", async (e) => {
     if (!ed.selected) return;
     const { key, index } = ed.selected, name = e.target.value.trim();
     const ok = await commit(key, index, (rows) => { rows[index].affordance = name; }, "set affordance");
+    if (!ok && ed.selected) e.target.value = boxOf(ed.selected).affordance;
     // A box moved to another affordance leaves this one's view; show it where it went.
     if (ok && name !== ed.affordance) { ed.affordance = name; $("affordance").value = name; redraw(); }
   });
   document.addEventListener("keydown", (e) => {
     if (e.target.tagName === "INPUT") return;
     if (e.key === "Delete" || e.key === "Backspace") { e.preventDefault(); deleteSelected(); }
-    if (e.key === "z" && (e.ctrlKey || e.metaKey)) { e.preventDefault(); $("undo").click(); }
+    const mod = e.ctrlKey || e.metaKey;
+    if (mod && (e.key === "y" || ((e.key === "z" || e.key === "Z") && e.shiftKey))) { e.preventDefault(); redo(); return; }
+    if (e.key === "z" && mod) { e.preventDefault(); undo(); }
+    if (!mod && (e.key === "+" || e.key === "=")) zoomCentre(1.5);
+    if (!mod && e.key === "-") zoomCentre(1 / 1.5);
+    if (!mod && e.key === "0") { ed.view = { ...ed.fit }; redraw(); }
   });
   window.addEventListener("beforeunload", (e) => { if (dirtyFiles().length) { e.preventDefault(); e.returnValue = ""; } });
   planEvents();

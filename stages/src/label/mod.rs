@@ -4,16 +4,23 @@
 //!
 //! - **the room**: the top-down plan of the scene's voxel grid (occupied cells, horizontal
 //!   surfaces by height), switchable height slices, the cloud's points as a faint background,
-//!   the label boxes of the chosen affordance and, when an `affordance_map` stage has mapped the
-//!   room, its detections as suggestions (the skeleton's footprint, its facing, the score on
-//!   hover);
-//! - **edits**: draw a box (drag), set its z range and facing range (a dial with two handles;
-//!   the defaults come from the affordance's skeleton: its torso height ± one voxel, facing
-//!   ± 0.3 rad), move, resize, delete, accept or reject a suggestion (an accepted one becomes a
-//!   box around the model's pose, ± one voxel and ± 0.3 rad), undo. An edit the split stage
-//!   would refuse (a box outside the room, an inverted range, an unknown affordance) is refused
-//!   in the page with the split's own message ([`crate::split::check_label_row`],
-//!   [`crate::split::check_box_in_room`]);
+//!   the label boxes of the chosen affordance (listed by name: their `source` and file row),
+//!   the other affordances' boxes dashed in their own colours (a legend names them; hidden with
+//!   a checkbox) and, when an `affordance_map` stage has mapped the room, its detections as
+//!   suggestions (the skeleton's footprint, its facing, the score on hover); zoom about the
+//!   pointer (the wheel, `+`/`-`, buttons), pan (Shift-drag, or the middle or right button),
+//!   `Fit` (`0`) for the whole room;
+//! - **edits**: draw a box (drag), set its z range and facing range (a dial with two handles,
+//!   or typed: either end, in either order, moves only that end of the arc from θ min
+//!   counter-clockwise to θ max; the defaults come from the affordance's skeleton: its torso
+//!   height ± one voxel, facing ± 0.3 rad), move, resize, delete, accept or reject a suggestion
+//!   (an accepted one becomes a box around the model's pose, ± one voxel and ± 0.3 rad), undo
+//!   and redo (Ctrl+Z, Ctrl+Shift+Z / Ctrl+Y). A box stays within the room: drawn, moved or
+//!   resized past a wall it is clipped to the room (and the message says so); a typed bound
+//!   more than 0.1 m past a wall is refused, naming the wall. An edit the split stage would
+//!   refuse (an inverted range, an unknown affordance) is refused in the page with the split's
+//!   own message ([`crate::split::check_label_row`], [`crate::split::check_box_in_room`]); a
+//!   refused value does not stay in its field;
 //! - **saving**: the label files of the pipeline (`[dataset] labels = { files = … }` or a
 //!   glob; a source whose labels a stage writes cannot be edited, and the error says how to
 //!   label by file) are rewritten atomically — a temporary file beside it, synced, renamed over

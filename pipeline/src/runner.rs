@@ -671,11 +671,11 @@ impl<'a> Engine<'a> {
             }
         }
         if walk.labels.is_none() && walk.labels_why.is_none() {
-            // Key entries ("<source>:<file>" or "<source>" for named sources) and inputs.
+            // Key entries ("<source>:<name>", or "<name>" for the unnamed source: each label
+            // file's name and content, see `label_entries`) and inputs.
             let mut hashes: BTreeMap<String, ContentHash> = BTreeMap::new();
             let mut named: BTreeMap<String, Vec<PathBuf>> = BTreeMap::new();
             let mut single: Option<Input> = None;
-            let mut tree_hash: Option<ContentHash> = None;
             let mut why = None;
             let mut later = false;
             for src in &self.spec.sources {
@@ -692,11 +692,10 @@ impl<'a> Engine<'a> {
                             Some(n) => format!("scenes.{n}.labels"),
                         };
                         let files = self.resolve_files(&what, patterns, *is_glob)?;
-                        let mut paths = Vec::new();
-                        for (rel, p) in files {
-                            hashes.insert(format!("{prefix}{rel}"), self.hasher.hash_path(&p)?);
-                            paths.push(p);
+                        for (name, h) in self.label_entries(&files)? {
+                            hashes.insert(format!("{prefix}{name}"), h);
                         }
+                        let paths: Vec<PathBuf> = files.into_iter().map(|(_, p)| p).collect();
                         match &src.name {
                             Some(n) => {
                                 named.insert(n.clone(), paths);
@@ -706,14 +705,15 @@ impl<'a> Engine<'a> {
                     }
                     Some(Source::Stage { stage, slot }) => {
                         if let Some(dir) = stage_output(walk, stage, slot) {
-                            let h = self.hasher.hash_tree(&dir)?;
+                            let files = files_in(&dir)?;
+                            for (name, h) in self.label_entries(&files)? {
+                                hashes.insert(format!("{prefix}{name}"), h);
+                            }
                             match &src.name {
                                 Some(n) => {
-                                    hashes.insert(n.clone(), h);
                                     named.insert(n.clone(), vec![dir]);
                                 }
                                 None => {
-                                    tree_hash = Some(h);
                                     single = Some(Input::Path(dir));
                                 }
                             }
@@ -730,18 +730,42 @@ impl<'a> Engine<'a> {
             if let Some(w) = why {
                 walk.labels_why = Some(w);
             } else if !later {
-                walk.labels = match (single, tree_hash) {
-                    // The unnamed source: the key and input as they always were.
-                    (Some(i), Some(h)) => Some((KeyInput::Source(h), i)),
-                    (Some(i), None) => Some((KeyInput::Sources(hashes), i)),
-                    (None, _) if !named.is_empty() => {
+                walk.labels = match single {
+                    Some(i) => Some((KeyInput::Sources(hashes), i)),
+                    None if !named.is_empty() => {
                         Some((KeyInput::Sources(hashes), Input::SourceLabels(named)))
                     }
-                    (None, _) => None,
+                    None => None,
                 };
             }
         }
         Ok(())
+    }
+
+    /// How a source's label files enter the keys of the stages that read them: each file's
+    /// name (its path inside a stage's slot) and content, so the key follows what the labels
+    /// are, not where they are kept — a generator's labels and a byte-identical copy of its
+    /// files are one key, and editing one file names it. `files` are (path as the pipeline
+    /// names it, path on disk) in the order the stages read them (sorted paths); when their
+    /// names alone would not say that order (two files of one name, or names that sort
+    /// otherwise than their paths), the paths as named are used instead.
+    fn label_entries(
+        &self,
+        files: &[(String, PathBuf)],
+    ) -> Result<Vec<(String, ContentHash)>, RunError> {
+        let mut files = files.to_vec();
+        files.sort_by(|a, b| a.1.cmp(&b.1));
+        let names: Vec<String> = files
+            .iter()
+            .map(|(rel, _)| rel.rsplit('/').next().unwrap_or(rel).to_owned())
+            .collect();
+        let in_order = names.windows(2).all(|w| w[0] < w[1]);
+        let mut out = Vec::with_capacity(files.len());
+        for ((rel, p), name) in files.iter().zip(names) {
+            let key = if in_order { name } else { rel.clone() };
+            out.push((key, self.hasher.hash_path(p)?));
+        }
+        Ok(out)
     }
 
     /// The key (and, once published, the slot directory) of an upstream job.
@@ -1832,6 +1856,34 @@ impl<'a> Engine<'a> {
 }
 
 /// `stage` or `stage[scene]`, for messages.
+/// Every file under `dir` as (its path inside `dir`, `/`-separated; its path), sorted: a stage
+/// slot's label files as the stages reading them see them.
+fn files_in(dir: &Path) -> Result<Vec<(String, PathBuf)>, RunError> {
+    fn walk(root: &Path, d: &Path, out: &mut Vec<(String, PathBuf)>) -> std::io::Result<()> {
+        for e in std::fs::read_dir(d)? {
+            let p = e?.path();
+            if p.is_dir() {
+                walk(root, &p, out)?;
+            } else {
+                let rel: Vec<String> = p
+                    .strip_prefix(root)
+                    .unwrap_or(&p)
+                    .components()
+                    .map(|c| c.as_os_str().to_string_lossy().into_owned())
+                    .collect();
+                out.push((rel.join("/"), p));
+            }
+        }
+        Ok(())
+    }
+    let mut out = Vec::new();
+    walk(dir, dir, &mut out).map_err(|e| {
+        RunError::Dataset(format!("cannot list the labels in {}: {e}", dir.display()))
+    })?;
+    out.sort_by(|a, b| a.1.cmp(&b.1));
+    Ok(out)
+}
+
 fn job_label(stage: &str, scene: Option<&str>) -> String {
     match scene {
         Some(sc) => format!("{stage}[{sc}]"),

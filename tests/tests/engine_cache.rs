@@ -47,7 +47,7 @@ fn label_change_reruns_only_label_dependent_stages() {
     assert_eq!(
         text(&out.stdout),
         "gen: fresh\nstats: fresh (4/4 scenes fresh)\njoin: stale\n  stale: input \"labels\" \
-         changed (files labels/a.csv)\ntotal: fresh\nsummary: stale\n  stale: input \"table\" changed\n"
+         changed (files a.csv)\ntotal: fresh\nsummary: stale\n  stale: input \"table\" changed\n"
     );
     let (_, v) = ws.run_json("p.toml", &[]);
     assert_eq!(ran(&v), ["join", "summary"]);

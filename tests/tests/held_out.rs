@@ -156,6 +156,18 @@ fn a_held_out_source_is_scored_by_the_final_models_and_never_trained_on() {
         let models = &job_outputs(dir, &v, &f.name, "models")[""];
         let m = stages::learn::model::Model::read(&models.join(name).join("final.json")).unwrap();
         assert!(m.final_model);
+        // A degenerate final model is flagged, in its file and in its result.
+        assert_eq!(f.flags, m.flags);
+        let zero = m.operating_points.iter().any(|op| {
+            matches!(&op.scorer, stages::learn::methods::Scorer::Linear { raw, .. }
+                if raw.v.iter().all(|w| *w == 0.0))
+        });
+        assert_eq!(
+            zero,
+            m.flags.iter().any(|x| x.contains("every weight is 0")),
+            "{:?}",
+            m.flags
+        );
         let train_poses: u64 = in_folds.iter().map(|s| split.scenes[s][name][0]).sum();
         assert_eq!(
             m.train_examples[0] + m.train_examples[1],

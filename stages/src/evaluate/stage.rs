@@ -84,8 +84,8 @@ impl Stage for Evaluate {
     /// 5: `evaluation.json` records each affordance's skeleton (`skeletons`).
     /// 7: the SVM baselines' candidates record their certified duality gap.
     /// 8: the final models on the split's held-out sources (`held_out`, held_out.parquet).
-    /// 9: held_out.parquet's scores NaN where undefined.
-    const VERSION: u32 = 9;
+    /// 9: held_out.parquet's scores NaN where undefined. 10: the models' degenerate `flags`.
+    const VERSION: u32 = 10;
     const MODE: Mode = Mode::DatasetWide;
     type Params = EvaluateParams;
     const BOUNDS: &'static [ParamBound] = &[
@@ -481,6 +481,7 @@ impl Evaluate {
             selection: m.selection,
             rotation_groups: m.rotation_groups.clone(),
             refits: m.refits.clone(),
+            flags: m.flags.clone(),
         };
         Ok(Scored {
             result,

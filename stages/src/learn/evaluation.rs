@@ -119,6 +119,9 @@ pub struct FoldResult {
     /// Rotated selection: the selected candidates refitted on every training scene.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub refits: Vec<Refit>,
+    /// The model's degenerate flags (every weight zero, every validation pose positive).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub flags: Vec<String>,
 }
 
 /// Mean ± std over folds.

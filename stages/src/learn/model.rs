@@ -86,9 +86,54 @@ pub struct Model {
     /// S-SVM: per-iteration trace of the selected C (rotated selection: rotation 1's run,
     /// validated on its group; the iterates file has its w in this model's standardisation).
     pub trace: Vec<IterateTrace>,
+    /// What makes the model degenerate, one line per operating point that is
+    /// ([`degenerate_flags`]): every weight zero, or a threshold that marks every validation
+    /// pose positive. Empty for a model that is neither.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub flags: Vec<String>,
     /// Seconds to train (all candidates). Kept in `timings.json`, not in the model file.
     #[serde(skip_serializing, default)]
     pub train_time_s: f64,
+}
+
+/// The flags of a model whose operating points are `points`, validated on
+/// `validation_poses` poses: per point, a linear scorer whose every weight is 0 (the converged
+/// optimum of an S-SVM on features it cannot use: one score for every pose, so the model
+/// predicts every pose or none), and a threshold that marks every validation pose positive.
+pub fn degenerate_flags(
+    points: &[crate::learn::methods::OperatingPoint],
+    validation_poses: u64,
+) -> Vec<String> {
+    let mut out = Vec::new();
+    for op in points {
+        let rule = match op.rule {
+            ThresholdRule::Zero => "at s > 0",
+            ThresholdRule::ValidationF1 => "at the tuned threshold",
+        };
+        if let crate::learn::methods::Scorer::Linear { raw, .. } = &op.scorer
+            && raw.v.iter().all(|w| *w == 0.0)
+        {
+            let predicts = if raw.c > op.threshold {
+                "every pose"
+            } else {
+                "no pose"
+            };
+            out.push(format!(
+                "{rule}: every weight is 0, so the score is {} for every pose and the model \
+                 predicts {predicts} (threshold {})",
+                raw.c, op.threshold
+            ));
+            continue;
+        }
+        let v = &op.validation;
+        if validation_poses > 0 && v.tp + v.fp == validation_poses {
+            out.push(format!(
+                "{rule}: the threshold {} marks every validation pose positive",
+                op.threshold
+            ));
+        }
+    }
+    out
 }
 
 impl Model {
@@ -192,5 +237,73 @@ impl Model {
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod degenerate_tests {
+    use super::*;
+    use crate::learn::data::RawLinear;
+    use crate::learn::methods::{OperatingPoint, Scorer};
+
+    fn point(rule: ThresholdRule, v: Vec<f64>, c: f64, threshold: f64, val: Prf) -> OperatingPoint {
+        OperatingPoint {
+            rule,
+            hyper: BTreeMap::new(),
+            threshold,
+            validation: val,
+            at_grid_edge: Vec::new(),
+            scorer: Scorer::Linear {
+                raw: RawLinear { v, c },
+                w_standardised: Vec::new(),
+                expand: None,
+            },
+        }
+    }
+
+    #[test]
+    fn zero_weights_and_all_positive_thresholds_are_flagged() {
+        let some = Prf::from_table(3, 5, 2);
+        // The S-SVM's w = 0 optimum with a tuned threshold below its constant score.
+        let flags = degenerate_flags(
+            &[
+                point(ThresholdRule::Zero, vec![0.0; 4], 0.0, 0.0, some),
+                point(ThresholdRule::ValidationF1, vec![0.0; 4], 0.0, -1.0, some),
+            ],
+            100,
+        );
+        assert_eq!(flags.len(), 2, "{flags:?}");
+        assert!(
+            flags[0].starts_with("at s > 0: every weight is 0")
+                && flags[0].contains("predicts no pose")
+        );
+        assert!(
+            flags[1].contains("predicts every pose (threshold -1)"),
+            "{flags:?}"
+        );
+        // Weights, but a threshold that marks all 100 validation poses positive.
+        let all = Prf::from_table(10, 90, 0);
+        let flags = degenerate_flags(
+            &[point(
+                ThresholdRule::ValidationF1,
+                vec![0.5, 0.0],
+                1.0,
+                -9.0,
+                all,
+            )],
+            100,
+        );
+        assert_eq!(
+            flags,
+            ["at the tuned threshold: the threshold -9 marks every validation pose positive"]
+        );
+        // A working model: no flag.
+        assert!(
+            degenerate_flags(
+                &[point(ThresholdRule::Zero, vec![0.5, 0.0], 1.0, 0.0, some)],
+                100
+            )
+            .is_empty()
+        );
     }
 }

@@ -164,7 +164,9 @@ impl Stage for Report {
     /// the legend paragraphs and links; sections in one order).
     /// 10: the linear SVM baselines' certified duality gaps in the protocol table.
     /// 11: the held-out sources' section, Table 1 rows and maps.
-    const VERSION: u32 = 11;
+    /// 12: the skeletons' provenance stated as it is (hand-built, not derived from CAD-60).
+    /// 13: degenerate models noted in Table 3 and the held-out tables.
+    const VERSION: u32 = 13;
     const MODE: Mode = Mode::DatasetWide;
     type Params = ReportParams;
     const BOUNDS: &'static [ParamBound] =
@@ -845,6 +847,20 @@ fn comparison_table(ev: &Evaluation) -> Section {
                     edges.into_iter().collect::<Vec<_>>().join(", ")
                 ));
             }
+            let flagged: Vec<&crate::learn::evaluation::FoldResult> = ev
+                .folds
+                .iter()
+                .filter(|f| f.name == s.name && f.affordance == *a && !f.flags.is_empty())
+                .collect();
+            if let Some(first) = flagged.first() {
+                notes.push(format!(
+                    "degenerate model in {} of {} folds (fold {}: {})",
+                    flagged.len(),
+                    s.folds,
+                    first.fold,
+                    first.flags.join("; ")
+                ));
+            }
             let label = if s.name == s.method.name() {
                 s.method.name().to_owned()
             } else {
@@ -1077,6 +1093,9 @@ fn held_out_section(ev: &Evaluation, split: &SplitFile) -> Option<Section> {
                         "no positives in this source: F1 undefined; {} false positives",
                         f.test.fp
                     ));
+                }
+                if !f.flags.is_empty() {
+                    notes.push(format!("degenerate model: {}", f.flags.join("; ")));
                 }
                 rows_out.push(vec![
                     a.name().to_owned(),
@@ -1385,7 +1404,7 @@ fn skeletons_item(ev: &Evaluation) -> String {
         })
         .map(|a| a.name())
         .collect();
-    let builtin = "**Skeletons**: affmap's built-in 15-joint prototypes (`data/skeletons/*.json`; `affmap skeletons` derives them from CAD-60), one per affordance, as in the paper.";
+    let builtin = "**Skeletons**: affmap's built-in 15-joint prototypes (`data/skeletons/*.json`), one per affordance, in CAD-60's joint order — **a departure**: the paper derives its prototypes from CAD-60 recordings; these are hand-built from adult anthropometry (about 1.75 m stature) and posed like the paper's Fig. 3, because the recordings could not be obtained (`data/skeletons/README.md`). `affmap skeletons` derives prototypes from CAD-60 recordings where a user has them.";
     if given.is_empty() {
         builtin.to_owned()
     } else {

@@ -89,8 +89,9 @@ impl Stage for Train {
     const KIND: &'static str = "train";
     /// 13: the linear SVM baselines record each fit's relative duality gap (`duality_gap`).
     /// 14: the S-SVM's sums over rows per scene (rank-independent). 15: the cutting-plane
-    /// SVMs' (`svm_solver`) likewise, so they share their rows over ranks too.
-    const VERSION: u32 = 15;
+    /// SVMs' (`svm_solver`) likewise, so they share their rows over ranks too. 16: a
+    /// degenerate model's `flags`.
+    const VERSION: u32 = 16;
     const MODE: Mode = Mode::DatasetWide;
     type Params = MethodParams;
     const BOUNDS: &'static [ParamBound] = &[
@@ -379,6 +380,13 @@ impl Stage for Train {
                 let (model, iterates) = held.model(&pp, fs, is_final, fitted, secs);
                 let fit_sent = held.net.sent() - sent;
                 write_model(&dir, &model, &iterates)?;
+                for f in &model.flags {
+                    ctx.warn(format!(
+                        "{} {} {what}: degenerate model {f}",
+                        pp.method.name(),
+                        a.name()
+                    ));
+                }
                 if !model.converged {
                     ctx.warn(format!(
                         "{} {} {what}: a solver stopped at its iteration cap",
@@ -697,7 +705,7 @@ impl Held<'_> {
         ));
         let (tp, tn) = self.counts(&ex.rows_of(&train_scenes));
         let (vp, vn) = self.counts(&ex.rows_of(&validation_scenes));
-        let model = Model {
+        let mut model = Model {
             format: MODEL_FORMAT,
             method: p.method,
             affordance: self.affordance,
@@ -729,8 +737,11 @@ impl Held<'_> {
             rotation_groups: groups,
             refits: tr.refits,
             trace: tr.trace,
+            flags: Vec::new(),
             train_time_s,
         };
+        model.flags =
+            crate::learn::model::degenerate_flags(&model.operating_points, (vp + vn) as u64);
         (model, tr.iterates)
     }
 }

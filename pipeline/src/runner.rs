@@ -567,12 +567,10 @@ impl<'a> Engine<'a> {
             }
             matched.sort();
             for m in matched {
-                let rel = m.strip_prefix(&self.spec.base_dir).unwrap_or(&m);
-                let rel: Vec<String> = rel
-                    .components()
-                    .map(|c| c.as_os_str().to_string_lossy().into_owned())
-                    .collect();
-                out.push((rel.join("/"), m));
+                out.push((
+                    slash_path(m.strip_prefix(&self.spec.base_dir).unwrap_or(&m)),
+                    m,
+                ));
             }
         }
         Ok(out)
@@ -1856,6 +1854,15 @@ impl<'a> Engine<'a> {
 }
 
 /// `stage` or `stage[scene]`, for messages.
+/// A relative path with `/` between its parts, whatever the platform.
+fn slash_path(rel: &Path) -> String {
+    let parts: Vec<String> = rel
+        .components()
+        .map(|c| c.as_os_str().to_string_lossy().into_owned())
+        .collect();
+    parts.join("/")
+}
+
 /// Every file under `dir` as (its path inside `dir`, `/`-separated; its path), sorted: a stage
 /// slot's label files as the stages reading them see them.
 fn files_in(dir: &Path) -> Result<Vec<(String, PathBuf)>, RunError> {
@@ -1865,13 +1872,7 @@ fn files_in(dir: &Path) -> Result<Vec<(String, PathBuf)>, RunError> {
             if p.is_dir() {
                 walk(root, &p, out)?;
             } else {
-                let rel: Vec<String> = p
-                    .strip_prefix(root)
-                    .unwrap_or(&p)
-                    .components()
-                    .map(|c| c.as_os_str().to_string_lossy().into_owned())
-                    .collect();
-                out.push((rel.join("/"), p));
+                out.push((slash_path(p.strip_prefix(root).unwrap_or(&p)), p));
             }
         }
         Ok(())

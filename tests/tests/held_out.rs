@@ -12,36 +12,22 @@ use common::{affmap, job_outputs, run_json, text};
 use stages::core::formats::split::SplitFile;
 use stages::learn::evaluation::Evaluation;
 
-const PIPELINE: &str = r#"version = 1
-name = "held_out"
-
-[dataset.scenes.synthetic]
+/// The two sources of generated rooms, "other" held out.
+const SOURCES: &str = r#"[dataset.scenes.synthetic]
 glob = "syn/scans/*.mcap"
 labels = { files = ["syn/labels.parquet"] }
 
 [dataset.scenes.other]
 glob = "oth/scans/*.mcap"
 labels = { files = ["oth/labels.parquet"] }
+"#;
 
-[stages.clouds]
-kind = "ingest_mcap"
-inputs = { scan = "dataset.scenes" }
+/// The learning tests' upstream over [`SOURCES`], then two train stages, evaluate and report.
+fn pipeline() -> String {
+    common::learning_upstream("held_out", SOURCES, ", test_sources = [\"other\"]") + STAGES
+}
 
-[stages.voxels]
-kind = "voxelise"
-inputs = { cloud = "clouds.cloud" }
-params = { voxel_size_m = 0.1 }
-
-[stages.features]
-kind = "featurise"
-inputs = { grid = "voxels.grid" }
-params = { theta_steps = 8, theta_step_rad = 0.785398, xy_stride = 2, normal_cube = { size_m = 0.6, cell_m = 0.3, components = [2] } }
-
-[stages.split]
-kind = "split"
-inputs = { features = "features.features", grid = "voxels.grid", labels = "dataset.labels" }
-params = { k = 2, seed = 3, test_sources = ["other"] }
-
+const STAGES: &str = r#"
 [stages.gaussian]
 kind = "train"
 inputs = { features = "features.features", split = "split.split" }
@@ -61,29 +47,6 @@ kind = "report"
 inputs = { evaluation = "evaluate.evaluation", split = "split.split", grid = "voxels.grid" }
 "#;
 
-fn synth(dir: &Path, out: &str, rooms: &str, seed: &str) {
-    let o = affmap(
-        dir,
-        &[
-            "synth",
-            "-q",
-            "--rooms",
-            rooms,
-            "--seed",
-            seed,
-            "--min-size",
-            "4",
-            "--max-size",
-            "5",
-            "--downsample",
-            "16",
-            "--out",
-            out,
-        ],
-    );
-    assert!(o.status.success(), "{}", text(&o.stderr));
-}
-
 /// Every final model's file under a train stage's models directory, by relative path.
 fn finals(models: &Path) -> BTreeMap<String, Vec<u8>> {
     common::tree(models)
@@ -96,9 +59,9 @@ fn finals(models: &Path) -> BTreeMap<String, Vec<u8>> {
 fn a_held_out_source_is_scored_by_the_final_models_and_never_trained_on() {
     let ws = tempfile::tempdir().unwrap();
     let dir = ws.path();
-    synth(dir, "syn", "8", "3");
-    synth(dir, "oth", "3", "11");
-    std::fs::write(dir.join("held_out.toml"), PIPELINE).unwrap();
+    common::synth_rooms(dir, "syn", 8, 3);
+    common::synth_rooms(dir, "oth", 3, 11);
+    std::fs::write(dir.join("held_out.toml"), pipeline()).unwrap();
     let v = run_json(dir, "held_out.toml", ".affmap");
 
     let split_dir = &job_outputs(dir, &v, "split", "split")[""];
@@ -239,8 +202,8 @@ fn a_held_out_source_is_scored_by_the_final_models_and_never_trained_on() {
 fn test_sources_that_cannot_be_held_out_say_why() {
     let ws = tempfile::tempdir().unwrap();
     let dir = ws.path();
-    synth(dir, "syn", "8", "3");
-    synth(dir, "oth", "1", "11");
+    common::synth_rooms(dir, "syn", 8, 3);
+    common::synth_rooms(dir, "oth", 1, 11);
     let cases: [(&str, &str, &[&str]); 3] = [
         (
             "test_sources = [\"othr\"]",
@@ -259,7 +222,7 @@ fn test_sources_that_cannot_be_held_out_say_why() {
         ),
     ];
     for (split_param, train_param, says) in cases {
-        let cfg = PIPELINE
+        let cfg = pipeline()
             .replace("test_sources = [\"other\"]", split_param)
             .replace(
                 "params = { method = \"gaussian\", ",
@@ -274,7 +237,7 @@ fn test_sources_that_cannot_be_held_out_say_why() {
         }
     }
     // One unnamed source: there is nothing to name.
-    let cfg = PIPELINE
+    let cfg = pipeline()
         .replace(
             "[dataset.scenes.synthetic]\nglob = \"syn/scans/*.mcap\"\nlabels = { files = [\"syn/labels.parquet\"] }\n\n[dataset.scenes.other]\nglob = \"oth/scans/*.mcap\"\nlabels = { files = [\"oth/labels.parquet\"] }",
             "[dataset]\nscenes = { glob = \"syn/scans/*.mcap\" }\nlabels = { files = [\"syn/labels.parquet\"] }",

@@ -6,42 +6,24 @@ mod common;
 
 use common::{affmap, job_outputs, run_json, stage_json, text};
 
-const PIPELINE: &str = r#"version = 1
-name = "label_keys"
-
-[dataset]
-scenes = { stage = "rooms.scans" }
-labels = { stage = "rooms.labels" }
-
+/// The learning tests' upstream over rooms a generating stage writes, labels and all.
+fn pipeline() -> String {
+    let dataset =
+        "[dataset]\nscenes = { stage = \"rooms.scans\" }\nlabels = { stage = \"rooms.labels\" }\n";
+    common::learning_upstream("label_keys", dataset, "")
+        + r#"
 [stages.rooms]
 kind = "synth_scenes"
 params = { rooms = 8, seed = 3, room_size_m = [4.0, 5.0], camera = { downsample = 16 } }
-
-[stages.clouds]
-kind = "ingest_mcap"
-inputs = { scan = "dataset.scenes" }
-
-[stages.voxels]
-kind = "voxelise"
-inputs = { cloud = "clouds.cloud" }
-params = { voxel_size_m = 0.1 }
-
-[stages.features]
-kind = "featurise"
-inputs = { grid = "voxels.grid" }
-params = { theta_steps = 8, theta_step_rad = 0.785398, xy_stride = 2, normal_cube = { size_m = 0.6, cell_m = 0.3, components = [2] } }
-
-[stages.split]
-kind = "split"
-inputs = { features = "features.features", grid = "voxels.grid", labels = "dataset.labels" }
-params = { k = 2, seed = 3 }
-"#;
+"#
+}
 
 #[test]
 fn labels_copied_byte_for_byte_from_a_stage_into_files_make_nothing_stale() {
     let ws = tempfile::tempdir().unwrap();
     let dir = ws.path();
-    std::fs::write(dir.join("p.toml"), PIPELINE).unwrap();
+    let pipeline = pipeline();
+    std::fs::write(dir.join("p.toml"), &pipeline).unwrap();
     let v = run_json(dir, "p.toml", ".affmap");
     let split_key = stage_json(&v, "split")["jobs"][0]["key"].clone();
 
@@ -56,7 +38,7 @@ fn labels_copied_byte_for_byte_from_a_stage_into_files_make_nothing_stale() {
         names.push(name);
     }
     assert_eq!(names, ["labels.parquet"]);
-    let by_file = PIPELINE.replace(
+    let by_file = pipeline.replace(
         "labels = { stage = \"rooms.labels\" }",
         "labels = { files = [\"labels/labels.parquet\"] }",
     );
@@ -68,7 +50,7 @@ fn labels_copied_byte_for_byte_from_a_stage_into_files_make_nothing_stale() {
     assert_eq!(v["counts"]["ran"].as_u64().unwrap_or(0), 0, "{v}");
     assert_eq!(stage_json(&v, "split")["jobs"][0]["key"], split_key);
     // A glob naming the same file is the same key too.
-    let by_glob = PIPELINE.replace(
+    let by_glob = pipeline.replace(
         "labels = { stage = \"rooms.labels\" }",
         "labels = { glob = \"labels/*.parquet\" }",
     );

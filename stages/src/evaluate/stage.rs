@@ -1085,8 +1085,15 @@ fn write_held_out(out: &std::path::Path, ev: &Evaluation) -> Result<(), StageErr
     let mut rows = Vec::new();
     for h in &ev.held_out {
         for f in &h.results {
+            // The interval the source's summary holds for this model and point.
+            let summary = h
+                .summary
+                .iter()
+                .find(|x| x.name == f.name && x.affordance == f.affordance);
             for p in &f.points {
-                let (_, ci) = pooled_f1_ci(&p.scenes);
+                let ci = summary
+                    .and_then(|x| x.points.iter().find(|q| q.rule == p.rule))
+                    .map_or([f64::NAN; 2], |q| q.pooled_f1_ci);
                 rows.push(Row {
                     source: &h.source,
                     f,

@@ -19,7 +19,7 @@ use crate::core::skeleton::Skeleton;
 use crate::core::svg::{Plan, Series, plan, unit_line_chart};
 
 use super::document::{Block, Document, Section};
-use crate::learn::evaluation::{Evaluation, MeanStd, SceneCounts, paired_f1, pooled_f1_ci};
+use crate::learn::evaluation::{Evaluation, MeanStd, SceneCounts, paired_f1};
 use crate::learn::methods::{Method, ThresholdRule};
 
 /// `report` params.
@@ -934,14 +934,35 @@ fn held_out_section(ev: &Evaluation, split: &SplitFile) -> Option<Section> {
     ) -> Option<&crate::learn::evaluation::PointResult> {
         f.points.iter().find(|p| p.rule == r)
     }
-    let kfold = |name: &str, a: Affordance, r: ThresholdRule| {
-        ev.summary
+    // A train stage × affordance's point of a summary (the folds', or a source's).
+    let point = |summary: &'_ [crate::learn::evaluation::Summary],
+                 f: &crate::learn::evaluation::FoldResult|
+     -> Option<crate::learn::evaluation::PointSummary> {
+        summary
             .iter()
-            .find(|x| x.name == name && x.affordance == a)
-            .and_then(|x| x.points.iter().find(|p| p.rule == r))
-            .map(|p| p.pooled_f1)
+            .find(|x| x.name == f.name && x.affordance == f.affordance)
+            .and_then(|x| x.points.iter().find(|p| p.rule == f.rule))
+            .cloned()
+    };
+    let kfold = |f: &crate::learn::evaluation::FoldResult| {
+        point(&ev.summary, f).map_or("—".to_owned(), |p| format!("{:.2}", p.pooled_f1))
+    };
+    let paper = |a: Affordance| {
+        PAPER_TABLE3
+            .iter()
+            .find(|p| p.0 == a && p.1 == Method::SsvmF1)
+            .map_or("—".to_owned(), |p| format!("{:.2}", p.4))
     };
     for h in &ev.held_out {
+        // The source's room-bootstrap interval of a result (its summary holds it), shown only
+        // with rooms to resample and positives to score.
+        let ci = |f: &crate::learn::evaluation::FoldResult| {
+            point(&h.summary, f)
+                .filter(|_| h.scenes.len() > 1 && f.test_positives > 0)
+                .map_or(String::new(), |p| {
+                    format!(" [{:.2}, {:.2}]", p.pooled_f1_ci[0], p.pooled_f1_ci[1])
+                })
+        };
         // The headline: the best method per affordance on this source.
         let mut head = Vec::new();
         for a in &ev.affordances {
@@ -960,12 +981,8 @@ fn held_out_section(ev: &Evaluation, split: &SplitFile) -> Option<Section> {
                             "— (no positives here; fewest false positives: {} of {} poses)",
                             least.test.fp, least.test_poses
                         ),
-                        kfold(&least.name, *a, least.rule)
-                            .map_or("—".to_owned(), |k| format!("{k:.2}")),
-                        PAPER_TABLE3
-                            .iter()
-                            .find(|p| p.0 == *a && p.1 == Method::SsvmF1)
-                            .map_or("—".to_owned(), |p| format!("{:.2}", p.4)),
+                        kfold(least),
+                        paper(*a),
                     ]);
                 }
                 continue;
@@ -978,23 +995,12 @@ fn held_out_section(ev: &Evaluation, split: &SplitFile) -> Option<Section> {
             else {
                 continue;
             };
-            let ci =
-                pt(best, best.rule)
-                    .filter(|_| h.scenes.len() > 1)
-                    .map_or(String::new(), |p| {
-                        let c = pooled_f1_ci(&p.scenes).1;
-                        format!(" [{:.2}, {:.2}]", c[0], c[1])
-                    });
-            let paper = PAPER_TABLE3
-                .iter()
-                .find(|p| p.0 == *a && p.1 == Method::SsvmF1)
-                .map_or("—".to_owned(), |p| format!("{:.2}", p.4));
             head.push(vec![
                 a.name().to_owned(),
                 best.name.clone(),
-                format!("**{:.2}**{ci}", best.test.f1),
-                kfold(&best.name, *a, best.rule).map_or("—".to_owned(), |k| format!("{k:.2}")),
-                paper,
+                format!("**{:.2}**{}", best.test.f1, ci(best)),
+                kfold(best),
+                paper(*a),
             ]);
         }
         s.text(format!(
@@ -1057,12 +1063,7 @@ fn held_out_section(ev: &Evaluation, split: &SplitFile) -> Option<Section> {
                 } else {
                     f1
                 };
-                let ci = pt(f, f.rule)
-                    .filter(|_| h.scenes.len() > 1 && !undefined)
-                    .map_or(String::new(), |p| {
-                        let c = pooled_f1_ci(&p.scenes).1;
-                        format!(" [{:.2}, {:.2}]", c[0], c[1])
-                    });
+                let ci = ci(f);
                 let at = |r: ThresholdRule| match pt(f, r) {
                     Some(p) if !undefined => format!("{:.2}", p.test.f1),
                     _ => "—".to_owned(),
@@ -1111,7 +1112,7 @@ fn held_out_section(ev: &Evaluation, split: &SplitFile) -> Option<Section> {
                     dash(f.average_precision),
                     at(ThresholdRule::Zero),
                     at(ThresholdRule::ValidationF1),
-                    kfold(&f.name, *a, f.rule).map_or("—".to_owned(), |k| format!("{k:.2}")),
+                    kfold(f),
                     format!("{} / {}", f.predicted_positives, f.test_positives),
                     notes.join("; "),
                 ]);

@@ -916,11 +916,7 @@ fn join_scene(
 }
 
 /// Table 1: positives and negatives per affordance over every scene.
-fn imbalance_of<J: std::borrow::Borrow<(String, Vec<Joined>)>>(
-    affordances: &[Affordance],
-    joined: &[J],
-) -> Vec<Imbalance> {
-    let joined: Vec<&(String, Vec<Joined>)> = joined.iter().map(J::borrow).collect();
+fn imbalance_of(affordances: &[Affordance], joined: &[&(String, Vec<Joined>)]) -> Vec<Imbalance> {
     let mut imbalance = Vec::new();
     for (a, aff) in affordances.iter().enumerate() {
         let positives: u64 = joined.iter().map(|(_, per)| per[a].rows.len() as u64).sum();

@@ -158,15 +158,22 @@ pub fn standard() -> Workspace {
 /// The learning tests' rooms in `dir`: `affmap synth` of 8 small rooms (seed 3, 4–5 m,
 /// clouds downsampled 16×), scans and labels as files.
 pub fn synth_learning_rooms(dir: &Path) {
+    synth_rooms(dir, ".", 8, 3);
+}
+
+/// `affmap synth` of `rooms` small rooms (4–5 m, clouds downsampled 16×) from `seed` into
+/// `out` (relative to `dir`), which must succeed.
+pub fn synth_rooms(dir: &Path, out: &str, rooms: u32, seed: u64) {
+    let (rooms, seed) = (rooms.to_string(), seed.to_string());
     let synth = affmap(
         dir,
         &[
             "synth",
             "-q",
             "--rooms",
-            "8",
+            &rooms,
             "--seed",
-            "3",
+            &seed,
             "--min-size",
             "4",
             "--max-size",
@@ -174,7 +181,7 @@ pub fn synth_learning_rooms(dir: &Path) {
             "--downsample",
             "16",
             "--out",
-            ".",
+            out,
         ],
     );
     assert!(synth.status.success(), "{}", text(&synth.stderr));
@@ -407,6 +414,25 @@ pub fn run_json(dir: &Path, file: &str, store: &str) -> serde_json::Value {
     let out = affmap(dir, &["run", file, "--json", "-q", "--store", store]);
     assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
     serde_json::from_slice(&out.stdout).unwrap()
+}
+
+/// [`LEARNING_UPSTREAM`]'s dataset: the scans and labels of [`synth_learning_rooms`].
+pub const LEARNING_DATASET: &str =
+    "[dataset]\nscenes = { glob = \"scans/*.mcap\" }\nlabels = { files = [\"labels.parquet\"] }\n";
+
+/// [`LEARNING_UPSTREAM`] named `name`, its dataset replaced by `dataset` and `split_extra`
+/// added to the split's params (each replacement checked).
+pub fn learning_upstream(name: &str, dataset: &str, split_extra: &str) -> String {
+    let split = "params = { k = 2, seed = 3 }";
+    assert!(LEARNING_UPSTREAM.contains(LEARNING_DATASET) && LEARNING_UPSTREAM.contains(split));
+    LEARNING_UPSTREAM
+        .replacen("name = \"learning\"", &format!("name = {name:?}"), 1)
+        .replacen(LEARNING_DATASET, dataset, 1)
+        .replacen(
+            split,
+            &format!("params = {{ k = 2, seed = 3{split_extra} }}"),
+            1,
+        )
 }
 
 /// A small learning pipeline up to its split, over the rooms of [`synth_learning_rooms`]

@@ -157,32 +157,24 @@ function fileOfScene(sceneId) {
   return first;
 }
 
-function boxesHere() {
+// The room's boxes of the chosen affordance (`mine`), or of every other one.
+function boxesOf(mine) {
   const out = [];
   for (const f of ed.files) {
     if (!ed.scene.id.startsWith(f.prefix)) continue;
     const name = ed.scene.id.slice(f.prefix.length);
     f.rows.forEach((r, index) => {
-      if (r.scene === name && r.affordance === ed.affordance) out.push({ key: f.key, index, r });
+      if (r.scene === name && (r.affordance === ed.affordance) === mine) out.push({ key: f.key, index, r });
     });
   }
   return out;
 }
+function boxesHere() { return boxesOf(true); }
 
 ed.boxesHere = boxesHere;
 
 // The room's boxes of every other affordance (drawn, not edited here).
-function otherBoxesHere() {
-  const out = [];
-  for (const f of ed.files) {
-    if (!ed.scene.id.startsWith(f.prefix)) continue;
-    const name = ed.scene.id.slice(f.prefix.length);
-    f.rows.forEach((r, index) => {
-      if (r.scene === name && r.affordance !== ed.affordance) out.push({ key: f.key, index, r });
-    });
-  }
-  return out;
-}
+function otherBoxesHere() { return boxesOf(false); }
 ed.otherBoxesHere = otherBoxesHere;
 
 // Each affordance's colour: the chosen one is always blue; the others take these in the

@@ -50,6 +50,7 @@ fn may_be_unset(kind: &str, method: &str, param: &str) -> Option<&'static str> {
         ("train", "z_grid") if method != "z_svm" => "the method is not the Z-SVM",
         ("train", "gbt") if method != "gradient_boosting" => "the method is not boosting",
         ("train", "formulation") if method != "ssvm_f1" => "the method is not the S-SVM",
+        ("train", "iterate") => "each C's solution (the keys made before the option)",
         _ => return None,
     })
 }

@@ -105,14 +105,18 @@ fn lighter_learning(demo: &str) -> String {
                 .to_owned();
             l.replace_range(open..close, &first);
         }
-        let l = l.replace("epsilon = 0.01", "epsilon = 0.05").replace(
+        let mut l = l.replace("epsilon = 0.01", "epsilon = 0.05").replace(
             "\"gradient_boosting\",",
             "\"gradient_boosting\", gbt = { trees = 10 },",
         );
-        out.push_str(&l.replace(
-            "params = { method = ",
-            "params = { selection = \"holdout\", method = ",
-        ));
+        // (A stage that already selects on holdout, the demo's `ssvm_paper`, keeps its line.)
+        if !l.contains("selection = \"holdout\"") {
+            l = l.replace(
+                "params = { method = ",
+                "params = { selection = \"holdout\", method = ",
+            );
+        }
+        out.push_str(&l);
         out.push('\n');
     }
     assert!(
@@ -121,9 +125,9 @@ fn lighter_learning(demo: &str) -> String {
             && out.contains("c_grid = [0.01]")
             && out
                 .lines()
-                .filter(|l| l.starts_with("params = { selection = \"holdout\", method = "))
+                .filter(|l| l.starts_with("params = { ") && l.contains("selection = \"holdout\""))
                 .count()
-                == 11
+                == 12
             && out.contains("gbt = { trees = 10 }"),
         "{out}"
     );

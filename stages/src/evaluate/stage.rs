@@ -85,7 +85,9 @@ impl Stage for Evaluate {
     /// 7: the SVM baselines' candidates record their certified duality gap.
     /// 8: the final models on the split's held-out sources (`held_out`, held_out.parquet).
     /// 9: held_out.parquet's scores NaN where undefined. 10: the models' degenerate `flags`.
-    const VERSION: u32 = 10;
+    /// 11: the featurise settings the shards record (`featurise`), the S-SVM's iterate rule
+    /// and ε per model, for the report's departures from the papers.
+    const VERSION: u32 = 11;
     const MODE: Mode = Mode::DatasetWide;
     type Params = EvaluateParams;
     const BOUNDS: &'static [ParamBound] = &[
@@ -317,7 +319,7 @@ impl Stage for Evaluate {
                 }
             })
             .collect();
-        let skeletons = recorded_skeletons(&features, &affordances)?;
+        let (skeletons, featurise) = recorded_features(&features, &affordances)?;
         let ev = Evaluation {
             format: 2,
             methods: methods.clone(),
@@ -328,6 +330,7 @@ impl Stage for Evaluate {
             summary,
             detection: Some(self.p.detection.clone()),
             skeletons,
+            featurise,
             held_out,
         };
         let out = ctx.output_dir("evaluation")?;
@@ -473,6 +476,12 @@ impl Evaluate {
             candidates: m.candidates.clone(),
             expand: m.params.expand.clone(),
             svm_solver: m.params.svm_solver.clone(),
+            iterate: m
+                .params
+                .iterate
+                .filter(|r| *r == crate::learn::methods::IterateRule::ValidationBest),
+            epsilon: (m.method == crate::learn::methods::Method::SsvmF1)
+                .then_some(m.params.epsilon),
             formulation: m
                 .params
                 .formulation
@@ -745,22 +754,37 @@ fn summarise(
 }
 
 /// The skeleton each affordance's shards record (evaluation.json keeps it for the report).
-fn recorded_skeletons(
+fn recorded_features(
     features: &BTreeMap<String, std::path::PathBuf>,
     affordances: &[Affordance],
-) -> Result<BTreeMap<Affordance, serde_json::Value>, StageError> {
+) -> Result<RecordedFeatures, StageError> {
     let mut skeletons = BTreeMap::new();
+    let mut settings = BTreeMap::new();
     for a in affordances {
         for d in features.values() {
             if let Some(sf) = shard_files(d, a.name())?.first() {
-                let (_, _, file) = split_spec(sf)?;
+                let (mut spec, _, file) = split_spec(sf)?;
                 skeletons.insert(*a, file);
+                // The settings, without the long per-column lists.
+                if let Some(m) = spec.as_object_mut() {
+                    for k in ["normal_names", "joints", "normal_encoding", "affordance"] {
+                        m.remove(k);
+                    }
+                }
+                settings.insert(*a, spec);
                 break;
             }
         }
     }
-    Ok(skeletons)
+    Ok((skeletons, settings))
 }
+
+/// Per affordance: the skeleton file its shards record, and the featurise settings they
+/// record (headings, levels, stride, lookup, normal cube).
+type RecordedFeatures = (
+    BTreeMap<Affordance, serde_json::Value>,
+    BTreeMap<Affordance, serde_json::Value>,
+);
 
 /// Operating point `k` of a method × affordance over its folds.
 fn point_summary(fr: &[&FoldResult], k: usize) -> PointSummary {

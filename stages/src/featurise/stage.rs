@@ -145,7 +145,10 @@ impl Stage for Featurise {
         "normal_cube",
     ];
     /// 3: shards record the skeleton they place (`skeleton` in `affmap.features`).
-    const VERSION: u32 = 3;
+    /// 4: and the headings' count, the xy stride and whether poses with the torso in an
+    /// obstacle were pruned (`theta_steps`, `xy_stride`, `prune_torso_in_obstacle`), for the
+    /// report's table of departures from the papers.
+    const VERSION: u32 = 4;
     const MODE: Mode = Mode::PerScene;
     type Params = FeaturiseParams;
     const BOUNDS: &'static [ParamBound] = &[
@@ -539,6 +542,8 @@ pub fn featurise_skeleton_with(
         "normal_values_per_pose": nvals, "normal_names": &names[30..],
         "frame": "grid floor-aligned frame (see the voxel grid's aligned_from_map)",
         "theta_step_rad": p.theta_step_rad, "z_levels": p.z_levels,
+        "theta_steps": p.theta_steps, "xy_stride": p.xy_stride,
+        "prune_torso_in_obstacle": p.prune_torso_in_obstacle,
         "skeleton": placed.to_meta(),
     });
     let (schema, index_item, value_item) = shard_schema(p.normals);

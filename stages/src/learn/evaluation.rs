@@ -103,6 +103,13 @@ pub struct FoldResult {
     /// The S-SVM's formulation, when not the default (from the model's params).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub formulation: Option<super::methods::Formulation>,
+    /// The S-SVM's iterate rule, when it selects iterates on validation (from the model's
+    /// params; unset: the solution at each C).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub iterate: Option<super::methods::IterateRule>,
+    /// The S-SVM's ε (its certified gap in loss units; from the model's params).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub epsilon: Option<f64>,
     /// The SVM baselines' solver, when not the dual coordinate descent (from the model's
     /// params).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -360,6 +367,11 @@ pub struct Evaluation {
     /// the shards: what the report draws.
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub skeletons: BTreeMap<Affordance, serde_json::Value>,
+    /// The featurise settings each affordance's shards record (their `affmap.features`
+    /// metadata less the scene, the skeleton and the per-column lists: torso height, headings,
+    /// levels, stride, distance lookup, normal cube): what the report's departures read.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub featurise: BTreeMap<Affordance, serde_json::Value>,
     /// The final models on each source the split held out (`split`'s `test_sources`), in the
     /// order the split names them.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]

@@ -22,7 +22,8 @@
 //! best at theirs. The `threshold` param (default per method, the column above) picks the
 //! primary point, the one maps and search use; evaluate and the report show both. A selected
 //! value at the edge of its grid is recorded (`at_grid_edge`). The S-SVM is the solution of its
-//! QP at each C (certified to ε), never an early iterate; its `formulation` ([`Formulation`]:
+//! QP at each C (certified to ε), or with `iterate = "validation_best"` ([`IterateRule`]) the
+//! cutting-plane iterate best on validation, as the paper keeps it; its `formulation` ([`Formulation`]:
 //! one slack pooled or per scene as in eq. 6, bias, standardisation) is recorded in the model's
 //! params. The SVM baselines solve their QP by dual coordinate descent ([`dcd`]: to the
 //! projected-gradient spread `svm_epsilon`, at most `svm_max_epochs` sweeps) or, with
@@ -232,6 +233,10 @@ pub struct MethodParams {
     /// The S-SVM's formulation (default: [`Formulation::default`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub formulation: Option<Formulation>,
+    /// Which of the S-SVM's iterates a C contributes (see [`IterateRule`]; unset: its
+    /// solution, the converged optimum).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub iterate: Option<IterateRule>,
     /// Also train a final model per affordance (the train stage's `<affordance>/final.json`):
     /// on every labelled scene of the split, with the hyper-parameters the folds chose and its
     /// threshold set by rotated selection over those scenes; `affordance_map` maps a scene
@@ -268,6 +273,33 @@ impl Default for Formulation {
 
 fn d_true() -> bool {
     true
+}
+
+/// Which of the S-SVM's cutting-plane iterates a candidate C contributes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum IterateRule {
+    /// The solution of the QP at that C, certified to ε (the converged optimum).
+    Solution,
+    /// The S-SVM paper's protocol (section IV): every iterate's w (the best point w_b after
+    /// each working-set solve, iteration 0 the path's start at that C) is scored on
+    /// validation, and the one best on validation F1 is used — per threshold rule, so both
+    /// operating points choose their (C, iteration) alike. Under rotated selection iterate t of
+    /// a C is each rotation's w_b after t iterations (its solution where it converged sooner),
+    /// and the model the mean of the rotations' iterates t. The converged optimum's figures
+    /// stay in each candidate (`validation_zero`, `validation_tuned`), the selected iterate's
+    /// beside them ([`Candidate::iterates`]).
+    ValidationBest,
+}
+
+impl IterateRule {
+    /// Its name in files (as serialised).
+    pub fn name(self) -> &'static str {
+        match self {
+            IterateRule::Solution => "solution",
+            IterateRule::ValidationBest => "validation_best",
+        }
+    }
 }
 
 /// How a fold's hyper-parameters and thresholds are selected.
@@ -353,6 +385,7 @@ impl MethodParams {
             rotations: d_rotations(),
             gbt: None,
             formulation: None,
+            iterate: None,
             final_model: true,
         }
     }
@@ -521,6 +554,18 @@ impl MethodParams {
                 &format!("applies to ssvm_f1, not {}", m.name()),
             ));
         }
+        if let Some(r) = self.iterate
+            && m != SsvmF1
+        {
+            return Err(ParamError::invalid(
+                "iterate",
+                r.name(),
+                &format!(
+                    "applies to ssvm_f1 (its cutting-plane iterates), not {}",
+                    m.name()
+                ),
+            ));
+        }
         if let Some(e) = &self.expand {
             if m == Gaussian || m == GradientBoosting {
                 return Err(ParamError::invalid(
@@ -577,6 +622,10 @@ impl MethodParams {
             self.formulation = Some(self.formulation());
         }
         self
+    }
+    /// Whether the S-SVM selects its iterate on validation ([`IterateRule::ValidationBest`]).
+    pub fn iterate_on_validation(&self) -> bool {
+        self.iterate == Some(IterateRule::ValidationBest)
     }
     /// The S-SVM's formulation in effect.
     pub fn formulation(&self) -> Formulation {
@@ -790,6 +839,47 @@ pub struct Candidate {
     /// convergence).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub rotations: Vec<RotationFit>,
+    /// The S-SVM under `iterate = "validation_best"` ([`IterateRule::ValidationBest`]): the
+    /// iterate of this C best on validation under each threshold rule (the fields above are
+    /// its solution's, the converged optimum's).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub iterates: Option<BestIterates>,
+}
+
+impl Candidate {
+    /// The validation F1 its selection compares under `rule`: the best iterate's where the
+    /// S-SVM selects iterates, else its own.
+    pub fn selected_f1(&self, rule: ThresholdRule) -> f64 {
+        match (&self.iterates, rule) {
+            (Some(b), ThresholdRule::Zero) => b.zero.validation.f1,
+            (Some(b), ThresholdRule::ValidationF1) => b.tuned.validation.f1,
+            (None, ThresholdRule::Zero) => self.validation_zero.f1,
+            (None, ThresholdRule::ValidationF1) => self.validation_tuned.f1,
+        }
+    }
+}
+
+/// A C's iterates scored on validation ([`IterateRule::ValidationBest`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BestIterates {
+    /// Iterates scored: iterations 0 to `scored` − 1 (rotated selection: the longest
+    /// rotation's count; a rotation that converged sooner keeps its solution).
+    pub scored: u32,
+    /// The best at score > 0.
+    pub zero: BestIterate,
+    /// The best at its validation-F1-best threshold.
+    pub tuned: BestIterate,
+}
+
+/// One threshold rule's validation-best iterate of a C.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BestIterate {
+    /// Its iteration (0: the path's start at this C).
+    pub iteration: u32,
+    /// The threshold (0 at score > 0).
+    pub threshold: f64,
+    /// Validation P/R/F1 there.
+    pub validation: Prf,
 }
 
 /// One candidate's fit in one rotation of rotated selection.
@@ -967,6 +1057,8 @@ impl Cand {
 pub fn grid_key(hyper: &BTreeMap<String, f64>) -> BTreeMap<String, f64> {
     let mut h = hyper.clone();
     h.remove("c_pos");
+    // The S-SVM's selected iterate ([`IterateRule::ValidationBest`]) is chosen within a C.
+    h.remove("iteration");
     h
 }
 
@@ -1112,9 +1204,50 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
     let cands = train_candidates(p, f)?;
     let training_sent = f.net.sent() - before;
     let hypers: Vec<BTreeMap<String, f64>> = cands.iter().map(|c| c.hyper.clone()).collect();
-    let (best, mut candidates, primary_scores) = select(&yv, &hypers, rule.index(), |k| {
-        f.pooled(cands[k].scores(&f.ex.m, f.validation, f.st))
-    })?;
+    // Per rule: the candidate, its iterate (validation-best iterate selection) and how it did.
+    let (best, mut candidates, primary_scores): (Vec<Chosen>, _, _) = if p.iterate_on_validation() {
+        let its = kept_iterates(&cands)?;
+        let lens: Vec<usize> = its.iter().map(|x| x.len()).collect();
+        let (best, candidates, kept) = select_iterates(
+            &yv,
+            &hypers,
+            &lens,
+            rule.index(),
+            iterate_batch(f.validation.len()),
+            |batch| {
+                let raws: Vec<RawLinear> = batch
+                    .iter()
+                    .map(|&(k, t)| RawLinear::from_standardised(&its[k][t].w, f.st))
+                    .collect();
+                let models: Vec<(&RawLinear, &[u32])> =
+                    raws.iter().map(|r| (r, f.validation)).collect();
+                RawLinear::scores_many(&f.ex.m, &models)
+                    .into_iter()
+                    .map(|s| f.pooled(s))
+                    .collect()
+            },
+        )?;
+        let best = best.map(|(k, t, threshold, prf)| Chosen {
+            k,
+            iteration: Some(t),
+            threshold,
+            validation: prf,
+            scorer: Scorer::linear(&its[k][t as usize].w, f.st, f.expand),
+        });
+        (Vec::from(best), candidates, kept)
+    } else {
+        let (best, candidates, kept) = select(&yv, &hypers, rule.index(), |k| {
+            f.pooled(cands[k].scores(&f.ex.m, f.validation, f.st))
+        })?;
+        let best = best.map(|(k, threshold, validation)| Chosen {
+            k,
+            iteration: None,
+            threshold,
+            validation,
+            scorer: cands[k].scorer(f.st, f.expand),
+        });
+        (Vec::from(best), candidates, kept)
+    };
     for (cd, c) in candidates.iter_mut().zip(&cands) {
         cd.train_time_s = c.secs;
         cd.solver_iterations = c.iterations;
@@ -1123,17 +1256,10 @@ pub fn fit(p: &MethodParams, f: &Fold<'_>) -> Result<Trained, String> {
         cd.ssvm = c.ssvm.as_ref().map(|x| x.0);
     }
     let mut points = Vec::with_capacity(2);
-    for (r, (k, threshold, validation)) in ThresholdRule::BOTH.into_iter().zip(best) {
-        points.push(OperatingPoint {
-            rule: r,
-            hyper: cands[k].hyper.clone(),
-            threshold,
-            validation,
-            at_grid_edge: grid_edges(&hypers, &cands[k].hyper),
-            scorer: cands[k].scorer(f.st, f.expand),
-        });
+    for (r, ch) in ThresholdRule::BOTH.into_iter().zip(&best) {
+        points.push(ch.point(r, &hypers));
     }
-    let primary_k = best[rule.index()].0;
+    let primary_k = best[rule.index()].k;
     // The S-SVM's trace: every iteration of the primary point's C, scored on validation.
     let (trace, iterates) = match &cands[primary_k].ssvm {
         Some((_, its)) => (
@@ -1223,6 +1349,11 @@ pub fn fit_rotated(
     // Rotation 1's S-SVM iterates per candidate, its standardisation and validation rows.
     let mut first: Vec<Vec<Iterate>> = Vec::new();
     let mut first_st: Option<Standardiser> = None;
+    // Validation-best iterate selection: every rotation's iterates per candidate (the first
+    // rotation's are then here, not in `first`) and every rotation's standardisation.
+    let by_iterate = p.iterate_on_validation();
+    let mut all_its: Vec<Vec<Vec<Iterate>>> = Vec::new();
+    let mut sts: Vec<Standardiser> = Vec::new();
     // What this rank sends in all, and training (standardising, the candidates, refits).
     let sent = f.net.sent();
     let mut training_sent = 0;
@@ -1255,6 +1386,7 @@ pub fn fit_rotated(
             raws = vec![Vec::new(); cands.len()];
             ensembles = vec![Vec::new(); cands.len()];
             gaussians = vec![Vec::new(); cands.len()];
+            all_its = vec![Vec::new(); cands.len()];
         }
         if cands.len() != keys.len() {
             return Err("the candidate grid changed between rotations".into());
@@ -1267,7 +1399,9 @@ pub fn fit_rotated(
                 c.ssvm.as_ref().map(|x| x.0),
             ));
             secs[k] += c.secs;
-            if g == 0 {
+            if by_iterate {
+                all_its[k].push(c.ssvm.map(|x| x.1).unwrap_or_default());
+            } else if g == 0 {
                 first.push(c.ssvm.map(|x| x.1).unwrap_or_default());
             }
             // Each is what `Cand::scores` scores with (the same bits).
@@ -1278,11 +1412,43 @@ pub fn fit_rotated(
             }
         }
         ys.push(rf.labels_all(val));
+        if by_iterate {
+            sts.push(st.clone());
+        }
         if g == 0 {
             first_st = Some(st);
         }
     }
     let yv: Vec<bool> = ys.concat();
+    // Each group's own P/R/F1 of a candidate's scores there.
+    let rotation_fit =
+        |s: &[f64], y: &[bool], (iterations, converged, duality_gap, ssvm): Solved| RotationFit {
+            validation_zero: prf_at(s, y, 0.0),
+            validation_tuned: best_f1_threshold(s, y).1,
+            solver_iterations: iterations,
+            converged,
+            duality_gap,
+            ssvm,
+        };
+    if by_iterate {
+        return fit_rotated_iterates(
+            p,
+            f,
+            groups,
+            RotatedIterates {
+                its: all_its,
+                sts,
+                ys,
+                yv,
+                keys,
+                solved,
+                secs,
+                sent,
+                training_sent,
+            },
+            rotation_fit,
+        );
+    }
     // Candidate k's scores on every group, pooled in group order; each group's own P/R/F1
     // recorded on the way.
     let (best, mut candidates, primary_scores) = select(&yv, &keys, rule.index(), |k| {
@@ -1296,15 +1462,7 @@ pub fn fit_rotated(
             } else {
                 gaussian_scores(&gaussians[k][g], m, val)
             });
-            let (iterations, converged, duality_gap, ssvm) = solved[k][g];
-            fits[k].push(RotationFit {
-                validation_zero: prf_at(&s, y, 0.0),
-                validation_tuned: best_f1_threshold(&s, y).1,
-                solver_iterations: iterations,
-                converged,
-                duality_gap,
-                ssvm,
-            });
+            fits[k].push(rotation_fit(&s, y, solved[k][g]));
             pooled.extend(s);
         }
         pooled
@@ -1396,6 +1554,130 @@ pub fn fit_rotated(
     })
 }
 
+/// What rotated selection of the S-SVM's iterates reads: per candidate and rotation its
+/// iterates, each rotation's standardisation and validation labels, the pooled labels, the
+/// candidates' grid keys, how each fit ended and took, and what was sent so far.
+struct RotatedIterates {
+    its: Vec<Vec<Vec<Iterate>>>,
+    sts: Vec<Standardiser>,
+    ys: Vec<Vec<bool>>,
+    yv: Vec<bool>,
+    keys: Vec<BTreeMap<String, f64>>,
+    solved: Vec<Vec<Solved>>,
+    secs: Vec<f64>,
+    sent: u64,
+    training_sent: u64,
+}
+
+/// Rotated selection of the S-SVM's validation-best iterate ([`IterateRule::ValidationBest`]):
+/// iterate t of candidate k is each rotation's iterate min(t, its last) — a rotation that
+/// converged sooner stays at its solution — scored on its group and pooled in group order;
+/// the model of the (C, t) chosen under each rule the mean of those rotation iterates. The
+/// last t of a C is every rotation's solution, the candidate's own figures.
+fn fit_rotated_iterates(
+    p: &MethodParams,
+    f: &Fold<'_>,
+    groups: &[Vec<u32>],
+    r: RotatedIterates,
+    rotation_fit: impl Fn(&[f64], &[bool], Solved) -> RotationFit,
+) -> Result<Trained, String> {
+    let rule = p.threshold.unwrap_or(p.method.default_threshold());
+    let m = &f.ex.m;
+    for (k, per) in r.its.iter().enumerate() {
+        if per.len() != groups.len()
+            || per
+                .iter()
+                .any(|x| x.is_empty() || x.iter().any(|i| i.w.is_empty()))
+        {
+            return Err(format!(
+                "the S-SVM at {:?} kept no iterates in every rotation to select on validation \
+                 (`iterate = \"validation_best\"`)",
+                r.keys[k]
+            ));
+        }
+    }
+    let lens: Vec<usize> = r
+        .its
+        .iter()
+        .map(|per| per.iter().map(Vec::len).max().unwrap_or(0))
+        .collect();
+    // Rotation g's raw model of iterate t of candidate k.
+    let raw_at = |k: usize, g: usize, t: usize| {
+        let its = &r.its[k][g];
+        RawLinear::from_standardised(&its[t.min(its.len() - 1)].w, &r.sts[g])
+    };
+    let mut fits: Vec<Vec<RotationFit>> = vec![Vec::new(); r.keys.len()];
+    let (best, mut candidates, primary_scores) = select_iterates(
+        &r.yv,
+        &r.keys,
+        &lens,
+        rule.index(),
+        iterate_batch(r.yv.len()),
+        |batch| {
+            let mut pooled: Vec<Vec<f64>> = vec![Vec::with_capacity(r.yv.len()); batch.len()];
+            for (g, val) in groups.iter().enumerate() {
+                let raws: Vec<RawLinear> = batch.iter().map(|&(k, t)| raw_at(k, g, t)).collect();
+                let models: Vec<(&RawLinear, &[u32])> =
+                    raws.iter().map(|w| (w, val.as_slice())).collect();
+                for ((s, &(k, t)), out) in RawLinear::scores_many(m, &models)
+                    .into_iter()
+                    .zip(batch)
+                    .zip(&mut pooled)
+                {
+                    let s = f.pooled(s);
+                    if t + 1 == lens[k] {
+                        fits[k].push(rotation_fit(&s, &r.ys[g], r.solved[k][g]));
+                    }
+                    out.extend(s);
+                }
+            }
+            pooled
+        },
+    )?;
+    for (k, cd) in candidates.iter_mut().enumerate() {
+        cd.train_time_s = r.secs[k];
+        cd.solver_iterations = fits[k].iter().map(|x| x.solver_iterations).sum();
+        cd.converged = fits[k].iter().all(|x| x.converged);
+        cd.duality_gap = None;
+        cd.rotations = std::mem::take(&mut fits[k]);
+    }
+    let mut points = Vec::with_capacity(2);
+    for (rl, (k, t, threshold, validation)) in ThresholdRule::BOTH.into_iter().zip(best) {
+        let raws: Vec<RawLinear> = (0..groups.len())
+            .map(|g| raw_at(k, g, t as usize))
+            .collect();
+        let ch = Chosen {
+            k,
+            iteration: Some(t),
+            threshold,
+            validation,
+            scorer: Scorer::mean_linear(&raws, f.st, f.expand),
+        };
+        points.push(ch.point(rl, &r.keys));
+    }
+    // The trace: rotation 1's iterations at the primary point's C, as without iterate
+    // selection.
+    let primary_k = best[rule.index()].0;
+    let its = &r.its[primary_k][0];
+    let trace = trace_on(its, f, &groups[0], &r.sts[0]);
+    let iterates = its
+        .iter()
+        .map(|i| RawLinear::from_standardised(&i.w, &r.sts[0]).to_standardised(f.st))
+        .collect();
+    Ok(Trained {
+        primary: points[rule.index()].clone(),
+        points,
+        converged: candidates.iter().all(|c| c.converged),
+        candidates,
+        trace,
+        iterates,
+        standardiser: f.st.clone(),
+        validation_scores: (primary_scores, r.yv),
+        refits: vec![],
+        selection_sent_bytes: f.net.sent() - r.sent - r.training_sent,
+    })
+}
+
 /// Each S-SVM iterate (weights in `st`'s space) scored on the validation `rows` of `f`'s
 /// examples (over every rank).
 fn trace_on(its: &[Iterate], f: &Fold<'_>, rows: &[u32], st: &Standardiser) -> Vec<IterateTrace> {
@@ -1417,6 +1699,145 @@ fn trace_on(its: &[Iterate], f: &Fold<'_>, rows: &[u32], st: &Standardiser) -> V
 
 /// The best candidate under each rule of [`ThresholdRule::BOTH`]: (index, threshold, P/R/F1).
 type BestPerRule = [(usize, f64, Prf); 2];
+
+/// The best (candidate, iteration, threshold, P/R/F1) under each rule of
+/// [`ThresholdRule::BOTH`] ([`select_iterates`]).
+type BestIterPerRule = [(usize, u32, f64, Prf); 2];
+
+/// One threshold rule's selected candidate: its index in the grid, the S-SVM's iterate where
+/// iterates are selected ([`IterateRule::ValidationBest`]), its threshold, validation P/R/F1
+/// and scorer.
+struct Chosen {
+    k: usize,
+    iteration: Option<u32>,
+    threshold: f64,
+    validation: Prf,
+    scorer: Scorer,
+}
+
+impl Chosen {
+    /// Its operating point under `rule` among the candidates `hypers` (the selected iterate
+    /// is named in the hyper-parameters, `iteration`).
+    fn point(&self, rule: ThresholdRule, hypers: &[BTreeMap<String, f64>]) -> OperatingPoint {
+        let mut hyper = hypers[self.k].clone();
+        if let Some(t) = self.iteration {
+            hyper.insert("iteration".into(), f64::from(t));
+        }
+        OperatingPoint {
+            rule,
+            hyper,
+            threshold: self.threshold,
+            validation: self.validation,
+            at_grid_edge: grid_edges(hypers, &hypers[self.k]),
+            scorer: self.scorer.clone(),
+        }
+    }
+}
+
+/// Each S-SVM candidate's iterates, every one with its w.
+///
+/// # Errors
+/// When a candidate is not the S-SVM's or an iterate's w was not kept.
+fn kept_iterates(cands: &[Cand]) -> Result<Vec<&[Iterate]>, String> {
+    cands
+        .iter()
+        .map(|c| match &c.ssvm {
+            Some((_, its)) if !its.is_empty() && its.iter().all(|i| !i.w.is_empty()) => {
+                Ok(its.as_slice())
+            }
+            _ => Err(format!(
+                "the S-SVM at {:?} kept no iterates to select on validation \
+                 (`iterate = \"validation_best\"`)",
+                c.hyper
+            )),
+        })
+        .collect()
+}
+
+/// How many iterates are scored at a time on `rows` validation rows: their scores are held
+/// together, at most about 8 M values (64 MB), and 1–64 iterates.
+fn iterate_batch(rows: usize) -> usize {
+    (8_000_000 / rows.max(1)).clamp(1, 64)
+}
+
+/// The best (C, iteration) under each threshold rule ([`IterateRule::ValidationBest`]) as
+/// (candidate, iteration, threshold, P/R/F1): every iterate t < `lens[k]` of every candidate
+/// k (`keys[k]`, in grid order) is one entry of [`select`] (ties: the first in C-then-iteration
+/// order), scored `batch` at a time by `score_batch` (each (k, t) of its slice given its
+/// pooled validation scores). Also the candidates, one per C with its solution's figures (its
+/// last iterate's) and its best iterates, and the primary rule's best scores.
+fn select_iterates(
+    yv: &[bool],
+    keys: &[BTreeMap<String, f64>],
+    lens: &[usize],
+    keep: usize,
+    batch: usize,
+    mut score_batch: impl FnMut(&[(usize, usize)]) -> Vec<Vec<f64>>,
+) -> Result<(BestIterPerRule, Vec<Candidate>, Vec<f64>), String> {
+    if lens.contains(&0) {
+        return Err("an S-SVM candidate without iterates".into());
+    }
+    let entries: Vec<(usize, usize)> = lens
+        .iter()
+        .enumerate()
+        .flat_map(|(k, &n)| (0..n).map(move |t| (k, t)))
+        .collect();
+    let hypers: Vec<BTreeMap<String, f64>> = entries
+        .iter()
+        .map(|&(k, t)| {
+            let mut h = keys[k].clone();
+            h.insert("iteration".into(), t as f64);
+            h
+        })
+        .collect();
+    let mut pending = std::collections::VecDeque::new();
+    let mut next = 0;
+    let (best, scored, kept) = select(yv, &hypers, keep, |_| {
+        if pending.is_empty() {
+            let end = (next + batch.max(1)).min(entries.len());
+            pending = score_batch(&entries[next..end]).into();
+            next = end;
+        }
+        pending.pop_front().unwrap_or_default()
+    })?;
+    // One candidate per C: its solution's figures and its best iterate under each rule.
+    let mut candidates = Vec::with_capacity(keys.len());
+    let mut start = 0;
+    for (k, &n) in lens.iter().enumerate() {
+        let part = &scored[start..start + n];
+        let best_in = |f1: fn(&Candidate) -> f64, tuned: bool| {
+            let mut b = 0;
+            for (t, c) in part.iter().enumerate() {
+                if f1(c) > f1(&part[b]) {
+                    b = t;
+                }
+            }
+            BestIterate {
+                iteration: b as u32,
+                threshold: if tuned { part[b].tuned_threshold } else { 0.0 },
+                validation: if tuned {
+                    part[b].validation_tuned
+                } else {
+                    part[b].validation_zero
+                },
+            }
+        };
+        let mut c = part[n - 1].clone();
+        c.hyper = keys[k].clone();
+        c.iterates = Some(BestIterates {
+            scored: n as u32,
+            zero: best_in(|c| c.validation_zero.f1, false),
+            tuned: best_in(|c| c.validation_tuned.f1, true),
+        });
+        candidates.push(c);
+        start += n;
+    }
+    let at = |(e, threshold, prf): (usize, f64, Prf)| {
+        let (k, t) = entries[e];
+        (k, t as u32, threshold, prf)
+    };
+    Ok((best.map(at), candidates, kept))
+}
 
 /// Validation results of every candidate from its scores on the validation rows, and the best
 /// candidate under each threshold rule (ties: first in grid order): (index, threshold, P/R/F1)
@@ -1459,6 +1880,7 @@ fn select(
             duality_gap: None,
             ssvm: None,
             rotations: vec![],
+            iterates: None,
         });
     }
     match best {
@@ -1720,8 +2142,9 @@ const LOGISTIC_MAX_NEWTON: u32 = 100;
 fn grid_edges(all: &[BTreeMap<String, f64>], chosen: &BTreeMap<String, f64>) -> Vec<String> {
     let mut out = Vec::new();
     for (k, v) in chosen {
-        // Derived values (different cost's C₊ = C·n₋/n₊) have no grid of their own.
-        if k == "c_pos" {
+        // Derived values (different cost's C₊ = C·n₋/n₊) and the S-SVM's selected iterate
+        // have no grid of their own.
+        if k == "c_pos" || k == "iteration" {
             continue;
         }
         let vals: Vec<f64> = all.iter().filter_map(|h| h.get(k).copied()).collect();
@@ -2747,6 +3170,174 @@ mod tests {
                 .map(|f| f.len()),
             Some(3)
         );
+    }
+
+    /// `iterate = "validation_best"`, holdout: each operating point is the (C, iteration)
+    /// best on validation among every recorded iterate, each scored here by hand; every C's
+    /// candidate keeps its solution's figures (the converged optimum's) and its best iterates.
+    #[test]
+    fn holdout_selection_takes_the_validation_best_iterate() {
+        let ex = examples(6, 400, 5);
+        let train = ex.rows_of(&["s0".into(), "s1".into(), "s2".into(), "s3".into()]);
+        let validation = ex.rows_of(&["s4".into(), "s5".into()]);
+        let st = Standardiser::fit(&ex.m, &train);
+        let f = Fold {
+            ex: &ex,
+            train: &train,
+            validation: &validation,
+            st: &st,
+            expand: None,
+            seed: 3,
+            paths: None,
+            net: Net::solo(ex.m.n),
+        };
+        let mut p = MethodParams::new(Method::SsvmF1);
+        p.c_grid = Some(vec![0.1, 10.0]);
+        p.epsilon = 0.01;
+        let converged = fit(&p, &f).unwrap();
+        p.iterate = Some(IterateRule::ValidationBest);
+        let tr = fit(&p, &f).unwrap();
+        // The same solutions, so the same per-C figures.
+        assert_eq!(tr.candidates.len(), converged.candidates.len());
+        for (a, b) in tr.candidates.iter().zip(&converged.candidates) {
+            assert_eq!(a.hyper, b.hyper);
+            assert_eq!(a.validation_zero, b.validation_zero);
+            assert_eq!(a.validation_tuned, b.validation_tuned);
+            assert!(b.iterates.is_none() && a.iterates.is_some());
+        }
+        // Every iterate by hand, from the solver's own path.
+        let y: Vec<bool> = validation.iter().map(|&i| ex.y[i as usize]).collect();
+        let (settings, cs) = ssvm_settings(&p);
+        let scenes = scene_ranges(&ex, &train);
+        let fits = ssvm::train_path_on(f.net, &ex.m, &ex.y, &train, &scenes, &st, &settings, &cs);
+        let mut all: Vec<(usize, usize, Prf, f64, Prf)> = Vec::new();
+        for (k, fit) in fits.iter().enumerate() {
+            for (t, it) in fit.iterates.iter().enumerate() {
+                let sc = RawLinear::from_standardised(&it.w, &st).scores(&ex.m, &validation);
+                let (thr, tuned) = best_f1_threshold(&sc, &y);
+                all.push((k, t, prf_at(&sc, &y, 0.0), thr, tuned));
+            }
+            let b = tr.candidates[k].iterates.as_ref().unwrap();
+            assert_eq!(b.scored as usize, fit.iterates.len());
+        }
+        assert!(all.len() > 2 * cs.len(), "too few iterates to choose from");
+        for (i, op) in tr.points.iter().enumerate() {
+            let f1 = |e: &(usize, usize, Prf, f64, Prf)| if i == 0 { e.2.f1 } else { e.4.f1 };
+            let best = all.iter().map(f1).fold(f64::MIN, f64::max);
+            let e = all.iter().find(|e| f1(e) == best).unwrap();
+            assert_eq!(op.validation.f1, best);
+            assert_eq!(op.hyper["c"], cs[e.0]);
+            assert_eq!(op.hyper["iteration"], e.1 as f64);
+            assert_eq!(op.threshold, if i == 0 { 0.0 } else { e.3 });
+            let w = &fits[e.0].iterates[e.1].w;
+            assert_eq!(op.scorer, Scorer::linear(w, &st, None));
+            // At least as good on validation as the converged optimum at this rule.
+            assert!(op.validation.f1 >= converged.points[i].validation.f1);
+            // Each C's best iterate is the best among its own.
+            for (k, c) in tr.candidates.iter().enumerate() {
+                let b = c.iterates.as_ref().unwrap();
+                let mine = all
+                    .iter()
+                    .filter(|e| e.0 == k)
+                    .map(f1)
+                    .fold(f64::MIN, f64::max);
+                assert_eq!([&b.zero, &b.tuned][i].validation.f1, mine);
+                assert_eq!(c.selected_f1(ThresholdRule::BOTH[i]), mine);
+            }
+            assert!(op.at_grid_edge.iter().all(|x| !x.contains("iteration")));
+        }
+        // Only the S-SVM has iterates.
+        let mut bad = MethodParams::new(Method::LinearSvmTuned);
+        bad.iterate = Some(IterateRule::ValidationBest);
+        let e = bad.validate().unwrap_err();
+        assert!(format!("{e}").contains("iterate"), "{e}");
+    }
+
+    /// `iterate = "validation_best"`, rotated: iterate t is each rotation's min(t, last), the
+    /// pooled F1 of the chosen (C, t) is the best over every t, and the model is the mean of
+    /// the rotations' iterates t.
+    #[test]
+    fn rotated_selection_takes_the_validation_best_iterate() {
+        let (ex, group_rows, all, st) = rotated_fixture();
+        let standardise = |r: &[u32]| Standardiser::fit(&ex.m, r);
+        let f = Fold {
+            ex: &ex,
+            train: &all,
+            validation: &[],
+            st: &st,
+            expand: None,
+            seed: 9,
+            paths: None,
+            net: Net::solo(ex.m.n),
+        };
+        let mut p = MethodParams::new(Method::SsvmF1);
+        p.c_grid = Some(vec![0.1, 10.0]);
+        p.epsilon = 0.01;
+        let converged = fit_rotated(&p, &f, &group_rows, &standardise).unwrap();
+        p.iterate = Some(IterateRule::ValidationBest);
+        let tr = fit_rotated(&p, &f, &group_rows, &standardise).unwrap();
+        for (a, b) in tr.candidates.iter().zip(&converged.candidates) {
+            assert_eq!(a.validation_zero, b.validation_zero);
+            assert_eq!(a.validation_tuned, b.validation_tuned);
+            assert_eq!(a.rotations, b.rotations);
+        }
+        // Each rotation's path by hand.
+        let (settings, cs) = ssvm_settings(&p);
+        let mut paths = Vec::new();
+        for val in &group_rows {
+            let train = rotation_train(&all, val);
+            let sg = Standardiser::fit(&ex.m, &train);
+            let scenes = scene_ranges(&ex, &train);
+            let fits =
+                ssvm::train_path_on(f.net, &ex.m, &ex.y, &train, &scenes, &sg, &settings, &cs);
+            paths.push((fits, sg));
+        }
+        let y: Vec<bool> = group_rows
+            .iter()
+            .flatten()
+            .map(|&i| ex.y[i as usize])
+            .collect();
+        for (i, op) in tr.points.iter().enumerate() {
+            let mut best = (f64::MIN, 0, 0);
+            for k in 0..cs.len() {
+                let n = paths
+                    .iter()
+                    .map(|(f, _)| f[k].iterates.len())
+                    .max()
+                    .unwrap();
+                assert_eq!(
+                    tr.candidates[k].iterates.as_ref().unwrap().scored as usize,
+                    n
+                );
+                for t in 0..n {
+                    let mut sc = Vec::new();
+                    for ((fits, sg), val) in paths.iter().zip(&group_rows) {
+                        let its = &fits[k].iterates;
+                        let w = &its[t.min(its.len() - 1)].w;
+                        sc.extend(RawLinear::from_standardised(w, sg).scores(&ex.m, val));
+                    }
+                    let v = if i == 0 {
+                        prf_at(&sc, &y, 0.0).f1
+                    } else {
+                        best_f1_threshold(&sc, &y).1.f1
+                    };
+                    if v > best.0 {
+                        best = (v, k, t);
+                    }
+                }
+            }
+            assert_eq!(op.validation.f1, best.0);
+            assert_eq!(op.hyper["c"], cs[best.1]);
+            assert_eq!(op.hyper["iteration"], best.2 as f64);
+            let members: Vec<RawLinear> = paths
+                .iter()
+                .map(|(fits, sg)| {
+                    let its = &fits[best.1].iterates;
+                    RawLinear::from_standardised(&its[best.2.min(its.len() - 1)].w, sg)
+                })
+                .collect();
+            assert_eq!(op.scorer, Scorer::mean_linear(&members, &st, None));
+        }
     }
 
     #[test]

@@ -331,7 +331,7 @@ impl ObjectSearch {
 
 impl Stage for ObjectSearch {
     const KIND: &'static str = "object_search";
-    const VERSION: u32 = 5;
+    const VERSION: u32 = 6;
     const MODE: Mode = Mode::PerScene;
     type Params = SearchParams;
     const BOUNDS: &'static [ParamBound] = &[
@@ -531,7 +531,7 @@ impl Stage for ObjectSearch {
         let out = ctx.output_dir("search")?;
         let json = serde_json::json!({
             "scene": scene, "affordance": p.affordance, "method": meta.method,
-            "model": meta.model, "fold": meta.fold,
+            "model": meta.model, "fold": meta.fold, "likelihood": p.likelihood,
             "contributing_poses": keep, "robot": self.rel, "start_m": fm.centre(start),
             "affordance_search": ours, "baseline_sweep": base,
         });

@@ -24,6 +24,7 @@
 //! when wired (the engine adds the cache format, the kind, its `VERSION` and, per scene, the scene
 //! id; timings, warnings and `[resources]` never enter it).
 
+pub mod departures;
 pub mod diff;
 pub mod document;
 pub mod stage;

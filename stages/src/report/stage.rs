@@ -166,7 +166,7 @@ impl Stage for Report {
     /// 11: the held-out sources' section, Table 1 rows and maps.
     /// 12: the skeletons' provenance stated as it is (hand-built, not derived from CAD-60).
     /// 13: degenerate models noted in Table 3 and the held-out tables.
-    const VERSION: u32 = 13;
+    const VERSION: u32 = 20;
     const MODE: Mode = Mode::DatasetWide;
     type Params = ReportParams;
     const BOUNDS: &'static [ParamBound] =
@@ -193,6 +193,12 @@ impl Stage for Report {
                 "search",
                 "object searches (object_search), for their Table I and figures",
             )
+            .optional(),
+            Slot::per_scene(
+                "search_beside",
+                "object searches on another map (object_search), shown beside Table I",
+            )
+            .format("search")
             .optional(),
             Slot::per_scene(
                 "maps",
@@ -260,6 +266,10 @@ impl Stage for Report {
             Some(s) => Some(s.per_scene()?.clone()),
             None => None,
         };
+        let search_beside = match ctx.input_opt("search_beside") {
+            Some(s) => Some(s.per_scene()?.clone()),
+            None => None,
+        };
         let synthetic = search.is_some();
         let sections = [
             Some(dataset_section(&inp)),
@@ -269,17 +279,50 @@ impl Stage for Report {
             detection_section(&inp.ev),
             paired_section(&inp.ev),
             convergence_section(&inp.ev),
-            Some(protocol_section(&inp.ev, &inp.split, synthetic)),
+            iterate_section(&inp.ev),
+            Some(protocol_section(
+                &inp.ev,
+                &inp.split,
+                synthetic,
+                &run_settings(&inp, synthetic, search.as_ref())?,
+            )),
             Some(pr_curves(&inp.ev)),
             Some(self.room_plans(&inp, qm, &qm_name)?),
             self.unlabelled_maps(&inp, maps.as_ref())?,
-            search_section(search.as_ref())?,
+            search_section(search.as_ref(), search_beside.as_ref())?,
             Some(hyper_parameter_table(&inp)),
             Some(provenance_section()),
         ];
+        let mut sections: Vec<Section> = sections.into_iter().flatten().collect();
+        // The first screen answers the question: the headline, with one map from the sections
+        // below (a test room's with its labelled boxes and detections, else a held-out
+        // room's).
+        let map = ["Detections in test rooms", "Maps of held-out rooms"]
+            .iter()
+            .find_map(|h| {
+                sections
+                    .iter()
+                    .filter(|s| s.heading.starts_with(h))
+                    .flat_map(|s| &s.blocks)
+                    .find_map(|b| match b {
+                        Block::Figure {
+                            file,
+                            alt,
+                            caption,
+                            svg,
+                        } => Some(Block::Figure {
+                            file: format!("headline_{file}"),
+                            alt: alt.clone(),
+                            caption: caption.clone(),
+                            svg: svg.clone(),
+                        }),
+                        _ => None,
+                    })
+            });
+        sections.insert(0, headline_section(&inp.ev, map));
         let doc = Document {
             title: title.clone(),
-            sections: sections.into_iter().flatten().collect(),
+            sections,
         };
         let mut figures = 0;
         for (name, svg) in doc.figures() {
@@ -1226,73 +1269,114 @@ fn provenance_section() -> Section {
 /// the most monitors.
 fn search_section(
     search: Option<&BTreeMap<String, std::path::PathBuf>>,
+    beside: Option<&BTreeMap<String, std::path::PathBuf>>,
 ) -> Result<Option<Section>, StageError> {
     let Some(dirs) = search else {
         return Ok(None);
     };
     let mut s = Section::new("Affordance-driven object search (second paper, Table I)");
-    s.text(
+    // Each search set with what drove it (its maps' method and how scores became
+    // likelihoods), read from its rooms' search.json.
+    let mut sets: Vec<(String, BTreeMap<String, serde_json::Value>)> = Vec::new();
+    for set in std::iter::once(dirs).chain(beside) {
+        let mut by_room = BTreeMap::new();
+        let mut drivers = std::collections::BTreeSet::new();
+        for (room, dir) in set {
+            let jp = dir.join("search.json");
+            let text = std::fs::read_to_string(&jp).map_err(|e| StageError::io("read", &jp, e))?;
+            let v: serde_json::Value = serde_json::from_str(&text)
+                .map_err(|e| StageError::invalid_input(&jp, e.to_string()))?;
+            drivers.insert(search_driver(&v));
+            by_room.insert(room.clone(), v);
+        }
+        let label = drivers.into_iter().collect::<Vec<_>>().join(", ");
+        sets.push((label, by_room));
+    }
+    let primary = sets[0].0.clone();
+    let mut intro = format!(
         "Per room: monitors in the room, snaps, snaps holding a monitor, monitors found by the \
          simulated detector, its precision and recall, and the tour length — for the \
-         affordance-driven plan and a lawn-mower sweep with the same number of snaps. The \
-         figures show the room with the most monitors.",
+         affordance-driven plan and a lawn-mower sweep with the same number of snaps. The plan \
+         is driven by the {primary}."
     );
+    if let Some((other, _)) = sets.get(1) {
+        let _ = write!(
+            intro,
+            " Beside it, the same search driven by the {other} (and its own sweep, with that \
+             plan's number of snaps)."
+        );
+    }
+    intro.push_str(" The figures show the room with the most monitors, for the first.");
+    s.text(intro);
     let mut rows = Vec::new();
-    let mut totals: BTreeMap<&str, [f64; 5]> = BTreeMap::new();
+    let mut totals: Vec<(String, [f64; 5])> = Vec::new();
     let mut best_room: Option<(u64, String)> = None;
-    for (room, dir) in dirs {
-        let jp = dir.join("search.json");
-        let text = std::fs::read_to_string(&jp).map_err(|e| StageError::io("read", &jp, e))?;
-        let v: serde_json::Value = serde_json::from_str(&text)
-            .map_err(|e| StageError::invalid_input(&jp, e.to_string()))?;
-        for (key, label) in [
-            ("affordance_search", "affordance"),
-            ("baseline_sweep", "sweep"),
-        ] {
-            let t = &v[key]["table"];
-            if t.is_null() {
-                continue;
-            }
-            let g = |k: &str| t[k].as_f64().unwrap_or(0.0);
-            let precision = t["precision"]
-                .as_f64()
-                .map_or("—".to_owned(), |p| format!("{p:.2}"));
-            rows.push(vec![
-                room.clone(),
-                g("monitors_in_room").to_string(),
-                label.to_owned(),
-                g("snaps").to_string(),
-                g("snaps_with_monitor").to_string(),
-                g("monitors_found").to_string(),
-                precision,
-                format!("{:.2}", g("recall")),
-                format!("{:.1}", g("path_m")),
-            ]);
-            let e = totals.entry(label).or_default();
-            for (i, k) in [
-                "monitors_in_room",
-                "snaps",
-                "snaps_with_monitor",
-                "monitors_found",
-                "path_m",
-            ]
-            .iter()
-            .enumerate()
-            {
-                e[i] += g(k);
-            }
-            let m = g("monitors_in_room") as u64;
-            if label == "affordance" && best_room.as_ref().is_none_or(|b| m > b.0) {
-                best_room = Some((m, room.clone()));
+    for (set, (driver, by_room)) in sets.iter().enumerate() {
+        for (room, v) in by_room {
+            for (key, label) in [
+                ("affordance_search", "affordance"),
+                ("baseline_sweep", "sweep"),
+            ] {
+                let t = &v[key]["table"];
+                if t.is_null() {
+                    continue;
+                }
+                let label = if sets.len() > 1 {
+                    format!("{label}, {}", short_driver(v))
+                } else {
+                    label.to_owned()
+                };
+                let g = |k: &str| t[k].as_f64().unwrap_or(0.0);
+                let precision = t["precision"]
+                    .as_f64()
+                    .map_or("—".to_owned(), |p| format!("{p:.2}"));
+                rows.push(vec![
+                    room.clone(),
+                    g("monitors_in_room").to_string(),
+                    label.clone(),
+                    g("snaps").to_string(),
+                    g("snaps_with_monitor").to_string(),
+                    g("monitors_found").to_string(),
+                    precision,
+                    format!("{:.2}", g("recall")),
+                    format!("{:.1}", g("path_m")),
+                ]);
+                let k = match totals.iter().position(|(l, _)| *l == label) {
+                    Some(k) => k,
+                    None => {
+                        totals.push((label.clone(), [0.0; 5]));
+                        totals.len() - 1
+                    }
+                };
+                for (i, k2) in [
+                    "monitors_in_room",
+                    "snaps",
+                    "snaps_with_monitor",
+                    "monitors_found",
+                    "path_m",
+                ]
+                .iter()
+                .enumerate()
+                {
+                    totals[k].1[i] += g(k2);
+                }
+                let m = g("monitors_in_room") as u64;
+                if set == 0
+                    && key == "affordance_search"
+                    && best_room.as_ref().is_none_or(|b| m > b.0)
+                {
+                    best_room = Some((m, room.clone()));
+                }
             }
         }
+        let _ = driver;
     }
     for (label, t) in &totals {
         let recall = if t[0] > 0.0 { t[3] / t[0] } else { 0.0 };
         rows.push(vec![
             "**all rooms**".to_owned(),
             t[0].to_string(),
-            (*label).to_owned(),
+            label.clone(),
             t[1].to_string(),
             t[2].to_string(),
             t[3].to_string(),
@@ -1331,6 +1415,33 @@ fn search_section(
         }
     }
     Ok(Some(s))
+}
+
+/// What drove a search (its `search.json`): the map's method and how its scores became
+/// likelihoods — for the Gaussian model read as a log-likelihood, the second paper's eq. 7.
+fn search_driver(v: &serde_json::Value) -> String {
+    let method = v["method"].as_str().unwrap_or("?");
+    match (method, v["likelihood"].as_str()) {
+        ("gaussian", Some("exp")) => {
+            "Gaussian model's likelihood map (the second paper's eq. 7, exp of its \
+             log-likelihood over the room's best)"
+                .to_owned()
+        }
+        (m, Some("calibrated")) => format!("{m} model's Platt-calibrated probability map"),
+        (m, Some("sigmoid")) => format!("{m} model's scores through a logistic"),
+        (m, Some("exp")) => format!("{m} model's scores read as log-likelihoods"),
+        (m, _) => format!("{m} model's map"),
+    }
+}
+
+/// A search's driver in a few words, for the plan column.
+fn short_driver(v: &serde_json::Value) -> String {
+    let method = v["method"].as_str().unwrap_or("?");
+    if method == "gaussian" && v["likelihood"].as_str() == Some("exp") {
+        "eq. 7 (gaussian)".to_owned()
+    } else {
+        method.to_owned()
+    }
 }
 
 /// The 3-D view of skeletons at `poses` ((x, y, z, θ) in the grid's aligned frame, and whether
@@ -1390,9 +1501,10 @@ fn skeleton_of(ev: &Evaluation, a: Affordance) -> Result<Skeleton, StageError> {
 
 /// The protocol's skeleton line: the built-in prototypes, and the affordances whose skeleton
 /// came from the pipeline's skeleton files.
-fn skeletons_item(ev: &Evaluation) -> String {
-    let given: Vec<&str> = ev
-        .affordances
+/// The affordances whose skeleton is not affmap's built-in prototype (the pipeline's skeleton
+/// files).
+fn given_skeletons(ev: &Evaluation) -> Vec<&'static str> {
+    ev.affordances
         .iter()
         .filter(|a| {
             let shipped = crate::core::skeleton::shipped_text(**a)
@@ -1404,7 +1516,11 @@ fn skeletons_item(ev: &Evaluation) -> String {
             }
         })
         .map(|a| a.name())
-        .collect();
+        .collect()
+}
+
+fn skeletons_item(ev: &Evaluation) -> String {
+    let given = given_skeletons(ev);
     let builtin = "**Skeletons**: affmap's built-in 15-joint prototypes (`data/skeletons/*.json`), one per affordance, in CAD-60's joint order — **a departure**: the paper derives its prototypes from CAD-60 recordings; these are hand-built from adult anthropometry (about 1.75 m stature) and posed like the paper's Fig. 3, because the recordings could not be obtained (`data/skeletons/README.md`). `affmap skeletons` derives prototypes from CAD-60 recordings where a user has them.";
     if given.is_empty() {
         builtin.to_owned()
@@ -1416,15 +1532,60 @@ fn skeletons_item(ev: &Evaluation) -> String {
     }
 }
 
+/// What the run did, setting by setting, for the departures table: the evaluation's record of
+/// the features and models, the grids' metadata, the split's scenes and what drove the
+/// searches.
+fn run_settings(
+    inp: &Inputs,
+    synthetic: bool,
+    search: Option<&BTreeMap<String, std::path::PathBuf>>,
+) -> Result<super::departures::RunSettings, StageError> {
+    let mut s = super::departures::RunSettings::from_evaluation(&inp.ev);
+    s.synthetic = synthetic;
+    s.fold_scenes = inp.split.fold_scenes().len();
+    s.held_out = inp
+        .split
+        .held_out
+        .iter()
+        .map(|h| (h.source.clone(), h.scenes.len()))
+        .collect();
+    s.builtin_skeletons = !inp.ev.skeletons.is_empty() && given_skeletons(&inp.ev).is_empty();
+    for gp in inp.grids.values() {
+        let m = Grid::read_meta(&crate::core::formats::grid::grid_file(gp))?;
+        if !s.voxel_m.contains(&m.voxel_size_m) {
+            s.voxel_m.push(m.voxel_size_m);
+        }
+        if !s.min_points.contains(&m.min_points_per_voxel) {
+            s.min_points.push(m.min_points_per_voxel);
+        }
+        if !s.dt_source.contains(&m.dt_source) {
+            s.dt_source.push(m.dt_source);
+        }
+    }
+    for dir in search.into_iter().flat_map(BTreeMap::values) {
+        let jp = dir.join("search.json");
+        let text = std::fs::read_to_string(&jp).map_err(|e| StageError::io("read", &jp, e))?;
+        let v: serde_json::Value = serde_json::from_str(&text)
+            .map_err(|e| StageError::invalid_input(&jp, e.to_string()))?;
+        let method = v["method"].as_str().unwrap_or("?").to_owned();
+        let eq7 = method == "gaussian" && v["likelihood"].as_str() == Some("exp");
+        if !s.search.contains(&(method.clone(), eq7)) {
+            s.search.push((method, eq7));
+        }
+    }
+    Ok(s)
+}
+
 /// What each method optimises, as the report's protocol section states it.
-fn formulation(m: Method, fm: crate::learn::methods::Formulation) -> String {
+fn formulation(m: Method, fm: crate::learn::methods::Formulation, by_iterate: bool) -> String {
     let s = match m {
         Method::SsvmF1 => {
             return format!(
                 "{}, margin rescaling, F1 loss, Ψ normalised by n₊, {} features {}; solved to \
                  its cutting-plane gap ε at each C (OCAS-style line search, warm-started over \
-                 the C grid). The paper: the same loss and Ψ (eq. 5, without 1/n₊), one slack \
-                 per scene (eq. 6), SVM-perf's solver.",
+                 the C grid); {}. The paper: the same loss and Ψ (eq. 5, without 1/n₊), one \
+                 slack per scene (eq. 6), SVM-perf's solver, the iterate best on validation \
+                 (section IV).",
                 match fm.slack {
                     crate::learn::ssvm::Slack::Pooled => {
                         "1-slack structural SVM (one slack, the F1 loss of all training poses pooled)"
@@ -1443,6 +1604,15 @@ fn formulation(m: Method, fm: crate::learn::methods::Formulation) -> String {
                     "with a bias feature"
                 } else {
                     "without a bias feature"
+                },
+                if by_iterate {
+                    "the model is the iterate best on validation F1 among every cutting-plane \
+                     iterate of every C (`iterate = \"validation_best\"`, the paper's section \
+                     IV; its C and iteration in the hyper-parameter table, the converged \
+                     optimum beside it in \"S-SVM: selected iterate and converged optimum\")"
+                } else {
+                    "the model is the solution at the selected C, the converged optimum (the \
+                     paper keeps the iterate best on validation: `iterate = \"validation_best\"`)"
                 },
             );
         }
@@ -1478,25 +1648,36 @@ fn protocol_section(
     ev: &Evaluation,
     split: &crate::core::formats::split::SplitFile,
     synthetic: bool,
+    run: &super::departures::RunSettings,
 ) -> Section {
     let poses: u64 = split
         .scenes
         .values()
         .flat_map(|m| m.values().map(|v| v[0]))
         .sum();
-    let data = if synthetic {
+    // The folds' scenes; a held-out source's are named after them.
+    let in_folds = split.fold_scenes().len();
+    let mut data = if synthetic {
         format!(
-            "{} synthetic rooms from affmap's generator (`synth_scenes`: furniture placed by \
-             rule, scanned by a simulated depth camera into MCAP, labels from the furniture's \
-             known seats and work surfaces), not real scans",
-            split.scenes.len()
+            "{in_folds} synthetic rooms from affmap's generator (`synth_scenes`: furniture placed \
+             by rule, scanned by a simulated depth camera into MCAP, labels from the furniture's \
+             known seats and work surfaces), not real scans, in the folds"
         )
     } else {
         format!(
-            "{} scenes from the pipeline's `[dataset] scenes`, labels from its label files",
-            split.scenes.len()
+            "{in_folds} scenes from the pipeline's `[dataset] scenes` in the folds, labels from \
+             its label files"
         )
     };
+    for h in &split.held_out {
+        let _ = write!(
+            data,
+            "; source `{}` ({} scenes, labels from its own label files) held out as a test set, \
+             never trained or selected on",
+            h.source,
+            h.scenes.len()
+        );
+    }
     let items = [
         format!("**Data**: {data}. The paper: real 3-D scans of indoor rooms, every conceivable location labelled by hand."),
         skeletons_item(ev),
@@ -1524,6 +1705,23 @@ fn protocol_section(
         "**Paper figures** (Table 3 columns \"paper\"): measured on the paper's own dataset and protocol, not on these data; they are a reference, not a comparison under the same conditions.".to_owned(),
     ];
     let mut s = Section::new("Protocol and deviations from the papers");
+    s.text("Every setting that decides the numbers, as this run's artefacts record it (the voxel grids, the feature shards, the models, the searches), against the papers' own; **departs** where it differs, \"—\" where the papers do not say.");
+    let rows = super::departures::departures(run)
+        .into_iter()
+        .map(|d| {
+            vec![
+                d.setting.to_owned(),
+                d.paper.to_owned(),
+                d.here,
+                match d.departs {
+                    Some(true) => "**departs**".to_owned(),
+                    Some(false) => "as the paper".to_owned(),
+                    None => "—".to_owned(),
+                },
+            ]
+        })
+        .collect();
+    s.table(&["setting", "the papers", "this run", ""], rows);
     s.blocks.push(Block::List {
         items: Vec::from(items),
     });
@@ -1535,7 +1733,8 @@ fn protocol_section(
             let bad = fr.iter().filter(|f| !f.converged).count();
             let rule = fr.first().map_or("—", |f| rule_label(f.rule));
             let fm = fr.first().and_then(|f| f.formulation).unwrap_or_default();
-            let mut form = formulation(*m, fm);
+            let by_iterate = fr.first().is_some_and(|f| f.iterate.is_some());
+            let mut form = formulation(*m, fm, by_iterate);
             if !form.ends_with('.') {
                 form.push('.');
             }
@@ -1975,6 +2174,177 @@ fn selection_item(ev: &Evaluation) -> String {
     )
 }
 
+/// The report's first screen: per affordance the best method on the folds' test rooms with
+/// its pooled F1 and interval, the best of the papers' S-SVM stages beside it and the paper's
+/// own figure, and the best method on each held-out source; then `map`, one map figure.
+fn headline_section(ev: &Evaluation, map: Option<Block>) -> Section {
+    let mut s = Section::new("Headline");
+    // A stage's primary point over its folds.
+    let primary = |x: &crate::learn::evaluation::Summary| {
+        let rule = ev
+            .folds
+            .iter()
+            .find(|f| f.name == x.name && f.affordance == x.affordance)
+            .map(|f| f.rule)?;
+        x.points.iter().find(|p| p.rule == rule).cloned()
+    };
+    let cell = |x: &crate::learn::evaluation::Summary| {
+        primary(x).map_or("—".to_owned(), |p| {
+            format!(
+                "{:.2} [{:.2}, {:.2}]",
+                p.pooled_f1, p.pooled_f1_ci[0], p.pooled_f1_ci[1]
+            )
+        })
+    };
+    let f1 = |x: &crate::learn::evaluation::Summary| primary(x).map_or(-1.0, |p| p.pooled_f1);
+    // The first of the best, in the order wired.
+    fn best_of<'a>(
+        rows: Vec<&'a crate::learn::evaluation::Summary>,
+        f1: &dyn Fn(&crate::learn::evaluation::Summary) -> f64,
+    ) -> Option<&'a crate::learn::evaluation::Summary> {
+        rows.into_iter()
+            .reduce(|a, b| if f1(b) > f1(a) { b } else { a })
+    }
+    let mut header = vec![
+        "affordance".to_owned(),
+        "best method".to_owned(),
+        "its F1 [95 % CI]".to_owned(),
+        "best S-SVM stage".to_owned(),
+        "its F1 [95 % CI]".to_owned(),
+        "the paper's S-SVM".to_owned(),
+    ];
+    for h in &ev.held_out {
+        header.push(format!("best on {}", h.source));
+    }
+    let mut rows = Vec::new();
+    for a in &ev.affordances {
+        let of_a: Vec<_> = ev.summary.iter().filter(|x| x.affordance == *a).collect();
+        let Some(best) = best_of(of_a.clone(), &f1) else {
+            continue;
+        };
+        let ssvm = best_of(
+            of_a.into_iter()
+                .filter(|x| x.method == Method::SsvmF1)
+                .collect(),
+            &f1,
+        );
+        let paper = PAPER_TABLE3
+            .iter()
+            .find(|p| p.0 == *a && p.1 == Method::SsvmF1)
+            .map_or("—".to_owned(), |p| format!("{:.2}", p.4));
+        let mut row = vec![
+            a.name().to_owned(),
+            format!("{} ({})", best.name, best.method.name()),
+            format!("**{}**", cell(best)),
+            ssvm.map_or("—".to_owned(), |x| x.name.clone()),
+            ssvm.map_or("—".to_owned(), cell),
+            paper,
+        ];
+        for h in &ev.held_out {
+            let results: Vec<_> = h
+                .results
+                .iter()
+                .filter(|f| f.affordance == *a && f.test_positives > 0)
+                .collect();
+            row.push(
+                results
+                    .into_iter()
+                    .reduce(|x, y| if y.test.f1 > x.test.f1 { y } else { x })
+                    .map_or("— (no positives)".to_owned(), |f| {
+                        format!("{} {:.2}", f.name, f.test.f1)
+                    }),
+            );
+        }
+        rows.push(row);
+    }
+    s.text(
+        "Pooled test F1 at each method's primary operating point over the folds' test rooms, \
+         with its 95 % room-bootstrap interval (Table 3 has every method, both operating points \
+         and the per-fold figures); the paper's S-SVM figure is on its own real scans, a \
+         reference, not the same data. A held-out source's column is the final models' F1 on \
+         it (the section \"Held-out sources\").",
+    );
+    let header: Vec<&str> = header.iter().map(String::as_str).collect();
+    s.table(&header, rows);
+    if let Some(m) = map {
+        s.blocks.push(m);
+    }
+    s
+}
+
+/// The S-SVM selecting its iterate on validation (`iterate = "validation_best"`): per stage,
+/// affordance, fold and operating point the (C, iteration) chosen and its validation F1
+/// beside the converged optimum's (the best C's solution), and the chosen model's test F1.
+fn iterate_section(ev: &Evaluation) -> Option<Section> {
+    let mut rows: Vec<Vec<String>> = Vec::new();
+    for f in ev.folds.iter().filter(|f| f.iterate.is_some()) {
+        for p in &f.points {
+            let pick = |c: &crate::learn::methods::Candidate| match p.rule {
+                ThresholdRule::Zero => c.validation_zero.f1,
+                ThresholdRule::ValidationF1 => c.validation_tuned.f1,
+            };
+            let c_sel = p.hyper.get("c").copied();
+            let sel = f
+                .candidates
+                .iter()
+                .find(|c| c.hyper.get("c").copied() == c_sel);
+            let Some(best) = sel.and_then(|c| c.iterates.as_ref()) else {
+                continue;
+            };
+            let at = match p.rule {
+                ThresholdRule::Zero => &best.zero,
+                ThresholdRule::ValidationF1 => &best.tuned,
+            };
+            // The converged optimum: the C whose solution is best (ties: the first).
+            let mut conv: Option<&crate::learn::methods::Candidate> = None;
+            for c in &f.candidates {
+                if conv.is_none_or(|b| pick(c) > pick(b)) {
+                    conv = Some(c);
+                }
+            }
+            let Some(conv) = conv else { continue };
+            let last = best.scored.saturating_sub(1);
+            rows.push(vec![
+                f.name.clone(),
+                f.affordance.name().to_owned(),
+                f.fold.to_string(),
+                rule_label(p.rule).to_owned(),
+                format!("{}", c_sel.unwrap_or(f64::NAN)),
+                if at.iteration == last {
+                    format!("{} of {} (the solution)", at.iteration, last)
+                } else {
+                    format!("{} of {}", at.iteration, last)
+                },
+                format!("{:.2}", at.validation.f1),
+                format!("{}", conv.hyper.get("c").copied().unwrap_or(f64::NAN)),
+                format!("{:.2}", pick(conv)),
+                format!("{:.2}", p.test.f1),
+            ]);
+        }
+    }
+    if rows.is_empty() {
+        return None;
+    }
+    let mut s = Section::new("S-SVM: selected iterate and converged optimum");
+    s.text("Stages with `iterate = \"validation_best\"` keep, as the S-SVM paper does (section IV), the cutting-plane iterate whose validation F1 is best: every iterate of every C is scored on validation, per operating point. \"iteration\" is the chosen one of the C's path (0: its start, the last: its solution; under rotated selection each rotation's iterate, a rotation that converged sooner staying at its solution, the model their mean). Beside it, the converged optimum this stage would have chosen without iterate selection: the C whose solution scores best on the same validation, and that F1. Test F1 is the selected model's (Table 3).");
+    s.table(
+        &[
+            "stage",
+            "affordance",
+            "fold",
+            "point",
+            "C",
+            "iteration",
+            "val. F1",
+            "converged: C",
+            "converged: val. F1",
+            "test F1",
+        ],
+        rows,
+    );
+    Some(s)
+}
+
 /// The S-SVM's solution per affordance, fold and C: whether it converged, its gap, ξ against
 /// P(0) = C·R(0), and validation F1 at both operating points.
 fn convergence_section(ev: &Evaluation) -> Option<Section> {
@@ -2034,7 +2404,7 @@ fn convergence_section(ev: &Evaluation) -> Option<Section> {
         return None;
     }
     let mut s = Section::new("S-SVM solutions");
-    s.text("Each S-SVM model is the solution of its QP at each C of its grid, certified by the cutting-plane gap (P(w) − lower bound) / C ≤ ε in loss units, or marked \"stopped at cap\" with its gap. \"fit\": holdout (trained on the fold's training scenes less its validation scenes) or rotation g/R (rotated selection: trained without validation group g, validation F1 on that group; the model is the mean of the rotations' solutions at the selected C). ξ = R(w) is the structural slack at the solution: an upper bound on the training F1 loss of the loss-augmented prediction; ξ ≥ 1 means the bound is vacuous (no better than w = 0, whose objective is P(0) = C). The selected C per fold and operating point is in the hyper-parameter table.");
+    s.text("Each S-SVM model is the solution of its QP at each C of its grid, certified by the cutting-plane gap (P(w) − lower bound) / C ≤ ε in loss units, or marked \"stopped at cap\" with its gap. \"fit\": holdout (trained on the fold's training scenes less its validation scenes) or rotation g/R (rotated selection: trained without validation group g, validation F1 on that group; the model is the mean of the rotations' solutions at the selected C; a stage with `iterate = \"validation_best\"` keeps the validation-best iterate instead, in the next section). ξ = R(w) is the structural slack at the solution: an upper bound on the training F1 loss of the loss-augmented prediction; ξ ≥ 1 means the bound is vacuous (no better than w = 0, whose objective is P(0) = C). The selected C per fold and operating point is in the hyper-parameter table.");
     s.table(
         &[
             "stage",
@@ -2086,4 +2456,90 @@ fn positive_cells(
     out.sort_unstable();
     out.dedup();
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::report::document::Block;
+
+    /// One room's search.json (and its figures) under `dir`, driven by `method`'s map read
+    /// through `likelihood`, its affordance plan finding `found` of 2 monitors.
+    fn search_dir(dir: &Path, method: &str, likelihood: &str, found: u64) -> std::path::PathBuf {
+        std::fs::create_dir_all(dir).unwrap();
+        let table = |found: u64| {
+            serde_json::json!({ "monitors_in_room": 2, "snaps": 3, "snaps_with_monitor": found,
+                "monitors_found": found, "precision": 1.0, "recall": found as f64 / 2.0,
+                "path_m": 4.5 })
+        };
+        let v = serde_json::json!({ "method": method, "likelihood": likelihood,
+            "affordance_search": { "table": table(found) },
+            "baseline_sweep": { "table": table(0) } });
+        std::fs::write(dir.join("search.json"), v.to_string()).unwrap();
+        for f in ["likelihood.svg", "plan.svg", "baseline.svg"] {
+            std::fs::write(dir.join(f), "<svg/>").unwrap();
+        }
+        dir.to_path_buf()
+    }
+
+    fn tables(s: &Section) -> Vec<&Vec<Vec<String>>> {
+        s.blocks
+            .iter()
+            .filter_map(|b| match b {
+                Block::Table { rows, .. } => Some(rows),
+                _ => None,
+            })
+            .collect()
+    }
+
+    /// Table I says what drove each search: the Gaussian model's eq. 7 first, the learnt
+    /// model's map beside it, each with its own rows and totals.
+    #[test]
+    fn table_i_names_the_map_that_drove_each_search() {
+        let ws = tempfile::tempdir().unwrap();
+        let primary = BTreeMap::from([(
+            "room_000".to_owned(),
+            search_dir(&ws.path().join("g"), "gaussian", "exp", 1),
+        )]);
+        let beside = BTreeMap::from([(
+            "room_000".to_owned(),
+            search_dir(&ws.path().join("b"), "gradient_boosting", "calibrated", 2),
+        )]);
+        let s = search_section(Some(&primary), Some(&beside))
+            .unwrap()
+            .unwrap();
+        let Some(Block::Text { text }) = s.blocks.first() else {
+            panic!("an introduction")
+        };
+        assert!(
+            text.contains(
+                "driven by the Gaussian model's likelihood map (the second paper's eq. 7"
+            ),
+            "{text}"
+        );
+        assert!(text.contains("Beside it, the same search driven by the gradient_boosting model's Platt-calibrated probability map"), "{text}");
+        let rows = tables(&s)[0];
+        let plans: Vec<&str> = rows.iter().map(|r| r[2].as_str()).collect();
+        assert_eq!(
+            plans,
+            [
+                "affordance, eq. 7 (gaussian)",
+                "sweep, eq. 7 (gaussian)",
+                "affordance, gradient_boosting",
+                "sweep, gradient_boosting",
+                "affordance, eq. 7 (gaussian)",
+                "sweep, eq. 7 (gaussian)",
+                "affordance, gradient_boosting",
+                "sweep, gradient_boosting",
+            ]
+        );
+        // Totals per plan: monitors found 1 and 2, recall 0.50 and 1.00.
+        assert_eq!((rows[4][5].as_str(), rows[4][7].as_str()), ("1", "0.50"));
+        assert_eq!((rows[6][5].as_str(), rows[6][7].as_str()), ("2", "1.00"));
+        // One search alone: plain plan names.
+        let s = search_section(Some(&primary), None).unwrap().unwrap();
+        let rows = tables(&s)[0];
+        assert_eq!(rows[0][2], "affordance");
+        assert_eq!(rows.len(), 4);
+    }
 }

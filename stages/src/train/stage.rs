@@ -16,8 +16,8 @@ use crate::core::formats::split::{SplitFile, read_positives};
 use crate::core::table::write_parquet;
 use crate::learn::data::{SpillTo, Standardiser, load_examples, memory_wanted, spill_for};
 use crate::learn::methods::{
-    Fold, Method, MethodParams, Selection, ThresholdRule, fit, fit_rotated, lockstep_row_bytes,
-    rotation_groups, rotation_train, train_lockstep, trains_in_lockstep,
+    Fold, Method, MethodParams, Selection, fit, fit_rotated, lockstep_row_bytes, rotation_groups,
+    rotation_train, train_lockstep, trains_in_lockstep,
 };
 use crate::learn::model::{MODEL_FORMAT, Model};
 use crate::learn::ranks::{Comm, Net, deal};
@@ -613,7 +613,9 @@ impl Held<'_> {
                         let train_rows = ex.rows_of(&r.all);
                         for (g, val) in r.group_rows.iter().enumerate() {
                             let train = rotation_train(&train_rows, val);
-                            trainings.extend(wanted(train, val, g == 0));
+                            // Every rotation's iterates where they are selected on.
+                            let keep = g == 0 || p.iterate_on_validation();
+                            trainings.extend(wanted(train, val, keep));
                         }
                     }
                 }
@@ -871,10 +873,8 @@ fn final_params(
         .ok_or("no fold was trained to choose its hyper-parameters")?;
     let key = |c: &crate::learn::methods::Candidate| crate::learn::methods::grid_key(&c.hyper);
     let rule = p.threshold.unwrap_or(p.method.default_threshold());
-    let f1 = |c: &crate::learn::methods::Candidate| match rule {
-        ThresholdRule::Zero => c.validation_zero.f1,
-        ThresholdRule::ValidationF1 => c.validation_tuned.f1,
-    };
+    // The S-SVM selecting iterates compares each C's best iterate.
+    let f1 = |c: &crate::learn::methods::Candidate| c.selected_f1(rule);
     let mut best: Option<(f64, usize)> = None;
     for (i, c) in first.iter().enumerate() {
         let mut sum = 0.0;
@@ -1010,7 +1010,7 @@ mod tests {
     use super::*;
     use crate::core::formats::split::FoldScenes;
     use crate::learn::data::{Examples, Matrix};
-    use crate::learn::methods::Candidate;
+    use crate::learn::methods::{Candidate, ThresholdRule};
 
     fn cand(hyper: &[(&str, f64)], zero_f1: f64, tuned_f1: f64) -> Candidate {
         let prf = |f1| crate::learn::metrics::Prf {
@@ -1028,6 +1028,7 @@ mod tests {
             duality_gap: None,
             ssvm: None,
             rotations: vec![],
+            iterates: None,
         }
     }
 
@@ -1084,6 +1085,38 @@ mod tests {
         let odd = vec![folds[0].clone(), vec![cand(&[("c", 1.0)], 0.0, 0.1)]];
         assert!(final_params(&p, &odd).unwrap_err().contains("grids differ"));
         assert!(final_params(&p, &[]).unwrap_err().contains("no fold"));
+        // The S-SVM selecting iterates compares each C's best iterate, not its solution: C =
+        // 0.1's solution is the better one, C = 10's best iterate better still.
+        let mut p = MethodParams::new(Method::SsvmF1);
+        p.threshold = Some(ThresholdRule::ValidationF1);
+        p.iterate = Some(crate::learn::methods::IterateRule::ValidationBest);
+        let best = |f1| crate::learn::methods::BestIterate {
+            iteration: 3,
+            threshold: 0.0,
+            validation: crate::learn::metrics::Prf {
+                f1,
+                ..Default::default()
+            },
+        };
+        let with = |c: f64, solution: f64, iterate: f64| {
+            let mut k = cand(&[("c", c)], 0.0, solution);
+            k.iterates = Some(crate::learn::methods::BestIterates {
+                scored: 9,
+                zero: best(0.0),
+                tuned: best(iterate),
+            });
+            k
+        };
+        let folds = vec![vec![with(0.1, 0.5, 0.5), with(10.0, 0.2, 0.6)]];
+        assert_eq!(final_params(&p, &folds).unwrap().c_grid, Some(vec![10.0]));
+        let solutions = vec![vec![
+            cand(&[("c", 0.1)], 0.0, 0.5),
+            cand(&[("c", 10.0)], 0.0, 0.2),
+        ]];
+        assert_eq!(
+            final_params(&p, &solutions).unwrap().c_grid,
+            Some(vec![0.1])
+        );
     }
 
     /// The key holds every default a method runs with: the params as the engine hashes them

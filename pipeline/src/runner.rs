@@ -1943,7 +1943,7 @@ fn feeders_for(threads: usize) -> usize {
 /// at once. Jobs with serial stretches (the train stages' QPs and argmaxes) keep the cores busy
 /// best when all of a level runs together; the cap only matters where memory does. On the
 /// demo's train level (11 jobs, 2 threads, the default budget of about 11.5 GiB, so all 11 at
-/// once) see the README's Learning, out of core.
+/// once) see docs/learning.md, "Out of core".
 pub const MIN_JOB_MEMORY: u64 = 1 << 30;
 
 /// How many of `n` jobs run at once on `threads` threads with a memory budget of `budget`

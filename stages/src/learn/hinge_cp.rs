@@ -9,7 +9,7 @@
 //! g = (1/S)Σ_V C_i y_i z_i, is exact there. The working-set model's dual value D is a lower
 //! bound of min P, so the run stops when P(w_b) − D ≤ `tolerance`·P(w_b): w_b's objective is
 //! then within that fraction of the optimum — a guarantee the dual coordinate descent's
-//! projected-gradient test does not give (measured in the README: at liblinear's ε = 0.1 and
+//! projected-gradient test does not give (measured in docs/learning.md: at liblinear's ε = 0.1 and
 //! the class costs of the different-cost SVM its fits were 0.1–79 % from the optimum).
 //!
 //! Each iteration scores the training rows once (at the working-set solution) and sums the

@@ -201,7 +201,7 @@ pub struct MethodParams {
     /// same bits either way). Applies to the S-SVM and to the tuned and the different-cost SVM
     /// under `svm_solver`. Unset: on for the S-SVM, off for the cutting-plane SVMs, whose own
     /// per-path work between passes (line search, violators' sums) is larger, so that on the
-    /// development machine sharing the reads did not pay (the README's measurements); a
+    /// development machine sharing the reads did not pay (docs/learning.md's measurements); a
     /// store whose reads are slow (spill files on a disk the page cache cannot hold) is where
     /// it may.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -210,7 +210,7 @@ pub struct MethodParams {
     /// like the other features (unset: yes) or keep their scale (`false`: the components in
     /// [−1, 1], as the hat columns do). Each normal column is non-zero at a few per cent of the
     /// poses, so standardising multiplies it by up to hundreds and the solvers' problems
-    /// become badly conditioned at the paper's 3 000 columns (the README's measurements).
+    /// become badly conditioned at the paper's 3 000 columns (docs/learning.md's measurements).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub scale_normals: Option<bool>,
     /// The Gaussian model's smallest σ, metres.

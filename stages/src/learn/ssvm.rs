@@ -1808,7 +1808,7 @@ mod tests {
                 differs += 1;
             }
             // The paper's eq. 6 as written (Ψ = Σ y_i z_i, C_paper·Σ ξ_s) has the solution
-            // v* = (m/n₊)·w* at C_paper = C·m/n₊² (the mapping the README documents).
+            // v* = (m/n₊)·w* at C_paper = C·m/n₊² (the mapping docs/learning.md documents).
             let paper = scene_planes(&z, &y, &scenes, 1.0, &loss);
             let c_paper = c * k as f64 / (np * np);
             let v = qp::n_slack_primal(&paper, k, c_paper).unwrap();

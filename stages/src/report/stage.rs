@@ -271,6 +271,9 @@ impl Stage for Report {
             None => None,
         };
         let synthetic = search.is_some();
+        // Each search set's search.json, read once for Table I and the departures.
+        let searched = search.as_ref().map(SearchSet::read).transpose()?;
+        let searched_beside = search_beside.as_ref().map(SearchSet::read).transpose()?;
         let sections = [
             Some(dataset_section(&inp)),
             Some(imbalance_table(&inp)),
@@ -284,12 +287,12 @@ impl Stage for Report {
                 &inp.ev,
                 &inp.split,
                 synthetic,
-                &run_settings(&inp, synthetic, search.as_ref())?,
+                &run_settings(&inp, synthetic, searched.as_ref())?,
             )),
             Some(pr_curves(&inp.ev)),
             Some(self.room_plans(&inp, qm, &qm_name)?),
             self.unlabelled_maps(&inp, maps.as_ref())?,
-            search_section(search.as_ref(), search_beside.as_ref())?,
+            search_section(searched.as_ref(), searched_beside.as_ref())?,
             Some(hyper_parameter_table(&inp)),
             Some(provenance_section()),
         ];
@@ -1265,33 +1268,50 @@ fn provenance_section() -> Section {
     s
 }
 
-/// The second paper's object search: Table I over the rooms, the figures of the room with
-/// the most monitors.
-fn search_section(
-    search: Option<&BTreeMap<String, std::path::PathBuf>>,
-    beside: Option<&BTreeMap<String, std::path::PathBuf>>,
-) -> Result<Option<Section>, StageError> {
-    let Some(dirs) = search else {
-        return Ok(None);
-    };
-    let mut s = Section::new("Affordance-driven object search (second paper, Table I)");
-    // Each search set with what drove it (its maps' method and how scores became
-    // likelihoods), read from its rooms' search.json.
-    let mut sets: Vec<(String, BTreeMap<String, serde_json::Value>)> = Vec::new();
-    for set in std::iter::once(dirs).chain(beside) {
-        let mut by_room = BTreeMap::new();
-        let mut drivers = std::collections::BTreeSet::new();
-        for (room, dir) in set {
+/// One object_search stage's rooms: each room's output directory and its `search.json`.
+struct SearchSet<'a> {
+    dirs: &'a BTreeMap<String, std::path::PathBuf>,
+    json: BTreeMap<String, serde_json::Value>,
+}
+
+impl<'a> SearchSet<'a> {
+    /// Read every room's `search.json` under `dirs`.
+    fn read(dirs: &'a BTreeMap<String, std::path::PathBuf>) -> Result<Self, StageError> {
+        let mut json = BTreeMap::new();
+        for (room, dir) in dirs {
             let jp = dir.join("search.json");
             let text = std::fs::read_to_string(&jp).map_err(|e| StageError::io("read", &jp, e))?;
             let v: serde_json::Value = serde_json::from_str(&text)
                 .map_err(|e| StageError::invalid_input(&jp, e.to_string()))?;
-            drivers.insert(search_driver(&v));
-            by_room.insert(room.clone(), v);
+            json.insert(room.clone(), v);
         }
-        let label = drivers.into_iter().collect::<Vec<_>>().join(", ");
-        sets.push((label, by_room));
+        Ok(Self { dirs, json })
     }
+}
+
+/// The second paper's object search: Table I over the rooms, the figures of the room with
+/// the most monitors.
+fn search_section(
+    search: Option<&SearchSet<'_>>,
+    beside: Option<&SearchSet<'_>>,
+) -> Result<Option<Section>, StageError> {
+    let Some(first) = search else {
+        return Ok(None);
+    };
+    let mut s = Section::new("Affordance-driven object search (second paper, Table I)");
+    // Each search set with what drove it (its maps' method and how scores became
+    // likelihoods).
+    let sets: Vec<(String, &BTreeMap<String, serde_json::Value>)> = std::iter::once(first)
+        .chain(beside)
+        .map(|set| {
+            let drivers: std::collections::BTreeSet<String> =
+                set.json.values().map(search_driver).collect();
+            (
+                drivers.into_iter().collect::<Vec<_>>().join(", "),
+                &set.json,
+            )
+        })
+        .collect();
     let primary = sets[0].0.clone();
     let mut intro = format!(
         "Per room: monitors in the room, snaps, snaps holding a monitor, monitors found by the \
@@ -1311,8 +1331,8 @@ fn search_section(
     let mut rows = Vec::new();
     let mut totals: Vec<(String, [f64; 5])> = Vec::new();
     let mut best_room: Option<(u64, String)> = None;
-    for (set, (driver, by_room)) in sets.iter().enumerate() {
-        for (room, v) in by_room {
+    for (set, (_, by_room)) in sets.iter().enumerate() {
+        for (room, v) in *by_room {
             for (key, label) in [
                 ("affordance_search", "affordance"),
                 ("baseline_sweep", "sweep"),
@@ -1369,7 +1389,6 @@ fn search_section(
                 }
             }
         }
-        let _ = driver;
     }
     for (label, t) in &totals {
         let recall = if t[0] > 0.0 { t[3] / t[0] } else { 0.0 };
@@ -1409,7 +1428,7 @@ fn search_section(
             ),
             ("baseline.svg", "the lawn-mower baseline"),
         ] {
-            let fp = dirs[&room].join(f);
+            let fp = first.dirs[&room].join(f);
             let svg = std::fs::read_to_string(&fp).map_err(|e| StageError::io("read", &fp, e))?;
             s.figure(format!("search_{f}"), format!("{room}: {what}"), svg);
         }
@@ -1422,11 +1441,9 @@ fn search_section(
 fn search_driver(v: &serde_json::Value) -> String {
     let method = v["method"].as_str().unwrap_or("?");
     match (method, v["likelihood"].as_str()) {
-        ("gaussian", Some("exp")) => {
-            "Gaussian model's likelihood map (the second paper's eq. 7, exp of its \
+        _ if is_eq7(v) => "Gaussian model's likelihood map (the second paper's eq. 7, exp of its \
              log-likelihood over the room's best)"
-                .to_owned()
-        }
+            .to_owned(),
         (m, Some("calibrated")) => format!("{m} model's Platt-calibrated probability map"),
         (m, Some("sigmoid")) => format!("{m} model's scores through a logistic"),
         (m, Some("exp")) => format!("{m} model's scores read as log-likelihoods"),
@@ -1434,10 +1451,15 @@ fn search_driver(v: &serde_json::Value) -> String {
     }
 }
 
+/// Whether a search read the Gaussian model's log-likelihood as a likelihood: eq. 7.
+fn is_eq7(v: &serde_json::Value) -> bool {
+    v["method"].as_str() == Some("gaussian") && v["likelihood"].as_str() == Some("exp")
+}
+
 /// A search's driver in a few words, for the plan column.
 fn short_driver(v: &serde_json::Value) -> String {
     let method = v["method"].as_str().unwrap_or("?");
-    if method == "gaussian" && v["likelihood"].as_str() == Some("exp") {
+    if is_eq7(v) {
         "eq. 7 (gaussian)".to_owned()
     } else {
         method.to_owned()
@@ -1538,7 +1560,7 @@ fn skeletons_item(ev: &Evaluation) -> String {
 fn run_settings(
     inp: &Inputs,
     synthetic: bool,
-    search: Option<&BTreeMap<String, std::path::PathBuf>>,
+    search: Option<&SearchSet<'_>>,
 ) -> Result<super::departures::RunSettings, StageError> {
     let mut s = super::departures::RunSettings::from_evaluation(&inp.ev);
     s.synthetic = synthetic;
@@ -1562,15 +1584,10 @@ fn run_settings(
             s.dt_source.push(m.dt_source);
         }
     }
-    for dir in search.into_iter().flat_map(BTreeMap::values) {
-        let jp = dir.join("search.json");
-        let text = std::fs::read_to_string(&jp).map_err(|e| StageError::io("read", &jp, e))?;
-        let v: serde_json::Value = serde_json::from_str(&text)
-            .map_err(|e| StageError::invalid_input(&jp, e.to_string()))?;
-        let method = v["method"].as_str().unwrap_or("?").to_owned();
-        let eq7 = method == "gaussian" && v["likelihood"].as_str() == Some("exp");
-        if !s.search.contains(&(method.clone(), eq7)) {
-            s.search.push((method, eq7));
+    for v in search.into_iter().flat_map(|set| set.json.values()) {
+        let driver = (v["method"].as_str().unwrap_or("?").to_owned(), is_eq7(v));
+        if !s.search.contains(&driver) {
+            s.search.push(driver);
         }
     }
     Ok(s)
@@ -2505,6 +2522,10 @@ mod tests {
             "room_000".to_owned(),
             search_dir(&ws.path().join("b"), "gradient_boosting", "calibrated", 2),
         )]);
+        let (primary, beside) = (
+            SearchSet::read(&primary).unwrap(),
+            SearchSet::read(&beside).unwrap(),
+        );
         let s = search_section(Some(&primary), Some(&beside))
             .unwrap()
             .unwrap();

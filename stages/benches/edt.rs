@@ -20,6 +20,7 @@ fn room_grid(voxel: f64) -> (Vec<bool>, [usize; 3]) {
         "bench",
         stages::core::formats::rooms::RoomKind::Office,
         [10.0, 10.0],
+        &stages::synth_scenes::realism::Realism::TIDY,
         &mut Rng::new(7),
     );
     let dims = [

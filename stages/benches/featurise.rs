@@ -39,7 +39,13 @@ use stages::synth_scenes::room::generate;
 
 /// A 10 × 10 × 3 m office grid from the room's solids (surfaces only), with normals.
 fn room_grid() -> Grid {
-    let room = generate("bench", RoomKind::Office, [10.0, 10.0], &mut Rng::new(7));
+    let room = generate(
+        "bench",
+        RoomKind::Office,
+        [10.0, 10.0],
+        &stages::synth_scenes::realism::Realism::TIDY,
+        &mut Rng::new(7),
+    );
     let v = 0.1;
     let dims = [100usize, 100, 30];
     let n: usize = dims.iter().product();

@@ -37,6 +37,7 @@ fn make_file_with(
         "bench",
         stages::core::formats::rooms::RoomKind::Office,
         [8.0, 8.0],
+        &stages::synth_scenes::realism::Realism::TIDY,
         &mut Rng::new(1),
     );
     let cam = CameraParams {
@@ -44,7 +45,7 @@ fn make_file_with(
         ..CameraParams::default()
     };
     let caster = stages::core::raycast::Caster::new(&room);
-    let frames = camera::trajectory(&room, &cam, 0, &mut Rng::new(2));
+    let frames = camera::trajectory(&room, &cam, 0, 0, &mut Rng::new(2));
     let path = path.to_path_buf();
     let mut w = Ros2Writer::create(&path, compression).unwrap();
     let tf = w.add_topic("/tf", TFMESSAGE, &tfmessage_schema()).unwrap();

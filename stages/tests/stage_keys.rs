@@ -51,6 +51,7 @@ fn may_be_unset(kind: &str, method: &str, param: &str) -> Option<&'static str> {
         ("train", "gbt") if method != "gradient_boosting" => "the method is not boosting",
         ("train", "formulation") if method != "ssvm_f1" => "the method is not the S-SVM",
         ("train", "iterate") => "each C's solution (the keys made before the option)",
+        ("synth_scenes", "realism") => "the tidy preset (the keys made before the option)",
         _ => return None,
     })
 }
@@ -201,6 +202,9 @@ fn samples(kind: &str) -> Vec<toml::Table> {
              transform = [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]",
         )],
         "voxelise" => vec![t("point_normals = { merge_m = 0.01 }")],
+        "synth_scenes" => vec![t("rooms = 4\n\
+             realism = { preset = \"realistic\", wall_yaw_jitter_deg = 3.0, spare_chairs = [0, 2], \
+             surface_clutter = 0.5, distractors = [1, 2], notched_rooms = 0.2, viewpoints = 3 }")],
         "train" => vec![
             t("method = \"ssvm_f1\"\nfolds = [0]\nc_grid = [1.0]\n\
                expand = { distance_knots_m = [0.0, 0.5] }"),

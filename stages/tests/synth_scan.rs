@@ -25,6 +25,7 @@ fn params(noise: bool) -> SynthParams {
         },
         compression: stages::synth_scenes::CompressionParam::Zstd,
         write_map_cloud: true,
+        realism: None,
     }
 }
 

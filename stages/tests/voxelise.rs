@@ -230,6 +230,7 @@ fn a_tilted_synthetic_room_comes_out_exactly_level() {
         },
         compression: stages::synth_scenes::CompressionParam::Lz4,
         write_map_cloud: false,
+        realism: None,
     };
     let out = stages::synth_scenes::OutDirs {
         scans: dir.path().join("scans"),

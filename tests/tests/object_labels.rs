@@ -531,3 +531,167 @@ params = { source = "synthetic" }
         );
     }
 }
+
+/// Issue 48, items 1 and 2: rooms of the realistic preset — chairs where nobody works,
+/// furniture turned off the lattice, clutter on work tops — are labelled by the rules from
+/// their object annotations: a chair with no work top near gets no sitting-working box (and
+/// `objects.json` says why), a turned sofa gets its sitting-relaxing boxes, a chair at a
+/// cluttered top gets one facing it. The demo labels its generated rooms this way.
+#[test]
+fn realistic_rooms_are_labelled_by_the_rules_not_by_placement() {
+    let d = tempfile::tempdir().unwrap();
+    std::fs::write(
+        d.path().join("p.toml"),
+        r#"version = 1
+name = "realistic-objects"
+[dataset.scenes.synthetic]
+stage = "rooms.scans"
+labels = { stage = "objects.labels" }
+[stages.rooms]
+kind = "synth_scenes"
+params = { rooms = 8, seed = 2024, room_size_m = [4.0, 7.0], camera = { downsample = 8 }, realism = { preset = "realistic" } }
+[stages.clouds]
+kind = "ingest_mcap"
+inputs = { scan = "dataset.scenes" }
+[stages.objects]
+kind = "object_labels"
+inputs = { cloud = "clouds.cloud", objects = "rooms.objects" }
+params = { source = "synthetic" }
+"#,
+    )
+    .unwrap();
+    let v = run_json(d.path(), "p.toml", ".affmap/store");
+    let rooms = stages::core::formats::rooms::read_rooms(
+        &job_outputs(d.path(), &v, "rooms", "rooms")[""].join("rooms.json"),
+    )
+    .unwrap();
+    let out = &job_outputs(d.path(), &v, "objects", "labels")[""];
+    let labels = read_label_file(&out.join("labels.parquet")).unwrap();
+    let notes: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("objects.json")).unwrap()).unwrap();
+    // The rules' boxes for object k (1-based, the annotation's order) of a scene.
+    let boxes_of = |scene: &str, aff: &str, k: usize| -> Vec<&LabelRecord> {
+        let tag = format!("object_labels:{aff}:");
+        labels
+            .iter()
+            .filter(|r| {
+                r.scene == scene
+                    && r.affordance == aff
+                    && r.source.starts_with(&tag)
+                    && r.source.ends_with(&format!("#{k}"))
+            })
+            .collect()
+    };
+    let note_of = |scene: &str, k: usize| -> Option<&serde_json::Value> {
+        notes[scene]
+            .as_array()?
+            .iter()
+            .find(|o| o["instance"].as_u64() == Some(k as u64))
+    };
+    let (mut lone, mut turned, mut cluttered) = (0, 0, 0);
+    for r in &rooms {
+        let tops: Vec<(usize, &stages::core::formats::rooms::Object)> = r
+            .objects
+            .iter()
+            .enumerate()
+            .filter(|(_, o)| ["desk", "dining_table"].contains(&o.class.as_str()))
+            .map(|(i, o)| (i + 1, o))
+            .collect();
+        for (i, o) in r.objects.iter().enumerate() {
+            let k = i + 1;
+            let Some(note) = note_of(&r.id, k) else {
+                continue; // not seen by the scan
+            };
+            if note.get("left_out").is_some() {
+                continue;
+            }
+            let off = {
+                let q = o.yaw / (PI / 2.0);
+                (q - q.round()).abs() * PI / 2.0
+            };
+            match o.class.as_str() {
+                "chair" => {
+                    let near = tops.iter().any(|(_, t)| {
+                        (t.center[0] - o.center[0]).hypot(t.center[1] - o.center[1])
+                            < 1.5 + t.size[0].max(t.size[1]) / 2.0
+                    });
+                    let mine = boxes_of(&r.id, "sitting_working", k);
+                    if !near {
+                        assert!(
+                            mine.is_empty(),
+                            "{} {}: a lone chair got {mine:?}",
+                            r.id,
+                            o.id
+                        );
+                        // Why: no top within reach (or its seat was not seen well enough).
+                        let why = note["rules"][0]["why"].as_str().unwrap_or_default();
+                        assert!(
+                            why.contains("work surface") || why.contains("no seat surface"),
+                            "{} {}: {why}",
+                            r.id,
+                            o.id
+                        );
+                        lone += usize::from(why.contains("work surface"));
+                    } else if !mine.is_empty() {
+                        // At a top with clutter on it: the box faces that top.
+                        let why = note["rules"][0]["why"].as_str().unwrap_or_default();
+                        let top = tops.iter().find(|(tk, t)| {
+                            why.contains(&format!("{}#{tk} ", t.class))
+                                && r.objects.iter().any(|c| {
+                                    c.on == t.id
+                                        && ["books", "cup", "lamp", "plant"]
+                                            .contains(&c.class.as_str())
+                                })
+                        });
+                        if let Some((_, t)) = top {
+                            let b = mine[0].bounds;
+                            let c = [(b[0] + b[1]) / 2.0, (b[2] + b[3]) / 2.0];
+                            let th = (b[6] + b[7]) / 2.0;
+                            let (fx, fy) = facing(th);
+                            let (dx, dy) = (t.center[0] - c[0], t.center[1] - c[1]);
+                            assert!(
+                                fx * dx + fy * dy > 0.0,
+                                "{} {}: the box faces away from {}",
+                                r.id,
+                                o.id,
+                                t.id
+                            );
+                            cluttered += 1;
+                        }
+                    }
+                }
+                "sofa" | "armchair" if off > 10f64.to_radians() => {
+                    turned += usize::from(!boxes_of(&r.id, "sitting_relaxing", k).is_empty());
+                }
+                _ => {}
+            }
+        }
+    }
+    eprintln!(
+        "lone chairs {lone}, turned seats labelled {turned}, chairs at cluttered tops {cluttered}"
+    );
+    assert!(lone >= 2, "{lone} lone chairs seen");
+    assert!(turned >= 1, "{turned} turned sofas labelled");
+    assert!(
+        cluttered >= 1,
+        "{cluttered} chairs at cluttered tops labelled"
+    );
+
+    // The demo's generated rooms are labelled so: their source's labels are an object_labels
+    // stage annotated by the generator's objects.
+    let repo = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let demo: toml::Value =
+        toml::from_str(&std::fs::read_to_string(repo.join("configs/demo.toml")).unwrap()).unwrap();
+    let synth = &demo["dataset"]["scenes"]["synthetic"];
+    let label_stage = synth["labels"]["stage"].as_str().unwrap();
+    let (stage, slot) = label_stage.split_once('.').unwrap();
+    let st = &demo["stages"][stage];
+    assert_eq!(slot, "labels");
+    assert_eq!(st["kind"].as_str(), Some("object_labels"));
+    let scans = synth["stage"].as_str().unwrap().split('.').next().unwrap();
+    assert_eq!(
+        st["inputs"]["objects"].as_str(),
+        Some(format!("{scans}.objects").as_str())
+    );
+    assert_eq!(demo["stages"][scans]["kind"].as_str(), Some("synth_scenes"));
+}

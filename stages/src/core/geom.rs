@@ -33,6 +33,41 @@ pub fn angle_in_range(a: f64, lo: f64, hi: f64, tol: f64) -> bool {
     ((a - (lo - tol)).rem_euclid(TAU)) <= (hi - lo) + 2.0 * tol
 }
 
+/// Axis-aligned boxes (x range, y range) inside the rectangle centred at `c` with unit axis
+/// `u` and half extents `half` (along u, along its normal). A rectangle within 2° of the
+/// axes is its own box; a turned one is cut into near-square pieces along its long side, each
+/// replaced by the axis-aligned square inscribed in it — so no box reaches outside the
+/// rectangle.
+pub fn rect_boxes(c: [f64; 2], u: [f64; 2], half: [f64; 2]) -> Vec<([f64; 2], [f64; 2])> {
+    let phi = u[1].atan2(u[0]).rem_euclid(std::f64::consts::FRAC_PI_2);
+    let off = phi.min(std::f64::consts::FRAC_PI_2 - phi);
+    if off < 2f64.to_radians() {
+        // Which world axis u lies along decides which half goes where.
+        let (hx, hy) = if u[0].abs() >= u[1].abs() {
+            (half[0], half[1])
+        } else {
+            (half[1], half[0])
+        };
+        return vec![([c[0] - hx, c[0] + hx], [c[1] - hy, c[1] + hy])];
+    }
+    let v = [-u[1], u[0]];
+    let (long, short, along) = if half[0] >= half[1] {
+        (half[0], half[1], u)
+    } else {
+        (half[1], half[0], v)
+    };
+    let n = (long / short).ceil().max(1.0) as usize;
+    let piece = long / n as f64;
+    let s = piece.min(short) / (off.cos() + off.sin());
+    (0..n)
+        .map(|k| {
+            let t = -long + piece * (2 * k + 1) as f64;
+            let p = [c[0] + along[0] * t, c[1] + along[1] * t];
+            ([p[0] - s, p[0] + s], [p[1] - s, p[1] + s])
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -246,41 +246,6 @@ pub fn seat_surface(
     Some(surface(&rest, floor, band).unwrap_or(first))
 }
 
-/// Axis-aligned boxes (x range, y range) inside the rectangle centred at `c` with unit axis
-/// `u` and half extents `half` (along u, along its normal). A rectangle within 2° of the
-/// axes is its own box; a turned one is cut into near-square pieces along its long side, each
-/// replaced by the axis-aligned square inscribed in it — so no box reaches outside the
-/// rectangle.
-pub fn rect_boxes(c: [f64; 2], u: [f64; 2], half: [f64; 2]) -> Vec<([f64; 2], [f64; 2])> {
-    let phi = u[1].atan2(u[0]).rem_euclid(std::f64::consts::FRAC_PI_2);
-    let off = phi.min(std::f64::consts::FRAC_PI_2 - phi);
-    if off < 2f64.to_radians() {
-        // Which world axis u lies along decides which half goes where.
-        let (hx, hy) = if u[0].abs() >= u[1].abs() {
-            (half[0], half[1])
-        } else {
-            (half[1], half[0])
-        };
-        return vec![([c[0] - hx, c[0] + hx], [c[1] - hy, c[1] + hy])];
-    }
-    let v = [-u[1], u[0]];
-    let (long, short, along) = if half[0] >= half[1] {
-        (half[0], half[1], u)
-    } else {
-        (half[1], half[0], v)
-    };
-    let n = (long / short).ceil().max(1.0) as usize;
-    let piece = long / n as f64;
-    let s = piece.min(short) / (off.cos() + off.sin());
-    (0..n)
-        .map(|k| {
-            let t = -long + piece * (2 * k + 1) as f64;
-            let p = [c[0] + along[0] * t, c[1] + along[1] * t];
-            ([p[0] - s, p[0] + s], [p[1] - s, p[1] + s])
-        })
-        .collect()
-}
-
 /// Where the floor is free: 10 cm cells that hold a point of the floor, and cells that hold
 /// an obstacle (a point that is not floor, in `clear_band` above the local floor).
 #[derive(Debug, Default)]
@@ -344,6 +309,7 @@ impl FreeFloor {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::core::geom::rect_boxes;
 
     #[test]
     fn a_turned_rectangle_is_covered_from_inside() {

@@ -8,14 +8,12 @@ use pipeline::stage::{ParamBound, closed};
 use pipeline::{Bound, Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
 use super::boxes::{annotate, read_boxes};
-use super::geometry::{
-    Floor, FreeFloor, Surface, principal_axis, quantile, rect_boxes, seat_surface, surface,
-};
+use super::geometry::{Floor, FreeFloor, Surface, principal_axis, quantile, seat_surface, surface};
 use super::rules::{ClassNames, Rule, default_rules, norm};
 use crate::core::affordance::Affordance;
 use crate::core::formats::cloud::{SceneCloud, cloud_file, read_parquet};
 use crate::core::formats::labels::{LabelRecord, write_label_file};
-use crate::core::geom::theta_facing;
+use crate::core::geom::{rect_boxes, theta_facing};
 
 /// What to do with a class id the class table does not name.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]

@@ -115,8 +115,15 @@ pub fn camera_from_optical() -> Isometry3<f64> {
 }
 
 /// The viewpoints and frame sequence for a room: a serpentine over a grid of free floor
-/// points, a full turn of headings at each, each heading at every pitch.
-pub fn trajectory(room: &Room, cam: &CameraParams, t0_ns: i64, rng: &mut Rng) -> Vec<FramePose> {
+/// points (`viewpoints` of them at random when it is not 0 and the grid has more), a full
+/// turn of headings at each, each heading at every pitch.
+pub fn trajectory(
+    room: &Room,
+    cam: &CameraParams,
+    viewpoints: u32,
+    t0_ns: i64,
+    rng: &mut Rng,
+) -> Vec<FramePose> {
     let s = cam.viewpoint_spacing_m.max(0.5);
     let nx = ((room.size[0] - 1.0) / s).floor().max(0.0) as i64 + 1;
     let ny = ((room.size[1] - 1.0) / s).floor().max(0.0) as i64 + 1;
@@ -149,6 +156,14 @@ pub fn trajectory(room: &Room, cam: &CameraParams, t0_ns: i64, rng: &mut Rng) ->
     }
     if vps.is_empty() {
         vps.push((room.size[0] / 2.0, room.size[1] / 2.0));
+    }
+    let keep = viewpoints as usize;
+    if keep > 0 && vps.len() > keep {
+        let mut order: Vec<usize> = (0..vps.len()).collect();
+        rng.shuffle(&mut order);
+        order.truncate(keep);
+        order.sort_unstable();
+        vps = order.into_iter().map(|i| vps[i]).collect();
     }
     let mut frames = Vec::new();
     let mut t = t0_ns;

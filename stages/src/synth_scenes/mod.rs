@@ -12,18 +12,23 @@
 //! | `camera` | table | Xtion-like | see [`camera::CameraParams`] |
 //! | `compression` | `zstd`/`lz4`/`none` | `zstd` | MCAP chunk compression |
 //! | `write_map_cloud` | bool | `false` | also write the registered map as one cloud per room |
+//! | `realism` | table | `tidy` preset | furniture at any yaw, spare chairs, clutter, distractors, L-shaped rooms, few viewpoints: see [`realism`] |
 //!
 //! Outputs: `scans` (scene set: `room_NNN.mcap`), `maps` (scene set, empty unless
 //! `write_map_cloud`), `labels` (`labels.parquet`: scene, affordance, x/y/z min/max in m,
-//! theta min/max in rad, source), `objects` (`objects.parquet`), `rooms` (`rooms.json`: the
-//! full layouts, for figures and the object-search simulation).
+//! theta min/max in rad, source: where the generator meant a place to be), `objects`
+//! (`objects.parquet`: every object's oriented box — furniture, what stands on it, the floor,
+//! walls and ceiling — the annotation `object_labels` reads to label the rooms by its rules),
+//! `rooms` (`rooms.json`: the full layouts, for figures and the object-search simulation).
 //!
-//! Cache key: its params (rooms, seed, sizes, kinds, camera, compression) — it has no inputs (the
+//! Cache key: its params (rooms, seed, sizes, kinds, camera, compression, `realism` when set) —
+//! it has no inputs (the
 //! engine adds the cache format, the kind, its `VERSION` and, per scene, the scene id; timings,
 //! warnings and `[resources]` never enter it).
 
 pub mod camera;
 pub mod out_dir;
+pub mod realism;
 pub mod room;
 pub mod stage;
 

@@ -26,6 +26,8 @@ use crate::core::formats::rooms::*;
 use crate::core::geom::theta_facing;
 use crate::core::rng::Rng;
 
+use super::realism::Realism;
+
 const WOOD: [u8; 3] = [150, 111, 72];
 const DARK: [u8; 3] = [60, 60, 66];
 const FABRIC: [u8; 3] = [70, 98, 140];
@@ -34,6 +36,11 @@ const GREY: [u8; 3] = [150, 150, 150];
 const STEEL: [u8; 3] = [175, 180, 186];
 const BLACK: [u8; 3] = [25, 25, 28];
 
+/// How far an object's annotation box reaches past its surfaces, metres: a scan's points
+/// carry depth noise of a few millimetres, and a point just outside its object's box would be
+/// annotated as nothing.
+const BOX_MARGIN_M: f64 = 0.02;
+
 /// A furniture item under construction, in its local frame.
 struct Item {
     class: &'static str,
@@ -41,8 +48,23 @@ struct Item {
     /// Clear floor needed in front (local +y), metres.
     front_clear: f64,
     parts: Vec<Part>,
+    /// How many of the first `parts` make the item's own object box (the rest are its
+    /// sub-objects: a desk's monitors and chair); `None`: all of them.
+    own: Option<usize>,
+    /// Whether the item is an object itself (a row of chairs is only its chairs).
+    own_object: bool,
+    /// Its work top, if clutter may stand on it.
+    top: Option<Top>,
     labels: Vec<LocalLabel>,
     objects: Vec<(&'static str, [f64; 3], [f64; 3], f64)>,
+}
+
+/// A work top in the item's frame: its x and y extents and height.
+#[derive(Clone, Copy)]
+struct Top {
+    x: [f64; 2],
+    y: [f64; 2],
+    z: f64,
 }
 
 /// A label in the item's local frame: ranges in x/y/z, facing as a local direction.
@@ -84,9 +106,45 @@ impl Item {
             half: [w / 2.0, d / 2.0],
             front_clear,
             parts: vec![],
+            own: None,
+            own_object: true,
+            top: None,
             labels: vec![],
             objects: vec![],
         }
+    }
+    /// The item's own box in its frame: centre and size, from 1.5 cm above the floor (the
+    /// floor's points under it stay floor) to 2 cm above its top, 2 cm wider than its parts
+    /// on every side (the scan's noisy points on its faces stay inside).
+    fn own_box(&self) -> ([f64; 3], [f64; 3]) {
+        let n = self.own.unwrap_or(self.parts.len());
+        let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+        for p in &self.parts[..n] {
+            let (s, c) = p.yaw.sin_cos();
+            let ext = [
+                p.half[0] * c.abs() + p.half[1] * s.abs(),
+                p.half[0] * s.abs() + p.half[1] * c.abs(),
+                p.half[2],
+            ];
+            for k in 0..3 {
+                lo[k] = lo[k].min(p.center[k] - ext[k]);
+                hi[k] = hi[k].max(p.center[k] + ext[k]);
+            }
+        }
+        for k in 0..2 {
+            lo[k] -= BOX_MARGIN_M;
+            hi[k] += BOX_MARGIN_M;
+        }
+        lo[2] = 0.015;
+        hi[2] += BOX_MARGIN_M;
+        (
+            [
+                (lo[0] + hi[0]) / 2.0,
+                (lo[1] + hi[1]) / 2.0,
+                (lo[2] + hi[2]) / 2.0,
+            ],
+            [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]],
+        )
     }
     fn legs(&mut self, w: f64, d: f64, h: f64, t: f64, colour: [u8; 3]) {
         for sx in [-1.0, 1.0] {
@@ -232,6 +290,12 @@ fn desk(rng: &mut Rng, with_chair: bool, drawers: bool, monitors: u32) -> Item {
     }
     it.parts
         .push(bmin([-w / 2.0, y0, 0.3], [w, 0.02, h - 0.33], WOOD));
+    it.own = Some(it.parts.len());
+    it.top = Some(Top {
+        x: [-w / 2.0, w / 2.0],
+        y: [y0, top_front],
+        z: h,
+    });
     let knee_cx = if drawers { -0.21 } else { 0.0 };
     for k in 0..monitors {
         let mw = rng.range(0.5, 0.62);
@@ -287,6 +351,12 @@ fn dining_set(rng: &mut Rng) -> Item {
     it.parts
         .push(bx([0.0, 0.0, th - 0.02], [tw, td, 0.04], WOOD));
     it.legs(tw - 0.1, td - 0.1, th - 0.04, 0.06, WOOD);
+    it.own = Some(it.parts.len());
+    it.top = Some(Top {
+        x: [-tw / 2.0, tw / 2.0],
+        y: [-td / 2.0, td / 2.0],
+        z: th,
+    });
     let per_side = if tw > 1.45 { 2 } else { 1 };
     for side in [-1.0f64, 1.0] {
         for k in 0..per_side {
@@ -346,6 +416,11 @@ fn counter(rng: &mut Rng, wall_cabinets: bool) -> Item {
         it.parts
             .push(bmin([-l / 2.0, -d / 2.0, 1.45], [l, 0.35, 0.7], WHITE));
     }
+    it.top = Some(Top {
+        x: [-l / 2.0, l / 2.0],
+        y: [-d / 2.0, d / 2.0],
+        z: h,
+    });
     standing_label(&mut it, l, d / 2.0);
     it
 }
@@ -359,6 +434,11 @@ fn workbench(rng: &mut Rng) -> Item {
     it.legs(l, d, h - 0.06, 0.07, STEEL);
     it.parts
         .push(bx([0.0, 0.0, 0.2], [l - 0.1, d - 0.1, 0.03], WOOD));
+    it.top = Some(Top {
+        x: [-l / 2.0, l / 2.0],
+        y: [-d / 2.0, d / 2.0],
+        z: h,
+    });
     standing_label(&mut it, l, d / 2.0);
     it
 }
@@ -420,6 +500,11 @@ fn coffee_table(rng: &mut Rng) -> Item {
     let mut it = Item::new("coffee_table", w, d, 0.0);
     it.parts.push(bx([0.0, 0.0, h - 0.02], [w, d, 0.04], WOOD));
     it.legs(w, d, h - 0.04, 0.05, WOOD);
+    it.top = Some(Top {
+        x: [-w / 2.0, w / 2.0],
+        y: [-d / 2.0, d / 2.0],
+        z: h,
+    });
     it
 }
 
@@ -432,6 +517,123 @@ fn clutter(rng: &mut Rng) -> Item {
     let mut it = Item::new("box", s[0], s[1], 0.0);
     it.parts.push(bx([0.0, 0.0, s[2] / 2.0], s, [160, 130, 90]));
     it
+}
+
+const GREEN: [u8; 3] = [62, 120, 58];
+const TERRACOTTA: [u8; 3] = [170, 92, 60];
+
+/// A chair where nobody works: alone, its user facing local +y (into the room when its back
+/// is to a wall).
+fn spare_chair(rng: &mut Rng) -> Item {
+    let office = rng.chance(0.5);
+    let (parts, _) = if office {
+        office_chair(rng)
+    } else {
+        dining_chair(rng)
+    };
+    let half = if office { 0.31 } else { 0.23 };
+    let mut it = Item::new("chair", 2.0 * half, 2.0 * half, 0.3);
+    it.parts = parts;
+    it
+}
+
+/// A row of 2–4 dining chairs side by side, all facing local +y (a waiting area's).
+fn chair_row(rng: &mut Rng) -> Item {
+    let n = rng.int(2, 4);
+    let pitch = rng.range(0.5, 0.6);
+    let w = f64::from(n) * pitch;
+    let mut it = Item::new("chair_row", w, 0.48, 0.35);
+    it.own_object = false;
+    for k in 0..n {
+        let cx = -w / 2.0 + pitch * (f64::from(k) + 0.5);
+        let (cp, sh) = dining_chair(rng);
+        it.parts.extend(place_local(&cp, cx, 0.0, 0.0));
+        it.objects.push((
+            "chair",
+            [cx, 0.0, (sh + 0.45) / 2.0],
+            [0.45, 0.45, sh + 0.45],
+            0.0,
+        ));
+    }
+    it
+}
+
+/// Something on the floor that affords nothing: a plant, a floor lamp, a bin or a box.
+fn distractor(rng: &mut Rng) -> Item {
+    match rng.int(0, 3) {
+        0 => {
+            let pot = rng.range(0.25, 0.4);
+            let ph = rng.range(0.25, 0.4);
+            let leaf = rng.range(0.4, 0.7);
+            let lh = rng.range(0.4, 1.1);
+            let mut it = Item::new("plant", leaf, leaf, 0.0);
+            it.parts
+                .push(bx([0.0, 0.0, ph / 2.0], [pot, pot, ph], TERRACOTTA));
+            it.parts
+                .push(bx([0.0, 0.0, ph + lh / 2.0], [leaf, leaf, lh], GREEN));
+            it
+        }
+        1 => {
+            let h = rng.range(1.4, 1.8);
+            let shade = rng.range(0.3, 0.45);
+            let mut it = Item::new("lamp", shade, shade, 0.0);
+            it.parts.push(bx([0.0, 0.0, 0.015], [0.3, 0.3, 0.03], DARK));
+            it.parts
+                .push(bx([0.0, 0.0, h / 2.0], [0.03, 0.03, h], STEEL));
+            it.parts
+                .push(bx([0.0, 0.0, h + 0.12], [shade, shade, 0.25], WHITE));
+            it
+        }
+        2 => {
+            let w = rng.range(0.25, 0.4);
+            let h = rng.range(0.3, 0.6);
+            let mut it = Item::new("bin", w, w, 0.0);
+            it.parts.push(bx([0.0, 0.0, h / 2.0], [w, w, h], GREY));
+            it
+        }
+        _ => clutter(rng),
+    }
+}
+
+/// Clutter on an item's work top: 1–4 of books, cups, a desk lamp, a small plant, each its
+/// own object on the item.
+fn add_surface_clutter(it: &mut Item, rng: &mut Rng) {
+    let Some(top) = it.top else {
+        return;
+    };
+    for _ in 0..rng.int(1, 4) {
+        let (class, size, colour): (&'static str, [f64; 3], [u8; 3]) = match rng.int(0, 3) {
+            0 => (
+                "books",
+                [
+                    rng.range(0.15, 0.3),
+                    rng.range(0.2, 0.3),
+                    rng.range(0.03, 0.12),
+                ],
+                [120, 40, 40],
+            ),
+            1 => ("cup", [0.09, 0.09, rng.range(0.08, 0.12)], WHITE),
+            2 => ("lamp", [0.15, 0.15, rng.range(0.35, 0.5)], DARK),
+            _ => ("plant", [0.14, 0.14, rng.range(0.2, 0.35)], GREEN),
+        };
+        let m = 0.5 * size[0].max(size[1]) + 0.02;
+        if top.x[1] - top.x[0] < 2.0 * m || top.y[1] - top.y[0] < 2.0 * m {
+            continue;
+        }
+        let c = [
+            rng.range(top.x[0] + m, top.x[1] - m),
+            rng.range(top.y[0] + m, top.y[1] - m),
+            top.z + size[2] / 2.0,
+        ];
+        let yaw = rng.range(0.0, std::f64::consts::PI);
+        it.parts.push(Part {
+            center: c,
+            half: [size[0] / 2.0, size[1] / 2.0, size[2] / 2.0],
+            yaw,
+            colour,
+        });
+        it.objects.push((class, c, size, yaw));
+    }
 }
 
 struct Placer {
@@ -475,44 +677,55 @@ impl Placer {
         }
         true
     }
-    /// Try to place against a wall (back to the wall) or free-standing.
-    fn place(&mut self, rng: &mut Rng, it: &Item, against_wall: bool) -> Option<([f64; 2], f64)> {
+    /// Try to place against a wall (back to the wall, turned off it by up to `jitter`) or
+    /// free-standing (at any yaw with `free_yaw`, else a multiple of 90°).
+    fn place(
+        &mut self,
+        rng: &mut Rng,
+        it: &Item,
+        against_wall: bool,
+        realism: &Realism,
+    ) -> Option<([f64; 2], f64)> {
         for _ in 0..200 {
             let (c, yaw) = if against_wall {
                 let wall = rng.int(0, 3);
+                let j = if realism.wall_yaw_jitter_rad > 0.0 {
+                    rng.range(-realism.wall_yaw_jitter_rad, realism.wall_yaw_jitter_rad)
+                } else {
+                    0.0
+                };
+                // The footprint's extents along the wall and out of it, turned by j.
+                let (sj, cj) = j.sin_cos();
+                let along = it.half[0] * cj.abs() + it.half[1] * sj.abs();
+                let out = it.half[0] * sj.abs() + it.half[1] * cj.abs();
                 // yaw so that local +y points into the room.
                 match wall {
-                    0 => (
-                        [
-                            rng.range(it.half[0], self.size[0] - it.half[0]),
-                            it.half[1] + 0.01,
-                        ],
-                        0.0,
-                    ),
+                    0 => ([rng.range(along, self.size[0] - along), out + 0.01], j),
                     1 => (
                         [
-                            self.size[0] - it.half[1] - 0.01,
-                            rng.range(it.half[0], self.size[1] - it.half[0]),
+                            self.size[0] - out - 0.01,
+                            rng.range(along, self.size[1] - along),
                         ],
-                        FRAC_PI_2,
+                        FRAC_PI_2 + j,
                     ),
                     2 => (
                         [
-                            rng.range(it.half[0], self.size[0] - it.half[0]),
-                            self.size[1] - it.half[1] - 0.01,
+                            rng.range(along, self.size[0] - along),
+                            self.size[1] - out - 0.01,
                         ],
-                        std::f64::consts::PI,
+                        std::f64::consts::PI + j,
                     ),
                     _ => (
-                        [
-                            it.half[1] + 0.01,
-                            rng.range(it.half[0], self.size[1] - it.half[0]),
-                        ],
-                        3.0 * FRAC_PI_2,
+                        [out + 0.01, rng.range(along, self.size[1] - along)],
+                        (3.0 * FRAC_PI_2 + j).rem_euclid(std::f64::consts::TAU),
                     ),
                 }
             } else {
-                let yaw = f64::from(rng.int(0, 3)) * FRAC_PI_2;
+                let yaw = if realism.free_yaw {
+                    rng.range(0.0, std::f64::consts::TAU)
+                } else {
+                    f64::from(rng.int(0, 3)) * FRAC_PI_2
+                };
                 let m = it.half[0].max(it.half[1]) + 0.3;
                 if self.size[0] < 2.0 * m || self.size[1] < 2.0 * m {
                     return None;
@@ -535,7 +748,13 @@ impl Placer {
 }
 
 /// Generate one room.
-pub fn generate(id: &str, kind: RoomKind, size_range: [f64; 2], rng: &mut Rng) -> Room {
+pub fn generate(
+    id: &str,
+    kind: RoomKind,
+    size_range: [f64; 2],
+    realism: &Realism,
+    rng: &mut Rng,
+) -> Room {
     let size = [
         rng.range(size_range[0], size_range[1]),
         rng.range(size_range[0], size_range[1]),
@@ -566,6 +785,88 @@ pub fn generate(id: &str, kind: RoomKind, size_range: [f64; 2], rng: &mut Rng) -
         .push(bmin([-t, d, 0.0], [w + 2.0 * t, t, height], WHITE));
     room.parts.push(bmin([-t, 0.0, 0.0], [t, d, height], WHITE));
     room.parts.push(bmin([w, 0.0, 0.0], [t, d, height], WHITE));
+    // The shell as objects, each box reaching 3 cm into the room so the scan's noisy points
+    // on it fall inside (a furniture box, being smaller, still takes its own points).
+    let e = 0.03;
+    let shell = [
+        (
+            "floor",
+            "floor",
+            [w / 2.0, d / 2.0, (e - t) / 2.0],
+            [w, d, t + e],
+        ),
+        (
+            "ceiling",
+            "ceiling",
+            [w / 2.0, d / 2.0, height + (t - e) / 2.0],
+            [w, d, t + e],
+        ),
+        (
+            "wall_0",
+            "wall",
+            [w / 2.0, (e - t) / 2.0, height / 2.0],
+            [w, t + e, height],
+        ),
+        (
+            "wall_1",
+            "wall",
+            [w / 2.0, d + (t - e) / 2.0, height / 2.0],
+            [w, t + e, height],
+        ),
+        (
+            "wall_2",
+            "wall",
+            [(e - t) / 2.0, d / 2.0, height / 2.0],
+            [t + e, d, height],
+        ),
+        (
+            "wall_3",
+            "wall",
+            [w + (t - e) / 2.0, d / 2.0, height / 2.0],
+            [t + e, d, height],
+        ),
+    ];
+    for (oid, class, center, size) in shell {
+        room.objects.push(Object {
+            id: oid.to_owned(),
+            class: class.to_owned(),
+            center,
+            yaw: 0.0,
+            size,
+            on: String::new(),
+        });
+    }
+    let mut placer = Placer {
+        size,
+        taken: vec![],
+    };
+    // An L-shaped room: a solid block in one corner, floor to ceiling.
+    if realism.notched_rooms > 0.0 && rng.chance(realism.notched_rooms) {
+        let nx = w * rng.range(0.25, 0.4);
+        let ny = d * rng.range(0.25, 0.4);
+        let corner = rng.int(0, 3);
+        let x0 = if corner.is_multiple_of(2) {
+            0.0
+        } else {
+            w - nx
+        };
+        let y0 = if corner < 2 { 0.0 } else { d - ny };
+        room.parts
+            .push(bmin([x0, y0, 0.0], [nx, ny, height], WHITE));
+        let c = [x0 + nx / 2.0, y0 + ny / 2.0];
+        room.footprints.push((c, [nx / 2.0, ny / 2.0], 0.0));
+        placer
+            .taken
+            .push((c, [nx / 2.0 + 0.03, ny / 2.0 + 0.03], 0.0));
+        room.objects.push(Object {
+            id: "wall_4".to_owned(),
+            class: "wall".to_owned(),
+            center: [c[0], c[1], height / 2.0],
+            yaw: 0.0,
+            size: [nx + 2.0 * e, ny + 2.0 * e, height],
+            on: String::new(),
+        });
+    }
 
     let area = w * d;
     let mut plan: Vec<(Item, bool)> = Vec::new();
@@ -625,14 +926,30 @@ pub fn generate(id: &str, kind: RoomKind, size_range: [f64; 2], rng: &mut Rng) -
     for _ in 0..rng.int(1, 3 + (area / 12.0) as u32) {
         plan.push((clutter(rng), rng.chance(0.3)));
     }
-
-    let mut placer = Placer {
-        size,
-        taken: vec![],
-    };
+    if realism.spare_chairs[1] > 0 {
+        for _ in 0..rng.int(realism.spare_chairs[0], realism.spare_chairs[1]) {
+            if rng.chance(0.3) {
+                plan.push((chair_row(rng), true));
+            } else {
+                plan.push((spare_chair(rng), rng.chance(0.6)));
+            }
+        }
+    }
+    if realism.distractors[1] > 0 {
+        for _ in 0..rng.int(realism.distractors[0], realism.distractors[1]) {
+            plan.push((distractor(rng), rng.chance(0.6)));
+        }
+    }
+    if realism.surface_clutter > 0.0 {
+        for (it, _) in &mut plan {
+            if it.top.is_some() && rng.chance(realism.surface_clutter) {
+                add_surface_clutter(it, rng);
+            }
+        }
+    }
     let mut counts: std::collections::BTreeMap<&str, u32> = std::collections::BTreeMap::new();
     for (it, wall) in plan {
-        let Some((c, yaw)) = placer.place(rng, &it, wall) else {
+        let Some((c, yaw)) = placer.place(rng, &it, wall, realism) else {
             continue;
         };
         let n = counts.entry(it.class).or_default();
@@ -643,35 +960,37 @@ pub fn generate(id: &str, kind: RoomKind, size_range: [f64; 2], rng: &mut Rng) -
         let (s, co) = yaw.sin_cos();
         let to_world = |x: f64, y: f64| [c[0] + co * x - s * y, c[1] + s * x + co * y];
         for l in &it.labels {
-            let a = to_world(l.x[0], l.y[0]);
-            let b = to_world(l.x[1], l.y[1]);
             let f = [
                 co * l.facing[0] - s * l.facing[1],
                 s * l.facing[0] + co * l.facing[1],
             ];
             let th = theta_facing(f[0], f[1]);
-            room.labels.push(LabelBox {
-                affordance: l.affordance,
-                x: [a[0].min(b[0]), a[0].max(b[0])],
-                y: [a[1].min(b[1]), a[1].max(b[1])],
-                z: l.z,
-                theta: [th - THETA_TOL_RAD, th + THETA_TOL_RAD],
-                source: item_id.clone(),
+            // Off the map axes, the label is covered by axis-aligned squares inside it.
+            let centre = to_world((l.x[0] + l.x[1]) / 2.0, (l.y[0] + l.y[1]) / 2.0);
+            let half = [(l.x[1] - l.x[0]) / 2.0, (l.y[1] - l.y[0]) / 2.0];
+            for (x, y) in crate::core::geom::rect_boxes(centre, [co, s], half) {
+                room.labels.push(LabelBox {
+                    affordance: l.affordance,
+                    x,
+                    y,
+                    z: l.z,
+                    theta: [th - THETA_TOL_RAD, th + THETA_TOL_RAD],
+                    source: item_id.clone(),
+                });
+            }
+        }
+        if it.own_object {
+            let (lc, sz) = it.own_box();
+            let p = to_world(lc[0], lc[1]);
+            room.objects.push(Object {
+                id: item_id.clone(),
+                class: it.class.to_owned(),
+                center: [p[0], p[1], lc[2]],
+                yaw: yaw.rem_euclid(std::f64::consts::TAU),
+                size: sz,
+                on: String::new(),
             });
         }
-        let top = it
-            .parts
-            .iter()
-            .map(|p| p.center[2] + p.half[2])
-            .fold(0.0, f64::max);
-        room.objects.push(Object {
-            id: item_id.clone(),
-            class: it.class.to_owned(),
-            center: [c[0], c[1], top / 2.0],
-            yaw,
-            size: [2.0 * it.half[0], 2.0 * it.half[1], top],
-            on: String::new(),
-        });
         for (k, (class, lc, sz, oyaw)) in it.objects.iter().enumerate() {
             let p = to_world(lc[0], lc[1]);
             room.objects.push(Object {
@@ -679,8 +998,12 @@ pub fn generate(id: &str, kind: RoomKind, size_range: [f64; 2], rng: &mut Rng) -
                 class: (*class).to_owned(),
                 center: [p[0], p[1], lc[2]],
                 yaw: (yaw + oyaw).rem_euclid(std::f64::consts::TAU),
-                size: *sz,
-                on: if *class == "chair" {
+                size: [
+                    sz[0] + BOX_MARGIN_M,
+                    sz[1] + BOX_MARGIN_M,
+                    sz[2] + BOX_MARGIN_M,
+                ],
+                on: if *class == "chair" || !it.own_object {
                     String::new()
                 } else {
                     item_id.clone()
@@ -708,8 +1031,20 @@ mod tests {
     #[test]
     fn rooms_are_deterministic_and_non_overlapping() {
         for (i, kind) in RoomKind::ALL.iter().enumerate() {
-            let a = generate("r", *kind, [4.0, 8.0], &mut Rng::stream(5, i as u64));
-            let b = generate("r", *kind, [4.0, 8.0], &mut Rng::stream(5, i as u64));
+            let a = generate(
+                "r",
+                *kind,
+                [4.0, 8.0],
+                &Realism::TIDY,
+                &mut Rng::stream(5, i as u64),
+            );
+            let b = generate(
+                "r",
+                *kind,
+                [4.0, 8.0],
+                &Realism::TIDY,
+                &mut Rng::stream(5, i as u64),
+            );
             assert_eq!(a, b);
             for (j, f) in a.footprints.iter().enumerate() {
                 for g in &a.footprints[j + 1..] {
@@ -727,9 +1062,113 @@ mod tests {
         }
     }
 
+    /// The realistic preset makes what the tidy one never does — chairs with no work top
+    /// near, furniture off the 90° lattice, clutter on work tops, things that afford nothing,
+    /// L-shaped rooms — still without overlaps, and every object's box inside the room.
+    #[test]
+    fn realistic_rooms_break_the_generators_leaks() {
+        let (mut lone_chairs, mut turned_seats, mut cluttered, mut distractors, mut notched) =
+            (0, 0, 0, 0, 0);
+        for i in 0..24u64 {
+            let kind = RoomKind::ALL[i as usize % 4];
+            let r = generate(
+                "r",
+                kind,
+                [4.0, 7.0],
+                &Realism::REALISTIC,
+                &mut Rng::stream(11, i),
+            );
+            for (j, f) in r.footprints.iter().enumerate() {
+                for g in &r.footprints[j + 1..] {
+                    assert!(!obb_overlap(*f, *g), "{kind:?} {i}: overlapping furniture");
+                }
+            }
+            let tops: Vec<&Object> = r
+                .objects
+                .iter()
+                .filter(|o| ["desk", "dining_table"].contains(&o.class.as_str()))
+                .collect();
+            for o in &r.objects {
+                let off = (o.yaw / FRAC_PI_2 - (o.yaw / FRAC_PI_2).round()).abs() * FRAC_PI_2;
+                let near_top = tops.iter().any(|t| {
+                    (t.center[0] - o.center[0]).hypot(t.center[1] - o.center[1])
+                        < 1.5 + t.size[0].max(t.size[1]) / 2.0
+                });
+                match o.class.as_str() {
+                    "chair" if !near_top => lone_chairs += 1,
+                    "sofa" | "armchair" if off > 10f64.to_radians() => turned_seats += 1,
+                    "books" | "cup" | "lamp" | "plant" if !o.on.is_empty() => cluttered += 1,
+                    "plant" | "lamp" | "bin" if o.on.is_empty() => distractors += 1,
+                    _ => {}
+                }
+                if o.id == "wall_4" {
+                    notched += 1;
+                }
+                if !["floor", "ceiling"].contains(&o.class.as_str()) && o.class != "wall" {
+                    assert!(
+                        o.center[0] > 0.0
+                            && o.center[0] < r.size[0]
+                            && o.center[1] > 0.0
+                            && o.center[1] < r.size[1],
+                        "{o:?} outside the room"
+                    );
+                }
+            }
+            for l in &r.labels {
+                assert!(
+                    l.x[0] <= l.x[1] && l.y[0] <= l.y[1] && l.z[0] < l.z[1],
+                    "{l:?}"
+                );
+            }
+        }
+        assert!(
+            lone_chairs >= 5,
+            "{lone_chairs} chairs with no desk or table near"
+        );
+        assert!(turned_seats >= 2, "{turned_seats} sofas off the lattice");
+        assert!(cluttered >= 10, "{cluttered} things on work tops");
+        assert!(distractors >= 10, "{distractors} plants, lamps, bins");
+        assert!(notched >= 3, "{notched} L-shaped rooms");
+    }
+
+    /// The tidy preset is the generator as it was: the realism knobs at their tidy values
+    /// draw nothing from the stream, so the same seed gives the same rooms.
+    #[test]
+    fn the_tidy_preset_draws_nothing_new() {
+        for i in 0..8u64 {
+            let kind = RoomKind::ALL[i as usize % 4];
+            let a = generate(
+                "r",
+                kind,
+                [4.0, 7.0],
+                &Realism::TIDY,
+                &mut Rng::stream(3, i),
+            );
+            assert!(a.objects.iter().all(|o| o.yaw.rem_euclid(FRAC_PI_2) < 1e-9
+                || FRAC_PI_2 - o.yaw.rem_euclid(FRAC_PI_2) < 1e-9));
+            assert!(!a.objects.iter().any(|o| o.id == "wall_4"));
+            let near = |o: &Object| {
+                a.objects.iter().any(|t| {
+                    ["desk", "dining_table"].contains(&t.class.as_str())
+                        && (t.center[0] - o.center[0]).hypot(t.center[1] - o.center[1]) < 1.5
+                })
+            };
+            assert!(
+                a.objects.iter().filter(|o| o.class == "chair").all(near),
+                "a tidy chair away from any desk"
+            );
+        }
+    }
+
     #[test]
     fn offices_have_monitors_on_desks() {
-        let r = generate("r", RoomKind::Office, [6.0, 8.0], &mut Rng::new(3));
+        let r = generate(
+            "r",
+            RoomKind::Office,
+            [6.0, 8.0],
+            &Realism::TIDY,
+            &mut Rng::new(3),
+        );
         let mons: Vec<&Object> = r.objects.iter().filter(|o| o.class == "monitor").collect();
         assert!(!mons.is_empty());
         for m in mons {

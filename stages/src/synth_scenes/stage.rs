@@ -13,6 +13,7 @@ use pipeline::stage::{ParamBound, bounded, closed, positive};
 use pipeline::{Bound, Mode, ParamError, RunSummary, Slot, Stage, StageCtx, StageError};
 
 use super::camera::{self, CameraParams, FramePose};
+use super::realism::{Realism, RealismParams};
 use super::room;
 use crate::core::formats::rooms::{Room, RoomKind};
 use crate::core::mcapio::{ChunkCompression, Ros2Writer};
@@ -59,6 +60,20 @@ pub struct SynthParams {
     /// Also write the registered map cloud per room.
     #[serde(default)]
     pub write_map_cloud: bool,
+    /// How far the rooms depart from a tidy showroom (see [`super::realism`]); unset: the
+    /// `tidy` preset.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub realism: Option<RealismParams>,
+}
+
+impl SynthParams {
+    /// The realism knobs, resolved.
+    ///
+    /// # Errors
+    /// A knob out of its range.
+    pub fn realism(&self) -> Result<Realism, ParamError> {
+        self.realism.clone().unwrap_or_default().resolve()
+    }
 }
 
 fn all_kinds() -> Vec<RoomKind> {
@@ -150,8 +165,10 @@ impl Stage for SynthScenes {
     const KIND: &'static str = "synth_scenes";
     /// 2: `labels.parquet` and `objects.parquet` written at affmap's one zstd level (1, was 3);
     /// same rows. 3: a chair's box in `objects.parquet` reaches from the floor to the top of
-    /// its backrest (it was centred at half the seat's height).
-    const VERSION: u32 = 3;
+    /// its backrest (it was centred at half the seat's height). 4: the objects are the
+    /// annotation the rules read: each item's box is its own parts' (a desk's no longer holds
+    /// its chair's floor), and the floor, ceiling and walls are objects too; the same rooms.
+    const VERSION: u32 = 4;
     const MODE: Mode = Mode::DatasetWide;
     type Params = SynthParams;
     const BOUNDS: &'static [ParamBound] = &[
@@ -170,6 +187,12 @@ impl Stage for SynthScenes {
         closed("camera.pitches_deg[]", -89.0, 89.0).note(" degrees"),
         closed("camera.headings", 1.0, 3600.0).note(" (a full turn in 0.1° steps)"),
         closed("camera.viewpoint_spacing_m", 0.5, 20.0).note(" m"),
+        closed("realism.wall_yaw_jitter_deg", 0.0, 45.0).note(" degrees"),
+        closed("realism.spare_chairs[]", 0.0, 50.0),
+        closed("realism.surface_clutter", 0.0, 1.0),
+        closed("realism.distractors[]", 0.0, 50.0),
+        closed("realism.notched_rooms", 0.0, 1.0),
+        closed("realism.viewpoints", 0.0, 10_000.0).note(" (0: the whole grid)"),
     ];
 
     fn from_params(p: SynthParams) -> Result<Self, ParamError> {
@@ -245,6 +268,7 @@ impl Stage for SynthScenes {
             ));
         }
         check_scan_size(&p)?;
+        p.realism()?;
         Ok(Self { params: p })
     }
     fn inputs(&self) -> &'static [Slot] {
@@ -322,13 +346,21 @@ pub struct DatasetSummary {
     pub objects: u64,
 }
 
-/// The rooms of a dataset (layout only, no scanning).
+/// The rooms of a dataset (layout only, no scanning); params are as [`SynthScenes::new`]
+/// checked them (realism knobs out of range read as the tidy preset).
 pub fn rooms(p: &SynthParams) -> Vec<Room> {
+    let realism = p.realism().unwrap_or(Realism::TIDY);
     (0..p.rooms)
         .map(|i| {
             let kind = p.room_kinds[i as usize % p.room_kinds.len()];
             let mut rng = Rng::stream(p.seed, u64::from(i));
-            room::generate(&format!("room_{i:03}"), kind, p.room_size_m, &mut rng)
+            room::generate(
+                &format!("room_{i:03}"),
+                kind,
+                p.room_size_m,
+                &realism,
+                &mut rng,
+            )
         })
         .collect()
 }
@@ -418,7 +450,8 @@ fn scan_room(
     let cam = &p.camera;
     let mut rng = Rng::stream(p.seed ^ 0x5CA1_AB1E, index);
     let t0 = T0_NS + index as i64 * 3_600_000_000_000;
-    let frames = camera::trajectory(room, cam, t0, &mut rng);
+    let viewpoints = p.realism().map_or(0, |r| r.viewpoints);
+    let frames = camera::trajectory(room, cam, viewpoints, t0, &mut rng);
     let caster = crate::core::raycast::Caster::new(room);
     let compression = match p.compression {
         CompressionParam::Zstd => ChunkCompression::Zstd,
@@ -692,6 +725,17 @@ pub fn cli_extension() -> pipeline::cli::Extension {
                 .help("keep every n-th pixel"),
         )
         .arg(
+            clap::Arg::new("realism")
+                .long("realism")
+                .value_parser(["tidy", "realistic"])
+                .default_value("tidy")
+                .help(
+                    "the rooms' realism preset: tidy (lattice furniture, chairs only where one \
+                     works) or realistic (any yaw, spare chairs, clutter, distractors, L-shaped \
+                     rooms, few viewpoints)",
+                ),
+        )
+        .arg(
             clap::Arg::new("map")
                 .long("map")
                 .action(clap::ArgAction::SetTrue)
@@ -733,6 +777,13 @@ fn run_cli(m: &clap::ArgMatches) -> std::process::ExitCode {
         camera,
         compression: CompressionParam::Zstd,
         write_map_cloud: m.get_flag("map"),
+        realism: match m.get_one::<String>("realism").map(String::as_str) {
+            Some("realistic") => Some(RealismParams {
+                preset: super::realism::Preset::Realistic,
+                ..RealismParams::default()
+            }),
+            _ => None,
+        },
     };
     if let Err(e) = SynthScenes::new(p.clone()) {
         eprintln!("error: affmap synth: {e}");

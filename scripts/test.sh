@@ -4,7 +4,7 @@
 # Pillow for the report screenshot check, PyYAML for the Kubernetes manifest check, Debian's
 # Chromium to render the report, SeaweedFS, Azurite and Slurm for the object-store and cluster
 # tests, OpenMPI and libclang for the training shared over MPI ranks),
-# then runs every crate's tests. Large-data tests and benchmarks are opt-in (see README).
+# then runs every crate's tests. Large-data tests and benchmarks are opt-in (see docs/benchmarks.md).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 python3 -m pip install --quiet --disable-pip-version-check -r tests/python/requirements.txt

@@ -22,6 +22,7 @@ fn room_grid(voxel: f64) -> (Vec<bool>, [usize; 3]) {
         [10.0, 10.0],
         &stages::synth_scenes::realism::Realism::TIDY,
         &mut Rng::new(7),
+        0,
     );
     let dims = [
         (10.0 / voxel) as usize,

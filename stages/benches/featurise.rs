@@ -45,6 +45,7 @@ fn room_grid() -> Grid {
         [10.0, 10.0],
         &stages::synth_scenes::realism::Realism::TIDY,
         &mut Rng::new(7),
+        0,
     );
     let v = 0.1;
     let dims = [100usize, 100, 30];

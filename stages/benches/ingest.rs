@@ -39,6 +39,7 @@ fn make_file_with(
         [8.0, 8.0],
         &stages::synth_scenes::realism::Realism::TIDY,
         &mut Rng::new(1),
+        0,
     );
     let cam = CameraParams {
         downsample: 1,

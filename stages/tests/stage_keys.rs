@@ -320,3 +320,213 @@ fn a_value_outside_its_bound_is_refused_with_the_range() {
         assert!(err.contains(want), "{kind} {params}: {err}");
     }
 }
+
+/// A param's default as the docs show it: strings bare in backticks, tables and lists as
+/// compact JSON.
+fn shown(v: &Value) -> String {
+    match v {
+        Value::String(s) => format!("`\"{s}\"`"),
+        other => format!("`{other}`"),
+    }
+}
+
+/// The key's params flattened to dotted paths (tables opened; lists kept whole).
+fn flat(v: &Value, path: &str, out: &mut Vec<(String, Value)>) {
+    match v {
+        Value::Object(m) if !m.is_empty() => {
+            for (k, x) in m {
+                let p = if path.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{path}.{k}")
+                };
+                flat(x, &p, out);
+            }
+        }
+        Value::Null => {}
+        Value::Object(_) if path.is_empty() => {}
+        other => out.push((path.to_owned(), other.clone())),
+    }
+}
+
+/// The bound text of a dotted param path (lists' elements by `[]`).
+fn bound_of(entry: &pipeline::stage::KindEntry, path: &str) -> String {
+    entry
+        .bounds
+        .iter()
+        .find(|b| b.path == path || b.path == format!("{path}[]"))
+        .map_or(String::new(), |b| {
+            format!(
+                "{}{}",
+                pipeline::stage::interval_text(b.lo, b.hi),
+                b.note.trim_end()
+            )
+        })
+}
+
+fn slot_kind(s: &pipeline::Slot) -> &'static str {
+    match s.kind {
+        pipeline::stage::SlotKind::PerScene => "per scene",
+        pipeline::stage::SlotKind::Single => "one",
+        pipeline::stage::SlotKind::SceneSet => "scene set",
+    }
+}
+
+/// Every stage kind's slots, params with their defaults (as its cache key holds them), bounds,
+/// and the params that may be unset — `docs/pipelines.md`, generated (`AFFMAP_BLESS=1`
+/// rewrites it) and checked current here, so CI fails when the code and the page disagree.
+#[test]
+fn docs_pipelines_md_is_the_reference_the_code_gives() {
+    let reg = stages::registry();
+    let mut out = String::from(
+        "# Stage kinds: slots, params, defaults and keys\n\n\
+         Generated from the code by `cargo test -p affmap-stages --test stage_keys` (which fails \
+         when this page is not what the code gives; `AFFMAP_BLESS=1` rewrites it). Per stage \
+         kind: whether it runs once per scene or once for the dataset, its `VERSION` (in every \
+         key: bumped when its output bytes change), its input and output slots, and every param \
+         with its default exactly as the cache key holds it (defaults filled in, including \
+         those a stage resolves from other params), with its bound. Every param shown enters \
+         the key; optional params that are unset by default are listed with what unset means \
+         (they enter the key once set). What each param does is in the kind's module docs \
+         (`cargo doc --open`, `stages::<kind>`); the bounds alone are in \
+         [param-bounds.md](param-bounds.md).\n",
+    );
+    let mut kinds: Vec<&str> = reg.kind_names().collect();
+    kinds.sort_unstable();
+    for kind in kinds {
+        let entry = reg.get(kind).unwrap();
+        let defaults = default_params(kind);
+        let (stage, _) = entry
+            .build(toml::Value::Table(defaults[0].clone()))
+            .unwrap_or_else(|e| panic!("{kind}: {e:?}"));
+        out.push_str(&format!(
+            "\n## `{kind}`\n\n{}, version {}.\n",
+            match entry.mode {
+                pipeline::Mode::PerScene => "Per scene",
+                pipeline::Mode::DatasetWide => "Dataset-wide",
+            },
+            entry.version
+        ));
+        for (title, slots) in [("Inputs", stage.inputs()), ("Outputs", stage.outputs())] {
+            if slots.is_empty() {
+                out.push_str(&format!("\n{title}: none.\n"));
+                continue;
+            }
+            out.push_str(&format!("\n{title}:\n\n| slot | | what |\n|---|---|---|\n"));
+            for s in slots {
+                let mut how = slot_kind(s).to_owned();
+                if title == "Inputs" {
+                    if !s.required {
+                        how.push_str(", optional");
+                    }
+                    if s.many {
+                        how.push_str(", a list");
+                    }
+                }
+                out.push_str(&format!("| `{}` | {how} | {} |\n", s.name, s.doc));
+            }
+        }
+        for params in &defaults {
+            let (_, key) = entry
+                .build(toml::Value::Table(params.clone()))
+                .unwrap_or_else(|e| panic!("{kind}: {e:?}"));
+            let method = params
+                .get("method")
+                .and_then(toml::Value::as_str)
+                .unwrap_or_default();
+            let mut rows = Vec::new();
+            flat(&key, "", &mut rows);
+            if method.is_empty() {
+                out.push_str("\nParams at their defaults:\n\n");
+            } else {
+                out.push_str(&format!("\n`method = \"{method}\"`, at its defaults:\n\n"));
+            }
+            if rows.is_empty() {
+                out.push_str("No params.\n");
+            } else {
+                out.push_str("| param | default | bound |\n|---|---|---|\n");
+                for (p, v) in &rows {
+                    out.push_str(&format!(
+                        "| `{p}` | {} | {} |\n",
+                        shown(v),
+                        bound_of(entry, p)
+                    ));
+                }
+            }
+            // The optional params unset at these defaults.
+            let set: std::collections::BTreeSet<&str> = rows
+                .iter()
+                .map(|(p, _)| p.split('.').next().unwrap_or(p))
+                .collect();
+            let mut unset: Vec<(String, &str)> = Vec::new();
+            // Every key a sample sets that these defaults leave out.
+            for sample in samples(kind) {
+                for k in sample.keys() {
+                    if !set.contains(k.as_str())
+                        && let Some(why) = may_be_unset(kind, method, k)
+                        && !unset.iter().any(|(u, _)| u == k)
+                    {
+                        unset.push((k.clone(), why));
+                    }
+                }
+            }
+            for k in ALSO_OPTIONAL.iter().filter(|(kd, _)| *kd == kind) {
+                if !set.contains(k.1)
+                    && let Some(why) = may_be_unset(kind, method, k.1)
+                    && !unset.iter().any(|(u, _)| u == k.1)
+                {
+                    unset.push((k.1.to_owned(), why));
+                }
+            }
+            // A param of another method (`gbt` on the S-SVM) is not this one's to set.
+            unset.retain(|(_, why)| !why.starts_with("the method"));
+            unset.sort();
+            if !unset.is_empty() {
+                out.push_str("\nUnset unless given:\n\n");
+                for (k, why) in unset {
+                    out.push_str(&format!("- `{k}`: unset means {why}.\n"));
+                }
+            }
+        }
+    }
+    let doc = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/pipelines.md");
+    if std::env::var_os("AFFMAP_BLESS").is_some() {
+        std::fs::write(&doc, &out).unwrap();
+    }
+    let have = std::fs::read_to_string(&doc).unwrap_or_default();
+    assert!(
+        have == out,
+        "{} is not the reference the code gives; run `AFFMAP_BLESS=1 cargo test -p \
+         affmap-stages --test stage_keys` and commit it",
+        doc.display()
+    );
+}
+
+/// Optional params no sample in [`samples`] sets, for the page's "unset" lists.
+const ALSO_OPTIONAL: &[(&str, &str)] = &[
+    ("ingest_mcap", "crop"),
+    ("ingest_mcap", "outliers"),
+    ("ingest_scan", "crop"),
+    ("ingest_scan", "transform"),
+    ("object_labels", "source"),
+    ("split", "test_sources"),
+    ("voxelise", "point_normals"),
+    ("object_search", "robot_examples"),
+    ("object_search", "start_m"),
+    ("affordance_map", "fold"),
+    ("report", "qualitative_method"),
+    ("train", "affordances"),
+    ("train", "folds"),
+    ("train", "part"),
+    ("train", "expand"),
+    ("train", "svm_solver"),
+    ("train", "scale_normals"),
+    ("train", "lockstep"),
+    ("train", "c_grid"),
+    ("train", "ratio_grid"),
+    ("train", "z_grid"),
+    ("train", "gbt"),
+    ("train", "formulation"),
+    ("train", "iterate"),
+    ("synth_scenes", "realism"),
+];

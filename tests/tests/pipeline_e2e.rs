@@ -206,7 +206,13 @@ fn every_shipped_config_resolves() {
         .filter(|n| n.ends_with(".toml"))
         .collect();
     names.sort();
-    let standalone = ["benchmark.toml", "ci_tiny.toml", "demo.toml", "paper.toml"];
+    let standalone = [
+        "benchmark.toml",
+        "ci_tiny.toml",
+        "demo.toml",
+        "paper.toml",
+        "realism.toml",
+    ];
     let others: Vec<&String> = names
         .iter()
         .filter(|n| !standalone.contains(&n.as_str()) && n.as_str() != "ci_learn.toml")

@@ -20,6 +20,11 @@
 //! | `notched_rooms` | `0` | `0.5` | the chance that a room is L-shaped (a solid block in one corner, floor to ceiling) |
 //! | `viewpoints` | `0` | `6` | viewpoints the camera scans from, at random among the grid's (`0`: all of them): fewer viewpoints, more occlusion |
 //!
+//! Each knob draws from a random stream of its own (a sub-stream of the room's seed), so
+//! turning spare chairs, distractors or clutter off leaves the room's own furniture exactly
+//! where it was, and an ablation compares the same rooms (a free yaw, a wall jitter or a
+//! notch turns or crowds the furniture, so what is placed after it moves too).
+//!
 //! The knobs change the geometry only; what a pose affords is up to the labelling. Label the
 //! rooms by the object rules — an `object_labels` stage on the scanned clouds with
 //! `objects = "<stage>.objects"` — so a chair against a wall is labelled by the same rule as

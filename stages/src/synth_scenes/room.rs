@@ -601,6 +601,8 @@ fn add_surface_clutter(it: &mut Item, rng: &mut Rng) {
     let Some(top) = it.top else {
         return;
     };
+    // What stands on the top is not part of the item's own box.
+    it.own.get_or_insert(it.parts.len());
     for _ in 0..rng.int(1, 4) {
         let (class, size, colour): (&'static str, [f64; 3], [u8; 3]) = match rng.int(0, 3) {
             0 => (
@@ -639,6 +641,10 @@ fn add_surface_clutter(it: &mut Item, rng: &mut Rng) {
 struct Placer {
     size: [f64; 2],
     taken: Vec<([f64; 2], [f64; 2], f64)>,
+    /// The realism knobs' own draws (a free yaw's offset from the lattice, a wall jitter), so
+    /// that turning a knob off leaves the base stream's draws where they were.
+    yaw_rng: Rng,
+    jitter_rng: Rng,
 }
 
 impl Placer {
@@ -690,7 +696,8 @@ impl Placer {
             let (c, yaw) = if against_wall {
                 let wall = rng.int(0, 3);
                 let j = if realism.wall_yaw_jitter_rad > 0.0 {
-                    rng.range(-realism.wall_yaw_jitter_rad, realism.wall_yaw_jitter_rad)
+                    self.jitter_rng
+                        .range(-realism.wall_yaw_jitter_rad, realism.wall_yaw_jitter_rad)
                 } else {
                     0.0
                 };
@@ -721,10 +728,13 @@ impl Placer {
                     ),
                 }
             } else {
+                // The lattice draw always comes from the base stream; a free yaw adds an offset
+                // of its own stream, uniform over the quarter turn (so uniform over the circle).
+                let lattice = f64::from(rng.int(0, 3)) * FRAC_PI_2;
                 let yaw = if realism.free_yaw {
-                    rng.range(0.0, std::f64::consts::TAU)
+                    lattice + self.yaw_rng.range(0.0, FRAC_PI_2)
                 } else {
-                    f64::from(rng.int(0, 3)) * FRAC_PI_2
+                    lattice
                 };
                 let m = it.half[0].max(it.half[1]) + 0.3;
                 if self.size[0] < 2.0 * m || self.size[1] < 2.0 * m {
@@ -747,13 +757,32 @@ impl Placer {
     }
 }
 
-/// Generate one room.
+/// The realism knobs' streams (sub-streams of a room's `knobs` seed): each knob draws only
+/// from its own, so turning one off leaves every other draw of the room where it was.
+const NOTCH: u64 = 1;
+const JITTER: u64 = 2;
+const SPARE: u64 = 3;
+const DISTRACT: u64 = 4;
+const CLUTTER: u64 = 5;
+const YAW: u64 = 6;
+
+/// Which stream places a planned item.
+#[derive(Clone, Copy)]
+enum Stream {
+    Base,
+    Spare,
+    Distract,
+}
+
+/// Generate one room: its layout from `rng`, the realism knobs' extras from sub-streams of
+/// `knobs` (one per knob).
 pub fn generate(
     id: &str,
     kind: RoomKind,
     size_range: [f64; 2],
     realism: &Realism,
     rng: &mut Rng,
+    knobs: u64,
 ) -> Room {
     let size = [
         rng.range(size_range[0], size_range[1]),
@@ -839,12 +868,15 @@ pub fn generate(
     let mut placer = Placer {
         size,
         taken: vec![],
+        yaw_rng: Rng::stream(knobs, YAW),
+        jitter_rng: Rng::stream(knobs, JITTER),
     };
     // An L-shaped room: a solid block in one corner, floor to ceiling.
-    if realism.notched_rooms > 0.0 && rng.chance(realism.notched_rooms) {
-        let nx = w * rng.range(0.25, 0.4);
-        let ny = d * rng.range(0.25, 0.4);
-        let corner = rng.int(0, 3);
+    let mut notch = Rng::stream(knobs, NOTCH);
+    if realism.notched_rooms > 0.0 && notch.chance(realism.notched_rooms) {
+        let nx = w * notch.range(0.25, 0.4);
+        let ny = d * notch.range(0.25, 0.4);
+        let corner = notch.int(0, 3);
         let x0 = if corner.is_multiple_of(2) {
             0.0
         } else {
@@ -870,6 +902,7 @@ pub fn generate(
 
     let area = w * d;
     let mut plan: Vec<(Item, bool)> = Vec::new();
+    let mut extras: Vec<(Item, bool, Stream)> = Vec::new();
     let n_big = ((area / 9.0).ceil() as u32).clamp(1, 6);
     match kind {
         RoomKind::Office => {
@@ -926,30 +959,45 @@ pub fn generate(
     for _ in 0..rng.int(1, 3 + (area / 12.0) as u32) {
         plan.push((clutter(rng), rng.chance(0.3)));
     }
+    let mut spare = Rng::stream(knobs, SPARE);
     if realism.spare_chairs[1] > 0 {
-        for _ in 0..rng.int(realism.spare_chairs[0], realism.spare_chairs[1]) {
-            if rng.chance(0.3) {
-                plan.push((chair_row(rng), true));
+        for _ in 0..spare.int(realism.spare_chairs[0], realism.spare_chairs[1]) {
+            if spare.chance(0.3) {
+                extras.push((chair_row(&mut spare), true, Stream::Spare));
             } else {
-                plan.push((spare_chair(rng), rng.chance(0.6)));
+                let wall = spare.chance(0.6);
+                extras.push((spare_chair(&mut spare), wall, Stream::Spare));
             }
         }
     }
+    let mut distract = Rng::stream(knobs, DISTRACT);
     if realism.distractors[1] > 0 {
-        for _ in 0..rng.int(realism.distractors[0], realism.distractors[1]) {
-            plan.push((distractor(rng), rng.chance(0.6)));
+        for _ in 0..distract.int(realism.distractors[0], realism.distractors[1]) {
+            let wall = distract.chance(0.6);
+            extras.push((distractor(&mut distract), wall, Stream::Distract));
         }
     }
     if realism.surface_clutter > 0.0 {
+        let mut clutter_rng = Rng::stream(knobs, CLUTTER);
         for (it, _) in &mut plan {
-            if it.top.is_some() && rng.chance(realism.surface_clutter) {
-                add_surface_clutter(it, rng);
+            if it.top.is_some() && clutter_rng.chance(realism.surface_clutter) {
+                add_surface_clutter(it, &mut clutter_rng);
             }
         }
     }
     let mut counts: std::collections::BTreeMap<&str, u32> = std::collections::BTreeMap::new();
-    for (it, wall) in plan {
-        let Some((c, yaw)) = placer.place(rng, &it, wall, realism) else {
+    // The room's own furniture first, then the knobs' extras, each placed by its stream.
+    let planned = plan
+        .into_iter()
+        .map(|(it, wall)| (it, wall, Stream::Base))
+        .chain(extras);
+    for (it, wall, stream) in planned {
+        let r = match stream {
+            Stream::Base => &mut *rng,
+            Stream::Spare => &mut spare,
+            Stream::Distract => &mut distract,
+        };
+        let Some((c, yaw)) = placer.place(r, &it, wall, realism) else {
             continue;
         };
         let n = counts.entry(it.class).or_default();
@@ -1037,6 +1085,7 @@ mod tests {
                 [4.0, 8.0],
                 &Realism::TIDY,
                 &mut Rng::stream(5, i as u64),
+                7,
             );
             let b = generate(
                 "r",
@@ -1044,6 +1093,7 @@ mod tests {
                 [4.0, 8.0],
                 &Realism::TIDY,
                 &mut Rng::stream(5, i as u64),
+                7,
             );
             assert_eq!(a, b);
             for (j, f) in a.footprints.iter().enumerate() {
@@ -1077,6 +1127,7 @@ mod tests {
                 [4.0, 7.0],
                 &Realism::REALISTIC,
                 &mut Rng::stream(11, i),
+                100 + i,
             );
             for (j, f) in r.footprints.iter().enumerate() {
                 for g in &r.footprints[j + 1..] {
@@ -1131,6 +1182,62 @@ mod tests {
         assert!(notched >= 3, "{notched} L-shaped rooms");
     }
 
+    /// Each realism knob draws from a stream of its own: turning spare chairs, distractors
+    /// or clutter off leaves the room's own furniture exactly where it was, so an ablation
+    /// compares the same rooms.
+    #[test]
+    fn a_knob_turned_off_leaves_the_rest_of_the_room() {
+        let own = |r: &Room| -> Vec<Object> {
+            let base = [
+                "desk",
+                "sofa",
+                "armchair",
+                "dining_table",
+                "counter",
+                "workbench",
+                "shelf",
+                "cabinet",
+                "partition",
+                "coffee_table",
+                "floor",
+                "ceiling",
+                "wall",
+            ];
+            r.objects
+                .iter()
+                .filter(|o| {
+                    let head = o.id.split('/').next().unwrap_or_default();
+                    let class = head.rsplit_once('_').map_or(head, |(c, _)| c);
+                    base.contains(&class)
+                        && !(["books", "cup", "lamp", "plant"].contains(&o.class.as_str())
+                            && !o.on.is_empty())
+                })
+                .cloned()
+                .collect()
+        };
+        for i in 0..12u64 {
+            let kind = RoomKind::ALL[i as usize % 4];
+            let make = |r: Realism| generate("r", kind, [4.0, 7.0], &r, &mut Rng::stream(2, i), i);
+            let full = make(Realism::REALISTIC);
+            for off in [
+                Realism {
+                    spare_chairs: [0, 0],
+                    ..Realism::REALISTIC
+                },
+                Realism {
+                    distractors: [0, 0],
+                    ..Realism::REALISTIC
+                },
+                Realism {
+                    surface_clutter: 0.0,
+                    ..Realism::REALISTIC
+                },
+            ] {
+                assert_eq!(own(&make(off)), own(&full), "room {i}, {off:?}");
+            }
+        }
+    }
+
     /// The tidy preset is the generator as it was: the realism knobs at their tidy values
     /// draw nothing from the stream, so the same seed gives the same rooms.
     #[test]
@@ -1143,6 +1250,7 @@ mod tests {
                 [4.0, 7.0],
                 &Realism::TIDY,
                 &mut Rng::stream(3, i),
+                7,
             );
             assert!(a.objects.iter().all(|o| o.yaw.rem_euclid(FRAC_PI_2) < 1e-9
                 || FRAC_PI_2 - o.yaw.rem_euclid(FRAC_PI_2) < 1e-9));
@@ -1168,6 +1276,7 @@ mod tests {
             [6.0, 8.0],
             &Realism::TIDY,
             &mut Rng::new(3),
+            7,
         );
         let mons: Vec<&Object> = r.objects.iter().filter(|o| o.class == "monitor").collect();
         assert!(!mons.is_empty());

@@ -168,7 +168,9 @@ impl Stage for SynthScenes {
     /// its backrest (it was centred at half the seat's height). 4: the objects are the
     /// annotation the rules read: each item's box is its own parts' (a desk's no longer holds
     /// its chair's floor), and the floor, ceiling and walls are objects too; the same rooms.
-    const VERSION: u32 = 4;
+    /// 5: each realism knob draws from a stream of its own (the realistic preset's rooms
+    /// change; the tidy preset's do not).
+    const VERSION: u32 = 5;
     const MODE: Mode = Mode::DatasetWide;
     type Params = SynthParams;
     const BOUNDS: &'static [ParamBound] = &[
@@ -354,12 +356,15 @@ pub fn rooms(p: &SynthParams) -> Vec<Room> {
         .map(|i| {
             let kind = p.room_kinds[i as usize % p.room_kinds.len()];
             let mut rng = Rng::stream(p.seed, u64::from(i));
+            // The realism knobs' extras draw from streams of their own (see room::generate).
+            let knobs = Rng::stream(p.seed ^ 0x4EA1_15ED, u64::from(i)).next_u64();
             room::generate(
                 &format!("room_{i:03}"),
                 kind,
                 p.room_size_m,
                 &realism,
                 &mut rng,
+                knobs,
             )
         })
         .collect()

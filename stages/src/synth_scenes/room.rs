@@ -1208,9 +1208,9 @@ mod tests {
                 .filter(|o| {
                     let head = o.id.split('/').next().unwrap_or_default();
                     let class = head.rsplit_once('_').map_or(head, |(c, _)| c);
-                    base.contains(&class)
-                        && !(["books", "cup", "lamp", "plant"].contains(&o.class.as_str())
-                            && !o.on.is_empty())
+                    let on_a_top = !o.on.is_empty()
+                        && ["books", "cup", "lamp", "plant"].contains(&o.class.as_str());
+                    base.contains(&class) && !on_a_top
                 })
                 .cloned()
                 .collect()

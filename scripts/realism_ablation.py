@@ -62,23 +62,27 @@ def affmap() -> list:
     return ["cargo", "run", "--release", "-q", "--bin", "affmap", "--"]
 
 
-def primary(s: dict) -> dict:
-    for p in s["points"]:
-        if abs(p["f1"]["mean"] - s["f1"]["mean"]) < 1e-12:
-            return p
-    return s["points"][0]
+def primary_rules(r: dict) -> dict:
+    """(train stage, affordance) -> its models' primary threshold rule (results.json's
+    per_fold `rule`; a stage's final model has its folds' rule)."""
+    return {(f["name"], f["affordance"]): f["rule"] for f in r["per_fold"]}
+
+
+def point(s: dict, rule: str) -> dict:
+    return next(p for p in s["points"] if p["rule"] == rule)
 
 
 def rows(variant: str) -> list:
     r = json.loads((REPO / "reports" / f"realism_{variant}" / "results.json").read_text())
+    rules = primary_rules(r)
     positives = {i["affordance"]: i["positives"] for i in r["imbalance"]}
     office = {}
     for h in r.get("held_out", []):
         for s in h["summary"]:
-            office[(s["name"], s["affordance"])] = primary(s)
+            office[(s["name"], s["affordance"])] = point(s, rules[(s["name"], s["affordance"])])
     out = []
     for s in r["summary"]:
-        p = primary(s)
+        p = point(s, rules[(s["name"], s["affordance"])])
         o = office.get((s["name"], s["affordance"]))
         out.append(
             (

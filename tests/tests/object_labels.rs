@@ -464,30 +464,47 @@ fn same_place(a: &LabelRecord, b: &LabelRecord) -> bool {
         && th
 }
 
-#[test]
-fn on_generated_rooms_the_rules_give_the_generators_boxes() {
-    let d = tempfile::tempdir().unwrap();
+/// Runs, in `dir`, generated rooms (`synth_scenes` with `synth_params`) scanned and ingested,
+/// and `object_labels` (stage `objects`) annotated by the generator's objects; the synthetic
+/// source is labelled by the `labels` stage's labels (`rooms` or `objects`).
+fn run_rooms_and_rules(
+    dir: &std::path::Path,
+    synth_params: &str,
+    labels: &str,
+) -> serde_json::Value {
     std::fs::write(
-        d.path().join("p.toml"),
-        r#"version = 1
+        dir.join("p.toml"),
+        format!(
+            r#"version = 1
 name = "synthetic-objects"
 [dataset.scenes.synthetic]
 stage = "rooms.scans"
-labels = { stage = "rooms.labels" }
+labels = {{ stage = "{labels}.labels" }}
 [stages.rooms]
 kind = "synth_scenes"
-params = { rooms = 6, seed = 2024, room_size_m = [4.0, 7.0], camera = { downsample = 8 } }
+params = {{ {synth_params} }}
 [stages.clouds]
 kind = "ingest_mcap"
-inputs = { scan = "dataset.scenes" }
+inputs = {{ scan = "dataset.scenes" }}
 [stages.objects]
 kind = "object_labels"
-inputs = { cloud = "clouds.cloud", objects = "rooms.objects" }
-params = { source = "synthetic" }
-"#,
+inputs = {{ cloud = "clouds.cloud", objects = "rooms.objects" }}
+params = {{ source = "synthetic" }}
+"#
+        ),
     )
     .unwrap();
-    let v = run_json(d.path(), "p.toml", ".affmap/store");
+    run_json(dir, "p.toml", ".affmap/store")
+}
+
+#[test]
+fn on_generated_rooms_the_rules_give_the_generators_boxes() {
+    let d = tempfile::tempdir().unwrap();
+    let v = run_rooms_and_rules(
+        d.path(),
+        "rooms = 6, seed = 2024, room_size_m = [4.0, 7.0], camera = { downsample = 8 }",
+        "rooms",
+    );
     let labels =
         |stage: &str| job_outputs(d.path(), &v, stage, "labels")[""].join("labels.parquet");
     let truth = read_label_file(&labels("rooms")).unwrap();
@@ -540,27 +557,12 @@ params = { source = "synthetic" }
 #[test]
 fn realistic_rooms_are_labelled_by_the_rules_not_by_placement() {
     let d = tempfile::tempdir().unwrap();
-    std::fs::write(
-        d.path().join("p.toml"),
-        r#"version = 1
-name = "realistic-objects"
-[dataset.scenes.synthetic]
-stage = "rooms.scans"
-labels = { stage = "objects.labels" }
-[stages.rooms]
-kind = "synth_scenes"
-params = { rooms = 8, seed = 2024, room_size_m = [4.0, 7.0], camera = { downsample = 8 }, realism = { preset = "realistic" } }
-[stages.clouds]
-kind = "ingest_mcap"
-inputs = { scan = "dataset.scenes" }
-[stages.objects]
-kind = "object_labels"
-inputs = { cloud = "clouds.cloud", objects = "rooms.objects" }
-params = { source = "synthetic" }
-"#,
-    )
-    .unwrap();
-    let v = run_json(d.path(), "p.toml", ".affmap/store");
+    let v = run_rooms_and_rules(
+        d.path(),
+        "rooms = 8, seed = 2024, room_size_m = [4.0, 7.0], camera = { downsample = 8 }, \
+         realism = { preset = \"realistic\" }",
+        "objects",
+    );
     let rooms = stages::core::formats::rooms::read_rooms(
         &job_outputs(d.path(), &v, "rooms", "rooms")[""].join("rooms.json"),
     )

@@ -166,7 +166,9 @@ impl Stage for Report {
     /// 11: the held-out sources' section, Table 1 rows and maps.
     /// 12: the skeletons' provenance stated as it is (hand-built, not derived from CAD-60).
     /// 13: degenerate models noted in Table 3 and the held-out tables.
-    const VERSION: u32 = 20;
+    /// 21: results.json's `per_fold` names each model's primary threshold `rule` (which of
+    /// `points` the summary's figures are).
+    const VERSION: u32 = 21;
     const MODE: Mode = Mode::DatasetWide;
     type Params = ReportParams;
     const BOUNDS: &'static [ParamBound] =
@@ -599,7 +601,7 @@ fn results_json(title: &str, inp: &Inputs) -> Result<String, StageError> {
         "summary": ev.summary, "per_fold": ev.folds.iter().map(|f| serde_json::json!({
             "name": f.name, "method": f.method, "affordance": f.affordance, "fold": f.fold,
             "test": f.test, "average_precision": f.average_precision, "hyper": f.hyper,
-            "points": f.points, "converged": f.converged,
+            "points": f.points, "converged": f.converged, "rule": f.rule,
         })).collect::<Vec<_>>(),
     });
     let mut results = results;

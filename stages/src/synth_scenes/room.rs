@@ -36,9 +36,10 @@ const GREY: [u8; 3] = [150, 150, 150];
 const STEEL: [u8; 3] = [175, 180, 186];
 const BLACK: [u8; 3] = [25, 25, 28];
 
-/// How far an object's annotation box reaches past its surfaces, metres: a scan's points
-/// carry depth noise of a few millimetres, and a point just outside its object's box would be
-/// annotated as nothing.
+/// How far an item's own annotation box reaches past its parts on each side, metres (a
+/// sub-object's box — a monitor, a chair at a desk, clutter — grows by this in all, half on
+/// each side): a scan's points carry depth noise of a few millimetres, and a point just
+/// outside its object's box would be annotated as nothing.
 const BOX_MARGIN_M: f64 = 0.02;
 
 /// A furniture item under construction, in its local frame.
@@ -65,6 +66,17 @@ struct Top {
     x: [f64; 2],
     y: [f64; 2],
     z: f64,
+}
+
+impl Top {
+    /// A w × d top at height z, centred on the item's origin.
+    fn centred(w: f64, d: f64, z: f64) -> Option<Self> {
+        Some(Self {
+            x: [-w / 2.0, w / 2.0],
+            y: [-d / 2.0, d / 2.0],
+            z,
+        })
+    }
 }
 
 /// A label in the item's local frame: ranges in x/y/z, facing as a local direction.
@@ -352,11 +364,7 @@ fn dining_set(rng: &mut Rng) -> Item {
         .push(bx([0.0, 0.0, th - 0.02], [tw, td, 0.04], WOOD));
     it.legs(tw - 0.1, td - 0.1, th - 0.04, 0.06, WOOD);
     it.own = Some(it.parts.len());
-    it.top = Some(Top {
-        x: [-tw / 2.0, tw / 2.0],
-        y: [-td / 2.0, td / 2.0],
-        z: th,
-    });
+    it.top = Top::centred(tw, td, th);
     let per_side = if tw > 1.45 { 2 } else { 1 };
     for side in [-1.0f64, 1.0] {
         for k in 0..per_side {
@@ -416,11 +424,7 @@ fn counter(rng: &mut Rng, wall_cabinets: bool) -> Item {
         it.parts
             .push(bmin([-l / 2.0, -d / 2.0, 1.45], [l, 0.35, 0.7], WHITE));
     }
-    it.top = Some(Top {
-        x: [-l / 2.0, l / 2.0],
-        y: [-d / 2.0, d / 2.0],
-        z: h,
-    });
+    it.top = Top::centred(l, d, h);
     standing_label(&mut it, l, d / 2.0);
     it
 }
@@ -434,11 +438,7 @@ fn workbench(rng: &mut Rng) -> Item {
     it.legs(l, d, h - 0.06, 0.07, STEEL);
     it.parts
         .push(bx([0.0, 0.0, 0.2], [l - 0.1, d - 0.1, 0.03], WOOD));
-    it.top = Some(Top {
-        x: [-l / 2.0, l / 2.0],
-        y: [-d / 2.0, d / 2.0],
-        z: h,
-    });
+    it.top = Top::centred(l, d, h);
     standing_label(&mut it, l, d / 2.0);
     it
 }
@@ -500,11 +500,7 @@ fn coffee_table(rng: &mut Rng) -> Item {
     let mut it = Item::new("coffee_table", w, d, 0.0);
     it.parts.push(bx([0.0, 0.0, h - 0.02], [w, d, 0.04], WOOD));
     it.legs(w, d, h - 0.04, 0.05, WOOD);
-    it.top = Some(Top {
-        x: [-w / 2.0, w / 2.0],
-        y: [-d / 2.0, d / 2.0],
-        z: h,
-    });
+    it.top = Top::centred(w, d, h);
     it
 }
 
@@ -1255,6 +1251,16 @@ mod tests {
             assert!(a.objects.iter().all(|o| o.yaw.rem_euclid(FRAC_PI_2) < 1e-9
                 || FRAC_PI_2 - o.yaw.rem_euclid(FRAC_PI_2) < 1e-9));
             assert!(!a.objects.iter().any(|o| o.id == "wall_4"));
+            // Nothing is drawn from the knobs' streams: another knobs seed, the same room.
+            let b = generate(
+                "r",
+                kind,
+                [4.0, 7.0],
+                &Realism::TIDY,
+                &mut Rng::stream(3, i),
+                7 + 1000,
+            );
+            assert_eq!(a, b, "room {i}: the tidy preset read a knob's stream");
             let near = |o: &Object| {
                 a.objects.iter().any(|t| {
                     ["desk", "dining_table"].contains(&t.class.as_str())

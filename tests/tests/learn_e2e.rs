@@ -289,10 +289,68 @@ fn learning_pipeline_end_to_end() {
         }
         all.insert(stage, ms);
     }
+    // Grids that hold the optimum: every fold's choice is inside its grid, or the stage widened
+    // that edge and says where it stopped; a widened grid keeps the pipeline file's values.
+    let given: BTreeMap<&str, (&str, Vec<f64>)> = BTreeMap::from([
+        ("ssvm", ("c", vec![0.01, 0.1])),
+        ("zsvm", ("z", vec![1.0, 10.0, 100.0])),
+    ]);
+    let mut widened = Vec::new();
+    for (stage, (name, grid)) in &given {
+        for (k, m) in &all[stage] {
+            let trained = if *name == "c" {
+                m.params.c_grid.clone().unwrap()
+            } else {
+                m.params.z_grid.clone().unwrap()
+            };
+            assert!(
+                grid.iter().all(|v| trained.contains(v)),
+                "{stage} {k}: {trained:?}"
+            );
+            match &m.grid_widening {
+                None => assert_eq!(&trained, grid, "{stage} {k}"),
+                Some(w) => {
+                    assert_eq!(w.from[*name], *grid, "{stage} {k}");
+                    assert_eq!(w.to[*name], trained, "{stage} {k}");
+                    assert_eq!(
+                        trained.len() > grid.len(),
+                        w.rounds > 1,
+                        "{stage} {k}: {w:?}"
+                    );
+                    widened.push(w.summary());
+                }
+            }
+            let candidates: std::collections::BTreeSet<u64> = m
+                .candidates
+                .iter()
+                .map(|c| c.hyper[*name].to_bits())
+                .collect();
+            assert_eq!(candidates.len(), trained.len(), "{stage} {k}");
+            // (The primary point's choice: the other point is reported, flagged at an edge.)
+            for p in m
+                .operating_points
+                .iter()
+                .filter(|p| p.rule == m.threshold_rule)
+            {
+                for e in &p.at_grid_edge {
+                    let (param, side) = (e.split(' ').next().unwrap(), e.contains("lowest"));
+                    let side = if side { "lowest" } else { "highest" };
+                    let w = m.grid_widening.as_ref();
+                    assert!(
+                        w.is_some_and(|w| w
+                            .stopped
+                            .iter()
+                            .any(|s| s.starts_with(&format!("{param} {side}:")))),
+                        "{stage} {k}: {e} and no widening stopped there: {w:?}"
+                    );
+                }
+            }
+        }
+    }
     // The S-SVM solved every C to its gap (ξ ≤ P(0)/C, the primal below P(0)), keeps its trace
     // and every iterate, and its model is the solution, not an early iterate.
     for m in all["ssvm"].values() {
-        assert_eq!(m.candidates.len(), 2);
+        assert_eq!(m.candidates.len(), m.params.c_grid.as_ref().unwrap().len());
         // The formulation of the pipeline file, recorded in the model.
         assert_eq!(
             m.params.formulation().slack,
@@ -306,7 +364,7 @@ fn learning_pipeline_end_to_end() {
             .flat_map(|c| c.rotations.iter().map(|r| r.ssvm.expect("S-SVM status")))
             .collect();
         assert!(m.refits.is_empty());
-        assert_eq!(solutions.len(), 2 * 2);
+        assert_eq!(solutions.len(), 2 * m.candidates.len());
         for st in solutions {
             assert_eq!(st.status, stages::learn::ssvm::Stop::Converged, "{st:?}");
             assert!(st.gap <= m.params.epsilon && st.primal <= st.primal_at_zero + 1e-9);
@@ -425,10 +483,11 @@ fn learning_pipeline_end_to_end() {
         assert_eq!(got, want, "{stage}");
     }
 
-    // Z-SVM picked z from its grid; the tuned SVM tuned its threshold.
+    // Z-SVM picked z from its grid (as widened); the tuned SVM tuned its threshold.
     for m in all["zsvm"].values() {
-        assert!([1.0, 10.0, 100.0].contains(&m.hyper["z"]));
-        assert_eq!(m.candidates.len(), 3);
+        let grid = m.params.z_grid.as_ref().unwrap();
+        assert!(grid.contains(&m.hyper["z"]));
+        assert_eq!(m.candidates.len(), grid.len());
     }
 
     // Interop: the split's tables load in pandas, polars and DuckDB.
@@ -631,6 +690,9 @@ fn learning_pipeline_end_to_end() {
         "the report fetches something"
     );
     let md = std::fs::read_to_string(rep.join("report.md")).unwrap();
+    for w in &widened {
+        assert!(md.contains(w.as_str()), "{w} missing from report.md");
+    }
     assert!(md.contains("| sitting_working | ssvm (ssvm_f1) |") && md.contains("**"));
     // Both operating points, the S-SVM's solutions and the protocol are in the report.
     for part in [

@@ -18,16 +18,19 @@ use stages::learn::methods::{IterateRule, Scorer, Selection, ThresholdRule};
 use stages::learn::metrics::{best_f1_threshold, prf_at};
 use stages::learn::model::Model;
 
+// The grids as given (`widen_grids = 0`): on these rooms the choice sits at an edge of
+// [0.1, 10], and the widened grid's choice happens to be each model's last iterate, which
+// would leave the iterate rule unexercised (the widening has its own tests).
 const STAGES: &str = r#"
 [stages.paper]
 kind = "train"
 inputs = { features = "features.features", split = "split.split" }
-params = { method = "ssvm_f1", c_grid = [0.1, 10.0], epsilon = 0.01, selection = "holdout", iterate = "validation_best", formulation = { slack = "per_scene" } }
+params = { method = "ssvm_f1", c_grid = [0.1, 10.0], epsilon = 0.01, selection = "holdout", iterate = "validation_best", formulation = { slack = "per_scene" }, widen_grids = 0 }
 
 [stages.rotated]
 kind = "train"
 inputs = { features = "features.features", split = "split.split" }
-params = { method = "ssvm_f1", c_grid = [0.1, 10.0], epsilon = 0.01, rotations = 2, iterate = "validation_best" }
+params = { method = "ssvm_f1", c_grid = [0.1, 10.0], epsilon = 0.01, rotations = 2, iterate = "validation_best", widen_grids = 0 }
 
 [stages.evaluate]
 kind = "evaluate"

@@ -491,6 +491,7 @@ impl Evaluate {
             rotation_groups: m.rotation_groups.clone(),
             refits: m.refits.clone(),
             flags: m.flags.clone(),
+            grid_widening: m.grid_widening.clone(),
         };
         Ok(Scored {
             result,

@@ -129,6 +129,9 @@ pub struct FoldResult {
     /// The model's degenerate flags (every weight zero, every validation pose positive).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub flags: Vec<String>,
+    /// How the train stage widened its grids (from the model file).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub grid_widening: Option<super::widening::GridWidening>,
 }
 
 /// Mean ± std over folds.

@@ -243,6 +243,15 @@ pub struct MethodParams {
     /// outside every fold with it. Default true.
     #[serde(default = "d_true")]
     pub final_model: bool,
+    /// At most this many times per grid edge, the stage extends a grid (`c_grid`,
+    /// `ratio_grid`, `z_grid`) by one value past the edge some fold's choice sits at, and
+    /// trains the folds again ([`super::widening`]); 0: the grids as given. Default 2.
+    #[serde(default = "d_widen")]
+    pub widen_grids: u32,
+}
+
+fn d_widen() -> u32 {
+    2
 }
 
 /// The S-SVM's formulation: where the loss is measured, whether Ψ has a bias feature, and
@@ -387,6 +396,7 @@ impl MethodParams {
             formulation: None,
             iterate: None,
             final_model: true,
+            widen_grids: d_widen(),
         }
     }
 }

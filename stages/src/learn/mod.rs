@@ -22,3 +22,4 @@ pub mod model;
 pub mod qp;
 pub mod ranks;
 pub mod ssvm;
+pub mod widening;

@@ -91,6 +91,11 @@ pub struct Model {
     /// pose positive. Empty for a model that is neither.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub flags: Vec<String>,
+    /// How the stage widened its grids for this affordance's models, or why it could not
+    /// move a choice off an edge ([`crate::learn::widening`]); absent when every fold chose
+    /// inside the grids as given.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub grid_widening: Option<crate::learn::widening::GridWidening>,
     /// Seconds to train (all candidates). Kept in `timings.json`, not in the model file.
     #[serde(skip_serializing, default)]
     pub train_time_s: f64,

@@ -895,6 +895,14 @@ fn comparison_table(ev: &Evaluation) -> Section {
                     edges.into_iter().collect::<Vec<_>>().join(", ")
                 ));
             }
+            // How the train stage widened the grids (the same record in every fold's model).
+            let widened: std::collections::BTreeSet<String> = ev
+                .folds
+                .iter()
+                .filter(|f| f.name == s.name && f.affordance == *a)
+                .filter_map(|f| f.grid_widening.as_ref().map(|w| w.summary()))
+                .collect();
+            notes.extend(widened);
             let flagged: Vec<&crate::learn::evaluation::FoldResult> = ev
                 .folds
                 .iter()

@@ -21,6 +21,7 @@ use crate::learn::methods::{
 };
 use crate::learn::model::{MODEL_FORMAT, Model};
 use crate::learn::ranks::{Comm, Net, deal};
+use crate::learn::widening::{FoldChoice, Widener};
 
 /// The stage.
 #[derive(Debug, Clone)]
@@ -90,8 +91,9 @@ impl Stage for Train {
     /// 13: the linear SVM baselines record each fit's relative duality gap (`duality_gap`).
     /// 14: the S-SVM's sums over rows per scene (rank-independent). 15: the cutting-plane
     /// SVMs' (`svm_solver`) likewise, so they share their rows over ranks too. 16: a
-    /// degenerate model's `flags`.
-    const VERSION: u32 = 16;
+    /// degenerate model's `flags`. 17: grids widened past an edge choice (`widen_grids`,
+    /// `grid_widening`).
+    const VERSION: u32 = 17;
     const MODE: Mode = Mode::DatasetWide;
     type Params = MethodParams;
     const BOUNDS: &'static [ParamBound] = &[
@@ -120,6 +122,8 @@ impl Stage for Train {
         closed("gbt.max_depth", 1.0, 16.0),
         closed("gbt.l2", 0.0, 1e9),
         closed("gbt.min_leaf_weight", 0.0, 1e9),
+        closed("widen_grids", 0.0, 8.0)
+            .note(" (widenings per grid edge; each trains the folds again)"),
     ];
 
     fn from_params(p: MethodParams) -> Result<Self, ParamError> {
@@ -319,82 +323,73 @@ impl Stage for Train {
             let mut lockstep_s = 0.0;
             // Over ranks: the bytes this rank sent training them (timings.json: ranks).
             let mut lockstep_sent = 0;
-            let mut paths = trains_in_lockstep(p).then(|| {
-                ctx.progress()
-                    .set_message(format!("{} folds in lockstep", a.name()));
-                let (t, sent) = (Instant::now(), held.net.sent());
-                let paths = held.lockstep(p, &fold_scenes, p.selection);
-                lockstep_s += t.elapsed().as_secs_f64();
-                lockstep_sent += held.net.sent() - sent;
-                paths
-            });
-            // The final model: every labelled scene of the split, selected by rotation.
-            let final_scenes = crate::core::formats::split::FoldScenes {
-                fold: 0,
-                train: split.fold_scenes(),
-                validation: Vec::new(),
-                test: Vec::new(),
-            };
-            let mut fold_candidates: Vec<Vec<crate::learn::methods::Candidate>> = Vec::new();
-            let steps = fold_scenes
-                .iter()
-                .map(|fs| Some(*fs))
-                .chain(p.final_model.then_some(None));
-            for step in steps {
-                let (fs, pp, what) = match step {
-                    Some(fs) => (fs, p.clone(), format!("fold {}", fs.fold)),
-                    None => {
-                        let pf = final_params(p, &fold_candidates).map_err(|e| {
-                            StageError::Failed(format!(
-                                "{} {} final model: {e}",
-                                p.method.name(),
-                                a.name()
-                            ))
-                        })?;
-                        // The folds have taken their paths.
-                        paths = trains_in_lockstep(&pf).then(|| {
-                            ctx.progress()
-                                .set_message(format!("{} final model in lockstep", a.name()));
-                            let (t, sent) = (Instant::now(), held.net.sent());
-                            let paths = held.lockstep(&pf, &[&final_scenes], Selection::Rotated);
-                            lockstep_s += t.elapsed().as_secs_f64();
-                            lockstep_sent += held.net.sent() - sent;
-                            paths
-                        });
-                        (&final_scenes, pf, "final model".to_owned())
+            // Seconds of the rounds a widened grid replaced (timings.json: examples).
+            let mut replaced_s = 0.0;
+            // The folds, round after round while a choice sits at a grid's edge
+            // (`widen_grids`, [`crate::learn::widening`]): each round trains every fold with
+            // its grids; the last round's models are kept.
+            let mut pa = p.clone();
+            let mut widener = Widener::new(&pa);
+            let folds_fitted = loop {
+                let paths = trains_in_lockstep(&pa).then(|| {
+                    ctx.progress()
+                        .set_message(format!("{} folds in lockstep", a.name()));
+                    let (t, sent) = (Instant::now(), held.net.sent());
+                    let paths = held.lockstep(&pa, &fold_scenes, pa.selection);
+                    lockstep_s += t.elapsed().as_secs_f64();
+                    lockstep_sent += held.net.sent() - sent;
+                    paths
+                });
+                let round_start = Instant::now();
+                let mut round = Vec::with_capacity(fold_scenes.len());
+                for fs in &fold_scenes {
+                    let what = format!("fold {}", fs.fold);
+                    ctx.progress().set_message(format!("{} {what}", a.name()));
+                    let seed = pa.seed.wrapping_add(u64::from(fs.fold));
+                    round.push(held.fit_model(&pa, fs, false, seed, paths.as_ref(), what)?);
+                }
+                let choices: Vec<FoldChoice<'_>> = round
+                    .iter()
+                    .map(|f| FoldChoice {
+                        points: &f.model.operating_points,
+                        primary: f.model.threshold_rule,
+                        candidates: &f.model.candidates,
+                    })
+                    .collect();
+                match widener.advance(&pa, &choices) {
+                    Some(next) => {
+                        replaced_s += round_start.elapsed().as_secs_f64();
+                        ctx.progress().set_message(format!(
+                            "{}: a choice at a grid's edge, the folds again with a wider grid",
+                            a.name()
+                        ));
+                        pa = next;
                     }
-                };
-                let is_final = step.is_none();
-                ctx.progress().set_message(format!("{} {what}", a.name()));
-                let seed = if is_final {
-                    pp.seed.wrapping_add(FINAL_SEED)
-                } else {
-                    pp.seed.wrapping_add(u64::from(fs.fold))
-                };
-                let (t, sent) = (Instant::now(), held.net.sent());
-                let fitted = held.fit(&pp, fs, seed, paths.as_ref()).map_err(|e| {
-                    StageError::Failed(format!("{} {} {what}: {e}", pp.method.name(), a.name()))
-                })?;
-                let secs = t.elapsed().as_secs_f64();
-                let selection_sent = fitted.tr.selection_sent_bytes;
-                let (model, iterates) = held.model(&pp, fs, is_final, fitted, secs);
-                let fit_sent = held.net.sent() - sent;
-                write_model(&dir, &model, &iterates)?;
-                for f in &model.flags {
+                    None => break round,
+                }
+            };
+            let widening = widener.record(&pa);
+            let mut emit = |ctx: &mut StageCtx<'_>, mut f: OneFit| -> Result<(), StageError> {
+                f.model.grid_widening.clone_from(&widening);
+                let what = &f.what;
+                write_model(&dir, &f.model, &f.iterates)?;
+                for fl in &f.model.flags {
                     ctx.warn(format!(
-                        "{} {} {what}: degenerate model {f}",
-                        pp.method.name(),
+                        "{} {} {what}: degenerate model {fl}",
+                        p.method.name(),
                         a.name()
                     ));
                 }
-                if !model.converged {
+                if !f.model.converged {
                     ctx.warn(format!(
                         "{} {} {what}: a solver stopped at its iteration cap",
-                        pp.method.name(),
+                        p.method.name(),
                         a.name()
                     ));
                 }
-                let fold = (!is_final).then_some(fs.fold);
+                let model = &f.model;
+                let is_final = model.final_model;
+                let fold = (!is_final).then_some(model.fold);
                 summary_rows.push(serde_json::json!({
                     "affordance": a.name(),
                     "fold": fold,
@@ -410,18 +405,73 @@ impl Stage for Train {
                 {
                     m.insert(
                         "sent_bytes".into(),
-                        serde_json::json!({"fit": fit_sent, "selection": selection_sent}),
+                        serde_json::json!({"fit": f.fit_sent, "selection": f.selection_sent}),
                     );
                 }
                 timings.insert(model.timings_key(), timing);
-                summary = summary.with_metric(
+                summary = std::mem::take(&mut summary).with_metric(
                     &validation_metric(a.name(), fold),
                     (model.validation.f1 * 1e4).round() / 1e4,
                 );
                 if !is_final {
-                    fold_candidates.push(model.candidates);
                     ctx.progress().inc(1);
                 }
+                Ok(())
+            };
+            if let Some(w) = &widening {
+                ctx.warn(format!(
+                    "{} {}: {} ({} rounds of the folds)",
+                    p.method.name(),
+                    a.name(),
+                    w.summary(),
+                    w.rounds
+                ));
+            }
+            let fold_candidates: Vec<Vec<crate::learn::methods::Candidate>> = folds_fitted
+                .iter()
+                .map(|f| f.model.candidates.clone())
+                .collect();
+            for f in folds_fitted {
+                emit(ctx, f)?;
+            }
+            // The final model: every labelled scene of the split, selected by rotation, with
+            // the hyper-parameters the folds chose.
+            if pa.final_model {
+                let final_scenes = crate::core::formats::split::FoldScenes {
+                    fold: 0,
+                    train: split.fold_scenes(),
+                    validation: Vec::new(),
+                    test: Vec::new(),
+                };
+                let pf = final_params(&pa, &fold_candidates).map_err(|e| {
+                    StageError::Failed(format!("{} {} final model: {e}", p.method.name(), a.name()))
+                })?;
+                let paths = trains_in_lockstep(&pf).then(|| {
+                    ctx.progress()
+                        .set_message(format!("{} final model in lockstep", a.name()));
+                    let (t, sent) = (Instant::now(), held.net.sent());
+                    let paths = held.lockstep(&pf, &[&final_scenes], Selection::Rotated);
+                    lockstep_s += t.elapsed().as_secs_f64();
+                    lockstep_sent += held.net.sent() - sent;
+                    paths
+                });
+                ctx.progress()
+                    .set_message(format!("{} final model", a.name()));
+                let seed = pf.seed.wrapping_add(FINAL_SEED);
+                let f = held.fit_model(
+                    &pf,
+                    &final_scenes,
+                    true,
+                    seed,
+                    paths.as_ref(),
+                    "final model".to_owned(),
+                )?;
+                emit(ctx, f)?;
+            }
+            if replaced_s > 0.0
+                && let Some(serde_json::Value::Object(m)) = held_by_affordance.get_mut(a.name())
+            {
+                m.insert("widened_rounds_s".into(), serde_json::json!(replaced_s));
             }
             if trains_in_lockstep(p)
                 && let Some(serde_json::Value::Object(m)) = held_by_affordance.get_mut(a.name())
@@ -685,6 +735,37 @@ impl Held<'_> {
         }
     }
 
+    /// One model: fold `fs` (the final model's scenes when `is_final`) trained with `p`,
+    /// and its model file's contents.
+    fn fit_model(
+        &self,
+        p: &MethodParams,
+        fs: &crate::core::formats::split::FoldScenes,
+        is_final: bool,
+        seed: u64,
+        paths: Option<&crate::learn::methods::LockstepPaths>,
+        what: String,
+    ) -> Result<OneFit, StageError> {
+        let (t, sent) = (Instant::now(), self.net.sent());
+        let fitted = self.fit(p, fs, seed, paths).map_err(|e| {
+            StageError::Failed(format!(
+                "{} {} {what}: {e}",
+                p.method.name(),
+                self.affordance.name()
+            ))
+        })?;
+        let secs = t.elapsed().as_secs_f64();
+        let selection_sent = fitted.tr.selection_sent_bytes;
+        let (model, iterates) = self.model(p, fs, is_final, fitted, secs);
+        Ok(OneFit {
+            model,
+            iterates,
+            what,
+            fit_sent: self.net.sent() - sent,
+            selection_sent,
+        })
+    }
+
     /// The model file of a training (and the S-SVM iterates it traced).
     fn model(
         &self,
@@ -740,6 +821,7 @@ impl Held<'_> {
             refits: tr.refits,
             trace: tr.trace,
             flags: Vec::new(),
+            grid_widening: None,
             train_time_s,
         };
         model.flags =
@@ -777,6 +859,18 @@ fn share_of(
         .map(|(k, v)| (k.clone(), v.clone()))
         .collect();
     Ok((mine, offset))
+}
+
+/// One trained model, before its file is written.
+struct OneFit {
+    model: Model,
+    /// The S-SVM iterates it traced.
+    iterates: Vec<Vec<f64>>,
+    /// "fold k" or "final model", for messages.
+    what: String,
+    /// What this rank sent training it, and of that selecting.
+    fit_sent: u64,
+    selection_sent: u64,
 }
 
 /// A training's result and the scenes it was trained and validated on.

@@ -483,6 +483,26 @@ fn learning_pipeline_end_to_end() {
         assert_eq!(got, want, "{stage}");
     }
 
+    // A round with a widened grid took the fits the earlier rounds kept (the Z-SVM trains one
+    // fit per C, whatever z: every C of the first round was not trained again).
+    let zsvm_t: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(outs["zsvm.models"].join("timings.json")).unwrap())
+            .unwrap();
+    for m in all["zsvm"].values() {
+        let a = m.affordance.name();
+        let reused = zsvm_t["examples"][a]["reused_fits"].as_u64();
+        match &m.grid_widening {
+            Some(w) if w.rounds > 1 => {
+                let first = w.from.get("c").or(m.params.c_grid.as_ref()).unwrap().len();
+                assert!(
+                    reused.unwrap() >= first as u64,
+                    "zsvm {a}: {reused:?} fits reused, {w:?}"
+                );
+            }
+            _ => assert_eq!(reused, None, "zsvm {a}"),
+        }
+    }
+
     // Z-SVM picked z from its grid (as widened); the tuned SVM tuned its threshold.
     for m in all["zsvm"].values() {
         let grid = m.params.z_grid.as_ref().unwrap();

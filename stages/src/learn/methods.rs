@@ -1105,6 +1105,9 @@ pub struct Fold<'a> {
     /// are this rank's, and every count, score list and label list a selection reads is
     /// gathered over the ranks in scene order ([`super::ranks`]).
     pub net: Net<'a>,
+    /// Linear SVM fits an earlier round of this training kept ([`FitCache`]: a grid widened
+    /// past its edge trains the folds again, [`super::widening`]); `None` trains every fit.
+    pub reuse: Option<&'a FitCache>,
 }
 
 impl Fold<'_> {
@@ -1123,7 +1126,25 @@ impl Fold<'_> {
     fn counts(&self, rows: &[u32]) -> (usize, usize) {
         self.ex.counts_over(self.net, rows)
     }
+    /// The linear SVM on `rows` at class costs (c_pos, c_neg), or its fit kept in
+    /// [`Fold::reuse`] by an earlier round of a widened grid.
     fn svm(&self, rows: &[u32], c_pos: f64, c_neg: f64, p: &MethodParams) -> dcd::DcdFit {
+        let Some(reuse) = self.reuse else {
+            return self.svm_fresh(rows, c_pos, c_neg, p);
+        };
+        let key = FitKey {
+            rows: rows_id(rows),
+            costs: (c_pos.to_bits(), c_neg.to_bits()),
+            seed: self.seed,
+        };
+        if let Some(fit) = reuse.get(&key, self.st) {
+            return fit;
+        }
+        let fit = self.svm_fresh(rows, c_pos, c_neg, p);
+        reuse.put(key, self.st, &fit, &self.ex.m, &self.ex.y, rows);
+        fit
+    }
+    fn svm_fresh(&self, rows: &[u32], c_pos: f64, c_neg: f64, p: &MethodParams) -> dcd::DcdFit {
         if p.svm_solver.is_some() {
             return self.svm_path(rows, c_pos, c_neg, &[1.0], p).remove(0).0;
         }
@@ -1380,6 +1401,7 @@ pub fn fit_rotated(
             seed: f.seed.wrapping_add(1_000 * (g as u64 + 1)),
             paths: f.paths,
             net: f.net,
+            reuse: f.reuse,
         };
         rf.check(
             &train,
@@ -2319,6 +2341,80 @@ impl LockstepPaths {
     }
 }
 
+/// The linear SVM fits of one training (an affordance's folds, their rotations and the final
+/// model), kept so that a round of the folds with a widened grid ([`super::widening`]) trains
+/// only the values the grids did not hold: a fit is kept by its training rows, its
+/// standardisation, its class costs and its seed, everything else deciding it being the
+/// stage's, so a kept fit is the one training it again would give, bit for bit. Only fits
+/// trained one by one ([`Fold::svm`]: the baselines that resample or re-weight the rows, the
+/// Z-SVM, the DCD solver's C grid) are kept; a warm-started path (the S-SVM's, the cutting-plane
+/// SVM's over its C grid, the logistic regression's) is trained again whole. A fit keeps w and
+/// the positives' part of w (the Z-SVM's), not its dual variables: two vectors of the
+/// features' length.
+#[derive(Default)]
+pub struct FitCache {
+    fits: std::sync::Mutex<Vec<(FitKey, Standardiser, dcd::DcdFit)>>,
+    /// Fits taken instead of trained.
+    taken: std::sync::atomic::AtomicUsize,
+}
+
+/// What decides a [`FitCache`] fit besides its standardisation.
+#[derive(Clone, Copy, PartialEq, Eq)]
+struct FitKey {
+    rows: (usize, u64),
+    costs: (u64, u64),
+    seed: u64,
+}
+
+impl FitCache {
+    fn get(&self, key: &FitKey, st: &Standardiser) -> Option<dcd::DcdFit> {
+        let fits = self.fits.lock().unwrap_or_else(|e| e.into_inner());
+        let fit = fits
+            .iter()
+            .find(|(k, s, _)| k == key && s == st)
+            .map(|(_, _, f)| f.clone());
+        if fit.is_some() {
+            self.taken
+                .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        }
+        fit
+    }
+    /// Fits taken instead of trained so far.
+    pub fn taken(&self) -> usize {
+        self.taken.load(std::sync::atomic::Ordering::Relaxed)
+    }
+    /// Keeps `fit` (trained on `rows` of `m`, labels `y`) without its dual variables: its
+    /// positives' part of w is worked out now, as [`dcd::DcdFit::positive_part`] would.
+    fn put(
+        &self,
+        key: FitKey,
+        st: &Standardiser,
+        fit: &dcd::DcdFit,
+        m: &super::data::Matrix,
+        y: &[bool],
+        rows: &[u32],
+    ) {
+        let kept = dcd::DcdFit {
+            w: fit.w.clone(),
+            alpha: Vec::new(),
+            epochs: fit.epochs,
+            converged: fit.converged,
+            relative_gap: fit.relative_gap,
+            positive: Some(fit.positive_part(m, y, rows, st)),
+        };
+        let mut fits = self.fits.lock().unwrap_or_else(|e| e.into_inner());
+        fits.push((key, st.clone(), kept));
+    }
+    /// Fits kept.
+    pub fn len(&self) -> usize {
+        self.fits.lock().unwrap_or_else(|e| e.into_inner()).len()
+    }
+    /// Whether no fit is kept.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
 /// Training state of one S-SVM path per training row held while other paths run in lockstep
 /// with it (labels, the rows split by label, the best point's scores and the shared pass's
 /// scores; the sort buffers of the argmax and line search are one path's at a time, in
@@ -2647,6 +2743,7 @@ mod tests {
             seed: 9,
             paths: None,
             net: Net::solo(ex.m.n),
+            reuse: None,
         };
         let tr = fit_rotated(p, &f, &group_rows, &standardise).unwrap();
         assert_eq!(tr.validation_scores.0.len(), all.len());
@@ -2706,6 +2803,7 @@ mod tests {
                     seed: 9 + 1_000 * (g as u64 + 1),
                     paths: None,
                     net: Net::solo(ex.m.n),
+                    reuse: None,
                 };
                 let c = train_candidates(p, &rf).unwrap();
                 let c = c.into_iter().find(|c| c.grid_key() == key).unwrap();
@@ -2818,6 +2916,7 @@ mod tests {
             seed: 1,
             paths: None,
             net: Net::solo(ex.m.n),
+            reuse: None,
         }
     }
 
@@ -3087,6 +3186,69 @@ mod tests {
         assert_eq!(tr.iterates.len(), tr.trace.len());
     }
 
+    /// A round with a widened grid that takes the fits an earlier round kept gives the model
+    /// a fresh training with that grid gives, and trains only the new values: for each method
+    /// whose fits are kept one by one.
+    #[test]
+    fn a_widened_round_reusing_kept_fits_is_the_fresh_training() {
+        let (ex, group_rows, all, st) = rotated_fixture();
+        let standardise = |r: &[u32]| Standardiser::fit(&ex.m, r);
+        let json = |t: &Trained| {
+            let c: Vec<_> = t
+                .candidates
+                .iter()
+                .map(|c| (&c.hyper, c.validation_zero, c.validation_tuned))
+                .collect();
+            serde_json::to_string(&(&t.primary, &t.points, c)).unwrap()
+        };
+        for method in [
+            Method::RandomUndersampling,
+            Method::FocusedResampling,
+            Method::ZSvm,
+            Method::LinearSvmTuned,
+            Method::DifferentCost,
+        ] {
+            let narrow = {
+                let mut p = MethodParams::new(method);
+                p.c_grid = Some(vec![0.01, 0.1]);
+                p.ratio_grid = Some(vec![1.0, 3.0]);
+                p.z_grid = Some(vec![1.0, 2.0]);
+                p
+            };
+            // One value past an edge of every grid the method has.
+            let wide = {
+                let mut p = narrow.clone();
+                p.c_grid = Some(vec![0.01, 0.1, 1.0]);
+                p.ratio_grid = Some(vec![1.0, 3.0, 9.0]);
+                p.z_grid = Some(vec![1.0, 2.0, 4.0]);
+                p
+            };
+            let cache = FitCache::default();
+            let fold = |reuse| Fold {
+                ex: &ex,
+                train: &all,
+                validation: &[],
+                st: &st,
+                expand: None,
+                seed: 9,
+                paths: None,
+                net: Net::solo(ex.m.n),
+                reuse,
+            };
+            fit_rotated(&narrow, &fold(Some(&cache)), &group_rows, &standardise).unwrap();
+            let kept = cache.len();
+            assert!(kept > 0, "{}", method.name());
+            assert_eq!(cache.taken(), 0);
+            let reused =
+                fit_rotated(&wide, &fold(Some(&cache)), &group_rows, &standardise).unwrap();
+            let fresh = fit_rotated(&wide, &fold(None), &group_rows, &standardise).unwrap();
+            assert_eq!(json(&reused), json(&fresh), "{}", method.name());
+            // Every fit of the first round was taken once, and only new ones were trained.
+            assert_eq!(cache.taken(), kept, "{}", method.name());
+            assert!(cache.len() > kept, "{}", method.name());
+        }
+    }
+
     /// Rotated selection with the C paths trained ahead in lockstep (the S-SVM's; the tuned
     /// and the different-cost SVM's under the cutting-plane solver) gives the model it gives
     /// when each rotation trains its own path, and takes every path it was given.
@@ -3125,6 +3287,7 @@ mod tests {
                 seed: 9,
                 paths,
                 net: Net::solo(ex.m.n),
+                reuse: None,
             };
             let alone = fit_rotated(p, &fold(None), &group_rows, &standardise).unwrap();
             let json = |t: &Trained| {
@@ -3200,6 +3363,7 @@ mod tests {
             seed: 3,
             paths: None,
             net: Net::solo(ex.m.n),
+            reuse: None,
         };
         let mut p = MethodParams::new(Method::SsvmF1);
         p.c_grid = Some(vec![0.1, 10.0]);
@@ -3279,6 +3443,7 @@ mod tests {
             seed: 9,
             paths: None,
             net: Net::solo(ex.m.n),
+            reuse: None,
         };
         let mut p = MethodParams::new(Method::SsvmF1);
         p.c_grid = Some(vec![0.1, 10.0]);
@@ -3365,6 +3530,7 @@ mod tests {
             seed: 1,
             paths: None,
             net: Net::solo(ex.m.n),
+            reuse: None,
         };
         // Group 1 is scene s1, which has no positives; validating on it fails.
         let groups = vec![ex.rows_of(&["s0".into()]), ex.rows_of(&["s1".into()])];

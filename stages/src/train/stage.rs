@@ -472,6 +472,7 @@ impl Stage for Train {
                 && let Some(serde_json::Value::Object(m)) = held_by_affordance.get_mut(a.name())
             {
                 m.insert("widened_rounds_s".into(), serde_json::json!(replaced_s));
+                m.insert("reused_fits".into(), serde_json::json!(held.reuse.taken()));
             }
             if trains_in_lockstep(p)
                 && let Some(serde_json::Value::Object(m)) = held_by_affordance.get_mut(a.name())
@@ -553,6 +554,7 @@ impl Train {
             raw_names,
             spill,
             net,
+            reuse: crate::learn::methods::FitCache::default(),
         };
         Ok((held, t.elapsed().as_secs_f64()))
     }
@@ -578,6 +580,9 @@ struct Held<'a> {
     spill: crate::learn::data::Spill,
     /// The ranks the scenes are dealt over ([`Net::solo`]: one process holds them all).
     net: Net<'a>,
+    /// The linear SVM fits trained so far, which a round of the folds with a widened grid
+    /// takes instead of training them again (`widen_grids` > 0).
+    reuse: crate::learn::methods::FitCache,
 }
 
 impl Held<'_> {
@@ -698,6 +703,7 @@ impl Held<'_> {
                     seed,
                     paths,
                     net: self.net,
+                    reuse: (p.widen_grids > 0).then_some(&self.reuse),
                 };
                 Ok(Fitted {
                     tr: fit(p, &fold)?,
@@ -723,6 +729,7 @@ impl Held<'_> {
                     seed,
                     paths,
                     net: self.net,
+                    reuse: (p.widen_grids > 0).then_some(&self.reuse),
                 };
                 let tr = fit_rotated(p, &fold, &group_rows, &|rows| self.standardise(rows))?;
                 Ok(Fitted {

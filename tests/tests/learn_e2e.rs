@@ -298,11 +298,14 @@ fn learning_pipeline_end_to_end() {
     let mut widened = Vec::new();
     for (stage, (name, grid)) in &given {
         for (k, m) in &all[stage] {
-            let trained = if *name == "c" {
+            // The model's params are the stage's as written; what it trained is the record's.
+            let written = if *name == "c" {
                 m.params.c_grid.clone().unwrap()
             } else {
                 m.params.z_grid.clone().unwrap()
             };
+            assert_eq!(&written, grid, "{stage} {k}");
+            let trained = trained_grid(m, name);
             assert!(
                 grid.iter().all(|v| trained.contains(v)),
                 "{stage} {k}: {trained:?}"
@@ -350,7 +353,7 @@ fn learning_pipeline_end_to_end() {
     // The S-SVM solved every C to its gap (ξ ≤ P(0)/C, the primal below P(0)), keeps its trace
     // and every iterate, and its model is the solution, not an early iterate.
     for m in all["ssvm"].values() {
-        assert_eq!(m.candidates.len(), m.params.c_grid.as_ref().unwrap().len());
+        assert_eq!(m.candidates.len(), trained_grid(m, "c").len());
         // The formulation of the pipeline file, recorded in the model.
         assert_eq!(
             m.params.formulation().slack,
@@ -505,7 +508,7 @@ fn learning_pipeline_end_to_end() {
 
     // Z-SVM picked z from its grid (as widened); the tuned SVM tuned its threshold.
     for m in all["zsvm"].values() {
-        let grid = m.params.z_grid.as_ref().unwrap();
+        let grid = &trained_grid(m, "z");
         assert!(grid.contains(&m.hyper["z"]));
         assert_eq!(m.candidates.len(), grid.len());
     }
@@ -1219,5 +1222,17 @@ fn learning_pipeline_end_to_end() {
         assert!(err.contains("exported report.report to "), "{err}");
         let says = err.contains("reports/ci_learn/index.html in a browser to read it");
         assert_eq!(says, first, "{err}");
+    }
+}
+
+/// The grid `name` model `m` was trained with: its stage's as written, or as widened.
+fn trained_grid(m: &stages::learn::model::Model, name: &str) -> Vec<f64> {
+    if let Some(to) = m.grid_widening.as_ref().and_then(|w| w.to.get(name)) {
+        return to.clone();
+    }
+    match name {
+        "c" => m.params.c_grid.clone().unwrap(),
+        "z" => m.params.z_grid.clone().unwrap(),
+        _ => m.params.ratio_grid.clone().unwrap(),
     }
 }

@@ -169,7 +169,9 @@ fn sent_bytes_add_up(models: &Path, what: &str) -> u64 {
         serde_json::from_slice(&std::fs::read(models.join("timings.json")).unwrap()).unwrap();
     let ranks = &t["examples"]["sitting_working"]["ranks"];
     let total = ranks["sent_bytes"].as_u64().unwrap();
-    let mut parts = ranks["lockstep_sent_bytes"].as_u64().unwrap();
+    // (What the rounds a widened grid replaced sent is counted apart.)
+    let mut parts = ranks["lockstep_sent_bytes"].as_u64().unwrap()
+        + ranks["widened_rounds_sent_bytes"].as_u64().unwrap();
     let fits = t["models"].as_object().unwrap();
     assert!(!fits.is_empty(), "{what}: no models timed");
     let mut selecting = 0;

@@ -1133,16 +1133,39 @@ impl Fold<'_> {
             return self.svm_fresh(rows, c_pos, c_neg, p);
         };
         let key = FitKey {
-            rows: rows_id(rows),
+            rows: self.rows_id_everywhere(rows),
             costs: (c_pos.to_bits(), c_neg.to_bits()),
             seed: self.seed,
         };
+        // (The key is the same on every rank, so every rank takes a kept fit or none does.)
         if let Some(fit) = reuse.get(&key, self.st) {
+            reuse
+                .taken
+                .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
             return fit;
         }
         let fit = self.svm_fresh(rows, c_pos, c_neg, p);
         reuse.put(key, self.st, &fit, &self.ex.m, &self.ex.y, rows);
         fit
+    }
+    /// Which training `rows` (this rank's) are part of, over every rank: each rank's share's
+    /// count and hash, gathered, so that two trainings whose shares coincide on one rank (none
+    /// of its negatives drawn for either) but not on another are told apart on every rank.
+    fn rows_id_everywhere(&self, rows: &[u32]) -> (usize, u64) {
+        let mine = rows_id(rows);
+        if self.net.size() == 1 {
+            return mine;
+        }
+        use std::hash::{Hash, Hasher};
+        let (n, h) = mine;
+        let all = self
+            .net
+            .f64s(&[n as f64, (h >> 32) as f64, (h & 0xffff_ffff) as f64]);
+        let mut hs = std::collections::hash_map::DefaultHasher::new();
+        for v in all.iter().flatten() {
+            v.to_bits().hash(&mut hs);
+        }
+        (all.iter().map(|v| v[0] as usize).sum(), hs.finish())
     }
     fn svm_fresh(&self, rows: &[u32], c_pos: f64, c_neg: f64, p: &MethodParams) -> dcd::DcdFit {
         if p.svm_solver.is_some() {
@@ -2369,15 +2392,9 @@ struct FitKey {
 impl FitCache {
     fn get(&self, key: &FitKey, st: &Standardiser) -> Option<dcd::DcdFit> {
         let fits = self.fits.lock().unwrap_or_else(|e| e.into_inner());
-        let fit = fits
-            .iter()
+        fits.iter()
             .find(|(k, s, _)| k == key && s == st)
-            .map(|(_, _, f)| f.clone());
-        if fit.is_some() {
-            self.taken
-                .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        }
-        fit
+            .map(|(_, _, f)| f.clone())
     }
     /// Fits taken instead of trained so far.
     pub fn taken(&self) -> usize {

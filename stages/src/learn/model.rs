@@ -36,7 +36,9 @@ pub struct Model {
     /// one would deploy. Written to `<affordance>/final.json`.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub final_model: bool,
-    /// The train stage's params.
+    /// The train stage's params as written (a fold's model; a widened grid is in
+    /// `grid_widening`), or the final model's: the stage's with each grid narrowed to the
+    /// folds' choice (taken from the widened grids).
     pub params: MethodParams,
     /// Feature names (columns of the scorer's raw input).
     pub feature_names: Vec<String>,

@@ -92,8 +92,9 @@ impl Stage for Train {
     /// 14: the S-SVM's sums over rows per scene (rank-independent). 15: the cutting-plane
     /// SVMs' (`svm_solver`) likewise, so they share their rows over ranks too. 16: a
     /// degenerate model's `flags`. 17: grids widened past an edge choice (`widen_grids`,
-    /// `grid_widening`).
-    const VERSION: u32 = 17;
+    /// `grid_widening`). 18: a fold model's `params` are the stage's as written, not the
+    /// widened round's; `widened_rounds_sent_bytes`.
+    const VERSION: u32 = 18;
     const MODE: Mode = Mode::DatasetWide;
     type Params = MethodParams;
     const BOUNDS: &'static [ParamBound] = &[
@@ -325,6 +326,8 @@ impl Stage for Train {
             let mut lockstep_sent = 0;
             // Seconds of the rounds a widened grid replaced (timings.json: examples).
             let mut replaced_s = 0.0;
+            // Over ranks: the bytes this rank sent training the folds of those rounds.
+            let mut replaced_sent = 0;
             // The folds, round after round while a choice sits at a grid's edge
             // (`widen_grids`, [`crate::learn::widening`]): each round trains every fold with
             // its grids; the last round's models are kept.
@@ -359,6 +362,7 @@ impl Stage for Train {
                 match widener.advance(&pa, &choices) {
                     Some(next) => {
                         replaced_s += round_start.elapsed().as_secs_f64();
+                        replaced_sent += round.iter().map(|f| f.fit_sent).sum::<u64>();
                         ctx.progress().set_message(format!(
                             "{}: a choice at a grid's edge, the folds again with a wider grid",
                             a.name()
@@ -371,6 +375,14 @@ impl Stage for Train {
             let widening = widener.record(&pa);
             let mut emit = |ctx: &mut StageCtx<'_>, mut f: OneFit| -> Result<(), StageError> {
                 f.model.grid_widening.clone_from(&widening);
+                // A fold's model keeps the stage's params as written (the stage they rebuild
+                // trains these models again); the grids it trained are the record's `to`.
+                if !f.model.final_model {
+                    f.model.params = MethodParams {
+                        part: None,
+                        ..p.clone()
+                    };
+                }
                 let what = &f.what;
                 write_model(&dir, &f.model, &f.iterates)?;
                 for fl in &f.model.flags {
@@ -490,6 +502,7 @@ impl Stage for Train {
                         "rows": held.ex.m.n, "scenes": held.ex.scenes.len(),
                         "sent_bytes": held.net.sent() - sent_before,
                         "lockstep_sent_bytes": lockstep_sent,
+                        "widened_rounds_sent_bytes": replaced_sent,
                     }),
                 );
             }

@@ -2369,7 +2369,7 @@ impl LockstepPaths {
 /// only the values the grids did not hold: a fit is kept by its training rows, its
 /// standardisation, its class costs and its seed, everything else deciding it being the
 /// stage's, so a kept fit is the one training it again would give, bit for bit. Only fits
-/// trained one by one ([`Fold::svm`]: the baselines that resample or re-weight the rows, the
+/// trained one by one (`Fold::svm`: the baselines that resample or re-weight the rows, the
 /// Z-SVM, the DCD solver's C grid) are kept; a warm-started path (the S-SVM's, the cutting-plane
 /// SVM's over its C grid, the logistic regression's) is trained again whole. A fit keeps w and
 /// the positives' part of w (the Z-SVM's), not its dual variables: two vectors of the

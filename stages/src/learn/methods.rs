@@ -2744,6 +2744,22 @@ mod tests {
         (ex, group_rows, all, st)
     }
 
+    /// One process's fold over all of [`rotated_fixture`]'s rows, nothing trained ahead or
+    /// kept.
+    fn rotated_fold<'a>(ex: &'a Examples, all: &'a [u32], st: &'a Standardiser) -> Fold<'a> {
+        Fold {
+            ex,
+            train: all,
+            validation: &[],
+            st,
+            expand: None,
+            seed: 9,
+            paths: None,
+            net: Net::solo(ex.m.n),
+            reuse: None,
+        }
+    }
+
     /// Rotated selection's pieces, checked against doing each step by hand: pooled zero-rule
     /// counts are the sums over rotations, every choice is the best on the pooled scores, a
     /// linear model is the mean of the selected candidate's rotation models (the Gaussian model
@@ -2751,17 +2767,7 @@ mod tests {
     fn check_rotated(p: &MethodParams) -> Trained {
         let (ex, group_rows, all, st) = rotated_fixture();
         let standardise = |r: &[u32]| Standardiser::fit(&ex.m, r);
-        let f = Fold {
-            ex: &ex,
-            train: &all,
-            validation: &[],
-            st: &st,
-            expand: None,
-            seed: 9,
-            paths: None,
-            net: Net::solo(ex.m.n),
-            reuse: None,
-        };
+        let f = rotated_fold(&ex, &all, &st);
         let tr = fit_rotated(p, &f, &group_rows, &standardise).unwrap();
         assert_eq!(tr.validation_scores.0.len(), all.len());
         assert_eq!(tr.standardiser, st);
@@ -3242,15 +3248,8 @@ mod tests {
             };
             let cache = FitCache::default();
             let fold = |reuse| Fold {
-                ex: &ex,
-                train: &all,
-                validation: &[],
-                st: &st,
-                expand: None,
-                seed: 9,
-                paths: None,
-                net: Net::solo(ex.m.n),
                 reuse,
+                ..rotated_fold(&ex, &all, &st)
             };
             fit_rotated(&narrow, &fold(Some(&cache)), &group_rows, &standardise).unwrap();
             let kept = cache.len();
@@ -3296,15 +3295,8 @@ mod tests {
         dcd.c_grid = Some(vec![0.1]);
         for p in methods.iter().chain([&dcd]) {
             let fold = |paths| Fold {
-                ex: &ex,
-                train: &all,
-                validation: &[],
-                st: &st,
-                expand: None,
-                seed: 9,
                 paths,
-                net: Net::solo(ex.m.n),
-                reuse: None,
+                ..rotated_fold(&ex, &all, &st)
             };
             let alone = fit_rotated(p, &fold(None), &group_rows, &standardise).unwrap();
             let json = |t: &Trained| {
@@ -3451,17 +3443,7 @@ mod tests {
     fn rotated_selection_takes_the_validation_best_iterate() {
         let (ex, group_rows, all, st) = rotated_fixture();
         let standardise = |r: &[u32]| Standardiser::fit(&ex.m, r);
-        let f = Fold {
-            ex: &ex,
-            train: &all,
-            validation: &[],
-            st: &st,
-            expand: None,
-            seed: 9,
-            paths: None,
-            net: Net::solo(ex.m.n),
-            reuse: None,
-        };
+        let f = rotated_fold(&ex, &all, &st);
         let mut p = MethodParams::new(Method::SsvmF1);
         p.c_grid = Some(vec![0.1, 10.0]);
         p.epsilon = 0.01;

@@ -593,8 +593,9 @@ struct Held<'a> {
     spill: crate::learn::data::Spill,
     /// The ranks the scenes are dealt over ([`Net::solo`]: one process holds them all).
     net: Net<'a>,
-    /// The linear SVM fits trained so far, which a round of the folds with a widened grid
-    /// takes instead of training them again (`widen_grids` > 0).
+    /// The folds' linear SVM fits trained so far, which a round of the folds with a widened
+    /// grid takes instead of training them again (`widen_grids` > 0; the final model's are
+    /// not kept).
     reuse: crate::learn::methods::FitCache,
 }
 
@@ -693,13 +694,14 @@ impl Held<'_> {
     }
 
     /// One model's training on fold `fs` (its training and validation scenes, or their
-    /// rotations) with params `p`.
+    /// rotations) with params `p`, taking and keeping its linear SVM fits in `reuse`.
     fn fit(
         &self,
         p: &MethodParams,
         fs: &crate::core::formats::split::FoldScenes,
         seed: u64,
         paths: Option<&crate::learn::methods::LockstepPaths>,
+        reuse: Option<&crate::learn::methods::FitCache>,
     ) -> Result<Fitted, String> {
         let ex = &self.ex;
         match p.selection {
@@ -716,7 +718,7 @@ impl Held<'_> {
                     seed,
                     paths,
                     net: self.net,
-                    reuse: (p.widen_grids > 0).then_some(&self.reuse),
+                    reuse,
                 };
                 Ok(Fitted {
                     tr: fit(p, &fold)?,
@@ -742,7 +744,7 @@ impl Held<'_> {
                     seed,
                     paths,
                     net: self.net,
-                    reuse: (p.widen_grids > 0).then_some(&self.reuse),
+                    reuse,
                 };
                 let tr = fit_rotated(p, &fold, &group_rows, &|rows| self.standardise(rows))?;
                 Ok(Fitted {
@@ -767,7 +769,9 @@ impl Held<'_> {
         what: String,
     ) -> Result<OneFit, StageError> {
         let (t, sent) = (Instant::now(), self.net.sent());
-        let fitted = self.fit(p, fs, seed, paths).map_err(|e| {
+        // The final model trains once: none of its fits would be taken again.
+        let reuse = (!is_final && p.widen_grids > 0).then_some(&self.reuse);
+        let fitted = self.fit(p, fs, seed, paths, reuse).map_err(|e| {
             StageError::Failed(format!(
                 "{} {} {what}: {e}",
                 p.method.name(),
